@@ -1,0 +1,37 @@
+# semservo_add_library(NAME SOURCES ... DEPS ... [PRIVATE_DEPS ...])
+# Defines library semservo_NAME with alias semservo::NAME, the project's warnings and the
+# common/include directory. Sources are listed explicitly, never globbed.
+function(semservo_warnings target)
+  target_compile_options(${target} PRIVATE -Wall -Wextra -Wpedantic -Wno-unused-parameter)
+  if(SEMSERVO_WERROR)
+    target_compile_options(${target} PRIVATE -Werror)
+  endif()
+endfunction()
+
+function(semservo_add_library name)
+  cmake_parse_arguments(ARG "" "" "SOURCES;DEPS;PRIVATE_DEPS" ${ARGN})
+  add_library(semservo_${name} STATIC ${ARG_SOURCES})
+  add_library(semservo::${name} ALIAS semservo_${name})
+  target_include_directories(semservo_${name} PUBLIC ${PROJECT_SOURCE_DIR}/common/include)
+  target_link_libraries(semservo_${name} PUBLIC ${ARG_DEPS} PRIVATE ${ARG_PRIVATE_DEPS})
+  set_target_properties(semservo_${name} PROPERTIES POSITION_INDEPENDENT_CODE ON)
+  semservo_warnings(semservo_${name})
+endfunction()
+
+# semservo_add_executable(NAME SOURCES ... DEPS ...)
+function(semservo_add_executable name)
+  cmake_parse_arguments(ARG "" "" "SOURCES;DEPS" ${ARGN})
+  add_executable(${name} ${ARG_SOURCES})
+  target_link_libraries(${name} PRIVATE ${ARG_DEPS})
+  semservo_warnings(${name})
+endfunction()
+
+# semservo_add_test(NAME SOURCES ... DEPS ...): a Catch2 executable whose cases CTest discovers.
+function(semservo_add_test name)
+  cmake_parse_arguments(ARG "" "" "SOURCES;DEPS" ${ARGN})
+  add_executable(${name} ${ARG_SOURCES})
+  target_link_libraries(${name} PRIVATE semservo_test_main ${ARG_DEPS})
+  semservo_warnings(${name})
+  catch_discover_tests(${name} WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
+    PROPERTIES ENVIRONMENT "SEMSERVO_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
+endfunction()

@@ -1,0 +1,1 @@
+# semservo::control: see common/CMakeLists.txt

@@ -1,0 +1,10 @@
+semservo_add_library(core
+  SOURCES
+    error.cpp
+    frame_queue.cpp
+  DEPS
+    opencv_core
+    spdlog::spdlog
+    fmt::fmt
+    Threads::Threads
+)

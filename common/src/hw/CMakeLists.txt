@@ -1,0 +1,6 @@
+semservo_add_library(hw
+  SOURCES
+    scan_params.cpp
+  DEPS
+    semservo::core
+)

@@ -1,0 +1,1 @@
+# semservo::io: see common/CMakeLists.txt

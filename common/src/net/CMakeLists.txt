@@ -1,0 +1,1 @@
+# semservo::net: see common/CMakeLists.txt

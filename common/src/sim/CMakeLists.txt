@@ -1,0 +1,1 @@
+# semservo::sim: see common/CMakeLists.txt

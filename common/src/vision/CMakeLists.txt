@@ -1,0 +1,1 @@
+# semservo::vision: see common/CMakeLists.txt

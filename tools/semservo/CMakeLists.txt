@@ -1,0 +1,13 @@
+semservo_add_executable(semservo
+  SOURCES
+    main.cpp
+    cmd_device.cpp
+    cmd_tasks.cpp
+    cmd_analyze_quality.cpp
+    cmd_analyze_drift.cpp
+    cmd_analyze_focus.cpp
+  DEPS
+    semservo::core
+    CLI11::CLI11
+    nlohmann_json::nlohmann_json
+)

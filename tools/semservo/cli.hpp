@@ -1,0 +1,24 @@
+#pragma once
+/// Shared pieces of the semservo CLI: each command group lives in its own file and registers
+/// its subcommands on the app.
+#include <string>
+
+#include <CLI/CLI.hpp>
+
+namespace semservo::cli {
+
+/// Options every command may use, and the exit code the chosen command sets.
+struct Context {
+  std::string server = "127.0.0.1:7002";  ///< control server
+  std::string config_file;                ///< TOML config (optional)
+  bool json = false;                      ///< machine-readable output
+  int exit_code = 0;
+};
+
+void add_device_commands(CLI::App& app, Context& ctx);     // status, grab, get, set, sim truth
+void add_task_commands(CLI::App& app, Context& ctx);       // run, cancel, runs, stage, gripper
+void add_analyze_quality(CLI::App& analyze, Context& ctx); // analyze snr, analyze sharpness
+void add_analyze_drift(CLI::App& analyze, Context& ctx);   // analyze drift
+void add_analyze_focus(CLI::App& analyze, Context& ctx);   // analyze focus-stack, shape-from-focus
+
+}  // namespace semservo::cli
