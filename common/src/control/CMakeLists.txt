@@ -1,1 +1,10 @@
-# semservo::control: see common/CMakeLists.txt
+semservo_add_library(control
+  SOURCES
+    autofocus.cpp
+    hysteresis.cpp
+    servo.cpp
+  DEPS
+    semservo::vision
+    semservo::core
+    Eigen3::Eigen
+)

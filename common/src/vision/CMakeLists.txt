@@ -1,1 +1,17 @@
-# semservo::vision: see common/CMakeLists.txt
+semservo_add_library(vision
+  SOURCES
+    snr.cpp
+    sharpness.cpp
+    registration.cpp
+    warp.cpp
+    focus_stack.cpp
+  DEPS
+    semservo::core
+    opencv_core
+    opencv_imgproc
+    opencv_features2d
+    opencv_calib3d
+    Eigen3::Eigen
+  PRIVATE_DEPS
+    PkgConfig::FFTW3
+)

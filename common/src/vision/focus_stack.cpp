@@ -1,0 +1,1 @@
+// focus_stack.cpp
