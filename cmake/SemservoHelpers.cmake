@@ -35,3 +35,11 @@ function(semservo_add_test name)
   catch_discover_tests(${name} WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
     PROPERTIES ENVIRONMENT "SEMSERVO_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
 endfunction()
+
+# semservo_add_benchmark(NAME SOURCES ... DEPS ...): a Google Benchmark program under tools/bench.
+function(semservo_add_benchmark name)
+  cmake_parse_arguments(ARG "" "" "SOURCES;DEPS" ${ARGN})
+  add_executable(${name} ${ARG_SOURCES})
+  target_link_libraries(${name} PRIVATE benchmark::benchmark ${ARG_DEPS})
+  semservo_warnings(${name})
+endfunction()

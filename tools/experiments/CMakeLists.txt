@@ -1,1 +1,1 @@
-# tools/experiments
+# One program per experiment family; scripts/experiments runs them and writes docs/results/.
