@@ -1,1 +1,7 @@
-# tests/unit/quality
+# tests/unit/quality: SNR estimators, sharpness functions, quality monitor
+semservo_add_test(test_quality
+  SOURCES
+    test_sharpness.cpp
+  DEPS
+    semservo::vision
+)

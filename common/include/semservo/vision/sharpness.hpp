@@ -38,4 +38,9 @@ std::optional<SharpnessFunction> parse_sharpness_function(std::string_view name)
 /// image; never returns NaN.
 double sharpness(const cv::Mat& image, SharpnessFunction f, cv::Rect roi = {});
 
+/// The view of `image` inside `roi` (empty rect = whole image) after checking that the image is
+/// a non-empty CV_8UC1/CV_16UC1 and the ROI lies inside it; throws std::invalid_argument with a
+/// message starting with `what` otherwise.
+cv::Mat checked_region(const cv::Mat& image, cv::Rect roi, std::string_view what);
+
 }  // namespace semservo::vision
