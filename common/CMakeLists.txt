@@ -7,3 +7,4 @@ add_subdirectory(src/control)   # semservo::control autofocus and servo laws, hy
 add_subdirectory(src/hw)        # semservo::hw      device roles and serial drivers
 add_subdirectory(src/sim)       # semservo::sim     the simulated SEM world and fake devices
 add_subdirectory(src/net)       # semservo::net     framing, sessions, servers, auth
+add_subdirectory(src/auth)      # semservo::auth    pre-shared keys, HMAC handshake, roles, config

@@ -1,0 +1,13 @@
+semservo_add_library(auth
+  SOURCES
+    auth.cpp
+    permissions.cpp
+    config.cpp
+  DEPS
+    semservo::core
+    semservo::proto
+  PRIVATE_DEPS
+    OpenSSL::Crypto
+    tomlplusplus::tomlplusplus
+    fmt::fmt
+)

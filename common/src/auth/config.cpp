@@ -1,0 +1,146 @@
+#include "semservo/auth/config.hpp"
+
+#include <filesystem>
+#include <set>
+
+#include <fmt/format.h>
+#include <toml++/toml.h>
+
+namespace semservo::auth {
+
+using core::Errc;
+using core::Error;
+namespace fs = std::filesystem;
+
+namespace {
+
+struct Reader {
+  std::string path;
+  fs::path base;
+  std::string error;
+
+  bool fail(std::string why) {
+    if (error.empty()) error = fmt::format("config {}: {}", path, why);
+    return false;
+  }
+
+  bool check_keys(const toml::table& t, std::string_view section, std::set<std::string> allowed) {
+    for (const auto& [k, v] : t) {
+      if (!allowed.count(std::string(k.str()))) {
+        return fail(fmt::format("unknown key '{}' in [{}]", k.str(), section));
+      }
+    }
+    return true;
+  }
+
+  bool str(const toml::table& t, std::string_view section, const char* key, std::string& out,
+           bool is_path = false) {
+    const toml::node* n = t.get(key);
+    if (n == nullptr) return true;
+    auto s = n->value<std::string>();
+    if (!s) return fail(fmt::format("[{}] {} must be a string", section, key));
+    out = *s;
+    if (is_path && !out.empty()) {
+      if (out.rfind("~/", 0) == 0 && std::getenv("HOME") != nullptr) {
+        out = (fs::path(std::getenv("HOME")) / out.substr(2)).string();
+      } else if (fs::path(out).is_relative()) {
+        out = (base / out).lexically_normal().string();
+      }
+    }
+    return true;
+  }
+
+  template <class T>
+  bool num(const toml::table& t, std::string_view section, const char* key, T& out, double min,
+           double max) {
+    const toml::node* n = t.get(key);
+    if (n == nullptr) return true;
+    std::optional<double> v;
+    if (auto i = n->value_exact<std::int64_t>()) v = static_cast<double>(*i);
+    else if (auto d = n->value_exact<double>()) v = *d;
+    if (!v) return fail(fmt::format("[{}] {} must be a number", section, key));
+    if (*v < min || *v > max) {
+      return fail(fmt::format("[{}] {} = {} is outside [{}, {}]", section, key, *v, min, max));
+    }
+    out = static_cast<T>(*v);
+    return true;
+  }
+};
+
+}  // namespace
+
+core::Result<Config> load_config(const std::string& path) {
+  toml::table doc;
+  try {
+    doc = toml::parse_file(path);
+  } catch (const toml::parse_error& e) {
+    return Error(Errc::invalid_argument, fmt::format("config {}: {} (line {})", path,
+                                                     e.description(), e.source().begin.line));
+  }
+  Config c;
+  c.source = path;
+  Reader r{path, fs::absolute(path).parent_path(), {}};
+  for (const auto& [k, v] : doc) {
+    std::string key(k.str());
+    if (key != "image_server" && key != "control_server" && key != "client" && key != "limits" &&
+        key != "tasks") {
+      r.fail(fmt::format("unknown section [{}]", key));
+    } else if (!v.is_table()) {
+      r.fail(fmt::format("[{}] must be a table", key));
+    }
+  }
+  if (!r.error.empty()) return Error(Errc::invalid_argument, r.error);
+
+  if (auto* t = doc["image_server"].as_table()) {
+    r.check_keys(*t, "image_server", {"listen", "credentials"}) &&
+        r.str(*t, "image_server", "listen", c.image_server.listen) &&
+        r.str(*t, "image_server", "credentials", c.image_server.credentials, true);
+  }
+  if (auto* t = doc["control_server"].as_table()) {
+    auto& cs = c.control_server;
+    r.check_keys(*t, "control_server",
+                 {"listen", "image_server", "credentials", "key_file", "key_id", "dashboard",
+                  "runs_dir", "web_root"}) &&
+        r.str(*t, "control_server", "listen", cs.listen) &&
+        r.str(*t, "control_server", "image_server", cs.image_server) &&
+        r.str(*t, "control_server", "credentials", cs.credentials, true) &&
+        r.str(*t, "control_server", "key_file", cs.key_file, true) &&
+        r.str(*t, "control_server", "key_id", cs.key_id) &&
+        r.str(*t, "control_server", "dashboard", cs.dashboard) &&
+        r.str(*t, "control_server", "runs_dir", cs.runs_dir, true) &&
+        r.str(*t, "control_server", "web_root", cs.web_root, true);
+  }
+  if (auto* t = doc["client"].as_table()) {
+    r.check_keys(*t, "client", {"server", "key_file", "key_id"}) &&
+        r.str(*t, "client", "server", c.client.server) &&
+        r.str(*t, "client", "key_file", c.client.key_file, true) &&
+        r.str(*t, "client", "key_id", c.client.key_id);
+  }
+  if (auto* t = doc["limits"].as_table()) {
+    r.check_keys(*t, "limits", {"max_message_bytes", "auth_max_failures", "auth_lockout_s"}) &&
+        r.num(*t, "limits", "max_message_bytes", c.limits.max_message_bytes, 1024, 4.0 * (1ull << 30)) &&
+        r.num(*t, "limits", "auth_max_failures", c.limits.auth_max_failures, 1, 1000) &&
+        r.num(*t, "limits", "auth_lockout_s", c.limits.auth_lockout_s, 0, 86400);
+  }
+  if (auto* t = doc["tasks"].as_table()) {
+    for (const auto& [task, node] : *t) {
+      const toml::table* params = node.as_table();
+      if (params == nullptr) {
+        r.fail(fmt::format("[tasks.{}] must be a table", task.str()));
+        break;
+      }
+      auto& out = c.task_defaults[std::string(task.str())];
+      for (const auto& [pk, pv] : *params) {
+        if (auto i = pv.value_exact<std::int64_t>()) out[std::string(pk.str())] = *i;
+        else if (auto d = pv.value_exact<double>()) out[std::string(pk.str())] = *d;
+        else if (auto b = pv.value_exact<bool>()) out[std::string(pk.str())] = *b;
+        else if (auto s = pv.value_exact<std::string>()) out[std::string(pk.str())] = *s;
+        else r.fail(fmt::format("[tasks.{}] {} must be a number, boolean or string", task.str(), pk.str()));
+      }
+    }
+  }
+  if (!r.error.empty()) return Error(Errc::invalid_argument, r.error);
+  return c;
+}
+
+}  // namespace semservo::auth

@@ -1,0 +1,4 @@
+semservo_add_test(test_auth
+  SOURCES test_auth.cpp
+  DEPS semservo::auth
+)
