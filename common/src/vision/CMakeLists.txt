@@ -5,6 +5,8 @@ semservo_add_library(vision
     registration.cpp
     warp.cpp
     focus_stack.cpp
+    surface_fit.cpp
+    depth_from_focus.cpp
   DEPS
     semservo::core
     opencv_core

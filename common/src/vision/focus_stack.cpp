@@ -1,1 +1,225 @@
-// focus_stack.cpp
+#include "semservo/vision/focus_stack.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <map>
+#include <stdexcept>
+#include <string>
+
+#include <opencv2/imgproc.hpp>
+
+namespace semservo::vision {
+
+namespace {
+
+void check_stack(const std::vector<cv::Mat>& images, const char* what) {
+  if (images.empty()) throw std::invalid_argument(std::string(what) + ": the focus stack is empty");
+  const cv::Size size = images.front().size();
+  for (std::size_t k = 0; k < images.size(); ++k) {
+    const cv::Mat& im = images[k];
+    if (im.empty())
+      throw std::invalid_argument(std::string(what) + ": image " + std::to_string(k) + " is empty");
+    if (im.type() != CV_8UC1 && im.type() != CV_16UC1)
+      throw std::invalid_argument(std::string(what) + ": image " + std::to_string(k) +
+                                  " is not 8- or 16-bit single-channel");
+    if (im.size() != size)
+      throw std::invalid_argument(std::string(what) + ": image " + std::to_string(k) + " is " +
+                                  std::to_string(im.cols) + "x" + std::to_string(im.rows) +
+                                  ", the first is " + std::to_string(size.width) + "x" +
+                                  std::to_string(size.height));
+  }
+}
+
+/// Linear interpolation of a per-image quantity at a fractional index.
+double at_fractional_index(const std::vector<double>& v, double index) {
+  if (index <= 0) return v.front();
+  const double last = static_cast<double>(v.size() - 1);
+  if (index >= last) return v.back();
+  const auto k = static_cast<std::size_t>(std::floor(index));
+  const double t = index - static_cast<double>(k);
+  return v[k] * (1 - t) + v[k + 1] * t;
+}
+
+}  // namespace
+
+double interpolate_peak_offset(double s_minus, double s_0, double s_plus,
+                               PeakInterpolation method) {
+  if (method == PeakInterpolation::none) return 0;
+  double a = s_minus, b = s_0, c = s_plus;
+  if (method == PeakInterpolation::gaussian) {
+    if (a > 0 && b > 0 && c > 0) {
+      a = std::log(a);
+      b = std::log(b);
+      c = std::log(c);
+    }
+  }
+  const double denom = a - 2 * b + c;
+  if (!(denom < 0)) return 0;  // flat or not a maximum: stay on the sample
+  const double offset = 0.5 * (a - c) / denom;
+  return std::clamp(offset, -0.5, 0.5);
+}
+
+FocusStackScores score_focus_stack(const std::vector<cv::Mat>& images, SharpnessFunction f,
+                                   cv::Rect roi, PeakInterpolation interpolation) {
+  check_stack(images, "score_focus_stack");
+  FocusStackScores out;
+  out.scores.reserve(images.size());
+  for (const cv::Mat& im : images) out.scores.push_back(sharpness(im, f, roi));
+  const auto it = std::max_element(out.scores.begin(), out.scores.end());
+  out.best_index = static_cast<int>(it - out.scores.begin());
+  out.best_index_interpolated = out.best_index;
+  const auto k = static_cast<std::size_t>(out.best_index);
+  if (k > 0 && k + 1 < out.scores.size())
+    out.best_index_interpolated +=
+        interpolate_peak_offset(out.scores[k - 1], out.scores[k], out.scores[k + 1], interpolation);
+  return out;
+}
+
+cv::Mat local_normalized_variance(const cv::Mat& image, int n) {
+  if (image.empty()) throw std::invalid_argument("local_normalized_variance: empty image");
+  if (image.channels() != 1)
+    throw std::invalid_argument("local_normalized_variance: image must be single-channel");
+  if (n < 3 || n % 2 == 0)
+    throw std::invalid_argument("local_normalized_variance: window " + std::to_string(n) +
+                                " must be odd and >= 3");
+  // Double precision: E[I^2] - E[I]^2 cancels badly in float for 16-bit images.
+  cv::Mat x, mean, mean_sq;
+  image.convertTo(x, CV_64F);
+  const cv::Size k(n, n);
+  cv::boxFilter(x, mean, CV_64F, k, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  cv::boxFilter(x.mul(x), mean_sq, CV_64F, k, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  cv::Mat out(image.size(), CV_32FC1);
+  for (int r = 0; r < image.rows; ++r) {
+    const double* m = mean.ptr<double>(r);
+    const double* m2 = mean_sq.ptr<double>(r);
+    float* o = out.ptr<float>(r);
+    for (int c = 0; c < image.cols; ++c) {
+      const double var = std::max(0.0, m2[c] - m[c] * m[c]);
+      o[c] = m[c] > 1e-9 ? static_cast<float>(var / m[c]) : 0.f;  // eq. 4.25
+    }
+  }
+  return out;
+}
+
+ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
+                                      const std::vector<double>& wd_um,
+                                      const ShapeFromFocusOptions& options) {
+  check_stack(stack, "shape_from_focus");
+  if (stack.size() < 3)
+    throw std::invalid_argument("shape_from_focus: needs at least 3 images, got " +
+                                std::to_string(stack.size()));
+  if (wd_um.size() != stack.size())
+    throw std::invalid_argument("shape_from_focus: " + std::to_string(wd_um.size()) +
+                                " working distances for " + std::to_string(stack.size()) +
+                                " images");
+  for (double w : wd_um)
+    if (!std::isfinite(w)) throw std::invalid_argument("shape_from_focus: a WD is not finite");
+  if (options.median_kernel != 0 && options.median_kernel != 3 && options.median_kernel != 5)
+    throw std::invalid_argument("shape_from_focus: median kernel must be 0, 3 or 5");
+
+  const int rows = stack.front().rows, cols = stack.front().cols;
+  const int depth = static_cast<int>(stack.size());
+  std::vector<cv::Mat> lnv;
+  lnv.reserve(stack.size());
+  for (const cv::Mat& im : stack) lnv.push_back(local_normalized_variance(im, options.window));
+
+  ShapeFromFocusResult res;
+  res.index_map.create(rows, cols, CV_32FC1);
+  res.valid.create(rows, cols, CV_8UC1);
+  res.all_in_focus.create(rows, cols, CV_8UC1);
+  std::vector<const float*> row_ptr(stack.size());
+  for (int r = 0; r < rows; ++r) {
+    for (int k = 0; k < depth; ++k) row_ptr[k] = lnv[k].ptr<float>(r);
+    float* idx = res.index_map.ptr<float>(r);
+    std::uint8_t* ok = res.valid.ptr<std::uint8_t>(r);
+    std::uint8_t* aif = res.all_in_focus.ptr<std::uint8_t>(r);
+    for (int c = 0; c < cols; ++c) {
+      int best = 0;
+      double best_v = row_ptr[0][c], sum = 0;
+      for (int k = 0; k < depth; ++k) {
+        const double v = row_ptr[k][c];
+        sum += v;
+        if (v > best_v) {
+          best_v = v;
+          best = k;
+        }
+      }
+      const double mean = sum / depth;
+      double index = best;
+      if (best > 0 && best + 1 < depth)
+        index += interpolate_peak_offset(row_ptr[best - 1][c], best_v, row_ptr[best + 1][c],
+                                         options.interpolation);
+      idx[c] = static_cast<float>(index);
+      ok[c] = (best_v > 0 && best_v >= options.min_peak_ratio * mean) ? 255 : 0;
+      const cv::Mat& src = stack[best];
+      aif[c] = src.type() == CV_8UC1 ? src.at<std::uint8_t>(r, c)
+                                     : static_cast<std::uint8_t>(src.at<std::uint16_t>(r, c) >> 8);
+    }
+  }
+
+  if (options.median_kernel > 0) {
+    cv::Mat med;
+    cv::medianBlur(res.index_map, med, options.median_kernel);
+    for (int r = 0; r < rows; ++r) {
+      const float* m = med.ptr<float>(r);
+      const float* i = res.index_map.ptr<float>(r);
+      std::uint8_t* ok = res.valid.ptr<std::uint8_t>(r);
+      for (int c = 0; c < cols; ++c)
+        if (std::abs(i[c] - m[c]) > options.max_median_deviation) ok[c] = 0;
+    }
+  }
+
+  if (options.mode_tolerance_steps >= 0 && !options.region_labels.empty()) {
+    if (options.region_labels.type() != CV_32SC1 || options.region_labels.size() != res.index_map.size())
+      throw std::invalid_argument("shape_from_focus: region labels must be CV_32SC1 of the image size");
+    std::map<int, std::vector<int>> hist;  // label -> count per integer index
+    for (int r = 0; r < rows; ++r)
+      for (int c = 0; c < cols; ++c) {
+        const int label = options.region_labels.at<int>(r, c);
+        if (label <= 0 || !res.valid.at<std::uint8_t>(r, c)) continue;
+        auto& h = hist[label];
+        if (h.empty()) h.assign(depth, 0);
+        ++h[std::clamp(static_cast<int>(std::lround(res.index_map.at<float>(r, c))), 0, depth - 1)];
+      }
+    std::map<int, int> mode;
+    for (const auto& [label, h] : hist)
+      mode[label] = static_cast<int>(std::max_element(h.begin(), h.end()) - h.begin());
+    for (int r = 0; r < rows; ++r)
+      for (int c = 0; c < cols; ++c) {
+        const int label = options.region_labels.at<int>(r, c);
+        auto it = mode.find(label);
+        if (it == mode.end()) continue;
+        if (std::abs(res.index_map.at<float>(r, c) - it->second) > options.mode_tolerance_steps)
+          res.valid.at<std::uint8_t>(r, c) = 0;
+      }
+  }
+
+  const double wd_max = *std::max_element(wd_um.begin(), wd_um.end());
+  res.raw_height_um.create(rows, cols, CV_32FC1);
+  int n_valid = 0;
+  for (int r = 0; r < rows; ++r) {
+    const float* i = res.index_map.ptr<float>(r);
+    const std::uint8_t* ok = res.valid.ptr<std::uint8_t>(r);
+    float* h = res.raw_height_um.ptr<float>(r);
+    for (int c = 0; c < cols; ++c) {
+      if (ok[c]) {
+        h[c] = static_cast<float>(wd_max - at_fractional_index(wd_um, i[c]));
+        ++n_valid;
+      } else {
+        h[c] = std::numeric_limits<float>::quiet_NaN();
+      }
+    }
+  }
+  res.valid_fraction = static_cast<double>(n_valid) / (static_cast<double>(rows) * cols);
+  if (options.fit_surface && n_valid > 0) {
+    cv::Mat filled = res.raw_height_um.clone();
+    filled.setTo(0, res.valid == 0);
+    res.height_um = fit_smooth_surface(filled, res.valid, options.smoothness, options.node_spacing_px);
+  } else {
+    res.height_um = res.raw_height_um.clone();
+  }
+  return res;
+}
+
+}  // namespace semservo::vision

@@ -1,0 +1,49 @@
+#pragma once
+/// Depth from focus helpers (thesis section 4.2): regions of interest for per-object autofocus,
+/// depth of focus (eq. 4.1-4.2) and the inter-object depth of eq. 4.24 with its uncertainty.
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+namespace semservo::vision {
+
+/// One object region: its bounding box (usable as a sharpness ROI) and its pixel mask.
+struct RegionOfInterest {
+  int label = 0;
+  cv::Rect box;
+  cv::Mat mask;  ///< CV_8UC1 over the whole image, 255 inside the region
+  int area_px = 0;
+  double mean_intensity = 0;
+};
+
+/// Connected regions brighter (or, with `dark`, darker) than `threshold` grey levels (< 0:
+/// Otsu's threshold), after a small opening; regions under `min_area_px` are dropped. Sorted by
+/// decreasing area. Throws std::invalid_argument for an empty or multi-channel image.
+std::vector<RegionOfInterest> rois_from_threshold(const cv::Mat& image, double threshold = -1,
+                                                  bool dark = false, int min_area_px = 200);
+
+/// Watershed segmentation (markers from Otsu foreground, its distance transform and the sure
+/// background): CV_32SC1 labels, 1..n for regions, 0 for the background, -1 on boundaries.
+cv::Mat watershed_labels(const cv::Mat& image, double foreground_fraction = 0.4);
+
+/// Regions of a label image (labels > 0), as for rois_from_threshold.
+std::vector<RegionOfInterest> rois_from_labels(const cv::Mat& labels, const cv::Mat& image,
+                                               int min_area_px = 200);
+
+/// Beam semi-angle alpha = A / (2 Z) (eq. 4.1), in rad.
+double beam_semi_angle_rad(double aperture_um, double wd_mm);
+
+/// Depth of focus D = delta / alpha = 2 delta Z / A (eq. 4.2) in um, with delta the resolution
+/// on the sample (the pixel size).
+double depth_of_focus_um(double pixel_size_um, double aperture_um, double wd_mm);
+
+/// Inter-object depth of eq. 4.24 and its uncertainty.
+struct InterObjectDepth {
+  double z_io_um = 0;          ///< |Z_part - Z_gripper|
+  double uncertainty_um = 0;   ///< half depth of focus of each object, added in quadrature
+};
+
+InterObjectDepth inter_object_depth(double wd_part_mm, double wd_gripper_mm, double dof_part_um,
+                                    double dof_gripper_um);
+
+}  // namespace semservo::vision

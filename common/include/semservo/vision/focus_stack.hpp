@@ -1,0 +1,85 @@
+#pragma once
+/// Focus stacks (thesis sections 4.2-4.3): scoring a stack, local normalised variance
+/// (eq. 4.25), shape from focus (algorithm 2) with sub-step interpolation, outlier rejection
+/// and a smooth regularised surface fit in the spirit of D'Errico's gridfit. Pure functions on
+/// cv::Mat; no I/O.
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "semservo/vision/sharpness.hpp"
+
+namespace semservo::vision {
+
+/// How the peak of three samples around a maximum is interpolated.
+enum class PeakInterpolation {
+  none,      ///< integer index of the maximum
+  parabola,  ///< vertex of the parabola through the three samples
+  gaussian,  ///< vertex of the parabola through their logarithms (exact for a Gaussian peak)
+};
+
+/// Offset in [-0.5, 0.5] of the peak from the middle sample, for equally spaced samples
+/// (s_minus, s_0, s_plus) with s_0 the largest. Falls back from Gaussian to parabola when a
+/// sample is not positive; returns 0 when the three are equal.
+double interpolate_peak_offset(double s_minus, double s_0, double s_plus,
+                               PeakInterpolation method = PeakInterpolation::gaussian);
+
+/// Sharpness of every image of a stack.
+struct FocusStackScores {
+  std::vector<double> scores;  ///< one per image, in the order given
+  int best_index = -1;         ///< 0-based index of the largest score
+  double best_index_interpolated = -1;  ///< sub-step peak position (index units)
+};
+
+/// Scores each image (CV_8UC1 or CV_16UC1, all the same size) with `f` inside `roi` (empty =
+/// whole image). Throws std::invalid_argument for an empty stack or mismatched images.
+FocusStackScores score_focus_stack(const std::vector<cv::Mat>& images,
+                                   SharpnessFunction f = SharpnessFunction::normalized_variance,
+                                   cv::Rect roi = {},
+                                   PeakInterpolation interpolation = PeakInterpolation::gaussian);
+
+/// Local normalised variance of eq. 4.25 in an n x n neighbourhood (n odd >= 3): CV_32FC1 map
+/// of var/mean over the window (0 where the local mean is 0). Borders are reflected.
+cv::Mat local_normalized_variance(const cv::Mat& image, int n = 5);
+
+struct ShapeFromFocusOptions {
+  int window = 5;  ///< n of eq. 4.25 (thesis: 5)
+  PeakInterpolation interpolation = PeakInterpolation::gaussian;
+  /// A pixel is kept only when its best focus measure exceeds the mean over the stack by this
+  /// factor (textureless pixels carry no depth).
+  double min_peak_ratio = 1.15;
+  int median_kernel = 5;            ///< median filter of the index map (0 = off)
+  double max_median_deviation = 1.5;  ///< reject pixels this many steps from the median map
+  /// Optional CV_32SC1 region labels (e.g. a watershed): per region, reject pixels whose index
+  /// is more than `mode_tolerance_steps` from the region's most frequent index (thesis 4.3.2).
+  cv::Mat region_labels;
+  double mode_tolerance_steps = -1;  ///< < 0: no per-region mode threshold
+  double smoothness = 0.5;           ///< regularisation weight of the surface fit
+  int node_spacing_px = 4;           ///< grid node spacing of the surface fit (gridfit tilesize)
+  bool fit_surface = true;
+};
+
+struct ShapeFromFocusResult {
+  cv::Mat index_map;       ///< CV_32FC1 sub-step best index per pixel
+  cv::Mat valid;           ///< CV_8UC1, 255 where the index passed the outlier rejection
+  cv::Mat raw_height_um;   ///< CV_32FC1 height from index_map (NaN where not valid)
+  cv::Mat height_um;       ///< CV_32FC1 smooth surface over every pixel (or raw if no fit)
+  cv::Mat all_in_focus;    ///< CV_8UC1 composite of the sharpest pixels (texture for a mesh)
+  double valid_fraction = 0;
+};
+
+/// Shape from focus (algorithm 2). `wd_um[k]` is the working distance of image k; heights are
+/// measured upwards from the plane focused at the largest WD: h = max(wd_um) - wd(index).
+/// Throws std::invalid_argument for fewer than 3 images, mismatched sizes or wd count.
+ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
+                                      const std::vector<double>& wd_um,
+                                      const ShapeFromFocusOptions& options = {});
+
+/// Smooth surface z(x, y) over the whole image from the samples in `values` (CV_32FC1) where
+/// `mask` is non-zero: bilinear grid with nodes every `node_spacing_px`, least squares on the
+/// data plus `smoothness` times the squared second differences (gridfit's "gradient"
+/// regulariser), solved with a sparse Cholesky factorisation. Throws when no sample is valid.
+cv::Mat fit_smooth_surface(const cv::Mat& values, const cv::Mat& mask, double smoothness = 0.5,
+                           int node_spacing_px = 4);
+
+}  // namespace semservo::vision
