@@ -1,6 +1,14 @@
 semservo_add_library(hw
   SOURCES
     scan_params.cpp
+    device.cpp
+    asio_serial_line.cpp
+    nv40_serial_stage.cpp
+    plants.cpp
+    pty_fake_device.cpp
+    fake_nv40.cpp
   DEPS
     semservo::core
+    Boost::headers
+    Threads::Threads
 )

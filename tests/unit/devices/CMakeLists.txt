@@ -1,1 +1,2 @@
-# tests/unit/devices
+# tests/unit/devices: serial drivers against their fakes over pseudo-terminal pairs
+semservo_add_test(test_devices_nv40 SOURCES test_nv40.cpp DEPS semservo::hw)

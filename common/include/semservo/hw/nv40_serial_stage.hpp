@@ -1,0 +1,77 @@
+#pragma once
+/// Driver for the piezosystem jena NV 40/3 three-channel piezo amplifier over a serial line
+/// (19200 8N1, XON/XOFF, CR-terminated ASCII). Every voltage it sends is clamped to the
+/// configured limits and no command moves an output by more than max_step_v; reads are retried
+/// on timeout, moves never are. Errors name the device path and the exchange that failed.
+#include <array>
+#include <chrono>
+#include <functional>
+#include <memory>
+#include <string>
+
+#include "semservo/hw/serial_line.hpp"
+#include "semservo/hw/stage.hpp"
+
+namespace semservo::hw {
+
+struct Nv40Config {
+  int axis_count = 3;
+  std::array<VoltageLimits, 3> limits{};
+  std::chrono::milliseconds reply_timeout{200};
+  int read_retries = 2;  ///< extra attempts for rk/measure/ERR? after a timeout
+  /// Open-loop micrometre methods: position_um = (V - limits.min_v) * um_per_v (TRITOR 100:
+  /// 100 um over 150 V). Hysteresis compensation belongs to the control layer, not here.
+  double um_per_v = 100.0 / 150.0;
+  bool check_errors_after_set = true;  ///< send ERR? after each set command
+  /// The closed-loop switch: "chloop" (EPICS NV40 driver) or "cloop" (another source).
+  std::string closed_loop_command = "chloop";
+};
+
+/// Thread safety: none; one owner drives the amplifier.
+class Nv40SerialStage final : public PiezoStage {
+ public:
+  Nv40SerialStage(std::unique_ptr<SerialLine> line, Nv40Config config = {});
+  ~Nv40SerialStage() override;
+
+  std::string name() const override;
+  core::Status connect() override;
+  core::Status enable() override;
+  core::Status disable() override;
+  void disconnect() override;
+  DeviceState state() const override { return state_; }
+
+  int axis_count() const override { return config_.axis_count; }
+  core::Result<double> move_to_um(int axis, double position_um) override;
+  core::Result<double> position_um(int axis) override;
+  RangeUm limits_um(int axis) const override;
+
+  core::Result<double> set_voltage_v(int axis, double voltage_v) override;
+  core::Result<double> voltage_v(int axis) override;
+  core::Result<std::array<double, 3>> measure_v() override;
+  VoltageLimits limits_v(int axis) const override;
+  core::Status set_closed_loop(int axis, bool on) override;
+
+  /// Last value commanded on an axis (V in open loop, um in closed loop).
+  double last_commanded(int axis) const { return last_milli_[static_cast<std::size_t>(axis)] / 1000.0; }
+  /// Called with every command line just before it is written (logging, property tests).
+  std::function<void(const std::string&)> on_command;
+
+ private:
+  core::Status check_axis(int axis) const;
+  core::Status require_enabled(const char* what) const;
+  core::Status send(const std::string& command);
+  core::Result<std::string> query(const std::string& command, bool retry);
+  core::Status check_device_error(const std::string& after);
+  core::Result<double> read_channel(int axis);
+  core::Result<double> command_milli(int axis, long target_milli, long min_milli, long max_milli,
+                                     long step_milli);
+  core::Error error(core::Errc code, const std::string& what) const;
+
+  std::unique_ptr<SerialLine> line_;
+  Nv40Config config_;
+  DeviceState state_ = DeviceState::disconnected;
+  std::array<long, 3> last_milli_{};  ///< last commanded value in mV (open) or nm (closed)
+  std::array<bool, 3> closed_{};
+};
+
+}  // namespace semservo::hw
