@@ -7,6 +7,10 @@ semservo_add_library(hw
     plants.cpp
     pty_fake_device.cpp
     fake_nv40.cpp
+    mm3a_serial_manipulator.cpp
+    fake_mm3a.cpp
+    ftg32_daq_gripper.cpp
+    daq.cpp
   DEPS
     semservo::core
     Boost::headers

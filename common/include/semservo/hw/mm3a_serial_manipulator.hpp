@@ -1,0 +1,63 @@
+#pragma once
+/// Driver for the Kleindiek MM3A micromanipulator controller over a serial line (19200 8N1,
+/// ASCII commands ending in ';', e.g. `coarse A +100;`, `counterread;`).
+///
+/// Protocol assumptions (no official document was available; command names follow the RELACS
+/// kleindiek plug-in): motion and setting commands are silent; `counterread;` answers one line
+/// `A <n> B <n> C <n>` ending in CR LF; `version;` answers one line; a rejected command answers
+/// `error: <text>`. The driver verifies every move by reading the counters back.
+#include <array>
+#include <chrono>
+#include <functional>
+#include <memory>
+#include <string>
+
+#include "semservo/hw/manipulator.hpp"
+#include "semservo/hw/serial_line.hpp"
+
+namespace semservo::hw {
+
+struct Mm3aConfig {
+  long max_steps_per_command = 5000;
+  std::chrono::milliseconds reply_timeout{200};
+  int read_retries = 2;
+  bool verify_moves = true;  ///< read the counters after each move and compare
+};
+
+/// Serial settings the MM3A controller uses.
+SerialConfig mm3a_serial_config();
+
+/// Thread safety: none; one owner drives the manipulator.
+class Mm3aSerialManipulator final : public Manipulator {
+ public:
+  Mm3aSerialManipulator(std::unique_ptr<SerialLine> line, Mm3aConfig config = {});
+  ~Mm3aSerialManipulator() override;
+
+  std::string name() const override;
+  core::Status connect() override;
+  core::Status enable() override;
+  core::Status disable() override;
+  void disconnect() override;
+  DeviceState state() const override { return state_; }
+
+  int axis_count() const override { return 3; }
+  core::Result<long> move_steps(int axis, long steps) override;
+  core::Result<std::array<long, 3>> counters() override;
+  core::Status reset_counters() override;
+  core::Status set_amplitude(int axis, int amplitude) override;
+
+  /// Called with every command just before it is written.
+  std::function<void(const std::string&)> on_command;
+
+ private:
+  core::Status send(const std::string& command);
+  core::Result<std::string> query(const std::string& command, bool retry);
+  core::Error error(core::Errc code, const std::string& what) const;
+
+  std::unique_ptr<SerialLine> line_;
+  Mm3aConfig config_;
+  DeviceState state_ = DeviceState::disconnected;
+  std::array<long, 3> counters_{};
+};
+
+}  // namespace semservo::hw

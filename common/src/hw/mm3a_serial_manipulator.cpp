@@ -1,0 +1,207 @@
+#include "semservo/hw/mm3a_serial_manipulator.hpp"
+
+#include <algorithm>
+#include <charconv>
+#include <optional>
+
+#include <fmt/format.h>
+#include <sstream>
+#include <vector>
+
+namespace semservo::hw {
+namespace {
+
+using core::Errc;
+using core::Error;
+
+constexpr char kAxisNames[3] = {'A', 'B', 'C'};
+
+std::string printable(const std::string& s) {
+  std::string out;
+  for (unsigned char c : s) {
+    if (c >= 0x20 && c < 0x7f) out += static_cast<char>(c);
+    else out += fmt::format("\\x{:02x}", c);
+  }
+  return out;
+}
+
+std::string trim(std::string s) {
+  auto sp = [](char c) { return c == '\r' || c == '\n' || c == ' ' || c == '\t'; };
+  while (!s.empty() && sp(s.front())) s.erase(s.begin());
+  while (!s.empty() && sp(s.back())) s.pop_back();
+  return s;
+}
+
+std::optional<std::array<long, 3>> parse_counters(const std::string& s) {
+  std::istringstream in(s);
+  std::array<long, 3> out{};
+  for (int i = 0; i < 3; ++i) {
+    std::string name, value;
+    if (!(in >> name >> value) || name.size() != 1 || name[0] != kAxisNames[i]) return std::nullopt;
+    auto [p, ec] = std::from_chars(value.data(), value.data() + value.size(), out[i]);
+    if (ec != std::errc() || p != value.data() + value.size()) return std::nullopt;
+  }
+  std::string extra;
+  if (in >> extra) return std::nullopt;
+  return out;
+}
+
+}  // namespace
+
+SerialConfig mm3a_serial_config() {
+  SerialConfig c;
+  c.baud = 19200;
+  c.flow = FlowControl::none;
+  return c;
+}
+
+Mm3aSerialManipulator::Mm3aSerialManipulator(std::unique_ptr<SerialLine> line, Mm3aConfig config)
+    : line_(std::move(line)), config_(config) {}
+
+Mm3aSerialManipulator::~Mm3aSerialManipulator() { disconnect(); }
+
+std::string Mm3aSerialManipulator::name() const { return "MM3A on " + line_->path(); }
+
+Error Mm3aSerialManipulator::error(Errc code, const std::string& what) const {
+  return {code, fmt::format("{}: {}", name(), what)};
+}
+
+core::Status Mm3aSerialManipulator::send(const std::string& command) {
+  if (on_command) on_command(command);
+  if (auto st = line_->write(command, config_.reply_timeout); st)
+    return error(st.code == make_error_code(Errc::timeout) ? Errc::timeout : Errc::unavailable,
+                 fmt::format("sending '{}' failed: {}", command, st.message()));
+  return {};
+}
+
+core::Result<std::string> Mm3aSerialManipulator::query(const std::string& command, bool retry) {
+  const int attempts = retry ? 1 + std::max(0, config_.read_retries) : 1;
+  for (int attempt = 1; attempt <= attempts; ++attempt) {
+    line_->discard_input();
+    if (auto st = send(command); st) return st;
+    const auto deadline = std::chrono::steady_clock::now() + config_.reply_timeout;
+    for (;;) {
+      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
+          deadline - std::chrono::steady_clock::now());
+      if (left.count() <= 0) break;
+      auto line = line_->read_until('\n', left);
+      if (!line) {
+        if (line.error().code == make_error_code(Errc::timeout)) break;
+        return error(Errc::unavailable,
+                     fmt::format("no reply to '{}': {}", command, line.error().message()));
+      }
+      std::string reply = trim(line.value());
+      if (reply.empty()) continue;
+      if (reply.rfind("error:", 0) == 0)
+        return error(Errc::failed_precondition,
+                     fmt::format("the controller answered \"{}\" to '{}'", reply, command));
+      return reply;
+    }
+  }
+  return error(Errc::timeout,
+               attempts > 1 ? fmt::format("no reply to '{}' within {} ms ({} attempts)", command,
+                                          config_.reply_timeout.count(), attempts)
+                            : fmt::format("no reply to '{}' within {} ms", command,
+                                          config_.reply_timeout.count()));
+}
+
+core::Status Mm3aSerialManipulator::connect() {
+  if (state_ != DeviceState::disconnected) return {};
+  if (auto st = line_->open(); st) return error(Errc::unavailable, st.message());
+  auto v = query("version;", true);
+  if (!v) {
+    line_->close();
+    return v.error();
+  }
+  if (v.value().find("MM3A") == std::string::npos) {
+    line_->close();
+    return error(Errc::protocol_error, fmt::format("cannot parse reply '{}' to 'version;' (is "
+                                                   "this an MM3A controller?)", printable(v.value())));
+  }
+  state_ = DeviceState::connected;
+  return {};
+}
+
+core::Status Mm3aSerialManipulator::enable() {
+  if (state_ == DeviceState::enabled) return {};
+  if (state_ != DeviceState::connected)
+    return error(Errc::failed_precondition, "enable refused: not connected");
+  auto c = counters();
+  if (!c) return c.error();
+  state_ = DeviceState::enabled;
+  return {};
+}
+
+core::Status Mm3aSerialManipulator::disable() {
+  if (state_ == DeviceState::enabled) state_ = DeviceState::connected;
+  return {};
+}
+
+void Mm3aSerialManipulator::disconnect() {
+  if (state_ == DeviceState::disconnected) return;
+  line_->close();
+  state_ = DeviceState::disconnected;
+}
+
+core::Result<std::array<long, 3>> Mm3aSerialManipulator::counters() {
+  if (state_ == DeviceState::disconnected)
+    return error(Errc::failed_precondition, "counterread refused: not connected");
+  auto r = query("counterread;", true);
+  if (!r) return r.error();
+  auto c = parse_counters(r.value());
+  if (!c)
+    return error(Errc::protocol_error,
+                 fmt::format("cannot parse reply '{}' to 'counterread;' (expected 'A <n> B <n> C <n>')",
+                             printable(r.value())));
+  counters_ = *c;
+  return *c;
+}
+
+core::Status Mm3aSerialManipulator::reset_counters() {
+  if (state_ == DeviceState::disconnected)
+    return error(Errc::failed_precondition, "counterreset refused: not connected");
+  if (auto st = send("counterreset;"); st) return st;
+  auto c = counters();
+  if (!c) return c.error();
+  if (*c != std::array<long, 3>{0, 0, 0})
+    return error(Errc::internal, "counters did not reset to zero");
+  return {};
+}
+
+core::Result<long> Mm3aSerialManipulator::move_steps(int axis, long steps) {
+  if (axis < 0 || axis > 2)
+    return error(Errc::invalid_argument, fmt::format("axis {} does not exist (axes 0..2 = A..C)", axis));
+  if (state_ != DeviceState::enabled)
+    return error(Errc::failed_precondition,
+                 fmt::format("move refused: motion is not enabled (state {})", to_string(state_)));
+  const long n = std::clamp(steps, -config_.max_steps_per_command, config_.max_steps_per_command);
+  if (n == 0) return 0L;
+  const auto before = counters_[static_cast<std::size_t>(axis)];
+  const std::string cmd = fmt::format("coarse {} {:+d};", kAxisNames[axis], n);
+  if (auto st = send(cmd); st) return st;
+  if (config_.verify_moves) {
+    auto c = counters();
+    if (!c) return c.error();
+    const long moved = (*c)[static_cast<std::size_t>(axis)] - before;
+    if (moved != n)
+      return error(Errc::internal, fmt::format("counter {} moved by {:+d} steps after '{}' "
+                                               "(axis stalled?)", kAxisNames[axis], moved, cmd));
+  } else {
+    counters_[static_cast<std::size_t>(axis)] += n;
+  }
+  return n;
+}
+
+core::Status Mm3aSerialManipulator::set_amplitude(int axis, int amplitude) {
+  if (axis < 0 || axis > 2)
+    return error(Errc::invalid_argument, fmt::format("axis {} does not exist", axis));
+  if (state_ == DeviceState::disconnected)
+    return error(Errc::failed_precondition, "set_amplitude refused: not connected");
+  if (amplitude < 1 || amplitude > 80)
+    return error(Errc::out_of_range, fmt::format("amplitude {} outside 1..80", amplitude));
+  for (const char* which : {"amplitudepos", "amplitudeneg"})
+    if (auto st = send(fmt::format("{} {} {};", which, kAxisNames[axis], amplitude)); st) return st;
+  return {};
+}
+
+}  // namespace semservo::hw
