@@ -1,7 +1,221 @@
+// `semservo analyze snr` and `semservo analyze sharpness`: image quality of saved images.
+#include <cstdio>
+#include <exception>
+#include <filesystem>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
 #include "cli.hpp"
+#include "semservo/vision/sharpness.hpp"
+#include "semservo/vision/snr.hpp"
 
 namespace semservo::cli {
+namespace {
 
-void add_analyze_quality(CLI::App& /*analyze*/, Context& /*ctx*/) {}
+struct QualityArgs {
+  std::vector<std::string> files;
+  std::string method;
+  int median_kernel = 5;
+  bool equalize = false;
+  std::string roi;
+  std::string function = "normalized_variance";
+};
+
+/// Parses "x,y,w,h"; throws std::invalid_argument naming the text otherwise.
+cv::Rect parse_roi(const std::string& text) {
+  if (text.empty()) return {};
+  std::istringstream in(text);
+  int v[4];
+  char sep = 0;
+  for (int i = 0; i < 4; ++i) {
+    if (!(in >> v[i]) || (i < 3 && (!(in >> sep) || sep != ','))) {
+      throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
+    }
+  }
+  std::string rest;
+  if (in >> rest) throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
+  if (v[2] <= 0 || v[3] <= 0) {
+    throw std::invalid_argument("--roi '" + text + "': width and height must be positive");
+  }
+  return {v[0], v[1], v[2], v[3]};
+}
+
+/// Reads an 8- or 16-bit image as one grey channel; on failure returns empty and sets `why`.
+cv::Mat read_grey(const std::string& file, std::string& why) {
+  std::error_code ec;
+  if (!std::filesystem::exists(file, ec)) {
+    why = "no such file";
+    return {};
+  }
+  if (std::filesystem::is_directory(file, ec)) {
+    why = "is a directory";
+    return {};
+  }
+  cv::Mat img;
+  try {
+    img = cv::imread(file, cv::IMREAD_UNCHANGED);
+  } catch (const cv::Exception& e) {
+    why = std::string("cannot decode: ") + e.what();
+    return {};
+  }
+  if (img.empty()) {
+    why = "cannot read or decode it as an image (PNG or TIFF expected)";
+    return {};
+  }
+  if (img.depth() != CV_8U && img.depth() != CV_16U) {
+    why = "unsupported pixel type (only 8- and 16-bit integer images)";
+    return {};
+  }
+  if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
+  if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);
+  if (img.channels() != 1) {
+    why = "unsupported number of channels (" + std::to_string(img.channels()) + ")";
+    return {};
+  }
+  return img;
+}
+
+void report_error(const std::string& file, const std::string& why, Context& ctx) {
+  std::fprintf(stderr, "semservo: %s: %s\n", file.c_str(), why.c_str());
+  ctx.exit_code = 1;
+}
+
+void run_snr(const QualityArgs& a, Context& ctx) {
+  vision::SnrOptions o;
+  o.method = a.method;
+  o.median_kernel = a.median_kernel;
+  o.equalize_histogram = a.equalize;
+  try {
+    o.roi = parse_roi(a.roi);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "semservo: %s\n", e.what());
+    ctx.exit_code = 2;
+    return;
+  }
+  for (const auto& file : a.files) {
+    std::string why;
+    const cv::Mat img = read_grey(file, why);
+    if (img.empty()) {
+      report_error(file, why, ctx);
+      continue;
+    }
+    vision::SnrEstimate e;
+    try {
+      e = vision::estimate_snr(img, o);
+    } catch (const std::exception& ex) {
+      report_error(file, ex.what(), ctx);
+      continue;
+    }
+    if (ctx.json) {
+      nlohmann::json j{{"file", file},
+                       {"method", e.method},
+                       {"snr_db", e.snr_db},
+                       {"noise_std", e.noise_std},
+                       {"signal_std", e.signal_std},
+                       {"width", img.cols},
+                       {"height", img.rows},
+                       {"bit_depth", img.depth() == CV_8U ? 8 : 16}};
+      if (e.method == "median") j["median_kernel"] = o.median_kernel;
+      if (o.equalize_histogram) j["equalized"] = true;
+      if (o.roi != cv::Rect()) j["roi"] = {o.roi.x, o.roi.y, o.roi.width, o.roi.height};
+      std::printf("%s\n", j.dump().c_str());
+    } else {
+      std::printf("%s: SNR %.2f dB (noise std %.3f, signal std %.3f grey levels; %s)\n",
+                  file.c_str(), e.snr_db, e.noise_std, e.signal_std, e.method.c_str());
+    }
+    std::fflush(stdout);
+  }
+}
+
+void run_sharpness(const QualityArgs& a, Context& ctx) {
+  std::vector<vision::SharpnessFunction> functions;
+  if (a.function == "all") {
+    functions = vision::all_sharpness_functions();
+  } else if (auto f = vision::parse_sharpness_function(a.function)) {
+    functions.push_back(*f);
+  } else {
+    std::string known;
+    for (auto g : vision::all_sharpness_functions()) {
+      known += (known.empty() ? "" : ", ") + std::string(vision::to_string(g));
+    }
+    std::fprintf(stderr, "semservo: unknown sharpness function '%s' (known: %s, all)\n",
+                 a.function.c_str(), known.c_str());
+    ctx.exit_code = 2;
+    return;
+  }
+  cv::Rect roi;
+  try {
+    roi = parse_roi(a.roi);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "semservo: %s\n", e.what());
+    ctx.exit_code = 2;
+    return;
+  }
+  for (const auto& file : a.files) {
+    std::string why;
+    const cv::Mat img = read_grey(file, why);
+    if (img.empty()) {
+      report_error(file, why, ctx);
+      continue;
+    }
+    for (auto f : functions) {
+      double score = 0;
+      try {
+        score = vision::sharpness(img, f, roi);
+      } catch (const std::exception& ex) {
+        report_error(file, ex.what(), ctx);
+        break;
+      }
+      if (ctx.json) {
+        nlohmann::json j{{"file", file}, {"function", std::string(vision::to_string(f))},
+                         {"score", score}};
+        if (roi != cv::Rect()) j["roi"] = {roi.x, roi.y, roi.width, roi.height};
+        std::printf("%s\n", j.dump().c_str());
+      } else {
+        std::printf("%s: %s %.6g\n", file.c_str(), std::string(vision::to_string(f)).c_str(),
+                    score);
+      }
+    }
+    std::fflush(stdout);
+  }
+}
+
+}  // namespace
+
+void add_analyze_quality(CLI::App& analyze, Context& ctx) {
+  auto args = std::make_shared<QualityArgs>();
+
+  std::string methods;
+  for (const auto& m : vision::snr_method_names()) methods += (methods.empty() ? "" : ", ") + m;
+  CLI::App* snr = analyze.add_subcommand("snr", "single-image SNR of saved images (PNG, TIFF)");
+  snr->add_option("FILE", args->files, "8- or 16-bit images")->required();
+  snr->add_option("--method", args->method,
+                  "estimator: " + methods + " (default " + std::string(vision::kDefaultSnrMethod) +
+                      "; median is the thesis' method)");
+  CLI::Option* median = snr->add_option("--median", args->median_kernel,
+                                        "median kernel size (3..17, odd); implies --method median")
+                            ->capture_default_str();
+  snr->add_flag("--equalize", args->equalize, "equalise the histogram first (thesis 3.2.1)");
+  snr->add_option("--roi", args->roi, "region x,y,w,h in pixels (default whole image)");
+  snr->add_flag("--json", ctx.json, "one JSON object per image");
+  snr->callback([args, median, &ctx] {
+    if (median->count() > 0 && args->method.empty()) args->method = "median";
+    run_snr(*args, ctx);
+  });
+
+  CLI::App* sh = analyze.add_subcommand("sharpness", "sharpness scores of saved images");
+  sh->add_option("FILE", args->files, "8- or 16-bit images")->required();
+  sh->add_option("--function", args->function, "sharpness function name, or all")
+      ->capture_default_str();
+  sh->add_option("--roi", args->roi, "region x,y,w,h in pixels (default whole image)");
+  sh->add_flag("--json", ctx.json, "one JSON object per image and function");
+  sh->callback([args, &ctx] { run_sharpness(*args, ctx); });
+}
 
 }  // namespace semservo::cli

@@ -1,1 +1,309 @@
-// snr.cpp
+// Single-image SNR estimators: the thesis' median method (eq. 3.9-3.13) and better ones. See
+// snr.hpp for the methods and why the default one works.
+#include "semservo/vision/snr.hpp"
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <numeric>
+#include <stdexcept>
+#include <string>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semservo/vision/sharpness.hpp"  // checked_region
+
+namespace semservo::vision {
+namespace {
+
+constexpr int kMinRegionPx = 8;  // smallest ROI side any estimator accepts
+
+enum class Method { highpass, highpass_mad, immerkaer, acf_nn, acf_foi, median };
+
+struct MethodName {
+  Method method;
+  std::string_view name;
+};
+
+constexpr std::array<MethodName, 6> kMethods{{
+    {Method::highpass, "highpass"},
+    {Method::highpass_mad, "highpass_mad"},
+    {Method::immerkaer, "immerkaer"},
+    {Method::acf_nn, "acf_nn"},
+    {Method::acf_foi, "acf_foi"},
+    {Method::median, "median"},
+}};
+
+Method parse_method(const std::string& name) {
+  const std::string_view n = name.empty() ? kDefaultSnrMethod : std::string_view(name);
+  for (const auto& m : kMethods) {
+    if (m.name == n) return m.method;
+  }
+  std::string known;
+  for (const auto& m : kMethods) known += (known.empty() ? "" : ", ") + std::string(m.name);
+  throw std::invalid_argument("SNR: unknown method '" + name + "' (known: " + known + ")");
+}
+
+/// SNR in dB from the two standard deviations, with the documented caps instead of +-inf/NaN.
+SnrEstimate make_estimate(double signal_var, double noise_var, std::string_view method) {
+  SnrEstimate e;
+  e.method = std::string(method);
+  e.signal_std = std::sqrt(std::max(0.0, signal_var));
+  e.noise_std = std::sqrt(std::max(0.0, noise_var));
+  if (!std::isfinite(e.signal_std) || !std::isfinite(e.noise_std)) {
+    throw std::invalid_argument("SNR: image statistics are not finite");
+  }
+  if (e.signal_std <= 0) {
+    e.snr_db = kSnrFloorDb;
+  } else if (e.noise_std <= 0) {
+    e.snr_db = kSnrCapDb;
+  } else {
+    e.snr_db = std::clamp(20.0 * std::log10(e.signal_std / e.noise_std), kSnrFloorDb, kSnrCapDb);
+  }
+  return e;
+}
+
+double total_variance(const cv::Mat& m) {
+  cv::Scalar mu, sd;
+  cv::meanStdDev(m, mu, sd);
+  return sd[0] * sd[0];
+}
+
+cv::Mat1f to_float(const cv::Mat& m) {
+  cv::Mat1f f;
+  m.convertTo(f, CV_32F);
+  return f;
+}
+
+/// Separable filter `k` along x and y; returns only the pixels whose support lies inside.
+cv::Mat1f valid_response(const cv::Mat& m, const cv::Mat1f& k) {
+  const cv::Mat1f f = to_float(m);
+  cv::Mat1f out;
+  cv::sepFilter2D(f, out, CV_32F, k, k, cv::Point(-1, -1), 0, cv::BORDER_REPLICATE);
+  const int b = k.total() / 2;
+  return out(cv::Rect(b, b, m.cols - 2 * b, m.rows - 2 * b));
+}
+
+const cv::Mat1f& binomial_difference4() {
+  static const cv::Mat1f k = (cv::Mat1f(1, 5) << 1, -4, 6, -4, 1);
+  return k;
+}
+constexpr double kBinomial4Gain = 70.0 * 70.0;  // (1+16+36+16+1)^2: white-noise gain
+
+// Noise variance from the 4th-order separable difference (the default estimator).
+double noise_var_highpass(const cv::Mat& m) {
+  const cv::Mat1f r = valid_response(m, binomial_difference4());
+  return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial4Gain;
+}
+
+double noise_var_highpass_mad(const cv::Mat& m) {
+  const cv::Mat1f r = valid_response(m, binomial_difference4());
+  std::vector<float> a;
+  a.reserve(r.total());
+  for (int y = 0; y < r.rows; ++y) {
+    const float* p = r.ptr<float>(y);
+    for (int x = 0; x < r.cols; ++x) a.push_back(std::abs(p[x]));
+  }
+  auto mid = a.begin() + a.size() / 2;
+  std::nth_element(a.begin(), mid, a.end());
+  const double sigma = 1.482602218505602 * double(*mid) / 70.0;
+  return sigma * sigma;
+}
+
+// Immerkaer, "Fast noise variance estimation", CVIU 64(2), 1996.
+double noise_var_immerkaer(const cv::Mat& m) {
+  static const cv::Mat1f k = (cv::Mat1f(1, 3) << 1, -2, 1);
+  const cv::Mat1f r = valid_response(m, k);
+  const double mean_abs = cv::norm(r, cv::NORM_L1) / double(r.total());
+  const double sigma = std::sqrt(M_PI / 2.0) * mean_abs / 6.0;
+  return sigma * sigma;
+}
+
+// Autocovariance along the slow-scan axis (rows), lags 0..2.
+std::array<double, 3> acf_slow_scan(const cv::Mat& m) {
+  cv::Mat1d z;
+  m.convertTo(z, CV_64F);
+  z -= cv::mean(z)[0];
+  std::array<double, 3> r{};
+  for (int k = 0; k < 3; ++k) {
+    const cv::Mat a = z(cv::Rect(0, 0, z.cols, z.rows - k));
+    const cv::Mat b = z(cv::Rect(0, k, z.cols, z.rows - k));
+    r[k] = a.dot(b) / double(a.total());
+  }
+  return r;
+}
+
+template <class T>
+void noise_moments(const cv::Mat& g, const cv::Mat& f, double& mean, double& var) {
+  std::int64_t s = 0;
+  double s2 = 0;
+  for (int y = 0; y < g.rows; ++y) {
+    const T* a = g.ptr<T>(y);
+    const T* b = f.ptr<T>(y);
+    std::int64_t rs = 0;
+    std::int64_t rs2 = 0;
+    for (int x = 0; x < g.cols; ++x) {
+      const std::int64_t d = std::int64_t(a[x]) - b[x];
+      rs += d;
+      rs2 += d * d;
+    }
+    s += rs;
+    s2 += double(rs2);
+  }
+  const double n = double(g.total());
+  mean = double(s) / n;
+  var = std::max(0.0, s2 / n - mean * mean);
+}
+
+// Sliding two-level (256 x 256) histogram median for 16-bit images and large kernels.
+cv::Mat median16_histogram(const cv::Mat& src, int k) {
+  const int r = k / 2;
+  cv::Mat padded;
+  cv::copyMakeBorder(src, padded, r, r, r, r, cv::BORDER_REPLICATE);
+  cv::Mat out(src.size(), CV_16UC1);
+  const int half = (k * k) / 2;  // median is the (half+1)-th smallest
+  std::vector<int> coarse(256), fine(65536);
+  for (int y = 0; y < src.rows; ++y) {
+    std::fill(coarse.begin(), coarse.end(), 0);
+    std::fill(fine.begin(), fine.end(), 0);
+    auto add = [&](std::uint16_t v, int d) {
+      coarse[v >> 8] += d;
+      fine[v] += d;
+    };
+    for (int dy = 0; dy < k; ++dy) {
+      const auto* p = padded.ptr<std::uint16_t>(y + dy);
+      for (int dx = 0; dx < k; ++dx) add(p[dx], 1);
+    }
+    auto* o = out.ptr<std::uint16_t>(y);
+    for (int x = 0; x < src.cols; ++x) {
+      if (x > 0) {
+        for (int dy = 0; dy < k; ++dy) {
+          const auto* p = padded.ptr<std::uint16_t>(y + dy);
+          add(p[x - 1], -1);
+          add(p[x + k - 1], 1);
+        }
+      }
+      int count = 0;
+      int c = 0;
+      while (count + coarse[c] <= half) count += coarse[c++];
+      int v = c << 8;
+      while (count + fine[v] <= half) count += fine[v++];
+      o[x] = static_cast<std::uint16_t>(v);
+    }
+  }
+  return out;
+}
+
+SnrEstimate median_snr(const cv::Mat& region, const SnrOptions& o) {
+  cv::Mat g = o.equalize_histogram ? equalize_histogram(region) : region;
+  const cv::Mat f_hat = median_filter(g, o.median_kernel);  // eq. 3.11
+  double noise_mean = 0, noise_var = 0;                     // n = g - f_hat, eq. 3.12
+  if (g.depth() == CV_8U) {
+    noise_moments<std::uint8_t>(g, f_hat, noise_mean, noise_var);
+  } else {
+    noise_moments<std::uint16_t>(g, f_hat, noise_mean, noise_var);
+  }
+  return make_estimate(total_variance(f_hat), noise_var, "median");  // eq. 3.13
+}
+
+}  // namespace
+
+std::vector<std::string> snr_method_names() {
+  std::vector<std::string> v;
+  for (const auto& m : kMethods) v.emplace_back(m.name);
+  return v;
+}
+
+cv::Mat median_filter(const cv::Mat& image, int k) {
+  if (k < 3 || k > 17 || k % 2 == 0) {
+    throw std::invalid_argument("median filter: kernel size must be odd, 3..17, got " +
+                                std::to_string(k));
+  }
+  const cv::Mat m = checked_region(image, {}, "median filter");
+  if (m.depth() == CV_16U && k > 5) return median16_histogram(m, k);
+  cv::Mat out;
+  cv::medianBlur(m, out, k);
+  return out;
+}
+
+cv::Mat equalize_histogram(const cv::Mat& image) {
+  const cv::Mat m = checked_region(image, {}, "histogram equalisation");
+  cv::Mat out;
+  if (m.depth() == CV_8U) {
+    cv::equalizeHist(m, out);
+    return out;
+  }
+  std::vector<std::uint32_t> hist(65536, 0);
+  for (int y = 0; y < m.rows; ++y) {
+    const auto* p = m.ptr<std::uint16_t>(y);
+    for (int x = 0; x < m.cols; ++x) ++hist[p[x]];
+  }
+  std::vector<std::uint16_t> lut(65536, 0);
+  const double n = double(m.total());
+  std::uint64_t cdf = 0;
+  std::uint64_t cdf_min = 0;
+  for (int v = 0; v < 65536; ++v) {
+    if (hist[v] != 0 && cdf_min == 0) cdf_min = hist[v];
+    cdf += hist[v];
+    const double denom = n - double(cdf_min);
+    lut[v] = denom > 0 ? static_cast<std::uint16_t>(std::lround(
+                             std::max(0.0, double(cdf) - double(cdf_min)) / denom * 65535.0))
+                       : 0;
+  }
+  out.create(m.size(), CV_16UC1);
+  for (int y = 0; y < m.rows; ++y) {
+    const auto* p = m.ptr<std::uint16_t>(y);
+    auto* q = out.ptr<std::uint16_t>(y);
+    for (int x = 0; x < m.cols; ++x) q[x] = lut[p[x]];
+  }
+  return out;
+}
+
+SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options) {
+  const Method method = parse_method(options.method);
+  if (method == Method::median &&
+      (options.median_kernel < 3 || options.median_kernel > 17 || options.median_kernel % 2 == 0)) {
+    throw std::invalid_argument("SNR median: kernel size must be odd, 3..17, got " +
+                                std::to_string(options.median_kernel));
+  }
+  const cv::Mat region = checked_region(image, options.roi, "SNR");
+  const int min_side = std::max(kMinRegionPx, method == Method::median ? options.median_kernel : 0);
+  if (region.cols < min_side || region.rows < min_side) {
+    throw std::invalid_argument("SNR: region " + std::to_string(region.cols) + "x" +
+                                std::to_string(region.rows) + " is too small (needs at least " +
+                                std::to_string(min_side) + "x" + std::to_string(min_side) + ")");
+  }
+  if (method == Method::median) return median_snr(region, options);
+
+  const cv::Mat m = options.equalize_histogram ? equalize_histogram(region) : region;
+  const double total = total_variance(m);
+  switch (method) {
+    case Method::highpass: {
+      const double nv = noise_var_highpass(m);
+      return make_estimate(total - nv, nv, "highpass");
+    }
+    case Method::highpass_mad: {
+      const double nv = noise_var_highpass_mad(m);
+      return make_estimate(total - nv, nv, "highpass_mad");
+    }
+    case Method::immerkaer: {
+      const double nv = noise_var_immerkaer(m);
+      return make_estimate(total - nv, nv, "immerkaer");
+    }
+    case Method::acf_nn: {
+      const auto r = acf_slow_scan(m);
+      return make_estimate(r[1], r[0] - r[1], "acf_nn");
+    }
+    case Method::acf_foi: {
+      const auto r = acf_slow_scan(m);
+      const double s = 2 * r[1] - r[2];
+      return make_estimate(s, r[0] - s, "acf_foi");
+    }
+    case Method::median:
+      break;
+  }
+  throw std::invalid_argument("SNR: unhandled method");
+}
+
+}  // namespace semservo::vision

@@ -1,5 +1,22 @@
 #pragma once
 /// Single-image SNR estimators (thesis section 3.2, eq. 3.9-3.13, and better ones).
+///
+/// Every estimator splits the image variance into a noise part and a signal part and reports
+/// snr_db = 20 log10(signal_std / noise_std), the definition of thesis eq. 3.13. Methods:
+///  - "highpass" (default): the noise variance is the mean square of a separable 4th-order
+///    finite difference, [1 -4 6 -4 1] along x times the same along y, divided by its white-noise
+///    gain (70^2). The beam blur makes the signal smooth over neighbours, so its leakage into
+///    this filter is a few hundredths of a grey level squared, while white noise passes with a
+///    known gain. signal variance = total variance - noise variance.
+///  - "highpass_mad": the same filter with a robust scale (1.4826 MAD), for images with sparse
+///    outliers; it assumes Gaussian noise, so it under-reads signal-dependent (Poisson) noise.
+///  - "immerkaer": Immerkaer (1996), mean |Laplacian difference mask| * sqrt(pi/2) / 6.
+///  - "acf_nn", "acf_foi": Thong, Sim and Phang (2001): the noise-free autocorrelation peak is
+///    the lag-1 value (nearest neighbour) or 2R(1) - R(2) (first-order interpolation), with lags
+///    along the slow-scan axis (y). Kept for comparison: a 1 px beam blur already makes them
+///    read the blur as noise.
+///  - "median": the thesis' method: median filter of size k as the noise-free estimate, the
+///    difference as the noise, optional histogram equalisation first.
 #include <optional>
 #include <string>
 #include <string_view>
@@ -24,6 +41,14 @@ struct SnrOptions {
   cv::Rect roi{};              ///< empty = whole image
 };
 
+/// Reported when there is no noise to measure (noise_std == 0 with some signal).
+inline constexpr double kSnrCapDb = 100.0;
+/// Reported when there is no signal (signal_std == 0), e.g. a constant or pure-noise image.
+inline constexpr double kSnrFloorDb = -40.0;
+
+/// Name of the default (most accurate) estimator.
+inline constexpr std::string_view kDefaultSnrMethod = "highpass";
+
 /// Names accepted in SnrOptions::method.
 std::vector<std::string> snr_method_names();
 
@@ -31,5 +56,13 @@ std::vector<std::string> snr_method_names();
 /// an empty image; a constant image gives a finite result (noise_std 0 is reported, snr_db is
 /// capped), never NaN.
 SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options = {});
+
+/// The thesis' median filter (eq. 3.11) of an 8- or 16-bit image, any odd k in 3..17, with
+/// replicated borders. OpenCV handles 8-bit and k <= 5; 16-bit k >= 7 uses a sliding
+/// two-level histogram.
+cv::Mat median_filter(const cv::Mat& image, int k);
+
+/// Histogram equalisation (thesis section 3.2.1, optional step) for 8- or 16-bit images.
+cv::Mat equalize_histogram(const cv::Mat& image);
 
 }  // namespace semservo::vision
