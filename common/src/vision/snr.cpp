@@ -85,20 +85,24 @@ cv::Mat1f valid_response(const cv::Mat& m, const cv::Mat1f& k) {
   return out(cv::Rect(b, b, m.cols - 2 * b, m.rows - 2 * b));
 }
 
-const cv::Mat1f& binomial_difference4() {
-  static const cv::Mat1f k = (cv::Mat1f(1, 5) << 1, -4, 6, -4, 1);
+// 6th-order finite difference (binomial coefficients of (1 - z)^6). Its white-noise gain per
+// axis is C(12, 6) = 924. Orders 2 and 4 leak measurably more signal on images whose beam
+// sigma is 0.7-1 px (at 30 dB, -0.9 and -0.07 dB with a 1 px beam); 8 gains little more.
+const cv::Mat1f& binomial_difference6() {
+  static const cv::Mat1f k = (cv::Mat1f(1, 7) << 1, -6, 15, -20, 15, -6, 1);
   return k;
 }
-constexpr double kBinomial4Gain = 70.0 * 70.0;  // (1+16+36+16+1)^2: white-noise gain
+constexpr double kBinomial6AxisGain = 924.0;
+constexpr double kBinomial6Gain = kBinomial6AxisGain * kBinomial6AxisGain;
 
-// Noise variance from the 4th-order separable difference (the default estimator).
+// Noise variance from the 6th-order separable difference (the default estimator).
 double noise_var_highpass(const cv::Mat& m) {
-  const cv::Mat1f r = valid_response(m, binomial_difference4());
-  return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial4Gain;
+  const cv::Mat1f r = valid_response(m, binomial_difference6());
+  return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial6Gain;
 }
 
 double noise_var_highpass_mad(const cv::Mat& m) {
-  const cv::Mat1f r = valid_response(m, binomial_difference4());
+  const cv::Mat1f r = valid_response(m, binomial_difference6());
   std::vector<float> a;
   a.reserve(r.total());
   for (int y = 0; y < r.rows; ++y) {
@@ -107,7 +111,7 @@ double noise_var_highpass_mad(const cv::Mat& m) {
   }
   auto mid = a.begin() + a.size() / 2;
   std::nth_element(a.begin(), mid, a.end());
-  const double sigma = 1.482602218505602 * double(*mid) / 70.0;
+  const double sigma = 1.482602218505602 * double(*mid) / kBinomial6AxisGain;
   return sigma * sigma;
 }
 

@@ -2,6 +2,8 @@
 semservo_add_test(test_quality
   SOURCES
     test_sharpness.cpp
+    test_snr.cpp
   DEPS
     semservo::vision
+    opencv_imgcodecs
 )

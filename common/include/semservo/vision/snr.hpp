@@ -3,11 +3,13 @@
 ///
 /// Every estimator splits the image variance into a noise part and a signal part and reports
 /// snr_db = 20 log10(signal_std / noise_std), the definition of thesis eq. 3.13. Methods:
-///  - "highpass" (default): the noise variance is the mean square of a separable 4th-order
-///    finite difference, [1 -4 6 -4 1] along x times the same along y, divided by its white-noise
-///    gain (70^2). The beam blur makes the signal smooth over neighbours, so its leakage into
-///    this filter is a few hundredths of a grey level squared, while white noise passes with a
-///    known gain. signal variance = total variance - noise variance.
+///  - "highpass" (default): the noise variance is the mean square of a separable 6th-order
+///    finite difference, [1 -6 15 -20 15 -6 1] along x times the same along y, divided by its
+///    white-noise gain (924^2). The beam blur makes the signal smooth over neighbours, so little
+///    of it passes this filter (it weights the spectrum near the Nyquist corner), while white
+///    noise passes with a known gain. signal variance = total variance - noise variance.
+///    Needs a beam sigma of about 0.8 px or more: an undersampled image has real signal at the
+///    Nyquist corner, which is read as noise (the SNR is then under-, never over-estimated).
 ///  - "highpass_mad": the same filter with a robust scale (1.4826 MAD), for images with sparse
 ///    outliers; it assumes Gaussian noise, so it under-reads signal-dependent (Poisson) noise.
 ///  - "immerkaer": Immerkaer (1996), mean |Laplacian difference mask| * sqrt(pi/2) / 6.
