@@ -1,7 +1,167 @@
+// `semservo analyze drift REF FILE...`: drift of saved images relative to a reference.
+#include <cmath>
+#include <cstdio>
+#include <exception>
+#include <filesystem>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
 #include "cli.hpp"
+#include "semservo/vision/registration.hpp"
+#include "semservo/vision/warp.hpp"
 
 namespace semservo::cli {
+namespace {
 
-void add_analyze_drift(CLI::App& /*analyze*/, Context& /*ctx*/) {}
+struct DriftArgs {
+  std::string reference;
+  std::vector<std::string> files;
+  std::string method = "phase";  // the most accurate for translation
+  std::string roi;
+  std::string out_dir;
+  std::string model = "homography";
+  bool json = false;
+};
+
+cv::Rect parse_drift_roi(const std::string& text) {
+  if (text.empty()) return {};
+  std::istringstream in(text);
+  int v[4];
+  char sep = 0;
+  for (int i = 0; i < 4; ++i) {
+    if (!(in >> v[i]) || (i < 3 && (!(in >> sep) || sep != ',')))
+      throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
+  }
+  std::string rest;
+  if (in >> rest) throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
+  if (v[0] < 0 || v[1] < 0 || v[2] <= 0 || v[3] <= 0)
+    throw std::invalid_argument("--roi '" + text + "': x, y must be >= 0 and w, h > 0");
+  return {v[0], v[1], v[2], v[3]};
+}
+
+cv::Mat read_grey_image(const std::string& file, std::string& why) {
+  if (!std::filesystem::exists(file)) {
+    why = "no such file";
+    return {};
+  }
+  cv::Mat img;
+  try {
+    img = cv::imread(file, cv::IMREAD_UNCHANGED);
+  } catch (const cv::Exception& e) {
+    why = e.what();
+    return {};
+  }
+  if (img.empty()) {
+    why = "not a readable image";
+    return {};
+  }
+  if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
+  else if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);
+  if (img.depth() != CV_8U && img.depth() != CV_16U) img.convertTo(img, CV_32F);
+  return img;
+}
+
+int run_drift(const DriftArgs& a, bool json) {
+  vision::RegistrationOptions opt;
+  opt.method = vision::parse_registration_method(a.method);
+  opt.roi = parse_drift_roi(a.roi);
+  opt.keypoints.model = a.model;
+  std::string why;
+  const cv::Mat ref = read_grey_image(a.reference, why);
+  if (ref.empty()) {
+    std::fprintf(stderr, "semservo analyze drift: cannot read reference '%s': %s\n", a.reference.c_str(),
+                 why.c_str());
+    return 1;
+  }
+  vision::Registrar reg(opt);
+  reg.set_reference(ref);  // throws with a message naming a bad ROI
+  if (!a.out_dir.empty()) std::filesystem::create_directories(a.out_dir);
+  int failures = 0;
+  for (const auto& file : a.files) {
+    const cv::Mat cur = read_grey_image(file, why);
+    if (cur.empty() || cur.size() != ref.size()) {
+      if (!cur.empty())
+        why = "size " + std::to_string(cur.cols) + "x" + std::to_string(cur.rows) + " differs from the reference's " +
+              std::to_string(ref.cols) + "x" + std::to_string(ref.rows);
+      std::fprintf(stderr, "semservo analyze drift: cannot use '%s': %s\n", file.c_str(), why.c_str());
+      if (json) std::printf("%s\n", nlohmann::json{{"file", file}, {"error", why}}.dump().c_str());
+      ++failures;
+      continue;
+    }
+    const vision::Registration r = reg.register_frame(cur);
+    if (json) {
+      nlohmann::json o;
+      o["file"] = file;
+      o["method"] = r.method;
+      o["dx"] = r.dx_px;
+      o["dy"] = r.dy_px;
+      o["rotation_deg"] = r.rotation_deg;
+      o["scale"] = r.scale;
+      std::vector<double> h;
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) h.push_back(r.H(i, j));
+      o["H"] = h;
+      o["confidence"] = r.confidence;
+      o["ms"] = r.elapsed_ms;
+      o["refused"] = !r.ok;
+      if (!r.ok) o["reason"] = r.reason;
+      if (r.matches) {
+        o["matches"] = r.matches;
+        o["inliers"] = r.inliers;
+      }
+      std::printf("%s\n", o.dump().c_str());
+    } else if (r.ok) {
+      std::printf("%s: dx %+.3f px  dy %+.3f px  rotation %+.4f deg  scale %.5f  confidence %.1f  (%s, %.1f ms)\n",
+                  file.c_str(), r.dx_px, r.dy_px, r.rotation_deg, r.scale, r.confidence, r.method.c_str(),
+                  r.elapsed_ms);
+    } else {
+      std::printf("%s: refused (%s): %s\n", file.c_str(), r.method.c_str(), r.reason.c_str());
+    }
+    if (!a.out_dir.empty() && r.ok) {
+      const vision::CorrectedImage c = vision::correct_drift(cur, r.H);
+      const auto out = std::filesystem::path(a.out_dir) /
+                       (std::filesystem::path(file).stem().string() + "_corrected.png");
+      cv::Mat img = c.image;
+      if (img.depth() == CV_32F) img.convertTo(img, CV_16U);
+      if (!cv::imwrite(out.string(), img)) {
+        std::fprintf(stderr, "semservo analyze drift: cannot write '%s'\n", out.string().c_str());
+        ++failures;
+      }
+    }
+    std::fflush(stdout);
+  }
+  return failures ? 1 : 0;
+}
+
+}  // namespace
+
+void add_analyze_drift(CLI::App& analyze, Context& ctx) {
+  auto args = std::make_shared<DriftArgs>();
+  CLI::App* cmd = analyze.add_subcommand("drift", "drift of images relative to a reference (registration)");
+  cmd->add_option("reference", args->reference, "reference image")->required();
+  cmd->add_option("files", args->files, "images to register against the reference")->required();
+  std::string methods;
+  for (const auto& m : vision::registration_method_names()) methods += (methods.empty() ? "" : "|") + m;
+  cmd->add_option("--method", args->method, methods + " (default phase: most accurate translation)")
+      ->capture_default_str();
+  cmd->add_option("--roi", args->roi, "region x,y,w,h in pixels, the same in every image");
+  cmd->add_option("--model", args->model, "keypoint model: homography|affine|similarity")->capture_default_str();
+  cmd->add_option("--out-dir", args->out_dir, "write corrected images (inverse mapping) here");
+  cmd->add_flag("--json", args->json, "one JSON object per file");
+  cmd->callback([args, &ctx] {
+    try {
+      ctx.exit_code = run_drift(*args, args->json || ctx.json);
+    } catch (const std::exception& e) {
+      std::fprintf(stderr, "semservo analyze drift: %s\n", e.what());
+      ctx.exit_code = 1;
+    }
+  });
+}
 
 }  // namespace semservo::cli

@@ -3,6 +3,10 @@ semservo_add_library(vision
     snr.cpp
     sharpness.cpp
     registration.cpp
+    phase_correlation.cpp
+    keypoints.cpp
+    log_polar.cpp
+    drift_model.cpp
     warp.cpp
     focus_stack.cpp
     surface_fit.cpp
@@ -13,6 +17,7 @@ semservo_add_library(vision
     opencv_imgproc
     opencv_features2d
     opencv_calib3d
+    opencv_video
     Eigen3::Eigen
   PRIVATE_DEPS
     PkgConfig::FFTW3

@@ -1,0 +1,176 @@
+#pragma once
+/// Image registration for drift estimation (thesis section 3.4, eq. 3.17-3.24, and the Fourier
+/// machinery of section 5.5.1, eq. 5.28-5.37). Pure functions and engines on cv::Mat, no I/O.
+///
+/// Sign convention (every method, tested):
+///  - H maps reference pixel coordinates to current pixel coordinates, p_cur ~ H p_ref
+///    (eq. 3.17); pixel centres are integers, x right, y down.
+///  - dx_px, dy_px is the displacement of the current image's content relative to the
+///    reference: current(x, y) = reference(x - dx, y - dy). For a general H it is the motion of
+///    the centre c of the analysed region (the ROI, or the whole image): (dx, dy) = H(c) - c.
+///  - rotation_deg is positive counter-clockwise on screen (as cv::getRotationMatrix2D), so a
+///    pure rotation about c is H = [[cos t, sin t, .], [-sin t, cos t, .], [0, 0, 1]].
+///  - scale is sqrt(det) of the upper-left 2x2 block of H.
+#include <memory>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+namespace semservo::vision {
+
+/// Registration methods. Phase is the most accurate for translation and the default.
+enum class RegistrationMethod { Phase, LogPolar, Orb, Akaze, Sift, FastBrief, Consensus };
+
+/// Parses "phase", "logpolar", "orb", "akaze", "sift", "fast-brief", "consensus"; throws
+/// std::invalid_argument naming the bad value.
+RegistrationMethod parse_registration_method(std::string_view name);
+std::string_view registration_method_name(RegistrationMethod method);
+std::vector<std::string> registration_method_names();
+
+/// What a registration found. When ok is false the geometry is identity and reason says why.
+struct Registration {
+  cv::Matx33d H = cv::Matx33d::eye();  ///< reference px -> current px
+  double dx_px = 0;                     ///< content displacement, +x right
+  double dy_px = 0;                     ///< content displacement, +y down
+  double rotation_deg = 0;              ///< counter-clockwise on screen
+  double scale = 1;
+  double confidence = 0;  ///< method-specific: peak significance (phase) or inlier count
+  bool ok = false;        ///< false = refused; the geometry must not be used
+  std::string reason;     ///< why it was refused (empty when ok)
+  std::string method;     ///< method name that produced it
+  int matches = 0;        ///< keypoint methods: ratio-test matches
+  int inliers = 0;        ///< keypoint methods: RANSAC inliers
+  double elapsed_ms = 0;  ///< wall time of the estimate
+};
+
+/// Fills dx/dy/rotation/scale from H, taking c as the centre of the analysed region.
+void decompose_homography(Registration& r, cv::Point2d centre_px);
+
+/// Phase correlation options (eq. 5.28-5.33 with the changes listed).
+struct PhaseCorrelationOptions {
+  /// Cross-power spectrum weighting: C = G F* / |G F*|^alpha. alpha = 1 is pure phase
+  /// correlation (eq. 5.31); smaller values keep more of the signal's own weighting, which is
+  /// more robust to noise. Brightness and contrast are removed before (zero mean, unit std).
+  double whitening_alpha = 0.5;
+  /// Border taper: fraction of width/height on each side tapered by a raised cosine (Tukey).
+  /// 0.5 is a full Hann window.
+  double taper_fraction = 0.125;
+  /// Frequencies used for sub-pixel refinement, as a fraction of Nyquist (noise above it).
+  double band_fraction = 0.45;
+  /// Sub-pixel grid of the upsampled DFT (Guizar-Sicairos et al. 2008): 1/upsample_factor px.
+  int upsample_factor = 100;
+  /// Refuse when the correlation peak is less than this many standard deviations above the
+  /// mean of the correlation surface. Calibrated in tests: pure noise stays below ~6 on a
+  /// 512x512 frame, 10 dB frames of a gold-on-carbon sample give > 20.
+  double min_peak_significance = 8.0;
+  /// Refuse shifts larger than this fraction of the image size (wrap-around ambiguity).
+  double max_shift_fraction = 0.45;
+};
+
+/// Phase correlation engine with sub-pixel refinement. Holds per-size buffers; the FFTW plans
+/// are created once per size (under a process-wide mutex, FFTW's planner is not thread-safe)
+/// and reused. Thread safety: one engine per thread; distinct engines may run concurrently.
+class PhaseCorrelator {
+ public:
+  explicit PhaseCorrelator(PhaseCorrelationOptions options = {});
+  ~PhaseCorrelator();
+  PhaseCorrelator(PhaseCorrelator&&) noexcept;
+  PhaseCorrelator& operator=(PhaseCorrelator&&) noexcept;
+
+  /// Caches the reference spectrum, so estimate(current) costs one forward FFT per frame.
+  /// roi empty = whole image. Throws std::invalid_argument on an empty image or a bad ROI.
+  void set_reference(const cv::Mat& reference, cv::Rect roi = {});
+  bool has_reference() const;
+
+  /// Translation of current relative to the cached reference (same ROI rectangle in both).
+  Registration estimate(const cv::Mat& current);
+  /// One-shot form: reference and current (single channel, 8/16-bit or float, same size).
+  Registration estimate(const cv::Mat& reference, const cv::Mat& current, cv::Rect roi = {});
+
+  const PhaseCorrelationOptions& options() const { return options_; }
+
+ private:
+  struct Impl;
+  PhaseCorrelationOptions options_;
+  std::unique_ptr<Impl> impl_;
+};
+
+/// Keypoint registration options (thesis section 3.4.3).
+struct KeypointOptions {
+  int max_features = 500;
+  int pyramid_levels = 3;             ///< ORB/FAST-BRIEF scale levels (drift barely changes scale)
+  double ratio = 0.8;                 ///< Lowe ratio test on the two nearest neighbours
+  double ransac_threshold_px = 1.5;   ///< RANSAC inlier distance (thesis steps 1-5)
+  int min_inliers = 12;               ///< refuse below this
+  /// "homography" (thesis eq. 3.23, 8 degrees of freedom), "affine" or "similarity" (rotation,
+  /// scale, translation). Similarity is the default: on 15-20 dB frames the extra degrees of
+  /// freedom of a full homography absorb keypoint noise (0.2 deg, 0.5% scale errors measured on
+  /// Artimagen), which the translation refinement cannot remove. H is 3x3 in every case.
+  std::string model = "similarity";
+  /// Sub-pixel refinement: warp current back with H (eq. 3.21) and phase-correlate the residual
+  /// translation against the reference, H <- H * T(residual).
+  bool refine = true;
+};
+
+/// Log-polar Fourier registration options (thesis eq. 5.34-5.37).
+struct LogPolarOptions {
+  int angle_bins = 720;       ///< samples over 360 degrees of the log-polar magnitude
+  double max_scale_change = 1.3;
+  /// After the log-polar estimate, refine rotation, scale and translation by ECC
+  /// (cv::findTransformECC) on the images themselves.
+  bool refine_ecc = true;
+};
+
+/// Consensus options: phase correlation and keypoints must agree.
+struct ConsensusOptions {
+  double max_translation_disagreement_px = 0.5;
+  double max_rotation_deg = 0.2;  ///< larger keypoint rotation = not a pure translation
+};
+
+/// All options, one struct per method.
+struct RegistrationOptions {
+  RegistrationMethod method = RegistrationMethod::Phase;
+  cv::Rect roi{};  ///< empty = whole image; the same rectangle in reference and current
+  PhaseCorrelationOptions phase;
+  KeypointOptions keypoints;
+  LogPolarOptions log_polar;
+  ConsensusOptions consensus;
+};
+
+/// A reusable registration engine: set a reference once, then register each new frame. It keeps
+/// the reference spectrum and keypoints, the FFT buffers and the detectors between calls.
+/// Thread safety: one engine per thread.
+class Registrar {
+ public:
+  explicit Registrar(RegistrationOptions options = {});
+  ~Registrar();
+  Registrar(Registrar&&) noexcept;
+  Registrar& operator=(Registrar&&) noexcept;
+
+  /// Throws std::invalid_argument on an empty image or an ROI outside the image.
+  void set_reference(const cv::Mat& reference);
+  bool has_reference() const;
+  /// Registers current against the reference. Size must match the reference's (else throws).
+  Registration register_frame(const cv::Mat& current);
+
+  const RegistrationOptions& options() const { return options_; }
+
+ private:
+  struct Impl;
+  RegistrationOptions options_;
+  std::unique_ptr<Impl> impl_;
+};
+
+/// One-shot convenience: builds an engine, registers one pair.
+Registration register_images(const cv::Mat& reference, const cv::Mat& current,
+                             const RegistrationOptions& options = {});
+
+/// Rotation and scale by log-polar resampling of the Fourier magnitude (eq. 5.36-5.37), then
+/// translation by phase correlation, then optional ECC refinement.
+Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current,
+                                cv::Rect roi = {}, const LogPolarOptions& options = {},
+                                const PhaseCorrelationOptions& phase = {});
+
+}  // namespace semservo::vision

@@ -1,0 +1,174 @@
+// Keypoint registration (thesis section 3.4.3): detection, description, nearest-neighbour
+// matching with a ratio test, RANSAC homography (the thesis' five steps), sub-pixel refinement.
+#include <chrono>
+#include <cmath>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/features2d.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "registration_internal.hpp"
+#include "registration_engines.hpp"
+
+namespace semservo::vision::detail {
+
+cv::Mat to_normalised_u8(const cv::Mat& image, cv::Rect roi) {
+  const cv::Mat f = to_float(image, roi);
+  cv::Scalar mean, sd;
+  cv::meanStdDev(f, mean, sd);
+  const double scale = sd[0] > 0 ? 40.0 / sd[0] : 0.0;
+  cv::Mat u8;
+  f.convertTo(u8, CV_8U, scale, 128.0 - scale * mean[0]);
+  return u8;
+}
+
+KeypointEngine::KeypointEngine(RegistrationMethod method, KeypointOptions options,
+                               PhaseCorrelationOptions phase)
+    : method_(method), options_(std::move(options)), refiner_(phase) {
+  if (options_.model != "homography" && options_.model != "affine" && options_.model != "similarity")
+    throw std::invalid_argument("keypoints: model must be homography, affine or similarity (got '" +
+                                options_.model + "')");
+  if (options_.ratio <= 0 || options_.ratio > 1)
+    throw std::invalid_argument("keypoints: ratio must be in (0, 1]");
+  switch (method_) {
+    case RegistrationMethod::Orb:
+      detector_ = cv::ORB::create(options_.max_features, 1.2f, options_.pyramid_levels);
+      extractor_ = detector_;
+      norm_ = cv::NORM_HAMMING;
+      break;
+    case RegistrationMethod::Akaze:
+      detector_ = cv::AKAZE::create();
+      extractor_ = detector_;
+      norm_ = cv::NORM_HAMMING;
+      break;
+    case RegistrationMethod::Sift:
+      detector_ = cv::SIFT::create(options_.max_features);
+      extractor_ = detector_;
+      norm_ = cv::NORM_L2;
+      break;
+    case RegistrationMethod::FastBrief:
+      // BRIEF lives in opencv_contrib's xfeatures2d, which Debian's OpenCV 4.6 does not ship:
+      // FAST corners are described with ORB's steered BRIEF (rBRIEF) instead.
+      detector_ = cv::FastFeatureDetector::create(20, true);
+      extractor_ = cv::ORB::create(options_.max_features, 1.2f, options_.pyramid_levels);
+      norm_ = cv::NORM_HAMMING;
+      break;
+    default:
+      throw std::invalid_argument("keypoints: not a keypoint method");
+  }
+  matcher_ = cv::BFMatcher::create(norm_, false);
+}
+
+void KeypointEngine::detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, cv::Mat& desc) {
+  cv::Mat smooth;
+  // Noise at 15-20 dB makes raw corners unrepeatable; a 1 px Gaussian keeps the grains.
+  cv::GaussianBlur(u8, smooth, cv::Size(0, 0), 1.0);
+  kps.clear();
+  if (detector_ == extractor_) {
+    detector_->detectAndCompute(smooth, cv::noArray(), kps, desc);
+  } else {
+    detector_->detect(smooth, kps);
+    cv::KeyPointsFilter::retainBest(kps, options_.max_features);
+    extractor_->compute(smooth, kps, desc);
+  }
+}
+
+void KeypointEngine::set_reference(const cv::Mat& reference, cv::Rect roi) {
+  roi_ = checked_roi(reference, roi, "reference");
+  detect(to_normalised_u8(reference, roi_), ref_kps_, ref_desc_);
+  refiner_.set_reference(reference, roi_);
+  have_ref_ = true;
+}
+
+Registration KeypointEngine::estimate(const cv::Mat& current) {
+  const auto t0 = std::chrono::steady_clock::now();
+  if (!have_ref_) throw std::logic_error("keypoints: no reference set");
+  const cv::Rect r = checked_roi(current, roi_, "current");
+  Registration out;
+  out.method = std::string(registration_method_name(method_));
+  auto finish = [&](Registration& res) -> Registration& {
+    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    return res;
+  };
+  std::vector<cv::KeyPoint> kps;
+  cv::Mat desc;
+  detect(to_normalised_u8(current, r), kps, desc);
+  if (ref_kps_.size() < 4 || kps.size() < 4 || ref_desc_.empty() || desc.empty()) {
+    out.reason = "too few keypoints (reference " + std::to_string(ref_kps_.size()) + ", current " +
+                 std::to_string(kps.size()) + ")";
+    return finish(out);
+  }
+  // Nearest neighbour in descriptor space (eq. 3.22), kept when clearly better than the second.
+  std::vector<std::vector<cv::DMatch>> knn;
+  matcher_->knnMatch(ref_desc_, desc, knn, 2);
+  std::vector<cv::Point2f> src, dst;
+  for (const auto& m : knn) {
+    if (m.size() < 2 || m[0].distance < options_.ratio * m[1].distance) {
+      if (m.empty()) continue;
+      src.push_back(ref_kps_[static_cast<size_t>(m[0].queryIdx)].pt);
+      dst.push_back(kps[static_cast<size_t>(m[0].trainIdx)].pt);
+    }
+  }
+  out.matches = static_cast<int>(src.size());
+  if (src.size() < static_cast<size_t>(std::max(4, options_.min_inliers))) {
+    out.reason = "too few matches after the ratio test (" + std::to_string(src.size()) + ")";
+    return finish(out);
+  }
+  // Steps 1-4: RANSAC on random minimal sets; step 5: least squares on the consensus set.
+  std::vector<unsigned char> mask;
+  cv::Mat model;
+  if (options_.model == "homography") {
+    model = cv::findHomography(src, dst, cv::RANSAC, options_.ransac_threshold_px, mask, 2000, 0.995);
+  } else if (options_.model == "affine") {
+    model = cv::estimateAffine2D(src, dst, mask, cv::RANSAC, options_.ransac_threshold_px, 2000, 0.995);
+  } else {
+    model = cv::estimateAffinePartial2D(src, dst, mask, cv::RANSAC, options_.ransac_threshold_px, 2000, 0.995);
+  }
+  int inliers = 0;
+  for (unsigned char v : mask) inliers += v ? 1 : 0;
+  out.inliers = inliers;
+  out.confidence = inliers;
+  if (model.empty() || inliers < options_.min_inliers) {
+    out.reason = "too few RANSAC inliers (" + std::to_string(inliers) + " of " +
+                 std::to_string(src.size()) + " matches)";
+    return finish(out);
+  }
+  if (options_.model == "homography") {
+    std::vector<cv::Point2f> si, di;
+    for (size_t i = 0; i < mask.size(); ++i)
+      if (mask[i]) {
+        si.push_back(src[i]);
+        di.push_back(dst[i]);
+      }
+    const cv::Mat ls = cv::findHomography(si, di, 0);  // step 5
+    if (!ls.empty()) model = ls;
+  }
+  cv::Matx33d H_roi = cv::Matx33d::eye();
+  model.convertTo(model, CV_64F);
+  for (int i = 0; i < model.rows; ++i)
+    for (int j = 0; j < 3; ++j) H_roi(i, j) = model.at<double>(i, j);
+  if (std::abs(H_roi(2, 2)) > 1e-12) H_roi *= 1.0 / H_roi(2, 2);
+  const cv::Matx33d T(1, 0, r.x, 0, 1, r.y, 0, 0, 1);
+  cv::Matx33d H = T * H_roi * T.inv();
+
+  if (options_.refine) {
+    // Inverse mapping (eq. 3.21) brings the current image onto the reference grid; the residual
+    // translation there is measured by phase correlation: H <- H * T(residual).
+    cv::Mat corrected;
+    cv::warpPerspective(current, corrected, cv::Mat(H), current.size(),
+                        cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+    const Registration residual = refiner_.estimate(corrected);
+    if (residual.ok && std::hypot(residual.dx_px, residual.dy_px) < 3 * options_.ransac_threshold_px + 1) {
+      H = H * residual.H;
+    }
+  }
+  out.ok = true;
+  out.H = H;
+  decompose_homography(out, cv::Point2d(r.x + (r.width - 1) / 2.0, r.y + (r.height - 1) / 2.0));
+  return finish(out);
+}
+
+}  // namespace semservo::vision::detail

@@ -1,0 +1,322 @@
+// Phase correlation with sub-pixel refinement (thesis eq. 5.28-5.33; Guizar-Sicairos, Thurman
+// and Fienup, Opt. Lett. 33(2), 2008, "Efficient subpixel image registration algorithms").
+#include <fftw3.h>
+
+#include <chrono>
+#include <cmath>
+#include <complex>
+#include <map>
+#include <mutex>
+#include <stdexcept>
+#include <string>
+#include <utility>
+
+#include <Eigen/Dense>
+#include <opencv2/core.hpp>
+
+#include "registration_internal.hpp"
+#include "semservo/vision/registration.hpp"
+
+namespace semservo::vision {
+namespace {
+
+// FFTW's planner is not thread-safe; executing a plan on new arrays is. Plans live for the
+// process, one pair per image size, created under this mutex.
+struct PlanPair {
+  fftwf_plan forward = nullptr;   // r2c, h x w -> h x (w/2+1)
+  fftwf_plan backward = nullptr;  // c2r
+};
+
+std::mutex& planner_mutex() {
+  static std::mutex m;
+  return m;
+}
+
+PlanPair plans_for(int h, int w) {
+  static std::map<std::pair<int, int>, PlanPair> cache;
+  std::lock_guard<std::mutex> lock(planner_mutex());
+  auto it = cache.find({h, w});
+  if (it != cache.end()) return it->second;
+  const int wc = w / 2 + 1;
+  float* in = fftwf_alloc_real(static_cast<size_t>(h) * w);
+  fftwf_complex* out = fftwf_alloc_complex(static_cast<size_t>(h) * wc);
+  // MEASURE pays off for the sizes used per frame; bound the planning time for large ones.
+  fftwf_set_timelimit(2.0);
+  const unsigned flags = (static_cast<long>(h) * w <= 1024L * 1024L) ? FFTW_MEASURE : FFTW_ESTIMATE;
+  PlanPair p;
+  p.forward = fftwf_plan_dft_r2c_2d(h, w, in, out, flags);
+  p.backward = fftwf_plan_dft_c2r_2d(h, w, out, in, flags);
+  fftwf_free(in);
+  fftwf_free(out);
+  if (!p.forward || !p.backward) {
+    throw std::runtime_error("phase correlation: FFTW could not plan a " + std::to_string(w) +
+                             "x" + std::to_string(h) + " transform");
+  }
+  cache.emplace(std::make_pair(h, w), p);
+  return p;
+}
+
+struct FftwDeleter {
+  void operator()(void* p) const { fftwf_free(p); }
+};
+template <typename T>
+using FftwPtr = std::unique_ptr<T, FftwDeleter>;
+
+// Tukey (tapered cosine) window, separable; fraction 0.5 gives the Hann window.
+cv::Mat taper_window(int h, int w, double fraction) {
+  auto axis = [fraction](int n) {
+    std::vector<float> v(static_cast<size_t>(n), 1.0f);
+    const double edge = fraction * n;
+    if (edge < 1) return v;
+    for (int i = 0; i < n; ++i) {
+      const double d = std::min(i + 0.5, n - i - 0.5);
+      if (d < edge) v[static_cast<size_t>(i)] = static_cast<float>(0.5 - 0.5 * std::cos(M_PI * d / edge));
+    }
+    return v;
+  };
+  const auto wy = axis(h);
+  const auto wx = axis(w);
+  cv::Mat win(h, w, CV_32F);
+  for (int y = 0; y < h; ++y) {
+    float* row = win.ptr<float>(y);
+    for (int x = 0; x < w; ++x) row[x] = wy[static_cast<size_t>(y)] * wx[static_cast<size_t>(x)];
+  }
+  return win;
+}
+
+}  // namespace
+
+struct PhaseCorrelator::Impl {
+  int h = 0, w = 0, wc = 0;
+  PlanPair plans;
+  FftwPtr<float> real;
+  FftwPtr<fftwf_complex> spec_ref, spec_cur;
+  cv::Mat window;
+  cv::Rect roi;
+  bool have_ref = false;
+  double ref_std = 0;
+
+  void ensure_size(int rows, int cols, double taper) {
+    if (rows == h && cols == w && real) return;
+    h = rows;
+    w = cols;
+    wc = w / 2 + 1;
+    plans = plans_for(h, w);
+    real.reset(fftwf_alloc_real(static_cast<size_t>(h) * w));
+    spec_ref.reset(fftwf_alloc_complex(static_cast<size_t>(h) * wc));
+    spec_cur.reset(fftwf_alloc_complex(static_cast<size_t>(h) * wc));
+    window = taper_window(h, w, taper);
+    have_ref = false;
+  }
+
+  // Zero mean, unit std (removes brightness and contrast), times the taper; then r2c.
+  // Returns the std of the input region (0 = constant image).
+  double load_and_transform(const cv::Mat& region, fftwf_complex* spectrum) {
+    cv::Scalar mean, stddev;
+    cv::meanStdDev(region, mean, stddev);
+    const double sd = stddev[0];
+    const float m = static_cast<float>(mean[0]);
+    const float inv = sd > 0 ? static_cast<float>(1.0 / sd) : 0.0f;
+    for (int y = 0; y < h; ++y) {
+      const float* src = region.ptr<float>(y);
+      const float* win = window.ptr<float>(y);
+      float* dst = real.get() + static_cast<size_t>(y) * w;
+      for (int x = 0; x < w; ++x) dst[x] = (src[x] - m) * inv * win[x];
+    }
+    fftwf_execute_dft_r2c(plans.forward, real.get(), spectrum);
+    return sd;
+  }
+};
+
+PhaseCorrelator::PhaseCorrelator(PhaseCorrelationOptions options)
+    : options_(options), impl_(std::make_unique<Impl>()) {
+  if (options_.upsample_factor < 1) throw std::invalid_argument("phase correlation: upsample_factor must be >= 1");
+  if (options_.taper_fraction < 0 || options_.taper_fraction > 0.5)
+    throw std::invalid_argument("phase correlation: taper_fraction must be in [0, 0.5]");
+  if (options_.band_fraction <= 0 || options_.band_fraction > 1)
+    throw std::invalid_argument("phase correlation: band_fraction must be in (0, 1]");
+}
+PhaseCorrelator::~PhaseCorrelator() = default;
+PhaseCorrelator::PhaseCorrelator(PhaseCorrelator&&) noexcept = default;
+PhaseCorrelator& PhaseCorrelator::operator=(PhaseCorrelator&&) noexcept = default;
+
+bool PhaseCorrelator::has_reference() const { return impl_->have_ref; }
+
+void PhaseCorrelator::set_reference(const cv::Mat& reference, cv::Rect roi) {
+  const cv::Rect r = detail::checked_roi(reference, roi, "reference");
+  if (r.width < 8 || r.height < 8)
+    throw std::invalid_argument("phase correlation: region must be at least 8x8 px");
+  const cv::Mat region = detail::to_float(reference, r);
+  impl_->ensure_size(r.height, r.width, options_.taper_fraction);
+  impl_->roi = r;
+  impl_->ref_std = impl_->load_and_transform(region, impl_->spec_ref.get());
+  impl_->have_ref = true;
+}
+
+Registration PhaseCorrelator::estimate(const cv::Mat& reference, const cv::Mat& current,
+                                       cv::Rect roi) {
+  if (reference.size() != current.size())
+    throw std::invalid_argument("phase correlation: reference and current differ in size");
+  const auto t0 = std::chrono::steady_clock::now();
+  set_reference(reference, roi);
+  Registration r = estimate(current);
+  r.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  return r;
+}
+
+Registration PhaseCorrelator::estimate(const cv::Mat& current) {
+  const auto t0 = std::chrono::steady_clock::now();
+  if (!impl_->have_ref) throw std::logic_error("phase correlation: no reference set");
+  Impl& m = *impl_;
+  const cv::Rect r = detail::checked_roi(current, m.roi, "current");
+  if (r != m.roi) throw std::invalid_argument("phase correlation: current image does not contain the reference ROI");
+  const cv::Mat region = detail::to_float(current, r);
+
+  Registration out;
+  out.method = "phase";
+  const cv::Point2d centre(r.x + (r.width - 1) / 2.0, r.y + (r.height - 1) / 2.0);
+  auto finish = [&](Registration& res) -> Registration& {
+    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    return res;
+  };
+  if (m.ref_std <= 0) {
+    out.reason = "reference region is constant";
+    return finish(out);
+  }
+  const double cur_std = m.load_and_transform(region, m.spec_cur.get());
+  if (cur_std <= 0) {
+    out.reason = "current region is constant";
+    return finish(out);
+  }
+
+  const int h = m.h, w = m.w, wc = m.wc;
+  // Cross-power spectrum C = G F* / |G F*|^alpha, restricted to the band (eq. 5.31).
+  const int ub = std::max(1, static_cast<int>(std::floor(options_.band_fraction * h / 2.0)));
+  const int vb = std::max(1, static_cast<int>(std::floor(options_.band_fraction * w / 2.0)));
+  const float alpha = static_cast<float>(options_.whitening_alpha);
+  auto* F = reinterpret_cast<std::complex<float>*>(m.spec_ref.get());
+  auto* G = reinterpret_cast<std::complex<float>*>(m.spec_cur.get());
+  // The cross spectrum overwrites the current spectrum (it is not needed afterwards).
+  for (int y = 0; y < h; ++y) {
+    const int u = y <= h / 2 ? y : y - h;
+    const bool row_in = std::abs(u) <= ub;
+    std::complex<float>* g = G + static_cast<size_t>(y) * wc;
+    const std::complex<float>* f = F + static_cast<size_t>(y) * wc;
+    for (int v = 0; v < wc; ++v) {
+      if (!row_in || v > vb) {
+        g[v] = 0;
+        continue;
+      }
+      const std::complex<float> c = g[v] * std::conj(f[v]);
+      const float mag = std::abs(c);
+      float wgt;
+      if (alpha == 0.0f) wgt = 1.0f;
+      else if (alpha == 0.5f) wgt = 1.0f / (std::sqrt(mag) + 1e-20f);
+      else if (alpha == 1.0f) wgt = 1.0f / (mag + 1e-20f);
+      else wgt = 1.0f / (std::pow(mag, alpha) + 1e-20f);
+      g[v] = c * wgt;
+    }
+  }
+  // Keep the band of the cross spectrum for the sub-pixel DFT before c2r destroys it.
+  const int mu = 2 * ub + 1;
+  const int nv = vb + 1;
+  Eigen::MatrixXcf band(mu, nv);
+  for (int i = 0; i < mu; ++i) {
+    const int u = i - ub;
+    const int y = u >= 0 ? u : u + h;
+    const std::complex<float>* g = G + static_cast<size_t>(y) * wc;
+    for (int v = 0; v < nv; ++v) {
+      // Hermitian half spectrum: columns 1..w/2-1 stand for two conjugate terms.
+      const float wv = (v == 0 || (w % 2 == 0 && v == w / 2)) ? 1.0f : 2.0f;
+      band(i, v) = g[v] * wv;
+    }
+  }
+  fftwf_execute_dft_c2r(m.plans.backward, m.spec_cur.get(), m.real.get());
+  const cv::Mat surface(h, w, CV_32F, m.real.get());
+  double minv, maxv;
+  cv::Point peak;
+  cv::minMaxLoc(surface, &minv, &maxv, nullptr, &peak);
+  cv::Scalar smean, sstd;
+  cv::meanStdDev(surface, smean, sstd);
+  const double significance = sstd[0] > 0 ? (maxv - smean[0]) / sstd[0] : 0.0;
+  out.confidence = significance;
+  if (!(significance >= options_.min_peak_significance)) {
+    out.reason = "no significant correlation peak (significance " + detail::fmt(significance, 1) +
+                 " < " + detail::fmt(options_.min_peak_significance, 1) +
+                 "): noise or unrelated images";
+    return finish(out);
+  }
+
+  // Sub-pixel peak by the upsampled DFT as a matrix product (Guizar-Sicairos et al.), in two
+  // passes: a x10 grid over +-1 px on the lowest frequencies, then the final 1/upsample_factor
+  // grid over +-0.1 px on the whole band: the same grid as one x100 pass over 1.5 px at a
+  // fraction of its cost.
+  // us, vs: half-widths of the band used (the coarse pass needs only low frequencies).
+  auto evaluate = [&](double y0, double x0, double step, int half, int us, int vs,
+                      double& best_y, double& best_x, Eigen::MatrixXf* values) {
+    const int k = 2 * half + 1;
+    const int mus = 2 * us + 1, nvs = vs + 1;
+    Eigen::MatrixXcf kernr(k, mus), kernc(nvs, k);
+    for (int i = 0; i < k; ++i) {
+      const double yi = y0 + (i - half) * step;
+      for (int j = 0; j < mus; ++j) {
+        const double ph = 2 * M_PI * (j - us) * yi / h;
+        kernr(i, j) = std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
+      }
+      const double xi = x0 + (i - half) * step;
+      for (int v = 0; v < nvs; ++v) {
+        const double ph = 2 * M_PI * v * xi / w;
+        kernc(v, i) = std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
+      }
+    }
+    const Eigen::MatrixXf vals = (kernr * (band.block(ub - us, 0, mus, nvs) * kernc)).real();
+    Eigen::Index bi, bj;
+    vals.maxCoeff(&bi, &bj);
+    best_y = y0 + (static_cast<int>(bi) - half) * step;
+    best_x = x0 + (static_cast<int>(bj) - half) * step;
+    if (values) *values = vals;
+  };
+  double py = peak.y > h / 2 ? peak.y - h : peak.y;
+  double px = peak.x > w / 2 ? peak.x - w : peak.x;
+  double by = py, bx = px;
+  const int usf = options_.upsample_factor;
+  if (usf > 1) {
+    const double coarse = usf >= 10 ? 0.1 : 1.0 / usf;
+    const int uc = std::min(ub, std::max(4, h / 10)), vc = std::min(vb, std::max(4, w / 10));
+    evaluate(py, px, coarse, static_cast<int>(std::lround(1.0 / coarse)), uc, vc, by, bx, nullptr);
+    if (usf > 10) {
+      const double fine = 1.0 / usf;
+      const int half = static_cast<int>(std::ceil(0.1 / fine));
+      Eigen::MatrixXf vals;
+      double fy = by, fx = bx;
+      evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
+      // Parabolic interpolation on the final grid removes its quantisation.
+      const int ci = static_cast<int>(std::lround((fy - by) / fine)) + half;
+      const int cj = static_cast<int>(std::lround((fx - bx) / fine)) + half;
+      double oy = 0, ox = 0;
+      if (ci > 0 && ci < vals.rows() - 1) {
+        const double a = vals(ci - 1, cj), b = vals(ci, cj), c = vals(ci + 1, cj);
+        const double d = a - 2 * b + c;
+        if (d < 0) oy = 0.5 * (a - c) / d;
+      }
+      if (cj > 0 && cj < vals.cols() - 1) {
+        const double a = vals(ci, cj - 1), b = vals(ci, cj), c = vals(ci, cj + 1);
+        const double d = a - 2 * b + c;
+        if (d < 0) ox = 0.5 * (a - c) / d;
+      }
+      by = fy + std::clamp(oy, -0.5, 0.5) * fine;
+      bx = fx + std::clamp(ox, -0.5, 0.5) * fine;
+    }
+  }
+  if (std::abs(bx) > options_.max_shift_fraction * w || std::abs(by) > options_.max_shift_fraction * h) {
+    out.reason = "shift (" + detail::fmt(bx, 2) + ", " + detail::fmt(by, 2) +
+                 ") px exceeds the unambiguous range of the region";
+    return finish(out);
+  }
+  out.ok = true;
+  out.H = cv::Matx33d(1, 0, bx, 0, 1, by, 0, 0, 1);  // eq. 3.24
+  decompose_homography(out, centre);
+  return finish(out);
+}
+
+}  // namespace semservo::vision

@@ -1,0 +1,32 @@
+#pragma once
+// Per-method engines behind Registrar (not part of the public API).
+#include <vector>
+
+#include <opencv2/features2d.hpp>
+
+#include "semservo/vision/registration.hpp"
+
+namespace semservo::vision::detail {
+
+/// Keypoint registration with a cached reference (keypoints and descriptors).
+class KeypointEngine {
+ public:
+  KeypointEngine(RegistrationMethod method, KeypointOptions options, PhaseCorrelationOptions phase);
+  void set_reference(const cv::Mat& reference, cv::Rect roi);
+  Registration estimate(const cv::Mat& current);
+
+ private:
+  void detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, cv::Mat& desc);
+  RegistrationMethod method_;
+  KeypointOptions options_;
+  cv::Ptr<cv::Feature2D> detector_, extractor_;
+  cv::Ptr<cv::DescriptorMatcher> matcher_;
+  int norm_ = cv::NORM_HAMMING;
+  PhaseCorrelator refiner_;
+  cv::Rect roi_;
+  std::vector<cv::KeyPoint> ref_kps_;
+  cv::Mat ref_desc_;
+  bool have_ref_ = false;
+};
+
+}  // namespace semservo::vision::detail
