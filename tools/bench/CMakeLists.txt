@@ -1,2 +1,3 @@
 find_package(benchmark REQUIRED)
 # One benchmark program per area; scripts/bench runs them all and writes docs/performance.md.
+semservo_add_benchmark(bench_quality SOURCES bench_quality.cpp DEPS semservo::vision)

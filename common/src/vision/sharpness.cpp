@@ -262,12 +262,32 @@ double tenengrad(const cv::Mat& m) {
   return sum / (double(m.cols - 2) * (m.rows - 2));
 }
 
-// eq. 4.9-4.11.
+// eq. 4.9-4.11. OpenCV's meanStdDev is fast on 8-bit but slow on 16-bit, so 16-bit images
+// take an exact integer loop.
 void mean_variance(const cv::Mat& m, double& mean, double& variance) {
-  cv::Scalar mu, sd;
-  cv::meanStdDev(m, mu, sd);
-  mean = mu[0];
-  variance = sd[0] * sd[0];
+  if (m.depth() == CV_8U) {
+    cv::Scalar mu, sd;
+    cv::meanStdDev(m, mu, sd);
+    mean = mu[0];
+    variance = sd[0] * sd[0];
+    return;
+  }
+  std::uint64_t s = 0;
+  std::uint64_t s2 = 0;
+  for (int v = 0; v < m.rows; ++v) {
+    const auto* p = m.ptr<std::uint16_t>(v);
+    std::uint64_t rs = 0;
+    std::uint64_t rs2 = 0;
+    for (int u = 0; u < m.cols; ++u) {
+      rs += p[u];
+      rs2 += std::uint64_t(p[u]) * p[u];
+    }
+    s += rs;
+    s2 += rs2;
+  }
+  const double n = double(m.total());
+  mean = double(s) / n;
+  variance = std::max(0.0, double(s2) / n - mean * mean);
 }
 
 // eq. 4.16 (max - min grey level present) and 4.17 (Shannon entropy of the histogram, bits;

@@ -9,6 +9,7 @@
 #include <numeric>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 
 #include <opencv2/imgproc.hpp>
 
@@ -140,15 +141,17 @@ std::array<double, 3> acf_slow_scan(const cv::Mat& m) {
 
 template <class T>
 void noise_moments(const cv::Mat& g, const cv::Mat& f, double& mean, double& var) {
+  // 8-bit rows fit 32-bit sums (|d| <= 255, d^2 <= 65025) up to 33000 px; 16-bit need 64 bits.
+  using Acc = std::conditional_t<sizeof(T) == 1, std::int32_t, std::int64_t>;
   std::int64_t s = 0;
   double s2 = 0;
   for (int y = 0; y < g.rows; ++y) {
     const T* a = g.ptr<T>(y);
     const T* b = f.ptr<T>(y);
-    std::int64_t rs = 0;
-    std::int64_t rs2 = 0;
+    Acc rs = 0;
+    Acc rs2 = 0;
     for (int x = 0; x < g.cols; ++x) {
-      const std::int64_t d = std::int64_t(a[x]) - b[x];
+      const Acc d = Acc(a[x]) - Acc(b[x]);
       rs += d;
       rs2 += d * d;
     }
