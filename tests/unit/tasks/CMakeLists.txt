@@ -1,1 +1,5 @@
 # tests/unit/tasks
+semservo_add_test(test_tasks
+  SOURCES test_tasks.cpp
+  DEPS semservo::tasks opencv_imgcodecs opencv_imgproc
+)

@@ -1,0 +1,26 @@
+# semservo::tasks: the task runner, run directories, plots and the built-in tasks.
+semservo_add_library(tasks
+  SOURCES
+    params.cpp
+    plot.cpp
+    run_dir.cpp
+    task.cpp
+    runner.cpp
+    device_commands.cpp
+    device_tasks.cpp
+    quality_tasks.cpp
+  DEPS
+    semservo::core
+    semservo::proto
+    semservo::hw
+    semservo::vision
+    nlohmann_json::nlohmann_json
+    opencv_core
+  PRIVATE_DEPS
+    opencv_imgproc
+    opencv_imgcodecs
+    TIFF::TIFF
+    spdlog::spdlog
+    fmt::fmt
+)
+target_include_directories(semservo_tasks PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

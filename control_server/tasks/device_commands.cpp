@@ -1,0 +1,243 @@
+// Manual device commands on the hub: the same code serves the DeviceCommand message, the
+// dashboard's manual controls and the stage-/gripper-/manipulator- tasks.
+#include <cmath>
+
+#include <fmt/format.h>
+
+#include "semservo/hw/gripper.hpp"
+#include "semservo/hw/manipulator.hpp"
+#include "semservo/hw/stage.hpp"
+#include "semservo/tasks/runner.hpp"
+
+namespace semservo::tasks {
+
+namespace pb = semservo::v1;
+using core::Errc;
+using core::Error;
+
+namespace {
+
+void fill_common(const hw::Device& d, const std::string& kind, pb::DeviceStatus& s) {
+  s.set_device(kind);
+  s.set_driver(d.name());
+  s.set_connected(d.state() != hw::DeviceState::disconnected);
+  s.set_enabled(d.state() == hw::DeviceState::enabled);
+}
+
+pb::DeviceStatus stage_status(hw::PiezoStage& st) {
+  pb::DeviceStatus s;
+  fill_common(st, "stage", s);
+  s.set_unit("V");
+  if (s.connected()) {
+    for (int a = 0; a < st.axis_count(); ++a) {
+      auto v = st.voltage_v(a);
+      s.add_position(v ? *v : NAN);
+    }
+  }
+  for (int a = 0; a < st.axis_count(); ++a) {
+    s.add_limits_min(st.limits_v(a).min_v);
+    s.add_limits_max(st.limits_v(a).max_v);
+  }
+  return s;
+}
+
+pb::DeviceStatus manipulator_status(hw::Manipulator& m) {
+  pb::DeviceStatus s;
+  fill_common(m, "manipulator", s);
+  s.set_unit("steps");
+  if (s.connected()) {
+    if (auto c = m.counters()) {
+      for (int a = 0; a < m.axis_count() && a < 3; ++a) s.add_position(static_cast<double>((*c)[a]));
+    }
+  }
+  return s;
+}
+
+pb::DeviceStatus gripper_status(hw::Gripper& g) {
+  pb::DeviceStatus s;
+  fill_common(g, "gripper", s);
+  s.set_unit("um");
+  s.add_position(g.commanded_opening_um());
+  s.add_limits_min(0);
+  s.add_limits_max(g.max_opening_um());
+  return s;
+}
+
+core::Status need_enabled(const hw::Device& d, const std::string& action) {
+  if (d.state() == hw::DeviceState::enabled) return {};
+  return Error(Errc::failed_precondition,
+               fmt::format("{}: cannot {} while {} (enable it first)", d.name(), action, to_string(d.state())));
+}
+
+core::Status lifecycle(hw::Device& d, const std::string& action) {
+  if (action == "enable") {
+    if (d.state() == hw::DeviceState::disconnected) {
+      if (auto st = d.connect()) return st;
+    }
+    return d.enable();
+  }
+  if (action == "disable") return d.disable();
+  if (action == "connect") return d.connect();
+  return Error(Errc::invalid_argument, "unknown action");
+}
+
+bool is_lifecycle(const std::string& a) { return a == "enable" || a == "disable" || a == "connect"; }
+
+/// Moves one stage axis in steps no larger than the driver's per-command limit, checking cancel
+/// between steps so a cancel leaves the stage where it is.
+core::Status move_axis_v(hw::PiezoStage& st, int axis, double target_v, const CancelToken* cancel,
+                         const std::function<void(double)>& on_step) {
+  auto cur = st.voltage_v(axis);
+  if (!cur) return cur.error();
+  const auto lim = st.limits_v(axis);
+  if (target_v < lim.min_v || target_v > lim.max_v) {
+    return Error(Errc::out_of_range, fmt::format("{}: axis {} target {:.3f} V is outside [{}, {}] V",
+                                                 st.name(), axis, target_v, lim.min_v, lim.max_v));
+  }
+  const double step = std::max(0.1, std::min(lim.max_step_v, 2.0));
+  double v = *cur;
+  while (std::fabs(target_v - v) > 1e-9) {
+    if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+    double next = std::fabs(target_v - v) <= step ? target_v : v + std::copysign(step, target_v - v);
+    auto r = st.set_voltage_v(axis, next);
+    if (!r) return r.error();
+    v = next;
+    if (on_step) on_step(v);
+  }
+  return {};
+}
+
+}  // namespace
+
+std::vector<pb::DeviceStatus> read_device_status(DeviceHub& hub) {
+  auto lock = hub.lock();
+  std::vector<pb::DeviceStatus> out;
+  if (hub.stage() != nullptr) out.push_back(stage_status(*hub.stage()));
+  if (hub.manipulator() != nullptr) out.push_back(manipulator_status(*hub.manipulator()));
+  if (hub.gripper() != nullptr) out.push_back(gripper_status(*hub.gripper()));
+  return out;
+}
+
+core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::DeviceCommand& cmd,
+                                                     const CancelToken* cancel,
+                                                     const std::function<void(double)>& on_step) {
+  auto lock = hub.lock();
+  const std::string& a = cmd.action();
+  pb::DeviceReply reply;
+  reply.mutable_status()->set_code(pb::OK);
+  auto unknown = [&](const char* actions) {
+    return Error(Errc::invalid_argument,
+                 fmt::format("{} has no action '{}' (actions: {})", cmd.device(), a, actions));
+  };
+
+  if (cmd.device() == "stage") {
+    hw::PiezoStage* st = hub.stage();
+    if (st == nullptr) return Error(Errc::unavailable, "no stage is configured on this control server");
+    if (is_lifecycle(a)) {
+      if (auto s = lifecycle(*st, a)) return s;
+    } else if (a == "move") {
+      if (auto s = need_enabled(*st, "move")) return s;
+      if (cmd.values_size() == 0 || cmd.values_size() > st->axis_count()) {
+        return Error(Errc::invalid_argument, fmt::format("stage move needs 1 to {} axis values, got {}",
+                                                         st->axis_count(), cmd.values_size()));
+      }
+      const std::string unit = cmd.unit().empty() ? "V" : cmd.unit();
+      if (unit != "V" && unit != "um") {
+        return Error(Errc::invalid_argument, fmt::format("stage move unit '{}' (use V or um)", unit));
+      }
+      for (int ax = 0; ax < cmd.values_size(); ++ax) {
+        double v = cmd.values(ax);
+        if (std::isnan(v)) continue;  // NaN leaves the axis alone
+        if (unit == "V") {
+          double target = v;
+          if (cmd.relative()) {
+            auto cur = st->voltage_v(ax);
+            if (!cur) return cur.error();
+            target += *cur;
+          }
+          if (auto s = move_axis_v(*st, ax, target, cancel, on_step)) return s;
+        } else {
+          if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+          double target = v;
+          if (cmd.relative()) {
+            auto cur = st->position_um(ax);
+            if (!cur) return cur.error();
+            target += *cur;
+          }
+          auto r = st->move_to_um(ax, target);
+          if (!r) return r.error();
+          if (on_step) on_step(*r);
+        }
+      }
+    } else if (a != "read" && !a.empty()) {
+      return unknown("read, move, enable, disable");
+    }
+    *reply.mutable_device() = stage_status(*st);
+    return reply;
+  }
+
+  if (cmd.device() == "manipulator") {
+    hw::Manipulator* m = hub.manipulator();
+    if (m == nullptr) return Error(Errc::unavailable, "no manipulator is configured on this control server");
+    if (is_lifecycle(a)) {
+      if (auto s = lifecycle(*m, a)) return s;
+    } else if (a == "move") {  // relative coarse steps per axis
+      if (auto s = need_enabled(*m, "move")) return s;
+      if (cmd.values_size() == 0 || cmd.values_size() > m->axis_count()) {
+        return Error(Errc::invalid_argument, fmt::format("manipulator move needs 1 to {} step counts",
+                                                         m->axis_count()));
+      }
+      for (int ax = 0; ax < cmd.values_size(); ++ax) {
+        if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+        long steps = std::lround(cmd.values(ax));
+        if (steps == 0) continue;
+        auto r = m->move_steps(ax, steps);
+        if (!r) return r.error();
+      }
+    } else if (a == "speed") {  // step amplitude per axis, 1..80
+      for (int ax = 0; ax < cmd.values_size() && ax < m->axis_count(); ++ax) {
+        if (auto s = m->set_amplitude(ax, static_cast<int>(std::lround(cmd.values(ax))))) return s;
+      }
+    } else if (a == "reset") {
+      if (auto s = m->reset_counters()) return s;
+    } else if (a != "read" && !a.empty()) {
+      return unknown("read, move, speed, reset, enable, disable");
+    }
+    *reply.mutable_device() = manipulator_status(*m);
+    return reply;
+  }
+
+  if (cmd.device() == "gripper") {
+    hw::Gripper* g = hub.gripper();
+    if (g == nullptr) return Error(Errc::unavailable, "no gripper is configured on this control server");
+    if (is_lifecycle(a)) {
+      if (auto s = lifecycle(*g, a)) return s;
+    } else if (a == "open" || a == "close") {
+      if (auto s = need_enabled(*g, a)) return s;
+      double width = a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g->max_opening_um());
+      if (width < 0 || width > g->max_opening_um()) {
+        return Error(Errc::out_of_range, fmt::format("{}: opening {} um is outside [0, {}] um", g->name(),
+                                                     width, g->max_opening_um()));
+      }
+      auto r = g->set_opening_um(width);
+      if (!r) return r.error();
+    } else if (a == "actuate") {
+      if (auto s = need_enabled(*g, a)) return s;
+      if (cmd.values_size() != 1) return Error(Errc::invalid_argument, "gripper actuate needs one voltage");
+      auto r = g->set_actuation_v(cmd.values(0));
+      if (!r) return r.error();
+    } else if (a == "force") {
+      auto f = g->force_un();
+      if (!f) return f.error();
+      reply.set_reading(*f);
+    } else if (a != "read" && !a.empty()) {
+      return unknown("read, open, close, actuate, force, enable, disable");
+    }
+    *reply.mutable_device() = gripper_status(*g);
+    return reply;
+  }
+  return Error(Errc::invalid_argument,
+               fmt::format("unknown device '{}' (devices: stage, manipulator, gripper)", cmd.device()));
+}
+
+}  // namespace semservo::tasks

@@ -1,0 +1,233 @@
+#pragma once
+/// The task API: a Task runs with a TaskContext that gives it its parameters, progress
+/// reporting, a cancellation token, frames from the image server, the devices (only for tasks
+/// holding the hardware lease), its run directory and the image-quality gate.
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <cstdint>
+#include <functional>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "semservo/core/error.hpp"
+#include "semservo/core/frame.hpp"
+#include "semservo/tasks/params.hpp"
+#include "semservo/tasks/plot.hpp"
+#include "semservo/tasks/run_dir.hpp"
+
+namespace semservo::hw {
+class PiezoStage;
+class Manipulator;
+class Gripper;
+}  // namespace semservo::hw
+
+namespace semservo::tasks {
+
+/// Set once by whoever cancels; tasks poll it or sleep on it. Callbacks registered with
+/// on_cancel run in the cancelling thread (e.g. to stop a motion in progress).
+/// Thread safety: all members are safe to call concurrently.
+class CancelToken {
+ public:
+  void cancel(std::string reason = "cancelled by user");
+  bool cancelled() const { return cancelled_.load(std::memory_order_acquire); }
+  std::string reason() const;
+  /// Sleeps up to `d`; returns true if cancelled (at once when cancelled during the sleep).
+  bool sleep_for(std::chrono::nanoseconds d) const;
+  /// Registers a callback; runs it at once if already cancelled.
+  void on_cancel(std::function<void()> fn);
+
+ private:
+  std::atomic<bool> cancelled_{false};
+  mutable std::mutex m_;
+  mutable std::condition_variable cv_;
+  std::string reason_;
+  std::vector<std::function<void()>> callbacks_;
+};
+
+/// A SEM parameter change as the image server confirmed it.
+struct ParamChange {
+  double value = 0;
+  std::uint64_t effective_from_sequence = 0;  ///< first frame scanned with the new value
+  std::uint64_t settings_generation = 0;
+};
+
+/// What tasks see of the image server (the control server's image link implements it).
+/// Thread safety: implementations must allow calls from several task threads.
+class FrameSource {
+ public:
+  virtual ~FrameSource() = default;
+  /// Most recent frame, nullptr before the first.
+  virtual core::FramePtr latest() = 0;
+  /// Waits for a frame with sequence > after_sequence and settings_generation >= min_generation;
+  /// timeout on expiry, unavailable when the image server is gone.
+  virtual core::Result<core::FramePtr> wait_frame(std::uint64_t after_sequence,
+                                                  std::uint64_t min_generation,
+                                                  std::chrono::milliseconds timeout) = 0;
+  virtual core::Result<double> get_param(const std::string& name) = 0;
+  virtual core::Result<ParamChange> set_param(const std::string& name, double value) = 0;
+};
+
+/// The control server's devices, any of which may be absent. The drivers are single-owner, so
+/// every use goes through lock(). Thread safety: lock() before touching a device.
+class DeviceHub {
+ public:
+  DeviceHub() = default;
+  DeviceHub(hw::PiezoStage* stage, hw::Manipulator* manipulator, hw::Gripper* gripper)
+      : stage_(stage), manipulator_(manipulator), gripper_(gripper) {}
+  std::unique_lock<std::mutex> lock() { return std::unique_lock(m_); }
+  hw::PiezoStage* stage() const { return stage_; }
+  hw::Manipulator* manipulator() const { return manipulator_; }
+  hw::Gripper* gripper() const { return gripper_; }
+
+ private:
+  std::mutex m_;
+  hw::PiezoStage* stage_ = nullptr;
+  hw::Manipulator* manipulator_ = nullptr;
+  hw::Gripper* gripper_ = nullptr;
+};
+
+/// Outcome of a quality check on one frame.
+struct QualityVerdict {
+  bool passed = false;
+  double snr_db = 0;
+  double threshold_db = 0;
+  std::string reason;  ///< why it failed, empty when passed
+};
+
+/// Decides whether a frame is good enough to act on. The default is an SNR threshold.
+using QualityGate = std::function<QualityVerdict(const core::Frame&)>;
+
+/// One progress report. Metrics become a row of iterations.csv and a point on the live charts.
+struct Progress {
+  std::uint32_t iteration = 0;
+  std::uint64_t frame_sequence = 0;
+  std::map<std::string, double> metrics;
+  std::string message;
+  double fraction = -1;  ///< 0..1 where known
+};
+
+/// A curve to draw into plots/<file>.png at the end of the run from the iteration metrics.
+struct PlotRequest {
+  std::string file;  ///< without extension
+  std::string title;
+  std::string x;     ///< metric name, or "iteration" / "frame" / "t_s"
+  std::vector<std::string> y;
+  std::string x_label, y_label;
+  std::vector<double> h_lines;
+};
+
+class TaskContext;
+
+/// What every task implements. run() returns ok for success, Errc::cancelled when it stopped on
+/// cancel, and any other error with a reason for failure. It may throw; the runner turns that
+/// into a failed result.
+class Task {
+ public:
+  virtual ~Task() = default;
+  virtual core::Status run(TaskContext& ctx) = 0;
+};
+
+/// How a task is registered.
+struct TaskInfo {
+  std::string name;         ///< e.g. "autofocus"
+  std::string description;  ///< one line
+  bool moves_hardware = false;  ///< needs the hardware lease (stage, manipulator, gripper, focus)
+  bool reads_devices = false;   ///< gets the devices without the lease, to read them only
+  std::vector<ParamSpec> params;
+  std::function<std::unique_ptr<Task>()> make;
+};
+
+/// Thread safety: fill it before the runner starts; afterwards read-only.
+class TaskRegistry {
+ public:
+  core::Status add(TaskInfo info);
+  const TaskInfo* find(std::string_view name) const;
+  std::vector<const TaskInfo*> list() const;
+  nlohmann::json describe() const;  ///< names, descriptions and parameter specs
+
+ private:
+  std::vector<std::unique_ptr<TaskInfo>> tasks_;
+};
+
+/// A task's view of the world. Used only from the task's own thread.
+class TaskContext {
+ public:
+  struct Env {
+    std::string run_id;
+    const TaskInfo* info = nullptr;
+    Params params;
+    CancelToken* cancel = nullptr;
+    FrameSource* frames = nullptr;
+    DeviceHub* devices = nullptr;  ///< null unless the task holds the hardware lease
+    RunDir* run_dir = nullptr;
+    QualityGate gate;
+    std::function<void(const Progress&)> report;
+  };
+  explicit TaskContext(Env env);
+
+  const std::string& run_id() const { return env_.run_id; }
+  const Params& params() const { return env_.params; }
+  CancelToken& cancel() { return *env_.cancel; }
+  bool cancelled() const { return env_.cancel->cancelled(); }
+  /// ok, or Errc::cancelled with the cancel reason: `if (auto st = ctx.check()) return st;`.
+  core::Status check() const;
+
+  bool has_frames() const { return env_.frames != nullptr; }
+  FrameSource& frames();
+  /// Next frame newer than the last one this task saw and scanned after its last set_param took
+  /// effect (so a control loop never acts on a stale frame). Counts towards frames_used.
+  core::Result<core::FramePtr> next_frame(std::chrono::milliseconds timeout = std::chrono::seconds(5));
+  /// Sets a SEM parameter; the next next_frame() waits for a frame that uses it.
+  core::Result<ParamChange> set_param(const std::string& name, double value);
+
+  /// Devices; unavailable for tasks registered without moves_hardware.
+  bool has_devices() const { return env_.devices != nullptr; }
+  DeviceHub& devices();
+
+  RunDir& run_dir() { return *env_.run_dir; }
+  /// Saves a frame as TIFF in the run directory (the "chosen frames").
+  core::Status save_frame(const std::string& name, const core::Frame& frame, const nlohmann::json& extra = {});
+
+  QualityVerdict quality(const core::Frame& frame) const;
+
+  /// Reports progress to every watcher and logs the metrics as one CSV row.
+  void progress(const Progress& p);
+  void message(const std::string& text);
+  /// Result metrics and info (end up in the TaskResult and summary.json).
+  void result_metric(const std::string& name, double value) { metrics_[name] = value; }
+  void result_info(const std::string& name, std::string value) { info_[name] = std::move(value); }
+  /// Declares a plot drawn from the iteration metrics when the run ends.
+  void plot(PlotRequest p) { plots_.push_back(std::move(p)); }
+
+  std::uint32_t frames_used() const { return frames_used_; }
+  double elapsed_s() const;
+
+  // Read by the runner after run() returns.
+  const std::map<std::string, double>& metrics() const { return metrics_; }
+  const std::map<std::string, std::string>& info() const { return info_; }
+  const std::vector<PlotRequest>& plots() const { return plots_; }
+  const IterationLog& log() const { return log_; }
+
+ private:
+  Env env_;
+  std::chrono::steady_clock::time_point t0_;
+  std::uint64_t last_sequence_ = 0;
+  std::uint64_t min_generation_ = 0;
+  std::uint64_t min_sequence_ = 0;
+  std::uint32_t frames_used_ = 0;
+  std::map<std::string, double> metrics_;
+  std::map<std::string, std::string> info_;
+  std::vector<PlotRequest> plots_;
+  IterationLog log_;
+};
+
+/// The default gate: passes when the SNR estimate is at least `min_snr_db`.
+QualityGate snr_gate(double min_snr_db);
+
+}  // namespace semservo::tasks

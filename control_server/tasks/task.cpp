@@ -1,0 +1,181 @@
+#include "semservo/tasks/task.hpp"
+
+#include <algorithm>
+
+#include <fmt/format.h>
+
+namespace semservo::tasks {
+
+using core::Errc;
+using core::Error;
+
+void CancelToken::cancel(std::string reason) {
+  std::vector<std::function<void()>> cbs;
+  {
+    std::lock_guard lock(m_);
+    if (cancelled_.load()) return;
+    reason_ = std::move(reason);
+    cancelled_.store(true, std::memory_order_release);
+    cbs.swap(callbacks_);
+  }
+  cv_.notify_all();
+  for (auto& f : cbs) f();
+}
+
+std::string CancelToken::reason() const {
+  std::lock_guard lock(m_);
+  return reason_;
+}
+
+bool CancelToken::sleep_for(std::chrono::nanoseconds d) const {
+  std::unique_lock lock(m_);
+  return cv_.wait_for(lock, d, [&] { return cancelled_.load(); });
+}
+
+void CancelToken::on_cancel(std::function<void()> fn) {
+  {
+    std::lock_guard lock(m_);
+    if (!cancelled_.load()) {
+      callbacks_.push_back(std::move(fn));
+      return;
+    }
+  }
+  fn();
+}
+
+core::Status TaskRegistry::add(TaskInfo info) {
+  if (info.name.empty() || !info.make) {
+    return Error(Errc::invalid_argument, "a task needs a name and a factory");
+  }
+  if (find(info.name) != nullptr) {
+    return Error(Errc::invalid_argument, fmt::format("task '{}' is already registered", info.name));
+  }
+  for (std::size_t i = 0; i < info.params.size(); ++i) {
+    for (std::size_t j = i + 1; j < info.params.size(); ++j) {
+      if (info.params[i].name == info.params[j].name) {
+        return Error(Errc::invalid_argument, fmt::format("task '{}' declares parameter '{}' twice",
+                                                         info.name, info.params[i].name));
+      }
+    }
+  }
+  // The declared defaults must themselves be valid.
+  if (auto r = resolve_params(info.name, info.params, {}); !r) return r.error();
+  tasks_.push_back(std::make_unique<TaskInfo>(std::move(info)));
+  return {};
+}
+
+const TaskInfo* TaskRegistry::find(std::string_view name) const {
+  for (const auto& t : tasks_) {
+    if (t->name == name) return t.get();
+  }
+  return nullptr;
+}
+
+std::vector<const TaskInfo*> TaskRegistry::list() const {
+  std::vector<const TaskInfo*> out;
+  for (const auto& t : tasks_) out.push_back(t.get());
+  std::sort(out.begin(), out.end(), [](auto* a, auto* b) { return a->name < b->name; });
+  return out;
+}
+
+nlohmann::json TaskRegistry::describe() const {
+  nlohmann::json out = nlohmann::json::array();
+  for (const auto* t : list()) {
+    nlohmann::json params = nlohmann::json::array();
+    for (const auto& p : t->params) {
+      nlohmann::json j = {{"name", p.name}, {"type", type_name(p.type)}, {"default", to_json(p.default_value)},
+                          {"unit", p.unit}, {"description", p.description}};
+      if (p.type == ParamType::number || p.type == ParamType::integer) {
+        if (std::isfinite(p.min)) j["min"] = p.min;
+        if (std::isfinite(p.max)) j["max"] = p.max;
+      }
+      if (!p.choices.empty()) j["choices"] = p.choices;
+      params.push_back(std::move(j));
+    }
+    out.push_back({{"name", t->name}, {"description", t->description},
+                   {"moves_hardware", t->moves_hardware}, {"params", std::move(params)}});
+  }
+  return out;
+}
+
+TaskContext::TaskContext(Env env) : env_(std::move(env)), t0_(std::chrono::steady_clock::now()) {}
+
+core::Status TaskContext::check() const {
+  if (cancelled()) return Error(Errc::cancelled, env_.cancel->reason());
+  return {};
+}
+
+FrameSource& TaskContext::frames() {
+  if (env_.frames == nullptr) throw std::logic_error("no image link in this control server");
+  return *env_.frames;
+}
+
+DeviceHub& TaskContext::devices() {
+  if (env_.devices == nullptr) {
+    throw std::logic_error(fmt::format("task {} does not hold the hardware lease", env_.info->name));
+  }
+  return *env_.devices;
+}
+
+core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds timeout) {
+  if (env_.frames == nullptr) return Error(Errc::unavailable, "no image link: the control server has no image server");
+  const auto deadline = std::chrono::steady_clock::now() + timeout;
+  const std::uint64_t after = std::max(last_sequence_, min_sequence_ > 0 ? min_sequence_ - 1 : 0);
+  // Wait in short slices so a cancel is seen within ~50 ms.
+  while (true) {
+    if (auto st = check()) return st;
+    auto now = std::chrono::steady_clock::now();
+    if (now >= deadline) {
+      return Error(Errc::timeout, fmt::format("no new frame within {} ms (after frame {})",
+                                              timeout.count(), after));
+    }
+    auto slice = std::min<std::chrono::milliseconds>(
+        std::chrono::milliseconds(50),
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) + std::chrono::milliseconds(1));
+    auto r = env_.frames->wait_frame(after, min_generation_, slice);
+    if (r.ok()) {
+      last_sequence_ = (*r)->header.sequence;
+      ++frames_used_;
+      return r;
+    }
+    if (r.error().code != make_error_code(Errc::timeout)) return r;
+  }
+}
+
+core::Result<ParamChange> TaskContext::set_param(const std::string& name, double value) {
+  auto r = frames().set_param(name, value);
+  if (r.ok()) {
+    min_generation_ = std::max(min_generation_, r->settings_generation);
+    min_sequence_ = std::max(min_sequence_, r->effective_from_sequence);
+  }
+  return r;
+}
+
+core::Status TaskContext::save_frame(const std::string& name, const core::Frame& frame,
+                                     const nlohmann::json& extra) {
+  auto r = env_.run_dir->save_frame(name, frame, extra);
+  if (!r) return r.error();
+  return {};
+}
+
+QualityVerdict TaskContext::quality(const core::Frame& frame) const {
+  if (!env_.gate) return {true, 0, 0, {}};
+  return env_.gate(frame);
+}
+
+void TaskContext::progress(const Progress& p) {
+  if (!p.metrics.empty()) log_.add(p.iteration, p.frame_sequence, elapsed_s(), p.metrics);
+  if (env_.report) env_.report(p);
+}
+
+void TaskContext::message(const std::string& text) {
+  Progress p;
+  p.message = text;
+  if (env_.report) env_.report(p);
+}
+
+double TaskContext::elapsed_s() const {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
+}
+
+}  // namespace semservo::tasks
