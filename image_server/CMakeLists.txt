@@ -1,1 +1,22 @@
-# image_server
+# image_server: scan backend -> frame publisher, SEM parameter service (library + daemon).
+semservo_add_library(image_server
+  SOURCES
+    src/image_server.cpp
+    src/backend_factory.cpp
+    src/synthetic_scan_controller.cpp
+  DEPS
+    semservo::net
+    semservo::hw
+    semservo::core
+    opencv_core
+  PRIVATE_DEPS
+    opencv_imgproc
+    tomlplusplus::tomlplusplus
+    spdlog::spdlog
+    fmt::fmt
+)
+target_include_directories(semservo_image_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+
+semservo_add_executable(semservo-image-server
+  SOURCES src/main.cpp
+  DEPS semservo::image_server CLI11::CLI11 spdlog::spdlog)

@@ -1,1 +1,14 @@
-# semservo::io: see common/CMakeLists.txt
+# semservo::io: image files (TIFF with ImageJ-readable pixel size and frame metadata, PNG).
+semservo_add_library(io
+  SOURCES
+    image_file.cpp
+  DEPS
+    semservo::core
+    opencv_core
+    nlohmann_json::nlohmann_json
+  PRIVATE_DEPS
+    opencv_imgcodecs
+    opencv_imgproc
+    TIFF::TIFF
+    fmt::fmt
+)

@@ -1,0 +1,41 @@
+#pragma once
+/// Conversions between core types and the wire protocol, and Status helpers.
+#include <cstdint>
+#include <string>
+#include <system_error>
+
+#include "semservo/core/error.hpp"
+#include "semservo/core/frame.hpp"
+#include "semservo/hw/scan_controller.hpp"
+#include "semservo/net/framing.hpp"
+
+namespace semservo::net {
+
+namespace pb = semservo::v1;
+
+void to_proto(const core::FrameHeader& h, pb::FrameHeader& out);
+core::FrameHeader from_proto(const pb::FrameHeader& h);
+
+/// Rebuilds a frame from the wire, checking size, bit depth and payload length.
+core::Result<core::FramePtr> frame_from_proto(const pb::Frame& f);
+/// Copies a frame into a protobuf message (prefer encode_frame() on hot paths).
+void frame_to_proto(const core::Frame& f, pb::Frame& out);
+
+/// Protocol code for an error (semservo category or system errors).
+pb::Code to_code(const std::error_code& ec);
+/// Error value from a wire Status (OK gives an empty Status).
+core::Error from_proto(const pb::Status& s);
+
+/// An envelope carrying only a Status.
+Envelope make_status(pb::Code code, std::string reason, std::uint64_t request_id = 0);
+Envelope make_status(const core::Error& e, std::uint64_t request_id = 0);
+
+/// ParamInfo for a spec and current value.
+void param_info(const hw::ParamSpec& spec, double value, pb::ParamInfo& out);
+/// Numeric value of a typed Value (integer, number or flag); invalid_argument for text or unset.
+core::Result<double> numeric_value(const pb::Value& v, const std::string& param_name);
+
+/// Human-readable name of an envelope's body ("frame", "set_param", ...; "empty").
+std::string body_name(const Envelope& env);
+
+}  // namespace semservo::net

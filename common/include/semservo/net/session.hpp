@@ -1,0 +1,125 @@
+#pragma once
+/// One framed connection: a reader and a writer coroutine on the session's strand, a heartbeat
+/// and idle watchdog, two outgoing lanes (control messages, and a bounded frame queue that drops
+/// the oldest frame and counts the drops), and graceful or immediate close.
+#include <atomic>
+#include <chrono>
+#include <cstdint>
+#include <deque>
+#include <functional>
+#include <memory>
+#include <string>
+
+#include <boost/asio/awaitable.hpp>
+#include <boost/asio/ip/tcp.hpp>
+#include <boost/asio/steady_timer.hpp>
+#include <boost/asio/strand.hpp>
+
+#include "semservo/core/error.hpp"
+#include "semservo/net/framing.hpp"
+
+namespace semservo::net {
+
+struct SessionOptions {
+  std::size_t max_message_bytes = kDefaultMaxMessageBytes;
+  /// A Heartbeat is sent when nothing else was sent for this long.
+  std::chrono::milliseconds heartbeat_interval{1000};
+  /// Close when nothing at all was received for this long (peer dead or wedged). 0 disables.
+  std::chrono::milliseconds idle_timeout{10000};
+  /// Close when one write has been in flight for this long (peer stopped reading).
+  std::chrono::milliseconds write_timeout{10000};
+  /// Non-frame messages waiting to be written; beyond this the peer is not reading: close.
+  std::size_t max_control_queue = 4096;
+  /// Frames waiting per session; the oldest is dropped beyond this.
+  std::size_t frame_queue_depth = 4;
+};
+
+/// Per-session frame subscription (set by the service, read by publishers).
+struct Subscription {
+  bool active = false;
+  std::uint32_t decimate = 1;  ///< deliver every Nth frame
+  std::uint64_t offered = 0;   ///< frames offered since subscribing (for decimation)
+};
+
+/// Thread safety: send*, close, shutdown and the counters may be called from any thread; the
+/// message and close handlers run on the session's strand and must not block.
+class Session : public std::enable_shared_from_this<Session> {
+ public:
+  using tcp = boost::asio::ip::tcp;
+  using Ptr = std::shared_ptr<Session>;
+  using MessageHandler = std::function<void(const Ptr&, Envelope&&)>;
+  using CloseHandler = std::function<void(const Ptr&, const core::Error&)>;
+  using Strand = boost::asio::strand<boost::asio::any_io_executor>;
+
+  Session(tcp::socket socket, SessionOptions opts);
+  ~Session();
+
+  /// Starts reading, writing and heartbeats. Handlers are called on the strand.
+  void start(MessageHandler on_message, CloseHandler on_close);
+  /// Replaces the message handler (e.g. after a handshake). Call on the strand.
+  void set_message_handler(MessageHandler h) { on_message_ = std::move(h); }
+
+  /// Queues a message on the control lane.
+  void send(const Envelope& env);
+  void send(WirePtr msg);
+  /// Queues a frame on the bounded frame lane (drops the oldest queued frame when full).
+  void send_frame(WirePtr msg);
+  /// Closes now; pending writes are abandoned. The close handler gets `why`.
+  void close(core::Error why);
+  /// Stops handling input, writes what is queued, then closes; forces the close after `deadline`.
+  void shutdown(std::chrono::milliseconds deadline, core::Error why);
+
+  void set_frame_queue_depth(std::size_t n);
+  Subscription& subscription() { return subscription_; }  ///< strand only
+
+  const std::string& peer() const { return peer_; }
+  std::uint64_t id() const { return id_; }
+  const SessionOptions& options() const { return opts_; }
+  Strand& strand() { return strand_; }
+  bool closed() const { return closed_.load(); }
+
+  std::uint64_t frames_sent() const { return frames_sent_.load(); }
+  std::uint64_t frames_dropped() const { return frames_dropped_.load(); }
+  std::uint64_t messages_received() const { return messages_received_.load(); }
+
+  /// Handshake progress and identity, kept by the server (strand only).
+  enum class Phase { hello, auth, serving } phase = Phase::hello;
+  std::string auth_challenge;  ///< nonce sent in our Hello (empty: no authentication)
+  int role = 0;                ///< semservo.v1.Role granted to the peer
+  std::uint32_t protocol_version = 0;
+  std::string peer_software;
+
+ private:
+  boost::asio::awaitable<void> reader();
+  boost::asio::awaitable<void> writer();
+  boost::asio::awaitable<void> watchdog();
+  void enqueue_control(WirePtr msg);
+  void enqueue_frame(WirePtr msg);
+  void do_close(core::Error why);
+  void wake_writer();
+
+  Strand strand_;
+  tcp::socket socket_;
+  SessionOptions opts_;
+  std::string peer_;
+  std::uint64_t id_;
+  MessageHandler on_message_;
+  CloseHandler on_close_;
+  boost::asio::steady_timer wake_;      ///< the writer sleeps on this until there is work
+  boost::asio::steady_timer watchdog_;  ///< heartbeat / idle / write-timeout ticks
+  boost::asio::steady_timer drain_deadline_;
+  std::deque<WirePtr> control_q_;
+  std::deque<WirePtr> frame_q_;
+  std::size_t frame_depth_;
+  Subscription subscription_;
+  bool draining_ = false;
+  core::Error drain_reason_;
+  bool writing_ = false;
+  std::chrono::steady_clock::time_point last_rx_, last_tx_, write_started_;
+  std::atomic<bool> closed_{false};
+  std::atomic<std::uint64_t> frames_sent_{0}, frames_dropped_{0}, messages_received_{0};
+};
+
+using SessionPtr = Session::Ptr;
+
+}  // namespace semservo::net

@@ -1,0 +1,157 @@
+#include "semservo/net/connection.hpp"
+
+#include <optional>
+
+#include <boost/asio/as_tuple.hpp>
+#include <boost/asio/connect.hpp>
+#include <boost/asio/dispatch.hpp>
+#include <boost/asio/experimental/awaitable_operators.hpp>
+#include <boost/asio/post.hpp>
+#include <boost/asio/use_awaitable.hpp>
+#include <fmt/format.h>
+
+#include "semservo/net/convert.hpp"
+#include "semservo/net/server.hpp"
+
+namespace semservo::net {
+namespace asio = boost::asio;
+using asio::awaitable;
+using asio::ip::tcp;
+using core::Errc;
+using core::Error;
+using namespace asio::experimental::awaitable_operators;
+constexpr auto tuple_awaitable = asio::as_tuple(asio::use_awaitable);
+
+namespace {
+std::string unreachable(const ConnectOptions& o, const std::string& why) {
+  return fmt::format("cannot reach {} at {}: {}", o.server_kind, o.server.str(), why);
+}
+}  // namespace
+
+awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor ex, ConnectOptions opts,
+                                                           MessageHandler on_unsolicited, CloseHandler on_close) {
+  tcp::resolver resolver(ex);
+  asio::steady_timer timer(ex);
+  timer.expires_after(opts.timeout);
+  auto rr = co_await (resolver.async_resolve(opts.server.host, std::to_string(opts.server.port), tuple_awaitable) ||
+                      timer.async_wait(tuple_awaitable));
+  if (rr.index() == 1) co_return Error{Errc::timeout, unreachable(opts, "name lookup timed out")};
+  auto [rec, results] = std::get<0>(rr);
+  if (rec) co_return Error{Errc::unavailable, unreachable(opts, rec.message())};
+
+  tcp::socket sock(ex);
+  timer.expires_after(opts.timeout);
+  auto cr = co_await (asio::async_connect(sock, results, tuple_awaitable) || timer.async_wait(tuple_awaitable));
+  if (cr.index() == 1)
+    co_return Error{Errc::timeout, unreachable(opts, fmt::format("no answer within {} ms", opts.timeout.count()))};
+  auto [cec, ep] = std::get<0>(cr);
+  if (cec) {
+    std::string m = cec.message();
+    if (!m.empty()) m[0] = static_cast<char>(std::tolower(static_cast<unsigned char>(m[0])));
+    co_return Error{Errc::unavailable, unreachable(opts, m)};
+  }
+
+  auto session = std::make_shared<Session>(std::move(sock), opts.session);
+  auto conn = std::make_shared<Connection>(session, opts);
+  conn->on_unsolicited_ = std::move(on_unsolicited);
+  conn->on_close_ = std::move(on_close);
+  // The session holds the connection through its handlers until it closes.
+  session->start([conn](const SessionPtr&, Envelope&& env) { conn->on_message(std::move(env)); },
+                 [conn](const SessionPtr&, const Error& why) { conn->on_closed(why); });
+
+  Envelope hello;
+  auto* h = hello.mutable_hello();
+  h->set_protocol_version(kProtocolVersion);
+  h->set_min_protocol_version(kMinProtocolVersion);
+  h->set_software(opts.software);
+  h->set_peer_kind(opts.peer_kind);
+  auto reply = co_await conn->async_request(std::move(hello), opts.timeout);
+  if (!reply) {
+    conn->close();
+    co_return Error{reply.error().code, unreachable(opts, reply.error().message())};
+  }
+  if (reply->body_case() == Envelope::kStatus) {
+    conn->close();
+    co_return Error{from_proto(reply->status()).code, unreachable(opts, reply->status().reason())};
+  }
+  if (reply->body_case() != Envelope::kHello) {
+    conn->close();
+    co_return Error{Errc::protocol_error, unreachable(opts, fmt::format("answered hello with {}", body_name(*reply)))};
+  }
+  conn->server_hello_ = reply->hello();
+  if (!conn->server_hello_.auth_challenge().empty()) {
+    // The authentication step goes here once keys exist on the client side.
+    conn->close();
+    co_return Error{Errc::unauthenticated, unreachable(opts, "the server requires authentication")};
+  }
+  co_return conn;
+}
+
+void Connection::request(Envelope env, std::chrono::milliseconds timeout, ReplyHandler on_reply) {
+  asio::dispatch(session_->strand(), [self = shared_from_this(), env = std::move(env), timeout,
+                                      h = std::move(on_reply)]() mutable {
+    if (self->session_->closed()) {
+      asio::post(self->session_->strand(), [h = std::move(h), kind = self->opts_.server_kind]() {
+        h(Error{Errc::unavailable, fmt::format("connection to {} is closed", kind)});
+      });
+      return;
+    }
+    const std::uint64_t id = self->next_id_++;
+    env.set_request_id(id);
+    auto timer = std::make_shared<asio::steady_timer>(self->session_->strand(), timeout);
+    self->pending_.emplace(id, Pending{std::move(h), timer});
+    timer->async_wait([weak = std::weak_ptr<Connection>(self), id, timeout](const boost::system::error_code& ec) {
+      auto c = weak.lock();
+      if (ec || !c) return;
+      auto it = c->pending_.find(id);
+      if (it == c->pending_.end()) return;
+      auto handler = std::move(it->second.handler);
+      c->pending_.erase(it);
+      handler(Error{Errc::timeout,
+                    fmt::format("{} did not answer within {} ms", c->opts_.server_kind, timeout.count())});
+    });
+    self->session_->send(env);
+  });
+}
+
+awaitable<core::Result<Envelope>> Connection::async_request(Envelope env, std::chrono::milliseconds timeout) {
+  auto timer = std::make_shared<asio::steady_timer>(session_->strand(), std::chrono::steady_clock::time_point::max());
+  auto slot = std::make_shared<std::optional<core::Result<Envelope>>>();
+  request(std::move(env), timeout, [timer, slot](core::Result<Envelope> r) {
+    *slot = std::move(r);
+    timer->cancel();
+  });
+  while (!slot->has_value()) co_await timer->async_wait(tuple_awaitable);
+  co_return std::move(**slot);
+}
+
+void Connection::on_message(Envelope&& env) {
+  if (env.request_id() != 0) {
+    auto it = pending_.find(env.request_id());
+    if (it != pending_.end()) {
+      auto h = std::move(it->second.handler);
+      it->second.timer->cancel();
+      pending_.erase(it);
+      h(std::move(env));
+      return;
+    }
+  }
+  if (on_unsolicited_) on_unsolicited_(std::move(env));
+}
+
+void Connection::on_closed(const Error& why) {
+  auto pending = std::move(pending_);
+  pending_.clear();
+  for (auto& [id, p] : pending) {
+    p.timer->cancel();
+    p.handler(Error{Errc::unavailable, fmt::format("connection to {} closed: {}", opts_.server_kind, why.message())});
+  }
+  if (on_close_) {
+    auto h = std::move(on_close_);
+    on_close_ = nullptr;
+    h(why);
+  }
+  on_unsolicited_ = nullptr;
+}
+
+}  // namespace semservo::net

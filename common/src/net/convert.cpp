@@ -1,0 +1,230 @@
+#include "semservo/net/convert.hpp"
+
+#include <cstring>
+
+#include <fmt/format.h>
+#include <google/protobuf/io/coded_stream.h>
+
+namespace semservo::net {
+using core::Errc;
+using core::Error;
+
+void to_proto(const core::FrameHeader& h, pb::FrameHeader& o) {
+  o.set_sequence(h.sequence);
+  o.set_scan_start_ns(h.scan_start_ns);
+  o.set_scan_end_ns(h.scan_end_ns);
+  o.set_width(static_cast<std::uint32_t>(h.width));
+  o.set_height(static_cast<std::uint32_t>(h.height));
+  o.set_bit_depth(static_cast<std::uint32_t>(h.bit_depth));
+  o.set_pixel_size_nm(h.pixel_size_nm);
+  o.set_dwell_ns(h.dwell_ns);
+  o.set_magnification(h.magnification);
+  o.set_wd_mm(h.wd_mm);
+  o.set_focus_step(h.focus_step);
+  o.set_scan_rotation_deg(h.scan_rotation_deg);
+  auto* s = o.mutable_stage();
+  s->set_x_um(h.stage.x_um);
+  s->set_y_um(h.stage.y_um);
+  s->set_z_um(h.stage.z_um);
+  o.set_settings_generation(h.settings_generation);
+  o.set_line_repeat(static_cast<std::uint32_t>(h.line_repeat));
+  o.set_frame_repeat(static_cast<std::uint32_t>(h.frame_repeat));
+  o.set_beam_kv(h.beam_kv);
+  o.set_probe_current_pa(h.probe_current_pa);
+}
+
+core::FrameHeader from_proto(const pb::FrameHeader& o) {
+  core::FrameHeader h;
+  h.sequence = o.sequence();
+  h.scan_start_ns = o.scan_start_ns();
+  h.scan_end_ns = o.scan_end_ns();
+  h.width = static_cast<int>(o.width());
+  h.height = static_cast<int>(o.height());
+  h.bit_depth = static_cast<int>(o.bit_depth());
+  h.pixel_size_nm = o.pixel_size_nm();
+  h.dwell_ns = o.dwell_ns();
+  h.magnification = o.magnification();
+  h.wd_mm = o.wd_mm();
+  h.focus_step = o.focus_step();
+  h.scan_rotation_deg = o.scan_rotation_deg();
+  h.stage = {o.stage().x_um(), o.stage().y_um(), o.stage().z_um()};
+  h.settings_generation = o.settings_generation();
+  h.line_repeat = static_cast<int>(o.line_repeat());
+  h.frame_repeat = static_cast<int>(o.frame_repeat());
+  h.beam_kv = o.beam_kv();
+  h.probe_current_pa = o.probe_current_pa();
+  return h;
+}
+
+core::Result<core::FramePtr> frame_from_proto(const pb::Frame& f) {
+  const auto& h = f.header();
+  if (h.bit_depth() != 8 && h.bit_depth() != 16)
+    return Error{Errc::protocol_error, fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth())};
+  if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
+    return Error{Errc::protocol_error,
+                 fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(), h.width(), h.height())};
+  const std::size_t bpp = h.bit_depth() / 8;
+  const std::size_t expect = std::size_t{h.width()} * h.height() * bpp;
+  if (f.payload().size() != expect)
+    return Error{Errc::protocol_error,
+                 fmt::format("frame {}: payload has {} bytes, {}x{} at {} bit needs {}", h.sequence(),
+                             f.payload().size(), h.width(), h.height(), h.bit_depth(), expect)};
+  auto out = std::make_shared<core::Frame>();
+  out->header = from_proto(h);
+  out->image.create(static_cast<int>(h.height()), static_cast<int>(h.width()), bpp == 1 ? CV_8UC1 : CV_16UC1);
+  // Wire order is little-endian, which is the host order on every platform we build for.
+  std::memcpy(out->image.data, f.payload().data(), expect);
+  return core::FramePtr(std::move(out));
+}
+
+void frame_to_proto(const core::Frame& f, pb::Frame& out) {
+  to_proto(f.header, *out.mutable_header());
+  cv::Mat m = f.image.isContinuous() ? f.image : f.image.clone();
+  out.set_payload(reinterpret_cast<const char*>(m.data), m.total() * m.elemSize());
+}
+
+core::Result<WirePtr> encode_frame(const core::FramePtr& frame, std::uint64_t request_id,
+                                   std::size_t max_bytes) {
+  using google::protobuf::io::CodedOutputStream;
+  if (!frame) return Error{Errc::invalid_argument, "no frame to encode"};
+  core::FramePtr keep = frame;
+  if (!frame->image.isContinuous()) {
+    auto copy = std::make_shared<core::Frame>(*frame);
+    copy->image = frame->image.clone();
+    keep = std::move(copy);
+  }
+  const cv::Mat& img = keep->image;
+  const std::size_t payload = img.total() * img.elemSize();
+  pb::FrameHeader hdr;
+  to_proto(keep->header, hdr);
+  const std::size_t hdr_len = hdr.ByteSizeLong();
+
+  // Field tags: Envelope.request_id = 1 (varint), Envelope.frame = 22, Frame.header = 1,
+  // Frame.payload = 2 (length-delimited). Protobuf writes fields in number order.
+  const std::size_t frame_len = 1 + CodedOutputStream::VarintSize64(hdr_len) + hdr_len +
+                                (payload ? 1 + CodedOutputStream::VarintSize64(payload) + payload : 0);
+  const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) + 2 +
+                              CodedOutputStream::VarintSize64(frame_len) + frame_len;
+  if (env_len > max_bytes || env_len > UINT32_MAX)
+    return Error{Errc::invalid_argument,
+                 fmt::format("frame {} ({}x{}, {} bit) needs a message of {} bytes, over the limit of {} bytes",
+                             keep->header.sequence, img.cols, img.rows, keep->header.bit_depth, env_len, max_bytes)};
+
+  auto m = std::make_shared<WireMessage>();
+  const std::size_t head_len = kLengthPrefixBytes + env_len - payload;
+  m->head.resize(head_len);
+  auto* p = reinterpret_cast<std::uint8_t*>(m->head.data());
+  put_length_prefix(static_cast<std::uint32_t>(env_len), reinterpret_cast<char*>(p));
+  p += kLengthPrefixBytes;
+  if (request_id) {
+    *p++ = 0x08;
+    p = CodedOutputStream::WriteVarint64ToArray(request_id, p);
+  }
+  *p++ = static_cast<std::uint8_t>((22 << 3 | 2) & 0x7f) | 0x80;
+  *p++ = static_cast<std::uint8_t>((22 << 3 | 2) >> 7);
+  p = CodedOutputStream::WriteVarint64ToArray(frame_len, p);
+  *p++ = 0x0a;
+  p = CodedOutputStream::WriteVarint64ToArray(hdr_len, p);
+  hdr.SerializeWithCachedSizesToArray(p);
+  p += hdr_len;
+  if (payload) {
+    *p++ = 0x12;
+    p = CodedOutputStream::WriteVarint64ToArray(payload, p);
+  }
+  if (reinterpret_cast<char*>(p) != m->head.data() + head_len)
+    return Error{Errc::internal, "frame encoding size mismatch"};
+  m->tail = reinterpret_cast<const char*>(img.data);
+  m->tail_size = payload;
+  m->owner = keep;
+  return WirePtr(std::move(m));
+}
+
+pb::Code to_code(const std::error_code& ec) {
+  if (!ec) return pb::OK;
+  if (ec.category() == core::semservo_category()) {
+    switch (static_cast<Errc>(ec.value())) {
+      case Errc::ok: return pb::OK;
+      case Errc::invalid_argument: return pb::INVALID_ARGUMENT;
+      case Errc::out_of_range: return pb::OUT_OF_RANGE;
+      case Errc::not_found: return pb::NOT_FOUND;
+      case Errc::unauthenticated: return pb::UNAUTHENTICATED;
+      case Errc::permission_denied: return pb::PERMISSION_DENIED;
+      case Errc::unavailable: return pb::UNAVAILABLE;
+      case Errc::busy: return pb::BUSY;
+      case Errc::failed_precondition: return pb::FAILED_PRECONDITION;
+      case Errc::timeout: return pb::DEADLINE_EXCEEDED;
+      case Errc::protocol_error: return pb::PROTOCOL_ERROR;
+      case Errc::internal: return pb::INTERNAL;
+      case Errc::cancelled: return pb::CANCELLED;
+      case Errc::unimplemented: return pb::UNIMPLEMENTED;
+    }
+  }
+  if (ec == std::errc::timed_out) return pb::DEADLINE_EXCEEDED;
+  return pb::UNAVAILABLE;
+}
+
+core::Error from_proto(const pb::Status& s) {
+  Errc e = Errc::internal;
+  switch (s.code()) {
+    case pb::OK: return {};
+    case pb::INVALID_ARGUMENT: e = Errc::invalid_argument; break;
+    case pb::OUT_OF_RANGE: e = Errc::out_of_range; break;
+    case pb::NOT_FOUND: e = Errc::not_found; break;
+    case pb::UNAUTHENTICATED: e = Errc::unauthenticated; break;
+    case pb::PERMISSION_DENIED: e = Errc::permission_denied; break;
+    case pb::UNAVAILABLE: e = Errc::unavailable; break;
+    case pb::BUSY: e = Errc::busy; break;
+    case pb::FAILED_PRECONDITION: e = Errc::failed_precondition; break;
+    case pb::DEADLINE_EXCEEDED: e = Errc::timeout; break;
+    case pb::PROTOCOL_ERROR: e = Errc::protocol_error; break;
+    case pb::CANCELLED: e = Errc::cancelled; break;
+    case pb::UNIMPLEMENTED: e = Errc::unimplemented; break;
+    default: e = Errc::internal; break;
+  }
+  return {e, s.reason().empty() ? core::make_error_code(e).message() : s.reason()};
+}
+
+Envelope make_status(pb::Code code, std::string reason, std::uint64_t request_id) {
+  Envelope env;
+  env.set_request_id(request_id);
+  env.mutable_status()->set_code(code);
+  env.mutable_status()->set_reason(std::move(reason));
+  return env;
+}
+
+Envelope make_status(const core::Error& e, std::uint64_t request_id) {
+  return make_status(to_code(e.code), e.message(), request_id);
+}
+
+void param_info(const hw::ParamSpec& spec, double value, pb::ParamInfo& out) {
+  out.set_name(spec.name);
+  out.set_unit(spec.unit);
+  if (spec.integer)
+    out.mutable_value()->set_integer(static_cast<std::int64_t>(value));
+  else
+    out.mutable_value()->set_number(value);
+  out.set_min(spec.min);
+  out.set_max(spec.max);
+  out.set_description(spec.description);
+  out.clear_allowed();
+  for (double a : spec.allowed) out.add_allowed(a);
+}
+
+core::Result<double> numeric_value(const pb::Value& v, const std::string& name) {
+  switch (v.kind_case()) {
+    case pb::Value::kNumber: return v.number();
+    case pb::Value::kInteger: return static_cast<double>(v.integer());
+    case pb::Value::kFlag: return v.flag() ? 1.0 : 0.0;
+    case pb::Value::kText:
+      return Error{Errc::invalid_argument, fmt::format("{}: value '{}' is not a number", name, v.text())};
+    default: return Error{Errc::invalid_argument, fmt::format("{}: no value given", name)};
+  }
+}
+
+std::string body_name(const Envelope& env) {
+  if (env.body_case() == Envelope::BODY_NOT_SET) return "empty";
+  const auto* f = Envelope::descriptor()->FindFieldByNumber(static_cast<int>(env.body_case()));
+  return f ? f->name() : "unknown";
+}
+
+}  // namespace semservo::net

@@ -1,0 +1,232 @@
+#include "semservo/net/server.hpp"
+
+#include <boost/asio/as_tuple.hpp>
+#include <boost/asio/co_spawn.hpp>
+#include <boost/asio/detached.hpp>
+#include <boost/asio/dispatch.hpp>
+#include <boost/asio/use_awaitable.hpp>
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+
+#include "semservo/net/convert.hpp"
+
+namespace semservo::net {
+namespace asio = boost::asio;
+using asio::ip::tcp;
+using core::Errc;
+using core::Error;
+
+Server::Server(asio::any_io_executor ex, ServerOptions opts, Service& service)
+    : ex_(ex), opts_(std::move(opts)), service_(service), acceptor_(ex) {}
+
+Server::~Server() {
+  boost::system::error_code ec;
+  acceptor_.close(ec);
+  std::lock_guard lk(m_);
+  for (auto& [id, s] : all_) s->close(Error{Errc::cancelled, "server destroyed"});
+}
+
+core::Result<std::uint16_t> Server::listen() {
+  boost::system::error_code ec;
+  auto addr = asio::ip::make_address(opts_.listen.host, ec);
+  if (ec) {
+    // Accept host names too (e.g. "localhost").
+    tcp::resolver r(ex_);
+    auto res = r.resolve(opts_.listen.host, std::to_string(opts_.listen.port), ec);
+    if (ec || res.empty())
+      return Error{Errc::invalid_argument, fmt::format("cannot listen on {}: unknown host", opts_.listen.str())};
+    addr = res.begin()->endpoint().address();
+  }
+  tcp::endpoint ep(addr, opts_.listen.port);
+  acceptor_.open(ep.protocol(), ec);
+  if (!ec) acceptor_.set_option(tcp::acceptor::reuse_address(true), ec);
+  if (!ec) acceptor_.bind(ep, ec);
+  if (!ec) acceptor_.listen(asio::socket_base::max_listen_connections, ec);
+  if (ec) {
+    acceptor_.close();
+    return Error{Errc::unavailable, fmt::format("cannot listen on {}: {}", opts_.listen.str(), ec.message())};
+  }
+  port_ = acceptor_.local_endpoint().port();
+  return port_;
+}
+
+void Server::start() {
+  asio::co_spawn(ex_, accept_loop(), [](std::exception_ptr e) {
+    if (!e) return;
+    try {
+      std::rethrow_exception(e);
+    } catch (const std::exception& ex) {
+      spdlog::error("accept loop ended: {}", ex.what());
+    }
+  });
+}
+
+asio::awaitable<void> Server::accept_loop() {
+  while (!stopping_) {
+    auto [ec, sock] = co_await acceptor_.async_accept(asio::as_tuple(asio::use_awaitable));
+    if (stopping_ || ec == asio::error::operation_aborted) co_return;
+    if (ec) {
+      spdlog::warn("accept on port {} failed: {}", port_, ec.message());
+      continue;
+    }
+    auto s = std::make_shared<Session>(std::move(sock), opts_.session);
+    {
+      std::lock_guard lk(m_);
+      if (all_.size() >= opts_.max_sessions) {
+        spdlog::warn("refusing {}: {} sessions open", s->peer(), all_.size());
+        s->start(nullptr, nullptr);
+        s->send(make_status(v1::UNAVAILABLE, fmt::format("server busy: {} sessions open", all_.size())));
+        s->shutdown(std::chrono::milliseconds(500), Error{Errc::busy, "too many sessions"});
+        continue;
+      }
+      all_.emplace(s->id(), s);
+    }
+    spdlog::debug("session {} from {}", s->id(), s->peer());
+    s->start([this](const SessionPtr& ss, Envelope&& env) { on_session_message(ss, std::move(env)); },
+             [this](const SessionPtr& ss, const Error& why) { on_session_closed(ss, why); });
+    // The handshake must finish in time, or the slot is released.
+    auto t = std::make_shared<asio::steady_timer>(s->strand(), opts_.handshake_timeout);
+    t->async_wait([s, t](const boost::system::error_code& e) {
+      if (!e && s->phase != Session::Phase::serving)
+        s->close(Error{Errc::timeout, "no handshake within the deadline"});
+    });
+  }
+}
+
+void Server::on_session_message(const SessionPtr& s, Envelope&& env) {
+  switch (s->phase) {
+    case Session::Phase::hello: {
+      if (env.body_case() != Envelope::kHello) {
+        s->send(make_status(v1::FAILED_PRECONDITION,
+                            fmt::format("expected hello as the first message, got {}", body_name(env)),
+                            env.request_id()));
+        s->shutdown(std::chrono::milliseconds(500), Error{Errc::protocol_error, "no hello"});
+        return;
+      }
+      const auto& h = env.hello();
+      const std::uint32_t peer_max = h.protocol_version();
+      const std::uint32_t peer_min = h.min_protocol_version() ? h.min_protocol_version() : peer_max;
+      const std::uint32_t v = std::min(peer_max, kProtocolVersion);
+      if (v < std::max(peer_min, kMinProtocolVersion)) {
+        const auto why = fmt::format("protocol version mismatch: peer speaks {}..{}, this server {}..{}", peer_min,
+                                     peer_max, kMinProtocolVersion, kProtocolVersion);
+        s->send(make_status(v1::FAILED_PRECONDITION, why, env.request_id()));
+        s->shutdown(std::chrono::milliseconds(500), Error{Errc::protocol_error, why});
+        return;
+      }
+      s->protocol_version = v;
+      s->peer_software = h.software();
+      Envelope reply;
+      reply.set_request_id(env.request_id());
+      auto* rh = reply.mutable_hello();
+      rh->set_protocol_version(v);
+      rh->set_min_protocol_version(kMinProtocolVersion);
+      rh->set_software(opts_.software);
+      rh->set_peer_kind(opts_.peer_kind);
+      if (opts_.authenticator) {
+        s->auth_challenge = opts_.authenticator->make_challenge();
+        rh->set_auth_challenge(s->auth_challenge);
+        s->phase = Session::Phase::auth;
+        s->send(reply);
+      } else {
+        s->send(reply);
+        begin_serving(s);
+      }
+      return;
+    }
+    case Session::Phase::auth: {
+      if (env.body_case() != Envelope::kAuthRequest) {
+        s->send(make_status(v1::UNAUTHENTICATED,
+                            fmt::format("authentication required before {}", body_name(env)), env.request_id()));
+        s->shutdown(std::chrono::milliseconds(500), Error{Errc::unauthenticated, "no auth request"});
+        return;
+      }
+      auto r = opts_.authenticator->verify(s->auth_challenge, env.auth_request());
+      Envelope reply;
+      reply.set_request_id(env.request_id());
+      if (!r) {
+        reply.mutable_auth_reply()->mutable_status()->set_code(v1::UNAUTHENTICATED);
+        reply.mutable_auth_reply()->mutable_status()->set_reason(r.error().message());
+        s->send(reply);
+        s->shutdown(std::chrono::milliseconds(500), r.error());
+        return;
+      }
+      s->role = *r;
+      reply.mutable_auth_reply()->mutable_status()->set_code(v1::OK);
+      reply.mutable_auth_reply()->set_role(static_cast<v1::Role>(*r));
+      s->send(reply);
+      begin_serving(s);
+      return;
+    }
+    case Session::Phase::serving:
+      if (env.body_case() == Envelope::kHello || env.body_case() == Envelope::kAuthRequest) {
+        s->send(make_status(v1::FAILED_PRECONDITION, "handshake already done", env.request_id()));
+        return;
+      }
+      service_.on_message(s, std::move(env));
+      return;
+  }
+}
+
+void Server::begin_serving(const SessionPtr& s) {
+  s->phase = Session::Phase::serving;
+  if (!opts_.authenticator) s->role = v1::ROLE_ADMIN;  // no authentication configured: trusted loopback
+  service_.on_ready(s);
+}
+
+void Server::on_session_closed(const SessionPtr& s, const Error& why) {
+  {
+    std::lock_guard lk(m_);
+    all_.erase(s->id());
+  }
+  dropped_closed_ += s->frames_dropped();
+  spdlog::debug("session {} ({}) closed: {}", s->id(), s->peer(), why.message());
+  if (s->phase == Session::Phase::serving) service_.on_closed(s, why);
+}
+
+void Server::stop(std::chrono::milliseconds deadline) {
+  stopping_ = true;
+  asio::dispatch(ex_, [this] {
+    boost::system::error_code ec;
+    acceptor_.close(ec);
+  });
+  std::vector<SessionPtr> ss;
+  {
+    std::lock_guard lk(m_);
+    for (auto& [id, s] : all_) ss.push_back(s);
+  }
+  for (auto& s : ss) s->shutdown(deadline, Error{Errc::cancelled, "server shutting down"});
+}
+
+std::vector<SessionPtr> Server::sessions() const {
+  std::lock_guard lk(m_);
+  std::vector<SessionPtr> out;
+  for (auto& [id, s] : all_) out.push_back(s);
+  return out;
+}
+
+std::size_t Server::session_count() const {
+  std::lock_guard lk(m_);
+  return all_.size();
+}
+
+void Server::publish_frame(const WirePtr& frame) {
+  std::lock_guard lk(m_);
+  for (auto& [id, s] : all_) {
+    asio::dispatch(s->strand(), [s, frame] {
+      auto& sub = s->subscription();
+      if (!sub.active || s->phase != Session::Phase::serving) return;
+      if (sub.offered++ % std::max<std::uint32_t>(1, sub.decimate) != 0) return;
+      s->send_frame(frame);
+    });
+  }
+}
+
+std::uint64_t Server::frames_dropped() const {
+  std::uint64_t n = dropped_closed_.load();
+  std::lock_guard lk(m_);
+  for (auto& [id, s] : all_) n += s->frames_dropped();
+  return n;
+}
+
+}  // namespace semservo::net

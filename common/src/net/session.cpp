@@ -1,0 +1,269 @@
+#include "semservo/net/session.hpp"
+
+#include <array>
+
+#include <boost/asio/as_tuple.hpp>
+#include <boost/asio/co_spawn.hpp>
+#include <boost/asio/detached.hpp>
+#include <boost/asio/post.hpp>
+#include <boost/asio/use_awaitable.hpp>
+#include <boost/asio/write.hpp>
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+
+#include "semservo/net/convert.hpp"
+
+namespace semservo::net {
+namespace asio = boost::asio;
+using asio::awaitable;
+using asio::use_awaitable;
+using core::Errc;
+using core::Error;
+using Clock = std::chrono::steady_clock;
+constexpr auto tuple_awaitable = asio::as_tuple(use_awaitable);
+
+namespace {
+std::atomic<std::uint64_t> g_next_id{1};
+
+std::string peer_string(const asio::ip::tcp::socket& s) {
+  boost::system::error_code ec;
+  auto ep = s.remote_endpoint(ec);
+  if (ec) return "?";
+  return fmt::format("{}:{}", ep.address().to_string(), ep.port());
+}
+}  // namespace
+
+Session::Session(tcp::socket socket, SessionOptions opts)
+    : strand_(asio::make_strand(socket.get_executor())),
+      socket_(std::move(socket)),
+      opts_(opts),
+      peer_(peer_string(socket_)),
+      id_(g_next_id++),
+      wake_(strand_, Clock::time_point::max()),
+      watchdog_(strand_),
+      drain_deadline_(strand_),
+      frame_depth_(std::max<std::size_t>(1, opts.frame_queue_depth)) {
+  boost::system::error_code ec;
+  socket_.set_option(tcp::no_delay(true), ec);
+  last_rx_ = last_tx_ = Clock::now();
+}
+
+Session::~Session() = default;
+
+void Session::start(MessageHandler on_message, CloseHandler on_close) {
+  on_message_ = std::move(on_message);
+  on_close_ = std::move(on_close);
+  auto self = shared_from_this();
+  asio::dispatch(strand_, [self] {
+    // Each coroutine holds the session alive until it ends; errors end only this session.
+    auto log_exc = [self](std::exception_ptr e) {
+      if (!e) return;
+      try {
+        std::rethrow_exception(e);
+      } catch (const std::exception& ex) {
+        self->do_close(Error{Errc::internal, fmt::format("session error: {}", ex.what())});
+      }
+    };
+    asio::co_spawn(self->strand_, self->reader(), log_exc);
+    asio::co_spawn(self->strand_, self->writer(), log_exc);
+    asio::co_spawn(self->strand_, self->watchdog(), log_exc);
+  });
+}
+
+void Session::send(const Envelope& env) {
+  auto w = encode(env, opts_.max_message_bytes);
+  if (!w) {
+    spdlog::error("session {} ({}): not sending {}: {}", id_, peer_, body_name(env), w.error().message());
+    return;
+  }
+  send(std::move(w).value());
+}
+
+void Session::send(WirePtr msg) {
+  asio::dispatch(strand_, [self = shared_from_this(), m = std::move(msg)]() mutable {
+    self->enqueue_control(std::move(m));
+  });
+}
+
+void Session::send_frame(WirePtr msg) {
+  asio::dispatch(strand_, [self = shared_from_this(), m = std::move(msg)]() mutable {
+    self->enqueue_frame(std::move(m));
+  });
+}
+
+void Session::set_frame_queue_depth(std::size_t n) {
+  asio::dispatch(strand_, [self = shared_from_this(), n] { self->frame_depth_ = std::max<std::size_t>(1, n); });
+}
+
+void Session::enqueue_control(WirePtr m) {
+  if (closed_ || draining_) return;
+  if (control_q_.size() >= opts_.max_control_queue) {
+    do_close(Error{Errc::unavailable,
+                   fmt::format("peer is not reading: {} messages queued", control_q_.size())});
+    return;
+  }
+  control_q_.push_back(std::move(m));
+  wake_writer();
+}
+
+void Session::enqueue_frame(WirePtr m) {
+  if (closed_ || draining_) return;
+  while (frame_q_.size() >= frame_depth_) {
+    frame_q_.pop_front();
+    ++frames_dropped_;
+  }
+  frame_q_.push_back(std::move(m));
+  wake_writer();
+}
+
+void Session::wake_writer() { wake_.cancel(); }
+
+void Session::close(Error why) {
+  asio::dispatch(strand_, [self = shared_from_this(), w = std::move(why)]() mutable { self->do_close(std::move(w)); });
+}
+
+void Session::shutdown(std::chrono::milliseconds deadline, Error why) {
+  asio::dispatch(strand_, [self = shared_from_this(), deadline, w = std::move(why)]() mutable {
+    if (self->closed_ || self->draining_) return;
+    self->draining_ = true;
+    boost::system::error_code ec;
+    self->socket_.shutdown(tcp::socket::shutdown_receive, ec);
+    self->drain_deadline_.expires_after(deadline);
+    self->drain_deadline_.async_wait([self, w](const boost::system::error_code& e) {
+      if (!e) self->do_close(Error{w.code, w.reason + " (write deadline reached)"});
+    });
+    if (!self->writing_ && self->control_q_.empty() && self->frame_q_.empty()) {
+      self->do_close(std::move(w));
+      return;
+    }
+    // The writer closes once the queues are empty.
+    self->drain_reason_ = std::move(w);
+    self->wake_writer();
+  });
+}
+
+void Session::do_close(Error why) {
+  if (closed_.exchange(true)) return;
+  boost::system::error_code ec;
+  socket_.shutdown(tcp::socket::shutdown_both, ec);
+  socket_.close(ec);
+  wake_.cancel();
+  watchdog_.cancel();
+  drain_deadline_.cancel();
+  control_q_.clear();
+  frame_q_.clear();
+  if (on_close_) {
+    auto h = std::move(on_close_);
+    on_close_ = nullptr;
+    h(shared_from_this(), why);
+  }
+  on_message_ = nullptr;
+}
+
+awaitable<void> Session::reader() {
+  auto self = shared_from_this();
+  FrameDecoder dec(opts_.max_message_bytes);
+  while (!closed_) {
+    std::size_t room = 0;
+    char* p = dec.prepare(room);
+    auto [ec, n] = co_await socket_.async_read_some(asio::buffer(p, room), tuple_awaitable);
+    if (closed_) co_return;
+    if (ec) {
+      if (draining_) co_return;  // we shut our receive side down ourselves
+      if (ec == asio::error::eof) {
+        auto st = dec.end_of_stream();
+        do_close(st ? st : Error{Errc::unavailable, "peer closed the connection"});
+      } else {
+        do_close(Error{Errc::unavailable, fmt::format("read failed: {}", ec.message())});
+      }
+      co_return;
+    }
+    dec.commit(n);
+    last_rx_ = Clock::now();
+    for (;;) {
+      auto r = dec.next();
+      if (!r) {
+        spdlog::warn("session {} ({}): {}; closing", id_, peer_, r.error().message());
+        // Tell the peer why, then close this connection only.
+        auto w = encode(make_status(v1::PROTOCOL_ERROR, r.error().message()));
+        if (w) enqueue_control(std::move(w).value());
+        shutdown(std::chrono::milliseconds(500), r.error());
+        co_return;
+      }
+      if (!*r) break;
+      ++messages_received_;
+      if (draining_) continue;
+      if (r.value()->body_case() == Envelope::kHeartbeat) continue;  // liveness only
+      if (on_message_) on_message_(self, std::move(**r));
+      if (closed_) co_return;
+    }
+  }
+}
+
+awaitable<void> Session::writer() {
+  auto self = shared_from_this();
+  while (!closed_) {
+    if (control_q_.empty() && frame_q_.empty()) {
+      if (draining_) {
+        do_close(drain_reason_);
+        co_return;
+      }
+      wake_.expires_at(Clock::time_point::max());
+      co_await wake_.async_wait(tuple_awaitable);
+      continue;
+    }
+    WirePtr m;
+    bool is_frame = false;
+    if (!control_q_.empty()) {
+      m = std::move(control_q_.front());
+      control_q_.pop_front();
+    } else {
+      m = std::move(frame_q_.front());
+      frame_q_.pop_front();
+      is_frame = true;
+    }
+    std::array<asio::const_buffer, 2> bufs{asio::buffer(m->head), asio::buffer(m->tail, m->tail_size)};
+    writing_ = true;
+    write_started_ = Clock::now();
+    auto [ec, n] = co_await asio::async_write(socket_, bufs, tuple_awaitable);
+    writing_ = false;
+    if (closed_) co_return;
+    if (ec) {
+      do_close(Error{Errc::unavailable, fmt::format("write failed: {}", ec.message())});
+      co_return;
+    }
+    last_tx_ = Clock::now();
+    if (is_frame) ++frames_sent_;
+  }
+}
+
+awaitable<void> Session::watchdog() {
+  auto self = shared_from_this();
+  const auto tick = std::max(std::chrono::milliseconds(20), std::min(opts_.heartbeat_interval, std::chrono::milliseconds(250)));
+  while (!closed_) {
+    watchdog_.expires_after(tick);
+    (void)co_await watchdog_.async_wait(tuple_awaitable);
+    if (closed_) co_return;
+    const auto now = Clock::now();
+    if (writing_ && opts_.write_timeout.count() > 0 && now - write_started_ > opts_.write_timeout) {
+      do_close(Error{Errc::timeout, fmt::format("a write to {} took over {} ms; peer is not reading", peer_,
+                                                opts_.write_timeout.count())});
+      co_return;
+    }
+    if (opts_.idle_timeout.count() > 0 && !draining_ && now - last_rx_ > opts_.idle_timeout) {
+      do_close(Error{Errc::timeout, fmt::format("nothing received from {} for {} ms", peer_, opts_.idle_timeout.count())});
+      co_return;
+    }
+    if (!draining_ && !writing_ && control_q_.empty() && frame_q_.empty() &&
+        now - last_tx_ >= opts_.heartbeat_interval) {
+      Envelope hb;
+      hb.mutable_heartbeat()->set_sent_ns(
+          std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch()).count());
+      auto w = encode(hb);
+      if (w) enqueue_control(std::move(w).value());
+      last_tx_ = now;
+    }
+  }
+}
+
+}  // namespace semservo::net

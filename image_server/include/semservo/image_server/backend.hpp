@@ -1,0 +1,38 @@
+#pragma once
+/// Scan backends of the image server: what produces frames. `--backend synthetic|sim` picks one
+/// through make_backend() (src/backend_factory.cpp).
+#include <cstdint>
+#include <functional>
+#include <map>
+#include <memory>
+#include <string>
+
+#include "semservo/hw/scan_controller.hpp"
+
+namespace semservo::image_server {
+
+struct BackendOptions {
+  std::string kind = "synthetic";  ///< "synthetic" or "sim"
+  bool real_time = true;           ///< pace scans by dwell x pixels; false: virtual time, no sleeping
+  int bit_depth = 8;               ///< frame depth, 8 or 16
+  std::uint64_t seed = 1;          ///< noise seed (deterministic runs)
+  std::string config_file;         ///< the daemon's TOML file, for backends with their own tables
+};
+
+/// A constructed backend. `truth_json` is empty unless the backend is a simulator with ground
+/// truth; `on_start` runs once before the first acquisition; `interrupt` (optional) wakes an
+/// acquire() that is waiting out a long scan so shutdown is prompt.
+struct Backend {
+  std::unique_ptr<hw::ScanController> scan;
+  std::function<std::string()> truth_json;
+  std::function<void()> on_start;
+  std::function<void()> interrupt;
+};
+
+/// Builds the backend named by opts.kind; throws std::invalid_argument naming an unknown kind.
+Backend make_backend(const BackendOptions& opts);
+
+/// The built-in synthetic backend (textured specimen, focus blur, shot noise).
+Backend make_synthetic_backend(const BackendOptions& opts);
+
+}  // namespace semservo::image_server

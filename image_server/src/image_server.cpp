@@ -1,0 +1,350 @@
+#include "semservo/image_server/image_server.hpp"
+
+#include <boost/asio/executor_work_guard.hpp>
+#include <boost/asio/steady_timer.hpp>
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+#include <toml++/toml.h>
+
+#include "semservo/net/convert.hpp"
+
+namespace semservo::image_server {
+namespace asio = boost::asio;
+namespace pb = semservo::v1;
+using core::Errc;
+using core::Error;
+using net::Envelope;
+using net::make_status;
+
+namespace {
+const char* kSoftware = "semservo-image-server 0.1.0";
+}
+
+core::Status load_config(const std::string& path, ImageServerOptions& o) {
+  toml::table root;
+  try {
+    root = toml::parse_file(path);
+  } catch (const toml::parse_error& e) {
+    return {Errc::invalid_argument, fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
+  }
+  if (auto* t = root["image_server"].as_table()) {
+    for (auto&& [k, v] : *t) {
+      const std::string key(k.str());
+      auto bad = [&](const char* want) {
+        return core::Status{Errc::invalid_argument, fmt::format("{}: [image_server] {} must be {}", path, key, want)};
+      };
+      if (key == "listen") {
+        auto s = v.value<std::string>();
+        if (!s) return bad("a \"HOST:PORT\" string");
+        auto ep = net::parse_endpoint(*s);
+        if (!ep) return {Errc::invalid_argument, fmt::format("{}: {}", path, ep.error().message())};
+        o.listen = *ep;
+      } else if (key == "backend") {
+        auto s = v.value<std::string>();
+        if (!s) return bad("a string");
+        o.backend.kind = *s;
+      } else if (key == "real_time") {
+        auto b = v.value<bool>();
+        if (!b) return bad("true or false");
+        o.backend.real_time = *b;
+      } else if (key == "bit_depth") {
+        auto i = v.value<std::int64_t>();
+        if (!i || (*i != 8 && *i != 16)) return bad("8 or 16");
+        o.backend.bit_depth = static_cast<int>(*i);
+      } else if (key == "seed") {
+        auto i = v.value<std::int64_t>();
+        if (!i) return bad("an integer");
+        o.backend.seed = static_cast<std::uint64_t>(*i);
+      } else if (key == "scan_mode") {
+        auto s = v.value<std::string>();
+        if (!s || (*s != "continuous" && *s != "single")) return bad("\"continuous\" or \"single\"");
+        o.continuous = *s == "continuous";
+      } else if (key == "max_message_mib") {
+        auto i = v.value<std::int64_t>();
+        if (!i || *i < 1 || *i > 4096) return bad("an integer in 1..4096");
+        o.session.max_message_bytes = static_cast<std::size_t>(*i) << 20;
+      } else if (key == "queue_depth") {
+        auto i = v.value<std::int64_t>();
+        if (!i || *i < 1 || *i > 1024) return bad("an integer in 1..1024");
+        o.session.frame_queue_depth = static_cast<std::size_t>(*i);
+      } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" || key == "shutdown_deadline_ms") {
+        auto i = v.value<std::int64_t>();
+        if (!i || *i < 0) return bad("a non-negative integer");
+        std::chrono::milliseconds ms(*i);
+        if (key == "heartbeat_ms") o.session.heartbeat_interval = ms;
+        else if (key == "idle_timeout_ms") o.session.idle_timeout = ms;
+        else o.shutdown_deadline = ms;
+      } else if (key == "log_level") {
+        auto s = v.value<std::string>();
+        if (!s) return bad("a string");
+        o.log_level = *s;
+      } else if (key == "port_file") {
+        auto s = v.value<std::string>();
+        if (!s) return bad("a string");
+        o.port_file = *s;
+      } else {
+        return {Errc::invalid_argument, fmt::format("{}: unknown key [image_server] {}", path, key)};
+      }
+    }
+  }
+  if (auto* t = root["scan"].as_table()) {
+    for (auto&& [k, v] : *t) {
+      const std::string key(k.str());
+      if (!hw::find_param_spec(key))
+        return {Errc::invalid_argument, fmt::format("{}: [scan] {} is not a SEM parameter", path, key)};
+      auto d = v.value<double>();
+      if (!d) return {Errc::invalid_argument, fmt::format("{}: [scan] {} must be a number", path, key)};
+      o.initial_params[key] = *d;
+    }
+  }
+  o.backend.config_file = path;
+  return {};
+}
+
+ImageServer::ImageServer(ImageServerOptions opts, Backend backend)
+    : opts_(std::move(opts)), backend_(std::move(backend)) {
+  if (!backend_.scan) throw std::invalid_argument("image server: backend has no scan controller");
+}
+
+ImageServer::~ImageServer() { stop(); }
+
+core::Result<std::uint16_t> ImageServer::start() {
+  for (const auto& [name, value] : opts_.initial_params) {
+    if (auto st = backend_.scan->set(name, value)) return Error{st.code, "initial setting " + st.message()};
+  }
+  net::ServerOptions so;
+  so.listen = opts_.listen;
+  so.session = opts_.session;
+  so.software = kSoftware;
+  so.peer_kind = "image-server";
+  server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
+  auto port = server_->listen();
+  if (!port) return port.error();
+  port_ = *port;
+  if (!opts_.port_file.empty()) {
+    if (auto st = net::write_port_file(opts_.port_file, port_)) return st;
+  }
+  server_->start();
+  io_thread_ = std::thread([this] {
+    auto guard = asio::make_work_guard(io_);
+    io_.run();
+  });
+  if (backend_.on_start) backend_.on_start();
+  acq_thread_ = std::thread([this] { acquisition_loop(); });
+  spdlog::info("image server listening on {}:{} (backend {}, {} scanning)", opts_.listen.host, port_,
+               backend_.scan->name(), opts_.continuous ? "continuous" : "single-frame");
+  return port_;
+}
+
+void ImageServer::stop() {
+  if (!server_ || stopping_.exchange(true)) return;
+  spdlog::info("image server stopping");
+  server_->stop(opts_.shutdown_deadline);
+  if (backend_.interrupt) backend_.interrupt();
+  cv_.notify_all();
+  if (acq_thread_.joinable()) acq_thread_.join();
+  const auto until = std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
+  while (server_->session_count() > 0 && std::chrono::steady_clock::now() < until)
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  io_.stop();
+  if (io_thread_.joinable()) io_thread_.join();
+}
+
+std::uint64_t ImageServer::frames_dropped() const { return server_ ? server_->frames_dropped() : 0; }
+
+void ImageServer::acquisition_loop() {
+  std::uint64_t failures = 0;
+  while (!stopping_) {
+    if (!opts_.continuous) {
+      std::unique_lock lk(m_);
+      cv_.wait(lk, [&] { return stopping_ || single_requests_ > 0; });
+      if (stopping_) break;
+      single_requests_ = 0;  // one scan serves every grab waiting now
+    }
+    auto r = backend_.scan->acquire();
+    if (stopping_) break;
+    if (!r) {
+      if (failures++ % 50 == 0) spdlog::error("scan failed: {}", r.error().message());
+      std::unique_lock lk(m_);
+      last_error_ = r.error().message();
+      cv_.wait_for(lk, std::chrono::milliseconds(100), [&] { return stopping_.load(); });
+      continue;
+    }
+    failures = 0;
+    core::FramePtr frame = std::move(r).value();
+    ++frames_acquired_;
+    rate_.tick();
+    std::vector<PendingGrab> grabs;
+    {
+      std::lock_guard lk(m_);
+      latest_ = frame;
+      grabs.swap(grabs_);
+    }
+    auto wire = net::encode_frame(frame, 0, opts_.session.max_message_bytes);
+    if (!wire) {
+      std::lock_guard lk(m_);
+      if (last_error_ != wire.error().message()) spdlog::error("cannot publish: {}", wire.error().message());
+      last_error_ = wire.error().message();
+    } else {
+      server_->publish_frame(*wire);
+    }
+    for (auto& g : grabs) {
+      auto s = g.session.lock();
+      if (!s || g.answered->exchange(true)) continue;
+      auto reply = net::encode_frame(frame, g.request_id, opts_.session.max_message_bytes);
+      if (reply)
+        s->send(std::move(reply).value());
+      else
+        s->send(make_status(reply.error(), g.request_id));
+    }
+  }
+}
+
+void ImageServer::on_message(const net::SessionPtr& s, Envelope&& env) {
+  const auto id = env.request_id();
+  switch (env.body_case()) {
+    case Envelope::kSubscribe: {
+      auto& sub = s->subscription();
+      sub.active = true;
+      sub.decimate = std::max<std::uint32_t>(1, env.subscribe().decimate());
+      sub.offered = 0;
+      s->set_frame_queue_depth(env.subscribe().queue_depth() ? env.subscribe().queue_depth()
+                                                             : opts_.session.frame_queue_depth);
+      s->send(make_status(pb::OK, "subscribed", id));
+      return;
+    }
+    case Envelope::kUnsubscribe:
+      s->subscription().active = false;
+      s->send(make_status(pb::OK, "unsubscribed", id));
+      return;
+    case Envelope::kGetParam: return handle_get(s, env);
+    case Envelope::kSetParam: return handle_set(s, env);
+    case Envelope::kGrab: return handle_grab(s, env);
+    case Envelope::kStatusRequest: return handle_status(s, env);
+    case Envelope::kTruthRequest: {
+      if (!backend_.truth_json) {
+        s->send(make_status(pb::FAILED_PRECONDITION, "truth is only available with --backend sim", id));
+        return;
+      }
+      Envelope reply;
+      reply.set_request_id(id);
+      reply.mutable_truth_reply()->set_json(backend_.truth_json());
+      s->send(reply);
+      return;
+    }
+    default:
+      s->send(make_status(pb::UNIMPLEMENTED, fmt::format("the image server does not handle {}", net::body_name(env)), id));
+      return;
+  }
+}
+
+void ImageServer::handle_get(const net::SessionPtr& s, const Envelope& env) {
+  const std::string& name = env.get_param().name();
+  Envelope reply;
+  reply.set_request_id(env.request_id());
+  auto* r = reply.mutable_get_param_reply();
+  if (name == "all" || name.empty()) {
+    for (const auto& spec : hw::scan_param_specs()) {
+      auto v = backend_.scan->get(spec.name);
+      if (v) net::param_info(spec, *v, *r->add_params());
+    }
+  } else {
+    const hw::ParamSpec* spec = hw::find_param_spec(name);
+    auto v = spec ? backend_.scan->get(name) : core::Result<double>(Error{Errc::not_found, ""});
+    if (!spec || !v) {
+      s->send(make_status(pb::NOT_FOUND, fmt::format("unknown parameter '{}' (semservo get all lists them)", name),
+                          env.request_id()));
+      return;
+    }
+    net::param_info(*spec, *v, *r->add_params());
+  }
+  s->send(reply);
+}
+
+void ImageServer::handle_set(const net::SessionPtr& s, const Envelope& env) {
+  const auto& req = env.set_param();
+  const hw::ParamSpec* spec = hw::find_param_spec(req.name());
+  if (!spec) {
+    s->send(make_status(pb::NOT_FOUND, fmt::format("unknown parameter '{}' (semservo get all lists them)", req.name()),
+                        env.request_id()));
+    return;
+  }
+  auto v = net::numeric_value(req.value(), req.name());
+  if (!v) {
+    s->send(make_status(v.error(), env.request_id()));
+    return;
+  }
+  if (auto st = backend_.scan->set(req.name(), *v)) {
+    spdlog::info("refused {} = {}: {}", req.name(), *v, st.message());
+    s->send(make_status(st, env.request_id()));
+    return;
+  }
+  // Read after the set: the frame being scanned now has already taken its number, so this is
+  // the first frame that can carry the new value (conservative if a scan starts in between).
+  const std::uint64_t effective = backend_.scan->next_sequence();
+  Envelope reply;
+  reply.set_request_id(env.request_id());
+  auto* r = reply.mutable_set_param_reply();
+  auto now = backend_.scan->get(req.name());
+  net::param_info(*spec, now ? *now : *v, *r->mutable_param());
+  r->set_effective_from_sequence(effective);
+  r->set_settings_generation(backend_.scan->settings_generation());
+  spdlog::info("{} = {} {} (from frame {})", req.name(), now ? *now : *v, spec->unit, effective);
+  s->send(reply);
+}
+
+void ImageServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
+  const auto& g = env.grab();
+  const bool wait_new = g.wait_new() || !opts_.continuous;
+  if (!wait_new) {
+    core::FramePtr f;
+    {
+      std::lock_guard lk(m_);
+      f = latest_;
+    }
+    if (f) {
+      auto w = net::encode_frame(f, env.request_id(), opts_.session.max_message_bytes);
+      if (w)
+        s->send(std::move(w).value());
+      else
+        s->send(make_status(w.error(), env.request_id()));
+      return;
+    }
+  }
+  PendingGrab pg{s, env.request_id(), std::make_shared<std::atomic<bool>>(false)};
+  {
+    std::lock_guard lk(m_);
+    grabs_.push_back(pg);
+    ++single_requests_;
+  }
+  cv_.notify_all();
+  const auto timeout = std::chrono::milliseconds(g.timeout_ms() ? g.timeout_ms() : 10000);
+  auto t = std::make_shared<asio::steady_timer>(s->strand(), timeout);
+  t->async_wait([t, pg, timeout](const boost::system::error_code& ec) {
+    if (ec || pg.answered->exchange(true)) return;
+    if (auto ss = pg.session.lock())
+      ss->send(make_status(pb::DEADLINE_EXCEEDED, fmt::format("no frame within {} ms", timeout.count()), pg.request_id));
+  });
+}
+
+void ImageServer::handle_status(const net::SessionPtr& s, const Envelope& env) {
+  Envelope reply;
+  reply.set_request_id(env.request_id());
+  auto* st = reply.mutable_server_status();
+  st->set_software(kSoftware);
+  st->set_frames_received(frames_acquired_.load());
+  st->set_frame_rate_hz(rate_.rate_hz());
+  st->set_frames_dropped(server_->frames_dropped());
+  core::FramePtr f;
+  {
+    std::lock_guard lk(m_);
+    f = latest_;
+  }
+  if (f) {
+    st->set_last_sequence(f->header.sequence);
+    net::to_proto(f->header, *st->mutable_last_header());
+  }
+  s->send(reply);
+}
+
+}  // namespace semservo::image_server
