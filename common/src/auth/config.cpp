@@ -1,5 +1,6 @@
 #include "semservo/auth/config.hpp"
 
+#include <cstdlib>
 #include <filesystem>
 #include <set>
 
@@ -50,6 +51,17 @@ struct Reader {
     return true;
   }
 
+  bool choice(const toml::table& t, std::string_view section, const char* key, std::string& out,
+              std::set<std::string> allowed) {
+    if (!str(t, section, key, out)) return false;
+    if (!allowed.count(out)) {
+      std::string list;
+      for (const auto& a : allowed) list += (list.empty() ? "" : ", ") + a;
+      return fail(fmt::format("[{}] {} = '{}' is not one of: {}", section, key, out, list));
+    }
+    return true;
+  }
+
   template <class T>
   bool num(const toml::table& t, std::string_view section, const char* key, T& out, double min,
            double max) {
@@ -80,35 +92,22 @@ core::Result<Config> load_config(const std::string& path) {
   Config c;
   c.source = path;
   Reader r{path, fs::absolute(path).parent_path(), {}};
+  static const std::set<std::string> kSections = {"image_server", "control_server", "auth",  "client",
+                                                  "runs",         "dashboard",      "devices", "tasks"};
   for (const auto& [k, v] : doc) {
     std::string key(k.str());
-    if (key != "image_server" && key != "control_server" && key != "client" && key != "limits" &&
-        key != "tasks") {
-      r.fail(fmt::format("unknown section [{}]", key));
-    } else if (!v.is_table()) {
-      r.fail(fmt::format("[{}] must be a table", key));
-    }
+    if (!kSections.count(key)) r.fail(fmt::format("unknown section [{}]", key));
+    else if (!v.is_table()) r.fail(fmt::format("[{}] must be a table", key));
   }
   if (!r.error.empty()) return Error(Errc::invalid_argument, r.error);
 
-  if (auto* t = doc["image_server"].as_table()) {
-    r.check_keys(*t, "image_server", {"listen", "credentials"}) &&
-        r.str(*t, "image_server", "listen", c.image_server.listen) &&
-        r.str(*t, "image_server", "credentials", c.image_server.credentials, true);
-  }
-  if (auto* t = doc["control_server"].as_table()) {
-    auto& cs = c.control_server;
-    r.check_keys(*t, "control_server",
-                 {"listen", "image_server", "credentials", "key_file", "key_id", "dashboard",
-                  "runs_dir", "web_root"}) &&
-        r.str(*t, "control_server", "listen", cs.listen) &&
-        r.str(*t, "control_server", "image_server", cs.image_server) &&
-        r.str(*t, "control_server", "credentials", cs.credentials, true) &&
-        r.str(*t, "control_server", "key_file", cs.key_file, true) &&
-        r.str(*t, "control_server", "key_id", cs.key_id) &&
-        r.str(*t, "control_server", "dashboard", cs.dashboard) &&
-        r.str(*t, "control_server", "runs_dir", cs.runs_dir, true) &&
-        r.str(*t, "control_server", "web_root", cs.web_root, true);
+  if (auto* t = doc["auth"].as_table()) {
+    r.check_keys(*t, "auth", {"credentials", "key_file", "key_id", "max_failures", "lockout_s"}) &&
+        r.str(*t, "auth", "credentials", c.auth.credentials, true) &&
+        r.str(*t, "auth", "key_file", c.auth.key_file, true) &&
+        r.str(*t, "auth", "key_id", c.auth.key_id) &&
+        r.num(*t, "auth", "max_failures", c.auth.max_failures, 1, 1000) &&
+        r.num(*t, "auth", "lockout_s", c.auth.lockout_s, 0, 86400);
   }
   if (auto* t = doc["client"].as_table()) {
     r.check_keys(*t, "client", {"server", "key_file", "key_id"}) &&
@@ -116,11 +115,23 @@ core::Result<Config> load_config(const std::string& path) {
         r.str(*t, "client", "key_file", c.client.key_file, true) &&
         r.str(*t, "client", "key_id", c.client.key_id);
   }
-  if (auto* t = doc["limits"].as_table()) {
-    r.check_keys(*t, "limits", {"max_message_bytes", "auth_max_failures", "auth_lockout_s"}) &&
-        r.num(*t, "limits", "max_message_bytes", c.limits.max_message_bytes, 1024, 4.0 * (1ull << 30)) &&
-        r.num(*t, "limits", "auth_max_failures", c.limits.auth_max_failures, 1, 1000) &&
-        r.num(*t, "limits", "auth_lockout_s", c.limits.auth_lockout_s, 0, 86400);
+  if (auto* t = doc["runs"].as_table()) {
+    r.check_keys(*t, "runs", {"dir"}) && r.str(*t, "runs", "dir", c.runs.dir, true);
+  }
+  if (auto* t = doc["dashboard"].as_table()) {
+    r.check_keys(*t, "dashboard", {"listen", "web_root"}) &&
+        r.str(*t, "dashboard", "listen", c.dashboard.listen) &&
+        r.str(*t, "dashboard", "web_root", c.dashboard.web_root, true);
+  }
+  if (auto* t = doc["devices"].as_table()) {
+    r.check_keys(*t, "devices", {"stage", "stage_port", "gripper", "manipulator"}) &&
+        r.choice(*t, "devices", "stage", c.devices.stage, {"none", "nv40"}) &&
+        r.str(*t, "devices", "stage_port", c.devices.stage_port) &&
+        r.choice(*t, "devices", "gripper", c.devices.gripper, {"none", "fake"}) &&
+        r.choice(*t, "devices", "manipulator", c.devices.manipulator, {"none", "fake"});
+    if (r.error.empty() && c.devices.stage == "nv40" && c.devices.stage_port.empty()) {
+      r.fail("[devices] stage = 'nv40' needs stage_port (e.g. \"/dev/ttyUSB0\")");
+    }
   }
   if (auto* t = doc["tasks"].as_table()) {
     for (const auto& [task, node] : *t) {

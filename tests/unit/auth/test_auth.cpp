@@ -201,27 +201,34 @@ TEST_CASE("roles gate each request kind", "[unit][auth]") {
 TEST_CASE("config files load, resolve paths and reject typos", "[unit][auth]") {
   TempDir d;
   write_file(d.path / "c.toml",
-             "[control_server]\nlisten = \"0.0.0.0:9002\"\ncredentials = \"keys.toml\"\n"
-             "[client]\nkey_file = \"/abs/k.toml\"\n[limits]\nauth_max_failures = 3\n"
+             "[control_server]\nlisten = \"0.0.0.0:9002\"\n"  // the daemon's own table: ignored here
+             "[auth]\ncredentials = \"keys.toml\"\nmax_failures = 3\n"
+             "[client]\nkey_file = \"/abs/k.toml\"\n[runs]\ndir = \"out/runs\"\n"
+             "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/pts/4\"\n"
              "[tasks.autofocus]\nsteps = 12\nmethod = \"brenner\"\ncoarse = true\n",
              0600);
   auto c = load_config((d.path / "c.toml").string());
   REQUIRE(c.ok());
-  CHECK(c->control_server.listen == "0.0.0.0:9002");
-  CHECK(c->control_server.credentials == (d.path / "keys.toml").lexically_normal().string());
+  CHECK(c->auth.credentials == (d.path / "keys.toml").lexically_normal().string());
+  CHECK(c->runs.dir == (d.path / "out/runs").lexically_normal().string());
   CHECK(c->client.key_file == "/abs/k.toml");
-  CHECK(c->image_server.listen == "127.0.0.1:7001");  // default kept
-  CHECK(c->limits.auth_max_failures == 3);
+  CHECK(c->client.server == "127.0.0.1:7002");  // default kept
+  CHECK(c->auth.max_failures == 3);
+  CHECK(c->devices.stage_port == "/dev/pts/4");
   CHECK(std::get<std::int64_t>(c->task_defaults["autofocus"]["steps"]) == 12);
   CHECK(std::get<std::string>(c->task_defaults["autofocus"]["method"]) == "brenner");
+  CHECK(std::get<bool>(c->task_defaults["autofocus"]["coarse"]));
 
-  write_file(d.path / "bad.toml", "[control_server]\nlisen = \"x\"\n", 0600);
-  auto bad = load_config((d.path / "bad.toml").string());
-  REQUIRE_FALSE(bad.ok());
-  CHECK_THAT(bad.error().reason, Catch::Contains("unknown key 'lisen' in [control_server]"));
-  write_file(d.path / "bad2.toml", "[limits]\nauth_max_failures = 0\n", 0600);
-  CHECK_THAT(load_config((d.path / "bad2.toml").string()).error().reason, Catch::Contains("outside"));
-  write_file(d.path / "bad3.toml", "[sever]\n", 0600);
-  CHECK_THAT(load_config((d.path / "bad3.toml").string()).error().reason,
-             Catch::Contains("unknown section [sever]"));
+  auto load = [&](const std::string& text) {
+    write_file(d.path / "bad.toml", text, 0600);
+    auto r = load_config((d.path / "bad.toml").string());
+    REQUIRE_FALSE(r.ok());
+    return r.error().reason;
+  };
+  CHECK_THAT(load("[auth]\ncredentails = \"x\"\n"), Catch::Contains("unknown key 'credentails' in [auth]"));
+  CHECK_THAT(load("[auth]\nmax_failures = 0\n"), Catch::Contains("outside"));
+  CHECK_THAT(load("[sever]\n"), Catch::Contains("unknown section [sever]"));
+  CHECK_THAT(load("[devices]\nstage = \"nv40\"\n"), Catch::Contains("needs stage_port"));
+  CHECK_THAT(load("[devices]\nstage = \"laser\"\n"), Catch::Contains("not one of"));
+  CHECK_THAT(load("[client\n"), Catch::Contains("line"));
 }

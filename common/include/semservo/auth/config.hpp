@@ -1,13 +1,18 @@
 #pragma once
-/// The TOML configuration shared by both daemons and the CLI: addresses, credential files,
-/// limits and task parameter defaults. Relative paths are resolved against the file's folder.
+/// The parts of the shared TOML configuration that authentication, the task runner, the
+/// dashboard, the devices and the CLI read. The daemons' own tables ([image_server],
+/// [control_server]) are read by the daemons and ignored here; other unknown tables or keys are
+/// errors naming them, so a typo never silently falls back to a default. Relative paths are
+/// resolved against the file's folder.
 ///
-///   [image_server]   listen, credentials
-///   [control_server] listen, image_server, credentials, key_file, key_id, dashboard, runs_dir,
-///                    web_root
-///   [client]         server, key_file, key_id
-///   [limits]         max_message_bytes, auth_max_failures, auth_lockout_s
-///   [tasks.NAME]     default parameters of task NAME (numbers, integers, booleans, strings)
+///   [auth]       credentials (accepted keys), key_file + key_id (a daemon's own key for its
+///                outgoing link), max_failures, lockout_s
+///   [client]     server, key_file, key_id       (the CLI and the Python client)
+///   [runs]       dir
+///   [dashboard]  listen ("" disables), web_root
+///   [devices]    stage_port (NV 40/3 serial device), stage ("none", "nv40", "sim"), gripper,
+///                manipulator ("none" or "fake")
+///   [tasks.NAME] default parameters of task NAME (numbers, integers, booleans, strings)
 #include <cstdint>
 #include <map>
 #include <string>
@@ -23,21 +28,13 @@ using ConfigValue = std::variant<double, std::int64_t, bool, std::string>;
 struct Config {
   std::string source;  ///< path of the file read, empty for built-in defaults
 
-  struct ImageServer {
-    std::string listen = "127.0.0.1:7001";
+  struct Auth {
     std::string credentials;  ///< key file of accepted clients; empty = no authentication
-  } image_server;
-
-  struct ControlServer {
-    std::string listen = "127.0.0.1:7002";
-    std::string image_server = "127.0.0.1:7001";
-    std::string credentials;  ///< key file of accepted clients; empty = no authentication
-    std::string key_file;     ///< its own key toward the image server
+    std::string key_file;     ///< a daemon's own key toward its upstream server
     std::string key_id;
-    std::string dashboard = "127.0.0.1:7080";  ///< empty = no dashboard
-    std::string runs_dir = "runs";
-    std::string web_root;  ///< dashboard static files; empty = the build's copy
-  } control_server;
+    int max_failures = 5;
+    double lockout_s = 10;
+  } auth;
 
   struct Client {
     std::string server = "127.0.0.1:7002";
@@ -45,17 +42,26 @@ struct Config {
     std::string key_id;
   } client;
 
-  struct Limits {
-    std::uint64_t max_message_bytes = 64ull << 20;
-    int auth_max_failures = 5;
-    double auth_lockout_s = 10;
-  } limits;
+  struct Runs {
+    std::string dir = "runs";
+  } runs;
+
+  struct Dashboard {
+    std::string listen = "127.0.0.1:7080";  ///< empty = no dashboard
+    std::string web_root;                   ///< empty = the build's copy
+  } dashboard;
+
+  struct Devices {
+    std::string stage = "none";  ///< "none", "nv40" (serial, stage_port)
+    std::string stage_port;
+    std::string gripper = "none";
+    std::string manipulator = "none";
+  } devices;
 
   std::map<std::string, std::map<std::string, ConfigValue>> task_defaults;
 };
 
-/// Reads and validates a config file; unknown sections or keys are errors naming them, so a
-/// typo never silently falls back to a default.
+/// Reads and validates a config file.
 core::Result<Config> load_config(const std::string& path);
 
 }  // namespace semservo::auth
