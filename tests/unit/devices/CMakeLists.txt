@@ -1,3 +1,4 @@
 # tests/unit/devices: serial drivers against their fakes over pseudo-terminal pairs
 semservo_add_test(test_devices_nv40 SOURCES test_nv40.cpp DEPS semservo::hw)
 semservo_add_test(test_devices_mm3a_gripper SOURCES test_mm3a_gripper.cpp DEPS semservo::hw)
+semservo_add_test(test_control_hysteresis SOURCES test_hysteresis.cpp DEPS semservo::control)
