@@ -3,11 +3,14 @@ semservo_add_library(auth
     auth.cpp
     permissions.cpp
     config.cpp
+    net_auth.cpp
   DEPS
     semservo::core
     semservo::proto
+    semservo::net
   PRIVATE_DEPS
     OpenSSL::Crypto
     tomlplusplus::tomlplusplus
     fmt::fmt
+    spdlog::spdlog
 )

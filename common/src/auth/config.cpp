@@ -128,7 +128,7 @@ core::Result<Config> load_config(const std::string& path) {
         r.choice(*t, "devices", "stage", c.devices.stage, {"none", "nv40"}) &&
         r.str(*t, "devices", "stage_port", c.devices.stage_port) &&
         r.choice(*t, "devices", "gripper", c.devices.gripper, {"none", "fake"}) &&
-        r.choice(*t, "devices", "manipulator", c.devices.manipulator, {"none", "fake"});
+        r.choice(*t, "devices", "manipulator", c.devices.manipulator, {"none"});
     if (r.error.empty() && c.devices.stage == "nv40" && c.devices.stage_port.empty()) {
       r.fail("[devices] stage = 'nv40' needs stage_port (e.g. \"/dev/ttyUSB0\")");
     }

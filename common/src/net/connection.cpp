@@ -80,9 +80,28 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
   }
   conn->server_hello_ = reply->hello();
   if (!conn->server_hello_.auth_challenge().empty()) {
-    // The authentication step goes here once keys exist on the client side.
-    conn->close();
-    co_return Error{Errc::unauthenticated, unreachable(opts, "the server requires authentication")};
+    if (!opts.authenticate) {
+      conn->close();
+      co_return Error{Errc::unauthenticated, unreachable(opts, "the server requires authentication and no key was given")};
+    }
+    auto req = opts.authenticate(conn->server_hello_.auth_challenge());
+    if (!req) {
+      conn->close();
+      co_return Error{req.error().code, unreachable(opts, req.error().message())};
+    }
+    Envelope auth;
+    *auth.mutable_auth_request() = std::move(*req);
+    auto ar = co_await conn->async_request(std::move(auth), opts.timeout);
+    const Error refused = !ar ? ar.error()
+                          : ar->body_case() == Envelope::kStatus ? from_proto(ar->status())
+                          : ar->body_case() != Envelope::kAuthReply
+                              ? Error{Errc::protocol_error, fmt::format("answered auth with {}", body_name(*ar))}
+                              : from_proto(ar->auth_reply().status());
+    if (refused) {
+      conn->close();
+      co_return Error{refused.code, unreachable(opts, refused.message())};
+    }
+    conn->role_ = ar->auth_reply().role();
   }
   co_return conn;
 }

@@ -11,7 +11,7 @@
 ///   [runs]       dir
 ///   [dashboard]  listen ("" disables), web_root
 ///   [devices]    stage_port (NV 40/3 serial device), stage ("none", "nv40", "sim"), gripper,
-///                manipulator ("none" or "fake")
+///                manipulator ("none": no driver is wired yet)
 ///   [tasks.NAME] default parameters of task NAME (numbers, integers, booleans, strings)
 #include <cstdint>
 #include <map>

@@ -26,6 +26,9 @@ struct ConnectOptions {
   std::string peer_kind = "client";
   /// What the far end is, for error messages ("control server", "image server").
   std::string server_kind = "server";
+  /// Answers the server's auth challenge with a key id and HMAC proof (semservo::auth builds
+  /// it); empty when this side holds no key.
+  std::function<core::Result<v1::AuthRequest>(const std::string& challenge)> authenticate;
 };
 
 /// Thread safety: request() and close() may be called from any thread; callbacks run on the
@@ -52,6 +55,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
   void close() { session_->close(core::Error{core::Errc::cancelled, "closed by client"}); }
 
   const v1::Hello& server_hello() const { return server_hello_; }
+  /// Role the server granted (ROLE_UNSPECIFIED when it asked for no authentication).
+  v1::Role role() const { return role_; }
   const ConnectOptions& options() const { return opts_; }
   Session& session() { return *session_; }
   bool closed() const { return session_->closed(); }
@@ -70,6 +75,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   SessionPtr session_;
   ConnectOptions opts_;
   v1::Hello server_hello_;
+  v1::Role role_ = v1::ROLE_UNSPECIFIED;
   MessageHandler on_unsolicited_;
   CloseHandler on_close_;
   std::uint64_t next_id_ = 1;

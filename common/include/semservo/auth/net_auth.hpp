@@ -1,0 +1,35 @@
+#pragma once
+/// Plugs the key-file authentication into the network layer: the server side as a
+/// net::Authenticator, the client side as ConnectOptions::authenticate.
+#include <functional>
+#include <memory>
+#include <string>
+
+#include "semservo/auth/auth.hpp"
+#include "semservo/net/connection.hpp"
+#include "semservo/net/server.hpp"
+
+namespace semservo::auth {
+
+/// Verifies AuthRequests against a key file's keys; logs every refusal. Failures are
+/// rate-limited per key id (the network layer does not pass the peer address here).
+/// Thread safety: safe to share between sessions.
+class KeyFileAuthenticator final : public net::Authenticator {
+ public:
+  KeyFileAuthenticator(std::vector<Key> keys, RateLimitOptions limits, std::string server_name);
+  std::string make_challenge() override;
+  core::Result<int> verify(const std::string& challenge, const v1::AuthRequest& req) override;
+
+ private:
+  auth::Authenticator auth_;
+  std::string server_name_;
+};
+
+/// Loads `key_file` (refusing a group/world-readable file) and builds the authenticator.
+core::Result<std::shared_ptr<net::Authenticator>> make_server_authenticator(
+    const std::string& key_file, RateLimitOptions limits, const std::string& server_name);
+
+/// A ConnectOptions::authenticate that proves `creds` with a fresh client nonce.
+std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(Credentials creds);
+
+}  // namespace semservo::auth

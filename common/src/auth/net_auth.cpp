@@ -1,0 +1,55 @@
+#include "semservo/auth/net_auth.hpp"
+
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+
+#include "semservo/auth/permissions.hpp"
+
+namespace semservo::auth {
+
+namespace {
+Bytes to_bytes(const std::string& s) { return Bytes(s.begin(), s.end()); }
+std::string to_string(const Bytes& b) { return std::string(b.begin(), b.end()); }
+}  // namespace
+
+KeyFileAuthenticator::KeyFileAuthenticator(std::vector<Key> keys, RateLimitOptions limits,
+                                           std::string server_name)
+    : auth_(std::move(keys), limits), server_name_(std::move(server_name)) {}
+
+std::string KeyFileAuthenticator::make_challenge() { return to_string(auth_.make_challenge()); }
+
+core::Result<int> KeyFileAuthenticator::verify(const std::string& challenge, const v1::AuthRequest& req) {
+  auto r = auth_.verify("key:" + req.key_id(), to_bytes(challenge), req.key_id(), to_bytes(req.client_nonce()),
+                        to_bytes(req.hmac()));
+  if (!r) {
+    spdlog::warn("{}: refused authentication for key id '{}': {}", server_name_, req.key_id(), r.error().message());
+    return r.error();
+  }
+  spdlog::info("{}: key '{}' authenticated as {}", server_name_, req.key_id(), role_name(*r));
+  return static_cast<int>(to_proto(*r));
+}
+
+core::Result<std::shared_ptr<net::Authenticator>> make_server_authenticator(
+    const std::string& key_file, RateLimitOptions limits, const std::string& server_name) {
+  auto keys = load_key_file(key_file);
+  if (!keys) return keys.error();
+  return std::shared_ptr<net::Authenticator>(
+      std::make_shared<KeyFileAuthenticator>(std::move(*keys), limits, server_name));
+}
+
+std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(Credentials creds) {
+  return [creds = std::move(creds)](const std::string& challenge) -> core::Result<v1::AuthRequest> {
+    if (creds.empty()) {
+      return core::Error(core::Errc::unauthenticated, "the server requires authentication and no key was given");
+    }
+    Bytes nonce = random_bytes(kNonceBytes);
+    Bytes proof = compute_proof(creds.secret, to_bytes(challenge), nonce, creds.key_id);
+    v1::AuthRequest req;
+    req.set_key_id(creds.key_id);
+    req.set_client_nonce(to_string(nonce));
+    req.set_hmac(to_string(proof));
+    return req;
+  };
+}
+
+}  // namespace semservo::auth
