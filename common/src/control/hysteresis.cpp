@@ -342,6 +342,12 @@ double PiCompensator::output_for(double u_v, bool commit) {
   return model_.output_um(model_.bias_um + pi + model_.c2 * ut * ut + model_.c3 * ut * ut * ut);
 }
 
+double PiCompensator::peek_um(double u_v) const {
+  const double ut = u_v - model_.u0_v;
+  return model_.output_um(model_.bias_um + model_.pi.peek(ut) + model_.c2 * ut * ut +
+                          model_.c3 * ut * ut * ut);
+}
+
 void PiCompensator::observe_voltage(double u_v) {
   predicted_um_ = output_for(u_v, true);
   last_v_ = u_v;

@@ -141,6 +141,8 @@ class PiCompensator {
   double voltage_for_um(double desired_um);
   /// What the model predicts after the last voltage_for_um (or reset).
   double predicted_um() const { return predicted_um_; }
+  /// What the model would output for voltage u from the current state (no state change).
+  double peek_um(double u_v) const;
   /// Puts the operators where the stage is after being driven down to voltage u (lower branch),
   /// or at rest there when `from_above` is false.
   void reset(double u_v, bool from_above = true);
