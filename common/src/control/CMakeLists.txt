@@ -1,6 +1,7 @@
 semservo_add_library(control
   SOURCES
     autofocus.cpp
+    autofocus_fit.cpp
     hysteresis.cpp
     servo.cpp
   DEPS

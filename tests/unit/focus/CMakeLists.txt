@@ -1,1 +1,8 @@
 # tests/unit/focus
+semservo_add_test(test_focus
+  SOURCES
+    test_autofocus_synthetic.cpp
+  DEPS
+    semservo::control
+    semservo::vision
+)

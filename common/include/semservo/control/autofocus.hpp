@@ -1,0 +1,239 @@
+#pragma once
+/// Autofocus laws (thesis section 4.1): pure ask/tell state machines with no I/O, so the same
+/// law runs against an in-process simulator in tests and frame by frame inside a control-server
+/// task. Protocol: `next()` says which focus step to set (or that the law is done); the caller
+/// sets it, scans a frame that started after the step took effect, scores it, and calls
+/// `observe(step, sharpness, snr_db)`. Sharpness values of one run must come from the same
+/// sharpness function, ROI and scan mode. Thread safety: none; one law per run.
+#include <functional>
+#include <limits>
+#include <memory>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+namespace semservo::control {
+
+enum class AutofocusMethod {
+  visual_servo,  ///< the thesis' law, eq. 4.18-4.23 and algorithm 1
+  search,        ///< the thesis' baseline: passes at steps 50, 20, 1 on four sub-regions
+  bracket_fit,   ///< coarse bracket + peak-model fit, <= 15 frames (our method)
+};
+std::string_view to_string(AutofocusMethod m);
+/// Parses "visual_servo"/"servo", "search", "bracket_fit"/"fit"; nullopt when unknown.
+std::optional<AutofocusMethod> parse_autofocus_method(std::string_view name);
+
+/// How the law wants the next frame scanned. `search` frames may use a reduced scan area and a
+/// faster dwell (the caller decides how much), as long as every search frame of a run is
+/// scanned the same way.
+enum class ScanMode { normal, search };
+
+enum class AutofocusStatus { running, converged, failed };
+std::string_view to_string(AutofocusStatus s);
+
+/// What the law asks for: while running, set `focus_step` and scan with `scan_mode`.
+struct FocusProposal {
+  AutofocusStatus status = AutofocusStatus::running;
+  int focus_step = 0;
+  ScanMode scan_mode = ScanMode::normal;
+};
+
+/// One scored frame.
+struct FocusSample {
+  int focus_step = 0;
+  double sharpness = 0;
+  double snr_db = 0;
+};
+
+/// Outcome of a run; `frames` counts observed frames.
+struct AutofocusResult {
+  AutofocusStatus status = AutofocusStatus::running;
+  int focus_step = -1;  ///< best focus (on failure: the sharpest frame seen, or -1)
+  double wd_mm = std::numeric_limits<double>::quiet_NaN();  ///< from the focus curve
+  double confidence = 0;  ///< estimated probability that |focus_step - truth| <= 1 step
+  double step_sigma = std::numeric_limits<double>::quiet_NaN();  ///< 1-sigma, focus steps
+  int frames = 0;
+  std::string reason;  ///< how the run stopped, or why it refused
+};
+
+/// Options every law shares.
+struct AutofocusCommonOptions {
+  int min_step = 573;   ///< searched range (default: where the focus curve is not flat)
+  int max_step = 1218;
+  /// Focus curve, step -> electronic WD in mm (core::FocusCurve::wd_mm). Needed by the
+  /// visual-servo law's interaction L_z = -1/Z; the others only use it to report the WD.
+  std::function<double(double)> wd_mm_of_step;
+  /// Frames below this SNR hold no usable signal. A run whose every frame is below it refuses.
+  double snr_floor_db = 0.0;
+  int max_frames = 400;  ///< hard budget; each law may set a smaller one
+};
+
+/// Base of the three laws: history, budget, the SNR gate and the result.
+class AutofocusLaw {
+ public:
+  explicit AutofocusLaw(AutofocusCommonOptions common);
+  virtual ~AutofocusLaw() = default;
+  virtual std::string_view name() const = 0;
+
+  /// Next focus step to set and scan, or a final status (then result() is complete).
+  FocusProposal next();
+  /// The sharpness and SNR of a frame scanned at `focus_step` after that step took effect.
+  /// Throws std::invalid_argument for a non-finite sharpness or a step outside [0, 4095].
+  void observe(int focus_step, double sharpness, double snr_db);
+  bool done() const { return result_.status != AutofocusStatus::running; }
+  const AutofocusResult& result() const { return result_; }
+  const std::vector<FocusSample>& history() const { return history_; }
+  const AutofocusCommonOptions& common() const { return common_; }
+
+ protected:
+  virtual FocusProposal propose() = 0;
+  virtual void on_observe(const FocusSample& s) = 0;
+  /// Ends the run. Converged runs whose frames all fall below the SNR floor become a refusal.
+  void finish(AutofocusStatus status, int step, double confidence, double step_sigma,
+              std::string reason);
+  /// Refuses when no frame so far reached the SNR floor; true when it did.
+  bool refuse_if_no_signal();
+  double max_snr_db() const;
+  /// Index in history() of the sharpest frame (-1 if none).
+  int best_sample() const;
+  /// Confidence from how tightly the observed neighbours bracket `step` and how far the peak
+  /// rises above the lowest score.
+  double bracket_confidence(int step) const;
+  int clamp_step(double step) const;
+  double wd_mm(double step) const;
+
+  AutofocusCommonOptions common_;
+  std::vector<FocusSample> history_;
+  AutofocusResult result_;
+
+ private:
+  bool proposed_ = false;
+};
+
+/// Thesis eq. 4.18-4.23, algorithm 1: F = F_c + lambda grad(S)/|grad(S)| + (dS/dZ) L_z with
+/// lambda = alpha (S0/S)^2 when S0/S < 1 (else alpha) and L_z = -1/Z; stops when the secondary
+/// task T2 = (dS/dZ) L_z drops below `stop_limit`.
+struct VisualServoOptions {
+  double alpha = 300;        ///< thesis tables 4.3-4.6 (400 in the validation runs)
+  int start_step = -1;       ///< < 0: common.min_step (the thesis starts at F = 10)
+  double stop_limit = -0.001;  ///< thesis value
+  /// Safeguards beyond the thesis (0 turns each off):
+  double direction_deadband = 0.005;  ///< |dS|/S below this keeps the previous direction
+  double min_gain_to_stop = 1.1;      ///< stop only once S has risen to this times S0
+  bool return_sharper_of_last_two = true;  ///< thesis returns the last frame's step
+  int max_frames = 200;
+};
+
+class VisualServoAutofocus final : public AutofocusLaw {
+ public:
+  VisualServoAutofocus(AutofocusCommonOptions common, VisualServoOptions options = {});
+  std::string_view name() const override { return "visual_servo"; }
+  /// Per-iteration trace for plots (figures 4.10, 4.11): gain lambda and secondary task T2.
+  struct Trace {
+    int focus_step;
+    double sharpness, lambda, t2;
+  };
+  const std::vector<Trace>& trace() const { return trace_; }
+
+ private:
+  FocusProposal propose() override;
+  void on_observe(const FocusSample& s) override;
+
+  VisualServoOptions opt_;
+  double s0_ = 0;
+  int next_step_ = 0;
+  int direction_ = +1;
+  int boundary_hits_ = 0;
+  std::vector<Trace> trace_;
+};
+
+/// The thesis' search baseline: pass k scans its interval every step_k; the next interval is
+/// the quarter holding the maximum, widened by step_k on both sides; the last pass's maximum is
+/// the result.
+struct SearchOptions {
+  std::vector<int> steps{50, 20, 1};
+  int sub_regions = 4;
+};
+
+class SearchAutofocus final : public AutofocusLaw {
+ public:
+  SearchAutofocus(AutofocusCommonOptions common, SearchOptions options = {});
+  std::string_view name() const override { return "search"; }
+
+ private:
+  FocusProposal propose() override;
+  void on_observe(const FocusSample& s) override;
+  void plan_pass();
+
+  SearchOptions opt_;
+  std::size_t pass_ = 0;
+  int lo_ = 0, hi_ = 0;
+  std::vector<int> queue_;
+  std::size_t queue_pos_ = 0;
+  std::size_t pass_begin_ = 0;  ///< first history index of the current pass
+};
+
+/// Our method. A coarse scan of `coarse_points` search-mode frames brackets the peak; a
+/// Lorentzian-plus-floor model S = b + a / (1 + ((F - F0)/w)^2), which is what the variance of
+/// a textured image does under a Gaussian blur growing linearly with defocus, is fitted to
+/// every frame; the law then probes the predicted peak and symmetric points at about w/2 and
+/// refits until the fitted F0 is known to `tolerance_sigma` steps (from the fit covariance, with
+/// a floor from the measurement noise) or the frame budget is spent.
+/// When the coarse scan shows no peak (flat or below the SNR floor) the law scans the coarse
+/// midpoints once before refusing, so a peak narrower than the coarse spacing still costs
+/// about `coarse_points` more frames instead of a failure.
+/// Frame budget: `max_frames` (15; 24 once the grid was refined); typically 10-12.
+struct BracketFitOptions {
+  int coarse_points = 7;
+  int max_frames = 15;
+  double tolerance_sigma = 0.3;   ///< stop when sigma(F0) falls below this, in steps
+  double sharpness_rel_noise = 0.003;  ///< floor on the relative noise of one sharpness value
+  double min_peak_ratio = 1.02;   ///< refuse when max S < this times the lowest S
+  bool search_scan = true;        ///< ask for search-mode (reduced area, fast) frames
+};
+
+class BracketFitAutofocus final : public AutofocusLaw {
+ public:
+  BracketFitAutofocus(AutofocusCommonOptions common, BracketFitOptions options = {});
+  std::string_view name() const override { return "bracket_fit"; }
+
+  /// The fitted peak model (valid after the coarse scan).
+  struct PeakModel {
+    double f0 = 0, w = 1, a = 0, b = 0;
+    double sigma_f0 = std::numeric_limits<double>::infinity();
+    double rel_rms = 0;  ///< relative residual RMS of the fit
+    bool ok = false;
+    double operator()(double f) const;
+  };
+  const PeakModel& model() const { return model_; }
+  /// Fits the model to samples (exposed for tests and offline analysis).
+  static PeakModel fit_peak_model(const std::vector<FocusSample>& samples, int min_step,
+                                  int max_step, double rel_noise_floor);
+
+ private:
+  FocusProposal propose() override;
+  void on_observe(const FocusSample& s) override;
+  bool observed(int step) const;
+  ScanMode mode() const { return opt_.search_scan ? ScanMode::search : ScanMode::normal; }
+
+  BracketFitOptions opt_;
+  std::vector<int> coarse_;
+  PeakModel model_;
+  std::vector<int> pending_;
+  double last_f0_ = std::numeric_limits<double>::quiet_NaN();
+  int refinements_ = 0;
+  double spacing_ = 0;     ///< coarse spacing, steps
+  bool densified_ = false;  ///< coarse grid already refined once
+};
+
+/// Builds a law with default method options.
+std::unique_ptr<AutofocusLaw> make_autofocus_law(AutofocusMethod method,
+                                                 AutofocusCommonOptions common);
+
+/// Drives a law to the end with a probe that sets the focus step, scans a frame (in the given
+/// mode) and returns its score. For tests, experiments and offline replays.
+using FocusProbe = std::function<FocusSample(int focus_step, ScanMode mode)>;
+AutofocusResult run_autofocus(AutofocusLaw& law, const FocusProbe& probe);
+
+}  // namespace semservo::control

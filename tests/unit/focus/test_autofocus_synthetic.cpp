@@ -1,0 +1,189 @@
+// Autofocus laws against the synthetic focus model (known best focus step).
+#include <algorithm>
+#include <cstdlib>
+#include <string>
+#include <cmath>
+#include <vector>
+
+#include <catch2/catch.hpp>
+
+#include "semservo/control/autofocus.hpp"
+#include "synthetic_focus.hpp"
+
+using namespace semservo;
+using control::AutofocusStatus;
+
+namespace {
+
+/// A stand-in focus curve while the tests stay independent of the simulator: linear in the step.
+double linear_wd_mm(double f) { return std::clamp(50.0 - 49.0 * (f - 573.0) / 645.0, 1.0, 50.0); }
+
+control::AutofocusCommonOptions common() {
+  control::AutofocusCommonOptions c;
+  c.wd_mm_of_step = linear_wd_mm;
+  return c;
+}
+
+std::string dump(const control::AutofocusLaw& law) {
+  std::string out;
+  for (const auto& h : law.history())
+    out += std::to_string(h.focus_step) + ":" + std::to_string(h.sharpness) + " ";
+  return out;
+}
+
+int median(std::vector<int> v) {
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+}  // namespace
+
+TEST_CASE("bracket fit finds the best focus within one step in at most 15 frames", "[unit][focus]") {
+  std::vector<int> frames;
+  const double px_per_step = GENERATE(0.35, 1.0);
+  for (int best : {600, 742, 905, 1060, 1190}) {
+    test::SyntheticFocus scene(best, px_per_step, 6.0, 100 + best);
+    control::BracketFitAutofocus law(common());
+    const auto r = control::run_autofocus(law, scene.probe(1.5));
+    INFO("best " << best << " px/step " << px_per_step << " got " << r.focus_step << " in "
+                 << r.frames << " frames: " << r.reason << "\n" << dump(law));
+    REQUIRE(r.status == AutofocusStatus::converged);
+    CHECK(std::abs(r.focus_step - best) <= 1);
+    CHECK(r.frames <= 15);
+    CHECK(r.confidence > 0.5);
+    CHECK(r.wd_mm == Approx(linear_wd_mm(r.focus_step)));
+    frames.push_back(r.frames);
+  }
+  CHECK(median(frames) <= 15);
+}
+
+TEST_CASE("thesis visual-servo law reaches the peak with fewer frames than the search baseline",
+          "[unit][focus]") {
+  for (int best : {760, 1010}) {
+    test::SyntheticFocus scene_a(best, 0.1, 4.0, 7 + best), scene_b(best, 0.1, 4.0, 7 + best);
+    control::VisualServoAutofocus servo(common());
+    control::SearchAutofocus search(common());
+    const auto rs = control::run_autofocus(servo, scene_a.probe());
+    const auto rb = control::run_autofocus(search, scene_b.probe());
+    INFO("best " << best << ": servo " << rs.focus_step << " in " << rs.frames << " (" << rs.reason
+                 << "), search " << rb.focus_step << " in " << rb.frames);
+    REQUIRE(rs.status == AutofocusStatus::converged);
+    REQUIRE(rb.status == AutofocusStatus::converged);
+    CHECK(std::abs(rb.focus_step - best) <= 1);   // the reference method scans every step last
+    // The thesis law stops at the first drop of sharpness after its last gain-sized step, so
+    // its error is bounded by that step, alpha (S0/S)^2 at the peak.
+    const auto& tr = servo.trace();
+    CHECK(std::abs(rs.focus_step - best) <= std::abs(tr[tr.size() - 1].focus_step - tr[tr.size() - 2].focus_step) + 2);
+    CHECK(rs.frames < rb.frames);
+    CHECK(servo.trace().size() == static_cast<std::size_t>(rs.frames));
+  }
+}
+
+TEST_CASE("search baseline narrows its interval pass by pass", "[unit][focus]") {
+  test::SyntheticFocus scene(900, 0.5, 3.0, 5);
+  control::SearchAutofocus law(common());
+  const auto r = control::run_autofocus(law, scene.probe());
+  REQUIRE(r.status == AutofocusStatus::converged);
+  CHECK(std::abs(r.focus_step - 900) <= 1);
+  // pass 1: (1218-573)/50 + 1 = 14 frames, pass 2 about 262/20 + 1, pass 3 about 202 frames / 1
+  CHECK(r.frames > 60);
+  CHECK(r.frames < 260);
+}
+
+TEST_CASE("every law refuses a blank field with a reason", "[unit][focus]") {
+  for (auto method : {control::AutofocusMethod::visual_servo, control::AutofocusMethod::search,
+                      control::AutofocusMethod::bracket_fit}) {
+    auto scene = test::SyntheticFocus::blank(5.0, 3);
+    auto law = control::make_autofocus_law(method, common());
+    const auto r = control::run_autofocus(*law, scene.probe());
+    INFO(control::to_string(method) << ": " << r.reason);
+    CHECK(r.status == AutofocusStatus::failed);
+    CHECK(r.reason.find("no signal") != std::string::npos);
+    CHECK(r.focus_step == -1);
+  }
+}
+
+TEST_CASE("bracket fit refuses a flat score even when the SNR gate passes", "[unit][focus]") {
+  control::AutofocusCommonOptions c = common();
+  c.snr_floor_db = -100;
+  control::BracketFitAutofocus law(c);
+  const auto r = control::run_autofocus(law, [](int step, control::ScanMode) {
+    return control::FocusSample{step, 10.0 + 1e-4 * (step % 3), 20.0};
+  });
+  CHECK(r.status == AutofocusStatus::failed);
+  CHECK(r.reason.find("no sharpness peak") != std::string::npos);
+}
+
+TEST_CASE("bracket fit stays within one step with three times the noise", "[unit][focus]") {
+  for (int best : {650, 1100}) {
+    test::SyntheticFocus scene(best, 0.5, 18.0, 31 + best);
+    control::BracketFitAutofocus law(common());
+    const auto r = control::run_autofocus(law, scene.probe());
+    INFO("best " << best << " got " << r.focus_step << " in " << r.frames << ": " << r.reason);
+    REQUIRE(r.status == AutofocusStatus::converged);
+    CHECK(std::abs(r.focus_step - best) <= 1);
+    CHECK(r.frames <= 15);
+  }
+}
+
+TEST_CASE("any sharpness function can drive the bracket fit", "[unit][focus]") {
+  for (auto f : {vision::SharpnessFunction::brenner, vision::SharpnessFunction::tenengrad,
+                 vision::SharpnessFunction::variance}) {
+    test::SyntheticFocus scene(880, 0.5, 5.0, 77);
+    control::BracketFitAutofocus law(common());
+    const auto r = control::run_autofocus(law, scene.probe(1.0, f));
+    INFO(vision::to_string(f) << " got " << r.focus_step << ": " << r.reason);
+    REQUIRE(r.status == AutofocusStatus::converged);
+    CHECK(std::abs(r.focus_step - 880) <= 2);
+  }
+}
+
+TEST_CASE("the peak model recovers a noiseless Lorentzian exactly", "[unit][focus]") {
+  std::vector<control::FocusSample> s;
+  for (int f : {600, 700, 800, 900, 1000, 1100, 1200, 930, 950})
+    s.push_back({f, 3.0 + 20.0 / (1 + std::pow((f - 941.3) / 17.0, 2)), 20});
+  const auto m = control::BracketFitAutofocus::fit_peak_model(s, 573, 1218, 1e-4);
+  REQUIRE(m.ok);
+  CHECK(m.f0 == Approx(941.3).margin(0.01));
+  CHECK(m.w == Approx(17.0).epsilon(0.01));
+  CHECK(m.b == Approx(3.0).epsilon(0.01));
+}
+
+TEST_CASE("autofocus laws validate their inputs", "[unit][focus]") {
+  control::AutofocusCommonOptions bad = common();
+  bad.min_step = 900;
+  bad.max_step = 800;
+  CHECK_THROWS_AS(control::SearchAutofocus(bad), std::invalid_argument);
+  control::AutofocusCommonOptions no_curve;
+  CHECK_THROWS_AS(control::VisualServoAutofocus(no_curve), std::invalid_argument);
+  control::BracketFitAutofocus law(common());
+  (void)law.next();
+  CHECK_THROWS_AS(law.observe(700, std::nan(""), 10), std::invalid_argument);
+  CHECK_THROWS_AS(law.observe(5000, 1.0, 10), std::invalid_argument);
+  CHECK(control::parse_autofocus_method("servo") == control::AutofocusMethod::visual_servo);
+  CHECK_FALSE(control::parse_autofocus_method("magic").has_value());
+}
+
+TEST_CASE("print synthetic curves", "[.debug]") {
+  for (double k : {0.35, 1.0}) {
+    test::SyntheticFocus scene(900, k, 6.0, 1);
+    auto probe = scene.probe();
+    for (int f = 573; f <= 1218; f += (std::abs(f - 900) < 30 ? 3 : 25)) {
+      auto s = probe(f, control::ScanMode::normal);
+      std::printf("k %.2f step %d S %.4f snr %.2f\n", k, f, s.sharpness, s.snr_db);
+    }
+  }
+}
+
+TEST_CASE("print a bracket-fit run", "[.debug]") {
+  const int best = std::getenv("BEST") ? std::atoi(std::getenv("BEST")) : 880;
+  const double k = std::getenv("K") ? std::atof(std::getenv("K")) : 0.5;
+  const double noise = std::getenv("NOISE") ? std::atof(std::getenv("NOISE")) : 5.0;
+  const auto dbg_f = std::getenv("FN") ? *vision::parse_sharpness_function(std::getenv("FN")) : vision::SharpnessFunction::normalized_variance;
+  test::SyntheticFocus scene(best, k, noise, std::getenv("SEED") ? std::atoi(std::getenv("SEED")) : 77);
+  control::BracketFitAutofocus law(common());
+  const auto r = control::run_autofocus(law, scene.probe(1.0, vision::SharpnessFunction::brenner));
+  for (const auto& h : law.history()) std::printf("step %d S %.5f snr %.2f\n", h.focus_step, h.sharpness, h.snr_db);
+  const auto& m = law.model();
+  std::printf("model f0 %.2f w %.2f a %.4f b %.4f sigma %.3f rms %.4f -> %d (%s)\n", m.f0, m.w, m.a, m.b, m.sigma_f0, m.rel_rms, r.focus_step, r.reason.c_str());
+}
