@@ -11,7 +11,8 @@ namespace semservo::hw {
 using core::Errc;
 using core::Error;
 
-FakeDaq::FakeDaq(std::shared_ptr<GripperPlant> plant) : plant_(std::move(plant)) {}
+FakeDaq::FakeDaq(std::shared_ptr<GripperPlant> plant, double amplifier_gain)
+    : plant_(std::move(plant)), amplifier_gain_(amplifier_gain) {}
 
 core::Status FakeDaq::open() {
   if (unplugged_) return {Errc::unavailable, name() + ": device not found (unplugged?)"};
@@ -30,7 +31,7 @@ core::Status FakeDaq::write_analog_v(int ao_channel, double voltage_v) {
                                             ao_channel, voltage_v, r.min_v, r.max_v)};
   // 12-bit DAC over 0..5 V.
   const double q = std::round(voltage_v / 5.0 * 4095.0) * 5.0 / 4095.0;
-  if (ao_channel == 0) plant_->set_actuation_v(q);
+  if (ao_channel == 0) plant_->set_actuation_v(q * amplifier_gain_);
   return {};
 }
 

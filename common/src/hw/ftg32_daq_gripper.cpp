@@ -12,7 +12,8 @@ using core::Error;
 FtG32DaqGripper::FtG32DaqGripper(std::shared_ptr<Daq> daq, FtG32Config config)
     : daq_(std::move(daq)), config_(config) {
   const auto r = daq_->ao_range_v();
-  config_.max_actuation_v = std::clamp(config_.max_actuation_v, 0.0, r.max_v);
+  if (!(config_.amplifier_gain > 0)) config_.amplifier_gain = 1.0;
+  config_.max_actuation_v = std::clamp(config_.max_actuation_v, 0.0, r.max_v * config_.amplifier_gain);
 }
 
 FtG32DaqGripper::~FtG32DaqGripper() { disconnect(); }
@@ -66,7 +67,7 @@ core::Result<double> FtG32DaqGripper::set_actuation_v(double voltage_v) {
   if (!std::isfinite(voltage_v))
     return error(Errc::invalid_argument, fmt::format("actuation voltage {} is not finite", voltage_v));
   const double v = std::clamp(voltage_v, 0.0, config_.max_actuation_v);
-  if (auto st = daq_->write_analog_v(config_.actuation_ao_channel, v); st)
+  if (auto st = daq_->write_analog_v(config_.actuation_ao_channel, v / config_.amplifier_gain); st)
     return pass(st);
   actuation_v_ = v;
   return v;
@@ -76,14 +77,14 @@ core::Result<double> FtG32DaqGripper::set_opening_um(double opening_um) {
   if (!std::isfinite(opening_um))
     return error(Errc::invalid_argument, fmt::format("opening {} um is not finite", opening_um));
   const double w = std::clamp(opening_um, 0.0, config_.max_opening_um);
-  auto v = set_actuation_v(config_.max_actuation_v * std::sqrt(w / config_.max_opening_um));
+  auto v = set_actuation_v(config_.max_actuation_v * std::sqrt(1.0 - w / config_.max_opening_um));
   if (!v) return v.error();
   return commanded_opening_um();
 }
 
 double FtG32DaqGripper::commanded_opening_um() const {
   const double r = config_.max_actuation_v > 0 ? actuation_v_ / config_.max_actuation_v : 0.0;
-  return config_.max_opening_um * r * r;
+  return config_.max_opening_um * (1.0 - r * r);
 }
 
 core::Result<double> FtG32DaqGripper::force_sensor_v() {

@@ -59,7 +59,7 @@ double InMemoryGripperPlant::actuation_v() const {
 
 double InMemoryGripperPlant::opening_locked() const {
   const double r = std::clamp(v_ / p_.max_actuation_v, 0.0, 1.0);
-  return p_.max_opening_um * r * r;
+  return p_.max_opening_um * (1.0 - r * r);
 }
 
 double InMemoryGripperPlant::opening_um() const {

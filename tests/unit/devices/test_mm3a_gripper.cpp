@@ -116,13 +116,16 @@ TEST_CASE("FT-G32 gripper: opening, clamping and force through the fake DAQ", "[
   w = gripper.set_opening_um(100.0);
   REQUIRE(w.ok());
   CHECK(*w == Approx(30.0));
-  CHECK(plant->actuation_v() <= 5.0);
+  CHECK(plant->actuation_v() == Approx(0.0));  // normally open: no voltage
+  CHECK(gripper.set_actuation_v(1000.0).ok());
+  CHECK(plant->actuation_v() <= 150.0);
+  CHECK(gripper.commanded_opening_um() == Approx(0.0));
   // Close on a 12 um object to 8 um commanded: 4 um squeeze at 2 uN/um = 8 uN.
   plant->set_object_width_um(12.0);
   REQUIRE(gripper.set_opening_um(8.0).ok());
   auto f = gripper.force_un();
   REQUIRE(f.ok());
-  CHECK(*f == Approx(8.0).margin(0.6));  // 4.9 mV ADC step = 0.49 uN
+  CHECK(*f == Approx(8.0).margin(0.3));  // 4.9 mV ADC step = 0.24 uN
   CHECK_FALSE(gripper.set_actuation_v(std::nan("")).ok());
   daq->set_unplugged(true);
   auto bad = gripper.force_sensor_v();

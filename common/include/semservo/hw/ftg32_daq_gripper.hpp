@@ -2,9 +2,11 @@
 /// FemtoTools FT-G32 force-sensing microgripper driven through a DAQ (NI USB-6008 in the thesis):
 /// one analog output sets the actuation voltage, one analog input reads the force sensor.
 ///
-/// Model (assumptions, the datasheet was not available): the comb drive opens the jaws as
-/// opening = max_opening_um * (V / max_actuation_v)^2, up to about 30 um (thesis 2.3); the
-/// force sensor is linear, force_un = (V_sensor - offset_v) / sensor_v_per_un.
+/// Model (assumptions, the datasheet was not available; the simulator uses the same): the jaws
+/// are open (about 30 um, thesis 2.3) at rest and the comb drive closes them,
+/// opening = max_opening_um * (1 - (V / max_actuation_v)^2); the DAQ output (0..5 V) drives the
+/// actuation through an amplifier of gain `amplifier_gain`; the force sensor is linear,
+/// force_un = (V_sensor - offset_v) / sensor_v_per_un.
 #include <memory>
 
 #include "semservo/hw/daq.hpp"
@@ -15,9 +17,10 @@ namespace semservo::hw {
 struct FtG32Config {
   int actuation_ao_channel = 0;
   int force_ai_channel = 0;
-  double max_actuation_v = 5.0;  ///< USB-6008 analog outputs span 0..5 V
+  double amplifier_gain = 30.0;    ///< actuation V per DAQ V (USB-6008 AO spans 0..5 V)
+  double max_actuation_v = 150.0;  ///< fully closed
   double max_opening_um = 30.0;
-  double sensor_v_per_un = 0.01;
+  double sensor_v_per_un = 0.02;
   double sensor_offset_v = 0.0;  ///< updated by tare()
 };
 

@@ -26,7 +26,8 @@ class ManipulatorPlant {
   virtual void move_steps(int axis, long steps) = 0;
 };
 
-/// Gripper jaws and force sensor. Thread safety: implementations must be thread-safe.
+/// Gripper jaws and force sensor; voltages are the actuation voltage at the gripper (after the
+/// amplifier) and the sensor output. Thread safety: implementations must be thread-safe.
 class GripperPlant {
  public:
   virtual ~GripperPlant() = default;
@@ -64,18 +65,19 @@ class InMemoryManipulatorPlant final : public ManipulatorPlant {
   std::array<long, 3> steps_{};
 };
 
-/// Normally-closed comb-drive jaws: opening = max_opening * (v / max_v)^2 (electrostatic force
-/// grows with V^2); when the commanded opening is narrower than an object held between the jaws,
-/// the sensor reads stiffness * (object - opening) through a linear sensitivity.
+/// Normally-open comb-drive jaws that close with the actuation voltage (electrostatic force grows
+/// with V^2): opening = max_opening * (1 - (v / max_v)^2), the model the simulator uses. When the
+/// commanded opening is narrower than an object between the jaws, the sensor reads
+/// stiffness * (object - opening) through a linear sensitivity.
 /// All numbers are assumptions: the FT-G32 datasheet was not available.
 /// Thread safety: all methods lock.
 class InMemoryGripperPlant final : public GripperPlant {
  public:
   struct Params {
     double max_opening_um = 30.0;
-    double max_actuation_v = 5.0;
+    double max_actuation_v = 150.0;
     double stiffness_un_per_um = 2.0;
-    double sensor_v_per_un = 0.01;
+    double sensor_v_per_un = 0.02;
     double sensor_offset_v = 0.0;
   };
   InMemoryGripperPlant();
