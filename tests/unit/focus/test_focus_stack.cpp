@@ -1,0 +1,187 @@
+// Focus-stack scoring, local normalised variance, shape from focus and depth-from-focus helpers.
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+#include <string>
+#include <vector>
+
+#include <catch2/catch.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "semservo/vision/depth_from_focus.hpp"
+#include "semservo/vision/focus_stack.hpp"
+#include "synthetic_focus.hpp"
+
+using namespace semservo;
+
+namespace {
+
+/// Texture blurred per pixel by sqrt(0.5^2 + (g |h - plane|)^2), interpolating between
+/// pre-blurred levels: a depth-varying defocus.
+cv::Mat defocused_view(const cv::Mat& tex, const cv::Mat& height_um, double plane_um, double g_px_per_um) {
+  static const std::vector<double> levels{0.5, 1, 1.5, 2, 3, 4, 5.5, 7, 9, 12, 16};
+  std::vector<cv::Mat> blurred;
+  for (double s : levels) {
+    cv::Mat b;
+    cv::GaussianBlur(tex, b, cv::Size(0, 0), s, s, cv::BORDER_REFLECT);
+    blurred.push_back(b);
+  }
+  cv::Mat out(tex.size(), CV_32F);
+  for (int r = 0; r < tex.rows; ++r)
+    for (int c = 0; c < tex.cols; ++c) {
+      const double d = g_px_per_um * std::abs(height_um.at<float>(r, c) - plane_um);
+      const double s = std::min(std::sqrt(0.25 + d * d), levels.back());
+      std::size_t k = 0;
+      while (k + 2 < levels.size() && levels[k + 1] < s) ++k;
+      const double t = std::clamp((s - levels[k]) / (levels[k + 1] - levels[k]), 0.0, 1.0);
+      out.at<float>(r, c) = static_cast<float>((1 - t) * blurred[k].at<float>(r, c) + t * blurred[k + 1].at<float>(r, c));
+    }
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("peak interpolation is exact for a Gaussian and a parabola", "[unit][focus]") {
+  auto g = [](double x) { return 5 * std::exp(-0.5 * std::pow((x - 0.3) / 1.7, 2)); };
+  CHECK(vision::interpolate_peak_offset(g(-1), g(0), g(1), vision::PeakInterpolation::gaussian) ==
+        Approx(0.3).margin(1e-9));
+  auto p = [](double x) { return 10 - std::pow(x + 0.2, 2); };
+  CHECK(vision::interpolate_peak_offset(p(-1), p(0), p(1), vision::PeakInterpolation::parabola) ==
+        Approx(-0.2).margin(1e-9));
+  CHECK(vision::interpolate_peak_offset(1, 1, 1) == 0);
+  CHECK(vision::interpolate_peak_offset(0, 2, -1) == Approx(0.5 * (0 - -1) / (0 - 4 - 1)).margin(1e-12));
+}
+
+TEST_CASE("focus-stack scoring picks the sharpest image of a synthetic series", "[unit][focus]") {
+  test::SyntheticFocus scene(10, 0.6, 3.0, 4, 128);
+  std::vector<cv::Mat> stack;
+  for (int s = 0; s < 21; ++s) stack.push_back(scene.frame(s));
+  for (auto f : vision::all_sharpness_functions()) {
+    if (f == vision::SharpnessFunction::range || f == vision::SharpnessFunction::entropy ||
+        f == vision::SharpnessFunction::threshold_absolute_gradient)
+      continue;  // histogram functions and the thresholded gradient are not peaked on noise
+    const auto r = vision::score_focus_stack(stack, f);
+    INFO(vision::to_string(f));
+    CHECK(std::abs(r.best_index - 10) <= 1);
+  }
+  const auto nv = vision::score_focus_stack(stack);
+  CHECK(nv.best_index == 10);
+  CHECK(nv.best_index_interpolated == Approx(10).margin(0.3));
+  CHECK_THROWS_AS(vision::score_focus_stack({}), std::invalid_argument);
+  std::vector<cv::Mat> mixed{stack[0], cv::Mat(10, 10, CV_8UC1, cv::Scalar(3))};
+  CHECK_THROWS_AS(vision::score_focus_stack(mixed), std::invalid_argument);
+}
+
+TEST_CASE("focus-stack scoring picks the sharpest Artimagen image", "[unit][focus]") {
+  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
+  const std::filesystem::path dir =
+      std::filesystem::path(src ? src : ".") / ".." / "shared" / "artimagen-dev" / "focus";
+  if (!std::filesystem::exists(dir / "focus_01.png")) {
+    WARN("Artimagen focus series not found at " << dir.string() << "; skipped");
+    return;
+  }
+  std::vector<cv::Mat> stack;
+  for (int s = 1; s <= 21; ++s) {
+    char name[32];
+    std::snprintf(name, sizeof name, "focus_%02d.png", s);
+    stack.push_back(cv::imread((dir / name).string(), cv::IMREAD_GRAYSCALE));
+  }
+  const auto r = vision::score_focus_stack(stack);
+  CHECK(r.best_index == 10);  // step 11, sigma 0 in truth.csv
+  CHECK(r.best_index_interpolated == Approx(10).margin(0.25));  // symmetric series
+}
+
+TEST_CASE("local normalised variance follows eq. 4.25", "[unit][focus]") {
+  cv::Mat im(20, 20, CV_8UC1);
+  cv::randu(im, 10, 200);
+  const cv::Mat lnv = vision::local_normalized_variance(im, 5);
+  const cv::Mat win = im(cv::Rect(6, 8, 5, 5));  // centred on (8, 10)
+  cv::Scalar mean, sd;
+  cv::meanStdDev(win, mean, sd);
+  CHECK(lnv.at<float>(10, 8) == Approx(sd[0] * sd[0] / mean[0]).epsilon(1e-4));
+  CHECK(cv::countNonZero(vision::local_normalized_variance(cv::Mat(9, 9, CV_8UC1, cv::Scalar(7)), 3)) == 0);
+  CHECK_THROWS_AS(vision::local_normalized_variance(im, 4), std::invalid_argument);
+}
+
+TEST_CASE("smooth surface fit reproduces a smooth surface from sparse samples", "[unit][focus]") {
+  cv::Mat z(150, 200, CV_32F), mask(150, 200, CV_8U, cv::Scalar(0));
+  cv::RNG rng(3);
+  for (int r = 0; r < z.rows; ++r)
+    for (int c = 0; c < z.cols; ++c) {
+      z.at<float>(r, c) = static_cast<float>(0.002 * (c - 100) * (c - 100) + 0.5 * r + 20 * std::sin(r / 40.0));
+      if (rng.uniform(0.0, 1.0) < 0.3) mask.at<std::uint8_t>(r, c) = 255;
+    }
+  mask(cv::Rect(60, 40, 50, 50)).setTo(0);  // a hole the fit must bridge
+  const cv::Mat fit = vision::fit_smooth_surface(z, mask, 0.05, 4);
+  cv::Mat diff = fit - z;
+  const double rms = std::sqrt(cv::mean(diff.mul(diff))[0]);
+  double lo, hi;
+  cv::minMaxLoc(z, &lo, &hi);
+  CHECK(rms < 0.01 * (hi - lo));
+  CHECK_THROWS_AS(vision::fit_smooth_surface(z, cv::Mat::zeros(z.size(), CV_8U)), std::invalid_argument);
+}
+
+TEST_CASE("shape from focus recovers a stepped, sloped scene within a fraction of the WD step",
+          "[unit][focus]") {
+  const int n = 160;
+  const cv::Mat tex = test::make_texture(n, 9, 110, 40);
+  cv::Mat h(n, n, CV_32F);
+  for (int r = 0; r < n; ++r)
+    for (int c = 0; c < n; ++c)
+      h.at<float>(r, c) = static_cast<float>(500 + 2.0 * c + ((r > 50 && r < 110 && c > 30) ? 900 : 0));
+  const double step_um = 300, g = 0.008;  // 2.4 px blur one WD step away
+  std::vector<cv::Mat> stack;
+  std::vector<double> wd_um;
+  for (int k = 0; k < 9; ++k) {
+    const double plane = k * step_um;
+    cv::Mat v = defocused_view(tex, h, plane, g);
+    cv::Mat noise(v.size(), CV_32F);
+    cv::randn(noise, 0, 2.0);
+    cv::Mat im;
+    cv::Mat(v + noise).convertTo(im, CV_8U);
+    stack.push_back(im);
+    wd_um.push_back(23700 - plane);
+  }
+  const auto res = vision::shape_from_focus(stack, wd_um);
+  REQUIRE(res.height_um.type() == CV_32FC1);
+  CHECK(res.valid_fraction > 0.5);
+  // Heights come out relative to the deepest plane (plane 0 here), so they compare directly.
+  cv::Mat diff = res.height_um - h;
+  cv::Mat interior = cv::Mat::zeros(h.size(), CV_8U);
+  interior(cv::Rect(8, 8, n - 16, n - 16)).setTo(255);
+  const double rms = std::sqrt(cv::mean(diff.mul(diff), interior)[0]);
+  INFO("RMS height error " << rms << " um, valid " << res.valid_fraction);
+  CHECK(rms < 0.5 * step_um);
+  CHECK_THROWS_AS(vision::shape_from_focus({stack[0], stack[1]}, {1, 2}), std::invalid_argument);
+  CHECK_THROWS_AS(vision::shape_from_focus(stack, {1, 2, 3}), std::invalid_argument);
+}
+
+TEST_CASE("regions of interest from thresholding and watershed", "[unit][focus]") {
+  cv::Mat im(200, 200, CV_8UC1, cv::Scalar(30));
+  cv::rectangle(im, cv::Rect(20, 30, 60, 40), cv::Scalar(200), cv::FILLED);
+  cv::rectangle(im, cv::Rect(110, 120, 70, 50), cv::Scalar(180), cv::FILLED);
+  const auto rois = vision::rois_from_threshold(im);
+  REQUIRE(rois.size() == 2);
+  CHECK(rois[0].box == cv::Rect(110, 120, 70, 50));  // larger first
+  CHECK(rois[1].box == cv::Rect(20, 30, 60, 40));
+  CHECK(rois[0].area_px == Approx(3500).epsilon(0.01));  // the opening rounds the corners
+  const auto dark = vision::rois_from_threshold(im, 100, true, 1000);
+  REQUIRE(dark.size() == 1);  // the background
+  cv::Mat two(200, 200, CV_8UC1, cv::Scalar(20));
+  cv::circle(two, {70, 100}, 40, cv::Scalar(220), cv::FILLED);
+  cv::circle(two, {135, 100}, 40, cv::Scalar(220), cv::FILLED);  // touching discs
+  const cv::Mat labels = vision::watershed_labels(two, 0.7);
+  const auto regions = vision::rois_from_labels(labels, two, 500);
+  CHECK(regions.size() == 2);
+}
+
+TEST_CASE("depth of focus and inter-object depth (eq. 4.1, 4.2, 4.24)", "[unit][focus]") {
+  CHECK(vision::beam_semi_angle_rad(50, 10) == Approx(2.5e-3).epsilon(1e-5));
+  // 300x on 512 px: 0.7077 um pixels; aperture 70 um at 23.7 mm (thesis 4.3.1)
+  CHECK(vision::depth_of_focus_um(212.3 / 300, 70, 23.7) == Approx(0.70767 * 2 * 23700 / 70).epsilon(1e-4));
+  const auto d = vision::inter_object_depth(10.2, 7.1, 60, 80);
+  CHECK(d.z_io_um == Approx(3100));
+  CHECK(d.uncertainty_um == Approx(50));
+  CHECK_THROWS_AS(vision::depth_of_focus_um(0.5, 0, 10), std::invalid_argument);
+}
