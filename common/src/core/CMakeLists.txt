@@ -2,6 +2,7 @@ semservo_add_library(core
   SOURCES
     error.cpp
     frame_queue.cpp
+    focus_curve.cpp
   DEPS
     opencv_core
     spdlog::spdlog

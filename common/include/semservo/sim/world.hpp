@@ -1,0 +1,171 @@
+#pragma once
+/// The simulated SEM: one World object holding specimen, beam, scan, focus, drift, piezo stage,
+/// gripper/manipulator, clock, noise and fault plan, with ground truth for tests.
+#include <array>
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "semservo/core/error.hpp"
+#include "semservo/core/focus_curve.hpp"
+#include "semservo/core/frame.hpp"
+#include "semservo/sim/drift.hpp"
+#include "semservo/sim/piezo_stage.hpp"
+#include "semservo/sim/specimen.hpp"
+
+namespace semservo::sim {
+
+/// Scriptable faults ("unstable conditions", broken links and actuators).
+struct FaultPlan {
+  struct Freeze {
+    std::uint64_t from_frame = 0;  ///< 0-based index of the first repeated frame
+    std::uint64_t count = 1;       ///< how many frames repeat the previous image
+  };
+  /// Brightness/contrast change: a step (duration 0) or linear ramp of `delta` percent points.
+  struct Ramp {
+    std::string param;  ///< "brightness" or "contrast"
+    double start_s = 0, duration_s = 0, delta = 0;
+  };
+  struct Window {
+    double start_s = 0, end_s = 1e300;
+  };
+  std::vector<Freeze> freezes;
+  std::optional<std::uint64_t> drop_connection_after_frames;  ///< flag for the image server
+  std::vector<Ramp> ramps;
+  std::vector<Window> stage_noop;  ///< stage ignores voltage commands in these windows
+  std::vector<Vibration> vibrations;
+
+  /// Parses `[[freeze]]`, `drop_connection_after_frames`, `[[ramp]]`, `[[stage_noop]]`,
+  /// `[[vibration]]` tables (see docs/simulator.md). Errors name the key and value.
+  static core::Result<FaultPlan> from_toml_string(std::string_view text);
+  static core::Result<FaultPlan> from_toml_file(const std::string& path);
+};
+
+/// Everything that configures a World. Defaults: warmed-up tungsten SEM, virtual clock,
+/// thesis drift, gold on carbon at 10,000x.
+struct WorldConfig {
+  std::string specimen = "gold_on_carbon";
+  std::uint64_t seed = 1;
+  bool real_time = false;
+  std::string drift = "thesis";   ///< none | thesis | strong
+  std::string gun = "tungsten";   ///< tungsten | feg
+  double filament_on_s = 3600;    ///< seconds since filament switch-on when the world starts
+  double specimen_wd_mm = 10;     ///< pole piece -> stage reference surface at stage z = 0
+  double stage_rotation_deg = 2;  ///< stage axes relative to the scan axes
+  double collection_efficiency = 0.5;  ///< detected SE per emitted SE (x DQE)
+  double detector_noise = 0.02;   ///< Gaussian detector noise std (signal units) at 1 us dwell
+  bool shot_noise = true;
+  int bit_depth = 8;              ///< 8 or 16
+  double pixel_dead_ns = 0;       ///< t_d in eq. 2.2
+  double line_dead_ns = 440'000;  ///< t_ld in eq. 2.2 (3.1 fps at 512 x 512, 360 ns)
+  double lens_hysteresis_steps = 0.5;  ///< width of the objective-lens play, in focus steps
+  double rotation_ref_deg = 2;    ///< image rotation theta = ref * (sqrt(10 mm / WD) - 1)
+  double astig_x_um = 0, astig_y_um = 0;  ///< intrinsic astigmatism (focal split), um
+  double stigmator_um_per_pct = 1.0;      ///< focal split corrected per stigmator percent
+  double dark_defocus_um = 10;    ///< signal falls as 1/sqrt(1 + (blur / this)^2)
+  double focus_curve_z0_mm = 10;  ///< curvature of the focus curve (core::FocusCurve)
+  double gripper_height_mm = 3;   ///< gripper tip above the stage reference
+  double magnification = 0;       ///< initial magnification; 0 = the specimen preset's
+  double charging_tau_s = 20;     ///< insulator charging time constant under the beam
+  PiezoStageConfig stage;
+  FaultPlan faults;
+
+  /// Keys mirror the field names; `[stage]` and `[faults]` sub-tables, or `fault_plan = "path"`.
+  static core::Result<WorldConfig> from_toml_string(std::string_view text);
+  static core::Result<WorldConfig> from_toml_file(const std::string& path);
+  /// Checks names and ranges; the error names the field, the value and what is allowed.
+  core::Status validate() const;
+};
+
+/// Ground truth at the time of the query. Only tests and tools may act on it.
+struct Truth {
+  double time_s = 0;
+  double best_focus_step = 0;     ///< focus step that focuses the field centre
+  double wd_mm = 0;               ///< true pole piece -> surface distance at the field centre
+  double focal_plane_wd_mm = 0;   ///< electronic WD in force (after lens hysteresis)
+  double height_um = 0;           ///< surface height at the field centre above the stage ref.
+  std::array<double, 3> stage_um{};
+  std::array<double, 3> stage_voltage_v{};
+  std::array<double, 2> drift_nm{};
+  std::array<double, 2> drift_px{};  ///< drift in image pixels (scan axes)
+  double pixel_size_nm = 0;
+  double snr_db = 0;              ///< true SNR of the last frame (clean signal / added noise)
+  double image_rotation_deg = 0;  ///< scan rotation + lens rotation
+  double stage_rotation_deg = 0;
+  double probe_diameter_nm = 0;   ///< in-focus probe (FWHM)
+  double beam_current_pa = 0;     ///< after filament evolution
+  double depth_of_focus_um = 0;   ///< eq. 4.2 with delta = pixel size
+  double semi_angle_mrad = 0;
+  std::array<double, 3> gripper_um{};
+  double gripper_opening_um = 0;
+  std::uint64_t frames = 0;
+};
+
+/// The simulated microscope. Thread safety: every public member locks one internal mutex, so
+/// devices, the scan controller and truth queries may run on different threads; acquire()
+/// renders outside the lock, re-locking briefly per block of scan lines.
+class World {
+ public:
+  explicit World(WorldConfig cfg);  ///< throws std::invalid_argument on an invalid config
+  static core::Result<std::shared_ptr<World>> create(WorldConfig cfg);
+  ~World();
+  World(const World&) = delete;
+  World& operator=(const World&) = delete;
+
+  // --- SEM parameters (names and ranges: hw::scan_param_specs(), plus "bit_depth") ---
+  core::Result<double> get_param(std::string_view name) const;
+  /// Validates against the spec and cross-parameter limits; refused values change nothing.
+  core::Status set_param(std::string_view name, double value);
+  std::uint64_t settings_generation() const;
+  std::uint64_t next_sequence() const;
+
+  /// Scans one frame (thesis eq. 2.2 sets its duration) and advances the clock (or sleeps in
+  /// real-time mode until the scan would end).
+  core::Result<core::FramePtr> acquire();
+
+  // --- device-facing API (fake serial devices) ---
+  void set_stage_voltage_v(int axis, double v);  ///< axis 0,1,2 = x,y,z; clamped to -20..130 V
+  double stage_voltage_v(int axis) const;
+  void move_manipulator_steps(int axis, long steps);
+  void set_gripper_voltage_v(double v);  ///< 0..150 V closes the jaws from 30 um to 0
+  double gripper_force_sensor_v() const;
+
+  // --- time ---
+  std::int64_t now_ns() const;
+  /// Moves the clock forward (virtual mode) or offsets it (real-time mode): fast-forward for
+  /// filament warm-up, drift and creep.
+  void advance_time_s(double s);
+  bool real_time() const { return cfg_.real_time; }
+
+  // --- faults ---
+  bool connection_should_drop() const;  ///< true once the fault plan's frame count is reached
+
+  // --- truth (tests and tools only) ---
+  Truth truth() const;
+  std::string truth_json() const;
+  /// True top-surface height (um) under every pixel of the current scan geometry (CV_32F).
+  cv::Mat true_height_map_um() const;
+  /// Focus step that focuses the mean surface height inside roi (pixels of the scan area).
+  double best_focus_step_for_region(const cv::Rect& roi) const;
+  /// Stage displacement (um) in stage axes at the current time.
+  std::array<double, 3> true_stage_um() const;
+  const core::FocusCurve& focus_curve() const { return curve_; }
+  const WorldConfig& config() const { return cfg_; }
+  /// Current bias of the fault plan's brightness/contrast ramps (percent points).
+  double fault_brightness_delta() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+  WorldConfig cfg_;
+  core::FocusCurve curve_;
+  mutable std::mutex mu_;
+};
+
+}  // namespace semservo::sim

@@ -1,0 +1,271 @@
+#include <cstdint>
+#include <fstream>
+#include <set>
+#include <sstream>
+
+#include <fmt/format.h>
+#include <toml++/toml.h>
+
+#include "semservo/sim/world.hpp"
+
+namespace semservo::sim {
+namespace {
+
+using core::Errc;
+using core::Error;
+
+Error bad(const std::string& what) { return Error(Errc::invalid_argument, what); }
+
+core::Result<std::string> read_file(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) return Error(Errc::not_found, fmt::format("cannot open '{}'", path));
+  std::stringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+// Reads `key` from `t` into `out` if present; wrong types are errors naming the key.
+template <class T>
+core::Status get(const toml::table& t, const char* key, T& out, const std::string& ctx) {
+  const toml::node* n = t.get(key);
+  if (!n) return {};
+  if constexpr (std::is_same_v<T, bool>) {
+    if (auto v = n->value<bool>()) { out = *v; return {}; }
+  } else if constexpr (std::is_same_v<T, std::string>) {
+    if (auto v = n->value<std::string>()) { out = *v; return {}; }
+  } else if constexpr (std::is_integral_v<T>) {
+    if (auto v = n->value<std::int64_t>()) {
+      if (*v < 0 && std::is_unsigned_v<T>) return bad(fmt::format("{}{}: value {} must not be negative", ctx, key, *v));
+      out = static_cast<T>(*v);
+      return {};
+    }
+  } else {
+    if (auto v = n->value<double>()) { out = *v; return {}; }
+  }
+  return bad(fmt::format("{}{}: value has the wrong type", ctx, key));
+}
+
+core::Status check_keys(const toml::table& t, const std::set<std::string>& allowed, const std::string& ctx) {
+  for (const auto& [k, v] : t) {
+    if (!allowed.count(std::string(k.str())))
+      return bad(fmt::format("{}unknown key '{}'", ctx, k.str()));
+  }
+  return {};
+}
+
+#define SEMSERVO_TRY(expr) \
+  if (auto st_ = (expr)) return st_
+
+core::Status parse_faults(const toml::table& t, FaultPlan& f, const std::string& ctx) {
+  SEMSERVO_TRY(check_keys(t, {"drop_connection_after_frames", "freeze", "ramp", "stage_noop", "vibration"}, ctx));
+  if (t.get("drop_connection_after_frames")) {
+    std::uint64_t n = 0;
+    SEMSERVO_TRY(get(t, "drop_connection_after_frames", n, ctx));
+    f.drop_connection_after_frames = n;
+  }
+  auto each = [&](const char* key, auto&& fn) -> core::Status {
+    const toml::node* n = t.get(key);
+    if (!n) return {};
+    const toml::array* arr = n->as_array();
+    if (!arr) return bad(fmt::format("{}{}: expected an array of tables ([[{}]])", ctx, key, key));
+    for (const auto& e : *arr) {
+      const toml::table* et = e.as_table();
+      if (!et) return bad(fmt::format("{}{}: expected tables", ctx, key));
+      SEMSERVO_TRY(fn(*et, ctx + key + "."));
+    }
+    return {};
+  };
+  SEMSERVO_TRY(each("freeze", [&](const toml::table& e, const std::string& c) -> core::Status {
+    SEMSERVO_TRY(check_keys(e, {"from_frame", "count"}, c));
+    FaultPlan::Freeze fr;
+    SEMSERVO_TRY(get(e, "from_frame", fr.from_frame, c));
+    SEMSERVO_TRY(get(e, "count", fr.count, c));
+    f.freezes.push_back(fr);
+    return {};
+  }));
+  SEMSERVO_TRY(each("ramp", [&](const toml::table& e, const std::string& c) -> core::Status {
+    SEMSERVO_TRY(check_keys(e, {"param", "start_s", "duration_s", "delta"}, c));
+    FaultPlan::Ramp r;
+    SEMSERVO_TRY(get(e, "param", r.param, c));
+    SEMSERVO_TRY(get(e, "start_s", r.start_s, c));
+    SEMSERVO_TRY(get(e, "duration_s", r.duration_s, c));
+    SEMSERVO_TRY(get(e, "delta", r.delta, c));
+    if (r.param != "brightness" && r.param != "contrast")
+      return bad(fmt::format("{}param: value '{}' is not one of brightness, contrast", c, r.param));
+    if (r.duration_s < 0) return bad(fmt::format("{}duration_s: value {} must be >= 0", c, r.duration_s));
+    f.ramps.push_back(r);
+    return {};
+  }));
+  SEMSERVO_TRY(each("stage_noop", [&](const toml::table& e, const std::string& c) -> core::Status {
+    SEMSERVO_TRY(check_keys(e, {"start_s", "end_s"}, c));
+    FaultPlan::Window w;
+    SEMSERVO_TRY(get(e, "start_s", w.start_s, c));
+    SEMSERVO_TRY(get(e, "end_s", w.end_s, c));
+    if (w.end_s < w.start_s) return bad(fmt::format("{}end_s: value {} is before start_s {}", c, w.end_s, w.start_s));
+    f.stage_noop.push_back(w);
+    return {};
+  }));
+  SEMSERVO_TRY(each("vibration", [&](const toml::table& e, const std::string& c) -> core::Status {
+    SEMSERVO_TRY(check_keys(e, {"start_s", "duration_s", "amplitude_nm", "frequency_hz"}, c));
+    Vibration v;
+    SEMSERVO_TRY(get(e, "start_s", v.start_s, c));
+    SEMSERVO_TRY(get(e, "duration_s", v.duration_s, c));
+    SEMSERVO_TRY(get(e, "amplitude_nm", v.amplitude_nm, c));
+    SEMSERVO_TRY(get(e, "frequency_hz", v.frequency_hz, c));
+    if (v.frequency_hz <= 0) return bad(fmt::format("{}frequency_hz: value {} must be > 0", c, v.frequency_hz));
+    f.vibrations.push_back(v);
+    return {};
+  }));
+  return {};
+}
+
+}  // namespace
+
+core::Result<FaultPlan> FaultPlan::from_toml_string(std::string_view text) {
+  toml::table t;
+  try {
+    t = toml::parse(text);
+  } catch (const toml::parse_error& e) {
+    return bad(fmt::format("fault plan: TOML error at line {}: {}", e.source().begin.line, e.description()));
+  }
+  FaultPlan f;
+  if (auto st = parse_faults(t, f, "fault plan: ")) return st;
+  return f;
+}
+
+core::Result<FaultPlan> FaultPlan::from_toml_file(const std::string& path) {
+  auto text = read_file(path);
+  if (!text) return text.error();
+  auto r = from_toml_string(*text);
+  if (!r) return Error(r.error().code, path + ": " + r.error().message());
+  return r;
+}
+
+core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
+  toml::table doc;
+  try {
+    doc = toml::parse(text);
+  } catch (const toml::parse_error& e) {
+    return bad(fmt::format("sim config: TOML error at line {}: {}", e.source().begin.line, e.description()));
+  }
+  // Either a whole file of sim keys or a [sim] table inside a larger server config.
+  const toml::table* tp = &doc;
+  if (const toml::node* n = doc.get("sim"); n && n->as_table()) tp = n->as_table();
+  const toml::table& t = *tp;
+  const std::string ctx = "sim config: ";
+  WorldConfig c;
+  SEMSERVO_TRY(check_keys(t, {"specimen", "seed", "real_time", "drift", "gun", "filament_on_s", "specimen_wd_mm",
+                              "stage_rotation_deg", "collection_efficiency", "detector_noise", "shot_noise",
+                              "bit_depth", "pixel_dead_ns", "line_dead_ns", "lens_hysteresis_steps",
+                              "rotation_ref_deg", "astig_x_um", "astig_y_um", "stigmator_um_per_pct",
+                              "dark_defocus_um", "focus_curve_z0_mm", "gripper_height_mm", "magnification",
+                              "charging_tau_s", "stage", "faults", "fault_plan"},
+                         ctx));
+  SEMSERVO_TRY(get(t, "specimen", c.specimen, ctx));
+  SEMSERVO_TRY(get(t, "seed", c.seed, ctx));
+  SEMSERVO_TRY(get(t, "real_time", c.real_time, ctx));
+  SEMSERVO_TRY(get(t, "drift", c.drift, ctx));
+  SEMSERVO_TRY(get(t, "gun", c.gun, ctx));
+  SEMSERVO_TRY(get(t, "filament_on_s", c.filament_on_s, ctx));
+  SEMSERVO_TRY(get(t, "specimen_wd_mm", c.specimen_wd_mm, ctx));
+  SEMSERVO_TRY(get(t, "stage_rotation_deg", c.stage_rotation_deg, ctx));
+  SEMSERVO_TRY(get(t, "collection_efficiency", c.collection_efficiency, ctx));
+  SEMSERVO_TRY(get(t, "detector_noise", c.detector_noise, ctx));
+  SEMSERVO_TRY(get(t, "shot_noise", c.shot_noise, ctx));
+  SEMSERVO_TRY(get(t, "bit_depth", c.bit_depth, ctx));
+  SEMSERVO_TRY(get(t, "pixel_dead_ns", c.pixel_dead_ns, ctx));
+  SEMSERVO_TRY(get(t, "line_dead_ns", c.line_dead_ns, ctx));
+  SEMSERVO_TRY(get(t, "lens_hysteresis_steps", c.lens_hysteresis_steps, ctx));
+  SEMSERVO_TRY(get(t, "rotation_ref_deg", c.rotation_ref_deg, ctx));
+  SEMSERVO_TRY(get(t, "astig_x_um", c.astig_x_um, ctx));
+  SEMSERVO_TRY(get(t, "astig_y_um", c.astig_y_um, ctx));
+  SEMSERVO_TRY(get(t, "stigmator_um_per_pct", c.stigmator_um_per_pct, ctx));
+  SEMSERVO_TRY(get(t, "dark_defocus_um", c.dark_defocus_um, ctx));
+  SEMSERVO_TRY(get(t, "focus_curve_z0_mm", c.focus_curve_z0_mm, ctx));
+  SEMSERVO_TRY(get(t, "gripper_height_mm", c.gripper_height_mm, ctx));
+  SEMSERVO_TRY(get(t, "magnification", c.magnification, ctx));
+  SEMSERVO_TRY(get(t, "charging_tau_s", c.charging_tau_s, ctx));
+  if (const toml::node* n = t.get("stage")) {
+    const toml::table* st = n->as_table();
+    if (!st) return bad(ctx + "stage: expected a table");
+    const std::string sc = ctx + "stage.";
+    SEMSERVO_TRY(check_keys(*st, {"travel_um", "loop_width", "skew", "creep_gamma", "settle_ms", "initial_v"}, sc));
+    SEMSERVO_TRY(get(*st, "travel_um", c.stage.travel_um, sc));
+    SEMSERVO_TRY(get(*st, "creep_gamma", c.stage.creep_gamma, sc));
+    SEMSERVO_TRY(get(*st, "settle_ms", c.stage.settle_ms, sc));
+    SEMSERVO_TRY(get(*st, "initial_v", c.stage.initial_v, sc));
+    for (const char* key : {"loop_width", "skew"}) {
+      const toml::node* an = st->get(key);
+      if (!an) continue;
+      const toml::array* a = an->as_array();
+      if (!a || a->size() != 3) return bad(fmt::format("{}{}: expected an array of 3 numbers", sc, key));
+      auto& dst = std::string(key) == "skew" ? c.stage.skew : c.stage.loop_width;
+      for (std::size_t i = 0; i < 3; ++i) {
+        auto v = (*a)[i].value<double>();
+        if (!v) return bad(fmt::format("{}{}[{}]: expected a number", sc, key, i));
+        dst[i] = *v;
+      }
+    }
+  }
+  if (const toml::node* n = t.get("faults")) {
+    const toml::table* ft = n->as_table();
+    if (!ft) return bad(ctx + "faults: expected a table");
+    SEMSERVO_TRY(parse_faults(*ft, c.faults, ctx + "faults."));
+  }
+  if (t.get("fault_plan")) {
+    std::string path;
+    SEMSERVO_TRY(get(t, "fault_plan", path, ctx));
+    auto f = FaultPlan::from_toml_file(path);
+    if (!f) return f.error();
+    c.faults = *f;
+  }
+  if (auto st = c.validate()) return st;
+  return c;
+}
+
+core::Result<WorldConfig> WorldConfig::from_toml_file(const std::string& path) {
+  auto text = read_file(path);
+  if (!text) return text.error();
+  auto r = from_toml_string(*text);
+  if (!r) return Error(r.error().code, path + ": " + r.error().message());
+  return r;
+}
+
+core::Status WorldConfig::validate() const {
+  try {
+    (void)specimen_from_name(specimen);
+    (void)DriftConfig::preset(drift);
+  } catch (const std::exception& e) {
+    return bad(e.what());
+  }
+  if (gun != "tungsten" && gun != "feg") return bad(fmt::format("gun: value '{}' is not one of tungsten, feg", gun));
+  if (bit_depth != 8 && bit_depth != 16) return bad(fmt::format("bit_depth: value {} is not one of 8, 16", bit_depth));
+  auto range = [](const char* name, double v, double lo, double hi) -> core::Status {
+    if (!(v >= lo && v <= hi)) return Error(Errc::out_of_range, fmt::format("{}: value {} is outside [{}, {}]", name, v, lo, hi));
+    return {};
+  };
+  SEMSERVO_TRY(range("specimen_wd_mm", specimen_wd_mm, 1, 50));
+  SEMSERVO_TRY(range("stage_rotation_deg", stage_rotation_deg, -45, 45));
+  SEMSERVO_TRY(range("collection_efficiency", collection_efficiency, 1e-4, 1));
+  SEMSERVO_TRY(range("detector_noise", detector_noise, 0, 10));
+  SEMSERVO_TRY(range("pixel_dead_ns", pixel_dead_ns, 0, 1e6));
+  SEMSERVO_TRY(range("line_dead_ns", line_dead_ns, 0, 1e9));
+  SEMSERVO_TRY(range("lens_hysteresis_steps", lens_hysteresis_steps, 0, 50));
+  SEMSERVO_TRY(range("focus_curve_z0_mm", focus_curve_z0_mm, 0.01, 1000));
+  SEMSERVO_TRY(range("dark_defocus_um", dark_defocus_um, 1e-3, 1e6));
+  SEMSERVO_TRY(range("gripper_height_mm", gripper_height_mm, 0, 40));
+  SEMSERVO_TRY(range("charging_tau_s", charging_tau_s, 1e-3, 1e6));
+  SEMSERVO_TRY(range("stigmator_um_per_pct", stigmator_um_per_pct, 0, 1e3));
+  if (magnification != 0) SEMSERVO_TRY(range("magnification", magnification, 10, 1e6));
+  SEMSERVO_TRY(range("stage.travel_um", stage.travel_um, 1, 1e4));
+  SEMSERVO_TRY(range("stage.creep_gamma", stage.creep_gamma, 0, 0.1));
+  SEMSERVO_TRY(range("stage.settle_ms", stage.settle_ms, 0, 1e4));
+  SEMSERVO_TRY(range("stage.initial_v", stage.initial_v, stage.u_min_v, stage.u_max_v));
+  for (int i = 0; i < 3; ++i) {
+    SEMSERVO_TRY(range("stage.loop_width", stage.loop_width[i], 0.005, 0.4));
+    SEMSERVO_TRY(range("stage.skew", stage.skew[i], -0.5, 0.5));
+  }
+  return {};
+}
+
+}  // namespace semservo::sim
