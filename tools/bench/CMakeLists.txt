@@ -1,4 +1,5 @@
 find_package(benchmark REQUIRED)
 # One benchmark program per area; scripts/bench runs them all and writes docs/performance.md.
 semservo_add_benchmark(bench_quality SOURCES bench_quality.cpp DEPS semservo::vision)
+semservo_add_benchmark(bench_registration SOURCES bench_registration.cpp DEPS semservo::vision)
 semservo_add_benchmark(bench_focus SOURCES bench_focus.cpp DEPS semservo::control semservo::vision)

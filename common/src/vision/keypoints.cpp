@@ -27,7 +27,7 @@ cv::Mat to_normalised_u8(const cv::Mat& image, cv::Rect roi) {
 
 KeypointEngine::KeypointEngine(RegistrationMethod method, KeypointOptions options,
                                PhaseCorrelationOptions phase)
-    : method_(method), options_(std::move(options)), refiner_(phase) {
+    : method_(method), options_(std::move(options)), phase_(phase), refiner_(phase) {
   if (options_.model != "homography" && options_.model != "affine" && options_.model != "similarity")
     throw std::invalid_argument("keypoints: model must be homography, affine or similarity (got '" +
                                 options_.model + "')");
@@ -79,6 +79,21 @@ void KeypointEngine::detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, c
 void KeypointEngine::set_reference(const cv::Mat& reference, cv::Rect roi) {
   roi_ = checked_roi(reference, roi, "reference");
   detect(to_normalised_u8(reference, roi_), ref_kps_, ref_desc_);
+  // Refinement blocks: a 3x3 grid over the ROI, each with its reference spectrum cached.
+  blocks_.clear();
+  block_rects_.clear();
+  const int bw = roi_.width / 3, bh = roi_.height / 3;
+  if (options_.refine && bw >= 32 && bh >= 32) {
+    PhaseCorrelationOptions bo = phase_;
+    bo.min_peak_significance = std::min(bo.min_peak_significance, 6.0);
+    for (int j = 0; j < 3; ++j)
+      for (int i = 0; i < 3; ++i) {
+        const cv::Rect b(roi_.x + i * bw, roi_.y + j * bh, bw, bh);
+        blocks_.emplace_back(bo);
+        blocks_.back().set_reference(reference, b);
+        block_rects_.push_back(b);
+      }
+  }
   refiner_.set_reference(reference, roi_);
   have_ref_ = true;
 }
@@ -154,21 +169,47 @@ Registration KeypointEngine::estimate(const cv::Mat& current) {
   const cv::Matx33d T(1, 0, r.x, 0, 1, r.y, 0, 0, 1);
   cv::Matx33d H = T * H_roi * T.inv();
 
-  if (options_.refine) {
-    // Inverse mapping (eq. 3.21) brings the current image onto the reference grid; the residual
-    // translation there is measured by phase correlation: H <- H * T(residual).
-    cv::Mat corrected;
-    cv::warpPerspective(current, corrected, cv::Mat(H), current.size(),
-                        cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
-    const Registration residual = refiner_.estimate(corrected);
-    if (residual.ok && std::hypot(residual.dx_px, residual.dy_px) < 3 * options_.ransac_threshold_px + 1) {
-      H = H * residual.H;
-    }
-  }
+  if (options_.refine) H = refine(current, H);
   out.ok = true;
   out.H = H;
   decompose_homography(out, cv::Point2d(r.x + (r.width - 1) / 2.0, r.y + (r.height - 1) / 2.0));
   return finish(out);
+}
+
+cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H) {
+  // Inverse mapping (eq. 3.21) brings the current image onto the reference grid. The residual
+  // motion R there (corrected(R p) = reference(p)) is measured by sub-pixel phase correlation in
+  // a 3x3 grid of blocks and fitted as a similarity, so that the keypoints' rotation error is
+  // removed too; then H <- H * R. Without enough blocks, the whole-ROI translation is used.
+  cv::Mat corrected;
+  cv::warpPerspective(current, corrected, cv::Mat(H), current.size(),
+                      cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+  const double max_residual_px = 3 * options_.ransac_threshold_px + 1;
+  std::vector<cv::Point2f> src, dst;
+  for (size_t i = 0; i < blocks_.size(); ++i) {
+    const Registration b = blocks_[i].estimate(corrected);
+    if (!b.ok || std::hypot(b.dx_px, b.dy_px) > max_residual_px) continue;
+    const cv::Rect& r = block_rects_[i];
+    const cv::Point2f c(static_cast<float>(r.x + (r.width - 1) / 2.0), static_cast<float>(r.y + (r.height - 1) / 2.0));
+    src.push_back(c);
+    dst.push_back(c + cv::Point2f(static_cast<float>(b.dx_px), static_cast<float>(b.dy_px)));
+  }
+  if (src.size() >= 5) {
+    std::vector<unsigned char> mask;
+    const cv::Mat R = cv::estimateAffinePartial2D(src, dst, mask, cv::RANSAC, 0.25, 500, 0.99, 20);
+    int n = 0;
+    for (unsigned char v : mask) n += v ? 1 : 0;
+    if (!R.empty() && n >= 5) {
+      cv::Mat Rd;
+      R.convertTo(Rd, CV_64F);
+      const cv::Matx33d R3(Rd.at<double>(0, 0), Rd.at<double>(0, 1), Rd.at<double>(0, 2), Rd.at<double>(1, 0),
+                           Rd.at<double>(1, 1), Rd.at<double>(1, 2), 0, 0, 1);
+      return H * R3;
+    }
+  }
+  const Registration residual = refiner_.estimate(corrected);
+  if (residual.ok && std::hypot(residual.dx_px, residual.dy_px) < max_residual_px) return H * residual.H;
+  return H;
 }
 
 }  // namespace semservo::vision::detail

@@ -17,12 +17,16 @@ class KeypointEngine {
 
  private:
   void detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, cv::Mat& desc);
+  cv::Matx33d refine(const cv::Mat& current, const cv::Matx33d& H);
   RegistrationMethod method_;
   KeypointOptions options_;
   cv::Ptr<cv::Feature2D> detector_, extractor_;
   cv::Ptr<cv::DescriptorMatcher> matcher_;
   int norm_ = cv::NORM_HAMMING;
+  PhaseCorrelationOptions phase_;
   PhaseCorrelator refiner_;
+  std::vector<PhaseCorrelator> blocks_;
+  std::vector<cv::Rect> block_rects_;
   cv::Rect roi_;
   std::vector<cv::KeyPoint> ref_kps_;
   cv::Mat ref_desc_;

@@ -109,8 +109,8 @@ struct KeypointOptions {
   /// freedom of a full homography absorb keypoint noise (0.2 deg, 0.5% scale errors measured on
   /// Artimagen), which the translation refinement cannot remove. H is 3x3 in every case.
   std::string model = "similarity";
-  /// Sub-pixel refinement: warp current back with H (eq. 3.21) and phase-correlate the residual
-  /// translation against the reference, H <- H * T(residual).
+  /// Sub-pixel refinement: warp current back with H (eq. 3.21), measure the residual motion by
+  /// phase correlation in a 3x3 grid of blocks, fit it as a similarity R, H <- H * R.
   bool refine = true;
 };
 

@@ -1,0 +1,372 @@
+// Registration accuracy against ground truth: sign convention, sub-pixel translation, rotation,
+// refusal on noise, ROI use, consensus, engine reuse.
+#include <catch2/catch.hpp>
+
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <thread>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "semservo/vision/registration.hpp"
+#include "synthetic_sem.hpp"
+
+using namespace semservo::vision;
+using semservo::testing::make_drift_sequence;
+
+namespace {
+
+RegistrationOptions with(RegistrationMethod m) {
+  RegistrationOptions o;
+  o.method = m;
+  return o;
+}
+
+double rms_error(const semservo::testing::DriftSequence& s, RegistrationMethod m, int* refused = nullptr) {
+  Registrar reg(with(m));
+  reg.set_reference(s.frames[0]);
+  double se = 0;
+  int n = 0;
+  for (size_t k = 1; k < s.frames.size(); ++k) {
+    const Registration r = reg.register_frame(s.frames[k]);
+    if (!r.ok) {
+      if (refused) ++*refused;
+      se += 100;  // a refusal on a good frame counts as a 10 px error
+      ++n;
+      continue;
+    }
+    se += std::pow(r.dx_px - s.truth[k].x, 2) + std::pow(r.dy_px - s.truth[k].y, 2);
+    ++n;
+  }
+  return std::sqrt(se / n);
+}
+
+std::filesystem::path artimagen_dir() {
+  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
+  const std::filesystem::path root = src ? src : ".";
+  return root / ".." / "shared" / "artimagen-dev";
+}
+
+std::vector<std::vector<std::string>> read_csv(const std::filesystem::path& p) {
+  std::ifstream in(p);
+  std::vector<std::vector<std::string>> rows;
+  std::string line;
+  std::getline(in, line);
+  while (std::getline(in, line)) {
+    std::vector<std::string> cells;
+    std::stringstream ss(line);
+    std::string c;
+    while (std::getline(ss, c, ',')) cells.push_back(c);
+    rows.push_back(cells);
+  }
+  return rows;
+}
+
+cv::Mat integer_shift(const cv::Mat& img, int dx, int dy) {
+  const cv::Mat A = (cv::Mat_<double>(2, 3) << 1, 0, dx, 0, 1, dy);
+  cv::Mat out;
+  cv::warpAffine(img, out, A, img.size(), cv::INTER_NEAREST, cv::BORDER_REFLECT);
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("method names round-trip and bad names are rejected", "[unit]") {
+  for (const auto& n : registration_method_names())
+    CHECK(registration_method_name(parse_registration_method(n)) == n);
+  CHECK_THROWS_WITH(parse_registration_method("fourier"), Catch::Contains("fourier"));
+}
+
+TEST_CASE("sign convention: current(x, y) = reference(x - dx, y - dy) for every method", "[unit]") {
+  std::mt19937 rng(7);
+  const cv::Mat clean = semservo::testing::render_gold_on_carbon(256, 11);
+  cv::Mat ref;
+  clean.convertTo(ref, CV_8U, 255.0);
+  // Content moves 5 px right and 3 px up.
+  const cv::Mat cur = integer_shift(ref, 5, -3);
+  REQUIRE(cur.at<uchar>(100, 105) == ref.at<uchar>(103, 100));  // at<>(y, x)
+  for (auto m : {RegistrationMethod::Phase, RegistrationMethod::LogPolar, RegistrationMethod::Orb,
+                 RegistrationMethod::Akaze, RegistrationMethod::Sift, RegistrationMethod::FastBrief,
+                 RegistrationMethod::Consensus}) {
+    INFO(registration_method_name(m));
+    const Registration r = register_images(ref, cur, with(m));
+    REQUIRE(r.ok);
+    CHECK(r.dx_px == Approx(5).margin(0.05));
+    CHECK(r.dy_px == Approx(-3).margin(0.05));
+    CHECK(r.H(0, 2) == Approx(5).margin(0.1));  // H maps reference px to current px
+    CHECK(r.H(1, 2) == Approx(-3).margin(0.1));
+    CHECK(r.rotation_deg == Approx(0).margin(0.05));
+    CHECK(r.scale == Approx(1).margin(0.002));
+  }
+}
+
+TEST_CASE("rotation sign: positive is counter-clockwise on screen, H maps reference to current", "[unit]") {
+  const cv::Mat render = semservo::testing::render_gold_on_carbon(400, 21);
+  cv::Matx23d truth;
+  const cv::Mat cur_f = semservo::testing::rotate_translate_crop(render, 256, 3.0, 0, 0, &truth);
+  const cv::Mat ref_f = semservo::testing::crop_centre(render, 256);
+  cv::Mat ref, cur;
+  ref_f.convertTo(ref, CV_8U, 255.0);
+  cur_f.convertTo(cur, CV_8U, 255.0);
+  // getRotationMatrix2D(+3 deg): H(0,1) = +sin(3 deg), a point right of centre moves up on screen.
+  REQUIRE(truth(0, 1) > 0);
+  for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Sift}) {
+    INFO(registration_method_name(m));
+    const Registration r = register_images(ref, cur, with(m));
+    REQUIRE(r.ok);
+    CHECK(r.rotation_deg == Approx(3.0).margin(0.05));
+    CHECK(r.H(0, 1) == Approx(truth(0, 1)).margin(0.002));
+    CHECK(r.H(1, 0) == Approx(truth(1, 0)).margin(0.002));
+  }
+}
+
+TEST_CASE("phase correlation: sub-pixel RMS <= 0.05 px at 15-20 dB with 15% brightness/contrast changes",
+          "[unit]") {
+  const auto s = make_drift_sequence(512, 11, 12.0, 15.0, 20.0, 1234);
+  int refused = 0;
+  const double rms = rms_error(s, RegistrationMethod::Phase, &refused);
+  INFO("RMS " << rms << " px");
+  CHECK(refused == 0);
+  CHECK(rms <= 0.05);
+}
+
+TEST_CASE("phase correlation on a 256 px sequence at 15 dB", "[unit]") {
+  const auto s = make_drift_sequence(256, 11, 6.0, 15.0, 15.0, 99);
+  const double rms = rms_error(s, RegistrationMethod::Phase);
+  INFO("RMS " << rms << " px");
+  CHECK(rms <= 0.05);
+}
+
+TEST_CASE("keypoint registration: RMS <= 0.2 px at 15-20 dB for ORB, AKAZE, SIFT, FAST+BRIEF",
+          "[unit]") {
+  const auto s = make_drift_sequence(512, 6, 12.0, 15.0, 20.0, 4321);
+  for (auto m : {RegistrationMethod::Orb, RegistrationMethod::Akaze, RegistrationMethod::Sift,
+                 RegistrationMethod::FastBrief}) {
+    int refused = 0;
+    const double rms = rms_error(s, m, &refused);
+    INFO(registration_method_name(m) << " RMS " << rms << " px");
+    CHECK(refused == 0);
+    CHECK(rms <= 0.2);
+  }
+}
+
+TEST_CASE("keypoints with the thesis' full homography and translation refinement stay within 0.2 px",
+          "[unit]") {
+  const auto s = make_drift_sequence(512, 6, 12.0, 15.0, 20.0, 555);
+  RegistrationOptions o = with(RegistrationMethod::Orb);
+  o.keypoints.model = "homography";
+  Registrar reg(o);
+  reg.set_reference(s.frames[0]);
+  double se = 0;
+  for (size_t k = 1; k < s.frames.size(); ++k) {
+    const Registration r = reg.register_frame(s.frames[k]);
+    REQUIRE(r.ok);
+    se += std::pow(r.dx_px - s.truth[k].x, 2) + std::pow(r.dy_px - s.truth[k].y, 2);
+  }
+  const double rms = std::sqrt(se / (s.frames.size() - 1));
+  INFO("RMS " << rms);
+  CHECK(rms <= 0.2);
+}
+
+TEST_CASE("rotation up to 5 deg at 15-20 dB: log-polar and keypoints within 0.05 deg", "[unit]") {
+  std::mt19937 rng(77);
+  std::uniform_real_distribution<double> t(-8, 8);
+  const double angles[] = {-5.0, -2.2, 0.7, 3.3, 5.0};
+  int i = 0;
+  for (double a : angles) {
+    const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 300 + i++);
+    cv::Matx23d truth;
+    const double tx = t(rng), ty = t(rng);
+    const cv::Mat cur_f = semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, &truth);
+    const cv::Mat ref_f = semservo::testing::crop_centre(render, 512);
+    const cv::Mat ref = semservo::testing::degrade(ref_f, 18, 1.0, 1.0, rng);
+    const cv::Mat cur = semservo::testing::degrade(cur_f, 16, 1.12, 0.88, rng);
+    for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Sift}) {
+      INFO(registration_method_name(m) << " angle " << a);
+      const Registration r = register_images(ref, cur, with(m));
+      REQUIRE(r.ok);
+      CHECK(std::abs(r.rotation_deg - a) <= 0.05);
+      CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= 0.2);
+      if (m == RegistrationMethod::LogPolar) CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= 0.05);
+    }
+  }
+}
+
+TEST_CASE("pure noise is refused, real 10 dB frames are accepted", "[unit]") {
+  std::mt19937 rng(5);
+  const cv::Mat clean = semservo::testing::render_gold_on_carbon(512, 42);
+  const cv::Mat ref = semservo::testing::degrade(clean, 18, 1, 1, rng);
+  double max_noise_significance = 0, min_real_significance = 1e9;
+  for (int trial = 0; trial < 6; ++trial) {
+    cv::Mat noise(512, 512, CV_8U);
+    cv::randn(noise, 128, 30);
+    if (trial % 2) cv::GaussianBlur(noise, noise, cv::Size(0, 0), 1.0);  // band-limited noise too
+    const Registration r = register_images(ref, noise, with(RegistrationMethod::Phase));
+    CHECK_FALSE(r.ok);
+    CHECK_THAT(r.reason, Catch::Contains("significan"));
+    max_noise_significance = std::max(max_noise_significance, r.confidence);
+    const cv::Mat shifted = semservo::testing::fourier_shift(clean, 3.3 + trial, -2.7);
+    const cv::Mat real10 = semservo::testing::degrade(shifted, 10, 1.1, 0.9, rng);
+    const Registration g = register_images(ref, real10, with(RegistrationMethod::Phase));
+    CHECK(g.ok);
+    CHECK(g.dx_px == Approx(3.3 + trial).margin(0.1));
+    min_real_significance = std::min(min_real_significance, g.confidence);
+  }
+  INFO("noise significance max " << max_noise_significance << ", 10 dB min " << min_real_significance);
+  CHECK(max_noise_significance < PhaseCorrelationOptions{}.min_peak_significance);
+  CHECK(min_real_significance > PhaseCorrelationOptions{}.min_peak_significance);
+  cv::Mat noise(512, 512, CV_8U);
+  cv::randn(noise, 128, 30);
+  for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Consensus}) {
+    INFO(registration_method_name(m));
+    const Registration r = register_images(ref, noise, with(m));
+    CHECK_FALSE(r.ok);
+    CHECK_FALSE(r.reason.empty());
+    CHECK(r.dx_px == 0);
+  }
+  // A constant frame (blanked beam) is refused, not divided by zero.
+  const Registration c = register_images(ref, cv::Mat(512, 512, CV_8U, cv::Scalar(90)), with(RegistrationMethod::Phase));
+  CHECK_FALSE(c.ok);
+  CHECK_THAT(c.reason, Catch::Contains("constant"));
+}
+
+TEST_CASE("ROI: only the region is registered, H stays in full-image coordinates", "[unit]") {
+  std::mt19937 rng(9);
+  const cv::Mat a = semservo::testing::render_gold_on_carbon(512, 61);
+  const cv::Mat ref = semservo::testing::degrade(a, 20, 1, 1, rng);
+  // Left half moves by (2.25, 1.5), right half by (-4, 3): a region that drifts on its own.
+  const cv::Mat left = semservo::testing::degrade(semservo::testing::fourier_shift(a, 2.25, 1.5), 20, 1, 1, rng);
+  const cv::Mat right = semservo::testing::degrade(semservo::testing::fourier_shift(a, -4, 3), 20, 1, 1, rng);
+  cv::Mat cur = right.clone();
+  left(cv::Rect(0, 0, 256, 512)).copyTo(cur(cv::Rect(0, 0, 256, 512)));
+  for (auto m : {RegistrationMethod::Phase, RegistrationMethod::Orb, RegistrationMethod::LogPolar}) {
+    INFO(registration_method_name(m));
+    RegistrationOptions o = with(m);
+    o.roi = cv::Rect(20, 40, 200, 300);
+    Registration r = register_images(ref, cur, o);
+    REQUIRE(r.ok);
+    CHECK(r.dx_px == Approx(2.25).margin(0.1));
+    CHECK(r.dy_px == Approx(1.5).margin(0.1));
+    // H is in full-image coordinates: the ROI's corner moves with the ROI.
+    const cv::Vec3d corner = r.H * cv::Vec3d(20, 40, 1);
+    CHECK(corner[0] / corner[2] == Approx(20 + 2.25).margin(0.15));
+    CHECK(corner[1] / corner[2] == Approx(40 + 1.5).margin(0.15));
+    o.roi = cv::Rect(300, 100, 200, 300);
+    r = register_images(ref, cur, o);
+    REQUIRE(r.ok);
+    CHECK(r.dx_px == Approx(-4).margin(0.1));
+    CHECK(r.dy_px == Approx(3).margin(0.1));
+  }
+  RegistrationOptions bad = with(RegistrationMethod::Phase);
+  bad.roi = cv::Rect(400, 400, 200, 200);
+  CHECK_THROWS_WITH(register_images(ref, cur, bad), Catch::Contains("outside"));
+}
+
+TEST_CASE("consensus accepts agreeing translations and reports a disagreement on rotation", "[unit]") {
+  std::mt19937 rng(3);
+  const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 88);
+  const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 20, 1, 1, rng);
+  const cv::Mat moved = semservo::testing::degrade(
+      semservo::testing::crop_centre(semservo::testing::fourier_shift(render, 1.6, -0.4), 512), 18, 1, 1, rng);
+  Registration r = register_images(ref, moved, with(RegistrationMethod::Consensus));
+  REQUIRE(r.ok);
+  CHECK(r.dx_px == Approx(1.6).margin(0.05));
+  CHECK(r.dy_px == Approx(-0.4).margin(0.05));
+  cv::Matx23d truth;
+  const cv::Mat rotated = semservo::testing::degrade(
+      semservo::testing::rotate_translate_crop(render, 512, 4.0, 0.5, 0.5, &truth), 18, 1, 1, rng);
+  r = register_images(ref, rotated, with(RegistrationMethod::Consensus));
+  CHECK_FALSE(r.ok);
+  CHECK_FALSE(r.reason.empty());
+}
+
+TEST_CASE("the engine is reusable per frame and matches the one-shot result", "[unit]") {
+  const auto s = make_drift_sequence(256, 4, 5.0, 18.0, 18.0, 31);
+  PhaseCorrelator pc;
+  pc.set_reference(s.frames[0]);
+  for (size_t k = 1; k < s.frames.size(); ++k) {
+    const Registration a = pc.estimate(s.frames[k]);
+    const Registration b = register_images(s.frames[0], s.frames[k]);
+    REQUIRE(a.ok);
+    CHECK(a.dx_px == Approx(b.dx_px).margin(1e-6));
+    CHECK(a.dy_px == Approx(b.dy_px).margin(1e-6));
+  }
+  Registrar unset;
+  CHECK_THROWS_AS(unset.register_frame(s.frames[1]), std::logic_error);
+  CHECK_THROWS_AS(register_images(s.frames[0], cv::Mat()), std::invalid_argument);
+  CHECK_THROWS_WITH(register_images(s.frames[0], cv::Mat(100, 100, CV_8U, cv::Scalar(1))), Catch::Contains("differ in size"));
+}
+
+TEST_CASE("engines on different threads plan and run concurrently", "[unit]") {
+  const auto s = make_drift_sequence(192, 2, 4.0, 20.0, 20.0, 8);
+  std::vector<std::thread> threads;
+  std::vector<double> err(4, 1e9);
+  for (int t = 0; t < 4; ++t) {
+    threads.emplace_back([&, t] {
+      // Sizes differ per thread, so plans are created concurrently (guarded inside).
+      const cv::Rect roi(0, 0, 160 - 8 * t, 150 + 6 * t);
+      PhaseCorrelator pc;
+      const Registration r = pc.estimate(s.frames[0], s.frames[1], roi);
+      if (r.ok) err[static_cast<size_t>(t)] = std::hypot(r.dx_px - s.truth[1].x, r.dy_px - s.truth[1].y);
+    });
+  }
+  for (auto& th : threads) th.join();
+  for (double e : err) CHECK(e < 0.1);
+}
+
+TEST_CASE("Artimagen drift set: phase RMS <= 0.05 px, keypoints <= 0.2 px", "[unit][artimagen]") {
+  const auto dir = artimagen_dir() / "drift";
+  if (!std::filesystem::exists(dir / "truth.csv")) {
+    WARN("Artimagen set not found at " << dir << "; skipped");
+    return;
+  }
+  const auto rows = read_csv(dir / "truth.csv");
+  const cv::Mat ref = cv::imread((dir / "frame_00.png").string(), cv::IMREAD_UNCHANGED);
+  REQUIRE_FALSE(ref.empty());
+  for (auto m : {RegistrationMethod::Phase, RegistrationMethod::Orb, RegistrationMethod::Consensus}) {
+    Registrar reg(with(m));
+    reg.set_reference(ref);
+    double se = 0;
+    for (size_t k = 1; k < rows.size(); ++k) {
+      char name[32];
+      std::snprintf(name, sizeof name, "frame_%02zu.png", k);
+      const Registration r = reg.register_frame(cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED));
+      REQUIRE(r.ok);
+      se += std::pow(r.dx_px - std::stod(rows[k][1]), 2) + std::pow(r.dy_px - std::stod(rows[k][2]), 2);
+    }
+    const double rms = std::sqrt(se / (rows.size() - 1));
+    INFO(registration_method_name(m) << " RMS " << rms);
+    CHECK(rms <= (m == RegistrationMethod::Orb ? 0.2 : 0.05));
+  }
+}
+
+TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 0.05 px", "[unit][artimagen]") {
+  const auto dir = artimagen_dir() / "rotation";
+  if (!std::filesystem::exists(dir / "truth.csv")) {
+    WARN("Artimagen set not found at " << dir << "; skipped");
+    return;
+  }
+  for (const auto& row : read_csv(dir / "truth.csv")) {
+    const cv::Mat ref = cv::imread((dir / row[1]).string(), cv::IMREAD_UNCHANGED);
+    const cv::Mat cur = cv::imread((dir / row[2]).string(), cv::IMREAD_UNCHANGED);
+    const double angle = std::stod(row[3]), tx = std::stod(row[4]), ty = std::stod(row[5]);
+    for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb}) {
+      INFO(row[1] << " " << registration_method_name(m));
+      const Registration r = register_images(ref, cur, with(m));
+      REQUIRE(r.ok);
+      CHECK(std::abs(r.rotation_deg - angle) <= 0.05);
+      CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= (m == RegistrationMethod::LogPolar ? 0.05 : 0.2));
+      // H is Artimagen's a11..a23 matrix: compare where both send the image corners.
+      const cv::Matx33d T(std::stod(row[8]), std::stod(row[9]), std::stod(row[10]), std::stod(row[11]),
+                          std::stod(row[12]), std::stod(row[13]), 0, 0, 1);
+      for (const cv::Vec3d p : {cv::Vec3d(0, 0, 1), cv::Vec3d(511, 0, 1), cv::Vec3d(0, 511, 1), cv::Vec3d(511, 511, 1)}) {
+        const cv::Vec3d a = r.H * p, b = T * p;
+        CHECK(std::hypot(a[0] / a[2] - b[0], a[1] / a[2] - b[1]) <= 0.25);
+      }
+    }
+  }
+}
