@@ -14,6 +14,7 @@
 #include <cstdint>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 
 #include <opencv2/imgproc.hpp>
 
@@ -82,6 +83,11 @@ int threshold_for() {
   return sizeof(T) == 1 ? kGradientThreshold8 : kGradientThreshold8 * 257;
 }
 
+// Per-row accumulator: 8-bit rows fit 32-bit sums (every term below is at most 20 * 255 or
+// 255^2, times at most 16384 columns), which vectorises better; 16-bit rows need 64 bits.
+template <class T>
+using RowAcc = std::conditional_t<sizeof(T) == 1, std::int32_t, std::int64_t>;
+
 void require_size(const cv::Mat& m, int min_w, int min_h, SharpnessFunction f) {
   if (m.cols < min_w || m.rows < min_h) {
     throw std::invalid_argument("sharpness " + std::string(to_string(f)) + ": region " +
@@ -98,7 +104,7 @@ double abs_gradient(const cv::Mat& m) {
   std::int64_t sum = 0;
   for (int v = 0; v < m.rows; ++v) {
     const T* p = m.ptr<T>(v);
-    std::int64_t row = 0;
+    RowAcc<T> row = 0;
     for (int u = 0; u + 1 < m.cols; ++u) {
       const int d = std::abs(int(p[u]) - int(p[u + 1]));
       row += d > th ? d : 0;
@@ -111,14 +117,15 @@ double abs_gradient(const cv::Mat& m) {
 // eq. 4.5: mean of (I(u,v) - I(u+1,v))^2 over the squared differences above threshold^2.
 template <class T>
 double squared_gradient(const cv::Mat& m) {
-  const std::int64_t th = std::int64_t(threshold_for<T>()) * threshold_for<T>();
+  using A = RowAcc<T>;
+  const A th = A(threshold_for<T>()) * threshold_for<T>();
   std::int64_t sum = 0;
   for (int v = 0; v < m.rows; ++v) {
     const T* p = m.ptr<T>(v);
-    std::int64_t row = 0;
+    A row = 0;
     for (int u = 0; u + 1 < m.cols; ++u) {
-      const std::int64_t d = int(p[u]) - int(p[u + 1]);
-      const std::int64_t d2 = d * d;
+      const A d = A(p[u]) - A(p[u + 1]);
+      const A d2 = d * d;
       row += d2 > th ? d2 : 0;
     }
     sum += row;
@@ -134,11 +141,11 @@ double modified_laplacian(const cv::Mat& m) {
     const T* a = m.ptr<T>(v - 1);
     const T* b = m.ptr<T>(v);
     const T* c = m.ptr<T>(v + 1);
-    std::int64_t row = 0;
+    using A = RowAcc<T>;
+    A row = 0;
     for (int u = 1; u + 1 < m.cols; ++u) {
-      const std::int64_t d = 20 * std::int64_t(b[u]) -
-                             4 * (std::int64_t(a[u]) + c[u] + b[u - 1] + b[u + 1]) -
-                             (std::int64_t(a[u - 1]) + a[u + 1] + c[u - 1] + c[u + 1]);
+      const A d = 20 * A(b[u]) - 4 * (A(a[u]) + A(c[u]) + A(b[u - 1]) + A(b[u + 1])) -
+                  (A(a[u - 1]) + A(a[u + 1]) + A(c[u - 1]) + A(c[u + 1]));
       row += d < 0 ? -d : d;
     }
     sum += row;
@@ -152,7 +159,7 @@ double brenner(const cv::Mat& m) {
   std::int64_t sum = 0;
   for (int v = 0; v < m.rows; ++v) {
     const T* p = m.ptr<T>(v);
-    std::int64_t row = 0;
+    RowAcc<T> row = 0;
     for (int u = 0; u + 2 < m.cols; ++u) row += std::abs(int(p[u]) - int(p[u + 2]));
     sum += row;
   }
@@ -166,10 +173,9 @@ double vollath(const cv::Mat& m) {
   std::int64_t sum = 0;  // exact: the two large sums cancel without rounding
   for (int v = 0; v < m.rows; ++v) {
     const T* p = m.ptr<T>(v);
-    std::int64_t row = 0;
-    for (int u = 0; u + 2 < m.cols; ++u) {
-      row += std::int64_t(p[u]) * (std::int64_t(p[u + 1]) - std::int64_t(p[u + 2]));
-    }
+    using A = RowAcc<T>;
+    A row = 0;
+    for (int u = 0; u + 2 < m.cols; ++u) row += A(p[u]) * (A(p[u + 1]) - A(p[u + 2]));
     sum += row;
   }
   return double(sum) / (double(m.cols - 2) * m.rows);
@@ -182,10 +188,11 @@ double std_correlation(const cv::Mat& m) {
   std::int64_t total = 0;
   for (int v = 0; v < m.rows; ++v) {
     const T* p = m.ptr<T>(v);
-    std::int64_t row = 0;
-    std::int64_t rs = 0;
+    using A = RowAcc<T>;
+    A row = 0;
+    A rs = 0;
     for (int u = 0; u + 1 < m.cols; ++u) {
-      row += std::int64_t(p[u]) * p[u + 1];
+      row += A(p[u]) * A(p[u + 1]);
       rs += p[u];
     }
     rs += p[m.cols - 1];
