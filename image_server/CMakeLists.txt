@@ -10,6 +10,7 @@ semservo_add_library(image_server
     semservo::core
     opencv_core
   PRIVATE_DEPS
+    semservo::sim
     opencv_imgproc
     tomlplusplus::tomlplusplus
     spdlog::spdlog

@@ -417,7 +417,10 @@ struct FrameStats {
 
 }  // namespace
 
+void World::interrupt() { interrupted_ = true; }
+
 core::Result<core::FramePtr> World::acquire() {
+  if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
   std::lock_guard acq(impl_->acquire_mu);
   RenderJob job;
   std::int64_t t0 = 0, t_end = 0;
@@ -451,7 +454,10 @@ core::Result<core::FramePtr> World::acquire() {
   }
   if (frozen_frame) {
     if (cfg_.real_time)
-      while (now_ns() < t_end) std::this_thread::sleep_for(std::chrono::microseconds(200));
+      while (now_ns() < t_end) {
+        if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+        std::this_thread::sleep_for(std::chrono::microseconds(200));
+      }
     return frozen_frame;
   }
   {
@@ -617,7 +623,10 @@ core::Result<core::FramePtr> World::acquire() {
     const auto t_chunk = job.t_start_ns + static_cast<std::int64_t>(jc * job.line_ns);
     if (cfg_.real_time) {
       // Lines are "scanned" as wall time passes, so devices moving meanwhile show in the frame.
-      while (now_ns() < t_chunk) std::this_thread::sleep_for(std::chrono::microseconds(200));
+      while (now_ns() < t_chunk) {
+        if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+        std::this_thread::sleep_for(std::chrono::microseconds(200));
+      }
     }
     chunk_ls.clear();
     {
@@ -724,7 +733,10 @@ core::Result<core::FramePtr> World::acquire() {
     if (!cfg_.real_time && I.vclock.now_ns() < t_end) I.vclock.set_ns(t_end);
   }
   if (cfg_.real_time)
-    while (now_ns() < t_end) std::this_thread::sleep_for(std::chrono::microseconds(200));
+    while (now_ns() < t_end) {
+      if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    }
   return core::FramePtr(frame);
 }
 

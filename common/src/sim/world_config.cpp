@@ -231,6 +231,27 @@ core::Result<WorldConfig> WorldConfig::from_toml_file(const std::string& path) {
   return r;
 }
 
+core::Result<WorldConfig> WorldConfig::from_section_of_file(const std::string& path, const std::string& section) {
+  auto text = read_file(path);
+  if (!text) return text.error();
+  toml::table doc;
+  try {
+    doc = toml::parse(*text);
+  } catch (const toml::parse_error& e) {
+    return bad(fmt::format("{}: TOML error at line {}: {}", path, e.source().begin.line, e.description()));
+  }
+  const toml::node* n = doc.get(section);
+  if (!n) return WorldConfig{};
+  if (!n->as_table()) return bad(fmt::format("{}: [{}] must be a table", path, section));
+  toml::table wrapped;
+  wrapped.insert("sim", *n->as_table());
+  std::ostringstream os;
+  os << wrapped;
+  auto r = from_toml_string(os.str());
+  if (!r) return Error(r.error().code, path + ": " + r.error().message());
+  return r;
+}
+
 core::Status WorldConfig::validate() const {
   try {
     (void)specimen_from_name(specimen);

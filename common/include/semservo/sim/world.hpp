@@ -2,6 +2,7 @@
 /// The simulated SEM: one World object holding specimen, beam, scan, focus, drift, piezo stage,
 /// gripper/manipulator, clock, noise and fault plan, with ground truth for tests.
 #include <array>
+#include <atomic>
 #include <cstdint>
 #include <memory>
 #include <mutex>
@@ -79,6 +80,8 @@ struct WorldConfig {
   /// Keys mirror the field names; `[stage]` and `[faults]` sub-tables, or `fault_plan = "path"`.
   static core::Result<WorldConfig> from_toml_string(std::string_view text);
   static core::Result<WorldConfig> from_toml_file(const std::string& path);
+  /// The `[sim]` table of a larger file (the image server's TOML); defaults when it is absent.
+  static core::Result<WorldConfig> from_section_of_file(const std::string& path, const std::string& section = "sim");
   /// Checks names and ranges; the error names the field, the value and what is allowed.
   core::Status validate() const;
 };
@@ -143,6 +146,10 @@ class World {
   void advance_time_s(double s);
   bool real_time() const { return cfg_.real_time; }
 
+  /// Wakes a real-time acquire() waiting out its scan; it and every later one return
+  /// Errc::cancelled (shutdown).
+  void interrupt();
+
   // --- faults ---
   bool connection_should_drop() const;  ///< true once the fault plan's frame count is reached
 
@@ -166,6 +173,7 @@ class World {
   WorldConfig cfg_;
   core::FocusCurve curve_;
   mutable std::mutex mu_;
+  std::atomic<bool> interrupted_{false};
 };
 
 }  // namespace semservo::sim

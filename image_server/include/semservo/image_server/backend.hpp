@@ -12,7 +12,7 @@
 namespace semservo::image_server {
 
 struct BackendOptions {
-  std::string kind = "synthetic";  ///< "synthetic" or "sim"
+  std::string kind = "sim";  ///< "sim" (default, simulated SEM with truth) or "synthetic"
   bool real_time = true;           ///< pace scans by dwell x pixels; false: virtual time, no sleeping
   int bit_depth = 8;               ///< frame depth, 8 or 16
   std::uint64_t seed = 1;          ///< noise seed (deterministic runs)
