@@ -5,7 +5,7 @@
 //   quality_experiments [--out DIR] [--artimagen DIR] [--only NAME[,NAME...]] [--quick]
 //
 // NAMEs: artimagen, median_bias, table_3_1, table_3_2, table_3_3, table_4_2, fig_3_13, fig_3_16,
-// focus (figures 3.19 and 4.5). Output: DIR/quality_tables.md and DIR/quality_*.png.
+// focus (figures 3.19 and 4.5), settling (figure 3.17). Output: DIR/quality_tables.md and DIR/quality_*.png.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -28,6 +28,7 @@
 
 #include "quality_plot.hpp"
 #include "semservo/sim/world.hpp"
+#include "semservo/vision/quality_monitor.hpp"
 #include "semservo/vision/sharpness.hpp"
 #include "semservo/vision/snr.hpp"
 
@@ -662,6 +663,92 @@ void run_focus(Report& r, bool quick, double mag) {
   r.md << "\n![sharpness curves](quality_fig_4_5_sharpness_curves.png)\n";
 }
 
+// ------------------------------------------------------------------------------------------
+// Figure 3.17: SNR after filament switch-on and the settling time found by the monitor.
+
+void run_settling(Report& r, bool quick) {
+  r.section("Figure 3.17: real-time SNR after filament switch-on, settling time",
+            "Simulator tungsten gun switched on at t = 0 (WorldConfig::filament_on_s = 0), gold "
+            "on carbon at 25,000x, 2 us dwell, one 512x512 frame every 30 s for 60 min (virtual "
+            "clock). Every frame goes through vision::QualityMonitor (default estimator); the "
+            "settling time is its robust fit (running median, tail level, Theil-Sen trend, "
+            "0.5 dB band). The same fit on the simulator's own truth SNR per frame gives the "
+            "reference settling time.");
+  sim::WorldConfig c;
+  c.specimen = "gold_on_carbon";
+  c.seed = 11;
+  c.drift = "none";
+  c.filament_on_s = 0;
+  auto w = std::make_shared<sim::World>(c);
+  for (const auto& [k, v] : std::vector<std::pair<std::string, double>>{
+           {"magnification", 25000}, {"dwell_ns", 2000}, {"brightness", 35}, {"contrast", 30}}) {
+    if (auto st = w->set_param(k, v)) throw std::runtime_error(st.message());
+  }
+  if (auto st = w->set_param("focus_step", std::round(w->truth().best_focus_step))) {
+    throw std::runtime_error(st.message());
+  }
+  vision::QualityMonitorConfig mc;
+  mc.gate.min_snr_db = 12;
+  mc.gate.require_settled = true;
+  vision::QualityMonitor monitor(mc);
+  monitor.mark_filament_on(double(w->now_ns()) * 1e-9);
+  std::vector<vision::SnrSample> truth_series;
+  const double period_s = quick ? 120 : 30, total_s = 3600;
+  std::vector<std::string> gate_log;
+  for (double t = 0; t <= total_s; t += period_s) {
+    auto f = w->acquire();
+    if (!f) throw std::runtime_error("acquisition failed: " + f.error().message());
+    const auto& q = monitor.add_frame(**f);
+    truth_series.push_back({q.t_s, w->truth().snr_db, q.sequence});
+    if (std::fmod(t, 600) < period_s) {
+      const auto d = monitor.gate();
+      gate_log.push_back("| " + f2(t / 60, 0) + " | " + f2(q.snr.snr_db) + " | " +
+                         (d.ok ? "yes" : "no") + " | " + d.reason + " |");
+    }
+    const double elapsed = double((*f)->header.scan_end_ns - (*f)->header.scan_start_ns) * 1e-9;
+    w->advance_time_s(std::max(0.0, period_s - elapsed));
+  }
+  const auto fit = monitor.settling();
+  const auto ref = vision::detect_settling(truth_series, mc.settling, monitor.series().front().t_s);
+  r.md << "Monitor: " << fit.reason << " (settled: " << (fit.settled ? "yes" : "no")
+       << ", residual spread " << f2(fit.residual_std_db) << " dB). Reference on the truth "
+       << "SNR: " << ref.reason << ". Difference: " << f2(fit.settling_time_s - ref.settling_time_s, 0)
+       << " s.\n\nGate answers during warm-up (floor " << f2(mc.gate.min_snr_db, 0)
+       << " dB, settling required):\n\n| minute | SNR (dB) | ok | reason |\n|---|---|---|---|\n";
+  for (const auto& l : gate_log) r.md << l << "\n";
+  const auto series = monitor.series();
+  const double t0 = series.front().t_s;
+  Series raw{"estimated SNR per frame", {}, {}, palette()[1], true, false};
+  Series fitted{"robust fit (monitor)", {}, {}, palette()[0], false, true};
+  Series truth{"simulator truth SNR", {}, {}, palette()[2], false, true};
+  for (std::size_t i = 0; i < series.size(); ++i) {
+    raw.x.push_back((series[i].t_s - t0) / 60), raw.y.push_back(series[i].snr_db);
+    fitted.x.push_back(raw.x.back()), fitted.y.push_back(fit.fitted_db[i]);
+    truth.x.push_back(raw.x.back()), truth.y.push_back(truth_series[i].snr_db);
+  }
+  // The y range leaves out the first minute (no beam yet: the floor value, -40 dB).
+  double lo = 1e300, hi = -1e300;
+  for (std::size_t i = 0; i < raw.x.size(); ++i) {
+    if (raw.x[i] < 1.0) continue;
+    lo = std::min({lo, raw.y[i], truth.y[i]});
+    hi = std::max({hi, raw.y[i], truth.y[i]});
+  }
+  Series ts{"settling time t_s = " + f2(fit.settling_time_s / 60, 1) + " min",
+            {fit.settling_time_s / 60, fit.settling_time_s / 60}, {lo - 1, hi + 1}, palette()[3],
+            false, true};
+  PlotSpec spec;
+  spec.y_min = lo - 1;
+  spec.y_max = hi + 1;
+  spec.legend_bottom = true;
+  spec.title = "SNR after filament switch-on (simulated tungsten gun, 25,000x)";
+  spec.x_label = "time since filament switch-on (min)";
+  spec.y_label = "SNR (dB)";
+  line_plot((r.out / "quality_fig_3_17_settling.png").string(), spec, {raw, fitted, truth, ts});
+  r.md << "\n![settling](quality_fig_3_17_settling.png)\n";
+  std::printf("  settling: monitor %.0f s, reference %.0f s\n", fit.settling_time_s,
+              ref.settling_time_s);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -716,6 +803,7 @@ int main(int argc, char** argv) {
       {"fig_3_13", [&] { run_fig_3_13(r, quick); }},
       {"fig_3_16", [&] { run_fig_3_16(r, quick); }},
       {"focus", [&] { run_focus(r, quick, 5000); }},
+      {"settling", [&] { run_settling(r, quick); }},
   };
   for (const auto& n : only) {
     if (std::none_of(all.begin(), all.end(), [&](const auto& e) { return e.first == n; })) {

@@ -27,6 +27,7 @@ struct PlotSpec {
   int width = 900, height = 560;
   bool log_x = false;
   std::optional<double> y_min, y_max;
+  bool legend_bottom = false;  ///< legend in the lower right corner instead of the upper
 };
 
 inline const std::vector<cv::Scalar>& palette() {
@@ -164,16 +165,16 @@ inline bool line_plot(const std::string& path, const PlotSpec& spec,
     if (ry + rotated.rows <= img.rows) rotated.copyTo(img(cv::Rect(8, ry, rotated.cols, rotated.rows)));
   }
   // Legend.
-  int ly = area.y + 10;
   int lw = 0;
   for (const auto& s : series) lw = std::max(lw, cv::getTextSize(s.label, font, 0.45, 1, nullptr).width);
+  int ly = spec.legend_bottom ? area.y + area.height - int(series.size()) * 20 - 10 : area.y + 10;
   if (series.size() > 1 || (!series.empty() && !series[0].label.empty())) {
     const int lx = area.x + area.width - lw - 50;
     cv::rectangle(img, cv::Rect(lx - 6, ly - 4, lw + 50, int(series.size()) * 20 + 6),
                   cv::Scalar(255, 255, 255), cv::FILLED);
     cv::rectangle(img, cv::Rect(lx - 6, ly - 4, lw + 50, int(series.size()) * 20 + 6), grid, 1);
     for (const auto& s : series) {
-      cv::line(img, {lx, ly + 8}, {lx + 28, ly + 8}, s.colour, 2, cv::LINE_AA);
+      if (s.line) cv::line(img, {lx, ly + 8}, {lx + 28, ly + 8}, s.colour, 2, cv::LINE_AA);
       if (s.markers) cv::circle(img, {lx + 14, ly + 8}, 3, s.colour, cv::FILLED, cv::LINE_AA);
       cv::putText(img, s.label, {lx + 36, ly + 13}, font, 0.45, black, 1, cv::LINE_AA);
       ly += 20;
