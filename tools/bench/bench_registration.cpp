@@ -7,6 +7,7 @@
 #include <cmath>
 #include <map>
 
+#include <opencv2/core/utility.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/vision/registration.hpp"
@@ -156,4 +157,11 @@ BENCHMARK(BM_LogPolar_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_Consensus_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_CorrectionWarp_Translation)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_CorrectionWarp_Homography)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond);
-BENCHMARK_MAIN();
+int main(int argc, char** argv) {
+  cv::setNumThreads(1);  // CPU time below is the benchmark thread's: keep OpenCV on it
+  benchmark::Initialize(&argc, argv);
+  if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
+  benchmark::RunSpecifiedBenchmarks();
+  benchmark::Shutdown();
+  return 0;
+}

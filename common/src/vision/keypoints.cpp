@@ -79,20 +79,23 @@ void KeypointEngine::detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, c
 void KeypointEngine::set_reference(const cv::Mat& reference, cv::Rect roi) {
   roi_ = checked_roi(reference, roi, "reference");
   detect(to_normalised_u8(reference, roi_), ref_kps_, ref_desc_);
-  // Refinement blocks: a 3x3 grid over the ROI, each with its reference spectrum cached.
+  // Refinement blocks, each with its reference spectrum cached: a quarter of the ROI's size,
+  // centred at the four quarter points and the centre (lever arm for rotation, a fifth of the
+  // pixels of the ROI).
   blocks_.clear();
   block_rects_.clear();
-  const int bw = roi_.width / 3, bh = roi_.height / 3;
+  const int bw = roi_.width / 4, bh = roi_.height / 4;
   if (options_.refine && bw >= 32 && bh >= 32) {
     PhaseCorrelationOptions bo = phase_;
     bo.min_peak_significance = std::min(bo.min_peak_significance, 6.0);
-    for (int j = 0; j < 3; ++j)
-      for (int i = 0; i < 3; ++i) {
-        const cv::Rect b(roi_.x + i * bw, roi_.y + j * bh, bw, bh);
-        blocks_.emplace_back(bo);
-        blocks_.back().set_reference(reference, b);
-        block_rects_.push_back(b);
-      }
+    const double centres[5][2] = {{0.25, 0.25}, {0.75, 0.25}, {0.5, 0.5}, {0.25, 0.75}, {0.75, 0.75}};
+    for (const auto& c : centres) {
+      const cv::Rect b(roi_.x + static_cast<int>(c[0] * roi_.width) - bw / 2,
+                       roi_.y + static_cast<int>(c[1] * roi_.height) - bh / 2, bw, bh);
+      blocks_.emplace_back(bo);
+      blocks_.back().set_reference(reference, b);
+      block_rects_.push_back(b);
+    }
   }
   refiner_.set_reference(reference, roi_);
   have_ref_ = true;
@@ -179,7 +182,7 @@ Registration KeypointEngine::estimate(const cv::Mat& current) {
 cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H) {
   // Inverse mapping (eq. 3.21) brings the current image onto the reference grid. The residual
   // motion R there (corrected(R p) = reference(p)) is measured by sub-pixel phase correlation in
-  // a 3x3 grid of blocks and fitted as a similarity, so that the keypoints' rotation error is
+  // five blocks and fitted as a similarity, so that the keypoints' rotation error is
   // removed too; then H <- H * R. Without enough blocks, the whole-ROI translation is used.
   cv::Mat corrected;
   cv::warpPerspective(current, corrected, cv::Mat(H), current.size(),
@@ -194,12 +197,12 @@ cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H)
     src.push_back(c);
     dst.push_back(c + cv::Point2f(static_cast<float>(b.dx_px), static_cast<float>(b.dy_px)));
   }
-  if (src.size() >= 5) {
+  if (src.size() >= 4) {
     std::vector<unsigned char> mask;
     const cv::Mat R = cv::estimateAffinePartial2D(src, dst, mask, cv::RANSAC, 0.25, 500, 0.99, 20);
     int n = 0;
     for (unsigned char v : mask) n += v ? 1 : 0;
-    if (!R.empty() && n >= 5) {
+    if (!R.empty() && n >= 4) {
       cv::Mat Rd;
       R.convertTo(Rd, CV_64F);
       const cv::Matx33d R3(Rd.at<double>(0, 0), Rd.at<double>(0, 1), Rd.at<double>(0, 2), Rd.at<double>(1, 0),

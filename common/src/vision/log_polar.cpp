@@ -78,7 +78,7 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
   // Log-polar resampling (eq. 5.37): rows = angle over 360 deg, columns = log radius.
   const cv::Point2f c(r.width / 2.0f, r.height / 2.0f);
   const double max_radius = 0.5 * std::min(r.width, r.height);
-  const int nrho = std::min(r.width, r.height) / 2;
+  const int nrho = std::min(r.width, r.height) / 2;  // 256 for 512 px: FFT-friendly sizes
   cv::Mat lp_ref, lp_cur;
   const int flags = cv::INTER_LINEAR | cv::WARP_FILL_OUTLIERS | cv::WARP_POLAR_LOG;
   cv::warpPolar(mref, lp_ref, cv::Size(nrho, options.angle_bins), c, max_radius, flags);
@@ -87,6 +87,7 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
   const int col0 = static_cast<int>(std::ceil(klog * std::log(4.0)));  // drop radii < 4 (DC, window)
   const cv::Rect band(col0, 0, nrho - col0, options.angle_bins);
   PhaseCorrelationOptions lp_opts = phase;
+  lp_opts.measure_plans = false;  // one-off sizes: planning would cost more than it saves
   lp_opts.min_peak_significance = std::min(phase.min_peak_significance, 6.0);
   lp_opts.band_fraction = 1.0;
   lp_opts.max_shift_fraction = 0.5;
@@ -138,7 +139,7 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
     const int motion = std::abs(s - 1.0) > 0.002 ? cv::MOTION_AFFINE : cv::MOTION_EUCLIDEAN;
     try {
       cv::findTransformECC(ref, cur, warp, motion,
-                           cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 100, 1e-6),
+                           cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 60, 1e-5),
                            cv::noArray(), 5);
       H_roi = to33(warp);
     } catch (const cv::Exception&) {

@@ -32,7 +32,7 @@ std::mutex& planner_mutex() {
   return m;
 }
 
-PlanPair plans_for(int h, int w) {
+PlanPair plans_for(int h, int w, bool measure) {
   static std::map<std::pair<int, int>, PlanPair> cache;
   std::lock_guard<std::mutex> lock(planner_mutex());
   auto it = cache.find({h, w});
@@ -40,9 +40,9 @@ PlanPair plans_for(int h, int w) {
   const int wc = w / 2 + 1;
   float* in = fftwf_alloc_real(static_cast<size_t>(h) * w);
   fftwf_complex* out = fftwf_alloc_complex(static_cast<size_t>(h) * wc);
-  // MEASURE pays off for the sizes used per frame; bound the planning time for large ones.
-  fftwf_set_timelimit(2.0);
-  const unsigned flags = (static_cast<long>(h) * w <= 1024L * 1024L) ? FFTW_MEASURE : FFTW_ESTIMATE;
+  // MEASURE pays off for the sizes used per frame; bound the planning time (per plan).
+  fftwf_set_timelimit(0.5);
+  const unsigned flags = measure ? FFTW_MEASURE : FFTW_ESTIMATE;
   PlanPair p;
   p.forward = fftwf_plan_dft_r2c_2d(h, w, in, out, flags);
   p.backward = fftwf_plan_dft_c2r_2d(h, w, out, in, flags);
@@ -96,12 +96,12 @@ struct PhaseCorrelator::Impl {
   bool have_ref = false;
   double ref_std = 0;
 
-  void ensure_size(int rows, int cols, double taper) {
+  void ensure_size(int rows, int cols, double taper, bool measure) {
     if (rows == h && cols == w && real) return;
     h = rows;
     w = cols;
     wc = w / 2 + 1;
-    plans = plans_for(h, w);
+    plans = plans_for(h, w, measure);
     real.reset(fftwf_alloc_real(static_cast<size_t>(h) * w));
     spec_ref.reset(fftwf_alloc_complex(static_cast<size_t>(h) * wc));
     spec_cur.reset(fftwf_alloc_complex(static_cast<size_t>(h) * wc));
@@ -147,7 +147,7 @@ void PhaseCorrelator::set_reference(const cv::Mat& reference, cv::Rect roi) {
   if (r.width < 8 || r.height < 8)
     throw std::invalid_argument("phase correlation: region must be at least 8x8 px");
   const cv::Mat region = detail::to_float(reference, r);
-  impl_->ensure_size(r.height, r.width, options_.taper_fraction);
+  impl_->ensure_size(r.height, r.width, options_.taper_fraction, options_.measure_plans);
   impl_->roi = r;
   impl_->ref_std = impl_->load_and_transform(region, impl_->spec_ref.get());
   impl_->have_ref = true;
@@ -191,8 +191,9 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
 
   const int h = m.h, w = m.w, wc = m.wc;
   // Cross-power spectrum C = G F* / |G F*|^alpha, restricted to the band (eq. 5.31).
-  const int ub = std::max(1, static_cast<int>(std::floor(options_.band_fraction * h / 2.0)));
-  const int vb = std::max(1, static_cast<int>(std::floor(options_.band_fraction * w / 2.0)));
+  const int cap = std::max(4, options_.max_band_frequencies);
+  const int ub = std::clamp(static_cast<int>(std::floor(options_.band_fraction * h / 2.0)), 1, cap);
+  const int vb = std::clamp(static_cast<int>(std::floor(options_.band_fraction * w / 2.0)), 1, cap);
   const float alpha = static_cast<float>(options_.whitening_alpha);
   auto* F = reinterpret_cast<std::complex<float>*>(m.spec_ref.get());
   auto* G = reinterpret_cast<std::complex<float>*>(m.spec_cur.get());

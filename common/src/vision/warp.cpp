@@ -35,6 +35,22 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
   // x in [0, w-1], y in [0, h-1]; warping a ones image with a zero border gives exactly that
   // (pixels interpolated across the border come out below 255).
   const cv::Mat ones(current.size(), CV_8U, cv::Scalar(255));
+  const bool translation = is_affine(H) && H(0, 0) == 1 && H(1, 1) == 1 && H(0, 1) == 0 && H(1, 0) == 0;
+  if (translation) {
+    // Pure translation: the valid region is a rectangle, no need to warp a mask.
+    const cv::Mat A = (cv::Mat_<double>(2, 3) << 1, 0, H(0, 2), 0, 1, H(1, 2));
+    cv::warpAffine(current, out.image, A, current.size(), flags, cv::BORDER_CONSTANT, 0);
+    out.valid_mask = cv::Mat::zeros(current.size(), CV_8U);
+    const int x0 = std::max(0, static_cast<int>(std::ceil(-H(0, 2) - 1e-9)));
+    const int y0 = std::max(0, static_cast<int>(std::ceil(-H(1, 2) - 1e-9)));
+    const int x1 = std::min(current.cols - 1, static_cast<int>(std::floor(current.cols - 1 - H(0, 2) + 1e-9)));
+    const int y1 = std::min(current.rows - 1, static_cast<int>(std::floor(current.rows - 1 - H(1, 2) + 1e-9)));
+    if (x1 >= x0 && y1 >= y0) {
+      out.valid_rect = cv::Rect(x0, y0, x1 - x0 + 1, y1 - y0 + 1);
+      out.valid_mask(out.valid_rect).setTo(255);
+    }
+    return out;
+  }
   if (is_affine(H)) {
     const cv::Mat A = (cv::Mat_<double>(2, 3) << H(0, 0), H(0, 1), H(0, 2), H(1, 0), H(1, 1), H(1, 2));
     cv::warpAffine(current, out.image, A, current.size(), flags, cv::BORDER_CONSTANT, 0);
@@ -109,6 +125,7 @@ DisparityMap disparity_map(const cv::Mat& reference, const cv::Mat& corrected, c
   o.taper_fraction = 0.25;
   o.min_peak_significance = 5.0;
   o.max_shift_fraction = 0.25;
+  o.measure_plans = false;
   PhaseCorrelator pc(o);
   double sum2 = 0;
   int n = 0;

@@ -59,6 +59,9 @@ struct PhaseCorrelationOptions {
   double taper_fraction = 0.125;
   /// Frequencies used for sub-pixel refinement, as a fraction of Nyquist (noise above it).
   double band_fraction = 0.45;
+  /// ... and at most this many frequencies per axis and sign: on large frames the low band
+  /// alone pins the peak, and the refinement cost stays bounded (2048x2048).
+  int max_band_frequencies = 160;
   /// Sub-pixel grid of the upsampled DFT (Guizar-Sicairos et al. 2008): 1/upsample_factor px.
   int upsample_factor = 100;
   /// Refuse when the correlation peak is less than this many standard deviations above the
@@ -67,6 +70,9 @@ struct PhaseCorrelationOptions {
   double min_peak_significance = 8.0;
   /// Refuse shifts larger than this fraction of the image size (wrap-around ambiguity).
   double max_shift_fraction = 0.45;
+  /// FFTW_MEASURE plans (faster per frame, up to ~1 s to plan a new size once per process);
+  /// false = FFTW_ESTIMATE. The first plan made for a size is the one every engine reuses.
+  bool measure_plans = true;
 };
 
 /// Phase correlation engine with sub-pixel refinement. Holds per-size buffers; the FFTW plans
@@ -110,7 +116,8 @@ struct KeypointOptions {
   /// Artimagen), which the translation refinement cannot remove. H is 3x3 in every case.
   std::string model = "similarity";
   /// Sub-pixel refinement: warp current back with H (eq. 3.21), measure the residual motion by
-  /// phase correlation in a 3x3 grid of blocks, fit it as a similarity R, H <- H * R.
+  /// phase correlation in five blocks (quarter points and centre), fit it as a similarity R,
+  /// H <- H * R.
   bool refine = true;
 };
 

@@ -1,0 +1,458 @@
+// Drift experiments on the simulated SEM (gold on carbon), reproducing thesis section 3.4.5:
+//  - tables 3.4-3.5: homography by method at 10,000x and 20,000x after 900 s,
+//  - table 3.6: MSE on the 90% ROI after correction (eq. 3.25), figure 3.25: disparity maps,
+//  - table 3.7: time to estimate and correct one frame,
+//  - tables 3.8-3.10 and figures 3.26-3.27: drift evolution at 10,000/15,000/20,000x, 30 frames
+//    every 30 s,
+// each with the simulator's true drift beside the estimate. Writes markdown and PNG.
+// Usage: drift_experiments [--out DIR] [--seed N] [--frames N] [--quick (10 frames)]
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <functional>
+#include <map>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <ctime>
+
+#include <opencv2/core/utility.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "semservo/sim/world.hpp"
+#include "semservo/vision/drift_model.hpp"
+#include "semservo/vision/registration.hpp"
+#include "semservo/vision/warp.hpp"
+
+using namespace semservo;
+namespace fs = std::filesystem;
+
+namespace {
+
+std::string f(double v, int d = 3) {
+  char b[64];
+  std::snprintf(b, sizeof b, "%.*f", d, v);
+  return b;
+}
+
+/// A simulated microscope prepared like the thesis' runs: 512x512, 360 ns dwell, in focus.
+struct Rig {
+  std::shared_ptr<sim::World> world;
+  double magnification = 0;
+
+  Rig(double mag, std::uint64_t seed) : magnification(mag) {
+    sim::WorldConfig c;
+    c.specimen = "gold_on_carbon";
+    c.seed = seed;
+    c.drift = "thesis";
+    c.magnification = mag;
+    world = std::make_shared<sim::World>(c);
+    set("width", 512);
+    set("height", 512);
+    set("dwell_ns", 360);
+    set("focus_step", std::round(world->truth().best_focus_step));
+    // Histogram inside the range, as an operator would set it (50/50 clips the grain edges).
+    set("brightness", 35);
+    set("contrast", 30);
+  }
+  void set(const char* name, double v) {
+    if (auto st = world->set_param(name, v))
+      throw std::runtime_error(std::string("simulator refused ") + name + ": " + st.message());
+  }
+  /// One frame and the true drift (px) averaged over its scan (truth before and after).
+  std::pair<cv::Mat, cv::Point2d> acquire() {
+    const sim::Truth a = world->truth();
+    auto fr = world->acquire();
+    if (!fr) throw std::runtime_error("acquire: " + fr.error().message());
+    const sim::Truth b = world->truth();
+    return {(*fr)->image.clone(),
+            cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]), 0.5 * (a.drift_px[1] + b.drift_px[1]))};
+  }
+  double pixel_nm() const { return world->truth().pixel_size_nm; }
+};
+
+// ---------- a small line plot ----------
+struct Series {
+  std::string name;
+  cv::Scalar colour;
+  std::vector<double> x, y;
+  bool markers_only = false;
+};
+
+cv::Mat plot(const std::string& title, const std::string& xlabel, const std::string& ylabel,
+             const std::vector<Series>& series) {
+  const int W = 900, H = 560, L = 90, R = 30, T = 50, B = 70;
+  cv::Mat img(H, W, CV_8UC3, cv::Scalar(255, 255, 255));
+  double x0 = 1e300, x1 = -1e300, y0 = 1e300, y1 = -1e300;
+  for (const auto& s : series)
+    for (size_t i = 0; i < s.x.size(); ++i) {
+      x0 = std::min(x0, s.x[i]);
+      x1 = std::max(x1, s.x[i]);
+      y0 = std::min(y0, s.y[i]);
+      y1 = std::max(y1, s.y[i]);
+    }
+  if (x1 <= x0) x1 = x0 + 1;
+  if (y1 <= y0) y1 = y0 + 1;
+  const double pad = 0.06 * (y1 - y0);
+  y0 -= pad;
+  y1 += pad;
+  auto px = [&](double x) { return L + (x - x0) / (x1 - x0) * (W - L - R); };
+  auto py = [&](double y) { return H - B - (y - y0) / (y1 - y0) * (H - T - B); };
+  const cv::Scalar grey(200, 200, 200), black(0, 0, 0);
+  for (int i = 0; i <= 5; ++i) {
+    const double yv = y0 + i * (y1 - y0) / 5, xv = x0 + i * (x1 - x0) / 5;
+    cv::line(img, {L, static_cast<int>(py(yv))}, {W - R, static_cast<int>(py(yv))}, grey, 1);
+    cv::line(img, {static_cast<int>(px(xv)), T}, {static_cast<int>(px(xv)), H - B}, grey, 1);
+    cv::putText(img, f(yv, 1), {8, static_cast<int>(py(yv)) + 5}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
+    cv::putText(img, f(xv, 0), {static_cast<int>(px(xv)) - 15, H - B + 20}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1,
+                cv::LINE_AA);
+  }
+  cv::rectangle(img, {L, T}, {W - R, H - B}, black, 1);
+  cv::putText(img, title, {L, 30}, cv::FONT_HERSHEY_SIMPLEX, 0.65, black, 1, cv::LINE_AA);
+  cv::putText(img, xlabel, {W / 2 - 60, H - 20}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1, cv::LINE_AA);
+  cv::putText(img, ylabel, {8, T - 10}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1, cv::LINE_AA);
+  int ly = T + 20;
+  for (const auto& s : series) {
+    std::vector<cv::Point> pts;
+    for (size_t i = 0; i < s.x.size(); ++i) pts.emplace_back(static_cast<int>(px(s.x[i])), static_cast<int>(py(s.y[i])));
+    if (s.markers_only) {
+      for (const auto& p : pts) cv::circle(img, p, 4, s.colour, 1, cv::LINE_AA);
+    } else {
+      cv::polylines(img, pts, false, s.colour, 2, cv::LINE_AA);
+    }
+    if (s.markers_only) cv::circle(img, {L + 20, ly - 4}, 4, s.colour, 1, cv::LINE_AA);
+    else cv::line(img, {L + 10, ly - 4}, {L + 30, ly - 4}, s.colour, 2, cv::LINE_AA);
+    cv::putText(img, s.name, {L + 38, ly}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
+    ly += 20;
+  }
+  return img;
+}
+
+// ---------- methods under test ----------
+struct Method {
+  std::string label;
+  std::function<vision::Registration(const cv::Mat&, const cv::Mat&)> run;
+};
+
+vision::RegistrationOptions opts(vision::RegistrationMethod m, const std::string& model = "similarity") {
+  vision::RegistrationOptions o;
+  o.method = m;
+  o.keypoints.model = model;
+  return o;
+}
+
+std::vector<Method> methods() {
+  using vision::RegistrationMethod;
+  auto reg = [](vision::RegistrationOptions o) {
+    return [o](const cv::Mat& a, const cv::Mat& b) { return vision::register_images(a, b, o); };
+  };
+  std::vector<Method> m;
+  m.push_back({"ORB, homography (thesis)", reg(opts(RegistrationMethod::Orb, "homography"))});
+  m.push_back({"ORB, similarity", reg(opts(RegistrationMethod::Orb))});
+  m.push_back({"FAST + rBRIEF", reg(opts(RegistrationMethod::FastBrief))});
+  m.push_back({"AKAZE", reg(opts(RegistrationMethod::Akaze))});
+  m.push_back({"SIFT", reg(opts(RegistrationMethod::Sift))});
+  m.push_back({"Phase correlation (ours)", reg(opts(RegistrationMethod::Phase))});
+  m.push_back({"Log-polar Fourier", reg(opts(RegistrationMethod::LogPolar))});
+  m.push_back({"Consensus (phase + ORB)", reg(opts(RegistrationMethod::Consensus))});
+  m.push_back({"cv::phaseCorrelate (Hann)", [](const cv::Mat& a, const cv::Mat& b) {
+                 const auto t0 = std::chrono::steady_clock::now();
+                 cv::Mat fa, fb, hann;
+                 a.convertTo(fa, CV_64F);
+                 b.convertTo(fb, CV_64F);
+                 cv::createHanningWindow(hann, a.size(), CV_64F);
+                 double resp = 0;
+                 const cv::Point2d d = cv::phaseCorrelate(fa, fb, hann, &resp);
+                 vision::Registration r;
+                 r.ok = true;
+                 r.method = "cv::phaseCorrelate";
+                 r.H = cv::Matx33d(1, 0, d.x, 0, 1, d.y, 0, 0, 1);
+                 r.dx_px = d.x;
+                 r.dy_px = d.y;
+                 r.confidence = resp;
+                 r.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+                 return r;
+               }});
+  return m;
+}
+
+double cpu_ms() {
+  timespec ts{};
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &ts);
+  return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
+}
+
+double median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v.empty() ? 0 : v[v.size() / 2];
+}
+
+cv::Mat to_u8(const cv::Mat& m) {
+  cv::Mat o;
+  if (m.depth() == CV_8U) return m.clone();
+  cv::normalize(m, o, 0, 255, cv::NORM_MINMAX, CV_8U);
+  return o;
+}
+
+// ---------- tables 3.4-3.7, figures 3.24-3.25 ----------
+void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
+  md << "## Evaluation of the methods after 900 s (thesis tables 3.4-3.7, figures 3.24-3.25)\n\n"
+     << "Reference frame at t = 0, current frame after 900 s, gold on carbon, 512x512, 360 ns dwell, "
+        "`thesis` drift preset. Truth = the simulator's drift (px, averaged over each frame's scan), "
+        "current minus reference. H maps reference px to current px; (H13, H23) is the translation "
+        "at the image origin, (dx, dy) the displacement of the image centre.\n\n";
+  const auto ms = methods();
+  struct Row {
+    std::string label;
+    vision::Registration r;
+    double mse = 0, time_ms = 0, wall_ms = 0, disparity_rms = 0;
+  };
+  std::map<double, std::vector<Row>> rows;
+  std::map<double, cv::Point2d> truth;
+  std::map<double, double> mse_uncorrected;
+  for (double mag : {10000.0, 20000.0}) {
+    Rig rig(mag, seed);
+    auto [ref, t0] = rig.acquire();
+    rig.world->advance_time_s(900.0 - 0.35);
+    auto [cur, t1] = rig.acquire();
+    truth[mag] = t1 - t0;
+    const std::string tag = mag == 10000 ? "10k" : "20k";
+    for (const auto& m : ms) {
+      Row row;
+      row.label = m.label;
+      std::vector<double> times, walls;
+      for (int rep = 0; rep < 3; ++rep) {
+        const double c0 = cpu_ms();
+        const auto a = std::chrono::steady_clock::now();
+        row.r = m.run(ref, cur);
+        if (row.r.ok) {
+          const vision::CorrectedImage c = vision::correct_drift(cur, row.r.H);  // timed: estimate + correct
+          (void)c;
+        }
+        times.push_back(cpu_ms() - c0);
+        walls.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count());
+      }
+      row.time_ms = median(times);
+      row.wall_ms = median(walls);
+      if (row.r.ok) {
+        const vision::CorrectedImage c = vision::correct_drift(cur, row.r.H);
+        const cv::Rect roi = vision::evaluation_roi(c, 0.9);
+        row.mse = vision::mse_on_roi(ref, c.image, roi);
+        const vision::DisparityMap d = vision::disparity_map(ref, c.image, roi, 64, 32);
+        row.disparity_rms = d.rms_px;
+        if (m.label == "ORB, homography (thesis)" || m.label == "Phase correlation (ours)") {
+          const std::string which = m.label[0] == 'O' ? "orb" : "phase";
+          cv::Mat vis;
+          cv::cvtColor(to_u8(c.image), vis, cv::COLOR_GRAY2BGR);
+          cv::rectangle(vis, roi, cv::Scalar(0, 0, 0), 2);
+          cv::Mat refv;
+          cv::cvtColor(to_u8(ref), refv, cv::COLOR_GRAY2BGR);
+          cv::rectangle(refv, roi, cv::Scalar(0, 0, 0), 2);
+          cv::Mat both;
+          cv::hconcat(refv, vis, both);
+          if (which == "orb") cv::imwrite((out / ("drift_fig3_24_" + tag + "_reference_corrected.png")).string(), both);
+          cv::imwrite((out / ("drift_fig3_25_" + tag + "_disparity_" + which + ".png")).string(),
+                      vision::render_disparity(d, 0.5));
+        }
+      }
+      rows[mag].push_back(row);
+    }
+    // Uncorrected, on the ROI a correction by the true drift would use.
+    const cv::Matx33d Ht(1, 0, truth[mag].x, 0, 1, truth[mag].y, 0, 0, 1);
+    mse_uncorrected[mag] = vision::mse_on_roi(ref, cur, vision::evaluation_roi(vision::correct_drift(cur, Ht), 0.9));
+  }
+  int table = 4;
+  for (double mag : {10000.0, 20000.0}) {
+    const cv::Point2d t = truth[mag];
+    md << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag) << "x after 900 s\n\n"
+       << "True drift: dx = " << f(t.x) << " px, dy = " << f(t.y) << " px.\n\n"
+       << "| Method | H11 | H12 | H21 | H22 | H13 | H23 | dx | dy | error (px) | rotation (deg) |\n"
+       << "|---|---|---|---|---|---|---|---|---|---|---|\n";
+    for (const auto& row : rows[mag]) {
+      const auto& r = row.r;
+      if (!r.ok) {
+        md << "| " << row.label << " | refused: " << r.reason << " |||||||||| \n";
+        continue;
+      }
+      md << "| " << row.label << " | " << f(r.H(0, 0), 4) << " | " << f(r.H(0, 1), 4) << " | " << f(r.H(1, 0), 4)
+         << " | " << f(r.H(1, 1), 4) << " | " << f(r.H(0, 2)) << " | " << f(r.H(1, 2)) << " | " << f(r.dx_px)
+         << " | " << f(r.dy_px) << " | " << f(std::hypot(r.dx_px - t.x, r.dy_px - t.y)) << " | "
+         << f(r.rotation_deg, 4) << " |\n";
+    }
+    md << "| *simulator truth* | 1 | 0 | 0 | 1 | " << f(t.x) << " | " << f(t.y) << " | " << f(t.x) << " | " << f(t.y)
+       << " | 0 | 0 |\n\n";
+  }
+  md << "### Table 3.6: MSE on the ROI (90% of the corrected region, eq. 3.25), grey levels squared\n\n"
+     << "Disparity RMS = RMS of the block-wise (64 px blocks, 32 px step) phase-correlation displacement "
+        "between reference and corrected ROI (figure 3.25). MSE includes the noise of both frames; "
+        "the floor is what a perfect correction leaves.\n\n"
+     << "| Method | MSE 10,000x | MSE 20,000x | disparity RMS 10,000x (px) | disparity RMS 20,000x (px) |\n"
+     << "|---|---|---|---|---|\n";
+  for (size_t i = 0; i < rows[10000.0].size(); ++i) {
+    const Row& a = rows[10000.0][i];
+    const Row& b = rows[20000.0][i];
+    md << "| " << a.label << " | " << (a.r.ok ? f(a.mse, 2) : "refused") << " | " << (b.r.ok ? f(b.mse, 2) : "refused")
+       << " | " << (a.r.ok ? f(a.disparity_rms, 3) : "-") << " | " << (b.r.ok ? f(b.disparity_rms, 3) : "-") << " |\n";
+  }
+  md << "| *uncorrected* | " << f(mse_uncorrected[10000.0], 2) << " | " << f(mse_uncorrected[20000.0], 2)
+     << " | | |\n\n";
+  md << "### Table 3.7: time to estimate and correct one 512x512 frame (ms, median of 3)\n\n"
+     << "Process CPU time on one thread (cv::setNumThreads(1)); wall time in brackets, which on a shared, "
+        "loaded machine is larger. Pairwise: both images processed per call, as in the thesis; the "
+        "per-frame engine with a cached reference is faster (docs/performance.md). The first call for an "
+        "image size also plans its FFTs (FFTW_MEASURE), which the median excludes.\n\n"
+     << "| Method | 10,000x | 20,000x | thesis |\n|---|---|---|---|\n";
+  const std::map<std::string, std::string> thesis = {{"ORB, homography (thesis)", "31"},
+                                                     {"FAST + rBRIEF", "92 (FAST)"},
+                                                     {"Phase correlation (ours)", "78"},
+                                                     {"SIFT", "871 (SURF)"}};
+  for (size_t i = 0; i < rows[10000.0].size(); ++i) {
+    const auto it = thesis.find(rows[10000.0][i].label);
+    md << "| " << rows[10000.0][i].label << " | " << f(rows[10000.0][i].time_ms, 1) << " ("
+       << f(rows[10000.0][i].wall_ms, 0) << ") | " << f(rows[20000.0][i].time_ms, 1) << " ("
+       << f(rows[20000.0][i].wall_ms, 0) << ") | " << (it == thesis.end() ? "" : it->second) << " |\n";
+  }
+  md << "\nFigures: `drift_fig3_24_10k_reference_corrected.png`, `drift_fig3_24_20k_reference_corrected.png` "
+        "(reference | ORB-corrected frame, ROI drawn), `drift_fig3_25_{10k,20k}_disparity_{orb,phase}.png` "
+        "(hue = direction, brightness = |d| up to 0.5 px).\n\n"
+     << "![10k](drift_fig3_24_10k_reference_corrected.png)\n\n"
+     << "![disparity 20k ORB](drift_fig3_25_20k_disparity_orb.png) "
+     << "![disparity 20k phase](drift_fig3_25_20k_disparity_phase.png)\n\n";
+}
+
+// ---------- tables 3.8-3.10, figures 3.26-3.27 ----------
+void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int frames) {
+  md << "## Drift evolution (thesis tables 3.8-3.10, figures 3.26-3.27)\n\n"
+     << frames << " frames every 30 s at each magnification; reference = frame 0. ORB with the full "
+        "homography (the thesis' method) and our phase correlation, beside the simulator's truth.\n\n";
+  const std::vector<double> mags = {10000, 15000, 20000};
+  std::vector<Series> sx, sy, nx, ny;
+  const cv::Scalar colours[] = {cv::Scalar(200, 60, 0), cv::Scalar(0, 140, 0), cv::Scalar(0, 0, 200)};
+  md << "### Summary\n\n| Magnification | pixel (nm) | ORB RMS error (px) | phase RMS error (px) | "
+        "phase refused | fitted velocity phase (px/s) | fitted velocity truth (px/s) |\n|---|---|---|---|---|---|---|\n";
+  std::ostringstream tables;
+  int table = 8;
+  for (size_t mi = 0; mi < mags.size(); ++mi) {
+    const double mag = mags[mi];
+    Rig rig(mag, seed + static_cast<std::uint64_t>(mi));
+    const double pix_nm = rig.pixel_nm();
+    vision::Registrar orb(opts(vision::RegistrationMethod::Orb, "homography"));
+    vision::Registrar phase(opts(vision::RegistrationMethod::Phase));
+    auto [ref, t0] = rig.acquire();
+    orb.set_reference(ref);
+    phase.set_reference(ref);
+    vision::LinearDriftModel model(static_cast<std::size_t>(frames)), truth_model(static_cast<std::size_t>(frames));
+    Series ex{"ORB " + std::to_string(static_cast<int>(mag)) + "x", colours[mi]},
+        tx{"truth " + std::to_string(static_cast<int>(mag)) + "x", colours[mi], {}, {}, true};
+    Series ey = ex, ty = tx;
+    Series enx = ex, eny = ex;
+    double se_orb = 0, se_phase = 0;
+    int refused = 0, n = 0;
+    tables << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag) << "x (pixel "
+           << f(pix_nm, 2) << " nm)\n\n"
+           << "| time x 30 s | H11 | H12 | H21 | H22 | H13 | H23 | phase dx | phase dy | true dx | true dy |\n"
+           << "|---|---|---|---|---|---|---|---|---|---|---|\n";
+    for (int k = 1; k < frames; ++k) {
+      rig.world->advance_time_s(30.0 - 0.35);
+      auto [cur, tk] = rig.acquire();
+      const cv::Point2d t = tk - t0;
+      const vision::Registration o = orb.register_frame(cur);
+      const vision::Registration p = phase.register_frame(cur);
+      const double time_s = 30.0 * k;
+      if (o.ok) se_orb += std::pow(o.dx_px - t.x, 2) + std::pow(o.dy_px - t.y, 2);
+      else se_orb += 100;
+      if (p.ok) {
+        se_phase += std::pow(p.dx_px - t.x, 2) + std::pow(p.dy_px - t.y, 2);
+        model.add({time_s, p.dx_px, p.dy_px, 0, 1});
+      } else {
+        ++refused;
+      }
+      truth_model.add({time_s, t.x, t.y, 0, 1});
+      ++n;
+      ex.x.push_back(time_s);
+      ex.y.push_back(o.dx_px);
+      ey.x.push_back(time_s);
+      ey.y.push_back(o.dy_px);
+      tx.x.push_back(time_s);
+      tx.y.push_back(t.x);
+      ty.x.push_back(time_s);
+      ty.y.push_back(t.y);
+      enx.x.push_back(time_s);
+      enx.y.push_back(o.dx_px * pix_nm);
+      eny.x.push_back(time_s);
+      eny.y.push_back(o.dy_px * pix_nm);
+      if (k <= 10) {
+        tables << "| " << k << " | " << (o.ok ? f(o.H(0, 0), 4) + " | " + f(o.H(0, 1), 4) + " | " + f(o.H(1, 0), 4) +
+                                                   " | " + f(o.H(1, 1), 4) + " | " + f(o.H(0, 2), 4) + " | " +
+                                                   f(o.H(1, 2), 4)
+                                             : "refused | | | | | ")
+               << " | " << (p.ok ? f(p.dx_px, 4) : "refused") << " | " << (p.ok ? f(p.dy_px, 4) : "") << " | "
+               << f(t.x, 4) << " | " << f(t.y, 4) << " |\n";
+      }
+    }
+    tables << "\n";
+    const auto pm = model.predict(0), pt = truth_model.predict(0);
+    md << "| " << static_cast<int>(mag) << "x | " << f(pix_nm, 2) << " | " << f(std::sqrt(se_orb / n), 3) << " | "
+       << f(std::sqrt(se_phase / std::max(1, n - refused)), 4) << " | " << refused << " | (" << f(pm.vx_px_per_s, 4)
+       << ", " << f(pm.vy_px_per_s, 4) << ") | (" << f(pt.vx_px_per_s, 4) << ", " << f(pt.vy_px_per_s, 4) << ") |\n";
+    sx.push_back(ex);
+    sx.push_back(tx);
+    sy.push_back(ey);
+    sy.push_back(ty);
+    nx.push_back(enx);
+    ny.push_back(eny);
+  }
+  md << "\n" << tables.str();
+  cv::imwrite((out / "drift_fig3_26a_x.png").string(), plot("Drift along x (ORB, lines; truth, circles)", "time (s)", "dx (px)", sx));
+  cv::imwrite((out / "drift_fig3_26b_y.png").string(), plot("Drift along y (ORB, lines; truth, circles)", "time (s)", "dy (px)", sy));
+  cv::imwrite((out / "drift_fig3_27a_x_nm.png").string(), plot("Drift along x in nm at each magnification (ORB)", "time (s)", "dx (nm)", nx));
+  cv::imwrite((out / "drift_fig3_27b_y_nm.png").string(), plot("Drift along y in nm at each magnification (ORB)", "time (s)", "dy (nm)", ny));
+  md << "Figures 3.26 (drift in px against time, per magnification) and 3.27 (the same in nm: the "
+        "physical drift is common to all magnifications, the pixel drift scales with magnification):\n\n"
+     << "![x](drift_fig3_26a_x.png)\n![y](drift_fig3_26b_y.png)\n"
+     << "![x nm](drift_fig3_27a_x_nm.png)\n![y nm](drift_fig3_27b_y_nm.png)\n\n";
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  fs::path out = fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / "docs" / "results";
+  std::uint64_t seed = 3;
+  int frames = 30;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    if (a == "--out" && i + 1 < argc) out = argv[++i];
+    else if (a == "--seed" && i + 1 < argc) seed = std::stoull(argv[++i]);
+    else if (a == "--frames" && i + 1 < argc) frames = std::max(3, std::stoi(argv[++i]));
+    else if (a == "--quick") frames = 10;
+    else {
+      std::fprintf(stderr, "usage: drift_experiments [--out DIR] [--seed N] [--frames N] [--quick]\n");
+      return 2;
+    }
+  }
+  cv::setNumThreads(1);  // single-thread timings, comparable with the thesis' and stable on shared cores
+  try {
+    fs::create_directories(out);
+    std::ostringstream md;
+    md << "# Drift registration on the simulated SEM\n\n"
+       << "Regenerate: `BUILD/tools/experiments/drift_experiments --out docs/results --seed " << seed
+       << " --frames " << frames << "` (or `scripts/experiments BUILD`). Simulator: semservo::sim::World, "
+          "gold_on_carbon, drift preset `thesis`, seed " << seed << ". SURF (thesis) is patented and absent "
+          "from Debian's OpenCV; SIFT and AKAZE stand beside ORB. FAST corners are described with ORB's "
+          "rBRIEF because BRIEF (opencv_contrib xfeatures2d) is not packaged.\n\n";
+    evaluation(md, out, seed);
+    evolution(md, out, seed, frames);
+    std::ofstream(out / "drift.md") << md.str();
+    std::printf("wrote %s\n", (out / "drift.md").string().c_str());
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "drift_experiments: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
