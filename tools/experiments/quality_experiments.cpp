@@ -356,13 +356,16 @@ cv::Mat grain_scene8(int size, double r_min, double r_max, std::uint64_t seed) {
 
 void run_median_bias(Report& r) {
   r.section("Why the median method is biased: feature size and SNR",
-            "Synthetic gold-on-carbon-like scenes, 512x512, grains of three sizes, 1 px beam "
+            "Synthetic gold-on-carbon-like scenes, 512x512, grains of four sizes, 1 px beam "
             "blur, white Gaussian noise at 10, 20 and 30 dB. *removed* is the share of the "
             "clean image's variance that the median filter takes away from the clean image "
             "itself (MSE(median_k(clean), clean) / var(clean)); 10 log10(1/removed) is the "
-            "highest SNR the median method can report on that scene, whatever the noise.");
+            "highest SNR the median method can report on that scene, whatever the noise. Model: "
+            "the difference image holds the noise plus the removed structure, so the method "
+            "reads -10 log10(10^(-SNR/10) + removed); the model column is its error at 30 dB.");
   r.md << "| grain radius (px) | k | removed (% of var) | ceiling (dB) | median at 10 dB | at 20 "
-          "dB | at 30 dB | highpass at 10 / 20 / 30 dB |\n|---|---|---|---|---|---|---|---|\n";
+          "dB | at 30 dB | model at 30 dB | highpass at 10 / 20 / 30 dB |\n"
+          "|---|---|---|---|---|---|---|---|---|\n";
   const std::vector<std::pair<double, double>> sizes = {{2, 4}, {4, 9}, {9, 18}, {18, 36}};
   std::vector<Series> plot;
   int colour = 0;
@@ -387,6 +390,10 @@ void run_median_bias(Report& r) {
         }
         if (target == 15.0 || target == 25.0) continue;
         r.md << " | " << f2(m - known, 2);
+        if (target == 30.0) {
+          const double model = -10 * std::log10(std::pow(10.0, -known / 10) + removed);
+          r.md << " | " << f2(model - known, 2);
+        }
         hp += (hp.empty() ? "" : " / ") + f2(est(noisy, "highpass").snr_db - known, 2);
       }
       r.md << " | " << hp << " |\n";
@@ -400,6 +407,7 @@ void run_median_bias(Report& r) {
   spec.title = "Median 5x5 SNR error vs known SNR, by grain size";
   spec.x_label = "known SNR (dB)";
   spec.y_label = "computed - known (dB)";
+  spec.legend = PlotSpec::Corner::lower_left;
   line_plot((r.out / "quality_median_bias.png").string(), spec, plot);
 }
 
@@ -739,7 +747,7 @@ void run_settling(Report& r, bool quick) {
   PlotSpec spec;
   spec.y_min = lo - 1;
   spec.y_max = hi + 1;
-  spec.legend_bottom = true;
+  spec.legend = PlotSpec::Corner::lower_right;
   spec.title = "SNR after filament switch-on (simulated tungsten gun, 25,000x)";
   spec.x_label = "time since filament switch-on (min)";
   spec.y_label = "SNR (dB)";

@@ -27,7 +27,8 @@ struct PlotSpec {
   int width = 900, height = 560;
   bool log_x = false;
   std::optional<double> y_min, y_max;
-  bool legend_bottom = false;  ///< legend in the lower right corner instead of the upper
+  enum class Corner { upper_right, lower_right, lower_left, upper_left };
+  Corner legend = Corner::upper_right;
 };
 
 inline const std::vector<cv::Scalar>& palette() {
@@ -167,9 +168,13 @@ inline bool line_plot(const std::string& path, const PlotSpec& spec,
   // Legend.
   int lw = 0;
   for (const auto& s : series) lw = std::max(lw, cv::getTextSize(s.label, font, 0.45, 1, nullptr).width);
-  int ly = spec.legend_bottom ? area.y + area.height - int(series.size()) * 20 - 10 : area.y + 10;
+  const bool lower = spec.legend == PlotSpec::Corner::lower_right ||
+                     spec.legend == PlotSpec::Corner::lower_left;
+  const bool leftside = spec.legend == PlotSpec::Corner::lower_left ||
+                        spec.legend == PlotSpec::Corner::upper_left;
+  int ly = lower ? area.y + area.height - int(series.size()) * 20 - 10 : area.y + 10;
   if (series.size() > 1 || (!series.empty() && !series[0].label.empty())) {
-    const int lx = area.x + area.width - lw - 50;
+    const int lx = leftside ? area.x + 16 : area.x + area.width - lw - 50;
     cv::rectangle(img, cv::Rect(lx - 6, ly - 4, lw + 50, int(series.size()) * 20 + 6),
                   cv::Scalar(255, 255, 255), cv::FILLED);
     cv::rectangle(img, cv::Rect(lx - 6, ly - 4, lw + 50, int(series.size()) * 20 + 6), grid, 1);
