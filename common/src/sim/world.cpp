@@ -541,7 +541,28 @@ core::Result<core::FramePtr> World::acquire() {
   for (auto& b : lb) upd(b);
   if (job.has_gripper) upd(gb);
   const int k = std::clamp(static_cast<int>(smin / 3.0), 1, 32);
-  constexpr double kMotionPx = 8;
+  // Margin for motion within one raster segment. On the virtual clock every line's displacement
+  // is known up front, so a still scene needs none; in real time allow 8 px, then re-raster.
+  auto to_px = [&](double dxu, double dyu, double& ix, double& iy) {
+    ix = (dxu * ct + dyu * st) / p;
+    iy = (-dxu * st + dyu * ct) / p;
+  };
+  std::vector<LineState> all_ls;
+  double motion_px = 8;
+  if (!cfg_.real_time) {
+    std::lock_guard lk(mu_);
+    all_ls.reserve(static_cast<std::size_t>(H));
+    for (int j = 0; j < H; ++j) all_ls.push_back(line_state(job.t_start_ns + static_cast<std::int64_t>(j * job.line_ns)));
+    double dev = 0;
+    for (const LineState& L : all_ls) {
+      double a, b, c, d;
+      to_px(L.spec_x_um - all_ls[0].spec_x_um, L.spec_y_um - all_ls[0].spec_y_um, a, b);
+      to_px(L.grip_x_um - all_ls[0].grip_x_um, L.grip_y_um - all_ls[0].grip_y_um, c, d);
+      dev = std::max({dev, std::abs(a), std::abs(b), std::abs(c), std::abs(d)});
+    }
+    motion_px = std::min(8.0, std::ceil(dev) + 1.0);
+  }
+  const double kMotionPx = motion_px;
   const int m = static_cast<int>(std::ceil(3.5 * smax + kMotionPx + 2 * k + 2));
 
   const int bits = static_cast<int>(s.bit_depth);
@@ -629,23 +650,21 @@ core::Result<core::FramePtr> World::acquire() {
       }
     }
     chunk_ls.clear();
-    {
+    if (cfg_.real_time) {
       std::lock_guard lk(mu_);
       for (int j = jc; j < je; ++j) chunk_ls.push_back(line_state(job.t_start_ns + static_cast<std::int64_t>(j * job.line_ns)));
+    } else {
+      chunk_ls.assign(all_ls.begin() + jc, all_ls.begin() + je);
     }
     for (int j = jc; j < je; ++j) {
       const LineState& L = chunk_ls[static_cast<std::size_t>(j - jc)];
-      auto to_px = [&](double dxu, double dyu, double& ix, double& iy) {
-        ix = (dxu * ct + dyu * st) / p;
-        iy = (-dxu * st + dyu * ct) / p;
-      };
       double sdx, sdy, gdx = 0, gdy = 0;
       to_px(ref.spec_x_um - L.spec_x_um, ref.spec_y_um - L.spec_y_um, sdx, sdy);
       if (job.has_gripper) to_px(ref.grip_x_um - L.grip_x_um, ref.grip_y_um - L.grip_y_um, gdx, gdy);
       const bool fits = j >= seg_j0 && j < seg_j1 && std::abs(sdx) < kMotionPx && std::abs(sdy) < kMotionPx &&
                         std::abs(gdx) < kMotionPx && std::abs(gdy) < kMotionPx;
       if (!fits) {
-        build_segment(j, std::min(H, j + 256), L);
+        build_segment(j, std::min(H, j + 512), L);
         sdx = sdy = gdx = gdy = 0;
       }
       sample_row(S_spec, sdx, sdy, j, seg_j0, clean.data(), false);

@@ -1,0 +1,54 @@
+// Simulator render speed: one core, frames of flat specimens with probe blur and noise, compared
+// with the scan time the frame simulates (thesis eq. 2.2) at the default dwell.
+#include <benchmark/benchmark.h>
+
+#include "semservo/sim/world.hpp"
+
+using namespace semservo;
+
+namespace {
+
+void render(benchmark::State& state, const char* specimen) {
+  sim::WorldConfig cfg;
+  cfg.specimen = specimen;
+  sim::World w(cfg);
+  const auto n = static_cast<double>(state.range(0));
+  (void)w.set_param("width", n);
+  (void)w.set_param("height", n);
+  (void)w.acquire();  // warm caches and lazy tables
+  double scan_s = 0;
+  for (auto _ : state) {
+    auto f = w.acquire();
+    if (!f) state.SkipWithError(f.error().message().c_str());
+    benchmark::DoNotOptimize(f);
+    scan_s = ((*f)->header.scan_end_ns - (*f)->header.scan_start_ns) * 1e-9;
+  }
+  state.counters["scan_ms"] = scan_s * 1e3;  // what a real scan of this frame would take
+  state.counters["px_per_s"] = benchmark::Counter(n * n, benchmark::Counter::kIsIterationInvariantRate);
+}
+
+void BM_render_gold_on_carbon(benchmark::State& s) { render(s, "gold_on_carbon"); }
+void BM_render_chessboard(benchmark::State& s) { render(s, "chessboard"); }
+void BM_render_microparts(benchmark::State& s) { render(s, "microparts"); }
+void BM_render_gripper_over_parts(benchmark::State& s) { render(s, "gripper_over_parts"); }
+
+// Far out of focus: the heaviest blur (coarse raster + downsampled Gaussian path).
+void BM_render_defocused(benchmark::State& state) {
+  sim::WorldConfig cfg;
+  cfg.specimen = "chessboard";
+  sim::World w(cfg);
+  (void)w.set_param("width", static_cast<double>(state.range(0)));
+  (void)w.set_param("height", static_cast<double>(state.range(0)));
+  (void)w.set_param("focus_step", 600);
+  (void)w.acquire();
+  for (auto _ : state) benchmark::DoNotOptimize(w.acquire());
+}
+
+}  // namespace
+
+BENCHMARK(BM_render_gold_on_carbon)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_chessboard)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_microparts)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_gripper_over_parts)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_defocused)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK_MAIN();
