@@ -110,7 +110,7 @@ double smoothstep(double e0, double e1, double x) {
 
 // Fills out (CV_32F, g.rows x g.cols) with base * (1 + fractal texture), alias-free: octaves
 // shorter than 2 px are dropped (their mean is zero), octaves under 8 px are sampled per pixel,
-// 8-32 px on a 2x and longer ones on a 4x coarser grid, then interpolated.
+// 8-32 px on a 2x, 32-256 px on a 4x and longer ones on a 16x coarser grid, then interpolated.
 void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalTexture& t,
                      float base, cv::Mat& out) {
   out.create(g.rows, g.cols, CV_32F);
@@ -119,9 +119,16 @@ void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalT
   double norm = 0;
   for (int k = 0; k < t.octaves; ++k) norm += std::pow(t.lambda_min_um * std::pow(2.07, k), 2 * t.hurst);
   norm = std::sqrt(norm);
-  thread_local cv::Mat coarse, mid, up;
+  thread_local cv::Mat coarse, mid, far, up;
   coarse.release();
   mid.release();
+  far.release();
+  RasterGrid gf = g;  // 16x coarser for octaves >= 256 px
+  gf.cols = g.cols / 16 + 2;
+  gf.rows = g.rows / 16 + 2;
+  gf.x0_um = g.x0_um + 7.5 * (g.dux_um + g.dvx_um);
+  gf.y0_um = g.y0_um + 7.5 * (g.duy_um + g.dvy_um);
+  gf.dux_um *= 16, gf.duy_um *= 16, gf.dvx_um *= 16, gf.dvy_um *= 16;
   RasterGrid gm = g;  // half resolution for octaves of 8-32 px
   gm.cols = g.cols / 2 + 2;
   gm.rows = g.rows / 2 + 2;
@@ -152,6 +159,15 @@ void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalT
       for (int r = 0; r < gm.rows; ++r)
         tex.add_row(mid.ptr<float>(r), gm.cols, gm.x0_um + r * gm.dvx_um, gm.y0_um + r * gm.dvy_um,
                     gm.dux_um, gm.duy_um, id, lam, amp);
+    } else if (lam >= 256 * p) {
+      // Much longer than the field: smooth across it, a 16x coarser grid suffices.
+      if (far.empty()) {
+        far.create(gf.rows, gf.cols, CV_32F);
+        far.setTo(0);
+      }
+      for (int r = 0; r < gf.rows; ++r)
+        tex.add_row(far.ptr<float>(r), gf.cols, gf.x0_um + r * gf.dvx_um, gf.y0_um + r * gf.dvy_um,
+                    gf.dux_um, gf.duy_um, id, lam, amp);
     } else {
       if (coarse.empty()) {
         coarse.create(gc.rows, gc.cols, CV_32F);
@@ -164,6 +180,10 @@ void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalT
   }
   if (!coarse.empty()) {
     cv::resize(coarse, up, cv::Size(gc.cols * 4, gc.rows * 4), 0, 0, cv::INTER_LINEAR);
+    out += up(cv::Rect(0, 0, g.cols, g.rows));
+  }
+  if (!far.empty()) {
+    cv::resize(far, up, cv::Size(gf.cols * 16, gf.rows * 16), 0, 0, cv::INTER_LINEAR);
     out += up(cv::Rect(0, 0, g.cols, g.rows));
   }
   if (!mid.empty()) {
@@ -206,7 +226,15 @@ constexpr float kGoldYield = 0.95f, kCarbonYield = 0.30f;
 // Mean of the secant-law brightening 1/cos^0.8 over a hemispherical cap (see docs).
 constexpr double kCapMean = 1.0 / 0.6;
 
-double class_cell_um(int c) { return kR0Um * std::pow(2.0, c) * std::sqrt(M_PI * kPresence / kClassCover[c]); }
+double class_radius_um(int c) { return kR0Um * static_cast<double>(1 << c); }
+double class_cell_um(int c) {
+  static const std::array<double, kClasses> cell = [] {
+    std::array<double, kClasses> t{};
+    for (int i = 0; i < kClasses; ++i) t[i] = class_radius_um(i) * std::sqrt(M_PI * kPresence / kClassCover[i]);
+    return t;
+  }();
+  return cell[static_cast<std::size_t>(c)];
+}
 
 // kGoldYield / cos(theta)^0.8 on a spherical cap, tabulated on rho^2 = (d/R)^2 (cos^2 = 1 - rho^2,
 // clamped at cos = 0.2 where the SE escape saturates).
@@ -238,7 +266,7 @@ bool particle_in_cell(std::uint64_t seed, const TextureBank& tex, int c, std::in
   // Presence follows a 40 um-scale density field: clusters and sparse regions.
   const double q = std::clamp(kPresence + 0.45 * tex.sample(p.x, p.y, 40, 40.0), 0.03, 1.0);
   if (up >= q) return false;
-  p.r = kR0Um * std::pow(2.0, c) * (0.7 + 0.6 * ur);
+  p.r = class_radius_um(c) * (0.7 + 0.6 * ur);
   return true;
 }
 
@@ -268,7 +296,7 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
   const double p = g.pixel_um();
   const Inverse inv(g);
   for (int c = 0; c < kClasses; ++c) {
-    const double rc = kR0Um * std::pow(2.0, c);
+    const double rc = class_radius_um(c);
     if (rc / p < 0.5) continue;  // merged into the background mean
     const double L = class_cell_um(c);
     double xmin, ymin, xmax, ymax;
@@ -287,21 +315,25 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
         const int r0 = std::max(0, static_cast<int>(std::floor(pr - R - 1)));
         const int r1 = std::min(g.rows - 1, static_cast<int>(std::ceil(pr + R + 1)));
         const double edge_px = edge_um_ / p;
+        const float Rf = static_cast<float>(R), R2o = static_cast<float>((R + 0.5) * (R + 0.5));
+        const float inv_R2 = static_cast<float>(1.0 / (R * R));
+        const float inv_edge = static_cast<float>(1.0 / std::max(edge_px, 0.5));
+        const float edge_gain = static_cast<float>(0.5 * kGoldYield * std::min(1.0, edge_px / 0.5));
         for (int r = r0; r <= r1; ++r) {
           float* row = out.ptr<float>(r);
-          const double dy = r - pr;
+          const auto dy = static_cast<float>(r - pr);
           for (int cc = c0; cc <= c1; ++cc) {
-            const double dx = cc - pc;
-            const double d = std::sqrt(dx * dx + dy * dy);
-            const double cov = std::clamp(R - d + 0.5, 0.0, 1.0);
-            if (cov <= 0) continue;
-            const double rho2 = std::min(d * d / (R * R), 1.0);
+            const auto dx = static_cast<float>(cc - pc);
+            const float d2 = dx * dx + dy * dy;
+            if (d2 >= R2o) continue;
+            const float d = std::sqrt(d2);
+            const float cov = std::min(Rf - d + 0.5f, 1.0f);
             // Secant law on the spherical cap (n = 0.8 for gold), plus the edge term where the
             // interaction volume leaves through the rim.
-            double y = secant_lut(rho2);
-            const double e = std::max(R - d, 0.0) / std::max(edge_px, 0.5);
-            if (e < 10) y += 0.5 * kGoldYield * std::exp(-e) * std::min(1.0, edge_px / 0.5);
-            row[cc] = static_cast<float>(row[cc] * (1 - cov) + cov * y);
+            float y = static_cast<float>(secant_lut(std::min(d2 * inv_R2, 1.0f)));
+            const float e = std::max(Rf - d, 0.0f) * inv_edge;
+            if (e < 10) y += edge_gain * std::exp(-e);
+            row[cc] = row[cc] * (1 - cov) + cov * y;
           }
         }
       }
@@ -442,7 +474,7 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
       fill_background(tex_, g, {0.006, 16, 0.25, 0.35, 0}, kCarbonYield, layers[0]);
       double f_sub = 0;
       for (int c = 0; c < kClasses; ++c)
-        if (kR0Um * std::pow(2.0, c) / p < 0.5) f_sub += kClassCover[c];
+        if (class_radius_um(c) / p < 0.5) f_sub += kClassCover[c];
       if (f_sub > 0)
         layers[0] = layers[0] * (1 - f_sub) + f_sub * kGoldYield * kCapMean;
       raster_particles(g, layers[0]);
