@@ -2,11 +2,19 @@
 // with the scan time the frame simulates (thesis eq. 2.2) at the default dwell.
 #include <benchmark/benchmark.h>
 
+#include <ctime>
+
 #include "semservo/sim/world.hpp"
 
 using namespace semservo;
 
 namespace {
+
+double thread_cpu_ms() {
+  timespec ts{};
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
+}
 
 void render(benchmark::State& state, const char* specimen) {
   sim::WorldConfig cfg;
@@ -16,14 +24,17 @@ void render(benchmark::State& state, const char* specimen) {
   (void)w.set_param("width", n);
   (void)w.set_param("height", n);
   (void)w.acquire();  // warm caches and lazy tables
-  double scan_s = 0;
+  double scan_s = 0, cpu_ms = 0;
   for (auto _ : state) {
+    const double c0 = thread_cpu_ms();
     auto f = w.acquire();
+    cpu_ms += thread_cpu_ms() - c0;
     if (!f) state.SkipWithError(f.error().message().c_str());
     benchmark::DoNotOptimize(f);
     scan_s = ((*f)->header.scan_end_ns - (*f)->header.scan_start_ns) * 1e-9;
   }
   state.counters["scan_ms"] = scan_s * 1e3;  // what a real scan of this frame would take
+  state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());  // one core
   state.counters["px_per_s"] = benchmark::Counter(n * n, benchmark::Counter::kIsIterationInvariantRate);
 }
 
@@ -41,7 +52,13 @@ void BM_render_defocused(benchmark::State& state) {
   (void)w.set_param("height", static_cast<double>(state.range(0)));
   (void)w.set_param("focus_step", 600);
   (void)w.acquire();
-  for (auto _ : state) benchmark::DoNotOptimize(w.acquire());
+  double cpu_ms = 0;
+  for (auto _ : state) {
+    const double c0 = thread_cpu_ms();
+    benchmark::DoNotOptimize(w.acquire());
+    cpu_ms += thread_cpu_ms() - c0;
+  }
+  state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
 }
 
 }  // namespace
