@@ -220,7 +220,7 @@ void bbox_um(const RasterGrid& g, double margin, double& xmin, double& ymin, dou
 // Gold particle populations: radius classes, coverage per class.
 constexpr int kClasses = 6;
 constexpr double kR0Um = 0.008;
-constexpr double kClassCover[kClasses] = {0.05, 0.06, 0.06, 0.05, 0.04, 0.03};
+constexpr double kClassCover[kClasses] = {0.035, 0.045, 0.045, 0.035, 0.03, 0.02};
 constexpr double kPresence = 0.55;
 constexpr float kGoldYield = 0.95f, kCarbonYield = 0.30f;
 // Mean of the secant-law brightening 1/cos^0.8 over a hemispherical cap (see docs).

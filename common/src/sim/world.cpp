@@ -148,7 +148,7 @@ struct World::Impl {
   std::array<double, 3> manip_um{};
   core::VirtualClock vclock;
   std::chrono::steady_clock::time_point rt_origin = std::chrono::steady_clock::now();
-  std::int64_t rt_offset_ns = 0;
+  std::atomic<std::int64_t> rt_offset_ns{0};
   double charge = 0;
   std::int64_t charge_t_ns = 0;
   double last_snr_db = 0;
@@ -276,7 +276,7 @@ std::uint64_t World::next_sequence() const {
 std::int64_t World::now_ns() const {
   if (!cfg_.real_time) return impl_->vclock.now_ns();
   const auto dt = std::chrono::steady_clock::now() - impl_->rt_origin;
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(dt).count() + impl_->rt_offset_ns;
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(dt).count() + impl_->rt_offset_ns.load();
 }
 
 void World::advance_time_s(double s) {
