@@ -19,19 +19,23 @@ struct Lin2 {
   double b = 0, a = 0, cost = std::numeric_limits<double>::infinity();
 };
 
-/// For fixed (f0, w), the best floor b >= 0 and amplitude a > 0 in relative least squares.
-Lin2 solve_linear(const std::vector<FocusSample>& s, double f0, double w) {
+struct Point {
+  double x, s;
+};
+
+/// For fixed (x0, w), the best floor b >= 0 and amplitude a > 0 in relative least squares.
+Lin2 solve_linear(const std::vector<Point>& pts, double x0, double w) {
   double s11 = 0, s12 = 0, s22 = 0, t1 = 0, t2 = 0;
-  for (const auto& x : s) {
-    const double v = 1.0 / std::max(std::abs(x.sharpness), 1e-12);
-    const double u = (x.focus_step - f0) / w;
+  for (const auto& p : pts) {
+    const double v = 1.0 / std::max(std::abs(p.s), 1e-12);
+    const double u = (p.x - x0) / w;
     const double g = 1.0 / (1.0 + u * u);
     const double v2 = v * v;
     s11 += v2;
     s12 += v2 * g;
     s22 += v2 * g * g;
-    t1 += v2 * x.sharpness;
-    t2 += v2 * g * x.sharpness;
+    t1 += v2 * p.s;
+    t2 += v2 * g * p.s;
   }
   Lin2 r;
   const double det = s11 * s22 - s12 * s12;
@@ -45,9 +49,9 @@ Lin2 solve_linear(const std::vector<FocusSample>& s, double f0, double w) {
   }
   if (!(r.a > 0)) return Lin2{};
   double cost = 0;
-  for (const auto& x : s) {
-    const double u = (x.focus_step - f0) / w;
-    const double e = (x.sharpness - r.b - r.a / (1 + u * u)) / std::max(std::abs(x.sharpness), 1e-12);
+  for (const auto& p : pts) {
+    const double u = (p.x - x0) / w;
+    const double e = (p.s - r.b - r.a / (1 + u * u)) / std::max(std::abs(p.s), 1e-12);
     cost += e * e;
   }
   r.cost = cost;
@@ -57,47 +61,65 @@ Lin2 solve_linear(const std::vector<FocusSample>& s, double f0, double w) {
 }  // namespace
 
 double BracketFitAutofocus::PeakModel::operator()(double f) const {
-  const double u = (f - f0) / w;
+  const double x = x_of_step ? x_of_step(f) : f;
+  const double u = (x - x0) / wx;
   return b + a / (1 + u * u);
 }
 
 BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
-    const std::vector<FocusSample>& samples, int min_step, int max_step, double rel_noise_floor) {
+    const std::vector<FocusSample>& samples, int min_step, int max_step, double rel_noise_floor,
+    const std::function<double(double)>& x_of_step) {
   PeakModel m;
-  if (samples.size() < 3) return m;
-  const double range = std::max(1, max_step - min_step);
-  // Variable projection over (F0, w) on a grid, then Gauss-Newton on all four parameters.
+  m.x_of_step = x_of_step;
+  if (samples.size() < 3 || max_step <= min_step) return m;
+  auto xf = [&](double f) { return x_of_step ? x_of_step(f) : f; };
+  std::vector<Point> pts;
+  for (const auto& s : samples) pts.push_back({xf(s.focus_step), s.sharpness});
+  // Candidate peak positions: every step of the range, mapped to x.
+  std::vector<double> grid;
+  double min_dx = std::numeric_limits<double>::infinity();
+  for (int f = min_step; f <= max_step; ++f) {
+    grid.push_back(xf(f));
+    if (f > min_step) {
+      const double dx = std::abs(grid.back() - grid[grid.size() - 2]);
+      if (dx > 0) min_dx = std::min(min_dx, dx);
+    }
+  }
+  const double x_lo = std::min(grid.front(), grid.back()), x_hi = std::max(grid.front(), grid.back());
+  const double x_range = x_hi - x_lo;
+  if (!(x_range > 0) || !std::isfinite(min_dx)) return m;
+  // Variable projection over (x0, w) on a grid, then Gauss-Newton on all four parameters.
   double best_cost = std::numeric_limits<double>::infinity();
-  double best_f0 = 0, best_w = 1;
+  double best_x0 = 0, best_w = 1;
   const int n_w = 28;
+  const double w_lo = 0.7 * min_dx, w_hi = 3.0 * x_range;
   for (int iw = 0; iw < n_w; ++iw) {
-    const double w = 0.7 * std::pow(3.0 * range / 0.7, iw / (n_w - 1.0));
-    for (int f0 = min_step; f0 <= max_step; ++f0) {
-      const Lin2 r = solve_linear(samples, f0, w);
+    const double w = w_lo * std::pow(w_hi / w_lo, iw / (n_w - 1.0));
+    for (double x0 : grid) {
+      const Lin2 r = solve_linear(pts, x0, w);
       if (r.cost < best_cost) {
         best_cost = r.cost;
-        best_f0 = f0;
+        best_x0 = x0;
         best_w = w;
       }
     }
   }
   if (!std::isfinite(best_cost)) return m;
-  Lin2 lin = solve_linear(samples, best_f0, best_w);
-  Eigen::Vector4d p(lin.b, lin.a, best_f0, std::log(best_w));
-  const auto n = static_cast<Eigen::Index>(samples.size());
+  Lin2 lin = solve_linear(pts, best_x0, best_w);
+  Eigen::Vector4d p(lin.b, lin.a, best_x0, std::log(best_w));
+  const auto n = static_cast<Eigen::Index>(pts.size());
   auto residuals = [&](const Eigen::Vector4d& q, Eigen::VectorXd& r, Eigen::MatrixXd* jac) {
     r.resize(n);
     if (jac) jac->resize(n, 4);
     const double w = std::exp(q[3]);
     for (Eigen::Index i = 0; i < n; ++i) {
-      const auto& x = samples[static_cast<std::size_t>(i)];
-      const double v = 1.0 / std::max(std::abs(x.sharpness), 1e-12);
-      const double u = (x.focus_step - q[2]) / w;
+      const auto& x = pts[static_cast<std::size_t>(i)];
+      const double v = 1.0 / std::max(std::abs(x.s), 1e-12);
+      const double u = (x.x - q[2]) / w;
       const double g = 1.0 / (1 + u * u);
-      r[i] = (x.sharpness - q[0] - q[1] * g) * v;
+      r[i] = (x.s - q[0] - q[1] * g) * v;
       if (jac) {
-        // d model / d(b, a, f0, log w), negated and weighted
-        const double dg_du = -2 * u * g * g;
+        const double dg_du = -2 * u * g * g;  // d model / d(b, a, x0, log w), negated, weighted
         (*jac)(i, 0) = -v;
         (*jac)(i, 1) = -g * v;
         (*jac)(i, 2) = -q[1] * dg_du * (-1.0 / w) * v;
@@ -111,7 +133,7 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
   double cost = r.squaredNorm();
   double mu = 1e-3;
   for (int it = 0; it < 50; ++it) {
-    Eigen::Matrix4d h = jac.transpose() * jac;
+    const Eigen::Matrix4d h = jac.transpose() * jac;
     const Eigen::Vector4d g = jac.transpose() * r;
     Eigen::Matrix4d hd = h;
     for (int k = 0; k < 4; ++k) hd(k, k) += mu * std::max(h(k, k), 1e-12);
@@ -119,8 +141,8 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
     Eigen::Vector4d q = p + step;
     q[0] = std::max(q[0], 0.0);
     q[1] = std::max(q[1], 1e-12);
-    q[2] = std::clamp(q[2], static_cast<double>(min_step), static_cast<double>(max_step));
-    q[3] = std::clamp(q[3], std::log(0.3), std::log(5.0 * range));
+    q[2] = std::clamp(q[2], x_lo, x_hi);
+    q[3] = std::clamp(q[3], std::log(0.3 * min_dx), std::log(5.0 * x_range));
     Eigen::VectorXd rq;
     residuals(q, rq, nullptr);
     const double cq = rq.squaredNorm();
@@ -129,7 +151,7 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
       cost = cq;
       residuals(p, r, &jac);
       mu = std::max(mu / 3, 1e-9);
-      if (step.norm() < 1e-6) break;
+      if (step.norm() < 1e-9) break;
     } else {
       mu *= 4;
       if (mu > 1e8) break;
@@ -137,8 +159,21 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
   }
   m.b = p[0];
   m.a = p[1];
-  m.f0 = p[2];
-  m.w = std::exp(p[3]);
+  m.x0 = p[2];
+  m.wx = std::exp(p[3]);
+  // Back to steps: invert the monotonic x(F) by bisection.
+  double lo = min_step, hi = max_step;
+  const bool rising = xf(hi) > xf(lo);
+  for (int it = 0; it < 60; ++it) {
+    const double mid = 0.5 * (lo + hi);
+    if ((xf(mid) < m.x0) == rising) lo = mid; else hi = mid;
+  }
+  m.f0 = 0.5 * (lo + hi);
+  const double h_step = 0.5;
+  const double dxdf = std::abs(xf(std::min(m.f0 + h_step, double(max_step))) -
+                               xf(std::max(m.f0 - h_step, double(min_step)))) /
+                      (std::min(m.f0 + h_step, double(max_step)) - std::max(m.f0 - h_step, double(min_step)));
+  m.w = dxdf > 0 ? m.wx / dxdf : m.wx;
   m.rel_rms = std::sqrt(cost / static_cast<double>(n));
   // Covariance: residual scale from the fit when it has spare degrees of freedom, never below
   // the measurement noise floor.
@@ -148,7 +183,8 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
   Eigen::FullPivLU<Eigen::Matrix4d> lu(h);
   if (lu.rank() == 4) {
     const Eigen::Matrix4d cov = s2 * lu.inverse();
-    m.sigma_f0 = cov(2, 2) > 0 ? std::sqrt(cov(2, 2)) : std::numeric_limits<double>::infinity();
+    m.sigma_f0 = (cov(2, 2) > 0 && dxdf > 0) ? std::sqrt(cov(2, 2)) / dxdf
+                                             : std::numeric_limits<double>::infinity();
   }
   m.ok = true;
   return m;
@@ -176,8 +212,11 @@ FocusProposal BracketFitAutofocus::propose() {
   if (n < coarse_.size()) return {AutofocusStatus::running, coarse_[n], mode()};
   const int budget = opt_.max_frames + (densified_ ? opt_.coarse_points + 1 : 0);
   if (static_cast<int>(n) >= budget || pending_.empty()) {
-    const int step = model_.ok ? clamp_step(model_.f0) : history_[best_sample()].focus_step;
-    const double sigma = model_.ok ? model_.sigma_f0 : NAN;
+    const bool have_triple = std::isfinite(estimate_f0_);
+    const int step = have_triple ? clamp_step(estimate_f0_)
+                     : model_.ok ? clamp_step(model_.f0)
+                                 : history_[best_sample()].focus_step;
+    const double sigma = have_triple ? estimate_sigma_ : model_.ok ? model_.sigma_f0 : NAN;
     const double conf = model_.ok ? std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6)))
                                   : bracket_confidence(step);
     finish(AutofocusStatus::converged, step, conf, sigma,
@@ -200,7 +239,13 @@ void BracketFitAutofocus::on_observe(const FocusSample&) {
       hi = std::max(hi, h.sharpness);
     }
     const bool flat = !(lo > 0) || hi < opt_.min_peak_ratio * lo;
-    if (flat && !densified_) {
+    // A coarse maximum that hardly stands above the median may be noise: refine the grid.
+    std::vector<double> sorted;
+    for (const auto& h : history_) sorted.push_back(h.sharpness);
+    std::nth_element(sorted.begin(), sorted.begin() + sorted.size() / 2, sorted.end());
+    const double median = sorted[sorted.size() / 2];
+    const bool weak = !(median > 0) || hi < 1.05 * median;
+    if ((flat || weak) && !densified_) {
       // The peak may be narrower than the coarse spacing: scan the midpoints once.
       densified_ = true;
       const double span = common_.max_step - common_.min_step;
@@ -220,63 +265,113 @@ void BracketFitAutofocus::on_observe(const FocusSample&) {
       return;
     }
   }
-  model_ = fit_peak_model(history_, common_.min_step, common_.max_step, opt_.sharpness_rel_noise);
-  if (model_.ok) {
-    // Refit on the frames near the peak only, so that far tails (whose shape the model gets
-    // only roughly) do not pull the peak position.
-    std::vector<FocusSample> near;
-    int below = 0, above = 0;
-    for (const auto& h : history_)
-      if (std::abs(h.focus_step - model_.f0) <= std::max(3 * model_.w, 3.0)) {
-        near.push_back(h);
-        below += h.focus_step < model_.f0;
-        above += h.focus_step > model_.f0;
-      }
-    if (near.size() >= 5 && below >= 2 && above >= 2) {
-      const PeakModel local = fit_peak_model(near, common_.min_step, common_.max_step, opt_.sharpness_rel_noise);
-      if (local.ok) model_ = local;
-    }
-  }
-  if (!model_.ok) {
-    // No usable fit: fall back to probing beside the sharpest frame.
-    const int b = history_[best_sample()].focus_step;
-    pending_.clear();
-    for (int d : {-1, +1})
-      if (!observed(clamp_step(b + d))) pending_.push_back(clamp_step(b + d));
-    return;
-  }
-  const bool settled = std::isfinite(last_f0_) && std::abs(model_.f0 - last_f0_) < 0.5;
-  if (refinements_ > 0 && model_.sigma_f0 < opt_.tolerance_sigma && settled && pending_.empty()) {
-    const int step = clamp_step(model_.f0);
-    finish(AutofocusStatus::converged, step,
-           std::erf(1.0 / (std::sqrt(2.0) * std::max(model_.sigma_f0, 1e-6))), model_.sigma_f0,
-           "peak model converged: F0 = " + std::to_string(model_.f0) + ", sigma " +
-               std::to_string(model_.sigma_f0) + " steps, width " + std::to_string(model_.w));
-    return;
-  }
   if (!pending_.empty()) return;
-  // Next probes: the predicted peak and symmetric points at about half the fitted width,
-  // so the final frames straddle the peak where the curvature is well measured.
-  last_f0_ = model_.f0;
-  ++refinements_;
-  const int c = clamp_step(model_.f0);
-  const double span = common_.max_step - common_.min_step;
-  // The first probes straddle the coarse maximum by a quarter of the coarse spacing at least:
-  // with a single coarse frame on the peak its width is not yet identifiable.
-  const double d_min = refinements_ == 1 ? spacing_ / 4 : 1.0;
-  int d = static_cast<int>(std::lround(std::clamp(std::max(0.5 * model_.w, d_min), 1.0, span / 8)));
-  for (int attempt = 0; attempt < 4 && pending_.empty(); ++attempt) {
-    for (int step : {c, c - d, c + d}) {
-      const int s = clamp_step(step);
-      if (!observed(s) && std::find(pending_.begin(), pending_.end(), s) == pending_.end())
-        pending_.push_back(s);
+  if (!fine_) {
+    // Coarse scan done and peaked. The Lorentzian fit of all coarse frames is reported as the
+    // model; the first triple is centred on the Gaussian interpolation of the coarse maximum
+    // and its neighbours, spaced a quarter of the coarse spacing.
+    const auto x_of_step = opt_.fit_in_wd ? common_.wd_mm_of_step : std::function<double(double)>{};
+    model_ = fit_peak_model(history_, common_.min_step, common_.max_step, opt_.sharpness_rel_noise, x_of_step);
+    const int b = best_sample();
+    const int fb = history_[b].focus_step;
+    double left = -1, right = -1;
+    int f_left = -1, f_right = -1;
+    for (const auto& h : history_) {
+      if (h.focus_step < fb && (f_left < 0 || h.focus_step > f_left)) f_left = h.focus_step, left = h.sharpness;
+      if (h.focus_step > fb && (f_right < 0 || h.focus_step < f_right)) f_right = h.focus_step, right = h.sharpness;
     }
-    d = std::max(1, d / 2);
+    double c = fb;
+    if (f_left >= 0 && f_right >= 0) {
+      const double la = std::log(std::max(left, 1e-12)), lb = std::log(std::max(history_[b].sharpness, 1e-12)),
+                   lc = std::log(std::max(right, 1e-12));
+      const double denom = la - 2 * lb + lc;
+      if (denom < 0) c = fb + std::clamp(0.5 * (la - lc) / denom, -0.5, 0.5) * 0.5 * (f_right - f_left);
+    } else if (f_left >= 0) {
+      c = fb - 0.25 * spacing_;  // maximum at the upper end of the range
+    } else if (f_right >= 0) {
+      c = fb + 0.25 * spacing_;
+    }
+    fine_ = true;
+    fine_begin_ = history_.size();
+    triple_c_ = clamp_step(c);
+    triple_d_ = std::max(2, static_cast<int>(std::lround(spacing_ / 4)));
+    plan_triple();
+    return;
   }
-  if (pending_.empty())  // every nearby step already scanned: the estimate cannot improve
-    finish(AutofocusStatus::converged, c,
-           std::erf(1.0 / (std::sqrt(2.0) * std::max(model_.sigma_f0, 1e-6))), model_.sigma_f0,
-           "all steps around the fitted peak already scanned");
+  // Refinement on symmetric triples (c - d, c, c + d) in normal mode: the vertex of the parabola
+  // through them is insensitive to the shoulders of the curve, which are not symmetric in steps.
+  const double sm = fine_sharpness(triple_c_ - triple_d_), s0 = fine_sharpness(triple_c_),
+               sp = fine_sharpness(triple_c_ + triple_d_);
+  auto finish_at = [&](double f0, double sigma, const std::string& why) {
+    model_.sigma_f0 = sigma;
+    finish(AutofocusStatus::converged, clamp_step(f0),
+           std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6))), sigma,
+           why + ": F0 = " + std::to_string(f0) + ", sigma " + std::to_string(sigma) + " steps");
+  };
+  if (!std::isfinite(sm) || !std::isfinite(sp)) {  // the triple does not fit in the range
+    const int end = std::isfinite(sm) ? common_.max_step : common_.min_step;
+    if (triple_c_ == end || triple_d_ <= 1) {
+      finish_at(triple_c_, 1.0, "peak at the end of the focus range");
+      return;
+    }
+    triple_c_ = std::clamp(triple_c_, common_.min_step + triple_d_, common_.max_step - triple_d_);
+    plan_triple();
+    return;
+  }
+  if (sm > s0 || sp > s0) {  // the peak lies outside the triple: step towards the larger side
+    triple_c_ = clamp_step(triple_c_ + (sp > sm ? triple_d_ : -triple_d_));
+    plan_triple();
+    return;
+  }
+  const double denom = sm - 2 * s0 + sp;
+  double off = denom < 0 ? std::clamp(0.5 * (sm - sp) / denom, -0.5, 0.5) : 0.0;
+  if (denom < 0 && opt_.vertex_in_inverse_wd && common_.wd_mm_of_step) {
+    // The defocus blur is A Z_s |1/Z_s - 1/Z_f|: symmetric in 1/WD, not in steps. Take the
+    // parabola's vertex in x = 1/WD and map it back through the local slope.
+    const double x0 = 1 / common_.wd_mm_of_step(triple_c_ - triple_d_), x1 = 1 / common_.wd_mm_of_step(triple_c_),
+                 x2 = 1 / common_.wd_mm_of_step(triple_c_ + triple_d_);
+    const double d01 = (s0 - sm) / (x1 - x0), d12 = (sp - s0) / (x2 - x1);
+    const double curv = (d12 - d01) / (x2 - x0);
+    if (curv < 0 && std::isfinite(curv)) {
+      const double xv = 0.5 * (x0 + x1) - d01 / (2 * curv);
+      const double slope = (x2 - x0) / (2.0 * triple_d_);
+      if (slope != 0 && std::isfinite(xv)) off = std::clamp((xv - x1) / slope / triple_d_, -0.5, 0.5);
+    }
+  }
+  const double f0 = triple_c_ + off * triple_d_;
+  // Vertex noise from the relative noise of one score.
+  const double sigma =
+      denom < 0 ? std::sqrt(2.0) * opt_.sharpness_rel_noise * s0 * triple_d_ / std::abs(denom) : 1e3;
+  estimate_f0_ = f0;
+  estimate_sigma_ = sigma;
+  ++triples_;
+  // Accept a vertex close to the centre of a tight triple (a peaked curve pulls an off-centre
+  // vertex towards the centre, so a far vertex is only a direction).
+  // The sides must also sit high on the peak (drop <= 25 %), where a parabola describes it.
+  const double drop = s0 > 0 ? (s0 - 0.5 * (sm + sp)) / s0 : 1.0;
+  if ((std::abs(off) <= 0.25 && sigma < opt_.tolerance_sigma * 2 && drop <= 0.25) || triple_d_ <= 2) {
+    finish_at(f0, sigma, "symmetric triple around the peak");
+    return;
+  }
+  triple_c_ = clamp_step(f0);
+  triple_d_ = std::max(2, static_cast<int>(std::lround(0.4 * triple_d_)));
+  plan_triple();
+}
+
+double BracketFitAutofocus::fine_sharpness(int step) const {
+  double v = -std::numeric_limits<double>::infinity();
+  for (std::size_t i = fine_begin_; i < history_.size(); ++i)
+    if (history_[i].focus_step == step) v = std::max(v, history_[i].sharpness);
+  return v;
+}
+
+void BracketFitAutofocus::plan_triple() {
+  for (int f : {triple_c_, triple_c_ - triple_d_, triple_c_ + triple_d_}) {
+    if (f < common_.min_step || f > common_.max_step) continue;
+    if (!std::isfinite(fine_sharpness(f)) && std::find(pending_.begin(), pending_.end(), f) == pending_.end())
+      pending_.push_back(f);
+  }
+  if (pending_.empty()) on_observe(history_.back());  // every frame of the triple is known
 }
 
 }  // namespace semservo::control

@@ -174,23 +174,36 @@ class SearchAutofocus final : public AutofocusLaw {
   std::size_t pass_begin_ = 0;  ///< first history index of the current pass
 };
 
-/// Our method. A coarse scan of `coarse_points` search-mode frames brackets the peak; a
-/// Lorentzian-plus-floor model S = b + a / (1 + ((F - F0)/w)^2), which is what the variance of
-/// a textured image does under a Gaussian blur growing linearly with defocus, is fitted to
-/// every frame; the law then probes the predicted peak and symmetric points at about w/2 and
-/// refits until the fitted F0 is known to `tolerance_sigma` steps (from the fit covariance, with
-/// a floor from the measurement noise) or the frame budget is spent.
-/// When the coarse scan shows no peak (flat or below the SNR floor) the law scans the coarse
-/// midpoints once before refusing, so a peak narrower than the coarse spacing still costs
-/// about `coarse_points` more frames instead of a failure.
-/// Frame budget: `max_frames` (15; 24 once the grid was refined); typically 10-12.
+/// Our method, in three stages with a stated frame budget:
+///  1. coarse: `coarse_points` search-mode frames (reduced area, fast dwell) evenly over the
+///     range, ends included. A flat or weak maximum (max < 1.05 x median) refines the grid
+///     once with the midpoints; still flat -> refusal ("no signal" below the SNR floor, else
+///     "no sharpness peak").
+///  2. bracket: Gaussian interpolation of the coarse maximum and its neighbours gives the centre
+///     c of a first symmetric triple (c - d, c, c + d), d = a quarter of the coarse spacing.
+///  3. triples, in normal mode: if a side beats the centre the triple steps that way; otherwise
+///     the parabola vertex (in 1/WD, where the defocus blur A Z_s |1/Z_s - 1/Z_f| is symmetric,
+///     when the focus curve is known) is the estimate. It is accepted when it lies within a
+///     quarter of d from the centre, the sides sit high on the peak (drop <= 25 %) and its
+///     noise sigma (from `sharpness_rel_noise`) is below 2 x `tolerance_sigma`; otherwise the
+///     next triple is centred on it with d x 0.4.
+/// A Lorentzian-plus-floor model of the coarse frames, S = b + a / (1 + ((F - F0)/w)^2) (the
+/// variance of a texture under a Gaussian blur growing linearly with defocus), is kept for
+/// reporting. Frame budget: `max_frames` (15; +coarse_points once the grid was refined);
+/// typically 12-13 frames on the simulator.
 struct BracketFitOptions {
-  int coarse_points = 7;
+  int coarse_points = 6;
   int max_frames = 15;
-  double tolerance_sigma = 0.3;   ///< stop when sigma(F0) falls below this, in steps
-  double sharpness_rel_noise = 0.003;  ///< floor on the relative noise of one sharpness value
+  double tolerance_sigma = 0.3;   ///< accept a vertex whose sigma is below twice this, steps
+  double sharpness_rel_noise = 0.005;  ///< relative noise of one sharpness value
   double min_peak_ratio = 1.02;   ///< refuse when max S < this times the lowest S
   bool search_scan = true;        ///< ask for search-mode (reduced area, fast) frames
+  /// Fit the peak in working distance (blur grows with |WD - WD*|, symmetric there) when the
+  /// focus curve is known; otherwise in focus steps.
+  bool fit_in_wd = false;
+  /// Locate the vertex of each triple in 1/WD (where the blur is symmetric) when the focus
+  /// curve is known.
+  bool vertex_in_inverse_wd = true;
 };
 
 class BracketFitAutofocus final : public AutofocusLaw {
@@ -200,7 +213,9 @@ class BracketFitAutofocus final : public AutofocusLaw {
 
   /// The fitted peak model (valid after the coarse scan).
   struct PeakModel {
-    double f0 = 0, w = 1, a = 0, b = 0;
+    double f0 = 0, w = 1, a = 0, b = 0;  ///< peak step, equivalent width in steps at the peak
+    double x0 = 0, wx = 1;  ///< peak and width in the fitted variable (WD in mm, or steps)
+    std::function<double(double)> x_of_step;  ///< empty: the model is fitted in steps
     double sigma_f0 = std::numeric_limits<double>::infinity();
     double rel_rms = 0;  ///< relative residual RMS of the fit
     bool ok = false;
@@ -208,14 +223,19 @@ class BracketFitAutofocus final : public AutofocusLaw {
   };
   const PeakModel& model() const { return model_; }
   /// Fits the model to samples (exposed for tests and offline analysis).
+  /// With `x_of_step` (the focus curve) the Lorentzian is fitted in WD, where the blur is
+  /// symmetric about the focal plane; without it, in focus steps.
   static PeakModel fit_peak_model(const std::vector<FocusSample>& samples, int min_step,
-                                  int max_step, double rel_noise_floor);
+                                  int max_step, double rel_noise_floor,
+                                  const std::function<double(double)>& x_of_step = {});
 
  private:
   FocusProposal propose() override;
   void on_observe(const FocusSample& s) override;
   bool observed(int step) const;
-  ScanMode mode() const { return opt_.search_scan ? ScanMode::search : ScanMode::normal; }
+  double fine_sharpness(int step) const;  ///< best normal-mode score at a step, or -inf
+  void plan_triple();
+  ScanMode mode() const { return opt_.search_scan && !fine_ ? ScanMode::search : ScanMode::normal; }
 
   BracketFitOptions opt_;
   std::vector<int> coarse_;
@@ -225,6 +245,13 @@ class BracketFitAutofocus final : public AutofocusLaw {
   int refinements_ = 0;
   double spacing_ = 0;     ///< coarse spacing, steps
   bool densified_ = false;  ///< coarse grid already refined once
+  int bracket_lo_ = 0, bracket_hi_ = 0;  ///< steps whose frames the local fit uses
+  int triple_c_ = 0, triple_d_ = 0;       ///< current symmetric triple
+  int triples_ = 0;
+  bool fine_ = false;          ///< refining on normal-mode triples
+  std::size_t fine_begin_ = 0;  ///< first history index of the triples
+  double estimate_f0_ = std::numeric_limits<double>::quiet_NaN();  ///< latest triple vertex
+  double estimate_sigma_ = std::numeric_limits<double>::quiet_NaN();
 };
 
 /// Builds a law with default method options.
