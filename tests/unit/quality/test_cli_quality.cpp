@@ -1,0 +1,128 @@
+// `semservo analyze snr|sharpness` on saved images, run as a user would.
+#include <catch2/catch.hpp>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <sys/wait.h>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "synthetic.hpp"
+
+namespace fs = std::filesystem;
+
+namespace {
+
+struct Run {
+  int exit_code = -1;
+  std::vector<nlohmann::json> lines;
+  std::string err;
+};
+
+Run run_cli(const std::string& args, const fs::path& dir) {
+  const fs::path err = dir / "stderr.txt";
+  const std::string cmd = std::string(SEMSERVO_CLI_PATH) + " " + args + " 2>" + err.string();
+  Run r;
+  FILE* p = popen(cmd.c_str(), "r");
+  REQUIRE(p != nullptr);
+  std::string out;
+  char buf[4096];
+  while (std::fgets(buf, sizeof buf, p)) out += buf;
+  const int status = pclose(p);
+  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  std::istringstream in(out);
+  for (std::string line; std::getline(in, line);) {
+    if (!line.empty() && line[0] == '{') r.lines.push_back(nlohmann::json::parse(line));
+  }
+  std::ifstream e(err);
+  r.err.assign(std::istreambuf_iterator<char>(e), {});
+  return r;
+}
+
+struct Fixture {
+  fs::path dir;
+  double truth_db = 0;
+  Fixture() {
+    dir = fs::temp_directory_path() / ("semservo_cli_quality_" + std::to_string(::getpid()));
+    fs::create_directories(dir);
+    const cv::Mat1f clean = semservo::test::grain_scene(256, 256, 1.2, 17);
+    const double s = semservo::test::std_of(clean);
+    const cv::Mat img8 = semservo::test::add_noise(clean, s / std::pow(10.0, 1.0), 3, CV_8U);
+    const cv::Mat img16 = semservo::test::add_noise(clean, s / std::pow(10.0, 1.0), 3, CV_16U);
+    cv::Mat1f n;
+    img8.convertTo(n, CV_32F);
+    truth_db = 20 * std::log10(s / semservo::test::std_of(n - clean));
+    REQUIRE(cv::imwrite((dir / "a.png").string(), img8));
+    REQUIRE(cv::imwrite((dir / "b.tif").string(), img16));
+    std::ofstream(dir / "bad.png") << "not an image";
+  }
+  ~Fixture() {
+    std::error_code ec;
+    fs::remove_all(dir, ec);
+  }
+  std::string p(const char* name) const { return (dir / name).string(); }
+};
+
+}  // namespace
+
+TEST_CASE("analyze snr reports readable files as JSON lines and fails on the others",
+          "[unit][cli][snr]") {
+  Fixture f;
+  const Run r = run_cli("analyze snr " + f.p("a.png") + " " + f.p("missing.png") + " " +
+                            f.p("bad.png") + " " + f.p("b.tif") + " --json",
+                        f.dir);
+  CHECK(r.exit_code != 0);
+  REQUIRE(r.lines.size() == 2);
+  CHECK(r.lines[0]["file"] == f.p("a.png"));
+  CHECK(r.lines[1]["file"] == f.p("b.tif"));
+  for (const auto& j : r.lines) {
+    CHECK(j["method"] == "highpass");
+    CHECK(std::abs(j["snr_db"].get<double>() - f.truth_db) < 0.5);
+    CHECK(j["noise_std"].get<double>() > 0);
+    CHECK(j["signal_std"].get<double>() > 0);
+  }
+  CHECK(r.lines[1]["bit_depth"] == 16);
+  CHECK_THAT(r.err, Catch::Contains("missing.png: no such file"));
+  CHECK_THAT(r.err, Catch::Contains("bad.png: cannot read or decode"));
+
+  const Run m = run_cli("analyze snr " + f.p("a.png") + " --median 7 --json", f.dir);
+  CHECK(m.exit_code == 0);
+  REQUIRE(m.lines.size() == 1);
+  CHECK(m.lines[0]["method"] == "median");
+  CHECK(m.lines[0]["median_kernel"] == 7);
+
+  const Run bad = run_cli("analyze snr " + f.p("a.png") + " --method magic", f.dir);
+  CHECK(bad.exit_code != 0);
+  CHECK_THAT(bad.err, Catch::Contains("unknown method 'magic'"));
+  const Run roi = run_cli("analyze snr " + f.p("a.png") + " --roi 250,250,40,40 --json", f.dir);
+  CHECK(roi.exit_code != 0);
+  CHECK_THAT(roi.err, Catch::Contains("outside"));
+}
+
+TEST_CASE("analyze sharpness scores every function, whole image or ROI", "[unit][cli][sharpness]") {
+  Fixture f;
+  const Run all = run_cli("analyze sharpness " + f.p("a.png") + " " + f.p("b.tif") +
+                              " --function all --json",
+                          f.dir);
+  CHECK(all.exit_code == 0);
+  REQUIRE(all.lines.size() == 2 * 13);
+  for (const auto& j : all.lines) {
+    CHECK(j.contains("function"));
+    CHECK(std::isfinite(j["score"].get<double>()));
+  }
+  const Run one = run_cli("analyze sharpness " + f.p("a.png") + " --roi 10,20,64,32 --json", f.dir);
+  CHECK(one.exit_code == 0);
+  REQUIRE(one.lines.size() == 1);
+  CHECK(one.lines[0]["function"] == "normalized_variance");
+  CHECK(one.lines[0]["roi"] == nlohmann::json::array({10, 20, 64, 32}));
+  const Run unknown = run_cli("analyze sharpness " + f.p("a.png") + " --function sharpest", f.dir);
+  CHECK(unknown.exit_code != 0);
+  CHECK_THAT(unknown.err, Catch::Contains("unknown sharpness function 'sharpest'"));
+}
