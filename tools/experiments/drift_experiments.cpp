@@ -206,7 +206,16 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
      << "Reference frame at t = 0, current frame after 900 s, gold on carbon, 512x512, 360 ns dwell, "
         "`thesis` drift preset. Truth = the simulator's drift (px, averaged over each frame's scan), "
         "current minus reference. H maps reference px to current px; (H13, H23) is the translation "
-        "at the image origin, (dx, dy) the displacement of the image centre.\n\n";
+        "at the image origin, (dx, dy) the displacement of the image centre. The simulator's `thesis` "
+        "preset drifts at table 3.8's rate (about 1.5 px per 30 s at 10,000x), so 900 s bring about "
+        "45 px at 10,000x; the thesis' own table 3.4 (-14, 10 px after 900 s) does not match that rate.\n\n"
+        "How to read: the thesis' method (ORB, full 8-degree-of-freedom homography, eq. 3.23) lets "
+        "keypoint noise into H11..H22 and H31, H32, so its translation is off by tenths of a pixel "
+        "(as the thesis' tables 3.8-3.10 show: H11, H22 wander around 1 by up to 1%). Restricting the "
+        "model to a similarity and refining it by block phase correlation on the corrected image, or "
+        "registering by phase correlation directly, brings the error to hundredths of a pixel. MSE on "
+        "the ROI (table 3.6) is dominated by the frames' noise once the drift is removed, so it ranks "
+        "the methods only coarsely; the disparity RMS and the error against truth separate them.\n\n";
   const auto ms = methods();
   struct Row {
     std::string label;

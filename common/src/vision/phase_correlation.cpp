@@ -110,18 +110,32 @@ struct PhaseCorrelator::Impl {
   }
 
   // Zero mean, unit std (removes brightness and contrast), times the taper; then r2c.
+  // Reads 8-bit, 16-bit or float regions in place (no converted copy).
   // Returns the std of the input region (0 = constant image).
+  template <typename T>
+  void load_rows(const cv::Mat& region, float m, float inv) {
+    for (int y = 0; y < h; ++y) {
+      const T* src = region.ptr<T>(y);
+      const float* win = window.ptr<float>(y);
+      float* dst = real.get() + static_cast<size_t>(y) * w;
+      for (int x = 0; x < w; ++x) dst[x] = (static_cast<float>(src[x]) - m) * inv * win[x];
+    }
+  }
   double load_and_transform(const cv::Mat& region, fftwf_complex* spectrum) {
     cv::Scalar mean, stddev;
     cv::meanStdDev(region, mean, stddev);
     const double sd = stddev[0];
     const float m = static_cast<float>(mean[0]);
     const float inv = sd > 0 ? static_cast<float>(1.0 / sd) : 0.0f;
-    for (int y = 0; y < h; ++y) {
-      const float* src = region.ptr<float>(y);
-      const float* win = window.ptr<float>(y);
-      float* dst = real.get() + static_cast<size_t>(y) * w;
-      for (int x = 0; x < w; ++x) dst[x] = (src[x] - m) * inv * win[x];
+    switch (region.depth()) {
+      case CV_8U: load_rows<std::uint8_t>(region, m, inv); break;
+      case CV_16U: load_rows<std::uint16_t>(region, m, inv); break;
+      case CV_32F: load_rows<float>(region, m, inv); break;
+      default: {
+        cv::Mat f;
+        region.convertTo(f, CV_32F);
+        load_rows<float>(f, m, inv);
+      }
     }
     fftwf_execute_dft_r2c(plans.forward, real.get(), spectrum);
     return sd;
@@ -146,7 +160,7 @@ void PhaseCorrelator::set_reference(const cv::Mat& reference, cv::Rect roi) {
   const cv::Rect r = detail::checked_roi(reference, roi, "reference");
   if (r.width < 8 || r.height < 8)
     throw std::invalid_argument("phase correlation: region must be at least 8x8 px");
-  const cv::Mat region = detail::to_float(reference, r);
+  const cv::Mat region = reference(r);
   impl_->ensure_size(r.height, r.width, options_.taper_fraction, options_.measure_plans);
   impl_->roi = r;
   impl_->ref_std = impl_->load_and_transform(region, impl_->spec_ref.get());
@@ -170,7 +184,7 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
   Impl& m = *impl_;
   const cv::Rect r = detail::checked_roi(current, m.roi, "current");
   if (r != m.roi) throw std::invalid_argument("phase correlation: current image does not contain the reference ROI");
-  const cv::Mat region = detail::to_float(current, r);
+  const cv::Mat region = current(r);
 
   Registration out;
   out.method = "phase";
@@ -234,12 +248,30 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
   }
   fftwf_execute_dft_c2r(m.plans.backward, m.spec_cur.get(), m.real.get());
   const cv::Mat surface(h, w, CV_32F, m.real.get());
-  double minv, maxv;
+  double maxv;
   cv::Point peak;
-  cv::minMaxLoc(surface, &minv, &maxv, nullptr, &peak);
-  cv::Scalar smean, sstd;
-  cv::meanStdDev(surface, smean, sstd);
-  const double significance = sstd[0] > 0 ? (maxv - smean[0]) / sstd[0] : 0.0;
+  // Peak and surface statistics in one pass.
+  maxv = -1e300;
+  double s1 = 0, s2 = 0;
+  for (int y = 0; y < h; ++y) {
+    const float* row = surface.ptr<float>(y);
+    double r1 = 0, r2 = 0;
+    for (int x = 0; x < w; ++x) {
+      const float v = row[x];
+      r1 += v;
+      r2 += static_cast<double>(v) * v;
+      if (v > maxv) {
+        maxv = v;
+        peak = cv::Point(x, y);
+      }
+    }
+    s1 += r1;
+    s2 += r2;
+  }
+  const double n_px = static_cast<double>(h) * w;
+  const double smean = s1 / n_px;
+  const double svar = std::max(0.0, s2 / n_px - smean * smean);
+  const double significance = svar > 0 ? (maxv - smean) / std::sqrt(svar) : 0.0;
   out.confidence = significance;
   if (!(significance >= options_.min_peak_significance)) {
     out.reason = "no significant correlation peak (significance " + detail::fmt(significance, 1) +
@@ -250,7 +282,7 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
 
   // Sub-pixel peak by the upsampled DFT as a matrix product (Guizar-Sicairos et al.), in two
   // passes: a x10 grid over +-1 px on the lowest frequencies, then the final 1/upsample_factor
-  // grid over +-0.1 px on the whole band: the same grid as one x100 pass over 1.5 px at a
+  // grid over +-0.07 px on the whole band: the same grid as one x100 pass over 1.5 px at a
   // fraction of its cost.
   // us, vs: half-widths of the band used (the coarse pass needs only low frequencies).
   auto evaluate = [&](double y0, double x0, double step, int half, int us, int vs,
@@ -287,10 +319,20 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
     evaluate(py, px, coarse, static_cast<int>(std::lround(1.0 / coarse)), uc, vc, by, bx, nullptr);
     if (usf > 10) {
       const double fine = 1.0 / usf;
-      const int half = static_cast<int>(std::ceil(0.1 / fine));
+      const int half = static_cast<int>(std::ceil(0.07 / fine));
       Eigen::MatrixXf vals;
       double fy = by, fx = bx;
       evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
+      // The coarse pass used only low frequencies; if the fine maximum sits on the window's
+      // edge, the true peak lies beyond it: re-centre there and look again.
+      for (int again = 0; again < 4; ++again) {
+        const int ei = static_cast<int>(std::lround((fy - by) / fine)) + half;
+        const int ej = static_cast<int>(std::lround((fx - bx) / fine)) + half;
+        if (ei > 0 && ei < 2 * half && ej > 0 && ej < 2 * half) break;
+        by = fy;
+        bx = fx;
+        evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
+      }
       // Parabolic interpolation on the final grid removes its quantisation.
       const int ci = static_cast<int>(std::lround((fy - by) / fine)) + half;
       const int cj = static_cast<int>(std::lround((fx - bx) / fine)) + half;

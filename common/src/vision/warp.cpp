@@ -31,10 +31,15 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
   if (std::abs(cv::determinant(H)) < 1e-12) throw std::invalid_argument("correct_drift: H is singular");
   CorrectedImage out;
   const int flags = interpolation | cv::WARP_INVERSE_MAP;
-  // The mask marks reference pixels whose source H p falls inside the current image, i.e.
-  // x in [0, w-1], y in [0, h-1]; warping a ones image with a zero border gives exactly that
-  // (pixels interpolated across the border come out below 255).
-  const cv::Mat ones(current.size(), CV_8U, cv::Scalar(255));
+  // The mask marks reference pixels whose source H p falls inside the current image. It is
+  // the nearest-neighbour warp of a ones image whose outermost rows and columns are zero, so a
+  // pixel is valid when H p lies in [0.5, w-1.5] x [0.5, h-1.5]: inside by construction
+  // (conservative by half a pixel) and half the cost of an interpolated mask.
+  cv::Mat ones(current.size(), CV_8U, cv::Scalar(255));
+  ones.row(0).setTo(0);
+  ones.row(ones.rows - 1).setTo(0);
+  ones.col(0).setTo(0);
+  ones.col(ones.cols - 1).setTo(0);
   const bool translation = is_affine(H) && H(0, 0) == 1 && H(1, 1) == 1 && H(0, 1) == 0 && H(1, 0) == 0;
   if (translation) {
     // Pure translation: the valid region is a rectangle, no need to warp a mask.
@@ -54,14 +59,13 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
   if (is_affine(H)) {
     const cv::Mat A = (cv::Mat_<double>(2, 3) << H(0, 0), H(0, 1), H(0, 2), H(1, 0), H(1, 1), H(1, 2));
     cv::warpAffine(current, out.image, A, current.size(), flags, cv::BORDER_CONSTANT, 0);
-    cv::warpAffine(ones, out.valid_mask, A, current.size(), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP,
+    cv::warpAffine(ones, out.valid_mask, A, current.size(), cv::INTER_NEAREST | cv::WARP_INVERSE_MAP,
                    cv::BORDER_CONSTANT, 0);
   } else {
     cv::warpPerspective(current, out.image, cv::Mat(H), current.size(), flags, cv::BORDER_CONSTANT, 0);
     cv::warpPerspective(ones, out.valid_mask, cv::Mat(H), current.size(),
-                        cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, 0);
+                        cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, 0);
   }
-  cv::threshold(out.valid_mask, out.valid_mask, 254, 255, cv::THRESH_BINARY);
   // Valid region = H^-1(current rectangle) clipped to the image. For a near-rigid H an inscribed
   // axis-aligned rectangle is bounded by the inner corners of that quadrilateral.
   const cv::Matx33d Hi = H.inv();

@@ -8,7 +8,8 @@ namespace semservo::vision {
 /// A corrected image on the reference grid and where it is defined.
 struct CorrectedImage {
   cv::Mat image;       ///< same type and size as the current image; 0 where undefined
-  cv::Mat valid_mask;  ///< CV_8U, 255 where the source pixel p2 = H p lies inside the current image
+  cv::Mat valid_mask;  ///< CV_8U, 255 where p2 = H p lies inside the current image (exact for a
+                       ///< translation, conservative by half a pixel otherwise)
   cv::Rect valid_rect; ///< largest axis-aligned rectangle found inside the valid region
 };
 
