@@ -1,1 +1,1 @@
-# tests/integration
+semservo_add_test(test_integration_daemons SOURCES test_daemons.cpp DEPS semservo_test_support)

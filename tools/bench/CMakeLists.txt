@@ -2,5 +2,6 @@ find_package(benchmark REQUIRED)
 # One benchmark program per area; scripts/bench runs them all and writes docs/performance.md.
 semservo_add_benchmark(bench_quality SOURCES bench_quality.cpp DEPS semservo::vision)
 semservo_add_benchmark(bench_registration SOURCES bench_registration.cpp DEPS semservo::vision)
+semservo_add_benchmark(bench_streaming SOURCES bench_streaming.cpp DEPS semservo::image_server semservo::control_server semservo::client)
 semservo_add_benchmark(bench_focus SOURCES bench_focus.cpp DEPS semservo::control semservo::vision)
 semservo_add_benchmark(bench_sim SOURCES bench_sim.cpp DEPS semservo::sim)

@@ -8,6 +8,8 @@ semservo_add_executable(semservo
     cmd_analyze_focus.cpp
   DEPS
     semservo::core
+    semservo::client
+    semservo::io
     semservo::vision
     opencv_imgcodecs
     CLI11::CLI11

@@ -1,7 +1,232 @@
+// semservo status | grab | get | set | sim truth: talking to the control server.
+#include <cstdio>
+#include <string>
+
+#include <fmt/format.h>
+#include <google/protobuf/util/json_util.h>
+#include <nlohmann/json.hpp>
+
 #include "cli.hpp"
+#include "semservo/client/client.hpp"
+#include "semservo/io/image_file.hpp"
+#include "semservo/net/convert.hpp"
 
 namespace semservo::cli {
+namespace {
+using nlohmann::json;
 
-void add_device_commands(CLI::App& /*app*/, Context& /*ctx*/) {}
+/// Exit codes shared by the device commands.
+enum Exit { kOk = 0, kFailed = 1, kUnreachable = 3, kRejected = 4, kTimeout = 5 };
+
+int exit_code_for(const core::Error& e) {
+  using core::Errc;
+  if (e.code == core::make_error_code(Errc::unavailable)) return kUnreachable;
+  if (e.code == core::make_error_code(Errc::timeout)) return kTimeout;
+  if (e.code == core::make_error_code(Errc::invalid_argument) || e.code == core::make_error_code(Errc::out_of_range) ||
+      e.code == core::make_error_code(Errc::not_found) || e.code == core::make_error_code(Errc::failed_precondition))
+    return kRejected;
+  return kFailed;
+}
+
+int fail(const Context& ctx, const core::Error& e) {
+  if (ctx.json) {
+    std::printf("%s\n", json{{"ok", false}, {"error", e.message()}, {"code", e.code.message()}}.dump().c_str());
+  }
+  std::fprintf(stderr, "semservo: %s\n", e.message().c_str());
+  return exit_code_for(e);
+}
+
+std::string to_json_string(const google::protobuf::Message& m) {
+  std::string out;
+  google::protobuf::util::JsonPrintOptions o;
+  o.preserve_proto_field_names = true;
+  o.always_print_primitive_fields = true;
+  (void)google::protobuf::util::MessageToJsonString(m, &out, o);
+  return out;
+}
+
+double value_of(const v1::ParamInfo& p) {
+  switch (p.value().kind_case()) {
+    case v1::Value::kInteger: return static_cast<double>(p.value().integer());
+    case v1::Value::kNumber: return p.value().number();
+    case v1::Value::kFlag: return p.value().flag() ? 1 : 0;
+    default: return 0;
+  }
+}
+
+json param_json(const v1::ParamInfo& p) {
+  json j{{"name", p.name()}, {"value", value_of(p)}, {"unit", p.unit()}, {"min", p.min()}, {"max", p.max()},
+         {"description", p.description()}};
+  if (p.allowed_size()) j["allowed"] = std::vector<double>(p.allowed().begin(), p.allowed().end());
+  return j;
+}
+
+std::string range_text(const v1::ParamInfo& p) {
+  if (p.allowed_size()) {
+    std::string s = "{";
+    for (int i = 0; i < p.allowed_size(); ++i) s += (i ? ", " : "") + fmt::format("{}", p.allowed(i));
+    return s + "}";
+  }
+  return fmt::format("[{}, {}]", p.min(), p.max());
+}
+
+/// Connects to the control server named by --server.
+core::Result<std::unique_ptr<client::Client>> open(const Context& ctx) {
+  auto c = std::make_unique<client::Client>(client_options(ctx));
+  if (auto st = c->connect(ctx.server, std::chrono::milliseconds(3000))) return st;
+  return c;
+}
+
+int run_status(Context& ctx) {
+  auto c = open(ctx);
+  if (!c) return fail(ctx, c.error());
+  auto st = (*c)->status();
+  if (!st) return fail(ctx, st.error());
+  if (ctx.json) {
+    std::printf("%s\n", to_json_string(*st).c_str());
+    return kOk;
+  }
+  const auto& h = st->last_header();
+  std::printf("control server   %s at %s\n", st->software().c_str(), ctx.server.c_str());
+  std::printf("image server     %s (%s), reconnects %llu\n", st->image_server().c_str(),
+              st->image_server_connected() ? "connected" : "NOT connected",
+              static_cast<unsigned long long>(st->reconnects()));
+  std::printf("frames           %llu received, %.1f frames/s, last #%llu, %llu dropped for slow clients\n",
+              static_cast<unsigned long long>(st->frames_received()), st->frame_rate_hz(),
+              static_cast<unsigned long long>(st->last_sequence()),
+              static_cast<unsigned long long>(st->frames_dropped()));
+  if (st->has_last_header())
+    std::printf("last frame       %ux%u %u-bit, pixel %.3f nm, mag %.0f, dwell %.0f ns, focus step %d\n", h.width(),
+                h.height(), h.bit_depth(), h.pixel_size_nm(), h.magnification(), h.dwell_ns(), h.focus_step());
+  for (const auto& t : st->tasks())
+    std::printf("task             %s %s state %d %s\n", t.run_id().c_str(), t.task().c_str(), t.state(),
+                t.message().c_str());
+  return kOk;
+}
+
+int run_grab(Context& ctx, const std::string& out, int bits, bool wait_new, int timeout_ms) {
+  auto c = open(ctx);
+  if (!c) return fail(ctx, c.error());
+  auto f = (*c)->grab(wait_new, std::chrono::milliseconds(timeout_ms));
+  if (!f) return fail(ctx, f.error());
+  if (auto st = io::write_frame_tiff(out, **f, bits)) return fail(ctx, st);
+  const auto& h = (*f)->header;
+  const int file_bits = bits ? bits : h.bit_depth;
+  if (ctx.json) {
+    std::printf("%s\n", json{{"ok", true}, {"file", out}, {"file_bit_depth", file_bits}, {"header", io::header_to_json(h)}}
+                            .dump()
+                            .c_str());
+  } else {
+    std::printf("saved frame #%llu (%dx%d, %d-bit as %d-bit, pixel %.3f nm, mag %.0f) to %s\n",
+                static_cast<unsigned long long>(h.sequence), h.width, h.height, h.bit_depth, file_bits,
+                h.pixel_size_nm, h.magnification, out.c_str());
+  }
+  return kOk;
+}
+
+int run_get(Context& ctx, const std::string& name) {
+  auto c = open(ctx);
+  if (!c) return fail(ctx, c.error());
+  std::vector<v1::ParamInfo> ps;
+  if (name == "all") {
+    auto r = (*c)->get_all_params();
+    if (!r) return fail(ctx, r.error());
+    ps = std::move(r).value();
+  } else {
+    auto r = (*c)->get_param(name);
+    if (!r) return fail(ctx, r.error());
+    ps.push_back(*r);
+  }
+  if (ctx.json) {
+    json arr = json::array();
+    for (const auto& p : ps) arr.push_back(param_json(p));
+    std::printf("%s\n", (name == "all" ? arr : arr[0]).dump().c_str());
+    return kOk;
+  }
+  for (const auto& p : ps)
+    std::printf("%-18s %12g %-5s %-22s %s\n", p.name().c_str(), value_of(p), p.unit().c_str(), range_text(p).c_str(),
+                p.description().c_str());
+  return kOk;
+}
+
+int run_set(Context& ctx, const std::string& name, const std::string& text) {
+  double v = 0;
+  try {
+    std::size_t used = 0;
+    v = std::stod(text, &used);
+    if (used != text.size()) throw std::invalid_argument(text);
+  } catch (const std::exception&) {
+    return fail(ctx, core::Error{core::Errc::invalid_argument, fmt::format("{}: value '{}' is not a number", name, text)});
+  }
+  auto c = open(ctx);
+  if (!c) return fail(ctx, c.error());
+  auto r = (*c)->set_param(name, v);
+  if (!r) return fail(ctx, r.error());
+  if (ctx.json) {
+    json j = param_json(r->param());
+    j["ok"] = true;
+    j["effective_from_sequence"] = r->effective_from_sequence();
+    j["settings_generation"] = r->settings_generation();
+    std::printf("%s\n", j.dump().c_str());
+  } else {
+    std::printf("%s = %g %s (effective from frame #%llu)\n", r->param().name().c_str(), value_of(r->param()),
+                r->param().unit().c_str(), static_cast<unsigned long long>(r->effective_from_sequence()));
+  }
+  return kOk;
+}
+
+int run_truth(Context& ctx) {
+  auto c = open(ctx);
+  if (!c) return fail(ctx, c.error());
+  auto r = (*c)->truth_json();
+  if (!r) return fail(ctx, r.error());
+  if (ctx.json) {
+    auto j = json::parse(*r, nullptr, false);
+    std::printf("%s\n", j.is_discarded() ? json{{"truth", *r}}.dump().c_str() : j.dump().c_str());
+  } else {
+    auto j = json::parse(*r, nullptr, false);
+    std::printf("%s\n", j.is_discarded() ? r->c_str() : j.dump(2).c_str());
+  }
+  return kOk;
+}
+}  // namespace
+
+void add_device_commands(CLI::App& app, Context& ctx) {
+  const char* codes = "exit codes: 0 ok, 1 failed, 3 server unreachable, 4 request rejected, 5 timed out";
+  auto* status = app.add_subcommand("status", "control-server and image-server status");
+  status->footer(codes);
+  status->callback([&ctx] { ctx.exit_code = run_status(ctx); });
+
+  auto* grab = app.add_subcommand("grab", "save a frame as TIFF (pixel size in the resolution tags, header as metadata)");
+  static std::string out;
+  static int bits = 0, timeout_ms = 10000;
+  static bool wait_new = false;
+  grab->add_option("--out,-o", out, "output TIFF file")->required();
+  grab->add_option("--bits", bits, "8 or 16 (default: the frame's own depth)")->check(CLI::IsMember({8, 16}));
+  grab->add_flag("--new", wait_new, "wait for a frame scanned after this request");
+  grab->add_option("--timeout-ms", timeout_ms, "how long to wait for a frame")->check(CLI::Range(1, 3600000));
+  grab->footer(codes);
+  grab->callback([&ctx] { ctx.exit_code = run_grab(ctx, out, bits, wait_new, timeout_ms); });
+
+  auto* get = app.add_subcommand("get", "show a SEM parameter, or 'all' with units and ranges");
+  static std::string get_name;
+  get->add_option("PARAM", get_name, "parameter name or 'all'")->required();
+  get->footer(codes);
+  get->callback([&ctx] { ctx.exit_code = run_get(ctx, get_name); });
+
+  auto* set = app.add_subcommand("set", "set a SEM parameter (validated against its range)");
+  static std::string set_name, set_value;
+  set->add_option("PARAM", set_name, "parameter name")->required();
+  set->add_option("VALUE", set_value, "new value")->required();
+  set->footer(codes);
+  set->callback([&ctx] { ctx.exit_code = run_set(ctx, set_name, set_value); });
+
+  auto* sim = app.add_subcommand("sim", "simulator queries (only with the image server's --backend sim)");
+  sim->require_subcommand(1);
+  auto* truth = sim->add_subcommand("truth", "ground truth of the simulated world as JSON");
+  truth->add_flag("--json", ctx.json, "print JSON on one line");
+  truth->footer(codes);
+  truth->callback([&ctx] { ctx.exit_code = run_truth(ctx); });
+}
 
 }  // namespace semservo::cli

@@ -45,6 +45,10 @@ Session::Session(tcp::socket socket, SessionOptions opts)
       frame_depth_(std::max<std::size_t>(1, opts.frame_queue_depth)) {
   boost::system::error_code ec;
   socket_.set_option(tcp::no_delay(true), ec);
+  if (opts_.socket_send_buffer_bytes)
+    socket_.set_option(asio::socket_base::send_buffer_size(static_cast<int>(opts_.socket_send_buffer_bytes)), ec);
+  if (opts_.socket_receive_buffer_bytes)
+    socket_.set_option(asio::socket_base::receive_buffer_size(static_cast<int>(opts_.socket_receive_buffer_bytes)), ec);
   last_rx_ = last_tx_ = Clock::now();
 }
 

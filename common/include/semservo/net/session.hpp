@@ -32,6 +32,11 @@ struct SessionOptions {
   std::size_t max_control_queue = 4096;
   /// Frames waiting per session; the oldest is dropped beyond this.
   std::size_t frame_queue_depth = 4;
+  /// Kernel socket buffer sizes (SO_SNDBUF / SO_RCVBUF); 0 keeps the kernel's auto-tuning.
+  /// Frames sitting in kernel buffers are beyond the drop-oldest queue, so a consumer that
+  /// wants the newest frame rather than throughput bounds these.
+  std::size_t socket_send_buffer_bytes = 0;
+  std::size_t socket_receive_buffer_bytes = 0;
 };
 
 /// Per-session frame subscription (set by the service, read by publishers).

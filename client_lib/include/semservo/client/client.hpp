@@ -1,0 +1,99 @@
+#pragma once
+/// The C++ client API for the control server (and, for tools and tests, the image server):
+/// connect, status, grab, get/set SEM parameters, subscribe to frames, truth queries, and a
+/// generic request() for later calls (tasks). Calls block; the network runs on the client's
+/// own thread.
+#include <atomic>
+#include <chrono>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "semservo/core/error.hpp"
+#include "semservo/core/frame.hpp"
+#include "semservo/core/frame_queue.hpp"
+#include "semservo/net/connection.hpp"
+
+namespace semservo::client {
+
+struct ClientOptions {
+  std::chrono::milliseconds request_timeout{5000};
+  net::SessionOptions session;
+  std::string software = "semservo-client 0.1.0";
+  std::string server_kind = "control server";  ///< used in error messages
+  /// Answers the server's auth challenge (semservo::auth::make_client_authenticate).
+  std::function<core::Result<v1::AuthRequest>(const std::string&)> authenticate;
+};
+
+/// Thread safety: every member may be called from any thread, except that frame callbacks and
+/// message handlers run on the client's network thread (keep them short: while one runs no
+/// other message is read, and the server drops the oldest frames queued for us).
+class Client {
+ public:
+  using FrameCallback = std::function<void(const core::FramePtr&)>;
+  using MessageHandler = std::function<void(const net::Envelope&)>;
+
+  explicit Client(ClientOptions opts = {});
+  ~Client();
+  Client(const Client&) = delete;
+  Client& operator=(const Client&) = delete;
+
+  /// Connects and says hello; errors read "cannot reach control server at HOST:PORT: ...".
+  core::Status connect(const std::string& host, std::uint16_t port,
+                       std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
+  /// Same with "HOST:PORT".
+  core::Status connect(const std::string& endpoint, std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
+  void close();
+  bool connected() const;
+  /// The server's Hello (software, protocol version).
+  v1::Hello hello() const;
+
+  core::Result<v1::ServerStatus> status();
+  /// The latest frame, or (wait_new) the first frame the server receives after this call.
+  core::Result<core::FramePtr> grab(bool wait_new = false,
+                                    std::chrono::milliseconds timeout = std::chrono::milliseconds(10000));
+  core::Result<v1::ParamInfo> get_param(const std::string& name);
+  core::Result<std::vector<v1::ParamInfo>> get_all_params();
+  core::Result<v1::SetParamReply> set_param(const std::string& name, double value);
+  /// Ground truth JSON (simulator backend only).
+  core::Result<std::string> truth_json();
+
+  /// Streams frames into `queue` (which applies its own policy and counts its own drops).
+  /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame.
+  core::Status subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t server_queue_depth = 0,
+                         std::uint32_t decimate = 1);
+  /// Streams frames to `callback` on the network thread.
+  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1);
+  core::Status unsubscribe();
+
+  /// Any request; the reply envelope as received (a Status reply is returned, not an error).
+  core::Result<net::Envelope> request(net::Envelope env, std::chrono::milliseconds timeout);
+  core::Result<net::Envelope> request(net::Envelope env) { return request(std::move(env), opts_.request_timeout); }
+  /// Messages the server pushes that answer no request and are not frames (task progress...).
+  void set_message_handler(MessageHandler h);
+
+  std::uint64_t frames_received() const { return frames_received_.load(); }
+  /// Frames the server scanned between two we received (dropped upstream or decimated).
+  std::uint64_t sequence_gaps() const { return sequence_gaps_.load(); }
+
+ private:
+  void on_unsolicited(net::Envelope&& env);
+  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate);
+  core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout, net::Envelope::BodyCase want);
+
+  ClientOptions opts_;
+  struct Io;
+  std::unique_ptr<Io> io_;
+  mutable std::mutex m_;
+  net::ConnectionPtr conn_;
+  std::shared_ptr<core::FrameQueue> queue_;
+  FrameCallback callback_;
+  MessageHandler handler_;
+  std::atomic<std::uint64_t> frames_received_{0}, sequence_gaps_{0}, last_sequence_{0};
+};
+
+}  // namespace semservo::client

@@ -1,0 +1,77 @@
+#pragma once
+/// The control server: an ImageLink to the image server, and a server for clients (status,
+/// frame grab and subscription, parameter passthrough, truth passthrough, tasks via TaskService).
+/// Runs its own network thread, so it can be embedded in tests or run as a daemon.
+#include <chrono>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <boost/asio/io_context.hpp>
+
+#include "semservo/control_server/image_link.hpp"
+#include "semservo/control_server/task_service.hpp"
+#include "semservo/net/server.hpp"
+
+namespace semservo::control_server {
+
+struct ControlServerOptions {
+  net::Endpoint listen{"127.0.0.1", 7002};
+  net::SessionOptions session;  ///< for client sessions
+  ImageLinkOptions link;
+  std::string port_file;
+  std::chrono::milliseconds shutdown_deadline{2000};
+  std::string log_level = "info";
+  std::string config_file;  ///< the TOML file, for components with their own tables
+  std::shared_ptr<net::Authenticator> authenticator;  ///< null: clients are not authenticated
+};
+
+/// Reads the [control_server] table of a TOML file into `opts`; errors name the key.
+core::Status load_config(const std::string& path, ControlServerOptions& opts);
+
+using TaskServiceFactory = std::function<std::unique_ptr<TaskService>(ImageLink&, const ControlServerOptions&)>;
+
+/// Thread safety: start/stop from one thread; accessors from any thread.
+class ControlServer final : public net::Service {
+ public:
+  /// `make_tasks` defaults to make_task_service().
+  explicit ControlServer(ControlServerOptions opts, TaskServiceFactory make_tasks = {});
+  ~ControlServer() override;
+
+  core::Result<std::uint16_t> start();
+  void stop();
+
+  std::uint16_t port() const { return port_; }
+  ImageLink& link() { return *link_; }
+  std::uint64_t frames_dropped() const { return server_ ? server_->frames_dropped() : 0; }
+
+ private:
+  void on_message(const net::SessionPtr& s, net::Envelope&& env) override;
+  void on_frame(const core::FramePtr& f);
+  void handle_grab(const net::SessionPtr& s, const net::Envelope& env);
+  void handle_status(const net::SessionPtr& s, const net::Envelope& env);
+  void passthrough(const net::SessionPtr& s, net::Envelope&& env);
+
+  struct PendingGrab {
+    std::weak_ptr<net::Session> session;
+    std::uint64_t request_id = 0;
+    std::shared_ptr<bool> answered;
+  };
+
+  ControlServerOptions opts_;
+  TaskServiceFactory make_tasks_;
+  boost::asio::io_context io_;
+  std::unique_ptr<ImageLink> link_;
+  std::unique_ptr<net::Server> server_;
+  std::unique_ptr<TaskService> tasks_;
+  std::thread io_thread_;
+  std::uint16_t port_ = 0;
+  bool started_ = false, stopped_ = false;
+  std::vector<PendingGrab> grabs_;  ///< network thread only
+};
+
+}  // namespace semservo::control_server

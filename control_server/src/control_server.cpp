@@ -1,0 +1,252 @@
+#include "semservo/control_server/control_server.hpp"
+
+#include <boost/asio/executor_work_guard.hpp>
+#include <boost/asio/post.hpp>
+#include <boost/asio/steady_timer.hpp>
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+#include <toml++/toml.h>
+
+#include "semservo/auth/permissions.hpp"
+#include "semservo/net/convert.hpp"
+
+namespace semservo::control_server {
+namespace asio = boost::asio;
+namespace pb = semservo::v1;
+using core::Errc;
+using core::Error;
+using net::Envelope;
+using net::make_status;
+
+namespace {
+const char* kSoftware = "semservo-control-server 0.1.0";
+}
+
+core::Status load_config(const std::string& path, ControlServerOptions& o) {
+  toml::table root;
+  try {
+    root = toml::parse_file(path);
+  } catch (const toml::parse_error& e) {
+    return {Errc::invalid_argument, fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
+  }
+  o.config_file = path;
+  auto* t = root["control_server"].as_table();
+  if (!t) return {};
+  for (auto&& [k, v] : *t) {
+    const std::string key(k.str());
+    auto bad = [&](const char* want) {
+      return core::Status{Errc::invalid_argument, fmt::format("{}: [control_server] {} must be {}", path, key, want)};
+    };
+    if (key == "listen" || key == "image_server") {
+      auto s = v.value<std::string>();
+      if (!s) return bad("a \"HOST:PORT\" string");
+      auto ep = net::parse_endpoint(*s);
+      if (!ep) return {Errc::invalid_argument, fmt::format("{}: {}", path, ep.error().message())};
+      (key == "listen" ? o.listen : o.link.image_server) = *ep;
+    } else if (key == "queue_depth") {
+      auto i = v.value<std::int64_t>();
+      if (!i || *i < 1 || *i > 1024) return bad("an integer in 1..1024");
+      o.session.frame_queue_depth = static_cast<std::size_t>(*i);
+    } else if (key == "max_message_mib") {
+      auto i = v.value<std::int64_t>();
+      if (!i || *i < 1 || *i > 4096) return bad("an integer in 1..4096");
+      o.session.max_message_bytes = o.link.session.max_message_bytes = static_cast<std::size_t>(*i) << 20;
+    } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" || key == "backoff_initial_ms" ||
+               key == "backoff_max_ms" || key == "request_timeout_ms" || key == "shutdown_deadline_ms" ||
+               key == "connect_timeout_ms") {
+      auto i = v.value<std::int64_t>();
+      if (!i || *i < 0) return bad("a non-negative integer");
+      const std::chrono::milliseconds ms(*i);
+      if (key == "heartbeat_ms") o.session.heartbeat_interval = o.link.session.heartbeat_interval = ms;
+      else if (key == "idle_timeout_ms") o.session.idle_timeout = o.link.session.idle_timeout = ms;
+      else if (key == "backoff_initial_ms") o.link.backoff_initial = std::max(ms, std::chrono::milliseconds(1));
+      else if (key == "backoff_max_ms") o.link.backoff_max = std::max(ms, std::chrono::milliseconds(1));
+      else if (key == "request_timeout_ms") o.link.request_timeout = ms;
+      else if (key == "connect_timeout_ms") o.link.connect_timeout = ms;
+      else o.shutdown_deadline = ms;
+    } else if (key == "log_level" || key == "port_file") {
+      auto s = v.value<std::string>();
+      if (!s) return bad("a string");
+      (key == "log_level" ? o.log_level : o.port_file) = *s;
+    } else {
+      return {Errc::invalid_argument, fmt::format("{}: unknown key [control_server] {}", path, key)};
+    }
+  }
+  return {};
+}
+
+ControlServer::ControlServer(ControlServerOptions opts, TaskServiceFactory make_tasks)
+    : opts_(std::move(opts)), make_tasks_(std::move(make_tasks)) {
+  if (!make_tasks_) make_tasks_ = [](ImageLink& l, const ControlServerOptions& o) { return make_task_service(l, o); };
+  link_ = std::make_unique<ImageLink>(io_.get_executor(), opts_.link);
+}
+
+ControlServer::~ControlServer() { stop(); }
+
+core::Result<std::uint16_t> ControlServer::start() {
+  net::ServerOptions so;
+  so.listen = opts_.listen;
+  so.session = opts_.session;
+  so.software = kSoftware;
+  so.peer_kind = "control-server";
+  so.authenticator = opts_.authenticator;
+  server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
+  auto port = server_->listen();
+  if (!port) return port.error();
+  port_ = *port;
+  if (!opts_.port_file.empty()) {
+    if (auto st = net::write_port_file(opts_.port_file, port_)) return st;
+  }
+  tasks_ = make_tasks_(*link_, opts_);
+  if (!tasks_) tasks_ = std::make_unique<UnimplementedTaskService>();
+  link_->add_frame_listener([this](const core::FramePtr& f) { on_frame(f); });
+  server_->start();
+  link_->start();
+  io_thread_ = std::thread([this] {
+    auto guard = asio::make_work_guard(io_);
+    io_.run();
+  });
+  started_ = true;
+  spdlog::info("control server listening on {}:{}, image server {}", opts_.listen.host, port_,
+               opts_.link.image_server.str());
+  return port_;
+}
+
+void ControlServer::stop() {
+  if (!started_ || stopped_) return;
+  stopped_ = true;
+  spdlog::info("control server stopping");
+  if (tasks_) tasks_->stop();
+  server_->stop(opts_.shutdown_deadline);
+  link_->stop();
+  const auto until = std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
+  while (server_->session_count() > 0 && std::chrono::steady_clock::now() < until)
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  io_.stop();
+  if (io_thread_.joinable()) io_thread_.join();
+}
+
+void ControlServer::on_frame(const core::FramePtr& f) {
+  // Runs on the network thread (the link's connection handler).
+  auto wire = net::encode_frame(f, 0, opts_.session.max_message_bytes);
+  if (wire) server_->publish_frame(*wire);
+  if (grabs_.empty()) return;
+  auto grabs = std::move(grabs_);
+  grabs_.clear();
+  for (auto& g : grabs) {
+    if (*g.answered) continue;
+    *g.answered = true;
+    if (auto s = g.session.lock()) {
+      auto w = net::encode_frame(f, g.request_id, opts_.session.max_message_bytes);
+      if (w) s->send(std::move(w).value());
+      else s->send(make_status(w.error(), g.request_id));
+    }
+  }
+}
+
+void ControlServer::on_message(const net::SessionPtr& s, Envelope&& env) {
+  const auto id = env.request_id();
+  if (auto st = auth::authorize(auth::from_proto(static_cast<pb::Role>(s->role)), env)) {
+    spdlog::warn("client {}: {}", s->peer(), st.message());
+    return s->send(make_status(st, id));
+  }
+  switch (env.body_case()) {
+    case Envelope::kSubscribe: {
+      auto& sub = s->subscription();
+      sub.active = true;
+      sub.decimate = std::max<std::uint32_t>(1, env.subscribe().decimate());
+      sub.offered = 0;
+      s->set_frame_queue_depth(env.subscribe().queue_depth() ? env.subscribe().queue_depth()
+                                                             : opts_.session.frame_queue_depth);
+      s->send(make_status(pb::OK, "subscribed", id));
+      return;
+    }
+    case Envelope::kUnsubscribe:
+      s->subscription().active = false;
+      s->send(make_status(pb::OK, "unsubscribed", id));
+      return;
+    case Envelope::kGrab: return handle_grab(s, env);
+    case Envelope::kStatusRequest: return handle_status(s, env);
+    case Envelope::kGetParam:
+    case Envelope::kSetParam:
+    case Envelope::kTruthRequest: return passthrough(s, std::move(env));
+    case Envelope::kTaskRequest:
+    case Envelope::kCancelTask:
+    case Envelope::kTaskStatusRequest:
+    case Envelope::kDeviceCommand: tasks_->handle(env, std::make_shared<ClientChannel>(s)); return;
+    default:
+      s->send(make_status(pb::UNIMPLEMENTED, fmt::format("the control server does not handle {}", net::body_name(env)), id));
+      return;
+  }
+}
+
+void ControlServer::passthrough(const net::SessionPtr& s, Envelope&& env) {
+  const auto id = env.request_id();
+  env.set_request_id(0);
+  std::weak_ptr<net::Session> weak = s;
+  link_->async_request(std::move(env), [weak, id](core::Result<Envelope> r) {
+    auto ss = weak.lock();
+    if (!ss) return;
+    if (!r) {
+      ss->send(make_status(r.error(), id));
+      return;
+    }
+    r->set_request_id(id);
+    ss->send(*r);
+  });
+}
+
+void ControlServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
+  const auto& g = env.grab();
+  if (!g.wait_new()) {
+    if (auto f = link_->latest()) {
+      auto w = net::encode_frame(f, env.request_id(), opts_.session.max_message_bytes);
+      if (w) s->send(std::move(w).value());
+      else s->send(make_status(w.error(), env.request_id()));
+      return;
+    }
+  }
+  if (!link_->connected() && !link_->latest()) {
+    s->send(make_status(pb::UNAVAILABLE,
+                        fmt::format("no frame yet: image server at {} is not connected ({})",
+                                    opts_.link.image_server.str(), link_->stats().last_error),
+                        env.request_id()));
+    return;
+  }
+  PendingGrab pg{s, env.request_id(), std::make_shared<bool>(false)};
+  grabs_.push_back(pg);
+  const auto timeout = std::chrono::milliseconds(g.timeout_ms() ? g.timeout_ms() : 10000);
+  auto t = std::make_shared<asio::steady_timer>(io_, timeout);
+  t->async_wait([t, pg, timeout, this](const boost::system::error_code& ec) {
+    if (ec || *pg.answered) return;
+    *pg.answered = true;
+    if (auto ss = pg.session.lock()) {
+      ss->send(make_status(pb::DEADLINE_EXCEEDED,
+                           fmt::format("no new frame within {} ms{}", timeout.count(),
+                                       link_->connected() ? "" : " (image server not connected)"),
+                           pg.request_id));
+    }
+  });
+}
+
+void ControlServer::handle_status(const net::SessionPtr& s, const Envelope& env) {
+  Envelope reply;
+  reply.set_request_id(env.request_id());
+  auto* st = reply.mutable_server_status();
+  const auto ls = link_->stats();
+  st->set_software(kSoftware);
+  st->set_image_server_connected(ls.connected);
+  st->set_image_server(ls.image_server);
+  st->set_frames_received(ls.frames_received);
+  st->set_frame_rate_hz(ls.frame_rate_hz);
+  st->set_frames_dropped(server_->frames_dropped());
+  st->set_reconnects(ls.reconnects);
+  if (auto f = link_->latest()) {
+    st->set_last_sequence(f->header.sequence);
+    net::to_proto(f->header, *st->mutable_last_header());
+  }
+  for (const auto& t : tasks_->snapshot()) *st->add_tasks() = t;
+  s->send(reply);
+}
+
+}  // namespace semservo::control_server

@@ -1,0 +1,77 @@
+// semservo-control-server: the daemon on the work PC.
+#include <csignal>
+#include <cstdio>
+
+#include <CLI/CLI.hpp>
+#include <boost/asio/io_context.hpp>
+#include <boost/asio/signal_set.hpp>
+#include <spdlog/spdlog.h>
+
+#include "semservo/auth/net_auth.hpp"
+#include "semservo/control_server/control_server.hpp"
+
+using namespace semservo;
+
+int main(int argc, char** argv) {
+  CLI::App app{"semservo-control-server: image-server link, frame service and tasks"};
+  std::string config, listen, image_server, port_file, log_level;
+  std::size_t queue_depth = 0, max_mib = 0;
+  app.add_option("--config", config, "TOML configuration file ([control_server] table)");
+  app.add_option("--listen", listen, "HOST:PORT to listen on (default 127.0.0.1:7002; port 0 = ephemeral)");
+  app.add_option("--image-server", image_server, "image server HOST:PORT (default 127.0.0.1:7001)");
+  app.add_option("--queue-depth", queue_depth, "default frames queued per subscriber")->check(CLI::Range(1, 1024));
+  app.add_option("--max-message-mib", max_mib, "largest message accepted or sent, MiB")->check(CLI::Range(1, 4096));
+  app.add_option("--port-file", port_file, "write the bound port to this file");
+  app.add_option("--log-level", log_level, "trace, debug, info, warn, error");
+  CLI11_PARSE(app, argc, argv);
+
+  control_server::ControlServerOptions opts;
+  if (!config.empty()) {
+    if (auto st = control_server::load_config(config, opts)) {
+      std::fprintf(stderr, "semservo-control-server: %s\n", st.message().c_str());
+      return 2;
+    }
+    auto da = auth::load_daemon_auth(config, "control server");
+    if (!da) {
+      std::fprintf(stderr, "semservo-control-server: %s\n", da.error().message().c_str());
+      return 2;
+    }
+    opts.authenticator = da->server;
+    opts.link.authenticate = da->upstream;
+  }
+  for (auto [text, target, flag] : {std::tuple{&listen, &opts.listen, "--listen"},
+                                    std::tuple{&image_server, &opts.link.image_server, "--image-server"}}) {
+    if (text->empty()) continue;
+    auto ep = net::parse_endpoint(*text);
+    if (!ep) {
+      std::fprintf(stderr, "semservo-control-server: %s: %s\n", flag, ep.error().message().c_str());
+      return 2;
+    }
+    *target = *ep;
+  }
+  if (queue_depth) opts.session.frame_queue_depth = queue_depth;
+  if (max_mib) opts.session.max_message_bytes = opts.link.session.max_message_bytes = max_mib << 20;
+  if (!port_file.empty()) opts.port_file = port_file;
+  if (!log_level.empty()) opts.log_level = log_level;
+  spdlog::set_level(spdlog::level::from_str(opts.log_level));
+
+  try {
+    control_server::ControlServer server(opts);
+    auto port = server.start();
+    if (!port) {
+      std::fprintf(stderr, "semservo-control-server: %s\n", port.error().message().c_str());
+      return 1;
+    }
+    std::printf("semservo-control-server listening on %s:%u\n", opts.listen.host.c_str(), static_cast<unsigned>(*port));
+    std::fflush(stdout);
+    boost::asio::io_context sig_io;
+    boost::asio::signal_set signals(sig_io, SIGINT, SIGTERM);
+    signals.async_wait([](const boost::system::error_code&, int sig) { spdlog::info("signal {}: shutting down", sig); });
+    sig_io.run();
+    server.stop();
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "semservo-control-server: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

@@ -1,0 +1,222 @@
+// Both daemons in-process on ephemeral loopback ports, driven through client_lib.
+#include <catch2/catch.hpp>
+
+#include <atomic>
+#include <mutex>
+#include <thread>
+#include <vector>
+
+#include "semservo/net/convert.hpp"
+#include "semservo/image_server/synthetic_scan_controller.hpp"
+#include "semservo_test/loopback_rig.hpp"
+
+using namespace semservo;
+using namespace std::chrono_literals;
+using test::LoopbackRig;
+
+TEST_CASE("a subscriber receives ordered frames that carry their settings", "[integration]") {
+  LoopbackRig rig;
+  auto c = rig.client();
+  CHECK(c->hello().software().find("semservo-control-server") == 0);
+  auto q = std::make_shared<core::FrameQueue>(64, core::QueuePolicy::block);
+  REQUIRE_FALSE(c->subscribe(q));
+  std::uint64_t last = 0;
+  for (int i = 0; i < 20; ++i) {
+    auto f = q->pop(3000ms);
+    REQUIRE(f);
+    const auto& h = (*f)->header;
+    CHECK(h.sequence > last);
+    last = h.sequence;
+    CHECK(h.width == 128);
+    CHECK(h.height == 128);
+    CHECK((*f)->image.cols == 128);
+    CHECK(h.pixel_size_nm == Approx(image_server::SyntheticScanController::pixel_size_nm(5000, 128)));
+    // Frame time is dwell x pixels: 100 ns x 128 x 128 = 1.64 ms.
+    CHECK(h.scan_end_ns - h.scan_start_ns == 1'638'400);
+  }
+  auto st = c->status();
+  REQUIRE(st.ok());
+  CHECK(st->image_server_connected());
+  CHECK(st->frames_received() >= 20);
+  CHECK(st->frame_rate_hz() > 50);
+}
+
+TEST_CASE("set then get a parameter; frames from effective_from_sequence on use it", "[integration]") {
+  LoopbackRig rig;
+  auto c = rig.client();
+  auto r = c->set_param("magnification", 20000);
+  REQUIRE(r.ok());
+  CHECK(r->param().value().number() == 20000);
+  CHECK(r->effective_from_sequence() > 0);
+  auto g = c->get_param("magnification");
+  REQUIRE(g.ok());
+  CHECK(g->value().number() == 20000);
+  CHECK(g->unit() == "x");
+  // Every frame at or after the effective sequence carries the new magnification and pixel size.
+  auto q = std::make_shared<core::FrameQueue>(256, core::QueuePolicy::block);
+  REQUIRE_FALSE(c->subscribe(q));
+  int checked = 0;
+  while (checked < 10) {
+    auto f = q->pop(3000ms);
+    REQUIRE(f);
+    if ((*f)->header.sequence < r->effective_from_sequence()) continue;
+    CHECK((*f)->header.magnification == 20000);
+    CHECK((*f)->header.settings_generation >= r->settings_generation());
+    CHECK((*f)->header.pixel_size_nm == Approx(212.3e3 / 20000 * 4));
+    ++checked;
+  }
+  auto all = c->get_all_params();
+  REQUIRE(all.ok());
+  CHECK(all->size() >= 20);
+}
+
+TEST_CASE("invalid parameters are rejected naming the parameter, value and range", "[integration]") {
+  LoopbackRig rig;
+  auto c = rig.client();
+  auto before = c->get_param("dwell_ns");
+  REQUIRE(before.ok());
+  auto r = c->set_param("dwell_ns", -5);
+  REQUIRE_FALSE(r.ok());
+  CHECK(r.error().code == core::make_error_code(core::Errc::out_of_range));
+  CHECK_THAT(r.error().message(),
+             Catch::Contains("dwell_ns") && Catch::Contains("-5") && Catch::Contains("[50, 1000000]"));
+  auto ap = c->set_param("aperture_um", 40);
+  REQUIRE_FALSE(ap.ok());
+  CHECK_THAT(ap.error().message(), Catch::Contains("30, 50, 70, 100"));
+  auto unknown = c->set_param("warp_drive", 9);
+  REQUIRE_FALSE(unknown.ok());
+  CHECK(unknown.error().code == core::make_error_code(core::Errc::not_found));
+  CHECK_THAT(unknown.error().message(), Catch::Contains("warp_drive"));
+  auto after = c->get_param("dwell_ns");
+  REQUIRE(after.ok());
+  CHECK(after->value().number() == before->value().number());
+  // The synthetic backend has no ground truth.
+  auto t = c->truth_json();
+  REQUIRE_FALSE(t.ok());
+  CHECK_THAT(t.error().message(), Catch::Contains("--backend sim"));
+}
+
+TEST_CASE("grab returns the latest frame, or a newer one on request", "[integration]") {
+  LoopbackRig rig;
+  auto c = rig.client();
+  auto a = c->grab(true, 3000ms);
+  REQUIRE(a.ok());
+  auto b = c->grab(true, 3000ms);
+  REQUIRE(b.ok());
+  CHECK((*b)->header.sequence > (*a)->header.sequence);
+  auto l = c->grab(false);
+  REQUIRE(l.ok());
+  CHECK((*l)->header.sequence >= (*b)->header.sequence);
+}
+
+TEST_CASE("the control server survives an image-server restart and frames resume", "[integration]") {
+  LoopbackRig rig;
+  auto c = rig.client();
+  std::atomic<std::uint64_t> got{0}, last_seq{0};
+  std::atomic<bool> ordered{true};
+  REQUIRE_FALSE(c->subscribe([&](const core::FramePtr& f) {
+    ++got;
+    last_seq = f->header.sequence;
+  }));
+  REQUIRE(LoopbackRig::eventually([&] { return got.load() >= 5; }));
+
+  rig.stop_image_server();
+  REQUIRE(LoopbackRig::eventually([&] {
+    auto st = c->status();
+    return st.ok() && !st->image_server_connected();
+  }));
+  auto down = c->set_param("focus_step", 2000);
+  REQUIRE_FALSE(down.ok());
+  CHECK(down.error().code == core::make_error_code(core::Errc::unavailable));
+  CHECK_THAT(down.error().message(), Catch::Contains("image server"));
+  const auto before = got.load();
+
+  rig.start_image_server();  // same port, fresh sequence numbers
+  REQUIRE(LoopbackRig::eventually([&] { return got.load() >= before + 5; }, 10000ms));
+  auto st = c->status();
+  REQUIRE(st.ok());
+  CHECK(st->image_server_connected());
+  CHECK(st->reconnects() >= 1);
+  CHECK(c->set_param("focus_step", 2000).ok());
+}
+
+TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", "[integration][slow]") {
+  // 512x512 frames at 50 ns dwell: a new frame every 13 ms; the client takes 100 ms per frame.
+  test::RigOptions o;
+  o.width = o.height = 512;
+  o.dwell_ns = 50;
+  o.control_queue_depth = 2;
+  // Bounded kernel buffers on both ends, so what waits is in the drop-oldest queue.
+  o.control_send_buffer_bytes = 256 * 1024;
+  LoopbackRig rig(o);
+  client::ClientOptions co;
+  co.session.socket_receive_buffer_bytes = 256 * 1024;
+  auto c = rig.client(co);
+  std::mutex m;
+  std::vector<std::pair<std::uint64_t, std::uint64_t>> seen;  // (received, newest at the control server)
+  REQUIRE_FALSE(c->subscribe(
+      [&](const core::FramePtr& f) {
+        auto newest = rig.control_server()->link().latest();
+        {
+          std::lock_guard lk(m);
+          seen.emplace_back(f->header.sequence, newest ? newest->header.sequence : 0);
+        }
+        std::this_thread::sleep_for(100ms);
+      },
+      2));
+  std::this_thread::sleep_for(3000ms);
+  REQUIRE_FALSE(c->unsubscribe());
+  std::lock_guard lk(m);
+  REQUIRE(seen.size() >= 10);
+  for (std::size_t i = 1; i < seen.size(); ++i) CHECK(seen[i].first > seen[i - 1].first);
+  // Lag (frames behind the newest) stays bounded by the queues and socket buffers instead of
+  // growing with time as it would without dropping.
+  for (std::size_t i = 0; i < seen.size(); ++i) UNSCOPED_INFO(seen[i].first << " newest " << seen[i].second);
+  const auto lag = [&](std::size_t i) { return static_cast<double>(seen[i].second - seen[i].first); };
+  const double produced = static_cast<double>(seen.back().second - seen.front().second);
+  CHECK(produced > 3.0 * static_cast<double>(seen.size()));
+  CHECK(lag(seen.size() - 1) < 40);
+  CHECK(lag(seen.size() - 1) <= lag(seen.size() / 2) + 15);
+  auto st = c->status();
+  REQUIRE(st.ok());
+  CHECK(st->frames_dropped() > 0);
+  CHECK(c->sequence_gaps() > 0);
+}
+
+TEST_CASE("malformed and oversized input never takes either daemon down", "[integration]") {
+  LoopbackRig rig;
+  for (std::uint16_t port : {rig.image_port(), rig.control_port()}) {
+    {
+      test::RawSocket s(port);
+      REQUIRE(s.hello());
+      std::string p(4, '\0');
+      net::put_length_prefix(0xfffffff0u, p.data());
+      s.write(p);
+      auto r = s.receive();
+      REQUIRE(r);
+      CHECK(r->status().code() == v1::PROTOCOL_ERROR);
+      CHECK(s.closed_by_peer());
+    }
+    {
+      test::RawSocket s(port);
+      s.write(std::string(64, '\xff'));
+      CHECK(s.closed_by_peer());
+    }
+    {
+      test::RawSocket s(port);
+      REQUIRE(s.hello());
+      net::Envelope e;
+      e.set_request_id(3);
+      e.mutable_set_param()->set_name("magnification");
+      e.mutable_set_param()->mutable_value()->set_text("lots");
+      s.send(e);
+      auto r = s.receive();
+      REQUIRE(r);
+      CHECK(r->status().code() == v1::INVALID_ARGUMENT);
+      CHECK_THAT(r->status().reason(), Catch::Contains("'lots' is not a number"));
+    }
+  }
+  auto c = rig.client();
+  auto f = c->grab(true, 3000ms);
+  REQUIRE(f.ok());
+}

@@ -1,0 +1,229 @@
+#include <catch2/catch.hpp>
+
+#include <cstring>
+
+#include "semservo/net/convert.hpp"
+#include "semservo/net/endpoint.hpp"
+#include "semservo/net/framing.hpp"
+
+using namespace semservo;
+using net::Envelope;
+using net::FrameDecoder;
+
+namespace {
+Envelope status_msg(std::uint64_t id, const std::string& reason) {
+  return net::make_status(v1::INVALID_ARGUMENT, reason, id);
+}
+std::string wire(const Envelope& e) {
+  auto w = net::encode(e);
+  REQUIRE(w.ok());
+  return (*w)->flatten();
+}
+std::string prefix(std::uint32_t n) {
+  std::string s(4, '\0');
+  net::put_length_prefix(n, s.data());
+  return s;
+}
+}  // namespace
+
+TEST_CASE("length prefix is 4 bytes little-endian", "[unit][net]") {
+  auto p = prefix(0x01020304u);
+  CHECK(static_cast<unsigned char>(p[0]) == 0x04);
+  CHECK(static_cast<unsigned char>(p[3]) == 0x01);
+  CHECK(net::get_length_prefix(p.data()) == 0x01020304u);
+  const std::string w = wire(status_msg(5, "x"));
+  CHECK(net::get_length_prefix(w.data()) == w.size() - 4);
+}
+
+TEST_CASE("a message split into single bytes decodes once, at its last byte", "[unit][net]") {
+  const std::string w = wire(status_msg(42, "split me"));
+  FrameDecoder d;
+  for (std::size_t i = 0; i < w.size(); ++i) {
+    auto r = d.next();
+    REQUIRE(r.ok());
+    CHECK_FALSE(r->has_value());
+    d.feed(&w[i], 1);
+  }
+  auto r = d.next();
+  REQUIRE(r.ok());
+  REQUIRE(r->has_value());
+  CHECK((*r)->request_id() == 42);
+  CHECK((*r)->status().reason() == "split me");
+  CHECK_FALSE(d.mid_message());
+}
+
+TEST_CASE("coalesced messages in one read all decode, in order", "[unit][net]") {
+  std::string all;
+  for (int i = 1; i <= 5; ++i) all += wire(status_msg(i, std::string(static_cast<std::size_t>(i) * 100, 'a')));
+  // Plus half of a sixth.
+  const std::string sixth = wire(status_msg(6, "six"));
+  all += sixth.substr(0, 5);
+  FrameDecoder d;
+  d.feed(all.data(), all.size());
+  for (int i = 1; i <= 5; ++i) {
+    auto r = d.next();
+    REQUIRE(r.ok());
+    REQUIRE(r->has_value());
+    CHECK((*r)->request_id() == static_cast<std::uint64_t>(i));
+  }
+  auto r = d.next();
+  REQUIRE(r.ok());
+  CHECK_FALSE(r->has_value());
+  CHECK(d.mid_message());
+  d.feed(sixth.data() + 5, sixth.size() - 5);
+  r = d.next();
+  REQUIRE(r.ok());
+  REQUIRE(r->has_value());
+  CHECK((*r)->status().reason() == "six");
+}
+
+TEST_CASE("the zero-copy receive path (prepare/commit) decodes like feed", "[unit][net]") {
+  const std::string a = wire(status_msg(1, std::string(200000, 'b')));  // bigger than one 64 KiB chunk
+  const std::string b = wire(status_msg(2, "small"));
+  const std::string all = a + b;
+  FrameDecoder d;
+  std::size_t off = 0;
+  int got = 0;
+  while (off < all.size()) {
+    std::size_t room = 0;
+    char* p = d.prepare(room);
+    REQUIRE(room > 0);
+    const std::size_t n = std::min<std::size_t>(room, std::min<std::size_t>(all.size() - off, 7777));
+    std::memcpy(p, all.data() + off, n);
+    d.commit(n);
+    off += n;
+    for (;;) {
+      auto r = d.next();
+      REQUIRE(r.ok());
+      if (!r->has_value()) break;
+      ++got;
+      CHECK((*r)->request_id() == static_cast<std::uint64_t>(got));
+    }
+  }
+  CHECK(got == 2);
+}
+
+TEST_CASE("an oversized length is rejected from the prefix alone, before any body arrives", "[unit][net]") {
+  FrameDecoder d(1024);
+  const std::string p = prefix(1025);
+  d.feed(p.data(), p.size());
+  auto r = d.next();
+  REQUIRE_FALSE(r.ok());
+  CHECK(r.error().code == core::make_error_code(core::Errc::protocol_error));
+  CHECK_THAT(r.error().message(), Catch::Contains("1025") && Catch::Contains("1024"));
+  // The decoder stays failed: the connection must close.
+  const std::string ok = wire(status_msg(1, "late"));
+  d.feed(ok.data(), ok.size());
+  CHECK_FALSE(d.next().ok());
+  // A huge length (4 GiB - 1) with the default limit: rejected, and room stays one small chunk.
+  FrameDecoder big;
+  const std::string h = prefix(0xffffffffu);
+  std::size_t room = 0;
+  std::memcpy(big.prepare(room), h.data(), 4);
+  big.commit(4);
+  CHECK_FALSE(big.next().ok());
+  big.prepare(room);
+  CHECK(room <= 128 * 1024);
+}
+
+TEST_CASE("a body that is not an Envelope is a protocol error", "[unit][net]") {
+  FrameDecoder d;
+  std::string junk = prefix(6) + std::string("\xff\xff\xff\xff\xff\xff", 6);
+  d.feed(junk.data(), junk.size());
+  auto r = d.next();
+  REQUIRE_FALSE(r.ok());
+  CHECK_THAT(r.error().message(), Catch::Contains("unparsable"));
+}
+
+TEST_CASE("a stream ending inside a message reports truncation", "[unit][net]") {
+  const std::string w = wire(status_msg(3, "cut short"));
+  FrameDecoder d;
+  CHECK_FALSE(d.end_of_stream());  // clean close between messages is fine
+  d.feed(w.data(), 2);
+  CHECK_THAT(d.end_of_stream().message(), Catch::Contains("length prefix"));
+  d.feed(w.data() + 2, 6);
+  REQUIRE(d.next().ok());
+  auto st = d.end_of_stream();
+  REQUIRE(st);
+  CHECK_THAT(st.message(), Catch::Contains("inside a message"));
+}
+
+TEST_CASE("an empty body is a valid (empty) envelope", "[unit][net]") {
+  FrameDecoder d;
+  const std::string p = prefix(0);
+  d.feed(p.data(), 4);
+  auto r = d.next();
+  REQUIRE(r.ok());
+  REQUIRE(r->has_value());
+  CHECK((*r)->body_case() == Envelope::BODY_NOT_SET);
+}
+
+TEST_CASE("encode refuses a message over the limit", "[unit][net]") {
+  auto big = status_msg(1, std::string(2000, 'x'));
+  auto w = net::encode(big, 1000);
+  REQUIRE_FALSE(w.ok());
+  CHECK_THAT(w.error().message(), Catch::Contains("limit of 1000"));
+}
+
+TEST_CASE("encode_frame writes exactly what protobuf writes, without copying pixels", "[unit][net]") {
+  for (int bits : {8, 16}) {
+    for (std::uint64_t id : {std::uint64_t{0}, std::uint64_t{7}, std::uint64_t{1} << 40}) {
+      auto f = std::make_shared<core::Frame>();
+      f->header.sequence = 99;
+      f->header.width = 33;
+      f->header.height = 17;
+      f->header.bit_depth = bits;
+      f->header.pixel_size_nm = 4.25;
+      f->header.settings_generation = 3;
+      f->image = cv::Mat(17, 33, bits == 8 ? CV_8UC1 : CV_16UC1);
+      cv::randu(f->image, 0, bits == 8 ? 255 : 65535);
+      core::FramePtr fp = f;
+      auto w = net::encode_frame(fp, id);
+      REQUIRE(w.ok());
+      CHECK((*w)->tail == reinterpret_cast<const char*>(f->image.data));
+
+      Envelope e;
+      e.set_request_id(id);
+      net::frame_to_proto(*f, *e.mutable_frame());
+      std::string expect = prefix(static_cast<std::uint32_t>(e.ByteSizeLong())) + e.SerializeAsString();
+      CHECK((*w)->flatten() == expect);
+
+      FrameDecoder d;
+      const std::string s = (*w)->flatten();
+      d.feed(s.data(), s.size());
+      auto r = d.next();
+      REQUIRE(r.ok());
+      REQUIRE(r->has_value());
+      auto back = net::frame_from_proto((*r)->frame());
+      REQUIRE(back.ok());
+      CHECK((*back)->header.sequence == 99);
+      CHECK((*back)->header.pixel_size_nm == 4.25);
+      CHECK(cv::norm((*back)->image, f->image, cv::NORM_INF) == 0);
+    }
+  }
+}
+
+TEST_CASE("frames with inconsistent sizes are refused with the numbers", "[unit][net]") {
+  v1::Frame f;
+  f.mutable_header()->set_width(10);
+  f.mutable_header()->set_height(10);
+  f.mutable_header()->set_bit_depth(16);
+  f.set_payload(std::string(100, '\0'));
+  auto r = net::frame_from_proto(f);
+  REQUIRE_FALSE(r.ok());
+  CHECK_THAT(r.error().message(), Catch::Contains("100 bytes") && Catch::Contains("200"));
+  f.mutable_header()->set_bit_depth(12);
+  CHECK_THAT(net::frame_from_proto(f).error().message(), Catch::Contains("bit depth 12"));
+}
+
+TEST_CASE("endpoints parse HOST:PORT and name bad input", "[unit][net]") {
+  auto e = net::parse_endpoint("10.0.0.5:7001");
+  REQUIRE(e.ok());
+  CHECK(e->host == "10.0.0.5");
+  CHECK(e->port == 7001);
+  CHECK(net::parse_endpoint(":0")->host == "127.0.0.1");
+  CHECK(net::parse_endpoint("[::1]:80")->host == "::1");
+  CHECK_THAT(net::parse_endpoint("localhost").error().message(), Catch::Contains("'localhost'"));
+  CHECK_FALSE(net::parse_endpoint("h:70000").ok());
+  CHECK_FALSE(net::parse_endpoint("h:12x").ok());
+}

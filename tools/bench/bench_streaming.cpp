@@ -1,0 +1,152 @@
+// Frame streaming on loopback: image server -> control server -> client, both daemons
+// in-process with their real network stacks. Frames are pre-rendered so the figures measure the
+// transport, not the synthetic renderer.
+//   BM_Stream/W/H/BITS/RATE   RATE 0 = as fast as the pipeline takes them (throughput);
+//                             RATE > 0 = frames/s offered by the scanner (latency at that rate).
+// Latency = client receive time - the frame's scan_end_ns (same host, system clock).
+#include <benchmark/benchmark.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <thread>
+#include <vector>
+
+#include <spdlog/spdlog.h>
+
+#include "semservo/client/client.hpp"
+#include "semservo/control_server/control_server.hpp"
+#include "semservo/image_server/image_server.hpp"
+#include "semservo/image_server/synthetic_scan_controller.hpp"
+
+using namespace semservo;
+using namespace std::chrono_literals;
+
+namespace {
+
+std::int64_t wall_ns() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+/// Replays a few frames rendered once by the synthetic backend, renumbered and re-stamped, at a
+/// fixed rate or as fast as asked.
+class ReplayScanController final : public hw::ScanController {
+ public:
+  ReplayScanController(int w, int h, int bits, double rate_hz) : period_(rate_hz > 0 ? 1e9 / rate_hz : 0) {
+    image_server::SyntheticScanController::Options o;
+    o.real_time = false;
+    o.bit_depth = bits;
+    image_server::SyntheticScanController s(o);
+    (void)s.set("width", w);
+    (void)s.set("height", h);
+    for (int i = 0; i < 3; ++i) pool_.push_back(*s.acquire());
+    next_ = std::chrono::steady_clock::now();
+  }
+  std::string name() const override { return "replay"; }
+  core::Result<double> get(std::string_view) const override { return 0.0; }
+  core::Status set(std::string_view, double) override { return {}; }
+  std::uint64_t settings_generation() const override { return 0; }
+  std::uint64_t next_sequence() const override { return seq_ + 1; }
+  core::Result<core::FramePtr> acquire() override {
+    if (period_ > 0) {
+      next_ += std::chrono::nanoseconds(static_cast<std::int64_t>(period_));
+      const auto now = std::chrono::steady_clock::now();
+      if (next_ < now - 10ms) next_ = now;  // do not burst to catch up after a stall
+      std::this_thread::sleep_until(next_);
+    }
+    auto f = std::make_shared<core::Frame>();
+    const auto& src = pool_[seq_ % pool_.size()];
+    f->header = src->header;
+    f->image = src->image;  // shared pixels: the transport copies, not the scanner
+    f->header.sequence = ++seq_;
+    f->header.scan_end_ns = wall_ns();
+    f->header.scan_start_ns = f->header.scan_end_ns - 1000;
+    return core::FramePtr(std::move(f));
+  }
+
+ private:
+  double period_;
+  std::vector<core::FramePtr> pool_;
+  std::uint64_t seq_ = 0;
+  std::chrono::steady_clock::time_point next_;
+};
+
+void BM_Stream(benchmark::State& state) {
+  spdlog::set_level(spdlog::level::warn);
+  const int w = static_cast<int>(state.range(0)), h = static_cast<int>(state.range(1));
+  const int bits = static_cast<int>(state.range(2));
+  const double rate = static_cast<double>(state.range(3));
+  const std::size_t frame_bytes = static_cast<std::size_t>(w) * h * (bits / 8);
+
+  image_server::ImageServerOptions io;
+  io.listen = {"127.0.0.1", 0};
+  image_server::Backend be;
+  be.scan = std::make_unique<ReplayScanController>(w, h, bits, rate);
+  image_server::ImageServer image(io, std::move(be));
+  auto ip = image.start();
+  if (!ip) {
+    state.SkipWithError(ip.error().message().c_str());
+    return;
+  }
+  control_server::ControlServerOptions co;
+  co.listen = {"127.0.0.1", 0};
+  co.link.image_server = {"127.0.0.1", *ip};
+  control_server::ControlServer control(co);
+  auto cp = control.start();
+  if (!cp) {
+    state.SkipWithError(cp.error().message().c_str());
+    return;
+  }
+  client::Client c;
+  if (auto st = c.connect("127.0.0.1", *cp)) {
+    state.SkipWithError(st.message().c_str());
+    return;
+  }
+  auto q = std::make_shared<core::FrameQueue>(frame_bytes > (8u << 20) ? 4 : 64, core::QueuePolicy::drop_oldest);
+  if (auto st = c.subscribe(q)) {
+    state.SkipWithError(st.message().c_str());
+    return;
+  }
+  // Warm up: let the link settle before timing.
+  for (int i = 0; i < 5; ++i) (void)q->pop(5000ms);
+
+  std::vector<double> latency_ms;
+  latency_ms.reserve(static_cast<std::size_t>(state.max_iterations));
+  std::uint64_t frames = 0, first_seq = 0, last_seq = 0;
+  for (auto _ : state) {
+    auto f = q->pop(5000ms);
+    if (!f) {
+      state.SkipWithError("no frame within 5 s");
+      break;
+    }
+    const std::int64_t now = wall_ns();
+    latency_ms.push_back(static_cast<double>(now - (*f)->header.scan_end_ns) / 1e6);
+    if (!first_seq) first_seq = (*f)->header.sequence;
+    last_seq = (*f)->header.sequence;
+    ++frames;
+  }
+  state.SetBytesProcessed(static_cast<std::int64_t>(frames * frame_bytes));
+  state.counters["frames_per_s"] = benchmark::Counter(static_cast<double>(frames), benchmark::Counter::kIsRate);
+  if (!latency_ms.empty()) {
+    std::sort(latency_ms.begin(), latency_ms.end());
+    auto pct = [&](double p) { return latency_ms[std::min(latency_ms.size() - 1, static_cast<std::size_t>(p * latency_ms.size()))]; };
+    state.counters["p50_ms"] = pct(0.50);
+    state.counters["p99_ms"] = pct(0.99);
+    state.counters["max_ms"] = latency_ms.back();
+  }
+  // Frames the scanner produced in the window that never reached the client (dropped by a queue).
+  state.counters["skipped"] = static_cast<double>(last_seq - first_seq + 1 - frames);
+  state.counters["frame_MB"] = static_cast<double>(frame_bytes) / 1e6;
+  c.close();
+  control.stop();
+  image.stop();
+}
+
+}  // namespace
+
+BENCHMARK(BM_Stream)->Args({512, 512, 8, 0})->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_Stream)->Args({512, 512, 8, 2000})->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_Stream)->Args({4096, 4096, 16, 0})->Iterations(60)->UseRealTime()->Unit(benchmark::kMillisecond);
+
+BENCHMARK_MAIN();
