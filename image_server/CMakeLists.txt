@@ -6,6 +6,7 @@ semservo_add_library(image_server
     src/synthetic_scan_controller.cpp
   DEPS
     semservo::net
+    semservo::auth
     semservo::hw
     semservo::core
     opencv_core

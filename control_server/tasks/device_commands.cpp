@@ -1,6 +1,7 @@
 // Manual device commands on the hub: the same code serves the DeviceCommand message, the
 // dashboard's manual controls and the stage-/gripper-/manipulator- tasks.
 #include <cmath>
+#include <thread>
 
 #include <fmt/format.h>
 
@@ -85,8 +86,9 @@ bool is_lifecycle(const std::string& a) { return a == "enable" || a == "disable"
 
 /// Moves one stage axis in steps no larger than the driver's per-command limit, checking cancel
 /// between steps so a cancel leaves the stage where it is.
-core::Status move_axis_v(hw::PiezoStage& st, int axis, double target_v, const CancelToken* cancel,
-                         const std::function<void(double)>& on_step) {
+core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock, int axis, double target_v,
+                         const CancelToken* cancel, const std::function<void(double)>& on_step,
+                         double rate_v_per_s) {
   auto cur = st.voltage_v(axis);
   if (!cur) return cur.error();
   const auto lim = st.limits_v(axis);
@@ -99,6 +101,16 @@ core::Status move_axis_v(hw::PiezoStage& st, int axis, double target_v, const Ca
   while (std::fabs(target_v - v) > 1e-9) {
     if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
     double next = std::fabs(target_v - v) <= step ? target_v : v + std::copysign(step, target_v - v);
+    // Other users (reads, the dashboard) get the devices between steps.
+    lock.unlock();
+    bool cancelled = false;
+    if (rate_v_per_s > 0) {
+      const auto dt = std::chrono::duration<double>(std::fabs(next - v) / rate_v_per_s);
+      const auto ns = std::chrono::duration_cast<std::chrono::nanoseconds>(dt);
+      cancelled = cancel != nullptr ? cancel->sleep_for(ns) : (std::this_thread::sleep_for(ns), false);
+    }
+    lock.lock();
+    if (cancelled || (cancel != nullptr && cancel->cancelled())) return Error(Errc::cancelled, cancel->reason());
     auto r = st.set_voltage_v(axis, next);
     if (!r) return r.error();
     v = next;
@@ -120,7 +132,8 @@ std::vector<pb::DeviceStatus> read_device_status(DeviceHub& hub) {
 
 core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::DeviceCommand& cmd,
                                                      const CancelToken* cancel,
-                                                     const std::function<void(double)>& on_step) {
+                                                     const std::function<void(double)>& on_step,
+                                                     double rate_v_per_s) {
   auto lock = hub.lock();
   const std::string& a = cmd.action();
   pb::DeviceReply reply;
@@ -155,7 +168,7 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
             if (!cur) return cur.error();
             target += *cur;
           }
-          if (auto s = move_axis_v(*st, ax, target, cancel, on_step)) return s;
+          if (auto s = move_axis_v(*st, lock, ax, target, cancel, on_step, rate_v_per_s)) return s;
         } else {
           if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
           double target = v;

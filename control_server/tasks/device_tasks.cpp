@@ -33,7 +33,8 @@ class DeviceCommandTask final : public Task {
       p.metrics["commanded"] = v;
       ctx.progress(p);
     };
-    auto r = execute_device_command(ctx.devices(), *cmd, &ctx.cancel(), on_step);
+    const double rate = ctx.params().has("rate_v_per_s") ? ctx.params().number("rate_v_per_s") : 0;
+    auto r = execute_device_command(ctx.devices(), *cmd, &ctx.cancel(), on_step, rate);
     if (!r) {
       // Record where a cancelled or failed motion left the device.
       pb::DeviceCommand read;
@@ -118,7 +119,8 @@ core::Status register_device_tasks(TaskRegistry& reg) {
           true,
           {axis("x", "x axis target (NaN: leave)"), axis("y", "y axis target (NaN: leave)"),
            axis("z", "z axis target (NaN: leave)"), text_param("unit", "V", {"V", "um"}, "unit of x, y, z"),
-           flag_param("relative", false, "targets are offsets from the current position")},
+           flag_param("relative", false, "targets are offsets from the current position"),
+           number_param("rate_v_per_s", 0, 0, 10000, "V/s", "slew-rate limit for volt moves (0: driver speed)")},
           [](const Params& p) -> core::Result<pb::DeviceCommand> {
             auto c = command("stage", "move");
             c.set_unit(p.text("unit"));

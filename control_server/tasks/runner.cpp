@@ -100,7 +100,8 @@ std::string TaskRunner::make_run_id(const std::string& task) {
   return fmt::format("{}{:03d}-{}-{}", buf, ms, task, ++run_counter_);
 }
 
-core::Result<pb::TaskStarted> TaskRunner::start(const pb::TaskRequest& request, const std::string& who) {
+core::Result<pb::TaskStarted> TaskRunner::start(const pb::TaskRequest& request, const std::string& who,
+                                                const std::function<void(const std::string&)>& on_created) {
   const TaskInfo* info = registry_.find(request.task());
   if (info == nullptr) {
     std::string names;
@@ -168,6 +169,7 @@ core::Result<pb::TaskStarted> TaskRunner::start(const pb::TaskRequest& request, 
   started.set_run_id(run->id);
   started.set_task(info->name);
   started.set_run_dir(fs::absolute(run->dir->path()).string());
+  if (on_created) on_created(run->id);
   pb::Envelope e;
   *e.mutable_task_progress() = run->progress;
   publish(e);  // watchers see the start before any progress of the run

@@ -1,3 +1,4 @@
+#include "semservo/auth/permissions.hpp"
 #include "semservo/image_server/image_server.hpp"
 
 #include <boost/asio/executor_work_guard.hpp>
@@ -117,6 +118,7 @@ core::Result<std::uint16_t> ImageServer::start() {
   so.session = opts_.session;
   so.software = kSoftware;
   so.peer_kind = "image-server";
+  so.authenticator = opts_.authenticator;
   server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
   auto port = server_->listen();
   if (!port) return port.error();
@@ -202,6 +204,10 @@ void ImageServer::acquisition_loop() {
 
 void ImageServer::on_message(const net::SessionPtr& s, Envelope&& env) {
   const auto id = env.request_id();
+  if (auto st = auth::authorize(auth::from_proto(static_cast<pb::Role>(s->role)), env)) {
+    spdlog::warn("client {}: {}", s->peer(), st.message());
+    return s->send(make_status(st, id));
+  }
   switch (env.body_case()) {
     case Envelope::kSubscribe: {
       auto& sub = s->subscription();

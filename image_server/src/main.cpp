@@ -7,6 +7,7 @@
 #include <boost/asio/signal_set.hpp>
 #include <spdlog/spdlog.h>
 
+#include "semservo/auth/net_auth.hpp"
 #include "semservo/image_server/image_server.hpp"
 
 using namespace semservo;
@@ -37,6 +38,12 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "semservo-image-server: %s\n", st.message().c_str());
       return 2;
     }
+    auto da = auth::load_daemon_auth(config, "image server");
+    if (!da) {
+      std::fprintf(stderr, "semservo-image-server: %s\n", da.error().message().c_str());
+      return 2;
+    }
+    opts.authenticator = da->server;
   }
   if (!listen.empty()) {
     auto ep = net::parse_endpoint(listen);

@@ -9,6 +9,9 @@ semservo_add_executable(semservo
   DEPS
     semservo::core
     semservo::client
+    semservo::client_tasks
+    semservo::auth
+    semservo::tasks
     semservo::io
     semservo::vision
     opencv_imgcodecs

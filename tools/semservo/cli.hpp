@@ -5,6 +5,8 @@
 
 #include <CLI/CLI.hpp>
 
+#include "semservo/client/client.hpp"
+
 namespace semservo::cli {
 
 /// Options every command may use, and the exit code the chosen command sets.
@@ -12,8 +14,13 @@ struct Context {
   std::string server = "127.0.0.1:7002";  ///< control server
   std::string config_file;                ///< TOML config (optional)
   bool json = false;                      ///< machine-readable output
+  std::string key_file;                   ///< pre-shared key (else SEMSERVO_KEY_FILE or [client])
+  std::string key_id;
   int exit_code = 0;
 };
+
+/// Client options carrying the credentials named by --key, SEMSERVO_KEY_FILE or the config.
+client::ClientOptions client_options(const Context& ctx);
 
 void add_device_commands(CLI::App& app, Context& ctx);     // status, grab, get, set, sim truth
 void add_task_commands(CLI::App& app, Context& ctx);       // run, cancel, runs, stage, gripper

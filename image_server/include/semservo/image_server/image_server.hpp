@@ -33,6 +33,7 @@ struct ImageServerOptions {
   std::string port_file;                       ///< if set, the bound port is written here
   std::chrono::milliseconds shutdown_deadline{2000};
   std::string log_level = "info";
+  std::shared_ptr<net::Authenticator> authenticator;  ///< null: clients are not authenticated
 };
 
 /// Reads a TOML file into `opts` (keys listed in docs/protocol.md#configuration); unknown or

@@ -1,0 +1,125 @@
+#pragma once
+// Both daemons in-process with authentication on, a fake NV 40/3 on a pseudo-terminal as the
+// stage, and a runs folder in a temporary directory; clients log in with per-role keys.
+#include <sys/stat.h>
+
+#include <filesystem>
+#include <fstream>
+#include <thread>
+
+#include <catch2/catch.hpp>
+
+#include "semservo/auth/net_auth.hpp"
+#include "semservo/client/tasks.hpp"
+#include "semservo/control_server/control_server.hpp"
+#include "semservo/hw/fake_nv40.hpp"
+#include "semservo/hw/plants.hpp"
+#include "semservo/image_server/image_server.hpp"
+
+namespace semservo::test {
+
+namespace fs = std::filesystem;
+
+class TasksRig {
+ public:
+  fs::path dir;
+  fs::path config;
+  std::shared_ptr<hw::InMemoryPiezoPlant> plant = std::make_shared<hw::InMemoryPiezoPlant>();
+  std::unique_ptr<hw::FakeNv40> nv40;
+  std::unique_ptr<image_server::ImageServer> image;
+  std::unique_ptr<control_server::ControlServer> control;
+  std::uint16_t image_port = 0, control_port = 0;
+
+  TasksRig() {
+    static int n = 0;
+    dir = fs::temp_directory_path() / ("semservo-it-tasks-" + std::to_string(::getpid()) + "-" + std::to_string(++n));
+    fs::remove_all(dir);
+    fs::create_directories(dir);
+    for (auto [id, role] : {std::pair{"ops", auth::Role::operator_}, std::pair{"watcher", auth::Role::viewer},
+                            std::pair{"link", auth::Role::operator_}}) {
+      REQUIRE(auth::generate_key_file((dir / (std::string(id) + ".key")).string(), id, role).ok());
+    }
+    // The daemons accept every key: concatenate the three files into one private credentials file.
+    std::ofstream creds(dir / "credentials.toml");
+    for (const char* id : {"ops", "watcher", "link"}) {
+      std::ifstream f(dir / (std::string(id) + ".key"));
+      creds << f.rdbuf() << "\n";
+    }
+    creds.close();
+    ::chmod((dir / "credentials.toml").c_str(), 0600);
+
+    nv40 = std::make_unique<hw::FakeNv40>(plant);
+    REQUIRE_FALSE(nv40->start());
+    config = dir / "semservo.toml";
+    std::ofstream(config) << "[auth]\ncredentials = \"credentials.toml\"\nkey_file = \"link.key\"\n"
+                          << "max_failures = 3\nlockout_s = 30\n"
+                          << "[runs]\ndir = \"runs\"\n"
+                          << "[devices]\nstage = \"nv40\"\nstage_port = \"" << nv40->device_path() << "\"\n"
+                          << "[tasks.quality-monitor]\nmin_snr_db = 3.0\n";
+    auto da = auth::load_daemon_auth(config.string(), "test");
+    REQUIRE(da.ok());
+
+    image_server::ImageServerOptions io;
+    io.listen = {"127.0.0.1", 0};
+    io.initial_params = {{"width", 128}, {"height", 128}, {"dwell_ns", 200}};
+    io.shutdown_deadline = std::chrono::milliseconds(500);
+    io.authenticator = da->server;
+    image = std::make_unique<image_server::ImageServer>(io, image_server::make_backend(io.backend));
+    auto ip = image->start();
+    REQUIRE(ip.ok());
+    image_port = *ip;
+
+    control_server::ControlServerOptions co;
+    co.listen = {"127.0.0.1", 0};
+    co.link.image_server = {"127.0.0.1", image_port};
+    co.link.backoff_initial = std::chrono::milliseconds(20);
+    co.link.authenticate = da->upstream;
+    co.authenticator = da->server;
+    co.config_file = config.string();
+    co.shutdown_deadline = std::chrono::milliseconds(500);
+    control = std::make_unique<control_server::ControlServer>(co);
+    auto cp = control->start();
+    REQUIRE(cp.ok());
+    control_port = *cp;
+    REQUIRE(eventually([&] { return control->link().latest() != nullptr; }));
+  }
+
+  ~TasksRig() {
+    if (control) control->stop();
+    control.reset();
+    if (image) image->stop();
+    image.reset();
+    nv40.reset();
+    std::error_code ec;
+    fs::remove_all(dir, ec);
+  }
+
+  /// A client logged in with `key` ("ops", "watcher"); REQUIREs success.
+  std::unique_ptr<client::Client> client(const std::string& key) {
+    auto c = std::make_unique<client::Client>(options(key));
+    auto st = c->connect("127.0.0.1", control_port);
+    INFO(st.message());
+    REQUIRE_FALSE(st);
+    return c;
+  }
+
+  client::ClientOptions options(const std::string& key) {
+    client::ClientOptions o;
+    auto creds = auth::load_credentials((dir / (key + ".key")).string());
+    REQUIRE(creds.ok());
+    o.authenticate = auth::make_client_authenticate(*creds);
+    return o;
+  }
+
+  static bool eventually(const std::function<bool()>& pred,
+                         std::chrono::milliseconds timeout = std::chrono::milliseconds(5000)) {
+    const auto end = std::chrono::steady_clock::now() + timeout;
+    while (std::chrono::steady_clock::now() < end) {
+      if (pred()) return true;
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    }
+    return pred();
+  }
+};
+
+}  // namespace semservo::test
