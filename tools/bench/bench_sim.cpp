@@ -35,7 +35,8 @@ void render(benchmark::State& state, const char* specimen) {
   }
   state.counters["scan_ms"] = scan_s * 1e3;  // what a real scan of this frame would take
   state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());  // one core
-  state.counters["px_per_s"] = benchmark::Counter(n * n, benchmark::Counter::kIsIterationInvariantRate);
+  state.counters["px_per_s"] =
+      benchmark::Counter(n * n, benchmark::Counter::kIsIterationInvariantRate);
 }
 
 void BM_render_gold_on_carbon(benchmark::State& s) { render(s, "gold_on_carbon"); }
@@ -63,9 +64,20 @@ void BM_render_defocused(benchmark::State& state) {
 
 }  // namespace
 
-BENCHMARK(BM_render_gold_on_carbon)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
-BENCHMARK(BM_render_chessboard)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_gold_on_carbon)
+    ->Arg(512)
+    ->Arg(2048)
+    ->Unit(benchmark::kMillisecond)
+    ->MeasureProcessCPUTime();
+BENCHMARK(BM_render_chessboard)
+    ->Arg(512)
+    ->Arg(2048)
+    ->Unit(benchmark::kMillisecond)
+    ->MeasureProcessCPUTime();
 BENCHMARK(BM_render_microparts)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
-BENCHMARK(BM_render_gripper_over_parts)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_gripper_over_parts)
+    ->Arg(512)
+    ->Unit(benchmark::kMillisecond)
+    ->MeasureProcessCPUTime();
 BENCHMARK(BM_render_defocused)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
 BENCHMARK_MAIN();

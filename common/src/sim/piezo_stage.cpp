@@ -25,7 +25,10 @@ PrandtlIshlinskii::PrandtlIshlinskii(double u_min, double u_max, double travel_u
     p0_ = 0.5 * (lo + hi);
     scale_ = 1, offset_ = 0;
     const double w = measure_loop_width(*this);
-    if (w > loop_width_fraction) lo = p0_; else hi = p0_;
+    if (w > loop_width_fraction)
+      lo = p0_;
+    else
+      hi = p0_;
   }
   // Scale so that a full sweep from the lower branch spans travel_um, starting at 0.
   state_.assign(n, 0.0);
@@ -70,7 +73,8 @@ void PrandtlIshlinskii::reset(double u) {
   state_.resize(r_.size());
   for (std::size_t i = 0; i < r_.size(); ++i) state_[i] = u + r_[i];
   // Clamp into the valid band: coming down from above leaves each play at u + r.
-  for (std::size_t i = 0; i < r_.size(); ++i) state_[i] = std::max(u - r_[i], std::min(u + r_[i], state_[i]));
+  for (std::size_t i = 0; i < r_.size(); ++i)
+    state_[i] = std::max(u - r_[i], std::min(u + r_[i], state_[i]));
 }
 
 double PrandtlIshlinskii::measure_loop_width(PrandtlIshlinskii m, int samples) {
@@ -118,8 +122,9 @@ double PiezoAxis::displacement_um(std::int64_t t_ns) const {
 
 PiezoStage::PiezoStage(const PiezoStageConfig& c) {
   for (int a = 0; a < 3; ++a)
-    axes_.emplace_back(PrandtlIshlinskii(c.u_min_v, c.u_max_v, c.travel_um, c.loop_width[a], c.skew[a]),
-                       c.creep_gamma, c.settle_ms, c.initial_v);
+    axes_.emplace_back(
+        PrandtlIshlinskii(c.u_min_v, c.u_max_v, c.travel_um, c.loop_width[a], c.skew[a]),
+        c.creep_gamma, c.settle_ms, c.initial_v);
 }
 
 }  // namespace semservo::sim

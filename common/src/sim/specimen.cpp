@@ -3,9 +3,8 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
-#include <stdexcept>
-
 #include <opencv2/imgproc.hpp>
+#include <stdexcept>
 
 #include "semservo/sim/random.hpp"
 
@@ -24,11 +23,16 @@ SpecimenKind specimen_from_name(const std::string& n) {
 
 std::string specimen_name(SpecimenKind k) {
   switch (k) {
-    case SpecimenKind::gold_on_carbon: return "gold_on_carbon";
-    case SpecimenKind::chessboard: return "chessboard";
-    case SpecimenKind::microparts: return "microparts";
-    case SpecimenKind::gripper_over_parts: return "gripper_over_parts";
-    case SpecimenKind::sio2_charging: return "sio2_charging";
+    case SpecimenKind::gold_on_carbon:
+      return "gold_on_carbon";
+    case SpecimenKind::chessboard:
+      return "chessboard";
+    case SpecimenKind::microparts:
+      return "microparts";
+    case SpecimenKind::gripper_over_parts:
+      return "gripper_over_parts";
+    case SpecimenKind::sio2_charging:
+      return "sio2_charging";
   }
   return "?";
 }
@@ -65,8 +69,8 @@ TextureBank::TextureBank(std::uint64_t seed, int tiles) {
   }
 }
 
-void TextureBank::add_row(float* row, int n, double x0, double y0, double dx, double dy,
-                          int octave, double lambda_um, float amp) const {
+void TextureBank::add_row(float* row, int n, double x0, double y0, double dx, double dy, int octave,
+                          double lambda_um, float amp) const {
   const cv::Mat& tile = tiles_[static_cast<std::size_t>(octave) % tiles_.size()];
   const auto& x = xf_[static_cast<std::size_t>(octave) % xf_.size()];
   const double inv_s = (kN / kCycles) / lambda_um;  // tile px per um
@@ -117,7 +121,8 @@ void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalT
   out.setTo(0);
   const double p = g.pixel_um();
   double norm = 0;
-  for (int k = 0; k < t.octaves; ++k) norm += std::pow(t.lambda_min_um * std::pow(2.07, k), 2 * t.hurst);
+  for (int k = 0; k < t.octaves; ++k)
+    norm += std::pow(t.lambda_min_um * std::pow(2.07, k), 2 * t.hurst);
   norm = std::sqrt(norm);
   thread_local cv::Mat coarse, mid, far, up;
   coarse.release();
@@ -211,8 +216,10 @@ void bbox_um(const RasterGrid& g, double margin, double& xmin, double& ymin, dou
   xmin = ymin = 1e300, xmax = ymax = -1e300;
   for (int i = 0; i < 4; ++i) {
     const double c = (i & 1) ? g.cols : -1, r = (i & 2) ? g.rows : -1;
-    const double x = g.x0_um + c * g.dux_um + r * g.dvx_um, y = g.y0_um + c * g.duy_um + r * g.dvy_um;
-    xmin = std::min(xmin, x), xmax = std::max(xmax, x), ymin = std::min(ymin, y), ymax = std::max(ymax, y);
+    const double x = g.x0_um + c * g.dux_um + r * g.dvx_um,
+                 y = g.y0_um + c * g.duy_um + r * g.dvy_um;
+    xmin = std::min(xmin, x), xmax = std::max(xmax, x), ymin = std::min(ymin, y),
+    ymax = std::max(ymax, y);
   }
   xmin -= margin, ymin -= margin, xmax += margin, ymax += margin;
 }
@@ -230,7 +237,8 @@ double class_radius_um(int c) { return kR0Um * static_cast<double>(1 << c); }
 double class_cell_um(int c) {
   static const std::array<double, kClasses> cell = [] {
     std::array<double, kClasses> t{};
-    for (int i = 0; i < kClasses; ++i) t[i] = class_radius_um(i) * std::sqrt(M_PI * kPresence / kClassCover[i]);
+    for (int i = 0; i < kClasses; ++i)
+      t[i] = class_radius_um(i) * std::sqrt(M_PI * kPresence / kClassCover[i]);
     return t;
   }();
   return cell[static_cast<std::size_t>(c)];
@@ -242,7 +250,8 @@ double secant_lut(double rho2) {
   static const std::array<float, 1026> lut = [] {
     std::array<float, 1026> t{};
     for (std::size_t i = 0; i < t.size(); ++i)
-      t[i] = static_cast<float>(kGoldYield * std::pow(std::max(1.0 - std::min(i / 1024.0, 1.0), 0.04), -0.4));
+      t[i] = static_cast<float>(kGoldYield *
+                                std::pow(std::max(1.0 - std::min(i / 1024.0, 1.0), 0.04), -0.4));
     return t;
   }();
   const double x = rho2 * 1024.0;
@@ -257,8 +266,9 @@ struct Particle {
 bool particle_in_cell(std::uint64_t seed, const TextureBank& tex, int c, std::int64_t i,
                       std::int64_t j, Particle& p) {
   const double L = class_cell_um(c);
-  const std::uint64_t h = mix64(seed, static_cast<std::uint64_t>(c) * 0x1000193ull + 7,
-                                mix64(static_cast<std::uint64_t>(i), static_cast<std::uint64_t>(j)));
+  const std::uint64_t h =
+      mix64(seed, static_cast<std::uint64_t>(c) * 0x1000193ull + 7,
+            mix64(static_cast<std::uint64_t>(i), static_cast<std::uint64_t>(j)));
   const double ux = hash_unit(mix64(h, 1)), uy = hash_unit(mix64(h, 2));
   const double ur = hash_unit(mix64(h, 3)), up = hash_unit(mix64(h, 4));
   p.x = (static_cast<double>(i) + ux) * L;
@@ -280,10 +290,16 @@ Specimen::Specimen(SpecimenKind kind, std::uint64_t seed, double beam_kv)
   set_beam_kv(beam_kv);
   switch (kind) {
     case SpecimenKind::gold_on_carbon:
-    case SpecimenKind::chessboard: layer_heights_ = {0.0}; break;
+    case SpecimenKind::chessboard:
+      layer_heights_ = {0.0};
+      break;
     case SpecimenKind::microparts:
-    case SpecimenKind::gripper_over_parts: layer_heights_ = {0.0, 2.5, 20.0}; break;
-    case SpecimenKind::sio2_charging: layer_heights_ = {0.0, 2.5}; break;
+    case SpecimenKind::gripper_over_parts:
+      layer_heights_ = {0.0, 2.5, 20.0};
+      break;
+    case SpecimenKind::sio2_charging:
+      layer_heights_ = {0.0, 2.5};
+      break;
   }
 }
 
@@ -301,8 +317,10 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
     const double L = class_cell_um(c);
     double xmin, ymin, xmax, ymax;
     bbox_um(g, 1.3 * rc + p, xmin, ymin, xmax, ymax);
-    const auto i0 = static_cast<std::int64_t>(std::floor(xmin / L)), i1 = static_cast<std::int64_t>(std::floor(xmax / L));
-    const auto j0 = static_cast<std::int64_t>(std::floor(ymin / L)), j1 = static_cast<std::int64_t>(std::floor(ymax / L));
+    const auto i0 = static_cast<std::int64_t>(std::floor(xmin / L)),
+               i1 = static_cast<std::int64_t>(std::floor(xmax / L));
+    const auto j0 = static_cast<std::int64_t>(std::floor(ymin / L)),
+               j1 = static_cast<std::int64_t>(std::floor(ymax / L));
     for (std::int64_t j = j0; j <= j1; ++j) {
       for (std::int64_t i = i0; i <= i1; ++i) {
         Particle pt;
@@ -359,7 +377,8 @@ void Specimen::raster_chessboard(const RasterGrid& g, cv::Mat& out) const {
       if (bx != last_bx || by != last_by) {
         last_bx = bx, last_by = by;
         s = kSizes[mix64(seed_, static_cast<std::uint64_t>(static_cast<std::int64_t>(bx) * 7919 +
-                                                          static_cast<std::int64_t>(by))) & 3];
+                                                           static_cast<std::int64_t>(by))) &
+                   3];
       }
       double signed_d;  // + inside gold, um
       const double din = std::min(std::min(xb, inner - xb), std::min(yb, inner - yb));
@@ -368,7 +387,8 @@ void Specimen::raster_chessboard(const RasterGrid& g, cv::Mat& out) const {
       } else {
         const double fx = xb / s, fy = yb / s;
         const double ax = fx - std::floor(fx), ay = fy - std::floor(fy);
-        const bool gold = ((static_cast<long>(std::floor(fx)) + static_cast<long>(std::floor(fy))) & 1) == 0;
+        const bool gold =
+            ((static_cast<long>(std::floor(fx)) + static_cast<long>(std::floor(fy))) & 1) == 0;
         double d = std::min(std::min(ax, 1 - ax), std::min(ay, 1 - ay)) * s;
         d = std::min(d, din);
         signed_d = gold ? d : -d;
@@ -402,7 +422,8 @@ void Specimen::parts_in(double xmin, double ymin, double xmax, double ymax,
     const auto j1 = static_cast<std::int64_t>(std::floor((ymax + m) / c.pitch));
     for (std::int64_t j = j0; j <= j1; ++j)
       for (std::int64_t i = i0; i <= i1; ++i) {
-        const std::uint64_t h = mix64(seed_ + 31 * k, static_cast<std::uint64_t>(i), static_cast<std::uint64_t>(j));
+        const std::uint64_t h =
+            mix64(seed_ + 31 * k, static_cast<std::uint64_t>(i), static_cast<std::uint64_t>(j));
         if (hash_unit(mix64(h, 1)) >= c.presence) continue;
         Part pt;
         pt.cx = (i + 0.5) * c.pitch + c.jitter * (2 * hash_unit(mix64(h, 2)) - 1);
@@ -414,14 +435,16 @@ void Specimen::parts_in(double xmin, double ymin, double xmax, double ymax,
   }
 }
 
-void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, double charge) const {
+void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers,
+                            double charge) const {
   const double p = g.pixel_um();
   const Inverse inv(g);
   double xmin, ymin, xmax, ymax;
   bbox_um(g, p, xmin, ymin, xmax, ymax);
   std::vector<Part> parts;
   parts_in(xmin, ymin, xmax, ymax, parts);
-  std::stable_sort(parts.begin(), parts.end(), [](const Part& a, const Part& b) { return a.layer < b.layer; });
+  std::stable_sort(parts.begin(), parts.end(),
+                   [](const Part& a, const Part& b) { return a.layer < b.layer; });
   const bool oxide = kind_ == SpecimenKind::sio2_charging;
   const double edge = std::max(0.05, edge_um_ * 15);  // tall walls: broad SE2 rim
   const float top_yield = oxide ? static_cast<float>(0.75 * (1 + 0.8 * charge)) : 0.55f;
@@ -429,12 +452,15 @@ void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, d
   FractalTexture ft{0.05, 10, 0.3, oxide ? 0.06 : 0.08, 20};
   for (const Part& pt : parts) {
     // Part's raster bounding box.
-    const double ext = std::abs(pt.hw * pt.c) + std::abs(pt.hh * pt.s) + std::abs(pt.hw * pt.s) + std::abs(pt.hh * pt.c);
+    const double ext = std::abs(pt.hw * pt.c) + std::abs(pt.hh * pt.s) + std::abs(pt.hw * pt.s) +
+                       std::abs(pt.hh * pt.c);
     double pc, pr;
     inv.apply(pt.cx, pt.cy, pc, pr);
     const double ext_px = ext / p + 2;
-    const int c0 = std::max(0, static_cast<int>(pc - ext_px)), c1 = std::min(g.cols - 1, static_cast<int>(pc + ext_px));
-    const int r0 = std::max(0, static_cast<int>(pr - ext_px)), r1 = std::min(g.rows - 1, static_cast<int>(pr + ext_px));
+    const int c0 = std::max(0, static_cast<int>(pc - ext_px)),
+              c1 = std::min(g.cols - 1, static_cast<int>(pc + ext_px));
+    const int r0 = std::max(0, static_cast<int>(pr - ext_px)),
+              r1 = std::min(g.rows - 1, static_cast<int>(pr + ext_px));
     if (c0 > c1 || r0 > r1) continue;
     RasterGrid sub = g;
     sub.x0_um = g.x0_um + c0 * g.dux_um + r0 * g.dvx_um;
@@ -451,9 +477,11 @@ void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, d
         const double d = std::min(pt.hw - std::abs(lx), pt.hh - std::abs(ly));  // + inside
         const double cov = std::clamp(d / p + 0.5, 0.0, 1.0);
         if (cov <= 0) continue;
-        const double yv = trow[c - c0] * (1 + gain * std::exp(-std::max(d, 0.0) / std::max(edge, 0.5 * p)) *
-                                                   std::min(1.0, edge / (0.5 * p)));
-        for (std::size_t k = 0; k < layers.size(); ++k) layers[k].at<float>(r, c) *= static_cast<float>(1 - cov);
+        const double yv =
+            trow[c - c0] * (1 + gain * std::exp(-std::max(d, 0.0) / std::max(edge, 0.5 * p)) *
+                                    std::min(1.0, edge / (0.5 * p)));
+        for (std::size_t k = 0; k < layers.size(); ++k)
+          layers[k].at<float>(r, c) *= static_cast<float>(1 - cov);
         layers[static_cast<std::size_t>(pt.layer)].at<float>(r, c) += static_cast<float>(cov * yv);
       }
     }
@@ -475,8 +503,7 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
       double f_sub = 0;
       for (int c = 0; c < kClasses; ++c)
         if (class_radius_um(c) / p < 0.5) f_sub += kClassCover[c];
-      if (f_sub > 0)
-        layers[0] = layers[0] * (1 - f_sub) + f_sub * kGoldYield * kCapMean;
+      if (f_sub > 0) layers[0] = layers[0] * (1 - f_sub) + f_sub * kGoldYield * kCapMean;
       raster_particles(g, layers[0]);
       break;
     }
@@ -501,7 +528,8 @@ double Specimen::height_um(double x, double y) const {
       double h = 0;
       for (int c = 0; c < kClasses; ++c) {
         const double L = class_cell_um(c);
-        const auto i = static_cast<std::int64_t>(std::floor(x / L)), j = static_cast<std::int64_t>(std::floor(y / L));
+        const auto i = static_cast<std::int64_t>(std::floor(x / L)),
+                   j = static_cast<std::int64_t>(std::floor(y / L));
         for (std::int64_t dj = -1; dj <= 1; ++dj)
           for (std::int64_t di = -1; di <= 1; ++di) {
             Particle pt;
@@ -544,7 +572,8 @@ void rasterize_gripper(const GripperGeometry& gg, const TextureBank& tex, const 
   fill_background(tex, g, {0.05, 12, 0.3, 0.1, 50}, 0.6f, tx);
   const double edge = 0.5;
   // Two fingers along +y from the tips, separated by the opening along x; the tips taper.
-  const double inner_l = gg.tip_x_um - 0.5 * gg.opening_um, inner_r = gg.tip_x_um + 0.5 * gg.opening_um;
+  const double inner_l = gg.tip_x_um - 0.5 * gg.opening_um,
+               inner_r = gg.tip_x_um + 0.5 * gg.opening_um;
   for (int r = 0; r < g.rows; ++r) {
     double x = g.x0_um + r * g.dvx_um, y = g.y0_um + r * g.dvy_um;
     float* cr = coverage.ptr<float>(r);
@@ -555,8 +584,10 @@ void rasterize_gripper(const GripperGeometry& gg, const TextureBank& tex, const 
       if (ly < -p || ly > gg.finger_length_um + p) continue;
       const double w = gg.finger_width_um * std::min(1.0, 0.5 + ly / 200.0);
       double d;
-      if (x < gg.tip_x_um) d = std::min(inner_l - x, x - (inner_l - w));
-      else d = std::min(x - inner_r, inner_r + w - x);
+      if (x < gg.tip_x_um)
+        d = std::min(inner_l - x, x - (inner_l - w));
+      else
+        d = std::min(x - inner_r, inner_r + w - x);
       d = std::min(d, std::min(ly, gg.finger_length_um - ly));
       const double cov = std::clamp(d / p + 0.5, 0.0, 1.0);
       if (cov <= 0) continue;

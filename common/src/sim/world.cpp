@@ -1,14 +1,15 @@
 #include "semservo/sim/world.hpp"
 
+#include <fmt/format.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
-#include <stdexcept>
-#include <thread>
-
-#include <fmt/format.h>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgproc.hpp>
+#include <stdexcept>
+#include <thread>
+#include <utility>
 
 #include "semservo/core/clock.hpp"
 #include "semservo/hw/scan_controller.hpp"
@@ -31,15 +32,32 @@ struct Settings {
   double focus_pos = 0;  ///< continuous lens setting: focus_step, or the fine value set via wd_mm
 
   double* field(std::string_view n) {
-#define SEMSERVO_F(x) \
-  if (n == #x) return &x;
-    SEMSERVO_F(magnification) SEMSERVO_F(focus_step) SEMSERVO_F(dwell_ns) SEMSERVO_F(width)
-    SEMSERVO_F(height) SEMSERVO_F(scan_x) SEMSERVO_F(scan_y) SEMSERVO_F(scan_w) SEMSERVO_F(scan_h)
-    SEMSERVO_F(line_repeat) SEMSERVO_F(frame_repeat) SEMSERVO_F(scan_rotation_deg)
-    SEMSERVO_F(brightness) SEMSERVO_F(contrast) SEMSERVO_F(beam_kv) SEMSERVO_F(probe_current_pa)
-    SEMSERVO_F(aperture_um) SEMSERVO_F(stigmator_x) SEMSERVO_F(stigmator_y)
-    SEMSERVO_F(beam_shift_x_um) SEMSERVO_F(beam_shift_y_um) SEMSERVO_F(bit_depth)
-#undef SEMSERVO_F
+    const std::pair<const char*, double*> table[] = {
+        {"magnification", &magnification},
+        {"focus_step", &focus_step},
+        {"dwell_ns", &dwell_ns},
+        {"width", &width},
+        {"height", &height},
+        {"scan_x", &scan_x},
+        {"scan_y", &scan_y},
+        {"scan_w", &scan_w},
+        {"scan_h", &scan_h},
+        {"line_repeat", &line_repeat},
+        {"frame_repeat", &frame_repeat},
+        {"scan_rotation_deg", &scan_rotation_deg},
+        {"brightness", &brightness},
+        {"contrast", &contrast},
+        {"beam_kv", &beam_kv},
+        {"probe_current_pa", &probe_current_pa},
+        {"aperture_um", &aperture_um},
+        {"stigmator_x", &stigmator_x},
+        {"stigmator_y", &stigmator_y},
+        {"beam_shift_x_um", &beam_shift_x_um},
+        {"beam_shift_y_um", &beam_shift_y_um},
+        {"bit_depth", &bit_depth},
+    };
+    for (const auto& [name, ptr] : table)
+      if (n == name) return ptr;
     return nullptr;
   }
   int area_w() const { return static_cast<int>(scan_w > 0 ? scan_w : width); }
@@ -87,7 +105,8 @@ cv::Mat gauss_kernel(double s) {
   const int r = static_cast<int>(std::ceil(3.5 * s));
   cv::Mat k(2 * r + 1, 1, CV_32F);
   double sum = 0;
-  for (int i = -r; i <= r; ++i) sum += (k.at<float>(i + r) = float(std::exp(-0.5 * i * i / (s * s))));
+  for (int i = -r; i <= r; ++i)
+    sum += (k.at<float>(i + r) = float(std::exp(-0.5 * i * i / (s * s))));
   k /= sum;
   return k;
 }
@@ -158,23 +177,38 @@ struct World::Impl {
   Impl(const WorldConfig& c)
       : specimen(std::make_shared<Specimen>(specimen_from_name(c.specimen), c.seed, 15.0)),
         stage(c.stage),
-        drift(DriftConfig::preset(c.drift), c.seed, specimen_from_name(c.specimen) == SpecimenKind::sio2_charging) {
+        drift(DriftConfig::preset(c.drift), c.seed,
+              specimen_from_name(c.specimen) == SpecimenKind::sio2_charging) {
     for (const Vibration& v : c.faults.vibrations) drift.add_vibration(v);
     for (int a = 0; a < 3; ++a) stage_cmd_v[a] = c.stage.initial_v;
   }
 };
 
-World::World(WorldConfig cfg) : cfg_(std::move(cfg)), curve_(cfg_.focus_curve_z0_mm > 0 ? cfg_.focus_curve_z0_mm : 10) {
+World::World(WorldConfig cfg)
+    : cfg_(std::move(cfg)), curve_(cfg_.focus_curve_z0_mm > 0 ? cfg_.focus_curve_z0_mm : 10) {
   if (auto st = cfg_.validate()) throw std::invalid_argument(st.message());
   impl_ = std::make_unique<Impl>(cfg_);
   auto& s = impl_->s;
   const SpecimenKind kind = specimen_from_name(cfg_.specimen);
   switch (kind) {
-    case SpecimenKind::gold_on_carbon: s.magnification = 10000; break;
-    case SpecimenKind::chessboard: s.magnification = 1000; s.aperture_um = 50; s.beam_kv = 10; break;
-    case SpecimenKind::microparts: s.magnification = 1000; break;
-    case SpecimenKind::gripper_over_parts: s.magnification = 300; s.aperture_um = 70; break;
-    case SpecimenKind::sio2_charging: s.magnification = 500; break;
+    case SpecimenKind::gold_on_carbon:
+      s.magnification = 10000;
+      break;
+    case SpecimenKind::chessboard:
+      s.magnification = 1000;
+      s.aperture_um = 50;
+      s.beam_kv = 10;
+      break;
+    case SpecimenKind::microparts:
+      s.magnification = 1000;
+      break;
+    case SpecimenKind::gripper_over_parts:
+      s.magnification = 300;
+      s.aperture_um = 70;
+      break;
+    case SpecimenKind::sio2_charging:
+      s.magnification = 500;
+      break;
   }
   if (cfg_.magnification > 0) s.magnification = cfg_.magnification;
   s.bit_depth = cfg_.bit_depth;
@@ -210,7 +244,8 @@ core::Result<double> World::get_param(std::string_view name) const {
   std::lock_guard lk(mu_);
   if (name == "wd_mm") return curve_.wd_mm(impl_->s.focus_pos);
   const double* f = const_cast<Settings&>(impl_->s).field(name);
-  if (!f) return core::Error(core::Errc::not_found, fmt::format("unknown SEM parameter '{}'", name));
+  if (!f)
+    return core::Error(core::Errc::not_found, fmt::format("unknown SEM parameter '{}'", name));
   return *f;
 }
 
@@ -236,15 +271,20 @@ core::Status World::set_param(std::string_view name, double value) {
   }
   // Cross-parameter limits: the reduced area must lie inside the frame.
   if (n.scan_w > 0 && n.scan_x + n.scan_w > n.width)
-    return {Errc::out_of_range, fmt::format("{}: value {} puts the scan area (x {} + w {}) outside the frame width {}",
-                                            name, value, n.scan_x, n.scan_w, n.width)};
+    return {Errc::out_of_range,
+            fmt::format("{}: value {} puts the scan area (x {} + w {}) outside the frame width {}",
+                        name, value, n.scan_x, n.scan_w, n.width)};
   if (n.scan_h > 0 && n.scan_y + n.scan_h > n.height)
-    return {Errc::out_of_range, fmt::format("{}: value {} puts the scan area (y {} + h {}) outside the frame height {}",
-                                            name, value, n.scan_y, n.scan_h, n.height)};
+    return {Errc::out_of_range,
+            fmt::format("{}: value {} puts the scan area (y {} + h {}) outside the frame height {}",
+                        name, value, n.scan_y, n.scan_h, n.height)};
   if (n.scan_w == 0 && n.scan_x > 0 && n.scan_x >= n.width)
-    return {Errc::out_of_range, fmt::format("{}: value {}: scan_x {} is outside the frame width {}", name, value, n.scan_x, n.width)};
+    return {Errc::out_of_range, fmt::format("{}: value {}: scan_x {} is outside the frame width {}",
+                                            name, value, n.scan_x, n.width)};
   if (n.scan_h == 0 && n.scan_y > 0 && n.scan_y >= n.height)
-    return {Errc::out_of_range, fmt::format("{}: value {}: scan_y {} is outside the frame height {}", name, value, n.scan_y, n.height)};
+    return {Errc::out_of_range,
+            fmt::format("{}: value {}: scan_y {} is outside the frame height {}", name, value,
+                        n.scan_y, n.height)};
   if (n.focus_pos != impl_->s.focus_pos) {
     // Objective-lens hysteresis: a play operator on the lens setting (it lags on reversal).
     const double r = 0.5 * cfg_.lens_hysteresis_steps;
@@ -276,15 +316,18 @@ std::uint64_t World::next_sequence() const {
 std::int64_t World::now_ns() const {
   if (!cfg_.real_time) return impl_->vclock.now_ns();
   const auto dt = std::chrono::steady_clock::now() - impl_->rt_origin;
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(dt).count() + impl_->rt_offset_ns.load();
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(dt).count() +
+         impl_->rt_offset_ns.load();
 }
 
 void World::advance_time_s(double s) {
   if (!(s > 0)) return;
   std::lock_guard lk(mu_);
   const auto dt = static_cast<std::int64_t>(s * 1e9);
-  if (cfg_.real_time) impl_->rt_offset_ns += dt;
-  else impl_->vclock.advance_ns(dt);
+  if (cfg_.real_time)
+    impl_->rt_offset_ns += dt;
+  else
+    impl_->vclock.advance_ns(dt);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -292,7 +335,8 @@ void World::advance_time_s(double s) {
 
 namespace {
 bool in_windows(const std::vector<FaultPlan::Window>& w, double t_s) {
-  return std::any_of(w.begin(), w.end(), [&](const auto& x) { return t_s >= x.start_s && t_s < x.end_s; });
+  return std::any_of(w.begin(), w.end(),
+                     [&](const auto& x) { return t_s >= x.start_s && t_s < x.end_s; });
 }
 }  // namespace
 
@@ -336,7 +380,8 @@ double World::gripper_force_sensor_v() const {
   const std::int64_t t = now_ns();
   double dx, dy;
   impl_->drift.displacement_nm(t * 1e-9, dx, dy);
-  const double c = std::cos(cfg_.stage_rotation_deg * kDeg), s = std::sin(cfg_.stage_rotation_deg * kDeg);
+  const double c = std::cos(cfg_.stage_rotation_deg * kDeg),
+               s = std::sin(cfg_.stage_rotation_deg * kDeg);
   const double sx = impl_->stage.displacement_um(0, t), sy = impl_->stage.displacement_um(1, t);
   const double px = g.tip_x_um + impl_->manip_um[0] - (c * sx - s * sy);
   const double py = g.tip_y_um + 10 + impl_->manip_um[1] - (s * sx + c * sy);
@@ -400,7 +445,10 @@ LayerBlur layer_blur(const RenderJob& j, double d_mm) {
   const double A = std::hypot(ax, ay);
   const double p = j.o.pixel_um;
   const double s0 = j.o.d0_nm * 1e-3 / 2.3548;
-  auto sig = [&](double dz) { const double b = 2 * j.o.alpha * std::abs(dz); return std::sqrt(s0 * s0 + b * b / 16) / p; };
+  auto sig = [&](double dz) {
+    const double b = 2 * j.o.alpha * std::abs(dz);
+    return std::sqrt(s0 * s0 + b * b / 16) / p;
+  };
   LayerBlur lb;
   lb.sa = sig(dz_um + 0.5 * A);
   lb.sb = sig(dz_um - 0.5 * A);
@@ -435,15 +483,18 @@ core::Result<core::FramePtr> World::acquire() {
     const int W = s.area_w(), H = s.area_h();
     job.line_ns = W * s.line_repeat * (s.dwell_ns + cfg_.pixel_dead_ns) + cfg_.line_dead_ns;
     // Thesis eq. 2.2 at n = M: t_M = N t_p M + (M - 1) t_ld, repeated frame_repeat times.
-    frame_ns = s.frame_repeat * (static_cast<double>(H) * W * s.line_repeat * (s.dwell_ns + cfg_.pixel_dead_ns) +
-                                 (H - 1) * cfg_.line_dead_ns);
+    frame_ns = s.frame_repeat *
+               (static_cast<double>(H) * W * s.line_repeat * (s.dwell_ns + cfg_.pixel_dead_ns) +
+                (H - 1) * cfg_.line_dead_ns);
     t0 = now_ns();
     t_end = t0 + static_cast<std::int64_t>(frame_ns);
     frame_index = I.frames;
     // Frozen-frame fault: the previous image again, with a new sequence number.
-    const bool frozen = I.last_frame && std::any_of(cfg_.faults.freezes.begin(), cfg_.faults.freezes.end(), [&](const auto& f) {
-      return frame_index >= f.from_frame && frame_index < f.from_frame + f.count;
-    });
+    const bool frozen =
+        I.last_frame &&
+        std::any_of(cfg_.faults.freezes.begin(), cfg_.faults.freezes.end(), [&](const auto& f) {
+          return frame_index >= f.from_frame && frame_index < f.from_frame + f.count;
+        });
     if (frozen) {
       auto f = std::make_shared<core::Frame>(*I.last_frame);
       f->header.sequence = I.sequence++;
@@ -455,7 +506,8 @@ core::Result<core::FramePtr> World::acquire() {
   if (frozen_frame) {
     if (cfg_.real_time)
       while (now_ns() < t_end) {
-        if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+        if (interrupted_)
+          return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
         std::this_thread::sleep_for(std::chrono::microseconds(200));
       }
     return frozen_frame;
@@ -471,7 +523,8 @@ core::Result<core::FramePtr> World::acquire() {
     const double g_fil = filament_factor(t0 * 1e-9 + cfg_.filament_on_s, tungsten);
     job.o.current_pa = s.probe_current_pa * g_fil;
     job.o.d0_nm = probe_d0_nm(s.beam_kv, s.probe_current_pa, job.o.alpha, job.o.wd_mm, tungsten);
-    job.o.rotation_deg = s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / job.o.wd_mm) - 1.0);
+    job.o.rotation_deg =
+        s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / job.o.wd_mm) - 1.0);
     job.gain_current = g_fil;
     job.spec = I.specimen;
     job.has_gripper = I.specimen->has_gripper();
@@ -493,7 +546,9 @@ core::Result<core::FramePtr> World::acquire() {
     double db = 0, dc = 0;
     for (const auto& r : cfg_.faults.ramps) {
       if (t0 * 1e-9 < r.start_s) continue;
-      const double v = r.duration_s > 0 ? r.delta * std::min(1.0, (t0 * 1e-9 - r.start_s) / r.duration_s) : r.delta;
+      const double v = r.duration_s > 0
+                           ? r.delta * std::min(1.0, (t0 * 1e-9 - r.start_s) / r.duration_s)
+                           : r.delta;
       (r.param == "contrast" ? dc : db) += v;
     }
     job.brightness = s.brightness + db;
@@ -508,10 +563,13 @@ core::Result<core::FramePtr> World::acquire() {
   const double th = job.o.rotation_deg * kDeg;
   const double ct = std::cos(th), st = std::sin(th);
   const double phi = cfg_.stage_rotation_deg * kDeg, cp = std::cos(phi), sp = std::sin(phi);
-  // Chamber position of frame pixel (i, j): shift + ex*(i + sx - Wf/2 + .5) + ey*(j + sy - Hf/2 + .5).
+  // Chamber position of frame pixel (i, j): shift + ex*(i + sx - Wf/2 + .5) + ey*(j + sy - Hf/2 +
+  // .5).
   const double exx = p * ct, exy = p * st, eyx = -p * st, eyy = p * ct;
-  const double ox = s.beam_shift_x_um + exx * (s.scan_x - s.width / 2 + 0.5) + eyx * (s.scan_y - s.height / 2 + 0.5);
-  const double oy = s.beam_shift_y_um + exy * (s.scan_x - s.width / 2 + 0.5) + eyy * (s.scan_y - s.height / 2 + 0.5);
+  const double ox = s.beam_shift_x_um + exx * (s.scan_x - s.width / 2 + 0.5) +
+                    eyx * (s.scan_y - s.height / 2 + 0.5);
+  const double oy = s.beam_shift_y_um + exy * (s.scan_x - s.width / 2 + 0.5) +
+                    eyy * (s.scan_y - s.height / 2 + 0.5);
 
   auto line_state = [&](std::int64_t t) {
     LineState ls;
@@ -528,9 +586,11 @@ core::Result<core::FramePtr> World::acquire() {
   // Blur per specimen layer and for the gripper.
   const auto& heights = job.spec->layer_heights_um();
   std::vector<LayerBlur> lb;
-  for (double h : heights) lb.push_back(layer_blur(job, job.specimen_wd_mm - (h + job.stage_z_um) * 1e-3));
+  for (double h : heights)
+    lb.push_back(layer_blur(job, job.specimen_wd_mm - (h + job.stage_z_um) * 1e-3));
   LayerBlur gb;
-  if (job.has_gripper) gb = layer_blur(job, job.specimen_wd_mm - job.grip.height_mm + job.manip_z_um * 1e-3);
+  if (job.has_gripper)
+    gb = layer_blur(job, job.specimen_wd_mm - job.grip.height_mm + job.manip_z_um * 1e-3);
   const double cap = std::max(W, H) / 4.0 + 1;
   double smin = 1e300, smax = 0;
   auto upd = [&](LayerBlur& b) {
@@ -552,7 +612,8 @@ core::Result<core::FramePtr> World::acquire() {
   if (!cfg_.real_time) {
     std::lock_guard lk(mu_);
     all_ls.reserve(static_cast<std::size_t>(H));
-    for (int j = 0; j < H; ++j) all_ls.push_back(line_state(job.t_start_ns + static_cast<std::int64_t>(j * job.line_ns)));
+    for (int j = 0; j < H; ++j)
+      all_ls.push_back(line_state(job.t_start_ns + static_cast<std::int64_t>(j * job.line_ns)));
     double dev = 0;
     for (const LineState& L : all_ls) {
       double a, b, c, d;
@@ -570,7 +631,8 @@ core::Result<core::FramePtr> World::acquire() {
   frame->image.create(H, W, bits == 16 ? CV_16UC1 : CV_8UC1);
 
   const double n_rep = s.line_repeat * s.frame_repeat;
-  const double n_ref = job.eff * s.probe_current_pa * 1e-12 * s.dwell_ns * 1e-9 * n_rep / kElectronC;
+  const double n_ref =
+      job.eff * s.probe_current_pa * 1e-12 * s.dwell_ns * 1e-9 * n_rep / kElectronC;
   const double det_sigma = job.det_noise * std::sqrt(1000.0 / s.dwell_ns) / std::sqrt(n_rep);
   const double gain = 0.8 * std::pow(10.0, (job.contrast - 50) / 50.0);
   const double offset = 0.5 + (job.brightness - 50) / 100.0;
@@ -608,7 +670,9 @@ core::Result<core::FramePtr> World::acquire() {
     S_spec.setTo(0);
     // A raster k times coarser already blurs by its area sampling (k^2/12) and the bilinear
     // read-back (~k^2/6): remove that from the probe variance.
-    auto rs = [&](double sg) { return k > 1 ? std::sqrt(std::max(sg * sg - k * k / 4.0, 0.0)) / k : sg; };
+    auto rs = [&](double sg) {
+      return k > 1 ? std::sqrt(std::max(sg * sg - k * k / 4.0, 0.0)) / k : sg;
+    };
     for (std::size_t l = 0; l < layers.size(); ++l) {
       blur(layers[l], rs(lb[l].sa), rs(lb[l].sb), lb[l].psi - th);
       cv::scaleAdd(layers[l], lb[l].dark, S_spec, S_spec);
@@ -619,7 +683,8 @@ core::Result<core::FramePtr> World::acquire() {
     }
   };
 
-  auto sample_row = [&](const cv::Mat& S, double dxp, double dyp, int j, int ja, float* out, bool add) {
+  auto sample_row = [&](const cv::Mat& S, double dxp, double dyp, int j, int ja, float* out,
+                        bool add) {
     // Frame pixel (i + dx, j + dy) -> raster (u, v).
     const double v = (j + dyp - ja + m - (k - 1) / 2.0) / k;
     const int v0 = std::clamp(static_cast<int>(std::floor(v)), 0, S.rows - 2);
@@ -645,14 +710,16 @@ core::Result<core::FramePtr> World::acquire() {
     if (cfg_.real_time) {
       // Lines are "scanned" as wall time passes, so devices moving meanwhile show in the frame.
       while (now_ns() < t_chunk) {
-        if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+        if (interrupted_)
+          return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
         std::this_thread::sleep_for(std::chrono::microseconds(200));
       }
     }
     chunk_ls.clear();
     if (cfg_.real_time) {
       std::lock_guard lk(mu_);
-      for (int j = jc; j < je; ++j) chunk_ls.push_back(line_state(job.t_start_ns + static_cast<std::int64_t>(j * job.line_ns)));
+      for (int j = jc; j < je; ++j)
+        chunk_ls.push_back(line_state(job.t_start_ns + static_cast<std::int64_t>(j * job.line_ns)));
     } else {
       chunk_ls.assign(all_ls.begin() + jc, all_ls.begin() + je);
     }
@@ -660,9 +727,11 @@ core::Result<core::FramePtr> World::acquire() {
       const LineState& L = chunk_ls[static_cast<std::size_t>(j - jc)];
       double sdx, sdy, gdx = 0, gdy = 0;
       to_px(ref.spec_x_um - L.spec_x_um, ref.spec_y_um - L.spec_y_um, sdx, sdy);
-      if (job.has_gripper) to_px(ref.grip_x_um - L.grip_x_um, ref.grip_y_um - L.grip_y_um, gdx, gdy);
-      const bool fits = j >= seg_j0 && j < seg_j1 && std::abs(sdx) < kMotionPx && std::abs(sdy) < kMotionPx &&
-                        std::abs(gdx) < kMotionPx && std::abs(gdy) < kMotionPx;
+      if (job.has_gripper)
+        to_px(ref.grip_x_um - L.grip_x_um, ref.grip_y_um - L.grip_y_um, gdx, gdy);
+      const bool fits = j >= seg_j0 && j < seg_j1 && std::abs(sdx) < kMotionPx &&
+                        std::abs(sdy) < kMotionPx && std::abs(gdx) < kMotionPx &&
+                        std::abs(gdy) < kMotionPx;
       if (!fits) {
         build_segment(j, std::min(H, j + 512), L);
         sdx = sdy = gdx = gdy = 0;
@@ -687,8 +756,11 @@ core::Result<core::FramePtr> World::acquire() {
         if (shot) {
           const float lam = sig * fn_ref;
           // Normal approximation above 12 electrons (skewness < 0.29), exact inversion below.
-          const float cnt = lam >= 12.0f ? std::max(0.0f, lam + std::sqrt(lam) * fast_normal(static_cast<std::uint32_t>(rbits)))
-                                         : static_cast<float>(small_poisson(lam, rng.next()));
+          const float cnt =
+              lam >= 12.0f
+                  ? std::max(0.0f,
+                             lam + std::sqrt(lam) * fast_normal(static_cast<std::uint32_t>(rbits)))
+                  : static_cast<float>(small_poisson(lam, rng.next()));
           meas = cnt * inv_ref;
         }
         meas += fdet * fast_normal(static_cast<std::uint32_t>(rbits >> 32));
@@ -696,8 +768,10 @@ core::Result<core::FramePtr> World::acquire() {
         const float dn = fgain * (meas - sig);
         sc += vc, sc2 += vc * vc, sn2 += dn * dn;
         const float q = std::min(std::max(vc + dn, 0.0f), 1.0f) * ffull + 0.5f;
-        if (bits == 16) static_cast<std::uint16_t*>(rowp)[i] = static_cast<std::uint16_t>(q);
-        else static_cast<std::uint8_t*>(rowp)[i] = static_cast<std::uint8_t>(q);
+        if (bits == 16)
+          static_cast<std::uint16_t*>(rowp)[i] = static_cast<std::uint16_t>(q);
+        else
+          static_cast<std::uint8_t*>(rowp)[i] = static_cast<std::uint8_t>(q);
       }
       stats.sum_c += sc, stats.sum_c2 += sc2, stats.sum_n2 += sn2;
       stats.n += static_cast<std::size_t>(W);
@@ -744,8 +818,10 @@ core::Result<core::FramePtr> World::acquire() {
       // Charge builds with dose (faster at high magnification: dose per area) and leaks away.
       const double dt_idle = std::max(0.0, (t0 - I.charge_t_ns) * 1e-9);
       I.charge *= std::exp(-dt_idle / (10 * cfg_.charging_tau_s));
-      const double rate = (s.probe_current_pa / 20.0) * (s.magnification / 500.0) * (s.magnification / 500.0);
-      I.charge = 1 - (1 - I.charge) * std::exp(-frame_ns * 1e-9 * std::min(rate, 100.0) / cfg_.charging_tau_s);
+      const double rate =
+          (s.probe_current_pa / 20.0) * (s.magnification / 500.0) * (s.magnification / 500.0);
+      I.charge = 1 - (1 - I.charge) *
+                         std::exp(-frame_ns * 1e-9 * std::min(rate, 100.0) / cfg_.charging_tau_s);
       I.charge_t_ns = t_end;
     }
     I.last_frame = frame;
@@ -753,7 +829,8 @@ core::Result<core::FramePtr> World::acquire() {
   }
   if (cfg_.real_time)
     while (now_ns() < t_end) {
-      if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+      if (interrupted_)
+        return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
       std::this_thread::sleep_for(std::chrono::microseconds(200));
     }
   return core::FramePtr(frame);
@@ -765,7 +842,8 @@ core::Result<core::FramePtr> World::acquire() {
 std::array<double, 3> World::true_stage_um() const {
   std::lock_guard lk(mu_);
   const std::int64_t t = now_ns();
-  return {impl_->stage.displacement_um(0, t), impl_->stage.displacement_um(1, t), impl_->stage.displacement_um(2, t)};
+  return {impl_->stage.displacement_um(0, t), impl_->stage.displacement_um(1, t),
+          impl_->stage.displacement_um(2, t)};
 }
 
 Truth World::truth() const {
@@ -785,22 +863,26 @@ Truth World::truth() const {
   I.drift.displacement_nm(t.time_s, dx, dy);
   t.drift_nm = {dx, dy};
   t.focal_plane_wd_mm = curve_.wd_mm(I.focus_eff);
-  t.image_rotation_deg = s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / t.focal_plane_wd_mm) - 1.0);
+  t.image_rotation_deg =
+      s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / t.focal_plane_wd_mm) - 1.0);
   const double th = t.image_rotation_deg * kDeg;
   t.drift_px = {(dx * std::cos(th) + dy * std::sin(th)) * 1e-3 / s.pixel_um(),
                 (-dx * std::sin(th) + dy * std::cos(th)) * 1e-3 / s.pixel_um()};
   t.stage_rotation_deg = cfg_.stage_rotation_deg;
   // Field centre in specimen coordinates.
   const double phi = cfg_.stage_rotation_deg * kDeg;
-  const double cx = s.beam_shift_x_um - (std::cos(phi) * t.stage_um[0] - std::sin(phi) * t.stage_um[1]) - dx * 1e-3;
-  const double cy = s.beam_shift_y_um - (std::sin(phi) * t.stage_um[0] + std::cos(phi) * t.stage_um[1]) - dy * 1e-3;
+  const double cx = s.beam_shift_x_um -
+                    (std::cos(phi) * t.stage_um[0] - std::sin(phi) * t.stage_um[1]) - dx * 1e-3;
+  const double cy = s.beam_shift_y_um -
+                    (std::sin(phi) * t.stage_um[0] + std::cos(phi) * t.stage_um[1]) - dy * 1e-3;
   double h = I.specimen->height_um(cx, cy);
   double wd = cfg_.specimen_wd_mm - (h + t.stage_um[2]) * 1e-3;
   if (I.specimen->has_gripper()) {
     const auto& g = I.gripper;
     const double gx = s.beam_shift_x_um - I.manip_um[0] - dx * 1e-3 - g.tip_x_um;
     const double gy = s.beam_shift_y_um - I.manip_um[1] - dy * 1e-3 - g.tip_y_um;
-    const bool on_finger = gy >= 0 && gy <= g.finger_length_um && std::abs(gx) >= 0.5 * g.opening_um &&
+    const bool on_finger = gy >= 0 && gy <= g.finger_length_um &&
+                           std::abs(gx) >= 0.5 * g.opening_um &&
                            std::abs(gx) <= 0.5 * g.opening_um + g.finger_width_um;
     if (on_finger) {
       h = g.height_mm * 1e3 - I.manip_um[2];
@@ -814,7 +896,8 @@ Truth World::truth() const {
   t.beam_current_pa = s.probe_current_pa * filament_factor(t.time_s + cfg_.filament_on_s, tungsten);
   const double alpha = s.aperture_um * 1e-3 / (2 * t.focal_plane_wd_mm);
   t.semi_angle_mrad = alpha * 1e3;
-  t.probe_diameter_nm = probe_d0_nm(s.beam_kv, s.probe_current_pa, alpha, t.focal_plane_wd_mm, tungsten);
+  t.probe_diameter_nm =
+      probe_d0_nm(s.beam_kv, s.probe_current_pa, alpha, t.focal_plane_wd_mm, tungsten);
   t.depth_of_focus_um = s.pixel_um() / alpha;  // eq. 4.2 with delta_sample = pixel size
   t.snr_db = I.last_snr_db;
   t.gripper_um = {I.gripper.tip_x_um + I.manip_um[0], I.gripper.tip_y_um + I.manip_um[1],
@@ -860,23 +943,29 @@ cv::Mat World::true_height_map_um() const {
   double dx, dy;
   I.drift.displacement_nm(now * 1e-9, dx, dy);
   const double p = s.pixel_um();
-  const double th = (s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / curve_.wd_mm(I.focus_eff)) - 1.0)) * kDeg;
+  const double th = (s.scan_rotation_deg +
+                     cfg_.rotation_ref_deg * (std::sqrt(10.0 / curve_.wd_mm(I.focus_eff)) - 1.0)) *
+                    kDeg;
   const double phi = cfg_.stage_rotation_deg * kDeg;
-  const double sx = I.stage.displacement_um(0, now), sy = I.stage.displacement_um(1, now), sz = I.stage.displacement_um(2, now);
+  const double sx = I.stage.displacement_um(0, now), sy = I.stage.displacement_um(1, now),
+               sz = I.stage.displacement_um(2, now);
   const double Dx = std::cos(phi) * sx - std::sin(phi) * sy + dx * 1e-3;
   const double Dy = std::sin(phi) * sx + std::cos(phi) * sy + dy * 1e-3;
   cv::Mat out(H, W, CV_32F);
   const auto& g = I.gripper;
   for (int j = 0; j < H; ++j)
     for (int i = 0; i < W; ++i) {
-      const double a = (i + s.scan_x - s.width / 2 + 0.5) * p, b = (j + s.scan_y - s.height / 2 + 0.5) * p;
+      const double a = (i + s.scan_x - s.width / 2 + 0.5) * p,
+                   b = (j + s.scan_y - s.height / 2 + 0.5) * p;
       const double cx = s.beam_shift_x_um + a * std::cos(th) - b * std::sin(th);
       const double cy = s.beam_shift_y_um + a * std::sin(th) + b * std::cos(th);
       double h = I.specimen->height_um(cx - Dx, cy - Dy) + sz;
       if (I.specimen->has_gripper()) {
-        const double gx = cx - I.manip_um[0] - dx * 1e-3 - g.tip_x_um, gy = cy - I.manip_um[1] - dy * 1e-3 - g.tip_y_um;
+        const double gx = cx - I.manip_um[0] - dx * 1e-3 - g.tip_x_um,
+                     gy = cy - I.manip_um[1] - dy * 1e-3 - g.tip_y_um;
         const double w = g.finger_width_um * std::min(1.0, 0.5 + gy / 200.0);
-        if (gy >= 0 && gy <= g.finger_length_um && std::abs(gx) >= 0.5 * g.opening_um && std::abs(gx) <= 0.5 * g.opening_um + w)
+        if (gy >= 0 && gy <= g.finger_length_um && std::abs(gx) >= 0.5 * g.opening_um &&
+            std::abs(gx) <= 0.5 * g.opening_um + w)
           h = g.height_mm * 1e3 - I.manip_um[2];
       }
       out.at<float>(j, i) = static_cast<float>(h);

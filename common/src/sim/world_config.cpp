@@ -1,10 +1,10 @@
+#include <fmt/format.h>
+#include <toml++/toml.h>
+
 #include <cstdint>
 #include <fstream>
 #include <set>
 #include <sstream>
-
-#include <fmt/format.h>
-#include <toml++/toml.h>
 
 #include "semservo/sim/world.hpp"
 
@@ -30,22 +30,33 @@ core::Status get(const toml::table& t, const char* key, T& out, const std::strin
   const toml::node* n = t.get(key);
   if (!n) return {};
   if constexpr (std::is_same_v<T, bool>) {
-    if (auto v = n->value<bool>()) { out = *v; return {}; }
+    if (auto v = n->value<bool>()) {
+      out = *v;
+      return {};
+    }
   } else if constexpr (std::is_same_v<T, std::string>) {
-    if (auto v = n->value<std::string>()) { out = *v; return {}; }
+    if (auto v = n->value<std::string>()) {
+      out = *v;
+      return {};
+    }
   } else if constexpr (std::is_integral_v<T>) {
     if (auto v = n->value<std::int64_t>()) {
-      if (*v < 0 && std::is_unsigned_v<T>) return bad(fmt::format("{}{}: value {} must not be negative", ctx, key, *v));
+      if (*v < 0 && std::is_unsigned_v<T>)
+        return bad(fmt::format("{}{}: value {} must not be negative", ctx, key, *v));
       out = static_cast<T>(*v);
       return {};
     }
   } else {
-    if (auto v = n->value<double>()) { out = *v; return {}; }
+    if (auto v = n->value<double>()) {
+      out = *v;
+      return {};
+    }
   }
   return bad(fmt::format("{}{}: value has the wrong type", ctx, key));
 }
 
-core::Status check_keys(const toml::table& t, const std::set<std::string>& allowed, const std::string& ctx) {
+core::Status check_keys(const toml::table& t, const std::set<std::string>& allowed,
+                        const std::string& ctx) {
   for (const auto& [k, v] : t) {
     if (!allowed.count(std::string(k.str())))
       return bad(fmt::format("{}unknown key '{}'", ctx, k.str()));
@@ -57,7 +68,8 @@ core::Status check_keys(const toml::table& t, const std::set<std::string>& allow
   if (auto st_ = (expr)) return st_
 
 core::Status parse_faults(const toml::table& t, FaultPlan& f, const std::string& ctx) {
-  SEMSERVO_TRY(check_keys(t, {"drop_connection_after_frames", "freeze", "ramp", "stage_noop", "vibration"}, ctx));
+  SEMSERVO_TRY(check_keys(
+      t, {"drop_connection_after_frames", "freeze", "ramp", "stage_noop", "vibration"}, ctx));
   if (t.get("drop_connection_after_frames")) {
     std::uint64_t n = 0;
     SEMSERVO_TRY(get(t, "drop_connection_after_frames", n, ctx));
@@ -92,7 +104,8 @@ core::Status parse_faults(const toml::table& t, FaultPlan& f, const std::string&
     SEMSERVO_TRY(get(e, "delta", r.delta, c));
     if (r.param != "brightness" && r.param != "contrast")
       return bad(fmt::format("{}param: value '{}' is not one of brightness, contrast", c, r.param));
-    if (r.duration_s < 0) return bad(fmt::format("{}duration_s: value {} must be >= 0", c, r.duration_s));
+    if (r.duration_s < 0)
+      return bad(fmt::format("{}duration_s: value {} must be >= 0", c, r.duration_s));
     f.ramps.push_back(r);
     return {};
   }));
@@ -101,7 +114,8 @@ core::Status parse_faults(const toml::table& t, FaultPlan& f, const std::string&
     FaultPlan::Window w;
     SEMSERVO_TRY(get(e, "start_s", w.start_s, c));
     SEMSERVO_TRY(get(e, "end_s", w.end_s, c));
-    if (w.end_s < w.start_s) return bad(fmt::format("{}end_s: value {} is before start_s {}", c, w.end_s, w.start_s));
+    if (w.end_s < w.start_s)
+      return bad(fmt::format("{}end_s: value {} is before start_s {}", c, w.end_s, w.start_s));
     f.stage_noop.push_back(w);
     return {};
   }));
@@ -112,7 +126,8 @@ core::Status parse_faults(const toml::table& t, FaultPlan& f, const std::string&
     SEMSERVO_TRY(get(e, "duration_s", v.duration_s, c));
     SEMSERVO_TRY(get(e, "amplitude_nm", v.amplitude_nm, c));
     SEMSERVO_TRY(get(e, "frequency_hz", v.frequency_hz, c));
-    if (v.frequency_hz <= 0) return bad(fmt::format("{}frequency_hz: value {} must be > 0", c, v.frequency_hz));
+    if (v.frequency_hz <= 0)
+      return bad(fmt::format("{}frequency_hz: value {} must be > 0", c, v.frequency_hz));
     f.vibrations.push_back(v);
     return {};
   }));
@@ -126,7 +141,8 @@ core::Result<FaultPlan> FaultPlan::from_toml_string(std::string_view text) {
   try {
     t = toml::parse(text);
   } catch (const toml::parse_error& e) {
-    return bad(fmt::format("fault plan: TOML error at line {}: {}", e.source().begin.line, e.description()));
+    return bad(fmt::format("fault plan: TOML error at line {}: {}", e.source().begin.line,
+                           e.description()));
   }
   FaultPlan f;
   if (auto st = parse_faults(t, f, "fault plan: ")) return st;
@@ -146,7 +162,8 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
   try {
     doc = toml::parse(text);
   } catch (const toml::parse_error& e) {
-    return bad(fmt::format("sim config: TOML error at line {}: {}", e.source().begin.line, e.description()));
+    return bad(fmt::format("sim config: TOML error at line {}: {}", e.source().begin.line,
+                           e.description()));
   }
   // Either a whole file of sim keys or a [sim] table inside a larger server config.
   const toml::table* tp = &doc;
@@ -154,13 +171,35 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
   const toml::table& t = *tp;
   const std::string ctx = "sim config: ";
   WorldConfig c;
-  SEMSERVO_TRY(check_keys(t, {"specimen", "seed", "real_time", "drift", "gun", "filament_on_s", "specimen_wd_mm",
-                              "stage_rotation_deg", "collection_efficiency", "detector_noise", "shot_noise",
-                              "bit_depth", "pixel_dead_ns", "line_dead_ns", "lens_hysteresis_steps",
-                              "rotation_ref_deg", "astig_x_um", "astig_y_um", "stigmator_um_per_pct",
-                              "dark_defocus_um", "focus_curve_z0_mm", "gripper_height_mm", "magnification",
-                              "charging_tau_s", "stage", "faults", "fault_plan"},
-                         ctx));
+  SEMSERVO_TRY(check_keys(t,
+                          {"specimen",
+                           "seed",
+                           "real_time",
+                           "drift",
+                           "gun",
+                           "filament_on_s",
+                           "specimen_wd_mm",
+                           "stage_rotation_deg",
+                           "collection_efficiency",
+                           "detector_noise",
+                           "shot_noise",
+                           "bit_depth",
+                           "pixel_dead_ns",
+                           "line_dead_ns",
+                           "lens_hysteresis_steps",
+                           "rotation_ref_deg",
+                           "astig_x_um",
+                           "astig_y_um",
+                           "stigmator_um_per_pct",
+                           "dark_defocus_um",
+                           "focus_curve_z0_mm",
+                           "gripper_height_mm",
+                           "magnification",
+                           "charging_tau_s",
+                           "stage",
+                           "faults",
+                           "fault_plan"},
+                          ctx));
   SEMSERVO_TRY(get(t, "specimen", c.specimen, ctx));
   SEMSERVO_TRY(get(t, "seed", c.seed, ctx));
   SEMSERVO_TRY(get(t, "real_time", c.real_time, ctx));
@@ -189,7 +228,8 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
     const toml::table* st = n->as_table();
     if (!st) return bad(ctx + "stage: expected a table");
     const std::string sc = ctx + "stage.";
-    SEMSERVO_TRY(check_keys(*st, {"travel_um", "loop_width", "skew", "creep_gamma", "settle_ms", "initial_v"}, sc));
+    SEMSERVO_TRY(check_keys(
+        *st, {"travel_um", "loop_width", "skew", "creep_gamma", "settle_ms", "initial_v"}, sc));
     SEMSERVO_TRY(get(*st, "travel_um", c.stage.travel_um, sc));
     SEMSERVO_TRY(get(*st, "creep_gamma", c.stage.creep_gamma, sc));
     SEMSERVO_TRY(get(*st, "settle_ms", c.stage.settle_ms, sc));
@@ -198,7 +238,8 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
       const toml::node* an = st->get(key);
       if (!an) continue;
       const toml::array* a = an->as_array();
-      if (!a || a->size() != 3) return bad(fmt::format("{}{}: expected an array of 3 numbers", sc, key));
+      if (!a || a->size() != 3)
+        return bad(fmt::format("{}{}: expected an array of 3 numbers", sc, key));
       auto& dst = std::string(key) == "skew" ? c.stage.skew : c.stage.loop_width;
       for (std::size_t i = 0; i < 3; ++i) {
         auto v = (*a)[i].value<double>();
@@ -231,14 +272,16 @@ core::Result<WorldConfig> WorldConfig::from_toml_file(const std::string& path) {
   return r;
 }
 
-core::Result<WorldConfig> WorldConfig::from_section_of_file(const std::string& path, const std::string& section) {
+core::Result<WorldConfig> WorldConfig::from_section_of_file(const std::string& path,
+                                                            const std::string& section) {
   auto text = read_file(path);
   if (!text) return text.error();
   toml::table doc;
   try {
     doc = toml::parse(*text);
   } catch (const toml::parse_error& e) {
-    return bad(fmt::format("{}: TOML error at line {}: {}", path, e.source().begin.line, e.description()));
+    return bad(
+        fmt::format("{}: TOML error at line {}: {}", path, e.source().begin.line, e.description()));
   }
   const toml::node* n = doc.get(section);
   if (!n) return WorldConfig{};
@@ -259,10 +302,14 @@ core::Status WorldConfig::validate() const {
   } catch (const std::exception& e) {
     return bad(e.what());
   }
-  if (gun != "tungsten" && gun != "feg") return bad(fmt::format("gun: value '{}' is not one of tungsten, feg", gun));
-  if (bit_depth != 8 && bit_depth != 16) return bad(fmt::format("bit_depth: value {} is not one of 8, 16", bit_depth));
+  if (gun != "tungsten" && gun != "feg")
+    return bad(fmt::format("gun: value '{}' is not one of tungsten, feg", gun));
+  if (bit_depth != 8 && bit_depth != 16)
+    return bad(fmt::format("bit_depth: value {} is not one of 8, 16", bit_depth));
   auto range = [](const char* name, double v, double lo, double hi) -> core::Status {
-    if (!(v >= lo && v <= hi)) return Error(Errc::out_of_range, fmt::format("{}: value {} is outside [{}, {}]", name, v, lo, hi));
+    if (!(v >= lo && v <= hi))
+      return Error(Errc::out_of_range,
+                   fmt::format("{}: value {} is outside [{}, {}]", name, v, lo, hi));
     return {};
   };
   SEMSERVO_TRY(range("specimen_wd_mm", specimen_wd_mm, 1, 50));

@@ -2,10 +2,9 @@
 // Helpers shared by the simulator tests: image statistics measured independently of the
 // simulator's internals, so the tests compare rendered images with ground truth.
 #include <cmath>
-#include <vector>
-
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+#include <vector>
 
 #include "semservo/sim/world.hpp"
 

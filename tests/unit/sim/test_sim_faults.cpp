@@ -1,6 +1,5 @@
 // Simulator time effects, fault plans, configuration files and the device-facing API.
 #include <catch2/catch.hpp>
-
 #include <cmath>
 #include <thread>
 
@@ -11,7 +10,8 @@ using namespace semservo;
 using simtest::acquire;
 using simtest::quiet;
 
-TEST_CASE("beam current after filament switch-on rises, dips and settles within ~50 min", "[unit][sim]") {
+TEST_CASE("beam current after filament switch-on rises, dips and settles within ~50 min",
+          "[unit][sim]") {
   auto cfg = quiet("gold_on_carbon");
   cfg.filament_on_s = 0;
   sim::World w(cfg);
@@ -22,11 +22,11 @@ TEST_CASE("beam current after filament switch-on rises, dips and settles within 
     w.advance_time_s(60);  // fast-forward one minute
   }
   CHECK(i_min[0] == 0);
-  CHECK(i_min[5] > i_min[1]);                // rise
-  CHECK(i_min[8] < i_min[5]);                // dip
-  CHECK(i_min[30] > i_min[12]);              // slow growth
-  CHECK(std::abs(i_min[50] - 1.0) < 0.01);   // stable after 50 min
-  CHECK(std::abs(i_min[35] - 1.0) > 0.01);   // ... but not much earlier
+  CHECK(i_min[5] > i_min[1]);               // rise
+  CHECK(i_min[8] < i_min[5]);               // dip
+  CHECK(i_min[30] > i_min[12]);             // slow growth
+  CHECK(std::abs(i_min[50] - 1.0) < 0.01);  // stable after 50 min
+  CHECK(std::abs(i_min[35] - 1.0) > 0.01);  // ... but not much earlier
   // The image brightness follows the emission.
   sim::World cold(cfg);
   cold.advance_time_s(8 * 60);
@@ -57,7 +57,8 @@ TEST_CASE("a stage moving during the scan distorts the raster (thesis fig. 5.1)"
   CHECK(bot_dy < y_end / p_um);
 }
 
-TEST_CASE("fault plan: frozen frames, dropped link, brightness ramp, dead stage, vibration", "[unit][sim]") {
+TEST_CASE("fault plan: frozen frames, dropped link, brightness ramp, dead stage, vibration",
+          "[unit][sim]") {
   auto plan = sim::FaultPlan::from_toml_string(R"(
 drop_connection_after_frames = 4
 [[freeze]]
@@ -149,7 +150,8 @@ drop_connection_after_frames = 10
   CHECK(missing.error().message().find("/nonexistent/sim.toml") != std::string::npos);
 }
 
-TEST_CASE("depth from focus: gripper and parts focus at steps some millimetres apart", "[unit][sim]") {
+TEST_CASE("depth from focus: gripper and parts focus at steps some millimetres apart",
+          "[unit][sim]") {
   sim::World w(quiet("gripper_over_parts"));
   const cv::Mat hm = w.true_height_map_um();
   // Gripper fingers are 3 mm above the parts: their truth regions give distinct best steps.
@@ -162,7 +164,8 @@ TEST_CASE("depth from focus: gripper and parts focus at steps some millimetres a
   const cv::Rect edge(fr.x - 12, fr.y + fr.height / 2, 40, 100);
   REQUIRE_FALSE(w.set_param("dwell_ns", 3000));
   const double f_parts = w.best_focus_step_for_region(cv::Rect(400, 20, 100, 100));
-  CHECK(w.focus_curve().wd_mm(f_parts) - w.focus_curve().wd_mm(f_grip) == Approx(3.0).epsilon(0.01));
+  CHECK(w.focus_curve().wd_mm(f_parts) - w.focus_curve().wd_mm(f_grip) ==
+        Approx(3.0).epsilon(0.01));
   // A sharpness sweep over the finger window peaks at the gripper's truth step.
   double best = -1;
   int arg = 0;
@@ -188,7 +191,8 @@ TEST_CASE("stigmators cancel the astigmatism", "[unit][sim]") {
   CHECK(s_worse < 0.9 * s_astig);
 }
 
-TEST_CASE("device API is thread-safe while frames render; gripper and manipulator act", "[unit][sim]") {
+TEST_CASE("device API is thread-safe while frames render; gripper and manipulator act",
+          "[unit][sim]") {
   auto w = std::make_shared<sim::World>(quiet("gripper_over_parts"));
   sim::SimScanController sc(w);
   std::thread t([&] {

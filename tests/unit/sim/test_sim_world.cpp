@@ -1,6 +1,5 @@
 // The simulated SEM against its ground truth: noise, focus, stage, drift, determinism, limits.
 #include <catch2/catch.hpp>
-
 #include <cmath>
 
 #include "semservo/core/focus_curve.hpp"
@@ -71,7 +70,8 @@ TEST_CASE("a FEG gives a higher SNR than a tungsten gun at high magnification", 
   CHECK(snr("feg") > snr("tungsten") + 3);
 }
 
-TEST_CASE("blur sweep peaks at the true best focus with the depth of focus of eq. 4.2", "[unit][sim]") {
+TEST_CASE("blur sweep peaks at the true best focus with the depth of focus of eq. 4.2",
+          "[unit][sim]") {
   auto cfg = quiet("chessboard");
   cfg.shot_noise = false;
   cfg.detector_noise = 0;
@@ -88,7 +88,9 @@ TEST_CASE("blur sweep peaks at the true best focus with the depth of focus of eq
   int arg = 0;
   double top = -1;
   std::vector<double> ref_spec;
-  struct Pt { double dwd_um, var; };
+  struct Pt {
+    double dwd_um, var;
+  };
   std::vector<Pt> pts;
   const int fb = static_cast<int>(std::lround(best));
   REQUIRE_FALSE(w.set_param("focus_step", fb));
@@ -99,7 +101,8 @@ TEST_CASE("blur sweep peaks at the true best focus with the depth of focus of eq
     const double s = simtest::normalized_variance(simtest::to_float(img));
     if (s > top) top = s, arg = f;
     if (std::abs(f - fb) >= 15) {
-      const double dvar = simtest::extra_blur_variance(simtest::radial_power(img), ref_spec, n, 0.004, 0.5);
+      const double dvar =
+          simtest::extra_blur_variance(simtest::radial_power(img), ref_spec, n, 0.004, 0.5);
       const double dwd_um = (w.focus_curve().wd_mm(f) - w.focus_curve().wd_mm(fb)) * 1e3;
       pts.push_back({dwd_um, dvar});
     }
@@ -113,7 +116,7 @@ TEST_CASE("blur sweep peaks at the true best focus with the depth of focus of eq
     sxy += std::abs(q.dwd_um) * b_um, sxx += q.dwd_um * q.dwd_um;
   }
   const double alpha_meas = 0.5 * sxy / sxx;
-  const double dof_meas_um = p_um / alpha_meas;                         // D = delta / alpha
+  const double dof_meas_um = p_um / alpha_meas;                                // D = delta / alpha
   const double dof_formula_um = 2 * p_um * t0.focal_plane_wd_mm * 1e3 / 30.0;  // eq. 4.2, A = 30 um
   INFO("measured D " << dof_meas_um << " um, formula " << dof_formula_um << " um");
   CHECK(dof_meas_um == Approx(dof_formula_um).epsilon(0.20));
@@ -130,7 +133,8 @@ TEST_CASE("far out of focus the image is dark and noisy", "[unit][sim]") {
   CHECK(w.truth().snr_db < sharp_snr - 10);
 }
 
-TEST_CASE("a 10 um stage move shifts the image by 10 um / pixel size along the rotated axis", "[unit][sim]") {
+TEST_CASE("a 10 um stage move shifts the image by 10 um / pixel size along the rotated axis",
+          "[unit][sim]") {
   auto cfg = quiet("microparts");
   sim::World w(cfg);
   REQUIRE_FALSE(w.set_param("magnification", 800));
@@ -157,7 +161,8 @@ TEST_CASE("a 10 um stage move shifts the image by 10 um / pixel size along the r
   CHECK(ang == Approx(t.stage_rotation_deg - t.image_rotation_deg).margin(0.3));
 }
 
-TEST_CASE("piezo hysteresis loop of a full sweep is 10-15 % of the range, different per axis", "[unit][sim]") {
+TEST_CASE("piezo hysteresis loop of a full sweep is 10-15 % of the range, different per axis",
+          "[unit][sim]") {
   sim::World w(quiet("gold_on_carbon"));
   std::array<double, 3> width{};
   for (int axis = 0; axis < 3; ++axis) {
@@ -189,8 +194,9 @@ TEST_CASE("piezo creep is logarithmic and settling is short", "[unit][sim]") {
   st.command(0, 60, 0);
   const double y1ms = st.displacement_um(0, 1'000'000);
   const double y0_1 = st.displacement_um(0, 100'000'000), y1 = st.displacement_um(0, 1'000'000'000);
-  const double y10 = st.displacement_um(0, 10'000'000'000), y100 = st.displacement_um(0, 100'000'000'000);
-  CHECK(y1ms < 0.4 * y0_1);  // 3 ms settling
+  const double y10 = st.displacement_um(0, 10'000'000'000),
+               y100 = st.displacement_um(0, 100'000'000'000);
+  CHECK(y1ms < 0.4 * y0_1);                               // 3 ms settling
   CHECK((y10 - y1) == Approx(y100 - y10).epsilon(0.15));  // same gain per decade
   CHECK((y100 - y10) / y0_1 == Approx(0.015).epsilon(0.3));
 }
@@ -234,7 +240,11 @@ TEST_CASE("impossible parameters are refused and change nothing", "[unit][sim]")
   sim::SimScanController sc(w);
   const auto gen = sc.settings_generation();
   const double mag = sc.get("magnification").value();
-  struct Bad { const char* name; double v; const char* says; };
+  struct Bad {
+    const char* name;
+    double v;
+    const char* says;
+  };
   for (const Bad& b : {Bad{"dwell_ns", -5, "dwell_ns"}, Bad{"magnification", 0, "magnification"},
                        Bad{"width", 20000, "width"}, Bad{"aperture_um", 40, "aperture_um"},
                        Bad{"focus_step", 12.5, "whole"}, Bad{"bit_depth", 12, "bit_depth"},
@@ -258,12 +268,16 @@ TEST_CASE("every settable parameter acts on the frame", "[unit][sim]") {
   auto w = std::make_shared<sim::World>(quiet("chessboard"));
   sim::SimScanController sc(w);
   const cv::Mat base = acquire(*w);
-  struct P { const char* name; double v; };
-  for (const P& p : {P{"magnification", 1500}, P{"focus_step", 700}, P{"wd_mm", 12}, P{"dwell_ns", 2000},
-                     P{"scan_rotation_deg", 30}, P{"brightness", 70}, P{"contrast", 70}, P{"beam_kv", 2},
-                     P{"probe_current_pa", 2000}, P{"aperture_um", 100}, P{"stigmator_x", 60},
-                     P{"stigmator_y", -60}, P{"beam_shift_x_um", 20}, P{"beam_shift_y_um", -20},
-                     P{"line_repeat", 4}, P{"frame_repeat", 4}}) {
+  struct P {
+    const char* name;
+    double v;
+  };
+  for (const P& p :
+       {P{"magnification", 1500}, P{"focus_step", 700}, P{"wd_mm", 12}, P{"dwell_ns", 2000},
+        P{"scan_rotation_deg", 30}, P{"brightness", 70}, P{"contrast", 70}, P{"beam_kv", 2},
+        P{"probe_current_pa", 2000}, P{"aperture_um", 100}, P{"stigmator_x", 60},
+        P{"stigmator_y", -60}, P{"beam_shift_x_um", 20}, P{"beam_shift_y_um", -20},
+        P{"line_repeat", 4}, P{"frame_repeat", 4}}) {
     auto w2 = std::make_shared<sim::World>(quiet("chessboard"));
     sim::SimScanController sc2(w2);
     REQUIRE_FALSE(sc2.set(p.name, p.v));
@@ -300,7 +314,8 @@ TEST_CASE("truth json carries the fields the CLI prints", "[unit][sim]") {
   sim::World w(quiet("microparts"));
   acquire(w);
   const std::string j = w.truth_json();
-  for (const char* k : {"\"best_focus_step\"", "\"wd_mm\"", "\"stage_um\"", "\"drift_px\"", "\"pixel_size_nm\"", "\"snr_db\""})
+  for (const char* k : {"\"best_focus_step\"", "\"wd_mm\"", "\"stage_um\"", "\"drift_px\"",
+                        "\"pixel_size_nm\"", "\"snr_db\""})
     CHECK(j.find(k) != std::string::npos);
   const cv::Mat hm = w.true_height_map_um();
   double mn, mx;

@@ -12,7 +12,7 @@ struct DriftConfig {
   double vx_nm_s = 0, vy_nm_s = 0;          ///< linear thermal drift
   double settle_x_nm = 0, settle_y_nm = 0;  ///< amplitude of a (1 - exp(-t/tau)) settling term
   double settle_tau_s = 300;
-  double walk_nm_per_sqrt_s = 0;  ///< random-walk diffusion (std of 1 s increments)
+  double walk_nm_per_sqrt_s = 0;     ///< random-walk diffusion (std of 1 s increments)
   double charging_jump_rate_hz = 0;  ///< mean rate of charging jumps (insulating specimens)
   double charging_jump_nm = 0;       ///< std of a jump's size per axis
   static DriftConfig preset(const std::string& name);  ///< throws std::invalid_argument

@@ -69,7 +69,7 @@ class FastNormal {
   static const FastNormal& instance();
   /// One normal deviate from 32 random bits.
   float operator()(std::uint32_t bits) const {
-    const std::uint32_t i = bits >> 20;             // 12 bits: cell
+    const std::uint32_t i = bits >> 20;  // 12 bits: cell
     const float f = static_cast<float>(bits & 0xFFFFF) * (1.0f / 1048576.0f);
     return table_[i] + f * (table_[i + 1] - table_[i]);
   }

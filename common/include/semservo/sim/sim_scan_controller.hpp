@@ -14,7 +14,9 @@ class SimScanController final : public hw::ScanController {
   explicit SimScanController(std::shared_ptr<World> world) : world_(std::move(world)) {}
   std::string name() const override { return "sim"; }
   core::Result<double> get(std::string_view name) const override { return world_->get_param(name); }
-  core::Status set(std::string_view name, double value) override { return world_->set_param(name, value); }
+  core::Status set(std::string_view name, double value) override {
+    return world_->set_param(name, value);
+  }
   core::Result<core::FramePtr> acquire() override { return world_->acquire(); }
   std::uint64_t settings_generation() const override { return world_->settings_generation(); }
   std::uint64_t next_sequence() const override { return world_->next_sequence(); }

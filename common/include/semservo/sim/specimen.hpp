@@ -4,14 +4,19 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <opencv2/core.hpp>
 #include <string>
 #include <vector>
 
-#include <opencv2/core.hpp>
-
 namespace semservo::sim {
 
-enum class SpecimenKind { gold_on_carbon, chessboard, microparts, gripper_over_parts, sio2_charging };
+enum class SpecimenKind {
+  gold_on_carbon,
+  chessboard,
+  microparts,
+  gripper_over_parts,
+  sio2_charging
+};
 
 /// Parses a preset name; throws std::invalid_argument naming the allowed values.
 SpecimenKind specimen_from_name(const std::string& name);

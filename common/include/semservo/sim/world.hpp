@@ -6,12 +6,11 @@
 #include <cstdint>
 #include <memory>
 #include <mutex>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <string_view>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 #include "semservo/core/error.hpp"
 #include "semservo/core/focus_curve.hpp"
@@ -54,26 +53,26 @@ struct WorldConfig {
   std::string specimen = "gold_on_carbon";
   std::uint64_t seed = 1;
   bool real_time = false;
-  std::string drift = "thesis";   ///< none | thesis | strong
-  std::string gun = "tungsten";   ///< tungsten | feg
-  double filament_on_s = 3600;    ///< seconds since filament switch-on when the world starts
-  double specimen_wd_mm = 10;     ///< pole piece -> stage reference surface at stage z = 0
-  double stage_rotation_deg = 2;  ///< stage axes relative to the scan axes
+  std::string drift = "thesis";        ///< none | thesis | strong
+  std::string gun = "tungsten";        ///< tungsten | feg
+  double filament_on_s = 3600;         ///< seconds since filament switch-on when the world starts
+  double specimen_wd_mm = 10;          ///< pole piece -> stage reference surface at stage z = 0
+  double stage_rotation_deg = 2;       ///< stage axes relative to the scan axes
   double collection_efficiency = 0.5;  ///< detected SE per emitted SE (x DQE)
-  double detector_noise = 0.02;   ///< Gaussian detector noise std (signal units) at 1 us dwell
+  double detector_noise = 0.02;        ///< Gaussian detector noise std (signal units) at 1 us dwell
   bool shot_noise = true;
-  int bit_depth = 8;              ///< 8 or 16
-  double pixel_dead_ns = 0;       ///< t_d in eq. 2.2
-  double line_dead_ns = 440'000;  ///< t_ld in eq. 2.2 (3.1 fps at 512 x 512, 360 ns)
-  double lens_hysteresis_steps = 0.5;  ///< width of the objective-lens play, in focus steps
-  double rotation_ref_deg = 2;    ///< image rotation theta = ref * (sqrt(10 mm / WD) - 1)
+  int bit_depth = 8;                      ///< 8 or 16
+  double pixel_dead_ns = 0;               ///< t_d in eq. 2.2
+  double line_dead_ns = 440'000;          ///< t_ld in eq. 2.2 (3.1 fps at 512 x 512, 360 ns)
+  double lens_hysteresis_steps = 0.5;     ///< width of the objective-lens play, in focus steps
+  double rotation_ref_deg = 2;            ///< image rotation theta = ref * (sqrt(10 mm / WD) - 1)
   double astig_x_um = 0, astig_y_um = 0;  ///< intrinsic astigmatism (focal split), um
   double stigmator_um_per_pct = 1.0;      ///< focal split corrected per stigmator percent
-  double dark_defocus_um = 10;    ///< signal falls as 1/sqrt(1 + (blur / this)^2)
-  double focus_curve_z0_mm = 10;  ///< curvature of the focus curve (core::FocusCurve)
-  double gripper_height_mm = 3;   ///< gripper tip above the stage reference
-  double magnification = 0;       ///< initial magnification; 0 = the specimen preset's
-  double charging_tau_s = 20;     ///< insulator charging time constant under the beam
+  double dark_defocus_um = 10;            ///< signal falls as 1/sqrt(1 + (blur / this)^2)
+  double focus_curve_z0_mm = 10;          ///< curvature of the focus curve (core::FocusCurve)
+  double gripper_height_mm = 3;           ///< gripper tip above the stage reference
+  double magnification = 0;               ///< initial magnification; 0 = the specimen preset's
+  double charging_tau_s = 20;             ///< insulator charging time constant under the beam
   PiezoStageConfig stage;
   FaultPlan faults;
 
@@ -81,7 +80,8 @@ struct WorldConfig {
   static core::Result<WorldConfig> from_toml_string(std::string_view text);
   static core::Result<WorldConfig> from_toml_file(const std::string& path);
   /// The `[sim]` table of a larger file (the image server's TOML); defaults when it is absent.
-  static core::Result<WorldConfig> from_section_of_file(const std::string& path, const std::string& section = "sim");
+  static core::Result<WorldConfig> from_section_of_file(const std::string& path,
+                                                        const std::string& section = "sim");
   /// Checks names and ranges; the error names the field, the value and what is allowed.
   core::Status validate() const;
 };
@@ -89,10 +89,10 @@ struct WorldConfig {
 /// Ground truth at the time of the query. Only tests and tools may act on it.
 struct Truth {
   double time_s = 0;
-  double best_focus_step = 0;     ///< focus step that focuses the field centre
-  double wd_mm = 0;               ///< true pole piece -> surface distance at the field centre
-  double focal_plane_wd_mm = 0;   ///< electronic WD in force (after lens hysteresis)
-  double height_um = 0;           ///< surface height at the field centre above the stage ref.
+  double best_focus_step = 0;    ///< focus step that focuses the field centre
+  double wd_mm = 0;              ///< true pole piece -> surface distance at the field centre
+  double focal_plane_wd_mm = 0;  ///< electronic WD in force (after lens hysteresis)
+  double height_um = 0;          ///< surface height at the field centre above the stage ref.
   std::array<double, 3> stage_um{};
   std::array<double, 3> stage_voltage_v{};
   std::array<double, 2> drift_nm{};
@@ -101,9 +101,9 @@ struct Truth {
   double snr_db = 0;              ///< true SNR of the last frame (clean signal / added noise)
   double image_rotation_deg = 0;  ///< scan rotation + lens rotation
   double stage_rotation_deg = 0;
-  double probe_diameter_nm = 0;   ///< in-focus probe (FWHM)
-  double beam_current_pa = 0;     ///< after filament evolution
-  double depth_of_focus_um = 0;   ///< eq. 4.2 with delta = pixel size
+  double probe_diameter_nm = 0;  ///< in-focus probe (FWHM)
+  double beam_current_pa = 0;    ///< after filament evolution
+  double depth_of_focus_um = 0;  ///< eq. 4.2 with delta = pixel size
   double semi_angle_mrad = 0;
   std::array<double, 3> gripper_um{};
   double gripper_opening_um = 0;
