@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 
+#include "semservo/auth/config.hpp"
 #include "semservo/auth/permissions.hpp"
 
 namespace semservo::auth {
@@ -50,6 +51,27 @@ std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_aut
     req.set_hmac(to_string(proof));
     return req;
   };
+}
+
+core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file, const std::string& server_name) {
+  DaemonAuth out;
+  if (config_file.empty()) return out;
+  auto cfg = load_config(config_file);
+  if (!cfg) return cfg.error();
+  if (!cfg->auth.credentials.empty()) {
+    RateLimitOptions limits;
+    limits.max_failures = cfg->auth.max_failures;
+    limits.lockout = std::chrono::milliseconds(static_cast<long long>(cfg->auth.lockout_s * 1000));
+    auto a = make_server_authenticator(cfg->auth.credentials, limits, server_name);
+    if (!a) return a.error();
+    out.server = std::move(*a);
+  }
+  if (!cfg->auth.key_file.empty()) {
+    auto creds = load_credentials(cfg->auth.key_file, cfg->auth.key_id);
+    if (!creds) return creds.error();
+    out.upstream = make_client_authenticate(std::move(*creds));
+  }
+  return out;
 }
 
 }  // namespace semservo::auth

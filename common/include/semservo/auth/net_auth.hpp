@@ -29,6 +29,15 @@ class KeyFileAuthenticator final : public net::Authenticator {
 core::Result<std::shared_ptr<net::Authenticator>> make_server_authenticator(
     const std::string& key_file, RateLimitOptions limits, const std::string& server_name);
 
+/// What a daemon needs from the [auth] table of its config file: the authenticator for its own
+/// clients (null when no credentials file is configured) and its answer to an upstream server.
+struct DaemonAuth {
+  std::shared_ptr<net::Authenticator> server;
+  std::function<core::Result<v1::AuthRequest>(const std::string&)> upstream;
+};
+/// Reads [auth]; a key file readable by group or others is refused here, at start-up.
+core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file, const std::string& server_name);
+
 /// A ConnectOptions::authenticate that proves `creds` with a fresh client nonce.
 std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(Credentials creds);
 
