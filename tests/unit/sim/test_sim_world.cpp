@@ -135,28 +135,36 @@ TEST_CASE("far out of focus the image is dark and noisy", "[unit][sim]") {
 
 TEST_CASE("a 10 um stage move shifts the image by 10 um / pixel size along the rotated axis",
           "[unit][sim]") {
+  const double rotation = GENERATE(0.0, 30.0);
   auto cfg = quiet("microparts");
   sim::World w(cfg);
   REQUIRE_FALSE(w.set_param("magnification", 800));
-  w.set_stage_voltage_v(0, 20);
+  REQUIRE_FALSE(w.set_param("scan_rotation_deg", rotation));
+  double v = 20;
+  w.set_stage_voltage_v(0, v);
   w.advance_time_s(2);
   const auto s0a = w.true_stage_um();
   const cv::Mat a = acquire(w);
   const auto s0b = w.true_stage_um();
-  // Find the voltage step that moves the true stage by 10 um on the ascending branch.
-  w.set_stage_voltage_v(0, 20 + 10 / 0.67);
-  w.advance_time_s(2);
+  // Climb the ascending branch until the true stage has moved 10 um (truth closes the loop).
+  for (int it = 0; it < 4; ++it) {
+    v += (10 - (w.true_stage_um()[0] - s0b[0])) / 0.67;
+    w.set_stage_voltage_v(0, v);
+    w.advance_time_s(1);
+  }
   const auto s1a = w.true_stage_um();
   const cv::Mat b = acquire(w);
   const auto s1b = w.true_stage_um();
   const double dx = 0.5 * (s1a[0] + s1b[0]) - 0.5 * (s0a[0] + s0b[0]);
   const double dy = 0.5 * (s1a[1] + s1b[1]) - 0.5 * (s0a[1] + s0b[1]);
-  REQUIRE(dx == Approx(10).epsilon(0.3));
+  REQUIRE(dx == Approx(10).epsilon(0.01));
   const sim::Truth t = w.truth();
   const double p_um = t.pixel_size_nm * 1e-3;
   const cv::Point2d sh = simtest::shift_between(a, b);
   const double expected_px = std::hypot(dx, dy) / p_um;
+  INFO("scan rotation " << rotation << ": shift " << sh << ", expected " << expected_px << " px");
   CHECK(std::hypot(sh.x, sh.y) == Approx(expected_px).epsilon(0.01));
+  // The stage x axis appears at the stage rotation minus the image rotation.
   const double ang = std::atan2(sh.y, sh.x) * 180 / M_PI;
   CHECK(ang == Approx(t.stage_rotation_deg - t.image_rotation_deg).margin(0.3));
 }
