@@ -20,15 +20,16 @@ namespace {
 
 constexpr int kMinRegionPx = 8;  // smallest ROI side any estimator accepts
 
-enum class Method { highpass, highpass_mad, immerkaer, acf_nn, acf_foi, median };
+enum class Method { highpass, highpass_slow_scan, highpass_mad, immerkaer, acf_nn, acf_foi, median };
 
 struct MethodName {
   Method method;
   std::string_view name;
 };
 
-constexpr std::array<MethodName, 6> kMethods{{
+constexpr std::array<MethodName, 7> kMethods{{
     {Method::highpass, "highpass"},
+    {Method::highpass_slow_scan, "highpass_slow_scan"},
     {Method::highpass_mad, "highpass_mad"},
     {Method::immerkaer, "immerkaer"},
     {Method::acf_nn, "acf_nn"},
@@ -101,6 +102,24 @@ double noise_var_highpass(const cv::Mat& m) {
   const cv::Mat1f r = valid_response(m, binomial_difference6());
   return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial6Gain;
 }
+
+// The same difference along the slow-scan axis (y) only: valid for noise that is white between
+// lines but correlated along them (detector bandwidth), at the price of more signal leakage.
+double noise_var_slow_scan(const cv::Mat& m) {
+  const cv::Mat1f f = to_float(m);
+  cv::Mat1f out;
+  static const cv::Mat1f one = (cv::Mat1f(1, 1) << 1.0f);
+  cv::sepFilter2D(f, out, CV_32F, one, binomial_difference6(), cv::Point(-1, -1), 0,
+                  cv::BORDER_REPLICATE);
+  const cv::Mat1f r = out(cv::Rect(0, 3, m.cols, m.rows - 6));
+  return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial6AxisGain;
+}
+
+// White noise passes both filters with the same variance; their signal leakage differs by a
+// few tenths of a grey level squared. Noise correlated along the fast-scan axis is cut by the
+// x part of the 2-D filter (a 3-tap detector response already reads 17x low), so a slow-scan
+// estimate this much larger means the 2-D one cannot be trusted.
+constexpr double kFastScanCorrelationRatio = 3.0;
 
 double noise_var_highpass_mad(const cv::Mat& m) {
   const cv::Mat1f r = valid_response(m, binomial_difference6());
@@ -288,7 +307,15 @@ SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options) {
   switch (method) {
     case Method::highpass: {
       const double nv = noise_var_highpass(m);
+      const double nv_y = noise_var_slow_scan(m);
+      if (nv_y > kFastScanCorrelationRatio * nv && nv_y > 1e-9 * (total + 1.0)) {
+        return make_estimate(total - nv_y, nv_y, "highpass_slow_scan");
+      }
       return make_estimate(total - nv, nv, "highpass");
+    }
+    case Method::highpass_slow_scan: {
+      const double nv = noise_var_slow_scan(m);
+      return make_estimate(total - nv, nv, "highpass_slow_scan");
     }
     case Method::highpass_mad: {
       const double nv = noise_var_highpass_mad(m);

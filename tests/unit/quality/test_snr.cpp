@@ -273,3 +273,37 @@ TEST_CASE("SNR edge cases: clear errors, never NaN", "[unit][snr]") {
   CHECK_THROWS_WITH(estimate_snr(constant, o), Catch::Contains("too small"));
   CHECK_THROWS_AS(median_filter(constant, 2), std::invalid_argument);
 }
+
+TEST_CASE("noise correlated along the fast-scan axis is caught by the slow-scan guard",
+          "[unit][snr]") {
+  // A detector with a 3-pixel response along the line: the 2-D filter alone would read this
+  // noise ~17x too low (and call pure noise 12 dB); the slow-scan estimate takes over.
+  const cv::Mat1f clean = semservo::test::grain_scene(384, 384, 1.2, 41);
+  const double s = semservo::test::std_of(clean);
+  cv::RNG rng(8);
+  for (double target : {10.0, 15.0, 20.0}) {
+    cv::Mat1f white(clean.size());
+    rng.fill(white, cv::RNG::NORMAL, 0.0, 1.0);
+    cv::Mat1f k = (cv::Mat1f(1, 3) << 0.5f, 0.7071f, 0.5f);
+    k /= std::sqrt(cv::norm(k, cv::NORM_L2SQR));
+    cv::Mat1f noise;
+    cv::filter2D(white, noise, -1, k);
+    noise *= s / std::pow(10.0, target / 20) / semservo::test::std_of(noise);
+    cv::Mat img;
+    cv::Mat1f(clean + noise).convertTo(img, CV_16U, 100.0);
+    const double truth = true_snr_db(clean, img, 100.0);
+    const auto e = snr(img);
+    INFO("truth " << truth << " got " << e.snr_db << " (" << e.method << ")");
+    CHECK(e.method == "highpass_slow_scan");
+    CHECK(std::abs(e.snr_db - truth) <= 1.0);
+    CHECK(std::abs(snr(img, "highpass_slow_scan").snr_db - truth) <= 1.0);
+  }
+  // Pure correlated noise is not mistaken for signal.
+  cv::Mat1f white(256, 256);
+  rng.fill(white, cv::RNG::NORMAL, 0.0, 20.0);
+  cv::Mat1f noise;
+  cv::filter2D(white, noise, -1, cv::Mat1f(1, 3, 1.0f / 3));
+  cv::Mat img;
+  cv::Mat1f(noise + 128.0f).convertTo(img, CV_8U);
+  CHECK(snr(img).snr_db < 3.0);
+}

@@ -10,6 +10,12 @@
 ///    noise passes with a known gain. signal variance = total variance - noise variance.
 ///    Needs a beam sigma of about 0.8 px or more: an undersampled image has real signal at the
 ///    Nyquist corner, which is read as noise (the SNR is then under-, never over-estimated).
+///    Guard: noise correlated along the fast-scan axis (detector bandwidth) slips through the x
+///    part of the filter; when the slow-scan estimate below is more than 3x larger, it is used
+///    instead and the method reads "highpass_slow_scan".
+///  - "highpass_slow_scan": the same difference along y (the slow-scan axis) only: right for
+///    noise that is white between lines whatever its correlation along them, with more signal
+///    leakage (about 0.3 grey levels squared on Artimagen's 1 px beam).
 ///  - "highpass_mad": the same filter with a robust scale (1.4826 MAD), for images with sparse
 ///    outliers; it assumes Gaussian noise, so it under-reads signal-dependent (Poisson) noise.
 ///  - "immerkaer": Immerkaer (1996), mean |Laplacian difference mask| * sqrt(pi/2) / 6.
