@@ -76,21 +76,35 @@ StageImageCalibration StageCalibrationPlan::result() const {
 // ---------------------------------------------------------------- photometric
 
 PhotometricFeature PhotometricFeature::from_image(const cv::Mat& image, int border,
-                                                  double sigma, bool normalise) {
+                                                  double sigma, bool normalise, int downsample) {
   if (image.empty() || image.channels() != 1)
     throw std::invalid_argument("PhotometricFeature: need a non-empty single-channel image");
   if (border < 1 || 2 * border >= std::min(image.cols, image.rows))
     throw std::invalid_argument(fmt::format("PhotometricFeature: border {} px leaves no region "
                                             "in a {}x{} image", border, image.cols, image.rows));
+  downsample = std::max(1, downsample);
   cv::Mat f;
   image.convertTo(f, CV_32F);
-  if (sigma > 0) cv::GaussianBlur(f, f, cv::Size(0, 0), sigma, sigma, cv::BORDER_REFLECT);
-  cv::Mat gx, gy;
-  cv::Sobel(f, gx, CV_32F, 1, 0, 3, 1.0 / 8.0, 0, cv::BORDER_REFLECT);
-  cv::Sobel(f, gy, CV_32F, 0, 1, 3, 1.0 / 8.0, 0, cv::BORDER_REFLECT);
   PhotometricFeature out;
   out.region = cv::Rect(border, border, image.cols - 2 * border, image.rows - 2 * border);
-  cv::Mat roi = f(out.region);
+  out.downsample = downsample;
+  if (downsample > 1) {
+    // Area-average the region, then work in the coarse grid (border and sigma scale with it).
+    cv::Mat small;
+    cv::resize(f, small, cv::Size(image.cols / downsample, image.rows / downsample), 0, 0,
+               cv::INTER_AREA);
+    f = small;
+    border = std::max(1, border / downsample);
+    sigma /= downsample;
+  }
+  if (sigma > 0) cv::GaussianBlur(f, f, cv::Size(0, 0), sigma, sigma, cv::BORDER_REFLECT);
+  cv::Mat gx, gy;
+  // Derivatives per full-resolution pixel.
+  const double dscale = 1.0 / (8.0 * downsample);
+  cv::Sobel(f, gx, CV_32F, 1, 0, 3, dscale, 0, cv::BORDER_REFLECT);
+  cv::Sobel(f, gy, CV_32F, 0, 1, 3, dscale, 0, cv::BORDER_REFLECT);
+  const cv::Rect inner(border, border, f.cols - 2 * border, f.rows - 2 * border);
+  cv::Mat roi = f(inner);
   double mean = 0, stddev = 1;
   if (normalise) {
     cv::Scalar m, sd;
@@ -98,7 +112,7 @@ PhotometricFeature PhotometricFeature::from_image(const cv::Mat& image, int bord
     mean = m[0];
     stddev = sd[0] > 1e-9 ? sd[0] : 1.0;
   }
-  const int w = out.region.width, h = out.region.height;
+  const int w = inner.width, h = inner.height;
   out.s.resize(static_cast<Eigen::Index>(w) * h);
   out.grad.resize(static_cast<Eigen::Index>(w) * h, 2);
   const float inv = static_cast<float>(1.0 / stddev);
@@ -122,14 +136,19 @@ PhotometricServo::PhotometricServo(const cv::Mat& desired, StageImageCalibration
     : calib_(calibration), options_(std::move(options)) {
   if (options_.blur_sigmas_px.empty()) options_.blur_sigmas_px = {0.0};
   for (double sigma : options_.blur_sigmas_px)
-    desired_.push_back(
-        PhotometricFeature::from_image(desired, options_.border_px, sigma, options_.normalise));
+    desired_.push_back(PhotometricFeature::from_image(desired, options_.border_px, sigma,
+                                                      options_.normalise, downsample_for(sigma)));
+}
+
+int PhotometricServo::downsample_for(double sigma_px) {
+  return std::max(1, static_cast<int>(std::floor(sigma_px / 3.0)));
 }
 
 double PhotometricServo::cost(const cv::Mat& current, int level) const {
   const auto l = static_cast<std::size_t>(std::clamp(level, 0, static_cast<int>(desired_.size()) - 1));
   const auto cur = PhotometricFeature::from_image(current, options_.border_px,
-                                                  options_.blur_sigmas_px[l], options_.normalise);
+                                                  options_.blur_sigmas_px[l], options_.normalise,
+                                                  desired_[l].downsample);
   if (cur.s.size() != desired_[l].s.size())
     throw std::invalid_argument("PhotometricServo: current and desired images differ in size");
   return (cur.s - desired_[l].s).squaredNorm() / static_cast<double>(cur.s.size());
@@ -139,7 +158,8 @@ PhotometricStep PhotometricServo::step(const cv::Mat& current) {
   const auto l = static_cast<std::size_t>(level_);
   const PhotometricFeature& des = desired_[l];
   const auto cur = PhotometricFeature::from_image(current, options_.border_px,
-                                                  options_.blur_sigmas_px[l], options_.normalise);
+                                                  options_.blur_sigmas_px[l], options_.normalise,
+                                                  des.downsample);
   if (cur.s.size() != des.s.size())
     throw std::invalid_argument("PhotometricServo: current and desired images differ in size");
   const Eigen::VectorXf e = cur.s - des.s;  // eq. 5.14
@@ -158,16 +178,24 @@ PhotometricStep PhotometricServo::step(const cv::Mat& current) {
   out.level = level_;
   out.sigma_px = options_.blur_sigmas_px[l];
   out.cost = e.squaredNorm() / static_cast<double>(e.size());
+  out.correlation = 1.0 - out.cost / 2.0;
+  const bool finest = level_ + 1 >= static_cast<int>(desired_.size());
   if (std::abs(H.determinant()) < 1e-12 * (1.0 + H.squaredNorm())) {
-    return out;  // a featureless region gives no direction; the monitor sees no progress
+    out.error_px = 1e9;  // a featureless region gives no direction
+    return out;
   }
   const Eigen::Vector2d d_gn = -H.ldlt().solve(b);
   Eigen::Matrix2d hlm = H;
   hlm.diagonal() *= (1.0 + options_.mu);
   out.d_um = -options_.lambda * hlm.ldlt().solve(b);  // eq. 5.25
-  out.error_px = (calib_.px_per_um * d_gn).norm();
-  if (level_ + 1 < static_cast<int>(desired_.size()) &&
-      out.error_px < options_.advance_ratio * out.sigma_px)
+  const double max_px = options_.max_step_sigmas * std::max(options_.blur_sigmas_px[l], 2.0);
+  const double step_px = (calib_.px_per_um * out.d_um).norm();
+  if (step_px > max_px) out.d_um *= max_px / step_px;
+  const double predicted_px = (calib_.px_per_um * d_gn).norm();
+  out.error_px = finest ? predicted_px : std::max(predicted_px, out.sigma_px);
+  // Downsampled levels scale e'e by the sample count, not the error: correlation is comparable.
+  if (!finest && predicted_px < options_.advance_ratio * out.sigma_px &&
+      (!options_.normalise || out.correlation > options_.min_correlation))
     ++level_;
   return out;
 }
@@ -177,7 +205,7 @@ PhotometricStep PhotometricServo::step(const cv::Mat& current) {
 double AdaptiveGain::operator()(double e) const {
   const double span = lambda_0 - lambda_inf;
   if (std::abs(span) < 1e-12) return lambda_0;
-  return span * std::exp(-slope_0 * e / span) + lambda_inf;
+  return span * std::exp(-std::abs(slope_0) * e / std::abs(span)) + lambda_inf;
 }
 
 FourierServo::FourierServo(StageImageCalibration calibration, FourierOptions options)

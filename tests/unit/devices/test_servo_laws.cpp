@@ -138,8 +138,8 @@ TEST_CASE("Fourier VS with phase correlation converges within 0.1 px", "[unit][s
     const auto reg = pc.estimate(specimen.render(s.x(), s.y(), noise, contrast, bright, 200 + k));
     REQUIRE(reg.ok);
     const auto step = law.step({reg.dx_px, reg.dy_px, 0.0}, 0.45);
-    CHECK(step.lambda >= 0.5);
-    CHECK(step.lambda <= 0.9);
+    CHECK(step.lambda >= 0.5 - 1e-12);
+    CHECK(step.lambda <= 0.9 + 1e-12);
     monitor.tell(step.error_px);
     offset_um += step.d_um;
     err = calib.image_px(offset_um).norm();
@@ -208,5 +208,9 @@ TEST_CASE("convergence monitor: converged, diverged, lost frames, iteration budg
     CHECK_THAT(m.reason(), Catch::Contains("within 5 iterations"));
   }
   CHECK(frame_is_fresh(1000, 100, 900));
+  const AdaptiveGain g;
+  CHECK(g(0.0) == Approx(g.lambda_0));
+  CHECK(g(1e6) == Approx(g.lambda_inf));
+  CHECK(g(5.0) > g(0.5));  // rises from 0.5 near zero towards 0.9 far away
   CHECK_FALSE(frame_is_fresh(999, 100, 900));
 }

@@ -72,9 +72,13 @@ struct PhotometricFeature {
   Eigen::MatrixX2f grad; ///< N x 2 gradients d s / d(x, y) in 1/px
   cv::Rect region;
 
+  int downsample = 1;    ///< the region was sampled every `downsample` px (coarse levels)
+
+  /// Smooths with blur_sigma_px (in full-resolution px), optionally samples every `downsample`
+  /// px (area averaging) for speed at coarse levels; gradients stay in 1/full-resolution px.
   /// Throws std::invalid_argument for empty images or a border that leaves nothing.
   static PhotometricFeature from_image(const cv::Mat& image, int border_px, double blur_sigma_px,
-                                       bool normalise);
+                                       bool normalise, int downsample = 1);
 };
 
 enum class GradientSource { desired, current, mean };
@@ -84,9 +88,14 @@ struct PhotometricOptions {
   bool normalise = true;      ///< zero-mean unit-variance intensities
   /// Coarse-to-fine smoothing levels (px). Each widens the basin of the cost (fig. 5.9); the
   /// law moves to the next finer level once the predicted error is below `advance_ratio` x the
-  /// current sigma. The last level is used to converge.
-  std::vector<double> blur_sigmas_px = {12.0, 6.0, 3.0, 1.5};
+  /// current sigma and the images correlate better than `min_correlation`. The last level is
+  /// used to converge; coarse levels are computed on images sampled every sigma/3 px.
+  std::vector<double> blur_sigmas_px = {32.0, 16.0, 8.0, 4.0, 2.0, 1.0};
   double advance_ratio = 0.5;
+  double min_correlation = 0.3;
+  /// Trust region: one step moves the image by at most this many sigmas of the current level
+  /// (at least 2 px); the linearisation L_I holds only within about one sigma.
+  double max_step_sigmas = 1.0;
   double lambda = 1.0;        ///< gain (per iteration)
   double mu = 0.01;           ///< Levenberg-Marquardt damping (eq. 5.25)
   GradientSource gradient = GradientSource::mean;
@@ -96,7 +105,10 @@ struct PhotometricOptions {
 struct PhotometricStep {
   Eigen::Vector2d d_um = Eigen::Vector2d::Zero();  ///< displacement to add this iteration
   double cost = 0;            ///< e^T e / N at the level used (eq. 5.15, normalised)
-  double error_px = 0;        ///< predicted remaining offset |J * Gauss-Newton step| (px)
+  double correlation = 0;     ///< 1 - cost / 2 for normalised features (1 = identical)
+  /// Predicted remaining offset |J * Gauss-Newton step| (px); before the finest level it is at
+  /// least that level's sigma, so a convergence test cannot fire on a coarse level.
+  double error_px = 0;
   int level = 0;              ///< index into blur_sigmas_px
   double sigma_px = 0;
 };
@@ -114,6 +126,8 @@ class PhotometricServo {
   double cost(const cv::Mat& current, int level) const;
   const PhotometricOptions& options() const { return options_; }
   int level() const { return level_; }
+  /// Sampling step used for a smoothing level (sigma / 3, at least 1).
+  static int downsample_for(double sigma_px);
 
  private:
   StageImageCalibration calib_;
@@ -124,12 +138,15 @@ class PhotometricServo {
 
 // ---------------------------------------------------------------- Fourier VS (5.5)
 
-/// Adaptive gain lambda(|e|) = (l0 - linf) exp(-slope0 |e| / (l0 - linf)) + linf: high near
-/// convergence for accuracy, lower far away against overshoot.
+/// Adaptive gain lambda(|e|) = (l0 - linf) exp(-slope0 |e| / |l0 - linf|) + linf, going from
+/// l0 at zero error to linf far away. ViSP's choice is l0 > linf (fast near convergence); the
+/// default here is the other way round: a high gain covers large offsets in few frames, a lower
+/// one near zero averages registration noise and tolerates the plant's gain error after a
+/// reversal (piezo minor loops).
 struct AdaptiveGain {
-  double lambda_0 = 0.9;     ///< gain at zero error
-  double lambda_inf = 0.5;   ///< gain at large error
-  double slope_0 = 0.02;     ///< d lambda / d|e| at zero error (1/px)
+  double lambda_0 = 0.5;     ///< gain at zero error
+  double lambda_inf = 0.9;   ///< gain at large error
+  double slope_0 = 0.1;      ///< |d lambda / d|e|| at zero error (1/px)
   double operator()(double error_norm_px) const;
 };
 

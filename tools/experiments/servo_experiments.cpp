@@ -1,0 +1,628 @@
+// Nanopositioning experiments on the simulated SEM (thesis chapter 5): hysteresis identified from
+// images alone and compensated, stage-to-image calibration, cost surfaces (figures 5.9 and 5.20)
+// and visual servoing accuracy (table 5.3), measured against the simulator's true stage position.
+// The stage is driven through the real NV 40/3 driver talking to the fake amplifier over a
+// pseudo-terminal, the fake acting on the simulated piezo stage.
+//
+//   servo_experiments [--out DIR] [--quick] [--seeds N]
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <CLI/CLI.hpp>
+#include <fmt/format.h>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "quality_plot.hpp"
+#include "semservo/control/hysteresis.hpp"
+#include "semservo/control/servo.hpp"
+#include "semservo/hw/fake_nv40.hpp"
+#include "semservo/hw/nv40_serial_stage.hpp"
+#include "semservo/sim/world.hpp"
+#include "semservo/vision/registration.hpp"
+#include "sim_plants.hpp"
+
+namespace {
+
+using namespace semservo;
+using control::HysteresisModel;
+using control::PiCompensator;
+using Eigen::Vector2d;
+
+const char* kCommand = "build/tools/experiments/servo_experiments --out docs/results";
+
+std::string f2(double v, int d = 2) { return fmt::format("{:.{}f}", v, d); }
+
+[[noreturn]] void die(const std::string& what) {
+  fmt::print(stderr, "servo_experiments: {}\n", what);
+  std::exit(1);
+}
+
+/// The simulated SEM with its piezo stage behind the NV 40/3 driver -> PTY -> fake amplifier.
+class Rig {
+ public:
+  Rig(double magnification, double dwell_ns, std::uint64_t seed) {
+    sim::WorldConfig cfg;
+    cfg.specimen = "microparts";
+    cfg.drift = "none";  // accuracy is measured against the stage; drift would move the target
+    cfg.seed = seed;
+    cfg.magnification = magnification;
+    world_ = std::make_shared<sim::World>(cfg);
+    set_param("dwell_ns", dwell_ns);
+    set_param("focus_step", std::round(world_->truth().best_focus_step));
+    fake_ = std::make_unique<hw::FakeNv40>(std::make_shared<tools::SimPiezoPlant>(world_));
+    if (auto st = fake_->start(); st) die(st.message());
+    hw::Nv40Config nv;
+    nv.axis_count = 2;
+    stage_ = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(fake_->device_path()), nv);
+    if (auto st = stage_->connect(); st) die(st.message());
+    if (auto st = stage_->enable(); st) die(st.message());
+  }
+  ~Rig() {
+    stage_.reset();
+    fake_->stop();
+  }
+
+  void set_param(const char* name, double v) {
+    if (auto st = world_->set_param(name, v); st) die(st.message());
+  }
+  /// Commands both axes through the driver; returns the voltages actually sent.
+  Vector2d set_v(const Vector2d& v) {
+    Vector2d out;
+    for (int a = 0; a < 2; ++a) {
+      auto r = stage_->set_voltage_v(a, v[a]);
+      if (!r) die(r.error().message());
+      out[a] = *r;
+    }
+    last_command_ns_ = world_->now_ns();
+    world_->advance_time_s(kSettleNs * 2e-9);  // wait for the stage to settle before scanning
+    return out;
+  }
+  /// A frame whose scan started after the last command settled (the stage settles in ms).
+  cv::Mat frame() {
+    for (int tries = 0; tries < 3; ++tries) {
+      auto f = world_->acquire();
+      if (!f) die(f.error().message());
+      if (control::frame_is_fresh((*f)->header.scan_start_ns, last_command_ns_, kSettleNs)) {
+        last_seq_ = (*f)->header.sequence;
+        cv::Mat img;
+        (*f)->image.convertTo(img, CV_32F);
+        return img;
+      }
+    }
+    die("no fresh frame after a stage command");
+  }
+  Vector2d truth_um() const {
+    const auto t = world_->true_stage_um();
+    return {t[0], t[1]};
+  }
+  double pixel_um() const { return world_->truth().pixel_size_nm * 1e-3; }
+  double snr_db() const { return world_->truth().snr_db; }
+  std::uint64_t last_seq() const { return last_seq_; }
+  sim::World& world() { return *world_; }
+
+ private:
+  static constexpr std::int64_t kSettleNs = 5'000'000;
+  std::shared_ptr<sim::World> world_;
+  std::unique_ptr<hw::FakeNv40> fake_;
+  std::unique_ptr<hw::Nv40SerialStage> stage_;
+  std::int64_t last_command_ns_ = 0;
+  std::uint64_t last_seq_ = 0;
+};
+
+/// Phase correlation between two frames (the registration the Fourier method uses).
+Vector2d shift_px(vision::PhaseCorrelator& pc, const cv::Mat& cur) {
+  const auto r = pc.estimate(cur);
+  if (!r.ok) return {NAN, NAN};
+  return {r.dx_px, r.dy_px};
+}
+
+struct Report {
+  std::ostringstream md;
+  std::string out_dir;
+};
+
+// ------------------------------------------------------------------ hysteresis
+
+struct AxisSweep {
+  std::vector<double> v, d_image_um, d_true_um;
+};
+
+/// Sweeps one axis -19 -> 110 -> -19 V in 1 V steps, measuring the displacement by phase
+/// correlation against the first frame (the simulator's truth only plays the interferometer).
+AxisSweep sweep_axis(Rig& rig, int axis) {
+  AxisSweep s;
+  rig.set_v({-19, -19});
+  const cv::Mat ref = rig.frame();
+  vision::PhaseCorrelator pc;
+  pc.set_reference(ref);
+  const Vector2d t0 = rig.truth_um();
+  std::vector<Vector2d> shifts;
+  for (double v : control::sweep_voltages()) {
+    Vector2d cmd(-19, -19);
+    cmd[axis] = v;
+    rig.set_v(cmd);
+    shifts.push_back(shift_px(pc, rig.frame()));
+    s.v.push_back(v);
+    s.d_true_um.push_back(rig.truth_um()[axis] - t0[axis]);
+  }
+  // Direction of this axis on screen: the shift at the top of the sweep.
+  const auto top = static_cast<std::size_t>(std::max_element(s.v.begin(), s.v.end()) - s.v.begin());
+  const Vector2d dir = shifts[top].normalized();
+  for (const auto& sh : shifts) s.d_image_um.push_back(sh.dot(dir) * rig.pixel_um());
+  return s;
+}
+
+struct HysteresisResult {
+  HysteresisModel model[2];
+};
+
+HysteresisResult run_hysteresis(Report& r, bool quick) {
+  r.md << "## Hysteresis: identification from images and feed-forward compensation\n\n"
+       << "Stage: the simulated TRITOR-like piezo platform, driven through the NV 40/3 driver and "
+          "the fake amplifier over a pseudo-terminal. Sweep -19 -> 110 -> -19 V in 1 V steps per "
+          "axis (thesis 5.3.2); displacement measured by sub-pixel phase correlation of 300x frames "
+          "against the first frame (pixel size from eq. 5.44); the simulator's true stage position "
+          "plays the thesis' laser interferometer and is used only to score.\n\n";
+  Rig rig(300, 1440, 11);
+  HysteresisResult out;
+  r.md << "| axis | loop width (truth) | image-measured vs true displacement, max | PI model vs truth, max | thesis polynomials vs truth, max |\n|---|---|---|---|---|\n";
+  std::vector<experiments::Series> loops;
+  AxisSweep sweeps[2];
+  for (int axis = 0; axis < 2; ++axis) {
+    sweeps[axis] = sweep_axis(rig, axis);
+    const auto& s = sweeps[axis];
+    const double loop = control::loop_width_fraction(s.v, s.d_true_um);
+    control::PiIdentificationOptions io;
+    io.operators = 32;  // 2 V threshold spacing: small reversals (servo steps) need fine operators
+    out.model[axis] = control::identify_prandtl_ishlinskii(s.v, s.d_image_um, io);
+    const auto pred = control::simulate(out.model[axis], s.v);
+    const auto poly = control::fit_sweep_polynomials(s.v, s.d_image_um);
+    // Polynomial model error in displacement: invert V(d) on each branch by bisection.
+    std::vector<double> poly_d;
+    const auto top = static_cast<std::size_t>(std::max_element(s.v.begin(), s.v.end()) - s.v.begin());
+    for (std::size_t i = 0; i < s.v.size(); ++i) {
+      const auto& br = i <= top ? poly.ascending : poly.descending;
+      double lo = -5, hi = 120;
+      for (int k = 0; k < 60; ++k) {
+        const double mid = 0.5 * (lo + hi);
+        (br.voltage_v(mid) < s.v[i] ? lo : hi) = mid;
+      }
+      poly_d.push_back(0.5 * (lo + hi));
+    }
+    r.md << fmt::format("| {} | {:.1f} % | {:.2f} % | {:.2f} % | {:.2f} % |\n", axis == 0 ? "x" : "y",
+                        loop * 100,
+                        control::max_error_fraction(s.d_image_um, s.d_true_um, s.d_true_um) * 100,
+                        control::max_error_fraction(pred, s.d_true_um, s.d_true_um) * 100,
+                        control::max_error_fraction(poly_d, s.d_true_um, s.d_true_um) * 100);
+    experiments::Series tr{std::string(axis == 0 ? "x" : "y") + " true", s.v, s.d_true_um,
+                           experiments::palette()[axis * 2], false, true};
+    experiments::Series im{std::string(axis == 0 ? "x" : "y") + " from images", s.v, s.d_image_um,
+                           experiments::palette()[axis * 2 + 1], true, false};
+    loops.push_back(tr);
+    loops.push_back(im);
+  }
+  r.md << "\n(percentages of the displacement range of the sweep)\n\n";
+  experiments::line_plot(r.out_dir + "/servo_hysteresis_loops.png",
+                         {"Hysteresis loops (thesis fig. 5.7): truth and measured from images",
+                          "voltage (V)", "displacement (um)"},
+                         loops);
+
+  // Compensation: track a trajectory with major and minor loops on x, three ways.
+  const auto& s = sweeps[0];
+  const auto [ymin, ymax] = std::minmax_element(s.d_true_um.begin(), s.d_true_um.end());
+  const double lo = *ymin + 1.5, hi = *ymax - 1.5;
+  std::vector<double> desired{lo};
+  auto ramp = [&](double a, double b, int n) {
+    for (int i = 1; i <= n; ++i) desired.push_back(a + (b - a) * i / n);
+  };
+  const int n = quick ? 40 : 80;
+  ramp(lo, hi, n);
+  ramp(hi, lo + 0.3 * (hi - lo), n / 2);
+  ramp(lo + 0.3 * (hi - lo), lo + 0.75 * (hi - lo), n / 3);
+  ramp(lo + 0.75 * (hi - lo), lo, n / 2);
+  const double range = *ymax - *ymin;
+  const double gain = (s.d_image_um[129] - s.d_image_um[0]) / (110.0 + 19.0);
+  // Same pace as the sweep and the servo loop: one frame per set point (creep is rate-dependent).
+  auto track = [&](auto&& voltage_for) {
+    rig.set_v({-19, -19});
+    rig.world().advance_time_s(60);  // let the creep of earlier moves die down
+    const double x0 = rig.truth_um()[0] - s.d_true_um.back();
+    std::vector<double> got;
+    for (double d : desired) {
+      rig.set_v({voltage_for(d), -19});
+      (void)rig.frame();
+      got.push_back(rig.truth_um()[0] - x0);
+    }
+    double e = 0;
+    for (std::size_t i = 0; i < got.size(); ++i) e = std::max(e, std::abs(got[i] - desired[i]));
+    return std::make_pair(got, e / range);
+  };
+  auto [lin, lin_e] = track([&](double d) { return -19.0 + d / gain; });
+  control::PolynomialCompensator poly_comp(control::fit_sweep_polynomials(s.v, s.d_image_um), -20, 130);
+  auto [pol, pol_e] = track([&](double d) { return poly_comp.voltage_for_um(d); });
+  PiCompensator pi_comp(out.model[0]);
+  pi_comp.reset(-19);
+  auto [pic, pi_e] = track([&](double d) { return pi_comp.voltage_for_um(d); });
+  r.md << "Tracking a trajectory with major and minor loops on x (" << desired.size()
+       << " set points), max |achieved - desired| as a fraction of the range:\n\n"
+       << "| feed-forward | residual |\n|---|---|\n"
+       << fmt::format("| linear (no compensation) | {:.2f} % |\n", lin_e * 100)
+       << fmt::format("| thesis branch polynomials (eq. 5.9-5.12) | {:.2f} % |\n", pol_e * 100)
+       << fmt::format("| Prandtl-Ishlinskii inverse | {:.2f} % |\n\n", pi_e * 100)
+       << "![hysteresis loops](servo_hysteresis_loops.png)\n![compensation](servo_hysteresis_compensation.png)\n\n";
+  experiments::line_plot(r.out_dir + "/servo_hysteresis_compensation.png",
+                         {"Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"},
+                         {{"linear", desired, lin, experiments::palette()[1], false, true},
+                          {"thesis polynomials", desired, pol, experiments::palette()[4], false, true},
+                          {"PI inverse", desired, pic, experiments::palette()[2], false, true}});
+  fmt::print("hysteresis: residual linear {:.2f} %, polynomial {:.2f} %, PI {:.2f} %\n", lin_e * 100,
+             pol_e * 100, pi_e * 100);
+  return out;
+}
+
+// ------------------------------------------------------------------ servo runs
+
+/// Per-axis compensators fed every voltage the rig commands, so the models track the history.
+struct Positioner {
+  Rig& rig;
+  PiCompensator cx, cy;
+  /// The world starts on the lower branch at -20 V (as after a long rest coming down).
+  Positioner(Rig& r, const HysteresisResult& h) : rig(r), cx(h.model[0]), cy(h.model[1]) {
+    rig.set_v({-19, -19});
+    cx.reset(-19);
+    cy.reset(-19);
+  }
+  Vector2d set_v(const Vector2d& v) {
+    const Vector2d sent = rig.set_v(v);
+    cx.observe_voltage(sent.x());
+    cy.observe_voltage(sent.y());
+    return sent;
+  }
+  Vector2d predicted_um() const { return {cx.predicted_um(), cy.predicted_um()}; }
+  Vector2d move_to_um(const Vector2d& d) {
+    const Vector2d v(cx.voltage_for_um(d.x()), cy.voltage_for_um(d.y()));
+    return rig.set_v(v);
+  }
+};
+
+control::StageImageCalibration calibrate(Positioner& pos, double step_um) {
+  control::StageCalibrationPlan plan(step_um);
+  const Vector2d d0 = pos.predicted_um();
+  vision::PhaseCorrelator pc;
+  pc.set_reference(pos.rig.frame());
+  while (auto target = plan.next_target_um()) {
+    pos.move_to_um(d0 + *target);
+    plan.tell_shift_px(shift_px(pc, pos.rig.frame()));
+  }
+  pos.move_to_um(d0);
+  return plan.result();
+}
+
+struct Condition {
+  std::string name;
+  double mag, dwell_ns;
+  Vector2d desired_v, start_v;
+  bool unstable;
+};
+
+struct RunResult {
+  Vector2d err_um{NAN, NAN};
+  double err_px = NAN;
+  int iterations = 0;
+  std::string state;
+  std::vector<double> est_error;  ///< per iteration (px)
+  std::vector<double> true_error; ///< per iteration (px)
+};
+
+enum class Method { photometric, photometric_raw, fourier };
+const char* method_name(Method m) {
+  return m == Method::fourier       ? "Fourier"
+         : m == Method::photometric ? "photometric"
+                                    : "photometric, raw intensities (thesis)";
+}
+
+RunResult servo_run(const Condition& c, Method method, const HysteresisResult& hyst,
+                    std::uint64_t seed, std::ofstream& log) {
+  Rig rig(c.mag, c.dwell_ns, seed);
+  Positioner pos(rig, hyst);
+  // Teach by showing: go to the desired position, calibrate cVp there (mid-range, so the +- moves
+  // stay inside the voltage limits), record I*, return to the start.
+  pos.set_v(c.desired_v);
+  const auto calib = calibrate(pos, c.mag >= 600 ? 2.0 : 5.0);
+  rig.world().advance_time_s(10);  // the operator records I* once the platform has crept to rest
+  const Vector2d before = rig.truth_um();
+  const cv::Mat desired = rig.frame();
+  const Vector2d p_star = 0.5 * (before + rig.truth_um());  // the stage during I*'s scan
+  pos.set_v(c.start_v);
+
+  std::unique_ptr<control::PhotometricServo> photo;
+  if (method != Method::fourier) {
+    control::PhotometricOptions po;
+    if (method == Method::photometric_raw) po.normalise = false;  // the thesis' raw intensities
+    photo = std::make_unique<control::PhotometricServo>(desired, calib, po);
+  }
+  control::FourierServo fourier(calib);
+  vision::PhaseCorrelator pc;
+  pc.set_reference(desired);
+  control::ConvergenceOptions co;
+  co.threshold_px = method == Method::fourier ? 0.1 : 0.2;
+  co.max_iterations = 20;
+  co.max_error_px = 400;
+  control::ConvergenceMonitor monitor(co);
+  control::DisplacementIntegrator integ(pos.predicted_um());
+  RunResult out;
+  Vector2d last_mid_um = rig.truth_um();
+  bool stopped = false;
+  for (int k = 0; k < co.max_iterations && monitor.state() == control::ServoState::running; ++k) {
+    if (c.unstable) {  // +-30 % brightness and contrast changes during the run
+      rig.set_param("brightness", 50 + 15 * std::sin(1.1 * k + 0.5));
+      rig.set_param("contrast", 50 + 15 * std::cos(0.8 * k));
+    }
+    const Vector2d scan_start_um = rig.truth_um();
+    const cv::Mat cur = rig.frame();
+    last_mid_um = 0.5 * (scan_start_um + rig.truth_um());  // where the stage was during the scan
+    Vector2d d_um;
+    double est = NAN, gain = NAN;
+    if (photo) {
+      const auto st = photo->step(cur);
+      d_um = st.d_um;
+      est = st.error_px;
+      gain = photo->options().lambda;
+    } else {
+      const auto reg = pc.estimate(cur);
+      if (!reg.ok) {
+        monitor.tell(0, false);
+        log << fmt::format("{},{},{},{},lost,,,,,{}\n", c.name, method_name(method), seed, k, reg.reason);
+        continue;
+      }
+      const auto st = fourier.step({reg.dx_px, reg.dy_px, 0.0}, 1.0);
+      d_um = st.d_um;
+      est = st.error_px;
+      gain = st.lambda;
+    }
+    if (std::getenv("SERVO_DEBUG"))
+      fmt::print("  k {} est {:.3f} true {:.3f} level {} d {:.2f} {:.2f}\n", k, est,
+                 ((rig.truth_um() - p_star) / rig.pixel_um()).norm(), photo ? photo->level() : -1,
+                 d_um.x(), d_um.y());
+    if (monitor.tell(est) != control::ServoState::running &&
+        monitor.state() != control::ServoState::failed) {
+      out.est_error.push_back(est);
+      stopped = true;
+      break;  // converged or diverged: stop without moving
+    }
+    const Vector2d true_err = (rig.truth_um() - p_star) / rig.pixel_um();
+    out.est_error.push_back(est);
+    out.true_error.push_back(true_err.norm());
+    const auto [lo_um, hi_um] = std::make_pair(Vector2d(pos.cx.peek_um(-20), pos.cy.peek_um(-20)),
+                                               Vector2d(pos.cx.peek_um(130), pos.cy.peek_um(130)));
+    integ.tell_displacement(d_um);  // eq. 5.27
+    integ.clamp(lo_um, hi_um);
+    const Vector2d d_new = integ.displacement_um();
+    const Vector2d v = pos.move_to_um(d_new);
+    log << fmt::format("{},{},{},{},{},{:.3f},{:.3f},{:.4f},{:.3f},{:.2f}\n", c.name, method_name(method),
+                       seed, k, rig.last_seq(), v.x(), v.y(), est, gain, rig.snr_db());
+  }
+  // Final position: where the stage was during the frame that ended the run, or after the last
+  // move when the iteration budget ran out.
+  Vector2d final_um = last_mid_um;
+  if (!stopped) {
+    rig.world().advance_time_s(0.01);
+    final_um = rig.truth_um();
+  }
+  const Vector2d e_um = final_um - p_star;
+  out.err_um = e_um.cwiseAbs();
+  out.err_px = e_um.norm() / rig.pixel_um();
+  out.iterations = monitor.iterations();
+  out.state = std::string(control::to_string(monitor.state()));
+  out.true_error.push_back(out.err_px);
+  return out;
+}
+
+void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
+  // Desired and start voltages as in the thesis (5.4.2-5.5.5); at 800x the start is nearer so
+  // the desired and start images overlap (the thesis' -19 V start is 50 um away = 190 px).
+  const std::vector<Condition> conds = {
+      {"optimal speed (300x, 720 ns)", 300, 720, {50, 60}, {-19, -19}, false},
+      {"high scan rate (300x, 360 ns)", 300, 360, {50, 60}, {-19, -19}, false},
+      {"high magnification (800x, 360 ns)", 800, 360, {40, 50}, {20, 30}, false},
+      {"unstable brightness/contrast (300x, 720 ns)", 300, 720, {50, 60}, {-19, -19}, true},
+  };
+  std::ofstream log(r.out_dir + "/servo_iterations.csv");
+  log << "condition,method,seed,iteration,frame,vx_v,vy_v,estimated_error_px,gain,snr_db\n";
+  r.md << "## Visual servoing accuracy (thesis table 5.3)\n\n"
+       << "Teach by showing on the simulated microparts specimen (512x512 frames, drift off): the "
+          "stage is driven to the desired voltages, I* is recorded, the stage returns to the start "
+          "and the law servos back; each iteration uses one frame scanned after the last move "
+          "settled, its displacement goes through eq. 5.27 and the PI inverse to the amplifier. "
+          "Calibration cVp by +-5 um moves (2 um at 800x). Error = |final true stage position - "
+          "true position at I*|, per axis in um and as a norm in pixels; "
+       << seeds << " seed(s) per cell (mean, worst in brackets); at most 20 iterations.\n\n"
+       << "| condition | method | x (um) | y (um) | error (px) | iterations | stop |\n|---|---|---|---|---|---|---|\n";
+  std::vector<experiments::Series> curves;
+  int ci = 0;
+  for (const auto& c : conds) {
+    std::vector<Method> methods{Method::photometric, Method::fourier};
+    if (c.unstable) methods.push_back(Method::photometric_raw);
+    for (Method m : methods) {
+      double ex = 0, ey = 0, epx = 0, worst = 0, iters = 0;
+      std::string states;
+      for (int s = 0; s < seeds; ++s) {
+        const auto res = servo_run(c, m, hyst, 100 + static_cast<std::uint64_t>(s), log);
+        ex += res.err_um.x() / seeds;
+        ey += res.err_um.y() / seeds;
+        epx += res.err_px / seeds;
+        worst = std::max(worst, res.err_px);
+        iters += static_cast<double>(res.iterations) / seeds;
+        if (states.find(res.state) == std::string::npos) states += (states.empty() ? "" : ", ") + res.state;
+        if (s == 0) {
+          std::vector<double> it;
+          for (std::size_t i = 0; i < res.true_error.size(); ++i) it.push_back(static_cast<double>(i));
+          std::vector<double> logerr;
+          for (double e : res.true_error) logerr.push_back(std::log10(std::max(e, 1e-3)));
+          curves.push_back({fmt::format("{} / {}", c.name.substr(0, c.name.find(' ')), method_name(m)),
+                            it, logerr, experiments::palette()[ci % experiments::palette().size()], true, true});
+          ++ci;
+        }
+        fmt::print("{} / {} / seed {}: {:.3f} px, {} iterations, {}\n", c.name, method_name(m), s,
+                   res.err_px, res.iterations, res.state);
+      }
+      r.md << fmt::format("| {} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n", c.name,
+                          method_name(m), ex, ey, epx, worst, iters, states);
+    }
+  }
+  r.md << "\nThesis table 5.3 for comparison (accuracy estimated from the final error image): "
+          "intensity method 0.707/1.414 um (optimal), 1.061/2.123 um (high rate), 0.398/0.531 um "
+          "(800x); Fourier method 0.707/0.707, 0.707/0.707, 0.265/0.265 um; the intensity method "
+          "failed under unstable brightness/contrast.\n\n"
+       << "![true error per iteration](servo_error_per_iteration.png)\n\n"
+       << "Per-iteration log (frame, voltages, estimated error, gain, SNR): `servo_iterations.csv`.\n\n";
+  experiments::line_plot(r.out_dir + "/servo_error_per_iteration.png",
+                         {"True positioning error per iteration (seed 0)", "iteration",
+                          "log10 error (px)"},
+                         curves);
+  (void)quick;
+}
+
+// ------------------------------------------------------------------ cost surfaces
+
+void heatmap(const std::string& path, const std::vector<double>& values, int n, double half_um,
+             const std::string& title) {
+  const auto [mn, mx] = std::minmax_element(values.begin(), values.end());
+  cv::Mat grey(n, n, CV_8U);
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j)
+      grey.at<std::uint8_t>(i, j) = static_cast<std::uint8_t>(
+          std::lround(255.0 * (values[static_cast<std::size_t>(i * n + j)] - *mn) / std::max(*mx - *mn, 1e-12)));
+  cv::Mat big, colour;
+  cv::resize(grey, big, cv::Size(420, 420), 0, 0, cv::INTER_NEAREST);
+  cv::applyColorMap(big, colour, cv::COLORMAP_VIRIDIS);
+  cv::Mat canvas(500, 520, CV_8UC3, cv::Scalar(255, 255, 255));
+  colour.copyTo(canvas(cv::Rect(70, 40, 420, 420)));
+  cv::putText(canvas, title, {10, 25}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::putText(canvas, fmt::format("x offset -{:.0f}..+{:.0f} um ->", half_um, half_um), {120, 485},
+              cv::FONT_HERSHEY_SIMPLEX, 0.45, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::putText(canvas, "y", {40, 250}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::putText(canvas, fmt::format("min {:.3g} max {:.3g}", *mn, *mx), {300, 25},
+              cv::FONT_HERSHEY_SIMPLEX, 0.45, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::imwrite(path, canvas);
+}
+
+void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
+  Rig rig(300, 720, 21);
+  Positioner pos(rig, hyst);
+  pos.set_v({50, 60});
+  const Vector2d d_star = pos.predicted_um();
+  const cv::Mat desired = rig.frame();
+  const Vector2d p_star = rig.truth_um();
+  const int n = quick ? 9 : 15;
+  const double half = 14.0;  // um, about 20 px at 300x
+  control::PhotometricOptions raw;
+  raw.normalise = false;
+  raw.blur_sigmas_px = {0.0};
+  control::PhotometricServo photo_raw(desired, control::StageImageCalibration{}, raw);
+  control::PhotometricServo photo_norm(desired, control::StageImageCalibration{}, {});
+  vision::PhaseCorrelator pc;
+  pc.set_reference(desired);
+  std::vector<double> c_raw, c_norm, c_fourier;
+  std::ofstream csv(r.out_dir + "/servo_cost_surfaces.csv");
+  csv << "dx_um,dy_um,true_dx_um,true_dy_um,photometric_raw,photometric_normalised_sigma12,fourier_error_px\n";
+  for (int i = 0; i < n; ++i) {
+    for (int j = 0; j < n; ++j) {
+      const Vector2d off(-half + 2 * half * j / (n - 1), -half + 2 * half * i / (n - 1));
+      pos.move_to_um(d_star + off);
+      const cv::Mat cur = rig.frame();
+      const Vector2d t = rig.truth_um() - p_star;  // truth at the end of this frame's scan
+      c_raw.push_back(photo_raw.cost(cur, 0));
+      c_norm.push_back(photo_norm.cost(cur, 0));
+      const auto reg = pc.estimate(cur);
+      c_fourier.push_back(reg.ok ? std::hypot(reg.dx_px, reg.dy_px) : NAN);
+      csv << fmt::format("{:.2f},{:.2f},{:.3f},{:.3f},{:.5g},{:.5g},{:.4f}\n", off.x(), off.y(), t.x(),
+                         t.y(), c_raw.back(), c_norm.back(), c_fourier.back());
+    }
+  }
+  heatmap(r.out_dir + "/servo_cost_photometric.png", c_raw, n, half,
+          "Photometric cost e'e/N, raw intensities (fig. 5.9)");
+  heatmap(r.out_dir + "/servo_cost_photometric_normalised.png", c_norm, n, half,
+          "Photometric cost, normalised, sigma 12 px");
+  heatmap(r.out_dir + "/servo_cost_fourier.png", c_fourier, n, half,
+          "Fourier task function |tau| (px) (fig. 5.20)");
+  // Smoothness: fraction of grid neighbours (towards the centre) where the cost decreases.
+  auto monotone = [&](const std::vector<double>& c) {
+    int good = 0, total = 0;
+    const int m = n / 2;
+    for (int i = 0; i < n; ++i)
+      for (int j = 0; j < n; ++j) {
+        if (i == m && j == m) continue;
+        const int ii = i + (i < m) - (i > m), jj = j + (j < m) - (j > m);
+        ++total;
+        if (c[static_cast<std::size_t>(ii * n + jj)] < c[static_cast<std::size_t>(i * n + j)]) ++good;
+      }
+    return 100.0 * good / total;
+  };
+  const auto argmin = [&](const std::vector<double>& c) {
+    const auto k = static_cast<int>(std::min_element(c.begin(), c.end()) - c.begin());
+    return fmt::format("({:+.1f}, {:+.1f}) um", -half + 2 * half * (k % n) / (n - 1), -half + 2 * half * (k / n) / (n - 1));
+  };
+  r.md << "## Cost surfaces (thesis figures 5.9 and 5.20)\n\n"
+       << fmt::format("Stage moved on a {}x{} grid of +-{:.0f} um around the desired position (300x, "
+                      "720 ns, about {:.1f} um/px); one frame per point.\n\n", n, n, half, rig.pixel_um())
+       << "| cost | minimum at | steps towards the centre that decrease the cost |\n|---|---|---|\n"
+       << fmt::format("| photometric, raw intensities (eq. 5.15) | {} | {:.0f} % |\n", argmin(c_raw), monotone(c_raw))
+       << fmt::format("| photometric, normalised, sigma 12 px | {} | {:.0f} % |\n", argmin(c_norm), monotone(c_norm))
+       << fmt::format("| Fourier task function abs(tau) | {} | {:.0f} % |\n\n", argmin(c_fourier), monotone(c_fourier))
+       << "![photometric raw](servo_cost_photometric.png) ![photometric normalised](servo_cost_photometric_normalised.png) "
+          "![Fourier](servo_cost_fourier.png)\n\nValues: `servo_cost_surfaces.csv`.\n\n";
+}
+
+void run_calibration(Report& r, const HysteresisResult& hyst) {
+  r.md << "## Stage-to-image calibration cVp (small moves)\n\n"
+       << "| magnification | step | rotation (deg) | truth (deg) | scale x (px/um) | scale y (px/um) | 1/pixel size (px/um) |\n|---|---|---|---|---|---|---|\n";
+  for (double mag : {300.0, 800.0}) {
+    Rig rig(mag, 720, 31);
+    Positioner pos(rig, hyst);
+    pos.set_v({40, 40});
+    const double step = mag >= 600 ? 2.0 : 5.0;
+    const auto c = calibrate(pos, step);
+    r.md << fmt::format("| {:.0f}x | +-{:.0f} um | {:.2f} | {:.2f} | {:.4f} | {:.4f} | {:.4f} |\n", mag, step,
+                        c.rotation_deg(), rig.world().truth().stage_rotation_deg, c.scale_px_per_um(0),
+                        c.scale_px_per_um(1), 1.0 / rig.pixel_um());
+  }
+  r.md << "\n(the scale includes the residual error of the hysteresis model used to make the moves)\n\n";
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"Nanopositioning experiments (thesis chapter 5) on the simulated SEM"};
+  std::string out = "docs/results";
+  bool quick = false;
+  int seeds = 0;
+  app.add_option("--out", out, "output directory for markdown, CSV and PNG");
+  app.add_flag("--quick", quick, "fewer grid points and seeds");
+  app.add_option("--seeds", seeds, "seeds per servo condition (default 3, quick 1)");
+  CLI11_PARSE(app, argc, argv);
+  if (seeds <= 0) seeds = quick ? 1 : 3;
+  Report r;
+  r.out_dir = out;
+  const auto t0 = std::chrono::steady_clock::now();
+  r.md << "# Nanopositioning on the simulated SEM (thesis chapter 5)\n\n"
+       << "Reproduce with `" << kCommand << (quick ? " --quick" : "") << "` (or `./run experiments`).\n\n";
+  const auto hyst = run_hysteresis(r, quick);
+  run_calibration(r, hyst);
+  run_cost_surfaces(r, hyst, quick);
+  run_servo(r, hyst, quick, seeds);
+  const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  r.md << fmt::format("Run time {:.0f} s.\n", secs);
+  std::ofstream(out + "/servo.md") << r.md.str();
+  fmt::print("wrote {}/servo.md ({:.0f} s)\n", out, secs);
+  return 0;
+}
