@@ -12,7 +12,7 @@
 
 using namespace semservo::vision;
 
-TEST_CASE("correct_drift undoes a known sub-pixel shift; MSE on the 90% ROI drops to the noise floor", "[unit]") {
+TEST_CASE("correct_drift undoes a known sub-pixel shift and MSE on the 90% ROI drops to the noise floor", "[unit]") {
   const cv::Mat clean = semservo::testing::render_gold_on_carbon(320, 5);
   const cv::Mat ref_f = semservo::testing::crop_centre(clean, 256);
   const cv::Mat cur_f = semservo::testing::crop_centre(semservo::testing::fourier_shift(clean, 6.4, -3.7), 256);
