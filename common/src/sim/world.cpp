@@ -168,6 +168,11 @@ struct World::Impl {
   core::VirtualClock vclock;
   std::chrono::steady_clock::time_point rt_origin = std::chrono::steady_clock::now();
   std::atomic<std::int64_t> rt_offset_ns{0};
+  /// System-clock time of the world's t = 0 in real-time mode, so frame headers carry wall time
+  /// comparable across processes on one host (the physics runs on world time from 0).
+  std::int64_t epoch_origin_ns = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                     std::chrono::system_clock::now().time_since_epoch())
+                                     .count();
   double charge = 0;
   std::int64_t charge_t_ns = 0;
   double last_snr_db = 0;
@@ -787,8 +792,9 @@ core::Result<core::FramePtr> World::acquire() {
   }
 
   auto& h = frame->header;
-  h.scan_start_ns = t0;
-  h.scan_end_ns = t_end;
+  const std::int64_t header_origin = cfg_.real_time ? impl_->epoch_origin_ns : 0;
+  h.scan_start_ns = t0 + header_origin;
+  h.scan_end_ns = t_end + header_origin;
   h.width = W;
   h.height = H;
   h.bit_depth = bits;

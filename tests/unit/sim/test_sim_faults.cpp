@@ -227,6 +227,11 @@ TEST_CASE("real-time mode paces frames by the scan time", "[unit][sim]") {
   const double scan_s = ((*f)->header.scan_end_ns - (*f)->header.scan_start_ns) * 1e-9;
   CHECK(dt >= scan_s * 0.98);
   CHECK(dt < scan_s + 0.5);
+  // Real-time headers are wall-clock (system clock) nanoseconds.
+  const auto wall_ns = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                           std::chrono::system_clock::now().time_since_epoch())
+                           .count();
+  CHECK(std::abs(static_cast<double>(wall_ns - (*f)->header.scan_end_ns)) < 0.5e9);
   w.interrupt();
   CHECK(w.acquire().error().code == core::make_error_code(core::Errc::cancelled));
 }
