@@ -288,7 +288,8 @@ void run_artimagen(Report& r, const fs::path& dir) {
   const auto col = [&](const std::string& name) {
     return std::size_t(std::find(header.begin(), header.end(), name) - header.begin());
   };
-  const std::vector<std::string> methods = {"highpass", "highpass_mad", "immerkaer", "acf_nn"};
+  const std::vector<std::string> methods = {"highpass", "highpass_slow_scan", "highpass_mad",
+                                            "immerkaer", "acf_nn"};
   r.md << "| file | known (dB) | median 3x3 | median 5x5 | median 7x7 |";
   for (const auto& m : methods) r.md << " " << m << " |";
   r.md << " thesis 5x5 at this SNR |\n|---|---|---|---|---|";
@@ -465,7 +466,7 @@ void run_table_3_2(Report& r, bool quick) {
          << " | " << f2(t16, 1) << " |\n";
   }
   r.md << "\nOther estimators on the same frame (ms):";
-  for (const auto& m : {"highpass", "highpass_mad", "immerkaer", "acf_nn"}) {
+  for (const auto& m : {"highpass", "highpass_slow_scan", "highpass_mad", "immerkaer", "acf_nn"}) {
     r.md << " " << m << " " << f2(time_ms([&] { est(f.noisy, m); }, runs), 2) << ";";
   }
   r.md << "\n";
