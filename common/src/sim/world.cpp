@@ -60,8 +60,9 @@ struct Settings {
       if (n == name) return ptr;
     return nullptr;
   }
-  int area_w() const { return static_cast<int>(scan_w > 0 ? scan_w : width); }
-  int area_h() const { return static_cast<int>(scan_h > 0 ? scan_h : height); }
+  /// Reduced area: scan_w x scan_h from (scan_x, scan_y); a zero size runs to the frame edge.
+  int area_w() const { return static_cast<int>(scan_w > 0 ? scan_w : width - scan_x); }
+  int area_h() const { return static_cast<int>(scan_h > 0 ? scan_h : height - scan_y); }
   double pixel_um() const { return kPixelUmAtMag1 / magnification * 512.0 / width; }
 };
 
