@@ -537,6 +537,7 @@ void sweep_plot(Report& r, const std::string& file, const std::string& title,
   spec.x_label = xlabel;
   spec.y_label = "SNR (dB)";
   spec.log_x = log_x;
+  spec.legend = PlotSpec::Corner::lower_right;
   line_plot((r.out / file).string(), spec, {a, b, c});
   r.md << "\n![" << title << "](" << file << ")\n";
 }
