@@ -229,6 +229,8 @@ constexpr int kClasses = 6;
 constexpr double kR0Um = 0.008;
 constexpr double kClassCover[kClasses] = {0.035, 0.045, 0.045, 0.035, 0.03, 0.02};
 constexpr double kPresence = 0.55;
+// Classes with radius >= 0.5 px are drawn, 0.2-0.5 px splatted, smaller ones enter as a mean.
+constexpr double kSplatMin = 0.2;
 constexpr float kGoldYield = 0.95f, kCarbonYield = 0.30f;
 // Mean of the secant-law brightening 1/cos^0.8 over a hemispherical cap (see docs).
 constexpr double kCapMean = 1.0 / 0.6;
@@ -263,20 +265,27 @@ double secant_lut(double rho2) {
 struct Particle {
   double x, y, r;
 };
-bool particle_in_cell(std::uint64_t seed, const TextureBank& tex, int c, std::int64_t i,
-                      std::int64_t j, Particle& p) {
+// Presence of a class's particles follows a 40 um-scale density field (clusters and sparse
+// regions), evaluated at the cell centre.
+double presence(const TextureBank& tex, int c, std::int64_t i, std::int64_t j) {
+  const double L = class_cell_um(c);
+  const float n = tex.sample((static_cast<double>(i) + 0.5) * L, (static_cast<double>(j) + 0.5) * L, 40, 40.0);
+  return std::clamp(kPresence + 0.45 * n, 0.03, 1.0);
+}
+
+// The particle of cell (i, j) of class c, given the cell's presence probability q. One 64-bit
+// hash per cell supplies presence, jitter and radius (16 bits each).
+bool particle_in_cell(std::uint64_t seed, int c, std::int64_t i, std::int64_t j, double q,
+                      Particle& p) {
   const double L = class_cell_um(c);
   const std::uint64_t h =
-      mix64(seed, static_cast<std::uint64_t>(c) * 0x1000193ull + 7,
-            mix64(static_cast<std::uint64_t>(i), static_cast<std::uint64_t>(j)));
-  const double ux = hash_unit(mix64(h, 1)), uy = hash_unit(mix64(h, 2));
-  const double ur = hash_unit(mix64(h, 3)), up = hash_unit(mix64(h, 4));
-  p.x = (static_cast<double>(i) + ux) * L;
-  p.y = (static_cast<double>(j) + uy) * L;
-  // Presence follows a 40 um-scale density field: clusters and sparse regions.
-  const double q = std::clamp(kPresence + 0.45 * tex.sample(p.x, p.y, 40, 40.0), 0.03, 1.0);
-  if (up >= q) return false;
-  p.r = class_radius_um(c) * (0.7 + 0.6 * ur);
+      mix64(seed + static_cast<std::uint64_t>(c) * 0x9E3779B97F4A7C15ull +
+            mix64(static_cast<std::uint64_t>(i) * 0xD1B54A32D192ED03ull ^ static_cast<std::uint64_t>(j)));
+  constexpr double k16 = 1.0 / 65536.0;
+  if (static_cast<double>(h & 0xFFFFu) * k16 >= q) return false;
+  p.x = (static_cast<double>(i) + static_cast<double>((h >> 16) & 0xFFFFu) * k16) * L;
+  p.y = (static_cast<double>(j) + static_cast<double>((h >> 32) & 0xFFFFu) * k16) * L;
+  p.r = class_radius_um(c) * (0.7 + 0.6 * static_cast<double>(h >> 48) * k16);
   return true;
 }
 
@@ -313,7 +322,7 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
   const Inverse inv(g);
   for (int c = 0; c < kClasses; ++c) {
     const double rc = class_radius_um(c);
-    if (rc / p < 0.5) continue;  // merged into the background mean
+    if (rc / p < kSplatMin) continue;  // merged into the background mean
     const double L = class_cell_um(c);
     double xmin, ymin, xmax, ymax;
     bbox_um(g, 1.3 * rc + p, xmin, ymin, xmax, ymax);
@@ -321,13 +330,36 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
                i1 = static_cast<std::int64_t>(std::floor(xmax / L));
     const auto j0 = static_cast<std::int64_t>(std::floor(ymin / L)),
                j1 = static_cast<std::int64_t>(std::floor(ymax / L));
+    const bool splat = rc / p < 0.5;
+    std::vector<float> q_row(static_cast<std::size_t>(i1 - i0 + 1));
     for (std::int64_t j = j0; j <= j1; ++j) {
+      // Presence for the whole row of cells in one texture pass.
+      std::fill(q_row.begin(), q_row.end(), 0.0f);
+      tex_.add_row(q_row.data(), static_cast<int>(q_row.size()), (static_cast<double>(i0) + 0.5) * L,
+                   (static_cast<double>(j) + 0.5) * L, L, 0, 40, 40.0, 1.0f);
       for (std::int64_t i = i0; i <= i1; ++i) {
         Particle pt;
-        if (!particle_in_cell(seed_, tex_, c, i, j, pt)) continue;
+        const double q = std::clamp(kPresence + 0.45 * q_row[static_cast<std::size_t>(i - i0)], 0.03, 1.0);
+        if (!particle_in_cell(seed_, c, i, j, q, pt)) continue;
         double pc, pr;
         inv.apply(pt.x, pt.y, pc, pr);
         const double R = pt.r / p;
+        if (splat) {
+          // Sub-pixel particle: its area fraction and mean yield, split bilinearly over the four
+          // nearest pixels, so it neither aliases nor vanishes.
+          const int ci = static_cast<int>(std::floor(pc)), ri = static_cast<int>(std::floor(pr));
+          const float fx = static_cast<float>(pc - ci), fy = static_cast<float>(pr - ri);
+          const auto area = static_cast<float>(M_PI * R * R);
+          const float w[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
+          for (int k = 0; k < 4; ++k) {
+            const int cc = ci + (k & 1), rr = ri + (k >> 1);
+            if (cc < 0 || rr < 0 || cc >= g.cols || rr >= g.rows) continue;
+            float& v = out.at<float>(rr, cc);
+            const float a = std::min(1.0f, area * w[k]);
+            v = v * (1 - a) + a * static_cast<float>(kGoldYield * kCapMean);
+          }
+          continue;
+        }
         const int c0 = std::max(0, static_cast<int>(std::floor(pc - R - 1)));
         const int c1 = std::min(g.cols - 1, static_cast<int>(std::ceil(pc + R + 1)));
         const int r0 = std::max(0, static_cast<int>(std::floor(pr - R - 1)));
@@ -337,6 +369,21 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
         const float inv_R2 = static_cast<float>(1.0 / (R * R));
         const float inv_edge = static_cast<float>(1.0 / std::max(edge_px, 0.5));
         const float edge_gain = static_cast<float>(0.5 * kGoldYield * std::min(1.0, edge_px / 0.5));
+        // Small discs: the 1-px coverage ramp misstates the area and point samples of the secant
+        // law miss its mean, so rescale the footprint to pi R^2 and use the cap's mean yield.
+        const bool small = R < 1.5;
+        float scale = 1.0f;
+        if (small) {
+          float sum = 0;
+          for (int r = r0; r <= r1; ++r)
+            for (int cc = c0; cc <= c1; ++cc) {
+              const auto dx = static_cast<float>(cc - pc), dy = static_cast<float>(r - pr);
+              const float d2 = dx * dx + dy * dy;
+              if (d2 < R2o) sum += std::min(Rf - std::sqrt(d2) + 0.5f, 1.0f);
+            }
+          if (sum > 0) scale = static_cast<float>(M_PI * R * R) / sum;
+        }
+        const auto y_small = static_cast<float>(kGoldYield * kCapMean);
         for (int r = r0; r <= r1; ++r) {
           float* row = out.ptr<float>(r);
           const auto dy = static_cast<float>(r - pr);
@@ -345,12 +392,15 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
             const float d2 = dx * dx + dy * dy;
             if (d2 >= R2o) continue;
             const float d = std::sqrt(d2);
-            const float cov = std::min(Rf - d + 0.5f, 1.0f);
-            // Secant law on the spherical cap (n = 0.8 for gold), plus the edge term where the
-            // interaction volume leaves through the rim.
-            float y = static_cast<float>(secant_lut(std::min(d2 * inv_R2, 1.0f)));
-            const float e = std::max(Rf - d, 0.0f) * inv_edge;
-            if (e < 10) y += edge_gain * std::exp(-e);
+            const float cov = std::min((Rf - d + 0.5f) * scale, 1.0f);
+            float y = y_small;
+            if (!small) {
+              // Secant law on the spherical cap (n = 0.8 for gold), plus the edge term where the
+              // interaction volume leaves through the rim.
+              y = static_cast<float>(secant_lut(std::min(d2 * inv_R2, 1.0f)));
+              const float e = std::max(Rf - d, 0.0f) * inv_edge;
+              if (e < 10) y += edge_gain * std::exp(-e);
+            }
             row[cc] = row[cc] * (1 - cov) + cov * y;
           }
         }
@@ -502,7 +552,7 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
       fill_background(tex_, g, {0.006, 16, 0.25, 0.35, 0}, kCarbonYield, layers[0]);
       double f_sub = 0;
       for (int c = 0; c < kClasses; ++c)
-        if (class_radius_um(c) / p < 0.5) f_sub += kClassCover[c];
+        if (class_radius_um(c) / p < kSplatMin) f_sub += kClassCover[c];
       if (f_sub > 0) layers[0] = layers[0] * (1 - f_sub) + f_sub * kGoldYield * kCapMean;
       raster_particles(g, layers[0]);
       break;
@@ -533,7 +583,8 @@ double Specimen::height_um(double x, double y) const {
         for (std::int64_t dj = -1; dj <= 1; ++dj)
           for (std::int64_t di = -1; di <= 1; ++di) {
             Particle pt;
-            if (!particle_in_cell(seed_, tex_, c, i + di, j + dj, pt)) continue;
+            if (!particle_in_cell(seed_, c, i + di, j + dj, presence(tex_, c, i + di, j + dj), pt))
+              continue;
             const double d2 = (x - pt.x) * (x - pt.x) + (y - pt.y) * (y - pt.y);
             if (d2 < pt.r * pt.r) h = std::max(h, std::sqrt(pt.r * pt.r - d2));
           }

@@ -331,3 +331,38 @@ TEST_CASE("truth json carries the fields the CLI prints", "[unit][sim]") {
   CHECK(mn == 0);
   CHECK((mx == Approx(2.5) || mx == Approx(20)));
 }
+
+TEST_CASE("specimens render alias-free: a frame equals a finer frame of the same field, binned",
+          "[unit][sim]") {
+  for (const char* specimen : {"gold_on_carbon", "chessboard", "microparts"}) {
+    for (const double mag : {200.0, 3000.0, 30000.0}) {
+      auto cfg = quiet(specimen);
+      cfg.shot_noise = false;
+      cfg.detector_noise = 0;
+      cfg.bit_depth = 16;
+      sim::World coarse(cfg), fine(cfg);
+      REQUIRE_FALSE(coarse.set_param("magnification", mag));
+      REQUIRE_FALSE(coarse.set_param("width", 256));
+      REQUIRE_FALSE(coarse.set_param("height", 256));
+      REQUIRE_FALSE(fine.set_param("magnification", mag));  // same field, half the pixel size
+      REQUIRE_FALSE(fine.set_param("width", 512));
+      REQUIRE_FALSE(fine.set_param("height", 512));
+      REQUIRE_FALSE(coarse.set_param("contrast", 30));
+      REQUIRE_FALSE(fine.set_param("contrast", 30));
+      const cv::Mat c = simtest::to_float(acquire(coarse));
+      cv::Mat f;
+      cv::resize(simtest::to_float(acquire(fine)), f, c.size(), 0, 0, cv::INTER_AREA);
+      // Point-sampled detail finer than the coarse pixel would decorrelate the two.
+      cv::Mat cc, ff;
+      cv::GaussianBlur(c, cc, cv::Size(0, 0), 1.0);
+      cv::GaussianBlur(f, ff, cv::Size(0, 0), 1.0);
+      cv::Scalar mc, sc, mf, sf;
+      cv::meanStdDev(cc, mc, sc);
+      cv::meanStdDev(ff, mf, sf);
+      const double corr = cv::mean((cc - mc[0]).mul(ff - mf[0]))[0] / (sc[0] * sf[0]);
+      INFO(specimen << " at " << mag << "x: correlation " << corr);
+      CHECK(corr > 0.95);
+      CHECK(mc[0] == Approx(mf[0]).epsilon(0.03));
+    }
+  }
+}
