@@ -27,14 +27,10 @@ struct PlanPair {
   fftwf_plan backward = nullptr;  // c2r
 };
 
-std::mutex& planner_mutex() {
-  static std::mutex m;
-  return m;
-}
 
 PlanPair plans_for(int h, int w, bool measure) {
   static std::map<std::pair<int, int>, PlanPair> cache;
-  std::lock_guard<std::mutex> lock(planner_mutex());
+  std::lock_guard<std::mutex> lock(fftw_planner_mutex());
   auto it = cache.find({h, w});
   if (it != cache.end()) return it->second;
   const int wc = w / 2 + 1;
@@ -85,6 +81,11 @@ cv::Mat taper_window(int h, int w, double fraction) {
 }
 
 }  // namespace
+
+std::mutex& fftw_planner_mutex() {
+  static std::mutex m;
+  return m;
+}
 
 struct PhaseCorrelator::Impl {
   int h = 0, w = 0, wc = 0;

@@ -12,6 +12,7 @@
 ///    pure rotation about c is H = [[cos t, sin t, .], [-sin t, cos t, .], [0, 0, 1]].
 ///  - scale is sqrt(det) of the upper-left 2x2 block of H.
 #include <memory>
+#include <mutex>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -65,8 +66,9 @@ struct PhaseCorrelationOptions {
   /// Sub-pixel grid of the upsampled DFT (Guizar-Sicairos et al. 2008): 1/upsample_factor px.
   int upsample_factor = 100;
   /// Refuse when the correlation peak is less than this many standard deviations above the
-  /// mean of the correlation surface. Calibrated in tests: pure noise stays below ~6 on a
-  /// 512x512 frame, 10 dB frames of a gold-on-carbon sample give > 20.
+  /// mean of the correlation surface. Measured on 512x512 frames against a real reference: pure
+  /// noise (white or blurred, 40 frames) peaks at 5.4 at most, as the maximum of ~2.6e5 Gaussian
+  /// samples should; 10 dB gold-on-carbon frames give about 100, Artimagen's 15-18 dB frames 90.
   double min_peak_significance = 8.0;
   /// Refuse shifts larger than this fraction of the image size (wrap-around ambiguity).
   double max_shift_fraction = 0.45;
@@ -74,6 +76,10 @@ struct PhaseCorrelationOptions {
   /// false = FFTW_ESTIMATE. The first plan made for a size is the one every engine reuses.
   bool measure_plans = true;
 };
+
+/// The process-wide mutex that guards FFTW's (non-thread-safe) planner. Any code that creates
+/// or destroys FFTW plans must hold it.
+std::mutex& fftw_planner_mutex();
 
 /// Phase correlation engine with sub-pixel refinement. Holds per-size buffers; the FFTW plans
 /// are created once per size (under a process-wide mutex, FFTW's planner is not thread-safe)
