@@ -1,0 +1,11 @@
+# The Python client: tested against a daemon pair it starts (python3-protobuf from Debian).
+find_program(SEMSERVO_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(NOT SEMSERVO_PYTHON3)
+  find_program(SEMSERVO_PYTHON3 python3)
+endif()
+add_test(NAME python_client
+  COMMAND ${SEMSERVO_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/test_semservo_client.py
+    --image-server $<TARGET_FILE:semservo-image-server>
+    --control-server $<TARGET_FILE:semservo-control-server>
+    --python-path ${PROJECT_BINARY_DIR}/python)
+set_tests_properties(python_client PROPERTIES TIMEOUT 120 LABELS "integration;python")

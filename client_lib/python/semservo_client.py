@@ -1,0 +1,299 @@
+"""Python client for the semservo control server, built on the same protobuf definitions.
+
+Wire format: [u32 little-endian length][semservo.v1.Envelope]. The session starts with a Hello
+exchange; when the server's Hello carries an auth challenge, the client proves it holds a
+pre-shared key with HMAC-SHA256(secret, server_nonce || client_nonce || key_id).
+
+The generated modules (semservo/v1/*_pb2.py) come from the build (BUILD/python); point
+SEMSERVO_PYTHON_PATH or sys.path at that folder.
+
+    from semservo_client import Client
+    with Client("127.0.0.1:7002", key_file="ops.key") as c:
+        print(c.status().frames_received)
+        result = c.run("quality-monitor", frames=10, on_progress=print)
+"""
+
+import hashlib
+import hmac
+import os
+import queue
+import socket
+import stat
+import struct
+import sys
+import threading
+import time
+
+if os.environ.get("SEMSERVO_PYTHON_PATH"):
+    sys.path.insert(0, os.environ["SEMSERVO_PYTHON_PATH"])
+
+from semservo.v1 import envelope_pb2, params_pb2, status_pb2, task_pb2, device_pb2  # noqa: E402
+
+__all__ = ["Client", "SemservoError", "load_key"]
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 64 << 20
+
+
+class SemservoError(Exception):
+    """A refusal or failure with the server's code name (e.g. PERMISSION_DENIED) and reason."""
+
+    def __init__(self, code, reason):
+        super().__init__(f"{code}: {reason}")
+        self.code = code
+        self.reason = reason
+
+
+def load_key(path, key_id=None):
+    """Reads (key_id, secret bytes) from a semservo key file, refusing one others can read."""
+    mode = os.stat(path).st_mode
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise SemservoError("PERMISSION_DENIED",
+                            f"key file {path} is accessible by group or others (mode {stat.S_IMODE(mode):04o});"
+                            f" run `chmod 600 {path}`")
+    import tomllib
+    with open(path, "rb") as f:
+        doc = tomllib.load(f)
+    for k in doc.get("key", []):
+        if key_id is None or k.get("id") == key_id:
+            return k["id"], bytes.fromhex(k["secret"])
+    raise SemservoError("NOT_FOUND", f"key file {path}: no key with id '{key_id}'")
+
+
+def _value(v):
+    out = params_pb2.Value()
+    if isinstance(v, bool):
+        out.flag = v
+    elif isinstance(v, int):
+        out.integer = v
+    elif isinstance(v, float):
+        out.number = v
+    else:
+        out.text = str(v)
+    return out
+
+
+def _raise_if_status(env):
+    if env.WhichOneof("body") == "status" and env.status.code != status_pb2.OK:
+        raise SemservoError(status_pb2.Code.Name(env.status.code), env.status.reason)
+    return env
+
+
+class Client:
+    """A connection to the control server. Thread safety: calls may come from several threads."""
+
+    def __init__(self, address="127.0.0.1:7002", key_file=None, key_id=None, timeout=5.0):
+        host, port = address.rsplit(":", 1)
+        self.timeout = timeout
+        self._sock = socket.create_connection((host, int(port)), timeout=timeout)
+        self._sock.settimeout(None)
+        self._send_lock = threading.Lock()
+        self._next_id = 1
+        self._pending = {}
+        self._pending_lock = threading.Lock()
+        self._runs = {}
+        self._runs_cv = threading.Condition()
+        self._closed = threading.Event()
+        self.close_reason = None
+        self._reader = threading.Thread(target=self._read_loop, daemon=True)
+        self._reader.start()
+        hello = envelope_pb2.Envelope()
+        hello.hello.protocol_version = PROTOCOL_VERSION
+        hello.hello.min_protocol_version = PROTOCOL_VERSION
+        hello.hello.software = "semservo-python 0.1.0"
+        hello.hello.peer_kind = "client"
+        reply = _raise_if_status(self._request(hello))
+        self.server_hello = reply.hello
+        self.role = envelope_pb2.ROLE_UNSPECIFIED
+        if reply.hello.auth_challenge:
+            if key_file is None:
+                key_file = os.environ.get("SEMSERVO_KEY_FILE")
+            if key_file is None:
+                self.close()
+                raise SemservoError("UNAUTHENTICATED", "the server requires authentication and no key was given")
+            kid, secret = load_key(key_file, key_id)
+            nonce = os.urandom(32)
+            auth = envelope_pb2.Envelope()
+            auth.auth_request.key_id = kid
+            auth.auth_request.client_nonce = nonce
+            auth.auth_request.hmac = hmac.new(secret, reply.hello.auth_challenge + nonce + kid.encode(),
+                                              hashlib.sha256).digest()
+            ar = _raise_if_status(self._request(auth))
+            if ar.auth_reply.status.code != status_pb2.OK:
+                self.close()
+                raise SemservoError(status_pb2.Code.Name(ar.auth_reply.status.code), ar.auth_reply.status.reason)
+            self.role = ar.auth_reply.role
+        self._beat = threading.Thread(target=self._heartbeat_loop, daemon=True)
+        self._beat.start()
+
+    # -- plumbing ---------------------------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        if not self._closed.is_set():
+            self._closed.set()
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._sock.close()
+
+    def _send(self, env):
+        data = env.SerializeToString()
+        with self._send_lock:
+            self._sock.sendall(struct.pack("<I", len(data)) + data)
+
+    def _request(self, env, timeout=None):
+        q = queue.Queue(maxsize=1)
+        with self._pending_lock:
+            rid = self._next_id
+            self._next_id += 1
+            self._pending[rid] = q
+        env.request_id = rid
+        self._send(env)
+        try:
+            return q.get(timeout=timeout or self.timeout)
+        except queue.Empty:
+            raise SemservoError("DEADLINE_EXCEEDED", f"no reply within {timeout or self.timeout} s") from None
+        finally:
+            with self._pending_lock:
+                self._pending.pop(rid, None)
+
+    def _recv_exact(self, n):
+        buf = b""
+        while len(buf) < n:
+            chunk = self._sock.recv(n - len(buf))
+            if not chunk:
+                raise ConnectionError("connection closed by the server")
+            buf += chunk
+        return buf
+
+    def _read_loop(self):
+        try:
+            while not self._closed.is_set():
+                (n,) = struct.unpack("<I", self._recv_exact(4))
+                if n > MAX_MESSAGE_BYTES:
+                    raise ConnectionError(f"message of {n} bytes exceeds the limit")
+                env = envelope_pb2.Envelope()
+                env.ParseFromString(self._recv_exact(n))
+                body = env.WhichOneof("body")
+                if env.request_id:
+                    with self._pending_lock:
+                        q = self._pending.get(env.request_id)
+                    if q is not None:
+                        q.put(env)
+                        continue
+                if body in ("task_progress", "task_result"):
+                    msg = getattr(env, body)
+                    with self._runs_cv:
+                        self._runs.setdefault(msg.run_id, []).append(env)
+                        self._runs_cv.notify_all()
+        except (OSError, ConnectionError) as e:
+            self.close_reason = str(e)
+        finally:
+            self._closed.set()
+            with self._runs_cv:
+                self._runs_cv.notify_all()
+
+    def _heartbeat_loop(self):
+        while not self._closed.wait(1.0):
+            hb = envelope_pb2.Envelope()
+            hb.heartbeat.sent_ns = time.time_ns()
+            try:
+                self._send(hb)
+            except OSError:
+                return
+
+    def _call(self, env, want, timeout=None):
+        reply = _raise_if_status(self._request(env, timeout))
+        if reply.WhichOneof("body") != want:
+            raise SemservoError("PROTOCOL_ERROR", f"expected {want}, got {reply.WhichOneof('body')}")
+        return getattr(reply, want)
+
+    # -- the API ----------------------------------------------------------------------------
+    def status(self):
+        env = envelope_pb2.Envelope()
+        env.status_request.SetInParent()
+        return self._call(env, "server_status")
+
+    def grab(self, wait_new=False, timeout_ms=10000):
+        """The latest frame as (FrameHeader, payload bytes)."""
+        env = envelope_pb2.Envelope()
+        env.grab.wait_new = wait_new
+        env.grab.timeout_ms = timeout_ms
+        f = self._call(env, "frame", timeout=timeout_ms / 1000 + 2)
+        return f.header, f.payload
+
+    def get_param(self, name):
+        env = envelope_pb2.Envelope()
+        env.get_param.name = name
+        return list(self._call(env, "get_param_reply").params)
+
+    def set_param(self, name, value):
+        env = envelope_pb2.Envelope()
+        env.set_param.name = name
+        env.set_param.value.CopyFrom(_value(float(value)))
+        return self._call(env, "set_param_reply")
+
+    def start(self, task, **params):
+        env = envelope_pb2.Envelope()
+        env.task_request.task = task
+        for k, v in params.items():
+            env.task_request.params[k].CopyFrom(_value(v))
+        return self._call(env, "task_started")
+
+    def wait(self, run_id, timeout=None, on_progress=None):
+        """Blocks until the run ends; returns its TaskResult (calls on_progress per event)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._runs_cv:
+                events = self._runs.pop(run_id, [])
+                if not events:
+                    if self._closed.is_set():
+                        raise SemservoError("UNAVAILABLE", self.close_reason or "connection closed")
+                    left = None if deadline is None else deadline - time.monotonic()
+                    if left is not None and left <= 0:
+                        raise SemservoError("DEADLINE_EXCEEDED", f"run {run_id} did not finish within {timeout} s")
+                    self._runs_cv.wait(timeout=0.5 if left is None else min(left, 0.5))
+                    continue
+            for i, e in enumerate(events):
+                if e.WhichOneof("body") == "task_result":
+                    rest = events[i + 1:]
+                    if rest:
+                        with self._runs_cv:
+                            self._runs.setdefault(run_id, [])[:0] = rest
+                    return e.task_result
+                if on_progress:
+                    on_progress(e.task_progress)
+
+    def run(self, task, timeout=None, on_progress=None, **params):
+        """Starts a task and waits for its result."""
+        started = self.start(task, **params)
+        return self.wait(started.run_id, timeout=timeout, on_progress=on_progress)
+
+    def cancel(self, run_id=""):
+        env = envelope_pb2.Envelope()
+        env.cancel_task.run_id = run_id
+        _raise_if_status(self._request(env))
+
+    def task_status(self, run_id=""):
+        env = envelope_pb2.Envelope()
+        env.task_status_request.run_id = run_id
+        return list(self._call(env, "task_status_reply").runs)
+
+    def device(self, device, action, values=(), unit="", relative=False):
+        env = envelope_pb2.Envelope()
+        env.device_command.device = device
+        env.device_command.action = action
+        env.device_command.values.extend(values)
+        env.device_command.unit = unit
+        env.device_command.relative = relative
+        return self._call(env, "device_reply", timeout=30)
+
+
+def state_name(state):
+    return task_pb2.TaskState.Name(state).replace("TASK_STATE_", "").lower()
