@@ -93,7 +93,8 @@ core::Result<Config> load_config(const std::string& path) {
   c.source = path;
   Reader r{path, fs::absolute(path).parent_path(), {}};
   static const std::set<std::string> kSections = {"image_server", "control_server", "auth",  "client",
-                                                  "runs",         "dashboard",      "devices", "tasks"};
+                                                  "runs",         "dashboard",      "devices", "tasks",
+                                                  "sim",          "scan"};
   for (const auto& [k, v] : doc) {
     std::string key(k.str());
     if (!kSections.count(key)) r.fail(fmt::format("unknown section [{}]", key));
