@@ -224,6 +224,7 @@ FourierStep FourierServo::step(const MeasuredMotion& m, double t_s) const {
   if (d.norm() > options_.max_step_um) d *= options_.max_step_um / d.norm();
   out.d_um = d;
   out.v_um_per_s = d / t_s;
+  out.d_theta_deg = -options_.lambda_omega * m.theta_deg;  // eq. 5.42, rotational part
   return out;
 }
 

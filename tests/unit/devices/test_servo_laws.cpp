@@ -148,6 +148,14 @@ TEST_CASE("Fourier VS with phase correlation converges within 0.1 px", "[unit][s
                       << monitor.reason());
   CHECK(monitor.state() == ServoState::converged);
   CHECK(err < 0.1);
+  // Rotation (log-polar measurement) decays with lambda_omega for stages that can rotate.
+  double theta = 4.0;
+  for (int k = 0; k < 10; ++k) theta += law.step({0, 0, theta}).d_theta_deg;
+  CHECK(std::abs(theta) < 0.01);
+  // Pure translation along stage x: the command undoes the image motion through cVp.
+  const auto s = FourierServo(calib).step({calib.image_px({2.0, 0.0}).x(), calib.image_px({2.0, 0.0}).y(), 0});
+  CHECK(s.d_um.x() == Approx(-2.0 * s.lambda).margin(1e-9));
+  CHECK(s.d_um.y() == Approx(0.0).margin(1e-9));
 }
 
 TEST_CASE("velocity -> displacement -> voltage through the hysteresis inverse", "[unit][servo]") {

@@ -153,6 +153,7 @@ struct AdaptiveGain {
 struct FourierOptions {
   AdaptiveGain gain;
   double max_step_um = 1e9;  ///< optional bound on one iteration's displacement
+  double lambda_omega = 0.5;  ///< rotational gain (eq. 5.42), for stages that can rotate
 };
 
 /// The motion the registration measured: content shift of the current image relative to the
@@ -167,6 +168,9 @@ struct FourierStep {
   Eigen::Vector2d v_um_per_s = Eigen::Vector2d::Zero();
   double error_px = 0;   ///< |tau|
   double lambda = 0;
+  /// Rotation to command about the optical axis (deg): -lambda_omega theta, since for a fixed
+  /// axis u = z, L_omega u theta = u theta (eq. 5.41). Ignored by translation-only stages.
+  double d_theta_deg = 0;
 };
 
 /// Fourier-based visual servoing (eq. 5.38-5.43): features s = (tau_x, tau_y) from phase
