@@ -6,3 +6,4 @@ semservo_add_executable(drift_experiments SOURCES drift_experiments.cpp DEPS sem
 target_compile_definitions(drift_experiments PRIVATE SEMSERVO_SOURCE_DIR_DEFAULT="${PROJECT_SOURCE_DIR}")
 semservo_add_executable(servo_experiments SOURCES servo_experiments.cpp
   DEPS semservo::control semservo::vision semservo::sim_plants opencv_imgcodecs CLI11::CLI11)
+semservo_add_executable(focus_experiments SOURCES focus_experiments.cpp DEPS semservo::control semservo::vision semservo::sim opencv_imgcodecs)

@@ -318,14 +318,29 @@ void BracketFitAutofocus::on_observe(const FocusSample&) {
     plan_triple();
     return;
   }
-  if (sm > s0 || sp > s0) {  // the peak lies outside the triple: step towards the larger side
-    triple_c_ = clamp_step(triple_c_ + (sp > sm ? triple_d_ : -triple_d_));
+  if (sm > s0 || sp > s0) {
+    // The peak lies outside the triple: go to the vertex of the Gaussian through the three
+    // (log-parabola), at least d and at most 2 d towards the larger side.
+    const double la = std::log(std::max(sm, 1e-12)), lb = std::log(std::max(s0, 1e-12)),
+                 lc = std::log(std::max(sp, 1e-12));
+    const double den = la - 2 * lb + lc;
+    const double sign = sp > sm ? 1.0 : -1.0;
+    double jump = triple_d_;
+    if (den < 0) jump = std::clamp(std::abs(0.5 * (la - lc) / den) * triple_d_, 1.0 * triple_d_, 2.0 * triple_d_);
+    triple_c_ = clamp_step(triple_c_ + sign * jump);
     plan_triple();
     return;
   }
   const double denom = sm - 2 * s0 + sp;
   double off = denom < 0 ? std::clamp(0.5 * (sm - sp) / denom, -0.5, 0.5) : 0.0;
-  if (denom < 0 && opt_.vertex_in_inverse_wd && common_.wd_mm_of_step) {
+  const double drop = s0 > 0 ? (s0 - 0.5 * (sm + sp)) / s0 : 1.0;
+  if (drop > opt_.max_triple_drop) {
+    // A wide triple on a narrow peak: the Gaussian (log-parabola) vertex is the better guess.
+    const double la = std::log(std::max(sm, 1e-12)), lb = std::log(std::max(s0, 1e-12)),
+                 lc = std::log(std::max(sp, 1e-12));
+    const double den = la - 2 * lb + lc;
+    if (den < 0) off = std::clamp(0.5 * (la - lc) / den, -0.5, 0.5);
+  } else if (denom < 0 && opt_.vertex_in_inverse_wd && common_.wd_mm_of_step) {
     // The defocus blur is A Z_s |1/Z_s - 1/Z_f|: symmetric in 1/WD, not in steps. Take the
     // parabola's vertex in x = 1/WD and map it back through the local slope.
     const double x0 = 1 / common_.wd_mm_of_step(triple_c_ - triple_d_), x1 = 1 / common_.wd_mm_of_step(triple_c_),
@@ -347,14 +362,13 @@ void BracketFitAutofocus::on_observe(const FocusSample&) {
   ++triples_;
   // Accept a vertex close to the centre of a tight triple (a peaked curve pulls an off-centre
   // vertex towards the centre, so a far vertex is only a direction).
-  // The sides must also sit high on the peak (drop <= 25 %), where a parabola describes it.
-  const double drop = s0 > 0 ? (s0 - 0.5 * (sm + sp)) / s0 : 1.0;
-  if ((std::abs(off) <= 0.25 && sigma < opt_.tolerance_sigma * 2 && drop <= 0.25) || triple_d_ <= 2) {
+  // The sides must also sit high on the peak, where a parabola describes it.
+  if ((std::abs(off) <= 0.25 && sigma < opt_.tolerance_sigma * 2 && drop <= opt_.max_triple_drop) || triple_d_ <= 2) {
     finish_at(f0, sigma, "symmetric triple around the peak");
     return;
   }
   triple_c_ = clamp_step(f0);
-  triple_d_ = std::max(2, static_cast<int>(std::lround(0.4 * triple_d_)));
+  triple_d_ = std::max(2, static_cast<int>(std::lround(0.35 * triple_d_)));
   plan_triple();
 }
 

@@ -91,6 +91,36 @@ cv::Mat watershed_labels(const cv::Mat& image, double foreground_fraction) {
   return markers;
 }
 
+cv::Rect inscribed_box(const cv::Mat& mask) {
+  if (mask.empty() || mask.type() != CV_8UC1)
+    throw std::invalid_argument("inscribed_box: mask must be a non-empty CV_8UC1 image");
+  cv::Mat padded;
+  cv::copyMakeBorder(mask, padded, 1, 1, 1, 1, cv::BORDER_CONSTANT, 0);
+  cv::Mat dist;
+  cv::distanceTransform(padded, dist, cv::DIST_L2, 5);
+  double max_d = 0;
+  cv::Point at;
+  cv::minMaxLoc(dist, nullptr, &max_d, nullptr, &at);
+  if (max_d < 1) return {};
+  at -= cv::Point(1, 1);
+  const int half = std::max(0, static_cast<int>(max_d / std::sqrt(2.0)) - 1);
+  cv::Rect r(at.x - half, at.y - half, 2 * half + 1, 2 * half + 1);
+  r &= cv::Rect(0, 0, mask.cols, mask.rows);
+  auto strip_inside = [&](const cv::Rect& q) {  // the one-pixel strip to be added
+    return q.x >= 0 && q.y >= 0 && q.x + q.width <= mask.cols && q.y + q.height <= mask.rows &&
+           cv::countNonZero(mask(q)) == q.area();
+  };
+  // Grow one pixel at a time in any direction that stays inside the mask.
+  for (bool grew = true; grew;) {
+    grew = false;
+    if (strip_inside({r.x, r.y - 1, r.width, 1})) r = {r.x, r.y - 1, r.width, r.height + 1}, grew = true;
+    if (strip_inside({r.x, r.y + r.height, r.width, 1})) r.height += 1, grew = true;
+    if (strip_inside({r.x - 1, r.y, 1, r.height})) r = {r.x - 1, r.y, r.width + 1, r.height}, grew = true;
+    if (strip_inside({r.x + r.width, r.y, 1, r.height})) r.width += 1, grew = true;
+  }
+  return r;
+}
+
 double beam_semi_angle_rad(double aperture_um, double wd_mm) {
   if (!(aperture_um > 0) || !(wd_mm > 0))
     throw std::invalid_argument("beam_semi_angle_rad: aperture and WD must be positive");

@@ -8,3 +8,13 @@ semservo_add_test(test_focus
     semservo::vision
     opencv_imgcodecs
 )
+# Against the simulator's ground truth; the rig is the one the focus experiments use.
+semservo_add_test(test_focus_sim
+  SOURCES
+    test_autofocus_sim.cpp
+  DEPS
+    semservo::control
+    semservo::vision
+    semservo::sim
+)
+target_include_directories(test_focus_sim PRIVATE ${PROJECT_SOURCE_DIR}/tools/experiments)

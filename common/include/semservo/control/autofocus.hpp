@@ -184,9 +184,9 @@ class SearchAutofocus final : public AutofocusLaw {
 ///  3. triples, in normal mode: if a side beats the centre the triple steps that way; otherwise
 ///     the parabola vertex (in 1/WD, where the defocus blur A Z_s |1/Z_s - 1/Z_f| is symmetric,
 ///     when the focus curve is known) is the estimate. It is accepted when it lies within a
-///     quarter of d from the centre, the sides sit high on the peak (drop <= 25 %) and its
+///     quarter of d from the centre, the sides sit high on the peak (`max_triple_drop`) and its
 ///     noise sigma (from `sharpness_rel_noise`) is below 2 x `tolerance_sigma`; otherwise the
-///     next triple is centred on it with d x 0.4.
+///     next triple is centred on it with d x 0.35.
 /// A Lorentzian-plus-floor model of the coarse frames, S = b + a / (1 + ((F - F0)/w)^2) (the
 /// variance of a texture under a Gaussian blur growing linearly with defocus), is kept for
 /// reporting. Frame budget: `max_frames` (15; +coarse_points once the grid was refined);
@@ -204,6 +204,8 @@ struct BracketFitOptions {
   /// Locate the vertex of each triple in 1/WD (where the blur is symmetric) when the focus
   /// curve is known.
   bool vertex_in_inverse_wd = true;
+  /// Accept a triple only when its sides are at most this far below its centre (relative).
+  double max_triple_drop = 0.15;
 };
 
 class BracketFitAutofocus final : public AutofocusLaw {

@@ -30,6 +30,10 @@ cv::Mat watershed_labels(const cv::Mat& image, double foreground_fraction = 0.4)
 std::vector<RegionOfInterest> rois_from_labels(const cv::Mat& labels, const cv::Mat& image,
                                                int min_area_px = 200);
 
+/// A large axis-aligned rectangle inside a mask (grown from the point farthest from the mask's
+/// border), so that a sharpness ROI sees one object only. Empty when the mask is empty.
+cv::Rect inscribed_box(const cv::Mat& mask);
+
 /// Beam semi-angle alpha = A / (2 Z) (eq. 4.1), in rad.
 double beam_semi_angle_rad(double aperture_um, double wd_mm);
 

@@ -1,0 +1,385 @@
+// Focus experiments on the simulated SEM (thesis chapter 4): figure 4.6 (sharpness vs focus
+// step at 300x and 1000x), tables 4.3-4.6 (thesis law vs search vs bracket fit: time, frames,
+// step error at 300/500/800/1000x under four conditions), table 4.7 (time vs alpha), figures
+// 4.19-4.21 (inter-object depth of gripper and part) and 4.26-4.31 (shape from focus), with
+// the simulator's truth beside each. Writes docs/results/focus.md and PNGs.
+// Usage: focus_experiments --out DIR [--quick]
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "focus_rig.hpp"
+#include "quality_plot.hpp"
+#include "semservo/control/autofocus.hpp"
+#include "semservo/vision/depth_from_focus.hpp"
+#include "semservo/vision/focus_stack.hpp"
+
+using namespace semservo;
+namespace fs = std::filesystem;
+
+namespace {
+
+control::AutofocusCommonOptions common_for(const sim::World& w) {
+  control::AutofocusCommonOptions c;
+  const core::FocusCurve* curve = &w.focus_curve();
+  c.wd_mm_of_step = [curve](double f) { return curve->wd_mm(f); };
+  c.snr_floor_db = -12;
+  return c;
+}
+
+void set(sim::World& w, const char* name, double v) {
+  if (auto st = w.set_param(name, v)) throw std::runtime_error(std::string("set ") + name + ": " + st.message());
+}
+
+std::string fmt(const char* f, double v) {
+  char b[64];
+  std::snprintf(b, sizeof b, f, v);
+  return b;
+}
+
+struct Condition {
+  std::string name, specimen;
+  double dwell_ns, brightness;
+};
+
+// ---------------------------------------------------------------------------------------------
+void figure_4_6(const std::string& out, std::ostream& md, bool quick) {
+  md << "## Figure 4.6: sharpness (normalised variance) vs focus step\n\n"
+     << "Chessboard specimen at WD 10 mm, 512 x 512, 360 ns; every " << (quick ? 10 : 5)
+     << " steps over the monotonic part of the focus curve. The vertical position of the peak "
+        "is the simulator's best focus step (truth, field centre).\n\n";
+  std::vector<experiments::Series> series;
+  md << "| magnification | truth best step | sharpest sampled step | peak NV | NV 150 steps below |\n|---|---|---|---|---|\n";
+  int k = 0;
+  for (double mag : {300.0, 1000.0}) {
+    auto w = experiments::make_world("chessboard", mag, 1);
+    experiments::FocusRig rig(w);
+    experiments::Series s;
+    s.label = fmt("%.0fx", mag);
+    s.colour = experiments::palette()[k++];
+    s.markers = false;
+    for (int f = 573; f <= 1218; f += quick ? 10 : 5) {
+      s.x.push_back(f);
+      s.y.push_back(rig.probe(f, control::ScanMode::normal).sharpness);
+    }
+    const auto it = std::max_element(s.y.begin(), s.y.end());
+    const double truth = w->truth().best_focus_step;
+    const auto below = std::min_element(s.x.begin(), s.x.end(), [&](double a, double b) {
+      return std::abs(a - (truth - 150)) < std::abs(b - (truth - 150));
+    });
+    md << "| " << mag << "x | " << fmt("%.2f", truth) << " | " << s.x[it - s.y.begin()] << " | "
+       << fmt("%.2f", *it) << " | " << fmt("%.2f", s.y[below - s.x.begin()]) << " |\n";
+    series.push_back(s);
+  }
+  experiments::PlotSpec spec;
+  spec.title = "Figure 4.6: normalised variance vs focus step (simulator)";
+  spec.x_label = "focus step";
+  spec.y_label = "normalised variance";
+  experiments::line_plot(out + "/focus_fig4_6.png", spec, series);
+  md << "\n![figure 4.6](focus_fig4_6.png)\n\n";
+}
+
+// ---------------------------------------------------------------------------------------------
+struct MethodRun {
+  experiments::FocusRig::Run run;
+  double truth = 0;
+};
+
+MethodRun run_method(control::AutofocusMethod m, const Condition& c, double mag, std::uint64_t seed,
+                     double alpha = 300, std::vector<control::VisualServoAutofocus::Trace>* trace = nullptr) {
+  auto w = experiments::make_world(c.specimen, mag, seed, c.dwell_ns);
+  set(*w, "brightness", c.brightness);
+  experiments::FocusRig rig(w);
+  MethodRun out;
+  if (m == control::AutofocusMethod::visual_servo) {
+    control::VisualServoOptions o;
+    o.alpha = alpha;
+    control::VisualServoAutofocus law(common_for(*w), o);
+    out.run = rig.run(law);
+    if (trace) *trace = law.trace();
+  } else {
+    auto law = control::make_autofocus_law(m, common_for(*w));
+    out.run = rig.run(*law);
+  }
+  out.truth = w->truth().best_focus_step;
+  return out;
+}
+
+void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
+  const std::vector<Condition> conditions = {
+      {"Table 4.3: optimal conditions (chessboard, 360 ns, brightness 50 %)", "chessboard", 360, 50},
+      {"Table 4.4: increased brightness (70 %)", "chessboard", 360, 70},
+      {"Table 4.5: fast scan (180 ns dwell, more noise)", "chessboard", 180, 50},
+      {"Table 4.6: charging silicon dioxide sample", "sio2_charging", 360, 50},
+  };
+  const std::vector<double> mags = quick ? std::vector<double>{300, 1000} : std::vector<double>{300, 500, 800, 1000};
+  md << "## Tables 4.3-4.6: thesis law vs search baseline vs bracket fit\n\n"
+     << "Time is simulated SEM time (scan time of every frame, eq. 2.2, plus nothing else: the "
+        "image transfer of the thesis is not modelled); frames are frames scanned. Step error is "
+        "against the simulator's true best focus step (the thesis could only compare with its "
+        "search result). Thesis law: alpha = 300, start at step 573 (the far end of the focus "
+        "curve, as the thesis' F = 10 is), stop limit -0.001. Search: passes at 50, 20, 1 steps on "
+        "four sub-regions. Bracket fit: 6 coarse search-mode frames (256 x 256 centre, half dwell) "
+        "then normal-mode triples.\n\n";
+  int total = 0, within1 = 0;
+  std::vector<int> fit_frames;
+  for (const auto& c : conditions) {
+    md << "### " << c.name << "\n\n"
+       << "| mag | truth step | thesis law: step / err / frames / time s | search: step / err / frames / time s | "
+          "bracket fit: step / err / frames / time s / confidence |\n|---|---|---|---|---|\n";
+    for (double mag : mags) {
+      const std::uint64_t seed = static_cast<std::uint64_t>(mag) + 7;
+      md << "| " << mag << "x ";
+      bool first = true;
+      for (auto m : {control::AutofocusMethod::visual_servo, control::AutofocusMethod::search,
+                     control::AutofocusMethod::bracket_fit}) {
+        const auto r = run_method(m, c, mag, seed);
+        if (first) md << "| " << fmt("%.2f", r.truth) << " ";
+        first = false;
+        const auto& res = r.run.result;
+        if (res.status != control::AutofocusStatus::converged) {
+          md << "| refused: " << res.reason << " ";
+          continue;
+        }
+        md << "| " << res.focus_step << " / " << fmt("%+.2f", res.focus_step - r.truth) << " / " << res.frames
+           << " / " << fmt("%.1f", r.run.sim_s);
+        if (m == control::AutofocusMethod::bracket_fit) {
+          md << " / " << fmt("%.2f", res.confidence);
+          ++total;
+          within1 += std::abs(res.focus_step - r.truth) <= 1.0;
+          fit_frames.push_back(res.frames);
+        }
+        md << " ";
+      }
+      md << "|\n";
+      std::fflush(stdout);
+    }
+    md << "\n";
+  }
+  std::sort(fit_frames.begin(), fit_frames.end());
+  md << "Bracket fit over all conditions: " << within1 << " of " << total
+     << " runs within 1 step of the truth; median " << (fit_frames.empty() ? 0 : fit_frames[fit_frames.size() / 2])
+     << " frames (max " << (fit_frames.empty() ? 0 : fit_frames.back()) << ").\n\n";
+  (void)out;
+}
+
+void table_4_7(const std::string& out, std::ostream& md, bool quick) {
+  md << "## Table 4.7: thesis law, time (simulated s) and frames vs alpha\n\n"
+     << "| mag | alpha = 100 | alpha = 200 | alpha = 300 | alpha = 400 |\n|---|---|---|---|---|\n";
+  const Condition c{"optimal", "chessboard", 360, 50};
+  std::vector<control::VisualServoAutofocus::Trace> trace_300;
+  double truth_300 = 0;
+  for (double mag : {300.0, 1000.0}) {
+    md << "| " << mag << "x ";
+    for (double alpha : {100.0, 200.0, 300.0, 400.0}) {
+      std::vector<control::VisualServoAutofocus::Trace> tr;
+      const auto r = run_method(control::AutofocusMethod::visual_servo, c, mag, 21, alpha, &tr);
+      md << "| " << fmt("%.1f s", r.run.sim_s) << ", " << r.run.result.frames << " frames, err "
+         << fmt("%+.1f", r.run.result.focus_step - r.truth) << " ";
+      if (mag == 300 && alpha == 300) trace_300 = tr, truth_300 = r.truth;
+    }
+    md << "|\n";
+  }
+  md << "\n";
+  // Figures 4.10-4.11: sharpness, gain and T2 per iteration of the alpha = 300 run at 300x.
+  experiments::Series s, g, t2;
+  for (std::size_t i = 0; i < trace_300.size(); ++i) {
+    s.x.push_back(static_cast<double>(i));
+    s.y.push_back(trace_300[i].sharpness);
+    g.x.push_back(static_cast<double>(i));
+    g.y.push_back(trace_300[i].lambda / 10.0);
+    t2.x.push_back(static_cast<double>(i));
+    t2.y.push_back(trace_300[i].t2);
+  }
+  s.label = "sharpness (NV)";
+  g.label = "gain lambda / 10";
+  g.colour = experiments::palette()[1];
+  t2.label = "secondary task T2";
+  t2.colour = experiments::palette()[2];
+  experiments::PlotSpec spec;
+  spec.title = "Figures 4.10-4.11 (300x, alpha 300): per iteration, truth best step " + fmt("%.1f", truth_300);
+  spec.x_label = "iteration";
+  spec.y_label = "value";
+  experiments::line_plot(out + "/focus_fig4_10_servo_trace.png", spec, {s, g, t2});
+  md << "![thesis law trace](focus_fig4_10_servo_trace.png)\n\n";
+  (void)quick;
+}
+
+// ---------------------------------------------------------------------------------------------
+void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
+  md << "## Figures 4.19-4.21: inter-object depth of gripper and part\n\n";
+  auto w = experiments::make_world("gripper_over_parts", 300, 5);
+  experiments::FocusRig rig(w);
+  const core::FocusCurve& fc = w->focus_curve();
+  // Figure 4.19: the whole-range curve has two maxima.
+  experiments::Series s;
+  s.label = "normalised variance, whole field";
+  s.markers = false;
+  for (int f = 573; f <= 1218; f += quick ? 8 : 4) {
+    s.x.push_back(f);
+    s.y.push_back(rig.probe(f, control::ScanMode::normal).sharpness);
+  }
+  experiments::PlotSpec spec;
+  spec.title = "Figure 4.19: gripper over parts, 300x";
+  spec.x_label = "focus step";
+  spec.y_label = "normalised variance";
+  experiments::line_plot(out + "/focus_fig4_19_two_peaks.png", spec, {s});
+  md << "![figure 4.19](focus_fig4_19_two_peaks.png)\n\n";
+  rig.probe(static_cast<int>(std::lround(fc.step_for_wd(7.0))), control::ScanMode::normal);
+  const cv::Mat view = rig.last_image().clone();
+  const auto objects = vision::rois_from_threshold(view, -1, false, 2000);
+  const auto background = vision::rois_from_threshold(view, -1, true, 2000);
+  if (objects.empty() || background.empty()) {
+    md << "Segmentation found no regions.\n\n";
+    return;
+  }
+  const cv::Rect grip = vision::inscribed_box(objects.front().mask);
+  const cv::Rect part = vision::inscribed_box(background.front().mask);
+  cv::Mat shown;
+  cv::cvtColor(view, shown, cv::COLOR_GRAY2BGR);
+  cv::rectangle(shown, grip, {0, 0, 255}, 2);
+  cv::rectangle(shown, part, {0, 200, 0}, 2);
+  cv::imwrite(out + "/focus_fig4_20_rois.png", shown);
+  md << "ROIs from Otsu thresholding (red: gripper, green: part plane), each the largest box "
+        "inside its region:\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n"
+     << "| region | method | focus step | truth step | WD mm | truth WD mm | frames |\n|---|---|---|---|---|---|---|\n";
+  const double dof_um = w->truth().depth_of_focus_um;
+  double wd_est[2][2] = {}, wd_truth[2] = {};
+  int r = 0;
+  for (const cv::Rect& roi : {grip, part}) {
+    const double truth_step = w->best_focus_step_for_region(roi);
+    wd_truth[r] = fc.wd_mm(truth_step);
+    int m = 0;
+    for (auto method : {control::AutofocusMethod::visual_servo, control::AutofocusMethod::bracket_fit}) {
+      experiments::FocusRigOptions o;
+      o.roi = roi;
+      o.search_area_px = 0;
+      experiments::FocusRig rr(w, o);
+      auto law = control::make_autofocus_law(method, common_for(*w));
+      const auto run = rr.run(*law);
+      wd_est[r][m] = run.result.wd_mm;
+      md << "| " << (r == 0 ? "gripper" : "part") << " | " << control::to_string(method) << " | "
+         << run.result.focus_step << " | " << fmt("%.2f", truth_step) << " | " << fmt("%.3f", run.result.wd_mm)
+         << " | " << fmt("%.3f", wd_truth[r]) << " | " << run.result.frames << " |\n";
+      ++m;
+    }
+    ++r;
+  }
+  const double truth_um = std::abs(wd_truth[1] - wd_truth[0]) * 1000;
+  md << "\n| method | Z_io (eq. 4.24) um | uncertainty um | truth um | error um | depth of focus um |\n|---|---|---|---|---|---|\n";
+  int m = 0;
+  for (const char* name : {"visual_servo", "bracket_fit"}) {
+    const auto d = vision::inter_object_depth(wd_est[1][m], wd_est[0][m], dof_um, dof_um);
+    md << "| " << name << " | " << fmt("%.1f", d.z_io_um) << " | " << fmt("%.1f", d.uncertainty_um) << " | "
+       << fmt("%.1f", truth_um) << " | " << fmt("%+.1f", d.z_io_um - truth_um) << " | " << fmt("%.1f", dof_um) << " |\n";
+    ++m;
+  }
+  md << "\n";
+}
+
+// ---------------------------------------------------------------------------------------------
+void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
+  md << "## Figures 4.26-4.31: shape from focus\n\n"
+     << "Aperture 100 um (the thesis opens the aperture to shrink the depth of focus), 300x, "
+        "512 x 512, local normalised variance in 5 x 5 (eq. 4.25), Gaussian sub-step "
+        "interpolation, median and peak-ratio outlier rejection, gridfit-style surface (smoothness "
+        "0.5, nodes every 4 px). Height error is the RMS of the focal WD against the truth "
+        "(specimen WD - true height).\n\n"
+     << "| scene | images | WD step um | depth of focus um | RMS error um (valid pixels) | RMS error um (whole field) | valid % |\n|---|---|---|---|---|---|---|\n";
+  struct Scene {
+    std::string specimen;
+    double wd_hi_um, wd_lo_um, step_um;
+  };
+  for (const Scene& sc : {Scene{"gripper_over_parts", 10300, 6700, 300}, Scene{"gold_on_carbon", 10150, 9850, quick ? 50.0 : 30.0}}) {
+    auto w = experiments::make_world(sc.specimen, 300, 9);
+    set(*w, "aperture_um", 100);
+    const core::FocusCurve& fc = w->focus_curve();
+    experiments::FocusRig rig(w);
+    std::vector<cv::Mat> stack;
+    std::vector<double> wd_um;
+    for (double wd = sc.wd_hi_um; wd >= sc.wd_lo_um - 1; wd -= sc.step_um) {
+      const int f = static_cast<int>(std::lround(fc.step_for_wd(wd / 1000)));
+      if (!wd_um.empty() && std::abs(fc.wd_mm(f) * 1000 - wd_um.back()) < 1) continue;
+      rig.probe(f, control::ScanMode::normal);
+      stack.push_back(rig.last_image().clone());
+      wd_um.push_back(fc.wd_mm(f) * 1000);
+    }
+    const auto res = vision::shape_from_focus(stack, wd_um);
+    const cv::Mat h_true = w->true_height_map_um();
+    const double wd_max = *std::max_element(wd_um.begin(), wd_um.end());
+    cv::Mat wd_true = w->config().specimen_wd_mm * 1000 - h_true;
+    cv::Mat wd_est = wd_max - res.height_um;
+    cv::Mat diff = wd_est - wd_true;
+    const double rms_all = std::sqrt(cv::mean(diff.mul(diff))[0]);
+    const double rms_valid = std::sqrt(cv::mean(diff.mul(diff), res.valid)[0]);
+    const double dof = w->truth().depth_of_focus_um;
+    md << "| " << sc.specimen << " | " << stack.size() << " | " << sc.step_um << " | " << fmt("%.0f", dof) << " | "
+       << fmt("%.1f", rms_valid) << " | " << fmt("%.1f", rms_all) << " | " << fmt("%.1f", 100 * res.valid_fraction) << " |\n";
+    // Renderings: estimated and true height, same colour scale.
+    cv::Mat est_h = wd_max - wd_est, true_h = wd_max - wd_true;
+    double lo = 0, hi = 0;
+    cv::minMaxLoc(true_h, &lo, &hi);
+    auto render = [&](const cv::Mat& h, const std::string& name) {
+      cv::Mat n, c;
+      h.convertTo(n, CV_8U, 255.0 / std::max(hi - lo, 1e-9), -lo * 255.0 / std::max(hi - lo, 1e-9));
+      cv::applyColorMap(n, c, cv::COLORMAP_VIRIDIS);
+      cv::putText(c, name + fmt(" (%.0f..", lo) + fmt("%.0f um)", hi), {8, 20}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {255, 255, 255}, 1);
+      return c;
+    };
+    cv::Mat row;
+    cv::hconcat(std::vector<cv::Mat>{render(res.raw_height_um, "raw"), render(est_h, "surface fit"), render(true_h, "truth")}, row);
+    const std::string png = "focus_sff_" + sc.specimen + ".png";
+    cv::imwrite(out + "/" + png, row);
+    cv::imwrite(out + "/focus_sff_" + sc.specimen + "_texture.png", res.all_in_focus);
+    md.flush();
+  }
+  md << "\n![gripper](focus_sff_gripper_over_parts.png)\n\n![gold on carbon](focus_sff_gold_on_carbon.png)\n\n"
+     << "Left to right: initial depth map (figure 4.26 / 4.30a), surface approximation (4.27 / "
+        "4.30b), truth. All-in-focus textures: focus_sff_*_texture.png (4.28 / 4.31).\n\n";
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string out = "docs/results";
+  bool quick = false;
+  std::string only;
+  for (int i = 1; i < argc; ++i) {
+    if (!std::strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
+    else if (!std::strcmp(argv[i], "--quick")) quick = true;
+    else if (!std::strcmp(argv[i], "--only") && i + 1 < argc) only = argv[++i];
+    else {
+      std::fprintf(stderr, "usage: focus_experiments --out DIR [--quick] [--only curve|tables|alpha|depth|sff]\n");
+      return 2;
+    }
+  }
+  try {
+    fs::create_directories(out);
+    const std::string md_path = out + "/focus" + (only.empty() ? "" : "_" + only) + ".md";
+    std::ofstream md(md_path);
+    md << "# Focus experiments (thesis chapter 4) on the simulated SEM\n\n"
+       << "Regenerate: `build/tools/experiments/focus_experiments --out docs/results" << (quick ? " --quick" : "")
+       << (only.empty() ? "" : " --only " + only) << "` (or `./run experiments`). Every number below was "
+       << "measured by that command; the truth columns come from the simulator.\n\n";
+    if (only.empty() || only == "curve") figure_4_6(out, md, quick);
+    if (only.empty() || only == "tables") tables_4_3_to_4_6(out, md, quick);
+    if (only.empty() || only == "alpha") table_4_7(out, md, quick);
+    if (only.empty() || only == "depth") depth_4_19_to_4_21(out, md, quick);
+    if (only.empty() || only == "sff") shape_4_26_to_4_31(out, md, quick);
+    std::printf("wrote %s\n", md_path.c_str());
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "focus_experiments: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
