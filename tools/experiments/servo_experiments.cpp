@@ -39,7 +39,13 @@ using Eigen::Vector2d;
 
 const char* kCommand = "build/tools/experiments/servo_experiments --out docs/results";
 
-std::string f2(double v, int d = 2) { return fmt::format("{:.{}f}", v, d); }
+experiments::PlotSpec plot_spec(std::string title, std::string x_label, std::string y_label) {
+  experiments::PlotSpec p;
+  p.title = std::move(title);
+  p.x_label = std::move(x_label);
+  p.y_label = std::move(y_label);
+  return p;
+}
 
 [[noreturn]] void die(const std::string& what) {
   fmt::print(stderr, "servo_experiments: {}\n", what);
@@ -212,8 +218,8 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
   }
   r.md << "\n(percentages of the displacement range of the sweep)\n\n";
   experiments::line_plot(r.out_dir + "/servo_hysteresis_loops.png",
-                         {"Hysteresis loops (thesis fig. 5.7): truth and measured from images",
-                          "voltage (V)", "displacement (um)"},
+                         plot_spec("Hysteresis loops (thesis fig. 5.7): truth and measured from images",
+                                   "voltage (V)", "displacement (um)"),
                          loops);
 
   // Compensation: track a trajectory with major and minor loops on x, three ways.
@@ -242,30 +248,48 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
       (void)rig.frame();
       got.push_back(rig.truth_um()[0] - x0);
     }
-    double e = 0;
-    for (std::size_t i = 0; i < got.size(); ++i) e = std::max(e, std::abs(got[i] - desired[i]));
-    return std::make_pair(got, e / range);
+    // The open-loop stage has no absolute zero: split the error into its mean (the zero point,
+    // which creep of earlier moves shifts) and what remains about it (residual hysteresis).
+    double mean = 0;
+    for (std::size_t i = 0; i < got.size(); ++i) mean += (got[i] - desired[i]) / got.size();
+    double e = 0, e_about = 0;
+    for (std::size_t i = 0; i < got.size(); ++i) {
+      e = std::max(e, std::abs(got[i] - desired[i]));
+      e_about = std::max(e_about, std::abs(got[i] - desired[i] - mean));
+    }
+    return std::make_tuple(got, e / range, e_about / range, mean);
   };
-  auto [lin, lin_e] = track([&](double d) { return -19.0 + d / gain; });
+  auto [lin, lin_e, lin_h, lin_m] = track([&](double d) { return -19.0 + d / gain; });
   control::PolynomialCompensator poly_comp(control::fit_sweep_polynomials(s.v, s.d_image_um), -20, 130);
-  auto [pol, pol_e] = track([&](double d) { return poly_comp.voltage_for_um(d); });
+  auto [pol, pol_e, pol_h, pol_m] = track([&](double d) { return poly_comp.voltage_for_um(d); });
   PiCompensator pi_comp(out.model[0]);
   pi_comp.reset(-19);
-  auto [pic, pi_e] = track([&](double d) { return pi_comp.voltage_for_um(d); });
+  auto [pic, pi_e, pi_h, pi_m] = track([&](double d) { return pi_comp.voltage_for_um(d); });
+  {
+    std::ofstream csv(r.out_dir + "/servo_hysteresis_tracking.csv");
+    csv << "desired_um,linear_um,polynomial_um,pi_um\n";
+    for (std::size_t i = 0; i < desired.size(); ++i)
+      csv << fmt::format("{:.4f},{:.4f},{:.4f},{:.4f}\n", desired[i], lin[i], pol[i], pic[i]);
+  }
   r.md << "Tracking a trajectory with major and minor loops on x (" << desired.size()
        << " set points), max |achieved - desired| as a fraction of the range:\n\n"
-       << "| feed-forward | residual |\n|---|---|\n"
-       << fmt::format("| linear (no compensation) | {:.2f} % |\n", lin_e * 100)
-       << fmt::format("| thesis branch polynomials (eq. 5.9-5.12) | {:.2f} % |\n", pol_e * 100)
-       << fmt::format("| Prandtl-Ishlinskii inverse | {:.2f} % |\n\n", pi_e * 100)
+       << "| feed-forward | max error | max error about the mean (residual hysteresis) | mean offset |\n|---|---|---|---|\n"
+       << fmt::format("| linear (no compensation) | {:.2f} % | {:.2f} % | {:+.2f} um |\n", lin_e * 100, lin_h * 100, lin_m)
+       << fmt::format("| thesis branch polynomials (eq. 5.9-5.12) | {:.2f} % | {:.2f} % | {:+.2f} um |\n", pol_e * 100, pol_h * 100, pol_m)
+       << fmt::format("| Prandtl-Ishlinskii inverse | {:.2f} % | {:.2f} % | {:+.2f} um |\n\n", pi_e * 100, pi_h * 100, pi_m)
+       << "The set points are paced like the servo loop (one frame each). The mean offset is the "
+          "open-loop stage's zero point, shifted by the creep of earlier moves (the simulator "
+          "creeps 1.5 % per decade); a visual servo loop removes it, feed-forward cannot. "
+          "Tracking data: `servo_hysteresis_tracking.csv`.\n\n"
        << "![hysteresis loops](servo_hysteresis_loops.png)\n![compensation](servo_hysteresis_compensation.png)\n\n";
   experiments::line_plot(r.out_dir + "/servo_hysteresis_compensation.png",
-                         {"Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"},
+                         plot_spec("Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"),
                          {{"linear", desired, lin, experiments::palette()[1], false, true},
                           {"thesis polynomials", desired, pol, experiments::palette()[4], false, true},
                           {"PI inverse", desired, pic, experiments::palette()[2], false, true}});
-  fmt::print("hysteresis: residual linear {:.2f} %, polynomial {:.2f} %, PI {:.2f} %\n", lin_e * 100,
-             pol_e * 100, pi_e * 100);
+  fmt::print("hysteresis: residual (max / about the mean) linear {:.2f} / {:.2f} %, polynomial "
+             "{:.2f} / {:.2f} %, PI {:.2f} / {:.2f} %\n", lin_e * 100, lin_h * 100, pol_e * 100,
+             pol_h * 100, pi_e * 100, pi_h * 100);
   return out;
 }
 
@@ -319,6 +343,7 @@ struct RunResult {
   double err_px = NAN;
   int iterations = 0;
   std::string state;
+  double snr_db = NAN;            ///< true SNR of I*
   std::vector<double> est_error;  ///< per iteration (px)
   std::vector<double> true_error; ///< per iteration (px)
 };
@@ -342,6 +367,7 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
   const Vector2d before = rig.truth_um();
   const cv::Mat desired = rig.frame();
   const Vector2d p_star = 0.5 * (before + rig.truth_um());  // the stage during I*'s scan
+  const double snr_db = rig.snr_db();
   pos.set_v(c.start_v);
 
   std::unique_ptr<control::PhotometricServo> photo;
@@ -424,6 +450,7 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
   out.iterations = monitor.iterations();
   out.state = std::string(control::to_string(monitor.state()));
   out.true_error.push_back(out.err_px);
+  out.snr_db = snr_db;
   return out;
 }
 
@@ -446,14 +473,14 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
           "Calibration cVp by +-5 um moves (2 um at 800x). Error = |final true stage position - "
           "true position at I*|, per axis in um and as a norm in pixels; "
        << seeds << " seed(s) per cell (mean, worst in brackets); at most 20 iterations.\n\n"
-       << "| condition | method | x (um) | y (um) | error (px) | iterations | stop |\n|---|---|---|---|---|---|---|\n";
+       << "| condition | SNR of I* (dB) | method | x (um) | y (um) | error (px) | iterations | stop |\n|---|---|---|---|---|---|---|---|\n";
   std::vector<experiments::Series> curves;
   int ci = 0;
   for (const auto& c : conds) {
     std::vector<Method> methods{Method::photometric, Method::fourier};
     if (c.unstable) methods.push_back(Method::photometric_raw);
     for (Method m : methods) {
-      double ex = 0, ey = 0, epx = 0, worst = 0, iters = 0;
+      double ex = 0, ey = 0, epx = 0, worst = 0, iters = 0, snr = 0;
       std::string states;
       for (int s = 0; s < seeds; ++s) {
         const auto res = servo_run(c, m, hyst, 100 + static_cast<std::uint64_t>(s), log);
@@ -462,6 +489,7 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
         epx += res.err_px / seeds;
         worst = std::max(worst, res.err_px);
         iters += static_cast<double>(res.iterations) / seeds;
+        snr += res.snr_db / seeds;
         if (states.find(res.state) == std::string::npos) states += (states.empty() ? "" : ", ") + res.state;
         if (s == 0) {
           std::vector<double> it;
@@ -475,8 +503,8 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
         fmt::print("{} / {} / seed {}: {:.3f} px, {} iterations, {}\n", c.name, method_name(m), s,
                    res.err_px, res.iterations, res.state);
       }
-      r.md << fmt::format("| {} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n", c.name,
-                          method_name(m), ex, ey, epx, worst, iters, states);
+      r.md << fmt::format("| {} | {:.1f} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n",
+                          c.name, snr, method_name(m), ex, ey, epx, worst, iters, states);
     }
   }
   r.md << "\nThesis table 5.3 for comparison (accuracy estimated from the final error image): "
@@ -486,8 +514,8 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
        << "![true error per iteration](servo_error_per_iteration.png)\n\n"
        << "Per-iteration log (frame, voltages, estimated error, gain, SNR): `servo_iterations.csv`.\n\n";
   experiments::line_plot(r.out_dir + "/servo_error_per_iteration.png",
-                         {"True positioning error per iteration (seed 0)", "iteration",
-                          "log10 error (px)"},
+                         plot_spec("True positioning error per iteration (seed 0)", "iteration",
+                                   "log10 error (px)"),
                          curves);
   (void)quick;
 }
@@ -505,14 +533,14 @@ void heatmap(const std::string& path, const std::vector<double>& values, int n, 
   cv::Mat big, colour;
   cv::resize(grey, big, cv::Size(420, 420), 0, 0, cv::INTER_NEAREST);
   cv::applyColorMap(big, colour, cv::COLORMAP_VIRIDIS);
-  cv::Mat canvas(500, 520, CV_8UC3, cv::Scalar(255, 255, 255));
-  colour.copyTo(canvas(cv::Rect(70, 40, 420, 420)));
-  cv::putText(canvas, title, {10, 25}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {0, 0, 0}, 1, cv::LINE_AA);
-  cv::putText(canvas, fmt::format("x offset -{:.0f}..+{:.0f} um ->", half_um, half_um), {120, 485},
+  cv::Mat canvas(520, 520, CV_8UC3, cv::Scalar(255, 255, 255));
+  colour.copyTo(canvas(cv::Rect(70, 60, 420, 420)));
+  cv::putText(canvas, title, {10, 22}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::putText(canvas, fmt::format("dark = low: min {:.3g}, max {:.3g}", *mn, *mx), {10, 46},
               cv::FONT_HERSHEY_SIMPLEX, 0.45, {0, 0, 0}, 1, cv::LINE_AA);
-  cv::putText(canvas, "y", {40, 250}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {0, 0, 0}, 1, cv::LINE_AA);
-  cv::putText(canvas, fmt::format("min {:.3g} max {:.3g}", *mn, *mx), {300, 25},
-              cv::FONT_HERSHEY_SIMPLEX, 0.45, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::putText(canvas, fmt::format("stage x offset -{:.0f}..+{:.0f} um ->", half_um, half_um),
+              {120, 505}, cv::FONT_HERSHEY_SIMPLEX, 0.45, {0, 0, 0}, 1, cv::LINE_AA);
+  cv::putText(canvas, "y", {40, 270}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {0, 0, 0}, 1, cv::LINE_AA);
   cv::imwrite(path, canvas);
 }
 
@@ -533,6 +561,7 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
   vision::PhaseCorrelator pc;
   pc.set_reference(desired);
   std::vector<double> c_raw, c_norm, c_fourier;
+  std::vector<Vector2d> true_off;
   std::ofstream csv(r.out_dir + "/servo_cost_surfaces.csv");
   csv << "dx_um,dy_um,true_dx_um,true_dy_um,photometric_raw,photometric_normalised_sigma12,fourier_error_px\n";
   for (int i = 0; i < n; ++i) {
@@ -541,6 +570,7 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
       pos.move_to_um(d_star + off);
       const cv::Mat cur = rig.frame();
       const Vector2d t = rig.truth_um() - p_star;  // truth at the end of this frame's scan
+      true_off.push_back(t);
       c_raw.push_back(photo_raw.cost(cur, 0));
       c_norm.push_back(photo_norm.cost(cur, 0));
       const auto reg = pc.estimate(cur);
@@ -570,12 +600,17 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
   };
   const auto argmin = [&](const std::vector<double>& c) {
     const auto k = static_cast<int>(std::min_element(c.begin(), c.end()) - c.begin());
-    return fmt::format("({:+.1f}, {:+.1f}) um", -half + 2 * half * (k % n) / (n - 1), -half + 2 * half * (k / n) / (n - 1));
+    const Vector2d t = true_off[static_cast<std::size_t>(k)];
+    return fmt::format("({:+.1f}, {:+.1f}) um, true offset ({:+.2f}, {:+.2f}) um",
+                       -half + 2 * half * (k % n) / (n - 1), -half + 2 * half * (k / n) / (n - 1),
+                       t.x(), t.y());
   };
   r.md << "## Cost surfaces (thesis figures 5.9 and 5.20)\n\n"
        << fmt::format("Stage moved on a {}x{} grid of +-{:.0f} um around the desired position (300x, "
                       "720 ns, about {:.1f} um/px); one frame per point.\n\n", n, n, half, rig.pixel_um())
-       << "| cost | minimum at | steps towards the centre that decrease the cost |\n|---|---|---|\n"
+       << "Grid points are commanded through the PI inverse, so the stage lands up to a couple of "
+          "um off the nominal point (creep, model error); the true offset of the minimum is given.\n\n"
+       << "| cost | minimum at (commanded offset, true offset) | steps towards the centre that decrease the cost |\n|---|---|---|\n"
        << fmt::format("| photometric, raw intensities (eq. 5.15) | {} | {:.0f} % |\n", argmin(c_raw), monotone(c_raw))
        << fmt::format("| photometric, normalised, sigma 12 px | {} | {:.0f} % |\n", argmin(c_norm), monotone(c_norm))
        << fmt::format("| Fourier task function abs(tau) | {} | {:.0f} % |\n\n", argmin(c_fourier), monotone(c_fourier))
@@ -585,7 +620,10 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
 
 void run_calibration(Report& r, const HysteresisResult& hyst) {
   r.md << "## Stage-to-image calibration cVp (small moves)\n\n"
-       << "| magnification | step | rotation (deg) | truth (deg) | scale x (px/um) | scale y (px/um) | 1/pixel size (px/um) |\n|---|---|---|---|---|---|---|\n";
+       << "Rotation is the angle of the stage x axis on screen, counter-clockwise positive with y "
+          "down; the simulator's stage_rotation_deg turns the stage axes clockwise on screen "
+          "(expected about -2 deg).\n\n"
+       << "| magnification | step | rotation (deg) | sim stage_rotation_deg | scale x (px/um) | scale y (px/um) | 1/pixel size (px/um) |\n|---|---|---|---|---|---|---|\n";
   for (double mag : {300.0, 800.0}) {
     Rig rig(mag, 720, 31);
     Positioner pos(rig, hyst);
