@@ -5,3 +5,5 @@ semservo_add_benchmark(bench_registration SOURCES bench_registration.cpp DEPS se
 semservo_add_benchmark(bench_streaming SOURCES bench_streaming.cpp DEPS semservo::image_server semservo::control_server semservo::client)
 semservo_add_benchmark(bench_focus SOURCES bench_focus.cpp DEPS semservo::control semservo::vision)
 semservo_add_benchmark(bench_sim SOURCES bench_sim.cpp DEPS semservo::sim)
+semservo_add_benchmark(bench_kernels_sizes SOURCES bench_kernels_sizes.cpp DEPS semservo::vision semservo::control opencv_imgproc)
+semservo_add_benchmark(bench_loop SOURCES bench_loop.cpp DEPS semservo::image_server semservo::control_server semservo::control semservo::vision semservo::hw)
