@@ -70,6 +70,7 @@ core::Status Client::connect(const std::string& host, std::uint16_t port, std::c
       });
   auto r = fut.get();
   if (!r) return r.error();
+  (*r)->set_frame_handler([this](core::FramePtr f) { on_frame(std::move(f)); });
   std::lock_guard lk(m_);
   conn_ = *r;
   return {};
@@ -225,20 +226,7 @@ void Client::set_message_handler(MessageHandler h) {
 void Client::on_unsolicited(Envelope&& env) {
   if (env.body_case() == Envelope::kFrame) {
     auto f = net::frame_from_proto(env.frame());
-    if (!f) return;
-    const auto seq = f.value()->header.sequence;
-    const auto last = last_sequence_.exchange(seq);
-    if (last && seq > last + 1) sequence_gaps_ += seq - last - 1;
-    ++frames_received_;
-    std::shared_ptr<core::FrameQueue> q;
-    FrameCallback cb;
-    {
-      std::lock_guard lk(m_);
-      q = queue_;
-      cb = callback_;
-    }
-    if (q) q->push(*f);
-    if (cb) cb(*f);
+    if (f) on_frame(std::move(f).value());
     return;
   }
   MessageHandler h;
@@ -247,6 +235,22 @@ void Client::on_unsolicited(Envelope&& env) {
     h = handler_;
   }
   if (h) h(env);
+}
+
+void Client::on_frame(core::FramePtr f) {
+  const auto seq = f->header.sequence;
+  const auto last = last_sequence_.exchange(seq);
+  if (last && seq > last + 1) sequence_gaps_ += seq - last - 1;
+  ++frames_received_;
+  std::shared_ptr<core::FrameQueue> q;
+  FrameCallback cb;
+  {
+    std::lock_guard lk(m_);
+    q = queue_;
+    cb = callback_;
+  }
+  if (q) q->push(f);
+  if (cb) cb(f);
 }
 
 }  // namespace semservo::client

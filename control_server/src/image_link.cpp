@@ -29,6 +29,7 @@ ImageLink::ImageLink(asio::any_io_executor ex, ImageLinkOptions opts)
 ImageLink::~ImageLink() { stop(); }
 
 void ImageLink::start() {
+  started_ = true;
   asio::co_spawn(ex_, run(), [](std::exception_ptr e) {
     if (!e) return;
     try {
@@ -40,7 +41,7 @@ void ImageLink::start() {
 }
 
 void ImageLink::stop() {
-  if (stopping_.exchange(true)) return;
+  if (stopping_.exchange(true) || !started_) return;
   std::promise<void> done;
   auto fut = done.get_future();
   asio::dispatch(ex_, [this, &done] {
@@ -97,6 +98,7 @@ asio::awaitable<void> ImageLink::run() {
       continue;
     }
     conn_ = *r;
+    conn_->set_frame_handler([this](core::FramePtr f) { on_frame(std::move(f)); });
     Envelope sub;
     sub.mutable_subscribe()->set_queue_depth(opts_.queue_depth);
     auto sr = co_await conn_->async_request(sub, opts_.request_timeout);
@@ -137,11 +139,16 @@ void ImageLink::on_frame(Envelope&& env) {
     spdlog::warn("image server sent a bad frame: {}", f.error().message());
     return;
   }
+  on_frame(std::move(f).value());
+}
+
+void ImageLink::on_frame(core::FramePtr frame) {
+  const core::FramePtr* f = &frame;
   std::vector<FrameListener> ls;
   {
     std::lock_guard lk(m_);
-    if (latest_ && f.value()->header.sequence > latest_->header.sequence + 1)
-      stats_.sequence_gaps += f.value()->header.sequence - latest_->header.sequence - 1;
+    if (latest_ && (*f)->header.sequence > latest_->header.sequence + 1)
+      stats_.sequence_gaps += (*f)->header.sequence - latest_->header.sequence - 1;
     latest_ = *f;
     ++stats_.frames_received;
     for (auto& [id, l] : listeners_) ls.push_back(l);

@@ -1,12 +1,15 @@
 // Frame streaming on loopback: image server -> control server -> client, both daemons
 // in-process with their real network stacks. Frames are pre-rendered so the figures measure the
 // transport, not the synthetic renderer.
-//   BM_Stream/W/H/BITS/RATE   RATE 0 = as fast as the pipeline takes them (throughput);
-//                             RATE > 0 = frames/s offered by the scanner (latency at that rate).
+//   BM_Stream/W/H/BITS/RATE   RATE = frames/s offered by the scanner. frames_per_s and
+//                             bytes_per_second are what reached the client; `skipped` counts
+//                             offered frames dropped by a drop-oldest queue on the way (an
+//                             offered rate above capacity shows up there, not as back-pressure).
 // Latency = client receive time - the frame's scan_end_ns (same host, system clock).
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
+#include <cstdlib>
 #include <atomic>
 #include <chrono>
 #include <thread>
@@ -33,7 +36,7 @@ std::int64_t wall_ns() {
 /// fixed rate or as fast as asked.
 class ReplayScanController final : public hw::ScanController {
  public:
-  ReplayScanController(int w, int h, int bits, double rate_hz) : period_(rate_hz > 0 ? 1e9 / rate_hz : 0) {
+  ReplayScanController(int w, int h, int bits, double rate_hz) : period_(1e9 / std::max(rate_hz, 1.0)) {
     image_server::SyntheticScanController::Options o;
     o.real_time = false;
     o.bit_depth = bits;
@@ -49,7 +52,7 @@ class ReplayScanController final : public hw::ScanController {
   std::uint64_t settings_generation() const override { return 0; }
   std::uint64_t next_sequence() const override { return seq_ + 1; }
   core::Result<core::FramePtr> acquire() override {
-    if (period_ > 0) {
+    {
       next_ += std::chrono::nanoseconds(static_cast<std::int64_t>(period_));
       const auto now = std::chrono::steady_clock::now();
       if (next_ < now - 10ms) next_ = now;  // do not burst to catch up after a stall
@@ -73,10 +76,12 @@ class ReplayScanController final : public hw::ScanController {
 };
 
 void BM_Stream(benchmark::State& state) {
-  spdlog::set_level(spdlog::level::warn);
+  spdlog::set_level(std::getenv("SEMSERVO_BENCH_LOG") ? spdlog::level::from_str(std::getenv("SEMSERVO_BENCH_LOG"))
+                                                     : spdlog::level::warn);
   const int w = static_cast<int>(state.range(0)), h = static_cast<int>(state.range(1));
   const int bits = static_cast<int>(state.range(2));
-  const double rate = static_cast<double>(state.range(3));
+  double rate = static_cast<double>(state.range(3));
+  if (const char* r = std::getenv("SEMSERVO_BENCH_RATE")) rate = std::atof(r);  // override for experiments
   const std::size_t frame_bytes = static_cast<std::size_t>(w) * h * (bits / 8);
 
   image_server::ImageServerOptions io;
@@ -145,8 +150,10 @@ void BM_Stream(benchmark::State& state) {
 
 }  // namespace
 
-BENCHMARK(BM_Stream)->Args({512, 512, 8, 0})->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_Stream)->Args({512, 512, 8, 2000})->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
-BENCHMARK(BM_Stream)->Args({4096, 4096, 16, 0})->Iterations(60)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Stream)->Args({512, 512, 8, 4000})->Iterations(8000)->UseRealTime()->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_Stream)->Args({2048, 2048, 16, 60})->Iterations(120)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Stream)->Args({4096, 4096, 16, 20})->Iterations(60)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Stream)->Args({4096, 4096, 16, 40})->Iterations(80)->UseRealTime()->Unit(benchmark::kMillisecond);
 
 BENCHMARK_MAIN();

@@ -144,6 +144,16 @@ awaitable<core::Result<Envelope>> Connection::async_request(Envelope env, std::c
   co_return std::move(**slot);
 }
 
+void Connection::set_frame_handler(std::function<void(core::FramePtr)> h) {
+  asio::dispatch(session_->strand(), [s = session_, h = std::move(h)]() mutable {
+    if (!h) {
+      s->set_frame_handler(nullptr);
+      return;
+    }
+    s->set_frame_handler([h = std::move(h)](const SessionPtr&, core::FramePtr f) { h(std::move(f)); });
+  });
+}
+
 void Connection::on_message(Envelope&& env) {
   if (env.request_id() != 0) {
     auto it = pending_.find(env.request_id());

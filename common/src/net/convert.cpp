@@ -4,6 +4,7 @@
 
 #include <fmt/format.h>
 #include <google/protobuf/io/coded_stream.h>
+#include <google/protobuf/wire_format_lite.h>
 
 namespace semservo::net {
 using core::Errc;
@@ -75,6 +76,63 @@ core::Result<core::FramePtr> frame_from_proto(const pb::Frame& f) {
   // Wire order is little-endian, which is the host order on every platform we build for.
   std::memcpy(out->image.data, f.payload().data(), expect);
   return core::FramePtr(std::move(out));
+}
+
+core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body, std::size_t n) {
+  using google::protobuf::io::CodedInputStream;
+  using google::protobuf::internal::WireFormatLite;
+  const auto none = std::optional<core::FramePtr>{};
+  if (n > static_cast<std::size_t>(INT32_MAX)) return none;
+  const auto* data = reinterpret_cast<const std::uint8_t*>(body);
+  // Envelope: only field 22 (frame) may be present.
+  CodedInputStream in(data, static_cast<int>(n));
+  std::uint32_t tag = in.ReadTag();
+  if (tag != ((22u << 3) | WireFormatLite::WIRETYPE_LENGTH_DELIMITED)) return none;
+  std::uint32_t frame_len = 0;
+  if (!in.ReadVarint32(&frame_len)) return none;
+  const int frame_at = in.CurrentPosition();
+  if (static_cast<std::size_t>(frame_at) + frame_len != n) return none;  // trailing fields: slow path
+  // Frame: field 1 header, field 2 payload, in any order, each at most once.
+  CodedInputStream fin(data + frame_at, static_cast<int>(frame_len));
+  pb::FrameHeader header;
+  bool have_header = false;
+  const char* payload = nullptr;
+  std::size_t payload_len = 0;
+  while ((tag = fin.ReadTag()) != 0) {
+    std::uint32_t len = 0;
+    if ((tag & 7u) != WireFormatLite::WIRETYPE_LENGTH_DELIMITED || !fin.ReadVarint32(&len)) return none;
+    const int at = fin.CurrentPosition();
+    if (static_cast<std::size_t>(at) + len > frame_len) return none;
+    const char* p = body + frame_at + at;
+    if ((tag >> 3) == 1) {
+      if (!header.ParseFromArray(p, static_cast<int>(len))) return none;
+      have_header = true;
+    } else if ((tag >> 3) == 2) {
+      payload = p;
+      payload_len = len;
+    } else {
+      return none;
+    }
+    if (!fin.Skip(static_cast<int>(len))) return none;
+  }
+  if (!have_header) return none;
+  const auto& h = header;
+  if (h.bit_depth() != 8 && h.bit_depth() != 16)
+    return Error{Errc::protocol_error, fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth())};
+  if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
+    return Error{Errc::protocol_error,
+                 fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(), h.width(), h.height())};
+  const std::size_t bpp = h.bit_depth() / 8;
+  const std::size_t expect = std::size_t{h.width()} * h.height() * bpp;
+  if (payload_len != expect)
+    return Error{Errc::protocol_error,
+                 fmt::format("frame {}: payload has {} bytes, {}x{} at {} bit needs {}", h.sequence(), payload_len,
+                             h.width(), h.height(), h.bit_depth(), expect)};
+  auto out = std::make_shared<core::Frame>();
+  out->header = from_proto(h);
+  out->image.create(static_cast<int>(h.height()), static_cast<int>(h.width()), bpp == 1 ? CV_8UC1 : CV_16UC1);
+  std::memcpy(out->image.data, payload, expect);
+  return std::optional<core::FramePtr>(core::FramePtr(std::move(out)));
 }
 
 void frame_to_proto(const core::Frame& f, pb::Frame& out) {

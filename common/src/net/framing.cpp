@@ -112,11 +112,11 @@ char* FrameDecoder::prepare(std::size_t& room) {
   return buf_.get() + end_;
 }
 
-core::Result<std::optional<Envelope>> FrameDecoder::next() {
+core::Result<bool> FrameDecoder::next_raw(const char** body, std::size_t* n) {
   if (failed_) return failed_;
   const std::size_t have = end_ - pos_;
   if (!have_length_) {
-    if (have < kLengthPrefixBytes) return std::optional<Envelope>{};
+    if (have < kLengthPrefixBytes) return false;
     length_ = get_length_prefix(buf_.get() + pos_);
     if (length_ > max_bytes_) {
       failed_ = Error{Errc::protocol_error,
@@ -125,15 +125,26 @@ core::Result<std::optional<Envelope>> FrameDecoder::next() {
     }
     have_length_ = true;
   }
-  if (have < kLengthPrefixBytes + length_) return std::optional<Envelope>{};
-  auto env = parse_envelope(buf_.get() + pos_ + kLengthPrefixBytes, length_);
+  if (have < kLengthPrefixBytes + length_) return false;
+  *body = buf_.get() + pos_ + kLengthPrefixBytes;
+  *n = length_;
+  // The bytes stay in place until the next prepare()/feed() compacts the buffer.
+  pos_ += kLengthPrefixBytes + length_;
+  have_length_ = false;
+  return true;
+}
+
+core::Result<std::optional<Envelope>> FrameDecoder::next() {
+  const char* body = nullptr;
+  std::size_t n = 0;
+  auto r = next_raw(&body, &n);
+  if (!r) return r.error();
+  if (!*r) return std::optional<Envelope>{};
+  auto env = parse_envelope(body, n);
   if (!env) {
     failed_ = env.error();
     return failed_;
   }
-  pos_ += kLengthPrefixBytes + length_;
-  have_length_ = false;
-  if (pos_ == end_) pos_ = end_ = 0;
   return std::optional<Envelope>(std::move(env).value());
 }
 

@@ -185,7 +185,26 @@ awaitable<void> Session::reader() {
     dec.commit(n);
     last_rx_ = Clock::now();
     for (;;) {
-      auto r = dec.next();
+      const char* body = nullptr;
+      std::size_t len = 0;
+      auto r = dec.next_raw(&body, &len);
+      core::Result<Envelope> env = Error{};
+      if (r && *r) {
+        if (on_frame_ && !draining_) {
+          auto f = decode_pushed_frame(body, len);
+          if (!f) r = f.error();
+          else if (*f) {
+            ++messages_received_;
+            on_frame_(self, std::move(**f));
+            if (closed_) co_return;
+            continue;
+          }
+        }
+        if (r) {
+          env = parse_envelope(body, len);
+          if (!env) r = env.error();
+        }
+      }
       if (!r) {
         spdlog::warn("session {} ({}): {}; closing", id_, peer_, r.error().message());
         // Tell the peer why, then close this connection only.
@@ -197,8 +216,8 @@ awaitable<void> Session::reader() {
       if (!*r) break;
       ++messages_received_;
       if (draining_) continue;
-      if (r.value()->body_case() == Envelope::kHeartbeat) continue;  // liveness only
-      if (on_message_) on_message_(self, std::move(**r));
+      if (env->body_case() == Envelope::kHeartbeat) continue;  // liveness only
+      if (on_message_) on_message_(self, std::move(env).value());
       if (closed_) co_return;
     }
   }

@@ -194,6 +194,15 @@ TEST_CASE("encode_frame writes exactly what protobuf writes, without copying pix
       auto r = d.next();
       REQUIRE(r.ok());
       REQUIRE(r->has_value());
+      // The single-copy path for streamed frames agrees with the protobuf parse.
+      auto fast = net::decode_pushed_frame(s.data() + 4, s.size() - 4);
+      REQUIRE(fast.ok());
+      CHECK(fast->has_value() == (id == 0));
+      if (id == 0) {
+        CHECK((**fast)->header.sequence == 99);
+        CHECK((**fast)->header.settings_generation == 3);
+        CHECK(cv::norm((**fast)->image, f->image, cv::NORM_INF) == 0);
+      }
       auto back = net::frame_from_proto((*r)->frame());
       REQUIRE(back.ok());
       CHECK((*back)->header.sequence == 99);
@@ -201,6 +210,25 @@ TEST_CASE("encode_frame writes exactly what protobuf writes, without copying pix
       CHECK(cv::norm((*back)->image, f->image, cv::NORM_INF) == 0);
     }
   }
+}
+
+TEST_CASE("the streamed-frame fast path leaves other messages to the parser and refuses bad frames",
+          "[unit][net]") {
+  const std::string st = wire(status_msg(0, "not a frame"));
+  auto r = net::decode_pushed_frame(st.data() + 4, st.size() - 4);
+  REQUIRE(r.ok());
+  CHECK_FALSE(r->has_value());
+  Envelope e;
+  e.mutable_frame()->mutable_header()->set_width(4);
+  e.mutable_frame()->mutable_header()->set_height(4);
+  e.mutable_frame()->mutable_header()->set_bit_depth(8);
+  e.mutable_frame()->set_payload(std::string(15, 'x'));
+  const std::string b = e.SerializeAsString();
+  auto bad = net::decode_pushed_frame(b.data(), b.size());
+  REQUIRE_FALSE(bad.ok());
+  CHECK_THAT(bad.error().message(), Catch::Contains("15 bytes") && Catch::Contains("needs 16"));
+  const std::string junk(12, '\xb2');
+  CHECK(net::decode_pushed_frame(junk.data(), junk.size()).ok());
 }
 
 TEST_CASE("frames with inconsistent sizes are refused with the numbers", "[unit][net]") {

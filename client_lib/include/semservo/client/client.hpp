@@ -82,6 +82,7 @@ class Client {
 
  private:
   void on_unsolicited(net::Envelope&& env);
+  void on_frame(core::FramePtr f);
   core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate);
   core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout, net::Envelope::BodyCase want);
 

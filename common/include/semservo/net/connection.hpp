@@ -50,6 +50,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
   void request(Envelope env, std::chrono::milliseconds timeout, ReplyHandler on_reply);
   /// Coroutine form of request(); must be awaited on this connection's strand.
   boost::asio::awaitable<core::Result<Envelope>> async_request(Envelope env, std::chrono::milliseconds timeout);
+  /// Streamed frames go to `h` (decoded with one pixel copy) instead of the unsolicited handler.
+  void set_frame_handler(std::function<void(core::FramePtr)> h);
   /// Sends without expecting a reply.
   void send(const Envelope& env) { session_->send(env); }
   void close() { session_->close(core::Error{core::Errc::cancelled, "closed by client"}); }

@@ -18,6 +18,10 @@ core::FrameHeader from_proto(const pb::FrameHeader& h);
 
 /// Rebuilds a frame from the wire, checking size, bit depth and payload length.
 core::Result<core::FramePtr> frame_from_proto(const pb::Frame& f);
+/// Fast path for streamed frames: when `body` is exactly Envelope{frame} with request_id 0,
+/// decodes it with a single copy of the pixels into the frame's image; an empty optional for any
+/// other message (parse it normally); an error for a malformed frame.
+core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body, std::size_t n);
 /// Copies a frame into a protobuf message (prefer encode_frame() on hot paths).
 void frame_to_proto(const core::Frame& f, pb::Frame& out);
 

@@ -67,6 +67,9 @@ class FrameDecoder {
   /// Next complete message; empty optional when more bytes are needed; an Error
   /// (protocol_error) for an oversized length or an unparsable body.
   core::Result<std::optional<Envelope>> next();
+  /// Like next() without parsing: true and the body's bytes (valid until the next prepare()
+  /// or feed()) when a message is complete; false when more bytes are needed.
+  core::Result<bool> next_raw(const char** body, std::size_t* n);
   /// True when a partial message is buffered (a close now means a truncated message).
   bool mid_message() const noexcept { return end_ > pos_ || have_length_; }
   /// Bytes the decoder wants before it can make progress (the rest of the prefix or body).

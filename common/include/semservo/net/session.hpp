@@ -63,6 +63,10 @@ class Session : public std::enable_shared_from_this<Session> {
   void start(MessageHandler on_message, CloseHandler on_close);
   /// Replaces the message handler (e.g. after a handshake). Call on the strand.
   void set_message_handler(MessageHandler h) { on_message_ = std::move(h); }
+  /// Optional: streamed frames (request_id 0) are decoded with one pixel copy and handed here
+  /// instead of to the message handler. Call on the strand.
+  using FrameHandler = std::function<void(const Ptr&, core::FramePtr)>;
+  void set_frame_handler(FrameHandler h) { on_frame_ = std::move(h); }
 
   /// Queues a message on the control lane.
   void send(const Envelope& env);
@@ -109,6 +113,7 @@ class Session : public std::enable_shared_from_this<Session> {
   std::string peer_;
   std::uint64_t id_;
   MessageHandler on_message_;
+  FrameHandler on_frame_;
   CloseHandler on_close_;
   boost::asio::steady_timer wake_;      ///< the writer sleeps on this until there is work
   boost::asio::steady_timer watchdog_;  ///< heartbeat / idle / write-timeout ticks

@@ -89,13 +89,14 @@ class ImageLink {
  private:
   boost::asio::awaitable<void> run();
   void on_frame(net::Envelope&& env);
+  void on_frame(core::FramePtr f);
   core::Error not_connected() const;
 
   boost::asio::any_io_executor ex_;
   ImageLinkOptions opts_;
   boost::asio::steady_timer closed_timer_;
   boost::asio::steady_timer backoff_timer_;
-  std::atomic<bool> stopping_{false}, connected_{false};
+  std::atomic<bool> stopping_{false}, connected_{false}, started_{false};
   net::ConnectionPtr conn_;  ///< network thread only
 
   mutable std::mutex m_;
