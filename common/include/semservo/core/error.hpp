@@ -58,6 +58,7 @@ class Result {
   const T* operator->() const { return &value_; }
   T* operator->() { return &value_; }
   const Error& error() const { return error_; }
+  T value_or(T fallback) const& { return ok_ ? value_ : std::move(fallback); }
 
  private:
   bool ok_;
