@@ -4,6 +4,7 @@ semservo_add_library(image_server
     src/image_server.cpp
     src/backend_factory.cpp
     src/synthetic_scan_controller.cpp
+    src/fake_devices_host.cpp
   DEPS
     semservo::net
     semservo::auth
@@ -12,6 +13,8 @@ semservo_add_library(image_server
     opencv_core
   PRIVATE_DEPS
     semservo::sim
+    semservo::sim_plants
+    nlohmann_json::nlohmann_json
     opencv_imgproc
     tomlplusplus::tomlplusplus
     spdlog::spdlog

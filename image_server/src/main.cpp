@@ -8,13 +8,14 @@
 #include <spdlog/spdlog.h>
 
 #include "semservo/auth/net_auth.hpp"
+#include "semservo/image_server/fake_devices_host.hpp"
 #include "semservo/image_server/image_server.hpp"
 
 using namespace semservo;
 
 int main(int argc, char** argv) {
   CLI::App app{"semservo-image-server: scan backend -> frame publisher and SEM parameter service"};
-  std::string config, listen, backend, scan_mode, port_file, log_level;
+  std::string config, listen, backend, scan_mode, port_file, log_level, fake_devices_dir;
   int bit_depth = 0;
   bool virtual_time = false;
   std::size_t queue_depth = 0, max_mib = 0;
@@ -30,6 +31,9 @@ int main(int argc, char** argv) {
   app.add_option("--set", sets, "initial SEM parameter NAME=VALUE (repeatable)");
   app.add_option("--port-file", port_file, "write the bound port to this file");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error");
+  app.add_option("--fake-devices", fake_devices_dir,
+                 "sim backend: host a fake NV 40/3 and MM3A on pseudo-terminals acting on the "
+                 "simulated stage; their paths go to DIR/devices.json");
   CLI11_PARSE(app, argc, argv);
 
   image_server::ImageServerOptions opts;
@@ -77,6 +81,16 @@ int main(int argc, char** argv) {
 
   try {
     image_server::Backend be = image_server::make_backend(opts.backend);
+    std::unique_ptr<image_server::FakeDevicesHost> fakes;
+    if (!fake_devices_dir.empty()) {
+      auto h = image_server::FakeDevicesHost::start(be.world, fake_devices_dir);
+      if (!h) {
+        std::fprintf(stderr, "semservo-image-server: --fake-devices: %s\n", h.error().message().c_str());
+        return 2;
+      }
+      fakes = std::move(h.value());
+      std::printf("fake nv40 %s\nfake mm3a %s\n", fakes->nv40_path().c_str(), fakes->mm3a_path().c_str());
+    }
     image_server::ImageServer server(opts, std::move(be));
     auto port = server.start();
     if (!port) {

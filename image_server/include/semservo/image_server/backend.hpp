@@ -9,6 +9,10 @@
 
 #include "semservo/hw/scan_controller.hpp"
 
+namespace semservo::sim {
+class World;
+}
+
 namespace semservo::image_server {
 
 struct BackendOptions {
@@ -27,6 +31,9 @@ struct Backend {
   std::function<std::string()> truth_json;
   std::function<void()> on_start;
   std::function<void()> interrupt;
+  /// The simulated World behind a sim backend (null otherwise), for devices hosted in the
+  /// server that must act on the same specimen the frames show (fake_devices_host.hpp).
+  std::shared_ptr<sim::World> world;
 };
 
 /// Builds the backend named by opts.kind; throws std::invalid_argument naming an unknown kind.

@@ -1,0 +1,68 @@
+#include "semservo/image_server/fake_devices_host.hpp"
+
+#include <filesystem>
+#include <fstream>
+
+#include <nlohmann/json.hpp>
+
+#include "semservo/hw/fake_mm3a.hpp"
+#include "semservo/hw/fake_nv40.hpp"
+#include "semservo/sim/world.hpp"
+#include "sim_plants.hpp"
+
+namespace semservo::image_server {
+
+struct FakeDevicesHost::Impl {
+  std::shared_ptr<sim::World> world;
+  std::unique_ptr<hw::FakeNv40> nv40;
+  std::unique_ptr<hw::FakeMm3a> mm3a;
+};
+
+FakeDevicesHost::FakeDevicesHost(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+FakeDevicesHost::~FakeDevicesHost() { stop(); }
+
+core::Result<std::unique_ptr<FakeDevicesHost>> FakeDevicesHost::start(
+    std::shared_ptr<sim::World> world, const std::string& dir) {
+  using core::Errc;
+  using core::Error;
+  if (!world) {
+    return Error(Errc::failed_precondition, "fake devices need the sim backend (--backend sim)");
+  }
+  auto impl = std::make_unique<Impl>();
+  impl->world = world;
+  impl->nv40 = std::make_unique<hw::FakeNv40>(std::make_shared<tools::SimPiezoPlant>(world));
+  impl->mm3a = std::make_unique<hw::FakeMm3a>(std::make_shared<tools::SimManipulatorPlant>(world));
+  if (auto st = impl->nv40->start(); st) {
+    return Error(st.code, "fake NV 40/3: " + st.message());
+  }
+  if (auto st = impl->mm3a->start(); st) {
+    return Error(st.code, "fake MM3A: " + st.message());
+  }
+  if (!dir.empty()) {
+    std::error_code ec;
+    std::filesystem::create_directories(dir, ec);
+    if (ec) return Error(Errc::unavailable, "cannot create " + dir + ": " + ec.message());
+    const auto path = std::filesystem::path(dir) / "devices.json";
+    const auto tmp = std::filesystem::path(dir) / "devices.json.tmp";
+    nlohmann::json j{{"nv40", impl->nv40->device_path()}, {"mm3a", impl->mm3a->device_path()}};
+    {
+      std::ofstream f(tmp);
+      f << j.dump(2) << "\n";
+      if (!f) return Error(Errc::unavailable, "cannot write " + tmp.string());
+    }
+    std::filesystem::rename(tmp, path, ec);  // readers never see a half-written file
+    if (ec) return Error(Errc::unavailable, "cannot write " + path.string() + ": " + ec.message());
+  }
+  return std::unique_ptr<FakeDevicesHost>(new FakeDevicesHost(std::move(impl)));
+}
+
+std::string FakeDevicesHost::nv40_path() const { return impl_->nv40->device_path(); }
+std::string FakeDevicesHost::mm3a_path() const { return impl_->mm3a->device_path(); }
+
+void FakeDevicesHost::stop() {
+  if (!impl_) return;
+  if (impl_->nv40) impl_->nv40->stop();
+  if (impl_->mm3a) impl_->mm3a->stop();
+}
+
+}  // namespace semservo::image_server
