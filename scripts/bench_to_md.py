@@ -34,8 +34,8 @@ def fmt(v):
 
 lines = [f"Command: `scripts/bench BUILD_DIR --only {name}` (or `build/tools/bench/{name}`); "
          f"measured {ctx.get('date', '?')} on {ctx.get('num_cpus', '?')} CPUs at "
-         f"{ctx.get('mhz_per_cpu', '?')} MHz, build `{ctx.get('library_build_type', '?')}`, "
-         f"load average {ctx.get('load_avg', '?')}.", "",
+         f"{ctx.get('mhz_per_cpu', '?')} MHz (semservo Release build), "
+         f"load average {', '.join(f'{x:.1f}' for x in ctx.get('load_avg', []))}.", "",
          "| benchmark | iterations | time/iter | " + " | ".join(keys) + " |",
          "|---|---|---|" + "---|" * len(keys)]
 for n, it, t, unit, extra, err in rows:
