@@ -9,11 +9,16 @@ semservo_add_library(tasks
     device_commands.cpp
     device_tasks.cpp
     quality_tasks.cpp
+    servo_tasks.cpp
+    focus_tasks.cpp
+    drift_tasks.cpp
   DEPS
     semservo::core
     semservo::proto
     semservo::hw
     semservo::vision
+    semservo::control
+    semservo::io
     nlohmann_json::nlohmann_json
     opencv_core
   PRIVATE_DEPS

@@ -145,6 +145,9 @@ class RunnerTaskService final : public control_server::TaskService {
   core::Status init() {
     if (auto st = register_device_tasks(registry_)) return st;
     if (auto st = register_quality_tasks(registry_)) return st;
+    if (auto st = register_servo_tasks(registry_)) return st;
+    if (auto st = register_focus_tasks(registry_)) return st;
+    if (auto st = register_drift_tasks(registry_)) return st;
     for (auto fn : registrations()) {
       if (auto st = fn(registry_)) return st;
     }

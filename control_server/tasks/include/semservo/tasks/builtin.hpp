@@ -12,4 +12,13 @@ core::Status register_device_tasks(TaskRegistry& registry);
 /// quality-monitor: SNR of every frame against the quality gate (thesis 3.2).
 core::Status register_quality_tasks(TaskRegistry& registry);
 
+/// calibrate-stage, identify-hysteresis, teach, position-fourier, position-photometric (thesis 5).
+core::Status register_servo_tasks(TaskRegistry& registry);
+
+/// autofocus, depth and shape-from-focus (thesis chapter 4); they move the focus (lease).
+core::Status register_focus_tasks(TaskRegistry& registry);
+
+/// drift-compensation (thesis 3.4): drift trajectory, prediction, optional beam-shift cancel.
+core::Status register_drift_tasks(TaskRegistry& registry);
+
 }  // namespace semservo::tasks
