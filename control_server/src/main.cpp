@@ -13,6 +13,9 @@
 using namespace semservo;
 
 int main(int argc, char** argv) {
+  // Catch SIGINT/SIGTERM from the start: one arriving during start-up still shuts down cleanly.
+  boost::asio::io_context sig_io;
+  boost::asio::signal_set signals(sig_io, SIGINT, SIGTERM);
   CLI::App app{"semservo-control-server: image-server link, frame service and tasks"};
   std::string config, listen, image_server, port_file, log_level;
   std::size_t queue_depth = 0, max_mib = 0;
@@ -64,8 +67,6 @@ int main(int argc, char** argv) {
     }
     std::printf("semservo-control-server listening on %s:%u\n", opts.listen.host.c_str(), static_cast<unsigned>(*port));
     std::fflush(stdout);
-    boost::asio::io_context sig_io;
-    boost::asio::signal_set signals(sig_io, SIGINT, SIGTERM);
     signals.async_wait([](const boost::system::error_code&, int sig) { spdlog::info("signal {}: shutting down", sig); });
     sig_io.run();
     server.stop();

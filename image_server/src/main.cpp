@@ -14,6 +14,9 @@
 using namespace semservo;
 
 int main(int argc, char** argv) {
+  // Catch SIGINT/SIGTERM from the start: one arriving during start-up still shuts down cleanly.
+  boost::asio::io_context sig_io;
+  boost::asio::signal_set signals(sig_io, SIGINT, SIGTERM);
   CLI::App app{"semservo-image-server: scan backend -> frame publisher and SEM parameter service"};
   std::string config, listen, backend, scan_mode, port_file, log_level, fake_devices_dir;
   int bit_depth = 0;
@@ -99,8 +102,6 @@ int main(int argc, char** argv) {
     }
     std::printf("semservo-image-server listening on %s:%u\n", opts.listen.host.c_str(), static_cast<unsigned>(*port));
     std::fflush(stdout);
-    boost::asio::io_context sig_io;
-    boost::asio::signal_set signals(sig_io, SIGINT, SIGTERM);
     signals.async_wait([](const boost::system::error_code&, int sig) { spdlog::info("signal {}: shutting down", sig); });
     sig_io.run();
     server.stop();
