@@ -155,8 +155,8 @@ class DriftCompensation final : public Task {
       }
       last_t = t;
       csv << fmt::format("{},{:.6f},{:.5f},{:.5f},{:.5f},{:.4f},{},{:.5f},{:.5f},{:.5f},{:.5f}\n", fr.header.sequence, t, dx, dy,
-                         rot, conf, ok ? 1 : 0, dx - applied_x_px, dy - applied_y_px, shift0_x + applied_x_px * pixel_um,
-                         shift0_y + applied_y_px * pixel_um);
+                         rot, conf, ok ? 1 : 0, dx - applied_x_px, dy - applied_y_px, shift0_x - applied_x_px * pixel_um,
+                         shift0_y - applied_y_px * pixel_um);
       // Corrected frame: undo the residual motion in the image (eq. 3.21).
       if (save_every > 0 && seen % save_every == 0) {
         cv::Matx33d H = cv::Matx33d::eye();
@@ -170,15 +170,16 @@ class DriftCompensation final : public Task {
       // next frame's mid-scan time.
       if (at_source && model.size() > 0) {
         last_pred = model.predict(t + std::max(0.0, frame_period));
-        const double sx = shift0_x + last_pred.dx_px * pixel_um, sy = shift0_y + last_pred.dy_px * pixel_um;
+        // A positive beam shift moves the content by -shift in the image (measured on the simulator).
+        const double sx = shift0_x - last_pred.dx_px * pixel_um, sy = shift0_y - last_pred.dy_px * pixel_um;
         auto a = ctx.set_param("beam_shift_x_um", sx);
         auto b = ctx.set_param("beam_shift_y_um", sy);
         if (!a || !b) {
           end = Error(Errc::failed_precondition, "cannot cancel drift at the source: " + (!a ? a.error() : b.error()).message());
           break;
         }
-        applied_x_px = (a->value - shift0_x) / pixel_um;
-        applied_y_px = (b->value - shift0_y) / pixel_um;
+        applied_x_px = -(a->value - shift0_x) / pixel_um;
+        applied_y_px = -(b->value - shift0_y) / pixel_um;
       }
       pr.metrics = {{"t_s", t}, {"dx_px", dx}, {"dy_px", dy}, {"rotation_deg", rot}, {"confidence", conf},
                     {"estimated", ok ? 1.0 : 0.0}};
@@ -206,8 +207,8 @@ class DriftCompensation final : public Task {
     ctx.result_metric("t_ref_s", t_ref);  // scan time of the reference (trajectory t_s is relative to it)
     if (estimated > 0) ctx.result_metric("confidence_mean", conf_sum / double(estimated));
     if (at_source) {
-      ctx.result_metric("beam_shift_x_um", shift0_x + applied_x_px * pixel_um);
-      ctx.result_metric("beam_shift_y_um", shift0_y + applied_y_px * pixel_um);
+      ctx.result_metric("beam_shift_x_um", shift0_x - applied_x_px * pixel_um);
+      ctx.result_metric("beam_shift_y_um", shift0_y - applied_y_px * pixel_um);
     }
     ctx.result_info("method", p.text("method"));
     ctx.result_info("trajectory", "trajectory.csv");
