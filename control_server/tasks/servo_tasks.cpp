@@ -218,7 +218,8 @@ std::vector<ParamSpec> rig_params() {
   return {number_param("min_v", -20, -20, 130, "V", "lowest voltage this task may command"),
           number_param("max_v", 130, -20, 130, "V", "highest voltage this task may command"),
           integer_param("settle_ms", 20, 0, 10000, "ms", "wait after each move before the next fresh frame"),
-          integer_param("frame_timeout_ms", 3000, 100, 60000, "ms", "longest wait for a frame")};
+          integer_param("frame_timeout_ms", 3000, 100, 60000, "ms", "longest wait for a frame"),
+          number_param("min_snr_db", 6.0, -100, 100, "dB", "quality gate: frames below this SNR are not used")};
 }
 
 Vector2d registration_shift(vision::PhaseCorrelator& pc, const cv::Mat& cur, std::string* why) {
@@ -399,7 +400,7 @@ class TeachTask final : public Task {
     if (auto st = rig.open()) return st;
     auto f = rig.fresh_frame();
     if (!f) return f.error();
-    const auto verdict = ctx.quality(**f);
+    const auto verdict = snr_gate(ctx.params().number("min_snr_db"))(**f);
     if (!verdict.passed) return Error(Errc::failed_precondition, "I* refused by the quality gate: " + verdict.reason);
     ctx.save_frame("desired", **f, {{"role", "I*"}});
     const Vector2d v = rig.voltages();
@@ -475,6 +476,7 @@ class PositionTask final : public Task {
     co.max_error_px = p.number("max_error_px");
     co.max_lost_frames = static_cast<int>(p.integer("max_lost_frames"));
     control::ConvergenceMonitor monitor(co);
+    const QualityGate gate = snr_gate(p.number("min_snr_db"));
     control::DisplacementIntegrator integ(rig.predicted_um());
 
     ctx.plot({"servo_error", "estimated error", "iteration", {"error_px"}, "iteration", "error (px)", {co.threshold_px}});
@@ -494,7 +496,7 @@ class PositionTask final : public Task {
         return f.error();  // image server gone or cancelled: the stage stays where it is
       }
       last_seq = (*f)->header.sequence;
-      const auto verdict = ctx.quality(**f);
+      const auto verdict = gate(**f);
       Progress pr;
       pr.iteration = ++k;
       pr.frame_sequence = last_seq;
