@@ -251,3 +251,19 @@ TEST_CASE("losing the image server during servoing stops motion and fails the ru
   CHECK_FALSE(result->status().reason().empty());
   CHECK(s_to_end < 10);
 }
+
+TEST_CASE("identify-hysteresis measures the piezo loop from images", "[integration][servo]") {
+  ServoRig rig;
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  auto r = run_ok(tasks, "identify-hysteresis", {{"step_v", 5.0}, {"operators", std::int64_t{12}}, {"axes", std::string("x")}, {"min_snr_db", kGateDb}});
+  const double loop = metric(r, "x_loop_width_pct"), resid = metric(r, "x_pi_fit_residual_pct");
+  const double range = metric(r, "x_range_um");
+  WARN("x: loop " << loop << " %, PI fit residual " << resid << " %, range " << range << " um");
+  // The simulated stage: about 100 um over -19..110 V with a 10-15 % loop (thesis fig. 5.7).
+  CHECK(range == Approx(100).epsilon(0.3));
+  CHECK(loop > 5);
+  CHECK(loop < 25);
+  CHECK(resid < 3);
+  for (int a = 0; a < 2; ++a) CHECK(rig.world->stage_voltage_v(a) == Approx(-19).margin(0.01));
+}
