@@ -195,7 +195,7 @@ TEST_CASE("calibrate, teach, and servo back with Fourier and photometric laws (t
     Recorder rec;
     const bool fourier = std::string(method) == "position-fourier";
     auto r = run_ok(tasks, method, {{"threshold_px", fourier ? 0.05 : 0.15}, {"min_snr_db", kGateDb}}, &rec);
-    std::this_thread::sleep_for(300ms);
+    // At once: the last frames were scanned after the last move, and the platform keeps creeping.
     const auto end = rig.truth_um();
     const double err_px = std::hypot(end[0] - p_star[0], end[1] - p_star[1]) / rig.pixel_um();
     INFO(method << ": from " << away_px << " px to " << err_px << " px in " << metric(r, "iterations")
