@@ -315,11 +315,11 @@ def step_servo(d, method):
     if not d.has_task(task):
         return d.skip(f"servo ({method})", task, "task not available in this build")
     t_star = d.truth()
-    rc, _, err = d.cli_run("stage", "move", "52", "34")
+    rc, _, err = d.cli_run("stage", "move", "52", "34", "--unit", "V")
     if rc != 0:
         raise RuntimeError(f"stage move failed: {err.strip()}")
     t_start = d.truth()
-    r = d.run_task(task)
+    r = d.run_task(task, min_snr_db=-10)
     t = d.truth()
     px_nm = float(t["pixel_size_nm"])
     e_um = math.hypot(float(t["stage_um"][0]) - float(t_star["stage_um"][0]),
@@ -332,13 +332,16 @@ def step_servo(d, method):
 
 
 def step_teach(d):
-    for args in (("stage", "move", "40", "40"),):
+    # The SNR estimate reads about 1 dB on these undersampled 300x frames, below the default gate.
+    r = d.run_task("autofocus", method="bracket")
+    d.record("focus before teaching", "autofocus", r, [])
+    for args in (("stage", "move", "40", "40", "--unit", "V"),):
         rc, _, err = d.cli_run(*args)
         if rc != 0:
             raise RuntimeError(f"{' '.join(args)} failed: {err.strip()}")
     r = d.run_task("calibrate-stage", step_um=4)
     d.record("calibrate stage (cVp)", "calibrate-stage", r, [])
-    r = d.run_task("teach")
+    r = d.run_task("teach", min_snr_db=-10)
     d.record("teach desired image", "teach", r, [])
 
 
@@ -355,7 +358,7 @@ def main():
          False, (step_quality, step_autofocus, step_drift)),
         ("gripper", 'specimen = "gripper_over_parts"\ndrift = "none"\n',
          {"width": 256, "height": 256, "magnification": 10000}, False, (step_depth, step_shape)),
-        ("servo", 'specimen = "microparts"\ndrift = "none"\nmagnification = 300\n', {"width": 256, "height": 256},
+        ("servo", 'specimen = "microparts"\ndrift = "none"\nmagnification = 300\n', {"width": 512, "height": 512, "dwell_ns": 1440},
          True, (step_teach, lambda d: step_servo(d, "fourier"), lambda d: step_servo(d, "photometric"))),
     ]
     for name, sim_toml, sets, fakes, steps in phases:
