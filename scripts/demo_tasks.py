@@ -38,10 +38,10 @@ class Demo:
         rc, out, err = self.cli_run("--json", "get", name)
         if rc != 0:
             raise RuntimeError(f"get {name} failed: {err.strip()}")
-        j = json.loads(out)
-        params = j.get("params", [j])
-        v = params[0].get("value", {})
-        return float(v.get("number", v.get("integer", 0)))
+        v = json.loads(out).get("value", 0)
+        if isinstance(v, dict):  # protobuf Value form
+            v = v.get("number", v.get("integer", 0))
+        return float(v)
 
     def set(self, name, value):
         rc, out, err = self.cli_run("set", name, str(value))
@@ -189,12 +189,18 @@ def step_drift(d):
     r = d.run_task("drift-compensation", frames=20)
     t1 = d.truth()
     errors = []
-    dx, dy = d.metric(r, "dx_px", "dx"), d.metric(r, "dy_px", "dy")
-    if dx is not None and dy is not None:
-        tdx = float(t1["drift_px"][0]) - float(t0["drift_px"][0])
-        tdy = float(t1["drift_px"][1]) - float(t0["drift_px"][1])
-        errors.append({"name": "last drift estimate vs true drift since start",
-                       "value": math.hypot(dx - tdx, dy - tdy), "unit": "px"})
+    dx, dy = d.metric(r, "dx_px"), d.metric(r, "dy_px")
+    span = d.metric(r, "duration_s")
+    dt = float(t1["time_s"]) - float(t0["time_s"])
+    if None not in (dx, dy, span) and dt > 0:
+        # The simulated clock runs on between the truth queries and the task's frames, so the true
+        # drift over the task's own span (reference frame -> last estimate) is taken from the true
+        # drift velocity across the two queries (the preset is close to linear over a few minutes).
+        tdx = (float(t1["drift_px"][0]) - float(t0["drift_px"][0])) / dt * span
+        tdy = (float(t1["drift_px"][1]) - float(t0["drift_px"][1])) / dt * span
+        print(f"    drift after {span:.1f} s: estimate ({dx:.3f}, {dy:.3f}) px, truth ({tdx:.3f}, {tdy:.3f}) px", flush=True)
+        errors.append({"name": "final drift estimate vs true drift over the run", "value": math.hypot(dx - tdx, dy - tdy),
+                       "unit": "px"})
     d.record("drift compensation", "drift-compensation", r, errors)
 
 
@@ -228,6 +234,8 @@ class Daemons:
         for k, v in sets.items():
             args += ["--set", f"{k}={v}"]
         fake_dir = os.path.join(self.dir, "fake-devices")
+        if os.path.exists(os.path.join(fake_dir, "devices.json")):
+            os.remove(os.path.join(fake_dir, "devices.json"))
         if fake_devices:
             args += ["--fake-devices", fake_dir]
         self.image_port = self.spawn("image-server", args, os.path.join(self.dir, "image.port"))
@@ -257,6 +265,8 @@ class Daemons:
               flush=True)
 
     def spawn(self, name, args, port_file):
+        if os.path.exists(port_file):  # left by an earlier demo in the same folder
+            os.remove(port_file)
         log = open(os.path.join(self.dir, f"{name}.log"), "w")
         p = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
         self.procs.append(p)
@@ -332,9 +342,8 @@ def step_servo(d, method):
 
 
 def step_teach(d):
-    # The SNR estimate reads about 1 dB on these undersampled 300x frames, below the default gate.
-    r = d.run_task("autofocus", method="bracket")
-    d.record("focus before teaching", "autofocus", r, [])
+    # The SNR estimate reads about 1 dB on these undersampled 300x frames, below the default
+    # 6 dB gate, so teach and the servo laws run with a lower floor (min_snr_db).
     for args in (("stage", "move", "40", "40", "--unit", "V"),):
         rc, _, err = d.cli_run(*args)
         if rc != 0:
@@ -354,10 +363,10 @@ def main():
     cli = os.path.join(a.build, "tools", "semservo", "semservo")
     d = Demo(cli, "", a.out)
     phases = [
-        ("gold", 'specimen = "gold_on_carbon"\ndrift = "strong"\n', {"width": 256, "height": 256, "magnification": 10000},
+        ("gold", 'specimen = "gold_on_carbon"\ndrift = "strong"\n', {"width": 256, "height": 256, "dwell_ns": 4000},
          False, (step_quality, step_autofocus, step_drift)),
         ("gripper", 'specimen = "gripper_over_parts"\ndrift = "none"\n',
-         {"width": 256, "height": 256, "magnification": 10000}, False, (step_depth, step_shape)),
+         {"width": 256, "height": 256, "dwell_ns": 10000}, False, (step_depth, step_shape)),
         ("servo", 'specimen = "microparts"\ndrift = "none"\nmagnification = 300\n', {"width": 512, "height": 512, "dwell_ns": 1440},
          True, (step_teach, lambda d: step_servo(d, "fourier"), lambda d: step_servo(d, "photometric"))),
     ]
