@@ -4,6 +4,7 @@
 #include <fmt/format.h>
 
 #include "semservo/tasks/builtin.hpp"
+#include "semservo/vision/quality_monitor.hpp"
 #include "semservo/vision/snr.hpp"
 
 namespace semservo::tasks {
@@ -27,15 +28,18 @@ QualityGate snr_gate(double min_snr_db) {
 
 namespace {
 
-class QualityMonitor final : public Task {
+class QualityMonitorTask final : public Task {
  public:
   core::Status run(TaskContext& ctx) override {
     const auto& p = ctx.params();
     const std::int64_t n = p.integer("frames");
     const double min_db = p.number("min_snr_db");
     const double require = p.number("require_pass_fraction");
-    vision::SnrOptions opt;
-    opt.method = p.text("method");
+    vision::QualityMonitorConfig mc;
+    mc.snr.method = p.text("method");
+    mc.gate.min_snr_db = min_db;
+    // The SNR time series and its robust settling fit (thesis 3.3.4).
+    vision::QualityMonitor monitor(mc);
     const auto timeout = std::chrono::milliseconds(p.integer("timeout_ms"));
     ctx.plot({"snr", "SNR of each frame", "frame", {"snr_db"}, "frame sequence", "SNR (dB)", {min_db}});
 
@@ -51,8 +55,9 @@ class QualityMonitor final : public Task {
         break;
       }
       const core::Frame& frame = **f;
-      vision::SnrEstimate e = vision::estimate_snr(frame.image, opt);
-      const bool ok = e.snr_db >= min_db;
+      const vision::SnrEstimate e = monitor.add_frame(frame).snr;
+      const vision::GateDecision gate = monitor.gate();
+      const bool ok = gate.ok;
       ++seen;
       passed += ok ? 1 : 0;
       sum += e.snr_db;
@@ -67,7 +72,8 @@ class QualityMonitor final : public Task {
       pr.metrics = {{"snr_db", e.snr_db}, {"noise_std", e.noise_std}, {"signal_std", e.signal_std},
                     {"passed", ok ? 1.0 : 0.0}};
       pr.fraction = n > 0 ? static_cast<double>(seen) / static_cast<double>(n) : -1;
-      pr.message = fmt::format("frame {}: {:.1f} dB ({})", frame.header.sequence, e.snr_db, ok ? "pass" : "below gate");
+      pr.message = ok ? fmt::format("frame {}: {:.1f} dB (pass)", frame.header.sequence, e.snr_db)
+                      : fmt::format("frame {}: {}", frame.header.sequence, gate.reason);
       ctx.progress(pr);
       if (e.method.size() > 0) ctx.result_info("method", e.method);
     }
@@ -77,6 +83,11 @@ class QualityMonitor final : public Task {
       ctx.result_metric("snr_db_max", mx);
       ctx.result_metric("pass_fraction", static_cast<double>(passed) / static_cast<double>(seen));
       ctx.result_metric("min_snr_db", min_db);
+      const vision::SettlingResult st = monitor.settling();
+      ctx.result_metric("settled", st.settled ? 1.0 : 0.0);
+      if (st.settled) ctx.result_metric("settling_time_s", st.settling_time_s);
+      ctx.result_metric("stable_snr_db", st.stable_snr_db);
+      ctx.result_info("settling", st.reason);
       if (p.flag("save_frames")) {
         ctx.save_frame("best", *best, {{"snr_db", best_db}});
         ctx.save_frame("worst", *worst, {{"snr_db", worst_db}});
@@ -107,7 +118,7 @@ core::Status register_quality_tasks(TaskRegistry& reg) {
               text_param("method", "", {}, "SNR estimator (empty: the most accurate)"),
               integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame"),
               flag_param("save_frames", true, "save the first, best and worst frames as TIFF")};
-  t.make = [] { return std::make_unique<QualityMonitor>(); };
+  t.make = [] { return std::make_unique<QualityMonitorTask>(); };
   return reg.add(std::move(t));
 }
 
