@@ -17,7 +17,8 @@ TEST_CASE("faults: image server killed during a frame-driven task: the task fail
   rig.start_control_server();
   REQUIRE(rig.service_error().empty());
   auto& c = rig.client();
-  REQUIRE(c.grab(true, 5s).ok());
+  // The control server's link to the image server may still be connecting.
+  REQUIRE(eventually([&] { return c.grab(true, 1s).ok(); }, 10000ms));
 
   // Runs until cancelled, waiting up to 5 s for each frame.
   auto started = FaultRig::start_task(c, "quality-monitor",
