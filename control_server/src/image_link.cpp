@@ -75,7 +75,9 @@ asio::awaitable<void> ImageLink::run() {
             std::lock_guard lk(m_);
             stats_.connected = false;
             stats_.last_error = why.message();
+            ++link_losses_;
           }
+          frame_cv_.notify_all();  // waiting tasks learn of the loss now, not at their timeout
           if (!stopping_) spdlog::warn("lost image server at {}: {}", opts_.image_server.str(), why.message());
           closed_timer_.cancel();
         });
@@ -188,11 +190,17 @@ ImageLink::Stats ImageLink::stats() const {
 core::Result<core::FramePtr> ImageLink::wait_for_frame(std::uint64_t after_sequence, std::uint64_t min_generation,
                                                        std::chrono::milliseconds timeout) {
   std::unique_lock lk(m_);
-  const bool ok = frame_cv_.wait_for(lk, timeout, [&] {
-    return stopping_ || (latest_ && latest_->header.sequence > after_sequence &&
-                         latest_->header.settings_generation >= min_generation);
-  });
+  const std::uint64_t losses_at_start = link_losses_;
+  auto fresh = [&] {
+    return latest_ && latest_->header.sequence > after_sequence &&
+           latest_->header.settings_generation >= min_generation;
+  };
+  const bool ok = frame_cv_.wait_for(
+      lk, timeout, [&] { return stopping_ || fresh() || link_losses_ != losses_at_start; });
   if (stopping_) return Error{Errc::cancelled, "image link stopped"};
+  if (!fresh() && link_losses_ != losses_at_start)
+    return Error{Errc::unavailable, fmt::format("lost the image server at {} while waiting for a frame ({})",
+                                                opts_.image_server.str(), stats_.last_error)};
   if (!ok)
     return Error{Errc::timeout, fmt::format("no frame after #{} with settings generation >= {} within {} ms{}",
                                             after_sequence, min_generation, timeout.count(),

@@ -142,6 +142,8 @@ class FaultRig {
     auto p = control_->start();
     REQUIRE(p.ok());
     control_port_ = *p;
+    // Tests begin once the link to a running image server is up, not while it still connects.
+    if (image_) REQUIRE(eventually([&] { return control_->link().connected(); }, 10000ms));
   }
 
   client::Client& client() {

@@ -106,6 +106,7 @@ class ImageLink {
   int next_listener_ = 1;
   Stats stats_;
   bool ever_connected_ = false;
+  std::uint64_t link_losses_ = 0;  ///< connections lost so far (guarded by m_)
   net::RateMeter rate_;
 };
 
