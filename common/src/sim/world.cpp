@@ -195,6 +195,8 @@ struct World::Impl {
   double ref_pixel512_um = 0.02123, ref_kv = 15, ref_contrast_share = 1;
   double last_snr_db = 0;
   core::FramePtr last_frame;
+  /// Wall time the last rendered frame took (virtual clock): what a repeat of it takes.
+  std::chrono::steady_clock::duration last_render_wall{};
   std::mutex acquire_mu;
 
   Impl(const WorldConfig& c)
@@ -501,6 +503,8 @@ void World::interrupt() { interrupted_ = true; }
 core::Result<core::FramePtr> World::acquire() {
   if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
   std::lock_guard acq(impl_->acquire_mu);
+  const auto wall_start = std::chrono::steady_clock::now();
+  std::chrono::steady_clock::duration repeat_wall{};
   RenderJob job;
   std::int64_t t0 = 0, t_end = 0;
   double frame_ns = 0;
@@ -536,6 +540,7 @@ core::Result<core::FramePtr> World::acquire() {
       f->header.sequence = I.sequence++;
       ++I.frames;
       if (!cfg_.real_time) I.vclock.set_ns(t_end);
+      repeat_wall = I.last_render_wall;
       frozen_frame = f;
     } else {
       auto& h = frame->header;
@@ -597,12 +602,16 @@ core::Result<core::FramePtr> World::acquire() {
     }
   }
   if (frozen_frame) {
-    if (cfg_.real_time)
-      while (now_ns() < t_end) {
-        if (interrupted_)
-          return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
-        std::this_thread::sleep_for(std::chrono::microseconds(200));
-      }
+    // A repeated frame takes as long as a scan: frame time on the real-time clock, and on the
+    // virtual clock the wall time the repeated image took to render. Returned at once, a frozen
+    // stream was a busy loop publishing tens of thousands of frames a second, which starved the
+    // image server's network thread so that under load no frame reached a subscriber for
+    // seconds.
+    const auto pace_until = wall_start + repeat_wall;
+    while (cfg_.real_time ? now_ns() < t_end : std::chrono::steady_clock::now() < pace_until) {
+      if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    }
     return frozen_frame;
   }
 
@@ -919,6 +928,7 @@ core::Result<core::FramePtr> World::acquire() {
       I.charge_t_ns = t_end;
     }
     I.last_frame = frame;
+    I.last_render_wall = std::chrono::steady_clock::now() - wall_start;
     if (!cfg_.real_time && I.vclock.now_ns() < t_end) I.vclock.set_ns(t_end);
   }
   if (cfg_.real_time)
