@@ -5,7 +5,9 @@
 #include <algorithm>
 #include <cmath>
 #include <stdexcept>
+#include <optional>
 #include <string>
+#include <utility>
 
 #include <Eigen/Dense>
 
@@ -195,7 +197,9 @@ BracketFitAutofocus::BracketFitAutofocus(AutofocusCommonOptions common, BracketF
   if (opt_.coarse_points < 3) throw std::invalid_argument("bracket-fit autofocus: coarse_points must be >= 3");
   if (opt_.max_frames < opt_.coarse_points + 1)
     throw std::invalid_argument("bracket-fit autofocus: max_frames must exceed coarse_points");
-  if (!(opt_.tolerance_sigma > 0)) throw std::invalid_argument("bracket-fit autofocus: tolerance must be > 0");
+  if (opt_.min_pair_spacing < 1) throw std::invalid_argument("bracket-fit autofocus: min_pair_spacing must be >= 1");
+  if (!(opt_.pair_shrink > 0 && opt_.pair_shrink < 1))
+    throw std::invalid_argument("bracket-fit autofocus: pair_shrink must lie in (0, 1)");
   const double span = common_.max_step - common_.min_step;
   // The ends are included so that a peak near either end is seen from both sides.
   for (int i = 0; i < opt_.coarse_points; ++i)
@@ -210,23 +214,17 @@ bool BracketFitAutofocus::observed(int step) const {
 FocusProposal BracketFitAutofocus::propose() {
   const std::size_t n = history_.size();
   if (n < coarse_.size()) return {AutofocusStatus::running, coarse_[n], mode()};
-  const int budget = opt_.max_frames + (densified_ ? opt_.coarse_points + 1 : 0);
-  if (static_cast<int>(n) >= budget || pending_.empty()) {
-    const bool have_triple = std::isfinite(estimate_f0_);
-    const int step = have_triple ? clamp_step(polished_f0(estimate_f0_))
-                     : model_.ok ? clamp_step(model_.f0)
-                                 : history_[best_sample()].focus_step;
-    const double sigma = have_triple ? estimate_sigma_ : model_.ok ? model_.sigma_f0 : NAN;
-    const double conf = model_.ok ? std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6)))
-                                  : bracket_confidence(step);
-    finish(AutofocusStatus::converged, step, conf, sigma,
-           "frame budget of " + std::to_string(budget) + " spent; sigma(F0) = " +
-               std::to_string(sigma) + " steps");
+  if (static_cast<int>(n) >= budget() || pending_.empty()) {
+    finish_fine("frame budget of " + std::to_string(budget()) + " spent");
     return {result_.status, result_.focus_step, mode()};
   }
   const int step = pending_.front();
   pending_.erase(pending_.begin());
   return {AutofocusStatus::running, step, mode()};
+}
+
+int BracketFitAutofocus::budget() const {
+  return opt_.max_frames + (densified_ ? opt_.coarse_points + 1 : 0);
 }
 
 void BracketFitAutofocus::on_observe(const FocusSample&) {
@@ -266,56 +264,7 @@ void BracketFitAutofocus::on_observe(const FocusSample&) {
     }
   }
   if (!pending_.empty()) return;
-  // Each evaluation either ends the run, plans frames, or moves to a triple whose frames are
-  // all known; the last kind repeats here without a new frame, so it is bounded: a triple seen
-  // before (the steps cycle) or too many evaluations in a row end the run at the sharpest
-  // refinement frame.
-  for (int evaluations = 0; !done() && pending_.empty(); ++evaluations) {
-    if (evaluations > 0 && fine_) {
-      const bool seen = std::find(visited_.begin(), visited_.end(), std::make_pair(triple_c_, triple_d_)) != visited_.end();
-      if (seen || evaluations > 16) {
-        finish_at_best_fine(seen ? "the triples cycle over known frames" : "no new frame after 16 triples");
-        return;
-      }
-    }
-    if (fine_) visited_.emplace_back(triple_c_, triple_d_);
-    evaluate();
-  }
-}
-
-void BracketFitAutofocus::finish_at_best_fine(const std::string& why) {
-  // The sharpest normal-mode frame of the refinement, moved to the vertex of the parabola
-  // through it and its nearest refinement neighbours when they bracket it.
-  int best = -1;
-  for (std::size_t i = fine_begin_; i < history_.size(); ++i)
-    if (best < 0 || history_[i].sharpness > history_[static_cast<std::size_t>(best)].sharpness)
-      best = static_cast<int>(i);
-  if (best < 0) {
-    const int b = best_sample();
-    finish(AutofocusStatus::converged, history_[b].focus_step, bracket_confidence(history_[b].focus_step), NAN, why);
-    return;
-  }
-  const int fb = history_[static_cast<std::size_t>(best)].focus_step;
-  const double sb = fine_sharpness(fb);
-  int fl = -1, fr = -1;
-  for (std::size_t i = fine_begin_; i < history_.size(); ++i) {
-    const int f = history_[i].focus_step;
-    if (f < fb && (fl < 0 || f > fl)) fl = f;
-    if (f > fb && (fr < 0 || f < fr)) fr = f;
-  }
-  double f0 = fb, sigma = 1.0;
-  if (fl >= 0 && fr >= 0) {
-    const double sl = fine_sharpness(fl), sr = fine_sharpness(fr);
-    const double d1 = (sb - sl) / (fb - fl), d2 = (sr - sb) / (fr - fb);
-    const double curv = (d2 - d1) / (fr - fl);
-    if (curv < 0) f0 = std::clamp(0.5 * (fl + fb) - d1 / (2 * curv), double(fl), double(fr));
-    // The truth lies between the bracketing neighbours; a uniform spread over the closer
-    // half-gaps is the honest sigma.
-    sigma = std::max(0.3, (std::min(fb - fl, fr - fb)) / std::sqrt(12.0));
-  }
-  model_.sigma_f0 = sigma;
-  finish(AutofocusStatus::converged, clamp_step(f0), std::erf(1.0 / (std::sqrt(2.0) * sigma)), sigma,
-         why + ": F0 = " + std::to_string(f0) + ", sigma " + std::to_string(sigma) + " steps");
+  evaluate();
 }
 
 void BracketFitAutofocus::evaluate() {
@@ -346,150 +295,183 @@ void BracketFitAutofocus::evaluate() {
     }
     fine_ = true;
     fine_begin_ = history_.size();
-    triple_c_ = clamp_step(c);
-    triple_d_ = std::max(2, static_cast<int>(std::lround(spacing_ / 4)));
-    plan_triple();
+    centre_ = clamp_step(c);
+    spacing_h_ = std::max(opt_.min_pair_spacing, static_cast<int>(std::lround(spacing_ / 4)));
+    window_ = 2.6 * spacing_h_;
+    const int cc = static_cast<int>(centre_);
+    for (int f : {cc, cc - spacing_h_, cc + spacing_h_})
+      if (f >= common_.min_step && f <= common_.max_step) pending_.push_back(f);
     return;
   }
-  // Refinement on symmetric triples (c - d, c, c + d) in normal mode: the vertex of the parabola
-  // through them is insensitive to the shoulders of the curve, which are not symmetric in steps.
-  const double sm = fine_sharpness(triple_c_ - triple_d_), s0 = fine_sharpness(triple_c_),
-               sp = fine_sharpness(triple_c_ + triple_d_);
-  auto finish_at = [&](double f0, double sigma, const std::string& why) {
-    f0 = polished_f0(f0);
-    model_.sigma_f0 = sigma;
-    finish(AutofocusStatus::converged, clamp_step(f0),
-           std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6))), sigma,
-           why + ": F0 = " + std::to_string(f0) + ", sigma " + std::to_string(sigma) + " steps");
-  };
-  if (!std::isfinite(sm) || !std::isfinite(sp)) {  // the triple does not fit in the range
-    const int end = std::isfinite(sm) ? common_.max_step : common_.min_step;
-    if (triple_c_ == end || triple_d_ <= 1) {
-      finish_at(triple_c_, 1.0, "peak at the end of the focus range");
-      return;
+  // A triple or a pair has been scanned: a new estimate of the centre of symmetry.
+  ++pairs_;
+  if (pairs_ == 1) {
+    // After the first triple (c - d, c, c + d): the vertex of the Gaussian through it (a
+    // parabola in log S), at most 1.5 d out when a side is the sharpest.
+    const int cc = static_cast<int>(centre_), d = spacing_h_;
+    const double sm = fine_sharpness(cc - d), s0 = fine_sharpness(cc), sp = fine_sharpness(cc + d);
+    if (std::isfinite(sm) && std::isfinite(s0) && std::isfinite(sp)) {
+      const double la = std::log(std::max(sm, 1e-12)), lb = std::log(std::max(s0, 1e-12)),
+                   lc = std::log(std::max(sp, 1e-12));
+      const double den = la - 2 * lb + lc;
+      double off = sp > sm ? 1.0 : -1.0;
+      if (den < 0) off = std::clamp(0.5 * (la - lc) / den, -1.5, 1.5);
+      centre_ = cc + off * d;
+    } else {
+      centre_ = history_[best_fine()].focus_step;  // the triple did not fit in the range
     }
-    triple_c_ = std::clamp(triple_c_, common_.min_step + triple_d_, common_.max_step - triple_d_);
-    plan_triple();
-    return;
-  }
-  if (sm > s0 || sp > s0) {
-    // The peak lies outside the triple: go to the vertex of the Gaussian through the three
-    // (log-parabola), at least d and at most 2 d towards the larger side.
-    const double la = std::log(std::max(sm, 1e-12)), lb = std::log(std::max(s0, 1e-12)),
-                 lc = std::log(std::max(sp, 1e-12));
-    const double den = la - 2 * lb + lc;
-    const double sign = sp > sm ? 1.0 : -1.0;
-    if (last_sign_ != 0 && (sign > 0) != (last_sign_ > 0)) {
-      // Stepping back the way it came: the peak lies between the last centres (or the score
-      // is noisy there). Halve the spacing around the sharpest refinement frame.
-      if (triple_d_ <= 2) {
-        finish_at_best_fine("peak bracketed by the last triples");
-        return;
-      }
-      int best = -1;
-      for (std::size_t i = fine_begin_; i < history_.size(); ++i)
-        if (best < 0 || history_[i].sharpness > history_[static_cast<std::size_t>(best)].sharpness)
-          best = static_cast<int>(i);
-      triple_c_ = history_[static_cast<std::size_t>(best)].focus_step;
-      triple_d_ = std::max(2, static_cast<int>(std::lround(0.5 * triple_d_)));
-      last_sign_ = 0;
-      plan_triple();
-      return;
-    }
-    last_sign_ = sign > 0 ? 1 : -1;
-    double jump = triple_d_;
-    if (den < 0) jump = std::clamp(std::abs(0.5 * (la - lc) / den) * triple_d_, 1.0 * triple_d_, 2.0 * triple_d_);
-    triple_c_ = clamp_step(triple_c_ + sign * jump);
-    plan_triple();
-    return;
-  }
-  const double denom = sm - 2 * s0 + sp;
-  double off = denom < 0 ? std::clamp(0.5 * (sm - sp) / denom, -0.5, 0.5) : 0.0;
-  const double drop = s0 > 0 ? (s0 - 0.5 * (sm + sp)) / s0 : 1.0;
-  if (drop > opt_.max_triple_drop) {
-    // A wide triple on a narrow peak: the Gaussian (log-parabola) vertex is the better guess.
-    const double la = std::log(std::max(sm, 1e-12)), lb = std::log(std::max(s0, 1e-12)),
-                 lc = std::log(std::max(sp, 1e-12));
-    const double den = la - 2 * lb + lc;
-    if (den < 0) off = std::clamp(0.5 * (la - lc) / den, -0.5, 0.5);
-  } else if (denom < 0 && opt_.vertex_in_inverse_wd && common_.wd_mm_of_step) {
-    // The defocus blur is A Z_s |1/Z_s - 1/Z_f|: symmetric in 1/WD, not in steps. Take the
-    // parabola's vertex in x = 1/WD and map it back through the local slope.
-    const double x0 = 1 / common_.wd_mm_of_step(triple_c_ - triple_d_), x1 = 1 / common_.wd_mm_of_step(triple_c_),
-                 x2 = 1 / common_.wd_mm_of_step(triple_c_ + triple_d_);
-    const double d01 = (s0 - sm) / (x1 - x0), d12 = (sp - s0) / (x2 - x1);
-    const double curv = (d12 - d01) / (x2 - x0);
-    if (curv < 0 && std::isfinite(curv)) {
-      const double xv = 0.5 * (x0 + x1) - d01 / (2 * curv);
-      const double slope = (x2 - x0) / (2.0 * triple_d_);
-      if (slope != 0 && std::isfinite(xv)) off = std::clamp((xv - x1) / slope / triple_d_, -0.5, 0.5);
+  } else {
+    // Far from the peak the curve is not one symmetric shape (a narrow peak on a broad base
+    // at low magnification): the symmetric fit only once the pairs are close in, a Lorentzian
+    // over the refinement frames before.
+    std::optional<std::pair<double, double>> sym;
+    if (window_ <= opt_.symmetric_window) sym = symmetric_peak(centre_, window_);
+    if (sym) {
+      centre_ = sym->first;
+      sigma_ = sym->second;
+    } else {
+      const std::vector<FocusSample> fine(history_.begin() + static_cast<std::ptrdiff_t>(fine_begin_), history_.end());
+      const auto x_of = opt_.vertex_in_inverse_wd && common_.wd_mm_of_step
+                            ? std::function<double(double)>([this](double f) { return 1.0 / common_.wd_mm_of_step(f); })
+                            : std::function<double(double)>{};
+      const PeakModel m = fit_peak_model(fine, common_.min_step, common_.max_step, opt_.sharpness_rel_noise, x_of);
+      const int best = history_[best_fine()].focus_step;
+      // A fit whose peak lies beyond the frames, or far from the sharpest, is no estimate.
+      if (m.ok && std::abs(m.f0 - best) <= spacing_h_) centre_ = m.f0;
+      else centre_ = best;
     }
   }
-  const double f0 = triple_c_ + off * triple_d_;
-  // Vertex noise from the relative noise of one score.
-  const double sigma =
-      denom < 0 ? std::sqrt(2.0) * opt_.sharpness_rel_noise * s0 * triple_d_ / std::abs(denom) : 1e3;
-  estimate_f0_ = f0;
-  estimate_sigma_ = sigma;
-  ++triples_;
-  // Accept a vertex close to the centre of a tight triple (a peaked curve pulls an off-centre
-  // vertex towards the centre, so a far vertex is only a direction).
-  // The sides must also sit high on the peak, where a parabola describes it.
-  if ((std::abs(off) <= 0.25 && sigma < opt_.tolerance_sigma * 2 && drop <= opt_.max_triple_drop) || triple_d_ <= 2) {
-    finish_at(f0, sigma, "symmetric triple around the peak");
+  centre_ = std::clamp(centre_, double(common_.min_step), double(common_.max_step));
+  if (spacing_h_ <= opt_.min_pair_spacing) {
+    finish_fine("symmetric pairs down to " + std::to_string(spacing_h_) + " steps");
     return;
   }
-  triple_c_ = clamp_step(f0);
-  triple_d_ = std::max(2, static_cast<int>(std::lround(0.35 * triple_d_)));
-  last_sign_ = 0;
-  plan_triple();
+  // The next pair, closer in; the fit that follows uses the frames within a few spacings.
+  window_ = std::max(2.6 * spacing_h_, 8.0);
+  spacing_h_ = std::max(opt_.min_pair_spacing, static_cast<int>(std::lround(opt_.pair_shrink * spacing_h_)));
+  const int cc = clamp_step(centre_);
+  std::vector<int> pair{cc - spacing_h_, cc + spacing_h_};
+  // Alternate the order: a slow drift of the score (charging) then tilts successive pairs
+  // opposite ways instead of always the same.
+  if (pairs_ % 2 == 0) std::swap(pair[0], pair[1]);
+  // A step scanned before is scanned again: the pair stays symmetric in time as well as in
+  // focus, and a repeat shows the drift.
+  for (int f : pair)
+    if (f >= common_.min_step && f <= common_.max_step) pending_.push_back(f);
+  if (pending_.empty() || static_cast<int>(history_.size() + pending_.size()) > budget()) {
+    pending_.clear();
+    finish_fine("no room for a closer pair");
+  }
 }
 
-double BracketFitAutofocus::polished_f0(double f0) const {
-  // Least-squares Gaussian (parabola in log S) over every refinement frame high on the peak
-  // (S >= 0.8 x the best), in 1/WD where the blur is symmetric when the focus curve is known:
-  // it averages the frame-to-frame noise that moves the vertex of a single triple.
-  double best = 0;
-  for (std::size_t i = fine_begin_; i < history_.size(); ++i) best = std::max(best, history_[i].sharpness);
-  if (!(best > 0)) return f0;
+int BracketFitAutofocus::best_fine() const {
+  std::size_t best = fine_begin_ < history_.size() ? fine_begin_ : 0;
+  for (std::size_t i = best; i < history_.size(); ++i)
+    if (history_[i].sharpness > history_[best].sharpness) best = i;
+  return static_cast<int>(best);
+}
+
+void BracketFitAutofocus::finish_fine(const std::string& why) {
+  if (!fine_ || fine_begin_ >= history_.size()) {
+    const int step = model_.ok ? clamp_step(model_.f0) : history_[best_sample()].focus_step;
+    finish(AutofocusStatus::converged, step, model_.ok ? std::erf(1.0 / (std::sqrt(2.0) * std::max(model_.sigma_f0, 1e-6)))
+                                                       : bracket_confidence(step),
+           model_.sigma_f0, why + "; coarse frames only");
+    return;
+  }
+  double f0 = centre_, sigma = sigma_;
+  std::string how = "centre of symmetry";
+  if (const auto sym = symmetric_peak(centre_, window_)) {
+    f0 = sym->first;
+    sigma = sym->second;
+  } else if (!std::isfinite(sigma)) {
+    f0 = history_[best_fine()].focus_step;
+    sigma = std::max(1.0, spacing_h_ / std::sqrt(12.0));
+    how = "sharpest frame";
+  }
+  model_.sigma_f0 = sigma;
+  finish(AutofocusStatus::converged, clamp_step(f0), std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6))), sigma,
+         why + "; " + how + ": F0 = " + std::to_string(f0) + ", sigma " + std::to_string(sigma) + " steps");
+}
+
+std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(double guess, double window) const {
   const bool in_wd = opt_.vertex_in_inverse_wd && static_cast<bool>(common_.wd_mm_of_step);
   auto x_of = [&](double f) { return in_wd ? 1.0 / common_.wd_mm_of_step(f) : f; };
-  std::vector<std::pair<double, double>> pts;
-  int lo = std::numeric_limits<int>::max(), hi = std::numeric_limits<int>::min();
+  const double g = std::clamp(guess, double(common_.min_step) + 0.5, double(common_.max_step) - 0.5);
+  const double slope = x_of(g + 0.5) - x_of(g - 0.5);  // x per step at the guess
+  if (!(slope != 0) || !std::isfinite(slope)) return std::nullopt;
+  struct P {
+    double xi, s, t;
+  };
+  std::vector<P> pts;
   for (std::size_t i = fine_begin_; i < history_.size(); ++i) {
     const auto& h = history_[i];
-    if (h.sharpness < 0.8 * best) continue;
-    pts.emplace_back(x_of(h.focus_step), std::log(h.sharpness));
-    lo = std::min(lo, h.focus_step);
-    hi = std::max(hi, h.focus_step);
+    if (std::abs(h.focus_step - g) > window || !(h.sharpness > 0)) continue;
+    pts.push_back({(x_of(h.focus_step) - x_of(g)) / slope, h.sharpness, static_cast<double>(i)});
   }
-  if (pts.size() < 5 || !(f0 > lo && f0 < hi)) return f0;
-  double xm = 0;
-  for (const auto& p : pts) xm += p.first;
-  xm /= static_cast<double>(pts.size());
-  double sc = 0;
-  for (const auto& p : pts) sc = std::max(sc, std::abs(p.first - xm));
-  if (!(sc > 0)) return f0;
-  Eigen::Matrix3d a = Eigen::Matrix3d::Zero();
-  Eigen::Vector3d b = Eigen::Vector3d::Zero();
-  for (const auto& p : pts) {
-    const double u = (p.first - xm) / sc;
-    const Eigen::Vector3d v(1, u, u * u);
-    a += v * v.transpose();
-    b += v * p.second;
+  const std::size_t n = pts.size();
+  if (n < 5) return std::nullopt;
+  std::vector<double> xs;
+  for (const auto& p : pts) xs.push_back(p.xi);
+  std::sort(xs.begin(), xs.end());
+  // The sharpest frame must have frames on both sides: otherwise the peak lies beyond the
+  // window and a symmetric shape fitted to one flank only finds a spurious centre.
+  const auto sharpest = std::max_element(pts.begin(), pts.end(), [](const P& a, const P& b) { return a.s < b.s; });
+  if (!(sharpest->xi > xs.front() && sharpest->xi < xs.back())) return std::nullopt;
+  const double lo = xs[1], hi = xs[n - 2];  // at least two frames on each side of the centre
+  if (!(hi > lo)) return std::nullopt;
+  double tm = 0;
+  for (const auto& p : pts) tm += p.t;
+  tm /= static_cast<double>(n);
+  // The drift term needs a step scanned twice (or enough frames) to be told from the shape.
+  bool repeat = false;
+  for (std::size_t i = 0; i < n && !repeat; ++i)
+    for (std::size_t j = i + 1; j < n && !repeat; ++j) repeat = pts[i].xi == pts[j].xi;
+  const bool drift = n >= 6 && (repeat || n >= static_cast<std::size_t>(opt_.drift_min_frames));
+  const int k = drift ? 4 : 3;
+  const double e = std::max(opt_.peak_rounding, 0.05);
+  auto rss_at = [&](double x0) {
+    Eigen::MatrixXd a(static_cast<Eigen::Index>(n), k);
+    Eigen::VectorXd b(static_cast<Eigen::Index>(n));
+    for (std::size_t i = 0; i < n; ++i) {
+      const auto r = static_cast<Eigen::Index>(i);
+      const double u = pts[i].xi - x0, w = 1.0 / pts[i].s;  // relative errors
+      a(r, 0) = w;
+      a(r, 1) = w * std::sqrt(u * u + e * e);
+      a(r, 2) = w * u * u;
+      if (drift) a(r, 3) = w * (pts[i].t - tm);
+      b[r] = 1.0;  // w * s
+    }
+    const Eigen::VectorXd c = a.colPivHouseholderQr().solve(b);
+    return (a * c - b).squaredNorm();
+  };
+  const double dx = 0.02;
+  std::vector<double> grid, rss;
+  for (double x0 = lo; x0 <= hi + 1e-9; x0 += dx) {
+    grid.push_back(x0);
+    rss.push_back(rss_at(x0));
   }
-  const Eigen::Vector3d c = a.ldlt().solve(b);
-  if (!(c[2] < 0)) return f0;
-  const double xv = xm - sc * c[1] / (2 * c[2]);
-  // Back to steps by bisection over the frames' span (x(F) is monotonic).
-  double l = lo, h = hi;
-  const bool rising = x_of(h) > x_of(l);
-  if ((xv < x_of(l)) == rising || (xv > x_of(h)) == rising) return f0;
-  for (int it = 0; it < 50; ++it) {
-    const double mid = 0.5 * (l + h);
-    if ((x_of(mid) < xv) == rising) l = mid; else h = mid;
+  const auto it = std::min_element(rss.begin(), rss.end());
+  if (it == rss.end() || !std::isfinite(*it)) return std::nullopt;
+  const std::size_t ib = static_cast<std::size_t>(it - rss.begin());
+  if (ib == 0 || ib + 1 == rss.size()) return std::nullopt;  // no minimum inside: no symmetry found
+  const double x0 = grid[ib];
+  // Sigma: where the residual sum rises by one residual variance (never below the score noise).
+  const double dof = static_cast<double>(n) - k - 1;
+  const double s2 = std::max(dof > 0 ? *it / dof : 0.0, opt_.sharpness_rel_noise * opt_.sharpness_rel_noise);
+  std::size_t l = ib, r = ib;
+  while (l > 0 && rss[l] < *it + s2) --l;
+  while (r + 1 < rss.size() && rss[r] < *it + s2) ++r;
+  const double sigma = std::max(0.5 * (grid[r] - grid[l]), 0.1);
+  // Back to steps by bisection (x(F) is monotonic).
+  const double xt = x_of(g) + x0 * slope;
+  double fl = common_.min_step, fh = common_.max_step;
+  const bool rising = x_of(fh) > x_of(fl);
+  for (int iter = 0; iter < 60; ++iter) {
+    const double mid = 0.5 * (fl + fh);
+    if ((x_of(mid) < xt) == rising) fl = mid; else fh = mid;
   }
-  return 0.5 * (l + h);
+  return std::make_pair(0.5 * (fl + fh), sigma);
 }
 
 double BracketFitAutofocus::fine_sharpness(int step) const {
@@ -497,15 +479,6 @@ double BracketFitAutofocus::fine_sharpness(int step) const {
   for (std::size_t i = fine_begin_; i < history_.size(); ++i)
     if (history_[i].focus_step == step) v = std::max(v, history_[i].sharpness);
   return v;
-}
-
-void BracketFitAutofocus::plan_triple() {
-  for (int f : {triple_c_, triple_c_ - triple_d_, triple_c_ + triple_d_}) {
-    if (f < common_.min_step || f > common_.max_step) continue;
-    if (!std::isfinite(fine_sharpness(f)) && std::find(pending_.begin(), pending_.end(), f) == pending_.end())
-      pending_.push_back(f);
-  }
-  // When every frame of the triple is known, on_observe() evaluates it again (bounded there).
 }
 
 }  // namespace semservo::control

@@ -181,34 +181,42 @@ class SearchAutofocus final : public AutofocusLaw {
 ///     once with the midpoints; still flat -> refusal ("no signal" below the SNR floor, else
 ///     "no sharpness peak").
 ///  2. bracket: Gaussian interpolation of the coarse maximum and its neighbours gives the centre
-///     c of a first symmetric triple (c - d, c, c + d), d = a quarter of the coarse spacing.
-///  3. triples, in normal mode: if a side beats the centre the triple steps that way; otherwise
-///     the parabola vertex (in 1/WD, where the defocus blur A Z_s |1/Z_s - 1/Z_f| is symmetric,
-///     when the focus curve is known) is the estimate. It is accepted when it lies within a
-///     quarter of d from the centre, the sides sit high on the peak (`max_triple_drop`) and its
-///     noise sigma (from `sharpness_rel_noise`) is below 2 x `tolerance_sigma`; otherwise the
-///     next triple is centred on it with d x 0.35. The reported peak is then the vertex of a
-///     least-squares Gaussian (in 1/WD) over all refinement frames within 80 % of the best, when
-///     at least five bracket it, which averages the frame-to-frame noise of the score.
+///     c of a first normal-mode triple (c - d, c, c + d), d = a quarter of the coarse spacing;
+///     the Gaussian (log-parabola) vertex through it, at most 1.5 d out, is the next centre.
+///  3. symmetric pairs (c - h, c + h), h shrinking by `pair_shrink` down to `min_pair_spacing`
+///     (32, 12, 5, 2 steps on the default range). After the first pair the centre is the peak
+///     of a Lorentzian over the refinement frames; after the closer ones it is the centre of
+///     symmetry of the refinement frames within 2.6 x the previous spacing (symmetric_peak():
+///     the defocus blur depends on |1/WD - 1/WD*| only, so the score is mirror-symmetric in
+///     1/WD whatever its shape: a cusp, a top flattened or dipped by clipping). A vertex of a
+///     parabola or Gaussian is not: on the simulator's cusp-shaped curve it sat 1.1-1.6 steps
+///     short of the truth.
 /// A Lorentzian-plus-floor model of the coarse frames, S = b + a / (1 + ((F - F0)/w)^2) (the
 /// variance of a texture under a Gaussian blur growing linearly with defocus), is kept for
-/// reporting. Frame budget: `max_frames` (15; +coarse_points once the grid was refined);
-/// typically 12-13 frames on the simulator.
+/// reporting. Frame budget: `max_frames` (15; +coarse_points once the grid was refined); the
+/// default schedule uses 6 + 3 + 3 x 2 = 15.
 struct BracketFitOptions {
   int coarse_points = 6;
   int max_frames = 15;
-  double tolerance_sigma = 0.3;   ///< accept a vertex whose sigma is below twice this, steps
-  double sharpness_rel_noise = 0.005;  ///< relative noise of one sharpness value
+  double sharpness_rel_noise = 0.005;  ///< relative noise of one sharpness value (sigma floor)
   double min_peak_ratio = 1.02;   ///< refuse when max S < this times the lowest S
   bool search_scan = true;        ///< ask for search-mode (reduced area, fast) frames
-  /// Fit the peak in working distance (blur grows with |WD - WD*|, symmetric there) when the
-  /// focus curve is known; otherwise in focus steps.
+  /// Fit the coarse model in working distance (blur grows with |WD - WD*|, symmetric there)
+  /// when the focus curve is known; otherwise in focus steps.
   bool fit_in_wd = false;
-  /// Locate the vertex of each triple in 1/WD (where the blur is symmetric) when the focus
-  /// curve is known.
+  /// Take the centre of symmetry in 1/WD (where the blur is symmetric) when the focus curve is
+  /// known; otherwise in steps.
   bool vertex_in_inverse_wd = true;
-  /// Accept a triple only when its sides are at most this far below its centre (relative).
-  double max_triple_drop = 0.15;
+  int min_pair_spacing = 2;   ///< half-spacing of the last pair, steps
+  double pair_shrink = 0.38;  ///< each pair's half-spacing over the previous one's
+  /// Rounding of the symmetric peak model near its vertex, in steps.
+  double peak_rounding = 1.0;
+  /// Widest window (steps around the centre) the symmetric fit is used on; wider ones take
+  /// a Lorentzian fit over the refinement frames.
+  double symmetric_window = 35;
+  /// Frames in the window from which the symmetric fit also fits a linear drift in time (a
+  /// step scanned twice enables it from six).
+  int drift_min_frames = 7;
 };
 
 class BracketFitAutofocus final : public AutofocusLaw {
@@ -239,10 +247,18 @@ class BracketFitAutofocus final : public AutofocusLaw {
   void on_observe(const FocusSample& s) override;
   bool observed(int step) const;
   double fine_sharpness(int step) const;  ///< best normal-mode score at a step, or -inf
-  void plan_triple();
-  void evaluate();  ///< one decision on the coarse scan or the current triple
-  void finish_at_best_fine(const std::string& why);
-  double polished_f0(double f0) const;  ///< vertex of a fit over the refinement frames
+  int best_fine() const;                  ///< history index of the sharpest refinement frame
+  int budget() const;
+  void evaluate();  ///< one decision on the coarse scan, the first triple or a pair
+  void finish_fine(const std::string& why);
+  /// Centre of symmetry of the refinement frames within `window` steps of `guess`, and its
+  /// sigma, in steps. The defocus blur is a function of |1/WD - 1/WD*| alone, so whatever the
+  /// curve's shape (a cusp, a flat or dipped top where bright pixels clip) it is mirror
+  /// symmetric there. Model S = c0 + c1 sqrt(u^2 + e^2) + c2 u^2 (+ c3 t from seven frames:
+  /// a slow drift such as charging), u = x - x0 in 1/WD mapped to steps, t = frame index,
+  /// profiled over x0 between the second-lowest and second-highest frame. Empty when fewer
+  /// than five frames lie in the window.
+  std::optional<std::pair<double, double>> symmetric_peak(double guess, double window) const;
 
   ScanMode mode() const { return opt_.search_scan && !fine_ ? ScanMode::search : ScanMode::normal; }
 
@@ -250,19 +266,15 @@ class BracketFitAutofocus final : public AutofocusLaw {
   std::vector<int> coarse_;
   PeakModel model_;
   std::vector<int> pending_;
-  double last_f0_ = std::numeric_limits<double>::quiet_NaN();
-  int refinements_ = 0;
-  double spacing_ = 0;     ///< coarse spacing, steps
+  double spacing_ = 0;      ///< coarse spacing, steps
   bool densified_ = false;  ///< coarse grid already refined once
-  int bracket_lo_ = 0, bracket_hi_ = 0;  ///< steps whose frames the local fit uses
-  int triple_c_ = 0, triple_d_ = 0;       ///< current symmetric triple
-  int triples_ = 0;
-  int last_sign_ = 0;  ///< direction of the last step of the triple, 0 after a shrink
-  std::vector<std::pair<int, int>> visited_;  ///< (centre, spacing) of every evaluated triple
-  bool fine_ = false;          ///< refining on normal-mode triples
-  std::size_t fine_begin_ = 0;  ///< first history index of the triples
-  double estimate_f0_ = std::numeric_limits<double>::quiet_NaN();  ///< latest triple vertex
-  double estimate_sigma_ = std::numeric_limits<double>::quiet_NaN();
+  bool fine_ = false;       ///< refining in normal mode
+  std::size_t fine_begin_ = 0;  ///< first history index of the refinement
+  double centre_ = std::numeric_limits<double>::quiet_NaN();  ///< latest estimate, steps
+  double sigma_ = std::numeric_limits<double>::quiet_NaN();
+  int spacing_h_ = 0;   ///< half-spacing of the current triple or pair
+  double window_ = 0;   ///< steps around the centre the next fit uses
+  int pairs_ = 0;       ///< triples and pairs evaluated
 };
 
 /// Builds a law with default method options.
