@@ -98,6 +98,7 @@ class ServoRig {
     max_v_ = p.number("max_v");
     settle_ = std::chrono::milliseconds(p.integer("settle_ms"));
     timeout_ = std::chrono::milliseconds(p.integer("frame_timeout_ms"));
+    max_repeated_ = static_cast<std::uint64_t>(p.integer("max_repeated_frames"));
   }
 
   core::Status open() {
@@ -169,19 +170,24 @@ class ServoRig {
   bool identified(int axis) const { return identified_[axis]; }
 
   /// A frame scanned entirely after the last command settled (or after open()), within
-  /// frame_timeout_ms. Waits in short slices so a cancel stops the task at once. A frame that
-  /// repeats an earlier scan (its scan started no later than the last frame handed out: a frozen
-  /// image stream) is not fresh: it is skipped and counted, and does not extend the wait.
+  /// frame_timeout_ms. Waits in short slices so a cancel stops the task at once.
+  ///
+  /// Scan starts advance with sequence numbers in a live stream, so a frame newer than the one in
+  /// progress at the move must have started its scan after the newest frame of that moment and
+  /// after the last frame handed out. One that did not repeats an earlier scan (a frozen image
+  /// stream, as the simulator's [[freeze]] makes): it is skipped and counted and does not extend
+  /// the wait. max_repeated_frames repeats in a row, or any repeat and no fresh frame within
+  /// frame_timeout_ms, end the wait with "frozen image stream" (unavailable, which every task
+  /// returns at once: no further command); no frame at all ends it with a timeout.
   core::Result<core::FramePtr> fresh_frame() {
     const auto deadline = std::chrono::steady_clock::now() + timeout_;
-    std::uint64_t repeated = 0;
     for (;;) {
       if (auto st = ctx_.check()) return st;
+      if (repeated_ >= max_repeated_) return frozen(fmt::format("{} frames in a row", repeated_));
       const auto now = std::chrono::steady_clock::now();
       if (now >= deadline) {
-        if (repeated > 0) {
-          return Error(Errc::timeout, fmt::format("no fresh frame within {} ms: {} frame(s) repeated an earlier "
-                                                  "scan (frozen image stream)", timeout_.count(), repeated));
+        if (repeated_ > 0) {
+          return frozen(fmt::format("no fresh frame within {} ms, {} frame(s)", timeout_.count(), repeated_));
         }
         return Error(Errc::timeout, fmt::format("no frame from the image server within {} ms", timeout_.count()));
       }
@@ -195,17 +201,17 @@ class ServoRig {
       }
       const auto& fr = **f;
       if (fr.header.sequence <= after_sequence_) continue;
-      if (fr.header.scan_start_ns < earliest_scan_start_ns_) {
-        after_sequence_ = fr.header.sequence;
+      after_sequence_ = fr.header.sequence;
+      if (has_floor_ && fr.header.scan_start_ns <= floor_scan_start_ns_) {
+        seen_sequence_ = std::max(seen_sequence_, fr.header.sequence);
+        ++repeated_;
         continue;
       }
-      if (handed_out_ && fr.header.scan_start_ns <= last_scan_start_ns_) {
-        after_sequence_ = fr.header.sequence;
-        ++repeated;
-        continue;
-      }
-      last_scan_start_ns_ = fr.header.scan_start_ns;
-      handed_out_ = true;
+      has_floor_ = true;
+      floor_sequence_ = fr.header.sequence;
+      floor_scan_start_ns_ = fr.header.scan_start_ns;
+      seen_sequence_ = std::max(seen_sequence_, fr.header.sequence);
+      repeated_ = 0;
       ctx_.count_frame_used();
       return *f;
     }
@@ -213,15 +219,29 @@ class ServoRig {
 
  private:
   /// The frame being scanned during the command is unusable: the next one whose sequence is past
-  /// it, scanned at least settle_ms later than that frame's start, is the first fresh one.
+  /// it is the first that can be fresh, and it must have started its scan after the newest frame
+  /// of this moment (which started no earlier than the last frame handed out). That newest frame,
+  /// if it is past the last one handed out and started no later, is a repeat already.
   void mark_moved() {
     auto latest = ctx_.frames().latest();
     after_sequence_ = latest ? latest->header.sequence + 1 : 0;
-    earliest_scan_start_ns_ = 0;
-    if (latest) {
-      // Frames are stamped on the scan clock; the one in progress started after `latest` ended.
-      earliest_scan_start_ns_ = latest->header.scan_start_ns;
+    if (!latest) return;
+    if (latest->header.sequence > seen_sequence_) {
+      seen_sequence_ = latest->header.sequence;
+      if (has_floor_ && latest->header.scan_start_ns <= floor_scan_start_ns_) ++repeated_;
     }
+    if (!has_floor_ || latest->header.scan_start_ns > floor_scan_start_ns_) {
+      has_floor_ = true;
+      floor_sequence_ = latest->header.sequence;
+      floor_scan_start_ns_ = latest->header.scan_start_ns;
+    }
+  }
+
+  core::Error frozen(const std::string& what) const {
+    return Error(Errc::unavailable,
+                 fmt::format("frozen image stream: {} after #{} repeated an earlier scan (started no later than "
+                             "#{}'s scan at {} ns); motion stopped at ({:.2f}, {:.2f}) V",
+                             what, floor_sequence_, floor_sequence_, floor_scan_start_ns_, voltage_[0], voltage_[1]));
   }
 
   TaskContext& ctx_;
@@ -231,10 +251,16 @@ class ServoRig {
   bool identified_[2] = {false, false};
   double min_v_ = -20, max_v_ = 130;
   std::chrono::milliseconds settle_{0}, timeout_{3000};
-  std::uint64_t after_sequence_ = 0;
-  std::int64_t earliest_scan_start_ns_ = 0;
-  std::int64_t last_scan_start_ns_ = 0;  ///< of the last frame handed out
-  bool handed_out_ = false;  ///< a frame was handed out (a virtual-clock scan may start at 0)
+  std::uint64_t max_repeated_ = 5;
+  std::uint64_t after_sequence_ = 0;  ///< frames up to this one are not fresh
+  /// A fresh frame must have started its scan after floor_scan_start_ns_, the scan start of
+  /// frame #floor_sequence_ (the last frame handed out or the newest at a move, whichever is
+  /// later); has_floor_ is false until a frame was seen (a virtual-clock scan may start at 0).
+  bool has_floor_ = false;
+  std::uint64_t floor_sequence_ = 0;
+  std::int64_t floor_scan_start_ns_ = 0;
+  std::uint64_t seen_sequence_ = 0;  ///< newest frame already counted
+  std::uint64_t repeated_ = 0;       ///< frames in a row that repeated an earlier scan
 };
 
 std::vector<ParamSpec> rig_params() {
@@ -242,6 +268,8 @@ std::vector<ParamSpec> rig_params() {
           number_param("max_v", 130, -20, 130, "V", "highest voltage this task may command"),
           integer_param("settle_ms", 20, 0, 10000, "ms", "wait after each move before the next fresh frame"),
           integer_param("frame_timeout_ms", 3000, 100, 60000, "ms", "longest wait for a frame"),
+          integer_param("max_repeated_frames", 5, 1, 1000, "frames",
+                        "frames in a row repeating an earlier scan before the image stream is taken as frozen"),
           number_param("min_snr_db", 6.0, -100, 100, "dB", "quality gate: frames below this SNR are not used")};
 }
 
@@ -578,7 +606,7 @@ class PositionTask final : public Task {
           }
           continue;
         }
-        return f.error();  // image server gone or cancelled: the stage stays where it is
+        return f.error();  // image server gone, stream frozen or cancelled: the stage stays where it is
       }
       last_seq = (*f)->header.sequence;
       const auto verdict = gate(**f);

@@ -116,40 +116,46 @@ TEST_CASE("faults: the image stream freezes during visual servoing: motion stops
   CHECK(st->image_server_connected());  // the link is up: it was the frames that stopped
 }
 
-// Known issue: fails in 6 of 12 runs at f0567e6 (`test_faults_servo "faults: frozen frames*"`):
-// after the first move no frame newer than the move reaches the task within frame_timeout_ms, so
-// the run ends "no frame from the image server" instead of "frozen image stream"; the passing
-// runs count 19 repeated frames. The cause (how the virtual-clock freeze floods or starves the
-// link) is not yet found.
 TEST_CASE("faults: frozen frames (one image repeated under new sequence numbers) are detected and a servo task refuses",
-          "[.][integration][faults][servo][known-issue]") {
+          "[integration][faults][servo]") {
   // The simulator's [[freeze]] fault: from its second frame on, every frame repeats the first
-  // image (and its scan start, virtual time 0) under a new sequence number; the image server and
-  // link stay up.
+  // image (and its scan start, virtual time 0) under a new sequence number, as fast as the first
+  // frame rendered; the image server and link stay up.
   ServoRig rig("[[sim.faults.freeze]]\nfrom_frame = 1\ncount = 1000000000000\n");
   auto c = rig.client();
   client::TaskClient tasks(*c);
   run_ok(tasks, "stage-move", {{"x", 40.0}, {"y", 40.0}});
-  const auto v0 = stage_v(rig);
-  Watch w;
-  const auto t0 = std::chrono::steady_clock::now();
-  auto r = tasks.run("calibrate-stage", {{"step_um", 4.0}, {"min_snr_db", kGateDb}, {"frame_timeout_ms", std::int64_t{800}}},
-                     30s, w.fn());
-  const double took_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  REQUIRE(r.ok());
-  INFO(r->status().reason());
-  CHECK(r->state() == pb::TASK_STATE_FAILED);
-  CHECK_THAT(r->status().reason(), Catch::Contains("frozen image stream"));
-  CHECK_THAT(r->status().reason(), Catch::Contains("repeated an earlier scan"));
-  CHECK(took_s < 10);
-  // It refused after its first move: no calibration step reported, no command afterwards, the
-  // stage within one 4 um step (a few volts) of where it started and inside its limits.
-  CHECK(w.v.empty());
-  const auto v_end = stage_v(rig);
-  CHECK(std::hypot(v_end[0] - v0[0], v_end[1] - v0[1]) < 10);
-  std::this_thread::sleep_for(1s);
-  CHECK(stage_v(rig) == v_end);
-  check_inside_limits(rig);
+  // Concluded from max_repeated_frames repeats in a row (default 5), long before the frame
+  // timeout; then, with that count out of reach, from the repeats seen when the timeout expires.
+  const std::pair<client::TaskParams, const char*> runs[] = {
+      {{{"step_um", 4.0}, {"min_snr_db", kGateDb}}, "5 frames in a row"},
+      {{{"step_um", 4.0}, {"min_snr_db", kGateDb}, {"max_repeated_frames", std::int64_t{1000}},
+        {"frame_timeout_ms", std::int64_t{1000}}},
+       "no fresh frame within 1000 ms"}};
+  for (const auto& [params, why] : runs) {
+    INFO(why);
+    const auto v0 = stage_v(rig);
+    Watch w;
+    const auto t0 = std::chrono::steady_clock::now();
+    auto r = tasks.run("calibrate-stage", params, 30s, w.fn());
+    const double took_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    REQUIRE(r.ok());
+    INFO(r->status().reason());
+    CHECK(r->state() == pb::TASK_STATE_FAILED);
+    CHECK_THAT(r->status().reason(), Catch::Contains("frozen image stream"));
+    CHECK_THAT(r->status().reason(), Catch::Contains(why));
+    CHECK_THAT(r->status().reason(), Catch::Contains("repeated an earlier scan"));
+    CHECK_THAT(r->status().reason(), Catch::Contains("motion stopped at (40.00, 40.00) V"));
+    CHECK(took_s < 10);
+    // Every frame after the one the link held at the start repeats its scan, so the task refuses
+    // before its first move: no calibration step reported, no command at all, and none later.
+    CHECK(w.v.empty());
+    const auto v_end = stage_v(rig);
+    CHECK(v_end == v0);
+    std::this_thread::sleep_for(1s);
+    CHECK(stage_v(rig) == v_end);
+    check_inside_limits(rig);
+  }
   auto st = c->status();
   REQUIRE(st.ok());
   CHECK(st->image_server_connected());  // frames kept coming: they were the same image
