@@ -63,11 +63,11 @@ TEST_CASE("autofocus (bracket) reaches the true best focus from a far start", "[
   }
 }
 
-// Known issue (hidden): the refusal is a symptom. The law (alpha 300) goes 573, 574, 573, 574, 874,
-// 892 and stops at the first drop of sharpness (T2 < limit after an 18-step stride), keeping
-// 874, 11 steps past the true peak (862.6); its best frame there has 4.9 dB, under the 6 dB floor,
-// so the run is refused. The cause is the law's stopping rule, not the gate.
-TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[.][integration][tasks][focus][known-issue]") {
+// The law (alpha 300) used to stop at the first drop of sharpness a whole stride past the peak
+// (874 after an 18-step stride, 11 steps past 862.6), where its best frame had 4.9 dB, under the
+// 6 dB gate, so the run was refused. It now turns back with half the stride at every drop until
+// a drop comes on a one-step stride (VisualServoOptions::refine_to_steps).
+TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration][tasks][focus]") {
   SimTasksRig rig({256, 10000, "", {}});
   auto c = rig.client();
   const double truth = rig.world().truth().best_focus_step;

@@ -207,10 +207,43 @@ void VisualServoAutofocus::on_observe(const FocusSample& s) {
   if (std::abs(d_z) > 1e-12 && z > 0) t2 = (d_s / d_z) * (-1.0 / z);
   trace_.push_back({s.focus_step, s.sharpness, lambda, t2});
 
+  if (refining_) {
+    if (s.sharpness > refine_best_s_) {
+      refine_dir_ = s.focus_step > refine_best_ ? +1 : -1;
+      refine_best_ = s.focus_step;
+      refine_best_s_ = s.sharpness;
+      refine_tried_ = 0;
+    }
+    plan_refinement();
+    return;
+  }
   const double best_s = std::max(s.sharpness, p.sharpness);
   if (t2 < opt_.stop_limit && (opt_.min_gain_to_stop <= 0 || best_s >= opt_.min_gain_to_stop * s0_)) {
     const int best = (opt_.return_sharper_of_last_two && p.sharpness > s.sharpness) ? p.focus_step
                                                                                     : s.focus_step;
+    // The peak lies between the sharper frame's nearest visited neighbours: when either is
+    // further than refine_to_steps, search there before stopping.
+    int gap = 0;
+    for (int side : {-1, +1}) {
+      int g = common_.max_step - common_.min_step;
+      for (const auto& h : history_)
+        if ((h.focus_step - best) * side > 0) g = std::min(g, std::abs(h.focus_step - best));
+      if ((best + side * g) >= common_.min_step && (best + side * g) <= common_.max_step) gap = std::max(gap, g);
+    }
+    if (opt_.refine_to_steps > 0 && gap > opt_.refine_to_steps) {
+      refining_ = true;
+      refine_best_ = best;
+      refine_best_s_ = best == s.focus_step ? s.sharpness : p.sharpness;
+      // Start at half the last stride (at least 2 steps), at most half the widest gap, towards
+      // the side the law came from (the peak was passed).
+      refine_h_ = std::max(opt_.refine_to_steps,
+                           std::min(0.5 * gap, std::max(2.0, 0.5 * std::abs(d_f))));
+      refine_dir_ = d_f > 0 ? -1 : +1;
+      refine_tried_ = 0;
+      refine_t2_ = t2;
+      plan_refinement();
+      return;
+    }
     finish(AutofocusStatus::converged, best, bracket_confidence(best), NAN,
            "secondary task T2 = " + fmt_double(t2) + " fell below " + fmt_double(opt_.stop_limit));
     return;
@@ -227,10 +260,54 @@ void VisualServoAutofocus::on_observe(const FocusSample& s) {
              "stopped at the end of the focus range without T2 crossing the stop limit");
       return;
     }
+    // Turn round with the law's own stride: a one-step turn at the flat end of the curve
+    // (where the noise sets the gradient's sign) bounced between the last two steps until
+    // the boundary count ended the run there.
     direction_ = -direction_;
-    next = clamp_step(s.focus_step + direction_);
+    next = clamp_step(s.focus_step + direction_ * mag);
   }
   next_step_ = next;
+}
+
+void VisualServoAutofocus::plan_refinement() {
+  // Compass search around the sharpest frame: try one side at the current stride, then the
+  // other; when both are worse, halve the stride; stop once both sides are worse at
+  // refine_to_steps. Steps seen before are not scanned again.
+  for (int guard = 0; guard < 1000; ++guard) {
+    int cand;
+    if (refine_tried_ == 0) {
+      cand = refine_best_ + refine_dir_ * static_cast<int>(std::lround(refine_h_));
+      refine_tried_ = 1;
+    } else if (refine_tried_ == 1) {
+      cand = refine_best_ - refine_dir_ * static_cast<int>(std::lround(refine_h_));
+      refine_tried_ = 2;
+    } else {
+      if (refine_h_ <= opt_.refine_to_steps) {
+        finish(AutofocusStatus::converged, refine_best_, bracket_confidence(refine_best_), NAN,
+               "secondary task T2 = " + fmt_double(refine_t2_) + " fell below " + fmt_double(opt_.stop_limit) +
+                   "; refined around the peak down to " + fmt_double(refine_h_) + "-step strides");
+        return;
+      }
+      refine_h_ = std::max(opt_.refine_to_steps, 0.5 * refine_h_);
+      refine_tried_ = 0;
+      continue;
+    }
+    if (cand < common_.min_step || cand > common_.max_step || cand == refine_best_) continue;
+    double known = -std::numeric_limits<double>::infinity();
+    for (const auto& h : history_)
+      if (h.focus_step == cand) known = std::max(known, h.sharpness);
+    if (!std::isfinite(known)) {
+      next_step_ = cand;
+      return;
+    }
+    if (known > refine_best_s_) {
+      refine_dir_ = cand > refine_best_ ? +1 : -1;
+      refine_best_ = cand;
+      refine_best_s_ = known;
+      refine_tried_ = 0;
+    }
+  }
+  finish(AutofocusStatus::converged, refine_best_, bracket_confidence(refine_best_), NAN, "refinement did not settle");
 }
 
 // ---------------------------------------------------------------------------------------------

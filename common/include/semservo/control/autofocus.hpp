@@ -123,6 +123,13 @@ struct VisualServoOptions {
   double direction_deadband = 0.005;  ///< |dS|/S below this keeps the previous direction
   double min_gain_to_stop = 1.1;      ///< stop only once S has risen to this times S0
   bool return_sharper_of_last_two = true;  ///< thesis returns the last frame's step
+  /// When T2 stops the law with the sharper of its last two frames further than this from a
+  /// visited neighbour on either side (the gain alpha (S0/S)^2 stays large where S0 is a good
+  /// fraction of the peak, and the law stops a whole stride past it, or jumps onto one flank
+  /// and stops after one step away), a compass search around that frame (half the last
+  /// stride, at least 2 steps, halving when both sides are worse) runs down to this stride;
+  /// its sharpest frame is the result. 0 stops where the thesis does.
+  double refine_to_steps = 1;
   int max_frames = 200;
 };
 
@@ -146,6 +153,10 @@ class VisualServoAutofocus final : public AutofocusLaw {
   int next_step_ = 0;
   int direction_ = +1;
   int boundary_hits_ = 0;
+  void plan_refinement();
+  bool refining_ = false;  ///< T2 stopped the law; compass search around the sharpest frame
+  int refine_best_ = 0, refine_dir_ = 1, refine_tried_ = 0;
+  double refine_best_s_ = 0, refine_h_ = 0, refine_t2_ = 0;
   std::vector<Trace> trace_;
 };
 
