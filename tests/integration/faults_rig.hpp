@@ -21,6 +21,7 @@
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/tasks/service.hpp"
+#include "rig_support.hpp"
 
 namespace semservo::faults {
 
@@ -100,8 +101,7 @@ class FaultRig {
   }
   ~FaultRig() {
     clients_.clear();
-    if (control_) control_->stop();
-    if (image_) image_->stop();
+    test::stop_rig(control_, image_, {});  // tmp_ removes the folder after the members
   }
 
   void start_image_server() {

@@ -1,7 +1,7 @@
 #pragma once
 // What the integration rigs share: a private folder with generated keys, the control server
-// started against an image server and waited on until its link has a frame, and a client that
-// logs in with the operator key.
+// started against an image server and waited on until its link has a frame, a client that
+// logs in with the operator key, and the teardown.
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -21,6 +21,7 @@
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/client.hpp"
 #include "semservo/control_server/control_server.hpp"
+#include "semservo/image_server/image_server.hpp"
 
 namespace semservo::test {
 
@@ -103,6 +104,25 @@ inline std::unique_ptr<client::Client> connect_rig_client(const std::filesystem:
   INFO(st.message());
   REQUIRE_FALSE(st);
   return c;
+}
+
+/// Takes a rig down in the one order that is safe: the control server first (its tasks stop and
+/// it lets go of the stage and of its image link), then the image server, then `hosted` in the
+/// order given (what the image server or the control server drove: fake devices on
+/// pseudo-terminals), then `dir` unless empty. Any of them may be null already; all end null.
+template <class... Hosted>
+void stop_rig(std::unique_ptr<control_server::ControlServer>& control,
+              std::unique_ptr<image_server::ImageServer>& image, const std::filesystem::path& dir,
+              std::unique_ptr<Hosted>&... hosted) {
+  if (control) control->stop();
+  control.reset();
+  if (image) image->stop();
+  image.reset();
+  (hosted.reset(), ...);
+  if (!dir.empty()) {
+    std::error_code ec;
+    std::filesystem::remove_all(dir, ec);
+  }
 }
 
 }  // namespace semservo::test

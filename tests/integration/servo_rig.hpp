@@ -82,15 +82,7 @@ class ServoRig {
     control = test::start_rig_control_server(*ip, *da, config, control_port, 5s);
   }
 
-  ~ServoRig() {
-    if (control) control->stop();
-    control.reset();
-    if (image) image->stop();
-    image.reset();
-    fakes.reset();
-    std::error_code ec;
-    fs::remove_all(dir, ec);
-  }
+  ~ServoRig() { test::stop_rig(control, image, dir, fakes); }
 
   std::unique_ptr<client::Client> client() { return test::connect_rig_client(dir, control_port); }
 

@@ -64,14 +64,7 @@ class SimTasksRig {
     control = start_rig_control_server(image_port, *da, config, control_port);
   }
 
-  ~SimTasksRig() {
-    if (control) control->stop();
-    control.reset();
-    if (image) image->stop();
-    image.reset();
-    std::error_code ec;
-    fs::remove_all(dir, ec);
-  }
+  ~SimTasksRig() { stop_rig(control, image, dir); }
 
   /// The simulated world (truth for the tests only).
   sim::World& world() {

@@ -59,15 +59,7 @@ class TasksRig {
     control = start_rig_control_server(image_port, *da, config, control_port);
   }
 
-  ~TasksRig() {
-    if (control) control->stop();
-    control.reset();
-    if (image) image->stop();
-    image.reset();
-    nv40.reset();
-    std::error_code ec;
-    fs::remove_all(dir, ec);
-  }
+  ~TasksRig() { stop_rig(control, image, dir, nv40); }
 
   /// A client logged in with `key` ("ops", "watcher"); REQUIREs success.
   std::unique_ptr<client::Client> client(const std::string& key) {

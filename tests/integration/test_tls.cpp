@@ -77,14 +77,7 @@ struct TlsRig {
     control_port = *cp;
   }
 
-  ~TlsRig() {
-    if (control) control->stop();
-    control.reset();
-    if (image) image->stop();
-    image.reset();
-    std::error_code ec;
-    fs::remove_all(dir, ec);
-  }
+  ~TlsRig() { stop_rig(control, image, dir); }
 
   /// Options of a client holding `key` (empty: none) and trusting `ca` (empty: plain TCP).
   client::ClientOptions options(const std::string& key, const fs::path& ca) {
