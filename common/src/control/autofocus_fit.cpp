@@ -224,7 +224,7 @@ FocusProposal BracketFitAutofocus::propose() {
 }
 
 int BracketFitAutofocus::budget() const {
-  return opt_.max_frames + (densified_ ? opt_.coarse_points + 1 : 0);
+  return opt_.max_frames + (densified_ ? opt_.coarse_points + 1 : 0) + extra_granted_;
 }
 
 void BracketFitAutofocus::on_observe(const FocusSample&) {
@@ -305,6 +305,7 @@ void BracketFitAutofocus::evaluate() {
   }
   // A triple or a pair has been scanned: a new estimate of the centre of symmetry.
   ++pairs_;
+  bool sym_ok = false;
   if (pairs_ == 1) {
     // After the first triple (c - d, c, c + d): the vertex of the Gaussian through it (a
     // parabola in log S), at most 1.5 d out when a side is the sharpest.
@@ -326,9 +327,12 @@ void BracketFitAutofocus::evaluate() {
     // over the refinement frames before.
     std::optional<std::pair<double, double>> sym;
     if (window_ <= opt_.symmetric_window) sym = symmetric_peak(centre_, window_);
+    // The pairs may have wandered off to one flank: look wider before giving up.
+    if (!sym && 2 * window_ <= opt_.symmetric_window) sym = symmetric_peak(centre_, 2 * window_);
     if (sym) {
       centre_ = sym->first;
       sigma_ = sym->second;
+      sym_ok = true;
     } else {
       const std::vector<FocusSample> fine(history_.begin() + static_cast<std::ptrdiff_t>(fine_begin_), history_.end());
       const auto x_of = opt_.vertex_in_inverse_wd && common_.wd_mm_of_step
@@ -343,7 +347,22 @@ void BracketFitAutofocus::evaluate() {
   }
   centre_ = std::clamp(centre_, double(common_.min_step), double(common_.max_step));
   if (spacing_h_ <= opt_.min_pair_spacing) {
-    finish_fine("symmetric pairs down to " + std::to_string(spacing_h_) + " steps");
+    // Noise-aware stop: when the closest pairs leave the centre uncertain (no symmetric fit,
+    // or its sigma above extend_sigma), one more pair around the estimate, within
+    // extra_frames beyond the budget.
+    const bool settled = sym_ok && sigma_ <= opt_.extend_sigma;
+    if (!settled && extra_granted_ + 2 <= opt_.extra_frames) {
+      extra_granted_ += 2;
+      const int cc = clamp_step(centre_);
+      const int h = opt_.min_pair_spacing + 1;
+      std::vector<int> pair{cc - h, cc + h};
+      if (pairs_ % 2 == 0) std::swap(pair[0], pair[1]);
+      for (int f : pair)
+        if (f >= common_.min_step && f <= common_.max_step) pending_.push_back(f);
+      if (!pending_.empty()) return;
+    }
+    finish_fine("symmetric pairs down to " + std::to_string(spacing_h_) + " steps" +
+                (extra_granted_ > 0 ? " and " + std::to_string(extra_granted_) + " frames more for an uncertain centre" : ""));
     return;
   }
   // The next pair, closer in; the fit that follows uses the frames within a few spacings.
@@ -381,7 +400,9 @@ void BracketFitAutofocus::finish_fine(const std::string& why) {
   }
   double f0 = centre_, sigma = sigma_;
   std::string how = "centre of symmetry";
-  if (const auto sym = symmetric_peak(centre_, window_)) {
+  auto sym = symmetric_peak(centre_, window_);
+  if (!sym) sym = symmetric_peak(centre_, 2 * window_);  // the pairs wandered to one flank
+  if (sym) {
     f0 = sym->first;
     sigma = sym->second;
   } else if (!std::isfinite(sigma)) {

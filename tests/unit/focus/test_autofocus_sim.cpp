@@ -86,30 +86,37 @@ TEST_CASE("thesis law uses fewer frames than the search baseline on the simulato
   }
 }
 
-// The final vertex is a fit over every refinement frame high on the peak: a single triple's
-// vertex moved with the score's frame-to-frame noise (fast scan 1.6, charging 2.4 steps off).
-// Over seeds 3, 5, 7, 13, 17 and 19 the three conditions are within one step in 16 of 18 runs.
+// Thesis tables 4.4-4.6 conditions at every magnification of the tables, against the
+// simulator's true best focus. The charged SiO2 curve drifts up from frame to frame as the
+// charge builds and, charged, dips at focus between two maxima; the centre of symmetry of
+// time-balanced pairs finds it. A run whose closest pairs leave the centre uncertain scans up
+// to two pairs more (15 frames, at most 19).
 TEST_CASE("bracket fit is robust to brightness, fast scan and charging", "[unit][focus][sim]") {
   struct Case {
     const char* name;
     const char* specimen;
     double dwell_ns, brightness;
   };
+  std::vector<int> frames;
   for (const Case& c : {Case{"increased brightness", "chessboard", 360, 70},
                         Case{"fast scan", "chessboard", 180, 50},
                         Case{"charging SiO2", "sio2_charging", 360, 50}}) {
-    auto w = experiments::make_world(c.specimen, 500, 11, c.dwell_ns);
-    set(*w, "brightness", c.brightness);
-    experiments::FocusRig rig(w);
-    control::BracketFitAutofocus law(common_for(*w));
-    const auto run = rig.run(law);
-    const double truth = w->truth().best_focus_step;
-    INFO(c.name << ": " << run.result.focus_step << " vs " << truth << " in " << run.result.frames
-                << ": " << run.result.reason << "\n" << dump(law));
-    REQUIRE(run.result.status == AutofocusStatus::converged);
-    CHECK(std::abs(run.result.focus_step - truth) <= 1.0);
-    CHECK(run.result.frames <= 15);
+    for (double mag : {300.0, 500.0, 800.0, 1000.0}) {
+      auto w = experiments::make_world(c.specimen, mag, 11, c.dwell_ns);
+      set(*w, "brightness", c.brightness);
+      experiments::FocusRig rig(w);
+      control::BracketFitAutofocus law(common_for(*w));
+      const auto run = rig.run(law);
+      const double truth = w->truth().best_focus_step;
+      INFO(c.name << " at " << mag << "x: " << run.result.focus_step << " vs " << truth << " in "
+                  << run.result.frames << ": " << run.result.reason << "\n" << dump(law));
+      REQUIRE(run.result.status == AutofocusStatus::converged);
+      CHECK(std::abs(run.result.focus_step - truth) <= 1.0);
+      CHECK(run.result.frames <= 19);
+      frames.push_back(run.result.frames);
+    }
   }
+  CHECK(median(frames) <= 15);
 }
 
 TEST_CASE("every law refuses a field without signal", "[unit][focus][sim]") {

@@ -45,7 +45,8 @@ int median(std::vector<int> v) {
 
 }  // namespace
 
-TEST_CASE("bracket fit finds the best focus within one step in at most 15 frames", "[unit][focus]") {
+// Budget: 15 frames, and up to 4 more when the closest pairs leave the centre uncertain.
+TEST_CASE("bracket fit finds the best focus within one step in a median of 15 frames", "[unit][focus]") {
   std::vector<int> frames;
   const double px_per_step = GENERATE(0.35, 1.0);
   for (int best : {600, 742, 905, 1060, 1190}) {
@@ -56,7 +57,7 @@ TEST_CASE("bracket fit finds the best focus within one step in at most 15 frames
                  << r.frames << " frames: " << r.reason << "\n" << dump(law));
     REQUIRE(r.status == AutofocusStatus::converged);
     CHECK(std::abs(r.focus_step - best) <= 1);
-    CHECK(r.frames <= 15);
+    CHECK(r.frames <= 19);
     CHECK(r.confidence > 0.5);
     CHECK(r.wd_mm == Approx(linear_wd_mm(r.focus_step)));
     frames.push_back(r.frames);
@@ -129,7 +130,7 @@ TEST_CASE("bracket fit stays within two steps with three times the noise", "[uni
     INFO("best " << best << " got " << r.focus_step << " in " << r.frames << ": " << r.reason << "\n" << dump(law));
     REQUIRE(r.status == AutofocusStatus::converged);
     CHECK(std::abs(r.focus_step - best) <= 2);
-    CHECK(r.frames <= 18);
+    CHECK(r.frames <= 19);
   }
 }
 
@@ -197,7 +198,7 @@ TEST_CASE("bracket fit ends within its frame budget on ragged and random scores"
     });
     INFO("seed " << seed << ": " << r.reason << "\n" << dump(law));
     CHECK(r.status != AutofocusStatus::running);
-    CHECK(r.frames <= o.max_frames + o.coarse_points + 1);
+    CHECK(r.frames <= o.max_frames + o.coarse_points + 1 + o.extra_frames);
     if (r.status == AutofocusStatus::converged) {
       CHECK(r.focus_step >= c.min_step);
       CHECK(r.focus_step <= c.max_step);

@@ -205,7 +205,9 @@ class SearchAutofocus final : public AutofocusLaw {
 /// A Lorentzian-plus-floor model of the coarse frames, S = b + a / (1 + ((F - F0)/w)^2) (the
 /// variance of a texture under a Gaussian blur growing linearly with defocus), is kept for
 /// reporting. Frame budget: `max_frames` (15; +coarse_points once the grid was refined); the
-/// default schedule uses 6 + 3 + 3 x 2 = 15.
+/// default schedule uses 6 + 3 + 3 x 2 = 15, plus up to `extra_frames` (two more pairs) when
+/// the centre's sigma after the closest pair exceeds `extend_sigma` (about one run in seven on
+/// the simulator's brightness, fast-scan and charging conditions).
 struct BracketFitOptions {
   int coarse_points = 6;
   int max_frames = 15;
@@ -228,6 +230,11 @@ struct BracketFitOptions {
   /// Frames in the window from which the symmetric fit also fits a linear drift in time (a
   /// step scanned twice enables it from six).
   int drift_min_frames = 7;
+  /// After the closest pair: when the centre's sigma exceeds this (steps) or no symmetric fit
+  /// holds, scan another pair (half-spacing min_pair_spacing + 1) around the estimate...
+  double extend_sigma = 0.7;
+  /// ...within this many frames beyond max_frames (0: never).
+  int extra_frames = 4;
 };
 
 class BracketFitAutofocus final : public AutofocusLaw {
@@ -286,6 +293,7 @@ class BracketFitAutofocus final : public AutofocusLaw {
   int spacing_h_ = 0;   ///< half-spacing of the current triple or pair
   double window_ = 0;   ///< steps around the centre the next fit uses
   int pairs_ = 0;       ///< triples and pairs evaluated
+  int extra_granted_ = 0;  ///< frames granted beyond max_frames for an uncertain centre
 };
 
 /// Builds a law with default method options.
