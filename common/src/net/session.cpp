@@ -99,6 +99,15 @@ void Session::send_frame(WirePtr msg) {
   });
 }
 
+bool Session::reserve_frame_post() {
+  if (frame_posts_in_flight_.fetch_add(1) >= kMaxFramePostsInFlight) {
+    frame_posts_in_flight_.fetch_sub(1);
+    ++frames_dropped_;
+    return false;
+  }
+  return true;
+}
+
 void Session::set_frame_queue_depth(std::size_t n) {
   asio::dispatch(strand_, [self = shared_from_this(), n] { self->frame_depth_ = std::max<std::size_t>(1, n); });
 }
