@@ -93,9 +93,16 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
   auto conn = std::make_shared<Connection>(session, opts);
   conn->on_unsolicited_ = std::move(on_unsolicited);
   conn->on_close_ = std::move(on_close);
-  // The session holds the connection through its handlers until it closes.
-  session->start([conn](const SessionPtr&, Envelope&& env) { conn->on_message(std::move(env)); },
-                 [conn](const SessionPtr&, const Error& why) { conn->on_closed(why); });
+  // The session refers to its connection weakly: whoever holds the Connection keeps the link,
+  // and releasing it closes the session (~Connection), so the two never keep each other alive.
+  const std::weak_ptr<Connection> weak = conn;
+  session->start(
+      [weak](const SessionPtr&, Envelope&& env) {
+        if (auto c = weak.lock()) c->on_message(std::move(env));
+      },
+      [weak](const SessionPtr&, const Error& why) {
+        if (auto c = weak.lock()) c->on_closed(why);
+      });
 
   Envelope hello;
   auto* h = hello.mutable_hello();
@@ -142,6 +149,20 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
     conn->role_ = ar->auth_reply().role();
   }
   co_return conn;
+}
+
+Connection::~Connection() {
+  // No other reference is left, so nothing on the strand touches pending_ any more; its
+  // handlers still run there, as every reply handler does.
+  if (!pending_.empty()) {
+    asio::post(session_->strand(), [pending = std::move(pending_), kind = opts_.server_kind]() mutable {
+      for (auto& [id, p] : pending) {
+        p.timer->cancel();
+        p.handler(Error{Errc::unavailable, fmt::format("connection to {} released", kind)});
+      }
+    });
+  }
+  session_->close(Error{Errc::cancelled, "connection released by client"});
 }
 
 void Connection::request(Envelope env, std::chrono::milliseconds timeout, ReplyHandler on_reply) {

@@ -216,6 +216,53 @@ TEST_CASE("a silent peer is closed after the idle timeout; heartbeats keep a lin
   t.join();
 }
 
+TEST_CASE("releasing a connection without close() closes its link, and nothing outlives the io_context",
+          "[unit][net]") {
+  ServerRig rig;
+  net::ConnectOptions co;
+  co.server = {"127.0.0.1", rig.port};
+  co.session.heartbeat_interval = 50ms;
+  const auto connect_on = [&](boost::asio::io_context& io) {
+    std::promise<core::Result<net::ConnectionPtr>> p;
+    spawn_connect(io, co, [&](core::Result<net::ConnectionPtr> r) { p.set_value(std::move(r)); });
+    auto r = p.get_future().get();
+    REQUIRE(r.ok());
+    return *r;
+  };
+
+  // The last handle goes: the server sees the link close (heartbeats would keep it open).
+  {
+    boost::asio::io_context io;
+    auto guard = boost::asio::make_work_guard(io);
+    std::thread t([&] { io.run(); });
+    auto c = connect_on(io);
+    std::weak_ptr<net::Connection> weak = c;
+    c.reset();
+    CHECK(test::LoopbackRig::eventually([&] { return weak.expired(); }, 3000ms));
+    CHECK(test::LoopbackRig::eventually([&] { return rig.service.closed.load() == 1; }, 3000ms));
+    io.stop();  // not run-to-completion: an open link would keep io.run() going
+    t.join();
+  }
+
+  // The network thread stops first, so no close ever runs: destroying the io_context still
+  // frees the session (the session and its connection used to keep each other alive for good).
+  std::weak_ptr<net::Session> session;
+  {
+    auto io = std::make_unique<boost::asio::io_context>();
+    auto guard = boost::asio::make_work_guard(*io);
+    std::thread t([&] { io->run(); });
+    auto c = connect_on(*io);
+    session = c->session().shared_from_this();
+    io->stop();
+    t.join();
+    c.reset();
+    CHECK_FALSE(session.expired());  // its coroutines are still parked in the io_context
+    guard.reset();
+    io.reset();
+  }
+  CHECK(session.expired());
+}
+
 TEST_CASE("connecting to a closed port names the server and the reason", "[unit][net]") {
   std::uint16_t port = 0;
   {

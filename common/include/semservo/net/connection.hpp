@@ -75,6 +75,10 @@ class Connection : public std::enable_shared_from_this<Connection> {
   };
 
   Connection(SessionPtr s, ConnectOptions opts) : session_(std::move(s)), opts_(std::move(opts)) {}
+  /// Releasing the last handle closes the link: the session refers back to its connection only
+  /// weakly (a strong reference both ways kept every unclosed pair alive for good). Requests
+  /// still pending are answered "unavailable" on the strand; the close handler is not called.
+  ~Connection();
 
  private:
   void on_message(Envelope&& env);
