@@ -3,13 +3,15 @@
 // step error at 300/500/800/1000x under four conditions), table 4.7 (time vs alpha), figures
 // 4.19-4.21 (inter-object depth of gripper and part) and 4.26-4.31 (shape from focus), with
 // the simulator's truth beside each. Writes docs/results/focus.md and PNGs.
-// Usage: focus_experiments --out DIR [--quick]
+// Usage: focus_experiments --out DIR [--quick] [--only SECTION] [--seeds N]
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <memory>
 #include <sstream>
 #include <string>
@@ -130,7 +132,7 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
         "search result). Thesis law: alpha = 300, start at step 573 (the far end of the focus "
         "curve, as the thesis' F = 10 is), stop limit -0.001. Search: passes at 50, 20, 1 steps on "
         "four sub-regions. Bracket fit: 6 coarse search-mode frames (256 x 256 centre, half dwell) "
-        "then normal-mode triples.\n\n";
+        "then a normal-mode triple and symmetric pairs at 12, 5 and 2 steps (two more pairs when the centre stays uncertain).\n\n";
   int total = 0, within1 = 0;
   std::vector<int> fit_frames;
   for (const auto& c : conditions) {
@@ -171,6 +173,51 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
      << " runs within 1 step of the truth; median " << (fit_frames.empty() ? 0 : fit_frames[fit_frames.size() / 2])
      << " frames (max " << (fit_frames.empty() ? 0 : fit_frames.back()) << ").\n\n";
   (void)out;
+}
+
+// Accuracy of the bracket fit over many seeds: the four conditions of tables 4.3-4.6 at 300,
+// 500, 800 and 1000x, seeds mag + 7 + 1000 k (k = 0 is the seed of the tables above).
+void seed_sweep(std::ostream& md, int seeds) {
+  const std::vector<Condition> conditions = {
+      {"optimal", "chessboard", 360, 50},
+      {"brightness 70 %", "chessboard", 360, 70},
+      {"fast scan 180 ns", "chessboard", 180, 50},
+      {"charging SiO2", "sio2_charging", 360, 50},
+  };
+  md << "## Bracket fit over " << seeds << " seeds per cell\n\n"
+     << "Seeds mag + 7 + 1000 k, k = 0.." << seeds - 1 << " (k = 0: the tables above). Within 1: runs with "
+        "|focus step - truth| <= 1; frames: median and maximum.\n\n"
+     << "| condition | mag | within 1 step | median frames | max frames | max abs error, steps |\n|---|---|---|---|---|---|\n";
+  int total = 0, within1 = 0;
+  std::vector<int> all_frames;
+  for (const auto& c : conditions) {
+    for (double mag : {300.0, 500.0, 800.0, 1000.0}) {
+      int ok = 0;
+      double worst = 0;
+      std::vector<int> frames;
+      for (int k = 0; k < seeds; ++k) {
+        const auto seed = static_cast<std::uint64_t>(mag) + 7 + 1000 * static_cast<std::uint64_t>(k);
+        const auto r = run_method(control::AutofocusMethod::bracket_fit, c, mag, seed);
+        const double err = r.run.result.status == control::AutofocusStatus::converged
+                               ? std::abs(r.run.result.focus_step - r.truth)
+                               : std::numeric_limits<double>::infinity();
+        ok += err <= 1.0;
+        worst = std::max(worst, err);
+        frames.push_back(r.run.result.frames);
+        all_frames.push_back(r.run.result.frames);
+      }
+      std::sort(frames.begin(), frames.end());
+      total += seeds;
+      within1 += ok;
+      md << "| " << c.name << " | " << mag << "x | " << ok << " / " << seeds << " | " << frames[frames.size() / 2] << " | "
+         << frames.back() << " | " << fmt("%.2f", worst) << " |\n";
+      md.flush();
+    }
+  }
+  std::sort(all_frames.begin(), all_frames.end());
+  const auto at15 = std::count(all_frames.begin(), all_frames.end(), 15);
+  md << "\nOver all " << total << " runs: " << within1 << " within 1 step; median "
+     << all_frames[all_frames.size() / 2] << " frames, " << at15 << " runs at 15, max " << all_frames.back() << ".\n\n";
 }
 
 void table_4_7(const std::string& out, std::ostream& md, bool quick) {
@@ -367,12 +414,14 @@ int main(int argc, char** argv) {
   std::string out = "docs/results";
   bool quick = false;
   std::string only;
+  int seeds = 10;
   for (int i = 1; i < argc; ++i) {
     if (!std::strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
+    else if (!std::strcmp(argv[i], "--seeds") && i + 1 < argc) seeds = std::max(1, std::atoi(argv[++i]));
     else if (!std::strcmp(argv[i], "--quick")) quick = true;
     else if (!std::strcmp(argv[i], "--only") && i + 1 < argc) only = argv[++i];
     else {
-      std::fprintf(stderr, "usage: focus_experiments --out DIR [--quick] [--only curve|tables|alpha|depth|sff]\n");
+      std::fprintf(stderr, "usage: focus_experiments --out DIR [--quick] [--only curve|tables|sweep|alpha|depth|sff] [--seeds N]\n");
       return 2;
     }
   }
@@ -386,6 +435,7 @@ int main(int argc, char** argv) {
        << "measured by that command; the truth columns come from the simulator.\n\n";
     if (only.empty() || only == "curve") figure_4_6(out, md, quick);
     if (only.empty() || only == "tables") tables_4_3_to_4_6(out, md, quick);
+    if (only.empty() || only == "sweep") seed_sweep(md, quick ? 2 : seeds);
     if (only.empty() || only == "alpha") table_4_7(out, md, quick);
     if (only.empty() || only == "depth") depth_4_19_to_4_21(out, md, quick);
     if (only.empty() || only == "sff") shape_4_26_to_4_31(out, md, quick);
