@@ -142,7 +142,10 @@ TEST_CASE("the control server survives an image-server restart and frames resume
 }
 
 TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", "[integration][slow]") {
-  // 512x512 frames at 50 ns dwell: a new frame every 13 ms; the client takes 100 ms per frame.
+  // 512x512 frames at 50 ns dwell: a new frame every 13 ms. The client takes at least 100 ms
+  // per frame and holds each one until the image server has produced 5 more, so it is slower
+  // than the producer by construction, however slow the machine (a sanitizer build renders a
+  // frame in 60 ms or more).
   test::RigOptions o;
   o.width = o.height = 512;
   o.dwell_ns = 50;
@@ -155,17 +158,26 @@ TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", 
   auto c = rig.client(co);
   std::mutex m;
   std::vector<std::pair<std::uint64_t, std::uint64_t>> seen;  // (received, newest at the control server)
+  const auto newest_sequence = [&]() -> std::uint64_t {
+    auto newest = rig.control_server()->link().latest();
+    return newest ? newest->header.sequence : 0;
+  };
+  std::atomic<std::size_t> count{0};
   REQUIRE_FALSE(c->subscribe(
       [&](const core::FramePtr& f) {
-        auto newest = rig.control_server()->link().latest();
+        const std::uint64_t newest = newest_sequence();
         {
           std::lock_guard lk(m);
-          seen.emplace_back(f->header.sequence, newest ? newest->header.sequence : 0);
+          seen.emplace_back(f->header.sequence, newest);
         }
+        ++count;
+        const auto t0 = std::chrono::steady_clock::now();
         std::this_thread::sleep_for(100ms);
+        while (newest_sequence() < newest + 5 && std::chrono::steady_clock::now() - t0 < 2000ms)
+          std::this_thread::sleep_for(5ms);
       },
       2));
-  std::this_thread::sleep_for(3000ms);
+  REQUIRE(LoopbackRig::eventually([&] { return count.load() >= 20; }, 60000ms));
   REQUIRE_FALSE(c->unsubscribe());
   std::lock_guard lk(m);
   REQUIRE(seen.size() >= 10);
@@ -174,6 +186,7 @@ TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", 
   // growing with time as it would without dropping.
   for (std::size_t i = 0; i < seen.size(); ++i) UNSCOPED_INFO(seen[i].first << " newest " << seen[i].second);
   const auto lag = [&](std::size_t i) { return static_cast<double>(seen[i].second - seen[i].first); };
+  // The producer really outran the subscriber (else nothing here would need dropping).
   const double produced = static_cast<double>(seen.back().second - seen.front().second);
   CHECK(produced > 3.0 * static_cast<double>(seen.size()));
   CHECK(lag(seen.size() - 1) < 40);
