@@ -190,7 +190,7 @@ double shape_from_focus_rms_steps(const SimRigOptions& options) {
 
 // The thesis' operating point (512 x 512, 360 ns, 300x): about 0 dB, so the measure is averaged,
 // and the quality gate is configured below the frames' SNR (its 6 dB default refuses them).
-TEST_CASE("shape-from-focus writes the height map, PLY and PNG; height RMS vs truth within one WD step",
+TEST_CASE("shape-from-focus writes the height map, PLY and PNG with a height RMS vs truth within one WD step",
           "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
       {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"\n[quality]\nmin_snr_db = -10", {{"magnification", 300}}});
