@@ -285,16 +285,7 @@ std::size_t Server::session_count() const {
 
 void Server::publish_frame(const WirePtr& frame) {
   std::lock_guard lk(m_);
-  for (auto& [id, s] : all_) {
-    if (!s->reserve_frame_post()) continue;  // its strand is behind: dropped, counted
-    asio::dispatch(s->strand(), [s, frame] {
-      s->release_frame_post();
-      auto& sub = s->subscription();
-      if (!sub.active || s->phase != Session::Phase::serving) return;
-      if (sub.offered++ % std::max<std::uint32_t>(1, sub.decimate) != 0) return;
-      s->send_frame(frame);
-    });
-  }
+  for (auto& [id, s] : all_) s->publish(frame);
 }
 
 std::uint64_t Server::frames_dropped() const {

@@ -1,6 +1,8 @@
 #include "semservo/net/session.hpp"
 
+#include <algorithm>
 #include <array>
+#include <utility>
 
 #include <boost/asio/as_tuple.hpp>
 #include <boost/asio/co_spawn.hpp>
@@ -99,13 +101,32 @@ void Session::send_frame(WirePtr msg) {
   });
 }
 
-bool Session::reserve_frame_post() {
-  if (frame_posts_in_flight_.fetch_add(1) >= kMaxFramePostsInFlight) {
-    frame_posts_in_flight_.fetch_sub(1);
-    ++frames_dropped_;
-    return false;
+void Session::publish(WirePtr frame) {
+  bool post = false;
+  {
+    std::lock_guard lk(published_m_);
+    published_.push_back(std::move(frame));
+    while (published_.size() > kMaxPublishedWaiting) {
+      published_.pop_front();
+      ++frames_dropped_;
+    }
+    post = !std::exchange(drain_posted_, true);
   }
-  return true;
+  if (post) asio::post(strand_, [self = shared_from_this()] { self->drain_published(); });
+}
+
+void Session::drain_published() {
+  std::deque<WirePtr> batch;
+  {
+    std::lock_guard lk(published_m_);
+    batch.swap(published_);
+    drain_posted_ = false;
+  }
+  for (auto& m : batch) {
+    if (!subscription_.active || phase != Phase::serving) continue;
+    if (subscription_.offered++ % std::max<std::uint32_t>(1, subscription_.decimate) != 0) continue;
+    enqueue_frame(std::move(m));
+  }
 }
 
 void Session::set_frame_queue_depth(std::size_t n) {

@@ -43,8 +43,7 @@ net::WirePtr frame_wire(std::uint64_t seq) {
 }
 }  // namespace
 
-TEST_CASE("a publisher on another thread never queues more than a bounded number of frames for a stalled "
-          "network thread",
+TEST_CASE("frames published to a stalled network thread wait in a bounded hand-off that keeps the newest",
           "[unit][net]") {
   boost::asio::io_context io;
   auto guard = boost::asio::make_work_guard(io);
@@ -76,20 +75,23 @@ TEST_CASE("a publisher on another thread never queues more than a bounded number
   stalled.get_future().wait();
   const std::uint64_t dropped_before = server->frames_dropped();
   for (std::uint64_t i = 1; i <= 100; ++i) server->publish_frame(frame_wire(i));
-  // Only kMaxFramePostsInFlight frames wait for the stalled strand; the rest are dropped and counted.
-  CHECK(server->frames_dropped() - dropped_before == 100 - net::Session::kMaxFramePostsInFlight);
+  // Only kMaxPublishedWaiting frames wait for the stalled strand, the newest; the older ones are
+  // dropped and counted.
+  const auto waiting = net::Session::kMaxPublishedWaiting;
+  CHECK(server->frames_dropped() - dropped_before == 100 - waiting);
   release.set_value();
 
-  // Once the thread runs again the waiting frames go out, newest last, through the queue of 4.
+  // Once the thread runs again the waiting frames go through the queue of 4: the newest 4 arrive.
   std::uint64_t last = 0;
   for (int k = 0; k < 4; ++k) {
     auto e = s.receive();
     REQUIRE(e);
     REQUIRE(e->body_case() == Envelope::kFrame);
-    CHECK(e->frame().header().sequence() > last);
+    CHECK(e->frame().header().sequence() == 97 + static_cast<std::uint64_t>(k));
     last = e->frame().header().sequence();
   }
-  CHECK(last == net::Session::kMaxFramePostsInFlight);
+  CHECK(last == 100);
+  CHECK(server->frames_dropped() - dropped_before == 96);
   // And the session takes new frames again.
   server->publish_frame(frame_wire(500));
   auto e = s.receive();

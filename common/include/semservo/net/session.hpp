@@ -8,6 +8,7 @@
 #include <deque>
 #include <functional>
 #include <memory>
+#include <mutex>
 #include <string>
 
 #include <boost/asio/awaitable.hpp>
@@ -83,13 +84,12 @@ class Session : public std::enable_shared_from_this<Session> {
   void shutdown(std::chrono::milliseconds deadline, core::Error why);
 
   void set_frame_queue_depth(std::size_t n);
-  /// A publisher on another thread calls this before posting a frame to the strand, and the
-  /// posted handler calls release_frame_post(). False (and the frame counts as dropped) when
-  /// kMaxFramePostsInFlight frames are already waiting for the strand: a stalled network thread
-  /// then holds a bounded number of frames instead of one per frame scanned.
-  bool reserve_frame_post();
-  void release_frame_post() { frame_posts_in_flight_.fetch_sub(1); }
-  static constexpr std::uint32_t kMaxFramePostsInFlight = 16;
+  /// A streamed frame for this session if it is serving and subscribed (decimation applied),
+  /// from any thread. Frames wait in a hand-off of kMaxPublishedWaiting for the strand, which
+  /// keeps the newest and counts the rest as dropped, so a stalled network thread holds a
+  /// bounded number of frames instead of one per frame scanned.
+  void publish(WirePtr frame);
+  static constexpr std::size_t kMaxPublishedWaiting = 16;
   Subscription& subscription() { return subscription_; }  ///< strand only
 
   const std::string& peer() const { return peer_; }
@@ -140,7 +140,10 @@ class Session : public std::enable_shared_from_this<Session> {
   std::chrono::steady_clock::time_point last_rx_, last_tx_, write_started_;
   std::atomic<bool> closed_{false};
   std::atomic<std::uint64_t> frames_sent_{0}, frames_dropped_{0}, messages_received_{0};
-  std::atomic<std::uint32_t> frame_posts_in_flight_{0};
+  std::mutex published_m_;
+  std::deque<WirePtr> published_;  ///< guarded by published_m_
+  bool drain_posted_ = false;      ///< guarded by published_m_
+  void drain_published();
 };
 
 using SessionPtr = Session::Ptr;
