@@ -29,6 +29,15 @@ endfunction()
 # semservo_add_test(NAME SOURCES ... DEPS ...): a Catch2 executable whose cases CTest discovers.
 function(semservo_add_test name)
   cmake_parse_arguments(ARG "" "" "SOURCES;DEPS" ${ARGN})
+  # catch_discover_tests splits a case name at ';' into names that match nothing, and such a
+  # CTest entry passes without running anything: refuse those names here.
+  foreach(src IN LISTS ARG_SOURCES)
+    file(STRINGS ${CMAKE_CURRENT_SOURCE_DIR}/${src} bad REGEX "TEST_CASE\\(\"[^\"]*;")
+    if(bad)
+      message(FATAL_ERROR "${CMAKE_CURRENT_SOURCE_DIR}/${src}: a TEST_CASE name contains ';', which CTest "
+                          "cannot run (it splits the name); use ',' instead")
+    endif()
+  endforeach()
   add_executable(${name} ${ARG_SOURCES})
   target_link_libraries(${name} PRIVATE semservo_test_main ${ARG_DEPS})
   semservo_warnings(${name})

@@ -59,7 +59,7 @@ class TinyDisk {
 
 }  // namespace
 
-TEST_CASE("faults: disk full while a task writes its run directory fails the task with a reason; the daemon keeps running",
+TEST_CASE("faults: disk full while a task writes its run directory fails the task with a reason, the daemon keeps running",
           "[integration][faults]") {
   TempDir tmp("disk");
   const fs::path runs = tmp.path / "runs";

@@ -50,7 +50,7 @@ std::pair<net::Envelope, std::chrono::milliseconds> timed(client::Client& c, net
 
 }  // namespace
 
-TEST_CASE("faults: a silent serial stage gives a timeout with a reason; the daemon keeps serving and recovers",
+TEST_CASE("faults: a silent serial stage gives a timeout with a reason, the daemon keeps serving and recovers",
           "[integration][faults]") {
   SerialRig s;
   auto& c = s.rig->client();
@@ -84,7 +84,7 @@ TEST_CASE("faults: a silent serial stage gives a timeout with a reason; the daem
 
 // A read whose replies are garbled must answer the driver's error: it used to answer a device
 // reply with status OK and NaN positions (the read-back errors were swallowed).
-TEST_CASE("faults: a garbled serial stage gives a parse error naming the reply; the daemon keeps serving",
+TEST_CASE("faults: a garbled serial stage gives a parse error naming the reply, the daemon keeps serving",
           "[integration][faults]") {
   SerialRig s;
   auto& c = s.rig->client();
@@ -106,7 +106,7 @@ TEST_CASE("faults: a garbled serial stage gives a parse error naming the reply; 
   CHECK(s.plant->voltage_v(0) == Approx(5.0));
 }
 
-TEST_CASE("faults: a serial stage that hangs up gives an unavailable error; the daemon keeps serving",
+TEST_CASE("faults: a serial stage that hangs up gives an unavailable error, the daemon keeps serving",
           "[integration][faults]") {
   SerialRig s;
   auto& c = s.rig->client();

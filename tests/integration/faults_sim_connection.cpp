@@ -11,7 +11,7 @@
 using namespace semservo;
 using namespace semservo::faults;
 
-TEST_CASE("faults: sim fault plan drops the image server's connections; the control server reconnects and frames resume",
+TEST_CASE("faults: sim fault plan drops the image server's connections, the control server reconnects and frames resume",
           "[integration][faults]") {
   TempDir tmp("sim-drop");
   const auto cfg = tmp.path / "image_server.toml";

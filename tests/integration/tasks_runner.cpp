@@ -102,7 +102,7 @@ TEST_CASE("cancel ends a run with CANCELLED and a second watcher sees the same r
   CHECK(ra->frames_used() == rb->frames_used());
 }
 
-TEST_CASE("one hardware task at a time; cancel leaves the stage where it is", "[integration][tasks]") {
+TEST_CASE("one hardware task at a time, cancel leaves the stage where it is", "[integration][tasks]") {
   TasksRig rig;
   auto c = rig.client("ops");
   client::TaskClient tasks(*c);

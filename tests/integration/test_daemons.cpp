@@ -42,7 +42,7 @@ TEST_CASE("a subscriber receives ordered frames that carry their settings", "[in
   CHECK(st->frame_rate_hz() > 50);
 }
 
-TEST_CASE("set then get a parameter; frames from effective_from_sequence on use it", "[integration]") {
+TEST_CASE("set then get a parameter, frames from effective_from_sequence on use it", "[integration]") {
   LoopbackRig rig;
   auto c = rig.client();
   auto r = c->set_param("magnification", 20000);

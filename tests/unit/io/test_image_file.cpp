@@ -103,7 +103,7 @@ TEST_CASE("float TIFFs round-trip with their metadata", "[unit][io]") {
   CHECK(io::write_float_tiff(p, cv::Mat(3, 3, CV_8UC1)));
 }
 
-TEST_CASE("PNG files read at their own depth; colour becomes grey", "[unit][io]") {
+TEST_CASE("PNG files read at their own depth, colour becomes grey", "[unit][io]") {
   cv::Mat g16(10, 12, CV_16UC1, cv::Scalar(40000));
   const auto p16 = tmp("g16.png").string();
   REQUIRE(cv::imwrite(p16, g16));

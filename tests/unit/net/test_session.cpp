@@ -187,7 +187,7 @@ TEST_CASE("oversized, unparsable and truncated input closes only that connection
   CHECK(r->request_id() == 77);
 }
 
-TEST_CASE("a silent peer is closed after the idle timeout; heartbeats keep a link alive", "[unit][net]") {
+TEST_CASE("a silent peer is closed after the idle timeout, heartbeats keep a link alive", "[unit][net]") {
   net::SessionOptions so;
   so.idle_timeout = 300ms;
   so.heartbeat_interval = 50ms;

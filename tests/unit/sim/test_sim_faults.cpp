@@ -191,7 +191,7 @@ TEST_CASE("stigmators cancel the astigmatism", "[unit][sim]") {
   CHECK(s_worse < 0.9 * s_astig);
 }
 
-TEST_CASE("device API is thread-safe while frames render; gripper and manipulator act",
+TEST_CASE("device API is thread-safe while frames render, gripper and manipulator act",
           "[unit][sim]") {
   auto w = std::make_shared<sim::World>(quiet("gripper_over_parts"));
   sim::SimScanController sc(w);

@@ -37,7 +37,7 @@ double mean_signal(sim::World& w) {
 
 }  // namespace
 
-TEST_CASE("SNR falls with magnification at fixed dwell (thesis fig. 3.16); the default point keeps its SNR",
+TEST_CASE("SNR falls with magnification at fixed dwell (thesis fig. 3.16), the default point keeps its SNR",
           "[unit][sim]") {
   SECTION("gold on carbon, 10k-30k x") {
     auto cfg = quiet("gold_on_carbon");

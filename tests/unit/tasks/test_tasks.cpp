@@ -228,7 +228,7 @@ TEST_CASE("bad requests are refused before anything runs", "[unit][tasks]") {
   CHECK_FALSE((fs::exists(rig.dir.path / "runs") && !fs::is_empty(rig.dir.path / "runs")));
 }
 
-TEST_CASE("one hardware task at a time; observers run alongside", "[unit][tasks]") {
+TEST_CASE("one hardware task at a time, observers run alongside", "[unit][tasks]") {
   Rig rig;
   rig.stage.command_time = std::chrono::milliseconds(20);
   auto move = rig.runner->start(request("stage-move", {{"x", 100.0}}));  // 50 steps of 2 V
