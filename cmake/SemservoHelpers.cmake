@@ -41,7 +41,8 @@ function(semservo_add_test name)
   add_executable(${name} ${ARG_SOURCES})
   target_link_libraries(${name} PRIVATE semservo_test_main ${ARG_DEPS})
   semservo_warnings(${name})
-  catch_discover_tests(${name} WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
+  # -w NoTests: an entry whose name matches no case fails instead of passing empty.
+  catch_discover_tests(${name} WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} EXTRA_ARGS -w NoTests
     PROPERTIES ENVIRONMENT "SEMSERVO_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
 endfunction()
 
