@@ -200,14 +200,12 @@ TEST_CASE("shape-from-focus writes the height map, PLY and PNG with a height RMS
   CHECK(rms_steps <= 1.1);
 }
 
-// Known issue: at a slow scan (256 x 256, 10 us) the measure is clean enough to be used per pixel,
-// and then the gripper's silhouette, sharp in the stage's images as in its own, and the plain
-// stage and fingers between the particles leave 2.1 WD steps RMS (631 um; hidden). Most of the
-// error: stage pixels a few px from the fingers take the fingers' height, and plain stage pixels
-// peak on noise 1-6 steps towards the gripper. The 15 x 15 edge-aware average fixes the stage
-// but shrinks the narrow fingers (their blurred edge shows the stage's texture in the stage's
-// images); see docs/results/focus.md.
-TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan", "[.][integration][tasks][focus][known-issue]") {
+// A slow scan (256 x 256, 10 us). Per pixel the 3 x 3 measure here still peaked on noise on the
+// plain stage, and the stage pixels a few px from the fingers took the fingers' height: 2.06 WD
+// steps RMS (617 um). The measure is now always averaged (15 x 15, edge-aware) and the pixels
+// near a height step take the height of the neighbours whose brightness through the stack they
+// share, which puts the fingers' edges back: eight runs 233-245 um (0.78-0.82 step).
+TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan", "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
       {256, 10000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
   CHECK(rms_steps <= 1.0);

@@ -6,6 +6,7 @@
 #include <map>
 #include <stdexcept>
 #include <string>
+#include <utility>
 
 #include <opencv2/imgproc.hpp>
 
@@ -93,6 +94,77 @@ std::vector<cv::Mat> guided_aggregate(const std::vector<cv::Mat>& measure, const
   return acc;
 }
 
+/// Re-decides the index of every pixel within `band` px of a jump of more than `jump` steps in
+/// `index`: the weighted median of the indices of the pixels within `radius` that lie outside
+/// every such band, each weighing exp(-|g(q) - g(p)|^2 / (2 s^2)) with g(p) the pixel's own
+/// brightness (3 x 3 mean) through the stack and s^2 the stack's median squared distance between
+/// pixels 5 px apart. Near a height step every focus window mixes both surfaces, so which side
+/// wins there says little; the brightness through the stack does say it (a surface at another
+/// height brightens and blurs differently), sharply, pixel by pixel.
+cv::Mat snap_index_to_edges(const cv::Mat& index, const std::vector<cv::Mat>& stack, int radius, int band,
+                            float jump) {
+  const int depth = static_cast<int>(stack.size());
+  const int rows = index.rows, cols = index.cols;
+  cv::Mat lo, hi;
+  const cv::Mat square = cv::getStructuringElement(cv::MORPH_RECT, {2 * band + 1, 2 * band + 1});
+  cv::erode(index, lo, square, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
+  cv::dilate(index, hi, square, cv::Point(-1, -1), 1, cv::BORDER_REPLICATE);
+  const cv::Mat in_band = (hi - lo) > jump;
+  if (cv::countNonZero(in_band) == 0) return index;
+  std::vector<cv::Mat> g(stack.size());
+  for (int k = 0; k < depth; ++k)
+    cv::boxFilter(stack[k], g[k], CV_32F, cv::Size(3, 3), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  std::vector<float> d2;
+  for (int r = 0; r + 5 < rows; r += 3)
+    for (int c = 0; c < cols; c += 3) {
+      double s2 = 0;
+      for (int k = 0; k < depth; ++k) {
+        const double d = g[k].at<float>(r, c) - g[k].at<float>(r + 5, c);
+        s2 += d * d;
+      }
+      d2.push_back(static_cast<float>(s2));
+    }
+  double scale = 1;
+  if (!d2.empty()) {
+    std::nth_element(d2.begin(), d2.begin() + static_cast<std::ptrdiff_t>(d2.size() / 2), d2.end());
+    scale = std::max(1e-6, static_cast<double>(d2[d2.size() / 2]));
+  }
+  const double inv = -1.0 / (2.0 * scale);
+  cv::Mat out = index.clone();
+  std::vector<std::pair<float, double>> votes;  // (index, weight)
+  std::vector<float> gp(stack.size());
+  for (int r = 0; r < rows; ++r)
+    for (int c = 0; c < cols; ++c) {
+      if (!in_band.at<std::uint8_t>(r, c)) continue;
+      for (int k = 0; k < depth; ++k) gp[k] = g[k].at<float>(r, c);
+      votes.clear();
+      double wsum = 0;
+      for (int y = std::max(0, r - radius); y <= std::min(rows - 1, r + radius); ++y)
+        for (int x = std::max(0, c - radius); x <= std::min(cols - 1, c + radius); ++x) {
+          if (in_band.at<std::uint8_t>(y, x)) continue;
+          double s2 = 0;
+          for (int k = 0; k < depth; ++k) {
+            const double d = g[k].at<float>(y, x) - gp[k];
+            s2 += d * d;
+          }
+          const double w = std::exp(s2 * inv);
+          votes.emplace_back(index.at<float>(y, x), w);
+          wsum += w;
+        }
+      if (!(wsum > 0)) continue;  // no pixel off the band within reach: keep the measure's index
+      std::sort(votes.begin(), votes.end());
+      double acc = 0;
+      for (const auto& [v, w] : votes) {
+        acc += w;
+        if (acc >= 0.5 * wsum) {
+          out.at<float>(r, c) = v;
+          break;
+        }
+      }
+    }
+  return out;
+}
+
 }  // namespace
 
 double interpolate_peak_offset(double s_minus, double s_0, double s_plus,
@@ -173,6 +245,9 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   if (options.guide_window < 1 || options.guide_window % 2 == 0)
     throw std::invalid_argument("shape_from_focus: guide window " + std::to_string(options.guide_window) +
                                 " must be odd and >= 1");
+  if (options.edge_snap_px > 64)
+    throw std::invalid_argument("shape_from_focus: edge snap radius " + std::to_string(options.edge_snap_px) +
+                                " px must be at most 64 (< 0 auto, 0 off)");
   if (!(options.edge_scale_steps >= 0) || !std::isfinite(options.edge_scale_steps))
     throw std::invalid_argument("shape_from_focus: edge scale must be >= 0 steps");
   if (options.median_kernel != 0 && options.median_kernel != 3 && options.median_kernel != 5)
@@ -183,10 +258,11 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   std::vector<cv::Mat> lnv;
   lnv.reserve(stack.size());
   for (const cv::Mat& im : stack) lnv.push_back(local_normalized_variance(im, options.window));
-  // Auto aggregation: average the measure over 15 x 15; keep the average when even then the
-  // best frame hardly rises above the stack mean (median over a sparse grid of pixels below 2:
-  // noise-dominated, as on the simulated SEM at 300x, about 1.3); clean stacks (3 and more)
-  // keep the per-pixel measure and its sharper edges.
+  // Auto aggregation: 15 x 15, edge-aware. Per pixel the measure rests on the noise of a few
+  // pixels: on the simulated SEM at 300x even a slow scan (256 x 256, 10 us; the best frame of
+  // the 15 x 15 average 2.6x the stack mean, 1.3 at 512 x 512, 360 ns) left plain stage pixels
+  // peaking 1-6 steps off (2 WD steps RMS per pixel, 0.8 averaged). Only a clean synthetic
+  // texture did better per pixel (114 against 129 um RMS with a 300 um step).
   auto box = [](std::vector<cv::Mat> v, int side) {
     for (cv::Mat& m : v) {
       cv::Mat out;
@@ -198,26 +274,8 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   auto aggregate_with = [&](const std::vector<cv::Mat>& v, int side) {
     return options.guided_aggregation ? guided_aggregate(v, stack, side, options.guide_window, options.guide_scale) : box(v, side);
   };
-  int aggregate = options.aggregate_window;
-  if (aggregate == 0) {
-    std::vector<cv::Mat> averaged = box(lnv, 15);
-    std::vector<float> ratios;
-    for (int r = 0; r < rows; r += 4)
-      for (int c = 0; c < cols; c += 4) {
-        double mx = 0, sum = 0;
-        for (int k = 0; k < depth; ++k) {
-          const double v = averaged[static_cast<std::size_t>(k)].at<float>(r, c);
-          mx = std::max(mx, v);
-          sum += v;
-        }
-        ratios.push_back(sum > 0 ? static_cast<float>(mx * depth / sum) : 0.f);
-      }
-    std::nth_element(ratios.begin(), ratios.begin() + static_cast<std::ptrdiff_t>(ratios.size() / 2), ratios.end());
-    aggregate = ratios[ratios.size() / 2] < 2.0 ? 15 : 1;
-    if (aggregate > 1) lnv = options.guided_aggregation ? aggregate_with(lnv, aggregate) : std::move(averaged);
-  } else if (aggregate > 1) {
-    lnv = aggregate_with(lnv, aggregate);
-  }
+  const int aggregate = options.aggregate_window == 0 ? 15 : options.aggregate_window;
+  if (aggregate > 1) lnv = aggregate_with(lnv, aggregate);
 
   ShapeFromFocusResult res;
   res.index_map.create(rows, cols, CV_32FC1);
@@ -254,7 +312,10 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
     }
   }
 
+  const int snap = options.edge_snap_px >= 0 ? options.edge_snap_px : (aggregate > 1 ? 12 : 0);
+  if (snap > 0) res.index_map = snap_index_to_edges(res.index_map, stack, snap, std::max(1, (snap - 1) / 2), 3.0f);
   const int erosion = options.edge_erosion_px >= 0 ? options.edge_erosion_px
+                      : snap > 0                   ? 0
                       : options.guided_aggregation ? (aggregate > 1 ? options.guide_window / 2 : 0)
                                                    : aggregate / 5;
   if (erosion > 0) {

@@ -183,9 +183,11 @@ TEST_CASE("inter-object depth of gripper and part within one depth of focus", "[
 // One WD step RMS over the whole field. The per-pixel measure is noise-dominated (0 dB), so it is
 // averaged over 15 x 15, but edge-aware (guided by each pixel's brightness through the stack):
 // a plain box let the fingers' sharp edges win 8 px into the stage around them (345 um RMS,
-// 61 % of the squared error in that band). What remains of that bleed (2 px) is eroded, and the
-// surface fit keeps the 3 mm cliffs (robust second-difference penalty) instead of smearing them.
-// Seeds 9, 1, 2, 3, 21, 42: 254, 278, 284, 270, 278, 270 um with a 300 um step.
+// 61 % of the squared error in that band). What remains of that bleed (2 px) was eroded; now the
+// pixels near a height step take the height of the neighbours whose brightness through the stack
+// they share (253 um, 282 um where valid), and the surface fit keeps the 3 mm cliffs (robust
+// second-difference penalty) instead of smearing them.
+// Seeds 9, 1, 2, 3, 21, 42 with the erosion: 254, 278, 284, 270, 278, 270 um with a 300 um step.
 TEST_CASE("shape from focus of the gripper scene within one WD step RMS", "[unit][focus][sim][slow]") {
   auto w = experiments::make_world("gripper_over_parts", 300, 9);
   set(*w, "aperture_um", 100);  // the thesis opens the aperture to shrink the depth of focus

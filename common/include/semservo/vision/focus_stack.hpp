@@ -47,16 +47,26 @@ struct ShapeFromFocusOptions {
   /// into its neighbours; the aggregation below supplies the averaging.
   int window = 3;
   /// Side (px, odd) of a box that averages the focus measure before the per-pixel maximum
-  /// (1 = off, 0 = auto: 15 when the measure is noise-dominated, else 1). Averaged, a pixel's
-  /// index rests on the texture of its neighbourhood, not on the noise of a few pixels (on the
-  /// simulated SEM at 300x the 3x3 measure's best frame is only ~1.3x its stack mean).
+  /// (1 = off, 0 = auto: 15). Averaged, a pixel's index rests on the texture of its
+  /// neighbourhood, not on the noise of a few pixels (on the simulated SEM at 300x the 3x3
+  /// measure's best frame is only ~1.3x its stack mean at 512 x 512, 360 ns; even at 256 x 256,
+  /// 10 us, per pixel the plain stage peaks 1-6 steps off).
   int aggregate_window = 0;
   /// At a height step the sharp edge of the nearer object wins every window that reaches over
   /// it, so the nearer object grows. A grey erosion of the height (px; 0 = off, < 0 = auto)
-  /// takes it back. Auto: with the guided aggregation below, half the guide window (the guide
+  /// takes it back. Auto: 0 when edge_snap_px is on (it puts the edge back instead); else
+  /// with the guided aggregation below, half the guide window (the guide
   /// of a pixel that close to the edge already mixes both sides; on the simulated gripper scene
   /// the remaining bleed is 2 px); with a plain box, a fifth of the aggregation window.
   int edge_erosion_px = -1;
+  /// Near a height step every focus window reaches over both surfaces, so the sharper side wins
+  /// a band around the edge (the nearer object grows, or a narrow one shrinks). Pixels within
+  /// (r - 1) / 2 px of a jump of more than 3 steps in the index map take the weighted median
+  /// index of the pixels off such bands within r px, each weighing by how alike the two pixels'
+  /// brightness (3 x 3 mean) through the stack is: the brightness locates the step to a pixel
+  /// where the focus measure cannot. r px; 0 = off, < 0 = auto: 12 with aggregation, else off.
+  /// With it on, the erosion's auto is 0.
+  int edge_snap_px = -1;
   /// Edge-aware aggregation: each neighbour q of p counts with the weight
   /// exp(-|m(q) - m(p)|^2 / (2 s^2)), m the vector of the pixel's local means (guide_window)
   /// through the stack and s^2 the stack's typical (median) such distance between
