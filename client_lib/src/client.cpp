@@ -1,6 +1,7 @@
 #include "semservo/client/client.hpp"
 
 #include <future>
+#include <utility>
 
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/executor_work_guard.hpp>
@@ -27,7 +28,8 @@ struct Client::Io {
   }
 };
 
-Client::Client(ClientOptions opts) : opts_(std::move(opts)), io_(std::make_unique<Io>()) {}
+Client::Client(ClientOptions opts)
+    : opts_(std::move(opts)), io_(std::make_unique<Io>()), io_thread_(io_->thread.get_id()) {}
 
 Client::~Client() {
   close();
@@ -194,6 +196,7 @@ core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uin
     queue_ = std::move(queue);
     callback_ = nullptr;
   }
+  wait_for_callbacks();
   return do_subscribe(depth, decimate);
 }
 
@@ -204,6 +207,7 @@ core::Status Client::subscribe(FrameCallback callback, std::uint32_t depth, std:
     callback_ = std::move(callback);
     queue_.reset();
   }
+  wait_for_callbacks();
   return do_subscribe(depth, decimate);
 }
 
@@ -216,13 +220,25 @@ core::Status Client::unsubscribe() {
     queue_.reset();
     callback_ = nullptr;
   }
+  wait_for_callbacks();
   if (!r) return r.error();
   return {};
 }
 
 void Client::set_message_handler(MessageHandler h) {
-  std::lock_guard lk(m_);
-  handler_ = std::move(h);
+  MessageHandler old;
+  {
+    std::lock_guard lk(m_);
+    old = std::exchange(handler_, std::move(h));
+  }
+  wait_for_callbacks();
+}
+
+void Client::wait_for_callbacks() {
+  // A callback copies what it calls under m_ while holding callback_m_, so once this lock is
+  // had, a callback that saw the old value has returned and later ones see the new one.
+  if (std::this_thread::get_id() == io_thread_) return;
+  std::lock_guard lk(callback_m_);
 }
 
 void Client::on_unsolicited(Envelope&& env) {
@@ -231,6 +247,7 @@ void Client::on_unsolicited(Envelope&& env) {
     if (f) on_frame(std::move(f).value());
     return;
   }
+  std::lock_guard calling(callback_m_);
   MessageHandler h;
   {
     std::lock_guard lk(m_);
@@ -244,6 +261,7 @@ void Client::on_frame(core::FramePtr f) {
   const auto last = last_sequence_.exchange(seq);
   if (last && seq > last + 1) sequence_gaps_ += seq - last - 1;
   ++frames_received_;
+  std::lock_guard calling(callback_m_);
   std::shared_ptr<core::FrameQueue> q;
   FrameCallback cb;
   {

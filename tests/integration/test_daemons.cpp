@@ -42,6 +42,35 @@ TEST_CASE("a subscriber receives ordered frames that carry their settings", "[in
   CHECK(st->frame_rate_hz() > 50);
 }
 
+TEST_CASE("once unsubscribe returns, the frame callback is not running and is not called again",
+          "[integration]") {
+  // Small queues and socket buffers, so the reply to unsubscribe waits behind a few frames only
+  // (each takes the callback 50 ms), and frames still queued at the server follow it.
+  test::RigOptions o;
+  o.control_queue_depth = 2;
+  o.control_send_buffer_bytes = 64 * 1024;
+  LoopbackRig rig(o);
+  client::ClientOptions co;
+  co.session.socket_receive_buffer_bytes = 64 * 1024;
+  auto c = rig.client(co);
+  std::atomic<bool> inside{false};
+  std::atomic<int> calls{0};
+  REQUIRE_FALSE(c->subscribe(
+      [&](const core::FramePtr&) {
+        inside = true;
+        ++calls;
+        std::this_thread::sleep_for(50ms);
+        inside = false;
+      },
+      2));
+  REQUIRE(LoopbackRig::eventually([&] { return calls.load() >= 3; }));
+  REQUIRE_FALSE(c->unsubscribe());
+  CHECK_FALSE(inside.load());
+  const int after = calls.load();
+  std::this_thread::sleep_for(300ms);
+  CHECK(calls.load() == after);
+}
+
 TEST_CASE("set then get a parameter, frames from effective_from_sequence on use it", "[integration]") {
   LoopbackRig rig;
   auto c = rig.client();

@@ -35,7 +35,9 @@ struct ClientOptions {
 
 /// Thread safety: every member may be called from any thread, except that frame callbacks and
 /// message handlers run on the client's network thread (keep them short: while one runs no
-/// other message is read, and the server drops the oldest frames queued for us).
+/// other message is read, and the server drops the oldest frames queued for us). Once
+/// subscribe(), unsubscribe() or set_message_handler() returns on another thread, the callback
+/// or handler it replaced is not running and never runs again, so what it refers to may go.
 class Client {
  public:
   using FrameCallback = std::function<void(const core::FramePtr&)>;
@@ -87,17 +89,22 @@ class Client {
  private:
   void on_unsolicited(net::Envelope&& env);
   void on_frame(core::FramePtr f);
+  /// Returns once no frame callback or message handler is running (at once on the network
+  /// thread, where the caller is that callback).
+  void wait_for_callbacks();
   core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate);
   core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout, net::Envelope::BodyCase want);
 
   ClientOptions opts_;
   struct Io;
   std::unique_ptr<Io> io_;
+  std::thread::id io_thread_;  ///< the network thread
   mutable std::mutex m_;
   net::ConnectionPtr conn_;
   std::shared_ptr<core::FrameQueue> queue_;
   FrameCallback callback_;
   MessageHandler handler_;
+  std::mutex callback_m_;  ///< held by the network thread while a callback or handler runs
   std::atomic<std::uint64_t> frames_received_{0}, sequence_gaps_{0}, last_sequence_{0};
 };
 
