@@ -42,6 +42,25 @@ double at_fractional_index(const std::vector<double>& v, double index) {
   return v[k] * (1 - t) + v[k + 1] * t;
 }
 
+/// Median squared distance, through the stack, between the profiles of pixels `offset` rows
+/// apart (sampled every 3 px): the scale of profile differences on one surface, mostly noise.
+double median_profile_distance(const std::vector<cv::Mat>& profile, int offset) {
+  const int rows = profile.front().rows, cols = profile.front().cols;
+  std::vector<float> d2;
+  for (int r = 0; r + offset < rows; r += 3)
+    for (int c = 0; c < cols; c += 3) {
+      double s2 = 0;
+      for (const auto& p : profile) {
+        const double d = p.at<float>(r, c) - p.at<float>(r + offset, c);
+        s2 += d * d;
+      }
+      d2.push_back(static_cast<float>(s2));
+    }
+  if (d2.empty()) return 1;
+  std::nth_element(d2.begin(), d2.begin() + static_cast<std::ptrdiff_t>(d2.size() / 2), d2.end());
+  return std::max(1e-6, static_cast<double>(d2[d2.size() / 2]));
+}
+
 /// Edge-aware average of every focus measure map over a side x side window: neighbour q of p
 /// weighs exp(-|m(q) - m(p)|^2 / (2 s^2)) with m the vector of local means through the stack.
 std::vector<cv::Mat> guided_aggregate(const std::vector<cv::Mat>& measure, const std::vector<cv::Mat>& stack,
@@ -57,23 +76,7 @@ std::vector<cv::Mat> guided_aggregate(const std::vector<cv::Mat>& measure, const
   }
   // s^2: median squared guide distance between pixels one guide window apart (independent
   // means; mostly noise, since most neighbourhoods lie on one surface).
-  std::vector<float> d2;
-  const int g = guide_window;
-  for (int r = 0; r + g < rows; r += 3)
-    for (int c = 0; c < cols; c += 3) {
-      double s2 = 0;
-      for (int k = 0; k < depth; ++k) {
-        const double d = guide[k].at<float>(r, c) - guide[k].at<float>(r + g, c);
-        s2 += d * d;
-      }
-      d2.push_back(static_cast<float>(s2));
-    }
-  double scale = 1;
-  if (!d2.empty()) {
-    std::nth_element(d2.begin(), d2.begin() + static_cast<std::ptrdiff_t>(d2.size() / 2), d2.end());
-    scale = std::max(1e-6, static_cast<double>(d2[d2.size() / 2]));
-  }
-  const double inv = -1.0 / (2.0 * scale * guide_scale);
+  const double inv = -1.0 / (2.0 * median_profile_distance(guide, guide_window) * guide_scale);
   std::vector<cv::Mat> acc(stack.size());
   for (auto& a : acc) a = cv::Mat::zeros(rows, cols, CV_32F);
   cv::Mat wsum = cv::Mat::zeros(rows, cols, CV_32F), dist(rows, cols, CV_32F), diff, w;
@@ -114,22 +117,7 @@ cv::Mat snap_index_to_edges(const cv::Mat& index, const std::vector<cv::Mat>& st
   std::vector<cv::Mat> g(stack.size());
   for (int k = 0; k < depth; ++k)
     cv::boxFilter(stack[k], g[k], CV_32F, cv::Size(3, 3), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-  std::vector<float> d2;
-  for (int r = 0; r + 5 < rows; r += 3)
-    for (int c = 0; c < cols; c += 3) {
-      double s2 = 0;
-      for (int k = 0; k < depth; ++k) {
-        const double d = g[k].at<float>(r, c) - g[k].at<float>(r + 5, c);
-        s2 += d * d;
-      }
-      d2.push_back(static_cast<float>(s2));
-    }
-  double scale = 1;
-  if (!d2.empty()) {
-    std::nth_element(d2.begin(), d2.begin() + static_cast<std::ptrdiff_t>(d2.size() / 2), d2.end());
-    scale = std::max(1e-6, static_cast<double>(d2[d2.size() / 2]));
-  }
-  const double inv = -1.0 / (2.0 * scale);
+  const double inv = -1.0 / (2.0 * median_profile_distance(g, 5));
   cv::Mat out = index.clone();
   std::vector<std::pair<float, double>> votes;  // (index, weight)
   std::vector<float> gp(stack.size());
