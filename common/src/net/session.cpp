@@ -95,12 +95,6 @@ void Session::send(WirePtr msg) {
   });
 }
 
-void Session::send_frame(WirePtr msg) {
-  asio::dispatch(strand_, [self = shared_from_this(), m = std::move(msg)]() mutable {
-    self->enqueue_frame(std::move(m));
-  });
-}
-
 void Session::publish(WirePtr frame) {
   bool post = false;
   {

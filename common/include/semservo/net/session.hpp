@@ -76,8 +76,6 @@ class Session : public std::enable_shared_from_this<Session> {
   /// Queues a message on the control lane.
   void send(const Envelope& env);
   void send(WirePtr msg);
-  /// Queues a frame on the bounded frame lane (drops the oldest queued frame when full).
-  void send_frame(WirePtr msg);
   /// Closes now; pending writes are abandoned. The close handler gets `why`.
   void close(core::Error why);
   /// Stops handling input, writes what is queued, then closes; forces the close after `deadline`.
