@@ -8,6 +8,7 @@
 #include <boost/asio/io_context.hpp>
 #include <fmt/format.h>
 
+#include "semservo/core/process.hpp"
 #include "semservo/net/convert.hpp"
 
 namespace semservo::client {
@@ -20,7 +21,10 @@ using net::Envelope;
 struct Client::Io {
   asio::io_context ctx;
   asio::executor_work_guard<asio::io_context::executor_type> guard{ctx.get_executor()};
-  std::thread thread{[this] { ctx.run(); }};
+  std::thread thread{[this] {
+    core::name_this_thread("client-net");
+    ctx.run();
+  }};
   ~Io() {
     guard.reset();
     ctx.stop();

@@ -8,6 +8,7 @@
 #include <toml++/toml.h>
 
 #include "semservo/auth/permissions.hpp"
+#include "semservo/core/process.hpp"
 #include "semservo/net/convert.hpp"
 #include "semservo/net/subscription.hpp"
 
@@ -105,6 +106,7 @@ core::Result<std::uint16_t> ControlServer::start() {
   server_->start();
   link_->start();
   io_thread_ = std::thread([this] {
+    core::name_this_thread("ctlsrv-net");
     auto guard = asio::make_work_guard(io_);
     io_.run();
   });

@@ -180,7 +180,10 @@ core::Result<pb::TaskStarted> TaskRunner::start(const pb::TaskRequest& request, 
   publish(e);  // watchers see the start before any progress of the run
   {
     std::lock_guard lock(m_);
-    run->thread = std::thread([this, run] { execute(run); });
+    run->thread = std::thread([this, run] {
+      core::name_this_thread("task");
+      execute(run);
+    });
   }
   return started;
 }

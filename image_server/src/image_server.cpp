@@ -1,5 +1,6 @@
 #include "semservo/auth/permissions.hpp"
 #include "semservo/image_server/image_server.hpp"
+#include "semservo/core/process.hpp"
 
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/steady_timer.hpp>
@@ -130,11 +131,15 @@ core::Result<std::uint16_t> ImageServer::start() {
   }
   server_->start();
   io_thread_ = std::thread([this] {
+    core::name_this_thread("imgsrv-net");
     auto guard = asio::make_work_guard(io_);
     io_.run();
   });
   if (backend_.on_start) backend_.on_start();
-  acq_thread_ = std::thread([this] { acquisition_loop(); });
+  acq_thread_ = std::thread([this] {
+    core::name_this_thread("imgsrv-scan");
+    acquisition_loop();
+  });
   spdlog::info("image server listening on {}:{} (backend {}, {} scanning)", opts_.listen.host, port_,
                backend_.scan->name(), opts_.continuous ? "continuous" : "single-frame");
   return port_;

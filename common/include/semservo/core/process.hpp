@@ -1,7 +1,13 @@
 #pragma once
 // Process-wide settings the daemons apply at start-up.
 
+#include <string_view>
+
 namespace semservo::core {
+
+/// Names the calling thread (Linux keeps the first 15 characters), so `top -H`, `perf sched`
+/// and debuggers tell the network, acquisition and task threads apart. A no-op elsewhere.
+void name_this_thread(std::string_view name);
 
 /// Caps glibc's malloc arenas (2 unless MALLOC_ARENA_MAX is set in the environment). The daemons
 /// start a thread per task run and per network role; glibc hands threads up to 8 arenas per core
