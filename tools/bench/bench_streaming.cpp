@@ -5,10 +5,13 @@
 //                             bytes_per_second are what reached the client; `skipped` counts
 //                             offered frames dropped by a drop-oldest queue on the way (an
 //                             offered rate above capacity shows up there, not as back-pressure).
-// Latency = client receive time - the frame's scan_end_ns (same host, system clock).
+// Latency = client receive time - the frame's scan_end_ns (same host, system clock), over the
+// timed frames after a 0.5 s warm-up. SEMSERVO_BENCH_TRACE=1 prints every frame over 2 ms.
+//   BM_SleepWake              how late a 0.5 ms sleep wakes: the machine's own floor.
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
+#include <cstdio>
 #include <cstdlib>
 #include <atomic>
 #include <chrono>
@@ -113,12 +116,20 @@ void BM_Stream(benchmark::State& state) {
     state.SkipWithError(st.message().c_str());
     return;
   }
-  // Warm up: let the link settle before timing.
-  for (int i = 0; i < 5; ++i) (void)q->pop(5000ms);
+  // Warm up for half a second: connection set-up, the first allocations and the backlog they
+  // cause (about 10 ms at 512x512) are start-up, not steady state. Their worst latency is
+  // reported apart as warmup_max_ms.
+  double warmup_max_ms = 0;
+  for (const auto until = std::chrono::steady_clock::now() + 500ms; std::chrono::steady_clock::now() < until;) {
+    auto f = q->pop(5000ms);
+    if (!f) break;
+    warmup_max_ms = std::max(warmup_max_ms, static_cast<double>(wall_ns() - (*f)->header.scan_end_ns) / 1e6);
+  }
 
   std::vector<double> latency_ms;
   latency_ms.reserve(static_cast<std::size_t>(state.max_iterations));
   std::uint64_t frames = 0, first_seq = 0, last_seq = 0;
+  const std::int64_t t0 = wall_ns();
   for (auto _ : state) {
     auto f = q->pop(5000ms);
     if (!f) {
@@ -127,6 +138,9 @@ void BM_Stream(benchmark::State& state) {
     }
     const std::int64_t now = wall_ns();
     latency_ms.push_back(static_cast<double>(now - (*f)->header.scan_end_ns) / 1e6);
+    if (std::getenv("SEMSERVO_BENCH_TRACE") && latency_ms.back() > 2.0)
+      std::fprintf(stderr, "slow t=%.3f s seq=%llu lat=%.2f ms\n", (now - t0) / 1e9,
+                   static_cast<unsigned long long>((*f)->header.sequence), latency_ms.back());
     if (!first_seq) first_seq = (*f)->header.sequence;
     last_seq = (*f)->header.sequence;
     ++frames;
@@ -139,6 +153,7 @@ void BM_Stream(benchmark::State& state) {
     state.counters["p50_ms"] = pct(0.50);
     state.counters["p99_ms"] = pct(0.99);
     state.counters["max_ms"] = latency_ms.back();
+    state.counters["warmup_max_ms"] = warmup_max_ms;
   }
   // Frames the scanner produced in the window that never reached the client (dropped by a queue).
   state.counters["skipped"] = static_cast<double>(last_seq - first_seq + 1 - frames);
@@ -148,8 +163,26 @@ void BM_Stream(benchmark::State& state) {
   image.stop();
 }
 
+/// The platform's floor: how late a thread that sleeps 0.5 ms wakes up, with nothing else
+/// running. Every hop of the streaming path is a thread woken by the one before, so a machine
+/// whose p99/max here is in milliseconds cannot deliver frames with a lower tail.
+void BM_SleepWake(benchmark::State& state) {
+  std::vector<double> late_ms;
+  late_ms.reserve(static_cast<std::size_t>(state.max_iterations));
+  for (auto _ : state) {
+    const auto a = std::chrono::steady_clock::now();
+    std::this_thread::sleep_for(500us);
+    late_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count() - 0.5);
+  }
+  std::sort(late_ms.begin(), late_ms.end());
+  state.counters["late_p50_ms"] = late_ms[late_ms.size() / 2];
+  state.counters["late_p99_ms"] = late_ms[late_ms.size() * 99 / 100];
+  state.counters["late_max_ms"] = late_ms.back();
+}
+
 }  // namespace
 
+BENCHMARK(BM_SleepWake)->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_Stream)->Args({512, 512, 8, 2000})->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_Stream)->Args({512, 512, 8, 4000})->Iterations(8000)->UseRealTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_Stream)->Args({2048, 2048, 16, 60})->Iterations(120)->UseRealTime()->Unit(benchmark::kMillisecond);
