@@ -91,7 +91,9 @@ double filament_factor(double t_s, bool tungsten) {
 }
 
 struct Optics {
-  double pixel_um = 0, wd_mm = 0, alpha = 0, d0_nm = 0, rotation_deg = 0, current_pa = 0;
+  double pixel_um = 0;   ///< frame pixel: raster pixel x scan step
+  double render_um = 0;  ///< raster pixel: the grid the specimen and the probe are rendered on
+  double wd_mm = 0, alpha = 0, d0_nm = 0, rotation_deg = 0, current_pa = 0;
   double dof_um = 0;
 };
 
@@ -476,7 +478,7 @@ LayerBlur layer_blur(const RenderJob& j, double d_mm) {
   const double dz_um = (d_mm - j.o.wd_mm) * 1e3;
   const double ax = j.astig_x_um - j.s.stigmator_x * 1.0, ay = j.astig_y_um - j.s.stigmator_y * 1.0;
   const double A = std::hypot(ax, ay);
-  const double p = j.o.pixel_um;
+  const double p = j.o.render_um;
   const double s0 = j.o.d0_nm * 1e-3 / 2.3548;
   auto sig = [&](double dz) {
     const double b = 2 * j.o.alpha * std::abs(dz);
@@ -554,6 +556,7 @@ core::Result<core::FramePtr> World::acquire() {
       h.stage.z_um = (I.stage_cmd_v[2] - cfg_.stage.u_min_v) * um_per_v;
 
       job.o.pixel_um = s.pixel_um();
+      job.o.render_um = s.raster_um();
       job.o.wd_mm = curve_.wd_mm(I.focus_eff);
       job.o.alpha = s.aperture_um * 1e-3 / (2 * job.o.wd_mm);
       const bool tungsten = cfg_.gun == "tungsten";
@@ -621,12 +624,19 @@ core::Result<core::FramePtr> World::acquire() {
   const double th = job.o.rotation_deg * kDeg;
   const double ct = std::cos(th), st = std::sin(th);
   const double phi = cfg_.stage_rotation_deg * kDeg, cp = std::cos(phi), sp = std::sin(phi);
-  // Chamber position of frame pixel (i, j): shift + pr R(th) (origin + k (i, j)) with pr the
-  // raster pixel, k the scan step and origin the centre of the first sample's cell.
-  const double exx = p * ct, exy = p * st, eyx = -p * st, eyy = p * ct;
-  const double pr = s.raster_um();
-  const double ox = s.beam_shift_x_um + pr * (ct * s.origin_x_px() - st * s.origin_y_px());
-  const double oy = s.beam_shift_y_um + pr * (st * s.origin_x_px() + ct * s.origin_y_px());
+  // Scan step q: the beam, with the same probe, visits every q-th raster position, so each
+  // sample is one probe footprint at the centre of its q x q cell (undersampling, not an
+  // average over the cell). The specimen is therefore rendered and blurred on the raster grid
+  // (pixel pr) and read at the cells' centres: render coordinates are raster pixels from the
+  // centre of raster pixel (scan_x, scan_y), frame pixel (i, j) sits at (q i + c0, q j + c0),
+  // and the chamber position of render point (x, y) is shift + pr R(th) (rx0 + x, ry0 + y).
+  const int q = s.step();
+  const double c0 = 0.5 * (q - 1);
+  const double pr = job.o.render_um;
+  const double exx = pr * ct, exy = pr * st, eyx = -pr * st, eyy = pr * ct;
+  const double rx0 = s.scan_x + 0.5 - 0.5 * s.width, ry0 = s.scan_y + 0.5 - 0.5 * s.height;
+  const double ox = s.beam_shift_x_um + pr * (ct * rx0 - st * ry0);
+  const double oy = s.beam_shift_y_um + pr * (st * rx0 + ct * ry0);
 
   auto line_state = [&](std::int64_t t) {
     LineState ls;
@@ -648,7 +658,7 @@ core::Result<core::FramePtr> World::acquire() {
   LayerBlur gb;
   if (job.has_gripper)
     gb = layer_blur(job, job.specimen_wd_mm - job.grip.height_mm + job.manip_z_um * 1e-3);
-  const double cap = std::max(W, H) / 4.0 + 1;
+  const double cap = q * std::max(W, H) / 4.0 + 1;  // raster pixels
   double smin = 1e300, smax = 0;
   auto upd = [&](LayerBlur& b) {
     b.sa = std::min(b.sa, cap), b.sb = std::min(b.sb, cap);
@@ -659,10 +669,11 @@ core::Result<core::FramePtr> World::acquire() {
   if (job.has_gripper) upd(gb);
   const int k = std::clamp(static_cast<int>(smin / 3.0), 1, 32);
   // Margin for motion within one raster segment. On the virtual clock every line's displacement
-  // is known up front, so a still scene needs none; in real time allow 8 px, then re-raster.
+  // is known up front, so a still scene needs none; in real time allow 8 raster px, then
+  // re-raster.
   auto to_px = [&](double dxu, double dyu, double& ix, double& iy) {
-    ix = (dxu * ct + dyu * st) / p;
-    iy = (-dxu * st + dyu * ct) / p;
+    ix = (dxu * ct + dyu * st) / pr;
+    iy = (-dxu * st + dyu * ct) / pr;
   };
   // Averaging passes: frame_repeat scans the whole frame r_f times (a pass every T / r_f), and
   // line_repeat scans each line r_l times in a row (a pass every W (t_D + t_d)); each pass is
@@ -718,11 +729,11 @@ core::Result<core::FramePtr> World::acquire() {
 
   auto build_segment = [&](int ja, int jb, const LineState& r) {
     seg_j0 = ja, seg_j1 = jb, ref = r;
-    // Raster pixel (u, v) <-> frame coords (-m + u*k + (k-1)/2, ja - m + v*k + (k-1)/2).
-    const double fi0 = -m + (k - 1) / 2.0, fj0 = ja - m + (k - 1) / 2.0;
+    // Grid point (u, v) <-> render coords (-m + u*k + (k-1)/2, q*ja - m + v*k + (k-1)/2).
+    const double fi0 = -m + (k - 1) / 2.0, fj0 = q * ja - m + (k - 1) / 2.0;
     RasterGrid g;
-    g.cols = static_cast<int>(std::ceil((W + 2.0 * m) / k)) + 2;
-    g.rows = static_cast<int>(std::ceil((jb - ja + 2.0 * m) / k)) + 2;
+    g.cols = static_cast<int>(std::ceil((q * W + 2.0 * m) / k)) + 2;
+    g.rows = static_cast<int>(std::ceil((q * (jb - ja) + 2.0 * m) / k)) + 2;
     g.dux_um = exx * k, g.duy_um = exy * k, g.dvx_um = eyx * k, g.dvy_um = eyy * k;
     const double cx = ox + exx * fi0 + eyx * fj0, cy = oy + exy * fi0 + eyy * fj0;
     thread_local cv::Mat gcov, gyield;
@@ -759,13 +770,14 @@ core::Result<core::FramePtr> World::acquire() {
 
   auto sample_row = [&](const cv::Mat& S, double dxp, double dyp, int j, int ja, float* out,
                         bool add) {
-    // Frame pixel (i + dx, j + dy) -> raster (u, v).
-    const double v = (j + dyp - ja + m - (k - 1) / 2.0) / k;
+    // Frame pixel (i, j), displaced by (dx, dy) raster px: render (q i + c0 + dx, q j + c0 + dy)
+    // -> grid (u, v).
+    const double v = (q * (j - ja) + c0 + dyp + m - (k - 1) / 2.0) / k;
     const int v0 = std::clamp(static_cast<int>(std::floor(v)), 0, S.rows - 2);
     const auto fv = static_cast<float>(std::clamp(v - v0, 0.0, 1.0));
     const float* r0 = S.ptr<float>(v0);
     const float* r1 = S.ptr<float>(v0 + 1);
-    const double u0 = (dxp + m - (k - 1) / 2.0) / k, du = 1.0 / k;
+    const double u0 = (c0 + dxp + m - (k - 1) / 2.0) / k, du = static_cast<double>(q) / k;
     for (int i = 0; i < W; ++i) {
       const double u = u0 + i * du;
       const int ui = std::clamp(static_cast<int>(u), 0, S.cols - 2);
@@ -824,7 +836,7 @@ core::Result<core::FramePtr> World::acquire() {
                             std::abs(sdy) < kMotionPx && std::abs(gdx) < kMotionPx &&
                             std::abs(gdy) < kMotionPx;
           if (!fits) {
-            build_segment(j, std::min(H, j + 512), L);
+            build_segment(j, std::min(H, j + std::max(1, 512 / q)), L);  // <= 512 raster rows
             sdx = sdy = gdx = gdy = 0;
           }
           sample_row(S_spec, sdx, sdy, j, seg_j0, clean.data(), false);

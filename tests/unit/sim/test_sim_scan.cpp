@@ -42,6 +42,31 @@ Similarity compare(const cv::Mat& a, const cv::Mat& b) {
   return s;
 }
 
+/// The full-resolution frame read where a scan step k puts the beam: the centre of each k x k
+/// cell of `area` (raster k i + (k - 1) / 2 from its corner; between raster pixels for even k,
+/// read bilinearly).
+cv::Mat at_cell_centres(const cv::Mat& full, const cv::Rect& area, int k, cv::Size out) {
+  cv::Mat map_x(out, CV_32F), map_y(out, CV_32F);
+  for (int j = 0; j < out.height; ++j)
+    for (int i = 0; i < out.width; ++i) {
+      map_x.at<float>(j, i) = static_cast<float>(area.x + k * i + 0.5 * (k - 1));
+      map_y.at<float>(j, i) = static_cast<float>(area.y + k * j + 0.5 * (k - 1));
+    }
+  cv::Mat sampled;
+  cv::remap(simtest::to_float(full), sampled, map_x, map_y, cv::INTER_LINEAR,
+            cv::BORDER_REFLECT_101);
+  return sampled;
+}
+
+/// Pearson correlation of two images of the same size, without smoothing.
+double correlation(const cv::Mat& a, const cv::Mat& b) {
+  const cv::Mat fa = simtest::to_float(a), fb = simtest::to_float(b);
+  cv::Scalar ma, sa, mb, sb;
+  cv::meanStdDev(fa, ma, sa);
+  cv::meanStdDev(fb, mb, sb);
+  return cv::mean((fa - ma[0]).mul(fb - mb[0]))[0] / (sa[0] * sb[0]);
+}
+
 }  // namespace
 
 TEST_CASE("scan step samples the same field at k times the pixel size in the eq. 2.2 time",
@@ -104,19 +129,31 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
   const double t_full = 512.0 * 512 * 500 + 511 * t_ld;
   CHECK(ff->header.scan_end_ns - ff->header.scan_start_ns == Approx(t_full).margin(1));
 
-  // Image: the full-resolution frame's area, binned k x k, is the same field (no offset).
+  // Image: the same probe at every k-th raster position undersamples the raster, so the frame
+  // is the full-resolution frame read at the centres of the k x k cells.
   const cv::Rect area(c.x, c.y, n * c.step, m * c.step);
+  const cv::Mat sampled = at_cell_centres(ff->image, area, c.step, cv::Size(n, m));
+  const double corr = correlation(sampled, fs->image);
+  const double mean_ratio = cv::mean(fs->image)[0] / cv::mean(sampled)[0];
+  const double max_diff = cv::norm(sampled, simtest::to_float(fs->image), cv::NORM_INF);
+  INFO("vs the sampled full frame: correlation " << corr << ", mean ratio " << mean_ratio
+                                                  << ", largest difference " << max_diff);
+  CHECK(corr > 0.999);
+  CHECK(mean_ratio == Approx(1).epsilon(0.002));
+  // It shows the field of the full frame binned k x k, without an offset.
   cv::Mat binned;
   cv::resize(simtest::to_float(ff->image(area)), binned, cv::Size(n, m), 0, 0, cv::INTER_AREA);
   const Similarity s = compare(binned, fs->image);
-  INFO("correlation " << s.corr << ", mean ratio " << s.mean_ratio << ", shift " << s.shift);
-  CHECK(s.corr > 0.95);
+  INFO("vs the binned full frame: correlation " << s.corr << ", mean ratio " << s.mean_ratio
+                                                 << ", shift " << s.shift);
+  CHECK(s.corr > 0.9);
   CHECK(s.mean_ratio == Approx(1).epsilon(0.03));
   CHECK(std::abs(s.shift.x) < 0.15);
   CHECK(std::abs(s.shift.y) < 0.15);
 
-  // Physically it is the raster k times coarser: where that raster exists (k divides the frame
-  // and the area), its frame of the same area is the same image, pixel for pixel.
+  // The raster k times coarser (where k divides the frame and the area) has the same pixel
+  // size, frame time and field. Its frame is rendered alias-free at its own pixel size, while
+  // the stepped frame point-samples the finer raster, so only the field is compared.
   if (512 % c.step == 0 && c.x % c.step == 0 && c.y % c.step == 0 && c.w % c.step == 0 &&
       c.h % c.step == 0) {
     REQUIRE_FALSE(coarse.set_param("width", 512 / c.step));
@@ -131,7 +168,13 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
     CHECK(fc->header.pixel_size_nm == Approx(h.pixel_size_nm).epsilon(1e-12));
     CHECK(fc->header.scan_end_ns - fc->header.scan_start_ns == h.scan_end_ns - h.scan_start_ns);
     REQUIRE(fc->image.size() == fs->image.size());
-    CHECK(cv::norm(fc->image, fs->image, cv::NORM_INF) == 0);
+    const Similarity sc = compare(fc->image, fs->image);
+    INFO("vs the coarser raster: correlation " << sc.corr << ", mean ratio " << sc.mean_ratio
+                                                << ", shift " << sc.shift);
+    CHECK(sc.corr > 0.9);
+    CHECK(sc.mean_ratio == Approx(1).epsilon(0.03));
+    CHECK(std::abs(sc.shift.x) < 0.15);
+    CHECK(std::abs(sc.shift.y) < 0.15);
   }
 }
 
@@ -223,12 +266,13 @@ TEST_CASE("a command issued mid-scan does not mark that frame as taken after it"
   w.interrupt();
 }
 
-// Open defect: gold particles below 0.2 px enter a frame as their mean area fraction, so a
-// coarse pixel lacks the fluctuation of the particle count it covers, and the mean signal moves
-// with the pixel size. Measured: 10,000x at step 4 (85 nm pixels) 1.9 % darker than the 21 nm
-// frame binned (correlation 0.972); 5000x at step 8 (330 nm) correlation 0.80, 1.1 % darker.
-TEST_CASE("gold on carbon keeps its mean and texture at 4-8x coarser pixels",
-          "[unit][sim][known-issue][.]") {
+// A coarser scan step with the same probe undersamples the raster: each sample is one probe
+// footprint at the centre of its k x k cell, not the cell's average. So the stepped frame is the
+// full-resolution frame read at those centres (raster k i + (k - 1) / 2, between raster pixels
+// for even k), and gold particles smaller than a frame pixel are hit or missed: the frame keeps
+// the pixel variance of the full raster (k x k binning would average it away) and its mean.
+TEST_CASE("gold on carbon at scan step 4 and 8 is the full raster sampled at the cell centres",
+          "[unit][sim]") {
   for (const auto& [mag, step] : {std::pair{10000.0, 4}, std::pair{5000.0, 8}}) {
     auto cfg = quiet("gold_on_carbon");
     cfg.shot_noise = false;
@@ -237,16 +281,35 @@ TEST_CASE("gold on carbon keeps its mean and texture at 4-8x coarser pixels",
     sim::World full(cfg), stepped(cfg);
     for (sim::World* w : {&full, &stepped}) {
       REQUIRE_FALSE(w->set_param("magnification", mag));
-      REQUIRE_FALSE(w->set_param("contrast", 10));  // no clipping
+      REQUIRE_FALSE(w->set_param("contrast", 10));
     }
     REQUIRE_FALSE(stepped.set_param("scan_step", step));
     const auto ff = grab(full), fs = grab(stepped);
+    REQUIRE(fs->image.cols == 512 / step);
+    REQUIRE(fs->image.rows == 512 / step);
+    for (const auto& f : {ff, fs}) {  // nothing clips, so means and spreads are the signal's
+      double lo = 0, hi = 0;
+      cv::minMaxLoc(f->image, &lo, &hi);
+      REQUIRE(lo > 0);
+      REQUIRE(hi < 65535);
+    }
+    // The full frame at the cell centres, and (for contrast) binned k x k.
+    const cv::Mat sampled =
+        at_cell_centres(ff->image, cv::Rect(0, 0, 512, 512), step, fs->image.size());
     cv::Mat binned;
     cv::resize(simtest::to_float(ff->image), binned, fs->image.size(), 0, 0, cv::INTER_AREA);
-    const Similarity s = compare(binned, fs->image);
-    INFO(mag << "x, step " << step << ": correlation " << s.corr << ", mean ratio "
-              << s.mean_ratio);
-    CHECK(s.corr > 0.95);
-    CHECK(s.mean_ratio == Approx(1).epsilon(0.01));
+    cv::Scalar m_st, s_st, m_sa, s_sa, m_bi, s_bi;
+    cv::meanStdDev(simtest::to_float(fs->image), m_st, s_st);
+    cv::meanStdDev(sampled, m_sa, s_sa);
+    cv::meanStdDev(binned, m_bi, s_bi);
+    const double corr = correlation(sampled, fs->image);
+    INFO(mag << "x, step " << step << ": correlation with the sampled full frame " << corr
+              << ", mean ratio " << m_st[0] / m_sa[0] << ", std " << s_st[0] << " vs sampled "
+              << s_sa[0] << " and binned " << s_bi[0]);
+    CHECK(corr > 0.95);
+    CHECK(m_st[0] / m_sa[0] == Approx(1).epsilon(0.01));
+    // Texture: the spread of the sampled raster, well above that of the binned one.
+    CHECK(s_st[0] / s_sa[0] == Approx(1).epsilon(0.05));
+    CHECK(s_sa[0] > 1.1 * s_bi[0]);
   }
 }
