@@ -62,6 +62,22 @@ void BM_render_defocused(benchmark::State& state) {
   state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
 }
 
+// Scan step k on a 512 x 512 raster (gold on carbon, 10,000x): a stepped frame samples the
+// raster, so it may cost up to, but not more than, the full frame (k = 1).
+void BM_render_stepped(benchmark::State& state) {
+  sim::WorldConfig cfg;
+  sim::World w(cfg);
+  (void)w.set_param("scan_step", static_cast<double>(state.range(0)));
+  (void)w.acquire();
+  double cpu_ms = 0;
+  for (auto _ : state) {
+    const double c0 = thread_cpu_ms();
+    benchmark::DoNotOptimize(w.acquire());
+    cpu_ms += thread_cpu_ms() - c0;
+  }
+  state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
+}
+
 }  // namespace
 
 BENCHMARK(BM_render_gold_on_carbon)
@@ -80,4 +96,12 @@ BENCHMARK(BM_render_gripper_over_parts)
     ->Unit(benchmark::kMillisecond)
     ->MeasureProcessCPUTime();
 BENCHMARK(BM_render_defocused)->Arg(512)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
+BENCHMARK(BM_render_stepped)
+    ->Arg(1)
+    ->Arg(2)
+    ->Arg(4)
+    ->Arg(8)
+    ->Arg(32)
+    ->Unit(benchmark::kMillisecond)
+    ->MeasureProcessCPUTime();
 BENCHMARK_MAIN();
