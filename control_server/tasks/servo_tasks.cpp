@@ -239,9 +239,9 @@ class ServoRig {
 
   core::Error frozen(const std::string& what) const {
     return Error(Errc::unavailable,
-                 fmt::format("frozen image stream: {} after #{} repeated an earlier scan (started no later than "
-                             "#{}'s scan at {} ns); motion stopped at ({:.2f}, {:.2f}) V",
-                             what, floor_sequence_, floor_sequence_, floor_scan_start_ns_, voltage_[0], voltage_[1]));
+                 fmt::format("frozen image stream: {} after #{} repeated an earlier scan (none started after "
+                             "its scan at {} ns); motion stopped at ({:.2f}, {:.2f}) V",
+                             what, floor_sequence_, floor_scan_start_ns_, voltage_[0], voltage_[1]));
   }
 
   TaskContext& ctx_;
