@@ -82,14 +82,14 @@ class DriftCompensation final : public Task {
 
     // Reference: the first frame the quality gate passes.
     core::FramePtr ref;
-    std::int64_t rejected = 0;
+    std::int64_t ref_rejected = 0;  // frames the gate rejected while choosing the reference
     while (!ref) {
       auto f = ctx.next_frame(timeout);
       if (!f) return f.error();
       const QualityVerdict v = ctx.quality(**f);
       if (v.passed) {
         ref = *f;
-      } else if (++rejected >= p.integer("max_rejected")) {
+      } else if (++ref_rejected >= p.integer("max_rejected")) {
         return Error(Errc::failed_precondition, "drift-compensation refused: no reference frame passed the quality gate; " + v.reason);
       }
     }
@@ -110,7 +110,7 @@ class DriftCompensation final : public Task {
         engine.set_reference(ref->image);
         break;
       }
-      if (++rejected >= p.integer("max_rejected")) {
+      if (++ref_rejected >= p.integer("max_rejected")) {
         return Error(Errc::failed_precondition, "drift-compensation refused: no reference frame passed the quality gate");
       }
     }
@@ -225,7 +225,7 @@ class DriftCompensation final : public Task {
     csv << "frame_sequence,t_s,dx_px,dy_px,rotation_deg,confidence,estimated,residual_dx_px,residual_dy_px,"
            "beam_shift_x_um,beam_shift_y_um\n";
 
-    std::int64_t seen = 0, refused = 0, estimated = 0;
+    std::int64_t seen = 0, rejected = 0, refused = 0, estimated = 0;
     double conf_sum = 0, last_t = 0;
     core::Status end;
     vision::DriftPrediction last_pred;
@@ -330,6 +330,7 @@ class DriftCompensation final : public Task {
     ctx.result_metric("estimated", static_cast<double>(estimated));
     ctx.result_metric("refused", static_cast<double>(refused));
     ctx.result_metric("rejected_by_gate", static_cast<double>(rejected));
+    ctx.result_metric("rejected_for_reference", static_cast<double>(ref_rejected));
     ctx.result_metric("duration_s", last_t);
     ctx.result_metric("dx_px", pd.dx_px);
     ctx.result_metric("dy_px", pd.dy_px);
@@ -347,7 +348,8 @@ class DriftCompensation final : public Task {
     if (end && end.code == make_error_code(Errc::cancelled) && n == 0 && std::isnan(duration_s) && seen > 0) end = {};
     if (end) return end;
     if (seen > 0 && estimated == 0) {
-      return Error(Errc::failed_precondition, fmt::format("no frame of {} could be registered ({} rejected by the quality gate, {} refused)",
+      return Error(Errc::failed_precondition, fmt::format("no frame of {} could be registered ({} rejected by the quality gate, {} refused "
+                                                                      "by the registration)",
                                                           seen, rejected, refused));
     }
     return {};
