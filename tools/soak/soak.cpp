@@ -32,6 +32,7 @@
 #include <memory>
 #include <mutex>
 #include <numeric>
+#include <regex>
 #include <optional>
 #include <random>
 #include <set>
@@ -116,6 +117,8 @@ struct Stats {
   std::atomic<std::uint64_t> max_status_ms{0};
   std::mutex m;
   std::map<std::string, std::map<std::string, int>> task_outcomes;  // task -> state -> count
+  // task -> reason with its numbers replaced by '#' (so like failures group) -> (count, first reason as sent)
+  std::map<std::string, std::map<std::string, std::pair<int, std::string>>> failure_reasons;
   std::vector<std::string> unfinished_tasks, problems;
   void problem(std::string s) {
     std::lock_guard lk(m);
@@ -667,8 +670,16 @@ int main(int argc, char** argv) {
         res = box.wait(id, 10s);
       }
       std::lock_guard lk(st.m);
-      if (res) st.task_outcomes[name][state_name(res->state())]++;
-      else st.unfinished_tasks.push_back(id);
+      if (!res) {
+        st.unfinished_tasks.push_back(id);
+        continue;
+      }
+      st.task_outcomes[name][state_name(res->state())]++;
+      if (res->state() == pb::TASK_STATE_FAILED) {
+        const std::string& why = res->status().reason();
+        auto& [count, example] = st.failure_reasons[name][std::regex_replace(why, std::regex("[0-9]+(\\.[0-9]+)?"), "#")];
+        if (count++ == 0) example = why;
+      }
     }
   });
 
@@ -810,6 +821,15 @@ int main(int argc, char** argv) {
       for (auto& [s, c] : m) std::printf(" %d %s", c, s.c_str());
     }
     std::printf("\n");
+    for (auto& [n, reasons] : st.failure_reasons) {
+      std::vector<std::pair<int, std::string>> by_count;  // (count, first example)
+      for (auto& [r, ce] : reasons) by_count.push_back(ce);
+      std::sort(by_count.rbegin(), by_count.rend());
+      std::printf("  %s failures by reason (alike but for their numbers; the first one of each):\n", n.c_str());
+      for (std::size_t i = 0; i < by_count.size() && i < 5; ++i)
+        std::printf("    %d x %s\n", by_count[i].first, by_count[i].second.c_str());
+      if (by_count.size() > 5) std::printf("    ... and %zu other reasons\n", by_count.size() - 5);
+    }
   }
   std::printf("status checks: %lu, failed %lu, slowest %lu ms\n", static_cast<unsigned long>(st.status_checks.load()),
               static_cast<unsigned long>(st.status_failures.load()), static_cast<unsigned long>(st.max_status_ms.load()));
