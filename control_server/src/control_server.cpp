@@ -158,8 +158,18 @@ void ControlServer::on_message(const net::SessionPtr& s, Envelope&& env) {
   switch (env.body_case()) {
     case Envelope::kGrab: return handle_grab(s, env);
     case Envelope::kStatusRequest: return handle_status(s, env);
-    case Envelope::kGetParam:
     case Envelope::kSetParam:
+      // A focus curve or a servo error read from images the task did not set up is wrong.
+      if (auto holder = tasks_->imaging_holder()) {
+        s->send(make_status(pb::BUSY,
+                            fmt::format("set {} refused: {} holds the imaging parameters until it ends; wait for it "
+                                        "or cancel it (semservo cancel)",
+                                        env.set_param().name(), *holder),
+                            id));
+        return;
+      }
+      return passthrough(s, std::move(env));
+    case Envelope::kGetParam:
     case Envelope::kTruthRequest: return passthrough(s, std::move(env));
     case Envelope::kTaskRequest:
     case Envelope::kCancelTask:

@@ -584,6 +584,7 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
     t.name = "autofocus";
     t.description = "drive the focus step to the sharpest image (thesis 4.1; bracket, visual-servo or search)";
     t.moves_hardware = true;
+    t.holds_imaging = true;  // a foreign brightness or focus change bends the focus curve
     t.params = focus_param_specs();
     t.params.push_back(text_param("roi", "", {}, "region x,y,w,h in pixels (empty: whole image)"));
     t.make = [] { return std::make_unique<AutofocusTask>(); };
@@ -594,6 +595,7 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
     t.name = "depth";
     t.description = "inter-object depth from per-region autofocus (thesis 4.2, eq. 4.24)";
     t.moves_hardware = true;
+    t.holds_imaging = true;  // a foreign brightness or focus change bends the focus curve
     t.params = focus_param_specs();
     t.params.push_back(text_param("rois", "threshold", {"threshold", "watershed", "user"}, "how the two regions are found"));
     t.params.push_back(text_param("user_rois", "", {}, "with rois=user: x,y,w,h;x,y,w,h"));
@@ -609,6 +611,7 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
   t.name = "shape-from-focus";
   t.description = "height map from a focus stack (thesis 4.3, algorithm 2): TIFF (um), PLY and PNG";
   t.moves_hardware = true;
+  t.holds_imaging = true;
   t.params = focus_param_specs();
   t.params.push_back(number_param("wd_min_mm", kNaN, 1, 50, "mm", "stack range start (default: best focus - range/2)"));
   t.params.push_back(number_param("wd_max_mm", kNaN, 1, 50, "mm", "stack range end"));

@@ -438,6 +438,13 @@ std::optional<std::string> TaskRunner::lease_holder() const {
   return lease_;
 }
 
+std::optional<std::string> TaskRunner::imaging_holder() const {
+  std::lock_guard lock(m_);
+  auto it = runs_.find(lease_);
+  if (it == runs_.end() || !it->second->info->holds_imaging) return std::nullopt;
+  return fmt::format("run {} ({})", it->first, it->second->info->name);
+}
+
 core::Result<pb::DeviceReply> TaskRunner::device_command(const pb::DeviceCommand& cmd) {
   if (devices_ == nullptr) return Error(Errc::unavailable, "this control server has no devices");
   const bool motion = !(cmd.action() == "read" || cmd.action() == "force" || cmd.action().empty());

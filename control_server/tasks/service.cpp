@@ -242,6 +242,8 @@ class RunnerTaskService final : public control_server::TaskService {
     return {s.runs().begin(), s.runs().end()};
   }
 
+  std::optional<std::string> imaging_holder() const override { return runner_->imaging_holder(); }
+
   void stop() override {
     if (stopped_.exchange(true)) return;
     runner_->unwatch(watcher_);

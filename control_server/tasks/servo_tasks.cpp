@@ -748,6 +748,7 @@ TaskInfo info(std::string name, std::string description, std::vector<ParamSpec> 
   t.name = std::move(name);
   t.description = std::move(description);
   t.moves_hardware = true;
+  t.holds_imaging = true;  // the servo error is the image: a brightness or field change moves the stage
   t.params = std::move(params);
   t.make = std::move(make);
   return t;

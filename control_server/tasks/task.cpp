@@ -50,6 +50,10 @@ core::Status TaskRegistry::add(TaskInfo info) {
   if (find(info.name) != nullptr) {
     return Error(Errc::invalid_argument, fmt::format("task '{}' is already registered", info.name));
   }
+  if (info.holds_imaging && !info.moves_hardware) {
+    return Error(Errc::invalid_argument, fmt::format("task '{}' holds the imaging parameters without the hardware lease",
+                                                     info.name));
+  }
   for (std::size_t i = 0; i < info.params.size(); ++i) {
     for (std::size_t j = i + 1; j < info.params.size(); ++j) {
       if (info.params[i].name == info.params[j].name) {
@@ -93,7 +97,7 @@ nlohmann::json TaskRegistry::describe() const {
       params.push_back(std::move(j));
     }
     out.push_back({{"name", t->name}, {"description", t->description},
-                   {"moves_hardware", t->moves_hardware}, {"params", std::move(params)}});
+                   {"moves_hardware", t->moves_hardware}, {"holds_imaging", t->holds_imaging}, {"params", std::move(params)}});
   }
   return out;
 }

@@ -116,6 +116,30 @@ TEST_CASE("autofocus cancel stops promptly and restores the scan settings", "[in
   CHECK(get(*c, "scan_w") == 0);
 }
 
+TEST_CASE("while autofocus runs, other clients' parameter changes are refused naming the run", "[integration][tasks][focus]") {
+  SimTasksRig rig({});
+  auto c = rig.client();
+  auto other = rig.client();
+  set(*c, "focus_step", 600);
+  const double brightness = get(*other, "brightness");
+  client::TaskClient tasks(*c);
+  auto started = tasks.start("autofocus", {{"method", std::string("search")}});  // over 100 frames
+  REQUIRE(started.ok());
+  auto refused = other->set_param("brightness", brightness + 10);
+  REQUIRE_FALSE(refused.ok());
+  INFO(refused.error().message());
+  CHECK(refused.error().code == make_error_code(core::Errc::busy));
+  CHECK_THAT(refused.error().message(), Catch::Contains("set brightness refused") &&
+                                           Catch::Contains(started->run_id()) && Catch::Contains("(autofocus)"));
+  CHECK(get(*other, "brightness") == brightness);  // reads still pass, and nothing changed
+  REQUIRE_FALSE(tasks.cancel(started->run_id()));
+  auto r = tasks.wait(started->run_id(), 10s);
+  REQUIRE(r.ok());
+  CHECK(r->state() == pb::TASK_STATE_CANCELLED);
+  set(*other, "brightness", brightness + 10);  // the hold ends with the run
+  CHECK(get(*other, "brightness") == brightness + 10);
+}
+
 // The threshold regions are one of each polarity (gripper and part); two bright regions were the
 // gripper's two fingers, at one height.
 TEST_CASE("depth: inter-object depth of gripper and part within one depth of focus", "[integration][tasks][focus]") {

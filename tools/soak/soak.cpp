@@ -109,7 +109,7 @@ std::uint16_t free_port() {
 /// Counters shared by every worker.
 struct Stats {
   std::atomic<std::uint64_t> frames{0}, subscriptions{0}, disconnects{0}, grabs{0}, grab_errors{0};
-  std::atomic<std::uint64_t> params_set{0}, params_refused_as_expected{0}, param_errors{0};
+  std::atomic<std::uint64_t> params_set{0}, params_refused_as_expected{0}, params_held{0}, param_errors{0};
   std::atomic<std::uint64_t> garbage_conns{0}, oversized_conns{0}, half_open_conns{0}, slow_readers{0};
   std::atomic<std::uint64_t> misbehaving_closed_by_server{0}, misbehaving_left_open{0};
   std::atomic<std::uint64_t> backwards{0}, duplicates{0}, restarts{0};
@@ -532,7 +532,8 @@ int main(int argc, char** argv) {
         }
         case 3: {
           const double b = static_cast<double>(r() % 101);
-          if (c.set_param("brightness", b)) ++st.params_set;
+          if (auto sr = c.set_param("brightness", b)) ++st.params_set;
+          else if (sr.error().code == make_error_code(core::Errc::busy)) ++st.params_held;  // a task holds the imaging
           else ++st.param_errors;
           if (!c.get_param("magnification")) ++st.param_errors;
           break;
@@ -801,8 +802,9 @@ int main(int argc, char** argv) {
               static_cast<unsigned long>(st.frames.load()), static_cast<unsigned long>(st.subscriptions.load()),
               static_cast<unsigned long>(st.disconnects.load()), static_cast<unsigned long>(st.grabs.load()),
               static_cast<unsigned long>(st.grab_errors.load()));
-  std::printf("parameters: %lu set, %lu invalid values refused with a reason, %lu errors\n",
-              static_cast<unsigned long>(st.params_set.load()),
+  std::printf("parameters: %lu set, %lu refused while a task held the imaging parameters, %lu invalid values refused "
+              "with a reason, %lu errors\n",
+              static_cast<unsigned long>(st.params_set.load()), static_cast<unsigned long>(st.params_held.load()),
               static_cast<unsigned long>(st.params_refused_as_expected.load()),
               static_cast<unsigned long>(st.param_errors.load()));
   std::printf("misbehaving clients: %lu garbage, %lu oversized, %lu half-open, %lu slow readers; %lu closed by the server, %lu left open\n",

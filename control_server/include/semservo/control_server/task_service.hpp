@@ -6,6 +6,8 @@
 /// make_task_service() (src/task_service_factory.cpp) chooses the implementation.
 #include <cstdint>
 #include <memory>
+#include <optional>
+#include <string>
 #include <vector>
 
 #include "semservo/net/session.hpp"
@@ -46,6 +48,9 @@ class TaskService {
   virtual void handle(const net::Envelope& env, std::shared_ptr<ClientChannel> client) = 0;
   /// Known runs, for ServerStatus.tasks.
   virtual std::vector<v1::TaskProgress> snapshot() const { return {}; }
+  /// The run holding the SEM's imaging parameters ("run ID (task)"), if any: while it runs the
+  /// control server refuses clients' parameter changes.
+  virtual std::optional<std::string> imaging_holder() const { return std::nullopt; }
   /// Called once at shutdown before the network stops (cancel runs, release devices).
   virtual void stop() {}
 };

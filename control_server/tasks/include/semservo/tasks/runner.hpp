@@ -74,6 +74,9 @@ class TaskRunner {
 
   /// Run id of the lease holder, if any.
   std::optional<std::string> lease_holder() const;
+  /// "run ID (task)" of the run holding the SEM's imaging parameters (TaskInfo::holds_imaging),
+  /// if any.
+  std::optional<std::string> imaging_holder() const;
   const TaskRegistry& registry() const { return registry_; }
   const RunnerOptions& options() const { return options_; }
   void cancel_all(const std::string& reason);

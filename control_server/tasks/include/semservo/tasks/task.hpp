@@ -141,6 +141,10 @@ struct TaskInfo {
   bool reads_devices = false;   ///< gets the devices without the lease, to read them only
   std::vector<ParamSpec> params;
   std::function<std::unique_ptr<Task>()> make;
+  /// Its result depends on the image staying as the task set it up (a focus curve, a servo
+  /// error): while it runs, clients may not set SEM parameters (they get busy, naming the run).
+  /// Needs moves_hardware.
+  bool holds_imaging = false;
 };
 
 /// Thread safety: fill it before the runner starts; afterwards read-only.
