@@ -16,6 +16,18 @@ double thread_cpu_ms() {
   return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
 }
 
+/// One warm-up frame, then thread CPU time per acquire() as `cpu_ms`.
+void time_acquire(benchmark::State& state, sim::World& w) {
+  (void)w.acquire();
+  double cpu_ms = 0;
+  for (auto _ : state) {
+    const double c0 = thread_cpu_ms();
+    benchmark::DoNotOptimize(w.acquire());
+    cpu_ms += thread_cpu_ms() - c0;
+  }
+  state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
+}
+
 void render(benchmark::State& state, const char* specimen) {
   sim::WorldConfig cfg;
   cfg.specimen = specimen;
@@ -52,14 +64,7 @@ void BM_render_defocused(benchmark::State& state) {
   (void)w.set_param("width", static_cast<double>(state.range(0)));
   (void)w.set_param("height", static_cast<double>(state.range(0)));
   (void)w.set_param("focus_step", 600);
-  (void)w.acquire();
-  double cpu_ms = 0;
-  for (auto _ : state) {
-    const double c0 = thread_cpu_ms();
-    benchmark::DoNotOptimize(w.acquire());
-    cpu_ms += thread_cpu_ms() - c0;
-  }
-  state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
+  time_acquire(state, w);
 }
 
 // Scan step k on a 512 x 512 raster (gold on carbon, 10,000x): a stepped frame samples the
@@ -68,14 +73,7 @@ void BM_render_stepped(benchmark::State& state) {
   sim::WorldConfig cfg;
   sim::World w(cfg);
   (void)w.set_param("scan_step", static_cast<double>(state.range(0)));
-  (void)w.acquire();
-  double cpu_ms = 0;
-  for (auto _ : state) {
-    const double c0 = thread_cpu_ms();
-    benchmark::DoNotOptimize(w.acquire());
-    cpu_ms += thread_cpu_ms() - c0;
-  }
-  state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
+  time_acquire(state, w);
 }
 
 }  // namespace

@@ -140,16 +140,20 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
                                                   << ", largest difference " << max_diff);
   CHECK(corr > 0.999);
   CHECK(mean_ratio == Approx(1).epsilon(0.002));
+  // The same field: like pixels, like brightness, no offset.
+  auto same_field = [](const Similarity& sim) {
+    CHECK(sim.corr > 0.9);
+    CHECK(sim.mean_ratio == Approx(1).epsilon(0.03));
+    CHECK(std::abs(sim.shift.x) < 0.15);
+    CHECK(std::abs(sim.shift.y) < 0.15);
+  };
   // It shows the field of the full frame binned k x k, without an offset.
   cv::Mat binned;
   cv::resize(simtest::to_float(ff->image(area)), binned, cv::Size(n, m), 0, 0, cv::INTER_AREA);
   const Similarity s = compare(binned, fs->image);
   INFO("vs the binned full frame: correlation " << s.corr << ", mean ratio " << s.mean_ratio
                                                  << ", shift " << s.shift);
-  CHECK(s.corr > 0.9);
-  CHECK(s.mean_ratio == Approx(1).epsilon(0.03));
-  CHECK(std::abs(s.shift.x) < 0.15);
-  CHECK(std::abs(s.shift.y) < 0.15);
+  same_field(s);
 
   // The raster k times coarser (where k divides the frame and the area) has the same pixel
   // size, frame time and field. Its frame is rendered alias-free at its own pixel size, while
@@ -171,10 +175,7 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
     const Similarity sc = compare(fc->image, fs->image);
     INFO("vs the coarser raster: correlation " << sc.corr << ", mean ratio " << sc.mean_ratio
                                                 << ", shift " << sc.shift);
-    CHECK(sc.corr > 0.9);
-    CHECK(sc.mean_ratio == Approx(1).epsilon(0.03));
-    CHECK(std::abs(sc.shift.x) < 0.15);
-    CHECK(std::abs(sc.shift.y) < 0.15);
+    same_field(sc);
   }
 }
 
