@@ -283,6 +283,7 @@ struct Options {
   std::string backend = "sim";
   int width = 256, height = 256;
   double dwell_ns = 300;
+  bool keep_runs = false;
 };
 
 /// Everything the task loop needs to know about the tasks this build has.
@@ -389,6 +390,7 @@ int main(int argc, char** argv) {
   app.add_option("--width", o.width, "frame width")->check(CLI::Range(64, 4096));
   app.add_option("--height", o.height, "frame height")->check(CLI::Range(64, 4096));
   app.add_option("--dwell-ns", o.dwell_ns, "dwell time per pixel (real time)");
+  app.add_flag("--keep-runs", o.keep_runs, "keep the tasks' run directories (their path is printed) to look into failures");
   CLI11_PARSE(app, argc, argv);
   spdlog::set_level(spdlog::level::err);
   ::signal(SIGPIPE, SIG_IGN);
@@ -855,7 +857,11 @@ int main(int argc, char** argv) {
     for (const auto& p : st.problems) std::printf("  - %s\n", p.c_str());
   }
   std::printf("\nsoak %s\n", all_ok ? "PASSED" : "FAILED");
-  std::error_code ec;
-  fs::remove_all(tmp, ec);
+  if (o.keep_runs) {
+    std::printf("run directories kept in %s\n", (tmp / "runs").string().c_str());
+  } else {
+    std::error_code ec;
+    fs::remove_all(tmp, ec);
+  }
   return all_ok ? 0 : 1;
 }
