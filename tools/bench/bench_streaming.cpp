@@ -129,6 +129,7 @@ void BM_Stream(benchmark::State& state) {
   std::vector<double> latency_ms;
   latency_ms.reserve(static_cast<std::size_t>(state.max_iterations));
   std::uint64_t frames = 0, first_seq = 0, last_seq = 0;
+  const bool trace = std::getenv("SEMSERVO_BENCH_TRACE") != nullptr;
   const std::int64_t t0 = wall_ns();
   for (auto _ : state) {
     auto f = q->pop(5000ms);
@@ -138,7 +139,7 @@ void BM_Stream(benchmark::State& state) {
     }
     const std::int64_t now = wall_ns();
     latency_ms.push_back(static_cast<double>(now - (*f)->header.scan_end_ns) / 1e6);
-    if (std::getenv("SEMSERVO_BENCH_TRACE") && latency_ms.back() > 2.0)
+    if (trace && latency_ms.back() > 2.0)
       std::fprintf(stderr, "slow t=%.3f s seq=%llu lat=%.2f ms\n", (now - t0) / 1e9,
                    static_cast<unsigned long long>((*f)->header.sequence), latency_ms.back());
     if (!first_seq) first_seq = (*f)->header.sequence;

@@ -32,9 +32,9 @@
 #include <memory>
 #include <mutex>
 #include <numeric>
-#include <regex>
 #include <optional>
 #include <random>
+#include <regex>
 #include <set>
 #include <string>
 #include <thread>
@@ -679,8 +679,9 @@ int main(int argc, char** argv) {
       }
       st.task_outcomes[name][state_name(res->state())]++;
       if (res->state() == pb::TASK_STATE_FAILED) {
+        static const std::regex number("[0-9]+(\\.[0-9]+)?");
         const std::string& why = res->status().reason();
-        auto& [count, example] = st.failure_reasons[name][std::regex_replace(why, std::regex("[0-9]+(\\.[0-9]+)?"), "#")];
+        auto& [count, example] = st.failure_reasons[name][std::regex_replace(why, number, "#")];
         if (count++ == 0) example = why;
       }
     }
