@@ -8,8 +8,8 @@
 // client_lib connect, subscribe, grab, get/set parameters and disconnect at random; raw-socket
 // clients misbehave (slow readers, half-open connections, garbage bytes, oversized lengths).
 // Pass criteria printed at the end: no crash, no deadlock, resident memory growth <= 5% after
-// warm-up, frame sequence numbers never backwards for a subscriber, every task ends with a final
-// status, and a clean shutdown.
+// warm-up for each daemon (the image server's within its last life), frame sequence numbers
+// never backwards for a subscriber, every task ends with a final status, and a clean shutdown.
 #include <arpa/inet.h>
 #include <netinet/in.h>
 #include <poll.h>
@@ -790,7 +790,8 @@ int main(int argc, char** argv) {
   }
   const bool crash_ok = !image_crash;
   const bool deadlock_ok = !deadlock;
-  const bool mem_ok = base > 0 && growth <= 5.0;
+  // Both daemons count: the image server's own growth (within its last life) is a criterion too.
+  const bool mem_ok = base > 0 && growth <= 5.0 && ibase > 0 && igrowth <= 5.0;
   const bool seq_ok = st.backwards == 0;
   const bool tasks_ok = st.unfinished_tasks.empty();
   const bool open_ok = st.misbehaving_left_open == 0;
@@ -843,7 +844,7 @@ int main(int argc, char** argv) {
               image_crash ? (": " + image_crash_reason).c_str() : "");
   std::printf("  [%s] no deadlock (control server answered status every second; slowest %lu ms)\n", pf(deadlock_ok),
               static_cast<unsigned long>(st.max_status_ms.load()));
-  std::printf("  [%s] resident memory growth after warm-up <= 5%%: control server + clients %.0f -> %.0f KiB (%+.2f%%); "
+  std::printf("  [%s] resident memory growth after warm-up <= 5%% for each daemon: control server + clients %.0f -> %.0f KiB (%+.2f%%); "
               "image server last run %.0f -> %.0f KiB (%+.2f%%)\n",
               pf(mem_ok), base, end, growth, ibase, iend, igrowth);
   std::printf("  [%s] sequence numbers never backwards for a subscriber (%lu backwards, %lu repeated)\n", pf(seq_ok),
