@@ -19,6 +19,7 @@
 #include "semservo/vision/depth_from_focus.hpp"
 #include "semservo/vision/focus_stack.hpp"
 #include "semservo/vision/sharpness.hpp"
+#include "semservo/vision/snr.hpp"
 
 namespace semservo::tasks {
 
@@ -104,6 +105,7 @@ struct FocusRunOutcome {
   double wall_s = 0;
   double best_snr_db = -INFINITY;
   std::string gate_reason;  ///< the quality gate's reason on the last rejected frame
+  int gate_passed = 0;      ///< frames the quality gate passed
   core::FramePtr last_frame;
 };
 
@@ -119,11 +121,12 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
   common.wd_mm_of_step = [curve](double f) { return curve.wd_mm(f); };
   if (o.max_frames > 0) common.max_frames = o.max_frames;
 
-  // The gate's threshold is the law's SNR floor: a run whose every frame fails it refuses.
+  // A gate's SNR floor, where it has one, is the law's: a run whose every frame is below it
+  // refuses. A run in which no frame passes the gate (no structure) refuses as well (below).
   auto first = ctx.next_frame(o.timeout);
   if (!first) return first.error();
   const QualityVerdict v0 = ctx.quality(**first);
-  common.snr_floor_db = v0.threshold_db;
+  common.snr_floor_db = std::isfinite(v0.threshold_db) ? v0.threshold_db : vision::kSnrFloorDb;
   const int full_w = (*first)->header.width, full_h = (*first)->header.height;
   cv::Rect roi = o.roi;
   if (!roi.empty() && (roi & cv::Rect(0, 0, full_w, full_h)) != roi) {
@@ -188,6 +191,7 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     const double s = vision::sharpness(fr.image, o.function, score_roi);
     const QualityVerdict qv = ctx.quality(fr);
     if (!qv.passed) out.gate_reason = qv.reason;
+    else ++out.gate_passed;
     out.best_snr_db = std::max(out.best_snr_db, qv.snr_db);
     law->observe(prop.focus_step, s, qv.snr_db);
     ++out.frames;
@@ -207,6 +211,11 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
   }
   restorer.restore();
   out.result = law->result();
+  if (out.gate_passed == 0 && out.frames > 0) {
+    out.result.status = control::AutofocusStatus::failed;
+    out.result.focus_step = -1;
+    out.result.reason = fmt::format("none of the {} frames passed the quality gate", out.frames);
+  }
   out.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   out.sim_span_s = sim_t0 >= 0 ? 1e-9 * static_cast<double>(sim_t1 - sim_t0) : 0;
   (void)last_step;
@@ -321,7 +330,7 @@ class DepthTask final : public Task {
       overview = *f;
     }
     const QualityVerdict qv = ctx.quality(*overview);
-    if (!qv.passed) return Error(Errc::failed_precondition, "depth refused: " + qv.reason);
+    if (!qv.passed) return Error(Errc::failed_precondition, "depth refused by the quality gate: " + qv.reason);
     (void)ctx.save_frame("overview", *overview);
 
     std::vector<cv::Rect> boxes;
@@ -482,7 +491,7 @@ class ShapeFromFocusTask final : public Task {
     auto f0 = ctx.next_frame(o->timeout);
     if (!f0) return f0.error();
     const QualityVerdict qv = ctx.quality(**f0);
-    if (!qv.passed) return Error(Errc::failed_precondition, "shape-from-focus refused: " + qv.reason);
+    if (!qv.passed) return Error(Errc::failed_precondition, "shape-from-focus refused by the quality gate: " + qv.reason);
     const double pixel_um = (*f0)->header.pixel_size_nm * 1e-3;
     double aperture = p.number("aperture_um");
     if (std::isnan(aperture)) aperture = src.get_param("aperture_um").value_or(50);

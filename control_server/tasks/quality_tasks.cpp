@@ -12,18 +12,34 @@ namespace semservo::tasks {
 using core::Errc;
 using core::Error;
 
-QualityGate snr_gate(double min_snr_db) {
-  return [min_snr_db](const core::Frame& f) {
+QualityGate quality_gate(QualityCriteria c) {
+  return [c](const core::Frame& f) {
     QualityVerdict v;
-    v.threshold_db = min_snr_db;
+    v.threshold_db = c.min_snr_db;
     v.snr_db = vision::estimate_snr(f.image).snr_db;
-    v.passed = v.snr_db >= min_snr_db;
-    if (!v.passed) {
-      v.reason = fmt::format("frame {} SNR {:.1f} dB is below the gate's {:.1f} dB", f.header.sequence,
-                             v.snr_db, min_snr_db);
+    const vision::StructureEstimate s = vision::estimate_structure(f.image);
+    v.structure_sigma = s.sigma;
+    v.line_correlation = s.line_correlation;
+    const bool structure = s.sigma >= c.min_structure_sigma;
+    const bool snr = v.snr_db >= c.min_snr_db;
+    v.passed = structure && snr;
+    if (!structure) {
+      v.reason = fmt::format(
+          "frame {} holds no structure: its neighbour-line correlation {:.4f} is {:.1f} noise standard deviations, "
+          "the gate needs {:g}",
+          f.header.sequence, s.line_correlation, s.sigma, c.min_structure_sigma);
+    } else if (!snr) {
+      v.reason = fmt::format("frame {} SNR {:.1f} dB is below the gate's {:.1f} dB", f.header.sequence, v.snr_db,
+                             c.min_snr_db);
     }
     return v;
   };
+}
+
+QualityGate snr_gate(double min_snr_db) {
+  QualityCriteria c;
+  c.min_snr_db = min_snr_db;
+  return quality_gate(c);
 }
 
 namespace {

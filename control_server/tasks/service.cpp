@@ -143,8 +143,9 @@ class RunnerTaskService final : public control_server::TaskService {
         o.task_defaults[task][k] = std::visit([](const auto& x) { return ParamValue(x); }, v);
       }
     }
-    o.min_snr_db = cfg_.quality.min_snr_db;
-    o.gate = snr_gate(o.min_snr_db);
+    o.quality.min_structure_sigma = cfg_.quality.min_structure_sigma;
+    o.quality.min_snr_db = cfg_.quality.min_snr_db;
+    o.gate = quality_gate(o.quality);
     runner_ = std::make_unique<TaskRunner>(registry_, &frames_, &hub_, o);
     watcher_ = runner_->watch([this](const pb::Envelope& e) { on_event(e); });
   }

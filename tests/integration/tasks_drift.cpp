@@ -151,13 +151,15 @@ TEST_CASE("drift-compensation cancels drift at the source by beam shift", "[inte
   CHECK(r->metrics().at("shift_response_rotation_deg") == Approx(th * 180 / CV_PI).margin(1.0));
 }
 
+// A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast
+// 0. (Contrast 0 and brightness 100 alone are no blank field: 59 % of the pixels still show the
+// specimen at 3.5 dB, 117 noise sigma of structure, and drift registers on them.)
 TEST_CASE("drift-compensation refuses a blank field and cancels promptly", "[integration][tasks][drift]") {
-  SimTasksRig rig({256, 2000, "drift = \"strong\"", {}});
-  auto c = rig.client();
-  client::TaskClient tasks(*c);
   SECTION("blank field") {
+    SimTasksRig rig({256, 2000, "drift = \"strong\"\ndetector_noise = 10", {}});
+    auto c = rig.client();
+    client::TaskClient tasks(*c);
     REQUIRE(c->set_param("contrast", 0).ok());
-    REQUIRE(c->set_param("brightness", 100).ok());
     auto r = tasks.run("drift-compensation", {{"frames", std::int64_t{10}}}, 30s);
     REQUIRE(r.ok());
     INFO(why(*r));
@@ -165,6 +167,9 @@ TEST_CASE("drift-compensation refuses a blank field and cancels promptly", "[int
     CHECK_THAT(why(*r), Catch::Contains("quality gate"));
   }
   SECTION("cancel") {
+    SimTasksRig rig({256, 2000, "drift = \"strong\"", {}});
+    auto c = rig.client();
+    client::TaskClient tasks(*c);
     auto started = tasks.start("drift-compensation", {{"frames", std::int64_t{1000000}}});
     REQUIRE(started.ok());
     std::this_thread::sleep_for(1500ms);  // a few frames into the run

@@ -84,11 +84,12 @@ TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration
   CHECK(std::abs(err) <= 3.0);
 }
 
+// A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast 0.
+// (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.)
 TEST_CASE("autofocus refuses a blank field with the quality gate's reason", "[integration][tasks][focus]") {
-  SimTasksRig rig({});
+  SimTasksRig rig({256, 2000, "detector_noise = 10", {}});
   auto c = rig.client();
   set(*c, "contrast", 0);
-  set(*c, "brightness", 100);
   client::TaskClient tasks(*c);
   auto r = tasks.run("autofocus", {}, 30s);
   REQUIRE(r.ok());
@@ -212,12 +213,13 @@ double shape_from_focus_rms_steps(const SimRigOptions& options) {
   return rms / step;
 }
 
-// The thesis' operating point (512 x 512, 360 ns, 300x): about 0 dB, so the measure is averaged,
-// and the quality gate is configured below the frames' SNR (its 6 dB default refuses them).
+// The thesis' operating point (512 x 512, 360 ns, 300x): about 0 dB, so the measure is averaged.
+// The default quality gate passes these frames (they hold structure); its old 6 dB floor refused
+// them and this case configured it down to -10 dB.
 TEST_CASE("shape-from-focus writes the height map, PLY and PNG with a height RMS vs truth within one WD step",
           "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
-      {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"\n[quality]\nmin_snr_db = -10", {{"magnification", 300}}});
+      {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
   // Five runs: 0.94-1.00 steps (282-300 um; the frames' noise differs from run to run). The
   // goal is one step (met by the fixed-seed stack in test_autofocus_sim); 1.1 keeps this case
   // from failing on the spread while still catching any return of the 8 px bleed (1.15+).
@@ -235,13 +237,11 @@ TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan", "[int
   CHECK(rms_steps <= 1.0);
 }
 
-// Contrast 0 blanks the specimen, not the gripper the simulator draws over it: a blank field is the
-// default specimen here.
+// A field of noise only, as above.
 TEST_CASE("depth and shape-from-focus refuse a blank field with the quality gate's reason", "[integration][tasks][focus]") {
-  SimTasksRig rig({});
+  SimTasksRig rig({256, 2000, "detector_noise = 10", {}});
   auto c = rig.client();
   set(*c, "contrast", 0);
-  set(*c, "brightness", 100);
   client::TaskClient tasks(*c);
   for (const char* task : {"depth", "shape-from-focus"}) {
     auto r = tasks.run(task, {}, 60s);

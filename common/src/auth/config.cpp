@@ -136,7 +136,8 @@ core::Result<Config> load_config(const std::string& path) {
         r.str(*t, "dashboard", "web_root", c.dashboard.web_root, true);
   }
   if (auto* t = doc["quality"].as_table()) {
-    r.check_keys(*t, "quality", {"min_snr_db"}) &&
+    r.check_keys(*t, "quality", {"min_structure_sigma", "min_snr_db"}) &&
+        r.num(*t, "quality", "min_structure_sigma", c.quality.min_structure_sigma, 0, 1e6) &&
         r.num(*t, "quality", "min_snr_db", c.quality.min_snr_db, -100, 100);
   }
   if (auto* t = doc["devices"].as_table()) {

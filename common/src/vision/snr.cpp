@@ -286,6 +286,41 @@ cv::Mat equalize_histogram(const cv::Mat& image) {
   return out;
 }
 
+StructureEstimate estimate_structure(const cv::Mat& image, const cv::Rect& roi) {
+  const cv::Mat region = checked_region(image, roi, "structure");
+  if (region.cols < kMinRegionPx || region.rows < kMinRegionPx) {
+    throw std::invalid_argument("structure: region " + std::to_string(region.cols) + "x" +
+                                std::to_string(region.rows) + " is too small (needs at least 8x8)");
+  }
+  cv::Mat1d z;
+  region.convertTo(z, CV_64F);
+  for (int y = 0; y < z.rows; ++y) {
+    cv::Mat1d row = z.row(y);
+    row -= cv::mean(row)[0];
+  }
+  const cv::Mat a = z(cv::Rect(0, 0, z.cols, z.rows - 1));
+  const cv::Mat b = z(cv::Rect(0, 1, z.cols, z.rows - 1));
+  const double cross = a.dot(b);
+  const double var = 0.5 * (a.dot(a) + b.dot(b));
+  StructureEstimate e;
+  e.pairs = double(a.total());
+  if (var > 0) {
+    e.line_correlation = std::clamp(cross / var, -1.0, 1.0);
+    e.sigma = e.line_correlation * std::sqrt(e.pairs);
+  }
+  return e;
+}
+
+ClippedFraction clipped_fraction(const cv::Mat& image, const cv::Rect& roi) {
+  const cv::Mat region = checked_region(image, roi, "clipping");
+  const double full = region.depth() == CV_8U ? 255.0 : 65535.0;
+  ClippedFraction c;
+  const double n = double(region.total());
+  c.black = double(cv::countNonZero(region == 0)) / n;
+  c.white = double(cv::countNonZero(region >= full)) / n;
+  return c;
+}
+
 SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options) {
   const Method method = parse_method(options.method);
   if (method == Method::median &&

@@ -11,6 +11,7 @@
 #include <vector>
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "semservo/io/csv.hpp"
 #include "semservo/vision/snr.hpp"
@@ -291,4 +292,44 @@ TEST_CASE("noise correlated along the fast-scan axis is caught by the slow-scan 
   cv::Mat img;
   cv::Mat1f(noise + 128.0f).convertTo(img, CV_8U);
   CHECK(snr(img).snr_db < 3.0);
+}
+
+TEST_CASE("structure: neighbour-line correlation in noise standard deviations", "[unit][snr][structure]") {
+  cv::RNG rng(11);
+  // Noise alone: sigma ~ N(0, 1) whatever the noise level or the image size.
+  double worst = 0;
+  for (int seed = 0; seed < 40; ++seed) {
+    cv::Mat1f n(96 + seed, 128, 0.0f);
+    rng.fill(n, cv::RNG::NORMAL, 0, 1 + seed);
+    cv::Mat img;
+    cv::Mat1f(n + 128.0f).convertTo(img, CV_8U);
+    worst = std::max(worst, std::abs(estimate_structure(img).sigma));
+  }
+  CHECK(worst < 4.5);
+  // A probe-blurred texture: neighbouring lines alike; flicker from line to line is ignored.
+  cv::Mat1f t(128, 128), blurred;
+  rng.fill(t, cv::RNG::NORMAL, 0, 40);
+  cv::GaussianBlur(t, blurred, cv::Size(0, 0), 2.0);
+  cv::Mat img;
+  cv::Mat1f(blurred * 6 + 128.0f).convertTo(img, CV_8U);
+  const auto s = estimate_structure(img);
+  CHECK(s.line_correlation > 0.85);
+  CHECK(s.sigma == Approx(s.line_correlation * std::sqrt(128.0 * 127.0)));
+  cv::Mat1f flicker(128, 128);
+  for (int y = 0; y < 128; ++y) flicker.row(y).setTo(rng.gaussian(30));
+  cv::Mat1f(flicker + 128.0f).convertTo(img, CV_8U);
+  CHECK(estimate_structure(img).sigma == 0);
+  CHECK(estimate_structure(cv::Mat(16, 16, CV_16U, cv::Scalar(7))).sigma == 0);
+  CHECK_THROWS_AS(estimate_structure(cv::Mat(4, 64, CV_8U, cv::Scalar(1))), std::invalid_argument);
+}
+
+TEST_CASE("clipped fraction counts the pixels at the ends of the grey scale", "[unit][snr][structure]") {
+  cv::Mat m(10, 10, CV_8U, cv::Scalar(100));
+  m(cv::Rect(0, 0, 10, 2)).setTo(0);
+  m(cv::Rect(0, 9, 5, 1)).setTo(255);
+  const auto c = clipped_fraction(m);
+  CHECK(c.black == Approx(0.2));
+  CHECK(c.white == Approx(0.05));
+  CHECK(c.total() == Approx(0.25));
+  CHECK(clipped_fraction(cv::Mat(4, 4, CV_16U, cv::Scalar(65535))).white == 1.0);
 }

@@ -14,9 +14,11 @@
 ///   [dashboard]  listen ("" disables), web_root
 ///   [devices]    stage ("none", "nv40") + stage_port (NV 40/3 serial device), gripper
 ///                ("none", "fake"), manipulator ("none", "mm3a") + manipulator_port
-///   [quality]    min_snr_db (the quality gate of tasks without a min_snr_db parameter)
+///   [quality]    min_structure_sigma, min_snr_db (the tasks' default quality gate,
+///                tasks::QualityCriteria; tasks with a min_snr_db parameter add theirs)
 ///   [tasks.NAME] default parameters of task NAME (numbers, integers, booleans, strings)
 #include <cstdint>
+#include <limits>
 #include <map>
 #include <string>
 #include <variant>
@@ -64,7 +66,8 @@ struct Config {
   } dashboard;
 
   struct Quality {
-    double min_snr_db = 6.0;  ///< the tasks' quality gate (tasks with a min_snr_db parameter use theirs)
+    double min_structure_sigma = 5;  ///< frames must hold structure (tasks::QualityCriteria)
+    double min_snr_db = -std::numeric_limits<double>::infinity();  ///< optional SNR floor; none by default
   } quality;
 
   struct Devices {

@@ -65,6 +65,36 @@ std::vector<std::string> snr_method_names();
 /// capped), never NaN.
 SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options = {});
 
+/// Whether an image holds structure at all, judged against the noise floor the image itself
+/// shows: the correlation of neighbouring scan lines (lag 1 along the slow-scan axis y, each
+/// line's own mean removed so line-to-line brightness flicker does not count).
+///
+/// Noise is white from line to line (shot and detector noise, and any correlation a detector's
+/// bandwidth puts along a line stays within it), so on a field without structure the sample
+/// correlation r is centred on 0 with standard deviation 1/sqrt(N) over its N pixel pairs.
+/// A specimen blurred by the probe (several pixels wide) correlates neighbouring lines:
+/// r -> signal variance / total variance times the signal's own line-to-line correlation.
+/// `sigma` = r sqrt(N) is how many standard deviations of a noise-only image r stands above 0:
+/// independent of the specimen's contrast, the dwell and the absolute SNR; it grows with the
+/// number of pixels (more pixels show fainter structure just as reliably).
+struct StructureEstimate {
+  double line_correlation = 0;  ///< r, -1..1 (0 for a constant image)
+  double sigma = 0;             ///< r sqrt(N)
+  double pairs = 0;             ///< N
+};
+
+/// Structure of an 8- or 16-bit image (or its `roi`); throws std::invalid_argument for an
+/// empty image or a region under 8 x 8 pixels. A constant image gives r = 0, sigma = 0.
+StructureEstimate estimate_structure(const cv::Mat& image, const cv::Rect& roi = {});
+
+/// Fractions of pixels at the ends of the grey scale (0 and 255 or 65535): detector clipping
+/// from a brightness or contrast set too far.
+struct ClippedFraction {
+  double black = 0, white = 0;
+  double total() const { return black + white; }
+};
+ClippedFraction clipped_fraction(const cv::Mat& image, const cv::Rect& roi = {});
+
 /// The thesis' median filter (eq. 3.11) of an 8- or 16-bit image, any odd k in 3..17, with
 /// replicated borders. OpenCV handles 8-bit and k <= 5; 16-bit k >= 7 uses a sliding
 /// two-level histogram.

@@ -25,9 +25,10 @@ struct RunnerOptions {
   /// [tasks.NAME] tables of the config file.
   std::map<std::string, std::map<std::string, ParamValue>> task_defaults;
   std::string software = "semservo-control-server";
-  /// Default gate threshold; tasks with a min_snr_db parameter use theirs.
-  double min_snr_db = 6.0;
-  QualityGate gate;  ///< empty = every frame passes; the control server installs snr_gate()
+  /// The default gate's criteria ([quality] of the config); tasks with a min_snr_db parameter
+  /// add theirs.
+  QualityCriteria quality;
+  QualityGate gate;  ///< empty = every frame passes; the control server installs quality_gate(quality)
   /// Finished runs kept in memory for status and wait queries (each holds its parameters,
   /// progress and result, 12-16 KB); older ones are on disk (`semservo runs list`). 64, not 256:
   /// a soak running a task every 5 s grew 7 % in resident memory until 256 were kept.

@@ -7,6 +7,7 @@
 #include <condition_variable>
 #include <cstdint>
 #include <functional>
+#include <limits>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -95,13 +96,32 @@ class DeviceHub {
 /// Outcome of a quality check on one frame.
 struct QualityVerdict {
   bool passed = false;
-  double snr_db = 0;
-  double threshold_db = 0;
+  double snr_db = 0;            ///< estimated SNR (vision::estimate_snr), reported for information
+  double threshold_db = 0;      ///< the SNR floor applied; -inf when the gate has none
+  double structure_sigma = 0;   ///< neighbour-line correlation in noise standard deviations
+  double line_correlation = 0;  ///< the correlation itself (vision::estimate_structure)
   std::string reason;  ///< why it failed, empty when passed
 };
 
-/// Decides whether a frame is good enough to act on. The default is an SNR threshold.
+/// Decides whether a frame is good enough to act on. The default (quality_gate()) asks whether
+/// the frame holds structure at all.
 using QualityGate = std::function<QualityVerdict(const core::Frame&)>;
+
+/// What the default gate asks of a frame.
+struct QualityCriteria {
+  /// Structure: the correlation of neighbouring scan lines must stand this many standard
+  /// deviations above 0, the spread a frame of noise alone shows (vision::estimate_structure).
+  /// Judged against the frame's own noise floor, so it does not depend on the specimen's
+  /// contrast or the dwell: a noise-only frame reads about +-1, the default operating point of
+  /// the simulated SEM (512 x 512, 360 ns, in focus) about 360, a 128 x 128 search frame at
+  /// -10 dB still about 10.
+  double min_structure_sigma = 5;
+  /// An absolute floor on the estimated SNR, in dB, for a site or a task that wants one; the
+  /// default (-inf) applies none. One dB figure cannot tell a usable frame from noise: at the
+  /// default operating point a frame one focus step from best reads 2 dB, and a noise-only
+  /// frame reads -20 to -40 dB.
+  double min_snr_db = -std::numeric_limits<double>::infinity();
+};
 
 /// One progress report. Metrics become a row of iterations.csv and a point on the live charts.
 struct Progress {
@@ -243,7 +263,10 @@ class TaskContext {
   core::Status write_error_;
 };
 
-/// The default gate: passes when the SNR estimate is at least `min_snr_db`.
+/// The default gate: passes a frame that holds structure (and reaches the SNR floor, if set).
+QualityGate quality_gate(QualityCriteria criteria = {});
+/// The default structure criterion plus an SNR floor of `min_snr_db` (tasks with their own
+/// min_snr_db parameter).
 QualityGate snr_gate(double min_snr_db);
 
 }  // namespace semservo::tasks
