@@ -107,7 +107,115 @@ struct FocusRunOutcome {
   std::string gate_reason;  ///< the quality gate's reason on the last rejected frame
   int gate_passed = 0;      ///< frames the quality gate passed
   core::FramePtr last_frame;
+  std::string verification;  ///< how the result was checked (on success)
+  double final_sharpness = kNaN, final_structure_sigma = kNaN;
+  int bracket_steps = 0;  ///< the verified peak lies within this many steps of the result
+  double start_wd_mm = kNaN;  ///< lens setting at the start, restored unless the result verified
 };
+
+/// A frame scored in normal mode (full scan area, the user's dwell, the ROI).
+struct ScoredFrame {
+  int step = 0;
+  double sharpness = 0;
+  double mean = 0;  ///< grey levels
+  QualityVerdict verdict;
+  core::FramePtr frame;
+};
+
+/// Puts the lens back where the run found it unless the run verified its result.
+class FocusRestorer {
+ public:
+  FocusRestorer(TaskContext& ctx, double wd_mm) : ctx_(ctx), wd_mm_(wd_mm) {}
+  ~FocusRestorer() {
+    if (!keep_ && std::isfinite(wd_mm_)) (void)ctx_.set_param("wd_mm", wd_mm_);
+  }
+  void keep() { keep_ = true; }
+
+ private:
+  TaskContext& ctx_;
+  double wd_mm_;
+  bool keep_ = false;
+};
+
+/// Brightness and contrast as the image server reports them.
+std::pair<double, double> detector_settings(FrameSource& src) {
+  return {src.get_param("brightness").value_or(kNaN), src.get_param("contrast").value_or(kNaN)};
+}
+
+double mean_grey(const cv::Mat& m) { return cv::mean(m)[0]; }
+double full_scale(const cv::Mat& m) { return m.depth() == CV_8U ? 255.0 : 65535.0; }
+
+/// Checks a converged result F before it is reported (docs/tasks.md, "How a result is
+/// verified"): fresh normal-mode frames at F - d and F + d, then at F itself, d = 2 and doubled
+/// (up to kMaxBracketSteps) while a neighbour scores within kBracketMargin of F (a peak broader
+/// than 2 steps, at low magnification). The result stands when the frame at F holds structure
+/// (the quality gate), is sharper than both neighbours by kBracketMargin (a peak lies within d
+/// steps of F), is not beaten by any frame the run scanned 2 or more steps away, and the detector
+/// stayed put (the mean grey level of the frames at and around F within kLevelTolerance of full
+/// scale). Returns the reason when it does not; `error` carries a failed scan.
+constexpr double kBracketMargin = 0.02;
+constexpr int kMaxBracketSteps = 32;
+constexpr double kBeatenTolerance = 0.9;
+constexpr double kLevelTolerance = 0.05;
+std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& scan_at, const FocusRunOptions& o,
+                         int f, const std::vector<ScoredFrame>& seen, FocusRunOutcome& out, std::string& error) {
+  std::optional<ScoredFrame> lo, hi, at;
+  int d = 2;
+  for (;; d *= 2) {
+    if (d > kMaxBracketSteps) {
+      return fmt::format("no peak at step {}: steps {} and {} score within {:.0f} % of it ({:.4g}, {:.4g}, {:.4g})", f,
+                         lo->step, hi->step, 100 * kBracketMargin, lo->sharpness, at->sharpness, hi->sharpness);
+    }
+    if (f - d < o.min_step || f + d > o.max_step) {
+      return fmt::format("the sharpest focus, step {}, lies within {} steps of the end of the searched range {}..{}: no "
+                         "peak is bracketed (widen min_step/max_step)", f, d, o.min_step, o.max_step);
+    }
+    for (int s : {f - d, f + d, f}) {
+      auto r = scan_at(s);
+      if (!r) {
+        error = r.error().message();
+        return error;
+      }
+      (s < f ? lo : s > f ? hi : at) = *r;
+    }
+    out.last_frame = at->frame;
+    out.final_sharpness = at->sharpness;
+    out.final_structure_sigma = at->verdict.structure_sigma;
+    if (!at->verdict.passed) return "the frame at the result fails the quality gate: " + at->verdict.reason;
+    bool flat = false;
+    for (const ScoredFrame* n : {&*lo, &*hi}) {
+      if (n->sharpness > (1 + kBracketMargin) * at->sharpness) {
+        return fmt::format("no peak at step {} ({:.4g}): step {} scores {:.4g}", f, at->sharpness, n->step, n->sharpness);
+      }
+      if (!(at->sharpness > (1 + kBracketMargin) * n->sharpness)) flat = true;
+    }
+    if (!flat) break;
+  }
+  const ScoredFrame* beaten = nullptr;
+  for (const auto& s : seen)
+    if (std::abs(s.step - f) >= 2 && s.sharpness * kBeatenTolerance > at->sharpness && (!beaten || s.sharpness > beaten->sharpness))
+      beaten = &s;
+  if (beaten) {
+    return fmt::format("step {} scores {:.4g}, but frame {} at step {} scored {:.4g}: the result is not the sharpest focus seen "
+                       "(was the image changed during the run?)", f, at->sharpness, beaten->frame->header.sequence,
+                       beaten->step, beaten->sharpness);
+  }
+  const double tol = kLevelTolerance * full_scale(at->frame->image);
+  std::vector<const ScoredFrame*> near{&*lo, &*hi};
+  for (const auto& s : seen)
+    if (s.step == f) near.push_back(&s);
+  for (const ScoredFrame* n : near) {
+    if (std::abs(n->mean - at->mean) > tol) {
+      return fmt::format("the image level moved from {:.1f} (frame {}, step {}) to {:.1f} grey (frame {}, step {}): brightness "
+                         "or contrast did not stay put during the run", n->mean, n->frame->header.sequence, n->step, at->mean,
+                         at->frame->header.sequence, at->step);
+    }
+  }
+  out.bracket_steps = d;
+  out.verification = fmt::format("peak at step {} ({:.4g}) over steps {} ({:.4g}) and {} ({:.4g}); structure {:.0f} sigma", f,
+                                 at->sharpness, lo->step, lo->sharpness, hi->step, hi->sharpness, at->verdict.structure_sigma);
+  return {};
+}
 
 /// Runs one autofocus law against the image server. The ROI is applied in normal frames; a
 /// search frame with a reduced area scans exactly the searched region. Restores scan settings.
@@ -137,11 +245,15 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
       !roi.empty() ? roi : cv::Rect(full_w / 4, full_h / 4, std::max(8, full_w / 2), std::max(8, full_h / 2));
 
   auto law = control::make_autofocus_law(o.method, common);
+  FocusRunOutcome out;
+  out.start_wd_mm = src.get_param("wd_mm").value_or(kNaN);
+  FocusRestorer focus_restorer(ctx, out.start_wd_mm);  // declared first: runs after the scan restorer
+  const auto detector0 = detector_settings(src);
   ScanRestorer restorer(ctx, ScanSettings::read(src));
   const double user_dwell = src.get_param("dwell_ns").value_or((*first)->header.dwell_ns);
   const double search_dwell = std::isnan(o.search_dwell_ns) ? std::max(50.0, std::round(user_dwell / 2)) : o.search_dwell_ns;
 
-  FocusRunOutcome out;
+  std::vector<ScoredFrame> normal_frames;  // every frame scored in normal mode
   const auto t0 = std::chrono::steady_clock::now();
   std::optional<control::ScanMode> mode;
   std::int64_t sim_t0 = -1, sim_t1 = 0;
@@ -200,6 +312,7 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     out.scan_time_s += 1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
     out.last_frame = frame;
     last_step = prop.focus_step;
+    if (!search) normal_frames.push_back({prop.focus_step, s, mean_grey(fr.image), qv, frame});
     Progress p;
     p.iteration = ++iteration;
     p.frame_sequence = fr.header.sequence;
@@ -216,15 +329,65 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     out.result.focus_step = -1;
     out.result.reason = fmt::format("none of the {} frames passed the quality gate", out.frames);
   }
-  out.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  out.sim_span_s = sim_t0 >= 0 ? 1e-9 * static_cast<double>(sim_t1 - sim_t0) : 0;
   (void)last_step;
   if (out.result.status == control::AutofocusStatus::converged) {
-    auto r = ctx.set_param("focus_step", out.result.focus_step);
-    if (!r) return Error(r.error().code, "cannot set the final focus step: " + r.error().message());
-    auto f = ctx.next_frame(o.timeout);
-    if (!f) return f.error();
-    out.last_frame = *f;
+    // Verification frames: normal mode (the scan restorer above put back the user's area and
+    // dwell), scored like the law's normal frames.
+    auto scan_at = [&](int step) -> core::Result<ScoredFrame> {
+      if (auto st = ctx.check()) return st;
+      auto change = ctx.set_param("focus_step", step);
+      if (!change) return Error(change.error().code, "cannot set the focus step: " + change.error().message());
+      while (true) {
+        auto f = ctx.next_frame(o.timeout);
+        if (!f) return f.error();
+        const core::Frame& fr = **f;
+        if (fr.header.sequence < change->effective_from_sequence || fr.header.focus_step != step) continue;
+        cv::Rect score_roi = roi;
+        if (!score_roi.empty() && (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi) score_roi = {};
+        ScoredFrame sf{step, vision::sharpness(fr.image, o.function, score_roi), mean_grey(fr.image), ctx.quality(fr), *f};
+        ++out.frames;
+        out.scan_time_s += 1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
+        sim_t1 = fr.header.scan_end_ns;
+        Progress p;
+        p.iteration = ++iteration;
+        p.frame_sequence = fr.header.sequence;
+        p.metrics = {{o.label + "focus_step", double(step)}, {o.label + "sharpness", sf.sharpness},
+                     {o.label + "snr_db", sf.verdict.snr_db}, {"search_frame", 0.0}};
+        p.message = fmt::format("{}verify focus step {}: {} {:.5g}", o.label, step, to_string(o.function), sf.sharpness);
+        ctx.progress(p);
+        return sf;
+      }
+    };
+    std::string error;
+    const std::string why = verify_focus(scan_at, o, out.result.focus_step, normal_frames, out, error);
+    if (!error.empty()) {
+      if (auto st = ctx.check()) return st;
+      return Error(Errc::unavailable, "autofocus verification: " + error);
+    }
+    const auto detector1 = detector_settings(src);
+    std::string changed;
+    if (detector1 != detector0 && !(std::isnan(detector0.first) && std::isnan(detector1.first))) {
+      changed = fmt::format("brightness/contrast changed from {}/{} % to {}/{} % during the run", detector0.first,
+                            detector0.second, detector1.first, detector1.second);
+    }
+    const std::string fail = !why.empty() ? why : changed;
+    if (!fail.empty()) {
+      out.result.status = control::AutofocusStatus::failed;
+      out.result.reason = fmt::format("the result, step {}, did not verify: {}", out.result.focus_step, fail);
+      out.result.focus_step = -1;
+    } else {
+      focus_restorer.keep();
+    }
+  }
+  out.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  out.sim_span_s = sim_t0 >= 0 ? 1e-9 * static_cast<double>(sim_t1 - sim_t0) : 0;
+  if (out.result.status != control::AutofocusStatus::converged && out.last_frame) {
+    const auto clip = vision::clipped_fraction(out.last_frame->image);
+    if (clip.total() > 0.25) {
+      out.result.reason += fmt::format("; {:.0f} % of the last frame's pixels are clipped (black {:.0f} %, white {:.0f} %) at "
+                                       "brightness {} %, contrast {} %: bring the image inside the detector's range",
+                                       100 * clip.total(), 100 * clip.black, 100 * clip.white, detector0.first, detector0.second);
+    }
   }
   return out;
 }
@@ -298,10 +461,16 @@ class AutofocusTask final : public Task {
     ctx.result_metric("confidence", r.confidence);
     if (std::isfinite(r.step_sigma)) ctx.result_metric("step_sigma", r.step_sigma);
     ctx.result_metric("best_snr_db", out->best_snr_db);
+    if (std::isfinite(out->final_sharpness)) ctx.result_metric("final_sharpness", out->final_sharpness);
+    if (std::isfinite(out->final_structure_sigma)) ctx.result_metric("structure_sigma", out->final_structure_sigma);
+    if (!out->verification.empty()) ctx.result_info("verification", out->verification);
+    if (out->bracket_steps > 0) ctx.result_metric("bracket_steps", out->bracket_steps);
     ctx.result_info("method", ctx.params().text("method"));
     ctx.result_info("function", std::string(vision::to_string(o->function)));
     ctx.result_info("reason", r.reason);
-    if (out->last_frame) (void)ctx.save_frame("focused", *out->last_frame, {{"focus_step", r.focus_step}});
+    const bool ok = r.status == control::AutofocusStatus::converged;
+    if (out->last_frame)
+      (void)ctx.save_frame(ok ? "focused" : "last", *out->last_frame, {{"focus_step", out->last_frame->header.focus_step}});
     return focus_failure(*out);
   }
 };

@@ -85,19 +85,88 @@ TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration
 }
 
 // A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast 0.
-// (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.)
-TEST_CASE("autofocus refuses a blank field with the quality gate's reason", "[integration][tasks][focus]") {
+// (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.) The run
+// fails with the gate's reason and leaves the lens where it found it (it used to stay at the
+// last step scanned).
+TEST_CASE("autofocus refuses a blank field with the quality gate's reason and restores the focus",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({256, 2000, "detector_noise = 10", {}});
   auto c = rig.client();
   set(*c, "contrast", 0);
+  set(*c, "focus_step", 700);
   client::TaskClient tasks(*c);
   auto r = tasks.run("autofocus", {}, 30s);
   REQUIRE(r.ok());
   INFO(why(*r));
   CHECK(r->state() == pb::TASK_STATE_FAILED);
   CHECK_THAT(why(*r), Catch::Contains("refused"));
-  CHECK_THAT(why(*r), Catch::Contains("quality gate"));
+  CHECK_THAT(why(*r), Catch::Contains("quality gate") && Catch::Contains("holds no structure"));
   CHECK(get(*c, "scan_w") == 0);
+  CHECK(get(*c, "focus_step") == 700);
+}
+
+// The simulated SEM as the image server starts it (512 x 512, 360 ns, gold on carbon, 10,000x,
+// brightness and contrast 50 %). Autofocus with every default used to fail there: "no signal:
+// the best of 15 frames has SNR 1.98 dB, below the floor of 6 dB" (its frames one step from best
+// read 2 dB). Now it succeeds, and only after the verification frames bracket the peak.
+TEST_CASE("autofocus with the defaults succeeds within 2 steps at the default operating point", "[integration][tasks][focus]") {
+  SimTasksRig rig({512, 360, "", {}});
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  const double truth = rig.world().truth().best_focus_step;
+  for (double start : {-1.0, 700.0, 1000.0}) {  // -1: as the image server starts
+    if (start > 0) set(*c, "focus_step", start);
+    auto r = tasks.run("autofocus", {}, 60s);
+    REQUIRE(r.ok());
+    INFO("start " << start << ": " << why(*r));
+    REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
+    const auto& m = r->metrics();
+    const double err = m.at("focus_step") - truth;
+    std::printf("autofocus defaults: start %.0f truth %.2f -> %.0f (err %.2f steps), %.0f frames, bracket +-%.0f, %s\n", start,
+                truth, m.at("focus_step"), err, m.at("frames"), m.at("bracket_steps"), r->info().at("verification").c_str());
+    CHECK(std::abs(err) <= 2.0);
+    CHECK(m.at("bracket_steps") == 2);
+    CHECK(get(*c, "focus_step") == m.at("focus_step"));
+  }
+}
+
+// A client left the brightness at 25, 90 or 100 %: the detector clips, and the sharpness curve
+// bends (clipped frames far from focus score higher than the focused one). Autofocus used to end
+// 50-122 steps from the truth there (741, 810, 747 against 862.6; reported as failures only by
+// the 6 dB gate, and as successes 40-95 steps off in the soak, whose gate was lower). Now each
+// run succeeds within 2 steps or fails with a reason and leaves the focus where it was.
+TEST_CASE("autofocus from brightness 25-100 %: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
+  SimTasksRig rig({512, 360, "", {}});
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  const double truth = rig.world().truth().best_focus_step;
+  int succeeded = 0;
+  for (double b : {25.0, 50.0, 75.0, 90.0, 100.0}) {
+    set(*c, "brightness", b);
+    set(*c, "focus_step", 700);
+    auto r = tasks.run("autofocus", {}, 60s);
+    REQUIRE(r.ok());
+    INFO("brightness " << b << ": " << why(*r));
+    const auto& m = r->metrics();
+    if (r->state() == pb::TASK_STATE_SUCCEEDED) {
+      ++succeeded;
+      const double err = m.at("focus_step") - truth;
+      std::printf("autofocus brightness %.0f %%: succeeded at %.0f (err %.2f steps, truth %.2f), %.0f frames\n", b,
+                  m.at("focus_step"), err, truth, m.at("frames"));
+      CHECK(std::abs(err) <= 2.0);
+      CHECK(get(*c, "focus_step") == m.at("focus_step"));
+    } else {
+      std::printf("autofocus brightness %.0f %%: failed after %.0f frames: %s\n", b, m.count("frames") ? m.at("frames") : 0.0,
+                  why(*r).c_str());
+      CHECK(r->state() == pb::TASK_STATE_FAILED);
+      CHECK_THAT(why(*r), Catch::StartsWith("autofocus refused: "));
+      CHECK(get(*c, "focus_step") == 700);
+    }
+    CHECK(get(*c, "brightness") == b);
+    CHECK(get(*c, "scan_w") == 0);
+    if (b == 50.0) CHECK(r->state() == pb::TASK_STATE_SUCCEEDED);  // the default operating point
+  }
+  CHECK(succeeded >= 1);
 }
 
 TEST_CASE("autofocus cancel stops promptly and restores the scan settings", "[integration][tasks][focus]") {
