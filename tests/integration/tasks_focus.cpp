@@ -4,6 +4,7 @@
 #include <cstdio>
 
 #include <catch2/catch.hpp>
+#include <fmt/format.h>
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/io/image_file.hpp"
@@ -366,5 +367,34 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
     CHECK_THAT(why(*r), Catch::Contains("aperture_um"));
   } else {
     CHECK_THAT(r.error().message(), Catch::Contains("aperture_um"));
+  }
+}
+
+// The detector drifting during the run (a fault-plan ramp of the brightness, 1 % and 5 % per
+// second of simulated time, which no client's set could do while the run holds the imaging
+// parameters): success within 2 steps, or a failure that says why; never a success far off.
+// Measured: at 1 %/s 862-863 (the run spans 10-14 s); at 5 %/s refused, the result (816-823)
+// holding no structure with 42-84 % of the pixels clipped white. Before, the 5 %/s run stayed at
+// the last step it scanned.
+TEST_CASE("autofocus while the brightness drifts: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
+  for (int duration_s : {100, 20}) {
+    SimTasksRig rig({512, 360, fmt::format("[[sim.faults.ramp]]\nparam = \"brightness\"\nstart_s = 0\nduration_s = {}\ndelta = 100", duration_s), {}});
+    auto c = rig.client();
+    client::TaskClient tasks(*c);
+    const double truth = rig.world().truth().best_focus_step;
+    set(*c, "focus_step", 700);
+    auto r = tasks.run("autofocus", {}, 60s);
+    REQUIRE(r.ok());
+    INFO(duration_s << " s ramp: " << why(*r));
+    const auto& m = r->metrics();
+    std::printf("autofocus under a brightness ramp of %.0f %%/s: %s, focus %.0f (truth %.2f), %.0f frames, %s\n",
+                100.0 / duration_s, r->state() == pb::TASK_STATE_SUCCEEDED ? "succeeded" : "failed", m.at("focus_step"),
+                truth, m.at("frames"), why(*r).c_str());
+    if (r->state() == pb::TASK_STATE_SUCCEEDED) {
+      CHECK(std::abs(m.at("focus_step") - truth) <= 2.0);
+    } else {
+      CHECK_THAT(why(*r), Catch::StartsWith("autofocus refused: "));
+      CHECK(get(*c, "focus_step") == 700);
+    }
   }
 }
