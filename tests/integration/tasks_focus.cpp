@@ -374,8 +374,7 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
 // second of simulated time, which no client's set could do while the run holds the imaging
 // parameters): success within 2 steps, or a failure that says why; never a success far off.
 // Measured: at 1 %/s 862-863 (the run spans 10-14 s); at 5 %/s refused, the result (816-823)
-// holding no structure with 42-84 % of the pixels clipped white. Before, the 5 %/s run stayed at
-// the last step it scanned.
+// holding no structure with 42-84 % of the pixels clipped white.
 TEST_CASE("autofocus while the brightness drifts: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
   for (int duration_s : {100, 20}) {
     SimTasksRig rig({512, 360, fmt::format("[[sim.faults.ramp]]\nparam = \"brightness\"\nstart_s = 0\nduration_s = {}\ndelta = 100", duration_s), {}});
