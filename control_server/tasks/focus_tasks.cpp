@@ -155,13 +155,14 @@ double full_scale(const cv::Mat& m) { return m.depth() == CV_8U ? 255.0 : 65535.
 /// scale). Returns the reason when it does not; `error` carries a failed scan.
 constexpr double kBracketMargin = 0.02;
 constexpr int kMaxBracketSteps = 32;
+constexpr int kMaxClimbMoves = 3;
 constexpr double kBeatenTolerance = 0.9;
 constexpr double kLevelTolerance = 0.05;
 std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& scan_at, const FocusRunOptions& o,
-                         int f, const std::vector<ScoredFrame>& seen, FocusRunOutcome& out, std::string& error) {
+                         int& f, const std::vector<ScoredFrame>& seen, FocusRunOutcome& out, std::string& error) {
   std::optional<ScoredFrame> lo, hi, at;
-  int d = 2;
-  for (;; d *= 2) {
+  int d = 2, moves = 0;
+  for (;;) {
     if (d > kMaxBracketSteps) {
       return fmt::format("no peak at step {}: steps {} and {} score within {:.0f} % of it ({:.4g}, {:.4g}, {:.4g})", f,
                          lo->step, hi->step, 100 * kBracketMargin, lo->sharpness, at->sharpness, hi->sharpness);
@@ -183,13 +184,24 @@ std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& sc
     out.final_structure_sigma = at->verdict.structure_sigma;
     if (!at->verdict.passed) return "the frame at the result fails the quality gate: " + at->verdict.reason;
     bool flat = false;
+    const ScoredFrame* uphill = nullptr;
     for (const ScoredFrame* n : {&*lo, &*hi}) {
-      if (n->sharpness > (1 + kBracketMargin) * at->sharpness) {
-        return fmt::format("no peak at step {} ({:.4g}): step {} scores {:.4g}", f, at->sharpness, n->step, n->sharpness);
-      }
+      if (n->sharpness > (1 + kBracketMargin) * at->sharpness && (!uphill || n->sharpness > uphill->sharpness)) uphill = n;
       if (!(at->sharpness > (1 + kBracketMargin) * n->sharpness)) flat = true;
     }
+    if (uphill) {
+      // A neighbour is sharper: the law stopped on a flank (a broad or noisy peak). Climb to it
+      // and bracket again, a few times at most.
+      if (++moves > kMaxClimbMoves) {
+        return fmt::format("no peak at step {} ({:.4g}): step {} scores {:.4g} (after {} moves uphill)", f, at->sharpness,
+                           uphill->step, uphill->sharpness, kMaxClimbMoves);
+      }
+      f = uphill->step;
+      d = 2;
+      continue;
+    }
     if (!flat) break;
+    d *= 2;
   }
   const ScoredFrame* beaten = nullptr;
   for (const auto& s : seen)
@@ -359,7 +371,9 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
       }
     };
     std::string error;
-    const std::string why = verify_focus(scan_at, o, out.result.focus_step, normal_frames, out, error);
+    const int law_step = out.result.focus_step;
+    int step = law_step;
+    const std::string why = verify_focus(scan_at, o, step, normal_frames, out, error);
     if (!error.empty()) {
       if (auto st = ctx.check()) return st;
       return Error(Errc::unavailable, "autofocus verification: " + error);
@@ -373,9 +387,14 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     const std::string fail = !why.empty() ? why : changed;
     if (!fail.empty()) {
       out.result.status = control::AutofocusStatus::failed;
-      out.result.reason = fmt::format("the result, step {}, did not verify: {}", out.result.focus_step, fail);
+      out.result.reason = fmt::format("the result, step {}, did not verify: {}", law_step, fail);
       out.result.focus_step = -1;
     } else {
+      if (step != law_step) {
+        out.verification += fmt::format(" (the law stopped at {})", law_step);
+        out.result.focus_step = step;
+        out.result.wd_mm = curve.wd_mm(step);
+      }
       focus_restorer.keep();
     }
   }
