@@ -152,7 +152,9 @@ double full_scale(const cv::Mat& m) { return m.depth() == CV_8U ? 255.0 : 65535.
 /// (the quality gate), is sharper than both neighbours by kBracketMargin (a peak lies within d
 /// steps of F), is not beaten by any frame the run scanned 2 or more steps away, and the detector
 /// stayed put (the mean grey level of the frames at and around F within kLevelTolerance of full
-/// scale). Returns the reason when it does not; `error` carries a failed scan.
+/// scale). A neighbour sharper than F by kBracketMargin moves F there (at most kMaxClimbMoves
+/// times; `f` returns the verified step). Returns the reason when it does not verify; `error`
+/// carries a failed scan.
 constexpr double kBracketMargin = 0.02;
 constexpr int kMaxBracketSteps = 32;
 constexpr int kMaxClimbMoves = 3;
