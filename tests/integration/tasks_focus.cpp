@@ -4,6 +4,7 @@
 #include <cstdio>
 
 #include <catch2/catch.hpp>
+#include <fmt/format.h>
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/io/image_file.hpp"
@@ -84,19 +85,89 @@ TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration
   CHECK(std::abs(err) <= 3.0);
 }
 
-TEST_CASE("autofocus refuses a blank field with the quality gate's reason", "[integration][tasks][focus]") {
-  SimTasksRig rig({});
+// A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast 0.
+// (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.) The run
+// fails with the gate's reason and leaves the lens where it found it (it used to stay at the
+// last step scanned).
+TEST_CASE("autofocus refuses a blank field with the quality gate's reason and restores the focus",
+          "[integration][tasks][focus]") {
+  SimTasksRig rig({256, 2000, "detector_noise = 10", {}});
   auto c = rig.client();
   set(*c, "contrast", 0);
-  set(*c, "brightness", 100);
+  set(*c, "focus_step", 700);
   client::TaskClient tasks(*c);
   auto r = tasks.run("autofocus", {}, 30s);
   REQUIRE(r.ok());
   INFO(why(*r));
   CHECK(r->state() == pb::TASK_STATE_FAILED);
   CHECK_THAT(why(*r), Catch::Contains("refused"));
-  CHECK_THAT(why(*r), Catch::Contains("quality gate"));
+  CHECK_THAT(why(*r), Catch::Contains("quality gate") && Catch::Contains("holds no structure"));
   CHECK(get(*c, "scan_w") == 0);
+  CHECK(get(*c, "focus_step") == 700);
+}
+
+// The simulated SEM as the image server starts it (512 x 512, 360 ns, gold on carbon, 10,000x,
+// brightness and contrast 50 %). Autofocus with every default used to fail there: "no signal:
+// the best of 15 frames has SNR 1.98 dB, below the floor of 6 dB" (its frames one step from best
+// read 2 dB). Now it succeeds, and only after the verification frames bracket the peak.
+TEST_CASE("autofocus with the defaults succeeds within 2 steps at the default operating point", "[integration][tasks][focus]") {
+  SimTasksRig rig({512, 360, "", {}});
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  const double truth = rig.world().truth().best_focus_step;
+  for (double start : {-1.0, 700.0, 1000.0}) {  // -1: as the image server starts
+    if (start > 0) set(*c, "focus_step", start);
+    auto r = tasks.run("autofocus", {}, 60s);
+    REQUIRE(r.ok());
+    INFO("start " << start << ": " << why(*r));
+    REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
+    const auto& m = r->metrics();
+    const double err = m.at("focus_step") - truth;
+    std::printf("autofocus defaults: start %.0f truth %.2f -> %.0f (err %.2f steps), %.0f frames, bracket +-%.0f, %s\n", start,
+                truth, m.at("focus_step"), err, m.at("frames"), m.at("bracket_steps"), r->info().at("verification").c_str());
+    CHECK(std::abs(err) <= 2.0);
+    CHECK(m.at("bracket_steps") == 2);
+    CHECK(get(*c, "focus_step") == m.at("focus_step"));
+  }
+}
+
+// A client left the brightness at 25, 90 or 100 %: the detector clips, and the sharpness curve
+// bends (clipped frames far from focus score higher than the focused one). Autofocus used to end
+// 50-122 steps from the truth there (741, 810, 747 against 862.6; reported as failures only by
+// the 6 dB gate, and as successes 40-95 steps off in the soak, whose gate was lower). Now each
+// run succeeds within 2 steps or fails with a reason and leaves the focus where it was.
+TEST_CASE("autofocus from brightness 25-100 %: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
+  SimTasksRig rig({512, 360, "", {}});
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  const double truth = rig.world().truth().best_focus_step;
+  int succeeded = 0;
+  for (double b : {25.0, 50.0, 75.0, 90.0, 100.0}) {
+    set(*c, "brightness", b);
+    set(*c, "focus_step", 700);
+    auto r = tasks.run("autofocus", {}, 60s);
+    REQUIRE(r.ok());
+    INFO("brightness " << b << ": " << why(*r));
+    const auto& m = r->metrics();
+    if (r->state() == pb::TASK_STATE_SUCCEEDED) {
+      ++succeeded;
+      const double err = m.at("focus_step") - truth;
+      std::printf("autofocus brightness %.0f %%: succeeded at %.0f (err %.2f steps, truth %.2f), %.0f frames\n", b,
+                  m.at("focus_step"), err, truth, m.at("frames"));
+      CHECK(std::abs(err) <= 2.0);
+      CHECK(get(*c, "focus_step") == m.at("focus_step"));
+    } else {
+      std::printf("autofocus brightness %.0f %%: failed after %.0f frames: %s\n", b, m.count("frames") ? m.at("frames") : 0.0,
+                  why(*r).c_str());
+      CHECK(r->state() == pb::TASK_STATE_FAILED);
+      CHECK_THAT(why(*r), Catch::StartsWith("autofocus refused: "));
+      CHECK(get(*c, "focus_step") == 700);
+    }
+    CHECK(get(*c, "brightness") == b);
+    CHECK(get(*c, "scan_w") == 0);
+    if (b == 50.0) CHECK(r->state() == pb::TASK_STATE_SUCCEEDED);  // the default operating point
+  }
+  CHECK(succeeded >= 1);
 }
 
 TEST_CASE("autofocus cancel stops promptly and restores the scan settings", "[integration][tasks][focus]") {
@@ -212,12 +283,13 @@ double shape_from_focus_rms_steps(const SimRigOptions& options) {
   return rms / step;
 }
 
-// The thesis' operating point (512 x 512, 360 ns, 300x): about 0 dB, so the measure is averaged,
-// and the quality gate is configured below the frames' SNR (its 6 dB default refuses them).
+// The thesis' operating point (512 x 512, 360 ns, 300x): about 0 dB, so the measure is averaged.
+// The default quality gate passes these frames (they hold structure); its old 6 dB floor refused
+// them and this case configured it down to -10 dB.
 TEST_CASE("shape-from-focus writes the height map, PLY and PNG with a height RMS vs truth within one WD step",
           "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
-      {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"\n[quality]\nmin_snr_db = -10", {{"magnification", 300}}});
+      {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
   // Five runs: 0.94-1.00 steps (282-300 um; the frames' noise differs from run to run). The
   // goal is one step (met by the fixed-seed stack in test_autofocus_sim); 1.1 keeps this case
   // from failing on the spread while still catching any return of the 8 px bleed (1.15+).
@@ -235,13 +307,11 @@ TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan", "[int
   CHECK(rms_steps <= 1.0);
 }
 
-// Contrast 0 blanks the specimen, not the gripper the simulator draws over it: a blank field is the
-// default specimen here.
+// A field of noise only, as above.
 TEST_CASE("depth and shape-from-focus refuse a blank field with the quality gate's reason", "[integration][tasks][focus]") {
-  SimTasksRig rig({});
+  SimTasksRig rig({256, 2000, "detector_noise = 10", {}});
   auto c = rig.client();
   set(*c, "contrast", 0);
-  set(*c, "brightness", 100);
   client::TaskClient tasks(*c);
   for (const char* task : {"depth", "shape-from-focus"}) {
     auto r = tasks.run(task, {}, 60s);
@@ -297,5 +367,33 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
     CHECK_THAT(why(*r), Catch::Contains("aperture_um"));
   } else {
     CHECK_THAT(r.error().message(), Catch::Contains("aperture_um"));
+  }
+}
+
+// The detector drifting during the run (a fault-plan ramp of the brightness, 1 % and 5 % per
+// second of simulated time, which no client's set could do while the run holds the imaging
+// parameters): success within 2 steps, or a failure that says why; never a success far off.
+// Measured: at 1 %/s 862-863 (the run spans 10-14 s); at 5 %/s refused, the result (816-823)
+// holding no structure with 42-84 % of the pixels clipped white.
+TEST_CASE("autofocus while the brightness drifts: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
+  for (int duration_s : {100, 20}) {
+    SimTasksRig rig({512, 360, fmt::format("[[sim.faults.ramp]]\nparam = \"brightness\"\nstart_s = 0\nduration_s = {}\ndelta = 100", duration_s), {}});
+    auto c = rig.client();
+    client::TaskClient tasks(*c);
+    const double truth = rig.world().truth().best_focus_step;
+    set(*c, "focus_step", 700);
+    auto r = tasks.run("autofocus", {}, 60s);
+    REQUIRE(r.ok());
+    INFO(duration_s << " s ramp: " << why(*r));
+    const auto& m = r->metrics();
+    std::printf("autofocus under a brightness ramp of %.0f %%/s: %s, focus %.0f (truth %.2f), %.0f frames, %s\n",
+                100.0 / duration_s, r->state() == pb::TASK_STATE_SUCCEEDED ? "succeeded" : "failed", m.at("focus_step"),
+                truth, m.at("frames"), why(*r).c_str());
+    if (r->state() == pb::TASK_STATE_SUCCEEDED) {
+      CHECK(std::abs(m.at("focus_step") - truth) <= 2.0);
+    } else {
+      CHECK_THAT(why(*r), Catch::StartsWith("autofocus refused: "));
+      CHECK(get(*c, "focus_step") == 700);
+    }
   }
 }
