@@ -21,6 +21,7 @@ class Demo:
         self.cli, self.server, self.out = cli, server, out
         self.steps = []
         self.known_tasks = None
+        self.taught = None  # truth as teach returned: the position the servo steps return to
 
     # --- talking to the control server through the CLI -------------------------------------
     def cli_run(self, *args, timeout=300):
@@ -353,25 +354,45 @@ def step_shape(d):
              "height map RMS against truth is measured in tests/integration/tasks_focus.cpp (the truth map is not served over the wire)")
 
 
+def wait_sim_s(d, s):
+    """Waits until the simulator's clock (virtual: it runs as frames are scanned) has run s seconds;
+    returns the truth at that moment."""
+    t0 = float(d.truth()["time_s"])
+    deadline = time.monotonic() + 60
+    while True:
+        t = d.truth()
+        if float(t["time_s"]) >= t0 + s or time.monotonic() > deadline:
+            return t
+        time.sleep(0.05)
+
+
+def stage_px(t, ref):
+    return math.hypot(float(t["stage_um"][0]) - float(ref["stage_um"][0]),
+                      float(t["stage_um"][1]) - float(ref["stage_um"][1])) * 1000 / float(t["pixel_size_nm"])
+
+
 def step_servo(d, method):
     task = f"position-{method}"
     if not d.has_task(task):
         return d.skip(f"servo ({method})", task, "task not available in this build")
-    t_star = d.truth()
+    if d.taught is None:
+        return d.skip(f"servo ({method})", task, "no taught position (teach failed)")
     rc, _, err = d.cli_run("stage", "move", "52", "34", "--unit", "V")
     if rc != 0:
         raise RuntimeError(f"stage move failed: {err.strip()}")
     t_start = d.truth()
     r = d.run_task(task, min_snr_db=-10)
-    t = d.truth()
-    px_nm = float(t["pixel_size_nm"])
-    e_um = math.hypot(float(t["stage_um"][0]) - float(t_star["stage_um"][0]),
-                      float(t["stage_um"][1]) - float(t_star["stage_um"][1]))
-    start_um = math.hypot(float(t_start["stage_um"][0]) - float(t_star["stage_um"][0]),
-                          float(t_start["stage_um"][1]) - float(t_star["stage_um"][1]))
-    d.record(f"servo ({method})", task, r,
-             [{"name": f"|true stage - taught position| (start {start_um:.2f} um away)", "value": e_um, "unit": "um"},
-              {"name": "same in pixels", "value": e_um * 1000 / px_nm, "unit": "px"}])
+    t_end = d.truth()
+    # Nothing corrects the creep once the task has returned: scored again 1 s of simulated time later.
+    t_later = wait_sim_s(d, 1.0)
+    errors = [{"name": f"|true stage - taught position| at return (start {stage_px(t_start, d.taught):.2f} px away)",
+               "value": stage_px(t_end, d.taught), "unit": "px"},
+              {"name": "same, 1 s (simulated) after return", "value": stage_px(t_later, d.taught), "unit": "px"}]
+    residual = d.metric(r, "residual_px")
+    if residual is not None:
+        errors.append({"name": "residual the task measured by image 1 s after converging", "value": residual,
+                       "unit": "px"})
+    d.record(f"servo ({method})", task, r, errors)
 
 
 def step_teach(d):
@@ -391,8 +412,12 @@ def step_teach(d):
         errors.append({"name": "|stage-to-scan rotation| - |true stage rotation|",
                        "value": abs(abs(rot) - abs(float(t["stage_rotation_deg"]))), "unit": "deg"})
     d.record("calibrate stage (cVp)", "calibrate-stage", r, errors)
+    # The operator records I* once the platform has crept to rest after the moves; the taught
+    # position is the true stage position as teach returns (I* is the frame just scanned).
+    wait_sim_s(d, 10.0)
     r = d.run_task("teach", min_snr_db=-10)
-    d.record("teach desired image", "teach", r, [])
+    if d.record("teach desired image", "teach", r, []):
+        d.taught = d.truth()
 
 
 def main():

@@ -579,30 +579,38 @@ class PositionTask final : public Task {
     double last_error = NAN;
     std::uint32_t k = 0;
     std::uint64_t last_seq = 0;
-    // Hold after convergence: the open-loop platform keeps creeping after the last move (by the
-    // creep of every earlier step, falling off as 1/t), so the loop keeps measuring for hold_ms of
-    // scan time and corrects when creep takes the error past the threshold; it ends on a
-    // measurement, whose error is the final one reported.
-    const std::int64_t hold_ns = p.integer("hold_ms") * 1'000'000;
+    // Settling after convergence (control::SettlingMonitor): the open-loop platform keeps creeping
+    // after every move, so from the converging frame on the loop keeps correcting on every fresh
+    // frame (each scanned after the previous move settled) until the error by image has stayed
+    // below threshold_px for hold_ms of scan time. The frame that closes the window is measured
+    // and not followed by a move: its error is the residual the run reports, and the run succeeds
+    // only with it below threshold_px.
+    control::SettlingOptions so;
+    so.threshold_px = co.threshold_px;
+    so.window_ns = p.integer("hold_ms") * 1'000'000;
+    so.max_ns = p.integer("max_hold_ms") * 1'000'000;
+    if (so.max_ns < so.window_ns) {
+      return Error(Errc::invalid_argument, fmt::format("max_hold_ms {} must not be below hold_ms {}",
+                                                       p.integer("max_hold_ms"), p.integer("hold_ms")));
+    }
+    std::optional<control::SettlingMonitor> settling;
     bool holding = false;
-    std::int64_t hold_end_ns = 0;
     int hold_moves = 0, hold_lost = 0;
-    // A frame the loop cannot use: report it, then go on, end the hold, or fail the run.
-    enum class Skip { next, end_hold, fail };
+    // A frame the loop cannot use: report it, then go on or fail the run.
     auto skip_frame = [&](Progress& pr, std::string message) {
       pr.message = std::move(message);
       pr.metrics["usable"] = 0;
       ctx.progress(pr);
-      if (holding) return ++hold_lost > co.max_lost_frames ? Skip::end_hold : Skip::next;
-      return monitor.tell(0, false) == control::ServoState::failed ? Skip::fail : Skip::next;
+      if (holding) return ++hold_lost > co.max_lost_frames;
+      return monitor.tell(0, false) == control::ServoState::failed;
     };
     while (monitor.state() == control::ServoState::running || holding) {
       auto f = rig.fresh_frame();
-      if (!f && holding && f.error().code == make_error_code(Errc::timeout)) break;  // converged; stop holding
       if (!f) {
         if (f.error().code == make_error_code(Errc::timeout)) {
-          if (monitor.tell(0, false) == control::ServoState::failed) {
-            return Error(Errc::unavailable, "lost frames: " + f.error().message());
+          if (holding ? ++hold_lost > co.max_lost_frames : monitor.tell(0, false) == control::ServoState::failed) {
+            return Error(Errc::unavailable,
+                         std::string(holding ? "lost frames while settling: " : "lost frames: ") + f.error().message());
           }
           continue;
         }
@@ -615,9 +623,7 @@ class PositionTask final : public Task {
       pr.frame_sequence = last_seq;
       pr.metrics["snr_db"] = verdict.snr_db;
       if (!verdict.passed) {
-        const Skip skip = skip_frame(pr, "quality gate: " + verdict.reason);
-        if (skip == Skip::end_hold) break;
-        if (skip == Skip::fail) {
+        if (skip_frame(pr, "quality gate: " + verdict.reason)) {
           return Error(Errc::failed_precondition, "quality gate refused consecutive frames: " + verdict.reason);
         }
         continue;
@@ -643,9 +649,9 @@ class PositionTask final : public Task {
       } else {
         const auto reg = pc.estimate(cur);
         if (!reg.ok) {
-          const Skip skip = skip_frame(pr, "registration refused the frame: " + reg.reason);
-          if (skip == Skip::end_hold) break;
-          if (skip == Skip::fail) return Error(Errc::failed_precondition, "lost the target: " + reg.reason);
+          if (skip_frame(pr, "registration refused the frame: " + reg.reason)) {
+            return Error(Errc::failed_precondition, "lost the target: " + reg.reason);
+          }
           continue;
         }
         const auto st = fourier.step({reg.dx_px, reg.dy_px, 0.0}, 1.0);
@@ -676,18 +682,25 @@ class PositionTask final : public Task {
       bool move = false;
       if (holding) {
         pr.metrics["holding"] = 1;
-        if ((*f)->header.scan_start_ns >= hold_end_ns) {  // held long enough: end on this measurement
+        const auto state = settling->tell((*f)->header.scan_start_ns, (*f)->header.scan_end_ns, est);
+        if (state != control::SettlingState::holding) {  // settled (the residual) or given up: no move
+          if (state == control::SettlingState::settled) pr.metrics["residual_px"] = est;
+          else pr.message = "not settled: " + settling->reason();
+          pr.metrics["x_v"] = rig.voltages()[0];
+          pr.metrics["y_v"] = rig.voltages()[1];
           ctx.progress(pr);
           break;
         }
-        move = est > co.threshold_px && hold_moves < co.max_iterations;
-        hold_moves += move ? 1 : 0;
+        move = true;  // closed loop while settling: every measurement is corrected
+        ++hold_moves;
       } else {
         const auto state = monitor.tell(est);
         move = state == control::ServoState::running;
-        if (state == control::ServoState::converged && hold_ns > 0) {
+        if (state == control::ServoState::converged) {
           holding = true;
-          hold_end_ns = (*f)->header.scan_end_ns + hold_ns;
+          settling.emplace(so, (*f)->header.scan_end_ns);
+          move = true;
+          ++hold_moves;
         }
       }
       if (move) {
@@ -706,15 +719,29 @@ class PositionTask final : public Task {
       }
       ctx.progress(pr);
     }
+    const bool converged = monitor.state() == control::ServoState::converged;
     ctx.result_metric("iterations", monitor.iterations());
     ctx.result_metric("final_error_px", last_error);
     ctx.result_metric("best_error_px", monitor.best_error_px());
     ctx.result_metric("final_x_v", rig.voltages()[0]);
     ctx.result_metric("final_y_v", rig.voltages()[1]);
     ctx.result_metric("last_frame_sequence", static_cast<double>(last_seq));
-    if (monitor.state() == control::ServoState::converged) ctx.result_metric("hold_moves", hold_moves);
+    if (settling) {
+      ctx.result_metric("hold_frames", settling->frames());
+      ctx.result_metric("hold_moves", hold_moves);
+      ctx.result_metric("residual_px", settling->residual_px());
+      ctx.result_metric("residual_after_ms", settling->residual_after_ms());
+    }
+    if (converged && (!settling || settling->state() != control::SettlingState::settled)) {
+      ctx.result_info("state", "not settled");
+      return Error(Errc::failed_precondition,
+                   "not settled: " + (settling ? settling->reason() : std::string("no settling measurement")) +
+                       fmt::format(" after {} correction(s); creep or drift moves the stage faster than the loop "
+                                   "corrects it",
+                                   hold_moves));
+    }
     ctx.result_info("state", std::string(control::to_string(monitor.state())));
-    if (monitor.state() == control::ServoState::converged) return {};
+    if (converged) return {};
     return Error(monitor.state() == control::ServoState::diverged ? Errc::failed_precondition : Errc::timeout,
                  fmt::format("{}: {}", control::to_string(monitor.state()), monitor.reason()));
   }
@@ -735,8 +762,12 @@ std::vector<ParamSpec> servo_params(double threshold_px) {
       integer_param("max_iterations", 20, 1, 1000, "", "give up after this many measurements"),
       number_param("max_error_px", 400, 1, 1e6, "px", "diverged: estimated error above this"),
       integer_param("max_lost_frames", 2, 1, 100, "", "fail after this many unusable frames in a row"),
-      integer_param("hold_ms", 0, 0, 600000, "ms",
-                    "after converging, keep measuring (and correcting creep past threshold_px) for this much scan time"),
+      integer_param("hold_ms", 1000, 0, 600000, "ms",
+                    "after converging, keep correcting until the error stays below threshold_px for this much scan "
+                    "time; the frame that ends it gives the residual"),
+      integer_param("max_hold_ms", 10000, 0, 3600000, "ms",
+                    "fail (not settled) when the error has not stayed below threshold_px for hold_ms within this "
+                    "much scan time of convergence"),
       number_param("start_x_v", kUnset, -20, 130, "V", "move x here before servoing (NaN: stay)"),
       number_param("start_y_v", kUnset, -20, 130, "V", "move y here before servoing (NaN: stay)"),
   });
@@ -786,7 +817,7 @@ core::Status register_servo_tasks(TaskRegistry& reg) {
       return st;
     }
   }
-  auto params = servo_params(0.2);
+  auto params = servo_params(0.1);
   params.push_back(number_param("gain", 1.0, 0.01, 2, "", "Levenberg-Marquardt gain lambda"));
   params.push_back(flag_param("normalise", true, "zero-mean unit-variance intensities (robust to brightness/contrast)"));
   return reg.add(info("position-photometric", "servo the stage back to I* using all pixel intensities (thesis 5.4)",

@@ -40,8 +40,9 @@ class ServoRig {
   std::unique_ptr<control_server::ControlServer> control;
   std::uint16_t control_port = 0;
 
-  /// `sim_extra`: more lines for the image server's [sim] table (e.g. a [sim.faults] plan).
-  explicit ServoRig(const std::string& sim_extra = "") {
+  /// `sim_extra`: more lines for the image server's [sim] table (e.g. a [sim.faults] plan);
+  /// `seed`: the simulator's seed (noise, specimen).
+  explicit ServoRig(const std::string& sim_extra = "", std::uint64_t seed = 7) {
     dir = test::make_rig_dir("servo");
     test::write_rig_keys(dir, {{"ops", auth::Role::operator_}, {"link", auth::Role::operator_}});
 
@@ -55,7 +56,7 @@ class ServoRig {
     io.backend.kind = "sim";
     io.backend.real_time = false;  // virtual clock: frames as fast as they render
     io.backend.config_file = image_cfg.string();
-    io.backend.seed = 7;
+    io.backend.seed = seed;
     io.initial_params = {{"width", 512}, {"height", 512}, {"dwell_ns", 1440}};
     io.shutdown_deadline = std::chrono::milliseconds(500);
     auto be = image_server::make_backend(io.backend);

@@ -1,7 +1,8 @@
 // The servo tasks end to end: the image server on the simulator (virtual clock) hosting the fake
 // NV 40/3 on a pseudo-terminal, the control server driving it as its stage, everything through
 // client_lib: calibrate, teach at A, move away, servo back with both methods; accuracy is scored
-// against the simulator's true stage position. Losing the image server mid-servo stops motion.
+// against the simulator's true stage position when the task returns and 1 s of simulated time
+// later. Losing the image server mid-servo stops motion.
 #include <atomic>
 #include <cmath>
 #include <thread>
@@ -16,61 +17,83 @@ using namespace std::chrono_literals;
 namespace pb = semservo::v1;
 namespace fs = std::filesystem;
 
-TEST_CASE("calibrate, teach, and servo back with Fourier and photometric laws (truth-scored)", "[integration][servo]") {
-  ServoRig rig;
-  auto c = rig.client();
-  client::TaskClient tasks(*c);
-  const double vx_a = 40, vy_a = 40;
-  run_ok(tasks, "stage-move", {{"x", vx_a}, {"y", vy_a}});
-  auto cal = run_ok(tasks, "calibrate-stage", {{"step_um", 4.0}});
-  // cVp against the simulator: the stage is rotated by 2 deg from the scan axes. The scale is in
-  // px per model micrometre (nominal gain until identify-hysteresis runs), so only its axes'
-  // ratio is physical: both axes have the same gain in the simulator.
-  CHECK(std::abs(std::abs(metric(cal, "rotation_deg")) - 2.0) < 3.0);
-  CHECK(metric(cal, "scale_x_px_per_um") == Approx(metric(cal, "scale_y_px_per_um")).epsilon(0.1));
+namespace {
 
-  for (const char* method : {"position-fourier", "position-photometric"}) {
+double px_between(const ServoRig& rig, const std::array<double, 2>& a, const std::array<double, 2>& b) {
+  return std::hypot(a[0] - b[0], a[1] - b[1]) / rig.pixel_um();
+}
+
+/// Waits until the simulator's clock (virtual: it advances as frames are scanned) has run `s`
+/// seconds past `from_s`.
+void wait_sim_time(const ServoRig& rig, double from_s, double s) {
+  const auto give_up = std::chrono::steady_clock::now() + 30s;
+  while (rig.world->truth().time_s < from_s + s && std::chrono::steady_clock::now() < give_up) {
+    std::this_thread::sleep_for(5ms);
+  }
+  REQUIRE(rig.world->truth().time_s >= from_s + s);
+}
+
+}  // namespace
+
+// Both laws with their default parameters (target 0.1 px), over several simulator seeds: each
+// run settles in closed loop after converging and reports the residual it measured 1 s (scan
+// time) after convergence; the true stage is within 0.1 px of where I* was scanned when the
+// task returns and still 1 s of simulated time later, with nothing correcting the creep.
+TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught position by truth, 1 s after return",
+          "[integration][servo]") {
+  constexpr double kTargetPx = 0.1;
+  for (const std::uint64_t seed : {7, 8, 9, 10}) {
+    INFO("seed " << seed);
+    ServoRig rig("", seed);
+    auto c = rig.client();
+    client::TaskClient tasks(*c);
+    const double vx_a = 40, vy_a = 40;
     run_ok(tasks, "stage-move", {{"x", vx_a}, {"y", vy_a}});
-    rig.world->advance_time_s(10);  // the operator records I* once the platform has crept to rest
-    run_ok(tasks, "teach", {{"min_snr_db", kGateDb}});
-    const auto p_star = rig.truth_um();
-    // Several micrometres away: about 8 um in x and -4 um in y.
-    run_ok(tasks, "stage-move", {{"x", vx_a + 12}, {"y", vy_a - 6}});
-    std::this_thread::sleep_for(300ms);  // a few frames: the simulated piezo responds on the scan clock
-    const auto away = rig.truth_um();
-    const double away_px = std::hypot(away[0] - p_star[0], away[1] - p_star[1]) / rig.pixel_um();
-    CHECK(away_px > 3.0);
-    Recorder rec;
-    const bool fourier = std::string(method) == "position-fourier";
-    // Fourier holds for a second after converging (hold_ms), photometric stops at once.
-    auto r = run_ok(tasks, method,
-                    {{"threshold_px", fourier ? 0.05 : 0.15}, {"min_snr_db", kGateDb}, {"hold_ms", std::int64_t{fourier ? 1000 : 0}}},
-                    &rec);
-    // At once: the last frames were scanned after the last move, and the platform keeps creeping.
-    const auto end = rig.truth_um();
-    const double err_px = std::hypot(end[0] - p_star[0], end[1] - p_star[1]) / rig.pixel_um();
-    INFO(method << ": from " << away_px << " px to " << err_px << " px in " << metric(r, "iterations")
-                << " iterations (estimated " << metric(r, "final_error_px") << " px)");
-    WARN(method << ": from " << away_px << " px to " << err_px << " px (truth) in " << metric(r, "iterations")
-                << " iterations, estimated " << metric(r, "final_error_px") << " px");
-    CHECK(err_px < (fourier ? 0.1 : 0.3));
-    CHECK(metric(r, "iterations") <= 20);
-    CHECK(r.frames_used() >= metric(r, "iterations"));  // every iteration acted on a fresh frame
-    // 300 ms of scan time after the task returned the creeping platform is still at the servo's
-    // own level of error.
-    const double t_end = rig.world->truth().time_s;
-    while (rig.world->truth().time_s < t_end + 0.3) std::this_thread::sleep_for(5ms);
-    const auto later = rig.truth_um();
-    const double later_px = std::hypot(later[0] - p_star[0], later[1] - p_star[1]) / rig.pixel_um();
-    WARN(method << ": " << later_px << " px 300 ms after the task returned (" << (fourier ? metric(r, "hold_moves") : 0.0) << " correction(s) while holding)");
-    CHECK(later_px < (fourier ? 0.1 : 0.3));
-    CHECK(std::hypot(later[0] - end[0], later[1] - end[1]) / rig.pixel_um() < 0.03);
-    CHECK(rec.progress > 0);
-    CHECK(rec.min_v >= -20);
-    CHECK(rec.max_v <= 130);
-    for (int a = 0; a < 2; ++a) {
-      CHECK(rig.world->stage_voltage_v(a) >= -20);
-      CHECK(rig.world->stage_voltage_v(a) <= 130);
+    auto cal = run_ok(tasks, "calibrate-stage", {{"step_um", 4.0}});
+    // cVp against the simulator: the stage is rotated by 2 deg from the scan axes. The scale is
+    // in px per model micrometre (nominal gain until identify-hysteresis runs), so only its axes'
+    // ratio is physical: both axes have the same gain in the simulator.
+    CHECK(std::abs(std::abs(metric(cal, "rotation_deg")) - 2.0) < 3.0);
+    CHECK(metric(cal, "scale_x_px_per_um") == Approx(metric(cal, "scale_y_px_per_um")).epsilon(0.1));
+
+    for (const char* method : {"position-fourier", "position-photometric"}) {
+      INFO(method);
+      run_ok(tasks, "stage-move", {{"x", vx_a}, {"y", vy_a}});
+      rig.world->advance_time_s(10);  // the operator records I* once the platform has crept to rest
+      run_ok(tasks, "teach", {{"min_snr_db", kGateDb}});
+      const auto p_star = rig.truth_um();
+      // Several micrometres away: about 8 um in x and -4 um in y.
+      run_ok(tasks, "stage-move", {{"x", vx_a + 12}, {"y", vy_a - 6}});
+      wait_sim_time(rig, rig.world->truth().time_s, 0.3);  // the simulated piezo responds on the scan clock
+      const double away_px = px_between(rig, rig.truth_um(), p_star);
+      CHECK(away_px > 3.0);
+      Recorder rec;
+      auto r = run_ok(tasks, method, {{"min_snr_db", kGateDb}}, &rec);
+      const double t_end = rig.world->truth().time_s;
+      const double end_px = px_between(rig, rig.truth_um(), p_star);
+      wait_sim_time(rig, t_end, 1.0);
+      const double later_px = px_between(rig, rig.truth_um(), p_star);
+      const double residual = metric(r, "residual_px");
+      WARN("seed " << seed << " " << method << ": from " << away_px << " px in " << metric(r, "iterations")
+                   << " iterations + " << metric(r, "hold_frames") << " settling frames ("
+                   << metric(r, "hold_moves") << " corrections); residual by image " << residual << " px "
+                   << metric(r, "residual_after_ms") << " ms after convergence; truth " << end_px
+                   << " px at return, " << later_px << " px 1 s (simulated) later; "
+                   << r.frames_used() << " frames");
+      CHECK(residual < kTargetPx);  // the task checked its own result ...
+      CHECK(metric(r, "residual_after_ms") >= 1000);
+      CHECK(std::abs(residual - end_px) < 0.05);  // ... and what it reports is what the truth says
+      CHECK(end_px < kTargetPx);
+      CHECK(later_px < kTargetPx);
+      CHECK(metric(r, "iterations") <= 20);
+      CHECK(r.frames_used() >= metric(r, "iterations") + metric(r, "hold_frames"));  // fresh frames only
+      CHECK(rec.progress > 0);
+      CHECK(rec.min_v >= -20);
+      CHECK(rec.max_v <= 130);
+      for (int a = 0; a < 2; ++a) {
+        CHECK(rig.world->stage_voltage_v(a) >= -20);
+        CHECK(rig.world->stage_voltage_v(a) <= 130);
+      }
     }
   }
 }

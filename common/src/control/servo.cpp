@@ -327,4 +327,35 @@ ServoState ConvergenceMonitor::tell(double e, bool usable) {
   return state_;
 }
 
+// ---------------------------------------------------------------- settling
+
+SettlingMonitor::SettlingMonitor(SettlingOptions options, std::int64_t converged_ns)
+    : options_(options), converged_ns_(converged_ns), window_ns_(converged_ns) {
+  if (!(options_.threshold_px > 0) || options_.window_ns < 0 || options_.max_ns < options_.window_ns)
+    throw std::invalid_argument("SettlingMonitor: threshold must be > 0 and 0 <= window <= max");
+}
+
+SettlingState SettlingMonitor::tell(std::int64_t scan_start_ns, std::int64_t scan_end_ns, double e) {
+  if (state_ != SettlingState::holding) return state_;
+  ++frames_;
+  residual_px_ = e;
+  residual_after_ms_ = static_cast<double>(scan_start_ns - converged_ns_) * 1e-6;
+  const bool below = e < options_.threshold_px;  // NaN is not below
+  if (below && scan_start_ns >= window_ns_ + options_.window_ns) {
+    state_ = SettlingState::settled;
+    reason_ = fmt::format("error {:.3f} px below {} px {:.0f} ms after convergence", e,
+                          options_.threshold_px, residual_after_ms_);
+    return state_;
+  }
+  if (!below) window_ns_ = scan_end_ns;  // past the threshold again: the window reopens
+  if (scan_start_ns - converged_ns_ >= options_.max_ns) {
+    state_ = SettlingState::not_settled;
+    reason_ = fmt::format("the error did not stay below {} px for {} ms of scan time within {} ms of "
+                          "convergence ({:.3f} px {:.0f} ms after it)",
+                          options_.threshold_px, options_.window_ns / 1'000'000,
+                          options_.max_ns / 1'000'000, e, residual_after_ms_);
+  }
+  return state_;
+}
+
 }  // namespace semservo::control

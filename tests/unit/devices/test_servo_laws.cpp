@@ -222,3 +222,53 @@ TEST_CASE("convergence monitor: converged, diverged, lost frames, iteration budg
   CHECK(g(5.0) > g(0.5));  // rises from 0.5 near zero towards 0.9 far away
   CHECK_FALSE(frame_is_fresh(999, 100, 900));
 }
+
+TEST_CASE("settling monitor: the residual closes a window of scan time below the threshold", "[unit][servo]") {
+  constexpr std::int64_t kMs = 1'000'000;
+  SettlingOptions o;
+  o.threshold_px = 0.1;
+  o.window_ns = 1000 * kMs;
+  o.max_ns = 5000 * kMs;
+  // Frames every 400 ms of scan time, each scanned for 380 ms; converged on a frame ending at t = 0.
+  auto frame = [&](SettlingMonitor& m, int i, double e) { return m.tell(400 * kMs * i, 400 * kMs * i + 380 * kMs, e); };
+  {  // below all along: the first frame scanned 1 s after convergence gives the residual
+    SettlingMonitor m(o, 0);
+    CHECK(frame(m, 1, 0.05) == SettlingState::holding);
+    CHECK(frame(m, 2, 0.09) == SettlingState::holding);
+    CHECK(frame(m, 3, 0.04) == SettlingState::settled);
+    CHECK(m.residual_px() == 0.04);
+    CHECK(m.residual_after_ms() == Approx(1200));
+    CHECK(m.frames() == 3);
+    CHECK(frame(m, 4, 0.5) == SettlingState::settled);  // over: later frames change nothing
+    CHECK(m.residual_px() == 0.04);
+  }
+  {  // creep past the threshold reopens the window at the end of that frame's scan
+    SettlingMonitor m(o, 0);
+    CHECK(frame(m, 1, 0.05) == SettlingState::holding);
+    CHECK(frame(m, 2, 0.12) == SettlingState::holding);  // window from 1180 ms
+    for (int i = 3; i <= 5; ++i) CHECK(frame(m, i, 0.05) == SettlingState::holding);
+    CHECK(frame(m, 6, 0.05) == SettlingState::settled);  // 2400 >= 1180 + 1000
+    CHECK(m.residual_after_ms() == Approx(2400));
+  }
+  {  // a residual at or above the threshold does not settle; NaN counts as above
+    SettlingMonitor m(o, 0);
+    CHECK(frame(m, 3, 0.1) == SettlingState::holding);
+    CHECK(frame(m, 6, NAN) == SettlingState::holding);
+    CHECK(frame(m, 9, 0.05) == SettlingState::holding);  // 3600 < 2780 + 1000
+    CHECK(frame(m, 10, 0.05) == SettlingState::settled);
+    CHECK(m.residual_after_ms() == Approx(4000));
+  }
+  {  // it never settles within max_ns: not settled, with the last error as the residual
+    SettlingMonitor m(o, 0);
+    SettlingState s = SettlingState::holding;
+    int i = 0;
+    while (s == SettlingState::holding && i < 100) s = frame(m, ++i, 0.3);
+    CHECK(s == SettlingState::not_settled);
+    CHECK(i == 13);  // the first frame scanned 5 s after convergence
+    CHECK(m.residual_px() == 0.3);
+    CHECK_THAT(m.reason(), Catch::Contains("did not stay below 0.1 px for 1000 ms"));
+  }
+  SettlingOptions bad = o;
+  bad.max_ns = 500 * kMs;
+  CHECK_THROWS_AS(SettlingMonitor(bad, 0), std::invalid_argument);
+}

@@ -8,6 +8,7 @@
 /// displacement d (um, platform frame) moves the content by J d px, J = px_per_um from the
 /// stage-to-image calibration (cVp and the pixel size of eq. 5.44 in one matrix).
 #include <Eigen/Dense>
+#include <cmath>
 #include <cstdint>
 #include <optional>
 #include <span>
@@ -260,6 +261,43 @@ class ConvergenceMonitor {
   std::string reason_;
   int iterations_ = 0, below_ = 0, above_ = 0, lost_ = 0;
   double best_ = 1e300;
+};
+
+/// Settling after convergence. An open-loop piezo keeps creeping after every move, so a loop that
+/// stopped on convergence would leave the stage creeping away from the target. The loop keeps
+/// correcting every measurement while this says `holding`, until the error has stayed below the
+/// threshold for a window of scan time: the first measurement on a frame scanned at least
+/// `window_ns` after the window opened (at convergence, reopened by any error at or above the
+/// threshold) and itself below the threshold is the residual (`settled`; no move after it). A
+/// window not closed by a frame scanned within `max_ns` of convergence is `not_settled`.
+struct SettlingOptions {
+  double threshold_px = 0.1;
+  std::int64_t window_ns = 1'000'000'000;
+  std::int64_t max_ns = 10'000'000'000;
+};
+
+enum class SettlingState { holding, settled, not_settled };
+
+class SettlingMonitor {
+ public:
+  /// `converged_ns`: scan end of the frame on which the loop converged.
+  SettlingMonitor(SettlingOptions options, std::int64_t converged_ns);
+  /// One measurement (a non-finite error counts as above the threshold).
+  SettlingState tell(std::int64_t scan_start_ns, std::int64_t scan_end_ns, double error_px);
+  SettlingState state() const { return state_; }
+  /// The last measurement's error and its frame's scan start after convergence (ms).
+  double residual_px() const { return residual_px_; }
+  double residual_after_ms() const { return residual_after_ms_; }
+  int frames() const { return frames_; }
+  const std::string& reason() const { return reason_; }
+
+ private:
+  SettlingOptions options_;
+  std::int64_t converged_ns_, window_ns_;
+  SettlingState state_ = SettlingState::holding;
+  double residual_px_ = NAN, residual_after_ms_ = NAN;
+  int frames_ = 0;
+  std::string reason_;
 };
 
 /// A frame may drive the loop only if its scan started after the last command settled.
