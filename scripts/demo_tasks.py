@@ -413,8 +413,10 @@ def step_teach(d):
                        "value": abs(abs(rot) - abs(float(t["stage_rotation_deg"]))), "unit": "deg"})
     d.record("calibrate stage (cVp)", "calibrate-stage", r, errors)
     # The operator records I* once the platform has crept to rest after the moves; the taught
-    # position is the true stage position as teach returns (I* is the frame just scanned).
-    wait_sim_s(d, 10.0)
+    # position is the true stage position read as teach returns, a simulated second or two after
+    # I* was scanned (the clock runs on during the CLI calls): a minute after the 40 um approach
+    # the platform creeps about 0.005 px/s, 0.02 px/s after 15 s.
+    wait_sim_s(d, 60.0)
     r = d.run_task("teach", min_snr_db=-10)
     if d.record("teach desired image", "teach", r, []):
         d.taught = d.truth()
