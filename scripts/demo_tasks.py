@@ -381,7 +381,7 @@ def step_servo(d, method):
     if rc != 0:
         raise RuntimeError(f"stage move failed: {err.strip()}")
     t_start = d.truth()
-    r = d.run_task(task, min_snr_db=-10)
+    r = d.run_task(task)
     t_end = d.truth()
     # Nothing corrects the creep once the task has returned: scored again 1 s of simulated time later.
     t_later = wait_sim_s(d, 1.0)
@@ -396,8 +396,6 @@ def step_servo(d, method):
 
 
 def step_teach(d):
-    # The SNR estimate reads about 1 dB on these undersampled 300x frames, below the default
-    # 6 dB gate, so teach and the servo laws run with a lower floor (min_snr_db).
     for args in (("stage", "move", "40", "40", "--unit", "V"),):
         rc, _, err = d.cli_run(*args)
         if rc != 0:
@@ -417,7 +415,7 @@ def step_teach(d):
     # I* was scanned (the clock runs on during the CLI calls): a minute after the 40 um approach
     # the platform creeps about 0.005 px/s, 0.02 px/s after 15 s.
     wait_sim_s(d, 60.0)
-    r = d.run_task("teach", min_snr_db=-10)
+    r = d.run_task("teach")
     if d.record("teach desired image", "teach", r, []):
         d.taught = d.truth()
 

@@ -270,7 +270,16 @@ std::vector<ParamSpec> rig_params() {
           integer_param("frame_timeout_ms", 3000, 100, 60000, "ms", "longest wait for a frame"),
           integer_param("max_repeated_frames", 5, 1, 1000, "frames",
                         "frames in a row repeating an earlier scan before the image stream is taken as frozen"),
-          number_param("min_snr_db", 6.0, -100, 100, "dB", "quality gate: frames below this SNR are not used")};
+          number_param("min_snr_db", kUnset, -100, 100, "dB",
+                       "optional SNR floor on top of the structure criterion (NaN: the control server's gate)")};
+}
+
+/// The servo tasks' quality gate: the control server's ([quality] of its config) or, with
+/// min_snr_db set, the default structure criterion plus that SNR floor.
+QualityGate servo_gate(TaskContext& ctx) {
+  const double db = ctx.params().number("min_snr_db");
+  if (std::isfinite(db)) return snr_gate(db);
+  return [&ctx](const core::Frame& f) { return ctx.quality(f); };
 }
 
 Vector2d registration_shift(vision::PhaseCorrelator& pc, const cv::Mat& cur, std::string* why) {
@@ -451,7 +460,7 @@ class TeachTask final : public Task {
     if (auto st = rig.open()) return st;
     auto f = rig.fresh_frame();
     if (!f) return f.error();
-    const auto verdict = snr_gate(ctx.params().number("min_snr_db"))(**f);
+    const auto verdict = servo_gate(ctx)(**f);
     if (!verdict.passed) return Error(Errc::failed_precondition, "I* refused by the quality gate: " + verdict.reason);
     ctx.save_frame("desired", **f, {{"role", "I*"}});
     const Vector2d v = rig.voltages();
@@ -570,7 +579,7 @@ class PositionTask final : public Task {
     co.max_error_px = p.number("max_error_px");
     co.max_lost_frames = static_cast<int>(p.integer("max_lost_frames"));
     control::ConvergenceMonitor monitor(co);
-    const QualityGate gate = snr_gate(p.number("min_snr_db"));
+    const QualityGate gate = servo_gate(ctx);
     control::DisplacementIntegrator integ(rig.predicted_um());
     ProgressWatch watch(calib.px_per_um, std::max(3.0, 3 * co.threshold_px));
 

@@ -49,7 +49,7 @@ struct Watch {
 void prepare(client::TaskClient& tasks, double x, double y) {
   run_ok(tasks, "stage-move", {{"x", 40.0}, {"y", 40.0}});
   run_ok(tasks, "calibrate-stage", {{"step_um", 4.0}});
-  run_ok(tasks, "teach", {{"min_snr_db", kGateDb}});
+  run_ok(tasks, "teach", {});
   run_ok(tasks, "stage-move", {{"x", x}, {"y", y}});
 }
 
@@ -76,7 +76,6 @@ void check_inside_limits(const ServoRig& rig) {
 client::TaskParams creeping() {
   return {{"gain_0", 0.02},
           {"gain_inf", 0.02},
-          {"min_snr_db", kGateDb},
           {"max_iterations", std::int64_t{1000}},
           {"frame_timeout_ms", std::int64_t{800}}};
 }
@@ -128,8 +127,8 @@ TEST_CASE("faults: frozen frames (one image repeated under new sequence numbers)
   // Concluded from max_repeated_frames repeats in a row (default 5), long before the frame
   // timeout; then, with that count out of reach, from the repeats seen when the timeout expires.
   const std::pair<client::TaskParams, const char*> runs[] = {
-      {{{"step_um", 4.0}, {"min_snr_db", kGateDb}}, "5 frames in a row"},
-      {{{"step_um", 4.0}, {"min_snr_db", kGateDb}, {"max_repeated_frames", std::int64_t{1000}},
+      {{{"step_um", 4.0}}, "5 frames in a row"},
+      {{{"step_um", 4.0}, {"max_repeated_frames", std::int64_t{1000}},
         {"frame_timeout_ms", std::int64_t{1000}}},
        "no fresh frame within 1000 ms"}};
   for (const auto& [params, why] : runs) {
@@ -176,7 +175,7 @@ TEST_CASE("faults: a no-op stage during servoing is noticed and the run stops wi
     INFO(method);
     const auto v0 = stage_v(rig);
     Watch w;
-    auto r = tasks.run(method, {{"min_snr_db", kGateDb}, {"max_iterations", std::int64_t{200}}}, 60s, w.fn());
+    auto r = tasks.run(method, {{"max_iterations", std::int64_t{200}}}, 60s, w.fn());
     REQUIRE(r.ok());
     INFO(r->status().reason());
     CHECK(r->state() == pb::TASK_STATE_FAILED);

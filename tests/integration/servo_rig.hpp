@@ -27,10 +27,6 @@ namespace pb = semservo::v1;
 namespace fs = std::filesystem;
 
 
-/// The single-image SNR estimate reads about 1 dB on these 300x micro-part frames (the estimator
-/// reads low on undersampled frames), below the default 6 dB gate.
-constexpr double kGateDb = -10.0;
-
 class ServoRig {
  public:
   fs::path dir;

@@ -60,7 +60,7 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
       INFO(method);
       run_ok(tasks, "stage-move", {{"x", vx_a}, {"y", vy_a}});
       rig.world->advance_time_s(10);  // the operator records I* once the platform has crept to rest
-      run_ok(tasks, "teach", {{"min_snr_db", kGateDb}});
+      run_ok(tasks, "teach", {});
       const auto p_star = rig.truth_um();
       // Several micrometres away: about 8 um in x and -4 um in y.
       run_ok(tasks, "stage-move", {{"x", vx_a + 12}, {"y", vy_a - 6}});
@@ -68,7 +68,7 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
       const double away_px = px_between(rig, rig.truth_um(), p_star);
       CHECK(away_px > 3.0);
       Recorder rec;
-      auto r = run_ok(tasks, method, {{"min_snr_db", kGateDb}}, &rec);
+      auto r = run_ok(tasks, method, {}, &rec);
       const double t_end = rig.world->truth().time_s;
       const double end_px = px_between(rig, rig.truth_um(), p_star);
       wait_sim_time(rig, t_end, 1.0);
@@ -104,12 +104,11 @@ TEST_CASE("losing the image server during servoing stops motion and fails the ru
   client::TaskClient tasks(*c);
   run_ok(tasks, "stage-move", {{"x", 40.0}, {"y", 40.0}});
   run_ok(tasks, "calibrate-stage", {{"step_um", 4.0}});
-  run_ok(tasks, "teach", {{"min_snr_db", kGateDb}});
+  run_ok(tasks, "teach", {});
   run_ok(tasks, "stage-move", {{"x", 70.0}, {"y", 20.0}});
   std::atomic<int> seen{0};
   // A tiny gain keeps the loop creeping towards I* until the link goes.
   auto s = tasks.start("position-fourier", {{"gain_0", 0.02},
-                                            {"min_snr_db", kGateDb},
                                             {"gain_inf", 0.02},
                                             {"max_iterations", std::int64_t{1000}},
                                             {"frame_timeout_ms", std::int64_t{1000}}});
@@ -140,7 +139,7 @@ TEST_CASE("identify-hysteresis measures the piezo loop from images", "[integrati
   ServoRig rig;
   auto c = rig.client();
   client::TaskClient tasks(*c);
-  auto r = run_ok(tasks, "identify-hysteresis", {{"step_v", 5.0}, {"operators", std::int64_t{12}}, {"axes", std::string("x")}, {"min_snr_db", kGateDb}});
+  auto r = run_ok(tasks, "identify-hysteresis", {{"step_v", 5.0}, {"operators", std::int64_t{12}}, {"axes", std::string("x")}});
   const double loop = metric(r, "x_loop_width_pct"), resid = metric(r, "x_pi_fit_residual_pct");
   const double range = metric(r, "x_range_um");
   WARN("x: loop " << loop << " %, PI fit residual " << resid << " %, range " << range << " um");
