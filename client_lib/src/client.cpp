@@ -177,11 +177,17 @@ core::Result<v1::SetParamReply> Client::set_param(const std::string& name, doubl
 }
 
 core::Result<std::string> Client::truth_json() {
+  auto r = truth(v1::TruthRequest{});
+  if (!r) return r.error();
+  return r->json();
+}
+
+core::Result<v1::TruthReply> Client::truth(const v1::TruthRequest& request) {
   Envelope env;
-  env.mutable_truth_request();
+  *env.mutable_truth_request() = request;
   auto r = call(std::move(env), opts_.request_timeout, Envelope::kTruthReply);
   if (!r) return r.error();
-  return r->truth_reply().json();
+  return r->truth_reply();
 }
 
 core::Status Client::do_subscribe(std::uint32_t depth, std::uint32_t decimate) {

@@ -23,7 +23,8 @@ Backend make_sim_backend(const BackendOptions& o) {
   std::shared_ptr<sim::World> w = *world;
   Backend b;
   b.scan = std::make_unique<sim::SimScanController>(w);
-  b.truth_json = [w] { return w->truth_json(); };
+  b.truth_json = [w](const std::vector<double>& drift_at_s) { return w->truth_json(drift_at_s); };
+  b.true_height_map_um = [w] { return w->true_height_map_um(); };
   b.interrupt = [w] { w->interrupt(); };
   b.connection_should_drop = [w] { return w->connection_should_drop(); };
   b.world = w;

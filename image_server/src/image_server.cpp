@@ -2,6 +2,8 @@
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/core/process.hpp"
 
+#include <bit>
+
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/steady_timer.hpp>
 #include <fmt/format.h>
@@ -236,21 +238,47 @@ void ImageServer::on_message(const net::SessionPtr& s, Envelope&& env) {
     case Envelope::kSetParam: return handle_set(s, env);
     case Envelope::kGrab: return handle_grab(s, env);
     case Envelope::kStatusRequest: return handle_status(s, env);
-    case Envelope::kTruthRequest: {
-      if (!backend_.truth_json) {
-        s->send(make_status(pb::FAILED_PRECONDITION, "truth is only available with --backend sim", id));
-        return;
-      }
-      Envelope reply;
-      reply.set_request_id(id);
-      reply.mutable_truth_reply()->set_json(backend_.truth_json());
-      s->send(reply);
-      return;
-    }
+    case Envelope::kTruthRequest: return handle_truth(s, env);
     default:
       s->send(make_status(pb::UNIMPLEMENTED, fmt::format("the image server does not handle {}", net::body_name(env)), id));
       return;
   }
+}
+
+void ImageServer::handle_truth(const net::SessionPtr& s, const Envelope& env) {
+  const auto id = env.request_id();
+  const pb::TruthRequest& q = env.truth_request();
+  if (!backend_.truth_json) {
+    s->send(make_status(pb::FAILED_PRECONDITION, "truth is only available with --backend sim", id));
+    return;
+  }
+  Envelope reply;
+  reply.set_request_id(id);
+  auto* r = reply.mutable_truth_reply();
+  r->set_json(backend_.truth_json({q.drift_at_s().begin(), q.drift_at_s().end()}));
+  if (q.height_map()) {
+    if (!backend_.true_height_map_um) {
+      s->send(make_status(pb::FAILED_PRECONDITION, "this backend has no true height map", id));
+      return;
+    }
+    const cv::Mat h = backend_.true_height_map_um();
+    const std::size_t bytes = h.total() * sizeof(float);
+    // An oversized reply would be dropped at send time and the client left waiting: refuse it.
+    if (bytes + r->json().size() + 1024 > opts_.session.max_message_bytes) {
+      s->send(make_status(pb::OUT_OF_RANGE,
+                          fmt::format("the true height map of a {}x{} scan is {} MiB, over the {} MiB message limit; "
+                                      "ask at a smaller width/height",
+                                      h.cols, h.rows, bytes >> 20, opts_.session.max_message_bytes >> 20),
+                          id));
+      return;
+    }
+    static_assert(std::endian::native == std::endian::little, "height_map_um is sent little-endian");
+    r->set_height_map_width(static_cast<std::uint32_t>(h.cols));
+    r->set_height_map_height(static_cast<std::uint32_t>(h.rows));
+    const cv::Mat c = h.isContinuous() ? h : h.clone();
+    r->set_height_map_um(std::string(reinterpret_cast<const char*>(c.data), bytes));
+  }
+  s->send(reply);
 }
 
 void ImageServer::handle_get(const net::SessionPtr& s, const Envelope& env) {

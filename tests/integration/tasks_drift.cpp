@@ -9,6 +9,9 @@
 
 #include <catch2/catch.hpp>
 
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
 #include "semservo/sim/drift.hpp"
 #include "sim_tasks_rig.hpp"
 
@@ -175,4 +178,36 @@ TEST_CASE("drift-compensation refuses a blank field and cancels promptly", "[int
     CHECK(r->state() == pb::TASK_STATE_CANCELLED);
     CHECK(std::chrono::steady_clock::now() - t0 < 2s);  // promptly
   }
+}
+
+// The demo scores a drift estimate against the drift at its frames' scan times, asked through
+// both daemons after the run (the simulated clock has moved on by then).
+TEST_CASE("the truth query reports the true drift at past frame times through both daemons", "[integration][tasks][drift]") {
+  SimTasksRig rig({128, 2000, "drift = \"strong\"", {}});
+  auto c = rig.client();
+  auto f = c->grab(true, 5000ms);
+  REQUIRE(f.ok());
+  const double t_frame = 0.5e-9 * double((*f)->header.scan_start_ns + (*f)->header.scan_end_ns);
+  REQUIRE(c->grab(true, 5000ms).ok());  // the clock moves on
+  v1::TruthRequest q;
+  q.add_drift_at_s(t_frame);
+  q.add_drift_at_s(0.0);
+  auto r = c->truth(q);
+  REQUIRE(r.ok());
+  const auto j = nlohmann::json::parse(r->json());
+  REQUIRE(j.at("drift_at").size() == 2);
+  CHECK(j.at("time_s").get<double>() > t_frame);
+  sim::DriftModel truth(sim::DriftConfig::preset("strong"), 1, false);
+  double x, y;
+  truth.displacement_nm(t_frame, x, y);
+  const auto& at = j.at("drift_at")[0];
+  CHECK(at.at("time_s").get<double>() == t_frame);
+  CHECK(at.at("drift_nm")[0].get<double>() == Approx(x).margin(1e-9));
+  CHECK(at.at("drift_nm")[1].get<double>() == Approx(y).margin(1e-9));
+  CHECK(std::hypot(x, y) > 0);
+  // Image pixels: the world's own conversion (no scan rotation, lens rotation at this WD).
+  const double px_nm = j.at("pixel_size_nm").get<double>(), th = j.at("image_rotation_deg").get<double>() * CV_PI / 180.0;
+  CHECK(at.at("drift_px")[0].get<double>() == Approx((x * std::cos(th) + y * std::sin(th)) / px_nm));
+  CHECK(at.at("drift_px")[1].get<double>() == Approx((-x * std::sin(th) + y * std::cos(th)) / px_nm));
+  CHECK(j.at("drift_at")[1].at("drift_nm")[0].get<double>() == 0.0);
 }

@@ -299,3 +299,31 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
     CHECK_THAT(r.error().message(), Catch::Contains("aperture_um"));
   }
 }
+
+// What `semservo sim truth --height-map` writes: the world's true height map, sent through both
+// daemons, for scoring a shape-from-focus height map over the wire.
+TEST_CASE("the truth query serves the true height map of the current scan through both daemons",
+          "[integration][tasks][focus]") {
+  SimTasksRig rig({96, 2000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
+  auto c = rig.client();
+  set(*c, "height", 64);  // not square: rows and columns must not be swapped
+  REQUIRE(c->grab(true, 5000ms).ok());
+  v1::TruthRequest q;
+  q.set_height_map(true);
+  auto r = c->truth(q);
+  REQUIRE(r.ok());
+  REQUIRE(r->height_map_width() == 96);
+  REQUIRE(r->height_map_height() == 64);
+  REQUIRE(r->height_map_um().size() == 96 * 64 * sizeof(float));
+  cv::Mat wire(64, 96, CV_32F, const_cast<char*>(r->height_map_um().data()));
+  const cv::Mat truth = rig.world().true_height_map_um();
+  REQUIRE(truth.size() == wire.size());
+  CHECK(cv::norm(wire, truth, cv::NORM_INF) == 0.0);
+  double lo, hi;
+  cv::minMaxLoc(truth, &lo, &hi);
+  CHECK(hi - lo > 1000);  // the gripper (3 mm above the parts) is in the field
+  // Without the flag no map is sent.
+  auto plain = c->truth(v1::TruthRequest{});
+  REQUIRE(plain.ok());
+  CHECK(plain->height_map_um().empty());
+}

@@ -1,6 +1,8 @@
 // semservo status | grab | get | set | sim truth: talking to the control server.
 #include <cstdio>
+#include <cstring>
 #include <string>
+#include <vector>
 
 #include <fmt/format.h>
 #include <google/protobuf/util/json_util.h>
@@ -175,18 +177,32 @@ int run_set(Context& ctx, const std::string& name, const std::string& text) {
   return kOk;
 }
 
-int run_truth(Context& ctx) {
+int run_truth(Context& ctx, const std::string& height_map_path, const std::vector<double>& drift_at_s) {
   auto c = open(ctx);
   if (!c) return fail(ctx, c.error());
-  auto r = (*c)->truth_json();
+  v1::TruthRequest q;
+  q.set_height_map(!height_map_path.empty());
+  for (double t : drift_at_s) q.add_drift_at_s(t);
+  auto r = (*c)->truth(q);
   if (!r) return fail(ctx, r.error());
-  if (ctx.json) {
-    auto j = json::parse(*r, nullptr, false);
-    std::printf("%s\n", j.is_discarded() ? json{{"truth", *r}}.dump().c_str() : j.dump().c_str());
-  } else {
-    auto j = json::parse(*r, nullptr, false);
-    std::printf("%s\n", j.is_discarded() ? r->c_str() : j.dump(2).c_str());
+  auto j = json::parse(r->json(), nullptr, false);
+  if (j.is_discarded()) j = json{{"truth", r->json()}};
+  if (!height_map_path.empty()) {
+    const int w = static_cast<int>(r->height_map_width()), h = static_cast<int>(r->height_map_height());
+    const std::string& bytes = r->height_map_um();
+    if (w <= 0 || h <= 0 || bytes.size() != std::size_t(w) * std::size_t(h) * sizeof(float))
+      return fail(ctx, core::Error(core::Errc::protocol_error,
+                                   fmt::format("true height map: {} bytes for {}x{} px (want 4 per pixel)", bytes.size(), w, h)));
+    cv::Mat map(h, w, CV_32F);
+    std::memcpy(map.data, bytes.data(), bytes.size());
+    const double px_nm = j.value("pixel_size_nm", 0.0);
+    if (auto st = io::write_float_tiff(height_map_path, map, px_nm,
+                                       {{"unit", "um"}, {"quantity", "true top-surface height above the stage reference"},
+                                        {"time_s", j.value("time_s", 0.0)}}))
+      return fail(ctx, st);
+    j["height_map_file"] = height_map_path;
   }
+  std::printf("%s\n", ctx.json ? j.dump().c_str() : j.dump(2).c_str());
   return kOk;
 }
 }  // namespace
@@ -225,8 +241,15 @@ void add_device_commands(CLI::App& app, Context& ctx) {
   sim->require_subcommand(1);
   auto* truth = sim->add_subcommand("truth", "ground truth of the simulated world as JSON");
   truth->add_flag("--json", ctx.json, "print JSON on one line");
+  static std::string height_map_path;
+  static std::vector<double> drift_at_s;
+  truth->add_option("--height-map", height_map_path,
+                    "also write the true height map of the current scan (32-bit float TIFF, um)");
+  truth->add_option("--drift-at", drift_at_s,
+                    "also the true drift at these frame times (s of the frames' clock: scan_start_ns / 1e9), "
+                    "as \"drift_at\" (repeatable)");
   truth->footer(codes);
-  truth->callback([&ctx] { ctx.exit_code = run_truth(ctx); });
+  truth->callback([&ctx] { ctx.exit_code = run_truth(ctx, height_map_path, drift_at_s); });
 }
 
 }  // namespace semservo::cli

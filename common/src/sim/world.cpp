@@ -955,6 +955,15 @@ core::Result<core::FramePtr> World::acquire() {
 // ---------------------------------------------------------------------------------------------
 // Truth
 
+namespace {
+/// Specimen drift (nm) as image motion (px, scan axes) for an image rotated by rotation_deg.
+std::array<double, 2> drift_nm_to_px(double dx_nm, double dy_nm, double rotation_deg, double pixel_um) {
+  const double th = rotation_deg * kDeg;
+  return {(dx_nm * std::cos(th) + dy_nm * std::sin(th)) * 1e-3 / pixel_um,
+          (-dx_nm * std::sin(th) + dy_nm * std::cos(th)) * 1e-3 / pixel_um};
+}
+}  // namespace
+
 std::array<double, 3> World::true_stage_um() const {
   std::lock_guard lk(mu_);
   const std::int64_t t = now_ns();
@@ -981,9 +990,7 @@ Truth World::truth() const {
   t.focal_plane_wd_mm = curve_.wd_mm(I.focus_eff);
   t.image_rotation_deg =
       s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / t.focal_plane_wd_mm) - 1.0);
-  const double th = t.image_rotation_deg * kDeg;
-  t.drift_px = {(dx * std::cos(th) + dy * std::sin(th)) * 1e-3 / s.pixel_um(),
-                (-dx * std::sin(th) + dy * std::cos(th)) * 1e-3 / s.pixel_um()};
+  t.drift_px = drift_nm_to_px(dx, dy, t.image_rotation_deg, s.pixel_um());
   t.stage_rotation_deg = cfg_.stage_rotation_deg;
   // Field centre in specimen coordinates.
   const double phi = cfg_.stage_rotation_deg * kDeg;
@@ -1022,7 +1029,24 @@ Truth World::truth() const {
   return t;
 }
 
-std::string World::truth_json() const {
+DriftTruth World::drift_at(double frame_time_s) const {
+  std::lock_guard lk(mu_);
+  const auto& I = *impl_;
+  const Settings& s = I.s;
+  // Frame headers carry the simulated clock, offset by the wall-clock epoch in real-time mode.
+  const double origin_s = cfg_.real_time ? static_cast<double>(I.epoch_origin_ns) * 1e-9 : 0.0;
+  DriftTruth d;
+  d.time_s = frame_time_s;
+  double dx, dy;
+  I.drift.displacement_nm(frame_time_s - origin_s, dx, dy);
+  d.drift_nm = {dx, dy};
+  const double rotation_deg =
+      s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / curve_.wd_mm(I.focus_eff)) - 1.0);
+  d.drift_px = drift_nm_to_px(dx, dy, rotation_deg, s.pixel_um());
+  return d;
+}
+
+std::string World::truth_json(const std::vector<double>& drift_at_s) const {
   const Truth t = truth();
   nlohmann::json j;
   j["time_s"] = t.time_s;
@@ -1045,8 +1069,17 @@ std::string World::truth_json() const {
   j["gripper_um"] = t.gripper_um;
   j["gripper_opening_um"] = t.gripper_opening_um;
   j["frames"] = t.frames;
+  j["specimen_wd_mm"] = cfg_.specimen_wd_mm;
   j["specimen"] = cfg_.specimen;
   j["seed"] = cfg_.seed;
+  if (!drift_at_s.empty()) {
+    nlohmann::json at = nlohmann::json::array();
+    for (double ts : drift_at_s) {
+      const DriftTruth d = drift_at(ts);
+      at.push_back({{"time_s", d.time_s}, {"drift_nm", d.drift_nm}, {"drift_px", d.drift_px}});
+    }
+    j["drift_at"] = std::move(at);
+  }
   return j.dump();
 }
 

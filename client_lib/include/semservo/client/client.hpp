@@ -67,6 +67,8 @@ class Client {
   core::Result<v1::SetParamReply> set_param(const std::string& name, double value);
   /// Ground truth JSON (simulator backend only).
   core::Result<std::string> truth_json();
+  /// The same with the request's extras (true height map, true drift at given frame times).
+  core::Result<v1::TruthReply> truth(const v1::TruthRequest& request);
 
   /// Streams frames into `queue` (which applies its own policy and counts its own drops).
   /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame.

@@ -110,6 +110,13 @@ struct Truth {
   std::uint64_t frames = 0;
 };
 
+/// True drift at one time of the frames' clock.
+struct DriftTruth {
+  double time_s = 0;                 ///< as asked: FrameHeader time (scan_start_ns, scan_end_ns) in s
+  std::array<double, 2> drift_nm{};
+  std::array<double, 2> drift_px{};  ///< in image pixels (scan axes) at the current pixel size and rotation
+};
+
 /// The simulated microscope. Thread safety: every public member locks one internal mutex, so
 /// devices, the scan controller and truth queries may run on different threads; acquire()
 /// renders outside the lock, re-locking briefly per block of scan lines.
@@ -155,7 +162,11 @@ class World {
 
   // --- truth (tests and tools only) ---
   Truth truth() const;
-  std::string truth_json() const;
+  /// With `drift_at_s` (times of the frames' clock): also "drift_at", one DriftTruth each.
+  std::string truth_json(const std::vector<double>& drift_at_s = {}) const;
+  /// True drift at a frame time (FrameHeader scan_start_ns / scan_end_ns, in s), so a drift
+  /// estimate is compared with the drift when its frames were scanned, not when truth was asked.
+  DriftTruth drift_at(double frame_time_s) const;
   /// True top-surface height (um) under every pixel of the current scan geometry (CV_32F).
   cv::Mat true_height_map_um() const;
   /// Focus step that focuses the mean surface height inside roi (pixels of the scan area).

@@ -6,6 +6,9 @@
 #include <map>
 #include <memory>
 #include <string>
+#include <vector>
+
+#include <opencv2/core.hpp>
 
 #include "semservo/hw/scan_controller.hpp"
 
@@ -23,12 +26,14 @@ struct BackendOptions {
   std::string config_file;         ///< the daemon's TOML file, for backends with their own tables
 };
 
-/// A constructed backend. `truth_json` is empty unless the backend is a simulator with ground
-/// truth; `on_start` runs once before the first acquisition; `interrupt` (optional) wakes an
-/// acquire() that is waiting out a long scan so shutdown is prompt.
+/// A constructed backend. `truth_json` and `true_height_map_um` are empty unless the backend is
+/// a simulator with ground truth (truth_json's argument: frame times to report the true drift at);
+/// `on_start` runs once before the first acquisition; `interrupt` (optional) wakes an acquire()
+/// that is waiting out a long scan so shutdown is prompt.
 struct Backend {
   std::unique_ptr<hw::ScanController> scan;
-  std::function<std::string()> truth_json;
+  std::function<std::string(const std::vector<double>& drift_at_s)> truth_json;
+  std::function<cv::Mat()> true_height_map_um;  ///< CV_32F, um, one value per pixel of the scan
   std::function<void()> on_start;
   std::function<void()> interrupt;
   /// Fault injection (sim backend, `[sim.faults] drop_connection_after_frames`): true once the

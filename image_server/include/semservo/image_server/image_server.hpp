@@ -61,6 +61,7 @@ class ImageServer final : public net::Service {
  private:
   void on_message(const net::SessionPtr& s, net::Envelope&& env) override;
   void acquisition_loop();
+  void handle_truth(const net::SessionPtr& s, const net::Envelope& env);
   void handle_get(const net::SessionPtr& s, const net::Envelope& env);
   void handle_set(const net::SessionPtr& s, const net::Envelope& env);
   void handle_grab(const net::SessionPtr& s, const net::Envelope& env);
