@@ -1,5 +1,6 @@
 # The dashboard in headless Chromium (Debian's chromium, driven by playwright-core from the
-# dashboard's node_modules in the build tree). Skipped (exit 77) when chromium or node is absent.
+# dashboard's node_modules in the build tree). It never skips: without node, chromium or
+# playwright-core the test fails and says what is missing (scripts/install-deps installs them).
 find_program(SEMSERVO_NODE node)
 if(SEMSERVO_NODE)
   add_test(NAME dashboard_browser
@@ -10,7 +11,6 @@ if(SEMSERVO_NODE)
       --out ${CMAKE_CURRENT_BINARY_DIR}/dashboard)
 else()
   add_test(NAME dashboard_browser
-    COMMAND ${CMAKE_COMMAND} -E echo "dashboard_browser: SKIPPED: node not found (scripts/install-deps installs nodejs)")
-  set_tests_properties(dashboard_browser PROPERTIES DISABLED TRUE)
+    COMMAND sh -c "echo 'FAIL dashboard_browser cannot run: node not found at configure time (scripts/install-deps installs nodejs; then re-run cmake)'; echo '0 passed, 1 failed'; exit 1")
 endif()
-set_tests_properties(dashboard_browser PROPERTIES TIMEOUT 120 SKIP_RETURN_CODE 77 LABELS "integration;browser")
+set_tests_properties(dashboard_browser PROPERTIES TIMEOUT 120 LABELS "integration;browser")

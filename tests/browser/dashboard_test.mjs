@@ -7,7 +7,8 @@
 // and reads the gripper's force sensor; logs in as a viewer and is refused a task start.
 //
 // usage: node dashboard_test.mjs --image-server BIN --control-server BIN --node-modules DIR --out DIR
-// Exits 77 (CTest: skipped) when chromium is absent; prints "N passed, N failed".
+// Prints "N passed, N failed". A test that cannot run (no chromium, no playwright-core, a node
+// the driver does not support) fails: a skipped browser test would let CI pass without it.
 import { spawn } from 'node:child_process';
 import crypto from 'node:crypto';
 import fs from 'node:fs';
@@ -20,18 +21,19 @@ for (let i = 2; i < process.argv.length; i += 2) args[process.argv[i].replace(/^
 for (const k of ['image-server', 'control-server', 'node-modules', 'out']) {
   if (!args[k]) { console.error(`dashboard_test: missing --${k}`); process.exit(2); }
 }
-const CHROMIUM = process.env.SEMSERVO_CHROMIUM || '/usr/bin/chromium';
-if (!fs.existsSync(CHROMIUM)) {
-  console.log(`dashboard_test: SKIPPED: ${CHROMIUM} not found (scripts/install-deps installs chromium)`);
-  process.exit(77);
+function cannot_run(why) {
+  console.log(`FAIL dashboard_test cannot run: ${why}`);
+  console.log('0 passed, 1 failed');
+  process.exit(1);
 }
+const CHROMIUM = process.env.SEMSERVO_CHROMIUM || '/usr/bin/chromium';
+if (!fs.existsSync(CHROMIUM)) cannot_run(`${CHROMIUM} not found (scripts/install-deps installs chromium)`);
 const require = createRequire(path.join(args['node-modules'], 'package.json'));
 let chromium;
 try {
   ({ chromium } = require('playwright-core'));
 } catch (e) {
-  console.log(`dashboard_test: SKIPPED: playwright-core not installed in ${args['node-modules']} (npm ci runs at build time): ${e.message}`);
-  process.exit(77);
+  cannot_run(`playwright-core not installed in ${args['node-modules']} (npm ci runs at build time): ${e.message}`);
 }
 
 const t0 = Date.now();
