@@ -1,26 +1,112 @@
 #!/usr/bin/env python3
 """The task part of the end-to-end demo: drives the control server through the semservo CLI as a
 user would, and scores every step against the simulated SEM's ground truth (queried with
-`semservo sim truth`, never taken from the tasks' own estimates).
+`semservo sim truth`, never taken from the tasks' own estimates). Each error has a limit (LIMITS
+below, with where the promise comes from); a step passes only when its task succeeded and every
+error was measured and is within its limit.
 
-usage: demo_tasks.py --cli PATH --server HOST:PORT --out DIR [--stage]
-Writes DIR/summary.json and DIR/report.html; exits 1 if any step failed.
+usage: demo_tasks.py --build BUILD_DIR --out DIR
+Writes DIR/summary.json and DIR/report.html; exits 1 if any step failed or was skipped.
 """
 import argparse
+import array
+import csv
 import html
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 import time
+
+# One row per scored error: the limit in its unit, and why that limit. A limit given per
+# "depth of focus" or "WD step" is converted to um with the truth (depth of focus) or the run
+# (its WD step) when the step is scored.
+LIMITS = {
+    "snr": (1.0, "dB", "the SNR estimate is promised within 1 dB of the true SNR (docs/results/quality.md: "
+                       "0.08 dB mean error on the simulator; thesis 3.3: under 10 % error above 12 dB)"),
+    "autofocus": (2.0, "focus steps", "thesis tables 4.3-4.6: the autofocus lands 1-5 steps from the search's "
+                                      "best, 2 on average on SiO2; ours is within 1 step in 317 of 320 seeded runs "
+                                      "(docs/results/focus.md)"),
+    "drift_final": (0.1, "px", "drift tracked within 0.1 px of the true drift (tests/integration/tasks_drift.cpp, "
+                               "docs/tasks.md: 0.009-0.012 px RMS measured)"),
+    "drift_rms": (0.1, "px", "same promise over every estimated frame of the run"),
+    "depth": (1.0, "depth of focus", "the inter-object depth is resolved to one depth of focus (thesis 4.2, eq. 4.2; "
+                                     "tests/integration/tasks_focus.cpp)"),
+    "shape": (1.0, "WD step", "height map RMS within one WD step of the stack (docs/tasks.md; thesis 4.3 resolves "
+                              "heights to the stack's spacing)"),
+    "rotation": (0.5, "deg", "registration to about 0.05 px (docs/results/drift.md) over the 4 um calibration "
+                             "moves (about 6 px at 300x) fixes the stage axes' angle to about 0.5 deg"),
+    "servo_fourier": (0.1, "px", "position-fourier reports convergence below threshold_px = 0.1 px "
+                                 "(docs/tasks-servo.md); the truth must agree"),
+    "servo_photometric": (0.2, "px", "position-photometric reports convergence below threshold_px = 0.2 px "
+                                     "(docs/tasks-servo.md); the truth must agree"),
+}
+
+
+def read_float_tiff(path):
+    """(width, height, values) of an uncompressed single-channel 32-bit float TIFF, the layout
+    semservo writes (common/src/io/image_file.cpp: height maps in um)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    bo = {b"II": "<", b"MM": ">"}.get(data[:2])
+    if bo is None or struct.unpack(bo + "H", data[2:4])[0] != 42:
+        raise ValueError(f"{path}: not a TIFF file")
+    ifd = struct.unpack(bo + "I", data[4:8])[0]
+    n = struct.unpack(bo + "H", data[ifd:ifd + 2])[0]
+    tags = {}
+    for k in range(n):
+        tag, typ, count = struct.unpack(bo + "HHI", data[ifd + 2 + 12 * k: ifd + 10 + 12 * k])
+        fmt = {3: "H", 4: "I"}.get(typ)
+        if fmt is None:
+            continue
+        size = struct.calcsize(fmt) * count
+        at = ifd + 10 + 12 * k
+        if size > 4:
+            at = struct.unpack(bo + "I", data[at:at + 4])[0]
+        tags[tag] = struct.unpack(bo + fmt * count, data[at:at + size])
+    w, h = tags[256][0], tags[257][0]
+    if tags.get(258, (1,))[0] != 32 or tags.get(339, (1,))[0] != 3 or tags.get(259, (1,))[0] != 1 \
+            or tags.get(277, (1,))[0] != 1:
+        raise ValueError(f"{path}: not an uncompressed single-channel 32-bit float TIFF")
+    raw = b"".join(data[o:o + c] for o, c in zip(tags[273], tags[279]))
+    values = array.array("f")
+    values.frombytes(raw[:4 * w * h])
+    if (bo == "<") != (sys.byteorder == "little"):
+        values.byteswap()
+    if len(values) != w * h:
+        raise ValueError(f"{path}: {len(values)} values for {w}x{h} pixels")
+    return w, h, values
+
+
+def score(key, name, value, unit, per=None):
+    """One error with its limit (LIMITS[key]) in the error's unit and whether it passes. `per` is
+    the size of LIMITS' unit in `unit` (e.g. the depth of focus in um) when the two differ. An
+    error that could not be measured (None, NaN) does not pass."""
+    lim, lim_unit, why = LIMITS[key]
+    if lim_unit != unit:
+        if per is None or not per > 0:
+            return {"name": name, "value": value, "unit": unit, "limit": None, "pass": False,
+                    "limit_rule": f"{lim:g} {lim_unit}, not known for this run", "why": why}
+        limit, rule = lim * per, f"{lim:g} {lim_unit} ({per:.4g} {unit})"
+    else:
+        limit, rule = lim, f"{lim:g} {unit}"
+    ok = value is not None and math.isfinite(value) and value <= limit
+    return {"name": name, "value": value, "unit": unit, "limit": limit, "pass": ok, "limit_rule": rule, "why": why}
+
+
+def fmt_error(e):
+    v = "not measured" if e["value"] is None else f"{e['value']:.4g} {e['unit']}"
+    lim = "?" if e["limit"] is None else f"{e['limit']:.4g}"
+    return f"{e['name']} {v} (limit {lim}: {'pass' if e['pass'] else 'FAIL'})"
 
 
 class Demo:
     def __init__(self, cli, server, out):
         self.cli, self.server, self.out = cli, server, out
         self.steps = []
-        self.known_tasks = None
+        self.teach_truth = None  # truth when I* was taught (step_teach), the servo steps' target
 
     # --- talking to the control server through the CLI -------------------------------------
     def cli_run(self, *args, timeout=300):
@@ -28,8 +114,13 @@ class Demo:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
         return p.returncode, p.stdout, p.stderr
 
-    def truth(self):
-        rc, out, err = self.cli_run("--json", "sim", "truth")
+    def truth(self, height_map=None, drift_at=()):
+        args = ["--json", "sim", "truth"]
+        if height_map:
+            args += ["--height-map", height_map]
+        for t in drift_at:
+            args += ["--drift-at", repr(float(t))]
+        rc, out, err = self.cli_run(*args)
         if rc != 0:
             raise RuntimeError(f"sim truth failed: {err.strip() or out.strip()}")
         return json.loads(out)
@@ -75,31 +166,46 @@ class Demo:
         return result
 
     def has_task(self, task):
+        # The runner refuses an unknown task with "no task 'NAME' (available: ...)" and a known one,
+        # before starting it, with "task NAME has no parameter '__probe__'". Anything else (no key,
+        # server gone) is not an answer.
         rc, out, err = self.cli_run("run", task, "--json", "-p", "__probe__=1")
-        text = (out + err).lower()
-        return not ("unknown task" in text or "no such task" in text or "not registered" in text)
+        text = out + err
+        if f"no task '{task}'" in text:
+            return False
+        if "has no parameter '__probe__'" in text:
+            return True
+        raise RuntimeError(f"cannot tell whether task '{task}' exists (exit {rc}): {text.strip()[-300:]}")
 
     # --- steps -------------------------------------------------------------------------------
-    def record(self, name, task, result, errors, note=""):
-        state = result.get("state", "") if result else "SKIPPED"
-        ok = state in ("TASK_STATE_SUCCEEDED", "SUCCEEDED")
-        status = "skipped" if state == "SKIPPED" else ("ok" if ok else "failed")
-        reason = ""
-        if result and not ok:
-            reason = result.get("status", {}).get("reason", "")
+    def record(self, name, task, result, errors, note="", scored=True):
+        """A step passes when its task succeeded and every error is within its limit; a step
+        meant to be scored with no error measured fails."""
+        state = result.get("state", "") if result else ""
+        task_ok = state in ("TASK_STATE_SUCCEEDED", "SUCCEEDED")
+        over = [e for e in errors if not e["pass"]]
+        reasons = []
+        if not task_ok:
+            reasons.append(result.get("status", {}).get("reason", "") or f"task ended {state or 'without a result'}")
+        reasons += [f"{e['name']}: " + ("not measured" if e["value"] is None else
+                                        f"{e['value']:.4g} {e['unit']} > limit {e['limit_rule']}") for e in over]
+        if scored and not errors:
+            reasons.append("nothing was scored against the truth")
+        ok = task_ok and not reasons
         entry = {
             "step": name,
             "task": task,
-            "status": status,
+            "status": "ok" if ok else "failed",
+            "task_state": state,
             "frames": int(result.get("frames_used", 0)) if result else 0,
             "seconds": round(float(result.get("wall_s", result.get("_wall_s", 0))), 2) if result else 0,
             "errors": errors,
             "run_dir": result.get("run_dir", "") if result else "",
-            "reason": reason or note,
+            "reason": "; ".join(r for r in reasons if r) or note,
         }
         self.steps.append(entry)
-        err_txt = ", ".join(f"{e['name']} {e['value']:.4g} {e['unit']}" for e in errors) or "-"
-        print(f"  {name}: {status} ({entry['frames']} frames, {entry['seconds']} s); error vs truth: {err_txt}"
+        err_txt = "; ".join(fmt_error(e) for e in errors) or "-"
+        print(f"  {name}: {entry['status']} ({entry['frames']} frames, {entry['seconds']} s); error vs truth: {err_txt}"
               + (f"; {entry['reason']}" if entry["reason"] else ""), flush=True)
         return ok
 
@@ -119,13 +225,14 @@ class Demo:
     def write(self):
         summary = {"steps": self.steps,
                    "failed": sum(s["status"] == "failed" for s in self.steps),
-                   "skipped": sum(s["status"] == "skipped" for s in self.steps)}
+                   "skipped": sum(s["status"] == "skipped" for s in self.steps),
+                   "limits": {k: {"limit": v[0], "unit": v[1], "why": v[2]} for k, v in LIMITS.items()}}
+        summary["passed"] = summary["failed"] == 0 and summary["skipped"] == 0 and bool(self.steps)
         with open(os.path.join(self.out, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
         rows = []
         for s in self.steps:
-            errs = "<br>".join(f"{html.escape(e['name'])}: {e['value']:.4g} {html.escape(e['unit'])}"
-                               for e in s["errors"]) or "&ndash;"
+            errs = "<br>".join(html.escape(fmt_error(e)) for e in s["errors"]) or "&ndash;"
             link = (f"<a href='file://{html.escape(s['run_dir'])}'>{html.escape(os.path.basename(s['run_dir']))}</a>"
                     if s["run_dir"] else "")
             plots = ""
@@ -137,84 +244,42 @@ class Demo:
                         f"<td>{s['status']}</td><td>{s['frames']}</td><td>{s['seconds']}</td><td>{errs}</td>"
                         f"<td>{html.escape(s['reason'])}</td><td>{link}</td></tr>"
                         + (f"<tr><td colspan='8'>{plots}</td></tr>" if plots else ""))
+        limits = "".join(f"<tr><td>{html.escape(k)}</td><td>{v[0]:g} {html.escape(v[1])}</td><td>{html.escape(v[2])}</td></tr>"
+                         for k, v in LIMITS.items())
         page = ("<!doctype html><meta charset='utf-8'><title>semservo demo report</title>"
                 "<style>body{font-family:sans-serif}td,th{border:1px solid #ccc;padding:4px}"
-                "tr.failed{background:#fdd}tr.skipped{color:#888}table{border-collapse:collapse}</style>"
+                "tr.failed{background:#fdd}tr.skipped{background:#fdd;color:#888}table{border-collapse:collapse}</style>"
                 "<h1>semservo end-to-end demo on the simulated SEM</h1>"
-                "<p>Errors are computed from the simulator's ground truth.</p><table>"
+                f"<p><b>{'all steps passed' if summary['passed'] else 'FAILED: ' + str(summary['failed']) + ' failed, ' + str(summary['skipped']) + ' skipped'}</b>. "
+                "Errors are computed from the simulator's ground truth; a step passes when its task succeeded "
+                "and every error is within its limit.</p><table>"
                 "<tr><th>step</th><th>task</th><th>status</th><th>frames</th><th>s</th>"
-                "<th>error vs truth</th><th>reason</th><th>run</th></tr>" + "".join(rows) + "</table>")
+                "<th>error vs truth (limit)</th><th>reason</th><th>run</th></tr>" + "".join(rows) + "</table>"
+                "<h2>Limits</h2><table><tr><th>error</th><th>limit</th><th>why</th></tr>" + limits + "</table>")
         with open(os.path.join(self.out, "report.html"), "w") as f:
             f.write(page)
-        print("\n  step                    status    frames  seconds  error vs truth")
+        print("\n  step                    status   frames  seconds  error vs truth (limit)")
         for s in self.steps:
-            errs = "; ".join(f"{e['name']} {e['value']:.4g} {e['unit']}" for e in s["errors"]) or "-"
-            print(f"  {s['step']:<23} {s['status']:<9} {s['frames']:>6}  {s['seconds']:>7}  {errs}")
-        print(f"\n  summary: {os.path.join(self.out, 'summary.json')}")
+            errs = s["errors"] or [None]
+            for k, e in enumerate(errs):
+                head = (f"  {s['step']:<23} {s['status']:<8} {s['frames']:>6}  {s['seconds']:>7}  " if k == 0
+                        else " " * 50)
+                if e is None:
+                    print(head + "-" + (f"  [{s['reason']}]" if s["status"] != "ok" and s["reason"] else ""))
+                    continue
+                v = "not measured" if e["value"] is None else f"{e['value']:.4g} {e['unit']}"
+                print(head + f"{e['name']}: {v} (limit {e['limit_rule']}) {'pass' if e['pass'] else 'FAIL'}")
+            if s["status"] != "ok" and s["errors"] and s["reason"]:
+                print(" " * 50 + f"[{s['reason']}]")
+        print("\n  limits (scripts/demo_tasks.py LIMITS):")
+        for k, v in LIMITS.items():
+            print(f"    {k:<18} {v[0]:g} {v[1]:<15} {v[2]}")
+        verdict = ("all steps passed" if summary["passed"] else
+                   f"FAILED: {summary['failed']} step(s) failed, {summary['skipped']} skipped")
+        print(f"\n  {verdict}")
+        print(f"  summary: {os.path.join(self.out, 'summary.json')}")
         print(f"  report:  {os.path.join(self.out, 'report.html')}")
-        return summary["failed"] == 0
-
-
-def step_quality(d):
-    if not d.has_task("quality-monitor"):
-        return d.skip("image quality", "quality-monitor", "task not available in this build")
-    # The SNR estimator needs a sampled probe (sigma >= 0.8 px): at 256 px the 42 nm probe of
-    # the 10,000x field is one pixel and the estimate reads about 5 dB low (docs/results/quality.md,
-    # "Limit"), so image quality is checked at 512 px, then the phase's 256 px scan is restored.
-    saved = {k: d.get(k) for k in ("width", "height", "dwell_ns")}
-    for k, v in (("width", 512), ("height", 512), ("dwell_ns", 1000)):
-        d.set(k, v)
-    time.sleep(1.0)  # let the frame scanned with the old settings go by
-    try:
-        r = d.run_task("quality-monitor", frames=10)
-        t = d.truth()
-    finally:
-        for k, v in saved.items():
-            d.set(k, int(v))
-        time.sleep(1.0)
-    errors = []
-    snr = d.metric(r, "snr_db_mean", "snr_db")
-    if snr is not None and "snr_db" in t:
-        errors.append({"name": "SNR (mean over run) - true SNR of last frame", "value": abs(snr - float(t["snr_db"])),
-                       "unit": "dB"})
-    d.record("image quality", "quality-monitor", r, errors)
-
-
-def step_autofocus(d):
-    if not d.has_task("autofocus"):
-        return d.skip("autofocus", "autofocus", "task not available in this build")
-    best = float(d.truth()["best_focus_step"])
-    start = int(round(best - 120))
-    d.set("focus_step", start)
-    r = d.run_task("autofocus", method="bracket")
-    final = d.get("focus_step")
-    best_after = float(d.truth()["best_focus_step"])
-    d.record("autofocus", "autofocus", r,
-             [{"name": f"|final step - true best| (start {start})", "value": abs(final - best_after),
-               "unit": "focus steps"}])
-
-
-def step_drift(d):
-    if not d.has_task("drift-compensation"):
-        return d.skip("drift compensation", "drift-compensation", "task not available in this build")
-    t0 = d.truth()
-    r = d.run_task("drift-compensation", frames=20)
-    t1 = d.truth()
-    errors = []
-    dx, dy = d.metric(r, "dx_px"), d.metric(r, "dy_px")
-    span = d.metric(r, "duration_s")
-    dt = float(t1["time_s"]) - float(t0["time_s"])
-    if None not in (dx, dy, span) and dt > 0:
-        # The simulated clock runs on between the truth queries and the task's frames, so the true
-        # drift over the task's own span (reference frame -> last estimate) is taken from the true
-        # drift velocity across the two queries (the preset is close to linear over a few minutes).
-        tdx = (float(t1["drift_px"][0]) - float(t0["drift_px"][0])) / dt * span
-        tdy = (float(t1["drift_px"][1]) - float(t0["drift_px"][1])) / dt * span
-        print(f"    drift after {span:.1f} s: estimate ({dx:.3f}, {dy:.3f}) px, truth ({tdx:.3f}, {tdy:.3f}) px", flush=True)
-        errors.append({"name": "final drift estimate vs true drift over the run", "value": math.hypot(dx - tdx, dy - tdy),
-                       "unit": "px"})
-    d.record("drift compensation", "drift-compensation", r, errors)
-
+        return summary["passed"]
 
 
 class Daemons:
@@ -329,70 +394,174 @@ class Daemons:
                     p.kill()
 
 
+def step_quality(d):
+    if not d.has_task("quality-monitor"):
+        return d.skip("image quality", "quality-monitor", "task not available in this build")
+    # The SNR estimator needs a sampled probe (sigma >= 0.8 px): at 256 px the 42 nm probe of
+    # the 10,000x field is one pixel and the estimate reads about 5 dB low (docs/results/quality.md,
+    # "Limit"), so image quality is checked at 512 px, then the phase's 256 px scan is restored.
+    saved = {k: d.get(k) for k in ("width", "height", "dwell_ns")}
+    for k, v in (("width", 512), ("height", 512), ("dwell_ns", 1000)):
+        d.set(k, v)
+    time.sleep(1.0)  # let the frame scanned with the old settings go by
+    try:
+        r = d.run_task("quality-monitor", frames=10)
+        t = d.truth()
+    finally:
+        for k, v in saved.items():
+            d.set(k, int(v))
+        time.sleep(1.0)
+    snr = d.metric(r, "snr_db_mean")
+    d.record("image quality", "quality-monitor", r,
+             [score("snr", "|SNR (mean over run) - true SNR of last frame|",
+                    None if snr is None or "snr_db" not in t else abs(snr - float(t["snr_db"])), "dB")])
+
+
+def step_autofocus(d):
+    if not d.has_task("autofocus"):
+        return d.skip("autofocus", "autofocus", "task not available in this build")
+    best = float(d.truth()["best_focus_step"])
+    start = int(round(best - 120))
+    d.set("focus_step", start)
+    r = d.run_task("autofocus", method="bracket")
+    final = d.get("focus_step")
+    best_after = float(d.truth()["best_focus_step"])
+    d.record("autofocus", "autofocus", r,
+             [score("autofocus", f"|final step - true best| (start {start})", abs(final - best_after), "focus steps")])
+
+
+def step_drift(d):
+    if not d.has_task("drift-compensation"):
+        return d.skip("drift compensation", "drift-compensation", "task not available in this build")
+    r = d.run_task("drift-compensation", frames=20)
+    dx, dy = d.metric(r, "dx_px"), d.metric(r, "dy_px")
+    t_ref, span = d.metric(r, "t_ref_s"), d.metric(r, "duration_s")
+    rows = []
+    traj = os.path.join(r.get("run_dir", ""), "trajectory.csv")
+    if os.path.exists(traj):
+        with open(traj) as f:
+            rows = [row for row in csv.DictReader(f) if row["estimated"] == "1"]
+    final_err = rms = None
+    if None not in (dx, dy, t_ref, span) and rows:
+        # The true drift when the run's frames were scanned (mid-scan times on the frames' clock,
+        # as the task measures them), read from the simulator after the run.
+        times = [t_ref, t_ref + span] + [t_ref + float(row["t_s"]) for row in rows]
+        at = [a["drift_px"] for a in d.truth(drift_at=times)["drift_at"]]
+        true = [(a[0] - at[0][0], a[1] - at[0][1]) for a in at]
+        final_err = math.hypot(dx - true[1][0], dy - true[1][1])
+        rms = math.sqrt(sum((float(row["dx_px"]) - tx) ** 2 + (float(row["dy_px"]) - ty) ** 2
+                            for row, (tx, ty) in zip(rows, true[2:])) / len(rows))
+        print(f"    drift after {span:.1f} s: estimate ({dx:.3f}, {dy:.3f}) px, truth ({true[1][0]:.3f}, {true[1][1]:.3f}) px",
+              flush=True)
+    d.record("drift compensation", "drift-compensation", r,
+             [score("drift_final", "final drift estimate - true drift over the run", final_err, "px"),
+              score("drift_rms", f"RMS over the {len(rows)} estimated frames vs true drift", rms, "px")])
+
+
+def median_in_box(w, values, box):
+    """Upper median of a height map (row-major values, width w) inside box (x, y, w, h)."""
+    x, y, bw, bh = (int(round(v)) for v in box)
+    roi = sorted(values[j * w + i] for j in range(y, y + bh) for i in range(x, x + bw))
+    return roi[len(roi) // 2] if roi else None
+
+
 def step_depth(d):
     if not d.has_task("depth"):
         return d.skip("gripper-to-part depth", "depth", "task not available in this build")
     r = d.run_task("depth")
-    t = d.truth()
-    errors = []
+    path = os.path.join(d.out, "depth_true_height_um.tiff")
+    t = d.truth(height_map=path)
     z = d.metric(r, "z_io_um")
-    gz = t.get("gripper_um")
-    if z is not None and isinstance(gz, list) and len(gz) >= 3:
-        # The gripper hangs gripper_um[2] above the parts' substrate in the simulated world.
-        errors.append({"name": "Z_io - true gripper height above the parts", "value": abs(z - float(gz[2])),
-                       "unit": "um"})
-    d.record("gripper-to-part depth", "depth", r, errors,
-             "" if errors else "no truth height for the gripper in the simulator's truth query")
+    boxes = [[d.metric(r, f"region{k}_{c}") for c in "xywh"] for k in (1, 2)]
+    err = None
+    if z is not None and all(None not in b for b in boxes):
+        # The true heights under the two regions the task focused (as tests/integration/tasks_focus.cpp).
+        w, _, hm = read_float_tiff(path)
+        z1, z2 = (median_in_box(w, hm, b) for b in boxes)
+        if None not in (z1, z2):
+            err = abs(z - abs(z1 - z2))
+            print(f"    Z_io {z:.1f} um, true {abs(z1 - z2):.1f} um (regions at {z1:.1f} and {z2:.1f} um)", flush=True)
+    d.record("gripper-to-part depth", "depth", r,
+             [score("depth", "|Z_io - true height difference of the two regions|", err, "um",
+                    per=float(t.get("depth_of_focus_um", 0)))])
 
 
 def step_shape(d):
     if not d.has_task("shape-from-focus"):
         return d.skip("shape from focus", "shape-from-focus", "task not available in this build")
-    r = d.run_task("shape-from-focus", range_um=150.0)
-    d.record("shape from focus", "shape-from-focus", r, [],
-             "height map RMS against truth is measured in tests/integration/tasks_focus.cpp (the truth map is not served over the wire)")
+    # A stack spanning both heights of the scene (the stage at WD 10 mm, the gripper 3 mm above
+    # it), 300 um a step, aperture 100 um, at 300x as in the thesis (docs/tasks.md).
+    mag = d.get("magnification")
+    d.set("magnification", 300)
+    try:
+        r = d.run_task("shape-from-focus", wd_min_mm=6.7, wd_max_mm=10.3, images=13, aperture_um=100.0)
+        path = os.path.join(d.out, "shape_true_height_um.tiff")
+        t = d.truth(height_map=path)
+    finally:
+        d.set("magnification", mag)
+    est = os.path.join(r.get("run_dir", ""), "height_um.tiff")
+    rms, step = None, d.metric(r, "wd_step_um")
+    wd_max = d.metric(r, "wd_max_mm")
+    if os.path.exists(est) and wd_max is not None:
+        w, h, truth = read_float_tiff(path)
+        we, he, height = read_float_tiff(est)
+        if (w, h) == (we, he):
+            # Compared as focal WDs, no offset removed: the task's heights are upwards from the plane
+            # focused at the stack's largest WD, the truth's from the stage reference.
+            spec_wd_um, wd_max_um = float(t["specimen_wd_mm"]) * 1000, wd_max * 1000
+            rms = math.sqrt(sum(((wd_max_um - he_) - (spec_wd_um - tr)) ** 2 for he_, tr in zip(height, truth)) / len(truth))
+        else:
+            print(f"    height map {we}x{he} px, truth {w}x{h} px", flush=True)
+    d.record("shape from focus", "shape-from-focus", r,
+             [score("shape", "height map RMS vs the true height map", rms, "um", per=step)])
+
+
+def step_teach(d):
+    # The SNR estimate reads about 1 dB on these undersampled 300x frames, below the default
+    # 6 dB gate, so teach and the servo laws run with a lower floor (min_snr_db).
+    rc, _, err = d.cli_run("stage", "move", "40", "40", "--unit", "V")
+    if rc != 0:
+        raise RuntimeError(f"stage move 40 40 failed: {err.strip()}")
+    r = d.run_task("calibrate-stage", step_um=4)
+    rot = d.metric(r, "rotation_deg")
+    t = d.truth()
+    err = None
+    if rot is not None and "stage_rotation_deg" in t:
+        # Signed, in the task's convention (angle of the stage x axis on screen, counter-clockwise
+        # positive with y down): the simulator turns the stage axes by stage_rotation_deg and the
+        # image by image_rotation_deg, both from x towards y, so the content moves along
+        # stage_rotation - image_rotation, which on a y-down screen is minus that angle.
+        true_rot = float(t["image_rotation_deg"]) - float(t["stage_rotation_deg"])
+        err = abs(rot - true_rot)
+        print(f"    stage x axis on screen: {rot:.3f} deg, true {true_rot:.3f} deg", flush=True)
+    d.record("calibrate stage (cVp)", "calibrate-stage", r,
+             [score("rotation", "|stage x axis angle - true angle| (signed)", err, "deg")])
+    r = d.run_task("teach", min_snr_db=-10)
+    d.teach_truth = d.truth() if r.get("state") == "TASK_STATE_SUCCEEDED" else None
+    d.record("teach desired image", "teach", r, [], "records I*; the servo steps score the return to it", scored=False)
 
 
 def step_servo(d, method):
     task = f"position-{method}"
     if not d.has_task(task):
         return d.skip(f"servo ({method})", task, "task not available in this build")
-    t_star = d.truth()
+    t_star = d.teach_truth  # where the stage was when I* was taught
+    if t_star is None:
+        raise RuntimeError("no taught position to servo back to (teach failed)")
     rc, _, err = d.cli_run("stage", "move", "52", "34", "--unit", "V")
     if rc != 0:
         raise RuntimeError(f"stage move failed: {err.strip()}")
     t_start = d.truth()
     r = d.run_task(task, min_snr_db=-10)
     t = d.truth()
-    px_nm = float(t["pixel_size_nm"])
+    px_um = float(t["pixel_size_nm"]) / 1000
     e_um = math.hypot(float(t["stage_um"][0]) - float(t_star["stage_um"][0]),
                       float(t["stage_um"][1]) - float(t_star["stage_um"][1]))
     start_um = math.hypot(float(t_start["stage_um"][0]) - float(t_star["stage_um"][0]),
                           float(t_start["stage_um"][1]) - float(t_star["stage_um"][1]))
     d.record(f"servo ({method})", task, r,
-             [{"name": f"|true stage - taught position| (start {start_um:.2f} um away)", "value": e_um, "unit": "um"},
-              {"name": "same in pixels", "value": e_um * 1000 / px_nm, "unit": "px"}])
-
-
-def step_teach(d):
-    # The SNR estimate reads about 1 dB on these undersampled 300x frames, below the default
-    # 6 dB gate, so teach and the servo laws run with a lower floor (min_snr_db).
-    for args in (("stage", "move", "40", "40", "--unit", "V"),):
-        rc, _, err = d.cli_run(*args)
-        if rc != 0:
-            raise RuntimeError(f"{' '.join(args)} failed: {err.strip()}")
-    r = d.run_task("calibrate-stage", step_um=4)
-    errors = []
-    rot = d.metric(r, "rotation_deg")
-    t = d.truth()
-    if rot is not None and "stage_rotation_deg" in t:
-        # Compared as magnitudes: calibrate-stage reads about -1.9 deg for the simulator's +2 deg
-        # stage rotation (the two state the angle with opposite signs).
-        errors.append({"name": "|stage-to-scan rotation| - |true stage rotation|",
-                       "value": abs(abs(rot) - abs(float(t["stage_rotation_deg"]))), "unit": "deg"})
-    d.record("calibrate stage (cVp)", "calibrate-stage", r, errors)
-    r = d.run_task("teach", min_snr_db=-10)
-    d.record("teach desired image", "teach", r, [])
+             [score(f"servo_{method}", f"|true stage - stage at teach| ({e_um:.3f} um; start {start_um / px_um:.1f} px away)",
+                    e_um / px_um, "px")])
 
 
 def main():
@@ -422,7 +591,9 @@ def main():
                 try:
                     step(d)
                 except Exception as e:  # a step that cannot run is a failed step, not a crash
-                    d.steps.append({"step": name, "task": "", "status": "failed", "frames": 0, "seconds": 0,
+                    label = getattr(step, "__name__", "")
+                    label = f"{name}: {label}" if label and label != "<lambda>" else name
+                    d.steps.append({"step": label, "task": "", "status": "failed", "frames": 0, "seconds": 0,
                                     "errors": [], "run_dir": "", "reason": str(e)})
                     print(f"  failed: {e}", flush=True)
         except Exception as e:
