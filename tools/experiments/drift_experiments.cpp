@@ -495,14 +495,18 @@ void artimagen(std::ostream& md, const fs::path& dir) {
                              {"ORB, homography (thesis)", opts(RegistrationMethod::Orb, "homography")},
                              {"ORB, homography, corners only", corners_only(opts(RegistrationMethod::Orb, "homography"))},
                              {"ORB, similarity", opts(RegistrationMethod::Orb)},
-                             {"Log-polar Fourier", opts(RegistrationMethod::LogPolar)}};
+                             {"Log-polar Fourier", opts(RegistrationMethod::LogPolar)},
+                             {"Consensus", opts(RegistrationMethod::Consensus)}};
   md << "## Third-party check: Artimagen (../shared/artimagen-dev)\n\n"
      << "drift/: 10 frames of 512x512 at 15.4-18.0 dB, brightness and contrast between 0.85 and 1.15 "
         "of nominal, reference frame_00; rotation/: " << io::read_csv(dir / "rotation" / "truth.csv").rows.size()
      << " pairs rotated by -4 to 4.5 deg and shifted by up to 10 px, 18 dB. Regenerate with the rest of "
         "this page (the section is skipped when the set is absent). "
         "Translation error against truth.csv (dx, dy; the rotation set's tx, ty at the centre). Phase "
-        "correlation assumes a pure translation, so the rotation set is not its case.\n\n"
+        "correlation assumes a pure translation: on the rotation set its rotation guard (the log-polar "
+        "spectrum's estimate above " << f(vision::RotationGuardOptions{}.max_rotation_deg, 2) << " deg or "
+     << f(100 * vision::RotationGuardOptions{}.max_scale_change, 2) << " % scale) hands every pair to log-polar, and consensus "
+        "compares log-polar with ORB there instead of phase correlation with ORB.\n\n"
      << "| Method | drift RMS (px) | rotation: max angle error (deg) | rotation: translation RMS (px) |\n"
      << "|---|---|---|---|\n";
   const auto drift = io::read_csv(dir / "drift" / "truth.csv").rows;
@@ -525,10 +529,6 @@ void artimagen(std::ostream& md, const fs::path& dir) {
     const int n = static_cast<int>(drift.size()) - 1 - refused;
     md << "| " << m.label << " | " << (n > 0 ? f(std::sqrt(se / n), 4) : "-")
        << (refused ? " (" + std::to_string(refused) + " refused)" : "") << " | ";
-    if (m.o.method == RegistrationMethod::Phase) {
-      md << "not a rotation method | |\n";
-      continue;
-    }
     double max_angle = 0, se_t = 0;
     int nr = 0, rr = 0;
     for (const auto& row : rot) {

@@ -7,42 +7,12 @@
 #include <opencv2/imgproc.hpp>
 #include <opencv2/video/tracking.hpp>
 
+#include "registration_engines.hpp"
 #include "registration_internal.hpp"
 #include "semservo/vision/registration.hpp"
 
 namespace semservo::vision {
 namespace {
-
-// Centred Fourier magnitude of the Hann-windowed, standardised region, with the
-// Reddy-Chatterji high-pass emphasis so that the low-frequency blob does not dominate.
-cv::Mat emphasised_magnitude(const cv::Mat& region, const cv::Mat& hann) {
-  cv::Scalar mean, sd;
-  cv::meanStdDev(region, mean, sd);
-  cv::Mat f = (region - mean[0]) / (sd[0] > 0 ? sd[0] : 1.0);
-  f = f.mul(hann);
-  cv::Mat planes[] = {f, cv::Mat::zeros(f.size(), CV_32F)};
-  cv::Mat complex;
-  cv::merge(planes, 2, complex);
-  cv::dft(complex, complex);
-  cv::split(complex, planes);
-  cv::Mat mag;
-  cv::magnitude(planes[0], planes[1], mag);
-  // fftshift
-  const int cx = mag.cols / 2, cy = mag.rows / 2;
-  cv::Mat shifted(mag.size(), mag.type());
-  for (int y = 0; y < mag.rows; ++y)
-    for (int x = 0; x < mag.cols; ++x)
-      shifted.at<float>((y + cy) % mag.rows, (x + cx) % mag.cols) = mag.at<float>(y, x);
-  for (int y = 0; y < mag.rows; ++y) {
-    const double eta = (y - cy) / static_cast<double>(mag.rows);
-    for (int x = 0; x < mag.cols; ++x) {
-      const double xi = (x - cx) / static_cast<double>(mag.cols);
-      const double X = std::cos(M_PI * xi) * std::cos(M_PI * eta);
-      shifted.at<float>(y, x) *= static_cast<float>((1 - X) * (2 - X));
-    }
-  }
-  return shifted;
-}
 
 cv::Matx33d to33(const cv::Mat& m23) {
   cv::Mat d;
@@ -53,6 +23,98 @@ cv::Matx33d to33(const cv::Mat& m23) {
 
 }  // namespace
 
+namespace detail {
+
+LogPolarSpectrum::LogPolarSpectrum(const LogPolarOptions& options, const PhaseCorrelationOptions& phase)
+    : options_(options), lp_([&] {
+        PhaseCorrelationOptions o = phase;
+        o.measure_plans = false;  // one-off sizes: planning would cost more than it saves
+        o.min_peak_significance = std::min(phase.min_peak_significance, 6.0);
+        o.band_fraction = 1.0;
+        o.max_shift_fraction = 0.5;
+        return o;
+      }()) {
+  if (options_.angle_bins < 64) throw std::invalid_argument("log-polar: angle_bins must be >= 64");
+}
+
+// Centred Fourier magnitude of the Hann-windowed, standardised region, with the
+// Reddy-Chatterji high-pass emphasis so that the low-frequency blob does not dominate, resampled
+// on the log-polar grid (eq. 5.37): rows = angle over 360 deg, columns = log radius from col0.
+cv::Mat LogPolarSpectrum::log_polar(const cv::Mat& region) {
+  cv::Scalar mean, sd;
+  cv::meanStdDev(region, mean, sd);
+  cv::Mat f = (region - mean[0]) / (sd[0] > 0 ? sd[0] : 1.0);
+  f = f.mul(hann_);
+  cv::Mat planes[] = {f, cv::Mat::zeros(f.size(), CV_32F)};
+  cv::Mat complex;
+  cv::merge(planes, 2, complex);
+  cv::dft(complex, complex);
+  cv::split(complex, planes);
+  cv::Mat mag;
+  cv::magnitude(planes[0], planes[1], mag);
+  // fftshift, times the emphasis
+  const int cx = mag.cols / 2, cy = mag.rows / 2;
+  cv::Mat shifted(mag.size(), mag.type());
+  for (int y = 0; y < mag.rows; ++y) {
+    const float* src = mag.ptr<float>(y);
+    float* dst = shifted.ptr<float>((y + cy) % mag.rows);
+    for (int x = 0; x < mag.cols; ++x) dst[(x + cx) % mag.cols] = src[x];
+  }
+  shifted = shifted.mul(emphasis_);
+  cv::Mat lp;
+  const int flags = cv::INTER_LINEAR | cv::WARP_FILL_OUTLIERS | cv::WARP_POLAR_LOG;
+  cv::warpPolar(shifted, lp, cv::Size(nrho_, options_.angle_bins), centre_, max_radius_, flags);
+  return lp(band_).clone();
+}
+
+void LogPolarSpectrum::set_reference(const cv::Mat& region) {
+  if (region.cols < 32 || region.rows < 32)
+    throw std::invalid_argument("log-polar: region must be at least 32x32 px");
+  if (region.size() != size_) {
+    size_ = region.size();
+    cv::createHanningWindow(hann_, size_, CV_32F);
+    emphasis_.create(size_, CV_32F);
+    const int cx = size_.width / 2, cy = size_.height / 2;
+    for (int y = 0; y < size_.height; ++y) {
+      const double eta = (y - cy) / static_cast<double>(size_.height);
+      float* e = emphasis_.ptr<float>(y);
+      for (int x = 0; x < size_.width; ++x) {
+        const double xi = (x - cx) / static_cast<double>(size_.width);
+        const double X = std::cos(M_PI * xi) * std::cos(M_PI * eta);
+        e[x] = static_cast<float>((1 - X) * (2 - X));
+      }
+    }
+    centre_ = cv::Point2f(size_.width / 2.0f, size_.height / 2.0f);
+    max_radius_ = 0.5 * std::min(size_.width, size_.height);
+    nrho_ = std::min(size_.width, size_.height) / 2;  // 256 for 512 px: FFT-friendly sizes
+    klog_ = nrho_ / std::log(max_radius_);             // column = klog * ln(radius)
+    const int col0 = static_cast<int>(std::ceil(klog_ * std::log(4.0)));  // drop radii < 4 (DC, window)
+    band_ = cv::Rect(col0, 0, nrho_ - col0, options_.angle_bins);
+  }
+  lp_.set_reference(log_polar(region));
+  have_ref_ = true;
+}
+
+RotationScale LogPolarSpectrum::estimate(const cv::Mat& region) {
+  if (!have_ref_) throw std::logic_error("log-polar: no reference set");
+  if (region.size() != size_) throw std::invalid_argument("log-polar: reference and current differ in size");
+  RotationScale out;
+  const Registration rs = lp_.estimate(log_polar(region));
+  out.confidence = rs.confidence;
+  if (!rs.ok) {
+    out.reason = "log-polar spectrum: " + rs.reason;
+    return out;
+  }
+  // A rotation of the image by theta rotates its magnitude spectrum by theta (eq. 5.36); on the
+  // polar grid that is a shift along the angle rows. Image growth by s shrinks the spectrum.
+  out.ok = true;
+  out.rotation_deg = -rs.dy_px * 360.0 / options_.angle_bins;
+  out.scale = std::exp(-rs.dx_px / klog_);
+  return out;
+}
+
+}  // namespace detail
+
 Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current, cv::Rect roi,
                                 const LogPolarOptions& options, const PhaseCorrelationOptions& phase) {
   const auto t0 = std::chrono::steady_clock::now();
@@ -61,7 +123,6 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
   if (reference.size() != current.size())
     throw std::invalid_argument("log-polar: reference and current differ in size");
   if (r.width < 32 || r.height < 32) throw std::invalid_argument("log-polar: region must be at least 32x32 px");
-  if (options.angle_bins < 64) throw std::invalid_argument("log-polar: angle_bins must be >= 64");
   Registration out;
   out.method = "logpolar";
   auto finish = [&](Registration& res) -> Registration& {
@@ -70,38 +131,16 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
   };
   const cv::Mat ref = detail::to_float(reference, r);
   const cv::Mat cur = detail::to_float(current, r);
-  cv::Mat hann;
-  cv::createHanningWindow(hann, r.size(), CV_32F);
-  const cv::Mat mref = emphasised_magnitude(ref, hann);
-  const cv::Mat mcur = emphasised_magnitude(cur, hann);
-
-  // Log-polar resampling (eq. 5.37): rows = angle over 360 deg, columns = log radius.
-  const cv::Point2f c(r.width / 2.0f, r.height / 2.0f);
-  const double max_radius = 0.5 * std::min(r.width, r.height);
-  const int nrho = std::min(r.width, r.height) / 2;  // 256 for 512 px: FFT-friendly sizes
-  cv::Mat lp_ref, lp_cur;
-  const int flags = cv::INTER_LINEAR | cv::WARP_FILL_OUTLIERS | cv::WARP_POLAR_LOG;
-  cv::warpPolar(mref, lp_ref, cv::Size(nrho, options.angle_bins), c, max_radius, flags);
-  cv::warpPolar(mcur, lp_cur, cv::Size(nrho, options.angle_bins), c, max_radius, flags);
-  const double klog = nrho / std::log(max_radius);  // column = klog * ln(radius)
-  const int col0 = static_cast<int>(std::ceil(klog * std::log(4.0)));  // drop radii < 4 (DC, window)
-  const cv::Rect band(col0, 0, nrho - col0, options.angle_bins);
-  PhaseCorrelationOptions lp_opts = phase;
-  lp_opts.measure_plans = false;  // one-off sizes: planning would cost more than it saves
-  lp_opts.min_peak_significance = std::min(phase.min_peak_significance, 6.0);
-  lp_opts.band_fraction = 1.0;
-  lp_opts.max_shift_fraction = 0.5;
-  PhaseCorrelator lp(lp_opts);
-  const Registration rs = lp.estimate(lp_ref(band).clone(), lp_cur(band).clone());
+  detail::LogPolarSpectrum spectrum(options, phase);
+  spectrum.set_reference(ref);
+  const detail::RotationScale rs = spectrum.estimate(cur);
   if (!rs.ok) {
     out.confidence = rs.confidence;
-    out.reason = "log-polar spectrum: " + rs.reason;
+    out.reason = rs.reason;
     return finish(out);
   }
-  // A rotation of the image by theta rotates its magnitude spectrum by theta (eq. 5.36); on the
-  // polar grid that is a shift along the angle rows. Image growth by s shrinks the spectrum.
-  double theta = -rs.dy_px * 360.0 / options.angle_bins;
-  const double s = std::exp(-rs.dx_px / klog);
+  const double theta = rs.rotation_deg;
+  const double s = rs.scale;
   if (s > options.max_scale_change || s < 1.0 / options.max_scale_change) {
     out.reason = "scale change " + detail::fmt(s, 3) + " outside the allowed range";
     return finish(out);

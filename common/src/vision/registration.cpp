@@ -6,6 +6,7 @@
 #include <cmath>
 #include <optional>
 #include <stdexcept>
+#include <string>
 
 #include <opencv2/imgproc.hpp>
 
@@ -63,10 +64,24 @@ void decompose_homography(Registration& r, cv::Point2d c) {
   r.scale = det > 0 ? std::sqrt(det) : 0.0;
 }
 
+namespace {
+/// The angle modulo 180 deg, in (-90, 90]: the magnitude spectrum cannot tell theta from theta + 180.
+double fold_half_turn(double deg) {
+  while (deg > 90) deg -= 180;
+  while (deg <= -90) deg += 180;
+  return deg;
+}
+
+std::string rotation_text(double rotation_deg, double scale) {
+  return "rotation " + detail::fmt(rotation_deg, 2) + " deg, scale " + detail::fmt(scale, 4);
+}
+}  // namespace
+
 struct Registrar::Impl {
   explicit Impl(const RegistrationOptions& o) : phase(o.phase) {}
   PhaseCorrelator phase;
   std::optional<detail::KeypointEngine> keypoints;
+  std::optional<detail::LogPolarSpectrum> guard;  // rotation/scale check before phase correlation
   cv::Mat reference;  // for log-polar
   cv::Rect roi;
   bool have_ref = false;
@@ -80,6 +95,8 @@ Registrar::Registrar(RegistrationOptions options)
   } else if (m == RegistrationMethod::Consensus) {
     impl_->keypoints.emplace(RegistrationMethod::Orb, options_.keypoints, options_.phase);
   }
+  if (options_.rotation_guard.enabled && (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus))
+    impl_->guard.emplace(options_.log_polar, options_.phase);
 }
 Registrar::~Registrar() = default;
 Registrar::Registrar(Registrar&&) noexcept = default;
@@ -93,7 +110,10 @@ void Registrar::set_reference(const cv::Mat& reference) {
   if (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus)
     impl_->phase.set_reference(reference, impl_->roi);
   if (impl_->keypoints) impl_->keypoints->set_reference(reference, impl_->roi);
-  if (m == RegistrationMethod::LogPolar) impl_->reference = reference.clone();
+  // The guard needs 32x32 px; smaller regions are left to phase correlation alone.
+  if (impl_->guard && (impl_->roi.width < 32 || impl_->roi.height < 32)) impl_->guard.reset();
+  if (impl_->guard) impl_->guard->set_reference(detail::to_float(reference, impl_->roi));
+  if (m == RegistrationMethod::LogPolar || impl_->guard) impl_->reference = reference.clone();
   impl_->have_ref = true;
 }
 
@@ -101,43 +121,80 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   if (!impl_->have_ref) throw std::logic_error("registration: set_reference() first");
   detail::checked_roi(current, impl_->roi, "current");
   const auto t0 = std::chrono::steady_clock::now();
+  auto finish = [&](Registration& res) -> Registration& {
+    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    return res;
+  };
   const RegistrationMethod m = options_.method;
-  if (m == RegistrationMethod::Phase) return impl_->phase.estimate(current);
   if (is_keypoint(m)) return impl_->keypoints->estimate(current);
-  if (m == RegistrationMethod::LogPolar) {
+  auto log_polar = [&] {
     if (current.size() != impl_->reference.size())
       throw std::invalid_argument("registration: current and reference differ in size");
     return register_log_polar(impl_->reference, current, impl_->roi, options_.log_polar, options_.phase);
+  };
+  if (m == RegistrationMethod::LogPolar) return log_polar();
+
+  // Rotation or scale beyond what phase correlation's translation survives (guard options).
+  const RotationGuardOptions& g = options_.rotation_guard;
+  std::optional<detail::RotationScale> turned;
+  if (impl_->guard) {
+    detail::RotationScale rs = impl_->guard->estimate(detail::to_float(current, impl_->roi));
+    rs.rotation_deg = fold_half_turn(rs.rotation_deg);
+    // No significant log-polar peak says nothing about rotation; phase correlation decides.
+    if (rs.ok && (std::abs(rs.rotation_deg) > g.max_rotation_deg || std::abs(rs.scale - 1) > g.max_scale_change))
+      turned = rs;
   }
-  // Consensus: both must succeed and agree on the translation; keypoints must see no rotation
-  // (phase correlation assumes a pure translation).
-  Registration p = impl_->phase.estimate(current);
+  const std::string detected =
+      turned ? rotation_text(turned->rotation_deg, turned->scale) + " detected (phase correlation allows " +
+                   detail::fmt(g.max_rotation_deg, 2) + " deg, " + detail::fmt(g.max_scale_change, 4) + " scale)"
+             : std::string();
+  auto refuse = [&](Registration& r, std::string why) -> Registration& {
+    r.ok = false;
+    r.reason = std::move(why);
+    r.H = cv::Matx33d::eye();
+    decompose_homography(r, {0, 0});
+    return finish(r);
+  };
+
+  if (m == RegistrationMethod::Phase) {
+    if (!turned) return impl_->phase.estimate(current);
+    Registration r;
+    r.method = "phase";
+    if (!g.use_log_polar) return refuse(r, detected);
+    r = log_polar();
+    r.note = detected + "; registered by log-polar";
+    if (!r.ok) return refuse(r, detected + ", and log-polar refused: " + r.reason);
+    return finish(r);
+  }
+
+  // Consensus. Without rotation: phase correlation and ORB must agree on the translation. With
+  // rotation or scale (seen by the guard or by ORB): log-polar and ORB, the two rotation-capable
+  // methods, must agree on translation and rotation.
   Registration k = impl_->keypoints->estimate(current);
+  const bool keypoints_turned = k.ok && std::abs(k.rotation_deg) > options_.consensus.max_rotation_deg;
+  const bool rotated = turned || keypoints_turned;
+  Registration p = rotated ? log_polar() : impl_->phase.estimate(current);
+  const std::string pname = rotated ? "log-polar" : "phase";
   Registration out = p;
   out.method = "consensus";
   out.matches = k.matches;
   out.inliers = k.inliers;
-  out.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
-  if (!p.ok || !k.ok) {
-    out.ok = false;
-    out.H = cv::Matx33d::eye();
-    out.reason = !p.ok ? "phase correlation refused: " + p.reason : "keypoints refused: " + k.reason;
-    decompose_homography(out, {0, 0});
-    out.dx_px = out.dy_px = 0;
-    return out;
-  }
+  if (rotated)
+    out.note = (turned ? detected : "orb sees " + rotation_text(k.rotation_deg, k.scale)) +
+               "; log-polar and orb compared";
+  if (!p.ok || !k.ok)
+    return refuse(out, !p.ok ? pname + " refused: " + p.reason : "keypoints refused: " + k.reason);
   const double d = std::hypot(p.dx_px - k.dx_px, p.dy_px - k.dy_px);
-  if (d > options_.consensus.max_translation_disagreement_px ||
-      std::abs(k.rotation_deg) > options_.consensus.max_rotation_deg) {
-    out.ok = false;
-    out.reason = "phase (" + detail::fmt(p.dx_px, 3) + ", " + detail::fmt(p.dy_px, 3) + ") and orb (" +
-                 detail::fmt(k.dx_px, 3) + ", " + detail::fmt(k.dy_px, 3) + ", " +
-                 detail::fmt(k.rotation_deg, 3) + " deg) disagree by " + detail::fmt(d, 3) + " px";
-    out.H = cv::Matx33d::eye();
-    out.dx_px = out.dy_px = 0;
-    return out;
+  const double dr = std::abs(p.rotation_deg - k.rotation_deg);
+  const bool disagree = d > options_.consensus.max_translation_disagreement_px ||
+                        (rotated && dr > options_.consensus.max_rotation_disagreement_deg);
+  if (disagree) {
+    return refuse(out, pname + " (" + detail::fmt(p.dx_px, 3) + ", " + detail::fmt(p.dy_px, 3) + ", " +
+                           detail::fmt(p.rotation_deg, 3) + " deg) and orb (" + detail::fmt(k.dx_px, 3) + ", " +
+                           detail::fmt(k.dy_px, 3) + ", " + detail::fmt(k.rotation_deg, 3) +
+                           " deg) disagree by " + detail::fmt(d, 3) + " px, " + detail::fmt(dr, 3) + " deg");
   }
-  return out;  // phase correlation's translation, the more accurate of the two
+  return finish(out);  // phase correlation's (or log-polar's) geometry, the more accurate one
 }
 
 Registration register_images(const cv::Mat& reference, const cv::Mat& current,

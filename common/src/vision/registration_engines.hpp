@@ -1,5 +1,6 @@
 #pragma once
 // Per-method engines behind Registrar (not part of the public API).
+#include <string>
 #include <vector>
 
 #include <opencv2/features2d.hpp>
@@ -7,6 +8,39 @@
 #include "semservo/vision/registration.hpp"
 
 namespace semservo::vision::detail {
+
+/// Rotation and scale of a current region relative to the reference, from their Fourier
+/// magnitudes alone (translation-invariant). rotation_deg is ambiguous by 180 deg.
+struct RotationScale {
+  bool ok = false;
+  double rotation_deg = 0;
+  double scale = 1;
+  double confidence = 0;  ///< significance of the log-polar correlation peak
+  std::string reason;     ///< why there is no estimate (ok false)
+};
+
+/// The log-polar magnitude spectrum of a reference region (eq. 5.36-5.37), kept so that each
+/// current region costs one DFT, one polar resampling and one small phase correlation.
+class LogPolarSpectrum {
+ public:
+  LogPolarSpectrum(const LogPolarOptions& options, const PhaseCorrelationOptions& phase);
+  /// region: CV_32F, at least 32x32 px.
+  void set_reference(const cv::Mat& region);
+  /// region: CV_32F, the reference's size.
+  RotationScale estimate(const cv::Mat& region);
+
+ private:
+  cv::Mat log_polar(const cv::Mat& region);
+  LogPolarOptions options_;
+  PhaseCorrelator lp_;
+  cv::Size size_;
+  cv::Mat hann_, emphasis_;
+  cv::Point2f centre_;
+  double max_radius_ = 0, klog_ = 0;
+  int nrho_ = 0;
+  cv::Rect band_;
+  bool have_ref_ = false;
+};
 
 /// Keypoint registration with a cached reference (keypoints and descriptors).
 class KeypointEngine {

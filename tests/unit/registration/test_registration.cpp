@@ -1,5 +1,5 @@
 // Registration accuracy against ground truth: sign convention, sub-pixel translation, rotation,
-// refusal on noise, ROI use, consensus, engine reuse.
+// refusal on noise, ROI use, consensus, the rotation guard of the default, engine reuse.
 #include <catch2/catch.hpp>
 
 #include <cmath>
@@ -252,7 +252,7 @@ TEST_CASE("ROI: only the region is registered, H stays in full-image coordinates
   CHECK_THROWS_WITH(register_images(ref, cur, bad), Catch::Contains("outside"));
 }
 
-TEST_CASE("consensus accepts agreeing translations and reports a disagreement on rotation", "[unit]") {
+TEST_CASE("consensus accepts agreeing translations, and on a rotated pair compares log-polar with ORB", "[unit]") {
   std::mt19937 rng(3);
   const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 88);
   const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 20, 1, 1, rng);
@@ -262,12 +262,92 @@ TEST_CASE("consensus accepts agreeing translations and reports a disagreement on
   REQUIRE(r.ok);
   CHECK(r.dx_px == Approx(1.6).margin(0.05));
   CHECK(r.dy_px == Approx(-0.4).margin(0.05));
+  CHECK(r.note.empty());
   cv::Matx23d truth;
   const cv::Mat rotated = semservo::testing::degrade(
       semservo::testing::rotate_translate_crop(render, 512, 4.0, 0.5, 0.5, &truth), 18, 1, 1, rng);
   r = register_images(ref, rotated, with(RegistrationMethod::Consensus));
+  INFO(r.reason << r.note);
+  REQUIRE(r.ok);
+  CHECK(r.rotation_deg == Approx(4.0).margin(0.05));
+  CHECK(std::hypot(r.dx_px - 0.5, r.dy_px - 0.5) <= 0.05);
+  CHECK_THAT(r.note, Catch::Contains("log-polar and orb"));
+  // Two rotation-capable methods that disagree are refused, with both answers.
+  RegistrationOptions strict = with(RegistrationMethod::Consensus);
+  strict.consensus.max_rotation_disagreement_deg = 0;
+  r = register_images(ref, rotated, strict);
   CHECK_FALSE(r.ok);
-  CHECK_FALSE(r.reason.empty());
+  CHECK_THAT(r.reason, Catch::Contains("disagree"));
+  CHECK(r.dx_px == 0);
+}
+
+TEST_CASE("the default does not trust phase correlation on a rotated or scaled pair", "[unit]") {
+  // Phase correlation alone finds a confident peak at a translation 0.2-2.4 px off on these.
+  std::mt19937 rng(41);
+  std::uniform_real_distribution<double> t(-8, 8);
+  int i = 0;
+  for (double a : {-3.0, -0.8, 0.5, 1.5, 4.0}) {
+    const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 500 + i++);
+    const double tx = t(rng), ty = t(rng);
+    const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
+    const cv::Mat cur = semservo::testing::degrade(
+        semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 17, 1.1, 0.9, rng);
+    const Registration r = register_images(ref, cur);  // default options
+    INFO("angle " << a << " got " << r.dx_px << ", " << r.dy_px << ", " << r.rotation_deg << " deg: "
+                  << r.reason << r.note);
+    REQUIRE(r.ok);
+    CHECK(r.method == "logpolar");
+    CHECK_THAT(r.note, Catch::Contains("rotation") && Catch::Contains("detected"));
+    CHECK(std::abs(r.rotation_deg - a) <= 0.05);
+    CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= 0.05);
+    // Asked to refuse instead, it names the angle it saw.
+    RegistrationOptions refuse;
+    refuse.rotation_guard.use_log_polar = false;
+    const Registration q = register_images(ref, cur, refuse);
+    CHECK_FALSE(q.ok);
+    const auto at = q.reason.find("rotation ");
+    REQUIRE(at != std::string::npos);
+    CHECK(std::stod(q.reason.substr(at + 9)) == Approx(a).margin(0.1));
+    CHECK(q.dx_px == 0);
+  }
+  // A 1.5% scale change (magnification) is caught the same way.
+  const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 510);
+  const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
+  cv::Mat A = cv::getRotationMatrix2D(cv::Point2f(379.5f, 379.5f), 0.0, 1.015);
+  cv::Mat zoomed;
+  cv::warpAffine(render, zoomed, A, render.size(), cv::INTER_LANCZOS4, cv::BORDER_REFLECT);
+  const cv::Mat cur = semservo::testing::degrade(semservo::testing::crop_centre(zoomed, 512), 18, 1, 1, rng);
+  const Registration r = register_images(ref, cur);
+  INFO(r.reason << r.note);
+  REQUIRE(r.ok);
+  CHECK(r.method == "logpolar");
+  CHECK(r.scale == Approx(1.015).margin(0.001));
+}
+
+TEST_CASE("the rotation guard's limit is where phase correlation's translation error reaches 0.1 px", "[unit]") {
+  // Below the limit the guard lets phase correlation answer, and its translation is within
+  // 0.1 px; pure translations never trip it.
+  const RotationGuardOptions g;
+  std::mt19937 rng(17);
+  std::uniform_real_distribution<double> t(-8, 8);
+  double worst_below = 0;
+  int i = 0;
+  for (double a : {-g.max_rotation_deg, 0.0, 0.5 * g.max_rotation_deg, g.max_rotation_deg}) {
+    for (int rep = 0; rep < 3; ++rep) {
+      const cv::Mat render = semservo::testing::render_gold_on_carbon(700, 900 + i++);
+      const double tx = t(rng), ty = t(rng);
+      const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 16, 1, 1, rng);
+      const cv::Mat cur = semservo::testing::degrade(
+          semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 15, 1.12, 0.88, rng);
+      const Registration r = register_images(ref, cur);
+      INFO("angle " << a << ": " << r.reason << r.note);
+      REQUIRE(r.ok);
+      if (a == 0) CHECK(r.method == "phase");
+      worst_below = std::max(worst_below, std::hypot(r.dx_px - tx, r.dy_px - ty));
+    }
+  }
+  INFO("worst translation error at or below the limit " << worst_below << " px");
+  CHECK(worst_below < 0.1);
 }
 
 TEST_CASE("the engine is reusable per frame and matches the one-shot result", "[unit]") {
@@ -322,6 +402,7 @@ TEST_CASE("Artimagen drift set: phase RMS <= 0.05 px, keypoints <= 0.2 px", "[un
       std::snprintf(name, sizeof name, "frame_%02zu.png", k);
       const Registration r = reg.register_frame(cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED));
       REQUIRE(r.ok);
+      CHECK(r.note.empty());  // a pure translation: the rotation guard stays quiet
       se += std::pow(r.dx_px - std::stod(rows[k][1]), 2) + std::pow(r.dy_px - std::stod(rows[k][2]), 2);
     }
     const double rms = std::sqrt(se / (rows.size() - 1));
@@ -340,12 +421,16 @@ TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 
     const cv::Mat ref = cv::imread((dir / row[1]).string(), cv::IMREAD_UNCHANGED);
     const cv::Mat cur = cv::imread((dir / row[2]).string(), cv::IMREAD_UNCHANGED);
     const double angle = std::stod(row[3]), tx = std::stod(row[4]), ty = std::stod(row[5]);
-    for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb}) {
+    // Phase (the default) detects the rotation and hands the pair to log-polar; consensus
+    // compares log-polar with ORB instead of refusing.
+    for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Phase,
+                   RegistrationMethod::Consensus}) {
       INFO(row[1] << " " << registration_method_name(m));
       const Registration r = register_images(ref, cur, with(m));
+      INFO(r.reason << r.note);
       REQUIRE(r.ok);
       CHECK(std::abs(r.rotation_deg - angle) <= 0.05);
-      CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= (m == RegistrationMethod::LogPolar ? 0.05 : 0.2));
+      CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= (m == RegistrationMethod::Orb ? 0.2 : 0.05));
       // H is Artimagen's a11..a23 matrix: compare where both send the image corners.
       const cv::Matx33d T(std::stod(row[8]), std::stod(row[9]), std::stod(row[10]), std::stod(row[11]),
                           std::stod(row[12]), std::stod(row[13]), 0, 0, 1);
@@ -365,4 +450,70 @@ TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 
     CHECK(std::abs(r.rotation_deg - angle) <= 0.02);
     CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= 0.05);
   }
+}
+
+// Measurement behind RotationGuardOptions (not a check; run with the tag "[measure]"): phase
+// correlation's translation error against the rotation (or scale change) of the pair, and the
+// log-polar spectrum estimate of it (no ECC), on 12 512 px gold-on-carbon pairs per row,
+// reference 18 dB, current at the SNR given, translations within +-8 px; then the estimate on the
+// Artimagen drift frames (pure translation).
+TEST_CASE("rotation guard measurement", "[.][measure]") {
+  RegistrationOptions phase_only;
+  phase_only.rotation_guard.enabled = false;
+  LogPolarOptions raw;
+  raw.refine_ecc = false;
+  auto fold = [](double a) {
+    while (a > 90) a -= 180;
+    while (a <= -90) a += 180;
+    return a;
+  };
+  std::printf("| rotation (deg) | scale | current SNR (dB) | phase error RMS (px) | phase error max (px) | "
+              "log-polar rotation error max (deg) | log-polar scale error max |\n|---|---|---|---|---|---|---|\n");
+  struct Row {
+    double angle, scale, snr;
+  };
+  std::vector<Row> rows;
+  for (double a : {0.0, 0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0}) rows.push_back({a, 1.0, 15});
+  for (double snr : {10.0, 5.0, 3.0}) rows.push_back({0.0, 1.0, snr});
+  for (double sc : {1.001, 1.0017, 1.0025, 1.0035, 1.005, 1.01}) rows.push_back({0.0, sc, 15});
+  for (const Row& row : rows) {
+    std::mt19937 rng(1000);
+    std::uniform_real_distribution<double> t(-8, 8);
+    double se = 0, emax = 0, rmax = 0, smax = 0;
+    const int n = 12;
+    for (int k = 0; k < n; ++k) {
+      const cv::Mat render = semservo::testing::render_gold_on_carbon(700, 2000 + k);
+      const double tx = t(rng), ty = t(rng), sign = k % 2 ? -1 : 1;
+      const double angle = sign * row.angle, scale = k % 2 ? 1 / row.scale : row.scale;
+      const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
+      cv::Mat A = cv::getRotationMatrix2D(cv::Point2f(349.5f, 349.5f), angle, scale);
+      A.at<double>(0, 2) += tx;
+      A.at<double>(1, 2) += ty;
+      cv::Mat moved;
+      cv::warpAffine(render, moved, A, render.size(), cv::INTER_LANCZOS4, cv::BORDER_REFLECT);
+      const cv::Mat cur = semservo::testing::degrade(semservo::testing::crop_centre(moved, 512), row.snr, 1.12, 0.88, rng);
+      const Registration p = register_images(ref, cur, phase_only);
+      const double e = p.ok ? std::hypot(p.dx_px - tx, p.dy_px - ty) : 99;
+      se += e * e;
+      emax = std::max(emax, e);
+      const Registration l = register_log_polar(ref, cur, {}, raw);
+      rmax = std::max(rmax, l.ok ? std::abs(fold(l.rotation_deg - angle)) : 99.0);
+      smax = std::max(smax, l.ok ? std::abs(l.scale - scale) : 99.0);
+    }
+    std::printf("| %.2f | %.4f | %.0f | %.3f | %.3f | %.3f | %.4f |\n", row.angle, row.scale, row.snr,
+                std::sqrt(se / n), emax, rmax, smax);
+  }
+  const auto dir = artimagen_dir() / "drift";
+  if (!std::filesystem::exists(dir)) return;
+  const cv::Mat ref = cv::imread((dir / "frame_00.png").string(), cv::IMREAD_UNCHANGED);
+  double rmax = 0, smax = 0;
+  for (int k = 1; k < 10; ++k) {
+    char name[32];
+    std::snprintf(name, sizeof name, "frame_%02d.png", k);
+    const Registration l = register_log_polar(ref, cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED), {}, raw);
+    rmax = std::max(rmax, std::abs(fold(l.rotation_deg)));
+    smax = std::max(smax, std::abs(l.scale - 1));
+  }
+  std::printf("Artimagen drift frames 1-9 (no rotation): log-polar |rotation| max %.3f deg, |scale - 1| max %.4f\n",
+              rmax, smax);
 }

@@ -41,6 +41,7 @@ struct Registration {
   bool ok = false;        ///< false = refused; the geometry must not be used
   std::string reason;     ///< why it was refused (empty when ok)
   std::string method;     ///< method name that produced it
+  std::string note;       ///< e.g. why the default switched from phase correlation to log-polar
   int matches = 0;        ///< keypoint methods: ratio-test matches
   int inliers = 0;        ///< keypoint methods: RANSAC inliers
   double elapsed_ms = 0;  ///< wall time of the estimate
@@ -147,10 +148,35 @@ struct LogPolarOptions {
   bool refine_ecc = true;
 };
 
-/// Consensus options: phase correlation and keypoints must agree.
+/// Phase correlation assumes a pure translation: on a rotated pair it still finds a peak, well
+/// above its refusal threshold, at a translation that is wrong. Before the phase method (and
+/// consensus) trusts it, the log-polar Fourier magnitude of the pair (translation-invariant,
+/// eq. 5.36-5.37) estimates rotation and scale; above these limits the pair is registered by a
+/// rotation-capable method instead, or refused with the angle.
+struct RotationGuardOptions {
+  bool enabled = true;
+  /// Largest rotation estimate phase correlation is trusted with. Measured on 512 px
+  /// gold-on-carbon pairs at 15-18 dB (test_registration "[measure]"): phase correlation's
+  /// translation error is at most 0.049 px at 0.1 deg and reaches 0.100 px at 0.2 deg; the
+  /// log-polar estimate reads rotations of 0.1-0.3 deg up to 0.06 deg low, and 0 deg within
+  /// 0.015 deg (0.072 deg at 3 dB; 0.009 deg on Artimagen's drift frames). So every pair at
+  /// 0.2 deg or more is caught and no pure translation is.
+  double max_rotation_deg = 0.1;
+  /// Largest |scale - 1| estimate. The same measurement: phase correlation's error is at most
+  /// 0.096 px at a 0.35 % scale change and 0.144 px at 0.5 %; the log-polar estimate reads
+  /// small changes low (0.35 % as at least 0.10 %, 0.5 % as at least 0.17 %), and no change
+  /// within 0.02 % (0.08 % at 3 dB).
+  double max_scale_change = 0.001;
+  /// true: register such a pair by log-polar (rotation, scale, then translation); false: refuse.
+  bool use_log_polar = true;
+};
+
+/// Consensus options: two methods must agree. Without rotation, phase correlation and ORB (on
+/// translation); with rotation or scale detected, log-polar and ORB (on translation and rotation).
 struct ConsensusOptions {
   double max_translation_disagreement_px = 0.5;
   double max_rotation_deg = 0.2;  ///< larger keypoint rotation = not a pure translation
+  double max_rotation_disagreement_deg = 0.2;  ///< log-polar against ORB
 };
 
 /// All options, one struct per method.
@@ -161,6 +187,7 @@ struct RegistrationOptions {
   KeypointOptions keypoints;
   LogPolarOptions log_polar;
   ConsensusOptions consensus;
+  RotationGuardOptions rotation_guard;
 };
 
 /// A reusable registration engine: set a reference once, then register each new frame. It keeps
