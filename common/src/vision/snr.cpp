@@ -20,20 +20,19 @@ namespace {
 
 constexpr int kMinRegionPx = 8;  // smallest ROI side any estimator accepts
 
-enum class Method { highpass, highpass_slow_scan, highpass_mad, immerkaer, acf_nn, acf_foi, median };
+enum class Method { highpass, highpass_slow_scan, highpass_mad, immerkaer, acf_nn, median };
 
 struct MethodName {
   Method method;
   std::string_view name;
 };
 
-constexpr std::array<MethodName, 7> kMethods{{
+constexpr std::array<MethodName, 6> kMethods{{
     {Method::highpass, "highpass"},
     {Method::highpass_slow_scan, "highpass_slow_scan"},
     {Method::highpass_mad, "highpass_mad"},
     {Method::immerkaer, "immerkaer"},
     {Method::acf_nn, "acf_nn"},
-    {Method::acf_foi, "acf_foi"},
     {Method::median, "median"},
 }};
 
@@ -144,13 +143,13 @@ double noise_var_immerkaer(const cv::Mat& m) {
   return sigma * sigma;
 }
 
-// Autocovariance along the slow-scan axis (rows), lags 0..2.
-std::array<double, 3> acf_slow_scan(const cv::Mat& m) {
+// Autocovariance along the slow-scan axis (rows), lags 0..1.
+std::array<double, 2> acf_slow_scan(const cv::Mat& m) {
   cv::Mat1d z;
   m.convertTo(z, CV_64F);
   z -= cv::mean(z)[0];
-  std::array<double, 3> r{};
-  for (int k = 0; k < 3; ++k) {
+  std::array<double, 2> r{};
+  for (int k = 0; k < 2; ++k) {
     const cv::Mat a = z(cv::Rect(0, 0, z.cols, z.rows - k));
     const cv::Mat b = z(cv::Rect(0, k, z.cols, z.rows - k));
     r[k] = a.dot(b) / double(a.total());
@@ -328,11 +327,6 @@ SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options) {
     case Method::acf_nn: {
       const auto r = acf_slow_scan(m);
       return make_estimate(r[1], r[0] - r[1], "acf_nn");
-    }
-    case Method::acf_foi: {
-      const auto r = acf_slow_scan(m);
-      const double s = 2 * r[1] - r[2];
-      return make_estimate(s, r[0] - s, "acf_foi");
     }
     case Method::median:
       break;

@@ -211,6 +211,33 @@ TEST_CASE("every SNR method gives finite results and the ROI selects the region"
   }
 }
 
+TEST_CASE("no estimator reports the no-noise cap on a noisy image", "[unit][snr]") {
+  // acf_foi (Thong et al.'s 2R(1) - R(2)) did, on every Artimagen image at 16 dB and above: the
+  // beam blur bends the autocorrelation down near lag 0, so the extrapolation overshoots R(0).
+  for (double snr_db : {16.0, 20.0, 26.0}) {
+    const cv::Mat1f clean = semservo::test::grain_scene(256, 256, 1.0, 31);
+    const cv::Mat noisy = semservo::test::add_noise(clean, semservo::test::std_of(clean) / std::pow(10.0, snr_db / 20), 5, CV_8U);
+    for (const auto& m : snr_method_names()) {
+      INFO(m << " at " << snr_db << " dB");
+      SnrOptions o;
+      o.method = m;
+      CHECK(estimate_snr(noisy, o).snr_db < kSnrCapDb);
+    }
+  }
+  const fs::path dir = artimagen_dir();
+  if (!fs::exists(dir / "truth.csv")) return;
+  for (const auto& r : read_truth(dir / "truth.csv")) {
+    const cv::Mat img = cv::imread((dir / r.file).string(), cv::IMREAD_UNCHANGED);
+    REQUIRE(!img.empty());
+    for (const auto& m : snr_method_names()) {
+      INFO(r.file << " " << m);
+      SnrOptions o;
+      o.method = m;
+      CHECK(estimate_snr(img, o).snr_db < kSnrCapDb);
+    }
+  }
+}
+
 TEST_CASE("SNR edge cases: clear errors, never NaN", "[unit][snr]") {
   const cv::Mat1b constant(64, 64, std::uint8_t(90));
   for (const auto& m : snr_method_names()) {

@@ -19,10 +19,12 @@
 ///  - "highpass_mad": the same filter with a robust scale (1.4826 MAD), for images with sparse
 ///    outliers; it assumes Gaussian noise, so it under-reads signal-dependent (Poisson) noise.
 ///  - "immerkaer": Immerkaer (1996), mean |Laplacian difference mask| * sqrt(pi/2) / 6.
-///  - "acf_nn", "acf_foi": Thong, Sim and Phang (2001): the noise-free autocorrelation peak is
-///    the lag-1 value (nearest neighbour) or 2R(1) - R(2) (first-order interpolation), with lags
-///    along the slow-scan axis (y). Kept for comparison: a 1 px beam blur already makes them
-///    read the blur as noise.
+///  - "acf_nn": Thong, Sim and Phang (2001): the noise-free autocorrelation peak is the lag-1
+///    value (nearest neighbour), lags along the slow-scan axis (y). Kept for comparison: a 1 px
+///    beam blur already makes it read the blur as noise (6 dB low on Artimagen). Their
+///    first-order interpolation 2R(1) - R(2) is not offered: the blur bends the autocorrelation
+///    down near lag 0, so it overshoots R(0) and read "no noise" (the 100 dB cap) on every
+///    Artimagen image at 16 dB and above.
 ///  - "median": the thesis' method: median filter of size k as the noise-free estimate, the
 ///    difference as the noise, optional histogram equalisation first.
 #include <optional>
