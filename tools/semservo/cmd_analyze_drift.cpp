@@ -10,9 +10,9 @@
 
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
 
 #include "cli.hpp"
+#include "semservo/io/image_file.hpp"
 #include "semservo/vision/registration.hpp"
 #include "semservo/vision/warp.hpp"
 
@@ -45,56 +45,39 @@ cv::Rect parse_drift_roi(const std::string& text) {
   return {v[0], v[1], v[2], v[3]};
 }
 
-cv::Mat read_grey_image(const std::string& file, std::string& why) {
-  if (!std::filesystem::exists(file)) {
-    why = "no such file";
-    return {};
-  }
-  cv::Mat img;
-  try {
-    img = cv::imread(file, cv::IMREAD_UNCHANGED);
-  } catch (const cv::Exception& e) {
-    why = e.what();
-    return {};
-  }
-  if (img.empty()) {
-    why = "not a readable image";
-    return {};
-  }
-  if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
-  else if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);
-  if (img.depth() != CV_8U && img.depth() != CV_16U) img.convertTo(img, CV_32F);
-  return img;
-}
-
 int run_drift(const DriftArgs& a, bool json) {
   vision::RegistrationOptions opt;
   opt.method = vision::parse_registration_method(a.method);
   opt.roi = parse_drift_roi(a.roi);
   opt.keypoints.model = a.model;
-  std::string why;
-  const cv::Mat ref = read_grey_image(a.reference, why);
-  if (ref.empty()) {
-    std::fprintf(stderr, "semservo analyze drift: cannot read reference '%s': %s\n", a.reference.c_str(),
-                 why.c_str());
+  const auto ref_read = io::read_image(a.reference);
+  if (!ref_read) {
+    std::fprintf(stderr, "semservo analyze drift: reference %s\n", ref_read.error().message().c_str());
     return 1;
   }
+  const cv::Mat& ref = *ref_read;
   vision::Registrar reg(opt);
   reg.set_reference(ref);  // throws with a message naming a bad ROI
   if (!a.out_dir.empty()) std::filesystem::create_directories(a.out_dir);
-  int failures = 0;
+  int failures = 0, refused = 0, registered = 0;
   for (const auto& file : a.files) {
-    const cv::Mat cur = read_grey_image(file, why);
-    if (cur.empty() || cur.size() != ref.size()) {
-      if (!cur.empty())
-        why = "size " + std::to_string(cur.cols) + "x" + std::to_string(cur.rows) + " differs from the reference's " +
-              std::to_string(ref.cols) + "x" + std::to_string(ref.rows);
-      std::fprintf(stderr, "semservo analyze drift: cannot use '%s': %s\n", file.c_str(), why.c_str());
+    const auto read = io::read_image(file);
+    std::string why;
+    if (!read) {
+      why = read.error().message();
+    } else if (read->size() != ref.size()) {
+      why = file + ": size " + std::to_string(read->cols) + "x" + std::to_string(read->rows) +
+            " differs from the reference's " + std::to_string(ref.cols) + "x" + std::to_string(ref.rows);
+    }
+    if (!why.empty()) {
+      std::fprintf(stderr, "semservo analyze drift: %s\n", why.c_str());
       if (json) std::printf("%s\n", nlohmann::json{{"file", file}, {"error", why}}.dump().c_str());
       ++failures;
       continue;
     }
+    const cv::Mat& cur = *read;
     const vision::Registration r = reg.register_frame(cur);
+    ++(r.ok ? registered : refused);
     if (json) {
       nlohmann::json o;
       o["file"] = file;
@@ -111,15 +94,16 @@ int run_drift(const DriftArgs& a, bool json) {
       o["ms"] = r.elapsed_ms;
       o["refused"] = !r.ok;
       if (!r.ok) o["reason"] = r.reason;
+      if (!r.note.empty()) o["note"] = r.note;
       if (r.matches) {
         o["matches"] = r.matches;
         o["inliers"] = r.inliers;
       }
       std::printf("%s\n", o.dump().c_str());
     } else if (r.ok) {
-      std::printf("%s: dx %+.3f px  dy %+.3f px  rotation %+.4f deg  scale %.5f  confidence %.1f  (%s, %.1f ms)\n",
+      std::printf("%s: dx %+.3f px  dy %+.3f px  rotation %+.4f deg  scale %.5f  confidence %.1f  (%s, %.1f ms)%s%s\n",
                   file.c_str(), r.dx_px, r.dy_px, r.rotation_deg, r.scale, r.confidence, r.method.c_str(),
-                  r.elapsed_ms);
+                  r.elapsed_ms, r.note.empty() ? "" : "; ", r.note.c_str());
     } else {
       std::printf("%s: refused (%s): %s\n", file.c_str(), r.method.c_str(), r.reason.c_str());
     }
@@ -136,6 +120,12 @@ int run_drift(const DriftArgs& a, bool json) {
     }
     std::fflush(stdout);
   }
+  // Refused frames are reported per frame; when none could be registered the run has no answer.
+  if (registered == 0 && refused > 0) {
+    std::fprintf(stderr, "semservo analyze drift: every frame was refused (%d of %d); no drift measured\n", refused,
+                 static_cast<int>(a.files.size()));
+    return 1;
+  }
   return failures ? 1 : 0;
 }
 
@@ -148,7 +138,7 @@ void add_analyze_drift(CLI::App& analyze, Context& ctx) {
   cmd->add_option("files", args->files, "images to register against the reference")->required();
   std::string methods;
   for (const auto& m : vision::registration_method_names()) methods += (methods.empty() ? "" : "|") + m;
-  cmd->add_option("--method", args->method, methods + " (default phase: most accurate translation)")
+  cmd->add_option("--method", args->method, methods + " (default phase: most accurate translation; a pair it cannot trust, rotated or scaled, goes to logpolar)")
       ->capture_default_str();
   cmd->add_option("--roi", args->roi, "region x,y,w,h in pixels, the same in every image");
   cmd->add_option("--model", args->model, "keypoint model: homography|affine|similarity")->capture_default_str();

@@ -15,6 +15,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "cli.hpp"
+#include "semservo/io/image_file.hpp"
 #include "semservo/vision/focus_stack.hpp"
 #include "semservo/vision/sharpness.hpp"
 
@@ -23,13 +24,34 @@ namespace semservo::cli {
 namespace {
 
 cv::Mat load_grey(const std::string& path) {
-  cv::Mat im = cv::imread(path, cv::IMREAD_UNCHANGED);
-  if (im.empty()) throw std::runtime_error(path + ": cannot read as an image");
-  if (im.channels() == 3) cv::cvtColor(im, im, cv::COLOR_BGR2GRAY);
-  else if (im.channels() == 4) cv::cvtColor(im, im, cv::COLOR_BGRA2GRAY);
-  if (im.type() != CV_8UC1 && im.type() != CV_16UC1)
+  auto im = io::read_image(path);
+  if (!im) throw std::runtime_error(im.error().message());
+  if (im->type() != CV_8UC1 && im->type() != CV_16UC1)
     throw std::runtime_error(path + ": only 8- or 16-bit grey images are supported");
-  return im;
+  return std::move(im).value();
+}
+
+int bits(const cv::Mat& im) { return im.depth() == CV_8U ? 8 : 16; }
+
+/// Loads a stack. Every image must have the first one's bit depth and size: a sharpness score
+/// scales with the grey-level range, so a 16-bit copy in an 8-bit stack scores 257x higher and
+/// would be picked as sharpest whatever its focus.
+std::vector<cv::Mat> load_stack(const std::vector<std::string>& files) {
+  std::vector<cv::Mat> stack;
+  for (const auto& p : files) stack.push_back(load_grey(p));
+  std::string deeper;
+  for (std::size_t k = 1; k < stack.size(); ++k) {
+    if (stack[k].depth() != stack[0].depth())
+      deeper += (deeper.empty() ? "" : ", ") + files[k] + " (" + std::to_string(bits(stack[k])) + "-bit)";
+    else if (stack[k].size() != stack[0].size())
+      throw std::runtime_error(files[k] + " is " + std::to_string(stack[k].cols) + "x" + std::to_string(stack[k].rows) +
+                               ", " + files[0] + " is " + std::to_string(stack[0].cols) + "x" +
+                               std::to_string(stack[0].rows) + "; a stack needs one size");
+  }
+  if (!deeper.empty())
+    throw std::runtime_error("mixed bit depths: " + files[0] + " is " + std::to_string(bits(stack[0])) + "-bit, " +
+                             deeper + "; scores are not comparable across bit depths (convert the stack to one depth)");
+  return stack;
 }
 
 cv::Rect parse_roi(const std::string& s) {
@@ -147,8 +169,7 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
         for (auto g : vision::all_sharpness_functions()) names += " " + std::string(vision::to_string(g));
         throw std::runtime_error("--function '" + o->function + "' is unknown; one of:" + names);
       }
-      std::vector<cv::Mat> images;
-      for (const auto& p : o->files) images.push_back(load_grey(p));
+      const std::vector<cv::Mat> images = load_stack(o->files);
       const auto res = vision::score_focus_stack(images, *f, parse_roi(o->roi));
       if (ctx.json) {
         nlohmann::json j;
@@ -197,8 +218,7 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
       if (wd.size() != o->files.size())
         throw std::runtime_error("--wd-um has " + std::to_string(wd.size()) + " values for " +
                                  std::to_string(o->files.size()) + " images");
-      std::vector<cv::Mat> stack;
-      for (const auto& p : o->files) stack.push_back(load_grey(p));
+      const std::vector<cv::Mat> stack = load_stack(o->files);
       vision::ShapeFromFocusOptions opt;
       opt.window = o->window;
       opt.smoothness = o->smoothness;

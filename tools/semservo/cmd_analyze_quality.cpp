@@ -1,17 +1,16 @@
 // `semservo analyze snr` and `semservo analyze sharpness`: image quality of saved images.
 #include <cstdio>
 #include <exception>
-#include <filesystem>
 #include <memory>
 #include <sstream>
 #include <string>
 #include <vector>
 
 #include <nlohmann/json.hpp>
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
+#include <opencv2/core.hpp>
 
 #include "cli.hpp"
+#include "semservo/io/image_file.hpp"
 #include "semservo/vision/sharpness.hpp"
 #include "semservo/vision/snr.hpp"
 
@@ -46,43 +45,23 @@ cv::Rect parse_roi(const std::string& text) {
   return {v[0], v[1], v[2], v[3]};
 }
 
-/// Reads an 8- or 16-bit image as one grey channel; on failure returns empty and sets `why`.
+/// Reads an 8- or 16-bit image as one grey channel; on failure returns empty and sets `why`
+/// (which names the file).
 cv::Mat read_grey(const std::string& file, std::string& why) {
-  std::error_code ec;
-  if (!std::filesystem::exists(file, ec)) {
-    why = "no such file";
+  auto img = io::read_image(file);
+  if (!img) {
+    why = img.error().message();
     return {};
   }
-  if (std::filesystem::is_directory(file, ec)) {
-    why = "is a directory";
+  if (img->depth() != CV_8U && img->depth() != CV_16U) {
+    why = file + ": unsupported pixel type (only 8- and 16-bit integer images)";
     return {};
   }
-  cv::Mat img;
-  try {
-    img = cv::imread(file, cv::IMREAD_UNCHANGED);
-  } catch (const cv::Exception& e) {
-    why = std::string("cannot decode: ") + e.what();
-    return {};
-  }
-  if (img.empty()) {
-    why = "cannot read or decode it as an image (PNG or TIFF expected)";
-    return {};
-  }
-  if (img.depth() != CV_8U && img.depth() != CV_16U) {
-    why = "unsupported pixel type (only 8- and 16-bit integer images)";
-    return {};
-  }
-  if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
-  if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);
-  if (img.channels() != 1) {
-    why = "unsupported number of channels (" + std::to_string(img.channels()) + ")";
-    return {};
-  }
-  return img;
+  return std::move(img).value();
 }
 
-void report_error(const std::string& file, const std::string& why, Context& ctx) {
-  std::fprintf(stderr, "semservo: %s: %s\n", file.c_str(), why.c_str());
+void report_error(const std::string& why, Context& ctx) {
+  std::fprintf(stderr, "semservo: %s\n", why.c_str());
   ctx.exit_code = 1;
 }
 
@@ -102,14 +81,14 @@ void run_snr(const QualityArgs& a, Context& ctx) {
     std::string why;
     const cv::Mat img = read_grey(file, why);
     if (img.empty()) {
-      report_error(file, why, ctx);
+      report_error(why, ctx);
       continue;
     }
     vision::SnrEstimate e;
     try {
       e = vision::estimate_snr(img, o);
     } catch (const std::exception& ex) {
-      report_error(file, ex.what(), ctx);
+      report_error(file + ": " + ex.what(), ctx);
       continue;
     }
     if (ctx.json) {
@@ -161,7 +140,7 @@ void run_sharpness(const QualityArgs& a, Context& ctx) {
     std::string why;
     const cv::Mat img = read_grey(file, why);
     if (img.empty()) {
-      report_error(file, why, ctx);
+      report_error(why, ctx);
       continue;
     }
     for (auto f : functions) {
@@ -169,7 +148,7 @@ void run_sharpness(const QualityArgs& a, Context& ctx) {
       try {
         score = vision::sharpness(img, f, roi);
       } catch (const std::exception& ex) {
-        report_error(file, ex.what(), ctx);
+        report_error(file + ": " + ex.what(), ctx);
         break;
       }
       if (ctx.json) {

@@ -213,18 +213,20 @@ core::Status write_float_tiff(const std::string& path, const cv::Mat& image, dou
 
 core::Result<cv::Mat> read_image(const std::string& path) {
   std::error_code fec;
-  if (!std::filesystem::exists(path, fec)) return Error{Errc::not_found, fmt::format("cannot read {}: no such file", path)};
+  if (!std::filesystem::exists(path, fec)) return Error{Errc::not_found, fmt::format("{}: no such file", path)};
+  if (std::filesystem::is_directory(path, fec)) return Error{Errc::invalid_argument, fmt::format("{}: is a directory", path)};
   cv::Mat m;
   try {
     m = cv::imread(path, cv::IMREAD_ANYDEPTH | cv::IMREAD_ANYCOLOR);
   } catch (const cv::Exception& e) {
-    return Error{Errc::invalid_argument, fmt::format("cannot read {}: {}", path, e.what())};
+    return Error{Errc::invalid_argument, fmt::format("{}: cannot read as an image ({})", path, e.what())};
   }
-  if (m.empty()) return Error{Errc::invalid_argument, fmt::format("cannot read {}: not a PNG or TIFF image OpenCV can decode", path)};
+  if (m.empty())
+    return Error{Errc::invalid_argument, fmt::format("{}: cannot read as an image (not a PNG or TIFF that OpenCV can decode)", path)};
   if (m.channels() == 3) cv::cvtColor(m, m, cv::COLOR_BGR2GRAY);
   else if (m.channels() == 4) cv::cvtColor(m, m, cv::COLOR_BGRA2GRAY);
   if (m.depth() != CV_8U && m.depth() != CV_16U && m.depth() != CV_32F)
-    return Error{Errc::invalid_argument, fmt::format("cannot read {}: pixel depth {} is not 8-bit, 16-bit or float", path, m.depth())};
+    return Error{Errc::invalid_argument, fmt::format("{}: pixel depth {} is not 8-bit, 16-bit or float", path, m.depth())};
   return m;
 }
 

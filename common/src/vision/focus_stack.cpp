@@ -24,6 +24,11 @@ void check_stack(const std::vector<cv::Mat>& images, const char* what) {
     if (im.type() != CV_8UC1 && im.type() != CV_16UC1)
       throw std::invalid_argument(std::string(what) + ": image " + std::to_string(k) +
                                   " is not 8- or 16-bit single-channel");
+    if (im.depth() != images.front().depth())
+      throw std::invalid_argument(std::string(what) + ": image " + std::to_string(k) + " is " +
+                                  (im.depth() == CV_8U ? "8" : "16") + "-bit, the first is " +
+                                  (images.front().depth() == CV_8U ? "8" : "16") +
+                                  "-bit (sharpness is not comparable across bit depths)");
     if (im.size() != size)
       throw std::invalid_argument(std::string(what) + ": image " + std::to_string(k) + " is " +
                                   std::to_string(im.cols) + "x" + std::to_string(im.rows) +

@@ -30,7 +30,8 @@ core::Status write_float_tiff(const std::string& path, const cv::Mat& image, dou
                               const nlohmann::json& metadata = nlohmann::json::object());
 
 /// Reads a greyscale PNG or TIFF keeping its depth (CV_8UC1, CV_16UC1, or CV_32FC1 for float
-/// TIFF). Colour images are converted to grey. not_found / invalid_argument name the file.
+/// TIFF). Colour images are converted to grey. Errors start with the path: not_found "no such
+/// file"; invalid_argument "is a directory", "cannot read as an image (...)", or the depth.
 core::Result<cv::Mat> read_image(const std::string& path);
 
 /// What a semservo TIFF says about itself.

@@ -32,7 +32,8 @@ struct FocusStackScores {
 };
 
 /// Scores each image (CV_8UC1 or CV_16UC1, all the same size) with `f` inside `roi` (empty =
-/// whole image). Throws std::invalid_argument for an empty stack or mismatched images.
+/// whole image). Throws std::invalid_argument for an empty stack or images that differ in size
+/// or bit depth (a score scales with the grey-level range: 16-bit scores 257x an 8-bit copy).
 FocusStackScores score_focus_stack(const std::vector<cv::Mat>& images,
                                    SharpnessFunction f = SharpnessFunction::normalized_variance,
                                    cv::Rect roi = {},
