@@ -131,6 +131,9 @@ void BM_Akaze_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMe
 void BM_Sift_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Sift, true); }
 void BM_LogPolar_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::LogPolar, true); }
 void BM_Consensus_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Consensus, true); }
+// The default method through the engine: phase correlation behind its rotation guard (the
+// log-polar spectrum of each frame), against BM_PhaseCorrelation_PerFrame without it.
+void BM_Registrar_Phase_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Phase, true); }
 
 // ORB both images per call (no cached reference), the thesis' pairwise setting.
 void BM_Orb_Pair(benchmark::State& st) {
@@ -166,6 +169,7 @@ BENCHMARK(BM_FastBrief_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_Akaze_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_Sift_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_LogPolar_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Registrar_Phase_PerFrame)->Arg(256)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_Consensus_PerFrame)->Arg(512)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_CorrectionWarp_Translation)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_CorrectionWarp_Homography)->Arg(512)->Arg(2048)->Unit(benchmark::kMillisecond);

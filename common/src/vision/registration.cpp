@@ -7,6 +7,7 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <vector>
 
 #include <opencv2/imgproc.hpp>
 
@@ -73,15 +74,68 @@ double fold_half_turn(double deg) {
 }
 
 std::string rotation_text(double rotation_deg, double scale) {
-  return "rotation " + detail::fmt(rotation_deg, 2) + " deg, scale " + detail::fmt(scale, 4);
+  return "rotation " + detail::fmt(rotation_deg, 3) + " deg, scale " + detail::fmt(scale, 5);
 }
 }  // namespace
+
+/// Rotation and scale of a pair from the translations of its four quadrants: phase correlation
+/// of each quadrant gives the motion d_i of its centre, at offset o_i from the region's centre,
+/// and d_i = t + [[a, b], [-b, a]] o_i with a = scale - 1, b = rotation (rad) is solved by least
+/// squares. Sub-pixel block shifts over a lever arm of a third of the diagonal make this much
+/// finer than the log-polar spectrum at no more cost than one full-size correlation.
+class QuadrantGuard {
+ public:
+  explicit QuadrantGuard(const PhaseCorrelationOptions& o) {
+    for (int i = 0; i < 4; ++i) blocks_.emplace_back(o);
+  }
+  static bool fits(cv::Rect roi) { return roi.width >= 64 && roi.height >= 64; }
+  void set_reference(const cv::Mat& reference, cv::Rect roi) {
+    const int w = roi.width / 2, h = roi.height / 2;
+    const cv::Point2d c(roi.x + (roi.width - 1) / 2.0, roi.y + (roi.height - 1) / 2.0);
+    rects_ = {cv::Rect(roi.x, roi.y, w, h), cv::Rect(roi.x + roi.width - w, roi.y, w, h),
+              cv::Rect(roi.x, roi.y + roi.height - h, w, h), cv::Rect(roi.x + roi.width - w, roi.y + roi.height - h, w, h)};
+    for (int i = 0; i < 4; ++i) {
+      offsets_[i] = cv::Point2d(rects_[i].x + (w - 1) / 2.0, rects_[i].y + (h - 1) / 2.0) - c;
+      blocks_[i].set_reference(reference, rects_[i]);
+    }
+  }
+  /// Empty when a quadrant finds no significant peak (noise, or too much rotation for a block).
+  std::optional<detail::RotationScale> estimate(const cv::Mat& current) {
+    cv::Point2d d[4], t(0, 0);
+    for (int i = 0; i < 4; ++i) {
+      const Registration r = blocks_[i].estimate(current);
+      if (!r.ok) return std::nullopt;
+      d[i] = {r.dx_px, r.dy_px};
+      t += d[i] / 4.0;
+    }
+    double sa = 0, sb = 0, so = 0;
+    for (int i = 0; i < 4; ++i) {
+      const cv::Point2d e = d[i] - t, o = offsets_[i];
+      sa += e.x * o.x + e.y * o.y;
+      sb += e.x * o.y - e.y * o.x;
+      so += o.x * o.x + o.y * o.y;
+    }
+    detail::RotationScale rs;
+    rs.ok = true;
+    rs.scale = 1 + sa / so;
+    rs.rotation_deg = sb / so * 180.0 / M_PI;
+    return rs;
+  }
+
+ private:
+  std::vector<PhaseCorrelator> blocks_;
+  std::vector<cv::Rect> rects_;
+  cv::Point2d offsets_[4];
+};
 
 struct Registrar::Impl {
   explicit Impl(const RegistrationOptions& o) : phase(o.phase) {}
   PhaseCorrelator phase;
   std::optional<detail::KeypointEngine> keypoints;
-  std::optional<detail::LogPolarSpectrum> guard;  // rotation/scale check before phase correlation
+  // Rotation/scale check before phase correlation: the quadrants first, the log-polar spectrum
+  // when a quadrant cannot tell (large rotations defeat the blocks too).
+  std::optional<QuadrantGuard> quadrants;
+  std::optional<detail::LogPolarSpectrum> guard;
   cv::Mat reference;  // for log-polar
   cv::Rect roi;
   bool have_ref = false;
@@ -95,8 +149,10 @@ Registrar::Registrar(RegistrationOptions options)
   } else if (m == RegistrationMethod::Consensus) {
     impl_->keypoints.emplace(RegistrationMethod::Orb, options_.keypoints, options_.phase);
   }
-  if (options_.rotation_guard.enabled && (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus))
+  if (options_.rotation_guard.enabled && (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus)) {
+    impl_->quadrants.emplace(options_.phase);
     impl_->guard.emplace(options_.log_polar, options_.phase);
+  }
 }
 Registrar::~Registrar() = default;
 Registrar::Registrar(Registrar&&) noexcept = default;
@@ -110,9 +166,15 @@ void Registrar::set_reference(const cv::Mat& reference) {
   if (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus)
     impl_->phase.set_reference(reference, impl_->roi);
   if (impl_->keypoints) impl_->keypoints->set_reference(reference, impl_->roi);
-  // The guard needs 32x32 px; smaller regions are left to phase correlation alone.
-  if (impl_->guard && (impl_->roi.width < 32 || impl_->roi.height < 32)) impl_->guard.reset();
-  if (impl_->guard) impl_->guard->set_reference(detail::to_float(reference, impl_->roi));
+  // The guard needs 64x64 px (32 px quadrants); smaller regions are left to phase correlation.
+  if (impl_->guard && !QuadrantGuard::fits(impl_->roi)) {
+    impl_->guard.reset();
+    impl_->quadrants.reset();
+  }
+  if (impl_->guard) {
+    impl_->quadrants->set_reference(reference, impl_->roi);
+    impl_->guard->set_reference(detail::to_float(reference, impl_->roi));
+  }
   if (m == RegistrationMethod::LogPolar || impl_->guard) impl_->reference = reference.clone();
   impl_->have_ref = true;
 }
@@ -137,16 +199,30 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   // Rotation or scale beyond what phase correlation's translation survives (guard options).
   const RotationGuardOptions& g = options_.rotation_guard;
   std::optional<detail::RotationScale> turned;
+  const char* seen_by = "the quadrants' shifts";
   if (impl_->guard) {
-    detail::RotationScale rs = impl_->guard->estimate(detail::to_float(current, impl_->roi));
+    std::optional<detail::RotationScale> q = impl_->quadrants->estimate(current);
+    if (!q) seen_by = "the log-polar spectrum";
+    detail::RotationScale rs = q ? *q : impl_->guard->estimate(detail::to_float(current, impl_->roi));
     rs.rotation_deg = fold_half_turn(rs.rotation_deg);
-    // No significant log-polar peak says nothing about rotation; phase correlation decides.
+    // Neither estimate significant says nothing about rotation; phase correlation decides.
     if (rs.ok && (std::abs(rs.rotation_deg) > g.max_rotation_deg || std::abs(rs.scale - 1) > g.max_scale_change))
       turned = rs;
+    // The quadrants read rotations of a degree or more up to 15 % low (a block under rotation
+    // moves less than its centre); the spectrum measures those to a few hundredths of a degree.
+    if (turned && q) {
+      detail::RotationScale sp = impl_->guard->estimate(detail::to_float(current, impl_->roi));
+      sp.rotation_deg = fold_half_turn(sp.rotation_deg);
+      if (sp.ok && std::abs(sp.rotation_deg) >= 0.5) {
+        turned = sp;
+        seen_by = "the log-polar spectrum, after the quadrants' shifts";
+      }
+    }
   }
   const std::string detected =
-      turned ? rotation_text(turned->rotation_deg, turned->scale) + " detected (phase correlation allows " +
-                   detail::fmt(g.max_rotation_deg, 2) + " deg, " + detail::fmt(g.max_scale_change, 4) + " scale)"
+      turned ? rotation_text(turned->rotation_deg, turned->scale) + " seen by " + seen_by +
+                   " (phase correlation is trusted up to " + detail::fmt(g.max_rotation_deg, 2) + " deg and " +
+                   detail::fmt(100 * g.max_scale_change, 2) + " % scale)"
              : std::string();
   auto refuse = [&](Registration& r, std::string why) -> Registration& {
     r.ok = false;

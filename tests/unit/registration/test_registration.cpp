@@ -297,7 +297,7 @@ TEST_CASE("the default does not trust phase correlation on a rotated or scaled p
                   << r.reason << r.note);
     REQUIRE(r.ok);
     CHECK(r.method == "logpolar");
-    CHECK_THAT(r.note, Catch::Contains("rotation") && Catch::Contains("detected"));
+    CHECK_THAT(r.note, Catch::Contains("rotation") && Catch::Contains("seen by"));
     CHECK(std::abs(r.rotation_deg - a) <= 0.05);
     CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= 0.05);
     // Asked to refuse instead, it names the angle it saw.
@@ -348,6 +348,21 @@ TEST_CASE("the rotation guard's limit is where phase correlation's translation e
   }
   INFO("worst translation error at or below the limit " << worst_below << " px");
   CHECK(worst_below < 0.1);
+  // At three times the limit phase correlation alone is 0.15 px off at worst; the guard hands
+  // those pairs to log-polar.
+  for (int rep = 0; rep < 3; ++rep) {
+    const double a = (rep % 2 ? -3 : 3) * g.max_rotation_deg;
+    const cv::Mat render = semservo::testing::render_gold_on_carbon(700, 950 + rep);
+    const double tx = t(rng), ty = t(rng);
+    const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 16, 1, 1, rng);
+    const cv::Mat cur = semservo::testing::degrade(
+        semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 15, 1.12, 0.88, rng);
+    const Registration r = register_images(ref, cur);
+    INFO("angle " << a << ": " << r.reason << r.note);
+    REQUIRE(r.ok);
+    CHECK(r.method == "logpolar");
+    CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) < 0.05);
+  }
 }
 
 TEST_CASE("the engine is reusable per frame and matches the one-shot result", "[unit]") {
@@ -454,54 +469,73 @@ TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 
 
 // Measurement behind RotationGuardOptions (not a check; run with the tag "[measure]"): phase
 // correlation's translation error against the rotation (or scale change) of the pair, and the
-// log-polar spectrum estimate of it (no ECC), on 12 512 px gold-on-carbon pairs per row,
-// reference 18 dB, current at the SNR given, translations within +-8 px; then the estimate on the
-// Artimagen drift frames (pure translation).
+// guard's estimate of it, on 12 gold-on-carbon pairs per row, reference 18 dB, current at the SNR
+// given, translations within +-8 px; then the guard on the Artimagen drift frames (pure
+// translation). The guard's estimate is read from its refusal with every limit below zero.
 TEST_CASE("rotation guard measurement", "[.][measure]") {
   RegistrationOptions phase_only;
   phase_only.rotation_guard.enabled = false;
-  LogPolarOptions raw;
-  raw.refine_ecc = false;
-  auto fold = [](double a) {
-    while (a > 90) a -= 180;
-    while (a <= -90) a += 180;
-    return a;
+  RegistrationOptions probe;
+  probe.rotation_guard.max_rotation_deg = -1;
+  probe.rotation_guard.use_log_polar = false;
+  struct Guess {
+    double rotation_deg = 99, scale = 99;
+    bool spectrum = false;
   };
-  std::printf("| rotation (deg) | scale | current SNR (dB) | phase error RMS (px) | phase error max (px) | "
-              "log-polar rotation error max (deg) | log-polar scale error max |\n|---|---|---|---|---|---|---|\n");
+  auto guess = [&](const cv::Mat& ref, const cv::Mat& cur) {
+    const Registration r = register_images(ref, cur, probe);
+    Guess g;
+    const auto at = r.reason.find("rotation ");
+    const auto sc = r.reason.find("scale ");
+    if (r.ok || at == std::string::npos || sc == std::string::npos) return g;
+    g.rotation_deg = std::stod(r.reason.substr(at + 9));
+    g.scale = std::stod(r.reason.substr(sc + 6));
+    g.spectrum = r.reason.find("log-polar spectrum") != std::string::npos;
+    return g;
+  };
+  std::printf("| size (px) | rotation (deg) | scale | current SNR (dB) | phase error RMS (px) | phase error max (px) | "
+              "guard rotation error max (deg) | guard scale error max | pairs the quadrants could not judge |\n"
+              "|---|---|---|---|---|---|---|---|---|\n");
   struct Row {
+    int size;
     double angle, scale, snr;
   };
   std::vector<Row> rows;
-  for (double a : {0.0, 0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0}) rows.push_back({a, 1.0, 15});
-  for (double snr : {10.0, 5.0, 3.0}) rows.push_back({0.0, 1.0, snr});
-  for (double sc : {1.001, 1.0017, 1.0025, 1.0035, 1.005, 1.01}) rows.push_back({0.0, sc, 15});
+  for (int size : {512, 256}) {
+    for (double a : {0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 4.0}) rows.push_back({size, a, 1.0, 15});
+    for (double snr : {10.0, 5.0, 3.0}) rows.push_back({size, 0.0, 1.0, snr});
+    for (double sc : {1.001, 1.002, 1.0035, 1.005}) rows.push_back({size, 0.0, sc, 15});
+  }
   for (const Row& row : rows) {
     std::mt19937 rng(1000);
     std::uniform_real_distribution<double> t(-8, 8);
     double se = 0, emax = 0, rmax = 0, smax = 0;
+    int spectrum = 0;
     const int n = 12;
     for (int k = 0; k < n; ++k) {
-      const cv::Mat render = semservo::testing::render_gold_on_carbon(700, 2000 + k);
+      const int big = row.size + 190;
+      const cv::Mat render = semservo::testing::render_gold_on_carbon(big, 2000 + k);
       const double tx = t(rng), ty = t(rng), sign = k % 2 ? -1 : 1;
       const double angle = sign * row.angle, scale = k % 2 ? 1 / row.scale : row.scale;
-      const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
-      cv::Mat A = cv::getRotationMatrix2D(cv::Point2f(349.5f, 349.5f), angle, scale);
+      const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, row.size), 18, 1, 1, rng);
+      cv::Mat A = cv::getRotationMatrix2D(cv::Point2f((big - 1) / 2.0f, (big - 1) / 2.0f), angle, scale);
       A.at<double>(0, 2) += tx;
       A.at<double>(1, 2) += ty;
       cv::Mat moved;
       cv::warpAffine(render, moved, A, render.size(), cv::INTER_LANCZOS4, cv::BORDER_REFLECT);
-      const cv::Mat cur = semservo::testing::degrade(semservo::testing::crop_centre(moved, 512), row.snr, 1.12, 0.88, rng);
+      const cv::Mat cur =
+          semservo::testing::degrade(semservo::testing::crop_centre(moved, row.size), row.snr, 1.12, 0.88, rng);
       const Registration p = register_images(ref, cur, phase_only);
       const double e = p.ok ? std::hypot(p.dx_px - tx, p.dy_px - ty) : 99;
       se += e * e;
       emax = std::max(emax, e);
-      const Registration l = register_log_polar(ref, cur, {}, raw);
-      rmax = std::max(rmax, l.ok ? std::abs(fold(l.rotation_deg - angle)) : 99.0);
-      smax = std::max(smax, l.ok ? std::abs(l.scale - scale) : 99.0);
+      const Guess g = guess(ref, cur);
+      rmax = std::max(rmax, std::abs(g.rotation_deg - angle));
+      smax = std::max(smax, std::abs(g.scale - scale));
+      spectrum += g.spectrum ? 1 : 0;
     }
-    std::printf("| %.2f | %.4f | %.0f | %.3f | %.3f | %.3f | %.4f |\n", row.angle, row.scale, row.snr,
-                std::sqrt(se / n), emax, rmax, smax);
+    std::printf("| %d | %.2f | %.4f | %.0f | %.3f | %.3f | %.3f | %.5f | %d |\n", row.size, row.angle, row.scale,
+                row.snr, std::sqrt(se / n), emax, rmax, smax, spectrum);
   }
   const auto dir = artimagen_dir() / "drift";
   if (!std::filesystem::exists(dir)) return;
@@ -510,10 +544,10 @@ TEST_CASE("rotation guard measurement", "[.][measure]") {
   for (int k = 1; k < 10; ++k) {
     char name[32];
     std::snprintf(name, sizeof name, "frame_%02d.png", k);
-    const Registration l = register_log_polar(ref, cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED), {}, raw);
-    rmax = std::max(rmax, std::abs(fold(l.rotation_deg)));
-    smax = std::max(smax, std::abs(l.scale - 1));
+    const Guess g = guess(ref, cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED));
+    rmax = std::max(rmax, std::abs(g.rotation_deg));
+    smax = std::max(smax, std::abs(g.scale - 1));
   }
-  std::printf("Artimagen drift frames 1-9 (no rotation): log-polar |rotation| max %.3f deg, |scale - 1| max %.4f\n",
-              rmax, smax);
+  std::printf("Artimagen drift frames 1-9 (no rotation): guard |rotation| max %.4f deg, |scale - 1| max %.5f\n", rmax,
+              smax);
 }

@@ -150,23 +150,25 @@ struct LogPolarOptions {
 
 /// Phase correlation assumes a pure translation: on a rotated pair it still finds a peak, well
 /// above its refusal threshold, at a translation that is wrong. Before the phase method (and
-/// consensus) trusts it, the log-polar Fourier magnitude of the pair (translation-invariant,
-/// eq. 5.36-5.37) estimates rotation and scale; above these limits the pair is registered by a
-/// rotation-capable method instead, or refused with the angle.
+/// consensus) trusts it, the guard estimates rotation and scale from the shifts of the four
+/// quadrants (phase correlation of each; the log-polar Fourier magnitude, eq. 5.36-5.37, when a
+/// quadrant finds no peak); above these limits the pair is registered by a rotation-capable
+/// method instead, or refused with the angle.
+///
+/// The limits, measured on 12 gold-on-carbon pairs per point, reference 18 dB, current 15 dB,
+/// translations within +-8 px (test_registration "[measure]"): at 512 px phase correlation's
+/// translation error is at most 0.047 px at 0.1 deg and 0.097 px at 0.2 deg (0.051 px at 0.2 %
+/// scale, 0.093 px at 0.35 %); at 256 px, 0.049 px at 0.1 deg, 0.121 px at 0.3 deg. The guard
+/// reads no rotation within 0.002 deg at 512 px and 0.065 deg at 256 px (down to 3 dB; 0.002
+/// deg on Artimagen's drift frames, 0.029 deg on the simulator's 256 px drift-compensation
+/// frames), and reads small rotations low (512 px: 0.2 deg as at least 0.184; 256 px: 0.3 deg
+/// as at least 0.18), so every 512 px pair at 0.2 deg (256 px: 0.3 deg) or more is caught and
+/// no pure translation is. Scale: no change reads within 0.00003 (512 px) and 0.0006 (256 px);
+/// 0.35 % reads at least 0.32 % (256 px: 0.22 %).
 struct RotationGuardOptions {
   bool enabled = true;
-  /// Largest rotation estimate phase correlation is trusted with. Measured on 512 px
-  /// gold-on-carbon pairs at 15-18 dB (test_registration "[measure]"): phase correlation's
-  /// translation error is at most 0.049 px at 0.1 deg and reaches 0.100 px at 0.2 deg; the
-  /// log-polar estimate reads rotations of 0.1-0.3 deg up to 0.06 deg low, and 0 deg within
-  /// 0.015 deg (0.072 deg at 3 dB; 0.009 deg on Artimagen's drift frames). So every pair at
-  /// 0.2 deg or more is caught and no pure translation is.
-  double max_rotation_deg = 0.1;
-  /// Largest |scale - 1| estimate. The same measurement: phase correlation's error is at most
-  /// 0.096 px at a 0.35 % scale change and 0.144 px at 0.5 %; the log-polar estimate reads
-  /// small changes low (0.35 % as at least 0.10 %, 0.5 % as at least 0.17 %), and no change
-  /// within 0.02 % (0.08 % at 3 dB).
-  double max_scale_change = 0.001;
+  double max_rotation_deg = 0.1;   ///< largest rotation estimate phase correlation is trusted with
+  double max_scale_change = 0.002;  ///< largest |scale - 1| estimate
   /// true: register such a pair by log-polar (rotation, scale, then translation); false: refuse.
   bool use_log_polar = true;
 };
