@@ -71,6 +71,15 @@ TEST_CASE("focus-stack scoring picks the sharpest image of a synthetic series", 
   CHECK_THROWS_AS(vision::score_focus_stack({}), std::invalid_argument);
   std::vector<cv::Mat> mixed{stack[0], cv::Mat(10, 10, CV_8UC1, cv::Scalar(3))};
   CHECK_THROWS_AS(vision::score_focus_stack(mixed), std::invalid_argument);
+  // A 16-bit copy of the most blurred frame would score 257x and win: mixed depths are refused.
+  REQUIRE(stack[0].depth() == CV_8U);
+  cv::Mat deep;
+  stack[0].convertTo(deep, CV_16U, 257.0);
+  std::vector<cv::Mat> depths = stack;
+  depths.push_back(deep);
+  CHECK_THROWS_WITH(vision::score_focus_stack(depths), Catch::Contains("image 21 is 16-bit, the first is 8-bit"));
+  CHECK_THROWS_WITH(vision::shape_from_focus(depths, std::vector<double>(depths.size(), 1.0)),
+                    Catch::Contains("16-bit"));
 }
 
 TEST_CASE("focus-stack scoring picks the sharpest Artimagen image", "[unit][focus]") {
