@@ -503,10 +503,12 @@ void artimagen(std::ostream& md, const fs::path& dir) {
      << " pairs rotated by -4 to 4.5 deg and shifted by up to 10 px, 18 dB. Regenerate with the rest of "
         "this page (the section is skipped when the set is absent). "
         "Translation error against truth.csv (dx, dy; the rotation set's tx, ty at the centre). Phase "
-        "correlation assumes a pure translation: on the rotation set its rotation guard (the log-polar "
-        "spectrum's estimate above " << f(vision::RotationGuardOptions{}.max_rotation_deg, 2) << " deg or "
+        "correlation assumes a pure translation: on the rotation set its rotation guard (rotation and "
+        "scale from the quadrants' shifts, above " << f(vision::RotationGuardOptions{}.max_rotation_deg, 2) << " deg or "
      << f(100 * vision::RotationGuardOptions{}.max_scale_change, 2) << " % scale) hands every pair to log-polar, and consensus "
-        "compares log-polar with ORB there instead of phase correlation with ORB.\n\n"
+        "compares log-polar with ORB there instead of phase correlation with ORB. Before the guard, "
+        "phase correlation returned every rotated pair at peak significance 9-71 (refusal below 8), "
+        "0.2-2.4 px off, and consensus refused all five.\n\n"
      << "| Method | drift RMS (px) | rotation: max angle error (deg) | rotation: translation RMS (px) |\n"
      << "|---|---|---|---|\n";
   const auto drift = io::read_csv(dir / "drift" / "truth.csv").rows;

@@ -70,6 +70,14 @@ cv::Mat LogPolarSpectrum::log_polar(const cv::Mat& region) {
 void LogPolarSpectrum::set_reference(const cv::Mat& region) {
   if (region.cols < 32 || region.rows < 32)
     throw std::invalid_argument("log-polar: region must be at least 32x32 px");
+  // The spectrum is computed when first needed: the rotation guard asks for it rarely.
+  pending_ = region.clone();
+  have_ref_ = true;
+  ready_ = false;
+}
+
+void LogPolarSpectrum::prepare() {
+  const cv::Mat& region = pending_;
   if (region.size() != size_) {
     size_ = region.size();
     cv::createHanningWindow(hann_, size_, CV_32F);
@@ -92,12 +100,13 @@ void LogPolarSpectrum::set_reference(const cv::Mat& region) {
     band_ = cv::Rect(col0, 0, nrho_ - col0, options_.angle_bins);
   }
   lp_.set_reference(log_polar(region));
-  have_ref_ = true;
+  ready_ = true;
 }
 
 RotationScale LogPolarSpectrum::estimate(const cv::Mat& region) {
   if (!have_ref_) throw std::logic_error("log-polar: no reference set");
-  if (region.size() != size_) throw std::invalid_argument("log-polar: reference and current differ in size");
+  if (region.size() != pending_.size()) throw std::invalid_argument("log-polar: reference and current differ in size");
+  if (!ready_) prepare();
   RotationScale out;
   const Registration rs = lp_.estimate(log_polar(region));
   out.confidence = rs.confidence;

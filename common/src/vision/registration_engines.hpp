@@ -31,6 +31,7 @@ class LogPolarSpectrum {
 
  private:
   cv::Mat log_polar(const cv::Mat& region);
+  void prepare();  ///< the reference's spectrum, from pending_
   LogPolarOptions options_;
   PhaseCorrelator lp_;
   cv::Size size_;
@@ -39,7 +40,8 @@ class LogPolarSpectrum {
   double max_radius_ = 0, klog_ = 0;
   int nrho_ = 0;
   cv::Rect band_;
-  bool have_ref_ = false;
+  cv::Mat pending_;  ///< the reference region
+  bool have_ref_ = false, ready_ = false;
 };
 
 /// Keypoint registration with a cached reference (keypoints and descriptors).
