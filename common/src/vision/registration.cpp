@@ -208,8 +208,8 @@ Registration Registrar::register_frame(const cv::Mat& current) {
     // Neither estimate significant says nothing about rotation; phase correlation decides.
     if (rs.ok && (std::abs(rs.rotation_deg) > g.max_rotation_deg || std::abs(rs.scale - 1) > g.max_scale_change))
       turned = rs;
-    // The quadrants read rotations of a degree or more up to 15 % low (a block under rotation
-    // moves less than its centre); the spectrum measures those to a few hundredths of a degree.
+    // The quadrants read rotations of a degree or more up to 16 % low (measured at 1-4 deg); the
+    // spectrum measures those to a few hundredths of a degree (0.016 deg at 1 deg).
     if (turned && q) {
       detail::RotationScale sp = impl_->guard->estimate(detail::to_float(current, impl_->roi));
       sp.rotation_deg = fold_half_turn(sp.rotation_deg);
