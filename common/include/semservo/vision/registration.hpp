@@ -41,6 +41,7 @@ struct Registration {
   bool ok = false;        ///< false = refused; the geometry must not be used
   std::string reason;     ///< why it was refused (empty when ok)
   std::string method;     ///< method name that produced it
+  std::string note;       ///< e.g. why the default switched from phase correlation to log-polar
   int matches = 0;        ///< keypoint methods: ratio-test matches
   int inliers = 0;        ///< keypoint methods: RANSAC inliers
   double elapsed_ms = 0;  ///< wall time of the estimate
@@ -147,10 +148,37 @@ struct LogPolarOptions {
   bool refine_ecc = true;
 };
 
-/// Consensus options: phase correlation and keypoints must agree.
+/// Phase correlation assumes a pure translation: on a rotated pair it still finds a peak, well
+/// above its refusal threshold, at a translation that is wrong. Before the phase method (and
+/// consensus) trusts it, the guard estimates rotation and scale from the shifts of the four
+/// quadrants (phase correlation of each; the log-polar Fourier magnitude, eq. 5.36-5.37, when a
+/// quadrant finds no peak); above these limits the pair is registered by a rotation-capable
+/// method instead, or refused with the angle.
+///
+/// The limits, measured on 12 gold-on-carbon pairs per point, reference 18 dB, current 15 dB,
+/// translations within +-8 px (test_registration "[measure]"): at 512 px phase correlation's
+/// translation error is at most 0.047 px at 0.1 deg and 0.097 px at 0.2 deg (0.051 px at 0.2 %
+/// scale, 0.093 px at 0.35 %); at 256 px, 0.049 px at 0.1 deg, 0.121 px at 0.3 deg. The guard
+/// reads no rotation within 0.002 deg at 512 px and 0.065 deg at 256 px (down to 3 dB; 0.002
+/// deg on Artimagen's drift frames, 0.029 deg on the simulator's 256 px drift-compensation
+/// frames), and reads small rotations low (512 px: 0.2 deg as at least 0.184; 256 px: 0.3 deg
+/// as at least 0.18), so every 512 px pair at 0.2 deg (256 px: 0.3 deg) or more is caught and
+/// no pure translation is. Scale: no change reads within 0.00003 (512 px) and 0.0006 (256 px);
+/// 0.35 % reads at least 0.32 % (256 px: 0.22 %).
+struct RotationGuardOptions {
+  bool enabled = true;
+  double max_rotation_deg = 0.1;   ///< largest rotation estimate phase correlation is trusted with
+  double max_scale_change = 0.002;  ///< largest |scale - 1| estimate
+  /// true: register such a pair by log-polar (rotation, scale, then translation); false: refuse.
+  bool use_log_polar = true;
+};
+
+/// Consensus options: two methods must agree. Without rotation, phase correlation and ORB (on
+/// translation); with rotation or scale detected, log-polar and ORB (on translation and rotation).
 struct ConsensusOptions {
   double max_translation_disagreement_px = 0.5;
   double max_rotation_deg = 0.2;  ///< larger keypoint rotation = not a pure translation
+  double max_rotation_disagreement_deg = 0.2;  ///< log-polar against ORB
 };
 
 /// All options, one struct per method.
@@ -161,6 +189,7 @@ struct RegistrationOptions {
   KeypointOptions keypoints;
   LogPolarOptions log_polar;
   ConsensusOptions consensus;
+  RotationGuardOptions rotation_guard;
 };
 
 /// A reusable registration engine: set a reference once, then register each new frame. It keeps
