@@ -207,6 +207,20 @@ core::Result<core::FramePtr> SyntheticScanController::acquire() {
   hd.frame_repeat = static_cast<int>(p["frame_repeat"]);
   hd.beam_kv = p["beam_kv"];
   hd.probe_current_pa = p["probe_current_pa"];
+  hd.brightness = p["brightness"];
+  hd.contrast = p["contrast"];
+  hd.stigmator_x = p["stigmator_x"];
+  hd.stigmator_y = p["stigmator_y"];
+  hd.aperture_um = p["aperture_um"];
+  hd.raster_width = full_w;
+  hd.raster_height = full_h;
+  hd.scan_x = sx;
+  hd.scan_y = sy;
+  hd.scan_w = static_cast<int>(p["scan_w"]);
+  hd.scan_h = static_cast<int>(p["scan_h"]);
+  hd.scan_step = step;
+  hd.beam_shift_x_um = p["beam_shift_x_um"];
+  hd.beam_shift_y_um = p["beam_shift_y_um"];
   return core::FramePtr(std::move(f));
 }
 

@@ -94,7 +94,21 @@ json header_to_json(const core::FrameHeader& h) {
               {"line_repeat", h.line_repeat},
               {"frame_repeat", h.frame_repeat},
               {"beam_kv", h.beam_kv},
-              {"probe_current_pa", h.probe_current_pa}};
+              {"probe_current_pa", h.probe_current_pa},
+              {"brightness", h.brightness},
+              {"contrast", h.contrast},
+              {"stigmator_x", h.stigmator_x},
+              {"stigmator_y", h.stigmator_y},
+              {"aperture_um", h.aperture_um},
+              {"raster_width", h.raster_width},
+              {"raster_height", h.raster_height},
+              {"scan_x", h.scan_x},
+              {"scan_y", h.scan_y},
+              {"scan_w", h.scan_w},
+              {"scan_h", h.scan_h},
+              {"scan_step", h.scan_step},
+              {"beam_shift_x_um", h.beam_shift_x_um},
+              {"beam_shift_y_um", h.beam_shift_y_um}};
 }
 
 core::FrameHeader header_from_json(const json& j) {
@@ -123,6 +137,20 @@ core::FrameHeader header_from_json(const json& j) {
   get("frame_repeat", h.frame_repeat);
   get("beam_kv", h.beam_kv);
   get("probe_current_pa", h.probe_current_pa);
+  get("brightness", h.brightness);
+  get("contrast", h.contrast);
+  get("stigmator_x", h.stigmator_x);
+  get("stigmator_y", h.stigmator_y);
+  get("aperture_um", h.aperture_um);
+  get("raster_width", h.raster_width);
+  get("raster_height", h.raster_height);
+  get("scan_x", h.scan_x);
+  get("scan_y", h.scan_y);
+  get("scan_w", h.scan_w);
+  get("scan_h", h.scan_h);
+  get("scan_step", h.scan_step);
+  get("beam_shift_x_um", h.beam_shift_x_um);
+  get("beam_shift_y_um", h.beam_shift_y_um);
   return h;
 }
 

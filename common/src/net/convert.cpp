@@ -121,6 +121,20 @@ void to_proto(const core::FrameHeader& h, pb::FrameHeader& o) {
   o.set_frame_repeat(static_cast<std::uint32_t>(h.frame_repeat));
   o.set_beam_kv(h.beam_kv);
   o.set_probe_current_pa(h.probe_current_pa);
+  o.set_brightness(h.brightness);
+  o.set_contrast(h.contrast);
+  o.set_stigmator_x(h.stigmator_x);
+  o.set_stigmator_y(h.stigmator_y);
+  o.set_aperture_um(h.aperture_um);
+  o.set_raster_width(static_cast<std::uint32_t>(h.raster_width));
+  o.set_raster_height(static_cast<std::uint32_t>(h.raster_height));
+  o.set_scan_x(static_cast<std::uint32_t>(h.scan_x));
+  o.set_scan_y(static_cast<std::uint32_t>(h.scan_y));
+  o.set_scan_w(static_cast<std::uint32_t>(h.scan_w));
+  o.set_scan_h(static_cast<std::uint32_t>(h.scan_h));
+  o.set_scan_step(static_cast<std::uint32_t>(h.scan_step));
+  o.set_beam_shift_x_um(h.beam_shift_x_um);
+  o.set_beam_shift_y_um(h.beam_shift_y_um);
 }
 
 core::FrameHeader from_proto(const pb::FrameHeader& o) {
@@ -143,6 +157,20 @@ core::FrameHeader from_proto(const pb::FrameHeader& o) {
   h.frame_repeat = static_cast<int>(o.frame_repeat());
   h.beam_kv = o.beam_kv();
   h.probe_current_pa = o.probe_current_pa();
+  h.brightness = o.brightness();
+  h.contrast = o.contrast();
+  h.stigmator_x = o.stigmator_x();
+  h.stigmator_y = o.stigmator_y();
+  h.aperture_um = o.aperture_um();
+  h.raster_width = static_cast<int>(o.raster_width());
+  h.raster_height = static_cast<int>(o.raster_height());
+  h.scan_x = static_cast<int>(o.scan_x());
+  h.scan_y = static_cast<int>(o.scan_y());
+  h.scan_w = static_cast<int>(o.scan_w());
+  h.scan_h = static_cast<int>(o.scan_h());
+  h.scan_step = static_cast<int>(o.scan_step());
+  h.beam_shift_x_um = o.beam_shift_x_um();
+  h.beam_shift_y_um = o.beam_shift_y_um();
   return h;
 }
 

@@ -578,6 +578,8 @@ core::Result<core::FramePtr> World::acquire() {
       job.det_noise = cfg_.detector_noise;
       job.shot_noise = cfg_.shot_noise;
       job.dark_um = cfg_.dark_defocus_um;
+      h.stigmator_x = s.stigmator_x;  // the setting, before it becomes um below
+      h.stigmator_y = s.stigmator_y;
       // Stigmator percent -> um of focal split corrected.
       job.astig_x_um = cfg_.astig_x_um;
       job.astig_y_um = cfg_.astig_y_um;
@@ -924,6 +926,18 @@ core::Result<core::FramePtr> World::acquire() {
   h.frame_repeat = static_cast<int>(s.frame_repeat);
   h.beam_kv = s.beam_kv;
   h.probe_current_pa = s.probe_current_pa;
+  h.brightness = s.brightness;
+  h.contrast = s.contrast;
+  h.aperture_um = s.aperture_um;
+  h.raster_width = static_cast<int>(s.width);
+  h.raster_height = static_cast<int>(s.height);
+  h.scan_x = static_cast<int>(s.scan_x);
+  h.scan_y = static_cast<int>(s.scan_y);
+  h.scan_w = static_cast<int>(s.scan_w);
+  h.scan_h = static_cast<int>(s.scan_h);
+  h.scan_step = static_cast<int>(s.scan_step);
+  h.beam_shift_x_um = s.beam_shift_x_um;
+  h.beam_shift_y_um = s.beam_shift_y_um;
   {
     std::lock_guard lk(mu_);
     auto& I = *impl_;

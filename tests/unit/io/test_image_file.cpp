@@ -32,6 +32,14 @@ core::Frame make_frame(int bits) {
   f.header.scan_rotation_deg = -12.5;
   f.header.stage = {1.5, -2.25, 0.125};
   f.header.settings_generation = 7;
+  f.header.brightness = 41;
+  f.header.stigmator_y = -8.5;
+  f.header.aperture_um = 70;
+  f.header.raster_width = 128;
+  f.header.scan_x = 16;
+  f.header.scan_w = 64;
+  f.header.scan_step = 2;
+  f.header.beam_shift_x_um = 1.25;
   f.image = cv::Mat(48, 64, bits == 8 ? CV_8UC1 : CV_16UC1);
   cv::randu(f.image, 0, bits == 8 ? 256 : 65536);
   return f;
@@ -62,6 +70,14 @@ TEST_CASE("a frame TIFF keeps pixels, pixel size and the whole header", "[unit][
     CHECK(h.stage.y_um == -2.25);
     CHECK(h.settings_generation == 7);
     CHECK(h.pixel_size_nm == 41.46);
+    CHECK(h.brightness == 41);
+    CHECK(h.stigmator_y == -8.5);
+    CHECK(h.aperture_um == 70);
+    CHECK(h.raster_width == 128);
+    CHECK(h.scan_x == 16);
+    CHECK(h.scan_w == 64);
+    CHECK(h.scan_step == 2);
+    CHECK(h.beam_shift_x_um == 1.25);
     CHECK(cv::norm((*back)->image, f.image, cv::NORM_INF) == 0);
   }
 }

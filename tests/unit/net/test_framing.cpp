@@ -255,3 +255,37 @@ TEST_CASE("endpoints parse HOST:PORT and name bad input", "[unit][net]") {
   CHECK_FALSE(net::parse_endpoint("h:70000").ok());
   CHECK_FALSE(net::parse_endpoint("h:12x").ok());
 }
+
+TEST_CASE("every frame header field survives the wire", "[unit][net]") {
+  // Every field of the wire header gets its own non-default value through reflection, so a
+  // field added to frame.proto but not to to_proto/from_proto fails here.
+  v1::FrameHeader in;
+  const auto* d = in.GetDescriptor();
+  const auto* r = in.GetReflection();
+  using FD = google::protobuf::FieldDescriptor;
+  for (int i = 0; i < d->field_count(); ++i) {
+    const auto* f = d->field(i);
+    const int v = 3 + i;
+    switch (f->cpp_type()) {
+      case FD::CPPTYPE_DOUBLE: r->SetDouble(&in, f, v + 0.25); break;
+      case FD::CPPTYPE_UINT32: r->SetUInt32(&in, f, f->name() == "bit_depth" ? 16 : v); break;
+      case FD::CPPTYPE_UINT64: r->SetUInt64(&in, f, v); break;
+      case FD::CPPTYPE_INT32: r->SetInt32(&in, f, -v); break;
+      case FD::CPPTYPE_INT64: r->SetInt64(&in, f, -v); break;
+      case FD::CPPTYPE_MESSAGE: {
+        auto* m = r->MutableMessage(&in, f);
+        for (int k = 0; k < m->GetDescriptor()->field_count(); ++k)
+          m->GetReflection()->SetDouble(m, m->GetDescriptor()->field(k), v + k + 0.5);
+        break;
+      }
+      default: FAIL("frame header field " << f->name() << " has a type this test does not set");
+    }
+  }
+  v1::FrameHeader out;
+  net::to_proto(net::from_proto(in), out);
+  for (int i = 0; i < d->field_count(); ++i) {
+    INFO(d->field(i)->name());
+    CHECK(r->HasField(out, d->field(i)));
+  }
+  CHECK(out.SerializeAsString() == in.SerializeAsString());
+}

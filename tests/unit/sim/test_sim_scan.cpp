@@ -6,6 +6,9 @@
 #include <chrono>
 #include <cmath>
 #include <thread>
+#include <map>
+#include <string>
+#include <vector>
 
 #include "semservo/sim/sim_scan_controller.hpp"
 #include "sim_test_util.hpp"
@@ -313,4 +316,46 @@ TEST_CASE("gold on carbon at scan step 4 and 8 is the full raster sampled at the
     CHECK(s_st[0] / s_sa[0] == Approx(1).epsilon(0.05));
     CHECK(s_sa[0] > 1.1 * s_bi[0]);
   }
+}
+
+// Every imaging parameter a client can set is recorded in the header of the frame it applies to,
+// at the value set (not the value converted for rendering, as stigmators are).
+TEST_CASE("a frame's header carries every imaging parameter in force at its scan", "[unit][sim]") {
+  auto cfg = quiet("chessboard");
+  cfg.real_time = false;
+  sim::World w(cfg);
+  const std::vector<std::pair<const char*, double>> set = {
+      {"magnification", 12000}, {"focus_step", 1300},     {"dwell_ns", 420},       {"width", 200},
+      {"height", 160},          {"scan_x", 8},            {"scan_y", 4},           {"scan_w", 120},
+      {"scan_h", 96},           {"scan_step", 2},         {"line_repeat", 2},      {"frame_repeat", 2},
+      {"scan_rotation_deg", 7}, {"brightness", 41},       {"contrast", 63},        {"beam_kv", 10},
+      {"probe_current_pa", 35}, {"aperture_um", 70},      {"stigmator_x", 12.5},   {"stigmator_y", -8},
+      {"beam_shift_x_um", 1.5}, {"beam_shift_y_um", -2.25}};
+  for (const auto& [name, v] : set) REQUIRE_FALSE(w.set_param(name, v));
+  auto f = grab(w);
+  const auto& h = f->header;
+  const std::map<std::string, double> in_header = {
+      {"magnification", h.magnification}, {"focus_step", h.focus_step},
+      {"dwell_ns", h.dwell_ns},           {"width", h.raster_width},
+      {"height", h.raster_height},        {"scan_x", h.scan_x},
+      {"scan_y", h.scan_y},               {"scan_w", h.scan_w},
+      {"scan_h", h.scan_h},               {"scan_step", h.scan_step},
+      {"line_repeat", h.line_repeat},     {"frame_repeat", h.frame_repeat},
+      {"scan_rotation_deg", h.scan_rotation_deg}, {"brightness", h.brightness},
+      {"contrast", h.contrast},           {"beam_kv", h.beam_kv},
+      {"probe_current_pa", h.probe_current_pa}, {"aperture_um", h.aperture_um},
+      {"stigmator_x", h.stigmator_x},     {"stigmator_y", h.stigmator_y},
+      {"beam_shift_x_um", h.beam_shift_x_um}, {"beam_shift_y_um", h.beam_shift_y_um}};
+  for (const auto& spec : hw::scan_param_specs()) {
+    if (spec.name == "wd_mm") continue;  // set through the focus curve: checked below
+    INFO(spec.name);
+    REQUIRE(in_header.count(spec.name));
+  }
+  for (const auto& [name, v] : set) {
+    INFO(name);
+    CHECK(in_header.at(name) == Approx(v));
+  }
+  CHECK(h.wd_mm == Approx(w.get_param("wd_mm").value()));
+  CHECK(h.width == 60);  // 120 raster px at step 2
+  CHECK(h.height == 48);
 }
