@@ -112,6 +112,7 @@ class Client:
         self._next_id = 1
         self._pending = {}
         self._pending_lock = threading.Lock()
+        self._acked = (0, 0)  # highest (effective_from_sequence, settings_generation) acknowledged
         self._runs = {}
         self._runs_cv = threading.Condition()
         self._closed = threading.Event()
@@ -260,11 +261,20 @@ class Client:
         return self._call(env, "server_status")
 
     def grab(self, wait_new=False, timeout_ms=10000):
-        """The latest frame as (FrameHeader, payload bytes)."""
+        """The latest frame as (FrameHeader, payload bytes); with wait_new a fresh one, scanned
+        after this call with every setting set_param() had acknowledged in force (a stale frame
+        from the server raises FAILED_PRECONDITION instead of being returned)."""
+        want_seq, want_gen = self._acked
         env = envelope_pb2.Envelope()
         env.grab.wait_new = wait_new
         env.grab.timeout_ms = timeout_ms
         f = self._call(env, "frame", timeout=timeout_ms / 1000 + 2)
+        h = f.header
+        if wait_new and (h.sequence < want_seq or h.settings_generation < want_gen):
+            raise SemservoError("FAILED_PRECONDITION",
+                                f"grab --new returned frame #{h.sequence} (settings generation "
+                                f"{h.settings_generation}), scanned before the acknowledged settings took "
+                                f"effect (from frame #{want_seq}, generation {want_gen})")
         return f.header, f.payload
 
     def get_param(self, name):
@@ -276,7 +286,11 @@ class Client:
         env = envelope_pb2.Envelope()
         env.set_param.name = name
         env.set_param.value.CopyFrom(_value(float(value)))
-        return self._call(env, "set_param_reply")
+        r = self._call(env, "set_param_reply")
+        with self._pending_lock:
+            self._acked = (max(self._acked[0], r.effective_from_sequence),
+                           max(self._acked[1], r.settings_generation))
+        return r
 
     def start(self, task, **params):
         env = envelope_pb2.Envelope()

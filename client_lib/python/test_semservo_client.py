@@ -86,6 +86,47 @@ class DaemonPair(unittest.TestCase):
             header, payload = c.grab()
             self.assertEqual(len(payload), header.width * header.height * header.bit_depth // 8)
 
+    def test_grab_new_after_set_has_the_new_settings(self):
+        # Frames of 40-170 ms: a set lands inside a scan, whose frame must not answer grab --new.
+        with self.client() as c:
+            names = ("width", "height", "dwell_ns", "focus_step", "magnification")
+            before = {n: c.get_param(n)[0].value for n in names}
+            for name, value in (("width", 256), ("height", 256), ("dwell_ns", 600)):
+                c.set_param(name, value)
+            steps = ([("dwell_ns", 2600)], [("focus_step", 1800)], [("magnification", 20000)],
+                     [("dwell_ns", 600)], [("width", 320), ("height", 192)])
+            field = {"dwell_ns": "dwell_ns", "focus_step": "focus_step", "magnification": "magnification",
+                     "width": "raster_width", "height": "raster_height"}
+            for pair in steps:
+                acks = [c.set_param(n, v) for n, v in pair]
+                asked_ns = time.time_ns()
+                header, payload = c.grab(wait_new=True, timeout_ms=5000)
+                with self.subTest(pair=pair):
+                    for n, v in pair:
+                        self.assertEqual(getattr(header, field[n]), v)
+                    self.assertGreaterEqual(header.sequence, max(a.effective_from_sequence for a in acks))
+                    self.assertGreaterEqual(header.settings_generation, max(a.settings_generation for a in acks))
+                    self.assertGreaterEqual(header.scan_start_ns, asked_ns)
+            self.assertEqual((header.width, header.height), (320, 192))
+            self.assertEqual(len(payload), 320 * 192)
+            for n, v in before.items():
+                c.set_param(n, v.number if v.WhichOneof("kind") == "number" else v.integer)
+
+    def test_grab_frame_over_the_message_limit(self):
+        with self.client() as c:
+            before = {n: c.get_param(n)[0].value.integer for n in ("width", "height")}
+            c.set_param("width", 2048)
+            c.set_param("height", 1024)
+            try:
+                header, payload = c.grab(wait_new=True, timeout_ms=15000)
+                self.assertEqual((header.width, header.height), (2048, 1024))
+                self.assertEqual(len(payload), 2048 * 1024 * header.bit_depth // 8)
+                self.assertGreater(len(set(payload[::4099])), 10)  # an image, not zeros
+                self.assertEqual(bytes(payload[2048 * 1000:2048 * 1001]) != bytes(2048), True)
+            finally:
+                for n, v in before.items():
+                    c.set_param(n, v)
+
     def test_quality_monitor_with_progress(self):
         from semservo_client import state_name
         seen = []

@@ -143,9 +143,18 @@ core::Result<core::FramePtr> Client::grab(bool wait_new, std::chrono::millisecon
   Envelope env;
   env.mutable_grab()->set_wait_new(wait_new);
   env.mutable_grab()->set_timeout_ms(static_cast<std::uint32_t>(timeout.count()));
+  const std::uint64_t want_seq = acked_sequence_.load(), want_gen = acked_generation_.load();
   auto r = call(std::move(env), timeout + std::chrono::milliseconds(2000), Envelope::kFrame);
   if (!r) return r.error();
-  return net::frame_from_proto(r->frame());
+  auto f = net::frame_from_proto(r->frame());
+  if (!f || !wait_new) return f;
+  const auto& h = (*f)->header;
+  if (h.sequence < want_seq || h.settings_generation < want_gen)
+    return Error{Errc::failed_precondition,
+                 fmt::format("the {} answered grab --new with frame #{} (settings generation {}), scanned before "
+                             "the settings it acknowledged took effect (from frame #{}, generation {})",
+                             opts_.server_kind, h.sequence, h.settings_generation, want_seq, want_gen)};
+  return f;
 }
 
 core::Result<std::vector<v1::ParamInfo>> Client::get_all_params() {
@@ -173,7 +182,14 @@ core::Result<v1::SetParamReply> Client::set_param(const std::string& name, doubl
   env.mutable_set_param()->mutable_value()->set_number(value);
   auto r = call(std::move(env), opts_.request_timeout, Envelope::kSetParamReply);
   if (!r) return r.error();
-  return r->set_param_reply();
+  const auto& rep = r->set_param_reply();
+  for (auto [slot, v] : {std::pair{&acked_sequence_, rep.effective_from_sequence()},
+                         std::pair{&acked_generation_, rep.settings_generation()}}) {
+    std::uint64_t cur = slot->load();
+    while (cur < v && !slot->compare_exchange_weak(cur, v)) {
+    }
+  }
+  return rep;
 }
 
 core::Result<std::string> Client::truth_json() {

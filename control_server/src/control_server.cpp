@@ -1,5 +1,7 @@
 #include "semservo/control_server/control_server.hpp"
 
+#include <algorithm>
+
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/post.hpp>
 #include <boost/asio/steady_timer.hpp>
@@ -135,16 +137,22 @@ void ControlServer::on_frame(const core::FramePtr& f) {
   auto wire = net::encode_frame(f, 0, opts_.session.max_message_bytes);
   if (wire) server_->publish_frame(*wire);
   if (grabs_.empty()) return;
-  auto grabs = std::move(grabs_);
-  grabs_.clear();
-  for (auto& g : grabs) {
-    if (*g.answered) continue;
-    *g.answered = true;
-    if (auto s = g.session.lock()) {
-      auto w = net::encode_frame(f, g.request_id, opts_.session.max_message_bytes);
-      if (w) s->send(std::move(w).value());
-      else s->send(make_status(w.error(), g.request_id));
-    }
+  std::vector<PendingGrab> ready;
+  auto keep = std::stable_partition(grabs_.begin(), grabs_.end(), [&](const PendingGrab& g) {
+    return !*g.answered && !(g.known && f->header.sequence >= g.min_sequence);
+  });
+  ready.assign(std::make_move_iterator(keep), std::make_move_iterator(grabs_.end()));
+  grabs_.erase(keep, grabs_.end());
+  for (auto& g : ready) answer_grab(g, f);
+}
+
+void ControlServer::answer_grab(const PendingGrab& g, const core::FramePtr& f) {
+  if (*g.answered) return;
+  *g.answered = true;
+  if (auto s = g.session.lock()) {
+    auto w = net::encode_frame(f, g.request_id, opts_.session.max_message_bytes);
+    if (w) s->send(std::move(w).value());
+    else s->send(make_status(w.error(), g.request_id));
   }
 }
 
@@ -214,10 +222,39 @@ void ControlServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
                         env.request_id()));
     return;
   }
-  PendingGrab pg{s, env.request_id(), std::make_shared<bool>(false)};
+  PendingGrab pg{s, env.request_id(), std::make_shared<bool>(false), 0, !g.wait_new()};
   grabs_.push_back(pg);
   const auto timeout = std::chrono::milliseconds(g.timeout_ms() ? g.timeout_ms() : 10000);
-  auto t = std::make_shared<asio::steady_timer>(io_, timeout);
+  if (g.wait_new()) {
+    // Only the image server knows which frame's scan starts after this request (and so after
+    // every setting acknowledged before it): ask it for that frame's header, then answer with
+    // the frame itself from the subscription.
+    Envelope ask;
+    ask.mutable_grab()->set_wait_new(true);
+    ask.mutable_grab()->set_header_only(true);
+    ask.mutable_grab()->set_timeout_ms(static_cast<std::uint32_t>(timeout.count()));
+    link_->async_request(std::move(ask), timeout + std::chrono::milliseconds(500), [this, pg](core::Result<Envelope> r) {
+      if (*pg.answered) return;
+      if (!r || r->body_case() != Envelope::kFrame) {
+        *pg.answered = true;
+        if (auto ss = pg.session.lock())
+          ss->send(make_status(!r ? r.error()
+                                  : Error{Errc::protocol_error, fmt::format("image server answered grab with {}",
+                                                                            net::body_name(*r))},
+                               pg.request_id));
+        return;
+      }
+      const std::uint64_t seq = r->frame().header().sequence();
+      if (auto f = link_->latest(); f && f->header.sequence >= seq) {
+        answer_grab(pg, f);
+        return;
+      }
+      for (auto& p : grabs_)
+        if (p.answered == pg.answered) p.min_sequence = seq, p.known = true;
+    });
+  }
+  // For wait_new the image server's own deadline (with its reason) comes first.
+  auto t = std::make_shared<asio::steady_timer>(io_, timeout + std::chrono::milliseconds(g.wait_new() ? 250 : 0));
   t->async_wait([t, pg, timeout, this](const boost::system::error_code& ec) {
     if (ec || *pg.answered) return;
     *pg.answered = true;

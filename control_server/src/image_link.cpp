@@ -217,12 +217,17 @@ core::Error ImageLink::not_connected() const {
 }
 
 void ImageLink::async_request(Envelope env, std::function<void(core::Result<Envelope>)> done) {
-  asio::dispatch(ex_, [this, env = std::move(env), done = std::move(done)]() mutable {
+  async_request(std::move(env), opts_.request_timeout, std::move(done));
+}
+
+void ImageLink::async_request(Envelope env, std::chrono::milliseconds timeout,
+                              std::function<void(core::Result<Envelope>)> done) {
+  asio::dispatch(ex_, [this, env = std::move(env), timeout, done = std::move(done)]() mutable {
     if (!conn_ || conn_->closed()) {
       done(not_connected());
       return;
     }
-    conn_->request(std::move(env), opts_.request_timeout, [done = std::move(done)](core::Result<Envelope> r) {
+    conn_->request(std::move(env), timeout, [done = std::move(done)](core::Result<Envelope> r) {
       if (r && r->body_case() == Envelope::kStatus && r->status().code() != pb::OK) {
         done(net::from_proto(r->status()));
         return;

@@ -2,6 +2,8 @@
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/core/process.hpp"
 
+#include <algorithm>
+
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/steady_timer.hpp>
 #include <fmt/format.h>
@@ -185,9 +187,19 @@ void ImageServer::acquisition_loop() {
     rate_.tick();
     std::vector<PendingGrab> grabs;
     {
+      // A grab waits for the first frame scanned after it arrived: a frame that was already
+      // being scanned then carries settings older than those acknowledged before the grab.
       std::lock_guard lk(m_);
       latest_ = frame;
-      grabs.swap(grabs_);
+      auto fresh = [&](const PendingGrab& g) {
+        return frame->header.sequence >= g.min_sequence && frame->header.settings_generation >= g.min_generation;
+      };
+      auto keep = std::stable_partition(grabs_.begin(), grabs_.end(), [&](const PendingGrab& g) {
+        return !fresh(g) && !g.answered->load();
+      });
+      grabs.assign(std::make_move_iterator(keep), std::make_move_iterator(grabs_.end()));
+      grabs_.erase(keep, grabs_.end());
+      if (!opts_.continuous && !grabs_.empty()) single_requests_ = std::max<std::uint64_t>(single_requests_, 1);
     }
     auto wire = net::encode_frame(frame, 0, opts_.session.max_message_bytes);
     if (!wire) {
@@ -212,16 +224,25 @@ void ImageServer::acquisition_loop() {
                                                          frame->header.sequence)});
       }
     }
-    for (auto& g : grabs) {
-      auto s = g.session.lock();
-      if (!s || g.answered->exchange(true)) continue;
-      auto reply = net::encode_frame(frame, g.request_id, opts_.session.max_message_bytes);
-      if (reply)
-        s->send(std::move(reply).value());
-      else
-        s->send(make_status(reply.error(), g.request_id));
-    }
+    for (auto& g : grabs) answer_grab(g, frame);
   }
+}
+
+void ImageServer::answer_grab(const PendingGrab& g, const core::FramePtr& frame) {
+  auto s = g.session.lock();
+  if (!s || g.answered->exchange(true)) return;
+  if (g.header_only) {
+    Envelope reply;
+    reply.set_request_id(g.request_id);
+    net::to_proto(frame->header, *reply.mutable_frame()->mutable_header());
+    s->send(reply);
+    return;
+  }
+  auto w = net::encode_frame(frame, g.request_id, opts_.session.max_message_bytes);
+  if (w)
+    s->send(std::move(w).value());
+  else
+    s->send(make_status(w.error(), g.request_id));
 }
 
 void ImageServer::on_message(const net::SessionPtr& s, Envelope&& env) {
@@ -318,27 +339,35 @@ void ImageServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
       f = latest_;
     }
     if (f) {
-      auto w = net::encode_frame(f, env.request_id(), opts_.session.max_message_bytes);
-      if (w)
-        s->send(std::move(w).value());
-      else
-        s->send(make_status(w.error(), env.request_id()));
+      answer_grab(PendingGrab{s, env.request_id(), std::make_shared<std::atomic<bool>>(false), 0, 0, g.header_only()},
+                  f);
       return;
     }
   }
-  PendingGrab pg{s, env.request_id(), std::make_shared<std::atomic<bool>>(false)};
+  // Generation first, then sequence: a frame numbered min_sequence or later takes its settings
+  // after both were read, so it also carries at least this generation.
+  PendingGrab pg{s, env.request_id(), std::make_shared<std::atomic<bool>>(false), 0, 0, g.header_only()};
+  pg.min_generation = backend_.scan->settings_generation();
+  pg.min_sequence = backend_.scan->next_sequence();
+  std::string hint;
   {
     std::lock_guard lk(m_);
     grabs_.push_back(pg);
     ++single_requests_;
+    // A large frame at a long dwell takes longer than the default timeout: say how long.
+    if (latest_ && latest_->header.scan_end_ns > latest_->header.scan_start_ns)
+      hint = fmt::format(" (the last frame took {:.1f} s to scan; a fresh one needs the scan in progress to end, "
+                         "then a whole scan)",
+                         (latest_->header.scan_end_ns - latest_->header.scan_start_ns) * 1e-9);
   }
   cv_.notify_all();
   const auto timeout = std::chrono::milliseconds(g.timeout_ms() ? g.timeout_ms() : 10000);
   auto t = std::make_shared<asio::steady_timer>(s->strand(), timeout);
-  t->async_wait([t, pg, timeout](const boost::system::error_code& ec) {
+  t->async_wait([t, pg, timeout, hint](const boost::system::error_code& ec) {
     if (ec || pg.answered->exchange(true)) return;
     if (auto ss = pg.session.lock())
-      ss->send(make_status(pb::DEADLINE_EXCEEDED, fmt::format("no frame within {} ms", timeout.count()), pg.request_id));
+      ss->send(make_status(pb::DEADLINE_EXCEEDED, fmt::format("no frame within {} ms{}", timeout.count(), hint),
+                           pg.request_id));
   });
 }
 

@@ -1,6 +1,7 @@
 // Both daemons in-process on ephemeral loopback ports, driven through client_lib.
 #include <catch2/catch.hpp>
 
+#include <algorithm>
 #include <atomic>
 #include <mutex>
 #include <thread>
@@ -137,6 +138,132 @@ TEST_CASE("grab returns the latest frame, or a newer one on request", "[integrat
   auto l = c->grab(false);
   REQUIRE(l.ok());
   CHECK((*l)->header.sequence >= (*b)->header.sequence);
+}
+
+namespace {
+std::int64_t wall_ns() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+}  // namespace
+
+// Frames of 40-170 ms (the synthetic backend scans in real time, dwell x pixels), so a set lands
+// inside a scan: the frame being scanned then carries the old settings and must not answer a
+// grab --new issued after the set was acknowledged.
+TEST_CASE("grab --new after set returns a frame scanned after the request with the new settings",
+          "[integration]") {
+  test::RigOptions o;
+  o.width = 256;
+  o.height = 256;
+  o.dwell_ns = 600;
+  LoopbackRig rig(o);
+  struct Step {
+    const char* name;
+    double value;
+  };
+  const std::vector<std::vector<Step>> pairs = {
+      {{"dwell_ns", 2600}}, {{"focus_step", 1800}}, {{"magnification", 20000}}, {{"dwell_ns", 700}},
+      {{"focus_step", 900}}, {{"magnification", 8000}}, {{"width", 384}, {"height", 200}}};
+  auto value_in = [](const core::FrameHeader& h, const std::string& n) -> double {
+    if (n == "dwell_ns") return h.dwell_ns;
+    if (n == "focus_step") return h.focus_step;
+    if (n == "magnification") return h.magnification;
+    if (n == "width") return h.raster_width;
+    if (n == "height") return h.raster_height;
+    return -1;
+  };
+  // Through the control server (as a user's client), and straight from the image server.
+  for (const std::uint16_t port : {rig.control_port(), rig.image_port()}) {
+    client::Client c;
+    REQUIRE_FALSE(c.connect("127.0.0.1", port));
+    for (const auto& steps : pairs) {
+      std::uint64_t effective = 0, generation = 0;
+      for (const auto& st : steps) {
+        auto r = c.set_param(st.name, st.value);
+        REQUIRE(r.ok());
+        effective = std::max(effective, r->effective_from_sequence());
+        generation = std::max(generation, r->settings_generation());
+      }
+      const std::int64_t asked_ns = wall_ns();
+      auto f = c.grab(true, 5000ms);
+      INFO("port " << port << ", " << steps.front().name << " = " << steps.front().value);
+      REQUIRE(f.ok());
+      const auto& h = (*f)->header;
+      for (const auto& st : steps) CHECK(value_in(h, st.name) == st.value);
+      CHECK(h.sequence >= effective);
+      CHECK(h.settings_generation >= generation);
+      CHECK(h.scan_start_ns >= asked_ns);
+    }
+    // Both halves of a width + height pair are in the frame's size.
+    auto f = c.grab(false);
+    REQUIRE(f.ok());
+    CHECK((*f)->image.cols == 384);
+    CHECK((*f)->image.rows == 200);
+    REQUIRE(c.set_param("width", 256).ok());
+    REQUIRE(c.set_param("height", 256).ok());
+  }
+}
+
+// The servers' own rule, without the client's check: a raw grab{wait_new} after a set.
+TEST_CASE("the servers answer grab{wait_new} only with a frame scanned after it arrived", "[integration]") {
+  test::RigOptions o;
+  o.width = 256;
+  o.height = 256;
+  o.dwell_ns = 600;
+  LoopbackRig rig(o);
+  for (const std::uint16_t port : {rig.control_port(), rig.image_port()}) {
+    client::Client c;
+    REQUIRE_FALSE(c.connect("127.0.0.1", port));
+    for (int i = 0; i < 4; ++i) {
+      const double dwell = i % 2 ? 600 : 1200;
+      auto r = c.set_param("dwell_ns", dwell);
+      REQUIRE(r.ok());
+      net::Envelope env;
+      env.mutable_grab()->set_wait_new(true);
+      env.mutable_grab()->set_timeout_ms(5000);
+      const std::int64_t asked_ns = wall_ns();
+      auto reply = c.request(env, 7000ms);
+      REQUIRE(reply.ok());
+      REQUIRE(reply->body_case() == net::Envelope::kFrame);
+      const auto& h = reply->frame().header();
+      INFO("port " << port << ", dwell " << dwell);
+      CHECK(h.dwell_ns() == dwell);
+      CHECK(h.sequence() >= r->effective_from_sequence());
+      CHECK(h.settings_generation() >= r->settings_generation());
+      CHECK(h.scan_start_ns() >= asked_ns);
+    }
+  }
+}
+
+// The synthetic backend records the same parameters as the simulator does.
+TEST_CASE("synthetic frames carry every imaging parameter in their header", "[integration]") {
+  image_server::SyntheticScanController::Options so;
+  so.real_time = false;
+  image_server::SyntheticScanController scan(so);
+  const std::vector<std::pair<const char*, double>> set = {
+      {"brightness", 41}, {"contrast", 63}, {"stigmator_x", 12.5}, {"stigmator_y", -8}, {"aperture_um", 70},
+      {"width", 200},     {"height", 160},  {"scan_x", 8},         {"scan_y", 4},       {"scan_w", 120},
+      {"scan_h", 96},     {"scan_step", 2}, {"beam_shift_x_um", 1.5}, {"beam_shift_y_um", -2.25}};
+  for (const auto& [n, v] : set) REQUIRE_FALSE(scan.set(n, v));
+  auto f = scan.acquire();
+  REQUIRE(f.ok());
+  const auto& h = (*f)->header;
+  CHECK(h.brightness == 41);
+  CHECK(h.contrast == 63);
+  CHECK(h.stigmator_x == 12.5);
+  CHECK(h.stigmator_y == -8);
+  CHECK(h.aperture_um == 70);
+  CHECK(h.raster_width == 200);
+  CHECK(h.raster_height == 160);
+  CHECK(h.scan_x == 8);
+  CHECK(h.scan_y == 4);
+  CHECK(h.scan_w == 120);
+  CHECK(h.scan_h == 96);
+  CHECK(h.scan_step == 2);
+  CHECK(h.beam_shift_x_um == 1.5);
+  CHECK(h.beam_shift_y_um == -2.25);
+  CHECK(h.width == 60);
+  CHECK(h.height == 48);
 }
 
 TEST_CASE("the control server survives an image-server restart and frames resume", "[integration]") {

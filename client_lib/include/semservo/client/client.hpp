@@ -59,7 +59,10 @@ class Client {
   v1::Hello hello() const;
 
   core::Result<v1::ServerStatus> status();
-  /// The latest frame, or (wait_new) the first frame the server receives after this call.
+  /// The latest frame, or (wait_new) a fresh one: scanned after this call, so every setting
+  /// set_param() had acknowledged is in force. A frame the server returns that is older than an
+  /// acknowledged setting (sequence < effective_from_sequence or an older settings generation)
+  /// is an error (failed_precondition naming both), never handed out as fresh.
   core::Result<core::FramePtr> grab(bool wait_new = false,
                                     std::chrono::milliseconds timeout = std::chrono::milliseconds(10000));
   core::Result<v1::ParamInfo> get_param(const std::string& name);
@@ -106,6 +109,8 @@ class Client {
   MessageHandler handler_;
   std::mutex callback_m_;  ///< held by the network thread while a callback or handler runs
   std::atomic<std::uint64_t> frames_received_{0}, sequence_gaps_{0}, last_sequence_{0};
+  /// Highest effective_from_sequence and settings_generation set_param() was acknowledged.
+  std::atomic<std::uint64_t> acked_sequence_{0}, acked_generation_{0};
 };
 
 }  // namespace semservo::client

@@ -59,11 +59,17 @@ class ControlServer final : public net::Service {
   void handle_status(const net::SessionPtr& s, const net::Envelope& env);
   void passthrough(const net::SessionPtr& s, net::Envelope&& env);
 
+  /// A grab waiting for a frame numbered min_sequence or later. For grab{wait_new} the image
+  /// server names that frame (the first scanned after the grab reached it); until it has,
+  /// `known` is false and no frame answers the grab.
   struct PendingGrab {
     std::weak_ptr<net::Session> session;
     std::uint64_t request_id = 0;
     std::shared_ptr<bool> answered;
+    std::uint64_t min_sequence = 0;
+    bool known = true;
   };
+  void answer_grab(const PendingGrab& g, const core::FramePtr& f);
 
   ControlServerOptions opts_;
   TaskServiceFactory make_tasks_;

@@ -87,6 +87,9 @@ class ImageLink {
   /// Sends any request to the image server; `done` gets the reply (a Status reply becomes an
   /// Error). Callable from any thread; `done` runs on the network thread.
   void async_request(net::Envelope env, std::function<void(core::Result<net::Envelope>)> done);
+  /// As above with its own reply timeout (a grab may wait longer than request_timeout).
+  void async_request(net::Envelope env, std::chrono::milliseconds timeout,
+                     std::function<void(core::Result<net::Envelope>)> done);
   /// Blocking form of async_request().
   core::Result<net::Envelope> request(net::Envelope env);
 

@@ -66,11 +66,17 @@ class ImageServer final : public net::Service {
   void handle_grab(const net::SessionPtr& s, const net::Envelope& env);
   void handle_status(const net::SessionPtr& s, const net::Envelope& env);
 
+  /// A grab{wait_new} waiting for a fresh frame: one numbered min_sequence or later (its scan
+  /// started after the request arrived) with settings_generation >= min_generation.
   struct PendingGrab {
     std::weak_ptr<net::Session> session;
     std::uint64_t request_id = 0;
     std::shared_ptr<std::atomic<bool>> answered;
+    std::uint64_t min_sequence = 0;
+    std::uint64_t min_generation = 0;
+    bool header_only = false;
   };
+  void answer_grab(const PendingGrab& g, const core::FramePtr& frame);
 
   ImageServerOptions opts_;
   Backend backend_;
