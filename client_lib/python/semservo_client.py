@@ -37,6 +37,7 @@ __all__ = ["Client", "SemservoError", "load_key"]
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 << 20
+MAX_FRAME_BYTES = 1 << 30  # largest frame reassembled from line blocks (16384 x 16384 16-bit twice)
 
 
 class SemservoError(Exception):
@@ -112,6 +113,7 @@ class Client:
         self._next_id = 1
         self._pending = {}
         self._pending_lock = threading.Lock()
+        self._assembly = None  # [request_id, header, bytearray, next_row] of a frame in blocks
         self._acked = (0, 0)  # highest (effective_from_sequence, settings_generation) acknowledged
         self._runs = {}
         self._runs_cv = threading.Condition()
@@ -190,13 +192,20 @@ class Client:
                 self._pending.pop(rid, None)
 
     def _recv_exact(self, n):
-        buf = b""
-        while len(buf) < n:
-            chunk = self._tls_recv(n - len(buf)) if self._tls else self._sock.recv(n - len(buf))
-            if not chunk:
+        buf = bytearray(n)
+        view = memoryview(buf)
+        got = 0
+        while got < n:
+            if self._tls:
+                chunk = self._tls_recv(n - got)
+                k = len(chunk)
+                view[got:got + k] = chunk
+            else:
+                k = self._sock.recv_into(view[got:], n - got)
+            if not k:
                 raise ConnectionError("connection closed by the server")
-            buf += chunk
-        return buf
+            got += k
+        return bytes(buf)
 
     def _tls_recv(self, m):
         while not self._closed.is_set():
@@ -221,6 +230,10 @@ class Client:
                 env = envelope_pb2.Envelope()
                 env.ParseFromString(self._recv_exact(n))
                 body = env.WhichOneof("body")
+                if body in ("frame_start", "frame_lines"):
+                    env = self._assemble(env, body)
+                    if env is None:
+                        continue
                 if env.request_id:
                     with self._pending_lock:
                         q = self._pending.get(env.request_id)
@@ -236,8 +249,60 @@ class Client:
             self.close_reason = str(e)
         finally:
             self._closed.set()
+            # Pending requests learn why now, not at their timeout.
+            with self._pending_lock:
+                for q in self._pending.values():
+                    e = envelope_pb2.Envelope()
+                    e.status.code = status_pb2.UNAVAILABLE
+                    e.status.reason = f"connection closed: {self.close_reason or 'by the server'}"
+                    try:
+                        q.put_nowait(e)
+                    except queue.Full:
+                        pass
             with self._runs_cv:
                 self._runs_cv.notify_all()
+
+    def _assemble(self, env, body):
+        """Line blocks of a frame over the message limit (docs/protocol.md, "Large frames").
+        Returns an Envelope holding the whole frame at its last block, else None. Only grab
+        replies are kept (this client does not subscribe); one frame at a time."""
+        if body == "frame_start":
+            h = env.frame_start.header
+            if self._assembly is not None:
+                raise ConnectionError(f"frame_start for frame {h.sequence} while frame "
+                                      f"{self._assembly[1].sequence} is incomplete")
+            if not env.request_id:
+                return None
+            size = h.width * h.height * (h.bit_depth // 8)
+            if h.bit_depth not in (8, 16) or not h.width or not h.height or size > MAX_FRAME_BYTES:
+                raise ConnectionError(f"frame {h.sequence}: {h.width}x{h.height} at {h.bit_depth} bit "
+                                      f"cannot be reassembled (limit {MAX_FRAME_BYTES} bytes)")
+            self._assembly = [env.request_id, h, bytearray(size), 0]
+            return None
+        lines = env.frame_lines
+        if self._assembly is None:
+            if not env.request_id:
+                return None  # a streamed frame's block: not subscribed, not kept
+            raise ConnectionError(f"frame_lines for frame {lines.sequence} without its frame_start")
+        rid, h, buf, next_row = self._assembly
+        row_bytes = h.width * (h.bit_depth // 8)
+        if lines.sequence != h.sequence or env.request_id != rid:
+            raise ConnectionError(f"frame_lines for frame {lines.sequence} inside frame {h.sequence}")
+        if lines.first_row != next_row or lines.rows == 0 or lines.first_row + lines.rows > h.height:
+            raise ConnectionError(f"frame {h.sequence}: block of rows {lines.first_row}..."
+                                  f"{lines.first_row + lines.rows} where row {next_row} was due")
+        if len(lines.payload) != lines.rows * row_bytes:
+            raise ConnectionError(f"frame {h.sequence}: block of {lines.rows} rows has {len(lines.payload)} bytes")
+        buf[next_row * row_bytes:(next_row + lines.rows) * row_bytes] = lines.payload
+        self._assembly[3] = next_row + lines.rows
+        if self._assembly[3] < h.height:
+            return None
+        self._assembly = None
+        out = envelope_pb2.Envelope()
+        out.request_id = rid
+        out.frame.header.CopyFrom(h)
+        out.frame.payload = bytes(buf)
+        return out
 
     def _heartbeat_loop(self):
         while not self._closed.wait(1.0):

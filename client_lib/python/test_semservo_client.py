@@ -46,7 +46,9 @@ class DaemonPair(unittest.TestCase):
         os.chmod(os.path.join(d, "credentials.toml"), 0o600)
         cfg = os.path.join(d, "semservo.toml")
         with open(cfg, "w") as f:
-            f.write('[auth]\ncredentials = "credentials.toml"\nkey_file = "link.key"\n[runs]\ndir = "runs"\n')
+            # A 1 MiB message limit on both daemons, so a 2048 x 1024 frame travels in line blocks.
+            f.write('[auth]\ncredentials = "credentials.toml"\nkey_file = "link.key"\n[runs]\ndir = "runs"\n'
+                    '[image_server]\nmax_message_mib = 1\n[control_server]\nmax_message_mib = 1\n')
         cls.procs = []
         img_port = os.path.join(d, "image.port")
         img = subprocess.Popen([ARGS.image_server, "--config", cfg, "--listen", "127.0.0.1:0", "--port-file", img_port],

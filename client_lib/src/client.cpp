@@ -144,9 +144,18 @@ core::Result<core::FramePtr> Client::grab(bool wait_new, std::chrono::millisecon
   env.mutable_grab()->set_wait_new(wait_new);
   env.mutable_grab()->set_timeout_ms(static_cast<std::uint32_t>(timeout.count()));
   const std::uint64_t want_seq = acked_sequence_.load(), want_gen = acked_generation_.load();
-  auto r = call(std::move(env), timeout + std::chrono::milliseconds(2000), Envelope::kFrame);
-  if (!r) return r.error();
-  auto f = net::frame_from_proto(r->frame());
+  net::ConnectionPtr c;
+  {
+    std::lock_guard lk(m_);
+    c = conn_;
+  }
+  if (!c || c->closed()) return Error{Errc::unavailable, fmt::format("not connected to the {}", opts_.server_kind)};
+  // A frame over the message limit arrives in line blocks, reassembled by the connection.
+  auto p = std::make_shared<std::promise<core::Result<core::FramePtr>>>();
+  auto fut = p->get_future();
+  c->request_frame(std::move(env), timeout + std::chrono::milliseconds(2000),
+                   [p](core::Result<core::FramePtr> r) { p->set_value(std::move(r)); });
+  auto f = fut.get();
   if (!f || !wait_new) return f;
   const auto& h = (*f)->header;
   if (h.sequence < want_seq || h.settings_generation < want_gen)
@@ -200,16 +209,18 @@ core::Result<std::string> Client::truth_json() {
   return r->truth_reply().json();
 }
 
-core::Status Client::do_subscribe(std::uint32_t depth, std::uint32_t decimate) {
+core::Status Client::do_subscribe(std::uint32_t depth, std::uint32_t decimate, std::uint64_t max_frame_bytes) {
   Envelope env;
   env.mutable_subscribe()->set_queue_depth(depth);
   env.mutable_subscribe()->set_decimate(decimate);
+  env.mutable_subscribe()->set_max_frame_bytes(max_frame_bytes);
   auto r = call(std::move(env), opts_.request_timeout, Envelope::kStatus);
   if (!r) return r.error();
   return {};
 }
 
-core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t depth, std::uint32_t decimate) {
+core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t depth, std::uint32_t decimate,
+                              std::uint64_t max_frame_bytes) {
   if (!queue) return {Errc::invalid_argument, "subscribe: no queue given"};
   {
     std::lock_guard lk(m_);
@@ -217,10 +228,11 @@ core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uin
     callback_ = nullptr;
   }
   wait_for_callbacks();
-  return do_subscribe(depth, decimate);
+  return do_subscribe(depth, decimate, max_frame_bytes);
 }
 
-core::Status Client::subscribe(FrameCallback callback, std::uint32_t depth, std::uint32_t decimate) {
+core::Status Client::subscribe(FrameCallback callback, std::uint32_t depth, std::uint32_t decimate,
+                              std::uint64_t max_frame_bytes) {
   if (!callback) return {Errc::invalid_argument, "subscribe: no callback given"};
   {
     std::lock_guard lk(m_);
@@ -228,7 +240,7 @@ core::Status Client::subscribe(FrameCallback callback, std::uint32_t depth, std:
     queue_.reset();
   }
   wait_for_callbacks();
-  return do_subscribe(depth, decimate);
+  return do_subscribe(depth, decimate, max_frame_bytes);
 }
 
 core::Status Client::unsubscribe() {

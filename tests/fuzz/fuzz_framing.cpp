@@ -1,7 +1,8 @@
 /// Fuzzes the wire decoder (net::FrameDecoder): arbitrary bytes fed in arbitrary pieces, through
 /// both the copying feed() and the zero-copy prepare()/commit() paths. Invariants checked:
 /// nothing crashes or over-allocates; both paths and a one-shot feed agree message for message;
-/// an error is sticky; every decoded Envelope re-encodes to bytes that decode to the same thing.
+/// an error is sticky; every decoded Envelope re-encodes to bytes that decode to the same thing;
+/// line blocks of large frames reassemble within the limit or are refused.
 #include <cstddef>
 #include <cstdint>
 #include <cstdlib>
@@ -12,6 +13,7 @@
 #include <google/protobuf/io/coded_stream.h>
 #include <google/protobuf/io/zero_copy_stream_impl_lite.h>
 
+#include "semservo/net/convert.hpp"
 #include "semservo/net/framing.hpp"
 
 namespace {
@@ -99,6 +101,22 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   Outcome zc = decode_split(body, n, splits, nsplits, true);
   check(whole.failed == fed.failed && whole.bodies == fed.bodies, "split feed() disagrees with one-shot feed()");
   check(whole.failed == zc.failed && whole.bodies == zc.bodies, "prepare()/commit() disagrees with feed()");
+
+  // Line blocks of large frames: whatever the order, the assembler answers with a frame whose
+  // image matches its header, or an error, and its memory stays within its limit.
+  {
+    semservo::net::FrameAssembler a(kMaxBytes);
+    for (const auto& b : whole.bodies) {
+      if (!semservo::net::FrameAssembler::is_part(b.data(), b.size())) continue;
+      auto r = a.feed(b.data(), b.size());
+      if (r && *r) {
+        const auto& f = *(*r)->frame;
+        check(f.image.rows == f.header.height && f.image.cols == f.header.width, "reassembled frame size");
+        check(f.image.total() * f.image.elemSize() <= kMaxBytes, "reassembled frame over the limit");
+      }
+    }
+    (void)a.end_of_stream();
+  }
 
   // Round trip: what we decoded re-encodes and decodes to the same messages.
   for (const auto& b : whole.bodies) {

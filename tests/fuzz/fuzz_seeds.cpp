@@ -146,6 +146,24 @@ int main(int argc, char** argv) {
     f.mutable_frame()->set_payload(std::string(8, '\x7f'));
     put(root / "fuzz_framing", "frame.bin", std::string("\0", 1) + framed({f, f}));
     put(root / "fuzz_framing", "oversized.bin", std::string("\0\xff\xff\xff\x7f", 5));
+    // A 16x6 frame in three blocks of two rows, then the same blocks out of order.
+    std::vector<Envelope> blocks(4);
+    auto* st = blocks[0].mutable_frame_start();
+    st->mutable_header()->set_sequence(7);
+    st->mutable_header()->set_width(16);
+    st->mutable_header()->set_height(6);
+    st->mutable_header()->set_bit_depth(8);
+    st->set_rows_per_block(2);
+    for (int b = 0; b < 3; ++b) {
+      auto* l = blocks[1 + b].mutable_frame_lines();
+      l->set_sequence(7);
+      l->set_first_row(static_cast<std::uint32_t>(2 * b));
+      l->set_rows(2);
+      l->set_payload(std::string(32, static_cast<char>('a' + b)));
+    }
+    put(root / "fuzz_framing", "blocks.bin", std::string("\0", 1) + framed(blocks));
+    put(root / "fuzz_framing", "blocks-out-of-order.bin",
+        std::string("\0", 1) + framed({blocks[0], blocks[2], blocks[1], blocks[3]}));
     put(root / "fuzz_framing", "truncated.bin", std::string("\1\5\x10\0\0\0\x0a\x02", 8));
   }
 

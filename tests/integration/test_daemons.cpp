@@ -447,6 +447,167 @@ TEST_CASE("4096x4096 16-bit frames stream intact from the image server through t
   image.stop();
 }
 
+namespace {
+/// Cycles through fixed 16-bit images (image k: value x + 3 y + 7 k), one every `period`,
+/// stamping scan_end_ns with the wall clock so receivers can measure delivery latency.
+class CyclingScanController final : public hw::ScanController {
+ public:
+  CyclingScanController(std::vector<cv::Size> sizes, std::chrono::milliseconds period) : period_(period) {
+    for (std::size_t k = 0; k < sizes.size(); ++k) {
+      cv::Mat m(sizes[k], CV_16UC1);
+      for (int y = 0; y < m.rows; ++y) {
+        auto* row = m.ptr<std::uint16_t>(y);
+        for (int x = 0; x < m.cols; ++x) row[x] = value(x, y, k);
+      }
+      images_.push_back(m);
+    }
+  }
+  static std::uint16_t value(int x, int y, std::size_t k) { return static_cast<std::uint16_t>(x + 3 * y + 7 * k); }
+  std::size_t image_of(std::uint64_t seq) const { return (seq - 1) % images_.size(); }
+  std::string name() const override { return "cycling"; }
+  core::Result<double> get(std::string_view) const override { return 0.0; }
+  core::Status set(std::string_view, double) override { return {}; }
+  std::uint64_t settings_generation() const override { return 0; }
+  std::uint64_t next_sequence() const override { return seq_ + 1; }
+  core::Result<core::FramePtr> acquire() override {
+    std::this_thread::sleep_for(period_);
+    auto f = std::make_shared<core::Frame>();
+    f->header.sequence = ++seq_;
+    f->image = images_[image_of(seq_)];
+    f->header.width = f->image.cols;
+    f->header.height = f->image.rows;
+    f->header.bit_depth = 16;
+    f->header.scan_start_ns = f->header.scan_end_ns = wall_ns();
+    return core::FramePtr(std::move(f));
+  }
+
+ private:
+  std::chrono::milliseconds period_;
+  std::vector<cv::Mat> images_;
+  std::atomic<std::uint64_t> seq_{0};
+};
+
+std::size_t wrong_pixels(const core::Frame& f, std::size_t k) {
+  std::size_t wrong = 0;
+  for (int y = 0; y < f.image.rows; ++y) {
+    const auto* row = f.image.ptr<std::uint16_t>(y);
+    for (int x = 0; x < f.image.cols; ++x) wrong += row[x] != CyclingScanController::value(x, y, k);
+  }
+  return wrong;
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return -1;
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+/// Both daemons around a CyclingScanController, every hop limited to `max_message_bytes`.
+struct BlockRig {
+  std::unique_ptr<image_server::ImageServer> image;
+  std::unique_ptr<control_server::ControlServer> control;
+  std::uint16_t control_port = 0, image_port = 0;
+  BlockRig(std::vector<cv::Size> sizes, std::chrono::milliseconds period, std::size_t max_message_bytes) {
+    image_server::ImageServerOptions io;
+    io.listen = {"127.0.0.1", 0};
+    io.shutdown_deadline = 500ms;
+    io.session.max_message_bytes = max_message_bytes;
+    image_server::Backend be;
+    be.scan = std::make_unique<CyclingScanController>(std::move(sizes), period);
+    image = std::make_unique<image_server::ImageServer>(io, std::move(be));
+    auto ip = image->start();
+    REQUIRE(ip.ok());
+    image_port = *ip;
+    control_server::ControlServerOptions co;
+    co.listen = {"127.0.0.1", 0};
+    co.link.image_server = {"127.0.0.1", *ip};
+    co.shutdown_deadline = 500ms;
+    co.session.max_message_bytes = co.link.session.max_message_bytes = max_message_bytes;
+    control = std::make_unique<control_server::ControlServer>(co);
+    auto cp = control->start();
+    REQUIRE(cp.ok());
+    control_port = *cp;
+  }
+  ~BlockRig() {
+    control->stop();
+    image->stop();
+  }
+  std::unique_ptr<client::Client> client(std::size_t max_message_bytes) {
+    client::ClientOptions o;
+    o.session.max_message_bytes = max_message_bytes;
+    auto c = std::make_unique<client::Client>(o);
+    REQUIRE_FALSE(c->connect("127.0.0.1", control_port));
+    return c;
+  }
+};
+}  // namespace
+
+// 32 MiB frames over an 8 MiB message limit: blocks on both hops, reassembled by the control
+// server (which forwards them in blocks to its own subscribers) and by the client.
+TEST_CASE("frames over the message limit arrive whole through both daemons, by stream and by grab",
+          "[integration]") {
+  constexpr std::size_t kLimit = 8u << 20;
+  BlockRig rig({{4096, 4096}, {256, 256}}, 150ms, kLimit);
+  auto big = rig.client(kLimit);
+  auto small = rig.client(kLimit);
+  struct Arrival {
+    core::FramePtr f;
+    double latency_ms;
+  };
+  std::mutex m;
+  std::vector<Arrival> at_big, at_small;
+  auto recorder = [&](std::vector<Arrival>& into) {
+    return [&m, &into](const core::FramePtr& f) {
+      const double ms = (wall_ns() - f->header.scan_end_ns) * 1e-6;
+      std::lock_guard lk(m);
+      into.push_back({f, ms});
+    };
+  };
+  REQUIRE_FALSE(big->subscribe(recorder(at_big), 2));
+  // This subscriber wants frames of at most 1 MiB: the 32 MiB ones never travel to it.
+  REQUIRE_FALSE(small->subscribe(recorder(at_small), 2, 1, 1u << 20));
+  // Replies to requests do not wait for a whole large frame on the same connection.
+  std::vector<double> status_ms;
+  for (int i = 0; i < 20; ++i) {
+    const auto t0 = std::chrono::steady_clock::now();
+    auto st = big->status();
+    REQUIRE(st.ok());
+    status_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    std::this_thread::sleep_for(50ms);
+  }
+  REQUIRE(LoopbackRig::eventually(
+      [&] {
+        std::lock_guard lk(m);
+        return std::count_if(at_big.begin(), at_big.end(), [](auto& a) { return a.f->image.cols == 4096; }) >= 4 &&
+               at_small.size() >= 4;
+      },
+      20000ms));
+  auto g = big->grab(true, 10000ms);  // a grab answered with blocks, reassembled for the reply
+  REQUIRE(g.ok());
+  big->unsubscribe();
+  small->unsubscribe();
+  std::lock_guard lk(m);
+  std::vector<double> big_lat, small_on_big, small_on_small;
+  for (const auto& a : at_big) {
+    const std::size_t k = a.f->image.cols == 4096 ? 0 : 1;
+    INFO("frame " << a.f->header.sequence);
+    REQUIRE(a.f->image.type() == CV_16UC1);
+    CHECK(wrong_pixels(*a.f, k) == 0);
+    (k == 0 ? big_lat : small_on_big).push_back(a.latency_ms);
+  }
+  for (const auto& a : at_small) {
+    CHECK(a.f->image.cols == 256);
+    CHECK(wrong_pixels(*a.f, 1) == 0);
+    small_on_small.push_back(a.latency_ms);
+  }
+  const std::size_t gk = (*g)->image.cols == 4096 ? 0 : 1;
+  CHECK(wrong_pixels(**g, gk) == 0);
+  WARN("32 MiB frames over an 8 MiB limit: scan to client " << median(big_lat) << " ms median; 256x256 frames "
+       << median(small_on_big) << " ms on the all-frames subscriber, " << median(small_on_small)
+       << " ms on the small-frames one; status round trip " << median(status_ms) << " ms median, "
+       << *std::max_element(status_ms.begin(), status_ms.end()) << " ms max");
+}
+
 TEST_CASE("malformed and oversized input never takes either daemon down", "[integration]") {
   LoopbackRig rig;
   for (std::uint16_t port : {rig.image_port(), rig.control_port()}) {

@@ -96,6 +96,10 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
   // The session refers to its connection weakly: whoever holds the Connection keeps the link,
   // and releasing it closes the session (~Connection), so the two never keep each other alive.
   const std::weak_ptr<Connection> weak = conn;
+  // Frames (streamed, or reassembled from line blocks) come through on_frame.
+  session->set_frame_handler([weak](const SessionPtr&, std::uint64_t request_id, core::FramePtr f) {
+    if (auto c = weak.lock()) c->on_frame(request_id, std::move(f));
+  });
   session->start(
       [weak](const SessionPtr&, Envelope&& env) {
         if (auto c = weak.lock()) c->on_message(std::move(env));
@@ -166,10 +170,26 @@ Connection::~Connection() {
 }
 
 void Connection::request(Envelope env, std::chrono::milliseconds timeout, ReplyHandler on_reply) {
+  send_request(std::move(env), timeout, Pending{std::move(on_reply), nullptr, nullptr});
+}
+
+void Connection::request_frame(Envelope env, std::chrono::milliseconds timeout, FrameReplyHandler on_frame) {
+  // The Envelope handler sees every reply but a reassembled frame: a single-message frame, a
+  // Status, or something else.
+  auto h = [on_frame](core::Result<Envelope> r) {
+    if (!r) return on_frame(r.error());
+    if (r->body_case() == Envelope::kFrame) return on_frame(frame_from_proto(r->frame()));
+    if (r->body_case() == Envelope::kStatus && r->status().code() != v1::OK) return on_frame(from_proto(r->status()));
+    on_frame(Error{Errc::protocol_error, fmt::format("answered with {} where a frame was due", body_name(*r))});
+  };
+  send_request(std::move(env), timeout, Pending{std::move(h), nullptr, std::move(on_frame)});
+}
+
+void Connection::send_request(Envelope env, std::chrono::milliseconds timeout, Pending pending) {
   asio::dispatch(session_->strand(), [self = shared_from_this(), env = std::move(env), timeout,
-                                      h = std::move(on_reply)]() mutable {
+                                      p = std::move(pending)]() mutable {
     if (self->session_->closed()) {
-      asio::post(self->session_->strand(), [h = std::move(h), kind = self->opts_.server_kind]() {
+      asio::post(self->session_->strand(), [h = std::move(p.handler), kind = self->opts_.server_kind]() {
         h(Error{Errc::unavailable, fmt::format("connection to {} is closed", kind)});
       });
       return;
@@ -177,7 +197,8 @@ void Connection::request(Envelope env, std::chrono::milliseconds timeout, ReplyH
     const std::uint64_t id = self->next_id_++;
     env.set_request_id(id);
     auto timer = std::make_shared<asio::steady_timer>(self->session_->strand(), timeout);
-    self->pending_.emplace(id, Pending{std::move(h), timer});
+    p.timer = timer;
+    self->pending_.emplace(id, std::move(p));
     timer->async_wait([weak = std::weak_ptr<Connection>(self), id, timeout](const boost::system::error_code& ec) {
       auto c = weak.lock();
       if (ec || !c) return;
@@ -204,13 +225,32 @@ awaitable<core::Result<Envelope>> Connection::async_request(Envelope env, std::c
 }
 
 void Connection::set_frame_handler(std::function<void(core::FramePtr)> h) {
-  asio::dispatch(session_->strand(), [s = session_, h = std::move(h)]() mutable {
-    if (!h) {
-      s->set_frame_handler(nullptr);
-      return;
-    }
-    s->set_frame_handler([h = std::move(h)](const SessionPtr&, core::FramePtr f) { h(std::move(f)); });
+  asio::dispatch(session_->strand(), [self = shared_from_this(), h = std::move(h)]() mutable {
+    self->frame_handler_ = std::move(h);
   });
+}
+
+void Connection::on_frame(std::uint64_t request_id, core::FramePtr f) {
+  if (request_id != 0) {
+    auto it = pending_.find(request_id);
+    if (it != pending_.end()) {
+      Pending p = std::move(it->second);
+      p.timer->cancel();
+      pending_.erase(it);
+      if (p.frame_handler) return p.frame_handler(std::move(f));
+      Envelope env;  // a plain request() answered by a large frame: the one copy it asked for
+      env.set_request_id(request_id);
+      frame_to_proto(*f, *env.mutable_frame());
+      return p.handler(std::move(env));
+    }
+  }
+  if (frame_handler_) return frame_handler_(std::move(f));
+  if (on_unsolicited_) {
+    Envelope env;
+    env.set_request_id(request_id);
+    frame_to_proto(*f, *env.mutable_frame());
+    on_unsolicited_(std::move(env));
+  }
 }
 
 void Connection::on_message(Envelope&& env) {

@@ -9,6 +9,8 @@
 #include <google/protobuf/io/coded_stream.h>
 #include <google/protobuf/wire_format_lite.h>
 
+#include "semservo/v1/frame.pb.h"
+
 namespace semservo::net {
 using core::Errc;
 using core::Error;
@@ -252,11 +254,212 @@ core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body
   return std::optional<core::FramePtr>(core::FramePtr(std::move(out)));
 }
 
+namespace {
+/// Top-level fields of a frame_start / frame_lines envelope, located without copying.
+struct PartFields {
+  std::uint64_t request_id = 0;
+  int field = 0;  ///< 24 frame_start, 25 frame_lines, 0 neither
+  const char* body = nullptr;
+  std::size_t len = 0;
+};
+
+/// Walks an envelope's top-level fields; false when it is not well-formed protobuf.
+bool scan_part(const char* data, std::size_t n, PartFields& out) {
+  using google::protobuf::io::CodedInputStream;
+  using google::protobuf::internal::WireFormatLite;
+  if (n > static_cast<std::size_t>(INT32_MAX)) return false;
+  CodedInputStream in(reinterpret_cast<const std::uint8_t*>(data), static_cast<int>(n));
+  in.SetTotalBytesLimit(INT32_MAX);
+  std::uint32_t tag = 0;
+  while ((tag = in.ReadTag()) != 0) {
+    const int field = static_cast<int>(tag >> 3);
+    if (field == 1 && (tag & 7u) == WireFormatLite::WIRETYPE_VARINT) {
+      if (!in.ReadVarint64(&out.request_id)) return false;
+    } else if ((field == 24 || field == 25) && (tag & 7u) == WireFormatLite::WIRETYPE_LENGTH_DELIMITED) {
+      std::uint32_t len = 0;
+      if (!in.ReadVarint32(&len)) return false;
+      const int at = in.CurrentPosition();
+      if (static_cast<std::size_t>(at) + len > n) return false;
+      out.field = field;
+      out.body = data + at;
+      out.len = len;
+      if (!in.Skip(static_cast<int>(len))) return false;
+    } else {
+      // Another body field makes this a different message (oneof: the last one wins).
+      if (field >= 10) out.field = 0;
+      if (!WireFormatLite::SkipField(&in, tag)) return false;
+    }
+  }
+  return in.ConsumedEntireMessage() || in.CurrentPosition() == static_cast<int>(n);
+}
+}  // namespace
+
+bool FrameAssembler::is_part(const char* body, std::size_t n) {
+  PartFields p;
+  return scan_part(body, n, p) && p.field != 0;
+}
+
+core::Error FrameAssembler::fail(std::string why) {
+  frame_.reset();
+  next_row_ = 0;
+  return Error{Errc::protocol_error, std::move(why)};
+}
+
+core::Result<std::optional<FrameAssembler::Complete>> FrameAssembler::feed(const char* data, std::size_t n) {
+  using google::protobuf::io::CodedInputStream;
+  using google::protobuf::internal::WireFormatLite;
+  const auto more = std::optional<Complete>{};
+  PartFields p;
+  if (!scan_part(data, n, p) || p.field == 0) return fail(fmt::format("unparsable frame block message of {} bytes", n));
+  if (p.field == 24) {
+    pb::FrameStart st;
+    if (!st.ParseFromArray(p.body, static_cast<int>(p.len))) return fail("unparsable frame_start");
+    const auto& h = st.header();
+    if (frame_)
+      return fail(fmt::format("frame_start for frame {} while frame {} is incomplete (row {} of {} received)",
+                              h.sequence(), frame_->header.sequence, next_row_, frame_->header.height));
+    if (h.bit_depth() != 8 && h.bit_depth() != 16)
+      return fail(fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth()));
+    if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
+      return fail(fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(), h.width(), h.height()));
+    const std::size_t bytes = std::size_t{h.width()} * h.height() * (h.bit_depth() / 8);
+    if (bytes > max_bytes_)
+      return fail(fmt::format("frame {}: {}x{} at {} bit is {} bytes, over the reassembly limit of {} bytes",
+                              h.sequence(), h.width(), h.height(), h.bit_depth(), bytes, max_bytes_));
+    auto f = std::make_shared<core::Frame>();
+    f->header = from_proto(h);
+    create_frame_image(f->image, static_cast<int>(h.height()), static_cast<int>(h.width()),
+                       h.bit_depth() == 8 ? CV_8UC1 : CV_16UC1);
+    frame_ = std::move(f);
+    request_id_ = p.request_id;
+    next_row_ = 0;
+    return more;
+  }
+  // frame_lines: sequence 1, first_row 2, rows 3 (varints), payload 4.
+  std::uint64_t seq = 0, first = 0, rows = 0;
+  const char* payload = nullptr;
+  std::size_t payload_len = 0;
+  CodedInputStream in(reinterpret_cast<const std::uint8_t*>(p.body), static_cast<int>(p.len));
+  std::uint32_t tag = 0;
+  while ((tag = in.ReadTag()) != 0) {
+    const int field = static_cast<int>(tag >> 3);
+    const bool varint = (tag & 7u) == WireFormatLite::WIRETYPE_VARINT;
+    if (varint && field >= 1 && field <= 3) {
+      std::uint64_t v = 0;
+      if (!in.ReadVarint64(&v)) return fail("unparsable frame_lines");
+      (field == 1 ? seq : field == 2 ? first : rows) = v;
+    } else if (field == 4 && (tag & 7u) == WireFormatLite::WIRETYPE_LENGTH_DELIMITED) {
+      std::uint32_t len = 0;
+      if (!in.ReadVarint32(&len)) return fail("unparsable frame_lines");
+      const int at = in.CurrentPosition();
+      if (static_cast<std::size_t>(at) + len > p.len) return fail("unparsable frame_lines");
+      payload = p.body + at;
+      payload_len = len;
+      if (!in.Skip(static_cast<int>(len))) return fail("unparsable frame_lines");
+    } else if (!WireFormatLite::SkipField(&in, tag)) {
+      return fail("unparsable frame_lines");
+    }
+  }
+  if (!frame_) return fail(fmt::format("frame_lines for frame {} (rows {}..{}) without its frame_start", seq, first,
+                                       first + rows));
+  const auto& h = frame_->header;
+  if (seq != h.sequence)
+    return fail(fmt::format("frame_lines for frame {} inside frame {} (row {} of {} received)", seq, h.sequence,
+                            next_row_, h.height));
+  if (p.request_id != request_id_)
+    return fail(fmt::format("frame {}: a block with request_id {} in a frame sent for request_id {}", h.sequence,
+                            p.request_id, request_id_));
+  if (first != static_cast<std::uint64_t>(next_row_))
+    return fail(fmt::format("frame {}: block at row {} where row {} was due (blocks missing or out of order)",
+                            h.sequence, first, next_row_));
+  if (rows == 0 || first + rows > static_cast<std::uint64_t>(h.height))
+    return fail(fmt::format("frame {}: block of rows {}..{} outside the frame's {} rows", h.sequence, first,
+                            first + rows, h.height));
+  const std::size_t row_bytes = frame_->image.cols * frame_->image.elemSize();
+  if (payload_len != rows * row_bytes)
+    return fail(fmt::format("frame {}: block of {} rows has {} bytes, {} rows of {} px at {} bit need {}", h.sequence,
+                            rows, payload_len, rows, h.width, h.bit_depth, rows * row_bytes));
+  std::memcpy(frame_->image.ptr(static_cast<int>(first)), payload, payload_len);
+  next_row_ = static_cast<int>(first + rows);
+  if (next_row_ < h.height) return more;
+  Complete done{request_id_, core::FramePtr(std::move(frame_))};
+  frame_.reset();
+  next_row_ = 0;
+  return std::optional<Complete>(std::move(done));
+}
+
+core::Status FrameAssembler::end_of_stream() const {
+  if (!frame_) return {};
+  return {Errc::protocol_error, fmt::format("connection closed inside frame {} (row {} of {} received)",
+                                            frame_->header.sequence, next_row_, frame_->header.height)};
+}
+
 void frame_to_proto(const core::Frame& f, pb::Frame& out) {
   to_proto(f.header, *out.mutable_header());
   cv::Mat m = f.image.isContinuous() ? f.image : f.image.clone();
   out.set_payload(reinterpret_cast<const char*>(m.data), m.total() * m.elemSize());
 }
+
+namespace {
+/// FrameStart, then FrameLines blocks referencing the rows in place (frame.proto).
+core::Result<WirePtr> encode_frame_blocks(const core::FramePtr& keep, const pb::FrameHeader& hdr,
+                                          std::uint64_t request_id, std::size_t max_bytes) {
+  using google::protobuf::io::CodedOutputStream;
+  const cv::Mat& img = keep->image;
+  const std::size_t row_bytes = img.cols * img.elemSize();
+  constexpr std::size_t kBlockOverhead = 64;  // envelope and FrameLines fields around the pixels
+  const std::size_t budget = std::min(kFrameBlockBytes, max_bytes > kBlockOverhead ? max_bytes - kBlockOverhead : 0);
+  if (row_bytes == 0 || row_bytes > budget)
+    return Error{Errc::invalid_argument,
+                 fmt::format("frame {}: one row of {}x{} at {} bit ({} bytes) does not fit a message of {} bytes",
+                             keep->header.sequence, img.cols, img.rows, keep->header.bit_depth, row_bytes, max_bytes)};
+  const int rows_per_block = static_cast<int>(budget / row_bytes);
+  Envelope start;
+  start.set_request_id(request_id);
+  *start.mutable_frame_start()->mutable_header() = hdr;
+  start.mutable_frame_start()->set_rows_per_block(static_cast<std::uint32_t>(rows_per_block));
+  auto first = encode(start, max_bytes);
+  if (!first) return first.error();
+  auto m = std::make_shared<WireMessage>(**first);
+  for (int y = 0; y < img.rows; y += rows_per_block) {
+    const int rows = std::min(rows_per_block, img.rows - y);
+    const std::size_t payload = static_cast<std::size_t>(rows) * row_bytes;
+    const std::size_t lines_len = 1 + CodedOutputStream::VarintSize64(keep->header.sequence) + 1 +
+                                  CodedOutputStream::VarintSize32(static_cast<std::uint32_t>(y)) + 1 +
+                                  CodedOutputStream::VarintSize32(static_cast<std::uint32_t>(rows)) + 1 +
+                                  CodedOutputStream::VarintSize64(payload) + payload;
+    const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) + 2 +
+                                CodedOutputStream::VarintSize64(lines_len) + lines_len;
+    auto b = std::make_shared<WireMessage>();
+    b->head.resize(kLengthPrefixBytes + env_len - payload);
+    auto* p = reinterpret_cast<std::uint8_t*>(b->head.data());
+    put_length_prefix(static_cast<std::uint32_t>(env_len), reinterpret_cast<char*>(p));
+    p += kLengthPrefixBytes;
+    if (request_id) {
+      *p++ = 0x08;
+      p = CodedOutputStream::WriteVarint64ToArray(request_id, p);
+    }
+    *p++ = static_cast<std::uint8_t>((25 << 3 | 2) & 0x7f) | 0x80;
+    *p++ = static_cast<std::uint8_t>((25 << 3 | 2) >> 7);
+    p = CodedOutputStream::WriteVarint64ToArray(lines_len, p);
+    *p++ = 0x08;
+    p = CodedOutputStream::WriteVarint64ToArray(keep->header.sequence, p);
+    *p++ = 0x10;
+    p = CodedOutputStream::WriteVarint32ToArray(static_cast<std::uint32_t>(y), p);
+    *p++ = 0x18;
+    p = CodedOutputStream::WriteVarint32ToArray(static_cast<std::uint32_t>(rows), p);
+    *p++ = 0x22;
+    p = CodedOutputStream::WriteVarint64ToArray(payload, p);
+    if (reinterpret_cast<char*>(p) != b->head.data() + b->head.size())
+      return Error{Errc::internal, "frame block encoding size mismatch"};
+    b->tail = reinterpret_cast<const char*>(img.ptr(y));
+    b->tail_size = payload;
+    b->owner = keep;
+    m->then.push_back(std::move(b));
+  }
+  return WirePtr(std::move(m));
+}
+}  // namespace
 
 core::Result<WirePtr> encode_frame(const core::FramePtr& frame, std::uint64_t request_id,
                                    std::size_t max_bytes) {
@@ -280,10 +483,7 @@ core::Result<WirePtr> encode_frame(const core::FramePtr& frame, std::uint64_t re
                                 (payload ? 1 + CodedOutputStream::VarintSize64(payload) + payload : 0);
   const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) + 2 +
                               CodedOutputStream::VarintSize64(frame_len) + frame_len;
-  if (env_len > max_bytes || env_len > UINT32_MAX)
-    return Error{Errc::invalid_argument,
-                 fmt::format("frame {} ({}x{}, {} bit) needs a message of {} bytes, over the limit of {} bytes",
-                             keep->header.sequence, img.cols, img.rows, keep->header.bit_depth, env_len, max_bytes)};
+  if (env_len > max_bytes || env_len > UINT32_MAX) return encode_frame_blocks(keep, hdr, request_id, max_bytes);
 
   auto m = std::make_shared<WireMessage>();
   const std::size_t head_len = kLengthPrefixBytes + env_len - payload;

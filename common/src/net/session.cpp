@@ -118,6 +118,7 @@ void Session::drain_published() {
   }
   for (auto& m : batch) {
     if (!subscription_.active || phase != Phase::serving) continue;
+    if (subscription_.max_frame_bytes && m->total_size() > subscription_.max_frame_bytes) continue;
     if (subscription_.offered++ % std::max<std::uint32_t>(1, subscription_.decimate) != 0) continue;
     enqueue_frame(std::move(m));
   }
@@ -140,7 +141,11 @@ void Session::enqueue_control(WirePtr m) {
 
 void Session::enqueue_frame(WirePtr m) {
   if (closed_ || draining_) return;
-  while (frame_q_.size() >= frame_depth_) {
+  std::size_t queued = 0;
+  for (const auto& q : frame_q_) queued += q->total_size();
+  while (!frame_q_.empty() &&
+         (frame_q_.size() >= frame_depth_ || queued + m->total_size() > opts_.max_queued_frame_bytes)) {
+    queued -= frame_q_.front()->total_size();
     frame_q_.pop_front();
     ++frames_dropped_;
   }
@@ -164,7 +169,7 @@ void Session::shutdown(std::chrono::milliseconds deadline, Error why) {
     self->drain_deadline_.async_wait([self, w](const boost::system::error_code& e) {
       if (!e) self->do_close(Error{w.code, w.reason + " (write deadline reached)"});
     });
-    if (!self->writing_ && self->control_q_.empty() && self->frame_q_.empty()) {
+    if (!self->writing_ && self->control_q_.empty() && self->frame_q_.empty() && !self->multi_) {
       self->do_close(std::move(w));
       return;
     }
@@ -184,6 +189,7 @@ void Session::do_close(Error why) {
   drain_deadline_.cancel();
   control_q_.clear();
   frame_q_.clear();
+  multi_.reset();
   if (on_close_) {
     auto h = std::move(on_close_);
     on_close_ = nullptr;
@@ -195,6 +201,7 @@ void Session::do_close(Error why) {
 awaitable<void> Session::reader() {
   auto self = shared_from_this();
   FrameDecoder dec(opts_.max_message_bytes);
+  FrameAssembler assembler(opts_.max_frame_bytes);
   while (!closed_) {
     std::size_t room = 0;
     char* p = dec.prepare(room);
@@ -205,6 +212,7 @@ awaitable<void> Session::reader() {
       // A TLS peer that closes without close_notify ends the stream as truncated: a close all the same.
       if (ec == asio::error::eof || ec == asio::ssl::error::stream_truncated) {
         auto st = dec.end_of_stream();
+        if (!st) st = assembler.end_of_stream();
         do_close(st ? st : Error{Errc::unavailable, "peer closed the connection"});
       } else {
         do_close(Error{Errc::unavailable, fmt::format("read failed: {}", ec.message())});
@@ -224,9 +232,19 @@ awaitable<void> Session::reader() {
           if (!f) r = f.error();
           else if (*f) {
             ++messages_received_;
-            on_frame_(self, std::move(**f));
+            on_frame_(self, 0, std::move(**f));
             if (closed_) co_return;
             continue;
+          } else if (FrameAssembler::is_part(body, len)) {
+            ++messages_received_;
+            auto done = assembler.feed(body, len);
+            if (!done) {
+              r = done.error();
+            } else {
+              if (*done) on_frame_(self, (*done)->request_id, std::move((*done)->frame));
+              if (closed_) co_return;
+              continue;
+            }
           }
         }
         if (r) {
@@ -255,7 +273,7 @@ awaitable<void> Session::reader() {
 awaitable<void> Session::writer() {
   auto self = shared_from_this();
   while (!closed_) {
-    if (control_q_.empty() && frame_q_.empty()) {
+    if (control_q_.empty() && frame_q_.empty() && !multi_) {
       if (draining_) {
         do_close(drain_reason_);
         co_return;
@@ -264,15 +282,32 @@ awaitable<void> Session::writer() {
       co_await wake_.async_wait(tuple_awaitable);
       continue;
     }
+    // Control messages go first, also between the blocks of a large frame (a reply or a
+    // heartbeat waits for one block, not for 512 MiB); a frame's blocks are never interleaved
+    // with another frame's.
     WirePtr m;
-    bool is_frame = false;
-    if (!control_q_.empty()) {
+    bool is_frame = false, block = false;
+    if (!control_q_.empty() && (!multi_ || control_q_.front()->then.empty())) {
       m = std::move(control_q_.front());
       control_q_.pop_front();
+    } else if (multi_) {
+      m = multi_->then[multi_next_++];
+      block = true;
+      if (multi_next_ == multi_->then.size()) {
+        is_frame = multi_is_frame_;
+        multi_.reset();
+      }
     } else {
       m = std::move(frame_q_.front());
       frame_q_.pop_front();
       is_frame = true;
+    }
+    if (!block && !m->then.empty()) {
+      // A frame's FrameStart: its blocks follow; the frame counts as sent after the last.
+      multi_ = m;
+      multi_next_ = 0;
+      multi_is_frame_ = is_frame;
+      is_frame = false;
     }
     // One gather write per message, as large as the kernel takes (not asio::async_write's 64 KiB
     // pieces). write_started_ is the time of the last progress: the watchdog closes a peer that
@@ -325,7 +360,7 @@ awaitable<void> Session::watchdog() {
       do_close(Error{Errc::timeout, fmt::format("nothing received from {} for {} ms", peer_, opts_.idle_timeout.count())});
       co_return;
     }
-    if (!draining_ && !writing_ && control_q_.empty() && frame_q_.empty() &&
+    if (!draining_ && !writing_ && control_q_.empty() && frame_q_.empty() && !multi_ &&
         now - last_tx_ >= opts_.heartbeat_interval) {
       Envelope hb;
       hb.mutable_heartbeat()->set_sent_ns(

@@ -289,3 +289,164 @@ TEST_CASE("every frame header field survives the wire", "[unit][net]") {
   }
   CHECK(out.SerializeAsString() == in.SerializeAsString());
 }
+
+namespace {
+core::FramePtr ramp_frame(int w, int h, int bits, std::uint64_t seq) {
+  auto f = std::make_shared<core::Frame>();
+  f->header.sequence = seq;
+  f->header.width = w;
+  f->header.height = h;
+  f->header.bit_depth = bits;
+  f->header.dwell_ns = 360;
+  f->image.create(h, w, bits == 16 ? CV_16UC1 : CV_8UC1);
+  for (int y = 0; y < h; ++y)
+    for (int x = 0; x < w; ++x) {
+      if (bits == 16) f->image.at<std::uint16_t>(y, x) = static_cast<std::uint16_t>(x * 7 + y * 131 + seq);
+      else f->image.at<std::uint8_t>(y, x) = static_cast<std::uint8_t>(x * 7 + y * 13 + seq);
+    }
+  return f;
+}
+
+/// The bodies (no length prefix) of a message and the blocks that follow it.
+std::vector<std::string> bodies(const net::WireMessage& m) {
+  std::vector<std::string> out{m.flatten().substr(4)};
+  for (const auto& b : m.then) out.push_back(b->flatten().substr(4));
+  return out;
+}
+
+core::Result<std::optional<net::FrameAssembler::Complete>> feed_all(net::FrameAssembler& a,
+                                                                     const std::vector<std::string>& parts) {
+  core::Result<std::optional<net::FrameAssembler::Complete>> r = std::optional<net::FrameAssembler::Complete>{};
+  for (const auto& p : parts) {
+    REQUIRE(net::FrameAssembler::is_part(p.data(), p.size()));
+    r = a.feed(p.data(), p.size());
+    if (!r || *r) return r;
+  }
+  return r;
+}
+}  // namespace
+
+TEST_CASE("a frame over the message limit is sent in line blocks, each within it, and reassembles exactly",
+          "[unit][net]") {
+  constexpr std::size_t kLimit = 256 * 1024;
+  auto f = ramp_frame(1000, 300, 16, 77);  // 600 kB of pixels
+  auto w = net::encode_frame(f, 12, kLimit);
+  REQUIRE(w.ok());
+  const auto& m = **w;
+  REQUIRE(m.then.size() >= 3);
+  CHECK(m.size() < 1024);  // FrameStart: the header only
+  std::size_t pixels = 0;
+  for (const auto& b : m.then) {
+    CHECK(b->size() - 4 <= kLimit);
+    CHECK(b->tail >= reinterpret_cast<const char*>(f->image.data));  // rows referenced, not copied
+    pixels += b->tail_size;
+  }
+  CHECK(pixels == 1000u * 300u * 2u);
+  // Each body is a valid Envelope a generic parser reads too.
+  auto first = net::parse_envelope(m.flatten().data() + 4, m.size() - 4);
+  REQUIRE(first.ok());
+  REQUIRE(first->body_case() == Envelope::kFrameStart);
+  CHECK(first->request_id() == 12);
+  CHECK(first->frame_start().header().sequence() == 77);
+  auto block = net::parse_envelope(m.then[1]->flatten().data() + 4, m.then[1]->size() - 4);
+  REQUIRE(block.ok());
+  REQUIRE(block->body_case() == Envelope::kFrameLines);
+  CHECK(block->frame_lines().first_row() == first->frame_start().rows_per_block());
+
+  net::FrameAssembler a;
+  auto done = feed_all(a, bodies(m));
+  REQUIRE(done.ok());
+  REQUIRE(done->has_value());
+  CHECK((*done)->request_id == 12);
+  const auto& g = *(*done)->frame;
+  CHECK(g.header.sequence == 77);
+  CHECK(g.header.dwell_ns == 360);
+  REQUIRE(g.image.type() == CV_16UC1);
+  CHECK(cv::norm(g.image, f->image, cv::NORM_INF) == 0);
+  CHECK_FALSE(a.in_progress());
+  CHECK_FALSE(a.end_of_stream());
+  // A frame within the limit stays one message.
+  auto small = net::encode_frame(ramp_frame(100, 100, 8, 1), 0, kLimit);
+  REQUIRE(small.ok());
+  CHECK((*small)->then.empty());
+}
+
+TEST_CASE("malformed, out-of-order and truncated block sequences are refused naming the frame and rows",
+          "[unit][net]") {
+  auto f = ramp_frame(512, 64, 8, 5);
+  auto w = net::encode_frame(f, 0, 9000);  // 17 rows per block: 4 blocks
+  REQUIRE(w.ok());
+  const auto parts = bodies(**w);
+  REQUIRE(parts.size() == 5);
+  auto expect_error = [](net::FrameAssembler& a, const std::string& p, const char* words) {
+    auto r = a.feed(p.data(), p.size());
+    REQUIRE_FALSE(r.ok());
+    CHECK(r.error().code == core::make_error_code(core::Errc::protocol_error));
+    CHECK_THAT(r.error().message(), Catch::Contains(words));
+    CHECK_FALSE(a.in_progress());  // the partial frame is dropped
+  };
+  SECTION("a block without its start") {
+    net::FrameAssembler a;
+    expect_error(a, parts[1], "without its frame_start");
+  }
+  SECTION("a missing block") {
+    net::FrameAssembler a;
+    REQUIRE(a.feed(parts[0].data(), parts[0].size()).ok());
+    REQUIRE(a.feed(parts[1].data(), parts[1].size()).ok());
+    expect_error(a, parts[3], "block at row 34 where row 17 was due");
+  }
+  SECTION("a block of another frame") {
+    auto other = net::encode_frame(ramp_frame(512, 64, 8, 6), 0, 9000);
+    REQUIRE(other.ok());
+    net::FrameAssembler a;
+    REQUIRE(a.feed(parts[0].data(), parts[0].size()).ok());
+    const auto o = bodies(**other);
+    expect_error(a, o[1], "frame_lines for frame 6 inside frame 5");
+  }
+  SECTION("a new start before the frame is complete") {
+    net::FrameAssembler a;
+    REQUIRE(a.feed(parts[0].data(), parts[0].size()).ok());
+    REQUIRE(a.feed(parts[1].data(), parts[1].size()).ok());
+    expect_error(a, parts[0], "while frame 5 is incomplete (row 17 of 64");
+  }
+  SECTION("a block whose payload does not match its rows") {
+    Envelope e;
+    e.mutable_frame_lines()->set_sequence(5);
+    e.mutable_frame_lines()->set_first_row(0);
+    e.mutable_frame_lines()->set_rows(17);
+    e.mutable_frame_lines()->set_payload(std::string(100, 'x'));
+    net::FrameAssembler a;
+    REQUIRE(a.feed(parts[0].data(), parts[0].size()).ok());
+    expect_error(a, e.SerializeAsString(), "has 100 bytes");
+  }
+  SECTION("rows past the frame's end") {
+    Envelope e;
+    e.mutable_frame_lines()->set_sequence(5);
+    e.mutable_frame_lines()->set_first_row(0);
+    e.mutable_frame_lines()->set_rows(65);
+    e.mutable_frame_lines()->set_payload(std::string(65 * 512, 'x'));
+    net::FrameAssembler a;
+    REQUIRE(a.feed(parts[0].data(), parts[0].size()).ok());
+    expect_error(a, e.SerializeAsString(), "outside the frame's 64 rows");
+  }
+  SECTION("a frame over the reassembly limit is refused at its start, before allocating") {
+    net::FrameAssembler a(16 * 1024);
+    expect_error(a, parts[0], "over the reassembly limit of 16384 bytes");
+  }
+  SECTION("a stream that ends inside a frame") {
+    net::FrameAssembler a;
+    for (int i = 0; i < 3; ++i) REQUIRE(a.feed(parts[i].data(), parts[i].size()).ok());
+    CHECK(a.in_progress());
+    auto st = a.end_of_stream();
+    REQUIRE(st);
+    CHECK_THAT(st.message(), Catch::Contains("inside frame 5 (row 34 of 64"));
+  }
+  SECTION("other messages are not parts") {
+    const std::string s = wire(status_msg(3, "x")).substr(4);
+    CHECK_FALSE(net::FrameAssembler::is_part(s.data(), s.size()));
+    auto fr = net::encode_frame(f, 0);
+    REQUIRE(fr.ok());
+    const std::string b = (*fr)->flatten().substr(4);
+    CHECK_FALSE(net::FrameAssembler::is_part(b.data(), b.size()));
+  }
+}

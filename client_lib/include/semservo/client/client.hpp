@@ -72,11 +72,15 @@ class Client {
   core::Result<std::string> truth_json();
 
   /// Streams frames into `queue` (which applies its own policy and counts its own drops).
-  /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame.
+  /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame;
+  /// `max_frame_bytes` > 0 skips frames larger than that (a live view that wants small frames
+  /// only), so none of a large frame's bytes travel to this client. Frames over the message
+  /// limit arrive in line blocks and are reassembled, one at a time (SessionOptions::max_frame_bytes).
   core::Status subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t server_queue_depth = 0,
-                         std::uint32_t decimate = 1);
+                         std::uint32_t decimate = 1, std::uint64_t max_frame_bytes = 0);
   /// Streams frames to `callback` on the network thread.
-  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1);
+  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1,
+                         std::uint64_t max_frame_bytes = 0);
   core::Status unsubscribe();
 
   /// Any request; the reply envelope as received (a Status reply is returned, not an error).
@@ -95,7 +99,7 @@ class Client {
   /// Returns once no frame callback or message handler is running (at once on the network
   /// thread, where the caller is that callback).
   void wait_for_callbacks();
-  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate);
+  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate, std::uint64_t max_frame_bytes);
   core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout, net::Envelope::BodyCase want);
 
   ClientOptions opts_;

@@ -54,9 +54,14 @@ class Connection : public std::enable_shared_from_this<Connection> {
 
   /// Sends `env` with a fresh request_id; `on_reply` gets the reply, or timeout/unavailable.
   void request(Envelope env, std::chrono::milliseconds timeout, ReplyHandler on_reply);
+  /// A request answered by a frame (grab): `on_frame` gets the frame however it came (one
+  /// message, or line blocks reassembled), or the error a Status reply carries.
+  using FrameReplyHandler = std::function<void(core::Result<core::FramePtr>)>;
+  void request_frame(Envelope env, std::chrono::milliseconds timeout, FrameReplyHandler on_frame);
   /// Coroutine form of request(); must be awaited on this connection's strand.
   boost::asio::awaitable<core::Result<Envelope>> async_request(Envelope env, std::chrono::milliseconds timeout);
-  /// Streamed frames go to `h` (decoded with one pixel copy) instead of the unsolicited handler.
+  /// Streamed frames go to `h` (decoded with one pixel copy, or reassembled from line blocks)
+  /// instead of the unsolicited handler.
   void set_frame_handler(std::function<void(core::FramePtr)> h);
   /// Sends without expecting a reply.
   void send(const Envelope& env) { session_->send(env); }
@@ -72,6 +77,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   struct Pending {
     ReplyHandler handler;
     std::shared_ptr<boost::asio::steady_timer> timer;
+    FrameReplyHandler frame_handler;  ///< set for request_frame()
   };
 
   Connection(SessionPtr s, ConnectOptions opts) : session_(std::move(s)), opts_(std::move(opts)) {}
@@ -82,6 +88,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
 
  private:
   void on_message(Envelope&& env);
+  void on_frame(std::uint64_t request_id, core::FramePtr f);
+  void send_request(Envelope env, std::chrono::milliseconds timeout, Pending p);
   void on_closed(const core::Error& why);
 
   SessionPtr session_;
@@ -89,6 +97,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   v1::Hello server_hello_;
   v1::Role role_ = v1::ROLE_UNSPECIFIED;
   MessageHandler on_unsolicited_;
+  std::function<void(core::FramePtr)> frame_handler_;  ///< strand only
   CloseHandler on_close_;
   std::uint64_t next_id_ = 1;
   std::unordered_map<std::uint64_t, Pending> pending_;  ///< strand only

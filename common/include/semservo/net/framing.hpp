@@ -35,7 +35,16 @@ struct WireMessage {
   const char* tail = nullptr;
   std::size_t tail_size = 0;
   std::shared_ptr<const void> owner;
+  /// Messages written right after this one, in order, before anything else of its lane: the
+  /// line blocks of a frame over the message limit (this message is its FrameStart).
+  std::vector<std::shared_ptr<const WireMessage>> then;
   std::size_t size() const noexcept { return head.size() + tail_size; }
+  /// Bytes of this message and every one in `then`.
+  std::size_t total_size() const noexcept {
+    std::size_t n = size();
+    for (const auto& m : then) n += m->size();
+    return n;
+  }
   /// Contiguous copy of the whole message (tests, small messages).
   std::string flatten() const;
 };
@@ -48,8 +57,17 @@ core::Result<WirePtr> encode(const Envelope& env, std::size_t max_bytes = kDefau
 /// Encodes `Envelope{request_id, frame{header, payload}}` from a core frame without copying
 /// the pixels: the payload bytes are referenced from `frame->image` (must be continuous).
 /// The bytes on the wire are exactly what protobuf would produce for the same message.
+/// A frame whose message would exceed `max_bytes` becomes a FrameStart message whose `then`
+/// holds FrameLines blocks of at most kFrameBlockBytes of pixels each (never over max_bytes),
+/// also referencing the pixels in place.
 core::Result<WirePtr> encode_frame(const core::FramePtr& frame, std::uint64_t request_id = 0,
                                    std::size_t max_bytes = kDefaultMaxMessageBytes);
+/// Pixels per line block of a frame sent in blocks: small enough that replies and heartbeats
+/// queued behind a block wait milliseconds, large enough that the per-message cost is nil.
+inline constexpr std::size_t kFrameBlockBytes = 4u << 20;
+/// Default limit on a frame reassembled from blocks: a 16384 x 16384 16-bit frame (512 MiB)
+/// twice over.
+inline constexpr std::size_t kDefaultMaxFrameBytes = std::size_t{1} << 30;
 
 /// Incremental decoder for a byte stream. Feed whatever arrived (any split, any coalescing),
 /// then call next() until it returns an empty optional. After an error the decoder stays

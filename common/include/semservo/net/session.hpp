@@ -35,6 +35,11 @@ struct SessionOptions {
   std::size_t max_control_queue = 4096;
   /// Frames waiting per session; the oldest is dropped beyond this.
   std::size_t frame_queue_depth = 4;
+  /// Bytes of frames waiting per session (the newest is always kept): with frames of 512 MiB a
+  /// queue of 4 would hold 2 GiB per subscriber.
+  std::size_t max_queued_frame_bytes = std::size_t{1} << 30;
+  /// Largest frame this side reassembles from line blocks (frame.proto, FrameStart).
+  std::size_t max_frame_bytes = kDefaultMaxFrameBytes;
   /// Kernel socket buffer sizes (SO_SNDBUF / SO_RCVBUF); 0 keeps the kernel's auto-tuning.
   /// Frames sitting in kernel buffers are beyond the drop-oldest queue, so a consumer that
   /// wants the newest frame rather than throughput bounds these.
@@ -47,6 +52,7 @@ struct Subscription {
   bool active = false;
   std::uint32_t decimate = 1;  ///< deliver every Nth frame
   std::uint64_t offered = 0;   ///< frames offered since subscribing (for decimation)
+  std::uint64_t max_frame_bytes = 0;  ///< frames encoded larger are not sent; 0 = all
 };
 
 /// Thread safety: send*, close, shutdown and the counters may be called from any thread; the
@@ -69,8 +75,10 @@ class Session : public std::enable_shared_from_this<Session> {
   /// Replaces the message handler (e.g. after a handshake). Call on the strand.
   void set_message_handler(MessageHandler h) { on_message_ = std::move(h); }
   /// Optional: streamed frames (request_id 0) are decoded with one pixel copy and handed here
-  /// instead of to the message handler. Call on the strand.
-  using FrameHandler = std::function<void(const Ptr&, core::FramePtr)>;
+  /// instead of to the message handler, and so are frames sent in line blocks (FrameStart,
+  /// FrameLines), reassembled, with the request_id they answer (0 when streamed). Without a
+  /// frame handler, block messages reach the message handler as they are. Call on the strand.
+  using FrameHandler = std::function<void(const Ptr&, std::uint64_t request_id, core::FramePtr)>;
   void set_frame_handler(FrameHandler h) { on_frame_ = std::move(h); }
 
   /// Queues a message on the control lane.
@@ -130,6 +138,9 @@ class Session : public std::enable_shared_from_this<Session> {
   boost::asio::steady_timer drain_deadline_;
   std::deque<WirePtr> control_q_;
   std::deque<WirePtr> frame_q_;
+  WirePtr multi_;               ///< a message whose `then` blocks are being written
+  std::size_t multi_next_ = 0;  ///< next block of multi_ to write
+  bool multi_is_frame_ = false;
   std::size_t frame_depth_;
   Subscription subscription_;
   bool draining_ = false;

@@ -22,6 +22,7 @@ inline bool handle_subscription(const SessionPtr& s, const Envelope& env, std::s
       sub.active = true;
       sub.decimate = std::max<std::uint32_t>(1, env.subscribe().decimate());
       sub.offered = 0;
+      sub.max_frame_bytes = env.subscribe().max_frame_bytes();
       s->set_frame_queue_depth(env.subscribe().queue_depth() ? env.subscribe().queue_depth() : default_queue_depth);
       s->send(make_status(v1::OK, "subscribed", id));
       return true;
