@@ -8,3 +8,5 @@ semservo_add_executable(servo_experiments SOURCES servo_experiments.cpp
   DEPS semservo::control semservo::vision semservo::sim_plants opencv_imgcodecs CLI11::CLI11)
 semservo_add_executable(focus_experiments SOURCES focus_experiments.cpp DEPS semservo::control semservo::vision semservo::sim opencv_imgcodecs)
 semservo_add_executable(sim_experiments SOURCES sim_experiments.cpp DEPS semservo::sim)
+semservo_add_executable(large_frame_experiment SOURCES large_frame_experiment.cpp
+  DEPS semservo::image_server semservo::control_server semservo::client semservo::sim)
