@@ -100,7 +100,13 @@ void Session::publish(WirePtr frame) {
   {
     std::lock_guard lk(published_m_);
     published_.push_back(std::move(frame));
-    while (published_.size() > kMaxPublishedWaiting) {
+    // Bounded in count and in bytes (the newest always stays): large frames waiting for a
+    // stalled strand would otherwise hold 16 x 512 MiB.
+    std::size_t bytes = 0;
+    for (const auto& m : published_) bytes += m->total_size();
+    while (published_.size() > kMaxPublishedWaiting ||
+           (published_.size() > 1 && bytes > opts_.max_queued_frame_bytes)) {
+      bytes -= published_.front()->total_size();
       published_.pop_front();
       ++frames_dropped_;
     }

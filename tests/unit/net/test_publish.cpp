@@ -103,3 +103,46 @@ TEST_CASE("frames published to a stalled network thread wait in a bounded hand-o
   io.stop();
   thread.join();
 }
+
+TEST_CASE("frames waiting for a stalled network thread are bounded in bytes too, keeping the newest",
+          "[unit][net]") {
+  const std::size_t frame_bytes = frame_wire(1)->total_size();
+  boost::asio::io_context io;
+  auto guard = boost::asio::make_work_guard(io);
+  SubscribeService service;
+  net::ServerOptions o;
+  o.session.max_queued_frame_bytes = 3 * frame_bytes;  // three frames, whatever the counts allow
+  auto server = std::make_unique<net::Server>(io.get_executor(), o, service);
+  auto port = server->listen();
+  REQUIRE(port.ok());
+  server->start();
+  std::thread thread([&] { io.run(); });
+  RawSocket s(*port);
+  REQUIRE(s.hello());
+  Envelope sub;
+  sub.set_request_id(2);
+  sub.mutable_subscribe()->set_queue_depth(8);
+  s.send(sub);
+  auto ok = s.receive();
+  REQUIRE(ok);
+  std::promise<void> release, stalled;
+  boost::asio::post(io, [&] {
+    stalled.set_value();
+    release.get_future().wait();
+  });
+  stalled.get_future().wait();
+  const std::uint64_t dropped_before = server->frames_dropped();
+  for (std::uint64_t i = 1; i <= 10; ++i) server->publish_frame(frame_wire(i));
+  CHECK(server->frames_dropped() - dropped_before == 7);
+  release.set_value();
+  for (std::uint64_t k = 8; k <= 10; ++k) {
+    auto e = s.receive();
+    REQUIRE(e);
+    REQUIRE(e->body_case() == Envelope::kFrame);
+    CHECK(e->frame().header().sequence() == k);
+  }
+  server->stop(std::chrono::milliseconds(200));
+  guard.reset();
+  io.stop();
+  thread.join();
+}

@@ -35,8 +35,8 @@ struct SessionOptions {
   std::size_t max_control_queue = 4096;
   /// Frames waiting per session; the oldest is dropped beyond this.
   std::size_t frame_queue_depth = 4;
-  /// Bytes of frames waiting per session (the newest is always kept): with frames of 512 MiB a
-  /// queue of 4 would hold 2 GiB per subscriber.
+  /// Bytes of frames waiting per session, in its queue and in the publish hand-off each (the
+  /// newest is always kept): with frames of 512 MiB a queue of 4 would hold 2 GiB per subscriber.
   std::size_t max_queued_frame_bytes = std::size_t{1} << 30;
   /// Largest frame this side reassembles from line blocks (frame.proto, FrameStart).
   std::size_t max_frame_bytes = kDefaultMaxFrameBytes;
