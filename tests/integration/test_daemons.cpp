@@ -1,6 +1,7 @@
 // Both daemons in-process on ephemeral loopback ports, driven through client_lib.
 #include <catch2/catch.hpp>
 
+#include <algorithm>
 #include <atomic>
 #include <mutex>
 #include <thread>
@@ -137,6 +138,132 @@ TEST_CASE("grab returns the latest frame, or a newer one on request", "[integrat
   auto l = c->grab(false);
   REQUIRE(l.ok());
   CHECK((*l)->header.sequence >= (*b)->header.sequence);
+}
+
+namespace {
+std::int64_t wall_ns() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+}  // namespace
+
+// Frames of 40-170 ms (the synthetic backend scans in real time, dwell x pixels), so a set lands
+// inside a scan: the frame being scanned then carries the old settings and must not answer a
+// grab --new issued after the set was acknowledged.
+TEST_CASE("grab --new after set returns a frame scanned after the request with the new settings",
+          "[integration]") {
+  test::RigOptions o;
+  o.width = 256;
+  o.height = 256;
+  o.dwell_ns = 600;
+  LoopbackRig rig(o);
+  struct Step {
+    const char* name;
+    double value;
+  };
+  const std::vector<std::vector<Step>> pairs = {
+      {{"dwell_ns", 2600}}, {{"focus_step", 1800}}, {{"magnification", 20000}}, {{"dwell_ns", 700}},
+      {{"focus_step", 900}}, {{"magnification", 8000}}, {{"width", 384}, {"height", 200}}};
+  auto value_in = [](const core::FrameHeader& h, const std::string& n) -> double {
+    if (n == "dwell_ns") return h.dwell_ns;
+    if (n == "focus_step") return h.focus_step;
+    if (n == "magnification") return h.magnification;
+    if (n == "width") return h.raster_width;
+    if (n == "height") return h.raster_height;
+    return -1;
+  };
+  // Through the control server (as a user's client), and straight from the image server.
+  for (const std::uint16_t port : {rig.control_port(), rig.image_port()}) {
+    client::Client c;
+    REQUIRE_FALSE(c.connect("127.0.0.1", port));
+    for (const auto& steps : pairs) {
+      std::uint64_t effective = 0, generation = 0;
+      for (const auto& st : steps) {
+        auto r = c.set_param(st.name, st.value);
+        REQUIRE(r.ok());
+        effective = std::max(effective, r->effective_from_sequence());
+        generation = std::max(generation, r->settings_generation());
+      }
+      const std::int64_t asked_ns = wall_ns();
+      auto f = c.grab(true, 5000ms);
+      INFO("port " << port << ", " << steps.front().name << " = " << steps.front().value);
+      REQUIRE(f.ok());
+      const auto& h = (*f)->header;
+      for (const auto& st : steps) CHECK(value_in(h, st.name) == st.value);
+      CHECK(h.sequence >= effective);
+      CHECK(h.settings_generation >= generation);
+      CHECK(h.scan_start_ns >= asked_ns);
+    }
+    // Both halves of a width + height pair are in the frame's size.
+    auto f = c.grab(false);
+    REQUIRE(f.ok());
+    CHECK((*f)->image.cols == 384);
+    CHECK((*f)->image.rows == 200);
+    REQUIRE(c.set_param("width", 256).ok());
+    REQUIRE(c.set_param("height", 256).ok());
+  }
+}
+
+// The servers' own rule, without the client's check: a raw grab{wait_new} after a set.
+TEST_CASE("the servers answer grab{wait_new} only with a frame scanned after it arrived", "[integration]") {
+  test::RigOptions o;
+  o.width = 256;
+  o.height = 256;
+  o.dwell_ns = 600;
+  LoopbackRig rig(o);
+  for (const std::uint16_t port : {rig.control_port(), rig.image_port()}) {
+    client::Client c;
+    REQUIRE_FALSE(c.connect("127.0.0.1", port));
+    for (int i = 0; i < 4; ++i) {
+      const double dwell = i % 2 ? 600 : 1200;
+      auto r = c.set_param("dwell_ns", dwell);
+      REQUIRE(r.ok());
+      net::Envelope env;
+      env.mutable_grab()->set_wait_new(true);
+      env.mutable_grab()->set_timeout_ms(5000);
+      const std::int64_t asked_ns = wall_ns();
+      auto reply = c.request(env, 7000ms);
+      REQUIRE(reply.ok());
+      REQUIRE(reply->body_case() == net::Envelope::kFrame);
+      const auto& h = reply->frame().header();
+      INFO("port " << port << ", dwell " << dwell);
+      CHECK(h.dwell_ns() == dwell);
+      CHECK(h.sequence() >= r->effective_from_sequence());
+      CHECK(h.settings_generation() >= r->settings_generation());
+      CHECK(h.scan_start_ns() >= asked_ns);
+    }
+  }
+}
+
+// The synthetic backend records the same parameters as the simulator does.
+TEST_CASE("synthetic frames carry every imaging parameter in their header", "[integration]") {
+  image_server::SyntheticScanController::Options so;
+  so.real_time = false;
+  image_server::SyntheticScanController scan(so);
+  const std::vector<std::pair<const char*, double>> set = {
+      {"brightness", 41}, {"contrast", 63}, {"stigmator_x", 12.5}, {"stigmator_y", -8}, {"aperture_um", 70},
+      {"width", 200},     {"height", 160},  {"scan_x", 8},         {"scan_y", 4},       {"scan_w", 120},
+      {"scan_h", 96},     {"scan_step", 2}, {"beam_shift_x_um", 1.5}, {"beam_shift_y_um", -2.25}};
+  for (const auto& [n, v] : set) REQUIRE_FALSE(scan.set(n, v));
+  auto f = scan.acquire();
+  REQUIRE(f.ok());
+  const auto& h = (*f)->header;
+  CHECK(h.brightness == 41);
+  CHECK(h.contrast == 63);
+  CHECK(h.stigmator_x == 12.5);
+  CHECK(h.stigmator_y == -8);
+  CHECK(h.aperture_um == 70);
+  CHECK(h.raster_width == 200);
+  CHECK(h.raster_height == 160);
+  CHECK(h.scan_x == 8);
+  CHECK(h.scan_y == 4);
+  CHECK(h.scan_w == 120);
+  CHECK(h.scan_h == 96);
+  CHECK(h.scan_step == 2);
+  CHECK(h.beam_shift_x_um == 1.5);
+  CHECK(h.beam_shift_y_um == -2.25);
+  CHECK(h.width == 60);
+  CHECK(h.height == 48);
 }
 
 TEST_CASE("the control server survives an image-server restart and frames resume", "[integration]") {
@@ -318,6 +445,167 @@ TEST_CASE("4096x4096 16-bit frames stream intact from the image server through t
   c.close();
   control.stop();
   image.stop();
+}
+
+namespace {
+/// Cycles through fixed 16-bit images (image k: value x + 3 y + 7 k), one every `period`,
+/// stamping scan_end_ns with the wall clock so receivers can measure delivery latency.
+class CyclingScanController final : public hw::ScanController {
+ public:
+  CyclingScanController(std::vector<cv::Size> sizes, std::chrono::milliseconds period) : period_(period) {
+    for (std::size_t k = 0; k < sizes.size(); ++k) {
+      cv::Mat m(sizes[k], CV_16UC1);
+      for (int y = 0; y < m.rows; ++y) {
+        auto* row = m.ptr<std::uint16_t>(y);
+        for (int x = 0; x < m.cols; ++x) row[x] = value(x, y, k);
+      }
+      images_.push_back(m);
+    }
+  }
+  static std::uint16_t value(int x, int y, std::size_t k) { return static_cast<std::uint16_t>(x + 3 * y + 7 * k); }
+  std::size_t image_of(std::uint64_t seq) const { return (seq - 1) % images_.size(); }
+  std::string name() const override { return "cycling"; }
+  core::Result<double> get(std::string_view) const override { return 0.0; }
+  core::Status set(std::string_view, double) override { return {}; }
+  std::uint64_t settings_generation() const override { return 0; }
+  std::uint64_t next_sequence() const override { return seq_ + 1; }
+  core::Result<core::FramePtr> acquire() override {
+    std::this_thread::sleep_for(period_);
+    auto f = std::make_shared<core::Frame>();
+    f->header.sequence = ++seq_;
+    f->image = images_[image_of(seq_)];
+    f->header.width = f->image.cols;
+    f->header.height = f->image.rows;
+    f->header.bit_depth = 16;
+    f->header.scan_start_ns = f->header.scan_end_ns = wall_ns();
+    return core::FramePtr(std::move(f));
+  }
+
+ private:
+  std::chrono::milliseconds period_;
+  std::vector<cv::Mat> images_;
+  std::atomic<std::uint64_t> seq_{0};
+};
+
+std::size_t wrong_pixels(const core::Frame& f, std::size_t k) {
+  std::size_t wrong = 0;
+  for (int y = 0; y < f.image.rows; ++y) {
+    const auto* row = f.image.ptr<std::uint16_t>(y);
+    for (int x = 0; x < f.image.cols; ++x) wrong += row[x] != CyclingScanController::value(x, y, k);
+  }
+  return wrong;
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return -1;
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+/// Both daemons around a CyclingScanController, every hop limited to `max_message_bytes`.
+struct BlockRig {
+  std::unique_ptr<image_server::ImageServer> image;
+  std::unique_ptr<control_server::ControlServer> control;
+  std::uint16_t control_port = 0, image_port = 0;
+  BlockRig(std::vector<cv::Size> sizes, std::chrono::milliseconds period, std::size_t max_message_bytes) {
+    image_server::ImageServerOptions io;
+    io.listen = {"127.0.0.1", 0};
+    io.shutdown_deadline = 500ms;
+    io.session.max_message_bytes = max_message_bytes;
+    image_server::Backend be;
+    be.scan = std::make_unique<CyclingScanController>(std::move(sizes), period);
+    image = std::make_unique<image_server::ImageServer>(io, std::move(be));
+    auto ip = image->start();
+    REQUIRE(ip.ok());
+    image_port = *ip;
+    control_server::ControlServerOptions co;
+    co.listen = {"127.0.0.1", 0};
+    co.link.image_server = {"127.0.0.1", *ip};
+    co.shutdown_deadline = 500ms;
+    co.session.max_message_bytes = co.link.session.max_message_bytes = max_message_bytes;
+    control = std::make_unique<control_server::ControlServer>(co);
+    auto cp = control->start();
+    REQUIRE(cp.ok());
+    control_port = *cp;
+  }
+  ~BlockRig() {
+    control->stop();
+    image->stop();
+  }
+  std::unique_ptr<client::Client> client(std::size_t max_message_bytes) {
+    client::ClientOptions o;
+    o.session.max_message_bytes = max_message_bytes;
+    auto c = std::make_unique<client::Client>(o);
+    REQUIRE_FALSE(c->connect("127.0.0.1", control_port));
+    return c;
+  }
+};
+}  // namespace
+
+// 32 MiB frames over an 8 MiB message limit: blocks on both hops, reassembled by the control
+// server (which forwards them in blocks to its own subscribers) and by the client.
+TEST_CASE("frames over the message limit arrive whole through both daemons, by stream and by grab",
+          "[integration]") {
+  constexpr std::size_t kLimit = 8u << 20;
+  BlockRig rig({{4096, 4096}, {256, 256}}, 150ms, kLimit);
+  auto big = rig.client(kLimit);
+  auto small = rig.client(kLimit);
+  struct Arrival {
+    core::FramePtr f;
+    double latency_ms;
+  };
+  std::mutex m;
+  std::vector<Arrival> at_big, at_small;
+  auto recorder = [&](std::vector<Arrival>& into) {
+    return [&m, &into](const core::FramePtr& f) {
+      const double ms = (wall_ns() - f->header.scan_end_ns) * 1e-6;
+      std::lock_guard lk(m);
+      into.push_back({f, ms});
+    };
+  };
+  REQUIRE_FALSE(big->subscribe(recorder(at_big), 2));
+  // This subscriber wants frames of at most 1 MiB: the 32 MiB ones never travel to it.
+  REQUIRE_FALSE(small->subscribe(recorder(at_small), 2, 1, 1u << 20));
+  // Replies to requests do not wait for a whole large frame on the same connection.
+  std::vector<double> status_ms;
+  for (int i = 0; i < 20; ++i) {
+    const auto t0 = std::chrono::steady_clock::now();
+    auto st = big->status();
+    REQUIRE(st.ok());
+    status_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    std::this_thread::sleep_for(50ms);
+  }
+  REQUIRE(LoopbackRig::eventually(
+      [&] {
+        std::lock_guard lk(m);
+        return std::count_if(at_big.begin(), at_big.end(), [](auto& a) { return a.f->image.cols == 4096; }) >= 4 &&
+               at_small.size() >= 4;
+      },
+      20000ms));
+  auto g = big->grab(true, 10000ms);  // a grab answered with blocks, reassembled for the reply
+  REQUIRE(g.ok());
+  big->unsubscribe();
+  small->unsubscribe();
+  std::lock_guard lk(m);
+  std::vector<double> big_lat, small_on_big, small_on_small;
+  for (const auto& a : at_big) {
+    const std::size_t k = a.f->image.cols == 4096 ? 0 : 1;
+    INFO("frame " << a.f->header.sequence);
+    REQUIRE(a.f->image.type() == CV_16UC1);
+    CHECK(wrong_pixels(*a.f, k) == 0);
+    (k == 0 ? big_lat : small_on_big).push_back(a.latency_ms);
+  }
+  for (const auto& a : at_small) {
+    CHECK(a.f->image.cols == 256);
+    CHECK(wrong_pixels(*a.f, 1) == 0);
+    small_on_small.push_back(a.latency_ms);
+  }
+  const std::size_t gk = (*g)->image.cols == 4096 ? 0 : 1;
+  CHECK(wrong_pixels(**g, gk) == 0);
+  WARN("32 MiB frames over an 8 MiB limit: scan to client " << median(big_lat) << " ms median; 256x256 frames "
+       << median(small_on_big) << " ms on the all-frames subscriber, " << median(small_on_small)
+       << " ms on the small-frames one; status round trip " << median(status_ms) << " ms median, "
+       << *std::max_element(status_ms.begin(), status_ms.end()) << " ms max");
 }
 
 TEST_CASE("malformed and oversized input never takes either daemon down", "[integration]") {

@@ -59,7 +59,10 @@ class Client {
   v1::Hello hello() const;
 
   core::Result<v1::ServerStatus> status();
-  /// The latest frame, or (wait_new) the first frame the server receives after this call.
+  /// The latest frame, or (wait_new) a fresh one: scanned after this call, so every setting
+  /// set_param() had acknowledged is in force. A frame the server returns that is older than an
+  /// acknowledged setting (sequence < effective_from_sequence or an older settings generation)
+  /// is an error (failed_precondition naming both), never handed out as fresh.
   core::Result<core::FramePtr> grab(bool wait_new = false,
                                     std::chrono::milliseconds timeout = std::chrono::milliseconds(10000));
   core::Result<v1::ParamInfo> get_param(const std::string& name);
@@ -71,11 +74,15 @@ class Client {
   core::Result<v1::TruthReply> truth(const v1::TruthRequest& request);
 
   /// Streams frames into `queue` (which applies its own policy and counts its own drops).
-  /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame.
+  /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame;
+  /// `max_frame_bytes` > 0 skips frames larger than that (a live view that wants small frames
+  /// only), so none of a large frame's bytes travel to this client. Frames over the message
+  /// limit arrive in line blocks and are reassembled, one at a time (SessionOptions::max_frame_bytes).
   core::Status subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t server_queue_depth = 0,
-                         std::uint32_t decimate = 1);
+                         std::uint32_t decimate = 1, std::uint64_t max_frame_bytes = 0);
   /// Streams frames to `callback` on the network thread.
-  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1);
+  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1,
+                         std::uint64_t max_frame_bytes = 0);
   core::Status unsubscribe();
 
   /// Any request; the reply envelope as received (a Status reply is returned, not an error).
@@ -94,7 +101,7 @@ class Client {
   /// Returns once no frame callback or message handler is running (at once on the network
   /// thread, where the caller is that callback).
   void wait_for_callbacks();
-  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate);
+  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate, std::uint64_t max_frame_bytes);
   core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout, net::Envelope::BodyCase want);
 
   ClientOptions opts_;
@@ -108,6 +115,8 @@ class Client {
   MessageHandler handler_;
   std::mutex callback_m_;  ///< held by the network thread while a callback or handler runs
   std::atomic<std::uint64_t> frames_received_{0}, sequence_gaps_{0}, last_sequence_{0};
+  /// Highest effective_from_sequence and settings_generation set_param() was acknowledged.
+  std::atomic<std::uint64_t> acked_sequence_{0}, acked_generation_{0};
 };
 
 }  // namespace semservo::client
