@@ -16,4 +16,5 @@ add_subdirectory(unit/tasks)
 add_subdirectory(unit/auth)
 add_subdirectory(integration)
 add_subdirectory(browser)
-semservo_add_test(test_property_motion SOURCES unit/property_motion.cpp DEPS semservo::tasks semservo::hw fmt::fmt)
+semservo_add_test(test_property_motion SOURCES unit/property_motion.cpp
+  DEPS semservo::tasks semservo::task_service semservo::auth semservo::hw fmt::fmt)

@@ -1,5 +1,6 @@
 // Manual device commands on the hub: the same code serves the DeviceCommand message, the
 // dashboard's manual controls and the stage-/gripper-/manipulator- tasks.
+#include <algorithm>
 #include <cmath>
 #include <thread>
 
@@ -8,6 +9,7 @@
 #include "semservo/hw/gripper.hpp"
 #include "semservo/hw/manipulator.hpp"
 #include "semservo/hw/stage.hpp"
+#include "semservo/tasks/builtin.hpp"
 #include "semservo/tasks/runner.hpp"
 
 namespace semservo::tasks {
@@ -42,6 +44,10 @@ pb::DeviceStatus stage_status(hw::PiezoStage& st, core::Status* read_error = nul
   for (int a = 0; a < st.axis_count(); ++a) {
     s.add_limits_min(st.limits_v(a).min_v);
     s.add_limits_max(st.limits_v(a).max_v);
+    s.add_hardware_min(st.hardware_limits_v(a).min_v);
+    s.add_hardware_max(st.hardware_limits_v(a).max_v);
+    s.add_limits_min_um(st.limits_um(a).min_um);
+    s.add_limits_max_um(st.limits_um(a).max_um);
   }
   return s;
 }
@@ -135,6 +141,38 @@ core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock,
 }
 
 }  // namespace
+
+core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage, std::initializer_list<int> axes,
+                                                 double& min_v, double& max_v) {
+  double lo = -INFINITY, hi = INFINITY;
+  for (int a : axes) {
+    lo = std::max(lo, stage.limits_v(a).min_v);
+    hi = std::min(hi, stage.limits_v(a).max_v);
+  }
+  std::string note;
+  if (min_v < lo || max_v > hi) {
+    const double new_min = std::clamp(min_v, lo, hi), new_max = std::clamp(max_v, lo, hi);
+    if (!(new_min < new_max)) {
+      return Error(Errc::out_of_range,
+                   fmt::format("min_v..max_v [{}, {}] V lies outside the stage's installation limits [{}, {}] V "
+                               "([devices] stage_min_v/stage_max_v of the control server)",
+                               min_v, max_v, lo, hi));
+    }
+    note = fmt::format("min_v..max_v [{}, {}] V narrowed to [{}, {}] V: the stage's installation limits "
+                       "([devices] stage_min_v/stage_max_v) are [{}, {}] V and a task cannot widen them",
+                       min_v, max_v, new_min, new_max, lo, hi);
+    min_v = new_min;
+    max_v = new_max;
+  }
+  // The driver commands whole millivolts: a bound between two would let a clamped command round
+  // just outside the task's range. Round the range inward instead.
+  const double lo_mv = std::ceil(min_v * 1000.0 - 1e-6), hi_mv = std::floor(max_v * 1000.0 + 1e-6);
+  if (lo_mv < hi_mv) {
+    min_v = lo_mv / 1000.0;
+    max_v = hi_mv / 1000.0;
+  }
+  return note;
+}
 
 std::vector<pb::DeviceStatus> read_device_status(DeviceHub& hub) {
   auto lock = hub.lock();

@@ -109,7 +109,13 @@ core::Status open_device(hw::Device& d) {
 core::Result<Devices> open_devices(const auth::Config::Devices& cfg) {
   Devices d;
   if (cfg.stage == "nv40") {
-    d.stage = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(cfg.stage_port));
+    const auto nv = nv40_config(cfg);
+    spdlog::info("stage on {}: installation limits x [{}, {}] V, y [{}, {}] V, z [{}, {}] V (steps of at most {}, "
+                 "{}, {} V; the NV 40/3's range is [{}, {}] V)",
+                 cfg.stage_port, nv.limits[0].min_v, nv.limits[0].max_v, nv.limits[1].min_v, nv.limits[1].max_v,
+                 nv.limits[2].min_v, nv.limits[2].max_v, nv.limits[0].max_step_v, nv.limits[1].max_step_v,
+                 nv.limits[2].max_step_v, nv.hardware.min_v, nv.hardware.max_v);
+    d.stage = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(cfg.stage_port), nv);
     if (auto st = open_device(*d.stage)) {
       return Error(st.code, fmt::format("stage on {}: {}", cfg.stage_port, st.message()));
     }
@@ -292,6 +298,14 @@ class RunnerTaskService final : public control_server::TaskService {
 }  // namespace
 
 void add_task_registration(TaskRegistration fn) { registrations().push_back(fn); }
+
+hw::Nv40Config nv40_config(const auth::Config::Devices& cfg) {
+  hw::Nv40Config c;
+  for (std::size_t a = 0; a < 3; ++a) {
+    c.limits[a] = {cfg.stage_min_v[a], cfg.stage_max_v[a], cfg.stage_max_step_v[a]};
+  }
+  return c;
+}
 
 core::Result<std::unique_ptr<control_server::TaskService>> make_runner_task_service(
     control_server::ImageLink& link, const control_server::ControlServerOptions& opts) {

@@ -109,6 +109,8 @@ class ServoRig {
     if (!(min_v_ < max_v_)) {
       return Error(Errc::invalid_argument, fmt::format("min_v {} must be below max_v {}", min_v_, max_v_));
     }
+    auto narrowed = narrow_to_stage_limits(*stage_, {0, 1}, min_v_, max_v_);
+    if (!narrowed) return narrowed.error(); else if (!narrowed->empty()) ctx_.message(*narrowed);
     std::array<double, 3> v{};
     {
       auto lock = ctx_.devices().lock();

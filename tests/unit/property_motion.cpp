@@ -19,11 +19,17 @@
 #include <catch2/catch.hpp>
 #include <fmt/format.h>
 
+#include <fstream>
+
+#include <opencv2/core.hpp>
+
+#include "semservo/auth/config.hpp"
 #include "semservo/hw/mm3a_serial_manipulator.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
 #include "semservo/hw/stub_serial_line.hpp"
 #include "semservo/tasks/builtin.hpp"
 #include "semservo/tasks/runner.hpp"
+#include "semservo/tasks/service.hpp"
 
 using namespace semservo;
 using namespace semservo::tasks;
@@ -103,6 +109,41 @@ class HoldTask final : public Task {
     --g_probe->active;
     return ctx.check();
   }
+};
+
+/// Frames of one fixed texture with fresh scan times: the servo tasks accept them as fresh and
+/// sweep or step the stage (the image does not follow it, so they end Failed or Succeeded
+/// without meaning; what matters here is every command they send).
+class StillFrames final : public FrameSource {
+ public:
+  StillFrames() : image_(64, 64, CV_8U) { cv::RNG(7).fill(image_, cv::RNG::UNIFORM, 0, 256); }
+  core::FramePtr latest() override {
+    std::lock_guard lk(m_);
+    return last_;
+  }
+  core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t, std::chrono::milliseconds) override {
+    std::this_thread::sleep_for(std::chrono::microseconds(300));
+    std::lock_guard lk(m_);
+    auto f = std::make_shared<core::Frame>();
+    f->header.sequence = std::max(seq_, after) + 1;
+    seq_ = f->header.sequence;
+    f->header.width = f->header.height = 64;
+    f->header.bit_depth = 8;
+    f->header.pixel_size_nm = 20;
+    f->header.scan_start_ns = f->header.scan_end_ns = ++clock_ns_ * 1000;
+    f->image = image_;
+    last_ = f;
+    return core::FramePtr(f);
+  }
+  core::Result<double> get_param(const std::string&) override { return 0.0; }
+  core::Result<ParamChange> set_param(const std::string&, double v) override { return ParamChange{v, seq_ + 1, 0}; }
+
+ private:
+  std::mutex m_;
+  cv::Mat image_;
+  std::uint64_t seq_ = 0;
+  std::int64_t clock_ns_ = 0;
+  core::FramePtr last_;
 };
 
 pb::TaskRequest request(const std::string& task) {
@@ -280,4 +321,191 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
   }
   g_probe = nullptr;
   fs::remove_all(dir);
+}
+
+TEST_CASE("property: no client command or task parameter drives the stage outside the installation limits of "
+          "the control server's TOML", "[unit][property][tasks]") {
+  const auto seed = GENERATE(11u, 12u, 13u);
+  CAPTURE(seed);
+  std::mt19937_64 rng(seed);
+  Violations bad;
+  const fs::path dir = fs::temp_directory_path() / fmt::format("semservo-property-limits-{}-{}", ::getpid(), seed);
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+
+  // y is narrowed twice: 10..120 V, and 60 um of travel from the amplifier's -20 V (= 70 V).
+  std::ofstream(dir / "control.toml") << "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/unused\"\n"
+                                         "stage_min_v = [-5, 10, 0]\nstage_max_v = [90, 120, 60]\n"
+                                         "stage_max_um = [100, 60, 100]\nstage_max_step_v = [4, 7.5, 2]\n";
+  auto cfg = auth::load_config((dir / "control.toml").string());
+  REQUIRE(cfg);
+  const std::array<hw::VoltageLimits, 3> expected{hw::VoltageLimits{-5.0, 90.0, 4.0}, hw::VoltageLimits{10.0, 70.0, 7.5},
+                                                  hw::VoltageLimits{0.0, 60.0, 2.0}};
+  // The driver the control server builds from that file (the same function open_devices uses).
+  hw::Nv40Config nv = tasks::nv40_config(cfg->devices);
+  nv.reply_timeout = std::chrono::milliseconds(50);
+  nv.check_errors_after_set = false;
+  hw::Nv40SerialStage stage(scripted_nv40({20.0, 40.0, 30.0}), nv);
+  for (int a = 0; a < 3; ++a) {
+    CHECK(stage.limits_v(a).min_v == Approx(expected[a].min_v));
+    CHECK(stage.limits_v(a).max_v == Approx(expected[a].max_v));
+    CHECK(stage.limits_v(a).max_step_v == Approx(expected[a].max_step_v));
+  }
+  std::array<std::optional<double>, 3> last_set{};
+  std::atomic<int> set_commands{0};
+  std::array<std::atomic<int>, 3> at_min{}, at_max{};
+  stage.on_command = [&](const std::string& c) {
+    if (c.rfind("set,", 0) != 0) return;
+    ++set_commands;
+    const auto comma = c.find(',', 4);
+    const int axis = std::stoi(c.substr(4, comma - 4));
+    const double v = std::stod(c.substr(comma + 1));
+    if (axis < 0 || axis > 2) return bad.add("set on a missing axis: " + c);
+    const auto& lim = expected[static_cast<std::size_t>(axis)];
+    if (!(v >= lim.min_v - 1e-9 && v <= lim.max_v + 1e-9))
+      bad.add(fmt::format("'{}' leaves the installation limits [{}, {}] V", c, lim.min_v, lim.max_v));
+    if (std::abs(v - lim.min_v) < 1e-9) ++at_min[static_cast<std::size_t>(axis)];
+    if (std::abs(v - lim.max_v) < 1e-9) ++at_max[static_cast<std::size_t>(axis)];
+    auto& prev = last_set[static_cast<std::size_t>(axis)];
+    if (prev && std::abs(v - *prev) > lim.max_step_v + 1e-9)
+      bad.add(fmt::format("'{}' steps {} V from {} (limit {} V)", c, std::abs(v - *prev), *prev, lim.max_step_v));
+    prev = v;
+  };
+  REQUIRE_FALSE(stage.connect());
+  REQUIRE_FALSE(stage.enable());
+
+  TaskRegistry reg;
+  REQUIRE_FALSE(register_device_tasks(reg));
+  REQUIRE_FALSE(register_servo_tasks(reg));
+  DeviceHub hub(&stage, nullptr, nullptr);
+  StillFrames frames;
+  RunnerOptions o;
+  o.runs_dir = dir / "runs";
+  TaskRunner runner(reg, &frames, &hub, o);
+
+  std::uniform_real_distribution<double> wide(-400.0, 400.0), volts(-20.0, 130.0), frac(0.0, 1.0);
+  auto target = [&]() -> double {
+    const double r = frac(rng);
+    if (r < 0.1) return std::nan("");
+    if (r < 0.2) return 1e6 * (frac(rng) < 0.5 ? -1 : 1);
+    return wide(rng);
+  };
+  // A task's own range: anywhere in the parameter's declared -20..130 V, often the whole of it.
+  auto task_range = [&](pb::TaskRequest& r) {
+    double lo = frac(rng) < 0.4 ? -20.0 : volts(rng), hi = frac(rng) < 0.4 ? 130.0 : volts(rng);
+    if (lo > hi) std::swap(lo, hi);
+    if (hi - lo < 1) hi = std::min(130.0, lo + 1);
+    set_number(r, "min_v", lo);
+    set_number(r, "max_v", hi);
+    set_integer(r, "settle_ms", 0);
+    set_integer(r, "frame_timeout_ms", 500);
+    set_number(r, "min_snr_db", -100);  // the still texture has no noise to measure: use every frame
+  };
+  std::set<std::string> started;
+  for (int ops = 0; ops < 60; ++ops) {
+    pb::TaskRequest r;
+    switch (std::uniform_int_distribution<int>(0, 5)(rng)) {
+      case 0: {
+        r = request("stage-move");
+        for (const char* k : {"x", "y", "z"}) set_number(r, k, target());
+        if (frac(rng) < 0.4) (*r.mutable_params())["unit"].set_text("um");
+        if (frac(rng) < 0.3) (*r.mutable_params())["relative"].set_flag(true);
+        break;
+      }
+      case 1: {
+        pb::DeviceCommand c;
+        c.set_device("stage");
+        c.set_action("move");
+        for (int i = 0; i < 3; ++i) c.add_values(target());
+        if (frac(rng) < 0.5) c.set_unit("um");
+        c.set_relative(frac(rng) < 0.3);
+        (void)runner.device_command(c);
+        continue;
+      }
+      case 2: {
+        r = request("identify-hysteresis");
+        task_range(r);
+        double lo = volts(rng), hi = volts(rng);
+        if (lo > hi) std::swap(lo, hi);
+        if (hi - lo < 1) hi = std::min(130.0, lo + 1);
+        set_number(r, "lo_v", frac(rng) < 0.3 ? -20.0 : lo);
+        set_number(r, "hi_v", frac(rng) < 0.3 ? 130.0 : hi);
+        set_number(r, "step_v", std::uniform_real_distribution<double>(4.0, 50.0)(rng));
+        (*r.mutable_params())["axes"].set_text(frac(rng) < 0.5 ? "xy" : (frac(rng) < 0.5 ? "x" : "y"));
+        break;
+      }
+      case 3: {
+        r = request("calibrate-stage");
+        task_range(r);
+        set_number(r, "step_um", std::uniform_real_distribution<double>(0.05, 50.0)(rng));
+        break;
+      }
+      case 4: {
+        r = request(frac(rng) < 0.5 ? "position-fourier" : "position-photometric");
+        task_range(r);
+        set_number(r, "start_x_v", volts(rng));
+        set_number(r, "start_y_v", volts(rng));
+        set_integer(r, "max_iterations", 3);
+        break;
+      }
+      default:
+        if (frac(rng) < 0.5) (void)runner.cancel("", "property");
+        std::this_thread::sleep_for(std::chrono::milliseconds(std::uniform_int_distribution<int>(0, 20)(rng)));
+        continue;
+    }
+    // Wait for the motion lease so most requests run instead of being refused as busy.
+    for (int i = 0; i < 400 && runner.lease_holder(); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    auto s = runner.start(r, "property");
+    if (s) started.insert(s->run_id());
+  }
+  int ran = 0;
+  for (const auto& id : started) {
+    auto res = runner.wait(id, std::chrono::seconds(60));
+    REQUIRE(res);
+    CAPTURE(id, res->status().reason());
+    CHECK((res->state() == pb::TASK_STATE_SUCCEEDED || res->state() == pb::TASK_STATE_FAILED ||
+           res->state() == pb::TASK_STATE_CANCELLED));
+    // What the driver sent is inside the task's own (narrowed) range: it never disowns a command.
+    CHECK_THAT(res->status().reason(), !Catch::Contains("reported"));
+    ++ran;
+  }
+  for (const auto& v : bad.get()) FAIL_CHECK(v);
+  // The sequence really pushed against the limits: many sets, and each servo axis driven onto
+  // both of its installation limits.
+  CHECK(ran > 10);
+  CHECK(set_commands.load() > 100);
+  for (int a = 0; a < 2; ++a) {
+    CAPTURE(a);
+    CHECK(at_min[a].load() > 0);
+    CHECK(at_max[a].load() > 0);
+  }
+  fs::remove_all(dir);
+}
+
+TEST_CASE("a task's min_v/max_v only narrows the installation limits, and saying so", "[unit][tasks]") {
+  hw::Nv40Config nv;
+  nv.limits[0] = {0.0, 100.0, 10.0};
+  nv.limits[1] = {10.0, 120.0, 10.0};
+  hw::Nv40SerialStage stage(scripted_nv40({20.0, 40.0, 30.0}), nv);
+  double lo = -20, hi = 130;
+  auto n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
+  REQUIRE(n);
+  CHECK(lo == 10.0);
+  CHECK(hi == 100.0);
+  CHECK_THAT(*n, Catch::Contains("narrowed to [10, 100] V") && Catch::Contains("stage_min_v/stage_max_v"));
+  lo = 20, hi = 50;  // inside: unchanged, no message
+  n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
+  REQUIRE(n);
+  CHECK(n->empty());
+  CHECK(lo == 20.0);
+  CHECK(hi == 50.0);
+  lo = 20.0004, hi = 49.9996;  // the driver's millivolts: rounded inward, so no command rounds outside
+  n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
+  REQUIRE(n);
+  CHECK(lo == Approx(20.001).margin(1e-12));
+  CHECK(hi == Approx(49.999).margin(1e-12));
+  lo = 110, hi = 130;  // nothing left inside
+  n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
+  REQUIRE_FALSE(n);
+  CHECK_THAT(n.error().message(), Catch::Contains("outside the stage's installation limits [10, 100] V"));
 }

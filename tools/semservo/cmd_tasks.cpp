@@ -258,9 +258,15 @@ int device_command(Context& ctx, const pb::DeviceCommand& cmd) {
               d.enabled() ? "enabled" : d.connected() ? "connected, not enabled" : "disconnected");
   static const char* kAxis[] = {"x", "y", "z"};
   for (int i = 0; i < d.position_size(); ++i) {
-    std::printf("  %s %10.4f %s%s\n", i < 3 ? kAxis[i] : "?", d.position(i), d.unit().c_str(),
-                i < d.limits_min_size() && i < d.limits_max_size()
-                    ? fmt::format("   [{}, {}]", d.limits_min(i), d.limits_max(i)).c_str() : "");
+    std::string limits;
+    if (i < d.limits_min_size() && i < d.limits_max_size()) {
+      limits = fmt::format("   limits [{:g}, {:g}] {}", d.limits_min(i), d.limits_max(i), d.unit());
+      if (i < d.limits_min_um_size() && i < d.limits_max_um_size())
+        limits += fmt::format(" = [{:.2f}, {:.2f}] um", d.limits_min_um(i), d.limits_max_um(i));
+      if (i < d.hardware_min_size() && i < d.hardware_max_size())
+        limits += fmt::format("   (amplifier range [{:g}, {:g}] {})", d.hardware_min(i), d.hardware_max(i), d.unit());
+    }
+    std::printf("  %s %10.4f %s%s\n", i < 3 ? kAxis[i] : "?", d.position(i), d.unit().c_str(), limits.c_str());
   }
   if (cmd.action() == "force") std::printf("  force %10.4f uN\n", r->reading());
   return kOk;

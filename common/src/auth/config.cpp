@@ -1,7 +1,9 @@
 #include "semservo/auth/config.hpp"
 
+#include <algorithm>
 #include <cstdlib>
 #include <filesystem>
+#include <optional>
 #include <set>
 
 #include <fmt/format.h>
@@ -59,6 +61,44 @@ struct Reader {
       for (const auto& a : allowed) list += (list.empty() ? "" : ", ") + a;
       return fail(fmt::format("[{}] {} = '{}' is not one of: {}", section, key, out, list));
     }
+    return true;
+  }
+
+  /// One number (every axis) or an array of three (x, y, z), each in [min, max]; `given` tells
+  /// whether the key was there.
+  bool per_axis(const toml::table& t, std::string_view section, const char* key, std::array<double, 3>& out,
+                double min, double max, std::string_view range_name, bool* given = nullptr) {
+    const toml::node* n = t.get(key);
+    if (given != nullptr) *given = n != nullptr;
+    if (n == nullptr) return true;
+    auto number = [](const toml::node& x) -> std::optional<double> {
+      if (auto i = x.value_exact<std::int64_t>()) return static_cast<double>(*i);
+      if (auto d = x.value_exact<double>()) return *d;
+      return std::nullopt;
+    };
+    std::array<double, 3> v{};
+    if (const auto* a = n->as_array()) {
+      if (a->size() != 3) {
+        return fail(fmt::format("[{}] {} must be one number or an array of 3 (x, y, z), got {} values", section,
+                                key, a->size()));
+      }
+      for (std::size_t i = 0; i < 3; ++i) {
+        auto x = number((*a)[i]);
+        if (!x) return fail(fmt::format("[{}] {}[{}] must be a number", section, key, i));
+        v[i] = *x;
+      }
+    } else if (auto x = number(*n)) {
+      v.fill(*x);
+    } else {
+      return fail(fmt::format("[{}] {} must be a number or an array of 3 numbers", section, key));
+    }
+    for (std::size_t i = 0; i < 3; ++i) {
+      if (!(v[i] >= min && v[i] <= max)) {
+        return fail(fmt::format("[{}] {}{} = {} is outside {} [{}, {}]", section, key,
+                                n->is_array() ? fmt::format("[{}]", i) : std::string(), v[i], range_name, min, max));
+      }
+    }
+    out = v;
     return true;
   }
 
@@ -140,12 +180,37 @@ core::Result<Config> load_config(const std::string& path) {
         r.num(*t, "quality", "min_snr_db", c.quality.min_snr_db, -100, 100);
   }
   if (auto* t = doc["devices"].as_table()) {
-    r.check_keys(*t, "devices", {"stage", "stage_port", "gripper", "manipulator", "manipulator_port"}) &&
+    constexpr auto hw_range = hw::kNv40OutputRange;
+    constexpr double um_per_v = hw::kNv40UmPerV;
+    const double hw_max_um = (hw_range.max_v - hw_range.min_v) * um_per_v;
+    std::array<double, 3> min_um{}, max_um{};
+    bool has_min_um = false, has_max_um = false;
+    r.check_keys(*t, "devices", {"stage", "stage_port", "stage_min_v", "stage_max_v", "stage_min_um", "stage_max_um",
+                                 "stage_max_step_v", "gripper", "manipulator", "manipulator_port"}) &&
         r.choice(*t, "devices", "stage", c.devices.stage, {"none", "nv40"}) &&
         r.str(*t, "devices", "stage_port", c.devices.stage_port) &&
+        r.per_axis(*t, "devices", "stage_min_v", c.devices.stage_min_v, hw_range.min_v, hw_range.max_v,
+                   "the NV 40/3's range (V)") &&
+        r.per_axis(*t, "devices", "stage_max_v", c.devices.stage_max_v, hw_range.min_v, hw_range.max_v,
+                   "the NV 40/3's range (V)") &&
+        r.per_axis(*t, "devices", "stage_min_um", min_um, 0, hw_max_um, "the stage's travel (um)", &has_min_um) &&
+        r.per_axis(*t, "devices", "stage_max_um", max_um, 0, hw_max_um, "the stage's travel (um)", &has_max_um) &&
+        r.per_axis(*t, "devices", "stage_max_step_v", c.devices.stage_max_step_v, 0.001, hw_range.max_step_v,
+                   "the driver's step bound (V)") &&
         r.choice(*t, "devices", "gripper", c.devices.gripper, {"none", "fake"}) &&
         r.choice(*t, "devices", "manipulator", c.devices.manipulator, {"none", "mm3a"}) &&
         r.str(*t, "devices", "manipulator_port", c.devices.manipulator_port);
+    for (std::size_t a = 0; a < 3 && r.error.empty(); ++a) {
+      auto& lo = c.devices.stage_min_v[a];
+      auto& hi = c.devices.stage_max_v[a];
+      if (has_min_um) lo = std::max(lo, hw_range.min_v + min_um[a] / um_per_v);
+      if (has_max_um) hi = std::min(hi, hw_range.min_v + max_um[a] / um_per_v);
+      if (!(lo < hi)) {
+        r.fail(fmt::format("[devices] stage limits of axis {}: the lowest voltage {:.3f} V is not below the highest "
+                           "{:.3f} V (stage_min_v/stage_min_um against stage_max_v/stage_max_um)",
+                           "xyz"[a], lo, hi));
+      }
+    }
     if (r.error.empty() && c.devices.stage == "nv40" && c.devices.stage_port.empty()) {
       r.fail("[devices] stage = 'nv40' needs stage_port (e.g. \"/dev/ttyUSB0\")");
     }

@@ -68,6 +68,11 @@ std::string format_milli(long milli) {
 Nv40SerialStage::Nv40SerialStage(std::unique_ptr<SerialLine> line, Nv40Config config)
     : line_(std::move(line)), config_(std::move(config)) {
   config_.axis_count = std::clamp(config_.axis_count, 1, 3);
+  const auto& hw = config_.hardware;
+  for (auto& lim : config_.limits) {
+    lim.min_v = std::clamp(lim.min_v, hw.min_v, hw.max_v);
+    lim.max_v = std::clamp(lim.max_v, lim.min_v, hw.max_v);
+  }
 }
 
 Nv40SerialStage::~Nv40SerialStage() { disconnect(); }
@@ -260,7 +265,8 @@ VoltageLimits Nv40SerialStage::limits_v(int axis) const {
 
 RangeUm Nv40SerialStage::limits_um(int axis) const {
   const auto lim = limits_v(axis);
-  return {0.0, (lim.max_v - lim.min_v) * config_.um_per_v};
+  const double zero_v = config_.hardware.min_v;
+  return {(lim.min_v - zero_v) * config_.um_per_v, (lim.max_v - zero_v) * config_.um_per_v};
 }
 
 core::Result<double> Nv40SerialStage::move_to_um(int axis, double position_um) {
@@ -271,9 +277,10 @@ core::Result<double> Nv40SerialStage::move_to_um(int axis, double position_um) {
                  fmt::format("move_to_um({}, {}): not a finite position", axis, position_um));
   const auto lim = limits_v(axis);
   if (!closed_[static_cast<std::size_t>(axis)]) {
-    auto v = set_voltage_v(axis, lim.min_v + position_um / config_.um_per_v);
+    const double zero_v = config_.hardware.min_v;
+    auto v = set_voltage_v(axis, zero_v + position_um / config_.um_per_v);
     if (!v) return v.error();
-    return (*v - lim.min_v) * config_.um_per_v;
+    return (*v - zero_v) * config_.um_per_v;
   }
   const auto range = limits_um(axis);
   const long step_nm =
@@ -291,7 +298,7 @@ core::Result<double> Nv40SerialStage::position_um(int axis) {
   auto value = read_channel(axis);
   if (!value) return value.error();
   if (closed_[static_cast<std::size_t>(axis)]) return *value;
-  return (*value - limits_v(axis).min_v) * config_.um_per_v;
+  return (*value - config_.hardware.min_v) * config_.um_per_v;
 }
 
 core::Status Nv40SerialStage::set_closed_loop(int axis, bool on) {

@@ -454,7 +454,17 @@ function updateDevice(d) {
     }
     d.position.forEach((v, i) => {
       $(`stage-v-${i}`).textContent = `${fmt(v, 3)} ${d.unit}`;
-      $(`stage-lim-${i}`).textContent = `${fmt(d.limits_min[i], 0)} … ${fmt(d.limits_max[i], 0)}`;
+      const lim = $(`stage-lim-${i}`);
+      lim.textContent = `${fmt(d.limits_min[i], 1)} … ${fmt(d.limits_max[i], 1)} ${d.unit}`;
+      if (d.hardware_min && d.hardware_min.length > i && d.hardware_max && d.hardware_max.length > i) {
+        const narrowed = d.limits_min[i] > d.hardware_min[i] || d.limits_max[i] < d.hardware_max[i];
+        if (narrowed) lim.textContent += ` (amplifier ${fmt(d.hardware_min[i], 0)} … ${fmt(d.hardware_max[i], 0)})`;
+        lim.title = `installation limits ([devices] stage_min_v / stage_max_v); amplifier range ` +
+          `${fmt(d.hardware_min[i], 0)} … ${fmt(d.hardware_max[i], 0)} ${d.unit}`;
+      }
+      const target = $(`stage-target-${i}`);
+      target.min = d.limits_min[i];
+      target.max = d.limits_max[i];
     });
   } else if (d.device === 'manipulator') {
     const tbody = $('manipulator-axes');

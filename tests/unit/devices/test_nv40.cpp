@@ -121,6 +121,33 @@ TEST_CASE("NV40 driver: clamps to the voltage range and splits large steps", "[u
   CHECK(bad.error().code == core::make_error_code(core::Errc::invalid_argument));
 }
 
+TEST_CASE("NV40 driver: installation limits wider than the amplifier are cut to its range, and micrometres keep "
+          "their origin", "[unit][devices]") {
+  hw::Nv40Config cfg;
+  cfg.limits[0] = {-50.0, 200.0, 10.0};  // wider than the NV 40/3's -20..130 V on both ends
+  cfg.limits[1] = {10.0, 70.0, 10.0};    // narrower: 20..60 um
+  Rig rig(cfg);
+  CHECK(rig.stage->limits_v(0).min_v == -20.0);
+  CHECK(rig.stage->limits_v(0).max_v == 130.0);
+  CHECK(rig.stage->hardware_limits_v(1).min_v == -20.0);
+  CHECK(rig.stage->limits_um(1).min_um == Approx(20.0));
+  CHECK(rig.stage->limits_um(1).max_um == Approx(60.0));
+  rig.plant->set_voltage_v(1, 10.0);  // enable refuses an output outside the limits
+  rig.up();
+  auto v = rig.stage->set_voltage_v(0, -45.0);
+  REQUIRE(v.ok());
+  CHECK(*v == Approx(-20.0));
+  // Open-loop micrometres count from the amplifier's -20 V, not from the installation's 10 V.
+  auto um = rig.stage->move_to_um(1, 40.0);
+  REQUIRE(um.ok());
+  CHECK(*um == Approx(40.0));
+  CHECK(rig.plant->voltage_v(1) == Approx(40.0));
+  um = rig.stage->move_to_um(1, 0.0);  // below the installation's 20 um: clamped, and said so
+  REQUIRE(um.ok());
+  CHECK(*um == Approx(20.0));
+  CHECK(rig.plant->voltage_v(1) == Approx(10.0));
+}
+
 TEST_CASE("NV40 driver: property: no command ever leaves the limits", "[unit][devices]") {
   hw::Nv40Config cfg;
   cfg.limits[0] = {-5.0, 95.5, 7.5};
@@ -246,12 +273,14 @@ TEST_CASE("NV40 driver: a hung-up line (PTY closed) gives a clear error quickly"
 
 TEST_CASE("NV40 driver: device errors latched for ERR? come back as values", "[unit][devices]") {
   hw::Nv40Config cfg;
-  cfg.limits[0] = {-50.0, 130.0, 100.0};  // wider than the amplifier's own range
-  Rig rig(cfg);
+  cfg.limits[0] = {-20.0, 130.0, 100.0};
+  hw::FakeNv40::Options opt;
+  opt.min_v = -10.0;  // an amplifier whose range is narrower than the driver believes
+  Rig rig(cfg, opt);
   rig.up();
-  auto v = rig.stage->set_voltage_v(0, -30.0);
+  auto v = rig.stage->set_voltage_v(0, -15.0);
   REQUIRE_FALSE(v.ok());
-  CHECK_THAT(v.error().message(), Catch::Contains("Parameter error in command: set,0,-30.000"));
+  CHECK_THAT(v.error().message(), Catch::Contains("Parameter error in command: set,0,-15.000"));
   // Closed loop on an NV 40/3 without sensors is refused by the amplifier.
   auto st = rig.stage->set_closed_loop(1, true);
   REQUIRE(st);

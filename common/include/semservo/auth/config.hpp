@@ -12,16 +12,20 @@
 ///   [client]     server, key_file, key_id, tls_ca_file, tls_server_name  (the CLI and the Python client)
 ///   [runs]       dir
 ///   [dashboard]  listen ("" disables), web_root
-///   [devices]    stage ("none", "nv40") + stage_port (NV 40/3 serial device), gripper
-///                ("none", "fake"), manipulator ("none", "mm3a") + manipulator_port
+///   [devices]    stage ("none", "nv40") + stage_port (NV 40/3 serial device), the stage's
+///                installation limits per axis (stage_min_v, stage_max_v, stage_min_um,
+///                stage_max_um, stage_max_step_v), gripper ("none", "fake"), manipulator
+///                ("none", "mm3a") + manipulator_port
 ///   [quality]    min_snr_db (the quality gate of tasks without a min_snr_db parameter)
 ///   [tasks.NAME] default parameters of task NAME (numbers, integers, booleans, strings)
+#include <array>
 #include <cstdint>
 #include <map>
 #include <string>
 #include <variant>
 
 #include "semservo/core/error.hpp"
+#include "semservo/hw/nv40_serial_stage.hpp"
 
 namespace semservo::auth {
 
@@ -70,6 +74,17 @@ struct Config {
   struct Devices {
     std::string stage = "none";  ///< "none", "nv40" (serial, stage_port)
     std::string stage_port;
+    /// The stage's installation limits per axis (x, y, z), inside the NV 40/3's range: the
+    /// driver clamps every command to them and no task or client can widen them. Read from
+    /// stage_min_v / stage_max_v (V) and stage_min_um / stage_max_um (um from the range's low
+    /// end), the narrower of the two winning, and stage_max_step_v; each key takes one number
+    /// for every axis or an array of three.
+    std::array<double, 3> stage_min_v{hw::kNv40OutputRange.min_v, hw::kNv40OutputRange.min_v,
+                                      hw::kNv40OutputRange.min_v};
+    std::array<double, 3> stage_max_v{hw::kNv40OutputRange.max_v, hw::kNv40OutputRange.max_v,
+                                      hw::kNv40OutputRange.max_v};
+    std::array<double, 3> stage_max_step_v{hw::kNv40OutputRange.max_step_v, hw::kNv40OutputRange.max_step_v,
+                                           hw::kNv40OutputRange.max_step_v};
     std::string gripper = "none";
     std::string manipulator = "none";  ///< "none", "mm3a" (serial, manipulator_port)
     std::string manipulator_port;

@@ -14,14 +14,25 @@
 
 namespace semservo::hw {
 
+/// The NV 40/3's output range, the outer bound of every installation limit ([devices] stage_*);
+/// its max_step_v is the driver's default step bound, the largest an installation may set.
+inline constexpr VoltageLimits kNv40OutputRange{-20.0, 130.0, 10.0};
+/// TRITOR 100 travel over that range (100 um over 150 V); micrometres count from its low end.
+inline constexpr double kNv40UmPerV = 100.0 / 150.0;
+
 struct Nv40Config {
   int axis_count = 3;
+  /// This installation's limits per axis: every command is clamped to them. The constructor
+  /// clamps each range into `hardware`, so no configuration can widen it past the amplifier.
   std::array<VoltageLimits, 3> limits{};
+  /// The amplifier's own range; open-loop micrometres count from hardware.min_v, whatever the
+  /// installation limits, so narrowing them does not move the micrometre frame.
+  VoltageLimits hardware = kNv40OutputRange;
   std::chrono::milliseconds reply_timeout{200};
   int read_retries = 2;  ///< extra attempts for rk/measure/ERR? after a timeout
-  /// Open-loop micrometre methods: position_um = (V - limits.min_v) * um_per_v (TRITOR 100:
+  /// Open-loop micrometre methods: position_um = (V - hardware.min_v) * um_per_v (TRITOR 100:
   /// 100 um over 150 V). Hysteresis compensation belongs to the control layer, not here.
-  double um_per_v = 100.0 / 150.0;
+  double um_per_v = kNv40UmPerV;
   bool check_errors_after_set = true;  ///< send ERR? after each set command
   /// The closed-loop switch: "chloop" (EPICS NV40 driver) or "cloop" (another source).
   std::string closed_loop_command = "chloop";
@@ -49,6 +60,7 @@ class Nv40SerialStage final : public PiezoStage {
   core::Result<double> voltage_v(int axis) override;
   core::Result<std::array<double, 3>> measure_v() override;
   VoltageLimits limits_v(int axis) const override;
+  VoltageLimits hardware_limits_v(int axis) const override { return config_.hardware; }
   core::Status set_closed_loop(int axis, bool on) override;
 
   /// Last value commanded on an axis (V in open loop, um in closed loop).

@@ -43,7 +43,10 @@ class PiezoStage : public Stage {
   virtual core::Result<double> voltage_v(int axis) = 0;
   /// Reads back all outputs at once.
   virtual core::Result<std::array<double, 3>> measure_v() = 0;
+  /// The installation's limits (what the driver clamps every command to).
   virtual VoltageLimits limits_v(int axis) const = 0;
+  /// The amplifier's own range, the outer bound of limits_v (shown beside it).
+  virtual VoltageLimits hardware_limits_v(int axis) const { return limits_v(axis); }
   /// Switches an axis between open loop (volts) and closed loop (micrometres, needs a sensor).
   virtual core::Status set_closed_loop(int axis, bool on) = 0;
 };

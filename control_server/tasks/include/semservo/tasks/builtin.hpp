@@ -1,6 +1,9 @@
 #pragma once
 /// The tasks that ship with the task runner. Other modules register theirs the same way:
 /// `registry.add({name, description, moves_hardware, reads_devices, params, factory})`.
+#include <initializer_list>
+#include <string>
+
 #include "semservo/tasks/task.hpp"
 
 namespace semservo::tasks {
@@ -20,5 +23,12 @@ core::Status register_focus_tasks(TaskRegistry& registry);
 
 /// drift-compensation (thesis 3.4): drift trajectory, prediction, optional beam-shift cancel.
 core::Status register_drift_tasks(TaskRegistry& registry);
+
+/// A task's own voltage range [min_v, max_v] may only narrow the stage's installation limits
+/// (the driver's limits_v over `axes`): a wider range is clamped to them and the message
+/// returned says so (empty when nothing changed); a range with nothing left inside is refused.
+/// The result is rounded inward to whole millivolts, the driver's resolution.
+core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage, std::initializer_list<int> axes,
+                                                 double& min_v, double& max_v);
 
 }  // namespace semservo::tasks

@@ -8,6 +8,7 @@
 #include "semservo/auth/config.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/control_server/task_service.hpp"
+#include "semservo/hw/nv40_serial_stage.hpp"
 #include "semservo/tasks/runner.hpp"
 
 namespace semservo::tasks {
@@ -30,6 +31,9 @@ class ImageLinkFrameSource final : public FrameSource {
 using TaskRegistration = core::Status (*)(TaskRegistry&);
 /// Adds a registration function run by every task service built afterwards.
 void add_task_registration(TaskRegistration fn);
+
+/// The NV 40/3 driver's configuration for [devices]: the installation limits per axis.
+hw::Nv40Config nv40_config(const auth::Config::Devices& devices);
 
 /// Builds the service; errors (unreadable config, device that does not answer) name the cause.
 core::Result<std::unique_ptr<control_server::TaskService>> make_runner_task_service(
