@@ -92,6 +92,7 @@ core::Result<std::uint16_t> ControlServer::start() {
   so.software = kSoftware;
   so.peer_kind = "control-server";
   so.authenticator = opts_.authenticator;
+  so.insecure_no_auth = opts_.insecure_no_auth;
   so.tls = opts_.tls;
   server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
   auto port = server_->listen();

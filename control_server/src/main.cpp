@@ -23,6 +23,7 @@ int main(int argc, char** argv) {
   CLI::App app{"semservo-control-server: image-server link, frame service and tasks"};
   std::string config, listen, image_server, port_file, log_level, dashboard, dashboard_port_file;
   std::size_t queue_depth = 0, max_mib = 0;
+  bool insecure_no_auth = false;
   auth::TlsFlags tls_flags;
   app.add_option("--config", config, "TOML configuration file ([control_server] table)");
   app.add_option("--listen", listen, "HOST:PORT to listen on (default 127.0.0.1:7002; port 0 = ephemeral)");
@@ -35,6 +36,8 @@ int main(int argc, char** argv) {
                  "reach the image server with TLS, trusting this CA (or pinned certificate) file (default [tls] ca_file)");
   app.add_option("--image-server-tls-name", tls_flags.server_name,
                  "name the image server's certificate must carry (default [tls] server_name, else its host)");
+  app.add_flag("--insecure-no-auth", insecure_no_auth,
+               "without [auth] credentials, serve clients (and dashboard browsers) from any address (default: loopback only, and a non-loopback --listen is refused)");
   app.add_option("--queue-depth", queue_depth, "default frames queued per subscriber")->check(CLI::Range(1, 1024));
   app.add_option("--max-message-mib", max_mib, "largest message accepted or sent, MiB")->check(CLI::Range(1, 4096));
   app.add_option("--port-file", port_file, "write the bound port to this file");
@@ -78,6 +81,7 @@ int main(int argc, char** argv) {
     opts.link.tls = tls->upstream;
     opts.link.tls_server_name = tls->upstream_name;
   }
+  opts.insecure_no_auth = insecure_no_auth;
   if (queue_depth) opts.session.frame_queue_depth = queue_depth;
   if (max_mib) opts.session.max_message_bytes = opts.link.session.max_message_bytes = max_mib << 20;
   if (!port_file.empty()) opts.port_file = port_file;
@@ -100,7 +104,10 @@ int main(int argc, char** argv) {
     if (!*dash_opts) dash_opts->emplace().web_root = dashboard::default_web_root();
     (*dash_opts)->listen = *ep;
   }
-  if (*dash_opts) (*dash_opts)->port_file = dashboard_port_file;
+  if (*dash_opts) {
+    (*dash_opts)->port_file = dashboard_port_file;
+    (*dash_opts)->insecure_no_auth = insecure_no_auth;
+  }
 
   try {
     control_server::ControlServer server(opts);
@@ -109,8 +116,8 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "semservo-control-server: %s\n", port.error().message().c_str());
       return 1;
     }
-    std::printf("semservo-control-server listening on %s:%u%s\n", opts.listen.host.c_str(), static_cast<unsigned>(*port),
-                opts.tls ? " (TLS)" : "");
+    std::printf("semservo-control-server listening on %s:%u%s%s\n", opts.listen.host.c_str(), static_cast<unsigned>(*port),
+                opts.tls ? " (TLS)" : "", net::auth_mode_note(opts.authenticator != nullptr, opts.insecure_no_auth));
     // The dashboard is an addition: when its port is taken the control server still runs.
     std::unique_ptr<dashboard::Dashboard> dash;
     if (*dash_opts) {
@@ -120,6 +127,11 @@ int main(int argc, char** argv) {
       auto dport = dash->start();
       if (dport) {
         std::printf("dashboard: http://%s:%u/\n", dhost.c_str(), static_cast<unsigned>(*dport));
+      } else if (dport.error().code == make_error_code(core::Errc::failed_precondition)) {
+        // An unsafe configuration (no keys on a non-loopback address) is not skipped over.
+        std::fprintf(stderr, "semservo-control-server: %s\n", dport.error().message().c_str());
+        server.stop();
+        return 2;
       } else {
         spdlog::error("{}; continuing without the dashboard", dport.error().message());
         dash.reset();

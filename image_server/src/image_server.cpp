@@ -121,6 +121,7 @@ core::Result<std::uint16_t> ImageServer::start() {
   so.software = kSoftware;
   so.peer_kind = "image-server";
   so.authenticator = opts_.authenticator;
+  so.insecure_no_auth = opts_.insecure_no_auth;
   so.tls = opts_.tls;
   server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
   auto port = server_->listen();

@@ -22,7 +22,7 @@ int main(int argc, char** argv) {
   CLI::App app{"semservo-image-server: scan backend -> frame publisher and SEM parameter service"};
   std::string config, listen, backend, scan_mode, port_file, log_level, fake_devices_dir;
   int bit_depth = 0;
-  bool virtual_time = false;
+  bool virtual_time = false, insecure_no_auth = false;
   std::size_t queue_depth = 0, max_mib = 0;
   std::vector<std::string> sets;
   auth::TlsFlags tls_flags;
@@ -32,6 +32,8 @@ int main(int argc, char** argv) {
                  "listen with TLS only: certificate chain file (PEM; default [tls] cert_file)");
   app.add_option("--tls-key", tls_flags.key_file,
                  "private key of --tls-cert (PEM, mode 0600; default [tls] key_file)");
+  app.add_flag("--insecure-no-auth", insecure_no_auth,
+               "without [auth] credentials, serve clients from any address (default: loopback only, and a non-loopback --listen is refused)");
   app.add_option("--backend", backend, "scan backend: synthetic or sim");
   app.add_option("--scan-mode", scan_mode, "continuous or single")->check(CLI::IsMember({"continuous", "single"}));
   app.add_option("--bit-depth", bit_depth, "frame bit depth, 8 or 16")->check(CLI::IsMember({8, 16}));
@@ -75,6 +77,7 @@ int main(int argc, char** argv) {
     }
     opts.listen = *ep;
   }
+  opts.insecure_no_auth = insecure_no_auth;
   if (!backend.empty()) opts.backend.kind = backend;
   if (!scan_mode.empty()) opts.continuous = scan_mode == "continuous";
   if (bit_depth) opts.backend.bit_depth = bit_depth;
@@ -115,8 +118,8 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "semservo-image-server: %s\n", port.error().message().c_str());
       return 1;
     }
-    std::printf("semservo-image-server listening on %s:%u%s\n", opts.listen.host.c_str(), static_cast<unsigned>(*port),
-                opts.tls ? " (TLS)" : "");
+    std::printf("semservo-image-server listening on %s:%u%s%s\n", opts.listen.host.c_str(), static_cast<unsigned>(*port),
+                opts.tls ? " (TLS)" : "", net::auth_mode_note(opts.authenticator != nullptr, opts.insecure_no_auth));
     std::fflush(stdout);
     signals.async_wait([](const boost::system::error_code&, int sig) { spdlog::info("signal {}: shutting down", sig); });
     sig_io.run();

@@ -1,6 +1,6 @@
 semservo_add_test(test_integration_daemons SOURCES test_daemons.cpp DEPS semservo_test_support)
 semservo_add_test(test_integration_tasks SOURCES tasks_runner.cpp
-  DEPS semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::hw)
+  DEPS semservo_test_support semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::hw)
 target_compile_definitions(test_integration_tasks PRIVATE SEMSERVO_CONTROL_SERVER_BIN="$<TARGET_FILE:semservo-control-server>")
 add_dependencies(test_integration_tasks semservo-control-server)
 semservo_add_test(test_integration_servo SOURCES tasks_servo.cpp DEPS semservo::image_server semservo::control_server semservo::client_tasks semservo::task_service semservo::auth semservo::sim)

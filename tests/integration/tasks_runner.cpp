@@ -8,6 +8,7 @@
 
 #include "semservo/io/image_file.hpp"
 #include "semservo/tasks/run_dir.hpp"
+#include "semservo_test/loopback_rig.hpp"
 #include "tasks_rig.hpp"
 
 using namespace semservo;
@@ -197,6 +198,40 @@ TEST_CASE("a wrong key or no key is refused, and repeated failures lock the key 
   // Other keys are not affected.
   client::Client other(rig.options("watcher"));
   CHECK_FALSE(other.connect("127.0.0.1", rig.control_port));
+}
+
+TEST_CASE("forged proofs from one address lock out that address only, never the key's holder elsewhere",
+          "[integration][tasks][auth]") {
+  TasksRig rig;  // max_failures = 3, lockout_s = 30
+  const auth::Credentials forged{"ops", auth::random_bytes(32)};
+  // An attacker on another address (127.0.0.2) sends six forged proofs for the operator's key.
+  auto attempt = [&](const auth::Credentials& creds) {
+    test::RawSocket s(rig.control_port, "127.0.0.2");
+    auto h = s.hello();
+    REQUIRE(h);
+    REQUIRE(h->body_case() == net::Envelope::kHello);
+    auto req = auth::make_client_authenticate(creds)(h->hello().auth_challenge());
+    REQUIRE(req);
+    net::Envelope e;
+    e.set_request_id(2);
+    *e.mutable_auth_request() = *req;
+    s.send(e);
+    auto r = s.receive();
+    REQUIRE(r);
+    REQUIRE(r->body_case() == net::Envelope::kAuthReply);
+    return r->auth_reply().status().reason();
+  };
+  for (int i = 0; i < 6; ++i) CHECK_THAT(attempt(forged), Catch::Contains("key id 'ops'"));
+  CHECK_THAT(attempt(forged), Catch::Contains("too many failed authentication attempts for key id 'ops' from 127.0.0.2"));
+  // The operator, on 127.0.0.1, logs in at once.
+  client::Client right(rig.options("ops"));
+  auto st = right.connect("127.0.0.1", rig.control_port);
+  INFO(st.message());
+  CHECK_FALSE(st);
+  // The attacker's address stays locked out even with the right key.
+  auto real = auth::load_credentials((rig.dir / "ops.key").string());
+  REQUIRE(real);
+  CHECK_THAT(attempt(*real), Catch::Contains("retry in"));
 }
 
 #ifdef SEMSERVO_CONTROL_SERVER_BIN

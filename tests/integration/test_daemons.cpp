@@ -357,3 +357,67 @@ TEST_CASE("malformed and oversized input never takes either daemon down", "[inte
   auto f = c->grab(true, 3000ms);
   REQUIRE(f.ok());
 }
+
+TEST_CASE("without authentication both daemons serve loopback clients only and tell others why", "[integration][auth]") {
+  LoopbackRig rig;  // no [auth]: protected mode
+  const auto remote = test::own_non_loopback_address();
+  if (!remote) {
+    WARN("this machine has no non-loopback IPv4 address to connect from; the refusal is not exercised");
+    return;
+  }
+  for (std::uint16_t port : {rig.image_port(), rig.control_port()}) {
+    CAPTURE(port, *remote);
+    test::RawSocket outsider(port, *remote);
+    auto r = outsider.hello();
+    REQUIRE(r);
+    REQUIRE(r->body_case() == net::Envelope::kStatus);
+    CHECK(r->status().code() == v1::FAILED_PRECONDITION);
+    CHECK_THAT(r->status().reason(), Catch::Contains("protected mode") && Catch::Contains("loopback") &&
+                                         Catch::Contains("[auth] credentials"));
+    CHECK(outsider.closed_by_peer());
+    // Another loopback address is still this machine.
+    test::RawSocket local(port, "127.0.0.2");
+    auto h = local.hello();
+    REQUIRE(h);
+    CHECK(h->body_case() == net::Envelope::kHello);
+  }
+  auto c = rig.client();
+  CHECK(c->grab(true, 3000ms).ok());
+}
+
+TEST_CASE("without authentication a daemon refuses a non-loopback listen address unless --insecure-no-auth",
+          "[integration][auth]") {
+  image_server::ImageServerOptions io;
+  io.listen = {"0.0.0.0", 0};
+  io.initial_params = {{"width", 64}, {"height", 64}, {"dwell_ns", 100}};
+  io.shutdown_deadline = 500ms;
+  {
+    image_server::ImageServer image(io, image_server::make_backend(io.backend));
+    auto p = image.start();
+    REQUIRE_FALSE(p);
+    CHECK(p.error().code == core::make_error_code(core::Errc::failed_precondition));
+    CHECK_THAT(p.error().message(), Catch::Contains("refusing to listen on 0.0.0.0:0 without authentication") &&
+                                        Catch::Contains("--insecure-no-auth") && Catch::Contains("[auth] credentials"));
+  }
+  control_server::ControlServerOptions co;
+  co.listen = {"0.0.0.0", 0};
+  co.shutdown_deadline = 500ms;
+  {
+    control_server::ControlServer control(co);
+    auto p = control.start();
+    REQUIRE_FALSE(p);
+    CHECK_THAT(p.error().message(), Catch::Contains("--insecure-no-auth"));
+  }
+  // The explicit flag: anyone who reaches the port is served.
+  io.insecure_no_auth = true;
+  image_server::ImageServer image(io, image_server::make_backend(io.backend));
+  auto p = image.start();
+  REQUIRE(p);
+  if (const auto remote = test::own_non_loopback_address()) {
+    test::RawSocket outsider(*p, *remote);
+    auto h = outsider.hello();
+    REQUIRE(h);
+    CHECK(h->body_case() == net::Envelope::kHello);
+  }
+  image.stop();
+}

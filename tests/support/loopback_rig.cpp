@@ -1,5 +1,9 @@
 #include "semservo_test/loopback_rig.hpp"
 
+#include <arpa/inet.h>
+#include <ifaddrs.h>
+#include <net/if.h>
+#include <netinet/in.h>
 #include <poll.h>
 #include <sys/socket.h>
 
@@ -102,6 +106,28 @@ struct RawSocket::Impl {
 
 RawSocket::RawSocket(std::uint16_t port) : impl_(std::make_unique<Impl>()) {
   impl_->sock.connect({asio::ip::make_address("127.0.0.1"), port});
+}
+
+RawSocket::RawSocket(std::uint16_t port, const std::string& source_address) : impl_(std::make_unique<Impl>()) {
+  impl_->sock.open(asio::ip::tcp::v4());
+  impl_->sock.bind({asio::ip::make_address(source_address), 0});
+  impl_->sock.connect({asio::ip::make_address("127.0.0.1"), port});
+}
+
+std::optional<std::string> own_non_loopback_address() {
+  ifaddrs* list = nullptr;
+  if (::getifaddrs(&list) != 0) return std::nullopt;
+  std::optional<std::string> out;
+  for (ifaddrs* i = list; i != nullptr && !out; i = i->ifa_next) {
+    if (i->ifa_addr == nullptr || i->ifa_addr->sa_family != AF_INET) continue;
+    if ((i->ifa_flags & IFF_UP) == 0 || (i->ifa_flags & IFF_LOOPBACK) != 0) continue;
+    char text[INET_ADDRSTRLEN] = {};
+    const auto* sin = reinterpret_cast<const sockaddr_in*>(i->ifa_addr);
+    if (::inet_ntop(AF_INET, &sin->sin_addr, text, sizeof text) == nullptr) continue;
+    if (!asio::ip::make_address_v4(text).is_loopback()) out = text;
+  }
+  ::freeifaddrs(list);
+  return out;
 }
 
 RawSocket::~RawSocket() = default;

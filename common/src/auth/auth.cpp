@@ -216,7 +216,8 @@ void RateLimiter::record_failure(const std::string& peer) {
   // Bound memory: forget peers that have been quiet for a long time.
   if (entries_.size() > 4096) {
     std::erase_if(entries_, [&](const auto& kv) {
-      return kv.second.locked_until_ns < now && kv.second.failures_ns.empty();
+      const auto& f = kv.second.failures_ns;
+      return kv.second.locked_until_ns < now && (f.empty() || now - f.back() > window_ns);
     });
   }
 }
@@ -238,9 +239,12 @@ Authenticator::Authenticator(std::vector<Key> keys, RateLimiter::Options limits,
 core::Result<Role> Authenticator::verify(const std::string& peer, const Bytes& challenge,
                                          std::string_view key_id, const Bytes& client_nonce,
                                          const Bytes& proof) {
-  if (auto left = limiter_.locked_for(peer); left.count() > 0) {
-    return Error(Errc::busy, fmt::format("too many failed authentication attempts from {}; retry in {} s",
-                                         peer, (left.count() + 999) / 1000));
+  // Failures count per (source address, key id): forged proofs from one address lock out that
+  // address' attempts at that key, never the key's holder elsewhere.
+  const std::string who = fmt::format("key id '{}' from {}", key_id, peer);
+  if (auto left = limiter_.locked_for(who); left.count() > 0) {
+    return Error(Errc::busy, fmt::format("too many failed authentication attempts for {}; retry in {} s",
+                                         who, (left.count() + 999) / 1000));
   }
   auto it = keys_.find(key_id);
   // Compute a proof even for unknown ids so the time taken does not reveal which ids exist.
@@ -250,11 +254,11 @@ core::Result<Role> Authenticator::verify(const std::string& peer, const Bytes& c
   bool ok = it != keys_.end() && client_nonce.size() >= 16 && !challenge.empty() &&
             constant_time_equal(expected, proof);
   if (!ok) {
-    limiter_.record_failure(peer);
+    limiter_.record_failure(who);
     return Error(Errc::unauthenticated,
                  fmt::format("authentication failed for key id '{}': unknown key or wrong secret", key_id));
   }
-  limiter_.record_success(peer);
+  limiter_.record_success(who);
   return it->second.role;
 }
 

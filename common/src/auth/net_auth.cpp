@@ -19,14 +19,16 @@ KeyFileAuthenticator::KeyFileAuthenticator(std::vector<Key> keys, RateLimitOptio
 
 std::string KeyFileAuthenticator::make_challenge() { return to_string(auth_.make_challenge()); }
 
-core::Result<int> KeyFileAuthenticator::verify(const std::string& challenge, const v1::AuthRequest& req) {
-  auto r = auth_.verify("key:" + req.key_id(), to_bytes(challenge), req.key_id(), to_bytes(req.client_nonce()),
+core::Result<int> KeyFileAuthenticator::verify(const std::string& peer_address, const std::string& challenge,
+                                               const v1::AuthRequest& req) {
+  auto r = auth_.verify(peer_address, to_bytes(challenge), req.key_id(), to_bytes(req.client_nonce()),
                         to_bytes(req.hmac()));
   if (!r) {
-    spdlog::warn("{}: refused authentication for key id '{}': {}", server_name_, req.key_id(), r.error().message());
+    spdlog::warn("{}: refused authentication from {} for key id '{}': {}", server_name_, peer_address, req.key_id(),
+                 r.error().message());
     return r.error();
   }
-  spdlog::info("{}: key '{}' authenticated as {}", server_name_, req.key_id(), role_name(*r));
+  spdlog::info("{}: key '{}' from {} authenticated as {}", server_name_, req.key_id(), peer_address, role_name(*r));
   return static_cast<int>(to_proto(*r));
 }
 

@@ -19,6 +19,20 @@ using asio::ip::tcp;
 using core::Errc;
 using core::Error;
 
+bool is_loopback(const asio::ip::address& a) {
+  if (a.is_v4()) return a.to_v4().is_loopback();
+  if (!a.is_v6()) return false;
+  const auto v6 = a.to_v6();
+  if (v6.is_loopback()) return true;
+  return v6.is_v4_mapped() && asio::ip::make_address_v4(asio::ip::v4_mapped, v6).is_loopback();
+}
+
+const char* auth_mode_note(bool authenticated, bool insecure_no_auth) {
+  if (authenticated) return "";
+  return insecure_no_auth ? " (NO AUTHENTICATION: --insecure-no-auth, every client is admin)"
+                          : " (protected mode: no authentication, loopback clients only)";
+}
+
 Server::Server(asio::any_io_executor ex, ServerOptions opts, Service& service)
     : ex_(ex), opts_(std::move(opts)), service_(service), acceptor_(ex) {}
 
@@ -40,6 +54,13 @@ core::Result<std::uint16_t> Server::listen() {
       return Error{Errc::invalid_argument, fmt::format("cannot listen on {}: unknown host", opts_.listen.str())};
     addr = res.begin()->endpoint().address();
   }
+  if (protected_mode() && !is_loopback(addr)) {
+    return Error{Errc::failed_precondition,
+                 fmt::format("refusing to listen on {} without authentication: every client would be admin. "
+                             "Configure [auth] credentials (docs/protocol.md, \"Setting up keys\"), listen on "
+                             "127.0.0.1, or pass --insecure-no-auth to accept unauthenticated clients from any "
+                             "address", opts_.listen.str())};
+  }
   tcp::endpoint ep(addr, opts_.listen.port);
   acceptor_.open(ep.protocol(), ec);
   if (!ec) acceptor_.set_option(tcp::acceptor::reuse_address(true), ec);
@@ -50,6 +71,14 @@ core::Result<std::uint16_t> Server::listen() {
     return Error{Errc::unavailable, fmt::format("cannot listen on {}: {}", opts_.listen.str(), ec.message())};
   }
   port_ = acceptor_.local_endpoint().port();
+  if (protected_mode()) {
+    spdlog::warn("{}: protected mode: no [auth] credentials configured, so only loopback clients are served "
+                 "(each as admin) and others are refused",
+                 opts_.peer_kind);
+  } else if (!opts_.authenticator) {
+    spdlog::warn("{}: --insecure-no-auth: no authentication; every client that reaches {}:{} is admin", opts_.peer_kind,
+                 opts_.listen.host, port_);
+  }
   return port_;
 }
 
@@ -110,21 +139,10 @@ asio::awaitable<void> Server::accept_tls(tcp::socket sock) {
   if (auto [pec, n] = std::get<0>(peek); pec || n == 0 || stopping_) co_return;
   if (first != 0x16) {
     spdlog::warn("{}: refusing plain-TCP connection from {}: this server accepts only TLS", opts_.peer_kind, peer);
-    auto s = std::make_shared<Session>(std::move(sock), opts_.session);
-    const std::string why =
-        "this server accepts only TLS connections; the client connected without TLS (give it the server's CA "
-        "file: --tls-ca, [client] tls_ca_file or [tls] ca_file)";
-    s->start(
-        [why](const SessionPtr& ss, Envelope&& env) {
-          // Draining from here on: later messages are not handled.
-          ss->send(make_status(v1::FAILED_PRECONDITION, why, env.request_id()));
-          ss->shutdown(std::chrono::milliseconds(500), Error{Errc::failed_precondition, "plain TCP on a TLS port"});
-        },
-        nullptr);
-    auto t = std::make_shared<asio::steady_timer>(s->strand(), opts_.handshake_timeout);
-    t->async_wait([s, t](const boost::system::error_code& e) {
-      if (!e) s->close(Error{Errc::timeout, "no hello within the deadline"});
-    });
+    refuse(std::make_shared<Session>(std::move(sock), opts_.session),
+           "this server accepts only TLS connections; the client connected without TLS (give it the server's CA "
+           "file: --tls-ca, [client] tls_ca_file or [tls] ca_file)",
+           "plain TCP on a TLS port");
     co_return;
   }
   auto tls = std::make_unique<Stream::TlsStream>(std::move(sock), *opts_.tls);
@@ -143,7 +161,32 @@ asio::awaitable<void> Server::accept_tls(tcp::socket sock) {
   admit(std::make_shared<Session>(Stream(std::move(tls)), opts_.session));
 }
 
+void Server::refuse(const SessionPtr& s, const std::string& why, const std::string& log_why) {
+  s->start(
+      [why, log_why](const SessionPtr& ss, Envelope&& env) {
+        // Draining from here on: later messages are not handled.
+        ss->send(make_status(v1::FAILED_PRECONDITION, why, env.request_id()));
+        ss->shutdown(std::chrono::milliseconds(500), Error{Errc::failed_precondition, log_why});
+      },
+      nullptr);
+  auto t = std::make_shared<asio::steady_timer>(s->strand(), opts_.handshake_timeout);
+  t->async_wait([s, t](const boost::system::error_code& e) {
+    if (!e) s->close(Error{Errc::timeout, "no hello within the deadline"});
+  });
+}
+
 void Server::admit(const SessionPtr& s) {
+  if (protected_mode() && !is_loopback(s->peer_address())) {
+    spdlog::warn("{}: protected mode: refusing {}: not a loopback address and no authentication is configured",
+                 opts_.peer_kind, s->peer());
+    refuse(s,
+           fmt::format("refused: this {} runs in protected mode (no authentication configured), so it serves only "
+                       "clients on its own machine (loopback); configure [auth] credentials on it to allow remote "
+                       "clients",
+                       opts_.peer_kind),
+           "protected mode: not a loopback peer");
+    return;
+  }
   {
     std::lock_guard lk(m_);
     if (all_.size() >= opts_.max_sessions) {
@@ -214,7 +257,7 @@ void Server::on_session_message(const SessionPtr& s, Envelope&& env) {
         s->shutdown(std::chrono::milliseconds(500), Error{Errc::unauthenticated, "no auth request"});
         return;
       }
-      auto r = opts_.authenticator->verify(s->auth_challenge, env.auth_request());
+      auto r = opts_.authenticator->verify(s->peer_address().to_string(), s->auth_challenge, env.auth_request());
       Envelope reply;
       reply.set_request_id(env.request_id());
       if (!r) {

@@ -34,6 +34,12 @@ std::string peer_string(const asio::ip::tcp::socket& s) {
   if (ec) return "?";
   return fmt::format("{}:{}", ep.address().to_string(), ep.port());
 }
+
+asio::ip::address peer_address_of(const asio::ip::tcp::socket& s) {
+  boost::system::error_code ec;
+  auto ep = s.remote_endpoint(ec);
+  return ec ? asio::ip::address() : ep.address();
+}
 }  // namespace
 
 Session::Session(tcp::socket socket, SessionOptions opts) : Session(Stream(std::move(socket)), opts) {}
@@ -43,6 +49,7 @@ Session::Session(Stream stream, SessionOptions opts)
       stream_(std::move(stream)),
       opts_(opts),
       peer_(peer_string(stream_.socket())),
+      peer_address_(peer_address_of(stream_.socket())),
       id_(g_next_id++),
       wake_(strand_, Clock::time_point::max()),
       watchdog_(strand_),

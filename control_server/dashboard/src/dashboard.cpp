@@ -34,6 +34,7 @@
 #include "semservo/auth/permissions.hpp"
 #include "semservo/control_server/image_link.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/net/server.hpp"
 #include "semservo/tasks/runner.hpp"
 #include "semservo/vision/registration.hpp"
 #include "semservo/vision/snr.hpp"
@@ -421,7 +422,7 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       nonce = std::move(it->second.nonce);
       challenges.erase(it);
     }
-    auto role = authn->verify("dashboard " + peer, nonce, key_id, *client_nonce, *proof);
+    auto role = authn->verify(peer, nonce, key_id, *client_nonce, *proof);
     if (!role) {
       spdlog::warn("dashboard: refused login for key id '{}' from {}: {}", key_id, peer, role.error().message());
       auto r = error_reply(role.error().code == core::Errc::busy ? http::status::too_many_requests
@@ -713,6 +714,25 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     }
   }
 
+  /// Answers one request of a peer refused by protected mode with 403 and the reason.
+  asio::awaitable<void> refuse_remote(tcp::socket sock) {
+    beast::tcp_stream stream(std::move(sock));
+    stream.expires_after(std::chrono::seconds(5));
+    beast::flat_buffer buf;
+    http::request<http::string_body> req;
+    auto [ec, n] = co_await http::async_read(stream, buf, req, kTuple);
+    if (ec) co_return;
+    http::response<http::string_body> res{http::status::forbidden, req.version()};
+    res.set(http::field::content_type, "text/plain; charset=utf-8");
+    res.body() =
+        "refused: this dashboard runs in protected mode (no [auth] credentials configured), so it serves only "
+        "browsers on its own machine (loopback); configure [auth] credentials to allow remote ones\n";
+    res.keep_alive(false);
+    res.prepare_payload();
+    auto [wec, wn] = co_await http::async_write(stream, res, kTuple);
+    (void)wec;
+  }
+
   // The coroutines below capture `this` raw: stop() destroys every suspended one before the
   // Impl goes. No temporary with a destructor appears inside a co_await expression (GCC 12
   // destroys such temporaries twice).
@@ -720,6 +740,11 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     beast::error_code pec;
     const auto ep = sock.remote_endpoint(pec);
     const std::string peer = pec ? std::string("?") : ep.address().to_string();
+    if (!authn && !opts.insecure_no_auth && (pec || !net::is_loopback(ep.address()))) {
+      spdlog::warn("dashboard: protected mode: refusing {}: not a loopback address and no [auth] credentials", peer);
+      co_await refuse_remote(std::move(sock));
+      co_return;
+    }
     beast::tcp_stream stream(std::move(sock));
     beast::flat_buffer buf;
     try {
@@ -891,6 +916,13 @@ core::Result<std::uint16_t> Dashboard::start() {
   boost::system::error_code ec;
   auto addr = asio::ip::make_address(d.opts.listen.host, ec);
   if (ec) return core::Error(core::Errc::invalid_argument, fmt::format("dashboard: bad address '{}'", d.opts.listen.host));
+  if (!d.authn && !d.opts.insecure_no_auth && !net::is_loopback(addr)) {
+    return core::Error(core::Errc::failed_precondition,
+                       fmt::format("dashboard: refusing to listen on {} without authentication: every browser "
+                                   "would be admin. Configure [auth] credentials, listen on 127.0.0.1, or pass "
+                                   "--insecure-no-auth",
+                                   d.opts.listen.str()));
+  }
   tcp::endpoint ep(addr, d.opts.listen.port);
   d.acceptor.emplace(*d.io);
   d.acceptor->open(ep.protocol(), ec);
@@ -918,7 +950,12 @@ core::Result<std::uint16_t> Dashboard::start() {
   });
   d.feeder = std::thread([&d] { d.feed(); });
   d.started = true;
-  if (!d.authn) spdlog::warn("dashboard: no [auth] credentials configured: anyone who reaches {} may operate", d.opts.listen.host);
+  if (!d.authn && d.opts.insecure_no_auth) {
+    spdlog::warn("dashboard: --insecure-no-auth: no [auth] credentials; anyone who reaches {} may operate",
+                 d.opts.listen.host);
+  } else if (!d.authn) {
+    spdlog::warn("dashboard: protected mode: no [auth] credentials, so only loopback browsers are served (as admin)");
+  }
   spdlog::info("dashboard on http://{}:{}/ (page from {})", d.opts.listen.host, d.port, d.opts.web_root.string());
   return d.port;
 }

@@ -60,6 +60,9 @@ class LoopbackRig {
 class RawSocket {
  public:
   explicit RawSocket(std::uint16_t port);
+  /// Connects to 127.0.0.1:`port` from `source_address` (another loopback address such as
+  /// 127.0.0.2, or one of this machine's own non-loopback addresses: the traffic stays on lo).
+  RawSocket(std::uint16_t port, const std::string& source_address);
   ~RawSocket();
   void write(const std::string& bytes);
   /// Sends an envelope with its length prefix.
@@ -75,5 +78,10 @@ class RawSocket {
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };
+
+/// One of this machine's own IPv4 addresses that is not loopback (an interface that is up), or
+/// nullopt when it has none. A socket bound to it and connected to 127.0.0.1 is a non-loopback
+/// peer to the server, without any traffic leaving the machine.
+std::optional<std::string> own_non_loopback_address();
 
 }  // namespace semservo::test

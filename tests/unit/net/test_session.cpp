@@ -319,3 +319,38 @@ TEST_CASE("a subscriber that does not read loses the oldest frames, counted, wit
   CHECK(got + dropped == n);
   CHECK(got < n);
 }
+
+TEST_CASE("loopback means 127.0.0.0/8 and ::1, also IPv4-mapped", "[unit][net]") {
+  using boost::asio::ip::make_address;
+  for (const char* a : {"127.0.0.1", "127.5.6.7", "::1", "::ffff:127.0.0.1"}) {
+    CAPTURE(a);
+    CHECK(net::is_loopback(make_address(a)));
+  }
+  for (const char* a : {"0.0.0.0", "::", "192.0.2.7", "10.1.2.3", "::ffff:10.1.2.3", "fd00::2", "128.0.0.1"}) {
+    CAPTURE(a);
+    CHECK_FALSE(net::is_loopback(make_address(a)));
+  }
+}
+
+TEST_CASE("a server without an authenticator listens on loopback only, unless told it is insecure", "[unit][net]") {
+  boost::asio::io_context io;
+  EchoService service;
+  for (const char* host : {"0.0.0.0", "::"}) {
+    CAPTURE(host);
+    net::ServerOptions o;
+    o.listen = {host, 0};
+    net::Server refused(io.get_executor(), o, service);
+    auto p = refused.listen();
+    REQUIRE_FALSE(p);
+    CHECK_THAT(p.error().message(), Catch::Contains("without authentication") && Catch::Contains("--insecure-no-auth"));
+  }
+  net::ServerOptions o;
+  o.listen = {"0.0.0.0", 0};
+  o.insecure_no_auth = true;
+  net::Server insecure(io.get_executor(), o, service);
+  CHECK(insecure.listen());
+  o.listen = {"localhost", 0};
+  o.insecure_no_auth = false;
+  net::Server local(io.get_executor(), o, service);
+  CHECK(local.listen());
+}

@@ -104,8 +104,9 @@ class Authenticator {
   /// A fresh server nonce for Hello.auth_challenge.
   Bytes make_challenge() const { return random_bytes(kNonceBytes); }
 
-  /// Checks a client's proof against the challenge it was sent. Errors: unauthenticated (unknown
-  /// key id or wrong proof: the reason does not say which), busy (too many failures; retry later).
+  /// Checks a client's proof against the challenge it was sent; `peer` is its source address.
+  /// Failures are rate-limited per (peer, key id). Errors: unauthenticated (unknown key id or
+  /// wrong proof: the reason does not say which), busy (too many failures; retry later).
   core::Result<Role> verify(const std::string& peer, const Bytes& challenge,
                             std::string_view key_id, const Bytes& client_nonce,
                             const Bytes& proof);

@@ -12,13 +12,14 @@
 namespace semservo::auth {
 
 /// Verifies AuthRequests against a key file's keys; logs every refusal. Failures are
-/// rate-limited per key id (the network layer does not pass the peer address here).
+/// rate-limited per (source address, key id).
 /// Thread safety: safe to share between sessions.
 class KeyFileAuthenticator final : public net::Authenticator {
  public:
   KeyFileAuthenticator(std::vector<Key> keys, RateLimitOptions limits, std::string server_name);
   std::string make_challenge() override;
-  core::Result<int> verify(const std::string& challenge, const v1::AuthRequest& req) override;
+  core::Result<int> verify(const std::string& peer_address, const std::string& challenge,
+                           const v1::AuthRequest& req) override;
 
  private:
   auth::Authenticator auth_;

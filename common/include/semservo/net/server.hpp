@@ -41,9 +41,17 @@ class Authenticator {
   virtual ~Authenticator() = default;
   /// Nonce placed in the server's Hello.auth_challenge.
   virtual std::string make_challenge() = 0;
-  /// Checks the client's answer to `challenge`; the granted role, or unauthenticated with a reason.
-  virtual core::Result<int> verify(const std::string& challenge, const v1::AuthRequest& req) = 0;
+  /// Checks the answer to `challenge` of a client connected from `peer_address` (the address
+  /// alone, no port: failures are counted per address); the granted role, or unauthenticated
+  /// with a reason.
+  virtual core::Result<int> verify(const std::string& peer_address, const std::string& challenge,
+                                   const v1::AuthRequest& req) = 0;
 };
+
+/// True for 127.0.0.0/8, ::1 and their IPv4-mapped forms (::ffff:127.x.y.z).
+bool is_loopback(const boost::asio::ip::address& address);
+/// What a daemon appends to its "listening on" line: "" with authentication, else the mode.
+const char* auth_mode_note(bool authenticated, bool insecure_no_auth);
 
 struct ServerOptions {
   Endpoint listen{"127.0.0.1", 0};
@@ -51,6 +59,10 @@ struct ServerOptions {
   std::string software = "semservo";
   std::string peer_kind = "server";
   std::shared_ptr<Authenticator> authenticator;  ///< null: no authentication step
+  /// Without an authenticator every client is admin, so the server runs in protected mode:
+  /// listen() refuses a non-loopback address and a peer that is not on loopback is answered
+  /// with the reason and closed. True (the daemons' --insecure-no-auth) lifts both.
+  bool insecure_no_auth = false;
   std::size_t max_sessions = 64;
   std::chrono::milliseconds handshake_timeout{5000};
   /// Non-null: accept only TLS (make_server_tls_context); a plain-TCP client is answered with a
@@ -85,11 +97,15 @@ class Server {
   boost::asio::awaitable<void> accept_loop();
   /// TLS handshake for one accepted connection (or the refusal of a plain one), then admit().
   boost::asio::awaitable<void> accept_tls(boost::asio::ip::tcp::socket sock);
-  /// Registers a connected session, starts it and its handshake deadline.
+  /// Answers the first message of `s` with `why` (FAILED_PRECONDITION) and closes it.
+  void refuse(const SessionPtr& s, const std::string& why, const std::string& log_why);
+  /// Registers a connected session, starts it and its handshake deadline (or refuses a peer
+  /// that is not on loopback in protected mode).
   void admit(const SessionPtr& s);
   void on_session_message(const SessionPtr& s, Envelope&& env);
   void on_session_closed(const SessionPtr& s, const core::Error& why);
   void begin_serving(const SessionPtr& s);
+  bool protected_mode() const { return !opts_.authenticator && !opts_.insecure_no_auth; }
 
   boost::asio::any_io_executor ex_;
   ServerOptions opts_;

@@ -91,6 +91,8 @@ class Session : public std::enable_shared_from_this<Session> {
   Subscription& subscription() { return subscription_; }  ///< strand only
 
   const std::string& peer() const { return peer_; }
+  /// The peer's address without the port (unspecified when the socket had none).
+  const boost::asio::ip::address& peer_address() const { return peer_address_; }
   std::uint64_t id() const { return id_; }
   const SessionOptions& options() const { return opts_; }
   Strand& strand() { return strand_; }
@@ -121,6 +123,7 @@ class Session : public std::enable_shared_from_this<Session> {
   Stream stream_;
   SessionOptions opts_;
   std::string peer_;
+  boost::asio::ip::address peer_address_;
   std::uint64_t id_;
   MessageHandler on_message_;
   FrameHandler on_frame_;

@@ -28,6 +28,9 @@ struct ControlServerOptions {
   std::string log_level = "info";
   std::string config_file;  ///< the TOML file, for components with their own tables
   std::shared_ptr<net::Authenticator> authenticator;  ///< null: clients are not authenticated
+  /// Without an authenticator only loopback clients are served and a non-loopback listen address
+  /// is refused (protected mode); true (--insecure-no-auth) serves anyone who reaches the port.
+  bool insecure_no_auth = false;
   net::TlsContextPtr tls;                             ///< for client sessions; null: plain TCP
 };
 

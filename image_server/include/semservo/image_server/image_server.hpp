@@ -34,6 +34,9 @@ struct ImageServerOptions {
   std::chrono::milliseconds shutdown_deadline{2000};
   std::string log_level = "info";
   std::shared_ptr<net::Authenticator> authenticator;  ///< null: clients are not authenticated
+  /// Without an authenticator only loopback clients are served and a non-loopback listen address
+  /// is refused (protected mode); true (--insecure-no-auth) serves anyone who reaches the port.
+  bool insecure_no_auth = false;
   net::TlsContextPtr tls;                             ///< null: plain TCP
 };
 

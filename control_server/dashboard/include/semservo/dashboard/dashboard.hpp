@@ -32,6 +32,9 @@ struct DashboardOptions {
   /// Accepted keys; empty = no authentication (every browser is admin, as for the daemons).
   std::vector<auth::Key> keys;
   auth::RateLimitOptions limits;
+  /// Without keys only loopback browsers are served and a non-loopback listen address is refused
+  /// (protected mode, as for the daemons); true (--insecure-no-auth) lifts both.
+  bool insecure_no_auth = false;
   std::chrono::seconds session_ttl{8 * 3600};
   std::chrono::seconds challenge_ttl{60};
   double max_fps = 10;    ///< live image updates sent per second at most
