@@ -88,7 +88,8 @@ try {
   const pathOf = (d) => (d && typeof d === 'object' ? d.path : d);
   const nv40 = pathOf(devices.nv40 || devices.stage);
   const mm3a = pathOf(devices.mm3a);
-  let devToml = `[devices]\nstage = "nv40"\nstage_port = "${nv40}"\ngripper = "fake"\n`;
+  // z narrowed by this installation: the stage table shows it beside the amplifier's range.
+  let devToml = `[devices]\nstage = "nv40"\nstage_port = "${nv40}"\nstage_max_v = [130, 130, 120]\ngripper = "fake"\n`;
   if (mm3a) devToml += `manipulator = "mm3a"\nmanipulator_port = "${mm3a}"\n`;
   fs.writeFileSync(path.join(tmp, 'control.toml'), `${auth}[runs]\ndir = "runs"\n${devToml}`);
   const ctl = start(args['control-server'], ['--config', path.join(tmp, 'control.toml'), '--listen', '127.0.0.1:0',
@@ -192,6 +193,9 @@ try {
   } catch (_) { /* reported below */ }
   check('stage axis moved from the manual controls', stageOk,
     `x reads ${await page.textContent('#stage-v-0')}; ${await page.textContent('#manual-error')}`);
+  const zLimits = await page.textContent('#stage-lim-2');
+  check('the stage table shows the installation limits beside the amplifier range',
+    /-20\.0 … 120\.0 V \(amplifier -20 … 130\)/.test(zLimits), `z limits read '${zLimits}'`);
   await page.click('#gripper-read-force');
   await page.waitForFunction(() => /µN/.test(document.getElementById('gripper-force').textContent), null, { timeout: 10000 });
   check('gripper force sensor read', true, await page.textContent('#gripper-force'));
