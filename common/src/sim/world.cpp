@@ -494,7 +494,7 @@ LayerBlur layer_blur(const RenderJob& j, double d_mm) {
 }
 
 struct FrameStats {
-  double sum_c = 0, sum_c2 = 0, sum_n2 = 0;
+  double sum_c = 0, sum_c2 = 0, sum_n = 0, sum_n2 = 0;
   std::size_t n = 0;
 };
 
@@ -879,21 +879,27 @@ core::Result<core::FramePtr> World::acquire() {
           std::copy(as, as + W, line_s.begin());
           std::copy(am, am + W, line_m.begin());
         }
-        // The average of the passes: detector output, clipping and quantisation.
+        // The average of the passes: detector output, clipping and quantisation. The truth's
+        // SNR is that of the image delivered: the noise-free pixel (clipped and quantised the
+        // same way) against the delivered pixel minus it. Taken before clipping, it overstated
+        // the image SNR by about 1 dB at the default brightness/contrast, where 4-22 % of a
+        // gold-on-carbon frame saturates and the clipped pixels carry no noise.
         void* rowp = frame->image.ptr(j);
-        float sc = 0, sc2 = 0, sn2 = 0;
+        double sc = 0, sc2 = 0, sn = 0, sn2 = 0;
         for (int i = 0; i < W; ++i) {
           const float sig = line_s[i] * inv_pass, meas = line_m[i] * inv_pass;
           const float vc = foff + fgain * sig;
           const float dn = fgain * (meas - sig);
-          sc += vc, sc2 += vc * vc, sn2 += dn * dn;
-          const float q = std::min(std::max(vc + dn, 0.0f), 1.0f) * ffull + 0.5f;
+          const auto q = static_cast<int>(std::min(std::max(vc + dn, 0.0f), 1.0f) * ffull + 0.5f);
+          const auto qc = static_cast<int>(std::min(std::max(vc, 0.0f), 1.0f) * ffull + 0.5f);
+          const double d = q - qc;
+          sc += qc, sc2 += double(qc) * qc, sn += d, sn2 += d * d;
           if (bits == 16)
             static_cast<std::uint16_t*>(rowp)[i] = static_cast<std::uint16_t>(q);
           else
             static_cast<std::uint8_t*>(rowp)[i] = static_cast<std::uint8_t>(q);
         }
-        stats.sum_c += sc, stats.sum_c2 += sc2, stats.sum_n2 += sn2;
+        stats.sum_c += sc, stats.sum_c2 += sc2, stats.sum_n += sn, stats.sum_n2 += sn2;
         stats.n += static_cast<std::size_t>(W);
       }
     }
@@ -903,7 +909,8 @@ core::Result<core::FramePtr> World::acquire() {
   if (stats.n > 0) {
     const double mean = stats.sum_c / stats.n;
     const double var_c = std::max(stats.sum_c2 / stats.n - mean * mean, 0.0);
-    const double var_n = stats.sum_n2 / stats.n;
+    const double mean_n = stats.sum_n / stats.n;
+    const double var_n = std::max(stats.sum_n2 / stats.n - mean_n * mean_n, 0.0);
     snr_db = var_n > 0 ? 10 * std::log10(std::max(var_c, 1e-30) / var_n) : 300.0;
   }
 

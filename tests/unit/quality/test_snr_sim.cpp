@@ -2,7 +2,9 @@
 // give the image-domain truth std(clean) / std(noisy - clean).
 #include <catch2/catch.hpp>
 
+#include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <memory>
 
 #include "semservo/sim/world.hpp"
@@ -65,5 +67,50 @@ TEST_CASE("default SNR estimator matches the simulator's image SNR", "[unit][snr
         CHECK(e.noise_std == Approx(std_of(n - c)).epsilon(0.05));
       }
     }
+  }
+}
+
+// The end-to-end demo's image-quality point: the default brightness/contrast (50/50), where
+// 4-22 % of a gold-on-carbon frame saturates, strong drift, 512 px at 10,000x, 1000 ns. The
+// simulator's truth must be the SNR of the image it delivered (a noise-free twin's frame is
+// the reference), and the default estimator must agree with it. A truth taken before clipping
+// read 0.8-1.4 dB above both.
+TEST_CASE("simulator truth and estimator agree on saturated frames (demo operating point)",
+          "[unit][snr][sim]") {
+  for (std::uint64_t seed : {1, 2, 3}) {
+    std::shared_ptr<sim::World> w[2];
+    for (int k = 0; k < 2; ++k) {
+      sim::WorldConfig c;
+      c.specimen = "gold_on_carbon";
+      c.seed = seed;
+      c.drift = "strong";
+      if (k == 1) {
+        c.shot_noise = false;
+        c.detector_noise = 0;
+      }
+      w[k] = std::make_shared<sim::World>(c);
+    }
+    set_all(*w[0], *w[1], "width", 512);
+    set_all(*w[0], *w[1], "height", 512);
+    set_all(*w[0], *w[1], "dwell_ns", 1000);
+    double clipped = 0;
+    for (int f = 0; f < 3; ++f) {
+      auto a = w[0]->acquire();
+      auto b = w[1]->acquire();
+      REQUIRE(a.ok());
+      REQUIRE(b.ok());
+      cv::Mat1f n, c;
+      (*a)->image.convertTo(n, CV_32F);
+      (*b)->image.convertTo(c, CV_32F);
+      const double twin = 20 * std::log10(std_of(c) / std_of(n - c));
+      const double truth = w[0]->truth().snr_db;
+      const auto e = vision::estimate_snr((*a)->image);
+      clipped = std::max(clipped, vision::clipped_fraction((*b)->image).total());
+      INFO("seed " << seed << " frame " << f << ": twin " << twin << " dB, simulator truth "
+                   << truth << " dB, estimate " << e.snr_db << " dB");
+      CHECK(truth == Approx(twin).margin(0.02));
+      CHECK(std::abs(e.snr_db - truth) <= 0.5);
+    }
+    if (seed == 2) CHECK(clipped > 0.1);  // the point is a saturated one
   }
 }

@@ -98,7 +98,9 @@ struct Truth {
   std::array<double, 2> drift_nm{};
   std::array<double, 2> drift_px{};  ///< drift in image pixels (scan axes)
   double pixel_size_nm = 0;
-  double snr_db = 0;              ///< true SNR of the last frame (clean signal / added noise)
+  /// True SNR of the last frame as delivered: std(clean) / std(image - clean), where clean is
+  /// the noise-free pixel clipped and quantised like the image (a noise-free twin's frame).
+  double snr_db = 0;
   double image_rotation_deg = 0;  ///< scan rotation + lens rotation
   double stage_rotation_deg = 0;
   double probe_diameter_nm = 0;  ///< in-focus probe (FWHM)
