@@ -506,7 +506,8 @@ void sweep_table(Report& r, const std::string& xname, const std::vector<SweepPoi
   }
   r.md << "\nImage SNR: std(clean) / std(noisy - clean) from the simulator's noise-free twin "
           "frame (same settings, shot and detector noise off); simulator truth: its Truth::snr_db "
-          "(computed before clipping and quantisation). Mean absolute error vs image SNR: "
+          "(the delivered frame against its own noise-free pixels, clipped and quantised alike). "
+          "Mean absolute error vs image SNR: "
           "highpass "
        << f2(mae / pts.size()) << " dB, median 5x5 " << f2(mae_m / pts.size()) << " dB.\n";
 }

@@ -52,8 +52,9 @@ TEST_CASE("SNR falls with magnification at fixed dwell (thesis fig. 3.16), the d
     const double s30 = mean_snr(w);
     CAPTURE(at_default, s10, s20, s30);
     // The preset's operating point (10,000x, 15 kV, 360 ns) renders as before the model
-    // (6.95 dB for seed 1 before it was added).
-    CHECK(at_default == Approx(6.95).margin(0.15));
+    // (seed 1: 6.95 dB before clipping, the truth's definition then; 6.21 dB in the delivered
+    // image, where the default contrast saturates about 12 % of the pixels).
+    CHECK(at_default == Approx(6.21).margin(0.15));
     CHECK(s10 == Approx(at_default).margin(0.15));
     // Decreasing, by about a decibel over the range (fig. 3.16a: a nonuniform decrease).
     CHECK(s10 > s20);
