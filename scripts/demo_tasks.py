@@ -39,7 +39,7 @@ LIMITS = {
     "rotation": (0.5, "deg", "registration to about 0.05 px (docs/results/drift.md) over the 4 um calibration "
                              "moves (about 6 px at 300x) fixes the stage axes' angle to about 0.5 deg"),
     "servo_fourier": (0.1, "px", "position-fourier reports convergence below threshold_px = 0.1 px "
-                                 "(docs/tasks-servo.md, issue J: by truth, also 1 s after return)"),
+                                 "(docs/tasks-servo.md); by truth, also 1 s after return"),
     "servo_photometric": (0.1, "px", "position-photometric reports convergence below threshold_px = 0.1 px "
                                      "(docs/tasks-servo.md); the truth must agree"),
 }
