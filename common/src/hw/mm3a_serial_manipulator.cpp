@@ -34,6 +34,9 @@ std::string trim(std::string s) {
   return s;
 }
 
+/// Largest step counter accepted from the controller (2^31 - 1: far beyond any travel).
+constexpr long kMaxCounter = 2147483647L;
+
 std::optional<std::array<long, 3>> parse_counters(const std::string& s) {
   std::istringstream in(s);
   std::array<long, 3> out{};
@@ -42,6 +45,8 @@ std::optional<std::array<long, 3>> parse_counters(const std::string& s) {
     if (!(in >> name >> value) || name.size() != 1 || name[0] != kAxisNames[i]) return std::nullopt;
     auto [p, ec] = std::from_chars(value.data(), value.data() + value.size(), out[i]);
     if (ec != std::errc() || p != value.data() + value.size()) return std::nullopt;
+    // A counter this far out is a garbled reply, and the move arithmetic on it would overflow.
+    if (out[i] > kMaxCounter || out[i] < -kMaxCounter) return std::nullopt;
   }
   std::string extra;
   if (in >> extra) return std::nullopt;

@@ -8,6 +8,7 @@
 #include "semservo/hw/ftg32_daq_gripper.hpp"
 #include "semservo/hw/mm3a_serial_manipulator.hpp"
 #include "semservo/hw/nidaqmx_daq.hpp"
+#include "semservo/hw/stub_serial_line.hpp"
 
 using namespace semservo;
 using namespace std::chrono_literals;
@@ -140,4 +141,29 @@ TEST_CASE("NI-DAQmx seam reports that it is not built", "[unit][devices]") {
   REQUIRE(st);
   CHECK(st.code == core::make_error_code(core::Errc::unimplemented));
   CHECK_THAT(st.message(), Catch::Contains("NI-DAQmx"));
+}
+
+// Found by fuzz_mm3a: a reply with a counter near LONG_MAX made the next move's bookkeeping
+// overflow (undefined behaviour). Such a reply is a protocol error naming it, and nothing moves.
+TEST_CASE("MM3A driver: a counter reply beyond the counter range is refused", "[unit][devices]") {
+  auto line = std::make_unique<hw::StubSerialLine>();
+  line->request_terminator = ';';
+  line->reply_terminator = "\r\n";
+  line->responder = [](const std::string& req) -> std::optional<std::string> {
+    if (req == "version") return std::string("MM3A controller 1.0");
+    if (req == "counterread") return std::string("A 9223372036854775807 B 0 C 0");
+    return std::nullopt;
+  };
+  auto* stub = line.get();
+  hw::Mm3aConfig cfg;
+  cfg.reply_timeout = 100ms;
+  cfg.read_retries = 0;
+  hw::Mm3aSerialManipulator arm(std::move(line), cfg);
+  REQUIRE_FALSE(arm.connect());
+  auto st = arm.enable();  // enable reads the counters
+  REQUIRE(st);
+  CHECK(st.code == core::make_error_code(core::Errc::protocol_error));
+  CHECK_THAT(st.message(), Catch::Contains("cannot parse reply 'A 9223372036854775807 B 0 C 0'"));
+  CHECK_FALSE(arm.move_steps(0, 10).ok());  // not enabled: refused before anything is sent
+  for (const auto& r : stub->requests) CHECK(r.rfind("coarse", 0) != 0);
 }
