@@ -3,10 +3,10 @@
 #include <future>
 #include <utility>
 
+#include <fmt/format.h>
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/io_context.hpp>
-#include <fmt/format.h>
 
 #include "semservo/core/process.hpp"
 #include "semservo/net/convert.hpp"
@@ -46,7 +46,8 @@ core::Status Client::connect(const std::string& endpoint, std::chrono::milliseco
   return connect(ep->host, ep->port, timeout);
 }
 
-core::Status Client::connect(const std::string& host, std::uint16_t port, std::chrono::milliseconds timeout) {
+core::Status Client::connect(const std::string& host, std::uint16_t port,
+                             std::chrono::milliseconds timeout) {
   close();
   net::ConnectOptions co;
   co.server = {host, port};
@@ -110,14 +111,17 @@ core::Result<Envelope> Client::request(Envelope env, std::chrono::milliseconds t
     std::lock_guard lk(m_);
     c = conn_;
   }
-  if (!c || c->closed()) return Error{Errc::unavailable, fmt::format("not connected to the {}", opts_.server_kind)};
+  if (!c || c->closed())
+    return Error{Errc::unavailable, fmt::format("not connected to the {}", opts_.server_kind)};
   auto p = std::make_shared<std::promise<core::Result<Envelope>>>();
   auto fut = p->get_future();
-  c->request(std::move(env), timeout, [p](core::Result<Envelope> r) { p->set_value(std::move(r)); });
+  c->request(std::move(env), timeout,
+             [p](core::Result<Envelope> r) { p->set_value(std::move(r)); });
   return fut.get();
 }
 
-core::Result<Envelope> Client::call(Envelope env, std::chrono::milliseconds timeout, Envelope::BodyCase want) {
+core::Result<Envelope> Client::call(Envelope env, std::chrono::milliseconds timeout,
+                                    Envelope::BodyCase want) {
   auto r = request(std::move(env), timeout);
   if (!r) return r.error();
   if (r->body_case() == want) return r;
@@ -128,7 +132,8 @@ core::Result<Envelope> Client::call(Envelope env, std::chrono::milliseconds time
     }
     return r;
   }
-  return Error{Errc::protocol_error, fmt::format("the {} answered with {}", opts_.server_kind, net::body_name(*r))};
+  return Error{Errc::protocol_error,
+               fmt::format("the {} answered with {}", opts_.server_kind, net::body_name(*r))};
 }
 
 core::Result<v1::ServerStatus> Client::status() {
@@ -149,7 +154,8 @@ core::Result<core::FramePtr> Client::grab(bool wait_new, std::chrono::millisecon
     std::lock_guard lk(m_);
     c = conn_;
   }
-  if (!c || c->closed()) return Error{Errc::unavailable, fmt::format("not connected to the {}", opts_.server_kind)};
+  if (!c || c->closed())
+    return Error{Errc::unavailable, fmt::format("not connected to the {}", opts_.server_kind)};
   // A frame over the message limit arrives in line blocks, reassembled by the connection.
   auto p = std::make_shared<std::promise<core::Result<core::FramePtr>>>();
   auto fut = p->get_future();
@@ -159,10 +165,12 @@ core::Result<core::FramePtr> Client::grab(bool wait_new, std::chrono::millisecon
   if (!f || !wait_new) return f;
   const auto& h = (*f)->header;
   if (h.sequence < want_seq || h.settings_generation < want_gen)
-    return Error{Errc::failed_precondition,
-                 fmt::format("the {} answered grab --new with frame #{} (settings generation {}), scanned before "
-                             "the settings it acknowledged took effect (from frame #{}, generation {})",
-                             opts_.server_kind, h.sequence, h.settings_generation, want_seq, want_gen)};
+    return Error{
+        Errc::failed_precondition,
+        fmt::format(
+            "the {} answered grab --new with frame #{} (settings generation {}), scanned before "
+            "the settings it acknowledged took effect (from frame #{}, generation {})",
+            opts_.server_kind, h.sequence, h.settings_generation, want_seq, want_gen)};
   return f;
 }
 
@@ -171,7 +179,8 @@ core::Result<std::vector<v1::ParamInfo>> Client::get_all_params() {
   env.mutable_get_param()->set_name("all");
   auto r = call(std::move(env), opts_.request_timeout, Envelope::kGetParamReply);
   if (!r) return r.error();
-  return std::vector<v1::ParamInfo>(r->get_param_reply().params().begin(), r->get_param_reply().params().end());
+  return std::vector<v1::ParamInfo>(r->get_param_reply().params().begin(),
+                                    r->get_param_reply().params().end());
 }
 
 core::Result<v1::ParamInfo> Client::get_param(const std::string& name) {
@@ -215,7 +224,8 @@ core::Result<v1::TruthReply> Client::truth(const v1::TruthRequest& request) {
   return r->truth_reply();
 }
 
-core::Status Client::do_subscribe(std::uint32_t depth, std::uint32_t decimate, std::uint64_t max_frame_bytes) {
+core::Status Client::do_subscribe(std::uint32_t depth, std::uint32_t decimate,
+                                  std::uint64_t max_frame_bytes) {
   Envelope env;
   env.mutable_subscribe()->set_queue_depth(depth);
   env.mutable_subscribe()->set_decimate(decimate);
@@ -225,8 +235,8 @@ core::Status Client::do_subscribe(std::uint32_t depth, std::uint32_t decimate, s
   return {};
 }
 
-core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t depth, std::uint32_t decimate,
-                              std::uint64_t max_frame_bytes) {
+core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t depth,
+                               std::uint32_t decimate, std::uint64_t max_frame_bytes) {
   if (!queue) return {Errc::invalid_argument, "subscribe: no queue given"};
   {
     std::lock_guard lk(m_);
@@ -238,7 +248,7 @@ core::Status Client::subscribe(std::shared_ptr<core::FrameQueue> queue, std::uin
 }
 
 core::Status Client::subscribe(FrameCallback callback, std::uint32_t depth, std::uint32_t decimate,
-                              std::uint64_t max_frame_bytes) {
+                               std::uint64_t max_frame_bytes) {
   if (!callback) return {Errc::invalid_argument, "subscribe: no callback given"};
   {
     std::lock_guard lk(m_);

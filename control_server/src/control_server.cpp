@@ -2,12 +2,12 @@
 
 #include <algorithm>
 
-#include <boost/asio/executor_work_guard.hpp>
-#include <boost/asio/post.hpp>
-#include <boost/asio/steady_timer.hpp>
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 #include <toml++/toml.h>
+#include <boost/asio/executor_work_guard.hpp>
+#include <boost/asio/post.hpp>
+#include <boost/asio/steady_timer.hpp>
 
 #include "semservo/auth/permissions.hpp"
 #include "semservo/core/process.hpp"
@@ -31,7 +31,8 @@ core::Status load_config(const std::string& path, ControlServerOptions& o) {
   try {
     root = toml::parse_file(path);
   } catch (const toml::parse_error& e) {
-    return {Errc::invalid_argument, fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
+    return {Errc::invalid_argument,
+            fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
   }
   o.config_file = path;
   auto* t = root["control_server"].as_table();
@@ -39,7 +40,8 @@ core::Status load_config(const std::string& path, ControlServerOptions& o) {
   for (auto&& [k, v] : *t) {
     const std::string key(k.str());
     auto bad = [&](const char* want) {
-      return core::Status{Errc::invalid_argument, fmt::format("{}: [control_server] {} must be {}", path, key, want)};
+      return core::Status{Errc::invalid_argument,
+                          fmt::format("{}: [control_server] {} must be {}", path, key, want)};
     };
     if (key == "listen" || key == "image_server") {
       auto s = v.value<std::string>();
@@ -54,26 +56,35 @@ core::Status load_config(const std::string& path, ControlServerOptions& o) {
     } else if (key == "max_message_mib") {
       auto i = v.value<std::int64_t>();
       if (!i || *i < 1 || *i > 4096) return bad("an integer in 1..4096");
-      o.session.max_message_bytes = o.link.session.max_message_bytes = static_cast<std::size_t>(*i) << 20;
+      o.session.max_message_bytes = o.link.session.max_message_bytes = static_cast<std::size_t>(*i)
+                                                                       << 20;
     } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" || key == "backoff_initial_ms" ||
-               key == "backoff_max_ms" || key == "request_timeout_ms" || key == "shutdown_deadline_ms" ||
-               key == "connect_timeout_ms") {
+               key == "backoff_max_ms" || key == "request_timeout_ms" ||
+               key == "shutdown_deadline_ms" || key == "connect_timeout_ms") {
       auto i = v.value<std::int64_t>();
       if (!i || *i < 0) return bad("a non-negative integer");
       const std::chrono::milliseconds ms(*i);
-      if (key == "heartbeat_ms") o.session.heartbeat_interval = o.link.session.heartbeat_interval = ms;
-      else if (key == "idle_timeout_ms") o.session.idle_timeout = o.link.session.idle_timeout = ms;
-      else if (key == "backoff_initial_ms") o.link.backoff_initial = std::max(ms, std::chrono::milliseconds(1));
-      else if (key == "backoff_max_ms") o.link.backoff_max = std::max(ms, std::chrono::milliseconds(1));
-      else if (key == "request_timeout_ms") o.link.request_timeout = ms;
-      else if (key == "connect_timeout_ms") o.link.connect_timeout = ms;
-      else o.shutdown_deadline = ms;
+      if (key == "heartbeat_ms")
+        o.session.heartbeat_interval = o.link.session.heartbeat_interval = ms;
+      else if (key == "idle_timeout_ms")
+        o.session.idle_timeout = o.link.session.idle_timeout = ms;
+      else if (key == "backoff_initial_ms")
+        o.link.backoff_initial = std::max(ms, std::chrono::milliseconds(1));
+      else if (key == "backoff_max_ms")
+        o.link.backoff_max = std::max(ms, std::chrono::milliseconds(1));
+      else if (key == "request_timeout_ms")
+        o.link.request_timeout = ms;
+      else if (key == "connect_timeout_ms")
+        o.link.connect_timeout = ms;
+      else
+        o.shutdown_deadline = ms;
     } else if (key == "log_level" || key == "port_file") {
       auto s = v.value<std::string>();
       if (!s) return bad("a string");
       (key == "log_level" ? o.log_level : o.port_file) = *s;
     } else {
-      return {Errc::invalid_argument, fmt::format("{}: unknown key [control_server] {}", path, key)};
+      return {Errc::invalid_argument,
+              fmt::format("{}: unknown key [control_server] {}", path, key)};
     }
   }
   return {};
@@ -81,7 +92,10 @@ core::Status load_config(const std::string& path, ControlServerOptions& o) {
 
 ControlServer::ControlServer(ControlServerOptions opts, TaskServiceFactory make_tasks)
     : opts_(std::move(opts)), make_tasks_(std::move(make_tasks)) {
-  if (!make_tasks_) make_tasks_ = [](ImageLink& l, const ControlServerOptions& o) { return make_task_service(l, o); };
+  if (!make_tasks_)
+    make_tasks_ = [](ImageLink& l, const ControlServerOptions& o) {
+      return make_task_service(l, o);
+    };
   link_ = std::make_unique<ImageLink>(io_.get_executor(), opts_.link);
 }
 
@@ -126,7 +140,8 @@ void ControlServer::stop() {
   if (tasks_) tasks_->stop();
   server_->stop(opts_.shutdown_deadline);
   link_->stop();
-  const auto until = std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
+  const auto until =
+      std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
   while (server_->session_count() > 0 && std::chrono::steady_clock::now() < until)
     std::this_thread::sleep_for(std::chrono::milliseconds(5));
   io_.stop();
@@ -152,8 +167,10 @@ void ControlServer::answer_grab(const PendingGrab& g, const core::FramePtr& f) {
   *g.answered = true;
   if (auto s = g.session.lock()) {
     auto w = net::encode_frame(f, g.request_id, opts_.session.max_message_bytes);
-    if (w) s->send(std::move(w).value());
-    else s->send(make_status(w.error(), g.request_id));
+    if (w)
+      s->send(std::move(w).value());
+    else
+      s->send(make_status(w.error(), g.request_id));
   }
 }
 
@@ -165,27 +182,36 @@ void ControlServer::on_message(const net::SessionPtr& s, Envelope&& env) {
   }
   if (net::handle_subscription(s, env, opts_.session.frame_queue_depth)) return;
   switch (env.body_case()) {
-    case Envelope::kGrab: return handle_grab(s, env);
-    case Envelope::kStatusRequest: return handle_status(s, env);
+    case Envelope::kGrab:
+      return handle_grab(s, env);
+    case Envelope::kStatusRequest:
+      return handle_status(s, env);
     case Envelope::kSetParam:
       // A focus curve or a servo error read from images the task did not set up is wrong.
       if (auto holder = tasks_->imaging_holder()) {
-        s->send(make_status(pb::BUSY,
-                            fmt::format("set {} refused: {} holds the imaging parameters until it ends; wait for it "
-                                        "or cancel it (semservo cancel)",
-                                        env.set_param().name(), *holder),
-                            id));
+        s->send(make_status(
+            pb::BUSY,
+            fmt::format(
+                "set {} refused: {} holds the imaging parameters until it ends; wait for it "
+                "or cancel it (semservo cancel)",
+                env.set_param().name(), *holder),
+            id));
         return;
       }
       return passthrough(s, std::move(env));
     case Envelope::kGetParam:
-    case Envelope::kTruthRequest: return passthrough(s, std::move(env));
+    case Envelope::kTruthRequest:
+      return passthrough(s, std::move(env));
     case Envelope::kTaskRequest:
     case Envelope::kCancelTask:
     case Envelope::kTaskStatusRequest:
-    case Envelope::kDeviceCommand: tasks_->handle(env, std::make_shared<ClientChannel>(s)); return;
+    case Envelope::kDeviceCommand:
+      tasks_->handle(env, std::make_shared<ClientChannel>(s));
+      return;
     default:
-      s->send(make_status(pb::UNIMPLEMENTED, fmt::format("the control server does not handle {}", net::body_name(env)), id));
+      s->send(make_status(pb::UNIMPLEMENTED,
+                          fmt::format("the control server does not handle {}", net::body_name(env)),
+                          id));
       return;
   }
 }
@@ -211,8 +237,10 @@ void ControlServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
   if (!g.wait_new()) {
     if (auto f = link_->latest()) {
       auto w = net::encode_frame(f, env.request_id(), opts_.session.max_message_bytes);
-      if (w) s->send(std::move(w).value());
-      else s->send(make_status(w.error(), env.request_id()));
+      if (w)
+        s->send(std::move(w).value());
+      else
+        s->send(make_status(w.error(), env.request_id()));
       return;
     }
   }
@@ -234,28 +262,32 @@ void ControlServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
     ask.mutable_grab()->set_wait_new(true);
     ask.mutable_grab()->set_header_only(true);
     ask.mutable_grab()->set_timeout_ms(static_cast<std::uint32_t>(timeout.count()));
-    link_->async_request(std::move(ask), timeout + std::chrono::milliseconds(500), [this, pg](core::Result<Envelope> r) {
-      if (*pg.answered) return;
-      if (!r || r->body_case() != Envelope::kFrame) {
-        *pg.answered = true;
-        if (auto ss = pg.session.lock())
-          ss->send(make_status(!r ? r.error()
-                                  : Error{Errc::protocol_error, fmt::format("image server answered grab with {}",
-                                                                            net::body_name(*r))},
-                               pg.request_id));
-        return;
-      }
-      const std::uint64_t seq = r->frame().header().sequence();
-      if (auto f = link_->latest(); f && f->header.sequence >= seq) {
-        answer_grab(pg, f);
-        return;
-      }
-      for (auto& p : grabs_)
-        if (p.answered == pg.answered) p.min_sequence = seq, p.known = true;
-    });
+    link_->async_request(
+        std::move(ask), timeout + std::chrono::milliseconds(500),
+        [this, pg](core::Result<Envelope> r) {
+          if (*pg.answered) return;
+          if (!r || r->body_case() != Envelope::kFrame) {
+            *pg.answered = true;
+            if (auto ss = pg.session.lock())
+              ss->send(make_status(
+                  !r ? r.error()
+                     : Error{Errc::protocol_error,
+                             fmt::format("image server answered grab with {}", net::body_name(*r))},
+                  pg.request_id));
+            return;
+          }
+          const std::uint64_t seq = r->frame().header().sequence();
+          if (auto f = link_->latest(); f && f->header.sequence >= seq) {
+            answer_grab(pg, f);
+            return;
+          }
+          for (auto& p : grabs_)
+            if (p.answered == pg.answered) p.min_sequence = seq, p.known = true;
+        });
   }
   // For wait_new the image server's own deadline (with its reason) comes first.
-  auto t = std::make_shared<asio::steady_timer>(io_, timeout + std::chrono::milliseconds(g.wait_new() ? 250 : 0));
+  auto t = std::make_shared<asio::steady_timer>(
+      io_, timeout + std::chrono::milliseconds(g.wait_new() ? 250 : 0));
   t->async_wait([t, pg, timeout, this](const boost::system::error_code& ec) {
     if (ec || *pg.answered) return;
     *pg.answered = true;

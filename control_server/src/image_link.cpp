@@ -2,13 +2,13 @@
 
 #include <future>
 
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
 #include <boost/asio/as_tuple.hpp>
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/dispatch.hpp>
 #include <boost/asio/post.hpp>
 #include <boost/asio/use_awaitable.hpp>
-#include <fmt/format.h>
-#include <spdlog/spdlog.h>
 
 #include "semservo/net/convert.hpp"
 
@@ -80,7 +80,8 @@ asio::awaitable<void> ImageLink::run() {
             ++link_losses_;
           }
           frame_cv_.notify_all();  // waiting tasks learn of the loss now, not at their timeout
-          if (!stopping_) spdlog::warn("lost image server at {}: {}", opts_.image_server.str(), why.message());
+          if (!stopping_)
+            spdlog::warn("lost image server at {}: {}", opts_.image_server.str(), why.message());
           closed_timer_.cancel();
         });
     if (stopping_) {
@@ -93,7 +94,8 @@ asio::awaitable<void> ImageLink::run() {
         stats_.last_error = r.error().message();
       }
       if (r.error().message() != last_logged) {
-        spdlog::warn("{}; retrying with backoff up to {} ms", r.error().message(), opts_.backoff_max.count());
+        spdlog::warn("{}; retrying with backoff up to {} ms", r.error().message(),
+                     opts_.backoff_max.count());
         last_logged = r.error().message();
       }
       backoff_timer_.expires_after(backoff);
@@ -107,7 +109,8 @@ asio::awaitable<void> ImageLink::run() {
     sub.mutable_subscribe()->set_queue_depth(opts_.queue_depth);
     auto sr = co_await conn_->async_request(sub, opts_.request_timeout);
     if (!sr || sr->body_case() != Envelope::kStatus || sr->status().code() != pb::OK) {
-      const std::string why = !sr ? sr.error().message() : fmt::format("subscribe refused: {}", sr->status().reason());
+      const std::string why =
+          !sr ? sr.error().message() : fmt::format("subscribe refused: {}", sr->status().reason());
       spdlog::warn("image server at {}: {}", opts_.image_server.str(), why);
       conn_->close();
       conn_.reset();
@@ -126,7 +129,8 @@ asio::awaitable<void> ImageLink::run() {
       stats_.last_error.clear();
     }
     connected_ = true;
-    spdlog::info("connected to image server at {} ({})", opts_.image_server.str(), conn_->server_hello().software());
+    spdlog::info("connected to image server at {} ({})", opts_.image_server.str(),
+                 conn_->server_hello().software());
     while (!conn_->closed() && !stopping_) {
       closed_timer_.expires_at(std::chrono::steady_clock::time_point::max());
       co_await closed_timer_.async_wait(tuple_awaitable);
@@ -189,7 +193,8 @@ ImageLink::Stats ImageLink::stats() const {
   return s;
 }
 
-core::Result<core::FramePtr> ImageLink::wait_for_frame(std::uint64_t after_sequence, std::uint64_t min_generation,
+core::Result<core::FramePtr> ImageLink::wait_for_frame(std::uint64_t after_sequence,
+                                                       std::uint64_t min_generation,
                                                        std::chrono::milliseconds timeout) {
   std::unique_lock lk(m_);
   const std::uint64_t losses_at_start = link_losses_;
@@ -201,19 +206,22 @@ core::Result<core::FramePtr> ImageLink::wait_for_frame(std::uint64_t after_seque
       lk, timeout, [&] { return stopping_ || fresh() || link_losses_ != losses_at_start; });
   if (stopping_) return Error{Errc::cancelled, "image link stopped"};
   if (!fresh() && link_losses_ != losses_at_start)
-    return Error{Errc::unavailable, fmt::format("lost the image server at {} while waiting for a frame ({})",
-                                                opts_.image_server.str(), stats_.last_error)};
+    return Error{Errc::unavailable,
+                 fmt::format("lost the image server at {} while waiting for a frame ({})",
+                             opts_.image_server.str(), stats_.last_error)};
   if (!ok)
-    return Error{Errc::timeout, fmt::format("no frame after #{} with settings generation >= {} within {} ms{}",
-                                            after_sequence, min_generation, timeout.count(),
-                                            connected_ ? "" : " (image server not connected: " + stats_.last_error + ")")};
+    return Error{
+        Errc::timeout,
+        fmt::format("no frame after #{} with settings generation >= {} within {} ms{}",
+                    after_sequence, min_generation, timeout.count(),
+                    connected_ ? "" : " (image server not connected: " + stats_.last_error + ")")};
   return latest_;
 }
 
 core::Error ImageLink::not_connected() const {
   std::lock_guard lk(m_);
-  return Error{Errc::unavailable,
-               fmt::format("image server at {} is not connected ({})", opts_.image_server.str(), stats_.last_error)};
+  return Error{Errc::unavailable, fmt::format("image server at {} is not connected ({})",
+                                              opts_.image_server.str(), stats_.last_error)};
 }
 
 void ImageLink::async_request(Envelope env, std::function<void(core::Result<Envelope>)> done) {
@@ -253,7 +261,8 @@ core::Result<v1::SetParamReply> ImageLink::set_param(const std::string& name, do
   auto r = request(std::move(env));
   if (!r) return r.error();
   if (r->body_case() != Envelope::kSetParamReply)
-    return Error{Errc::protocol_error, fmt::format("image server answered set {} with {}", name, net::body_name(*r))};
+    return Error{Errc::protocol_error,
+                 fmt::format("image server answered set {} with {}", name, net::body_name(*r))};
   return r->set_param_reply();
 }
 
@@ -263,7 +272,8 @@ core::Result<v1::GetParamReply> ImageLink::get_param(const std::string& name) {
   auto r = request(std::move(env));
   if (!r) return r.error();
   if (r->body_case() != Envelope::kGetParamReply)
-    return Error{Errc::protocol_error, fmt::format("image server answered get {} with {}", name, net::body_name(*r))};
+    return Error{Errc::protocol_error,
+                 fmt::format("image server answered get {} with {}", name, net::body_name(*r))};
   return r->get_param_reply();
 }
 
@@ -273,7 +283,8 @@ core::Result<std::string> ImageLink::truth_json() {
   auto r = request(std::move(env));
   if (!r) return r.error();
   if (r->body_case() != Envelope::kTruthReply)
-    return Error{Errc::protocol_error, fmt::format("image server answered truth with {}", net::body_name(*r))};
+    return Error{Errc::protocol_error,
+                 fmt::format("image server answered truth with {}", net::body_name(*r))};
   return r->truth_reply().json();
 }
 

@@ -2,14 +2,14 @@
 #include <csignal>
 #include <cstdio>
 
+#include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/signal_set.hpp>
-#include <spdlog/spdlog.h>
 
 #include "semservo/auth/net_auth.hpp"
-#include "semservo/core/process.hpp"
 #include "semservo/control_server/control_server.hpp"
+#include "semservo/core/process.hpp"
 #include "semservo/dashboard/dashboard.hpp"
 #include "semservo/tasks/service.hpp"
 
@@ -26,25 +26,33 @@ int main(int argc, char** argv) {
   bool insecure_no_auth = false;
   auth::TlsFlags tls_flags;
   app.add_option("--config", config, "TOML configuration file ([control_server] table)");
-  app.add_option("--listen", listen, "HOST:PORT to listen on (default 127.0.0.1:7002; port 0 = ephemeral)");
+  app.add_option("--listen", listen,
+                 "HOST:PORT to listen on (default 127.0.0.1:7002; port 0 = ephemeral)");
   app.add_option("--image-server", image_server, "image server HOST:PORT (default 127.0.0.1:7001)");
   app.add_option("--tls-cert", tls_flags.cert_file,
                  "listen with TLS only: certificate chain file (PEM; default [tls] cert_file)");
   app.add_option("--tls-key", tls_flags.key_file,
                  "private key of --tls-cert (PEM, mode 0600; default [tls] key_file)");
   app.add_option("--image-server-tls-ca", tls_flags.ca_file,
-                 "reach the image server with TLS, trusting this CA (or pinned certificate) file (default [tls] ca_file)");
-  app.add_option("--image-server-tls-name", tls_flags.server_name,
-                 "name the image server's certificate must carry (default [tls] server_name, else its host)");
+                 "reach the image server with TLS, trusting this CA (or pinned certificate) file "
+                 "(default [tls] ca_file)");
+  app.add_option(
+      "--image-server-tls-name", tls_flags.server_name,
+      "name the image server's certificate must carry (default [tls] server_name, else its host)");
   app.add_flag("--insecure-no-auth", insecure_no_auth,
-               "without [auth] credentials, serve clients (and dashboard browsers) from any address (default: loopback only, and a non-loopback --listen is refused)");
-  app.add_option("--queue-depth", queue_depth, "default frames queued per subscriber")->check(CLI::Range(1, 1024));
-  app.add_option("--max-message-mib", max_mib, "largest message accepted or sent, MiB")->check(CLI::Range(1, 4096));
+               "without [auth] credentials, serve clients (and dashboard browsers) from any "
+               "address (default: loopback only, and a non-loopback --listen is refused)");
+  app.add_option("--queue-depth", queue_depth, "default frames queued per subscriber")
+      ->check(CLI::Range(1, 1024));
+  app.add_option("--max-message-mib", max_mib, "largest message accepted or sent, MiB")
+      ->check(CLI::Range(1, 4096));
   app.add_option("--port-file", port_file, "write the bound port to this file");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error");
   app.add_option("--dashboard", dashboard,
-                 "web dashboard HOST:PORT (default 127.0.0.1:7003 or [dashboard] listen; port 0 = ephemeral; off = none)");
-  app.add_option("--dashboard-port-file", dashboard_port_file, "write the dashboard's bound port to this file");
+                 "web dashboard HOST:PORT (default 127.0.0.1:7003 or [dashboard] listen; port 0 = "
+                 "ephemeral; off = none)");
+  app.add_option("--dashboard-port-file", dashboard_port_file,
+                 "write the dashboard's bound port to this file");
   CLI11_PARSE(app, argc, argv);
 
   control_server::ControlServerOptions opts;
@@ -61,8 +69,9 @@ int main(int argc, char** argv) {
     opts.authenticator = da->server;
     opts.link.authenticate = da->upstream;
   }
-  for (auto [text, target, flag] : {std::tuple{&listen, &opts.listen, "--listen"},
-                                    std::tuple{&image_server, &opts.link.image_server, "--image-server"}}) {
+  for (auto [text, target, flag] :
+       {std::tuple{&listen, &opts.listen, "--listen"},
+        std::tuple{&image_server, &opts.link.image_server, "--image-server"}}) {
     if (text->empty()) continue;
     auto ep = net::parse_endpoint(*text);
     if (!ep) {
@@ -98,7 +107,8 @@ int main(int argc, char** argv) {
   } else if (!dashboard.empty()) {
     auto ep = net::parse_endpoint(dashboard);
     if (!ep) {
-      std::fprintf(stderr, "semservo-control-server: --dashboard: %s\n", ep.error().message().c_str());
+      std::fprintf(stderr, "semservo-control-server: --dashboard: %s\n",
+                   ep.error().message().c_str());
       return 2;
     }
     if (!*dash_opts) dash_opts->emplace().web_root = dashboard::default_web_root();
@@ -116,13 +126,15 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "semservo-control-server: %s\n", port.error().message().c_str());
       return 1;
     }
-    std::printf("semservo-control-server listening on %s:%u%s%s\n", opts.listen.host.c_str(), static_cast<unsigned>(*port),
-                opts.tls ? " (TLS)" : "", net::auth_mode_note(opts.authenticator != nullptr, opts.insecure_no_auth));
+    std::printf("semservo-control-server listening on %s:%u%s%s\n", opts.listen.host.c_str(),
+                static_cast<unsigned>(*port), opts.tls ? " (TLS)" : "",
+                net::auth_mode_note(opts.authenticator != nullptr, opts.insecure_no_auth));
     // The dashboard is an addition: when its port is taken the control server still runs.
     std::unique_ptr<dashboard::Dashboard> dash;
     if (*dash_opts) {
       const std::string dhost = (*dash_opts)->listen.host;
-      tasks::TaskRunner* runner = server.task_service() ? tasks::runner_of(*server.task_service()) : nullptr;
+      tasks::TaskRunner* runner =
+          server.task_service() ? tasks::runner_of(*server.task_service()) : nullptr;
       dash = std::make_unique<dashboard::Dashboard>(std::move(**dash_opts), server.link(), runner);
       auto dport = dash->start();
       if (dport) {
@@ -138,7 +150,9 @@ int main(int argc, char** argv) {
       }
     }
     std::fflush(stdout);
-    signals.async_wait([](const boost::system::error_code&, int sig) { spdlog::info("signal {}: shutting down", sig); });
+    signals.async_wait([](const boost::system::error_code&, int sig) {
+      spdlog::info("signal {}: shutting down", sig);
+    });
     sig_io.run();
     if (dash) dash->stop();
     server.stop();

@@ -58,7 +58,8 @@ pb::DeviceStatus manipulator_status(hw::Manipulator& m, core::Status* read_error
   s.set_unit("steps");
   if (s.connected()) {
     if (auto c = m.counters()) {
-      for (int a = 0; a < m.axis_count() && a < 3; ++a) s.add_position(static_cast<double>((*c)[a]));
+      for (int a = 0; a < m.axis_count() && a < 3; ++a)
+        s.add_position(static_cast<double>((*c)[a]));
     } else if (read_error != nullptr && !*read_error) {
       *read_error = c.error();
     }
@@ -71,8 +72,9 @@ core::Result<pb::DeviceReply> finish_reply(pb::DeviceReply reply, const std::str
                                            const core::Status& read_error) {
   if (!read_error) return reply;
   if (action == "read" || action.empty()) return read_error;
-  return Error(read_error.code == make_error_code(Errc::timeout) ? Errc::timeout : Errc::unavailable,
-               fmt::format("{} done, but the state cannot be read back: {}", action, read_error.message()));
+  return Error(
+      read_error.code == make_error_code(Errc::timeout) ? Errc::timeout : Errc::unavailable,
+      fmt::format("{} done, but the state cannot be read back: {}", action, read_error.message()));
 }
 
 pb::DeviceStatus gripper_status(hw::Gripper& g) {
@@ -87,8 +89,8 @@ pb::DeviceStatus gripper_status(hw::Gripper& g) {
 
 core::Status need_enabled(const hw::Device& d, const std::string& action) {
   if (d.state() == hw::DeviceState::enabled) return {};
-  return Error(Errc::failed_precondition,
-               fmt::format("{}: cannot {} while {} (enable it first)", d.name(), action, to_string(d.state())));
+  return Error(Errc::failed_precondition, fmt::format("{}: cannot {} while {} (enable it first)",
+                                                      d.name(), action, to_string(d.state())));
 }
 
 core::Status lifecycle(hw::Device& d, const std::string& action) {
@@ -103,35 +105,41 @@ core::Status lifecycle(hw::Device& d, const std::string& action) {
   return Error(Errc::invalid_argument, "unknown action");
 }
 
-bool is_lifecycle(const std::string& a) { return a == "enable" || a == "disable" || a == "connect"; }
+bool is_lifecycle(const std::string& a) {
+  return a == "enable" || a == "disable" || a == "connect";
+}
 
 /// Moves one stage axis in steps no larger than the driver's per-command limit, checking cancel
 /// between steps so a cancel leaves the stage where it is.
-core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock, int axis, double target_v,
-                         const CancelToken* cancel, const std::function<void(double)>& on_step,
-                         double rate_v_per_s) {
+core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock, int axis,
+                         double target_v, const CancelToken* cancel,
+                         const std::function<void(double)>& on_step, double rate_v_per_s) {
   auto cur = st.voltage_v(axis);
   if (!cur) return cur.error();
   const auto lim = st.limits_v(axis);
   if (target_v < lim.min_v || target_v > lim.max_v) {
-    return Error(Errc::out_of_range, fmt::format("{}: axis {} target {:.3f} V is outside [{}, {}] V",
-                                                 st.name(), axis, target_v, lim.min_v, lim.max_v));
+    return Error(Errc::out_of_range,
+                 fmt::format("{}: axis {} target {:.3f} V is outside [{}, {}] V", st.name(), axis,
+                             target_v, lim.min_v, lim.max_v));
   }
   const double step = std::max(0.1, std::min(lim.max_step_v, 2.0));
   double v = *cur;
   while (std::fabs(target_v - v) > 1e-9) {
     if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
-    double next = std::fabs(target_v - v) <= step ? target_v : v + std::copysign(step, target_v - v);
+    double next =
+        std::fabs(target_v - v) <= step ? target_v : v + std::copysign(step, target_v - v);
     // Other users (reads, the dashboard) get the devices between steps.
     lock.unlock();
     bool cancelled = false;
     if (rate_v_per_s > 0) {
       const auto dt = std::chrono::duration<double>(std::fabs(next - v) / rate_v_per_s);
       const auto ns = std::chrono::duration_cast<std::chrono::nanoseconds>(dt);
-      cancelled = cancel != nullptr ? cancel->sleep_for(ns) : (std::this_thread::sleep_for(ns), false);
+      cancelled =
+          cancel != nullptr ? cancel->sleep_for(ns) : (std::this_thread::sleep_for(ns), false);
     }
     lock.lock();
-    if (cancelled || (cancel != nullptr && cancel->cancelled())) return Error(Errc::cancelled, cancel->reason());
+    if (cancelled || (cancel != nullptr && cancel->cancelled()))
+      return Error(Errc::cancelled, cancel->reason());
     auto r = st.set_voltage_v(axis, next);
     if (!r) return r.error();
     v = next;
@@ -142,8 +150,9 @@ core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock,
 
 }  // namespace
 
-core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage, std::initializer_list<int> axes,
-                                                 double& min_v, double& max_v) {
+core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage,
+                                                 std::initializer_list<int> axes, double& min_v,
+                                                 double& max_v) {
   double lo = -INFINITY, hi = INFINITY;
   for (int a : axes) {
     lo = std::max(lo, stage.limits_v(a).min_v);
@@ -153,14 +162,17 @@ core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage, st
   if (min_v < lo || max_v > hi) {
     const double new_min = std::clamp(min_v, lo, hi), new_max = std::clamp(max_v, lo, hi);
     if (!(new_min < new_max)) {
-      return Error(Errc::out_of_range,
-                   fmt::format("min_v..max_v [{}, {}] V lies outside the stage's installation limits [{}, {}] V "
-                               "([devices] stage_min_v/stage_max_v of the control server)",
-                               min_v, max_v, lo, hi));
+      return Error(
+          Errc::out_of_range,
+          fmt::format(
+              "min_v..max_v [{}, {}] V lies outside the stage's installation limits [{}, {}] V "
+              "([devices] stage_min_v/stage_max_v of the control server)",
+              min_v, max_v, lo, hi));
     }
-    note = fmt::format("min_v..max_v [{}, {}] V narrowed to [{}, {}] V: the stage's installation limits "
-                       "([devices] stage_min_v/stage_max_v) are [{}, {}] V and a task cannot widen them",
-                       min_v, max_v, new_min, new_max, lo, hi);
+    note = fmt::format(
+        "min_v..max_v [{}, {}] V narrowed to [{}, {}] V: the stage's installation limits "
+        "([devices] stage_min_v/stage_max_v) are [{}, {}] V and a task cannot widen them",
+        min_v, max_v, new_min, new_max, lo, hi);
     min_v = new_min;
     max_v = new_max;
   }
@@ -198,18 +210,21 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
 
   if (cmd.device() == "stage") {
     hw::PiezoStage* st = hub.stage();
-    if (st == nullptr) return Error(Errc::unavailable, "no stage is configured on this control server");
+    if (st == nullptr)
+      return Error(Errc::unavailable, "no stage is configured on this control server");
     if (is_lifecycle(a)) {
       if (auto s = lifecycle(*st, a)) return s;
     } else if (a == "move") {
       if (auto s = need_enabled(*st, "move")) return s;
       if (cmd.values_size() == 0 || cmd.values_size() > st->axis_count()) {
-        return Error(Errc::invalid_argument, fmt::format("stage move needs 1 to {} axis values, got {}",
-                                                         st->axis_count(), cmd.values_size()));
+        return Error(Errc::invalid_argument,
+                     fmt::format("stage move needs 1 to {} axis values, got {}", st->axis_count(),
+                                 cmd.values_size()));
       }
       const std::string unit = cmd.unit().empty() ? "V" : cmd.unit();
       if (unit != "V" && unit != "um") {
-        return Error(Errc::invalid_argument, fmt::format("stage move unit '{}' (use V or um)", unit));
+        return Error(Errc::invalid_argument,
+                     fmt::format("stage move unit '{}' (use V or um)", unit));
       }
       for (int ax = 0; ax < cmd.values_size(); ++ax) {
         double v = cmd.values(ax);
@@ -223,7 +238,8 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
           }
           if (auto s = move_axis_v(*st, lock, ax, target, cancel, on_step, rate_v_per_s)) return s;
         } else {
-          if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+          if (cancel != nullptr && cancel->cancelled())
+            return Error(Errc::cancelled, cancel->reason());
           double target = v;
           if (cmd.relative()) {
             auto cur = st->position_um(ax);
@@ -245,17 +261,19 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
 
   if (cmd.device() == "manipulator") {
     hw::Manipulator* m = hub.manipulator();
-    if (m == nullptr) return Error(Errc::unavailable, "no manipulator is configured on this control server");
+    if (m == nullptr)
+      return Error(Errc::unavailable, "no manipulator is configured on this control server");
     if (is_lifecycle(a)) {
       if (auto s = lifecycle(*m, a)) return s;
     } else if (a == "move") {  // relative coarse steps per axis
       if (auto s = need_enabled(*m, "move")) return s;
       if (cmd.values_size() == 0 || cmd.values_size() > m->axis_count()) {
-        return Error(Errc::invalid_argument, fmt::format("manipulator move needs 1 to {} step counts",
-                                                         m->axis_count()));
+        return Error(Errc::invalid_argument,
+                     fmt::format("manipulator move needs 1 to {} step counts", m->axis_count()));
       }
       for (int ax = 0; ax < cmd.values_size(); ++ax) {
-        if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+        if (cancel != nullptr && cancel->cancelled())
+          return Error(Errc::cancelled, cancel->reason());
         long steps = std::lround(cmd.values(ax));
         if (steps == 0) continue;
         auto r = m->move_steps(ax, steps);
@@ -277,21 +295,24 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
 
   if (cmd.device() == "gripper") {
     hw::Gripper* g = hub.gripper();
-    if (g == nullptr) return Error(Errc::unavailable, "no gripper is configured on this control server");
+    if (g == nullptr)
+      return Error(Errc::unavailable, "no gripper is configured on this control server");
     if (is_lifecycle(a)) {
       if (auto s = lifecycle(*g, a)) return s;
     } else if (a == "open" || a == "close") {
       if (auto s = need_enabled(*g, a)) return s;
-      double width = a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g->max_opening_um());
+      double width =
+          a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g->max_opening_um());
       if (width < 0 || width > g->max_opening_um()) {
-        return Error(Errc::out_of_range, fmt::format("{}: opening {} um is outside [0, {}] um", g->name(),
-                                                     width, g->max_opening_um()));
+        return Error(Errc::out_of_range, fmt::format("{}: opening {} um is outside [0, {}] um",
+                                                     g->name(), width, g->max_opening_um()));
       }
       auto r = g->set_opening_um(width);
       if (!r) return r.error();
     } else if (a == "actuate") {
       if (auto s = need_enabled(*g, a)) return s;
-      if (cmd.values_size() != 1) return Error(Errc::invalid_argument, "gripper actuate needs one voltage");
+      if (cmd.values_size() != 1)
+        return Error(Errc::invalid_argument, "gripper actuate needs one voltage");
       auto r = g->set_actuation_v(cmd.values(0));
       if (!r) return r.error();
     } else if (a == "force") {
@@ -304,8 +325,9 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
     *reply.mutable_device() = gripper_status(*g);
     return reply;
   }
-  return Error(Errc::invalid_argument,
-               fmt::format("unknown device '{}' (devices: stage, manipulator, gripper)", cmd.device()));
+  return Error(
+      Errc::invalid_argument,
+      fmt::format("unknown device '{}' (devices: stage, manipulator, gripper)", cmd.device()));
 }
 
 }  // namespace semservo::tasks

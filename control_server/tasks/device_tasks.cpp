@@ -115,19 +115,24 @@ core::Status register_device_tasks(TaskRegistry& reg) {
     return number_param(n, kUnset, -1e6, 1e6, "V or um", what);
   };
   if (auto st = reg.add(device_task(
-          "stage-move", "move the piezo stage to axis voltages (or micrometres); cancel stops it where it is",
+          "stage-move",
+          "move the piezo stage to axis voltages (or micrometres); cancel stops it where it is",
           true,
           {axis("x", "x axis target (NaN: leave)"), axis("y", "y axis target (NaN: leave)"),
-           axis("z", "z axis target (NaN: leave)"), text_param("unit", "V", {"V", "um"}, "unit of x, y, z"),
+           axis("z", "z axis target (NaN: leave)"),
+           text_param("unit", "V", {"V", "um"}, "unit of x, y, z"),
            flag_param("relative", false, "targets are offsets from the current position"),
-           number_param("rate_v_per_s", 0, 0, 10000, "V/s", "slew-rate limit for volt moves (0: driver speed)")},
+           number_param("rate_v_per_s", 0, 0, 10000, "V/s",
+                        "slew-rate limit for volt moves (0: driver speed)")},
           [](const Params& p) -> core::Result<pb::DeviceCommand> {
             auto c = command("stage", "move");
             c.set_unit(p.text("unit"));
             c.set_relative(p.flag("relative"));
             for (const char* k : {"x", "y", "z"}) c.add_values(p.number(k));
-            while (c.values_size() > 0 && std::isnan(c.values(c.values_size() - 1))) c.mutable_values()->RemoveLast();
-            if (c.values_size() == 0) return Error(Errc::invalid_argument, "stage-move needs at least one of x, y, z");
+            while (c.values_size() > 0 && std::isnan(c.values(c.values_size() - 1)))
+              c.mutable_values()->RemoveLast();
+            if (c.values_size() == 0)
+              return Error(Errc::invalid_argument, "stage-move needs at least one of x, y, z");
             return c;
           })))
     return st;
@@ -147,15 +152,17 @@ core::Status register_device_tasks(TaskRegistry& reg) {
             return c;
           })))
     return st;
-  if (auto st = reg.add(device_task(
-          "manipulator-speed", "set the micromanipulator step amplitude per axis", true,
-          {integer_param("x", 40, 1, 80, "", "x amplitude"), integer_param("y", 40, 1, 80, "", "y amplitude"),
-           integer_param("z", 40, 1, 80, "", "z amplitude")},
-          [](const Params& p) -> core::Result<pb::DeviceCommand> {
-            auto c = command("manipulator", "speed");
-            for (const char* k : {"x", "y", "z"}) c.add_values(static_cast<double>(p.integer(k)));
-            return c;
-          })))
+  if (auto st = reg.add(device_task("manipulator-speed",
+                                    "set the micromanipulator step amplitude per axis", true,
+                                    {integer_param("x", 40, 1, 80, "", "x amplitude"),
+                                     integer_param("y", 40, 1, 80, "", "y amplitude"),
+                                     integer_param("z", 40, 1, 80, "", "z amplitude")},
+                                    [](const Params& p) -> core::Result<pb::DeviceCommand> {
+                                      auto c = command("manipulator", "speed");
+                                      for (const char* k : {"x", "y", "z"})
+                                        c.add_values(static_cast<double>(p.integer(k)));
+                                      return c;
+                                    })))
     return st;
   if (auto st = reg.add(device_task(
           "gripper-open", "open the gripper jaws", true,

@@ -40,11 +40,13 @@ core::Result<cv::Rect> parse_rect(const std::string& text, const std::string& wh
     try {
       v.push_back(std::stoi(item));
     } catch (...) {
-      return Error(Errc::invalid_argument, fmt::format("{} '{}' is not x,y,w,h in pixels", what, text));
+      return Error(Errc::invalid_argument,
+                   fmt::format("{} '{}' is not x,y,w,h in pixels", what, text));
     }
   }
   if (v.size() != 4 || v[2] <= 0 || v[3] <= 0 || v[0] < 0 || v[1] < 0) {
-    return Error(Errc::invalid_argument, fmt::format("{} '{}' is not x,y,w,h with w, h > 0", what, text));
+    return Error(Errc::invalid_argument,
+                 fmt::format("{} '{}' is not x,y,w,h with w, h > 0", what, text));
   }
   return cv::Rect(v[0], v[1], v[2], v[3]);
 }
@@ -87,8 +89,8 @@ class ScanRestorer {
 struct FocusRunOptions {
   control::AutofocusMethod method = control::AutofocusMethod::bracket_fit;
   vision::SharpnessFunction function = vision::SharpnessFunction::normalized_variance;
-  cv::Rect roi;               ///< full-frame pixels; empty = whole image
-  bool reduced_area = true;   ///< search frames scan only the ROI (or the central half)
+  cv::Rect roi;                   ///< full-frame pixels; empty = whole image
+  bool reduced_area = true;       ///< search frames scan only the ROI (or the central half)
   double search_dwell_ns = kNaN;  ///< NaN: half the user's dwell (not below 50 ns)
   int min_step = 573, max_step = 1218;
   int max_frames = 0;  ///< 0: the law's own budget
@@ -109,7 +111,7 @@ struct FocusRunOutcome {
   core::FramePtr last_frame;
   std::string verification;  ///< how the result was checked (on success)
   double final_sharpness = kNaN, final_structure_sigma = kNaN;
-  int bracket_steps = 0;  ///< the verified peak lies within this many steps of the result
+  int bracket_steps = 0;      ///< the verified peak lies within this many steps of the result
   double start_wd_mm = kNaN;  ///< lens setting at the start, restored unless the result verified
 };
 
@@ -160,18 +162,24 @@ constexpr int kMaxBracketSteps = 32;
 constexpr int kMaxClimbMoves = 3;
 constexpr double kBeatenTolerance = 0.9;
 constexpr double kLevelTolerance = 0.05;
-std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& scan_at, const FocusRunOptions& o,
-                         int& f, const std::vector<ScoredFrame>& seen, FocusRunOutcome& out, std::string& error) {
+std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& scan_at,
+                         const FocusRunOptions& o, int& f, const std::vector<ScoredFrame>& seen,
+                         FocusRunOutcome& out, std::string& error) {
   std::optional<ScoredFrame> lo, hi, at;
   int d = 2, moves = 0;
   for (;;) {
     if (d > kMaxBracketSteps) {
-      return fmt::format("no peak at step {}: steps {} and {} score within {:.0f} % of it ({:.4g}, {:.4g}, {:.4g})", f,
-                         lo->step, hi->step, 100 * kBracketMargin, lo->sharpness, at->sharpness, hi->sharpness);
+      return fmt::format(
+          "no peak at step {}: steps {} and {} score within {:.0f} % of it ({:.4g}, {:.4g}, "
+          "{:.4g})",
+          f, lo->step, hi->step, 100 * kBracketMargin, lo->sharpness, at->sharpness, hi->sharpness);
     }
     if (f - d < o.min_step || f + d > o.max_step) {
-      return fmt::format("the sharpest focus, step {}, lies within {} steps of the end of the searched range {}..{}: no "
-                         "peak is bracketed (widen min_step/max_step)", f, d, o.min_step, o.max_step);
+      return fmt::format(
+          "the sharpest focus, step {}, lies within {} steps of the end of the searched range "
+          "{}..{}: no "
+          "peak is bracketed (widen min_step/max_step)",
+          f, d, o.min_step, o.max_step);
     }
     for (int s : {f - d, f + d, f}) {
       auto r = scan_at(s);
@@ -184,19 +192,23 @@ std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& sc
     out.last_frame = at->frame;
     out.final_sharpness = at->sharpness;
     out.final_structure_sigma = at->verdict.structure_sigma;
-    if (!at->verdict.passed) return "the frame at the result fails the quality gate: " + at->verdict.reason;
+    if (!at->verdict.passed)
+      return "the frame at the result fails the quality gate: " + at->verdict.reason;
     bool flat = false;
     const ScoredFrame* uphill = nullptr;
     for (const ScoredFrame* n : {&*lo, &*hi}) {
-      if (n->sharpness > (1 + kBracketMargin) * at->sharpness && (!uphill || n->sharpness > uphill->sharpness)) uphill = n;
+      if (n->sharpness > (1 + kBracketMargin) * at->sharpness &&
+          (!uphill || n->sharpness > uphill->sharpness))
+        uphill = n;
       if (!(at->sharpness > (1 + kBracketMargin) * n->sharpness)) flat = true;
     }
     if (uphill) {
       // A neighbour is sharper: the law stopped on a flank (a broad or noisy peak). Climb to it
       // and bracket again, a few times at most.
       if (++moves > kMaxClimbMoves) {
-        return fmt::format("no peak at step {} ({:.4g}): step {} scores {:.4g} (after {} moves uphill)", f, at->sharpness,
-                           uphill->step, uphill->sharpness, kMaxClimbMoves);
+        return fmt::format(
+            "no peak at step {} ({:.4g}): step {} scores {:.4g} (after {} moves uphill)", f,
+            at->sharpness, uphill->step, uphill->sharpness, kMaxClimbMoves);
       }
       f = uphill->step;
       d = 2;
@@ -207,12 +219,15 @@ std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& sc
   }
   const ScoredFrame* beaten = nullptr;
   for (const auto& s : seen)
-    if (std::abs(s.step - f) >= 2 && s.sharpness * kBeatenTolerance > at->sharpness && (!beaten || s.sharpness > beaten->sharpness))
+    if (std::abs(s.step - f) >= 2 && s.sharpness * kBeatenTolerance > at->sharpness &&
+        (!beaten || s.sharpness > beaten->sharpness))
       beaten = &s;
   if (beaten) {
-    return fmt::format("step {} scores {:.4g}, but frame {} at step {} scored {:.4g}: the result is not the sharpest focus seen "
-                       "(was the image changed during the run?)", f, at->sharpness, beaten->frame->header.sequence,
-                       beaten->step, beaten->sharpness);
+    return fmt::format(
+        "step {} scores {:.4g}, but frame {} at step {} scored {:.4g}: the result is not the "
+        "sharpest focus seen "
+        "(was the image changed during the run?)",
+        f, at->sharpness, beaten->frame->header.sequence, beaten->step, beaten->sharpness);
   }
   const double tol = kLevelTolerance * full_scale(at->frame->image);
   std::vector<const ScoredFrame*> near{&*lo, &*hi};
@@ -220,14 +235,18 @@ std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& sc
     if (s.step == f) near.push_back(&s);
   for (const ScoredFrame* n : near) {
     if (std::abs(n->mean - at->mean) > tol) {
-      return fmt::format("the image level moved from {:.1f} (frame {}, step {}) to {:.1f} grey (frame {}, step {}): brightness "
-                         "or contrast did not stay put during the run", n->mean, n->frame->header.sequence, n->step, at->mean,
-                         at->frame->header.sequence, at->step);
+      return fmt::format(
+          "the image level moved from {:.1f} (frame {}, step {}) to {:.1f} grey (frame {}, step "
+          "{}): brightness "
+          "or contrast did not stay put during the run",
+          n->mean, n->frame->header.sequence, n->step, at->mean, at->frame->header.sequence,
+          at->step);
     }
   }
   out.bracket_steps = d;
-  out.verification = fmt::format("peak at step {} ({:.4g}) over steps {} ({:.4g}) and {} ({:.4g}); structure {:.0f} sigma", f,
-                                 at->sharpness, lo->step, lo->sharpness, hi->step, hi->sharpness, at->verdict.structure_sigma);
+  out.verification = fmt::format(
+      "peak at step {} ({:.4g}) over steps {} ({:.4g}) and {} ({:.4g}); structure {:.0f} sigma", f,
+      at->sharpness, lo->step, lo->sharpness, hi->step, hi->sharpness, at->verdict.structure_sigma);
   return {};
 }
 
@@ -252,20 +271,26 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
   const int full_w = (*first)->header.width, full_h = (*first)->header.height;
   cv::Rect roi = o.roi;
   if (!roi.empty() && (roi & cv::Rect(0, 0, full_w, full_h)) != roi) {
-    return Error(Errc::invalid_argument, fmt::format("roi {},{},{},{} lies outside the {}x{} frame", roi.x, roi.y,
-                                                     roi.width, roi.height, full_w, full_h));
+    return Error(Errc::invalid_argument,
+                 fmt::format("roi {},{},{},{} lies outside the {}x{} frame", roi.x, roi.y,
+                             roi.width, roi.height, full_w, full_h));
   }
   const cv::Rect search_area =
-      !roi.empty() ? roi : cv::Rect(full_w / 4, full_h / 4, std::max(8, full_w / 2), std::max(8, full_h / 2));
+      !roi.empty()
+          ? roi
+          : cv::Rect(full_w / 4, full_h / 4, std::max(8, full_w / 2), std::max(8, full_h / 2));
 
   auto law = control::make_autofocus_law(o.method, common);
   FocusRunOutcome out;
   out.start_wd_mm = src.get_param("wd_mm").value_or(kNaN);
-  FocusRestorer focus_restorer(ctx, out.start_wd_mm);  // declared first: runs after the scan restorer
+  FocusRestorer focus_restorer(ctx,
+                               out.start_wd_mm);  // declared first: runs after the scan restorer
   const auto detector0 = detector_settings(src);
   ScanRestorer restorer(ctx, ScanSettings::read(src));
   const double user_dwell = src.get_param("dwell_ns").value_or((*first)->header.dwell_ns);
-  const double search_dwell = std::isnan(o.search_dwell_ns) ? std::max(50.0, std::round(user_dwell / 2)) : o.search_dwell_ns;
+  const double search_dwell = std::isnan(o.search_dwell_ns)
+                                  ? std::max(50.0, std::round(user_dwell / 2))
+                                  : o.search_dwell_ns;
 
   std::vector<ScoredFrame> normal_frames;  // every frame scored in normal mode
   const auto t0 = std::chrono::steady_clock::now();
@@ -279,16 +304,22 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     if (!mode || *mode != prop.scan_mode) {
       const bool search = prop.scan_mode == control::ScanMode::search;
       if (search && o.reduced_area) {
-        for (auto [n, val] : {std::pair{"scan_w", 0.0}, {"scan_h", 0.0}, {"scan_x", double(search_area.x)},
-                              {"scan_y", double(search_area.y)}, {"scan_w", double(search_area.width)},
+        for (auto [n, val] : {std::pair{"scan_w", 0.0},
+                              {"scan_h", 0.0},
+                              {"scan_x", double(search_area.x)},
+                              {"scan_y", double(search_area.y)},
+                              {"scan_w", double(search_area.width)},
                               {"scan_h", double(search_area.height)}}) {
           auto r = ctx.set_param(n, val);
-          if (!r) return Error(r.error().code, "cannot set the search scan area: " + r.error().message());
+          if (!r)
+            return Error(r.error().code, "cannot set the search scan area: " + r.error().message());
         }
       } else if (!search && o.reduced_area && mode) {
-        for (auto [n, val] : {std::pair{"scan_w", 0.0}, {"scan_h", 0.0}, {"scan_x", 0.0}, {"scan_y", 0.0}}) {
+        for (auto [n, val] :
+             {std::pair{"scan_w", 0.0}, {"scan_h", 0.0}, {"scan_x", 0.0}, {"scan_y", 0.0}}) {
           auto r = ctx.set_param(n, val);
-          if (!r) return Error(r.error().code, "cannot restore the scan area: " + r.error().message());
+          if (!r)
+            return Error(r.error().code, "cannot restore the scan area: " + r.error().message());
         }
       }
       auto r = ctx.set_param("dwell_ns", search ? search_dwell : user_dwell);
@@ -296,13 +327,15 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
       mode = prop.scan_mode;
     }
     auto change = ctx.set_param("focus_step", prop.focus_step);
-    if (!change) return Error(change.error().code, "cannot set the focus step: " + change.error().message());
+    if (!change)
+      return Error(change.error().code, "cannot set the focus step: " + change.error().message());
     // next_frame() only returns frames scanned after the change took effect; check it anyway.
     core::FramePtr frame;
     while (true) {
       auto f = ctx.next_frame(o.timeout);
       if (!f) return f.error();
-      if ((*f)->header.sequence >= change->effective_from_sequence && (*f)->header.focus_step == prop.focus_step) {
+      if ((*f)->header.sequence >= change->effective_from_sequence &&
+          (*f)->header.focus_step == prop.focus_step) {
         frame = *f;
         break;
       }
@@ -313,11 +346,15 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     if (!search || !o.reduced_area) {
       score_roi = (search && !o.reduced_area) ? search_area : roi;
     }
-    if (!score_roi.empty() && (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi) score_roi = {};
+    if (!score_roi.empty() &&
+        (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi)
+      score_roi = {};
     const double s = vision::sharpness(fr.image, o.function, score_roi);
     const QualityVerdict qv = ctx.quality(fr);
-    if (!qv.passed) out.gate_reason = qv.reason;
-    else ++out.gate_passed;
+    if (!qv.passed)
+      out.gate_reason = qv.reason;
+    else
+      ++out.gate_passed;
     out.best_snr_db = std::max(out.best_snr_db, qv.snr_db);
     law->observe(prop.focus_step, s, qv.snr_db);
     ++out.frames;
@@ -330,10 +367,12 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     Progress p;
     p.iteration = ++iteration;
     p.frame_sequence = fr.header.sequence;
-    p.metrics = {{o.label + "focus_step", double(prop.focus_step)}, {o.label + "sharpness", s},
-                 {o.label + "snr_db", qv.snr_db}, {"search_frame", search ? 1.0 : 0.0}};
-    p.message = fmt::format("{}focus step {}: {} {:.5g}{}", o.label, prop.focus_step, to_string(o.function), s,
-                            qv.passed ? "" : " (below the quality gate)");
+    p.metrics = {{o.label + "focus_step", double(prop.focus_step)},
+                 {o.label + "sharpness", s},
+                 {o.label + "snr_db", qv.snr_db},
+                 {"search_frame", search ? 1.0 : 0.0}};
+    p.message = fmt::format("{}focus step {}: {} {:.5g}{}", o.label, prop.focus_step,
+                            to_string(o.function), s, qv.passed ? "" : " (below the quality gate)");
     ctx.progress(p);
   }
   restorer.restore();
@@ -350,24 +389,33 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     auto scan_at = [&](int step) -> core::Result<ScoredFrame> {
       if (auto st = ctx.check()) return st;
       auto change = ctx.set_param("focus_step", step);
-      if (!change) return Error(change.error().code, "cannot set the focus step: " + change.error().message());
+      if (!change)
+        return Error(change.error().code, "cannot set the focus step: " + change.error().message());
       while (true) {
         auto f = ctx.next_frame(o.timeout);
         if (!f) return f.error();
         const core::Frame& fr = **f;
-        if (fr.header.sequence < change->effective_from_sequence || fr.header.focus_step != step) continue;
+        if (fr.header.sequence < change->effective_from_sequence || fr.header.focus_step != step)
+          continue;
         cv::Rect score_roi = roi;
-        if (!score_roi.empty() && (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi) score_roi = {};
-        ScoredFrame sf{step, vision::sharpness(fr.image, o.function, score_roi), mean_grey(fr.image), ctx.quality(fr), *f};
+        if (!score_roi.empty() &&
+            (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi)
+          score_roi = {};
+        ScoredFrame sf{step, vision::sharpness(fr.image, o.function, score_roi),
+                       mean_grey(fr.image), ctx.quality(fr), *f};
         ++out.frames;
-        out.scan_time_s += 1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
+        out.scan_time_s +=
+            1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
         sim_t1 = fr.header.scan_end_ns;
         Progress p;
         p.iteration = ++iteration;
         p.frame_sequence = fr.header.sequence;
-        p.metrics = {{o.label + "focus_step", double(step)}, {o.label + "sharpness", sf.sharpness},
-                     {o.label + "snr_db", sf.verdict.snr_db}, {"search_frame", 0.0}};
-        p.message = fmt::format("{}verify focus step {}: {} {:.5g}", o.label, step, to_string(o.function), sf.sharpness);
+        p.metrics = {{o.label + "focus_step", double(step)},
+                     {o.label + "sharpness", sf.sharpness},
+                     {o.label + "snr_db", sf.verdict.snr_db},
+                     {"search_frame", 0.0}};
+        p.message = fmt::format("{}verify focus step {}: {} {:.5g}", o.label, step,
+                                to_string(o.function), sf.sharpness);
         ctx.progress(p);
         return sf;
       }
@@ -383,8 +431,8 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
     const auto detector1 = detector_settings(src);
     std::string changed;
     if (detector1 != detector0 && !(std::isnan(detector0.first) && std::isnan(detector1.first))) {
-      changed = fmt::format("brightness/contrast changed from {}/{} % to {}/{} % during the run", detector0.first,
-                            detector0.second, detector1.first, detector1.second);
+      changed = fmt::format("brightness/contrast changed from {}/{} % to {}/{} % during the run",
+                            detector0.first, detector0.second, detector1.first, detector1.second);
     }
     const std::string fail = !why.empty() ? why : changed;
     if (!fail.empty()) {
@@ -405,9 +453,11 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
   if (out.result.status != control::AutofocusStatus::converged && out.last_frame) {
     const auto clip = vision::clipped_fraction(out.last_frame->image);
     if (clip.total() > 0.25) {
-      out.result.reason += fmt::format("; {:.0f} % of the last frame's pixels are clipped (black {:.0f} %, white {:.0f} %) at "
-                                       "brightness {} %, contrast {} %: bring the image inside the detector's range",
-                                       100 * clip.total(), 100 * clip.black, 100 * clip.white, detector0.first, detector0.second);
+      out.result.reason += fmt::format(
+          "; {:.0f} % of the last frame's pixels are clipped (black {:.0f} %, white {:.0f} %) at "
+          "brightness {} %, contrast {} %: bring the image inside the detector's range",
+          100 * clip.total(), 100 * clip.black, 100 * clip.white, detector0.first,
+          detector0.second);
     }
   }
   return out;
@@ -416,14 +466,16 @@ core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions&
 core::Result<FocusRunOptions> focus_options(const Params& p) {
   FocusRunOptions o;
   const std::string& m = p.text("method");
-  o.method = m == "vs" ? control::AutofocusMethod::visual_servo
+  o.method = m == "vs"       ? control::AutofocusMethod::visual_servo
              : m == "search" ? control::AutofocusMethod::search
                              : control::AutofocusMethod::bracket_fit;
   auto fn = vision::parse_sharpness_function(p.text("function"));
   if (!fn) {
     std::string names;
-    for (auto f : vision::all_sharpness_functions()) names += std::string(names.empty() ? "" : ", ") + std::string(vision::to_string(f));
-    return Error(Errc::invalid_argument, fmt::format("unknown sharpness function '{}' (choose {})", p.text("function"), names));
+    for (auto f : vision::all_sharpness_functions())
+      names += std::string(names.empty() ? "" : ", ") + std::string(vision::to_string(f));
+    return Error(Errc::invalid_argument, fmt::format("unknown sharpness function '{}' (choose {})",
+                                                     p.text("function"), names));
   }
   o.function = *fn;
   o.reduced_area = p.flag("reduced_area");
@@ -431,7 +483,9 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
   o.min_step = static_cast<int>(p.integer("min_step"));
   o.max_step = static_cast<int>(p.integer("max_step"));
   if (o.min_step + 4 > o.max_step) {
-    return Error(Errc::invalid_argument, fmt::format("min_step {} must be at least 4 below max_step {}", o.min_step, o.max_step));
+    return Error(
+        Errc::invalid_argument,
+        fmt::format("min_step {} must be at least 4 below max_step {}", o.min_step, o.max_step));
   }
   o.max_frames = static_cast<int>(p.integer("max_frames"));
   o.curve_z0_mm = p.number("curve_z0_mm");
@@ -440,16 +494,20 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
 }
 
 std::vector<ParamSpec> focus_param_specs() {
-  return {text_param("method", "bracket", {"bracket", "vs", "search"},
-                     "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law; search: thesis baseline"),
-          text_param("function", "normalized_variance", {}, "sharpness function (semservo analyze sharpness lists them)"),
-          flag_param("reduced_area", true, "scan only the ROI (or the central half) while searching"),
-          number_param("search_dwell_ns", kNaN, 50, 1e6, "ns", "dwell while searching (default: half the user's dwell)"),
-          integer_param("min_step", 573, 0, 4095, "step", "lowest focus step searched"),
-          integer_param("max_step", 1218, 0, 4095, "step", "highest focus step searched"),
-          integer_param("max_frames", 0, 0, 10000, "", "frame budget (0: the method's own)"),
-          number_param("curve_z0_mm", 10, 0.01, 1000, "mm", "curvature of the focus step -> WD curve"),
-          integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame")};
+  return {
+      text_param("method", "bracket", {"bracket", "vs", "search"},
+                 "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law; "
+                 "search: thesis baseline"),
+      text_param("function", "normalized_variance", {},
+                 "sharpness function (semservo analyze sharpness lists them)"),
+      flag_param("reduced_area", true, "scan only the ROI (or the central half) while searching"),
+      number_param("search_dwell_ns", kNaN, 50, 1e6, "ns",
+                   "dwell while searching (default: half the user's dwell)"),
+      integer_param("min_step", 573, 0, 4095, "step", "lowest focus step searched"),
+      integer_param("max_step", 1218, 0, 4095, "step", "highest focus step searched"),
+      integer_param("max_frames", 0, 0, 10000, "", "frame budget (0: the method's own)"),
+      number_param("curve_z0_mm", 10, 0.01, 1000, "mm", "curvature of the focus step -> WD curve"),
+      integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame")};
 }
 
 core::Status focus_failure(const FocusRunOutcome& out) {
@@ -468,7 +526,13 @@ class AutofocusTask final : public Task {
     auto roi = parse_rect(ctx.params().text("roi"), "roi");
     if (!roi) return roi.error();
     o->roi = *roi;
-    ctx.plot({"sharpness", "Sharpness vs focus step", "focus_step", {"sharpness"}, "focus step", "sharpness", {}});
+    ctx.plot({"sharpness",
+              "Sharpness vs focus step",
+              "focus_step",
+              {"sharpness"},
+              "focus step",
+              "sharpness",
+              {}});
     std::uint32_t it = 0;
     auto out = run_focus(ctx, *o, it);
     if (!out) return out.error();
@@ -482,8 +546,10 @@ class AutofocusTask final : public Task {
     ctx.result_metric("confidence", r.confidence);
     if (std::isfinite(r.step_sigma)) ctx.result_metric("step_sigma", r.step_sigma);
     ctx.result_metric("best_snr_db", out->best_snr_db);
-    if (std::isfinite(out->final_sharpness)) ctx.result_metric("final_sharpness", out->final_sharpness);
-    if (std::isfinite(out->final_structure_sigma)) ctx.result_metric("structure_sigma", out->final_structure_sigma);
+    if (std::isfinite(out->final_sharpness))
+      ctx.result_metric("final_sharpness", out->final_sharpness);
+    if (std::isfinite(out->final_structure_sigma))
+      ctx.result_metric("structure_sigma", out->final_structure_sigma);
     if (!out->verification.empty()) ctx.result_info("verification", out->verification);
     if (out->bracket_steps > 0) ctx.result_metric("bracket_steps", out->bracket_steps);
     ctx.result_info("method", ctx.params().text("method"));
@@ -491,7 +557,8 @@ class AutofocusTask final : public Task {
     ctx.result_info("reason", r.reason);
     const bool ok = r.status == control::AutofocusStatus::converged;
     if (out->last_frame)
-      (void)ctx.save_frame(ok ? "focused" : "last", *out->last_frame, {{"focus_step", out->last_frame->header.focus_step}});
+      (void)ctx.save_frame(ok ? "focused" : "last", *out->last_frame,
+                           {{"focus_step", out->last_frame->header.focus_step}});
     return focus_failure(*out);
   }
 };
@@ -520,7 +587,8 @@ class DepthTask final : public Task {
       overview = *f;
     }
     const QualityVerdict qv = ctx.quality(*overview);
-    if (!qv.passed) return Error(Errc::failed_precondition, "depth refused by the quality gate: " + qv.reason);
+    if (!qv.passed)
+      return Error(Errc::failed_precondition, "depth refused by the quality gate: " + qv.reason);
     (void)ctx.save_frame("overview", *overview);
 
     std::vector<cv::Rect> boxes;
@@ -536,8 +604,10 @@ class DepthTask final : public Task {
       }
     } else {
       cv::Mat img8;
-      if (overview->image.depth() == CV_16U) overview->image.convertTo(img8, CV_8U, 1.0 / 257);
-      else img8 = overview->image;
+      if (overview->image.depth() == CV_16U)
+        overview->image.convertTo(img8, CV_8U, 1.0 / 257);
+      else
+        img8 = overview->image;
       // The largest region whose inscribed box is big enough to focus on.
       auto add_boxes = [&](const std::vector<vision::RegionOfInterest>& regions, std::size_t upto) {
         for (const auto& r : regions) {
@@ -553,17 +623,20 @@ class DepthTask final : public Task {
         // region of each polarity: the largest above the threshold (below it with `dark`) and
         // the largest on the other side. Two regions of one polarity are most often two parts
         // of the same object (the two fingers of the gripper) at one height.
-        const auto objects = vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
-        const auto others = vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
+        const auto objects =
+            vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
+        const auto others =
+            vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
         add_boxes(objects, 1);
         add_boxes(others, boxes.size() + 1);
       }
     }
     if (boxes.size() < 2) {
       return Error(Errc::failed_precondition,
-                   fmt::format("depth needs two regions{}; {} found {} large enough (min_area_px {}, boxes >= 16x16 px)",
-                               mode == "threshold" ? " (one on each side of the threshold)" : "", mode,
-                               boxes.size(), min_area));
+                   fmt::format("depth needs two regions{}; {} found {} large enough (min_area_px "
+                               "{}, boxes >= 16x16 px)",
+                               mode == "threshold" ? " (one on each side of the threshold)" : "",
+                               mode, boxes.size(), min_area));
     }
     const cv::Rect full(0, 0, overview->header.width, overview->header.height);
     const double pixel_um = overview->header.pixel_size_nm * 1e-3;
@@ -572,9 +645,10 @@ class DepthTask final : public Task {
 
     for (int k = 0; k < 2; ++k)  // before any region is focused
       if ((boxes[k] & full) != boxes[k])
-        return Error(Errc::invalid_argument,
-                     fmt::format("region {} ({},{},{},{}) lies outside the {}x{} frame", k + 1, boxes[k].x, boxes[k].y,
-                                 boxes[k].width, boxes[k].height, full.width, full.height));
+        return Error(
+            Errc::invalid_argument,
+            fmt::format("region {} ({},{},{},{}) lies outside the {}x{} frame", k + 1, boxes[k].x,
+                        boxes[k].y, boxes[k].width, boxes[k].height, full.width, full.height));
     double wd[2], dof[2];
     int total_frames = 0;
     double sim_s = 0;
@@ -584,7 +658,8 @@ class DepthTask final : public Task {
       ok.label = fmt::format("region{}_", k + 1);
       auto out = run_focus(ctx, ok, it);
       if (!out) return out.error();
-      if (auto st = focus_failure(*out)) return Error(Errc::failed_precondition, fmt::format("region {}: {}", k + 1, st.message()));
+      if (auto st = focus_failure(*out))
+        return Error(Errc::failed_precondition, fmt::format("region {}: {}", k + 1, st.message()));
       total_frames += out->frames;
       sim_s += out->sim_span_s;
       const double step = out->result.focus_step;
@@ -614,18 +689,22 @@ class DepthTask final : public Task {
 
 // ---------------------------------------------------------------------------------------------
 
-core::Status write_ply(const std::string& path, const cv::Mat& height_um, const cv::Mat& texture, double pixel_um) {
+core::Status write_ply(const std::string& path, const cv::Mat& height_um, const cv::Mat& texture,
+                       double pixel_um) {
   std::ofstream f(path);
   if (!f) return Error(Errc::internal, "cannot write " + path);
   const int W = height_um.cols, H = height_um.rows;
-  f << "ply\nformat ascii 1.0\ncomment semservo shape from focus, units um\nelement vertex " << W * H
-    << "\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\n"
+  f << "ply\nformat ascii 1.0\ncomment semservo shape from focus, units um\nelement vertex "
+    << W * H
+    << "\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar "
+       "green\n"
        "property uchar blue\nelement face "
     << 2 * (W - 1) * (H - 1) << "\nproperty list uchar int vertex_indices\nend_header\n";
   for (int y = 0; y < H; ++y)
     for (int x = 0; x < W; ++x) {
       const int t = texture.at<std::uint8_t>(y, x);
-      f << fmt::format("{:.3f} {:.3f} {:.3f} {} {} {}\n", x * pixel_um, -y * pixel_um, height_um.at<float>(y, x), t, t, t);
+      f << fmt::format("{:.3f} {:.3f} {:.3f} {} {} {}\n", x * pixel_um, -y * pixel_um,
+                       height_um.at<float>(y, x), t, t, t);
     }
   for (int y = 0; y + 1 < H; ++y)
     for (int x = 0; x + 1 < W; ++x) {
@@ -663,9 +742,10 @@ cv::Mat render_height(const cv::Mat& height_um, double pixel_um) {
   const double mag = std::pow(10.0, std::floor(std::log10(quarter_um)));
   const double len_um = quarter_um >= 5 * mag ? 5 * mag : quarter_um >= 2 * mag ? 2 * mag : mag;
   const int len_px = static_cast<int>(std::round(len_um / pixel_um));
-  cv::rectangle(out, {10, colour.rows - 14}, {10 + len_px, colour.rows - 10}, cv::Scalar(255, 255, 255), cv::FILLED);
-  cv::putText(out, fmt::format("{:g} um", len_um), {10, colour.rows - 18}, cv::FONT_HERSHEY_SIMPLEX, 0.35,
-              cv::Scalar(255, 255, 255), 1, cv::LINE_AA);
+  cv::rectangle(out, {10, colour.rows - 14}, {10 + len_px, colour.rows - 10},
+                cv::Scalar(255, 255, 255), cv::FILLED);
+  cv::putText(out, fmt::format("{:g} um", len_um), {10, colour.rows - 18}, cv::FONT_HERSHEY_SIMPLEX,
+              0.35, cv::Scalar(255, 255, 255), 1, cv::LINE_AA);
   return out;
 }
 
@@ -681,11 +761,15 @@ class ShapeFromFocusTask final : public Task {
     auto f0 = ctx.next_frame(o->timeout);
     if (!f0) return f0.error();
     const QualityVerdict qv = ctx.quality(**f0);
-    if (!qv.passed) return Error(Errc::failed_precondition, "shape-from-focus refused by the quality gate: " + qv.reason);
+    if (!qv.passed)
+      return Error(Errc::failed_precondition,
+                   "shape-from-focus refused by the quality gate: " + qv.reason);
     const double pixel_um = (*f0)->header.pixel_size_nm * 1e-3;
     double aperture = p.number("aperture_um");
-    if (std::isnan(aperture)) aperture = src.get_param("aperture_um").value_or(50);
-    else if (auto r = ctx.set_param("aperture_um", aperture); !r) return r.error();
+    if (std::isnan(aperture))
+      aperture = src.get_param("aperture_um").value_or(50);
+    else if (auto r = ctx.set_param("aperture_um", aperture); !r)
+      return r.error();
 
     // The WD range: given, or centred on the best focus of the field with a step of one depth of
     // focus (eq. 4.2) so that every height is in focus in at least one image.
@@ -702,13 +786,17 @@ class ShapeFromFocusTask final : public Task {
       wd_lo = centre - half_mm;
       wd_hi = centre + half_mm;
     }
-    if (!(wd_hi > wd_lo)) return Error(Errc::invalid_argument, fmt::format("wd_max_mm {} must exceed wd_min_mm {}", wd_hi, wd_lo));
+    if (!(wd_hi > wd_lo))
+      return Error(Errc::invalid_argument,
+                   fmt::format("wd_max_mm {} must exceed wd_min_mm {}", wd_hi, wd_lo));
     const double dof_um = vision::depth_of_focus_um(pixel_um, aperture, 0.5 * (wd_lo + wd_hi));
     int n = static_cast<int>(p.integer("images"));
     if (n != 0 && n < 3)
-      return Error(Errc::invalid_argument,
-                   fmt::format("images {}: shape from focus needs at least 3 images (0: one depth of focus per image)", n));
-    if (n == 0) n = std::clamp(static_cast<int>(std::ceil((wd_hi - wd_lo) * 1e3 / dof_um)) + 1, 5, 41);
+      return Error(Errc::invalid_argument, fmt::format("images {}: shape from focus needs at least "
+                                                       "3 images (0: one depth of focus per image)",
+                                                       n));
+    if (n == 0)
+      n = std::clamp(static_cast<int>(std::ceil((wd_hi - wd_lo) * 1e3 / dof_um)) + 1, 5, 41);
     const double step_um = (wd_hi - wd_lo) * 1e3 / (n - 1);
 
     std::vector<cv::Mat> stack;
@@ -717,17 +805,21 @@ class ShapeFromFocusTask final : public Task {
       if (auto st = ctx.check()) return st;
       const double wd = wd_lo + (wd_hi - wd_lo) * k / (n - 1);
       auto ch = ctx.set_param("wd_mm", wd);
-      if (!ch) return Error(ch.error().code, "cannot set the working distance: " + ch.error().message());
+      if (!ch)
+        return Error(ch.error().code, "cannot set the working distance: " + ch.error().message());
       auto f = ctx.next_frame(o->timeout);
       if (!f) return f.error();
-      if ((*f)->header.sequence < ch->effective_from_sequence) return Error(Errc::internal, "stale frame in the stack");
+      if ((*f)->header.sequence < ch->effective_from_sequence)
+        return Error(Errc::internal, "stale frame in the stack");
       stack.push_back((*f)->image.clone());
       wd_um.push_back(ch->value * 1e3);
-      if (p.flag("save_stack")) (void)ctx.save_frame(fmt::format("stack_{:02d}", k), **f, {{"wd_mm", ch->value}});
+      if (p.flag("save_stack"))
+        (void)ctx.save_frame(fmt::format("stack_{:02d}", k), **f, {{"wd_mm", ch->value}});
       Progress pr;
       pr.iteration = ++it;
       pr.frame_sequence = (*f)->header.sequence;
-      pr.metrics = {{"stack_index", double(k)}, {"wd_mm", ch->value},
+      pr.metrics = {{"stack_index", double(k)},
+                    {"wd_mm", ch->value},
                     {"sharpness", vision::sharpness((*f)->image, o->function)}};
       pr.fraction = double(k + 1) / n;
       pr.message = fmt::format("stack image {}/{} at WD {:.4f} mm", k + 1, n, ch->value);
@@ -745,15 +837,22 @@ class ShapeFromFocusTask final : public Task {
       return Error(Errc::invalid_argument, std::string("shape from focus: ") + e.what());
     }
     if (sff.valid_fraction <= 0)
-      return Error(Errc::failed_precondition,
-                   fmt::format("shape-from-focus refused: no pixel of the {} images has a focus peak (a textureless "
-                               "field, or a WD range {:.4f}..{:.4f} mm that holds no surface)", n, wd_lo, wd_hi));
+      return Error(
+          Errc::failed_precondition,
+          fmt::format(
+              "shape-from-focus refused: no pixel of the {} images has a focus peak (a textureless "
+              "field, or a WD range {:.4f}..{:.4f} mm that holds no surface)",
+              n, wd_lo, wd_hi));
     const auto dir = ctx.run_dir().path();
-    if (auto st = io::write_float_tiff((dir / "height_um.tiff").string(), sff.height_um, pixel_um * 1e3,
-                                       {{"unit", "um"}, {"wd_min_mm", wd_lo}, {"wd_max_mm", wd_hi}, {"images", n}}))
+    if (auto st = io::write_float_tiff(
+            (dir / "height_um.tiff").string(), sff.height_um, pixel_um * 1e3,
+            {{"unit", "um"}, {"wd_min_mm", wd_lo}, {"wd_max_mm", wd_hi}, {"images", n}}))
       return st;
-    if (auto st = write_ply((dir / "height.ply").string(), sff.height_um, sff.all_in_focus, pixel_um)) return st;
-    if (auto st = write_png((dir / "height.png").string(), render_height(sff.height_um, pixel_um))) return st;
+    if (auto st =
+            write_ply((dir / "height.ply").string(), sff.height_um, sff.all_in_focus, pixel_um))
+      return st;
+    if (auto st = write_png((dir / "height.png").string(), render_height(sff.height_um, pixel_um)))
+      return st;
     if (auto st = write_png((dir / "all_in_focus.png").string(), sff.all_in_focus)) return st;
 
     double lo, hi;
@@ -781,7 +880,8 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
   {
     TaskInfo t;
     t.name = "autofocus";
-    t.description = "drive the focus step to the sharpest image (thesis 4.1; bracket, visual-servo or search)";
+    t.description =
+        "drive the focus step to the sharpest image (thesis 4.1; bracket, visual-servo or search)";
     t.moves_hardware = true;
     t.holds_imaging = true;  // a foreign brightness or focus change bends the focus curve
     t.params = focus_param_specs();
@@ -796,12 +896,14 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
     t.moves_hardware = true;
     t.holds_imaging = true;  // a foreign brightness or focus change bends the focus curve
     t.params = focus_param_specs();
-    t.params.push_back(text_param("rois", "threshold", {"threshold", "watershed", "user"}, "how the two regions are found"));
+    t.params.push_back(text_param("rois", "threshold", {"threshold", "watershed", "user"},
+                                  "how the two regions are found"));
     t.params.push_back(text_param("user_rois", "", {}, "with rois=user: x,y,w,h;x,y,w,h"));
     t.params.push_back(number_param("threshold", -1, -1, 65535, "grey", "threshold (-1: Otsu)"));
     t.params.push_back(flag_param("dark", false, "objects darker than the background"));
     t.params.push_back(integer_param("min_area_px", 200, 1, 100000000, "px", "smallest region"));
-    t.params.push_back(number_param("aperture_um", kNaN, 30, 100, "um", "aperture for the depth of focus (default: the SEM's)"));
+    t.params.push_back(number_param("aperture_um", kNaN, 30, 100, "um",
+                                    "aperture for the depth of focus (default: the SEM's)"));
     t.params.push_back(flag_param("prefocus", true, "autofocus the whole field before segmenting"));
     t.make = [] { return std::make_unique<DepthTask>(); };
     if (auto st = reg.add(std::move(t))) return st;
@@ -812,13 +914,19 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
   t.moves_hardware = true;
   t.holds_imaging = true;
   t.params = focus_param_specs();
-  t.params.push_back(number_param("wd_min_mm", kNaN, 1, 50, "mm", "stack range start (default: best focus - range/2)"));
+  t.params.push_back(number_param("wd_min_mm", kNaN, 1, 50, "mm",
+                                  "stack range start (default: best focus - range/2)"));
   t.params.push_back(number_param("wd_max_mm", kNaN, 1, 50, "mm", "stack range end"));
-  t.params.push_back(number_param("range_um", 60, 1, 10000, "um", "height range when wd_min/max are not given"));
-  t.params.push_back(integer_param("images", 0, 0, 200, "", "stack size (0: one depth of focus per image, 5..41)"));
-  t.params.push_back(number_param("aperture_um", kNaN, 30, 100, "um", "objective aperture (default: the SEM's)"));
-  t.params.push_back(integer_param("window", vision::ShapeFromFocusOptions{}.window, 3, 31, "px", "n of the local normalised variance (eq. 4.25)"));
-  t.params.push_back(number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000, "", "surface fit regularisation"));
+  t.params.push_back(
+      number_param("range_um", 60, 1, 10000, "um", "height range when wd_min/max are not given"));
+  t.params.push_back(integer_param("images", 0, 0, 200, "",
+                                   "stack size (0: one depth of focus per image, 5..41)"));
+  t.params.push_back(
+      number_param("aperture_um", kNaN, 30, 100, "um", "objective aperture (default: the SEM's)"));
+  t.params.push_back(integer_param("window", vision::ShapeFromFocusOptions{}.window, 3, 31, "px",
+                                   "n of the local normalised variance (eq. 4.25)"));
+  t.params.push_back(number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000,
+                                  "", "surface fit regularisation"));
   t.params.push_back(flag_param("prefocus", true, "autofocus first to centre the range"));
   t.params.push_back(flag_param("save_stack", false, "save every stack image as TIFF"));
   t.make = [] { return std::make_unique<ShapeFromFocusTask>(); };

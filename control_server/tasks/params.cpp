@@ -12,22 +12,39 @@ using core::Error;
 
 std::string_view type_name(ParamType t) {
   switch (t) {
-    case ParamType::number: return "number";
-    case ParamType::integer: return "integer";
-    case ParamType::flag: return "flag";
-    case ParamType::text: return "text";
+    case ParamType::number:
+      return "number";
+    case ParamType::integer:
+      return "integer";
+    case ParamType::flag:
+      return "flag";
+    case ParamType::text:
+      return "text";
   }
   return "?";
 }
 
 ParamSpec number_param(std::string name, double def, double min, double max, std::string unit,
                        std::string description) {
-  return {std::move(name), ParamType::number, def, std::move(unit), std::move(description), min, max, {}};
+  return {std::move(name),
+          ParamType::number,
+          def,
+          std::move(unit),
+          std::move(description),
+          min,
+          max,
+          {}};
 }
 ParamSpec integer_param(std::string name, std::int64_t def, std::int64_t min, std::int64_t max,
                         std::string unit, std::string description) {
-  return {std::move(name), ParamType::integer, def, std::move(unit), std::move(description),
-          static_cast<double>(min), static_cast<double>(max), {}};
+  return {std::move(name),
+          ParamType::integer,
+          def,
+          std::move(unit),
+          std::move(description),
+          static_cast<double>(min),
+          static_cast<double>(max),
+          {}};
 }
 ParamSpec flag_param(std::string name, bool def, std::string description) {
   ParamSpec s{std::move(name), ParamType::flag, def, "", std::move(description)};
@@ -99,11 +116,16 @@ ParamValue guess_value(std::string_view text) {
 
 ParamValue from_proto(const semservo::v1::Value& v) {
   switch (v.kind_case()) {
-    case semservo::v1::Value::kNumber: return v.number();
-    case semservo::v1::Value::kInteger: return static_cast<std::int64_t>(v.integer());
-    case semservo::v1::Value::kFlag: return v.flag();
-    case semservo::v1::Value::kText: return v.text();
-    default: break;
+    case semservo::v1::Value::kNumber:
+      return v.number();
+    case semservo::v1::Value::kInteger:
+      return static_cast<std::int64_t>(v.integer());
+    case semservo::v1::Value::kFlag:
+      return v.flag();
+    case semservo::v1::Value::kText:
+      return v.text();
+    default:
+      break;
   }
   return std::string{};
 }
@@ -129,17 +151,20 @@ std::optional<ParamValue> coerce(const ParamSpec& spec, const ParamValue& v) {
       if (auto* i = std::get_if<std::int64_t>(&v)) return static_cast<double>(*i);
       if (auto* s = std::get_if<std::string>(&v)) {
         auto g = guess_value(*s);
-        if (!std::holds_alternative<std::string>(g) && !std::holds_alternative<bool>(g)) return coerce(spec, g);
+        if (!std::holds_alternative<std::string>(g) && !std::holds_alternative<bool>(g))
+          return coerce(spec, g);
       }
       return std::nullopt;
     case ParamType::integer:
       if (auto* i = std::get_if<std::int64_t>(&v)) return *i;
       if (auto* d = std::get_if<double>(&v)) {
-        if (std::isfinite(*d) && std::floor(*d) == *d && std::fabs(*d) < 9e15) return static_cast<std::int64_t>(*d);
+        if (std::isfinite(*d) && std::floor(*d) == *d && std::fabs(*d) < 9e15)
+          return static_cast<std::int64_t>(*d);
       }
       if (auto* s = std::get_if<std::string>(&v)) {
         auto g = guess_value(*s);
-        if (!std::holds_alternative<std::string>(g) && !std::holds_alternative<bool>(g)) return coerce(spec, g);
+        if (!std::holds_alternative<std::string>(g) && !std::holds_alternative<bool>(g))
+          return coerce(spec, g);
       }
       return std::nullopt;
     case ParamType::flag:
@@ -216,7 +241,8 @@ core::Result<Params> resolve_params(std::string_view task, const std::vector<Par
       }
       if (!ok) {
         return Error(Errc::invalid_argument,
-                     fmt::format("task {}: parameter {} = '{}' is not one of: {}", task, spec.name, s, list));
+                     fmt::format("task {}: parameter {} = '{}' is not one of: {}", task, spec.name,
+                                 s, list));
       }
     }
     out.set(spec.name, std::move(*v));

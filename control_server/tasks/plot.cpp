@@ -32,8 +32,8 @@ std::vector<double> nice_ticks(double lo, double hi, int target) {
 
 namespace {
 
-const cv::Scalar kColours[] = {{180, 119, 31}, {14, 127, 255}, {44, 160, 44}, {40, 39, 214},
-                               {189, 103, 148}, {75, 86, 140}, {194, 119, 227}, {127, 127, 127}};
+const cv::Scalar kColours[] = {{180, 119, 31},  {14, 127, 255}, {44, 160, 44},   {40, 39, 214},
+                               {189, 103, 148}, {75, 86, 140},  {194, 119, 227}, {127, 127, 127}};
 
 std::string tick_label(double v, double step) {
   if (v == 0) return "0";
@@ -78,7 +78,9 @@ cv::Mat render_plot(const std::vector<PlotSeries>& series, const PlotOptions& o)
   if (!xt.empty()) xmin = std::min(xmin, xt.front()), xmax = std::max(xmax, xt.back());
   if (!yt.empty()) ymin = std::min(ymin, yt.front()), ymax = std::max(ymax, yt.back());
   auto px = [&](double x) { return area.x + (x - xmin) / (xmax - xmin) * area.width; };
-  auto py = [&](double y) { return area.y + area.height - (y - ymin) / (ymax - ymin) * area.height; };
+  auto py = [&](double y) {
+    return area.y + area.height - (y - ymin) / (ymax - ymin) * area.height;
+  };
 
   const cv::Scalar grid(230, 230, 230), ink(40, 40, 40);
   const double xstep = xt.size() > 1 ? xt[1] - xt[0] : 1, ystep = yt.size() > 1 ? yt[1] - yt[0] : 1;
@@ -89,7 +91,8 @@ cv::Mat render_plot(const std::vector<PlotSeries>& series, const PlotOptions& o)
     auto label = tick_label(x, xstep);
     int base = 0;
     auto sz = cv::getTextSize(label, font, 0.4, 1, &base);
-    cv::putText(img, label, {X - sz.width / 2, area.y + area.height + 20}, font, 0.4, ink, 1, cv::LINE_AA);
+    cv::putText(img, label, {X - sz.width / 2, area.y + area.height + 20}, font, 0.4, ink, 1,
+                cv::LINE_AA);
   }
   for (double y : yt) {
     int Y = static_cast<int>(std::lround(py(y)));
@@ -98,7 +101,8 @@ cv::Mat render_plot(const std::vector<PlotSeries>& series, const PlotOptions& o)
     auto label = tick_label(y, ystep);
     int base = 0;
     auto sz = cv::getTextSize(label, font, 0.4, 1, &base);
-    cv::putText(img, label, {area.x - 8 - sz.width, Y + sz.height / 2}, font, 0.4, ink, 1, cv::LINE_AA);
+    cv::putText(img, label, {area.x - 8 - sz.width, Y + sz.height / 2}, font, 0.4, ink, 1,
+                cv::LINE_AA);
   }
   cv::rectangle(img, area, ink, 1);
   for (double l : o.h_lines) {
@@ -138,7 +142,8 @@ cv::Mat render_plot(const std::vector<PlotSeries>& series, const PlotOptions& o)
   }
   if (!o.x_label.empty()) {
     auto sz = cv::getTextSize(o.x_label, font, 0.5, 1, &base);
-    cv::putText(img, o.x_label, {area.x + (area.width - sz.width) / 2, h - 15}, font, 0.5, ink, 1, cv::LINE_AA);
+    cv::putText(img, o.x_label, {area.x + (area.width - sz.width) / 2, h - 15}, font, 0.5, ink, 1,
+                cv::LINE_AA);
   }
   if (!o.y_label.empty()) {
     auto sz = cv::getTextSize(o.y_label, font, 0.5, 1, &base);
@@ -147,7 +152,8 @@ cv::Mat render_plot(const std::vector<PlotSeries>& series, const PlotOptions& o)
     cv::Mat rotated;
     cv::rotate(label, rotated, cv::ROTATE_90_COUNTERCLOCKWISE);
     int y0 = std::max(0, area.y + (area.height - rotated.rows) / 2);
-    if (y0 + rotated.rows <= h && rotated.cols + 4 <= left) rotated.copyTo(img(cv::Rect(4, y0, rotated.cols, rotated.rows)));
+    if (y0 + rotated.rows <= h && rotated.cols + 4 <= left)
+      rotated.copyTo(img(cv::Rect(4, y0, rotated.cols, rotated.rows)));
   }
   if (series.size() > 1 || (series.size() == 1 && !series[0].label.empty())) {
     int y = area.y + 18;

@@ -25,12 +25,13 @@ QualityGate quality_gate(QualityCriteria c) {
     v.passed = structure && snr;
     if (!structure) {
       v.reason = fmt::format(
-          "frame {} holds no structure: its neighbour-line correlation {:.4f} is {:.1f} noise standard deviations, "
+          "frame {} holds no structure: its neighbour-line correlation {:.4f} is {:.1f} noise "
+          "standard deviations, "
           "the gate needs {:g}",
           f.header.sequence, s.line_correlation, s.sigma, c.min_structure_sigma);
     } else if (!snr) {
-      v.reason = fmt::format("frame {} SNR {:.1f} dB is below the gate's {:.1f} dB", f.header.sequence, v.snr_db,
-                             c.min_snr_db);
+      v.reason = fmt::format("frame {} SNR {:.1f} dB is below the gate's {:.1f} dB",
+                             f.header.sequence, v.snr_db, c.min_snr_db);
     }
     return v;
   };
@@ -57,7 +58,8 @@ class QualityMonitorTask final : public Task {
     // The SNR time series and its robust settling fit (thesis 3.3.4).
     vision::QualityMonitor monitor(mc);
     const auto timeout = std::chrono::milliseconds(p.integer("timeout_ms"));
-    ctx.plot({"snr", "SNR of each frame", "frame", {"snr_db"}, "frame sequence", "SNR (dB)", {min_db}});
+    ctx.plot(
+        {"snr", "SNR of each frame", "frame", {"snr_db"}, "frame sequence", "SNR (dB)", {min_db}});
 
     double sum = 0, mn = INFINITY, mx = -INFINITY;
     std::int64_t passed = 0, seen = 0;
@@ -81,11 +83,14 @@ class QualityMonitorTask final : public Task {
       mx = std::max(mx, e.snr_db);
       if (e.snr_db > best_db) best_db = e.snr_db, best = *f;
       if (e.snr_db < worst_db) worst_db = e.snr_db, worst = *f;
-      if (seen == 1 && p.flag("save_frames")) ctx.save_frame("first", frame, {{"snr_db", e.snr_db}});
+      if (seen == 1 && p.flag("save_frames"))
+        ctx.save_frame("first", frame, {{"snr_db", e.snr_db}});
       Progress pr;
       pr.iteration = static_cast<std::uint32_t>(seen);
       pr.frame_sequence = frame.header.sequence;
-      pr.metrics = {{"snr_db", e.snr_db}, {"noise_std", e.noise_std}, {"signal_std", e.signal_std},
+      pr.metrics = {{"snr_db", e.snr_db},
+                    {"noise_std", e.noise_std},
+                    {"signal_std", e.signal_std},
                     {"passed", ok ? 1.0 : 0.0}};
       pr.fraction = n > 0 ? static_cast<double>(seen) / static_cast<double>(n) : -1;
       pr.message = ok ? fmt::format("frame {}: {:.1f} dB (pass)", frame.header.sequence, e.snr_db)
@@ -115,8 +120,8 @@ class QualityMonitorTask final : public Task {
     if (end) return end;
     if (seen > 0 && static_cast<double>(passed) / static_cast<double>(seen) < require) {
       return Error(Errc::failed_precondition,
-                   fmt::format("quality gate: {} of {} frames reached {:.1f} dB (needed {:.0f}%)", passed,
-                               seen, min_db, require * 100));
+                   fmt::format("quality gate: {} of {} frames reached {:.1f} dB (needed {:.0f}%)",
+                               passed, seen, min_db, require * 100));
     }
     return {};
   }
@@ -128,12 +133,13 @@ core::Status register_quality_tasks(TaskRegistry& reg) {
   TaskInfo t;
   t.name = "quality-monitor";
   t.description = "estimate the SNR of every frame and check it against the quality gate";
-  t.params = {integer_param("frames", 20, 0, 1000000, "", "frames to measure (0: until cancelled)"),
-              number_param("min_snr_db", 6.0, -20, 60, "dB", "quality gate threshold"),
-              number_param("require_pass_fraction", 0.0, 0, 1, "", "fail unless this fraction passes"),
-              text_param("method", "", {}, "SNR estimator (empty: the most accurate)"),
-              integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame"),
-              flag_param("save_frames", true, "save the first, best and worst frames as TIFF")};
+  t.params = {
+      integer_param("frames", 20, 0, 1000000, "", "frames to measure (0: until cancelled)"),
+      number_param("min_snr_db", 6.0, -20, 60, "dB", "quality gate threshold"),
+      number_param("require_pass_fraction", 0.0, 0, 1, "", "fail unless this fraction passes"),
+      text_param("method", "", {}, "SNR estimator (empty: the most accurate)"),
+      integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame"),
+      flag_param("save_frames", true, "save the first, best and worst frames as TIFF")};
   t.make = [] { return std::make_unique<QualityMonitorTask>(); };
   return reg.add(std::move(t));
 }

@@ -28,13 +28,15 @@ core::Status write_png(const std::string& path, const cv::Mat& image) {
   std::vector<uchar> bytes;
   try {
     if (image.empty() || !cv::imencode(".png", image, bytes))
-      return Error(Errc::invalid_argument, fmt::format("cannot write {}: the image cannot be encoded as PNG", path));
+      return Error(Errc::invalid_argument,
+                   fmt::format("cannot write {}: the image cannot be encoded as PNG", path));
   } catch (const cv::Exception& e) {
     return Error(Errc::invalid_argument, fmt::format("cannot write {}: {}", path, e.what()));
   }
   errno = 0;
   std::ofstream f(path, std::ios::binary);
-  if (!f) return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
+  if (!f)
+    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
   f.write(reinterpret_cast<const char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
   f.close();
   if (!f) {
@@ -49,7 +51,9 @@ core::Status write_png(const std::string& path, const cv::Mat& image) {
 core::Result<RunDir> RunDir::create(const fs::path& root, const std::string& run_id) {
   std::error_code ec;
   fs::create_directories(root, ec);
-  if (ec) return Error(Errc::unavailable, fmt::format("cannot create runs folder {}: {}", root.string(), ec.message()));
+  if (ec)
+    return Error(Errc::unavailable,
+                 fmt::format("cannot create runs folder {}: {}", root.string(), ec.message()));
   RunDir d;
   d.path_ = root / run_id;
   if (!fs::create_directory(d.path_, ec) || ec) {
@@ -58,7 +62,9 @@ core::Result<RunDir> RunDir::create(const fs::path& root, const std::string& run
   }
   for (const char* sub : {"frames", "plots"}) {
     fs::create_directory(d.path_ / sub, ec);
-    if (ec) return Error(Errc::unavailable, fmt::format("cannot create {}: {}", (d.path_ / sub).string(), ec.message()));
+    if (ec)
+      return Error(Errc::unavailable,
+                   fmt::format("cannot create {}: {}", (d.path_ / sub).string(), ec.message()));
   }
   return d;
 }
@@ -69,24 +75,30 @@ core::Status RunDir::write_json(const std::string& name, const nlohmann::json& j
   {
     errno = 0;
     std::ofstream f(tmp);
-    if (!f) return Error(Errc::unavailable, fmt::format("cannot write {}: {}", p.string(), io_reason(errno)));
+    if (!f)
+      return Error(Errc::unavailable,
+                   fmt::format("cannot write {}: {}", p.string(), io_reason(errno)));
     f << j.dump(2) << "\n";
     f.close();  // the last block reaches the disk here: a full disk may only show now
     if (!f) {
       const int err = errno;
       fs::remove(tmp, ec);
-      return Error(Errc::unavailable, fmt::format("cannot write {}: {}", p.string(), io_reason(err)));
+      return Error(Errc::unavailable,
+                   fmt::format("cannot write {}: {}", p.string(), io_reason(err)));
     }
   }
   fs::rename(tmp, p, ec);  // readers never see a half-written file
-  if (ec) return Error(Errc::unavailable, fmt::format("cannot write {}: {}", p.string(), ec.message()));
+  if (ec)
+    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", p.string(), ec.message()));
   return {};
 }
 
 core::Result<std::string> RunDir::save_frame(const std::string& name, const core::Frame& frame,
                                              const nlohmann::json& extra) {
   std::string safe;
-  for (char c : name) safe.push_back(std::isalnum(static_cast<unsigned char>(c)) || c == '-' || c == '_' || c == '.' ? c : '_');
+  for (char c : name)
+    safe.push_back(
+        std::isalnum(static_cast<unsigned char>(c)) || c == '-' || c == '_' || c == '.' ? c : '_');
   const std::string rel = "frames/" + safe + ".tiff";
   // The io module's frame TIFF: pixel size in the resolution tags, header and extra in the
   // description, read back by io::read_frame_tiff / io::read_tiff_info.
@@ -107,9 +119,12 @@ std::vector<double> IterationLog::column(const std::string& name) const {
   std::vector<double> out;
   out.reserve(rows_.size());
   for (const auto& r : rows_) {
-    if (name == "iteration") out.push_back(r.iteration);
-    else if (name == "frame") out.push_back(static_cast<double>(r.frame));
-    else if (name == "t_s") out.push_back(r.t_s);
+    if (name == "iteration")
+      out.push_back(r.iteration);
+    else if (name == "frame")
+      out.push_back(static_cast<double>(r.frame));
+    else if (name == "t_s")
+      out.push_back(r.t_s);
     else {
       auto it = r.m.find(name);
       out.push_back(it == r.m.end() ? NAN : it->second);
@@ -121,7 +136,8 @@ std::vector<double> IterationLog::column(const std::string& name) const {
 core::Status IterationLog::write_csv(const std::string& path) const {
   errno = 0;
   std::ofstream f(path);
-  if (!f) return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
+  if (!f)
+    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
   f << "iteration,frame,t_s";
   for (const auto& n : names_) f << "," << n;
   f << "\n";
@@ -135,7 +151,8 @@ core::Status IterationLog::write_csv(const std::string& path) const {
     f << "\n";
   }
   f.close();
-  if (!f) return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
+  if (!f)
+    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
   return {};
 }
 
@@ -162,12 +179,14 @@ std::vector<RunRecord> list_runs(const fs::path& root) {
                    read_json(e.path() / "params.json")});
   }
   // Run ids start with a UTC timestamp, so name order is time order.
-  std::sort(out.begin(), out.end(), [](const auto& a, const auto& b) { return a.run_id > b.run_id; });
+  std::sort(out.begin(), out.end(),
+            [](const auto& a, const auto& b) { return a.run_id > b.run_id; });
   return out;
 }
 
 core::Result<RunRecord> find_run(const fs::path& root, const std::string& run_id) {
-  if (run_id.empty() || run_id.find('/') != std::string::npos || run_id.find("..") != std::string::npos) {
+  if (run_id.empty() || run_id.find('/') != std::string::npos ||
+      run_id.find("..") != std::string::npos) {
     return Error(Errc::invalid_argument, fmt::format("'{}' is not a run id", run_id));
   }
   std::vector<RunRecord> matches;
@@ -176,9 +195,11 @@ core::Result<RunRecord> find_run(const fs::path& root, const std::string& run_id
     if (r.run_id.find(run_id) != std::string::npos) matches.push_back(std::move(r));
   }
   if (matches.size() == 1) return matches.front();
-  if (matches.empty()) return Error(Errc::not_found, fmt::format("no run '{}' under {}", run_id, root.string()));
-  return Error(Errc::invalid_argument, fmt::format("'{}' matches {} runs under {}; give more of the id",
-                                                   run_id, matches.size(), root.string()));
+  if (matches.empty())
+    return Error(Errc::not_found, fmt::format("no run '{}' under {}", run_id, root.string()));
+  return Error(Errc::invalid_argument,
+               fmt::format("'{}' matches {} runs under {}; give more of the id", run_id,
+                           matches.size(), root.string()));
 }
 
 }  // namespace semservo::tasks

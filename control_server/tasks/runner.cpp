@@ -35,31 +35,50 @@ pb::Code code_of(const core::Error& e) {
   if (!e) return pb::OK;
   if (e.code.category() != core::semservo_category()) return pb::INTERNAL;
   switch (static_cast<Errc>(e.code.value())) {
-    case Errc::invalid_argument: return pb::INVALID_ARGUMENT;
-    case Errc::out_of_range: return pb::OUT_OF_RANGE;
-    case Errc::not_found: return pb::NOT_FOUND;
-    case Errc::unauthenticated: return pb::UNAUTHENTICATED;
-    case Errc::permission_denied: return pb::PERMISSION_DENIED;
-    case Errc::unavailable: return pb::UNAVAILABLE;
-    case Errc::busy: return pb::BUSY;
-    case Errc::failed_precondition: return pb::FAILED_PRECONDITION;
-    case Errc::timeout: return pb::DEADLINE_EXCEEDED;
-    case Errc::protocol_error: return pb::PROTOCOL_ERROR;
-    case Errc::cancelled: return pb::CANCELLED;
-    case Errc::unimplemented: return pb::UNIMPLEMENTED;
-    default: break;
+    case Errc::invalid_argument:
+      return pb::INVALID_ARGUMENT;
+    case Errc::out_of_range:
+      return pb::OUT_OF_RANGE;
+    case Errc::not_found:
+      return pb::NOT_FOUND;
+    case Errc::unauthenticated:
+      return pb::UNAUTHENTICATED;
+    case Errc::permission_denied:
+      return pb::PERMISSION_DENIED;
+    case Errc::unavailable:
+      return pb::UNAVAILABLE;
+    case Errc::busy:
+      return pb::BUSY;
+    case Errc::failed_precondition:
+      return pb::FAILED_PRECONDITION;
+    case Errc::timeout:
+      return pb::DEADLINE_EXCEEDED;
+    case Errc::protocol_error:
+      return pb::PROTOCOL_ERROR;
+    case Errc::cancelled:
+      return pb::CANCELLED;
+    case Errc::unimplemented:
+      return pb::UNIMPLEMENTED;
+    default:
+      break;
   }
   return pb::INTERNAL;
 }
 
 std::string state_name(pb::TaskState s) {
   switch (s) {
-    case pb::TASK_STATE_QUEUED: return "queued";
-    case pb::TASK_STATE_RUNNING: return "running";
-    case pb::TASK_STATE_SUCCEEDED: return "succeeded";
-    case pb::TASK_STATE_FAILED: return "failed";
-    case pb::TASK_STATE_CANCELLED: return "cancelled";
-    default: break;
+    case pb::TASK_STATE_QUEUED:
+      return "queued";
+    case pb::TASK_STATE_RUNNING:
+      return "running";
+    case pb::TASK_STATE_SUCCEEDED:
+      return "succeeded";
+    case pb::TASK_STATE_FAILED:
+      return "failed";
+    case pb::TASK_STATE_CANCELLED:
+      return "cancelled";
+    default:
+      break;
   }
   return "unknown";
 }
@@ -98,22 +117,26 @@ std::string TaskRunner::make_run_id(const std::string& task) {
   gmtime_r(&tt, &tm);
   char buf[32];
   std::strftime(buf, sizeof buf, "%Y%m%d-%H%M%S", &tm);
-  auto ms = std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
+  auto ms =
+      std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
   return fmt::format("{}{:03d}-{}-{}", buf, ms, task, ++run_counter_);
 }
 
-core::Result<pb::TaskStarted> TaskRunner::start(const pb::TaskRequest& request, const std::string& who,
-                                                const std::function<void(const std::string&)>& on_created) {
+core::Result<pb::TaskStarted> TaskRunner::start(
+    const pb::TaskRequest& request, const std::string& who,
+    const std::function<void(const std::string&)>& on_created) {
   const TaskInfo* info = registry_.find(request.task());
   if (info == nullptr) {
     std::string names;
     for (const auto* t : registry_.list()) names += (names.empty() ? "" : ", ") + t->name;
-    return Error(Errc::not_found, fmt::format("no task '{}' (available: {})", request.task(), names));
+    return Error(Errc::not_found,
+                 fmt::format("no task '{}' (available: {})", request.task(), names));
   }
   std::map<std::string, ParamValue> given;
   for (const auto& [k, v] : request.params()) given[k] = from_proto(v);
   std::map<std::string, ParamValue> defaults;
-  if (auto it = options_.task_defaults.find(info->name); it != options_.task_defaults.end()) defaults = it->second;
+  if (auto it = options_.task_defaults.find(info->name); it != options_.task_defaults.end())
+    defaults = it->second;
   auto params = resolve_params(info->name, info->params, given, defaults);
   if (!params) return params.error();
 
@@ -230,8 +253,10 @@ void TaskRunner::execute(std::shared_ptr<Run> run) {
   if (!st && ctx.write_error()) st = ctx.write_error();
 
   pb::TaskState state = pb::TASK_STATE_SUCCEEDED;
-  if (st && st.code == make_error_code(Errc::cancelled)) state = pb::TASK_STATE_CANCELLED;
-  else if (st) state = pb::TASK_STATE_FAILED;
+  if (st && st.code == make_error_code(Errc::cancelled))
+    state = pb::TASK_STATE_CANCELLED;
+  else if (st)
+    state = pb::TASK_STATE_FAILED;
   else if (run->token.cancelled()) {
     state = pb::TASK_STATE_CANCELLED;
     st = Error(Errc::cancelled, run->token.reason());
@@ -256,7 +281,13 @@ void TaskRunner::execute(std::shared_ptr<Run> run) {
   if (reqs.empty()) {
     for (const auto& name : ctx.log().metric_names()) {
       if (reqs.size() >= 8) break;
-      reqs.push_back({name, fmt::format("{}: {}", run->info->name, name), "iteration", {name}, "iteration", name, {}});
+      reqs.push_back({name,
+                      fmt::format("{}: {}", run->info->name, name),
+                      "iteration",
+                      {name},
+                      "iteration",
+                      name,
+                      {}});
     }
   }
   for (const auto& pr : reqs) {
@@ -264,10 +295,13 @@ void TaskRunner::execute(std::shared_ptr<Run> run) {
     std::vector<PlotSeries> series;
     auto xs = ctx.log().column(pr.x);
     for (const auto& y : pr.y) series.push_back({y, xs, ctx.log().column(y), xs.size() <= 60});
-    PlotOptions po{pr.title, pr.x_label.empty() ? pr.x : pr.x_label, pr.y_label, 800, 500, pr.h_lines};
+    PlotOptions po{pr.title,  pr.x_label.empty() ? pr.x : pr.x_label, pr.y_label, 800, 500,
+                   pr.h_lines};
     const std::string rel = "plots/" + pr.file + ".png";
-    if (auto e = write_plot_png((dir / rel).string(), series, po)) write_failed(e);
-    else plots.push_back(rel);
+    if (auto e = write_plot_png((dir / rel).string(), series, po))
+      write_failed(e);
+    else
+      plots.push_back(rel);
   }
 
   const double wall_s = ctx.elapsed_s();
@@ -350,9 +384,11 @@ core::Status TaskRunner::cancel(const std::string& run_id, const std::string& wh
           if (!r->result) running.push_back(rid);
         }
         if (running.size() != 1) {
-          return Error(running.empty() ? Errc::not_found : Errc::invalid_argument,
-                       running.empty() ? std::string("no task is running")
-                                       : fmt::format("{} tasks are running; say which run to cancel", running.size()));
+          return Error(
+              running.empty() ? Errc::not_found : Errc::invalid_argument,
+              running.empty()
+                  ? std::string("no task is running")
+                  : fmt::format("{} tasks are running; say which run to cancel", running.size()));
         }
         id = running.front();
       } else {
@@ -404,7 +440,8 @@ std::optional<pb::TaskResult> TaskRunner::result(const std::string& run_id) cons
   return it->second->result;
 }
 
-std::optional<pb::TaskResult> TaskRunner::wait(const std::string& run_id, std::chrono::milliseconds timeout) {
+std::optional<pb::TaskResult> TaskRunner::wait(const std::string& run_id,
+                                               std::chrono::milliseconds timeout) {
   std::unique_lock lock(m_);
   done_cv_.wait_for(lock, timeout, [&] {
     auto it = runs_.find(run_id);
@@ -452,8 +489,10 @@ core::Result<pb::DeviceReply> TaskRunner::device_command(const pb::DeviceCommand
   {
     std::lock_guard lock(m_);
     if (!lease_.empty()) {
-      return Error(Errc::busy, fmt::format("{} {} refused: hardware is in use by {}", cmd.device(),
-                                           cmd.action(), lease_ == "manual" ? "another manual command" : "run " + lease_));
+      return Error(
+          Errc::busy,
+          fmt::format("{} {} refused: hardware is in use by {}", cmd.device(), cmd.action(),
+                      lease_ == "manual" ? "another manual command" : "run " + lease_));
     }
     lease_ = "manual";
   }

@@ -24,7 +24,8 @@ using control_server::ClientChannel;
 using core::Errc;
 using core::Error;
 
-core::Result<core::FramePtr> ImageLinkFrameSource::wait_frame(std::uint64_t after, std::uint64_t min_gen,
+core::Result<core::FramePtr> ImageLinkFrameSource::wait_frame(std::uint64_t after,
+                                                              std::uint64_t min_gen,
                                                               std::chrono::milliseconds timeout) {
   return link_.wait_for_frame(after, min_gen, timeout);
 }
@@ -32,7 +33,8 @@ core::Result<core::FramePtr> ImageLinkFrameSource::wait_frame(std::uint64_t afte
 core::Result<double> ImageLinkFrameSource::get_param(const std::string& name) {
   auto r = link_.get_param(name);
   if (!r) return r.error();
-  if (r->params_size() == 0) return Error(Errc::not_found, fmt::format("no SEM parameter '{}'", name));
+  if (r->params_size() == 0)
+    return Error(Errc::not_found, fmt::format("no SEM parameter '{}'", name));
   return net::numeric_value(r->params(0).value(), name);
 }
 
@@ -110,26 +112,31 @@ core::Result<Devices> open_devices(const auth::Config::Devices& cfg) {
   Devices d;
   if (cfg.stage == "nv40") {
     const auto nv = nv40_config(cfg);
-    spdlog::info("stage on {}: installation limits x [{}, {}] V, y [{}, {}] V, z [{}, {}] V (steps of at most {}, "
-                 "{}, {} V; the NV 40/3's range is [{}, {}] V)",
-                 cfg.stage_port, nv.limits[0].min_v, nv.limits[0].max_v, nv.limits[1].min_v, nv.limits[1].max_v,
-                 nv.limits[2].min_v, nv.limits[2].max_v, nv.limits[0].max_step_v, nv.limits[1].max_step_v,
-                 nv.limits[2].max_step_v, nv.hardware.min_v, nv.hardware.max_v);
+    spdlog::info(
+        "stage on {}: installation limits x [{}, {}] V, y [{}, {}] V, z [{}, {}] V (steps of at "
+        "most {}, "
+        "{}, {} V; the NV 40/3's range is [{}, {}] V)",
+        cfg.stage_port, nv.limits[0].min_v, nv.limits[0].max_v, nv.limits[1].min_v,
+        nv.limits[1].max_v, nv.limits[2].min_v, nv.limits[2].max_v, nv.limits[0].max_step_v,
+        nv.limits[1].max_step_v, nv.limits[2].max_step_v, nv.hardware.min_v, nv.hardware.max_v);
     d.stage = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(cfg.stage_port), nv);
     if (auto st = open_device(*d.stage)) {
       return Error(st.code, fmt::format("stage on {}: {}", cfg.stage_port, st.message()));
     }
   }
   if (cfg.manipulator == "mm3a") {
-    d.manipulator = std::make_unique<hw::Mm3aSerialManipulator>(hw::make_asio_serial_line(cfg.manipulator_port));
+    d.manipulator = std::make_unique<hw::Mm3aSerialManipulator>(
+        hw::make_asio_serial_line(cfg.manipulator_port));
     if (auto st = open_device(*d.manipulator)) {
-      return Error(st.code, fmt::format("manipulator on {}: {}", cfg.manipulator_port, st.message()));
+      return Error(st.code,
+                   fmt::format("manipulator on {}: {}", cfg.manipulator_port, st.message()));
     }
   }
   if (cfg.gripper == "fake") {
     auto daq = std::make_shared<hw::FakeDaq>(std::make_shared<hw::InMemoryGripperPlant>());
     d.gripper = std::make_unique<hw::FtG32DaqGripper>(daq);
-    if (auto st = open_device(*d.gripper)) return Error(st.code, fmt::format("gripper: {}", st.message()));
+    if (auto st = open_device(*d.gripper))
+      return Error(st.code, fmt::format("gripper: {}", st.message()));
   }
   return d;
 }
@@ -197,7 +204,8 @@ class RunnerTaskService final : public control_server::TaskService {
       }
       case net::Envelope::kCancelTask: {
         auto st = runner_->cancel(env.cancel_task().run_id(), who);
-        client->send(st ? net::make_status(st, id) : net::make_status(pb::OK, "cancel requested", id));
+        client->send(st ? net::make_status(st, id)
+                        : net::make_status(pb::OK, "cancel requested", id));
         return;
       }
       case net::Envelope::kTaskStatusRequest: {
@@ -239,8 +247,9 @@ class RunnerTaskService final : public control_server::TaskService {
         return;
       }
       default:
-        client->send(net::make_status(pb::UNIMPLEMENTED, fmt::format("the task service does not handle {}",
-                                                                     net::body_name(env)), id));
+        client->send(net::make_status(
+            pb::UNIMPLEMENTED,
+            fmt::format("the task service does not handle {}", net::body_name(env)), id));
     }
   }
 
@@ -270,7 +279,8 @@ class RunnerTaskService final : public control_server::TaskService {
   }
 
   void on_event(const pb::Envelope& e) {
-    const std::string& run_id = e.has_task_progress() ? e.task_progress().run_id() : e.task_result().run_id();
+    const std::string& run_id =
+        e.has_task_progress() ? e.task_progress().run_id() : e.task_result().run_id();
     std::vector<std::shared_ptr<ClientChannel>> targets;
     {
       std::lock_guard l(m_);

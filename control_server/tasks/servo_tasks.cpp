@@ -10,8 +10,8 @@
 #include <mutex>
 #include <optional>
 
-#include <Eigen/Dense>
 #include <fmt/format.h>
+#include <Eigen/Dense>
 #include <opencv2/core.hpp>
 
 #include "semservo/control/hysteresis.hpp"
@@ -49,9 +49,15 @@ ServoMemory& memory() {
 }
 
 nlohmann::json model_json(const control::HysteresisModel& m) {
-  return {{"u0_v", m.u0_v},       {"bias_um", m.bias_um},     {"thresholds_v", m.pi.thresholds()},
-          {"weights", m.pi.weights()}, {"c2", m.c2},          {"c3", m.c3},
-          {"k_per_um", m.k_per_um}, {"u_min_v", m.u_min_v},   {"u_max_v", m.u_max_v},
+  return {{"u0_v", m.u0_v},
+          {"bias_um", m.bias_um},
+          {"thresholds_v", m.pi.thresholds()},
+          {"weights", m.pi.weights()},
+          {"c2", m.c2},
+          {"c3", m.c3},
+          {"k_per_um", m.k_per_um},
+          {"u_min_v", m.u_min_v},
+          {"u_max_v", m.u_max_v},
           {"start_from_above", m.start_from_above}};
 }
 
@@ -104,13 +110,18 @@ class ServoRig {
   core::Status open() {
     if (!ctx_.has_devices()) return Error(Errc::failed_precondition, "task holds no devices");
     stage_ = ctx_.devices().stage();
-    if (!stage_) return Error(Errc::failed_precondition, "no stage configured ([devices] stage = \"nv40\")");
+    if (!stage_)
+      return Error(Errc::failed_precondition, "no stage configured ([devices] stage = \"nv40\")");
     if (!ctx_.has_frames()) return Error(Errc::failed_precondition, "no image server link");
     if (!(min_v_ < max_v_)) {
-      return Error(Errc::invalid_argument, fmt::format("min_v {} must be below max_v {}", min_v_, max_v_));
+      return Error(Errc::invalid_argument,
+                   fmt::format("min_v {} must be below max_v {}", min_v_, max_v_));
     }
     auto narrowed = narrow_to_stage_limits(*stage_, {0, 1}, min_v_, max_v_);
-    if (!narrowed) return narrowed.error(); else if (!narrowed->empty()) ctx_.message(*narrowed);
+    if (!narrowed)
+      return narrowed.error();
+    else if (!narrowed->empty())
+      ctx_.message(*narrowed);
     std::array<double, 3> v{};
     {
       auto lock = ctx_.devices().lock();
@@ -138,11 +149,12 @@ class ServoRig {
       for (int a = 0; a < 2; ++a) {
         const double v = std::clamp(v_in[a], min_v_, max_v_);
         auto r = stage_->set_voltage_v(a, v);
-        if (!r) return Error(r.error().code, fmt::format("stage axis {}: {}", a, r.error().message()));
+        if (!r)
+          return Error(r.error().code, fmt::format("stage axis {}: {}", a, r.error().message()));
         sent[a] = *r;
         if (sent[a] < min_v_ - 1e-9 || sent[a] > max_v_ + 1e-9) {
-          return Error(Errc::internal, fmt::format("stage axis {} reported {} V outside {}..{} V", a,
-                                                   sent[a], min_v_, max_v_));
+          return Error(Errc::internal, fmt::format("stage axis {} reported {} V outside {}..{} V",
+                                                   a, sent[a], min_v_, max_v_));
         }
         comp_[a]->observe_voltage(sent[a]);
         voltage_[a] = sent[a];
@@ -189,13 +201,16 @@ class ServoRig {
       const auto now = std::chrono::steady_clock::now();
       if (now >= deadline) {
         if (repeated_ > 0) {
-          return frozen(fmt::format("no fresh frame within {} ms, {} frame(s)", timeout_.count(), repeated_));
+          return frozen(
+              fmt::format("no fresh frame within {} ms, {} frame(s)", timeout_.count(), repeated_));
         }
-        return Error(Errc::timeout, fmt::format("no frame from the image server within {} ms", timeout_.count()));
+        return Error(Errc::timeout,
+                     fmt::format("no frame from the image server within {} ms", timeout_.count()));
       }
       const auto slice = std::min<std::chrono::milliseconds>(
           std::chrono::milliseconds(50),
-          std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) + std::chrono::milliseconds(1));
+          std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
+              std::chrono::milliseconds(1));
       auto f = ctx_.frames().wait_frame(after_sequence_, 0, slice);
       if (!f) {
         if (f.error().code == make_error_code(Errc::timeout)) continue;
@@ -240,10 +255,12 @@ class ServoRig {
   }
 
   core::Error frozen(const std::string& what) const {
-    return Error(Errc::unavailable,
-                 fmt::format("frozen image stream: {} after #{} repeated an earlier scan (none started after "
-                             "its scan at {} ns); motion stopped at ({:.2f}, {:.2f}) V",
-                             what, floor_sequence_, floor_scan_start_ns_, voltage_[0], voltage_[1]));
+    return Error(
+        Errc::unavailable,
+        fmt::format(
+            "frozen image stream: {} after #{} repeated an earlier scan (none started after "
+            "its scan at {} ns); motion stopped at ({:.2f}, {:.2f}) V",
+            what, floor_sequence_, floor_scan_start_ns_, voltage_[0], voltage_[1]));
   }
 
   TaskContext& ctx_;
@@ -266,14 +283,18 @@ class ServoRig {
 };
 
 std::vector<ParamSpec> rig_params() {
-  return {number_param("min_v", -20, -20, 130, "V", "lowest voltage this task may command"),
-          number_param("max_v", 130, -20, 130, "V", "highest voltage this task may command"),
-          integer_param("settle_ms", 20, 0, 10000, "ms", "wait after each move before the next fresh frame"),
-          integer_param("frame_timeout_ms", 3000, 100, 60000, "ms", "longest wait for a frame"),
-          integer_param("max_repeated_frames", 5, 1, 1000, "frames",
-                        "frames in a row repeating an earlier scan before the image stream is taken as frozen"),
-          number_param("min_snr_db", kUnset, -100, 100, "dB",
-                       "optional SNR floor on top of the structure criterion (NaN: the control server's gate)")};
+  return {
+      number_param("min_v", -20, -20, 130, "V", "lowest voltage this task may command"),
+      number_param("max_v", 130, -20, 130, "V", "highest voltage this task may command"),
+      integer_param("settle_ms", 20, 0, 10000, "ms",
+                    "wait after each move before the next fresh frame"),
+      integer_param("frame_timeout_ms", 3000, 100, 60000, "ms", "longest wait for a frame"),
+      integer_param(
+          "max_repeated_frames", 5, 1, 1000, "frames",
+          "frames in a row repeating an earlier scan before the image stream is taken as frozen"),
+      number_param(
+          "min_snr_db", kUnset, -100, 100, "dB",
+          "optional SNR floor on top of the structure criterion (NaN: the control server's gate)")};
 }
 
 /// The servo tasks' quality gate: the control server's ([quality] of its config) or, with
@@ -308,8 +329,13 @@ class CalibrateStageTask final : public Task {
     pc.set_reference(to_float(**ref));
     control::StageCalibrationPlan plan(step);
     const Vector2d d0 = rig.predicted_um();
-    ctx.plot({"calibration_shifts", "image shift per calibration move", "iteration",
-              {"shift_x_px", "shift_y_px"}, "move", "shift (px)", {}});
+    ctx.plot({"calibration_shifts",
+              "image shift per calibration move",
+              "iteration",
+              {"shift_x_px", "shift_y_px"},
+              "move",
+              "shift (px)",
+              {}});
     std::uint32_t k = 0;
     while (auto target = plan.next_target_um()) {
       auto v = rig.move_to_um(d0 + *target);
@@ -322,14 +348,19 @@ class CalibrateStageTask final : public Task {
         (void)rig.move_to_um(d0);
         return Error(Errc::failed_precondition,
                      fmt::format("registration refused the move to ({:.2f}, {:.2f}) um: {} (use a "
-                                 "smaller step_um or a lower magnification)", target->x(), target->y(), why));
+                                 "smaller step_um or a lower magnification)",
+                                 target->x(), target->y(), why));
       }
       plan.tell_shift_px(s);
       Progress p;
       p.iteration = ++k;
       p.frame_sequence = (*f)->header.sequence;
-      p.metrics = {{"target_x_um", target->x()}, {"target_y_um", target->y()}, {"x_v", (*v)[0]},
-                   {"y_v", (*v)[1]}, {"shift_x_px", s.x()}, {"shift_y_px", s.y()}};
+      p.metrics = {{"target_x_um", target->x()},
+                   {"target_y_um", target->y()},
+                   {"x_v", (*v)[0]},
+                   {"y_v", (*v)[1]},
+                   {"shift_x_px", s.x()},
+                   {"shift_y_px", s.y()}};
       ctx.progress(p);
     }
     if (auto v = rig.move_to_um(d0); !v) return v.error();
@@ -364,12 +395,18 @@ class IdentifyHysteresisTask final : public Task {
     if (auto st = rig.open()) return st;
     const auto& p = ctx.params();
     const double lo = p.number("lo_v"), hi = p.number("hi_v"), step = p.number("step_v");
-    if (!(lo < hi)) return Error(Errc::invalid_argument, fmt::format("lo_v {} must be below hi_v {}", lo, hi));
+    if (!(lo < hi))
+      return Error(Errc::invalid_argument, fmt::format("lo_v {} must be below hi_v {}", lo, hi));
     const auto sweep = control::sweep_voltages(lo, hi, step);
     const std::string axes = p.text("axes");
     nlohmann::json out;
-    ctx.plot({"hysteresis", "displacement measured from images during the sweep", "volts",
-              {"displacement_um"}, "voltage (V)", "displacement (um)", {}});
+    ctx.plot({"hysteresis",
+              "displacement measured from images during the sweep",
+              "volts",
+              {"displacement_um"},
+              "voltage (V)",
+              "displacement (um)",
+              {}});
     std::uint32_t k = 0;
     const std::size_t total = sweep.size() * axes.size();
     std::optional<control::HysteresisModel> fitted[2];
@@ -394,9 +431,11 @@ class IdentifyHysteresisTask final : public Task {
         std::string why;
         const Vector2d s = registration_shift(pc, to_float(**f), &why);
         if (!std::isfinite(s.x())) {
-          return Error(Errc::failed_precondition,
-                       fmt::format("axis {} at {:.1f} V: registration refused the frame ({}); lower "
-                                   "the magnification so the sweep stays within the field", ac, v, why));
+          return Error(
+              Errc::failed_precondition,
+              fmt::format("axis {} at {:.1f} V: registration refused the frame ({}); lower "
+                          "the magnification so the sweep stays within the field",
+                          ac, v, why));
         }
         vs.push_back((*sent)[axis]);
         shifts.push_back(s);
@@ -404,15 +443,20 @@ class IdentifyHysteresisTask final : public Task {
         pr.iteration = ++k;
         pr.frame_sequence = (*f)->header.sequence;
         pr.fraction = static_cast<double>(k) / static_cast<double>(total);
-        pr.metrics = {{"axis", axis}, {"volts", (*sent)[axis]}, {"shift_x_px", s.x()},
-                      {"shift_y_px", s.y()}, {"displacement_um", s.norm() * pixel_um}};
+        pr.metrics = {{"axis", axis},
+                      {"volts", (*sent)[axis]},
+                      {"shift_x_px", s.x()},
+                      {"shift_y_px", s.y()},
+                      {"displacement_um", s.norm() * pixel_um}};
         ctx.progress(pr);
       }
       // Direction of this axis on screen: the shift at the top of the sweep.
-      const auto top = static_cast<std::size_t>(std::max_element(vs.begin(), vs.end()) - vs.begin());
+      const auto top =
+          static_cast<std::size_t>(std::max_element(vs.begin(), vs.end()) - vs.begin());
       if (shifts[top].norm() < 1.0) {
         return Error(Errc::failed_precondition,
-                     fmt::format("axis {}: the sweep moved the image by only {:.2f} px", ac, shifts[top].norm()));
+                     fmt::format("axis {}: the sweep moved the image by only {:.2f} px", ac,
+                                 shifts[top].norm()));
       }
       const Vector2d dir = shifts[top].normalized();
       std::vector<double> d_um;
@@ -430,17 +474,19 @@ class IdentifyHysteresisTask final : public Task {
       const auto pred = control::simulate(model, vs);
       const double loop = control::loop_width_fraction(vs, d_um);
       const double resid = control::max_error_fraction(pred, d_um, d_um);
-      const double range = *std::max_element(d_um.begin(), d_um.end()) - *std::min_element(d_um.begin(), d_um.end());
+      const double range =
+          *std::max_element(d_um.begin(), d_um.end()) - *std::min_element(d_um.begin(), d_um.end());
       const std::string n(1, ac);
       ctx.result_metric(n + "_loop_width_pct", loop * 100);
       ctx.result_metric(n + "_pi_fit_residual_pct", resid * 100);
       ctx.result_metric(n + "_range_um", range);
-      out[n] = {{"pi_model", model_json(model)},
-                {"polynomials", {{"ascending", poly.ascending.a}, {"descending", poly.descending.a}}},
-                {"loop_width_pct", loop * 100},
-                {"pi_fit_residual_pct", resid * 100},
-                {"range_um", range},
-                {"sweep", {{"volts", vs}, {"displacement_um", d_um}}}};
+      out[n] = {
+          {"pi_model", model_json(model)},
+          {"polynomials", {{"ascending", poly.ascending.a}, {"descending", poly.descending.a}}},
+          {"loop_width_pct", loop * 100},
+          {"pi_fit_residual_pct", resid * 100},
+          {"range_um", range},
+          {"sweep", {{"volts", vs}, {"displacement_um", d_um}}}};
       fitted[axis] = model;
     }
     if (auto v = rig.set_v({lo, lo}); !v) return v.error();
@@ -463,11 +509,13 @@ class TeachTask final : public Task {
     auto f = rig.fresh_frame();
     if (!f) return f.error();
     const auto verdict = servo_gate(ctx)(**f);
-    if (!verdict.passed) return Error(Errc::failed_precondition, "I* refused by the quality gate: " + verdict.reason);
+    if (!verdict.passed)
+      return Error(Errc::failed_precondition, "I* refused by the quality gate: " + verdict.reason);
     ctx.save_frame("desired", **f, {{"role", "I*"}});
     const Vector2d v = rig.voltages();
     ctx.run_dir().write_json("desired.json", {{"frame_sequence", (*f)->header.sequence},
-                                              {"x_v", v.x()}, {"y_v", v.y()},
+                                              {"x_v", v.x()},
+                                              {"y_v", v.y()},
                                               {"pixel_size_nm", (*f)->header.pixel_size_nm},
                                               {"snr_db", verdict.snr_db}});
     ctx.result_metric("frame_sequence", static_cast<double>((*f)->header.sequence));
@@ -509,11 +557,13 @@ class ProgressWatch {
     const double expected = (J_ * (commanded_um - ref_d_)).norm();
     const double observed = (error_px - ref_e_).norm();
     if (expected >= min_expected_px_ && observed < 0.25 * expected) {
-      return fmt::format("the stage does not follow its commands: since frame {} they should have moved the image "
-                         "by {:.1f} px, it moved by {:.1f} px (no-op or stuck stage); motion stopped",
-                         ref_seq_, expected, observed);
+      return fmt::format(
+          "the stage does not follow its commands: since frame {} they should have moved the image "
+          "by {:.1f} px, it moved by {:.1f} px (no-op or stuck stage); motion stopped",
+          ref_seq_, expected, observed);
     }
-    if (observed >= 0.5 * expected) reset(error_px, commanded_um, sequence);  // it follows: start again
+    if (observed >= 0.5 * expected)
+      reset(error_px, commanded_um, sequence);  // it follows: start again
     return {};
   }
 
@@ -541,8 +591,10 @@ class PositionTask final : public Task {
     cv::Mat desired;
     {
       std::lock_guard lk(memory().mu);
-      if (!memory().calibration) return Error(Errc::failed_precondition, "no stage calibration: run calibrate-stage first");
-      if (memory().desired.empty()) return Error(Errc::failed_precondition, "no desired image: run teach first");
+      if (!memory().calibration)
+        return Error(Errc::failed_precondition, "no stage calibration: run calibrate-stage first");
+      if (memory().desired.empty())
+        return Error(Errc::failed_precondition, "no desired image: run teach first");
       calib = *memory().calibration;
       desired = memory().desired.clone();
     }
@@ -585,8 +637,20 @@ class PositionTask final : public Task {
     control::DisplacementIntegrator integ(rig.predicted_um());
     ProgressWatch watch(calib.px_per_um, std::max(3.0, 3 * co.threshold_px));
 
-    ctx.plot({"servo_error", "estimated error", "iteration", {"error_px"}, "iteration", "error (px)", {co.threshold_px}});
-    ctx.plot({"servo_voltages", "commanded voltages", "iteration", {"x_v", "y_v"}, "iteration", "voltage (V)", {}});
+    ctx.plot({"servo_error",
+              "estimated error",
+              "iteration",
+              {"error_px"},
+              "iteration",
+              "error (px)",
+              {co.threshold_px}});
+    ctx.plot({"servo_voltages",
+              "commanded voltages",
+              "iteration",
+              {"x_v", "y_v"},
+              "iteration",
+              "voltage (V)",
+              {}});
     double last_error = NAN;
     std::uint32_t k = 0;
     std::uint64_t last_seq = 0;
@@ -601,8 +665,9 @@ class PositionTask final : public Task {
     so.window_ns = p.integer("hold_ms") * 1'000'000;
     so.max_ns = p.integer("max_hold_ms") * 1'000'000;
     if (so.max_ns < so.window_ns) {
-      return Error(Errc::invalid_argument, fmt::format("max_hold_ms {} must not be below hold_ms {}",
-                                                       p.integer("max_hold_ms"), p.integer("hold_ms")));
+      return Error(Errc::invalid_argument,
+                   fmt::format("max_hold_ms {} must not be below hold_ms {}",
+                               p.integer("max_hold_ms"), p.integer("hold_ms")));
     }
     std::optional<control::SettlingMonitor> settling;
     bool holding = false;
@@ -619,13 +684,16 @@ class PositionTask final : public Task {
       auto f = rig.fresh_frame();
       if (!f) {
         if (f.error().code == make_error_code(Errc::timeout)) {
-          if (holding ? ++hold_lost > co.max_lost_frames : monitor.tell(0, false) == control::ServoState::failed) {
+          if (holding ? ++hold_lost > co.max_lost_frames
+                      : monitor.tell(0, false) == control::ServoState::failed) {
             return Error(Errc::unavailable,
-                         std::string(holding ? "lost frames while settling: " : "lost frames: ") + f.error().message());
+                         std::string(holding ? "lost frames while settling: " : "lost frames: ") +
+                             f.error().message());
           }
           continue;
         }
-        return f.error();  // image server gone, stream frozen or cancelled: the stage stays where it is
+        return f
+            .error();  // image server gone, stream frozen or cancelled: the stage stays where it is
       }
       last_seq = (*f)->header.sequence;
       const auto verdict = gate(**f);
@@ -635,7 +703,8 @@ class PositionTask final : public Task {
       pr.metrics["snr_db"] = verdict.snr_db;
       if (!verdict.passed) {
         if (skip_frame(pr, "quality gate: " + verdict.reason)) {
-          return Error(Errc::failed_precondition, "quality gate refused consecutive frames: " + verdict.reason);
+          return Error(Errc::failed_precondition,
+                       "quality gate refused consecutive frames: " + verdict.reason);
         }
         continue;
       }
@@ -693,10 +762,14 @@ class PositionTask final : public Task {
       bool move = false;
       if (holding) {
         pr.metrics["holding"] = 1;
-        const auto state = settling->tell((*f)->header.scan_start_ns, (*f)->header.scan_end_ns, est);
-        if (state != control::SettlingState::holding) {  // settled (the residual) or given up: no move
-          if (state == control::SettlingState::settled) pr.metrics["residual_px"] = est;
-          else pr.message = "not settled: " + settling->reason();
+        const auto state =
+            settling->tell((*f)->header.scan_start_ns, (*f)->header.scan_end_ns, est);
+        if (state !=
+            control::SettlingState::holding) {  // settled (the residual) or given up: no move
+          if (state == control::SettlingState::settled)
+            pr.metrics["residual_px"] = est;
+          else
+            pr.message = "not settled: " + settling->reason();
           pr.metrics["x_v"] = rig.voltages()[0];
           pr.metrics["y_v"] = rig.voltages()[1];
           ctx.progress(pr);
@@ -745,15 +818,19 @@ class PositionTask final : public Task {
     }
     if (converged && (!settling || settling->state() != control::SettlingState::settled)) {
       ctx.result_info("state", "not settled");
-      return Error(Errc::failed_precondition,
-                   "not settled: " + (settling ? settling->reason() : std::string("no settling measurement")) +
-                       fmt::format(" after {} correction(s); creep or drift moves the stage faster than the loop "
-                                   "corrects it",
-                                   hold_moves));
+      return Error(
+          Errc::failed_precondition,
+          "not settled: " +
+              (settling ? settling->reason() : std::string("no settling measurement")) +
+              fmt::format(
+                  " after {} correction(s); creep or drift moves the stage faster than the loop "
+                  "corrects it",
+                  hold_moves));
     }
     ctx.result_info("state", std::string(control::to_string(monitor.state())));
     if (converged) return {};
-    return Error(monitor.state() == control::ServoState::diverged ? Errc::failed_precondition : Errc::timeout,
+    return Error(monitor.state() == control::ServoState::diverged ? Errc::failed_precondition
+                                                                  : Errc::timeout,
                  fmt::format("{}: {}", control::to_string(monitor.state()), monitor.reason()));
   }
 
@@ -768,16 +845,20 @@ std::vector<ParamSpec> with_rig(std::vector<ParamSpec> v) {
 
 std::vector<ParamSpec> servo_params(double threshold_px) {
   return with_rig({
-      number_param("threshold_px", threshold_px, 0.001, 100, "px", "converged when the estimated error stays below this"),
+      number_param("threshold_px", threshold_px, 0.001, 100, "px",
+                   "converged when the estimated error stays below this"),
       integer_param("frames_below", 2, 1, 100, "", "... for this many consecutive frames"),
       integer_param("max_iterations", 20, 1, 1000, "", "give up after this many measurements"),
       number_param("max_error_px", 400, 1, 1e6, "px", "diverged: estimated error above this"),
-      integer_param("max_lost_frames", 2, 1, 100, "", "fail after this many unusable frames in a row"),
+      integer_param("max_lost_frames", 2, 1, 100, "",
+                    "fail after this many unusable frames in a row"),
       integer_param("hold_ms", 1000, 0, 600000, "ms",
-                    "after converging, keep correcting until the error stays below threshold_px for this much scan "
+                    "after converging, keep correcting until the error stays below threshold_px "
+                    "for this much scan "
                     "time; the frame that ends it gives the residual"),
       integer_param("max_hold_ms", 10000, 0, 3600000, "ms",
-                    "fail (not settled) when the error has not stayed below threshold_px for hold_ms within this "
+                    "fail (not settled) when the error has not stayed below threshold_px for "
+                    "hold_ms within this "
                     "much scan time of convergence"),
       number_param("start_x_v", kUnset, -20, 130, "V", "move x here before servoing (NaN: stay)"),
       number_param("start_y_v", kUnset, -20, 130, "V", "move y here before servoing (NaN: stay)"),
@@ -790,7 +871,8 @@ TaskInfo info(std::string name, std::string description, std::vector<ParamSpec> 
   t.name = std::move(name);
   t.description = std::move(description);
   t.moves_hardware = true;
-  t.holds_imaging = true;  // the servo error is the image: a brightness or field change moves the stage
+  t.holds_imaging =
+      true;  // the servo error is the image: a brightness or field change moves the stage
   t.params = std::move(params);
   t.make = std::move(make);
   return t;
@@ -800,39 +882,48 @@ TaskInfo info(std::string name, std::string description, std::vector<ParamSpec> 
 
 core::Status register_servo_tasks(TaskRegistry& reg) {
   if (auto st = reg.add(info("calibrate-stage",
-                             "small moves along each stage axis measured by phase correlation -> cVp (rotation, scale)",
-                             with_rig({number_param("step_um", 2.0, 0.05, 50, "um", "move along each axis (+ and -)")}),
+                             "small moves along each stage axis measured by phase correlation -> "
+                             "cVp (rotation, scale)",
+                             with_rig({number_param("step_um", 2.0, 0.05, 50, "um",
+                                                    "move along each axis (+ and -)")}),
                              [] { return std::make_unique<CalibrateStageTask>(); }))) {
     return st;
   }
-  if (auto st = reg.add(info("identify-hysteresis",
-                             "voltage sweep per axis, displacement by registration -> thesis polynomials and a PI model",
-                             with_rig({number_param("lo_v", -19, -20, 130, "V", "sweep start and end"),
-                                       number_param("hi_v", 110, -20, 130, "V", "sweep turning point"),
-                                       number_param("step_v", 1, 0.1, 50, "V", "sweep step"),
-                                       integer_param("operators", 32, 2, 200, "", "play operators of the PI model"),
-                                       text_param("axes", "xy", {"xy", "x", "y"}, "axes to identify")}),
-                             [] { return std::make_unique<IdentifyHysteresisTask>(); }))) {
+  if (auto st = reg.add(info(
+          "identify-hysteresis",
+          "voltage sweep per axis, displacement by registration -> thesis polynomials and a PI "
+          "model",
+          with_rig({number_param("lo_v", -19, -20, 130, "V", "sweep start and end"),
+                    number_param("hi_v", 110, -20, 130, "V", "sweep turning point"),
+                    number_param("step_v", 1, 0.1, 50, "V", "sweep step"),
+                    integer_param("operators", 32, 2, 200, "", "play operators of the PI model"),
+                    text_param("axes", "xy", {"xy", "x", "y"}, "axes to identify")}),
+          [] { return std::make_unique<IdentifyHysteresisTask>(); }))) {
     return st;
   }
-  if (auto st = reg.add(info("teach", "record the desired image I* at the current stage position (teach by showing)",
-                             rig_params(), [] { return std::make_unique<TeachTask>(); }))) {
+  if (auto st = reg.add(info(
+          "teach", "record the desired image I* at the current stage position (teach by showing)",
+          rig_params(), [] { return std::make_unique<TeachTask>(); }))) {
     return st;
   }
   {
     auto params = servo_params(0.1);
     params.push_back(number_param("gain_0", 0.5, 0.01, 2, "", "adaptive gain at zero error"));
-    params.push_back(number_param("gain_inf", 0.9, 0.01, 2, "", "adaptive gain far from the target"));
-    if (auto st = reg.add(info("position-fourier", "servo the stage back to I* by phase correlation (thesis 5.5)",
-                               params, [] { return std::make_unique<PositionTask>(Method::fourier); }))) {
+    params.push_back(
+        number_param("gain_inf", 0.9, 0.01, 2, "", "adaptive gain far from the target"));
+    if (auto st = reg.add(
+            info("position-fourier", "servo the stage back to I* by phase correlation (thesis 5.5)",
+                 params, [] { return std::make_unique<PositionTask>(Method::fourier); }))) {
       return st;
     }
   }
   auto params = servo_params(0.1);
   params.push_back(number_param("gain", 1.0, 0.01, 2, "", "Levenberg-Marquardt gain lambda"));
-  params.push_back(flag_param("normalise", true, "zero-mean unit-variance intensities (robust to brightness/contrast)"));
-  return reg.add(info("position-photometric", "servo the stage back to I* using all pixel intensities (thesis 5.4)",
-                      params, [] { return std::make_unique<PositionTask>(Method::photometric); }));
+  params.push_back(flag_param(
+      "normalise", true, "zero-mean unit-variance intensities (robust to brightness/contrast)"));
+  return reg.add(info("position-photometric",
+                      "servo the stage back to I* using all pixel intensities (thesis 5.4)", params,
+                      [] { return std::make_unique<PositionTask>(Method::photometric); }));
 }
 
 }  // namespace semservo::tasks

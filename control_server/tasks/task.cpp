@@ -51,8 +51,9 @@ core::Status TaskRegistry::add(TaskInfo info) {
     return Error(Errc::invalid_argument, fmt::format("task '{}' is already registered", info.name));
   }
   if (info.holds_imaging && !info.moves_hardware) {
-    return Error(Errc::invalid_argument, fmt::format("task '{}' holds the imaging parameters without the hardware lease",
-                                                     info.name));
+    return Error(Errc::invalid_argument,
+                 fmt::format("task '{}' holds the imaging parameters without the hardware lease",
+                             info.name));
   }
   for (std::size_t i = 0; i < info.params.size(); ++i) {
     for (std::size_t j = i + 1; j < info.params.size(); ++j) {
@@ -87,8 +88,11 @@ nlohmann::json TaskRegistry::describe() const {
   for (const auto* t : list()) {
     nlohmann::json params = nlohmann::json::array();
     for (const auto& p : t->params) {
-      nlohmann::json j = {{"name", p.name}, {"type", type_name(p.type)}, {"default", to_json(p.default_value)},
-                          {"unit", p.unit}, {"description", p.description}};
+      nlohmann::json j = {{"name", p.name},
+                          {"type", type_name(p.type)},
+                          {"default", to_json(p.default_value)},
+                          {"unit", p.unit},
+                          {"description", p.description}};
       if (p.type == ParamType::number || p.type == ParamType::integer) {
         if (std::isfinite(p.min)) j["min"] = p.min;
         if (std::isfinite(p.max)) j["max"] = p.max;
@@ -96,8 +100,11 @@ nlohmann::json TaskRegistry::describe() const {
       if (!p.choices.empty()) j["choices"] = p.choices;
       params.push_back(std::move(j));
     }
-    out.push_back({{"name", t->name}, {"description", t->description},
-                   {"moves_hardware", t->moves_hardware}, {"holds_imaging", t->holds_imaging}, {"params", std::move(params)}});
+    out.push_back({{"name", t->name},
+                   {"description", t->description},
+                   {"moves_hardware", t->moves_hardware},
+                   {"holds_imaging", t->holds_imaging},
+                   {"params", std::move(params)}});
   }
   return out;
 }
@@ -116,13 +123,15 @@ FrameSource& TaskContext::frames() {
 
 DeviceHub& TaskContext::devices() {
   if (env_.devices == nullptr) {
-    throw std::logic_error(fmt::format("task {} does not hold the hardware lease", env_.info->name));
+    throw std::logic_error(
+        fmt::format("task {} does not hold the hardware lease", env_.info->name));
   }
   return *env_.devices;
 }
 
 core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds timeout) {
-  if (env_.frames == nullptr) return Error(Errc::unavailable, "no image link: the control server has no image server");
+  if (env_.frames == nullptr)
+    return Error(Errc::unavailable, "no image link: the control server has no image server");
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   const std::uint64_t after = std::max(last_sequence_, min_sequence_ > 0 ? min_sequence_ - 1 : 0);
   // Wait in short slices so a cancel is seen within ~50 ms.
@@ -135,7 +144,8 @@ core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds t
     }
     auto slice = std::min<std::chrono::milliseconds>(
         std::chrono::milliseconds(50),
-        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) + std::chrono::milliseconds(1));
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
+            std::chrono::milliseconds(1));
     auto r = env_.frames->wait_frame(after, min_generation_, slice);
     if (r.ok()) {
       last_sequence_ = (*r)->header.sequence;

@@ -1,15 +1,15 @@
-#include "semservo/auth/permissions.hpp"
 #include "semservo/image_server/image_server.hpp"
+#include "semservo/auth/permissions.hpp"
 #include "semservo/core/process.hpp"
 
 #include <algorithm>
 #include <bit>
 
-#include <boost/asio/executor_work_guard.hpp>
-#include <boost/asio/steady_timer.hpp>
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 #include <toml++/toml.h>
+#include <boost/asio/executor_work_guard.hpp>
+#include <boost/asio/steady_timer.hpp>
 
 #include "semservo/net/convert.hpp"
 #include "semservo/net/subscription.hpp"
@@ -31,13 +31,15 @@ core::Status load_config(const std::string& path, ImageServerOptions& o) {
   try {
     root = toml::parse_file(path);
   } catch (const toml::parse_error& e) {
-    return {Errc::invalid_argument, fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
+    return {Errc::invalid_argument,
+            fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
   }
   if (auto* t = root["image_server"].as_table()) {
     for (auto&& [k, v] : *t) {
       const std::string key(k.str());
       auto bad = [&](const char* want) {
-        return core::Status{Errc::invalid_argument, fmt::format("{}: [image_server] {} must be {}", path, key, want)};
+        return core::Status{Errc::invalid_argument,
+                            fmt::format("{}: [image_server] {} must be {}", path, key, want)};
       };
       if (key == "listen") {
         auto s = v.value<std::string>();
@@ -63,7 +65,8 @@ core::Status load_config(const std::string& path, ImageServerOptions& o) {
         o.backend.seed = static_cast<std::uint64_t>(*i);
       } else if (key == "scan_mode") {
         auto s = v.value<std::string>();
-        if (!s || (*s != "continuous" && *s != "single")) return bad("\"continuous\" or \"single\"");
+        if (!s || (*s != "continuous" && *s != "single"))
+          return bad("\"continuous\" or \"single\"");
         o.continuous = *s == "continuous";
       } else if (key == "max_message_mib") {
         auto i = v.value<std::int64_t>();
@@ -73,13 +76,17 @@ core::Status load_config(const std::string& path, ImageServerOptions& o) {
         auto i = v.value<std::int64_t>();
         if (!i || *i < 1 || *i > 1024) return bad("an integer in 1..1024");
         o.session.frame_queue_depth = static_cast<std::size_t>(*i);
-      } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" || key == "shutdown_deadline_ms") {
+      } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" ||
+                 key == "shutdown_deadline_ms") {
         auto i = v.value<std::int64_t>();
         if (!i || *i < 0) return bad("a non-negative integer");
         std::chrono::milliseconds ms(*i);
-        if (key == "heartbeat_ms") o.session.heartbeat_interval = ms;
-        else if (key == "idle_timeout_ms") o.session.idle_timeout = ms;
-        else o.shutdown_deadline = ms;
+        if (key == "heartbeat_ms")
+          o.session.heartbeat_interval = ms;
+        else if (key == "idle_timeout_ms")
+          o.session.idle_timeout = ms;
+        else
+          o.shutdown_deadline = ms;
       } else if (key == "log_level") {
         auto s = v.value<std::string>();
         if (!s) return bad("a string");
@@ -89,7 +96,8 @@ core::Status load_config(const std::string& path, ImageServerOptions& o) {
         if (!s) return bad("a string");
         o.port_file = *s;
       } else {
-        return {Errc::invalid_argument, fmt::format("{}: unknown key [image_server] {}", path, key)};
+        return {Errc::invalid_argument,
+                fmt::format("{}: unknown key [image_server] {}", path, key)};
       }
     }
   }
@@ -97,9 +105,11 @@ core::Status load_config(const std::string& path, ImageServerOptions& o) {
     for (auto&& [k, v] : *t) {
       const std::string key(k.str());
       if (!hw::find_param_spec(key))
-        return {Errc::invalid_argument, fmt::format("{}: [scan] {} is not a SEM parameter", path, key)};
+        return {Errc::invalid_argument,
+                fmt::format("{}: [scan] {} is not a SEM parameter", path, key)};
       auto d = v.value<double>();
-      if (!d) return {Errc::invalid_argument, fmt::format("{}: [scan] {} must be a number", path, key)};
+      if (!d)
+        return {Errc::invalid_argument, fmt::format("{}: [scan] {} must be a number", path, key)};
       o.initial_params[key] = *d;
     }
   }
@@ -116,7 +126,8 @@ ImageServer::~ImageServer() { stop(); }
 
 core::Result<std::uint16_t> ImageServer::start() {
   for (const auto& [name, value] : opts_.initial_params) {
-    if (auto st = backend_.scan->set(name, value)) return Error{st.code, "initial setting " + st.message()};
+    if (auto st = backend_.scan->set(name, value))
+      return Error{st.code, "initial setting " + st.message()};
   }
   net::ServerOptions so;
   so.listen = opts_.listen;
@@ -144,8 +155,8 @@ core::Result<std::uint16_t> ImageServer::start() {
     core::name_this_thread("imgsrv-scan");
     acquisition_loop();
   });
-  spdlog::info("image server listening on {}:{} (backend {}, {} scanning)", opts_.listen.host, port_,
-               backend_.scan->name(), opts_.continuous ? "continuous" : "single-frame");
+  spdlog::info("image server listening on {}:{} (backend {}, {} scanning)", opts_.listen.host,
+               port_, backend_.scan->name(), opts_.continuous ? "continuous" : "single-frame");
   return port_;
 }
 
@@ -156,14 +167,17 @@ void ImageServer::stop() {
   if (backend_.interrupt) backend_.interrupt();
   cv_.notify_all();
   if (acq_thread_.joinable()) acq_thread_.join();
-  const auto until = std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
+  const auto until =
+      std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
   while (server_->session_count() > 0 && std::chrono::steady_clock::now() < until)
     std::this_thread::sleep_for(std::chrono::milliseconds(5));
   io_.stop();
   if (io_thread_.joinable()) io_thread_.join();
 }
 
-std::uint64_t ImageServer::frames_dropped() const { return server_ ? server_->frames_dropped() : 0; }
+std::uint64_t ImageServer::frames_dropped() const {
+  return server_ ? server_->frames_dropped() : 0;
+}
 
 void ImageServer::acquisition_loop() {
   std::uint64_t failures = 0;
@@ -194,24 +208,28 @@ void ImageServer::acquisition_loop() {
       std::lock_guard lk(m_);
       latest_ = frame;
       auto fresh = [&](const PendingGrab& g) {
-        return frame->header.sequence >= g.min_sequence && frame->header.settings_generation >= g.min_generation;
+        return frame->header.sequence >= g.min_sequence &&
+               frame->header.settings_generation >= g.min_generation;
       };
       auto keep = std::stable_partition(grabs_.begin(), grabs_.end(), [&](const PendingGrab& g) {
         return !fresh(g) && !g.answered->load();
       });
       grabs.assign(std::make_move_iterator(keep), std::make_move_iterator(grabs_.end()));
       grabs_.erase(keep, grabs_.end());
-      if (!opts_.continuous && !grabs_.empty()) single_requests_ = std::max<std::uint64_t>(single_requests_, 1);
+      if (!opts_.continuous && !grabs_.empty())
+        single_requests_ = std::max<std::uint64_t>(single_requests_, 1);
     }
     auto wire = net::encode_frame(frame, 0, opts_.session.max_message_bytes);
     if (!wire) {
       std::lock_guard lk(m_);
-      if (last_error_ != wire.error().message()) spdlog::error("cannot publish: {}", wire.error().message());
+      if (last_error_ != wire.error().message())
+        spdlog::error("cannot publish: {}", wire.error().message());
       last_error_ = wire.error().message();
     } else {
       server_->publish_frame(*wire);
     }
-    if (!connection_dropped_ && backend_.connection_should_drop && backend_.connection_should_drop()) {
+    if (!connection_dropped_ && backend_.connection_should_drop &&
+        backend_.connection_should_drop()) {
       // The fault plan's dropped connection: once the frame count is reached, close every
       // served connection abruptly (queued frames are lost, as on a real link failure). Held
       // until a client is connected, so a plan whose count passes before anyone subscribes
@@ -222,8 +240,9 @@ void ImageServer::acquisition_loop() {
         spdlog::warn("fault plan: dropping {} client connection(s) after frame {}", sessions.size(),
                      frame->header.sequence);
         for (auto& s : sessions)
-          s->close(Error{Errc::unavailable, fmt::format("fault plan: connection dropped after frame {}",
-                                                         frame->header.sequence)});
+          s->close(
+              Error{Errc::unavailable, fmt::format("fault plan: connection dropped after frame {}",
+                                                   frame->header.sequence)});
       }
     }
     for (auto& g : grabs) answer_grab(g, frame);
@@ -255,13 +274,20 @@ void ImageServer::on_message(const net::SessionPtr& s, Envelope&& env) {
   }
   if (net::handle_subscription(s, env, opts_.session.frame_queue_depth)) return;
   switch (env.body_case()) {
-    case Envelope::kGetParam: return handle_get(s, env);
-    case Envelope::kSetParam: return handle_set(s, env);
-    case Envelope::kGrab: return handle_grab(s, env);
-    case Envelope::kStatusRequest: return handle_status(s, env);
-    case Envelope::kTruthRequest: return handle_truth(s, env);
+    case Envelope::kGetParam:
+      return handle_get(s, env);
+    case Envelope::kSetParam:
+      return handle_set(s, env);
+    case Envelope::kGrab:
+      return handle_grab(s, env);
+    case Envelope::kStatusRequest:
+      return handle_status(s, env);
+    case Envelope::kTruthRequest:
+      return handle_truth(s, env);
     default:
-      s->send(make_status(pb::UNIMPLEMENTED, fmt::format("the image server does not handle {}", net::body_name(env)), id));
+      s->send(make_status(pb::UNIMPLEMENTED,
+                          fmt::format("the image server does not handle {}", net::body_name(env)),
+                          id));
       return;
   }
 }
@@ -286,14 +312,17 @@ void ImageServer::handle_truth(const net::SessionPtr& s, const Envelope& env) {
     const std::size_t bytes = h.total() * sizeof(float);
     // An oversized reply would be dropped at send time and the client left waiting: refuse it.
     if (bytes + r->json().size() + 1024 > opts_.session.max_message_bytes) {
-      s->send(make_status(pb::OUT_OF_RANGE,
-                          fmt::format("the true height map of a {}x{} scan is {} MiB, over the {} MiB message limit; "
-                                      "ask at a smaller width/height",
-                                      h.cols, h.rows, bytes >> 20, opts_.session.max_message_bytes >> 20),
-                          id));
+      s->send(make_status(
+          pb::OUT_OF_RANGE,
+          fmt::format(
+              "the true height map of a {}x{} scan is {} MiB, over the {} MiB message limit; "
+              "ask at a smaller width/height",
+              h.cols, h.rows, bytes >> 20, opts_.session.max_message_bytes >> 20),
+          id));
       return;
     }
-    static_assert(std::endian::native == std::endian::little, "height_map_um is sent little-endian");
+    static_assert(std::endian::native == std::endian::little,
+                  "height_map_um is sent little-endian");
     r->set_height_map_width(static_cast<std::uint32_t>(h.cols));
     r->set_height_map_height(static_cast<std::uint32_t>(h.rows));
     const cv::Mat c = h.isContinuous() ? h : h.clone();
@@ -316,7 +345,8 @@ void ImageServer::handle_get(const net::SessionPtr& s, const Envelope& env) {
     const hw::ParamSpec* spec = hw::find_param_spec(name);
     auto v = spec ? backend_.scan->get(name) : core::Result<double>(Error{Errc::not_found, ""});
     if (!spec || !v) {
-      s->send(make_status(pb::NOT_FOUND, fmt::format("unknown parameter '{}' (semservo get all lists them)", name),
+      s->send(make_status(pb::NOT_FOUND,
+                          fmt::format("unknown parameter '{}' (semservo get all lists them)", name),
                           env.request_id()));
       return;
     }
@@ -329,8 +359,10 @@ void ImageServer::handle_set(const net::SessionPtr& s, const Envelope& env) {
   const auto& req = env.set_param();
   const hw::ParamSpec* spec = hw::find_param_spec(req.name());
   if (!spec) {
-    s->send(make_status(pb::NOT_FOUND, fmt::format("unknown parameter '{}' (semservo get all lists them)", req.name()),
-                        env.request_id()));
+    s->send(
+        make_status(pb::NOT_FOUND,
+                    fmt::format("unknown parameter '{}' (semservo get all lists them)", req.name()),
+                    env.request_id()));
     return;
   }
   auto v = net::numeric_value(req.value(), req.name());
@@ -367,14 +399,16 @@ void ImageServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
       f = latest_;
     }
     if (f) {
-      answer_grab(PendingGrab{s, env.request_id(), std::make_shared<std::atomic<bool>>(false), 0, 0, g.header_only()},
+      answer_grab(PendingGrab{s, env.request_id(), std::make_shared<std::atomic<bool>>(false), 0, 0,
+                              g.header_only()},
                   f);
       return;
     }
   }
   // Generation first, then sequence: a frame numbered min_sequence or later takes its settings
   // after both were read, so it also carries at least this generation.
-  PendingGrab pg{s, env.request_id(), std::make_shared<std::atomic<bool>>(false), 0, 0, g.header_only()};
+  PendingGrab pg{s, env.request_id(), std::make_shared<std::atomic<bool>>(false), 0,
+                 0, g.header_only()};
   pg.min_generation = backend_.scan->settings_generation();
   pg.min_sequence = backend_.scan->next_sequence();
   std::string hint;
@@ -384,9 +418,10 @@ void ImageServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
     ++single_requests_;
     // A large frame at a long dwell takes longer than the default timeout: say how long.
     if (latest_ && latest_->header.scan_end_ns > latest_->header.scan_start_ns)
-      hint = fmt::format(" (the last frame took {:.1f} s to scan; a fresh one needs the scan in progress to end, "
-                         "then a whole scan)",
-                         (latest_->header.scan_end_ns - latest_->header.scan_start_ns) * 1e-9);
+      hint = fmt::format(
+          " (the last frame took {:.1f} s to scan; a fresh one needs the scan in progress to end, "
+          "then a whole scan)",
+          (latest_->header.scan_end_ns - latest_->header.scan_start_ns) * 1e-9);
   }
   cv_.notify_all();
   const auto timeout = std::chrono::milliseconds(g.timeout_ms() ? g.timeout_ms() : 10000);
@@ -394,7 +429,8 @@ void ImageServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
   t->async_wait([t, pg, timeout, hint](const boost::system::error_code& ec) {
     if (ec || pg.answered->exchange(true)) return;
     if (auto ss = pg.session.lock())
-      ss->send(make_status(pb::DEADLINE_EXCEEDED, fmt::format("no frame within {} ms{}", timeout.count(), hint),
+      ss->send(make_status(pb::DEADLINE_EXCEEDED,
+                           fmt::format("no frame within {} ms{}", timeout.count(), hint),
                            pg.request_id));
   });
 }

@@ -2,10 +2,10 @@
 #include <csignal>
 #include <cstdio>
 
+#include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/signal_set.hpp>
-#include <spdlog/spdlog.h>
 
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/core/process.hpp"
@@ -27,19 +27,25 @@ int main(int argc, char** argv) {
   std::vector<std::string> sets;
   auth::TlsFlags tls_flags;
   app.add_option("--config", config, "TOML configuration file ([image_server] and [scan] tables)");
-  app.add_option("--listen", listen, "HOST:PORT to listen on (default 127.0.0.1:7001; port 0 = ephemeral)");
+  app.add_option("--listen", listen,
+                 "HOST:PORT to listen on (default 127.0.0.1:7001; port 0 = ephemeral)");
   app.add_option("--tls-cert", tls_flags.cert_file,
                  "listen with TLS only: certificate chain file (PEM; default [tls] cert_file)");
   app.add_option("--tls-key", tls_flags.key_file,
                  "private key of --tls-cert (PEM, mode 0600; default [tls] key_file)");
   app.add_flag("--insecure-no-auth", insecure_no_auth,
-               "without [auth] credentials, serve clients from any address (default: loopback only, and a non-loopback --listen is refused)");
+               "without [auth] credentials, serve clients from any address (default: loopback "
+               "only, and a non-loopback --listen is refused)");
   app.add_option("--backend", backend, "scan backend: synthetic or sim");
-  app.add_option("--scan-mode", scan_mode, "continuous or single")->check(CLI::IsMember({"continuous", "single"}));
-  app.add_option("--bit-depth", bit_depth, "frame bit depth, 8 or 16")->check(CLI::IsMember({8, 16}));
+  app.add_option("--scan-mode", scan_mode, "continuous or single")
+      ->check(CLI::IsMember({"continuous", "single"}));
+  app.add_option("--bit-depth", bit_depth, "frame bit depth, 8 or 16")
+      ->check(CLI::IsMember({8, 16}));
   app.add_flag("--virtual-time", virtual_time, "scan on a virtual clock as fast as frames render");
-  app.add_option("--queue-depth", queue_depth, "default frames queued per subscriber")->check(CLI::Range(1, 1024));
-  app.add_option("--max-message-mib", max_mib, "largest message accepted or sent, MiB")->check(CLI::Range(1, 4096));
+  app.add_option("--queue-depth", queue_depth, "default frames queued per subscriber")
+      ->check(CLI::Range(1, 1024));
+  app.add_option("--max-message-mib", max_mib, "largest message accepted or sent, MiB")
+      ->check(CLI::Range(1, 4096));
   app.add_option("--set", sets, "initial SEM parameter NAME=VALUE (repeatable)");
   app.add_option("--port-file", port_file, "write the bound port to this file");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error");
@@ -106,11 +112,13 @@ int main(int argc, char** argv) {
     if (!fake_devices_dir.empty()) {
       auto h = image_server::FakeDevicesHost::start(be.world, fake_devices_dir);
       if (!h) {
-        std::fprintf(stderr, "semservo-image-server: --fake-devices: %s\n", h.error().message().c_str());
+        std::fprintf(stderr, "semservo-image-server: --fake-devices: %s\n",
+                     h.error().message().c_str());
         return 2;
       }
       fakes = std::move(h.value());
-      std::printf("fake nv40 %s\nfake mm3a %s\n", fakes->nv40_path().c_str(), fakes->mm3a_path().c_str());
+      std::printf("fake nv40 %s\nfake mm3a %s\n", fakes->nv40_path().c_str(),
+                  fakes->mm3a_path().c_str());
     }
     image_server::ImageServer server(opts, std::move(be));
     auto port = server.start();
@@ -118,10 +126,13 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "semservo-image-server: %s\n", port.error().message().c_str());
       return 1;
     }
-    std::printf("semservo-image-server listening on %s:%u%s%s\n", opts.listen.host.c_str(), static_cast<unsigned>(*port),
-                opts.tls ? " (TLS)" : "", net::auth_mode_note(opts.authenticator != nullptr, opts.insecure_no_auth));
+    std::printf("semservo-image-server listening on %s:%u%s%s\n", opts.listen.host.c_str(),
+                static_cast<unsigned>(*port), opts.tls ? " (TLS)" : "",
+                net::auth_mode_note(opts.authenticator != nullptr, opts.insecure_no_auth));
     std::fflush(stdout);
-    signals.async_wait([](const boost::system::error_code&, int sig) { spdlog::info("signal {}: shutting down", sig); });
+    signals.async_wait([](const boost::system::error_code&, int sig) {
+      spdlog::info("signal {}: shutting down", sig);
+    });
     sig_io.run();
     server.stop();
   } catch (const std::exception& e) {

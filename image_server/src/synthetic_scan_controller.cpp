@@ -37,12 +37,29 @@ cv::Mat periodic_noise_tile(std::uint64_t seed) {
 const std::map<std::string, double>& SyntheticScanController::defaults() {
   // Never destroyed: the scan thread may read it while the process exits.
   static const std::map<std::string, double>& d = *new std::map<std::string, double>{
-      {"magnification", 5000}, {"focus_step", 2048},      {"wd_mm", 10},           {"dwell_ns", 100},
-      {"width", 512},          {"height", 512},           {"scan_x", 0},           {"scan_y", 0},
-      {"scan_w", 0},           {"scan_h", 0},             {"line_repeat", 1},      {"frame_repeat", 1},
-      {"scan_rotation_deg", 0}, {"brightness", 50},       {"contrast", 50},        {"beam_kv", 10},
-      {"probe_current_pa", 100}, {"aperture_um", 30},     {"stigmator_x", 0},      {"stigmator_y", 0},
-      {"beam_shift_x_um", 0},  {"beam_shift_y_um", 0},   {"scan_step", 1},
+      {"magnification", 5000},
+      {"focus_step", 2048},
+      {"wd_mm", 10},
+      {"dwell_ns", 100},
+      {"width", 512},
+      {"height", 512},
+      {"scan_x", 0},
+      {"scan_y", 0},
+      {"scan_w", 0},
+      {"scan_h", 0},
+      {"line_repeat", 1},
+      {"frame_repeat", 1},
+      {"scan_rotation_deg", 0},
+      {"brightness", 50},
+      {"contrast", 50},
+      {"beam_kv", 10},
+      {"probe_current_pa", 100},
+      {"aperture_um", 30},
+      {"stigmator_x", 0},
+      {"stigmator_y", 0},
+      {"beam_shift_x_um", 0},
+      {"beam_shift_y_um", 0},
+      {"scan_step", 1},
   };
   return d;
 }
@@ -53,18 +70,21 @@ double SyntheticScanController::pixel_size_nm(double magnification, int width) {
 
 SyntheticScanController::SyntheticScanController(Options opts) : opts_(opts), rng_(opts.seed) {
   if (opts_.bit_depth != 8 && opts_.bit_depth != 16)
-    throw std::invalid_argument(fmt::format("synthetic backend: bit depth {} is not 8 or 16", opts_.bit_depth));
+    throw std::invalid_argument(
+        fmt::format("synthetic backend: bit depth {} is not 8 or 16", opts_.bit_depth));
   for (const auto& spec : hw::scan_param_specs()) {
     auto it = defaults().find(spec.name);
     params_[spec.name] = it != defaults().end() ? it->second : spec.min;
   }
-  for (std::size_t i = 0; i < tiles_.size(); ++i) tiles_[i] = periodic_noise_tile(opts_.seed * 7919 + i);
+  for (std::size_t i = 0; i < tiles_.size(); ++i)
+    tiles_[i] = periodic_noise_tile(opts_.seed * 7919 + i);
 }
 
 core::Result<double> SyntheticScanController::get(std::string_view name) const {
   std::lock_guard lk(m_);
   auto it = params_.find(std::string(name));
-  if (it == params_.end()) return Error{Errc::not_found, fmt::format("unknown parameter '{}'", name)};
+  if (it == params_.end())
+    return Error{Errc::not_found, fmt::format("unknown parameter '{}'", name)};
   return it->second;
 }
 
@@ -94,14 +114,15 @@ void SyntheticScanController::interrupt() {
   sleep_cv_.notify_all();
 }
 
-cv::Mat SyntheticScanController::render(const std::map<std::string, double>& p, int w, int h, double pixel_nm,
-                                        std::uint64_t seq) {
+cv::Mat SyntheticScanController::render(const std::map<std::string, double>& p, int w, int h,
+                                        double pixel_nm, std::uint64_t seq) {
   const int full_w = static_cast<int>(p.at("width"));
   const int full_h = static_cast<int>(p.at("height"));
   const double th = p.at("scan_rotation_deg") * CV_PI / 180.0;
   const double c = std::cos(th), s = std::sin(th);
   // Frame pixel (x, y) samples the centre of the step x step raster cell at
-  // (scan_x + step x, scan_y + step y); (a, b) is the first centre from the field centre, in frame px.
+  // (scan_x + step x, scan_y + step y); (a, b) is the first centre from the field centre, in frame
+  // px.
   const double step = p.at("scan_step");
   const double a = (p.at("scan_x") + 0.5 * step - full_w / 2.0) / step;
   const double b = (p.at("scan_y") + 0.5 * step - full_h / 2.0) / step;
@@ -120,7 +141,8 @@ cv::Mat SyntheticScanController::render(const std::map<std::string, double>& p, 
     const double per_nm = kTile / kPeriodNm[i];
     cv::Matx23d M(k * c, -k * s, k * (c * a - s * b) + shift_x_nm * per_nm + kTile / 2.0,  //
                   k * s, k * c, k * (s * a + c * b) + shift_y_nm * per_nm + kTile / 2.0);
-    cv::warpAffine(tiles_[i], oct, M, cv::Size(w, h), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_WRAP);
+    cv::warpAffine(tiles_[i], oct, M, cv::Size(w, h), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP,
+                   cv::BORDER_WRAP);
     spec += kWeight[i] * oct;
   }
   // Sharpen the texture into particle-like features with edges.
@@ -129,21 +151,26 @@ cv::Mat SyntheticScanController::render(const std::map<std::string, double>& p, 
   spec = 1.0 / (1.0 + e);
 
   // Beam: probe size from voltage, current and aperture; defocus and astigmatism add to it.
-  const double probe_nm = 1.5 * std::sqrt(10.0 / p.at("beam_kv")) * std::pow(p.at("probe_current_pa") / 100.0, 0.375) *
+  const double probe_nm = 1.5 * std::sqrt(10.0 / p.at("beam_kv")) *
+                          std::pow(p.at("probe_current_pa") / 100.0, 0.375) *
                           std::sqrt(p.at("aperture_um") / 30.0);
-  const double defocus_nm = std::abs(p.at("focus_step") - opts_.best_focus_step) * opts_.defocus_nm_per_step;
-  const double sx_nm = std::sqrt(probe_nm * probe_nm + defocus_nm * defocus_nm + std::pow(2.0 * p.at("stigmator_x"), 2));
-  const double sy_nm = std::sqrt(probe_nm * probe_nm + defocus_nm * defocus_nm + std::pow(2.0 * p.at("stigmator_y"), 2));
+  const double defocus_nm =
+      std::abs(p.at("focus_step") - opts_.best_focus_step) * opts_.defocus_nm_per_step;
+  const double sx_nm = std::sqrt(probe_nm * probe_nm + defocus_nm * defocus_nm +
+                                 std::pow(2.0 * p.at("stigmator_x"), 2));
+  const double sy_nm = std::sqrt(probe_nm * probe_nm + defocus_nm * defocus_nm +
+                                 std::pow(2.0 * p.at("stigmator_y"), 2));
   const double sx_px = std::min(25.0, sx_nm / pixel_nm), sy_px = std::min(25.0, sy_nm / pixel_nm);
   if (sx_px > 0.3 || sy_px > 0.3)
-    cv::GaussianBlur(spec, spec, cv::Size(0, 0), std::max(sx_px, 0.3), std::max(sy_px, 0.3), cv::BORDER_REFLECT);
+    cv::GaussianBlur(spec, spec, cv::Size(0, 0), std::max(sx_px, 0.3), std::max(sy_px, 0.3),
+                     cv::BORDER_REFLECT);
 
   // Detector: offset and gain, then shot noise from the electrons collected per pixel.
   const double gain = p.at("contrast") / 50.0;
   const double offset = p.at("brightness") / 100.0;
   cv::Mat img = offset + gain * (spec - 0.5);
-  const double electrons = p.at("probe_current_pa") * 1e-12 * p.at("dwell_ns") * 1e-9 * p.at("line_repeat") *
-                           p.at("frame_repeat") / kElectronC;
+  const double electrons = p.at("probe_current_pa") * 1e-12 * p.at("dwell_ns") * 1e-9 *
+                           p.at("line_repeat") * p.at("frame_repeat") / kElectronC;
   const double sigma = std::max(gain, 0.05) * 0.5 / std::sqrt(std::max(electrons, 1.0));
   cv::Mat noise(h, w, CV_32F);
   cv::RNG rng(opts_.seed * 1000003ULL + seq);
@@ -168,14 +195,19 @@ core::Result<core::FramePtr> SyntheticScanController::acquire() {
   const int sx = static_cast<int>(p["scan_x"]), sy = static_cast<int>(p["scan_y"]);
   if (sx >= full_w || sy >= full_h)
     return Error{Errc::failed_precondition,
-                 fmt::format("scan area offset ({}, {}) px lies outside the {}x{} px frame", sx, sy, full_w, full_h)};
-  const int area_w = p["scan_w"] > 0 ? std::min(static_cast<int>(p["scan_w"]), full_w - sx) : full_w - sx;
-  const int area_h = p["scan_h"] > 0 ? std::min(static_cast<int>(p["scan_h"]), full_h - sy) : full_h - sy;
-  // Scan step k: every k-th raster position, so the frame covers the same area with k-times larger pixels.
+                 fmt::format("scan area offset ({}, {}) px lies outside the {}x{} px frame", sx, sy,
+                             full_w, full_h)};
+  const int area_w =
+      p["scan_w"] > 0 ? std::min(static_cast<int>(p["scan_w"]), full_w - sx) : full_w - sx;
+  const int area_h =
+      p["scan_h"] > 0 ? std::min(static_cast<int>(p["scan_h"]), full_h - sy) : full_h - sy;
+  // Scan step k: every k-th raster position, so the frame covers the same area with k-times larger
+  // pixels.
   const int step = std::max(1, static_cast<int>(p["scan_step"]));
   const int w = (area_w + step - 1) / step, h = (area_h + step - 1) / step;
   const double pixel_nm = pixel_size_nm(p["magnification"], full_w) * step;
-  const auto frame_ns = static_cast<std::int64_t>(p["dwell_ns"] * w * h * p["line_repeat"] * p["frame_repeat"]);
+  const auto frame_ns =
+      static_cast<std::int64_t>(p["dwell_ns"] * w * h * p["line_repeat"] * p["frame_repeat"]);
 
   auto f = std::make_shared<core::Frame>();
   auto& hd = f->header;
@@ -183,7 +215,8 @@ core::Result<core::FramePtr> SyntheticScanController::acquire() {
   f->image = render(p, w, h, pixel_nm, seq);
   if (opts_.real_time) {
     // The beam takes frame_ns to scan; rendering counts as part of it.
-    const auto end = std::chrono::system_clock::time_point(std::chrono::nanoseconds(hd.scan_start_ns + frame_ns));
+    const auto end = std::chrono::system_clock::time_point(
+        std::chrono::nanoseconds(hd.scan_start_ns + frame_ns));
     std::unique_lock lk(sleep_m_);
     sleep_cv_.wait_until(lk, end, [&] { return interrupted_.load(); });
     if (interrupted_) return Error{Errc::cancelled, "scan interrupted"};

@@ -33,7 +33,8 @@ extern "C" int LLVMFuzzerInitialize(int*, char***) {
   io.backend.real_time = false;
   io.initial_params = {{"width", 64}, {"height", 64}};
   io.shutdown_deadline = std::chrono::milliseconds(200);
-  g_image = new image_server::ImageServer(io, image_server::make_backend(io.backend));  // stopped at exit
+  g_image =
+      new image_server::ImageServer(io, image_server::make_backend(io.backend));  // stopped at exit
   auto ip = g_image->start();
   if (!ip) fuzz::fail("image server did not start: " + ip.error().message());
 
@@ -50,8 +51,9 @@ extern "C" int LLVMFuzzerInitialize(int*, char***) {
   co.shutdown_deadline = std::chrono::milliseconds(200);
   co.config_file = cfg.string();
   g_control = new control_server::ControlServer(
-      co, [](control_server::ImageLink& link, const control_server::ControlServerOptions& o)
-              -> std::unique_ptr<control_server::TaskService> {
+      co,
+      [](control_server::ImageLink& link, const control_server::ControlServerOptions& o)
+          -> std::unique_ptr<control_server::TaskService> {
         auto s = tasks::make_runner_task_service(link, o);
         if (!s) fuzz::fail("task service did not start: " + s.error().message());
         g_runner = tasks::runner_of(**s);

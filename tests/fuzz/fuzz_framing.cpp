@@ -62,8 +62,8 @@ void drain(FrameDecoder& d, Outcome& out) {
 }
 
 /// Split sizes come from the first bytes of the input (1..64 per piece, cycling).
-Outcome decode_split(const std::uint8_t* data, std::size_t n, const std::uint8_t* splits, std::size_t nsplits,
-                     bool zero_copy) {
+Outcome decode_split(const std::uint8_t* data, std::size_t n, const std::uint8_t* splits,
+                     std::size_t nsplits, bool zero_copy) {
   FrameDecoder d(kMaxBytes);
   Outcome out;
   std::size_t pos = 0, k = 0;
@@ -99,8 +99,10 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   Outcome whole = decode_split(body, n, nullptr, 0, false);
   Outcome fed = decode_split(body, n, splits, nsplits, false);
   Outcome zc = decode_split(body, n, splits, nsplits, true);
-  check(whole.failed == fed.failed && whole.bodies == fed.bodies, "split feed() disagrees with one-shot feed()");
-  check(whole.failed == zc.failed && whole.bodies == zc.bodies, "prepare()/commit() disagrees with feed()");
+  check(whole.failed == fed.failed && whole.bodies == fed.bodies,
+        "split feed() disagrees with one-shot feed()");
+  check(whole.failed == zc.failed && whole.bodies == zc.bodies,
+        "prepare()/commit() disagrees with feed()");
 
   // Line blocks of large frames: whatever the order, the assembler answers with a frame whose
   // image matches its header, or an error, and its memory stays within its limit.
@@ -111,8 +113,10 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
       auto r = a.feed(b.data(), b.size());
       if (r && *r) {
         const auto& f = *(*r)->frame;
-        check(f.image.rows == f.header.height && f.image.cols == f.header.width, "reassembled frame size");
-        check(f.image.total() * f.image.elemSize() <= kMaxBytes, "reassembled frame over the limit");
+        check(f.image.rows == f.header.height && f.image.cols == f.header.width,
+              "reassembled frame size");
+        check(f.image.total() * f.image.elemSize() <= kMaxBytes,
+              "reassembled frame over the limit");
       }
     }
     (void)a.end_of_stream();
@@ -123,7 +127,8 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
     Envelope e;
     check(e.ParseFromString(b), "re-parse of a decoded envelope failed");
     auto w = semservo::net::encode(e, kMaxBytes);
-    if (!w) continue;  // re-encoding may legitimately exceed the limit (unknown fields dropped or not)
+    if (!w)
+      continue;  // re-encoding may legitimately exceed the limit (unknown fields dropped or not)
     const std::string flat = (*w)->flatten();
     FrameDecoder d(kMaxBytes);
     d.feed(flat.data(), flat.size());

@@ -2,9 +2,9 @@
 /// read with io::read_image (which every analyze command uses), kept if 8- or 16-bit, then
 /// scored with the SNR estimator and every sharpness function (exceptions are the CLI's
 /// "reported error" path). io::read_tiff_info and io::read_frame_tiff (header JSON in the TIFF
-/// description) get the same bytes. Invariants: no crash, no sanitizer report; a successful read gives a non-empty image.
-/// Decoded images are limited to 4 Mpixel (OPENCV_IO_MAX_IMAGE_PIXELS) so a header claiming a
-/// huge size is refused by OpenCV instead of exhausting the fuzzer's memory.
+/// description) get the same bytes. Invariants: no crash, no sanitizer report; a successful read
+/// gives a non-empty image. Decoded images are limited to 4 Mpixel (OPENCV_IO_MAX_IMAGE_PIXELS) so
+/// a header claiming a huge size is refused by OpenCV instead of exhausting the fuzzer's memory.
 #include <cstdint>
 #include <cstdlib>
 #include <exception>

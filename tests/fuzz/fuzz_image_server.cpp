@@ -27,7 +27,8 @@ extern "C" int LLVMFuzzerInitialize(int*, char***) {
   o.initial_params = {{"width", 64}, {"height", 64}};
   o.session.idle_timeout = std::chrono::milliseconds(2000);
   o.shutdown_deadline = std::chrono::milliseconds(200);
-  g_server = new image_server::ImageServer(o, image_server::make_backend(o.backend));  // stopped at exit
+  g_server =
+      new image_server::ImageServer(o, image_server::make_backend(o.backend));  // stopped at exit
   auto port = g_server->start();
   if (!port) fuzz::fail("image server did not start: " + port.error().message());
   fuzz::stop_at_exit([] { g_server->stop(); });

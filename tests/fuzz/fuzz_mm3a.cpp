@@ -10,8 +10,8 @@
 #include <memory>
 #include <string>
 
-#include "fuzz_serial_line.hpp"
 #include "fuzz_common.hpp"
+#include "fuzz_serial_line.hpp"
 #include "semservo/hw/mm3a_serial_manipulator.hpp"
 
 namespace {
@@ -49,14 +49,30 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   for (int op = 0; op < 64 && fdp.remaining_bytes() > 0; ++op) {
     const int axis = fdp.ConsumeIntegralInRange<int>(-1, 3);
     switch (fdp.ConsumeIntegralInRange<int>(0, 7)) {
-      case 0: (void)m.connect(); break;
-      case 1: (void)m.enable(); break;
-      case 2: (void)m.disable(); break;
-      case 3: m.disconnect(); break;
-      case 4: (void)m.move_steps(axis, fdp.ConsumeIntegral<long>()); break;
-      case 5: (void)m.counters(); break;
-      case 6: (void)m.reset_counters(); break;
-      case 7: (void)m.set_amplitude(axis, fdp.ConsumeIntegral<int>()); break;
+      case 0:
+        (void)m.connect();
+        break;
+      case 1:
+        (void)m.enable();
+        break;
+      case 2:
+        (void)m.disable();
+        break;
+      case 3:
+        m.disconnect();
+        break;
+      case 4:
+        (void)m.move_steps(axis, fdp.ConsumeIntegral<long>());
+        break;
+      case 5:
+        (void)m.counters();
+        break;
+      case 6:
+        (void)m.reset_counters();
+        break;
+      case 7:
+        (void)m.set_amplitude(axis, fdp.ConsumeIntegral<int>());
+        break;
     }
   }
   return 0;

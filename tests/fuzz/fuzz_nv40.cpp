@@ -13,8 +13,8 @@
 #include <optional>
 #include <string>
 
-#include "fuzz_serial_line.hpp"
 #include "fuzz_common.hpp"
+#include "fuzz_serial_line.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
 
 namespace {
@@ -29,7 +29,8 @@ struct Checker {
 
   void on_command(const std::string& c) {
     // on_command runs just before the write: the previous command's write result is known now.
-    if (pending_axis >= 0 && line->last_write_ok) last[static_cast<std::size_t>(pending_axis)] = pending_v;
+    if (pending_axis >= 0 && line->last_write_ok)
+      last[static_cast<std::size_t>(pending_axis)] = pending_v;
     pending_axis = -1;
     if (c.rfind("setk,", 0) == 0 || c.rfind(cfg.closed_loop_command + ",", 0) == 0) {
       last.fill(std::nullopt);
@@ -44,7 +45,8 @@ struct Checker {
     if (axis < 0 || axis >= cfg.axis_count) fuzz::fail("set command on a missing axis: " + c);
     double v = 0;
     auto [p, ec] = std::from_chars(c.data() + comma + 1, c.data() + c.size(), v);
-    if (ec != std::errc() || p != c.data() + c.size() || !std::isfinite(v)) fuzz::fail("unparsable set value: " + c);
+    if (ec != std::errc() || p != c.data() + c.size() || !std::isfinite(v))
+      fuzz::fail("unparsable set value: " + c);
     const auto& lim = cfg.limits[static_cast<std::size_t>(axis)];
     // Open loop commands volts in [min_v, max_v]; closed loop micrometres in [0, range].
     const double range_um = (lim.max_v - lim.min_v) * cfg.um_per_v;
@@ -52,7 +54,8 @@ struct Checker {
     if (v < lo - 1e-9 || v > hi + 1e-9) fuzz::fail("set command outside the limits: " + c);
     const double step = std::max(lim.max_step_v, lim.max_step_v * cfg.um_per_v);
     const auto& prev = last[static_cast<std::size_t>(axis)];
-    if (prev && std::abs(v - *prev) > step + 1e-6) fuzz::fail("set command exceeds the step limit: " + c);
+    if (prev && std::abs(v - *prev) > step + 1e-6)
+      fuzz::fail("set command exceeds the step limit: " + c);
     pending_axis = axis;
     pending_v = v;
   }
@@ -72,17 +75,39 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   for (int op = 0; op < 64 && fdp.remaining_bytes() > 0; ++op) {
     const int axis = fdp.ConsumeIntegralInRange<int>(-1, 3);
     switch (fdp.ConsumeIntegralInRange<int>(0, 10)) {
-      case 0: (void)stage.connect(); break;
-      case 1: (void)stage.enable(); break;
-      case 2: (void)stage.disable(); break;
-      case 3: stage.disconnect(); break;
-      case 4: (void)stage.set_voltage_v(axis, fdp.ConsumeFloatingPoint<double>()); break;
-      case 5: (void)stage.move_to_um(axis, fdp.ConsumeFloatingPoint<double>()); break;
-      case 6: (void)stage.position_um(axis); break;
-      case 7: (void)stage.voltage_v(axis); break;
-      case 8: (void)stage.measure_v(); break;
-      case 9: (void)stage.set_closed_loop(axis, fdp.ConsumeBool()); break;
-      case 10: (void)stage.move_to_um(axis, fdp.ConsumeFloatingPointInRange<double>(-10, 110)); break;
+      case 0:
+        (void)stage.connect();
+        break;
+      case 1:
+        (void)stage.enable();
+        break;
+      case 2:
+        (void)stage.disable();
+        break;
+      case 3:
+        stage.disconnect();
+        break;
+      case 4:
+        (void)stage.set_voltage_v(axis, fdp.ConsumeFloatingPoint<double>());
+        break;
+      case 5:
+        (void)stage.move_to_um(axis, fdp.ConsumeFloatingPoint<double>());
+        break;
+      case 6:
+        (void)stage.position_um(axis);
+        break;
+      case 7:
+        (void)stage.voltage_v(axis);
+        break;
+      case 8:
+        (void)stage.measure_v();
+        break;
+      case 9:
+        (void)stage.set_closed_loop(axis, fdp.ConsumeBool());
+        break;
+      case 10:
+        (void)stage.move_to_um(axis, fdp.ConsumeFloatingPointInRange<double>(-10, 110));
+        break;
     }
   }
   return 0;

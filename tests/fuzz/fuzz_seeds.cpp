@@ -103,7 +103,8 @@ std::vector<std::vector<Envelope>> client_requests() {
   return {
       {with_id(status, 1)},
       {with_id(sub, 2), with_id(grab_latest, 3), with_id(unsub, 4)},
-      {with_id(get_all, 5), with_id(get_mag, 6), with_id(set_mag, 7), with_id(set_bad, 8), with_id(set_text, 9)},
+      {with_id(get_all, 5), with_id(get_mag, 6), with_id(set_mag, 7), with_id(set_bad, 8),
+       with_id(set_text, 9)},
       {with_id(set_width, 10), with_id(grab, 11)},
       {with_id(truth, 12), with_id(hb, 0), with_id(stray, 13), with_id(hello, 14)},
       {with_id(task, 20), with_id(tstatus, 21), with_id(cancel, 22)},
@@ -137,7 +138,9 @@ int main(int argc, char** argv) {
   // Framing: byte 0 = split-pattern length, then the pattern, then the stream.
   {
     int i = 0;
-    for (const auto& r : reqs) put(root / "fuzz_framing", "seed-" + std::to_string(i++) + ".bin", std::string("\3\1\7\2", 4) + framed(r));
+    for (const auto& r : reqs)
+      put(root / "fuzz_framing", "seed-" + std::to_string(i++) + ".bin",
+          std::string("\3\1\7\2", 4) + framed(r));
     Envelope f;
     f.set_request_id(9);
     f.mutable_frame()->mutable_header()->set_sequence(42);
@@ -172,17 +175,23 @@ int main(int argc, char** argv) {
       "[auth]\ncredentials = \"keys.toml\"\nmax_failures = 5\nlockout_s = 10.0\n\n"
       "[client]\nserver = \"127.0.0.1:7002\"\n\n[runs]\ndir = \"runs\"\n\n"
       "[dashboard]\nlisten = \"\"\n\n[devices]\nstage = \"none\"\nstage_port = \"/dev/ttyUSB0\"\n\n"
-      "[tasks.quality-monitor]\nframes = 10\nmin_snr_db = 6.5\nsave_frames = true\nmethod = \"median\"\n");
+      "[tasks.quality-monitor]\nframes = 10\nmin_snr_db = 6.5\nsave_frames = true\nmethod = "
+      "\"median\"\n");
   put(root / "fuzz_config", "image_server.toml",
-      "[image_server]\nlisten = \"127.0.0.1:7001\"\nbackend = \"synthetic\"\nreal_time = false\nbit_depth = 16\n"
-      "seed = 3\nscan_mode = \"continuous\"\nmax_message_mib = 64\nqueue_depth = 4\nheartbeat_ms = 1000\n"
+      "[image_server]\nlisten = \"127.0.0.1:7001\"\nbackend = \"synthetic\"\nreal_time = "
+      "false\nbit_depth = 16\n"
+      "seed = 3\nscan_mode = \"continuous\"\nmax_message_mib = 64\nqueue_depth = 4\nheartbeat_ms = "
+      "1000\n"
       "idle_timeout_ms = 10000\nshutdown_deadline_ms = 2000\nlog_level = \"info\"\n\n"
       "[scan]\nwidth = 512\nheight = 512\nmagnification = 5000\ndwell_ns = 100\n");
   put(root / "fuzz_config", "control_server.toml",
-      "[control_server]\nlisten = \"127.0.0.1:7002\"\nimage_server = \"127.0.0.1:7001\"\nqueue_depth = 4\n"
-      "backoff_initial_ms = 100\nbackoff_max_ms = 5000\nrequest_timeout_ms = 5000\nconnect_timeout_ms = 2000\n"
+      "[control_server]\nlisten = \"127.0.0.1:7002\"\nimage_server = "
+      "\"127.0.0.1:7001\"\nqueue_depth = 4\n"
+      "backoff_initial_ms = 100\nbackoff_max_ms = 5000\nrequest_timeout_ms = "
+      "5000\nconnect_timeout_ms = 2000\n"
       "log_level = \"debug\"\n");
-  put(root / "fuzz_config", "bad.toml", "[image_server]\nlisten = 7001\n[scan]\nfocus = \"near\"\n[nope]\nx = [1, 2, {a = 3}]\n");
+  put(root / "fuzz_config", "bad.toml",
+      "[image_server]\nlisten = 7001\n[scan]\nfocus = \"near\"\n[nope]\nx = [1, 2, {a = 3}]\n");
 
   // Images: 8- and 16-bit PNG and TIFF, a float TIFF, and a semservo frame TIFF with its header.
   {
@@ -205,18 +214,23 @@ int main(int argc, char** argv) {
     (void)semservo::io::write_frame_tiff((d / "frame16.tif").string(), fr);
     std::vector<uchar> png;
     cv::imencode(".png", m8, png);
-    std::ofstream(d / "grey8.png", std::ios::binary).write(reinterpret_cast<const char*>(png.data()), png.size());
+    std::ofstream(d / "grey8.png", std::ios::binary)
+        .write(reinterpret_cast<const char*>(png.data()), png.size());
     cv::imencode(".png", m16, png);
-    std::ofstream(d / "grey16.png", std::ios::binary).write(reinterpret_cast<const char*>(png.data()), png.size());
+    std::ofstream(d / "grey16.png", std::ios::binary)
+        .write(reinterpret_cast<const char*>(png.data()), png.size());
   }
 
   // Serial drivers (FuzzedDataProvider inputs): replies the devices really send, up front.
   put(root / "fuzz_nv40", "replies.bin",
-      std::string("ERROR,\"OK. No error.\"\rrk,0,10.000\raw,1.0,2.0,3.0\rERROR,\"Actuator not connected\"\r") +
+      std::string("ERROR,\"OK. No error.\"\rrk,0,10.000\raw,1.0,2.0,3.0\rERROR,\"Actuator not "
+                  "connected\"\r") +
           std::string(64, '\x05'));
-  put(root / "fuzz_nv40", "prompt.bin", std::string("\r\nNV40/3>rk,1,-20.000\r\n", 21) + std::string(48, '\x23'));
+  put(root / "fuzz_nv40", "prompt.bin",
+      std::string("\r\nNV40/3>rk,1,-20.000\r\n", 21) + std::string(48, '\x23'));
   put(root / "fuzz_mm3a", "replies.bin",
-      std::string("MM3A version 2.1\r\nA 0 B 0 C 0\r\nA 100 B -5 C 0\r\nerror: unknown command\r\n") +
+      std::string(
+          "MM3A version 2.1\r\nA 0 B 0 C 0\r\nA 100 B -5 C 0\r\nerror: unknown command\r\n") +
           std::string(64, '\x11'));
   put(root / "fuzz_mm3a", "counters.bin", std::string("A 9 B 8 C 7\r\n") + std::string(40, '\x42'));
   std::printf("seed corpora written under %s\n", root.c_str());

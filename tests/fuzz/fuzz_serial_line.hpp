@@ -15,7 +15,8 @@ class FuzzSerialLine final : public hw::SerialLine {
   explicit FuzzSerialLine(FuzzedDataProvider& fdp) : fdp_(fdp) {}
   std::string path() const override { return "fuzz"; }
   core::Status open() override {
-    if (fdp_.ConsumeIntegralInRange<int>(0, 31) == 0) return {core::Errc::unavailable, "cannot open fuzz: no such device"};
+    if (fdp_.ConsumeIntegralInRange<int>(0, 31) == 0)
+      return {core::Errc::unavailable, "cannot open fuzz: no such device"};
     open_ = true;
     return {};
   }
@@ -25,17 +26,24 @@ class FuzzSerialLine final : public hw::SerialLine {
     written += bytes;
     last_write_ok = false;
     switch (fdp_.ConsumeIntegralInRange<int>(0, 63)) {
-      case 0: return {core::Errc::timeout, "write to fuzz timed out"};
-      case 1: return {core::Errc::unavailable, "write to fuzz failed: the line hung up"};
-      default: last_write_ok = true; return {};
+      case 0:
+        return {core::Errc::timeout, "write to fuzz timed out"};
+      case 1:
+        return {core::Errc::unavailable, "write to fuzz failed: the line hung up"};
+      default:
+        last_write_ok = true;
+        return {};
     }
   }
   core::Result<std::string> read_until(char delimiter, std::chrono::milliseconds timeout) override {
     ++reads;
-    if (fdp_.remaining_bytes() == 0) return core::Error{core::Errc::timeout, "no complete line from fuzz"};
+    if (fdp_.remaining_bytes() == 0)
+      return core::Error{core::Errc::timeout, "no complete line from fuzz"};
     switch (fdp_.ConsumeIntegralInRange<int>(0, 15)) {
-      case 0: return core::Error{core::Errc::timeout, "no complete line from fuzz"};
-      case 1: return core::Error{core::Errc::unavailable, "read from fuzz failed: the line hung up"};
+      case 0:
+        return core::Error{core::Errc::timeout, "no complete line from fuzz"};
+      case 1:
+        return core::Error{core::Errc::unavailable, "read from fuzz failed: the line hung up"};
       default: {
         // A line as a device (or line noise) would send it; the delimiter is stripped as a real
         // line strips it, and may also occur inside (a driver must cope with anything).

@@ -8,10 +8,10 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <cerrno>
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
-#include <cerrno>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
@@ -46,7 +46,8 @@ class RawClient {
       const int err = errno;
       ::close(fd_);
       if (std::chrono::steady_clock::now() >= until)
-        fail("cannot connect to the daemon on port " + std::to_string(port) + " for 5 s: " + std::strerror(err));
+        fail("cannot connect to the daemon on port " + std::to_string(port) +
+             " for 5 s: " + std::strerror(err));
       ::usleep(20000);
     }
     int one = 1;
@@ -90,7 +91,8 @@ class RawClient {
         out = std::move(**r);
         return Got::message;
       }
-      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
+          deadline - std::chrono::steady_clock::now());
       if (left.count() <= 0) return Got::timeout;
       pollfd p{fd_, POLLIN, 0};
       int pr = ::poll(&p, 1, static_cast<int>(left.count()));
@@ -140,7 +142,8 @@ inline DaemonInput split_input(const std::uint8_t* data, std::size_t size) {
     return in;
   }
   while (n >= 2) {
-    std::size_t len = static_cast<std::uint8_t>(p[0]) | (static_cast<std::size_t>(static_cast<std::uint8_t>(p[1])) << 8);
+    std::size_t len = static_cast<std::uint8_t>(p[0]) |
+                      (static_cast<std::size_t>(static_cast<std::uint8_t>(p[1])) << 8);
     p += 2;
     n -= 2;
     len = std::min(len, n);
@@ -219,8 +222,10 @@ inline void exchange(std::uint16_t port, const DaemonInput& in, std::chrono::mil
     if (g == RawClient::Got::closed) return;
     if (g == RawClient::Got::bad_stream) fail("the daemon sent bytes that do not decode");
     if (g == RawClient::Got::timeout) {
-      fail(in.raw ? "the daemon did not close a connection whose peer ended the stream"
-                  : "the daemon neither answered the status request nor closed the connection in time");
+      fail(
+          in.raw
+              ? "the daemon did not close a connection whose peer ended the stream"
+              : "the daemon neither answered the status request nor closed the connection in time");
     }
     if (m.request_id() == kSentinelId) return;
   }

@@ -47,7 +47,8 @@ class TinyDisk {
     if (!mounted_) return;
     std::ofstream f(dir_ / "filler", std::ios::binary);
     std::string block(4096, 'x');
-    for (int i = 0; i < 64 && f.write(block.data(), static_cast<std::streamsize>(block.size())); ++i) {
+    for (int i = 0; i < 64 && f.write(block.data(), static_cast<std::streamsize>(block.size()));
+         ++i) {
     }
   }
 
@@ -59,8 +60,10 @@ class TinyDisk {
 
 }  // namespace
 
-TEST_CASE("faults: disk full while a task writes its run directory fails the task with a reason, the daemon keeps running",
-          "[integration][faults]") {
+TEST_CASE(
+    "faults: disk full while a task writes its run directory fails the task with a reason, the "
+    "daemon keeps running",
+    "[integration][faults]") {
   TempDir tmp("disk");
   const fs::path runs = tmp.path / "runs";
   TinyDisk disk(runs);
@@ -76,8 +79,9 @@ TEST_CASE("faults: disk full while a task writes its run directory fails the tas
   auto& c = rig.client();
   REQUIRE(c.grab(true, 5s).ok());
 
-  auto started = FaultRig::start_task(c, "quality-monitor",
-                                      {{"frames", integer(3)}, {"save_frames", flag(true)}, {"min_snr_db", number(-20)}});
+  auto started = FaultRig::start_task(
+      c, "quality-monitor",
+      {{"frames", integer(3)}, {"save_frames", flag(true)}, {"min_snr_db", number(-20)}});
   if (started.has_status()) {
     // Refused before it ran (the run directory could not be created): a reason, not silence.
     CHECK(started.status().code() != pb::OK);
@@ -89,8 +93,10 @@ TEST_CASE("faults: disk full while a task writes its run directory fails the tas
     CAPTURE(res->status().reason());
     CHECK(res->state() == pb::TASK_STATE_FAILED);
     // The reason names the file and what the system said.
-    CHECK_THAT(res->status().reason(), Catch::Contains("cannot write") && Catch::Contains(runs.string()));
-    CHECK_THAT(res->status().reason(), Catch::Contains("No space left on device") || Catch::Contains("File too large"));
+    CHECK_THAT(res->status().reason(),
+               Catch::Contains("cannot write") && Catch::Contains(runs.string()));
+    CHECK_THAT(res->status().reason(),
+               Catch::Contains("No space left on device") || Catch::Contains("File too large"));
     // No truncated frame is left behind as if it were a record.
     CHECK_FALSE(fs::exists(fs::path(res->run_dir()) / "frames" / "first.tiff"));
   }
@@ -99,7 +105,8 @@ TEST_CASE("faults: disk full while a task writes its run directory fails the tas
 
   // Completely full: the next run cannot even create its directory; still an answer with a reason.
   disk.fill();
-  auto again = FaultRig::start_task(c, "quality-monitor", {{"frames", integer(1)}, {"min_snr_db", number(-20)}});
+  auto again = FaultRig::start_task(c, "quality-monitor",
+                                    {{"frames", integer(1)}, {"min_snr_db", number(-20)}});
   if (again.has_status()) {
     CHECK(again.status().code() != pb::OK);
     CHECK_FALSE(again.status().reason().empty());

@@ -10,8 +10,10 @@
 using namespace semservo;
 using namespace semservo::faults;
 
-TEST_CASE("faults: image server killed during a frame-driven task: the task fails with a reason and resumes only on a new command",
-          "[integration][faults]") {
+TEST_CASE(
+    "faults: image server killed during a frame-driven task: the task fails with a reason and "
+    "resumes only on a new command",
+    "[integration][faults]") {
   FaultRig rig(RigConfig{});
   rig.start_image_server();
   rig.start_control_server();
@@ -22,8 +24,10 @@ TEST_CASE("faults: image server killed during a frame-driven task: the task fail
 
   // Runs until cancelled, waiting up to 5 s for each frame.
   auto started = FaultRig::start_task(c, "quality-monitor",
-                                      {{"frames", integer(0)}, {"timeout_ms", integer(5000)},
-                                       {"min_snr_db", number(-20)}, {"save_frames", flag(false)}});
+                                      {{"frames", integer(0)},
+                                       {"timeout_ms", integer(5000)},
+                                       {"min_snr_db", number(-20)},
+                                       {"save_frames", flag(false)}});
   REQUIRE(started.has_task_started());
   const std::string run_id = started.task_started().run_id();
   REQUIRE(eventually([&] { return rig.events().progress(run_id) >= 3; }));
@@ -32,7 +36,8 @@ TEST_CASE("faults: image server killed during a frame-driven task: the task fail
   rig.stop_image_server();
   auto res = rig.events().wait(run_id, 10s);
   REQUIRE(res);
-  const auto took = std::chrono::duration_cast<std::chrono::milliseconds>(std::chrono::steady_clock::now() - killed);
+  const auto took = std::chrono::duration_cast<std::chrono::milliseconds>(
+      std::chrono::steady_clock::now() - killed);
   CAPTURE(res->status().reason(), took.count());
   CHECK(res->state() == pb::TASK_STATE_FAILED);
   CHECK_FALSE(res->status().reason().empty());
@@ -53,8 +58,9 @@ TEST_CASE("faults: image server killed during a frame-driven task: the task fail
     CAPTURE(run.run_id());
     CHECK(run.state() != pb::TASK_STATE_RUNNING);
   }
-  auto again = FaultRig::start_task(c, "quality-monitor",
-                                    {{"frames", integer(3)}, {"min_snr_db", number(-20)}, {"save_frames", flag(false)}});
+  auto again = FaultRig::start_task(
+      c, "quality-monitor",
+      {{"frames", integer(3)}, {"min_snr_db", number(-20)}, {"save_frames", flag(false)}});
   REQUIRE(again.has_task_started());
   auto res2 = rig.events().wait(again.task_started().run_id(), 10s);
   REQUIRE(res2);

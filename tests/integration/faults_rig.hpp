@@ -13,15 +13,15 @@
 #include <string>
 #include <thread>
 
-#include <catch2/catch.hpp>
 #include <fmt/format.h>
 #include <unistd.h>
+#include <catch2/catch.hpp>
 
+#include "rig_support.hpp"
 #include "semservo/client/client.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/tasks/service.hpp"
-#include "rig_support.hpp"
 
 namespace semservo::faults {
 
@@ -33,7 +33,8 @@ struct TempDir {
   fs::path path;
   explicit TempDir(const std::string& tag) {
     static int n = 0;
-    path = fs::temp_directory_path() / fmt::format("semservo-faults-{}-{}-{}", tag, ::getpid(), ++n);
+    path =
+        fs::temp_directory_path() / fmt::format("semservo-faults-{}-{}-{}", tag, ::getpid(), ++n);
     fs::remove_all(path);
     fs::create_directories(path);
   }
@@ -44,7 +45,8 @@ struct TempDir {
 };
 
 /// Polls `pred` every 5 ms until true or `timeout`.
-inline bool eventually(const std::function<bool()>& pred, std::chrono::milliseconds timeout = 5000ms) {
+inline bool eventually(const std::function<bool()>& pred,
+                       std::chrono::milliseconds timeout = 5000ms) {
   const auto until = std::chrono::steady_clock::now() + timeout;
   while (std::chrono::steady_clock::now() < until) {
     if (pred()) return true;
@@ -84,10 +86,10 @@ class TaskEvents {
 };
 
 struct RigConfig {
-  std::string devices_toml;   ///< body of the [devices] table
-  fs::path runs_dir;          ///< empty: <tmp>/runs
+  std::string devices_toml;  ///< body of the [devices] table
+  fs::path runs_dir;         ///< empty: <tmp>/runs
   int width = 96, height = 96;
-  double dwell_ns = 200;      ///< real-time synthetic scan: ~2 ms per frame at 96 x 96
+  double dwell_ns = 200;  ///< real-time synthetic scan: ~2 ms per frame at 96 x 96
 };
 
 class FaultRig {
@@ -108,7 +110,8 @@ class FaultRig {
     image_server::ImageServerOptions o;
     o.listen = {"127.0.0.1", image_port_};
     o.backend.real_time = true;
-    o.initial_params = {{"width", cfg_.width}, {"height", cfg_.height}, {"dwell_ns", cfg_.dwell_ns}};
+    o.initial_params = {
+        {"width", cfg_.width}, {"height", cfg_.height}, {"dwell_ns", cfg_.dwell_ns}};
     o.shutdown_deadline = 300ms;
     image_ = std::make_unique<image_server::ImageServer>(o, image_server::make_backend(o.backend));
     auto p = image_->start();
@@ -130,8 +133,9 @@ class FaultRig {
     o.shutdown_deadline = 300ms;
     o.config_file = config_file_.string();
     control_ = std::make_unique<control_server::ControlServer>(
-        o, [this](control_server::ImageLink& link, const control_server::ControlServerOptions& opts)
-               -> std::unique_ptr<control_server::TaskService> {
+        o,
+        [this](control_server::ImageLink& link, const control_server::ControlServerOptions& opts)
+            -> std::unique_ptr<control_server::TaskService> {
           auto s = tasks::make_runner_task_service(link, opts);
           if (!s) {
             service_error_ = s.error().message();

@@ -45,13 +45,16 @@ std::pair<net::Envelope, std::chrono::milliseconds> timed(client::Client& c, net
   const auto t0 = std::chrono::steady_clock::now();
   auto r = c.request(std::move(e), 10s);
   REQUIRE(r.ok());
-  return {*r, std::chrono::duration_cast<std::chrono::milliseconds>(std::chrono::steady_clock::now() - t0)};
+  return {*r, std::chrono::duration_cast<std::chrono::milliseconds>(
+                  std::chrono::steady_clock::now() - t0)};
 }
 
 }  // namespace
 
-TEST_CASE("faults: a silent serial stage gives a timeout with a reason, the daemon keeps serving and recovers",
-          "[integration][faults]") {
+TEST_CASE(
+    "faults: a silent serial stage gives a timeout with a reason, the daemon keeps serving and "
+    "recovers",
+    "[integration][faults]") {
   SerialRig s;
   auto& c = s.rig->client();
   auto [ok, t_ok] = timed(c, stage_command("move", {12.0}));
@@ -84,8 +87,9 @@ TEST_CASE("faults: a silent serial stage gives a timeout with a reason, the daem
 
 // A read whose replies are garbled must answer the driver's error: it used to answer a device
 // reply with status OK and NaN positions (the read-back errors were swallowed).
-TEST_CASE("faults: a garbled serial stage gives a parse error naming the reply, the daemon keeps serving",
-          "[integration][faults]") {
+TEST_CASE(
+    "faults: a garbled serial stage gives a parse error naming the reply, the daemon keeps serving",
+    "[integration][faults]") {
   SerialRig s;
   auto& c = s.rig->client();
   s.fake.set_garbage(true);
@@ -93,7 +97,8 @@ TEST_CASE("faults: a garbled serial stage gives a parse error naming the reply, 
   INFO(r.DebugString());
   REQUIRE(r.has_status());
   CHECK(r.status().code() != pb::OK);
-  CHECK_THAT(r.status().reason(), Catch::Contains("NV40/3 on") && Catch::Contains("cannot parse reply") &&
+  CHECK_THAT(r.status().reason(), Catch::Contains("NV40/3 on") &&
+                                      Catch::Contains("cannot parse reply") &&
                                       Catch::Contains("garbled"));
   CHECK(took < 3000ms);
   auto [m, t_m] = timed(c, stage_command("move", {5.0}));
@@ -106,8 +111,9 @@ TEST_CASE("faults: a garbled serial stage gives a parse error naming the reply, 
   CHECK(s.plant->voltage_v(0) == Approx(5.0));
 }
 
-TEST_CASE("faults: a serial stage that hangs up gives an unavailable error, the daemon keeps serving",
-          "[integration][faults]") {
+TEST_CASE(
+    "faults: a serial stage that hangs up gives an unavailable error, the daemon keeps serving",
+    "[integration][faults]") {
   SerialRig s;
   auto& c = s.rig->client();
   auto [ok, t_ok] = timed(c, stage_command("move", {3.0}));

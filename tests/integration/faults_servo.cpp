@@ -82,8 +82,10 @@ client::TaskParams creeping() {
 
 }  // namespace
 
-TEST_CASE("faults: the image stream freezes during visual servoing: motion stops and the run fails with a reason",
-          "[integration][faults][servo]") {
+TEST_CASE(
+    "faults: the image stream freezes during visual servoing: motion stops and the run fails with "
+    "a reason",
+    "[integration][faults][servo]") {
   ServoRig rig;
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -102,7 +104,8 @@ TEST_CASE("faults: the image stream freezes during visual servoing: motion stops
   std::this_thread::sleep_for(1500ms);
   CHECK(stage_v(rig) == v_after_1s);  // no command after the first second without frames
   waiter.join();
-  const double took_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - frozen).count();
+  const double took_s =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - frozen).count();
   REQUIRE(result.ok());
   INFO(result->status().reason());
   CHECK(result->state() == pb::TASK_STATE_FAILED);
@@ -115,8 +118,10 @@ TEST_CASE("faults: the image stream freezes during visual servoing: motion stops
   CHECK(st->image_server_connected());  // the link is up: it was the frames that stopped
 }
 
-TEST_CASE("faults: frozen frames (one image repeated under new sequence numbers) are detected and a servo task refuses",
-          "[integration][faults][servo]") {
+TEST_CASE(
+    "faults: frozen frames (one image repeated under new sequence numbers) are detected and a "
+    "servo task refuses",
+    "[integration][faults][servo]") {
   // The simulator's [[freeze]] fault: from its second frame on, every frame repeats the first
   // image (and its scan start, virtual time 0) under a new sequence number, as fast as the first
   // frame rendered; the image server and link stay up.
@@ -128,7 +133,8 @@ TEST_CASE("faults: frozen frames (one image repeated under new sequence numbers)
   // timeout; then, with that count out of reach, from the repeats seen when the timeout expires.
   const std::pair<client::TaskParams, const char*> runs[] = {
       {{{"step_um", 4.0}}, "5 frames in a row"},
-      {{{"step_um", 4.0}, {"max_repeated_frames", std::int64_t{1000}},
+      {{{"step_um", 4.0},
+        {"max_repeated_frames", std::int64_t{1000}},
         {"frame_timeout_ms", std::int64_t{1000}}},
        "no fresh frame within 1000 ms"}};
   for (const auto& [params, why] : runs) {
@@ -137,7 +143,8 @@ TEST_CASE("faults: frozen frames (one image repeated under new sequence numbers)
     Watch w;
     const auto t0 = std::chrono::steady_clock::now();
     auto r = tasks.run("calibrate-stage", params, 30s, w.fn());
-    const double took_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const double took_s =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     REQUIRE(r.ok());
     INFO(r->status().reason());
     CHECK(r->state() == pb::TASK_STATE_FAILED);
@@ -160,10 +167,13 @@ TEST_CASE("faults: frozen frames (one image repeated under new sequence numbers)
   CHECK(st->image_server_connected());  // frames kept coming: they were the same image
 }
 
-TEST_CASE("faults: a no-op stage during servoing is noticed and the run stops with a reason, short of a limit",
-          "[integration][faults][servo]") {
+TEST_CASE(
+    "faults: a no-op stage during servoing is noticed and the run stops with a reason, short of a "
+    "limit",
+    "[integration][faults][servo]") {
   // The stage ignores every voltage from kNoopFrom_s of simulated time on (readback still echoes).
-  ServoRig rig(fmt::format("[[sim.faults.stage_noop]]\nstart_s = {}\nend_s = 1e300\n", kNoopFrom_s));
+  ServoRig rig(
+      fmt::format("[[sim.faults.stage_noop]]\nstart_s = {}\nend_s = 1e300\n", kNoopFrom_s));
   auto c = rig.client();
   client::TaskClient tasks(*c);
   prepare(tasks, 55, 32);
@@ -182,8 +192,8 @@ TEST_CASE("faults: a no-op stage during servoing is noticed and the run stops wi
     CHECK_THAT(r->status().reason(), Catch::Contains("does not follow"));
     // It stopped after a few commands: nowhere near a limit, and long before 200 iterations.
     const double drove_v = w.max_step_from(v0);
-    WARN(method << ": stopped after " << w.progress << " progress messages, commands moved at most " << drove_v
-                << " V from the start; reason: " << r->status().reason());
+    WARN(method << ": stopped after " << w.progress << " progress messages, commands moved at most "
+                << drove_v << " V from the start; reason: " << r->status().reason());
     CHECK(drove_v < 40);
     CHECK(w.progress < 30);
     check_inside_limits(rig);
@@ -197,8 +207,10 @@ TEST_CASE("faults: a no-op stage during servoing is noticed and the run stops wi
   CHECK(std::hypot(truth1[0] - truth0[0], truth1[1] - truth0[1]) < 0.05);
 }
 
-TEST_CASE("faults: a servo run cancelled or stopped mid-move leaves the stage where it is, inside its limits",
-          "[integration][faults][servo]") {
+TEST_CASE(
+    "faults: a servo run cancelled or stopped mid-move leaves the stage where it is, inside its "
+    "limits",
+    "[integration][faults][servo]") {
   ServoRig rig;
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -215,7 +227,8 @@ TEST_CASE("faults: a servo run cancelled or stopped mid-move leaves the stage wh
     const auto t0 = std::chrono::steady_clock::now();
     REQUIRE_FALSE(tasks.cancel(s->run_id()));
     waiter.join();
-    const double took_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const double took_s =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     REQUIRE(result.ok());
     CHECK(result->state() == pb::TASK_STATE_CANCELLED);
     CHECK_FALSE(result->status().reason().empty());
@@ -237,7 +250,8 @@ TEST_CASE("faults: a servo run cancelled or stopped mid-move leaves the stage wh
     REQUIRE(wait_progress(w, 3));
     const auto t0 = std::chrono::steady_clock::now();
     rig.control->stop();
-    const double stop_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const double stop_s =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     waiter.join();
     CHECK(stop_s < 5);
     const auto v_end = stage_v(rig);

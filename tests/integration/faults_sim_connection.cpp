@@ -11,13 +11,16 @@
 using namespace semservo;
 using namespace semservo::faults;
 
-TEST_CASE("faults: sim fault plan drops the image server's connections, the control server reconnects and frames resume",
-          "[integration][faults]") {
+TEST_CASE(
+    "faults: sim fault plan drops the image server's connections, the control server reconnects "
+    "and frames resume",
+    "[integration][faults]") {
   TempDir tmp("sim-drop");
   const auto cfg = tmp.path / "image_server.toml";
   {
     std::ofstream f(cfg);
-    f << "[sim]\nspecimen = \"chessboard\"\ndrift = \"none\"\n[sim.faults]\ndrop_connection_after_frames = 12\n";
+    f << "[sim]\nspecimen = \"chessboard\"\ndrift = "
+         "\"none\"\n[sim.faults]\ndrop_connection_after_frames = 12\n";
   }
   image_server::ImageServerOptions io;
   io.listen = {"127.0.0.1", 0};
@@ -55,11 +58,13 @@ TEST_CASE("faults: sim fault plan drops the image server's connections, the cont
   CHECK(after.reconnects() == 1);  // the plan drops once
   CHECK(image.frames_acquired() >= 12);
   // Frames resume on the new connection: newer sequence numbers arrive and are counted.
-  REQUIRE(eventually([&] {
-    auto s = status();
-    return s.image_server_connected() && s.frames_received() >= after.frames_received() + 5 &&
-           s.last_sequence() > after.last_sequence();
-  }, 10000ms));
+  REQUIRE(eventually(
+      [&] {
+        auto s = status();
+        return s.image_server_connected() && s.frames_received() >= after.frames_received() + 5 &&
+               s.last_sequence() > after.last_sequence();
+      },
+      10000ms));
   auto g = c.grab(true, 5s);
   REQUIRE(g.ok());
   CHECK((*g)->header.sequence > 12);

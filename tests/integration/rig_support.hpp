@@ -53,7 +53,8 @@ inline std::filesystem::path make_rig_dir(const std::string& kind) {
   return dir;
 }
 
-/// Generates DIR/ID.key for each (id, role) and DIR/credentials.toml (mode 0600) accepting them all.
+/// Generates DIR/ID.key for each (id, role) and DIR/credentials.toml (mode 0600) accepting them
+/// all.
 inline void write_rig_keys(const std::filesystem::path& dir,
                            const std::vector<std::pair<std::string, auth::Role>>& keys) {
   std::ofstream creds(dir / "credentials.toml");
@@ -93,7 +94,8 @@ inline std::unique_ptr<control_server::ControlServer> start_rig_control_server(
 }
 
 /// A client on the control server at `port`, logged in with DIR/KEY_ID.key.
-inline std::unique_ptr<client::Client> connect_rig_client(const std::filesystem::path& dir, std::uint16_t port,
+inline std::unique_ptr<client::Client> connect_rig_client(const std::filesystem::path& dir,
+                                                          std::uint16_t port,
                                                           const std::string& key_id = "ops") {
   client::ClientOptions o;
   auto creds = auth::load_credentials((dir / (key_id + ".key")).string());

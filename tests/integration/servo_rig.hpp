@@ -12,20 +12,19 @@
 
 #include <catch2/catch.hpp>
 
+#include "rig_support.hpp"
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/fake_devices_host.hpp"
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/sim/world.hpp"
-#include "rig_support.hpp"
 
 namespace semservo::servo_test {
 
 using namespace std::chrono_literals;
 namespace pb = semservo::v1;
 namespace fs = std::filesystem;
-
 
 class ServoRig {
  public:
@@ -45,8 +44,9 @@ class ServoRig {
     // The image server's config: a 300x field of micro-parts, no drift (accuracy is scored
     // against the stage, and drift would move the target).
     const auto image_cfg = dir / "image.toml";
-    std::ofstream(image_cfg) << "[sim]\nspecimen = \"microparts\"\ndrift = \"none\"\nmagnification = 300\n"
-                             << sim_extra << "\n";
+    std::ofstream(image_cfg)
+        << "[sim]\nspecimen = \"microparts\"\ndrift = \"none\"\nmagnification = 300\n"
+        << sim_extra << "\n";
     image_server::ImageServerOptions io;
     io.listen = {"127.0.0.1", 0};
     io.backend.kind = "sim";
@@ -68,7 +68,8 @@ class ServoRig {
     const auto config = dir / "semservo.toml";
     std::ofstream(config) << "[auth]\ncredentials = \"credentials.toml\"\nkey_file = \"link.key\"\n"
                           << "[runs]\ndir = \"runs\"\n"
-                          << "[devices]\nstage = \"nv40\"\nstage_port = \"" << fakes->nv40_path() << "\"\n";
+                          << "[devices]\nstage = \"nv40\"\nstage_port = \"" << fakes->nv40_path()
+                          << "\"\n";
     auto da = auth::load_daemon_auth(config.string(), "test");
     REQUIRE(da.ok());
     io.authenticator = da->server;
@@ -107,8 +108,8 @@ struct Recorder {
   }
 };
 
-inline pb::TaskResult run_ok(client::TaskClient& tasks, const std::string& name, const client::TaskParams& params,
-                      Recorder* rec = nullptr) {
+inline pb::TaskResult run_ok(client::TaskClient& tasks, const std::string& name,
+                             const client::TaskParams& params, Recorder* rec = nullptr) {
   auto r = tasks.run(name, params, 60s, rec ? rec->fn() : client::TaskClient::ProgressFn{});
   INFO(name << ": " << (r.ok() ? r->status().reason() : r.error().message()));
   REQUIRE(r.ok());
@@ -120,6 +121,5 @@ inline double metric(const pb::TaskResult& r, const std::string& k) {
   auto it = r.metrics().find(k);
   return it == r.metrics().end() ? NAN : it->second;
 }
-
 
 }  // namespace semservo::servo_test

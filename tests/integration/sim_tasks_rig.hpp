@@ -12,12 +12,12 @@
 
 #include <catch2/catch.hpp>
 
+#include "rig_support.hpp"
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/sim/sim_scan_controller.hpp"
-#include "rig_support.hpp"
 
 namespace semservo::test {
 
@@ -26,7 +26,7 @@ namespace fs = std::filesystem;
 struct SimRigOptions {
   int size_px = 256;
   double dwell_ns = 2000;
-  std::string sim_table;  ///< lines of the [sim] table
+  std::string sim_table;                 ///< lines of the [sim] table
   std::map<std::string, double> params;  ///< extra initial SEM parameters
 };
 
@@ -43,7 +43,8 @@ class SimTasksRig {
     const fs::path config = dir / "semservo.toml";
     std::ofstream(config) << "[auth]\ncredentials = \"credentials.toml\"\nkey_file = \"link.key\"\n"
                           << "[runs]\ndir = \"runs\"\n"
-                          << "[sim]\n" << so.sim_table << "\n";
+                          << "[sim]\n"
+                          << so.sim_table << "\n";
     auto da = auth::load_daemon_auth(config.string(), "test");
     REQUIRE(da.ok());
 

@@ -47,8 +47,8 @@ std::vector<Row> read_trajectory(const std::filesystem::path& p) {
 
 /// RMS distance between the estimated trajectory and the true drift since the reference, in image
 /// pixels for an image rotated by theta_rad (the true image rotation).
-double rms_vs_truth(const std::vector<Row>& rows, const pb::TaskResult& r, const std::string& preset, double& truth_span_px,
-                    double theta_rad = 0) {
+double rms_vs_truth(const std::vector<Row>& rows, const pb::TaskResult& r,
+                    const std::string& preset, double& truth_span_px, double theta_rad = 0) {
   sim::DriftModel truth(sim::DriftConfig::preset(preset), 1, false);
   const double t_ref = r.metrics().at("t_ref_s"), px_nm = r.metrics().at("pixel_size_nm");
   double x0, y0;
@@ -61,7 +61,8 @@ double rms_vs_truth(const std::vector<Row>& rows, const pb::TaskResult& r, const
     double x, y;
     truth.displacement_nm(t_ref + row.t_s, x, y);
     const double ux = (x - x0) / px_nm, uy = (y - y0) / px_nm;
-    const double tx = ux * std::cos(theta_rad) + uy * std::sin(theta_rad), ty = -ux * std::sin(theta_rad) + uy * std::cos(theta_rad);
+    const double tx = ux * std::cos(theta_rad) + uy * std::sin(theta_rad),
+                 ty = -ux * std::sin(theta_rad) + uy * std::cos(theta_rad);
     truth_span_px = std::max(truth_span_px, std::hypot(tx, ty));
     sum += (row.dx - tx) * (row.dx - tx) + (row.dy - ty) * (row.dy - ty);
     ++n;
@@ -74,15 +75,17 @@ std::string why(const pb::TaskResult& r) { return r.status().reason(); }
 
 }  // namespace
 
-TEST_CASE("drift-compensation tracks the true drift within 0.1 px RMS", "[integration][tasks][drift]") {
+TEST_CASE("drift-compensation tracks the true drift within 0.1 px RMS",
+          "[integration][tasks][drift]") {
   // 256 x 256 at 2 us dwell: ~0.25 s of scan time per frame.
   SimTasksRig rig({256, 2000, "drift = \"strong\"", {}});
   auto c = rig.client();
   client::TaskClient tasks(*c);
   int progress = 0;
-  auto r = tasks.run("drift-compensation", {{"frames", std::int64_t{40}}}, 60s, [&](const pb::TaskProgress& p) {
-    if (p.metrics().count("dx_px")) ++progress;
-  });
+  auto r = tasks.run("drift-compensation", {{"frames", std::int64_t{40}}}, 60s,
+                     [&](const pb::TaskProgress& p) {
+                       if (p.metrics().count("dx_px")) ++progress;
+                     });
   REQUIRE(r.ok());
   INFO(why(*r));
   REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
@@ -95,8 +98,11 @@ TEST_CASE("drift-compensation tracks the true drift within 0.1 px RMS", "[integr
   REQUIRE(rows.size() == 40);
   double span = 0;
   const double rms = rms_vs_truth(rows, *r, "strong", span);
-  std::printf("drift-compensation: %zu frames over %.1f s, true drift up to %.2f px, RMS error %.3f px, v = (%.3f, %.3f) px/s\n",
-              rows.size(), rows.back().t_s, span, rms, r->metrics().at("vx_px_per_s"), r->metrics().at("vy_px_per_s"));
+  std::printf(
+      "drift-compensation: %zu frames over %.1f s, true drift up to %.2f px, RMS error %.3f px, v "
+      "= (%.3f, %.3f) px/s\n",
+      rows.size(), rows.back().t_s, span, rms, r->metrics().at("vx_px_per_s"),
+      r->metrics().at("vy_px_per_s"));
   CHECK(span > 0.5);  // there was drift to track
   CHECK(rms <= 0.1);
 }
@@ -104,17 +110,21 @@ TEST_CASE("drift-compensation tracks the true drift within 0.1 px RMS", "[integr
 // Cancelling at the source on a rotated scan at high magnification (strong drift: several px
 // over the run). The field is held when the true image motion left after the beam shift, from the
 // simulator's drift and the beam shift in force for each frame, stays small.
-TEST_CASE("drift-compensation cancels drift at the source by beam shift", "[integration][tasks][drift]") {
-  SimTasksRig rig({256, 2000, "drift = \"strong\"", {{"magnification", 40000}, {"scan_rotation_deg", 30}}});
+TEST_CASE("drift-compensation cancels drift at the source by beam shift",
+          "[integration][tasks][drift]") {
+  SimTasksRig rig(
+      {256, 2000, "drift = \"strong\"", {{"magnification", 40000}, {"scan_rotation_deg", 30}}});
   auto c = rig.client();
   client::TaskClient tasks(*c);
-  auto r = tasks.run("drift-compensation", {{"frames", std::int64_t{60}}, {"cancel_at_source", true}}, 90s);
+  auto r = tasks.run("drift-compensation",
+                     {{"frames", std::int64_t{60}}, {"cancel_at_source", true}}, 90s);
   REQUIRE(r.ok());
   INFO(why(*r));
   REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
   const auto rows = read_trajectory(std::filesystem::path(r->run_dir()) / "trajectory.csv");
   REQUIRE(rows.size() == 60);
-  // True residual image motion: R(theta)^T (drift - beam shift) / pixel, theta the true image rotation.
+  // True residual image motion: R(theta)^T (drift - beam shift) / pixel, theta the true image
+  // rotation.
   const double th = rig.world().truth().image_rotation_deg * CV_PI / 180.0;
   double span = 0;
   const double rms = rms_vs_truth(rows, *r, "strong", span, th);
@@ -128,21 +138,27 @@ TEST_CASE("drift-compensation cancels drift at the source by beam shift", "[inte
     double x, y;
     truth.displacement_nm(t_ref + row.t_s, x, y);
     const double ux = (x - x0) * 1e-3 - row.bsx, uy = (y - y0) * 1e-3 - row.bsy;
-    const double rx = (ux * std::cos(th) + uy * std::sin(th)) / px_um, ry = (-ux * std::sin(th) + uy * std::cos(th)) / px_um;
+    const double rx = (ux * std::cos(th) + uy * std::sin(th)) / px_um,
+                 ry = (-ux * std::sin(th) + uy * std::cos(th)) / px_um;
     const double res = std::hypot(rx, ry);
     max_res = std::max(max_res, res);
     if (std::getenv("SEMSERVO_TEST_VERBOSE"))
-      std::printf("%2zu t %.3f true residual (%.3f, %.3f) measured (%.3f, %.3f) shift (%.4f, %.4f)\n", i, row.t_s, rx, ry, row.rdx, row.rdy,
-                  row.bsx, row.bsy);
+      std::printf(
+          "%2zu t %.3f true residual (%.3f, %.3f) measured (%.3f, %.3f) shift (%.4f, %.4f)\n", i,
+          row.t_s, rx, ry, row.rdx, row.rdy, row.bsx, row.bsy);
     sum2 += res * res;
-    if (row.estimated) max_meas_err = std::max(max_meas_err, std::hypot(row.rdx - rx, row.rdy - ry));
+    if (row.estimated)
+      max_meas_err = std::max(max_meas_err, std::hypot(row.rdx - rx, row.rdy - ry));
   }
   const double rms_res = std::sqrt(sum2 / double(rows.size()));
-  std::printf("drift-compensation at source (rotation %.1f deg, pixel %.2f nm): true drift up to %.2f px over %.1f s, trajectory RMS "
-              "%.3f px; true residual image motion RMS %.3f px, max %.3f px; measured residual within %.3f px "
-              "of truth; response rotation %.2f deg, scale %.3f\n",
-              th * 180 / CV_PI, px_um * 1e3, span, rows.back().t_s, rms, rms_res, max_res, max_meas_err,
-              r->metrics().at("shift_response_rotation_deg"), r->metrics().at("shift_response_scale"));
+  std::printf(
+      "drift-compensation at source (rotation %.1f deg, pixel %.2f nm): true drift up to %.2f px "
+      "over %.1f s, trajectory RMS "
+      "%.3f px; true residual image motion RMS %.3f px, max %.3f px; measured residual within %.3f "
+      "px "
+      "of truth; response rotation %.2f deg, scale %.3f\n",
+      th * 180 / CV_PI, px_um * 1e3, span, rows.back().t_s, rms, rms_res, max_res, max_meas_err,
+      r->metrics().at("shift_response_rotation_deg"), r->metrics().at("shift_response_scale"));
   // Strong drift: without the beam shift the image would move by more than 10 px. On the virtual
   // clock the frames a command waits for vary with the machine's load, and each frame of latency
   // the prediction misses leaves ~0.1 px; the bound is well above that and far below the drift.
@@ -157,7 +173,8 @@ TEST_CASE("drift-compensation cancels drift at the source by beam shift", "[inte
 // A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast
 // 0. (Contrast 0 and brightness 100 alone are no blank field: 59 % of the pixels still show the
 // specimen at 3.5 dB, 117 noise sigma of structure, and drift registers on them.)
-TEST_CASE("drift-compensation refuses a blank field and cancels promptly", "[integration][tasks][drift]") {
+TEST_CASE("drift-compensation refuses a blank field and cancels promptly",
+          "[integration][tasks][drift]") {
   SECTION("blank field") {
     SimTasksRig rig({256, 2000, "drift = \"strong\"\ndetector_noise = 10", {}});
     auto c = rig.client();
@@ -187,7 +204,8 @@ TEST_CASE("drift-compensation refuses a blank field and cancels promptly", "[int
 
 // The demo scores a drift estimate against the drift at its frames' scan times, asked through
 // both daemons after the run (the simulated clock has moved on by then).
-TEST_CASE("the truth query reports the true drift at past frame times through both daemons", "[integration][tasks][drift]") {
+TEST_CASE("the truth query reports the true drift at past frame times through both daemons",
+          "[integration][tasks][drift]") {
   SimTasksRig rig({128, 2000, "drift = \"strong\"", {}});
   auto c = rig.client();
   auto f = c->grab(true, 5000ms);
@@ -211,8 +229,11 @@ TEST_CASE("the truth query reports the true drift at past frame times through bo
   CHECK(at.at("drift_nm")[1].get<double>() == Approx(y).margin(1e-9));
   CHECK(std::hypot(x, y) > 0);
   // Image pixels: the world's own conversion (no scan rotation, lens rotation at this WD).
-  const double px_nm = j.at("pixel_size_nm").get<double>(), th = j.at("image_rotation_deg").get<double>() * CV_PI / 180.0;
-  CHECK(at.at("drift_px")[0].get<double>() == Approx((x * std::cos(th) + y * std::sin(th)) / px_nm));
-  CHECK(at.at("drift_px")[1].get<double>() == Approx((-x * std::sin(th) + y * std::cos(th)) / px_nm));
+  const double px_nm = j.at("pixel_size_nm").get<double>(),
+               th = j.at("image_rotation_deg").get<double>() * CV_PI / 180.0;
+  CHECK(at.at("drift_px")[0].get<double>() ==
+        Approx((x * std::cos(th) + y * std::sin(th)) / px_nm));
+  CHECK(at.at("drift_px")[1].get<double>() ==
+        Approx((-x * std::sin(th) + y * std::cos(th)) / px_nm));
   CHECK(j.at("drift_at")[1].at("drift_nm")[0].get<double>() == 0.0);
 }

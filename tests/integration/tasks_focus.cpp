@@ -3,8 +3,8 @@
 #include <cmath>
 #include <cstdio>
 
-#include <catch2/catch.hpp>
 #include <fmt/format.h>
+#include <catch2/catch.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/io/image_file.hpp"
@@ -31,7 +31,8 @@ double get(client::Client& c, const char* name) {
 }
 }  // namespace
 
-TEST_CASE("autofocus (bracket) reaches the true best focus from a far start", "[integration][tasks][focus]") {
+TEST_CASE("autofocus (bracket) reaches the true best focus from a far start",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({});
   auto c = rig.client();
   const double truth = rig.world().truth().best_focus_step;
@@ -47,8 +48,11 @@ TEST_CASE("autofocus (bracket) reaches the true best focus from a far start", "[
     REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
     const auto& m = r->metrics();
     const double err = m.at("focus_step") - truth;
-    std::printf("autofocus bracket: start %.0f truth %.2f -> %.0f (err %.2f steps) in %.0f frames, conf %.2f, sim %.2f s, wall %.2f s\n",
-                start, truth, m.at("focus_step"), err, m.at("frames"), m.at("confidence"), m.at("sim_time_s"), m.at("wall_s"));
+    std::printf(
+        "autofocus bracket: start %.0f truth %.2f -> %.0f (err %.2f steps) in %.0f frames, conf "
+        "%.2f, sim %.2f s, wall %.2f s\n",
+        start, truth, m.at("focus_step"), err, m.at("frames"), m.at("confidence"),
+        m.at("sim_time_s"), m.at("wall_s"));
     CHECK(std::abs(err) <= 1.0);
     CHECK(m.at("frames") <= 20);
     CHECK(m.at("frames") >= 6);
@@ -74,19 +78,20 @@ TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration
   const double truth = rig.world().truth().best_focus_step;
   set(*c, "focus_step", 600);
   client::TaskClient tasks(*c);
-  auto r = tasks.run("autofocus", {{"method", std::string("vs")}, {"roi", std::string("64,64,128,128")}}, 60s,
-                     [](const pb::TaskProgress& p) { std::printf("  vs: %s\n", p.message().c_str()); });
+  auto r = tasks.run(
+      "autofocus", {{"method", std::string("vs")}, {"roi", std::string("64,64,128,128")}}, 60s,
+      [](const pb::TaskProgress& p) { std::printf("  vs: %s\n", p.message().c_str()); });
   REQUIRE(r.ok());
   INFO(why(*r));
   REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
   const double err = r->metrics().at("focus_step") - truth;
-  std::printf("autofocus vs: truth %.2f -> %.0f (err %.2f) in %.0f frames\n", truth, r->metrics().at("focus_step"), err,
-              r->metrics().at("frames"));
+  std::printf("autofocus vs: truth %.2f -> %.0f (err %.2f) in %.0f frames\n", truth,
+              r->metrics().at("focus_step"), err, r->metrics().at("frames"));
   CHECK(std::abs(err) <= 3.0);
 }
 
-// A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast 0.
-// (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.) The run
+// A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast
+// 0. (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.) The run
 // fails with the gate's reason and leaves the lens where it found it (it used to stay at the
 // last step scanned).
 TEST_CASE("autofocus refuses a blank field with the quality gate's reason and restores the focus",
@@ -110,7 +115,8 @@ TEST_CASE("autofocus refuses a blank field with the quality gate's reason and re
 // brightness and contrast 50 %). Autofocus with every default used to fail there: "no signal:
 // the best of 15 frames has SNR 1.98 dB, below the floor of 6 dB" (its frames one step from best
 // read 2 dB). Now it succeeds, and only after the verification frames bracket the peak.
-TEST_CASE("autofocus with the defaults succeeds within 2 steps at the default operating point", "[integration][tasks][focus]") {
+TEST_CASE("autofocus with the defaults succeeds within 2 steps at the default operating point",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({512, 360, "", {}});
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -123,8 +129,11 @@ TEST_CASE("autofocus with the defaults succeeds within 2 steps at the default op
     REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
     const auto& m = r->metrics();
     const double err = m.at("focus_step") - truth;
-    std::printf("autofocus defaults: start %.0f truth %.2f -> %.0f (err %.2f steps), %.0f frames, bracket +-%.0f, %s\n", start,
-                truth, m.at("focus_step"), err, m.at("frames"), m.at("bracket_steps"), r->info().at("verification").c_str());
+    std::printf(
+        "autofocus defaults: start %.0f truth %.2f -> %.0f (err %.2f steps), %.0f frames, bracket "
+        "+-%.0f, %s\n",
+        start, truth, m.at("focus_step"), err, m.at("frames"), m.at("bracket_steps"),
+        r->info().at("verification").c_str());
     CHECK(std::abs(err) <= 2.0);
     CHECK(m.at("bracket_steps") == 2);
     CHECK(get(*c, "focus_step") == m.at("focus_step"));
@@ -136,7 +145,8 @@ TEST_CASE("autofocus with the defaults succeeds within 2 steps at the default op
 // 50-122 steps from the truth there (741, 810, 747 against 862.6; reported as failures only by
 // the 6 dB gate, and as successes 40-95 steps off in the soak, whose gate was lower). Now each
 // run succeeds within 2 steps or fails with a reason and leaves the focus where it was.
-TEST_CASE("autofocus from brightness 25-100 %: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
+TEST_CASE("autofocus from brightness 25-100 %: success within 2 steps or a failure with a reason",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({512, 360, "", {}});
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -152,13 +162,15 @@ TEST_CASE("autofocus from brightness 25-100 %: success within 2 steps or a failu
     if (r->state() == pb::TASK_STATE_SUCCEEDED) {
       ++succeeded;
       const double err = m.at("focus_step") - truth;
-      std::printf("autofocus brightness %.0f %%: succeeded at %.0f (err %.2f steps, truth %.2f), %.0f frames\n", b,
-                  m.at("focus_step"), err, truth, m.at("frames"));
+      std::printf(
+          "autofocus brightness %.0f %%: succeeded at %.0f (err %.2f steps, truth %.2f), %.0f "
+          "frames\n",
+          b, m.at("focus_step"), err, truth, m.at("frames"));
       CHECK(std::abs(err) <= 2.0);
       CHECK(get(*c, "focus_step") == m.at("focus_step"));
     } else {
-      std::printf("autofocus brightness %.0f %%: failed after %.0f frames: %s\n", b, m.count("frames") ? m.at("frames") : 0.0,
-                  why(*r).c_str());
+      std::printf("autofocus brightness %.0f %%: failed after %.0f frames: %s\n", b,
+                  m.count("frames") ? m.at("frames") : 0.0, why(*r).c_str());
       CHECK(r->state() == pb::TASK_STATE_FAILED);
       CHECK_THAT(why(*r), Catch::StartsWith("autofocus refused: "));
       CHECK(get(*c, "focus_step") == 700);
@@ -170,7 +182,8 @@ TEST_CASE("autofocus from brightness 25-100 %: success within 2 steps or a failu
   CHECK(succeeded >= 1);
 }
 
-TEST_CASE("autofocus cancel stops promptly and restores the scan settings", "[integration][tasks][focus]") {
+TEST_CASE("autofocus cancel stops promptly and restores the scan settings",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({});
   auto c = rig.client();
   set(*c, "focus_step", 600);
@@ -187,7 +200,8 @@ TEST_CASE("autofocus cancel stops promptly and restores the scan settings", "[in
   CHECK(get(*c, "scan_w") == 0);
 }
 
-TEST_CASE("while autofocus runs, other clients' parameter changes are refused naming the run", "[integration][tasks][focus]") {
+TEST_CASE("while autofocus runs, other clients' parameter changes are refused naming the run",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({});
   auto c = rig.client();
   auto other = rig.client();
@@ -201,7 +215,8 @@ TEST_CASE("while autofocus runs, other clients' parameter changes are refused na
   INFO(refused.error().message());
   CHECK(refused.error().code == make_error_code(core::Errc::busy));
   CHECK_THAT(refused.error().message(), Catch::Contains("set brightness refused") &&
-                                           Catch::Contains(started->run_id()) && Catch::Contains("(autofocus)"));
+                                            Catch::Contains(started->run_id()) &&
+                                            Catch::Contains("(autofocus)"));
   CHECK(get(*other, "brightness") == brightness);  // reads still pass, and nothing changed
   REQUIRE_FALSE(tasks.cancel(started->run_id()));
   auto r = tasks.wait(started->run_id(), 10s);
@@ -213,7 +228,8 @@ TEST_CASE("while autofocus runs, other clients' parameter changes are refused na
 
 // The threshold regions are one of each polarity (gripper and part); two bright regions were the
 // gripper's two fingers, at one height.
-TEST_CASE("depth: inter-object depth of gripper and part within one depth of focus", "[integration][tasks][focus]") {
+TEST_CASE("depth: inter-object depth of gripper and part within one depth of focus",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({256, 10000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {}});
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -233,8 +249,10 @@ TEST_CASE("depth: inter-object depth of gripper and part within one depth of foc
   }
   const double truth = std::abs(z[0] - z[1]);
   const double dof = rig.world().truth().depth_of_focus_um;
-  std::printf("depth: Z_io %.1f +- %.1f um, truth %.1f um (error %.1f um, DoF %.1f um), %.0f frames\n", m.at("z_io_um"),
-              m.at("z_io_uncertainty_um"), truth, m.at("z_io_um") - truth, dof, m.at("frames"));
+  std::printf(
+      "depth: Z_io %.1f +- %.1f um, truth %.1f um (error %.1f um, DoF %.1f um), %.0f frames\n",
+      m.at("z_io_um"), m.at("z_io_uncertainty_um"), truth, m.at("z_io_um") - truth, dof,
+      m.at("frames"));
   CHECK(truth > 2 * dof);  // two objects at different heights really were found
   CHECK(std::abs(m.at("z_io_um") - truth) <= dof);
   CHECK(m.at("z_io_uncertainty_um") > 0);
@@ -249,7 +267,11 @@ double shape_from_focus_rms_steps(const SimRigOptions& options) {
   auto c = rig.client();
   client::TaskClient tasks(*c);
   auto r = tasks.run("shape-from-focus",
-                     {{"wd_min_mm", 6.7}, {"wd_max_mm", 10.3}, {"images", std::int64_t{13}}, {"aperture_um", 100.0}}, 90s);
+                     {{"wd_min_mm", 6.7},
+                      {"wd_max_mm", 10.3},
+                      {"images", std::int64_t{13}},
+                      {"aperture_um", 100.0}},
+                     90s);
   REQUIRE(r.ok());
   INFO(why(*r));
   REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
@@ -278,16 +300,21 @@ double shape_from_focus_rms_steps(const SimRigOptions& options) {
   cv::Mat diff = est_wd - true_wd;
   const double rms = std::sqrt(cv::mean(diff.mul(diff))[0]);
   const double step = m.at("wd_step_um");
-  std::printf("shape-from-focus %dx%d at %.0f ns: %.0f images, WD step %.1f um, valid %.2f, height RMS vs truth %.2f um (%.2f steps)\n",
-              options.size_px, options.size_px, options.dwell_ns, m.at("images"), step, m.at("valid_fraction"), rms, rms / step);
+  std::printf(
+      "shape-from-focus %dx%d at %.0f ns: %.0f images, WD step %.1f um, valid %.2f, height RMS vs "
+      "truth %.2f um (%.2f steps)\n",
+      options.size_px, options.size_px, options.dwell_ns, m.at("images"), step,
+      m.at("valid_fraction"), rms, rms / step);
   return rms / step;
 }
 
 // The thesis' operating point (512 x 512, 360 ns, 300x): about 0 dB, so the measure is averaged.
 // The default quality gate passes these frames (they hold structure); its old 6 dB floor refused
 // them and this case configured it down to -10 dB.
-TEST_CASE("shape-from-focus writes the height map, PLY and PNG with a height RMS vs truth within one WD step",
-          "[integration][tasks][focus]") {
+TEST_CASE(
+    "shape-from-focus writes the height map, PLY and PNG with a height RMS vs truth within one WD "
+    "step",
+    "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
       {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
   // Five runs: 0.94-1.00 steps (282-300 um; the frames' noise differs from run to run). The
@@ -301,14 +328,19 @@ TEST_CASE("shape-from-focus writes the height map, PLY and PNG with a height RMS
 // steps RMS (617 um). The measure is now always averaged (15 x 15, edge-aware) and the pixels
 // near a height step take the height of the neighbours whose brightness through the stack they
 // share, which puts the fingers' edges back: eight runs 233-245 um (0.78-0.82 step).
-TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan", "[integration][tasks][focus]") {
-  const double rms_steps = shape_from_focus_rms_steps(
-      {256, 10000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
+TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan",
+          "[integration][tasks][focus]") {
+  const double rms_steps =
+      shape_from_focus_rms_steps({256,
+                                  10000,
+                                  "specimen = \"gripper_over_parts\"\ndrift = \"none\"",
+                                  {{"magnification", 300}}});
   CHECK(rms_steps <= 1.0);
 }
 
 // A field of noise only, as above.
-TEST_CASE("depth and shape-from-focus refuse a blank field with the quality gate's reason", "[integration][tasks][focus]") {
+TEST_CASE("depth and shape-from-focus refuse a blank field with the quality gate's reason",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({256, 2000, "detector_noise = 10", {}});
   auto c = rig.client();
   set(*c, "contrast", 0);
@@ -332,7 +364,8 @@ TEST_CASE("depth and shape-from-focus refuse a blank field with the quality gate
   CHECK(std::abs(get(*c, "wd_mm") - wd0) < 1e-6);  // the stack was never started
 }
 
-TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason", "[integration][tasks][focus]") {
+TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason",
+          "[integration][tasks][focus]") {
   SimTasksRig rig({256, 10000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {}});
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -343,12 +376,24 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
   };
   const std::vector<Case> cases = {
       {"shape-from-focus", {{"wd_min_mm", 10.2}, {"wd_max_mm", 9.8}}, "must exceed wd_min_mm"},
-      {"shape-from-focus", {{"wd_min_mm", 9.8}, {"wd_max_mm", 10.2}, {"images", std::int64_t{2}}}, "at least 3 images"},
-      {"shape-from-focus", {{"wd_min_mm", 9.8}, {"wd_max_mm", 10.2}, {"images", std::int64_t{1}}}, "at least 3 images"},
-      {"depth", {{"rois", std::string("user")}, {"user_rois", std::string("0,0,64,64;240,240,64,64")}, {"prefocus", false}},
+      {"shape-from-focus",
+       {{"wd_min_mm", 9.8}, {"wd_max_mm", 10.2}, {"images", std::int64_t{2}}},
+       "at least 3 images"},
+      {"shape-from-focus",
+       {{"wd_min_mm", 9.8}, {"wd_max_mm", 10.2}, {"images", std::int64_t{1}}},
+       "at least 3 images"},
+      {"depth",
+       {{"rois", std::string("user")},
+        {"user_rois", std::string("0,0,64,64;240,240,64,64")},
+        {"prefocus", false}},
        "lies outside the 256x256 frame"},
-      {"depth", {{"rois", std::string("user")}, {"user_rois", std::string("0,0,64")}, {"prefocus", false}}, "user_rois"},
-      {"depth", {{"rois", std::string("user")}, {"user_rois", std::string("0,0,64,64")}, {"prefocus", false}},
+      {"depth",
+       {{"rois", std::string("user")}, {"user_rois", std::string("0,0,64")}, {"prefocus", false}},
+       "user_rois"},
+      {"depth",
+       {{"rois", std::string("user")},
+        {"user_rois", std::string("0,0,64,64")},
+        {"prefocus", false}},
        "two regions"},
   };
   for (const Case& k : cases) {
@@ -357,7 +402,8 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
     INFO(k.task << ": " << why(*r));
     CHECK(r->state() == pb::TASK_STATE_FAILED);
     CHECK_THAT(why(*r), Catch::Contains(k.reason));
-    CHECK(r->metrics().count("frames") == 0);  // refused before a region was focused or a stack taken
+    CHECK(r->metrics().count("frames") ==
+          0);  // refused before a region was focused or a stack taken
   }
   // A parameter outside its declared range never starts the task.
   auto r = tasks.run("shape-from-focus", {{"aperture_um", 1000.0}}, 60s);
@@ -375,9 +421,16 @@ TEST_CASE("depth and shape-from-focus refuse impossible parameters with a reason
 // parameters): success within 2 steps, or a failure that says why; never a success far off.
 // Measured: at 1 %/s 862-863 (the run spans 10-14 s); at 5 %/s refused, the result (816-823)
 // holding no structure with 42-84 % of the pixels clipped white.
-TEST_CASE("autofocus while the brightness drifts: success within 2 steps or a failure with a reason", "[integration][tasks][focus]") {
+TEST_CASE(
+    "autofocus while the brightness drifts: success within 2 steps or a failure with a reason",
+    "[integration][tasks][focus]") {
   for (int duration_s : {100, 20}) {
-    SimTasksRig rig({512, 360, fmt::format("[[sim.faults.ramp]]\nparam = \"brightness\"\nstart_s = 0\nduration_s = {}\ndelta = 100", duration_s), {}});
+    SimTasksRig rig({512,
+                     360,
+                     fmt::format("[[sim.faults.ramp]]\nparam = \"brightness\"\nstart_s = "
+                                 "0\nduration_s = {}\ndelta = 100",
+                                 duration_s),
+                     {}});
     auto c = rig.client();
     client::TaskClient tasks(*c);
     const double truth = rig.world().truth().best_focus_step;
@@ -386,9 +439,11 @@ TEST_CASE("autofocus while the brightness drifts: success within 2 steps or a fa
     REQUIRE(r.ok());
     INFO(duration_s << " s ramp: " << why(*r));
     const auto& m = r->metrics();
-    std::printf("autofocus under a brightness ramp of %.0f %%/s: %s, focus %.0f (truth %.2f), %.0f frames, %s\n",
-                100.0 / duration_s, r->state() == pb::TASK_STATE_SUCCEEDED ? "succeeded" : "failed", m.at("focus_step"),
-                truth, m.at("frames"), why(*r).c_str());
+    std::printf(
+        "autofocus under a brightness ramp of %.0f %%/s: %s, focus %.0f (truth %.2f), %.0f frames, "
+        "%s\n",
+        100.0 / duration_s, r->state() == pb::TASK_STATE_SUCCEEDED ? "succeeded" : "failed",
+        m.at("focus_step"), truth, m.at("frames"), why(*r).c_str());
     if (r->state() == pb::TASK_STATE_SUCCEEDED) {
       CHECK(std::abs(m.at("focus_step") - truth) <= 2.0);
     } else {
@@ -402,7 +457,8 @@ TEST_CASE("autofocus while the brightness drifts: success within 2 steps or a fa
 // daemons, for scoring a shape-from-focus height map over the wire.
 TEST_CASE("the truth query serves the true height map of the current scan through both daemons",
           "[integration][tasks][focus]") {
-  SimTasksRig rig({96, 2000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
+  SimTasksRig rig(
+      {96, 2000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
   auto c = rig.client();
   set(*c, "height", 64);  // not square: rows and columns must not be swapped
   REQUIRE(c->grab(true, 5000ms).ok());

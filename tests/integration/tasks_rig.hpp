@@ -9,13 +9,13 @@
 
 #include <catch2/catch.hpp>
 
+#include "rig_support.hpp"
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/hw/fake_nv40.hpp"
 #include "semservo/hw/plants.hpp"
 #include "semservo/image_server/image_server.hpp"
-#include "rig_support.hpp"
 
 namespace semservo::test {
 
@@ -33,7 +33,9 @@ class TasksRig {
 
   TasksRig() {
     dir = make_rig_dir("tasks");
-    write_rig_keys(dir, {{"ops", auth::Role::operator_}, {"watcher", auth::Role::viewer}, {"link", auth::Role::operator_}});
+    write_rig_keys(dir, {{"ops", auth::Role::operator_},
+                         {"watcher", auth::Role::viewer},
+                         {"link", auth::Role::operator_}});
 
     nv40 = std::make_unique<hw::FakeNv40>(plant);
     REQUIRE_FALSE(nv40->start());
@@ -41,7 +43,8 @@ class TasksRig {
     std::ofstream(config) << "[auth]\ncredentials = \"credentials.toml\"\nkey_file = \"link.key\"\n"
                           << "max_failures = 3\nlockout_s = 30\n"
                           << "[runs]\ndir = \"runs\"\n"
-                          << "[devices]\nstage = \"nv40\"\nstage_port = \"" << nv40->device_path() << "\"\n"
+                          << "[devices]\nstage = \"nv40\"\nstage_port = \"" << nv40->device_path()
+                          << "\"\n"
                           << "[tasks.quality-monitor]\nmin_snr_db = 3.0\n";
     auto da = auth::load_daemon_auth(config.string(), "test");
     REQUIRE(da.ok());

@@ -31,7 +31,8 @@ pb::DeviceCommand stage(const char* action, std::vector<double> values = {}) {
 }
 }  // namespace
 
-TEST_CASE("quality-monitor: start, progress for every frame, result and run directory", "[integration][tasks]") {
+TEST_CASE("quality-monitor: start, progress for every frame, result and run directory",
+          "[integration][tasks]") {
   TasksRig rig;
   auto c = rig.client("ops");
   client::TaskClient tasks(*c);
@@ -64,7 +65,8 @@ TEST_CASE("quality-monitor: start, progress for every frame, result and run dire
   auto summary = read_json(run / "summary.json");
   CHECK(summary["state"] == "succeeded");
   CHECK(summary["frames_used"] == 6);
-  for (const char* f : {"iterations.csv", "frames/first.tiff", "frames/best.tiff", "frames/worst.tiff", "plots/snr.png"}) {
+  for (const char* f : {"iterations.csv", "frames/first.tiff", "frames/best.tiff",
+                        "frames/worst.tiff", "plots/snr.png"}) {
     INFO(f);
     CHECK(fs::exists(run / f));
   }
@@ -78,7 +80,8 @@ TEST_CASE("quality-monitor: start, progress for every frame, result and run dire
   CHECK(listed[0].run_id == r->run_id());
 }
 
-TEST_CASE("cancel ends a run with CANCELLED and a second watcher sees the same run", "[integration][tasks]") {
+TEST_CASE("cancel ends a run with CANCELLED and a second watcher sees the same run",
+          "[integration][tasks]") {
   TasksRig rig;
   auto a = rig.client("ops");
   auto b = rig.client("watcher");
@@ -103,7 +106,8 @@ TEST_CASE("cancel ends a run with CANCELLED and a second watcher sees the same r
   CHECK(ra->frames_used() == rb->frames_used());
 }
 
-TEST_CASE("one hardware task at a time, cancel leaves the stage where it is", "[integration][tasks]") {
+TEST_CASE("one hardware task at a time, cancel leaves the stage where it is",
+          "[integration][tasks]") {
   TasksRig rig;
   auto c = rig.client("ops");
   client::TaskClient tasks(*c);
@@ -119,14 +123,16 @@ TEST_CASE("one hardware task at a time, cancel leaves the stage where it is", "[
   auto manual = tasks.device(stage("move", {5.0}));
   CHECK(manual.error().code == core::Errc::busy);
   CHECK(tasks.device(stage("read")).ok());  // reads need no lease
-  auto observer = tasks.run("quality-monitor", {{"frames", std::int64_t{2}}}, 10s);  // observers run alongside
+  auto observer =
+      tasks.run("quality-monitor", {{"frames", std::int64_t{2}}}, 10s);  // observers run alongside
   REQUIRE(observer.ok());
   CHECK(observer->state() == pb::TASK_STATE_SUCCEEDED);
 
   const auto t0 = std::chrono::steady_clock::now();
   REQUIRE_FALSE(tasks.cancel());  // empty: the run holding the lease
   auto r = tasks.wait(move->run_id(), 5s);
-  const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  const double ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   REQUIRE(r.ok());
   CHECK(r->state() == pb::TASK_STATE_CANCELLED);
   CHECK(r->status().code() == pb::CANCELLED);
@@ -148,7 +154,8 @@ TEST_CASE("one hardware task at a time, cancel leaves the stage where it is", "[
   CHECK(rig.plant->voltage_v(0) == Approx(20.0).margin(1e-3));
 }
 
-TEST_CASE("a viewer sees frames and status but cannot move the stage or start tasks", "[integration][tasks][auth]") {
+TEST_CASE("a viewer sees frames and status but cannot move the stage or start tasks",
+          "[integration][tasks][auth]") {
   TasksRig rig;
   auto v = rig.client("watcher");
   CHECK(v->status().ok());
@@ -158,7 +165,8 @@ TEST_CASE("a viewer sees frames and status but cannot move the stage or start ta
   auto move = tasks.device(stage("move", {10.0}));
   REQUIRE_FALSE(move.ok());
   CHECK(move.error().code == core::Errc::permission_denied);
-  CHECK_THAT(move.error().reason, Catch::Contains("role viewer") && Catch::Contains("needs operator"));
+  CHECK_THAT(move.error().reason,
+             Catch::Contains("role viewer") && Catch::Contains("needs operator"));
   auto task = tasks.start("stage-move", {{"x", 10.0}});
   CHECK(task.error().code == core::Errc::permission_denied);
   CHECK(v->set_param("magnification", 2000).error().code == core::Errc::permission_denied);
@@ -168,7 +176,8 @@ TEST_CASE("a viewer sees frames and status but cannot move the stage or start ta
   CHECK(o->set_param("magnification", 2000).ok());
 }
 
-TEST_CASE("a wrong key or no key is refused, and repeated failures lock the key out", "[integration][tasks][auth]") {
+TEST_CASE("a wrong key or no key is refused, and repeated failures lock the key out",
+          "[integration][tasks][auth]") {
   TasksRig rig;
   client::ClientOptions wrong;
   auth::Credentials forged{"ops", auth::random_bytes(32)};
@@ -200,8 +209,9 @@ TEST_CASE("a wrong key or no key is refused, and repeated failures lock the key 
   CHECK_FALSE(other.connect("127.0.0.1", rig.control_port));
 }
 
-TEST_CASE("forged proofs from one address lock out that address only, never the key's holder elsewhere",
-          "[integration][tasks][auth]") {
+TEST_CASE(
+    "forged proofs from one address lock out that address only, never the key's holder elsewhere",
+    "[integration][tasks][auth]") {
   TasksRig rig;  // max_failures = 3, lockout_s = 30
   const auth::Credentials forged{"ops", auth::random_bytes(32)};
   // An attacker on another address (127.0.0.2) sends six forged proofs for the operator's key.
@@ -222,7 +232,9 @@ TEST_CASE("forged proofs from one address lock out that address only, never the 
     return r->auth_reply().status().reason();
   };
   for (int i = 0; i < 6; ++i) CHECK_THAT(attempt(forged), Catch::Contains("key id 'ops'"));
-  CHECK_THAT(attempt(forged), Catch::Contains("too many failed authentication attempts for key id 'ops' from 127.0.0.2"));
+  CHECK_THAT(
+      attempt(forged),
+      Catch::Contains("too many failed authentication attempts for key id 'ops' from 127.0.0.2"));
   // The operator, on 127.0.0.1, logs in at once.
   client::Client right(rig.options("ops"));
   auto st = right.connect("127.0.0.1", rig.control_port);
@@ -238,11 +250,11 @@ TEST_CASE("forged proofs from one address lock out that address only, never the 
 TEST_CASE("a daemon refuses at start-up a key file others can read", "[integration][tasks][auth]") {
   TasksRig rig;
   ::chmod((rig.dir / "credentials.toml").c_str(), 0644);
-  const std::string cmd = std::string(SEMSERVO_CONTROL_SERVER_BIN) + " --config " + rig.config.string() +
-                          " --listen 127.0.0.1:0 2>&1";
+  const std::string cmd = std::string(SEMSERVO_CONTROL_SERVER_BIN) + " --config " +
+                          rig.config.string() + " --listen 127.0.0.1:0 2>&1";
   const auto run = test::run_command(cmd);
   CHECK(run.exit_code == 2);
   CHECK_THAT(run.output, Catch::Contains("credentials.toml is accessible by group or others") &&
-                      Catch::Contains("chmod 600"));
+                             Catch::Contains("chmod 600"));
 }
 #endif

@@ -19,7 +19,8 @@ namespace fs = std::filesystem;
 
 namespace {
 
-double px_between(const ServoRig& rig, const std::array<double, 2>& a, const std::array<double, 2>& b) {
+double px_between(const ServoRig& rig, const std::array<double, 2>& a,
+                  const std::array<double, 2>& b) {
   return std::hypot(a[0] - b[0], a[1] - b[1]) / rig.pixel_um();
 }
 
@@ -39,8 +40,10 @@ void wait_sim_time(const ServoRig& rig, double from_s, double s) {
 // run settles in closed loop after converging and reports the residual it measured 1 s (scan
 // time) after convergence; the true stage is within 0.1 px of where I* was scanned when the
 // task returns and still 1 s of simulated time later, with nothing correcting the creep.
-TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught position by truth, 1 s after return",
-          "[integration][servo]") {
+TEST_CASE(
+    "Fourier and photometric servoing end within 0.1 px of the taught position by truth, 1 s after "
+    "return",
+    "[integration][servo]") {
   constexpr double kTargetPx = 0.1;
   for (const std::uint64_t seed : {7, 8, 9, 10}) {
     INFO("seed " << seed);
@@ -54,7 +57,8 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
     // in px per model micrometre (nominal gain until identify-hysteresis runs), so only its axes'
     // ratio is physical: both axes have the same gain in the simulator.
     CHECK(std::abs(std::abs(metric(cal, "rotation_deg")) - 2.0) < 3.0);
-    CHECK(metric(cal, "scale_x_px_per_um") == Approx(metric(cal, "scale_y_px_per_um")).epsilon(0.1));
+    CHECK(metric(cal, "scale_x_px_per_um") ==
+          Approx(metric(cal, "scale_y_px_per_um")).epsilon(0.1));
 
     for (const char* method : {"position-fourier", "position-photometric"}) {
       INFO(method);
@@ -64,7 +68,8 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
       const auto p_star = rig.truth_um();
       // Several micrometres away: about 8 um in x and -4 um in y.
       run_ok(tasks, "stage-move", {{"x", vx_a + 12}, {"y", vy_a - 6}});
-      wait_sim_time(rig, rig.world->truth().time_s, 0.3);  // the simulated piezo responds on the scan clock
+      wait_sim_time(rig, rig.world->truth().time_s,
+                    0.3);  // the simulated piezo responds on the scan clock
       const double away_px = px_between(rig, rig.truth_um(), p_star);
       CHECK(away_px > 3.0);
       Recorder rec;
@@ -74,9 +79,10 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
       wait_sim_time(rig, t_end, 1.0);
       const double later_px = px_between(rig, rig.truth_um(), p_star);
       const double residual = metric(r, "residual_px");
-      WARN("seed " << seed << " " << method << ": from " << away_px << " px in " << metric(r, "iterations")
-                   << " iterations + " << metric(r, "hold_frames") << " settling frames ("
-                   << metric(r, "hold_moves") << " corrections); residual by image " << residual << " px "
+      WARN("seed " << seed << " " << method << ": from " << away_px << " px in "
+                   << metric(r, "iterations") << " iterations + " << metric(r, "hold_frames")
+                   << " settling frames (" << metric(r, "hold_moves")
+                   << " corrections); residual by image " << residual << " px "
                    << metric(r, "residual_after_ms") << " ms after convergence; truth " << end_px
                    << " px at return, " << later_px << " px 1 s (simulated) later; "
                    << r.frames_used() << " frames");
@@ -86,7 +92,8 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
       CHECK(end_px < kTargetPx);
       CHECK(later_px < kTargetPx);
       CHECK(metric(r, "iterations") <= 20);
-      CHECK(r.frames_used() >= metric(r, "iterations") + metric(r, "hold_frames"));  // fresh frames only
+      CHECK(r.frames_used() >=
+            metric(r, "iterations") + metric(r, "hold_frames"));  // fresh frames only
       CHECK(rec.progress > 0);
       CHECK(rec.min_v >= -20);
       CHECK(rec.max_v <= 130);
@@ -98,7 +105,8 @@ TEST_CASE("Fourier and photometric servoing end within 0.1 px of the taught posi
   }
 }
 
-TEST_CASE("losing the image server during servoing stops motion and fails the run", "[integration][servo]") {
+TEST_CASE("losing the image server during servoing stops motion and fails the run",
+          "[integration][servo]") {
   ServoRig rig;
   auto c = rig.client();
   client::TaskClient tasks(*c);
@@ -115,7 +123,8 @@ TEST_CASE("losing the image server during servoing stops motion and fails the ru
   REQUIRE(s.ok());
   std::thread waiter;
   core::Result<pb::TaskResult> result = core::Error(core::Errc::internal, "not finished");
-  waiter = std::thread([&] { result = tasks.wait(s->run_id(), 20s, [&](const pb::TaskProgress&) { ++seen; }); });
+  waiter = std::thread(
+      [&] { result = tasks.wait(s->run_id(), 20s, [&](const pb::TaskProgress&) { ++seen; }); });
   const auto t_end = std::chrono::steady_clock::now() + 10s;
   while (seen < 3 && std::chrono::steady_clock::now() < t_end) std::this_thread::sleep_for(5ms);
   REQUIRE(seen >= 3);
@@ -127,7 +136,8 @@ TEST_CASE("losing the image server during servoing stops motion and fails the ru
   CHECK(rig.world->stage_voltage_v(0) == vx);  // nothing moved after the first second
   CHECK(rig.world->stage_voltage_v(1) == vy);
   waiter.join();
-  const double s_to_end = std::chrono::duration<double>(std::chrono::steady_clock::now() - killed).count();
+  const double s_to_end =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - killed).count();
   REQUIRE(result.ok());
   CHECK(result->state() == pb::TASK_STATE_FAILED);
   INFO(result->status().reason());
@@ -139,7 +149,8 @@ TEST_CASE("identify-hysteresis measures the piezo loop from images", "[integrati
   ServoRig rig;
   auto c = rig.client();
   client::TaskClient tasks(*c);
-  auto r = run_ok(tasks, "identify-hysteresis", {{"step_v", 5.0}, {"operators", std::int64_t{12}}, {"axes", std::string("x")}});
+  auto r = run_ok(tasks, "identify-hysteresis",
+                  {{"step_v", 5.0}, {"operators", std::int64_t{12}}, {"axes", std::string("x")}});
   const double loop = metric(r, "x_loop_width_pct"), resid = metric(r, "x_pi_fit_residual_pct");
   const double range = metric(r, "x_range_um");
   WARN("x: loop " << loop << " %, PI fit residual " << resid << " %, range " << range << " um");

@@ -8,8 +8,8 @@
 #include <vector>
 
 #include "semservo/hw/scan_controller.hpp"
-#include "semservo/net/convert.hpp"
 #include "semservo/image_server/synthetic_scan_controller.hpp"
+#include "semservo/net/convert.hpp"
 #include "semservo_test/loopback_rig.hpp"
 
 using namespace semservo;
@@ -32,7 +32,8 @@ TEST_CASE("a subscriber receives ordered frames that carry their settings", "[in
     CHECK(h.width == 128);
     CHECK(h.height == 128);
     CHECK((*f)->image.cols == 128);
-    CHECK(h.pixel_size_nm == Approx(image_server::SyntheticScanController::pixel_size_nm(5000, 128)));
+    CHECK(h.pixel_size_nm ==
+          Approx(image_server::SyntheticScanController::pixel_size_nm(5000, 128)));
     // Frame time is dwell x pixels: 100 ns x 128 x 128 = 1.64 ms.
     CHECK(h.scan_end_ns - h.scan_start_ns == 1'638'400);
   }
@@ -72,7 +73,8 @@ TEST_CASE("once unsubscribe returns, the frame callback is not running and is no
   CHECK(calls.load() == after);
 }
 
-TEST_CASE("set then get a parameter, frames from effective_from_sequence on use it", "[integration]") {
+TEST_CASE("set then get a parameter, frames from effective_from_sequence on use it",
+          "[integration]") {
   LoopbackRig rig;
   auto c = rig.client();
   auto r = c->set_param("magnification", 20000);
@@ -101,7 +103,8 @@ TEST_CASE("set then get a parameter, frames from effective_from_sequence on use 
   CHECK(all->size() >= 20);
 }
 
-TEST_CASE("invalid parameters are rejected naming the parameter, value and range", "[integration]") {
+TEST_CASE("invalid parameters are rejected naming the parameter, value and range",
+          "[integration]") {
   LoopbackRig rig;
   auto c = rig.client();
   auto before = c->get_param("dwell_ns");
@@ -109,8 +112,8 @@ TEST_CASE("invalid parameters are rejected naming the parameter, value and range
   auto r = c->set_param("dwell_ns", -5);
   REQUIRE_FALSE(r.ok());
   CHECK(r.error().code == core::make_error_code(core::Errc::out_of_range));
-  CHECK_THAT(r.error().message(),
-             Catch::Contains("dwell_ns") && Catch::Contains("-5") && Catch::Contains("[50, 1000000]"));
+  CHECK_THAT(r.error().message(), Catch::Contains("dwell_ns") && Catch::Contains("-5") &&
+                                      Catch::Contains("[50, 1000000]"));
   auto ap = c->set_param("aperture_um", 40);
   REQUIRE_FALSE(ap.ok());
   CHECK_THAT(ap.error().message(), Catch::Contains("30, 50, 70, 100"));
@@ -142,7 +145,8 @@ TEST_CASE("grab returns the latest frame, or a newer one on request", "[integrat
 
 namespace {
 std::int64_t wall_ns() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch())
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
       .count();
 }
 }  // namespace
@@ -161,9 +165,13 @@ TEST_CASE("grab --new after set returns a frame scanned after the request with t
     const char* name;
     double value;
   };
-  const std::vector<std::vector<Step>> pairs = {
-      {{"dwell_ns", 2600}}, {{"focus_step", 1800}}, {{"magnification", 20000}}, {{"dwell_ns", 700}},
-      {{"focus_step", 900}}, {{"magnification", 8000}}, {{"width", 384}, {"height", 200}}};
+  const std::vector<std::vector<Step>> pairs = {{{"dwell_ns", 2600}},
+                                                {{"focus_step", 1800}},
+                                                {{"magnification", 20000}},
+                                                {{"dwell_ns", 700}},
+                                                {{"focus_step", 900}},
+                                                {{"magnification", 8000}},
+                                                {{"width", 384}, {"height", 200}}};
   auto value_in = [](const core::FrameHeader& h, const std::string& n) -> double {
     if (n == "dwell_ns") return h.dwell_ns;
     if (n == "focus_step") return h.focus_step;
@@ -205,7 +213,8 @@ TEST_CASE("grab --new after set returns a frame scanned after the request with t
 }
 
 // The servers' own rule, without the client's check: a raw grab{wait_new} after a set.
-TEST_CASE("the servers answer grab{wait_new} only with a frame scanned after it arrived", "[integration]") {
+TEST_CASE("the servers answer grab{wait_new} only with a frame scanned after it arrived",
+          "[integration]") {
   test::RigOptions o;
   o.width = 256;
   o.height = 256;
@@ -240,10 +249,20 @@ TEST_CASE("synthetic frames carry every imaging parameter in their header", "[in
   image_server::SyntheticScanController::Options so;
   so.real_time = false;
   image_server::SyntheticScanController scan(so);
-  const std::vector<std::pair<const char*, double>> set = {
-      {"brightness", 41}, {"contrast", 63}, {"stigmator_x", 12.5}, {"stigmator_y", -8}, {"aperture_um", 70},
-      {"width", 200},     {"height", 160},  {"scan_x", 8},         {"scan_y", 4},       {"scan_w", 120},
-      {"scan_h", 96},     {"scan_step", 2}, {"beam_shift_x_um", 1.5}, {"beam_shift_y_um", -2.25}};
+  const std::vector<std::pair<const char*, double>> set = {{"brightness", 41},
+                                                           {"contrast", 63},
+                                                           {"stigmator_x", 12.5},
+                                                           {"stigmator_y", -8},
+                                                           {"aperture_um", 70},
+                                                           {"width", 200},
+                                                           {"height", 160},
+                                                           {"scan_x", 8},
+                                                           {"scan_y", 4},
+                                                           {"scan_w", 120},
+                                                           {"scan_h", 96},
+                                                           {"scan_step", 2},
+                                                           {"beam_shift_x_um", 1.5},
+                                                           {"beam_shift_y_um", -2.25}};
   for (const auto& [n, v] : set) REQUIRE_FALSE(scan.set(n, v));
   auto f = scan.acquire();
   REQUIRE(f.ok());
@@ -266,7 +285,8 @@ TEST_CASE("synthetic frames carry every imaging parameter in their header", "[in
   CHECK(h.height == 48);
 }
 
-TEST_CASE("the control server survives an image-server restart and frames resume", "[integration]") {
+TEST_CASE("the control server survives an image-server restart and frames resume",
+          "[integration]") {
   LoopbackRig rig;
   auto c = rig.client();
   std::atomic<std::uint64_t> got{0}, last_seq{0};
@@ -297,7 +317,8 @@ TEST_CASE("the control server survives an image-server restart and frames resume
   CHECK(c->set_param("focus_step", 2000).ok());
 }
 
-TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", "[integration][slow]") {
+TEST_CASE("a slow subscriber gets the newest frames and the drops are counted",
+          "[integration][slow]") {
   // 512x512 frames at 50 ns dwell: a new frame every 13 ms. The client takes at least 100 ms
   // per frame and holds each one until the image server has produced 5 more, so it is slower
   // than the producer by construction, however slow the machine (a sanitizer build renders a
@@ -313,7 +334,8 @@ TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", 
   co.session.socket_receive_buffer_bytes = 256 * 1024;
   auto c = rig.client(co);
   std::mutex m;
-  std::vector<std::pair<std::uint64_t, std::uint64_t>> seen;  // (received, newest at the control server)
+  std::vector<std::pair<std::uint64_t, std::uint64_t>>
+      seen;  // (received, newest at the control server)
   const auto newest_sequence = [&]() -> std::uint64_t {
     auto newest = rig.control_server()->link().latest();
     return newest ? newest->header.sequence : 0;
@@ -340,8 +362,11 @@ TEST_CASE("a slow subscriber gets the newest frames and the drops are counted", 
   for (std::size_t i = 1; i < seen.size(); ++i) CHECK(seen[i].first > seen[i - 1].first);
   // Lag (frames behind the newest) stays bounded by the queues and socket buffers instead of
   // growing with time as it would without dropping.
-  for (std::size_t i = 0; i < seen.size(); ++i) UNSCOPED_INFO(seen[i].first << " newest " << seen[i].second);
-  const auto lag = [&](std::size_t i) { return static_cast<double>(seen[i].second - seen[i].first); };
+  for (std::size_t i = 0; i < seen.size(); ++i)
+    UNSCOPED_INFO(seen[i].first << " newest " << seen[i].second);
+  const auto lag = [&](std::size_t i) {
+    return static_cast<double>(seen[i].second - seen[i].first);
+  };
   // The producer really outran the subscriber (else nothing here would need dropping).
   const double produced = static_cast<double>(seen.back().second - seen.front().second);
   CHECK(produced > 3.0 * static_cast<double>(seen.size()));
@@ -452,7 +477,8 @@ namespace {
 /// stamping scan_end_ns with the wall clock so receivers can measure delivery latency.
 class CyclingScanController final : public hw::ScanController {
  public:
-  CyclingScanController(std::vector<cv::Size> sizes, std::chrono::milliseconds period) : period_(period) {
+  CyclingScanController(std::vector<cv::Size> sizes, std::chrono::milliseconds period)
+      : period_(period) {
     for (std::size_t k = 0; k < sizes.size(); ++k) {
       cv::Mat m(sizes[k], CV_16UC1);
       for (int y = 0; y < m.rows; ++y) {
@@ -462,7 +488,9 @@ class CyclingScanController final : public hw::ScanController {
       images_.push_back(m);
     }
   }
-  static std::uint16_t value(int x, int y, std::size_t k) { return static_cast<std::uint16_t>(x + 3 * y + 7 * k); }
+  static std::uint16_t value(int x, int y, std::size_t k) {
+    return static_cast<std::uint16_t>(x + 3 * y + 7 * k);
+  }
   std::size_t image_of(std::uint64_t seq) const { return (seq - 1) % images_.size(); }
   std::string name() const override { return "cycling"; }
   core::Result<double> get(std::string_view) const override { return 0.0; }
@@ -507,7 +535,8 @@ struct BlockRig {
   std::unique_ptr<image_server::ImageServer> image;
   std::unique_ptr<control_server::ControlServer> control;
   std::uint16_t control_port = 0, image_port = 0;
-  BlockRig(std::vector<cv::Size> sizes, std::chrono::milliseconds period, std::size_t max_message_bytes) {
+  BlockRig(std::vector<cv::Size> sizes, std::chrono::milliseconds period,
+           std::size_t max_message_bytes) {
     image_server::ImageServerOptions io;
     io.listen = {"127.0.0.1", 0};
     io.shutdown_deadline = 500ms;
@@ -572,13 +601,15 @@ TEST_CASE("frames over the message limit arrive whole through both daemons, by s
     const auto t0 = std::chrono::steady_clock::now();
     auto st = big->status();
     REQUIRE(st.ok());
-    status_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    status_ms.push_back(
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
     std::this_thread::sleep_for(50ms);
   }
   REQUIRE(LoopbackRig::eventually(
       [&] {
         std::lock_guard lk(m);
-        return std::count_if(at_big.begin(), at_big.end(), [](auto& a) { return a.f->image.cols == 4096; }) >= 4 &&
+        return std::count_if(at_big.begin(), at_big.end(),
+                             [](auto& a) { return a.f->image.cols == 4096; }) >= 4 &&
                at_small.size() >= 4;
       },
       20000ms));
@@ -602,8 +633,9 @@ TEST_CASE("frames over the message limit arrive whole through both daemons, by s
   }
   const std::size_t gk = (*g)->image.cols == 4096 ? 0 : 1;
   CHECK(wrong_pixels(**g, gk) == 0);
-  WARN("32 MiB frames over an 8 MiB limit: scan to client " << median(big_lat) << " ms median; 256x256 frames "
-       << median(small_on_big) << " ms on the all-frames subscriber, " << median(small_on_small)
+  WARN("32 MiB frames over an 8 MiB limit: scan to client "
+       << median(big_lat) << " ms median; 256x256 frames " << median(small_on_big)
+       << " ms on the all-frames subscriber, " << median(small_on_small)
        << " ms on the small-frames one; status round trip " << median(status_ms) << " ms median, "
        << *std::max_element(status_ms.begin(), status_ms.end()) << " ms max");
 }
@@ -646,11 +678,14 @@ TEST_CASE("malformed and oversized input never takes either daemon down", "[inte
   REQUIRE(f.ok());
 }
 
-TEST_CASE("without authentication both daemons serve loopback clients only and tell others why", "[integration][auth]") {
+TEST_CASE("without authentication both daemons serve loopback clients only and tell others why",
+          "[integration][auth]") {
   LoopbackRig rig;  // no [auth]: protected mode
   const auto remote = test::own_non_loopback_address();
   if (!remote) {
-    WARN("this machine has no non-loopback IPv4 address to connect from; the refusal is not exercised");
+    WARN(
+        "this machine has no non-loopback IPv4 address to connect from; the refusal is not "
+        "exercised");
     return;
   }
   for (std::uint16_t port : {rig.image_port(), rig.control_port()}) {
@@ -660,7 +695,8 @@ TEST_CASE("without authentication both daemons serve loopback clients only and t
     REQUIRE(r);
     REQUIRE(r->body_case() == net::Envelope::kStatus);
     CHECK(r->status().code() == v1::FAILED_PRECONDITION);
-    CHECK_THAT(r->status().reason(), Catch::Contains("protected mode") && Catch::Contains("loopback") &&
+    CHECK_THAT(r->status().reason(), Catch::Contains("protected mode") &&
+                                         Catch::Contains("loopback") &&
                                          Catch::Contains("[auth] credentials"));
     CHECK(outsider.closed_by_peer());
     // Another loopback address is still this machine.
@@ -673,8 +709,10 @@ TEST_CASE("without authentication both daemons serve loopback clients only and t
   CHECK(c->grab(true, 3000ms).ok());
 }
 
-TEST_CASE("without authentication a daemon refuses a non-loopback listen address unless --insecure-no-auth",
-          "[integration][auth]") {
+TEST_CASE(
+    "without authentication a daemon refuses a non-loopback listen address unless "
+    "--insecure-no-auth",
+    "[integration][auth]") {
   image_server::ImageServerOptions io;
   io.listen = {"0.0.0.0", 0};
   io.initial_params = {{"width", 64}, {"height", 64}, {"dwell_ns", 100}};
@@ -684,8 +722,9 @@ TEST_CASE("without authentication a daemon refuses a non-loopback listen address
     auto p = image.start();
     REQUIRE_FALSE(p);
     CHECK(p.error().code == core::make_error_code(core::Errc::failed_precondition));
-    CHECK_THAT(p.error().message(), Catch::Contains("refusing to listen on 0.0.0.0:0 without authentication") &&
-                                        Catch::Contains("--insecure-no-auth") && Catch::Contains("[auth] credentials"));
+    CHECK_THAT(p.error().message(),
+               Catch::Contains("refusing to listen on 0.0.0.0:0 without authentication") &&
+                   Catch::Contains("--insecure-no-auth") && Catch::Contains("[auth] credentials"));
   }
   control_server::ControlServerOptions co;
   co.listen = {"0.0.0.0", 0};

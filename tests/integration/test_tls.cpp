@@ -40,8 +40,9 @@ struct TlsRig {
 
   TlsRig() {
     write_rig_keys(dir, {{"ops", auth::Role::operator_}, {"link", auth::Role::operator_}});
-    std::ofstream(config) << "[auth]\ncredentials = \"credentials.toml\"\nkey_file = \"link.key\"\n"
-                          << "[tls]\ncert_file = \"server.crt\"\nkey_file = \"server.key\"\nca_file = \"ca.crt\"\n";
+    std::ofstream(config)
+        << "[auth]\ncredentials = \"credentials.toml\"\nkey_file = \"link.key\"\n"
+        << "[tls]\ncert_file = \"server.crt\"\nkey_file = \"server.key\"\nca_file = \"ca.crt\"\n";
     auto da = auth::load_daemon_auth(config.string(), "test");
     REQUIRE(da.ok());
     auto tls = auth::load_daemon_tls(config.string(), {});
@@ -150,8 +151,9 @@ TEST_CASE("TLS end to end: frames over both links, set/get, authentication still
   CHECK(pinned.status().ok());
 }
 
-TEST_CASE("TLS refusals: plain TCP on a TLS port, an untrusted CA, a wrong name, TLS to a plain port",
-          "[integration][tls]") {
+TEST_CASE(
+    "TLS refusals: plain TCP on a TLS port, an untrusted CA, a wrong name, TLS to a plain port",
+    "[integration][tls]") {
   TlsRig rig;
 
   SECTION("a plain client is told the server accepts only TLS") {
@@ -178,7 +180,8 @@ TEST_CASE("TLS refusals: plain TCP on a TLS port, an untrusted CA, a wrong name,
     auto st = rig.connect(c);
     REQUIRE(st);
     CHECK(is(st, core::Errc::unauthenticated));
-    CHECK_THAT(st.message(), Catch::Contains("hostname mismatch") && Catch::Contains("sem-pc.example"));
+    CHECK_THAT(st.message(),
+               Catch::Contains("hostname mismatch") && Catch::Contains("sem-pc.example"));
   }
   SECTION("a TLS client on a plain port fails its handshake") {
     image_server::ImageServerOptions io;
@@ -201,7 +204,8 @@ TEST_CASE("TLS refusals: plain TCP on a TLS port, an untrusted CA, a wrong name,
   CHECK(good.status().ok());
 }
 
-TEST_CASE("TLS configuration errors are refused at start-up with the file named", "[integration][tls]") {
+TEST_CASE("TLS configuration errors are refused at start-up with the file named",
+          "[integration][tls]") {
   const fs::path dir = make_rig_dir("tls-config");
   const TestPki pki = write_test_pki(dir);
   auth::TlsFlags f{pki.server_cert.string(), pki.server_key.string(), "", ""};
@@ -211,11 +215,13 @@ TEST_CASE("TLS configuration errors are refused at start-up with the file named"
     auto r = auth::load_daemon_tls("", f);
     REQUIRE_FALSE(r.ok());
     CHECK(is(r.error(), core::Errc::permission_denied));
-    CHECK_THAT(r.error().message(), Catch::Contains("server.key is accessible by group or others") &&
-                                        Catch::Contains("chmod 600"));
+    CHECK_THAT(r.error().message(),
+               Catch::Contains("server.key is accessible by group or others") &&
+                   Catch::Contains("chmod 600"));
 #ifdef SEMSERVO_CONTROL_SERVER_BIN
-    const std::string cmd = std::string(SEMSERVO_CONTROL_SERVER_BIN) + " --listen 127.0.0.1:0 --dashboard off" +
-                            " --tls-cert " + pki.server_cert.string() + " --tls-key " + pki.server_key.string() +
+    const std::string cmd = std::string(SEMSERVO_CONTROL_SERVER_BIN) +
+                            " --listen 127.0.0.1:0 --dashboard off" + " --tls-cert " +
+                            pki.server_cert.string() + " --tls-key " + pki.server_key.string() +
                             " 2>&1";
     const auto run = run_command(cmd);
     CHECK(run.exit_code == 2);

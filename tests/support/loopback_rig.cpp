@@ -24,7 +24,8 @@ LoopbackRig::LoopbackRig(RigOptions o) : o_(o) {
   start_image_server();
   start_control_server();
   // Ready when frames flow all the way to the control server.
-  REQUIRE(eventually([&] { return control_->link().connected() && control_->link().latest() != nullptr; }));
+  REQUIRE(eventually(
+      [&] { return control_->link().connected() && control_->link().latest() != nullptr; }));
 }
 
 LoopbackRig::~LoopbackRig() {
@@ -49,7 +50,8 @@ void LoopbackRig::start_image_server() {
       image_port_ = *p;
       return;
     }
-    image_ = std::make_unique<image_server::ImageServer>(io, image_server::make_backend(io.backend));
+    image_ =
+        std::make_unique<image_server::ImageServer>(io, image_server::make_backend(io.backend));
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }
   FAIL("image server did not start");
@@ -108,7 +110,8 @@ RawSocket::RawSocket(std::uint16_t port) : impl_(std::make_unique<Impl>()) {
   impl_->sock.connect({asio::ip::make_address("127.0.0.1"), port});
 }
 
-RawSocket::RawSocket(std::uint16_t port, const std::string& source_address) : impl_(std::make_unique<Impl>()) {
+RawSocket::RawSocket(std::uint16_t port, const std::string& source_address)
+    : impl_(std::make_unique<Impl>()) {
   impl_->sock.open(asio::ip::tcp::v4());
   impl_->sock.bind({asio::ip::make_address(source_address), 0});
   impl_->sock.connect({asio::ip::make_address("127.0.0.1"), port});
@@ -160,7 +163,8 @@ std::optional<net::Envelope> RawSocket::receive(std::chrono::milliseconds timeou
       if ((*r)->body_case() == net::Envelope::kHeartbeat) continue;
       return std::move(**r);
     }
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(until - std::chrono::steady_clock::now());
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
+        until - std::chrono::steady_clock::now());
     if (left.count() <= 0 || !readable(impl_->sock.native_handle(), left)) return std::nullopt;
     char buf[65536];
     boost::system::error_code ec;
@@ -173,7 +177,8 @@ std::optional<net::Envelope> RawSocket::receive(std::chrono::milliseconds timeou
 bool RawSocket::closed_by_peer(std::chrono::milliseconds timeout) {
   const auto until = std::chrono::steady_clock::now() + timeout;
   for (;;) {
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(until - std::chrono::steady_clock::now());
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
+        until - std::chrono::steady_clock::now());
     if (left.count() <= 0 || !readable(impl_->sock.native_handle(), left)) return false;
     char buf[65536];
     boost::system::error_code ec;

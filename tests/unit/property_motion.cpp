@@ -4,7 +4,8 @@
 // the NV 40/3 driver writes stays inside the configured per-axis limits and step limit, every
 // coarse step count stays within the MM3A limit, no two hardware tasks ever run at once, and
 // every run ends with a final status. The stage is the real Nv40SerialStage driver talking to a
-// scripted amplifier on a StubSerialLine, so the whole chain from request to serial line is checked.
+// scripted amplifier on a StubSerialLine, so the whole chain from request to serial line is
+// checked.
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -16,8 +17,8 @@
 #include <thread>
 #include <vector>
 
-#include <catch2/catch.hpp>
 #include <fmt/format.h>
+#include <catch2/catch.hpp>
 
 #include <fstream>
 
@@ -66,7 +67,8 @@ std::unique_ptr<hw::StubSerialLine> scripted_nv40(std::array<double, 3> start_v)
     if (req == "measure") return fmt::format("aw,{:.3f},{:.3f},{:.3f}", (*v)[0], (*v)[1], (*v)[2]);
     if (req.rfind("set,", 0) == 0) {
       const auto c = req.find(',', 4);
-      (*v)[static_cast<std::size_t>(std::stoi(req.substr(4, c - 4)))] = std::stod(req.substr(c + 1));
+      (*v)[static_cast<std::size_t>(std::stoi(req.substr(4, c - 4)))] =
+          std::stod(req.substr(c + 1));
     }
     return std::nullopt;  // setk, set: silent
   };
@@ -83,7 +85,8 @@ std::unique_ptr<hw::StubSerialLine> scripted_mm3a() {
     if (req == "version") return std::string("MM3A controller 1.0");
     if (req == "counterread") return fmt::format("A {} B {} C {}", (*c)[0], (*c)[1], (*c)[2]);
     if (req == "counterreset") c->fill(0);
-    if (req.rfind("coarse ", 0) == 0) (*c)[static_cast<std::size_t>(req[7] - 'A')] += std::stol(req.substr(9));
+    if (req.rfind("coarse ", 0) == 0)
+      (*c)[static_cast<std::size_t>(req[7] - 'A')] += std::stol(req.substr(9));
     return std::nullopt;
   };
   return line;
@@ -121,7 +124,8 @@ class StillFrames final : public FrameSource {
     std::lock_guard lk(m_);
     return last_;
   }
-  core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t, std::chrono::milliseconds) override {
+  core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t,
+                                          std::chrono::milliseconds) override {
     std::this_thread::sleep_for(std::chrono::microseconds(300));
     std::lock_guard lk(m_);
     auto f = std::make_shared<core::Frame>();
@@ -136,7 +140,9 @@ class StillFrames final : public FrameSource {
     return core::FramePtr(f);
   }
   core::Result<double> get_param(const std::string&) override { return 0.0; }
-  core::Result<ParamChange> set_param(const std::string&, double v) override { return ParamChange{v, seq_ + 1, 0}; }
+  core::Result<ParamChange> set_param(const std::string&, double v) override {
+    return ParamChange{v, seq_ + 1, 0};
+  }
 
  private:
   std::mutex m_;
@@ -151,13 +157,19 @@ pb::TaskRequest request(const std::string& task) {
   r.set_task(task);
   return r;
 }
-void set_number(pb::TaskRequest& r, const std::string& k, double v) { (*r.mutable_params())[k].set_number(v); }
-void set_integer(pb::TaskRequest& r, const std::string& k, std::int64_t v) { (*r.mutable_params())[k].set_integer(v); }
+void set_number(pb::TaskRequest& r, const std::string& k, double v) {
+  (*r.mutable_params())[k].set_number(v);
+}
+void set_integer(pb::TaskRequest& r, const std::string& k, std::int64_t v) {
+  (*r.mutable_params())[k].set_integer(v);
+}
 
 }  // namespace
 
-TEST_CASE("property: random user commands never drive the stage outside its limits and never run two motion tasks",
-          "[unit][property][tasks]") {
+TEST_CASE(
+    "property: random user commands never drive the stage outside its limits and never run two "
+    "motion tasks",
+    "[unit][property][tasks]") {
   const auto seed = GENERATE(1u, 2u, 3u);
   CAPTURE(seed);
   std::mt19937_64 rng(seed);
@@ -165,7 +177,8 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
   LeaseProbe probe;
   g_probe = &probe;
 
-  const fs::path dir = fs::temp_directory_path() / fmt::format("semservo-property-{}-{}", ::getpid(), seed);
+  const fs::path dir =
+      fs::temp_directory_path() / fmt::format("semservo-property-{}-{}", ::getpid(), seed);
   fs::remove_all(dir);
 
   // Deliberately asymmetric limits, tighter than the amplifier's -20..130 V.
@@ -195,7 +208,8 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
       bad.add(fmt::format("'{}' leaves the limits [{}, {}] V", c, lim.min_v, lim.max_v));
     auto& prev = last_set[static_cast<std::size_t>(axis)];
     if (prev && std::abs(v - *prev) > lim.max_step_v + 1e-9)
-      bad.add(fmt::format("'{}' steps {} V from {} (limit {} V)", c, std::abs(v - *prev), *prev, lim.max_step_v));
+      bad.add(fmt::format("'{}' steps {} V from {} (limit {} V)", c, std::abs(v - *prev), *prev,
+                          lim.max_step_v));
     prev = v;
   };
   REQUIRE_FALSE(stage.connect());
@@ -212,7 +226,8 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
       bad.add("manipulator command while another hardware task holds the lease: " + c);
     if (c.rfind("coarse ", 0) == 0) {
       const long n = std::stol(c.substr(9));
-      if (n == 0 || std::labs(n) > mcfg.max_steps_per_command) bad.add("coarse step count out of range: " + c);
+      if (n == 0 || std::labs(n) > mcfg.max_steps_per_command)
+        bad.add("coarse step count out of range: " + c);
     }
   };
   REQUIRE_FALSE(manip.connect());
@@ -244,15 +259,19 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
   int refused_busy = 0, ops = 0;
   for (; ops < 150; ++ops) {
     switch (pick(rng)) {
-      case 0: case 1: case 2: {  // stage-move
+      case 0:
+      case 1:
+      case 2: {  // stage-move
         auto r = request("stage-move");
         for (const char* k : {"x", "y", "z"}) set_number(r, k, target());
         if (frac(rng) < 0.3) (*r.mutable_params())["unit"].set_text("um");
         if (frac(rng) < 0.3) (*r.mutable_params())["relative"].set_flag(true);
         if (frac(rng) < 0.3) set_number(r, "rate_v_per_s", 2000.0);
         auto s = runner.start(r, "property");
-        if (s) started.insert(s->run_id());
-        else if (s.error().code == core::Errc::busy) ++refused_busy;
+        if (s)
+          started.insert(s->run_id());
+        else if (s.error().code == core::Errc::busy)
+          ++refused_busy;
         break;
       }
       case 3: {  // manipulator-move
@@ -260,16 +279,20 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
         std::uniform_int_distribution<long> steps(-3000, 3000);
         for (const char* k : {"x", "y", "z"}) set_integer(r, k, steps(rng));
         auto s = runner.start(r, "property");
-        if (s) started.insert(s->run_id());
-        else if (s.error().code == core::Errc::busy) ++refused_busy;
+        if (s)
+          started.insert(s->run_id());
+        else if (s.error().code == core::Errc::busy)
+          ++refused_busy;
         break;
       }
       case 4: {  // a lease holder
         auto r = request("prop-hold");
         set_integer(r, "ms", std::uniform_int_distribution<int>(0, 8)(rng));
         auto s = runner.start(r, "property");
-        if (s) started.insert(s->run_id());
-        else if (s.error().code == core::Errc::busy) ++refused_busy;
+        if (s)
+          started.insert(s->run_id());
+        else if (s.error().code == core::Errc::busy)
+          ++refused_busy;
         break;
       }
       case 5: {  // manual stage command
@@ -283,8 +306,11 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
         break;
       }
       case 6: {  // cancel the motion (or a random run)
-        if (frac(rng) < 0.5 || started.empty()) (void)runner.cancel("", "property");
-        else (void)runner.cancel(*std::next(started.begin(), static_cast<long>(rng() % started.size())), "property");
+        if (frac(rng) < 0.5 || started.empty())
+          (void)runner.cancel("", "property");
+        else
+          (void)runner.cancel(
+              *std::next(started.begin(), static_cast<long>(rng() % started.size())), "property");
         break;
       }
       case 7: {  // reads are always allowed
@@ -295,7 +321,8 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
         break;
       }
       default:
-        std::this_thread::sleep_for(std::chrono::microseconds(std::uniform_int_distribution<int>(0, 3000)(rng)));
+        std::this_thread::sleep_for(
+            std::chrono::microseconds(std::uniform_int_distribution<int>(0, 3000)(rng)));
     }
   }
   // Every run ends with a final status.
@@ -323,23 +350,29 @@ TEST_CASE("property: random user commands never drive the stage outside its limi
   fs::remove_all(dir);
 }
 
-TEST_CASE("property: no client command or task parameter drives the stage outside the installation limits of "
-          "the control server's TOML", "[unit][property][tasks]") {
+TEST_CASE(
+    "property: no client command or task parameter drives the stage outside the installation "
+    "limits of "
+    "the control server's TOML",
+    "[unit][property][tasks]") {
   const auto seed = GENERATE(11u, 12u, 13u);
   CAPTURE(seed);
   std::mt19937_64 rng(seed);
   Violations bad;
-  const fs::path dir = fs::temp_directory_path() / fmt::format("semservo-property-limits-{}-{}", ::getpid(), seed);
+  const fs::path dir =
+      fs::temp_directory_path() / fmt::format("semservo-property-limits-{}-{}", ::getpid(), seed);
   fs::remove_all(dir);
   fs::create_directories(dir);
 
   // y is narrowed twice: 10..120 V, and 60 um of travel from the amplifier's -20 V (= 70 V).
-  std::ofstream(dir / "control.toml") << "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/unused\"\n"
-                                         "stage_min_v = [-5, 10, 0]\nstage_max_v = [90, 120, 60]\n"
-                                         "stage_max_um = [100, 60, 100]\nstage_max_step_v = [4, 7.5, 2]\n";
+  std::ofstream(dir / "control.toml")
+      << "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/unused\"\n"
+         "stage_min_v = [-5, 10, 0]\nstage_max_v = [90, 120, 60]\n"
+         "stage_max_um = [100, 60, 100]\nstage_max_step_v = [4, 7.5, 2]\n";
   auto cfg = auth::load_config((dir / "control.toml").string());
   REQUIRE(cfg);
-  const std::array<hw::VoltageLimits, 3> expected{hw::VoltageLimits{-5.0, 90.0, 4.0}, hw::VoltageLimits{10.0, 70.0, 7.5},
+  const std::array<hw::VoltageLimits, 3> expected{hw::VoltageLimits{-5.0, 90.0, 4.0},
+                                                  hw::VoltageLimits{10.0, 70.0, 7.5},
                                                   hw::VoltageLimits{0.0, 60.0, 2.0}};
   // The driver the control server builds from that file (the same function open_devices uses).
   hw::Nv40Config nv = tasks::nv40_config(cfg->devices);
@@ -363,12 +396,14 @@ TEST_CASE("property: no client command or task parameter drives the stage outsid
     if (axis < 0 || axis > 2) return bad.add("set on a missing axis: " + c);
     const auto& lim = expected[static_cast<std::size_t>(axis)];
     if (!(v >= lim.min_v - 1e-9 && v <= lim.max_v + 1e-9))
-      bad.add(fmt::format("'{}' leaves the installation limits [{}, {}] V", c, lim.min_v, lim.max_v));
+      bad.add(
+          fmt::format("'{}' leaves the installation limits [{}, {}] V", c, lim.min_v, lim.max_v));
     if (std::abs(v - lim.min_v) < 1e-9) ++at_min[static_cast<std::size_t>(axis)];
     if (std::abs(v - lim.max_v) < 1e-9) ++at_max[static_cast<std::size_t>(axis)];
     auto& prev = last_set[static_cast<std::size_t>(axis)];
     if (prev && std::abs(v - *prev) > lim.max_step_v + 1e-9)
-      bad.add(fmt::format("'{}' steps {} V from {} (limit {} V)", c, std::abs(v - *prev), *prev, lim.max_step_v));
+      bad.add(fmt::format("'{}' steps {} V from {} (limit {} V)", c, std::abs(v - *prev), *prev,
+                          lim.max_step_v));
     prev = v;
   };
   REQUIRE_FALSE(stage.connect());
@@ -399,7 +434,8 @@ TEST_CASE("property: no client command or task parameter drives the stage outsid
     set_number(r, "max_v", hi);
     set_integer(r, "settle_ms", 0);
     set_integer(r, "frame_timeout_ms", 500);
-    set_number(r, "min_snr_db", -100);  // the still texture has no noise to measure: use every frame
+    set_number(r, "min_snr_db",
+               -100);  // the still texture has no noise to measure: use every frame
   };
   std::set<std::string> started;
   for (int ops = 0; ops < 60; ++ops) {
@@ -431,7 +467,8 @@ TEST_CASE("property: no client command or task parameter drives the stage outsid
         set_number(r, "lo_v", frac(rng) < 0.3 ? -20.0 : lo);
         set_number(r, "hi_v", frac(rng) < 0.3 ? 130.0 : hi);
         set_number(r, "step_v", std::uniform_real_distribution<double>(4.0, 50.0)(rng));
-        (*r.mutable_params())["axes"].set_text(frac(rng) < 0.5 ? "xy" : (frac(rng) < 0.5 ? "x" : "y"));
+        (*r.mutable_params())["axes"].set_text(frac(rng) < 0.5 ? "xy"
+                                                               : (frac(rng) < 0.5 ? "x" : "y"));
         break;
       }
       case 3: {
@@ -450,11 +487,13 @@ TEST_CASE("property: no client command or task parameter drives the stage outsid
       }
       default:
         if (frac(rng) < 0.5) (void)runner.cancel("", "property");
-        std::this_thread::sleep_for(std::chrono::milliseconds(std::uniform_int_distribution<int>(0, 20)(rng)));
+        std::this_thread::sleep_for(
+            std::chrono::milliseconds(std::uniform_int_distribution<int>(0, 20)(rng)));
         continue;
     }
     // Wait for the motion lease so most requests run instead of being refused as busy.
-    for (int i = 0; i < 400 && runner.lease_holder(); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    for (int i = 0; i < 400 && runner.lease_holder(); ++i)
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
     auto s = runner.start(r, "property");
     if (s) started.insert(s->run_id());
   }
@@ -482,7 +521,8 @@ TEST_CASE("property: no client command or task parameter drives the stage outsid
   fs::remove_all(dir);
 }
 
-TEST_CASE("a task's min_v/max_v only narrows the installation limits, and saying so", "[unit][tasks]") {
+TEST_CASE("a task's min_v/max_v only narrows the installation limits, and saying so",
+          "[unit][tasks]") {
   hw::Nv40Config nv;
   nv.limits[0] = {0.0, 100.0, 10.0};
   nv.limits[1] = {10.0, 120.0, 10.0};
@@ -492,14 +532,16 @@ TEST_CASE("a task's min_v/max_v only narrows the installation limits, and saying
   REQUIRE(n);
   CHECK(lo == 10.0);
   CHECK(hi == 100.0);
-  CHECK_THAT(*n, Catch::Contains("narrowed to [10, 100] V") && Catch::Contains("stage_min_v/stage_max_v"));
+  CHECK_THAT(
+      *n, Catch::Contains("narrowed to [10, 100] V") && Catch::Contains("stage_min_v/stage_max_v"));
   lo = 20, hi = 50;  // inside: unchanged, no message
   n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
   REQUIRE(n);
   CHECK(n->empty());
   CHECK(lo == 20.0);
   CHECK(hi == 50.0);
-  lo = 20.0004, hi = 49.9996;  // the driver's millivolts: rounded inward, so no command rounds outside
+  lo = 20.0004,
+  hi = 49.9996;  // the driver's millivolts: rounded inward, so no command rounds outside
   n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
   REQUIRE(n);
   CHECK(lo == Approx(20.001).margin(1e-12));
@@ -507,5 +549,6 @@ TEST_CASE("a task's min_v/max_v only narrows the installation limits, and saying
   lo = 110, hi = 130;  // nothing left inside
   n = narrow_to_stage_limits(stage, {0, 1}, lo, hi);
   REQUIRE_FALSE(n);
-  CHECK_THAT(n.error().message(), Catch::Contains("outside the stage's installation limits [10, 100] V"));
+  CHECK_THAT(n.error().message(),
+             Catch::Contains("outside the stage's installation limits [10, 100] V"));
 }

@@ -27,14 +27,16 @@ cv::Mat textured(int n, int seed, double blur) {
 
 void BM_NormalizedVariance512(benchmark::State& st) {
   const cv::Mat im = textured(512, 1, 0);
-  for (auto _ : st) benchmark::DoNotOptimize(vision::sharpness(im, vision::SharpnessFunction::normalized_variance));
+  for (auto _ : st)
+    benchmark::DoNotOptimize(vision::sharpness(im, vision::SharpnessFunction::normalized_variance));
 }
 BENCHMARK(BM_NormalizedVariance512)->Unit(benchmark::kMillisecond);
 
 void BM_NormalizedVarianceRoi256(benchmark::State& st) {
   const cv::Mat im = textured(512, 1, 0);
   for (auto _ : st)
-    benchmark::DoNotOptimize(vision::sharpness(im, vision::SharpnessFunction::normalized_variance, {128, 128, 256, 256}));
+    benchmark::DoNotOptimize(vision::sharpness(im, vision::SharpnessFunction::normalized_variance,
+                                               {128, 128, 256, 256}));
 }
 BENCHMARK(BM_NormalizedVarianceRoi256)->Unit(benchmark::kMillisecond);
 
@@ -52,8 +54,8 @@ void run_law(benchmark::State& st) {
     frames += r.frames;
   }
   st.counters["frames_per_run"] = benchmark::Counter(static_cast<double>(frames) / st.iterations());
-  st.counters["law_time_per_frame"] =
-      benchmark::Counter(static_cast<double>(frames), benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
+  st.counters["law_time_per_frame"] = benchmark::Counter(
+      static_cast<double>(frames), benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
 }
 void BM_LawBracketFit(benchmark::State& st) { run_law<control::BracketFitAutofocus>(st); }
 void BM_LawVisualServo(benchmark::State& st) { run_law<control::VisualServoAutofocus>(st); }

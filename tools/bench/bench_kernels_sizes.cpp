@@ -138,7 +138,8 @@ BENCHMARK(BM_Warp)->Apply(sizes);
 /// this gradient times the 2x2 calibration), at the finest level.
 void BM_PhotometricInteractionMatrix(benchmark::State& s) {
   const auto img = texture(static_cast<int>(s.range(0)));
-  for (auto _ : s) benchmark::DoNotOptimize(control::PhotometricFeature::from_image(img, 24, 1.0, true));
+  for (auto _ : s)
+    benchmark::DoNotOptimize(control::PhotometricFeature::from_image(img, 24, 1.0, true));
 }
 BENCHMARK(BM_PhotometricInteractionMatrix)->Apply(sizes);
 

@@ -7,9 +7,9 @@
 // counters split it into delivery (scan end -> frame in the loop) and compute+command.
 #include <benchmark/benchmark.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
-#include <algorithm>
 #include <memory>
 
 #include <spdlog/spdlog.h>
@@ -26,7 +26,8 @@ using namespace semservo;
 using namespace std::chrono_literals;
 
 std::int64_t wall_ns() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch())
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
       .count();
 }
 

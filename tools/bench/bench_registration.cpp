@@ -10,9 +10,9 @@
 #include <opencv2/core/utility.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "../../tests/unit/registration/synthetic_sem.hpp"  // synthetic frames with truth
 #include "semservo/vision/registration.hpp"
 #include "semservo/vision/warp.hpp"
-#include "../../tests/unit/registration/synthetic_sem.hpp"  // synthetic frames with truth
 
 using namespace semservo::vision;
 
@@ -22,8 +22,10 @@ const semservo::testing::DriftSequence& sequence(int size) {
   static std::map<int, semservo::testing::DriftSequence> cache;
   auto it = cache.find(size);
   if (it == cache.end())
-    it = cache.emplace(size, semservo::testing::make_drift_sequence(size, size > 1024 ? 4 : 9, 10.0, 15.0, 20.0,
-                                                                    2024u + static_cast<unsigned>(size)))
+    it = cache
+             .emplace(size, semservo::testing::make_drift_sequence(
+                                size, size > 1024 ? 4 : 9, 10.0, 15.0, 20.0,
+                                2024u + static_cast<unsigned>(size)))
              .first;
   return it->second;
 }
@@ -91,8 +93,8 @@ void BM_OpenCV_phaseCorrelate(benchmark::State& st) {
   st.counters["rms_px"] = rms(est, s);
 }
 
-void keypoint_bench(benchmark::State& st, RegistrationMethod m, bool refine, const char* model = "similarity",
-                    bool subpixel = true) {
+void keypoint_bench(benchmark::State& st, RegistrationMethod m, bool refine,
+                    const char* model = "similarity", bool subpixel = true) {
   const auto& s = sequence(static_cast<int>(st.range(0)));
   RegistrationOptions o;
   o.method = m;
@@ -118,7 +120,9 @@ void keypoint_bench(benchmark::State& st, RegistrationMethod m, bool refine, con
 }
 
 void BM_Orb_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Orb, true); }
-void BM_Orb_PerFrame_NoRefine(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Orb, false); }
+void BM_Orb_PerFrame_NoRefine(benchmark::State& st) {
+  keypoint_bench(st, RegistrationMethod::Orb, false);
+}
 // The thesis' full homography (eq. 3.23) with the sub-pixel correspondence step, then without it.
 void BM_Orb_PerFrame_Homography(benchmark::State& st) {
   keypoint_bench(st, RegistrationMethod::Orb, true, "homography");
@@ -126,14 +130,24 @@ void BM_Orb_PerFrame_Homography(benchmark::State& st) {
 void BM_Orb_PerFrame_Homography_CornersOnly(benchmark::State& st) {
   keypoint_bench(st, RegistrationMethod::Orb, true, "homography", false);
 }
-void BM_FastBrief_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::FastBrief, true); }
-void BM_Akaze_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Akaze, true); }
+void BM_FastBrief_PerFrame(benchmark::State& st) {
+  keypoint_bench(st, RegistrationMethod::FastBrief, true);
+}
+void BM_Akaze_PerFrame(benchmark::State& st) {
+  keypoint_bench(st, RegistrationMethod::Akaze, true);
+}
 void BM_Sift_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Sift, true); }
-void BM_LogPolar_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::LogPolar, true); }
-void BM_Consensus_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Consensus, true); }
+void BM_LogPolar_PerFrame(benchmark::State& st) {
+  keypoint_bench(st, RegistrationMethod::LogPolar, true);
+}
+void BM_Consensus_PerFrame(benchmark::State& st) {
+  keypoint_bench(st, RegistrationMethod::Consensus, true);
+}
 // The default method through the engine: phase correlation behind its rotation guard (the
 // log-polar spectrum of each frame), against BM_PhaseCorrelation_PerFrame without it.
-void BM_Registrar_Phase_PerFrame(benchmark::State& st) { keypoint_bench(st, RegistrationMethod::Phase, true); }
+void BM_Registrar_Phase_PerFrame(benchmark::State& st) {
+  keypoint_bench(st, RegistrationMethod::Phase, true);
+}
 
 // ORB both images per call (no cached reference), the thesis' pairwise setting.
 void BM_Orb_Pair(benchmark::State& st) {

@@ -11,10 +11,10 @@
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
-#include <cstdio>
-#include <cstdlib>
 #include <atomic>
 #include <chrono>
+#include <cstdio>
+#include <cstdlib>
 #include <thread>
 #include <vector>
 
@@ -31,7 +31,8 @@ using namespace std::chrono_literals;
 namespace {
 
 std::int64_t wall_ns() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch())
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
       .count();
 }
 
@@ -39,7 +40,8 @@ std::int64_t wall_ns() {
 /// fixed rate or as fast as asked.
 class ReplayScanController final : public hw::ScanController {
  public:
-  ReplayScanController(int w, int h, int bits, double rate_hz) : period_(1e9 / std::max(rate_hz, 1.0)) {
+  ReplayScanController(int w, int h, int bits, double rate_hz)
+      : period_(1e9 / std::max(rate_hz, 1.0)) {
     image_server::SyntheticScanController::Options o;
     o.real_time = false;
     o.bit_depth = bits;
@@ -79,12 +81,14 @@ class ReplayScanController final : public hw::ScanController {
 };
 
 void BM_Stream(benchmark::State& state) {
-  spdlog::set_level(std::getenv("SEMSERVO_BENCH_LOG") ? spdlog::level::from_str(std::getenv("SEMSERVO_BENCH_LOG"))
-                                                     : spdlog::level::warn);
+  spdlog::set_level(std::getenv("SEMSERVO_BENCH_LOG")
+                        ? spdlog::level::from_str(std::getenv("SEMSERVO_BENCH_LOG"))
+                        : spdlog::level::warn);
   const int w = static_cast<int>(state.range(0)), h = static_cast<int>(state.range(1));
   const int bits = static_cast<int>(state.range(2));
   double rate = static_cast<double>(state.range(3));
-  if (const char* r = std::getenv("SEMSERVO_BENCH_RATE")) rate = std::atof(r);  // override for experiments
+  if (const char* r = std::getenv("SEMSERVO_BENCH_RATE"))
+    rate = std::atof(r);  // override for experiments
   const std::size_t frame_bytes = static_cast<std::size_t>(w) * h * (bits / 8);
 
   image_server::ImageServerOptions io;
@@ -111,7 +115,8 @@ void BM_Stream(benchmark::State& state) {
     state.SkipWithError(st.message().c_str());
     return;
   }
-  auto q = std::make_shared<core::FrameQueue>(frame_bytes > (8u << 20) ? 4 : 64, core::QueuePolicy::drop_oldest);
+  auto q = std::make_shared<core::FrameQueue>(frame_bytes > (8u << 20) ? 4 : 64,
+                                              core::QueuePolicy::drop_oldest);
   if (auto st = c.subscribe(q)) {
     state.SkipWithError(st.message().c_str());
     return;
@@ -120,10 +125,12 @@ void BM_Stream(benchmark::State& state) {
   // cause (about 10 ms at 512x512) are start-up, not steady state. Their worst latency is
   // reported apart as warmup_max_ms.
   double warmup_max_ms = 0;
-  for (const auto until = std::chrono::steady_clock::now() + 500ms; std::chrono::steady_clock::now() < until;) {
+  for (const auto until = std::chrono::steady_clock::now() + 500ms;
+       std::chrono::steady_clock::now() < until;) {
     auto f = q->pop(5000ms);
     if (!f) break;
-    warmup_max_ms = std::max(warmup_max_ms, static_cast<double>(wall_ns() - (*f)->header.scan_end_ns) / 1e6);
+    warmup_max_ms =
+        std::max(warmup_max_ms, static_cast<double>(wall_ns() - (*f)->header.scan_end_ns) / 1e6);
   }
 
   std::vector<double> latency_ms;
@@ -147,10 +154,14 @@ void BM_Stream(benchmark::State& state) {
     ++frames;
   }
   state.SetBytesProcessed(static_cast<std::int64_t>(frames * frame_bytes));
-  state.counters["frames_per_s"] = benchmark::Counter(static_cast<double>(frames), benchmark::Counter::kIsRate);
+  state.counters["frames_per_s"] =
+      benchmark::Counter(static_cast<double>(frames), benchmark::Counter::kIsRate);
   if (!latency_ms.empty()) {
     std::sort(latency_ms.begin(), latency_ms.end());
-    auto pct = [&](double p) { return latency_ms[std::min(latency_ms.size() - 1, static_cast<std::size_t>(p * latency_ms.size()))]; };
+    auto pct = [&](double p) {
+      return latency_ms[std::min(latency_ms.size() - 1,
+                                 static_cast<std::size_t>(p * latency_ms.size()))];
+    };
     state.counters["p50_ms"] = pct(0.50);
     state.counters["p99_ms"] = pct(0.99);
     state.counters["max_ms"] = latency_ms.back();
@@ -173,7 +184,9 @@ void BM_SleepWake(benchmark::State& state) {
   for (auto _ : state) {
     const auto a = std::chrono::steady_clock::now();
     std::this_thread::sleep_for(500us);
-    late_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count() - 0.5);
+    late_ms.push_back(
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count() -
+        0.5);
   }
   std::sort(late_ms.begin(), late_ms.end());
   state.counters["late_p50_ms"] = late_ms[late_ms.size() / 2];
@@ -184,10 +197,30 @@ void BM_SleepWake(benchmark::State& state) {
 }  // namespace
 
 BENCHMARK(BM_SleepWake)->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
-BENCHMARK(BM_Stream)->Args({512, 512, 8, 2000})->Iterations(6000)->UseRealTime()->Unit(benchmark::kMicrosecond);
-BENCHMARK(BM_Stream)->Args({512, 512, 8, 4000})->Iterations(8000)->UseRealTime()->Unit(benchmark::kMicrosecond);
-BENCHMARK(BM_Stream)->Args({2048, 2048, 16, 60})->Iterations(120)->UseRealTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_Stream)->Args({4096, 4096, 16, 20})->Iterations(60)->UseRealTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_Stream)->Args({4096, 4096, 16, 40})->Iterations(80)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Stream)
+    ->Args({512, 512, 8, 2000})
+    ->Iterations(6000)
+    ->UseRealTime()
+    ->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_Stream)
+    ->Args({512, 512, 8, 4000})
+    ->Iterations(8000)
+    ->UseRealTime()
+    ->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_Stream)
+    ->Args({2048, 2048, 16, 60})
+    ->Iterations(120)
+    ->UseRealTime()
+    ->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Stream)
+    ->Args({4096, 4096, 16, 20})
+    ->Iterations(60)
+    ->UseRealTime()
+    ->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_Stream)
+    ->Args({4096, 4096, 16, 40})
+    ->Iterations(80)
+    ->UseRealTime()
+    ->Unit(benchmark::kMillisecond);
 
 BENCHMARK_MAIN();

@@ -14,8 +14,8 @@
 #include <fstream>
 #include <functional>
 #include <map>
-#include <random>
 #include <memory>
+#include <random>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -74,8 +74,8 @@ struct Rig {
     auto fr = world->acquire();
     if (!fr) throw std::runtime_error("acquire: " + fr.error().message());
     const sim::Truth b = world->truth();
-    return {(*fr)->image.clone(),
-            cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]), 0.5 * (a.drift_px[1] + b.drift_px[1]))};
+    return {(*fr)->image.clone(), cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]),
+                                              0.5 * (a.drift_px[1] + b.drift_px[1]))};
   }
   double pixel_nm() const { return world->truth().pixel_size_nm; }
 };
@@ -112,25 +112,30 @@ cv::Mat plot(const std::string& title, const std::string& xlabel, const std::str
     const double yv = y0 + i * (y1 - y0) / 5, xv = x0 + i * (x1 - x0) / 5;
     cv::line(img, {L, static_cast<int>(py(yv))}, {W - R, static_cast<int>(py(yv))}, grey, 1);
     cv::line(img, {static_cast<int>(px(xv)), T}, {static_cast<int>(px(xv)), H - B}, grey, 1);
-    cv::putText(img, f(yv, 1), {8, static_cast<int>(py(yv)) + 5}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
-    cv::putText(img, f(xv, 0), {static_cast<int>(px(xv)) - 15, H - B + 20}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1,
-                cv::LINE_AA);
+    cv::putText(img, f(yv, 1), {8, static_cast<int>(py(yv)) + 5}, cv::FONT_HERSHEY_SIMPLEX, 0.45,
+                black, 1, cv::LINE_AA);
+    cv::putText(img, f(xv, 0), {static_cast<int>(px(xv)) - 15, H - B + 20},
+                cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
   }
   cv::rectangle(img, {L, T}, {W - R, H - B}, black, 1);
   cv::putText(img, title, {L, 30}, cv::FONT_HERSHEY_SIMPLEX, 0.65, black, 1, cv::LINE_AA);
-  cv::putText(img, xlabel, {W / 2 - 60, H - 20}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1, cv::LINE_AA);
+  cv::putText(img, xlabel, {W / 2 - 60, H - 20}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1,
+              cv::LINE_AA);
   cv::putText(img, ylabel, {8, T - 10}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1, cv::LINE_AA);
   int ly = T + 20;
   for (const auto& s : series) {
     std::vector<cv::Point> pts;
-    for (size_t i = 0; i < s.x.size(); ++i) pts.emplace_back(static_cast<int>(px(s.x[i])), static_cast<int>(py(s.y[i])));
+    for (size_t i = 0; i < s.x.size(); ++i)
+      pts.emplace_back(static_cast<int>(px(s.x[i])), static_cast<int>(py(s.y[i])));
     if (s.markers_only) {
       for (const auto& p : pts) cv::circle(img, p, 4, s.colour, 1, cv::LINE_AA);
     } else {
       cv::polylines(img, pts, false, s.colour, 2, cv::LINE_AA);
     }
-    if (s.markers_only) cv::circle(img, {L + 20, ly - 4}, 4, s.colour, 1, cv::LINE_AA);
-    else cv::line(img, {L + 10, ly - 4}, {L + 30, ly - 4}, s.colour, 2, cv::LINE_AA);
+    if (s.markers_only)
+      cv::circle(img, {L + 20, ly - 4}, 4, s.colour, 1, cv::LINE_AA);
+    else
+      cv::line(img, {L + 10, ly - 4}, {L + 30, ly - 4}, s.colour, 2, cv::LINE_AA);
     cv::putText(img, s.name, {L + 38, ly}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
     ly += 20;
   }
@@ -143,7 +148,8 @@ struct Method {
   std::function<vision::Registration(const cv::Mat&, const cv::Mat&)> run;
 };
 
-vision::RegistrationOptions opts(vision::RegistrationMethod m, const std::string& model = "similarity") {
+vision::RegistrationOptions opts(vision::RegistrationMethod m,
+                                 const std::string& model = "similarity") {
   vision::RegistrationOptions o;
   o.method = m;
   o.keypoints.model = model;
@@ -164,7 +170,8 @@ std::vector<Method> methods() {
   };
   std::vector<Method> m;
   m.push_back({"ORB, homography (thesis)", reg(opts(RegistrationMethod::Orb, "homography"))});
-  m.push_back({"ORB, homography, corners only", reg(corners_only(opts(RegistrationMethod::Orb, "homography")))});
+  m.push_back({"ORB, homography, corners only",
+               reg(corners_only(opts(RegistrationMethod::Orb, "homography")))});
   m.push_back({"ORB, similarity", reg(opts(RegistrationMethod::Orb))});
   m.push_back({"FAST + rBRIEF", reg(opts(RegistrationMethod::FastBrief))});
   m.push_back({"AKAZE", reg(opts(RegistrationMethod::Akaze))});
@@ -187,7 +194,9 @@ std::vector<Method> methods() {
                  r.dx_px = d.x;
                  r.dy_px = d.y;
                  r.confidence = resp;
-                 r.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+                 r.elapsed_ms = std::chrono::duration<double, std::milli>(
+                                    std::chrono::steady_clock::now() - t0)
+                                    .count();
                  return r;
                }});
   return m;
@@ -214,21 +223,33 @@ cv::Mat to_u8(const cv::Mat& m) {
 // ---------- tables 3.4-3.7, figures 3.24-3.25 ----------
 void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
   md << "## Evaluation of the methods after 900 s (thesis tables 3.4-3.7, figures 3.24-3.25)\n\n"
-     << "Reference frame at t = 0, current frame after 900 s, gold on carbon, 512x512, 360 ns dwell, "
-        "`thesis` drift preset. Truth = the simulator's drift (px, averaged over each frame's scan), "
+     << "Reference frame at t = 0, current frame after 900 s, gold on carbon, 512x512, 360 ns "
+        "dwell, "
+        "`thesis` drift preset. Truth = the simulator's drift (px, averaged over each frame's "
+        "scan), "
         "current minus reference. H maps reference px to current px; (H13, H23) is the translation "
-        "at the image origin, (dx, dy) the displacement of the image centre. The simulator's `thesis` "
-        "preset drifts at table 3.8's rate (about 1.5 px per 30 s at 10,000x), so 900 s bring about "
-        "45 px at 10,000x; the thesis' own table 3.4 (-14, 10 px after 900 s) does not match that rate.\n\n"
-        "How to read: fitted on the corners' own positions (*corners only*), the thesis' method (ORB, "
-        "full 8-degree-of-freedom homography, eq. 3.23) lets keypoint noise into H11..H22 and H31, H32, "
-        "so its translation is off by tenths of a pixel (as the thesis' tables 3.8-3.10 show: H11, H22 "
+        "at the image origin, (dx, dy) the displacement of the image centre. The simulator's "
+        "`thesis` "
+        "preset drifts at table 3.8's rate (about 1.5 px per 30 s at 10,000x), so 900 s bring "
+        "about "
+        "45 px at 10,000x; the thesis' own table 3.4 (-14, 10 px after 900 s) does not match that "
+        "rate.\n\n"
+        "How to read: fitted on the corners' own positions (*corners only*), the thesis' method "
+        "(ORB, "
+        "full 8-degree-of-freedom homography, eq. 3.23) lets keypoint noise into H11..H22 and H31, "
+        "H32, "
+        "so its translation is off by tenths of a pixel (as the thesis' tables 3.8-3.10 show: H11, "
+        "H22 "
         "wander around 1 by up to 1%). The keypoint methods now re-locate every match to sub-pixel "
-        "precision (Lucas-Kanade from the RANSAC model's prediction) and fit the model again on those "
+        "precision (Lucas-Kanade from the RANSAC model's prediction) and fit the model again on "
+        "those "
         "correspondences, which brings the homography to a few hundredths of a pixel; a similarity "
-        "model with block phase-correlation refinement, or phase correlation directly, does as well. MSE on "
-        "the ROI (table 3.6) is dominated by the frames' noise once the drift is removed, so it ranks "
-        "the methods only coarsely; the disparity RMS and the error against truth separate them.\n\n";
+        "model with block phase-correlation refinement, or phase correlation directly, does as "
+        "well. MSE on "
+        "the ROI (table 3.6) is dominated by the frames' noise once the drift is removed, so it "
+        "ranks "
+        "the methods only coarsely; the disparity RMS and the error against truth separate "
+        "them.\n\n";
   const auto ms = methods();
   struct Row {
     std::string label;
@@ -254,11 +275,14 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
         const auto a = std::chrono::steady_clock::now();
         row.r = m.run(ref, cur);
         if (row.r.ok) {
-          const vision::CorrectedImage c = vision::correct_drift(cur, row.r.H);  // timed: estimate + correct
+          const vision::CorrectedImage c =
+              vision::correct_drift(cur, row.r.H);  // timed: estimate + correct
           (void)c;
         }
         times.push_back(cpu_ms() - c0);
-        walls.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count());
+        walls.push_back(
+            std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a)
+                .count());
       }
       row.time_ms = median(times);
       row.wall_ms = median(walls);
@@ -278,7 +302,9 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
           cv::rectangle(refv, roi, cv::Scalar(0, 0, 0), 2);
           cv::Mat both;
           cv::hconcat(refv, vis, both);
-          if (which == "orb") cv::imwrite((out / ("drift_fig3_24_" + tag + "_reference_corrected.png")).string(), both);
+          if (which == "orb")
+            cv::imwrite((out / ("drift_fig3_24_" + tag + "_reference_corrected.png")).string(),
+                        both);
           cv::imwrite((out / ("drift_fig3_25_" + tag + "_disparity_" + which + ".png")).string(),
                       vision::render_disparity(d, 0.5));
         }
@@ -287,12 +313,14 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
     }
     // Uncorrected, on the ROI a correction by the true drift would use.
     const cv::Matx33d Ht(1, 0, truth[mag].x, 0, 1, truth[mag].y, 0, 0, 1);
-    mse_uncorrected[mag] = vision::mse_on_roi(ref, cur, vision::evaluation_roi(vision::correct_drift(cur, Ht), 0.9));
+    mse_uncorrected[mag] =
+        vision::mse_on_roi(ref, cur, vision::evaluation_roi(vision::correct_drift(cur, Ht), 0.9));
   }
   int table = 4;
   for (double mag : {10000.0, 20000.0}) {
     const cv::Point2d t = truth[mag];
-    md << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag) << "x after 900 s\n\n"
+    md << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag)
+       << "x after 900 s\n\n"
        << "True drift: dx = " << f(t.x) << " px, dy = " << f(t.y) << " px.\n\n"
        << "| Method | H11 | H12 | H21 | H22 | H13 | H23 | dx | dy | error (px) | rotation (deg) |\n"
        << "|---|---|---|---|---|---|---|---|---|---|---|\n";
@@ -302,32 +330,38 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
         md << "| " << row.label << " | refused: " << r.reason << " |||||||||| \n";
         continue;
       }
-      md << "| " << row.label << " | " << f(r.H(0, 0), 4) << " | " << f(r.H(0, 1), 4) << " | " << f(r.H(1, 0), 4)
-         << " | " << f(r.H(1, 1), 4) << " | " << f(r.H(0, 2)) << " | " << f(r.H(1, 2)) << " | " << f(r.dx_px)
-         << " | " << f(r.dy_px) << " | " << f(std::hypot(r.dx_px - t.x, r.dy_px - t.y)) << " | "
-         << f(r.rotation_deg, 4) << " |\n";
+      md << "| " << row.label << " | " << f(r.H(0, 0), 4) << " | " << f(r.H(0, 1), 4) << " | "
+         << f(r.H(1, 0), 4) << " | " << f(r.H(1, 1), 4) << " | " << f(r.H(0, 2)) << " | "
+         << f(r.H(1, 2)) << " | " << f(r.dx_px) << " | " << f(r.dy_px) << " | "
+         << f(std::hypot(r.dx_px - t.x, r.dy_px - t.y)) << " | " << f(r.rotation_deg, 4) << " |\n";
     }
-    md << "| *simulator truth* | 1 | 0 | 0 | 1 | " << f(t.x) << " | " << f(t.y) << " | " << f(t.x) << " | " << f(t.y)
-       << " | 0 | 0 |\n\n";
+    md << "| *simulator truth* | 1 | 0 | 0 | 1 | " << f(t.x) << " | " << f(t.y) << " | " << f(t.x)
+       << " | " << f(t.y) << " | 0 | 0 |\n\n";
   }
-  md << "### Table 3.6: MSE on the ROI (90% of the corrected region, eq. 3.25), grey levels squared\n\n"
-     << "Disparity RMS = RMS of the block-wise (64 px blocks, 32 px step) phase-correlation displacement "
+  md << "### Table 3.6: MSE on the ROI (90% of the corrected region, eq. 3.25), grey levels "
+        "squared\n\n"
+     << "Disparity RMS = RMS of the block-wise (64 px blocks, 32 px step) phase-correlation "
+        "displacement "
         "between reference and corrected ROI (figure 3.25). MSE includes the noise of both frames; "
         "the floor is what a perfect correction leaves.\n\n"
-     << "| Method | MSE 10,000x | MSE 20,000x | disparity RMS 10,000x (px) | disparity RMS 20,000x (px) |\n"
+     << "| Method | MSE 10,000x | MSE 20,000x | disparity RMS 10,000x (px) | disparity RMS 20,000x "
+        "(px) |\n"
      << "|---|---|---|---|---|\n";
   for (size_t i = 0; i < rows[10000.0].size(); ++i) {
     const Row& a = rows[10000.0][i];
     const Row& b = rows[20000.0][i];
-    md << "| " << a.label << " | " << (a.r.ok ? f(a.mse, 2) : "refused") << " | " << (b.r.ok ? f(b.mse, 2) : "refused")
-       << " | " << (a.r.ok ? f(a.disparity_rms, 3) : "-") << " | " << (b.r.ok ? f(b.disparity_rms, 3) : "-") << " |\n";
+    md << "| " << a.label << " | " << (a.r.ok ? f(a.mse, 2) : "refused") << " | "
+       << (b.r.ok ? f(b.mse, 2) : "refused") << " | " << (a.r.ok ? f(a.disparity_rms, 3) : "-")
+       << " | " << (b.r.ok ? f(b.disparity_rms, 3) : "-") << " |\n";
   }
-  md << "| *uncorrected* | " << f(mse_uncorrected[10000.0], 2) << " | " << f(mse_uncorrected[20000.0], 2)
-     << " | | |\n\n";
+  md << "| *uncorrected* | " << f(mse_uncorrected[10000.0], 2) << " | "
+     << f(mse_uncorrected[20000.0], 2) << " | | |\n\n";
   md << "### Table 3.7: time to estimate and correct one 512x512 frame (ms, median of 3)\n\n"
-     << "Process CPU time on one thread (cv::setNumThreads(1)); wall time in brackets, which on a shared, "
+     << "Process CPU time on one thread (cv::setNumThreads(1)); wall time in brackets, which on a "
+        "shared, "
         "loaded machine is larger. Pairwise: both images processed per call, as in the thesis; the "
-        "per-frame engine with a cached reference is faster (docs/performance.md). The first call for an "
+        "per-frame engine with a cached reference is faster (docs/performance.md). The first call "
+        "for an "
         "image size also plans its FFTs (FFTW_MEASURE), which the median excludes.\n\n"
      << "| Method | 10,000x | 20,000x | thesis |\n|---|---|---|---|\n";
   const std::map<std::string, std::string> thesis = {{"ORB, homography (thesis)", "31"},
@@ -338,10 +372,13 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
     const auto it = thesis.find(rows[10000.0][i].label);
     md << "| " << rows[10000.0][i].label << " | " << f(rows[10000.0][i].time_ms, 1) << " ("
        << f(rows[10000.0][i].wall_ms, 0) << ") | " << f(rows[20000.0][i].time_ms, 1) << " ("
-       << f(rows[20000.0][i].wall_ms, 0) << ") | " << (it == thesis.end() ? "" : it->second) << " |\n";
+       << f(rows[20000.0][i].wall_ms, 0) << ") | " << (it == thesis.end() ? "" : it->second)
+       << " |\n";
   }
-  md << "\nFigures: `drift_fig3_24_10k_reference_corrected.png`, `drift_fig3_24_20k_reference_corrected.png` "
-        "(reference | ORB-corrected frame, ROI drawn), `drift_fig3_25_{10k,20k}_disparity_{orb,phase}.png` "
+  md << "\nFigures: `drift_fig3_24_10k_reference_corrected.png`, "
+        "`drift_fig3_24_20k_reference_corrected.png` "
+        "(reference | ORB-corrected frame, ROI drawn), "
+        "`drift_fig3_25_{10k,20k}_disparity_{orb,phase}.png` "
         "(hue = direction, brightness = |d| up to 0.5 px).\n\n"
      << "![10k](drift_fig3_24_10k_reference_corrected.png)\n\n"
      << "![disparity 20k ORB](drift_fig3_25_20k_disparity_orb.png) "
@@ -352,35 +389,52 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
 // thesis = true: the thesis' setting (360 ns dwell) with tables 3.8-3.10 and the figures; false:
 // the accuracy conditions (dwell_ns chosen for 15-20 dB, brightness and contrast drawn
 // anew for every frame within +-7.5% of the operating point, so up to 15% apart), summary only.
-void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int frames, double dwell_ns, bool thesis) {
+void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int frames,
+               double dwell_ns, bool thesis) {
   if (!thesis) {
     md << "## Drift evolution at 15-20 dB with brightness and contrast varying by up to 15%\n\n"
-       << "The accuracy targets are stated at about 15-20 dB with brightness and contrast varying by up to "
-          "15% between frames. At the thesis' 360 ns dwell the simulated frames are far noisier (SNR column "
-          "above, estimated by semservo::vision::estimate_snr, which reads Artimagen's 10 and 14 dB frames "
-          "as 10.0 and 14.1 dB), so the same sequences are run again at " << static_cast<int>(dwell_ns)
-       << " ns dwell, with the simulator's brightness and contrast settings drawn anew for each frame "
+       << "The accuracy targets are stated at about 15-20 dB with brightness and contrast varying "
+          "by up to "
+          "15% between frames. At the thesis' 360 ns dwell the simulated frames are far noisier "
+          "(SNR column "
+          "above, estimated by semservo::vision::estimate_snr, which reads Artimagen's 10 and 14 "
+          "dB frames "
+          "as 10.0 and 14.1 dB), so the same sequences are run again at "
+       << static_cast<int>(dwell_ns)
+       << " ns dwell, with the simulator's brightness and contrast settings drawn anew for each "
+          "frame "
           "within +-7.5% of 35 and 30. Same seeds, methods and truth as above.\n\n";
   } else {
-  md << "## Drift evolution (thesis tables 3.8-3.10, figures 3.26-3.27)\n\n"
-     << frames << " frames every 30 s at each magnification; reference = frame 0. ORB with the full "
-        "homography (the thesis' method, with the sub-pixel correspondence step) and our phase "
-        "correlation, beside the simulator's truth. *Corners only*: the same ORB homography fitted on the "
-        "corners' own positions, as before the sub-pixel step.\n\n"
-        "Where the corners-only error comes from (measured on these sequences): ORB corners are located "
-        "to 0.55-0.68 px per axis against truth (FAST on a 1.2x pyramid at 3-6 dB); RANSAC at 1.5 px keeps "
-        "56-112 inliers per frame on average (of 70-160 matches); the 8-parameter homography on those inliers puts 0.24-0.41 px on the "
-        "centre (a translation-only fit of the same inliers: 0.15-0.23 px, so the extra degrees of freedom "
-        "cost about 1.7x); more features (1000) or MAGSAC bring it only to 0.12-0.15 px. Re-located by "
-        "Lucas-Kanade (31 px window), the correspondences are good to 0.09-0.14 px per axis and RANSAC at "
-        "0.5 px keeps 76-136 of them on average.\n\n";
+    md << "## Drift evolution (thesis tables 3.8-3.10, figures 3.26-3.27)\n\n"
+       << frames
+       << " frames every 30 s at each magnification; reference = frame 0. ORB with the full "
+          "homography (the thesis' method, with the sub-pixel correspondence step) and our phase "
+          "correlation, beside the simulator's truth. *Corners only*: the same ORB homography "
+          "fitted on the "
+          "corners' own positions, as before the sub-pixel step.\n\n"
+          "Where the corners-only error comes from (measured on these sequences): ORB corners are "
+          "located "
+          "to 0.55-0.68 px per axis against truth (FAST on a 1.2x pyramid at 3-6 dB); RANSAC at "
+          "1.5 px keeps "
+          "56-112 inliers per frame on average (of 70-160 matches); the 8-parameter homography on "
+          "those inliers puts 0.24-0.41 px on the "
+          "centre (a translation-only fit of the same inliers: 0.15-0.23 px, so the extra degrees "
+          "of freedom "
+          "cost about 1.7x); more features (1000) or MAGSAC bring it only to 0.12-0.15 px. "
+          "Re-located by "
+          "Lucas-Kanade (31 px window), the correspondences are good to 0.09-0.14 px per axis and "
+          "RANSAC at "
+          "0.5 px keeps 76-136 of them on average.\n\n";
   }
   const std::vector<double> mags = {10000, 15000, 20000};
   std::vector<Series> sx, sy, nx, ny;
-  const cv::Scalar colours[] = {cv::Scalar(200, 60, 0), cv::Scalar(0, 140, 0), cv::Scalar(0, 0, 200)};
+  const cv::Scalar colours[] = {cv::Scalar(200, 60, 0), cv::Scalar(0, 140, 0),
+                                cv::Scalar(0, 0, 200)};
   md << (thesis ? "### Summary\n\n" : "")
-     << "| Magnification | pixel (nm) | SNR (dB) | ORB RMS error (px) | ORB corners only RMS error (px) | "
-        "phase RMS error (px) | phase refused | fitted velocity phase (px/s) | fitted velocity truth (px/s) |\n"
+     << "| Magnification | pixel (nm) | SNR (dB) | ORB RMS error (px) | ORB corners only RMS error "
+        "(px) | "
+        "phase RMS error (px) | phase refused | fitted velocity phase (px/s) | fitted velocity "
+        "truth (px/s) |\n"
         "|---|---|---|---|---|---|---|---|---|\n";
   std::mt19937 rng(static_cast<unsigned>(seed) * 7919u + 1u);
   std::uniform_real_distribution<double> gain(-0.075, 0.075);
@@ -392,23 +446,26 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
     rig.set("dwell_ns", dwell_ns);
     const double pix_nm = rig.pixel_nm();
     vision::Registrar orb(opts(vision::RegistrationMethod::Orb, "homography"));
-    vision::Registrar orb_corners(corners_only(opts(vision::RegistrationMethod::Orb, "homography")));
+    vision::Registrar orb_corners(
+        corners_only(opts(vision::RegistrationMethod::Orb, "homography")));
     vision::Registrar phase(opts(vision::RegistrationMethod::Phase));
     auto [ref, t0] = rig.acquire();
     double snr_sum = vision::estimate_snr(ref).snr_db;
     orb.set_reference(ref);
     orb_corners.set_reference(ref);
     phase.set_reference(ref);
-    vision::LinearDriftModel model(static_cast<std::size_t>(frames)), truth_model(static_cast<std::size_t>(frames));
+    vision::LinearDriftModel model(static_cast<std::size_t>(frames)),
+        truth_model(static_cast<std::size_t>(frames));
     Series ex{"ORB " + std::to_string(static_cast<int>(mag)) + "x", colours[mi], {}, {}},
         tx{"truth " + std::to_string(static_cast<int>(mag)) + "x", colours[mi], {}, {}, true};
     Series ey = ex, ty = tx;
     Series enx = ex, eny = ex;
     double se_orb = 0, se_corners = 0, se_phase = 0;
     int refused = 0, n = 0;
-    tables << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag) << "x (pixel "
-           << f(pix_nm, 2) << " nm)\n\n"
-           << "| time x 30 s | H11 | H12 | H21 | H22 | H13 | H23 | phase dx | phase dy | true dx | true dy |\n"
+    tables << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag)
+           << "x (pixel " << f(pix_nm, 2) << " nm)\n\n"
+           << "| time x 30 s | H11 | H12 | H21 | H22 | H13 | H23 | phase dx | phase dy | true dx | "
+              "true dy |\n"
            << "|---|---|---|---|---|---|---|---|---|---|---|\n";
     for (int k = 1; k < frames; ++k) {
       rig.world->advance_time_s(30.0 - 0.35);
@@ -423,8 +480,10 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
       const vision::Registration c = orb_corners.register_frame(cur);
       const vision::Registration p = phase.register_frame(cur);
       const double time_s = 30.0 * k;
-      if (o.ok) se_orb += std::pow(o.dx_px - t.x, 2) + std::pow(o.dy_px - t.y, 2);
-      else se_orb += 100;
+      if (o.ok)
+        se_orb += std::pow(o.dx_px - t.x, 2) + std::pow(o.dy_px - t.y, 2);
+      else
+        se_orb += 100;
       se_corners += c.ok ? std::pow(c.dx_px - t.x, 2) + std::pow(c.dy_px - t.y, 2) : 100;
       if (p.ok) {
         se_phase += std::pow(p.dx_px - t.x, 2) + std::pow(p.dy_px - t.y, 2);
@@ -447,19 +506,23 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
       eny.x.push_back(time_s);
       eny.y.push_back(o.dy_px * pix_nm);
       if (k <= 10) {
-        tables << "| " << k << " | " << (o.ok ? f(o.H(0, 0), 4) + " | " + f(o.H(0, 1), 4) + " | " + f(o.H(1, 0), 4) +
-                                                   " | " + f(o.H(1, 1), 4) + " | " + f(o.H(0, 2), 4) + " | " +
-                                                   f(o.H(1, 2), 4)
-                                             : "refused | | | | | ")
-               << " | " << (p.ok ? f(p.dx_px, 4) : "refused") << " | " << (p.ok ? f(p.dy_px, 4) : "") << " | "
-               << f(t.x, 4) << " | " << f(t.y, 4) << " |\n";
+        tables << "| " << k << " | "
+               << (o.ok ? f(o.H(0, 0), 4) + " | " + f(o.H(0, 1), 4) + " | " + f(o.H(1, 0), 4) +
+                              " | " + f(o.H(1, 1), 4) + " | " + f(o.H(0, 2), 4) + " | " +
+                              f(o.H(1, 2), 4)
+                        : "refused | | | | | ")
+               << " | " << (p.ok ? f(p.dx_px, 4) : "refused") << " | "
+               << (p.ok ? f(p.dy_px, 4) : "") << " | " << f(t.x, 4) << " | " << f(t.y, 4) << " |\n";
       }
     }
     tables << "\n";
     const auto pm = model.predict(0), pt = truth_model.predict(0);
-    md << "| " << static_cast<int>(mag) << "x | " << f(pix_nm, 2) << " | " << f(snr_sum / (n + 1), 1) << " | " << f(std::sqrt(se_orb / n), 3) << " | " << f(std::sqrt(se_corners / n), 3) << " | "
-       << f(std::sqrt(se_phase / std::max(1, n - refused)), 4) << " | " << refused << " | (" << f(pm.vx_px_per_s, 4)
-       << ", " << f(pm.vy_px_per_s, 4) << ") | (" << f(pt.vx_px_per_s, 4) << ", " << f(pt.vy_px_per_s, 4) << ") |\n";
+    md << "| " << static_cast<int>(mag) << "x | " << f(pix_nm, 2) << " | "
+       << f(snr_sum / (n + 1), 1) << " | " << f(std::sqrt(se_orb / n), 3) << " | "
+       << f(std::sqrt(se_corners / n), 3) << " | "
+       << f(std::sqrt(se_phase / std::max(1, n - refused)), 4) << " | " << refused << " | ("
+       << f(pm.vx_px_per_s, 4) << ", " << f(pm.vy_px_per_s, 4) << ") | (" << f(pt.vx_px_per_s, 4)
+       << ", " << f(pt.vy_px_per_s, 4) << ") |\n";
     sx.push_back(ex);
     sx.push_back(tx);
     sy.push_back(ey);
@@ -470,12 +533,17 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
   md << "\n";
   if (!thesis) return;
   md << tables.str();
-  cv::imwrite((out / "drift_fig3_26a_x.png").string(), plot("Drift along x (ORB, lines; truth, circles)", "time (s)", "dx (px)", sx));
-  cv::imwrite((out / "drift_fig3_26b_y.png").string(), plot("Drift along y (ORB, lines; truth, circles)", "time (s)", "dy (px)", sy));
-  cv::imwrite((out / "drift_fig3_27a_x_nm.png").string(), plot("Drift along x in nm at each magnification (ORB)", "time (s)", "dx (nm)", nx));
-  cv::imwrite((out / "drift_fig3_27b_y_nm.png").string(), plot("Drift along y in nm at each magnification (ORB)", "time (s)", "dy (nm)", ny));
+  cv::imwrite((out / "drift_fig3_26a_x.png").string(),
+              plot("Drift along x (ORB, lines; truth, circles)", "time (s)", "dx (px)", sx));
+  cv::imwrite((out / "drift_fig3_26b_y.png").string(),
+              plot("Drift along y (ORB, lines; truth, circles)", "time (s)", "dy (px)", sy));
+  cv::imwrite((out / "drift_fig3_27a_x_nm.png").string(),
+              plot("Drift along x in nm at each magnification (ORB)", "time (s)", "dx (nm)", nx));
+  cv::imwrite((out / "drift_fig3_27b_y_nm.png").string(),
+              plot("Drift along y in nm at each magnification (ORB)", "time (s)", "dy (nm)", ny));
   md << "Figures 3.26 (drift in px against time, per magnification) and 3.27 (the same in nm: the "
-        "physical drift is common to all magnifications, the pixel drift scales with magnification):\n\n"
+        "physical drift is common to all magnifications, the pixel drift scales with "
+        "magnification):\n\n"
      << "![x](drift_fig3_26a_x.png)\n![y](drift_fig3_26b_y.png)\n"
      << "![x nm](drift_fig3_27a_x_nm.png)\n![y nm](drift_fig3_27b_y_nm.png)\n\n";
 }
@@ -483,7 +551,8 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
 // ---------- third-party check: Artimagen sequences with known shifts and rotations ----------
 void artimagen(std::ostream& md, const fs::path& dir) {
   if (!fs::exists(dir / "drift" / "truth.csv") || !fs::exists(dir / "rotation" / "truth.csv")) {
-    std::fprintf(stderr, "drift_experiments: Artimagen set not found at %s; section skipped\n", dir.string().c_str());
+    std::fprintf(stderr, "drift_experiments: Artimagen set not found at %s; section skipped\n",
+                 dir.string().c_str());
     return;
   }
   using vision::RegistrationMethod;
@@ -491,25 +560,36 @@ void artimagen(std::ostream& md, const fs::path& dir) {
     std::string label;
     vision::RegistrationOptions o;
   };
-  const std::vector<M> ms = {{"Phase correlation (ours)", opts(RegistrationMethod::Phase)},
-                             {"ORB, homography (thesis)", opts(RegistrationMethod::Orb, "homography")},
-                             {"ORB, homography, corners only", corners_only(opts(RegistrationMethod::Orb, "homography"))},
-                             {"ORB, similarity", opts(RegistrationMethod::Orb)},
-                             {"Log-polar Fourier", opts(RegistrationMethod::LogPolar)},
-                             {"Consensus", opts(RegistrationMethod::Consensus)}};
+  const std::vector<M> ms = {
+      {"Phase correlation (ours)", opts(RegistrationMethod::Phase)},
+      {"ORB, homography (thesis)", opts(RegistrationMethod::Orb, "homography")},
+      {"ORB, homography, corners only", corners_only(opts(RegistrationMethod::Orb, "homography"))},
+      {"ORB, similarity", opts(RegistrationMethod::Orb)},
+      {"Log-polar Fourier", opts(RegistrationMethod::LogPolar)},
+      {"Consensus", opts(RegistrationMethod::Consensus)}};
   md << "## Third-party check: Artimagen (../shared/artimagen-dev)\n\n"
-     << "drift/: 10 frames of 512x512 at 15.4-18.0 dB, brightness and contrast between 0.85 and 1.15 "
-        "of nominal, reference frame_00; rotation/: " << io::read_csv(dir / "rotation" / "truth.csv").rows.size()
-     << " pairs rotated by -4 to 4.5 deg and shifted by up to 10 px, 18 dB. Regenerate with the rest of "
+     << "drift/: 10 frames of 512x512 at 15.4-18.0 dB, brightness and contrast between 0.85 and "
+        "1.15 "
+        "of nominal, reference frame_00; rotation/: "
+     << io::read_csv(dir / "rotation" / "truth.csv").rows.size()
+     << " pairs rotated by -4 to 4.5 deg and shifted by up to 10 px, 18 dB. Regenerate with the "
+        "rest of "
         "this page (the section is skipped when the set is absent). "
-        "Translation error against truth.csv (dx, dy; the rotation set's tx, ty at the centre). Phase "
-        "correlation assumes a pure translation: on the rotation set its rotation guard (rotation and "
-        "scale from the quadrants' shifts, above " << f(vision::RotationGuardOptions{}.max_rotation_deg, 2) << " deg or "
-     << f(100 * vision::RotationGuardOptions{}.max_scale_change, 2) << " % scale) hands every pair to log-polar, and consensus "
-        "compares log-polar with ORB there instead of phase correlation with ORB. Before the guard, "
-        "phase correlation returned every rotated pair at peak significance 9-71 (refusal below 8), "
+        "Translation error against truth.csv (dx, dy; the rotation set's tx, ty at the centre). "
+        "Phase "
+        "correlation assumes a pure translation: on the rotation set its rotation guard (rotation "
+        "and "
+        "scale from the quadrants' shifts, above "
+     << f(vision::RotationGuardOptions{}.max_rotation_deg, 2) << " deg or "
+     << f(100 * vision::RotationGuardOptions{}.max_scale_change, 2)
+     << " % scale) hands every pair to log-polar, and consensus "
+        "compares log-polar with ORB there instead of phase correlation with ORB. Before the "
+        "guard, "
+        "phase correlation returned every rotated pair at peak significance 9-71 (refusal below "
+        "8), "
         "0.2-2.4 px off, and consensus refused all five.\n\n"
-     << "| Method | drift RMS (px) | rotation: max angle error (deg) | rotation: translation RMS (px) |\n"
+     << "| Method | drift RMS (px) | rotation: max angle error (deg) | rotation: translation RMS "
+        "(px) |\n"
      << "|---|---|---|---|\n";
   const auto drift = io::read_csv(dir / "drift" / "truth.csv").rows;
   const auto rot = io::read_csv(dir / "rotation" / "truth.csv").rows;
@@ -521,12 +601,14 @@ void artimagen(std::ostream& md, const fs::path& dir) {
     for (size_t k = 1; k < drift.size(); ++k) {
       char name[32];
       std::snprintf(name, sizeof name, "frame_%02zu.png", k);
-      const vision::Registration r = reg.register_frame(cv::imread((dir / "drift" / name).string(), cv::IMREAD_UNCHANGED));
+      const vision::Registration r =
+          reg.register_frame(cv::imread((dir / "drift" / name).string(), cv::IMREAD_UNCHANGED));
       if (!r.ok) {
         ++refused;
         continue;
       }
-      se += std::pow(r.dx_px - std::stod(drift[k][1]), 2) + std::pow(r.dy_px - std::stod(drift[k][2]), 2);
+      se += std::pow(r.dx_px - std::stod(drift[k][1]), 2) +
+            std::pow(r.dy_px - std::stod(drift[k][2]), 2);
     }
     const int n = static_cast<int>(drift.size()) - 1 - refused;
     md << "| " << m.label << " | " << (n > 0 ? f(std::sqrt(se / n), 4) : "-")
@@ -559,24 +641,34 @@ int main(int argc, char** argv) {
   int frames = 30;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
-    if (a == "--out" && i + 1 < argc) out = argv[++i];
-    else if (a == "--seed" && i + 1 < argc) seed = std::stoull(argv[++i]);
-    else if (a == "--frames" && i + 1 < argc) frames = std::max(3, std::stoi(argv[++i]));
-    else if (a == "--quick") frames = 10;
+    if (a == "--out" && i + 1 < argc)
+      out = argv[++i];
+    else if (a == "--seed" && i + 1 < argc)
+      seed = std::stoull(argv[++i]);
+    else if (a == "--frames" && i + 1 < argc)
+      frames = std::max(3, std::stoi(argv[++i]));
+    else if (a == "--quick")
+      frames = 10;
     else {
-      std::fprintf(stderr, "usage: drift_experiments [--out DIR] [--seed N] [--frames N] [--quick]\n");
+      std::fprintf(stderr,
+                   "usage: drift_experiments [--out DIR] [--seed N] [--frames N] [--quick]\n");
       return 2;
     }
   }
-  cv::setNumThreads(1);  // single-thread timings, comparable with the thesis' and stable on shared cores
+  cv::setNumThreads(
+      1);  // single-thread timings, comparable with the thesis' and stable on shared cores
   try {
     fs::create_directories(out);
     std::ostringstream md;
     md << "# Drift registration on the simulated SEM\n\n"
-       << "Regenerate: `BUILD/tools/experiments/drift_experiments --out docs/results --seed " << seed
-       << " --frames " << frames << "` (or `scripts/experiments BUILD`). Simulator: semservo::sim::World, "
-          "gold_on_carbon, drift preset `thesis`, seed " << seed << ". SURF (thesis) is patented and absent "
-          "from Debian's OpenCV; SIFT and AKAZE stand beside ORB. FAST corners are described with ORB's "
+       << "Regenerate: `BUILD/tools/experiments/drift_experiments --out docs/results --seed "
+       << seed << " --frames " << frames
+       << "` (or `scripts/experiments BUILD`). Simulator: semservo::sim::World, "
+          "gold_on_carbon, drift preset `thesis`, seed "
+       << seed
+       << ". SURF (thesis) is patented and absent "
+          "from Debian's OpenCV; SIFT and AKAZE stand beside ORB. FAST corners are described with "
+          "ORB's "
           "rBRIEF because BRIEF (opencv_contrib xfeatures2d) is not packaged.\n\n";
     evaluation(md, out, seed);
     evolution(md, out, seed, frames, 360, true);

@@ -40,7 +40,8 @@ control::AutofocusCommonOptions common_for(const sim::World& w) {
 }
 
 void set(sim::World& w, const char* name, double v) {
-  if (auto st = w.set_param(name, v)) throw std::runtime_error(std::string("set ") + name + ": " + st.message());
+  if (auto st = w.set_param(name, v))
+    throw std::runtime_error(std::string("set ") + name + ": " + st.message());
 }
 
 std::string fmt(const char* f, double v) {
@@ -61,7 +62,8 @@ void figure_4_6(const std::string& out, std::ostream& md, bool quick) {
      << " steps over the monotonic part of the focus curve. The vertical position of the peak "
         "is the simulator's best focus step (truth, field centre).\n\n";
   std::vector<experiments::Series> series;
-  md << "| magnification | truth best step | sharpest sampled step | peak NV | NV 150 steps below |\n|---|---|---|---|---|\n";
+  md << "| magnification | truth best step | sharpest sampled step | peak NV | NV 150 steps below "
+        "|\n|---|---|---|---|---|\n";
   int k = 0;
   for (double mag : {300.0, 1000.0}) {
     auto w = experiments::make_world("chessboard", mag, 1);
@@ -98,7 +100,8 @@ struct MethodRun {
 };
 
 MethodRun run_method(control::AutofocusMethod m, const Condition& c, double mag, std::uint64_t seed,
-                     double alpha = 300, std::vector<control::VisualServoAutofocus::Trace>* trace = nullptr) {
+                     double alpha = 300,
+                     std::vector<control::VisualServoAutofocus::Trace>* trace = nullptr) {
   auto w = experiments::make_world(c.specimen, mag, seed, c.dwell_ns);
   set(*w, "brightness", c.brightness);
   experiments::FocusRig rig(w);
@@ -119,12 +122,14 @@ MethodRun run_method(control::AutofocusMethod m, const Condition& c, double mag,
 
 void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
   const std::vector<Condition> conditions = {
-      {"Table 4.3: optimal conditions (chessboard, 360 ns, brightness 50 %)", "chessboard", 360, 50},
+      {"Table 4.3: optimal conditions (chessboard, 360 ns, brightness 50 %)", "chessboard", 360,
+       50},
       {"Table 4.4: increased brightness (70 %)", "chessboard", 360, 70},
       {"Table 4.5: fast scan (180 ns dwell, more noise)", "chessboard", 180, 50},
       {"Table 4.6: charging silicon dioxide sample", "sio2_charging", 360, 50},
   };
-  const std::vector<double> mags = quick ? std::vector<double>{300, 1000} : std::vector<double>{300, 500, 800, 1000};
+  const std::vector<double> mags =
+      quick ? std::vector<double>{300, 1000} : std::vector<double>{300, 500, 800, 1000};
   md << "## Tables 4.3-4.6: thesis law vs search baseline vs bracket fit\n\n"
      << "Time is simulated SEM time (scan time of every frame, eq. 2.2, plus nothing else: the "
         "image transfer of the thesis is not modelled); frames are frames scanned. Step error is "
@@ -132,12 +137,14 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
         "search result). Thesis law: alpha = 300, start at step 573 (the far end of the focus "
         "curve, as the thesis' F = 10 is), stop limit -0.001. Search: passes at 50, 20, 1 steps on "
         "four sub-regions. Bracket fit: 6 coarse search-mode frames (256 x 256 centre, half dwell) "
-        "then a normal-mode triple and symmetric pairs at 12, 5 and 2 steps (two more pairs when the centre stays uncertain).\n\n";
+        "then a normal-mode triple and symmetric pairs at 12, 5 and 2 steps (two more pairs when "
+        "the centre stays uncertain).\n\n";
   int total = 0, within1 = 0;
   std::vector<int> fit_frames;
   for (const auto& c : conditions) {
     md << "### " << c.name << "\n\n"
-       << "| mag | truth step | thesis law: step / err / frames / time s | search: step / err / frames / time s | "
+       << "| mag | truth step | thesis law: step / err / frames / time s | search: step / err / "
+          "frames / time s | "
           "bracket fit: step / err / frames / time s / confidence |\n|---|---|---|---|---|\n";
     for (double mag : mags) {
       const std::uint64_t seed = static_cast<std::uint64_t>(mag) + 7;
@@ -153,8 +160,8 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
           md << "| refused: " << res.reason << " ";
           continue;
         }
-        md << "| " << res.focus_step << " / " << fmt("%+.2f", res.focus_step - r.truth) << " / " << res.frames
-           << " / " << fmt("%.1f", r.run.sim_s);
+        md << "| " << res.focus_step << " / " << fmt("%+.2f", res.focus_step - r.truth) << " / "
+           << res.frames << " / " << fmt("%.1f", r.run.sim_s);
         if (m == control::AutofocusMethod::bracket_fit) {
           md << " / " << fmt("%.2f", res.confidence);
           ++total;
@@ -170,8 +177,9 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
   }
   std::sort(fit_frames.begin(), fit_frames.end());
   md << "Bracket fit over all conditions: " << within1 << " of " << total
-     << " runs within 1 step of the truth; median " << (fit_frames.empty() ? 0 : fit_frames[fit_frames.size() / 2])
-     << " frames (max " << (fit_frames.empty() ? 0 : fit_frames.back()) << ").\n\n";
+     << " runs within 1 step of the truth; median "
+     << (fit_frames.empty() ? 0 : fit_frames[fit_frames.size() / 2]) << " frames (max "
+     << (fit_frames.empty() ? 0 : fit_frames.back()) << ").\n\n";
   (void)out;
 }
 
@@ -185,9 +193,11 @@ void seed_sweep(std::ostream& md, int seeds) {
       {"charging SiO2", "sio2_charging", 360, 50},
   };
   md << "## Bracket fit over " << seeds << " seeds per cell\n\n"
-     << "Seeds mag + 7 + 1000 k, k = 0.." << seeds - 1 << " (k = 0: the tables above). Within 1: runs with "
+     << "Seeds mag + 7 + 1000 k, k = 0.." << seeds - 1
+     << " (k = 0: the tables above). Within 1: runs with "
         "|focus step - truth| <= 1; frames: median and maximum.\n\n"
-     << "| condition | mag | within 1 step | median frames | max frames | max abs error, steps |\n|---|---|---|---|---|---|\n";
+     << "| condition | mag | within 1 step | median frames | max frames | max abs error, steps "
+        "|\n|---|---|---|---|---|---|\n";
   int total = 0, within1 = 0;
   std::vector<int> all_frames;
   for (const auto& c : conditions) {
@@ -196,7 +206,8 @@ void seed_sweep(std::ostream& md, int seeds) {
       double worst = 0;
       std::vector<int> frames;
       for (int k = 0; k < seeds; ++k) {
-        const auto seed = static_cast<std::uint64_t>(mag) + 7 + 1000 * static_cast<std::uint64_t>(k);
+        const auto seed =
+            static_cast<std::uint64_t>(mag) + 7 + 1000 * static_cast<std::uint64_t>(k);
         const auto r = run_method(control::AutofocusMethod::bracket_fit, c, mag, seed);
         const double err = r.run.result.status == control::AutofocusStatus::converged
                                ? std::abs(r.run.result.focus_step - r.truth)
@@ -209,15 +220,17 @@ void seed_sweep(std::ostream& md, int seeds) {
       std::sort(frames.begin(), frames.end());
       total += seeds;
       within1 += ok;
-      md << "| " << c.name << " | " << mag << "x | " << ok << " / " << seeds << " | " << frames[frames.size() / 2] << " | "
-         << frames.back() << " | " << fmt("%.2f", worst) << " |\n";
+      md << "| " << c.name << " | " << mag << "x | " << ok << " / " << seeds << " | "
+         << frames[frames.size() / 2] << " | " << frames.back() << " | " << fmt("%.2f", worst)
+         << " |\n";
       md.flush();
     }
   }
   std::sort(all_frames.begin(), all_frames.end());
   const auto at15 = std::count(all_frames.begin(), all_frames.end(), 15);
   md << "\nOver all " << total << " runs: " << within1 << " within 1 step; median "
-     << all_frames[all_frames.size() / 2] << " frames, " << at15 << " runs at 15, max " << all_frames.back() << ".\n\n";
+     << all_frames[all_frames.size() / 2] << " frames, " << at15 << " runs at 15, max "
+     << all_frames.back() << ".\n\n";
 }
 
 void table_4_7(const std::string& out, std::ostream& md, bool quick) {
@@ -254,7 +267,8 @@ void table_4_7(const std::string& out, std::ostream& md, bool quick) {
   t2.label = "secondary task T2";
   t2.colour = experiments::palette()[2];
   experiments::PlotSpec spec;
-  spec.title = "Figures 4.10-4.11 (300x, alpha 300): per iteration, truth best step " + fmt("%.1f", truth_300);
+  spec.title = "Figures 4.10-4.11 (300x, alpha 300): per iteration, truth best step " +
+               fmt("%.1f", truth_300);
   spec.x_label = "iteration";
   spec.y_label = "value";
   experiments::line_plot(out + "/focus_fig4_10_servo_trace.png", spec, {s, g, t2});
@@ -299,7 +313,8 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   cv::imwrite(out + "/focus_fig4_20_rois.png", shown);
   md << "ROIs from Otsu thresholding (red: gripper, green: part plane), each the largest box "
         "inside its region:\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n"
-     << "| region | method | focus step | truth step | WD mm | truth WD mm | frames |\n|---|---|---|---|---|---|---|\n";
+     << "| region | method | focus step | truth step | WD mm | truth WD mm | frames "
+        "|\n|---|---|---|---|---|---|---|\n";
   const double dof_um = w->truth().depth_of_focus_um;
   double wd_est[2][2] = {}, wd_truth[2] = {};
   int r = 0;
@@ -307,7 +322,8 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
     const double truth_step = w->best_focus_step_for_region(roi);
     wd_truth[r] = fc.wd_mm(truth_step);
     int m = 0;
-    for (auto method : {control::AutofocusMethod::visual_servo, control::AutofocusMethod::bracket_fit}) {
+    for (auto method :
+         {control::AutofocusMethod::visual_servo, control::AutofocusMethod::bracket_fit}) {
       experiments::FocusRigOptions o;
       o.roi = roi;
       o.search_area_px = 0;
@@ -316,19 +332,22 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
       const auto run = rr.run(*law);
       wd_est[r][m] = run.result.wd_mm;
       md << "| " << (r == 0 ? "gripper" : "part") << " | " << control::to_string(method) << " | "
-         << run.result.focus_step << " | " << fmt("%.2f", truth_step) << " | " << fmt("%.3f", run.result.wd_mm)
-         << " | " << fmt("%.3f", wd_truth[r]) << " | " << run.result.frames << " |\n";
+         << run.result.focus_step << " | " << fmt("%.2f", truth_step) << " | "
+         << fmt("%.3f", run.result.wd_mm) << " | " << fmt("%.3f", wd_truth[r]) << " | "
+         << run.result.frames << " |\n";
       ++m;
     }
     ++r;
   }
   const double truth_um = std::abs(wd_truth[1] - wd_truth[0]) * 1000;
-  md << "\n| method | Z_io (eq. 4.24) um | uncertainty um | truth um | error um | depth of focus um |\n|---|---|---|---|---|---|\n";
+  md << "\n| method | Z_io (eq. 4.24) um | uncertainty um | truth um | error um | depth of focus "
+        "um |\n|---|---|---|---|---|---|\n";
   int m = 0;
   for (const char* name : {"visual_servo", "bracket_fit"}) {
     const auto d = vision::inter_object_depth(wd_est[1][m], wd_est[0][m], dof_um, dof_um);
-    md << "| " << name << " | " << fmt("%.1f", d.z_io_um) << " | " << fmt("%.1f", d.uncertainty_um) << " | "
-       << fmt("%.1f", truth_um) << " | " << fmt("%+.1f", d.z_io_um - truth_um) << " | " << fmt("%.1f", dof_um) << " |\n";
+    md << "| " << name << " | " << fmt("%.1f", d.z_io_um) << " | " << fmt("%.1f", d.uncertainty_um)
+       << " | " << fmt("%.1f", truth_um) << " | " << fmt("%+.1f", d.z_io_um - truth_um) << " | "
+       << fmt("%.1f", dof_um) << " |\n";
     ++m;
   }
   md << "\n";
@@ -338,22 +357,30 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
 void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
   md << "## Figures 4.26-4.31: shape from focus\n\n"
      << "Aperture 100 um (the thesis opens the aperture to shrink the depth of focus), 300x, "
-        "512 x 512, 360 ns, local normalised variance in 3 x 3 (eq. 4.25) averaged over 15 x 15 with "
+        "512 x 512, 360 ns, local normalised variance in 3 x 3 (eq. 4.25) averaged over 15 x 15 "
+        "with "
         "weights from each pixel's 5 x 5 brightness through the stack (edge-aware), Gaussian "
-        "sub-step interpolation, height steps re-placed within 5 px by each pixel's 3 x 3 brightness "
+        "sub-step interpolation, height steps re-placed within 5 px by each pixel's 3 x 3 "
+        "brightness "
         "through the stack (edge_snap_px 12), median and "
-        "peak-ratio outlier rejection, gridfit-style surface (smoothness 2, nodes every 4 px) with a "
-        "robust penalty that keeps steps above one WD step. Height error is the RMS of the focal WD against the truth "
-        "(specimen WD - true height). WD step: the median step of the stack as taken (focus steps are "
+        "peak-ratio outlier rejection, gridfit-style surface (smoothness 2, nodes every 4 px) with "
+        "a "
+        "robust penalty that keeps steps above one WD step. Height error is the RMS of the focal "
+        "WD against the truth "
+        "(specimen WD - true height). WD step: the median step of the stack as taken (focus steps "
+        "are "
         "integers, about 46 um apart near 10 mm).\n\n"
-     << "| scene | images | WD range um | WD step um | depth of focus um | RMS error um (valid pixels) | RMS error um (whole field) | RMS / step | valid % |\n|---|---|---|---|---|---|---|---|---|\n";
+     << "| scene | images | WD range um | WD step um | depth of focus um | RMS error um (valid "
+        "pixels) | RMS error um (whole field) | RMS / step | valid % "
+        "|\n|---|---|---|---|---|---|---|---|---|\n";
   struct Scene {
     std::string specimen;
     double wd_hi_um, wd_lo_um, step_um;
   };
   // Gold on carbon twice: a 30 um request (46 um as taken, a third of the depth of focus), and
   // one depth of focus per image as eq. 4.2 and the shape-from-focus task choose it.
-  for (const Scene& sc : {Scene{"gripper_over_parts", 10300, 6700, 300}, Scene{"gold_on_carbon", 10150, 9850, quick ? 50.0 : 30.0},
+  for (const Scene& sc : {Scene{"gripper_over_parts", 10300, 6700, 300},
+                          Scene{"gold_on_carbon", 10150, 9850, quick ? 50.0 : 30.0},
                           Scene{"gold_on_carbon", 10420, 9580, 140}}) {
     auto w = experiments::make_world(sc.specimen, 300, 9);
     set(*w, "aperture_um", 100);
@@ -378,13 +405,15 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
     const double rms_valid = std::sqrt(cv::mean(diff.mul(diff), res.valid)[0]);
     const double dof = w->truth().depth_of_focus_um;
     std::vector<double> steps;
-    for (std::size_t k = 1; k < wd_um.size(); ++k) steps.push_back(std::abs(wd_um[k] - wd_um[k - 1]));
-    std::nth_element(steps.begin(), steps.begin() + static_cast<std::ptrdiff_t>(steps.size() / 2), steps.end());
+    for (std::size_t k = 1; k < wd_um.size(); ++k)
+      steps.push_back(std::abs(wd_um[k] - wd_um[k - 1]));
+    std::nth_element(steps.begin(), steps.begin() + static_cast<std::ptrdiff_t>(steps.size() / 2),
+                     steps.end());
     const double step = steps[steps.size() / 2];
-    md << "| " << sc.specimen << " | " << stack.size() << " | " << fmt("%.0f", wd_um.back()) << ".." << fmt("%.0f", wd_um.front())
-       << " | " << fmt("%.0f", step) << " | " << fmt("%.0f", dof) << " | "
-       << fmt("%.1f", rms_valid) << " | " << fmt("%.1f", rms_all) << " | " << fmt("%.2f", rms_all / step) << " | "
-       << fmt("%.1f", 100 * res.valid_fraction) << " |\n";
+    md << "| " << sc.specimen << " | " << stack.size() << " | " << fmt("%.0f", wd_um.back()) << ".."
+       << fmt("%.0f", wd_um.front()) << " | " << fmt("%.0f", step) << " | " << fmt("%.0f", dof)
+       << " | " << fmt("%.1f", rms_valid) << " | " << fmt("%.1f", rms_all) << " | "
+       << fmt("%.2f", rms_all / step) << " | " << fmt("%.1f", 100 * res.valid_fraction) << " |\n";
     // Renderings: estimated and true height, same colour scale.
     cv::Mat est_h = wd_max - wd_est, true_h = wd_max - wd_true;
     double lo = 0, hi = 0;
@@ -393,17 +422,22 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
       cv::Mat n, c;
       h.convertTo(n, CV_8U, 255.0 / std::max(hi - lo, 1e-9), -lo * 255.0 / std::max(hi - lo, 1e-9));
       cv::applyColorMap(n, c, cv::COLORMAP_VIRIDIS);
-      cv::putText(c, name + fmt(" (%.0f..", lo) + fmt("%.0f um)", hi), {8, 20}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {255, 255, 255}, 1);
+      cv::putText(c, name + fmt(" (%.0f..", lo) + fmt("%.0f um)", hi), {8, 20},
+                  cv::FONT_HERSHEY_SIMPLEX, 0.5, {255, 255, 255}, 1);
       return c;
     };
     cv::Mat row;
-    cv::hconcat(std::vector<cv::Mat>{render(res.raw_height_um, "raw"), render(est_h, "surface fit"), render(true_h, "truth")}, row);
-    const std::string name = sc.specimen + (sc.step_um >= 100 && sc.specimen == "gold_on_carbon" ? "_dof_step" : "");
+    cv::hconcat(std::vector<cv::Mat>{render(res.raw_height_um, "raw"), render(est_h, "surface fit"),
+                                     render(true_h, "truth")},
+                row);
+    const std::string name =
+        sc.specimen + (sc.step_um >= 100 && sc.specimen == "gold_on_carbon" ? "_dof_step" : "");
     cv::imwrite(out + "/focus_sff_" + name + ".png", row);
     cv::imwrite(out + "/focus_sff_" + name + "_texture.png", res.all_in_focus);
     md.flush();
   }
-  md << "\n![gripper](focus_sff_gripper_over_parts.png)\n\n![gold on carbon](focus_sff_gold_on_carbon.png)\n\n"
+  md << "\n![gripper](focus_sff_gripper_over_parts.png)\n\n![gold on "
+        "carbon](focus_sff_gold_on_carbon.png)\n\n"
      << "![gold on carbon, one depth of focus per image](focus_sff_gold_on_carbon_dof_step.png)\n\n"
      << "Left to right: initial depth map (figure 4.26 / 4.30a), surface approximation (4.27 / "
         "4.30b), truth. All-in-focus textures: focus_sff_*_texture.png (4.28 / 4.31).\n\n";
@@ -417,12 +451,18 @@ int main(int argc, char** argv) {
   std::string only;
   int seeds = 10;
   for (int i = 1; i < argc; ++i) {
-    if (!std::strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
-    else if (!std::strcmp(argv[i], "--seeds") && i + 1 < argc) seeds = std::max(1, std::atoi(argv[++i]));
-    else if (!std::strcmp(argv[i], "--quick")) quick = true;
-    else if (!std::strcmp(argv[i], "--only") && i + 1 < argc) only = argv[++i];
+    if (!std::strcmp(argv[i], "--out") && i + 1 < argc)
+      out = argv[++i];
+    else if (!std::strcmp(argv[i], "--seeds") && i + 1 < argc)
+      seeds = std::max(1, std::atoi(argv[++i]));
+    else if (!std::strcmp(argv[i], "--quick"))
+      quick = true;
+    else if (!std::strcmp(argv[i], "--only") && i + 1 < argc)
+      only = argv[++i];
     else {
-      std::fprintf(stderr, "usage: focus_experiments --out DIR [--quick] [--only curve|tables|sweep|alpha|depth|sff] [--seeds N]\n");
+      std::fprintf(stderr,
+                   "usage: focus_experiments --out DIR [--quick] [--only "
+                   "curve|tables|sweep|alpha|depth|sff] [--seeds N]\n");
       return 2;
     }
   }
@@ -431,8 +471,9 @@ int main(int argc, char** argv) {
     const std::string md_path = out + "/focus" + (only.empty() ? "" : "_" + only) + ".md";
     std::ofstream md(md_path);
     md << "# Focus experiments (thesis chapter 4) on the simulated SEM\n\n"
-       << "Regenerate: `build/tools/experiments/focus_experiments --out docs/results" << (quick ? " --quick" : "")
-       << (only.empty() ? "" : " --only " + only) << "` (or `./run experiments`). Every number below was "
+       << "Regenerate: `build/tools/experiments/focus_experiments --out docs/results"
+       << (quick ? " --quick" : "") << (only.empty() ? "" : " --only " + only)
+       << "` (or `./run experiments`). Every number below was "
        << "measured by that command; the truth columns come from the simulator.\n\n";
     if (only.empty() || only == "curve") figure_4_6(out, md, quick);
     if (only.empty() || only == "tables") tables_4_3_to_4_6(out, md, quick);

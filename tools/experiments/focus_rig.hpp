@@ -19,10 +19,10 @@ namespace semservo::experiments {
 
 struct FocusRigOptions {
   vision::SharpnessFunction function = vision::SharpnessFunction::normalized_variance;
-  cv::Rect roi{};                  ///< in full-frame pixels; empty = whole frame
-  int search_area_px = 256;        ///< side of the centred reduced area in search mode (0 = full)
+  cv::Rect roi{};                    ///< in full-frame pixels; empty = whole frame
+  int search_area_px = 256;          ///< side of the centred reduced area in search mode (0 = full)
   double search_dwell_factor = 0.5;  ///< dwell multiplier in search mode
-  std::string snr_method;          ///< vision::SnrOptions::method ("" = most accurate)
+  std::string snr_method;            ///< vision::SnrOptions::method ("" = most accurate)
 };
 
 class FocusRig {
@@ -57,7 +57,8 @@ class FocusRig {
       if (!r) throw std::runtime_error("acquire: " + r.error().message());
       ++frames_;
       frame = *r;
-      if (frame->header.settings_generation >= generation && frame->header.focus_step == step) break;
+      if (frame->header.settings_generation >= generation && frame->header.focus_step == step)
+        break;
       frame.reset();
     }
     if (!frame) throw std::runtime_error("no frame carried focus step " + std::to_string(step));
@@ -137,7 +138,8 @@ inline std::shared_ptr<sim::World> make_world(const std::string& specimen, doubl
   cfg.drift = "none";
   auto w = std::make_shared<sim::World>(cfg);
   auto set = [&](const char* n, double v) {
-    if (auto st = w->set_param(n, v)) throw std::runtime_error(std::string("set ") + n + ": " + st.message());
+    if (auto st = w->set_param(n, v))
+      throw std::runtime_error(std::string("set ") + n + ": " + st.message());
   };
   set("width", 512);
   set("height", 512);

@@ -36,7 +36,8 @@ double secs(Clock::time_point a) { return std::chrono::duration<double>(Clock::n
 /// Hands out one pre-rendered frame, renumbered, every `period`.
 class OneFrameScan final : public hw::ScanController {
  public:
-  OneFrameScan(core::FramePtr f, std::chrono::milliseconds period) : f_(std::move(f)), period_(period) {}
+  OneFrameScan(core::FramePtr f, std::chrono::milliseconds period)
+      : f_(std::move(f)), period_(period) {}
   std::string name() const override { return "one-frame"; }
   core::Result<double> get(std::string_view) const override { return 0.0; }
   core::Status set(std::string_view, double) override { return {}; }
@@ -61,12 +62,17 @@ int main(int argc, char** argv) {
   bool render = true;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
-    if (a == "--size" && i + 1 < argc) n = std::atoi(argv[++i]);
-    else if (a == "--bits" && i + 1 < argc) bits = std::atoi(argv[++i]);
-    else if (a == "--frames" && i + 1 < argc) frames = std::atoi(argv[++i]);
-    else if (a == "--no-render") render = false;
+    if (a == "--size" && i + 1 < argc)
+      n = std::atoi(argv[++i]);
+    else if (a == "--bits" && i + 1 < argc)
+      bits = std::atoi(argv[++i]);
+    else if (a == "--frames" && i + 1 < argc)
+      frames = std::atoi(argv[++i]);
+    else if (a == "--no-render")
+      render = false;
     else {
-      std::fprintf(stderr, "usage: %s [--size N] [--bits 8|16] [--frames K] [--no-render]\n", argv[0]);
+      std::fprintf(stderr, "usage: %s [--size N] [--bits 8|16] [--frames K] [--no-render]\n",
+                   argv[0]);
       return 2;
     }
   }
@@ -91,15 +97,17 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "render: %s\n", r.error().message().c_str());
       return 1;
     }
-    std::printf("sim render: %.1f s wall, peak RSS %.0f MiB (the scan it simulates: %.1f s)\n", secs(t0),
-                peak_rss_mib(), ((*r)->header.scan_end_ns - (*r)->header.scan_start_ns) * 1e-9);
+    std::printf("sim render: %.1f s wall, peak RSS %.0f MiB (the scan it simulates: %.1f s)\n",
+                secs(t0), peak_rss_mib(),
+                ((*r)->header.scan_end_ns - (*r)->header.scan_start_ns) * 1e-9);
     frame = *r;
   } else {
     auto f = std::make_shared<core::Frame>();
     f->header.width = f->header.height = n;
     f->header.bit_depth = bits;
     f->image.create(n, n, bits == 16 ? CV_16UC1 : CV_8UC1);
-    for (int y = 0; y < n; ++y) std::memset(f->image.ptr(y), y & 0xff, f->image.cols * f->image.elemSize());
+    for (int y = 0; y < n; ++y)
+      std::memset(f->image.ptr(y), y & 0xff, f->image.cols * f->image.elemSize());
     frame = f;
   }
 
@@ -117,7 +125,8 @@ int main(int argc, char** argv) {
   auto cp = control.start();
   if (!cp) return std::fprintf(stderr, "%s\n", cp.error().message().c_str()), 1;
   client::Client c;
-  if (auto st = c.connect("127.0.0.1", *cp)) return std::fprintf(stderr, "%s\n", st.message().c_str()), 1;
+  if (auto st = c.connect("127.0.0.1", *cp))
+    return std::fprintf(stderr, "%s\n", st.message().c_str()), 1;
   auto q = std::make_shared<core::FrameQueue>(1, core::QueuePolicy::drop_oldest);
   if (auto st = c.subscribe(q, 1)) return std::fprintf(stderr, "%s\n", st.message().c_str()), 1;
   const auto t0 = Clock::now();
@@ -131,18 +140,19 @@ int main(int argc, char** argv) {
     }
     const bool same = (*f)->image.size() == frame->image.size() &&
                       cv::norm((*f)->image, frame->image, cv::NORM_INF) == 0;
-    std::printf("frame %llu: %s after %.2f s, pixels %s\n", static_cast<unsigned long long>((*f)->header.sequence),
-                got ? "next" : "first", secs(t), same ? "identical" : "DIFFER");
+    std::printf("frame %llu: %s after %.2f s, pixels %s\n",
+                static_cast<unsigned long long>((*f)->header.sequence), got ? "next" : "first",
+                secs(t), same ? "identical" : "DIFFER");
     if (!same) return 1;
   }
-  std::printf("%d frames streamed in %.2f s (%.0f MiB/s through both hops); peak RSS %.0f MiB\n", got, secs(t0),
-              got * mib / secs(t0), peak_rss_mib());
+  std::printf("%d frames streamed in %.2f s (%.0f MiB/s through both hops); peak RSS %.0f MiB\n",
+              got, secs(t0), got * mib / secs(t0), peak_rss_mib());
   c.unsubscribe();
   const auto tg = Clock::now();
   auto g = c.grab(true, std::chrono::milliseconds(60000));
   if (!g) return std::fprintf(stderr, "grab --new: %s\n", g.error().message().c_str()), 1;
-  std::printf("grab --new: %dx%d in %.2f s; peak RSS %.0f MiB\n", (*g)->image.cols, (*g)->image.rows, secs(tg),
-              peak_rss_mib());
+  std::printf("grab --new: %dx%d in %.2f s; peak RSS %.0f MiB\n", (*g)->image.cols,
+              (*g)->image.rows, secs(tg), peak_rss_mib());
   c.close();
   control.stop();
   image.stop();

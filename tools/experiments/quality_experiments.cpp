@@ -5,7 +5,8 @@
 //   quality_experiments [--out DIR] [--artimagen DIR] [--only NAME[,NAME...]] [--quick]
 //
 // NAMEs: artimagen, median_bias, table_3_1, table_3_2, table_3_3, table_4_2, fig_3_13, fig_3_16,
-// focus (figures 3.19 and 4.5), settling (figure 3.17). Output: DIR/quality_tables.md and DIR/quality_*.png.
+// focus (figures 3.19 and 4.5), settling (figure 3.17). Output: DIR/quality_tables.md and
+// DIR/quality_*.png.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -116,8 +117,8 @@ struct Report {
   std::ostringstream md;
   fs::path out;
   void section(const std::string& title, const std::string& what) {
-    md << "\n## " << title << "\n\n" << what << "\n\nRegenerate: `" << kCommand
-       << " --only " << current << "`\n\n";
+    md << "\n## " << title << "\n\n"
+       << what << "\n\nRegenerate: `" << kCommand << " --only " << current << "`\n\n";
   }
   std::string current;
 };
@@ -201,9 +202,13 @@ const std::vector<ThesisRow> kThesisTable33 = {
 };
 const std::map<int, double> kThesisTable32 = {{3, 15.6},  {5, 17.2},  {7, 30.4},  {9, 31.3},
                                               {11, 34.5}, {13, 39.5}, {15, 46.9}, {17, 48.3}};
-const std::map<std::string, double> kThesisTable42 = {
-    {"normalized_variance", 0.7}, {"modified_laplacian", 16}, {"brenner", 15},
-    {"vollath_autocorrelation", 47}, {"std_correlation", 15}, {"wavelet1", 16}, {"wavelet2", 15}};
+const std::map<std::string, double> kThesisTable42 = {{"normalized_variance", 0.7},
+                                                      {"modified_laplacian", 16},
+                                                      {"brenner", 15},
+                                                      {"vollath_autocorrelation", 47},
+                                                      {"std_correlation", 15},
+                                                      {"wavelet1", 16},
+                                                      {"wavelet2", 15}};
 
 const ThesisRow* thesis_row(double known) {
   for (const auto& r : kThesisTable33) {
@@ -219,8 +224,7 @@ std::string err_pct(double comp, double known) {
 // ------------------------------------------------------------------------------------------
 // Table 3.3 (known vs computed SNR) on a clean image with added noise of known level.
 
-void known_vs_computed(Report& r, const cv::Mat& clean8, const std::string& label,
-                       double step_db) {
+void known_vs_computed(Report& r, const cv::Mat& clean8, const std::string& label, double step_db) {
   const double s = std_of(as_float(clean8));
   r.md << "| known (dB) | 3x3 | err % | 5x5 | err % | 7x7 | err % | highpass | err dB | immerkaer "
           "| err dB | thesis 3x3 | thesis 5x5 | thesis 7x7 |\n"
@@ -245,9 +249,9 @@ void known_vs_computed(Report& r, const cv::Mat& clean8, const std::string& labe
     mae_im += std::abs(im - known);
     ++n;
   }
-  r.md << "\n" << label << ": mean absolute error over 10-30 dB: highpass " << f2(mae_hp / n)
-       << " dB, immerkaer " << f2(mae_im / n) << " dB, median 5x5 " << f2(mae_m5 / n)
-       << " dB.\n";
+  r.md << "\n"
+       << label << ": mean absolute error over 10-30 dB: highpass " << f2(mae_hp / n)
+       << " dB, immerkaer " << f2(mae_im / n) << " dB, median 5x5 " << f2(mae_m5 / n) << " dB.\n";
   std::printf("  %s: MAE highpass %.3f dB, immerkaer %.3f, median5 %.3f\n", label.c_str(),
               mae_hp / n, mae_im / n, mae_m5 / n);
 }
@@ -263,8 +267,8 @@ void run_table_3_3(Report& r, bool quick) {
     SimRig rig(mag);
     const SimFrame f = rig.grab();
     r.md << "\n### " << f2(mag, 0) << "x (pixel " << f2(f.truth.pixel_size_nm, 2)
-         << " nm, probe FWHM " << f2(f.truth.probe_diameter_nm, 1) << " nm = "
-         << f2(f.truth.probe_diameter_nm / f.truth.pixel_size_nm, 2) << " px, clipped "
+         << " nm, probe FWHM " << f2(f.truth.probe_diameter_nm, 1)
+         << " nm = " << f2(f.truth.probe_diameter_nm / f.truth.pixel_size_nm, 2) << " px, clipped "
          << f2(100 * f.clipped_fraction, 3) << " %)\n\n";
     known_vs_computed(r, f.clean, "simulator " + f2(mag, 0) + "x", quick ? 5.0 : 1.0);
   }
@@ -310,8 +314,7 @@ void run_artimagen(Report& r, const fs::path& dir) {
     r.md << " | " << (t ? f2(t->c5) : "") << " |\n";
     ++n;
   }
-  r.md << "\nValues: computed SNR (error in dB). Mean absolute error over the " << n
-       << " images:";
+  r.md << "\nValues: computed SNR (error in dB). Mean absolute error over the " << n << " images:";
   for (const auto& [m, s] : sum_abs) r.md << " " << m << " " << f2(s / n) << " dB;";
   r.md << "\n";
   std::printf("  artimagen: MAE highpass %.3f dB, median5 %.3f dB\n", sum_abs["highpass"] / n,
@@ -425,7 +428,8 @@ void run_table_3_1(Report& r) {
   std::vector<cv::Mat> noisy;
   for (const auto& [name, img] : images) noisy.push_back(add_gaussian_noise(img, 0.07 * 255, 31));
   r.md << "| none (noisy) |";
-  for (std::size_t i = 0; i < images.size(); ++i) r.md << " " << f2(mse(noisy[i], images[i].second)) << " |";
+  for (std::size_t i = 0; i < images.size(); ++i)
+    r.md << " " << f2(mse(noisy[i], images[i].second)) << " |";
   r.md << "\n";
   for (int k = 3; k <= 17; k += 2) {
     r.md << "| " << k << "x" << k << " |";
@@ -593,9 +597,12 @@ void run_focus(Report& r, bool quick, double mag) {
   std::vector<double> steps;
   for (int d = -half; d <= half; d += (quick ? 2 : 1)) steps.push_back(std::round(best) + d);
   const std::vector<vision::SharpnessFunction> fig45 = {
-      vision::SharpnessFunction::normalized_variance, vision::SharpnessFunction::modified_laplacian,
-      vision::SharpnessFunction::brenner, vision::SharpnessFunction::vollath_autocorrelation,
-      vision::SharpnessFunction::wavelet1, vision::SharpnessFunction::wavelet2};
+      vision::SharpnessFunction::normalized_variance,
+      vision::SharpnessFunction::modified_laplacian,
+      vision::SharpnessFunction::brenner,
+      vision::SharpnessFunction::vollath_autocorrelation,
+      vision::SharpnessFunction::wavelet1,
+      vision::SharpnessFunction::wavelet2};
   std::map<vision::SharpnessFunction, std::vector<double>> score;
   std::vector<SweepPoint> pts;
   for (double s : steps) {
@@ -604,15 +611,17 @@ void run_focus(Report& r, bool quick, double mag) {
     pts.push_back({s, image_snr_db(f.clean, f.noisy), f.truth.snr_db,
                    est(f.noisy, "highpass").snr_db, est(f.noisy, "median", 5).snr_db,
                    f.clipped_fraction});
-    for (auto fn : vision::all_sharpness_functions()) score[fn].push_back(vision::sharpness(f.noisy, fn));
+    for (auto fn : vision::all_sharpness_functions())
+      score[fn].push_back(vision::sharpness(f.noisy, fn));
   }
   r.md << "True best focus step: " << f2(best, 1) << ".\n\n";
   r.md << "| focus step | normalised variance | image SNR (dB) | highpass (dB) | median 5x5 (dB) "
           "|\n|---|---|---|---|---|\n";
   for (std::size_t i = 0; i < steps.size(); ++i) {
-    r.md << "| " << f2(steps[i], 0) << " | " << f2(score[vision::SharpnessFunction::normalized_variance][i], 3)
-         << " | " << f2(pts[i].truth_img) << " | " << f2(pts[i].highpass) << " | "
-         << f2(pts[i].median5) << " |\n";
+    r.md << "| " << f2(steps[i], 0) << " | "
+         << f2(score[vision::SharpnessFunction::normalized_variance][i], 3) << " | "
+         << f2(pts[i].truth_img) << " | " << f2(pts[i].highpass) << " | " << f2(pts[i].median5)
+         << " |\n";
   }
   // Figure 3.19 (a) sharpness, (b) SNR.
   {
@@ -639,17 +648,21 @@ void run_focus(Report& r, bool quick, double mag) {
   }
   // Figure 4.5 and the peak table.
   std::vector<Series> curves;
-  r.md << "\n| function | peak at focus step | error (steps) | peak / trough |\n|---|---|---|---|\n";
+  r.md
+      << "\n| function | peak at focus step | error (steps) | peak / trough |\n|---|---|---|---|\n";
   int c = 0;
   for (auto fn : vision::all_sharpness_functions()) {
     const auto& v = score[fn];
     const auto [lo, hi] = std::minmax_element(v.begin(), v.end());
     const double peak_step = steps[std::size_t(hi - v.begin())];
     r.md << "| " << vision::to_string(fn) << " | " << f2(peak_step, 0) << " | "
-         << f2(peak_step - best, 1) << " | "
-         << (*lo > 0 ? f2(*hi / *lo, 2) : std::string("-")) << " |\n";
+         << f2(peak_step - best, 1) << " | " << (*lo > 0 ? f2(*hi / *lo, 2) : std::string("-"))
+         << " |\n";
     if (std::find(fig45.begin(), fig45.end(), fn) == fig45.end()) continue;
-    Series s{std::string(vision::to_string(fn)), steps, {}, palette()[std::size_t(c++) % palette().size()]};
+    Series s{std::string(vision::to_string(fn)),
+             steps,
+             {},
+             palette()[std::size_t(c++) % palette().size()]};
     for (double x : v) s.y.push_back(*hi > *lo ? (x - *lo) / (*hi - *lo) : 0.0);
     curves.push_back(s);
   }
@@ -712,7 +725,8 @@ void run_settling(Report& r, bool quick) {
   const auto ref = vision::detect_settling(truth_series, mc.settling, monitor.series().front().t_s);
   r.md << "Monitor: " << fit.reason << " (settled: " << (fit.settled ? "yes" : "no")
        << ", residual spread " << f2(fit.residual_std_db) << " dB). Reference on the truth "
-       << "SNR: " << ref.reason << ". Difference: " << f2(fit.settling_time_s - ref.settling_time_s, 0)
+       << "SNR: " << ref.reason
+       << ". Difference: " << f2(fit.settling_time_s - ref.settling_time_s, 0)
        << " s.\n\nGate answers during warm-up (floor " << f2(mc.gate.min_snr_db, 0)
        << " dB, settling required):\n\n| minute | SNR (dB) | ok | reason |\n|---|---|---|---|\n";
   for (const auto& l : gate_log) r.md << l << "\n";
@@ -734,8 +748,11 @@ void run_settling(Report& r, bool quick) {
     hi = std::max({hi, raw.y[i], truth.y[i]});
   }
   Series ts{"settling time t_s = " + f2(fit.settling_time_s / 60, 1) + " min",
-            {fit.settling_time_s / 60, fit.settling_time_s / 60}, {lo - 1, hi + 1}, palette()[3],
-            false, true};
+            {fit.settling_time_s / 60, fit.settling_time_s / 60},
+            {lo - 1, hi + 1},
+            palette()[3],
+            false,
+            true};
   PlotSpec spec;
   spec.y_min = lo - 1;
   spec.y_max = hi + 1;
@@ -753,7 +770,8 @@ void run_settling(Report& r, bool quick) {
 
 int main(int argc, char** argv) {
   fs::path out = "docs/results";
-  fs::path artimagen = fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / ".." / "shared" / "artimagen-dev" / "snr";
+  fs::path artimagen =
+      fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / ".." / "shared" / "artimagen-dev" / "snr";
   std::set<std::string> only;
   bool quick = false;
   for (int i = 1; i < argc; ++i) {

@@ -107,8 +107,10 @@ inline bool line_plot(const std::string& path, const PlotSpec& spec,
         const double lv = e + std::log10(double(m));
         if (lv < x0 - 1e-9 || lv > x1 + 1e-9) continue;
         const int x = area.x + int(std::lround((lv - x0) / (x1 - x0) * area.width));
-        cv::line(img, {x, area.y}, {x, area.y + area.height}, m == 1 ? grid : cv::Scalar(242, 242, 242), 1);
-        cv::line(img, {x, area.y + area.height}, {x, area.y + area.height + (m == 1 ? 6 : 3)}, black, 1);
+        cv::line(img, {x, area.y}, {x, area.y + area.height},
+                 m == 1 ? grid : cv::Scalar(242, 242, 242), 1);
+        cv::line(img, {x, area.y + area.height}, {x, area.y + area.height + (m == 1 ? 6 : 3)},
+                 black, 1);
         if (m == 1 || m == 2 || m == 5) {
           const std::string t = tick_text(std::pow(10.0, lv), std::pow(10.0, std::min(0, e)));
           const auto sz = cv::getTextSize(t, font, 0.45, 1, nullptr);
@@ -163,15 +165,17 @@ inline bool line_plot(const std::string& path, const PlotSpec& spec,
     cv::Mat rotated;
     cv::rotate(label, rotated, cv::ROTATE_90_COUNTERCLOCKWISE);
     const int ry = std::max(0, area.y + (area.height - rotated.rows) / 2);
-    if (ry + rotated.rows <= img.rows) rotated.copyTo(img(cv::Rect(8, ry, rotated.cols, rotated.rows)));
+    if (ry + rotated.rows <= img.rows)
+      rotated.copyTo(img(cv::Rect(8, ry, rotated.cols, rotated.rows)));
   }
   // Legend.
   int lw = 0;
-  for (const auto& s : series) lw = std::max(lw, cv::getTextSize(s.label, font, 0.45, 1, nullptr).width);
-  const bool lower = spec.legend == PlotSpec::Corner::lower_right ||
-                     spec.legend == PlotSpec::Corner::lower_left;
-  const bool leftside = spec.legend == PlotSpec::Corner::lower_left ||
-                        spec.legend == PlotSpec::Corner::upper_left;
+  for (const auto& s : series)
+    lw = std::max(lw, cv::getTextSize(s.label, font, 0.45, 1, nullptr).width);
+  const bool lower =
+      spec.legend == PlotSpec::Corner::lower_right || spec.legend == PlotSpec::Corner::lower_left;
+  const bool leftside =
+      spec.legend == PlotSpec::Corner::lower_left || spec.legend == PlotSpec::Corner::upper_left;
   int ly = lower ? area.y + area.height - int(series.size()) * 20 - 10 : area.y + 10;
   if (series.size() > 1 || (!series.empty() && !series[0].label.empty())) {
     const int lx = leftside ? area.x + 16 : area.x + area.width - lw - 50;

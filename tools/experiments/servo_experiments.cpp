@@ -16,8 +16,8 @@
 #include <string>
 #include <vector>
 
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
+#include <CLI/CLI.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -68,7 +68,8 @@ class Rig {
     if (auto st = fake_->start(); st) die(st.message());
     hw::Nv40Config nv;
     nv.axis_count = 2;
-    stage_ = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(fake_->device_path()), nv);
+    stage_ =
+        std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(fake_->device_path()), nv);
     if (auto st = stage_->connect(); st) die(st.message());
     if (auto st = stage_->enable(); st) die(st.message());
   }
@@ -140,9 +141,9 @@ struct Report {
 
 struct AxisSweep {
   std::vector<double> v, d_image_um, d_true_um;
-  cv::Mat ref;          ///< the sweep's first frame (its zero)
-  Vector2d dir{1, 0};   ///< direction of the axis on screen
-  double t0_um = 0;     ///< true stage position at the first frame (scoring only)
+  cv::Mat ref;         ///< the sweep's first frame (its zero)
+  Vector2d dir{1, 0};  ///< direction of the axis on screen
+  double t0_um = 0;    ///< true stage position at the first frame (scoring only)
 };
 
 /// Sweeps one axis -19 -> 110 -> -19 V in 1 V steps, measuring the displacement by phase
@@ -178,15 +179,17 @@ struct HysteresisResult {
 };
 
 HysteresisResult run_hysteresis(Report& r, bool quick) {
-  r.md << "## Hysteresis: identification from images and feed-forward compensation\n\n"
-       << "Stage: the simulated TRITOR-like piezo platform, driven through the NV 40/3 driver and "
-          "the fake amplifier over a pseudo-terminal. Sweep -19 -> 110 -> -19 V in 1 V steps per "
-          "axis (thesis 5.3.2); displacement measured by sub-pixel phase correlation of 300x frames "
-          "against the first frame (pixel size from eq. 5.44); the simulator's true stage position "
-          "plays the thesis' laser interferometer and is used only to score.\n\n";
+  r.md
+      << "## Hysteresis: identification from images and feed-forward compensation\n\n"
+      << "Stage: the simulated TRITOR-like piezo platform, driven through the NV 40/3 driver and "
+         "the fake amplifier over a pseudo-terminal. Sweep -19 -> 110 -> -19 V in 1 V steps per "
+         "axis (thesis 5.3.2); displacement measured by sub-pixel phase correlation of 300x frames "
+         "against the first frame (pixel size from eq. 5.44); the simulator's true stage position "
+         "plays the thesis' laser interferometer and is used only to score.\n\n";
   Rig rig(300, 1440, 11);
   HysteresisResult out;
-  r.md << "| axis | loop width (truth) | image-measured vs true displacement, max | PI model vs truth, max | thesis polynomials vs truth, max |\n|---|---|---|---|---|\n";
+  r.md << "| axis | loop width (truth) | image-measured vs true displacement, max | PI model vs "
+          "truth, max | thesis polynomials vs truth, max |\n|---|---|---|---|---|\n";
   std::vector<experiments::Series> loops;
   AxisSweep sweeps[2];
   for (int axis = 0; axis < 2; ++axis) {
@@ -200,7 +203,8 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
     const auto poly = control::fit_sweep_polynomials(s.v, s.d_image_um);
     // Polynomial model error in displacement: invert V(d) on each branch by bisection.
     std::vector<double> poly_d;
-    const auto top = static_cast<std::size_t>(std::max_element(s.v.begin(), s.v.end()) - s.v.begin());
+    const auto top =
+        static_cast<std::size_t>(std::max_element(s.v.begin(), s.v.end()) - s.v.begin());
     for (std::size_t i = 0; i < s.v.size(); ++i) {
       const auto& br = i <= top ? poly.ascending : poly.descending;
       double lo = -5, hi = 120;
@@ -210,23 +214,32 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
       }
       poly_d.push_back(0.5 * (lo + hi));
     }
-    r.md << fmt::format("| {} | {:.1f} % | {:.2f} % | {:.2f} % | {:.2f} % |\n", axis == 0 ? "x" : "y",
-                        loop * 100,
+    r.md << fmt::format("| {} | {:.1f} % | {:.2f} % | {:.2f} % | {:.2f} % |\n",
+                        axis == 0 ? "x" : "y", loop * 100,
                         control::max_error_fraction(s.d_image_um, s.d_true_um, s.d_true_um) * 100,
                         control::max_error_fraction(pred, s.d_true_um, s.d_true_um) * 100,
                         control::max_error_fraction(poly_d, s.d_true_um, s.d_true_um) * 100);
-    experiments::Series tr{std::string(axis == 0 ? "x" : "y") + " true", s.v, s.d_true_um,
-                           experiments::palette()[axis * 2], false, true};
-    experiments::Series im{std::string(axis == 0 ? "x" : "y") + " from images", s.v, s.d_image_um,
-                           experiments::palette()[axis * 2 + 1], true, false};
+    experiments::Series tr{std::string(axis == 0 ? "x" : "y") + " true",
+                           s.v,
+                           s.d_true_um,
+                           experiments::palette()[axis * 2],
+                           false,
+                           true};
+    experiments::Series im{std::string(axis == 0 ? "x" : "y") + " from images",
+                           s.v,
+                           s.d_image_um,
+                           experiments::palette()[axis * 2 + 1],
+                           true,
+                           false};
     loops.push_back(tr);
     loops.push_back(im);
   }
   r.md << "\n(percentages of the displacement range of the sweep)\n\n";
-  experiments::line_plot(r.out_dir + "/servo_hysteresis_loops.png",
-                         plot_spec("Hysteresis loops (thesis fig. 5.7): truth and measured from images",
-                                   "voltage (V)", "displacement (um)"),
-                         loops);
+  experiments::line_plot(
+      r.out_dir + "/servo_hysteresis_loops.png",
+      plot_spec("Hysteresis loops (thesis fig. 5.7): truth and measured from images", "voltage (V)",
+                "displacement (um)"),
+      loops);
 
   // Compensation: track a trajectory with major and minor loops on x, three ways.
   const auto& s = sweeps[0];
@@ -275,51 +288,69 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
   };
   auto nothing = [] {};
   auto [lin, lin_e, lin_h, lin_m] = track([&](double d) { return -19.0 + d / gain; }, nothing);
-  control::PolynomialCompensator poly_comp(control::fit_sweep_polynomials(s.v, s.d_image_um), -20, 130);
-  auto [pol, pol_e, pol_h, pol_m] = track([&](double d) { return poly_comp.voltage_for_um(d); }, nothing);
+  control::PolynomialCompensator poly_comp(control::fit_sweep_polynomials(s.v, s.d_image_um), -20,
+                                           130);
+  auto [pol, pol_e, pol_h, pol_m] =
+      track([&](double d) { return poly_comp.voltage_for_um(d); }, nothing);
   PiCompensator pi_comp(out.model[0]);
   pi_comp.reset(-19);
-  auto [pic, pi_e, pi_h, pi_m] = track([&](double d) { return pi_comp.voltage_for_um(d); }, nothing);
+  auto [pic, pi_e, pi_h, pi_m] =
+      track([&](double d) { return pi_comp.voltage_for_um(d); }, nothing);
   // The same with the zero point measured again from one image before the run.
   PiCompensator pi_rz(out.model[0]);
   double zero_um = 0;
-  auto [piz, piz_e, piz_h, piz_m] = track([&](double d) { return pi_rz.voltage_for_um(d); }, [&] {
-    pi_rz.reset(-19);
-    zero_um = measured_um();
-    pi_rz.rezero(zero_um);
-  });
+  auto [piz, piz_e, piz_h, piz_m] = track([&](double d) { return pi_rz.voltage_for_um(d); },
+                                          [&] {
+                                            pi_rz.reset(-19);
+                                            zero_um = measured_um();
+                                            pi_rz.rezero(zero_um);
+                                          });
   {
     std::ofstream csv(r.out_dir + "/servo_hysteresis_tracking.csv");
     csv << "desired_um,linear_um,polynomial_um,pi_um,pi_rezeroed_um\n";
     for (std::size_t i = 0; i < desired.size(); ++i)
-      csv << fmt::format("{:.4f},{:.4f},{:.4f},{:.4f},{:.4f}\n", desired[i], lin[i], pol[i], pic[i], piz[i]);
+      csv << fmt::format("{:.4f},{:.4f},{:.4f},{:.4f},{:.4f}\n", desired[i], lin[i], pol[i], pic[i],
+                         piz[i]);
   }
   r.md << "Tracking a trajectory with major and minor loops on x (" << desired.size()
        << " set points), max |achieved - desired| as a fraction of the range:\n\n"
-       << "| feed-forward | max error | max error about the mean (residual hysteresis) | mean offset |\n|---|---|---|---|\n"
-       << fmt::format("| linear (no compensation) | {:.2f} % | {:.2f} % | {:+.2f} um |\n", lin_e * 100, lin_h * 100, lin_m)
-       << fmt::format("| thesis branch polynomials (eq. 5.9-5.12) | {:.2f} % | {:.2f} % | {:+.2f} um |\n", pol_e * 100, pol_h * 100, pol_m)
-       << fmt::format("| Prandtl-Ishlinskii inverse | {:.2f} % | {:.2f} % | {:+.2f} um |\n", pi_e * 100, pi_h * 100, pi_m)
-       << fmt::format("| Prandtl-Ishlinskii inverse, zero re-measured from one image | {:.2f} % | {:.2f} % | {:+.2f} um |\n\n", piz_e * 100,
-                      piz_h * 100, piz_m)
+       << "| feed-forward | max error | max error about the mean (residual hysteresis) | mean "
+          "offset |\n|---|---|---|---|\n"
+       << fmt::format("| linear (no compensation) | {:.2f} % | {:.2f} % | {:+.2f} um |\n",
+                      lin_e * 100, lin_h * 100, lin_m)
+       << fmt::format(
+              "| thesis branch polynomials (eq. 5.9-5.12) | {:.2f} % | {:.2f} % | {:+.2f} um |\n",
+              pol_e * 100, pol_h * 100, pol_m)
+       << fmt::format("| Prandtl-Ishlinskii inverse | {:.2f} % | {:.2f} % | {:+.2f} um |\n",
+                      pi_e * 100, pi_h * 100, pi_m)
+       << fmt::format(
+              "| Prandtl-Ishlinskii inverse, zero re-measured from one image | {:.2f} % | {:.2f} % "
+              "| {:+.2f} um |\n\n",
+              piz_e * 100, piz_h * 100, piz_m)
        << "The set points are paced like the servo loop (one frame each); errors are displacements "
-          "from the true position at the sweep's first frame, the zero the models describe. Each run "
+          "from the true position at the sweep's first frame, the zero the models describe. Each "
+          "run "
           "starts after a minute at -19 V. The mean offset is the open-loop stage's zero point, "
           "shifted by the creep of earlier moves (the simulator creeps 1.5 % per decade): "
           "feed-forward alone cannot see it, one image registered against the sweep's first frame "
           "measures it (`PiCompensator::rezero`, here "
        << fmt::format("{:+.2f} um", zero_um)
        << " at -19 V). Tracking data: `servo_hysteresis_tracking.csv`.\n\n"
-       << "![hysteresis loops](servo_hysteresis_loops.png)\n![compensation](servo_hysteresis_compensation.png)\n\n";
-  experiments::line_plot(r.out_dir + "/servo_hysteresis_compensation.png",
-                         plot_spec("Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"),
-                         {{"linear", desired, lin, experiments::palette()[1], false, true},
-                          {"thesis polynomials", desired, pol, experiments::palette()[4], false, true},
-                          {"PI inverse", desired, pic, experiments::palette()[2], false, true},
-                          {"PI inverse, zero re-measured", desired, piz, experiments::palette()[3], false, true}});
-  fmt::print("hysteresis: residual (max / about the mean) linear {:.2f} / {:.2f} %, polynomial "
-             "{:.2f} / {:.2f} %, PI {:.2f} / {:.2f} %, PI with the zero re-measured {:.2f} / {:.2f} %\n", lin_e * 100,
-             lin_h * 100, pol_e * 100, pol_h * 100, pi_e * 100, pi_h * 100, piz_e * 100, piz_h * 100);
+       << "![hysteresis "
+          "loops](servo_hysteresis_loops.png)\n![compensation](servo_hysteresis_compensation.png)"
+          "\n\n";
+  experiments::line_plot(
+      r.out_dir + "/servo_hysteresis_compensation.png",
+      plot_spec("Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"),
+      {{"linear", desired, lin, experiments::palette()[1], false, true},
+       {"thesis polynomials", desired, pol, experiments::palette()[4], false, true},
+       {"PI inverse", desired, pic, experiments::palette()[2], false, true},
+       {"PI inverse, zero re-measured", desired, piz, experiments::palette()[3], false, true}});
+  fmt::print(
+      "hysteresis: residual (max / about the mean) linear {:.2f} / {:.2f} %, polynomial "
+      "{:.2f} / {:.2f} %, PI {:.2f} / {:.2f} %, PI with the zero re-measured {:.2f} / {:.2f} %\n",
+      lin_e * 100, lin_h * 100, pol_e * 100, pol_h * 100, pi_e * 100, pi_h * 100, piz_e * 100,
+      piz_h * 100);
   return out;
 }
 
@@ -373,9 +404,9 @@ struct RunResult {
   double err_px = NAN;
   int iterations = 0;
   std::string state;
-  double snr_db = NAN;            ///< true SNR of I*
-  std::vector<double> est_error;  ///< per iteration (px)
-  std::vector<double> true_error; ///< per iteration (px)
+  double snr_db = NAN;             ///< true SNR of I*
+  std::vector<double> est_error;   ///< per iteration (px)
+  std::vector<double> true_error;  ///< per iteration (px)
 };
 
 enum class Method { photometric, photometric_raw, fourier };
@@ -437,7 +468,8 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
       const auto reg = pc.estimate(cur);
       if (!reg.ok) {
         monitor.tell(0, false);
-        log << fmt::format("{},{},{},{},lost,,,,,{}\n", c.name, method_name(method), seed, k, reg.reason);
+        log << fmt::format("{},{},{},{},lost,,,,,{}\n", c.name, method_name(method), seed, k,
+                           reg.reason);
         continue;
       }
       const auto st = fourier.step({reg.dx_px, reg.dy_px, 0.0}, 1.0);
@@ -464,8 +496,9 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
     integ.clamp(lo_um, hi_um);
     const Vector2d d_new = integ.displacement_um();
     const Vector2d v = pos.move_to_um(d_new);
-    log << fmt::format("{},{},{},{},{},{:.3f},{:.3f},{:.4f},{:.3f},{:.2f}\n", c.name, method_name(method),
-                       seed, k, rig.last_seq(), v.x(), v.y(), est, gain, rig.snr_db());
+    log << fmt::format("{},{},{},{},{},{:.3f},{:.3f},{:.4f},{:.3f},{:.2f}\n", c.name,
+                       method_name(method), seed, k, rig.last_seq(), v.x(), v.y(), est, gain,
+                       rig.snr_db());
   }
   // Final position: where the stage was during the frame that ended the run, or after the last
   // move when the iteration budget ran out.
@@ -503,7 +536,8 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
           "Calibration cVp by +-5 um moves (2 um at 800x). Error = |final true stage position - "
           "true position at I*|, per axis in um and as a norm in pixels; "
        << seeds << " seed(s) per cell (mean, worst in brackets); at most 20 iterations.\n\n"
-       << "| condition | SNR of I* (dB) | method | x (um) | y (um) | error (px) | iterations | stop |\n|---|---|---|---|---|---|---|---|\n";
+       << "| condition | SNR of I* (dB) | method | x (um) | y (um) | error (px) | iterations | "
+          "stop |\n|---|---|---|---|---|---|---|---|\n";
   std::vector<experiments::Series> curves;
   int ci = 0;
   for (const auto& c : conds) {
@@ -520,21 +554,25 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
         worst = std::max(worst, res.err_px);
         iters += static_cast<double>(res.iterations) / seeds;
         snr += res.snr_db / seeds;
-        if (states.find(res.state) == std::string::npos) states += (states.empty() ? "" : ", ") + res.state;
+        if (states.find(res.state) == std::string::npos)
+          states += (states.empty() ? "" : ", ") + res.state;
         if (s == 0) {
           std::vector<double> it;
-          for (std::size_t i = 0; i < res.true_error.size(); ++i) it.push_back(static_cast<double>(i));
+          for (std::size_t i = 0; i < res.true_error.size(); ++i)
+            it.push_back(static_cast<double>(i));
           std::vector<double> logerr;
           for (double e : res.true_error) logerr.push_back(std::log10(std::max(e, 1e-3)));
-          curves.push_back({fmt::format("{} / {}", c.name.substr(0, c.name.find(' ')), method_name(m)),
-                            it, logerr, experiments::palette()[ci % experiments::palette().size()], true, true});
+          curves.push_back(
+              {fmt::format("{} / {}", c.name.substr(0, c.name.find(' ')), method_name(m)), it,
+               logerr, experiments::palette()[ci % experiments::palette().size()], true, true});
           ++ci;
         }
         fmt::print("{} / {} / seed {}: {:.3f} px, {} iterations, {}\n", c.name, method_name(m), s,
                    res.err_px, res.iterations, res.state);
       }
-      r.md << fmt::format("| {} | {:.1f} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n",
-                          c.name, snr, method_name(m), ex, ey, epx, worst, iters, states);
+      r.md << fmt::format(
+          "| {} | {:.1f} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n", c.name, snr,
+          method_name(m), ex, ey, epx, worst, iters, states);
     }
   }
   r.md << "\nThesis table 5.3 for comparison (accuracy estimated from the final error image): "
@@ -542,11 +580,12 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
           "(800x); Fourier method 0.707/0.707, 0.707/0.707, 0.265/0.265 um; the intensity method "
           "failed under unstable brightness/contrast.\n\n"
        << "![true error per iteration](servo_error_per_iteration.png)\n\n"
-       << "Per-iteration log (frame, voltages, estimated error, gain, SNR): `servo_iterations.csv`.\n\n";
-  experiments::line_plot(r.out_dir + "/servo_error_per_iteration.png",
-                         plot_spec("True positioning error per iteration (seed 0)", "iteration",
-                                   "log10 error (px)"),
-                         curves);
+       << "Per-iteration log (frame, voltages, estimated error, gain, SNR): "
+          "`servo_iterations.csv`.\n\n";
+  experiments::line_plot(
+      r.out_dir + "/servo_error_per_iteration.png",
+      plot_spec("True positioning error per iteration (seed 0)", "iteration", "log10 error (px)"),
+      curves);
   (void)quick;
 }
 
@@ -559,7 +598,8 @@ void heatmap(const std::string& path, const std::vector<double>& values, int n, 
   for (int i = 0; i < n; ++i)
     for (int j = 0; j < n; ++j)
       grey.at<std::uint8_t>(i, j) = static_cast<std::uint8_t>(
-          std::lround(255.0 * (values[static_cast<std::size_t>(i * n + j)] - *mn) / std::max(*mx - *mn, 1e-12)));
+          std::lround(255.0 * (values[static_cast<std::size_t>(i * n + j)] - *mn) /
+                      std::max(*mx - *mn, 1e-12)));
   cv::Mat big, colour;
   cv::resize(grey, big, cv::Size(420, 420), 0, 0, cv::INTER_NEAREST);
   cv::applyColorMap(big, colour, cv::COLORMAP_VIRIDIS);
@@ -593,7 +633,8 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
   std::vector<double> c_raw, c_norm, c_fourier;
   std::vector<Vector2d> true_off;
   std::ofstream csv(r.out_dir + "/servo_cost_surfaces.csv");
-  csv << "dx_um,dy_um,true_dx_um,true_dy_um,photometric_raw,photometric_normalised_sigma12,fourier_error_px\n";
+  csv << "dx_um,dy_um,true_dx_um,true_dy_um,photometric_raw,photometric_normalised_sigma12,fourier_"
+         "error_px\n";
   for (int i = 0; i < n; ++i) {
     for (int j = 0; j < n; ++j) {
       const Vector2d off(-half + 2 * half * j / (n - 1), -half + 2 * half * i / (n - 1));
@@ -605,8 +646,8 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
       c_norm.push_back(photo_norm.cost(cur, 0));
       const auto reg = pc.estimate(cur);
       c_fourier.push_back(reg.ok ? std::hypot(reg.dx_px, reg.dy_px) : NAN);
-      csv << fmt::format("{:.2f},{:.2f},{:.3f},{:.3f},{:.5g},{:.5g},{:.4f}\n", off.x(), off.y(), t.x(),
-                         t.y(), c_raw.back(), c_norm.back(), c_fourier.back());
+      csv << fmt::format("{:.2f},{:.2f},{:.3f},{:.3f},{:.5g},{:.5g},{:.4f}\n", off.x(), off.y(),
+                         t.x(), t.y(), c_raw.back(), c_norm.back(), c_fourier.back());
     }
   }
   heatmap(r.out_dir + "/servo_cost_photometric.png", c_raw, n, half,
@@ -624,7 +665,8 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
         if (i == m && j == m) continue;
         const int ii = i + (i < m) - (i > m), jj = j + (j < m) - (j > m);
         ++total;
-        if (c[static_cast<std::size_t>(ii * n + jj)] < c[static_cast<std::size_t>(i * n + j)]) ++good;
+        if (c[static_cast<std::size_t>(ii * n + jj)] < c[static_cast<std::size_t>(i * n + j)])
+          ++good;
       }
     return 100.0 * good / total;
   };
@@ -636,15 +678,23 @@ void run_cost_surfaces(Report& r, const HysteresisResult& hyst, bool quick) {
                        t.x(), t.y());
   };
   r.md << "## Cost surfaces (thesis figures 5.9 and 5.20)\n\n"
-       << fmt::format("Stage moved on a {}x{} grid of +-{:.0f} um around the desired position (300x, "
-                      "720 ns, about {:.1f} um/px); one frame per point.\n\n", n, n, half, rig.pixel_um())
+       << fmt::format(
+              "Stage moved on a {}x{} grid of +-{:.0f} um around the desired position (300x, "
+              "720 ns, about {:.1f} um/px); one frame per point.\n\n",
+              n, n, half, rig.pixel_um())
        << "Grid points are commanded through the PI inverse, so the stage lands up to a couple of "
-          "um off the nominal point (creep, model error); the true offset of the minimum is given.\n\n"
-       << "| cost | minimum at (commanded offset, true offset) | steps towards the centre that decrease the cost |\n|---|---|---|\n"
-       << fmt::format("| photometric, raw intensities (eq. 5.15) | {} | {:.0f} % |\n", argmin(c_raw), monotone(c_raw))
-       << fmt::format("| photometric, normalised, sigma 12 px | {} | {:.0f} % |\n", argmin(c_norm), monotone(c_norm))
-       << fmt::format("| Fourier task function abs(tau) | {} | {:.0f} % |\n\n", argmin(c_fourier), monotone(c_fourier))
-       << "![photometric raw](servo_cost_photometric.png) ![photometric normalised](servo_cost_photometric_normalised.png) "
+          "um off the nominal point (creep, model error); the true offset of the minimum is "
+          "given.\n\n"
+       << "| cost | minimum at (commanded offset, true offset) | steps towards the centre that "
+          "decrease the cost |\n|---|---|---|\n"
+       << fmt::format("| photometric, raw intensities (eq. 5.15) | {} | {:.0f} % |\n",
+                      argmin(c_raw), monotone(c_raw))
+       << fmt::format("| photometric, normalised, sigma 12 px | {} | {:.0f} % |\n", argmin(c_norm),
+                      monotone(c_norm))
+       << fmt::format("| Fourier task function abs(tau) | {} | {:.0f} % |\n\n", argmin(c_fourier),
+                      monotone(c_fourier))
+       << "![photometric raw](servo_cost_photometric.png) ![photometric "
+          "normalised](servo_cost_photometric_normalised.png) "
           "![Fourier](servo_cost_fourier.png)\n\nValues: `servo_cost_surfaces.csv`.\n\n";
 }
 
@@ -653,18 +703,20 @@ void run_calibration(Report& r, const HysteresisResult& hyst) {
        << "Rotation is the angle of the stage x axis on screen, counter-clockwise positive with y "
           "down; the simulator's stage_rotation_deg turns the stage axes clockwise on screen "
           "(expected about -2 deg).\n\n"
-       << "| magnification | step | rotation (deg) | sim stage_rotation_deg | scale x (px/um) | scale y (px/um) | 1/pixel size (px/um) |\n|---|---|---|---|---|---|---|\n";
+       << "| magnification | step | rotation (deg) | sim stage_rotation_deg | scale x (px/um) | "
+          "scale y (px/um) | 1/pixel size (px/um) |\n|---|---|---|---|---|---|---|\n";
   for (double mag : {300.0, 800.0}) {
     Rig rig(mag, 720, 31);
     Positioner pos(rig, hyst);
     pos.set_v({40, 40});
     const double step = mag >= 600 ? 2.0 : 5.0;
     const auto c = calibrate(pos, step);
-    r.md << fmt::format("| {:.0f}x | +-{:.0f} um | {:.2f} | {:.2f} | {:.4f} | {:.4f} | {:.4f} |\n", mag, step,
-                        c.rotation_deg(), rig.world().truth().stage_rotation_deg, c.scale_px_per_um(0),
-                        c.scale_px_per_um(1), 1.0 / rig.pixel_um());
+    r.md << fmt::format("| {:.0f}x | +-{:.0f} um | {:.2f} | {:.2f} | {:.4f} | {:.4f} | {:.4f} |\n",
+                        mag, step, c.rotation_deg(), rig.world().truth().stage_rotation_deg,
+                        c.scale_px_per_um(0), c.scale_px_per_um(1), 1.0 / rig.pixel_um());
   }
-  r.md << "\n(the scale includes the residual error of the hysteresis model used to make the moves)\n\n";
+  r.md << "\n(the scale includes the residual error of the hysteresis model used to make the "
+          "moves)\n\n";
 }
 
 }  // namespace
@@ -683,7 +735,8 @@ int main(int argc, char** argv) {
   r.out_dir = out;
   const auto t0 = std::chrono::steady_clock::now();
   r.md << "# Nanopositioning on the simulated SEM (thesis chapter 5)\n\n"
-       << "Reproduce with `" << kCommand << (quick ? " --quick" : "") << "` (or `./run experiments`).\n\n";
+       << "Reproduce with `" << kCommand << (quick ? " --quick" : "")
+       << "` (or `./run experiments`).\n\n";
   const auto hyst = run_hysteresis(r, quick);
   run_calibration(r, hyst);
   run_cost_surfaces(r, hyst, quick);

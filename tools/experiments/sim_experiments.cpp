@@ -26,7 +26,8 @@ struct Opts {
   int frames = 3;
 };
 
-std::shared_ptr<sim::World> make_world(const std::string& specimen, const Opts& o, bool noise = true) {
+std::shared_ptr<sim::World> make_world(const std::string& specimen, const Opts& o,
+                                       bool noise = true) {
   sim::WorldConfig c;
   c.specimen = specimen;
   c.seed = o.seed;
@@ -79,7 +80,8 @@ void snr_mag(const Opts& o) {
 }
 
 void snr_kv(const Opts& o) {
-  std::printf("# SNR and mean grey vs accelerating voltage, gold on carbon 10,000x and chessboard 1000x\n");
+  std::printf(
+      "# SNR and mean grey vs accelerating voltage, gold on carbon 10,000x and chessboard 1000x\n");
   std::printf("specimen        kv     snr_db  mean_grey\n");
   for (const char* sp : {"gold_on_carbon", "chessboard"}) {
     auto w = make_world(sp, o);
@@ -93,7 +95,8 @@ void snr_kv(const Opts& o) {
 }
 
 void repeat(const Opts& o) {
-  std::printf("# noise std vs the noise-free render, chessboard 1000x, 256 x 256, 16 bit, 360 ns\n");
+  std::printf(
+      "# noise std vs the noise-free render, chessboard 1000x, 256 x 256, 16 bit, 360 ns\n");
   std::printf("param          N    noise_std  ratio_to_N1  expected  snr_db\n");
   for (const char* param : {"frame_repeat", "line_repeat"}) {
     double base = 0;
@@ -124,12 +127,13 @@ void repeat(const Opts& o) {
 void defaults(const Opts& o) {
   std::printf("# true SNR at each specimen's default operating point (512 x 512, 360 ns)\n");
   std::printf("specimen            mag     kv    snr_db  mean_grey\n");
-  for (const char* sp : {"gold_on_carbon", "chessboard", "microparts", "gripper_over_parts", "sio2_charging"}) {
+  for (const char* sp :
+       {"gold_on_carbon", "chessboard", "microparts", "gripper_over_parts", "sio2_charging"}) {
     auto w = make_world(sp, o);
     double g = 0;
     const double snr = mean_snr(*w, o.frames, &g);
-    std::printf("%-19s %-7.0f %-5.0f %-7.2f %.1f\n", sp, *w->get_param("magnification"), *w->get_param("beam_kv"),
-                snr, g);
+    std::printf("%-19s %-7.0f %-5.0f %-7.2f %.1f\n", sp, *w->get_param("magnification"),
+                *w->get_param("beam_kv"), snr, g);
   }
 }
 
@@ -139,19 +143,26 @@ int main(int argc, char** argv) {
   Opts o;
   std::string what = argc > 1 ? argv[1] : "";
   for (int i = 2; i + 1 < argc; i += 2) {
-    if (!std::strcmp(argv[i], "--seed")) o.seed = std::strtoull(argv[i + 1], nullptr, 10);
-    else if (!std::strcmp(argv[i], "--frames")) o.frames = std::max(1, std::atoi(argv[i + 1]));
+    if (!std::strcmp(argv[i], "--seed"))
+      o.seed = std::strtoull(argv[i + 1], nullptr, 10);
+    else if (!std::strcmp(argv[i], "--frames"))
+      o.frames = std::max(1, std::atoi(argv[i + 1]));
     else {
       std::fprintf(stderr, "sim_experiments: unknown option %s\n", argv[i]);
       return 2;
     }
   }
-  if (what == "snr-mag") snr_mag(o);
-  else if (what == "snr-kv") snr_kv(o);
-  else if (what == "repeat") repeat(o);
-  else if (what == "defaults") defaults(o);
+  if (what == "snr-mag")
+    snr_mag(o);
+  else if (what == "snr-kv")
+    snr_kv(o);
+  else if (what == "repeat")
+    repeat(o);
+  else if (what == "defaults")
+    defaults(o);
   else {
-    std::fprintf(stderr, "usage: sim_experiments snr-mag|snr-kv|repeat|defaults [--seed N] [--frames N]\n");
+    std::fprintf(stderr,
+                 "usage: sim_experiments snr-mag|snr-kv|repeat|defaults [--seed N] [--frames N]\n");
     return 2;
   }
   return 0;

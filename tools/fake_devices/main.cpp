@@ -8,8 +8,8 @@
 #include <memory>
 #include <thread>
 
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
+#include <CLI/CLI.hpp>
 
 #include "semservo/hw/fake_mm3a.hpp"
 #include "semservo/hw/fake_nv40.hpp"
@@ -31,7 +31,8 @@ int main(int argc, char** argv) {
   double status_every_s = 0;
   app.add_option("--backend", backend, "what the devices act on: memory | sim")
       ->check(CLI::IsMember({"memory", "sim"}));
-  app.add_option("--sim-config", sim_config, "World TOML for --backend sim (default config if empty)");
+  app.add_option("--sim-config", sim_config,
+                 "World TOML for --backend sim (default config if empty)");
   app.add_option("--duration-s", duration_s, "exit after this many seconds (0 = until Ctrl-C)");
   app.add_flag("--prompt", prompt, "prefix NV 40/3 replies with the NV403CL> prompt");
   app.add_flag("--closed-loop", closed_loop,
@@ -59,8 +60,9 @@ int main(int argc, char** argv) {
     piezo = std::make_shared<tools::SimPiezoPlant>(world);
     manip = std::make_shared<tools::SimManipulatorPlant>(world);
     if (closed_loop) {
-      fmt::print(stderr, "semservo-fake-devices: --closed-loop needs position sensors; the "
-                         "simulated stage has none\n");
+      fmt::print(stderr,
+                 "semservo-fake-devices: --closed-loop needs position sensors; the "
+                 "simulated stage has none\n");
       return 2;
     }
   } else {

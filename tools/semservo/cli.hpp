@@ -16,7 +16,7 @@ struct Context {
   bool json = false;                      ///< machine-readable output
   std::string key_file;                   ///< pre-shared key (else SEMSERVO_KEY_FILE or [client])
   std::string key_id;
-  std::string tls_ca_file;                ///< TLS when set (else SEMSERVO_TLS_CA or [client])
+  std::string tls_ca_file;  ///< TLS when set (else SEMSERVO_TLS_CA or [client])
   std::string tls_server_name;
   int exit_code = 0;
 };
@@ -24,10 +24,10 @@ struct Context {
 /// Client options carrying the credentials named by --key, SEMSERVO_KEY_FILE or the config.
 client::ClientOptions client_options(const Context& ctx);
 
-void add_device_commands(CLI::App& app, Context& ctx);     // status, grab, get, set, sim truth
-void add_task_commands(CLI::App& app, Context& ctx);       // run, cancel, runs, stage, gripper
-void add_analyze_quality(CLI::App& analyze, Context& ctx); // analyze snr, analyze sharpness
-void add_analyze_drift(CLI::App& analyze, Context& ctx);   // analyze drift
-void add_analyze_focus(CLI::App& analyze, Context& ctx);   // analyze focus-stack, shape-from-focus
+void add_device_commands(CLI::App& app, Context& ctx);      // status, grab, get, set, sim truth
+void add_task_commands(CLI::App& app, Context& ctx);        // run, cancel, runs, stage, gripper
+void add_analyze_quality(CLI::App& analyze, Context& ctx);  // analyze snr, analyze sharpness
+void add_analyze_drift(CLI::App& analyze, Context& ctx);    // analyze drift
+void add_analyze_focus(CLI::App& analyze, Context& ctx);    // analyze focus-stack, shape-from-focus
 
 }  // namespace semservo::cli

@@ -52,7 +52,8 @@ int run_drift(const DriftArgs& a, bool json) {
   opt.keypoints.model = a.model;
   const auto ref_read = io::read_image(a.reference);
   if (!ref_read) {
-    std::fprintf(stderr, "semservo analyze drift: reference %s\n", ref_read.error().message().c_str());
+    std::fprintf(stderr, "semservo analyze drift: reference %s\n",
+                 ref_read.error().message().c_str());
     return 1;
   }
   const cv::Mat& ref = *ref_read;
@@ -67,7 +68,8 @@ int run_drift(const DriftArgs& a, bool json) {
       why = read.error().message();
     } else if (read->size() != ref.size()) {
       why = file + ": size " + std::to_string(read->cols) + "x" + std::to_string(read->rows) +
-            " differs from the reference's " + std::to_string(ref.cols) + "x" + std::to_string(ref.rows);
+            " differs from the reference's " + std::to_string(ref.cols) + "x" +
+            std::to_string(ref.rows);
     }
     if (!why.empty()) {
       std::fprintf(stderr, "semservo analyze drift: %s\n", why.c_str());
@@ -101,9 +103,11 @@ int run_drift(const DriftArgs& a, bool json) {
       }
       std::printf("%s\n", o.dump().c_str());
     } else if (r.ok) {
-      std::printf("%s: dx %+.3f px  dy %+.3f px  rotation %+.4f deg  scale %.5f  confidence %.1f  (%s, %.1f ms)%s%s\n",
-                  file.c_str(), r.dx_px, r.dy_px, r.rotation_deg, r.scale, r.confidence, r.method.c_str(),
-                  r.elapsed_ms, r.note.empty() ? "" : "; ", r.note.c_str());
+      std::printf(
+          "%s: dx %+.3f px  dy %+.3f px  rotation %+.4f deg  scale %.5f  confidence %.1f  (%s, "
+          "%.1f ms)%s%s\n",
+          file.c_str(), r.dx_px, r.dy_px, r.rotation_deg, r.scale, r.confidence, r.method.c_str(),
+          r.elapsed_ms, r.note.empty() ? "" : "; ", r.note.c_str());
     } else {
       std::printf("%s: refused (%s): %s\n", file.c_str(), r.method.c_str(), r.reason.c_str());
     }
@@ -122,8 +126,9 @@ int run_drift(const DriftArgs& a, bool json) {
   }
   // Refused frames are reported per frame; when none could be registered the run has no answer.
   if (registered == 0 && refused > 0) {
-    std::fprintf(stderr, "semservo analyze drift: every frame was refused (%d of %d); no drift measured\n", refused,
-                 static_cast<int>(a.files.size()));
+    std::fprintf(stderr,
+                 "semservo analyze drift: every frame was refused (%d of %d); no drift measured\n",
+                 refused, static_cast<int>(a.files.size()));
     return 1;
   }
   return failures ? 1 : 0;
@@ -133,15 +138,21 @@ int run_drift(const DriftArgs& a, bool json) {
 
 void add_analyze_drift(CLI::App& analyze, Context& ctx) {
   auto args = std::make_shared<DriftArgs>();
-  CLI::App* cmd = analyze.add_subcommand("drift", "drift of images relative to a reference (registration)");
+  CLI::App* cmd =
+      analyze.add_subcommand("drift", "drift of images relative to a reference (registration)");
   cmd->add_option("reference", args->reference, "reference image")->required();
   cmd->add_option("files", args->files, "images to register against the reference")->required();
   std::string methods;
-  for (const auto& m : vision::registration_method_names()) methods += (methods.empty() ? "" : "|") + m;
-  cmd->add_option("--method", args->method, methods + " (default phase: most accurate translation; a pair it cannot trust, rotated or scaled, goes to logpolar)")
+  for (const auto& m : vision::registration_method_names())
+    methods += (methods.empty() ? "" : "|") + m;
+  cmd->add_option("--method", args->method,
+                  methods +
+                      " (default phase: most accurate translation; a pair it cannot trust, rotated "
+                      "or scaled, goes to logpolar)")
       ->capture_default_str();
   cmd->add_option("--roi", args->roi, "region x,y,w,h in pixels, the same in every image");
-  cmd->add_option("--model", args->model, "keypoint model: homography|affine|similarity")->capture_default_str();
+  cmd->add_option("--model", args->model, "keypoint model: homography|affine|similarity")
+      ->capture_default_str();
   cmd->add_option("--out-dir", args->out_dir, "write corrected images (inverse mapping) here");
   cmd->add_flag("--json", args->json, "one JSON object per file");
   cmd->callback([args, &ctx] {

@@ -42,15 +42,18 @@ std::vector<cv::Mat> load_stack(const std::vector<std::string>& files) {
   std::string deeper;
   for (std::size_t k = 1; k < stack.size(); ++k) {
     if (stack[k].depth() != stack[0].depth())
-      deeper += (deeper.empty() ? "" : ", ") + files[k] + " (" + std::to_string(bits(stack[k])) + "-bit)";
+      deeper +=
+          (deeper.empty() ? "" : ", ") + files[k] + " (" + std::to_string(bits(stack[k])) + "-bit)";
     else if (stack[k].size() != stack[0].size())
-      throw std::runtime_error(files[k] + " is " + std::to_string(stack[k].cols) + "x" + std::to_string(stack[k].rows) +
-                               ", " + files[0] + " is " + std::to_string(stack[0].cols) + "x" +
-                               std::to_string(stack[0].rows) + "; a stack needs one size");
+      throw std::runtime_error(files[k] + " is " + std::to_string(stack[k].cols) + "x" +
+                               std::to_string(stack[k].rows) + ", " + files[0] + " is " +
+                               std::to_string(stack[0].cols) + "x" + std::to_string(stack[0].rows) +
+                               "; a stack needs one size");
   }
   if (!deeper.empty())
-    throw std::runtime_error("mixed bit depths: " + files[0] + " is " + std::to_string(bits(stack[0])) + "-bit, " +
-                             deeper + "; scores are not comparable across bit depths (convert the stack to one depth)");
+    throw std::runtime_error(
+        "mixed bit depths: " + files[0] + " is " + std::to_string(bits(stack[0])) + "-bit, " +
+        deeper + "; scores are not comparable across bit depths (convert the stack to one depth)");
   return stack;
 }
 
@@ -119,7 +122,8 @@ cv::Mat render_height(const cv::Mat& height_um, double pixel_size_um) {
     cv::line(canvas, a, b, {255, 255, 255}, 4);
     char label[32];
     std::snprintf(label, sizeof label, "%g um", len_um);
-    cv::putText(canvas, label, {15, colour.rows - 26}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {255, 255, 255}, 1);
+    cv::putText(canvas, label, {15, colour.rows - 26}, cv::FONT_HERSHEY_SIMPLEX, 0.5,
+                {255, 255, 255}, 1);
   }
   return canvas;
 }
@@ -157,7 +161,8 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
     };
     auto o = std::make_shared<Opts>();
     CLI::App* cmd = analyze.add_subcommand(
-        "focus-stack", "score a focus series with a sharpness function and pick the sharpest image");
+        "focus-stack",
+        "score a focus series with a sharpness function and pick the sharpest image");
     cmd->add_option("files", o->files, "images of the series, in focus order")->required();
     cmd->add_option("--function", o->function, "sharpness function")->capture_default_str();
     cmd->add_option("--roi", o->roi, "region x,y,w,h in pixels (default: whole image)");
@@ -166,7 +171,8 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
       const auto f = vision::parse_sharpness_function(o->function);
       if (!f) {
         std::string names;
-        for (auto g : vision::all_sharpness_functions()) names += " " + std::string(vision::to_string(g));
+        for (auto g : vision::all_sharpness_functions())
+          names += " " + std::string(vision::to_string(g));
         throw std::runtime_error("--function '" + o->function + "' is unknown; one of:" + names);
       }
       const std::vector<cv::Mat> images = load_stack(o->files);
@@ -199,16 +205,18 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
       double min_peak_ratio = vision::ShapeFromFocusOptions{}.min_peak_ratio;
     };
     auto o = std::make_shared<Opts>();
-    CLI::App* cmd = analyze.add_subcommand(
-        "shape-from-focus", "height map from a focus stack (thesis algorithm 2)");
+    CLI::App* cmd = analyze.add_subcommand("shape-from-focus",
+                                           "height map from a focus stack (thesis algorithm 2)");
     cmd->add_option("files", o->files, "images of the stack")->required();
     cmd->add_option("--wd-um", o->wd_um, "working distance of each image in um, comma separated")
         ->required();
     cmd->add_option("--out", o->out_dir, "output directory")->required();
     cmd->add_option("--window", o->window, "local normalised variance window n (odd)")
         ->capture_default_str();
-    cmd->add_option("--smoothness", o->smoothness, "surface fit regularisation")->capture_default_str();
-    cmd->add_option("--pixel-size-um", o->pixel_size_um, "pixel size, for x/y in um and a scale bar");
+    cmd->add_option("--smoothness", o->smoothness, "surface fit regularisation")
+        ->capture_default_str();
+    cmd->add_option("--pixel-size-um", o->pixel_size_um,
+                    "pixel size, for x/y in um and a scale bar");
     cmd->add_option("--min-peak-ratio", o->min_peak_ratio,
                     "keep pixels whose focus peak exceeds the stack mean by this factor")
         ->capture_default_str();
@@ -245,8 +253,10 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
         j["height_max_um"] = hi;
         std::printf("%s\n", j.dump().c_str());
       } else {
-        std::printf("height %.2f .. %.2f um, %.1f %% of pixels carried depth\nwrote %s\n      %s\n      %s\n",
-                    lo, hi, 100 * res.valid_fraction, tiff.c_str(), ply.c_str(), png.c_str());
+        std::printf(
+            "height %.2f .. %.2f um, %.1f %% of pixels carried depth\nwrote %s\n      %s\n      "
+            "%s\n",
+            lo, hi, 100 * res.valid_fraction, tiff.c_str(), ply.c_str(), png.c_str());
       }
     });
   }

@@ -152,8 +152,8 @@ void run_sharpness(const QualityArgs& a, Context& ctx) {
         break;
       }
       if (ctx.json) {
-        nlohmann::json j{{"file", file}, {"function", std::string(vision::to_string(f))},
-                         {"score", score}};
+        nlohmann::json j{
+            {"file", file}, {"function", std::string(vision::to_string(f))}, {"score", score}};
         if (roi != cv::Rect()) j["roi"] = {roi.x, roi.y, roi.width, roi.height};
         std::printf("%s\n", j.dump().c_str());
       } else {

@@ -27,8 +27,10 @@ client::ClientOptions client_options(const Context& ctx) {
   std::string key_file = ctx.key_file, key_id = ctx.key_id;
   std::string tls_ca = ctx.tls_ca_file;
   o.tls_server_name = ctx.tls_server_name;
-  if (key_file.empty() && std::getenv("SEMSERVO_KEY_FILE") != nullptr) key_file = std::getenv("SEMSERVO_KEY_FILE");
-  if (tls_ca.empty() && std::getenv("SEMSERVO_TLS_CA") != nullptr) tls_ca = std::getenv("SEMSERVO_TLS_CA");
+  if (key_file.empty() && std::getenv("SEMSERVO_KEY_FILE") != nullptr)
+    key_file = std::getenv("SEMSERVO_KEY_FILE");
+  if (tls_ca.empty() && std::getenv("SEMSERVO_TLS_CA") != nullptr)
+    tls_ca = std::getenv("SEMSERVO_TLS_CA");
   if (!ctx.config_file.empty()) {
     if (auto c = auth::load_config(ctx.config_file)) {
       if (key_file.empty()) {
@@ -64,7 +66,16 @@ using nlohmann::json;
 namespace fs = std::filesystem;
 namespace pb = semservo::v1;
 
-enum Exit { kOk = 0, kFailed = 1, kUnreachable = 3, kRejected = 4, kTimeout = 5, kBusy = 6, kCancelled = 7, kDenied = 8 };
+enum Exit {
+  kOk = 0,
+  kFailed = 1,
+  kUnreachable = 3,
+  kRejected = 4,
+  kTimeout = 5,
+  kBusy = 6,
+  kCancelled = 7,
+  kDenied = 8
+};
 
 int exit_code_for(const core::Error& e) {
   using core::Errc;
@@ -74,13 +85,17 @@ int exit_code_for(const core::Error& e) {
   if (is(Errc::busy)) return kBusy;
   if (is(Errc::cancelled)) return kCancelled;
   if (is(Errc::unauthenticated) || is(Errc::permission_denied)) return kDenied;
-  if (is(Errc::invalid_argument) || is(Errc::out_of_range) || is(Errc::not_found) || is(Errc::failed_precondition))
+  if (is(Errc::invalid_argument) || is(Errc::out_of_range) || is(Errc::not_found) ||
+      is(Errc::failed_precondition))
     return kRejected;
   return kFailed;
 }
 
 int fail(const Context& ctx, const core::Error& e) {
-  if (ctx.json) std::printf("%s\n", json{{"ok", false}, {"error", e.message()}, {"code", e.code.message()}}.dump().c_str());
+  if (ctx.json)
+    std::printf(
+        "%s\n",
+        json{{"ok", false}, {"error", e.message()}, {"code", e.code.message()}}.dump().c_str());
   std::fprintf(stderr, "semservo: %s\n", e.message().c_str());
   return exit_code_for(e);
 }
@@ -104,16 +119,23 @@ extern "C" void on_sigint(int) { g_interrupted = true; }
 
 std::string state_name(pb::TaskState s) {
   switch (s) {
-    case pb::TASK_STATE_RUNNING: return "running";
-    case pb::TASK_STATE_SUCCEEDED: return "succeeded";
-    case pb::TASK_STATE_FAILED: return "failed";
-    case pb::TASK_STATE_CANCELLED: return "cancelled";
-    case pb::TASK_STATE_QUEUED: return "queued";
-    default: return "unknown";
+    case pb::TASK_STATE_RUNNING:
+      return "running";
+    case pb::TASK_STATE_SUCCEEDED:
+      return "succeeded";
+    case pb::TASK_STATE_FAILED:
+      return "failed";
+    case pb::TASK_STATE_CANCELLED:
+      return "cancelled";
+    case pb::TASK_STATE_QUEUED:
+      return "queued";
+    default:
+      return "unknown";
   }
 }
 
-std::string metrics_text(const google::protobuf::Map<std::string, double>& m, std::size_t max_items = 4) {
+std::string metrics_text(const google::protobuf::Map<std::string, double>& m,
+                         std::size_t max_items = 4) {
   std::map<std::string, double> sorted(m.begin(), m.end());
   std::string s;
   std::size_t n = 0;
@@ -127,10 +149,13 @@ std::string metrics_text(const google::protobuf::Map<std::string, double>& m, st
 /// Progress as a bar on a terminal, plain lines otherwise, JSON lines with --json.
 class ProgressPrinter {
  public:
-  explicit ProgressPrinter(const Context& ctx) : json_(ctx.json), tty_(!ctx.json && ::isatty(STDOUT_FILENO)) {}
+  explicit ProgressPrinter(const Context& ctx)
+      : json_(ctx.json), tty_(!ctx.json && ::isatty(STDOUT_FILENO)) {}
   void operator()(const pb::TaskProgress& p) {
     if (json_) {
-      std::printf("%s\n", json{{"event", "progress"}, {"progress", json::parse(to_json_string(p))}}.dump().c_str());
+      std::printf(
+          "%s\n",
+          json{{"event", "progress"}, {"progress", json::parse(to_json_string(p))}}.dump().c_str());
       std::fflush(stdout);
       return;
     }
@@ -139,23 +164,27 @@ class ProgressPrinter {
       std::string bar;
       if (p.fraction() >= 0) {
         int filled = static_cast<int>(p.fraction() * width + 0.5);
-        bar = fmt::format("[{}{}] {:3.0f}%", std::string(filled, '#'), std::string(width - filled, '.'), p.fraction() * 100);
+        bar = fmt::format("[{}{}] {:3.0f}%", std::string(filled, '#'),
+                          std::string(width - filled, '.'), p.fraction() * 100);
       } else {
         static const char* kSpin = "|/-\\";
         bar = fmt::format("[{}]", kSpin[spin_++ % 4]);
       }
-      std::string line = fmt::format("\r{} {} it {}{}{}", bar, p.task(), p.iteration(),
-                                     p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()) : "",
-                                     metrics_text(p.metrics()));
+      std::string line =
+          fmt::format("\r{} {} it {}{}{}", bar, p.task(), p.iteration(),
+                      p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()) : "",
+                      metrics_text(p.metrics()));
       if (line.size() > 118) line.resize(118);
       std::printf("%-118s", line.c_str());
       std::fflush(stdout);
       drawn_ = true;
       return;
     }
-    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), state_name(p.state()).c_str(), p.iteration(),
+    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), state_name(p.state()).c_str(),
+                p.iteration(),
                 p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()).c_str() : "",
-                metrics_text(p.metrics(), 8).c_str(), p.message().empty() ? "" : (" | " + p.message()).c_str());
+                metrics_text(p.metrics(), 8).c_str(),
+                p.message().empty() ? "" : (" | " + p.message()).c_str());
     std::fflush(stdout);
   }
   void finish() {
@@ -169,9 +198,15 @@ class ProgressPrinter {
 };
 
 int print_result(const Context& ctx, const pb::TaskResult& r) {
-  const int code = r.state() == pb::TASK_STATE_SUCCEEDED ? kOk : r.state() == pb::TASK_STATE_CANCELLED ? kCancelled : kFailed;
+  const int code = r.state() == pb::TASK_STATE_SUCCEEDED   ? kOk
+                   : r.state() == pb::TASK_STATE_CANCELLED ? kCancelled
+                                                           : kFailed;
   if (ctx.json) {
-    std::printf("%s\n", json{{"event", "result"}, {"ok", code == kOk}, {"result", json::parse(to_json_string(r))}}.dump().c_str());
+    std::printf(
+        "%s\n",
+        json{{"event", "result"}, {"ok", code == kOk}, {"result", json::parse(to_json_string(r))}}
+            .dump()
+            .c_str());
     return code;
   }
   std::printf("%s %s: %s (%u frames, %.2f s)\n", r.run_id().c_str(), state_name(r.state()).c_str(),
@@ -181,7 +216,9 @@ int print_result(const Context& ctx, const pb::TaskResult& r) {
   std::map<std::string, std::string> info(r.info().begin(), r.info().end());
   for (const auto& [k, v] : info) std::printf("  %-24s %s\n", k.c_str(), v.c_str());
   std::printf("  run directory            %s\n", r.run_dir().c_str());
-  if (code != kOk) std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(), state_name(r.state()).c_str(), r.status().reason().c_str());
+  if (code != kOk)
+    std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(), state_name(r.state()).c_str(),
+                 r.status().reason().c_str());
   return code;
 }
 
@@ -190,7 +227,8 @@ core::Result<client::TaskParams> parse_params(const std::vector<std::string>& kv
   for (const auto& kv : kvs) {
     auto eq = kv.find('=');
     if (eq == std::string::npos || eq == 0) {
-      return core::Error(core::Errc::invalid_argument, fmt::format("--param '{}': expected NAME=VALUE", kv));
+      return core::Error(core::Errc::invalid_argument,
+                         fmt::format("--param '{}': expected NAME=VALUE", kv));
     }
     auto v = tasks::guess_value(kv.substr(eq + 1));
     out[kv.substr(0, eq)] = std::visit([](const auto& x) { return client::TaskParam(x); }, v);
@@ -199,24 +237,31 @@ core::Result<client::TaskParams> parse_params(const std::vector<std::string>& kv
 }
 
 /// Starts a task and (when waiting) follows it to the end; Ctrl-C cancels the run.
-int run_task(Context& ctx, const std::string& task, const client::TaskParams& params, bool wait, double timeout_s) {
+int run_task(Context& ctx, const std::string& task, const client::TaskParams& params, bool wait,
+             double timeout_s) {
   auto c = open(ctx);
   if (!c) return fail(ctx, c.error());
   client::TaskClient tc(**c);
   auto started = tc.start(task, params);
   if (!started) return fail(ctx, started.error());
   if (ctx.json) {
-    std::printf("%s\n", json{{"event", "started"}, {"run_id", started->run_id()}, {"task", started->task()},
-                             {"run_dir", started->run_dir()}}.dump().c_str());
+    std::printf("%s\n", json{{"event", "started"},
+                             {"run_id", started->run_id()},
+                             {"task", started->task()},
+                             {"run_dir", started->run_dir()}}
+                            .dump()
+                            .c_str());
   } else if (!wait || !::isatty(STDOUT_FILENO)) {
-    std::printf("started %s (run directory %s)\n", started->run_id().c_str(), started->run_dir().c_str());
+    std::printf("started %s (run directory %s)\n", started->run_id().c_str(),
+                started->run_dir().c_str());
   }
   std::fflush(stdout);
   if (!wait) return kOk;
   g_interrupted = false;
   auto old = std::signal(SIGINT, on_sigint);
   ProgressPrinter printer(ctx);
-  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(timeout_s > 0 ? timeout_s : 1e9);
+  const auto deadline = std::chrono::steady_clock::now() +
+                        std::chrono::duration<double>(timeout_s > 0 ? timeout_s : 1e9);
   bool cancel_sent = false;
   int code = kFailed;
   while (true) {
@@ -233,9 +278,10 @@ int run_task(Context& ctx, const std::string& task, const client::TaskParams& pa
     }
     if ((g_interrupted || std::chrono::steady_clock::now() > deadline) && !cancel_sent) {
       printer.finish();
-      std::fprintf(stderr, "semservo: %s; cancelling %s\n", g_interrupted ? "interrupted" : "timed out",
-                   started->run_id().c_str());
-      if (auto st = tc.cancel(started->run_id())) std::fprintf(stderr, "semservo: cancel: %s\n", st.message().c_str());
+      std::fprintf(stderr, "semservo: %s; cancelling %s\n",
+                   g_interrupted ? "interrupted" : "timed out", started->run_id().c_str());
+      if (auto st = tc.cancel(started->run_id()))
+        std::fprintf(stderr, "semservo: cancel: %s\n", st.message().c_str());
       cancel_sent = true;
     }
   }
@@ -255,7 +301,9 @@ int device_command(Context& ctx, const pb::DeviceCommand& cmd) {
   }
   const auto& d = r->device();
   std::printf("%s: %s (%s)\n", d.device().c_str(), d.driver().c_str(),
-              d.enabled() ? "enabled" : d.connected() ? "connected, not enabled" : "disconnected");
+              d.enabled()     ? "enabled"
+              : d.connected() ? "connected, not enabled"
+                              : "disconnected");
   static const char* kAxis[] = {"x", "y", "z"};
   for (int i = 0; i < d.position_size(); ++i) {
     std::string limits;
@@ -264,9 +312,11 @@ int device_command(Context& ctx, const pb::DeviceCommand& cmd) {
       if (i < d.limits_min_um_size() && i < d.limits_max_um_size())
         limits += fmt::format(" = [{:.2f}, {:.2f}] um", d.limits_min_um(i), d.limits_max_um(i));
       if (i < d.hardware_min_size() && i < d.hardware_max_size())
-        limits += fmt::format("   (amplifier range [{:g}, {:g}] {})", d.hardware_min(i), d.hardware_max(i), d.unit());
+        limits += fmt::format("   (amplifier range [{:g}, {:g}] {})", d.hardware_min(i),
+                              d.hardware_max(i), d.unit());
     }
-    std::printf("  %s %10.4f %s%s\n", i < 3 ? kAxis[i] : "?", d.position(i), d.unit().c_str(), limits.c_str());
+    std::printf("  %s %10.4f %s%s\n", i < 3 ? kAxis[i] : "?", d.position(i), d.unit().c_str(),
+                limits.c_str());
   }
   if (cmd.action() == "force") std::printf("  force %10.4f uN\n", r->reading());
   return kOk;
@@ -282,7 +332,9 @@ fs::path runs_root(const Context& ctx, const std::string& dir) {
 
 int runs_list(Context& ctx, const std::string& dir, std::size_t limit) {
   const fs::path root = runs_root(ctx, dir);
-  if (!fs::is_directory(root)) return fail(ctx, core::Error(core::Errc::not_found, fmt::format("no runs folder {}", root.string())));
+  if (!fs::is_directory(root))
+    return fail(
+        ctx, core::Error(core::Errc::not_found, fmt::format("no runs folder {}", root.string())));
   auto runs = tasks::list_runs(root);
   if (ctx.json) {
     json arr = json::array();
@@ -299,10 +351,11 @@ int runs_list(Context& ctx, const std::string& dir, std::size_t limit) {
     const auto& s = r.summary;
     std::string task = r.params.is_object() ? r.params.value("task", "?") : "?";
     if (s.is_object()) {
-      std::printf("%-44s %-20s %-10s %7d %8.2f\n", r.run_id.c_str(), task.c_str(), s.value("state", "?").c_str(),
-                  s.value("frames_used", 0), s.value("wall_s", 0.0));
+      std::printf("%-44s %-20s %-10s %7d %8.2f\n", r.run_id.c_str(), task.c_str(),
+                  s.value("state", "?").c_str(), s.value("frames_used", 0), s.value("wall_s", 0.0));
     } else {
-      std::printf("%-44s %-20s %-10s %7s %8s\n", r.run_id.c_str(), task.c_str(), "running?", "-", "-");
+      std::printf("%-44s %-20s %-10s %7s %8s\n", r.run_id.c_str(), task.c_str(), "running?", "-",
+                  "-");
     }
   }
   if (runs.empty()) std::printf("(no runs under %s)\n", root.string().c_str());
@@ -313,33 +366,45 @@ int runs_show(Context& ctx, const std::string& dir, const std::string& id) {
   auto r = tasks::find_run(runs_root(ctx, dir), id);
   if (!r) return fail(ctx, r.error());
   if (ctx.json) {
-    std::printf("%s\n", json{{"run_id", r->run_id}, {"path", r->path.string()}, {"params", r->params}, {"summary", r->summary}}.dump().c_str());
+    std::printf("%s\n", json{{"run_id", r->run_id},
+                             {"path", r->path.string()},
+                             {"params", r->params},
+                             {"summary", r->summary}}
+                            .dump()
+                            .c_str());
     return kOk;
   }
   std::printf("run        %s\nfolder     %s\n", r->run_id.c_str(), r->path.string().c_str());
   if (r->params.is_object()) {
-    std::printf("task       %s\nstarted    %s\nparameters %s\n", r->params.value("task", "?").c_str(),
-                r->params.value("started", "?").c_str(), r->params["params"].dump().c_str());
+    std::printf("task       %s\nstarted    %s\nparameters %s\n",
+                r->params.value("task", "?").c_str(), r->params.value("started", "?").c_str(),
+                r->params["params"].dump().c_str());
   }
   const auto& s = r->summary;
   if (!s.is_object()) {
-    std::printf("state      no summary yet (still running, or the daemon stopped during the run)\n");
+    std::printf(
+        "state      no summary yet (still running, or the daemon stopped during the run)\n");
     return kOk;
   }
   std::printf("state      %s: %s\nframes     %d\nseconds    %.2f\n", s.value("state", "?").c_str(),
-              s["status"].value("reason", "").c_str(), s.value("frames_used", 0), s.value("wall_s", 0.0));
+              s["status"].value("reason", "").c_str(), s.value("frames_used", 0),
+              s.value("wall_s", 0.0));
   if (s.contains("metrics")) {
-    for (const auto& [k, v] : s["metrics"].items()) std::printf("  %-24s %s\n", k.c_str(), v.dump().c_str());
+    for (const auto& [k, v] : s["metrics"].items())
+      std::printf("  %-24s %s\n", k.c_str(), v.dump().c_str());
   }
   if (s.contains("info")) {
-    for (const auto& [k, v] : s["info"].items()) std::printf("  %-24s %s\n", k.c_str(), v.get<std::string>().c_str());
+    for (const auto& [k, v] : s["info"].items())
+      std::printf("  %-24s %s\n", k.c_str(), v.get<std::string>().c_str());
   }
   for (const char* what : {"frames", "plots"}) {
     if (s.contains(what)) {
-      for (const auto& f : s[what]) std::printf("%-10s %s\n", what, (r->path / f.get<std::string>()).string().c_str());
+      for (const auto& f : s[what])
+        std::printf("%-10s %s\n", what, (r->path / f.get<std::string>()).string().c_str());
     }
   }
-  if (fs::exists(r->path / "iterations.csv")) std::printf("iterations %s\n", (r->path / "iterations.csv").string().c_str());
+  if (fs::exists(r->path / "iterations.csv"))
+    std::printf("iterations %s\n", (r->path / "iterations.csv").string().c_str());
   return kOk;
 }
 
@@ -352,7 +417,8 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   static bool wait = false;
   static double timeout_s = 0;
   auto* run = app.add_subcommand("run", "start a task on the control server");
-  run->add_option("task", task, "task name, e.g. quality-monitor, autofocus, stage-move")->required();
+  run->add_option("task", task, "task name, e.g. quality-monitor, autofocus, stage-move")
+      ->required();
   run->add_option("-p,--param", params, "task parameter NAME=VALUE (repeatable)");
   run->add_flag("-w,--wait", wait, "follow the run to its end (Ctrl-C cancels it)");
   run->add_option("--timeout", timeout_s, "cancel the run after this many seconds (with --wait)");
@@ -384,7 +450,8 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   auto* runs = app.add_subcommand("runs", "list or show run directories");
   runs->require_subcommand(1);
   auto* list = runs->add_subcommand("list", "list runs, newest first");
-  list->add_option("--dir", runs_dir, "runs folder (default: [runs] dir of the config, else ./runs)");
+  list->add_option("--dir", runs_dir,
+                   "runs folder (default: [runs] dir of the config, else ./runs)");
   list->add_option("-n,--limit", limit, "at most this many");
   list->add_flag("--json", ctx.json, "print JSON");
   list->callback([&ctx] { ctx.exit_code = runs_list(ctx, runs_dir, limit); });
@@ -407,8 +474,11 @@ void add_task_commands(CLI::App& app, Context& ctx) {
     c.set_action("read");
     ctx.exit_code = device_command(ctx, c);
   });
-  auto* smove = stage->add_subcommand("move", "move to axis values X [Y [Z]] (a run: progress, Ctrl-C stops)");
-  smove->add_option("values", axes, "target per axis (nan leaves an axis)")->required()->expected(1, 3);
+  auto* smove = stage->add_subcommand(
+      "move", "move to axis values X [Y [Z]] (a run: progress, Ctrl-C stops)");
+  smove->add_option("values", axes, "target per axis (nan leaves an axis)")
+      ->required()
+      ->expected(1, 3);
   smove->add_option("--unit", unit, "V or um")->check(CLI::IsMember({"V", "um"}));
   smove->add_flag("--relative", relative, "values are offsets");
   smove->add_flag("--json", ctx.json, "print JSON event lines");
@@ -443,12 +513,16 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   auto* gclose = gripper->add_subcommand("close", "close the jaws");
   gclose->callback([&ctx] { ctx.exit_code = run_task(ctx, "gripper-close", {}, true, 0); });
   auto* gforce = gripper->add_subcommand("force", "read the force sensor");
-  gforce->add_option("-n,--samples", samples, "readings (more than 1: a run with a CSV and plot)")->check(CLI::Range(1, 100000));
-  gforce->add_option("--interval-ms", interval_ms, "time between readings")->check(CLI::Range(0, 60000));
+  gforce->add_option("-n,--samples", samples, "readings (more than 1: a run with a CSV and plot)")
+      ->check(CLI::Range(1, 100000));
+  gforce->add_option("--interval-ms", interval_ms, "time between readings")
+      ->check(CLI::Range(0, 60000));
   gforce->callback([&ctx] {
     if (samples > 1) {
-      ctx.exit_code = run_task(ctx, "gripper-force",
-                               {{"samples", std::int64_t{samples}}, {"interval_ms", std::int64_t{interval_ms}}}, true, 0);
+      ctx.exit_code =
+          run_task(ctx, "gripper-force",
+                   {{"samples", std::int64_t{samples}}, {"interval_ms", std::int64_t{interval_ms}}},
+                   true, 0);
       return;
     }
     pb::DeviceCommand c;
@@ -479,7 +553,8 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   mmove->callback([&ctx] {
     client::TaskParams p;
     static const char* kAxis[] = {"x", "y", "z"};
-    for (std::size_t i = 0; i < steps.size(); ++i) p[kAxis[i]] = static_cast<std::int64_t>(std::lround(steps[i]));
+    for (std::size_t i = 0; i < steps.size(); ++i)
+      p[kAxis[i]] = static_cast<std::int64_t>(std::lround(steps[i]));
     ctx.exit_code = run_task(ctx, "manipulator-move", p, true, 0);
   });
   auto* mspeed = manip->add_subcommand("speed", "step amplitude per axis (1..80)");
@@ -487,7 +562,8 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   mspeed->callback([&ctx] {
     client::TaskParams p;
     static const char* kAxis[] = {"x", "y", "z"};
-    for (std::size_t i = 0; i < steps.size(); ++i) p[kAxis[i]] = static_cast<std::int64_t>(std::lround(steps[i]));
+    for (std::size_t i = 0; i < steps.size(); ++i)
+      p[kAxis[i]] = static_cast<std::int64_t>(std::lround(steps[i]));
     ctx.exit_code = run_task(ctx, "manipulator-speed", p, true, 0);
   });
 }

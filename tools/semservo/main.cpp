@@ -11,13 +11,15 @@ int main(int argc, char** argv) {
   app.add_option("--server", ctx.server, "control server HOST:PORT")->capture_default_str();
   app.add_option("--config", ctx.config_file, "TOML configuration file");
   app.add_flag("--json", ctx.json, "print JSON lines instead of text");
-  app.add_option("--key", ctx.key_file, "pre-shared key file (default: $SEMSERVO_KEY_FILE or [client] key_file)");
+  app.add_option("--key", ctx.key_file,
+                 "pre-shared key file (default: $SEMSERVO_KEY_FILE or [client] key_file)");
   app.add_option("--key-id", ctx.key_id, "key id within the key file (default: its first key)");
   app.add_option("--tls-ca", ctx.tls_ca_file,
                  "connect with TLS, trusting this CA (or pinned server certificate) file "
                  "(default: $SEMSERVO_TLS_CA or [client] tls_ca_file; none: plain TCP)");
   app.add_option("--tls-server-name", ctx.tls_server_name,
-                 "name the server's certificate must carry (default: [client] tls_server_name, else the host of --server)");
+                 "name the server's certificate must carry (default: [client] tls_server_name, "
+                 "else the host of --server)");
 
   add_device_commands(app, ctx);
   add_task_commands(app, ctx);

@@ -40,10 +40,10 @@
 #include <thread>
 #include <vector>
 
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
 #include <fmt/ranges.h>
 #include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
 
 #include "semservo/client/client.hpp"
 #include "semservo/control_server/control_server.hpp"
@@ -61,7 +61,9 @@ namespace {
 
 std::atomic<bool> g_stop{false};
 
-double seconds_since(Clock::time_point t0) { return std::chrono::duration<double>(Clock::now() - t0).count(); }
+double seconds_since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
 
 /// Resident set size of a process in KiB (VmRSS), 0 if unreadable.
 long rss_kib(pid_t pid) {
@@ -88,8 +90,9 @@ std::string memory_breakdown() {
   std::string s = fmt::format("anon {} KiB, file {} KiB", anon, file);
 #if defined(__GLIBC__)
   const auto mi = ::mallinfo2();
-  s += fmt::format("; malloc in use {} KiB, held {} KiB (free in arenas {} KiB, mmapped {} KiB)", mi.uordblks / 1024,
-                   (mi.arena + mi.hblkhd) / 1024, mi.fordblks / 1024, mi.hblkhd / 1024);
+  s += fmt::format("; malloc in use {} KiB, held {} KiB (free in arenas {} KiB, mmapped {} KiB)",
+                   mi.uordblks / 1024, (mi.arena + mi.hblkhd) / 1024, mi.fordblks / 1024,
+                   mi.hblkhd / 1024);
 #endif
   return s;
 }
@@ -109,15 +112,18 @@ std::uint16_t free_port() {
 /// Counters shared by every worker.
 struct Stats {
   std::atomic<std::uint64_t> frames{0}, subscriptions{0}, disconnects{0}, grabs{0}, grab_errors{0};
-  std::atomic<std::uint64_t> params_set{0}, params_refused_as_expected{0}, params_held{0}, param_errors{0};
-  std::atomic<std::uint64_t> garbage_conns{0}, oversized_conns{0}, half_open_conns{0}, slow_readers{0};
+  std::atomic<std::uint64_t> params_set{0}, params_refused_as_expected{0}, params_held{0},
+      param_errors{0};
+  std::atomic<std::uint64_t> garbage_conns{0}, oversized_conns{0}, half_open_conns{0},
+      slow_readers{0};
   std::atomic<std::uint64_t> misbehaving_closed_by_server{0}, misbehaving_left_open{0};
   std::atomic<std::uint64_t> backwards{0}, duplicates{0}, restarts{0};
   std::atomic<std::uint64_t> status_checks{0}, status_failures{0};
   std::atomic<std::uint64_t> max_status_ms{0};
   std::mutex m;
   std::map<std::string, std::map<std::string, int>> task_outcomes;  // task -> state -> count
-  // task -> reason with its numbers replaced by '#' (so like failures group) -> (count, first reason as sent)
+  // task -> reason with its numbers replaced by '#' (so like failures group) -> (count, first
+  // reason as sent)
   std::map<std::string, std::map<std::string, std::pair<int, std::string>>> failure_reasons;
   std::vector<std::string> unfinished_tasks, problems;
   void problem(std::string s) {
@@ -134,7 +140,8 @@ class ImageServerProcess {
   ~ImageServerProcess() { kill_now(SIGKILL); }
 
   bool spawn() {
-    std::vector<std::string> args{bin_, "--listen", fmt::format("127.0.0.1:{}", port_), "--log-level", "warn"};
+    std::vector<std::string> args{bin_, "--listen", fmt::format("127.0.0.1:{}", port_),
+                                  "--log-level", "warn"};
     args.insert(args.end(), extra_.begin(), extra_.end());
     pid_t p = ::fork();
     if (p < 0) return false;
@@ -324,14 +331,19 @@ TaskPlan plan_tasks(tasks::TaskRunner* runner) {
   }
   // quality-monitor always runs as well (an observer, alongside the hardware tasks).
   p.tasks.push_back({"quality-monitor",
-                     {{"frames", integer(30)}, {"min_snr_db", number(-20)}, {"save_frames", flag(false)},
+                     {{"frames", integer(30)},
+                      {"min_snr_db", number(-20)},
+                      {"save_frames", flag(false)},
                       {"timeout_ms", integer(3000)}}});
   if (!runner) {
     p.description = "no task service: frame grabs only";
   } else if (found.empty()) {
-    p.description = "drift compensation and autofocus tasks are not in this build: running quality-monitor and frame grabs";
+    p.description =
+        "drift compensation and autofocus tasks are not in this build: running quality-monitor and "
+        "frame grabs";
   } else {
-    p.description = "running " + fmt::format("{}", fmt::join(found, ", ")) + " and quality-monitor, plus frame grabs";
+    p.description = "running " + fmt::format("{}", fmt::join(found, ", ")) +
+                    " and quality-monitor, plus frame grabs";
   }
   return p;
 }
@@ -363,12 +375,18 @@ class ResultBox {
 
 const char* state_name(pb::TaskState s) {
   switch (s) {
-    case pb::TASK_STATE_SUCCEEDED: return "succeeded";
-    case pb::TASK_STATE_FAILED: return "failed";
-    case pb::TASK_STATE_CANCELLED: return "cancelled";
-    case pb::TASK_STATE_RUNNING: return "running";
-    case pb::TASK_STATE_QUEUED: return "queued";
-    default: return "unspecified";
+    case pb::TASK_STATE_SUCCEEDED:
+      return "succeeded";
+    case pb::TASK_STATE_FAILED:
+      return "failed";
+    case pb::TASK_STATE_CANCELLED:
+      return "cancelled";
+    case pb::TASK_STATE_RUNNING:
+      return "running";
+    case pb::TASK_STATE_QUEUED:
+      return "queued";
+    default:
+      return "unspecified";
   }
 }
 
@@ -379,18 +397,25 @@ int main(int argc, char** argv) {
   semservo::core::limit_malloc_arenas();
   CLI::App app{"semservo-soak: long run with faults and misbehaving clients; prints pass criteria"};
   Options o;
-  app.add_option("--minutes", o.minutes, "duration in minutes (default 30)")->check(CLI::PositiveNumber);
-  app.add_option("--warmup-fraction", o.warmup_fraction, "share of the run treated as warm-up for the memory check")
+  app.add_option("--minutes", o.minutes, "duration in minutes (default 30)")
+      ->check(CLI::PositiveNumber);
+  app.add_option("--warmup-fraction", o.warmup_fraction,
+                 "share of the run treated as warm-up for the memory check")
       ->check(CLI::Range(0.05, 0.8));
-  app.add_option("--restarts", o.restarts, "image server restarts (default 3)")->check(CLI::Range(0, 100));
+  app.add_option("--restarts", o.restarts, "image server restarts (default 3)")
+      ->check(CLI::Range(0, 100));
   app.add_option("--seed", o.seed, "random seed");
-  app.add_option("--subscribers", o.subscribers, "long-lived subscribers (default 3)")->check(CLI::Range(1, 32));
-  app.add_option("--image-server-bin", o.image_server_bin, "path of semservo-image-server")->required();
-  app.add_option("--backend", o.backend, "image server backend: sim (falls back to synthetic) or synthetic");
+  app.add_option("--subscribers", o.subscribers, "long-lived subscribers (default 3)")
+      ->check(CLI::Range(1, 32));
+  app.add_option("--image-server-bin", o.image_server_bin, "path of semservo-image-server")
+      ->required();
+  app.add_option("--backend", o.backend,
+                 "image server backend: sim (falls back to synthetic) or synthetic");
   app.add_option("--width", o.width, "frame width")->check(CLI::Range(64, 4096));
   app.add_option("--height", o.height, "frame height")->check(CLI::Range(64, 4096));
   app.add_option("--dwell-ns", o.dwell_ns, "dwell time per pixel (real time)");
-  app.add_flag("--keep-runs", o.keep_runs, "keep the tasks' run directories (their path is printed) to look into failures");
+  app.add_flag("--keep-runs", o.keep_runs,
+               "keep the tasks' run directories (their path is printed) to look into failures");
   CLI11_PARSE(app, argc, argv);
   spdlog::set_level(spdlog::level::err);
   ::signal(SIGPIPE, SIG_IGN);
@@ -413,7 +438,8 @@ int main(int argc, char** argv) {
 
   // --- image server child ---
   const std::uint16_t image_port = free_port();
-  std::vector<std::string> scan_args{"--set", fmt::format("width={}", o.width), "--set", fmt::format("height={}", o.height),
+  std::vector<std::string> scan_args{"--set", fmt::format("width={}", o.width),
+                                     "--set", fmt::format("height={}", o.height),
                                      "--set", fmt::format("dwell_ns={}", o.dwell_ns)};
   std::string backend = o.backend;
   std::unique_ptr<ImageServerProcess> image;
@@ -437,14 +463,17 @@ int main(int argc, char** argv) {
   };
   if (!make_image(backend)) {
     if (backend == "synthetic") {
-      std::fprintf(stderr, "soak: the image server did not start (%s)\n", o.image_server_bin.c_str());
+      std::fprintf(stderr, "soak: the image server did not start (%s)\n",
+                   o.image_server_bin.c_str());
       return 2;
     }
     image->kill_now(SIGKILL);
     backend = "synthetic";
-    std::printf("soak: backend '%s' is not available in this image server; using synthetic\n", o.backend.c_str());
+    std::printf("soak: backend '%s' is not available in this image server; using synthetic\n",
+                o.backend.c_str());
     if (!make_image(backend)) {
-      std::fprintf(stderr, "soak: the image server did not start (%s)\n", o.image_server_bin.c_str());
+      std::fprintf(stderr, "soak: the image server did not start (%s)\n",
+                   o.image_server_bin.c_str());
       return 2;
     }
   }
@@ -459,8 +488,9 @@ int main(int argc, char** argv) {
   tasks::TaskRunner* runner = nullptr;
   std::string service_error;
   control_server::ControlServer control(
-      co, [&](control_server::ImageLink& link, const control_server::ControlServerOptions& opts)
-              -> std::unique_ptr<control_server::TaskService> {
+      co,
+      [&](control_server::ImageLink& link, const control_server::ControlServerOptions& opts)
+          -> std::unique_ptr<control_server::TaskService> {
         auto s = tasks::make_runner_task_service(link, opts);
         if (!s) {
           service_error = s.error().message();
@@ -471,15 +501,19 @@ int main(int argc, char** argv) {
       });
   auto cport = control.start();
   if (!cport) {
-    std::fprintf(stderr, "soak: control server did not start: %s\n", cport.error().message().c_str());
+    std::fprintf(stderr, "soak: control server did not start: %s\n",
+                 cport.error().message().c_str());
     return 2;
   }
   const std::uint16_t port = *cport;
   const TaskPlan plan = plan_tasks(runner);
-  std::printf("soak: %.1f min, image server pid %d (%s backend, %dx%d, dwell %.0f ns) on %u, control server on %u\n",
-              o.minutes, image->pid(), backend.c_str(), o.width, o.height, o.dwell_ns, image_port, port);
-  std::printf("soak: tasks: %s%s\n", plan.description.c_str(),
-              service_error.empty() ? "" : (" (task service error: " + service_error + ")").c_str());
+  std::printf(
+      "soak: %.1f min, image server pid %d (%s backend, %dx%d, dwell %.0f ns) on %u, control "
+      "server on %u\n",
+      o.minutes, image->pid(), backend.c_str(), o.width, o.height, o.dwell_ns, image_port, port);
+  std::printf(
+      "soak: tasks: %s%s\n", plan.description.c_str(),
+      service_error.empty() ? "" : (" (task service error: " + service_error + ")").c_str());
   std::fflush(stdout);
 
   std::vector<std::thread> workers;
@@ -519,9 +553,11 @@ int main(int argc, char** argv) {
         continue;
       }
       switch (what(r)) {
-        case 0: case 1: {
+        case 0:
+        case 1: {
           auto check = std::make_shared<SequenceCheck>(st, control);
-          if (!c.subscribe([check](const core::FramePtr& f) { check->on_frame(f->header.sequence); })) {
+          if (!c.subscribe(
+                  [check](const core::FramePtr& f) { check->on_frame(f->header.sequence); })) {
             ++st.subscriptions;
             std::this_thread::sleep_for(std::chrono::milliseconds(100 + r() % 3000));
           }
@@ -534,27 +570,34 @@ int main(int argc, char** argv) {
         }
         case 3: {
           const double b = static_cast<double>(r() % 101);
-          if (auto sr = c.set_param("brightness", b)) ++st.params_set;
-          else if (sr.error().code == make_error_code(core::Errc::busy)) ++st.params_held;  // a task holds the imaging
-          else ++st.param_errors;
+          if (auto sr = c.set_param("brightness", b))
+            ++st.params_set;
+          else if (sr.error().code == make_error_code(core::Errc::busy))
+            ++st.params_held;  // a task holds the imaging
+          else
+            ++st.param_errors;
           if (!c.get_param("magnification")) ++st.param_errors;
           break;
         }
         case 4: {
           // Invalid values must be refused with a reason.
           auto bad = c.set_param("dwell_ns", -5);
-          if (!bad && !bad.error().message().empty()) ++st.params_refused_as_expected;
-          else st.problem("an invalid dwell_ns was not refused");
+          if (!bad && !bad.error().message().empty())
+            ++st.params_refused_as_expected;
+          else
+            st.problem("an invalid dwell_ns was not refused");
           break;
         }
         default: {
           // Slow reader: a callback that takes 150 ms per frame; the server must drop, not queue.
           ++st.slow_readers;
           auto check = std::make_shared<SequenceCheck>(st, control);
-          if (!c.subscribe([check](const core::FramePtr& f) {
-                check->on_frame(f->header.sequence);
-                std::this_thread::sleep_for(150ms);
-              }, 2)) {
+          if (!c.subscribe(
+                  [check](const core::FramePtr& f) {
+                    check->on_frame(f->header.sequence);
+                    std::this_thread::sleep_for(150ms);
+                  },
+                  2)) {
             std::this_thread::sleep_for(std::chrono::milliseconds(2000 + r() % 4000));
           }
         }
@@ -626,7 +669,8 @@ int main(int argc, char** argv) {
             ++st.misbehaving_closed_by_server;
           } else {
             ++st.misbehaving_left_open;
-            st.problem(fmt::format("a misbehaving connection (kind {}) was not closed by the server", kind));
+            st.problem(fmt::format(
+                "a misbehaving connection (kind {}) was not closed by the server", kind));
           }
         }
         --running;
@@ -694,7 +738,8 @@ int main(int argc, char** argv) {
   bool deadlock = false, image_crash = false;
   std::string image_crash_reason;
   std::vector<double> restart_at;
-  for (int i = 1; i <= o.restarts; ++i) restart_at.push_back(total_s * (0.25 + 0.6 * i / (o.restarts + 1)));
+  for (int i = 1; i <= o.restarts; ++i)
+    restart_at.push_back(total_s * (0.25 + 0.6 * i / (o.restarts + 1)));
   std::size_t next_restart = 0;
   client::Client mon;
   while (seconds_since(t0) < total_s) {
@@ -703,15 +748,17 @@ int main(int argc, char** argv) {
     if (!mon.connected()) (void)mon.connect("127.0.0.1", port, 2000ms);
     const auto q0 = Clock::now();
     auto s = mon.status();
-    const auto ms = static_cast<std::uint64_t>(std::chrono::duration_cast<std::chrono::milliseconds>(Clock::now() - q0).count());
+    const auto ms = static_cast<std::uint64_t>(
+        std::chrono::duration_cast<std::chrono::milliseconds>(Clock::now() - q0).count());
     ++st.status_checks;
     st.max_status_ms = std::max(st.max_status_ms.load(), ms);
     if (!s) {
       ++st.status_failures;
       if (++consecutive_status_failures >= 5) {
         deadlock = true;
-        st.problem(fmt::format("control server did not answer status 5 times in a row at t={:.0f} s: {}", t,
-                               s.error().message()));
+        st.problem(
+            fmt::format("control server did not answer status 5 times in a row at t={:.0f} s: {}",
+                        t, s.error().message()));
         break;
       }
     } else {
@@ -731,21 +778,22 @@ int main(int argc, char** argv) {
       ++st.restarts;
       auto ws = image->kill_now(sig);
       if (sig == SIGTERM && ws && *ws != 0)
-        st.problem(fmt::format("image server did not exit cleanly on SIGTERM (wait status {})", *ws));
+        st.problem(
+            fmt::format("image server did not exit cleanly on SIGTERM (wait status {})", *ws));
       std::this_thread::sleep_for(std::chrono::milliseconds(500 + rng() % 1500));
       if (!make_image(backend)) {
         st.problem("image server did not come back after a restart");
         break;
       }
-      std::printf("soak: t=%.0f s: image server restarted (%s), pid %d\n", t, sig == SIGTERM ? "SIGTERM" : "SIGKILL",
-                  image->pid());
+      std::printf("soak: t=%.0f s: image server restarted (%s), pid %d\n", t,
+                  sig == SIGTERM ? "SIGTERM" : "SIGKILL", image->pid());
       std::fflush(stdout);
       ++next_restart;
     }
     if (static_cast<long>(t) % 60 == 0) {
       std::printf("soak: t=%.0f s: %lu frames, rss %ld KiB (%s), %lu restarts\n", t,
-                  static_cast<unsigned long>(st.frames.load()), rss.back().second, memory_breakdown().c_str(),
-                  static_cast<unsigned long>(st.restarts.load()));
+                  static_cast<unsigned long>(st.frames.load()), rss.back().second,
+                  memory_breakdown().c_str(), static_cast<unsigned long>(st.restarts.load()));
       std::fflush(stdout);
     }
   }
@@ -796,29 +844,45 @@ int main(int argc, char** argv) {
   const bool tasks_ok = st.unfinished_tasks.empty();
   const bool open_ok = st.misbehaving_left_open == 0;
   const bool shutdown_ok = image_clean && control_stop_s < 5;
-  const bool all_ok = crash_ok && deadlock_ok && mem_ok && seq_ok && tasks_ok && open_ok && shutdown_ok;
+  const bool all_ok =
+      crash_ok && deadlock_ok && mem_ok && seq_ok && tasks_ok && open_ok && shutdown_ok;
 
   auto pf = [](bool b) { return b ? "PASS" : "FAIL"; };
-  std::printf("\n=== semservo soak: %.1f min (%.0f s), seed %lu, %s backend %dx%d ===\n", elapsed / 60, elapsed,
-              static_cast<unsigned long>(o.seed), backend.c_str(), o.width, o.height);
+  std::printf("\n=== semservo soak: %.1f min (%.0f s), seed %lu, %s backend %dx%d ===\n",
+              elapsed / 60, elapsed, static_cast<unsigned long>(o.seed), backend.c_str(), o.width,
+              o.height);
   std::printf("tasks: %s\n", plan.description.c_str());
-  std::printf("frames received by subscribers: %lu over %lu subscriptions (%lu disconnects); grabs %lu ok, %lu failed\n",
-              static_cast<unsigned long>(st.frames.load()), static_cast<unsigned long>(st.subscriptions.load()),
-              static_cast<unsigned long>(st.disconnects.load()), static_cast<unsigned long>(st.grabs.load()),
-              static_cast<unsigned long>(st.grab_errors.load()));
-  std::printf("parameters: %lu set, %lu refused while a task held the imaging parameters, %lu invalid values refused "
-              "with a reason, %lu errors\n",
-              static_cast<unsigned long>(st.params_set.load()), static_cast<unsigned long>(st.params_held.load()),
-              static_cast<unsigned long>(st.params_refused_as_expected.load()),
-              static_cast<unsigned long>(st.param_errors.load()));
-  std::printf("misbehaving clients: %lu garbage, %lu oversized, %lu half-open, %lu slow readers; %lu closed by the server, %lu left open\n",
-              static_cast<unsigned long>(st.garbage_conns.load()), static_cast<unsigned long>(st.oversized_conns.load()),
-              static_cast<unsigned long>(st.half_open_conns.load()), static_cast<unsigned long>(st.slow_readers.load()),
-              static_cast<unsigned long>(st.misbehaving_closed_by_server.load()),
-              static_cast<unsigned long>(st.misbehaving_left_open.load()));
-  std::printf("image server restarts: %lu (control server reconnects %lu); frames dropped for slow subscribers %lu\n",
-              static_cast<unsigned long>(st.restarts.load()), static_cast<unsigned long>(control.link().stats().reconnects),
-              static_cast<unsigned long>(control.frames_dropped()));
+  std::printf(
+      "frames received by subscribers: %lu over %lu subscriptions (%lu disconnects); grabs %lu ok, "
+      "%lu failed\n",
+      static_cast<unsigned long>(st.frames.load()),
+      static_cast<unsigned long>(st.subscriptions.load()),
+      static_cast<unsigned long>(st.disconnects.load()),
+      static_cast<unsigned long>(st.grabs.load()),
+      static_cast<unsigned long>(st.grab_errors.load()));
+  std::printf(
+      "parameters: %lu set, %lu refused while a task held the imaging parameters, %lu invalid "
+      "values refused "
+      "with a reason, %lu errors\n",
+      static_cast<unsigned long>(st.params_set.load()),
+      static_cast<unsigned long>(st.params_held.load()),
+      static_cast<unsigned long>(st.params_refused_as_expected.load()),
+      static_cast<unsigned long>(st.param_errors.load()));
+  std::printf(
+      "misbehaving clients: %lu garbage, %lu oversized, %lu half-open, %lu slow readers; %lu "
+      "closed by the server, %lu left open\n",
+      static_cast<unsigned long>(st.garbage_conns.load()),
+      static_cast<unsigned long>(st.oversized_conns.load()),
+      static_cast<unsigned long>(st.half_open_conns.load()),
+      static_cast<unsigned long>(st.slow_readers.load()),
+      static_cast<unsigned long>(st.misbehaving_closed_by_server.load()),
+      static_cast<unsigned long>(st.misbehaving_left_open.load()));
+  std::printf(
+      "image server restarts: %lu (control server reconnects %lu); frames dropped for slow "
+      "subscribers %lu\n",
+      static_cast<unsigned long>(st.restarts.load()),
+      static_cast<unsigned long>(control.link().stats().reconnects),
+      static_cast<unsigned long>(control.frames_dropped()));
   {
     std::lock_guard lk(st.m);
     std::printf("tasks run: %d", task_total);
@@ -831,29 +895,37 @@ int main(int argc, char** argv) {
       std::vector<std::pair<int, std::string>> by_count;  // (count, first example)
       for (auto& [r, ce] : reasons) by_count.push_back(ce);
       std::sort(by_count.rbegin(), by_count.rend());
-      std::printf("  %s failures by reason (alike but for their numbers; the first one of each):\n", n.c_str());
+      std::printf("  %s failures by reason (alike but for their numbers; the first one of each):\n",
+                  n.c_str());
       for (std::size_t i = 0; i < by_count.size() && i < 5; ++i)
         std::printf("    %d x %s\n", by_count[i].first, by_count[i].second.c_str());
       if (by_count.size() > 5) std::printf("    ... and %zu other reasons\n", by_count.size() - 5);
     }
   }
-  std::printf("status checks: %lu, failed %lu, slowest %lu ms\n", static_cast<unsigned long>(st.status_checks.load()),
-              static_cast<unsigned long>(st.status_failures.load()), static_cast<unsigned long>(st.max_status_ms.load()));
+  std::printf("status checks: %lu, failed %lu, slowest %lu ms\n",
+              static_cast<unsigned long>(st.status_checks.load()),
+              static_cast<unsigned long>(st.status_failures.load()),
+              static_cast<unsigned long>(st.max_status_ms.load()));
   std::printf("\npass criteria:\n");
   std::printf("  [%s] no crash (image server exits only when killed%s)\n", pf(crash_ok),
               image_crash ? (": " + image_crash_reason).c_str() : "");
-  std::printf("  [%s] no deadlock (control server answered status every second; slowest %lu ms)\n", pf(deadlock_ok),
-              static_cast<unsigned long>(st.max_status_ms.load()));
-  std::printf("  [%s] resident memory growth after warm-up <= 5%% for each daemon: control server + clients %.0f -> %.0f KiB (%+.2f%%); "
-              "image server last run %.0f -> %.0f KiB (%+.2f%%)\n",
-              pf(mem_ok), base, end, growth, ibase, iend, igrowth);
-  std::printf("  [%s] sequence numbers never backwards for a subscriber (%lu backwards, %lu repeated)\n", pf(seq_ok),
-              static_cast<unsigned long>(st.backwards.load()), static_cast<unsigned long>(st.duplicates.load()));
-  std::printf("  [%s] every task ended with a final status (%d ended, %zu without)\n", pf(tasks_ok), task_total,
-              st.unfinished_tasks.size());
+  std::printf("  [%s] no deadlock (control server answered status every second; slowest %lu ms)\n",
+              pf(deadlock_ok), static_cast<unsigned long>(st.max_status_ms.load()));
+  std::printf(
+      "  [%s] resident memory growth after warm-up <= 5%% for each daemon: control server + "
+      "clients %.0f -> %.0f KiB (%+.2f%%); "
+      "image server last run %.0f -> %.0f KiB (%+.2f%%)\n",
+      pf(mem_ok), base, end, growth, ibase, iend, igrowth);
+  std::printf(
+      "  [%s] sequence numbers never backwards for a subscriber (%lu backwards, %lu repeated)\n",
+      pf(seq_ok), static_cast<unsigned long>(st.backwards.load()),
+      static_cast<unsigned long>(st.duplicates.load()));
+  std::printf("  [%s] every task ended with a final status (%d ended, %zu without)\n", pf(tasks_ok),
+              task_total, st.unfinished_tasks.size());
   std::printf("  [%s] every misbehaving connection was closed by the server\n", pf(open_ok));
-  std::printf("  [%s] clean shutdown (control server stopped in %.2f s, image server exit status %d)\n", pf(shutdown_ok),
-              control_stop_s, image_exit ? *image_exit : -1);
+  std::printf(
+      "  [%s] clean shutdown (control server stopped in %.2f s, image server exit status %d)\n",
+      pf(shutdown_ok), control_stop_s, image_exit ? *image_exit : -1);
   if (!st.problems.empty()) {
     std::printf("problems:\n");
     for (const auto& p : st.problems) std::printf("  - %s\n", p.c_str());

@@ -41,24 +41,32 @@ core::Result<v1::TaskStarted> TaskClient::start(const std::string& task, const T
   req->set_task(task);
   for (const auto& [k, v] : params) {
     auto& out = (*req->mutable_params())[k];
-    std::visit([&](const auto& x) {
-      using T = std::decay_t<decltype(x)>;
-      if constexpr (std::is_same_v<T, double>) out.set_number(x);
-      else if constexpr (std::is_same_v<T, std::int64_t>) out.set_integer(x);
-      else if constexpr (std::is_same_v<T, bool>) out.set_flag(x);
-      else out.set_text(x);
-    }, v);
+    std::visit(
+        [&](const auto& x) {
+          using T = std::decay_t<decltype(x)>;
+          if constexpr (std::is_same_v<T, double>)
+            out.set_number(x);
+          else if constexpr (std::is_same_v<T, std::int64_t>)
+            out.set_integer(x);
+          else if constexpr (std::is_same_v<T, bool>)
+            out.set_flag(x);
+          else
+            out.set_text(x);
+        },
+        v);
   }
   auto r = client_.request(std::move(env));
   if (!r) return r.error();
   if (auto st = status_error(*r)) return st;
   if (!r->has_task_started()) {
-    return Error(Errc::protocol_error, fmt::format("answered a task request with {}", net::body_name(*r)));
+    return Error(Errc::protocol_error,
+                 fmt::format("answered a task request with {}", net::body_name(*r)));
   }
   return r->task_started();
 }
 
-core::Result<v1::TaskResult> TaskClient::wait(const std::string& run_id, std::chrono::milliseconds timeout,
+core::Result<v1::TaskResult> TaskClient::wait(const std::string& run_id,
+                                              std::chrono::milliseconds timeout,
                                               const ProgressFn& on_progress) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   std::unique_lock l(m_);
@@ -78,8 +86,10 @@ core::Result<v1::TaskResult> TaskClient::wait(const std::string& run_id, std::ch
       runs_.erase(run_id);
       return res;
     }
-    if (!client_.connected()) return Error(Errc::unavailable, "connection to the control server was lost");
-    if (cv_.wait_until(l, std::min(deadline, std::chrono::steady_clock::now() + std::chrono::milliseconds(200))) ==
+    if (!client_.connected())
+      return Error(Errc::unavailable, "connection to the control server was lost");
+    if (cv_.wait_until(l, std::min(deadline, std::chrono::steady_clock::now() +
+                                                 std::chrono::milliseconds(200))) ==
             std::cv_status::timeout &&
         std::chrono::steady_clock::now() >= deadline) {
       return Error(Errc::timeout, fmt::format("run {} did not finish within {} s", run_id,
@@ -89,7 +99,8 @@ core::Result<v1::TaskResult> TaskClient::wait(const std::string& run_id, std::ch
 }
 
 core::Result<v1::TaskResult> TaskClient::run(const std::string& task, const TaskParams& params,
-                                             std::chrono::milliseconds timeout, const ProgressFn& on_progress) {
+                                             std::chrono::milliseconds timeout,
+                                             const ProgressFn& on_progress) {
   auto s = start(task, params);
   if (!s) return s.error();
   return wait(s->run_id(), timeout, on_progress);
@@ -110,7 +121,8 @@ core::Result<v1::TaskStatusReply> TaskClient::status(const std::string& run_id) 
   if (!r) return r.error();
   if (auto st = status_error(*r)) return st;
   if (!r->has_task_status_reply()) {
-    return Error(Errc::protocol_error, fmt::format("answered a task status request with {}", net::body_name(*r)));
+    return Error(Errc::protocol_error,
+                 fmt::format("answered a task status request with {}", net::body_name(*r)));
   }
   return r->task_status_reply();
 }
@@ -122,7 +134,8 @@ core::Result<v1::DeviceReply> TaskClient::device(const v1::DeviceCommand& cmd) {
   if (!r) return r.error();
   if (auto st = status_error(*r)) return st;
   if (!r->has_device_reply()) {
-    return Error(Errc::protocol_error, fmt::format("answered a device command with {}", net::body_name(*r)));
+    return Error(Errc::protocol_error,
+                 fmt::format("answered a device command with {}", net::body_name(*r)));
   }
   return r->device_reply();
 }

@@ -2,11 +2,11 @@
 
 #include <sys/stat.h>
 
+#include <fcntl.h>
+#include <unistd.h>
 #include <algorithm>
 #include <cerrno>
 #include <cstring>
-#include <fcntl.h>
-#include <unistd.h>
 
 #include <fmt/format.h>
 #include <openssl/crypto.h>
@@ -22,10 +22,14 @@ using core::Error;
 
 std::string_view role_name(Role role) {
   switch (role) {
-    case Role::viewer: return "viewer";
-    case Role::operator_: return "operator";
-    case Role::admin: return "admin";
-    case Role::none: break;
+    case Role::viewer:
+      return "viewer";
+    case Role::operator_:
+      return "operator";
+    case Role::admin:
+      return "admin";
+    case Role::none:
+      break;
   }
   return "none";
 }
@@ -88,33 +92,36 @@ core::Result<std::vector<Key>> load_key_file(const std::string& path) {
   try {
     doc = toml::parse_file(path);
   } catch (const toml::parse_error& e) {
-    return Error(Errc::invalid_argument,
-                 fmt::format("key file {}: {} (line {})", path, e.description(),
-                             e.source().begin.line));
+    return Error(Errc::invalid_argument, fmt::format("key file {}: {} (line {})", path,
+                                                     e.description(), e.source().begin.line));
   }
   const toml::array* entries = doc["key"].as_array();
   if (entries == nullptr || entries->empty()) {
-    return Error(Errc::invalid_argument,
-                 fmt::format("key file {}: no [[key]] entries (each needs id, role, secret)", path));
+    return Error(
+        Errc::invalid_argument,
+        fmt::format("key file {}: no [[key]] entries (each needs id, role, secret)", path));
   }
   std::vector<Key> keys;
   for (std::size_t i = 0; i < entries->size(); ++i) {
     const toml::table* t = (*entries)[i].as_table();
     if (t == nullptr) {
-      return Error(Errc::invalid_argument, fmt::format("key file {}: key #{} is not a table", path, i + 1));
+      return Error(Errc::invalid_argument,
+                   fmt::format("key file {}: key #{} is not a table", path, i + 1));
     }
     Key k;
     k.id = (*t)["id"].value_or(std::string{});
     std::string role = (*t)["role"].value_or(std::string{});
     std::string secret = (*t)["secret"].value_or(std::string{});
     if (k.id.empty()) {
-      return Error(Errc::invalid_argument, fmt::format("key file {}: key #{} has no id", path, i + 1));
+      return Error(Errc::invalid_argument,
+                   fmt::format("key file {}: key #{} has no id", path, i + 1));
     }
     auto r = parse_role(role);
     if (!r) {
-      return Error(Errc::invalid_argument,
-                   fmt::format("key file {}: key '{}' has role '{}' (expected viewer, operator or admin)",
-                               path, k.id, role));
+      return Error(
+          Errc::invalid_argument,
+          fmt::format("key file {}: key '{}' has role '{}' (expected viewer, operator or admin)",
+                      path, k.id, role));
     }
     k.role = *r;
     auto bytes = from_hex(secret);
@@ -125,7 +132,8 @@ core::Result<std::vector<Key>> load_key_file(const std::string& path) {
     }
     k.secret = std::move(*bytes);
     if (std::any_of(keys.begin(), keys.end(), [&](const Key& o) { return o.id == k.id; })) {
-      return Error(Errc::invalid_argument, fmt::format("key file {}: duplicate key id '{}'", path, k.id));
+      return Error(Errc::invalid_argument,
+                   fmt::format("key file {}: duplicate key id '{}'", path, k.id));
     }
     keys.push_back(std::move(k));
   }
@@ -143,19 +151,25 @@ Bytes random_bytes(std::size_t n) {
 core::Result<Key> generate_key_file(const std::string& path, const std::string& id, Role role,
                                     std::size_t secret_bytes) {
   if (id.empty() || id.find_first_of("\"\\\n") != std::string::npos) {
-    return Error(Errc::invalid_argument, "key id must be non-empty and contain no quotes or newlines");
+    return Error(Errc::invalid_argument,
+                 "key id must be non-empty and contain no quotes or newlines");
   }
-  if (role == Role::none) return Error(Errc::invalid_argument, "key role must be viewer, operator or admin");
+  if (role == Role::none)
+    return Error(Errc::invalid_argument, "key role must be viewer, operator or admin");
   if (secret_bytes < kMinSecretBytes) {
-    return Error(Errc::invalid_argument, fmt::format("secret must be at least {} bytes", kMinSecretBytes));
+    return Error(Errc::invalid_argument,
+                 fmt::format("secret must be at least {} bytes", kMinSecretBytes));
   }
   Key k{id, role, random_bytes(secret_bytes)};
   int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_EXCL, 0600);
   if (fd < 0) {
-    return Error(Errc::failed_precondition, fmt::format("cannot create key file {}: {}", path, std::strerror(errno)));
+    return Error(Errc::failed_precondition,
+                 fmt::format("cannot create key file {}: {}", path, std::strerror(errno)));
   }
-  std::string text = fmt::format("# semservo pre-shared key; keep this file mode 0600\n[[key]]\nid = \"{}\"\nrole = \"{}\"\nsecret = \"{}\"\n",
-                                 k.id, role_name(role), to_hex(k.secret));
+  std::string text = fmt::format(
+      "# semservo pre-shared key; keep this file mode 0600\n[[key]]\nid = \"{}\"\nrole = "
+      "\"{}\"\nsecret = \"{}\"\n",
+      k.id, role_name(role), to_hex(k.secret));
   bool ok = ::write(fd, text.data(), text.size()) == static_cast<ssize_t>(text.size());
   ::close(fd);
   if (!ok) return Error(Errc::internal, fmt::format("cannot write key file {}", path));
@@ -243,8 +257,9 @@ core::Result<Role> Authenticator::verify(const std::string& peer, const Bytes& c
   // address' attempts at that key, never the key's holder elsewhere.
   const std::string who = fmt::format("key id '{}' from {}", key_id, peer);
   if (auto left = limiter_.locked_for(who); left.count() > 0) {
-    return Error(Errc::busy, fmt::format("too many failed authentication attempts for {}; retry in {} s",
-                                         who, (left.count() + 999) / 1000));
+    return Error(Errc::busy,
+                 fmt::format("too many failed authentication attempts for {}; retry in {} s", who,
+                             (left.count() + 999) / 1000));
   }
   auto it = keys_.find(key_id);
   // Compute a proof even for unknown ids so the time taken does not reveal which ids exist.
@@ -255,8 +270,9 @@ core::Result<Role> Authenticator::verify(const std::string& peer, const Bytes& c
             constant_time_equal(expected, proof);
   if (!ok) {
     limiter_.record_failure(who);
-    return Error(Errc::unauthenticated,
-                 fmt::format("authentication failed for key id '{}': unknown key or wrong secret", key_id));
+    return Error(
+        Errc::unauthenticated,
+        fmt::format("authentication failed for key id '{}': unknown key or wrong secret", key_id));
   }
   limiter_.record_success(who);
   return it->second.role;

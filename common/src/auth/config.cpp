@@ -66,8 +66,9 @@ struct Reader {
 
   /// One number (every axis) or an array of three (x, y, z), each in [min, max]; `given` tells
   /// whether the key was there.
-  bool per_axis(const toml::table& t, std::string_view section, const char* key, std::array<double, 3>& out,
-                double min, double max, std::string_view range_name, bool* given = nullptr) {
+  bool per_axis(const toml::table& t, std::string_view section, const char* key,
+                std::array<double, 3>& out, double min, double max, std::string_view range_name,
+                bool* given = nullptr) {
     const toml::node* n = t.get(key);
     if (given != nullptr) *given = n != nullptr;
     if (n == nullptr) return true;
@@ -79,8 +80,9 @@ struct Reader {
     std::array<double, 3> v{};
     if (const auto* a = n->as_array()) {
       if (a->size() != 3) {
-        return fail(fmt::format("[{}] {} must be one number or an array of 3 (x, y, z), got {} values", section,
-                                key, a->size()));
+        return fail(
+            fmt::format("[{}] {} must be one number or an array of 3 (x, y, z), got {} values",
+                        section, key, a->size()));
       }
       for (std::size_t i = 0; i < 3; ++i) {
         auto x = number((*a)[i]);
@@ -95,7 +97,8 @@ struct Reader {
     for (std::size_t i = 0; i < 3; ++i) {
       if (!(v[i] >= min && v[i] <= max)) {
         return fail(fmt::format("[{}] {}{} = {} is outside {} [{}, {}]", section, key,
-                                n->is_array() ? fmt::format("[{}]", i) : std::string(), v[i], range_name, min, max));
+                                n->is_array() ? fmt::format("[{}]", i) : std::string(), v[i],
+                                range_name, min, max));
       }
     }
     out = v;
@@ -108,8 +111,10 @@ struct Reader {
     const toml::node* n = t.get(key);
     if (n == nullptr) return true;
     std::optional<double> v;
-    if (auto i = n->value_exact<std::int64_t>()) v = static_cast<double>(*i);
-    else if (auto d = n->value_exact<double>()) v = *d;
+    if (auto i = n->value_exact<std::int64_t>())
+      v = static_cast<double>(*i);
+    else if (auto d = n->value_exact<double>())
+      v = *d;
     if (!v) return fail(fmt::format("[{}] {} must be a number", section, key));
     if (*v < min || *v > max) {
       return fail(fmt::format("[{}] {} = {} is outside [{}, {}]", section, key, *v, min, max));
@@ -132,13 +137,15 @@ core::Result<Config> load_config(const std::string& path) {
   Config c;
   c.source = path;
   Reader r{path, fs::absolute(path).parent_path(), {}};
-  static const std::set<std::string> kSections = {"image_server", "control_server", "auth",  "client",
-                                                  "runs",         "dashboard",      "devices", "tasks",
-                                                  "sim",          "scan",           "quality", "tls"};
+  static const std::set<std::string> kSections = {
+      "image_server", "control_server", "auth", "client", "runs",    "dashboard",
+      "devices",      "tasks",          "sim",  "scan",   "quality", "tls"};
   for (const auto& [k, v] : doc) {
     std::string key(k.str());
-    if (!kSections.count(key)) r.fail(fmt::format("unknown section [{}]", key));
-    else if (!v.is_table()) r.fail(fmt::format("[{}] must be a table", key));
+    if (!kSections.count(key))
+      r.fail(fmt::format("unknown section [{}]", key));
+    else if (!v.is_table())
+      r.fail(fmt::format("[{}] must be a table", key));
   }
   if (!r.error.empty()) return Error(Errc::invalid_argument, r.error);
 
@@ -160,7 +167,8 @@ core::Result<Config> load_config(const std::string& path) {
       r.fail("[tls] cert_file and key_file go together (both or neither)");
   }
   if (auto* t = doc["client"].as_table()) {
-    r.check_keys(*t, "client", {"server", "key_file", "key_id", "tls_ca_file", "tls_server_name"}) &&
+    r.check_keys(*t, "client",
+                 {"server", "key_file", "key_id", "tls_ca_file", "tls_server_name"}) &&
         r.str(*t, "client", "server", c.client.server) &&
         r.str(*t, "client", "key_file", c.client.key_file, true) &&
         r.str(*t, "client", "key_id", c.client.key_id) &&
@@ -186,18 +194,22 @@ core::Result<Config> load_config(const std::string& path) {
     const double hw_max_um = (hw_range.max_v - hw_range.min_v) * um_per_v;
     std::array<double, 3> min_um{}, max_um{};
     bool has_min_um = false, has_max_um = false;
-    r.check_keys(*t, "devices", {"stage", "stage_port", "stage_min_v", "stage_max_v", "stage_min_um", "stage_max_um",
-                                 "stage_max_step_v", "gripper", "manipulator", "manipulator_port"}) &&
+    r.check_keys(
+        *t, "devices",
+        {"stage", "stage_port", "stage_min_v", "stage_max_v", "stage_min_um", "stage_max_um",
+         "stage_max_step_v", "gripper", "manipulator", "manipulator_port"}) &&
         r.choice(*t, "devices", "stage", c.devices.stage, {"none", "nv40"}) &&
         r.str(*t, "devices", "stage_port", c.devices.stage_port) &&
-        r.per_axis(*t, "devices", "stage_min_v", c.devices.stage_min_v, hw_range.min_v, hw_range.max_v,
-                   "the NV 40/3's range (V)") &&
-        r.per_axis(*t, "devices", "stage_max_v", c.devices.stage_max_v, hw_range.min_v, hw_range.max_v,
-                   "the NV 40/3's range (V)") &&
-        r.per_axis(*t, "devices", "stage_min_um", min_um, 0, hw_max_um, "the stage's travel (um)", &has_min_um) &&
-        r.per_axis(*t, "devices", "stage_max_um", max_um, 0, hw_max_um, "the stage's travel (um)", &has_max_um) &&
-        r.per_axis(*t, "devices", "stage_max_step_v", c.devices.stage_max_step_v, 0.001, hw_range.max_step_v,
-                   "the driver's step bound (V)") &&
+        r.per_axis(*t, "devices", "stage_min_v", c.devices.stage_min_v, hw_range.min_v,
+                   hw_range.max_v, "the NV 40/3's range (V)") &&
+        r.per_axis(*t, "devices", "stage_max_v", c.devices.stage_max_v, hw_range.min_v,
+                   hw_range.max_v, "the NV 40/3's range (V)") &&
+        r.per_axis(*t, "devices", "stage_min_um", min_um, 0, hw_max_um, "the stage's travel (um)",
+                   &has_min_um) &&
+        r.per_axis(*t, "devices", "stage_max_um", max_um, 0, hw_max_um, "the stage's travel (um)",
+                   &has_max_um) &&
+        r.per_axis(*t, "devices", "stage_max_step_v", c.devices.stage_max_step_v, 0.001,
+                   hw_range.max_step_v, "the driver's step bound (V)") &&
         r.choice(*t, "devices", "gripper", c.devices.gripper, {"none", "fake"}) &&
         r.choice(*t, "devices", "manipulator", c.devices.manipulator, {"none", "mm3a"}) &&
         r.str(*t, "devices", "manipulator_port", c.devices.manipulator_port);
@@ -207,9 +219,11 @@ core::Result<Config> load_config(const std::string& path) {
       if (has_min_um) lo = std::max(lo, hw_range.min_v + min_um[a] / um_per_v);
       if (has_max_um) hi = std::min(hi, hw_range.min_v + max_um[a] / um_per_v);
       if (!(lo < hi)) {
-        r.fail(fmt::format("[devices] stage limits of axis {}: the lowest voltage {:.3f} V is not below the highest "
-                           "{:.3f} V (stage_min_v/stage_min_um against stage_max_v/stage_max_um)",
-                           "xyz"[a], lo, hi));
+        r.fail(
+            fmt::format("[devices] stage limits of axis {}: the lowest voltage {:.3f} V is not "
+                        "below the highest "
+                        "{:.3f} V (stage_min_v/stage_min_um against stage_max_v/stage_max_um)",
+                        "xyz"[a], lo, hi));
       }
     }
     if (r.error.empty() && c.devices.stage == "nv40" && c.devices.stage_port.empty()) {
@@ -228,11 +242,17 @@ core::Result<Config> load_config(const std::string& path) {
       }
       auto& out = c.task_defaults[std::string(task.str())];
       for (const auto& [pk, pv] : *params) {
-        if (auto i = pv.value_exact<std::int64_t>()) out[std::string(pk.str())] = *i;
-        else if (auto d = pv.value_exact<double>()) out[std::string(pk.str())] = *d;
-        else if (auto b = pv.value_exact<bool>()) out[std::string(pk.str())] = *b;
-        else if (auto s = pv.value_exact<std::string>()) out[std::string(pk.str())] = *s;
-        else r.fail(fmt::format("[tasks.{}] {} must be a number, boolean or string", task.str(), pk.str()));
+        if (auto i = pv.value_exact<std::int64_t>())
+          out[std::string(pk.str())] = *i;
+        else if (auto d = pv.value_exact<double>())
+          out[std::string(pk.str())] = *d;
+        else if (auto b = pv.value_exact<bool>())
+          out[std::string(pk.str())] = *b;
+        else if (auto s = pv.value_exact<std::string>())
+          out[std::string(pk.str())] = *s;
+        else
+          r.fail(fmt::format("[tasks.{}] {} must be a number, boolean or string", task.str(),
+                             pk.str()));
       }
     }
   }

@@ -19,16 +19,18 @@ KeyFileAuthenticator::KeyFileAuthenticator(std::vector<Key> keys, RateLimitOptio
 
 std::string KeyFileAuthenticator::make_challenge() { return to_string(auth_.make_challenge()); }
 
-core::Result<int> KeyFileAuthenticator::verify(const std::string& peer_address, const std::string& challenge,
+core::Result<int> KeyFileAuthenticator::verify(const std::string& peer_address,
+                                               const std::string& challenge,
                                                const v1::AuthRequest& req) {
-  auto r = auth_.verify(peer_address, to_bytes(challenge), req.key_id(), to_bytes(req.client_nonce()),
-                        to_bytes(req.hmac()));
+  auto r = auth_.verify(peer_address, to_bytes(challenge), req.key_id(),
+                        to_bytes(req.client_nonce()), to_bytes(req.hmac()));
   if (!r) {
-    spdlog::warn("{}: refused authentication from {} for key id '{}': {}", server_name_, peer_address, req.key_id(),
-                 r.error().message());
+    spdlog::warn("{}: refused authentication from {} for key id '{}': {}", server_name_,
+                 peer_address, req.key_id(), r.error().message());
     return r.error();
   }
-  spdlog::info("{}: key '{}' from {} authenticated as {}", server_name_, req.key_id(), peer_address, role_name(*r));
+  spdlog::info("{}: key '{}' from {} authenticated as {}", server_name_, req.key_id(), peer_address,
+               role_name(*r));
   return static_cast<int>(to_proto(*r));
 }
 
@@ -40,10 +42,12 @@ core::Result<std::shared_ptr<net::Authenticator>> make_server_authenticator(
       std::make_shared<KeyFileAuthenticator>(std::move(*keys), limits, server_name));
 }
 
-std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(Credentials creds) {
+std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(
+    Credentials creds) {
   return [creds = std::move(creds)](const std::string& challenge) -> core::Result<v1::AuthRequest> {
     if (creds.empty()) {
-      return core::Error(core::Errc::unauthenticated, "the server requires authentication and no key was given");
+      return core::Error(core::Errc::unauthenticated,
+                         "the server requires authentication and no key was given");
     }
     Bytes nonce = random_bytes(kNonceBytes);
     Bytes proof = compute_proof(creds.secret, to_bytes(challenge), nonce, creds.key_id);
@@ -55,7 +59,8 @@ std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_aut
   };
 }
 
-core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file, const std::string& server_name) {
+core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file,
+                                          const std::string& server_name) {
   DaemonAuth out;
   if (config_file.empty()) return out;
   auto cfg = load_config(config_file);
@@ -90,10 +95,12 @@ core::Result<DaemonTls> load_daemon_tls(const std::string& config_file, const Tl
   DaemonTls out;
   if (!f.cert_file.empty() || !f.key_file.empty()) {
     if (f.cert_file.empty() || f.key_file.empty())
-      return core::Error(core::Errc::invalid_argument,
-                         "TLS needs both a certificate file and its private key file (--tls-cert and --tls-key, "
-                         "or [tls] cert_file and key_file)");
-    if (auto st = check_private_file(f.key_file)) return core::Error(st.code, "TLS " + st.message());
+      return core::Error(
+          core::Errc::invalid_argument,
+          "TLS needs both a certificate file and its private key file (--tls-cert and --tls-key, "
+          "or [tls] cert_file and key_file)");
+    if (auto st = check_private_file(f.key_file))
+      return core::Error(st.code, "TLS " + st.message());
     auto ctx = net::make_server_tls_context(f.cert_file, f.key_file);
     if (!ctx) return ctx.error();
     out.server = std::move(*ctx);

@@ -21,15 +21,19 @@ std::string fmt_double(double v, int digits = 3) {
 
 std::string_view to_string(AutofocusMethod m) {
   switch (m) {
-    case AutofocusMethod::visual_servo: return "visual_servo";
-    case AutofocusMethod::search: return "search";
-    case AutofocusMethod::bracket_fit: return "bracket_fit";
+    case AutofocusMethod::visual_servo:
+      return "visual_servo";
+    case AutofocusMethod::search:
+      return "search";
+    case AutofocusMethod::bracket_fit:
+      return "bracket_fit";
   }
   return "?";
 }
 
 std::optional<AutofocusMethod> parse_autofocus_method(std::string_view name) {
-  if (name == "visual_servo" || name == "servo" || name == "thesis") return AutofocusMethod::visual_servo;
+  if (name == "visual_servo" || name == "servo" || name == "thesis")
+    return AutofocusMethod::visual_servo;
   if (name == "search") return AutofocusMethod::search;
   if (name == "bracket_fit" || name == "fit") return AutofocusMethod::bracket_fit;
   return std::nullopt;
@@ -37,18 +41,23 @@ std::optional<AutofocusMethod> parse_autofocus_method(std::string_view name) {
 
 std::string_view to_string(AutofocusStatus s) {
   switch (s) {
-    case AutofocusStatus::running: return "running";
-    case AutofocusStatus::converged: return "converged";
-    case AutofocusStatus::failed: return "failed";
+    case AutofocusStatus::running:
+      return "running";
+    case AutofocusStatus::converged:
+      return "converged";
+    case AutofocusStatus::failed:
+      return "failed";
   }
   return "?";
 }
 
 // ---------------------------------------------------------------------------------------------
 AutofocusLaw::AutofocusLaw(AutofocusCommonOptions common) : common_(std::move(common)) {
-  if (common_.min_step < 0 || common_.max_step > kMaxFocusStep || common_.min_step >= common_.max_step)
-    throw std::invalid_argument("autofocus: focus range [" + std::to_string(common_.min_step) + ", " +
-                                std::to_string(common_.max_step) + "] must lie in [0, 4095] with min < max");
+  if (common_.min_step < 0 || common_.max_step > kMaxFocusStep ||
+      common_.min_step >= common_.max_step)
+    throw std::invalid_argument("autofocus: focus range [" + std::to_string(common_.min_step) +
+                                ", " + std::to_string(common_.max_step) +
+                                "] must lie in [0, 4095] with min < max");
   if (common_.max_frames < 1) throw std::invalid_argument("autofocus: max_frames must be >= 1");
   if (!std::isfinite(common_.snr_floor_db))
     throw std::invalid_argument("autofocus: snr_floor_db must be finite");
@@ -160,12 +169,15 @@ double AutofocusLaw::wd_mm(double step) const {
 }
 
 // ---------------------------------------------------------------------------------------------
-VisualServoAutofocus::VisualServoAutofocus(AutofocusCommonOptions common, VisualServoOptions options)
+VisualServoAutofocus::VisualServoAutofocus(AutofocusCommonOptions common,
+                                           VisualServoOptions options)
     : AutofocusLaw(std::move(common)), opt_(options) {
   if (!common_.wd_mm_of_step)
-    throw std::invalid_argument("visual-servo autofocus: needs the focus curve (wd_mm_of_step) for L_z = -1/Z");
+    throw std::invalid_argument(
+        "visual-servo autofocus: needs the focus curve (wd_mm_of_step) for L_z = -1/Z");
   if (!(opt_.alpha > 0)) throw std::invalid_argument("visual-servo autofocus: alpha must be > 0");
-  if (opt_.max_frames < 2) throw std::invalid_argument("visual-servo autofocus: max_frames must be >= 2");
+  if (opt_.max_frames < 2)
+    throw std::invalid_argument("visual-servo autofocus: max_frames must be >= 2");
   next_step_ = opt_.start_step >= 0 ? opt_.start_step : common_.min_step;
   if (next_step_ < common_.min_step || next_step_ > common_.max_step)
     throw std::invalid_argument("visual-servo autofocus: start step " + std::to_string(next_step_) +
@@ -176,9 +188,10 @@ VisualServoAutofocus::VisualServoAutofocus(AutofocusCommonOptions common, Visual
 FocusProposal VisualServoAutofocus::propose() {
   if (static_cast<int>(history_.size()) >= opt_.max_frames) {
     const int b = best_sample();
-    finish(AutofocusStatus::converged, history_[b].focus_step,
-           bracket_confidence(history_[b].focus_step), NAN,
-           "frame budget of " + std::to_string(opt_.max_frames) + " spent before T2 stopped the law");
+    finish(
+        AutofocusStatus::converged, history_[b].focus_step,
+        bracket_confidence(history_[b].focus_step), NAN,
+        "frame budget of " + std::to_string(opt_.max_frames) + " spent before T2 stopped the law");
     return {result_.status, result_.focus_step, ScanMode::normal};
   }
   return {AutofocusStatus::running, next_step_, ScanMode::normal};
@@ -218,7 +231,8 @@ void VisualServoAutofocus::on_observe(const FocusSample& s) {
     return;
   }
   const double best_s = std::max(s.sharpness, p.sharpness);
-  if (t2 < opt_.stop_limit && (opt_.min_gain_to_stop <= 0 || best_s >= opt_.min_gain_to_stop * s0_)) {
+  if (t2 < opt_.stop_limit &&
+      (opt_.min_gain_to_stop <= 0 || best_s >= opt_.min_gain_to_stop * s0_)) {
     const int best = (opt_.return_sharper_of_last_two && p.sharpness > s.sharpness) ? p.focus_step
                                                                                     : s.focus_step;
     // The peak lies between the sharper frame's nearest visited neighbours: when either is
@@ -228,7 +242,8 @@ void VisualServoAutofocus::on_observe(const FocusSample& s) {
       int g = common_.max_step - common_.min_step;
       for (const auto& h : history_)
         if ((h.focus_step - best) * side > 0) g = std::min(g, std::abs(h.focus_step - best));
-      if ((best + side * g) >= common_.min_step && (best + side * g) <= common_.max_step) gap = std::max(gap, g);
+      if ((best + side * g) >= common_.min_step && (best + side * g) <= common_.max_step)
+        gap = std::max(gap, g);
     }
     if (opt_.refine_to_steps > 0 && gap > opt_.refine_to_steps) {
       refining_ = true;
@@ -236,8 +251,8 @@ void VisualServoAutofocus::on_observe(const FocusSample& s) {
       refine_best_s_ = best == s.focus_step ? s.sharpness : p.sharpness;
       // Start at half the last stride (at least 2 steps), at most half the widest gap, towards
       // the side the law came from (the peak was passed).
-      refine_h_ = std::max(opt_.refine_to_steps,
-                           std::min(0.5 * gap, std::max(2.0, 0.5 * std::abs(d_f))));
+      refine_h_ =
+          std::max(opt_.refine_to_steps, std::min(0.5 * gap, std::max(2.0, 0.5 * std::abs(d_f))));
       refine_dir_ = d_f > 0 ? -1 : +1;
       refine_tried_ = 0;
       refine_t2_ = t2;
@@ -284,8 +299,9 @@ void VisualServoAutofocus::plan_refinement() {
     } else {
       if (refine_h_ <= opt_.refine_to_steps) {
         finish(AutofocusStatus::converged, refine_best_, bracket_confidence(refine_best_), NAN,
-               "secondary task T2 = " + fmt_double(refine_t2_) + " fell below " + fmt_double(opt_.stop_limit) +
-                   "; refined around the peak down to " + fmt_double(refine_h_) + "-step strides");
+               "secondary task T2 = " + fmt_double(refine_t2_) + " fell below " +
+                   fmt_double(opt_.stop_limit) + "; refined around the peak down to " +
+                   fmt_double(refine_h_) + "-step strides");
         return;
       }
       refine_h_ = std::max(opt_.refine_to_steps, 0.5 * refine_h_);
@@ -307,7 +323,8 @@ void VisualServoAutofocus::plan_refinement() {
       refine_tried_ = 0;
     }
   }
-  finish(AutofocusStatus::converged, refine_best_, bracket_confidence(refine_best_), NAN, "refinement did not settle");
+  finish(AutofocusStatus::converged, refine_best_, bracket_confidence(refine_best_), NAN,
+         "refinement did not settle");
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -316,7 +333,8 @@ SearchAutofocus::SearchAutofocus(AutofocusCommonOptions common, SearchOptions op
   if (opt_.steps.empty()) throw std::invalid_argument("search autofocus: no pass steps");
   for (int s : opt_.steps)
     if (s < 1) throw std::invalid_argument("search autofocus: pass steps must be >= 1");
-  if (opt_.sub_regions < 1) throw std::invalid_argument("search autofocus: sub_regions must be >= 1");
+  if (opt_.sub_regions < 1)
+    throw std::invalid_argument("search autofocus: sub_regions must be >= 1");
   lo_ = common_.min_step;
   hi_ = common_.max_step;
   plan_pass();
@@ -332,7 +350,8 @@ void SearchAutofocus::plan_pass() {
 }
 
 FocusProposal SearchAutofocus::propose() {
-  return {AutofocusStatus::running, queue_[std::min(queue_pos_, queue_.size() - 1)], ScanMode::normal};
+  return {AutofocusStatus::running, queue_[std::min(queue_pos_, queue_.size() - 1)],
+          ScanMode::normal};
 }
 
 void SearchAutofocus::on_observe(const FocusSample&) {
@@ -349,7 +368,8 @@ void SearchAutofocus::on_observe(const FocusSample&) {
   }
   const int s = opt_.steps[pass_];
   const double width = static_cast<double>(hi_ - lo_) / opt_.sub_regions;
-  const int q = width > 0 ? std::min(opt_.sub_regions - 1, static_cast<int>((best - lo_) / width)) : 0;
+  const int q =
+      width > 0 ? std::min(opt_.sub_regions - 1, static_cast<int>((best - lo_) / width)) : 0;
   const int lo = static_cast<int>(std::floor(lo_ + q * width)) - s;
   const int hi = static_cast<int>(std::ceil(lo_ + (q + 1) * width)) + s;
   lo_ = std::max(common_.min_step, lo);
@@ -359,11 +379,15 @@ void SearchAutofocus::on_observe(const FocusSample&) {
 }
 
 // ---------------------------------------------------------------------------------------------
-std::unique_ptr<AutofocusLaw> make_autofocus_law(AutofocusMethod method, AutofocusCommonOptions common) {
+std::unique_ptr<AutofocusLaw> make_autofocus_law(AutofocusMethod method,
+                                                 AutofocusCommonOptions common) {
   switch (method) {
-    case AutofocusMethod::visual_servo: return std::make_unique<VisualServoAutofocus>(std::move(common));
-    case AutofocusMethod::search: return std::make_unique<SearchAutofocus>(std::move(common));
-    case AutofocusMethod::bracket_fit: return std::make_unique<BracketFitAutofocus>(std::move(common));
+    case AutofocusMethod::visual_servo:
+      return std::make_unique<VisualServoAutofocus>(std::move(common));
+    case AutofocusMethod::search:
+      return std::make_unique<SearchAutofocus>(std::move(common));
+    case AutofocusMethod::bracket_fit:
+      return std::make_unique<BracketFitAutofocus>(std::move(common));
   }
   throw std::invalid_argument("unknown autofocus method");
 }

@@ -4,8 +4,8 @@
 // the focus step on top of the noise variance; normalised variance divides both by the mean.
 #include <algorithm>
 #include <cmath>
-#include <stdexcept>
 #include <optional>
+#include <stdexcept>
 #include <string>
 #include <utility>
 
@@ -87,7 +87,8 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
       if (dx > 0) min_dx = std::min(min_dx, dx);
     }
   }
-  const double x_lo = std::min(grid.front(), grid.back()), x_hi = std::max(grid.front(), grid.back());
+  const double x_lo = std::min(grid.front(), grid.back()),
+               x_hi = std::max(grid.front(), grid.back());
   const double x_range = x_hi - x_lo;
   if (!(x_range > 0) || !std::isfinite(min_dx)) return m;
   // Variable projection over (x0, w) on a grid, then Gauss-Newton on all four parameters.
@@ -168,13 +169,17 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
   const bool rising = xf(hi) > xf(lo);
   for (int it = 0; it < 60; ++it) {
     const double mid = 0.5 * (lo + hi);
-    if ((xf(mid) < m.x0) == rising) lo = mid; else hi = mid;
+    if ((xf(mid) < m.x0) == rising)
+      lo = mid;
+    else
+      hi = mid;
   }
   m.f0 = 0.5 * (lo + hi);
   const double h_step = 0.5;
-  const double dxdf = std::abs(xf(std::min(m.f0 + h_step, double(max_step))) -
-                               xf(std::max(m.f0 - h_step, double(min_step)))) /
-                      (std::min(m.f0 + h_step, double(max_step)) - std::max(m.f0 - h_step, double(min_step)));
+  const double dxdf =
+      std::abs(xf(std::min(m.f0 + h_step, double(max_step))) -
+               xf(std::max(m.f0 - h_step, double(min_step)))) /
+      (std::min(m.f0 + h_step, double(max_step)) - std::max(m.f0 - h_step, double(min_step)));
   m.w = dxdf > 0 ? m.wx / dxdf : m.wx;
   m.rel_rms = std::sqrt(cost / static_cast<double>(n));
   // Covariance: residual scale from the fit when it has spare degrees of freedom, never below
@@ -194,10 +199,12 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
 
 BracketFitAutofocus::BracketFitAutofocus(AutofocusCommonOptions common, BracketFitOptions options)
     : AutofocusLaw(std::move(common)), opt_(options) {
-  if (opt_.coarse_points < 3) throw std::invalid_argument("bracket-fit autofocus: coarse_points must be >= 3");
+  if (opt_.coarse_points < 3)
+    throw std::invalid_argument("bracket-fit autofocus: coarse_points must be >= 3");
   if (opt_.max_frames < opt_.coarse_points + 1)
     throw std::invalid_argument("bracket-fit autofocus: max_frames must exceed coarse_points");
-  if (opt_.min_pair_spacing < 1) throw std::invalid_argument("bracket-fit autofocus: min_pair_spacing must be >= 1");
+  if (opt_.min_pair_spacing < 1)
+    throw std::invalid_argument("bracket-fit autofocus: min_pair_spacing must be >= 1");
   if (!(opt_.pair_shrink > 0 && opt_.pair_shrink < 1))
     throw std::invalid_argument("bracket-fit autofocus: pair_shrink must lie in (0, 1)");
   const double span = common_.max_step - common_.min_step;
@@ -208,7 +215,8 @@ BracketFitAutofocus::BracketFitAutofocus(AutofocusCommonOptions common, BracketF
 }
 
 bool BracketFitAutofocus::observed(int step) const {
-  return std::any_of(history_.begin(), history_.end(), [&](const FocusSample& s) { return s.focus_step == step; });
+  return std::any_of(history_.begin(), history_.end(),
+                     [&](const FocusSample& s) { return s.focus_step == step; });
 }
 
 FocusProposal BracketFitAutofocus::propose() {
@@ -273,21 +281,26 @@ void BracketFitAutofocus::evaluate() {
     // model; the first triple is centred on the Gaussian interpolation of the coarse maximum
     // and its neighbours, spaced a quarter of the coarse spacing.
     const auto x_of_step = opt_.fit_in_wd ? common_.wd_mm_of_step : std::function<double(double)>{};
-    model_ = fit_peak_model(history_, common_.min_step, common_.max_step, opt_.sharpness_rel_noise, x_of_step);
+    model_ = fit_peak_model(history_, common_.min_step, common_.max_step, opt_.sharpness_rel_noise,
+                            x_of_step);
     const int b = best_sample();
     const int fb = history_[b].focus_step;
     double left = -1, right = -1;
     int f_left = -1, f_right = -1;
     for (const auto& h : history_) {
-      if (h.focus_step < fb && (f_left < 0 || h.focus_step > f_left)) f_left = h.focus_step, left = h.sharpness;
-      if (h.focus_step > fb && (f_right < 0 || h.focus_step < f_right)) f_right = h.focus_step, right = h.sharpness;
+      if (h.focus_step < fb && (f_left < 0 || h.focus_step > f_left))
+        f_left = h.focus_step, left = h.sharpness;
+      if (h.focus_step > fb && (f_right < 0 || h.focus_step < f_right))
+        f_right = h.focus_step, right = h.sharpness;
     }
     double c = fb;
     if (f_left >= 0 && f_right >= 0) {
-      const double la = std::log(std::max(left, 1e-12)), lb = std::log(std::max(history_[b].sharpness, 1e-12)),
+      const double la = std::log(std::max(left, 1e-12)),
+                   lb = std::log(std::max(history_[b].sharpness, 1e-12)),
                    lc = std::log(std::max(right, 1e-12));
       const double denom = la - 2 * lb + lc;
-      if (denom < 0) c = fb + std::clamp(0.5 * (la - lc) / denom, -0.5, 0.5) * 0.5 * (f_right - f_left);
+      if (denom < 0)
+        c = fb + std::clamp(0.5 * (la - lc) / denom, -0.5, 0.5) * 0.5 * (f_right - f_left);
     } else if (f_left >= 0) {
       c = fb - 0.25 * spacing_;  // maximum at the upper end of the range
     } else if (f_right >= 0) {
@@ -334,15 +347,20 @@ void BracketFitAutofocus::evaluate() {
       sigma_ = sym->second;
       sym_ok = true;
     } else {
-      const std::vector<FocusSample> fine(history_.begin() + static_cast<std::ptrdiff_t>(fine_begin_), history_.end());
+      const std::vector<FocusSample> fine(
+          history_.begin() + static_cast<std::ptrdiff_t>(fine_begin_), history_.end());
       const auto x_of = opt_.vertex_in_inverse_wd && common_.wd_mm_of_step
-                            ? std::function<double(double)>([this](double f) { return 1.0 / common_.wd_mm_of_step(f); })
+                            ? std::function<double(double)>(
+                                  [this](double f) { return 1.0 / common_.wd_mm_of_step(f); })
                             : std::function<double(double)>{};
-      const PeakModel m = fit_peak_model(fine, common_.min_step, common_.max_step, opt_.sharpness_rel_noise, x_of);
+      const PeakModel m =
+          fit_peak_model(fine, common_.min_step, common_.max_step, opt_.sharpness_rel_noise, x_of);
       const int best = history_[best_fine()].focus_step;
       // A fit whose peak lies beyond the frames, or far from the sharpest, is no estimate.
-      if (m.ok && std::abs(m.f0 - best) <= spacing_h_) centre_ = m.f0;
-      else centre_ = best;
+      if (m.ok && std::abs(m.f0 - best) <= spacing_h_)
+        centre_ = m.f0;
+      else
+        centre_ = best;
     }
   }
   centre_ = std::clamp(centre_, double(common_.min_step), double(common_.max_step));
@@ -362,12 +380,15 @@ void BracketFitAutofocus::evaluate() {
       if (!pending_.empty()) return;
     }
     finish_fine("symmetric pairs down to " + std::to_string(spacing_h_) + " steps" +
-                (extra_granted_ > 0 ? " and " + std::to_string(extra_granted_) + " frames more for an uncertain centre" : ""));
+                (extra_granted_ > 0 ? " and " + std::to_string(extra_granted_) +
+                                          " frames more for an uncertain centre"
+                                    : ""));
     return;
   }
   // The next pair, closer in; the fit that follows uses the frames within a few spacings.
   window_ = std::max(2.6 * spacing_h_, 8.0);
-  spacing_h_ = std::max(opt_.min_pair_spacing, static_cast<int>(std::lround(opt_.pair_shrink * spacing_h_)));
+  spacing_h_ =
+      std::max(opt_.min_pair_spacing, static_cast<int>(std::lround(opt_.pair_shrink * spacing_h_)));
   const int cc = clamp_step(centre_);
   std::vector<int> pair{cc - spacing_h_, cc + spacing_h_};
   // Alternate the order: a slow drift of the score (charging) then tilts successive pairs
@@ -393,8 +414,9 @@ int BracketFitAutofocus::best_fine() const {
 void BracketFitAutofocus::finish_fine(const std::string& why) {
   if (!fine_ || fine_begin_ >= history_.size()) {
     const int step = model_.ok ? clamp_step(model_.f0) : history_[best_sample()].focus_step;
-    finish(AutofocusStatus::converged, step, model_.ok ? std::erf(1.0 / (std::sqrt(2.0) * std::max(model_.sigma_f0, 1e-6)))
-                                                       : bracket_confidence(step),
+    finish(AutofocusStatus::converged, step,
+           model_.ok ? std::erf(1.0 / (std::sqrt(2.0) * std::max(model_.sigma_f0, 1e-6)))
+                     : bracket_confidence(step),
            model_.sigma_f0, why + "; coarse frames only");
     return;
   }
@@ -411,14 +433,18 @@ void BracketFitAutofocus::finish_fine(const std::string& why) {
     how = "sharpest frame";
   }
   model_.sigma_f0 = sigma;
-  finish(AutofocusStatus::converged, clamp_step(f0), std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6))), sigma,
-         why + "; " + how + ": F0 = " + std::to_string(f0) + ", sigma " + std::to_string(sigma) + " steps");
+  finish(AutofocusStatus::converged, clamp_step(f0),
+         std::erf(1.0 / (std::sqrt(2.0) * std::max(sigma, 1e-6))), sigma,
+         why + "; " + how + ": F0 = " + std::to_string(f0) + ", sigma " + std::to_string(sigma) +
+             " steps");
 }
 
-std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(double guess, double window) const {
+std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(double guess,
+                                                                             double window) const {
   const bool in_wd = opt_.vertex_in_inverse_wd && static_cast<bool>(common_.wd_mm_of_step);
   auto x_of = [&](double f) { return in_wd ? 1.0 / common_.wd_mm_of_step(f) : f; };
-  const double g = std::clamp(guess, double(common_.min_step) + 0.5, double(common_.max_step) - 0.5);
+  const double g =
+      std::clamp(guess, double(common_.min_step) + 0.5, double(common_.max_step) - 0.5);
   const double slope = x_of(g + 0.5) - x_of(g - 0.5);  // x per step at the guess
   if (!(slope != 0) || !std::isfinite(slope)) return std::nullopt;
   struct P {
@@ -437,7 +463,8 @@ std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(dou
   std::sort(xs.begin(), xs.end());
   // The sharpest frame must have frames on both sides: otherwise the peak lies beyond the
   // window and a symmetric shape fitted to one flank only finds a spurious centre.
-  const auto sharpest = std::max_element(pts.begin(), pts.end(), [](const P& a, const P& b) { return a.s < b.s; });
+  const auto sharpest =
+      std::max_element(pts.begin(), pts.end(), [](const P& a, const P& b) { return a.s < b.s; });
   if (!(sharpest->xi > xs.front() && sharpest->xi < xs.back())) return std::nullopt;
   const double lo = xs[1], hi = xs[n - 2];  // at least two frames on each side of the centre
   if (!(hi > lo)) return std::nullopt;
@@ -479,7 +506,8 @@ std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(dou
   const double x0 = grid[ib];
   // Sigma: where the residual sum rises by one residual variance (never below the score noise).
   const double dof = static_cast<double>(n) - k - 1;
-  const double s2 = std::max(dof > 0 ? *it / dof : 0.0, opt_.sharpness_rel_noise * opt_.sharpness_rel_noise);
+  const double s2 =
+      std::max(dof > 0 ? *it / dof : 0.0, opt_.sharpness_rel_noise * opt_.sharpness_rel_noise);
   std::size_t l = ib, r = ib;
   while (l > 0 && rss[l] < *it + s2) --l;
   while (r + 1 < rss.size() && rss[r] < *it + s2) ++r;
@@ -490,7 +518,10 @@ std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(dou
   const bool rising = x_of(fh) > x_of(fl);
   for (int iter = 0; iter < 60; ++iter) {
     const double mid = 0.5 * (fl + fh);
-    if ((x_of(mid) < xt) == rising) fl = mid; else fh = mid;
+    if ((x_of(mid) < xt) == rising)
+      fl = mid;
+    else
+      fh = mid;
   }
   return std::make_pair(0.5 * (fl + fh), sigma);
 }

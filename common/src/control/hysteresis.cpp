@@ -26,7 +26,8 @@ AxisPolynomials thesis_polynomials_y() {  // table 5.2
 }
 
 std::vector<double> sweep_voltages(double lo, double hi, double step) {
-  if (!(step > 0) || !(hi > lo)) throw std::invalid_argument("sweep_voltages: need lo < hi, step > 0");
+  if (!(step > 0) || !(hi > lo))
+    throw std::invalid_argument("sweep_voltages: need lo < hi, step > 0");
   std::vector<double> v;
   const int n = static_cast<int>(std::floor((hi - lo) / step + 1e-9));
   for (int i = 0; i <= n; ++i) v.push_back(lo + i * step);
@@ -144,7 +145,8 @@ std::vector<double> nnls(const std::vector<std::vector<double>>& rows, std::span
   for (Eigen::Index i = 0; i < m; ++i) {
     if (static_cast<Eigen::Index>(rows[static_cast<std::size_t>(i)].size()) != n)
       throw std::invalid_argument("nnls: ragged rows");
-    for (Eigen::Index j = 0; j < n; ++j) a(i, j) = rows[static_cast<std::size_t>(i)][static_cast<std::size_t>(j)];
+    for (Eigen::Index j = 0; j < n; ++j)
+      a(i, j) = rows[static_cast<std::size_t>(i)][static_cast<std::size_t>(j)];
   }
   Eigen::VectorXd bb = Eigen::Map<const Eigen::VectorXd>(b.data(), m);
   // Unit-norm columns for conditioning; positive scaling keeps the sign constraints.
@@ -155,7 +157,8 @@ std::vector<double> nnls(const std::vector<std::vector<double>>& rows, std::span
     a.col(j) /= scale(j);
   }
   std::vector<bool> passive(static_cast<std::size_t>(n));
-  for (Eigen::Index j = 0; j < n; ++j) passive[static_cast<std::size_t>(j)] = !constrained[static_cast<std::size_t>(j)];
+  for (Eigen::Index j = 0; j < n; ++j)
+    passive[static_cast<std::size_t>(j)] = !constrained[static_cast<std::size_t>(j)];
   auto solve_passive = [&](Eigen::VectorXd& z) {
     std::vector<Eigen::Index> idx;
     for (Eigen::Index j = 0; j < n; ++j)
@@ -163,7 +166,8 @@ std::vector<double> nnls(const std::vector<std::vector<double>>& rows, std::span
     z = Eigen::VectorXd::Zero(n);
     if (idx.empty()) return;
     Eigen::MatrixXd ap(m, static_cast<Eigen::Index>(idx.size()));
-    for (std::size_t k = 0; k < idx.size(); ++k) ap.col(static_cast<Eigen::Index>(k)) = a.col(idx[k]);
+    for (std::size_t k = 0; k < idx.size(); ++k)
+      ap.col(static_cast<Eigen::Index>(k)) = a.col(idx[k]);
     Eigen::VectorXd zp = ap.colPivHouseholderQr().solve(bb);
     for (std::size_t k = 0; k < idx.size(); ++k) z(idx[k]) = zp(static_cast<Eigen::Index>(k));
   };
@@ -175,7 +179,8 @@ std::vector<double> nnls(const std::vector<std::vector<double>>& rows, std::span
     Eigen::Index best = -1;
     double best_w = tol;
     for (Eigen::Index j = 0; j < n; ++j)
-      if (constrained[static_cast<std::size_t>(j)] && !passive[static_cast<std::size_t>(j)] && w(j) > best_w) {
+      if (constrained[static_cast<std::size_t>(j)] && !passive[static_cast<std::size_t>(j)] &&
+          w(j) > best_w) {
         best_w = w(j);
         best = j;
       }
@@ -187,7 +192,8 @@ std::vector<double> nnls(const std::vector<std::vector<double>>& rows, std::span
       bool feasible = true;
       double alpha = std::numeric_limits<double>::infinity();
       for (Eigen::Index j = 0; j < n; ++j)
-        if (constrained[static_cast<std::size_t>(j)] && passive[static_cast<std::size_t>(j)] && z(j) <= 0) {
+        if (constrained[static_cast<std::size_t>(j)] && passive[static_cast<std::size_t>(j)] &&
+            z(j) <= 0) {
           feasible = false;
           const double denom = x(j) - z(j);
           if (denom > 0) alpha = std::min(alpha, x(j) / denom);
@@ -199,7 +205,8 @@ std::vector<double> nnls(const std::vector<std::vector<double>>& rows, std::span
       if (!std::isfinite(alpha)) alpha = 0;
       x += alpha * (z - x);
       for (Eigen::Index j = 0; j < n; ++j)
-        if (constrained[static_cast<std::size_t>(j)] && passive[static_cast<std::size_t>(j)] && x(j) <= 1e-14) {
+        if (constrained[static_cast<std::size_t>(j)] && passive[static_cast<std::size_t>(j)] &&
+            x(j) <= 1e-14) {
           passive[static_cast<std::size_t>(j)] = false;
           x(j) = 0;
         }
@@ -221,7 +228,9 @@ std::pair<HysteresisModel, double> fit_for_k(const std::vector<std::vector<doubl
   std::vector<double> z(y.size());
   for (std::size_t i = 0; i < y.size(); ++i) {
     // Invert y = z + k z^2 on the branch through the origin.
-    z[i] = std::abs(k) < 1e-15 ? y[i] : (-1.0 + std::sqrt(std::max(0.0, 1.0 + 4.0 * k * y[i]))) / (2.0 * k);
+    z[i] = std::abs(k) < 1e-15
+               ? y[i]
+               : (-1.0 + std::sqrt(std::max(0.0, 1.0 + 4.0 * k * y[i]))) / (2.0 * k);
   }
   const int n_params = static_cast<int>(rows.front().size());
   std::vector<bool> constrained(static_cast<std::size_t>(n_params), false);
@@ -237,7 +246,8 @@ std::pair<HysteresisModel, double> fit_for_k(const std::vector<std::vector<doubl
   double ss = 0;
   for (std::size_t i = 0; i < rows.size(); ++i) {
     double zi = 0;
-    for (int j = 0; j < n_params; ++j) zi += rows[i][static_cast<std::size_t>(j)] * x[static_cast<std::size_t>(j)];
+    for (int j = 0; j < n_params; ++j)
+      zi += rows[i][static_cast<std::size_t>(j)] * x[static_cast<std::size_t>(j)];
     const double e = base.output_um(zi) - y[i];
     ss += e * e;
   }
@@ -248,7 +258,8 @@ std::pair<HysteresisModel, double> fit_for_k(const std::vector<std::vector<doubl
 
 HysteresisModel identify_prandtl_ishlinskii(std::span<const double> u, std::span<const double> y,
                                             const PiIdentificationOptions& opt) {
-  if (u.size() != y.size()) throw std::invalid_argument("identify_prandtl_ishlinskii: size mismatch");
+  if (u.size() != y.size())
+    throw std::invalid_argument("identify_prandtl_ishlinskii: size mismatch");
   const int n_ops = std::max(1, opt.operators);
   const int n_params = n_ops + 1 + (opt.polynomial_terms ? 2 : 0);
   if (static_cast<int>(u.size()) < 2 * n_params)
@@ -301,9 +312,17 @@ HysteresisModel identify_prandtl_ishlinskii(std::span<const double> u, std::span
     auto fc = fit_for_k(rows, y, c, m, n_ops, opt), fd = fit_for_k(rows, y, d, m, n_ops, opt);
     for (int it = 0; it < 40; ++it) {
       if (fc.second < fd.second) {
-        b = d; d = c; fd = fc; c = b - g * (b - a); fc = fit_for_k(rows, y, c, m, n_ops, opt);
+        b = d;
+        d = c;
+        fd = fc;
+        c = b - g * (b - a);
+        fc = fit_for_k(rows, y, c, m, n_ops, opt);
       } else {
-        a = c; c = d; fc = fd; d = a + g * (b - a); fd = fit_for_k(rows, y, d, m, n_ops, opt);
+        a = c;
+        c = d;
+        fc = fd;
+        d = a + g * (b - a);
+        fd = fit_for_k(rows, y, d, m, n_ops, opt);
       }
     }
     for (auto* cand : {&fc, &fd})
@@ -314,13 +333,16 @@ HysteresisModel identify_prandtl_ishlinskii(std::span<const double> u, std::span
 
 std::vector<double> simulate(const HysteresisModel& model, std::span<const double> u) {
   PrandtlIshlinskii pi = model.pi;
-  if (model.start_from_above) pi.reset_from_above(0.0);
-  else pi.reset(0.0);
+  if (model.start_from_above)
+    pi.reset_from_above(0.0);
+  else
+    pi.reset(0.0);
   std::vector<double> y;
   y.reserve(u.size());
   for (double uk : u) {
     const double ut = uk - model.u0_v;
-    y.push_back(model.output_um(model.bias_um + pi.apply(ut) + model.c2 * ut * ut + model.c3 * ut * ut * ut));
+    y.push_back(model.output_um(model.bias_um + pi.apply(ut) + model.c2 * ut * ut +
+                                model.c3 * ut * ut * ut));
   }
   return y;
 }
@@ -330,8 +352,10 @@ PiCompensator::PiCompensator(HysteresisModel model) : model_(std::move(model)) {
 }
 
 void PiCompensator::reset(double u_v, bool from_above) {
-  if (from_above) model_.pi.reset_from_above(u_v - model_.u0_v);
-  else model_.pi.reset(u_v - model_.u0_v);
+  if (from_above)
+    model_.pi.reset_from_above(u_v - model_.u0_v);
+  else
+    model_.pi.reset(u_v - model_.u0_v);
   last_v_ = u_v;
   predicted_um_ = output_for(u_v, false);
 }
@@ -354,15 +378,19 @@ void PiCompensator::observe_voltage(double u_v) {
 }
 
 void PiCompensator::rezero(double measured_um) {
-  if (!std::isfinite(measured_um)) throw std::invalid_argument("PiCompensator::rezero: measurement is not finite");
+  if (!std::isfinite(measured_um))
+    throw std::invalid_argument("PiCompensator::rezero: measurement is not finite");
   const double ut = last_v_ - model_.u0_v;
-  const double z = model_.bias_um + model_.pi.peek(ut) + model_.c2 * ut * ut + model_.c3 * ut * ut * ut;
+  const double z =
+      model_.bias_um + model_.pi.peek(ut) + model_.c2 * ut * ut + model_.c3 * ut * ut * ut;
   // Inner value whose output is the measurement: z' + k z'^2 = m.
   const double k = model_.k_per_um;
   double zm = measured_um;
   if (std::abs(k) > 1e-15) {
     const double disc = 1.0 + 4.0 * k * measured_um;
-    if (disc < 0) throw std::invalid_argument("PiCompensator::rezero: measurement outside the model's output range");
+    if (disc < 0)
+      throw std::invalid_argument(
+          "PiCompensator::rezero: measurement outside the model's output range");
     zm = (std::sqrt(disc) - 1.0) / (2.0 * k);
   }
   model_.bias_um += zm - z;
@@ -397,7 +425,8 @@ double max_error_fraction(std::span<const double> a, std::span<const double> b,
 }
 
 double loop_width_fraction(std::span<const double> u, std::span<const double> y) {
-  if (u.size() != y.size() || u.size() < 3) throw std::invalid_argument("loop_width_fraction: sizes");
+  if (u.size() != y.size() || u.size() < 3)
+    throw std::invalid_argument("loop_width_fraction: sizes");
   const auto top = static_cast<std::size_t>(std::max_element(u.begin(), u.end()) - u.begin());
   const auto [lo, hi] = std::minmax_element(y.begin(), y.end());
   double gap = 0;

@@ -1,8 +1,8 @@
 // Visual servoing laws (thesis 5.4-5.5) as pure step functions.
 #include "semservo/control/servo.hpp"
 
-#include <cmath>
 #include <fmt/format.h>
+#include <cmath>
 #include <opencv2/imgproc.hpp>
 #include <stdexcept>
 
@@ -75,13 +75,15 @@ StageImageCalibration StageCalibrationPlan::result() const {
 
 // ---------------------------------------------------------------- photometric
 
-PhotometricFeature PhotometricFeature::from_image(const cv::Mat& image, int border,
-                                                  double sigma, bool normalise, int downsample) {
+PhotometricFeature PhotometricFeature::from_image(const cv::Mat& image, int border, double sigma,
+                                                  bool normalise, int downsample) {
   if (image.empty() || image.channels() != 1)
     throw std::invalid_argument("PhotometricFeature: need a non-empty single-channel image");
   if (border < 1 || 2 * border >= std::min(image.cols, image.rows))
-    throw std::invalid_argument(fmt::format("PhotometricFeature: border {} px leaves no region "
-                                            "in a {}x{} image", border, image.cols, image.rows));
+    throw std::invalid_argument(
+        fmt::format("PhotometricFeature: border {} px leaves no region "
+                    "in a {}x{} image",
+                    border, image.cols, image.rows));
   downsample = std::max(1, downsample);
   cv::Mat f;
   image.convertTo(f, CV_32F);
@@ -145,10 +147,11 @@ int PhotometricServo::downsample_for(double sigma_px) {
 }
 
 double PhotometricServo::cost(const cv::Mat& current, int level) const {
-  const auto l = static_cast<std::size_t>(std::clamp(level, 0, static_cast<int>(desired_.size()) - 1));
-  const auto cur = PhotometricFeature::from_image(current, options_.border_px,
-                                                  options_.blur_sigmas_px[l], options_.normalise,
-                                                  desired_[l].downsample);
+  const auto l =
+      static_cast<std::size_t>(std::clamp(level, 0, static_cast<int>(desired_.size()) - 1));
+  const auto cur =
+      PhotometricFeature::from_image(current, options_.border_px, options_.blur_sigmas_px[l],
+                                     options_.normalise, desired_[l].downsample);
   if (cur.s.size() != desired_[l].s.size())
     throw std::invalid_argument("PhotometricServo: current and desired images differ in size");
   return (cur.s - desired_[l].s).squaredNorm() / static_cast<double>(cur.s.size());
@@ -157,17 +160,22 @@ double PhotometricServo::cost(const cv::Mat& current, int level) const {
 PhotometricStep PhotometricServo::step(const cv::Mat& current) {
   const auto l = static_cast<std::size_t>(level_);
   const PhotometricFeature& des = desired_[l];
-  const auto cur = PhotometricFeature::from_image(current, options_.border_px,
-                                                  options_.blur_sigmas_px[l], options_.normalise,
-                                                  des.downsample);
+  const auto cur = PhotometricFeature::from_image(
+      current, options_.border_px, options_.blur_sigmas_px[l], options_.normalise, des.downsample);
   if (cur.s.size() != des.s.size())
     throw std::invalid_argument("PhotometricServo: current and desired images differ in size");
   const Eigen::VectorXf e = cur.s - des.s;  // eq. 5.14
   Eigen::MatrixX2f g;
   switch (options_.gradient) {
-    case GradientSource::desired: g = des.grad; break;
-    case GradientSource::current: g = cur.grad; break;
-    case GradientSource::mean: g = 0.5f * (des.grad + cur.grad); break;
+    case GradientSource::desired:
+      g = des.grad;
+      break;
+    case GradientSource::current:
+      g = cur.grad;
+      break;
+    case GradientSource::mean:
+      g = 0.5f * (des.grad + cur.grad);
+      break;
   }
   // L_I = -grad(I) J (eq. 5.22 under parallel projection); H = L^T L, b = L^T e.
   const Eigen::Matrix2f jf = calib_.px_per_um.cast<float>();
@@ -257,7 +265,9 @@ void StageVoltageMap::reset(const Eigen::Vector2d& v) {
   y_.reset(v.y());
 }
 
-Eigen::Vector2d StageVoltageMap::predicted_um() const { return {x_.predicted_um(), y_.predicted_um()}; }
+Eigen::Vector2d StageVoltageMap::predicted_um() const {
+  return {x_.predicted_um(), y_.predicted_um()};
+}
 
 Eigen::Vector2d StageVoltageMap::voltages_for_um(const Eigen::Vector2d& d) {
   return {x_.voltage_for_um(d.x()), y_.voltage_for_um(d.y())};
@@ -274,10 +284,14 @@ std::pair<Eigen::Vector2d, Eigen::Vector2d> StageVoltageMap::reachable_um() cons
 
 std::string_view to_string(ServoState s) noexcept {
   switch (s) {
-    case ServoState::running: return "running";
-    case ServoState::converged: return "converged";
-    case ServoState::diverged: return "diverged";
-    case ServoState::failed: return "failed";
+    case ServoState::running:
+      return "running";
+    case ServoState::converged:
+      return "converged";
+    case ServoState::diverged:
+      return "diverged";
+    case ServoState::failed:
+      return "failed";
   }
   return "unknown";
 }
@@ -289,8 +303,10 @@ ServoState ConvergenceMonitor::tell(double e, bool usable) {
   if (!usable) {
     if (++lost_ > options_.max_lost_frames) {
       state_ = ServoState::failed;
-      reason_ = fmt::format("{} consecutive unusable frames (lost, stale or refused by the "
-                            "quality gate)", lost_);
+      reason_ = fmt::format(
+          "{} consecutive unusable frames (lost, stale or refused by the "
+          "quality gate)",
+          lost_);
     }
     return state_;
   }
@@ -331,11 +347,13 @@ ServoState ConvergenceMonitor::tell(double e, bool usable) {
 
 SettlingMonitor::SettlingMonitor(SettlingOptions options, std::int64_t converged_ns)
     : options_(options), converged_ns_(converged_ns), window_ns_(converged_ns) {
-  if (!(options_.threshold_px > 0) || options_.window_ns < 0 || options_.max_ns < options_.window_ns)
+  if (!(options_.threshold_px > 0) || options_.window_ns < 0 ||
+      options_.max_ns < options_.window_ns)
     throw std::invalid_argument("SettlingMonitor: threshold must be > 0 and 0 <= window <= max");
 }
 
-SettlingState SettlingMonitor::tell(std::int64_t scan_start_ns, std::int64_t scan_end_ns, double e) {
+SettlingState SettlingMonitor::tell(std::int64_t scan_start_ns, std::int64_t scan_end_ns,
+                                    double e) {
   if (state_ != SettlingState::holding) return state_;
   ++frames_;
   residual_px_ = e;
@@ -350,10 +368,11 @@ SettlingState SettlingMonitor::tell(std::int64_t scan_start_ns, std::int64_t sca
   if (!below) window_ns_ = scan_end_ns;  // past the threshold again: the window reopens
   if (scan_start_ns - converged_ns_ >= options_.max_ns) {
     state_ = SettlingState::not_settled;
-    reason_ = fmt::format("the error did not stay below {} px for {} ms of scan time within {} ms of "
-                          "convergence ({:.3f} px {:.0f} ms after it)",
-                          options_.threshold_px, options_.window_ns / 1'000'000,
-                          options_.max_ns / 1'000'000, e, residual_after_ms_);
+    reason_ = fmt::format(
+        "the error did not stay below {} px for {} ms of scan time within {} ms of "
+        "convergence ({:.3f} px {:.0f} ms after it)",
+        options_.threshold_px, options_.window_ns / 1'000'000, options_.max_ns / 1'000'000, e,
+        residual_after_ms_);
   }
   return state_;
 }

@@ -27,7 +27,8 @@ void FrameQueue::push(FramePtr f) {
 
 std::optional<FramePtr> FrameQueue::pop(std::chrono::milliseconds timeout) {
   std::unique_lock lk(m_);
-  if (!not_empty_.wait_for(lk, timeout, [&] { return closed_ || !q_.empty(); })) return std::nullopt;
+  if (!not_empty_.wait_for(lk, timeout, [&] { return closed_ || !q_.empty(); }))
+    return std::nullopt;
   if (q_.empty()) return std::nullopt;
   FramePtr f = std::move(q_.front());
   q_.pop_front();

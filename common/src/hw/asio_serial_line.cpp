@@ -2,11 +2,11 @@
 // at most its timeout, so a silent or hung-up device can never block a caller forever.
 #include <termios.h>
 
+#include <fmt/format.h>
 #include <array>
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/serial_port.hpp>
 #include <boost/asio/write.hpp>
-#include <fmt/format.h>
 
 #include "semservo/hw/serial_line.hpp"
 
@@ -75,15 +75,15 @@ class AsioSerialLine final : public SerialLine {
                         done = true;
                       });
     if (!run_until_done(done, timeout))
-      return {Errc::timeout, fmt::format("write to {} did not complete within {} ms", path_,
-                                         timeout.count())};
+      return {Errc::timeout,
+              fmt::format("write to {} did not complete within {} ms", path_, timeout.count())};
     if (result) return io_error("write to", result);
     return {};
   }
 
-  core::Result<std::string> read_until(char delimiter,
-                                       std::chrono::milliseconds timeout) override {
-    if (!port_.is_open()) return Error{Errc::failed_precondition, fmt::format("{} is not open", path_)};
+  core::Result<std::string> read_until(char delimiter, std::chrono::milliseconds timeout) override {
+    if (!port_.is_open())
+      return Error{Errc::failed_precondition, fmt::format("{} is not open", path_)};
     const auto deadline = std::chrono::steady_clock::now() + timeout;
     for (;;) {
       if (auto pos = pending_.find(delimiter); pos != std::string::npos) {
@@ -93,18 +93,18 @@ class AsioSerialLine final : public SerialLine {
       }
       const auto now = std::chrono::steady_clock::now();
       if (now >= deadline)
-        return Error{Errc::timeout, fmt::format("no complete line from {} within {} ms", path_,
-                                                timeout.count())};
+        return Error{Errc::timeout,
+                     fmt::format("no complete line from {} within {} ms", path_, timeout.count())};
       std::array<char, 512> chunk{};
       boost::system::error_code result;
       std::size_t n = 0;
       bool done = false;
-      port_.async_read_some(asio::buffer(chunk), [&](const boost::system::error_code& ec,
-                                                     std::size_t k) {
-        result = ec;
-        n = k;
-        done = true;
-      });
+      port_.async_read_some(asio::buffer(chunk),
+                            [&](const boost::system::error_code& ec, std::size_t k) {
+                              result = ec;
+                              n = k;
+                              done = true;
+                            });
       const bool in_time = run_until_done(
           done, std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
                     std::chrono::milliseconds(1));

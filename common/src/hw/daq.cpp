@@ -1,7 +1,7 @@
 // The fake DAQ and the NI-DAQmx seam.
+#include <fmt/format.h>
 #include <algorithm>
 #include <cmath>
-#include <fmt/format.h>
 
 #include "semservo/hw/fake_daq.hpp"
 #include "semservo/hw/nidaqmx_daq.hpp"
@@ -50,7 +50,8 @@ core::Result<double> FakeDaq::read_analog_v(int ai_channel) {
 core::Status NiDaqmxDaq::open() {
   return {Errc::unimplemented,
           fmt::format("{}: the NI-DAQmx backend is not built on this platform (see "
-                      "semservo/hw/nidaqmx_daq.hpp); use the fake DAQ", name())};
+                      "semservo/hw/nidaqmx_daq.hpp); use the fake DAQ",
+                      name())};
 }
 
 core::Status NiDaqmxDaq::write_analog_v(int, double) {

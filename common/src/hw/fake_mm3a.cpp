@@ -1,7 +1,7 @@
 #include "semservo/hw/fake_mm3a.hpp"
 
-#include <charconv>
 #include <fmt/format.h>
+#include <charconv>
 #include <sstream>
 #include <vector>
 

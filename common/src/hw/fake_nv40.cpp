@@ -1,9 +1,9 @@
 #include "semservo/hw/fake_nv40.hpp"
 
+#include <fmt/format.h>
 #include <algorithm>
 #include <charconv>
 #include <cmath>
-#include <fmt/format.h>
 #include <sstream>
 #include <vector>
 

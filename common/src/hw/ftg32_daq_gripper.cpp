@@ -1,8 +1,8 @@
 #include "semservo/hw/ftg32_daq_gripper.hpp"
 
+#include <fmt/format.h>
 #include <algorithm>
 #include <cmath>
-#include <fmt/format.h>
 
 namespace semservo::hw {
 
@@ -13,7 +13,8 @@ FtG32DaqGripper::FtG32DaqGripper(std::shared_ptr<Daq> daq, FtG32Config config)
     : daq_(std::move(daq)), config_(config) {
   const auto r = daq_->ao_range_v();
   if (!(config_.amplifier_gain > 0)) config_.amplifier_gain = 1.0;
-  config_.max_actuation_v = std::clamp(config_.max_actuation_v, 0.0, r.max_v * config_.amplifier_gain);
+  config_.max_actuation_v =
+      std::clamp(config_.max_actuation_v, 0.0, r.max_v * config_.amplifier_gain);
 }
 
 FtG32DaqGripper::~FtG32DaqGripper() { disconnect(); }
@@ -62,10 +63,12 @@ void FtG32DaqGripper::disconnect() {
 
 core::Result<double> FtG32DaqGripper::set_actuation_v(double voltage_v) {
   if (state_ != DeviceState::enabled)
-    return error(Errc::failed_precondition,
-                 fmt::format("actuation refused: motion is not enabled (state {})", to_string(state_)));
+    return error(
+        Errc::failed_precondition,
+        fmt::format("actuation refused: motion is not enabled (state {})", to_string(state_)));
   if (!std::isfinite(voltage_v))
-    return error(Errc::invalid_argument, fmt::format("actuation voltage {} is not finite", voltage_v));
+    return error(Errc::invalid_argument,
+                 fmt::format("actuation voltage {} is not finite", voltage_v));
   const double v = std::clamp(voltage_v, 0.0, config_.max_actuation_v);
   if (auto st = daq_->write_analog_v(config_.actuation_ao_channel, v / config_.amplifier_gain); st)
     return pass(st);

@@ -21,8 +21,10 @@ constexpr char kAxisNames[3] = {'A', 'B', 'C'};
 std::string printable(const std::string& s) {
   std::string out;
   for (unsigned char c : s) {
-    if (c >= 0x20 && c < 0x7f) out += static_cast<char>(c);
-    else out += fmt::format("\\x{:02x}", c);
+    if (c >= 0x20 && c < 0x7f)
+      out += static_cast<char>(c);
+    else
+      out += fmt::format("\\x{:02x}", c);
   }
   return out;
 }
@@ -83,8 +85,9 @@ core::Status Mm3aSerialManipulator::send(const std::string& command) {
 
 core::Result<std::string> Mm3aSerialManipulator::query(const std::string& command, bool retry) {
   const SerialExchange ex{name(), '\n', &trim, config_.reply_timeout};
-  auto reply = serial_query(*line_, ex, command, [&] { return send(command); },
-                            retry ? 1 + std::max(0, config_.read_retries) : 1);
+  auto reply = serial_query(
+      *line_, ex, command, [&] { return send(command); },
+      retry ? 1 + std::max(0, config_.read_retries) : 1);
   if (reply && reply.value().rfind("error:", 0) == 0)
     return error(Errc::failed_precondition,
                  fmt::format("the controller answered \"{}\" to '{}'", reply.value(), command));
@@ -102,7 +105,8 @@ core::Status Mm3aSerialManipulator::connect() {
   if (v.value().find("MM3A") == std::string::npos) {
     line_->close();
     return error(Errc::protocol_error, fmt::format("cannot parse reply '{}' to 'version;' (is "
-                                                   "this an MM3A controller?)", printable(v.value())));
+                                                   "this an MM3A controller?)",
+                                                   printable(v.value())));
   }
   state_ = DeviceState::connected;
   return {};
@@ -136,9 +140,10 @@ core::Result<std::array<long, 3>> Mm3aSerialManipulator::counters() {
   if (!r) return r.error();
   auto c = parse_counters(r.value());
   if (!c)
-    return error(Errc::protocol_error,
-                 fmt::format("cannot parse reply '{}' to 'counterread;' (expected 'A <n> B <n> C <n>')",
-                             printable(r.value())));
+    return error(
+        Errc::protocol_error,
+        fmt::format("cannot parse reply '{}' to 'counterread;' (expected 'A <n> B <n> C <n>')",
+                    printable(r.value())));
   counters_ = *c;
   return *c;
 }
@@ -156,7 +161,8 @@ core::Status Mm3aSerialManipulator::reset_counters() {
 
 core::Result<long> Mm3aSerialManipulator::move_steps(int axis, long steps) {
   if (axis < 0 || axis > 2)
-    return error(Errc::invalid_argument, fmt::format("axis {} does not exist (axes 0..2 = A..C)", axis));
+    return error(Errc::invalid_argument,
+                 fmt::format("axis {} does not exist (axes 0..2 = A..C)", axis));
   if (state_ != DeviceState::enabled)
     return error(Errc::failed_precondition,
                  fmt::format("move refused: motion is not enabled (state {})", to_string(state_)));
@@ -171,7 +177,8 @@ core::Result<long> Mm3aSerialManipulator::move_steps(int axis, long steps) {
     const long moved = (*c)[static_cast<std::size_t>(axis)] - before;
     if (moved != n)
       return error(Errc::internal, fmt::format("counter {} moved by {:+d} steps after '{}' "
-                                               "(axis stalled?)", kAxisNames[axis], moved, cmd));
+                                               "(axis stalled?)",
+                                               kAxisNames[axis], moved, cmd));
   } else {
     counters_[static_cast<std::size_t>(axis)] += n;
   }

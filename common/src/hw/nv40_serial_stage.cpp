@@ -39,8 +39,10 @@ std::optional<double> parse_number(std::string_view s) {
 std::string printable(const std::string& s) {
   std::string out;
   for (unsigned char c : s) {
-    if (c >= 0x20 && c < 0x7f) out += static_cast<char>(c);
-    else out += fmt::format("\\x{:02x}", c);
+    if (c >= 0x20 && c < 0x7f)
+      out += static_cast<char>(c);
+    else
+      out += fmt::format("\\x{:02x}", c);
   }
   return out;
 }
@@ -50,7 +52,8 @@ std::vector<std::string_view> split(std::string_view s, char sep) {
   std::size_t start = 0;
   for (;;) {
     auto pos = s.find(sep, start);
-    out.push_back(s.substr(start, pos == std::string_view::npos ? std::string_view::npos : pos - start));
+    out.push_back(
+        s.substr(start, pos == std::string_view::npos ? std::string_view::npos : pos - start));
     if (pos == std::string_view::npos) break;
     start = pos + 1;
   }
@@ -92,8 +95,9 @@ core::Status Nv40SerialStage::check_axis(int axis) const {
 
 core::Status Nv40SerialStage::require_enabled(const char* what) const {
   if (state_ != DeviceState::enabled)
-    return error(Errc::failed_precondition,
-                 fmt::format("{} refused: motion is not enabled (state {})", what, to_string(state_)));
+    return error(
+        Errc::failed_precondition,
+        fmt::format("{} refused: motion is not enabled (state {})", what, to_string(state_)));
   return {};
 }
 
@@ -102,7 +106,8 @@ core::Status Nv40SerialStage::send(const std::string& command) {
   if (auto st = line_->write(command + "\r", config_.reply_timeout); st) {
     if (st.code == make_error_code(Errc::timeout))
       return error(Errc::timeout, fmt::format("could not send '{}' within {} ms (flow control "
-                                              "held?)", command, config_.reply_timeout.count()));
+                                              "held?)",
+                                              command, config_.reply_timeout.count()));
     return error(Errc::unavailable, fmt::format("sending '{}' failed: {}", command, st.message()));
   }
   return {};
@@ -110,8 +115,9 @@ core::Status Nv40SerialStage::send(const std::string& command) {
 
 core::Result<std::string> Nv40SerialStage::query(const std::string& command, bool retry) {
   const SerialExchange ex{name(), '\r', &clean_reply, config_.reply_timeout};
-  return serial_query(*line_, ex, command, [&] { return send(command); },
-                      retry ? 1 + std::max(0, config_.read_retries) : 1);
+  return serial_query(
+      *line_, ex, command, [&] { return send(command); },
+      retry ? 1 + std::max(0, config_.read_retries) : 1);
 }
 
 core::Status Nv40SerialStage::check_device_error(const std::string& after) {
@@ -122,7 +128,8 @@ core::Status Nv40SerialStage::check_device_error(const std::string& after) {
   if (r.rfind(prefix, 0) != 0 || r.size() < prefix.size() + 1 || r.back() != '"')
     return error(Errc::protocol_error,
                  fmt::format("cannot parse reply '{}' to 'ERR?' after '{}' (expected "
-                             "ERROR,\"<text>\")", printable(r), after));
+                             "ERROR,\"<text>\")",
+                             printable(r), after));
   std::string text = r.substr(prefix.size(), r.size() - prefix.size() - 1);
   if (text == "OK. No error." || text.rfind("OK", 0) == 0) return {};
   return error(Errc::failed_precondition,
@@ -176,7 +183,8 @@ core::Status Nv40SerialStage::enable() {
     if (*v < lim.min_v - 1e-3 || *v > lim.max_v + 1e-3)
       return error(Errc::out_of_range,
                    fmt::format("enable refused: channel {} is at {:.3f} V, outside the configured "
-                               "limits [{}, {}] V", axis, *v, lim.min_v, lim.max_v));
+                               "limits [{}, {}] V",
+                               axis, *v, lim.min_v, lim.max_v));
     last_milli_[static_cast<std::size_t>(axis)] = std::lround(*v * 1000.0);
     closed_[static_cast<std::size_t>(axis)] = false;
   }
@@ -222,8 +230,9 @@ core::Result<double> Nv40SerialStage::set_voltage_v(int axis, double voltage_v) 
     return error(Errc::invalid_argument,
                  fmt::format("set_voltage_v({}, {}): not a finite voltage", axis, voltage_v));
   if (closed_[static_cast<std::size_t>(axis)])
-    return error(Errc::failed_precondition,
-                 fmt::format("axis {} is in closed loop: command micrometres with move_to_um", axis));
+    return error(
+        Errc::failed_precondition,
+        fmt::format("axis {} is in closed loop: command micrometres with move_to_um", axis));
   const auto& lim = config_.limits[static_cast<std::size_t>(axis)];
   const long min_milli = static_cast<long>(std::ceil(lim.min_v * 1000.0 - 1e-6));
   const long max_milli = static_cast<long>(std::floor(lim.max_v * 1000.0 + 1e-6));
@@ -287,7 +296,8 @@ core::Result<double> Nv40SerialStage::move_to_um(int axis, double position_um) {
       static_cast<long>(std::floor(lim.max_step_v * config_.um_per_v * 1000.0 + 1e-6));
   const long min_nm = static_cast<long>(std::ceil(range.min_um * 1000.0 - 1e-6));
   const long max_nm = static_cast<long>(std::floor(range.max_um * 1000.0 + 1e-6));
-  return command_milli(axis, std::lround(std::clamp(position_um, range.min_um, range.max_um) * 1000.0),
+  return command_milli(axis,
+                       std::lround(std::clamp(position_um, range.min_um, range.max_um) * 1000.0),
                        min_nm, max_nm, step_nm);
 }
 

@@ -6,10 +6,10 @@
 #include <termios.h>
 #include <unistd.h>
 
+#include <fmt/format.h>
 #include <cerrno>
 #include <cstdlib>
 #include <cstring>
-#include <fmt/format.h>
 
 namespace semservo::hw {
 
@@ -22,7 +22,8 @@ core::Result<PtyPair> PtyPair::open() {
   if (p.master_fd_ < 0)
     return Error{Errc::unavailable, fmt::format("posix_openpt failed: {}", std::strerror(errno))};
   if (::grantpt(p.master_fd_) != 0 || ::unlockpt(p.master_fd_) != 0)
-    return Error{Errc::unavailable, fmt::format("grantpt/unlockpt failed: {}", std::strerror(errno))};
+    return Error{Errc::unavailable,
+                 fmt::format("grantpt/unlockpt failed: {}", std::strerror(errno))};
   char name[128] = {};
   if (::ptsname_r(p.master_fd_, name, sizeof name) != 0)
     return Error{Errc::unavailable, fmt::format("ptsname failed: {}", std::strerror(errno))};

@@ -10,9 +10,21 @@ namespace semservo::hw {
 const std::vector<ParamSpec>& scan_param_specs() {
   // Never destroyed: daemon threads look parameters up until the process is gone.
   static const std::vector<ParamSpec>& specs = *new std::vector<ParamSpec>{
-      {"magnification", "x", 10, 1'000'000, false, {}, "magnification (pixel size = 212.3 um / mag at 512 px)"},
+      {"magnification",
+       "x",
+       10,
+       1'000'000,
+       false,
+       {},
+       "magnification (pixel size = 212.3 um / mag at 512 px)"},
       {"focus_step", "step", 0, 4095, true, {}, "objective lens focus step"},
-      {"wd_mm", "mm", 1, 50, false, {}, "electronic working distance (set through the focus curve)"},
+      {"wd_mm",
+       "mm",
+       1,
+       50,
+       false,
+       {},
+       "electronic working distance (set through the focus curve)"},
       {"dwell_ns", "ns", 50, 1'000'000, false, {}, "dwell time per pixel"},
       {"width", "px", 8, 16384, true, {}, "image width"},
       {"height", "px", 8, 16384, true, {}, "image height"},
@@ -20,7 +32,12 @@ const std::vector<ParamSpec>& scan_param_specs() {
       {"scan_y", "px", 0, 16383, true, {}, "reduced scan area: top offset"},
       {"scan_w", "px", 0, 16384, true, {}, "reduced scan area: width (0 = full frame)"},
       {"scan_h", "px", 0, 16384, true, {}, "reduced scan area: height (0 = full frame)"},
-      {"scan_step", "px", 1, 256, true, {},
+      {"scan_step",
+       "px",
+       1,
+       256,
+       true,
+       {},
        "scan step: every k-th raster position in x and y (frame pixel = k x raster pixel)"},
       {"line_repeat", "", 1, 64, true, {}, "line averaging count"},
       {"frame_repeat", "", 1, 64, true, {}, "frame averaging count"},
@@ -47,9 +64,11 @@ const ParamSpec* find_param_spec(std::string_view name) {
 core::Status validate_param(const ParamSpec& spec, double value) {
   using core::Errc;
   if (!std::isfinite(value))
-    return {Errc::invalid_argument, fmt::format("{}: value {} is not a finite number", spec.name, value)};
+    return {Errc::invalid_argument,
+            fmt::format("{}: value {} is not a finite number", spec.name, value)};
   if (spec.integer && value != std::floor(value))
-    return {Errc::invalid_argument, fmt::format("{}: value {} must be a whole number", spec.name, value)};
+    return {Errc::invalid_argument,
+            fmt::format("{}: value {} must be a whole number", spec.name, value)};
   if (!spec.allowed.empty()) {
     if (std::find(spec.allowed.begin(), spec.allowed.end(), value) == spec.allowed.end())
       return {Errc::out_of_range,
@@ -58,8 +77,9 @@ core::Status validate_param(const ParamSpec& spec, double value) {
     return {};
   }
   if (value < spec.min || value > spec.max)
-    return {Errc::out_of_range, fmt::format("{}: value {} {} is outside the allowed range [{}, {}] {}",
-                                            spec.name, value, spec.unit, spec.min, spec.max, spec.unit)};
+    return {Errc::out_of_range,
+            fmt::format("{}: value {} {} is outside the allowed range [{}, {}] {}", spec.name,
+                        value, spec.unit, spec.min, spec.max, spec.unit)};
   return {};
 }
 

@@ -9,7 +9,8 @@ namespace semservo::hw {
 using core::Errc;
 using core::Error;
 
-core::Result<std::string> serial_query(SerialLine& line, const SerialExchange& ex, const std::string& command,
+core::Result<std::string> serial_query(SerialLine& line, const SerialExchange& ex,
+                                       const std::string& command,
                                        const std::function<core::Status()>& send, int attempts) {
   attempts = std::max(1, attempts);
   for (int attempt = 1; attempt <= attempts; ++attempt) {
@@ -17,20 +18,22 @@ core::Result<std::string> serial_query(SerialLine& line, const SerialExchange& e
     if (auto st = send(); st) return st;
     const auto deadline = std::chrono::steady_clock::now() + ex.reply_timeout;
     for (;;) {
-      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
+          deadline - std::chrono::steady_clock::now());
       if (left.count() <= 0) break;
       auto got = line.read_until(ex.terminator, left);
       if (!got) {
         if (got.error().code == make_error_code(Errc::timeout)) break;
-        return Error(Errc::unavailable, fmt::format("{}: no reply to '{}': {}", ex.device, command, got.error().message()));
+        return Error(Errc::unavailable, fmt::format("{}: no reply to '{}': {}", ex.device, command,
+                                                    got.error().message()));
       }
       std::string reply = ex.clean != nullptr ? ex.clean(got.value()) : got.value();
       if (!reply.empty()) return reply;  // blank lines and bare prompts are not replies
     }
   }
   return Error(Errc::timeout,
-               attempts > 1 ? fmt::format("{}: no reply to '{}' within {} ms ({} attempts)", ex.device, command,
-                                          ex.reply_timeout.count(), attempts)
+               attempts > 1 ? fmt::format("{}: no reply to '{}' within {} ms ({} attempts)",
+                                          ex.device, command, ex.reply_timeout.count(), attempts)
                             : fmt::format("{}: no reply to '{}' within {} ms", ex.device, command,
                                           ex.reply_timeout.count()));
 }

@@ -8,9 +8,9 @@
 #include <sstream>
 
 #include <fmt/format.h>
+#include <tiffio.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <tiffio.h>
 
 namespace semservo::io {
 using core::Errc;
@@ -30,7 +30,8 @@ struct TiffDiagnostics {
     auto* self = static_cast<TiffDiagnostics*>(user);
     char buf[512];
     std::vsnprintf(buf, sizeof buf, fmt_, ap);
-    if (self->error.empty()) self->error = module != nullptr && *module ? fmt::format("{}: {}", module, buf) : buf;
+    if (self->error.empty())
+      self->error = module != nullptr && *module ? fmt::format("{}: {}", module, buf) : buf;
     return 1;  // handled: libtiff's global handler stays silent
   }
   static int on_warning(TIFF*, void*, const char*, const char*, va_list) { return 1; }
@@ -48,7 +49,8 @@ TiffPtr open_for_writing(const std::string& path, TiffDiagnostics& diag) {
 
 /// "cannot write <path>: <system error> (<libtiff's message>)"; errno is what the failed write
 /// left (ENOSPC on a full disk, EFBIG over a file size limit, EACCES, EROFS, ...).
-std::string write_failure(const std::string& path, const char* what, int err, const TiffDiagnostics& diag) {
+std::string write_failure(const std::string& path, const char* what, int err,
+                          const TiffDiagnostics& diag) {
   std::string why = err != 0 ? std::string(std::strerror(err)) : std::string("write failed");
   if (!diag.error.empty()) why += " (" + diag.error + ")";
   return fmt::format("cannot {} {}: {}", what, path, why);
@@ -154,19 +156,30 @@ core::FrameHeader header_from_json(const json& j) {
   return h;
 }
 
-core::Status write_tiff(const std::string& path, const cv::Mat& image, double pixel_size_nm, const json& metadata) {
+core::Status write_tiff(const std::string& path, const cv::Mat& image, double pixel_size_nm,
+                        const json& metadata) {
   quiet_libtiff();
   if (image.empty()) return {Errc::invalid_argument, fmt::format("{}: no image to write", path)};
   if (image.channels() != 1)
-    return {Errc::invalid_argument, fmt::format("{}: only single-channel images are written (got {})", path, image.channels())};
+    return {
+        Errc::invalid_argument,
+        fmt::format("{}: only single-channel images are written (got {})", path, image.channels())};
   int bits = 0;
   int format = SAMPLEFORMAT_UINT;
   switch (image.depth()) {
-    case CV_8U: bits = 8; break;
-    case CV_16U: bits = 16; break;
-    case CV_32F: bits = 32; format = SAMPLEFORMAT_IEEEFP; break;
+    case CV_8U:
+      bits = 8;
+      break;
+    case CV_16U:
+      bits = 16;
+      break;
+    case CV_32F:
+      bits = 32;
+      format = SAMPLEFORMAT_IEEEFP;
+      break;
     default:
-      return {Errc::invalid_argument, fmt::format("{}: pixel type {} is not 8-bit, 16-bit or float", path, image.type())};
+      return {Errc::invalid_argument,
+              fmt::format("{}: pixel type {} is not 8-bit, 16-bit or float", path, image.type())};
   }
   TiffDiagnostics diag;
   errno = 0;
@@ -206,7 +219,8 @@ core::Status write_tiff(const std::string& path, const cv::Mat& image, double pi
   cv::Mat m = image.isContinuous() ? image : image.clone();
   errno = 0;
   for (int y = 0; y < m.rows; ++y) {
-    if (TIFFWriteScanline(tf, const_cast<uchar*>(m.ptr(y)), static_cast<std::uint32_t>(y), 0) < 0) return fail("write");
+    if (TIFFWriteScanline(tf, const_cast<uchar*>(m.ptr(y)), static_cast<std::uint32_t>(y), 0) < 0)
+      return fail("write");
   }
   // The single strip is flushed here, so this is where a full disk shows up.
   if (!TIFFWriteDirectory(tf) || !diag.error.empty()) return fail("write");
@@ -214,9 +228,11 @@ core::Status write_tiff(const std::string& path, const cv::Mat& image, double pi
   return {};
 }
 
-core::Status write_frame_tiff(const std::string& path, const core::Frame& frame, int bits, const json& extra) {
+core::Status write_frame_tiff(const std::string& path, const core::Frame& frame, int bits,
+                              const json& extra) {
   if (bits == 0) bits = frame.image.depth() == CV_16U ? 16 : 8;
-  if (bits != 8 && bits != 16) return {Errc::invalid_argument, fmt::format("TIFF bit depth {} is not 8 or 16", bits)};
+  if (bits != 8 && bits != 16)
+    return {Errc::invalid_argument, fmt::format("TIFF bit depth {} is not 8 or 16", bits)};
   cv::Mat out;
   if (frame.image.depth() == CV_8U && bits == 16)
     frame.image.convertTo(out, CV_16U, 257.0);
@@ -225,7 +241,8 @@ core::Status write_frame_tiff(const std::string& path, const core::Frame& frame,
   else if (frame.image.depth() == CV_8U || frame.image.depth() == CV_16U)
     out = frame.image;
   else
-    return {Errc::invalid_argument, fmt::format("{}: frame pixels are neither 8- nor 16-bit", path)};
+    return {Errc::invalid_argument,
+            fmt::format("{}: frame pixels are neither 8- nor 16-bit", path)};
   json meta = header_to_json(frame.header);
   meta["file_bit_depth"] = bits;
   json all{{"frame", meta}};
@@ -233,28 +250,39 @@ core::Status write_frame_tiff(const std::string& path, const core::Frame& frame,
   return write_tiff(path, out, frame.header.pixel_size_nm, all);
 }
 
-core::Status write_float_tiff(const std::string& path, const cv::Mat& image, double pixel_size_nm, const json& metadata) {
+core::Status write_float_tiff(const std::string& path, const cv::Mat& image, double pixel_size_nm,
+                              const json& metadata) {
   if (image.type() != CV_32FC1)
-    return {Errc::invalid_argument, fmt::format("{}: write_float_tiff needs a CV_32FC1 image", path)};
+    return {Errc::invalid_argument,
+            fmt::format("{}: write_float_tiff needs a CV_32FC1 image", path)};
   return write_tiff(path, image, pixel_size_nm, metadata);
 }
 
 core::Result<cv::Mat> read_image(const std::string& path) {
   std::error_code fec;
-  if (!std::filesystem::exists(path, fec)) return Error{Errc::not_found, fmt::format("{}: no such file", path)};
-  if (std::filesystem::is_directory(path, fec)) return Error{Errc::invalid_argument, fmt::format("{}: is a directory", path)};
+  if (!std::filesystem::exists(path, fec))
+    return Error{Errc::not_found, fmt::format("{}: no such file", path)};
+  if (std::filesystem::is_directory(path, fec))
+    return Error{Errc::invalid_argument, fmt::format("{}: is a directory", path)};
   cv::Mat m;
   try {
     m = cv::imread(path, cv::IMREAD_ANYDEPTH | cv::IMREAD_ANYCOLOR);
   } catch (const cv::Exception& e) {
-    return Error{Errc::invalid_argument, fmt::format("{}: cannot read as an image ({})", path, e.what())};
+    return Error{Errc::invalid_argument,
+                 fmt::format("{}: cannot read as an image ({})", path, e.what())};
   }
   if (m.empty())
-    return Error{Errc::invalid_argument, fmt::format("{}: cannot read as an image (not a PNG or TIFF that OpenCV can decode)", path)};
-  if (m.channels() == 3) cv::cvtColor(m, m, cv::COLOR_BGR2GRAY);
-  else if (m.channels() == 4) cv::cvtColor(m, m, cv::COLOR_BGRA2GRAY);
+    return Error{
+        Errc::invalid_argument,
+        fmt::format("{}: cannot read as an image (not a PNG or TIFF that OpenCV can decode)",
+                    path)};
+  if (m.channels() == 3)
+    cv::cvtColor(m, m, cv::COLOR_BGR2GRAY);
+  else if (m.channels() == 4)
+    cv::cvtColor(m, m, cv::COLOR_BGRA2GRAY);
   if (m.depth() != CV_8U && m.depth() != CV_16U && m.depth() != CV_32F)
-    return Error{Errc::invalid_argument, fmt::format("{}: pixel depth {} is not 8-bit, 16-bit or float", path, m.depth())};
+    return Error{Errc::invalid_argument,
+                 fmt::format("{}: pixel depth {} is not 8-bit, 16-bit or float", path, m.depth())};
   return m;
 }
 
@@ -280,12 +308,14 @@ core::Result<TiffInfo> read_tiff_info(const std::string& path) {
   std::istringstream lines(info.description);
   for (std::string line; std::getline(lines, line);) {
     if (line.rfind("unit=", 0) == 0) desc_unit = line.substr(5);
-    if (line.rfind("semservo=", 0) == 0) info.metadata = json::parse(line.substr(9), nullptr, false);
+    if (line.rfind("semservo=", 0) == 0)
+      info.metadata = json::parse(line.substr(9), nullptr, false);
   }
   if (info.metadata.is_discarded()) info.metadata = nullptr;
   float xres = 0;
   if (TIFFGetField(t.get(), TIFFTAG_XRESOLUTION, &xres) && xres > 0) {
-    if (unit == RESUNIT_NONE && (desc_unit == "micron" || desc_unit == "um" || desc_unit == "\xC2\xB5m"))
+    if (unit == RESUNIT_NONE &&
+        (desc_unit == "micron" || desc_unit == "um" || desc_unit == "\xC2\xB5m"))
       info.pixel_size_nm = 1000.0 / xres;
     else if (unit == RESUNIT_CENTIMETER)
       info.pixel_size_nm = 1e7 / xres;

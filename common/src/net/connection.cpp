@@ -5,6 +5,7 @@
 #include <openssl/ssl.h>
 #include <openssl/x509_vfy.h>
 
+#include <fmt/format.h>
 #include <boost/asio/as_tuple.hpp>
 #include <boost/asio/connect.hpp>
 #include <boost/asio/dispatch.hpp>
@@ -12,7 +13,6 @@
 #include <boost/asio/post.hpp>
 #include <boost/asio/ssl/stream.hpp>
 #include <boost/asio/use_awaitable.hpp>
-#include <fmt/format.h>
 
 #include "semservo/net/convert.hpp"
 #include "semservo/net/server.hpp"
@@ -32,22 +32,27 @@ std::string unreachable(const ConnectOptions& o, const std::string& why) {
 }
 }  // namespace
 
-awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor ex, ConnectOptions opts,
-                                                           MessageHandler on_unsolicited, CloseHandler on_close) {
+awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor ex,
+                                                           ConnectOptions opts,
+                                                           MessageHandler on_unsolicited,
+                                                           CloseHandler on_close) {
   tcp::resolver resolver(ex);
   asio::steady_timer timer(ex);
   timer.expires_after(opts.timeout);
-  auto rr = co_await (resolver.async_resolve(opts.server.host, std::to_string(opts.server.port), tuple_awaitable) ||
-                      timer.async_wait(tuple_awaitable));
+  auto rr = co_await (
+      resolver.async_resolve(opts.server.host, std::to_string(opts.server.port), tuple_awaitable) ||
+      timer.async_wait(tuple_awaitable));
   if (rr.index() == 1) co_return Error{Errc::timeout, unreachable(opts, "name lookup timed out")};
   auto [rec, results] = std::get<0>(rr);
   if (rec) co_return Error{Errc::unavailable, unreachable(opts, rec.message())};
 
   tcp::socket sock(ex);
   timer.expires_after(opts.timeout);
-  auto cr = co_await (asio::async_connect(sock, results, tuple_awaitable) || timer.async_wait(tuple_awaitable));
+  auto cr = co_await (asio::async_connect(sock, results, tuple_awaitable) ||
+                      timer.async_wait(tuple_awaitable));
   if (cr.index() == 1)
-    co_return Error{Errc::timeout, unreachable(opts, fmt::format("no answer within {} ms", opts.timeout.count()))};
+    co_return Error{Errc::timeout,
+                    unreachable(opts, fmt::format("no answer within {} ms", opts.timeout.count()))};
   auto [cec, ep] = std::get<0>(cr);
   if (cec) {
     std::string m = cec.message();
@@ -72,17 +77,22 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
     auto hr = co_await (tls->async_handshake(asio::ssl::stream_base::client, tuple_awaitable) ||
                         timer.async_wait(tuple_awaitable));
     if (hr.index() == 1)
-      co_return Error{Errc::timeout,
-                      unreachable(opts, fmt::format("no TLS handshake within {} ms (is the server listening with TLS?)",
-                                                    opts.timeout.count()))};
+      co_return Error{
+          Errc::timeout,
+          unreachable(
+              opts, fmt::format("no TLS handshake within {} ms (is the server listening with TLS?)",
+                                opts.timeout.count()))};
     if (auto [hec] = std::get<0>(hr); hec) {
       const long v = SSL_get_verify_result(tls->native_handle());
       if (v != X509_V_OK)
-        co_return Error{Errc::unauthenticated,
-                        unreachable(opts, fmt::format("TLS: server certificate not trusted: {} (checked against the "
-                                                      "CA file for the name {})",
-                                                      X509_verify_cert_error_string(v), name))};
-      co_return Error{Errc::unavailable, unreachable(opts, "TLS handshake failed: " + tls_error_text(hec))};
+        co_return Error{
+            Errc::unauthenticated,
+            unreachable(opts,
+                        fmt::format("TLS: server certificate not trusted: {} (checked against the "
+                                    "CA file for the name {})",
+                                    X509_verify_cert_error_string(v), name))};
+      co_return Error{Errc::unavailable,
+                      unreachable(opts, "TLS handshake failed: " + tls_error_text(hec))};
     }
     stream.emplace(std::move(tls));
   } else {
@@ -125,13 +135,15 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
   }
   if (reply->body_case() != Envelope::kHello) {
     conn->close();
-    co_return Error{Errc::protocol_error, unreachable(opts, fmt::format("answered hello with {}", body_name(*reply)))};
+    co_return Error{Errc::protocol_error,
+                    unreachable(opts, fmt::format("answered hello with {}", body_name(*reply)))};
   }
   conn->server_hello_ = reply->hello();
   if (!conn->server_hello_.auth_challenge().empty()) {
     if (!opts.authenticate) {
       conn->close();
-      co_return Error{Errc::unauthenticated, unreachable(opts, "the server requires authentication and no key was given")};
+      co_return Error{Errc::unauthenticated,
+                      unreachable(opts, "the server requires authentication and no key was given")};
     }
     auto req = opts.authenticate(conn->server_hello_.auth_challenge());
     if (!req) {
@@ -141,11 +153,12 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
     Envelope auth;
     *auth.mutable_auth_request() = std::move(*req);
     auto ar = co_await conn->async_request(std::move(auth), opts.timeout);
-    const Error refused = !ar ? ar.error()
-                          : ar->body_case() == Envelope::kStatus ? from_proto(ar->status())
-                          : ar->body_case() != Envelope::kAuthReply
-                              ? Error{Errc::protocol_error, fmt::format("answered auth with {}", body_name(*ar))}
-                              : from_proto(ar->auth_reply().status());
+    const Error refused =
+        !ar                                    ? ar.error()
+        : ar->body_case() == Envelope::kStatus ? from_proto(ar->status())
+        : ar->body_case() != Envelope::kAuthReply
+            ? Error{Errc::protocol_error, fmt::format("answered auth with {}", body_name(*ar))}
+            : from_proto(ar->auth_reply().status());
     if (refused) {
       conn->close();
       co_return Error{refused.code, unreachable(opts, refused.message())};
@@ -159,12 +172,13 @@ Connection::~Connection() {
   // No other reference is left, so nothing on the strand touches pending_ any more; its
   // handlers still run there, as every reply handler does.
   if (!pending_.empty()) {
-    asio::post(session_->strand(), [pending = std::move(pending_), kind = opts_.server_kind]() mutable {
-      for (auto& [id, p] : pending) {
-        p.timer->cancel();
-        p.handler(Error{Errc::unavailable, fmt::format("connection to {} released", kind)});
-      }
-    });
+    asio::post(
+        session_->strand(), [pending = std::move(pending_), kind = opts_.server_kind]() mutable {
+          for (auto& [id, p] : pending) {
+            p.timer->cancel();
+            p.handler(Error{Errc::unavailable, fmt::format("connection to {} released", kind)});
+          }
+        });
   }
   session_->close(Error{Errc::cancelled, "connection released by client"});
 }
@@ -173,14 +187,17 @@ void Connection::request(Envelope env, std::chrono::milliseconds timeout, ReplyH
   send_request(std::move(env), timeout, Pending{std::move(on_reply), nullptr, nullptr});
 }
 
-void Connection::request_frame(Envelope env, std::chrono::milliseconds timeout, FrameReplyHandler on_frame) {
+void Connection::request_frame(Envelope env, std::chrono::milliseconds timeout,
+                               FrameReplyHandler on_frame) {
   // The Envelope handler sees every reply but a reassembled frame: a single-message frame, a
   // Status, or something else.
   auto h = [on_frame](core::Result<Envelope> r) {
     if (!r) return on_frame(r.error());
     if (r->body_case() == Envelope::kFrame) return on_frame(frame_from_proto(r->frame()));
-    if (r->body_case() == Envelope::kStatus && r->status().code() != v1::OK) return on_frame(from_proto(r->status()));
-    on_frame(Error{Errc::protocol_error, fmt::format("answered with {} where a frame was due", body_name(*r))});
+    if (r->body_case() == Envelope::kStatus && r->status().code() != v1::OK)
+      return on_frame(from_proto(r->status()));
+    on_frame(Error{Errc::protocol_error,
+                   fmt::format("answered with {} where a frame was due", body_name(*r))});
   };
   send_request(std::move(env), timeout, Pending{std::move(h), nullptr, std::move(on_frame)});
 }
@@ -189,9 +206,10 @@ void Connection::send_request(Envelope env, std::chrono::milliseconds timeout, P
   asio::dispatch(session_->strand(), [self = shared_from_this(), env = std::move(env), timeout,
                                       p = std::move(pending)]() mutable {
     if (self->session_->closed()) {
-      asio::post(self->session_->strand(), [h = std::move(p.handler), kind = self->opts_.server_kind]() {
-        h(Error{Errc::unavailable, fmt::format("connection to {} is closed", kind)});
-      });
+      asio::post(self->session_->strand(),
+                 [h = std::move(p.handler), kind = self->opts_.server_kind]() {
+                   h(Error{Errc::unavailable, fmt::format("connection to {} is closed", kind)});
+                 });
       return;
     }
     const std::uint64_t id = self->next_id_++;
@@ -199,22 +217,25 @@ void Connection::send_request(Envelope env, std::chrono::milliseconds timeout, P
     auto timer = std::make_shared<asio::steady_timer>(self->session_->strand(), timeout);
     p.timer = timer;
     self->pending_.emplace(id, std::move(p));
-    timer->async_wait([weak = std::weak_ptr<Connection>(self), id, timeout](const boost::system::error_code& ec) {
-      auto c = weak.lock();
-      if (ec || !c) return;
-      auto it = c->pending_.find(id);
-      if (it == c->pending_.end()) return;
-      auto handler = std::move(it->second.handler);
-      c->pending_.erase(it);
-      handler(Error{Errc::timeout,
-                    fmt::format("{} did not answer within {} ms", c->opts_.server_kind, timeout.count())});
-    });
+    timer->async_wait(
+        [weak = std::weak_ptr<Connection>(self), id, timeout](const boost::system::error_code& ec) {
+          auto c = weak.lock();
+          if (ec || !c) return;
+          auto it = c->pending_.find(id);
+          if (it == c->pending_.end()) return;
+          auto handler = std::move(it->second.handler);
+          c->pending_.erase(it);
+          handler(Error{Errc::timeout, fmt::format("{} did not answer within {} ms",
+                                                   c->opts_.server_kind, timeout.count())});
+        });
     self->session_->send(env);
   });
 }
 
-awaitable<core::Result<Envelope>> Connection::async_request(Envelope env, std::chrono::milliseconds timeout) {
-  auto timer = std::make_shared<asio::steady_timer>(session_->strand(), std::chrono::steady_clock::time_point::max());
+awaitable<core::Result<Envelope>> Connection::async_request(Envelope env,
+                                                            std::chrono::milliseconds timeout) {
+  auto timer = std::make_shared<asio::steady_timer>(session_->strand(),
+                                                    std::chrono::steady_clock::time_point::max());
   auto slot = std::make_shared<std::optional<core::Result<Envelope>>>();
   request(std::move(env), timeout, [timer, slot](core::Result<Envelope> r) {
     *slot = std::move(r);
@@ -272,7 +293,8 @@ void Connection::on_closed(const Error& why) {
   pending_.clear();
   for (auto& [id, p] : pending) {
     p.timer->cancel();
-    p.handler(Error{Errc::unavailable, fmt::format("connection to {} closed: {}", opts_.server_kind, why.message())});
+    p.handler(Error{Errc::unavailable,
+                    fmt::format("connection to {} closed: {}", opts_.server_kind, why.message())});
   }
   if (on_close_) {
     auto h = std::move(on_close_);

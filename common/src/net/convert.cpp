@@ -31,8 +31,10 @@ class FrameBufferPool final : public cv::MatAllocator {
     std::size_t total = CV_ELEM_SIZE(type);
     for (int i = dims - 1; i >= 0; --i) {
       if (step) {
-        if (data0 && step[i] != cv::Mat::AUTO_STEP) total = step[i];
-        else step[i] = total;
+        if (data0 && step[i] != cv::Mat::AUTO_STEP)
+          total = step[i];
+        else
+          step[i] = total;
       }
       total *= static_cast<std::size_t>(sizes[i]);
     }
@@ -48,10 +50,13 @@ class FrameBufferPool final : public cv::MatAllocator {
     u->data = u->origdata = p;
     return u;
   }
-  bool allocate(cv::UMatData* u, cv::AccessFlag, cv::UMatUsageFlags) const override { return u != nullptr; }
+  bool allocate(cv::UMatData* u, cv::AccessFlag, cv::UMatUsageFlags) const override {
+    return u != nullptr;
+  }
   void deallocate(cv::UMatData* u) const override {
     if (!u) return;
-    if (!(u->flags & cv::UMatData::USER_ALLOCATED) && !give(u->origdata, u->size)) cv::fastFree(u->origdata);
+    if (!(u->flags & cv::UMatData::USER_ALLOCATED) && !give(u->origdata, u->size))
+      cv::fastFree(u->origdata);
     delete u;
   }
 
@@ -95,7 +100,8 @@ class FrameBufferPool final : public cv::MatAllocator {
 /// frames may be released by any thread until the process is gone.
 void create_frame_image(cv::Mat& m, int rows, int cols, int type) {
   static FrameBufferPool* const pool = new FrameBufferPool;
-  if (static_cast<std::size_t>(rows) * static_cast<std::size_t>(cols) * CV_ELEM_SIZE(type) >= FrameBufferPool::kMinBytes)
+  if (static_cast<std::size_t>(rows) * static_cast<std::size_t>(cols) * CV_ELEM_SIZE(type) >=
+      FrameBufferPool::kMinBytes)
     m.allocator = pool;
   m.create(rows, cols, type);
 }
@@ -179,27 +185,30 @@ core::FrameHeader from_proto(const pb::FrameHeader& o) {
 core::Result<core::FramePtr> frame_from_proto(const pb::Frame& f) {
   const auto& h = f.header();
   if (h.bit_depth() != 8 && h.bit_depth() != 16)
-    return Error{Errc::protocol_error, fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth())};
-  if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
     return Error{Errc::protocol_error,
-                 fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(), h.width(), h.height())};
+                 fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth())};
+  if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
+    return Error{Errc::protocol_error, fmt::format("frame {}: size {}x{} is not a valid image size",
+                                                   h.sequence(), h.width(), h.height())};
   const std::size_t bpp = h.bit_depth() / 8;
   const std::size_t expect = std::size_t{h.width()} * h.height() * bpp;
   if (f.payload().size() != expect)
-    return Error{Errc::protocol_error,
-                 fmt::format("frame {}: payload has {} bytes, {}x{} at {} bit needs {}", h.sequence(),
-                             f.payload().size(), h.width(), h.height(), h.bit_depth(), expect)};
+    return Error{
+        Errc::protocol_error,
+        fmt::format("frame {}: payload has {} bytes, {}x{} at {} bit needs {}", h.sequence(),
+                    f.payload().size(), h.width(), h.height(), h.bit_depth(), expect)};
   auto out = std::make_shared<core::Frame>();
   out->header = from_proto(h);
-  create_frame_image(out->image, static_cast<int>(h.height()), static_cast<int>(h.width()), bpp == 1 ? CV_8UC1 : CV_16UC1);
+  create_frame_image(out->image, static_cast<int>(h.height()), static_cast<int>(h.width()),
+                     bpp == 1 ? CV_8UC1 : CV_16UC1);
   // Wire order is little-endian, which is the host order on every platform we build for.
   std::memcpy(out->image.data, f.payload().data(), expect);
   return core::FramePtr(std::move(out));
 }
 
 core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body, std::size_t n) {
-  using google::protobuf::io::CodedInputStream;
   using google::protobuf::internal::WireFormatLite;
+  using google::protobuf::io::CodedInputStream;
   const auto none = std::optional<core::FramePtr>{};
   if (n > static_cast<std::size_t>(INT32_MAX)) return none;
   const auto* data = reinterpret_cast<const std::uint8_t*>(body);
@@ -210,7 +219,8 @@ core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body
   std::uint32_t frame_len = 0;
   if (!in.ReadVarint32(&frame_len)) return none;
   const int frame_at = in.CurrentPosition();
-  if (static_cast<std::size_t>(frame_at) + frame_len != n) return none;  // trailing fields: slow path
+  if (static_cast<std::size_t>(frame_at) + frame_len != n)
+    return none;  // trailing fields: slow path
   // Frame: field 1 header, field 2 payload, in any order, each at most once.
   CodedInputStream fin(data + frame_at, static_cast<int>(frame_len));
   pb::FrameHeader header;
@@ -219,7 +229,8 @@ core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body
   std::size_t payload_len = 0;
   while ((tag = fin.ReadTag()) != 0) {
     std::uint32_t len = 0;
-    if ((tag & 7u) != WireFormatLite::WIRETYPE_LENGTH_DELIMITED || !fin.ReadVarint32(&len)) return none;
+    if ((tag & 7u) != WireFormatLite::WIRETYPE_LENGTH_DELIMITED || !fin.ReadVarint32(&len))
+      return none;
     const int at = fin.CurrentPosition();
     if (static_cast<std::size_t>(at) + len > frame_len) return none;
     const char* p = body + frame_at + at;
@@ -237,19 +248,22 @@ core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body
   if (!have_header) return none;
   const auto& h = header;
   if (h.bit_depth() != 8 && h.bit_depth() != 16)
-    return Error{Errc::protocol_error, fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth())};
-  if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
     return Error{Errc::protocol_error,
-                 fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(), h.width(), h.height())};
+                 fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth())};
+  if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
+    return Error{Errc::protocol_error, fmt::format("frame {}: size {}x{} is not a valid image size",
+                                                   h.sequence(), h.width(), h.height())};
   const std::size_t bpp = h.bit_depth() / 8;
   const std::size_t expect = std::size_t{h.width()} * h.height() * bpp;
   if (payload_len != expect)
-    return Error{Errc::protocol_error,
-                 fmt::format("frame {}: payload has {} bytes, {}x{} at {} bit needs {}", h.sequence(), payload_len,
-                             h.width(), h.height(), h.bit_depth(), expect)};
+    return Error{
+        Errc::protocol_error,
+        fmt::format("frame {}: payload has {} bytes, {}x{} at {} bit needs {}", h.sequence(),
+                    payload_len, h.width(), h.height(), h.bit_depth(), expect)};
   auto out = std::make_shared<core::Frame>();
   out->header = from_proto(h);
-  create_frame_image(out->image, static_cast<int>(h.height()), static_cast<int>(h.width()), bpp == 1 ? CV_8UC1 : CV_16UC1);
+  create_frame_image(out->image, static_cast<int>(h.height()), static_cast<int>(h.width()),
+                     bpp == 1 ? CV_8UC1 : CV_16UC1);
   std::memcpy(out->image.data, payload, expect);
   return std::optional<core::FramePtr>(core::FramePtr(std::move(out)));
 }
@@ -265,8 +279,8 @@ struct PartFields {
 
 /// Walks an envelope's top-level fields; false when it is not well-formed protobuf.
 bool scan_part(const char* data, std::size_t n, PartFields& out) {
-  using google::protobuf::io::CodedInputStream;
   using google::protobuf::internal::WireFormatLite;
+  using google::protobuf::io::CodedInputStream;
   if (n > static_cast<std::size_t>(INT32_MAX)) return false;
   CodedInputStream in(reinterpret_cast<const std::uint8_t*>(data), static_cast<int>(n));
   in.SetTotalBytesLimit(INT32_MAX);
@@ -275,7 +289,8 @@ bool scan_part(const char* data, std::size_t n, PartFields& out) {
     const int field = static_cast<int>(tag >> 3);
     if (field == 1 && (tag & 7u) == WireFormatLite::WIRETYPE_VARINT) {
       if (!in.ReadVarint64(&out.request_id)) return false;
-    } else if ((field == 24 || field == 25) && (tag & 7u) == WireFormatLite::WIRETYPE_LENGTH_DELIMITED) {
+    } else if ((field == 24 || field == 25) &&
+               (tag & 7u) == WireFormatLite::WIRETYPE_LENGTH_DELIMITED) {
       std::uint32_t len = 0;
       if (!in.ReadVarint32(&len)) return false;
       const int at = in.CurrentPosition();
@@ -305,27 +320,33 @@ core::Error FrameAssembler::fail(std::string why) {
   return Error{Errc::protocol_error, std::move(why)};
 }
 
-core::Result<std::optional<FrameAssembler::Complete>> FrameAssembler::feed(const char* data, std::size_t n) {
-  using google::protobuf::io::CodedInputStream;
+core::Result<std::optional<FrameAssembler::Complete>> FrameAssembler::feed(const char* data,
+                                                                           std::size_t n) {
   using google::protobuf::internal::WireFormatLite;
+  using google::protobuf::io::CodedInputStream;
   const auto more = std::optional<Complete>{};
   PartFields p;
-  if (!scan_part(data, n, p) || p.field == 0) return fail(fmt::format("unparsable frame block message of {} bytes", n));
+  if (!scan_part(data, n, p) || p.field == 0)
+    return fail(fmt::format("unparsable frame block message of {} bytes", n));
   if (p.field == 24) {
     pb::FrameStart st;
     if (!st.ParseFromArray(p.body, static_cast<int>(p.len))) return fail("unparsable frame_start");
     const auto& h = st.header();
     if (frame_)
-      return fail(fmt::format("frame_start for frame {} while frame {} is incomplete (row {} of {} received)",
-                              h.sequence(), frame_->header.sequence, next_row_, frame_->header.height));
+      return fail(fmt::format(
+          "frame_start for frame {} while frame {} is incomplete (row {} of {} received)",
+          h.sequence(), frame_->header.sequence, next_row_, frame_->header.height));
     if (h.bit_depth() != 8 && h.bit_depth() != 16)
-      return fail(fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth()));
+      return fail(
+          fmt::format("frame {}: bit depth {} is not 8 or 16", h.sequence(), h.bit_depth()));
     if (h.width() == 0 || h.height() == 0 || h.width() > 65536 || h.height() > 65536)
-      return fail(fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(), h.width(), h.height()));
+      return fail(fmt::format("frame {}: size {}x{} is not a valid image size", h.sequence(),
+                              h.width(), h.height()));
     const std::size_t bytes = std::size_t{h.width()} * h.height() * (h.bit_depth() / 8);
     if (bytes > max_bytes_)
-      return fail(fmt::format("frame {}: {}x{} at {} bit is {} bytes, over the reassembly limit of {} bytes",
-                              h.sequence(), h.width(), h.height(), h.bit_depth(), bytes, max_bytes_));
+      return fail(fmt::format(
+          "frame {}: {}x{} at {} bit is {} bytes, over the reassembly limit of {} bytes",
+          h.sequence(), h.width(), h.height(), h.bit_depth(), bytes, max_bytes_));
     auto f = std::make_shared<core::Frame>();
     f->header = from_proto(h);
     create_frame_image(f->image, static_cast<int>(h.height()), static_cast<int>(h.width()),
@@ -360,25 +381,29 @@ core::Result<std::optional<FrameAssembler::Complete>> FrameAssembler::feed(const
       return fail("unparsable frame_lines");
     }
   }
-  if (!frame_) return fail(fmt::format("frame_lines for frame {} (rows {}..{}) without its frame_start", seq, first,
-                                       first + rows));
+  if (!frame_)
+    return fail(fmt::format("frame_lines for frame {} (rows {}..{}) without its frame_start", seq,
+                            first, first + rows));
   const auto& h = frame_->header;
   if (seq != h.sequence)
-    return fail(fmt::format("frame_lines for frame {} inside frame {} (row {} of {} received)", seq, h.sequence,
-                            next_row_, h.height));
+    return fail(fmt::format("frame_lines for frame {} inside frame {} (row {} of {} received)", seq,
+                            h.sequence, next_row_, h.height));
   if (p.request_id != request_id_)
-    return fail(fmt::format("frame {}: a block with request_id {} in a frame sent for request_id {}", h.sequence,
-                            p.request_id, request_id_));
+    return fail(
+        fmt::format("frame {}: a block with request_id {} in a frame sent for request_id {}",
+                    h.sequence, p.request_id, request_id_));
   if (first != static_cast<std::uint64_t>(next_row_))
-    return fail(fmt::format("frame {}: block at row {} where row {} was due (blocks missing or out of order)",
-                            h.sequence, first, next_row_));
+    return fail(fmt::format(
+        "frame {}: block at row {} where row {} was due (blocks missing or out of order)",
+        h.sequence, first, next_row_));
   if (rows == 0 || first + rows > static_cast<std::uint64_t>(h.height))
-    return fail(fmt::format("frame {}: block of rows {}..{} outside the frame's {} rows", h.sequence, first,
-                            first + rows, h.height));
+    return fail(fmt::format("frame {}: block of rows {}..{} outside the frame's {} rows",
+                            h.sequence, first, first + rows, h.height));
   const std::size_t row_bytes = frame_->image.cols * frame_->image.elemSize();
   if (payload_len != rows * row_bytes)
-    return fail(fmt::format("frame {}: block of {} rows has {} bytes, {} rows of {} px at {} bit need {}", h.sequence,
-                            rows, payload_len, rows, h.width, h.bit_depth, rows * row_bytes));
+    return fail(
+        fmt::format("frame {}: block of {} rows has {} bytes, {} rows of {} px at {} bit need {}",
+                    h.sequence, rows, payload_len, rows, h.width, h.bit_depth, rows * row_bytes));
   std::memcpy(frame_->image.ptr(static_cast<int>(first)), payload, payload_len);
   next_row_ = static_cast<int>(first + rows);
   if (next_row_ < h.height) return more;
@@ -390,8 +415,9 @@ core::Result<std::optional<FrameAssembler::Complete>> FrameAssembler::feed(const
 
 core::Status FrameAssembler::end_of_stream() const {
   if (!frame_) return {};
-  return {Errc::protocol_error, fmt::format("connection closed inside frame {} (row {} of {} received)",
-                                            frame_->header.sequence, next_row_, frame_->header.height)};
+  return {Errc::protocol_error,
+          fmt::format("connection closed inside frame {} (row {} of {} received)",
+                      frame_->header.sequence, next_row_, frame_->header.height)};
 }
 
 void frame_to_proto(const core::Frame& f, pb::Frame& out) {
@@ -408,11 +434,15 @@ core::Result<WirePtr> encode_frame_blocks(const core::FramePtr& keep, const pb::
   const cv::Mat& img = keep->image;
   const std::size_t row_bytes = img.cols * img.elemSize();
   constexpr std::size_t kBlockOverhead = 64;  // envelope and FrameLines fields around the pixels
-  const std::size_t budget = std::min(kFrameBlockBytes, max_bytes > kBlockOverhead ? max_bytes - kBlockOverhead : 0);
+  const std::size_t budget =
+      std::min(kFrameBlockBytes, max_bytes > kBlockOverhead ? max_bytes - kBlockOverhead : 0);
   if (row_bytes == 0 || row_bytes > budget)
-    return Error{Errc::invalid_argument,
-                 fmt::format("frame {}: one row of {}x{} at {} bit ({} bytes) does not fit a message of {} bytes",
-                             keep->header.sequence, img.cols, img.rows, keep->header.bit_depth, row_bytes, max_bytes)};
+    return Error{
+        Errc::invalid_argument,
+        fmt::format(
+            "frame {}: one row of {}x{} at {} bit ({} bytes) does not fit a message of {} bytes",
+            keep->header.sequence, img.cols, img.rows, keep->header.bit_depth, row_bytes,
+            max_bytes)};
   const int rows_per_block = static_cast<int>(budget / row_bytes);
   Envelope start;
   start.set_request_id(request_id);
@@ -424,12 +454,13 @@ core::Result<WirePtr> encode_frame_blocks(const core::FramePtr& keep, const pb::
   for (int y = 0; y < img.rows; y += rows_per_block) {
     const int rows = std::min(rows_per_block, img.rows - y);
     const std::size_t payload = static_cast<std::size_t>(rows) * row_bytes;
-    const std::size_t lines_len = 1 + CodedOutputStream::VarintSize64(keep->header.sequence) + 1 +
-                                  CodedOutputStream::VarintSize32(static_cast<std::uint32_t>(y)) + 1 +
-                                  CodedOutputStream::VarintSize32(static_cast<std::uint32_t>(rows)) + 1 +
-                                  CodedOutputStream::VarintSize64(payload) + payload;
-    const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) + 2 +
-                                CodedOutputStream::VarintSize64(lines_len) + lines_len;
+    const std::size_t lines_len =
+        1 + CodedOutputStream::VarintSize64(keep->header.sequence) + 1 +
+        CodedOutputStream::VarintSize32(static_cast<std::uint32_t>(y)) + 1 +
+        CodedOutputStream::VarintSize32(static_cast<std::uint32_t>(rows)) + 1 +
+        CodedOutputStream::VarintSize64(payload) + payload;
+    const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) +
+                                2 + CodedOutputStream::VarintSize64(lines_len) + lines_len;
     auto b = std::make_shared<WireMessage>();
     b->head.resize(kLengthPrefixBytes + env_len - payload);
     auto* p = reinterpret_cast<std::uint8_t*>(b->head.data());
@@ -479,11 +510,13 @@ core::Result<WirePtr> encode_frame(const core::FramePtr& frame, std::uint64_t re
 
   // Field tags: Envelope.request_id = 1 (varint), Envelope.frame = 22, Frame.header = 1,
   // Frame.payload = 2 (length-delimited). Protobuf writes fields in number order.
-  const std::size_t frame_len = 1 + CodedOutputStream::VarintSize64(hdr_len) + hdr_len +
-                                (payload ? 1 + CodedOutputStream::VarintSize64(payload) + payload : 0);
-  const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) + 2 +
-                              CodedOutputStream::VarintSize64(frame_len) + frame_len;
-  if (env_len > max_bytes || env_len > UINT32_MAX) return encode_frame_blocks(keep, hdr, request_id, max_bytes);
+  const std::size_t frame_len =
+      1 + CodedOutputStream::VarintSize64(hdr_len) + hdr_len +
+      (payload ? 1 + CodedOutputStream::VarintSize64(payload) + payload : 0);
+  const std::size_t env_len = (request_id ? 1 + CodedOutputStream::VarintSize64(request_id) : 0) +
+                              2 + CodedOutputStream::VarintSize64(frame_len) + frame_len;
+  if (env_len > max_bytes || env_len > UINT32_MAX)
+    return encode_frame_blocks(keep, hdr, request_id, max_bytes);
 
   auto m = std::make_shared<WireMessage>();
   const std::size_t head_len = kLengthPrefixBytes + env_len - payload;
@@ -518,20 +551,34 @@ pb::Code to_code(const std::error_code& ec) {
   if (!ec) return pb::OK;
   if (ec.category() == core::semservo_category()) {
     switch (static_cast<Errc>(ec.value())) {
-      case Errc::ok: return pb::OK;
-      case Errc::invalid_argument: return pb::INVALID_ARGUMENT;
-      case Errc::out_of_range: return pb::OUT_OF_RANGE;
-      case Errc::not_found: return pb::NOT_FOUND;
-      case Errc::unauthenticated: return pb::UNAUTHENTICATED;
-      case Errc::permission_denied: return pb::PERMISSION_DENIED;
-      case Errc::unavailable: return pb::UNAVAILABLE;
-      case Errc::busy: return pb::BUSY;
-      case Errc::failed_precondition: return pb::FAILED_PRECONDITION;
-      case Errc::timeout: return pb::DEADLINE_EXCEEDED;
-      case Errc::protocol_error: return pb::PROTOCOL_ERROR;
-      case Errc::internal: return pb::INTERNAL;
-      case Errc::cancelled: return pb::CANCELLED;
-      case Errc::unimplemented: return pb::UNIMPLEMENTED;
+      case Errc::ok:
+        return pb::OK;
+      case Errc::invalid_argument:
+        return pb::INVALID_ARGUMENT;
+      case Errc::out_of_range:
+        return pb::OUT_OF_RANGE;
+      case Errc::not_found:
+        return pb::NOT_FOUND;
+      case Errc::unauthenticated:
+        return pb::UNAUTHENTICATED;
+      case Errc::permission_denied:
+        return pb::PERMISSION_DENIED;
+      case Errc::unavailable:
+        return pb::UNAVAILABLE;
+      case Errc::busy:
+        return pb::BUSY;
+      case Errc::failed_precondition:
+        return pb::FAILED_PRECONDITION;
+      case Errc::timeout:
+        return pb::DEADLINE_EXCEEDED;
+      case Errc::protocol_error:
+        return pb::PROTOCOL_ERROR;
+      case Errc::internal:
+        return pb::INTERNAL;
+      case Errc::cancelled:
+        return pb::CANCELLED;
+      case Errc::unimplemented:
+        return pb::UNIMPLEMENTED;
     }
   }
   if (ec == std::errc::timed_out) return pb::DEADLINE_EXCEEDED;
@@ -541,20 +588,47 @@ pb::Code to_code(const std::error_code& ec) {
 core::Error from_proto(const pb::Status& s) {
   Errc e = Errc::internal;
   switch (s.code()) {
-    case pb::OK: return {};
-    case pb::INVALID_ARGUMENT: e = Errc::invalid_argument; break;
-    case pb::OUT_OF_RANGE: e = Errc::out_of_range; break;
-    case pb::NOT_FOUND: e = Errc::not_found; break;
-    case pb::UNAUTHENTICATED: e = Errc::unauthenticated; break;
-    case pb::PERMISSION_DENIED: e = Errc::permission_denied; break;
-    case pb::UNAVAILABLE: e = Errc::unavailable; break;
-    case pb::BUSY: e = Errc::busy; break;
-    case pb::FAILED_PRECONDITION: e = Errc::failed_precondition; break;
-    case pb::DEADLINE_EXCEEDED: e = Errc::timeout; break;
-    case pb::PROTOCOL_ERROR: e = Errc::protocol_error; break;
-    case pb::CANCELLED: e = Errc::cancelled; break;
-    case pb::UNIMPLEMENTED: e = Errc::unimplemented; break;
-    default: e = Errc::internal; break;
+    case pb::OK:
+      return {};
+    case pb::INVALID_ARGUMENT:
+      e = Errc::invalid_argument;
+      break;
+    case pb::OUT_OF_RANGE:
+      e = Errc::out_of_range;
+      break;
+    case pb::NOT_FOUND:
+      e = Errc::not_found;
+      break;
+    case pb::UNAUTHENTICATED:
+      e = Errc::unauthenticated;
+      break;
+    case pb::PERMISSION_DENIED:
+      e = Errc::permission_denied;
+      break;
+    case pb::UNAVAILABLE:
+      e = Errc::unavailable;
+      break;
+    case pb::BUSY:
+      e = Errc::busy;
+      break;
+    case pb::FAILED_PRECONDITION:
+      e = Errc::failed_precondition;
+      break;
+    case pb::DEADLINE_EXCEEDED:
+      e = Errc::timeout;
+      break;
+    case pb::PROTOCOL_ERROR:
+      e = Errc::protocol_error;
+      break;
+    case pb::CANCELLED:
+      e = Errc::cancelled;
+      break;
+    case pb::UNIMPLEMENTED:
+      e = Errc::unimplemented;
+      break;
+    default:
+      e = Errc::internal;
+      break;
   }
   return {e, s.reason().empty() ? core::make_error_code(e).message() : s.reason()};
 }
@@ -587,12 +661,17 @@ void param_info(const hw::ParamSpec& spec, double value, pb::ParamInfo& out) {
 
 core::Result<double> numeric_value(const pb::Value& v, const std::string& name) {
   switch (v.kind_case()) {
-    case pb::Value::kNumber: return v.number();
-    case pb::Value::kInteger: return static_cast<double>(v.integer());
-    case pb::Value::kFlag: return v.flag() ? 1.0 : 0.0;
+    case pb::Value::kNumber:
+      return v.number();
+    case pb::Value::kInteger:
+      return static_cast<double>(v.integer());
+    case pb::Value::kFlag:
+      return v.flag() ? 1.0 : 0.0;
     case pb::Value::kText:
-      return Error{Errc::invalid_argument, fmt::format("{}: value '{}' is not a number", name, v.text())};
-    default: return Error{Errc::invalid_argument, fmt::format("{}: no value given", name)};
+      return Error{Errc::invalid_argument,
+                   fmt::format("{}: value '{}' is not a number", name, v.text())};
+    default:
+      return Error{Errc::invalid_argument, fmt::format("{}: no value given", name)};
   }
 }
 

@@ -11,13 +11,15 @@ using core::Errc;
 
 core::Result<Endpoint> parse_endpoint(std::string_view text) {
   const auto bad = [&](const char* why) {
-    return core::Error{Errc::invalid_argument, fmt::format("endpoint '{}': {} (expected HOST:PORT)", text, why)};
+    return core::Error{Errc::invalid_argument,
+                       fmt::format("endpoint '{}': {} (expected HOST:PORT)", text, why)};
   };
   const auto colon = text.rfind(':');
   if (colon == std::string_view::npos) return bad("no port");
   std::string_view host = text.substr(0, colon);
   const std::string_view port_s = text.substr(colon + 1);
-  if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  if (host.size() >= 2 && host.front() == '[' && host.back() == ']')
+    host = host.substr(1, host.size() - 2);
   unsigned port = 0;
   auto [p, ec] = std::from_chars(port_s.data(), port_s.data() + port_s.size(), port);
   if (port_s.empty() || ec != std::errc{} || p != port_s.data() + port_s.size() || port > 65535)

@@ -22,7 +22,8 @@ void put_length_prefix(std::uint32_t n, char* out) noexcept {
 
 std::uint32_t get_length_prefix(const char* in) noexcept {
   std::uint32_t n = 0;
-  for (int i = 0; i < 4; ++i) n |= static_cast<std::uint32_t>(static_cast<unsigned char>(in[i])) << (8 * i);
+  for (int i = 0; i < 4; ++i)
+    n |= static_cast<std::uint32_t>(static_cast<unsigned char>(in[i])) << (8 * i);
   return n;
 }
 
@@ -67,8 +68,9 @@ void FrameDecoder::feed(const char* data, std::size_t n) {
       const std::uint32_t len = get_length_prefix(buf_.get() + pos_);
       if (len > max_bytes_) {
         // Record the failure now and drop the rest: never buffer an oversized body.
-        failed_ = Error{Errc::protocol_error,
-                        fmt::format("message of {} bytes exceeds the limit of {} bytes", len, max_bytes_)};
+        failed_ = Error{
+            Errc::protocol_error,
+            fmt::format("message of {} bytes exceeds the limit of {} bytes", len, max_bytes_)};
         return;
       }
     }
@@ -99,7 +101,9 @@ char* FrameDecoder::prepare(std::size_t& room) {
   if (have >= kLengthPrefixBytes) {
     const std::uint32_t len = get_length_prefix(buf_.get());
     // Never reserve space for a body over the limit: next() reports it.
-    if (len <= max_bytes_) need = std::max(need, kLengthPrefixBytes + len - std::min<std::size_t>(have, kLengthPrefixBytes + len));
+    if (len <= max_bytes_)
+      need = std::max(
+          need, kLengthPrefixBytes + len - std::min<std::size_t>(have, kLengthPrefixBytes + len));
   }
   if (cap_ - end_ < need) {
     // Room for this message and one more read: a buffer sized to the body alone would be
@@ -121,8 +125,9 @@ core::Result<bool> FrameDecoder::next_raw(const char** body, std::size_t* n) {
     if (have < kLengthPrefixBytes) return false;
     length_ = get_length_prefix(buf_.get() + pos_);
     if (length_ > max_bytes_) {
-      failed_ = Error{Errc::protocol_error,
-                      fmt::format("message of {} bytes exceeds the limit of {} bytes", length_, max_bytes_)};
+      failed_ = Error{
+          Errc::protocol_error,
+          fmt::format("message of {} bytes exceeds the limit of {} bytes", length_, max_bytes_)};
       return failed_;
     }
     have_length_ = true;
@@ -155,7 +160,8 @@ core::Status FrameDecoder::end_of_stream() const {
   if (!mid_message()) return {};
   const std::size_t have = end_ - pos_;
   if (!have_length_ && have < kLengthPrefixBytes)
-    return {Errc::protocol_error, fmt::format("connection closed inside a length prefix ({} of 4 bytes)", have)};
+    return {Errc::protocol_error,
+            fmt::format("connection closed inside a length prefix ({} of 4 bytes)", have)};
   const std::size_t len = have_length_ ? length_ : get_length_prefix(buf_.get() + pos_);
   return {Errc::protocol_error,
           fmt::format("connection closed inside a message ({} of {} bytes received)",

@@ -1,5 +1,7 @@
 #include "semservo/net/server.hpp"
 
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
 #include <boost/asio/as_tuple.hpp>
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/detached.hpp>
@@ -8,8 +10,6 @@
 #include <boost/asio/ssl/stream.hpp>
 #include <boost/asio/steady_timer.hpp>
 #include <boost/asio/use_awaitable.hpp>
-#include <fmt/format.h>
-#include <spdlog/spdlog.h>
 
 #include "semservo/net/convert.hpp"
 
@@ -51,15 +51,19 @@ core::Result<std::uint16_t> Server::listen() {
     tcp::resolver r(ex_);
     auto res = r.resolve(opts_.listen.host, std::to_string(opts_.listen.port), ec);
     if (ec || res.empty())
-      return Error{Errc::invalid_argument, fmt::format("cannot listen on {}: unknown host", opts_.listen.str())};
+      return Error{Errc::invalid_argument,
+                   fmt::format("cannot listen on {}: unknown host", opts_.listen.str())};
     addr = res.begin()->endpoint().address();
   }
   if (protected_mode() && !is_loopback(addr)) {
-    return Error{Errc::failed_precondition,
-                 fmt::format("refusing to listen on {} without authentication: every client would be admin. "
-                             "Configure [auth] credentials (docs/protocol.md, \"Setting up keys\"), listen on "
-                             "127.0.0.1, or pass --insecure-no-auth to accept unauthenticated clients from any "
-                             "address", opts_.listen.str())};
+    return Error{
+        Errc::failed_precondition,
+        fmt::format(
+            "refusing to listen on {} without authentication: every client would be admin. "
+            "Configure [auth] credentials (docs/protocol.md, \"Setting up keys\"), listen on "
+            "127.0.0.1, or pass --insecure-no-auth to accept unauthenticated clients from any "
+            "address",
+            opts_.listen.str())};
   }
   tcp::endpoint ep(addr, opts_.listen.port);
   acceptor_.open(ep.protocol(), ec);
@@ -68,16 +72,19 @@ core::Result<std::uint16_t> Server::listen() {
   if (!ec) acceptor_.listen(asio::socket_base::max_listen_connections, ec);
   if (ec) {
     acceptor_.close();
-    return Error{Errc::unavailable, fmt::format("cannot listen on {}: {}", opts_.listen.str(), ec.message())};
+    return Error{Errc::unavailable,
+                 fmt::format("cannot listen on {}: {}", opts_.listen.str(), ec.message())};
   }
   port_ = acceptor_.local_endpoint().port();
   if (protected_mode()) {
-    spdlog::warn("{}: protected mode: no [auth] credentials configured, so only loopback clients are served "
-                 "(each as admin) and others are refused",
-                 opts_.peer_kind);
+    spdlog::warn(
+        "{}: protected mode: no [auth] credentials configured, so only loopback clients are served "
+        "(each as admin) and others are refused",
+        opts_.peer_kind);
   } else if (!opts_.authenticator) {
-    spdlog::warn("{}: --insecure-no-auth: no authentication; every client that reaches {}:{} is admin", opts_.peer_kind,
-                 opts_.listen.host, port_);
+    spdlog::warn(
+        "{}: --insecure-no-auth: no authentication; every client that reaches {}:{} is admin",
+        opts_.peer_kind, opts_.listen.host, port_);
   }
   return port_;
 }
@@ -129,7 +136,8 @@ asio::awaitable<void> Server::accept_tls(tcp::socket sock) {
   // starts with the little-endian length of a small Hello, whose first byte is never 0x16 for
   // a length below 790. Peeking tells them apart so the plain client learns why it is refused.
   unsigned char first = 0;
-  auto peek = co_await (sock.async_receive(asio::buffer(&first, 1), asio::socket_base::message_peek, tuple_awaitable) ||
+  auto peek = co_await (sock.async_receive(asio::buffer(&first, 1), asio::socket_base::message_peek,
+                                           tuple_awaitable) ||
                         deadline.async_wait(tuple_awaitable));
   if (peek.index() == 1) {
     spdlog::warn("{}: no TLS handshake from {} within {} ms; closing", opts_.peer_kind, peer,
@@ -138,9 +146,11 @@ asio::awaitable<void> Server::accept_tls(tcp::socket sock) {
   }
   if (auto [pec, n] = std::get<0>(peek); pec || n == 0 || stopping_) co_return;
   if (first != 0x16) {
-    spdlog::warn("{}: refusing plain-TCP connection from {}: this server accepts only TLS", opts_.peer_kind, peer);
+    spdlog::warn("{}: refusing plain-TCP connection from {}: this server accepts only TLS",
+                 opts_.peer_kind, peer);
     refuse(std::make_shared<Session>(std::move(sock), opts_.session),
-           "this server accepts only TLS connections; the client connected without TLS (give it the server's CA "
+           "this server accepts only TLS connections; the client connected without TLS (give it "
+           "the server's CA "
            "file: --tls-ca, [client] tls_ca_file or [tls] ca_file)",
            "plain TCP on a TLS port");
     co_return;
@@ -149,12 +159,13 @@ asio::awaitable<void> Server::accept_tls(tcp::socket sock) {
   auto hs = co_await (tls->async_handshake(asio::ssl::stream_base::server, tuple_awaitable) ||
                       deadline.async_wait(tuple_awaitable));
   if (hs.index() == 1) {
-    spdlog::warn("{}: TLS handshake with {} did not finish within {} ms; closing", opts_.peer_kind, peer,
-                 opts_.handshake_timeout.count());
+    spdlog::warn("{}: TLS handshake with {} did not finish within {} ms; closing", opts_.peer_kind,
+                 peer, opts_.handshake_timeout.count());
     co_return;
   }
   if (auto [hec] = std::get<0>(hs); hec) {
-    spdlog::warn("{}: TLS handshake with {} failed: {}", opts_.peer_kind, peer, tls_error_text(hec));
+    spdlog::warn("{}: TLS handshake with {} failed: {}", opts_.peer_kind, peer,
+                 tls_error_text(hec));
     co_return;
   }
   if (stopping_) co_return;
@@ -177,11 +188,15 @@ void Server::refuse(const SessionPtr& s, const std::string& why, const std::stri
 
 void Server::admit(const SessionPtr& s) {
   if (protected_mode() && !is_loopback(s->peer_address())) {
-    spdlog::warn("{}: protected mode: refusing {}: not a loopback address and no authentication is configured",
-                 opts_.peer_kind, s->peer());
+    spdlog::warn(
+        "{}: protected mode: refusing {}: not a loopback address and no authentication is "
+        "configured",
+        opts_.peer_kind, s->peer());
     refuse(s,
-           fmt::format("refused: this {} runs in protected mode (no authentication configured), so it serves only "
-                       "clients on its own machine (loopback); configure [auth] credentials on it to allow remote "
+           fmt::format("refused: this {} runs in protected mode (no authentication configured), so "
+                       "it serves only "
+                       "clients on its own machine (loopback); configure [auth] credentials on it "
+                       "to allow remote "
                        "clients",
                        opts_.peer_kind),
            "protected mode: not a loopback peer");
@@ -192,7 +207,8 @@ void Server::admit(const SessionPtr& s) {
     if (all_.size() >= opts_.max_sessions) {
       spdlog::warn("refusing {}: {} sessions open", s->peer(), all_.size());
       s->start(nullptr, nullptr);
-      s->send(make_status(v1::UNAVAILABLE, fmt::format("server busy: {} sessions open", all_.size())));
+      s->send(
+          make_status(v1::UNAVAILABLE, fmt::format("server busy: {} sessions open", all_.size())));
       s->shutdown(std::chrono::milliseconds(500), Error{Errc::busy, "too many sessions"});
       return;
     }
@@ -213,9 +229,10 @@ void Server::on_session_message(const SessionPtr& s, Envelope&& env) {
   switch (s->phase) {
     case Session::Phase::hello: {
       if (env.body_case() != Envelope::kHello) {
-        s->send(make_status(v1::FAILED_PRECONDITION,
-                            fmt::format("expected hello as the first message, got {}", body_name(env)),
-                            env.request_id()));
+        s->send(
+            make_status(v1::FAILED_PRECONDITION,
+                        fmt::format("expected hello as the first message, got {}", body_name(env)),
+                        env.request_id()));
         s->shutdown(std::chrono::milliseconds(500), Error{Errc::protocol_error, "no hello"});
         return;
       }
@@ -224,8 +241,9 @@ void Server::on_session_message(const SessionPtr& s, Envelope&& env) {
       const std::uint32_t peer_min = h.min_protocol_version() ? h.min_protocol_version() : peer_max;
       const std::uint32_t v = std::min(peer_max, kProtocolVersion);
       if (v < std::max(peer_min, kMinProtocolVersion)) {
-        const auto why = fmt::format("protocol version mismatch: peer speaks {}..{}, this server {}..{}", peer_min,
-                                     peer_max, kMinProtocolVersion, kProtocolVersion);
+        const auto why =
+            fmt::format("protocol version mismatch: peer speaks {}..{}, this server {}..{}",
+                        peer_min, peer_max, kMinProtocolVersion, kProtocolVersion);
         s->send(make_status(v1::FAILED_PRECONDITION, why, env.request_id()));
         s->shutdown(std::chrono::milliseconds(500), Error{Errc::protocol_error, why});
         return;
@@ -253,11 +271,14 @@ void Server::on_session_message(const SessionPtr& s, Envelope&& env) {
     case Session::Phase::auth: {
       if (env.body_case() != Envelope::kAuthRequest) {
         s->send(make_status(v1::UNAUTHENTICATED,
-                            fmt::format("authentication required before {}", body_name(env)), env.request_id()));
-        s->shutdown(std::chrono::milliseconds(500), Error{Errc::unauthenticated, "no auth request"});
+                            fmt::format("authentication required before {}", body_name(env)),
+                            env.request_id()));
+        s->shutdown(std::chrono::milliseconds(500),
+                    Error{Errc::unauthenticated, "no auth request"});
         return;
       }
-      auto r = opts_.authenticator->verify(s->peer_address().to_string(), s->auth_challenge, env.auth_request());
+      auto r = opts_.authenticator->verify(s->peer_address().to_string(), s->auth_challenge,
+                                           env.auth_request());
       Envelope reply;
       reply.set_request_id(env.request_id());
       if (!r) {
@@ -286,7 +307,8 @@ void Server::on_session_message(const SessionPtr& s, Envelope&& env) {
 
 void Server::begin_serving(const SessionPtr& s) {
   s->phase = Session::Phase::serving;
-  if (!opts_.authenticator) s->role = v1::ROLE_ADMIN;  // no authentication configured: trusted loopback
+  if (!opts_.authenticator)
+    s->role = v1::ROLE_ADMIN;  // no authentication configured: trusted loopback
   service_.on_ready(s);
 }
 

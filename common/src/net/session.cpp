@@ -4,6 +4,8 @@
 #include <array>
 #include <utility>
 
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
 #include <boost/asio/as_tuple.hpp>
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/detached.hpp>
@@ -11,8 +13,6 @@
 #include <boost/asio/ssl/error.hpp>
 #include <boost/asio/use_awaitable.hpp>
 #include <boost/asio/write.hpp>
-#include <fmt/format.h>
-#include <spdlog/spdlog.h>
 
 #include "semservo/net/convert.hpp"
 
@@ -42,7 +42,8 @@ asio::ip::address peer_address_of(const asio::ip::tcp::socket& s) {
 }
 }  // namespace
 
-Session::Session(tcp::socket socket, SessionOptions opts) : Session(Stream(std::move(socket)), opts) {}
+Session::Session(tcp::socket socket, SessionOptions opts)
+    : Session(Stream(std::move(socket)), opts) {}
 
 Session::Session(Stream stream, SessionOptions opts)
     : strand_(asio::make_strand(stream.socket().get_executor())),
@@ -59,9 +60,12 @@ Session::Session(Stream stream, SessionOptions opts)
   auto& sock = stream_.socket();
   sock.set_option(tcp::no_delay(true), ec);
   if (opts_.socket_send_buffer_bytes)
-    sock.set_option(asio::socket_base::send_buffer_size(static_cast<int>(opts_.socket_send_buffer_bytes)), ec);
+    sock.set_option(
+        asio::socket_base::send_buffer_size(static_cast<int>(opts_.socket_send_buffer_bytes)), ec);
   if (opts_.socket_receive_buffer_bytes)
-    sock.set_option(asio::socket_base::receive_buffer_size(static_cast<int>(opts_.socket_receive_buffer_bytes)), ec);
+    sock.set_option(
+        asio::socket_base::receive_buffer_size(static_cast<int>(opts_.socket_receive_buffer_bytes)),
+        ec);
   last_rx_ = last_tx_ = Clock::now();
 }
 
@@ -90,7 +94,8 @@ void Session::start(MessageHandler on_message, CloseHandler on_close) {
 void Session::send(const Envelope& env) {
   auto w = encode(env, opts_.max_message_bytes);
   if (!w) {
-    spdlog::error("session {} ({}): not sending {}: {}", id_, peer_, body_name(env), w.error().message());
+    spdlog::error("session {} ({}): not sending {}: {}", id_, peer_, body_name(env),
+                  w.error().message());
     return;
   }
   send(std::move(w).value());
@@ -138,7 +143,9 @@ void Session::drain_published() {
 }
 
 void Session::set_frame_queue_depth(std::size_t n) {
-  asio::dispatch(strand_, [self = shared_from_this(), n] { self->frame_depth_ = std::max<std::size_t>(1, n); });
+  asio::dispatch(strand_, [self = shared_from_this(), n] {
+    self->frame_depth_ = std::max<std::size_t>(1, n);
+  });
 }
 
 void Session::enqueue_control(WirePtr m) {
@@ -156,8 +163,8 @@ void Session::enqueue_frame(WirePtr m) {
   if (closed_ || draining_) return;
   std::size_t queued = 0;
   for (const auto& q : frame_q_) queued += q->total_size();
-  while (!frame_q_.empty() &&
-         (frame_q_.size() >= frame_depth_ || queued + m->total_size() > opts_.max_queued_frame_bytes)) {
+  while (!frame_q_.empty() && (frame_q_.size() >= frame_depth_ ||
+                               queued + m->total_size() > opts_.max_queued_frame_bytes)) {
     queued -= frame_q_.front()->total_size();
     frame_q_.pop_front();
     ++frames_dropped_;
@@ -169,7 +176,9 @@ void Session::enqueue_frame(WirePtr m) {
 void Session::wake_writer() { wake_.cancel(); }
 
 void Session::close(Error why) {
-  asio::dispatch(strand_, [self = shared_from_this(), w = std::move(why)]() mutable { self->do_close(std::move(w)); });
+  asio::dispatch(strand_, [self = shared_from_this(), w = std::move(why)]() mutable {
+    self->do_close(std::move(w));
+  });
 }
 
 void Session::shutdown(std::chrono::milliseconds deadline, Error why) {
@@ -222,7 +231,8 @@ awaitable<void> Session::reader() {
     if (closed_) co_return;
     if (ec) {
       if (draining_) co_return;  // we shut our receive side down ourselves
-      // A TLS peer that closes without close_notify ends the stream as truncated: a close all the same.
+      // A TLS peer that closes without close_notify ends the stream as truncated: a close all the
+      // same.
       if (ec == asio::error::eof || ec == asio::ssl::error::stream_truncated) {
         auto st = dec.end_of_stream();
         if (!st) st = assembler.end_of_stream();
@@ -242,7 +252,8 @@ awaitable<void> Session::reader() {
       if (r && *r) {
         if (on_frame_ && !draining_) {
           auto f = decode_pushed_frame(body, len);
-          if (!f) r = f.error();
+          if (!f)
+            r = f.error();
           else if (*f) {
             ++messages_received_;
             on_frame_(self, 0, std::move(**f));
@@ -333,9 +344,11 @@ awaitable<void> Session::writer() {
     while (done < total) {
       std::array<asio::const_buffer, 2> bufs;
       if (done < head)
-        bufs = {asio::buffer(m->head.data() + done, head - done), asio::buffer(m->tail, m->tail_size)};
+        bufs = {asio::buffer(m->head.data() + done, head - done),
+                asio::buffer(m->tail, m->tail_size)};
       else
-        bufs = {asio::const_buffer(), asio::buffer(m->tail + (done - head), m->tail_size - (done - head))};
+        bufs = {asio::const_buffer(),
+                asio::buffer(m->tail + (done - head), m->tail_size - (done - head))};
       auto [e, n] = co_await stream_.async_write_some(bufs);
       if (closed_) co_return;
       if (e) {
@@ -358,26 +371,30 @@ awaitable<void> Session::writer() {
 
 awaitable<void> Session::watchdog() {
   auto self = shared_from_this();
-  const auto tick = std::max(std::chrono::milliseconds(20), std::min(opts_.heartbeat_interval, std::chrono::milliseconds(250)));
+  const auto tick = std::max(std::chrono::milliseconds(20),
+                             std::min(opts_.heartbeat_interval, std::chrono::milliseconds(250)));
   while (!closed_) {
     watchdog_.expires_after(tick);
     (void)co_await watchdog_.async_wait(tuple_awaitable);
     if (closed_) co_return;
     const auto now = Clock::now();
     if (writing_ && opts_.write_timeout.count() > 0 && now - write_started_ > opts_.write_timeout) {
-      do_close(Error{Errc::timeout, fmt::format("{} accepted no bytes for {} ms; peer is not reading", peer_,
-                                                opts_.write_timeout.count())});
+      do_close(
+          Error{Errc::timeout, fmt::format("{} accepted no bytes for {} ms; peer is not reading",
+                                           peer_, opts_.write_timeout.count())});
       co_return;
     }
     if (opts_.idle_timeout.count() > 0 && !draining_ && now - last_rx_ > opts_.idle_timeout) {
-      do_close(Error{Errc::timeout, fmt::format("nothing received from {} for {} ms", peer_, opts_.idle_timeout.count())});
+      do_close(Error{Errc::timeout, fmt::format("nothing received from {} for {} ms", peer_,
+                                                opts_.idle_timeout.count())});
       co_return;
     }
     if (!draining_ && !writing_ && control_q_.empty() && frame_q_.empty() && !multi_ &&
         now - last_tx_ >= opts_.heartbeat_interval) {
       Envelope hb;
-      hb.mutable_heartbeat()->set_sent_ns(
-          std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::system_clock::now().time_since_epoch()).count());
+      hb.mutable_heartbeat()->set_sent_ns(std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                              std::chrono::system_clock::now().time_since_epoch())
+                                              .count());
       auto w = encode(hb);
       if (w) enqueue_control(std::move(w).value());
       last_tx_ = now;

@@ -269,7 +269,8 @@ struct Particle {
 // regions), evaluated at the cell centre.
 double presence(const TextureBank& tex, int c, std::int64_t i, std::int64_t j) {
   const double L = class_cell_um(c);
-  const float n = tex.sample((static_cast<double>(i) + 0.5) * L, (static_cast<double>(j) + 0.5) * L, 40, 40.0);
+  const float n =
+      tex.sample((static_cast<double>(i) + 0.5) * L, (static_cast<double>(j) + 0.5) * L, 40, 40.0);
   return std::clamp(kPresence + 0.45 * n, 0.03, 1.0);
 }
 
@@ -278,9 +279,9 @@ double presence(const TextureBank& tex, int c, std::int64_t i, std::int64_t j) {
 bool particle_in_cell(std::uint64_t seed, int c, std::int64_t i, std::int64_t j, double q,
                       Particle& p) {
   const double L = class_cell_um(c);
-  const std::uint64_t h =
-      mix64(seed + static_cast<std::uint64_t>(c) * 0x9E3779B97F4A7C15ull +
-            mix64(static_cast<std::uint64_t>(i) * 0xD1B54A32D192ED03ull ^ static_cast<std::uint64_t>(j)));
+  const std::uint64_t h = mix64(
+      seed + static_cast<std::uint64_t>(c) * 0x9E3779B97F4A7C15ull +
+      mix64(static_cast<std::uint64_t>(i) * 0xD1B54A32D192ED03ull ^ static_cast<std::uint64_t>(j)));
   constexpr double k16 = 1.0 / 65536.0;
   if (static_cast<double>(h & 0xFFFFu) * k16 >= q) return false;
   p.x = (static_cast<double>(i) + static_cast<double>((h >> 16) & 0xFFFFu) * k16) * L;
@@ -319,10 +320,14 @@ double se_yield_universal(double e_kev, double e_max_kev) {
 
 double se_yield_emax_kev(Material m) {
   switch (m) {
-    case Material::carbon: return 0.3;
-    case Material::silicon: return 0.25;
-    case Material::gold: return 0.8;
-    case Material::sio2: return 0.4;
+    case Material::carbon:
+      return 0.3;
+    case Material::silicon:
+      return 0.25;
+    case Material::gold:
+      return 0.8;
+    case Material::sio2:
+      return 0.4;
   }
   return 0.3;
 }
@@ -335,8 +340,9 @@ void Specimen::set_beam_kv(double kv) {
     const double em = se_yield_emax_kev(static_cast<Material>(m));
     // Exactly 1 at the reference voltage, so the preset's images there are unchanged.
     yield_k_[static_cast<std::size_t>(m)] =
-        kv == ref_kv_ ? 1.0f
-                      : static_cast<float>(se_yield_universal(kv, em) / se_yield_universal(ref_kv_, em));
+        kv == ref_kv_
+            ? 1.0f
+            : static_cast<float>(se_yield_universal(kv, em) / se_yield_universal(ref_kv_, em));
   }
 }
 
@@ -344,7 +350,8 @@ double kanaya_okayama_range_um(Material m, double e_kev) {
   struct Z {
     double A, Z, rho;
   };
-  static constexpr Z kMat[4] = {{12.01, 6, 2.0}, {28.09, 14, 2.33}, {196.97, 79, 19.3}, {20.03, 10, 2.2}};
+  static constexpr Z kMat[4] = {
+      {12.01, 6, 2.0}, {28.09, 14, 2.33}, {196.97, 79, 19.3}, {20.03, 10, 2.2}};
   const Z& z = kMat[static_cast<int>(m)];
   return 0.0276 * z.A * std::pow(std::max(e_kev, 0.1), 1.67) / (std::pow(z.Z, 0.889) * z.rho);
 }
@@ -369,10 +376,17 @@ double Specimen::se2_spread_um(double kv) const {
 double Specimen::se2_fraction() const {
   double eta = 0.17;
   switch (kind_) {
-    case SpecimenKind::gold_on_carbon: eta = 0.48; break;
-    case SpecimenKind::chessboard: eta = 0.3; break;
-    case SpecimenKind::sio2_charging: eta = 0.15; break;
-    default: break;
+    case SpecimenKind::gold_on_carbon:
+      eta = 0.48;
+      break;
+    case SpecimenKind::chessboard:
+      eta = 0.3;
+      break;
+    case SpecimenKind::sio2_charging:
+      eta = 0.15;
+      break;
+    default:
+      break;
   }
   return 2 * eta / (1 + 2 * eta);
 }
@@ -401,11 +415,13 @@ void Specimen::raster_particles(const RasterGrid& g, cv::Mat& out) const {
     for (std::int64_t j = j0; j <= j1; ++j) {
       // Presence for the whole row of cells in one texture pass.
       std::fill(q_row.begin(), q_row.end(), 0.0f);
-      tex_.add_row(q_row.data(), static_cast<int>(q_row.size()), (static_cast<double>(i0) + 0.5) * L,
-                   (static_cast<double>(j) + 0.5) * L, L, 0, 40, 40.0, 1.0f);
+      tex_.add_row(q_row.data(), static_cast<int>(q_row.size()),
+                   (static_cast<double>(i0) + 0.5) * L, (static_cast<double>(j) + 0.5) * L, L, 0,
+                   40, 40.0, 1.0f);
       for (std::int64_t i = i0; i <= i1; ++i) {
         Particle pt;
-        const double q = std::clamp(kPresence + 0.45 * q_row[static_cast<std::size_t>(i - i0)], 0.03, 1.0);
+        const double q =
+            std::clamp(kPresence + 0.45 * q_row[static_cast<std::size_t>(i - i0)], 0.03, 1.0);
         if (!particle_in_cell(seed_, c, i, j, q, pt)) continue;
         double pc, pr;
         inv.apply(pt.x, pt.y, pc, pr);
@@ -618,24 +634,27 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
   switch (kind_) {
     case SpecimenKind::gold_on_carbon: {
       // Carbon film: fractal grain from 10 nm up; sub-pixel gold particles enter as their mean.
-      fill_background(tex_, g, {0.006, 16, 0.25, 0.35, 0}, kCarbonYield * yield_factor(Material::carbon),
-                      layers[0]);
+      fill_background(tex_, g, {0.006, 16, 0.25, 0.35, 0},
+                      kCarbonYield * yield_factor(Material::carbon), layers[0]);
       double f_sub = 0;
       for (int c = 0; c < kClasses; ++c)
         if (class_radius_um(c) / p < kSplatMin) f_sub += kClassCover[c];
       if (f_sub > 0)
-        layers[0] = layers[0] * (1 - f_sub) + f_sub * kGoldYield * kCapMean * yield_factor(Material::gold);
+        layers[0] =
+            layers[0] * (1 - f_sub) + f_sub * kGoldYield * kCapMean * yield_factor(Material::gold);
       raster_particles(g, layers[0]);
       break;
     }
     case SpecimenKind::chessboard:
-      fill_background(tex_, g, {0.02, 12, 0.3, 0.06, 10}, 0.45f * yield_factor(Material::silicon), layers[0]);
+      fill_background(tex_, g, {0.02, 12, 0.3, 0.06, 10}, 0.45f * yield_factor(Material::silicon),
+                      layers[0]);
       raster_chessboard(g, layers[0]);
       break;
     case SpecimenKind::microparts:
     case SpecimenKind::gripper_over_parts:
     case SpecimenKind::sio2_charging:
-      fill_background(tex_, g, {0.02, 12, 0.3, 0.07, 30}, 0.40f * yield_factor(Material::silicon), layers[0]);
+      fill_background(tex_, g, {0.02, 12, 0.3, 0.07, 30}, 0.40f * yield_factor(Material::silicon),
+                      layers[0]);
       raster_parts(g, layers, charge);
       break;
   }

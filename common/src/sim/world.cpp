@@ -247,8 +247,8 @@ World::World(WorldConfig cfg)
   impl_->specimen = sp;
   impl_->ref_pixel512_um = kPixelUmAtMag1 / s.magnification;
   impl_->ref_kv = s.beam_kv;
-  impl_->ref_contrast_share =
-      pixel_contrast_share(impl_->ref_pixel512_um, sp->se2_spread_um(s.beam_kv), sp->se2_fraction());
+  impl_->ref_contrast_share = pixel_contrast_share(
+      impl_->ref_pixel512_um, sp->se2_spread_um(s.beam_kv), sp->se2_fraction());
   if (cfg_.magnification > 0) s.magnification = cfg_.magnification;
   // Start in focus on the substrate: the operator's first image.
   s.focus_pos = curve_.step_for_wd(cfg_.specimen_wd_mm);
@@ -614,7 +614,8 @@ core::Result<core::FramePtr> World::acquire() {
     // seconds.
     const auto pace_until = wall_start + repeat_wall;
     while (cfg_.real_time ? now_ns() < t_end : std::chrono::steady_clock::now() < pace_until) {
-      if (interrupted_) return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
+      if (interrupted_)
+        return core::Error(core::Errc::cancelled, "sim: scan interrupted (shutdown)");
       std::this_thread::sleep_for(std::chrono::microseconds(200));
     }
     return frozen_frame;
@@ -978,7 +979,8 @@ core::Result<core::FramePtr> World::acquire() {
 
 namespace {
 /// Specimen drift (nm) as image motion (px, scan axes) for an image rotated by rotation_deg.
-std::array<double, 2> drift_nm_to_px(double dx_nm, double dy_nm, double rotation_deg, double pixel_um) {
+std::array<double, 2> drift_nm_to_px(double dx_nm, double dy_nm, double rotation_deg,
+                                     double pixel_um) {
   const double th = rotation_deg * kDeg;
   return {(dx_nm * std::cos(th) + dy_nm * std::sin(th)) * 1e-3 / pixel_um,
           (-dx_nm * std::sin(th) + dy_nm * std::cos(th)) * 1e-3 / pixel_um};
@@ -1062,7 +1064,8 @@ DriftTruth World::drift_at(double frame_time_s) const {
   I.drift.displacement_nm(frame_time_s - origin_s, dx, dy);
   d.drift_nm = {dx, dy};
   const double rotation_deg =
-      s.scan_rotation_deg + cfg_.rotation_ref_deg * (std::sqrt(10.0 / curve_.wd_mm(I.focus_eff)) - 1.0);
+      s.scan_rotation_deg +
+      cfg_.rotation_ref_deg * (std::sqrt(10.0 / curve_.wd_mm(I.focus_eff)) - 1.0);
   d.drift_px = drift_nm_to_px(dx, dy, rotation_deg, s.pixel_um());
   return d;
 }

@@ -40,16 +40,18 @@ std::vector<RegionOfInterest> rois_from_labels(const cv::Mat& labels, const cv::
     roi.mean_intensity = cv::mean(image, roi.mask)[0];
     out.push_back(std::move(roi));
   }
-  std::sort(out.begin(), out.end(),
-            [](const RegionOfInterest& a, const RegionOfInterest& b) { return a.area_px > b.area_px; });
+  std::sort(out.begin(), out.end(), [](const RegionOfInterest& a, const RegionOfInterest& b) {
+    return a.area_px > b.area_px;
+  });
   return out;
 }
 
-std::vector<RegionOfInterest> rois_from_threshold(const cv::Mat& image, double threshold,
-                                                  bool dark, int min_area_px) {
+std::vector<RegionOfInterest> rois_from_threshold(const cv::Mat& image, double threshold, bool dark,
+                                                  int min_area_px) {
   const cv::Mat im8 = to_8bit(image, "rois_from_threshold");
   cv::Mat bin;
-  const int type = (dark ? cv::THRESH_BINARY_INV : cv::THRESH_BINARY) | (threshold < 0 ? cv::THRESH_OTSU : 0);
+  const int type =
+      (dark ? cv::THRESH_BINARY_INV : cv::THRESH_BINARY) | (threshold < 0 ? cv::THRESH_OTSU : 0);
   cv::Mat smooth;
   cv::GaussianBlur(im8, smooth, cv::Size(5, 5), 1.5);
   cv::threshold(smooth, bin, std::max(threshold, 0.0), 255, type);
@@ -113,9 +115,11 @@ cv::Rect inscribed_box(const cv::Mat& mask) {
   // Grow one pixel at a time in any direction that stays inside the mask.
   for (bool grew = true; grew;) {
     grew = false;
-    if (strip_inside({r.x, r.y - 1, r.width, 1})) r = {r.x, r.y - 1, r.width, r.height + 1}, grew = true;
+    if (strip_inside({r.x, r.y - 1, r.width, 1}))
+      r = {r.x, r.y - 1, r.width, r.height + 1}, grew = true;
     if (strip_inside({r.x, r.y + r.height, r.width, 1})) r.height += 1, grew = true;
-    if (strip_inside({r.x - 1, r.y, 1, r.height})) r = {r.x - 1, r.y, r.width + 1, r.height}, grew = true;
+    if (strip_inside({r.x - 1, r.y, 1, r.height}))
+      r = {r.x - 1, r.y, r.width + 1, r.height}, grew = true;
     if (strip_inside({r.x + r.width, r.y, 1, r.height})) r.width += 1, grew = true;
   }
   return r;

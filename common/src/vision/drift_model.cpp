@@ -11,7 +11,8 @@ LinearDriftModel::LinearDriftModel(std::size_t window) : window_(window) {
 }
 
 void LinearDriftModel::add(const DriftSample& s) {
-  if (!(s.weight > 0) || !std::isfinite(s.t_s) || !std::isfinite(s.dx_px) || !std::isfinite(s.dy_px))
+  if (!(s.weight > 0) || !std::isfinite(s.t_s) || !std::isfinite(s.dx_px) ||
+      !std::isfinite(s.dy_px))
     throw std::invalid_argument("LinearDriftModel: sample needs finite values and weight > 0");
   if (!samples_.empty() && s.t_s < samples_.back().t_s)
     throw std::invalid_argument("LinearDriftModel: sample time goes backwards");

@@ -68,14 +68,15 @@ double median_profile_distance(const std::vector<cv::Mat>& profile, int offset) 
 
 /// Edge-aware average of every focus measure map over a side x side window: neighbour q of p
 /// weighs exp(-|m(q) - m(p)|^2 / (2 s^2)) with m the vector of local means through the stack.
-std::vector<cv::Mat> guided_aggregate(const std::vector<cv::Mat>& measure, const std::vector<cv::Mat>& stack,
-                                      int side, int guide_window, double guide_scale) {
+std::vector<cv::Mat> guided_aggregate(const std::vector<cv::Mat>& measure,
+                                      const std::vector<cv::Mat>& stack, int side, int guide_window,
+                                      double guide_scale) {
   const int depth = static_cast<int>(stack.size());
   const int rows = stack.front().rows, cols = stack.front().cols, R = side / 2;
   std::vector<cv::Mat> guide(stack.size()), gpad(stack.size()), mpad(stack.size());
   for (int k = 0; k < depth; ++k) {
-    cv::boxFilter(stack[k], guide[k], CV_32F, cv::Size(guide_window, guide_window), cv::Point(-1, -1), true,
-                  cv::BORDER_REFLECT);
+    cv::boxFilter(stack[k], guide[k], CV_32F, cv::Size(guide_window, guide_window),
+                  cv::Point(-1, -1), true, cv::BORDER_REFLECT);
     cv::copyMakeBorder(guide[k], gpad[k], R, R, R, R, cv::BORDER_REFLECT);
     cv::copyMakeBorder(measure[k], mpad[k], R, R, R, R, cv::BORDER_REFLECT);
   }
@@ -109,8 +110,8 @@ std::vector<cv::Mat> guided_aggregate(const std::vector<cv::Mat>& measure, const
 /// pixels 5 px apart. Near a height step every focus window mixes both surfaces, so which side
 /// wins there says little; the brightness through the stack does say it (a surface at another
 /// height brightens and blurs differently), sharply, pixel by pixel.
-cv::Mat snap_index_to_edges(const cv::Mat& index, const std::vector<cv::Mat>& stack, int radius, int band,
-                            float jump) {
+cv::Mat snap_index_to_edges(const cv::Mat& index, const std::vector<cv::Mat>& stack, int radius,
+                            int band, float jump) {
   const int depth = static_cast<int>(stack.size());
   const int rows = index.rows, cols = index.cols;
   cv::Mat lo, hi;
@@ -121,7 +122,8 @@ cv::Mat snap_index_to_edges(const cv::Mat& index, const std::vector<cv::Mat>& st
   if (cv::countNonZero(in_band) == 0) return index;
   std::vector<cv::Mat> g(stack.size());
   for (int k = 0; k < depth; ++k)
-    cv::boxFilter(stack[k], g[k], CV_32F, cv::Size(3, 3), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+    cv::boxFilter(stack[k], g[k], CV_32F, cv::Size(3, 3), cv::Point(-1, -1), true,
+                  cv::BORDER_REFLECT);
   const double inv = -1.0 / (2.0 * median_profile_distance(g, 5));
   cv::Mat out = index.clone();
   std::vector<std::pair<float, double>> votes;  // (index, weight)
@@ -232,14 +234,17 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
                                 " images");
   for (double w : wd_um)
     if (!std::isfinite(w)) throw std::invalid_argument("shape_from_focus: a WD is not finite");
-  if (options.aggregate_window < 0 || (options.aggregate_window > 0 && options.aggregate_window % 2 == 0))
-    throw std::invalid_argument("shape_from_focus: aggregate window " + std::to_string(options.aggregate_window) +
+  if (options.aggregate_window < 0 ||
+      (options.aggregate_window > 0 && options.aggregate_window % 2 == 0))
+    throw std::invalid_argument("shape_from_focus: aggregate window " +
+                                std::to_string(options.aggregate_window) +
                                 " must be 0 (auto) or odd");
   if (options.guide_window < 1 || options.guide_window % 2 == 0)
-    throw std::invalid_argument("shape_from_focus: guide window " + std::to_string(options.guide_window) +
-                                " must be odd and >= 1");
+    throw std::invalid_argument("shape_from_focus: guide window " +
+                                std::to_string(options.guide_window) + " must be odd and >= 1");
   if (options.edge_snap_px > 64)
-    throw std::invalid_argument("shape_from_focus: edge snap radius " + std::to_string(options.edge_snap_px) +
+    throw std::invalid_argument("shape_from_focus: edge snap radius " +
+                                std::to_string(options.edge_snap_px) +
                                 " px must be at most 64 (< 0 auto, 0 off)");
   if (!(options.edge_scale_steps >= 0) || !std::isfinite(options.edge_scale_steps))
     throw std::invalid_argument("shape_from_focus: edge scale must be >= 0 steps");
@@ -265,7 +270,9 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
     return v;
   };
   auto aggregate_with = [&](const std::vector<cv::Mat>& v, int side) {
-    return options.guided_aggregation ? guided_aggregate(v, stack, side, options.guide_window, options.guide_scale) : box(v, side);
+    return options.guided_aggregation
+               ? guided_aggregate(v, stack, side, options.guide_window, options.guide_scale)
+               : box(v, side);
   };
   const int aggregate = options.aggregate_window == 0 ? 15 : options.aggregate_window;
   if (aggregate > 1) lnv = aggregate_with(lnv, aggregate);
@@ -306,7 +313,9 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   }
 
   const int snap = options.edge_snap_px >= 0 ? options.edge_snap_px : (aggregate > 1 ? 12 : 0);
-  if (snap > 0) res.index_map = snap_index_to_edges(res.index_map, stack, snap, std::max(1, (snap - 1) / 2), 3.0f);
+  if (snap > 0)
+    res.index_map =
+        snap_index_to_edges(res.index_map, stack, snap, std::max(1, (snap - 1) / 2), 3.0f);
   const int erosion = options.edge_erosion_px >= 0 ? options.edge_erosion_px
                       : snap > 0                   ? 0
                       : options.guided_aggregation ? (aggregate > 1 ? options.guide_window / 2 : 0)
@@ -314,9 +323,12 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   if (erosion > 0) {
     // Shrink the nearer object (shorter WD): with the WD falling along the stack its index is
     // the larger one, so a grey erosion; with the WD rising, a dilation.
-    const cv::Mat disk = cv::getStructuringElement(cv::MORPH_ELLIPSE, {2 * erosion + 1, 2 * erosion + 1});
-    if (wd_um.back() < wd_um.front()) cv::erode(res.index_map, res.index_map, disk);
-    else cv::dilate(res.index_map, res.index_map, disk);
+    const cv::Mat disk =
+        cv::getStructuringElement(cv::MORPH_ELLIPSE, {2 * erosion + 1, 2 * erosion + 1});
+    if (wd_um.back() < wd_um.front())
+      cv::erode(res.index_map, res.index_map, disk);
+    else
+      cv::dilate(res.index_map, res.index_map, disk);
   }
 
   if (options.median_kernel > 0) {
@@ -332,8 +344,10 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   }
 
   if (options.mode_tolerance_steps >= 0 && !options.region_labels.empty()) {
-    if (options.region_labels.type() != CV_32SC1 || options.region_labels.size() != res.index_map.size())
-      throw std::invalid_argument("shape_from_focus: region labels must be CV_32SC1 of the image size");
+    if (options.region_labels.type() != CV_32SC1 ||
+        options.region_labels.size() != res.index_map.size())
+      throw std::invalid_argument(
+          "shape_from_focus: region labels must be CV_32SC1 of the image size");
     std::map<int, std::vector<int>> hist;  // label -> count per integer index
     for (int r = 0; r < rows; ++r)
       for (int c = 0; c < cols; ++c) {
@@ -378,10 +392,16 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
     filled.setTo(0, res.valid == 0);
     // The edge scale in height units: the median WD step of the stack.
     std::vector<double> steps;
-    for (std::size_t k = 1; k < wd_um.size(); ++k) steps.push_back(std::abs(wd_um[k] - wd_um[k - 1]));
-    std::nth_element(steps.begin(), steps.begin() + static_cast<std::ptrdiff_t>(steps.size() / 2), steps.end());
-    const double edge_scale = options.edge_scale_steps > 0 ? options.edge_scale_steps * std::max(steps[steps.size() / 2], 1e-6) : 0.0;
-    res.height_um = fit_smooth_surface(filled, res.valid, options.smoothness, options.node_spacing_px, edge_scale);
+    for (std::size_t k = 1; k < wd_um.size(); ++k)
+      steps.push_back(std::abs(wd_um[k] - wd_um[k - 1]));
+    std::nth_element(steps.begin(), steps.begin() + static_cast<std::ptrdiff_t>(steps.size() / 2),
+                     steps.end());
+    const double edge_scale =
+        options.edge_scale_steps > 0
+            ? options.edge_scale_steps * std::max(steps[steps.size() / 2], 1e-6)
+            : 0.0;
+    res.height_um = fit_smooth_surface(filled, res.valid, options.smoothness,
+                                       options.node_spacing_px, edge_scale);
   } else {
     res.height_um = res.raw_height_um.clone();
   }

@@ -12,8 +12,8 @@
 #include <opencv2/imgproc.hpp>
 #include <opencv2/video/tracking.hpp>
 
-#include "registration_internal.hpp"
 #include "registration_engines.hpp"
+#include "registration_internal.hpp"
 
 namespace semservo::vision::detail {
 
@@ -30,11 +30,13 @@ cv::Mat to_normalised_u8(const cv::Mat& image, cv::Rect roi) {
 KeypointEngine::KeypointEngine(RegistrationMethod method, KeypointOptions options,
                                PhaseCorrelationOptions phase)
     : method_(method), options_(std::move(options)), phase_(phase), refiner_(phase) {
-  if (options_.model != "homography" && options_.model != "affine" && options_.model != "similarity")
+  if (options_.model != "homography" && options_.model != "affine" &&
+      options_.model != "similarity")
     throw std::invalid_argument("keypoints: model must be homography, affine or similarity (got '" +
                                 options_.model + "')");
   if (options_.subpixel && (options_.subpixel_window_px < 7 || options_.subpixel_threshold_px <= 0))
-    throw std::invalid_argument("keypoints: subpixel_window_px must be >= 7 and subpixel_threshold_px > 0");
+    throw std::invalid_argument(
+        "keypoints: subpixel_window_px must be >= 7 and subpixel_threshold_px > 0");
   if (options_.ratio <= 0 || options_.ratio > 1)
     throw std::invalid_argument("keypoints: ratio must be in (0, 1]");
   switch (method_) {
@@ -66,7 +68,8 @@ KeypointEngine::KeypointEngine(RegistrationMethod method, KeypointOptions option
   matcher_ = cv::BFMatcher::create(norm_, false);
 }
 
-void KeypointEngine::detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, cv::Mat& desc, cv::Mat& smooth) {
+void KeypointEngine::detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, cv::Mat& desc,
+                            cv::Mat& smooth) {
   // Noise at 15-20 dB makes raw corners unrepeatable; a 1 px Gaussian keeps the grains.
   cv::GaussianBlur(u8, smooth, cv::Size(0, 0), 1.0);
   kps.clear();
@@ -79,8 +82,9 @@ void KeypointEngine::detect(const cv::Mat& u8, std::vector<cv::KeyPoint>& kps, c
   }
 }
 
-cv::Mat KeypointEngine::fit_model(const std::vector<cv::Point2f>& src, const std::vector<cv::Point2f>& dst,
-                                  double threshold_px, std::vector<unsigned char>& mask) const {
+cv::Mat KeypointEngine::fit_model(const std::vector<cv::Point2f>& src,
+                                  const std::vector<cv::Point2f>& dst, double threshold_px,
+                                  std::vector<unsigned char>& mask) const {
   // Steps 1-4: RANSAC on random minimal sets; step 5: least squares on the consensus set (OpenCV
   // refines every model on its inliers with Levenberg-Marquardt).
   if (options_.model == "homography")
@@ -102,7 +106,8 @@ void KeypointEngine::set_reference(const cv::Mat& reference, cv::Rect roi) {
   if (options_.refine && bw >= 32 && bh >= 32) {
     PhaseCorrelationOptions bo = phase_;
     bo.min_peak_significance = std::min(bo.min_peak_significance, 6.0);
-    const double centres[5][2] = {{0.25, 0.25}, {0.75, 0.25}, {0.5, 0.5}, {0.25, 0.75}, {0.75, 0.75}};
+    const double centres[5][2] = {
+        {0.25, 0.25}, {0.75, 0.25}, {0.5, 0.5}, {0.25, 0.75}, {0.75, 0.75}};
     for (const auto& c : centres) {
       const cv::Rect b(roi_.x + static_cast<int>(c[0] * roi_.width) - bw / 2,
                        roi_.y + static_cast<int>(c[1] * roi_.height) - bh / 2, bw, bh);
@@ -122,7 +127,8 @@ Registration KeypointEngine::estimate(const cv::Mat& current) {
   Registration out;
   out.method = std::string(registration_method_name(method_));
   auto finish = [&](Registration& res) -> Registration& {
-    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    res.elapsed_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     return res;
   };
   std::vector<cv::KeyPoint> kps;
@@ -174,8 +180,9 @@ Registration KeypointEngine::estimate(const cv::Mat& current) {
     // scale move the window's edge by less than 0.1 px against its centre (about 0.4 deg for a
     // 31 px window). Beyond that the current image is first mapped onto the reference grid by
     // the model (eq. 3.21), tracked there, and the result mapped back.
-    const double deformation = std::max({std::abs(M.at<double>(0, 0) - 1), std::abs(M.at<double>(0, 1)),
-                                         std::abs(M.at<double>(1, 0)), std::abs(M.at<double>(1, 1) - 1)});
+    const double deformation =
+        std::max({std::abs(M.at<double>(0, 0) - 1), std::abs(M.at<double>(0, 1)),
+                  std::abs(M.at<double>(1, 0)), std::abs(M.at<double>(1, 1) - 1)});
     const bool prewarp = deformation * (w / 2) > 0.1;
     std::vector<cv::Point2f> predicted, tracked;
     cv::Mat target = smooth;
@@ -189,9 +196,10 @@ Registration KeypointEngine::estimate(const cv::Mat& current) {
     tracked = predicted;
     std::vector<unsigned char> status;
     std::vector<float> err;
-    cv::calcOpticalFlowPyrLK(ref_smooth_, target, src, tracked, status, err, cv::Size(w, w), 0,
-                             cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 30, 0.001),
-                             cv::OPTFLOW_USE_INITIAL_FLOW);
+    cv::calcOpticalFlowPyrLK(
+        ref_smooth_, target, src, tracked, status, err, cv::Size(w, w), 0,
+        cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 30, 0.001),
+        cv::OPTFLOW_USE_INITIAL_FLOW);
     std::vector<cv::Point2f> s2, d2;
     const double max_move = 2 * options_.ransac_threshold_px;
     for (size_t i = 0; i < src.size(); ++i)
@@ -242,7 +250,8 @@ cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H)
     const Registration b = blocks_[i].estimate(corrected);
     if (!b.ok || std::hypot(b.dx_px, b.dy_px) > max_residual_px) continue;
     const cv::Rect& r = block_rects_[i];
-    const cv::Point2f c(static_cast<float>(r.x + (r.width - 1) / 2.0), static_cast<float>(r.y + (r.height - 1) / 2.0));
+    const cv::Point2f c(static_cast<float>(r.x + (r.width - 1) / 2.0),
+                        static_cast<float>(r.y + (r.height - 1) / 2.0));
     src.push_back(c);
     dst.push_back(c + cv::Point2f(static_cast<float>(b.dx_px), static_cast<float>(b.dy_px)));
   }
@@ -254,13 +263,14 @@ cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H)
     if (!R.empty() && n >= 4) {
       cv::Mat Rd;
       R.convertTo(Rd, CV_64F);
-      const cv::Matx33d R3(Rd.at<double>(0, 0), Rd.at<double>(0, 1), Rd.at<double>(0, 2), Rd.at<double>(1, 0),
-                           Rd.at<double>(1, 1), Rd.at<double>(1, 2), 0, 0, 1);
+      const cv::Matx33d R3(Rd.at<double>(0, 0), Rd.at<double>(0, 1), Rd.at<double>(0, 2),
+                           Rd.at<double>(1, 0), Rd.at<double>(1, 1), Rd.at<double>(1, 2), 0, 0, 1);
       return H * R3;
     }
   }
   const Registration residual = refiner_.estimate(corrected);
-  if (residual.ok && std::hypot(residual.dx_px, residual.dy_px) < max_residual_px) return H * residual.H;
+  if (residual.ok && std::hypot(residual.dx_px, residual.dy_px) < max_residual_px)
+    return H * residual.H;
   return H;
 }
 

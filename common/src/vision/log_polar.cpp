@@ -25,7 +25,8 @@ cv::Matx33d to33(const cv::Mat& m23) {
 
 namespace detail {
 
-LogPolarSpectrum::LogPolarSpectrum(const LogPolarOptions& options, const PhaseCorrelationOptions& phase)
+LogPolarSpectrum::LogPolarSpectrum(const LogPolarOptions& options,
+                                   const PhaseCorrelationOptions& phase)
     : options_(options), lp_([&] {
         PhaseCorrelationOptions o = phase;
         o.measure_plans = false;  // one-off sizes: planning would cost more than it saves
@@ -95,8 +96,9 @@ void LogPolarSpectrum::prepare() {
     centre_ = cv::Point2f(size_.width / 2.0f, size_.height / 2.0f);
     max_radius_ = 0.5 * std::min(size_.width, size_.height);
     nrho_ = std::min(size_.width, size_.height) / 2;  // 256 for 512 px: FFT-friendly sizes
-    klog_ = nrho_ / std::log(max_radius_);             // column = klog * ln(radius)
-    const int col0 = static_cast<int>(std::ceil(klog_ * std::log(4.0)));  // drop radii < 4 (DC, window)
+    klog_ = nrho_ / std::log(max_radius_);            // column = klog * ln(radius)
+    const int col0 =
+        static_cast<int>(std::ceil(klog_ * std::log(4.0)));  // drop radii < 4 (DC, window)
     band_ = cv::Rect(col0, 0, nrho_ - col0, options_.angle_bins);
   }
   lp_.set_reference(log_polar(region));
@@ -105,7 +107,8 @@ void LogPolarSpectrum::prepare() {
 
 RotationScale LogPolarSpectrum::estimate(const cv::Mat& region) {
   if (!have_ref_) throw std::logic_error("log-polar: no reference set");
-  if (region.size() != pending_.size()) throw std::invalid_argument("log-polar: reference and current differ in size");
+  if (region.size() != pending_.size())
+    throw std::invalid_argument("log-polar: reference and current differ in size");
   if (!ready_) prepare();
   RotationScale out;
   const Registration rs = lp_.estimate(log_polar(region));
@@ -125,17 +128,20 @@ RotationScale LogPolarSpectrum::estimate(const cv::Mat& region) {
 }  // namespace detail
 
 Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current, cv::Rect roi,
-                                const LogPolarOptions& options, const PhaseCorrelationOptions& phase) {
+                                const LogPolarOptions& options,
+                                const PhaseCorrelationOptions& phase) {
   const auto t0 = std::chrono::steady_clock::now();
   const cv::Rect r = detail::checked_roi(reference, roi, "reference");
   detail::checked_roi(current, r, "current");
   if (reference.size() != current.size())
     throw std::invalid_argument("log-polar: reference and current differ in size");
-  if (r.width < 32 || r.height < 32) throw std::invalid_argument("log-polar: region must be at least 32x32 px");
+  if (r.width < 32 || r.height < 32)
+    throw std::invalid_argument("log-polar: region must be at least 32x32 px");
   Registration out;
   out.method = "logpolar";
   auto finish = [&](Registration& res) -> Registration& {
-    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    res.elapsed_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     return res;
   };
   const cv::Mat ref = detail::to_float(reference, r);
@@ -166,8 +172,8 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
     while (cand <= -180) cand += 360;
     const cv::Matx33d Hrs = to33(cv::getRotationMatrix2D(cr, cand, s));
     cv::Mat derot;
-    cv::warpPerspective(cur, derot, cv::Mat(Hrs), cur.size(), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP,
-                        cv::BORDER_REFLECT);
+    cv::warpPerspective(cur, derot, cv::Mat(Hrs), cur.size(),
+                        cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
     Registration t = pc.estimate(derot);
     if (t.ok && (!best.ok || t.confidence > best.confidence)) {
       best = t;
@@ -186,9 +192,10 @@ Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current
       for (int j = 0; j < 3; ++j) warp.at<float>(i, j) = static_cast<float>(H_roi(i, j));
     const int motion = std::abs(s - 1.0) > 0.002 ? cv::MOTION_AFFINE : cv::MOTION_EUCLIDEAN;
     try {
-      cv::findTransformECC(ref, cur, warp, motion,
-                           cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 60, 1e-5),
-                           cv::noArray(), 5);
+      cv::findTransformECC(
+          ref, cur, warp, motion,
+          cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 60, 1e-5),
+          cv::noArray(), 5);
       H_roi = to33(warp);
     } catch (const cv::Exception&) {
       // Keep the log-polar estimate; ECC did not converge on this pair.

@@ -27,7 +27,6 @@ struct PlanPair {
   fftwf_plan backward = nullptr;  // c2r
 };
 
-
 PlanPair plans_for(int h, int w, bool measure) {
   // Never destroyed: task threads may still correlate while the process exits.
   static auto& cache = *new std::map<std::pair<int, int>, PlanPair>;
@@ -46,8 +45,8 @@ PlanPair plans_for(int h, int w, bool measure) {
   fftwf_free(in);
   fftwf_free(out);
   if (!p.forward || !p.backward) {
-    throw std::runtime_error("phase correlation: FFTW could not plan a " + std::to_string(w) +
-                             "x" + std::to_string(h) + " transform");
+    throw std::runtime_error("phase correlation: FFTW could not plan a " + std::to_string(w) + "x" +
+                             std::to_string(h) + " transform");
   }
   cache.emplace(std::make_pair(h, w), p);
   return p;
@@ -67,7 +66,8 @@ cv::Mat taper_window(int h, int w, double fraction) {
     if (edge < 1) return v;
     for (int i = 0; i < n; ++i) {
       const double d = std::min(i + 0.5, n - i - 0.5);
-      if (d < edge) v[static_cast<size_t>(i)] = static_cast<float>(0.5 - 0.5 * std::cos(M_PI * d / edge));
+      if (d < edge)
+        v[static_cast<size_t>(i)] = static_cast<float>(0.5 - 0.5 * std::cos(M_PI * d / edge));
     }
     return v;
   };
@@ -130,9 +130,15 @@ struct PhaseCorrelator::Impl {
     const float m = static_cast<float>(mean[0]);
     const float inv = sd > 0 ? static_cast<float>(1.0 / sd) : 0.0f;
     switch (region.depth()) {
-      case CV_8U: load_rows<std::uint8_t>(region, m, inv); break;
-      case CV_16U: load_rows<std::uint16_t>(region, m, inv); break;
-      case CV_32F: load_rows<float>(region, m, inv); break;
+      case CV_8U:
+        load_rows<std::uint8_t>(region, m, inv);
+        break;
+      case CV_16U:
+        load_rows<std::uint16_t>(region, m, inv);
+        break;
+      case CV_32F:
+        load_rows<float>(region, m, inv);
+        break;
       default: {
         cv::Mat f;
         region.convertTo(f, CV_32F);
@@ -146,7 +152,8 @@ struct PhaseCorrelator::Impl {
 
 PhaseCorrelator::PhaseCorrelator(PhaseCorrelationOptions options)
     : options_(options), impl_(std::make_unique<Impl>()) {
-  if (options_.upsample_factor < 1) throw std::invalid_argument("phase correlation: upsample_factor must be >= 1");
+  if (options_.upsample_factor < 1)
+    throw std::invalid_argument("phase correlation: upsample_factor must be >= 1");
   if (options_.taper_fraction < 0 || options_.taper_fraction > 0.5)
     throw std::invalid_argument("phase correlation: taper_fraction must be in [0, 0.5]");
   if (options_.band_fraction <= 0 || options_.band_fraction > 1)
@@ -176,7 +183,8 @@ Registration PhaseCorrelator::estimate(const cv::Mat& reference, const cv::Mat& 
   const auto t0 = std::chrono::steady_clock::now();
   set_reference(reference, roi);
   Registration r = estimate(current);
-  r.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  r.elapsed_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   return r;
 }
 
@@ -185,14 +193,17 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
   if (!impl_->have_ref) throw std::logic_error("phase correlation: no reference set");
   Impl& m = *impl_;
   const cv::Rect r = detail::checked_roi(current, m.roi, "current");
-  if (r != m.roi) throw std::invalid_argument("phase correlation: current image does not contain the reference ROI");
+  if (r != m.roi)
+    throw std::invalid_argument(
+        "phase correlation: current image does not contain the reference ROI");
   const cv::Mat region = current(r);
 
   Registration out;
   out.method = "phase";
   const cv::Point2d centre(r.x + (r.width - 1) / 2.0, r.y + (r.height - 1) / 2.0);
   auto finish = [&](Registration& res) -> Registration& {
-    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    res.elapsed_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     return res;
   };
   if (m.ref_std <= 0) {
@@ -227,10 +238,14 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
       const std::complex<float> c = g[v] * std::conj(f[v]);
       const float mag = std::abs(c);
       float wgt;
-      if (alpha == 0.0f) wgt = 1.0f;
-      else if (alpha == 0.5f) wgt = 1.0f / (std::sqrt(mag) + 1e-20f);
-      else if (alpha == 1.0f) wgt = 1.0f / (mag + 1e-20f);
-      else wgt = 1.0f / (std::pow(mag, alpha) + 1e-20f);
+      if (alpha == 0.0f)
+        wgt = 1.0f;
+      else if (alpha == 0.5f)
+        wgt = 1.0f / (std::sqrt(mag) + 1e-20f);
+      else if (alpha == 1.0f)
+        wgt = 1.0f / (mag + 1e-20f);
+      else
+        wgt = 1.0f / (std::pow(mag, alpha) + 1e-20f);
       g[v] = c * wgt;
     }
   }
@@ -287,8 +302,8 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
   // grid over +-0.07 px on the whole band: the same grid as one x100 pass over 1.5 px at a
   // fraction of its cost.
   // us, vs: half-widths of the band used (the coarse pass needs only low frequencies).
-  auto evaluate = [&](double y0, double x0, double step, int half, int us, int vs,
-                      double& best_y, double& best_x, Eigen::MatrixXf* values) {
+  auto evaluate = [&](double y0, double x0, double step, int half, int us, int vs, double& best_y,
+                      double& best_x, Eigen::MatrixXf* values) {
     const int k = 2 * half + 1;
     const int mus = 2 * us + 1, nvs = vs + 1;
     Eigen::MatrixXcf kernr(k, mus), kernc(nvs, k);
@@ -296,12 +311,14 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
       const double yi = y0 + (i - half) * step;
       for (int j = 0; j < mus; ++j) {
         const double ph = 2 * M_PI * (j - us) * yi / h;
-        kernr(i, j) = std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
+        kernr(i, j) =
+            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
       }
       const double xi = x0 + (i - half) * step;
       for (int v = 0; v < nvs; ++v) {
         const double ph = 2 * M_PI * v * xi / w;
-        kernc(v, i) = std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
+        kernc(v, i) =
+            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
       }
     }
     const Eigen::MatrixXf vals = (kernr * (band.block(ub - us, 0, mus, nvs) * kernc)).real();
@@ -353,7 +370,8 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
       bx = fx + std::clamp(ox, -0.5, 0.5) * fine;
     }
   }
-  if (std::abs(bx) > options_.max_shift_fraction * w || std::abs(by) > options_.max_shift_fraction * h) {
+  if (std::abs(bx) > options_.max_shift_fraction * w ||
+      std::abs(by) > options_.max_shift_fraction * h) {
     out.reason = "shift (" + detail::fmt(bx, 2) + ", " + detail::fmt(by, 2) +
                  ") px exceeds the unambiguous range of the region";
     return finish(out);

@@ -53,8 +53,8 @@ SettlingResult detect_settling(const std::vector<SnrSample>& series, const Settl
         "settling: need min_samples >= 3, 0 < tail_fraction < 1 and tolerance_db > 0");
   }
   if (n < std::size_t(o.min_samples)) {
-    r.reason = "only " + std::to_string(n) + " SNR samples (need " +
-               std::to_string(o.min_samples) + ")";
+    r.reason =
+        "only " + std::to_string(n) + " SNR samples (need " + std::to_string(o.min_samples) + ")";
     return r;
   }
   for (std::size_t i = 1; i < n; ++i) {
@@ -141,8 +141,8 @@ GateDecision evaluate_gate(const FrameQuality& q, const QualityGateConfig& c,
     return d;
   }
   if (c.min_normalized_variance && q.normalized_variance < *c.min_normalized_variance) {
-    d.reason = fmt("sharpness (normalised variance) %.3g below the %g floor",
-                   q.normalized_variance, *c.min_normalized_variance);
+    d.reason = fmt("sharpness (normalised variance) %.3g below the %g floor", q.normalized_variance,
+                   *c.min_normalized_variance);
     return d;
   }
   if (c.require_settled) {
@@ -169,8 +169,8 @@ QualityMonitor::QualityMonitor(QualityMonitorConfig config) : config_(std::move(
 const FrameQuality& QualityMonitor::add_frame(const core::Frame& frame) {
   FrameQuality q;
   q.sequence = frame.header.sequence;
-  const std::int64_t t_ns = frame.header.scan_end_ns != 0 ? frame.header.scan_end_ns
-                                                          : frame.header.scan_start_ns;
+  const std::int64_t t_ns =
+      frame.header.scan_end_ns != 0 ? frame.header.scan_end_ns : frame.header.scan_start_ns;
   q.t_s = double(t_ns) * 1e-9;
   q.snr = estimate_snr(frame.image, config_.snr);
   q.normalized_variance =

@@ -21,9 +21,12 @@ struct NamedMethod {
   const char* name;
 };
 constexpr NamedMethod kMethods[] = {
-    {RegistrationMethod::Phase, "phase"},         {RegistrationMethod::LogPolar, "logpolar"},
-    {RegistrationMethod::Orb, "orb"},             {RegistrationMethod::Akaze, "akaze"},
-    {RegistrationMethod::Sift, "sift"},           {RegistrationMethod::FastBrief, "fast-brief"},
+    {RegistrationMethod::Phase, "phase"},
+    {RegistrationMethod::LogPolar, "logpolar"},
+    {RegistrationMethod::Orb, "orb"},
+    {RegistrationMethod::Akaze, "akaze"},
+    {RegistrationMethod::Sift, "sift"},
+    {RegistrationMethod::FastBrief, "fast-brief"},
     {RegistrationMethod::Consensus, "consensus"},
 };
 bool is_keypoint(RegistrationMethod m) {
@@ -37,7 +40,8 @@ RegistrationMethod parse_registration_method(std::string_view name) {
     if (name == m.name) return m.method;
   std::string all;
   for (const auto& m : kMethods) all += std::string(all.empty() ? "" : ", ") + m.name;
-  throw std::invalid_argument("unknown registration method '" + std::string(name) + "' (one of " + all + ")");
+  throw std::invalid_argument("unknown registration method '" + std::string(name) + "' (one of " +
+                              all + ")");
 }
 
 std::string_view registration_method_name(RegistrationMethod method) {
@@ -66,7 +70,8 @@ void decompose_homography(Registration& r, cv::Point2d c) {
 }
 
 namespace {
-/// The angle modulo 180 deg, in (-90, 90]: the magnitude spectrum cannot tell theta from theta + 180.
+/// The angle modulo 180 deg, in (-90, 90]: the magnitude spectrum cannot tell theta from theta +
+/// 180.
 double fold_half_turn(double deg) {
   while (deg > 90) deg -= 180;
   while (deg <= -90) deg += 180;
@@ -93,7 +98,8 @@ class QuadrantGuard {
     const int w = roi.width / 2, h = roi.height / 2;
     const cv::Point2d c(roi.x + (roi.width - 1) / 2.0, roi.y + (roi.height - 1) / 2.0);
     rects_ = {cv::Rect(roi.x, roi.y, w, h), cv::Rect(roi.x + roi.width - w, roi.y, w, h),
-              cv::Rect(roi.x, roi.y + roi.height - h, w, h), cv::Rect(roi.x + roi.width - w, roi.y + roi.height - h, w, h)};
+              cv::Rect(roi.x, roi.y + roi.height - h, w, h),
+              cv::Rect(roi.x + roi.width - w, roi.y + roi.height - h, w, h)};
     for (int i = 0; i < 4; ++i) {
       offsets_[i] = cv::Point2d(rects_[i].x + (w - 1) / 2.0, rects_[i].y + (h - 1) / 2.0) - c;
       blocks_[i].set_reference(reference, rects_[i]);
@@ -149,7 +155,8 @@ Registrar::Registrar(RegistrationOptions options)
   } else if (m == RegistrationMethod::Consensus) {
     impl_->keypoints.emplace(RegistrationMethod::Orb, options_.keypoints, options_.phase);
   }
-  if (options_.rotation_guard.enabled && (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus)) {
+  if (options_.rotation_guard.enabled &&
+      (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus)) {
     impl_->quadrants.emplace(options_.phase);
     impl_->guard.emplace(options_.log_polar, options_.phase);
   }
@@ -184,7 +191,8 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   detail::checked_roi(current, impl_->roi, "current");
   const auto t0 = std::chrono::steady_clock::now();
   auto finish = [&](Registration& res) -> Registration& {
-    res.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    res.elapsed_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     return res;
   };
   const RegistrationMethod m = options_.method;
@@ -192,7 +200,8 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   auto log_polar = [&] {
     if (current.size() != impl_->reference.size())
       throw std::invalid_argument("registration: current and reference differ in size");
-    return register_log_polar(impl_->reference, current, impl_->roi, options_.log_polar, options_.phase);
+    return register_log_polar(impl_->reference, current, impl_->roi, options_.log_polar,
+                              options_.phase);
   };
   if (m == RegistrationMethod::LogPolar) return log_polar();
 
@@ -203,10 +212,12 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   if (impl_->guard) {
     std::optional<detail::RotationScale> q = impl_->quadrants->estimate(current);
     if (!q) seen_by = "the log-polar spectrum";
-    detail::RotationScale rs = q ? *q : impl_->guard->estimate(detail::to_float(current, impl_->roi));
+    detail::RotationScale rs =
+        q ? *q : impl_->guard->estimate(detail::to_float(current, impl_->roi));
     rs.rotation_deg = fold_half_turn(rs.rotation_deg);
     // Neither estimate significant says nothing about rotation; phase correlation decides.
-    if (rs.ok && (std::abs(rs.rotation_deg) > g.max_rotation_deg || std::abs(rs.scale - 1) > g.max_scale_change))
+    if (rs.ok && (std::abs(rs.rotation_deg) > g.max_rotation_deg ||
+                  std::abs(rs.scale - 1) > g.max_scale_change))
       turned = rs;
     // The quadrants read rotations of a degree or more up to 16 % low (measured at 1-4 deg); the
     // spectrum measures those to a few hundredths of a degree (0.016 deg at 1 deg).
@@ -221,8 +232,8 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   }
   const std::string detected =
       turned ? rotation_text(turned->rotation_deg, turned->scale) + " seen by " + seen_by +
-                   " (phase correlation is trusted up to " + detail::fmt(g.max_rotation_deg, 2) + " deg and " +
-                   detail::fmt(100 * g.max_scale_change, 2) + " % scale)"
+                   " (phase correlation is trusted up to " + detail::fmt(g.max_rotation_deg, 2) +
+                   " deg and " + detail::fmt(100 * g.max_scale_change, 2) + " % scale)"
              : std::string();
   auto refuse = [&](Registration& r, std::string why) -> Registration& {
     r.ok = false;
@@ -247,7 +258,8 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   // rotation or scale (seen by the guard or by ORB): log-polar and ORB, the two rotation-capable
   // methods, must agree on translation and rotation.
   Registration k = impl_->keypoints->estimate(current);
-  const bool keypoints_turned = k.ok && std::abs(k.rotation_deg) > options_.consensus.max_rotation_deg;
+  const bool keypoints_turned =
+      k.ok && std::abs(k.rotation_deg) > options_.consensus.max_rotation_deg;
   const bool rotated = turned || keypoints_turned;
   Registration p = rotated ? log_polar() : impl_->phase.estimate(current);
   const std::string pname = rotated ? "log-polar" : "phase";
@@ -265,10 +277,11 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   const bool disagree = d > options_.consensus.max_translation_disagreement_px ||
                         (rotated && dr > options_.consensus.max_rotation_disagreement_deg);
   if (disagree) {
-    return refuse(out, pname + " (" + detail::fmt(p.dx_px, 3) + ", " + detail::fmt(p.dy_px, 3) + ", " +
-                           detail::fmt(p.rotation_deg, 3) + " deg) and orb (" + detail::fmt(k.dx_px, 3) + ", " +
-                           detail::fmt(k.dy_px, 3) + ", " + detail::fmt(k.rotation_deg, 3) +
-                           " deg) disagree by " + detail::fmt(d, 3) + " px, " + detail::fmt(dr, 3) + " deg");
+    return refuse(out, pname + " (" + detail::fmt(p.dx_px, 3) + ", " + detail::fmt(p.dy_px, 3) +
+                           ", " + detail::fmt(p.rotation_deg, 3) + " deg) and orb (" +
+                           detail::fmt(k.dx_px, 3) + ", " + detail::fmt(k.dy_px, 3) + ", " +
+                           detail::fmt(k.rotation_deg, 3) + " deg) disagree by " +
+                           detail::fmt(d, 3) + " px, " + detail::fmt(dr, 3) + " deg");
   }
   return finish(out);  // phase correlation's (or log-polar's) geometry, the more accurate one
 }
@@ -284,7 +297,8 @@ Registration register_images(const cv::Mat& reference, const cv::Mat& current,
   Registrar reg(options);
   reg.set_reference(reference);
   Registration r = reg.register_frame(current);
-  r.elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  r.elapsed_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   return r;
 }
 

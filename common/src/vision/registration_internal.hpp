@@ -24,10 +24,10 @@ inline cv::Rect checked_roi(const cv::Mat& image, cv::Rect roi, const char* what
   const cv::Rect full(0, 0, image.cols, image.rows);
   if (roi.area() == 0) return full;
   if ((roi & full) != roi)
-    throw std::invalid_argument("ROI " + std::to_string(roi.x) + "," + std::to_string(roi.y) + "," +
-                                std::to_string(roi.width) + "," + std::to_string(roi.height) +
-                                " is outside the " + what + " image (" + std::to_string(image.cols) +
-                                "x" + std::to_string(image.rows) + ")");
+    throw std::invalid_argument(
+        "ROI " + std::to_string(roi.x) + "," + std::to_string(roi.y) + "," +
+        std::to_string(roi.width) + "," + std::to_string(roi.height) + " is outside the " + what +
+        " image (" + std::to_string(image.cols) + "x" + std::to_string(image.rows) + ")");
   return roi;
 }
 

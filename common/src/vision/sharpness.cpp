@@ -430,7 +430,8 @@ cv::Mat checked_region(const cv::Mat& image, cv::Rect roi, std::string_view what
 
 double sharpness(const cv::Mat& image, SharpnessFunction f, cv::Rect roi) {
   const cv::Mat m = checked_region(image, roi, "sharpness");
-  const double s = m.depth() == CV_8U ? dispatch<std::uint8_t>(m, f) : dispatch<std::uint16_t>(m, f);
+  const double s =
+      m.depth() == CV_8U ? dispatch<std::uint8_t>(m, f) : dispatch<std::uint16_t>(m, f);
   return std::isfinite(s) ? s : 0.0;
 }
 

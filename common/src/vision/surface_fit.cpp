@@ -25,7 +25,8 @@ cv::Mat fit_smooth_surface(const cv::Mat& values, const cv::Mat& mask, double sm
   if (!(smoothness > 0) || !std::isfinite(smoothness))
     throw std::invalid_argument("fit_smooth_surface: smoothness must be a positive number");
   if (!(edge_scale >= 0) || !std::isfinite(edge_scale))
-    throw std::invalid_argument("fit_smooth_surface: edge scale must be 0 (off) or a positive number");
+    throw std::invalid_argument(
+        "fit_smooth_surface: edge scale must be 0 (off) or a positive number");
 
   const int rows = values.rows, cols = values.cols, g = node_spacing_px;
   const int nx = (cols - 1 + g - 1) / g + 1, ny = (rows - 1 + g - 1) / g + 1;
@@ -61,7 +62,8 @@ cv::Mat fit_smooth_surface(const cv::Mat& values, const cv::Mat& mask, double sm
   if (n_data == 0) throw std::invalid_argument("fit_smooth_surface: no valid sample");
 
   std::vector<Eigen::Triplet<double>> trip;
-  trip.reserve(static_cast<std::size_t>(cells_x) * cells_y * 16 + static_cast<std::size_t>(n_nodes) * 18);
+  trip.reserve(static_cast<std::size_t>(cells_x) * cells_y * 16 +
+               static_cast<std::size_t>(n_nodes) * 18);
   for (int ci = 0; ci < cells_y; ++ci)
     for (int cj = 0; cj < cells_x; ++cj) {
       const double* block = &ata[(static_cast<std::size_t>(ci) * cells_x + cj) * 16];
@@ -124,8 +126,9 @@ cv::Mat fit_smooth_surface(const cv::Mat& values, const cv::Mat& mask, double sm
       const int cj = std::min(c / g, cells_x - 1);
       const double fx = std::clamp((c - cj * g) / static_cast<double>(g), 0.0, 1.0);
       const int i1 = std::min(ci + 1, ny - 1), j1 = std::min(cj + 1, nx - 1);
-      o[c] = static_cast<float>((1 - fx) * (1 - fy) * z[node(ci, cj)] + fx * (1 - fy) * z[node(ci, j1)] +
-                                (1 - fx) * fy * z[node(i1, cj)] + fx * fy * z[node(i1, j1)]);
+      o[c] = static_cast<float>((1 - fx) * (1 - fy) * z[node(ci, cj)] +
+                                fx * (1 - fy) * z[node(ci, j1)] + (1 - fx) * fy * z[node(i1, cj)] +
+                                fx * fy * z[node(i1, j1)]);
     }
   }
   return out;

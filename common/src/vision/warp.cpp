@@ -28,7 +28,8 @@ cv::Point2d apply(const cv::Matx33d& H, double x, double y) {
 
 CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int interpolation) {
   if (current.empty()) throw std::invalid_argument("correct_drift: current image is empty");
-  if (std::abs(cv::determinant(H)) < 1e-12) throw std::invalid_argument("correct_drift: H is singular");
+  if (std::abs(cv::determinant(H)) < 1e-12)
+    throw std::invalid_argument("correct_drift: H is singular");
   CorrectedImage out;
   const int flags = interpolation | cv::WARP_INVERSE_MAP;
   // The mask marks reference pixels whose source H p falls inside the current image. It is
@@ -40,7 +41,8 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
   ones.row(ones.rows - 1).setTo(0);
   ones.col(0).setTo(0);
   ones.col(ones.cols - 1).setTo(0);
-  const bool translation = is_affine(H) && H(0, 0) == 1 && H(1, 1) == 1 && H(0, 1) == 0 && H(1, 0) == 0;
+  const bool translation =
+      is_affine(H) && H(0, 0) == 1 && H(1, 1) == 1 && H(0, 1) == 0 && H(1, 0) == 0;
   if (translation) {
     // Pure translation: the valid region is a rectangle, no need to warp a mask.
     const cv::Mat A = (cv::Mat_<double>(2, 3) << 1, 0, H(0, 2), 0, 1, H(1, 2));
@@ -48,8 +50,10 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
     out.valid_mask = cv::Mat::zeros(current.size(), CV_8U);
     const int x0 = std::max(0, static_cast<int>(std::ceil(-H(0, 2) - 1e-9)));
     const int y0 = std::max(0, static_cast<int>(std::ceil(-H(1, 2) - 1e-9)));
-    const int x1 = std::min(current.cols - 1, static_cast<int>(std::floor(current.cols - 1 - H(0, 2) + 1e-9)));
-    const int y1 = std::min(current.rows - 1, static_cast<int>(std::floor(current.rows - 1 - H(1, 2) + 1e-9)));
+    const int x1 =
+        std::min(current.cols - 1, static_cast<int>(std::floor(current.cols - 1 - H(0, 2) + 1e-9)));
+    const int y1 =
+        std::min(current.rows - 1, static_cast<int>(std::floor(current.rows - 1 - H(1, 2) + 1e-9)));
     if (x1 >= x0 && y1 >= y0) {
       out.valid_rect = cv::Rect(x0, y0, x1 - x0 + 1, y1 - y0 + 1);
       out.valid_mask(out.valid_rect).setTo(255);
@@ -57,12 +61,14 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
     return out;
   }
   if (is_affine(H)) {
-    const cv::Mat A = (cv::Mat_<double>(2, 3) << H(0, 0), H(0, 1), H(0, 2), H(1, 0), H(1, 1), H(1, 2));
+    const cv::Mat A =
+        (cv::Mat_<double>(2, 3) << H(0, 0), H(0, 1), H(0, 2), H(1, 0), H(1, 1), H(1, 2));
     cv::warpAffine(current, out.image, A, current.size(), flags, cv::BORDER_CONSTANT, 0);
-    cv::warpAffine(ones, out.valid_mask, A, current.size(), cv::INTER_NEAREST | cv::WARP_INVERSE_MAP,
-                   cv::BORDER_CONSTANT, 0);
+    cv::warpAffine(ones, out.valid_mask, A, current.size(),
+                   cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, 0);
   } else {
-    cv::warpPerspective(current, out.image, cv::Mat(H), current.size(), flags, cv::BORDER_CONSTANT, 0);
+    cv::warpPerspective(current, out.image, cv::Mat(H), current.size(), flags, cv::BORDER_CONSTANT,
+                        0);
     cv::warpPerspective(ones, out.valid_mask, cv::Mat(H), current.size(),
                         cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, 0);
   }
@@ -70,7 +76,8 @@ CorrectedImage correct_drift(const cv::Mat& current, const cv::Matx33d& H, int i
   // axis-aligned rectangle is bounded by the inner corners of that quadrilateral.
   const cv::Matx33d Hi = H.inv();
   const double w1 = current.cols - 1, h1 = current.rows - 1;
-  const cv::Point2d tl = apply(Hi, 0, 0), tr = apply(Hi, w1, 0), bl = apply(Hi, 0, h1), br = apply(Hi, w1, h1);
+  const cv::Point2d tl = apply(Hi, 0, 0), tr = apply(Hi, w1, 0), bl = apply(Hi, 0, h1),
+                    br = apply(Hi, w1, h1);
   int x0 = static_cast<int>(std::ceil(std::max({tl.x, bl.x, 0.0})));
   int x1 = static_cast<int>(std::floor(std::min({tr.x, br.x, w1})));
   int y0 = static_cast<int>(std::ceil(std::max({tl.y, tr.y, 0.0})));
@@ -101,7 +108,8 @@ cv::Rect evaluation_roi(const CorrectedImage& corrected, double area_fraction) {
 double mse_on_roi(const cv::Mat& reference, const cv::Mat& corrected, cv::Rect roi) {
   if (reference.size() != corrected.size() || reference.type() != corrected.type())
     throw std::invalid_argument("mse_on_roi: reference and corrected differ in size or type");
-  if (roi.area() == 0) throw std::invalid_argument("mse_on_roi: empty ROI (nothing valid to compare)");
+  if (roi.area() == 0)
+    throw std::invalid_argument("mse_on_roi: empty ROI (nothing valid to compare)");
   if ((roi & cv::Rect(0, 0, reference.cols, reference.rows)) != roi)
     throw std::invalid_argument("mse_on_roi: ROI outside the image");
   cv::Mat a, b;
@@ -115,7 +123,8 @@ DisparityMap disparity_map(const cv::Mat& reference, const cv::Mat& corrected, c
                            int block_px, int step_px) {
   if (reference.size() != corrected.size())
     throw std::invalid_argument("disparity_map: reference and corrected differ in size");
-  if (block_px < 16 || step_px < 1) throw std::invalid_argument("disparity_map: block_px >= 16, step_px >= 1");
+  if (block_px < 16 || step_px < 1)
+    throw std::invalid_argument("disparity_map: block_px >= 16, step_px >= 1");
   if (roi.area() == 0) roi = cv::Rect(0, 0, reference.cols, reference.rows);
   DisparityMap m;
   m.roi = roi;

@@ -10,6 +10,9 @@
 #include <sstream>
 #include <thread>
 
+#include <fmt/format.h>
+#include <google/protobuf/util/json_util.h>
+#include <spdlog/spdlog.h>
 #include <boost/asio/as_tuple.hpp>
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/detached.hpp>
@@ -23,12 +26,9 @@
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
 #include <boost/beast/websocket.hpp>
-#include <fmt/format.h>
-#include <google/protobuf/util/json_util.h>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <spdlog/spdlog.h>
 
 #include "semservo/auth/config.hpp"
 #include "semservo/auth/permissions.hpp"
@@ -131,7 +131,9 @@ Reply json_reply(http::status s, const json& j) {
   return r;
 }
 
-Reply error_reply(http::status s, const std::string& why) { return json_reply(s, {{"error", why}}); }
+Reply error_reply(http::status s, const std::string& why) {
+  return json_reply(s, {{"error", why}});
+}
 
 http::status http_status_of(const core::Error& e) {
   using core::Errc;
@@ -141,15 +143,24 @@ http::status http_status_of(const core::Error& e) {
   }
   switch (c) {
     case Errc::invalid_argument:
-    case Errc::out_of_range: return http::status::bad_request;
-    case Errc::not_found: return http::status::not_found;
-    case Errc::unauthenticated: return http::status::unauthorized;
-    case Errc::permission_denied: return http::status::forbidden;
-    case Errc::busy: return http::status::conflict;
-    case Errc::failed_precondition: return http::status::precondition_failed;
-    case Errc::unavailable: return http::status::service_unavailable;
-    case Errc::cancelled: return http::status::conflict;
-    default: return http::status::internal_server_error;
+    case Errc::out_of_range:
+      return http::status::bad_request;
+    case Errc::not_found:
+      return http::status::not_found;
+    case Errc::unauthenticated:
+      return http::status::unauthorized;
+    case Errc::permission_denied:
+      return http::status::forbidden;
+    case Errc::busy:
+      return http::status::conflict;
+    case Errc::failed_precondition:
+      return http::status::precondition_failed;
+    case Errc::unavailable:
+      return http::status::service_unavailable;
+    case Errc::cancelled:
+      return http::status::conflict;
+    default:
+      return http::status::internal_server_error;
   }
 }
 
@@ -185,7 +196,9 @@ std::string encode_jpeg(const cv::Mat& img8) {
 
 struct WsSession {
   explicit WsSession(beast::tcp_stream&& s, std::string tok)
-      : ws(std::move(s)), wake(ws.get_executor(), Clock::time_point::max()), token(std::move(tok)) {}
+      : ws(std::move(s)),
+        wake(ws.get_executor(), Clock::time_point::max()),
+        token(std::move(tok)) {}
   websocket::stream<beast::tcp_stream> ws;
   asio::steady_timer wake;
   std::string token;
@@ -279,7 +292,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
   }
 
   std::string who_text(const Who& w) const {
-    return authn ? fmt::format("key '{}' ({})", w.key_id, auth::role_name(w.role)) : std::string("(no login)");
+    return authn ? fmt::format("key '{}' ({})", w.key_id, auth::role_name(w.role))
+                 : std::string("(no login)");
   }
 
   // --- HTTP API (worker pool) -------------------------------------------------------------
@@ -287,7 +301,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     try {
       return route(req, peer);
     } catch (const std::exception& e) {
-      spdlog::error("dashboard: {} {}: {}", std::string(req.method_string()), std::string(req.target()), e.what());
+      spdlog::error("dashboard: {} {}: {}", std::string(req.method_string()),
+                    std::string(req.target()), e.what());
       return error_reply(http::status::internal_server_error, e.what());
     }
   }
@@ -315,12 +330,15 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       return static_file(target);
     }
     if (post) {
-      if (auto o = req[http::field::origin]; !o.empty() && origin_authority(o) != std::string(req[http::field::host])) {
-        spdlog::warn("dashboard: refused {} from {}: cross-origin request from {}", target, peer, std::string(o));
+      if (auto o = req[http::field::origin];
+          !o.empty() && origin_authority(o) != std::string(req[http::field::host])) {
+        spdlog::warn("dashboard: refused {} from {}: cross-origin request from {}", target, peer,
+                     std::string(o));
         return error_reply(http::status::forbidden, "cross-origin request refused");
       }
       if (std::string(req[http::field::content_type]).rfind("application/json", 0) != 0) {
-        return error_reply(http::status::unsupported_media_type, "send the request body as application/json");
+        return error_reply(http::status::unsupported_media_type,
+                           "send the request body as application/json");
       }
     }
     if (target == "/api/login/challenge" && post) return login_challenge();
@@ -329,38 +347,51 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
 
     Who w = identify(req);
     if (target == "/api/session" && get) {
-      if (!w.ok) return json_reply(http::status::unauthorized, {{"error", "not logged in"}, {"auth_required", true}});
+      if (!w.ok)
+        return json_reply(http::status::unauthorized,
+                          {{"error", "not logged in"}, {"auth_required", true}});
       return json_reply(http::status::ok, {{"auth_required", authn != nullptr},
                                            {"key_id", w.key_id},
                                            {"role", std::string(auth::role_name(w.role))}});
     }
     if (!w.ok) {
-      spdlog::info("dashboard: {} {} from {}: not logged in", std::string(req.method_string()), target, peer);
+      spdlog::info("dashboard: {} {} from {}: not logged in", std::string(req.method_string()),
+                   target, peer);
       return error_reply(http::status::unauthorized, "not logged in");
     }
     if (target == "/api/status" && get) return json_reply(http::status::ok, status_json());
     if (target == "/api/frame.jpg" && get) return frame_jpeg();
     if (target == "/api/tasks" && get) {
-      if (!runner) return error_reply(http::status::service_unavailable, "this control server has no task runner");
+      if (!runner)
+        return error_reply(http::status::service_unavailable,
+                           "this control server has no task runner");
       return json_reply(http::status::ok, runner->registry().describe());
     }
-    if (!post) return error_reply(http::status::not_found, fmt::format("no {} {}", std::string(req.method_string()), target));
+    if (!post)
+      return error_reply(http::status::not_found,
+                         fmt::format("no {} {}", std::string(req.method_string()), target));
     json body;
     try {
       body = req.body().empty() ? json::object() : json::parse(req.body());
     } catch (const json::exception& e) {
-      return error_reply(http::status::bad_request, fmt::format("request body is not JSON: {}", e.what()));
+      return error_reply(http::status::bad_request,
+                         fmt::format("request body is not JSON: {}", e.what()));
     }
-    if (!body.is_object()) return error_reply(http::status::bad_request, "request body must be a JSON object");
-    if (!runner) return error_reply(http::status::service_unavailable, "this control server has no task runner");
+    if (!body.is_object())
+      return error_reply(http::status::bad_request, "request body must be a JSON object");
+    if (!runner)
+      return error_reply(http::status::service_unavailable,
+                         "this control server has no task runner");
     if (target == "/api/tasks/start") return start_task(w, body, peer);
     if (target == "/api/tasks/cancel") return cancel_task(w, body, peer);
     if (target == "/api/device") return device(w, body, peer);
     return error_reply(http::status::not_found, fmt::format("no POST {}", target));
   }
 
-  Reply refused(const Who& w, const net::Envelope& env, const std::string& peer, const core::Status& st) {
-    spdlog::warn("dashboard: refused {} for {} from {}: {}", auth::request_kind(env), who_text(w), peer, st.message());
+  Reply refused(const Who& w, const net::Envelope& env, const std::string& peer,
+                const core::Status& st) {
+    spdlog::warn("dashboard: refused {} for {} from {}: {}", auth::request_kind(env), who_text(w),
+                 peer, st.message());
     return error_reply(http::status::forbidden, st.message());
   }
 
@@ -401,15 +432,21 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     try {
       b = json::parse(req.body());
     } catch (const json::exception&) {
-      return error_reply(http::status::bad_request, "login body must be JSON {key_id, nonce, client_nonce, proof}");
+      return error_reply(http::status::bad_request,
+                         "login body must be JSON {key_id, nonce, client_nonce, proof}");
     }
-    auto field = [&](const char* k) { return b.is_object() && b.contains(k) && b[k].is_string() ? b[k].get<std::string>() : std::string(); };
+    auto field = [&](const char* k) {
+      return b.is_object() && b.contains(k) && b[k].is_string() ? b[k].get<std::string>()
+                                                                : std::string();
+    };
     const auto key_id = field("key_id"), nonce_hex = field("nonce");
     auto client_nonce = auth::from_hex(field("client_nonce"));
     auto proof = auth::from_hex(field("proof"));
-    if (key_id.empty() || nonce_hex.empty() || !client_nonce || !proof || client_nonce->size() < 16) {
-      return error_reply(http::status::bad_request,
-                         "login needs key_id, nonce, client_nonce (>= 16 bytes hex) and proof (hex)");
+    if (key_id.empty() || nonce_hex.empty() || !client_nonce || !proof ||
+        client_nonce->size() < 16) {
+      return error_reply(
+          http::status::bad_request,
+          "login needs key_id, nonce, client_nonce (>= 16 bytes hex) and proof (hex)");
     }
     auth::Bytes nonce;
     {
@@ -417,14 +454,16 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       auto it = challenges.find(nonce_hex);
       if (it == challenges.end() || it->second.expires < Clock::now()) {
         if (it != challenges.end()) challenges.erase(it);
-        return error_reply(http::status::unauthorized, "the login challenge expired or was already used; try again");
+        return error_reply(http::status::unauthorized,
+                           "the login challenge expired or was already used; try again");
       }
       nonce = std::move(it->second.nonce);
       challenges.erase(it);
     }
     auto role = authn->verify(peer, nonce, key_id, *client_nonce, *proof);
     if (!role) {
-      spdlog::warn("dashboard: refused login for key id '{}' from {}: {}", key_id, peer, role.error().message());
+      spdlog::warn("dashboard: refused login for key id '{}' from {}: {}", key_id, peer,
+                   role.error().message());
       auto r = error_reply(role.error().code == core::Errc::busy ? http::status::too_many_requests
                                                                  : http::status::unauthorized,
                            role.error().message());
@@ -436,17 +475,20 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       const auto now = Clock::now();
       std::erase_if(sessions, [&](const auto& kv) { return kv.second.expires < now; });
       if (sessions.size() >= kMaxSessions) {
-        auto oldest = std::min_element(sessions.begin(), sessions.end(), [](const auto& a, const auto& b) {
-          return a.second.expires < b.second.expires;
-        });
+        auto oldest = std::min_element(
+            sessions.begin(), sessions.end(),
+            [](const auto& a, const auto& b) { return a.second.expires < b.second.expires; });
         sessions.erase(oldest);
       }
       sessions[token] = {key_id, *role, now + opts.session_ttl};
     }
-    spdlog::info("dashboard: key '{}' logged in from {} as {}", key_id, peer, auth::role_name(*role));
-    auto r = json_reply(http::status::ok, {{"key_id", key_id}, {"role", std::string(auth::role_name(*role))}});
-    r.headers.emplace_back("Set-Cookie", fmt::format("{}={}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}", kCookie,
-                                                     token, opts.session_ttl.count()));
+    spdlog::info("dashboard: key '{}' logged in from {} as {}", key_id, peer,
+                 auth::role_name(*role));
+    auto r = json_reply(http::status::ok,
+                        {{"key_id", key_id}, {"role", std::string(auth::role_name(*role))}});
+    r.headers.emplace_back(
+        "Set-Cookie", fmt::format("{}={}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}", kCookie,
+                                  token, opts.session_ttl.count()));
     return r;
   }
 
@@ -457,7 +499,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       sessions.erase(tok);
     }
     auto r = json_reply(http::status::ok, {{"logged_out", true}});
-    r.headers.emplace_back("Set-Cookie", fmt::format("{}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0", kCookie));
+    r.headers.emplace_back(
+        "Set-Cookie", fmt::format("{}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0", kCookie));
     return r;
   }
 
@@ -482,12 +525,14 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
   Reply start_task(const Who& w, const json& body, const std::string& peer) {
     net::Envelope env;
     auto* tr = env.mutable_task_request();
-    if (!body.contains("task") || !body["task"].is_string()) return error_reply(http::status::bad_request, "start needs \"task\"");
+    if (!body.contains("task") || !body["task"].is_string())
+      return error_reply(http::status::bad_request, "start needs \"task\"");
     tr->set_task(body["task"].get<std::string>());
     if (body.contains("params") && !body["params"].is_object()) {
       return error_reply(http::status::bad_request, "\"params\" must be an object of name: value");
     }
-    for (const auto& [k, v] : params_of(body.value("params", json::object()))) tasks::to_proto(v, (*tr->mutable_params())[k]);
+    for (const auto& [k, v] : params_of(body.value("params", json::object())))
+      tasks::to_proto(v, (*tr->mutable_params())[k]);
     if (auto st = auth::authorize(w.role, env)) return refused(w, env, peer, st);
     auto r = runner->start(*tr, fmt::format("dashboard {}", who_text(w)));
     if (!r) return error_reply(http_status_of(r.error()), r.error().message());
@@ -499,7 +544,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     net::Envelope env;
     env.mutable_cancel_task()->set_run_id(body.value("run_id", std::string()));
     if (auto st = auth::authorize(w.role, env)) return refused(w, env, peer, st);
-    if (auto st = runner->cancel(env.cancel_task().run_id(), fmt::format("dashboard {}", who_text(w)))) {
+    if (auto st =
+            runner->cancel(env.cancel_task().run_id(), fmt::format("dashboard {}", who_text(w)))) {
       return error_reply(http_status_of(st), st.message());
     }
     return json_reply(http::status::ok, {{"cancel_requested", true}});
@@ -513,9 +559,11 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     c->set_unit(body.value("unit", std::string()));
     c->set_relative(body.value("relative", false));
     if (body.contains("values")) {
-      if (!body["values"].is_array()) return error_reply(http::status::bad_request, "\"values\" must be an array of numbers");
+      if (!body["values"].is_array())
+        return error_reply(http::status::bad_request, "\"values\" must be an array of numbers");
       for (const auto& v : body["values"]) {
-        if (!v.is_number()) return error_reply(http::status::bad_request, "\"values\" must be an array of numbers");
+        if (!v.is_number())
+          return error_reply(http::status::bad_request, "\"values\" must be an array of numbers");
         c->add_values(v.get<double>());
       }
     }
@@ -528,8 +576,10 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
   json status_json() {
     json j;
     const auto ls = link.stats();
-    j["link"] = {{"connected", ls.connected},     {"image_server", ls.image_server},
-                 {"frames_received", ls.frames_received}, {"frame_rate_hz", ls.frame_rate_hz},
+    j["link"] = {{"connected", ls.connected},
+                 {"image_server", ls.image_server},
+                 {"frames_received", ls.frames_received},
+                 {"frame_rate_hz", ls.frame_rate_hz},
                  {"last_error", ls.last_error}};
     j["runs"] = json::array();
     j["devices"] = json::array();
@@ -537,7 +587,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     if (runner) {
       auto st = runner->status();
       for (const auto& r : st.runs()) j["runs"].push_back(json::parse(proto_json(r)));
-      for (const auto& d : runner->device_status()) j["devices"].push_back(json::parse(proto_json(d)));
+      for (const auto& d : runner->device_status())
+        j["devices"].push_back(json::parse(proto_json(d)));
       if (auto h = runner->lease_holder()) j["lease"] = *h;
     }
     return j;
@@ -562,7 +613,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     double total_dx_nm = 0, total_dy_nm = 0;
     auto next_status = Clock::now();
     std::deque<Clock::time_point> sent;  // for the measured update rate
-    const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / std::max(0.1, opts.max_fps)));
+    const auto period = std::chrono::duration_cast<Clock::duration>(
+        std::chrono::duration<double>(1.0 / std::max(0.1, opts.max_fps)));
     while (true) {
       {
         std::unique_lock l(feeder_m);
@@ -572,7 +624,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       const bool wanted = ws_count.load() > 0;
       if (wanted && now >= next_status) {
         next_status = now + std::chrono::seconds(1);
-        auto msg = std::make_shared<const std::string>(json{{"type", "status"}, {"data", status_json()}}.dump());
+        auto msg = std::make_shared<const std::string>(
+            json{{"type", "status"}, {"data", status_json()}}.dump());
         asio::post(*io, [self = shared_from_this(), msg] { self->broadcast_text(msg, false); });
       }
       if (!wanted) {
@@ -615,7 +668,11 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
             const double dx = reg.dx_px / scale, dy = reg.dy_px / scale;
             total_dx_nm += dx * px_nm;
             total_dy_nm += dy * px_nm;
-            shift = {{"ok", true}, {"dx_px", dx}, {"dy_px", dy}, {"dx_nm", dx * px_nm}, {"dy_nm", dy * px_nm}};
+            shift = {{"ok", true},
+                     {"dx_px", dx},
+                     {"dy_px", dy},
+                     {"dx_nm", dx * px_nm},
+                     {"dy_nm", dy * px_nm}};
           } else {
             shift["reason"] = reg.reason;
           }
@@ -626,7 +683,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
         meta["shift"] = shift;
         meta["drift_total_nm"] = {total_dx_nm, total_dy_nm};
         sent.push_back(Clock::now());
-        while (sent.size() > 1 && sent.front() < sent.back() - std::chrono::seconds(5)) sent.pop_front();
+        while (sent.size() > 1 && sent.front() < sent.back() - std::chrono::seconds(5))
+          sent.pop_front();
         const double span = std::chrono::duration<double>(sent.back() - sent.front()).count();
         meta["update_hz"] = span > 0 ? (sent.size() - 1) / span : 0.0;
         meta["link_hz"] = link.stats().frame_rate_hz;
@@ -686,7 +744,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     for (auto& s : ws_sessions) {
       if (!keep_all) {
         // Status snapshots supersede each other: keep only the newest queued.
-        std::erase_if(s->text, [](const auto& t) { return t->rfind(R"({"type":"status")", 0) == 0; });
+        std::erase_if(s->text,
+                      [](const auto& t) { return t->rfind(R"({"type":"status")", 0) == 0; });
       }
       s->text.push_back(msg);
       while (s->text.size() > kMaxQueuedText) s->text.pop_front();
@@ -725,8 +784,10 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     http::response<http::string_body> res{http::status::forbidden, req.version()};
     res.set(http::field::content_type, "text/plain; charset=utf-8");
     res.body() =
-        "refused: this dashboard runs in protected mode (no [auth] credentials configured), so it serves only "
-        "browsers on its own machine (loopback); configure [auth] credentials to allow remote ones\n";
+        "refused: this dashboard runs in protected mode (no [auth] credentials configured), so it "
+        "serves only "
+        "browsers on its own machine (loopback); configure [auth] credentials to allow remote "
+        "ones\n";
     res.keep_alive(false);
     res.prepare_payload();
     auto [wec, wn] = co_await http::async_write(stream, res, kTuple);
@@ -741,7 +802,10 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     const auto ep = sock.remote_endpoint(pec);
     const std::string peer = pec ? std::string("?") : ep.address().to_string();
     if (!authn && !opts.insecure_no_auth && (pec || !net::is_loopback(ep.address()))) {
-      spdlog::warn("dashboard: protected mode: refusing {}: not a loopback address and no [auth] credentials", peer);
+      spdlog::warn(
+          "dashboard: protected mode: refusing {}: not a loopback address and no [auth] "
+          "credentials",
+          peer);
       co_await refuse_remote(std::move(sock));
       co_return;
     }
@@ -761,7 +825,9 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
           co_return;
         }
         // Work that may block (devices, the runner, files, JPEG) runs on the pool.
-        auto work = [this, &req, &peer]() -> asio::awaitable<Reply> { co_return handle(req, peer); };
+        auto work = [this, &req, &peer]() -> asio::awaitable<Reply> {
+          co_return handle(req, peer);
+        };
         Reply rep = co_await asio::co_spawn(*pool, work, asio::use_awaitable);
         http::response<http::string_body> res{rep.status, req.version()};
         res.set(http::field::server, "semservo-dashboard");
@@ -787,7 +853,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     stream.socket().shutdown(tcp::socket::shutdown_send, ec);
   }
 
-  asio::awaitable<void> websocket_session(beast::tcp_stream& stream, const http::request<http::string_body>& req,
+  asio::awaitable<void> websocket_session(beast::tcp_stream& stream,
+                                          const http::request<http::string_body>& req,
                                           const std::string& peer) {
     auto reject = [&](http::status st, const std::string& why) -> asio::awaitable<void> {
       http::response<http::string_body> res{st, req.version()};
@@ -797,7 +864,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
       res.prepare_payload();
       co_await http::async_write(stream, res, kTuple);
     };
-    if (auto o = req[http::field::origin]; !o.empty() && origin_authority(o) != std::string(req[http::field::host])) {
+    if (auto o = req[http::field::origin];
+        !o.empty() && origin_authority(o) != std::string(req[http::field::host])) {
       spdlog::warn("dashboard: refused WebSocket from {}: cross-origin ({})", peer, std::string(o));
       const std::string why = "cross-origin WebSocket refused";
       co_await reject(http::status::forbidden, why);
@@ -825,7 +893,9 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
     ++ws_count;
     feeder_cv.notify_all();
     {
-      json hello = {{"type", "hello"}, {"key_id", w.key_id}, {"role", std::string(auth::role_name(w.role))},
+      json hello = {{"type", "hello"},
+                    {"key_id", w.key_id},
+                    {"role", std::string(auth::role_name(w.role))},
                     {"auth_required", authn != nullptr}};
       s->text.push_back(std::make_shared<const std::string>(hello.dump()));
       std::lock_guard l(m);
@@ -877,7 +947,8 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
 
 std::filesystem::path default_web_root() { return SEMSERVO_DASHBOARD_WEB_ROOT; }
 
-core::Result<std::optional<DashboardOptions>> load_dashboard_options(const std::string& config_file) {
+core::Result<std::optional<DashboardOptions>> load_dashboard_options(
+    const std::string& config_file) {
   DashboardOptions o;
   o.web_root = default_web_root();
   if (config_file.empty()) return std::optional<DashboardOptions>(std::move(o));
@@ -885,7 +956,10 @@ core::Result<std::optional<DashboardOptions>> load_dashboard_options(const std::
   if (!cfg) return cfg.error();
   if (cfg->dashboard.listen.empty()) return std::optional<DashboardOptions>();
   auto ep = net::parse_endpoint(cfg->dashboard.listen);
-  if (!ep) return core::Error(core::Errc::invalid_argument, fmt::format("{}: [dashboard] listen: {}", config_file, ep.error().message()));
+  if (!ep)
+    return core::Error(
+        core::Errc::invalid_argument,
+        fmt::format("{}: [dashboard] listen: {}", config_file, ep.error().message()));
   o.listen = *ep;
   if (!cfg->dashboard.web_root.empty()) o.web_root = cfg->dashboard.web_root;
   if (!cfg->auth.credentials.empty()) {
@@ -893,12 +967,14 @@ core::Result<std::optional<DashboardOptions>> load_dashboard_options(const std::
     if (!keys) return keys.error();
     o.keys = std::move(*keys);
     o.limits.max_failures = cfg->auth.max_failures;
-    o.limits.lockout = std::chrono::milliseconds(static_cast<long long>(cfg->auth.lockout_s * 1000));
+    o.limits.lockout =
+        std::chrono::milliseconds(static_cast<long long>(cfg->auth.lockout_s * 1000));
   }
   return std::optional<DashboardOptions>(std::move(o));
 }
 
-Dashboard::Dashboard(DashboardOptions options, control_server::ImageLink& link, tasks::TaskRunner* runner)
+Dashboard::Dashboard(DashboardOptions options, control_server::ImageLink& link,
+                     tasks::TaskRunner* runner)
     : impl_(std::make_shared<Impl>(std::move(options), link, runner)) {}
 
 Dashboard::~Dashboard() { stop(); }
@@ -908,20 +984,26 @@ std::uint16_t Dashboard::port() const { return impl_->port; }
 core::Result<std::uint16_t> Dashboard::start() {
   auto& d = *impl_;
   if (d.started) return d.port;
-  if (d.opts.web_root.empty() || !std::filesystem::is_regular_file(d.opts.web_root / "index.html")) {
-    return core::Error(core::Errc::not_found,
-                       fmt::format("dashboard: no page at '{}' (index.html missing; build the dashboard target "
-                                   "or set [dashboard] web_root)", d.opts.web_root.string()));
+  if (d.opts.web_root.empty() ||
+      !std::filesystem::is_regular_file(d.opts.web_root / "index.html")) {
+    return core::Error(
+        core::Errc::not_found,
+        fmt::format("dashboard: no page at '{}' (index.html missing; build the dashboard target "
+                    "or set [dashboard] web_root)",
+                    d.opts.web_root.string()));
   }
   boost::system::error_code ec;
   auto addr = asio::ip::make_address(d.opts.listen.host, ec);
-  if (ec) return core::Error(core::Errc::invalid_argument, fmt::format("dashboard: bad address '{}'", d.opts.listen.host));
+  if (ec)
+    return core::Error(core::Errc::invalid_argument,
+                       fmt::format("dashboard: bad address '{}'", d.opts.listen.host));
   if (!d.authn && !d.opts.insecure_no_auth && !net::is_loopback(addr)) {
-    return core::Error(core::Errc::failed_precondition,
-                       fmt::format("dashboard: refusing to listen on {} without authentication: every browser "
-                                   "would be admin. Configure [auth] credentials, listen on 127.0.0.1, or pass "
-                                   "--insecure-no-auth",
-                                   d.opts.listen.str()));
+    return core::Error(
+        core::Errc::failed_precondition,
+        fmt::format("dashboard: refusing to listen on {} without authentication: every browser "
+                    "would be admin. Configure [auth] credentials, listen on 127.0.0.1, or pass "
+                    "--insecure-no-auth",
+                    d.opts.listen.str()));
   }
   tcp::endpoint ep(addr, d.opts.listen.port);
   d.acceptor.emplace(*d.io);
@@ -930,8 +1012,8 @@ core::Result<std::uint16_t> Dashboard::start() {
   if (!ec) d.acceptor->bind(ep, ec);
   if (!ec) d.acceptor->listen(asio::socket_base::max_listen_connections, ec);
   if (ec) {
-    return core::Error(core::Errc::unavailable,
-                       fmt::format("dashboard: cannot listen on {}: {}", d.opts.listen.str(), ec.message()));
+    return core::Error(core::Errc::unavailable, fmt::format("dashboard: cannot listen on {}: {}",
+                                                            d.opts.listen.str(), ec.message()));
   }
   d.port = d.acceptor->local_endpoint().port();
   if (!d.opts.port_file.empty()) {
@@ -951,12 +1033,16 @@ core::Result<std::uint16_t> Dashboard::start() {
   d.feeder = std::thread([&d] { d.feed(); });
   d.started = true;
   if (!d.authn && d.opts.insecure_no_auth) {
-    spdlog::warn("dashboard: --insecure-no-auth: no [auth] credentials; anyone who reaches {} may operate",
-                 d.opts.listen.host);
+    spdlog::warn(
+        "dashboard: --insecure-no-auth: no [auth] credentials; anyone who reaches {} may operate",
+        d.opts.listen.host);
   } else if (!d.authn) {
-    spdlog::warn("dashboard: protected mode: no [auth] credentials, so only loopback browsers are served (as admin)");
+    spdlog::warn(
+        "dashboard: protected mode: no [auth] credentials, so only loopback browsers are served "
+        "(as admin)");
   }
-  spdlog::info("dashboard on http://{}:{}/ (page from {})", d.opts.listen.host, d.port, d.opts.web_root.string());
+  spdlog::info("dashboard on http://{}:{}/ (page from {})", d.opts.listen.host, d.port,
+               d.opts.web_root.string());
   return d.port;
 }
 

@@ -17,7 +17,7 @@ namespace semservo::test {
 struct RigOptions {
   std::string backend = "synthetic";  ///< the integration tests check synthetic-scan timing
   int width = 128, height = 128;
-  double dwell_ns = 100;       ///< frame time = dwell x pixels (real time)
+  double dwell_ns = 100;  ///< frame time = dwell x pixels (real time)
   int bit_depth = 8;
   std::size_t image_queue_depth = 4;
   std::size_t control_queue_depth = 4;
@@ -68,7 +68,8 @@ class RawSocket {
   /// Sends an envelope with its length prefix.
   void send(const net::Envelope& env);
   /// Next envelope, or nullopt on close/timeout.
-  std::optional<net::Envelope> receive(std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
+  std::optional<net::Envelope> receive(
+      std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
   /// True when the peer has closed the connection (reads hit EOF) within `timeout`.
   bool closed_by_peer(std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
   /// Sends a valid Hello and returns the reply.

@@ -46,7 +46,8 @@ inline void add_ext(X509* x, X509V3_CTX* ctx, int nid, const char* value) {
 }
 
 /// Self-signed when `issuer` is null.
-inline Cert make_cert(EVP_PKEY* key, const char* cn, X509* issuer, EVP_PKEY* issuer_key, bool ca, long serial) {
+inline Cert make_cert(EVP_PKEY* key, const char* cn, X509* issuer, EVP_PKEY* issuer_key, bool ca,
+                      long serial) {
   Cert x(X509_new(), &X509_free);
   X509_set_version(x.get(), 2);
   ASN1_INTEGER_set(X509_get_serialNumber(x.get()), serial);
@@ -54,7 +55,8 @@ inline Cert make_cert(EVP_PKEY* key, const char* cn, X509* issuer, EVP_PKEY* iss
   X509_gmtime_adj(X509_getm_notAfter(x.get()), 86400);
   X509_set_pubkey(x.get(), key);
   X509_NAME* name = X509_get_subject_name(x.get());
-  X509_NAME_add_entry_by_txt(name, "CN", MBSTRING_ASC, reinterpret_cast<const unsigned char*>(cn), -1, -1, 0);
+  X509_NAME_add_entry_by_txt(name, "CN", MBSTRING_ASC, reinterpret_cast<const unsigned char*>(cn),
+                             -1, -1, 0);
   X509_set_issuer_name(x.get(), issuer ? X509_get_subject_name(issuer) : name);
   X509V3_CTX ctx;
   X509V3_set_ctx_nodb(&ctx);
@@ -80,7 +82,8 @@ inline void write_cert(const std::filesystem::path& p, X509* x) {
 
 inline void write_key(const std::filesystem::path& p, EVP_PKEY* k) {
   BIO* b = BIO_new_file(p.c_str(), "w");
-  check(b != nullptr && PEM_write_bio_PrivateKey(b, k, nullptr, nullptr, 0, nullptr, nullptr) == 1, "writing a key");
+  check(b != nullptr && PEM_write_bio_PrivateKey(b, k, nullptr, nullptr, 0, nullptr, nullptr) == 1,
+        "writing a key");
   BIO_free(b);
   ::chmod(p.c_str(), 0600);
 }
@@ -90,7 +93,8 @@ inline void write_key(const std::filesystem::path& p, EVP_PKEY* k) {
 /// Writes ca.crt, server.crt, server.key, other-ca.crt and other.key into `dir`.
 inline TestPki write_test_pki(const std::filesystem::path& dir) {
   using namespace pki_detail;
-  TestPki p{dir / "ca.crt", dir / "server.crt", dir / "server.key", dir / "other-ca.crt", dir / "other.key"};
+  TestPki p{dir / "ca.crt", dir / "server.crt", dir / "server.key", dir / "other-ca.crt",
+            dir / "other.key"};
   auto ca_key = make_key(), server_key = make_key(), other_key = make_key();
   auto ca = make_cert(ca_key.get(), "semservo test CA", nullptr, nullptr, true, 1);
   auto server = make_cert(server_key.get(), "localhost", ca.get(), ca_key.get(), false, 2);

@@ -65,11 +65,16 @@ TEST_CASE("bad key files name what is wrong", "[unit][auth]") {
   };
   CHECK_THAT(load("").error().reason, Catch::Contains("no [[key]]"));
   CHECK_THAT(load("[[key]]\nid=\"a\"\nrole=\"king\"\nsecret=\"00112233445566778899aabbccddeeff\"\n")
-                 .error().reason, Catch::Contains("role 'king'"));
+                 .error()
+                 .reason,
+             Catch::Contains("role 'king'"));
   CHECK_THAT(load("[[key]]\nid=\"a\"\nrole=\"viewer\"\nsecret=\"0011\"\n").error().reason,
              Catch::Contains("at least 16 bytes"));
-  CHECK_THAT(load("[[key]]\nid=\"a\"\nrole=\"viewer\"\nsecret=\"zz112233445566778899aabbccddeeff\"\n")
-                 .error().reason, Catch::Contains("hex"));
+  CHECK_THAT(
+      load("[[key]]\nid=\"a\"\nrole=\"viewer\"\nsecret=\"zz112233445566778899aabbccddeeff\"\n")
+          .error()
+          .reason,
+      Catch::Contains("hex"));
   CHECK_THAT(load("[[key\n").error().reason, Catch::Contains("line"));
   CHECK(load_key_file((d.path / "missing.toml").string()).error().code ==
         semservo::core::Errc::not_found);
@@ -132,7 +137,8 @@ TEST_CASE("repeated failures lock a peer out, others are unaffected", "[unit][au
   Authenticator a({k}, opt, &clock);
   Bytes ch = a.make_challenge(), nonce = random_bytes(32), junk(32, 0);
   for (int i = 0; i < 3; ++i) {
-    CHECK(a.verify("evil", ch, "k", nonce, junk).error().code == semservo::core::Errc::unauthenticated);
+    CHECK(a.verify("evil", ch, "k", nonce, junk).error().code ==
+          semservo::core::Errc::unauthenticated);
   }
   auto good = compute_proof(k.secret, ch, nonce, "k");
   auto locked = a.verify("evil", ch, "k", nonce, good);
@@ -186,7 +192,8 @@ TEST_CASE("roles gate each request kind", "[unit][auth]") {
   REQUIRE(denied);
   CHECK(denied.code == semservo::core::Errc::permission_denied);
   CHECK_THAT(denied.reason, Catch::Contains("device_command stage move") &&
-                                Catch::Contains("role viewer") && Catch::Contains("needs operator"));
+                                Catch::Contains("role viewer") &&
+                                Catch::Contains("needs operator"));
   CHECK_FALSE(authorize(Role::viewer, read));
   CHECK_FALSE(authorize(Role::viewer, grab));
   CHECK(authorize(Role::viewer, task));
@@ -200,14 +207,15 @@ TEST_CASE("roles gate each request kind", "[unit][auth]") {
 
 TEST_CASE("config files load, resolve paths and reject typos", "[unit][auth]") {
   TempDir d;
-  write_file(d.path / "c.toml",
-             "[control_server]\nlisten = \"0.0.0.0:9002\"\n"  // the daemon's own table: ignored here
-             "[auth]\ncredentials = \"keys.toml\"\nmax_failures = 3\n"
-             "[client]\nkey_file = \"/abs/k.toml\"\n[runs]\ndir = \"out/runs\"\n"
-             "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/pts/4\"\n"
-             "manipulator = \"mm3a\"\nmanipulator_port = \"/dev/pts/5\"\n[quality]\nmin_snr_db = -3.5\n"
-             "[tasks.autofocus]\nsteps = 12\nmethod = \"brenner\"\ncoarse = true\n",
-             0600);
+  write_file(
+      d.path / "c.toml",
+      "[control_server]\nlisten = \"0.0.0.0:9002\"\n"  // the daemon's own table: ignored here
+      "[auth]\ncredentials = \"keys.toml\"\nmax_failures = 3\n"
+      "[client]\nkey_file = \"/abs/k.toml\"\n[runs]\ndir = \"out/runs\"\n"
+      "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/pts/4\"\n"
+      "manipulator = \"mm3a\"\nmanipulator_port = \"/dev/pts/5\"\n[quality]\nmin_snr_db = -3.5\n"
+      "[tasks.autofocus]\nsteps = 12\nmethod = \"brenner\"\ncoarse = true\n",
+      0600);
   auto c = load_config((d.path / "c.toml").string());
   REQUIRE(c.ok());
   CHECK(c->auth.credentials == (d.path / "keys.toml").lexically_normal().string());
@@ -229,12 +237,14 @@ TEST_CASE("config files load, resolve paths and reject typos", "[unit][auth]") {
     REQUIRE_FALSE(r.ok());
     return r.error().reason;
   };
-  CHECK_THAT(load("[auth]\ncredentails = \"x\"\n"), Catch::Contains("unknown key 'credentails' in [auth]"));
+  CHECK_THAT(load("[auth]\ncredentails = \"x\"\n"),
+             Catch::Contains("unknown key 'credentails' in [auth]"));
   CHECK_THAT(load("[auth]\nmax_failures = 0\n"), Catch::Contains("outside"));
   CHECK_THAT(load("[sever]\n"), Catch::Contains("unknown section [sever]"));
   CHECK_THAT(load("[quality]\nmin_snr_db = 500\n"), Catch::Contains("outside"));
   CHECK_THAT(load("[devices]\nstage = \"nv40\"\n"), Catch::Contains("needs stage_port"));
   CHECK_THAT(load("[devices]\nstage = \"laser\"\n"), Catch::Contains("not one of"));
-  CHECK_THAT(load("[devices]\nmanipulator = \"mm3a\"\n"), Catch::Contains("needs manipulator_port"));
+  CHECK_THAT(load("[devices]\nmanipulator = \"mm3a\"\n"),
+             Catch::Contains("needs manipulator_port"));
   CHECK_THAT(load("[client\n"), Catch::Contains("line"));
 }

@@ -34,7 +34,8 @@ TEST_CASE("MM3A driver -> PTY -> fake MM3A -> simulated manipulator", "[unit][de
   auto world = std::make_shared<sim::World>(sim::WorldConfig{});
   hw::FakeMm3a fake(std::make_shared<tools::SimManipulatorPlant>(world));
   REQUIRE_FALSE(fake.start());
-  hw::Mm3aSerialManipulator arm(hw::make_asio_serial_line(fake.device_path(), hw::mm3a_serial_config()));
+  hw::Mm3aSerialManipulator arm(
+      hw::make_asio_serial_line(fake.device_path(), hw::mm3a_serial_config()));
   REQUIRE_FALSE(arm.connect());
   REQUIRE_FALSE(arm.enable());
   const auto g0 = world->truth().gripper_um;

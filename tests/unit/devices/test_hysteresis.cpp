@@ -20,7 +20,8 @@ class TruePiezo {
     std::vector<double> r, p;
     for (int i = 0; i < n; ++i) {
       r.push_back(75.0 * i / n);
-      p.push_back(i == 0 ? 1.0 : loop_strength * std::exp(-3.0 * i / n) * (1.0 + 0.3 * std::sin(i)));
+      p.push_back(i == 0 ? 1.0
+                         : loop_strength * std::exp(-3.0 * i / n) * (1.0 + 0.3 * std::sin(i)));
     }
     pi_ = PrandtlIshlinskii(r, p);
     // Normalise so a full -20..130 V sweep spans about 100 um.
@@ -62,7 +63,8 @@ TEST_CASE("thesis polynomials: tables 5.1/5.2 and a least-squares refit", "[unit
     v.push_back(x.ascending.voltage_v(i));
   }
   const auto fit = fit_branch_polynomial(d, v);
-  for (double di : {0.0, 17.0, 55.5, 80.0}) CHECK(fit.voltage_v(di) == Approx(x.ascending.voltage_v(di)).margin(1e-6));
+  for (double di : {0.0, 17.0, 55.5, 80.0})
+    CHECK(fit.voltage_v(di) == Approx(x.ascending.voltage_v(di)).margin(1e-6));
   CHECK_THROWS_AS(fit_branch_polynomial(std::vector<double>{1, 2}, std::vector<double>{1, 2}),
                   std::invalid_argument);
   const auto sweep = sweep_voltages();

@@ -40,7 +40,8 @@ struct Plant {
 
 }  // namespace
 
-TEST_CASE("PI feed-forward on the simulated piezo: residual within 1 % of range against truth", "[unit][hysteresis][sim]") {
+TEST_CASE("PI feed-forward on the simulated piezo: residual within 1 % of range against truth",
+          "[unit][hysteresis][sim]") {
   Plant plant;
   plant.command(-19);
   plant.wait_s(5);
@@ -90,7 +91,8 @@ TEST_CASE("PI feed-forward on the simulated piezo: residual within 1 % of range 
     if (remeasure_zero) {
       const double m = p.measure() - y0_meas;
       comp.rezero(m);
-      CHECK(comp.predicted_um() == Approx(m).margin(1e-9));  // the model now reads the measured zero
+      CHECK(comp.predicted_um() ==
+            Approx(m).margin(1e-9));  // the model now reads the measured zero
     }
     double e = 0, mean = 0;
     std::vector<double> err;
@@ -105,16 +107,21 @@ TEST_CASE("PI feed-forward on the simulated piezo: residual within 1 % of range 
       e = std::max(e, std::abs(v));
       about = std::max(about, std::abs(v - mean));
     }
-    std::printf("  zero re-measured %d: max error %.3f %% of range, %.3f %% about the mean, mean %+.3f um\n", remeasure_zero,
-                100 * e / range, 100 * about / range, mean);
+    std::printf(
+        "  zero re-measured %d: max error %.3f %% of range, %.3f %% about the mean, mean %+.3f "
+        "um\n",
+        remeasure_zero, 100 * e / range, 100 * about / range, mean);
     return e / range;
   };
   const double plain = track(plant, false);
   const double rezero = track(plant, true);
-  std::printf("sim piezo x: loop %.2f %% of %.1f um, PI identification residual vs truth %.3f %%, tracking %zu set points: max error "
-              "%.3f %% (zero as identified), %.3f %% (zero re-measured)\n",
-              100 * loop, range, 100 * control::max_error_fraction(control::simulate(model, u), y_true, y_true), desired.size(),
-              100 * plain, 100 * rezero);
+  std::printf(
+      "sim piezo x: loop %.2f %% of %.1f um, PI identification residual vs truth %.3f %%, tracking "
+      "%zu set points: max error "
+      "%.3f %% (zero as identified), %.3f %% (zero re-measured)\n",
+      100 * loop, range,
+      100 * control::max_error_fraction(control::simulate(model, u), y_true, y_true),
+      desired.size(), 100 * plain, 100 * rezero);
   CHECK(loop > 0.09);  // a 10-15 % loop to compensate
   CHECK(control::max_error_fraction(control::simulate(model, u), y_true, y_true) <= 0.01);
   CHECK(rezero <= 0.01);

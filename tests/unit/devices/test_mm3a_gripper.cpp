@@ -82,9 +82,8 @@ TEST_CASE("MM3A driver: a stalled axis, silence, garbage and hang-up are errors"
     auto r = rig.arm->counters();
     REQUIRE_FALSE(r.ok());
     CHECK(r.error().code == core::make_error_code(core::Errc::timeout));
-    CHECK_THAT(r.error().message(),
-               Catch::Contains("MM3A on " + rig.fake.device_path() +
-                               ": no reply to 'counterread;' within 120 ms"));
+    CHECK_THAT(r.error().message(), Catch::Contains("MM3A on " + rig.fake.device_path() +
+                                                    ": no reply to 'counterread;' within 120 ms"));
     CHECK(std::chrono::steady_clock::now() - t0 < 250ms);
   }
   SECTION("garbage") {

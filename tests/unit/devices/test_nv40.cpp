@@ -22,8 +22,8 @@ struct Rig {
   explicit Rig(hw::Nv40Config cfg = {}, hw::FakeNv40::Options opt = {}) {
     fake = std::make_unique<hw::FakeNv40>(plant, opt);
     REQUIRE_FALSE(fake->start());
-    stage = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(fake->device_path()),
-                                                  cfg);
+    stage =
+        std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(fake->device_path()), cfg);
   }
   void up() {
     auto st = stage->connect();
@@ -121,8 +121,11 @@ TEST_CASE("NV40 driver: clamps to the voltage range and splits large steps", "[u
   CHECK(bad.error().code == core::make_error_code(core::Errc::invalid_argument));
 }
 
-TEST_CASE("NV40 driver: installation limits wider than the amplifier are cut to its range, and micrometres keep "
-          "their origin", "[unit][devices]") {
+TEST_CASE(
+    "NV40 driver: installation limits wider than the amplifier are cut to its range, and "
+    "micrometres keep "
+    "their origin",
+    "[unit][devices]") {
   hw::Nv40Config cfg;
   cfg.limits[0] = {-50.0, 200.0, 10.0};  // wider than the NV 40/3's -20..130 V on both ends
   cfg.limits[1] = {10.0, 70.0, 10.0};    // narrower: 20..60 um
@@ -164,11 +167,21 @@ TEST_CASE("NV40 driver: property: no command ever leaves the limits", "[unit][de
   for (int i = 0; i < 400; ++i) {
     const int axis = pick_axis(rng);
     switch (pick_kind(rng)) {
-      case 0: (void)rig.stage->set_voltage_v(axis, wild(rng)); break;
-      case 1: (void)rig.stage->set_voltage_v(axis, wild(rng) * 1e-3); break;
-      case 2: (void)rig.stage->move_to_um(axis, wild(rng)); break;
-      case 3: (void)rig.stage->set_voltage_v(axis, std::numeric_limits<double>::infinity()); break;
-      default: (void)rig.stage->set_voltage_v(axis, cfg.limits[axis].max_v + 1e-7); break;
+      case 0:
+        (void)rig.stage->set_voltage_v(axis, wild(rng));
+        break;
+      case 1:
+        (void)rig.stage->set_voltage_v(axis, wild(rng) * 1e-3);
+        break;
+      case 2:
+        (void)rig.stage->move_to_um(axis, wild(rng));
+        break;
+      case 3:
+        (void)rig.stage->set_voltage_v(axis, std::numeric_limits<double>::infinity());
+        break;
+      default:
+        (void)rig.stage->set_voltage_v(axis, cfg.limits[axis].max_v + 1e-7);
+        break;
     }
   }
   std::array<double, 3> prev{0, 0, 0};
@@ -210,9 +223,8 @@ TEST_CASE("NV40 driver: a silent device gives a timeout error within the timeout
   const double ms = elapsed_ms(t0);
   REQUIRE_FALSE(v.ok());
   CHECK(v.error().code == core::make_error_code(core::Errc::timeout));
-  CHECK_THAT(v.error().message(),
-             Catch::Contains("NV40/3 on " + rig.fake->device_path()) &&
-                 Catch::Contains("no reply to 'rk,0' within 150 ms"));
+  CHECK_THAT(v.error().message(), Catch::Contains("NV40/3 on " + rig.fake->device_path()) &&
+                                      Catch::Contains("no reply to 'rk,0' within 150 ms"));
   CHECK(ms >= 140.0);
   CHECK(ms < 150.0 + 100.0);
 

@@ -21,12 +21,13 @@ class Specimen {
   /// `fine` adds many small grains (gold-on-carbon like texture) to the smooth parts.
   explicit Specimen(unsigned seed, int size = 256, bool fine = false) : size_(size) {
     std::mt19937 rng(seed);
-    std::uniform_real_distribution<double> pos(-0.2 * size, 1.2 * size), amp(-1, 1),
-        sig(3.0, 14.0), len(10, 60), grain(1.2, 3.0);
+    std::uniform_real_distribution<double> pos(-0.2 * size, 1.2 * size), amp(-1, 1), sig(3.0, 14.0),
+        len(10, 60), grain(1.2, 3.0);
     for (int i = 0; i < 90; ++i) blobs_.push_back({pos(rng), pos(rng), amp(rng), sig(rng)});
     if (fine)
       for (int i = 0; i < 1500; ++i) blobs_.push_back({pos(rng), pos(rng), amp(rng), grain(rng)});
-    for (int i = 0; i < 6; ++i) bars_.push_back({pos(rng), pos(rng), len(rng), len(rng) * 0.3, amp(rng)});
+    for (int i = 0; i < 6; ++i)
+      bars_.push_back({pos(rng), pos(rng), len(rng), len(rng) * 0.3, amp(rng)});
   }
   /// Content shifted by (sx, sy): image(x, y) = f(x - sx, y - sy); brightness b, contrast c.
   cv::Mat render(double sx, double sy, double noise_sigma = 0, double contrast = 1,
@@ -58,8 +59,12 @@ class Specimen {
   }
 
  private:
-  struct Blob { double x, y, a, s; };
-  struct Bar { double x, y, w, h, a; };
+  struct Blob {
+    double x, y, a, s;
+  };
+  struct Bar {
+    double x, y, w, h, a;
+  };
   int size_;
   std::vector<Blob> blobs_;
   std::vector<Bar> bars_;
@@ -76,7 +81,8 @@ struct Outcome {
 TEST_CASE("stage-to-image calibration from small moves", "[unit][servo]") {
   const auto truth = StageImageCalibration::from_pixel_size(707.7, 4.0);  // 300x, rotated 4 deg
   StageCalibrationPlan plan(2.0);
-  while (auto target = plan.next_target_um()) plan.tell_shift_px(truth.image_px(*target) + Eigen::Vector2d(0.01, -0.02));
+  while (auto target = plan.next_target_um())
+    plan.tell_shift_px(truth.image_px(*target) + Eigen::Vector2d(0.01, -0.02));
   const auto fit = plan.result();
   CHECK(fit.rotation_deg() == Approx(4.0).margin(0.3));
   CHECK(fit.scale_px_per_um(0) == Approx(1000.0 / 707.7).epsilon(0.01));
@@ -85,11 +91,18 @@ TEST_CASE("stage-to-image calibration from small moves", "[unit][servo]") {
   CHECK_THROWS_AS(calibrate_stage_to_image(same, same), std::invalid_argument);
 }
 
-TEST_CASE("photometric VS converges on synthetic shifts, noisy and with brightness/contrast "
-          "changes", "[unit][servo]") {
+TEST_CASE(
+    "photometric VS converges on synthetic shifts, noisy and with brightness/contrast "
+    "changes",
+    "[unit][servo]") {
   const Specimen specimen(42);
   const auto calib = StageImageCalibration::from_pixel_size(707.7, 2.0);  // 300x
-  struct Case { const char* name; double noise; bool vary_bc; Eigen::Vector2d start_px; };
+  struct Case {
+    const char* name;
+    double noise;
+    bool vary_bc;
+    Eigen::Vector2d start_px;
+  };
   const Case cases[] = {{"clean", 0.0, false, {14.0, -10.0}},
                         {"noisy (fast scan)", 8.0, false, {-12.0, 9.0}},
                         {"brightness/contrast +-30 %", 3.0, true, {10.0, 12.0}}};
@@ -107,7 +120,8 @@ TEST_CASE("photometric VS converges on synthetic shifts, noisy and with brightne
         const Eigen::Vector2d s = calib.image_px(offset_um);
         const double contrast = c.vary_bc ? 1.0 + 0.3 * std::sin(1.3 * k) : 1.0;
         const double bright = c.vary_bc ? 30.0 * std::cos(0.9 * k) : 0.0;
-        const auto step = law.step(specimen.render(s.x(), s.y(), c.noise, contrast, bright, 100 + k));
+        const auto step =
+            law.step(specimen.render(s.x(), s.y(), c.noise, contrast, bright, 100 + k));
         offset_um += step.d_um;
         err = calib.image_px(offset_um).norm();
         monitor.tell(step.error_px);
@@ -153,7 +167,8 @@ TEST_CASE("Fourier VS with phase correlation converges within 0.1 px", "[unit][s
   for (int k = 0; k < 10; ++k) theta += law.step({0, 0, theta}).d_theta_deg;
   CHECK(std::abs(theta) < 0.01);
   // Pure translation along stage x: the command undoes the image motion through cVp.
-  const auto s = FourierServo(calib).step({calib.image_px({2.0, 0.0}).x(), calib.image_px({2.0, 0.0}).y(), 0});
+  const auto s =
+      FourierServo(calib).step({calib.image_px({2.0, 0.0}).x(), calib.image_px({2.0, 0.0}).y(), 0});
   CHECK(s.d_um.x() == Approx(-2.0 * s.lambda).margin(1e-9));
   CHECK(s.d_um.y() == Approx(0.0).margin(1e-9));
 }
@@ -223,14 +238,18 @@ TEST_CASE("convergence monitor: converged, diverged, lost frames, iteration budg
   CHECK_FALSE(frame_is_fresh(999, 100, 900));
 }
 
-TEST_CASE("settling monitor: the residual closes a window of scan time below the threshold", "[unit][servo]") {
+TEST_CASE("settling monitor: the residual closes a window of scan time below the threshold",
+          "[unit][servo]") {
   constexpr std::int64_t kMs = 1'000'000;
   SettlingOptions o;
   o.threshold_px = 0.1;
   o.window_ns = 1000 * kMs;
   o.max_ns = 5000 * kMs;
-  // Frames every 400 ms of scan time, each scanned for 380 ms; converged on a frame ending at t = 0.
-  auto frame = [&](SettlingMonitor& m, int i, double e) { return m.tell(400 * kMs * i, 400 * kMs * i + 380 * kMs, e); };
+  // Frames every 400 ms of scan time, each scanned for 380 ms; converged on a frame ending at t =
+  // 0.
+  auto frame = [&](SettlingMonitor& m, int i, double e) {
+    return m.tell(400 * kMs * i, 400 * kMs * i + 380 * kMs, e);
+  };
   {  // below all along: the first frame scanned 1 s after convergence gives the residual
     SettlingMonitor m(o, 0);
     CHECK(frame(m, 1, 0.05) == SettlingState::holding);

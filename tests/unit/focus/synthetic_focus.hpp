@@ -84,11 +84,13 @@ class SyntheticFocus {
     return out;
   }
   /// A probe for run_autofocus: search-mode frames get `search_noise_factor` more noise.
-  control::FocusProbe probe(double search_noise_factor = 1.0,
-                            vision::SharpnessFunction f = vision::SharpnessFunction::normalized_variance) {
+  control::FocusProbe probe(
+      double search_noise_factor = 1.0,
+      vision::SharpnessFunction f = vision::SharpnessFunction::normalized_variance) {
     return [this, search_noise_factor, f](int step, control::ScanMode mode) {
       double snr = 0;
-      const cv::Mat im = frame(step, &snr, mode == control::ScanMode::search ? search_noise_factor : 1.0);
+      const cv::Mat im =
+          frame(step, &snr, mode == control::ScanMode::search ? search_noise_factor : 1.0);
       ++frames_;
       return control::FocusSample{step, vision::sharpness(im, f), snr};
     };

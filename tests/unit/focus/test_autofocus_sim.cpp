@@ -37,7 +37,8 @@ int median(std::vector<int> v) {
 
 std::string dump(const control::AutofocusLaw& law) {
   std::string out;
-  for (const auto& h : law.history()) out += std::to_string(h.focus_step) + ":" + std::to_string(h.sharpness) + " ";
+  for (const auto& h : law.history())
+    out += std::to_string(h.focus_step) + ":" + std::to_string(h.sharpness) + " ";
   return out;
 }
 
@@ -55,7 +56,8 @@ TEST_CASE("bracket fit reaches the true best focus within one step from any star
       const auto run = rig.run(law);
       const double truth = w->truth().best_focus_step;
       INFO(mag << "x from " << start << ": " << run.result.focus_step << " vs " << truth << " in "
-               << run.result.frames << " frames: " << run.result.reason << "\n" << dump(law));
+               << run.result.frames << " frames: " << run.result.reason << "\n"
+               << dump(law));
       REQUIRE(run.result.status == AutofocusStatus::converged);
       CHECK(std::abs(run.result.focus_step - truth) <= 1.0);
       CHECK(run.result.confidence > 0.5);
@@ -66,7 +68,8 @@ TEST_CASE("bracket fit reaches the true best focus within one step from any star
   CHECK(median(frames) <= 15);
 }
 
-TEST_CASE("thesis law uses fewer frames than the search baseline on the simulator", "[unit][focus][sim]") {
+TEST_CASE("thesis law uses fewer frames than the search baseline on the simulator",
+          "[unit][focus][sim]") {
   for (double mag : {300.0, 1000.0}) {
     auto w = experiments::make_world("chessboard", mag, 3);
     experiments::FocusRig rig(w);
@@ -76,8 +79,8 @@ TEST_CASE("thesis law uses fewer frames than the search baseline on the simulato
     const auto rb = rig.run(search);
     const double truth = w->truth().best_focus_step;
     INFO(mag << "x: servo " << rs.result.focus_step << " in " << rs.result.frames << " ("
-             << rs.result.reason << "), search " << rb.result.focus_step << " in " << rb.result.frames
-             << ", truth " << truth);
+             << rs.result.reason << "), search " << rb.result.focus_step << " in "
+             << rb.result.frames << ", truth " << truth);
     REQUIRE(rs.result.status == AutofocusStatus::converged);
     REQUIRE(rb.result.status == AutofocusStatus::converged);
     CHECK(rs.result.frames < rb.result.frames);
@@ -109,7 +112,8 @@ TEST_CASE("bracket fit is robust to brightness, fast scan and charging", "[unit]
       const auto run = rig.run(law);
       const double truth = w->truth().best_focus_step;
       INFO(c.name << " at " << mag << "x: " << run.result.focus_step << " vs " << truth << " in "
-                  << run.result.frames << ": " << run.result.reason << "\n" << dump(law));
+                  << run.result.frames << ": " << run.result.reason << "\n"
+                  << dump(law));
       REQUIRE(run.result.status == AutofocusStatus::converged);
       CHECK(std::abs(run.result.focus_step - truth) <= 1.0);
       CHECK(run.result.frames <= 19);
@@ -120,7 +124,8 @@ TEST_CASE("bracket fit is robust to brightness, fast scan and charging", "[unit]
 }
 
 TEST_CASE("every law refuses a field without signal", "[unit][focus][sim]") {
-  for (auto method : {control::AutofocusMethod::bracket_fit, control::AutofocusMethod::visual_servo}) {
+  for (auto method :
+       {control::AutofocusMethod::bracket_fit, control::AutofocusMethod::visual_servo}) {
     sim::WorldConfig cfg;
     cfg.specimen = "chessboard";
     cfg.drift = "none";
@@ -142,7 +147,8 @@ TEST_CASE("every law refuses a field without signal", "[unit][focus][sim]") {
 
 // Goal: the inter-object depth within one depth of focus of the truth (43 um against a 193 um depth
 // of focus on this scene and seed when last measured).
-TEST_CASE("inter-object depth of gripper and part within one depth of focus", "[unit][focus][sim]") {
+TEST_CASE("inter-object depth of gripper and part within one depth of focus",
+          "[unit][focus][sim]") {
   auto w = experiments::make_world("gripper_over_parts", 300, 5);
   experiments::FocusRig rig(w);
   // A sharp view of the gripper for the segmentation (the thesis focuses globally first).
@@ -169,13 +175,14 @@ TEST_CASE("inter-object depth of gripper and part within one depth of focus", "[
     return run.result;
   };
   const auto rg = focus_roi(grip), rp = focus_roi(part);
-  const double truth_grip = w->best_focus_step_for_region(grip), truth_part = w->best_focus_step_for_region(part);
+  const double truth_grip = w->best_focus_step_for_region(grip),
+               truth_part = w->best_focus_step_for_region(part);
   const double dof_um = w->truth().depth_of_focus_um;
   const auto est = vision::inter_object_depth(rp.wd_mm, rg.wd_mm, dof_um, dof_um);
   const double truth_um = std::abs(fc.wd_mm(truth_part) - fc.wd_mm(truth_grip)) * 1000;
   INFO("Z_io " << est.z_io_um << " +- " << est.uncertainty_um << " um, truth " << truth_um
-               << " um, DOF " << dof_um << " um; steps " << rg.focus_step << "/" << truth_grip << ", "
-               << rp.focus_step << "/" << truth_part);
+               << " um, DOF " << dof_um << " um; steps " << rg.focus_step << "/" << truth_grip
+               << ", " << rp.focus_step << "/" << truth_part);
   CHECK(std::abs(est.z_io_um - truth_um) <= dof_um);
   CHECK(truth_um > 2000);  // the scene does hold two objects 3 mm apart
 }
@@ -188,7 +195,8 @@ TEST_CASE("inter-object depth of gripper and part within one depth of focus", "[
 // they share (253 um, 282 um where valid), and the surface fit keeps the 3 mm cliffs (robust
 // second-difference penalty) instead of smearing them.
 // Seeds 9, 1, 2, 3, 21, 42 with the erosion: 254, 278, 284, 270, 278, 270 um with a 300 um step.
-TEST_CASE("shape from focus of the gripper scene within one WD step RMS", "[unit][focus][sim][slow]") {
+TEST_CASE("shape from focus of the gripper scene within one WD step RMS",
+          "[unit][focus][sim][slow]") {
   auto w = experiments::make_world("gripper_over_parts", 300, 9);
   set(*w, "aperture_um", 100);  // the thesis opens the aperture to shrink the depth of focus
   const core::FocusCurve& fc = w->focus_curve();

@@ -1,8 +1,8 @@
 // Autofocus laws against the synthetic focus model (known best focus step).
 #include <algorithm>
+#include <cmath>
 #include <cstdlib>
 #include <string>
-#include <cmath>
 #include <vector>
 
 #include <catch2/catch.hpp>
@@ -46,7 +46,8 @@ int median(std::vector<int> v) {
 }  // namespace
 
 // Budget: 15 frames, and up to 4 more when the closest pairs leave the centre uncertain.
-TEST_CASE("bracket fit finds the best focus within one step in a median of 15 frames", "[unit][focus]") {
+TEST_CASE("bracket fit finds the best focus within one step in a median of 15 frames",
+          "[unit][focus]") {
   std::vector<int> frames;
   const double px_per_step = GENERATE(0.35, 1.0);
   for (int best : {600, 742, 905, 1060, 1190}) {
@@ -54,7 +55,8 @@ TEST_CASE("bracket fit finds the best focus within one step in a median of 15 fr
     control::BracketFitAutofocus law(common(), fit_options());
     const auto r = control::run_autofocus(law, scene.probe(1.5));
     INFO("best " << best << " px/step " << px_per_step << " got " << r.focus_step << " in "
-                 << r.frames << " frames: " << r.reason << "\n" << dump(law));
+                 << r.frames << " frames: " << r.reason << "\n"
+                 << dump(law));
     REQUIRE(r.status == AutofocusStatus::converged);
     CHECK(std::abs(r.focus_step - best) <= 1);
     CHECK(r.frames <= 19);
@@ -77,11 +79,12 @@ TEST_CASE("thesis visual-servo law reaches the peak with fewer frames than the s
                  << "), search " << rb.focus_step << " in " << rb.frames);
     REQUIRE(rs.status == AutofocusStatus::converged);
     REQUIRE(rb.status == AutofocusStatus::converged);
-    CHECK(std::abs(rb.focus_step - best) <= 1);   // the reference method scans every step last
+    CHECK(std::abs(rb.focus_step - best) <= 1);  // the reference method scans every step last
     // The thesis law stops at the first drop of sharpness after its last gain-sized step, so
     // its error is bounded by that step, alpha (S0/S)^2 at the peak.
     const auto& tr = servo.trace();
-    CHECK(std::abs(rs.focus_step - best) <= std::abs(tr[tr.size() - 1].focus_step - tr[tr.size() - 2].focus_step) + 2);
+    CHECK(std::abs(rs.focus_step - best) <=
+          std::abs(tr[tr.size() - 1].focus_step - tr[tr.size() - 2].focus_step) + 2);
     CHECK(rs.frames < rb.frames);
     CHECK(servo.trace().size() == static_cast<std::size_t>(rs.frames));
   }
@@ -127,7 +130,9 @@ TEST_CASE("bracket fit stays within two steps with three times the noise", "[uni
     test::SyntheticFocus scene(best, 0.5, 18.0, 31 + best);
     control::BracketFitAutofocus law(common(), fit_options());
     const auto r = control::run_autofocus(law, scene.probe());
-    INFO("best " << best << " got " << r.focus_step << " in " << r.frames << ": " << r.reason << "\n" << dump(law));
+    INFO("best " << best << " got " << r.focus_step << " in " << r.frames << ": " << r.reason
+                 << "\n"
+                 << dump(law));
     REQUIRE(r.status == AutofocusStatus::converged);
     CHECK(std::abs(r.focus_step - best) <= 2);
     CHECK(r.frames <= 19);

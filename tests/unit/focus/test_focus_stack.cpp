@@ -19,7 +19,8 @@ namespace {
 
 /// Texture blurred per pixel by sqrt(0.5^2 + (g |h - plane|)^2), interpolating between
 /// pre-blurred levels: a depth-varying defocus.
-cv::Mat defocused_view(const cv::Mat& tex, const cv::Mat& height_um, double plane_um, double g_px_per_um) {
+cv::Mat defocused_view(const cv::Mat& tex, const cv::Mat& height_um, double plane_um,
+                       double g_px_per_um) {
   static const std::vector<double> levels{0.5, 1, 1.5, 2, 3, 4, 5.5, 7, 9, 12, 16};
   std::vector<cv::Mat> blurred;
   for (double s : levels) {
@@ -35,7 +36,8 @@ cv::Mat defocused_view(const cv::Mat& tex, const cv::Mat& height_um, double plan
       std::size_t k = 0;
       while (k + 2 < levels.size() && levels[k + 1] < s) ++k;
       const double t = std::clamp((s - levels[k]) / (levels[k + 1] - levels[k]), 0.0, 1.0);
-      out.at<float>(r, c) = static_cast<float>((1 - t) * blurred[k].at<float>(r, c) + t * blurred[k + 1].at<float>(r, c));
+      out.at<float>(r, c) = static_cast<float>((1 - t) * blurred[k].at<float>(r, c) +
+                                               t * blurred[k + 1].at<float>(r, c));
     }
   return out;
 }
@@ -50,7 +52,8 @@ TEST_CASE("peak interpolation is exact for a Gaussian and a parabola", "[unit][f
   CHECK(vision::interpolate_peak_offset(p(-1), p(0), p(1), vision::PeakInterpolation::parabola) ==
         Approx(-0.2).margin(1e-9));
   CHECK(vision::interpolate_peak_offset(1, 1, 1) == 0);
-  CHECK(vision::interpolate_peak_offset(0, 2, -1) == Approx(0.5 * (0 - -1) / (0 - 4 - 1)).margin(1e-12));
+  CHECK(vision::interpolate_peak_offset(0, 2, -1) ==
+        Approx(0.5 * (0 - -1) / (0 - 4 - 1)).margin(1e-12));
 }
 
 TEST_CASE("focus-stack scoring picks the sharpest image of a synthetic series", "[unit][focus]") {
@@ -77,7 +80,8 @@ TEST_CASE("focus-stack scoring picks the sharpest image of a synthetic series", 
   stack[0].convertTo(deep, CV_16U, 257.0);
   std::vector<cv::Mat> depths = stack;
   depths.push_back(deep);
-  CHECK_THROWS_WITH(vision::score_focus_stack(depths), Catch::Contains("image 21 is 16-bit, the first is 8-bit"));
+  CHECK_THROWS_WITH(vision::score_focus_stack(depths),
+                    Catch::Contains("image 21 is 16-bit, the first is 8-bit"));
   CHECK_THROWS_WITH(vision::shape_from_focus(depths, std::vector<double>(depths.size(), 1.0)),
                     Catch::Contains("16-bit"));
 }
@@ -97,7 +101,7 @@ TEST_CASE("focus-stack scoring picks the sharpest Artimagen image", "[unit][focu
     stack.push_back(cv::imread((dir / name).string(), cv::IMREAD_GRAYSCALE));
   }
   const auto r = vision::score_focus_stack(stack);
-  CHECK(r.best_index == 10);  // step 11, sigma 0 in truth.csv
+  CHECK(r.best_index == 10);                                    // step 11, sigma 0 in truth.csv
   CHECK(r.best_index_interpolated == Approx(10).margin(0.25));  // symmetric series
 }
 
@@ -109,7 +113,8 @@ TEST_CASE("local normalised variance follows eq. 4.25", "[unit][focus]") {
   cv::Scalar mean, sd;
   cv::meanStdDev(win, mean, sd);
   CHECK(lnv.at<float>(10, 8) == Approx(sd[0] * sd[0] / mean[0]).epsilon(1e-4));
-  CHECK(cv::countNonZero(vision::local_normalized_variance(cv::Mat(9, 9, CV_8UC1, cv::Scalar(7)), 3)) == 0);
+  CHECK(cv::countNonZero(
+            vision::local_normalized_variance(cv::Mat(9, 9, CV_8UC1, cv::Scalar(7)), 3)) == 0);
   CHECK_THROWS_AS(vision::local_normalized_variance(im, 4), std::invalid_argument);
 }
 
@@ -118,7 +123,8 @@ TEST_CASE("smooth surface fit reproduces a smooth surface from sparse samples", 
   cv::RNG rng(3);
   for (int r = 0; r < z.rows; ++r)
     for (int c = 0; c < z.cols; ++c) {
-      z.at<float>(r, c) = static_cast<float>(0.002 * (c - 100) * (c - 100) + 0.5 * r + 20 * std::sin(r / 40.0));
+      z.at<float>(r, c) =
+          static_cast<float>(0.002 * (c - 100) * (c - 100) + 0.5 * r + 20 * std::sin(r / 40.0));
       if (rng.uniform(0.0, 1.0) < 0.3) mask.at<std::uint8_t>(r, c) = 255;
     }
   mask(cv::Rect(60, 40, 50, 50)).setTo(0);  // a hole the fit must bridge
@@ -128,13 +134,15 @@ TEST_CASE("smooth surface fit reproduces a smooth surface from sparse samples", 
   double lo, hi;
   cv::minMaxLoc(z, &lo, &hi);
   CHECK(rms < 0.01 * (hi - lo));
-  CHECK_THROWS_AS(vision::fit_smooth_surface(z, cv::Mat::zeros(z.size(), CV_8U)), std::invalid_argument);
+  CHECK_THROWS_AS(vision::fit_smooth_surface(z, cv::Mat::zeros(z.size(), CV_8U)),
+                  std::invalid_argument);
 }
 
 // A 3000-high cliff (a gripper finger over the stage) in noisy samples: plain least squares
 // smears it over several grid nodes; the robust penalty keeps it a cliff and still smooths the
 // noise on either side.
-TEST_CASE("edge-preserving surface fit keeps a cliff that plain least squares smears", "[unit][focus]") {
+TEST_CASE("edge-preserving surface fit keeps a cliff that plain least squares smears",
+          "[unit][focus]") {
   cv::Mat z(120, 160, CV_32F), noisy(120, 160, CV_32F), mask(120, 160, CV_8U, cv::Scalar(255));
   cv::RNG rng(5);
   for (int r = 0; r < z.rows; ++r)
@@ -151,8 +159,9 @@ TEST_CASE("edge-preserving surface fit keeps a cliff that plain least squares sm
   };
   const cv::Mat plain = vision::fit_smooth_surface(noisy, mask, 2.0, 4);
   const cv::Mat robust = vision::fit_smooth_surface(noisy, mask, 2.0, 4, 300.0);
-  INFO("plain " << rms(plain, mask) << " (" << rms(plain, away) << " away from the cliff), edge-preserving "
-                << rms(robust, mask) << " (" << rms(robust, away) << ")");
+  INFO("plain " << rms(plain, mask) << " (" << rms(plain, away)
+                << " away from the cliff), edge-preserving " << rms(robust, mask) << " ("
+                << rms(robust, away) << ")");
   CHECK(rms(robust, mask) < 0.7 * rms(plain, mask));
   CHECK(rms(robust, away) < 0.5 * rms(plain, away));
   CHECK(rms(robust, away) < 50);  // half the noise of one sample
@@ -166,7 +175,8 @@ TEST_CASE("shape from focus recovers a stepped, sloped scene within a fraction o
   cv::Mat h(n, n, CV_32F);
   for (int r = 0; r < n; ++r)
     for (int c = 0; c < n; ++c)
-      h.at<float>(r, c) = static_cast<float>(500 + 2.0 * c + ((r > 50 && r < 110 && c > 30) ? 900 : 0));
+      h.at<float>(r, c) =
+          static_cast<float>(500 + 2.0 * c + ((r > 50 && r < 110 && c > 30) ? 900 : 0));
   const double step_um = 300, g = 0.008;  // 2.4 px blur one WD step away
   std::vector<cv::Mat> stack;
   std::vector<double> wd_um;
@@ -216,7 +226,8 @@ TEST_CASE("regions of interest from thresholding and watershed", "[unit][focus]"
 TEST_CASE("depth of focus and inter-object depth (eq. 4.1, 4.2, 4.24)", "[unit][focus]") {
   CHECK(vision::beam_semi_angle_rad(50, 10) == Approx(2.5e-3).epsilon(1e-5));
   // 300x on 512 px: 0.7077 um pixels; aperture 70 um at 23.7 mm (thesis 4.3.1)
-  CHECK(vision::depth_of_focus_um(212.3 / 300, 70, 23.7) == Approx(0.70767 * 2 * 23700 / 70).epsilon(1e-4));
+  CHECK(vision::depth_of_focus_um(212.3 / 300, 70, 23.7) ==
+        Approx(0.70767 * 2 * 23700 / 70).epsilon(1e-4));
   const auto d = vision::inter_object_depth(10.2, 7.1, 60, 80);
   CHECK(d.z_io_um == Approx(3100));
   CHECK(d.uncertainty_um == Approx(50));

@@ -5,10 +5,17 @@
 using namespace semservo::hw;
 
 TEST_CASE("every documented parameter has a spec", "[unit][hw]") {
-  for (const char* n : {"magnification", "focus_step", "wd_mm", "dwell_ns", "width", "height", "scan_x",
-                        "scan_y", "scan_w", "scan_h", "scan_step", "line_repeat", "frame_repeat", "scan_rotation_deg",
-                        "brightness", "contrast", "beam_kv", "probe_current_pa", "aperture_um",
-                        "stigmator_x", "stigmator_y"}) {
+  for (const char* n : {"magnification", "focus_step",
+                        "wd_mm",         "dwell_ns",
+                        "width",         "height",
+                        "scan_x",        "scan_y",
+                        "scan_w",        "scan_h",
+                        "scan_step",     "line_repeat",
+                        "frame_repeat",  "scan_rotation_deg",
+                        "brightness",    "contrast",
+                        "beam_kv",       "probe_current_pa",
+                        "aperture_um",   "stigmator_x",
+                        "stigmator_y"}) {
     INFO(n);
     CHECK(find_param_spec(n) != nullptr);
   }

@@ -142,7 +142,11 @@ TEST_CASE("unreadable files give errors naming the file", "[unit][io]") {
   CHECK(r.error().code == core::make_error_code(core::Errc::not_found));
   CHECK_THAT(r.error().message(), Catch::Contains("/nonexistent/x.tiff"));
   const auto p = tmp("junk.png").string();
-  { std::FILE* f = std::fopen(p.c_str(), "w"); std::fputs("not an image", f); std::fclose(f); }
+  {
+    std::FILE* f = std::fopen(p.c_str(), "w");
+    std::fputs("not an image", f);
+    std::fclose(f);
+  }
   auto j = io::read_image(p);
   REQUIRE_FALSE(j.ok());
   CHECK_THAT(j.error().message(), Catch::Contains("junk.png"));

@@ -54,7 +54,8 @@ TEST_CASE("a message split into single bytes decodes once, at its last byte", "[
 
 TEST_CASE("coalesced messages in one read all decode, in order", "[unit][net]") {
   std::string all;
-  for (int i = 1; i <= 5; ++i) all += wire(status_msg(i, std::string(static_cast<std::size_t>(i) * 100, 'a')));
+  for (int i = 1; i <= 5; ++i)
+    all += wire(status_msg(i, std::string(static_cast<std::size_t>(i) * 100, 'a')));
   // Plus half of a sixth.
   const std::string sixth = wire(status_msg(6, "six"));
   all += sixth.substr(0, 5);
@@ -78,7 +79,8 @@ TEST_CASE("coalesced messages in one read all decode, in order", "[unit][net]") 
 }
 
 TEST_CASE("the zero-copy receive path (prepare/commit) decodes like feed", "[unit][net]") {
-  const std::string a = wire(status_msg(1, std::string(200000, 'b')));  // bigger than one 64 KiB chunk
+  const std::string a =
+      wire(status_msg(1, std::string(200000, 'b')));  // bigger than one 64 KiB chunk
   const std::string b = wire(status_msg(2, "small"));
   const std::string all = a + b;
   FrameDecoder d;
@@ -88,7 +90,8 @@ TEST_CASE("the zero-copy receive path (prepare/commit) decodes like feed", "[uni
     std::size_t room = 0;
     char* p = d.prepare(room);
     REQUIRE(room > 0);
-    const std::size_t n = std::min<std::size_t>(room, std::min<std::size_t>(all.size() - off, 7777));
+    const std::size_t n =
+        std::min<std::size_t>(room, std::min<std::size_t>(all.size() - off, 7777));
     std::memcpy(p, all.data() + off, n);
     d.commit(n);
     off += n;
@@ -103,7 +106,8 @@ TEST_CASE("the zero-copy receive path (prepare/commit) decodes like feed", "[uni
   CHECK(got == 2);
 }
 
-TEST_CASE("an oversized length is rejected from the prefix alone, before any body arrives", "[unit][net]") {
+TEST_CASE("an oversized length is rejected from the prefix alone, before any body arrives",
+          "[unit][net]") {
   FrameDecoder d(1024);
   const std::string p = prefix(1025);
   d.feed(p.data(), p.size());
@@ -165,7 +169,8 @@ TEST_CASE("encode refuses a message over the limit", "[unit][net]") {
   CHECK_THAT(w.error().message(), Catch::Contains("limit of 1000"));
 }
 
-TEST_CASE("encode_frame writes exactly what protobuf writes, without copying pixels", "[unit][net]") {
+TEST_CASE("encode_frame writes exactly what protobuf writes, without copying pixels",
+          "[unit][net]") {
   for (int bits : {8, 16}) {
     for (std::uint64_t id : {std::uint64_t{0}, std::uint64_t{7}, std::uint64_t{1} << 40}) {
       auto f = std::make_shared<core::Frame>();
@@ -185,7 +190,8 @@ TEST_CASE("encode_frame writes exactly what protobuf writes, without copying pix
       Envelope e;
       e.set_request_id(id);
       net::frame_to_proto(*f, *e.mutable_frame());
-      std::string expect = prefix(static_cast<std::uint32_t>(e.ByteSizeLong())) + e.SerializeAsString();
+      std::string expect =
+          prefix(static_cast<std::uint32_t>(e.ByteSizeLong())) + e.SerializeAsString();
       CHECK((*w)->flatten() == expect);
 
       FrameDecoder d;
@@ -267,18 +273,29 @@ TEST_CASE("every frame header field survives the wire", "[unit][net]") {
     const auto* f = d->field(i);
     const int v = 3 + i;
     switch (f->cpp_type()) {
-      case FD::CPPTYPE_DOUBLE: r->SetDouble(&in, f, v + 0.25); break;
-      case FD::CPPTYPE_UINT32: r->SetUInt32(&in, f, f->name() == "bit_depth" ? 16 : v); break;
-      case FD::CPPTYPE_UINT64: r->SetUInt64(&in, f, v); break;
-      case FD::CPPTYPE_INT32: r->SetInt32(&in, f, -v); break;
-      case FD::CPPTYPE_INT64: r->SetInt64(&in, f, -v); break;
+      case FD::CPPTYPE_DOUBLE:
+        r->SetDouble(&in, f, v + 0.25);
+        break;
+      case FD::CPPTYPE_UINT32:
+        r->SetUInt32(&in, f, f->name() == "bit_depth" ? 16 : v);
+        break;
+      case FD::CPPTYPE_UINT64:
+        r->SetUInt64(&in, f, v);
+        break;
+      case FD::CPPTYPE_INT32:
+        r->SetInt32(&in, f, -v);
+        break;
+      case FD::CPPTYPE_INT64:
+        r->SetInt64(&in, f, -v);
+        break;
       case FD::CPPTYPE_MESSAGE: {
         auto* m = r->MutableMessage(&in, f);
         for (int k = 0; k < m->GetDescriptor()->field_count(); ++k)
           m->GetReflection()->SetDouble(m, m->GetDescriptor()->field(k), v + k + 0.5);
         break;
       }
-      default: FAIL("frame header field " << f->name() << " has a type this test does not set");
+      default:
+        FAIL("frame header field " << f->name() << " has a type this test does not set");
     }
   }
   v1::FrameHeader out;
@@ -301,8 +318,10 @@ core::FramePtr ramp_frame(int w, int h, int bits, std::uint64_t seq) {
   f->image.create(h, w, bits == 16 ? CV_16UC1 : CV_8UC1);
   for (int y = 0; y < h; ++y)
     for (int x = 0; x < w; ++x) {
-      if (bits == 16) f->image.at<std::uint16_t>(y, x) = static_cast<std::uint16_t>(x * 7 + y * 131 + seq);
-      else f->image.at<std::uint8_t>(y, x) = static_cast<std::uint8_t>(x * 7 + y * 13 + seq);
+      if (bits == 16)
+        f->image.at<std::uint16_t>(y, x) = static_cast<std::uint16_t>(x * 7 + y * 131 + seq);
+      else
+        f->image.at<std::uint8_t>(y, x) = static_cast<std::uint8_t>(x * 7 + y * 13 + seq);
     }
   return f;
 }
@@ -314,9 +333,10 @@ std::vector<std::string> bodies(const net::WireMessage& m) {
   return out;
 }
 
-core::Result<std::optional<net::FrameAssembler::Complete>> feed_all(net::FrameAssembler& a,
-                                                                     const std::vector<std::string>& parts) {
-  core::Result<std::optional<net::FrameAssembler::Complete>> r = std::optional<net::FrameAssembler::Complete>{};
+core::Result<std::optional<net::FrameAssembler::Complete>> feed_all(
+    net::FrameAssembler& a, const std::vector<std::string>& parts) {
+  core::Result<std::optional<net::FrameAssembler::Complete>> r =
+      std::optional<net::FrameAssembler::Complete>{};
   for (const auto& p : parts) {
     REQUIRE(net::FrameAssembler::is_part(p.data(), p.size()));
     r = a.feed(p.data(), p.size());
@@ -326,8 +346,10 @@ core::Result<std::optional<net::FrameAssembler::Complete>> feed_all(net::FrameAs
 }
 }  // namespace
 
-TEST_CASE("a frame over the message limit is sent in line blocks, each within it, and reassembles exactly",
-          "[unit][net]") {
+TEST_CASE(
+    "a frame over the message limit is sent in line blocks, each within it, and reassembles "
+    "exactly",
+    "[unit][net]") {
   constexpr std::size_t kLimit = 256 * 1024;
   auto f = ramp_frame(1000, 300, 16, 77);  // 600 kB of pixels
   auto w = net::encode_frame(f, 12, kLimit);
@@ -371,8 +393,9 @@ TEST_CASE("a frame over the message limit is sent in line blocks, each within it
   CHECK((*small)->then.empty());
 }
 
-TEST_CASE("malformed, out-of-order and truncated block sequences are refused naming the frame and rows",
-          "[unit][net]") {
+TEST_CASE(
+    "malformed, out-of-order and truncated block sequences are refused naming the frame and rows",
+    "[unit][net]") {
   auto f = ramp_frame(512, 64, 8, 5);
   auto w = net::encode_frame(f, 0, 9000);  // 17 rows per block: 4 blocks
   REQUIRE(w.ok());

@@ -43,8 +43,9 @@ net::WirePtr frame_wire(std::uint64_t seq) {
 }
 }  // namespace
 
-TEST_CASE("frames published to a stalled network thread wait in a bounded hand-off that keeps the newest",
-          "[unit][net]") {
+TEST_CASE(
+    "frames published to a stalled network thread wait in a bounded hand-off that keeps the newest",
+    "[unit][net]") {
   boost::asio::io_context io;
   auto guard = boost::asio::make_work_guard(io);
   SubscribeService service;
@@ -104,8 +105,9 @@ TEST_CASE("frames published to a stalled network thread wait in a bounded hand-o
   thread.join();
 }
 
-TEST_CASE("frames waiting for a stalled network thread are bounded in bytes too, keeping the newest",
-          "[unit][net]") {
+TEST_CASE(
+    "frames waiting for a stalled network thread are bounded in bytes too, keeping the newest",
+    "[unit][net]") {
   const std::size_t frame_bytes = frame_wire(1)->total_size();
   boost::asio::io_context io;
   auto guard = boost::asio::make_work_guard(io);

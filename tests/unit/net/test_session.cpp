@@ -187,7 +187,8 @@ TEST_CASE("oversized, unparsable and truncated input closes only that connection
   CHECK(r->request_id() == 77);
 }
 
-TEST_CASE("a silent peer is closed after the idle timeout, heartbeats keep a link alive", "[unit][net]") {
+TEST_CASE("a silent peer is closed after the idle timeout, heartbeats keep a link alive",
+          "[unit][net]") {
   net::SessionOptions so;
   so.idle_timeout = 300ms;
   so.heartbeat_interval = 50ms;
@@ -216,8 +217,9 @@ TEST_CASE("a silent peer is closed after the idle timeout, heartbeats keep a lin
   t.join();
 }
 
-TEST_CASE("releasing a connection without close() closes its link, and nothing outlives the io_context",
-          "[unit][net]") {
+TEST_CASE(
+    "releasing a connection without close() closes its link, and nothing outlives the io_context",
+    "[unit][net]") {
   ServerRig rig;
   net::ConnectOptions co;
   co.server = {"127.0.0.1", rig.port};
@@ -278,12 +280,13 @@ TEST_CASE("connecting to a closed port names the server and the reason", "[unit]
   io.run();
   REQUIRE(out);
   REQUIRE_FALSE(out->ok());
-  CHECK(out->error().message() == "cannot reach control server at 127.0.0.1:" + std::to_string(port) +
-                                      ": connection refused");
+  CHECK(out->error().message() == "cannot reach control server at 127.0.0.1:" +
+                                      std::to_string(port) + ": connection refused");
 }
 
-TEST_CASE("a subscriber that does not read loses the oldest frames, counted, within its queue bound",
-          "[unit][net]") {
+TEST_CASE(
+    "a subscriber that does not read loses the oldest frames, counted, within its queue bound",
+    "[unit][net]") {
   ServerRig rig;
   RawSocket s(rig.port);
   REQUIRE(s.hello());
@@ -326,13 +329,15 @@ TEST_CASE("loopback means 127.0.0.0/8 and ::1, also IPv4-mapped", "[unit][net]")
     CAPTURE(a);
     CHECK(net::is_loopback(make_address(a)));
   }
-  for (const char* a : {"0.0.0.0", "::", "192.0.2.7", "10.1.2.3", "::ffff:10.1.2.3", "fd00::2", "128.0.0.1"}) {
+  for (const char* a :
+       {"0.0.0.0", "::", "192.0.2.7", "10.1.2.3", "::ffff:10.1.2.3", "fd00::2", "128.0.0.1"}) {
     CAPTURE(a);
     CHECK_FALSE(net::is_loopback(make_address(a)));
   }
 }
 
-TEST_CASE("a server without an authenticator listens on loopback only, unless told it is insecure", "[unit][net]") {
+TEST_CASE("a server without an authenticator listens on loopback only, unless told it is insecure",
+          "[unit][net]") {
   boost::asio::io_context io;
   EchoService service;
   for (const char* host : {"0.0.0.0", "::"}) {
@@ -342,7 +347,8 @@ TEST_CASE("a server without an authenticator listens on loopback only, unless to
     net::Server refused(io.get_executor(), o, service);
     auto p = refused.listen();
     REQUIRE_FALSE(p);
-    CHECK_THAT(p.error().message(), Catch::Contains("without authentication") && Catch::Contains("--insecure-no-auth"));
+    CHECK_THAT(p.error().message(),
+               Catch::Contains("without authentication") && Catch::Contains("--insecure-no-auth"));
   }
   net::ServerOptions o;
   o.listen = {"0.0.0.0", 0};

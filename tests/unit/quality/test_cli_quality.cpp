@@ -1,6 +1,7 @@
 // `semservo analyze snr|sharpness|drift|focus-stack` on saved images, run as a user would.
 #include <catch2/catch.hpp>
 
+#include <sys/wait.h>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -8,7 +9,6 @@
 #include <fstream>
 #include <sstream>
 #include <string>
-#include <sys/wait.h>
 #include <vector>
 
 #include <nlohmann/json.hpp>
@@ -109,9 +109,8 @@ TEST_CASE("analyze snr reports readable files as JSON lines and fails on the oth
 
 TEST_CASE("analyze sharpness scores every function, whole image or ROI", "[unit][cli][sharpness]") {
   Fixture f;
-  const Run all = run_cli("analyze sharpness " + f.p("a.png") + " " + f.p("b.tif") +
-                              " --function all --json",
-                          f.dir);
+  const Run all = run_cli(
+      "analyze sharpness " + f.p("a.png") + " " + f.p("b.tif") + " --function all --json", f.dir);
   CHECK(all.exit_code == 0);
   REQUIRE(all.lines.size() == 2 * 13);
   for (const auto& j : all.lines) {
@@ -128,7 +127,8 @@ TEST_CASE("analyze sharpness scores every function, whole image or ROI", "[unit]
   CHECK_THAT(unknown.err, Catch::Contains("unknown sharpness function 'sharpest'"));
 }
 
-TEST_CASE("analyze snr has no acf_foi: it reported the no-noise cap on noisy images", "[unit][cli][snr]") {
+TEST_CASE("analyze snr has no acf_foi: it reported the no-noise cap on noisy images",
+          "[unit][cli][snr]") {
   Fixture f;
   const Run r = run_cli("analyze snr " + f.p("a.png") + " --method acf_foi --json", f.dir);
   CHECK(r.exit_code != 0);
@@ -136,16 +136,17 @@ TEST_CASE("analyze snr has no acf_foi: it reported the no-noise cap on noisy ima
   CHECK_THAT(r.err, Catch::Contains("unknown method 'acf_foi'"));
 }
 
-TEST_CASE("analyze drift: a run in which every frame is refused fails, and unreadable files are named",
-          "[unit][cli][drift]") {
+TEST_CASE(
+    "analyze drift: a run in which every frame is refused fails, and unreadable files are named",
+    "[unit][cli][drift]") {
   Fixture f;
   for (int k = 0; k < 2; ++k) {
     cv::Mat noise(256, 256, CV_8U);
     cv::randn(noise, 128, 30);
     REQUIRE(cv::imwrite(f.p(k ? "noise1.png" : "noise0.png"), noise));
   }
-  const Run all = run_cli("analyze drift " + f.p("a.png") + " " + f.p("noise0.png") + " " + f.p("noise1.png") +
-                              " --json",
+  const Run all = run_cli("analyze drift " + f.p("a.png") + " " + f.p("noise0.png") + " " +
+                              f.p("noise1.png") + " --json",
                           f.dir);
   CHECK(all.exit_code != 0);
   REQUIRE(all.lines.size() == 2);
@@ -153,14 +154,16 @@ TEST_CASE("analyze drift: a run in which every frame is refused fails, and unrea
   CHECK_THAT(all.err, Catch::Contains("every frame was refused (2 of 2)"));
 
   // One registered frame is an answer: the refused one is marked, the run succeeds.
-  const Run some = run_cli("analyze drift " + f.p("a.png") + " " + f.p("a.png") + " " + f.p("noise0.png") + " --json",
-                           f.dir);
+  const Run some = run_cli(
+      "analyze drift " + f.p("a.png") + " " + f.p("a.png") + " " + f.p("noise0.png") + " --json",
+      f.dir);
   CHECK(some.exit_code == 0);
   REQUIRE(some.lines.size() == 2);
   CHECK(some.lines[0]["refused"] == false);
   CHECK(some.lines[1]["refused"] == true);
 
-  const Run missing = run_cli("analyze drift " + f.p("a.png") + " " + f.p("missing.png") + " " + f.p("bad.png"), f.dir);
+  const Run missing = run_cli(
+      "analyze drift " + f.p("a.png") + " " + f.p("missing.png") + " " + f.p("bad.png"), f.dir);
   CHECK(missing.exit_code != 0);
   CHECK_THAT(missing.err, Catch::Contains("missing.png: no such file"));
   CHECK_THAT(missing.err, Catch::Contains("bad.png: cannot read as an image"));
@@ -179,22 +182,24 @@ TEST_CASE("analyze focus-stack refuses mixed bit depths and names missing and un
   // A blurred image at 16 bits scores 257x its 8-bit copy and beat the sharp 8-bit one.
   blurred.convertTo(blurred16, CV_16U, 257.0);
   REQUIRE(cv::imwrite(f.p("blurred16.png"), blurred16));
-  const Run ok = run_cli("analyze focus-stack " + f.p("blurred.png") + " " + f.p("a.png") + " " + f.p("blurred.png") +
-                             " --json",
+  const Run ok = run_cli("analyze focus-stack " + f.p("blurred.png") + " " + f.p("a.png") + " " +
+                             f.p("blurred.png") + " --json",
                          f.dir);
   CHECK(ok.exit_code == 0);
   REQUIRE(ok.lines.size() == 1);
   CHECK(ok.lines[0]["best_index"] == 1);
 
-  const Run mixed = run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("blurred16.png") + " " +
-                                f.p("blurred.png") + " --json",
+  const Run mixed = run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("blurred16.png") +
+                                " " + f.p("blurred.png") + " --json",
                             f.dir);
   CHECK(mixed.exit_code != 0);
   CHECK(mixed.lines.empty());
-  CHECK_THAT(mixed.err, Catch::Contains("mixed bit depths") && Catch::Contains("blurred16.png (16-bit)") &&
+  CHECK_THAT(mixed.err, Catch::Contains("mixed bit depths") &&
+                            Catch::Contains("blurred16.png (16-bit)") &&
                             Catch::Contains("a.png is 8-bit"));
 
-  const Run missing = run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("missing.png"), f.dir);
+  const Run missing =
+      run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("missing.png"), f.dir);
   CHECK(missing.exit_code != 0);
   CHECK_THAT(missing.err, Catch::Contains("missing.png: no such file"));
   const Run bad = run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("bad.png"), f.dir);

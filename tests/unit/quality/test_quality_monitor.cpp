@@ -13,8 +13,8 @@ namespace {
 
 /// Filament warm-up like thesis fig. 3.17: a rise, a dip, then settling towards `final_db`,
 /// with Gaussian scatter and occasional spikes. Returns samples every `dt_s` for `duration_s`.
-std::vector<SnrSample> warm_up_series(double duration_s, double dt_s, double final_db,
-                                      double tau_s, std::uint64_t seed) {
+std::vector<SnrSample> warm_up_series(double duration_s, double dt_s, double final_db, double tau_s,
+                                      std::uint64_t seed) {
   std::mt19937_64 rng(seed);
   std::normal_distribution<double> scatter(0.0, 0.3);
   std::uniform_real_distribution<double> u(0, 1);

@@ -33,18 +33,18 @@ TEST_CASE("every sharpness function prefers the focused image", "[unit][sharpnes
 
 TEST_CASE("sharpness functions peak at best focus over a blur sweep", "[unit][sharpness]") {
   // Noisy sweep, sigma of the defocus blur 0..3 px: the maximum must be at zero defocus.
-  for (auto f : {SharpnessFunction::normalized_variance, SharpnessFunction::modified_laplacian,
-                 SharpnessFunction::brenner, SharpnessFunction::vollath_autocorrelation,
-                 SharpnessFunction::wavelet1, SharpnessFunction::wavelet2,
-                 SharpnessFunction::tenengrad}) {
+  for (auto f :
+       {SharpnessFunction::normalized_variance, SharpnessFunction::modified_laplacian,
+        SharpnessFunction::brenner, SharpnessFunction::vollath_autocorrelation,
+        SharpnessFunction::wavelet1, SharpnessFunction::wavelet2, SharpnessFunction::tenengrad}) {
     INFO(to_string(f));
     int best = -1;
     double best_score = -1e300;
     for (int k = 0; k <= 6; ++k) {
       const double defocus = 0.5 * k;
       const double sigma = std::sqrt(1.0 + defocus * defocus);
-      const cv::Mat img = semservo::test::add_noise(
-          semservo::test::grain_scene(256, 256, sigma, 5), 4.0, 100 + k, CV_8U);
+      const cv::Mat img = semservo::test::add_noise(semservo::test::grain_scene(256, 256, sigma, 5),
+                                                    4.0, 100 + k, CV_8U);
       const double s = sharpness(img, f);
       if (s > best_score) {
         best_score = s;
@@ -83,8 +83,8 @@ TEST_CASE("sharpness values match hand-computed ones", "[unit][sharpness]") {
 
 TEST_CASE("16-bit images give the 8-bit scores scaled by the grey-level factor",
           "[unit][sharpness]") {
-  const cv::Mat img8 = semservo::test::add_noise(semservo::test::grain_scene(128, 128, 1.0, 3),
-                                                 3.0, 9, CV_8U);
+  const cv::Mat img8 =
+      semservo::test::add_noise(semservo::test::grain_scene(128, 128, 1.0, 3), 3.0, 9, CV_8U);
   cv::Mat img16;
   img8.convertTo(img16, CV_16U, 257.0);
   using F = SharpnessFunction;
@@ -106,8 +106,8 @@ TEST_CASE("16-bit images give the 8-bit scores scaled by the grey-level factor",
 }
 
 TEST_CASE("sharpness on an ROI equals sharpness of the cropped image", "[unit][sharpness]") {
-  const cv::Mat img = semservo::test::add_noise(semservo::test::grain_scene(128, 96, 1.0, 4), 3.0,
-                                                 2, CV_8U);
+  const cv::Mat img =
+      semservo::test::add_noise(semservo::test::grain_scene(128, 96, 1.0, 4), 3.0, 2, CV_8U);
   const cv::Rect roi(17, 9, 40, 33);
   const cv::Mat crop = img(roi).clone();
   for (auto f : all_sharpness_functions()) {
@@ -137,8 +137,9 @@ TEST_CASE("sharpness edge cases give clear errors or finite values", "[unit][sha
                     Catch::Contains("outside"));
   CHECK_THROWS_WITH(sharpness(constant, SharpnessFunction::brenner, cv::Rect(0, 0, 2, 2)),
                     Catch::Contains("too small"));
-  CHECK_THROWS_WITH(sharpness(constant, SharpnessFunction::modified_laplacian, cv::Rect(0, 0, 3, 2)),
-                    Catch::Contains("too small"));
+  CHECK_THROWS_WITH(
+      sharpness(constant, SharpnessFunction::modified_laplacian, cv::Rect(0, 0, 3, 2)),
+      Catch::Contains("too small"));
   // A 1x1 ROI is fine for the statistics that need no neighbours.
   CHECK(sharpness(constant, SharpnessFunction::variance, cv::Rect(3, 3, 1, 1)) == 0.0);
 }

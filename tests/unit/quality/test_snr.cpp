@@ -52,7 +52,8 @@ std::vector<TruthRow> read_truth(const fs::path& csv) {
   const std::size_t file = t.column("file"), snr = t.column("snr_8bit_db");
   std::vector<TruthRow> rows;
   for (const auto& cells : t.rows)
-    if (cells.size() > std::max(file, snr) && !cells[file].empty()) rows.push_back({cells[file], std::stod(cells[snr])});
+    if (cells.size() > std::max(file, snr) && !cells[file].empty())
+      rows.push_back({cells[file], std::stod(cells[snr])});
   return rows;
 }
 
@@ -119,12 +120,14 @@ TEST_CASE("default SNR estimator handles signal-dependent (Poisson) noise", "[un
     for (int y = 0; y < clean.rows; ++y) {
       for (int x = 0; x < clean.cols; ++x) {
         std::poisson_distribution<int> p(std::max(0.0f, clean(y, x)) * electrons_per_level);
-        noisy(y, x) = cv::saturate_cast<std::uint16_t>(std::lround(p(rng) / electrons_per_level * 100));
+        noisy(y, x) =
+            cv::saturate_cast<std::uint16_t>(std::lround(p(rng) / electrons_per_level * 100));
       }
     }
     const double truth = true_snr_db(clean, noisy, 100.0);
     const auto e = snr(noisy);
-    INFO("electrons per level " << electrons_per_level << " truth " << truth << " got " << e.snr_db);
+    INFO("electrons per level " << electrons_per_level << " truth " << truth << " got "
+                                << e.snr_db);
     CHECK(std::abs(e.snr_db - truth) <= 0.5);
   }
 }
@@ -139,7 +142,8 @@ TEST_CASE("thesis median method follows eq. 3.9-3.13", "[unit][snr]") {
   cv::Mat1f g, f;
   noisy.convertTo(g, CV_32F);
   f_hat.convertTo(f, CV_32F);
-  const double expected = 20 * std::log10(semservo::test::std_of(f) / semservo::test::std_of(g - f));
+  const double expected =
+      20 * std::log10(semservo::test::std_of(f) / semservo::test::std_of(g - f));
   CHECK(e.snr_db == Approx(expected).margin(1e-3));
   CHECK(e.noise_std == Approx(semservo::test::std_of(g - f)).epsilon(1e-4));
   // The filter removes real fine structure: at high SNR the median method under-reads a lot,
@@ -217,7 +221,8 @@ TEST_CASE("no estimator reports the no-noise cap on a noisy image", "[unit][snr]
   // beam blur bends the autocorrelation down near lag 0, so the extrapolation overshoots R(0).
   for (double snr_db : {16.0, 20.0, 26.0}) {
     const cv::Mat1f clean = semservo::test::grain_scene(256, 256, 1.0, 31);
-    const cv::Mat noisy = semservo::test::add_noise(clean, semservo::test::std_of(clean) / std::pow(10.0, snr_db / 20), 5, CV_8U);
+    const cv::Mat noisy = semservo::test::add_noise(
+        clean, semservo::test::std_of(clean) / std::pow(10.0, snr_db / 20), 5, CV_8U);
     for (const auto& m : snr_method_names()) {
       INFO(m << " at " << snr_db << " dB");
       SnrOptions o;
@@ -321,7 +326,8 @@ TEST_CASE("noise correlated along the fast-scan axis is caught by the slow-scan 
   CHECK(snr(img).snr_db < 3.0);
 }
 
-TEST_CASE("structure: neighbour-line correlation in noise standard deviations", "[unit][snr][structure]") {
+TEST_CASE("structure: neighbour-line correlation in noise standard deviations",
+          "[unit][snr][structure]") {
   cv::RNG rng(11);
   // Noise alone: sigma ~ N(0, 1) whatever the noise level or the image size.
   double worst = 0;
@@ -350,7 +356,8 @@ TEST_CASE("structure: neighbour-line correlation in noise standard deviations", 
   CHECK_THROWS_AS(estimate_structure(cv::Mat(4, 64, CV_8U, cv::Scalar(1))), std::invalid_argument);
 }
 
-TEST_CASE("clipped fraction counts the pixels at the ends of the grey scale", "[unit][snr][structure]") {
+TEST_CASE("clipped fraction counts the pixels at the ends of the grey scale",
+          "[unit][snr][structure]") {
   cv::Mat m(10, 10, CV_8U, cv::Scalar(100));
   m(cv::Rect(0, 0, 10, 2)).setTo(0);
   m(cv::Rect(0, 9, 5, 1)).setTo(255);

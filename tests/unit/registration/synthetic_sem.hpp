@@ -32,10 +32,12 @@ inline cv::Mat render_gold_on_carbon(int size, std::uint32_t seed) {
     const cv::Point ci(static_cast<int>(c.x * s), static_cast<int>(c.y * s));
     const cv::Size ax(static_cast<int>(a * s), static_cast<int>(b * s));
     cv::ellipse(img, ci, ax, ang, 0, 360, cv::Scalar(level + 0.2), -1, cv::LINE_AA, 4);
-    const cv::Size in(std::max(1, static_cast<int>((a - 1.2) * s)), std::max(1, static_cast<int>((b - 1.2) * s)));
+    const cv::Size in(std::max(1, static_cast<int>((a - 1.2) * s)),
+                      std::max(1, static_cast<int>((b - 1.2) * s)));
     cv::ellipse(img, ci, in, ang, 0, 360, cv::Scalar(level), -1, cv::LINE_AA, 4);
     if (u01(rng) < 0.5) {  // fine structure spot inside the grain
-      cv::circle(img, ci, static_cast<int>(0.35 * b * s), cv::Scalar(level * 1.08), -1, cv::LINE_AA, 4);
+      cv::circle(img, ci, static_cast<int>(0.35 * b * s), cv::Scalar(level * 1.08), -1, cv::LINE_AA,
+                 4);
     }
   }
   cv::GaussianBlur(img, img, cv::Size(0, 0), 1.0);  // beam
@@ -123,9 +125,11 @@ inline DriftSequence make_drift_sequence(int size, int n, double max_shift_px, d
   std::uniform_real_distribution<double> u(-1, 1), snr(snr_lo, snr_hi);
   DriftSequence s;
   for (int k = 0; k < n; ++k) {
-    const cv::Point2d d = k == 0 ? cv::Point2d(0, 0) : cv::Point2d(max_shift_px * u(rng), max_shift_px * u(rng));
+    const cv::Point2d d =
+        k == 0 ? cv::Point2d(0, 0) : cv::Point2d(max_shift_px * u(rng), max_shift_px * u(rng));
     const cv::Mat moved = (d.x == 0 && d.y == 0) ? render : fourier_shift(render, d.x, d.y);
-    s.frames.push_back(degrade(crop_centre(moved, size), snr(rng), 1 + 0.15 * u(rng), 1 + 0.15 * u(rng), rng));
+    s.frames.push_back(
+        degrade(crop_centre(moved, size), snr(rng), 1 + 0.15 * u(rng), 1 + 0.15 * u(rng), rng));
     s.truth.push_back(d);
   }
   return s;

@@ -27,7 +27,8 @@ RegistrationOptions with(RegistrationMethod m) {
   return o;
 }
 
-double rms_error(const semservo::testing::DriftSequence& s, RegistrationMethod m, int* refused = nullptr) {
+double rms_error(const semservo::testing::DriftSequence& s, RegistrationMethod m,
+                 int* refused = nullptr) {
   Registrar reg(with(m));
   reg.set_reference(s.frames[0]);
   double se = 0;
@@ -90,7 +91,8 @@ TEST_CASE("sign convention: current(x, y) = reference(x - dx, y - dy) for every 
   }
 }
 
-TEST_CASE("rotation sign: positive is counter-clockwise on screen, H maps reference to current", "[unit]") {
+TEST_CASE("rotation sign: positive is counter-clockwise on screen, H maps reference to current",
+          "[unit]") {
   const cv::Mat render = semservo::testing::render_gold_on_carbon(400, 21);
   cv::Matx23d truth;
   const cv::Mat cur_f = semservo::testing::rotate_translate_crop(render, 256, 3.0, 0, 0, &truth);
@@ -110,8 +112,9 @@ TEST_CASE("rotation sign: positive is counter-clockwise on screen, H maps refere
   }
 }
 
-TEST_CASE("phase correlation: sub-pixel RMS <= 0.05 px at 15-20 dB with 15% brightness/contrast changes",
-          "[unit]") {
+TEST_CASE(
+    "phase correlation: sub-pixel RMS <= 0.05 px at 15-20 dB with 15% brightness/contrast changes",
+    "[unit]") {
   const auto s = make_drift_sequence(512, 11, 12.0, 15.0, 20.0, 1234);
   int refused = 0;
   const double rms = rms_error(s, RegistrationMethod::Phase, &refused);
@@ -140,8 +143,9 @@ TEST_CASE("keypoint registration: RMS <= 0.2 px at 15-20 dB for ORB, AKAZE, SIFT
   }
 }
 
-TEST_CASE("keypoints with the thesis' full homography and translation refinement stay within 0.2 px",
-          "[unit]") {
+TEST_CASE(
+    "keypoints with the thesis' full homography and translation refinement stay within 0.2 px",
+    "[unit]") {
   const auto s = make_drift_sequence(512, 6, 12.0, 15.0, 20.0, 555);
   RegistrationOptions o = with(RegistrationMethod::Orb);
   o.keypoints.model = "homography";
@@ -171,7 +175,8 @@ TEST_CASE("rotation up to 5 deg at 15-20 dB: log-polar and keypoints within 0.05
     const cv::Mat ref_f = semservo::testing::crop_centre(render, 512);
     const cv::Mat ref = semservo::testing::degrade(ref_f, 18, 1.0, 1.0, rng);
     const cv::Mat cur = semservo::testing::degrade(cur_f, 16, 1.12, 0.88, rng);
-    for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Sift}) {
+    for (auto m :
+         {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Sift}) {
       INFO(registration_method_name(m) << " angle " << a);
       const Registration r = register_images(ref, cur, with(m));
       REQUIRE(r.ok);
@@ -202,12 +207,14 @@ TEST_CASE("pure noise is refused, real 10 dB frames are accepted", "[unit]") {
     CHECK(g.dx_px == Approx(3.3 + trial).margin(0.1));
     min_real_significance = std::min(min_real_significance, g.confidence);
   }
-  INFO("noise significance max " << max_noise_significance << ", 10 dB min " << min_real_significance);
+  INFO("noise significance max " << max_noise_significance << ", 10 dB min "
+                                 << min_real_significance);
   CHECK(max_noise_significance < PhaseCorrelationOptions{}.min_peak_significance);
   CHECK(min_real_significance > PhaseCorrelationOptions{}.min_peak_significance);
   cv::Mat noise(512, 512, CV_8U);
   cv::randn(noise, 128, 30);
-  for (auto m : {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Consensus}) {
+  for (auto m :
+       {RegistrationMethod::LogPolar, RegistrationMethod::Orb, RegistrationMethod::Consensus}) {
     INFO(registration_method_name(m));
     const Registration r = register_images(ref, noise, with(m));
     CHECK_FALSE(r.ok);
@@ -215,7 +222,8 @@ TEST_CASE("pure noise is refused, real 10 dB frames are accepted", "[unit]") {
     CHECK(r.dx_px == 0);
   }
   // A constant frame (blanked beam) is refused, not divided by zero.
-  const Registration c = register_images(ref, cv::Mat(512, 512, CV_8U, cv::Scalar(90)), with(RegistrationMethod::Phase));
+  const Registration c = register_images(ref, cv::Mat(512, 512, CV_8U, cv::Scalar(90)),
+                                         with(RegistrationMethod::Phase));
   CHECK_FALSE(c.ok);
   CHECK_THAT(c.reason, Catch::Contains("constant"));
 }
@@ -225,11 +233,14 @@ TEST_CASE("ROI: only the region is registered, H stays in full-image coordinates
   const cv::Mat a = semservo::testing::render_gold_on_carbon(512, 61);
   const cv::Mat ref = semservo::testing::degrade(a, 20, 1, 1, rng);
   // Left half moves by (2.25, 1.5), right half by (-4, 3): a region that drifts on its own.
-  const cv::Mat left = semservo::testing::degrade(semservo::testing::fourier_shift(a, 2.25, 1.5), 20, 1, 1, rng);
-  const cv::Mat right = semservo::testing::degrade(semservo::testing::fourier_shift(a, -4, 3), 20, 1, 1, rng);
+  const cv::Mat left =
+      semservo::testing::degrade(semservo::testing::fourier_shift(a, 2.25, 1.5), 20, 1, 1, rng);
+  const cv::Mat right =
+      semservo::testing::degrade(semservo::testing::fourier_shift(a, -4, 3), 20, 1, 1, rng);
   cv::Mat cur = right.clone();
   left(cv::Rect(0, 0, 256, 512)).copyTo(cur(cv::Rect(0, 0, 256, 512)));
-  for (auto m : {RegistrationMethod::Phase, RegistrationMethod::Orb, RegistrationMethod::LogPolar}) {
+  for (auto m :
+       {RegistrationMethod::Phase, RegistrationMethod::Orb, RegistrationMethod::LogPolar}) {
     INFO(registration_method_name(m));
     RegistrationOptions o = with(m);
     o.roi = cv::Rect(20, 40, 200, 300);
@@ -252,12 +263,16 @@ TEST_CASE("ROI: only the region is registered, H stays in full-image coordinates
   CHECK_THROWS_WITH(register_images(ref, cur, bad), Catch::Contains("outside"));
 }
 
-TEST_CASE("consensus accepts agreeing translations, and on a rotated pair compares log-polar with ORB", "[unit]") {
+TEST_CASE(
+    "consensus accepts agreeing translations, and on a rotated pair compares log-polar with ORB",
+    "[unit]") {
   std::mt19937 rng(3);
   const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 88);
-  const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 20, 1, 1, rng);
+  const cv::Mat ref =
+      semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 20, 1, 1, rng);
   const cv::Mat moved = semservo::testing::degrade(
-      semservo::testing::crop_centre(semservo::testing::fourier_shift(render, 1.6, -0.4), 512), 18, 1, 1, rng);
+      semservo::testing::crop_centre(semservo::testing::fourier_shift(render, 1.6, -0.4), 512), 18,
+      1, 1, rng);
   Registration r = register_images(ref, moved, with(RegistrationMethod::Consensus));
   REQUIRE(r.ok);
   CHECK(r.dx_px == Approx(1.6).margin(0.05));
@@ -289,12 +304,14 @@ TEST_CASE("the default does not trust phase correlation on a rotated or scaled p
   for (double a : {-3.0, -0.8, 0.5, 1.5, 4.0}) {
     const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 500 + i++);
     const double tx = t(rng), ty = t(rng);
-    const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
+    const cv::Mat ref =
+        semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
     const cv::Mat cur = semservo::testing::degrade(
-        semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 17, 1.1, 0.9, rng);
+        semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 17, 1.1, 0.9,
+        rng);
     const Registration r = register_images(ref, cur);  // default options
-    INFO("angle " << a << " got " << r.dx_px << ", " << r.dy_px << ", " << r.rotation_deg << " deg: "
-                  << r.reason << r.note);
+    INFO("angle " << a << " got " << r.dx_px << ", " << r.dy_px << ", " << r.rotation_deg
+                  << " deg: " << r.reason << r.note);
     REQUIRE(r.ok);
     CHECK(r.method == "logpolar");
     CHECK_THAT(r.note, Catch::Contains("rotation") && Catch::Contains("seen by"));
@@ -312,11 +329,13 @@ TEST_CASE("the default does not trust phase correlation on a rotated or scaled p
   }
   // A 1.5% scale change (magnification) is caught the same way.
   const cv::Mat render = semservo::testing::render_gold_on_carbon(760, 510);
-  const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
+  const cv::Mat ref =
+      semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 18, 1, 1, rng);
   cv::Mat A = cv::getRotationMatrix2D(cv::Point2f(379.5f, 379.5f), 0.0, 1.015);
   cv::Mat zoomed;
   cv::warpAffine(render, zoomed, A, render.size(), cv::INTER_LANCZOS4, cv::BORDER_REFLECT);
-  const cv::Mat cur = semservo::testing::degrade(semservo::testing::crop_centre(zoomed, 512), 18, 1, 1, rng);
+  const cv::Mat cur =
+      semservo::testing::degrade(semservo::testing::crop_centre(zoomed, 512), 18, 1, 1, rng);
   const Registration r = register_images(ref, cur);
   INFO(r.reason << r.note);
   REQUIRE(r.ok);
@@ -324,7 +343,9 @@ TEST_CASE("the default does not trust phase correlation on a rotated or scaled p
   CHECK(r.scale == Approx(1.015).margin(0.001));
 }
 
-TEST_CASE("the rotation guard's limit is where phase correlation's translation error reaches 0.1 px", "[unit]") {
+TEST_CASE(
+    "the rotation guard's limit is where phase correlation's translation error reaches 0.1 px",
+    "[unit]") {
   // Below the limit the guard lets phase correlation answer, and its translation is within
   // 0.1 px; pure translations never trip it.
   const RotationGuardOptions g;
@@ -336,9 +357,11 @@ TEST_CASE("the rotation guard's limit is where phase correlation's translation e
     for (int rep = 0; rep < 3; ++rep) {
       const cv::Mat render = semservo::testing::render_gold_on_carbon(700, 900 + i++);
       const double tx = t(rng), ty = t(rng);
-      const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 16, 1, 1, rng);
+      const cv::Mat ref =
+          semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 16, 1, 1, rng);
       const cv::Mat cur = semservo::testing::degrade(
-          semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 15, 1.12, 0.88, rng);
+          semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 15, 1.12, 0.88,
+          rng);
       const Registration r = register_images(ref, cur);
       INFO("angle " << a << ": " << r.reason << r.note);
       REQUIRE(r.ok);
@@ -354,9 +377,11 @@ TEST_CASE("the rotation guard's limit is where phase correlation's translation e
     const double a = (rep % 2 ? -3 : 3) * g.max_rotation_deg;
     const cv::Mat render = semservo::testing::render_gold_on_carbon(700, 950 + rep);
     const double tx = t(rng), ty = t(rng);
-    const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 16, 1, 1, rng);
+    const cv::Mat ref =
+        semservo::testing::degrade(semservo::testing::crop_centre(render, 512), 16, 1, 1, rng);
     const cv::Mat cur = semservo::testing::degrade(
-        semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 15, 1.12, 0.88, rng);
+        semservo::testing::rotate_translate_crop(render, 512, a, tx, ty, nullptr), 15, 1.12, 0.88,
+        rng);
     const Registration r = register_images(ref, cur);
     INFO("angle " << a << ": " << r.reason << r.note);
     REQUIRE(r.ok);
@@ -379,7 +404,8 @@ TEST_CASE("the engine is reusable per frame and matches the one-shot result", "[
   Registrar unset;
   CHECK_THROWS_AS(unset.register_frame(s.frames[1]), std::logic_error);
   CHECK_THROWS_AS(register_images(s.frames[0], cv::Mat()), std::invalid_argument);
-  CHECK_THROWS_WITH(register_images(s.frames[0], cv::Mat(100, 100, CV_8U, cv::Scalar(1))), Catch::Contains("differ in size"));
+  CHECK_THROWS_WITH(register_images(s.frames[0], cv::Mat(100, 100, CV_8U, cv::Scalar(1))),
+                    Catch::Contains("differ in size"));
 }
 
 TEST_CASE("engines on different threads plan and run concurrently", "[unit]") {
@@ -392,7 +418,8 @@ TEST_CASE("engines on different threads plan and run concurrently", "[unit]") {
       const cv::Rect roi(0, 0, 160 - 8 * t, 150 + 6 * t);
       PhaseCorrelator pc;
       const Registration r = pc.estimate(s.frames[0], s.frames[1], roi);
-      if (r.ok) err[static_cast<size_t>(t)] = std::hypot(r.dx_px - s.truth[1].x, r.dy_px - s.truth[1].y);
+      if (r.ok)
+        err[static_cast<size_t>(t)] = std::hypot(r.dx_px - s.truth[1].x, r.dy_px - s.truth[1].y);
     });
   }
   for (auto& th : threads) th.join();
@@ -408,17 +435,20 @@ TEST_CASE("Artimagen drift set: phase RMS <= 0.05 px, keypoints <= 0.2 px", "[un
   const auto rows = semservo::io::read_csv(dir / "truth.csv").rows;
   const cv::Mat ref = cv::imread((dir / "frame_00.png").string(), cv::IMREAD_UNCHANGED);
   REQUIRE_FALSE(ref.empty());
-  for (auto m : {RegistrationMethod::Phase, RegistrationMethod::Orb, RegistrationMethod::Consensus}) {
+  for (auto m :
+       {RegistrationMethod::Phase, RegistrationMethod::Orb, RegistrationMethod::Consensus}) {
     Registrar reg(with(m));
     reg.set_reference(ref);
     double se = 0;
     for (size_t k = 1; k < rows.size(); ++k) {
       char name[32];
       std::snprintf(name, sizeof name, "frame_%02zu.png", k);
-      const Registration r = reg.register_frame(cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED));
+      const Registration r =
+          reg.register_frame(cv::imread((dir / name).string(), cv::IMREAD_UNCHANGED));
       REQUIRE(r.ok);
       CHECK(r.note.empty());  // a pure translation: the rotation guard stays quiet
-      se += std::pow(r.dx_px - std::stod(rows[k][1]), 2) + std::pow(r.dy_px - std::stod(rows[k][2]), 2);
+      se += std::pow(r.dx_px - std::stod(rows[k][1]), 2) +
+            std::pow(r.dy_px - std::stod(rows[k][2]), 2);
     }
     const double rms = std::sqrt(se / (rows.size() - 1));
     INFO(registration_method_name(m) << " RMS " << rms);
@@ -426,7 +456,8 @@ TEST_CASE("Artimagen drift set: phase RMS <= 0.05 px, keypoints <= 0.2 px", "[un
   }
 }
 
-TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 0.05 px", "[unit][artimagen]") {
+TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 0.05 px",
+          "[unit][artimagen]") {
   const auto dir = artimagen_dir() / "rotation";
   if (!std::filesystem::exists(dir / "truth.csv")) {
     WARN("Artimagen set not found at " << dir << "; skipped");
@@ -447,9 +478,10 @@ TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 
       CHECK(std::abs(r.rotation_deg - angle) <= 0.05);
       CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= (m == RegistrationMethod::Orb ? 0.2 : 0.05));
       // H is Artimagen's a11..a23 matrix: compare where both send the image corners.
-      const cv::Matx33d T(std::stod(row[8]), std::stod(row[9]), std::stod(row[10]), std::stod(row[11]),
-                          std::stod(row[12]), std::stod(row[13]), 0, 0, 1);
-      for (const cv::Vec3d& p : {cv::Vec3d(0, 0, 1), cv::Vec3d(511, 0, 1), cv::Vec3d(0, 511, 1), cv::Vec3d(511, 511, 1)}) {
+      const cv::Matx33d T(std::stod(row[8]), std::stod(row[9]), std::stod(row[10]),
+                          std::stod(row[11]), std::stod(row[12]), std::stod(row[13]), 0, 0, 1);
+      for (const cv::Vec3d& p : {cv::Vec3d(0, 0, 1), cv::Vec3d(511, 0, 1), cv::Vec3d(0, 511, 1),
+                                 cv::Vec3d(511, 511, 1)}) {
         const cv::Vec3d a = r.H * p, b = T * p;
         CHECK(std::hypot(a[0] / a[2] - b[0], a[1] / a[2] - b[1]) <= 0.25);
       }
@@ -493,16 +525,20 @@ TEST_CASE("rotation guard measurement", "[.][measure]") {
     g.spectrum = r.reason.find("log-polar spectrum") != std::string::npos;
     return g;
   };
-  std::printf("| size (px) | rotation (deg) | scale | current SNR (dB) | phase error RMS (px) | phase error max (px) | "
-              "guard rotation error max (deg) | guard scale error max | pairs the quadrants could not judge |\n"
-              "|---|---|---|---|---|---|---|---|---|\n");
+  std::printf(
+      "| size (px) | rotation (deg) | scale | current SNR (dB) | phase error RMS (px) | phase "
+      "error max (px) | "
+      "guard rotation error max (deg) | guard scale error max | pairs the quadrants could not "
+      "judge |\n"
+      "|---|---|---|---|---|---|---|---|---|\n");
   struct Row {
     int size;
     double angle, scale, snr;
   };
   std::vector<Row> rows;
   for (int size : {512, 256}) {
-    for (double a : {0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 4.0}) rows.push_back({size, a, 1.0, 15});
+    for (double a : {0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 4.0})
+      rows.push_back({size, a, 1.0, 15});
     for (double snr : {10.0, 5.0, 3.0}) rows.push_back({size, 0.0, 1.0, snr});
     for (double sc : {1.001, 1.002, 1.0035, 1.005}) rows.push_back({size, 0.0, sc, 15});
   }
@@ -517,14 +553,16 @@ TEST_CASE("rotation guard measurement", "[.][measure]") {
       const cv::Mat render = semservo::testing::render_gold_on_carbon(big, 2000 + k);
       const double tx = t(rng), ty = t(rng), sign = k % 2 ? -1 : 1;
       const double angle = sign * row.angle, scale = k % 2 ? 1 / row.scale : row.scale;
-      const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, row.size), 18, 1, 1, rng);
-      cv::Mat A = cv::getRotationMatrix2D(cv::Point2f((big - 1) / 2.0f, (big - 1) / 2.0f), angle, scale);
+      const cv::Mat ref = semservo::testing::degrade(
+          semservo::testing::crop_centre(render, row.size), 18, 1, 1, rng);
+      cv::Mat A =
+          cv::getRotationMatrix2D(cv::Point2f((big - 1) / 2.0f, (big - 1) / 2.0f), angle, scale);
       A.at<double>(0, 2) += tx;
       A.at<double>(1, 2) += ty;
       cv::Mat moved;
       cv::warpAffine(render, moved, A, render.size(), cv::INTER_LANCZOS4, cv::BORDER_REFLECT);
-      const cv::Mat cur =
-          semservo::testing::degrade(semservo::testing::crop_centre(moved, row.size), row.snr, 1.12, 0.88, rng);
+      const cv::Mat cur = semservo::testing::degrade(
+          semservo::testing::crop_centre(moved, row.size), row.snr, 1.12, 0.88, rng);
       const Registration p = register_images(ref, cur, phase_only);
       const double e = p.ok ? std::hypot(p.dx_px - tx, p.dy_px - ty) : 99;
       se += e * e;
@@ -534,8 +572,8 @@ TEST_CASE("rotation guard measurement", "[.][measure]") {
       smax = std::max(smax, std::abs(g.scale - scale));
       spectrum += g.spectrum ? 1 : 0;
     }
-    std::printf("| %d | %.2f | %.4f | %.0f | %.3f | %.3f | %.3f | %.5f | %d |\n", row.size, row.angle, row.scale,
-                row.snr, std::sqrt(se / n), emax, rmax, smax, spectrum);
+    std::printf("| %d | %.2f | %.4f | %.0f | %.3f | %.3f | %.3f | %.5f | %d |\n", row.size,
+                row.angle, row.scale, row.snr, std::sqrt(se / n), emax, rmax, smax, spectrum);
   }
   const auto dir = artimagen_dir() / "drift";
   if (!std::filesystem::exists(dir)) return;
@@ -548,6 +586,8 @@ TEST_CASE("rotation guard measurement", "[.][measure]") {
     rmax = std::max(rmax, std::abs(g.rotation_deg));
     smax = std::max(smax, std::abs(g.scale - 1));
   }
-  std::printf("Artimagen drift frames 1-9 (no rotation): guard |rotation| max %.4f deg, |scale - 1| max %.5f\n", rmax,
-              smax);
+  std::printf(
+      "Artimagen drift frames 1-9 (no rotation): guard |rotation| max %.4f deg, |scale - 1| max "
+      "%.5f\n",
+      rmax, smax);
 }

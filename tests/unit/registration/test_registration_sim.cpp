@@ -32,7 +32,8 @@ struct SimRig {
     set("contrast", 30);
   }
   void set(const char* name, double v) {
-    if (auto st = world->set_param(name, v)) throw std::runtime_error(std::string(name) + ": " + st.message());
+    if (auto st = world->set_param(name, v))
+      throw std::runtime_error(std::string(name) + ": " + st.message());
   }
   /// A frame and the true drift averaged over its scan.
   std::pair<cv::Mat, cv::Point2d> acquire() {
@@ -40,15 +41,16 @@ struct SimRig {
     auto fr = world->acquire();
     if (!fr) throw std::runtime_error("acquire: " + fr.error().message());
     const sim::Truth b = world->truth();
-    return {(*fr)->image.clone(),
-            cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]), 0.5 * (a.drift_px[1] + b.drift_px[1]))};
+    return {(*fr)->image.clone(), cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]),
+                                              0.5 * (a.drift_px[1] + b.drift_px[1]))};
   }
 };
 
 }  // namespace
 
-TEST_CASE("keypoint homography on simulator drift frames: RMS <= 0.1 px with sub-pixel correspondences",
-          "[unit][sim]") {
+TEST_CASE(
+    "keypoint homography on simulator drift frames: RMS <= 0.1 px with sub-pixel correspondences",
+    "[unit][sim]") {
   SimRig rig(20000, 17);
   auto [ref, t0] = rig.acquire();
   vision::RegistrationOptions o;

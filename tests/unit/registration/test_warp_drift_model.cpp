@@ -12,10 +12,13 @@
 
 using namespace semservo::vision;
 
-TEST_CASE("correct_drift undoes a known sub-pixel shift and MSE on the 90% ROI drops to the noise floor", "[unit]") {
+TEST_CASE(
+    "correct_drift undoes a known sub-pixel shift and MSE on the 90% ROI drops to the noise floor",
+    "[unit]") {
   const cv::Mat clean = semservo::testing::render_gold_on_carbon(320, 5);
   const cv::Mat ref_f = semservo::testing::crop_centre(clean, 256);
-  const cv::Mat cur_f = semservo::testing::crop_centre(semservo::testing::fourier_shift(clean, 6.4, -3.7), 256);
+  const cv::Mat cur_f =
+      semservo::testing::crop_centre(semservo::testing::fourier_shift(clean, 6.4, -3.7), 256);
   cv::Mat ref, cur;
   ref_f.convertTo(ref, CV_8U, 255.0);
   cur_f.convertTo(cur, CV_8U, 255.0);
@@ -45,7 +48,8 @@ TEST_CASE("correct_drift undoes a known sub-pixel shift and MSE on the 90% ROI d
   CHECK(d.dx_px.rows > 3);
   CHECK(d.rms_px < 0.1);
   // A correction that is off by (0.6, -0.3) px leaves that residual everywhere.
-  const CorrectedImage off = correct_drift(cur, cv::Matx33d(1, 0, 5.8, 0, 1, -3.4, 0, 0, 1), cv::INTER_CUBIC);
+  const CorrectedImage off =
+      correct_drift(cur, cv::Matx33d(1, 0, 5.8, 0, 1, -3.4, 0, 0, 1), cv::INTER_CUBIC);
   const DisparityMap raw = disparity_map(ref, off.image, evaluation_roi(off), 64, 32);
   CHECK(raw.rms_px == Approx(std::hypot(0.6, 0.3)).margin(0.08));
   CHECK(raw.refused == 0);
@@ -58,7 +62,8 @@ TEST_CASE("correct_drift with a rotation from registration restores the referenc
   cv::Matx23d truth;
   const cv::Mat cur = semservo::testing::degrade(
       semservo::testing::rotate_translate_crop(render, 384, 2.0, 3.0, -1.0, &truth), 25, 1, 1, rng);
-  const cv::Mat ref = semservo::testing::degrade(semservo::testing::crop_centre(render, 384), 25, 1, 1, rng);
+  const cv::Mat ref =
+      semservo::testing::degrade(semservo::testing::crop_centre(render, 384), 25, 1, 1, rng);
   RegistrationOptions o;
   o.method = RegistrationMethod::LogPolar;
   const Registration r = register_images(ref, cur, o);
@@ -71,13 +76,16 @@ TEST_CASE("correct_drift with a rotation from registration restores the referenc
 
 TEST_CASE("warp and metric inputs are checked", "[unit]") {
   CHECK_THROWS_AS(correct_drift(cv::Mat(), cv::Matx33d::eye()), std::invalid_argument);
-  CHECK_THROWS_AS(correct_drift(cv::Mat(10, 10, CV_8U), cv::Matx33d::zeros()), std::invalid_argument);
+  CHECK_THROWS_AS(correct_drift(cv::Mat(10, 10, CV_8U), cv::Matx33d::zeros()),
+                  std::invalid_argument);
   CHECK_THROWS_AS(mse_on_roi(cv::Mat(10, 10, CV_8U), cv::Mat(10, 12, CV_8U), cv::Rect(0, 0, 5, 5)),
                   std::invalid_argument);
-  CHECK_THROWS_AS(mse_on_roi(cv::Mat(10, 10, CV_8U), cv::Mat(10, 10, CV_8U), cv::Rect()), std::invalid_argument);
+  CHECK_THROWS_AS(mse_on_roi(cv::Mat(10, 10, CV_8U), cv::Mat(10, 10, CV_8U), cv::Rect()),
+                  std::invalid_argument);
 }
 
-TEST_CASE("linear drift model recovers a constant velocity and predicts between estimates", "[unit]") {
+TEST_CASE("linear drift model recovers a constant velocity and predicts between estimates",
+          "[unit]") {
   LinearDriftModel m(8);
   CHECK(m.predict(1.0).samples == 0);
   m.add({0.0, 0.0, 0.0});

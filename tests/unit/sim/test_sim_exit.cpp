@@ -47,7 +47,8 @@ TEST_CASE("the shot-noise table still draws correctly while the process exits", 
   }
   int status = 0;
   REQUIRE(::waitpid(pid, &status, 0) == pid);
-  INFO("child status " << status << " (exit 2: wrong draws before exit, 3: wrong draws during exit)");
+  INFO("child status " << status
+                       << " (exit 2: wrong draws before exit, 3: wrong draws during exit)");
   REQUIRE(WIFEXITED(status));
   CHECK(WEXITSTATUS(status) == 0);
 }

@@ -5,9 +5,9 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
-#include <thread>
 #include <map>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "semservo/sim/sim_scan_controller.hpp"
@@ -79,11 +79,10 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
     double mag;
     int step, x, y, w, h;  // reduced area in raster pixels (w = 0: full frame)
   };
-  const Case c = GENERATE(Case{"chessboard", 1000, 4, 0, 0, 0, 0},
-                          Case{"gold_on_carbon", 10000, 2, 0, 0, 0, 0},
-                          Case{"microparts", 1000, 4, 0, 0, 0, 0},
-                          Case{"chessboard", 1000, 3, 30, 60, 450, 420},
-                          Case{"microparts", 500, 8, 64, 128, 384, 256});
+  const Case c = GENERATE(
+      Case{"chessboard", 1000, 4, 0, 0, 0, 0}, Case{"gold_on_carbon", 10000, 2, 0, 0, 0, 0},
+      Case{"microparts", 1000, 4, 0, 0, 0, 0}, Case{"chessboard", 1000, 3, 30, 60, 450, 420},
+      Case{"microparts", 500, 8, 64, 128, 384, 256});
   auto cfg = quiet(c.specimen);
   cfg.shot_noise = false;
   cfg.detector_noise = 0;
@@ -140,7 +139,7 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
   const double mean_ratio = cv::mean(fs->image)[0] / cv::mean(sampled)[0];
   const double max_diff = cv::norm(sampled, simtest::to_float(fs->image), cv::NORM_INF);
   INFO("vs the sampled full frame: correlation " << corr << ", mean ratio " << mean_ratio
-                                                  << ", largest difference " << max_diff);
+                                                 << ", largest difference " << max_diff);
   CHECK(corr > 0.999);
   CHECK(mean_ratio == Approx(1).epsilon(0.002));
   // The same field: like pixels, like brightness, no offset.
@@ -155,7 +154,7 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
   cv::resize(simtest::to_float(ff->image(area)), binned, cv::Size(n, m), 0, 0, cv::INTER_AREA);
   const Similarity s = compare(binned, fs->image);
   INFO("vs the binned full frame: correlation " << s.corr << ", mean ratio " << s.mean_ratio
-                                                 << ", shift " << s.shift);
+                                                << ", shift " << s.shift);
   same_field(s);
 
   // The raster k times coarser (where k divides the frame and the area) has the same pixel
@@ -177,7 +176,7 @@ TEST_CASE("scan step samples the same field at k times the pixel size in the eq.
     REQUIRE(fc->image.size() == fs->image.size());
     const Similarity sc = compare(fc->image, fs->image);
     INFO("vs the coarser raster: correlation " << sc.corr << ", mean ratio " << sc.mean_ratio
-                                                << ", shift " << sc.shift);
+                                               << ", shift " << sc.shift);
     same_field(sc);
   }
 }
@@ -203,8 +202,7 @@ TEST_CASE("scan step is refused outside 1..256 or when not whole, changing nothi
   CHECK((*f)->image.rows == 2);
 }
 
-TEST_CASE("a command issued mid-scan does not mark that frame as taken after it",
-          "[unit][sim]") {
+TEST_CASE("a command issued mid-scan does not mark that frame as taken after it", "[unit][sim]") {
   auto cfg = quiet("chessboard");
   cfg.real_time = true;
   cfg.shot_noise = false;
@@ -308,8 +306,8 @@ TEST_CASE("gold on carbon at scan step 4 and 8 is the full raster sampled at the
     cv::meanStdDev(binned, m_bi, s_bi);
     const double corr = correlation(sampled, fs->image);
     INFO(mag << "x, step " << step << ": correlation with the sampled full frame " << corr
-              << ", mean ratio " << m_st[0] / m_sa[0] << ", std " << s_st[0] << " vs sampled "
-              << s_sa[0] << " and binned " << s_bi[0]);
+             << ", mean ratio " << m_st[0] / m_sa[0] << ", std " << s_st[0] << " vs sampled "
+             << s_sa[0] << " and binned " << s_bi[0]);
     CHECK(corr > 0.95);
     CHECK(m_st[0] / m_sa[0] == Approx(1).epsilon(0.01));
     // Texture: the spread of the sampled raster, well above that of the binned one.
@@ -324,28 +322,53 @@ TEST_CASE("a frame's header carries every imaging parameter in force at its scan
   auto cfg = quiet("chessboard");
   cfg.real_time = false;
   sim::World w(cfg);
-  const std::vector<std::pair<const char*, double>> set = {
-      {"magnification", 12000}, {"focus_step", 1300},     {"dwell_ns", 420},       {"width", 200},
-      {"height", 160},          {"scan_x", 8},            {"scan_y", 4},           {"scan_w", 120},
-      {"scan_h", 96},           {"scan_step", 2},         {"line_repeat", 2},      {"frame_repeat", 2},
-      {"scan_rotation_deg", 7}, {"brightness", 41},       {"contrast", 63},        {"beam_kv", 10},
-      {"probe_current_pa", 35}, {"aperture_um", 70},      {"stigmator_x", 12.5},   {"stigmator_y", -8},
-      {"beam_shift_x_um", 1.5}, {"beam_shift_y_um", -2.25}};
+  const std::vector<std::pair<const char*, double>> set = {{"magnification", 12000},
+                                                           {"focus_step", 1300},
+                                                           {"dwell_ns", 420},
+                                                           {"width", 200},
+                                                           {"height", 160},
+                                                           {"scan_x", 8},
+                                                           {"scan_y", 4},
+                                                           {"scan_w", 120},
+                                                           {"scan_h", 96},
+                                                           {"scan_step", 2},
+                                                           {"line_repeat", 2},
+                                                           {"frame_repeat", 2},
+                                                           {"scan_rotation_deg", 7},
+                                                           {"brightness", 41},
+                                                           {"contrast", 63},
+                                                           {"beam_kv", 10},
+                                                           {"probe_current_pa", 35},
+                                                           {"aperture_um", 70},
+                                                           {"stigmator_x", 12.5},
+                                                           {"stigmator_y", -8},
+                                                           {"beam_shift_x_um", 1.5},
+                                                           {"beam_shift_y_um", -2.25}};
   for (const auto& [name, v] : set) REQUIRE_FALSE(w.set_param(name, v));
   auto f = grab(w);
   const auto& h = f->header;
-  const std::map<std::string, double> in_header = {
-      {"magnification", h.magnification}, {"focus_step", h.focus_step},
-      {"dwell_ns", h.dwell_ns},           {"width", h.raster_width},
-      {"height", h.raster_height},        {"scan_x", h.scan_x},
-      {"scan_y", h.scan_y},               {"scan_w", h.scan_w},
-      {"scan_h", h.scan_h},               {"scan_step", h.scan_step},
-      {"line_repeat", h.line_repeat},     {"frame_repeat", h.frame_repeat},
-      {"scan_rotation_deg", h.scan_rotation_deg}, {"brightness", h.brightness},
-      {"contrast", h.contrast},           {"beam_kv", h.beam_kv},
-      {"probe_current_pa", h.probe_current_pa}, {"aperture_um", h.aperture_um},
-      {"stigmator_x", h.stigmator_x},     {"stigmator_y", h.stigmator_y},
-      {"beam_shift_x_um", h.beam_shift_x_um}, {"beam_shift_y_um", h.beam_shift_y_um}};
+  const std::map<std::string, double> in_header = {{"magnification", h.magnification},
+                                                   {"focus_step", h.focus_step},
+                                                   {"dwell_ns", h.dwell_ns},
+                                                   {"width", h.raster_width},
+                                                   {"height", h.raster_height},
+                                                   {"scan_x", h.scan_x},
+                                                   {"scan_y", h.scan_y},
+                                                   {"scan_w", h.scan_w},
+                                                   {"scan_h", h.scan_h},
+                                                   {"scan_step", h.scan_step},
+                                                   {"line_repeat", h.line_repeat},
+                                                   {"frame_repeat", h.frame_repeat},
+                                                   {"scan_rotation_deg", h.scan_rotation_deg},
+                                                   {"brightness", h.brightness},
+                                                   {"contrast", h.contrast},
+                                                   {"beam_kv", h.beam_kv},
+                                                   {"probe_current_pa", h.probe_current_pa},
+                                                   {"aperture_um", h.aperture_um},
+                                                   {"stigmator_x", h.stigmator_x},
+                                                   {"stigmator_y", h.stigmator_y},
+                                                   {"beam_shift_x_um", h.beam_shift_x_um},
+                                                   {"beam_shift_y_um", h.beam_shift_y_um}};
   for (const auto& spec : hw::scan_param_specs()) {
     if (spec.name == "wd_mm") continue;  // set through the focus curve: checked below
     INFO(spec.name);

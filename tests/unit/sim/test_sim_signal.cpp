@@ -37,8 +37,10 @@ double mean_signal(sim::World& w) {
 
 }  // namespace
 
-TEST_CASE("SNR falls with magnification at fixed dwell (thesis fig. 3.16), the default point keeps its SNR",
-          "[unit][sim]") {
+TEST_CASE(
+    "SNR falls with magnification at fixed dwell (thesis fig. 3.16), the default point keeps its "
+    "SNR",
+    "[unit][sim]") {
   SECTION("gold on carbon, 10k-30k x") {
     auto cfg = quiet("gold_on_carbon");
     cfg.seed = 1;
@@ -91,7 +93,8 @@ TEST_CASE("the contrast share follows the pixel size against the SE2 spread", "[
 
 TEST_CASE("SE yield follows the universal yield curve of each material", "[unit][sim]") {
   // The curve peaks at E_max with delta / delta_max = 1 and falls as E^-0.35 well above it.
-  for (auto m : {sim::Material::carbon, sim::Material::silicon, sim::Material::gold, sim::Material::sio2}) {
+  for (auto m :
+       {sim::Material::carbon, sim::Material::silicon, sim::Material::gold, sim::Material::sio2}) {
     const double em = sim::se_yield_emax_kev(m);
     CAPTURE(em);
     CHECK(sim::se_yield_universal(em, em) == Approx(1.0).epsilon(0.01));
@@ -153,7 +156,8 @@ TEST_CASE("line and frame repeat average N passes: noise drops by sqrt(N)", "[un
     return sd[0];
   };
   for (const char* param : {"frame_repeat", "line_repeat"}) {
-    const double s1 = noise_vs_truth(param, 1), s4 = noise_vs_truth(param, 4), s16 = noise_vs_truth(param, 16);
+    const double s1 = noise_vs_truth(param, 1), s4 = noise_vs_truth(param, 4),
+                 s16 = noise_vs_truth(param, 16);
     CAPTURE(param, s1, s4, s16);
     CHECK(s1 / s4 == Approx(2.0).epsilon(0.08));
     CHECK(s1 / s16 == Approx(4.0).epsilon(0.08));

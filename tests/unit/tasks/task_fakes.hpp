@@ -78,17 +78,29 @@ class StubPiezoStage final : public hw::PiezoStage {
   mutable std::mutex m_;
 
   std::string name() const override { return "StubPiezoStage"; }
-  core::Status connect() override { state_ = hw::DeviceState::connected; return {}; }
-  core::Status enable() override { state_ = hw::DeviceState::enabled; return {}; }
-  core::Status disable() override { state_ = hw::DeviceState::connected; return {}; }
+  core::Status connect() override {
+    state_ = hw::DeviceState::connected;
+    return {};
+  }
+  core::Status enable() override {
+    state_ = hw::DeviceState::enabled;
+    return {};
+  }
+  core::Status disable() override {
+    state_ = hw::DeviceState::connected;
+    return {};
+  }
   void disconnect() override { state_ = hw::DeviceState::disconnected; }
   hw::DeviceState state() const override { return state_; }
   int axis_count() const override { return 3; }
-  core::Result<double> move_to_um(int axis, double um) override { return set_voltage_v(axis, um / 0.8); }
+  core::Result<double> move_to_um(int axis, double um) override {
+    return set_voltage_v(axis, um / 0.8);
+  }
   core::Result<double> position_um(int axis) override { return voltage(axis) * 0.8; }
   hw::RangeUm limits_um(int) const override { return {0, 100}; }
   core::Result<double> set_voltage_v(int axis, double v) override {
-    if (state_ != hw::DeviceState::enabled) return core::Error(core::Errc::failed_precondition, "not enabled");
+    if (state_ != hw::DeviceState::enabled)
+      return core::Error(core::Errc::failed_precondition, "not enabled");
     std::this_thread::sleep_for(command_time);
     ++commands;
     std::lock_guard l(m_);

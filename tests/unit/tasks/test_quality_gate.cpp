@@ -32,7 +32,8 @@ core::FramePtr acquire(sim::World& w) {
 
 }  // namespace
 
-TEST_CASE("the default quality gate refuses noise-only frames with a reason", "[unit][tasks][gate]") {
+TEST_CASE("the default quality gate refuses noise-only frames with a reason",
+          "[unit][tasks][gate]") {
   const tasks::QualityGate gate = tasks::quality_gate();
   cv::RNG rng(7);
   int k = 0;
@@ -78,7 +79,8 @@ TEST_CASE("the default quality gate refuses noise-only frames with a reason", "[
 // The 6 dB floor that was the default refused these: at the default operating point (512 x 512,
 // 360 ns, gold on carbon, 10,000x) the frame at the nearest focus step reads 5-7 dB, one step
 // off 2 dB, and an autofocus search frame (central 256 x 256 at 180 ns) less.
-TEST_CASE("the default quality gate accepts the default operating point's frames", "[unit][tasks][gate]") {
+TEST_CASE("the default quality gate accepts the default operating point's frames",
+          "[unit][tasks][gate]") {
   const tasks::QualityGate gate = tasks::quality_gate();
   const tasks::QualityGate floor6 = tasks::snr_gate(6);
   sim::World w{sim::WorldConfig{}};
@@ -94,9 +96,11 @@ TEST_CASE("the default quality gate accepts the default operating point's frames
       REQUIRE_FALSE(w.set_param("dwell_ns", search ? 180 : 360));
       const auto f = acquire(w);
       const auto v = gate(*f);
-      std::printf("default operating point, step %.0f%s: %dx%d, SNR %.1f dB, structure %.1f sigma (r %.3f)\n", step,
-                  search ? " (search frame)" : "", f->image.cols, f->image.rows, v.snr_db, v.structure_sigma,
-                  v.line_correlation);
+      std::printf(
+          "default operating point, step %.0f%s: %dx%d, SNR %.1f dB, structure %.1f sigma (r "
+          "%.3f)\n",
+          step, search ? " (search frame)" : "", f->image.cols, f->image.rows, v.snr_db,
+          v.structure_sigma, v.line_correlation);
       INFO("step " << step << (search ? " search" : "") << ": " << v.reason);
       CHECK(v.passed);
       CHECK(v.structure_sigma > 50);

@@ -66,8 +66,9 @@ TEST_CASE("parameters are typed, ranged and defaulted", "[unit][tasks]") {
                                   number_param("gain", 0.5, 0, 1, "", "gain"),
                                   text_param("method", "brenner", {"brenner", "tenengrad"}, "m"),
                                   flag_param("save", true, "s")};
-  auto ok = resolve_params("af", specs, {{"steps", std::int64_t{20}}, {"gain", std::string("0.25")}},
-                           {{"method", std::string("tenengrad")}});
+  auto ok =
+      resolve_params("af", specs, {{"steps", std::int64_t{20}}, {"gain", std::string("0.25")}},
+                     {{"method", std::string("tenengrad")}});
   REQUIRE(ok.ok());
   CHECK(ok->integer("steps") == 20);
   CHECK(ok->number("gain") == 0.25);
@@ -76,7 +77,8 @@ TEST_CASE("parameters are typed, ranged and defaulted", "[unit][tasks]") {
   CHECK(ok->number("steps") == 20.0);
 
   auto unknown = resolve_params("af", specs, {{"stpes", std::int64_t{3}}});
-  CHECK_THAT(unknown.error().reason, Catch::Contains("no parameter 'stpes'") && Catch::Contains("steps, gain"));
+  CHECK_THAT(unknown.error().reason,
+             Catch::Contains("no parameter 'stpes'") && Catch::Contains("steps, gain"));
   auto range = resolve_params("af", specs, {{"steps", std::int64_t{0}}});
   CHECK(range.error().code == core::Errc::out_of_range);
   CHECK_THAT(range.error().reason, Catch::Contains("steps = 0") && Catch::Contains("[1, 100]"));
@@ -156,7 +158,8 @@ TEST_CASE("frames are saved as TIFF with pixels, scale and header", "[unit][task
   fs::remove_all(rd->path() / "frames");
   auto bad = rd->save_frame("lost", f);
   REQUIRE_FALSE(bad.ok());
-  CHECK_THAT(bad.error().message(), Catch::Contains("frames/lost.tiff") && Catch::Contains("No such file"));
+  CHECK_THAT(bad.error().message(),
+             Catch::Contains("frames/lost.tiff") && Catch::Contains("No such file"));
 }
 
 TEST_CASE("quality-monitor measures every frame and writes its run directory", "[unit][tasks]") {
@@ -167,7 +170,8 @@ TEST_CASE("quality-monitor measures every frame and writes its run directory", "
     std::lock_guard l(m);
     events.push_back(e);
   });
-  auto started = rig.runner->start(request("quality-monitor", {{"frames", std::int64_t{8}}, {"min_snr_db", 10.0}}));
+  auto started = rig.runner->start(
+      request("quality-monitor", {{"frames", std::int64_t{8}}, {"min_snr_db", 10.0}}));
   REQUIRE(started.ok());
   auto res = rig.runner->wait(started->run_id(), std::chrono::seconds(20));
   REQUIRE(res);
@@ -206,9 +210,9 @@ TEST_CASE("quality-monitor measures every frame and writes its run directory", "
 TEST_CASE("a quality gate that is not met fails the run with a reason", "[unit][tasks]") {
   Rig rig;
   rig.frames.noise_std = 30;  // about 2.5 dB
-  auto s = rig.runner->start(request("quality-monitor", {{"frames", std::int64_t{4}},
-                                                         {"min_snr_db", 10.0},
-                                                         {"require_pass_fraction", 0.5}}));
+  auto s = rig.runner->start(
+      request("quality-monitor",
+              {{"frames", std::int64_t{4}}, {"min_snr_db", 10.0}, {"require_pass_fraction", 0.5}}));
   REQUIRE(s.ok());
   auto r = rig.runner->wait(s->run_id(), std::chrono::seconds(20));
   REQUIRE(r);
@@ -237,7 +241,8 @@ TEST_CASE("one hardware task at a time, observers run alongside", "[unit][tasks]
   auto second = rig.runner->start(request("stage-move", {{"y", 10.0}}));
   REQUIRE_FALSE(second.ok());
   CHECK(second.error().code == core::Errc::busy);
-  CHECK_THAT(second.error().reason, Catch::Contains(move->run_id()) && Catch::Contains("stage-move"));
+  CHECK_THAT(second.error().reason,
+             Catch::Contains(move->run_id()) && Catch::Contains("stage-move"));
   pb::DeviceCommand manual;
   manual.set_device("stage");
   manual.set_action("move");
@@ -271,7 +276,8 @@ TEST_CASE("cancel stops the stage promptly where it is", "[unit][tasks]") {
   const auto t0 = std::chrono::steady_clock::now();
   REQUIRE_FALSE(rig.runner->cancel(""));  // empty: the hardware task
   auto r = rig.runner->wait(move->run_id(), std::chrono::seconds(5));
-  const double latency_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  const double latency_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   REQUIRE(r);
   CHECK(r->state() == pb::TASK_STATE_CANCELLED);
   CHECK(r->status().code() == pb::CANCELLED);
@@ -298,7 +304,8 @@ TEST_CASE("device commands name what is wrong", "[unit][tasks]") {
   c.set_device("gripper");
   CHECK(rig.runner->device_command(c).error().code == core::Errc::unavailable);
   c.set_device("laser");
-  CHECK_THAT(rig.runner->device_command(c).error().reason, Catch::Contains("unknown device 'laser'"));
+  CHECK_THAT(rig.runner->device_command(c).error().reason,
+             Catch::Contains("unknown device 'laser'"));
   rig.stage.disable();
   c.set_device("stage");
   c.set_values(0, 10);
@@ -330,7 +337,8 @@ TEST_CASE("a task that throws fails with the reason, and the lease is released",
   struct Boom final : Task {
     core::Status run(TaskContext&) override { throw std::runtime_error("kaboom"); }
   };
-  REQUIRE_FALSE(reg.add({"boom", "throws", true, false, {}, [] { return std::make_unique<Boom>(); }}));
+  REQUIRE_FALSE(
+      reg.add({"boom", "throws", true, false, {}, [] { return std::make_unique<Boom>(); }}));
   CHECK(reg.add({"boom", "again", false, false, {}, [] { return std::make_unique<Boom>(); }}));
   RunnerOptions o;
   o.runs_dir = d.path;

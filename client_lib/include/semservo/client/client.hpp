@@ -52,7 +52,8 @@ class Client {
   core::Status connect(const std::string& host, std::uint16_t port,
                        std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
   /// Same with "HOST:PORT".
-  core::Status connect(const std::string& endpoint, std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
+  core::Status connect(const std::string& endpoint,
+                       std::chrono::milliseconds timeout = std::chrono::milliseconds(3000));
   void close();
   bool connected() const;
   /// The server's Hello (software, protocol version).
@@ -63,8 +64,8 @@ class Client {
   /// set_param() had acknowledged is in force. A frame the server returns that is older than an
   /// acknowledged setting (sequence < effective_from_sequence or an older settings generation)
   /// is an error (failed_precondition naming both), never handed out as fresh.
-  core::Result<core::FramePtr> grab(bool wait_new = false,
-                                    std::chrono::milliseconds timeout = std::chrono::milliseconds(10000));
+  core::Result<core::FramePtr> grab(
+      bool wait_new = false, std::chrono::milliseconds timeout = std::chrono::milliseconds(10000));
   core::Result<v1::ParamInfo> get_param(const std::string& name);
   core::Result<std::vector<v1::ParamInfo>> get_all_params();
   core::Result<v1::SetParamReply> set_param(const std::string& name, double value);
@@ -77,17 +78,21 @@ class Client {
   /// `server_queue_depth` 0 keeps the server default; `decimate` N delivers every Nth frame;
   /// `max_frame_bytes` > 0 skips frames larger than that (a live view that wants small frames
   /// only), so none of a large frame's bytes travel to this client. Frames over the message
-  /// limit arrive in line blocks and are reassembled, one at a time (SessionOptions::max_frame_bytes).
-  core::Status subscribe(std::shared_ptr<core::FrameQueue> queue, std::uint32_t server_queue_depth = 0,
-                         std::uint32_t decimate = 1, std::uint64_t max_frame_bytes = 0);
-  /// Streams frames to `callback` on the network thread.
-  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1,
+  /// limit arrive in line blocks and are reassembled, one at a time
+  /// (SessionOptions::max_frame_bytes).
+  core::Status subscribe(std::shared_ptr<core::FrameQueue> queue,
+                         std::uint32_t server_queue_depth = 0, std::uint32_t decimate = 1,
                          std::uint64_t max_frame_bytes = 0);
+  /// Streams frames to `callback` on the network thread.
+  core::Status subscribe(FrameCallback callback, std::uint32_t server_queue_depth = 0,
+                         std::uint32_t decimate = 1, std::uint64_t max_frame_bytes = 0);
   core::Status unsubscribe();
 
   /// Any request; the reply envelope as received (a Status reply is returned, not an error).
   core::Result<net::Envelope> request(net::Envelope env, std::chrono::milliseconds timeout);
-  core::Result<net::Envelope> request(net::Envelope env) { return request(std::move(env), opts_.request_timeout); }
+  core::Result<net::Envelope> request(net::Envelope env) {
+    return request(std::move(env), opts_.request_timeout);
+  }
   /// Messages the server pushes that answer no request and are not frames (task progress...).
   void set_message_handler(MessageHandler h);
 
@@ -101,8 +106,10 @@ class Client {
   /// Returns once no frame callback or message handler is running (at once on the network
   /// thread, where the caller is that callback).
   void wait_for_callbacks();
-  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate, std::uint64_t max_frame_bytes);
-  core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout, net::Envelope::BodyCase want);
+  core::Status do_subscribe(std::uint32_t depth, std::uint32_t decimate,
+                            std::uint64_t max_frame_bytes);
+  core::Result<net::Envelope> call(net::Envelope env, std::chrono::milliseconds timeout,
+                                   net::Envelope::BodyCase want);
 
   ClientOptions opts_;
   struct Io;

@@ -108,8 +108,7 @@ class Authenticator {
   /// Failures are rate-limited per (peer, key id). Errors: unauthenticated (unknown key id or
   /// wrong proof: the reason does not say which), busy (too many failures; retry later).
   core::Result<Role> verify(const std::string& peer, const Bytes& challenge,
-                            std::string_view key_id, const Bytes& client_nonce,
-                            const Bytes& proof);
+                            std::string_view key_id, const Bytes& client_nonce, const Bytes& proof);
 
   std::size_t key_count() const { return keys_.size(); }
 

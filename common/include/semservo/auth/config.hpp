@@ -9,10 +9,9 @@
 ///                outgoing link), max_failures, lockout_s
 ///   [tls]        cert_file + key_file (a daemon listens with TLS only), ca_file + server_name
 ///                (the control server's link to the image server uses TLS)
-///   [client]     server, key_file, key_id, tls_ca_file, tls_server_name  (the CLI and the Python client)
-///   [runs]       dir
-///   [dashboard]  listen ("" disables), web_root
-///   [devices]    stage ("none", "nv40") + stage_port (NV 40/3 serial device), the stage's
+///   [client]     server, key_file, key_id, tls_ca_file, tls_server_name  (the CLI and the Python
+///   client) [runs]       dir [dashboard]  listen ("" disables), web_root [devices]    stage
+///   ("none", "nv40") + stage_port (NV 40/3 serial device), the stage's
 ///                installation limits per axis (stage_min_v, stage_max_v, stage_min_um,
 ///                stage_max_um, stage_max_step_v), gripper ("none", "fake"), manipulator
 ///                ("none", "mm3a") + manipulator_port
@@ -46,9 +45,9 @@ struct Config {
   } auth;
 
   struct Tls {
-    std::string cert_file;    ///< a daemon's certificate chain (PEM); with key_file: listen with TLS
-    std::string key_file;     ///< its private key; must not be group/world readable
-    std::string ca_file;      ///< CA (or pinned server certificate) for the daemon's outgoing link
+    std::string cert_file;  ///< a daemon's certificate chain (PEM); with key_file: listen with TLS
+    std::string key_file;   ///< its private key; must not be group/world readable
+    std::string ca_file;    ///< CA (or pinned server certificate) for the daemon's outgoing link
     std::string server_name;  ///< name the upstream certificate must carry; empty = its host
   } tls;
 
@@ -71,7 +70,8 @@ struct Config {
 
   struct Quality {
     double min_structure_sigma = 5;  ///< frames must hold structure (tasks::QualityCriteria)
-    double min_snr_db = -std::numeric_limits<double>::infinity();  ///< optional SNR floor; none by default
+    double min_snr_db =
+        -std::numeric_limits<double>::infinity();  ///< optional SNR floor; none by default
   } quality;
 
   struct Devices {
@@ -86,7 +86,8 @@ struct Config {
                                       hw::kNv40OutputRange.min_v};
     std::array<double, 3> stage_max_v{hw::kNv40OutputRange.max_v, hw::kNv40OutputRange.max_v,
                                       hw::kNv40OutputRange.max_v};
-    std::array<double, 3> stage_max_step_v{hw::kNv40OutputRange.max_step_v, hw::kNv40OutputRange.max_step_v,
+    std::array<double, 3> stage_max_step_v{hw::kNv40OutputRange.max_step_v,
+                                           hw::kNv40OutputRange.max_step_v,
                                            hw::kNv40OutputRange.max_step_v};
     std::string gripper = "none";
     std::string manipulator = "none";  ///< "none", "mm3a" (serial, manipulator_port)

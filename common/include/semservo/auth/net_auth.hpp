@@ -37,7 +37,8 @@ struct DaemonAuth {
   std::function<core::Result<v1::AuthRequest>(const std::string&)> upstream;
 };
 /// Reads [auth]; a key file readable by group or others is refused here, at start-up.
-core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file, const std::string& server_name);
+core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file,
+                                          const std::string& server_name);
 
 /// What a daemon needs for TLS: a context for its listener (null: plain TCP) and one for its
 /// outgoing link (null: plain TCP) with the name the upstream certificate must carry.
@@ -57,6 +58,7 @@ core::Result<DaemonTls> load_daemon_tls(const std::string& config_file, const Tl
 core::Result<net::TlsContextPtr> load_client_tls(const std::string& ca_file);
 
 /// A ConnectOptions::authenticate that proves `creds` with a fresh client nonce.
-std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(Credentials creds);
+std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(
+    Credentials creds);
 
 }  // namespace semservo::auth

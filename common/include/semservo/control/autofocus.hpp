@@ -60,7 +60,7 @@ struct AutofocusResult {
 
 /// Options every law shares.
 struct AutofocusCommonOptions {
-  int min_step = 573;   ///< searched range (default: where the focus curve is not flat)
+  int min_step = 573;  ///< searched range (default: where the focus curve is not flat)
   int max_step = 1218;
   /// Focus curve, step -> electronic WD in mm (core::FocusCurve::wd_mm). Needed by the
   /// visual-servo law's interaction L_z = -1/Z; the others only use it to report the WD.
@@ -116,12 +116,12 @@ class AutofocusLaw {
 /// lambda = alpha (S0/S)^2 when S0/S < 1 (else alpha) and L_z = -1/Z; stops when the secondary
 /// task T2 = (dS/dZ) L_z drops below `stop_limit`.
 struct VisualServoOptions {
-  double alpha = 300;        ///< thesis tables 4.3-4.6 (400 in the validation runs)
-  int start_step = -1;       ///< < 0: common.min_step (the thesis starts at F = 10)
+  double alpha = 300;          ///< thesis tables 4.3-4.6 (400 in the validation runs)
+  int start_step = -1;         ///< < 0: common.min_step (the thesis starts at F = 10)
   double stop_limit = -0.001;  ///< thesis value
   /// Safeguards beyond the thesis (0 turns each off):
-  double direction_deadband = 0.005;  ///< |dS|/S below this keeps the previous direction
-  double min_gain_to_stop = 1.1;      ///< stop only once S has risen to this times S0
+  double direction_deadband = 0.005;       ///< |dS|/S below this keeps the previous direction
+  double min_gain_to_stop = 1.1;           ///< stop only once S has risen to this times S0
   bool return_sharper_of_last_two = true;  ///< thesis returns the last frame's step
   /// When T2 stops the law with the sharper of its last two frames further than this from a
   /// visited neighbour on either side (the gain alpha (S0/S)^2 stays large where S0 is a good
@@ -212,8 +212,8 @@ struct BracketFitOptions {
   int coarse_points = 6;
   int max_frames = 15;
   double sharpness_rel_noise = 0.005;  ///< relative noise of one sharpness value (sigma floor)
-  double min_peak_ratio = 1.02;   ///< refuse when max S < this times the lowest S
-  bool search_scan = true;        ///< ask for search-mode (reduced area, fast) frames
+  double min_peak_ratio = 1.02;        ///< refuse when max S < this times the lowest S
+  bool search_scan = true;             ///< ask for search-mode (reduced area, fast) frames
   /// Fit the coarse model in working distance (blur grows with |WD - WD*|, symmetric there)
   /// when the focus curve is known; otherwise in focus steps.
   bool fit_in_wd = false;
@@ -284,15 +284,15 @@ class BracketFitAutofocus final : public AutofocusLaw {
   std::vector<int> coarse_;
   PeakModel model_;
   std::vector<int> pending_;
-  double spacing_ = 0;      ///< coarse spacing, steps
-  bool densified_ = false;  ///< coarse grid already refined once
-  bool fine_ = false;       ///< refining in normal mode
+  double spacing_ = 0;          ///< coarse spacing, steps
+  bool densified_ = false;      ///< coarse grid already refined once
+  bool fine_ = false;           ///< refining in normal mode
   std::size_t fine_begin_ = 0;  ///< first history index of the refinement
   double centre_ = std::numeric_limits<double>::quiet_NaN();  ///< latest estimate, steps
   double sigma_ = std::numeric_limits<double>::quiet_NaN();
-  int spacing_h_ = 0;   ///< half-spacing of the current triple or pair
-  double window_ = 0;   ///< steps around the centre the next fit uses
-  int pairs_ = 0;       ///< triples and pairs evaluated
+  int spacing_h_ = 0;      ///< half-spacing of the current triple or pair
+  double window_ = 0;      ///< steps around the centre the next fit uses
+  int pairs_ = 0;          ///< triples and pairs evaluated
   int extra_granted_ = 0;  ///< frames granted beyond max_frames for an uncertain centre
 };
 

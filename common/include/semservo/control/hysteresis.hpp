@@ -99,11 +99,11 @@ class PrandtlIshlinskii {
 /// branches (thesis fig. 5.7, where ascending and descending curves differ in shape); with all
 /// three zero it is the classical PI model, which has an analytic inverse.
 struct HysteresisModel {
-  double u0_v = 0;      ///< input at the start of the identification sweep
+  double u0_v = 0;  ///< input at the start of the identification sweep
   double bias_um = 0;
   PrandtlIshlinskii pi;
   double c2 = 0, c3 = 0;
-  double k_per_um = 0;  ///< output map curvature
+  double k_per_um = 0;                  ///< output map curvature
   double u_min_v = -20, u_max_v = 130;  ///< valid input range (for inversion)
   bool start_from_above = true;  ///< operators start on the lower branch (see reset_from_above)
   /// Output for the inner value z.
@@ -111,7 +111,7 @@ struct HysteresisModel {
 };
 
 struct PiIdentificationOptions {
-  int operators = 12;         ///< play operators including r = 0
+  int operators = 12;             ///< play operators including r = 0
   bool polynomial_terms = false;  ///< fit c2, c3
   bool output_map = true;         ///< fit k (1-D search around the linear model)
   /// Thresholds span [0, threshold_span * (u_max - u_min) / 2); 1 covers a full sweep.

@@ -69,11 +69,11 @@ class StageCalibrationPlan {
 /// mean and unit variance so a brightness/contrast change leaves it unchanged (the thesis'
 /// raw-intensity version fails there, 5.4.5), with its image gradient.
 struct PhotometricFeature {
-  Eigen::VectorXf s;     ///< N intensities (row-major over the region)
-  Eigen::MatrixX2f grad; ///< N x 2 gradients d s / d(x, y) in 1/px
+  Eigen::VectorXf s;      ///< N intensities (row-major over the region)
+  Eigen::MatrixX2f grad;  ///< N x 2 gradients d s / d(x, y) in 1/px
   cv::Rect region;
 
-  int downsample = 1;    ///< the region was sampled every `downsample` px (coarse levels)
+  int downsample = 1;  ///< the region was sampled every `downsample` px (coarse levels)
 
   /// Smooths with blur_sigma_px (in full-resolution px), optionally samples every `downsample`
   /// px (area averaging) for speed at coarse levels; gradients stay in 1/full-resolution px.
@@ -85,8 +85,8 @@ struct PhotometricFeature {
 enum class GradientSource { desired, current, mean };
 
 struct PhotometricOptions {
-  int border_px = 24;         ///< pixels ignored at each edge (content entering/leaving)
-  bool normalise = true;      ///< zero-mean unit-variance intensities
+  int border_px = 24;     ///< pixels ignored at each edge (content entering/leaving)
+  bool normalise = true;  ///< zero-mean unit-variance intensities
   /// Coarse-to-fine smoothing levels (px). Each widens the basin of the cost (fig. 5.9); the
   /// law moves to the next finer level once the predicted error is below `advance_ratio` x the
   /// current sigma and the images correlate better than `min_correlation`. The last level is
@@ -97,20 +97,20 @@ struct PhotometricOptions {
   /// Trust region: one step moves the image by at most this many sigmas of the current level
   /// (at least 2 px); the linearisation L_I holds only within about one sigma.
   double max_step_sigmas = 1.0;
-  double lambda = 1.0;        ///< gain (per iteration)
-  double mu = 0.01;           ///< Levenberg-Marquardt damping (eq. 5.25)
+  double lambda = 1.0;  ///< gain (per iteration)
+  double mu = 0.01;     ///< Levenberg-Marquardt damping (eq. 5.25)
   GradientSource gradient = GradientSource::mean;
 };
 
 /// One photometric iteration's outputs.
 struct PhotometricStep {
   Eigen::Vector2d d_um = Eigen::Vector2d::Zero();  ///< displacement to add this iteration
-  double cost = 0;            ///< e^T e / N at the level used (eq. 5.15, normalised)
-  double correlation = 0;     ///< 1 - cost / 2 for normalised features (1 = identical)
+  double cost = 0;         ///< e^T e / N at the level used (eq. 5.15, normalised)
+  double correlation = 0;  ///< 1 - cost / 2 for normalised features (1 = identical)
   /// Predicted remaining offset |J * Gauss-Newton step| (px); before the finest level it is at
   /// least that level's sigma, so a convergence test cannot fire on a coarse level.
   double error_px = 0;
-  int level = 0;              ///< index into blur_sigmas_px
+  int level = 0;  ///< index into blur_sigmas_px
   double sigma_px = 0;
 };
 
@@ -145,15 +145,15 @@ class PhotometricServo {
 /// one near zero averages registration noise and tolerates the plant's gain error after a
 /// reversal (piezo minor loops).
 struct AdaptiveGain {
-  double lambda_0 = 0.5;     ///< gain at zero error
-  double lambda_inf = 0.9;   ///< gain at large error
-  double slope_0 = 0.1;      ///< |d lambda / d|e|| at zero error (1/px)
+  double lambda_0 = 0.5;    ///< gain at zero error
+  double lambda_inf = 0.9;  ///< gain at large error
+  double slope_0 = 0.1;     ///< |d lambda / d|e|| at zero error (1/px)
   double operator()(double error_norm_px) const;
 };
 
 struct FourierOptions {
   AdaptiveGain gain;
-  double max_step_um = 1e9;  ///< optional bound on one iteration's displacement
+  double max_step_um = 1e9;   ///< optional bound on one iteration's displacement
   double lambda_omega = 0.5;  ///< rotational gain (eq. 5.42), for stages that can rotate
 };
 
@@ -167,7 +167,7 @@ struct MeasuredMotion {
 struct FourierStep {
   Eigen::Vector2d d_um = Eigen::Vector2d::Zero();  ///< displacement to add this iteration
   Eigen::Vector2d v_um_per_s = Eigen::Vector2d::Zero();
-  double error_px = 0;   ///< |tau|
+  double error_px = 0;  ///< |tau|
   double lambda = 0;
   /// Rotation to command about the optical axis (deg): -lambda_omega theta, since for a fixed
   /// axis u = z, L_omega u theta = u theta (eq. 5.41). Ignored by translation-only stages.
@@ -234,8 +234,8 @@ enum class ServoState { running, converged, diverged, failed };
 std::string_view to_string(ServoState s) noexcept;
 
 struct ConvergenceOptions {
-  double threshold_px = 0.1;   ///< error below this ...
-  int frames_below = 2;        ///< ... for this many consecutive frames: converged
+  double threshold_px = 0.1;  ///< error below this ...
+  int frames_below = 2;       ///< ... for this many consecutive frames: converged
   int max_iterations = 20;
   double divergence_ratio = 3.0;  ///< error above ratio x the best seen ...
   int divergence_frames = 3;      ///< ... for this many consecutive frames: diverged

@@ -46,7 +46,7 @@ struct Error {
 template <class T>
 class Result {
  public:
-  Result(T value) : ok_(true), value_(std::move(value)) {}  // NOLINT(implicit)
+  Result(T value) : ok_(true), value_(std::move(value)) {}       // NOLINT(implicit)
   Result(Error error) : ok_(false), error_(std::move(error)) {}  // NOLINT(implicit)
   bool ok() const noexcept { return ok_; }
   explicit operator bool() const noexcept { return ok_; }

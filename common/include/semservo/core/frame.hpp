@@ -32,16 +32,16 @@ struct FrameHeader {
   int frame_repeat = 1;
   double beam_kv = 0;
   double probe_current_pa = 0;
-  double brightness = 0;        ///< detector offset, %
-  double contrast = 0;          ///< detector gain, %
-  double stigmator_x = 0;       ///< %
-  double stigmator_y = 0;       ///< %
+  double brightness = 0;   ///< detector offset, %
+  double contrast = 0;     ///< detector gain, %
+  double stigmator_x = 0;  ///< %
+  double stigmator_y = 0;  ///< %
   double aperture_um = 0;
-  int raster_width = 0;         ///< the width setting: the full raster the scan area lies in (px)
-  int raster_height = 0;        ///< the height setting (px)
-  int scan_x = 0, scan_y = 0;   ///< reduced scan area offset in raster px
-  int scan_w = 0, scan_h = 0;   ///< reduced scan area size in raster px (0: to the raster edge)
-  int scan_step = 1;            ///< raster positions per frame pixel
+  int raster_width = 0;        ///< the width setting: the full raster the scan area lies in (px)
+  int raster_height = 0;       ///< the height setting (px)
+  int scan_x = 0, scan_y = 0;  ///< reduced scan area offset in raster px
+  int scan_w = 0, scan_h = 0;  ///< reduced scan area size in raster px (0: to the raster edge)
+  int scan_step = 1;           ///< raster positions per frame pixel
   double beam_shift_x_um = 0, beam_shift_y_um = 0;
 };
 

@@ -16,8 +16,9 @@ class FakeNv40 final : public PtyFakeDevice {
   struct Options {
     double min_v = -20.0;  ///< the amplifier's own output range
     double max_v = 130.0;
-    bool closed_loop_capable = false;  ///< NV 40/3 CLE with sensors (the thesis' TRITOR is open loop)
-    bool prompt = false;               ///< prefix replies with the "NV403CL>" prompt
+    bool closed_loop_capable =
+        false;            ///< NV 40/3 CLE with sensors (the thesis' TRITOR is open loop)
+    bool prompt = false;  ///< prefix replies with the "NV403CL>" prompt
   };
   explicit FakeNv40(std::shared_ptr<PiezoPlant> plant);
   FakeNv40(std::shared_ptr<PiezoPlant> plant, Options options);

@@ -64,7 +64,9 @@ class Nv40SerialStage final : public PiezoStage {
   core::Status set_closed_loop(int axis, bool on) override;
 
   /// Last value commanded on an axis (V in open loop, um in closed loop).
-  double last_commanded(int axis) const { return last_milli_[static_cast<std::size_t>(axis)] / 1000.0; }
+  double last_commanded(int axis) const {
+    return last_milli_[static_cast<std::size_t>(axis)] / 1000.0;
+  }
   /// Called with every command line just before it is written (logging, property tests).
   std::function<void(const std::string&)> on_command;
 

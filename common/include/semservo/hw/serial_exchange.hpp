@@ -13,9 +13,9 @@
 namespace semservo::hw {
 
 struct SerialExchange {
-  std::string device;                          ///< name used in errors, e.g. "MM3A on /dev/ttyUSB1"
-  char terminator = '\r';                      ///< reply line terminator
-  std::string (*clean)(std::string) = nullptr; ///< strips whitespace, prompts; null: as received
+  std::string device;      ///< name used in errors, e.g. "MM3A on /dev/ttyUSB1"
+  char terminator = '\r';  ///< reply line terminator
+  std::string (*clean)(std::string) = nullptr;  ///< strips whitespace, prompts; null: as received
   std::chrono::milliseconds reply_timeout{200};
 };
 
@@ -23,7 +23,8 @@ struct SerialExchange {
 /// returns the first non-blank cleaned reply line. `attempts` >= 1; a timeout retries, a send
 /// failure or hang-up does not. Stale bytes from an earlier exchange are discarded first, so a
 /// late reply to an earlier attempt never answers this one.
-core::Result<std::string> serial_query(SerialLine& line, const SerialExchange& ex, const std::string& command,
+core::Result<std::string> serial_query(SerialLine& line, const SerialExchange& ex,
+                                       const std::string& command,
                                        const std::function<core::Status()>& send, int attempts);
 
 }  // namespace semservo::hw

@@ -37,7 +37,8 @@ class SerialLine {
   /// Reads up to and including `delimiter`; returns the bytes without it. Fails with timeout
   /// when no complete line arrives in time (partial bytes are kept for the next read), or
   /// unavailable when the peer hung up.
-  virtual core::Result<std::string> read_until(char delimiter, std::chrono::milliseconds timeout) = 0;
+  virtual core::Result<std::string> read_until(char delimiter,
+                                               std::chrono::milliseconds timeout) = 0;
   /// Discards buffered and pending input (stale replies after a timeout).
   virtual void discard_input() = 0;
 };

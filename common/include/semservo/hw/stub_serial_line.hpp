@@ -23,7 +23,7 @@ class StubSerialLine final : public SerialLine {
   std::vector<std::string> requests;
   /// Bytes waiting to be read (a test may push raw garbage here).
   std::string pending;
-  bool hung_up = false;   ///< every read/write fails as a hang-up
+  bool hung_up = false;  ///< every read/write fails as a hang-up
   bool open_ = false;
   std::string path_ = "stub";
 
@@ -49,7 +49,8 @@ class StubSerialLine final : public SerialLine {
     return {};
   }
   core::Result<std::string> read_until(char delimiter, std::chrono::milliseconds timeout) override {
-    if (hung_up) return core::Error{core::Errc::unavailable, "read from stub failed: the line hung up"};
+    if (hung_up)
+      return core::Error{core::Errc::unavailable, "read from stub failed: the line hung up"};
     auto pos = pending.find(delimiter);
     if (pos == std::string::npos)
       return core::Error{core::Errc::timeout, "no complete line from stub within " +

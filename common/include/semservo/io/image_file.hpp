@@ -26,7 +26,8 @@ core::Status write_tiff(const std::string& path, const cv::Mat& image, double pi
                         const nlohmann::json& metadata = nlohmann::json::object());
 
 /// Writes a 32-bit float TIFF (e.g. depth maps, in whatever unit `metadata["unit"]` says).
-core::Status write_float_tiff(const std::string& path, const cv::Mat& image, double pixel_size_nm = 0,
+core::Status write_float_tiff(const std::string& path, const cv::Mat& image,
+                              double pixel_size_nm = 0,
                               const nlohmann::json& metadata = nlohmann::json::object());
 
 /// Reads a greyscale PNG or TIFF keeping its depth (CV_8UC1, CV_16UC1, or CV_32FC1 for float
@@ -38,9 +39,9 @@ core::Result<cv::Mat> read_image(const std::string& path);
 struct TiffInfo {
   int width = 0, height = 0, bits = 0;
   bool is_float = false;
-  double pixel_size_nm = 0;     ///< from XResolution and the description's unit; 0 if absent
-  std::string description;      ///< raw ImageDescription
-  nlohmann::json metadata;      ///< the `semservo=` JSON line, or null
+  double pixel_size_nm = 0;  ///< from XResolution and the description's unit; 0 if absent
+  std::string description;   ///< raw ImageDescription
+  nlohmann::json metadata;   ///< the `semservo=` JSON line, or null
 };
 core::Result<TiffInfo> read_tiff_info(const std::string& path);
 

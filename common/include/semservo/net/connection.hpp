@@ -49,8 +49,10 @@ class Connection : public std::enable_shared_from_this<Connection> {
 
   /// Connects and says hello. Errors read like "cannot reach control server at
   /// 127.0.0.1:7002: connection refused".
-  static boost::asio::awaitable<core::Result<Ptr>> connect(boost::asio::any_io_executor ex, ConnectOptions opts,
-                                                           MessageHandler on_unsolicited, CloseHandler on_close);
+  static boost::asio::awaitable<core::Result<Ptr>> connect(boost::asio::any_io_executor ex,
+                                                           ConnectOptions opts,
+                                                           MessageHandler on_unsolicited,
+                                                           CloseHandler on_close);
 
   /// Sends `env` with a fresh request_id; `on_reply` gets the reply, or timeout/unavailable.
   void request(Envelope env, std::chrono::milliseconds timeout, ReplyHandler on_reply);
@@ -59,7 +61,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
   using FrameReplyHandler = std::function<void(core::Result<core::FramePtr>)>;
   void request_frame(Envelope env, std::chrono::milliseconds timeout, FrameReplyHandler on_frame);
   /// Coroutine form of request(); must be awaited on this connection's strand.
-  boost::asio::awaitable<core::Result<Envelope>> async_request(Envelope env, std::chrono::milliseconds timeout);
+  boost::asio::awaitable<core::Result<Envelope>> async_request(Envelope env,
+                                                               std::chrono::milliseconds timeout);
   /// Streamed frames go to `h` (decoded with one pixel copy, or reassembled from line blocks)
   /// instead of the unsolicited handler.
   void set_frame_handler(std::function<void(core::FramePtr)> h);

@@ -31,7 +31,8 @@ core::Result<std::optional<core::FramePtr>> decode_pushed_frame(const char* body
 /// and drops the partial frame. Pure (no I/O); not thread-safe.
 class FrameAssembler {
  public:
-  explicit FrameAssembler(std::size_t max_frame_bytes = kDefaultMaxFrameBytes) : max_bytes_(max_bytes_init(max_frame_bytes)) {}
+  explicit FrameAssembler(std::size_t max_frame_bytes = kDefaultMaxFrameBytes)
+      : max_bytes_(max_bytes_init(max_frame_bytes)) {}
   struct Complete {
     std::uint64_t request_id = 0;
     core::FramePtr frame;

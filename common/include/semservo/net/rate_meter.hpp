@@ -9,14 +9,16 @@ namespace semservo::net {
 /// Thread safety: all members are safe to call from several threads.
 class RateMeter {
  public:
-  explicit RateMeter(std::chrono::milliseconds window = std::chrono::milliseconds(2000)) : window_(window) {}
+  explicit RateMeter(std::chrono::milliseconds window = std::chrono::milliseconds(2000))
+      : window_(window) {}
   void tick(std::chrono::steady_clock::time_point t = std::chrono::steady_clock::now()) {
     std::lock_guard lk(m_);
     times_.push_back(t);
     trim(t);
   }
   /// Events per second over the window (0 with fewer than two events).
-  double rate_hz(std::chrono::steady_clock::time_point now = std::chrono::steady_clock::now()) const {
+  double rate_hz(
+      std::chrono::steady_clock::time_point now = std::chrono::steady_clock::now()) const {
     std::lock_guard lk(m_);
     trim(now);
     if (times_.size() < 2) return 0.0;

@@ -50,8 +50,8 @@ struct SessionOptions {
 /// Per-session frame subscription (set by the service, read by publishers).
 struct Subscription {
   bool active = false;
-  std::uint32_t decimate = 1;  ///< deliver every Nth frame
-  std::uint64_t offered = 0;   ///< frames offered since subscribing (for decimation)
+  std::uint32_t decimate = 1;         ///< deliver every Nth frame
+  std::uint64_t offered = 0;          ///< frames offered since subscribing (for decimation)
   std::uint64_t max_frame_bytes = 0;  ///< frames encoded larger are not sent; 0 = all
 };
 

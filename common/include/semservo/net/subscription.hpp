@@ -14,7 +14,8 @@ namespace semservo::net {
 /// depth the client asked for, else `default_queue_depth`); Unsubscribe: stop. Each is answered
 /// with an OK Status carrying the request id. Returns false, doing nothing, for any other
 /// message. Call on the session's strand (from Service::on_message).
-inline bool handle_subscription(const SessionPtr& s, const Envelope& env, std::size_t default_queue_depth) {
+inline bool handle_subscription(const SessionPtr& s, const Envelope& env,
+                                std::size_t default_queue_depth) {
   const auto id = env.request_id();
   switch (env.body_case()) {
     case Envelope::kSubscribe: {
@@ -23,7 +24,8 @@ inline bool handle_subscription(const SessionPtr& s, const Envelope& env, std::s
       sub.decimate = std::max<std::uint32_t>(1, env.subscribe().decimate());
       sub.offered = 0;
       sub.max_frame_bytes = env.subscribe().max_frame_bytes();
-      s->set_frame_queue_depth(env.subscribe().queue_depth() ? env.subscribe().queue_depth() : default_queue_depth);
+      s->set_frame_queue_depth(env.subscribe().queue_depth() ? env.subscribe().queue_depth()
+                                                             : default_queue_depth);
       s->send(make_status(v1::OK, "subscribed", id));
       return true;
     }

@@ -22,7 +22,8 @@ using TlsContextPtr = std::shared_ptr<boost::asio::ssl::context>;
 /// private key. Errors name the file and what OpenSSL refused (missing file, key not matching).
 /// The key file's permissions are the caller's check (auth::load_daemon_tls refuses a key
 /// readable by group or others).
-core::Result<TlsContextPtr> make_server_tls_context(const std::string& cert_chain_file, const std::string& key_file);
+core::Result<TlsContextPtr> make_server_tls_context(const std::string& cert_chain_file,
+                                                    const std::string& key_file);
 
 /// Client side: the certificates trusted to sign the server's (PEM). A server certificate itself
 /// may be listed instead of its CA: it is then trusted as is (pinning).

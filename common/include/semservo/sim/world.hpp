@@ -114,9 +114,10 @@ struct Truth {
 
 /// True drift at one time of the frames' clock.
 struct DriftTruth {
-  double time_s = 0;                 ///< as asked: FrameHeader time (scan_start_ns, scan_end_ns) in s
+  double time_s = 0;  ///< as asked: FrameHeader time (scan_start_ns, scan_end_ns) in s
   std::array<double, 2> drift_nm{};
-  std::array<double, 2> drift_px{};  ///< in image pixels (scan axes) at the current pixel size and rotation
+  std::array<double, 2>
+      drift_px{};  ///< in image pixels (scan axes) at the current pixel size and rotation
 };
 
 /// The simulated microscope. Thread safety: every public member locks one internal mutex, so

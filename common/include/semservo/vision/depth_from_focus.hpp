@@ -43,8 +43,8 @@ double depth_of_focus_um(double pixel_size_um, double aperture_um, double wd_mm)
 
 /// Inter-object depth of eq. 4.24 and its uncertainty.
 struct InterObjectDepth {
-  double z_io_um = 0;          ///< |Z_part - Z_gripper|
-  double uncertainty_um = 0;   ///< half depth of focus of each object, added in quadrature
+  double z_io_um = 0;         ///< |Z_part - Z_gripper|
+  double uncertainty_um = 0;  ///< half depth of focus of each object, added in quadrature
 };
 
 InterObjectDepth inter_object_depth(double wd_part_mm, double wd_gripper_mm, double dof_part_um,

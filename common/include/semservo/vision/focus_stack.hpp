@@ -26,8 +26,8 @@ double interpolate_peak_offset(double s_minus, double s_0, double s_plus,
 
 /// Sharpness of every image of a stack.
 struct FocusStackScores {
-  std::vector<double> scores;  ///< one per image, in the order given
-  int best_index = -1;         ///< 0-based index of the largest score
+  std::vector<double> scores;           ///< one per image, in the order given
+  int best_index = -1;                  ///< 0-based index of the largest score
   double best_index_interpolated = -1;  ///< sub-step peak position (index units)
 };
 
@@ -88,7 +88,7 @@ struct ShapeFromFocusOptions {
   /// A pixel is kept only when its best focus measure exceeds the mean over the stack by this
   /// factor (textureless pixels carry no depth).
   double min_peak_ratio = 1.3;
-  int median_kernel = 5;            ///< median filter of the index map (0 = off)
+  int median_kernel = 5;              ///< median filter of the index map (0 = off)
   double max_median_deviation = 1.5;  ///< reject pixels this many steps from the median map
   /// Optional CV_32SC1 region labels (e.g. a watershed): per region, reject pixels whose index
   /// is more than `mode_tolerance_steps` from the region's most frequent index (thesis 4.3.2).
@@ -100,11 +100,11 @@ struct ShapeFromFocusOptions {
 };
 
 struct ShapeFromFocusResult {
-  cv::Mat index_map;       ///< CV_32FC1 sub-step best index per pixel
-  cv::Mat valid;           ///< CV_8UC1, 255 where the index passed the outlier rejection
-  cv::Mat raw_height_um;   ///< CV_32FC1 height from index_map (NaN where not valid)
-  cv::Mat height_um;       ///< CV_32FC1 smooth surface over every pixel (or raw if no fit)
-  cv::Mat all_in_focus;    ///< CV_8UC1 composite of the sharpest pixels (texture for a mesh)
+  cv::Mat index_map;      ///< CV_32FC1 sub-step best index per pixel
+  cv::Mat valid;          ///< CV_8UC1, 255 where the index passed the outlier rejection
+  cv::Mat raw_height_um;  ///< CV_32FC1 height from index_map (NaN where not valid)
+  cv::Mat height_um;      ///< CV_32FC1 smooth surface over every pixel (or raw if no fit)
+  cv::Mat all_in_focus;   ///< CV_8UC1 composite of the sharpest pixels (texture for a mesh)
   double valid_fraction = 0;
   int aggregate_window = 1;  ///< the aggregation used (resolved when the option was auto)
 };

@@ -16,7 +16,7 @@ namespace semservo::vision {
 
 /// One point of the SNR time series.
 struct SnrSample {
-  double t_s = 0;      ///< acquisition time (s, the frames' clock)
+  double t_s = 0;  ///< acquisition time (s, the frames' clock)
   double snr_db = 0;
   std::uint64_t sequence = 0;
 };
@@ -33,12 +33,12 @@ struct SettlingOptions {
 /// What the robust fit found. Times are seconds since the reference (filament switch-on).
 struct SettlingResult {
   bool settled = false;
-  double settling_time_s = 0;     ///< first time after which the SNR stays in the band
-  double stable_snr_db = 0;       ///< median SNR of the tail
-  double tail_slope_db_per_s = 0; ///< Theil-Sen slope of the tail (0 when settled and flat)
-  double residual_std_db = 0;     ///< robust spread of the samples around the fit
-  std::vector<double> fitted_db;  ///< smoothed series, one value per sample
-  std::string reason;             ///< why not settled, or a one-line summary
+  double settling_time_s = 0;      ///< first time after which the SNR stays in the band
+  double stable_snr_db = 0;        ///< median SNR of the tail
+  double tail_slope_db_per_s = 0;  ///< Theil-Sen slope of the tail (0 when settled and flat)
+  double residual_std_db = 0;      ///< robust spread of the samples around the fit
+  std::vector<double> fitted_db;   ///< smoothed series, one value per sample
+  std::string reason;              ///< why not settled, or a one-line summary
 };
 
 /// Robust settling-time detection on a time series (sorted by time). `t0_s` is the time of
@@ -62,14 +62,14 @@ struct GateDecision {
 };
 
 struct QualityGateConfig {
-  double min_snr_db = 12.0;            ///< the floor
-  std::optional<double> max_age_s;     ///< refuse frames older than this (needs `now_s`)
-  bool require_settled = false;        ///< refuse until the filament has settled
+  double min_snr_db = 12.0;                       ///< the floor
+  std::optional<double> max_age_s;                ///< refuse frames older than this (needs `now_s`)
+  bool require_settled = false;                   ///< refuse until the filament has settled
   std::optional<double> min_normalized_variance;  ///< optional sharpness floor
 };
 
 struct QualityMonitorConfig {
-  SnrOptions snr;                  ///< estimator and ROI used for every frame
+  SnrOptions snr;  ///< estimator and ROI used for every frame
   QualityGateConfig gate;
   SettlingOptions settling;
   std::size_t history_capacity = 20000;  ///< oldest samples are dropped beyond this

@@ -33,9 +33,9 @@ std::vector<std::string> registration_method_names();
 /// What a registration found. When ok is false the geometry is identity and reason says why.
 struct Registration {
   cv::Matx33d H = cv::Matx33d::eye();  ///< reference px -> current px
-  double dx_px = 0;                     ///< content displacement, +x right
-  double dy_px = 0;                     ///< content displacement, +y down
-  double rotation_deg = 0;              ///< counter-clockwise on screen
+  double dx_px = 0;                    ///< content displacement, +x right
+  double dy_px = 0;                    ///< content displacement, +y down
+  double rotation_deg = 0;             ///< counter-clockwise on screen
   double scale = 1;
   double confidence = 0;  ///< method-specific: peak significance (phase) or inlier count
   bool ok = false;        ///< false = refused; the geometry must not be used
@@ -113,10 +113,10 @@ class PhaseCorrelator {
 /// Keypoint registration options (thesis section 3.4.3).
 struct KeypointOptions {
   int max_features = 500;
-  int pyramid_levels = 3;             ///< ORB/FAST-BRIEF scale levels (drift barely changes scale)
-  double ratio = 0.8;                 ///< Lowe ratio test on the two nearest neighbours
-  double ransac_threshold_px = 1.5;   ///< RANSAC inlier distance (thesis steps 1-5)
-  int min_inliers = 12;               ///< refuse below this
+  int pyramid_levels = 3;            ///< ORB/FAST-BRIEF scale levels (drift barely changes scale)
+  double ratio = 0.8;                ///< Lowe ratio test on the two nearest neighbours
+  double ransac_threshold_px = 1.5;  ///< RANSAC inlier distance (thesis steps 1-5)
+  int min_inliers = 12;              ///< refuse below this
   /// "homography" (thesis eq. 3.23, 8 degrees of freedom), "affine" or "similarity" (rotation,
   /// scale, translation). Similarity is the default: on 15-20 dB frames the extra degrees of
   /// freedom of a full homography absorb keypoint noise (0.2 deg, 0.5% scale errors measured on
@@ -141,7 +141,7 @@ struct KeypointOptions {
 
 /// Log-polar Fourier registration options (thesis eq. 5.34-5.37).
 struct LogPolarOptions {
-  int angle_bins = 720;       ///< samples over 360 degrees of the log-polar magnitude
+  int angle_bins = 720;  ///< samples over 360 degrees of the log-polar magnitude
   double max_scale_change = 1.3;
   /// After the log-polar estimate, refine rotation, scale and translation by ECC
   /// (cv::findTransformECC) on the images themselves.
@@ -167,7 +167,7 @@ struct LogPolarOptions {
 /// 0.35 % reads at least 0.32 % (256 px: 0.22 %).
 struct RotationGuardOptions {
   bool enabled = true;
-  double max_rotation_deg = 0.1;   ///< largest rotation estimate phase correlation is trusted with
+  double max_rotation_deg = 0.1;    ///< largest rotation estimate phase correlation is trusted with
   double max_scale_change = 0.002;  ///< largest |scale - 1| estimate
   /// true: register such a pair by log-polar (rotation, scale, then translation); false: refuse.
   bool use_log_polar = true;
@@ -222,8 +222,8 @@ Registration register_images(const cv::Mat& reference, const cv::Mat& current,
 
 /// Rotation and scale by log-polar resampling of the Fourier magnitude (eq. 5.36-5.37), then
 /// translation by phase correlation, then optional ECC refinement.
-Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current,
-                                cv::Rect roi = {}, const LogPolarOptions& options = {},
+Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current, cv::Rect roi = {},
+                                const LogPolarOptions& options = {},
                                 const PhaseCorrelationOptions& phase = {});
 
 }  // namespace semservo::vision

@@ -45,10 +45,10 @@ struct SnrEstimate {
 };
 
 struct SnrOptions {
-  std::string method;          ///< empty = the most accurate estimator; "median" = the thesis
-  int median_kernel = 5;       ///< thesis method: 3, 5, ..., 17
+  std::string method;     ///< empty = the most accurate estimator; "median" = the thesis
+  int median_kernel = 5;  ///< thesis method: 3, 5, ..., 17
   bool equalize_histogram = false;
-  cv::Rect roi{};              ///< empty = whole image
+  cv::Rect roi{};  ///< empty = whole image
 };
 
 /// Reported when there is no noise to measure (noise_std == 0 with some signal).

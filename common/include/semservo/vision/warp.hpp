@@ -7,10 +7,10 @@ namespace semservo::vision {
 
 /// A corrected image on the reference grid and where it is defined.
 struct CorrectedImage {
-  cv::Mat image;       ///< same type and size as the current image; 0 where undefined
-  cv::Mat valid_mask;  ///< CV_8U, 255 where p2 = H p lies inside the current image (exact for a
-                       ///< translation, conservative by half a pixel otherwise)
-  cv::Rect valid_rect; ///< largest axis-aligned rectangle found inside the valid region
+  cv::Mat image;        ///< same type and size as the current image; 0 where undefined
+  cv::Mat valid_mask;   ///< CV_8U, 255 where p2 = H p lies inside the current image (exact for a
+                        ///< translation, conservative by half a pixel otherwise)
+  cv::Rect valid_rect;  ///< largest axis-aligned rectangle found inside the valid region
 };
 
 /// Corrected(p) = current(H p) for every reference pixel p (eq. 3.21: inverse mapping, so every
@@ -30,13 +30,13 @@ double mse_on_roi(const cv::Mat& reference, const cv::Mat& corrected, cv::Rect r
 
 /// Local displacement between reference and corrected images: phase correlation in blocks.
 struct DisparityMap {
-  cv::Mat dx_px;     ///< CV_32F, one value per block (NaN where the block was refused)
-  cv::Mat dy_px;     ///< CV_32F
-  cv::Rect roi;      ///< analysed region
-  int block_px = 0;  ///< block side
-  int step_px = 0;   ///< distance between block origins
-  double rms_px = 0; ///< RMS of |(dx, dy)| over accepted blocks
-  int refused = 0;   ///< blocks without a significant peak (flat areas)
+  cv::Mat dx_px;      ///< CV_32F, one value per block (NaN where the block was refused)
+  cv::Mat dy_px;      ///< CV_32F
+  cv::Rect roi;       ///< analysed region
+  int block_px = 0;   ///< block side
+  int step_px = 0;    ///< distance between block origins
+  double rms_px = 0;  ///< RMS of |(dx, dy)| over accepted blocks
+  int refused = 0;    ///< blocks without a significant peak (flat areas)
 };
 
 /// Disparity map over roi with square blocks of block_px, every step_px.

@@ -31,13 +31,14 @@ struct ControlServerOptions {
   /// Without an authenticator only loopback clients are served and a non-loopback listen address
   /// is refused (protected mode); true (--insecure-no-auth) serves anyone who reaches the port.
   bool insecure_no_auth = false;
-  net::TlsContextPtr tls;                             ///< for client sessions; null: plain TCP
+  net::TlsContextPtr tls;  ///< for client sessions; null: plain TCP
 };
 
 /// Reads the [control_server] table of a TOML file into `opts`; errors name the key.
 core::Status load_config(const std::string& path, ControlServerOptions& opts);
 
-using TaskServiceFactory = std::function<std::unique_ptr<TaskService>(ImageLink&, const ControlServerOptions&)>;
+using TaskServiceFactory =
+    std::function<std::unique_ptr<TaskService>(ImageLink&, const ControlServerOptions&)>;
 
 /// Thread safety: start/stop from one thread; accessors from any thread.
 class ControlServer final : public net::Service {

@@ -51,12 +51,12 @@ class ImageLink {
 
   struct Stats {
     bool connected = false;
-    std::string image_server;      ///< HOST:PORT
+    std::string image_server;  ///< HOST:PORT
     std::uint64_t frames_received = 0;
-    std::uint64_t reconnects = 0;  ///< successful connections after the first
+    std::uint64_t reconnects = 0;     ///< successful connections after the first
     std::uint64_t sequence_gaps = 0;  ///< frames the image server scanned that never reached us
     double frame_rate_hz = 0;
-    std::string last_error;        ///< why the link is (or last was) down
+    std::string last_error;  ///< why the link is (or last was) down
   };
 
   ImageLink(boost::asio::any_io_executor ex, ImageLinkOptions opts);
@@ -76,7 +76,8 @@ class ImageLink {
 
   /// Blocks until a frame with sequence > after_sequence and settings_generation >=
   /// min_generation arrives (the latest frame counts if it qualifies); timeout otherwise.
-  core::Result<core::FramePtr> wait_for_frame(std::uint64_t after_sequence, std::uint64_t min_generation,
+  core::Result<core::FramePtr> wait_for_frame(std::uint64_t after_sequence,
+                                              std::uint64_t min_generation,
                                               std::chrono::milliseconds timeout);
   /// Sets a SEM parameter; the reply carries effective_from_sequence and settings_generation.
   core::Result<v1::SetParamReply> set_param(const std::string& name, double value);

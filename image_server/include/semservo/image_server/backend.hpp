@@ -20,10 +20,10 @@ namespace semservo::image_server {
 
 struct BackendOptions {
   std::string kind = "sim";  ///< "sim" (default, simulated SEM with truth) or "synthetic"
-  bool real_time = true;           ///< pace scans by dwell x pixels; false: virtual time, no sleeping
-  int bit_depth = 8;               ///< frame depth, 8 or 16
-  std::uint64_t seed = 1;          ///< noise seed (deterministic runs)
-  std::string config_file;         ///< the daemon's TOML file, for backends with their own tables
+  bool real_time = true;     ///< pace scans by dwell x pixels; false: virtual time, no sleeping
+  int bit_depth = 8;         ///< frame depth, 8 or 16
+  std::uint64_t seed = 1;    ///< noise seed (deterministic runs)
+  std::string config_file;   ///< the daemon's TOML file, for backends with their own tables
 };
 
 /// A constructed backend. `truth_json` and `true_height_map_um` are empty unless the backend is

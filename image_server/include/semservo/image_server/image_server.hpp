@@ -28,16 +28,16 @@ struct ImageServerOptions {
   net::Endpoint listen{"127.0.0.1", 7001};
   net::SessionOptions session;
   BackendOptions backend;
-  bool continuous = true;                      ///< false: scan one frame per grab request
+  bool continuous = true;                        ///< false: scan one frame per grab request
   std::map<std::string, double> initial_params;  ///< applied (validated) before scanning starts
-  std::string port_file;                       ///< if set, the bound port is written here
+  std::string port_file;                         ///< if set, the bound port is written here
   std::chrono::milliseconds shutdown_deadline{2000};
   std::string log_level = "info";
   std::shared_ptr<net::Authenticator> authenticator;  ///< null: clients are not authenticated
   /// Without an authenticator only loopback clients are served and a non-loopback listen address
   /// is refused (protected mode); true (--insecure-no-auth) serves anyone who reaches the port.
   bool insecure_no_auth = false;
-  net::TlsContextPtr tls;                             ///< null: plain TCP
+  net::TlsContextPtr tls;  ///< null: plain TCP
 };
 
 /// Reads a TOML file into `opts` (keys listed in docs/protocol.md#configuration); unknown or

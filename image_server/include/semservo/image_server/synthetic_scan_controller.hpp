@@ -2,7 +2,8 @@
 /// A simple synthetic SEM scan: a multi-scale textured specimen seen through the scan geometry
 /// (magnification, scan area and step, rotation, beam shift), blurred by defocus and astigmatism,
 /// with shot noise set by dwell time, probe current and averaging. Frame time is
-/// dwell x frame pixels x line_repeat x frame_repeat, waited out in real time or on a virtual clock.
+/// dwell x frame pixels x line_repeat x frame_repeat, waited out in real time or on a virtual
+/// clock.
 #include <array>
 #include <atomic>
 #include <condition_variable>
@@ -47,7 +48,8 @@ class SyntheticScanController final : public hw::ScanController {
   static const std::map<std::string, double>& defaults();
 
  private:
-  cv::Mat render(const std::map<std::string, double>& p, int w, int h, double pixel_nm, std::uint64_t seq);
+  cv::Mat render(const std::map<std::string, double>& p, int w, int h, double pixel_nm,
+                 std::uint64_t seq);
 
   const Options opts_;
   mutable std::mutex m_;

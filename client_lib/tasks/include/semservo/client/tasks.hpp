@@ -37,7 +37,8 @@ class TaskClient {
                                     const ProgressFn& on_progress = {});
   /// start() then wait().
   core::Result<v1::TaskResult> run(const std::string& task, const TaskParams& params,
-                                   std::chrono::milliseconds timeout, const ProgressFn& on_progress = {});
+                                   std::chrono::milliseconds timeout,
+                                   const ProgressFn& on_progress = {});
   /// Cancels a run (empty: the one holding the hardware lease).
   core::Status cancel(const std::string& run_id = {});
   /// Progress of one or all runs; asking about one run also follows it (see wait()).

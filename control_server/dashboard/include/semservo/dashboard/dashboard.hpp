@@ -37,9 +37,9 @@ struct DashboardOptions {
   bool insecure_no_auth = false;
   std::chrono::seconds session_ttl{8 * 3600};
   std::chrono::seconds challenge_ttl{60};
-  double max_fps = 10;    ///< live image updates sent per second at most
-  int max_image_px = 640; ///< longest side of the image sent to the browser
-  std::string port_file;  ///< write the bound port here
+  double max_fps = 10;     ///< live image updates sent per second at most
+  int max_image_px = 640;  ///< longest side of the image sent to the browser
+  std::string port_file;   ///< write the bound port here
 };
 
 /// Where this build put the page (the build tree's copy).
@@ -48,7 +48,8 @@ std::filesystem::path default_web_root();
 /// Options from a config file's [dashboard] table (listen, web_root) and [auth] (credentials,
 /// max_failures, lockout_s); an empty path gives the defaults. nullopt: the file disables the
 /// dashboard (listen = ""). A credentials file readable by others is refused.
-core::Result<std::optional<DashboardOptions>> load_dashboard_options(const std::string& config_file);
+core::Result<std::optional<DashboardOptions>> load_dashboard_options(
+    const std::string& config_file);
 
 /// Thread safety: start/stop from one thread. Runs its own network thread and worker pool.
 class Dashboard {

@@ -28,7 +28,8 @@ core::Status register_drift_tasks(TaskRegistry& registry);
 /// (the driver's limits_v over `axes`): a wider range is clamped to them and the message
 /// returned says so (empty when nothing changed); a range with nothing left inside is refused.
 /// The result is rounded inward to whole millivolts, the driver's resolution.
-core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage, std::initializer_list<int> axes,
-                                                 double& min_v, double& max_v);
+core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage,
+                                                 std::initializer_list<int> axes, double& min_v,
+                                                 double& max_v);
 
 }  // namespace semservo::tasks

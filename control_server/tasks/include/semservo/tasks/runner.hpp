@@ -28,7 +28,8 @@ struct RunnerOptions {
   /// The default gate's criteria ([quality] of the config); tasks with a min_snr_db parameter
   /// add theirs.
   QualityCriteria quality;
-  QualityGate gate;  ///< empty = every frame passes; the control server installs quality_gate(quality)
+  QualityGate
+      gate;  ///< empty = every frame passes; the control server installs quality_gate(quality)
   /// Finished runs kept in memory for status and wait queries (each holds its parameters,
   /// progress and result, 12-16 KB); older ones are on disk (`semservo runs list`). 64, not 256:
   /// a soak running a task every 5 s grew 7 % in resident memory until 256 were kept.
@@ -52,9 +53,9 @@ class TaskRunner {
   /// out_of_range (parameters), busy (hardware lease held), unavailable (run dir).
   /// `on_created` runs with the new run id before any event of the run is published (so a
   /// caller can start watching it without missing one).
-  core::Result<semservo::v1::TaskStarted> start(const semservo::v1::TaskRequest& request,
-                                                const std::string& who = {},
-                                                const std::function<void(const std::string&)>& on_created = {});
+  core::Result<semservo::v1::TaskStarted> start(
+      const semservo::v1::TaskRequest& request, const std::string& who = {},
+      const std::function<void(const std::string&)>& on_created = {});
   /// Cancels a run; empty run_id = the run holding the hardware lease.
   core::Status cancel(const std::string& run_id, const std::string& who = {});
   /// Progress of one run or of all known runs (running first).
@@ -107,11 +108,9 @@ class TaskRunner {
 /// Executes one device command on the hub (caller holds the lease for motion). Motion commands
 /// check `cancel` between steps so a cancel stops the stage where it is. `rate_v_per_s` > 0
 /// limits a stage axis' slew rate (volt moves).
-core::Result<semservo::v1::DeviceReply> execute_device_command(DeviceHub& hub,
-                                                               const semservo::v1::DeviceCommand& cmd,
-                                                               const CancelToken* cancel,
-                                                               const std::function<void(double)>& on_step = {},
-                                                               double rate_v_per_s = 0);
+core::Result<semservo::v1::DeviceReply> execute_device_command(
+    DeviceHub& hub, const semservo::v1::DeviceCommand& cmd, const CancelToken* cancel,
+    const std::function<void(double)>& on_step = {}, double rate_v_per_s = 0);
 std::vector<semservo::v1::DeviceStatus> read_device_status(DeviceHub& hub);
 
 }  // namespace semservo::tasks

@@ -100,7 +100,7 @@ struct QualityVerdict {
   double threshold_db = 0;      ///< the SNR floor applied; -inf when the gate has none
   double structure_sigma = 0;   ///< neighbour-line correlation in noise standard deviations
   double line_correlation = 0;  ///< the correlation itself (vision::estimate_structure)
-  std::string reason;  ///< why it failed, empty when passed
+  std::string reason;           ///< why it failed, empty when passed
 };
 
 /// Decides whether a frame is good enough to act on. The default (quality_gate()) asks whether
@@ -136,7 +136,7 @@ struct Progress {
 struct PlotRequest {
   std::string file;  ///< without extension
   std::string title;
-  std::string x;     ///< metric name, or "iteration" / "frame" / "t_s"
+  std::string x;  ///< metric name, or "iteration" / "frame" / "t_s"
   std::vector<std::string> y;
   std::string x_label, y_label;
   std::vector<double> h_lines;
@@ -155,8 +155,8 @@ class Task {
 
 /// How a task is registered.
 struct TaskInfo {
-  std::string name;         ///< e.g. "autofocus"
-  std::string description;  ///< one line
+  std::string name;             ///< e.g. "autofocus"
+  std::string description;      ///< one line
   bool moves_hardware = false;  ///< needs the hardware lease (stage, manipulator, gripper, focus)
   bool reads_devices = false;   ///< gets the devices without the lease, to read them only
   std::vector<ParamSpec> params;
@@ -206,7 +206,8 @@ class TaskContext {
   FrameSource& frames();
   /// Next frame newer than the last one this task saw and scanned after its last set_param took
   /// effect (so a control loop never acts on a stale frame). Counts towards frames_used.
-  core::Result<core::FramePtr> next_frame(std::chrono::milliseconds timeout = std::chrono::seconds(5));
+  core::Result<core::FramePtr> next_frame(
+      std::chrono::milliseconds timeout = std::chrono::seconds(5));
   /// Sets a SEM parameter; the next next_frame() waits for a frame that uses it.
   core::Result<ParamChange> set_param(const std::string& name, double value);
 
@@ -218,7 +219,8 @@ class TaskContext {
   /// Saves a frame as TIFF in the run directory (the "chosen frames"). A failed write is
   /// returned and also remembered: the run then ends Failed with that reason even if the task
   /// carries on (a run whose record is incomplete must not pass as a success).
-  core::Status save_frame(const std::string& name, const core::Frame& frame, const nlohmann::json& extra = {});
+  core::Status save_frame(const std::string& name, const core::Frame& frame,
+                          const nlohmann::json& extra = {});
   /// Remembers a failed run-directory write made by the task itself (the first one wins).
   void note_write_error(const core::Status& st) {
     if (st && !write_error_) write_error_ = st;
