@@ -449,6 +449,10 @@ TEST_CASE(
         break;
       }
       case 1: {
+        // A manual command is refused while a task holds the lease; wait for it, so that how
+        // many commands run does not depend on how fast the machine runs the tasks.
+        for (int i = 0; i < 400 && runner.lease_holder(); ++i)
+          std::this_thread::sleep_for(std::chrono::milliseconds(5));
         pb::DeviceCommand c;
         c.set_device("stage");
         c.set_action("move");
