@@ -8,5 +8,4 @@ semservo_add_library(client
   PRIVATE_DEPS
     fmt::fmt
 )
-target_include_directories(semservo_client PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 add_subdirectory(tasks)  # semservo::client_tasks: task and device API

@@ -1,6 +1,9 @@
 # semservo_add_library(NAME SOURCES ... DEPS ... [PRIVATE_DEPS ...])
-# Defines library semservo_NAME with alias semservo::NAME, the project's warnings and the
-# common/include directory. Sources are listed explicitly, never globbed.
+# Defines library semservo_NAME with alias semservo::NAME and the project's warnings. Its public
+# include directory is the module's own `include/` folder next to its CMakeLists.txt (headers as
+# include/semservo/<module>/x.hpp), and only that one: a file sees another module's headers only
+# when its target links that module, so an undeclared dependency fails to compile.
+# Sources are listed explicitly, never globbed.
 function(semservo_warnings target)
   target_compile_options(${target} PRIVATE -Wall -Wextra -Wpedantic -Wno-unused-parameter)
   if(SEMSERVO_WERROR)
@@ -12,7 +15,9 @@ function(semservo_add_library name)
   cmake_parse_arguments(ARG "" "" "SOURCES;DEPS;PRIVATE_DEPS" ${ARGN})
   add_library(semservo_${name} STATIC ${ARG_SOURCES})
   add_library(semservo::${name} ALIAS semservo_${name})
-  target_include_directories(semservo_${name} PUBLIC ${PROJECT_SOURCE_DIR}/common/include)
+  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/include)
+    target_include_directories(semservo_${name} PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+  endif()
   target_link_libraries(semservo_${name} PUBLIC ${ARG_DEPS} PRIVATE ${ARG_PRIVATE_DEPS})
   set_target_properties(semservo_${name} PROPERTIES POSITION_INDEPENDENT_CODE ON)
   semservo_warnings(semservo_${name})

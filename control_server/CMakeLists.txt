@@ -1,5 +1,6 @@
 # control_server: image-server link, client service, task seam (library + daemon).
 add_subdirectory(tasks)  # semservo::tasks: task runner, run directories, built-in tasks
+add_subdirectory(task_service)  # semservo::task_service: the runner behind the task seam
 add_subdirectory(dashboard)  # semservo::dashboard: the web dashboard (HTTP + WebSocket)
 
 semservo_add_library(control_server
@@ -18,7 +19,6 @@ semservo_add_library(control_server
     spdlog::spdlog
     fmt::fmt
 )
-target_include_directories(semservo_control_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 
 semservo_add_executable(semservo-control-server
   SOURCES src/main.cpp

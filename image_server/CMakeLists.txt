@@ -20,7 +20,6 @@ semservo_add_library(image_server
     spdlog::spdlog
     fmt::fmt
 )
-target_include_directories(semservo_image_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 
 semservo_add_executable(semservo-image-server
   SOURCES src/main.cpp

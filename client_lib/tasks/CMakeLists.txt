@@ -8,4 +8,3 @@ semservo_add_library(client_tasks
   PRIVATE_DEPS
     fmt::fmt
 )
-target_include_directories(semservo_client_tasks PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

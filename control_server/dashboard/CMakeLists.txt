@@ -21,7 +21,6 @@ semservo_add_library(dashboard
     spdlog::spdlog
     fmt::fmt
 )
-target_include_directories(semservo_dashboard PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 
 set(SEMSERVO_DASHBOARD_WEB_ROOT ${CMAKE_CURRENT_BINARY_DIR}/www CACHE INTERNAL "the dashboard page in the build tree")
 set(SEMSERVO_DASHBOARD_NODE_DIR ${CMAKE_CURRENT_BINARY_DIR}/npm CACHE INTERNAL "node_modules of the dashboard")

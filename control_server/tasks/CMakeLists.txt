@@ -27,20 +27,3 @@ semservo_add_library(tasks
     spdlog::spdlog
     fmt::fmt
 )
-target_include_directories(semservo_tasks PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-
-# semservo::task_service: the runner behind the control server's task seam, with auth checks.
-semservo_add_library(task_service
-  SOURCES
-    service.cpp
-  DEPS
-    semservo::tasks
-    semservo::auth
-    semservo::control_server
-    semservo::net
-    semservo::hw
-  PRIVATE_DEPS
-    spdlog::spdlog
-    fmt::fmt
-)
-target_include_directories(semservo_task_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

@@ -8,6 +8,7 @@ semservo_add_test(test_quality
   DEPS
     semservo::vision
     semservo::sim
+    semservo::io
     opencv_imgcodecs
 )
 # The CLI as a user runs it (separate binary so the library tests do not depend on the CLI).

@@ -1,0 +1,14 @@
+# semservo::task_service: the runner behind the control server's task seam, with auth checks.
+semservo_add_library(task_service
+  SOURCES
+    service.cpp
+  DEPS
+    semservo::tasks
+    semservo::auth
+    semservo::control_server
+    semservo::net
+    semservo::hw
+  PRIVATE_DEPS
+    spdlog::spdlog
+    fmt::fmt
+)
