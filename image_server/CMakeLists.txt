@@ -2,6 +2,7 @@
 semservo_add_library(image_server
   SOURCES
     src/image_server.cpp
+    src/param_info.cpp
     src/backend_factory.cpp
     src/synthetic_scan_controller.cpp
     src/fake_devices_host.cpp
@@ -13,7 +14,6 @@ semservo_add_library(image_server
     opencv_core
   PRIVATE_DEPS
     semservo::sim
-    semservo::sim_plants
     nlohmann_json::nlohmann_json
     opencv_imgproc
     tomlplusplus::tomlplusplus

@@ -7,8 +7,8 @@
 
 #include "semservo/hw/fake_mm3a.hpp"
 #include "semservo/hw/fake_nv40.hpp"
+#include "semservo/sim/plants.hpp"
 #include "semservo/sim/world.hpp"
-#include "sim_plants.hpp"
 
 namespace semservo::image_server {
 
@@ -30,8 +30,8 @@ core::Result<std::unique_ptr<FakeDevicesHost>> FakeDevicesHost::start(
   }
   auto impl = std::make_unique<Impl>();
   impl->world = world;
-  impl->nv40 = std::make_unique<hw::FakeNv40>(std::make_shared<tools::SimPiezoPlant>(world));
-  impl->mm3a = std::make_unique<hw::FakeMm3a>(std::make_shared<tools::SimManipulatorPlant>(world));
+  impl->nv40 = std::make_unique<hw::FakeNv40>(std::make_shared<sim::SimPiezoPlant>(world));
+  impl->mm3a = std::make_unique<hw::FakeMm3a>(std::make_shared<sim::SimManipulatorPlant>(world));
   if (auto st = impl->nv40->start(); st) {
     return Error(st.code, "fake NV 40/3: " + st.message());
   }

@@ -11,6 +11,7 @@
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/steady_timer.hpp>
 
+#include "param_info.hpp"
 #include "semservo/net/convert.hpp"
 #include "semservo/net/subscription.hpp"
 
@@ -339,7 +340,7 @@ void ImageServer::handle_get(const net::SessionPtr& s, const Envelope& env) {
   if (name == "all" || name.empty()) {
     for (const auto& spec : hw::scan_param_specs()) {
       auto v = backend_.scan->get(spec.name);
-      if (v) net::param_info(spec, *v, *r->add_params());
+      if (v) param_info(spec, *v, *r->add_params());
     }
   } else {
     const hw::ParamSpec* spec = hw::find_param_spec(name);
@@ -350,7 +351,7 @@ void ImageServer::handle_get(const net::SessionPtr& s, const Envelope& env) {
                           env.request_id()));
       return;
     }
-    net::param_info(*spec, *v, *r->add_params());
+    param_info(*spec, *v, *r->add_params());
   }
   s->send(reply);
 }
@@ -382,7 +383,7 @@ void ImageServer::handle_set(const net::SessionPtr& s, const Envelope& env) {
   reply.set_request_id(env.request_id());
   auto* r = reply.mutable_set_param_reply();
   auto now = backend_.scan->get(req.name());
-  net::param_info(*spec, now ? *now : *v, *r->mutable_param());
+  param_info(*spec, now ? *now : *v, *r->mutable_param());
   r->set_effective_from_sequence(effective);
   r->set_settings_generation(backend_.scan->settings_generation());
   spdlog::info("{} = {} {} (from frame {})", req.name(), now ? *now : *v, spec->unit, effective);

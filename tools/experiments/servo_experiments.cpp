@@ -26,9 +26,9 @@
 #include "semservo/control/servo.hpp"
 #include "semservo/hw/fake_nv40.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
+#include "semservo/sim/plants.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/registration.hpp"
-#include "sim_plants.hpp"
 
 namespace {
 
@@ -64,7 +64,7 @@ class Rig {
     world_ = std::make_shared<sim::World>(cfg);
     set_param("dwell_ns", dwell_ns);
     set_param("focus_step", std::round(world_->truth().best_focus_step));
-    fake_ = std::make_unique<hw::FakeNv40>(std::make_shared<tools::SimPiezoPlant>(world_));
+    fake_ = std::make_unique<hw::FakeNv40>(std::make_shared<sim::SimPiezoPlant>(world_));
     if (auto st = fake_->start(); st) die(st.message());
     hw::Nv40Config nv;
     nv.axis_count = 2;

@@ -13,8 +13,8 @@
 
 #include "semservo/hw/fake_mm3a.hpp"
 #include "semservo/hw/fake_nv40.hpp"
+#include "semservo/sim/plants.hpp"
 #include "semservo/sim/world.hpp"
-#include "sim_plants.hpp"
 
 namespace {
 std::atomic<bool> g_stop{false};
@@ -57,8 +57,8 @@ int main(int argc, char** argv) {
       return 2;
     }
     world = w.value();
-    piezo = std::make_shared<tools::SimPiezoPlant>(world);
-    manip = std::make_shared<tools::SimManipulatorPlant>(world);
+    piezo = std::make_shared<sim::SimPiezoPlant>(world);
+    manip = std::make_shared<sim::SimManipulatorPlant>(world);
     if (closed_loop) {
       fmt::print(stderr,
                  "semservo-fake-devices: --closed-loop needs position sensors; the "

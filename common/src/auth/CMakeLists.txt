@@ -8,6 +8,7 @@ semservo_add_library(auth
     semservo::core
     semservo::proto
     semservo::net
+    semservo::hw  # config.hpp: the [devices] defaults are the NV 40/3 output range
   PRIVATE_DEPS
     OpenSSL::Crypto
     tomlplusplus::tomlplusplus

@@ -10,7 +10,6 @@ semservo_add_library(net
     tls.cpp
   DEPS
     semservo::core
-    semservo::hw
     semservo::proto
     Boost::boost
     OpenSSL::SSL

@@ -645,20 +645,6 @@ Envelope make_status(const core::Error& e, std::uint64_t request_id) {
   return make_status(to_code(e.code), e.message(), request_id);
 }
 
-void param_info(const hw::ParamSpec& spec, double value, pb::ParamInfo& out) {
-  out.set_name(spec.name);
-  out.set_unit(spec.unit);
-  if (spec.integer)
-    out.mutable_value()->set_integer(static_cast<std::int64_t>(value));
-  else
-    out.mutable_value()->set_number(value);
-  out.set_min(spec.min);
-  out.set_max(spec.max);
-  out.set_description(spec.description);
-  out.clear_allowed();
-  for (double a : spec.allowed) out.add_allowed(a);
-}
-
 core::Result<double> numeric_value(const pb::Value& v, const std::string& name) {
   switch (v.kind_case()) {
     case pb::Value::kNumber:

@@ -5,13 +5,13 @@
 #include "semservo/hw/fake_nv40.hpp"
 #include "semservo/hw/mm3a_serial_manipulator.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
-#include "sim_plants.hpp"
+#include "semservo/sim/plants.hpp"
 
 using namespace semservo;
 
 TEST_CASE("NV40 driver -> PTY -> fake NV40 -> simulated stage", "[unit][devices][sim]") {
   auto world = std::make_shared<sim::World>(sim::WorldConfig{});
-  hw::FakeNv40 fake(std::make_shared<tools::SimPiezoPlant>(world));
+  hw::FakeNv40 fake(std::make_shared<sim::SimPiezoPlant>(world));
   REQUIRE_FALSE(fake.start());
   hw::Nv40SerialStage stage(hw::make_asio_serial_line(fake.device_path()));
   REQUIRE_FALSE(stage.connect());
@@ -32,7 +32,7 @@ TEST_CASE("NV40 driver -> PTY -> fake NV40 -> simulated stage", "[unit][devices]
 
 TEST_CASE("MM3A driver -> PTY -> fake MM3A -> simulated manipulator", "[unit][devices][sim]") {
   auto world = std::make_shared<sim::World>(sim::WorldConfig{});
-  hw::FakeMm3a fake(std::make_shared<tools::SimManipulatorPlant>(world));
+  hw::FakeMm3a fake(std::make_shared<sim::SimManipulatorPlant>(world));
   REQUIRE_FALSE(fake.start());
   hw::Mm3aSerialManipulator arm(
       hw::make_asio_serial_line(fake.device_path(), hw::mm3a_serial_config()));

@@ -7,7 +7,6 @@
 
 #include "semservo/core/error.hpp"
 #include "semservo/core/frame.hpp"
-#include "semservo/hw/scan_controller.hpp"
 #include "semservo/net/framing.hpp"
 
 namespace semservo::net {
@@ -68,8 +67,6 @@ core::Error from_proto(const pb::Status& s);
 Envelope make_status(pb::Code code, std::string reason, std::uint64_t request_id = 0);
 Envelope make_status(const core::Error& e, std::uint64_t request_id = 0);
 
-/// ParamInfo for a spec and current value.
-void param_info(const hw::ParamSpec& spec, double value, pb::ParamInfo& out);
 /// Numeric value of a typed Value (integer, number or flag); invalid_argument for text or unset.
 core::Result<double> numeric_value(const pb::Value& v, const std::string& param_name);
 
