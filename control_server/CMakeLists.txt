@@ -8,12 +8,10 @@ semservo_add_library(control_server
     src/control_server.cpp
     src/image_link.cpp
     src/task_service.cpp
-    src/task_service_factory.cpp
   DEPS
     semservo::net
     semservo::core
     semservo::auth
-    semservo::task_service
   PRIVATE_DEPS
     tomlplusplus::tomlplusplus
     spdlog::spdlog

@@ -92,10 +92,6 @@ core::Status load_config(const std::string& path, ControlServerOptions& o) {
 
 ControlServer::ControlServer(ControlServerOptions opts, TaskServiceFactory make_tasks)
     : opts_(std::move(opts)), make_tasks_(std::move(make_tasks)) {
-  if (!make_tasks_)
-    make_tasks_ = [](ImageLink& l, const ControlServerOptions& o) {
-      return make_task_service(l, o);
-    };
   link_ = std::make_unique<ImageLink>(io_.get_executor(), opts_.link);
 }
 
@@ -117,7 +113,7 @@ core::Result<std::uint16_t> ControlServer::start() {
   if (!opts_.port_file.empty()) {
     if (auto st = net::write_port_file(opts_.port_file, port_)) return st;
   }
-  tasks_ = make_tasks_(*link_, opts_);
+  if (make_tasks_) tasks_ = make_tasks_(*link_, opts_);
   if (!tasks_) tasks_ = std::make_unique<UnimplementedTaskService>();
   link_->add_frame_listener([this](const core::FramePtr& f) { on_frame(f); });
   server_->start();

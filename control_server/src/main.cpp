@@ -120,7 +120,7 @@ int main(int argc, char** argv) {
   }
 
   try {
-    control_server::ControlServer server(opts);
+    control_server::ControlServer server(opts, tasks::make_task_service);
     auto port = server.start();
     if (!port) {
       std::fprintf(stderr, "semservo-control-server: %s\n", port.error().message().c_str());

@@ -2,6 +2,7 @@
 semservo_add_library(task_service
   SOURCES
     service.cpp
+    task_service_factory.cpp
   DEPS
     semservo::tasks
     semservo::auth

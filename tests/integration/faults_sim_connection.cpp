@@ -39,7 +39,7 @@ TEST_CASE(
   co.link.backoff_initial = 20ms;
   co.link.backoff_max = 200ms;
   co.shutdown_deadline = 300ms;
-  control_server::ControlServer control(co);
+  control_server::ControlServer control(co, tasks::make_task_service);
   auto cp = control.start();
   REQUIRE(cp.ok());
 

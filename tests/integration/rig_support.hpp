@@ -22,6 +22,7 @@
 #include "semservo/client/client.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
+#include "semservo/tasks/service.hpp"
 
 namespace semservo::test {
 
@@ -81,7 +82,7 @@ inline std::unique_ptr<control_server::ControlServer> start_rig_control_server(
   co.authenticator = da.server;
   co.config_file = config.string();
   co.shutdown_deadline = std::chrono::milliseconds(500);
-  auto control = std::make_unique<control_server::ControlServer>(co);
+  auto control = std::make_unique<control_server::ControlServer>(co, tasks::make_task_service);
   auto cp = control->start();
   REQUIRE(cp.ok());
   control_port = *cp;

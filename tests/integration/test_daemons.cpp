@@ -10,6 +10,7 @@
 #include "semservo/hw/scan_controller.hpp"
 #include "semservo/image_server/synthetic_scan_controller.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/tasks/service.hpp"
 #include "semservo_test/loopback_rig.hpp"
 
 using namespace semservo;
@@ -436,7 +437,7 @@ TEST_CASE("4096x4096 16-bit frames stream intact from the image server through t
   co.listen = {"127.0.0.1", 0};
   co.link.image_server = {"127.0.0.1", *ip};
   co.shutdown_deadline = 500ms;
-  control_server::ControlServer control(co);
+  control_server::ControlServer control(co, tasks::make_task_service);
   auto cp = control.start();
   REQUIRE(cp.ok());
   client::Client c;
@@ -552,7 +553,7 @@ struct BlockRig {
     co.link.image_server = {"127.0.0.1", *ip};
     co.shutdown_deadline = 500ms;
     co.session.max_message_bytes = co.link.session.max_message_bytes = max_message_bytes;
-    control = std::make_unique<control_server::ControlServer>(co);
+    control = std::make_unique<control_server::ControlServer>(co, tasks::make_task_service);
     auto cp = control->start();
     REQUIRE(cp.ok());
     control_port = *cp;
@@ -730,7 +731,7 @@ TEST_CASE(
   co.listen = {"0.0.0.0", 0};
   co.shutdown_deadline = 500ms;
   {
-    control_server::ControlServer control(co);
+    control_server::ControlServer control(co, tasks::make_task_service);
     auto p = control.start();
     REQUIRE_FALSE(p);
     CHECK_THAT(p.error().message(), Catch::Contains("--insecure-no-auth"));

@@ -19,6 +19,7 @@
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/core/frame_queue.hpp"
 #include "semservo/image_server/image_server.hpp"
+#include "semservo/tasks/service.hpp"
 #include "semservo_test/test_pki.hpp"
 
 namespace semservo::test {
@@ -72,7 +73,7 @@ struct TlsRig {
     co.tls = tls->server;
     co.config_file = config.string();
     co.shutdown_deadline = 500ms;
-    control = std::make_unique<control_server::ControlServer>(co);
+    control = std::make_unique<control_server::ControlServer>(co, tasks::make_task_service);
     auto cp = control->start();
     REQUIRE(cp.ok());
     control_port = *cp;

@@ -16,6 +16,7 @@
 #include <catch2/catch.hpp>
 
 #include "semservo/net/server.hpp"
+#include "semservo/tasks/service.hpp"
 
 namespace semservo::test {
 namespace asio = boost::asio;
@@ -72,7 +73,7 @@ void LoopbackRig::start_control_server() {
   co.session.frame_queue_depth = o_.control_queue_depth;
   co.session.socket_send_buffer_bytes = o_.control_send_buffer_bytes;
   co.shutdown_deadline = std::chrono::milliseconds(500);
-  control_ = std::make_unique<control_server::ControlServer>(co);
+  control_ = std::make_unique<control_server::ControlServer>(co, tasks::make_task_service);
   auto p = control_->start();
   REQUIRE(p.ok());
   control_port_ = *p;

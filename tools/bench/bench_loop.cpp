@@ -19,6 +19,7 @@
 #include "semservo/hw/nv40_serial_stage.hpp"
 #include "semservo/hw/stub_serial_line.hpp"
 #include "semservo/image_server/image_server.hpp"
+#include "semservo/tasks/service.hpp"
 #include "semservo/vision/registration.hpp"
 
 namespace {
@@ -57,7 +58,7 @@ void BM_LoopLatency_ScanEndToCommand(benchmark::State& state) {
   control_server::ControlServerOptions co;
   co.listen = {"127.0.0.1", 0};
   co.link.image_server = {"127.0.0.1", *ip};
-  control_server::ControlServer control(co);
+  control_server::ControlServer control(co, tasks::make_task_service);
   if (!control.start()) {
     state.SkipWithError("control server did not start");
     return;

@@ -24,6 +24,7 @@
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/image_server/synthetic_scan_controller.hpp"
+#include "semservo/tasks/service.hpp"
 
 using namespace semservo;
 using namespace std::chrono_literals;
@@ -104,7 +105,7 @@ void BM_Stream(benchmark::State& state) {
   control_server::ControlServerOptions co;
   co.listen = {"127.0.0.1", 0};
   co.link.image_server = {"127.0.0.1", *ip};
-  control_server::ControlServer control(co);
+  control_server::ControlServer control(co, tasks::make_task_service);
   auto cp = control.start();
   if (!cp) {
     state.SkipWithError(cp.error().message().c_str());

@@ -9,4 +9,4 @@ semservo_add_executable(servo_experiments SOURCES servo_experiments.cpp
 semservo_add_executable(focus_experiments SOURCES focus_experiments.cpp DEPS semservo::control semservo::vision semservo::sim opencv_imgcodecs)
 semservo_add_executable(sim_experiments SOURCES sim_experiments.cpp DEPS semservo::sim)
 semservo_add_executable(large_frame_experiment SOURCES large_frame_experiment.cpp
-  DEPS semservo::image_server semservo::control_server semservo::client semservo::sim)
+  DEPS semservo::image_server semservo::control_server semservo::task_service semservo::client semservo::sim)

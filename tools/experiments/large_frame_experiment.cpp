@@ -21,6 +21,7 @@
 #include "semservo/image_server/image_server.hpp"
 #include "semservo/sim/sim_scan_controller.hpp"
 #include "semservo/sim/world.hpp"
+#include "semservo/tasks/service.hpp"
 
 using namespace semservo;
 using Clock = std::chrono::steady_clock;
@@ -121,7 +122,7 @@ int main(int argc, char** argv) {
   control_server::ControlServerOptions co;
   co.listen = {"127.0.0.1", 0};
   co.link.image_server = {"127.0.0.1", *ip};
-  control_server::ControlServer control(co);
+  control_server::ControlServer control(co, tasks::make_task_service);
   auto cp = control.start();
   if (!cp) return std::fprintf(stderr, "%s\n", cp.error().message().c_str()), 1;
   client::Client c;

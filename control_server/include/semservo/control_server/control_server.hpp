@@ -43,7 +43,8 @@ using TaskServiceFactory =
 /// Thread safety: start/stop from one thread; accessors from any thread.
 class ControlServer final : public net::Service {
  public:
-  /// `make_tasks` defaults to make_task_service().
+  /// `make_tasks` builds the task service at start(); without one every task envelope is
+  /// answered UNIMPLEMENTED. The daemon passes tasks::make_task_service (semservo::task_service).
   explicit ControlServer(ControlServerOptions opts, TaskServiceFactory make_tasks = {});
   ~ControlServer() override;
 

@@ -3,7 +3,8 @@
 /// (TaskRequest, CancelTask, TaskStatusRequest, DeviceCommand) to a TaskService together with
 /// a channel back to the client that sent it. The service answers through the channel (echoing
 /// the request_id) and may keep pushing TaskProgress / TaskResult on it while the task runs.
-/// make_task_service() (src/task_service_factory.cpp) chooses the implementation.
+/// Whoever builds the ControlServer chooses the implementation (ControlServer's `make_tasks`;
+/// the daemon's is tasks::make_task_service, in semservo::task_service).
 #include <cstdint>
 #include <memory>
 #include <optional>
@@ -60,8 +61,5 @@ class UnimplementedTaskService final : public TaskService {
  public:
   void handle(const net::Envelope& env, std::shared_ptr<ClientChannel> client) override;
 };
-
-/// Builds the task service the control server runs with.
-std::unique_ptr<TaskService> make_task_service(ImageLink& link, const ControlServerOptions& opts);
 
 }  // namespace semservo::control_server

@@ -40,6 +40,11 @@ hw::Nv40Config nv40_config(const auth::Config::Devices& devices);
 core::Result<std::unique_ptr<control_server::TaskService>> make_runner_task_service(
     control_server::ImageLink& link, const control_server::ControlServerOptions& opts);
 
+/// The control server's task service as ControlServer's factory (what the daemon runs): as
+/// make_runner_task_service(), but an error is thrown as std::runtime_error naming the cause.
+std::unique_ptr<control_server::TaskService> make_task_service(
+    control_server::ImageLink& link, const control_server::ControlServerOptions& opts);
+
 /// The TaskRunner inside a running service (for the dashboard); null for other services.
 TaskRunner* runner_of(control_server::TaskService& service);
 
