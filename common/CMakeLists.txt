@@ -8,3 +8,4 @@ add_subdirectory(src/hw)        # semservo::hw      device roles and serial driv
 add_subdirectory(src/sim)       # semservo::sim     the simulated SEM world and fake devices
 add_subdirectory(src/net)       # semservo::net     framing, sessions, servers, auth
 add_subdirectory(src/auth)      # semservo::auth    pre-shared keys, HMAC handshake, roles, config
+add_subdirectory(src/runs)      # semservo::runs    run directories read back, "k=v" parameter text

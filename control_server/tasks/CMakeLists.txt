@@ -19,6 +19,7 @@ semservo_add_library(tasks
     semservo::vision
     semservo::control
     semservo::io
+    semservo::runs
     nlohmann_json::nlohmann_json
     opencv_core
   PRIVATE_DEPS

@@ -1,6 +1,5 @@
 #include "semservo/tasks/params.hpp"
 
-#include <charconv>
 #include <cmath>
 
 #include <fmt/format.h>
@@ -100,18 +99,6 @@ std::string to_string(const ParamValue& v) {
     std::string operator()(const std::string& s) const { return s; }
   };
   return std::visit(V{}, v);
-}
-
-ParamValue guess_value(std::string_view text) {
-  if (text == "true" || text == "yes" || text == "on") return true;
-  if (text == "false" || text == "no" || text == "off") return false;
-  std::int64_t i = 0;
-  auto [p, ec] = std::from_chars(text.data(), text.data() + text.size(), i);
-  if (ec == std::errc() && p == text.data() + text.size()) return i;
-  double d = 0;
-  auto [p2, ec2] = std::from_chars(text.data(), text.data() + text.size(), d);
-  if (ec2 == std::errc() && p2 == text.data() + text.size()) return d;
-  return std::string(text);
 }
 
 ParamValue from_proto(const semservo::v1::Value& v) {

@@ -11,7 +11,7 @@ semservo_add_executable(semservo
     semservo::client
     semservo::client_tasks
     semservo::auth
-    semservo::tasks
+    semservo::runs
     semservo::io
     semservo::vision
     opencv_imgcodecs

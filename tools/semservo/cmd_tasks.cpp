@@ -17,8 +17,8 @@
 #include "semservo/auth/config.hpp"
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
-#include "semservo/tasks/params.hpp"
-#include "semservo/tasks/run_dir.hpp"
+#include "semservo/runs/param_value.hpp"
+#include "semservo/runs/run_index.hpp"
 
 namespace semservo::cli {
 
@@ -230,7 +230,7 @@ core::Result<client::TaskParams> parse_params(const std::vector<std::string>& kv
       return core::Error(core::Errc::invalid_argument,
                          fmt::format("--param '{}': expected NAME=VALUE", kv));
     }
-    auto v = tasks::guess_value(kv.substr(eq + 1));
+    auto v = runs::guess_value(kv.substr(eq + 1));
     out[kv.substr(0, eq)] = std::visit([](const auto& x) { return client::TaskParam(x); }, v);
   }
   return out;
@@ -335,7 +335,7 @@ int runs_list(Context& ctx, const std::string& dir, std::size_t limit) {
   if (!fs::is_directory(root))
     return fail(
         ctx, core::Error(core::Errc::not_found, fmt::format("no runs folder {}", root.string())));
-  auto runs = tasks::list_runs(root);
+  auto runs = runs::list_runs(root);
   if (ctx.json) {
     json arr = json::array();
     for (std::size_t i = 0; i < runs.size() && i < limit; ++i) {
@@ -363,7 +363,7 @@ int runs_list(Context& ctx, const std::string& dir, std::size_t limit) {
 }
 
 int runs_show(Context& ctx, const std::string& dir, const std::string& id) {
-  auto r = tasks::find_run(runs_root(ctx, dir), id);
+  auto r = runs::find_run(runs_root(ctx, dir), id);
   if (!r) return fail(ctx, r.error());
   if (ctx.json) {
     std::printf("%s\n", json{{"run_id", r->run_id},

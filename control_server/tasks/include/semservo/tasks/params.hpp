@@ -12,6 +12,7 @@
 #include <nlohmann/json.hpp>
 
 #include "semservo/core/error.hpp"
+#include "semservo/runs/param_value.hpp"
 #include "semservo/v1/params.pb.h"
 
 namespace semservo::tasks {
@@ -19,7 +20,7 @@ namespace semservo::tasks {
 enum class ParamType { number, integer, flag, text };
 std::string_view type_name(ParamType t);
 
-using ParamValue = std::variant<double, std::int64_t, bool, std::string>;
+using ParamValue = runs::ParamValue;
 
 /// One declared parameter.
 struct ParamSpec {
@@ -70,8 +71,7 @@ core::Result<Params> resolve_params(std::string_view task, const std::vector<Par
 
 ParamValue from_proto(const semservo::v1::Value& v);
 void to_proto(const ParamValue& v, semservo::v1::Value& out);
-/// Reads "k=v" text as typed as it looks: true/false, integer, number, else text.
-ParamValue guess_value(std::string_view text);
+using runs::guess_value;  ///< "k=v" text typed as it looks (semservo::runs, shared with the CLI)
 std::string to_string(const ParamValue& v);
 nlohmann::json to_json(const ParamValue& v);
 

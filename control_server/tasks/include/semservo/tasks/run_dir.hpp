@@ -12,6 +12,7 @@
 
 #include "semservo/core/error.hpp"
 #include "semservo/core/frame.hpp"
+#include "semservo/runs/run_index.hpp"
 
 namespace semservo::tasks {
 
@@ -59,16 +60,10 @@ class IterationLog {
   std::vector<Row> rows_;
 };
 
-/// One run as found on disk (for `semservo runs list|show`).
-struct RunRecord {
-  std::string run_id;
-  std::filesystem::path path;
-  nlohmann::json summary;  ///< summary.json, or null while the run is going / was killed
-  nlohmann::json params;   ///< params.json
-};
-
-/// Runs under `root`, newest first. Unreadable entries are reported with a null summary.
-std::vector<RunRecord> list_runs(const std::filesystem::path& root);
-core::Result<RunRecord> find_run(const std::filesystem::path& root, const std::string& run_id);
+/// Reading run directories back (for `semservo runs list|show`) is semservo::runs, which the CLI
+/// shares without linking the task runner.
+using runs::find_run;
+using runs::list_runs;
+using runs::RunRecord;
 
 }  // namespace semservo::tasks
