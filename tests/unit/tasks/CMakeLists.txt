@@ -7,3 +7,6 @@ semservo_add_test(test_quality_gate
   SOURCES test_quality_gate.cpp
   DEPS semservo::tasks semservo::sim
 )
+# Motion safety over random command sequences through the runner and the real NV 40/3 driver.
+semservo_add_test(test_property_motion SOURCES test_property_motion.cpp
+  DEPS semservo::tasks semservo::task_service semservo::auth semservo::hw fmt::fmt)
