@@ -2,6 +2,7 @@
 semservo_add_library(image_server
   SOURCES
     src/image_server.cpp
+    src/param_info.cpp
     src/backend_factory.cpp
     src/synthetic_scan_controller.cpp
     src/fake_devices_host.cpp
@@ -13,14 +14,12 @@ semservo_add_library(image_server
     opencv_core
   PRIVATE_DEPS
     semservo::sim
-    semservo::sim_plants
     nlohmann_json::nlohmann_json
     opencv_imgproc
     tomlplusplus::tomlplusplus
     spdlog::spdlog
     fmt::fmt
 )
-target_include_directories(semservo_image_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 
 semservo_add_executable(semservo-image-server
   SOURCES src/main.cpp
