@@ -3,38 +3,24 @@
 #include <algorithm>
 #include <cmath>
 #include <stdexcept>
+#include <utility>
 
 #include "semservo/sim/random.hpp"
 
 namespace semservo::sim {
 
 DriftConfig DriftConfig::preset(const std::string& name) {
-  DriftConfig c;
-  if (name == "none") return c;
-  if (name == "thesis") {
-    // Table 3.8 (10,000x, pixel 21.23 nm): translation changes by about (-1.51, +1.0) px every
-    // 30 s, i.e. (-1.07, +0.71) nm/s; tables 3.9-3.10 show ~0.6 nm/s along y at 15-20 kx.
-    c.vx_nm_s = -1.069;
-    c.vy_nm_s = 0.708;
-    c.settle_x_nm = 3.0;
-    c.settle_y_nm = -2.0;
-    c.settle_tau_s = 120;
-    c.walk_nm_per_sqrt_s = 0.05;
-    c.charging_jump_rate_hz = 0.01;
-    c.charging_jump_nm = 15;
-    return c;
-  }
-  if (name == "strong") {
-    c.vx_nm_s = -4.0;
-    c.vy_nm_s = 2.5;
-    c.settle_x_nm = 20;
-    c.settle_y_nm = -15;
-    c.settle_tau_s = 120;
-    c.walk_nm_per_sqrt_s = 0.3;
-    c.charging_jump_rate_hz = 0.03;
-    c.charging_jump_nm = 40;
-    return c;
-  }
+  // DriftConfig's fields in order: vx, vy (nm/s), settle x, y (nm), settle tau (s), walk
+  // (nm/sqrt(s)), charging jumps (rate Hz, size nm).
+  static const std::pair<const char*, DriftConfig> kPresets[] = {
+      {"none", {}},
+      // Table 3.8 (10,000x, pixel 21.23 nm): translation changes by about (-1.51, +1.0) px every
+      // 30 s, i.e. (-1.07, +0.71) nm/s; tables 3.9-3.10 show ~0.6 nm/s along y at 15-20 kx.
+      {"thesis", {-1.069, 0.708, 3.0, -2.0, 120, 0.05, 0.01, 15}},
+      {"strong", {-4.0, 2.5, 20, -15, 120, 0.3, 0.03, 40}},
+  };
+  for (const auto& [n, c] : kPresets)
+    if (name == n) return c;
   throw std::invalid_argument("drift preset '" + name + "' is not one of none, thesis, strong");
 }
 
