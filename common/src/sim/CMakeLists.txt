@@ -6,6 +6,9 @@ semservo_add_library(sim
     specimen.cpp
     piezo_stage.cpp
     drift.cpp
+    scan_timeline.cpp
+    raster_segment.cpp
+    detector.cpp
     world.cpp
     world_config.cpp
   DEPS

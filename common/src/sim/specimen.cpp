@@ -112,11 +112,24 @@ double smoothstep(double e0, double e1, double x) {
   return t * t * (3 - 2 * t);
 }
 
+// The grid `f` times coarser than g over the same area, one cell wider on each side: its cell
+// (c, r) centre sits at the centre of g's f x f block (c, r).
+RasterGrid coarser(const RasterGrid& g, int f) {
+  RasterGrid c = g;
+  c.cols = g.cols / f + 2;
+  c.rows = g.rows / f + 2;
+  const double centre = (f - 1) / 2.0;
+  c.x0_um = g.x0_um + centre * (g.dux_um + g.dvx_um);
+  c.y0_um = g.y0_um + centre * (g.duy_um + g.dvy_um);
+  c.dux_um *= f, c.duy_um *= f, c.dvx_um *= f, c.dvy_um *= f;
+  return c;
+}
+
 // Fills out (CV_32F, g.rows x g.cols) with base * (1 + fractal texture), alias-free: octaves
 // shorter than 2 px are dropped (their mean is zero), octaves under 8 px are sampled per pixel,
 // 8-32 px on a 2x, 32-256 px on a 4x and longer ones on a 16x coarser grid, then interpolated.
 void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalTexture& t,
-                     float base, cv::Mat& out) {
+                     float base, cv::Mat& out, RasterScratch& scratch) {
   out.create(g.rows, g.cols, CV_32F);
   out.setTo(0);
   const double p = g.pixel_um();
@@ -124,28 +137,21 @@ void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalT
   for (int k = 0; k < t.octaves; ++k)
     norm += std::pow(t.lambda_min_um * std::pow(2.07, k), 2 * t.hurst);
   norm = std::sqrt(norm);
-  thread_local cv::Mat coarse, mid, far, up;
-  coarse.release();
-  mid.release();
-  far.release();
-  RasterGrid gf = g;  // 16x coarser for octaves >= 256 px
-  gf.cols = g.cols / 16 + 2;
-  gf.rows = g.rows / 16 + 2;
-  gf.x0_um = g.x0_um + 7.5 * (g.dux_um + g.dvx_um);
-  gf.y0_um = g.y0_um + 7.5 * (g.duy_um + g.dvy_um);
-  gf.dux_um *= 16, gf.duy_um *= 16, gf.dvx_um *= 16, gf.dvy_um *= 16;
-  RasterGrid gm = g;  // half resolution for octaves of 8-32 px
-  gm.cols = g.cols / 2 + 2;
-  gm.rows = g.rows / 2 + 2;
-  gm.x0_um = g.x0_um + 0.5 * (g.dux_um + g.dvx_um);
-  gm.y0_um = g.y0_um + 0.5 * (g.duy_um + g.dvy_um);
-  gm.dux_um *= 2, gm.duy_um *= 2, gm.dvx_um *= 2, gm.dvy_um *= 2;
-  RasterGrid gc = g;
-  gc.cols = g.cols / 4 + 2;
-  gc.rows = g.rows / 4 + 2;
-  gc.x0_um = g.x0_um + 1.5 * (g.dux_um + g.dvx_um);
-  gc.y0_um = g.y0_um + 1.5 * (g.duy_um + g.dvy_um);
-  gc.dux_um *= 4, gc.duy_um *= 4, gc.dvx_um *= 4, gc.dvy_um *= 4;
+  // The coarser grids, each zeroed when an octave first lands on it.
+  struct Coarse {
+    RasterGrid grid;
+    int factor;
+    cv::Mat& sum;
+    bool used = false;
+  };
+  Coarse mid{coarser(g, 2), 2, scratch.mid};        // octaves of 8-32 px
+  Coarse coarse{coarser(g, 4), 4, scratch.coarse};  // octaves of 32-256 px
+  Coarse far{coarser(g, 16), 16, scratch.far};      // octaves of 256 px and more
+  auto add_octave = [&](const RasterGrid& grid, cv::Mat& sum, int id, double lam, float amp) {
+    for (int r = 0; r < grid.rows; ++r)
+      tex.add_row(sum.ptr<float>(r), grid.cols, grid.x0_um + r * grid.dvx_um,
+                  grid.y0_um + r * grid.dvy_um, grid.dux_um, grid.duy_um, id, lam, amp);
+  };
   for (int k = 0; k < t.octaves; ++k) {
     const double lam = t.lambda_min_um * std::pow(2.07, k);
     const double w = smoothstep(2.0, 4.0, lam / p);
@@ -153,47 +159,23 @@ void fill_background(const TextureBank& tex, const RasterGrid& g, const FractalT
     const auto amp = static_cast<float>(t.amp * w * std::pow(lam, t.hurst) / norm);
     const int id = t.first_octave_id + k;
     if (lam < 8 * p) {
-      for (int r = 0; r < g.rows; ++r)
-        tex.add_row(out.ptr<float>(r), g.cols, g.x0_um + r * g.dvx_um, g.y0_um + r * g.dvy_um,
-                    g.dux_um, g.duy_um, id, lam, amp);
-    } else if (lam < 32 * p) {
-      if (mid.empty()) {
-        mid.create(gm.rows, gm.cols, CV_32F);
-        mid.setTo(0);
-      }
-      for (int r = 0; r < gm.rows; ++r)
-        tex.add_row(mid.ptr<float>(r), gm.cols, gm.x0_um + r * gm.dvx_um, gm.y0_um + r * gm.dvy_um,
-                    gm.dux_um, gm.duy_um, id, lam, amp);
-    } else if (lam >= 256 * p) {
-      // Much longer than the field: smooth across it, a 16x coarser grid suffices.
-      if (far.empty()) {
-        far.create(gf.rows, gf.cols, CV_32F);
-        far.setTo(0);
-      }
-      for (int r = 0; r < gf.rows; ++r)
-        tex.add_row(far.ptr<float>(r), gf.cols, gf.x0_um + r * gf.dvx_um, gf.y0_um + r * gf.dvy_um,
-                    gf.dux_um, gf.duy_um, id, lam, amp);
-    } else {
-      if (coarse.empty()) {
-        coarse.create(gc.rows, gc.cols, CV_32F);
-        coarse.setTo(0);
-      }
-      for (int r = 0; r < gc.rows; ++r)
-        tex.add_row(coarse.ptr<float>(r), gc.cols, gc.x0_um + r * gc.dvx_um,
-                    gc.y0_um + r * gc.dvy_um, gc.dux_um, gc.duy_um, id, lam, amp);
+      add_octave(g, out, id, lam, amp);
+      continue;
     }
+    // Octaves much longer than the field are smooth across it: a 16x coarser grid suffices.
+    Coarse& c = lam < 32 * p ? mid : lam >= 256 * p ? far : coarse;
+    if (!c.used) {
+      c.sum.create(c.grid.rows, c.grid.cols, CV_32F);
+      c.sum.setTo(0);
+      c.used = true;
+    }
+    add_octave(c.grid, c.sum, id, lam, amp);
   }
-  if (!coarse.empty()) {
-    cv::resize(coarse, up, cv::Size(gc.cols * 4, gc.rows * 4), 0, 0, cv::INTER_LINEAR);
-    out += up(cv::Rect(0, 0, g.cols, g.rows));
-  }
-  if (!far.empty()) {
-    cv::resize(far, up, cv::Size(gf.cols * 16, gf.rows * 16), 0, 0, cv::INTER_LINEAR);
-    out += up(cv::Rect(0, 0, g.cols, g.rows));
-  }
-  if (!mid.empty()) {
-    cv::resize(mid, up, cv::Size(gm.cols * 2, gm.rows * 2), 0, 0, cv::INTER_LINEAR);
-    out += up(cv::Rect(0, 0, g.cols, g.rows));
+  for (const Coarse* c : {&coarse, &far, &mid}) {
+    if (!c->used) continue;
+    cv::resize(c->sum, scratch.up, cv::Size(c->grid.cols * c->factor, c->grid.rows * c->factor), 0,
+               0, cv::INTER_LINEAR);
+    out += scratch.up(cv::Rect(0, 0, g.cols, g.rows));
   }
   out.convertTo(out, CV_32F, base, base);
   cv::max(out, 0.0, out);
@@ -568,8 +550,8 @@ void Specimen::parts_in(double xmin, double ymin, double xmax, double ymax,
   }
 }
 
-void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers,
-                            double charge) const {
+void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, double charge,
+                            RasterScratch& scratch) const {
   const double p = g.pixel_um();
   const Inverse inv(g);
   double xmin, ymin, xmax, ymax;
@@ -602,7 +584,7 @@ void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers,
     sub.y0_um = g.y0_um + c0 * g.duy_um + r0 * g.dvy_um;
     sub.cols = c1 - c0 + 1, sub.rows = r1 - r0 + 1;
     cv::Mat top;
-    fill_background(tex_, sub, ft, top_yield, top);
+    fill_background(tex_, sub, ft, top_yield, top, scratch);
     for (int r = r0; r <= r1; ++r) {
       double x = g.x0_um + c0 * g.dux_um + r * g.dvx_um, y = g.y0_um + c0 * g.duy_um + r * g.dvy_um;
       const float* trow = top.ptr<float>(r - r0);
@@ -624,7 +606,7 @@ void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers,
 }
 
 void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
-                         const cv::Mat* occlusion, double charge) const {
+                         const cv::Mat* occlusion, double charge, RasterScratch& scratch) const {
   layers.resize(layer_heights_.size());
   for (std::size_t k = 1; k < layers.size(); ++k) {
     layers[k].create(g.rows, g.cols, CV_32F);
@@ -635,7 +617,7 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
     case SpecimenKind::gold_on_carbon: {
       // Carbon film: fractal grain from 10 nm up; sub-pixel gold particles enter as their mean.
       fill_background(tex_, g, {0.006, 16, 0.25, 0.35, 0},
-                      kCarbonYield * yield_factor(Material::carbon), layers[0]);
+                      kCarbonYield * yield_factor(Material::carbon), layers[0], scratch);
       double f_sub = 0;
       for (int c = 0; c < kClasses; ++c)
         if (class_radius_um(c) / p < kSplatMin) f_sub += kClassCover[c];
@@ -647,15 +629,15 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
     }
     case SpecimenKind::chessboard:
       fill_background(tex_, g, {0.02, 12, 0.3, 0.06, 10}, 0.45f * yield_factor(Material::silicon),
-                      layers[0]);
+                      layers[0], scratch);
       raster_chessboard(g, layers[0]);
       break;
     case SpecimenKind::microparts:
     case SpecimenKind::gripper_over_parts:
     case SpecimenKind::sio2_charging:
       fill_background(tex_, g, {0.02, 12, 0.3, 0.07, 30}, 0.40f * yield_factor(Material::silicon),
-                      layers[0]);
-      raster_parts(g, layers, charge);
+                      layers[0], scratch);
+      raster_parts(g, layers, charge, scratch);
       break;
   }
   if (occlusion && !occlusion->empty())
@@ -703,14 +685,15 @@ double Specimen::height_um(double x, double y) const {
 }
 
 void rasterize_gripper(const GripperGeometry& gg, const TextureBank& tex, const RasterGrid& g,
-                       cv::Mat& coverage, cv::Mat& yield, float yield_scale) {
+                       cv::Mat& coverage, cv::Mat& yield, RasterScratch& scratch,
+                       float yield_scale) {
   coverage.create(g.rows, g.cols, CV_32F);
   yield.create(g.rows, g.cols, CV_32F);
   coverage.setTo(0);
   yield.setTo(0);
   const double p = g.pixel_um();
   cv::Mat tx;
-  fill_background(tex, g, {0.05, 12, 0.3, 0.1, 50}, 0.6f * yield_scale, tx);
+  fill_background(tex, g, {0.05, 12, 0.3, 0.1, 50}, 0.6f * yield_scale, tx, scratch);
   const double edge = 0.5;
   // Two fingers along +y from the tips, separated by the opening along x; the tips taper.
   const double inner_l = gg.tip_x_um - 0.5 * gg.opening_um,

@@ -31,6 +31,12 @@ struct RasterGrid {
   double pixel_um() const { return std::hypot(dux_um, duy_um); }
 };
 
+/// Scratch rasters the rasterising functions reuse from call to call, owned by the caller (one
+/// per rendering thread), so that a Specimen stays immutable and shareable across threads.
+struct RasterScratch {
+  cv::Mat coarse, mid, far, up;
+};
+
 /// Band-limited periodic noise tiles (zero mean, unit std), sampled bilinearly with wrap-around
 /// in fixed point. Each octave has its own rotation, offset and incommensurate wavelength, so
 /// the sum shows no repeat. Thread safety: immutable after construction.
@@ -93,7 +99,7 @@ class Specimen {
   /// sum over layers is the in-focus image). `occlusion` (optional, CV_32F in [0,1]) masks what
   /// lies above the specimen (the gripper). `charge` in [0,1] brightens insulators.
   void rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers, const cv::Mat* occlusion,
-                 double charge) const;
+                 double charge, RasterScratch& scratch) const;
   /// True top-surface height (um) at a specimen point.
   double height_um(double x_um, double y_um) const;
   /// Accelerating voltage: sets the edge-effect length (um) and each material's SE yield
@@ -121,7 +127,8 @@ class Specimen {
   void raster_particles(const RasterGrid& g, cv::Mat& layer0) const;
   void raster_chessboard(const RasterGrid& g, cv::Mat& layer0) const;
   void parts_in(double xmin, double ymin, double xmax, double ymax, std::vector<Part>& out) const;
-  void raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, double charge) const;
+  void raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, double charge,
+                    RasterScratch& scratch) const;
 
   SpecimenKind kind_;
   std::uint64_t seed_;
@@ -143,6 +150,7 @@ struct GripperGeometry {
 /// Rasterises gripper coverage (0..1) and yield (coverage-weighted) on a chamber-frame grid.
 /// `yield_scale` is the gripper material's kV yield factor (silicon).
 void rasterize_gripper(const GripperGeometry& gg, const TextureBank& tex, const RasterGrid& g,
-                       cv::Mat& coverage, cv::Mat& yield, float yield_scale = 1.0f);
+                       cv::Mat& coverage, cv::Mat& yield, RasterScratch& scratch,
+                       float yield_scale = 1.0f);
 
 }  // namespace semservo::sim

@@ -21,6 +21,9 @@
 
 namespace semservo::sim {
 
+struct RenderJob;
+class ScanTimeline;
+
 /// Scriptable faults ("unstable conditions", broken links and actuators).
 struct FaultPlan {
   struct Freeze {
@@ -183,6 +186,14 @@ class World {
 
  private:
   struct Impl;
+  /// Renders the frame's lines pass by pass at the times `timeline` scans them; returns the
+  /// truth's SNR of the delivered image (Errc::cancelled when interrupted in real time).
+  core::Result<double> scan_lines(const RenderJob& job, const ScanTimeline& timeline,
+                                  cv::Mat& image);
+  /// Sleeps in 200 us steps until done(); false once interrupt() was called.
+  template <class Done>
+  bool sleep_until(Done&& done) const;
+
   std::unique_ptr<Impl> impl_;
   WorldConfig cfg_;
   core::FocusCurve curve_;
