@@ -3,7 +3,9 @@
 // focus (section 4.2) and shape from focus (section 4.3, algorithm 2).
 #include <algorithm>
 #include <cmath>
+#include <filesystem>
 #include <fstream>
+#include <initializer_list>
 #include <limits>
 #include <optional>
 #include <sstream>
@@ -250,217 +252,282 @@ std::string verify_focus(const std::function<core::Result<ScoredFrame>(int)>& sc
   return {};
 }
 
-/// Runs one autofocus law against the image server. The ROI is applied in normal frames; a
-/// search frame with a reduced area scans exactly the searched region. Restores scan settings.
+/// The sharpness of a frame in `roi`; of the whole frame where the ROI does not fit it.
+double sharpness_in(const core::Frame& fr, vision::SharpnessFunction function, cv::Rect roi) {
+  if (!roi.empty() && (roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != roi) roi = {};
+  return vision::sharpness(fr.image, function, roi);
+}
+
+/// One autofocus law driven against the image server: the law's search, then the verification
+/// of a converged result. The ROI is applied in normal frames; a search frame with a reduced
+/// area scans exactly the searched region. Restores the scan settings when the search ends, the
+/// lens unless the result verified.
+class FocusRun {
+ public:
+  /// `first`: a frame of the field (its size sets the search area); `o.roi` lies inside it.
+  FocusRun(TaskContext& ctx, const FocusRunOptions& o, std::uint32_t& iteration,
+           const core::Frame& first, double snr_floor_db)
+      : ctx_(ctx),
+        src_(ctx.frames()),
+        o_(o),
+        iteration_(iteration),
+        curve_(o.curve_z0_mm),
+        search_area_(!o.roi.empty() ? o.roi
+                                    : cv::Rect(first.header.width / 4, first.header.height / 4,
+                                               std::max(8, first.header.width / 2),
+                                               std::max(8, first.header.height / 2))),
+        law_(control::make_autofocus_law(o.method, law_options(snr_floor_db))),
+        out_(starting_at(src_.get_param("wd_mm").value_or(kNaN))),
+        focus_restorer_(ctx, out_.start_wd_mm),
+        detector0_(detector_settings(src_)),
+        scan_restorer_(ctx, ScanSettings::read(src_)),
+        user_dwell_(src_.get_param("dwell_ns").value_or(first.header.dwell_ns)),
+        search_dwell_(std::isnan(o.search_dwell_ns) ? std::max(50.0, std::round(user_dwell_ / 2))
+                                                    : o.search_dwell_ns) {}
+
+  core::Result<FocusRunOutcome> run();
+
+ private:
+  control::AutofocusCommonOptions law_options(double snr_floor_db) const;
+  static FocusRunOutcome starting_at(double wd_mm) {
+    FocusRunOutcome out;
+    out.start_wd_mm = wd_mm;
+    return out;
+  }
+  /// Drives the law until it stops proposing focus steps.
+  core::Status search();
+  /// Scan area and dwell for the law's scan mode.
+  core::Status set_scan_mode(control::ScanMode mode);
+  /// Sets the focus step and waits for a frame scanned at it.
+  core::Result<core::FramePtr> frame_at_step(int step);
+  /// A verification frame: normal mode (the scan restorer put back the user's area and dwell),
+  /// scored like the law's normal frames.
+  core::Result<ScoredFrame> scan_at(int step);
+  /// Checks a converged result (verify_focus) and that brightness and contrast stayed put.
+  core::Status verify();
+  void count(const core::Frame& fr);
+  void report(const core::Frame& fr, int step, double sharpness, double snr_db, bool search,
+              std::string message);
+  /// Times, and a hint when a failed run's last frame is clipped.
+  void finish();
+
+  TaskContext& ctx_;
+  FrameSource& src_;
+  const FocusRunOptions& o_;
+  std::uint32_t& iteration_;
+  const core::FocusCurve curve_;
+  const cv::Rect search_area_;
+  std::unique_ptr<control::AutofocusLaw> law_;
+  FocusRunOutcome out_;
+  FocusRestorer focus_restorer_;  // declared first: runs after the scan restorer
+  const std::pair<double, double> detector0_;
+  ScanRestorer scan_restorer_;
+  const double user_dwell_, search_dwell_;
+  std::vector<ScoredFrame> normal_frames_;  // every frame scored in normal mode
+  const std::chrono::steady_clock::time_point t0_ = std::chrono::steady_clock::now();
+  std::optional<control::ScanMode> mode_;
+  std::int64_t sim_t0_ = -1, sim_t1_ = 0;
+};
+
+control::AutofocusCommonOptions FocusRun::law_options(double snr_floor_db) const {
+  control::AutofocusCommonOptions common;
+  common.min_step = o_.min_step;
+  common.max_step = o_.max_step;
+  common.wd_mm_of_step = [curve = curve_](double f) { return curve.wd_mm(f); };
+  if (o_.max_frames > 0) common.max_frames = o_.max_frames;
+  common.snr_floor_db = snr_floor_db;
+  return common;
+}
+
+core::Result<FocusRunOutcome> FocusRun::run() {
+  if (auto st = search()) return st;
+  scan_restorer_.restore();
+  out_.result = law_->result();
+  if (out_.gate_passed == 0 && out_.frames > 0) {
+    out_.result.status = control::AutofocusStatus::failed;
+    out_.result.focus_step = -1;
+    out_.result.reason = fmt::format("none of the {} frames passed the quality gate", out_.frames);
+  }
+  if (out_.result.status == control::AutofocusStatus::converged) {
+    if (auto st = verify()) return st;
+  }
+  finish();
+  return std::move(out_);
+}
+
+core::Status FocusRun::search() {
+  while (true) {
+    if (auto st = ctx_.check()) return st;
+    control::FocusProposal prop = law_->next();
+    if (prop.status != control::AutofocusStatus::running) return {};
+    if (!mode_ || *mode_ != prop.scan_mode) {
+      if (auto st = set_scan_mode(prop.scan_mode)) return st;
+    }
+    auto frame = frame_at_step(prop.focus_step);
+    if (!frame) return frame.error();
+    const core::Frame& fr = **frame;
+    const bool search = prop.scan_mode == control::ScanMode::search;
+    cv::Rect score_roi;
+    if (!search || !o_.reduced_area) {
+      score_roi = (search && !o_.reduced_area) ? search_area_ : o_.roi;
+    }
+    const double s = sharpness_in(fr, o_.function, score_roi);
+    const QualityVerdict qv = ctx_.quality(fr);
+    if (!qv.passed)
+      out_.gate_reason = qv.reason;
+    else
+      ++out_.gate_passed;
+    out_.best_snr_db = std::max(out_.best_snr_db, qv.snr_db);
+    law_->observe(prop.focus_step, s, qv.snr_db);
+    if (sim_t0_ < 0) sim_t0_ = fr.header.scan_start_ns;
+    count(fr);
+    out_.last_frame = *frame;
+    if (!search) normal_frames_.push_back({prop.focus_step, s, mean_grey(fr.image), qv, *frame});
+    report(fr, prop.focus_step, s, qv.snr_db, search,
+           fmt::format("{}focus step {}: {} {:.5g}{}", o_.label, prop.focus_step,
+                       to_string(o_.function), s, qv.passed ? "" : " (below the quality gate)"));
+  }
+}
+
+core::Status FocusRun::set_scan_mode(control::ScanMode mode) {
+  const bool search = mode == control::ScanMode::search;
+  if (search && o_.reduced_area) {
+    for (auto [n, val] : {std::pair{"scan_w", 0.0},
+                          {"scan_h", 0.0},
+                          {"scan_x", double(search_area_.x)},
+                          {"scan_y", double(search_area_.y)},
+                          {"scan_w", double(search_area_.width)},
+                          {"scan_h", double(search_area_.height)}}) {
+      auto r = ctx_.set_param(n, val);
+      if (!r)
+        return Error(r.error().code, "cannot set the search scan area: " + r.error().message());
+    }
+  } else if (!search && o_.reduced_area && mode_) {
+    for (auto [n, val] :
+         {std::pair{"scan_w", 0.0}, {"scan_h", 0.0}, {"scan_x", 0.0}, {"scan_y", 0.0}}) {
+      auto r = ctx_.set_param(n, val);
+      if (!r) return Error(r.error().code, "cannot restore the scan area: " + r.error().message());
+    }
+  }
+  auto r = ctx_.set_param("dwell_ns", search ? search_dwell_ : user_dwell_);
+  if (!r) return Error(r.error().code, "cannot set the dwell time: " + r.error().message());
+  mode_ = mode;
+  return {};
+}
+
+core::Result<core::FramePtr> FocusRun::frame_at_step(int step) {
+  auto change = ctx_.set_param("focus_step", step);
+  if (!change)
+    return Error(change.error().code, "cannot set the focus step: " + change.error().message());
+  // next_frame() only returns frames scanned after the change took effect; check it anyway.
+  while (true) {
+    auto f = ctx_.next_frame(o_.timeout);
+    if (!f) return f.error();
+    if ((*f)->header.sequence >= change->effective_from_sequence && (*f)->header.focus_step == step)
+      return *f;
+  }
+}
+
+core::Result<ScoredFrame> FocusRun::scan_at(int step) {
+  if (auto st = ctx_.check()) return st;
+  auto f = frame_at_step(step);
+  if (!f) return f.error();
+  const core::Frame& fr = **f;
+  ScoredFrame sf{step, sharpness_in(fr, o_.function, o_.roi), mean_grey(fr.image), ctx_.quality(fr),
+                 *f};
+  count(fr);
+  report(fr, step, sf.sharpness, sf.verdict.snr_db, false,
+         fmt::format("{}verify focus step {}: {} {:.5g}", o_.label, step, to_string(o_.function),
+                     sf.sharpness));
+  return sf;
+}
+
+core::Status FocusRun::verify() {
+  std::string error;
+  const int law_step = out_.result.focus_step;
+  int step = law_step;
+  const std::string why =
+      verify_focus([this](int s) { return scan_at(s); }, o_, step, normal_frames_, out_, error);
+  if (!error.empty()) {
+    if (auto st = ctx_.check()) return st;
+    return Error(Errc::unavailable, "autofocus verification: " + error);
+  }
+  const auto detector1 = detector_settings(src_);
+  std::string changed;
+  if (detector1 != detector0_ && !(std::isnan(detector0_.first) && std::isnan(detector1.first))) {
+    changed = fmt::format("brightness/contrast changed from {}/{} % to {}/{} % during the run",
+                          detector0_.first, detector0_.second, detector1.first, detector1.second);
+  }
+  const std::string fail = !why.empty() ? why : changed;
+  if (!fail.empty()) {
+    out_.result.status = control::AutofocusStatus::failed;
+    out_.result.reason = fmt::format("the result, step {}, did not verify: {}", law_step, fail);
+    out_.result.focus_step = -1;
+  } else {
+    if (step != law_step) {
+      out_.verification += fmt::format(" (the law stopped at {})", law_step);
+      out_.result.focus_step = step;
+      out_.result.wd_mm = curve_.wd_mm(step);
+    }
+    focus_restorer_.keep();
+  }
+  return {};
+}
+
+void FocusRun::count(const core::Frame& fr) {
+  ++out_.frames;
+  out_.scan_time_s += 1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
+  sim_t1_ = fr.header.scan_end_ns;
+}
+
+void FocusRun::report(const core::Frame& fr, int step, double sharpness, double snr_db, bool search,
+                      std::string message) {
+  Progress p;
+  p.iteration = ++iteration_;
+  p.frame_sequence = fr.header.sequence;
+  p.metrics = {{o_.label + "focus_step", double(step)},
+               {o_.label + "sharpness", sharpness},
+               {o_.label + "snr_db", snr_db},
+               {"search_frame", search ? 1.0 : 0.0}};
+  p.message = std::move(message);
+  ctx_.progress(p);
+}
+
+void FocusRun::finish() {
+  out_.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
+  out_.sim_span_s = sim_t0_ >= 0 ? 1e-9 * static_cast<double>(sim_t1_ - sim_t0_) : 0;
+  if (out_.result.status != control::AutofocusStatus::converged && out_.last_frame) {
+    const auto clip = vision::clipped_fraction(out_.last_frame->image);
+    if (clip.total() > 0.25) {
+      out_.result.reason += fmt::format(
+          "; {:.0f} % of the last frame's pixels are clipped (black {:.0f} %, white {:.0f} %) at "
+          "brightness {} %, contrast {} %: bring the image inside the detector's range",
+          100 * clip.total(), 100 * clip.black, 100 * clip.white, detector0_.first,
+          detector0_.second);
+    }
+  }
+}
+
+/// Runs one autofocus law against the image server (FocusRun) once the ROI is known to fit the
+/// field.
 core::Result<FocusRunOutcome> run_focus(TaskContext& ctx, const FocusRunOptions& o,
                                         std::uint32_t& iteration) {
-  FrameSource& src = ctx.frames();
-  const core::FocusCurve curve(o.curve_z0_mm);
-  control::AutofocusCommonOptions common;
-  common.min_step = o.min_step;
-  common.max_step = o.max_step;
-  common.wd_mm_of_step = [curve](double f) { return curve.wd_mm(f); };
-  if (o.max_frames > 0) common.max_frames = o.max_frames;
-
   // A gate's SNR floor, where it has one, is the law's: a run whose every frame is below it
-  // refuses. A run in which no frame passes the gate (no structure) refuses as well (below).
+  // refuses. A run in which no frame passes the gate (no structure) refuses as well (FocusRun).
   auto first = ctx.next_frame(o.timeout);
   if (!first) return first.error();
   const QualityVerdict v0 = ctx.quality(**first);
-  common.snr_floor_db = std::isfinite(v0.threshold_db) ? v0.threshold_db : vision::kSnrFloorDb;
+  const double snr_floor_db =
+      std::isfinite(v0.threshold_db) ? v0.threshold_db : vision::kSnrFloorDb;
   const int full_w = (*first)->header.width, full_h = (*first)->header.height;
-  cv::Rect roi = o.roi;
+  const cv::Rect& roi = o.roi;
   if (!roi.empty() && (roi & cv::Rect(0, 0, full_w, full_h)) != roi) {
     return Error(Errc::invalid_argument,
                  fmt::format("roi {},{},{},{} lies outside the {}x{} frame", roi.x, roi.y,
                              roi.width, roi.height, full_w, full_h));
   }
-  const cv::Rect search_area =
-      !roi.empty()
-          ? roi
-          : cv::Rect(full_w / 4, full_h / 4, std::max(8, full_w / 2), std::max(8, full_h / 2));
-
-  auto law = control::make_autofocus_law(o.method, common);
-  FocusRunOutcome out;
-  out.start_wd_mm = src.get_param("wd_mm").value_or(kNaN);
-  FocusRestorer focus_restorer(ctx,
-                               out.start_wd_mm);  // declared first: runs after the scan restorer
-  const auto detector0 = detector_settings(src);
-  ScanRestorer restorer(ctx, ScanSettings::read(src));
-  const double user_dwell = src.get_param("dwell_ns").value_or((*first)->header.dwell_ns);
-  const double search_dwell = std::isnan(o.search_dwell_ns)
-                                  ? std::max(50.0, std::round(user_dwell / 2))
-                                  : o.search_dwell_ns;
-
-  std::vector<ScoredFrame> normal_frames;  // every frame scored in normal mode
-  const auto t0 = std::chrono::steady_clock::now();
-  std::optional<control::ScanMode> mode;
-  std::int64_t sim_t0 = -1, sim_t1 = 0;
-  int last_step = -1;
-  while (true) {
-    if (auto st = ctx.check()) return st;
-    control::FocusProposal prop = law->next();
-    if (prop.status != control::AutofocusStatus::running) break;
-    if (!mode || *mode != prop.scan_mode) {
-      const bool search = prop.scan_mode == control::ScanMode::search;
-      if (search && o.reduced_area) {
-        for (auto [n, val] : {std::pair{"scan_w", 0.0},
-                              {"scan_h", 0.0},
-                              {"scan_x", double(search_area.x)},
-                              {"scan_y", double(search_area.y)},
-                              {"scan_w", double(search_area.width)},
-                              {"scan_h", double(search_area.height)}}) {
-          auto r = ctx.set_param(n, val);
-          if (!r)
-            return Error(r.error().code, "cannot set the search scan area: " + r.error().message());
-        }
-      } else if (!search && o.reduced_area && mode) {
-        for (auto [n, val] :
-             {std::pair{"scan_w", 0.0}, {"scan_h", 0.0}, {"scan_x", 0.0}, {"scan_y", 0.0}}) {
-          auto r = ctx.set_param(n, val);
-          if (!r)
-            return Error(r.error().code, "cannot restore the scan area: " + r.error().message());
-        }
-      }
-      auto r = ctx.set_param("dwell_ns", search ? search_dwell : user_dwell);
-      if (!r) return Error(r.error().code, "cannot set the dwell time: " + r.error().message());
-      mode = prop.scan_mode;
-    }
-    auto change = ctx.set_param("focus_step", prop.focus_step);
-    if (!change)
-      return Error(change.error().code, "cannot set the focus step: " + change.error().message());
-    // next_frame() only returns frames scanned after the change took effect; check it anyway.
-    core::FramePtr frame;
-    while (true) {
-      auto f = ctx.next_frame(o.timeout);
-      if (!f) return f.error();
-      if ((*f)->header.sequence >= change->effective_from_sequence &&
-          (*f)->header.focus_step == prop.focus_step) {
-        frame = *f;
-        break;
-      }
-    }
-    const core::Frame& fr = *frame;
-    const bool search = prop.scan_mode == control::ScanMode::search;
-    cv::Rect score_roi;
-    if (!search || !o.reduced_area) {
-      score_roi = (search && !o.reduced_area) ? search_area : roi;
-    }
-    if (!score_roi.empty() &&
-        (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi)
-      score_roi = {};
-    const double s = vision::sharpness(fr.image, o.function, score_roi);
-    const QualityVerdict qv = ctx.quality(fr);
-    if (!qv.passed)
-      out.gate_reason = qv.reason;
-    else
-      ++out.gate_passed;
-    out.best_snr_db = std::max(out.best_snr_db, qv.snr_db);
-    law->observe(prop.focus_step, s, qv.snr_db);
-    ++out.frames;
-    if (sim_t0 < 0) sim_t0 = fr.header.scan_start_ns;
-    sim_t1 = fr.header.scan_end_ns;
-    out.scan_time_s += 1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
-    out.last_frame = frame;
-    last_step = prop.focus_step;
-    if (!search) normal_frames.push_back({prop.focus_step, s, mean_grey(fr.image), qv, frame});
-    Progress p;
-    p.iteration = ++iteration;
-    p.frame_sequence = fr.header.sequence;
-    p.metrics = {{o.label + "focus_step", double(prop.focus_step)},
-                 {o.label + "sharpness", s},
-                 {o.label + "snr_db", qv.snr_db},
-                 {"search_frame", search ? 1.0 : 0.0}};
-    p.message = fmt::format("{}focus step {}: {} {:.5g}{}", o.label, prop.focus_step,
-                            to_string(o.function), s, qv.passed ? "" : " (below the quality gate)");
-    ctx.progress(p);
-  }
-  restorer.restore();
-  out.result = law->result();
-  if (out.gate_passed == 0 && out.frames > 0) {
-    out.result.status = control::AutofocusStatus::failed;
-    out.result.focus_step = -1;
-    out.result.reason = fmt::format("none of the {} frames passed the quality gate", out.frames);
-  }
-  (void)last_step;
-  if (out.result.status == control::AutofocusStatus::converged) {
-    // Verification frames: normal mode (the scan restorer above put back the user's area and
-    // dwell), scored like the law's normal frames.
-    auto scan_at = [&](int step) -> core::Result<ScoredFrame> {
-      if (auto st = ctx.check()) return st;
-      auto change = ctx.set_param("focus_step", step);
-      if (!change)
-        return Error(change.error().code, "cannot set the focus step: " + change.error().message());
-      while (true) {
-        auto f = ctx.next_frame(o.timeout);
-        if (!f) return f.error();
-        const core::Frame& fr = **f;
-        if (fr.header.sequence < change->effective_from_sequence || fr.header.focus_step != step)
-          continue;
-        cv::Rect score_roi = roi;
-        if (!score_roi.empty() &&
-            (score_roi & cv::Rect(0, 0, fr.image.cols, fr.image.rows)) != score_roi)
-          score_roi = {};
-        ScoredFrame sf{step, vision::sharpness(fr.image, o.function, score_roi),
-                       mean_grey(fr.image), ctx.quality(fr), *f};
-        ++out.frames;
-        out.scan_time_s +=
-            1e-9 * static_cast<double>(fr.header.scan_end_ns - fr.header.scan_start_ns);
-        sim_t1 = fr.header.scan_end_ns;
-        Progress p;
-        p.iteration = ++iteration;
-        p.frame_sequence = fr.header.sequence;
-        p.metrics = {{o.label + "focus_step", double(step)},
-                     {o.label + "sharpness", sf.sharpness},
-                     {o.label + "snr_db", sf.verdict.snr_db},
-                     {"search_frame", 0.0}};
-        p.message = fmt::format("{}verify focus step {}: {} {:.5g}", o.label, step,
-                                to_string(o.function), sf.sharpness);
-        ctx.progress(p);
-        return sf;
-      }
-    };
-    std::string error;
-    const int law_step = out.result.focus_step;
-    int step = law_step;
-    const std::string why = verify_focus(scan_at, o, step, normal_frames, out, error);
-    if (!error.empty()) {
-      if (auto st = ctx.check()) return st;
-      return Error(Errc::unavailable, "autofocus verification: " + error);
-    }
-    const auto detector1 = detector_settings(src);
-    std::string changed;
-    if (detector1 != detector0 && !(std::isnan(detector0.first) && std::isnan(detector1.first))) {
-      changed = fmt::format("brightness/contrast changed from {}/{} % to {}/{} % during the run",
-                            detector0.first, detector0.second, detector1.first, detector1.second);
-    }
-    const std::string fail = !why.empty() ? why : changed;
-    if (!fail.empty()) {
-      out.result.status = control::AutofocusStatus::failed;
-      out.result.reason = fmt::format("the result, step {}, did not verify: {}", law_step, fail);
-      out.result.focus_step = -1;
-    } else {
-      if (step != law_step) {
-        out.verification += fmt::format(" (the law stopped at {})", law_step);
-        out.result.focus_step = step;
-        out.result.wd_mm = curve.wd_mm(step);
-      }
-      focus_restorer.keep();
-    }
-  }
-  out.wall_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  out.sim_span_s = sim_t0 >= 0 ? 1e-9 * static_cast<double>(sim_t1 - sim_t0) : 0;
-  if (out.result.status != control::AutofocusStatus::converged && out.last_frame) {
-    const auto clip = vision::clipped_fraction(out.last_frame->image);
-    if (clip.total() > 0.25) {
-      out.result.reason += fmt::format(
-          "; {:.0f} % of the last frame's pixels are clipped (black {:.0f} %, white {:.0f} %) at "
-          "brightness {} %, contrast {} %: bring the image inside the detector's range",
-          100 * clip.total(), 100 * clip.black, 100 * clip.white, detector0.first,
-          detector0.second);
-    }
-  }
-  return out;
+  FocusRun run(ctx, o, iteration, **first, snr_floor_db);
+  return run.run();
 }
 
 core::Result<FocusRunOptions> focus_options(const Params& p) {
@@ -493,8 +560,9 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
   return o;
 }
 
-std::vector<ParamSpec> focus_param_specs() {
-  return {
+/// The autofocus parameters, then a task's own.
+std::vector<ParamSpec> focus_param_specs(std::initializer_list<ParamSpec> own) {
+  std::vector<ParamSpec> specs = {
       text_param("method", "bracket", {"bracket", "vs", "search"},
                  "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law; "
                  "search: thesis baseline"),
@@ -508,6 +576,8 @@ std::vector<ParamSpec> focus_param_specs() {
       integer_param("max_frames", 0, 0, 10000, "", "frame budget (0: the method's own)"),
       number_param("curve_z0_mm", 10, 0.01, 1000, "mm", "curvature of the focus step -> WD curve"),
       integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame")};
+  specs.insert(specs.end(), own.begin(), own.end());
+  return specs;
 }
 
 core::Status focus_failure(const FocusRunOutcome& out) {
@@ -518,14 +588,26 @@ core::Status focus_failure(const FocusRunOutcome& out) {
   return Error(Errc::failed_precondition, "autofocus refused: " + reason);
 }
 
-class AutofocusTask final : public Task {
+/// A task on the autofocus parameters: run_with gets them parsed, and the progress iteration
+/// its autofocus runs count on.
+class FocusTask : public Task {
  public:
-  core::Status run(TaskContext& ctx) override {
+  core::Status run(TaskContext& ctx) final {
     auto o = focus_options(ctx.params());
     if (!o) return o.error();
+    std::uint32_t it = 0;
+    return run_with(ctx, *o, it);
+  }
+
+ protected:
+  virtual core::Status run_with(TaskContext& ctx, FocusRunOptions& o, std::uint32_t& it) = 0;
+};
+
+class AutofocusTask final : public FocusTask {
+  core::Status run_with(TaskContext& ctx, FocusRunOptions& o, std::uint32_t& it) override {
     auto roi = parse_rect(ctx.params().text("roi"), "roi");
     if (!roi) return roi.error();
-    o->roi = *roi;
+    o.roi = *roi;
     ctx.plot({"sharpness",
               "Sharpness vs focus step",
               "focus_step",
@@ -533,8 +615,7 @@ class AutofocusTask final : public Task {
               "focus step",
               "sharpness",
               {}});
-    std::uint32_t it = 0;
-    auto out = run_focus(ctx, *o, it);
+    auto out = run_focus(ctx, o, it);
     if (!out) return out.error();
     const auto& r = out->result;
     ctx.result_metric("frames", out->frames);
@@ -553,7 +634,7 @@ class AutofocusTask final : public Task {
     if (!out->verification.empty()) ctx.result_info("verification", out->verification);
     if (out->bracket_steps > 0) ctx.result_metric("bracket_steps", out->bracket_steps);
     ctx.result_info("method", ctx.params().text("method"));
-    ctx.result_info("function", std::string(vision::to_string(o->function)));
+    ctx.result_info("function", std::string(vision::to_string(o.function)));
     ctx.result_info("reason", r.reason);
     const bool ok = r.status == control::AutofocusStatus::converged;
     if (out->last_frame)
@@ -565,24 +646,20 @@ class AutofocusTask final : public Task {
 
 // ---------------------------------------------------------------------------------------------
 
-class DepthTask final : public Task {
- public:
-  core::Status run(TaskContext& ctx) override {
+class DepthTask final : public FocusTask {
+  core::Status run_with(TaskContext& ctx, FocusRunOptions& o, std::uint32_t& it) override {
     const auto& p = ctx.params();
-    auto o = focus_options(p);
-    if (!o) return o.error();
-    std::uint32_t it = 0;
-    const core::FocusCurve curve(o->curve_z0_mm);
+    const core::FocusCurve curve(o.curve_z0_mm);
 
     // A sharp overview for the segmentation: autofocus on the whole field first.
     core::FramePtr overview;
     if (p.flag("prefocus")) {
-      auto pre = run_focus(ctx, *o, it);
+      auto pre = run_focus(ctx, o, it);
       if (!pre) return pre.error();
       if (auto st = focus_failure(*pre)) return st;
       overview = pre->last_frame;
     } else {
-      auto f = ctx.next_frame(o->timeout);
+      auto f = ctx.next_frame(o.timeout);
       if (!f) return f.error();
       overview = *f;
     }
@@ -653,7 +730,7 @@ class DepthTask final : public Task {
     int total_frames = 0;
     double sim_s = 0;
     for (int k = 0; k < 2; ++k) {
-      FocusRunOptions ok = *o;
+      FocusRunOptions ok = o;
       ok.roi = boxes[k];
       ok.label = fmt::format("region{}_", k + 1);
       auto out = run_focus(ctx, ok, it);
@@ -749,16 +826,93 @@ cv::Mat render_height(const cv::Mat& height_um, double pixel_um) {
   return out;
 }
 
-class ShapeFromFocusTask final : public Task {
- public:
-  core::Status run(TaskContext& ctx) override {
-    const auto& p = ctx.params();
-    auto o = focus_options(p);
-    if (!o) return o.error();
-    std::uint32_t it = 0;
-    FrameSource& src = ctx.frames();
+/// A focus stack's working-distance range and the focus the lens returns to after it.
+struct StackRange {
+  double wd_lo_mm, wd_hi_mm, centre_mm;
+};
 
-    auto f0 = ctx.next_frame(o->timeout);
+/// The WD range: given, or centred on the best focus of the field with a step of one depth of
+/// focus (eq. 4.2) so that every height is in focus in at least one image.
+core::Result<StackRange> stack_range(TaskContext& ctx, const FocusRunOptions& o,
+                                     const core::Frame& f0, std::uint32_t& it) {
+  const auto& p = ctx.params();
+  FrameSource& src = ctx.frames();
+  StackRange r{p.number("wd_min_mm"), p.number("wd_max_mm"),
+               src.get_param("wd_mm").value_or(f0.header.wd_mm)};
+  if (std::isnan(r.wd_lo_mm) || std::isnan(r.wd_hi_mm)) {
+    if (p.flag("prefocus")) {
+      auto pre = run_focus(ctx, o, it);
+      if (!pre) return pre.error();
+      if (auto st = focus_failure(*pre)) return st;
+      r.centre_mm = src.get_param("wd_mm").value_or(r.centre_mm);
+    }
+    const double half_mm = 0.5e-3 * p.number("range_um");
+    r.wd_lo_mm = r.centre_mm - half_mm;
+    r.wd_hi_mm = r.centre_mm + half_mm;
+  }
+  if (!(r.wd_hi_mm > r.wd_lo_mm))
+    return Error(Errc::invalid_argument,
+                 fmt::format("wd_max_mm {} must exceed wd_min_mm {}", r.wd_hi_mm, r.wd_lo_mm));
+  return r;
+}
+
+/// The focus stack: one fresh frame at each of `n` working distances across the range.
+struct FocusStack {
+  std::vector<cv::Mat> images;
+  std::vector<double> wd_um;
+};
+
+core::Result<FocusStack> acquire_stack(TaskContext& ctx, const FocusRunOptions& o,
+                                       const StackRange& range, int n, std::uint32_t& it) {
+  FocusStack stack;
+  for (int k = 0; k < n; ++k) {
+    if (auto st = ctx.check()) return st;
+    const double wd = range.wd_lo_mm + (range.wd_hi_mm - range.wd_lo_mm) * k / (n - 1);
+    auto ch = ctx.set_param("wd_mm", wd);
+    if (!ch)
+      return Error(ch.error().code, "cannot set the working distance: " + ch.error().message());
+    auto f = ctx.next_frame(o.timeout);
+    if (!f) return f.error();
+    if ((*f)->header.sequence < ch->effective_from_sequence)
+      return Error(Errc::internal, "stale frame in the stack");
+    stack.images.push_back((*f)->image.clone());
+    stack.wd_um.push_back(ch->value * 1e3);
+    if (ctx.params().flag("save_stack"))
+      (void)ctx.save_frame(fmt::format("stack_{:02d}", k), **f, {{"wd_mm", ch->value}});
+    Progress pr;
+    pr.iteration = ++it;
+    pr.frame_sequence = (*f)->header.sequence;
+    pr.metrics = {{"stack_index", double(k)},
+                  {"wd_mm", ch->value},
+                  {"sharpness", vision::sharpness((*f)->image, o.function)}};
+    pr.fraction = double(k + 1) / n;
+    pr.message = fmt::format("stack image {}/{} at WD {:.4f} mm", k + 1, n, ch->value);
+    ctx.progress(pr);
+  }
+  return stack;
+}
+
+/// The height map as float TIFF (um), PLY point cloud and rendering, and the all-in-focus image.
+core::Status write_shape(const std::filesystem::path& dir, const vision::ShapeFromFocusResult& sff,
+                         double pixel_um, const StackRange& range, int n) {
+  if (auto st =
+          io::write_float_tiff((dir / "height_um.tiff").string(), sff.height_um, pixel_um * 1e3,
+                               {{"unit", "um"},
+                                {"wd_min_mm", range.wd_lo_mm},
+                                {"wd_max_mm", range.wd_hi_mm},
+                                {"images", n}}))
+    return st;
+  if (auto st = write_ply((dir / "height.ply").string(), sff.height_um, sff.all_in_focus, pixel_um))
+    return st;
+  if (auto st = write_png((dir / "height.png").string(), render_height(sff.height_um, pixel_um)))
+    return st;
+  return write_png((dir / "all_in_focus.png").string(), sff.all_in_focus);
+}
+
+class ShapeFromFocusTask final : public FocusTask {
+  core::Status run_with(TaskContext& ctx, FocusRunOptions& o, std::uint32_t& it) override {
+    const auto& p = ctx.params();
+    auto f0 = ctx.next_frame(o.timeout);
     if (!f0) return f0.error();
     const QualityVerdict qv = ctx.quality(**f0);
     if (!qv.passed)
@@ -767,28 +921,12 @@ class ShapeFromFocusTask final : public Task {
     const double pixel_um = (*f0)->header.pixel_size_nm * 1e-3;
     double aperture = p.number("aperture_um");
     if (std::isnan(aperture))
-      aperture = src.get_param("aperture_um").value_or(50);
+      aperture = ctx.frames().get_param("aperture_um").value_or(50);
     else if (auto r = ctx.set_param("aperture_um", aperture); !r)
       return r.error();
-
-    // The WD range: given, or centred on the best focus of the field with a step of one depth of
-    // focus (eq. 4.2) so that every height is in focus in at least one image.
-    double wd_lo = p.number("wd_min_mm"), wd_hi = p.number("wd_max_mm");
-    double centre = src.get_param("wd_mm").value_or((*f0)->header.wd_mm);
-    if (std::isnan(wd_lo) || std::isnan(wd_hi)) {
-      if (p.flag("prefocus")) {
-        auto pre = run_focus(ctx, *o, it);
-        if (!pre) return pre.error();
-        if (auto st = focus_failure(*pre)) return st;
-        centre = src.get_param("wd_mm").value_or(centre);
-      }
-      const double half_mm = 0.5e-3 * p.number("range_um");
-      wd_lo = centre - half_mm;
-      wd_hi = centre + half_mm;
-    }
-    if (!(wd_hi > wd_lo))
-      return Error(Errc::invalid_argument,
-                   fmt::format("wd_max_mm {} must exceed wd_min_mm {}", wd_hi, wd_lo));
+    auto range = stack_range(ctx, o, **f0, it);
+    if (!range) return range.error();
+    const double wd_lo = range->wd_lo_mm, wd_hi = range->wd_hi_mm;
     const double dof_um = vision::depth_of_focus_um(pixel_um, aperture, 0.5 * (wd_lo + wd_hi));
     int n = static_cast<int>(p.integer("images"));
     if (n != 0 && n < 3)
@@ -798,41 +936,16 @@ class ShapeFromFocusTask final : public Task {
     if (n == 0)
       n = std::clamp(static_cast<int>(std::ceil((wd_hi - wd_lo) * 1e3 / dof_um)) + 1, 5, 41);
     const double step_um = (wd_hi - wd_lo) * 1e3 / (n - 1);
-
-    std::vector<cv::Mat> stack;
-    std::vector<double> wd_um;
-    for (int k = 0; k < n; ++k) {
-      if (auto st = ctx.check()) return st;
-      const double wd = wd_lo + (wd_hi - wd_lo) * k / (n - 1);
-      auto ch = ctx.set_param("wd_mm", wd);
-      if (!ch)
-        return Error(ch.error().code, "cannot set the working distance: " + ch.error().message());
-      auto f = ctx.next_frame(o->timeout);
-      if (!f) return f.error();
-      if ((*f)->header.sequence < ch->effective_from_sequence)
-        return Error(Errc::internal, "stale frame in the stack");
-      stack.push_back((*f)->image.clone());
-      wd_um.push_back(ch->value * 1e3);
-      if (p.flag("save_stack"))
-        (void)ctx.save_frame(fmt::format("stack_{:02d}", k), **f, {{"wd_mm", ch->value}});
-      Progress pr;
-      pr.iteration = ++it;
-      pr.frame_sequence = (*f)->header.sequence;
-      pr.metrics = {{"stack_index", double(k)},
-                    {"wd_mm", ch->value},
-                    {"sharpness", vision::sharpness((*f)->image, o->function)}};
-      pr.fraction = double(k + 1) / n;
-      pr.message = fmt::format("stack image {}/{} at WD {:.4f} mm", k + 1, n, ch->value);
-      ctx.progress(pr);
-    }
-    (void)ctx.set_param("wd_mm", centre);
+    auto stack = acquire_stack(ctx, o, *range, n, it);
+    if (!stack) return stack.error();
+    (void)ctx.set_param("wd_mm", range->centre_mm);
 
     vision::ShapeFromFocusOptions so;
     so.window = static_cast<int>(p.integer("window"));
     so.smoothness = p.number("smoothness");
     vision::ShapeFromFocusResult sff;
     try {
-      sff = vision::shape_from_focus(stack, wd_um, so);
+      sff = vision::shape_from_focus(stack->images, stack->wd_um, so);
     } catch (const std::exception& e) {
       return Error(Errc::invalid_argument, std::string("shape from focus: ") + e.what());
     }
@@ -843,17 +956,7 @@ class ShapeFromFocusTask final : public Task {
               "shape-from-focus refused: no pixel of the {} images has a focus peak (a textureless "
               "field, or a WD range {:.4f}..{:.4f} mm that holds no surface)",
               n, wd_lo, wd_hi));
-    const auto dir = ctx.run_dir().path();
-    if (auto st = io::write_float_tiff(
-            (dir / "height_um.tiff").string(), sff.height_um, pixel_um * 1e3,
-            {{"unit", "um"}, {"wd_min_mm", wd_lo}, {"wd_max_mm", wd_hi}, {"images", n}}))
-      return st;
-    if (auto st =
-            write_ply((dir / "height.ply").string(), sff.height_um, sff.all_in_focus, pixel_um))
-      return st;
-    if (auto st = write_png((dir / "height.png").string(), render_height(sff.height_um, pixel_um)))
-      return st;
-    if (auto st = write_png((dir / "all_in_focus.png").string(), sff.all_in_focus)) return st;
+    if (auto st = write_shape(ctx.run_dir().path(), sff, pixel_um, *range, n)) return st;
 
     double lo, hi;
     cv::minMaxLoc(sff.height_um, &lo, &hi);
@@ -877,60 +980,48 @@ class ShapeFromFocusTask final : public Task {
 }  // namespace
 
 core::Status register_focus_tasks(TaskRegistry& reg) {
-  {
-    TaskInfo t;
-    t.name = "autofocus";
-    t.description =
-        "drive the focus step to the sharpest image (thesis 4.1; bracket, visual-servo or search)";
-    t.moves_hardware = true;
-    t.holds_imaging = true;  // a foreign brightness or focus change bends the focus curve
-    t.params = focus_param_specs();
-    t.params.push_back(text_param("roi", "", {}, "region x,y,w,h in pixels (empty: whole image)"));
-    t.make = [] { return std::make_unique<AutofocusTask>(); };
-    if (auto st = reg.add(std::move(t))) return st;
-  }
-  {
-    TaskInfo t;
-    t.name = "depth";
-    t.description = "inter-object depth from per-region autofocus (thesis 4.2, eq. 4.24)";
-    t.moves_hardware = true;
-    t.holds_imaging = true;  // a foreign brightness or focus change bends the focus curve
-    t.params = focus_param_specs();
-    t.params.push_back(text_param("rois", "threshold", {"threshold", "watershed", "user"},
-                                  "how the two regions are found"));
-    t.params.push_back(text_param("user_rois", "", {}, "with rois=user: x,y,w,h;x,y,w,h"));
-    t.params.push_back(number_param("threshold", -1, -1, 65535, "grey", "threshold (-1: Otsu)"));
-    t.params.push_back(flag_param("dark", false, "objects darker than the background"));
-    t.params.push_back(integer_param("min_area_px", 200, 1, 100000000, "px", "smallest region"));
-    t.params.push_back(number_param("aperture_um", kNaN, 30, 100, "um",
-                                    "aperture for the depth of focus (default: the SEM's)"));
-    t.params.push_back(flag_param("prefocus", true, "autofocus the whole field before segmenting"));
-    t.make = [] { return std::make_unique<DepthTask>(); };
-    if (auto st = reg.add(std::move(t))) return st;
-  }
-  TaskInfo t;
-  t.name = "shape-from-focus";
-  t.description = "height map from a focus stack (thesis 4.3, algorithm 2): TIFF (um), PLY and PNG";
-  t.moves_hardware = true;
-  t.holds_imaging = true;
-  t.params = focus_param_specs();
-  t.params.push_back(number_param("wd_min_mm", kNaN, 1, 50, "mm",
-                                  "stack range start (default: best focus - range/2)"));
-  t.params.push_back(number_param("wd_max_mm", kNaN, 1, 50, "mm", "stack range end"));
-  t.params.push_back(
-      number_param("range_um", 60, 1, 10000, "um", "height range when wd_min/max are not given"));
-  t.params.push_back(integer_param("images", 0, 0, 200, "",
-                                   "stack size (0: one depth of focus per image, 5..41)"));
-  t.params.push_back(
-      number_param("aperture_um", kNaN, 30, 100, "um", "objective aperture (default: the SEM's)"));
-  t.params.push_back(integer_param("window", vision::ShapeFromFocusOptions{}.window, 3, 31, "px",
-                                   "n of the local normalised variance (eq. 4.25)"));
-  t.params.push_back(number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000,
-                                  "", "surface fit regularisation"));
-  t.params.push_back(flag_param("prefocus", true, "autofocus first to centre the range"));
-  t.params.push_back(flag_param("save_stack", false, "save every stack image as TIFF"));
-  t.make = [] { return std::make_unique<ShapeFromFocusTask>(); };
-  return reg.add(std::move(t));
+  // They hold the imaging: a foreign brightness or focus change bends the focus curve.
+  return add_tasks(
+      reg, {task_info<AutofocusTask>(
+                "autofocus",
+                "drive the focus step to the sharpest image (thesis 4.1; bracket, visual-servo or "
+                "search)",
+                TaskAccess::holds_imaging,
+                focus_param_specs(
+                    {text_param("roi", "", {}, "region x,y,w,h in pixels (empty: whole image)")})),
+            task_info<DepthTask>(
+                "depth", "inter-object depth from per-region autofocus (thesis 4.2, eq. 4.24)",
+                TaskAccess::holds_imaging,
+                focus_param_specs(
+                    {text_param("rois", "threshold", {"threshold", "watershed", "user"},
+                                "how the two regions are found"),
+                     text_param("user_rois", "", {}, "with rois=user: x,y,w,h;x,y,w,h"),
+                     number_param("threshold", -1, -1, 65535, "grey", "threshold (-1: Otsu)"),
+                     flag_param("dark", false, "objects darker than the background"),
+                     integer_param("min_area_px", 200, 1, 100000000, "px", "smallest region"),
+                     number_param("aperture_um", kNaN, 30, 100, "um",
+                                  "aperture for the depth of focus (default: the SEM's)"),
+                     flag_param("prefocus", true, "autofocus the whole field before segmenting")})),
+            task_info<ShapeFromFocusTask>(
+                "shape-from-focus",
+                "height map from a focus stack (thesis 4.3, algorithm 2): TIFF (um), PLY and PNG",
+                TaskAccess::holds_imaging,
+                focus_param_specs(
+                    {number_param("wd_min_mm", kNaN, 1, 50, "mm",
+                                  "stack range start (default: best focus - range/2)"),
+                     number_param("wd_max_mm", kNaN, 1, 50, "mm", "stack range end"),
+                     number_param("range_um", 60, 1, 10000, "um",
+                                  "height range when wd_min/max are not given"),
+                     integer_param("images", 0, 0, 200, "",
+                                   "stack size (0: one depth of focus per image, 5..41)"),
+                     number_param("aperture_um", kNaN, 30, 100, "um",
+                                  "objective aperture (default: the SEM's)"),
+                     integer_param("window", vision::ShapeFromFocusOptions{}.window, 3, 31, "px",
+                                   "n of the local normalised variance (eq. 4.25)"),
+                     number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000,
+                                  "", "surface fit regularisation"),
+                     flag_param("prefocus", true, "autofocus first to centre the range"),
+                     flag_param("save_stack", false, "save every stack image as TIFF")}))});
 }
 
 }  // namespace semservo::tasks

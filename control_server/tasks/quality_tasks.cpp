@@ -116,8 +116,7 @@ class QualityMonitorTask final : public Task {
     }
     ctx.result_metric("frames", static_cast<double>(seen));
     // Until cancelled (frames = 0) a cancel is the normal way to stop.
-    if (end && end.code == make_error_code(Errc::cancelled) && n == 0 && seen > 0) end = {};
-    if (end) return end;
+    if (auto st = streaming_end(end, n == 0, seen)) return st;
     if (seen > 0 && static_cast<double>(passed) / static_cast<double>(seen) < require) {
       return Error(Errc::failed_precondition,
                    fmt::format("quality gate: {} of {} frames reached {:.1f} dB (needed {:.0f}%)",
@@ -130,18 +129,15 @@ class QualityMonitorTask final : public Task {
 }  // namespace
 
 core::Status register_quality_tasks(TaskRegistry& reg) {
-  TaskInfo t;
-  t.name = "quality-monitor";
-  t.description = "estimate the SNR of every frame and check it against the quality gate";
-  t.params = {
-      integer_param("frames", 20, 0, 1000000, "", "frames to measure (0: until cancelled)"),
-      number_param("min_snr_db", 6.0, -20, 60, "dB", "quality gate threshold"),
-      number_param("require_pass_fraction", 0.0, 0, 1, "", "fail unless this fraction passes"),
-      text_param("method", "", {}, "SNR estimator (empty: the most accurate)"),
-      integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame"),
-      flag_param("save_frames", true, "save the first, best and worst frames as TIFF")};
-  t.make = [] { return std::make_unique<QualityMonitorTask>(); };
-  return reg.add(std::move(t));
+  return reg.add(task_info<QualityMonitorTask>(
+      "quality-monitor", "estimate the SNR of every frame and check it against the quality gate",
+      TaskAccess::frames,
+      {integer_param("frames", 20, 0, 1000000, "", "frames to measure (0: until cancelled)"),
+       number_param("min_snr_db", 6.0, -20, 60, "dB", "quality gate threshold"),
+       number_param("require_pass_fraction", 0.0, 0, 1, "", "fail unless this fraction passes"),
+       text_param("method", "", {}, "SNR estimator (empty: the most accurate)"),
+       integer_param("timeout_ms", 5000, 10, 600000, "ms", "longest wait for a frame"),
+       flag_param("save_frames", true, "save the first, best and worst frames as TIFF")}));
 }
 
 }  // namespace semservo::tasks

@@ -1,8 +1,12 @@
 #pragma once
 /// The tasks that ship with the task runner. Other modules register theirs the same way:
-/// `registry.add({name, description, moves_hardware, reads_devices, params, factory})`.
+/// `registry.add(task_info<MyTask>(name, description, access, params))`.
+#include <cstdint>
+#include <functional>
 #include <initializer_list>
+#include <memory>
 #include <string>
+#include <vector>
 
 #include "semservo/tasks/task.hpp"
 
@@ -31,5 +35,52 @@ core::Status register_drift_tasks(TaskRegistry& registry);
 core::Result<std::string> narrow_to_stage_limits(const hw::PiezoStage& stage,
                                                  std::initializer_list<int> axes, double& min_v,
                                                  double& max_v);
+
+/// What a built-in task may use besides frames and SEM parameters (TaskInfo's moves_hardware,
+/// reads_devices and holds_imaging).
+enum class TaskAccess {
+  frames,          ///< frames and SEM parameters only
+  reads_devices,   ///< the devices without the lease, to read them
+  moves_hardware,  ///< the hardware lease
+  holds_imaging,   ///< the lease, and clients may not set SEM parameters while it runs
+};
+
+/// How a task is registered: name, one-line description, access, parameters and its factory.
+inline TaskInfo task_info(std::string name, std::string description, TaskAccess access,
+                          std::vector<ParamSpec> params,
+                          std::function<std::unique_ptr<Task>()> make) {
+  TaskInfo t;
+  t.name = std::move(name);
+  t.description = std::move(description);
+  t.moves_hardware = access == TaskAccess::moves_hardware || access == TaskAccess::holds_imaging;
+  t.reads_devices = access == TaskAccess::reads_devices;
+  t.holds_imaging = access == TaskAccess::holds_imaging;
+  t.params = std::move(params);
+  t.make = std::move(make);
+  return t;
+}
+
+/// The same for a task type built without arguments, a fresh one per run.
+template <class T>
+TaskInfo task_info(std::string name, std::string description, TaskAccess access,
+                   std::vector<ParamSpec> params) {
+  return task_info(std::move(name), std::move(description), access, std::move(params),
+                   [] { return std::make_unique<T>(); });
+}
+
+/// Adds the tasks in order; stops at the first one the registry refuses.
+inline core::Status add_tasks(TaskRegistry& registry, std::vector<TaskInfo> tasks) {
+  for (TaskInfo& t : tasks)
+    if (auto st = registry.add(std::move(t))) return st;
+  return {};
+}
+
+/// How a task streaming frames ended: one that runs until cancelled stops normally on a cancel
+/// once it has seen a frame (ok then); otherwise `end` as it is.
+inline core::Status streaming_end(core::Status end, bool until_cancelled, std::int64_t seen) {
+  if (end && end.code == make_error_code(core::Errc::cancelled) && until_cancelled && seen > 0)
+    return {};
+  return end;
+}
 
 }  // namespace semservo::tasks
