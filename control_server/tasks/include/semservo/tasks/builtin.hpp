@@ -1,12 +1,8 @@
 #pragma once
 /// The tasks that ship with the task runner. Other modules register theirs the same way:
 /// `registry.add(task_info<MyTask>(name, description, access, params))`.
-#include <cstdint>
-#include <functional>
 #include <initializer_list>
-#include <memory>
 #include <string>
-#include <vector>
 
 #include "semservo/tasks/task.hpp"
 
