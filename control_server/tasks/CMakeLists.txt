@@ -4,11 +4,16 @@ semservo_add_library(tasks
     params.cpp
     plot.cpp
     run_dir.cpp
+    fresh_frame_gate.cpp
     task.cpp
     runner.cpp
     device_commands.cpp
     device_tasks.cpp
     quality_tasks.cpp
+    servo_session.cpp
+    servo_rig.cpp
+    servo_calibration.cpp
+    servo_positioning.cpp
     servo_tasks.cpp
     focus_tasks.cpp
     drift_tasks.cpp

@@ -152,12 +152,8 @@ class DriftCompensation final : public Task {
     // the frame in flight at the command keeps an older number).
     std::uint64_t fresh_from = 0;
     std::uint64_t command_seq = 0;  // frame the last command was computed from (0: none yet)
-    auto next_fresh = [&]() -> core::Result<core::FramePtr> {
-      for (;;) {
-        auto f = ctx.next_frame(timeout);
-        if (!f || (*f)->header.sequence >= fresh_from) return f;
-      }
-    };
+    // ctx.set_param told the context's fresh-frame gate: its frames start at fresh_from.
+    auto next_fresh = [&] { return ctx.next_frame(timeout); };
     auto command_shift = [&](double x_um, double y_um, std::uint64_t now_seq) -> core::Status {
       auto a = ctx.set_param("beam_shift_x_um", shift0_x + x_um);
       auto b = ctx.set_param("beam_shift_y_um", shift0_y + y_um);

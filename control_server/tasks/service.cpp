@@ -166,7 +166,7 @@ class RunnerTaskService final : public control_server::TaskService {
   core::Status init() {
     if (auto st = register_device_tasks(registry_)) return st;
     if (auto st = register_quality_tasks(registry_)) return st;
-    if (auto st = register_servo_tasks(registry_)) return st;
+    if (auto st = register_servo_tasks(registry_, servo_session_)) return st;
     if (auto st = register_focus_tasks(registry_)) return st;
     if (auto st = register_drift_tasks(registry_)) return st;
     for (auto fn : registrations()) {
@@ -297,6 +297,7 @@ class RunnerTaskService final : public control_server::TaskService {
   Devices devices_;
   ImageLinkFrameSource frames_;
   DeviceHub hub_;
+  ServoSession servo_session_;  ///< what the servo runs leave for the next; outlives the runner
   TaskRegistry registry_;
   std::unique_ptr<TaskRunner> runner_;
   int watcher_ = 0;

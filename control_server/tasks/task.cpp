@@ -109,7 +109,8 @@ nlohmann::json TaskRegistry::describe() const {
   return out;
 }
 
-TaskContext::TaskContext(Env env) : env_(std::move(env)), t0_(std::chrono::steady_clock::now()) {}
+TaskContext::TaskContext(Env env)
+    : env_(std::move(env)), t0_(std::chrono::steady_clock::now()), fresh_(env_.frames) {}
 
 core::Status TaskContext::check() const {
   if (cancelled()) return Error(Errc::cancelled, env_.cancel->reason());
@@ -132,36 +133,14 @@ DeviceHub& TaskContext::devices() {
 core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds timeout) {
   if (env_.frames == nullptr)
     return Error(Errc::unavailable, "no image link: the control server has no image server");
-  const auto deadline = std::chrono::steady_clock::now() + timeout;
-  const std::uint64_t after = std::max(last_sequence_, min_sequence_ > 0 ? min_sequence_ - 1 : 0);
-  // Wait in short slices so a cancel is seen within ~50 ms.
-  while (true) {
-    if (auto st = check()) return st;
-    auto now = std::chrono::steady_clock::now();
-    if (now >= deadline) {
-      return Error(Errc::timeout, fmt::format("no new frame within {} ms (after frame {})",
-                                              timeout.count(), after));
-    }
-    auto slice = std::min<std::chrono::milliseconds>(
-        std::chrono::milliseconds(50),
-        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
-            std::chrono::milliseconds(1));
-    auto r = env_.frames->wait_frame(after, min_generation_, slice);
-    if (r.ok()) {
-      last_sequence_ = (*r)->header.sequence;
-      ++frames_used_;
-      return r;
-    }
-    if (r.error().code != make_error_code(Errc::timeout)) return r;
-  }
+  auto r = fresh_.next(timeout, [this] { return check(); });
+  if (r.ok()) ++frames_used_;
+  return r;
 }
 
 core::Result<ParamChange> TaskContext::set_param(const std::string& name, double value) {
   auto r = frames().set_param(name, value);
-  if (r.ok()) {
-    min_generation_ = std::max(min_generation_, r->settings_generation);
-    min_sequence_ = std::max(min_sequence_, r->effective_from_sequence);
-  }
+  if (r.ok()) fresh_.mark_param(*r);
   return r;
 }
 

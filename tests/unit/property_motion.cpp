@@ -134,7 +134,13 @@ class StillFrames final : public FrameSource {
     f->header.width = f->header.height = 64;
     f->header.bit_depth = 8;
     f->header.pixel_size_nm = 20;
-    f->header.scan_start_ns = f->header.scan_end_ns = ++clock_ns_ * 1000;
+    // Scan times on a real clock: the servo rig waits for scans started after its settle time.
+    clock_ns_ =
+        std::max(clock_ns_ + 1000,
+                 static_cast<std::int64_t>(std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                               std::chrono::steady_clock::now().time_since_epoch())
+                                               .count()));
+    f->header.scan_start_ns = f->header.scan_end_ns = clock_ns_;
     f->image = image_;
     last_ = f;
     return core::FramePtr(f);
@@ -411,7 +417,8 @@ TEST_CASE(
 
   TaskRegistry reg;
   REQUIRE_FALSE(register_device_tasks(reg));
-  REQUIRE_FALSE(register_servo_tasks(reg));
+  ServoSession servo_session;
+  REQUIRE_FALSE(register_servo_tasks(reg, servo_session));
   DeviceHub hub(&stage, nullptr, nullptr);
   StillFrames frames;
   RunnerOptions o;

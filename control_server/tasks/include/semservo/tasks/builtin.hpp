@@ -4,6 +4,7 @@
 #include <initializer_list>
 #include <string>
 
+#include "semservo/tasks/servo_session.hpp"
 #include "semservo/tasks/task.hpp"
 
 namespace semservo::tasks {
@@ -16,7 +17,8 @@ core::Status register_device_tasks(TaskRegistry& registry);
 core::Status register_quality_tasks(TaskRegistry& registry);
 
 /// calibrate-stage, identify-hysteresis, teach, position-fourier, position-photometric (thesis 5).
-core::Status register_servo_tasks(TaskRegistry& registry);
+/// Their calibration, hysteresis models and I* live in `session`, which must outlive the tasks.
+core::Status register_servo_tasks(TaskRegistry& registry, ServoSession& session);
 
 /// autofocus, depth and shape-from-focus (thesis chapter 4); they move the focus (lease).
 core::Status register_focus_tasks(TaskRegistry& registry);

@@ -18,6 +18,7 @@
 
 #include "semservo/core/error.hpp"
 #include "semservo/core/frame.hpp"
+#include "semservo/tasks/fresh_frame_gate.hpp"
 #include "semservo/tasks/params.hpp"
 #include "semservo/tasks/plot.hpp"
 #include "semservo/tasks/run_dir.hpp"
@@ -254,9 +255,7 @@ class TaskContext {
  private:
   Env env_;
   std::chrono::steady_clock::time_point t0_;
-  std::uint64_t last_sequence_ = 0;
-  std::uint64_t min_generation_ = 0;
-  std::uint64_t min_sequence_ = 0;
+  FreshFrameGate fresh_;  ///< next_frame's: after the last frame seen and the last set_param
   std::uint32_t frames_used_ = 0;
   std::map<std::string, double> metrics_;
   std::map<std::string, std::string> info_;
