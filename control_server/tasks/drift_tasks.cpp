@@ -531,12 +531,8 @@ class DriftCompensation final : public Task {
     // whose scan starts after it (a frame carries the number and settings it was started with, so
     // the frame in flight at the command keeps an older number).
     std::uint64_t fresh_from = 0;
-    auto next_fresh = [&]() -> core::Result<core::FramePtr> {
-      for (;;) {
-        auto f = ctx.next_frame(timeout);
-        if (!f || (*f)->header.sequence >= fresh_from) return f;
-      }
-    };
+    // ctx.set_param told the context's fresh-frame gate: its frames start at fresh_from.
+    auto next_fresh = [&]() -> core::Result<core::FramePtr> { return ctx.next_frame(timeout); };
     BeamShift shift(ctx, fresh_from);
     const core::FrameHeader& h = ref->frame->header;
     DriftRig rig{ctx, *o, *ref, shift, next_fresh, mid_scan_s(*ref->frame), h.pixel_size_nm * 1e-3};

@@ -10,3 +10,7 @@ semservo_add_test(test_quality_gate
 # Motion safety over random command sequences through the runner and the real NV 40/3 driver.
 semservo_add_test(test_property_motion SOURCES test_property_motion.cpp
   DEPS semservo::tasks semservo::task_service semservo::auth semservo::hw fmt::fmt)
+semservo_add_test(test_fresh_frame_gate
+  SOURCES test_fresh_frame_gate.cpp
+  DEPS semservo::tasks
+)
