@@ -2,7 +2,6 @@
 semservo_add_library(tasks
   SOURCES
     params.cpp
-    plot.cpp
     run_dir.cpp
     task.cpp
     runner.cpp

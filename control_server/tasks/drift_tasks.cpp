@@ -12,6 +12,7 @@
 #include <fmt/format.h>
 
 #include "semservo/io/image_file.hpp"
+#include "semservo/io/rect.hpp"
 #include "semservo/tasks/builtin.hpp"
 #include "semservo/vision/drift_model.hpp"
 #include "semservo/vision/registration.hpp"
@@ -26,24 +27,14 @@ namespace {
 
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 
+/// The anchor region: x,y,w,h with room for the correlation (w, h >= 16); empty = whole image.
 core::Result<cv::Rect> parse_roi(const std::string& text) {
-  if (text.empty()) return cv::Rect{};
-  std::vector<int> v;
-  std::stringstream ss(text);
-  std::string item;
-  while (std::getline(ss, item, ',')) {
-    try {
-      v.push_back(std::stoi(item));
-    } catch (...) {
-      v.clear();
-      break;
-    }
-  }
-  if (v.size() != 4 || v[0] < 0 || v[1] < 0 || v[2] < 16 || v[3] < 16) {
+  auto r = io::parse_rect(text, "anchor");
+  if (r && !r->empty() && (r->width < 16 || r->height < 16)) {
     return Error(Errc::invalid_argument,
                  fmt::format("anchor '{}' is not x,y,w,h in pixels with w, h >= 16", text));
   }
-  return cv::Rect(v[0], v[1], v[2], v[3]);
+  return r;
 }
 
 double mid_scan_s(const core::Frame& f) {

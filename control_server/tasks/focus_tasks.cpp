@@ -15,6 +15,8 @@
 #include "semservo/control/autofocus.hpp"
 #include "semservo/core/focus_curve.hpp"
 #include "semservo/io/image_file.hpp"
+#include "semservo/io/ply.hpp"
+#include "semservo/io/rect.hpp"
 #include "semservo/tasks/builtin.hpp"
 #include "semservo/vision/depth_from_focus.hpp"
 #include "semservo/vision/focus_stack.hpp"
@@ -29,27 +31,6 @@ using core::Error;
 namespace {
 
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
-
-/// "x,y,w,h" -> rectangle; empty text -> empty rectangle.
-core::Result<cv::Rect> parse_rect(const std::string& text, const std::string& what) {
-  if (text.empty()) return cv::Rect{};
-  std::vector<int> v;
-  std::stringstream ss(text);
-  std::string item;
-  while (std::getline(ss, item, ',')) {
-    try {
-      v.push_back(std::stoi(item));
-    } catch (...) {
-      return Error(Errc::invalid_argument,
-                   fmt::format("{} '{}' is not x,y,w,h in pixels", what, text));
-    }
-  }
-  if (v.size() != 4 || v[2] <= 0 || v[3] <= 0 || v[0] < 0 || v[1] < 0) {
-    return Error(Errc::invalid_argument,
-                 fmt::format("{} '{}' is not x,y,w,h with w, h > 0", what, text));
-  }
-  return cv::Rect(v[0], v[1], v[2], v[3]);
-}
 
 /// Scan settings the task changes while searching; restored when the run ends.
 struct ScanSettings {
@@ -523,7 +504,7 @@ class AutofocusTask final : public Task {
   core::Status run(TaskContext& ctx) override {
     auto o = focus_options(ctx.params());
     if (!o) return o.error();
-    auto roi = parse_rect(ctx.params().text("roi"), "roi");
+    auto roi = io::parse_rect(ctx.params().text("roi"), "roi");
     if (!roi) return roi.error();
     o->roi = *roi;
     ctx.plot({"sharpness",
@@ -598,7 +579,7 @@ class DepthTask final : public Task {
       std::stringstream ss(p.text("user_rois"));
       std::string item;
       while (std::getline(ss, item, ';')) {
-        auto r = parse_rect(item, "user_rois entry");
+        auto r = io::parse_rect(item, "user_rois entry");
         if (!r) return r.error();
         boxes.push_back(*r);
       }
@@ -688,31 +669,6 @@ class DepthTask final : public Task {
 };
 
 // ---------------------------------------------------------------------------------------------
-
-core::Status write_ply(const std::string& path, const cv::Mat& height_um, const cv::Mat& texture,
-                       double pixel_um) {
-  std::ofstream f(path);
-  if (!f) return Error(Errc::internal, "cannot write " + path);
-  const int W = height_um.cols, H = height_um.rows;
-  f << "ply\nformat ascii 1.0\ncomment semservo shape from focus, units um\nelement vertex "
-    << W * H
-    << "\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar "
-       "green\n"
-       "property uchar blue\nelement face "
-    << 2 * (W - 1) * (H - 1) << "\nproperty list uchar int vertex_indices\nend_header\n";
-  for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x) {
-      const int t = texture.at<std::uint8_t>(y, x);
-      f << fmt::format("{:.3f} {:.3f} {:.3f} {} {} {}\n", x * pixel_um, -y * pixel_um,
-                       height_um.at<float>(y, x), t, t, t);
-    }
-  for (int y = 0; y + 1 < H; ++y)
-    for (int x = 0; x + 1 < W; ++x) {
-      const int a = y * W + x, b = a + 1, c = a + W, d = c + 1;
-      f << "3 " << a << ' ' << c << ' ' << b << "\n3 " << b << ' ' << c << ' ' << d << '\n';
-    }
-  return f ? core::Status{} : Error(Errc::internal, "write failed: " + path);
-}
 
 /// Colour-mapped height with a colour bar labelled in um and a length scale bar.
 cv::Mat render_height(const cv::Mat& height_um, double pixel_um) {
@@ -848,8 +804,8 @@ class ShapeFromFocusTask final : public Task {
             (dir / "height_um.tiff").string(), sff.height_um, pixel_um * 1e3,
             {{"unit", "um"}, {"wd_min_mm", wd_lo}, {"wd_max_mm", wd_hi}, {"images", n}}))
       return st;
-    if (auto st =
-            write_ply((dir / "height.ply").string(), sff.height_um, sff.all_in_focus, pixel_um))
+    if (auto st = io::write_height_ply((dir / "height.ply").string(), sff.height_um,
+                                       sff.all_in_focus, {pixel_um, true, true}))
       return st;
     if (auto st = write_png((dir / "height.png").string(), render_height(sff.height_um, pixel_um)))
       return st;

@@ -7,7 +7,6 @@
 #include <fstream>
 
 #include <fmt/format.h>
-#include <opencv2/imgcodecs.hpp>
 
 #include "semservo/io/image_file.hpp"
 
@@ -23,30 +22,6 @@ namespace {
 std::string io_reason(int err) { return err != 0 ? std::strerror(err) : "write failed"; }
 
 }  // namespace
-
-core::Status write_png(const std::string& path, const cv::Mat& image) {
-  std::vector<uchar> bytes;
-  try {
-    if (image.empty() || !cv::imencode(".png", image, bytes))
-      return Error(Errc::invalid_argument,
-                   fmt::format("cannot write {}: the image cannot be encoded as PNG", path));
-  } catch (const cv::Exception& e) {
-    return Error(Errc::invalid_argument, fmt::format("cannot write {}: {}", path, e.what()));
-  }
-  errno = 0;
-  std::ofstream f(path, std::ios::binary);
-  if (!f)
-    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(errno)));
-  f.write(reinterpret_cast<const char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
-  f.close();
-  if (!f) {
-    const int err = errno;
-    std::error_code ec;
-    fs::remove(path, ec);
-    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, io_reason(err)));
-  }
-  return {};
-}
 
 core::Result<RunDir> RunDir::create(const fs::path& root, const std::string& run_id) {
   std::error_code ec;

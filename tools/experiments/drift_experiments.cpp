@@ -27,6 +27,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/io/csv.hpp"
+#include "semservo/io/plot.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/drift_model.hpp"
 #include "semservo/vision/registration.hpp"
@@ -79,68 +80,6 @@ struct Rig {
   }
   double pixel_nm() const { return world->truth().pixel_size_nm; }
 };
-
-// ---------- a small line plot ----------
-struct Series {
-  std::string name;
-  cv::Scalar colour;
-  std::vector<double> x, y;
-  bool markers_only = false;
-};
-
-cv::Mat plot(const std::string& title, const std::string& xlabel, const std::string& ylabel,
-             const std::vector<Series>& series) {
-  const int W = 900, H = 560, L = 90, R = 30, T = 50, B = 70;
-  cv::Mat img(H, W, CV_8UC3, cv::Scalar(255, 255, 255));
-  double x0 = 1e300, x1 = -1e300, y0 = 1e300, y1 = -1e300;
-  for (const auto& s : series)
-    for (size_t i = 0; i < s.x.size(); ++i) {
-      x0 = std::min(x0, s.x[i]);
-      x1 = std::max(x1, s.x[i]);
-      y0 = std::min(y0, s.y[i]);
-      y1 = std::max(y1, s.y[i]);
-    }
-  if (x1 <= x0) x1 = x0 + 1;
-  if (y1 <= y0) y1 = y0 + 1;
-  const double pad = 0.06 * (y1 - y0);
-  y0 -= pad;
-  y1 += pad;
-  auto px = [&](double x) { return L + (x - x0) / (x1 - x0) * (W - L - R); };
-  auto py = [&](double y) { return H - B - (y - y0) / (y1 - y0) * (H - T - B); };
-  const cv::Scalar grey(200, 200, 200), black(0, 0, 0);
-  for (int i = 0; i <= 5; ++i) {
-    const double yv = y0 + i * (y1 - y0) / 5, xv = x0 + i * (x1 - x0) / 5;
-    cv::line(img, {L, static_cast<int>(py(yv))}, {W - R, static_cast<int>(py(yv))}, grey, 1);
-    cv::line(img, {static_cast<int>(px(xv)), T}, {static_cast<int>(px(xv)), H - B}, grey, 1);
-    cv::putText(img, f(yv, 1), {8, static_cast<int>(py(yv)) + 5}, cv::FONT_HERSHEY_SIMPLEX, 0.45,
-                black, 1, cv::LINE_AA);
-    cv::putText(img, f(xv, 0), {static_cast<int>(px(xv)) - 15, H - B + 20},
-                cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
-  }
-  cv::rectangle(img, {L, T}, {W - R, H - B}, black, 1);
-  cv::putText(img, title, {L, 30}, cv::FONT_HERSHEY_SIMPLEX, 0.65, black, 1, cv::LINE_AA);
-  cv::putText(img, xlabel, {W / 2 - 60, H - 20}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1,
-              cv::LINE_AA);
-  cv::putText(img, ylabel, {8, T - 10}, cv::FONT_HERSHEY_SIMPLEX, 0.55, black, 1, cv::LINE_AA);
-  int ly = T + 20;
-  for (const auto& s : series) {
-    std::vector<cv::Point> pts;
-    for (size_t i = 0; i < s.x.size(); ++i)
-      pts.emplace_back(static_cast<int>(px(s.x[i])), static_cast<int>(py(s.y[i])));
-    if (s.markers_only) {
-      for (const auto& p : pts) cv::circle(img, p, 4, s.colour, 1, cv::LINE_AA);
-    } else {
-      cv::polylines(img, pts, false, s.colour, 2, cv::LINE_AA);
-    }
-    if (s.markers_only)
-      cv::circle(img, {L + 20, ly - 4}, 4, s.colour, 1, cv::LINE_AA);
-    else
-      cv::line(img, {L + 10, ly - 4}, {L + 30, ly - 4}, s.colour, 2, cv::LINE_AA);
-    cv::putText(img, s.name, {L + 38, ly}, cv::FONT_HERSHEY_SIMPLEX, 0.45, black, 1, cv::LINE_AA);
-    ly += 20;
-  }
-  return img;
-}
 
 // ---------- methods under test ----------
 struct Method {
@@ -427,7 +366,7 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
           "0.5 px keeps 76-136 of them on average.\n\n";
   }
   const std::vector<double> mags = {10000, 15000, 20000};
-  std::vector<Series> sx, sy, nx, ny;
+  std::vector<io::PlotSeries> sx, sy, nx, ny;
   const cv::Scalar colours[] = {cv::Scalar(200, 60, 0), cv::Scalar(0, 140, 0),
                                 cv::Scalar(0, 0, 200)};
   md << (thesis ? "### Summary\n\n" : "")
@@ -456,10 +395,14 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
     phase.set_reference(ref);
     vision::LinearDriftModel model(static_cast<std::size_t>(frames)),
         truth_model(static_cast<std::size_t>(frames));
-    Series ex{"ORB " + std::to_string(static_cast<int>(mag)) + "x", colours[mi], {}, {}},
-        tx{"truth " + std::to_string(static_cast<int>(mag)) + "x", colours[mi], {}, {}, true};
-    Series ey = ex, ty = tx;
-    Series enx = ex, eny = ex;
+    io::PlotSeries ex{.label = "ORB " + std::to_string(static_cast<int>(mag)) + "x",
+                      .colour = colours[mi]};
+    io::PlotSeries tx{.label = "truth " + std::to_string(static_cast<int>(mag)) + "x",
+                      .markers = true,
+                      .line = false,
+                      .colour = colours[mi]};
+    io::PlotSeries ey = ex, ty = tx;
+    io::PlotSeries enx = ex, eny = ex;
     double se_orb = 0, se_corners = 0, se_phase = 0;
     int refused = 0, n = 0;
     tables << "### Table 3." << table++ << ": homography at " << static_cast<int>(mag)
@@ -533,14 +476,14 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
   md << "\n";
   if (!thesis) return;
   md << tables.str();
-  cv::imwrite((out / "drift_fig3_26a_x.png").string(),
-              plot("Drift along x (ORB, lines; truth, circles)", "time (s)", "dx (px)", sx));
-  cv::imwrite((out / "drift_fig3_26b_y.png").string(),
-              plot("Drift along y (ORB, lines; truth, circles)", "time (s)", "dy (px)", sy));
-  cv::imwrite((out / "drift_fig3_27a_x_nm.png").string(),
-              plot("Drift along x in nm at each magnification (ORB)", "time (s)", "dx (nm)", nx));
-  cv::imwrite((out / "drift_fig3_27b_y_nm.png").string(),
-              plot("Drift along y in nm at each magnification (ORB)", "time (s)", "dy (nm)", ny));
+  io::write_plot_png((out / "drift_fig3_26a_x.png").string(), sx,
+                     {"Drift along x (ORB, lines; truth, circles)", "time (s)", "dx (px)"});
+  io::write_plot_png((out / "drift_fig3_26b_y.png").string(), sy,
+                     {"Drift along y (ORB, lines; truth, circles)", "time (s)", "dy (px)"});
+  io::write_plot_png((out / "drift_fig3_27a_x_nm.png").string(), nx,
+                     {"Drift along x in nm at each magnification (ORB)", "time (s)", "dx (nm)"});
+  io::write_plot_png((out / "drift_fig3_27b_y_nm.png").string(), ny,
+                     {"Drift along y in nm at each magnification (ORB)", "time (s)", "dy (nm)"});
   md << "Figures 3.26 (drift in px against time, per magnification) and 3.27 (the same in nm: the "
         "physical drift is common to all magnifications, the pixel drift scales with "
         "magnification):\n\n"

@@ -21,8 +21,8 @@
 #include <opencv2/imgproc.hpp>
 
 #include "focus_rig.hpp"
-#include "quality_plot.hpp"
 #include "semservo/control/autofocus.hpp"
+#include "semservo/io/plot.hpp"
 #include "semservo/vision/depth_from_focus.hpp"
 #include "semservo/vision/focus_stack.hpp"
 
@@ -61,16 +61,16 @@ void figure_4_6(const std::string& out, std::ostream& md, bool quick) {
      << "Chessboard specimen at WD 10 mm, 512 x 512, 360 ns; every " << (quick ? 10 : 5)
      << " steps over the monotonic part of the focus curve. The vertical position of the peak "
         "is the simulator's best focus step (truth, field centre).\n\n";
-  std::vector<experiments::Series> series;
+  std::vector<io::PlotSeries> series;
   md << "| magnification | truth best step | sharpest sampled step | peak NV | NV 150 steps below "
         "|\n|---|---|---|---|---|\n";
   int k = 0;
   for (double mag : {300.0, 1000.0}) {
     auto w = experiments::make_world("chessboard", mag, 1);
     experiments::FocusRig rig(w);
-    experiments::Series s;
+    io::PlotSeries s;
     s.label = fmt("%.0fx", mag);
-    s.colour = experiments::palette()[k++];
+    s.colour = io::plot_palette()[k++];
     s.markers = false;
     for (int f = 573; f <= 1218; f += quick ? 10 : 5) {
       s.x.push_back(f);
@@ -85,11 +85,11 @@ void figure_4_6(const std::string& out, std::ostream& md, bool quick) {
        << fmt("%.2f", *it) << " | " << fmt("%.2f", s.y[below - s.x.begin()]) << " |\n";
     series.push_back(s);
   }
-  experiments::PlotSpec spec;
+  io::PlotOptions spec;
   spec.title = "Figure 4.6: normalised variance vs focus step (simulator)";
   spec.x_label = "focus step";
   spec.y_label = "normalised variance";
-  experiments::line_plot(out + "/focus_fig4_6.png", spec, series);
+  io::write_plot_png(out + "/focus_fig4_6.png", series, spec);
   md << "\n![figure 4.6](focus_fig4_6.png)\n\n";
 }
 
@@ -252,7 +252,8 @@ void table_4_7(const std::string& out, std::ostream& md, bool quick) {
   }
   md << "\n";
   // Figures 4.10-4.11: sharpness, gain and T2 per iteration of the alpha = 300 run at 300x.
-  experiments::Series s, g, t2;
+  io::PlotSeries s, g, t2;
+  s.markers = g.markers = t2.markers = true;
   for (std::size_t i = 0; i < trace_300.size(); ++i) {
     s.x.push_back(static_cast<double>(i));
     s.y.push_back(trace_300[i].sharpness);
@@ -263,15 +264,15 @@ void table_4_7(const std::string& out, std::ostream& md, bool quick) {
   }
   s.label = "sharpness (NV)";
   g.label = "gain lambda / 10";
-  g.colour = experiments::palette()[1];
+  g.colour = io::plot_palette()[1];
   t2.label = "secondary task T2";
-  t2.colour = experiments::palette()[2];
-  experiments::PlotSpec spec;
+  t2.colour = io::plot_palette()[2];
+  io::PlotOptions spec;
   spec.title = "Figures 4.10-4.11 (300x, alpha 300): per iteration, truth best step " +
                fmt("%.1f", truth_300);
   spec.x_label = "iteration";
   spec.y_label = "value";
-  experiments::line_plot(out + "/focus_fig4_10_servo_trace.png", spec, {s, g, t2});
+  io::write_plot_png(out + "/focus_fig4_10_servo_trace.png", {s, g, t2}, spec);
   md << "![thesis law trace](focus_fig4_10_servo_trace.png)\n\n";
   (void)quick;
 }
@@ -283,18 +284,18 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   experiments::FocusRig rig(w);
   const core::FocusCurve& fc = w->focus_curve();
   // Figure 4.19: the whole-range curve has two maxima.
-  experiments::Series s;
+  io::PlotSeries s;
   s.label = "normalised variance, whole field";
   s.markers = false;
   for (int f = 573; f <= 1218; f += quick ? 8 : 4) {
     s.x.push_back(f);
     s.y.push_back(rig.probe(f, control::ScanMode::normal).sharpness);
   }
-  experiments::PlotSpec spec;
+  io::PlotOptions spec;
   spec.title = "Figure 4.19: gripper over parts, 300x";
   spec.x_label = "focus step";
   spec.y_label = "normalised variance";
-  experiments::line_plot(out + "/focus_fig4_19_two_peaks.png", spec, {s});
+  io::write_plot_png(out + "/focus_fig4_19_two_peaks.png", {s}, spec);
   md << "![figure 4.19](focus_fig4_19_two_peaks.png)\n\n";
   rig.probe(static_cast<int>(std::lround(fc.step_for_wd(7.0))), control::ScanMode::normal);
   const cv::Mat view = rig.last_image().clone();

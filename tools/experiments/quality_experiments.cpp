@@ -27,8 +27,8 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
-#include "quality_plot.hpp"
 #include "semservo/io/csv.hpp"
+#include "semservo/io/plot.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/quality_monitor.hpp"
 #include "semservo/vision/sharpness.hpp"
@@ -40,10 +40,11 @@
 
 namespace fs = std::filesystem;
 using namespace semservo;
-using experiments::line_plot;
-using experiments::palette;
-using experiments::PlotSpec;
-using experiments::Series;
+using io::LegendCorner;
+using io::plot_palette;
+using io::PlotOptions;
+using io::PlotSeries;
+using io::write_plot_png;
 
 namespace {
 
@@ -360,7 +361,7 @@ void run_median_bias(Report& r) {
           "dB | at 30 dB | model at 30 dB | highpass at 10 / 20 / 30 dB |\n"
           "|---|---|---|---|---|---|---|---|---|\n";
   const std::vector<std::pair<double, double>> sizes = {{2, 4}, {4, 9}, {9, 18}, {18, 36}};
-  std::vector<Series> plot;
+  std::vector<PlotSeries> plot;
   int colour = 0;
   for (const auto& [lo, hi] : sizes) {
     const cv::Mat clean = grain_scene8(512, lo, hi, 900 + std::uint64_t(lo));
@@ -370,9 +371,10 @@ void run_median_bias(Report& r) {
       r.md << "| " << f2(lo, 0) << "-" << f2(hi, 0) << " | " << k << " | " << f2(100 * removed)
            << " | " << f2(10 * std::log10(1 / std::max(removed, 1e-12)), 1);
       std::string hp;
-      Series ser;
+      PlotSeries ser;
+      ser.markers = true;
       ser.label = "grains " + f2(lo, 0) + "-" + f2(hi, 0) + " px";
-      ser.colour = palette()[std::size_t(colour) % palette().size()];
+      ser.colour = plot_palette()[std::size_t(colour) % plot_palette().size()];
       for (double target : {10.0, 15.0, 20.0, 25.0, 30.0}) {
         const cv::Mat noisy = add_gaussian_noise(clean, s / std::pow(10.0, target / 20), 77);
         const double known = image_snr_db(clean, noisy);
@@ -396,12 +398,12 @@ void run_median_bias(Report& r) {
   }
   r.md << "\nCells: error of the computed SNR in dB (computed - known).\n\n"
        << "![median 5x5 error vs SNR](quality_median_bias.png)\n";
-  PlotSpec spec;
+  PlotOptions spec;
   spec.title = "Median 5x5 SNR error vs known SNR, by grain size";
   spec.x_label = "known SNR (dB)";
   spec.y_label = "computed - known (dB)";
-  spec.legend = PlotSpec::Corner::lower_left;
-  line_plot((r.out / "quality_median_bias.png").string(), spec, plot);
+  spec.legend = LegendCorner::lower_left;
+  write_plot_png((r.out / "quality_median_bias.png").string(), plot, spec);
 }
 
 // ------------------------------------------------------------------------------------------
@@ -518,21 +520,21 @@ void sweep_table(Report& r, const std::string& xname, const std::vector<SweepPoi
 
 void sweep_plot(Report& r, const std::string& file, const std::string& title,
                 const std::string& xlabel, bool log_x, const std::vector<SweepPoint>& pts) {
-  Series a{"image SNR (truth)", {}, {}, palette()[0]};
-  Series b{"highpass estimate", {}, {}, palette()[1]};
-  Series c{"median 5x5 (thesis)", {}, {}, palette()[2]};
+  PlotSeries a{.label = "image SNR (truth)", .markers = true, .colour = plot_palette()[0]};
+  PlotSeries b{.label = "highpass estimate", .markers = true, .colour = plot_palette()[1]};
+  PlotSeries c{.label = "median 5x5 (thesis)", .markers = true, .colour = plot_palette()[2]};
   for (const auto& p : pts) {
     a.x.push_back(p.x), a.y.push_back(p.truth_img);
     b.x.push_back(p.x), b.y.push_back(p.highpass);
     c.x.push_back(p.x), c.y.push_back(p.median5);
   }
-  PlotSpec spec;
+  PlotOptions spec;
   spec.title = title;
   spec.x_label = xlabel;
   spec.y_label = "SNR (dB)";
   spec.log_x = log_x;
-  spec.legend = PlotSpec::Corner::lower_right;
-  line_plot((r.out / file).string(), spec, {a, b, c});
+  spec.legend = LegendCorner::lower_right;
+  write_plot_png((r.out / file).string(), {a, b, c}, spec);
   r.md << "\n![" << title << "](" << file << ")\n";
 }
 
@@ -625,16 +627,19 @@ void run_focus(Report& r, bool quick, double mag) {
   }
   // Figure 3.19 (a) sharpness, (b) SNR.
   {
-    Series nv{"normalised variance", steps, score[vision::SharpnessFunction::normalized_variance],
-              palette()[0]};
-    PlotSpec spec;
+    PlotSeries nv{.label = "normalised variance",
+                  .x = steps,
+                  .y = score[vision::SharpnessFunction::normalized_variance],
+                  .markers = true,
+                  .colour = plot_palette()[0]};
+    PlotOptions spec;
     spec.title = "Figure 3.19(a): sharpness vs focus step (gold on carbon, " + f2(mag, 0) + "x)";
     spec.x_label = "focus step";
     spec.y_label = "normalised variance";
-    line_plot((r.out / "quality_fig_3_19a_sharpness_vs_focus.png").string(), spec, {nv});
-    Series a{"image SNR (truth)", {}, {}, palette()[0]};
-    Series b{"highpass estimate", {}, {}, palette()[1]};
-    Series c{"median 5x5 (thesis)", {}, {}, palette()[2]};
+    write_plot_png((r.out / "quality_fig_3_19a_sharpness_vs_focus.png").string(), {nv}, spec);
+    PlotSeries a{.label = "image SNR (truth)", .markers = true, .colour = plot_palette()[0]};
+    PlotSeries b{.label = "highpass estimate", .markers = true, .colour = plot_palette()[1]};
+    PlotSeries c{.label = "median 5x5 (thesis)", .markers = true, .colour = plot_palette()[2]};
     for (const auto& p : pts) {
       a.x.push_back(p.x), a.y.push_back(p.truth_img);
       b.x.push_back(p.x), b.y.push_back(p.highpass);
@@ -642,12 +647,12 @@ void run_focus(Report& r, bool quick, double mag) {
     }
     spec.title = "Figure 3.19(b): SNR vs focus step (gold on carbon, " + f2(mag, 0) + "x)";
     spec.y_label = "SNR (dB)";
-    line_plot((r.out / "quality_fig_3_19b_snr_vs_focus.png").string(), spec, {a, b, c});
+    write_plot_png((r.out / "quality_fig_3_19b_snr_vs_focus.png").string(), {a, b, c}, spec);
     r.md << "\n![sharpness vs focus](quality_fig_3_19a_sharpness_vs_focus.png)\n"
          << "![SNR vs focus](quality_fig_3_19b_snr_vs_focus.png)\n";
   }
   // Figure 4.5 and the peak table.
-  std::vector<Series> curves;
+  std::vector<PlotSeries> curves;
   r.md
       << "\n| function | peak at focus step | error (steps) | peak / trough |\n|---|---|---|---|\n";
   int c = 0;
@@ -659,20 +664,20 @@ void run_focus(Report& r, bool quick, double mag) {
          << f2(peak_step - best, 1) << " | " << (*lo > 0 ? f2(*hi / *lo, 2) : std::string("-"))
          << " |\n";
     if (std::find(fig45.begin(), fig45.end(), fn) == fig45.end()) continue;
-    Series s{std::string(vision::to_string(fn)),
-             steps,
-             {},
-             palette()[std::size_t(c++) % palette().size()]};
+    PlotSeries s{.label = std::string(vision::to_string(fn)),
+                 .x = steps,
+                 .markers = true,
+                 .colour = plot_palette()[std::size_t(c++) % plot_palette().size()]};
     for (double x : v) s.y.push_back(*hi > *lo ? (x - *lo) / (*hi - *lo) : 0.0);
     curves.push_back(s);
   }
-  PlotSpec spec;
+  PlotOptions spec;
   spec.title = "Figure 4.5: sharpness functions over a focus sweep (scaled to [0, 1])";
   spec.x_label = "focus step";
   spec.y_label = "scaled score";
   spec.y_min = -0.05;
   spec.y_max = 1.15;
-  line_plot((r.out / "quality_fig_4_5_sharpness_curves.png").string(), spec, curves);
+  write_plot_png((r.out / "quality_fig_4_5_sharpness_curves.png").string(), curves, spec);
   r.md << "\n![sharpness curves](quality_fig_4_5_sharpness_curves.png)\n";
 }
 
@@ -732,9 +737,12 @@ void run_settling(Report& r, bool quick) {
   for (const auto& l : gate_log) r.md << l << "\n";
   const auto series = monitor.series();
   const double t0 = series.front().t_s;
-  Series raw{"estimated SNR per frame", {}, {}, palette()[1], true, false};
-  Series fitted{"robust fit (monitor)", {}, {}, palette()[0], false, true};
-  Series truth{"simulator truth SNR", {}, {}, palette()[2], false, true};
+  PlotSeries raw{.label = "estimated SNR per frame",
+                 .markers = true,
+                 .line = false,
+                 .colour = plot_palette()[1]};
+  PlotSeries fitted{.label = "robust fit (monitor)", .colour = plot_palette()[0]};
+  PlotSeries truth{.label = "simulator truth SNR", .colour = plot_palette()[2]};
   for (std::size_t i = 0; i < series.size(); ++i) {
     raw.x.push_back((series[i].t_s - t0) / 60), raw.y.push_back(series[i].snr_db);
     fitted.x.push_back(raw.x.back()), fitted.y.push_back(fit.fitted_db[i]);
@@ -747,20 +755,19 @@ void run_settling(Report& r, bool quick) {
     lo = std::min({lo, raw.y[i], truth.y[i]});
     hi = std::max({hi, raw.y[i], truth.y[i]});
   }
-  Series ts{"settling time t_s = " + f2(fit.settling_time_s / 60, 1) + " min",
-            {fit.settling_time_s / 60, fit.settling_time_s / 60},
-            {lo - 1, hi + 1},
-            palette()[3],
-            false,
-            true};
-  PlotSpec spec;
+  PlotSeries ts{.label = "settling time t_s = " + f2(fit.settling_time_s / 60, 1) + " min",
+                .x = {fit.settling_time_s / 60, fit.settling_time_s / 60},
+                .y = {lo - 1, hi + 1},
+                .colour = plot_palette()[3]};
+  PlotOptions spec;
   spec.y_min = lo - 1;
   spec.y_max = hi + 1;
-  spec.legend = PlotSpec::Corner::lower_right;
+  spec.legend = LegendCorner::lower_right;
   spec.title = "SNR after filament switch-on (simulated tungsten gun, 25,000x)";
   spec.x_label = "time since filament switch-on (min)";
   spec.y_label = "SNR (dB)";
-  line_plot((r.out / "quality_fig_3_17_settling.png").string(), spec, {raw, fitted, truth, ts});
+  write_plot_png((r.out / "quality_fig_3_17_settling.png").string(), {raw, fitted, truth, ts},
+                 spec);
   r.md << "\n![settling](quality_fig_3_17_settling.png)\n";
   std::printf("  settling: monitor %.0f s, reference %.0f s\n", fit.settling_time_s,
               ref.settling_time_s);

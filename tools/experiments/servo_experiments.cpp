@@ -21,11 +21,11 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
-#include "quality_plot.hpp"
 #include "semservo/control/hysteresis.hpp"
 #include "semservo/control/servo.hpp"
 #include "semservo/hw/fake_nv40.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
+#include "semservo/io/plot.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/registration.hpp"
 #include "sim_plants.hpp"
@@ -39,8 +39,8 @@ using Eigen::Vector2d;
 
 const char* kCommand = "build/tools/experiments/servo_experiments --out docs/results";
 
-experiments::PlotSpec plot_spec(std::string title, std::string x_label, std::string y_label) {
-  experiments::PlotSpec p;
+io::PlotOptions plot_spec(std::string title, std::string x_label, std::string y_label) {
+  io::PlotOptions p;
   p.title = std::move(title);
   p.x_label = std::move(x_label);
   p.y_label = std::move(y_label);
@@ -190,7 +190,7 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
   HysteresisResult out;
   r.md << "| axis | loop width (truth) | image-measured vs true displacement, max | PI model vs "
           "truth, max | thesis polynomials vs truth, max |\n|---|---|---|---|---|\n";
-  std::vector<experiments::Series> loops;
+  std::vector<io::PlotSeries> loops;
   AxisSweep sweeps[2];
   for (int axis = 0; axis < 2; ++axis) {
     sweeps[axis] = sweep_axis(rig, axis);
@@ -219,27 +219,23 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
                         control::max_error_fraction(s.d_image_um, s.d_true_um, s.d_true_um) * 100,
                         control::max_error_fraction(pred, s.d_true_um, s.d_true_um) * 100,
                         control::max_error_fraction(poly_d, s.d_true_um, s.d_true_um) * 100);
-    experiments::Series tr{std::string(axis == 0 ? "x" : "y") + " true",
-                           s.v,
-                           s.d_true_um,
-                           experiments::palette()[axis * 2],
-                           false,
-                           true};
-    experiments::Series im{std::string(axis == 0 ? "x" : "y") + " from images",
-                           s.v,
-                           s.d_image_um,
-                           experiments::palette()[axis * 2 + 1],
-                           true,
-                           false};
+    semservo::io::PlotSeries tr{.label = std::string(axis == 0 ? "x" : "y") + " true",
+                                .x = s.v,
+                                .y = s.d_true_um,
+                                .colour = semservo::io::plot_palette()[axis * 2]};
+    semservo::io::PlotSeries im{.label = std::string(axis == 0 ? "x" : "y") + " from images",
+                                .x = s.v,
+                                .y = s.d_image_um,
+                                .markers = true,
+                                .line = false,
+                                .colour = semservo::io::plot_palette()[axis * 2 + 1]};
     loops.push_back(tr);
     loops.push_back(im);
   }
   r.md << "\n(percentages of the displacement range of the sweep)\n\n";
-  experiments::line_plot(
-      r.out_dir + "/servo_hysteresis_loops.png",
-      plot_spec("Hysteresis loops (thesis fig. 5.7): truth and measured from images", "voltage (V)",
-                "displacement (um)"),
-      loops);
+  io::write_plot_png(r.out_dir + "/servo_hysteresis_loops.png", loops,
+                     plot_spec("Hysteresis loops (thesis fig. 5.7): truth and measured from images",
+                               "voltage (V)", "displacement (um)"));
 
   // Compensation: track a trajectory with major and minor loops on x, three ways.
   const auto& s = sweeps[0];
@@ -339,13 +335,16 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
        << "![hysteresis "
           "loops](servo_hysteresis_loops.png)\n![compensation](servo_hysteresis_compensation.png)"
           "\n\n";
-  experiments::line_plot(
+  io::write_plot_png(
       r.out_dir + "/servo_hysteresis_compensation.png",
-      plot_spec("Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"),
-      {{"linear", desired, lin, experiments::palette()[1], false, true},
-       {"thesis polynomials", desired, pol, experiments::palette()[4], false, true},
-       {"PI inverse", desired, pic, experiments::palette()[2], false, true},
-       {"PI inverse, zero re-measured", desired, piz, experiments::palette()[3], false, true}});
+      {{.label = "linear", .x = desired, .y = lin, .colour = io::plot_palette()[1]},
+       {.label = "thesis polynomials", .x = desired, .y = pol, .colour = io::plot_palette()[4]},
+       {.label = "PI inverse", .x = desired, .y = pic, .colour = io::plot_palette()[2]},
+       {.label = "PI inverse, zero re-measured",
+        .x = desired,
+        .y = piz,
+        .colour = io::plot_palette()[3]}},
+      plot_spec("Achieved vs desired displacement, x axis", "desired (um)", "achieved (um)"));
   fmt::print(
       "hysteresis: residual (max / about the mean) linear {:.2f} / {:.2f} %, polynomial "
       "{:.2f} / {:.2f} %, PI {:.2f} / {:.2f} %, PI with the zero re-measured {:.2f} / {:.2f} %\n",
@@ -538,7 +537,7 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
        << seeds << " seed(s) per cell (mean, worst in brackets); at most 20 iterations.\n\n"
        << "| condition | SNR of I* (dB) | method | x (um) | y (um) | error (px) | iterations | "
           "stop |\n|---|---|---|---|---|---|---|---|\n";
-  std::vector<experiments::Series> curves;
+  std::vector<io::PlotSeries> curves;
   int ci = 0;
   for (const auto& c : conds) {
     std::vector<Method> methods{Method::photometric, Method::fourier};
@@ -563,8 +562,11 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
           std::vector<double> logerr;
           for (double e : res.true_error) logerr.push_back(std::log10(std::max(e, 1e-3)));
           curves.push_back(
-              {fmt::format("{} / {}", c.name.substr(0, c.name.find(' ')), method_name(m)), it,
-               logerr, experiments::palette()[ci % experiments::palette().size()], true, true});
+              {.label = fmt::format("{} / {}", c.name.substr(0, c.name.find(' ')), method_name(m)),
+               .x = it,
+               .y = logerr,
+               .markers = true,
+               .colour = io::plot_palette()[ci % io::plot_palette().size()]});
           ++ci;
         }
         fmt::print("{} / {} / seed {}: {:.3f} px, {} iterations, {}\n", c.name, method_name(m), s,
@@ -582,10 +584,9 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
        << "![true error per iteration](servo_error_per_iteration.png)\n\n"
        << "Per-iteration log (frame, voltages, estimated error, gain, SNR): "
           "`servo_iterations.csv`.\n\n";
-  experiments::line_plot(
-      r.out_dir + "/servo_error_per_iteration.png",
-      plot_spec("True positioning error per iteration (seed 0)", "iteration", "log10 error (px)"),
-      curves);
+  io::write_plot_png(
+      r.out_dir + "/servo_error_per_iteration.png", curves,
+      plot_spec("True positioning error per iteration (seed 0)", "iteration", "log10 error (px)"));
   (void)quick;
 }
 

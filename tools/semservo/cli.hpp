@@ -1,11 +1,13 @@
 #pragma once
 /// Shared pieces of the semservo CLI: each command group lives in its own file and registers
 /// its subcommands on the app.
+#include <stdexcept>
 #include <string>
 
 #include <CLI/CLI.hpp>
 
 #include "semservo/client/client.hpp"
+#include "semservo/io/rect.hpp"
 
 namespace semservo::cli {
 
@@ -23,6 +25,14 @@ struct Context {
 
 /// Client options carrying the credentials named by --key, SEMSERVO_KEY_FILE or the config.
 client::ClientOptions client_options(const Context& ctx);
+
+/// The --roi option's region (io::parse_rect; empty = whole image); throws std::invalid_argument
+/// naming the text.
+inline cv::Rect roi_option(const std::string& text) {
+  auto r = io::parse_rect(text, "--roi");
+  if (!r) throw std::invalid_argument(r.error().message());
+  return *r;
+}
 
 void add_device_commands(CLI::App& app, Context& ctx);      // status, grab, get, set, sim truth
 void add_task_commands(CLI::App& app, Context& ctx);        // run, cancel, runs, stage, gripper

@@ -29,26 +29,10 @@ struct DriftArgs {
   bool json = false;
 };
 
-cv::Rect parse_drift_roi(const std::string& text) {
-  if (text.empty()) return {};
-  std::istringstream in(text);
-  int v[4];
-  char sep = 0;
-  for (int i = 0; i < 4; ++i) {
-    if (!(in >> v[i]) || (i < 3 && (!(in >> sep) || sep != ',')))
-      throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
-  }
-  std::string rest;
-  if (in >> rest) throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
-  if (v[0] < 0 || v[1] < 0 || v[2] <= 0 || v[3] <= 0)
-    throw std::invalid_argument("--roi '" + text + "': x, y must be >= 0 and w, h > 0");
-  return {v[0], v[1], v[2], v[3]};
-}
-
 int run_drift(const DriftArgs& a, bool json) {
   vision::RegistrationOptions opt;
   opt.method = vision::parse_registration_method(a.method);
-  opt.roi = parse_drift_roi(a.roi);
+  opt.roi = roi_option(a.roi);
   opt.keypoints.model = a.model;
   const auto ref_read = io::read_image(a.reference);
   if (!ref_read) {

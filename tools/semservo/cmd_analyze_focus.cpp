@@ -16,6 +16,7 @@
 
 #include "cli.hpp"
 #include "semservo/io/image_file.hpp"
+#include "semservo/io/ply.hpp"
 #include "semservo/vision/focus_stack.hpp"
 #include "semservo/vision/sharpness.hpp"
 
@@ -55,17 +56,6 @@ std::vector<cv::Mat> load_stack(const std::vector<std::string>& files) {
         "mixed bit depths: " + files[0] + " is " + std::to_string(bits(stack[0])) + "-bit, " +
         deeper + "; scores are not comparable across bit depths (convert the stack to one depth)");
   return stack;
-}
-
-cv::Rect parse_roi(const std::string& s) {
-  if (s.empty()) return {};
-  cv::Rect r;
-  char c1 = 0, c2 = 0, c3 = 0;
-  std::istringstream in(s);
-  if (!(in >> r.x >> c1 >> r.y >> c2 >> r.width >> c3 >> r.height) || c1 != ',' || c2 != ',' ||
-      c3 != ',' || r.width <= 0 || r.height <= 0)
-    throw std::runtime_error("--roi '" + s + "': expected x,y,w,h with positive w and h");
-  return r;
 }
 
 std::vector<double> parse_list(const std::string& s, const char* what) {
@@ -128,28 +118,6 @@ cv::Mat render_height(const cv::Mat& height_um, double pixel_size_um) {
   return canvas;
 }
 
-void write_ply(const std::string& path, const cv::Mat& height_um, const cv::Mat& texture,
-               double pixel_size_um) {
-  std::ofstream out(path, std::ios::binary);
-  if (!out) throw std::runtime_error(path + ": cannot open for writing");
-  const double s = pixel_size_um > 0 ? pixel_size_um : 1.0;
-  int n = 0;
-  for (int r = 0; r < height_um.rows; ++r)
-    for (int c = 0; c < height_um.cols; ++c) n += std::isfinite(height_um.at<float>(r, c)) ? 1 : 0;
-  out << "ply\nformat ascii 1.0\ncomment semservo shape from focus; x y in "
-      << (pixel_size_um > 0 ? "um" : "px") << ", z in um\nelement vertex " << n
-      << "\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\n"
-         "property uchar green\nproperty uchar blue\nend_header\n";
-  for (int r = 0; r < height_um.rows; ++r)
-    for (int c = 0; c < height_um.cols; ++c) {
-      const float z = height_um.at<float>(r, c);
-      if (!std::isfinite(z)) continue;
-      const int g = texture.at<std::uint8_t>(r, c);
-      out << c * s << ' ' << r * s << ' ' << z << ' ' << g << ' ' << g << ' ' << g << '\n';
-    }
-  if (!out) throw std::runtime_error(path + ": write failed");
-}
-
 }  // namespace
 
 void add_analyze_focus(CLI::App& analyze, Context& ctx) {
@@ -176,7 +144,7 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
         throw std::runtime_error("--function '" + o->function + "' is unknown; one of:" + names);
       }
       const std::vector<cv::Mat> images = load_stack(o->files);
-      const auto res = vision::score_focus_stack(images, *f, parse_roi(o->roi));
+      const auto res = vision::score_focus_stack(images, *f, roi_option(o->roi));
       if (ctx.json) {
         nlohmann::json j;
         j["best_index"] = res.best_index;
@@ -238,7 +206,9 @@ void add_analyze_focus(CLI::App& analyze, Context& ctx) {
       const std::string ply = (fs::path(o->out_dir) / "surface.ply").string();
       const std::string png = (fs::path(o->out_dir) / "height.png").string();
       if (!cv::imwrite(tiff, res.height_um)) throw std::runtime_error(tiff + ": write failed");
-      write_ply(ply, res.height_um, res.all_in_focus, o->pixel_size_um);
+      if (auto st = io::write_height_ply(ply, res.height_um, res.all_in_focus,
+                                         {.pixel_size_um = o->pixel_size_um}))
+        throw std::runtime_error(st.message());
       if (!cv::imwrite(png, render_height(res.height_um, o->pixel_size_um)))
         throw std::runtime_error(png + ": write failed");
       double lo = 0, hi = 0;

@@ -26,25 +26,6 @@ struct QualityArgs {
   std::string function = "normalized_variance";
 };
 
-/// Parses "x,y,w,h"; throws std::invalid_argument naming the text otherwise.
-cv::Rect parse_roi(const std::string& text) {
-  if (text.empty()) return {};
-  std::istringstream in(text);
-  int v[4];
-  char sep = 0;
-  for (int i = 0; i < 4; ++i) {
-    if (!(in >> v[i]) || (i < 3 && (!(in >> sep) || sep != ','))) {
-      throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
-    }
-  }
-  std::string rest;
-  if (in >> rest) throw std::invalid_argument("--roi '" + text + "': expected x,y,w,h in pixels");
-  if (v[2] <= 0 || v[3] <= 0) {
-    throw std::invalid_argument("--roi '" + text + "': width and height must be positive");
-  }
-  return {v[0], v[1], v[2], v[3]};
-}
-
 /// Reads an 8- or 16-bit image as one grey channel; on failure returns empty and sets `why`
 /// (which names the file).
 cv::Mat read_grey(const std::string& file, std::string& why) {
@@ -71,7 +52,7 @@ void run_snr(const QualityArgs& a, Context& ctx) {
   o.median_kernel = a.median_kernel;
   o.equalize_histogram = a.equalize;
   try {
-    o.roi = parse_roi(a.roi);
+    o.roi = roi_option(a.roi);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "semservo: %s\n", e.what());
     ctx.exit_code = 2;
@@ -130,7 +111,7 @@ void run_sharpness(const QualityArgs& a, Context& ctx) {
   }
   cv::Rect roi;
   try {
-    roi = parse_roi(a.roi);
+    roi = roi_option(a.roi);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "semservo: %s\n", e.what());
     ctx.exit_code = 2;

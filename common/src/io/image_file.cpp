@@ -5,6 +5,7 @@
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
+#include <fstream>
 #include <sstream>
 
 #include <fmt/format.h>
@@ -248,6 +249,30 @@ core::Status write_frame_tiff(const std::string& path, const core::Frame& frame,
   json all{{"frame", meta}};
   if (!extra.is_null()) all["extra"] = extra;
   return write_tiff(path, out, frame.header.pixel_size_nm, all);
+}
+
+core::Status write_png(const std::string& path, const cv::Mat& image) {
+  std::vector<uchar> bytes;
+  try {
+    if (image.empty() || !cv::imencode(".png", image, bytes))
+      return Error(Errc::invalid_argument,
+                   fmt::format("cannot write {}: the image cannot be encoded as PNG", path));
+  } catch (const cv::Exception& e) {
+    return Error(Errc::invalid_argument, fmt::format("cannot write {}: {}", path, e.what()));
+  }
+  errno = 0;
+  std::ofstream f(path, std::ios::binary);
+  const auto reason = [](int err) { return err != 0 ? std::strerror(err) : "write failed"; };
+  if (!f) return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, reason(errno)));
+  f.write(reinterpret_cast<const char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
+  f.close();
+  if (!f) {
+    const int err = errno;
+    std::error_code ec;
+    std::filesystem::remove(path, ec);
+    return Error(Errc::unavailable, fmt::format("cannot write {}: {}", path, reason(err)));
+  }
+  return {};
 }
 
 core::Status write_float_tiff(const std::string& path, const cv::Mat& image, double pixel_size_nm,

@@ -6,7 +6,6 @@
 
 #include "semservo/io/image_file.hpp"
 #include "semservo/tasks/builtin.hpp"
-#include "semservo/tasks/plot.hpp"
 #include "semservo/tasks/runner.hpp"
 #include "task_fakes.hpp"
 
@@ -90,36 +89,6 @@ TEST_CASE("parameters are typed, ranged and defaulted", "[unit][tasks]") {
   CHECK(std::holds_alternative<double>(guess_value("1.5")));
   CHECK(std::holds_alternative<bool>(guess_value("true")));
   CHECK(std::holds_alternative<std::string>(guess_value("brenner")));
-}
-
-TEST_CASE("plot ticks are round numbers covering the range", "[unit][tasks]") {
-  auto t = nice_ticks(0.13, 9.7, 5);
-  REQUIRE(t.size() >= 4);
-  CHECK(t.front() == Approx(0.0).margin(1e-12));
-  CHECK(t.back() == Approx(10.0));
-  CHECK(t[1] - t[0] == Approx(2.0));
-  auto s = nice_ticks(-0.031, 0.042, 6);
-  CHECK(s[1] - s[0] == Approx(0.01));
-  CHECK(nice_ticks(5, 5).size() >= 2);  // a flat series still gets an axis
-}
-
-TEST_CASE("plots draw the series where the data is", "[unit][tasks]") {
-  PlotSeries rising{"rising", {0, 1, 2, 3}, {0, 1, 2, 3}};
-  cv::Mat img = render_plot({rising}, {"t", "x", "y", 400, 300, {}});
-  REQUIRE(img.type() == CV_8UC3);
-  // The first colour (BGR 180,119,31) must appear near the bottom-left and the top-right of the
-  // plot area, and not in the top-left corner.
-  auto coloured = [&](cv::Rect r) {
-    cv::Mat mask;
-    cv::inRange(img(r), cv::Scalar(150, 90, 0), cv::Scalar(210, 150, 70), mask);
-    return cv::countNonZero(mask);
-  };
-  CHECK(coloured({80, 200, 60, 40}) > 0);
-  CHECK(coloured({300, 40, 80, 40}) > 0);
-  CHECK(coloured({82, 42, 60, 40}) == 0);
-  TempDir d;
-  REQUIRE_FALSE(write_plot_png((d.path / "p.png").string(), {rising}, {}));
-  CHECK(cv::imread((d.path / "p.png").string()).cols == 800);
 }
 
 TEST_CASE("frames are saved as TIFF with pixels, scale and header", "[unit][tasks]") {

@@ -30,6 +30,10 @@ core::Status write_float_tiff(const std::string& path, const cv::Mat& image,
                               double pixel_size_nm = 0,
                               const nlohmann::json& metadata = nlohmann::json::object());
 
+/// Writes an image as PNG (encoded in memory, then written and closed with every error checked,
+/// which cv::imwrite does not do for the last buffered block). Errors name the path and reason.
+core::Status write_png(const std::string& path, const cv::Mat& image);
+
 /// Reads a greyscale PNG or TIFF keeping its depth (CV_8UC1, CV_16UC1, or CV_32FC1 for float
 /// TIFF). Colour images are converted to grey. Errors start with the path: not_found "no such
 /// file"; invalid_argument "is a directory", "cannot read as an image (...)", or the depth.

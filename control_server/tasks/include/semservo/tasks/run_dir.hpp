@@ -12,12 +12,11 @@
 
 #include "semservo/core/error.hpp"
 #include "semservo/core/frame.hpp"
+#include "semservo/io/image_file.hpp"
 
 namespace semservo::tasks {
 
-/// Writes an image as PNG (encoded in memory, then written and closed with every error checked,
-/// which cv::imwrite does not do for the last buffered block). Errors name the path and reason.
-core::Status write_png(const std::string& path, const cv::Mat& image);
+using io::write_png;
 
 /// Thread safety: none; one run owns its directory.
 class RunDir {
