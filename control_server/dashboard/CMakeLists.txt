@@ -6,6 +6,11 @@
 semservo_add_library(dashboard
   SOURCES
     src/dashboard.cpp
+    src/http_util.cpp
+    src/login_store.cpp
+    src/api.cpp
+    src/live_feed.cpp
+    src/ws_hub.cpp
   DEPS
     semservo::core
     semservo::auth
@@ -20,6 +25,7 @@ semservo_add_library(dashboard
     opencv_imgcodecs
     spdlog::spdlog
     fmt::fmt
+    Boost::url
 )
 target_include_directories(semservo_dashboard PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 

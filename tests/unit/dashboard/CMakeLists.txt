@@ -1,0 +1,1 @@
+semservo_add_test(test_dashboard SOURCES test_http_util.cpp DEPS semservo::dashboard)
