@@ -2,7 +2,6 @@
 semservo_add_library(tasks
   SOURCES
     params.cpp
-    plot.cpp
     run_dir.cpp
     fresh_frame_gate.cpp
     task.cpp
