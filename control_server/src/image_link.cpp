@@ -195,7 +195,8 @@ ImageLink::Stats ImageLink::stats() const {
 
 core::Result<core::FramePtr> ImageLink::wait_for_frame(std::uint64_t after_sequence,
                                                        std::uint64_t min_generation,
-                                                       std::chrono::milliseconds timeout) {
+                                                       std::chrono::milliseconds timeout,
+                                                       std::stop_token stop) {
   std::unique_lock lk(m_);
   const std::uint64_t losses_at_start = link_losses_;
   auto fresh = [&] {
@@ -203,8 +204,10 @@ core::Result<core::FramePtr> ImageLink::wait_for_frame(std::uint64_t after_seque
            latest_->header.settings_generation >= min_generation;
   };
   const bool ok = frame_cv_.wait_for(
-      lk, timeout, [&] { return stopping_ || fresh() || link_losses_ != losses_at_start; });
+      lk, stop, timeout, [&] { return stopping_ || fresh() || link_losses_ != losses_at_start; });
   if (stopping_) return Error{Errc::cancelled, "image link stopped"};
+  if (!ok && stop.stop_requested())
+    return Error{Errc::cancelled, "cancelled while waiting for a frame"};
   if (!fresh() && link_losses_ != losses_at_start)
     return Error{Errc::unavailable,
                  fmt::format("lost the image server at {} while waiting for a frame ({})",

@@ -26,8 +26,9 @@ using core::Error;
 
 core::Result<core::FramePtr> ImageLinkFrameSource::wait_frame(std::uint64_t after,
                                                               std::uint64_t min_gen,
-                                                              std::chrono::milliseconds timeout) {
-  return link_.wait_for_frame(after, min_gen, timeout);
+                                                              std::chrono::milliseconds timeout,
+                                                              std::stop_token stop) {
+  return link_.wait_for_frame(after, min_gen, timeout, std::move(stop));
 }
 
 core::Result<double> ImageLinkFrameSource::get_param(const std::string& name) {

@@ -211,9 +211,9 @@ class ServoRig {
           std::chrono::milliseconds(50),
           std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
               std::chrono::milliseconds(1));
-      auto f = ctx_.frames().wait_frame(after_sequence_, 0, slice);
+      auto f = ctx_.frames().wait_frame(after_sequence_, 0, slice, ctx_.cancel().token());
       if (!f) {
-        if (f.error().code == make_error_code(Errc::timeout)) continue;
+        if (f.error().code == make_error_code(Errc::timeout) || ctx_.cancelled()) continue;
         return Error(f.error().code, "image server: " + f.error().message());
       }
       const auto& fr = **f;

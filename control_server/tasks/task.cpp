@@ -10,16 +10,14 @@ using core::Errc;
 using core::Error;
 
 void CancelToken::cancel(std::string reason) {
-  std::vector<std::function<void()>> cbs;
   {
     std::lock_guard lock(m_);
-    if (cancelled_.load()) return;
+    if (reason_set_) return;
+    reason_set_ = true;
     reason_ = std::move(reason);
-    cancelled_.store(true, std::memory_order_release);
-    cbs.swap(callbacks_);
   }
-  cv_.notify_all();
-  for (auto& f : cbs) f();
+  // Runs the on_cancel callbacks here and wakes every wait on token().
+  source_.request_stop();
 }
 
 std::string CancelToken::reason() const {
@@ -28,19 +26,18 @@ std::string CancelToken::reason() const {
 }
 
 bool CancelToken::sleep_for(std::chrono::nanoseconds d) const {
-  std::unique_lock lock(m_);
-  return cv_.wait_for(lock, d, [&] { return cancelled_.load(); });
+  std::mutex m;
+  std::condition_variable_any cv;
+  std::unique_lock lock(m);
+  auto stop = token();
+  return cv.wait_for(lock, stop, d, [&] { return stop.stop_requested(); });
 }
 
 void CancelToken::on_cancel(std::function<void()> fn) {
-  {
-    std::lock_guard lock(m_);
-    if (!cancelled_.load()) {
-      callbacks_.push_back(std::move(fn));
-      return;
-    }
-  }
-  fn();
+  // A stop_callback constructed after the stop request runs at once, in this thread.
+  auto cb = std::make_unique<std::stop_callback<std::function<void()>>>(token(), std::move(fn));
+  std::lock_guard lock(m_);
+  callbacks_.push_back(std::move(cb));
 }
 
 core::Status TaskRegistry::add(TaskInfo info) {
@@ -134,7 +131,8 @@ core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds t
     return Error(Errc::unavailable, "no image link: the control server has no image server");
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   const std::uint64_t after = std::max(last_sequence_, min_sequence_ > 0 ? min_sequence_ - 1 : 0);
-  // Wait in short slices so a cancel is seen within ~50 ms.
+  // The wait ends at once on a cancel; a source that answers early (timeout before the
+  // deadline) is asked again.
   while (true) {
     if (auto st = check()) return st;
     auto now = std::chrono::steady_clock::now();
@@ -142,16 +140,15 @@ core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds t
       return Error(Errc::timeout, fmt::format("no new frame within {} ms (after frame {})",
                                               timeout.count(), after));
     }
-    auto slice = std::min<std::chrono::milliseconds>(
-        std::chrono::milliseconds(50),
-        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
-            std::chrono::milliseconds(1));
-    auto r = env_.frames->wait_frame(after, min_generation_, slice);
+    auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
+                std::chrono::milliseconds(1);
+    auto r = env_.frames->wait_frame(after, min_generation_, left, env_.cancel->token());
     if (r.ok()) {
       last_sequence_ = (*r)->header.sequence;
       ++frames_used_;
       return r;
     }
+    if (auto st = check()) return st;  // the wait ended on the cancel
     if (r.error().code != make_error_code(Errc::timeout)) return r;
   }
 }

@@ -125,7 +125,7 @@ class StillFrames final : public FrameSource {
     return last_;
   }
   core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t,
-                                          std::chrono::milliseconds) override {
+                                          std::chrono::milliseconds, std::stop_token) override {
     std::this_thread::sleep_for(std::chrono::microseconds(300));
     std::lock_guard lk(m_);
     auto f = std::make_shared<core::Frame>();

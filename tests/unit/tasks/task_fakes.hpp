@@ -27,7 +27,8 @@ class StubFrameSource final : public tasks::FrameSource {
     return last_;
   }
   core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t min_gen,
-                                          std::chrono::milliseconds timeout) override {
+                                          std::chrono::milliseconds timeout,
+                                          std::stop_token) override {
     std::this_thread::sleep_for(std::min(period, timeout));
     std::lock_guard l(m_);
     auto f = std::make_shared<core::Frame>();

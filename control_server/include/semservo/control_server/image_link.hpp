@@ -15,6 +15,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <stop_token>
 #include <string>
 
 #include <boost/asio/any_io_executor.hpp>
@@ -75,10 +76,12 @@ class ImageLink {
   bool connected() const { return connected_.load(); }
 
   /// Blocks until a frame with sequence > after_sequence and settings_generation >=
-  /// min_generation arrives (the latest frame counts if it qualifies); timeout otherwise.
+  /// min_generation arrives (the latest frame counts if it qualifies); timeout otherwise,
+  /// cancelled as soon as `stop` is requested.
   core::Result<core::FramePtr> wait_for_frame(std::uint64_t after_sequence,
                                               std::uint64_t min_generation,
-                                              std::chrono::milliseconds timeout);
+                                              std::chrono::milliseconds timeout,
+                                              std::stop_token stop = {});
   /// Sets a SEM parameter; the reply carries effective_from_sequence and settings_generation.
   core::Result<v1::SetParamReply> set_param(const std::string& name, double value);
   core::Result<v1::GetParamReply> get_param(const std::string& name);
@@ -108,7 +111,7 @@ class ImageLink {
   net::ConnectionPtr conn_;  ///< network thread only
 
   mutable std::mutex m_;
-  std::condition_variable frame_cv_;
+  std::condition_variable_any frame_cv_;  ///< _any: waits also wake on a stop_token
   core::FramePtr latest_;
   std::map<int, FrameListener> listeners_;
   int next_listener_ = 1;

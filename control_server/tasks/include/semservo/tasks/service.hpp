@@ -20,7 +20,8 @@ class ImageLinkFrameSource final : public FrameSource {
   core::FramePtr latest() override { return link_.latest(); }
   core::Result<core::FramePtr> wait_frame(std::uint64_t after_sequence,
                                           std::uint64_t min_generation,
-                                          std::chrono::milliseconds timeout) override;
+                                          std::chrono::milliseconds timeout,
+                                          std::stop_token stop) override;
   core::Result<double> get_param(const std::string& name) override;
   core::Result<ParamChange> set_param(const std::string& name, double value) override;
 

@@ -11,6 +11,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <stop_token>
 #include <string>
 #include <vector>
 
@@ -30,25 +31,32 @@ class Gripper;
 
 namespace semservo::tasks {
 
-/// Set once by whoever cancels; tasks poll it or sleep on it. Callbacks registered with
-/// on_cancel run in the cancelling thread (e.g. to stop a motion in progress).
+/// Set once by whoever cancels, on a std::stop_source: tasks ask cancelled(), sleep on it, or
+/// pass token() to a wait that wakes on cancellation. Callbacks registered with on_cancel run in
+/// the cancelling thread (e.g. to stop a motion in progress).
 /// Thread safety: all members are safe to call concurrently.
 class CancelToken {
  public:
+  CancelToken() = default;
+  CancelToken(const CancelToken&) = delete;
+  CancelToken& operator=(const CancelToken&) = delete;
+
   void cancel(std::string reason = "cancelled by user");
-  bool cancelled() const { return cancelled_.load(std::memory_order_acquire); }
+  bool cancelled() const { return source_.stop_requested(); }
   std::string reason() const;
   /// Sleeps up to `d`; returns true if cancelled (at once when cancelled during the sleep).
   bool sleep_for(std::chrono::nanoseconds d) const;
   /// Registers a callback; runs it at once if already cancelled.
   void on_cancel(std::function<void()> fn);
+  /// Requested once cancel() has set the reason.
+  std::stop_token token() const { return source_.get_token(); }
 
  private:
-  std::atomic<bool> cancelled_{false};
+  std::stop_source source_;
   mutable std::mutex m_;
-  mutable std::condition_variable cv_;
+  bool reason_set_ = false;
   std::string reason_;
-  std::vector<std::function<void()>> callbacks_;
+  std::vector<std::unique_ptr<std::stop_callback<std::function<void()>>>> callbacks_;
 };
 
 /// A SEM parameter change as the image server confirmed it.
@@ -66,10 +74,12 @@ class FrameSource {
   /// Most recent frame, nullptr before the first.
   virtual core::FramePtr latest() = 0;
   /// Waits for a frame with sequence > after_sequence and settings_generation >= min_generation;
-  /// timeout on expiry, unavailable when the image server is gone.
+  /// timeout on expiry, unavailable when the image server is gone, cancelled as soon as `stop`
+  /// is requested (a task passes its CancelToken::token(), so a cancel ends the wait at once).
   virtual core::Result<core::FramePtr> wait_frame(std::uint64_t after_sequence,
                                                   std::uint64_t min_generation,
-                                                  std::chrono::milliseconds timeout) = 0;
+                                                  std::chrono::milliseconds timeout,
+                                                  std::stop_token stop = {}) = 0;
   virtual core::Result<double> get_param(const std::string& name) = 0;
   virtual core::Result<ParamChange> set_param(const std::string& name, double value) = 0;
 };
