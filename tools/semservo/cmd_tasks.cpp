@@ -17,6 +17,7 @@
 #include "semservo/auth/config.hpp"
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
+#include "semservo/net/convert.hpp"
 #include "semservo/tasks/params.hpp"
 #include "semservo/tasks/run_dir.hpp"
 
@@ -117,23 +118,6 @@ core::Result<std::unique_ptr<client::Client>> open(const Context& ctx) {
 std::atomic<bool> g_interrupted{false};
 extern "C" void on_sigint(int) { g_interrupted = true; }
 
-std::string state_name(pb::TaskState s) {
-  switch (s) {
-    case pb::TASK_STATE_RUNNING:
-      return "running";
-    case pb::TASK_STATE_SUCCEEDED:
-      return "succeeded";
-    case pb::TASK_STATE_FAILED:
-      return "failed";
-    case pb::TASK_STATE_CANCELLED:
-      return "cancelled";
-    case pb::TASK_STATE_QUEUED:
-      return "queued";
-    default:
-      return "unknown";
-  }
-}
-
 std::string metrics_text(const google::protobuf::Map<std::string, double>& m,
                          std::size_t max_items = 4) {
   std::map<std::string, double> sorted(m.begin(), m.end());
@@ -180,7 +164,7 @@ class ProgressPrinter {
       drawn_ = true;
       return;
     }
-    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), state_name(p.state()).c_str(),
+    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), net::task_state_name(p.state()).c_str(),
                 p.iteration(),
                 p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()).c_str() : "",
                 metrics_text(p.metrics(), 8).c_str(),
@@ -209,16 +193,17 @@ int print_result(const Context& ctx, const pb::TaskResult& r) {
             .c_str());
     return code;
   }
-  std::printf("%s %s: %s (%u frames, %.2f s)\n", r.run_id().c_str(), state_name(r.state()).c_str(),
-              r.status().reason().c_str(), r.frames_used(), r.wall_s());
+  std::printf("%s %s: %s (%u frames, %.2f s)\n", r.run_id().c_str(),
+              net::task_state_name(r.state()).c_str(), r.status().reason().c_str(), r.frames_used(),
+              r.wall_s());
   std::map<std::string, double> m(r.metrics().begin(), r.metrics().end());
   for (const auto& [k, v] : m) std::printf("  %-24s %.6g\n", k.c_str(), v);
   std::map<std::string, std::string> info(r.info().begin(), r.info().end());
   for (const auto& [k, v] : info) std::printf("  %-24s %s\n", k.c_str(), v.c_str());
   std::printf("  run directory            %s\n", r.run_dir().c_str());
   if (code != kOk)
-    std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(), state_name(r.state()).c_str(),
-                 r.status().reason().c_str());
+    std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(),
+                 net::task_state_name(r.state()).c_str(), r.status().reason().c_str());
   return code;
 }
 

@@ -48,6 +48,7 @@
 #include "semservo/client/client.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/core/process.hpp"
+#include "semservo/net/convert.hpp"
 #include "semservo/net/framing.hpp"
 #include "semservo/tasks/service.hpp"
 
@@ -373,21 +374,9 @@ class ResultBox {
   std::map<std::string, pb::TaskResult> results_;
 };
 
-const char* state_name(pb::TaskState s) {
-  switch (s) {
-    case pb::TASK_STATE_SUCCEEDED:
-      return "succeeded";
-    case pb::TASK_STATE_FAILED:
-      return "failed";
-    case pb::TASK_STATE_CANCELLED:
-      return "cancelled";
-    case pb::TASK_STATE_RUNNING:
-      return "running";
-    case pb::TASK_STATE_QUEUED:
-      return "queued";
-    default:
-      return "unspecified";
-  }
+std::string state_name(pb::TaskState s) {
+  std::string name = net::task_state_name(s);
+  return name == "unknown" ? "unspecified" : name;  // the report's word for a state-less result
 }
 
 }  // namespace

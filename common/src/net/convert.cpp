@@ -1,7 +1,10 @@
 #include "semservo/net/convert.hpp"
 
+#include <algorithm>
+#include <cctype>
 #include <cstring>
 #include <mutex>
+#include <string_view>
 #include <utility>
 #include <vector>
 
@@ -10,6 +13,7 @@
 #include <google/protobuf/wire_format_lite.h>
 
 #include "semservo/v1/frame.pb.h"
+#include "semservo/v1/task.pb.h"
 
 namespace semservo::net {
 using core::Errc;
@@ -583,6 +587,15 @@ pb::Code to_code(const std::error_code& ec) {
   }
   if (ec == std::errc::timed_out) return pb::DEADLINE_EXCEEDED;
   return pb::UNAVAILABLE;
+}
+
+std::string task_state_name(pb::TaskState s) {
+  constexpr std::string_view prefix = "TASK_STATE_";
+  if (s == pb::TASK_STATE_UNSPECIFIED || !pb::TaskState_IsValid(s)) return "unknown";
+  std::string name = pb::TaskState_Name(s).substr(prefix.size());
+  std::transform(name.begin(), name.end(), name.begin(),
+                 [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
+  return name;
 }
 
 core::Error from_proto(const pb::Status& s) {

@@ -9,6 +9,7 @@
 #include "semservo/core/frame.hpp"
 #include "semservo/hw/scan_controller.hpp"
 #include "semservo/net/framing.hpp"
+#include "semservo/v1/task.pb.h"
 
 namespace semservo::net {
 
@@ -61,6 +62,9 @@ void frame_to_proto(const core::Frame& f, pb::Frame& out);
 
 /// Protocol code for an error (semservo category or system errors).
 pb::Code to_code(const std::error_code& ec);
+/// A task state as users read it: "queued", "running", "succeeded", "failed", "cancelled"
+/// (protobuf's TaskState_Name without its prefix, in lower case); "unknown" for any other value.
+std::string task_state_name(pb::TaskState s);
 /// Error value from a wire Status (OK gives an empty Status).
 core::Error from_proto(const pb::Status& s);
 
