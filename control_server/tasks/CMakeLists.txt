@@ -5,6 +5,9 @@ semservo_add_library(tasks
     plot.cpp
     run_dir.cpp
     task.cpp
+    lease.cpp
+    run_state.cpp
+    run_recorder.cpp
     runner.cpp
     device_commands.cpp
     device_tasks.cpp
@@ -22,6 +25,7 @@ semservo_add_library(tasks
     nlohmann_json::nlohmann_json
     opencv_core
   PRIVATE_DEPS
+    semservo::net
     opencv_imgproc
     opencv_imgcodecs
     spdlog::spdlog

@@ -6,6 +6,8 @@
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 
+#include "run_recorder.hpp"
+#include "run_state.hpp"
 #include "semservo/core/process.hpp"
 
 namespace semservo::tasks {
@@ -28,71 +30,6 @@ struct TaskRunner::Run {
   std::thread thread;
   std::chrono::system_clock::time_point started;
 };
-
-namespace {
-
-pb::Code code_of(const core::Error& e) {
-  if (!e) return pb::OK;
-  if (e.code.category() != core::semservo_category()) return pb::INTERNAL;
-  switch (static_cast<Errc>(e.code.value())) {
-    case Errc::invalid_argument:
-      return pb::INVALID_ARGUMENT;
-    case Errc::out_of_range:
-      return pb::OUT_OF_RANGE;
-    case Errc::not_found:
-      return pb::NOT_FOUND;
-    case Errc::unauthenticated:
-      return pb::UNAUTHENTICATED;
-    case Errc::permission_denied:
-      return pb::PERMISSION_DENIED;
-    case Errc::unavailable:
-      return pb::UNAVAILABLE;
-    case Errc::busy:
-      return pb::BUSY;
-    case Errc::failed_precondition:
-      return pb::FAILED_PRECONDITION;
-    case Errc::timeout:
-      return pb::DEADLINE_EXCEEDED;
-    case Errc::protocol_error:
-      return pb::PROTOCOL_ERROR;
-    case Errc::cancelled:
-      return pb::CANCELLED;
-    case Errc::unimplemented:
-      return pb::UNIMPLEMENTED;
-    default:
-      break;
-  }
-  return pb::INTERNAL;
-}
-
-std::string state_name(pb::TaskState s) {
-  switch (s) {
-    case pb::TASK_STATE_QUEUED:
-      return "queued";
-    case pb::TASK_STATE_RUNNING:
-      return "running";
-    case pb::TASK_STATE_SUCCEEDED:
-      return "succeeded";
-    case pb::TASK_STATE_FAILED:
-      return "failed";
-    case pb::TASK_STATE_CANCELLED:
-      return "cancelled";
-    default:
-      break;
-  }
-  return "unknown";
-}
-
-std::string iso_utc(std::chrono::system_clock::time_point t) {
-  std::time_t tt = std::chrono::system_clock::to_time_t(t);
-  std::tm tm{};
-  gmtime_r(&tt, &tm);
-  char buf[32];
-  std::strftime(buf, sizeof buf, "%Y-%m-%dT%H:%M:%SZ", &tm);
-  return buf;
-}
-
-}  // namespace
 
 TaskRunner::TaskRunner(const TaskRegistry& registry, FrameSource* frames, DeviceHub* devices,
                        RunnerOptions options)
@@ -122,6 +59,14 @@ std::string TaskRunner::make_run_id(const std::string& task) {
   return fmt::format("{}{:03d}-{}-{}", buf, ms, task, ++run_counter_);
 }
 
+core::Error TaskRunner::hardware_busy(const HardwareLease::Holder& holder) const {
+  auto it = holder.is_manual() ? runs_.end() : runs_.find(holder.run_id);
+  return Error(Errc::busy,
+               fmt::format("hardware is in use by {}{}; cancel it or wait for it to finish",
+                           holder.is_manual() ? "a manual device command" : "run " + holder.run_id,
+                           it != runs_.end() ? " (" + it->second->info->name + ")" : ""));
+}
+
 core::Result<pb::TaskStarted> TaskRunner::start(
     const pb::TaskRequest& request, const std::string& who,
     const std::function<void(const std::string&)>& on_created) {
@@ -141,16 +86,12 @@ core::Result<pb::TaskStarted> TaskRunner::start(
   if (!params) return params.error();
 
   auto run = std::make_shared<Run>();
+  HardwareLease::Guard lease;        // given back by any return before the run's thread takes it
   std::vector<std::thread> to_join;  // moved out under the lock, so each is joined once
   {
     std::lock_guard lock(m_);
-    if (info->moves_hardware && !lease_.empty()) {
-      std::string holder = lease_;
-      auto it = runs_.find(holder);
-      return Error(Errc::busy,
-                   fmt::format("hardware is in use by {}{}; cancel it or wait for it to finish",
-                               holder == "manual" ? "a manual device command" : "run " + holder,
-                               it != runs_.end() ? " (" + it->second->info->name + ")" : ""));
+    if (info->moves_hardware) {
+      if (auto holder = lease_.holder()) return hardware_busy(*holder);
     }
     run->id = make_run_id(info->name);
     run->info = info;
@@ -160,36 +101,16 @@ core::Result<pb::TaskStarted> TaskRunner::start(
     auto dir = RunDir::create(options_.runs_dir, run->id);
     if (!dir) return dir.error();
     run->dir = std::move(*dir);
-    nlohmann::json pj = {{"run_id", run->id},
-                         {"task", info->name},
-                         {"description", info->description},
-                         {"moves_hardware", info->moves_hardware},
-                         {"params", run->params.to_json()},
-                         {"requested_by", who},
-                         {"started", iso_utc(run->started)},
-                         {"software", options_.software}};
-    if (auto st = run->dir->write_json("params.json", pj)) return st;
+    if (auto st = recorder_of(*run).write_params(who, options_.software)) return st;
     run->progress.set_run_id(run->id);
     run->progress.set_task(info->name);
     run->progress.set_state(pb::TASK_STATE_RUNNING);
     run->progress.set_fraction(-1);
     run->progress.set_message("started");
-    if (info->moves_hardware) lease_ = run->id;
+    // Free: every taker of the lease holds m_ while it checks and takes it.
+    if (info->moves_hardware) lease = lease_.acquire(HardwareLease::Holder::run(run->id));
     runs_[run->id] = run;
-    // Join the threads of runs that have ended: an exited thread that is never joined keeps its
-    // stack, so runs kept for status queries would otherwise hold a stack each.
-    for (auto& [rid, r] : runs_) {
-      if (r->done && r->thread.joinable()) to_join.push_back(std::move(r->thread));
-    }
-    // Forget the oldest finished runs beyond the limit.
-    while (finished_order_.size() > options_.max_finished_kept) {
-      auto it = runs_.find(finished_order_.front());
-      if (it != runs_.end()) {
-        if (it->second->thread.joinable()) to_join.push_back(std::move(it->second->thread));
-        runs_.erase(it);
-      }
-      finished_order_.erase(finished_order_.begin());
-    }
+    forget_finished(to_join);
   }
   for (auto& t : to_join) t.join();
   spdlog::info("task {} started as {}{}", info->name, run->id, who.empty() ? "" : " by " + who);
@@ -203,15 +124,36 @@ core::Result<pb::TaskStarted> TaskRunner::start(
   publish(e);  // watchers see the start before any progress of the run
   {
     std::lock_guard lock(m_);
-    run->thread = std::thread([this, run] {
+    run->thread = std::thread([this, run, lease = std::move(lease)]() mutable {
       core::name_this_thread("task");
-      execute(run);
+      execute(run, std::move(lease));
     });
   }
   return started;
 }
 
-void TaskRunner::execute(std::shared_ptr<Run> run) {
+void TaskRunner::forget_finished(std::vector<std::thread>& to_join) {
+  // Join the threads of runs that have ended: an exited thread that is never joined keeps its
+  // stack, so runs kept for status queries would otherwise hold a stack each.
+  for (auto& [rid, r] : runs_) {
+    if (r->done && r->thread.joinable()) to_join.push_back(std::move(r->thread));
+  }
+  // Forget the oldest finished runs beyond the limit.
+  while (finished_order_.size() > options_.max_finished_kept) {
+    auto it = runs_.find(finished_order_.front());
+    if (it != runs_.end()) {
+      if (it->second->thread.joinable()) to_join.push_back(std::move(it->second->thread));
+      runs_.erase(it);
+    }
+    finished_order_.erase(finished_order_.begin());
+  }
+}
+
+RunRecorder TaskRunner::recorder_of(Run& run) {
+  return RunRecorder({run.id, *run.info, run.params, *run.dir, run.started});
+}
+
+TaskContext::Env TaskRunner::context_env(const std::shared_ptr<Run>& run) {
   TaskContext::Env env;
   env.run_id = run->id;
   env.info = run->info;
@@ -221,143 +163,78 @@ void TaskRunner::execute(std::shared_ptr<Run> run) {
   env.devices = run->info->moves_hardware || run->info->reads_devices ? devices_ : nullptr;
   env.run_dir = &*run->dir;
   env.gate = options_.gate;
-  env.report = [this, run](const Progress& p) {
-    pb::Envelope e;
-    {
-      std::lock_guard lock(m_);
-      auto& pr = run->progress;
-      if (!p.metrics.empty() || p.frame_sequence != 0) {
-        pr.set_iteration(p.iteration);
-        pr.set_frame_sequence(p.frame_sequence);
-        pr.mutable_metrics()->clear();
-        for (const auto& [k, v] : p.metrics) (*pr.mutable_metrics())[k] = v;
-      }
-      if (!p.message.empty()) pr.set_message(p.message);
-      if (p.fraction >= 0) pr.set_fraction(std::min(1.0, p.fraction));
-      *e.mutable_task_progress() = pr;
-    }
-    publish(e);
-  };
-  TaskContext ctx(std::move(env));
+  env.report = [this, run](const Progress& p) { report(*run, p); };
+  return env;
+}
 
-  core::Status st;
+void TaskRunner::report(Run& run, const Progress& p) {
+  pb::Envelope e;
+  {
+    std::lock_guard lock(m_);
+    auto& pr = run.progress;
+    if (!p.metrics.empty() || p.frame_sequence != 0) {
+      pr.set_iteration(p.iteration);
+      pr.set_frame_sequence(p.frame_sequence);
+      pr.mutable_metrics()->clear();
+      for (const auto& [k, v] : p.metrics) (*pr.mutable_metrics())[k] = v;
+    }
+    if (!p.message.empty()) pr.set_message(p.message);
+    if (p.fraction >= 0) pr.set_fraction(std::min(1.0, p.fraction));
+    *e.mutable_task_progress() = pr;
+  }
+  publish(e);
+}
+
+namespace {
+
+core::Status run_task(const TaskInfo& info, TaskContext& ctx) {
   try {
-    auto task = run->info->make();
-    st = task->run(ctx);
+    auto task = info.make();
+    return task->run(ctx);
   } catch (const std::exception& ex) {
-    st = Error(Errc::internal, fmt::format("task {} failed: {}", run->info->name, ex.what()));
+    return Error(Errc::internal, fmt::format("task {} failed: {}", info.name, ex.what()));
   }
+}
 
-  // A run whose record could not be written (full disk, no permission) did not succeed, even if
-  // the task carried on past the failed write.
-  if (!st && ctx.write_error()) st = ctx.write_error();
-
-  pb::TaskState state = pb::TASK_STATE_SUCCEEDED;
-  if (st && st.code == make_error_code(Errc::cancelled))
-    state = pb::TASK_STATE_CANCELLED;
-  else if (st)
-    state = pb::TASK_STATE_FAILED;
-  else if (run->token.cancelled()) {
-    state = pb::TASK_STATE_CANCELLED;
-    st = Error(Errc::cancelled, run->token.reason());
-  }
-
-  // The run directory: iterations, plots, summary. A failed write fails a run that would
-  // otherwise have succeeded; after a failure or cancel it is added to the notes.
-  std::vector<std::string> notes, plots;
-  auto write_failed = [&](const core::Status& e) {
-    if (state == pb::TASK_STATE_SUCCEEDED) {
-      state = pb::TASK_STATE_FAILED;
-      st = e;
-    } else {
-      notes.push_back(e.message());
-    }
-  };
-  const fs::path dir = run->dir->path();
-  if (ctx.log().size() > 0) {
-    if (auto e = ctx.log().write_csv((dir / "iterations.csv").string())) write_failed(e);
-  }
-  std::vector<PlotRequest> reqs = ctx.plots();
-  if (reqs.empty()) {
-    for (const auto& name : ctx.log().metric_names()) {
-      if (reqs.size() >= 8) break;
-      reqs.push_back({name,
-                      fmt::format("{}: {}", run->info->name, name),
-                      "iteration",
-                      {name},
-                      "iteration",
-                      name,
-                      {}});
-    }
-  }
-  for (const auto& pr : reqs) {
-    if (ctx.log().size() == 0) break;
-    std::vector<PlotSeries> series;
-    auto xs = ctx.log().column(pr.x);
-    for (const auto& y : pr.y) series.push_back({y, xs, ctx.log().column(y), xs.size() <= 60});
-    PlotOptions po{pr.title,  pr.x_label.empty() ? pr.x : pr.x_label, pr.y_label, 800, 500,
-                   pr.h_lines};
-    const std::string rel = "plots/" + pr.file + ".png";
-    if (auto e = write_plot_png((dir / rel).string(), series, po))
-      write_failed(e);
-    else
-      plots.push_back(rel);
-  }
-
-  const double wall_s = ctx.elapsed_s();
-  const auto finished = std::chrono::system_clock::now();
-  auto make_summary = [&] {
-    nlohmann::json summary = {
-        {"run_id", run->id},
-        {"task", run->info->name},
-        {"state", state_name(state)},
-        {"status", {{"code", pb::Code_Name(code_of(st))}, {"reason", st ? st.message() : "ok"}}},
-        {"metrics", ctx.metrics()},
-        {"info", ctx.info()},
-        {"frames_used", ctx.frames_used()},
-        {"iterations", ctx.log().size()},
-        {"wall_s", wall_s},
-        {"started", iso_utc(run->started)},
-        {"finished", iso_utc(finished)},
-        {"params", run->params.to_json()},
-        {"frames", run->dir->frames()},
-        {"plots", plots},
-        {"notes", notes}};
-    for (auto& [k, v] : summary["metrics"].items()) {
-      if (v.is_number_float() && !std::isfinite(v.get<double>())) v = nullptr;
-    }
-    return summary;
-  };
-  if (auto e = run->dir->write_json("summary.json", make_summary())) {
-    spdlog::warn("run {}: {}", run->id, e.message());
-    write_failed(e);
-  }
-
+pb::TaskResult make_result(const std::string& run_id, const TaskInfo& info, const TaskContext& ctx,
+                           const RunState& outcome, double wall_s, const fs::path& dir) {
   pb::TaskResult result;
-  result.set_run_id(run->id);
-  result.set_task(run->info->name);
-  result.set_state(state);
-  result.mutable_status()->set_code(code_of(st));
-  result.mutable_status()->set_reason(st ? st.message() : "ok");
+  result.set_run_id(run_id);
+  result.set_task(info.name);
+  result.set_state(outcome.state());
+  result.mutable_status()->set_code(outcome.code());
+  result.mutable_status()->set_reason(outcome.reason());
   for (const auto& [k, v] : ctx.metrics()) (*result.mutable_metrics())[k] = v;
   for (const auto& [k, v] : ctx.info()) (*result.mutable_info())[k] = v;
   result.set_frames_used(ctx.frames_used());
   result.set_wall_s(wall_s);
   result.set_run_dir(fs::absolute(dir).string());
+  return result;
+}
+
+}  // namespace
+
+void TaskRunner::execute(std::shared_ptr<Run> run, HardwareLease::Guard lease) {
+  TaskContext ctx(context_env(run));
+  RunState outcome = RunState::finish(run_task(*run->info, ctx), ctx.write_error(), run->token);
+  RunRecorder recorder = recorder_of(*run);
+  recorder.record(ctx, outcome);
+  const double wall_s = recorder.wall_s();
+  pb::TaskResult result = make_result(run->id, *run->info, ctx, outcome, wall_s, run->dir->path());
 
   pb::Envelope e;
   {
     std::lock_guard lock(m_);
-    run->progress.set_state(state);
-    if (state == pb::TASK_STATE_SUCCEEDED) run->progress.set_fraction(1.0);
-    run->progress.set_message(st ? st.message() : "done");
+    run->progress.set_state(outcome.state());
+    if (outcome.succeeded()) run->progress.set_fraction(1.0);
+    run->progress.set_message(outcome.status() ? outcome.status().message() : "done");
     run->result = result;
-    if (lease_ == run->id) lease_.clear();
+    lease.release();
     finished_order_.push_back(run->id);
-    *e.mutable_task_result() = result;
+    *e.mutable_task_result() = std::move(result);
   }
   spdlog::info("task {} run {} {}: {} ({} frames, {:.2f} s)", run->info->name, run->id,
-               state_name(state), st ? st.message() : "ok", ctx.frames_used(), wall_s);
+               outcome.name(), outcome.reason(), ctx.frames_used(), wall_s);
   publish(e);
   {
     std::lock_guard lock(m_);
@@ -377,7 +254,8 @@ core::Status TaskRunner::cancel(const std::string& run_id, const std::string& wh
     std::lock_guard lock(m_);
     std::string id = run_id;
     if (id.empty()) {
-      if (lease_.empty() || lease_ == "manual") {
+      auto holder = lease_.holder();
+      if (!holder || holder->is_manual()) {
         // No hardware task: cancel the only running run, if there is exactly one.
         std::vector<std::string> running;
         for (const auto& [rid, r] : runs_) {
@@ -392,7 +270,7 @@ core::Status TaskRunner::cancel(const std::string& run_id, const std::string& wh
         }
         id = running.front();
       } else {
-        id = lease_;
+        id = holder->run_id;
       }
     }
     auto it = runs_.find(id);
@@ -470,14 +348,16 @@ void TaskRunner::publish(const pb::Envelope& e) {
 }
 
 std::optional<std::string> TaskRunner::lease_holder() const {
-  std::lock_guard lock(m_);
-  if (lease_.empty()) return std::nullopt;
-  return lease_;
+  auto holder = lease_.holder();
+  if (!holder) return std::nullopt;
+  return holder->id();
 }
 
 std::optional<std::string> TaskRunner::imaging_holder() const {
   std::lock_guard lock(m_);
-  auto it = runs_.find(lease_);
+  auto holder = lease_.holder();
+  if (!holder || holder->is_manual()) return std::nullopt;
+  auto it = runs_.find(holder->run_id);
   if (it == runs_.end() || !it->second->info->holds_imaging) return std::nullopt;
   return fmt::format("run {} ({})", it->first, it->second->info->name);
 }
@@ -486,22 +366,18 @@ core::Result<pb::DeviceReply> TaskRunner::device_command(const pb::DeviceCommand
   if (devices_ == nullptr) return Error(Errc::unavailable, "this control server has no devices");
   const bool motion = !(cmd.action() == "read" || cmd.action() == "force" || cmd.action().empty());
   if (!motion) return execute_device_command(*devices_, cmd, nullptr);
+  HardwareLease::Guard lease;  // held for the command, given back however it ends
   {
     std::lock_guard lock(m_);
-    if (!lease_.empty()) {
+    if (auto holder = lease_.holder()) {
       return Error(
           Errc::busy,
           fmt::format("{} {} refused: hardware is in use by {}", cmd.device(), cmd.action(),
-                      lease_ == "manual" ? "another manual command" : "run " + lease_));
+                      holder->is_manual() ? "another manual command" : "run " + holder->run_id));
     }
-    lease_ = "manual";
+    lease = lease_.acquire(HardwareLease::Holder::manual());
   }
-  auto r = execute_device_command(*devices_, cmd, nullptr);
-  {
-    std::lock_guard lock(m_);
-    if (lease_ == "manual") lease_.clear();
-  }
-  return r;
+  return execute_device_command(*devices_, cmd, nullptr);
 }
 
 std::vector<pb::DeviceStatus> TaskRunner::device_status() {

@@ -13,12 +13,15 @@
 #include <string>
 #include <thread>
 
+#include "semservo/tasks/lease.hpp"
 #include "semservo/tasks/task.hpp"
 #include "semservo/v1/device.pb.h"
 #include "semservo/v1/envelope.pb.h"
 #include "semservo/v1/task.pb.h"
 
 namespace semservo::tasks {
+
+class RunRecorder;
 
 struct RunnerOptions {
   std::filesystem::path runs_dir = "runs";
@@ -74,7 +77,7 @@ class TaskRunner {
   /// Status of every device (for ServerStatus and the dashboard).
   std::vector<semservo::v1::DeviceStatus> device_status();
 
-  /// Run id of the lease holder, if any.
+  /// Run id of the lease holder ("manual" for a manual device command), if any.
   std::optional<std::string> lease_holder() const;
   /// "run ID (task)" of the run holding the SEM's imaging parameters (TaskInfo::holds_imaging),
   /// if any.
@@ -85,7 +88,14 @@ class TaskRunner {
 
  private:
   struct Run;
-  void execute(std::shared_ptr<Run> run);
+  void execute(std::shared_ptr<Run> run, HardwareLease::Guard lease);
+  TaskContext::Env context_env(const std::shared_ptr<Run>& run);
+  void report(Run& run, const Progress& p);
+  static RunRecorder recorder_of(Run& run);
+  /// Under m_: the busy error naming who holds the lease.
+  core::Error hardware_busy(const HardwareLease::Holder& holder) const;
+  /// Under m_: moves out the threads of ended runs and forgets the oldest finished runs.
+  void forget_finished(std::vector<std::thread>& to_join);
   void publish(const semservo::v1::Envelope& e);
   std::string make_run_id(const std::string& task);
 
@@ -98,7 +108,7 @@ class TaskRunner {
   std::condition_variable done_cv_;
   std::map<std::string, std::shared_ptr<Run>> runs_;
   std::vector<std::string> finished_order_;
-  std::string lease_;  ///< run id holding the hardware lease ("manual" for a device command)
+  HardwareLease lease_;
   std::mutex watchers_m_;
   std::map<int, Watcher> watchers_;
   int next_watcher_ = 1;
