@@ -109,6 +109,12 @@ bool is_lifecycle(const std::string& a) {
   return a == "enable" || a == "disable" || a == "connect";
 }
 
+/// Errc::cancelled with the reason once `cancel` (if any) is cancelled, else ok.
+core::Status check_cancel(const CancelToken* cancel) {
+  if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+  return {};
+}
+
 /// Moves one stage axis in steps no larger than the driver's per-command limit, checking cancel
 /// between steps so a cancel leaves the stage where it is.
 core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock, int axis,
@@ -125,7 +131,7 @@ core::Status move_axis_v(hw::PiezoStage& st, std::unique_lock<std::mutex>& lock,
   const double step = std::max(0.1, std::min(lim.max_step_v, 2.0));
   double v = *cur;
   while (std::fabs(target_v - v) > 1e-9) {
-    if (cancel != nullptr && cancel->cancelled()) return Error(Errc::cancelled, cancel->reason());
+    if (auto s = check_cancel(cancel)) return s;
     double next =
         std::fabs(target_v - v) <= step ? target_v : v + std::copysign(step, target_v - v);
     // Other users (reads, the dashboard) get the devices between steps.
@@ -195,136 +201,163 @@ std::vector<pb::DeviceStatus> read_device_status(DeviceHub& hub) {
   return out;
 }
 
+namespace {
+
+/// What every device's command handler gets.
+struct CommandEnv {
+  const pb::DeviceCommand& cmd;
+  std::unique_lock<std::mutex>& lock;
+  const CancelToken* cancel;
+  const std::function<void(double)>& on_step;
+  double rate_v_per_s;
+
+  const std::string& action() const { return cmd.action(); }
+  core::Error unknown(const char* actions) const {
+    return Error(Errc::invalid_argument, fmt::format("{} has no action '{}' (actions: {})",
+                                                     cmd.device(), cmd.action(), actions));
+  }
+};
+
+core::Status stage_move(hw::PiezoStage& st, const CommandEnv& env) {
+  const auto& cmd = env.cmd;
+  if (auto s = need_enabled(st, "move")) return s;
+  if (cmd.values_size() == 0 || cmd.values_size() > st.axis_count()) {
+    return Error(Errc::invalid_argument, fmt::format("stage move needs 1 to {} axis values, got {}",
+                                                     st.axis_count(), cmd.values_size()));
+  }
+  const std::string unit = cmd.unit().empty() ? "V" : cmd.unit();
+  if (unit != "V" && unit != "um") {
+    return Error(Errc::invalid_argument, fmt::format("stage move unit '{}' (use V or um)", unit));
+  }
+  for (int ax = 0; ax < cmd.values_size(); ++ax) {
+    double v = cmd.values(ax);
+    if (std::isnan(v)) continue;  // NaN leaves the axis alone
+    if (unit == "V") {
+      double target = v;
+      if (cmd.relative()) {
+        auto cur = st.voltage_v(ax);
+        if (!cur) return cur.error();
+        target += *cur;
+      }
+      if (auto s = move_axis_v(st, env.lock, ax, target, env.cancel, env.on_step, env.rate_v_per_s))
+        return s;
+    } else {
+      if (auto s = check_cancel(env.cancel)) return s;
+      double target = v;
+      if (cmd.relative()) {
+        auto cur = st.position_um(ax);
+        if (!cur) return cur.error();
+        target += *cur;
+      }
+      auto r = st.move_to_um(ax, target);
+      if (!r) return r.error();
+      if (env.on_step) env.on_step(*r);
+    }
+  }
+  return {};
+}
+
+core::Result<pb::DeviceReply> stage_command(hw::PiezoStage* st, const CommandEnv& env,
+                                            pb::DeviceReply reply) {
+  if (st == nullptr)
+    return Error(Errc::unavailable, "no stage is configured on this control server");
+  const std::string& a = env.action();
+  if (is_lifecycle(a)) {
+    if (auto s = lifecycle(*st, a)) return s;
+  } else if (a == "move") {
+    if (auto s = stage_move(*st, env)) return s;
+  } else if (a != "read" && !a.empty()) {
+    return env.unknown("read, move, enable, disable");
+  }
+  core::Status read_error;
+  *reply.mutable_device() = stage_status(*st, &read_error);
+  return finish_reply(std::move(reply), a, read_error);
+}
+
+core::Result<pb::DeviceReply> manipulator_command(hw::Manipulator* m, const CommandEnv& env,
+                                                  pb::DeviceReply reply) {
+  if (m == nullptr)
+    return Error(Errc::unavailable, "no manipulator is configured on this control server");
+  const auto& cmd = env.cmd;
+  const std::string& a = env.action();
+  if (is_lifecycle(a)) {
+    if (auto s = lifecycle(*m, a)) return s;
+  } else if (a == "move") {  // relative coarse steps per axis
+    if (auto s = need_enabled(*m, "move")) return s;
+    if (cmd.values_size() == 0 || cmd.values_size() > m->axis_count()) {
+      return Error(Errc::invalid_argument,
+                   fmt::format("manipulator move needs 1 to {} step counts", m->axis_count()));
+    }
+    for (int ax = 0; ax < cmd.values_size(); ++ax) {
+      if (auto s = check_cancel(env.cancel)) return s;
+      long steps = std::lround(cmd.values(ax));
+      if (steps == 0) continue;
+      auto r = m->move_steps(ax, steps);
+      if (!r) return r.error();
+    }
+  } else if (a == "speed") {  // step amplitude per axis, 1..80
+    for (int ax = 0; ax < cmd.values_size() && ax < m->axis_count(); ++ax) {
+      if (auto s = m->set_amplitude(ax, static_cast<int>(std::lround(cmd.values(ax))))) return s;
+    }
+  } else if (a == "reset") {
+    if (auto s = m->reset_counters()) return s;
+  } else if (a != "read" && !a.empty()) {
+    return env.unknown("read, move, speed, reset, enable, disable");
+  }
+  core::Status read_error;
+  *reply.mutable_device() = manipulator_status(*m, &read_error);
+  return finish_reply(std::move(reply), a, read_error);
+}
+
+core::Result<pb::DeviceReply> gripper_command(hw::Gripper* g, const CommandEnv& env,
+                                              pb::DeviceReply reply) {
+  if (g == nullptr)
+    return Error(Errc::unavailable, "no gripper is configured on this control server");
+  const auto& cmd = env.cmd;
+  const std::string& a = env.action();
+  if (is_lifecycle(a)) {
+    if (auto s = lifecycle(*g, a)) return s;
+  } else if (a == "open" || a == "close") {
+    if (auto s = need_enabled(*g, a)) return s;
+    double width =
+        a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g->max_opening_um());
+    if (width < 0 || width > g->max_opening_um()) {
+      return Error(Errc::out_of_range, fmt::format("{}: opening {} um is outside [0, {}] um",
+                                                   g->name(), width, g->max_opening_um()));
+    }
+    auto r = g->set_opening_um(width);
+    if (!r) return r.error();
+  } else if (a == "actuate") {
+    if (auto s = need_enabled(*g, a)) return s;
+    if (cmd.values_size() != 1)
+      return Error(Errc::invalid_argument, "gripper actuate needs one voltage");
+    auto r = g->set_actuation_v(cmd.values(0));
+    if (!r) return r.error();
+  } else if (a == "force") {
+    auto f = g->force_un();
+    if (!f) return f.error();
+    reply.set_reading(*f);
+  } else if (a != "read" && !a.empty()) {
+    return env.unknown("read, open, close, actuate, force, enable, disable");
+  }
+  *reply.mutable_device() = gripper_status(*g);
+  return reply;
+}
+
+}  // namespace
+
 core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::DeviceCommand& cmd,
                                                      const CancelToken* cancel,
                                                      const std::function<void(double)>& on_step,
                                                      double rate_v_per_s) {
   auto lock = hub.lock();
-  const std::string& a = cmd.action();
+  const CommandEnv env{cmd, lock, cancel, on_step, rate_v_per_s};
   pb::DeviceReply reply;
   reply.mutable_status()->set_code(pb::OK);
-  auto unknown = [&](const char* actions) {
-    return Error(Errc::invalid_argument,
-                 fmt::format("{} has no action '{}' (actions: {})", cmd.device(), a, actions));
-  };
-
-  if (cmd.device() == "stage") {
-    hw::PiezoStage* st = hub.stage();
-    if (st == nullptr)
-      return Error(Errc::unavailable, "no stage is configured on this control server");
-    if (is_lifecycle(a)) {
-      if (auto s = lifecycle(*st, a)) return s;
-    } else if (a == "move") {
-      if (auto s = need_enabled(*st, "move")) return s;
-      if (cmd.values_size() == 0 || cmd.values_size() > st->axis_count()) {
-        return Error(Errc::invalid_argument,
-                     fmt::format("stage move needs 1 to {} axis values, got {}", st->axis_count(),
-                                 cmd.values_size()));
-      }
-      const std::string unit = cmd.unit().empty() ? "V" : cmd.unit();
-      if (unit != "V" && unit != "um") {
-        return Error(Errc::invalid_argument,
-                     fmt::format("stage move unit '{}' (use V or um)", unit));
-      }
-      for (int ax = 0; ax < cmd.values_size(); ++ax) {
-        double v = cmd.values(ax);
-        if (std::isnan(v)) continue;  // NaN leaves the axis alone
-        if (unit == "V") {
-          double target = v;
-          if (cmd.relative()) {
-            auto cur = st->voltage_v(ax);
-            if (!cur) return cur.error();
-            target += *cur;
-          }
-          if (auto s = move_axis_v(*st, lock, ax, target, cancel, on_step, rate_v_per_s)) return s;
-        } else {
-          if (cancel != nullptr && cancel->cancelled())
-            return Error(Errc::cancelled, cancel->reason());
-          double target = v;
-          if (cmd.relative()) {
-            auto cur = st->position_um(ax);
-            if (!cur) return cur.error();
-            target += *cur;
-          }
-          auto r = st->move_to_um(ax, target);
-          if (!r) return r.error();
-          if (on_step) on_step(*r);
-        }
-      }
-    } else if (a != "read" && !a.empty()) {
-      return unknown("read, move, enable, disable");
-    }
-    core::Status read_error;
-    *reply.mutable_device() = stage_status(*st, &read_error);
-    return finish_reply(std::move(reply), a, read_error);
-  }
-
-  if (cmd.device() == "manipulator") {
-    hw::Manipulator* m = hub.manipulator();
-    if (m == nullptr)
-      return Error(Errc::unavailable, "no manipulator is configured on this control server");
-    if (is_lifecycle(a)) {
-      if (auto s = lifecycle(*m, a)) return s;
-    } else if (a == "move") {  // relative coarse steps per axis
-      if (auto s = need_enabled(*m, "move")) return s;
-      if (cmd.values_size() == 0 || cmd.values_size() > m->axis_count()) {
-        return Error(Errc::invalid_argument,
-                     fmt::format("manipulator move needs 1 to {} step counts", m->axis_count()));
-      }
-      for (int ax = 0; ax < cmd.values_size(); ++ax) {
-        if (cancel != nullptr && cancel->cancelled())
-          return Error(Errc::cancelled, cancel->reason());
-        long steps = std::lround(cmd.values(ax));
-        if (steps == 0) continue;
-        auto r = m->move_steps(ax, steps);
-        if (!r) return r.error();
-      }
-    } else if (a == "speed") {  // step amplitude per axis, 1..80
-      for (int ax = 0; ax < cmd.values_size() && ax < m->axis_count(); ++ax) {
-        if (auto s = m->set_amplitude(ax, static_cast<int>(std::lround(cmd.values(ax))))) return s;
-      }
-    } else if (a == "reset") {
-      if (auto s = m->reset_counters()) return s;
-    } else if (a != "read" && !a.empty()) {
-      return unknown("read, move, speed, reset, enable, disable");
-    }
-    core::Status read_error;
-    *reply.mutable_device() = manipulator_status(*m, &read_error);
-    return finish_reply(std::move(reply), a, read_error);
-  }
-
-  if (cmd.device() == "gripper") {
-    hw::Gripper* g = hub.gripper();
-    if (g == nullptr)
-      return Error(Errc::unavailable, "no gripper is configured on this control server");
-    if (is_lifecycle(a)) {
-      if (auto s = lifecycle(*g, a)) return s;
-    } else if (a == "open" || a == "close") {
-      if (auto s = need_enabled(*g, a)) return s;
-      double width =
-          a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g->max_opening_um());
-      if (width < 0 || width > g->max_opening_um()) {
-        return Error(Errc::out_of_range, fmt::format("{}: opening {} um is outside [0, {}] um",
-                                                     g->name(), width, g->max_opening_um()));
-      }
-      auto r = g->set_opening_um(width);
-      if (!r) return r.error();
-    } else if (a == "actuate") {
-      if (auto s = need_enabled(*g, a)) return s;
-      if (cmd.values_size() != 1)
-        return Error(Errc::invalid_argument, "gripper actuate needs one voltage");
-      auto r = g->set_actuation_v(cmd.values(0));
-      if (!r) return r.error();
-    } else if (a == "force") {
-      auto f = g->force_un();
-      if (!f) return f.error();
-      reply.set_reading(*f);
-    } else if (a != "read" && !a.empty()) {
-      return unknown("read, open, close, actuate, force, enable, disable");
-    }
-    *reply.mutable_device() = gripper_status(*g);
-    return reply;
-  }
+  if (cmd.device() == "stage") return stage_command(hub.stage(), env, std::move(reply));
+  if (cmd.device() == "manipulator")
+    return manipulator_command(hub.manipulator(), env, std::move(reply));
+  if (cmd.device() == "gripper") return gripper_command(hub.gripper(), env, std::move(reply));
   return Error(
       Errc::invalid_argument,
       fmt::format("unknown device '{}' (devices: stage, manipulator, gripper)", cmd.device()));
