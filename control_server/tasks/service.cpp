@@ -57,6 +57,21 @@ std::vector<TaskRegistration>& registrations() {
   return r;
 }
 
+/// Every built-in task (builtin.hpp), then those of the modules that added theirs; the first
+/// registration that fails ends it.
+core::Status register_all_tasks(TaskRegistry& registry) {
+  constexpr TaskRegistration builtin[] = {register_device_tasks, register_quality_tasks,
+                                          register_servo_tasks, register_focus_tasks,
+                                          register_drift_tasks};
+  for (auto fn : builtin) {
+    if (auto st = fn(registry)) return st;
+  }
+  for (auto fn : registrations()) {
+    if (auto st = fn(registry)) return st;
+  }
+  return {};
+}
+
 /// Runs blocking work (device commands) off the network thread, in order.
 class Worker {
  public:
@@ -164,17 +179,7 @@ class RunnerTaskService final : public control_server::TaskService {
     watcher_ = runner_->watch([this](const pb::Envelope& e) { on_event(e); });
   }
 
-  core::Status init() {
-    if (auto st = register_device_tasks(registry_)) return st;
-    if (auto st = register_quality_tasks(registry_)) return st;
-    if (auto st = register_servo_tasks(registry_)) return st;
-    if (auto st = register_focus_tasks(registry_)) return st;
-    if (auto st = register_drift_tasks(registry_)) return st;
-    for (auto fn : registrations()) {
-      if (auto st = fn(registry_)) return st;
-    }
-    return {};
-  }
+  core::Status init() { return register_all_tasks(registry_); }
 
   ~RunnerTaskService() override { stop(); }
 
