@@ -203,7 +203,7 @@ std::vector<pb::DeviceStatus> read_device_status(DeviceHub& hub) {
 
 namespace {
 
-/// What every device's command handler gets.
+/// What every device's action gets.
 struct CommandEnv {
   const pb::DeviceCommand& cmd;
   std::unique_lock<std::mutex>& lock;
@@ -212,6 +212,7 @@ struct CommandEnv {
   double rate_v_per_s;
 
   const std::string& action() const { return cmd.action(); }
+  bool is_read() const { return cmd.action() == "read" || cmd.action().empty(); }
   core::Error unknown(const char* actions) const {
     return Error(Errc::invalid_argument, fmt::format("{} has no action '{}' (actions: {})",
                                                      cmd.device(), cmd.action(), actions));
@@ -257,91 +258,89 @@ core::Status stage_move(hw::PiezoStage& st, const CommandEnv& env) {
   return {};
 }
 
-core::Result<pb::DeviceReply> stage_command(hw::PiezoStage* st, const CommandEnv& env,
-                                            pb::DeviceReply reply) {
-  if (st == nullptr)
-    return Error(Errc::unavailable, "no stage is configured on this control server");
-  const std::string& a = env.action();
-  if (is_lifecycle(a)) {
-    if (auto s = lifecycle(*st, a)) return s;
-  } else if (a == "move") {
-    if (auto s = stage_move(*st, env)) return s;
-  } else if (a != "read" && !a.empty()) {
-    return env.unknown("read, move, enable, disable");
-  }
-  core::Status read_error;
-  *reply.mutable_device() = stage_status(*st, &read_error);
-  return finish_reply(std::move(reply), a, read_error);
+/// The devices' own actions (lifecycle() does enable, disable and connect; read does nothing).
+core::Status stage_action(hw::PiezoStage& st, const CommandEnv& env, pb::DeviceReply&) {
+  if (env.action() == "move") return stage_move(st, env);
+  if (!env.is_read()) return env.unknown("read, move, enable, disable");
+  return {};
 }
 
-core::Result<pb::DeviceReply> manipulator_command(hw::Manipulator* m, const CommandEnv& env,
-                                                  pb::DeviceReply reply) {
-  if (m == nullptr)
-    return Error(Errc::unavailable, "no manipulator is configured on this control server");
+core::Status manipulator_action(hw::Manipulator& m, const CommandEnv& env, pb::DeviceReply&) {
   const auto& cmd = env.cmd;
   const std::string& a = env.action();
-  if (is_lifecycle(a)) {
-    if (auto s = lifecycle(*m, a)) return s;
-  } else if (a == "move") {  // relative coarse steps per axis
-    if (auto s = need_enabled(*m, "move")) return s;
-    if (cmd.values_size() == 0 || cmd.values_size() > m->axis_count()) {
+  if (a == "move") {  // relative coarse steps per axis
+    if (auto s = need_enabled(m, "move")) return s;
+    if (cmd.values_size() == 0 || cmd.values_size() > m.axis_count()) {
       return Error(Errc::invalid_argument,
-                   fmt::format("manipulator move needs 1 to {} step counts", m->axis_count()));
+                   fmt::format("manipulator move needs 1 to {} step counts", m.axis_count()));
     }
     for (int ax = 0; ax < cmd.values_size(); ++ax) {
       if (auto s = check_cancel(env.cancel)) return s;
       long steps = std::lround(cmd.values(ax));
       if (steps == 0) continue;
-      auto r = m->move_steps(ax, steps);
+      auto r = m.move_steps(ax, steps);
       if (!r) return r.error();
     }
   } else if (a == "speed") {  // step amplitude per axis, 1..80
-    for (int ax = 0; ax < cmd.values_size() && ax < m->axis_count(); ++ax) {
-      if (auto s = m->set_amplitude(ax, static_cast<int>(std::lround(cmd.values(ax))))) return s;
+    for (int ax = 0; ax < cmd.values_size() && ax < m.axis_count(); ++ax) {
+      if (auto s = m.set_amplitude(ax, static_cast<int>(std::lround(cmd.values(ax))))) return s;
     }
   } else if (a == "reset") {
-    if (auto s = m->reset_counters()) return s;
-  } else if (a != "read" && !a.empty()) {
+    return m.reset_counters();
+  } else if (!env.is_read()) {
     return env.unknown("read, move, speed, reset, enable, disable");
   }
-  core::Status read_error;
-  *reply.mutable_device() = manipulator_status(*m, &read_error);
-  return finish_reply(std::move(reply), a, read_error);
+  return {};
 }
 
-core::Result<pb::DeviceReply> gripper_command(hw::Gripper* g, const CommandEnv& env,
-                                              pb::DeviceReply reply) {
-  if (g == nullptr)
-    return Error(Errc::unavailable, "no gripper is configured on this control server");
+core::Status gripper_action(hw::Gripper& g, const CommandEnv& env, pb::DeviceReply& reply) {
   const auto& cmd = env.cmd;
   const std::string& a = env.action();
-  if (is_lifecycle(a)) {
-    if (auto s = lifecycle(*g, a)) return s;
-  } else if (a == "open" || a == "close") {
-    if (auto s = need_enabled(*g, a)) return s;
+  if (a == "open" || a == "close") {
+    if (auto s = need_enabled(g, a)) return s;
     double width =
-        a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g->max_opening_um());
-    if (width < 0 || width > g->max_opening_um()) {
+        a == "close" ? 0.0 : (cmd.values_size() > 0 ? cmd.values(0) : g.max_opening_um());
+    if (width < 0 || width > g.max_opening_um()) {
       return Error(Errc::out_of_range, fmt::format("{}: opening {} um is outside [0, {}] um",
-                                                   g->name(), width, g->max_opening_um()));
+                                                   g.name(), width, g.max_opening_um()));
     }
-    auto r = g->set_opening_um(width);
+    auto r = g.set_opening_um(width);
     if (!r) return r.error();
   } else if (a == "actuate") {
-    if (auto s = need_enabled(*g, a)) return s;
+    if (auto s = need_enabled(g, a)) return s;
     if (cmd.values_size() != 1)
       return Error(Errc::invalid_argument, "gripper actuate needs one voltage");
-    auto r = g->set_actuation_v(cmd.values(0));
+    auto r = g.set_actuation_v(cmd.values(0));
     if (!r) return r.error();
   } else if (a == "force") {
-    auto f = g->force_un();
+    auto f = g.force_un();
     if (!f) return f.error();
     reply.set_reading(*f);
-  } else if (a != "read" && !a.empty()) {
+  } else if (!env.is_read()) {
     return env.unknown("read, open, close, actuate, force, enable, disable");
   }
-  *reply.mutable_device() = gripper_status(*g);
-  return reply;
+  return {};
+}
+
+/// One command on device `d` (of `kind`): unavailable when it is not configured; a lifecycle
+/// action or the device's own, then the reply with the device's state read back.
+template <class Device, class Action, class ReadStatus>
+core::Result<pb::DeviceReply> command_on(Device* d, const char* kind, const CommandEnv& env,
+                                         Action action, ReadStatus read_status) {
+  if (d == nullptr) {
+    return Error(Errc::unavailable,
+                 fmt::format("no {} is configured on this control server", kind));
+  }
+  pb::DeviceReply reply;
+  reply.mutable_status()->set_code(pb::OK);
+  if (is_lifecycle(env.action())) {
+    if (auto s = lifecycle(*d, env.action())) return s;
+  } else if (auto s = action(*d, env, reply)) {
+    return s;
+  }
+  core::Status read_error;
+  *reply.mutable_device() = read_status(*d, &read_error);
+  return finish_reply(std::move(reply), env.action(), read_error);
 }
 
 }  // namespace
@@ -352,12 +351,15 @@ core::Result<pb::DeviceReply> execute_device_command(DeviceHub& hub, const pb::D
                                                      double rate_v_per_s) {
   auto lock = hub.lock();
   const CommandEnv env{cmd, lock, cancel, on_step, rate_v_per_s};
-  pb::DeviceReply reply;
-  reply.mutable_status()->set_code(pb::OK);
-  if (cmd.device() == "stage") return stage_command(hub.stage(), env, std::move(reply));
+  if (cmd.device() == "stage")
+    return command_on(hub.stage(), "stage", env, stage_action, stage_status);
   if (cmd.device() == "manipulator")
-    return manipulator_command(hub.manipulator(), env, std::move(reply));
-  if (cmd.device() == "gripper") return gripper_command(hub.gripper(), env, std::move(reply));
+    return command_on(hub.manipulator(), "manipulator", env, manipulator_action,
+                      manipulator_status);
+  if (cmd.device() == "gripper") {
+    return command_on(hub.gripper(), "gripper", env, gripper_action,
+                      [](hw::Gripper& g, core::Status*) { return gripper_status(g); });
+  }
   return Error(
       Errc::invalid_argument,
       fmt::format("unknown device '{}' (devices: stage, manipulator, gripper)", cmd.device()));
