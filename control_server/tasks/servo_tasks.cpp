@@ -184,7 +184,7 @@ class ServoRig {
   bool identified(int axis) const { return identified_[axis]; }
 
   /// A frame scanned entirely after the last command settled (or after open()), within
-  /// frame_timeout_ms. Waits in short slices so a cancel stops the task at once.
+  /// frame_timeout_ms. The wait ends at once on a cancel.
   ///
   /// Scan starts advance with sequence numbers in a live stream, so a frame newer than the one in
   /// progress at the move must have started its scan after the newest frame of that moment and
@@ -207,11 +207,9 @@ class ServoRig {
         return Error(Errc::timeout,
                      fmt::format("no frame from the image server within {} ms", timeout_.count()));
       }
-      const auto slice = std::min<std::chrono::milliseconds>(
-          std::chrono::milliseconds(50),
-          std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
-              std::chrono::milliseconds(1));
-      auto f = ctx_.frames().wait_frame(after_sequence_, 0, slice, ctx_.cancel().token());
+      const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
+                        std::chrono::milliseconds(1);
+      auto f = ctx_.frames().wait_frame(after_sequence_, 0, left, ctx_.cancel().token());
       if (!f) {
         if (f.error().code == make_error_code(Errc::timeout) || ctx_.cancelled()) continue;
         return Error(f.error().code, "image server: " + f.error().message());
