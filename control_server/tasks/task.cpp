@@ -30,7 +30,8 @@ bool CancelToken::sleep_for(std::chrono::nanoseconds d) const {
   std::condition_variable_any cv;
   std::unique_lock lock(m);
   auto stop = token();
-  return cv.wait_for(lock, stop, d, [&] { return stop.stop_requested(); });
+  cv.wait_for(lock, stop, d, [&] { return stop.stop_requested(); });
+  return stop.stop_requested();  // not the wait's value: it may be false for a stop that just came
 }
 
 void CancelToken::on_cancel(std::function<void()> fn) {

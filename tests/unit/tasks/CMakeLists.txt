@@ -7,3 +7,7 @@ semservo_add_test(test_quality_gate
   SOURCES test_quality_gate.cpp
   DEPS semservo::tasks semservo::sim
 )
+semservo_add_test(test_lease_cancel
+  SOURCES test_lease_cancel.cpp
+  DEPS semservo::tasks
+)
