@@ -26,8 +26,9 @@ using core::Error;
 
 core::Result<core::FramePtr> ImageLinkFrameSource::wait_frame(std::uint64_t after,
                                                               std::uint64_t min_gen,
-                                                              std::chrono::milliseconds timeout) {
-  return link_.wait_for_frame(after, min_gen, timeout);
+                                                              std::chrono::milliseconds timeout,
+                                                              std::stop_token stop) {
+  return link_.wait_for_frame(after, min_gen, timeout, std::move(stop));
 }
 
 core::Result<double> ImageLinkFrameSource::get_param(const std::string& name) {
@@ -54,6 +55,21 @@ namespace {
 std::vector<TaskRegistration>& registrations() {
   static std::vector<TaskRegistration> r;
   return r;
+}
+
+/// Every built-in task (builtin.hpp), then those of the modules that added theirs; the first
+/// registration that fails ends it.
+core::Status register_all_tasks(TaskRegistry& registry, ServoSession& servo) {
+  constexpr TaskRegistration builtin[] = {register_device_tasks, register_quality_tasks,
+                                          register_focus_tasks, register_drift_tasks};
+  for (auto fn : builtin) {
+    if (auto st = fn(registry)) return st;
+  }
+  if (auto st = register_servo_tasks(registry, servo)) return st;
+  for (auto fn : registrations()) {
+    if (auto st = fn(registry)) return st;
+  }
+  return {};
 }
 
 /// Runs blocking work (device commands) off the network thread, in order.
@@ -163,17 +179,7 @@ class RunnerTaskService final : public control_server::TaskService {
     watcher_ = runner_->watch([this](const pb::Envelope& e) { on_event(e); });
   }
 
-  core::Status init() {
-    if (auto st = register_device_tasks(registry_)) return st;
-    if (auto st = register_quality_tasks(registry_)) return st;
-    if (auto st = register_servo_tasks(registry_, servo_session_)) return st;
-    if (auto st = register_focus_tasks(registry_)) return st;
-    if (auto st = register_drift_tasks(registry_)) return st;
-    for (auto fn : registrations()) {
-      if (auto st = fn(registry_)) return st;
-    }
-    return {};
-  }
+  core::Status init() { return register_all_tasks(registry_, servo_session_); }
 
   ~RunnerTaskService() override { stop(); }
 

@@ -5,6 +5,9 @@ semservo_add_library(tasks
     run_dir.cpp
     fresh_frame_gate.cpp
     task.cpp
+    lease.cpp
+    run_state.cpp
+    run_recorder.cpp
     runner.cpp
     device_commands.cpp
     device_tasks.cpp
@@ -27,6 +30,7 @@ semservo_add_library(tasks
     nlohmann_json::nlohmann_json
     opencv_core
   PRIVATE_DEPS
+    semservo::net
     opencv_imgproc
     opencv_imgcodecs
     spdlog::spdlog

@@ -33,7 +33,8 @@ void FreshFrameGate::mark_param(const ParamChange& change) {
 }
 
 core::Result<core::FramePtr> FreshFrameGate::next(std::chrono::milliseconds timeout,
-                                                  const std::function<core::Status()>& check) {
+                                                  const std::function<core::Status()>& check,
+                                                  std::stop_token stop) {
   frozen_ = false;
   const bool detect = options_.max_repeated > 0;
   const std::uint64_t first_after = after_sequence_;
@@ -51,12 +52,10 @@ core::Result<core::FramePtr> FreshFrameGate::next(std::chrono::milliseconds time
       return Error(Errc::timeout, fmt::format("no new frame within {} ms (after frame {})",
                                               timeout.count(), first_after));
     }
-    // Short slices, so a cancel is seen within ~50 ms.
-    const auto slice = std::min<std::chrono::milliseconds>(
-        std::chrono::milliseconds(50),
-        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
-            std::chrono::milliseconds(1));
-    auto f = source_->wait_frame(after_sequence_, min_generation_, slice);
+    // The wait wakes on a stop request; check() then returns the cancel.
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - now) +
+                      std::chrono::milliseconds(1);
+    auto f = source_->wait_frame(after_sequence_, min_generation_, left, stop);
     if (!f) {
       if (f.error().code == make_error_code(Errc::timeout)) continue;
       return f;

@@ -127,11 +127,14 @@ std::pair<Vector2d, Vector2d> ServoRig::reachable_um() const {
 
 core::Result<core::FramePtr> ServoRig::fresh_frame() {
   bool stopped = false;  // the task's own cancel, returned as it is
-  auto f = fresh_.next(timeout_, [&] {
-    auto st = ctx_.check();
-    stopped = static_cast<bool>(st);
-    return st;
-  });
+  auto f = fresh_.next(
+      timeout_,
+      [&] {
+        auto st = ctx_.check();
+        stopped = static_cast<bool>(st);
+        return st;
+      },
+      ctx_.cancel().token());
   if (f) {
     ctx_.count_frame_used();
     return f;

@@ -10,16 +10,14 @@ using core::Errc;
 using core::Error;
 
 void CancelToken::cancel(std::string reason) {
-  std::vector<std::function<void()>> cbs;
   {
     std::lock_guard lock(m_);
-    if (cancelled_.load()) return;
+    if (reason_set_) return;
+    reason_set_ = true;
     reason_ = std::move(reason);
-    cancelled_.store(true, std::memory_order_release);
-    cbs.swap(callbacks_);
   }
-  cv_.notify_all();
-  for (auto& f : cbs) f();
+  // Runs the on_cancel callbacks here and wakes every wait on token().
+  source_.request_stop();
 }
 
 std::string CancelToken::reason() const {
@@ -28,19 +26,19 @@ std::string CancelToken::reason() const {
 }
 
 bool CancelToken::sleep_for(std::chrono::nanoseconds d) const {
-  std::unique_lock lock(m_);
-  return cv_.wait_for(lock, d, [&] { return cancelled_.load(); });
+  std::mutex m;
+  std::condition_variable_any cv;
+  std::unique_lock lock(m);
+  auto stop = token();
+  cv.wait_for(lock, stop, d, [&] { return stop.stop_requested(); });
+  return stop.stop_requested();  // not the wait's value: it may be false for a stop that just came
 }
 
 void CancelToken::on_cancel(std::function<void()> fn) {
-  {
-    std::lock_guard lock(m_);
-    if (!cancelled_.load()) {
-      callbacks_.push_back(std::move(fn));
-      return;
-    }
-  }
-  fn();
+  // A stop_callback constructed after the stop request runs at once, in this thread.
+  auto cb = std::make_unique<std::stop_callback<std::function<void()>>>(token(), std::move(fn));
+  std::lock_guard lock(m_);
+  callbacks_.push_back(std::move(cb));
 }
 
 core::Status TaskRegistry::add(TaskInfo info) {
@@ -133,7 +131,8 @@ DeviceHub& TaskContext::devices() {
 core::Result<core::FramePtr> TaskContext::next_frame(std::chrono::milliseconds timeout) {
   if (env_.frames == nullptr)
     return Error(Errc::unavailable, "no image link: the control server has no image server");
-  auto r = fresh_.next(timeout, [this] { return check(); });
+  auto r = fresh_.next(
+      timeout, [this] { return check(); }, env_.cancel->token());
   if (r.ok()) ++frames_used_;
   return r;
 }

@@ -14,3 +14,7 @@ semservo_add_test(test_fresh_frame_gate
   SOURCES test_fresh_frame_gate.cpp
   DEPS semservo::tasks
 )
+semservo_add_test(test_lease_cancel
+  SOURCES test_lease_cancel.cpp
+  DEPS semservo::tasks
+)

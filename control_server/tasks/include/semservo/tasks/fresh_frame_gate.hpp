@@ -6,6 +6,7 @@
 #include <chrono>
 #include <cstdint>
 #include <functional>
+#include <stop_token>
 #include <string>
 
 #include "semservo/core/error.hpp"
@@ -41,12 +42,14 @@ class FreshFrameGate {
   /// frame on, with its settings generation or newer, are fresh.
   void mark_param(const ParamChange& change);
 
-  /// The next fresh frame within `timeout`, waiting in short slices so that `check` (cancel)
-  /// ends the wait at once with its status. Errors: timeout when no fresh frame came, with
-  /// frozen() true and code unavailable when repeats of an earlier scan ended the wait, and the
-  /// source's own error when the image server is gone.
+  /// The next fresh frame within `timeout`. A stop requested on `stop` (the run's
+  /// CancelToken::token()) ends the wait at once, and `check` (cancel) then returns its status.
+  /// Errors: timeout when no fresh frame came, with frozen() true and code unavailable when
+  /// repeats of an earlier scan ended the wait, and the source's own error when the image server
+  /// is gone.
   core::Result<core::FramePtr> next(std::chrono::milliseconds timeout,
-                                    const std::function<core::Status()>& check);
+                                    const std::function<core::Status()>& check,
+                                    std::stop_token stop = {});
 
   /// The last next() ended on a frozen stream.
   bool frozen() const { return frozen_; }
