@@ -35,7 +35,7 @@ class ScriptedFrames final : public tasks::FrameSource {
   }
   core::FramePtr latest() override { return newest; }
   core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t min_gen,
-                                          std::chrono::milliseconds) override {
+                                          std::chrono::milliseconds, std::stop_token) override {
     while (!pending.empty()) {
       auto f = pending.front();
       pending.pop_front();
