@@ -12,9 +12,9 @@ semservo_add_library(control_server
     semservo::net
     semservo::core
     semservo::auth
+    semservo::config
     semservo::task_service
   PRIVATE_DEPS
-    tomlplusplus::tomlplusplus
     spdlog::spdlog
     fmt::fmt
 )

@@ -8,6 +8,7 @@ semservo_add_library(image_server
   DEPS
     semservo::net
     semservo::auth
+    semservo::config
     semservo::hw
     semservo::core
     opencv_core
@@ -16,7 +17,6 @@ semservo_add_library(image_server
     semservo::sim_plants
     nlohmann_json::nlohmann_json
     opencv_imgproc
-    tomlplusplus::tomlplusplus
     spdlog::spdlog
     fmt::fmt
 )

@@ -4,7 +4,6 @@
 
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
-#include <toml++/toml.h>
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/post.hpp>
 #include <boost/asio/steady_timer.hpp>
@@ -12,6 +11,7 @@
 #include "semservo/auth/permissions.hpp"
 #include "semservo/core/process.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/net/daemon_config.hpp"
 #include "semservo/net/subscription.hpp"
 
 namespace semservo::control_server {
@@ -26,67 +26,28 @@ namespace {
 const char* kSoftware = "semservo-control-server 0.1.0";
 }
 
-core::Status load_config(const std::string& path, ControlServerOptions& o) {
-  toml::table root;
-  try {
-    root = toml::parse_file(path);
-  } catch (const toml::parse_error& e) {
-    return {Errc::invalid_argument,
-            fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
-  }
-  o.config_file = path;
-  auto* t = root["control_server"].as_table();
-  if (!t) return {};
-  for (auto&& [k, v] : *t) {
-    const std::string key(k.str());
-    auto bad = [&](const char* want) {
-      return core::Status{Errc::invalid_argument,
-                          fmt::format("{}: [control_server] {} must be {}", path, key, want)};
-    };
-    if (key == "listen" || key == "image_server") {
-      auto s = v.value<std::string>();
-      if (!s) return bad("a \"HOST:PORT\" string");
-      auto ep = net::parse_endpoint(*s);
-      if (!ep) return {Errc::invalid_argument, fmt::format("{}: {}", path, ep.error().message())};
-      (key == "listen" ? o.listen : o.link.image_server) = *ep;
-    } else if (key == "queue_depth") {
-      auto i = v.value<std::int64_t>();
-      if (!i || *i < 1 || *i > 1024) return bad("an integer in 1..1024");
-      o.session.frame_queue_depth = static_cast<std::size_t>(*i);
-    } else if (key == "max_message_mib") {
-      auto i = v.value<std::int64_t>();
-      if (!i || *i < 1 || *i > 4096) return bad("an integer in 1..4096");
-      o.session.max_message_bytes = o.link.session.max_message_bytes = static_cast<std::size_t>(*i)
-                                                                       << 20;
-    } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" || key == "backoff_initial_ms" ||
-               key == "backoff_max_ms" || key == "request_timeout_ms" ||
-               key == "shutdown_deadline_ms" || key == "connect_timeout_ms") {
-      auto i = v.value<std::int64_t>();
-      if (!i || *i < 0) return bad("a non-negative integer");
-      const std::chrono::milliseconds ms(*i);
-      if (key == "heartbeat_ms")
-        o.session.heartbeat_interval = o.link.session.heartbeat_interval = ms;
-      else if (key == "idle_timeout_ms")
-        o.session.idle_timeout = o.link.session.idle_timeout = ms;
-      else if (key == "backoff_initial_ms")
-        o.link.backoff_initial = std::max(ms, std::chrono::milliseconds(1));
-      else if (key == "backoff_max_ms")
-        o.link.backoff_max = std::max(ms, std::chrono::milliseconds(1));
-      else if (key == "request_timeout_ms")
-        o.link.request_timeout = ms;
-      else if (key == "connect_timeout_ms")
-        o.link.connect_timeout = ms;
-      else
-        o.shutdown_deadline = ms;
-    } else if (key == "log_level" || key == "port_file") {
-      auto s = v.value<std::string>();
-      if (!s) return bad("a string");
-      (key == "log_level" ? o.log_level : o.port_file) = *s;
-    } else {
-      return {Errc::invalid_argument,
-              fmt::format("{}: unknown key [control_server] {}", path, key)};
-    }
-  }
+core::Status apply_config(const config::Config& c, ControlServerOptions& o) {
+  const auto& t = c.control_server;
+  auto listen = net::endpoint_of(c, "control_server", "listen", t.listen);
+  if (!listen) return listen.error();
+  auto image_server = net::endpoint_of(c, "control_server", "image_server", t.image_server);
+  if (!image_server) return image_server.error();
+  o.listen = *listen;
+  o.link.image_server = *image_server;
+  net::apply_session(t, o.session);
+  // The link takes the message limit and the timing of client sessions, not their queue.
+  o.link.session.max_message_bytes = o.session.max_message_bytes;
+  o.link.session.heartbeat_interval = o.session.heartbeat_interval;
+  o.link.session.idle_timeout = o.session.idle_timeout;
+  using ms = std::chrono::milliseconds;
+  o.link.backoff_initial = std::max(ms(t.backoff_initial_ms), ms(1));
+  o.link.backoff_max = std::max(ms(t.backoff_max_ms), ms(1));
+  o.link.connect_timeout = ms(t.connect_timeout_ms);
+  o.link.request_timeout = ms(t.request_timeout_ms);
+  o.shutdown_deadline = ms(t.shutdown_deadline_ms);
+  o.log_level = t.log_level;
+  o.port_file = t.port_file;
+  o.config_file = c.source;
   return {};
 }
 

@@ -36,6 +36,7 @@ semservo_add_library(task_service
   DEPS
     semservo::tasks
     semservo::auth
+    semservo::config
     semservo::control_server
     semservo::net
     semservo::hw

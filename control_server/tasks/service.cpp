@@ -108,7 +108,7 @@ core::Status open_device(hw::Device& d) {
   return d.enable();
 }
 
-core::Result<Devices> open_devices(const auth::Config::Devices& cfg) {
+core::Result<Devices> open_devices(const config::Config::Devices& cfg) {
   Devices d;
   if (cfg.stage == "nv40") {
     const auto nv = nv40_config(cfg);
@@ -143,7 +143,7 @@ core::Result<Devices> open_devices(const auth::Config::Devices& cfg) {
 
 class RunnerTaskService final : public control_server::TaskService {
  public:
-  RunnerTaskService(control_server::ImageLink& link, auth::Config cfg, Devices devices)
+  RunnerTaskService(control_server::ImageLink& link, config::Config cfg, Devices devices)
       : cfg_(std::move(cfg)),
         devices_(std::move(devices)),
         frames_(link),
@@ -293,7 +293,7 @@ class RunnerTaskService final : public control_server::TaskService {
     for (const auto& c : targets) c->send(e);
   }
 
-  auth::Config cfg_;
+  config::Config cfg_;
   Devices devices_;
   ImageLinkFrameSource frames_;
   DeviceHub hub_;
@@ -310,7 +310,7 @@ class RunnerTaskService final : public control_server::TaskService {
 
 void add_task_registration(TaskRegistration fn) { registrations().push_back(fn); }
 
-hw::Nv40Config nv40_config(const auth::Config::Devices& cfg) {
+hw::Nv40Config nv40_config(const config::Config::Devices& cfg) {
   hw::Nv40Config c;
   for (std::size_t a = 0; a < 3; ++a) {
     c.limits[a] = {cfg.stage_min_v[a], cfg.stage_max_v[a], cfg.stage_max_step_v[a]};
@@ -320,9 +320,9 @@ hw::Nv40Config nv40_config(const auth::Config::Devices& cfg) {
 
 core::Result<std::unique_ptr<control_server::TaskService>> make_runner_task_service(
     control_server::ImageLink& link, const control_server::ControlServerOptions& opts) {
-  auth::Config cfg;
+  config::Config cfg;
   if (!opts.config_file.empty()) {
-    auto c = auth::load_config(opts.config_file);
+    auto c = config::load_config(opts.config_file);
     if (!c) return c.error();
     cfg = std::move(*c);
   }

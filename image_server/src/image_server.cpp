@@ -7,11 +7,11 @@
 
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
-#include <toml++/toml.h>
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/steady_timer.hpp>
 
 #include "semservo/net/convert.hpp"
+#include "semservo/net/daemon_config.hpp"
 #include "semservo/net/subscription.hpp"
 
 namespace semservo::image_server {
@@ -26,94 +26,22 @@ namespace {
 const char* kSoftware = "semservo-image-server 0.1.0";
 }
 
-core::Status load_config(const std::string& path, ImageServerOptions& o) {
-  toml::table root;
-  try {
-    root = toml::parse_file(path);
-  } catch (const toml::parse_error& e) {
-    return {Errc::invalid_argument,
-            fmt::format("{}: {} (line {})", path, e.description(), e.source().begin.line)};
-  }
-  if (auto* t = root["image_server"].as_table()) {
-    for (auto&& [k, v] : *t) {
-      const std::string key(k.str());
-      auto bad = [&](const char* want) {
-        return core::Status{Errc::invalid_argument,
-                            fmt::format("{}: [image_server] {} must be {}", path, key, want)};
-      };
-      if (key == "listen") {
-        auto s = v.value<std::string>();
-        if (!s) return bad("a \"HOST:PORT\" string");
-        auto ep = net::parse_endpoint(*s);
-        if (!ep) return {Errc::invalid_argument, fmt::format("{}: {}", path, ep.error().message())};
-        o.listen = *ep;
-      } else if (key == "backend") {
-        auto s = v.value<std::string>();
-        if (!s) return bad("a string");
-        o.backend.kind = *s;
-      } else if (key == "real_time") {
-        auto b = v.value<bool>();
-        if (!b) return bad("true or false");
-        o.backend.real_time = *b;
-      } else if (key == "bit_depth") {
-        auto i = v.value<std::int64_t>();
-        if (!i || (*i != 8 && *i != 16)) return bad("8 or 16");
-        o.backend.bit_depth = static_cast<int>(*i);
-      } else if (key == "seed") {
-        auto i = v.value<std::int64_t>();
-        if (!i) return bad("an integer");
-        o.backend.seed = static_cast<std::uint64_t>(*i);
-      } else if (key == "scan_mode") {
-        auto s = v.value<std::string>();
-        if (!s || (*s != "continuous" && *s != "single"))
-          return bad("\"continuous\" or \"single\"");
-        o.continuous = *s == "continuous";
-      } else if (key == "max_message_mib") {
-        auto i = v.value<std::int64_t>();
-        if (!i || *i < 1 || *i > 4096) return bad("an integer in 1..4096");
-        o.session.max_message_bytes = static_cast<std::size_t>(*i) << 20;
-      } else if (key == "queue_depth") {
-        auto i = v.value<std::int64_t>();
-        if (!i || *i < 1 || *i > 1024) return bad("an integer in 1..1024");
-        o.session.frame_queue_depth = static_cast<std::size_t>(*i);
-      } else if (key == "heartbeat_ms" || key == "idle_timeout_ms" ||
-                 key == "shutdown_deadline_ms") {
-        auto i = v.value<std::int64_t>();
-        if (!i || *i < 0) return bad("a non-negative integer");
-        std::chrono::milliseconds ms(*i);
-        if (key == "heartbeat_ms")
-          o.session.heartbeat_interval = ms;
-        else if (key == "idle_timeout_ms")
-          o.session.idle_timeout = ms;
-        else
-          o.shutdown_deadline = ms;
-      } else if (key == "log_level") {
-        auto s = v.value<std::string>();
-        if (!s) return bad("a string");
-        o.log_level = *s;
-      } else if (key == "port_file") {
-        auto s = v.value<std::string>();
-        if (!s) return bad("a string");
-        o.port_file = *s;
-      } else {
-        return {Errc::invalid_argument,
-                fmt::format("{}: unknown key [image_server] {}", path, key)};
-      }
-    }
-  }
-  if (auto* t = root["scan"].as_table()) {
-    for (auto&& [k, v] : *t) {
-      const std::string key(k.str());
-      if (!hw::find_param_spec(key))
-        return {Errc::invalid_argument,
-                fmt::format("{}: [scan] {} is not a SEM parameter", path, key)};
-      auto d = v.value<double>();
-      if (!d)
-        return {Errc::invalid_argument, fmt::format("{}: [scan] {} must be a number", path, key)};
-      o.initial_params[key] = *d;
-    }
-  }
-  o.backend.config_file = path;
+core::Status apply_config(const config::Config& c, ImageServerOptions& o) {
+  const auto& t = c.image_server;
+  auto listen = net::endpoint_of(c, "image_server", "listen", t.listen);
+  if (!listen) return listen.error();
+  o.listen = *listen;
+  net::apply_session(t, o.session);
+  o.backend.kind = t.backend;
+  o.backend.real_time = t.real_time;
+  o.backend.bit_depth = static_cast<int>(t.bit_depth);
+  o.backend.seed = static_cast<std::uint64_t>(t.seed);
+  o.backend.config_file = c.source;
+  o.continuous = t.scan_mode == "continuous";
+  o.shutdown_deadline = std::chrono::milliseconds(t.shutdown_deadline_ms);
+  o.log_level = t.log_level;
+  o.port_file = t.port_file;
+  o.initial_params = c.scan;
   return {};
 }
 

@@ -15,7 +15,7 @@ semservo_add_fuzzer(fuzz_control_server
   DEPS semservo::control_server semservo::image_server semservo::task_service spdlog::spdlog)
 semservo_add_fuzzer(fuzz_nv40 DEPS semservo::hw)
 semservo_add_fuzzer(fuzz_mm3a DEPS semservo::hw)
-semservo_add_fuzzer(fuzz_config DEPS semservo::auth semservo::image_server semservo::control_server)
+semservo_add_fuzzer(fuzz_config DEPS semservo::config semservo::image_server semservo::control_server)
 semservo_add_fuzzer(fuzz_image_file DEPS semservo::io semservo::vision opencv_imgcodecs opencv_imgproc)
 
 # Writes the seed corpora (run once by hand after protocol changes: fuzz_seeds <corpus dir>).

@@ -24,7 +24,7 @@
 
 #include <opencv2/core.hpp>
 
-#include "semservo/auth/config.hpp"
+#include "semservo/config/config.hpp"
 #include "semservo/hw/mm3a_serial_manipulator.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
 #include "semservo/hw/stub_serial_line.hpp"
@@ -369,7 +369,7 @@ TEST_CASE(
       << "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/unused\"\n"
          "stage_min_v = [-5, 10, 0]\nstage_max_v = [90, 120, 60]\n"
          "stage_max_um = [100, 60, 100]\nstage_max_step_v = [4, 7.5, 2]\n";
-  auto cfg = auth::load_config((dir / "control.toml").string());
+  auto cfg = config::load_config((dir / "control.toml").string());
   REQUIRE(cfg);
   const std::array<hw::VoltageLimits, 3> expected{hw::VoltageLimits{-5.0, 90.0, 4.0},
                                                   hw::VoltageLimits{10.0, 70.0, 7.5},

@@ -11,6 +11,7 @@ semservo_add_executable(semservo
     semservo::client
     semservo::client_tasks
     semservo::auth
+    semservo::config
     semservo::tasks
     semservo::io
     semservo::vision

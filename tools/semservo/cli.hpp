@@ -6,22 +6,28 @@
 #include <CLI/CLI.hpp>
 
 #include "semservo/client/client.hpp"
+#include "semservo/config/config.hpp"
 
 namespace semservo::cli {
 
 /// Options every command may use, and the exit code the chosen command sets.
 struct Context {
-  std::string server = "127.0.0.1:7002";  ///< control server
-  std::string config_file;                ///< TOML config (optional)
-  bool json = false;                      ///< machine-readable output
-  std::string key_file;                   ///< pre-shared key (else SEMSERVO_KEY_FILE or [client])
+  std::string server;  ///< control server: --server, else [client] server
+  bool json = false;   ///< machine-readable output
+  /// The effective configuration: defaults, --config FILE, then $SEMSERVO_KEY_FILE,
+  /// $SEMSERVO_TLS_CA and the flags below over its [client] table.
+  config::Config config;
+  std::string key_file;  ///< pre-shared key (else SEMSERVO_KEY_FILE or [client])
   std::string key_id;
   std::string tls_ca_file;  ///< TLS when set (else SEMSERVO_TLS_CA or [client])
   std::string tls_server_name;
   int exit_code = 0;
 };
 
-/// Client options carrying the credentials named by --key, SEMSERVO_KEY_FILE or the config.
+/// Puts the environment and the flags over the [client] table of `ctx.config` and sets
+/// ctx.server; run once, before any command.
+void apply_client_flags(Context& ctx);
+/// Client options carrying the credentials of the effective [client] table.
 client::ClientOptions client_options(const Context& ctx);
 
 void add_device_commands(CLI::App& app, Context& ctx);      // status, grab, get, set, sim truth

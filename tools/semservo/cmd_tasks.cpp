@@ -14,7 +14,6 @@
 #include <nlohmann/json.hpp>
 
 #include "cli.hpp"
-#include "semservo/auth/config.hpp"
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
 #include "semservo/tasks/params.hpp"
@@ -22,31 +21,45 @@
 
 namespace semservo::cli {
 
+void apply_client_flags(Context& ctx) {
+  auto& c = ctx.config.client;
+  const auto set = [&](const char* key, std::string& field, const std::string& value,
+                       const char* origin) {
+    field = value;
+    ctx.config.origin[std::string("client.") + key] = origin;
+  };
+  // --key, else $SEMSERVO_KEY_FILE, else the config; a key file named outside the config comes
+  // without the config's key id.
+  const char* env_key = std::getenv("SEMSERVO_KEY_FILE");
+  if (!ctx.key_file.empty() || (env_key != nullptr && *env_key != 0)) {
+    const char* origin = ctx.key_file.empty() ? "$SEMSERVO_KEY_FILE" : "--key";
+    set("key_file", c.key_file, ctx.key_file.empty() ? env_key : ctx.key_file, origin);
+    set("key_id", c.key_id, ctx.key_id, ctx.key_id.empty() ? origin : "--key-id");
+  } else if (!ctx.key_id.empty()) {
+    set("key_id", c.key_id, ctx.key_id, "--key-id");
+  }
+  const char* env_ca = std::getenv("SEMSERVO_TLS_CA");
+  if (!ctx.tls_ca_file.empty()) {
+    set("tls_ca_file", c.tls_ca_file, ctx.tls_ca_file, "--tls-ca");
+  } else if (env_ca != nullptr && *env_ca != 0) {
+    set("tls_ca_file", c.tls_ca_file, env_ca, "$SEMSERVO_TLS_CA");
+  }
+  if (!ctx.tls_server_name.empty())
+    set("tls_server_name", c.tls_server_name, ctx.tls_server_name, "--tls-server-name");
+  if (!ctx.server.empty()) set("server", c.server, ctx.server, "--server");
+  ctx.server = c.server;
+}
+
 client::ClientOptions client_options(const Context& ctx) {
   client::ClientOptions o;
-  std::string key_file = ctx.key_file, key_id = ctx.key_id;
-  std::string tls_ca = ctx.tls_ca_file;
-  o.tls_server_name = ctx.tls_server_name;
-  if (key_file.empty() && std::getenv("SEMSERVO_KEY_FILE") != nullptr)
-    key_file = std::getenv("SEMSERVO_KEY_FILE");
-  if (tls_ca.empty() && std::getenv("SEMSERVO_TLS_CA") != nullptr)
-    tls_ca = std::getenv("SEMSERVO_TLS_CA");
-  if (!ctx.config_file.empty()) {
-    if (auto c = auth::load_config(ctx.config_file)) {
-      if (key_file.empty()) {
-        key_file = c->client.key_file;
-        if (key_id.empty()) key_id = c->client.key_id;
-      }
-      if (tls_ca.empty()) tls_ca = c->client.tls_ca_file;
-      if (o.tls_server_name.empty()) o.tls_server_name = c->client.tls_server_name;
-    }
-  }
+  const auto& c = ctx.config.client;
+  o.tls_server_name = c.tls_server_name;
   // TLS that cannot be set up is an error, never a quiet fall-back to plain TCP.
-  auto tls = auth::load_client_tls(tls_ca);
+  auto tls = auth::load_client_tls(c.tls_ca_file);
   if (!tls) throw std::runtime_error(tls.error().message());
   o.tls = std::move(*tls);
-  if (!key_file.empty()) {
-    auto creds = auth::load_credentials(key_file, key_id);
+  if (!c.key_file.empty()) {
+    auto creds = auth::load_credentials(c.key_file, c.key_id);
     if (!creds) {
       // Reported when the server asks for a key, so commands against an open server still work.
       const std::string why = creds.error().message();
@@ -324,10 +337,7 @@ int device_command(Context& ctx, const pb::DeviceCommand& cmd) {
 
 fs::path runs_root(const Context& ctx, const std::string& dir) {
   if (!dir.empty()) return dir;
-  if (!ctx.config_file.empty()) {
-    if (auto c = auth::load_config(ctx.config_file)) return c->runs.dir;
-  }
-  return "runs";
+  return ctx.config.runs.dir;
 }
 
 int runs_list(Context& ctx, const std::string& dir, std::size_t limit) {

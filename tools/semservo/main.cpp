@@ -1,15 +1,19 @@
 #include <cstdio>
 #include <exception>
+#include <stdexcept>
 
 #include "cli.hpp"
+#include "semservo/config/command_line.hpp"
 
 int main(int argc, char** argv) {
   using namespace semservo::cli;
   CLI::App app{"semservo: automation of a scanning electron microscope"};
-  app.require_subcommand(1);
+  // One subcommand, unless --print-config (checked once the options are read, below).
+  app.require_subcommand(0, 1);
   Context ctx;
-  app.add_option("--server", ctx.server, "control server HOST:PORT")->capture_default_str();
-  app.add_option("--config", ctx.config_file, "TOML configuration file");
+  semservo::config::CommandLine cl(app, "semservo");
+  app.add_option("--server", ctx.server,
+                 "control server HOST:PORT (default: [client] server, else 127.0.0.1:7002)");
   app.add_flag("--json", ctx.json, "print JSON lines instead of text");
   app.add_option("--key", ctx.key_file,
                  "pre-shared key file (default: $SEMSERVO_KEY_FILE or [client] key_file)");
@@ -29,6 +33,18 @@ int main(int argc, char** argv) {
   add_analyze_drift(*analyze, ctx);
   add_analyze_focus(*analyze, ctx);
 
+  // Before any command runs: the effective configuration, or --print-config.
+  app.parse_complete_callback([&] {
+    auto c = cl.load();
+    if (!c) throw std::runtime_error(c.error().message());
+    ctx.config = std::move(*c);
+    apply_client_flags(ctx);
+    if (cl.print_requested()) {
+      cl.print(ctx.config);
+      throw CLI::Success();
+    }
+    if (app.get_subcommands().empty()) throw CLI::RequiredError::Subcommand(1);
+  });
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

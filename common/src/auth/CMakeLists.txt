@@ -2,12 +2,12 @@ semservo_add_library(auth
   SOURCES
     auth.cpp
     permissions.cpp
-    config.cpp
     net_auth.cpp
   DEPS
     semservo::core
     semservo::proto
     semservo::net
+    semservo::config
   PRIVATE_DEPS
     OpenSSL::Crypto
     tomlplusplus::tomlplusplus

@@ -3,7 +3,6 @@
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 
-#include "semservo/auth/config.hpp"
 #include "semservo/auth/permissions.hpp"
 
 namespace semservo::auth {
@@ -59,39 +58,49 @@ std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_aut
   };
 }
 
-core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file,
+RateLimitOptions rate_limits(const config::Config::Auth& cfg) {
+  RateLimitOptions limits;
+  limits.max_failures = static_cast<int>(cfg.max_failures);
+  limits.lockout = std::chrono::milliseconds(static_cast<long long>(cfg.lockout_s * 1000));
+  return limits;
+}
+
+core::Result<DaemonAuth> load_daemon_auth(const config::Config::Auth& cfg,
                                           const std::string& server_name) {
   DaemonAuth out;
-  if (config_file.empty()) return out;
-  auto cfg = load_config(config_file);
-  if (!cfg) return cfg.error();
-  if (!cfg->auth.credentials.empty()) {
-    RateLimitOptions limits;
-    limits.max_failures = cfg->auth.max_failures;
-    limits.lockout = std::chrono::milliseconds(static_cast<long long>(cfg->auth.lockout_s * 1000));
-    auto a = make_server_authenticator(cfg->auth.credentials, limits, server_name);
+  if (!cfg.credentials.empty()) {
+    auto a = make_server_authenticator(cfg.credentials, rate_limits(cfg), server_name);
     if (!a) return a.error();
     out.server = std::move(*a);
   }
-  if (!cfg->auth.key_file.empty()) {
-    auto creds = load_credentials(cfg->auth.key_file, cfg->auth.key_id);
+  if (!cfg.key_file.empty()) {
+    auto creds = load_credentials(cfg.key_file, cfg.key_id);
     if (!creds) return creds.error();
     out.upstream = make_client_authenticate(std::move(*creds));
   }
   return out;
 }
 
+core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file,
+                                          const std::string& server_name) {
+  auto cfg = config::load_config_or_defaults(config_file);
+  if (!cfg) return cfg.error();
+  return load_daemon_auth(cfg->auth, server_name);
+}
+
 core::Result<DaemonTls> load_daemon_tls(const std::string& config_file, const TlsFlags& flags) {
-  TlsFlags f;
-  if (!config_file.empty()) {
-    auto cfg = load_config(config_file);
-    if (!cfg) return cfg.error();
-    f = {cfg->tls.cert_file, cfg->tls.key_file, cfg->tls.ca_file, cfg->tls.server_name};
-  }
-  if (!flags.cert_file.empty()) f.cert_file = flags.cert_file;
-  if (!flags.key_file.empty()) f.key_file = flags.key_file;
-  if (!flags.ca_file.empty()) f.ca_file = flags.ca_file;
-  if (!flags.server_name.empty()) f.server_name = flags.server_name;
+  auto cfg = config::load_config_or_defaults(config_file);
+  if (!cfg) return cfg.error();
+  auto& t = cfg->tls;
+  for (auto [flag, value] : {std::pair{&flags.cert_file, &t.cert_file},
+                             {&flags.key_file, &t.key_file},
+                             {&flags.ca_file, &t.ca_file},
+                             {&flags.server_name, &t.server_name}})
+    if (!flag->empty()) *value = *flag;
+  return load_daemon_tls(t);
+}
+
+core::Result<DaemonTls> load_daemon_tls(const config::Config::Tls& f) {
   DaemonTls out;
   if (!f.cert_file.empty() || !f.key_file.empty()) {
     if (f.cert_file.empty() || f.key_file.empty())

@@ -4,6 +4,7 @@ semservo_add_library(net
     framing.cpp
     convert.cpp
     endpoint.cpp
+    daemon_config.cpp
     session.cpp
     server.cpp
     connection.cpp
@@ -11,6 +12,7 @@ semservo_add_library(net
   DEPS
     semservo::core
     semservo::hw
+    semservo::config
     semservo::proto
     Boost::boost
     OpenSSL::SSL

@@ -30,10 +30,11 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
-#include "semservo/auth/config.hpp"
+#include "semservo/auth/net_auth.hpp"
 #include "semservo/auth/permissions.hpp"
 #include "semservo/control_server/image_link.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/net/daemon_config.hpp"
 #include "semservo/net/server.hpp"
 #include "semservo/tasks/runner.hpp"
 #include "semservo/vision/registration.hpp"
@@ -947,28 +948,19 @@ struct Dashboard::Impl : std::enable_shared_from_this<Impl> {
 
 std::filesystem::path default_web_root() { return SEMSERVO_DASHBOARD_WEB_ROOT; }
 
-core::Result<std::optional<DashboardOptions>> load_dashboard_options(
-    const std::string& config_file) {
+core::Result<std::optional<DashboardOptions>> load_dashboard_options(const config::Config& cfg) {
   DashboardOptions o;
   o.web_root = default_web_root();
-  if (config_file.empty()) return std::optional<DashboardOptions>(std::move(o));
-  auto cfg = auth::load_config(config_file);
-  if (!cfg) return cfg.error();
-  if (cfg->dashboard.listen.empty()) return std::optional<DashboardOptions>();
-  auto ep = net::parse_endpoint(cfg->dashboard.listen);
-  if (!ep)
-    return core::Error(
-        core::Errc::invalid_argument,
-        fmt::format("{}: [dashboard] listen: {}", config_file, ep.error().message()));
+  if (cfg.dashboard.listen.empty()) return std::optional<DashboardOptions>();
+  auto ep = net::endpoint_of(cfg, "dashboard", "listen", cfg.dashboard.listen);
+  if (!ep) return ep.error();
   o.listen = *ep;
-  if (!cfg->dashboard.web_root.empty()) o.web_root = cfg->dashboard.web_root;
-  if (!cfg->auth.credentials.empty()) {
-    auto keys = auth::load_key_file(cfg->auth.credentials);
+  if (!cfg.dashboard.web_root.empty()) o.web_root = cfg.dashboard.web_root;
+  if (!cfg.auth.credentials.empty()) {
+    auto keys = auth::load_key_file(cfg.auth.credentials);
     if (!keys) return keys.error();
     o.keys = std::move(*keys);
-    o.limits.max_failures = cfg->auth.max_failures;
-    o.limits.lockout =
-        std::chrono::milliseconds(static_cast<long long>(cfg->auth.lockout_s * 1000));
+    o.limits = auth::rate_limits(cfg.auth);
   }
   return std::optional<DashboardOptions>(std::move(o));
 }

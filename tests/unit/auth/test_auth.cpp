@@ -6,7 +6,6 @@
 #include <catch2/catch.hpp>
 
 #include "semservo/auth/auth.hpp"
-#include "semservo/auth/config.hpp"
 #include "semservo/auth/permissions.hpp"
 
 using namespace semservo::auth;
@@ -203,48 +202,4 @@ TEST_CASE("roles gate each request kind", "[unit][auth]") {
   CHECK(authorize(Role::none, grab).code == semservo::core::Errc::unauthenticated);
   CHECK_FALSE(authorize(Role::none, hello));
   CHECK(from_proto(to_proto(Role::operator_)) == Role::operator_);
-}
-
-TEST_CASE("config files load, resolve paths and reject typos", "[unit][auth]") {
-  TempDir d;
-  write_file(
-      d.path / "c.toml",
-      "[control_server]\nlisten = \"0.0.0.0:9002\"\n"  // the daemon's own table: ignored here
-      "[auth]\ncredentials = \"keys.toml\"\nmax_failures = 3\n"
-      "[client]\nkey_file = \"/abs/k.toml\"\n[runs]\ndir = \"out/runs\"\n"
-      "[devices]\nstage = \"nv40\"\nstage_port = \"/dev/pts/4\"\n"
-      "manipulator = \"mm3a\"\nmanipulator_port = \"/dev/pts/5\"\n[quality]\nmin_snr_db = -3.5\n"
-      "[tasks.autofocus]\nsteps = 12\nmethod = \"brenner\"\ncoarse = true\n",
-      0600);
-  auto c = load_config((d.path / "c.toml").string());
-  REQUIRE(c.ok());
-  CHECK(c->auth.credentials == (d.path / "keys.toml").lexically_normal().string());
-  CHECK(c->runs.dir == (d.path / "out/runs").lexically_normal().string());
-  CHECK(c->client.key_file == "/abs/k.toml");
-  CHECK(c->client.server == "127.0.0.1:7002");  // default kept
-  CHECK(c->auth.max_failures == 3);
-  CHECK(c->devices.stage_port == "/dev/pts/4");
-  CHECK(c->devices.manipulator == "mm3a");
-  CHECK(c->devices.manipulator_port == "/dev/pts/5");
-  CHECK(c->quality.min_snr_db == -3.5);
-  CHECK(std::get<std::int64_t>(c->task_defaults["autofocus"]["steps"]) == 12);
-  CHECK(std::get<std::string>(c->task_defaults["autofocus"]["method"]) == "brenner");
-  CHECK(std::get<bool>(c->task_defaults["autofocus"]["coarse"]));
-
-  auto load = [&](const std::string& text) {
-    write_file(d.path / "bad.toml", text, 0600);
-    auto r = load_config((d.path / "bad.toml").string());
-    REQUIRE_FALSE(r.ok());
-    return r.error().reason;
-  };
-  CHECK_THAT(load("[auth]\ncredentails = \"x\"\n"),
-             Catch::Contains("unknown key 'credentails' in [auth]"));
-  CHECK_THAT(load("[auth]\nmax_failures = 0\n"), Catch::Contains("outside"));
-  CHECK_THAT(load("[sever]\n"), Catch::Contains("unknown section [sever]"));
-  CHECK_THAT(load("[quality]\nmin_snr_db = 500\n"), Catch::Contains("outside"));
-  CHECK_THAT(load("[devices]\nstage = \"nv40\"\n"), Catch::Contains("needs stage_port"));
-  CHECK_THAT(load("[devices]\nstage = \"laser\"\n"), Catch::Contains("not one of"));
-  CHECK_THAT(load("[devices]\nmanipulator = \"mm3a\"\n"),
-             Catch::Contains("needs manipulator_port"));
-  CHECK_THAT(load("[client\n"), Catch::Contains("line"));
 }

@@ -6,6 +6,7 @@
 #include <string>
 
 #include "semservo/auth/auth.hpp"
+#include "semservo/config/config.hpp"
 #include "semservo/net/connection.hpp"
 #include "semservo/net/server.hpp"
 
@@ -30,15 +31,20 @@ class KeyFileAuthenticator final : public net::Authenticator {
 core::Result<std::shared_ptr<net::Authenticator>> make_server_authenticator(
     const std::string& key_file, RateLimitOptions limits, const std::string& server_name);
 
-/// What a daemon needs from the [auth] table of its config file: the authenticator for its own
+/// What a daemon needs from the [auth] table of its configuration: the authenticator for its own
 /// clients (null when no credentials file is configured) and its answer to an upstream server.
 struct DaemonAuth {
   std::shared_ptr<net::Authenticator> server;
   std::function<core::Result<v1::AuthRequest>(const std::string&)> upstream;
 };
 /// Reads [auth]; a key file readable by group or others is refused here, at start-up.
+core::Result<DaemonAuth> load_daemon_auth(const config::Config::Auth& cfg,
+                                          const std::string& server_name);
+/// The same for the [auth] table of `config_file` (none when it is empty).
 core::Result<DaemonAuth> load_daemon_auth(const std::string& config_file,
                                           const std::string& server_name);
+/// The lockout of [auth] max_failures and lockout_s.
+RateLimitOptions rate_limits(const config::Config::Auth& cfg);
 
 /// What a daemon needs for TLS: a context for its listener (null: plain TCP) and one for its
 /// outgoing link (null: plain TCP) with the name the upstream certificate must carry.
@@ -47,12 +53,15 @@ struct DaemonTls {
   net::TlsContextPtr upstream;
   std::string upstream_name;
 };
-/// Overrides from the command line; an empty field keeps the config file's value.
+/// Builds the contexts of [tls] (the file's values under the command line's --tls-* flags). A
+/// private key readable by group or others is refused, as for the pre-shared key file; errors
+/// name the file.
+core::Result<DaemonTls> load_daemon_tls(const config::Config::Tls& cfg);
+/// Overrides for [tls] of a file; an empty field keeps the file's value.
 struct TlsFlags {
   std::string cert_file, key_file, ca_file, server_name;
 };
-/// Reads [tls] (when `config_file` is not empty) and applies `flags`. A private key readable by
-/// group or others is refused, as for the pre-shared key file; errors name the file.
+/// The same for the [tls] table of `config_file` (none when it is empty) under `flags`.
 core::Result<DaemonTls> load_daemon_tls(const std::string& config_file, const TlsFlags& flags);
 /// The client side alone: TLS when `ca_file` is not empty.
 core::Result<net::TlsContextPtr> load_client_tls(const std::string& ca_file);

@@ -13,6 +13,7 @@
 
 #include <boost/asio/io_context.hpp>
 
+#include "semservo/config/config.hpp"
 #include "semservo/control_server/image_link.hpp"
 #include "semservo/control_server/task_service.hpp"
 #include "semservo/net/server.hpp"
@@ -34,8 +35,9 @@ struct ControlServerOptions {
   net::TlsContextPtr tls;  ///< for client sessions; null: plain TCP
 };
 
-/// Reads the [control_server] table of a TOML file into `opts`; errors name the key.
-core::Status load_config(const std::string& path, ControlServerOptions& opts);
+/// Applies the [control_server] table of `c` to `opts` (docs/configuration.md); an endpoint that
+/// does not parse is an error naming the file or flag it came from.
+core::Status apply_config(const config::Config& c, ControlServerOptions& opts);
 
 using TaskServiceFactory =
     std::function<std::unique_ptr<TaskService>(ImageLink&, const ControlServerOptions&)>;

@@ -16,6 +16,7 @@
 
 #include <boost/asio/io_context.hpp>
 
+#include "semservo/config/config.hpp"
 #include "semservo/core/error.hpp"
 #include "semservo/image_server/backend.hpp"
 #include "semservo/net/endpoint.hpp"
@@ -40,9 +41,9 @@ struct ImageServerOptions {
   net::TlsContextPtr tls;  ///< null: plain TCP
 };
 
-/// Reads a TOML file into `opts` (keys listed in docs/protocol.md#configuration); unknown or
-/// ill-typed keys give an error naming them.
-core::Status load_config(const std::string& path, ImageServerOptions& opts);
+/// Applies the [image_server] and [scan] tables of `c` to `opts` (docs/configuration.md); an
+/// endpoint that does not parse is an error naming the file or flag it came from.
+core::Status apply_config(const config::Config& c, ImageServerOptions& opts);
 
 /// Thread safety: start/stop from one thread; the accessors from any thread.
 class ImageServer final : public net::Service {

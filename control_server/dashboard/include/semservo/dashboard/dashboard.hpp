@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "semservo/auth/auth.hpp"
+#include "semservo/config/config.hpp"
 #include "semservo/core/error.hpp"
 #include "semservo/net/endpoint.hpp"
 
@@ -45,11 +46,10 @@ struct DashboardOptions {
 /// Where this build put the page (the build tree's copy).
 std::filesystem::path default_web_root();
 
-/// Options from a config file's [dashboard] table (listen, web_root) and [auth] (credentials,
-/// max_failures, lockout_s); an empty path gives the defaults. nullopt: the file disables the
-/// dashboard (listen = ""). A credentials file readable by others is refused.
-core::Result<std::optional<DashboardOptions>> load_dashboard_options(
-    const std::string& config_file);
+/// Options from the configuration's [dashboard] table (listen, web_root) and [auth]
+/// (credentials, max_failures, lockout_s). nullopt: the dashboard is disabled (listen = "").
+/// A credentials file readable by others is refused.
+core::Result<std::optional<DashboardOptions>> load_dashboard_options(const config::Config& cfg);
 
 /// Thread safety: start/stop from one thread. Runs its own network thread and worker pool.
 class Dashboard {

@@ -5,7 +5,7 @@
 /// streams progress and results to every client watching a run.
 #include <memory>
 
-#include "semservo/auth/config.hpp"
+#include "semservo/config/config.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/control_server/task_service.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
@@ -34,7 +34,7 @@ using TaskRegistration = core::Status (*)(TaskRegistry&);
 void add_task_registration(TaskRegistration fn);
 
 /// The NV 40/3 driver's configuration for [devices]: the installation limits per axis.
-hw::Nv40Config nv40_config(const auth::Config::Devices& devices);
+hw::Nv40Config nv40_config(const config::Config::Devices& devices);
 
 /// Builds the service; errors (unreadable config, device that does not answer) name the cause.
 core::Result<std::unique_ptr<control_server::TaskService>> make_runner_task_service(

@@ -1,0 +1,13 @@
+semservo_add_library(config
+  SOURCES
+    schema.cpp
+    config.cpp
+    command_line.cpp
+  DEPS
+    semservo::core
+    semservo::hw
+    CLI11::CLI11
+  PRIVATE_DEPS
+    tomlplusplus::tomlplusplus
+    fmt::fmt
+)
