@@ -16,3 +16,11 @@ semservo_add_test(test_integration_tls SOURCES test_tls.cpp
 target_include_directories(test_integration_tls PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
 target_compile_definitions(test_integration_tls PRIVATE SEMSERVO_CONTROL_SERVER_BIN="$<TARGET_FILE:semservo-control-server>")
 add_dependencies(test_integration_tls semservo-control-server)
+# --print-config on the daemons and the CLI: TOML that loads back, exit 0.
+semservo_add_test(test_print_config SOURCES test_print_config.cpp
+  DEPS semservo::config semservo::image_server semservo::control_server semservo::client semservo::auth)
+target_compile_definitions(test_print_config PRIVATE
+  SEMSERVO_IMAGE_SERVER_BIN="$<TARGET_FILE:semservo-image-server>"
+  SEMSERVO_CONTROL_SERVER_BIN="$<TARGET_FILE:semservo-control-server>"
+  SEMSERVO_CLI_BIN="$<TARGET_FILE:semservo>")
+add_dependencies(test_print_config semservo-image-server semservo-control-server semservo)

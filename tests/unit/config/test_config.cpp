@@ -16,6 +16,7 @@
 #include "semservo/config/schema.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
+#include "semservo_test/temp_dir.hpp"
 
 using namespace semservo;
 using namespace semservo::config;
@@ -23,16 +24,8 @@ namespace fs = std::filesystem;
 
 namespace {
 
-struct TempDir {
-  fs::path path;
-  TempDir() {
-    static int n = 0;
-    path = fs::temp_directory_path() /
-           ("semservo-config-" + std::to_string(::getpid()) + "-" + std::to_string(++n));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() { fs::remove_all(path); }
+struct TempDir : test::TempDir {
+  TempDir() : test::TempDir("config") {}
 };
 
 void write_file(const fs::path& p, const std::string& text) { std::ofstream(p) << text; }

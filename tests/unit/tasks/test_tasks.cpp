@@ -8,6 +8,7 @@
 #include "semservo/tasks/builtin.hpp"
 #include "semservo/tasks/plot.hpp"
 #include "semservo/tasks/runner.hpp"
+#include "semservo_test/temp_dir.hpp"
 #include "task_fakes.hpp"
 
 using namespace semservo;
@@ -17,16 +18,8 @@ namespace fs = std::filesystem;
 
 namespace {
 
-struct TempDir {
-  fs::path path;
-  TempDir() {
-    static int n = 0;
-    path = fs::temp_directory_path() /
-           ("semservo-tasks-" + std::to_string(::getpid()) + "-" + std::to_string(++n));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() { fs::remove_all(path); }
+struct TempDir : test::TempDir {
+  TempDir() : test::TempDir("tasks") {}
 };
 
 pb::TaskRequest request(const std::string& task, std::map<std::string, ParamValue> params = {}) {

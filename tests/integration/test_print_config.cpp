@@ -1,51 +1,23 @@
 // --print-config on semservo-image-server, semservo-control-server and semservo: the effective
 // configuration (defaults, file, command line) as TOML that loads back, and exit 0; a typo in
 // the file stops each of them, naming the nearest key.
-#include <sys/wait.h>
-#include <unistd.h>
-
-#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <string>
 
 #include <catch2/catch.hpp>
 
+#include "rig_support.hpp"
 #include "semservo/config/config.hpp"
 
 using namespace semservo;
 namespace fs = std::filesystem;
 
-namespace {
-
-struct Run {
-  std::string out;
-  int exit_code = -1;
-};
-
-Run run(const std::string& cmd) {
-  Run r;
-  FILE* p = ::popen(cmd.c_str(), "r");
-  REQUIRE(p != nullptr);
-  char buf[512];
-  while (std::fgets(buf, sizeof buf, p) != nullptr) r.out += buf;
-  const int status = ::pclose(p);
-  if (WIFEXITED(status)) r.exit_code = WEXITSTATUS(status);
-  return r;
-}
-
-fs::path make_dir() {
-  auto d = fs::temp_directory_path() / ("semservo-print-config-" + std::to_string(::getpid()));
-  fs::remove_all(d);
-  fs::create_directories(d);
-  return d;
-}
-
-}  // namespace
+using test::run_command;
 
 TEST_CASE("config: --print-config prints the effective configuration and exits 0",
-          "[unit][config]") {
-  const fs::path dir = make_dir();
+          "[integration][config]") {
+  const fs::path dir = test::make_rig_dir("print-config");
   const fs::path file = dir / "semservo.toml";
   std::ofstream(file) << "[image_server]\nbit_depth = 16\n[control_server]\nqueue_depth = 6\n"
                          "[client]\nserver = \"sem-pc:7002\"\n[runs]\ndir = \"runs\"\n";
@@ -61,15 +33,15 @@ TEST_CASE("config: --print-config prints the effective configuration and exits 0
         Case{SEMSERVO_CLI_BIN, "--server 127.0.0.1:7102",
              "server = \"127.0.0.1:7102\"  # from --server"}}) {
     INFO(c.bin);
-    auto r = run(std::string(c.bin) + " --config " + file.string() + " " + c.flags +
-                 " --print-config 2>&1");
+    auto r = run_command(std::string(c.bin) + " --config " + file.string() + " " + c.flags +
+                         " --print-config 2>&1");
     CHECK(r.exit_code == 0);
-    CHECK_THAT(r.out, Catch::Contains(c.expect));
-    CHECK_THAT(r.out, Catch::Contains("bit_depth = 16  # from " + file.string()));
-    CHECK_THAT(r.out, Catch::Contains("# frames queued per subscriber"));
-    CHECK_THAT(r.out, Catch::Contains("dir = \"" + (dir / "runs").string() + "\""));
+    CHECK_THAT(r.output, Catch::Contains(c.expect));
+    CHECK_THAT(r.output, Catch::Contains("bit_depth = 16  # from " + file.string()));
+    CHECK_THAT(r.output, Catch::Contains("# frames queued per subscriber"));
+    CHECK_THAT(r.output, Catch::Contains("dir = \"" + (dir / "runs").string() + "\""));
     const fs::path printed = dir / "printed.toml";
-    std::ofstream(printed) << r.out;
+    std::ofstream(printed) << r.output;
     auto back = config::load_config(printed.string());
     REQUIRE(back.ok());
     CHECK(back->image_server.bit_depth == 16);
@@ -81,11 +53,11 @@ TEST_CASE("config: --print-config prints the effective configuration and exits 0
   for (const char* bin :
        {SEMSERVO_IMAGE_SERVER_BIN, SEMSERVO_CONTROL_SERVER_BIN, SEMSERVO_CLI_BIN}) {
     INFO(bin);
-    auto r = run(std::string(bin) + " --config " + file.string() + " --print-config 2>&1");
+    auto r = run_command(std::string(bin) + " --config " + file.string() + " --print-config 2>&1");
     CHECK(r.exit_code != 0);
-    CHECK_THAT(r.out, Catch::Contains(file.string() + ": [quality] unknown key "
-                                                      "'min_structure_sigm' (did you mean "
-                                                      "'min_structure_sigma'?)"));
+    CHECK_THAT(r.output, Catch::Contains(file.string() + ": [quality] unknown key "
+                                                         "'min_structure_sigm' (did you mean "
+                                                         "'min_structure_sigma'?)"));
   }
   fs::remove_all(dir);
 }
