@@ -12,8 +12,8 @@ semservo_add_library(control_server
     semservo::net
     semservo::core
     semservo::auth
+    semservo::config
   PRIVATE_DEPS
-    tomlplusplus::tomlplusplus
     spdlog::spdlog
     fmt::fmt
 )

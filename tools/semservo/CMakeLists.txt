@@ -12,6 +12,7 @@ semservo_add_executable(semservo
     semservo::client_tasks
     semservo::auth
     semservo::runs
+    semservo::config
     semservo::io
     semservo::vision
     opencv_imgcodecs

@@ -1,0 +1,15 @@
+semservo_add_library(config
+  SOURCES
+    schema.cpp
+    config.cpp
+    command_line.cpp
+    daemon_config.cpp
+  DEPS
+    semservo::core
+    semservo::hw
+    semservo::net
+    CLI11::CLI11
+  PRIVATE_DEPS
+    tomlplusplus::tomlplusplus
+    fmt::fmt
+)
