@@ -3,8 +3,8 @@
 namespace semservo::config {
 
 core::Result<net::Endpoint> endpoint_of(const config::Config& c, std::string_view table,
-                                   std::string_view key, const std::string& text) {
-  auto ep = parse_endpoint(text);
+                                        std::string_view key, const std::string& text) {
+  auto ep = net::parse_endpoint(text);
   if (!ep) return core::Error(ep.error().code, c.where(table, key) + ": " + ep.error().message());
   return ep;
 }
