@@ -21,51 +21,26 @@ FtG32DaqGripper::~FtG32DaqGripper() { disconnect(); }
 
 std::string FtG32DaqGripper::name() const { return "FT-G32 gripper on " + daq_->name(); }
 
-Error FtG32DaqGripper::error(Errc code, const std::string& what) const {
-  return {code, fmt::format("{}: {}", name(), what)};
-}
-
 Error FtG32DaqGripper::pass(const Error& daq_error) const {
   return {daq_error.code, "FT-G32 gripper: " + daq_error.message()};
 }
 
-core::Status FtG32DaqGripper::connect() {
-  if (state_ != DeviceState::disconnected) return {};
+core::Status FtG32DaqGripper::open_link() {
   if (auto st = daq_->open(); st) return pass(st);
+  return {};
+}
+
+void FtG32DaqGripper::close_link() { daq_->close(); }
+
+core::Status FtG32DaqGripper::handshake() {
   // Reading the sensor proves the analog input path works before anything moves.
   auto v = daq_->read_analog_v(config_.force_ai_channel);
-  if (!v) {
-    daq_->close();
-    return pass(v.error());
-  }
-  state_ = DeviceState::connected;
+  if (!v) return pass(v.error());
   return {};
-}
-
-core::Status FtG32DaqGripper::enable() {
-  if (state_ == DeviceState::enabled) return {};
-  if (state_ != DeviceState::connected)
-    return error(Errc::failed_precondition, "enable refused: not connected");
-  state_ = DeviceState::enabled;
-  return {};
-}
-
-core::Status FtG32DaqGripper::disable() {
-  if (state_ == DeviceState::enabled) state_ = DeviceState::connected;
-  return {};
-}
-
-void FtG32DaqGripper::disconnect() {
-  if (state_ == DeviceState::disconnected) return;
-  daq_->close();
-  state_ = DeviceState::disconnected;
 }
 
 core::Result<double> FtG32DaqGripper::set_actuation_v(double voltage_v) {
-  if (state_ != DeviceState::enabled)
-    return error(
-        Errc::failed_precondition,
-        fmt::format("actuation refused: motion is not enabled (state {})", to_string(state_)));
+  if (auto st = require_enabled("actuation"); st) return st;
   if (!std::isfinite(voltage_v))
     return error(Errc::invalid_argument,
                  fmt::format("actuation voltage {} is not finite", voltage_v));
@@ -91,8 +66,7 @@ double FtG32DaqGripper::commanded_opening_um() const {
 }
 
 core::Result<double> FtG32DaqGripper::force_sensor_v() {
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "force read refused: not connected");
+  if (auto st = require_connected("force read"); st) return st;
   auto v = daq_->read_analog_v(config_.force_ai_channel);
   if (!v) return pass(v.error());
   return *v;

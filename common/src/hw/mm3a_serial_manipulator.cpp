@@ -18,17 +18,6 @@ using core::Error;
 
 constexpr char kAxisNames[3] = {'A', 'B', 'C'};
 
-std::string printable(const std::string& s) {
-  std::string out;
-  for (unsigned char c : s) {
-    if (c >= 0x20 && c < 0x7f)
-      out += static_cast<char>(c);
-    else
-      out += fmt::format("\\x{:02x}", c);
-  }
-  return out;
-}
-
 std::string trim(std::string s) {
   auto sp = [](char c) { return c == '\r' || c == '\n' || c == ' ' || c == '\t'; };
   while (!s.empty() && sp(s.front())) s.erase(s.begin());
@@ -65,15 +54,11 @@ SerialConfig mm3a_serial_config() {
 }
 
 Mm3aSerialManipulator::Mm3aSerialManipulator(std::unique_ptr<SerialLine> line, Mm3aConfig config)
-    : line_(std::move(line)), config_(config) {}
+    : SerialDeviceDriver(std::move(line)), config_(config) {}
 
 Mm3aSerialManipulator::~Mm3aSerialManipulator() { disconnect(); }
 
 std::string Mm3aSerialManipulator::name() const { return "MM3A on " + line_->path(); }
-
-Error Mm3aSerialManipulator::error(Errc code, const std::string& what) const {
-  return {code, fmt::format("{}: {}", name(), what)};
-}
 
 core::Status Mm3aSerialManipulator::send(const std::string& command) {
   if (on_command) on_command(command);
@@ -94,48 +79,24 @@ core::Result<std::string> Mm3aSerialManipulator::query(const std::string& comman
   return reply;
 }
 
-core::Status Mm3aSerialManipulator::connect() {
-  if (state_ != DeviceState::disconnected) return {};
-  if (auto st = line_->open(); st) return error(Errc::unavailable, st.message());
+core::Status Mm3aSerialManipulator::handshake() {
   auto v = query("version;", true);
-  if (!v) {
-    line_->close();
-    return v.error();
-  }
-  if (v.value().find("MM3A") == std::string::npos) {
-    line_->close();
+  if (!v) return v.error();
+  if (v.value().find("MM3A") == std::string::npos)
     return error(Errc::protocol_error, fmt::format("cannot parse reply '{}' to 'version;' (is "
                                                    "this an MM3A controller?)",
                                                    printable(v.value())));
-  }
-  state_ = DeviceState::connected;
   return {};
 }
 
-core::Status Mm3aSerialManipulator::enable() {
-  if (state_ == DeviceState::enabled) return {};
-  if (state_ != DeviceState::connected)
-    return error(Errc::failed_precondition, "enable refused: not connected");
+core::Status Mm3aSerialManipulator::arm() {
   auto c = counters();
   if (!c) return c.error();
-  state_ = DeviceState::enabled;
   return {};
-}
-
-core::Status Mm3aSerialManipulator::disable() {
-  if (state_ == DeviceState::enabled) state_ = DeviceState::connected;
-  return {};
-}
-
-void Mm3aSerialManipulator::disconnect() {
-  if (state_ == DeviceState::disconnected) return;
-  line_->close();
-  state_ = DeviceState::disconnected;
 }
 
 core::Result<std::array<long, 3>> Mm3aSerialManipulator::counters() {
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "counterread refused: not connected");
+  if (auto st = require_connected("counterread"); st) return st;
   auto r = query("counterread;", true);
   if (!r) return r.error();
   auto c = parse_counters(r.value());
@@ -149,8 +110,7 @@ core::Result<std::array<long, 3>> Mm3aSerialManipulator::counters() {
 }
 
 core::Status Mm3aSerialManipulator::reset_counters() {
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "counterreset refused: not connected");
+  if (auto st = require_connected("counterreset"); st) return st;
   if (auto st = send("counterreset;"); st) return st;
   auto c = counters();
   if (!c) return c.error();
@@ -163,9 +123,7 @@ core::Result<long> Mm3aSerialManipulator::move_steps(int axis, long steps) {
   if (axis < 0 || axis > 2)
     return error(Errc::invalid_argument,
                  fmt::format("axis {} does not exist (axes 0..2 = A..C)", axis));
-  if (state_ != DeviceState::enabled)
-    return error(Errc::failed_precondition,
-                 fmt::format("move refused: motion is not enabled (state {})", to_string(state_)));
+  if (auto st = require_enabled("move"); st) return st;
   const long n = std::clamp(steps, -config_.max_steps_per_command, config_.max_steps_per_command);
   if (n == 0) return 0L;
   const auto before = counters_[static_cast<std::size_t>(axis)];
@@ -188,8 +146,7 @@ core::Result<long> Mm3aSerialManipulator::move_steps(int axis, long steps) {
 core::Status Mm3aSerialManipulator::set_amplitude(int axis, int amplitude) {
   if (axis < 0 || axis > 2)
     return error(Errc::invalid_argument, fmt::format("axis {} does not exist", axis));
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "set_amplitude refused: not connected");
+  if (auto st = require_connected("set_amplitude"); st) return st;
   if (amplitude < 1 || amplitude > 80)
     return error(Errc::out_of_range, fmt::format("amplitude {} outside 1..80", amplitude));
   for (const char* which : {"amplitudepos", "amplitudeneg"})

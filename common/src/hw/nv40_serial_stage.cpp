@@ -36,17 +36,6 @@ std::optional<double> parse_number(std::string_view s) {
   return v;
 }
 
-std::string printable(const std::string& s) {
-  std::string out;
-  for (unsigned char c : s) {
-    if (c >= 0x20 && c < 0x7f)
-      out += static_cast<char>(c);
-    else
-      out += fmt::format("\\x{:02x}", c);
-  }
-  return out;
-}
-
 std::vector<std::string_view> split(std::string_view s, char sep) {
   std::vector<std::string_view> out;
   std::size_t start = 0;
@@ -69,7 +58,7 @@ std::string format_milli(long milli) {
 }  // namespace
 
 Nv40SerialStage::Nv40SerialStage(std::unique_ptr<SerialLine> line, Nv40Config config)
-    : line_(std::move(line)), config_(std::move(config)) {
+    : SerialDeviceDriver(std::move(line)), config_(std::move(config)) {
   config_.axis_count = std::clamp(config_.axis_count, 1, 3);
   const auto& hw = config_.hardware;
   for (auto& lim : config_.limits) {
@@ -82,22 +71,10 @@ Nv40SerialStage::~Nv40SerialStage() { disconnect(); }
 
 std::string Nv40SerialStage::name() const { return "NV40/3 on " + line_->path(); }
 
-Error Nv40SerialStage::error(Errc code, const std::string& what) const {
-  return {code, fmt::format("{}: {}", name(), what)};
-}
-
 core::Status Nv40SerialStage::check_axis(int axis) const {
   if (axis < 0 || axis >= config_.axis_count)
     return error(Errc::invalid_argument,
                  fmt::format("axis {} does not exist (axes 0..{})", axis, config_.axis_count - 1));
-  return {};
-}
-
-core::Status Nv40SerialStage::require_enabled(const char* what) const {
-  if (state_ != DeviceState::enabled)
-    return error(
-        Errc::failed_precondition,
-        fmt::format("{} refused: motion is not enabled (state {})", what, to_string(state_)));
   return {};
 }
 
@@ -150,29 +127,18 @@ core::Result<double> Nv40SerialStage::read_channel(int axis) {
   return *v;
 }
 
-core::Status Nv40SerialStage::connect() {
-  if (state_ != DeviceState::disconnected) return {};
-  if (auto st = line_->open(); st) return error(Errc::unavailable, st.message());
+core::Status Nv40SerialStage::handshake() {
   // The amplifier answers ERR? whatever its state, which also clears a stale latched error.
   auto reply = query("ERR?", true);
-  if (!reply) {
-    line_->close();
-    return reply.error();
-  }
-  if (clean_reply(reply.value()).rfind("ERROR,", 0) != 0) {
-    line_->close();
+  if (!reply) return reply.error();
+  if (clean_reply(reply.value()).rfind("ERROR,", 0) != 0)
     return error(Errc::protocol_error,
                  fmt::format("cannot parse reply '{}' to 'ERR?' (is this an NV 40/3?)",
                              printable(reply.value())));
-  }
-  state_ = DeviceState::connected;
   return {};
 }
 
-core::Status Nv40SerialStage::enable() {
-  if (state_ == DeviceState::enabled) return {};
-  if (state_ != DeviceState::connected)
-    return error(Errc::failed_precondition, "enable refused: not connected");
+core::Status Nv40SerialStage::arm() {
   for (int axis = 0; axis < config_.axis_count; ++axis) {
     const std::string cmd = fmt::format("setk,{},1", axis);
     if (auto st = send(cmd); st) return st;
@@ -188,21 +154,7 @@ core::Status Nv40SerialStage::enable() {
     last_milli_[static_cast<std::size_t>(axis)] = std::lround(*v * 1000.0);
     closed_[static_cast<std::size_t>(axis)] = false;
   }
-  state_ = DeviceState::enabled;
   return {};
-}
-
-core::Status Nv40SerialStage::disable() {
-  // Remote control stays on: switching it off would hand the output to the front-panel knob,
-  // which can make the platform jump. The driver simply refuses further motion.
-  if (state_ == DeviceState::enabled) state_ = DeviceState::connected;
-  return {};
-}
-
-void Nv40SerialStage::disconnect() {
-  if (state_ == DeviceState::disconnected) return;
-  line_->close();
-  state_ = DeviceState::disconnected;
 }
 
 core::Result<double> Nv40SerialStage::command_milli(int axis, long target, long min_milli,
@@ -243,14 +195,12 @@ core::Result<double> Nv40SerialStage::set_voltage_v(int axis, double voltage_v) 
 
 core::Result<double> Nv40SerialStage::voltage_v(int axis) {
   if (auto st = check_axis(axis); st) return st;
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "voltage_v refused: not connected");
+  if (auto st = require_connected("voltage_v"); st) return st;
   return read_channel(axis);
 }
 
 core::Result<std::array<double, 3>> Nv40SerialStage::measure_v() {
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "measure refused: not connected");
+  if (auto st = require_connected("measure"); st) return st;
   auto reply = query("measure", true);
   if (!reply) return reply.error();
   const auto f = split(reply.value(), ',');
@@ -303,8 +253,7 @@ core::Result<double> Nv40SerialStage::move_to_um(int axis, double position_um) {
 
 core::Result<double> Nv40SerialStage::position_um(int axis) {
   if (auto st = check_axis(axis); st) return st;
-  if (state_ == DeviceState::disconnected)
-    return error(Errc::failed_precondition, "position_um refused: not connected");
+  if (auto st = require_connected("position_um"); st) return st;
   auto value = read_channel(axis);
   if (!value) return value.error();
   if (closed_[static_cast<std::size_t>(axis)]) return *value;

@@ -9,6 +9,17 @@ namespace semservo::hw {
 using core::Errc;
 using core::Error;
 
+std::string printable(const std::string& reply) {
+  std::string out;
+  for (unsigned char c : reply) {
+    if (c >= 0x20 && c < 0x7f)
+      out += static_cast<char>(c);
+    else
+      out += fmt::format("\\x{:02x}", c);
+  }
+  return out;
+}
+
 core::Result<std::string> serial_query(SerialLine& line, const SerialExchange& ex,
                                        const std::string& command,
                                        const std::function<core::Status()>& send, int attempts) {

@@ -10,6 +10,7 @@
 #include <memory>
 
 #include "semservo/hw/daq.hpp"
+#include "semservo/hw/device_driver.hpp"
 #include "semservo/hw/gripper.hpp"
 
 namespace semservo::hw {
@@ -24,18 +25,14 @@ struct FtG32Config {
   double sensor_offset_v = 0.0;  ///< updated by tare()
 };
 
+/// Connecting opens the DAQ and reads the force sensor once; enabling sends nothing.
 /// Thread safety: none; one owner drives the gripper.
-class FtG32DaqGripper final : public Gripper {
+class FtG32DaqGripper final : public DeviceDriver<Gripper> {
  public:
   FtG32DaqGripper(std::shared_ptr<Daq> daq, FtG32Config config = {});
   ~FtG32DaqGripper() override;
 
   std::string name() const override;
-  core::Status connect() override;
-  core::Status enable() override;
-  core::Status disable() override;
-  void disconnect() override;
-  DeviceState state() const override { return state_; }
 
   core::Result<double> set_opening_um(double opening_um) override;
   double commanded_opening_um() const override;
@@ -47,11 +44,13 @@ class FtG32DaqGripper final : public Gripper {
   core::Status tare();
 
  private:
-  core::Error error(core::Errc code, const std::string& what) const;
+  core::Status open_link() override;
+  void close_link() override;
+  core::Status handshake() override;
+
   core::Error pass(const core::Error& daq_error) const;  ///< DAQ errors already name the DAQ
   std::shared_ptr<Daq> daq_;
   FtG32Config config_;
-  DeviceState state_ = DeviceState::disconnected;
   double actuation_v_ = 0;
 };
 

@@ -12,6 +12,7 @@
 #include <memory>
 #include <string>
 
+#include "semservo/hw/device_driver.hpp"
 #include "semservo/hw/manipulator.hpp"
 #include "semservo/hw/serial_line.hpp"
 
@@ -27,18 +28,14 @@ struct Mm3aConfig {
 /// Serial settings the MM3A controller uses.
 SerialConfig mm3a_serial_config();
 
+/// Connecting asks `version;` and expects "MM3A" in the answer; enabling reads the counters.
 /// Thread safety: none; one owner drives the manipulator.
-class Mm3aSerialManipulator final : public Manipulator {
+class Mm3aSerialManipulator final : public SerialDeviceDriver<Manipulator> {
  public:
   Mm3aSerialManipulator(std::unique_ptr<SerialLine> line, Mm3aConfig config = {});
   ~Mm3aSerialManipulator() override;
 
   std::string name() const override;
-  core::Status connect() override;
-  core::Status enable() override;
-  core::Status disable() override;
-  void disconnect() override;
-  DeviceState state() const override { return state_; }
 
   int axis_count() const override { return 3; }
   core::Result<long> move_steps(int axis, long steps) override;
@@ -46,17 +43,14 @@ class Mm3aSerialManipulator final : public Manipulator {
   core::Status reset_counters() override;
   core::Status set_amplitude(int axis, int amplitude) override;
 
-  /// Called with every command just before it is written.
-  std::function<void(const std::string&)> on_command;
-
  private:
+  core::Status handshake() override;
+  core::Status arm() override;
+
   core::Status send(const std::string& command);
   core::Result<std::string> query(const std::string& command, bool retry);
-  core::Error error(core::Errc code, const std::string& what) const;
 
-  std::unique_ptr<SerialLine> line_;
   Mm3aConfig config_;
-  DeviceState state_ = DeviceState::disconnected;
   std::array<long, 3> counters_{};
 };
 

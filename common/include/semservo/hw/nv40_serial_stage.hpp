@@ -9,6 +9,7 @@
 #include <memory>
 #include <string>
 
+#include "semservo/hw/device_driver.hpp"
 #include "semservo/hw/serial_line.hpp"
 #include "semservo/hw/stage.hpp"
 
@@ -38,18 +39,17 @@ struct Nv40Config {
   std::string closed_loop_command = "chloop";
 };
 
+/// Connecting sends ERR? (which also clears a stale latched error); enabling switches every
+/// axis to remote control and checks its reading is inside the limits. Disabling leaves remote
+/// control on: switching it off would hand the output to the front-panel knob, which can make
+/// the platform jump.
 /// Thread safety: none; one owner drives the amplifier.
-class Nv40SerialStage final : public PiezoStage {
+class Nv40SerialStage final : public SerialDeviceDriver<PiezoStage> {
  public:
   Nv40SerialStage(std::unique_ptr<SerialLine> line, Nv40Config config = {});
   ~Nv40SerialStage() override;
 
   std::string name() const override;
-  core::Status connect() override;
-  core::Status enable() override;
-  core::Status disable() override;
-  void disconnect() override;
-  DeviceState state() const override { return state_; }
 
   int axis_count() const override { return config_.axis_count; }
   core::Result<double> move_to_um(int axis, double position_um) override;
@@ -67,23 +67,20 @@ class Nv40SerialStage final : public PiezoStage {
   double last_commanded(int axis) const {
     return last_milli_[static_cast<std::size_t>(axis)] / 1000.0;
   }
-  /// Called with every command line just before it is written (logging, property tests).
-  std::function<void(const std::string&)> on_command;
 
  private:
+  core::Status handshake() override;
+  core::Status arm() override;
+
   core::Status check_axis(int axis) const;
-  core::Status require_enabled(const char* what) const;
   core::Status send(const std::string& command);
   core::Result<std::string> query(const std::string& command, bool retry);
   core::Status check_device_error(const std::string& after);
   core::Result<double> read_channel(int axis);
   core::Result<double> command_milli(int axis, long target_milli, long min_milli, long max_milli,
                                      long step_milli);
-  core::Error error(core::Errc code, const std::string& what) const;
 
-  std::unique_ptr<SerialLine> line_;
   Nv40Config config_;
-  DeviceState state_ = DeviceState::disconnected;
   std::array<long, 3> last_milli_{};  ///< last commanded value in mV (open) or nm (closed)
   std::array<bool, 3> closed_{};
 };

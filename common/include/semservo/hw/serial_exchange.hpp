@@ -19,6 +19,9 @@ struct SerialExchange {
   std::chrono::milliseconds reply_timeout{200};
 };
 
+/// A reply as it can stand in an error message: bytes outside printable ASCII as \xNN.
+std::string printable(const std::string& reply);
+
 /// Sends `command` with `send` (which writes it and returns its own, already named, error) and
 /// returns the first non-blank cleaned reply line. `attempts` >= 1; a timeout retries, a send
 /// failure or hang-up does not. Stale bytes from an earlier exchange are discarded first, so a
