@@ -60,6 +60,148 @@ Lin2 solve_linear(const std::vector<Point>& pts, double x0, double w) {
   return r;
 }
 
+/// The best (x0, w) of the variable-projection grid: every candidate x0 times 28 widths from
+/// 0.7 min_dx to 3 x_range, each with its best floor and amplitude.
+struct GridStart {
+  double cost = std::numeric_limits<double>::infinity();
+  double x0 = 0, w = 1;
+};
+
+GridStart grid_start(const std::vector<Point>& pts, const std::vector<double>& grid, double min_dx,
+                     double x_range) {
+  GridStart best;
+  const int n_w = 28;
+  const double w_lo = 0.7 * min_dx, w_hi = 3.0 * x_range;
+  for (int iw = 0; iw < n_w; ++iw) {
+    const double w = w_lo * std::pow(w_hi / w_lo, iw / (n_w - 1.0));
+    for (double x0 : grid) {
+      const Lin2 r = solve_linear(pts, x0, w);
+      if (r.cost < best.cost) {
+        best.cost = r.cost;
+        best.x0 = x0;
+        best.w = w;
+      }
+    }
+  }
+  return best;
+}
+
+/// Relative residuals of b + a / (1 + ((x - x0) / w)^2), q = (b, a, x0, log w), and their
+/// Jacobian when asked.
+void lorentz_residuals(const std::vector<Point>& pts, const Eigen::Vector4d& q, Eigen::VectorXd& r,
+                       Eigen::MatrixXd* jac) {
+  const auto n = static_cast<Eigen::Index>(pts.size());
+  r.resize(n);
+  if (jac) jac->resize(n, 4);
+  const double w = std::exp(q[3]);
+  for (Eigen::Index i = 0; i < n; ++i) {
+    const auto& x = pts[static_cast<std::size_t>(i)];
+    const double v = 1.0 / std::max(std::abs(x.s), 1e-12);
+    const double u = (x.x - q[2]) / w;
+    const double g = 1.0 / (1 + u * u);
+    r[i] = (x.s - q[0] - q[1] * g) * v;
+    if (jac) {
+      const double dg_du = -2 * u * g * g;  // d model / d(b, a, x0, log w), negated, weighted
+      (*jac)(i, 0) = -v;
+      (*jac)(i, 1) = -g * v;
+      (*jac)(i, 2) = -q[1] * dg_du * (-1.0 / w) * v;
+      (*jac)(i, 3) = -q[1] * dg_du * (-u) * v;
+    }
+  }
+}
+
+/// The four parameters after Levenberg-Marquardt, their cost and the Jacobian there.
+struct LorentzFit {
+  Eigen::Vector4d p;
+  double cost = 0;
+  Eigen::MatrixXd jac;
+};
+
+/// Levenberg-Marquardt from the grid start, x0 kept in [x_lo, x_hi] and w in
+/// [0.3 min_dx, 5 x_range].
+LorentzFit refine_lorentzian(const std::vector<Point>& pts, const GridStart& start, double x_lo,
+                             double x_hi, double min_dx, double x_range) {
+  const Lin2 lin = solve_linear(pts, start.x0, start.w);
+  LorentzFit fit;
+  Eigen::Vector4d& p = fit.p;
+  Eigen::MatrixXd& jac = fit.jac;
+  p = Eigen::Vector4d(lin.b, lin.a, start.x0, std::log(start.w));
+  Eigen::VectorXd r;
+  lorentz_residuals(pts, p, r, &jac);
+  double cost = r.squaredNorm();
+  double mu = 1e-3;
+  for (int it = 0; it < 50; ++it) {
+    const Eigen::Matrix4d h = jac.transpose() * jac;
+    const Eigen::Vector4d g = jac.transpose() * r;
+    Eigen::Matrix4d hd = h;
+    for (int k = 0; k < 4; ++k) hd(k, k) += mu * std::max(h(k, k), 1e-12);
+    const Eigen::Vector4d step = hd.ldlt().solve(-g);
+    Eigen::Vector4d q = p + step;
+    q[0] = std::max(q[0], 0.0);
+    q[1] = std::max(q[1], 1e-12);
+    q[2] = std::clamp(q[2], x_lo, x_hi);
+    q[3] = std::clamp(q[3], std::log(0.3 * min_dx), std::log(5.0 * x_range));
+    Eigen::VectorXd rq;
+    lorentz_residuals(pts, q, rq, nullptr);
+    const double cq = rq.squaredNorm();
+    if (cq < cost) {
+      p = q;
+      cost = cq;
+      lorentz_residuals(pts, p, r, &jac);
+      mu = std::max(mu / 3, 1e-9);
+      if (step.norm() < 1e-9) break;
+    } else {
+      mu *= 4;
+      if (mu > 1e8) break;
+    }
+  }
+  fit.cost = cost;
+  return fit;
+}
+
+/// The step F in [min_step, max_step] where the monotonic x(F) equals x, by bisection.
+double step_of_x(const std::function<double(double)>& xf, int min_step, int max_step, double x) {
+  double lo = min_step, hi = max_step;
+  const bool rising = xf(hi) > xf(lo);
+  for (int it = 0; it < 60; ++it) {
+    const double mid = 0.5 * (lo + hi);
+    if ((xf(mid) < x) == rising)
+      lo = mid;
+    else
+      hi = mid;
+  }
+  return 0.5 * (lo + hi);
+}
+
+/// Where the first fine triple goes: the Gaussian interpolation (a parabola in log S) of the
+/// sharpest coarse sample `b` and its nearest neighbours either side, a quarter spacing inside
+/// the range when the maximum sits at an end.
+double coarse_peak_centre(const std::vector<FocusSample>& history, int b, double spacing) {
+  const int fb = history[b].focus_step;
+  double left = -1, right = -1;
+  int f_left = -1, f_right = -1;
+  for (const auto& h : history) {
+    if (h.focus_step < fb && (f_left < 0 || h.focus_step > f_left))
+      f_left = h.focus_step, left = h.sharpness;
+    if (h.focus_step > fb && (f_right < 0 || h.focus_step < f_right))
+      f_right = h.focus_step, right = h.sharpness;
+  }
+  double c = fb;
+  if (f_left >= 0 && f_right >= 0) {
+    const double la = std::log(std::max(left, 1e-12)),
+                 lb = std::log(std::max(history[b].sharpness, 1e-12)),
+                 lc = std::log(std::max(right, 1e-12));
+    const double denom = la - 2 * lb + lc;
+    if (denom < 0)
+      c = fb + std::clamp(0.5 * (la - lc) / denom, -0.5, 0.5) * 0.5 * (f_right - f_left);
+  } else if (f_left >= 0) {
+    c = fb - 0.25 * spacing;  // maximum at the upper end of the range
+  } else if (f_right >= 0) {
+    c = fb + 0.25 * spacing;
+  }
+  return c;
+}
+
 }  // namespace
 
 double BracketFitAutofocus::PeakModel::operator()(double f) const {
@@ -92,89 +234,19 @@ BracketFitAutofocus::PeakModel BracketFitAutofocus::fit_peak_model(
   const double x_range = x_hi - x_lo;
   if (!(x_range > 0) || !std::isfinite(min_dx)) return m;
   // Variable projection over (x0, w) on a grid, then Gauss-Newton on all four parameters.
-  double best_cost = std::numeric_limits<double>::infinity();
-  double best_x0 = 0, best_w = 1;
-  const int n_w = 28;
-  const double w_lo = 0.7 * min_dx, w_hi = 3.0 * x_range;
-  for (int iw = 0; iw < n_w; ++iw) {
-    const double w = w_lo * std::pow(w_hi / w_lo, iw / (n_w - 1.0));
-    for (double x0 : grid) {
-      const Lin2 r = solve_linear(pts, x0, w);
-      if (r.cost < best_cost) {
-        best_cost = r.cost;
-        best_x0 = x0;
-        best_w = w;
-      }
-    }
-  }
-  if (!std::isfinite(best_cost)) return m;
-  Lin2 lin = solve_linear(pts, best_x0, best_w);
-  Eigen::Vector4d p(lin.b, lin.a, best_x0, std::log(best_w));
+  const GridStart start = grid_start(pts, grid, min_dx, x_range);
+  if (!std::isfinite(start.cost)) return m;
   const auto n = static_cast<Eigen::Index>(pts.size());
-  auto residuals = [&](const Eigen::Vector4d& q, Eigen::VectorXd& r, Eigen::MatrixXd* jac) {
-    r.resize(n);
-    if (jac) jac->resize(n, 4);
-    const double w = std::exp(q[3]);
-    for (Eigen::Index i = 0; i < n; ++i) {
-      const auto& x = pts[static_cast<std::size_t>(i)];
-      const double v = 1.0 / std::max(std::abs(x.s), 1e-12);
-      const double u = (x.x - q[2]) / w;
-      const double g = 1.0 / (1 + u * u);
-      r[i] = (x.s - q[0] - q[1] * g) * v;
-      if (jac) {
-        const double dg_du = -2 * u * g * g;  // d model / d(b, a, x0, log w), negated, weighted
-        (*jac)(i, 0) = -v;
-        (*jac)(i, 1) = -g * v;
-        (*jac)(i, 2) = -q[1] * dg_du * (-1.0 / w) * v;
-        (*jac)(i, 3) = -q[1] * dg_du * (-u) * v;
-      }
-    }
-  };
-  Eigen::VectorXd r;
-  Eigen::MatrixXd jac;
-  residuals(p, r, &jac);
-  double cost = r.squaredNorm();
-  double mu = 1e-3;
-  for (int it = 0; it < 50; ++it) {
-    const Eigen::Matrix4d h = jac.transpose() * jac;
-    const Eigen::Vector4d g = jac.transpose() * r;
-    Eigen::Matrix4d hd = h;
-    for (int k = 0; k < 4; ++k) hd(k, k) += mu * std::max(h(k, k), 1e-12);
-    const Eigen::Vector4d step = hd.ldlt().solve(-g);
-    Eigen::Vector4d q = p + step;
-    q[0] = std::max(q[0], 0.0);
-    q[1] = std::max(q[1], 1e-12);
-    q[2] = std::clamp(q[2], x_lo, x_hi);
-    q[3] = std::clamp(q[3], std::log(0.3 * min_dx), std::log(5.0 * x_range));
-    Eigen::VectorXd rq;
-    residuals(q, rq, nullptr);
-    const double cq = rq.squaredNorm();
-    if (cq < cost) {
-      p = q;
-      cost = cq;
-      residuals(p, r, &jac);
-      mu = std::max(mu / 3, 1e-9);
-      if (step.norm() < 1e-9) break;
-    } else {
-      mu *= 4;
-      if (mu > 1e8) break;
-    }
-  }
+  LorentzFit fit = refine_lorentzian(pts, start, x_lo, x_hi, min_dx, x_range);
+  const Eigen::Vector4d& p = fit.p;
+  const double cost = fit.cost;
+  const Eigen::MatrixXd& jac = fit.jac;
   m.b = p[0];
   m.a = p[1];
   m.x0 = p[2];
   m.wx = std::exp(p[3]);
   // Back to steps: invert the monotonic x(F) by bisection.
-  double lo = min_step, hi = max_step;
-  const bool rising = xf(hi) > xf(lo);
-  for (int it = 0; it < 60; ++it) {
-    const double mid = 0.5 * (lo + hi);
-    if ((xf(mid) < m.x0) == rising)
-      lo = mid;
-    else
-      hi = mid;
-  }
-  m.f0 = 0.5 * (lo + hi);
+  m.f0 = step_of_x(xf, min_step, max_step, m.x0);
   const double h_step = 0.5;
   const double dxdf =
       std::abs(xf(std::min(m.f0 + h_step, double(max_step))) -
@@ -283,29 +355,7 @@ void BracketFitAutofocus::evaluate() {
     const auto x_of_step = opt_.fit_in_wd ? common_.wd_mm_of_step : std::function<double(double)>{};
     model_ = fit_peak_model(history_, common_.min_step, common_.max_step, opt_.sharpness_rel_noise,
                             x_of_step);
-    const int b = best_sample();
-    const int fb = history_[b].focus_step;
-    double left = -1, right = -1;
-    int f_left = -1, f_right = -1;
-    for (const auto& h : history_) {
-      if (h.focus_step < fb && (f_left < 0 || h.focus_step > f_left))
-        f_left = h.focus_step, left = h.sharpness;
-      if (h.focus_step > fb && (f_right < 0 || h.focus_step < f_right))
-        f_right = h.focus_step, right = h.sharpness;
-    }
-    double c = fb;
-    if (f_left >= 0 && f_right >= 0) {
-      const double la = std::log(std::max(left, 1e-12)),
-                   lb = std::log(std::max(history_[b].sharpness, 1e-12)),
-                   lc = std::log(std::max(right, 1e-12));
-      const double denom = la - 2 * lb + lc;
-      if (denom < 0)
-        c = fb + std::clamp(0.5 * (la - lc) / denom, -0.5, 0.5) * 0.5 * (f_right - f_left);
-    } else if (f_left >= 0) {
-      c = fb - 0.25 * spacing_;  // maximum at the upper end of the range
-    } else if (f_right >= 0) {
-      c = fb + 0.25 * spacing_;
-    }
+    const double c = coarse_peak_centre(history_, best_sample(), spacing_);
     fine_ = true;
     fine_begin_ = history_.size();
     centre_ = clamp_step(c);

@@ -30,6 +30,46 @@ namespace {
 std::string unreachable(const ConnectOptions& o, const std::string& why) {
   return fmt::format("cannot reach {} at {}: {}", o.server_kind, o.server.str(), why);
 }
+
+/// The client side of the TLS handshake on a connected socket, the server's certificate checked
+/// for opts.tls_server_name (else the host of opts.server); the TLS stream in `stream`.
+awaitable<Error> start_tls(tcp::socket& sock, const ConnectOptions& opts, asio::steady_timer& timer,
+                           std::optional<Stream>& stream) {
+  auto tls = std::make_unique<Stream::TlsStream>(std::move(sock), *opts.tls);
+  const std::string name = opts.tls_server_name.empty() ? opts.server.host : opts.tls_server_name;
+  boost::system::error_code aec;
+  (void)asio::ip::make_address(name, aec);
+  X509_VERIFY_PARAM* vp = SSL_get0_param(tls->native_handle());
+  if (!aec) {
+    X509_VERIFY_PARAM_set1_ip_asc(vp, name.c_str());
+  } else {
+    X509_VERIFY_PARAM_set1_host(vp, name.c_str(), name.size());
+    SSL_set_tlsext_host_name(tls->native_handle(), name.c_str());
+  }
+  timer.expires_after(opts.timeout);
+  auto hr = co_await (tls->async_handshake(asio::ssl::stream_base::client, tuple_awaitable) ||
+                      timer.async_wait(tuple_awaitable));
+  if (hr.index() == 1)
+    co_return Error{
+        Errc::timeout,
+        unreachable(opts,
+                    fmt::format("no TLS handshake within {} ms (is the server listening with TLS?)",
+                                opts.timeout.count()))};
+  if (auto [hec] = std::get<0>(hr); hec) {
+    const long v = SSL_get_verify_result(tls->native_handle());
+    if (v != X509_V_OK)
+      co_return Error{
+          Errc::unauthenticated,
+          unreachable(opts,
+                      fmt::format("TLS: server certificate not trusted: {} (checked against the "
+                                  "CA file for the name {})",
+                                  X509_verify_cert_error_string(v), name))};
+    co_return Error{Errc::unavailable,
+                    unreachable(opts, "TLS handshake failed: " + tls_error_text(hec))};
+  }
+  stream.emplace(std::move(tls));
+  co_return Error{};
+}
 }  // namespace
 
 awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor ex,
@@ -62,39 +102,7 @@ awaitable<core::Result<ConnectionPtr>> Connection::connect(asio::any_io_executor
 
   std::optional<Stream> stream;
   if (opts.tls) {
-    auto tls = std::make_unique<Stream::TlsStream>(std::move(sock), *opts.tls);
-    const std::string name = opts.tls_server_name.empty() ? opts.server.host : opts.tls_server_name;
-    boost::system::error_code aec;
-    (void)asio::ip::make_address(name, aec);
-    X509_VERIFY_PARAM* vp = SSL_get0_param(tls->native_handle());
-    if (!aec) {
-      X509_VERIFY_PARAM_set1_ip_asc(vp, name.c_str());
-    } else {
-      X509_VERIFY_PARAM_set1_host(vp, name.c_str(), name.size());
-      SSL_set_tlsext_host_name(tls->native_handle(), name.c_str());
-    }
-    timer.expires_after(opts.timeout);
-    auto hr = co_await (tls->async_handshake(asio::ssl::stream_base::client, tuple_awaitable) ||
-                        timer.async_wait(tuple_awaitable));
-    if (hr.index() == 1)
-      co_return Error{
-          Errc::timeout,
-          unreachable(
-              opts, fmt::format("no TLS handshake within {} ms (is the server listening with TLS?)",
-                                opts.timeout.count()))};
-    if (auto [hec] = std::get<0>(hr); hec) {
-      const long v = SSL_get_verify_result(tls->native_handle());
-      if (v != X509_V_OK)
-        co_return Error{
-            Errc::unauthenticated,
-            unreachable(opts,
-                        fmt::format("TLS: server certificate not trusted: {} (checked against the "
-                                    "CA file for the name {})",
-                                    X509_verify_cert_error_string(v), name))};
-      co_return Error{Errc::unavailable,
-                      unreachable(opts, "TLS handshake failed: " + tls_error_text(hec))};
-    }
-    stream.emplace(std::move(tls));
+    if (auto e = co_await start_tls(sock, opts, timer, stream); e) co_return e;
   } else {
     stream.emplace(std::move(sock));
   }

@@ -221,9 +221,11 @@ cv::Mat local_normalized_variance(const cv::Mat& image, int n) {
   return out;
 }
 
-ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
-                                      const std::vector<double>& wd_um,
-                                      const ShapeFromFocusOptions& options) {
+namespace {
+
+void check_shape_from_focus_inputs(const std::vector<cv::Mat>& stack,
+                                   const std::vector<double>& wd_um,
+                                   const ShapeFromFocusOptions& options) {
   check_stack(stack, "shape_from_focus");
   if (stack.size() < 3)
     throw std::invalid_argument("shape_from_focus: needs at least 3 images, got " +
@@ -250,9 +252,12 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
     throw std::invalid_argument("shape_from_focus: edge scale must be >= 0 steps");
   if (options.median_kernel != 0 && options.median_kernel != 3 && options.median_kernel != 5)
     throw std::invalid_argument("shape_from_focus: median kernel must be 0, 3 or 5");
+}
 
-  const int rows = stack.front().rows, cols = stack.front().cols;
-  const int depth = static_cast<int>(stack.size());
+/// The local normalised variance of every image, aggregated (eq. 4.25); `aggregate` is the
+/// window used (1: none).
+std::vector<cv::Mat> focus_measure(const std::vector<cv::Mat>& stack,
+                                   const ShapeFromFocusOptions& options, int& aggregate) {
   std::vector<cv::Mat> lnv;
   lnv.reserve(stack.size());
   for (const cv::Mat& im : stack) lnv.push_back(local_normalized_variance(im, options.window));
@@ -274,14 +279,17 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
                ? guided_aggregate(v, stack, side, options.guide_window, options.guide_scale)
                : box(v, side);
   };
-  const int aggregate = options.aggregate_window == 0 ? 15 : options.aggregate_window;
+  aggregate = options.aggregate_window == 0 ? 15 : options.aggregate_window;
   if (aggregate > 1) lnv = aggregate_with(lnv, aggregate);
+  return lnv;
+}
 
-  ShapeFromFocusResult res;
-  res.index_map.create(rows, cols, CV_32FC1);
-  res.aggregate_window = aggregate;
-  res.valid.create(rows, cols, CV_8UC1);
-  res.all_in_focus.create(rows, cols, CV_8UC1);
+/// Per pixel: the index of the sharpest image (interpolated), whether its peak stands out, and
+/// the all-in-focus texture.
+void pick_sharpest(const std::vector<cv::Mat>& lnv, const std::vector<cv::Mat>& stack,
+                   const ShapeFromFocusOptions& options, ShapeFromFocusResult& res) {
+  const int rows = res.index_map.rows, cols = res.index_map.cols;
+  const int depth = static_cast<int>(stack.size());
   std::vector<const float*> row_ptr(stack.size());
   for (int r = 0; r < rows; ++r) {
     for (int k = 0; k < depth; ++k) row_ptr[k] = lnv[k].ptr<float>(r);
@@ -311,7 +319,13 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
                                      : static_cast<std::uint8_t>(src.at<std::uint16_t>(r, c) >> 8);
     }
   }
+}
 
+/// Moves the index of pixels near a height step to the side they belong to: snapped to the
+/// edges of the images, or the nearer object eroded.
+void fix_index_at_edges(const std::vector<cv::Mat>& stack, const std::vector<double>& wd_um,
+                        const ShapeFromFocusOptions& options, int aggregate,
+                        ShapeFromFocusResult& res) {
   const int snap = options.edge_snap_px >= 0 ? options.edge_snap_px : (aggregate > 1 ? 12 : 0);
   if (snap > 0)
     res.index_map =
@@ -330,7 +344,12 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
     else
       cv::dilate(res.index_map, res.index_map, disk);
   }
+}
 
+/// Marks invalid the pixels whose index strays from its median neighbourhood or from the mode
+/// of its labelled region.
+void reject_outliers(const ShapeFromFocusOptions& options, int depth, ShapeFromFocusResult& res) {
+  const int rows = res.index_map.rows, cols = res.index_map.cols;
   if (options.median_kernel > 0) {
     cv::Mat med;
     cv::medianBlur(res.index_map, med, options.median_kernel);
@@ -369,7 +388,12 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
           res.valid.at<std::uint8_t>(r, c) = 0;
       }
   }
+}
 
+/// Heights from the index map: raw where valid (NaN elsewhere), then the smooth surface fit.
+void heights_from_index(const std::vector<double>& wd_um, const ShapeFromFocusOptions& options,
+                        ShapeFromFocusResult& res) {
+  const int rows = res.index_map.rows, cols = res.index_map.cols;
   const double wd_max = *std::max_element(wd_um.begin(), wd_um.end());
   res.raw_height_um.create(rows, cols, CV_32FC1);
   int n_valid = 0;
@@ -405,6 +429,27 @@ ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
   } else {
     res.height_um = res.raw_height_um.clone();
   }
+}
+
+}  // namespace
+
+ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
+                                      const std::vector<double>& wd_um,
+                                      const ShapeFromFocusOptions& options) {
+  check_shape_from_focus_inputs(stack, wd_um, options);
+  const int rows = stack.front().rows, cols = stack.front().cols;
+  int aggregate = 1;
+  const std::vector<cv::Mat> lnv = focus_measure(stack, options, aggregate);
+
+  ShapeFromFocusResult res;
+  res.index_map.create(rows, cols, CV_32FC1);
+  res.aggregate_window = aggregate;
+  res.valid.create(rows, cols, CV_8UC1);
+  res.all_in_focus.create(rows, cols, CV_8UC1);
+  pick_sharpest(lnv, stack, options, res);
+  fix_index_at_edges(stack, wd_um, options, aggregate, res);
+  reject_outliers(options, static_cast<int>(stack.size()), res);
+  heights_from_index(wd_um, options, res);
   return res;
 }
 

@@ -81,6 +81,172 @@ cv::Mat taper_window(int h, int w, double fraction) {
   return win;
 }
 
+/// Whitens the cross-power spectrum in place of G: C = G F* / |G F*|^alpha inside the band
+/// |u| <= ub, v <= vb of the half spectrum (rows h, columns wc), zero outside (eq. 5.31).
+void whiten_cross_spectrum(const std::complex<float>* F, std::complex<float>* G, int h, int wc,
+                           int ub, int vb, float alpha) {
+  for (int y = 0; y < h; ++y) {
+    const int u = y <= h / 2 ? y : y - h;
+    const bool row_in = std::abs(u) <= ub;
+    std::complex<float>* g = G + static_cast<size_t>(y) * wc;
+    const std::complex<float>* f = F + static_cast<size_t>(y) * wc;
+    for (int v = 0; v < wc; ++v) {
+      if (!row_in || v > vb) {
+        g[v] = 0;
+        continue;
+      }
+      const std::complex<float> c = g[v] * std::conj(f[v]);
+      const float mag = std::abs(c);
+      float wgt;
+      if (alpha == 0.0f)
+        wgt = 1.0f;
+      else if (alpha == 0.5f)
+        wgt = 1.0f / (std::sqrt(mag) + 1e-20f);
+      else if (alpha == 1.0f)
+        wgt = 1.0f / (mag + 1e-20f);
+      else
+        wgt = 1.0f / (std::pow(mag, alpha) + 1e-20f);
+      g[v] = c * wgt;
+    }
+  }
+}
+
+/// The band of the cross spectrum as a (2 ub + 1) x (vb + 1) matrix, rows u = -ub..ub, each
+/// Hermitian column counted as often as it stands in the full spectrum.
+Eigen::MatrixXcf keep_band(const std::complex<float>* G, int h, int w, int wc, int ub, int vb) {
+  const int mu = 2 * ub + 1;
+  const int nv = vb + 1;
+  Eigen::MatrixXcf band(mu, nv);
+  for (int i = 0; i < mu; ++i) {
+    const int u = i - ub;
+    const int y = u >= 0 ? u : u + h;
+    const std::complex<float>* g = G + static_cast<size_t>(y) * wc;
+    for (int v = 0; v < nv; ++v) {
+      // Hermitian half spectrum: columns 1..w/2-1 stand for two conjugate terms.
+      const float wv = (v == 0 || (w % 2 == 0 && v == w / 2)) ? 1.0f : 2.0f;
+      band(i, v) = g[v] * wv;
+    }
+  }
+  return band;
+}
+
+/// The correlation surface's integer peak and how far it stands out (peak - mean) / std.
+struct SurfacePeak {
+  cv::Point peak;
+  double significance = 0;
+};
+
+SurfacePeak surface_peak(const cv::Mat& surface) {
+  const int h = surface.rows, w = surface.cols;
+  SurfacePeak out;
+  // Peak and surface statistics in one pass.
+  double maxv = -1e300;
+  double s1 = 0, s2 = 0;
+  for (int y = 0; y < h; ++y) {
+    const float* row = surface.ptr<float>(y);
+    double r1 = 0, r2 = 0;
+    for (int x = 0; x < w; ++x) {
+      const float v = row[x];
+      r1 += v;
+      r2 += static_cast<double>(v) * v;
+      if (v > maxv) {
+        maxv = v;
+        out.peak = cv::Point(x, y);
+      }
+    }
+    s1 += r1;
+    s2 += r2;
+  }
+  const double n_px = static_cast<double>(h) * w;
+  const double smean = s1 / n_px;
+  const double svar = std::max(0.0, s2 / n_px - smean * smean);
+  out.significance = svar > 0 ? (maxv - smean) / std::sqrt(svar) : 0.0;
+  return out;
+}
+
+/// The correlation surface at any point, by the DFT of the kept band as a matrix product
+/// (Guizar-Sicairos et al.).
+struct BandDft {
+  Eigen::MatrixXcf band;
+  int h = 0, w = 0, ub = 0;
+
+  /// Evaluates a (2 half + 1)^2 grid of spacing `step` centred on (y0, x0), with the band's
+  /// half-widths us, vs (the coarse pass needs only low frequencies); its maximum in best_y,
+  /// best_x, the grid in `values` when given.
+  void evaluate(double y0, double x0, double step, int half, int us, int vs, double& best_y,
+                double& best_x, Eigen::MatrixXf* values) const {
+    const int k = 2 * half + 1;
+    const int mus = 2 * us + 1, nvs = vs + 1;
+    Eigen::MatrixXcf kernr(k, mus), kernc(nvs, k);
+    for (int i = 0; i < k; ++i) {
+      const double yi = y0 + (i - half) * step;
+      for (int j = 0; j < mus; ++j) {
+        const double ph = 2 * M_PI * (j - us) * yi / h;
+        kernr(i, j) =
+            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
+      }
+      const double xi = x0 + (i - half) * step;
+      for (int v = 0; v < nvs; ++v) {
+        const double ph = 2 * M_PI * v * xi / w;
+        kernc(v, i) =
+            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
+      }
+    }
+    const Eigen::MatrixXf vals = (kernr * (band.block(ub - us, 0, mus, nvs) * kernc)).real();
+    Eigen::Index bi, bj;
+    vals.maxCoeff(&bi, &bj);
+    best_y = y0 + (static_cast<int>(bi) - half) * step;
+    best_x = x0 + (static_cast<int>(bj) - half) * step;
+    if (values) *values = vals;
+  }
+};
+
+/// Offset in [-0.5, 0.5] of a parabola's vertex through a, b, c (0 unless b is a maximum).
+double parabola_offset(double a, double b, double c) {
+  const double d = a - 2 * b + c;
+  return d < 0 ? 0.5 * (a - c) / d : 0.0;
+}
+
+/// The shift (x, y) in px at the integer peak refined to 1/usf px: a x10 grid over +-1 px on the
+/// lowest frequencies, then the final 1/usf grid over +-0.07 px on the whole band (the same grid
+/// as one x100 pass over 1.5 px at a fraction of its cost), then a parabola on that grid.
+cv::Point2d subpixel_peak(const BandDft& dft, int vb, cv::Point peak, int usf) {
+  const int h = dft.h, w = dft.w, ub = dft.ub;
+  double py = peak.y > h / 2 ? peak.y - h : peak.y;
+  double px = peak.x > w / 2 ? peak.x - w : peak.x;
+  double by = py, bx = px;
+  if (usf <= 1) return {bx, by};
+  const double coarse = usf >= 10 ? 0.1 : 1.0 / usf;
+  const int uc = std::min(ub, std::max(4, h / 10)), vc = std::min(vb, std::max(4, w / 10));
+  dft.evaluate(py, px, coarse, static_cast<int>(std::lround(1.0 / coarse)), uc, vc, by, bx,
+               nullptr);
+  if (usf <= 10) return {bx, by};
+  const double fine = 1.0 / usf;
+  const int half = static_cast<int>(std::ceil(0.07 / fine));
+  Eigen::MatrixXf vals;
+  double fy = by, fx = bx;
+  dft.evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
+  // The coarse pass used only low frequencies; if the fine maximum sits on the window's
+  // edge, the true peak lies beyond it: re-centre there and look again.
+  for (int again = 0; again < 4; ++again) {
+    const int ei = static_cast<int>(std::lround((fy - by) / fine)) + half;
+    const int ej = static_cast<int>(std::lround((fx - bx) / fine)) + half;
+    if (ei > 0 && ei < 2 * half && ej > 0 && ej < 2 * half) break;
+    by = fy;
+    bx = fx;
+    dft.evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
+  }
+  // Parabolic interpolation on the final grid removes its quantisation.
+  const int ci = static_cast<int>(std::lround((fy - by) / fine)) + half;
+  const int cj = static_cast<int>(std::lround((fx - bx) / fine)) + half;
+  double oy = 0, ox = 0;
+  if (ci > 0 && ci < vals.rows() - 1)
+    oy = parabola_offset(vals(ci - 1, cj), vals(ci, cj), vals(ci + 1, cj));
+  if (cj > 0 && cj < vals.cols() - 1)
+    ox = parabola_offset(vals(ci, cj - 1), vals(ci, cj), vals(ci, cj + 1));
+  return {fx + std::clamp(ox, -0.5, 0.5) * fine, fy + std::clamp(oy, -0.5, 0.5) * fine};
+}
+
 }  // namespace
 
 std::mutex& fftw_planner_mutex() {
@@ -221,74 +387,15 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
   const int cap = std::max(4, options_.max_band_frequencies);
   const int ub = std::clamp(static_cast<int>(std::floor(options_.band_fraction * h / 2.0)), 1, cap);
   const int vb = std::clamp(static_cast<int>(std::floor(options_.band_fraction * w / 2.0)), 1, cap);
-  const float alpha = static_cast<float>(options_.whitening_alpha);
-  auto* F = reinterpret_cast<std::complex<float>*>(m.spec_ref.get());
+  const auto* F = reinterpret_cast<const std::complex<float>*>(m.spec_ref.get());
   auto* G = reinterpret_cast<std::complex<float>*>(m.spec_cur.get());
   // The cross spectrum overwrites the current spectrum (it is not needed afterwards).
-  for (int y = 0; y < h; ++y) {
-    const int u = y <= h / 2 ? y : y - h;
-    const bool row_in = std::abs(u) <= ub;
-    std::complex<float>* g = G + static_cast<size_t>(y) * wc;
-    const std::complex<float>* f = F + static_cast<size_t>(y) * wc;
-    for (int v = 0; v < wc; ++v) {
-      if (!row_in || v > vb) {
-        g[v] = 0;
-        continue;
-      }
-      const std::complex<float> c = g[v] * std::conj(f[v]);
-      const float mag = std::abs(c);
-      float wgt;
-      if (alpha == 0.0f)
-        wgt = 1.0f;
-      else if (alpha == 0.5f)
-        wgt = 1.0f / (std::sqrt(mag) + 1e-20f);
-      else if (alpha == 1.0f)
-        wgt = 1.0f / (mag + 1e-20f);
-      else
-        wgt = 1.0f / (std::pow(mag, alpha) + 1e-20f);
-      g[v] = c * wgt;
-    }
-  }
+  whiten_cross_spectrum(F, G, h, wc, ub, vb, static_cast<float>(options_.whitening_alpha));
   // Keep the band of the cross spectrum for the sub-pixel DFT before c2r destroys it.
-  const int mu = 2 * ub + 1;
-  const int nv = vb + 1;
-  Eigen::MatrixXcf band(mu, nv);
-  for (int i = 0; i < mu; ++i) {
-    const int u = i - ub;
-    const int y = u >= 0 ? u : u + h;
-    const std::complex<float>* g = G + static_cast<size_t>(y) * wc;
-    for (int v = 0; v < nv; ++v) {
-      // Hermitian half spectrum: columns 1..w/2-1 stand for two conjugate terms.
-      const float wv = (v == 0 || (w % 2 == 0 && v == w / 2)) ? 1.0f : 2.0f;
-      band(i, v) = g[v] * wv;
-    }
-  }
+  const BandDft dft{keep_band(G, h, w, wc, ub, vb), h, w, ub};
   fftwf_execute_dft_c2r(m.plans.backward, m.spec_cur.get(), m.real.get());
-  const cv::Mat surface(h, w, CV_32F, m.real.get());
-  double maxv;
-  cv::Point peak;
-  // Peak and surface statistics in one pass.
-  maxv = -1e300;
-  double s1 = 0, s2 = 0;
-  for (int y = 0; y < h; ++y) {
-    const float* row = surface.ptr<float>(y);
-    double r1 = 0, r2 = 0;
-    for (int x = 0; x < w; ++x) {
-      const float v = row[x];
-      r1 += v;
-      r2 += static_cast<double>(v) * v;
-      if (v > maxv) {
-        maxv = v;
-        peak = cv::Point(x, y);
-      }
-    }
-    s1 += r1;
-    s2 += r2;
-  }
-  const double n_px = static_cast<double>(h) * w;
-  const double smean = s1 / n_px;
-  const double svar = std::max(0.0, s2 / n_px - smean * smean);
-  const double significance = svar > 0 ? (maxv - smean) / std::sqrt(svar) : 0.0;
+  const SurfacePeak sp = surface_peak(cv::Mat(h, w, CV_32F, m.real.get()));
+  const double significance = sp.significance;
   out.confidence = significance;
   if (!(significance >= options_.min_peak_significance)) {
     out.reason = "no significant correlation peak (significance " + detail::fmt(significance, 1) +
@@ -296,80 +403,8 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
                  "): noise or unrelated images";
     return finish(out);
   }
-
-  // Sub-pixel peak by the upsampled DFT as a matrix product (Guizar-Sicairos et al.), in two
-  // passes: a x10 grid over +-1 px on the lowest frequencies, then the final 1/upsample_factor
-  // grid over +-0.07 px on the whole band: the same grid as one x100 pass over 1.5 px at a
-  // fraction of its cost.
-  // us, vs: half-widths of the band used (the coarse pass needs only low frequencies).
-  auto evaluate = [&](double y0, double x0, double step, int half, int us, int vs, double& best_y,
-                      double& best_x, Eigen::MatrixXf* values) {
-    const int k = 2 * half + 1;
-    const int mus = 2 * us + 1, nvs = vs + 1;
-    Eigen::MatrixXcf kernr(k, mus), kernc(nvs, k);
-    for (int i = 0; i < k; ++i) {
-      const double yi = y0 + (i - half) * step;
-      for (int j = 0; j < mus; ++j) {
-        const double ph = 2 * M_PI * (j - us) * yi / h;
-        kernr(i, j) =
-            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
-      }
-      const double xi = x0 + (i - half) * step;
-      for (int v = 0; v < nvs; ++v) {
-        const double ph = 2 * M_PI * v * xi / w;
-        kernc(v, i) =
-            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
-      }
-    }
-    const Eigen::MatrixXf vals = (kernr * (band.block(ub - us, 0, mus, nvs) * kernc)).real();
-    Eigen::Index bi, bj;
-    vals.maxCoeff(&bi, &bj);
-    best_y = y0 + (static_cast<int>(bi) - half) * step;
-    best_x = x0 + (static_cast<int>(bj) - half) * step;
-    if (values) *values = vals;
-  };
-  double py = peak.y > h / 2 ? peak.y - h : peak.y;
-  double px = peak.x > w / 2 ? peak.x - w : peak.x;
-  double by = py, bx = px;
-  const int usf = options_.upsample_factor;
-  if (usf > 1) {
-    const double coarse = usf >= 10 ? 0.1 : 1.0 / usf;
-    const int uc = std::min(ub, std::max(4, h / 10)), vc = std::min(vb, std::max(4, w / 10));
-    evaluate(py, px, coarse, static_cast<int>(std::lround(1.0 / coarse)), uc, vc, by, bx, nullptr);
-    if (usf > 10) {
-      const double fine = 1.0 / usf;
-      const int half = static_cast<int>(std::ceil(0.07 / fine));
-      Eigen::MatrixXf vals;
-      double fy = by, fx = bx;
-      evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
-      // The coarse pass used only low frequencies; if the fine maximum sits on the window's
-      // edge, the true peak lies beyond it: re-centre there and look again.
-      for (int again = 0; again < 4; ++again) {
-        const int ei = static_cast<int>(std::lround((fy - by) / fine)) + half;
-        const int ej = static_cast<int>(std::lround((fx - bx) / fine)) + half;
-        if (ei > 0 && ei < 2 * half && ej > 0 && ej < 2 * half) break;
-        by = fy;
-        bx = fx;
-        evaluate(by, bx, fine, half, ub, vb, fy, fx, &vals);
-      }
-      // Parabolic interpolation on the final grid removes its quantisation.
-      const int ci = static_cast<int>(std::lround((fy - by) / fine)) + half;
-      const int cj = static_cast<int>(std::lround((fx - bx) / fine)) + half;
-      double oy = 0, ox = 0;
-      if (ci > 0 && ci < vals.rows() - 1) {
-        const double a = vals(ci - 1, cj), b = vals(ci, cj), c = vals(ci + 1, cj);
-        const double d = a - 2 * b + c;
-        if (d < 0) oy = 0.5 * (a - c) / d;
-      }
-      if (cj > 0 && cj < vals.cols() - 1) {
-        const double a = vals(ci, cj - 1), b = vals(ci, cj), c = vals(ci, cj + 1);
-        const double d = a - 2 * b + c;
-        if (d < 0) ox = 0.5 * (a - c) / d;
-      }
-      by = fy + std::clamp(oy, -0.5, 0.5) * fine;
-      bx = fx + std::clamp(ox, -0.5, 0.5) * fine;
-    }
-  }
+  const cv::Point2d shift = subpixel_peak(dft, vb, sp.peak, options_.upsample_factor);
+  const double by = shift.y, bx = shift.x;
   if (std::abs(bx) > options_.max_shift_fraction * w ||
       std::abs(by) > options_.max_shift_fraction * h) {
     out.reason = "shift (" + detail::fmt(bx, 2) + ", " + detail::fmt(by, 2) +
