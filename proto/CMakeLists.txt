@@ -24,6 +24,9 @@ foreach(p ${SEMSERVO_PROTOS})
 endforeach()
 target_sources(semservo_proto PRIVATE ${_srcs})
 target_include_directories(semservo_proto PUBLIC ${_gen_dir})
+# Hand-written helpers over the generated code (include/semservo/proto/), beside it.
+configure_file(include/semservo/proto/task_state.hpp ${_gen_dir}/semservo/proto/task_state.hpp
+               COPYONLY)
 target_link_libraries(semservo_proto PUBLIC protobuf::libprotobuf)
 set_target_properties(semservo_proto PROPERTIES POSITION_INDEPENDENT_CODE ON)
 

@@ -7,6 +7,7 @@
 #include <spdlog/spdlog.h>
 
 #include "semservo/core/process.hpp"
+#include "semservo/proto/task_state.hpp"
 
 namespace semservo::tasks {
 
@@ -63,24 +64,6 @@ pb::Code code_of(const core::Error& e) {
       break;
   }
   return pb::INTERNAL;
-}
-
-std::string state_name(pb::TaskState s) {
-  switch (s) {
-    case pb::TASK_STATE_QUEUED:
-      return "queued";
-    case pb::TASK_STATE_RUNNING:
-      return "running";
-    case pb::TASK_STATE_SUCCEEDED:
-      return "succeeded";
-    case pb::TASK_STATE_FAILED:
-      return "failed";
-    case pb::TASK_STATE_CANCELLED:
-      return "cancelled";
-    default:
-      break;
-  }
-  return "unknown";
 }
 
 std::string iso_utc(std::chrono::system_clock::time_point t) {
@@ -310,7 +293,7 @@ void TaskRunner::execute(std::shared_ptr<Run> run) {
     nlohmann::json summary = {
         {"run_id", run->id},
         {"task", run->info->name},
-        {"state", state_name(state)},
+        {"state", pb::task_state_name(state)},
         {"status", {{"code", pb::Code_Name(code_of(st))}, {"reason", st ? st.message() : "ok"}}},
         {"metrics", ctx.metrics()},
         {"info", ctx.info()},
@@ -357,7 +340,7 @@ void TaskRunner::execute(std::shared_ptr<Run> run) {
     *e.mutable_task_result() = result;
   }
   spdlog::info("task {} run {} {}: {} ({} frames, {:.2f} s)", run->info->name, run->id,
-               state_name(state), st ? st.message() : "ok", ctx.frames_used(), wall_s);
+               pb::task_state_name(state), st ? st.message() : "ok", ctx.frames_used(), wall_s);
   publish(e);
   {
     std::lock_guard lock(m_);

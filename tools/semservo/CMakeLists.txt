@@ -3,6 +3,7 @@ semservo_add_executable(semservo
     main.cpp
     cmd_device.cpp
     cmd_tasks.cpp
+    cli.cpp
     cmd_analyze_quality.cpp
     cmd_analyze_drift.cpp
     cmd_analyze_focus.cpp

@@ -1,11 +1,16 @@
 #pragma once
 /// Shared pieces of the semservo CLI: each command group lives in its own file and registers
 /// its subcommands on the app.
+#include <memory>
 #include <string>
 
 #include <CLI/CLI.hpp>
 
 #include "semservo/client/client.hpp"
+
+namespace google::protobuf {
+class Message;
+}
 
 namespace semservo::cli {
 
@@ -23,6 +28,32 @@ struct Context {
 
 /// Client options carrying the credentials named by --key, SEMSERVO_KEY_FILE or the config.
 client::ClientOptions client_options(const Context& ctx);
+
+/// Connects to the control server named by --server.
+core::Result<std::unique_ptr<client::Client>> open_client(const Context& ctx);
+
+/// Exit codes of every command. The device commands (status, grab, get, set, sim truth) promise
+/// only the first five: they report busy, cancelled and denied as kFailed.
+enum Exit {
+  kOk = 0,
+  kFailed = 1,
+  kUnreachable = 3,
+  kRejected = 4,
+  kTimeout = 5,
+  kBusy = 6,
+  kCancelled = 7,
+  kDenied = 8
+};
+
+/// The exit code a task or device-control command returns for an error.
+int exit_code_for(const core::Error& e);
+
+/// Prints the error on stderr (and as a JSON line on stdout with --json); returns exit_code.
+int report_failure(const Context& ctx, const core::Error& e, int exit_code);
+
+/// A message as JSON with the .proto field names; print_defaults also prints fields that hold
+/// their default value.
+std::string to_json_string(const google::protobuf::Message& m, bool print_defaults);
 
 void add_device_commands(CLI::App& app, Context& ctx);      // status, grab, get, set, sim truth
 void add_task_commands(CLI::App& app, Context& ctx);        // run, cancel, runs, stage, gripper

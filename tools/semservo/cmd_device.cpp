@@ -5,7 +5,6 @@
 #include <vector>
 
 #include <fmt/format.h>
-#include <google/protobuf/util/json_util.h>
 #include <nlohmann/json.hpp>
 
 #include "cli.hpp"
@@ -17,38 +16,11 @@ namespace semservo::cli {
 namespace {
 using nlohmann::json;
 
-/// Exit codes shared by the device commands.
-enum Exit { kOk = 0, kFailed = 1, kUnreachable = 3, kRejected = 4, kTimeout = 5 };
-
-int exit_code_for(const core::Error& e) {
-  using core::Errc;
-  if (e.code == core::make_error_code(Errc::unavailable)) return kUnreachable;
-  if (e.code == core::make_error_code(Errc::timeout)) return kTimeout;
-  if (e.code == core::make_error_code(Errc::invalid_argument) ||
-      e.code == core::make_error_code(Errc::out_of_range) ||
-      e.code == core::make_error_code(Errc::not_found) ||
-      e.code == core::make_error_code(Errc::failed_precondition))
-    return kRejected;
-  return kFailed;
-}
-
+/// The device commands' exit codes: 0 ok, 1 failed, 3 unreachable, 4 rejected, 5 timed out.
 int fail(const Context& ctx, const core::Error& e) {
-  if (ctx.json) {
-    std::printf(
-        "%s\n",
-        json{{"ok", false}, {"error", e.message()}, {"code", e.code.message()}}.dump().c_str());
-  }
-  std::fprintf(stderr, "semservo: %s\n", e.message().c_str());
-  return exit_code_for(e);
-}
-
-std::string to_json_string(const google::protobuf::Message& m) {
-  std::string out;
-  google::protobuf::util::JsonPrintOptions o;
-  o.preserve_proto_field_names = true;
-  o.always_print_primitive_fields = true;
-  (void)google::protobuf::util::MessageToJsonString(m, &out, o);
-  return out;
+  const int code = exit_code_for(e);
+  return report_failure(ctx, e,
+                        code == kBusy || code == kCancelled || code == kDenied ? kFailed : code);
 }
 
 double value_of(const v1::ParamInfo& p) {
@@ -81,20 +53,13 @@ std::string range_text(const v1::ParamInfo& p) {
   return fmt::format("[{}, {}]", p.min(), p.max());
 }
 
-/// Connects to the control server named by --server.
-core::Result<std::unique_ptr<client::Client>> open(const Context& ctx) {
-  auto c = std::make_unique<client::Client>(client_options(ctx));
-  if (auto st = c->connect(ctx.server, std::chrono::milliseconds(3000))) return st;
-  return c;
-}
-
 int run_status(Context& ctx) {
-  auto c = open(ctx);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   auto st = (*c)->status();
   if (!st) return fail(ctx, st.error());
   if (ctx.json) {
-    std::printf("%s\n", to_json_string(*st).c_str());
+    std::printf("%s\n", to_json_string(*st, true).c_str());
     return kOk;
   }
   const auto& h = st->last_header();
@@ -119,7 +84,7 @@ int run_status(Context& ctx) {
 }
 
 int run_grab(Context& ctx, const std::string& out, int bits, bool wait_new, int timeout_ms) {
-  auto c = open(ctx);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   auto f = (*c)->grab(wait_new, std::chrono::milliseconds(timeout_ms));
   if (!f) return fail(ctx, f.error());
@@ -142,7 +107,7 @@ int run_grab(Context& ctx, const std::string& out, int bits, bool wait_new, int 
 }
 
 int run_get(Context& ctx, const std::string& name) {
-  auto c = open(ctx);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   std::vector<v1::ParamInfo> ps;
   if (name == "all") {
@@ -176,7 +141,7 @@ int run_set(Context& ctx, const std::string& name, const std::string& text) {
     return fail(ctx, core::Error{core::Errc::invalid_argument,
                                  fmt::format("{}: value '{}' is not a number", name, text)});
   }
-  auto c = open(ctx);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   auto r = (*c)->set_param(name, v);
   if (!r) return fail(ctx, r.error());
@@ -196,7 +161,7 @@ int run_set(Context& ctx, const std::string& name, const std::string& text) {
 
 int run_truth(Context& ctx, const std::string& height_map_path,
               const std::vector<double>& drift_at_s) {
-  auto c = open(ctx);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   v1::TruthRequest q;
   q.set_height_map(!height_map_path.empty());

@@ -10,55 +10,16 @@
 #include <string>
 
 #include <fmt/format.h>
-#include <google/protobuf/util/json_util.h>
 #include <nlohmann/json.hpp>
 
 #include "cli.hpp"
 #include "semservo/auth/config.hpp"
-#include "semservo/auth/net_auth.hpp"
 #include "semservo/client/tasks.hpp"
+#include "semservo/proto/task_state.hpp"
 #include "semservo/tasks/params.hpp"
 #include "semservo/tasks/run_dir.hpp"
 
 namespace semservo::cli {
-
-client::ClientOptions client_options(const Context& ctx) {
-  client::ClientOptions o;
-  std::string key_file = ctx.key_file, key_id = ctx.key_id;
-  std::string tls_ca = ctx.tls_ca_file;
-  o.tls_server_name = ctx.tls_server_name;
-  if (key_file.empty() && std::getenv("SEMSERVO_KEY_FILE") != nullptr)
-    key_file = std::getenv("SEMSERVO_KEY_FILE");
-  if (tls_ca.empty() && std::getenv("SEMSERVO_TLS_CA") != nullptr)
-    tls_ca = std::getenv("SEMSERVO_TLS_CA");
-  if (!ctx.config_file.empty()) {
-    if (auto c = auth::load_config(ctx.config_file)) {
-      if (key_file.empty()) {
-        key_file = c->client.key_file;
-        if (key_id.empty()) key_id = c->client.key_id;
-      }
-      if (tls_ca.empty()) tls_ca = c->client.tls_ca_file;
-      if (o.tls_server_name.empty()) o.tls_server_name = c->client.tls_server_name;
-    }
-  }
-  // TLS that cannot be set up is an error, never a quiet fall-back to plain TCP.
-  auto tls = auth::load_client_tls(tls_ca);
-  if (!tls) throw std::runtime_error(tls.error().message());
-  o.tls = std::move(*tls);
-  if (!key_file.empty()) {
-    auto creds = auth::load_credentials(key_file, key_id);
-    if (!creds) {
-      // Reported when the server asks for a key, so commands against an open server still work.
-      const std::string why = creds.error().message();
-      o.authenticate = [why](const std::string&) -> core::Result<v1::AuthRequest> {
-        return core::Error(core::Errc::unauthenticated, why);
-      };
-    } else {
-      o.authenticate = auth::make_client_authenticate(std::move(*creds));
-    }
-  }
-  return o;
-}
 
 namespace {
 
@@ -66,73 +27,12 @@ using nlohmann::json;
 namespace fs = std::filesystem;
 namespace pb = semservo::v1;
 
-enum Exit {
-  kOk = 0,
-  kFailed = 1,
-  kUnreachable = 3,
-  kRejected = 4,
-  kTimeout = 5,
-  kBusy = 6,
-  kCancelled = 7,
-  kDenied = 8
-};
-
-int exit_code_for(const core::Error& e) {
-  using core::Errc;
-  auto is = [&](Errc c) { return e.code == core::make_error_code(c); };
-  if (is(Errc::unavailable)) return kUnreachable;
-  if (is(Errc::timeout)) return kTimeout;
-  if (is(Errc::busy)) return kBusy;
-  if (is(Errc::cancelled)) return kCancelled;
-  if (is(Errc::unauthenticated) || is(Errc::permission_denied)) return kDenied;
-  if (is(Errc::invalid_argument) || is(Errc::out_of_range) || is(Errc::not_found) ||
-      is(Errc::failed_precondition))
-    return kRejected;
-  return kFailed;
-}
-
 int fail(const Context& ctx, const core::Error& e) {
-  if (ctx.json)
-    std::printf(
-        "%s\n",
-        json{{"ok", false}, {"error", e.message()}, {"code", e.code.message()}}.dump().c_str());
-  std::fprintf(stderr, "semservo: %s\n", e.message().c_str());
-  return exit_code_for(e);
-}
-
-std::string to_json_string(const google::protobuf::Message& m) {
-  std::string out;
-  google::protobuf::util::JsonPrintOptions o;
-  o.preserve_proto_field_names = true;
-  (void)google::protobuf::util::MessageToJsonString(m, &out, o);
-  return out;
-}
-
-core::Result<std::unique_ptr<client::Client>> open(const Context& ctx) {
-  auto c = std::make_unique<client::Client>(client_options(ctx));
-  if (auto st = c->connect(ctx.server, std::chrono::milliseconds(3000))) return st;
-  return c;
+  return report_failure(ctx, e, exit_code_for(e));
 }
 
 std::atomic<bool> g_interrupted{false};
 extern "C" void on_sigint(int) { g_interrupted = true; }
-
-std::string state_name(pb::TaskState s) {
-  switch (s) {
-    case pb::TASK_STATE_RUNNING:
-      return "running";
-    case pb::TASK_STATE_SUCCEEDED:
-      return "succeeded";
-    case pb::TASK_STATE_FAILED:
-      return "failed";
-    case pb::TASK_STATE_CANCELLED:
-      return "cancelled";
-    case pb::TASK_STATE_QUEUED:
-      return "queued";
-    default:
-      return "unknown";
-  }
-}
 
 std::string metrics_text(const google::protobuf::Map<std::string, double>& m,
                          std::size_t max_items = 4) {
@@ -153,9 +53,10 @@ class ProgressPrinter {
       : json_(ctx.json), tty_(!ctx.json && ::isatty(STDOUT_FILENO)) {}
   void operator()(const pb::TaskProgress& p) {
     if (json_) {
-      std::printf(
-          "%s\n",
-          json{{"event", "progress"}, {"progress", json::parse(to_json_string(p))}}.dump().c_str());
+      std::printf("%s\n",
+                  json{{"event", "progress"}, {"progress", json::parse(to_json_string(p, false))}}
+                      .dump()
+                      .c_str());
       std::fflush(stdout);
       return;
     }
@@ -180,7 +81,7 @@ class ProgressPrinter {
       drawn_ = true;
       return;
     }
-    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), state_name(p.state()).c_str(),
+    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), pb::task_state_name(p.state()).c_str(),
                 p.iteration(),
                 p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()).c_str() : "",
                 metrics_text(p.metrics(), 8).c_str(),
@@ -202,23 +103,24 @@ int print_result(const Context& ctx, const pb::TaskResult& r) {
                    : r.state() == pb::TASK_STATE_CANCELLED ? kCancelled
                                                            : kFailed;
   if (ctx.json) {
-    std::printf(
-        "%s\n",
-        json{{"event", "result"}, {"ok", code == kOk}, {"result", json::parse(to_json_string(r))}}
-            .dump()
-            .c_str());
+    std::printf("%s\n", json{{"event", "result"},
+                             {"ok", code == kOk},
+                             {"result", json::parse(to_json_string(r, false))}}
+                            .dump()
+                            .c_str());
     return code;
   }
-  std::printf("%s %s: %s (%u frames, %.2f s)\n", r.run_id().c_str(), state_name(r.state()).c_str(),
-              r.status().reason().c_str(), r.frames_used(), r.wall_s());
+  std::printf("%s %s: %s (%u frames, %.2f s)\n", r.run_id().c_str(),
+              pb::task_state_name(r.state()).c_str(), r.status().reason().c_str(), r.frames_used(),
+              r.wall_s());
   std::map<std::string, double> m(r.metrics().begin(), r.metrics().end());
   for (const auto& [k, v] : m) std::printf("  %-24s %.6g\n", k.c_str(), v);
   std::map<std::string, std::string> info(r.info().begin(), r.info().end());
   for (const auto& [k, v] : info) std::printf("  %-24s %s\n", k.c_str(), v.c_str());
   std::printf("  run directory            %s\n", r.run_dir().c_str());
   if (code != kOk)
-    std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(), state_name(r.state()).c_str(),
-                 r.status().reason().c_str());
+    std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(),
+                 pb::task_state_name(r.state()).c_str(), r.status().reason().c_str());
   return code;
 }
 
@@ -239,7 +141,7 @@ core::Result<client::TaskParams> parse_params(const std::vector<std::string>& kv
 /// Starts a task and (when waiting) follows it to the end; Ctrl-C cancels the run.
 int run_task(Context& ctx, const std::string& task, const client::TaskParams& params, bool wait,
              double timeout_s) {
-  auto c = open(ctx);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   client::TaskClient tc(**c);
   auto started = tc.start(task, params);
@@ -289,14 +191,18 @@ int run_task(Context& ctx, const std::string& task, const client::TaskParams& pa
   return code;
 }
 
-int device_command(Context& ctx, const pb::DeviceCommand& cmd) {
-  auto c = open(ctx);
+/// Sends one device action (read, enable, force...) and prints the device's state.
+int device_command(Context& ctx, const std::string& device, const std::string& action) {
+  pb::DeviceCommand cmd;
+  cmd.set_device(device);
+  cmd.set_action(action);
+  auto c = open_client(ctx);
   if (!c) return fail(ctx, c.error());
   client::TaskClient tc(**c);
   auto r = tc.device(cmd);
   if (!r) return fail(ctx, r.error());
   if (ctx.json) {
-    std::printf("%s\n", to_json_string(*r).c_str());
+    std::printf("%s\n", to_json_string(*r, false).c_str());
     return kOk;
   }
   const auto& d = r->device();
@@ -320,6 +226,15 @@ int device_command(Context& ctx, const pb::DeviceCommand& cmd) {
   }
   if (cmd.action() == "force") std::printf("  force %10.4f uN\n", r->reading());
   return kOk;
+}
+
+/// Per-axis integer task parameters x, y, z from CLI values (steps, amplitudes).
+client::TaskParams axis_integers(const std::vector<double>& values) {
+  client::TaskParams p;
+  static const char* kAxis[] = {"x", "y", "z"};
+  for (std::size_t i = 0; i < values.size(); ++i)
+    p[kAxis[i]] = static_cast<std::int64_t>(std::lround(values[i]));
+  return p;
 }
 
 fs::path runs_root(const Context& ctx, const std::string& dir) {
@@ -432,7 +347,7 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   auto* cancel = app.add_subcommand("cancel", "cancel a run (default: the one moving hardware)");
   cancel->add_option("run_id", cancel_id, "run id");
   cancel->callback([&ctx] {
-    auto c = open(ctx);
+    auto c = open_client(ctx);
     if (!c) {
       ctx.exit_code = fail(ctx, c.error());
       return;
@@ -468,12 +383,7 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   auto* stage = app.add_subcommand("stage", "piezo stage: read, move, enable, disable");
   stage->require_subcommand(1);
   auto* sread = stage->add_subcommand("read", "axis voltages and limits");
-  sread->callback([&ctx] {
-    pb::DeviceCommand c;
-    c.set_device("stage");
-    c.set_action("read");
-    ctx.exit_code = device_command(ctx, c);
-  });
+  sread->callback([&ctx] { ctx.exit_code = device_command(ctx, "stage", "read"); });
   auto* smove = stage->add_subcommand(
       "move", "move to axis values X [Y [Z]] (a run: progress, Ctrl-C stops)");
   smove->add_option("values", axes, "target per axis (nan leaves an axis)")
@@ -490,12 +400,7 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   });
   for (const char* action : {"enable", "disable"}) {
     auto* sub = stage->add_subcommand(action, std::string(action) + " motion");
-    sub->callback([&ctx, action] {
-      pb::DeviceCommand c;
-      c.set_device("stage");
-      c.set_action(action);
-      ctx.exit_code = device_command(ctx, c);
-    });
+    sub->callback([&ctx, action] { ctx.exit_code = device_command(ctx, "stage", action); });
   }
 
   static double opening_um = -1;
@@ -525,46 +430,24 @@ void add_task_commands(CLI::App& app, Context& ctx) {
                    true, 0);
       return;
     }
-    pb::DeviceCommand c;
-    c.set_device("gripper");
-    c.set_action("force");
-    ctx.exit_code = device_command(ctx, c);
+    ctx.exit_code = device_command(ctx, "gripper", "force");
   });
   auto* gread = gripper->add_subcommand("read", "opening and state");
-  gread->callback([&ctx] {
-    pb::DeviceCommand c;
-    c.set_device("gripper");
-    c.set_action("read");
-    ctx.exit_code = device_command(ctx, c);
-  });
+  gread->callback([&ctx] { ctx.exit_code = device_command(ctx, "gripper", "read"); });
 
   static std::vector<double> steps;
   auto* manip = app.add_subcommand("manipulator", "micromanipulator: read, move, speed");
   manip->require_subcommand(1);
   auto* mread = manip->add_subcommand("read", "step counters");
-  mread->callback([&ctx] {
-    pb::DeviceCommand c;
-    c.set_device("manipulator");
-    c.set_action("read");
-    ctx.exit_code = device_command(ctx, c);
-  });
+  mread->callback([&ctx] { ctx.exit_code = device_command(ctx, "manipulator", "read"); });
   auto* mmove = manip->add_subcommand("move", "coarse steps X Y Z");
   mmove->add_option("steps", steps, "steps per axis")->required()->expected(1, 3);
-  mmove->callback([&ctx] {
-    client::TaskParams p;
-    static const char* kAxis[] = {"x", "y", "z"};
-    for (std::size_t i = 0; i < steps.size(); ++i)
-      p[kAxis[i]] = static_cast<std::int64_t>(std::lround(steps[i]));
-    ctx.exit_code = run_task(ctx, "manipulator-move", p, true, 0);
-  });
+  mmove->callback(
+      [&ctx] { ctx.exit_code = run_task(ctx, "manipulator-move", axis_integers(steps), true, 0); });
   auto* mspeed = manip->add_subcommand("speed", "step amplitude per axis (1..80)");
   mspeed->add_option("amplitudes", steps, "amplitude per axis")->required()->expected(1, 3);
   mspeed->callback([&ctx] {
-    client::TaskParams p;
-    static const char* kAxis[] = {"x", "y", "z"};
-    for (std::size_t i = 0; i < steps.size(); ++i)
-      p[kAxis[i]] = static_cast<std::int64_t>(std::lround(steps[i]));
-    ctx.exit_code = run_task(ctx, "manipulator-speed", p, true, 0);
+    ctx.exit_code = run_task(ctx, "manipulator-speed", axis_integers(steps), true, 0);
   });
 }
 

@@ -49,6 +49,7 @@
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/core/process.hpp"
 #include "semservo/net/framing.hpp"
+#include "semservo/proto/task_state.hpp"
 #include "semservo/tasks/service.hpp"
 
 namespace fs = std::filesystem;
@@ -372,23 +373,6 @@ class ResultBox {
   std::condition_variable cv_;
   std::map<std::string, pb::TaskResult> results_;
 };
-
-const char* state_name(pb::TaskState s) {
-  switch (s) {
-    case pb::TASK_STATE_SUCCEEDED:
-      return "succeeded";
-    case pb::TASK_STATE_FAILED:
-      return "failed";
-    case pb::TASK_STATE_CANCELLED:
-      return "cancelled";
-    case pb::TASK_STATE_RUNNING:
-      return "running";
-    case pb::TASK_STATE_QUEUED:
-      return "queued";
-    default:
-      return "unspecified";
-  }
-}
 
 }  // namespace
 
@@ -721,7 +705,7 @@ int main(int argc, char** argv) {
         st.unfinished_tasks.push_back(id);
         continue;
       }
-      st.task_outcomes[name][state_name(res->state())]++;
+      st.task_outcomes[name][pb::task_state_name(res->state())]++;
       if (res->state() == pb::TASK_STATE_FAILED) {
         static const std::regex number("[0-9]+(\\.[0-9]+)?");
         const std::string& why = res->status().reason();
