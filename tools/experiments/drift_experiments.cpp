@@ -26,6 +26,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "drift_rig.hpp"
 #include "semservo/io/csv.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/drift_model.hpp"
@@ -44,41 +45,7 @@ std::string f(double v, int d = 3) {
   return b;
 }
 
-/// A simulated microscope prepared like the thesis' runs: 512x512, 360 ns dwell, in focus.
-struct Rig {
-  std::shared_ptr<sim::World> world;
-  double magnification = 0;
-
-  Rig(double mag, std::uint64_t seed) : magnification(mag) {
-    sim::WorldConfig c;
-    c.specimen = "gold_on_carbon";
-    c.seed = seed;
-    c.drift = "thesis";
-    c.magnification = mag;
-    world = std::make_shared<sim::World>(c);
-    set("width", 512);
-    set("height", 512);
-    set("dwell_ns", 360);
-    set("focus_step", std::round(world->truth().best_focus_step));
-    // Histogram inside the range, as an operator would set it (50/50 clips the grain edges).
-    set("brightness", 35);
-    set("contrast", 30);
-  }
-  void set(const char* name, double v) {
-    if (auto st = world->set_param(name, v))
-      throw std::runtime_error(std::string("simulator refused ") + name + ": " + st.message());
-  }
-  /// One frame and the true drift (px) averaged over its scan (truth before and after).
-  std::pair<cv::Mat, cv::Point2d> acquire() {
-    const sim::Truth a = world->truth();
-    auto fr = world->acquire();
-    if (!fr) throw std::runtime_error("acquire: " + fr.error().message());
-    const sim::Truth b = world->truth();
-    return {(*fr)->image.clone(), cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]),
-                                              0.5 * (a.drift_px[1] + b.drift_px[1]))};
-  }
-  double pixel_nm() const { return world->truth().pixel_size_nm; }
-};
+using experiments::DriftRig;
 
 // ---------- a small line plot ----------
 struct Series {
@@ -260,7 +227,7 @@ void evaluation(std::ostream& md, const fs::path& out, std::uint64_t seed) {
   std::map<double, cv::Point2d> truth;
   std::map<double, double> mse_uncorrected;
   for (double mag : {10000.0, 20000.0}) {
-    Rig rig(mag, seed);
+    DriftRig rig(mag, seed);
     auto [ref, t0] = rig.acquire();
     rig.world->advance_time_s(900.0 - 0.35);
     auto [cur, t1] = rig.acquire();
@@ -442,7 +409,7 @@ void evolution(std::ostream& md, const fs::path& out, std::uint64_t seed, int fr
   int table = 8;
   for (size_t mi = 0; mi < mags.size(); ++mi) {
     const double mag = mags[mi];
-    Rig rig(mag, seed + static_cast<std::uint64_t>(mi));
+    DriftRig rig(mag, seed + static_cast<std::uint64_t>(mi));
     rig.set("dwell_ns", dwell_ns);
     const double pix_nm = rig.pixel_nm();
     vision::Registrar orb(opts(vision::RegistrationMethod::Orb, "homography"));

@@ -386,23 +386,14 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
     set(*w, "aperture_um", 100);
     const core::FocusCurve& fc = w->focus_curve();
     experiments::FocusRig rig(w);
-    std::vector<cv::Mat> stack;
-    std::vector<double> wd_um;
-    for (double wd = sc.wd_hi_um; wd >= sc.wd_lo_um - 1; wd -= sc.step_um) {
-      const int f = static_cast<int>(std::lround(fc.step_for_wd(wd / 1000)));
-      if (!wd_um.empty() && std::abs(fc.wd_mm(f) * 1000 - wd_um.back()) < 1) continue;
-      rig.probe(f, control::ScanMode::normal);
-      stack.push_back(rig.last_image().clone());
-      wd_um.push_back(fc.wd_mm(f) * 1000);
-    }
+    const auto taken = experiments::take_wd_stack(rig, fc, sc.wd_hi_um, sc.wd_lo_um, sc.step_um);
+    const std::vector<cv::Mat>& stack = taken.images;
+    const std::vector<double>& wd_um = taken.wd_um;
     const auto res = vision::shape_from_focus(stack, wd_um);
-    const cv::Mat h_true = w->true_height_map_um();
-    const double wd_max = *std::max_element(wd_um.begin(), wd_um.end());
-    cv::Mat wd_true = w->config().specimen_wd_mm * 1000 - h_true;
-    cv::Mat wd_est = wd_max - res.height_um;
-    cv::Mat diff = wd_est - wd_true;
-    const double rms_all = std::sqrt(cv::mean(diff.mul(diff))[0]);
-    const double rms_valid = std::sqrt(cv::mean(diff.mul(diff), res.valid)[0]);
+    const auto err = experiments::shape_error(*w, res, wd_um);
+    const double wd_max = err.wd_max_um;
+    const cv::Mat &wd_true = err.wd_true_um, &wd_est = err.wd_est_um;
+    const double rms_all = err.rms_all_um, rms_valid = err.rms_valid_um;
     const double dof = w->truth().depth_of_focus_um;
     std::vector<double> steps;
     for (std::size_t k = 1; k < wd_um.size(); ++k)

@@ -3,15 +3,19 @@
 // focus step, scan a frame that started after the step took effect, score it (sharpness in an
 // ROI, SNR), observe. Search-mode frames use a reduced scan area and a faster dwell.
 // Shared by the focus tests and tools/experiments/focus_experiments.cpp.
+#include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <memory>
 #include <stdexcept>
 #include <string>
+#include <vector>
 
 #include <opencv2/core.hpp>
 
 #include "semservo/control/autofocus.hpp"
 #include "semservo/sim/world.hpp"
+#include "semservo/vision/focus_stack.hpp"
 #include "semservo/vision/sharpness.hpp"
 #include "semservo/vision/snr.hpp"
 
@@ -146,6 +150,48 @@ inline std::shared_ptr<sim::World> make_world(const std::string& specimen, doubl
   set("magnification", magnification);
   set("dwell_ns", dwell_ns);
   return w;
+}
+
+/// A focus stack taken from wd_hi_um down to wd_lo_um every step_um, each working distance
+/// rounded to its nearest focus step; a step that lands on the previous image's WD is skipped.
+struct WdStack {
+  std::vector<cv::Mat> images;
+  std::vector<double> wd_um;  ///< the WD each image was taken at
+};
+
+inline WdStack take_wd_stack(FocusRig& rig, const core::FocusCurve& fc, double wd_hi_um,
+                             double wd_lo_um, double step_um) {
+  WdStack st;
+  for (double wd = wd_hi_um; wd >= wd_lo_um - 1; wd -= step_um) {
+    const int f = static_cast<int>(std::lround(fc.step_for_wd(wd / 1000)));
+    if (!st.wd_um.empty() && std::abs(fc.wd_mm(f) * 1000 - st.wd_um.back()) < 1) continue;
+    rig.probe(f, control::ScanMode::normal);
+    st.images.push_back(rig.last_image().clone());
+    st.wd_um.push_back(fc.wd_mm(f) * 1000);
+  }
+  return st;
+}
+
+/// A shape-from-focus result against the world's truth, compared as focal working distances:
+/// the truth is in focus at WD = specimen WD - height.
+struct ShapeError {
+  double wd_max_um = 0;  ///< the stack's largest WD, where the estimated height is zero
+  cv::Mat wd_true_um, wd_est_um;
+  double rms_all_um = 0;    ///< over the whole field
+  double rms_valid_um = 0;  ///< where the focus measure was valid
+};
+
+inline ShapeError shape_error(const sim::World& w, const vision::ShapeFromFocusResult& res,
+                              const std::vector<double>& wd_um) {
+  ShapeError e;
+  const cv::Mat h_true = w.true_height_map_um();
+  e.wd_max_um = *std::max_element(wd_um.begin(), wd_um.end());
+  e.wd_true_um = w.config().specimen_wd_mm * 1000 - h_true;
+  e.wd_est_um = e.wd_max_um - res.height_um;
+  cv::Mat diff = e.wd_est_um - e.wd_true_um;
+  e.rms_all_um = std::sqrt(cv::mean(diff.mul(diff))[0]);
+  e.rms_valid_um = std::sqrt(cv::mean(diff.mul(diff), res.valid)[0]);
+  return e;
 }
 
 }  // namespace semservo::experiments

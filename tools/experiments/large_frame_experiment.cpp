@@ -16,6 +16,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include "playback_scan.hpp"
 #include "semservo/client/client.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/image_server/image_server.hpp"
@@ -34,26 +35,17 @@ double peak_rss_mib() {
 double secs(Clock::time_point a) { return std::chrono::duration<double>(Clock::now() - a).count(); }
 
 /// Hands out one pre-rendered frame, renumbered, every `period`.
-class OneFrameScan final : public hw::ScanController {
+class OneFrameScan final : public experiments::PlaybackScanController {
  public:
   OneFrameScan(core::FramePtr f, std::chrono::milliseconds period)
-      : f_(std::move(f)), period_(period) {}
-  std::string name() const override { return "one-frame"; }
-  core::Result<double> get(std::string_view) const override { return 0.0; }
-  core::Status set(std::string_view, double) override { return {}; }
-  std::uint64_t settings_generation() const override { return 0; }
-  std::uint64_t next_sequence() const override { return seq_ + 1; }
-  core::Result<core::FramePtr> acquire() override {
-    std::this_thread::sleep_for(period_);
-    auto f = std::make_shared<core::Frame>(*f_);  // shares the pixels
-    f->header.sequence = ++seq_;
-    return core::FramePtr(std::move(f));
-  }
+      : PlaybackScanController("one-frame", period), f_(std::move(f)) {}
 
  private:
+  std::shared_ptr<core::Frame> frame(std::uint64_t) override {
+    return std::make_shared<core::Frame>(*f_);  // shares the pixels
+  }
+
   core::FramePtr f_;
-  std::chrono::milliseconds period_;
-  std::uint64_t seq_ = 0;
 };
 }  // namespace
 

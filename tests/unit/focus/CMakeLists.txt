@@ -16,5 +16,5 @@ semservo_add_test(test_focus_sim
     semservo::control
     semservo::vision
     semservo::sim
+    semservo::experiment_rigs
 )
-target_include_directories(test_focus_sim PRIVATE ${PROJECT_SOURCE_DIR}/tools/experiments)

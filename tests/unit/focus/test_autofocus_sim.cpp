@@ -201,24 +201,11 @@ TEST_CASE("shape from focus of the gripper scene within one WD step RMS",
   set(*w, "aperture_um", 100);  // the thesis opens the aperture to shrink the depth of focus
   const core::FocusCurve& fc = w->focus_curve();
   experiments::FocusRig rig(w);
-  std::vector<cv::Mat> stack;
-  std::vector<double> wd_um;
-  const double step_um = 300;
-  for (double wd = 10300; wd >= 6700 - 1; wd -= step_um) {
-    const int f = static_cast<int>(std::lround(fc.step_for_wd(wd / 1000)));
-    rig.probe(f, control::ScanMode::normal);
-    stack.push_back(rig.last_image().clone());
-    wd_um.push_back(fc.wd_mm(f) * 1000);
-  }
-  const auto res = vision::shape_from_focus(stack, wd_um);
-  // Compare focal WDs: the truth is in focus at WD = specimen WD - height.
-  const cv::Mat h_true = w->true_height_map_um();
-  const double wd_max = *std::max_element(wd_um.begin(), wd_um.end());
-  cv::Mat wd_true = w->config().specimen_wd_mm * 1000 - h_true;
-  cv::Mat wd_est = wd_max - res.height_um;
-  cv::Mat diff = wd_est - wd_true;
-  const double rms_all = std::sqrt(cv::mean(diff.mul(diff))[0]);
-  const double rms_valid = std::sqrt(cv::mean(diff.mul(diff), res.valid)[0]);
+  const double step_um = 300;  // focus steps are about 46 um apart: no WD repeats
+  const auto stack = experiments::take_wd_stack(rig, fc, 10300, 6700, step_um);
+  const auto res = vision::shape_from_focus(stack.images, stack.wd_um);
+  const auto err = experiments::shape_error(*w, res, stack.wd_um);
+  const double rms_all = err.rms_all_um, rms_valid = err.rms_valid_um;
   INFO("RMS " << rms_all << " um over the field, " << rms_valid << " um where the focus measure "
               << "was valid (" << 100 * res.valid_fraction << " %), WD step " << step_um << " um");
   CHECK(rms_valid <= 1.2 * step_um);

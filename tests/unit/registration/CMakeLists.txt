@@ -1,4 +1,4 @@
 # tests/unit/registration
 semservo_add_test(test_registration
   SOURCES test_registration.cpp test_warp_drift_model.cpp test_registration_sim.cpp
-  DEPS semservo::vision semservo::sim opencv_imgcodecs)
+  DEPS semservo::vision semservo::sim semservo::experiment_rigs opencv_imgcodecs)

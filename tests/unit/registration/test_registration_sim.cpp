@@ -8,50 +8,18 @@
 #include <memory>
 #include <stdexcept>
 
+#include "drift_rig.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/registration.hpp"
 
 using namespace semservo;
 
-namespace {
-
-struct SimRig {
-  std::shared_ptr<sim::World> world;
-  SimRig(double magnification, std::uint64_t seed) {
-    sim::WorldConfig c;
-    c.specimen = "gold_on_carbon";
-    c.seed = seed;
-    c.drift = "thesis";
-    c.magnification = magnification;
-    world = std::make_shared<sim::World>(c);
-    set("width", 512);
-    set("height", 512);
-    set("dwell_ns", 360);
-    set("focus_step", std::round(world->truth().best_focus_step));
-    set("brightness", 35);
-    set("contrast", 30);
-  }
-  void set(const char* name, double v) {
-    if (auto st = world->set_param(name, v))
-      throw std::runtime_error(std::string(name) + ": " + st.message());
-  }
-  /// A frame and the true drift averaged over its scan.
-  std::pair<cv::Mat, cv::Point2d> acquire() {
-    const sim::Truth a = world->truth();
-    auto fr = world->acquire();
-    if (!fr) throw std::runtime_error("acquire: " + fr.error().message());
-    const sim::Truth b = world->truth();
-    return {(*fr)->image.clone(), cv::Point2d(0.5 * (a.drift_px[0] + b.drift_px[0]),
-                                              0.5 * (a.drift_px[1] + b.drift_px[1]))};
-  }
-};
-
-}  // namespace
+using experiments::DriftRig;
 
 TEST_CASE(
     "keypoint homography on simulator drift frames: RMS <= 0.1 px with sub-pixel correspondences",
     "[unit][sim]") {
-  SimRig rig(20000, 17);
+  DriftRig rig(20000, 17);
   auto [ref, t0] = rig.acquire();
   vision::RegistrationOptions o;
   o.method = vision::RegistrationMethod::Orb;
