@@ -1,4 +1,4 @@
-semservo_add_test(test_integration_daemons SOURCES test_daemons.cpp DEPS semservo_test_support)
+semservo_add_test(test_integration_daemons SOURCES test_daemons.cpp DEPS semservo_test_support semservo::experiment_rigs)
 semservo_add_test(test_integration_tasks SOURCES tasks_runner.cpp
   DEPS semservo_test_support semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::hw)
 target_compile_definitions(test_integration_tasks PRIVATE SEMSERVO_CONTROL_SERVER_BIN="$<TARGET_FILE:semservo-control-server>")

@@ -53,6 +53,15 @@ void prepare(client::TaskClient& tasks, double x, double y) {
   run_ok(tasks, "stage-move", {{"x", x}, {"y", y}});
 }
 
+/// A servo rig calibrated and taught at (40, 40) V, then moved away to (70, 20) V, with a task
+/// client logged in.
+struct MovedAwayRig {
+  ServoRig rig;
+  std::unique_ptr<client::Client> c = rig.client();
+  client::TaskClient tasks{*c};
+  MovedAwayRig() { prepare(tasks, 70, 20); }
+};
+
 /// Waits for `n` progress messages of a run (at most `timeout`).
 bool wait_progress(Watch& w, int n, std::chrono::milliseconds timeout = 20s) {
   const auto end = std::chrono::steady_clock::now() + timeout;
@@ -80,22 +89,41 @@ client::TaskParams creeping() {
           {"frame_timeout_ms", std::int64_t{800}}};
 }
 
+/// A creeping position-fourier run followed on a thread of its own until join() (or the end of
+/// the scope): its progress in `watch`, its result in `result` once joined.
+class CreepingRun {
+ public:
+  Watch watch;
+  core::Result<pb::TaskResult> result = core::Error(core::Errc::internal, "not finished");
+  std::string run_id;
+
+  explicit CreepingRun(client::TaskClient& tasks, std::chrono::milliseconds wait_for = 30s) {
+    auto s = tasks.start("position-fourier", creeping());
+    REQUIRE(s.ok());
+    run_id = s->run_id();
+    waiter_ = std::thread(
+        [this, &tasks, wait_for] { result = tasks.wait(run_id, wait_for, watch.fn()); });
+  }
+  ~CreepingRun() { join(); }
+  void join() {
+    if (waiter_.joinable()) waiter_.join();
+  }
+
+ private:
+  std::thread waiter_;
+};
+
 }  // namespace
 
 TEST_CASE(
     "faults: the image stream freezes during visual servoing: motion stops and the run fails with "
     "a reason",
     "[integration][faults][servo]") {
-  ServoRig rig;
-  auto c = rig.client();
-  client::TaskClient tasks(*c);
-  prepare(tasks, 70, 20);
-  Watch w;
-  auto s = tasks.start("position-fourier", creeping());
-  REQUIRE(s.ok());
-  core::Result<pb::TaskResult> result = core::Error(core::Errc::internal, "not finished");
-  std::thread waiter([&] { result = tasks.wait(s->run_id(), 30s, w.fn()); });
-  REQUIRE(wait_progress(w, 3));
+  MovedAwayRig moved;
+  ServoRig& rig = moved.rig;
+  client::TaskClient& tasks = moved.tasks;
+  CreepingRun run(tasks);
+  REQUIRE(wait_progress(run.watch, 3));
   // Frames stop: the scan fails from now on, the image server and its link stay up.
   rig.world->interrupt();
   const auto frozen = std::chrono::steady_clock::now();
@@ -103,9 +131,10 @@ TEST_CASE(
   const auto v_after_1s = stage_v(rig);
   std::this_thread::sleep_for(1500ms);
   CHECK(stage_v(rig) == v_after_1s);  // no command after the first second without frames
-  waiter.join();
+  run.join();
   const double took_s =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - frozen).count();
+  const auto& result = run.result;
   REQUIRE(result.ok());
   INFO(result->status().reason());
   CHECK(result->state() == pb::TASK_STATE_FAILED);
@@ -113,7 +142,7 @@ TEST_CASE(
   CHECK(took_s < 10);  // (max_lost_frames + 1) frame timeouts, not the 30 s wait
   CHECK(stage_v(rig) == v_after_1s);
   check_inside_limits(rig);
-  auto st = c->status();
+  auto st = moved.c->status();
   REQUIRE(st.ok());
   CHECK(st->image_server_connected());  // the link is up: it was the frames that stopped
 }
@@ -211,24 +240,20 @@ TEST_CASE(
     "faults: a servo run cancelled or stopped mid-move leaves the stage where it is, inside its "
     "limits",
     "[integration][faults][servo]") {
-  ServoRig rig;
-  auto c = rig.client();
-  client::TaskClient tasks(*c);
-  prepare(tasks, 70, 20);
+  MovedAwayRig moved;
+  ServoRig& rig = moved.rig;
+  client::TaskClient& tasks = moved.tasks;
 
   // Cancelled by the operator.
   {
-    Watch w;
-    auto s = tasks.start("position-fourier", creeping());
-    REQUIRE(s.ok());
-    core::Result<pb::TaskResult> result = core::Error(core::Errc::internal, "not finished");
-    std::thread waiter([&] { result = tasks.wait(s->run_id(), 30s, w.fn()); });
-    REQUIRE(wait_progress(w, 4));
+    CreepingRun run(tasks);
+    REQUIRE(wait_progress(run.watch, 4));
     const auto t0 = std::chrono::steady_clock::now();
-    REQUIRE_FALSE(tasks.cancel(s->run_id()));
-    waiter.join();
+    REQUIRE_FALSE(tasks.cancel(run.run_id));
+    run.join();
     const double took_s =
         std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const auto& result = run.result;
     REQUIRE(result.ok());
     CHECK(result->state() == pb::TASK_STATE_CANCELLED);
     CHECK_FALSE(result->status().reason().empty());
@@ -243,16 +268,13 @@ TEST_CASE(
 
   // The control server goes away mid-run (daemon stopped): motion stops with it.
   {
-    Watch w;
-    auto s = tasks.start("position-fourier", creeping());
-    REQUIRE(s.ok());
-    std::thread waiter([&] { (void)tasks.wait(s->run_id(), 10s, w.fn()); });
-    REQUIRE(wait_progress(w, 3));
+    CreepingRun run(tasks, 10s);
+    REQUIRE(wait_progress(run.watch, 3));
     const auto t0 = std::chrono::steady_clock::now();
     rig.control->stop();
     const double stop_s =
         std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    waiter.join();
+    run.join();
     CHECK(stop_s < 5);
     const auto v_end = stage_v(rig);
     std::this_thread::sleep_for(1s);

@@ -68,6 +68,21 @@ inline void write_rig_keys(const std::filesystem::path& dir,
   ::chmod((dir / "credentials.toml").c_str(), 0600);
 }
 
+/// Starts an image server with `io` (its listen address, shutdown deadline and authenticator
+/// filled in: ephemeral loopback port, 500 ms, `da`'s) on the backend io.backend names.
+inline std::unique_ptr<image_server::ImageServer> start_rig_image_server(
+    image_server::ImageServerOptions io, const auth::DaemonAuth& da, std::uint16_t& image_port) {
+  io.listen = {"127.0.0.1", 0};
+  io.shutdown_deadline = std::chrono::milliseconds(500);
+  io.authenticator = da.server;
+  auto image =
+      std::make_unique<image_server::ImageServer>(io, image_server::make_backend(io.backend));
+  auto ip = image->start();
+  REQUIRE(ip.ok());
+  image_port = *ip;
+  return image;
+}
+
 /// Starts a control server on an ephemeral loopback port, linked to the image server on
 /// `image_port`, and waits until its link holds a frame.
 inline std::unique_ptr<control_server::ControlServer> start_rig_control_server(

@@ -49,18 +49,12 @@ class SimTasksRig {
     REQUIRE(da.ok());
 
     image_server::ImageServerOptions io;
-    io.listen = {"127.0.0.1", 0};
     io.initial_params = {{"width", so.size_px}, {"height", so.size_px}, {"dwell_ns", so.dwell_ns}};
     for (const auto& [k, v] : so.params) io.initial_params[k] = v;
     io.backend.kind = "sim";
     io.backend.real_time = false;
     io.backend.config_file = config.string();
-    io.shutdown_deadline = std::chrono::milliseconds(500);
-    io.authenticator = da->server;
-    image = std::make_unique<image_server::ImageServer>(io, image_server::make_backend(io.backend));
-    auto ip = image->start();
-    REQUIRE(ip.ok());
-    image_port = *ip;
+    image = start_rig_image_server(io, *da, image_port);
 
     control = start_rig_control_server(image_port, *da, config, control_port);
   }
@@ -76,5 +70,21 @@ class SimTasksRig {
 
   std::unique_ptr<client::Client> client() { return connect_rig_client(dir, control_port); }
 };
+
+/// Starts `task`, cancels it `after` its start (a few frames into the run) and checks that it
+/// ends cancelled within 2 s of the cancel.
+inline void check_cancels_promptly(client::TaskClient& tasks, const std::string& task,
+                                   const client::TaskParams& params,
+                                   std::chrono::milliseconds after) {
+  auto started = tasks.start(task, params);
+  REQUIRE(started.ok());
+  std::this_thread::sleep_for(after);
+  REQUIRE_FALSE(tasks.cancel(started->run_id()));
+  const auto t0 = std::chrono::steady_clock::now();
+  auto r = tasks.wait(started->run_id(), std::chrono::seconds(10));
+  REQUIRE(r.ok());
+  CHECK(r->state() == v1::TASK_STATE_CANCELLED);
+  CHECK(std::chrono::steady_clock::now() - t0 < std::chrono::seconds(2));  // promptly
+}
 
 }  // namespace semservo::test

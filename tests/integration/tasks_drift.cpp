@@ -18,6 +18,7 @@
 using namespace semservo;
 using namespace std::chrono_literals;
 namespace pb = semservo::v1;
+using test::check_cancels_promptly;
 using test::SimRigOptions;
 using test::SimTasksRig;
 
@@ -190,15 +191,8 @@ TEST_CASE("drift-compensation refuses a blank field and cancels promptly",
     SimTasksRig rig({256, 2000, "drift = \"strong\"", {}});
     auto c = rig.client();
     client::TaskClient tasks(*c);
-    auto started = tasks.start("drift-compensation", {{"frames", std::int64_t{1000000}}});
-    REQUIRE(started.ok());
-    std::this_thread::sleep_for(1500ms);  // a few frames into the run
-    REQUIRE_FALSE(tasks.cancel(started->run_id()));
-    const auto t0 = std::chrono::steady_clock::now();
-    auto r = tasks.wait(started->run_id(), 10s);
-    REQUIRE(r.ok());
-    CHECK(r->state() == pb::TASK_STATE_CANCELLED);
-    CHECK(std::chrono::steady_clock::now() - t0 < 2s);  // promptly
+    check_cancels_promptly(tasks, "drift-compensation", {{"frames", std::int64_t{1000000}}},
+                           1500ms);
   }
 }
 

@@ -13,6 +13,7 @@
 using namespace semservo;
 using namespace std::chrono_literals;
 namespace pb = semservo::v1;
+using test::check_cancels_promptly;
 using test::SimRigOptions;
 using test::SimTasksRig;
 
@@ -188,15 +189,7 @@ TEST_CASE("autofocus cancel stops promptly and restores the scan settings",
   auto c = rig.client();
   set(*c, "focus_step", 600);
   client::TaskClient tasks(*c);
-  auto started = tasks.start("autofocus", {{"method", std::string("search")}});
-  REQUIRE(started.ok());
-  std::this_thread::sleep_for(20ms);  // a few frames into the run
-  REQUIRE_FALSE(tasks.cancel(started->run_id()));
-  const auto t0 = std::chrono::steady_clock::now();
-  auto r = tasks.wait(started->run_id(), 10s);
-  REQUIRE(r.ok());
-  CHECK(r->state() == pb::TASK_STATE_CANCELLED);
-  CHECK(std::chrono::steady_clock::now() - t0 < 2s);  // promptly
+  check_cancels_promptly(tasks, "autofocus", {{"method", std::string("search")}}, 20ms);
   CHECK(get(*c, "scan_w") == 0);
 }
 

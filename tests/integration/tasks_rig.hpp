@@ -50,14 +50,8 @@ class TasksRig {
     REQUIRE(da.ok());
 
     image_server::ImageServerOptions io;
-    io.listen = {"127.0.0.1", 0};
     io.initial_params = {{"width", 128}, {"height", 128}, {"dwell_ns", 200}};
-    io.shutdown_deadline = std::chrono::milliseconds(500);
-    io.authenticator = da->server;
-    image = std::make_unique<image_server::ImageServer>(io, image_server::make_backend(io.backend));
-    auto ip = image->start();
-    REQUIRE(ip.ok());
-    image_port = *ip;
+    image = start_rig_image_server(io, *da, image_port);
 
     control = start_rig_control_server(image_port, *da, config, control_port);
   }

@@ -7,6 +7,7 @@
 #include <thread>
 #include <vector>
 
+#include "playback_scan.hpp"
 #include "semservo/hw/scan_controller.hpp"
 #include "semservo/image_server/synthetic_scan_controller.hpp"
 #include "semservo/net/convert.hpp"
@@ -383,9 +384,10 @@ namespace {
 /// every pixel: value(x, y, seq) = (x + 3y + 7 (seq mod 2)) mod 2^16. The two images are made
 /// once, so frames are offered at `period` however loaded the machine is (as fast as a real
 /// scan generator streams, and faster than the receiving side can afford page-faulting).
-class PatternScanController final : public hw::ScanController {
+class PatternScanController final : public experiments::PlaybackScanController {
  public:
-  PatternScanController(int w, int h, std::chrono::milliseconds period) : period_(period) {
+  PatternScanController(int w, int h, std::chrono::milliseconds period)
+      : PlaybackScanController("pattern", period) {
     for (int k = 0; k < 2; ++k) {
       images_[k].create(h, w, CV_16UC1);
       for (int y = 0; y < h; ++y) {
@@ -397,26 +399,18 @@ class PatternScanController final : public hw::ScanController {
   static std::uint16_t value(int x, int y, std::uint64_t seq) {
     return static_cast<std::uint16_t>(x + 3 * y + 7 * static_cast<int>(seq % 2));
   }
-  std::string name() const override { return "pattern"; }
-  core::Result<double> get(std::string_view) const override { return 0.0; }
-  core::Status set(std::string_view, double) override { return {}; }
-  std::uint64_t settings_generation() const override { return 0; }
-  std::uint64_t next_sequence() const override { return seq_ + 1; }
-  core::Result<core::FramePtr> acquire() override {
-    std::this_thread::sleep_for(period_);
+
+ private:
+  std::shared_ptr<core::Frame> frame(std::uint64_t seq) override {
     auto f = std::make_shared<core::Frame>();
-    f->header.sequence = ++seq_;
     f->header.width = images_[0].cols;
     f->header.height = images_[0].rows;
     f->header.bit_depth = 16;
-    f->image = images_[seq_ % 2];
-    return core::FramePtr(std::move(f));
+    f->image = images_[seq % 2];
+    return f;
   }
 
- private:
-  std::chrono::milliseconds period_;
   cv::Mat images_[2];
-  std::uint64_t seq_ = 0;
 };
 }  // namespace
 
@@ -475,10 +469,10 @@ TEST_CASE("4096x4096 16-bit frames stream intact from the image server through t
 namespace {
 /// Cycles through fixed 16-bit images (image k: value x + 3 y + 7 k), one every `period`,
 /// stamping scan_end_ns with the wall clock so receivers can measure delivery latency.
-class CyclingScanController final : public hw::ScanController {
+class CyclingScanController final : public experiments::PlaybackScanController {
  public:
   CyclingScanController(std::vector<cv::Size> sizes, std::chrono::milliseconds period)
-      : period_(period) {
+      : PlaybackScanController("cycling", period) {
     for (std::size_t k = 0; k < sizes.size(); ++k) {
       cv::Mat m(sizes[k], CV_16UC1);
       for (int y = 0; y < m.rows; ++y) {
@@ -492,27 +486,19 @@ class CyclingScanController final : public hw::ScanController {
     return static_cast<std::uint16_t>(x + 3 * y + 7 * k);
   }
   std::size_t image_of(std::uint64_t seq) const { return (seq - 1) % images_.size(); }
-  std::string name() const override { return "cycling"; }
-  core::Result<double> get(std::string_view) const override { return 0.0; }
-  core::Status set(std::string_view, double) override { return {}; }
-  std::uint64_t settings_generation() const override { return 0; }
-  std::uint64_t next_sequence() const override { return seq_ + 1; }
-  core::Result<core::FramePtr> acquire() override {
-    std::this_thread::sleep_for(period_);
+
+ private:
+  std::shared_ptr<core::Frame> frame(std::uint64_t seq) override {
     auto f = std::make_shared<core::Frame>();
-    f->header.sequence = ++seq_;
-    f->image = images_[image_of(seq_)];
+    f->image = images_[image_of(seq)];
     f->header.width = f->image.cols;
     f->header.height = f->image.rows;
     f->header.bit_depth = 16;
     f->header.scan_start_ns = f->header.scan_end_ns = wall_ns();
-    return core::FramePtr(std::move(f));
+    return f;
   }
 
- private:
-  std::chrono::milliseconds period_;
   std::vector<cv::Mat> images_;
-  std::atomic<std::uint64_t> seq_{0};
 };
 
 std::size_t wrong_pixels(const core::Frame& f, std::size_t k) {
