@@ -1,6 +1,7 @@
 #pragma once
 /// Shared pieces of the semservo CLI: each command group lives in its own file and registers
 /// its subcommands on the app.
+#include <memory>
 #include <stdexcept>
 #include <string>
 
@@ -9,6 +10,10 @@
 #include "semservo/client/client.hpp"
 #include "semservo/config/config.hpp"
 #include "semservo/io/rect.hpp"
+
+namespace google::protobuf {
+class Message;
+}
 
 namespace semservo::cli {
 
@@ -39,6 +44,32 @@ inline cv::Rect roi_option(const std::string& text) {
   if (!r) throw std::invalid_argument(r.error().message());
   return *r;
 }
+
+/// Connects to the control server named by --server.
+core::Result<std::unique_ptr<client::Client>> open_client(const Context& ctx);
+
+/// Exit codes of every command. The device commands (status, grab, get, set, sim truth) promise
+/// only the first five: they report busy, cancelled and denied as kFailed.
+enum Exit {
+  kOk = 0,
+  kFailed = 1,
+  kUnreachable = 3,
+  kRejected = 4,
+  kTimeout = 5,
+  kBusy = 6,
+  kCancelled = 7,
+  kDenied = 8
+};
+
+/// The exit code a task or device-control command returns for an error.
+int exit_code_for(const core::Error& e);
+
+/// Prints the error on stderr (and as a JSON line on stdout with --json); returns exit_code.
+int report_failure(const Context& ctx, const core::Error& e, int exit_code);
+
+/// A message as JSON with the .proto field names; print_defaults also prints fields that hold
+/// their default value.
+std::string to_json_string(const google::protobuf::Message& m, bool print_defaults);
 
 void add_device_commands(CLI::App& app, Context& ctx);      // status, grab, get, set, sim truth
 void add_task_commands(CLI::App& app, Context& ctx);        // run, cancel, runs, stage, gripper
