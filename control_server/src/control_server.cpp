@@ -9,9 +9,9 @@
 #include <boost/asio/steady_timer.hpp>
 
 #include "semservo/auth/permissions.hpp"
+#include "semservo/config/daemon_config.hpp"
 #include "semservo/core/process.hpp"
 #include "semservo/net/convert.hpp"
-#include "semservo/config/daemon_config.hpp"
 #include "semservo/net/subscription.hpp"
 
 namespace semservo::control_server {

@@ -11,8 +11,8 @@
 #include <boost/asio/steady_timer.hpp>
 
 #include "param_info.hpp"
-#include "semservo/net/convert.hpp"
 #include "semservo/config/daemon_config.hpp"
+#include "semservo/net/convert.hpp"
 #include "semservo/net/subscription.hpp"
 
 namespace semservo::image_server {

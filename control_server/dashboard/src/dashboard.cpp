@@ -20,13 +20,13 @@
 
 #include "semservo/auth/net_auth.hpp"
 #include "semservo/auth/permissions.hpp"
+#include "semservo/config/daemon_config.hpp"
 #include "semservo/dashboard/api.hpp"
 #include "semservo/dashboard/http_util.hpp"
 #include "semservo/dashboard/live_feed.hpp"
 #include "semservo/dashboard/login_store.hpp"
 #include "semservo/dashboard/ws_hub.hpp"
 #include "semservo/net/convert.hpp"
-#include "semservo/config/daemon_config.hpp"
 #include "semservo/net/server.hpp"
 #include "semservo/tasks/runner.hpp"
 
