@@ -8,6 +8,7 @@
 #include <boost/asio/post.hpp>
 #include <boost/asio/steady_timer.hpp>
 
+#include "semservo/auth/net_auth.hpp"
 #include "semservo/auth/permissions.hpp"
 #include "semservo/config/daemon_config.hpp"
 #include "semservo/core/process.hpp"
@@ -123,20 +124,13 @@ void ControlServer::answer_grab(const PendingGrab& g, const core::FramePtr& f) {
   if (*g.answered) return;
   *g.answered = true;
   if (auto s = g.session.lock()) {
-    auto w = net::encode_frame(f, g.request_id, opts_.session.max_message_bytes);
-    if (w)
-      s->send(std::move(w).value());
-    else
-      s->send(make_status(w.error(), g.request_id));
+    net::send_frame(s, f, g.request_id, opts_.session.max_message_bytes);
   }
 }
 
 void ControlServer::on_message(const net::SessionPtr& s, Envelope&& env) {
   const auto id = env.request_id();
-  if (auto st = auth::authorize(auth::from_proto(static_cast<pb::Role>(s->role)), env)) {
-    spdlog::warn("client {}: {}", s->peer(), st.message());
-    return s->send(make_status(st, id));
-  }
+  if (auth::refuse_unauthorized(s, env)) return;
   if (net::handle_subscription(s, env, opts_.session.frame_queue_depth)) return;
   switch (env.body_case()) {
     case Envelope::kGrab:

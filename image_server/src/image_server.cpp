@@ -1,4 +1,5 @@
 #include "semservo/image_server/image_server.hpp"
+#include "semservo/auth/net_auth.hpp"
 #include "semservo/auth/permissions.hpp"
 #include "semservo/core/process.hpp"
 
@@ -188,19 +189,12 @@ void ImageServer::answer_grab(const PendingGrab& g, const core::FramePtr& frame)
     s->send(reply);
     return;
   }
-  auto w = net::encode_frame(frame, g.request_id, opts_.session.max_message_bytes);
-  if (w)
-    s->send(std::move(w).value());
-  else
-    s->send(make_status(w.error(), g.request_id));
+  net::send_frame(s, frame, g.request_id, opts_.session.max_message_bytes);
 }
 
 void ImageServer::on_message(const net::SessionPtr& s, Envelope&& env) {
   const auto id = env.request_id();
-  if (auto st = auth::authorize(auth::from_proto(static_cast<pb::Role>(s->role)), env)) {
-    spdlog::warn("client {}: {}", s->peer(), st.message());
-    return s->send(make_status(st, id));
-  }
+  if (auth::refuse_unauthorized(s, env)) return;
   if (net::handle_subscription(s, env, opts_.session.frame_queue_depth)) return;
   switch (env.body_case()) {
     case Envelope::kGetParam:

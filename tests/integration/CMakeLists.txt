@@ -19,7 +19,7 @@ target_compile_definitions(test_integration_tls PRIVATE SEMSERVO_CONTROL_SERVER_
 add_dependencies(test_integration_tls semservo-control-server)
 # --print-config on the daemons and the CLI: TOML that loads back, exit 0.
 semservo_add_test(test_print_config SOURCES test_print_config.cpp
-  DEPS semservo::config semservo::image_server semservo::control_server semservo::client semservo::auth)
+  DEPS semservo::config semservo::image_server semservo::control_server semservo::task_service semservo::client semservo::auth)
 target_compile_definitions(test_print_config PRIVATE
   SEMSERVO_IMAGE_SERVER_BIN="$<TARGET_FILE:semservo-image-server>"
   SEMSERVO_CONTROL_SERVER_BIN="$<TARGET_FILE:semservo-control-server>"

@@ -4,6 +4,7 @@
 #include <spdlog/spdlog.h>
 
 #include "semservo/auth/permissions.hpp"
+#include "semservo/net/convert.hpp"
 
 namespace semservo::auth {
 
@@ -126,6 +127,14 @@ core::Result<DaemonTls> load_daemon_tls(const config::Config::Tls& f) {
 core::Result<net::TlsContextPtr> load_client_tls(const std::string& ca_file) {
   if (ca_file.empty()) return net::TlsContextPtr{};
   return net::make_client_tls_context(ca_file);
+}
+
+bool refuse_unauthorized(const net::SessionPtr& s, const net::Envelope& env) {
+  auto st = authorize(from_proto(static_cast<v1::Role>(s->role)), env);
+  if (!st) return false;
+  spdlog::warn("client {}: {}", s->peer(), st.message());
+  s->send(net::make_status(st, env.request_id()));
+  return true;
 }
 
 }  // namespace semservo::auth

@@ -70,4 +70,8 @@ core::Result<net::TlsContextPtr> load_client_tls(const std::string& ca_file);
 std::function<core::Result<v1::AuthRequest>(const std::string&)> make_client_authenticate(
     Credentials creds);
 
+/// The first step of every daemon's on_message: when the session's role may not send `env`,
+/// logs the refusal, answers with its Status and returns true.
+bool refuse_unauthorized(const net::SessionPtr& s, const net::Envelope& env);
+
 }  // namespace semservo::auth

@@ -1,11 +1,12 @@
 #pragma once
-/// The part of serving a session that every frame-publishing daemon (image server, control
-/// server) answers the same way: Subscribe and Unsubscribe.
+/// The parts of serving a session that every frame-publishing daemon (image server, control
+/// server) does the same way: Subscribe and Unsubscribe, and answering a grab with a frame.
 #include <algorithm>
 #include <cstddef>
 #include <cstdint>
 
 #include "semservo/net/convert.hpp"
+#include "semservo/net/framing.hpp"
 #include "semservo/net/session.hpp"
 
 namespace semservo::net {
@@ -36,6 +37,17 @@ inline bool handle_subscription(const SessionPtr& s, const Envelope& env,
     default:
       return false;
   }
+}
+
+/// Answers request `request_id` on `s` with frame `f` (in line blocks when it is over
+/// `max_message_bytes`), or with the Status naming why it cannot be encoded.
+inline void send_frame(const SessionPtr& s, const core::FramePtr& f, std::uint64_t request_id,
+                       std::size_t max_message_bytes) {
+  auto w = encode_frame(f, request_id, max_message_bytes);
+  if (w)
+    s->send(std::move(w).value());
+  else
+    s->send(make_status(w.error(), request_id));
 }
 
 }  // namespace semservo::net
