@@ -13,12 +13,12 @@
 #include "semservo/config/daemon_config.hpp"
 #include "semservo/core/process.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/net/daemon.hpp"
 #include "semservo/net/subscription.hpp"
 
 namespace semservo::control_server {
 namespace asio = boost::asio;
 namespace pb = semservo::v1;
-using core::Errc;
 using core::Error;
 using net::Envelope;
 using net::make_status;
@@ -60,21 +60,11 @@ ControlServer::ControlServer(ControlServerOptions opts, TaskServiceFactory make_
 ControlServer::~ControlServer() { stop(); }
 
 core::Result<std::uint16_t> ControlServer::start() {
-  net::ServerOptions so;
-  so.listen = opts_.listen;
-  so.session = opts_.session;
-  so.software = kSoftware;
-  so.peer_kind = "control-server";
-  so.authenticator = opts_.authenticator;
-  so.insecure_no_auth = opts_.insecure_no_auth;
-  so.tls = opts_.tls;
-  server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
-  auto port = server_->listen();
+  server_ = std::make_unique<net::Server>(
+      io_.get_executor(), net::daemon_server_options(opts_, kSoftware, "control-server"), *this);
+  auto port = net::listen_and_write_port(*server_, opts_.port_file);
   if (!port) return port.error();
   port_ = *port;
-  if (!opts_.port_file.empty()) {
-    if (auto st = net::write_port_file(opts_.port_file, port_)) return st;
-  }
   if (make_tasks_) tasks_ = make_tasks_(*link_, opts_);
   if (!tasks_) tasks_ = std::make_unique<UnimplementedTaskService>();
   link_->add_frame_listener([this](const core::FramePtr& f) { on_frame(f); });
@@ -98,10 +88,7 @@ void ControlServer::stop() {
   if (tasks_) tasks_->stop();
   server_->stop(opts_.shutdown_deadline);
   link_->stop();
-  const auto until =
-      std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
-  while (server_->session_count() > 0 && std::chrono::steady_clock::now() < until)
-    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  net::wait_sessions_closed(*server_, opts_.shutdown_deadline);
   io_.stop();
   if (io_thread_.joinable()) io_thread_.join();
 }
@@ -222,7 +209,7 @@ void ControlServer::handle_grab(const net::SessionPtr& s, const Envelope& env) {
             if (auto ss = pg.session.lock())
               ss->send(make_status(
                   !r ? r.error()
-                     : Error{Errc::protocol_error,
+                     : Error{core::Errc::protocol_error,
                              fmt::format("image server answered grab with {}", net::body_name(*r))},
                   pg.request_id));
             return;

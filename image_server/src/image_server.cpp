@@ -14,6 +14,7 @@
 #include "param_info.hpp"
 #include "semservo/config/daemon_config.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/net/daemon.hpp"
 #include "semservo/net/subscription.hpp"
 
 namespace semservo::image_server {
@@ -59,21 +60,11 @@ core::Result<std::uint16_t> ImageServer::start() {
     if (auto st = backend_.scan->set(name, value))
       return Error{st.code, "initial setting " + st.message()};
   }
-  net::ServerOptions so;
-  so.listen = opts_.listen;
-  so.session = opts_.session;
-  so.software = kSoftware;
-  so.peer_kind = "image-server";
-  so.authenticator = opts_.authenticator;
-  so.insecure_no_auth = opts_.insecure_no_auth;
-  so.tls = opts_.tls;
-  server_ = std::make_unique<net::Server>(io_.get_executor(), so, *this);
-  auto port = server_->listen();
+  server_ = std::make_unique<net::Server>(
+      io_.get_executor(), net::daemon_server_options(opts_, kSoftware, "image-server"), *this);
+  auto port = net::listen_and_write_port(*server_, opts_.port_file);
   if (!port) return port.error();
   port_ = *port;
-  if (!opts_.port_file.empty()) {
-    if (auto st = net::write_port_file(opts_.port_file, port_)) return st;
-  }
   server_->start();
   io_thread_ = std::thread([this] {
     core::name_this_thread("imgsrv-net");
@@ -97,10 +88,7 @@ void ImageServer::stop() {
   if (backend_.interrupt) backend_.interrupt();
   cv_.notify_all();
   if (acq_thread_.joinable()) acq_thread_.join();
-  const auto until =
-      std::chrono::steady_clock::now() + opts_.shutdown_deadline + std::chrono::milliseconds(200);
-  while (server_->session_count() > 0 && std::chrono::steady_clock::now() < until)
-    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  net::wait_sessions_closed(*server_, opts_.shutdown_deadline);
   io_.stop();
   if (io_thread_.joinable()) io_thread_.join();
 }
