@@ -50,6 +50,23 @@ struct FaultPlan {
   static core::Result<FaultPlan> from_toml_file(const std::string& path);
 };
 
+/// Artefacts of a real SEM's fast scan and detector chain, each off by default (thesis eq. 2.2
+/// places them in scan time). Offsets and hum are in the signal units of `detector_noise`.
+/// Preset "fast_scan_real_detector" turns them all on at a level seen on real fast scans.
+struct ScanArtefacts {
+  double line_offset_sd = 0;     ///< per-line offset (beam current / detector drift), sd
+  double line_gain_sd = 0;       ///< per-line relative gain change, sd (0.02 = 2 %)
+  double jitter_px_rms = 0;      ///< line-start position error along x, RMS in pixels
+  double hum_amplitude = 0;      ///< mains pickup added to the signal, amplitude
+  double hum_hz = 50;            ///< mains frequency
+  double hum_phase_rad = 0;      ///< phase at the frame start (when not line-locked)
+  bool hum_line_locked = false;  ///< line trigger locked to the mains: same phase every line
+  double bandwidth_hz = 0;       ///< detector/amplifier bandwidth, causal along the scan; 0 = none
+
+  /// "none" or "fast_scan_real_detector"; throws std::invalid_argument naming the choices.
+  static ScanArtefacts preset(const std::string& name);
+};
+
 /// Everything that configures a World. Defaults: warmed-up tungsten SEM, virtual clock,
 /// thesis drift, gold on carbon at 10,000x.
 struct WorldConfig {
@@ -76,6 +93,7 @@ struct WorldConfig {
   double gripper_height_mm = 3;           ///< gripper tip above the stage reference
   double magnification = 0;               ///< initial magnification; 0 = the specimen preset's
   double charging_tau_s = 20;             ///< insulator charging time constant under the beam
+  ScanArtefacts artefacts;                ///< `[artefacts]` sub-table (`preset = "..."` + keys)
   PiezoStageConfig stage;
   FaultPlan faults;
 
@@ -104,6 +122,17 @@ struct Truth {
   /// True SNR of the last frame as delivered: std(clean) / std(image - clean), where clean is
   /// the noise-free pixel clipped and quantised like the image (a noise-free twin's frame).
   double snr_db = 0;
+  /// Noise of the last frame split by source: std of each part in grey levels of the delivered
+  /// image (white = shot + detector), the row-stripe share of the noise variance (var over rows
+  /// of each row's mean noise / total noise var) and the lag-1 correlation of the noise along
+  /// the scan. Jitter moves where the beam samples, so it is signal (as drift is): its RMS in
+  /// px is reported, its variance is not in snr_db.
+  struct Noise {
+    double white_std = 0, line_offset_std = 0, line_gain_std = 0, hum_std = 0, total_std = 0;
+    double line_noise_fraction = 0;
+    double scan_correlation = 0;
+    double jitter_px_rms = 0;
+  } noise;
   double image_rotation_deg = 0;  ///< scan rotation + lens rotation
   double stage_rotation_deg = 0;
   double probe_diameter_nm = 0;  ///< in-focus probe (FWHM)

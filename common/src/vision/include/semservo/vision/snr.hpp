@@ -42,6 +42,11 @@ struct SnrEstimate {
   double noise_std = 0;   ///< grey levels of the input image
   double signal_std = 0;  ///< grey levels of the input image
   std::string method;
+  // The noise's structure, estimated from the frame alone (default estimator; 0 otherwise):
+  double white_noise_std = 0;      ///< the part independent from pixel to pixel (grey levels)
+  double line_noise_fraction = 0;  ///< share of the noise variance in row stripes, 0..1
+  double scan_correlation = 0;     ///< lag-1 correlation of the noise along the fast-scan axis x
+  double jitter_px = 0;            ///< RMS line-start jitter along x seen in the frame (px)
 };
 
 struct SnrOptions {
