@@ -134,7 +134,9 @@ void RasterSegments::set_motion_margin(const std::vector<LineState>* all_lines) 
     }
     motion_px_ = std::min(8.0, std::ceil(dev) + 1.0);
   }
-  m_ = static_cast<int>(std::ceil(3.5 * smax_ + motion_px_ + 2 * k_ + 2));
+  // Line-start jitter moves the samples by up to ~6 sigma more (raster px).
+  const double jitter_px = 6 * job_->artefacts.jitter_px_rms * q_;
+  m_ = static_cast<int>(std::ceil(3.5 * smax_ + motion_px_ + jitter_px + 2 * k_ + 2));
 }
 
 void RasterSegments::render_line(const LineState& L, int j, float* clean) {
@@ -149,8 +151,10 @@ void RasterSegments::render_line(const LineState& L, int j, float* clean) {
     build_segment(j, std::min(H_, j + std::max(1, 512 / q_)), L);  // <= 512 raster rows
     sdx = sdy = gdx = gdy = 0;
   }
-  sample_row(spec_, sdx, sdy, j, clean, false);
-  if (job_->has_gripper) sample_row(grip_, gdx, gdy, j, clean, true);
+  // Line-start jitter: the whole line's samples land L.jitter_px frame px off along x.
+  const double jx = L.jitter_px * q_;
+  sample_row(spec_, sdx + jx, sdy, j, clean, false);
+  if (job_->has_gripper) sample_row(grip_, gdx + jx, gdy, j, clean, true);
 }
 
 void RasterSegments::build_segment(int ja, int jb, const LineState& r) {

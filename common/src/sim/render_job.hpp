@@ -8,6 +8,7 @@
 #include <utility>
 
 #include "semservo/sim/specimen.hpp"
+#include "semservo/sim/world.hpp"
 
 namespace semservo::sim {
 
@@ -94,13 +95,16 @@ struct RenderJob {
   double astig_x_um = 0, astig_y_um = 0;
   double brightness = 50, contrast = 50;
   std::uint64_t noise_seed = 1;
-  double contrast_k = 1;  ///< pixel contrast share relative to the preset's operating point
+  double contrast_k = 1;    ///< pixel contrast share relative to the preset's operating point
+  ScanArtefacts artefacts;  ///< line offset/gain, jitter, hum, detector bandwidth (all off: none)
 };
 
 /// Where the scene is while one line pass is scanned.
 struct LineState {
   double spec_x_um = 0, spec_y_um = 0;  ///< chamber displacement of the specimen (stage + drift)
   double grip_x_um = 0, grip_y_um = 0;  ///< chamber displacement of the gripper (manip + drift)
+  /// Line-start position error along x (frame px): where the beam samples, so it is signal.
+  double jitter_px = 0;
 };
 
 }  // namespace semservo::sim

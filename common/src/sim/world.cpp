@@ -11,6 +11,7 @@
 #include <thread>
 #include <utility>
 
+#include "artefacts.hpp"
 #include "detector.hpp"
 #include "raster_segment.hpp"
 #include "render_job.hpp"
@@ -448,6 +449,7 @@ RenderJob World::Impl::snapshot(const WorldConfig& cfg, const core::FocusCurve& 
   job.eff = cfg.collection_efficiency;
   job.det_noise = cfg.detector_noise;
   job.shot_noise = cfg.shot_noise;
+  job.artefacts = cfg.artefacts;
   job.dark_um = cfg.dark_defocus_um;
   h.stigmator_x = s.stigmator_x;  // the setting, before it becomes um below
   h.stigmator_y = s.stigmator_y;
@@ -581,6 +583,7 @@ core::Result<double> World::scan_lines(const RenderJob& job, const ScanTimeline&
     segments.set_motion_margin(&all_ls);
   }
   image.create(H, W, s.bit_depth == 16 ? CV_16UC1 : CV_8UC1);
+  const FrameArtefacts artefacts(job.artefacts, job.noise_seed, n_fp, H, n_lp);
   Detector detector(job, n_fp, n_lp);
   std::vector<float> clean(static_cast<std::size_t>(W));
   constexpr int kChunk = 32;
@@ -601,8 +604,9 @@ core::Result<double> World::scan_lines(const RenderJob& job, const ScanTimeline&
       }
       for (int j = jc; j < je; ++j) {
         for (int lp = 0; lp < n_lp; ++lp) {
-          segments.render_line(chunk_ls[static_cast<std::size_t>((j - jc) * n_lp + lp)], j,
-                               clean.data());
+          LineState& L = chunk_ls[static_cast<std::size_t>((j - jc) * n_lp + lp)];
+          L.jitter_px = artefacts.at(fp, j, lp).jitter_px;
+          segments.render_line(L, j, clean.data());
           detector.measure_pass(clean.data(), j, fp, lp);
         }
         detector.end_line(j, fp, image);

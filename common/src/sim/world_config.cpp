@@ -1,10 +1,12 @@
 #include <fmt/format.h>
 #include <toml++/toml.h>
 
+#include <cmath>
 #include <cstdint>
 #include <fstream>
 #include <set>
 #include <sstream>
+#include <stdexcept>
 
 #include "semservo/sim/world.hpp"
 
@@ -134,7 +136,54 @@ core::Status parse_faults(const toml::table& t, FaultPlan& f, const std::string&
   return {};
 }
 
+// `[artefacts]`: `preset = "..."` first, then any field overriding it.
+core::Status parse_artefacts(const toml::table& t, ScanArtefacts& a, const std::string& ctx) {
+  SEMSERVO_TRY(
+      check_keys(t,
+                 {"preset", "line_offset_sd", "line_gain_sd", "jitter_px_rms", "hum_amplitude",
+                  "hum_hz", "hum_phase_rad", "hum_line_locked", "bandwidth_hz"},
+                 ctx));
+  if (t.get("preset")) {
+    std::string name;
+    SEMSERVO_TRY(get(t, "preset", name, ctx));
+    try {
+      a = ScanArtefacts::preset(name);
+    } catch (const std::exception& e) {
+      return bad(ctx + "preset: " + e.what());
+    }
+  }
+  SEMSERVO_TRY(get(t, "line_offset_sd", a.line_offset_sd, ctx));
+  SEMSERVO_TRY(get(t, "line_gain_sd", a.line_gain_sd, ctx));
+  SEMSERVO_TRY(get(t, "jitter_px_rms", a.jitter_px_rms, ctx));
+  SEMSERVO_TRY(get(t, "hum_amplitude", a.hum_amplitude, ctx));
+  SEMSERVO_TRY(get(t, "hum_hz", a.hum_hz, ctx));
+  SEMSERVO_TRY(get(t, "hum_phase_rad", a.hum_phase_rad, ctx));
+  SEMSERVO_TRY(get(t, "hum_line_locked", a.hum_line_locked, ctx));
+  SEMSERVO_TRY(get(t, "bandwidth_hz", a.bandwidth_hz, ctx));
+  return {};
+}
+
 }  // namespace
+
+ScanArtefacts ScanArtefacts::preset(const std::string& name) {
+  ScanArtefacts a;
+  if (name == "none") return a;
+  if (name == "fast_scan_real_detector") {
+    // Chosen for the default operating point (gold on carbon, 360 ns dwell, 512 x 512):
+    // docs/simulator.md, "Scan artefacts", gives the figures they produce.
+    a.line_offset_sd = 0.012;
+    a.line_gain_sd = 0.02;
+    a.jitter_px_rms = 0.3;
+    a.hum_amplitude = 0.006;
+    a.hum_hz = 50;
+    a.hum_phase_rad = 0;
+    a.hum_line_locked = false;
+    a.bandwidth_hz = 750e3;
+    return a;
+  }
+  throw std::invalid_argument(
+      fmt::format("unknown artefacts preset '{}' (one of none, fast_scan_real_detector)", name));
+}
 
 core::Result<FaultPlan> FaultPlan::from_toml_string(std::string_view text) {
   toml::table t;
@@ -198,7 +247,8 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
                            "charging_tau_s",
                            "stage",
                            "faults",
-                           "fault_plan"},
+                           "fault_plan",
+                           "artefacts"},
                           ctx));
   SEMSERVO_TRY(get(t, "specimen", c.specimen, ctx));
   SEMSERVO_TRY(get(t, "seed", c.seed, ctx));
@@ -252,6 +302,11 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
     const toml::table* ft = n->as_table();
     if (!ft) return bad(ctx + "faults: expected a table");
     SEMSERVO_TRY(parse_faults(*ft, c.faults, ctx + "faults."));
+  }
+  if (const toml::node* n = t.get("artefacts")) {
+    const toml::table* at = n->as_table();
+    if (!at) return bad(ctx + "artefacts: expected a table");
+    SEMSERVO_TRY(parse_artefacts(*at, c.artefacts, ctx + "artefacts."));
   }
   if (t.get("fault_plan")) {
     std::string path;
@@ -329,6 +384,14 @@ core::Status WorldConfig::validate() const {
   SEMSERVO_TRY(range("stage.creep_gamma", stage.creep_gamma, 0, 0.1));
   SEMSERVO_TRY(range("stage.settle_ms", stage.settle_ms, 0, 1e4));
   SEMSERVO_TRY(range("stage.initial_v", stage.initial_v, stage.u_min_v, stage.u_max_v));
+  SEMSERVO_TRY(range("artefacts.line_offset_sd", artefacts.line_offset_sd, 0, 1));
+  SEMSERVO_TRY(range("artefacts.line_gain_sd", artefacts.line_gain_sd, 0, 0.5));
+  SEMSERVO_TRY(range("artefacts.jitter_px_rms", artefacts.jitter_px_rms, 0, 10));
+  SEMSERVO_TRY(range("artefacts.hum_amplitude", artefacts.hum_amplitude, 0, 1));
+  SEMSERVO_TRY(range("artefacts.hum_hz", artefacts.hum_hz, 0.01, 1e6));
+  SEMSERVO_TRY(range("artefacts.hum_phase_rad", artefacts.hum_phase_rad, -2 * M_PI, 2 * M_PI));
+  if (artefacts.bandwidth_hz != 0)
+    SEMSERVO_TRY(range("artefacts.bandwidth_hz", artefacts.bandwidth_hz, 1, 1e12));
   for (int i = 0; i < 3; ++i) {
     SEMSERVO_TRY(range("stage.loop_width", stage.loop_width[i], 0.005, 0.4));
     SEMSERVO_TRY(range("stage.skew", stage.skew[i], -0.5, 0.5));
