@@ -8,16 +8,21 @@ namespace {
 constexpr double kElectronC = 1.602176634e-19;
 }  // namespace
 
-Detector::Detector(const RenderJob& job, int frame_passes, int line_passes)
+Detector::Detector(const RenderJob& job, const ScanTimeline& timeline,
+                   const FrameArtefacts& artefacts)
     : job_(job),
+      timeline_(timeline),
+      art_(artefacts),
       fast_normal_(FastNormal::instance()),
       small_poisson_(SmallPoisson::instance()),
       W_(job.s.out_w()),
-      n_fp_(frame_passes),
-      n_lp_(line_passes),
+      n_fp_(timeline.frame_passes()),
+      n_lp_(timeline.line_passes()),
       bits_(static_cast<int>(job.s.bit_depth)),
       line_s_(static_cast<std::size_t>(W_)),
-      line_m_(static_cast<std::size_t>(W_)) {
+      line_m_(static_cast<std::size_t>(W_)),
+      row_d_(static_cast<std::size_t>(W_)),
+      row_share_(static_cast<std::size_t>(W_)) {
   const SemSettings& s = job.s;
   // Electrons and detector noise of one pass; the passes are averaged.
   const double n_ref = job.eff * s.probe_current_pa * 1e-12 * s.dwell_ns * 1e-9 / kElectronC;
@@ -35,6 +40,16 @@ Detector::Detector(const RenderJob& job, int frame_passes, int line_passes)
   fgain_ = static_cast<float>(gain), foff_ = static_cast<float>(offset - 0.5 * gain);
   fdet_ = static_cast<float>(det_sigma), ffull_ = static_cast<float>(full);
   shot_ = job.shot_noise && n_ref > 0;
+  const ScanArtefacts& a = artefacts.config();
+  art_on_ = a.line_offset_sd > 0 || a.line_gain_sd > 0 || a.hum_amplitude > 0 || a.bandwidth_hz > 0;
+  if (!art_on_) return;
+  // First-order low-pass, tau = 1 / (2 pi bandwidth), stepped by the pixel time.
+  if (a.bandwidth_hz > 0)
+    lp_alpha_ =
+        static_cast<float>(1.0 - std::exp(-timeline.pixel_ns() * 1e-9 * 2 * M_PI * a.bandwidth_hz));
+  const auto w = static_cast<std::size_t>(W_);
+  pass_s_.resize(w), pass_m_.resize(w), hum_.assign(w, 0.0f), line_c_.resize(4 * w);
+  if (n_fp_ > 1) acc_c_ = cv::Mat::zeros(s.out_h(), 4 * W_, CV_32F);
 }
 
 void Detector::measure_pass(const float* clean, int j, int fp, int lp) {
@@ -50,8 +65,10 @@ void Detector::measure_pass(const float* clean, int j, int fp, int lp) {
   const float fn_ref = fn_ref_, inv_ref = inv_ref_, fdet = fdet_;
   const FastNormal& fast_normal = fast_normal_;
   const SmallPoisson& small_poisson = small_poisson_;
-  float* line_s = line_s_.data();
-  float* line_m = line_m_.data();
+  // With artefacts the pass goes to its own buffers first (add_artefact_pass sums it).
+  const bool first = art_on_ || lp == 0;
+  float* line_s = art_on_ ? pass_s_.data() : line_s_.data();
+  float* line_m = art_on_ ? pass_m_.data() : line_m_.data();
   for (int i = 0; i < W; ++i) {
     const float sig = std::max(0.0f, clean[i] * lgain);
     float meas = sig;
@@ -66,10 +83,65 @@ void Detector::measure_pass(const float* clean, int j, int fp, int lp) {
       meas = cnt * inv_ref;
     }
     meas += fdet * fast_normal(static_cast<std::uint32_t>(rbits >> 32));
-    if (lp == 0) {
+    if (first) {
       line_s[i] = sig, line_m[i] = meas;
     } else {
       line_s[i] += sig, line_m[i] += meas;
+    }
+  }
+  if (art_on_) add_artefact_pass(j, fp, lp);
+}
+
+void Detector::hum_of_pass(int j, int fp, int lp) {
+  const ScanArtefacts& a = art_.config();
+  if (a.hum_amplitude <= 0) return;
+  // Pixel i is scanned at pass_time + i (t_D + t_d) (eq. 2.2). Line-locked: the line trigger
+  // waits for the same mains phase, so every line starts at hum_phase_rad. Otherwise the mains
+  // runs on with the world clock (phase hum_phase_rad at t = 0).
+  double cycles0 = 0;
+  if (!a.hum_line_locked) {
+    const double t_s = static_cast<double>(timeline_.pass_time(fp, j, lp)) * 1e-9;
+    cycles0 = std::fmod(a.hum_hz * t_s, 1.0);
+  }
+  const double phi0 = 2 * M_PI * cycles0 + a.hum_phase_rad;
+  const double dphi = 2 * M_PI * a.hum_hz * timeline_.pixel_ns() * 1e-9;
+  for (int i = 0; i < W_; ++i)
+    hum_[static_cast<std::size_t>(i)] =
+        static_cast<float>(a.hum_amplitude * std::sin(phi0 + i * dphi));
+}
+
+// The amplifier chain after the detector: out = g (signal + noise) + offset + hum, low-passed
+// causally along the scan. Every part goes through the same linear filter, so the clean twin is
+// the low-passed signal and each noise source stays separate. At the line start the filter has
+// settled during the line dead time on everything but the white noise (its state starts at 0).
+void Detector::add_artefact_pass(int j, int fp, int lp) {
+  const LineDraw& d = art_.at(fp, j, lp);
+  hum_of_pass(j, fp, lp);
+  const auto g = static_cast<float>(d.gain), off = static_cast<float>(d.offset);
+  const float alpha = lp_alpha_;
+  const int W = W_;
+  const bool first = lp == 0;
+  const float* ps = pass_s_.data();
+  const float* pm = pass_m_.data();
+  const float* hum = hum_.data();
+  float* line_s = line_s_.data();
+  float* line_m = line_m_.data();
+  float* cw = line_c_.data();
+  float* cg = cw + W;
+  float* co = cg + W;
+  float* ch = co + W;
+  float ys = ps[0], yw = 0, yg = (g - 1) * ps[0], yo = off, yh = hum[0];
+  for (int i = 0; i < W; ++i) {
+    ys += alpha * (ps[i] - ys);
+    yw += alpha * (g * (pm[i] - ps[i]) - yw);
+    yg += alpha * ((g - 1) * ps[i] - yg);
+    yo += alpha * (off - yo);
+    yh += alpha * (hum[i] - yh);
+    const float meas = ys + yw + yg + yo + yh;
+    if (first) {
+      line_s[i] = ys, line_m[i] = meas, cw[i] = yw, cg[i] = yg, co[i] = yo, ch[i] = yh;
+    } else {
+      line_s[i] += ys, line_m[i] += meas, cw[i] += yw, cg[i] += yg, co[i] += yo, ch[i] += yh;
     }
   }
 }
@@ -79,6 +151,11 @@ void Detector::end_line(int j, int fp, cv::Mat& image) {
     float* as = acc_sig_.ptr<float>(j);
     float* am = acc_meas_.ptr<float>(j);
     for (int i = 0; i < W_; ++i) as[i] += line_s_[i], am[i] += line_m_[i];
+    if (art_on_) {
+      float* ac = acc_c_.ptr<float>(j);
+      for (int i = 0; i < 4 * W_; ++i) ac[i] += line_c_[static_cast<std::size_t>(i)];
+      if (fp == n_fp_ - 1) std::copy(ac, ac + 4 * W_, line_c_.begin());
+    }
     if (fp < n_fp_ - 1) return;
     std::copy(as, as + W_, line_s_.begin());
     std::copy(am, am + W_, line_m_.begin());
@@ -96,6 +173,7 @@ void Detector::deliver_row(void* rowp) {
   const float inv_pass = inv_pass_, foff = foff_, fgain = fgain_, ffull = ffull_;
   const float* line_s = line_s_.data();
   const float* line_m = line_m_.data();
+  float* row_d = row_d_.data();
   double sc = 0, sc2 = 0, sn = 0, sn2 = 0;
   for (int i = 0; i < W; ++i) {
     const float sig = line_s[i] * inv_pass, meas = line_m[i] * inv_pass;
@@ -105,6 +183,7 @@ void Detector::deliver_row(void* rowp) {
     const auto qc = static_cast<int>(std::min(std::max(vc, 0.0f), 1.0f) * ffull + 0.5f);
     const double d = q - qc;
     sc += qc, sc2 += double(qc) * qc, sn += d, sn2 += d * d;
+    row_d[i] = static_cast<float>(d);
     if (bits == 16)
       static_cast<std::uint16_t*>(rowp)[i] = static_cast<std::uint16_t>(q);
     else
@@ -112,6 +191,48 @@ void Detector::deliver_row(void* rowp) {
   }
   sum_c_ += sc, sum_c2_ += sc2, sum_n_ += sn, sum_n2_ += sn2;
   n_ += static_cast<std::size_t>(W_);
+  row_noise_stats(line_s, line_m);
+}
+
+void Detector::row_noise_stats(const float* line_s, const float* line_m) {
+  const int W = W_;
+  const float* d = row_d_.data();
+  // Row mean, and the within-row lag-0 and lag-1 sums about it (the along-scan correlation
+  // of the noise, line stripes apart).
+  double m = 0;
+  for (int i = 0; i < W; ++i) m += d[i];
+  m /= W;
+  double e0 = 0, e1 = 0;
+  for (int i = 0; i < W; ++i) {
+    const double e = d[i] - m;
+    e0 += e * e;
+    if (i + 1 < W) e1 += e * (d[i + 1] - m);
+  }
+  sum_rm_ += m, sum_rm2_ += m * m, sum_e0_ += e0, sum_e1_ += e1;
+  ++rows_;
+  // Sources in grey levels of the delivered image. Where a pixel clips, each source keeps its
+  // share of what is left of the noise there (image - clean over the sum of the sources), so
+  // the sources add up to the noise delivered. Without artefacts all noise is white: the
+  // average measurement minus the average signal.
+  const float inv_pass = inv_pass_, foff = foff_, fgain = fgain_;
+  const double to_grey = static_cast<double>(inv_pass) * fgain * ffull_;
+  float* share = row_share_.data();
+  for (int i = 0; i < W; ++i) {
+    const float vc = foff + fgain * line_s[i] * inv_pass, v = foff + fgain * line_m[i] * inv_pass;
+    const double raw = to_grey * (line_m[i] - line_s[i]);
+    const bool clipped = !(vc > 0 && vc < 1 && v > 0 && v < 1);
+    share[i] = !clipped ? 1.0f : raw != 0 ? static_cast<float>(d[i] / raw) : 0.0f;
+  }
+  for (int k = 0; k < 4; ++k) {
+    if (!art_on_ && k > 0) break;
+    const float* c = art_on_ ? line_c_.data() + static_cast<std::size_t>(k) * W : nullptr;
+    double s1 = 0, s2 = 0;
+    for (int i = 0; i < W; ++i) {
+      const double v = share[i] * to_grey * (c ? c[i] : line_m[i] - line_s[i]);
+      s1 += v, s2 += v * v;
+    }
+    src_s_[k] += s1, src_s2_[k] += s2;
+  }
 }
 
 double Detector::snr_db() const {
@@ -121,6 +242,27 @@ double Detector::snr_db() const {
   const double mean_n = sum_n_ / n_;
   const double var_n = std::max(sum_n2_ / n_ - mean_n * mean_n, 0.0);
   return var_n > 0 ? 10 * std::log10(std::max(var_c, 1e-30) / var_n) : 300.0;
+}
+
+Truth::Noise Detector::noise() const {
+  Truth::Noise t;
+  if (n_ == 0) return t;
+  const auto n = static_cast<double>(n_);
+  auto sd = [n](double s1, double s2) {
+    return std::sqrt(std::max(s2 / n - (s1 / n) * (s1 / n), 0.0));
+  };
+  t.white_std = sd(src_s_[0], src_s2_[0]);
+  t.line_gain_std = sd(src_s_[1], src_s2_[1]);
+  t.line_offset_std = sd(src_s_[2], src_s2_[2]);
+  t.hum_std = sd(src_s_[3], src_s2_[3]);
+  t.total_std = sd(sum_n_, sum_n2_);
+  const auto rows = static_cast<double>(rows_);
+  const double var_rm = std::max(sum_rm2_ / rows - (sum_rm_ / rows) * (sum_rm_ / rows), 0.0);
+  if (t.total_std > 0) t.line_noise_fraction = var_rm / (t.total_std * t.total_std);
+  // Lag-1 over lag-0 of the within-row deviations, each per pair / per pixel.
+  if (sum_e0_ > 0 && W_ > 1) t.scan_correlation = (sum_e1_ / (rows * (W_ - 1))) / (sum_e0_ / n);
+  t.jitter_px_rms = art_.jitter_rms_px();
+  return t;
 }
 
 }  // namespace semservo::sim

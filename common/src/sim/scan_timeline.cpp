@@ -15,7 +15,8 @@ ScanTimeline::ScanTimeline(const SemSettings& s, double pixel_dead_ns, double li
                         (H - 1) * line_dead_ns);
   t_end_ = t0_ + static_cast<std::int64_t>(frame_ns_);
   pass_frame_ns_ = frame_ns_ / n_fp_;
-  pass_line_ns_ = W * (s.dwell_ns + pixel_dead_ns);
+  pixel_ns_ = s.dwell_ns + pixel_dead_ns;
+  pass_line_ns_ = W * pixel_ns_;
 }
 
 std::int64_t ScanTimeline::pass_time(int fp, int j, int lp) const {

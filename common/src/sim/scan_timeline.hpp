@@ -27,6 +27,10 @@ class ScanTimeline {
   int line_passes() const { return n_lp_; }
   int passes() const { return n_fp_ * n_lp_; }
 
+  /// One pixel's share of a line pass, t_D + t_d (eq. 2.2): pixel i of a pass is scanned at
+  /// pass_time + i pixel_ns.
+  double pixel_ns() const { return pixel_ns_; }
+
   /// Scan time of line j's pass lp within frame pass fp.
   std::int64_t pass_time(int fp, int j, int lp) const;
 
@@ -40,7 +44,7 @@ class ScanTimeline {
 
  private:
   std::int64_t t0_ = 0, t_end_ = 0;
-  double line_ns_ = 0, frame_ns_ = 0, pass_frame_ns_ = 0, pass_line_ns_ = 0;
+  double line_ns_ = 0, frame_ns_ = 0, pass_frame_ns_ = 0, pass_line_ns_ = 0, pixel_ns_ = 0;
   int lines_ = 0, n_fp_ = 1, n_lp_ = 1;
 };
 

@@ -98,6 +98,7 @@ struct World::Impl {
   /// pixel contrast share there is the reference the yields are calibrated at.
   double ref_pixel512_um = 0.02123, ref_kv = 15, ref_contrast_share = 1;
   double last_snr_db = 0;
+  Truth::Noise last_noise;
   core::FramePtr last_frame;
   /// Wall time the last rendered frame took (virtual clock): what a repeat of it takes.
   std::chrono::steady_clock::duration last_render_wall{};
@@ -543,7 +544,8 @@ core::Result<core::FramePtr> World::acquire() {
     return frozen;
   }
 
-  auto snr_db = scan_lines(job, timeline, frame->image);
+  Truth::Noise noise;
+  auto snr_db = scan_lines(job, timeline, frame->image, noise);
   if (!snr_db) return snr_db.error();
   const std::int64_t header_origin = cfg_.real_time ? impl_->epoch_origin_ns : 0;
   fill_header(frame->header, job, curve_.wd_mm(job.s.focus_pos),
@@ -553,6 +555,7 @@ core::Result<core::FramePtr> World::acquire() {
     auto& I = *impl_;
     ++I.frames;
     I.last_snr_db = *snr_db;
+    I.last_noise = noise;
     if (job.insulating) I.update_charge(job.s, timeline, cfg_.charging_tau_s);
     I.last_frame = frame;
     I.last_render_wall = std::chrono::steady_clock::now() - wall_start;
@@ -565,7 +568,7 @@ core::Result<core::FramePtr> World::acquire() {
 }
 
 core::Result<double> World::scan_lines(const RenderJob& job, const ScanTimeline& timeline,
-                                       cv::Mat& image) {
+                                       cv::Mat& image, Truth::Noise& noise) {
   const SemSettings& s = job.s;
   const int W = s.out_w(), H = s.out_h();
   const int n_fp = timeline.frame_passes(), n_lp = timeline.line_passes();
@@ -584,7 +587,7 @@ core::Result<double> World::scan_lines(const RenderJob& job, const ScanTimeline&
   }
   image.create(H, W, s.bit_depth == 16 ? CV_16UC1 : CV_8UC1);
   const FrameArtefacts artefacts(job.artefacts, job.noise_seed, n_fp, H, n_lp);
-  Detector detector(job, n_fp, n_lp);
+  Detector detector(job, timeline, artefacts);
   std::vector<float> clean(static_cast<std::size_t>(W));
   constexpr int kChunk = 32;
   for (int fp = 0; fp < n_fp; ++fp) {
@@ -613,6 +616,7 @@ core::Result<double> World::scan_lines(const RenderJob& job, const ScanTimeline&
       }
     }
   }
+  noise = detector.noise();
   return detector.snr_db();
 }
 
@@ -688,6 +692,7 @@ Truth World::truth() const {
       probe_d0_nm(s.beam_kv, s.probe_current_pa, alpha, t.focal_plane_wd_mm, tungsten);
   t.depth_of_focus_um = s.pixel_um() / alpha;  // eq. 4.2 with delta_sample = pixel size
   t.snr_db = I.last_snr_db;
+  t.noise = I.last_noise;
   t.gripper_um = {I.gripper.tip_x_um + I.manip_um[0], I.gripper.tip_y_um + I.manip_um[1],
                   I.gripper.height_mm * 1e3 - I.manip_um[2]};
   t.gripper_opening_um = I.gripper.opening_um;
@@ -726,6 +731,14 @@ std::string World::truth_json(const std::vector<double>& drift_at_s) const {
   j["drift_nm"] = t.drift_nm;
   j["pixel_size_nm"] = t.pixel_size_nm;
   j["snr_db"] = t.snr_db;
+  j["noise"] = {{"white_std", t.noise.white_std},
+                {"line_offset_std", t.noise.line_offset_std},
+                {"line_gain_std", t.noise.line_gain_std},
+                {"hum_std", t.noise.hum_std},
+                {"total_std", t.noise.total_std},
+                {"line_noise_fraction", t.noise.line_noise_fraction},
+                {"scan_correlation", t.noise.scan_correlation},
+                {"jitter_px_rms", t.noise.jitter_px_rms}};
   j["image_rotation_deg"] = t.image_rotation_deg;
   j["stage_rotation_deg"] = t.stage_rotation_deg;
   j["probe_diameter_nm"] = t.probe_diameter_nm;

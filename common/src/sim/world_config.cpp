@@ -171,14 +171,14 @@ ScanArtefacts ScanArtefacts::preset(const std::string& name) {
   if (name == "fast_scan_real_detector") {
     // Chosen for the default operating point (gold on carbon, 360 ns dwell, 512 x 512):
     // docs/simulator.md, "Scan artefacts", gives the figures they produce.
-    a.line_offset_sd = 0.012;
-    a.line_gain_sd = 0.02;
+    a.line_offset_sd = 0.09;
+    a.line_gain_sd = 0.06;
     a.jitter_px_rms = 0.3;
-    a.hum_amplitude = 0.006;
+    a.hum_amplitude = 0.05;
     a.hum_hz = 50;
     a.hum_phase_rad = 0;
     a.hum_line_locked = false;
-    a.bandwidth_hz = 750e3;
+    a.bandwidth_hz = 850e3;
     return a;
   }
   throw std::invalid_argument(

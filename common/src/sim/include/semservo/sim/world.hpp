@@ -216,9 +216,10 @@ class World {
  private:
   struct Impl;
   /// Renders the frame's lines pass by pass at the times `timeline` scans them; returns the
-  /// truth's SNR of the delivered image (Errc::cancelled when interrupted in real time).
+  /// truth's SNR of the delivered image and its noise by source (Errc::cancelled when
+  /// interrupted in real time).
   core::Result<double> scan_lines(const RenderJob& job, const ScanTimeline& timeline,
-                                  cv::Mat& image);
+                                  cv::Mat& image, Truth::Noise& noise);
   /// Sleeps in 200 us steps until done(); false once interrupt() was called.
   template <class Done>
   bool sleep_until(Done&& done) const;
