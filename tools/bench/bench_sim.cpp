@@ -76,8 +76,18 @@ void BM_render_stepped(benchmark::State& state) {
   time_acquire(state, w);
 }
 
+// Gold on carbon at 512 x 512 with the fast_scan_real_detector artefacts (line offset/gain,
+// jitter, hum, detector bandwidth): the cost of the artefact path over BM_render_gold_on_carbon.
+void BM_render_artefacts(benchmark::State& state) {
+  sim::WorldConfig cfg;
+  cfg.artefacts = sim::ScanArtefacts::preset("fast_scan_real_detector");
+  sim::World w(cfg);
+  time_acquire(state, w);
+}
+
 }  // namespace
 
+BENCHMARK(BM_render_artefacts)->Unit(benchmark::kMillisecond)->MeasureProcessCPUTime();
 BENCHMARK(BM_render_gold_on_carbon)
     ->Arg(512)
     ->Arg(2048)

@@ -5,6 +5,8 @@
 //   sim_experiments snr-kv       SNR and mean signal vs accelerating voltage (SE yield curve)
 //   sim_experiments repeat       noise std vs truth for frame_repeat / line_repeat 1, 4, 16
 //   sim_experiments defaults     true SNR at each specimen's default operating point
+//   sim_experiments artefacts    the fast_scan_real_detector preset at the default operating
+//                                point: the truth's noise split for 8 seeds from --seed
 // Options: --seed N (default 1), --frames N (frames averaged per point, default 3).
 #include <cmath>
 #include <cstdio>
@@ -137,6 +139,30 @@ void defaults(const Opts& o) {
   }
 }
 
+void artefacts(const Opts& o) {
+  std::printf("# preset fast_scan_real_detector, gold on carbon 512 x 512, 360 ns, 8 bit\n");
+  std::printf(
+      "seed frame snr_db  total  white  offset gain  hum   line_frac scan_corr jitter_px "
+      "snr_db_none\n");
+  for (std::uint64_t seed = o.seed; seed < o.seed + 8; ++seed) {
+    sim::WorldConfig c;
+    c.seed = seed;
+    sim::World plain(c);
+    c.artefacts = sim::ScanArtefacts::preset("fast_scan_real_detector");
+    sim::World w(c);
+    for (int f = 0; f < o.frames; ++f) {
+      if (!w.acquire() || !plain.acquire()) std::exit(2);
+      const sim::Truth t = w.truth();
+      const sim::Truth::Noise& n = t.noise;
+      std::printf(
+          "%-4llu %-5d %-7.2f %-6.2f %-6.2f %-6.2f %-5.2f %-5.2f %-9.3f %-9.3f %-9.3f %.2f\n",
+          static_cast<unsigned long long>(seed), f, t.snr_db, n.total_std, n.white_std,
+          n.line_offset_std, n.line_gain_std, n.hum_std, n.line_noise_fraction, n.scan_correlation,
+          n.jitter_px_rms, plain.truth().snr_db);
+    }
+  }
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -160,9 +186,12 @@ int main(int argc, char** argv) {
     repeat(o);
   else if (what == "defaults")
     defaults(o);
+  else if (what == "artefacts")
+    artefacts(o);
   else {
     std::fprintf(stderr,
-                 "usage: sim_experiments snr-mag|snr-kv|repeat|defaults [--seed N] [--frames N]\n");
+                 "usage: sim_experiments snr-mag|snr-kv|repeat|defaults|artefacts [--seed N] "
+                 "[--frames N]\n");
     return 2;
   }
   return 0;

@@ -21,7 +21,6 @@ Detector::Detector(const RenderJob& job, const ScanTimeline& timeline,
       bits_(static_cast<int>(job.s.bit_depth)),
       line_s_(static_cast<std::size_t>(W_)),
       line_m_(static_cast<std::size_t>(W_)),
-      row_d_(static_cast<std::size_t>(W_)),
       row_share_(static_cast<std::size_t>(W_)) {
   const SemSettings& s = job.s;
   // Electrons and detector noise of one pass; the passes are averaged.
@@ -105,9 +104,14 @@ void Detector::hum_of_pass(int j, int fp, int lp) {
   }
   const double phi0 = 2 * M_PI * cycles0 + a.hum_phase_rad;
   const double dphi = 2 * M_PI * a.hum_hz * timeline_.pixel_ns() * 1e-9;
-  for (int i = 0; i < W_; ++i)
-    hum_[static_cast<std::size_t>(i)] =
-        static_cast<float>(a.hum_amplitude * std::sin(phi0 + i * dphi));
+  // sin(phi0 + i dphi) by rotating a phasor: one sine and cosine per line, not per pixel.
+  const double cr = std::cos(dphi), sr = std::sin(dphi);
+  double c = std::cos(phi0), sn = std::sin(phi0);
+  for (int i = 0; i < W_; ++i) {
+    hum_[static_cast<std::size_t>(i)] = static_cast<float>(a.hum_amplitude * sn);
+    const double c1 = c * cr - sn * sr;
+    sn = sn * cr + c * sr, c = c1;
+  }
 }
 
 // The amplifier chain after the detector: out = g (signal + noise) + offset + hum, low-passed
@@ -173,8 +177,8 @@ void Detector::deliver_row(void* rowp) {
   const float inv_pass = inv_pass_, foff = foff_, fgain = fgain_, ffull = ffull_;
   const float* line_s = line_s_.data();
   const float* line_m = line_m_.data();
-  float* row_d = row_d_.data();
-  double sc = 0, sc2 = 0, sn = 0, sn2 = 0;
+  float* share = row_share_.data();
+  double sc = 0, sc2 = 0, sn = 0, sn2 = 0, s11 = 0, sw = 0, sw2 = 0, d_prev = 0, d_first = 0;
   for (int i = 0; i < W; ++i) {
     const float sig = line_s[i] * inv_pass, meas = line_m[i] * inv_pass;
     const float vc = foff + fgain * sig;
@@ -183,7 +187,15 @@ void Detector::deliver_row(void* rowp) {
     const auto qc = static_cast<int>(std::min(std::max(vc, 0.0f), 1.0f) * ffull + 0.5f);
     const double d = q - qc;
     sc += qc, sc2 += double(qc) * qc, sn += d, sn2 += d * d;
-    row_d[i] = static_cast<float>(d);
+    // The noise by source: where the pixel clips, what is left of its noise (d) over what the
+    // sources brought (dn) is the share each source keeps, so the sources add up to d.
+    const float v = vc + dn;
+    const bool clipped = !(vc > 0 && vc < 1 && v > 0 && v < 1);
+    const double raw = static_cast<double>(dn) * ffull;
+    share[i] = !clipped ? 1.0f : raw != 0 ? static_cast<float>(d / raw) : 0.0f;
+    const double white = clipped ? d : raw;  // all of it, without artefacts
+    sw += white, sw2 += white * white, s11 += d * d_prev, d_prev = d;
+    if (i == 0) d_first = d;
     if (bits == 16)
       static_cast<std::uint16_t*>(rowp)[i] = static_cast<std::uint16_t>(q);
     else
@@ -191,45 +203,24 @@ void Detector::deliver_row(void* rowp) {
   }
   sum_c_ += sc, sum_c2_ += sc2, sum_n_ += sn, sum_n2_ += sn2;
   n_ += static_cast<std::size_t>(W_);
-  row_noise_stats(line_s, line_m);
-}
-
-void Detector::row_noise_stats(const float* line_s, const float* line_m) {
-  const int W = W_;
-  const float* d = row_d_.data();
-  // Row mean, and the within-row lag-0 and lag-1 sums about it (the along-scan correlation
-  // of the noise, line stripes apart).
-  double m = 0;
-  for (int i = 0; i < W; ++i) m += d[i];
-  m /= W;
-  double e0 = 0, e1 = 0;
-  for (int i = 0; i < W; ++i) {
-    const double e = d[i] - m;
-    e0 += e * e;
-    if (i + 1 < W) e1 += e * (d[i + 1] - m);
+  // Row mean m, and the within-row lag-0 and lag-1 sums about it (the along-scan correlation
+  // of the noise, line stripes apart): sum (d_i - m)^2 and sum (d_i - m)(d_i+1 - m).
+  const double m = sn / W;
+  sum_rm_ += m, sum_rm2_ += m * m, ++rows_;
+  sum_e0_ += sn2 - W * m * m;
+  sum_e1_ += s11 - m * (2 * sn - d_first - d_prev) + (W - 1) * m * m;
+  if (!art_on_) {
+    src_s_[0] += sw, src_s2_[0] += sw2;
+    return;
   }
-  sum_rm_ += m, sum_rm2_ += m * m, sum_e0_ += e0, sum_e1_ += e1;
-  ++rows_;
-  // Sources in grey levels of the delivered image. Where a pixel clips, each source keeps its
-  // share of what is left of the noise there (image - clean over the sum of the sources), so
-  // the sources add up to the noise delivered. Without artefacts all noise is white: the
-  // average measurement minus the average signal.
-  const float inv_pass = inv_pass_, foff = foff_, fgain = fgain_;
-  const double to_grey = static_cast<double>(inv_pass) * fgain * ffull_;
-  float* share = row_share_.data();
-  for (int i = 0; i < W; ++i) {
-    const float vc = foff + fgain * line_s[i] * inv_pass, v = foff + fgain * line_m[i] * inv_pass;
-    const double raw = to_grey * (line_m[i] - line_s[i]);
-    const bool clipped = !(vc > 0 && vc < 1 && v > 0 && v < 1);
-    share[i] = !clipped ? 1.0f : raw != 0 ? static_cast<float>(d[i] / raw) : 0.0f;
-  }
+  // With artefacts: each source (signal units) at its pixel's share, in grey levels.
+  const double to_grey = static_cast<double>(inv_pass) * fgain * ffull;
   for (int k = 0; k < 4; ++k) {
-    if (!art_on_ && k > 0) break;
-    const float* c = art_on_ ? line_c_.data() + static_cast<std::size_t>(k) * W : nullptr;
+    const float* c = line_c_.data() + static_cast<std::size_t>(k) * W;
     double s1 = 0, s2 = 0;
     for (int i = 0; i < W; ++i) {
-      const double v = share[i] * to_grey * (c ? c[i] : line_m[i] - line_s[i]);
-      s1 += v, s2 += v * v;
+      const double x = share[i] * to_grey * c[i];
+      s1 += x, s2 += x * x;
     }
     src_s_[k] += s1, src_s2_[k] += s2;
   }

@@ -42,8 +42,6 @@ class Detector {
   /// Mains pickup at the scan time of every pixel of the pass into hum_.
   void hum_of_pass(int j, int fp, int lp);
   void deliver_row(void* row);
-  /// The row's noise statistics: d = image - clean (grey levels) and the sources (signal units).
-  void row_noise_stats(const float* line_s, const float* line_m);
 
   const RenderJob& job_;
   const ScanTimeline& timeline_;
@@ -61,7 +59,6 @@ class Detector {
   /// gain, line offset, hum; each W long, low-passed as the signal.
   std::vector<float> line_c_;
   cv::Mat acc_sig_, acc_meas_, acc_c_;  ///< sums over the frame passes (frame_repeat > 1)
-  std::vector<float> row_d_;            ///< the delivered row's image - clean
   std::vector<float> row_share_;        ///< share of its sources' noise a pixel delivers
   double sum_c_ = 0, sum_c2_ = 0, sum_n_ = 0, sum_n2_ = 0;
   double sum_rm_ = 0, sum_rm2_ = 0, sum_e0_ = 0, sum_e1_ = 0;  ///< row means, within-row lag 0/1
