@@ -89,29 +89,27 @@ sim::WorldConfig twin_of(sim::WorldConfig cfg) {
 struct Shot {
   cv::Mat image;  // CV_64F
   sim::Truth truth;
-  std::int64_t scan_start_ns = 0;
 };
 
-Shot shoot(const sim::WorldConfig& cfg, double contrast = kContrast) {
+// The first frame of a world at the test's display setting, scanned from start_s on.
+Shot shoot(const sim::WorldConfig& cfg, double start_s = 0) {
   sim::World w(cfg);
-  REQUIRE_FALSE(w.set_param("contrast", contrast));
-  if (contrast == kContrast) REQUIRE_FALSE(w.set_param("brightness", kBrightness));
-  auto r = w.acquire();
-  REQUIRE(r);
-  return {simtest::to_float((*r)->image), w.truth(),
-          static_cast<std::int64_t>((*r)->header.scan_start_ns)};
+  if (start_s > 0) w.advance_time_s(start_s);
+  REQUIRE_FALSE(w.set_param("contrast", kContrast));
+  REQUIRE_FALSE(w.set_param("brightness", kBrightness));
+  const cv::Mat img = simtest::to_float(acquire(w));
+  return {img, w.truth()};
 }
 
 // Delivered image minus its noise-free twin, and the twin.
 struct Noise {
   cv::Mat d, clean;
   sim::Truth truth;
-  std::int64_t scan_start_ns = 0;
 };
 
-Noise noise_of(const sim::WorldConfig& cfg, double contrast = kContrast) {
-  const Shot a = shoot(cfg, contrast), c = shoot(twin_of(cfg), contrast);
-  return {a.image - c.image, c.image, a.truth, a.scan_start_ns};
+Noise noise_of(const sim::WorldConfig& cfg, double start_s = 0) {
+  const Shot a = shoot(cfg, start_s), c = shoot(twin_of(cfg), start_s);
+  return {a.image - c.image, c.image, a.truth};
 }
 
 std::vector<double> row_means(const cv::Mat& d) {
@@ -299,17 +297,9 @@ TEST_CASE("mains hum lands at each pixel's scan time: the row means of image - c
   const double amp = k * 0.03;
   SECTION("free-running: the configured frequency in scan time") {
     // Start the frame at a time that is not a whole number of mains periods.
-    sim::World w(c);
-    w.advance_time_s(0.1234);
-    REQUIRE_FALSE(w.set_param("contrast", kContrast));
-    REQUIRE_FALSE(w.set_param("brightness", kBrightness));
-    const cv::Mat img = simtest::to_float(acquire(w));
-    const sim::Truth tr = w.truth();
-    sim::World tw(twin_of(c));
-    tw.advance_time_s(0.1234);
-    REQUIRE_FALSE(tw.set_param("contrast", kContrast));
-    REQUIRE_FALSE(tw.set_param("brightness", kBrightness));
-    const std::vector<double> r = row_means(img - simtest::to_float(acquire(tw)));
+    const Noise n = noise_of(c, 0.1234);
+    const sim::Truth& tr = n.truth;
+    const std::vector<double> r = row_means(n.d);
     std::vector<double> t(r.size());
     // A line's mean samples the hum at its middle pixel's time (the sine is near-linear over
     // the 0.18 ms of one line's pixels).

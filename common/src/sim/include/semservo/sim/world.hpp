@@ -59,7 +59,7 @@ struct ScanArtefacts {
   double jitter_px_rms = 0;      ///< line-start position error along x, RMS in pixels
   double hum_amplitude = 0;      ///< mains pickup added to the signal, amplitude
   double hum_hz = 50;            ///< mains frequency
-  double hum_phase_rad = 0;      ///< phase at the frame start (when not line-locked)
+  double hum_phase_rad = 0;      ///< phase at world time 0 (free-running) or each line start
   bool hum_line_locked = false;  ///< line trigger locked to the mains: same phase every line
   double bandwidth_hz = 0;       ///< detector/amplifier bandwidth, causal along the scan; 0 = none
 
@@ -123,10 +123,12 @@ struct Truth {
   /// the noise-free pixel clipped and quantised like the image (a noise-free twin's frame).
   double snr_db = 0;
   /// Noise of the last frame split by source: std of each part in grey levels of the delivered
-  /// image (white = shot + detector), the row-stripe share of the noise variance (var over rows
-  /// of each row's mean noise / total noise var) and the lag-1 correlation of the noise along
-  /// the scan. Jitter moves where the beam samples, so it is signal (as drift is): its RMS in
-  /// px is reported, its variance is not in snr_db.
+  /// image (white = shot + detector; where a pixel clips each source keeps its share of what
+  /// is left, so the parts add up to total_std), the row-stripe share of the noise variance (var
+  /// over rows of each row's mean noise / total noise var) and the lag-1 correlation of the
+  /// noise along the scan (each row's mean removed: the stripes are in line_noise_fraction).
+  /// Jitter moves where the beam samples, so it is signal (as drift is): its RMS in px (over the
+  /// frame's line passes) is reported, its variance is not in snr_db.
   struct Noise {
     double white_std = 0, line_offset_std = 0, line_gain_std = 0, hum_std = 0, total_std = 0;
     double line_noise_fraction = 0;
