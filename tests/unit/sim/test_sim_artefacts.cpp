@@ -393,8 +393,10 @@ TEST_CASE("the noise split by source adds up to the noise delivered, clipping in
   CHECK(std::abs(t.scan_correlation) < 0.02);
 }
 
-TEST_CASE("[artefacts]: a preset then fields overriding it; errors name the key and the range",
-          "[unit][sim]") {
+TEST_CASE(
+    "the artefacts table of the sim config: a preset, then fields overriding it, errors naming the "
+    "key and the range",
+    "[unit][sim]") {
   using sim::WorldConfig;
   const auto fast = sim::ScanArtefacts::preset("fast_scan_real_detector");
   SECTION("preset and overrides") {
