@@ -18,6 +18,7 @@ semservo_add_library(tasks
     servo_positioning.cpp
     servo_tasks.cpp
     focus_tasks.cpp
+    stig_tasks.cpp
     drift_tasks.cpp
   DEPS
     semservo::core

@@ -25,3 +25,4 @@ target_compile_definitions(test_print_config PRIVATE
   SEMSERVO_CONTROL_SERVER_BIN="$<TARGET_FILE:semservo-control-server>"
   SEMSERVO_CLI_BIN="$<TARGET_FILE:semservo>")
 add_dependencies(test_print_config semservo-image-server semservo-control-server semservo)
+semservo_add_test(test_integration_tasks_stig SOURCES tasks_stig.cpp DEPS semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::task_service semservo::sim semservo::vision fmt::fmt)

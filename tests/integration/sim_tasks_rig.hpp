@@ -71,6 +71,21 @@ class SimTasksRig {
   std::unique_ptr<client::Client> client() { return connect_rig_client(dir, control_port); }
 };
 
+/// Sets a SEM parameter through the client; the test fails with the server's reason if refused.
+inline void set_sem_param(client::Client& c, const char* name, double v) {
+  auto r = c.set_param(name, v);
+  INFO(name << " = " << v << ": " << (r.ok() ? "" : r.error().message()));
+  REQUIRE(r.ok());
+}
+
+/// A SEM parameter's value through the client.
+inline double get_sem_param(client::Client& c, const char* name) {
+  auto r = c.get_param(name);
+  REQUIRE(r.ok());
+  const auto& v = r->value();
+  return v.kind_case() == v1::Value::kInteger ? double(v.integer()) : v.number();
+}
+
 /// Starts `task`, cancels it `after` its start (a few frames into the run) and checks that it
 /// ends cancelled within 2 s of the cancel.
 inline void check_cancels_promptly(client::TaskClient& tasks, const std::string& task,

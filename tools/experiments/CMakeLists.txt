@@ -19,3 +19,4 @@ semservo_add_executable(focus_experiments SOURCES focus_experiments.cpp DEPS sem
 semservo_add_executable(sim_experiments SOURCES sim_experiments.cpp DEPS semservo::sim)
 semservo_add_executable(large_frame_experiment SOURCES large_frame_experiment.cpp
   DEPS semservo::experiment_rigs semservo::image_server semservo::control_server semservo::task_service semservo::client semservo::sim)
+semservo_add_executable(stig_experiments SOURCES stig_experiments.cpp DEPS semservo::sim semservo::vision)

@@ -4,6 +4,7 @@ semservo_add_library(control
     autofocus_fit.cpp
     hysteresis.cpp
     servo.cpp
+    stigmation.cpp
   DEPS
     semservo::vision
     semservo::core

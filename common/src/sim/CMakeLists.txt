@@ -8,6 +8,7 @@ semservo_add_library(sim
     drift.cpp
     scan_timeline.cpp
     raster_segment.cpp
+    astigmatism.cpp
     detector.cpp
     world.cpp
     world_config.cpp

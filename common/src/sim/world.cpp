@@ -5,12 +5,14 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <limits>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgproc.hpp>
 #include <stdexcept>
 #include <thread>
 #include <utility>
 
+#include "astigmatism.hpp"
 #include "detector.hpp"
 #include "raster_segment.hpp"
 #include "render_job.hpp"
@@ -97,6 +99,7 @@ struct World::Impl {
   /// pixel contrast share there is the reference the yields are calibrated at.
   double ref_pixel512_um = 0.02123, ref_kv = 15, ref_contrast_share = 1;
   double last_snr_db = 0;
+  std::array<double, 2> last_residual_astig_um{};  ///< of the last frame rendered
   core::FramePtr last_frame;
   /// Wall time the last rendered frame took (virtual clock): what a repeat of it takes.
   std::chrono::steady_clock::duration last_render_wall{};
@@ -452,8 +455,9 @@ RenderJob World::Impl::snapshot(const WorldConfig& cfg, const core::FocusCurve& 
   h.stigmator_x = s.stigmator_x;  // the setting, before it becomes um below
   h.stigmator_y = s.stigmator_y;
   // Stigmator percent -> um of focal split corrected.
-  job.astig_x_um = cfg.astig_x_um;
-  job.astig_y_um = cfg.astig_y_um;
+  const auto astig = intrinsic_astigmatism_um(cfg, t0 * 1e-9, job.o.wd_mm, s.beam_kv);
+  job.astig_x_um = astig[0];
+  job.astig_y_um = astig[1];
   job.s.stigmator_x *= cfg.stigmator_um_per_pct;
   job.s.stigmator_y *= cfg.stigmator_um_per_pct;
   job.brightness = s.brightness + ramp_bias(cfg.faults.ramps, "brightness", t0 * 1e-9);
@@ -551,6 +555,8 @@ core::Result<core::FramePtr> World::acquire() {
     auto& I = *impl_;
     ++I.frames;
     I.last_snr_db = *snr_db;
+    I.last_residual_astig_um = {job.astig_x_um - job.s.stigmator_x,
+                                job.astig_y_um - job.s.stigmator_y};
     if (job.insulating) I.update_charge(job.s, timeline, cfg_.charging_tau_s);
     I.last_frame = frame;
     I.last_render_wall = std::chrono::steady_clock::now() - wall_start;
@@ -684,6 +690,14 @@ Truth World::truth() const {
       probe_d0_nm(s.beam_kv, s.probe_current_pa, alpha, t.focal_plane_wd_mm, tungsten);
   t.depth_of_focus_um = s.pixel_um() / alpha;  // eq. 4.2 with delta_sample = pixel size
   t.snr_db = I.last_snr_db;
+  t.astig_um = intrinsic_astigmatism_um(cfg_, t.time_s, t.focal_plane_wd_mm, s.beam_kv);
+  const double k = cfg_.stigmator_um_per_pct;
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  t.best_stigmator_x = k > 0 ? t.astig_um[0] / k : nan;
+  t.best_stigmator_y = k > 0 ? t.astig_um[1] / k : nan;
+  t.residual_astig_xy_um = I.last_residual_astig_um;
+  t.residual_astig_um = std::hypot(t.residual_astig_xy_um[0], t.residual_astig_xy_um[1]);
+  t.residual_astig_pct = k > 0 ? t.residual_astig_um / k : nan;
   t.gripper_um = {I.gripper.tip_x_um + I.manip_um[0], I.gripper.tip_y_um + I.manip_um[1],
                   I.gripper.height_mm * 1e3 - I.manip_um[2]};
   t.gripper_opening_um = I.gripper.opening_um;
@@ -728,6 +742,12 @@ std::string World::truth_json(const std::vector<double>& drift_at_s) const {
   j["beam_current_pa"] = t.beam_current_pa;
   j["depth_of_focus_um"] = t.depth_of_focus_um;
   j["semi_angle_mrad"] = t.semi_angle_mrad;
+  j["astig_um"] = t.astig_um;
+  j["best_stigmator_x"] = t.best_stigmator_x;
+  j["best_stigmator_y"] = t.best_stigmator_y;
+  j["residual_astig_xy_um"] = t.residual_astig_xy_um;
+  j["residual_astig_um"] = t.residual_astig_um;
+  j["residual_astig_pct"] = t.residual_astig_pct;
   j["gripper_um"] = t.gripper_um;
   j["gripper_opening_um"] = t.gripper_opening_um;
   j["frames"] = t.frames;

@@ -157,6 +157,31 @@ core::Result<FaultPlan> FaultPlan::from_toml_file(const std::string& path) {
   return r;
 }
 
+namespace {
+/// The astigmatism keys: the preset first (`astigmatism`), then the explicit keys over it.
+core::Status parse_astigmatism(const toml::table& t, WorldConfig& c, const std::string& ctx) {
+  if (t.get("astigmatism")) {
+    std::string preset;
+    SEMSERVO_TRY(get(t, "astigmatism", preset, ctx));
+    try {
+      c.apply_astigmatism_preset(preset);
+    } catch (const std::exception& e) {
+      return bad(ctx + e.what());
+    }
+  }
+  SEMSERVO_TRY(get(t, "astig_x_um", c.astig_x_um, ctx));
+  SEMSERVO_TRY(get(t, "astig_y_um", c.astig_y_um, ctx));
+  SEMSERVO_TRY(get(t, "stigmator_um_per_pct", c.stigmator_um_per_pct, ctx));
+  SEMSERVO_TRY(get(t, "astig_um", c.astig_um, ctx));
+  SEMSERVO_TRY(get(t, "astig_angle_deg", c.astig_angle_deg, ctx));
+  SEMSERVO_TRY(get(t, "astig_drift_deg_per_h", c.astig_drift_deg_per_h, ctx));
+  SEMSERVO_TRY(get(t, "astig_growth_per_h", c.astig_growth_per_h, ctx));
+  SEMSERVO_TRY(get(t, "astig_wd_exponent", c.astig_wd_exponent, ctx));
+  SEMSERVO_TRY(get(t, "astig_kv_exponent", c.astig_kv_exponent, ctx));
+  return {};
+}
+}  // namespace
+
 core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
   toml::table doc;
   try {
@@ -191,6 +216,13 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
                            "astig_x_um",
                            "astig_y_um",
                            "stigmator_um_per_pct",
+                           "astigmatism",
+                           "astig_um",
+                           "astig_angle_deg",
+                           "astig_drift_deg_per_h",
+                           "astig_growth_per_h",
+                           "astig_wd_exponent",
+                           "astig_kv_exponent",
                            "dark_defocus_um",
                            "focus_curve_z0_mm",
                            "gripper_height_mm",
@@ -216,9 +248,7 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
   SEMSERVO_TRY(get(t, "line_dead_ns", c.line_dead_ns, ctx));
   SEMSERVO_TRY(get(t, "lens_hysteresis_steps", c.lens_hysteresis_steps, ctx));
   SEMSERVO_TRY(get(t, "rotation_ref_deg", c.rotation_ref_deg, ctx));
-  SEMSERVO_TRY(get(t, "astig_x_um", c.astig_x_um, ctx));
-  SEMSERVO_TRY(get(t, "astig_y_um", c.astig_y_um, ctx));
-  SEMSERVO_TRY(get(t, "stigmator_um_per_pct", c.stigmator_um_per_pct, ctx));
+  SEMSERVO_TRY(parse_astigmatism(t, c, ctx));
   SEMSERVO_TRY(get(t, "dark_defocus_um", c.dark_defocus_um, ctx));
   SEMSERVO_TRY(get(t, "focus_curve_z0_mm", c.focus_curve_z0_mm, ctx));
   SEMSERVO_TRY(get(t, "gripper_height_mm", c.gripper_height_mm, ctx));
@@ -324,6 +354,14 @@ core::Status WorldConfig::validate() const {
   SEMSERVO_TRY(range("gripper_height_mm", gripper_height_mm, 0, 40));
   SEMSERVO_TRY(range("charging_tau_s", charging_tau_s, 1e-3, 1e6));
   SEMSERVO_TRY(range("stigmator_um_per_pct", stigmator_um_per_pct, 0, 1e3));
+  SEMSERVO_TRY(range("astig_x_um", astig_x_um, -1e4, 1e4));
+  SEMSERVO_TRY(range("astig_y_um", astig_y_um, -1e4, 1e4));
+  SEMSERVO_TRY(range("astig_um", astig_um, 0, 1e4));
+  SEMSERVO_TRY(range("astig_angle_deg", astig_angle_deg, -360, 360));
+  SEMSERVO_TRY(range("astig_drift_deg_per_h", astig_drift_deg_per_h, -3600, 3600));
+  SEMSERVO_TRY(range("astig_growth_per_h", astig_growth_per_h, -1, 100));
+  SEMSERVO_TRY(range("astig_wd_exponent", astig_wd_exponent, -4, 4));
+  SEMSERVO_TRY(range("astig_kv_exponent", astig_kv_exponent, -4, 4));
   if (magnification != 0) SEMSERVO_TRY(range("magnification", magnification, 10, 1e6));
   SEMSERVO_TRY(range("stage.travel_um", stage.travel_um, 1, 1e4));
   SEMSERVO_TRY(range("stage.creep_gamma", stage.creep_gamma, 0, 0.1));

@@ -2,6 +2,7 @@ semservo_add_library(vision
   SOURCES
     snr.cpp
     sharpness.cpp
+    directional_sharpness.cpp
     quality_monitor.cpp
     registration.cpp
     phase_correlation.cpp

@@ -2,6 +2,7 @@
 semservo_add_test(test_quality
   SOURCES
     test_sharpness.cpp
+    test_directional_sharpness.cpp
     test_snr.cpp
     test_quality_monitor.cpp
     test_snr_sim.cpp

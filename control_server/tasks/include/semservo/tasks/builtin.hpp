@@ -23,6 +23,9 @@ core::Status register_servo_tasks(TaskRegistry& registry, ServoSession& session)
 /// autofocus, depth and shape-from-focus (thesis chapter 4); they move the focus (lease).
 core::Status register_focus_tasks(TaskRegistry& registry);
 
+/// autostigmate, autofocus-stigmate: stigmators (and focus) by line searches of the sharpness.
+core::Status register_stigmation_tasks(TaskRegistry& registry);
+
 /// drift-compensation (thesis 3.4): drift trajectory, prediction, optional beam-shift cancel.
 core::Status register_drift_tasks(TaskRegistry& registry);
 

@@ -88,12 +88,28 @@ struct WorldConfig {
   double rotation_ref_deg = 2;            ///< image rotation theta = ref * (sqrt(10 mm / WD) - 1)
   double astig_x_um = 0, astig_y_um = 0;  ///< intrinsic astigmatism (focal split), um
   double stigmator_um_per_pct = 1.0;      ///< focal split corrected per stigmator percent
-  double dark_defocus_um = 10;            ///< signal falls as 1/sqrt(1 + (blur / this)^2)
-  double focus_curve_z0_mm = 10;          ///< curvature of the focus curve (core::FocusCurve)
-  double gripper_height_mm = 3;           ///< gripper tip above the stage reference
-  double magnification = 0;               ///< initial magnification; 0 = the specimen preset's
-  double charging_tau_s = 20;             ///< insulator charging time constant under the beam
-  ScanArtefacts artefacts;                ///< `[artefacts]` sub-table (`preset = "..."` + keys)
+  /// Intrinsic astigmatism as magnitude (focal split, um) and line-focus angle, added to
+  /// (astig_x_um, astig_y_um) as astig_um (cos 2 angle, sin 2 angle); both at the reference lens
+  /// (WD 10 mm, 15 kV) at world time 0. Its model (docs/simulator.md, "Astigmatism"): the split
+  /// scales with (WD / 10 mm)^astig_wd_exponent and (15 kV / beam_kv)^astig_kv_exponent, grows
+  /// by astig_growth_per_h of itself per hour and its line foci turn by astig_drift_deg_per_h.
+  double astig_um = 0, astig_angle_deg = 0;
+  double astig_drift_deg_per_h = 10;  ///< slow turn of the astigmatism (aperture contamination)
+  double astig_growth_per_h = 0.05;   ///< slow growth, relative per hour
+  double astig_wd_exponent = 1;       ///< focal split ~ focal length of the lens
+  double astig_kv_exponent = 1;       ///< an electrostatic (charged contamination) source ~ 1/V
+  /// Sets the astigmatism keys of a named preset: "none" (no intrinsic astigmatism) or
+  /// "visible_10kx" (150 um at 30 deg, 5 um per stigmator %: at 10,000x, 512 px, a frame at the
+  /// best focus and the stigmators at 0 is visibly smeared; see docs/simulator.md). Throws
+  /// std::invalid_argument naming the choices. TOML: `astigmatism = "<name>"`, applied before
+  /// the explicit keys.
+  void apply_astigmatism_preset(const std::string& name);
+  double dark_defocus_um = 10;    ///< signal falls as 1/sqrt(1 + (blur / this)^2)
+  double focus_curve_z0_mm = 10;  ///< curvature of the focus curve (core::FocusCurve)
+  double gripper_height_mm = 3;   ///< gripper tip above the stage reference
+  double magnification = 0;       ///< initial magnification; 0 = the specimen preset's
+  double charging_tau_s = 20;     ///< insulator charging time constant under the beam
+  ScanArtefacts artefacts;        ///< `[artefacts]` sub-table (`preset = "..."` + keys)
   PiezoStageConfig stage;
   FaultPlan faults;
 
@@ -139,6 +155,14 @@ struct Truth {
   double beam_current_pa = 0;    ///< after filament evolution
   double depth_of_focus_um = 0;  ///< eq. 4.2 with delta = pixel size
   double semi_angle_mrad = 0;
+  /// Astigmatism now (focal split components, um, in stigmator axes) at the lens setting and
+  /// kV in force, and the stigmator settings (%) that cancel it now.
+  std::array<double, 2> astig_um{};
+  double best_stigmator_x = 0, best_stigmator_y = 0;
+  /// Residual astigmatism of the last frame (intrinsic minus the stigmators' correction when it
+  /// was scanned): components and magnitude (um), and magnitude in stigmator % (|.| / k).
+  std::array<double, 2> residual_astig_xy_um{};
+  double residual_astig_um = 0, residual_astig_pct = 0;
   std::array<double, 3> gripper_um{};
   double gripper_opening_um = 0;
   std::uint64_t frames = 0;
