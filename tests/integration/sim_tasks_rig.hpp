@@ -28,6 +28,7 @@ struct SimRigOptions {
   double dwell_ns = 2000;
   std::string sim_table;                 ///< lines of the [sim] table
   std::map<std::string, double> params;  ///< extra initial SEM parameters
+  std::uint64_t seed = 1;                ///< the simulator's seed (the image server's backend)
 };
 
 class SimTasksRig {
@@ -53,6 +54,7 @@ class SimTasksRig {
     for (const auto& [k, v] : so.params) io.initial_params[k] = v;
     io.backend.kind = "sim";
     io.backend.real_time = false;
+    io.backend.seed = so.seed;
     io.backend.config_file = config.string();
     image = start_rig_image_server(io, *da, image_port);
 

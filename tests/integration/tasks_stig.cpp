@@ -33,10 +33,7 @@ double sharpness_now(client::Client& c) {
   return s / 2;
 }
 SimRigOptions astigmatic(std::uint64_t seed) {
-  return {256,
-          2000,
-          fmt::format("astigmatism = \"visible_10kx\"\ndrift = \"none\"\nseed = {}", seed),
-          {}};
+  return {256, 2000, "astigmatism = \"visible_10kx\"\ndrift = \"none\"", {}, seed};
 }
 /// Offsets of 30..40 % with a sign per axis, drawn from the seed.
 std::pair<double, double> offsets(std::uint64_t seed) {
@@ -81,7 +78,6 @@ StigOutcome run_stig(std::uint64_t seed, const std::string& task, double df) {
   const sim::Truth t = rig.world().truth();
   o.err_x = get(*c, "stigmator_x") - t.best_stigmator_x;
   o.err_y = get(*c, "stigmator_y") - t.best_stigmator_y;
-  const double wd = get(*c, "wd_mm");
   // The focal plane in force (after the lens play), against the true best focus.
   o.err_focus = rig.world().focus_curve().step_for_wd(t.focal_plane_wd_mm) - t.best_focus_step;
   if (o.succeeded) {
@@ -89,13 +85,17 @@ StigOutcome run_stig(std::uint64_t seed, const std::string& task, double df) {
     const double sx = get(*c, "stigmator_x"), sy = get(*c, "stigmator_y");
     set(*c, "stigmator_x", t.best_stigmator_x);
     set(*c, "stigmator_y", t.best_stigmator_y);
-    // The truth's best frame: the lens approached from below, as the task does.
-    set(*c, "wd_mm", rig.world().focus_curve().wd_mm(t.best_focus_step - 2));
-    set(*c, "wd_mm", t.wd_mm);
+    // The truth-best frame: the stigmators at the truth's best, the lens where the run left it
+    // (its focus is judged by err_focus).
     o.sharp_ratio = s / sharpness_now(*c);
     set(*c, "stigmator_x", sx);
     set(*c, "stigmator_y", sy);
-    set(*c, "wd_mm", wd);
+    if (verbose) {
+      const double again = sharpness_now(*c);
+      const sim::Truth ta = rig.world().truth();
+      std::printf("  result again: %.4f (first %.4f); residual %.3f um, frame stig %.2f\n", again,
+                  s, ta.residual_astig_um, get(*c, "stigmator_x"));
+    }
   }
   std::printf(
       "%s seed %llu: start off %+.1f/%+.1f %% -> err %+.2f/%+.2f %%, focus err %+.2f steps, %.0f "
