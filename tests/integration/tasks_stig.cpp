@@ -160,6 +160,26 @@ TEST_CASE("autostigmate refuses a blank field and restores the start values",
   }
 }
 
+// Already stigmated: the result stays within the fine spacing of the start, where the final frame
+// may not be sharper than the start, only not worse; the run succeeds and stays at the truth.
+TEST_CASE("autostigmate on a stigmated field keeps it", "[integration][tasks][stigmation]") {
+  SimTasksRig rig(astigmatic(4));
+  auto c = rig.client();
+  set(*c, "wd_mm", rig.world().truth().wd_mm);
+  const sim::Truth t0 = rig.world().truth();
+  set(*c, "stigmator_x", t0.best_stigmator_x);
+  set(*c, "stigmator_y", t0.best_stigmator_y);
+  client::TaskClient tasks(*c);
+  auto r = tasks.run("autostigmate", {}, 60s);
+  REQUIRE(r.ok());
+  INFO(r->status().reason());
+  REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
+  const sim::Truth t = rig.world().truth();
+  CHECK(std::abs(get(*c, "stigmator_x") - t.best_stigmator_x) <= 3);
+  CHECK(std::abs(get(*c, "stigmator_y") - t.best_stigmator_y) <= 3);
+  CHECK(r->metrics().at("final_sharpness") >= 0.98 * r->metrics().at("start_sharpness"));
+}
+
 TEST_CASE("stigmation tasks reject a budget below their schedule",
           "[integration][tasks][stigmation]") {
   SimTasksRig rig({128, 1000, "", {}});
