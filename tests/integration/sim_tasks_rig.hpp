@@ -28,6 +28,7 @@ struct SimRigOptions {
   double dwell_ns = 2000;
   std::string sim_table;                 ///< lines of the [sim] table
   std::map<std::string, double> params;  ///< extra initial SEM parameters
+  std::uint64_t seed = 1;                ///< the simulator's seed (the image server's backend)
 };
 
 class SimTasksRig {
@@ -53,6 +54,7 @@ class SimTasksRig {
     for (const auto& [k, v] : so.params) io.initial_params[k] = v;
     io.backend.kind = "sim";
     io.backend.real_time = false;
+    io.backend.seed = so.seed;
     io.backend.config_file = config.string();
     image = start_rig_image_server(io, *da, image_port);
 
@@ -70,6 +72,21 @@ class SimTasksRig {
 
   std::unique_ptr<client::Client> client() { return connect_rig_client(dir, control_port); }
 };
+
+/// Sets a SEM parameter through the client; the test fails with the server's reason if refused.
+inline void set_sem_param(client::Client& c, const char* name, double v) {
+  auto r = c.set_param(name, v);
+  INFO(name << " = " << v << ": " << (r.ok() ? "" : r.error().message()));
+  REQUIRE(r.ok());
+}
+
+/// A SEM parameter's value through the client.
+inline double get_sem_param(client::Client& c, const char* name) {
+  auto r = c.get_param(name);
+  REQUIRE(r.ok());
+  const auto& v = r->value();
+  return v.kind_case() == v1::Value::kInteger ? double(v.integer()) : v.number();
+}
 
 /// Starts `task`, cancels it `after` its start (a few frames into the run) and checks that it
 /// ends cancelled within 2 s of the cancel.

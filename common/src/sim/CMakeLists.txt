@@ -9,6 +9,7 @@ semservo_add_library(sim
     scan_timeline.cpp
     raster_segment.cpp
     artefacts.cpp
+    astigmatism.cpp
     detector.cpp
     world.cpp
     world_config.cpp
