@@ -13,6 +13,7 @@
 #include "semservo/io/image_file.hpp"
 #include "semservo/vision/sharpness.hpp"
 #include "semservo/vision/snr.hpp"
+#include "semservo/vision/snr_pair.hpp"
 
 namespace semservo::cli {
 namespace {
@@ -24,6 +25,7 @@ struct QualityArgs {
   bool equalize = false;
   std::string roi;
   std::string function = "normalized_variance";
+  bool pair = false;
 };
 
 /// Reads an 8- or 16-bit image as one grey channel; on failure returns empty and sets `why`
@@ -91,6 +93,98 @@ void run_snr(const QualityArgs& a, Context& ctx) {
     }
     std::fflush(stdout);
   }
+}
+
+/// `analyze snr --pair A B`: the two-frame SNR of two frames of the same field, next to each
+/// frame's single-image estimate.
+void run_snr_pair(const QualityArgs& a, Context& ctx) {
+  if (a.files.size() != 2) {
+    std::fprintf(stderr, "semservo: --pair takes exactly two files (frames A and B), got %zu\n",
+                 a.files.size());
+    ctx.exit_code = 2;
+    return;
+  }
+  vision::SnrOptions o;
+  o.method = a.method;
+  o.median_kernel = a.median_kernel;
+  o.equalize_histogram = a.equalize;
+  try {
+    o.roi = roi_option(a.roi);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "semservo: %s\n", e.what());
+    ctx.exit_code = 2;
+    return;
+  }
+  cv::Mat img[2];
+  for (int k = 0; k < 2; ++k) {
+    std::string why;
+    img[k] = read_grey(a.files[k], why);
+    if (img[k].empty()) {
+      report_error(why, ctx);
+      return;
+    }
+  }
+  const std::string pair_name = a.files[0] + ", " + a.files[1];
+  if (o.roi != cv::Rect() && (o.roi & cv::Rect(0, 0, img[0].cols, img[0].rows)) != o.roi) {
+    report_error(pair_name + ": roi is outside the " + std::to_string(img[0].cols) + "x" +
+                     std::to_string(img[0].rows) + " px frame",
+                 ctx);
+    return;
+  }
+  vision::SnrPairEstimate e;
+  vision::SnrEstimate single[2];
+  try {
+    // Frames of different sizes go in whole, so the error names both sizes.
+    e = o.roi == cv::Rect() || img[0].size() != img[1].size()
+            ? vision::estimate_snr_pair(img[0], img[1])
+            : vision::estimate_snr_pair(img[0](o.roi), img[1](o.roi));
+    for (int k = 0; k < 2; ++k) single[k] = vision::estimate_snr(img[k], o);
+  } catch (const std::exception& ex) {
+    report_error(pair_name + ": " + ex.what(), ctx);
+    return;
+  }
+  if (!e.ok) {
+    report_error(pair_name + ": two-frame SNR refused: " + e.reason, ctx);
+    return;
+  }
+  if (ctx.json) {
+    nlohmann::json j{{"files", a.files},
+                     {"method", "two_frame"},
+                     {"snr_db", e.snr_db},
+                     {"rho", e.rho},
+                     {"noise_std", e.noise_std},
+                     {"signal_std", e.signal_std},
+                     {"dx_px", e.dx_px},
+                     {"dy_px", e.dy_px},
+                     {"confidence", e.confidence},
+                     {"overlap", {e.overlap.x, e.overlap.y, e.overlap.width, e.overlap.height}},
+                     {"overlap_fraction", e.overlap_fraction},
+                     {"width", img[0].cols},
+                     {"height", img[0].rows},
+                     {"bit_depth", img[0].depth() == CV_8U ? 8 : 16}};
+    for (int k = 0; k < 2; ++k) {
+      j["single"].push_back({{"file", a.files[k]},
+                             {"method", single[k].method},
+                             {"snr_db", single[k].snr_db},
+                             {"noise_std", single[k].noise_std},
+                             {"signal_std", single[k].signal_std},
+                             {"minus_pair_db", single[k].snr_db - e.snr_db}});
+    }
+    if (o.roi != cv::Rect()) j["roi"] = {o.roi.x, o.roi.y, o.roi.width, o.roi.height};
+    std::printf("%s\n", j.dump().c_str());
+  } else {
+    std::printf(
+        "%s: two-frame SNR %.2f dB (rho %.4f, noise std %.3f, signal std %.3f grey levels; B "
+        "moved by (%.3f, %.3f) px, %dx%d px compared, %.0f %% of the frame)\n",
+        pair_name.c_str(), e.snr_db, e.rho, e.noise_std, e.signal_std, e.dx_px, e.dy_px,
+        e.overlap.width, e.overlap.height, 100 * e.overlap_fraction);
+    for (int k = 0; k < 2; ++k) {
+      std::printf("  %s: single-image SNR %.2f dB (%s), %+.2f dB from the two-frame SNR\n",
+                  a.files[k].c_str(), single[k].snr_db, single[k].method.c_str(),
+                  single[k].snr_db - e.snr_db);
+    }
+  }
+  std::fflush(stdout);
 }
 
 void run_sharpness(const QualityArgs& a, Context& ctx) {
@@ -164,9 +258,16 @@ void add_analyze_quality(CLI::App& analyze, Context& ctx) {
   snr->add_flag("--equalize", args->equalize, "equalise the histogram first (thesis 3.2.1)");
   snr->add_option("--roi", args->roi, "region x,y,w,h in pixels (default whole image)");
   snr->add_flag("--json", ctx.json, "one JSON object per image");
+  snr->add_flag("--pair", args->pair,
+                "two-frame SNR (Frank and Al-Ali) of exactly two frames A B of the same field, "
+                "after registration; each frame's single-image estimate beside it");
   snr->callback([args, median, &ctx] {
     if (median->count() > 0 && args->method.empty()) args->method = "median";
-    run_snr(*args, ctx);
+    if (args->pair) {
+      run_snr_pair(*args, ctx);
+    } else {
+      run_snr(*args, ctx);
+    }
   });
 
   CLI::App* sh = analyze.add_subcommand("sharpness", "sharpness scores of saved images");

@@ -15,6 +15,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "../registration/synthetic_sem.hpp"
 #include "synthetic.hpp"
 
 namespace fs = std::filesystem;
@@ -205,4 +206,73 @@ TEST_CASE("analyze focus-stack refuses mixed bit depths and names missing and un
   const Run bad = run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("bad.png"), f.dir);
   CHECK(bad.exit_code != 0);
   CHECK_THAT(bad.err, Catch::Contains("bad.png: cannot read as an image"));
+}
+
+TEST_CASE("analyze snr --pair: the two-frame SNR of two frames, each frame's estimate beside it",
+          "[unit][cli][snr]") {
+  Fixture f;
+  // Two frames of one field, B's content moved by (1.6, -2.3) px, white noise at 10 dB.
+  const cv::Mat1f big = semservo::test::grain_scene(256 + 32, 256 + 32, 1.5, 21);
+  const cv::Mat1f a0 = semservo::testing::crop_centre(big, 256);
+  const cv::Mat1f b0 =
+      semservo::testing::crop_centre(semservo::testing::fourier_shift(big, 1.6, -2.3), 256);
+  const double s = semservo::test::std_of(a0);
+  const double truth_db = 20 * std::log10(s / (s / std::pow(10.0, 0.5)));
+  REQUIRE(
+      cv::imwrite(f.p("fa.png"), semservo::test::add_noise(a0, s / std::pow(10.0, 0.5), 5, CV_8U)));
+  REQUIRE(
+      cv::imwrite(f.p("fb.png"), semservo::test::add_noise(b0, s / std::pow(10.0, 0.5), 6, CV_8U)));
+
+  const Run r =
+      run_cli("analyze snr --pair " + f.p("fa.png") + " " + f.p("fb.png") + " --json", f.dir);
+  CHECK(r.exit_code == 0);
+  REQUIRE(r.lines.size() == 1);
+  const auto& j = r.lines[0];
+  CHECK(j["method"] == "two_frame");
+  CHECK(j["files"] == nlohmann::json::array({f.p("fa.png"), f.p("fb.png")}));
+  CHECK(std::abs(j["snr_db"].get<double>() - truth_db) < 0.3);
+  const double rho = j["rho"].get<double>();
+  CHECK(j["snr_db"].get<double>() == Approx(10 * std::log10(rho / (1 - rho))));
+  CHECK(j["noise_std"].get<double>() == Approx(s / std::pow(10.0, 0.5)).epsilon(0.05));
+  CHECK(j["dx_px"].get<double>() == Approx(1.6).margin(0.05));
+  CHECK(j["dy_px"].get<double>() == Approx(-2.3).margin(0.05));
+  CHECK(j["overlap"].size() == 4);
+  CHECK(j["overlap_fraction"].get<double>() > 0.8);
+  CHECK(j["bit_depth"] == 8);
+  REQUIRE(j["single"].size() == 2);
+  for (int k = 0; k < 2; ++k) {
+    CHECK(j["single"][k]["file"] == f.p(k ? "fb.png" : "fa.png"));
+    CHECK(j["single"][k]["method"] == "highpass");
+    CHECK(std::abs(j["single"][k]["snr_db"].get<double>() - truth_db) < 0.5);
+    CHECK(j["single"][k]["minus_pair_db"].get<double>() ==
+          Approx(j["single"][k]["snr_db"].get<double>() - j["snr_db"].get<double>()));
+  }
+
+  const Run text = run_cli("analyze snr --pair " + f.p("fa.png") + " " + f.p("fb.png"), f.dir);
+  CHECK(text.exit_code == 0);
+
+  const Run three = run_cli(
+      "analyze snr --pair " + f.p("fa.png") + " " + f.p("fb.png") + " " + f.p("a.png") + " --json",
+      f.dir);
+  CHECK(three.exit_code != 0);
+  CHECK_THAT(three.err, Catch::Contains("--pair takes exactly two files"));
+  const Run sizes =
+      run_cli("analyze snr --pair " + f.p("fa.png") + " " + f.p("b.tif") + " --json", f.dir);
+  CHECK(sizes.exit_code != 0);
+  CHECK(sizes.lines.empty());
+  CHECK_THAT(sizes.err, Catch::Contains("A is 8-bit, B is 16-bit"));
+  for (int k = 0; k < 2; ++k) {
+    cv::Mat noise(256, 256, CV_8U);
+    cv::randn(noise, 128, 30);
+    REQUIRE(cv::imwrite(f.p(k ? "n1.png" : "n0.png"), noise));
+  }
+  const Run noise =
+      run_cli("analyze snr --pair " + f.p("n0.png") + " " + f.p("n1.png") + " --json", f.dir);
+  CHECK(noise.exit_code != 0);
+  CHECK(noise.lines.empty());
+  CHECK_THAT(noise.err, Catch::Contains("two-frame SNR refused: B does not register onto A"));
+  const Run missing =
+      run_cli("analyze snr --pair " + f.p("fa.png") + " " + f.p("missing.png"), f.dir);
+  CHECK(missing.exit_code != 0);
+  CHECK_THAT(missing.err, Catch::Contains("missing.png: no such file"));
 }
