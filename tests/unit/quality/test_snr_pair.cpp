@@ -239,7 +239,9 @@ TEST_CASE("the all-pass shift keeps white noise's variance; an interpolating war
     cv::Mat linear;
     const cv::Matx23f m(1, 0, f, 0, 1, -f);
     cv::warpAffine(n, linear, m, n.size(), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP);
-    CHECK(std::pow(semservo::test::std_of(linear(inner)), 2) / v0 < 0.8);
+    // Bilinear weights (1 - f, f) per axis keep ((1 - f)^2 + f^2)^2 of it: 39 % at 0.25 px.
+    CHECK(std::pow(semservo::test::std_of(linear(inner)), 2) / v0 ==
+          Approx(std::pow((1 - f) * (1 - f) + f * f, 2)).margin(0.01));
   }
   // The direction: out(x, y) = in(x + fx, y + fy).
   cv::Mat1f ramp(64, 64);

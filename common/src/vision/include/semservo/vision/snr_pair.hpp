@@ -22,8 +22,9 @@ struct SnrPairOptions {
   /// noise): measured on the simulator's 384 px pairs at -5 dB, it registers within 0.1 px
   /// where the default 0.5 is off by 0.3-0.5 px.
   PhaseCorrelationOptions phase{0.0};
-  /// Off by default: consecutive frames of one field do not rotate, and below 0 dB the guard's
-  /// quadrant estimates scatter by 0.15-0.3 deg and refuse good pairs. When enabled, a rotated
+  /// Off by default: consecutive frames of one field do not rotate, and below 0 dB the guard
+  /// read 0.08-0.22 deg from the quadrants (1-3 deg from its log-polar fallback) on unrotated
+  /// simulator pairs and refused them. When enabled, a rotated
   /// pair is refused (the method needs a pure translation), never registered by log-polar.
   RotationGuardOptions rotation_guard{false, 0.1, 0.002, false};
   /// Pixels dropped inside the valid overlap on every side: the shift's periodic extension
