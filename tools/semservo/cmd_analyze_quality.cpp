@@ -48,8 +48,9 @@ void report_error(const std::string& why, Context& ctx) {
   ctx.exit_code = 1;
 }
 
-void run_snr(const QualityArgs& a, Context& ctx) {
-  vision::SnrOptions o;
+/// The single-image estimator's options from the command line; false (usage error reported) on
+/// a bad --roi.
+bool snr_options(const QualityArgs& a, vision::SnrOptions& o, Context& ctx) {
   o.method = a.method;
   o.median_kernel = a.median_kernel;
   o.equalize_histogram = a.equalize;
@@ -58,8 +59,14 @@ void run_snr(const QualityArgs& a, Context& ctx) {
   } catch (const std::exception& e) {
     std::fprintf(stderr, "semservo: %s\n", e.what());
     ctx.exit_code = 2;
-    return;
+    return false;
   }
+  return true;
+}
+
+void run_snr(const QualityArgs& a, Context& ctx) {
+  vision::SnrOptions o;
+  if (!snr_options(a, o, ctx)) return;
   for (const auto& file : a.files) {
     std::string why;
     const cv::Mat img = read_grey(file, why);
@@ -105,16 +112,7 @@ void run_snr_pair(const QualityArgs& a, Context& ctx) {
     return;
   }
   vision::SnrOptions o;
-  o.method = a.method;
-  o.median_kernel = a.median_kernel;
-  o.equalize_histogram = a.equalize;
-  try {
-    o.roi = roi_option(a.roi);
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "semservo: %s\n", e.what());
-    ctx.exit_code = 2;
-    return;
-  }
+  if (!snr_options(a, o, ctx)) return;
   cv::Mat img[2];
   for (int k = 0; k < 2; ++k) {
     std::string why;
