@@ -184,7 +184,12 @@ SnrPairEstimate estimate_snr_pair(const cv::Mat& a, const cv::Mat& b,
   ro.phase = options.phase;
   ro.rotation_guard = options.rotation_guard;
   ro.rotation_guard.use_log_polar = false;  // a translation or nothing
-  const Registration r = register_images(a, b, ro);
+  Registration r = register_images(a, b, ro);
+  if (!r.ok && options.fallback_whitening_alpha >= 0 &&
+      options.fallback_whitening_alpha != ro.phase.whitening_alpha) {
+    ro.phase.whitening_alpha = options.fallback_whitening_alpha;
+    r = register_images(a, b, ro);
+  }
   SnrPairEstimate e;
   e.confidence = r.confidence;
   if (!r.ok) return refuse(e, "B does not register onto A (" + r.reason + ")");

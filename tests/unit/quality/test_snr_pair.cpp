@@ -225,6 +225,38 @@ TEST_CASE("two-frame SNR of a synthetic pair with a known sub-pixel shift",
   }
 }
 
+TEST_CASE("two-frame SNR of smooth periodic structure falls back to whitened registration",
+          "[unit][snr][snr_pair]") {
+  // A broad, periodic pattern: the plain cross-correlation peak is too flat to be significant.
+  auto pattern = [](double x, double y) {
+    return 100 + 40 * std::sin(x * 0.21) * std::cos(y * 0.17) + 30 * std::sin((x + y) * 0.07);
+  };
+  cv::Mat1f a0(128, 128), b0(128, 128);
+  for (int y = 0; y < 128; ++y) {
+    for (int x = 0; x < 128; ++x) {
+      a0(y, x) = float(pattern(x, y));
+      b0(y, x) = float(pattern(x - 1.3, y + 0.6));
+    }
+  }
+  const cv::Mat a = semservo::test::add_noise(a0, 8, 1, CV_8U);
+  const cv::Mat b = semservo::test::add_noise(b0, 8, 2, CV_8U);
+  vision::SnrPairOptions no_fallback;
+  no_fallback.fallback_whitening_alpha = -1;
+  const auto refused = vision::estimate_snr_pair(a, b, no_fallback);
+  CHECK_FALSE(refused.ok);
+  CHECK_THAT(refused.reason, Catch::Contains("no significant correlation peak"));
+  const auto e = vision::estimate_snr_pair(a, b);
+  REQUIRE(e.ok);
+  cv::Mat1f noise;
+  a.convertTo(noise, CV_32F);
+  noise -= a0;
+  const double truth_db = 20 * std::log10(semservo::test::std_of(a0(e.overlap)) /
+                                          semservo::test::std_of(noise(e.overlap)));
+  INFO("truth " << truth_db << " dB, got " << e.snr_db << " dB at (" << e.dx_px << ", " << e.dy_px
+                << ") px");
+  CHECK(e.snr_db == Approx(truth_db).margin(0.2));  // measured 0.12 dB low, the shift 0.3 px off
+}
+
 TEST_CASE("the all-pass shift keeps white noise's variance; an interpolating warp does not",
           "[unit][snr][snr_pair]") {
   cv::Mat1f n(512, 512);

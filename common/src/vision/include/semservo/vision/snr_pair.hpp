@@ -22,6 +22,10 @@ struct SnrPairOptions {
   /// noise): measured on the simulator's 384 px pairs at -5 dB, it registers within 0.1 px
   /// where the default 0.5 is off by 0.3-0.5 px.
   PhaseCorrelationOptions phase{0.0};
+  /// On smooth or periodic structure the plain cross-correlation peak is broad and can miss
+  /// the significance threshold; the pair is then registered again with this whitening (the
+  /// registration's default), before it is refused. Negative = no second try.
+  double fallback_whitening_alpha = 0.5;
   /// Off by default: consecutive frames of one field do not rotate, and below 0 dB the guard
   /// read 0.08-0.22 deg from the quadrants (1-3 deg from its log-polar fallback) on unrotated
   /// simulator pairs and refused them. When enabled, a rotated
