@@ -257,7 +257,7 @@ TEST_CASE("two-frame SNR of smooth periodic structure falls back to whitened reg
   CHECK(e.snr_db == Approx(truth_db).margin(0.2));  // measured 0.12 dB low, the shift 0.3 px off
 }
 
-TEST_CASE("the all-pass shift keeps white noise's variance; an interpolating warp does not",
+TEST_CASE("the all-pass shift keeps white noise's variance, an interpolating warp does not",
           "[unit][snr][snr_pair]") {
   cv::Mat1f n(512, 512);
   cv::RNG(3).fill(n, cv::RNG::NORMAL, 0, 10);
