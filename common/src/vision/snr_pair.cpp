@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <complex>
+#include <cstdio>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -67,6 +68,13 @@ std::vector<std::complex<double>> phase_ramp(int n, double f) {
   return r;
 }
 
+/// "(dx, dy)" to 0.01 px, for messages.
+std::string shift_text(double dx, double dy) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, "(%.2f, %.2f)", dx, dy);
+  return buf;
+}
+
 SnrPairEstimate refuse(SnrPairEstimate e, std::string reason) {
   SnrPairEstimate r;
   r.dx_px = e.dx_px;
@@ -110,8 +118,8 @@ cv::Mat fractional_shift(const cv::Mat& in, double fx, double fy) {
     throw std::invalid_argument("fractional_shift: needs a non-empty single-channel image");
   }
   if (!(std::abs(fx) <= 0.5 + 1e-9 && std::abs(fy) <= 0.5 + 1e-9)) {
-    throw std::invalid_argument("fractional_shift: shift (" + std::to_string(fx) + ", " +
-                                std::to_string(fy) + ") px is not within +-0.5 px");
+    throw std::invalid_argument("fractional_shift: shift " + shift_text(fx, fy) +
+                                " px is not within +-0.5 px");
   }
   cv::Mat d, mirrored, spectrum, shifted;
   in.convertTo(d, CV_64F);
@@ -148,8 +156,8 @@ SnrPairEstimate snr_of_shifted_pair(const cv::Mat& a, const cv::Mat& b, cv::Poin
   const double fraction =
       overlap.width > 0 && overlap.height > 0 ? double(overlap.area()) / double(a.total()) : 0.0;
   if (fraction < options.min_overlap_fraction || overlap.width < 8 || overlap.height < 8) {
-    return refuse(e, "the frames overlap too little: a shift of (" + std::to_string(shift_px.x) +
-                         ", " + std::to_string(shift_px.y) + ") px leaves " +
+    return refuse(e, "the frames overlap too little: a shift of " +
+                         shift_text(shift_px.x, shift_px.y) + " px leaves " +
                          std::to_string(int(std::round(100 * fraction))) +
                          " % of the frame, at least " +
                          std::to_string(int(std::round(100 * options.min_overlap_fraction))) +

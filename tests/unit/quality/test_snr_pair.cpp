@@ -317,7 +317,20 @@ TEST_CASE("two-frame SNR refuses bad pairs with a clear error", "[unit][snr][snr
   // A shift that leaves too little of the frame.
   const auto far = vision::snr_of_shifted_pair(a, b, {180, 10});
   CHECK_FALSE(far.ok);
-  CHECK_THAT(far.reason, Catch::Contains("overlap too little"));
+  CHECK_THAT(far.reason, Catch::Contains("overlap too little: a shift of (180.00, 10.00) px"));
+
+  // A rotated pair, with the rotation guard on: refused, not registered by log-polar.
+  const cv::Mat big = semservo::testing::render_gold_on_carbon(320, 5);
+  std::mt19937 rng(3);
+  const cv::Mat r0 =
+      semservo::testing::degrade(semservo::testing::crop_centre(big, 256), 15, 1, 1, rng);
+  const cv::Mat r1 = semservo::testing::degrade(
+      semservo::testing::rotate_translate_crop(big, 256, 1.0, 1.5, 0.5, nullptr), 15, 1, 1, rng);
+  vision::SnrPairOptions guarded;
+  guarded.rotation_guard.enabled = true;
+  const auto rotated = vision::estimate_snr_pair(r0, r1, guarded);
+  CHECK_FALSE(rotated.ok);
+  CHECK_THAT(rotated.reason, Catch::Contains("B does not register onto A (rotation"));
 
   // Constant frames: finite numbers, no NaN.
   const cv::Mat k1(64, 64, CV_16U, cv::Scalar(1000)), k2(64, 64, CV_16U, cv::Scalar(1003));
