@@ -12,6 +12,7 @@ semservo_add_library(vision
     focus_stack.cpp
     surface_fit.cpp
     depth_from_focus.cpp
+    destripe.cpp
   DEPS
     semservo::core
     opencv_core

@@ -23,3 +23,13 @@ semservo_add_test(test_quality_cli
 )
 target_compile_definitions(test_quality_cli PRIVATE SEMSERVO_CLI_PATH="$<TARGET_FILE:semservo>")
 add_dependencies(test_quality_cli semservo)
+# Destriping (the corrected view) against known row gains and offsets.
+semservo_add_test(test_destripe
+  SOURCES
+    test_destripe.cpp
+  DEPS
+    semservo::vision
+    semservo::sim
+    semservo::io
+    opencv_imgcodecs
+)
