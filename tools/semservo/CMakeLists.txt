@@ -7,6 +7,7 @@ semservo_add_executable(semservo
     cmd_analyze_quality.cpp
     cmd_analyze_drift.cpp
     cmd_analyze_focus.cpp
+    cmd_analyze_destripe.cpp
   DEPS
     semservo::core
     semservo::client

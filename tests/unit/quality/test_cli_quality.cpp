@@ -206,3 +206,61 @@ TEST_CASE("analyze focus-stack refuses mixed bit depths and names missing and un
   CHECK(bad.exit_code != 0);
   CHECK_THAT(bad.err, Catch::Contains("bad.png: cannot read as an image"));
 }
+
+// `analyze destripe`: a corrected copy beside the raw file, which stays untouched.
+TEST_CASE("analyze destripe writes a corrected copy and leaves the raw file raw",
+          "[unit][cli][destripe]") {
+  Fixture f;
+  const cv::Mat1f clean = semservo::test::grain_scene(256, 256, 1.2, 23);
+  cv::RNG rng(31);
+  cv::Mat1f striped = clean.clone();
+  for (int y = 0; y < striped.rows; ++y) striped.row(y) += rng.gaussian(4.0);
+  const cv::Mat raw = semservo::test::add_noise(striped, 2.0, 5, CV_8U);
+  REQUIRE(cv::imwrite(f.p("striped.png"), raw));
+  const auto rms_to_clean = [&](const cv::Mat& m) {
+    cv::Mat1f d;
+    m.convertTo(d, CV_32F);
+    d -= clean;
+    return std::sqrt(cv::mean(d.mul(d))[0]);
+  };
+
+  const Run r = run_cli("analyze destripe " + f.p("striped.png") + " -o " + f.p("out.png") +
+                            " --rows-csv " + f.p("rows.csv") + " --json",
+                        f.dir);
+  CHECK(r.exit_code == 0);
+  REQUIRE(r.lines.size() == 1);
+  const auto& j = r.lines[0];
+  CHECK(j["file"] == f.p("striped.png"));
+  CHECK(j["bit_depth"] == 8);
+  CHECK(j["rows_corrected"].get<int>() >= 200);
+  CHECK(j["stripe_std"].get<double>() == Approx(4.0).margin(1.0));
+  const cv::Mat out = cv::imread(f.p("out.png"), cv::IMREAD_UNCHANGED);
+  REQUIRE(out.type() == CV_8UC1);
+  REQUIRE(out.size() == raw.size());
+  CHECK(rms_to_clean(out) < 0.75 * rms_to_clean(raw));
+  // The raw file is what was written, pixel for pixel.
+  const cv::Mat reread = cv::imread(f.p("striped.png"), cv::IMREAD_UNCHANGED);
+  CHECK(cv::countNonZero(reread != raw) == 0);
+  std::ifstream rows(f.p("rows.csv"));
+  int lines = 0;
+  for (std::string line; std::getline(rows, line);) ++lines;
+  CHECK(lines == 257);
+
+  const Run t =
+      run_cli("analyze destripe " + f.p("b.tif") + " -o " + f.p("b_destriped.tif"), f.dir);
+  CHECK(t.exit_code == 0);
+  CHECK(cv::imread(f.p("b_destriped.tif"), cv::IMREAD_UNCHANGED).type() == CV_16UC1);
+
+  const Run same =
+      run_cli("analyze destripe " + f.p("striped.png") + " -o " + f.p("striped.png"), f.dir);
+  CHECK(same.exit_code == 2);
+  CHECK_THAT(same.err, Catch::Contains("the raw file stays raw"));
+  CHECK(cv::countNonZero(cv::imread(f.p("striped.png"), cv::IMREAD_UNCHANGED) != raw) == 0);
+
+  const Run bad =
+      run_cli("analyze destripe " + f.p("bad.png") + " -o " + f.p("x.png") + " --json", f.dir);
+  CHECK(bad.exit_code == 1);
+  REQUIRE(bad.lines.size() == 1);
+  CHECK_THAT(bad.lines[0]["error"].get<std::string>(), Catch::Contains("cannot read as an image"));
+  CHECK_FALSE(fs::exists(f.dir / "x.png"));
+}
