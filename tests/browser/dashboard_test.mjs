@@ -166,6 +166,24 @@ try {
   const drift = await page.textContent('#shift');
   check('drift (frame-to-frame shift) shown', /px/.test(drift), drift);
 
+  // The corrected (destriped) view is a separate picture: the plain route stays raw.
+  const views = await page.evaluate(async () => {
+    const raw = await fetch('/api/frame.jpg');
+    const cor = await fetch('/api/frame.jpg?destripe=1');
+    const bad = await fetch('/api/frame.jpg?destripe=yes');
+    return { raw: raw.status, rawFlag: raw.headers.get('X-Destriped'), cor: cor.status,
+      corFlag: cor.headers.get('X-Destriped'), rows: cor.headers.get('X-Rows-Corrected'), bad: bad.status };
+  });
+  check('frame.jpg is raw, ?destripe=1 the corrected view, a bad value 400',
+    views.raw === 200 && views.rawFlag === '0' && views.cor === 200 && views.corFlag === '1' &&
+    Number(views.rows) >= 0 && views.bad === 400, JSON.stringify(views));
+  await page.check('#destripe-view');
+  await page.waitForFunction(() => /stripe std/.test(document.getElementById('destripe-info').textContent),
+    null, { timeout: 10000 });
+  check('corrected view toggled on the page, SNR still from the raw frame',
+    /^-?\d+(\.\d)? dB/.test((await page.textContent('#snr')).trim()), await page.textContent('#destripe-info'));
+  await page.uncheck('#destripe-view');
+
   // Start quality-monitor from the page (frames=0: until cancelled), see progress, cancel.
   await page.selectOption('#task-select', 'quality-monitor');
   await page.fill('#task-params input[name="frames"]', '0');

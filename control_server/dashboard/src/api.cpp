@@ -113,7 +113,7 @@ Reply Api::logged_in_route(const Request& req, const std::string& path, const Wh
                            const std::string& peer) {
   const bool get = req.method() == http::verb::get || req.method() == http::verb::head;
   if (path == "/api/status" && get) return json_reply(http::status::ok, status_json());
-  if (path == "/api/frame.jpg" && get) return frame_jpeg();
+  if (path == "/api/frame.jpg" && get) return frame_jpeg(req);
   if (path == "/api/tasks" && get) {
     if (!runner_) return no_runner();
     return json_reply(http::status::ok, runner_->registry().describe());
@@ -221,14 +221,28 @@ json Api::status_json() {
   return j;
 }
 
-Reply Api::frame_jpeg() {
+Reply Api::frame_jpeg(const Request& req) {
+  bool destripe = false;
+  if (const auto t = parse_target(std::string_view(req.target()))) {
+    for (const auto& [k, v] : t->params) {
+      if (k != "destripe") continue;
+      if (v != "0" && v != "1")
+        return error_reply(http::status::bad_request, "destripe must be 0 or 1, got '" + v + "'");
+      destripe = v == "1";
+    }
+  }
   auto f = link_.latest();
   if (!f) return error_reply(http::status::service_unavailable, "no frame yet");
-  double scale = 1;
+  const FrameView v = frame_view(f->image, opts_.max_image_px, destripe);
   Reply r;
-  r.body = encode_jpeg(display_image(f->image, opts_.max_image_px, scale));
+  r.body = encode_jpeg(v.img8);
   r.content_type = "image/jpeg";
   r.headers.emplace_back("X-Frame-Sequence", std::to_string(f->header.sequence));
+  r.headers.emplace_back("X-Destriped", v.destriped ? "1" : "0");
+  if (v.destriped) {
+    r.headers.emplace_back("X-Stripe-Std", fmt::format("{:.3f}", v.stripe_std));
+    r.headers.emplace_back("X-Rows-Corrected", std::to_string(v.rows_corrected));
+  }
   return r;
 }
 

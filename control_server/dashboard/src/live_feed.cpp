@@ -9,6 +9,7 @@
 #include "semservo/control_server/image_link.hpp"
 #include "semservo/dashboard/http_util.hpp"
 #include "semservo/v1/envelope.pb.h"
+#include "semservo/vision/destripe.hpp"
 #include "semservo/vision/registration.hpp"
 #include "semservo/vision/snr.hpp"
 
@@ -33,6 +34,20 @@ cv::Mat display_image(const cv::Mat& src, int max_px, double& scale) {
   cv::Mat out;
   cv::normalize(small, out, 0, 255, cv::NORM_MINMAX, CV_8U);
   return out;
+}
+
+FrameView frame_view(const cv::Mat& frame, int max_px, bool destripe) {
+  FrameView v;
+  if (!destripe) {
+    v.img8 = display_image(frame, max_px, v.scale);
+    return v;
+  }
+  const auto d = vision::destripe(frame);
+  v.img8 = display_image(d.image, max_px, v.scale);
+  v.destriped = true;
+  v.stripe_std = d.stripe_std;
+  v.rows_corrected = d.rows_corrected;
+  return v;
 }
 
 std::string encode_jpeg(const cv::Mat& img8) {

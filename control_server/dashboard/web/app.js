@@ -178,9 +178,7 @@ function onText(m) {
   }
 }
 
-function onImage(blob) {
-  const m = state.pendingMeta;
-  state.pendingMeta = null;
+function showImage(blob, m) {
   const url = URL.createObjectURL(blob);
   const img = $('live-image');
   img.onload = () => {
@@ -189,6 +187,37 @@ function onImage(blob) {
     if (m) drawOverlay(m);
   };
   img.src = url;
+}
+
+// The corrected view (line offset/gain correction, vision::destripe) is the picture only: the
+// SNR, shift and drift shown beside it, and every task, use the raw frame. One request at a
+// time; frames that arrive meanwhile are not redrawn.
+async function correctedImage() {
+  if (state.destripeBusy) return null;
+  state.destripeBusy = true;
+  try {
+    const r = await fetch('/api/frame.jpg?destripe=1', { credentials: 'same-origin' });
+    if (!r.ok) return null;
+    $('destripe-info').textContent =
+      `stripe std ${r.headers.get('X-Stripe-Std')} removed, ${r.headers.get('X-Rows-Corrected')} rows`;
+    return await r.blob();
+  } catch (_) {
+    return null;
+  } finally {
+    state.destripeBusy = false;
+  }
+}
+
+function onImage(blob) {
+  const m = state.pendingMeta;
+  state.pendingMeta = null;
+  const img = $('live-image');
+  if ($('destripe-view').checked) {
+    correctedImage().then((b) => { if (b) showImage(b, m); });
+  } else {
+    $('destripe-info').textContent = '';
+    showImage(blob, m);
+  }
   if (!m) return;
   state.lastMeta = m;
   const s = state.stats;
@@ -214,7 +243,8 @@ function drawOverlay(m) {
   const g = c.getContext('2d');
   g.clearRect(0, 0, c.width, c.height);
   g.font = '13px system-ui, sans-serif';
-  const label = `#${m.seq}  SNR ${fmt(m.snr_db, 1)} dB`;
+  const corrected = $('destripe-view').checked ? '  corrected view' : '';
+  const label = `#${m.seq}  SNR ${fmt(m.snr_db, 1)} dB${corrected}`;
   g.fillStyle = 'rgba(0,0,0,0.55)';
   g.fillRect(6, 6, g.measureText(label).width + 12, 22);
   g.fillStyle = m.snr_db >= 6 ? '#9f9' : '#f99';

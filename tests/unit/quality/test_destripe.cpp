@@ -386,3 +386,25 @@ TEST_CASE("destripe refuses bad input with a clear message", "[unit][destripe]")
   o.gain_prior_sd = 0;
   CHECK_THROWS_WITH(vision::destripe(ok, o), Contains("gain_prior_sd"));
 }
+
+// What the correction does to a frame without stripes: the specimen's own row-to-row structure
+// read as stripes. Measured: removed 1.17-1.40 grey levels (gold on carbon, whose texture has
+// the most), 0.005-0.73 (microparts), 0.47-1.08 (chessboard); the same on the noise-free twin
+// (1.17, 0.009, 0.47): a floor set by the specimen, not by the noise.
+TEST_CASE("destripe on stripe-free simulator frames changes rows by little",
+          "[unit][destripe][sim]") {
+  for (const char* specimen : {"gold_on_carbon", "microparts", "chessboard"}) {
+    for (double dwell : {200.0, 1000.0, 10000.0}) {
+      const SimPair p = sim_pair(specimen, dwell, 7);
+      const cv::Mat1f clean = to_f(p.clean);
+      const auto d = vision::destripe(p.noisy);
+      const double before = stripe_var(to_f(p.noisy), clean);
+      const double after = stripe_var(to_f(d.image), clean);
+      std::printf("%s %g ns, no stripes: stripe var %.4f -> %.4f, removed %.3f, rows %d\n",
+                  specimen, dwell, before, after, d.stripe_std, d.rows_corrected);
+      INFO(specimen << " " << dwell << " ns");
+      CHECK(d.stripe_std <= 1.6);
+      CHECK(after <= before + 2.0);
+    }
+  }
+}

@@ -44,7 +44,8 @@ class Api {
   Reply start_task(const Who& w, const nlohmann::json& body, const std::string& peer);
   Reply cancel_task(const Who& w, const nlohmann::json& body, const std::string& peer);
   Reply device(const Who& w, const nlohmann::json& body, const std::string& peer);
-  Reply frame_jpeg();
+  /// The latest frame as JPEG; `?destripe=1` the corrected view (display only).
+  Reply frame_jpeg(const Request& req);
 
   const DashboardOptions& opts_;
   LoginStore& logins_;

@@ -41,6 +41,18 @@ using FramePtr = std::shared_ptr<const FrameMsg>;
 cv::Mat display_image(const cv::Mat& src, int max_px, double& scale);
 std::string encode_jpeg(const cv::Mat& img8);
 
+/// What the browser is shown of a frame: display_image of the raw frame or, with `destripe`,
+/// of its line offset/gain corrected copy (vision::destripe on the full frame first). Only the
+/// picture is corrected: the SNR, drift and every task go on using the raw frame.
+struct FrameView {
+  cv::Mat img8;
+  double scale = 1;
+  bool destriped = false;
+  double stripe_std = 0;  ///< what the correction removed (grey levels of the frame)
+  int rows_corrected = 0;
+};
+FrameView frame_view(const cv::Mat& frame, int max_px, bool destripe);
+
 /// Where the feed sends what it prepares; called on the feeder thread (text also on the task
 /// runner's thread), so the callbacks hand over to the network thread themselves.
 struct FeedSinks {
