@@ -3,7 +3,6 @@
 
 #include <algorithm>
 #include <cmath>
-#include <numeric>
 #include <stdexcept>
 #include <string>
 
@@ -15,10 +14,11 @@ namespace {
 constexpr int kMinRows = 3;
 constexpr int kMinCols = 8;
 constexpr double kMadToSd = 1.4826;
-constexpr double kHuberC = 1.345;     // 95 % efficiency on Gaussian noise
-constexpr double kTukeyC = 4.685;     // likewise, and zero weight beyond
-constexpr int kTukeyRounds = 2;       // after one Huber round
-constexpr double kEdgeC = 2;          // edge weight 1/2 at a change of 2 noise sd across the window
+constexpr double kHuberC = 1.345;  // 95 % efficiency on Gaussian noise
+constexpr double kTukeyC = 4.685;  // likewise, and zero weight beyond
+constexpr int kTukeyRounds = 2;    // after one Huber round
+constexpr double kEdgeC = 2;       // edge weight 1/2 at a change of 2 noise sd across the window
+constexpr double kMinGain = 0.25;
 constexpr double kLevelPrior = 0.05;  // pseudo-pixels (share of a row) of "no level change"
 // Gains and offsets smoother across rows than this (Gaussian sigma, rows) are taken out: the
 // reference follows them. It keeps about 98 % of the variance of independent row terms.
@@ -30,6 +30,9 @@ void check(const cv::Mat& image, const DestripeOptions& o) {
     throw std::invalid_argument("destripe: unsupported image type " +
                                 cv::typeToString(image.type()) +
                                 " (only single-channel 8-bit, 16-bit or 32-bit float)");
+  }
+  if (image.type() == CV_32FC1 && !cv::checkRange(image)) {
+    throw std::invalid_argument("destripe: image has NaN or infinite pixels");
   }
   if (image.rows < kMinRows || image.cols < kMinCols) {
     throw std::invalid_argument("destripe: image is " + std::to_string(image.cols) + " x " +
@@ -174,7 +177,8 @@ class RowFitter {
         srr += w_[i] * (r[i] - mr) * (r[i] - mr);
       }
       const double lambda = o_.smooth_px * s * s / (o_.gain_prior_sd * o_.gain_prior_sd);
-      f.gain = (sar + lambda) / (srr + lambda);
+      // Bounded so that a row that looks inverted cannot divide by ~0 in the correction.
+      f.gain = std::clamp((sar + lambda) / (srr + lambda), kMinGain, 1 / kMinGain);
     }
     const double shift = sw * (ma - mr) / (sw + kLevelPrior * static_cast<double>(w_.size()));
     f.offset = mr + shift - f.gain * mr;

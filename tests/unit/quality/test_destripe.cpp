@@ -7,6 +7,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
+#include <limits>
 #include <memory>
 #include <string>
 #include <vector>
@@ -372,6 +373,9 @@ TEST_CASE("destripe refuses bad input with a clear message", "[unit][destripe]")
                     Contains("unsupported image type CV_64FC1"));
   CHECK_THROWS_WITH(vision::destripe(cv::Mat(2, 32, CV_8UC1, cv::Scalar(1))),
                     Contains("at least 8 columns and 3 rows"));
+  cv::Mat1f nan(32, 32, 1.0f);
+  nan(3, 4) = std::numeric_limits<float>::quiet_NaN();
+  CHECK_THROWS_WITH(vision::destripe(nan), Contains("NaN or infinite"));
   const cv::Mat ok(32, 32, CV_8UC1, cv::Scalar(7));
   vision::DestripeOptions o;
   o.reference_rows = 0;

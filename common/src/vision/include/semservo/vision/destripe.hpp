@@ -10,12 +10,15 @@
 /// and ramp edges of the specimen where a mean across rows would smear them). Each row of the
 /// raw image (box-smoothed along x, which keeps a per-row gain and offset) is fitted to its
 /// reference by a robust line fit (Huber, then Tukey's biweight: pixels where the reference
-/// misses the specimen, such as features shorter than k rows, weigh little). The corrected rows
-/// give the next reference; a few rounds converge.
+/// misses the specimen, such as features shorter than k rows, weigh little; so do pixels whose
+/// median window straddles an edge along the line, and a row that loses most of its weight that
+/// way stays as it is). The corrected rows give the next reference; a few rounds converge. What
+/// is smooth across rows is taken out of the estimates each round (the reference follows it).
 ///
-/// What it cannot see: a brightness change that is smooth across rows (the reference follows
-/// it), and a specimen edge that runs along a whole line (indistinguishable from a stripe).
-/// Gains are normalised to mean 1 and the corrected image keeps the input's mean.
+/// What it cannot see: a brightness change that is smooth across rows, and a specimen structure
+/// that runs along most of a line (indistinguishable from a stripe). Gains average about 1 and
+/// the corrected image keeps the input's mean. Measured figures: docs/results/quality.md,
+/// "Destriping (corrected view)".
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -36,7 +39,7 @@ struct DestripeOptions {
 struct DestripeResult {
   cv::Mat image;               ///< same size and type as the input
   std::vector<double> offset;  ///< per row, grey levels of the input
-  std::vector<double> gain;    ///< per row, mean 1
+  std::vector<double> gain;    ///< per row, about 1 on average
   double stripe_std = 0;       ///< std over rows of the row means of (raw - corrected)
   int rows_corrected = 0;      ///< rows whose mean |raw - corrected| is >= 0.5 grey levels
   double max_abs_change = 0;   ///< largest |raw - corrected| of any pixel (grey levels)
@@ -44,7 +47,8 @@ struct DestripeResult {
 
 /// Destripes a single-channel CV_8U, CV_16U or CV_32F image (integer results rounded and
 /// clipped to the type's range). Throws std::invalid_argument for an empty image, another type,
-/// fewer than 3 rows or 8 columns, or options out of range (naming the option).
+/// non-finite float pixels, fewer than 3 rows or 8 columns, or options out of range (naming
+/// the option).
 DestripeResult destripe(const cv::Mat& image, const DestripeOptions& options = {});
 
 }  // namespace semservo::vision
