@@ -5,6 +5,7 @@ semservo_add_test(test_quality
     test_snr.cpp
     test_quality_monitor.cpp
     test_snr_sim.cpp
+    test_snr_lines.cpp
   DEPS
     semservo::vision
     semservo::sim
