@@ -98,6 +98,8 @@ void BM_SnrMethod(benchmark::State& state, std::string method, int size) {
   state.SetLabel(std::to_string(size) + "x" + std::to_string(size) + " 8-bit");
 }
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_512, "highpass", 512)->Unit(benchmark::kMillisecond);
+BENCHMARK_CAPTURE(BM_SnrMethod, highpass_white_512, "highpass_white", 512)
+    ->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_slow_scan_512, "highpass_slow_scan", 512)
     ->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_mad_512, "highpass_mad", 512)
