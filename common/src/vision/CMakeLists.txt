@@ -1,6 +1,7 @@
 semservo_add_library(vision
   SOURCES
     snr.cpp
+    snr_structure.cpp
     sharpness.cpp
     quality_monitor.cpp
     registration.cpp

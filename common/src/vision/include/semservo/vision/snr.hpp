@@ -3,16 +3,27 @@
 ///
 /// Every estimator splits the image variance into a noise part and a signal part and reports
 /// snr_db = 20 log10(signal_std / noise_std), the definition of thesis eq. 3.13. Methods:
-///  - "highpass" (default): the noise variance is the mean square of a separable 6th-order
-///    finite difference, [1 -6 15 -20 15 -6 1] along x times the same along y, divided by its
-///    white-noise gain (924^2). The beam blur makes the signal smooth over neighbours, so little
-///    of it passes this filter (it weights the spectrum near the Nyquist corner), while white
-///    noise passes with a known gain. signal variance = total variance - noise variance.
-///    Needs a beam sigma of about 0.8 px or more: an undersampled image has real signal at the
-///    Nyquist corner, which is read as noise (the SNR is then under-, never over-estimated).
-///    Guard: noise correlated along the fast-scan axis (detector bandwidth) slips through the x
-///    part of the filter; when the slow-scan estimate below is more than 3x larger, it is used
-///    instead and the method reads "highpass_slow_scan".
+///  - "highpass" (default): white noise plus line-correlated noise. The 6th-order difference
+///    across lines, [1 -6 15 -20 15 -6 1] along y (white-noise gain 924), passes noise that is
+///    independent between lines whatever its correlation along them, and barely the smooth
+///    signal. Each line of it is regressed on {1, s - mean s, s', s''}, s the line smoothed
+///    across 7 lines (quadratic Savitzky-Golay, orthogonal to the difference): the variances
+///    over lines of the coefficients, less their sampling variance and / 924, are the line
+///    offset, line gain and scan-line jitter (px^2) variances (each 0 unless 3 sigma above its
+///    sampling spread). The noise's correlation along x, rho(1..6), comes from the regression's
+///    residual in the half of the row segments where the signal changes least across lines.
+///    White part: the separable 2-D difference (the same along x times y) divided by its gain
+///    for that correlation, 924 (924 + 2 sum a(t) rho(t)) (faded out below rho(1) 0.04, the
+///    signal's leak). noise variance = white + line offset (row means) + line gain x the rows'
+///    signal variance; the jitter moves the signal and stays in it. Fills white_noise_std,
+///    line_noise_fraction, scan_correlation (rho(1)) and jitter_px. When the correlation makes
+///    the 2-D gain < 1/3 of 924, the white part is the across-line residual's and the method
+///    reads "highpass_slow_scan".
+///  - "highpass_white": the white-noise estimator that was the default before: the mean square
+///    of the separable 2-D 6th-order difference / 924^2 (row offsets and gains pass it as
+///    signal). Needs a beam sigma of about 0.8 px or more: an undersampled image has real
+///    signal at the Nyquist corner, which is read as noise. Guard: when the slow-scan estimate
+///    below is more than 3x larger, it is used instead ("highpass_slow_scan").
 ///  - "highpass_slow_scan": the same difference along y (the slow-scan axis) only: right for
 ///    noise that is white between lines whatever its correlation along them, with more signal
 ///    leakage (about 0.3 grey levels squared on Artimagen's 1 px beam).
