@@ -22,10 +22,6 @@ constexpr std::array<float, kTaps> kDiff6{1, -6, 15, -20, 15, -6, 1};
 constexpr std::array<float, kTaps> kSavGol7{-2.f / 21, 3.f / 21, 6.f / 21, 7.f / 21,
                                             6.f / 21,  3.f / 21, -2.f / 21};
 constexpr double kSavGol7Gain = 1.0 / 3.0;  // its white-noise gain: sum of squared weights
-// Least-squares slope across the 7 lines (linear in the offset: also orthogonal to the 6th
-// difference, so for Gaussian noise its noise is independent of the difference's).
-constexpr std::array<float, kTaps> kSlope7{-3.f / 28, -2.f / 28, -1.f / 28, 0.f,
-                                           1.f / 28,  2.f / 28,  3.f / 28};
 constexpr int kMaxLag = 6;
 // Autocorrelation of the 6th difference at lags 0..6: its white-noise gain for noise of
 // correlation rho(t) along the filter is a(0) + 2 sum a(t) rho(t).
@@ -34,49 +30,42 @@ constexpr std::array<double, kMaxLag + 1> kDiff6Acf{924, -792, 495, -220, 66, -1
 // autocorrelation): their sample variance spreads as if there were 1 + 2 sum (a(t)/a(0))^2
 // = 3.17 times fewer rows.
 constexpr double kDiff6VarianceInflation = 3.17;
-constexpr double kSignificanceSigmas = 3.0;  // row terms below this are reported as 0
+constexpr double kSignificanceSigmas = 4.0;  // row terms below this are reported as 0
 constexpr int kMinStructureRows = 24, kMinStructureCols = 24;
-constexpr int kRegressors = 4;     // 1, s - mean(s), s', s''
-constexpr int kSegmentPx = 32;     // row segments for the noise's correlation along x
-constexpr int kSegmentPairs = 24;  // lag products per segment and lag (<= 32 - kMaxLag)
+constexpr int kRegressors = 4;  // 1, s - mean(s), s', s''
 constexpr double kCorrelationFloor = 0.04;
 using Vec = cv::v_float32x4;  // OpenCV's portable 128-bit SIMD (scalar where there is none)
 constexpr int kLanes = Vec::nlanes;
 
-/// The 6th difference across lines (r), the smoothed lines (s) and the signal's slope across
-/// lines (dy), for lines 3..H-4.
+/// The 6th difference across lines (r) and the smoothed lines (s), for lines 3..H-4.
 struct AcrossLines {
-  cv::Mat1f r, s, dy;
+  cv::Mat1f r, s;
 };
 
 AcrossLines across_lines(const cv::Mat1f& f) {
   const int rows = f.rows - kTaps + 1;
-  AcrossLines a{cv::Mat1f(rows, f.cols), cv::Mat1f(rows, f.cols), cv::Mat1f(rows, f.cols)};
+  AcrossLines a{cv::Mat1f(rows, f.cols), cv::Mat1f(rows, f.cols)};
   for (int i = 0; i < rows; ++i) {
     const float* p[kTaps];
     for (int k = 0; k < kTaps; ++k) p[k] = f.ptr<float>(i + k);
     float* r = a.r.ptr<float>(i);
     float* s = a.s.ptr<float>(i);
-    float* d = a.dy.ptr<float>(i);
     int x = 0;
     for (; x + kLanes <= f.cols; x += kLanes) {
-      Vec vr = cv::v_setzero_f32(), vs = vr, vd = vr;
+      Vec vr = cv::v_setzero_f32(), vs = vr;
       for (int k = 0; k < kTaps; ++k) {
         const Vec v = cv::v_load(p[k] + x);
         vr = cv::v_fma(v, cv::v_setall_f32(kDiff6[k]), vr);
         vs = cv::v_fma(v, cv::v_setall_f32(kSavGol7[k]), vs);
-        vd = cv::v_fma(v, cv::v_setall_f32(kSlope7[k]), vd);
       }
       cv::v_store(r + x, vr);
       cv::v_store(s + x, vs);
-      cv::v_store(d + x, vd);
     }
     for (; x < f.cols; ++x) {
-      r[x] = s[x] = d[x] = 0;
+      r[x] = s[x] = 0;
       for (int k = 0; k < kTaps; ++k) {
         r[x] += kDiff6[k] * p[k][x];
         s[x] += kSavGol7[k] * p[k][x];
-        d[x] += kSlope7[k] * p[k][x];
       }
     }
   }
@@ -142,8 +131,47 @@ struct RowTerms {
   double signal_row_var = 0;                                          // mean over rows of var_x(s)
   double slope_var = 0;     // mean over rows of mean_x(s'^2)
   double residual_var = 0;  // of the regression's residual, per pixel
-  cv::Mat1f residual;       // per row, x = 1..W-2
+  long pixels = 0;
+  double d6 = 0, mid = 0;  // sums of squares of the residual's two x differences
+  long x_pixels = 0;
 };
+
+// Two differences along x of the across-line residual (so two separable 2-D differences, both
+// the 6th difference across lines): D6x, centred on the Nyquist frequency, and
+// kMidBand = (1 - z)^4 (1 + z), centred near 0.3 cycles/px. The blurred signal barely passes
+// either; noise passes each with its gain for the noise's correlation along x.
+constexpr std::array<float, 6> kMidBand{1, -3, 2, 2, -3, 1};
+constexpr std::array<double, 6> kMidBandAcf{28, -14, -8, 13, -6, 1};  // its autocorrelation
+
+/// Adds the sums of squares of the two x differences of one residual row to t.
+template <class Terms>
+void add_x_differences(const float* p, int w, Terms& t) {
+  const int n = w - kTaps + 1;
+  if (n <= 0) return;
+  Vec a6 = cv::v_setzero_f32(), am = a6;
+  int x = 0;
+  for (; x + kLanes <= n; x += kLanes) {
+    Vec o6 = cv::v_setzero_f32(), om = o6;
+    for (int k = 0; k < kTaps; ++k) {
+      const Vec v = cv::v_load(p + x + k);
+      o6 = cv::v_fma(v, cv::v_setall_f32(kDiff6[k]), o6);
+      if (k < 6) om = cv::v_fma(v, cv::v_setall_f32(kMidBand[k]), om);
+    }
+    a6 = cv::v_fma(o6, o6, a6);
+    am = cv::v_fma(om, om, am);
+  }
+  double s6 = cv::v_reduce_sum(a6), sm = cv::v_reduce_sum(am);
+  for (; x < n; ++x) {
+    float o6 = 0, om = 0;
+    for (int k = 0; k < kTaps; ++k) o6 += kDiff6[k] * p[x + k];
+    for (int k = 0; k < 6; ++k) om += kMidBand[k] * p[x + k];
+    s6 += double(o6) * o6;
+    sm += double(om) * om;
+  }
+  t.d6 += s6;
+  t.mid += sm;
+  t.x_pixels += n;
+}
 
 /// Normal equations of one row: X^T X (4x4) and X^T r from the regressors u1..u3 (the sums
 /// of u2 = s' and u3 = s'' telescope, but are summed like the rest for simplicity).
@@ -183,12 +211,12 @@ void normal_equations(const float* u1, const float* u2, const float* u3, const f
 }
 
 // One row: regressors, coefficients and their sampling variances, residual.
-void regress_row(const float* r, const float* s, int w, std::vector<float>& buf, float* e,
-                 RowTerms& t) {
+void regress_row(const float* r, const float* s, int w, std::vector<float>& buf, RowTerms& t) {
   const int n = w - 2;  // x = 1..w-2 (s' and s'' need both neighbours)
   float* u1 = buf.data();
   float* u2 = u1 + n;
   float* u3 = u2 + n;
+  float* e = u3 + n;
   float sum = 0;
   for (int x = 1; x <= n; ++x) sum += s[x];
   const float mean = sum / float(n);
@@ -207,6 +235,8 @@ void regress_row(const float* r, const float* s, int w, std::vector<float>& buf,
   const double rss = dot(e, e, n);
   const double sigma2 = rss / std::max(1, n - kRegressors);
   t.residual_var += rss;
+  t.pixels += n;
+  add_x_differences(e, n, t);
   t.offset.push_back(c[0]);
   t.gain.push_back(c[1]);
   t.shift.push_back(c[2]);
@@ -220,89 +250,55 @@ void regress_row(const float* r, const float* s, int w, std::vector<float>& buf,
 RowTerms row_terms(const AcrossLines& al) {
   RowTerms t;
   const int w = al.r.cols;
-  t.residual.create(al.r.rows, w - 2);
-  std::vector<float> buf(3 * std::size_t(w));
+  std::vector<float> buf(4 * std::size_t(w));
   for (int i = 0; i < al.r.rows; ++i)
-    regress_row(al.r.ptr<float>(i), al.s.ptr<float>(i), w, buf, t.residual.ptr<float>(i), t);
+    regress_row(al.r.ptr<float>(i), al.s.ptr<float>(i), w, buf, t);
   const double rows = double(al.r.rows);
   t.offset_sampling /= rows;
   t.gain_sampling /= rows;
   t.shift_sampling /= rows;
   t.signal_row_var /= rows;
   t.slope_var /= rows;
-  t.residual_var /= double(t.residual.total());
+  t.residual_var /= double(std::max(1L, t.pixels));
+  t.d6 /= double(std::max(1L, t.x_pixels));
+  t.mid /= double(std::max(1L, t.x_pixels));
   return t;
 }
 
-/// Correlation of the noise along x at lags 0..6 from the residual's row segments. The signal
-/// that leaks through the difference across lines (at edges running along x) is smooth along
-/// x and would read as correlated noise (0.14 at 30 dB on a sharp synthetic scene); it sits
-/// where the signal changes across lines, so only the half of the segments where the signal's
-/// slope across lines (dy) is lower is pooled (that leaves ~0.03). The slope's noise is
-/// independent of the residual's, so the selection does not bias the noise's correlation
-/// (selecting on the residual's own variance read AR(1) 0.2 as 0.15).
-std::array<double, kMaxLag + 1> along_line_correlation(const cv::Mat1f& e, const cv::Mat1f& dy) {
-  std::array<double, kMaxLag + 1> rho{1, 0, 0, 0, 0, 0, 0};
-  const int per_row = e.cols / kSegmentPx;
-  std::vector<float> slope(std::size_t(per_row) * e.rows);
-  for (int i = 0; i < e.rows; ++i) {
-    const float* d = dy.ptr<float>(i) + 1;  // e's x = 0 is dy's x = 1
-    for (int k = 0; k < per_row; ++k)
-      slope[std::size_t(i) * per_row + k] = dot(d + k * kSegmentPx, d + k * kSegmentPx, kSegmentPx);
-  }
-  if (slope.empty()) return rho;
-  std::vector<float> sorted = slope;
-  auto mid = sorted.begin() + sorted.size() / 2;
-  std::nth_element(sorted.begin(), mid, sorted.end());
-  const float threshold = *mid;
-  std::array<double, kMaxLag + 1> sum{};
-  for (int i = 0; i < e.rows; ++i) {
-    const float* p = e.ptr<float>(i);
-    for (int k = 0; k < per_row; ++k) {
-      if (slope[std::size_t(i) * per_row + k] > threshold) continue;
-      const float* q = p + k * kSegmentPx;
-      for (int lag = 0; lag <= kMaxLag; ++lag) sum[lag] += dot(q, q + lag, kSegmentPairs);
-    }
-  }
-  if (!(sum[0] > 0)) return rho;
-  for (int lag = 1; lag <= kMaxLag; ++lag) rho[lag] = std::clamp(sum[lag] / sum[0], -1.0, 1.0);
-  return rho;
+/// White-noise gain of a filter with autocorrelation `acf` for noise of correlation rho^t.
+template <std::size_t N>
+double correlated_gain(const std::array<double, N>& acf, double rho) {
+  double g = acf[0], p = 1;
+  for (std::size_t t = 1; t < N; ++t) g += 2 * acf[t] * (p *= rho);
+  return g;
 }
 
-/// The correlation the white-noise gain is corrected for. What leaks past the segment
-/// selection reads as a correlation of up to ~0.03 on sharp frames at 25-30 dB; below
-/// kCorrelationFloor the correction is faded out (fully applied from twice that), so white
-/// noise keeps its accuracy.
-std::array<double, kMaxLag + 1> correction_correlation(std::array<double, kMaxLag + 1> rho) {
-  const double weight =
-      std::clamp((std::abs(rho[1]) - kCorrelationFloor) / kCorrelationFloor, 0.0, 1.0);
-  for (int lag = 1; lag <= kMaxLag; ++lag) rho[lag] *= weight;
-  return rho;
+/// The lag-1 correlation rho along x of noise correlated as rho^t (a first-order causal
+/// filter: the detector's bandwidth) from the ratio of the two differences' mean squares:
+/// the mid-band one loses less to a positive correlation than the Nyquist one.
+template <class Terms>
+double fit_correlation(const Terms& d) {
+  auto ratio = [](double rho) {
+    return correlated_gain(kMidBandAcf, rho) / kMidBandAcf[0] /
+           (correlated_gain(kDiff6Acf, rho) / kDiff6Acf[0]);
+  };
+  if (!(d.d6 > 0)) return 0;
+  const double seen = d.mid / kMidBandAcf[0] / (d.d6 / kDiff6Acf[0]);
+  double lo = -0.6, hi = 0.9;  // ratio() rises monotonically over this range
+  if (seen <= ratio(lo)) return lo;
+  if (seen >= ratio(hi)) return hi;
+  for (int it = 0; it < 40; ++it) {
+    const double mid = 0.5 * (lo + hi);
+    (ratio(mid) < seen ? lo : hi) = mid;
+  }
+  return 0.5 * (lo + hi);
 }
 
-// Mean square of the 6th difference along x of r (the separable 2-D difference), per pixel.
-double diff6_x_mean_square(const cv::Mat1f& r) {
-  double sum = 0;
-  const int n = r.cols - kTaps + 1;
-  for (int i = 0; i < r.rows; ++i) {
-    const float* p = r.ptr<float>(i);
-    Vec acc = cv::v_setzero_f32();
-    int x = 0;
-    for (; x + kLanes <= n; x += kLanes) {
-      Vec o = cv::v_setzero_f32();
-      for (int k = 0; k < kTaps; ++k)
-        o = cv::v_fma(cv::v_load(p + x + k), cv::v_setall_f32(kDiff6[k]), o);
-      acc = cv::v_fma(o, o, acc);
-    }
-    double row = cv::v_reduce_sum(acc);
-    for (; x < n; ++x) {
-      float o = 0;
-      for (int k = 0; k < kTaps; ++k) o += kDiff6[k] * p[x + k];
-      row += double(o) * o;
-    }
-    sum += row;
-  }
-  return sum / (double(n) * r.rows);
+/// The correlation the white-noise gain is corrected for: faded out below kCorrelationFloor
+/// (fully applied from twice that), where signal leaking through the mid-band difference
+/// could read as correlation, so white noise keeps its accuracy.
+double correction_correlation(double rho) {
+  return rho * std::clamp((std::abs(rho) - kCorrelationFloor) / kCorrelationFloor, 0.0, 1.0);
 }
 
 /// Variance over rows of a D6y-filtered row term, less its sampling part, per unit of the
@@ -334,20 +330,20 @@ SnrEstimate structured_snr(const cv::Mat& m, double total) {
   m.convertTo(f, CV_32F);
   const AcrossLines al = across_lines(f);
   const RowTerms t = row_terms(al);
-  const auto rho_seen = along_line_correlation(t.residual, al.dy);
-  const auto rho = correction_correlation(rho_seen);
-  double gain_x = kDiff6Acf[0], rho_sum = 1;
-  for (int lag = 1; lag <= kMaxLag; ++lag) {
-    gain_x += 2 * kDiff6Acf[lag] * rho[lag];
-    rho_sum += 2 * rho[lag];
-  }
-  rho_sum = std::max(rho_sum, 0.1);
+  const double rho_seen = fit_correlation(t);
+  const double rho = correction_correlation(rho_seen);
+  const double gain_x = correlated_gain(kDiff6Acf, rho);
+  const double rho_sum = std::max(0.1, (1 + rho) / (1 - rho));  // 1 + 2 sum rho^t
   std::string_view method = "highpass";
-  double white = 0;
-  if (gain_x > kDiff6Acf[0] / kFastScanCorrelationRatio) {
-    white = diff6_x_mean_square(al.r) / (kBinomial6AxisGain * gain_x);
-  } else {  // noise so correlated along x that the 2-D filter cannot be trusted
-    white = t.residual_var / kBinomial6AxisGain;
+  // The across-line residual alone (the slow-scan estimate) is right whatever the correlation
+  // along x, with more signal leakage. Noise correlated along x so strongly, or so unlike a
+  // first-order filter, that it reads kFastScanCorrelationRatio times the corrected 2-D
+  // estimate (or the 2-D gain falls below 1/ratio) cannot be trusted to the 2-D filter.
+  const double slow_scan = t.residual_var / kBinomial6AxisGain;
+  double white = t.d6 / (kBinomial6AxisGain * std::max(gain_x, 1e-9));
+  if (gain_x <= kDiff6Acf[0] / kFastScanCorrelationRatio ||
+      slow_scan > kFastScanCorrelationRatio * white) {
+    white = slow_scan;
     method = "highpass_slow_scan";
   }
   const double line = row_term_variance(t.offset, rho_sum * t.offset_sampling);
@@ -356,7 +352,7 @@ SnrEstimate structured_snr(const cv::Mat& m, double total) {
   // Errors in variables: the smoothed lines carry noise (white / 3 in s, half of it less the
   // lag-2 correlation in s'), which attenuates the slopes; undo it.
   const double s_noise = white * kSavGol7Gain;
-  const double sd_noise = 0.5 * s_noise * (1 - rho[2]);
+  const double sd_noise = 0.5 * s_noise * (1 - rho * rho);
   if (t.signal_row_var > 2 * s_noise)
     gain *= std::pow(t.signal_row_var / (t.signal_row_var - s_noise), 2);
   if (t.slope_var > 2 * sd_noise) shift *= std::pow(t.slope_var / (t.slope_var - sd_noise), 2);
@@ -365,7 +361,7 @@ SnrEstimate structured_snr(const cv::Mat& m, double total) {
   SnrEstimate e = make_estimate(total - noise, noise, method);
   e.white_noise_std = std::sqrt(std::max(0.0, white));
   e.line_noise_fraction = noise > 0 ? std::clamp(line / noise, 0.0, 1.0) : 0.0;
-  e.scan_correlation = rho_seen[1];
+  e.scan_correlation = rho_seen;
   e.jitter_px = std::sqrt(std::max(0.0, shift));
   return e;
 }

@@ -6,6 +6,7 @@ semservo_add_test(test_quality
     test_quality_monitor.cpp
     test_snr_sim.cpp
     test_snr_lines.cpp
+    test_snr_structure.cpp
   DEPS
     semservo::vision
     semservo::sim

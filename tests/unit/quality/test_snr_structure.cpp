@@ -1,0 +1,258 @@
+// The default SNR estimator's noise structure on simulated frames: noise-free frames from the
+// simulator (shot_noise off, detector_noise 0) and noise added here with known parameters:
+// Poisson + read noise, per-row offset and gain, noise correlated along x (a causal AR(1)
+// filter, the detector's bandwidth), per-row Fourier-shift jitter of the clean frame (signal).
+// The truth is measured on the realised noise (noisy - clean), as in truth.csv of snr-lines.
+#include <catch2/catch.hpp>
+
+#include <cmath>
+#include <complex>
+#include <cstdint>
+#include <memory>
+#include <random>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "semservo/sim/world.hpp"
+#include "semservo/vision/snr.hpp"
+
+using namespace semservo;
+
+namespace {
+
+// 25,000x: the beam spans about a pixel, as the 2-D difference needs (at 10,000x the frame is
+// undersampled and real signal sits at the Nyquist corner; snr.hpp).
+constexpr double kMagnification = 25000;
+
+/// A noise-free 512x512 gold-on-carbon frame in 8-bit grey levels (float, 16-bit precision).
+cv::Mat1f clean_frame(std::uint64_t seed) {
+  sim::WorldConfig c;
+  c.specimen = "gold_on_carbon";
+  c.seed = seed;
+  c.drift = "none";
+  c.bit_depth = 16;
+  c.shot_noise = false;
+  c.detector_noise = 0;
+  sim::World w(c);
+  for (const auto& [name, v] : {std::pair{"width", 512.0},
+                                {"height", 512.0},
+                                {"brightness", 35.0},
+                                {"contrast", 30.0},
+                                {"magnification", kMagnification}}) {
+    REQUIRE_FALSE(w.set_param(name, v));
+  }
+  REQUIRE_FALSE(w.set_param("focus_step", std::round(w.truth().best_focus_step)));
+  auto f = w.acquire();
+  REQUIRE(f.ok());
+  cv::Mat1f out;
+  (*f)->image.convertTo(out, CV_32F, 1.0 / 257.0);
+  return out;
+}
+
+double variance(const cv::Mat& m) {
+  cv::Scalar mu, sd;
+  cv::meanStdDev(m, mu, sd);
+  return sd[0] * sd[0];
+}
+
+/// Shifts each row by shift[y] px along x (exact Fourier shift of the mirrored row).
+cv::Mat1f jitter_rows(const cv::Mat1f& img, const std::vector<double>& shift) {
+  const int w = img.cols;
+  cv::Mat1f out(img.size());
+  for (int y = 0; y < img.rows; ++y) {
+    cv::Mat1f row(1, 2 * w);
+    for (int x = 0; x < w; ++x) row(0, x) = row(0, 2 * w - 1 - x) = img(y, x);
+    cv::Mat spec;
+    cv::dft(row, spec, cv::DFT_COMPLEX_OUTPUT);
+    const int n = 2 * w;
+    for (int k = 0; k < n; ++k) {
+      const int f = k <= n / 2 ? k : k - n;
+      std::complex<float>& z = spec.at<std::complex<float>>(0, k);
+      z *= std::polar(1.0f, float(-2 * M_PI * f * shift[y] / n));
+    }
+    cv::Mat back;
+    cv::idft(spec, back, cv::DFT_COMPLEX_OUTPUT | cv::DFT_SCALE);
+    for (int x = 0; x < w; ++x) out(y, x) = back.at<std::complex<float>>(0, x).real();
+  }
+  return out;
+}
+
+struct NoiseSpec {
+  double snr_db = 15;     // target
+  double line_share = 0;  // of the noise variance in row offsets and gains (half each)
+  double rho = 0;         // AR(1) correlation along x of the non-row noise (Gaussian)
+  double jitter_px = 0;   // RMS row shift of the clean frame
+  int depth = CV_8U;
+};
+
+struct NoiseTruth {
+  double snr_db, line_fraction, jitter_px, rho1;
+};
+
+/// Adds noise of `spec` to the clean frame; returns the noisy image and the realised truth.
+std::pair<cv::Mat, NoiseTruth> make_noisy(const cv::Mat1f& clean0, const NoiseSpec& spec,
+                                          std::uint64_t seed) {
+  std::mt19937_64 gen(seed);
+  std::normal_distribution<double> unit(0.0, 1.0);
+  std::vector<double> shift(clean0.rows, 0.0);
+  double shift2 = 0;
+  for (auto& d : shift) shift2 += (d = spec.jitter_px * unit(gen)) * d;
+  const cv::Mat1f clean = spec.jitter_px > 0 ? jitter_rows(clean0, shift) : clean0;
+  const double signal_var = variance(clean);
+  const double mean = cv::mean(clean)[0];
+  const double noise_var = signal_var / std::pow(10.0, spec.snr_db / 10);
+  const double row_var = spec.line_share * noise_var;  // half offset, half gain
+  const double offset_sd = std::sqrt(row_var / 2);
+  const double gain_sd = std::sqrt(row_var / 2) / mean;
+  const double pixel_var = noise_var - row_var;
+  cv::Mat1f noisy(clean.size());
+  if (spec.rho == 0) {  // Poisson (variance = mean * 255 / dose grey levels^2) + read noise
+    const double read_sd = 0.3 * std::sqrt(pixel_var);
+    const double dose = mean * 255.0 / (pixel_var - read_sd * read_sd);
+    for (int y = 0; y < clean.rows; ++y)
+      for (int x = 0; x < clean.cols; ++x) {
+        std::poisson_distribution<int> p(std::max(0.0, double(clean(y, x))) / 255.0 * dose);
+        noisy(y, x) = float(p(gen) / dose * 255.0 + read_sd * unit(gen));
+      }
+  } else {  // Gaussian through a causal AR(1) filter along the scan
+    const double sd = std::sqrt(pixel_var), c = std::sqrt(1 - spec.rho * spec.rho);
+    for (int y = 0; y < clean.rows; ++y) {
+      double n = sd * unit(gen);
+      for (int x = 0; x < clean.cols; ++x) {
+        if (x > 0) n = spec.rho * n + c * sd * unit(gen);
+        noisy(y, x) = float(clean(y, x) + n);
+      }
+    }
+  }
+  const cv::Mat1f pixel_noise = noisy - clean;  // before the row terms
+  for (int y = 0; y < clean.rows; ++y) {
+    const double g = gain_sd * unit(gen), o = offset_sd * unit(gen);
+    for (int x = 0; x < clean.cols; ++x) noisy(y, x) += float(g * clean(y, x) + o);
+  }
+  cv::Mat img;
+  noisy.convertTo(img, spec.depth, spec.depth == CV_8U ? 1.0 : 257.0);
+  cv::Mat1f back, n;
+  img.convertTo(back, CV_32F, spec.depth == CV_8U ? 1.0 : 1.0 / 257.0);
+  n = back - clean;
+  const double nv = variance(n);
+  cv::Mat1f row_means;
+  cv::reduce(n, row_means, 1, cv::REDUCE_AVG);
+  double c0 = 0, c1 = 0;  // lag-1 correlation along x of the pixel (non-row) noise
+  const cv::Mat1f& p = pixel_noise;
+  const double pm = cv::mean(p)[0];
+  for (int y = 0; y < p.rows; ++y)
+    for (int x = 0; x + 1 < p.cols; ++x) {
+      c0 += (p(y, x) - pm) * (p(y, x) - pm);
+      c1 += (p(y, x) - pm) * (p(y, x + 1) - pm);
+    }
+  return {img, NoiseTruth{10 * std::log10(signal_var / nv), variance(row_means) / nv,
+                          std::sqrt(shift2 / double(shift.size())), c1 / c0}};
+}
+
+}  // namespace
+
+TEST_CASE("default SNR on simulated frames: shot noise alone stays accurate, no false rows",
+          "[unit][snr][structure_sim]") {
+  const cv::Mat1f clean = clean_frame(11);
+  double sum_abs = 0;
+  int n = 0;
+  for (int depth : {CV_8U, CV_16U}) {
+    for (double target : {5.0, 10.0, 15.0, 20.0, 25.0}) {
+      NoiseSpec spec;
+      spec.snr_db = target;
+      spec.depth = depth;
+      const auto [img, truth] = make_noisy(clean, spec, 100 + n);
+      const auto e = vision::estimate_snr(img);
+      INFO((depth == CV_8U ? "8" : "16")
+           << "-bit " << target << " dB: truth " << truth.snr_db << " got " << e.snr_db << " lf "
+           << e.line_noise_fraction << " jitter " << e.jitter_px << " rho " << e.scan_correlation);
+      CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.15);
+      CHECK(e.line_noise_fraction <= 0.01);
+      CHECK(e.jitter_px <= 0.05);
+      CHECK(std::abs(e.scan_correlation - truth.rho1) <= 0.03);
+      sum_abs += std::abs(e.snr_db - truth.snr_db);
+      ++n;
+    }
+  }
+  CHECK(sum_abs / n <= 0.1);
+}
+
+TEST_CASE("default SNR on simulated frames counts row offset and gain noise",
+          "[unit][snr][structure_sim]") {
+  const cv::Mat1f clean = clean_frame(12);
+  double sum_abs = 0, sum_abs_white = 0;
+  int n = 0;
+  for (double share : {0.3, 0.4}) {
+    for (double target : {5.0, 10.0, 15.0, 20.0, 25.0}) {
+      NoiseSpec spec;
+      spec.snr_db = target;
+      spec.line_share = share;
+      const auto [img, truth] = make_noisy(clean, spec, 200 + n);
+      const auto e = vision::estimate_snr(img);
+      vision::SnrOptions white;
+      white.method = "highpass_white";
+      const double white_db = vision::estimate_snr(img, white).snr_db;
+      INFO("share " << share << ", " << target << " dB: truth " << truth.snr_db << " got "
+                    << e.snr_db << " (white-noise estimator " << white_db << "); lf truth "
+                    << truth.line_fraction << " got " << e.line_noise_fraction);
+      CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.5);
+      CHECK(std::abs(e.line_noise_fraction - truth.line_fraction) <= 0.05);
+      CHECK(e.jitter_px <= 0.05);
+      sum_abs += std::abs(e.snr_db - truth.snr_db);
+      sum_abs_white += std::abs(white_db - truth.snr_db);
+      ++n;
+    }
+  }
+  CHECK(sum_abs / n <= 0.3);
+  CHECK(sum_abs_white / n > 1.0);  // what the white-noise estimator misses
+}
+
+TEST_CASE("default SNR on simulated frames: noise correlated along the scan",
+          "[unit][snr][structure_sim]") {
+  const cv::Mat1f clean = clean_frame(13);
+  int n = 0;
+  for (double rho : {0.1, 0.2}) {
+    for (double share : {0.0, 0.35}) {
+      for (double target : {5.0, 15.0, 25.0}) {
+        NoiseSpec spec;
+        spec.snr_db = target;
+        spec.rho = rho;
+        spec.line_share = share;
+        const auto [img, truth] = make_noisy(clean, spec, 300 + n++);
+        const auto e = vision::estimate_snr(img);
+        INFO("rho " << rho << ", share " << share << ", " << target << " dB: truth " << truth.snr_db
+                    << " got " << e.snr_db << "; rho1 truth " << truth.rho1 << " got "
+                    << e.scan_correlation << "; lf truth " << truth.line_fraction << " got "
+                    << e.line_noise_fraction << "; white " << e.white_noise_std);
+        CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.5);
+        // Row gains leave a little signal-like texture in the residual (0.04 low at 25 dB).
+        CHECK(std::abs(e.scan_correlation - truth.rho1) <= (share > 0 ? 0.05 : 0.03));
+        CHECK(std::abs(e.line_noise_fraction - truth.line_fraction) <= 0.05);
+        CHECK(e.method == "highpass");
+      }
+    }
+  }
+}
+
+TEST_CASE("default SNR on simulated frames: scan-line jitter is measured and kept as signal",
+          "[unit][snr][structure_sim]") {
+  const cv::Mat1f clean = clean_frame(14);
+  int n = 0;
+  for (double jitter : {0.15, 0.3}) {
+    for (double target : {10.0, 15.0, 20.0}) {
+      NoiseSpec spec;
+      spec.snr_db = target;
+      spec.jitter_px = jitter;
+      spec.line_share = 0.35;
+      const auto [img, truth] = make_noisy(clean, spec, 400 + n++);
+      const auto e = vision::estimate_snr(img);
+      INFO("jitter " << jitter << ", " << target << " dB: truth " << truth.snr_db << " got "
+                     << e.snr_db << "; jitter truth " << truth.jitter_px << " got " << e.jitter_px
+                     << "; lf truth " << truth.line_fraction << " got " << e.line_noise_fraction);
+      CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.5);
+      CHECK(std::abs(e.jitter_px - truth.jitter_px) <= 0.05);
+      CHECK(std::abs(e.line_noise_fraction - truth.line_fraction) <= 0.05);
+    }
+  }
+}
