@@ -9,16 +9,20 @@
 ///    signal. Each line of it is regressed on {1, s - mean s, s', s''}, s the line smoothed
 ///    across 7 lines (quadratic Savitzky-Golay, orthogonal to the difference): the variances
 ///    over lines of the coefficients, less their sampling variance and / 924, are the line
-///    offset, line gain and scan-line jitter (px^2) variances (each 0 unless 3 sigma above its
-///    sampling spread). The noise's correlation along x, rho(1..6), comes from the regression's
-///    residual in the half of the row segments where the signal changes least across lines.
-///    White part: the separable 2-D difference (the same along x times y) divided by its gain
-///    for that correlation, 924 (924 + 2 sum a(t) rho(t)) (faded out below rho(1) 0.04, the
-///    signal's leak). noise variance = white + line offset (row means) + line gain x the rows'
-///    signal variance; the jitter moves the signal and stays in it. Fills white_noise_std,
-///    line_noise_fraction, scan_correlation (rho(1)) and jitter_px. When the correlation makes
-///    the 2-D gain < 1/3 of 924, the white part is the across-line residual's and the method
-///    reads "highpass_slow_scan".
+///    offset, line gain and scan-line jitter (px^2) variances (each 0 unless 4 sigma above its
+///    sampling spread). Two differences along x of the regression's residual, the 6th
+///    (Nyquist band) and (1 - z)^4 (1 + z) (near 0.3 cycles/px), where the blurred signal
+///    barely passes, lose differently to noise correlated along x: their ratio gives the
+///    lag-1 correlation rho of a first-order (detector bandwidth) filter, rho(t) = rho^t.
+///    White part: the 2-D difference's mean square / (924 (924 + 2 sum a(t) rho^t)), a(t) the
+///    difference's autocorrelation (the correction fades out below rho 0.04). noise variance =
+///    white + line offset (variance of the rows' mean noise) + line gain x the rows' signal
+///    variance; the jitter moves the signal and stays in it. Fills white_noise_std,
+///    line_noise_fraction, scan_correlation (rho) and jitter_px. Needs a beam sigma of about
+///    0.8 px or more (an undersampled frame has real signal at the Nyquist corner) and 24 x 24
+///    px (smaller regions: white noise only). When the residual alone (the slow-scan estimate)
+///    reads 3x the corrected 2-D one, or the correction cuts the 2-D gain below 1/3, the white
+///    part is the slow-scan estimate and the method reads "highpass_slow_scan".
 ///  - "highpass_white": the white-noise estimator that was the default before: the mean square
 ///    of the separable 2-D 6th-order difference / 924^2 (row offsets and gains pass it as
 ///    signal). Needs a beam sigma of about 0.8 px or more: an undersampled image has real
