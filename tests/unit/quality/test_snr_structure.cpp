@@ -97,7 +97,10 @@ std::pair<cv::Mat, NoiseTruth> make_noisy(const cv::Mat1f& clean0, const NoiseSp
   std::normal_distribution<double> unit(0.0, 1.0);
   std::vector<double> shift(clean0.rows, 0.0);
   double shift2 = 0;
-  for (auto& d : shift) shift2 += (d = spec.jitter_px * unit(gen)) * d;
+  for (auto& d : shift) {
+    d = spec.jitter_px * unit(gen);
+    shift2 += d * d;
+  }
   const cv::Mat1f clean = spec.jitter_px > 0 ? jitter_rows(clean0, shift) : clean0;
   const double signal_var = variance(clean);
   const double mean = cv::mean(clean)[0];
@@ -150,6 +153,19 @@ std::pair<cv::Mat, NoiseTruth> make_noisy(const cv::Mat1f& clean0, const NoiseSp
                           std::sqrt(shift2 / double(shift.size())), c1 / c0}};
 }
 
+struct Trial {
+  cv::Mat img;
+  NoiseTruth truth;
+  vision::SnrEstimate e;
+};
+
+/// Noise of `spec` on the clean frame, and the default estimator's reading of it.
+Trial trial(const cv::Mat1f& clean, const NoiseSpec& spec, std::uint64_t seed) {
+  auto [img, truth] = make_noisy(clean, spec, seed);
+  const auto e = vision::estimate_snr(img);
+  return {img, truth, e};
+}
+
 }  // namespace
 
 TEST_CASE("default SNR on simulated frames: shot noise alone stays accurate, no false rows",
@@ -159,11 +175,7 @@ TEST_CASE("default SNR on simulated frames: shot noise alone stays accurate, no 
   int n = 0;
   for (int depth : {CV_8U, CV_16U}) {
     for (double target : {5.0, 10.0, 15.0, 20.0, 25.0}) {
-      NoiseSpec spec;
-      spec.snr_db = target;
-      spec.depth = depth;
-      const auto [img, truth] = make_noisy(clean, spec, 100 + n);
-      const auto e = vision::estimate_snr(img);
+      const auto [img, truth, e] = trial(clean, {.snr_db = target, .depth = depth}, 100 + n);
       INFO((depth == CV_8U ? "8" : "16")
            << "-bit " << target << " dB: truth " << truth.snr_db << " got " << e.snr_db << " lf "
            << e.line_noise_fraction << " jitter " << e.jitter_px << " rho " << e.scan_correlation);
@@ -185,11 +197,7 @@ TEST_CASE("default SNR on simulated frames counts row offset and gain noise",
   int n = 0;
   for (double share : {0.3, 0.4}) {
     for (double target : {5.0, 10.0, 15.0, 20.0, 25.0}) {
-      NoiseSpec spec;
-      spec.snr_db = target;
-      spec.line_share = share;
-      const auto [img, truth] = make_noisy(clean, spec, 200 + n);
-      const auto e = vision::estimate_snr(img);
+      const auto [img, truth, e] = trial(clean, {.snr_db = target, .line_share = share}, 200 + n);
       vision::SnrOptions white;
       white.method = "highpass_white";
       const double white_db = vision::estimate_snr(img, white).snr_db;
@@ -215,12 +223,8 @@ TEST_CASE("default SNR on simulated frames: noise correlated along the scan",
   for (double rho : {0.1, 0.2}) {
     for (double share : {0.0, 0.35}) {
       for (double target : {5.0, 15.0, 25.0}) {
-        NoiseSpec spec;
-        spec.snr_db = target;
-        spec.rho = rho;
-        spec.line_share = share;
-        const auto [img, truth] = make_noisy(clean, spec, 300 + n++);
-        const auto e = vision::estimate_snr(img);
+        const auto [img, truth, e] =
+            trial(clean, {.snr_db = target, .line_share = share, .rho = rho}, 300 + n++);
         INFO("rho " << rho << ", share " << share << ", " << target << " dB: truth " << truth.snr_db
                     << " got " << e.snr_db << "; rho1 truth " << truth.rho1 << " got "
                     << e.scan_correlation << "; lf truth " << truth.line_fraction << " got "
@@ -241,12 +245,8 @@ TEST_CASE("default SNR on simulated frames: scan-line jitter is measured and kep
   int n = 0;
   for (double jitter : {0.15, 0.3}) {
     for (double target : {10.0, 15.0, 20.0}) {
-      NoiseSpec spec;
-      spec.snr_db = target;
-      spec.jitter_px = jitter;
-      spec.line_share = 0.35;
-      const auto [img, truth] = make_noisy(clean, spec, 400 + n++);
-      const auto e = vision::estimate_snr(img);
+      const NoiseSpec spec{.snr_db = target, .line_share = 0.35, .jitter_px = jitter};
+      const auto [img, truth, e] = trial(clean, spec, 400 + n++);
       INFO("jitter " << jitter << ", " << target << " dB: truth " << truth.snr_db << " got "
                      << e.snr_db << "; jitter truth " << truth.jitter_px << " got " << e.jitter_px
                      << "; lf truth " << truth.line_fraction << " got " << e.line_noise_fraction);
