@@ -154,16 +154,30 @@ std::pair<cv::Mat, NoiseTruth> make_noisy(const cv::Mat1f& clean0, const NoiseSp
 }
 
 struct Trial {
-  cv::Mat img;
   NoiseTruth truth;
   vision::SnrEstimate e;
+  double white_db;  // the white-noise estimator's reading (the default before)
 };
 
-/// Noise of `spec` on the clean frame, and the default estimator's reading of it.
+/// Mean absolute SNR errors of the default and the white-noise estimator over trials.
+struct Errors {
+  double sum = 0, sum_white = 0;
+  int n = 0;
+  void add(const Trial& t) {
+    sum += std::abs(t.e.snr_db - t.truth.snr_db);
+    sum_white += std::abs(t.white_db - t.truth.snr_db);
+    ++n;
+  }
+  double mae() const { return sum / n; }
+  double mae_white() const { return sum_white / n; }
+};
+
+/// Noise of `spec` on the clean frame, and the estimators' reading of it.
 Trial trial(const cv::Mat1f& clean, const NoiseSpec& spec, std::uint64_t seed) {
-  auto [img, truth] = make_noisy(clean, spec, seed);
-  const auto e = vision::estimate_snr(img);
-  return {img, truth, e};
+  const auto [img, truth] = make_noisy(clean, spec, seed);
+  vision::SnrOptions white;
+  white.method = "highpass_white";
+  return {truth, vision::estimate_snr(img), vision::estimate_snr(img, white).snr_db};
 }
 
 }  // namespace
@@ -171,88 +185,96 @@ Trial trial(const cv::Mat1f& clean, const NoiseSpec& spec, std::uint64_t seed) {
 TEST_CASE("default SNR on simulated frames: shot noise alone stays accurate, no false rows",
           "[unit][snr][structure_sim]") {
   const cv::Mat1f clean = clean_frame(11);
-  double sum_abs = 0;
-  int n = 0;
+  Errors err;
   for (int depth : {CV_8U, CV_16U}) {
     for (double target : {5.0, 10.0, 15.0, 20.0, 25.0}) {
-      const auto [img, truth, e] = trial(clean, {.snr_db = target, .depth = depth}, 100 + n);
+      const Trial t = trial(clean, {.snr_db = target, .depth = depth}, 100 + err.n);
+      const auto& e = t.e;
       INFO((depth == CV_8U ? "8" : "16")
-           << "-bit " << target << " dB: truth " << truth.snr_db << " got " << e.snr_db << " lf "
-           << e.line_noise_fraction << " jitter " << e.jitter_px << " rho " << e.scan_correlation);
-      CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.15);
+           << "-bit " << target << " dB: truth " << t.truth.snr_db << " got " << e.snr_db
+           << " (white-noise estimator " << t.white_db << ") lf " << e.line_noise_fraction
+           << " jitter " << e.jitter_px << " rho " << e.scan_correlation);
+      CHECK(std::abs(e.snr_db - t.truth.snr_db) <= 0.15);
       CHECK(e.line_noise_fraction <= 0.01);
       CHECK(e.jitter_px <= 0.05);
-      CHECK(std::abs(e.scan_correlation - truth.rho1) <= 0.03);
-      sum_abs += std::abs(e.snr_db - truth.snr_db);
-      ++n;
+      CHECK(std::abs(e.scan_correlation - t.truth.rho1) <= 0.03);
+      err.add(t);
     }
   }
-  CHECK(sum_abs / n <= 0.1);
+  CHECK(err.mae() <= 0.1);
+  CHECK(err.mae_white() <= 0.1);  // the white-noise estimator was right here too
 }
 
 TEST_CASE("default SNR on simulated frames counts row offset and gain noise",
           "[unit][snr][structure_sim]") {
   const cv::Mat1f clean = clean_frame(12);
-  double sum_abs = 0, sum_abs_white = 0;
-  int n = 0;
+  Errors err;
   for (double share : {0.3, 0.4}) {
     for (double target : {5.0, 10.0, 15.0, 20.0, 25.0}) {
-      const auto [img, truth, e] = trial(clean, {.snr_db = target, .line_share = share}, 200 + n);
-      vision::SnrOptions white;
-      white.method = "highpass_white";
-      const double white_db = vision::estimate_snr(img, white).snr_db;
-      INFO("share " << share << ", " << target << " dB: truth " << truth.snr_db << " got "
-                    << e.snr_db << " (white-noise estimator " << white_db << "); lf truth "
-                    << truth.line_fraction << " got " << e.line_noise_fraction);
-      CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.5);
-      CHECK(std::abs(e.line_noise_fraction - truth.line_fraction) <= 0.05);
+      const Trial t = trial(clean, {.snr_db = target, .line_share = share}, 200 + err.n);
+      const auto& e = t.e;
+      INFO("share " << share << ", " << target << " dB: truth " << t.truth.snr_db << " got "
+                    << e.snr_db << " (white-noise estimator " << t.white_db << "); lf truth "
+                    << t.truth.line_fraction << " got " << e.line_noise_fraction);
+      CHECK(std::abs(e.snr_db - t.truth.snr_db) <= 0.5);
+      CHECK(std::abs(e.line_noise_fraction - t.truth.line_fraction) <= 0.05);
       CHECK(e.jitter_px <= 0.05);
-      sum_abs += std::abs(e.snr_db - truth.snr_db);
-      sum_abs_white += std::abs(white_db - truth.snr_db);
-      ++n;
+      err.add(t);
     }
   }
-  CHECK(sum_abs / n <= 0.3);
-  CHECK(sum_abs_white / n > 1.0);  // what the white-noise estimator misses
+  CHECK(err.mae() <= 0.3);
+  CHECK(err.mae_white() > 1.0);  // what the white-noise estimator misses
 }
 
 TEST_CASE("default SNR on simulated frames: noise correlated along the scan",
           "[unit][snr][structure_sim]") {
   const cv::Mat1f clean = clean_frame(13);
-  int n = 0;
-  for (double rho : {0.1, 0.2}) {
-    for (double share : {0.0, 0.35}) {
+  for (double share : {0.0, 0.35}) {
+    Errors err;
+    for (double rho : {0.1, 0.2}) {
       for (double target : {5.0, 15.0, 25.0}) {
-        const auto [img, truth, e] =
-            trial(clean, {.snr_db = target, .line_share = share, .rho = rho}, 300 + n++);
-        INFO("rho " << rho << ", share " << share << ", " << target << " dB: truth " << truth.snr_db
-                    << " got " << e.snr_db << "; rho1 truth " << truth.rho1 << " got "
-                    << e.scan_correlation << "; lf truth " << truth.line_fraction << " got "
+        const Trial t =
+            trial(clean, {.snr_db = target, .line_share = share, .rho = rho}, 300 + err.n);
+        const auto& e = t.e;
+        INFO("rho " << rho << ", share " << share << ", " << target << " dB: truth "
+                    << t.truth.snr_db << " got " << e.snr_db << " (white-noise estimator "
+                    << t.white_db << "); rho1 truth " << t.truth.rho1 << " got "
+                    << e.scan_correlation << "; lf truth " << t.truth.line_fraction << " got "
                     << e.line_noise_fraction << "; white " << e.white_noise_std);
-        CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.5);
-        // Row gains leave a little signal-like texture in the residual (0.04 low at 25 dB).
-        CHECK(std::abs(e.scan_correlation - truth.rho1) <= (share > 0 ? 0.05 : 0.03));
-        CHECK(std::abs(e.line_noise_fraction - truth.line_fraction) <= 0.05);
+        CHECK(std::abs(e.snr_db - t.truth.snr_db) <= 0.5);
+        // At 25 dB what little signal passes the two x differences (and the texture row gains
+        // leave in the residual) reads up to ~0.04 low.
+        CHECK(std::abs(e.scan_correlation - t.truth.rho1) <= (target < 20 ? 0.03 : 0.05));
+        CHECK(std::abs(e.line_noise_fraction - t.truth.line_fraction) <= 0.05);
         CHECK(e.method == "highpass");
+        err.add(t);
       }
     }
+    INFO("share " << share);
+    CHECK(err.mae() <= 0.3);
+    CHECK(err.mae_white() > err.mae());
   }
 }
 
 TEST_CASE("default SNR on simulated frames: scan-line jitter is measured and kept as signal",
           "[unit][snr][structure_sim]") {
   const cv::Mat1f clean = clean_frame(14);
-  int n = 0;
+  Errors err;
   for (double jitter : {0.15, 0.3}) {
     for (double target : {10.0, 15.0, 20.0}) {
       const NoiseSpec spec{.snr_db = target, .line_share = 0.35, .jitter_px = jitter};
-      const auto [img, truth, e] = trial(clean, spec, 400 + n++);
-      INFO("jitter " << jitter << ", " << target << " dB: truth " << truth.snr_db << " got "
-                     << e.snr_db << "; jitter truth " << truth.jitter_px << " got " << e.jitter_px
-                     << "; lf truth " << truth.line_fraction << " got " << e.line_noise_fraction);
-      CHECK(std::abs(e.snr_db - truth.snr_db) <= 0.5);
-      CHECK(std::abs(e.jitter_px - truth.jitter_px) <= 0.05);
-      CHECK(std::abs(e.line_noise_fraction - truth.line_fraction) <= 0.05);
+      const Trial t = trial(clean, spec, 400 + err.n);
+      const auto& e = t.e;
+      INFO("jitter " << jitter << ", " << target << " dB: truth " << t.truth.snr_db << " got "
+                     << e.snr_db << " (white-noise estimator " << t.white_db << "); jitter truth "
+                     << t.truth.jitter_px << " got " << e.jitter_px << "; lf truth "
+                     << t.truth.line_fraction << " got " << e.line_noise_fraction);
+      CHECK(std::abs(e.snr_db - t.truth.snr_db) <= 0.5);
+      CHECK(std::abs(e.jitter_px - t.truth.jitter_px) <= 0.05);
+      CHECK(std::abs(e.line_noise_fraction - t.truth.line_fraction) <= 0.05);
+      err.add(t);
     }
   }
+  CHECK(err.mae() <= 0.3);
+  CHECK(err.mae_white() > 1.0);
 }
