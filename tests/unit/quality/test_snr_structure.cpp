@@ -278,3 +278,46 @@ TEST_CASE("default SNR on simulated frames: scan-line jitter is measured and kep
   CHECK(err.mae() <= 0.3);
   CHECK(err.mae_white() > 1.0);
 }
+
+TEST_CASE("noise structure fields: small regions, flat images and other methods",
+          "[unit][snr][structure_sim]") {
+  const cv::Mat1f clean = clean_frame(15);
+  const Trial t = trial(clean, {.snr_db = 12, .line_share = 0.35}, 500);
+  REQUIRE(t.e.line_noise_fraction > 0.2);
+  const cv::Mat img = make_noisy(clean, {.snr_db = 12, .line_share = 0.35}, 500).first;
+  // Below 24 x 24 px there are too few rows for row statistics: white noise only.
+  vision::SnrOptions small;
+  small.roi = cv::Rect(100, 100, 20, 20);
+  const auto s = vision::estimate_snr(img, small);
+  CHECK(s.method == "highpass");
+  CHECK(s.white_noise_std == s.noise_std);
+  CHECK(s.line_noise_fraction == 0);
+  CHECK(s.jitter_px == 0);
+  // The fields belong to the default estimator; the others leave them 0.
+  for (const char* m : {"highpass_white", "highpass_slow_scan", "immerkaer", "median"}) {
+    vision::SnrOptions o;
+    o.method = m;
+    const auto e = vision::estimate_snr(img, o);
+    INFO(m);
+    CHECK(e.white_noise_std == 0);
+    CHECK(e.line_noise_fraction == 0);
+    CHECK(e.scan_correlation == 0);
+    CHECK(e.jitter_px == 0);
+  }
+  // Flat frames and flat rows: finite, no structure.
+  const std::vector<cv::Mat> flats = {cv::Mat(64, 64, CV_8U, cv::Scalar(100)),
+                                      cv::Mat(64, 64, CV_16U, cv::Scalar(0))};
+  for (const cv::Mat& flat : flats) {
+    const auto e = vision::estimate_snr(flat);
+    CHECK(std::isfinite(e.snr_db));
+    CHECK(e.noise_std == 0);
+    CHECK(e.line_noise_fraction == 0);
+    CHECK(e.jitter_px == 0);
+    CHECK(e.scan_correlation == 0);
+  }
+  cv::Mat1b stripes(64, 64);  // every row flat: pure row offsets, no signal along x
+  for (int y = 0; y < 64; ++y) stripes.row(y).setTo(cv::Scalar((y * 37) % 200));
+  const auto e = vision::estimate_snr(stripes);
+  CHECK(std::isfinite(e.snr_db));
+  CHECK(std::isfinite(e.line_noise_fraction));
+}
