@@ -30,7 +30,10 @@ constexpr std::array<double, kMaxLag + 1> kDiff6Acf{924, -792, 495, -220, 66, -1
 // autocorrelation): their sample variance spreads as if there were 1 + 2 sum (a(t)/a(0))^2
 // = 3.17 times fewer rows.
 constexpr double kDiff6VarianceInflation = 3.17;
-constexpr double kSignificanceSigmas = 4.0;  // row terms below this are reported as 0
+constexpr double kSignificanceSigmas = 4.0;
+constexpr double kDiff6FourthPowers = 263844;  // sum_k c_k^4: r's 4th cumulant / the noise's
+constexpr double kSavGolDiffProducts =
+    36456.0 / 441;  // sum_k (w_k c_k)^2  // row terms below this are reported as 0
 constexpr int kMinStructureRows = 24, kMinStructureCols = 24;
 constexpr int kRegressors = 4;  // 1, s - mean(s), s', s''
 constexpr double kCorrelationFloor = 0.04;
@@ -124,16 +127,23 @@ bool solve4(const std::array<double, 16>& xtx, const std::array<double, 4>& xty,
   return true;
 }
 
+/// Mean squares of the two x differences (sums while the rows are added).
+struct XDifferences {
+  double d6 = 0, mid = 0;
+  long pixels = 0;
+};
+
 /// The per-row regression of r on {1, s - mean s, s', s''}, pooled over rows.
 struct RowTerms {
   std::vector<double> offset, gain, shift;  // coefficients per row (of 1, s - mean s, s')
   double offset_sampling = 0, gain_sampling = 0, shift_sampling = 0;  // their sampling var
-  double signal_row_var = 0;                                          // mean over rows of var_x(s)
-  double slope_var = 0;     // mean over rows of mean_x(s'^2)
-  double residual_var = 0;  // of the regression's residual, per pixel
+  double gain_kurtosis_weight = 0;  // mean over rows of n inv(X^T X)_11^2 (see row_terms)
+  double r2 = 0, r4 = 0;            // moments of r per pixel: the noise's kurtosis
+  double signal_row_var = 0;        // mean over rows of var_x(s)
+  double slope_var = 0;             // mean over rows of mean_x(s'^2)
+  double residual_var = 0;          // of the regression's residual, per pixel
   long pixels = 0;
-  double d6 = 0, mid = 0;  // sums of squares of the residual's two x differences
-  long x_pixels = 0;
+  XDifferences raw, fitted;  // of r, and of r less the row fit
 };
 
 // Two differences along x of the across-line residual (so two separable 2-D differences, both
@@ -143,9 +153,8 @@ struct RowTerms {
 constexpr std::array<float, 6> kMidBand{1, -3, 2, 2, -3, 1};
 constexpr std::array<double, 6> kMidBandAcf{28, -14, -8, 13, -6, 1};  // its autocorrelation
 
-/// Adds the sums of squares of the two x differences of one residual row to t.
-template <class Terms>
-void add_x_differences(const float* p, int w, Terms& t) {
+/// Adds the sums of squares of the two x differences of one row to t.
+void add_x_differences(const float* p, int w, XDifferences& t) {
   const int n = w - kTaps + 1;
   if (n <= 0) return;
   Vec a6 = cv::v_setzero_f32(), am = a6;
@@ -170,7 +179,7 @@ void add_x_differences(const float* p, int w, Terms& t) {
   }
   t.d6 += s6;
   t.mid += sm;
-  t.x_pixels += n;
+  t.pixels += n;
 }
 
 /// Normal equations of one row: X^T X (4x4) and X^T r from the regressors u1..u3 (the sums
@@ -229,19 +238,41 @@ void regress_row(const float* r, const float* s, int w, std::vector<float>& buf,
   std::array<double, 4> b{};
   normal_equations(u1, u2, u3, r + 1, n, a, b);
   std::array<double, 4> c{}, inv{};
-  if (!solve4(a, b, c, inv)) c = {b[0] / n, 0, 0, 0}, inv = {1.0 / n, 0, 0, 0};
+  if (!solve4(a, b, c, inv)) {  // a flat row (no signal along x): its mean only
+    c = {b[0] / n, 0, 0, 0};
+    inv = {1.0 / n, 0, 0, 0};
+  }
   const float c0 = float(c[0]), c1 = float(c[1]), c2 = float(c[2]), c3 = float(c[3]);
   for (int x = 0; x < n; ++x) e[x] = r[x + 1] - c0 - c1 * u1[x] - c2 * u2[x] - c3 * u3[x];
   const double rss = dot(e, e, n);
   const double sigma2 = rss / std::max(1, n - kRegressors);
   t.residual_var += rss;
   t.pixels += n;
-  add_x_differences(e, n, t);
+  add_x_differences(r, w, t.raw);
+  add_x_differences(e, n, t.fitted);
   t.offset.push_back(c[0]);
   t.gain.push_back(c[1]);
   t.shift.push_back(c[2]);
   t.offset_sampling += sigma2 * inv[0];
   t.gain_sampling += sigma2 * inv[1];
+  t.gain_kurtosis_weight += n * inv[1] * inv[1];
+  {
+    Vec a2 = cv::v_setzero_f32(), a4 = a2;
+    int x = 0;
+    for (; x + kLanes <= w; x += kLanes) {
+      const Vec v = cv::v_load(r + x), q = v * v;
+      a2 += q;
+      a4 = cv::v_fma(q, q, a4);
+    }
+    double s2 = cv::v_reduce_sum(a2), s4 = cv::v_reduce_sum(a4);
+    for (; x < w; ++x) {
+      const double q = double(r[x]) * r[x];
+      s2 += q;
+      s4 += q * q;
+    }
+    t.r2 += s2;
+    t.r4 += s4;
+  }
   t.shift_sampling += sigma2 * inv[2];
   t.signal_row_var += a[5] / n;
   t.slope_var += a[10] / n;
@@ -256,12 +287,23 @@ RowTerms row_terms(const AcrossLines& al) {
   const double rows = double(al.r.rows);
   t.offset_sampling /= rows;
   t.gain_sampling /= rows;
+  // The smoothed line s and r share pixels: uncorrelated (sum_k w_k c_k = 0), but for noise
+  // with excess kurtosis k4 (few counts per pixel: heavy tails) not independent, and the gain
+  // slope spreads by k4 sum_k (w_k c_k)^2 n inv_11^2 more than sigma^2 inv_11 says (without
+  // this, noise-only frames of the simulator's blind detector read "gain noise" and, through
+  // the row fit, -9 to -15 dB instead of the white estimator's -27 to -40 dB).
+  const double px = double(al.r.total());
+  const double m2 = t.r2 / px, k4_r = t.r4 / px - 3 * m2 * m2;
+  const double k4 = std::max(0.0, k4_r / kDiff6FourthPowers);
+  t.gain_sampling += k4 * kSavGolDiffProducts * t.gain_kurtosis_weight / rows;
   t.shift_sampling /= rows;
   t.signal_row_var /= rows;
   t.slope_var /= rows;
   t.residual_var /= double(std::max(1L, t.pixels));
-  t.d6 /= double(std::max(1L, t.x_pixels));
-  t.mid /= double(std::max(1L, t.x_pixels));
+  for (XDifferences* d : {&t.raw, &t.fitted}) {
+    d->d6 /= double(std::max(1L, d->pixels));
+    d->mid /= double(std::max(1L, d->pixels));
+  }
   return t;
 }
 
@@ -276,8 +318,7 @@ double correlated_gain(const std::array<double, N>& acf, double rho) {
 /// The lag-1 correlation rho along x of noise correlated as rho^t (a first-order causal
 /// filter: the detector's bandwidth) from the ratio of the two differences' mean squares:
 /// the mid-band one loses less to a positive correlation than the Nyquist one.
-template <class Terms>
-double fit_correlation(const Terms& d) {
+double fit_correlation(const XDifferences& d) {
   auto ratio = [](double rho) {
     return correlated_gain(kMidBandAcf, rho) / kMidBandAcf[0] /
            (correlated_gain(kDiff6Acf, rho) / kDiff6Acf[0]);
@@ -330,7 +371,13 @@ SnrEstimate structured_snr(const cv::Mat& m, double total) {
   m.convertTo(f, CV_32F);
   const AcrossLines al = across_lines(f);
   const RowTerms t = row_terms(al);
-  const double rho_seen = fit_correlation(t);
+  // The row fit removes the jitter (and gain) terms from r before the x differences, but on
+  // heavy-tailed noise (a few counts per pixel) it also fits away some noise (13 % of a pure
+  // noise frame's variance): it is used only where jitter or gain noise is there to remove.
+  const double shift_seen = row_term_variance(t.shift, t.shift_sampling);
+  const double gain_seen = row_term_variance(t.gain, t.gain_sampling);
+  const XDifferences& xd = shift_seen > 0 || gain_seen > 0 ? t.fitted : t.raw;
+  const double rho_seen = fit_correlation(xd);
   const double rho = correction_correlation(rho_seen);
   const double gain_x = correlated_gain(kDiff6Acf, rho);
   const double rho_sum = std::max(0.1, (1 + rho) / (1 - rho));  // 1 + 2 sum rho^t
@@ -340,7 +387,7 @@ SnrEstimate structured_snr(const cv::Mat& m, double total) {
   // first-order filter, that it reads kFastScanCorrelationRatio times the corrected 2-D
   // estimate (or the 2-D gain falls below 1/ratio) cannot be trusted to the 2-D filter.
   const double slow_scan = t.residual_var / kBinomial6AxisGain;
-  double white = t.d6 / (kBinomial6AxisGain * std::max(gain_x, 1e-9));
+  double white = xd.d6 / (kBinomial6AxisGain * std::max(gain_x, 1e-9));
   if (gain_x <= kDiff6Acf[0] / kFastScanCorrelationRatio ||
       slow_scan > kFastScanCorrelationRatio * white) {
     white = slow_scan;
