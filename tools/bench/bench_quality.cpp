@@ -39,6 +39,24 @@ cv::Mat test_image(int size, int depth) {
   return out;
 }
 
+/// The 512x512 8-bit test image with per-row gain and offset noise (about a third of the noise
+/// variance): the default estimator then also filters the row fit's residual.
+const cv::Mat& line_noise_image() {
+  static const cv::Mat img = [] {
+    cv::Mat1f f;
+    test_image(512, CV_8U).convertTo(f, CV_32F);
+    cv::RNG rng(99);
+    for (int y = 0; y < f.rows; ++y) {
+      cv::Mat1f row = f.row(y);
+      row = row * (1.0 + rng.gaussian(0.03)) + rng.gaussian(1.8);
+    }
+    cv::Mat out;
+    f.convertTo(out, CV_8U);
+    return out;
+  }();
+  return img;
+}
+
 const cv::Mat& image(int size, int depth) {
   static const cv::Mat a = test_image(512, CV_8U);
   static const cv::Mat b = test_image(2048, CV_8U);
@@ -100,6 +118,13 @@ void BM_SnrMethod(benchmark::State& state, std::string method, int size) {
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_512, "highpass", 512)->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_white_512, "highpass_white", 512)
     ->Unit(benchmark::kMillisecond);
+
+void BM_SnrDefaultLineNoise(benchmark::State& state) {
+  const cv::Mat& img = line_noise_image();
+  for (auto _ : state) benchmark::DoNotOptimize(estimate_snr(img));
+  state.SetLabel("512x512 8-bit, row gain/offset noise");
+}
+BENCHMARK(BM_SnrDefaultLineNoise)->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_slow_scan_512, "highpass_slow_scan", 512)
     ->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SnrMethod, highpass_mad_512, "highpass_mad", 512)

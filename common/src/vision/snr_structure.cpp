@@ -130,7 +130,15 @@ bool solve4(const std::array<double, 16>& xtx, const std::array<double, 4>& xty,
 /// Mean squares of the two x differences (sums while the rows are added).
 struct XDifferences {
   double d6 = 0, mid = 0;
+  double m2 = 0, m4 = 0;  // of the input itself (r: the noise's kurtosis)
   long pixels = 0;
+  void normalise() {
+    const double n = double(std::max(1L, pixels));
+    d6 /= n;
+    mid /= n;
+    m2 /= n;
+    m4 /= n;
+  }
 };
 
 /// The per-row regression of r on {1, s - mean s, s', s''}, pooled over rows.
@@ -138,12 +146,12 @@ struct RowTerms {
   std::vector<double> offset, gain, shift;  // coefficients per row (of 1, s - mean s, s')
   double offset_sampling = 0, gain_sampling = 0, shift_sampling = 0;  // their sampling var
   double gain_kurtosis_weight = 0;  // mean over rows of n inv(X^T X)_11^2 (see row_terms)
-  double r2 = 0, r4 = 0;            // moments of r per pixel: the noise's kurtosis
   double signal_row_var = 0;        // mean over rows of var_x(s)
   double slope_var = 0;             // mean over rows of mean_x(s'^2)
   double residual_var = 0;          // of the regression's residual, per pixel
   long pixels = 0;
-  XDifferences raw, fitted;  // of r, and of r less the row fit
+  XDifferences raw;    // of r
+  cv::Mat1f residual;  // r less the row fit, x = 1..W-2
 };
 
 // Two differences along x of the across-line residual (so two separable 2-D differences, both
@@ -157,9 +165,12 @@ constexpr std::array<double, 6> kMidBandAcf{28, -14, -8, 13, -6, 1};  // its aut
 void add_x_differences(const float* p, int w, XDifferences& t) {
   const int n = w - kTaps + 1;
   if (n <= 0) return;
-  Vec a6 = cv::v_setzero_f32(), am = a6;
+  Vec a6 = cv::v_setzero_f32(), am = a6, a2 = a6, a4 = a6;
   int x = 0;
   for (; x + kLanes <= n; x += kLanes) {
+    const Vec v0 = cv::v_load(p + x), q = v0 * v0;
+    a2 += q;
+    a4 = cv::v_fma(q, q, a4);
     Vec o6 = cv::v_setzero_f32(), om = o6;
     for (int k = 0; k < kTaps; ++k) {
       const Vec v = cv::v_load(p + x + k);
@@ -170,7 +181,11 @@ void add_x_differences(const float* p, int w, XDifferences& t) {
     am = cv::v_fma(om, om, am);
   }
   double s6 = cv::v_reduce_sum(a6), sm = cv::v_reduce_sum(am);
+  double s2 = cv::v_reduce_sum(a2), s4 = cv::v_reduce_sum(a4);
   for (; x < n; ++x) {
+    const double q = double(p[x]) * p[x];
+    s2 += q;
+    s4 += q * q;
     float o6 = 0, om = 0;
     for (int k = 0; k < kTaps; ++k) o6 += kDiff6[k] * p[x + k];
     for (int k = 0; k < 6; ++k) om += kMidBand[k] * p[x + k];
@@ -179,6 +194,8 @@ void add_x_differences(const float* p, int w, XDifferences& t) {
   }
   t.d6 += s6;
   t.mid += sm;
+  t.m2 += s2;
+  t.m4 += s4;
   t.pixels += n;
 }
 
@@ -220,12 +237,12 @@ void normal_equations(const float* u1, const float* u2, const float* u3, const f
 }
 
 // One row: regressors, coefficients and their sampling variances, residual.
-void regress_row(const float* r, const float* s, int w, std::vector<float>& buf, RowTerms& t) {
+void regress_row(const float* r, const float* s, int w, std::vector<float>& buf, float* e,
+                 RowTerms& t) {
   const int n = w - 2;  // x = 1..w-2 (s' and s'' need both neighbours)
   float* u1 = buf.data();
   float* u2 = u1 + n;
   float* u3 = u2 + n;
-  float* e = u3 + n;
   float sum = 0;
   for (int x = 1; x <= n; ++x) sum += s[x];
   const float mean = sum / float(n);
@@ -249,30 +266,12 @@ void regress_row(const float* r, const float* s, int w, std::vector<float>& buf,
   t.residual_var += rss;
   t.pixels += n;
   add_x_differences(r, w, t.raw);
-  add_x_differences(e, n, t.fitted);
   t.offset.push_back(c[0]);
   t.gain.push_back(c[1]);
   t.shift.push_back(c[2]);
   t.offset_sampling += sigma2 * inv[0];
   t.gain_sampling += sigma2 * inv[1];
   t.gain_kurtosis_weight += n * inv[1] * inv[1];
-  {
-    Vec a2 = cv::v_setzero_f32(), a4 = a2;
-    int x = 0;
-    for (; x + kLanes <= w; x += kLanes) {
-      const Vec v = cv::v_load(r + x), q = v * v;
-      a2 += q;
-      a4 = cv::v_fma(q, q, a4);
-    }
-    double s2 = cv::v_reduce_sum(a2), s4 = cv::v_reduce_sum(a4);
-    for (; x < w; ++x) {
-      const double q = double(r[x]) * r[x];
-      s2 += q;
-      s4 += q * q;
-    }
-    t.r2 += s2;
-    t.r4 += s4;
-  }
   t.shift_sampling += sigma2 * inv[2];
   t.signal_row_var += a[5] / n;
   t.slope_var += a[10] / n;
@@ -281,9 +280,10 @@ void regress_row(const float* r, const float* s, int w, std::vector<float>& buf,
 RowTerms row_terms(const AcrossLines& al) {
   RowTerms t;
   const int w = al.r.cols;
-  std::vector<float> buf(4 * std::size_t(w));
+  std::vector<float> buf(3 * std::size_t(w));
+  t.residual.create(al.r.rows, w - 2);
   for (int i = 0; i < al.r.rows; ++i)
-    regress_row(al.r.ptr<float>(i), al.s.ptr<float>(i), w, buf, t);
+    regress_row(al.r.ptr<float>(i), al.s.ptr<float>(i), w, buf, t.residual.ptr<float>(i), t);
   const double rows = double(al.r.rows);
   t.offset_sampling /= rows;
   t.gain_sampling /= rows;
@@ -292,19 +292,21 @@ RowTerms row_terms(const AcrossLines& al) {
   // slope spreads by k4 sum_k (w_k c_k)^2 n inv_11^2 more than sigma^2 inv_11 says (without
   // this, noise-only frames of the simulator's blind detector read "gain noise" and, through
   // the row fit, -9 to -15 dB instead of the white estimator's -27 to -40 dB).
-  const double px = double(al.r.total());
-  const double m2 = t.r2 / px, k4_r = t.r4 / px - 3 * m2 * m2;
-  const double k4 = std::max(0.0, k4_r / kDiff6FourthPowers);
+  t.raw.normalise();
+  const double k4 = std::max(0.0, (t.raw.m4 - 3 * t.raw.m2 * t.raw.m2) / kDiff6FourthPowers);
   t.gain_sampling += k4 * kSavGolDiffProducts * t.gain_kurtosis_weight / rows;
   t.shift_sampling /= rows;
   t.signal_row_var /= rows;
   t.slope_var /= rows;
   t.residual_var /= double(std::max(1L, t.pixels));
-  for (XDifferences* d : {&t.raw, &t.fitted}) {
-    d->d6 /= double(std::max(1L, d->pixels));
-    d->mid /= double(std::max(1L, d->pixels));
-  }
   return t;
+}
+
+XDifferences x_differences(const cv::Mat1f& m) {
+  XDifferences d;
+  for (int i = 0; i < m.rows; ++i) add_x_differences(m.ptr<float>(i), m.cols, d);
+  d.normalise();
+  return d;
 }
 
 /// White-noise gain of a filter with autocorrelation `acf` for noise of correlation rho^t.
@@ -376,7 +378,7 @@ SnrEstimate structured_snr(const cv::Mat& m, double total) {
   // noise frame's variance): it is used only where jitter or gain noise is there to remove.
   const double shift_seen = row_term_variance(t.shift, t.shift_sampling);
   const double gain_seen = row_term_variance(t.gain, t.gain_sampling);
-  const XDifferences& xd = shift_seen > 0 || gain_seen > 0 ? t.fitted : t.raw;
+  const XDifferences xd = shift_seen > 0 || gain_seen > 0 ? x_differences(t.residual) : t.raw;
   const double rho_seen = fit_correlation(xd);
   const double rho = correction_correlation(rho_seen);
   const double gain_x = correlated_gain(kDiff6Acf, rho);
