@@ -30,10 +30,10 @@ constexpr std::array<double, kMaxLag + 1> kDiff6Acf{924, -792, 495, -220, 66, -1
 // autocorrelation): their sample variance spreads as if there were 1 + 2 sum (a(t)/a(0))^2
 // = 3.17 times fewer rows.
 constexpr double kDiff6VarianceInflation = 3.17;
-constexpr double kSignificanceSigmas = 4.0;
-constexpr double kDiff6FourthPowers = 263844;  // sum_k c_k^4: r's 4th cumulant / the noise's
-constexpr double kSavGolDiffProducts =
-    36456.0 / 441;  // sum_k (w_k c_k)^2  // row terms below this are reported as 0
+constexpr double kSignificanceSigmas = 4.0;  // row terms below this are reported as 0
+// sum_k c_k^4 (r's 4th cumulant over the noise's) and sum_k (w_k c_k)^2, w the smoother.
+constexpr double kDiff6FourthPowers = 263844;
+constexpr double kSavGolDiffProducts = 36456.0 / 441;
 constexpr int kMinStructureRows = 24, kMinStructureCols = 24;
 constexpr int kRegressors = 4;  // 1, s - mean(s), s', s''
 constexpr double kCorrelationFloor = 0.04;
@@ -82,6 +82,16 @@ float dot(const float* a, const float* b, int n) {
   for (; x + kLanes <= n; x += kLanes) acc = cv::v_fma(cv::v_load(a + x), cv::v_load(b + x), acc);
   float s = cv::v_reduce_sum(acc);
   for (; x < n; ++x) s += a[x] * b[x];
+  return s;
+}
+
+/// sum_x a[x], SIMD partial sums.
+float sum(const float* a, int n) {
+  Vec acc = cv::v_setzero_f32();
+  int x = 0;
+  for (; x + kLanes <= n; x += kLanes) acc += cv::v_load(a + x);
+  float s = cv::v_reduce_sum(acc);
+  for (; x < n; ++x) s += a[x];
   return s;
 }
 
@@ -243,9 +253,7 @@ void regress_row(const float* r, const float* s, int w, std::vector<float>& buf,
   float* u1 = buf.data();
   float* u2 = u1 + n;
   float* u3 = u2 + n;
-  float sum = 0;
-  for (int x = 1; x <= n; ++x) sum += s[x];
-  const float mean = sum / float(n);
+  const float mean = sum(s + 1, n) / float(n);
   for (int x = 1; x <= n; ++x) {
     u1[x - 1] = s[x] - mean;
     u2[x - 1] = 0.5f * (s[x + 1] - s[x - 1]);
