@@ -2,6 +2,7 @@ semservo_add_library(vision
   SOURCES
     snr.cpp
     snr_pair.cpp
+    snr_structure.cpp
     sharpness.cpp
     directional_sharpness.cpp
     quality_monitor.cpp

@@ -14,39 +14,11 @@
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/vision/sharpness.hpp"  // checked_region
+#include "snr_internal.hpp"
 
 namespace semservo::vision {
-namespace {
+namespace detail {
 
-constexpr int kMinRegionPx = 8;  // smallest ROI side any estimator accepts
-
-enum class Method { highpass, highpass_slow_scan, highpass_mad, immerkaer, acf_nn, median };
-
-struct MethodName {
-  Method method;
-  std::string_view name;
-};
-
-constexpr std::array<MethodName, 6> kMethods{{
-    {Method::highpass, "highpass"},
-    {Method::highpass_slow_scan, "highpass_slow_scan"},
-    {Method::highpass_mad, "highpass_mad"},
-    {Method::immerkaer, "immerkaer"},
-    {Method::acf_nn, "acf_nn"},
-    {Method::median, "median"},
-}};
-
-Method parse_method(const std::string& name) {
-  const std::string_view n = name.empty() ? kDefaultSnrMethod : std::string_view(name);
-  for (const auto& m : kMethods) {
-    if (m.name == n) return m.method;
-  }
-  std::string known;
-  for (const auto& m : kMethods) known += (known.empty() ? "" : ", ") + std::string(m.name);
-  throw std::invalid_argument("SNR: unknown method '" + name + "' (known: " + known + ")");
-}
-
-/// SNR in dB from the two standard deviations, with the documented caps instead of +-inf/NaN.
 SnrEstimate make_estimate(double signal_var, double noise_var, std::string_view method) {
   SnrEstimate e;
   e.method = std::string(method);
@@ -63,6 +35,50 @@ SnrEstimate make_estimate(double signal_var, double noise_var, std::string_view 
     e.snr_db = std::clamp(20.0 * std::log10(e.signal_std / e.noise_std), kSnrFloorDb, kSnrCapDb);
   }
   return e;
+}
+
+}  // namespace detail
+namespace {
+
+using detail::kBinomial6AxisGain;
+using detail::kFastScanCorrelationRatio;
+using detail::make_estimate;
+
+constexpr int kMinRegionPx = 8;  // smallest ROI side any estimator accepts
+
+enum class Method {
+  highpass,
+  highpass_white,
+  highpass_slow_scan,
+  highpass_mad,
+  immerkaer,
+  acf_nn,
+  median
+};
+
+struct MethodName {
+  Method method;
+  std::string_view name;
+};
+
+constexpr std::array<MethodName, 7> kMethods{{
+    {Method::highpass, "highpass"},
+    {Method::highpass_white, "highpass_white"},
+    {Method::highpass_slow_scan, "highpass_slow_scan"},
+    {Method::highpass_mad, "highpass_mad"},
+    {Method::immerkaer, "immerkaer"},
+    {Method::acf_nn, "acf_nn"},
+    {Method::median, "median"},
+}};
+
+Method parse_method(const std::string& name) {
+  const std::string_view n = name.empty() ? kDefaultSnrMethod : std::string_view(name);
+  for (const auto& m : kMethods) {
+    if (m.name == n) return m.method;
+  }
+  std::string known;
+  for (const auto& m : kMethods) known += (known.empty() ? "" : ", ") + std::string(m.name);
+  throw std::invalid_argument("SNR: unknown method '" + name + "' (known: " + known + ")");
 }
 
 double total_variance(const cv::Mat& m) {
@@ -93,14 +109,7 @@ const cv::Mat1f& binomial_difference6() {
   static const cv::Mat1f k = (cv::Mat1f(1, 7) << 1, -6, 15, -20, 15, -6, 1);
   return k;
 }
-constexpr double kBinomial6AxisGain = 924.0;
 constexpr double kBinomial6Gain = kBinomial6AxisGain * kBinomial6AxisGain;
-
-// Noise variance from the 6th-order separable difference (the default estimator).
-double noise_var_highpass(const cv::Mat& m) {
-  const cv::Mat1f r = valid_response(m, binomial_difference6());
-  return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial6Gain;
-}
 
 // The same difference along the slow-scan axis (y) only: valid for noise that is white between
 // lines but correlated along them (detector bandwidth), at the price of more signal leakage.
@@ -113,12 +122,6 @@ double noise_var_slow_scan(const cv::Mat& m) {
   const cv::Mat1f r = out(cv::Rect(0, 3, m.cols, m.rows - 6));
   return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial6AxisGain;
 }
-
-// White noise passes both filters with the same variance; their signal leakage differs by a
-// few tenths of a grey level squared. Noise correlated along the fast-scan axis is cut by the
-// x part of the 2-D filter (a 3-tap detector response already reads 17x low), so a slow-scan
-// estimate this much larger means the 2-D one cannot be trusted.
-constexpr double kFastScanCorrelationRatio = 3.0;
 
 double noise_var_highpass_mad(const cv::Mat& m) {
   const cv::Mat1f r = valid_response(m, binomial_difference6());
@@ -234,6 +237,14 @@ SnrEstimate median_snr(const cv::Mat& region, const SnrOptions& o) {
 
 }  // namespace
 
+// The 2-D filter passes white noise with gain 924^2; noise correlated along the fast-scan axis
+// is cut by its x part (a 3-tap detector response already reads 17x low), see
+// kFastScanCorrelationRatio.
+double detail::noise_var_highpass(const cv::Mat& m) {
+  const cv::Mat1f r = valid_response(m, binomial_difference6());
+  return cv::norm(r, cv::NORM_L2SQR) / double(r.total()) / kBinomial6Gain;
+}
+
 std::vector<std::string> snr_method_names() {
   std::vector<std::string> v;
   for (const auto& m : kMethods) v.emplace_back(m.name);
@@ -339,13 +350,15 @@ SnrEstimate estimate_snr(const cv::Mat& image, const SnrOptions& options) {
   const cv::Mat m = options.equalize_histogram ? equalize_histogram(region) : region;
   const double total = total_variance(m);
   switch (method) {
-    case Method::highpass: {
-      const double nv = noise_var_highpass(m);
+    case Method::highpass:
+      return detail::structured_snr(m, total);
+    case Method::highpass_white: {
+      const double nv = detail::noise_var_highpass(m);
       const double nv_y = noise_var_slow_scan(m);
       if (nv_y > kFastScanCorrelationRatio * nv && nv_y > 1e-9 * (total + 1.0)) {
         return make_estimate(total - nv_y, nv_y, "highpass_slow_scan");
       }
-      return make_estimate(total - nv, nv, "highpass");
+      return make_estimate(total - nv, nv, "highpass_white");
     }
     case Method::highpass_slow_scan: {
       const double nv = noise_var_slow_scan(m);

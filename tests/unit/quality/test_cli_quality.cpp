@@ -275,6 +275,7 @@ TEST_CASE("analyze snr --pair: the two-frame SNR of two frames, each frame's est
       run_cli("analyze snr --pair " + f.p("fa.png") + " " + f.p("missing.png"), f.dir);
   CHECK(missing.exit_code != 0);
   CHECK_THAT(missing.err, Catch::Contains("missing.png: no such file"));
+}
 
 // `analyze destripe`: a corrected copy beside the raw file, which stays untouched.
 TEST_CASE("analyze destripe writes a corrected copy and leaves the raw file raw",
