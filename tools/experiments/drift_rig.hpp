@@ -4,6 +4,7 @@
 // Shared by the registration tests and tools/experiments/drift_experiments.cpp.
 #include <cmath>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -19,12 +20,15 @@ struct DriftRig {
   std::shared_ptr<sim::World> world;
   double magnification = 0;
 
-  DriftRig(double mag, std::uint64_t seed) : magnification(mag) {
+  /// `edit` may change the configuration before the world is made (scan artefacts, noise).
+  DriftRig(double mag, std::uint64_t seed, const std::function<void(sim::WorldConfig&)>& edit = {})
+      : magnification(mag) {
     sim::WorldConfig c;
     c.specimen = "gold_on_carbon";
     c.seed = seed;
     c.drift = "thesis";
     c.magnification = mag;
+    if (edit) edit(c);
     world = std::make_shared<sim::World>(c);
     set("width", 512);
     set("height", 512);
