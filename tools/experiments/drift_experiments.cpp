@@ -5,7 +5,11 @@
 //  - tables 3.8-3.10 and figures 3.26-3.27: drift evolution at 10,000/15,000/20,000x, 30 frames
 //    every 30 s,
 // each with the simulator's true drift beside the estimate. Writes markdown and PNG.
-// Usage: drift_experiments [--out DIR] [--seed N] [--frames N] [--quick (10 frames)]
+//  - under scan-line jitter (issue O): the jitter's share of the drift error, predicted and
+//  measured,
+// Usage: drift_experiments [jitter] [--out DIR] [--seed N] [--frames N] [--quick (10 frames)]
+//        [--pairs N (jitter pairs per row)]; `jitter` runs only that section and replaces it in
+//        OUT/drift.md.
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -26,7 +30,9 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "doc_section.hpp"
 #include "drift_rig.hpp"
+#include "jitter_rig.hpp"
 #include "semservo/io/csv.hpp"
 #include "semservo/io/plot.hpp"
 #include "semservo/sim/world.hpp"
@@ -543,15 +549,199 @@ void artimagen(std::ostream& md, const fs::path& dir) {
   md << "\n";
 }
 
+// ---------- issue O, item 3: drift registration under scan-line jitter ----------
+const char* const kJitterHeading = "## Under scan-line jitter";
+
+/// What the rows show, for the reading under the tables.
+struct JitterSummary {
+  double min_clean = 1e9, max_clean = 0;    ///< noise-free jitter part x / predicted x
+  double min_excess = 1e9, max_excess = 0;  ///< excess x / predicted x, jitter >= 0.3 px
+  double max_y_over_x = 0;                  ///< noise-free jitter part y / x
+  bool all_within = true;                   ///< RMS x with jitter <= white + predicted
+  bool default_is_phase = true;             ///< the default registration returned phase's result
+};
+
+/// One set-up's rows: jitter 0 (the white-noise error) and each jitter level, for phase
+/// correlation and the default registration beside the predicted share (`noisy`), and the
+/// noise-free pairs' jitter part (`clean`).
+void jitter_rows(std::ostream& noisy, std::ostream& clean, std::ostream& theory,
+                 const experiments::JitterPairSetup& s, int pairs,
+                 const std::vector<double>& levels, JitterSummary& sum) {
+  using E = experiments::JitterPairErrors;
+  using experiments::rms_of;
+  using experiments::rms_of_difference;
+  using experiments::rms_predicted;
+  const std::string where =
+      std::to_string(s.size_px) + " lines, " + std::to_string(static_cast<int>(s.dwell_ns)) + " ns";
+  struct M {
+    const char* label;
+    cv::Point2d E::*white;
+    cv::Point2d E::*jit;
+  };
+  const M methods[] = {{"phase correlation", &E::phase_white, &E::phase_jitter},
+                       {"default (phase + rotation guard)", &E::default_white, &E::default_jitter}};
+  std::ostringstream rows[2];
+  for (std::size_t li = 0; li < levels.size(); ++li) {
+    const double sigma = levels[li];
+    const auto v = experiments::jitter_pairs(s, sigma, pairs);
+    int failed = 0;
+    double snr = 0, heff = 0;
+    for (const auto& e : v) {
+      failed += e.ok ? 0 : 1;
+      sum.default_is_phase = sum.default_is_phase && e.default_jitter == e.phase_jitter &&
+                             e.default_white == e.phase_white;
+      snr += e.snr_db / static_cast<double>(v.size());
+      heff += e.predicted.lines_eff / static_cast<double>(v.size());
+    }
+    const double px = rms_predicted(v, &E::predicted, 0);
+    if (li == 0)
+      theory << "| " << s.size_px << " | " << f(heff, 0) << " (" << f(heff / s.size_px, 2)
+             << " H) | " << f(0.3 * std::sqrt(2.0 / s.size_px), 4) << " | ";
+    theory << f(px, 4) << " | ";
+    if (li + 1 == levels.size()) theory << f(rms_predicted(v, &E::predicted, 1), 4) << " |\n";
+    // Noise-free: the same pairs with and without jitter differ by the jitter alone.
+    const double cx = rms_of_difference(v, &E::clean_jitter, &E::clean_white, 0);
+    const double cy = rms_of_difference(v, &E::clean_jitter, &E::clean_white, 1);
+    const double pcx = rms_predicted(v, &E::predicted_clean, 0);
+    sum.min_clean = std::min(sum.min_clean, cx / pcx);
+    sum.max_clean = std::max(sum.max_clean, cx / pcx);
+    sum.max_y_over_x = std::max(sum.max_y_over_x, cy / cx);
+    clean << "| " << s.size_px << " | " << f(sigma, 1) << " | " << f(cx, 4) << " | " << f(pcx, 4)
+          << " | " << f(cy, 4) << " | " << f(rms_predicted(v, &E::predicted_clean, 1), 4) << " |\n";
+    for (int mi = 0; mi < 2; ++mi) {
+      const M& m = methods[mi];
+      const double wx = rms_of(v, m.white, 0), wy = rms_of(v, m.white, 1);
+      if (li == 0)
+        rows[mi] << "| " << where << " | " << f(snr, 1) << " | 0 | " << m.label << " | " << f(wx, 4)
+                 << " | " << f(wy, 4) << " | | | | |\n";
+      const double jx = rms_of(v, m.jit, 0), jy = rms_of(v, m.jit, 1);
+      const double excess = std::sqrt(std::max(0.0, jx * jx - wx * wx));
+      if (sigma >= 0.3) {
+        sum.min_excess = std::min(sum.min_excess, excess / px);
+        sum.max_excess = std::max(sum.max_excess, excess / px);
+      }
+      const bool within = failed == 0 && jx <= wx + px;
+      sum.all_within = sum.all_within && within;
+      rows[mi] << "| " << where << " | " << f(snr, 1) << " | " << f(sigma, 1) << " | " << m.label
+               << " | " << f(jx, 4) << " | " << f(jy, 4) << " | " << f(excess, 4) << " | "
+               << f(px, 4) << " | " << f(std::hypot(wx, px), 4) << " / " << f(wx + px, 4) << " | "
+               << (failed   ? std::to_string(failed) + " refused"
+                   : within ? "yes"
+                            : "no")
+               << " |\n";
+    }
+  }
+  noisy << rows[0].str() << rows[1].str();
+}
+
+/// The section "Under scan-line jitter" of drift.md: theory, measured table, commands.
+std::string jitter_section(std::uint64_t seed, int pairs) {
+  const std::vector<double> levels = {0.1, 0.3, 0.5};
+  std::ostringstream md, theory, table, clean;
+  theory << "| lines H | H_eff (mean over the pairs) | sigma_j sqrt(2 / H) at 0.3 px | "
+            "predicted x at 0.1 px | at 0.3 px | at 0.5 px | predicted y at 0.5 px |\n"
+            "|---|---|---|---|---|---|---|\n";
+  table << "| frames | SNR (dB) | jitter (px RMS) | method | RMS x | RMS y | excess x | "
+           "predicted x | white + predicted x (quadrature / sum) | within the sum |\n"
+           "|---|---|---|---|---|---|---|---|---|---|\n";
+  clean << "| lines | jitter (px RMS) | jitter part x | predicted x | jitter part y | "
+           "predicted y |\n|---|---|---|---|---|---|\n";
+  JitterSummary sum;
+  std::ostringstream checks;
+  checks << "| lines | measured x (px) | predicted x | measured y | predicted y | H_eff |\n"
+            "|---|---|---|---|---|---|\n";
+  for (int size : {512, 256}) {
+    const auto c = experiments::line_shift_check(experiments::sim_noise_fields(size, seed), 0.3, 40,
+                                                 static_cast<unsigned>(seed));
+    checks << "| " << size << " | " << f(c.measured_x_px, 4) << " | " << f(c.predicted.x_px, 4)
+           << " | " << f(c.measured_y_px, 4) << " | " << f(c.predicted.y_px, 4) << " | "
+           << f(c.predicted.lines_eff, 0) << (c.ok ? "" : " (a registration refused)") << " |\n";
+  }
+  for (int size : {512, 256}) {
+    experiments::JitterPairSetup s;
+    s.size_px = size;
+    s.seed = seed;
+    jitter_rows(table, clean, theory, s, pairs, levels, sum);
+  }
+  md << kJitterHeading << "\n\n"
+     << "Scan-line jitter: the start of each line lands a fraction of a pixel off along x, "
+        "independently per line (simulator `[artefacts] jitter_px_rms`, Gaussian per line "
+        "pass). Between two frames line y moves by delta(y) = j2(y) - j1(y), of variance "
+        "2 sigma_j^2, so to first order the current frame gains -delta(y) w dS/dx (S the clean "
+        "image, w the correlator's taper). The phase-correlation peak of C = G F* / |G F*|^alpha "
+        "on the refinement band moves by M^-1 sum_y delta(y) (a_y, c_y), with M = sum_k k k^T Wf "
+        "|S(k)|^2 the peak's curvature (Wf = |G F*|^-alpha, the whitening), a_y = sum_x p qx, "
+        "c_y = sum_x p qy, p = w dS/dx and (qx, qy) the gradient of the clean image whitened on "
+        "the band (Parseval). The jitter's error is thus a weighted mean of the lines' shifts, "
+        "each line weighted by its x-gradient energy as the correlator sees it:\n\n"
+        "    sigma_x = sigma_j sqrt(2 / H_eff),   H_eff = (sum_y a_y)^2 / sum_y a_y^2 <= H\n\n"
+        "and y moves only through the lines' x/y gradient cross terms c_y, which cancel on "
+        "average (second order). H_eff is below H because the taper (12.5 % of each side) "
+        "weights the edge lines down (0.87 H for a uniform texture) and because lines differ in "
+        "gradient energy (particles). Computed per pair from the frames "
+        "(`experiments::predicted_jitter_share`, tools/experiments/jitter_rig.hpp). On known "
+        "line shifts (0.3 px RMS Gaussian per line of both frames, Fourier-shifted, on a "
+        "noise-free simulator frame with two of the simulator's noise fields added, 40 draws; "
+        "`experiments::line_shift_check`, also the first test below) it agrees with the "
+        "measured error:\n\n"
+     << checks.str() << "\nPredicted at the pairs measured below (sigma_j = the jitter's RMS):\n\n"
+     << theory.str() << "\nMeasured: " << pairs
+     << " pairs per row of gold-on-carbon frames at 10,000x, 360 ns dwell (the drift set-up "
+        "above), `thesis` drift, each pair two frames 30 s apart; error = estimate - the "
+        "simulator's true drift. Every pair is scanned by four worlds of one seed (same drift, "
+        "same jitter draws): noisy and noise-free, each with and without jitter.\n\n"
+        "Noise-free, the same pair with and without jitter differs by the jitter alone: "
+        "*jitter part* = RMS over the pairs of (error with jitter - error without), against the "
+        "prediction for noise-free frames (whitening of the clean spectra, so it differs from "
+        "the noisy prediction below):\n\n"
+     << clean.str()
+     << "\nAt the operating point the noisy pairs with and without jitter do not share their "
+        "noise (the simulator's shot-noise sampling draws anew wherever the signal moves), so "
+        "the jitter's share is read from the RMS over the pairs: *excess x* = sqrt(RMS x^2 - "
+        "white x^2), the white-noise error being the jitter 0 row of the same pairs. The claim "
+        "checked is that the RMS error with jitter stays within the white-noise error plus the "
+        "predicted share (the sum; independent errors add in quadrature, also shown):\n\n"
+     << table.str() << "\nReading: noise-free, the simulator's jitter moves the estimate by "
+     << f(sum.min_clean, 2) << "-" << f(sum.max_clean, 2)
+     << " times the predicted sigma_j sqrt(2 / H_eff) in x, and y by at most "
+     << f(sum.max_y_over_x, 2)
+     << " of x's. At the operating point the excess over the "
+        "white-noise error is "
+     << f(sum.min_excess, 2) << "-" << f(sum.max_excess, 2)
+     << " times the prediction at 0.3 and 0.5 px (at 0.1 px the share is below the white-noise "
+        "error and the RMS over "
+     << pairs << " pairs does not resolve it). "
+     << (sum.all_within ? "Every row's RMS error with jitter stays within the white-noise error "
+                          "plus the predicted share. "
+                        : "Not every row stays within the white-noise error plus the predicted "
+                          "share (see the last column). ")
+     << (sum.default_is_phase ? "The default registration (phase correlation behind the rotation "
+                                "guard) returned phase correlation's estimate on every pair: "
+                                "jitter does not trip the guard.\n\n"
+                              : "The default registration differed from phase correlation on "
+                                "some pairs (the rotation guard handed them to log-polar).\n\n")
+     << "Regenerate this section alone: `BUILD/tools/experiments/drift_experiments jitter --out "
+        "docs/results --seed "
+     << seed << " --pairs " << pairs
+     << "` (it replaces the section in drift.md); the full run writes it too. Test: "
+        "tests/unit/registration/test_registration_jitter.cpp.\n";
+  return md.str();
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   fs::path out = fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / "docs" / "results";
   std::uint64_t seed = 3;
   int frames = 30;
-  for (int i = 1; i < argc; ++i) {
+  int pairs = 40;  // jitter: pairs per row
+  // `jitter`: only the section "Under scan-line jitter", replaced in OUT/drift.md.
+  const bool jitter_only = argc > 1 && std::string(argv[1]) == "jitter";
+  for (int i = jitter_only ? 2 : 1; i < argc; ++i) {
     const std::string a = argv[i];
-    if (a == "--out" && i + 1 < argc)
+    if (a == "--pairs" && i + 1 < argc)
+      pairs = std::max(2, std::stoi(argv[++i]));
+    else if (a == "--out" && i + 1 < argc)
       out = argv[++i];
     else if (a == "--seed" && i + 1 < argc)
       seed = std::stoull(argv[++i]);
@@ -561,7 +751,8 @@ int main(int argc, char** argv) {
       frames = 10;
     else {
       std::fprintf(stderr,
-                   "usage: drift_experiments [--out DIR] [--seed N] [--frames N] [--quick]\n");
+                   "usage: drift_experiments [jitter] [--out DIR] [--seed N] [--frames N] "
+                   "[--quick] [--pairs N]\n");
       return 2;
     }
   }
@@ -569,6 +760,12 @@ int main(int argc, char** argv) {
       1);  // single-thread timings, comparable with the thesis' and stable on shared cores
   try {
     fs::create_directories(out);
+    if (jitter_only) {
+      experiments::replace_doc_section(out / "drift.md", kJitterHeading,
+                                       jitter_section(seed, pairs));
+      std::printf("wrote the jitter section of %s\n", (out / "drift.md").string().c_str());
+      return 0;
+    }
     std::ostringstream md;
     md << "# Drift registration on the simulated SEM\n\n"
        << "Regenerate: `BUILD/tools/experiments/drift_experiments --out docs/results --seed "
@@ -584,6 +781,7 @@ int main(int argc, char** argv) {
     evolution(md, out, seed, frames, 360, true);
     evolution(md, out, seed, frames, 8000, false);
     artimagen(md, fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / ".." / "shared" / "artimagen-dev");
+    md << jitter_section(seed, pairs) << "\n";
     std::ofstream(out / "drift.md") << md.str();
     std::printf("wrote %s\n", (out / "drift.md").string().c_str());
   } catch (const std::exception& e) {

@@ -20,6 +20,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <random>
 #include <stdexcept>
 #include <vector>
 
@@ -191,6 +192,76 @@ inline cv::Mat shift_lines(const cv::Mat& image, const std::vector<double>& shif
   return out;
 }
 
+/// A clean frame of the drift field (DriftRig at 10,000x, size x size) and two independent
+/// realisations of the simulator's noise there (a noisy frame minus its noise-free twin, same
+/// seed and drift; the second 30 s later), as float.
+struct NoiseFields {
+  cv::Mat clean, noise_a, noise_b;
+};
+
+inline NoiseFields sim_noise_fields(int size, std::uint64_t seed) {
+  auto make = [size, seed](bool noise) {
+    DriftRig rig(10000, seed, [noise](sim::WorldConfig& c) {
+      if (!noise) {
+        c.shot_noise = false;
+        c.detector_noise = 0;
+      }
+    });
+    rig.set("width", size);
+    rig.set("height", size);
+    return rig;
+  };
+  DriftRig noisy = make(true), clean = make(false);
+  auto as_float = [](const cv::Mat& m) {
+    cv::Mat f;
+    m.convertTo(f, CV_32F);
+    return f;
+  };
+  NoiseFields f;
+  f.clean = as_float(clean.acquire().first);
+  f.noise_a = as_float(noisy.acquire().first) - f.clean;
+  noisy.world->advance_time_s(30);
+  clean.world->advance_time_s(30);
+  f.noise_b = as_float(noisy.acquire().first) - as_float(clean.acquire().first);
+  return f;
+}
+
+/// Phase correlation's error from known line shifts: both frames are the clean field with each
+/// line moved by a Gaussian draw of sd sigma_px (reference plus noise_a, current plus noise_b,
+/// no drift), `trials` draws; measured = RMS over the draws of the estimate with the shifts
+/// minus the estimate without (same noise), beside the prediction.
+struct LineShiftCheck {
+  double measured_x_px = 0, measured_y_px = 0;
+  JitterShare predicted;
+  bool ok = true;  ///< every registration succeeded
+};
+
+inline LineShiftCheck line_shift_check(const NoiseFields& fr, double sigma_px, int trials,
+                                       unsigned seed) {
+  const cv::Mat ref0 = fr.clean + fr.noise_a, cur0 = fr.clean + fr.noise_b;
+  vision::PhaseCorrelator pc;
+  LineShiftCheck out;
+  out.predicted = predicted_jitter_share(fr.clean, ref0, cur0, sigma_px, pc.options());
+  const vision::Registration white = pc.estimate(ref0, cur0);
+  out.ok = white.ok;
+  std::mt19937 rng(seed);
+  std::normal_distribution<double> z(0, sigma_px);
+  std::vector<double> j1(static_cast<size_t>(fr.clean.rows)), j2 = j1;
+  double sx = 0, sy = 0;
+  for (int t = 0; t < trials; ++t) {
+    for (auto* j : {&j1, &j2})
+      for (double& v : *j) v = z(rng);
+    const vision::Registration r =
+        pc.estimate(shift_lines(fr.clean, j1) + fr.noise_a, shift_lines(fr.clean, j2) + fr.noise_b);
+    out.ok = out.ok && r.ok;
+    sx += std::pow(r.dx_px - white.dx_px, 2);
+    sy += std::pow(r.dy_px - white.dy_px, 2);
+  }
+  out.measured_x_px = std::sqrt(sx / std::max(1, trials));
+  out.measured_y_px = std::sqrt(sy / std::max(1, trials));
+  return out;
+}
+
 /// Where the pairs are taken: DriftRig's field (gold on carbon, `thesis` drift) at a size and
 /// dwell; pairs are two frames 30 s apart, each pair 60 s after the last.
 struct JitterPairSetup {
@@ -200,19 +271,32 @@ struct JitterPairSetup {
   std::uint64_t seed = 3;
 };
 
-/// One pair's translation error (estimate - truth, px) without and with jitter: the same
-/// world (seed, drift, pixel noise) scanned twice, once with jitter.
+/// One pair's translation error (estimate - truth, px) without and with jitter, at the operating
+/// point and noise-free. The worlds share seed and drift, so the noise-free pair with and
+/// without jitter differ by the jitter alone; the noisy ones do not pair up that well (the
+/// simulator's shot-noise sampling draws anew where the signal moves), so the jitter's share
+/// there is read from RMS over pairs.
 struct JitterPairErrors {
-  cv::Point2d phase_white, phase_jitter;      ///< PhaseCorrelator
-  cv::Point2d default_white, default_jitter;  ///< Registrar with default options
+  cv::Point2d phase_white, phase_jitter;      ///< PhaseCorrelator, noisy frames
+  cv::Point2d default_white, default_jitter;  ///< Registrar with default options, noisy frames
+  cv::Point2d clean_white, clean_jitter;      ///< PhaseCorrelator, noise-free frames
   bool ok = true;                             ///< every registration succeeded
-  JitterShare predicted;                      ///< at the realised jitter of the pair
-  double jitter_rms_px = 0;                   ///< realised (truth) over both jittered frames
-  double snr_db = 0;                          ///< true SNR of the jittered reference
+  JitterShare predicted;                      ///< noisy frames, at the realised jitter
+  JitterShare predicted_clean;                ///< noise-free frames, at the realised jitter
+  double jitter_rms_px = 0;                   ///< realised over both jittered frames
+  double snr_db = 0;                          ///< true SNR of the noisy reference
 };
 
-/// `pairs` pairs at jitter_px_rms; the jitter-free twin supplies the white-noise error, a
-/// noise-free twin the clean content for the prediction.
+/// The jitter RMS of the rig's last frame from truth; the configured RMS where truth does not
+/// report it (0 with jitter configured).
+inline double realised_jitter(const DriftRig& rig, double configured) {
+  const double t = rig.world->truth().noise.jitter_px_rms;
+  return t > 0 ? t : configured;
+}
+
+/// `pairs` pairs at jitter_px_rms, each scanned by four worlds of one seed: noisy and noise-free,
+/// each without and with jitter. The noise-free frame without jitter is the clean content the
+/// prediction needs.
 inline std::vector<JitterPairErrors> jitter_pairs(const JitterPairSetup& s, double jitter_px_rms,
                                                   int pairs) {
   auto make = [&s](double jitter, bool noise) {
@@ -228,42 +312,49 @@ inline std::vector<JitterPairErrors> jitter_pairs(const JitterPairSetup& s, doub
     rig.set("dwell_ns", s.dwell_ns);
     return rig;
   };
-  DriftRig white = make(0, true), jittered = make(jitter_px_rms, true), clean = make(0, false);
+  // 0: noisy, 1: noisy + jitter, 2: clean, 3: clean + jitter
+  std::vector<DriftRig> rigs = {make(0, true), make(jitter_px_rms, true), make(0, false),
+                                make(jitter_px_rms, false)};
   vision::PhaseCorrelator pc;
   vision::Registrar reg;
   std::vector<JitterPairErrors> out;
   for (int i = 0; i < pairs; ++i) {
     JitterPairErrors e;
-    auto [w0, tw0] = white.acquire();
-    auto [j0, tj0] = jittered.acquire();
-    const double jit0 = jittered.world->truth().noise.jitter_px_rms;
-    e.snr_db = jittered.world->truth().snr_db;
-    auto [c0, tc0] = clean.acquire();
-    for (DriftRig* r : {&white, &jittered, &clean}) r->world->advance_time_s(30.0);
-    auto [w1, tw1] = white.acquire();
-    auto [j1, tj1] = jittered.acquire();
-    const double jit1 = jittered.world->truth().noise.jitter_px_rms;
-    clean.acquire();
-    for (DriftRig* r : {&white, &jittered, &clean}) r->world->advance_time_s(30.0);
-    const cv::Point2d truth = tw1 - tw0;
+    std::vector<cv::Mat> f0, f1;
+    cv::Point2d t0, t1;
+    double jit2 = 0;
+    for (int half = 0; half < 2; ++half) {
+      for (std::size_t w = 0; w < rigs.size(); ++w) {
+        auto [img, t] = rigs[w].acquire();
+        (half == 0 ? f0 : f1).push_back(img);
+        if (w == 0) (half == 0 ? t0 : t1) = t;
+        if (w == 0 && half == 0) e.snr_db = rigs[w].world->truth().snr_db;
+        if (w == 1) jit2 += std::pow(realised_jitter(rigs[w], jitter_px_rms), 2);
+        rigs[w].world->advance_time_s(30.0);
+      }
+    }
+    const cv::Point2d truth = t1 - t0;  // the same in every world (one seed, one drift)
     auto err = [&](const vision::Registration& r) {
       e.ok = e.ok && r.ok;
       return cv::Point2d(r.dx_px, r.dy_px) - truth;
     };
-    e.phase_white = err(pc.estimate(w0, w1));
-    e.phase_jitter = err(pc.estimate(j0, j1));
-    reg.set_reference(w0);
-    e.default_white = err(reg.register_frame(w1));
-    reg.set_reference(j0);
-    e.default_jitter = err(reg.register_frame(j1));
-    e.jitter_rms_px = std::sqrt(0.5 * (jit0 * jit0 + jit1 * jit1));
-    e.predicted = predicted_jitter_share(c0, w0, w1, e.jitter_rms_px, pc.options());
+    e.phase_white = err(pc.estimate(f0[0], f1[0]));
+    e.phase_jitter = err(pc.estimate(f0[1], f1[1]));
+    e.clean_white = err(pc.estimate(f0[2], f1[2]));
+    e.clean_jitter = err(pc.estimate(f0[3], f1[3]));
+    reg.set_reference(f0[0]);
+    e.default_white = err(reg.register_frame(f1[0]));
+    reg.set_reference(f0[1]);
+    e.default_jitter = err(reg.register_frame(f1[1]));
+    e.jitter_rms_px = std::sqrt(0.5 * jit2);
+    e.predicted = predicted_jitter_share(f0[2], f0[0], f1[0], e.jitter_rms_px, pc.options());
+    e.predicted_clean = predicted_jitter_share(f0[2], f0[2], f1[2], e.jitter_rms_px, pc.options());
     out.push_back(e);
   }
   return out;
 }
 
-/// RMS of a component over pairs: member selects the error, axis 0 = x, 1 = y.
+/// RMS over pairs of one error (axis 0 = x, 1 = y).
 inline double rms_of(const std::vector<JitterPairErrors>& v, cv::Point2d JitterPairErrors::*m,
                      int axis) {
   double s = 0;
@@ -271,21 +362,24 @@ inline double rms_of(const std::vector<JitterPairErrors>& v, cv::Point2d JitterP
   return v.empty() ? 0 : std::sqrt(s / static_cast<double>(v.size()));
 }
 
-/// RMS over pairs of the jitter's own part: with-jitter error minus the same pair's white error.
-inline double rms_jitter_part(const std::vector<JitterPairErrors>& v, bool phase, int axis) {
+/// RMS over pairs of the difference of two errors of each pair (the jitter's own part when
+/// they are the same pair with and without jitter on the same noise).
+inline double rms_of_difference(const std::vector<JitterPairErrors>& v,
+                                cv::Point2d JitterPairErrors::*with,
+                                cv::Point2d JitterPairErrors::*without, int axis) {
   double s = 0;
   for (const auto& e : v) {
-    const cv::Point2d d =
-        phase ? e.phase_jitter - e.phase_white : e.default_jitter - e.default_white;
+    const cv::Point2d d = e.*with - e.*without;
     s += std::pow(axis == 0 ? d.x : d.y, 2);
   }
   return v.empty() ? 0 : std::sqrt(s / static_cast<double>(v.size()));
 }
 
-/// RMS over pairs of the predicted share (axis 0 = x, 1 = y), and the mean H_eff.
-inline double rms_predicted(const std::vector<JitterPairErrors>& v, int axis) {
+/// RMS over pairs of a predicted share (axis 0 = x, 1 = y).
+inline double rms_predicted(const std::vector<JitterPairErrors>& v,
+                            JitterShare JitterPairErrors::*m, int axis) {
   double s = 0;
-  for (const auto& e : v) s += std::pow(axis == 0 ? e.predicted.x_px : e.predicted.y_px, 2);
+  for (const auto& e : v) s += std::pow(axis == 0 ? (e.*m).x_px : (e.*m).y_px, 2);
   return v.empty() ? 0 : std::sqrt(s / static_cast<double>(v.size()));
 }
 

@@ -6,91 +6,76 @@
 // error plus the predicted share).
 #include <catch2/catch.hpp>
 
+#include <algorithm>
 #include <cmath>
-#include <random>
+#include <tuple>
 #include <vector>
 
-#include "drift_rig.hpp"
 #include "jitter_rig.hpp"
-#include "semservo/sim/world.hpp"
 #include "semservo/vision/registration.hpp"
 
 using namespace semservo;
-using experiments::DriftRig;
-
-namespace {
-
-struct Frames {
-  cv::Mat clean, noise_a, noise_b;  // clean field; two independent noise fields of the sim
-};
-
-/// A clean frame of the drift field and two noise realisations of the simulator (noisy frame
-/// minus its noise-free twin, same seed and drift).
-Frames sim_frames(int size) {
-  auto make = [size](bool noise) {
-    DriftRig rig(10000, 11, [noise](sim::WorldConfig& c) {
-      if (!noise) {
-        c.shot_noise = false;
-        c.detector_noise = 0;
-      }
-    });
-    rig.set("width", size);
-    rig.set("height", size);
-    return rig;
-  };
-  DriftRig noisy = make(true), clean = make(false);
-  Frames f;
-  cv::Mat n0 = noisy.acquire().first, c0 = clean.acquire().first;
-  noisy.world->advance_time_s(30);
-  clean.world->advance_time_s(30);
-  cv::Mat n1 = noisy.acquire().first, c1 = clean.acquire().first;
-  c0.convertTo(f.clean, CV_32F);
-  cv::Mat a, b, c1f;
-  n0.convertTo(a, CV_32F);
-  n1.convertTo(b, CV_32F);
-  c1.convertTo(c1f, CV_32F);
-  f.noise_a = a - f.clean;
-  f.noise_b = b - c1f;
-  return f;
-}
-
-}  // namespace
 
 TEST_CASE("predicted jitter share matches phase correlation on known line shifts", "[unit][sim]") {
   const int size = GENERATE(512, 256);
-  const double sigma = 0.3;
-  const Frames fr = sim_frames(size);
-  const cv::Mat ref0 = fr.clean + fr.noise_a, cur0 = fr.clean + fr.noise_b;
-  vision::PhaseCorrelator pc;
-  const auto pred = experiments::predicted_jitter_share(fr.clean, ref0, cur0, sigma, pc.options());
-  const auto white = pc.estimate(ref0, cur0);
-  REQUIRE(white.ok);
-  std::mt19937 rng(5);
-  std::normal_distribution<double> z(0, sigma);
-  const int trials = 40;
-  double sx = 0, sy = 0;
-  for (int t = 0; t < trials; ++t) {
-    std::vector<double> j1(static_cast<size_t>(size)), j2(static_cast<size_t>(size));
-    for (auto* j : {&j1, &j2})
-      for (double& v : *j) v = z(rng);
-    const cv::Mat ref = experiments::shift_lines(fr.clean, j1) + fr.noise_a;
-    const cv::Mat cur = experiments::shift_lines(fr.clean, j2) + fr.noise_b;
-    const auto r = pc.estimate(ref, cur);
-    REQUIRE(r.ok);
-    // The same noise with and without the shifts: the difference is the jitter's own part.
-    sx += std::pow(r.dx_px - white.dx_px, 2);
-    sy += std::pow(r.dy_px - white.dy_px, 2);
-  }
-  const double mx = std::sqrt(sx / trials), my = std::sqrt(sy / trials);
-  INFO(size << " lines: measured x " << mx << " y " << my << " px; predicted x " << pred.x_px
-            << " y " << pred.y_px << " px, H_eff " << pred.lines_eff);
-  // 40 trials measure an RMS to about 11 % (1 sd); 0.75..1.33 is about 2.5 sd either way.
-  CHECK(mx >= 0.75 * pred.x_px);
-  CHECK(mx <= 1.33 * pred.x_px);
-  // Rows weighted by their gradient energy and the taper: fewer effective lines than lines.
-  CHECK(pred.lines_eff < size);
-  CHECK(pred.lines_eff > 0.3 * size);
+  const auto c = experiments::line_shift_check(experiments::sim_noise_fields(size, 11), 0.3, 40, 5);
+  INFO(size << " lines: measured x " << c.measured_x_px << " y " << c.measured_y_px
+            << " px; predicted x " << c.predicted.x_px << " y " << c.predicted.y_px << " px, H_eff "
+            << c.predicted.lines_eff);
+  REQUIRE(c.ok);
+  // 40 draws measure an RMS to about 11 % (1 sd); 0.75..1.33 is about 2.5 sd either way.
+  CHECK(c.measured_x_px >= 0.75 * c.predicted.x_px);
+  CHECK(c.measured_x_px <= 1.33 * c.predicted.x_px);
+  // Lines weighted by their gradient energy and the taper: fewer effective lines than lines.
+  CHECK(c.predicted.lines_eff < size);
+  CHECK(c.predicted.lines_eff > 0.3 * size);
   // y only through the lines' x/y gradient cross terms: far below x.
-  CHECK(my < 0.5 * mx);
-  CHECK(pred.y_px < 0.5 * pred.x_px);
+  CHECK(c.measured_y_px < 0.5 * c.measured_x_px);
+  CHECK(c.predicted.y_px < 0.5 * c.predicted.x_px);
+}
+
+TEST_CASE("drift error under 0.3 px scan-line jitter stays within white-noise error + share",
+          "[unit][sim]") {
+  using E = experiments::JitterPairErrors;
+  using experiments::rms_of;
+  using experiments::rms_predicted;
+  experiments::JitterPairSetup s;  // the drift set-up: 512 lines, 360 ns, 10,000x
+  s.seed = 7;
+  const double sigma = 0.3;
+  const int pairs = 16;
+  const auto v = experiments::jitter_pairs(s, sigma, pairs);
+  for (const auto& e : v) REQUIRE(e.ok);
+
+  // Noise-free, the pairs with and without jitter differ by the jitter alone: its share in x
+  // is the prediction. 16 pairs measure an RMS to about 18 % (1 sd), and the draws decide it:
+  // the simulator's own jitter draws for seeds 7 and 11 have a line mean 0.62 and 0.66 times
+  // its expectation over 16 pairs (0.91, 0.94 over 200). 0.45..1.6 is 3 sd either way.
+  const double cx = experiments::rms_of_difference(v, &E::clean_jitter, &E::clean_white, 0);
+  const double cy = experiments::rms_of_difference(v, &E::clean_jitter, &E::clean_white, 1);
+  const double pcx = rms_predicted(v, &E::predicted_clean, 0);
+  INFO("noise-free jitter part x " << cx << " y " << cy << " px, predicted x " << pcx);
+  CHECK(cx >= 0.45 * pcx);
+  CHECK(cx <= 1.5 * pcx);
+  CHECK(cy < 0.5 * cx);  // x is what jitter moves
+
+  // At the operating point: RMS error with jitter <= white-noise error + k x predicted share.
+  // k = 2: the excess over the white error is the prediction up to sampling (drift.md); with 16
+  // pairs each RMS carries about 18 % (1 sd), so k = 2 is over 5 sd above the expected share,
+  // and a share 10 x the prediction (0.2 px at 512 lines) fails it by far.
+  const double k = 2;
+  for (auto [white, jit, name] :
+       {std::tuple{&E::phase_white, &E::phase_jitter, "phase correlation"},
+        std::tuple{&E::default_white, &E::default_jitter, "default registration"}}) {
+    const double wx = rms_of(v, white, 0), wy = rms_of(v, white, 1);
+    const double jx = rms_of(v, jit, 0), jy = rms_of(v, jit, 1);
+    const double px = rms_predicted(v, &E::predicted, 0);
+    const double excess_x = std::sqrt(std::max(0.0, jx * jx - wx * wx));
+    const double excess_y = std::sqrt(std::max(0.0, jy * jy - wy * wy));
+    INFO(name << ": white x " << wx << " y " << wy << ", with jitter x " << jx << " y " << jy
+              << " px, predicted share x " << px);
+    CHECK(jx <= wx + k * px);
+    CHECK(excess_x >= 0.3 * px);  // the jitter is there and shows
+    CHECK(excess_x > excess_y);   // and x is affected more than y
+    CHECK(jy < jx);
+  }
 }
