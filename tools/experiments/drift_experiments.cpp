@@ -555,7 +555,7 @@ const char* const kJitterHeading = "## Under scan-line jitter";
 /// What the rows show, for the reading under the tables.
 struct JitterSummary {
   double min_clean = 1e9, max_clean = 0;    ///< noise-free jitter part x / predicted x
-  double min_excess = 1e9, max_excess = 0;  ///< excess x / predicted x, jitter >= 0.3 px
+  double min_excess = 1e9, max_excess = 0;  ///< excess x / predicted x
   double max_y_over_x = 0;                  ///< noise-free jitter part y / x
   bool all_within = true;                   ///< RMS x with jitter <= white + predicted
   bool default_is_phase = true;             ///< the default registration returned phase's result
@@ -616,10 +616,8 @@ void jitter_rows(std::ostream& noisy, std::ostream& clean, std::ostream& theory,
                  << " | " << f(wy, 4) << " | | | | |\n";
       const double jx = rms_of(v, m.jit, 0), jy = rms_of(v, m.jit, 1);
       const double excess = std::sqrt(std::max(0.0, jx * jx - wx * wx));
-      if (sigma >= 0.3) {
-        sum.min_excess = std::min(sum.min_excess, excess / px);
-        sum.max_excess = std::max(sum.max_excess, excess / px);
-      }
+      sum.min_excess = std::min(sum.min_excess, excess / px);
+      sum.max_excess = std::max(sum.max_excess, excess / px);
       const bool within = failed == 0 && jx <= wx + px;
       sum.all_within = sum.all_within && within;
       rows[mi] << "| " << where << " | " << f(snr, 1) << " | " << f(sigma, 1) << " | " << m.label
@@ -708,9 +706,8 @@ std::string jitter_section(std::uint64_t seed, int pairs) {
      << " of x's. At the operating point the excess over the "
         "white-noise error is "
      << f(sum.min_excess, 2) << "-" << f(sum.max_excess, 2)
-     << " times the prediction at 0.3 and 0.5 px (at 0.1 px the share is below the white-noise "
-        "error and the RMS over "
-     << pairs << " pairs does not resolve it). "
+     << " times the prediction (least certain at 0.1 px, where the share is below the "
+        "white-noise error). "
      << (sum.all_within ? "Every row's RMS error with jitter stays within the white-noise error "
                           "plus the predicted share. "
                         : "Not every row stays within the white-noise error plus the predicted "
@@ -723,8 +720,17 @@ std::string jitter_section(std::uint64_t seed, int pairs) {
      << "Regenerate this section alone: `BUILD/tools/experiments/drift_experiments jitter --out "
         "docs/results --seed "
      << seed << " --pairs " << pairs
-     << "` (it replaces the section in drift.md); the full run writes it too. Test: "
-        "tests/unit/registration/test_registration_jitter.cpp.\n";
+     << "` (it replaces the section in drift.md); the full run writes it too.\n\n"
+        "Tests (tests/unit/registration/test_registration_jitter.cpp, about 4 s CPU): on known "
+        "line shifts of 0.3 px (40 draws, 512 and 256 lines) the measured share is within "
+        "0.75-1.33 of the prediction and y below half of x; on the simulator's own jitter (16 "
+        "pairs at 512 lines, 360 ns, 0.3 px) the noise-free share is within 0.45-1.6 of the "
+        "prediction, and with noise the RMS error in x stays within the white-noise error + k x "
+        "the predicted share with k = 2, the excess over the white error is at least 0.3 of the "
+        "prediction (the jitter shows) and larger in x than in y. The bounds are set by sampling: "
+        "an RMS over 16 pairs is good to about 18 % (1 sd), and 16 pairs of jitter draws may sit "
+        "2-3 sd low or high, so k = 2 is over 5 sd above the expected share while a share ten "
+        "times the prediction fails it by far.\n";
   return md.str();
 }
 
@@ -734,7 +740,7 @@ int main(int argc, char** argv) {
   fs::path out = fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / "docs" / "results";
   std::uint64_t seed = 3;
   int frames = 30;
-  int pairs = 40;  // jitter: pairs per row
+  int pairs = 100;  // jitter: pairs per row
   // `jitter`: only the section "Under scan-line jitter", replaced in OUT/drift.md.
   const bool jitter_only = argc > 1 && std::string(argv[1]) == "jitter";
   for (int i = jitter_only ? 2 : 1; i < argc; ++i) {

@@ -5,11 +5,13 @@
 // pseudo-terminal, the fake acting on the simulated piezo stage.
 //
 //   servo_experiments [--out DIR] [--quick] [--seeds N]
+//   servo_experiments jitter [--out DIR] [--quick] [--seeds N]   (scan-line jitter section only)
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <filesystem>
 #include <fstream>
 #include <memory>
 #include <sstream>
@@ -21,6 +23,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "doc_section.hpp"
 #include "semservo/control/hysteresis.hpp"
 #include "semservo/control/servo.hpp"
 #include "semservo/hw/fake_nv40.hpp"
@@ -55,12 +58,13 @@ io::PlotOptions plot_spec(std::string title, std::string x_label, std::string y_
 /// The simulated SEM with its piezo stage behind the NV 40/3 driver -> PTY -> fake amplifier.
 class Rig {
  public:
-  Rig(double magnification, double dwell_ns, std::uint64_t seed) {
+  Rig(double magnification, double dwell_ns, std::uint64_t seed, double jitter_px_rms = 0) {
     sim::WorldConfig cfg;
     cfg.specimen = "microparts";
     cfg.drift = "none";  // accuracy is measured against the stage; drift would move the target
     cfg.seed = seed;
     cfg.magnification = magnification;
+    cfg.artefacts.jitter_px_rms = jitter_px_rms;  // scan-line jitter (0 = none)
     world_ = std::make_shared<sim::World>(cfg);
     set_param("dwell_ns", dwell_ns);
     set_param("focus_step", std::round(world_->truth().best_focus_step));
@@ -396,6 +400,7 @@ struct Condition {
   double mag, dwell_ns;
   Vector2d desired_v, start_v;
   bool unstable;
+  double jitter_px_rms = 0;  ///< scan-line jitter of every frame
 };
 
 struct RunResult {
@@ -415,9 +420,12 @@ const char* method_name(Method m) {
                                     : "photometric, raw intensities (thesis)";
 }
 
+/// Each law's convergence threshold (px).
+double threshold_px(Method m) { return m == Method::fourier ? 0.1 : 0.2; }
+
 RunResult servo_run(const Condition& c, Method method, const HysteresisResult& hyst,
                     std::uint64_t seed, std::ofstream& log) {
-  Rig rig(c.mag, c.dwell_ns, seed);
+  Rig rig(c.mag, c.dwell_ns, seed, c.jitter_px_rms);
   Positioner pos(rig, hyst);
   // Teach by showing: go to the desired position, calibrate cVp there (mid-range, so the +- moves
   // stay inside the voltage limits), record I*, return to the start.
@@ -440,7 +448,7 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
   vision::PhaseCorrelator pc;
   pc.set_reference(desired);
   control::ConvergenceOptions co;
-  co.threshold_px = method == Method::fourier ? 0.1 : 0.2;
+  co.threshold_px = threshold_px(method);
   co.max_iterations = 20;
   co.max_error_px = 400;
   control::ConvergenceMonitor monitor(co);
@@ -516,6 +524,23 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
   return out;
 }
 
+/// One table cell: the mean over its seeds' runs, the worst error and the stop states seen.
+struct CellStats {
+  int seeds = 1;
+  double ex = 0, ey = 0, epx = 0, worst = 0, iters = 0, snr = 0;
+  std::string states;
+  void add(const RunResult& res) {
+    ex += res.err_um.x() / seeds;
+    ey += res.err_um.y() / seeds;
+    epx += res.err_px / seeds;
+    worst = std::max(worst, res.err_px);
+    iters += static_cast<double>(res.iterations) / seeds;
+    snr += res.snr_db / seeds;
+    if (states.find(res.state) == std::string::npos)
+      states += (states.empty() ? "" : ", ") + res.state;
+  }
+};
+
 void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
   // Desired and start voltages as in the thesis (5.4.2-5.5.5); at 800x the start is nearer so
   // the desired and start images overlap (the thesis' -19 V start is 50 um away = 190 px).
@@ -543,18 +568,10 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
     std::vector<Method> methods{Method::photometric, Method::fourier};
     if (c.unstable) methods.push_back(Method::photometric_raw);
     for (Method m : methods) {
-      double ex = 0, ey = 0, epx = 0, worst = 0, iters = 0, snr = 0;
-      std::string states;
+      CellStats cell{.seeds = seeds};
       for (int s = 0; s < seeds; ++s) {
         const auto res = servo_run(c, m, hyst, 100 + static_cast<std::uint64_t>(s), log);
-        ex += res.err_um.x() / seeds;
-        ey += res.err_um.y() / seeds;
-        epx += res.err_px / seeds;
-        worst = std::max(worst, res.err_px);
-        iters += static_cast<double>(res.iterations) / seeds;
-        snr += res.snr_db / seeds;
-        if (states.find(res.state) == std::string::npos)
-          states += (states.empty() ? "" : ", ") + res.state;
+        cell.add(res);
         if (s == 0) {
           std::vector<double> it;
           for (std::size_t i = 0; i < res.true_error.size(); ++i)
@@ -573,8 +590,9 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
                    res.err_px, res.iterations, res.state);
       }
       r.md << fmt::format(
-          "| {} | {:.1f} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n", c.name, snr,
-          method_name(m), ex, ey, epx, worst, iters, states);
+          "| {} | {:.1f} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n", c.name,
+          cell.snr, method_name(m), cell.ex, cell.ey, cell.epx, cell.worst, cell.iters,
+          cell.states);
     }
   }
   r.md << "\nThesis table 5.3 for comparison (accuracy estimated from the final error image): "
@@ -588,6 +606,64 @@ void run_servo(Report& r, const HysteresisResult& hyst, bool quick, int seeds) {
       r.out_dir + "/servo_error_per_iteration.png", curves,
       plot_spec("True positioning error per iteration (seed 0)", "iteration", "log10 error (px)"));
   (void)quick;
+}
+
+// ------------------------------------------------------------------ scan-line jitter
+
+const char* const kJitterHeading = "## Under scan-line jitter";
+
+/// Both laws' final positioning error with 0.3 px RMS scan-line jitter on every frame (I* and
+/// the servo's frames) beside none, at the optimal-speed condition (issue O, item 3).
+std::string servo_jitter_section(const HysteresisResult& hyst, int seeds,
+                                 const std::string& out_dir) {
+  std::ostringstream md;
+  std::ofstream log(out_dir + "/servo_jitter_iterations.csv");
+  log << "condition,method,seed,iteration,frame,vx_v,vy_v,estimated_error_px,gain,snr_db\n";
+  md << kJitterHeading << "\n\n"
+     << "The condition *optimal speed (300x, 720 ns)* of the table above, every frame (I* and "
+        "the servo's) scanned with line-start jitter of 0.3 px RMS along x (simulator "
+        "`[artefacts] jitter_px_rms`) beside none; "
+     << seeds
+     << " seed(s) per row (mean, worst in brackets), the same seeds as the table above. Each "
+        "frame's registration against I* carries the jitter's share sigma_j sqrt(2 / H_eff) in "
+        "x (docs/results/drift.md, \"Under scan-line jitter\": about 0.02 px at 512 lines on "
+        "gold on carbon; fewer lines carry x-gradient on the microparts, so more there).\n\n"
+     << "| jitter (px RMS) | method | x (um) | y (um) | error (px) | iterations | stop |\n"
+        "|---|---|---|---|---|---|---|\n";
+  std::ostringstream reading;
+  reading << "\nWith 0.3 px jitter";
+  for (Method m : {Method::photometric, Method::fourier}) {
+    CellStats none;
+    for (double jitter : {0.0, 0.3}) {
+      const Condition c{
+          "optimal speed (300x, 720 ns)", 300, 720, {50, 60}, {-19, -19}, false, jitter};
+      CellStats cell{.seeds = seeds};
+      for (int sd = 0; sd < seeds; ++sd) {
+        const auto res = servo_run(c, m, hyst, 100 + static_cast<std::uint64_t>(sd), log);
+        cell.add(res);
+        fmt::print("jitter {} / {} / seed {}: {:.3f} px, {} iterations, {}\n", jitter,
+                   method_name(m), sd, res.err_px, res.iterations, res.state);
+      }
+      md << fmt::format("| {:.1f} | {} | {:.3f} | {:.3f} | {:.3f} ({:.3f}) | {:.1f} | {} |\n",
+                        jitter, method_name(m), cell.ex, cell.ey, cell.epx, cell.worst, cell.iters,
+                        cell.states);
+      if (jitter == 0) none = cell;
+      const double threshold = threshold_px(m);
+      if (jitter > 0)
+        reading << fmt::format(
+            "{} the {} law ends {:.3f} px from I*'s position on average (none: {:.3f}), worst "
+            "{:.3f} px, {} its {:.1f} px convergence threshold",
+            m == Method::fourier ? "; and" : "", method_name(m), cell.epx, none.epx, cell.worst,
+            cell.worst <= threshold ? "within" : "beyond", threshold);
+    }
+  }
+  md << reading.str() << ".\n"
+     << "\nRegenerate this section alone: `build/tools/experiments/servo_experiments jitter --out "
+        "docs/results --seeds "
+     << seeds
+     << "` (it replaces the section in servo.md; the hysteresis identification runs first, "
+        "unreported). Per-iteration log: `servo_jitter_iterations.csv`.\n";
+  return md.str();
 }
 
 // ------------------------------------------------------------------ cost surfaces
@@ -730,10 +806,25 @@ int main(int argc, char** argv) {
   app.add_option("--out", out, "output directory for markdown, CSV and PNG");
   app.add_flag("--quick", quick, "fewer grid points and seeds");
   app.add_option("--seeds", seeds, "seeds per servo condition (default 3, quick 1)");
+  auto* jitter = app.add_subcommand(
+      "jitter", "only the section 'Under scan-line jitter', replaced in OUT/servo.md");
+  jitter->add_option("--out", out, "output directory");
+  jitter->add_option("--seeds", seeds, "seeds per row (default 3, quick 1)");
+  jitter->add_flag("--quick", quick, "fewer sweep points and seeds");
   CLI11_PARSE(app, argc, argv);
   if (seeds <= 0) seeds = quick ? 1 : 3;
   Report r;
   r.out_dir = out;
+  if (jitter->parsed()) {
+    Report unused;  // the identification's page and plots stay out of OUT
+    unused.out_dir = (std::filesystem::temp_directory_path() / "servo_jitter_hysteresis").string();
+    std::filesystem::create_directories(unused.out_dir);
+    const auto hyst = run_hysteresis(unused, quick);
+    experiments::replace_doc_section(out + "/servo.md", kJitterHeading,
+                                     servo_jitter_section(hyst, seeds, out));
+    fmt::print("wrote the jitter section of {}/servo.md\n", out);
+    return 0;
+  }
   const auto t0 = std::chrono::steady_clock::now();
   r.md << "# Nanopositioning on the simulated SEM (thesis chapter 5)\n\n"
        << "Reproduce with `" << kCommand << (quick ? " --quick" : "")
@@ -743,7 +834,8 @@ int main(int argc, char** argv) {
   run_cost_surfaces(r, hyst, quick);
   run_servo(r, hyst, quick, seeds);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  r.md << fmt::format("Run time {:.0f} s.\n", secs);
+  r.md << fmt::format("Run time {:.0f} s.\n\n", secs);
+  r.md << servo_jitter_section(hyst, seeds, out);  // last: `jitter` replaces it in place
   std::ofstream(out + "/servo.md") << r.md.str();
   fmt::print("wrote {}/servo.md ({:.0f} s)\n", out, secs);
   return 0;

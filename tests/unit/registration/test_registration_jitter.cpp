@@ -47,9 +47,8 @@ TEST_CASE("drift error under 0.3 px scan-line jitter stays within white-noise er
   for (const auto& e : v) REQUIRE(e.ok);
 
   // Noise-free, the pairs with and without jitter differ by the jitter alone: its share in x
-  // is the prediction. 16 pairs measure an RMS to about 18 % (1 sd), and the draws decide it:
-  // the simulator's own jitter draws for seeds 7 and 11 have a line mean 0.62 and 0.66 times
-  // its expectation over 16 pairs (0.91, 0.94 over 200). 0.45..1.6 is 3 sd either way.
+  // is the prediction. 16 pairs measure an RMS to about 18 % (1 sd), and 16 pairs of draws may
+  // sit 2-3 sd off (seeds 7 and 11 do, low): 0.45..1.6 is 3 sd either way.
   const double cx = experiments::rms_of_difference(v, &E::clean_jitter, &E::clean_white, 0);
   const double cy = experiments::rms_of_difference(v, &E::clean_jitter, &E::clean_white, 1);
   const double pcx = rms_predicted(v, &E::predicted_clean, 0);
