@@ -1,7 +1,8 @@
 # One program per experiment family; scripts/experiments runs them and writes docs/results/.
 
 # semservo::experiment_rigs: the set-ups the experiments and the tests share (header-only:
-# focus_rig.hpp, drift_rig.hpp, playback_scan.hpp). No test framework, so both can link it.
+# focus_rig.hpp, drift_rig.hpp, jitter_rig.hpp, playback_scan.hpp, doc_section.hpp). No test
+# framework, so both can link it.
 add_library(semservo_experiment_rigs INTERFACE)
 add_library(semservo::experiment_rigs ALIAS semservo_experiment_rigs)
 target_include_directories(semservo_experiment_rigs INTERFACE ${CMAKE_CURRENT_SOURCE_DIR})
