@@ -78,3 +78,26 @@ TEST_CASE("drift error under 0.3 px scan-line jitter stays within white-noise er
     CHECK(jy < jx);
   }
 }
+
+TEST_CASE("jitter prediction refuses bad input, naming it", "[unit]") {
+  const cv::Mat a(64, 64, CV_32F, cv::Scalar(1)), b(32, 64, CV_32F, cv::Scalar(1));
+  CHECK_THROWS_WITH(experiments::predicted_jitter_share(a, a, b, 0.3), Catch::Contains("one size"));
+  CHECK_THROWS_WITH(experiments::predicted_jitter_share(a, a, a, -1),
+                    Catch::Contains("sigma_j_px"));
+  CHECK_THROWS_WITH(experiments::shift_lines(a, std::vector<double>(3)),
+                    Catch::Contains("one shift per line"));
+}
+
+TEST_CASE("shift_lines moves each line by its own sub-pixel shift", "[unit]") {
+  // A smooth periodic line: a Fourier shift is exact, so each line equals the shifted cosine.
+  cv::Mat img(4, 64, CV_32F);
+  for (int y = 0; y < 4; ++y)
+    for (int x = 0; x < 64; ++x)
+      img.at<float>(y, x) = static_cast<float>(std::cos(2 * M_PI * 3 * x / 64.0));
+  const std::vector<double> s = {0, 0.25, -0.5, 1.3};
+  const cv::Mat out = experiments::shift_lines(img, s);
+  for (int y = 0; y < 4; ++y)
+    for (int x = 0; x < 64; ++x)
+      REQUIRE(out.at<float>(y, x) ==
+              Approx(std::cos(2 * M_PI * 3 * (x - s[static_cast<size_t>(y)]) / 64.0)).margin(1e-5));
+}
