@@ -9,6 +9,14 @@
 
 namespace semservo::experiments {
 
+/// The whole text of a file; empty when it cannot be read.
+inline std::string read_text(const std::filesystem::path& path) {
+  std::ifstream in(path);
+  std::ostringstream ss;
+  if (in) ss << in.rdbuf();
+  return ss.str();
+}
+
 /// Replaces the section of `page` that starts with the line `heading` ("## ...") up to the next
 /// "## " heading (or the end) by `text`, which must start with that heading; appends it when the
 /// page has no such section, and creates the page when it does not exist.
@@ -16,12 +24,7 @@ inline void replace_doc_section(const std::filesystem::path& page, const std::st
                                 const std::string& text) {
   if (text.rfind(heading, 0) != 0)
     throw std::invalid_argument("replace_doc_section: text must start with '" + heading + "'");
-  std::string doc;
-  if (std::ifstream in(page); in) {
-    std::ostringstream ss;
-    ss << in.rdbuf();
-    doc = ss.str();
-  }
+  std::string doc = read_text(page);
   std::string body = text;
   while (!body.empty() && body.back() == '\n') body.pop_back();
   body += '\n';

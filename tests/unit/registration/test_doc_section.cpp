@@ -4,25 +4,16 @@
 
 #include <filesystem>
 #include <fstream>
-#include <sstream>
 #include <string>
 
 #include "doc_section.hpp"
-
-namespace {
-std::string read(const std::filesystem::path& p) {
-  std::ifstream in(p);
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
-}
-}  // namespace
 
 TEST_CASE("replace_doc_section replaces, appends and creates one section", "[unit]") {
   namespace fs = std::filesystem;
   const fs::path page = fs::temp_directory_path() / "semservo_test_doc_section.md";
   fs::remove(page);
   using semservo::experiments::replace_doc_section;
+  auto read = [](const fs::path& p) { return semservo::experiments::read_text(p); };
   replace_doc_section(page, "## B", "## B\n\nfirst\n");  // creates
   CHECK(read(page) == "## B\n\nfirst\n");
   std::ofstream(page) << "# Page\n\n## A\n\na\n\n## B\n\nold\n\n## C\n\nc\n";
