@@ -624,10 +624,12 @@ std::string servo_jitter_section(const HysteresisResult& hyst, int seeds,
         "the servo's) scanned with line-start jitter of 0.3 px RMS along x (simulator "
         "`[artefacts] jitter_px_rms`) beside none; "
      << seeds
-     << " seed(s) per row (mean, worst in brackets), the same seeds as the table above. Each "
-        "frame's registration against I* carries the jitter's share sigma_j sqrt(2 / H_eff) in "
-        "x (docs/results/drift.md, \"Under scan-line jitter\": about 0.02 px at 512 lines on "
-        "gold on carbon; fewer lines carry x-gradient on the microparts, so more there).\n\n"
+     << " seed(s) per row (mean, worst in brackets), seeds from 100 as in the table above; the "
+        "rows without jitter are run here again, beside the jittered ones. Each frame's "
+        "registration against I* carries the jitter's share sigma_j sqrt(2 / H_eff) in x "
+        "(docs/results/drift.md, \"Under scan-line jitter\": about 0.02 px at 512 lines on gold "
+        "on carbon; H_eff depends on how the specimen's x-gradient is spread over the "
+        "lines).\n\n"
      << "| jitter (px RMS) | method | x (um) | y (um) | error (px) | iterations | stop |\n"
         "|---|---|---|---|---|---|---|\n";
   std::ostringstream reading;
