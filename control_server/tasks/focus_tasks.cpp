@@ -76,7 +76,8 @@ struct FocusRunOptions {
   bool reduced_area = true;       ///< search frames scan only the ROI (or the central half)
   double search_dwell_ns = kNaN;  ///< NaN: half the user's dwell (not below 50 ns)
   int min_step = 573, max_step = 1218;
-  int max_frames = 0;  ///< 0: the law's own budget
+  int max_frames = 0;   ///< 0: the law's own budget
+  double alpha = kNaN;  ///< the servo laws' gain (NaN: the law's default)
   double curve_z0_mm = 10;
   std::chrono::milliseconds timeout{5000};
   std::string label;  ///< prefix of the progress metrics ("" or "region1_")
@@ -239,6 +240,22 @@ double sharpness_in(const core::Frame& fr, vision::SharpnessFunction function, c
   return vision::sharpness(fr.image, function, roi);
 }
 
+/// The law of `o.method`, with the gain `o.alpha` for the servo laws when it is given.
+std::unique_ptr<control::AutofocusLaw> make_law(const FocusRunOptions& o,
+                                                control::AutofocusCommonOptions common) {
+  if (std::isfinite(o.alpha) && o.method == control::AutofocusMethod::visual_servo) {
+    control::VisualServoOptions v;
+    v.alpha = o.alpha;
+    return std::make_unique<control::VisualServoAutofocus>(std::move(common), v);
+  }
+  if (std::isfinite(o.alpha) && o.method == control::AutofocusMethod::thesis_servo) {
+    control::ThesisServoOptions t;
+    t.alpha = o.alpha;
+    return std::make_unique<control::ThesisServoAutofocus>(std::move(common), t);
+  }
+  return control::make_autofocus_law(o.method, std::move(common));
+}
+
 /// One autofocus law driven against the image server: the law's search, then the verification
 /// of a converged result. The ROI is applied in normal frames; a search frame with a reduced
 /// area scans exactly the searched region. Restores the scan settings when the search ends, the
@@ -257,7 +274,7 @@ class FocusRun {
                                     : cv::Rect(first.header.width / 4, first.header.height / 4,
                                                std::max(8, first.header.width / 2),
                                                std::max(8, first.header.height / 2))),
-        law_(control::make_autofocus_law(o.method, law_options(snr_floor_db))),
+        law_(make_law(o, law_options(snr_floor_db))),
         out_(starting_at(src_.get_param("wd_mm").value_or(kNaN))),
         focus_restorer_(ctx, out_.start_wd_mm),
         detector0_(detector_settings(src_)),
@@ -515,8 +532,16 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
   FocusRunOptions o;
   const std::string& m = p.text("method");
   o.method = m == "vs"       ? control::AutofocusMethod::visual_servo
+             : m == "thesis" ? control::AutofocusMethod::thesis_servo
              : m == "search" ? control::AutofocusMethod::search
                              : control::AutofocusMethod::bracket_fit;
+  o.alpha = p.number("alpha");
+  if (std::isfinite(o.alpha) && o.method != control::AutofocusMethod::visual_servo &&
+      o.method != control::AutofocusMethod::thesis_servo) {
+    return Error(
+        Errc::invalid_argument,
+        fmt::format("alpha is the gain of the vs and thesis laws; method '{}' has none", m));
+  }
   auto fn = vision::parse_sharpness_function(p.text("function"));
   if (!fn) {
     std::string names;
@@ -544,9 +569,12 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
 /// The autofocus parameters, then a task's own.
 std::vector<ParamSpec> focus_param_specs(std::initializer_list<ParamSpec> own) {
   std::vector<ParamSpec> specs = {
-      text_param("method", "bracket", {"bracket", "vs", "search"},
-                 "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law; "
-                 "search: thesis baseline"),
+      text_param("method", "bracket", {"bracket", "vs", "thesis", "search"},
+                 "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law "
+                 "with safeguards; thesis: algorithm 1 exactly as written; search: thesis "
+                 "baseline"),
+      number_param("alpha", kNaN, 1, 10000, "",
+                   "gain alpha of the vs and thesis laws, eq. 4.19 (default 300)"),
       text_param("function", "normalized_variance", {},
                  "sharpness function (semservo analyze sharpness lists them)"),
       flag_param("reduced_area", true, "scan only the ROI (or the central half) while searching"),

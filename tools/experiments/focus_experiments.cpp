@@ -112,6 +112,12 @@ MethodRun run_method(control::AutofocusMethod m, const Condition& c, double mag,
     control::VisualServoAutofocus law(common_for(*w), o);
     out.run = rig.run(law);
     if (trace) *trace = law.trace();
+  } else if (m == control::AutofocusMethod::thesis_servo) {
+    control::ThesisServoOptions o;
+    o.alpha = alpha;
+    control::ThesisServoAutofocus law(common_for(*w), o);
+    out.run = rig.run(law);
+    if (trace) *trace = law.trace();
   } else {
     auto law = control::make_autofocus_law(m, common_for(*w));
     out.run = rig.run(*law);
@@ -130,12 +136,16 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
   };
   const std::vector<double> mags =
       quick ? std::vector<double>{300, 1000} : std::vector<double>{300, 500, 800, 1000};
-  md << "## Tables 4.3-4.6: thesis law vs search baseline vs bracket fit\n\n"
+  md << "## Tables 4.3-4.6: thesis law as written and refined vs search baseline vs bracket "
+        "fit\n\n"
      << "Time is simulated SEM time (scan time of every frame, eq. 2.2, plus nothing else: the "
         "image transfer of the thesis is not modelled); frames are frames scanned. Step error is "
         "against the simulator's true best focus step (the thesis could only compare with its "
-        "search result). Thesis law: alpha = 300, start at step 573 (the far end of the focus "
-        "curve, as the thesis' F = 10 is), stop limit -0.001. Search: passes at 50, 20, 1 steps on "
+        "search result). Both thesis laws: alpha = 300, start at step 573 (the far end of the "
+        "focus curve, as the thesis' F = 10 is), stop limit -0.001; as written: algorithm 1 with "
+        "nothing added (method thesis_servo); refined: with a direction deadband, a minimum gain "
+        "before stopping, a stride clamp and a compass search after the stop (visual_servo). "
+        "Search: passes at 50, 20, 1 steps on "
         "four sub-regions. Bracket fit: 6 coarse search-mode frames (256 x 256 centre, half dwell) "
         "then a normal-mode triple and symmetric pairs at 12, 5 and 2 steps (two more pairs when "
         "the centre stays uncertain).\n\n";
@@ -143,21 +153,22 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
   std::vector<int> fit_frames;
   for (const auto& c : conditions) {
     md << "### " << c.name << "\n\n"
-       << "| mag | truth step | thesis law: step / err / frames / time s | search: step / err / "
-          "frames / time s | "
-          "bracket fit: step / err / frames / time s / confidence |\n|---|---|---|---|---|\n";
+       << "| mag | truth step | thesis law as written: step / err / frames / time s | thesis law "
+          "refined: step / err / frames / time s | search: step / err / frames / time s | "
+          "bracket fit: step / err / frames / time s / confidence |\n|---|---|---|---|---|---|\n";
     for (double mag : mags) {
       const std::uint64_t seed = static_cast<std::uint64_t>(mag) + 7;
       md << "| " << mag << "x ";
       bool first = true;
-      for (auto m : {control::AutofocusMethod::visual_servo, control::AutofocusMethod::search,
-                     control::AutofocusMethod::bracket_fit}) {
+      for (auto m : {control::AutofocusMethod::thesis_servo, control::AutofocusMethod::visual_servo,
+                     control::AutofocusMethod::search, control::AutofocusMethod::bracket_fit}) {
         const auto r = run_method(m, c, mag, seed);
         if (first) md << "| " << fmt("%.2f", r.truth) << " ";
         first = false;
         const auto& res = r.run.result;
         if (res.status != control::AutofocusStatus::converged) {
-          md << "| refused: " << res.reason << " ";
+          md << "| " << control::to_string(res.status) << " (" << res.frames
+             << " frames): " << res.reason << " ";
           continue;
         }
         md << "| " << res.focus_step << " / " << fmt("%+.2f", res.focus_step - r.truth) << " / "
@@ -233,34 +244,18 @@ void seed_sweep(std::ostream& md, int seeds) {
      << all_frames.back() << ".\n\n";
 }
 
-void table_4_7(const std::string& out, std::ostream& md, bool quick) {
-  md << "## Table 4.7: thesis law, time (simulated s) and frames vs alpha\n\n"
-     << "| mag | alpha = 100 | alpha = 200 | alpha = 300 | alpha = 400 |\n|---|---|---|---|---|\n";
-  const Condition c{"optimal", "chessboard", 360, 50};
-  std::vector<control::VisualServoAutofocus::Trace> trace_300;
-  double truth_300 = 0;
-  for (double mag : {300.0, 1000.0}) {
-    md << "| " << mag << "x ";
-    for (double alpha : {100.0, 200.0, 300.0, 400.0}) {
-      std::vector<control::VisualServoAutofocus::Trace> tr;
-      const auto r = run_method(control::AutofocusMethod::visual_servo, c, mag, 21, alpha, &tr);
-      md << "| " << fmt("%.1f s", r.run.sim_s) << ", " << r.run.result.frames << " frames, err "
-         << fmt("%+.1f", r.run.result.focus_step - r.truth) << " ";
-      if (mag == 300 && alpha == 300) trace_300 = tr, truth_300 = r.truth;
-    }
-    md << "|\n";
-  }
-  md << "\n";
-  // Figures 4.10-4.11: sharpness, gain and T2 per iteration of the alpha = 300 run at 300x.
+void write_trace_png(const std::string& path, const std::string& title,
+                     const std::vector<control::VisualServoAutofocus::Trace>& trace) {
+  // Figures 4.10-4.11: sharpness, gain and T2 per iteration.
   io::PlotSeries s, g, t2;
   s.markers = g.markers = t2.markers = true;
-  for (std::size_t i = 0; i < trace_300.size(); ++i) {
+  for (std::size_t i = 0; i < trace.size(); ++i) {
     s.x.push_back(static_cast<double>(i));
-    s.y.push_back(trace_300[i].sharpness);
+    s.y.push_back(trace[i].sharpness);
     g.x.push_back(static_cast<double>(i));
-    g.y.push_back(trace_300[i].lambda / 10.0);
+    g.y.push_back(trace[i].lambda / 10.0);
     t2.x.push_back(static_cast<double>(i));
-    t2.y.push_back(trace_300[i].t2);
+    t2.y.push_back(trace[i].t2);
   }
   s.label = "sharpness (NV)";
   g.label = "gain lambda / 10";
@@ -268,12 +263,70 @@ void table_4_7(const std::string& out, std::ostream& md, bool quick) {
   t2.label = "secondary task T2";
   t2.colour = io::plot_palette()[2];
   io::PlotOptions spec;
-  spec.title = "Figures 4.10-4.11 (300x, alpha 300): per iteration, truth best step " +
-               fmt("%.1f", truth_300);
+  spec.title = title;
   spec.x_label = "iteration";
   spec.y_label = "value";
-  io::write_plot_png(out + "/focus_fig4_10_servo_trace.png", {s, g, t2}, spec);
-  md << "![thesis law trace](focus_fig4_10_servo_trace.png)\n\n";
+  io::write_plot_png(path, {s, g, t2}, spec);
+}
+
+// Time vs alpha for both servo laws, over `seeds` seeds (21 + 1000 k) per cell: median
+// simulated time and frames, and how many runs ended within one step of the truth.
+void table_4_7(const std::string& out, std::ostream& md, bool quick, int seeds) {
+  md << "## Table 4.7: thesis laws, time (simulated s) and frames vs alpha\n\n"
+     << "Chessboard, optimal conditions, start at step 573; per cell " << seeds
+     << " seeds (21 + 1000 k): median simulated time, median frames, runs within 1 step of the "
+        "truth, runs stopped at one of the first two frames.\n\n"
+     << "| law | mag | alpha = 100 | alpha = 200 | alpha = 300 | alpha = 400 "
+        "|\n|---|---|---|---|---|---|\n";
+  const Condition c{"optimal", "chessboard", 360, 50};
+  std::string traces;
+  for (auto m : {control::AutofocusMethod::thesis_servo, control::AutofocusMethod::visual_servo}) {
+    std::vector<control::VisualServoAutofocus::Trace> trace_300;
+    double truth_300 = 0;
+    for (double mag : {300.0, 1000.0}) {
+      md << "| " << (m == control::AutofocusMethod::thesis_servo ? "as written" : "refined")
+         << " | " << mag << "x ";
+      for (double alpha : {100.0, 200.0, 300.0, 400.0}) {
+        std::vector<double> times, frames;
+        int ok = 0, early = 0;
+        for (int k = 0; k < seeds; ++k) {
+          std::vector<control::VisualServoAutofocus::Trace> tr;
+          const auto r =
+              run_method(m, c, mag, 21 + 1000 * static_cast<std::uint64_t>(k), alpha, &tr);
+          times.push_back(r.run.sim_s);
+          frames.push_back(r.run.result.frames);
+          ok += r.run.result.status == control::AutofocusStatus::converged &&
+                std::abs(r.run.result.focus_step - r.truth) <= 1.0;
+          early += r.run.result.frames <= 2;
+          if (k == 0 && mag == 300 && alpha == 300) trace_300 = tr, truth_300 = r.truth;
+        }
+        std::sort(times.begin(), times.end());
+        std::sort(frames.begin(), frames.end());
+        md << "| " << fmt("%.1f s", times[times.size() / 2]) << ", "
+           << fmt("%.0f frames", frames[frames.size() / 2]) << ", " << ok << "/" << seeds
+           << " within 1, " << early << " stopped by frame 2 ";
+      }
+      md << "|\n";
+      md.flush();
+    }
+    const bool as_written = m == control::AutofocusMethod::thesis_servo;
+    const std::string png =
+        as_written ? "focus_fig4_10_thesis_trace.png" : "focus_fig4_10_servo_trace.png";
+    write_trace_png(out + "/" + png,
+                    std::string(as_written ? "Thesis law as written" : "Refined thesis law") +
+                        " (300x, alpha 300): per iteration, truth best step " +
+                        fmt("%.1f", truth_300),
+                    trace_300);
+    traces += std::string("\n") + (as_written ? "As written" : "Refined") +
+              ", 300x, alpha 300, seed 21 (truth " + fmt("%.1f", truth_300) +
+              "), step / S / lambda / T2 per frame:";
+    for (const auto& t : trace_300)
+      traces += " " + std::to_string(t.focus_step) + " / " + fmt("%.2f", t.sharpness) + " / " +
+                fmt("%.1f", t.lambda) + " / " + fmt("%.3f", t.t2) + ";";
+    traces += "\n\n![" + std::string(as_written ? "thesis law as written" : "refined thesis law") +
+              " trace](" + png + ")\n";
+  }
+  md << traces << "\n";
   (void)quick;
 }
 
@@ -470,7 +523,7 @@ int main(int argc, char** argv) {
     if (only.empty() || only == "curve") figure_4_6(out, md, quick);
     if (only.empty() || only == "tables") tables_4_3_to_4_6(out, md, quick);
     if (only.empty() || only == "sweep") seed_sweep(md, quick ? 2 : seeds);
-    if (only.empty() || only == "alpha") table_4_7(out, md, quick);
+    if (only.empty() || only == "alpha") table_4_7(out, md, quick, quick ? 2 : std::min(seeds, 5));
     if (only.empty() || only == "depth") depth_4_19_to_4_21(out, md, quick);
     if (only.empty() || only == "sff") shape_4_26_to_4_31(out, md, quick);
     std::printf("wrote %s\n", md_path.c_str());

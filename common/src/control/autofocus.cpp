@@ -27,13 +27,15 @@ std::string_view to_string(AutofocusMethod m) {
       return "search";
     case AutofocusMethod::bracket_fit:
       return "bracket_fit";
+    case AutofocusMethod::thesis_servo:
+      return "thesis_servo";
   }
   return "?";
 }
 
 std::optional<AutofocusMethod> parse_autofocus_method(std::string_view name) {
-  if (name == "visual_servo" || name == "servo" || name == "thesis")
-    return AutofocusMethod::visual_servo;
+  if (name == "visual_servo" || name == "servo") return AutofocusMethod::visual_servo;
+  if (name == "thesis_servo" || name == "thesis") return AutofocusMethod::thesis_servo;
   if (name == "search") return AutofocusMethod::search;
   if (name == "bracket_fit" || name == "fit") return AutofocusMethod::bracket_fit;
   return std::nullopt;
@@ -328,6 +330,74 @@ void VisualServoAutofocus::plan_refinement() {
 }
 
 // ---------------------------------------------------------------------------------------------
+ThesisServoAutofocus::ThesisServoAutofocus(AutofocusCommonOptions common,
+                                           ThesisServoOptions options)
+    : AutofocusLaw(std::move(common)), opt_(options) {
+  if (!common_.wd_mm_of_step)
+    throw std::invalid_argument(
+        "thesis visual-servo autofocus: needs the focus curve (wd_mm_of_step) for L_z = -1/Z");
+  if (!(opt_.alpha > 0))
+    throw std::invalid_argument("thesis visual-servo autofocus: alpha must be > 0");
+  if (opt_.max_frames < 2)
+    throw std::invalid_argument("thesis visual-servo autofocus: max_frames must be >= 2");
+  next_step_ = opt_.start_step >= 0 ? opt_.start_step : common_.min_step;
+  if (next_step_ < common_.min_step || next_step_ >= common_.max_step)
+    throw std::invalid_argument("thesis visual-servo autofocus: start step " +
+                                std::to_string(next_step_) +
+                                " must lie in the focus range, below its upper end");
+  f_prev_ = next_step_;  // algorithm 1, line 4
+}
+
+FocusProposal ThesisServoAutofocus::propose() {
+  if (static_cast<int>(history_.size()) >= opt_.max_frames) {
+    const int b = best_sample();
+    finish(
+        AutofocusStatus::failed, history_[b].focus_step, 0, NAN,
+        "frame budget of " + std::to_string(opt_.max_frames) + " spent before T2 stopped the law");
+    return {result_.status, result_.focus_step, ScanMode::normal};
+  }
+  return {AutofocusStatus::running, next_step_, ScanMode::normal};
+}
+
+void ThesisServoAutofocus::on_observe(const FocusSample& s) {
+  const std::size_t n = history_.size();
+  if (n == 1) {  // lines 2-3 and 6: S0 at the start step, then F_new = F + 1
+    s0_ = s.sharpness > 0 ? s.sharpness : 1e-12;
+    trace_.push_back({s.focus_step, s.sharpness, opt_.alpha, 0});
+    next_step_ = clamp_step(s.focus_step + 1);
+    return;
+  }
+  const FocusSample& p = history_[n - 2];
+  const double d_s = s.sharpness - p.sharpness;
+  const int d_f = s.focus_step - p.focus_step;
+  if (d_f != 0 && d_s != 0) direction_ = d_s * d_f > 0 ? +1 : -1;  // grad S / |grad S|
+  const double ratio = s0_ / std::max(s.sharpness, 1e-12);
+  const double lambda = ratio < 1 ? opt_.alpha * ratio * ratio : opt_.alpha;  // eq. 4.19
+  const double z = wd_mm(s.focus_step), d_z = z - wd_mm(p.focus_step);
+  const bool z_moved = std::abs(d_z) > 1e-12 && z > 0;
+  const double t2 = z_moved ? (d_s / d_z) * (-1.0 / z) : 0;  // eq. 4.21-4.22
+  trace_.push_back({s.focus_step, s.sharpness, lambda, t2});
+  if (z_moved && t2 < opt_.stop_limit) {  // lines 13-15: best focus <- F_prev
+    finish(AutofocusStatus::converged, s.focus_step, bracket_confidence(s.focus_step), NAN,
+           "secondary task T2 = " + fmt_double(t2) + " fell below " + fmt_double(opt_.stop_limit));
+    return;
+  }
+  const double f_new =
+      std::clamp(f_prev_ + lambda * direction_ + t2,  // eq. 4.23, line 12
+                 static_cast<double>(common_.min_step), static_cast<double>(common_.max_step));
+  const int next = clamp_step(f_new);
+  if (next == s.focus_step && (next == common_.min_step || next == common_.max_step)) {
+    const int b = best_sample();
+    finish(AutofocusStatus::failed, history_[b].focus_step, 0, NAN,
+           "driven to the end of the focus range (step " + std::to_string(next) +
+               ") without T2 falling below " + fmt_double(opt_.stop_limit));
+    return;
+  }
+  f_prev_ = f_new;  // line 17
+  next_step_ = next;
+}
+
+// ---------------------------------------------------------------------------------------------
 SearchAutofocus::SearchAutofocus(AutofocusCommonOptions common, SearchOptions options)
     : AutofocusLaw(std::move(common)), opt_(std::move(options)) {
   if (opt_.steps.empty()) throw std::invalid_argument("search autofocus: no pass steps");
@@ -388,6 +458,8 @@ std::unique_ptr<AutofocusLaw> make_autofocus_law(AutofocusMethod method,
       return std::make_unique<SearchAutofocus>(std::move(common));
     case AutofocusMethod::bracket_fit:
       return std::make_unique<BracketFitAutofocus>(std::move(common));
+    case AutofocusMethod::thesis_servo:
+      return std::make_unique<ThesisServoAutofocus>(std::move(common));
   }
   throw std::invalid_argument("unknown autofocus method");
 }

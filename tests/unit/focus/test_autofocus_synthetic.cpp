@@ -210,3 +210,98 @@ TEST_CASE("bracket fit ends within its frame budget on ragged and random scores"
     }
   }
 }
+
+namespace {
+/// A noise-free probe: S(F) of a Gaussian peak on a floor.
+control::FocusProbe exact_probe(double best, double width, double floor = 1.0) {
+  return [=](int f, control::ScanMode) {
+    const double u = (f - best) / width;
+    return control::FocusSample{f, floor + 9.0 * std::exp(-u * u), 30.0};
+  };
+}
+}  // namespace
+
+TEST_CASE("the thesis law as written follows algorithm 1 step by step", "[unit][focus]") {
+  const double best = 700, width = 20;
+  control::ThesisServoOptions o;
+  o.alpha = 20;
+  control::ThesisServoAutofocus law(common(), o);
+  const auto probe = exact_probe(best, width);
+  const auto r = control::run_autofocus(law, probe);
+  INFO(dump(law) << r.reason);
+  REQUIRE(r.status == AutofocusStatus::converged);
+  const auto& h = law.history();
+  REQUIRE(h.size() >= 4);
+  // Lines 2 and 6: S0 at the start step (the range's low end), then one step up.
+  CHECK(h[0].focus_step == 573);
+  CHECK(h[1].focus_step == 574);
+  // Recompute every later step from eq. 4.18-4.23 with the listing's F_prev.
+  const double s0 = h[0].sharpness;
+  double f_prev = 573, dir = 1;
+  for (std::size_t i = 1; i + 1 < h.size(); ++i) {
+    const double ds = h[i].sharpness - h[i - 1].sharpness;
+    const int df = h[i].focus_step - h[i - 1].focus_step;
+    if (df != 0 && ds != 0) dir = ds * df > 0 ? 1 : -1;  // a repeated step keeps the direction
+    const double ratio = s0 / h[i].sharpness;
+    const double lambda = ratio < 1 ? o.alpha * ratio * ratio : o.alpha;
+    const double z = linear_wd_mm(h[i].focus_step);
+    const double t2 = df == 0 ? 0 : ds / (z - linear_wd_mm(h[i - 1].focus_step)) * (-1.0 / z);
+    CHECK(t2 >= o.stop_limit);  // the law went on
+    f_prev = f_prev + lambda * dir + t2;
+    CHECK(h[i + 1].focus_step == std::lround(f_prev));
+  }
+  // Lines 13-15: it stops at the first frame whose T2 falls below -0.001, the first one past
+  // the peak, and returns that frame's step, not the sharper one before it.
+  const auto& last = h.back();
+  const auto& prev = h[h.size() - 2];
+  CHECK(last.sharpness < prev.sharpness);
+  CHECK(last.focus_step > best);
+  CHECK(r.focus_step == last.focus_step);
+  CHECK(law.trace().size() == h.size());
+}
+
+TEST_CASE("the thesis law as written has none of the refined law's safeguards", "[unit][focus]") {
+  SECTION("a first step that lowers the score stops it at once") {
+    // Falling from the start (peak below the range): S(574) < S(573) while Z falls, so T2 < 0
+    // on the first pair.
+    control::ThesisServoAutofocus law(common());
+    const auto r = control::run_autofocus(law, exact_probe(540, 30));
+    CHECK(r.status == AutofocusStatus::converged);
+    CHECK(r.frames == 2);
+    CHECK(r.focus_step == 574);
+    // The refined law, with its minimum gain before stopping, does not stop there.
+    control::VisualServoAutofocus refined(common());
+    const auto rr = control::run_autofocus(refined, exact_probe(540, 30));
+    CHECK(rr.frames > 2);
+  }
+  SECTION("a large gain overshoots the peak by a stride") {
+    control::ThesisServoAutofocus law(common());  // alpha 300 against a 60-step peak
+    const auto r = control::run_autofocus(law, exact_probe(760, 60));
+    REQUIRE(r.status == AutofocusStatus::converged);
+    CHECK(std::abs(r.focus_step - 760) > 20);
+    control::VisualServoAutofocus refined(common());
+    const auto rr = control::run_autofocus(refined, exact_probe(760, 60));
+    CHECK(std::abs(rr.focus_step - 760) <= 1);
+  }
+  SECTION("driven to the end of the range it fails, reporting the sharpest frame") {
+    // Rising all the way to the top end: T2 never goes negative.
+    control::ThesisServoAutofocus law(common());
+    const auto r = control::run_autofocus(law, exact_probe(5000, 2000));
+    CHECK(r.status == AutofocusStatus::failed);
+    CHECK(r.reason.find("end of the focus range") != std::string::npos);
+    CHECK(r.focus_step == 1218);
+  }
+}
+
+TEST_CASE("the thesis law as written validates its inputs", "[unit][focus]") {
+  control::ThesisServoOptions o;
+  o.alpha = 0;
+  CHECK_THROWS_AS(control::ThesisServoAutofocus(common(), o), std::invalid_argument);
+  o.alpha = 300;
+  o.start_step = 1218;
+  CHECK_THROWS_AS(control::ThesisServoAutofocus(common(), o), std::invalid_argument);
+  control::AutofocusCommonOptions no_curve;
+  CHECK_THROWS_AS(control::ThesisServoAutofocus(no_curve), std::invalid_argument);
+  CHECK(control::parse_autofocus_method("thesis") == control::AutofocusMethod::thesis_servo);
+  CHECK(control::to_string(control::AutofocusMethod::thesis_servo) == "thesis_servo");
+}

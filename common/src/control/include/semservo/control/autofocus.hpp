@@ -17,12 +17,14 @@
 namespace semservo::control {
 
 enum class AutofocusMethod {
-  visual_servo,  ///< the thesis' law, eq. 4.18-4.23 and algorithm 1
+  visual_servo,  ///< the thesis' law with our safeguards (deadband, gain, clamp, compass search)
   search,        ///< the thesis' baseline: passes at steps 50, 20, 1 on four sub-regions
   bracket_fit,   ///< coarse bracket + peak-model fit, <= 15 frames (our method)
+  thesis_servo,  ///< eq. 4.18-4.23 and algorithm 1 exactly as the thesis writes them
 };
 std::string_view to_string(AutofocusMethod m);
-/// Parses "visual_servo"/"servo", "search", "bracket_fit"/"fit"; nullopt when unknown.
+/// Parses "visual_servo"/"servo", "thesis_servo"/"thesis", "search", "bracket_fit"/"fit";
+/// nullopt when unknown.
 std::optional<AutofocusMethod> parse_autofocus_method(std::string_view name);
 
 /// How the law wants the next frame scanned. `search` frames may use a reduced scan area and a
@@ -157,6 +159,44 @@ class VisualServoAutofocus final : public AutofocusLaw {
   bool refining_ = false;  ///< T2 stopped the law; compass search around the sharpest frame
   int refine_best_ = 0, refine_dir_ = 1, refine_tried_ = 0;
   double refine_best_s_ = 0, refine_h_ = 0, refine_t2_ = 0;
+  std::vector<Trace> trace_;
+};
+
+/// Algorithm 1 of the thesis as written, none of VisualServoAutofocus' safeguards: S0 from the
+/// frame at the start step, the next frame one step up (line 6), then per frame i
+///   direction = sign((S_i - S_{i-1}) / (F_i - F_{i-1}))        (eq. 4.18; kept when 0)
+///   lambda = alpha (S0/S_i)^2 if S0/S_i < 1, else alpha       (eq. 4.19)
+///   T2 = ((S_i - S_{i-1}) / (Z_i - Z_{i-1})) (-1 / Z_i)       (eq. 4.21-4.22, L_z = -1/Z)
+///   T2 < stop_limit: the result is F_prev, the step of frame i (lines 13-15)
+///   else F_new = F_prev + lambda direction + T2, F_prev <- F_new (lines 12, 17)
+/// F_prev is the listing's real-valued variable (at the first frame pair the start step, as
+/// line 4 sets it); the step scanned is F_new rounded. No clamp on the stride, no minimum gain,
+/// no deadband, no search around the stop. The only addition is what the hardware imposes: a
+/// step outside the focus range is set at its end, and a law driven there (T2 is undefined
+/// with no change of Z) fails, reporting the sharpest frame seen.
+struct ThesisServoOptions {
+  double alpha = 300;          ///< thesis tables 4.3-4.6 (400 in the validation runs)
+  int start_step = -1;         ///< < 0: common.min_step (the thesis starts at F = 10)
+  double stop_limit = -0.001;  ///< thesis value
+  int max_frames = 200;
+};
+
+class ThesisServoAutofocus final : public AutofocusLaw {
+ public:
+  ThesisServoAutofocus(AutofocusCommonOptions common, ThesisServoOptions options = {});
+  std::string_view name() const override { return "thesis_servo"; }
+  using Trace = VisualServoAutofocus::Trace;
+  const std::vector<Trace>& trace() const { return trace_; }
+
+ private:
+  FocusProposal propose() override;
+  void on_observe(const FocusSample& s) override;
+
+  ThesisServoOptions opt_;
+  double s0_ = 0;
+  double f_prev_ = 0;  ///< algorithm 1's F_prev
+  int next_step_ = 0;
+  int direction_ = +1;
   std::vector<Trace> trace_;
 };
 
