@@ -713,7 +713,16 @@ class DepthTask final : public FocusTask {
             vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
         const auto others =
             vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
-        add_boxes(objects, 1);
+        // The object's box reaches over its outline (vision::outline_box): its face is plain
+        // and its focus curve mostly noise; the plane's box does not (it would take the object's
+        // outline).
+        const int margin = static_cast<int>(p.integer("edge_margin_px"));
+        for (const auto& r : objects) {
+          const cv::Rect b = vision::inscribed_box(r.mask);
+          if (b.width < 16 || b.height < 16) continue;
+          boxes.push_back(vision::outline_box(r.mask, margin));
+          break;
+        }
         add_boxes(others, boxes.size() + 1);
       }
     }
@@ -983,6 +992,9 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
                      text_param("user_rois", "", {}, "with rois=user: x,y,w,h;x,y,w,h"),
                      number_param("threshold", -1, -1, 65535, "grey", "threshold (-1: Otsu)"),
                      flag_param("dark", false, "objects darker than the background"),
+                     integer_param("edge_margin_px", -1, -1, 64, "px",
+                                   "with rois=threshold: the object's box reaches this far over "
+                                   "its outline (-1: width / 128, at least 2)"),
                      integer_param("min_area_px", 200, 1, 100000000, "px", "smallest region"),
                      number_param("aperture_um", kNaN, 30, 100, "um",
                                   "aperture for the depth of focus (default: the SEM's)"),

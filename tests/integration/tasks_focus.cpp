@@ -221,7 +221,7 @@ TEST_CASE("while autofocus runs, other clients' parameter changes are refused na
 
 // The threshold regions are one of each polarity (gripper and part); two bright regions were the
 // gripper's two fingers, at one height.
-TEST_CASE("depth: inter-object depth of gripper and part within one depth of focus",
+TEST_CASE("depth: inter-object depth of gripper and part within half a depth of focus",
           "[integration][tasks][focus]") {
   SimTasksRig rig({256, 10000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {}});
   auto c = rig.client();
@@ -247,7 +247,9 @@ TEST_CASE("depth: inter-object depth of gripper and part within one depth of foc
       m.at("z_io_um"), m.at("z_io_uncertainty_um"), truth, m.at("z_io_um") - truth, dof,
       m.at("frames"));
   CHECK(truth > 2 * dof);  // two objects at different heights really were found
-  CHECK(std::abs(m.at("z_io_um") - truth) <= dof);
+  // The gripper box reaches over its outline: 6-52 um in three runs (60-128 um with the
+  // inscribed box alone).
+  CHECK(std::abs(m.at("z_io_um") - truth) <= 0.5 * dof);
   CHECK(m.at("z_io_uncertainty_um") > 0);
 }
 

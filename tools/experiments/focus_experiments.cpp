@@ -352,13 +352,15 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   md << "![figure 4.19](focus_fig4_19_two_peaks.png)\n\n";
   rig.probe(static_cast<int>(std::lround(fc.step_for_wd(7.0))), control::ScanMode::normal);
   const cv::Mat view = rig.last_image().clone();
+  const double dof_um = w->truth().depth_of_focus_um;  // at the gripper's WD
   const auto objects = vision::rois_from_threshold(view, -1, false, 2000);
   const auto background = vision::rois_from_threshold(view, -1, true, 2000);
   if (objects.empty() || background.empty()) {
     md << "Segmentation found no regions.\n\n";
     return;
   }
-  const cv::Rect grip = vision::inscribed_box(objects.front().mask);
+  const cv::Rect grip_inside = vision::inscribed_box(objects.front().mask);
+  const cv::Rect grip = vision::outline_box(objects.front().mask);
   const cv::Rect part = vision::inscribed_box(background.front().mask);
   cv::Mat shown;
   cv::cvtColor(view, shown, cv::COLOR_GRAY2BGR);
@@ -366,14 +368,52 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   cv::rectangle(shown, part, {0, 200, 0}, 2);
   cv::imwrite(out + "/focus_fig4_20_rois.png", shown);
   md << "ROIs from Otsu thresholding (red: gripper, green: part plane), each the largest box "
-        "inside its region:\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n"
-     << "| region | method | focus step | truth step | WD mm | truth WD mm | frames "
+        "inside its region:\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n";
+  // Figure 4.21: each region's own focus curve around its true best step.
+  {
+    std::vector<io::PlotSeries> curves;
+    md << "Per-region focus curves (every step within 40 of the region's truth):\n\n"
+       << "| region | truth step | sharpest sampled step | NV there | NV at the truth step "
+          "|\n|---|---|---|---|---|\n";
+    int k = 0;
+    for (const cv::Rect& roi : {grip, part}) {
+      const double truth_step = w->best_focus_step_for_region(roi == grip ? grip_inside : roi);
+      experiments::FocusRigOptions o;
+      o.roi = roi;
+      o.search_area_px = 0;
+      experiments::FocusRig rr(w, o);
+      io::PlotSeries c;
+      c.label = k == 0 ? "gripper ROI" : "part ROI";
+      c.colour = io::plot_palette()[k];
+      const int t0 = static_cast<int>(std::lround(truth_step));
+      for (int f = t0 - 40; f <= t0 + 40; f += quick ? 5 : 1) {
+        c.x.push_back(f - truth_step);
+        c.y.push_back(rr.probe(f, control::ScanMode::normal).sharpness);
+      }
+      const auto it = std::max_element(c.y.begin(), c.y.end());
+      const auto at = std::min_element(
+          c.x.begin(), c.x.end(), [](double a, double b) { return std::abs(a) < std::abs(b); });
+      md << "| " << c.label << " | " << fmt("%.2f", truth_step) << " | "
+         << fmt("%.0f", c.x[it - c.y.begin()] + truth_step) << " | " << fmt("%.3f", *it) << " | "
+         << fmt("%.3f", c.y[at - c.x.begin()]) << " |\n";
+      const double lo = *std::min_element(c.y.begin(), c.y.end()), hi = *it;
+      for (double& v : c.y) v = (v - lo) / std::max(hi - lo, 1e-12);
+      curves.push_back(c);
+      ++k;
+    }
+    io::PlotOptions cs;
+    cs.title = "Figure 4.21: per-region focus curves (normalised)";
+    cs.x_label = "focus step - region's true best step";
+    cs.y_label = "normalised variance (min-max scaled)";
+    io::write_plot_png(out + "/focus_fig4_21_region_curves.png", curves, cs);
+    md << "\n![figure 4.21](focus_fig4_21_region_curves.png)\n\n";
+  }
+  md << "| region | method | focus step | truth step | WD mm | truth WD mm | frames "
         "|\n|---|---|---|---|---|---|---|\n";
-  const double dof_um = w->truth().depth_of_focus_um;
   double wd_est[2][2] = {}, wd_truth[2] = {};
   int r = 0;
   for (const cv::Rect& roi : {grip, part}) {
-    const double truth_step = w->best_focus_step_for_region(roi);
+    const double truth_step = w->best_focus_step_for_region(roi == grip ? grip_inside : roi);
     wd_truth[r] = fc.wd_mm(truth_step);
     int m = 0;
     for (auto method :
@@ -403,6 +443,84 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
        << " | " << fmt("%.1f", truth_um) << " | " << fmt("%+.1f", d.z_io_um - truth_um) << " | "
        << fmt("%.1f", dof_um) << " |\n";
     ++m;
+  }
+  md << "\n";
+}
+
+// Inter-object depth over seeds: the gripper and part ROIs of each seed's view (Otsu, at WD
+// 7 mm), one bracket-fit run per ROI with `function`, Z_io against the truth of the same ROIs.
+struct DepthSweep {
+  std::vector<double> err_um;
+  double dof_um = 0;
+};
+
+DepthSweep depth_seed_sweep(int seeds, vision::SharpnessFunction function, int width,
+                            double dwell_ns, int margin) {
+  DepthSweep out;
+  for (int k = 0; k < seeds; ++k) {
+    auto w = experiments::make_world("gripper_over_parts", 300, 5 + 1000 * k, dwell_ns);
+    set(*w, "width", width);
+    set(*w, "height", width);
+    experiments::FocusRig rig(w);
+    const core::FocusCurve& fc = w->focus_curve();
+    rig.probe(static_cast<int>(std::lround(fc.step_for_wd(7.0))), control::ScanMode::normal);
+    const cv::Mat view = rig.last_image().clone();
+    out.dof_um = w->truth().depth_of_focus_um;
+    const auto objects = vision::rois_from_threshold(view, -1, false, 2000 * width / 512);
+    const auto background = vision::rois_from_threshold(view, -1, true, 2000 * width / 512);
+    if (objects.empty() || background.empty()) {
+      out.err_um.push_back(std::numeric_limits<double>::infinity());
+      continue;
+    }
+    double wd[2], truth[2];
+    int r = 0;
+    const cv::Rect g0 = vision::outline_box(objects.front().mask, margin);
+    const cv::Rect truth_box[2] = {vision::inscribed_box(objects.front().mask),
+                                   vision::inscribed_box(background.front().mask)};
+    for (const cv::Rect& roi : {g0, truth_box[1]}) {
+      truth[r] = fc.wd_mm(w->best_focus_step_for_region(truth_box[r]));
+      experiments::FocusRigOptions o;
+      o.roi = roi;
+      o.search_area_px = 0;
+      o.function = function;
+      experiments::FocusRig rr(w, o);
+      control::BracketFitAutofocus law(common_for(*w));
+      const auto res = rr.run(law).result;
+      wd[r++] = fc.wd_mm(res.focus_step);
+    }
+    out.err_um.push_back((std::abs(wd[1] - wd[0]) - std::abs(truth[1] - truth[0])) * 1000);
+  }
+  return out;
+}
+
+void depth_sweep(std::ostream& md, int seeds) {
+  md << "### Inter-object depth over " << seeds << " seeds\n\n"
+     << "Seeds 5 + 1000 k, 300x; bracket fit per ROI; gripper box: the inscribed box grown by "
+        "the margin over the gripper's outline (the depth task's edge_margin_px; auto: width / "
+        "128, at least 2 px); error = Z_io - true height difference of the two inscribed "
+        "boxes.\n\n| frame | function | margin px | errors um | max abs um | depth of focus um "
+        "|\n|---|---|---|---|---|---|\n";
+  struct Cell {
+    int width;
+    double dwell_ns;
+    vision::SharpnessFunction f;
+    int margin;
+  };
+  const auto nv = vision::SharpnessFunction::normalized_variance;
+  for (const Cell& c : {Cell{512, 360, nv, 0}, Cell{512, 360, nv, 4},
+                        Cell{512, 360, vision::SharpnessFunction::vollath_autocorrelation, 0},
+                        Cell{256, 10000, nv, 0}, Cell{256, 10000, nv, 2}}) {
+    const auto d = depth_seed_sweep(seeds, c.f, c.width, c.dwell_ns, c.margin);
+    double worst = 0;
+    std::string list;
+    for (double e : d.err_um) {
+      worst = std::max(worst, std::abs(e));
+      list += (list.empty() ? "" : ", ") + fmt("%+.0f", e);
+    }
+    md << "| " << c.width << " x " << c.width << ", " << c.dwell_ns << " ns | "
+       << vision::to_string(c.f) << " | " << c.margin << " | " << list << " | "
+       << fmt("%.0f", worst) << " | " << fmt("%.1f", d.dof_um) << " |\n";
+    md.flush();
   }
   md << "\n";
 }
@@ -507,7 +625,7 @@ int main(int argc, char** argv) {
     else {
       std::fprintf(stderr,
                    "usage: focus_experiments --out DIR [--quick] [--only "
-                   "curve|tables|sweep|alpha|depth|sff] [--seeds N]\n");
+                   "curve|tables|sweep|alpha|depth|depthsweep|sff] [--seeds N]\n");
       return 2;
     }
   }
@@ -525,6 +643,7 @@ int main(int argc, char** argv) {
     if (only.empty() || only == "sweep") seed_sweep(md, quick ? 2 : seeds);
     if (only.empty() || only == "alpha") table_4_7(out, md, quick, quick ? 2 : std::min(seeds, 5));
     if (only.empty() || only == "depth") depth_4_19_to_4_21(out, md, quick);
+    if (only.empty() || only == "depth" || only == "depthsweep") depth_sweep(md, quick ? 2 : seeds);
     if (only.empty() || only == "sff") shape_4_26_to_4_31(out, md, quick);
     std::printf("wrote %s\n", md_path.c_str());
   } catch (const std::exception& e) {

@@ -131,6 +131,16 @@ double beam_semi_angle_rad(double aperture_um, double wd_mm) {
   return std::atan(aperture_um / (2.0 * wd_mm * 1000.0));  // eq. 4.1
 }
 
+cv::Rect outline_box(const cv::Mat& mask, int margin_px) {
+  const cv::Rect b = inscribed_box(mask);
+  if (b.empty()) return b;
+  const int m = margin_px < 0 ? default_outline_margin_px(mask.cols) : margin_px;
+  return cv::Rect(b.x - m, b.y - m, b.width + 2 * m, b.height + 2 * m) &
+         cv::Rect(0, 0, mask.cols, mask.rows);
+}
+
+int default_outline_margin_px(int frame_width) { return std::max(2, frame_width / 128); }
+
 double depth_of_focus_um(double pixel_size_um, double aperture_um, double wd_mm) {
   if (!(pixel_size_um > 0))
     throw std::invalid_argument("depth_of_focus_um: pixel size must be positive");

@@ -147,7 +147,10 @@ TEST_CASE("every law refuses a field without signal", "[unit][focus][sim]") {
 
 // Goal: the inter-object depth within one depth of focus of the truth (43 um against a 193 um depth
 // of focus on this scene and seed when last measured).
-TEST_CASE("inter-object depth of gripper and part within one depth of focus",
+// The gripper's box reaches over its outline (vision::outline_box): inside the plain jaw the
+// focus curve is mostly noise (Z_io 8-217 um off over six seeds with the inscribed box, 8-57 um
+// with the outline; docs/results/focus.md).
+TEST_CASE("inter-object depth of gripper and part within half a depth of focus",
           "[unit][focus][sim]") {
   auto w = experiments::make_world("gripper_over_parts", 300, 5);
   experiments::FocusRig rig(w);
@@ -159,9 +162,11 @@ TEST_CASE("inter-object depth of gripper and part within one depth of focus",
   const auto background = vision::rois_from_threshold(view, -1, true, 2000);
   REQUIRE_FALSE(objects.empty());
   REQUIRE_FALSE(background.empty());
-  const cv::Rect grip = vision::inscribed_box(objects.front().mask);
+  const cv::Rect grip_inside = vision::inscribed_box(objects.front().mask);
+  const cv::Rect grip = vision::outline_box(objects.front().mask);
   const cv::Rect part = vision::inscribed_box(background.front().mask);
   REQUIRE(grip.area() > 500);
+  CHECK(grip.width == grip_inside.width + 8);  // 4 px each side at 512 px
   REQUIRE(part.area() > 500);
   auto focus_roi = [&](const cv::Rect& roi) {
     experiments::FocusRigOptions o;
@@ -175,7 +180,7 @@ TEST_CASE("inter-object depth of gripper and part within one depth of focus",
     return run.result;
   };
   const auto rg = focus_roi(grip), rp = focus_roi(part);
-  const double truth_grip = w->best_focus_step_for_region(grip),
+  const double truth_grip = w->best_focus_step_for_region(grip_inside),
                truth_part = w->best_focus_step_for_region(part);
   const double dof_um = w->truth().depth_of_focus_um;
   const auto est = vision::inter_object_depth(rp.wd_mm, rg.wd_mm, dof_um, dof_um);
@@ -183,7 +188,7 @@ TEST_CASE("inter-object depth of gripper and part within one depth of focus",
   INFO("Z_io " << est.z_io_um << " +- " << est.uncertainty_um << " um, truth " << truth_um
                << " um, DOF " << dof_um << " um; steps " << rg.focus_step << "/" << truth_grip
                << ", " << rp.focus_step << "/" << truth_part);
-  CHECK(std::abs(est.z_io_um - truth_um) <= dof_um);
+  CHECK(std::abs(est.z_io_um - truth_um) <= 0.5 * dof_um);
   CHECK(truth_um > 2000);  // the scene does hold two objects 3 mm apart
 }
 
