@@ -655,6 +655,50 @@ class AutofocusTask final : public FocusTask {
 
 // ---------------------------------------------------------------------------------------------
 
+/// The depth task's two regions found in the overview: watershed, or one region of each
+/// polarity of a threshold (thesis 4.2).
+std::vector<cv::Rect> segmented_boxes(const Params& p, const cv::Mat& image,
+                                      const std::string& mode, int min_area) {
+  std::vector<cv::Rect> boxes;
+  cv::Mat img8;
+  if (image.depth() == CV_16U)
+    image.convertTo(img8, CV_8U, 1.0 / 257);
+  else
+    img8 = image;
+  // The largest region whose inscribed box is big enough to focus on.
+  auto add_boxes = [&](const std::vector<vision::RegionOfInterest>& regions, std::size_t upto) {
+    for (const auto& r : regions) {
+      if (boxes.size() >= upto) return;
+      const cv::Rect b = vision::inscribed_box(r.mask);
+      if (b.width >= 16 && b.height >= 16) boxes.push_back(b);
+    }
+  };
+  if (mode == "watershed") {
+    add_boxes(vision::rois_from_labels(vision::watershed_labels(img8), img8, min_area), 2);
+  } else {
+    // Thesis 4.2: the gripper and the part differ in brightness, so the two objects are one
+    // region of each polarity: the largest above the threshold (below it with `dark`) and
+    // the largest on the other side. Two regions of one polarity are most often two parts
+    // of the same object (the two fingers of the gripper) at one height.
+    const auto objects =
+        vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
+    const auto others =
+        vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
+    // The object's box reaches over its outline (vision::outline_box): its face is plain
+    // and its focus curve mostly noise; the plane's box does not (it would take the object's
+    // outline).
+    const int margin = static_cast<int>(p.integer("edge_margin_px"));
+    for (const auto& r : objects) {
+      const cv::Rect b = vision::inscribed_box(r.mask);
+      if (b.width < 16 || b.height < 16) continue;
+      boxes.push_back(vision::outline_box(r.mask, margin));
+      break;
+    }
+    add_boxes(others, boxes.size() + 1);
+  }
+  return boxes;
+}
+
 class DepthTask final : public FocusTask {
   core::Status run_with(TaskContext& ctx, FocusRunOptions& o, std::uint32_t& it) override {
     const auto& p = ctx.params();
@@ -689,42 +733,7 @@ class DepthTask final : public FocusTask {
         boxes.push_back(*r);
       }
     } else {
-      cv::Mat img8;
-      if (overview->image.depth() == CV_16U)
-        overview->image.convertTo(img8, CV_8U, 1.0 / 257);
-      else
-        img8 = overview->image;
-      // The largest region whose inscribed box is big enough to focus on.
-      auto add_boxes = [&](const std::vector<vision::RegionOfInterest>& regions, std::size_t upto) {
-        for (const auto& r : regions) {
-          if (boxes.size() >= upto) return;
-          const cv::Rect b = vision::inscribed_box(r.mask);
-          if (b.width >= 16 && b.height >= 16) boxes.push_back(b);
-        }
-      };
-      if (mode == "watershed") {
-        add_boxes(vision::rois_from_labels(vision::watershed_labels(img8), img8, min_area), 2);
-      } else {
-        // Thesis 4.2: the gripper and the part differ in brightness, so the two objects are one
-        // region of each polarity: the largest above the threshold (below it with `dark`) and
-        // the largest on the other side. Two regions of one polarity are most often two parts
-        // of the same object (the two fingers of the gripper) at one height.
-        const auto objects =
-            vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
-        const auto others =
-            vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
-        // The object's box reaches over its outline (vision::outline_box): its face is plain
-        // and its focus curve mostly noise; the plane's box does not (it would take the object's
-        // outline).
-        const int margin = static_cast<int>(p.integer("edge_margin_px"));
-        for (const auto& r : objects) {
-          const cv::Rect b = vision::inscribed_box(r.mask);
-          if (b.width < 16 || b.height < 16) continue;
-          boxes.push_back(vision::outline_box(r.mask, margin));
-          break;
-        }
-        add_boxes(others, boxes.size() + 1);
-      }
+      boxes = segmented_boxes(p, overview->image, mode, min_area);
     }
     if (boxes.size() < 2) {
       return Error(Errc::failed_precondition,
