@@ -606,6 +606,59 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
         "4.30b), truth. All-in-focus textures: focus_sff_*_texture.png (4.28 / 4.31).\n\n";
 }
 
+// Shape-from-focus options on the gripper scene over seeds: the default, the per-region mode
+// threshold (regions: Otsu on the first pass's all-in-focus image), and the aperture of eq. 4.2
+// for the stack's step (depth of focus = one step).
+void sff_options_sweep(std::ostream& md, int seeds) {
+  md << "### Shape from focus: options over " << seeds << " seeds (gripper scene)\n\n"
+     << "300x, 512 x 512, 360 ns, 13 images 300 um apart (6.7-10.3 mm), seeds 9 + 1000 k. RMS "
+        "over the whole field against the truth, in WD steps.\n\n"
+     << "| variant | aperture um | depth of focus um | RMS / step per seed | max "
+        "|\n|---|---|---|---|---|\n";
+  struct Variant {
+    std::string name;
+    bool eq_4_2_aperture;
+    double mode_tolerance;
+  };
+  for (const Variant& v : {Variant{"default (aperture 100 um)", false, -1},
+                           Variant{"mode threshold 1.5 steps", false, 1.5},
+                           Variant{"mode threshold 1.0 step", false, 1.0},
+                           Variant{"aperture of eq. 4.2 for the step", true, -1}}) {
+    std::string list;
+    double worst = 0, aperture = 100, dof = 0;
+    for (int k = 0; k < seeds; ++k) {
+      auto w = experiments::make_world("gripper_over_parts", 300, 9 + 1000 * k);
+      const core::FocusCurve& fc = w->focus_curve();
+      experiments::FocusRig rig(w);
+      rig.probe(863, control::ScanMode::normal);  // sets the truth's pixel size
+      const double pixel_um = w->truth().pixel_size_nm * 1e-3;
+      if (v.eq_4_2_aperture)  // D = 2 delta Z / A = step at the stack's middle WD
+        aperture = std::clamp(2 * pixel_um * 8500 / 300.0, 30.0, 100.0);
+      set(*w, "aperture_um", aperture);
+      const auto taken = experiments::take_wd_stack(rig, fc, 10300, 6700, 300);
+      dof = vision::depth_of_focus_um(pixel_um, aperture, 8.5);
+      vision::ShapeFromFocusOptions so;
+      if (v.mode_tolerance >= 0) {
+        const auto first = vision::shape_from_focus(taken.images, taken.wd_um);
+        so.region_labels = cv::Mat::zeros(first.all_in_focus.size(), CV_32SC1);
+        int label = 1;
+        for (bool dark : {false, true})
+          for (const auto& r : vision::rois_from_threshold(first.all_in_focus, -1, dark, 2000))
+            so.region_labels.setTo(label++, r.mask);
+        so.mode_tolerance_steps = v.mode_tolerance;
+      }
+      const auto res = vision::shape_from_focus(taken.images, taken.wd_um, so);
+      const double e = experiments::shape_error(*w, res, taken.wd_um).rms_all_um / 300.0;
+      worst = std::max(worst, e);
+      list += (list.empty() ? "" : ", ") + fmt("%.2f", e);
+    }
+    md << "| " << v.name << " | " << fmt("%.0f", aperture) << " | " << fmt("%.0f", dof) << " | "
+       << list << " | " << fmt("%.2f", worst) << " |\n";
+    md.flush();
+  }
+  md << "\n";
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -625,7 +678,7 @@ int main(int argc, char** argv) {
     else {
       std::fprintf(stderr,
                    "usage: focus_experiments --out DIR [--quick] [--only "
-                   "curve|tables|sweep|alpha|depth|depthsweep|sff] [--seeds N]\n");
+                   "curve|tables|sweep|alpha|depth|depthsweep|sff|sffsweep] [--seeds N]\n");
       return 2;
     }
   }
@@ -645,6 +698,7 @@ int main(int argc, char** argv) {
     if (only.empty() || only == "depth") depth_4_19_to_4_21(out, md, quick);
     if (only.empty() || only == "depth" || only == "depthsweep") depth_sweep(md, quick ? 2 : seeds);
     if (only.empty() || only == "sff") shape_4_26_to_4_31(out, md, quick);
+    if (only == "sffsweep") sff_options_sweep(md, quick ? 1 : std::min(seeds, 3));
     std::printf("wrote %s\n", md_path.c_str());
   } catch (const std::exception& e) {
     std::fprintf(stderr, "focus_experiments: %s\n", e.what());

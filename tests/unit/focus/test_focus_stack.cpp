@@ -233,3 +233,49 @@ TEST_CASE("depth of focus and inter-object depth (eq. 4.1, 4.2, 4.24)", "[unit][
   CHECK(d.uncertainty_um == Approx(50));
   CHECK_THROWS_AS(vision::depth_of_focus_um(0.5, 0, 10), std::invalid_argument);
 }
+
+// Thesis 4.3.2: per region, pixels whose index strays from the index most pixels of the region
+// have are rejected. Two flat regions (left at plane 2, right at plane 6) and, inside the left
+// one, a 16 x 16 patch at plane 6: a "wrong" height the median filter cannot remove (it is wider
+// than the kernel). With the left half one region and a tolerance of 1 step, the patch goes.
+TEST_CASE("the per-region mode threshold rejects pixels away from their region's mode",
+          "[unit][focus]") {
+  const int n = 120;
+  const cv::Mat tex = test::make_texture(n, 5, 110, 40);
+  cv::Mat h(n, n, CV_32F);
+  const cv::Rect patch(24, 52, 16, 16);
+  for (int r = 0; r < n; ++r)
+    for (int c = 0; c < n; ++c)
+      h.at<float>(r, c) = (c >= n / 2 || patch.contains({c, r})) ? 1200.f : 400.f;
+  std::vector<cv::Mat> stack;
+  std::vector<double> wd_um;
+  for (int k = 0; k < 9; ++k) {
+    cv::Mat v = defocused_view(tex, h, k * 200.0, 0.012), im;
+    v.convertTo(im, CV_8U);
+    stack.push_back(im);
+    wd_um.push_back(20000 - k * 200.0);
+  }
+  vision::ShapeFromFocusOptions o;  // per-pixel measure: the patch keeps its own height
+  o.fit_surface = false;
+  o.aggregate_window = 1;
+  o.edge_snap_px = 0;
+  o.edge_erosion_px = 0;
+  const auto plain = vision::shape_from_focus(stack, wd_um, o);
+  const cv::Rect core(patch.x + 4, patch.y + 4, patch.width - 8, patch.height - 8);
+  const cv::Rect left_plane(4, 4, 40, 40);
+  // Without labels the patch is a valid height of its own (about plane 6).
+  CHECK(cv::countNonZero(plain.valid(core)) > core.area() / 2);
+  CHECK(cv::mean(plain.index_map(core))[0] == Approx(6).margin(0.5));
+  o.region_labels = cv::Mat(n, n, CV_32SC1, cv::Scalar(2));
+  o.region_labels(cv::Rect(0, 0, n / 2, n)).setTo(1);
+  o.mode_tolerance_steps = 1.0;
+  const auto moded = vision::shape_from_focus(stack, wd_um, o);
+  CHECK(cv::countNonZero(moded.valid(core)) == 0);
+  // The rest of the region sits at its mode and stays (bar a few per-pixel strays).
+  CHECK(cv::countNonZero(moded.valid(left_plane)) >=
+        0.95 * cv::countNonZero(plain.valid(left_plane)));
+  CHECK(cv::mean(moded.index_map(left_plane))[0] == Approx(2).margin(0.5));
+  // Labels of the wrong type or size are refused.
+  o.region_labels = cv::Mat(n, n, CV_8UC1, cv::Scalar(1));
+  CHECK_THROWS_AS(vision::shape_from_focus(stack, wd_um, o), std::invalid_argument);
+}
