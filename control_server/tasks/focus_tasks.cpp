@@ -946,6 +946,7 @@ class ShapeFromFocusTask final : public FocusTask {
     vision::ShapeFromFocusOptions so;
     so.window = static_cast<int>(p.integer("window"));
     so.smoothness = p.number("smoothness");
+    so.mode_tolerance_steps = p.number("mode_tolerance_steps");
     vision::ShapeFromFocusResult sff;
     try {
       sff = vision::shape_from_focus(stack->images, stack->wd_um, so);
@@ -1026,6 +1027,10 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
                                    "n of the local normalised variance (eq. 4.25)"),
                      number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000,
                                   "", "surface fit regularisation"),
+                     number_param("mode_tolerance_steps", 1.5, -1, 100, "steps",
+                                  "per region (Otsu on the all-in-focus image), drop pixels this "
+                                  "far from the region's most frequent index (thesis 4.3.2; -1: "
+                                  "off)"),
                      flag_param("prefocus", true, "autofocus first to centre the range"),
                      flag_param("save_stack", false, "save every stack image as TIFF")}))});
 }

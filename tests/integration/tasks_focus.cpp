@@ -312,17 +312,18 @@ TEST_CASE(
     "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
       {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
-  // Five runs: 0.94-1.00 steps (282-300 um; the frames' noise differs from run to run). The
-  // goal is one step (met by the fixed-seed stack in test_autofocus_sim); 1.1 keeps this case
-  // from failing on the spread while still catching any return of the 8 px bleed (1.15+).
-  CHECK(rms_steps <= 1.1);
+  // Five runs: 0.79-0.85 steps (236-254 um; the frames' noise differs from run to run) with the
+  // task's per-region mode threshold (1.5 steps, regions from Otsu on the all-in-focus image);
+  // 0.94-1.00 without it, when this limit was 1.1.
+  CHECK(rms_steps <= 0.95);
 }
 
 // A slow scan (256 x 256, 10 us). Per pixel the 3 x 3 measure here still peaked on noise on the
 // plain stage, and the stage pixels a few px from the fingers took the fingers' height: 2.06 WD
 // steps RMS (617 um). The measure is now always averaged (15 x 15, edge-aware) and the pixels
 // near a height step take the height of the neighbours whose brightness through the stack they
-// share, which puts the fingers' edges back: eight runs 233-245 um (0.78-0.82 step).
+// share, which puts the fingers' edges back: eight runs 233-245 um (0.78-0.82 step); with the
+// per-region mode threshold five runs 244-248 um (0.81-0.83).
 TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan",
           "[integration][tasks][focus]") {
   const double rms_steps =
@@ -330,7 +331,7 @@ TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan",
                                   10000,
                                   "specimen = \"gripper_over_parts\"\ndrift = \"none\"",
                                   {{"magnification", 300}}});
-  CHECK(rms_steps <= 1.0);
+  CHECK(rms_steps <= 0.95);
 }
 
 // A field of noise only, as above.

@@ -607,7 +607,7 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
 }
 
 // Shape-from-focus options on the gripper scene over seeds: the default, the per-region mode
-// threshold (regions: Otsu on the first pass's all-in-focus image), and the aperture of eq. 4.2
+// threshold (regions: Otsu on the all-in-focus image), and the aperture of eq. 4.2
 // for the stack's step (depth of focus = one step).
 void sff_options_sweep(std::ostream& md, int seeds) {
   md << "### Shape from focus: options over " << seeds << " seeds (gripper scene)\n\n"
@@ -638,15 +638,7 @@ void sff_options_sweep(std::ostream& md, int seeds) {
       const auto taken = experiments::take_wd_stack(rig, fc, 10300, 6700, 300);
       dof = vision::depth_of_focus_um(pixel_um, aperture, 8.5);
       vision::ShapeFromFocusOptions so;
-      if (v.mode_tolerance >= 0) {
-        const auto first = vision::shape_from_focus(taken.images, taken.wd_um);
-        so.region_labels = cv::Mat::zeros(first.all_in_focus.size(), CV_32SC1);
-        int label = 1;
-        for (bool dark : {false, true})
-          for (const auto& r : vision::rois_from_threshold(first.all_in_focus, -1, dark, 2000))
-            so.region_labels.setTo(label++, r.mask);
-        so.mode_tolerance_steps = v.mode_tolerance;
-      }
+      so.mode_tolerance_steps = v.mode_tolerance;  // regions: Otsu on the all-in-focus image
       const auto res = vision::shape_from_focus(taken.images, taken.wd_um, so);
       const double e = experiments::shape_error(*w, res, taken.wd_um).rms_all_um / 300.0;
       worst = std::max(worst, e);

@@ -1,5 +1,7 @@
 #include "semservo/vision/focus_stack.hpp"
 
+#include "semservo/vision/depth_from_focus.hpp"
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -362,26 +364,35 @@ void reject_outliers(const ShapeFromFocusOptions& options, int depth, ShapeFromF
     }
   }
 
-  if (options.mode_tolerance_steps >= 0 && !options.region_labels.empty()) {
-    if (options.region_labels.type() != CV_32SC1 ||
-        options.region_labels.size() != res.index_map.size())
+  if (options.mode_tolerance_steps >= 0) {
+    const cv::Mat labels = options.region_labels.empty()
+                               ? region_labels_from_threshold(res.all_in_focus, rows * cols / 100)
+                               : options.region_labels;
+    if (labels.type() != CV_32SC1 || labels.size() != res.index_map.size())
       throw std::invalid_argument(
           "shape_from_focus: region labels must be CV_32SC1 of the image size");
     std::map<int, std::vector<int>> hist;  // label -> count per integer index
     for (int r = 0; r < rows; ++r)
       for (int c = 0; c < cols; ++c) {
-        const int label = options.region_labels.at<int>(r, c);
+        const int label = labels.at<int>(r, c);
         if (label <= 0 || !res.valid.at<std::uint8_t>(r, c)) continue;
         auto& h = hist[label];
         if (h.empty()) h.assign(depth, 0);
         ++h[std::clamp(static_cast<int>(std::lround(res.index_map.at<float>(r, c))), 0, depth - 1)];
       }
-    std::map<int, int> mode;
-    for (const auto& [label, h] : hist)
-      mode[label] = static_cast<int>(std::max_element(h.begin(), h.end()) - h.begin());
+    std::map<int, int> mode;  // regions whose mode (+-1 index) holds enough of their pixels
+    for (const auto& [label, h] : hist) {
+      const int m = static_cast<int>(std::max_element(h.begin(), h.end()) - h.begin());
+      int near = 0, all = 0;
+      for (int k = 0; k < depth; ++k) {
+        all += h[k];
+        if (std::abs(k - m) <= 1) near += h[k];
+      }
+      if (near >= options.mode_min_share * all) mode[label] = m;
+    }
     for (int r = 0; r < rows; ++r)
       for (int c = 0; c < cols; ++c) {
-        const int label = options.region_labels.at<int>(r, c);
+        const int label = labels.at<int>(r, c);
         auto it = mode.find(label);
         if (it == mode.end()) continue;
         if (std::abs(res.index_map.at<float>(r, c) - it->second) > options.mode_tolerance_steps)
@@ -432,6 +443,21 @@ void heights_from_index(const std::vector<double>& wd_um, const ShapeFromFocusOp
 }
 
 }  // namespace
+
+cv::Mat region_labels_from_threshold(const cv::Mat& image, int min_area_px) {
+  cv::Mat labels = cv::Mat::zeros(image.size(), CV_32SC1);
+  // Eroded: a brightness outline is a pixel or two off a height step, and the pixels there
+  // are the ones the height-step refinement placed; the threshold only judges the interiors.
+  const cv::Mat disk = cv::getStructuringElement(cv::MORPH_ELLIPSE, {7, 7});
+  int label = 1;
+  for (bool dark : {false, true})
+    for (const auto& r : rois_from_threshold(image, -1, dark, min_area_px)) {
+      cv::Mat inside;
+      cv::erode(r.mask, inside, disk);
+      labels.setTo(label++, inside);
+    }
+  return labels;
+}
 
 ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
                                       const std::vector<double>& wd_um,

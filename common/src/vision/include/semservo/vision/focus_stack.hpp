@@ -92,10 +92,15 @@ struct ShapeFromFocusOptions {
   double max_median_deviation = 1.5;  ///< reject pixels this many steps from the median map
   /// Optional CV_32SC1 region labels (e.g. a watershed): per region, reject pixels whose index
   /// is more than `mode_tolerance_steps` from the region's most frequent index (thesis 4.3.2).
+  /// Empty with a tolerance >= 0: the regions of region_labels_from_threshold() on the
+  /// all-in-focus image (the thesis' regions are the segmented objects and the plane).
   cv::Mat region_labels;
   double mode_tolerance_steps = -1;  ///< < 0: no per-region mode threshold
-  double smoothness = 2.0;           ///< regularisation weight of the surface fit
-  int node_spacing_px = 4;           ///< grid node spacing of the surface fit (gridfit tilesize)
+  /// The threshold assumes one height per region: a region whose mode (+-1 index) holds less
+  /// than this share of its valid pixels (two heights under one brightness) is left alone.
+  double mode_min_share = 0.5;
+  double smoothness = 2.0;  ///< regularisation weight of the surface fit
+  int node_spacing_px = 4;  ///< grid node spacing of the surface fit (gridfit tilesize)
   bool fit_surface = true;
 };
 
@@ -115,6 +120,10 @@ struct ShapeFromFocusResult {
 ShapeFromFocusResult shape_from_focus(const std::vector<cv::Mat>& stack,
                                       const std::vector<double>& wd_um,
                                       const ShapeFromFocusOptions& options = {});
+
+/// Labels (CV_32SC1, 0 = none) of the Otsu regions of both polarities of `image` (CV_8UC1 or
+/// CV_16UC1) of at least `min_area_px` pixels: one label per connected region.
+cv::Mat region_labels_from_threshold(const cv::Mat& image, int min_area_px);
 
 /// Smooth surface z(x, y) over the whole image from the samples in `values` (CV_32FC1) where
 /// `mask` is non-zero: bilinear grid with nodes every `node_spacing_px`, least squares on the
