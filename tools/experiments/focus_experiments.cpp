@@ -367,8 +367,9 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   cv::rectangle(shown, grip, {0, 0, 255}, 2);
   cv::rectangle(shown, part, {0, 200, 0}, 2);
   cv::imwrite(out + "/focus_fig4_20_rois.png", shown);
-  md << "ROIs from Otsu thresholding (red: gripper, green: part plane), each the largest box "
-        "inside its region:\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n";
+  md << "ROIs from Otsu thresholding (red: gripper, its inscribed box grown 4 px over its "
+        "outline as the depth task does; green: part plane, the largest box inside its "
+        "region):\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n";
   // Figure 4.21: each region's own focus curve around its true best step.
   {
     std::vector<io::PlotSeries> curves;
@@ -535,7 +536,9 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
         "sub-step interpolation, height steps re-placed within 5 px by each pixel's 3 x 3 "
         "brightness "
         "through the stack (edge_snap_px 12), median and "
-        "peak-ratio outlier rejection, gridfit-style surface (smoothness 2, nodes every 4 px) with "
+        "peak-ratio outlier rejection, the per-region mode threshold (1.5 steps, regions from Otsu "
+        "on the all-in-focus image, as the task), gridfit-style surface (smoothness 2, nodes every "
+        "4 px) with "
         "a "
         "robust penalty that keeps steps above one WD step. Height error is the RMS of the focal "
         "WD against the truth "
@@ -561,7 +564,9 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
     const auto taken = experiments::take_wd_stack(rig, fc, sc.wd_hi_um, sc.wd_lo_um, sc.step_um);
     const std::vector<cv::Mat>& stack = taken.images;
     const std::vector<double>& wd_um = taken.wd_um;
-    const auto res = vision::shape_from_focus(stack, wd_um);
+    vision::ShapeFromFocusOptions so;
+    so.mode_tolerance_steps = 1.5;  // as the shape-from-focus task
+    const auto res = vision::shape_from_focus(stack, wd_um, so);
     const auto err = experiments::shape_error(*w, res, wd_um);
     const double wd_max = err.wd_max_um;
     const cv::Mat &wd_true = err.wd_true_um, &wd_est = err.wd_est_um;
@@ -623,7 +628,8 @@ void sff_options_sweep(std::ostream& md, int seeds) {
   for (const Variant& v : {Variant{"default (aperture 100 um)", false, -1},
                            Variant{"mode threshold 1.5 steps", false, 1.5},
                            Variant{"mode threshold 1.0 step", false, 1.0},
-                           Variant{"aperture of eq. 4.2 for the step", true, -1}}) {
+                           Variant{"aperture of eq. 4.2 for the step", true, -1},
+                           Variant{"aperture of eq. 4.2 and mode threshold 1.5", true, 1.5}}) {
     std::string list;
     double worst = 0, aperture = 100, dof = 0;
     for (int k = 0; k < seeds; ++k) {
@@ -632,8 +638,12 @@ void sff_options_sweep(std::ostream& md, int seeds) {
       experiments::FocusRig rig(w);
       rig.probe(863, control::ScanMode::normal);  // sets the truth's pixel size
       const double pixel_um = w->truth().pixel_size_nm * 1e-3;
-      if (v.eq_4_2_aperture)  // D = 2 delta Z / A = step at the stack's middle WD
-        aperture = std::clamp(2 * pixel_um * 8500 / 300.0, 30.0, 100.0);
+      if (v.eq_4_2_aperture) {  // the smallest aperture with D = 2 delta Z / A <= the step
+        const double need = 2 * pixel_um * 8500 / 300.0;
+        aperture = 100;
+        for (double a : {70.0, 50.0, 30.0})
+          if (a >= need) aperture = a;
+      }
       set(*w, "aperture_um", aperture);
       const auto taken = experiments::take_wd_stack(rig, fc, 10300, 6700, 300);
       dof = vision::depth_of_focus_um(pixel_um, aperture, 8.5);
