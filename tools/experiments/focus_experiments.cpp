@@ -625,7 +625,7 @@ void sff_options_sweep(std::ostream& md, int seeds) {
     bool eq_4_2_aperture;
     double mode_tolerance;
   };
-  for (const Variant& v : {Variant{"default (aperture 100 um)", false, -1},
+  for (const Variant& v : {Variant{"no mode threshold (aperture 100 um)", false, -1},
                            Variant{"mode threshold 1.5 steps", false, 1.5},
                            Variant{"mode threshold 1.0 step", false, 1.0},
                            Variant{"aperture of eq. 4.2 for the step", true, -1},
