@@ -923,6 +923,13 @@ class ShapeFromFocusTask final : public FocusTask {
                    "shape-from-focus refused by the quality gate: " + qv.reason);
     const double pixel_um = (*f0)->header.pixel_size_nm * 1e-3;
     double aperture = p.number("aperture_um");
+    int n = static_cast<int>(p.integer("images"));
+    if (n != 0 && n < 3)
+      return Error(Errc::invalid_argument, fmt::format("images {}: shape from focus needs at least "
+                                                       "3 images (0: one depth of focus per image)",
+                                                       n));
+    // With a stack size and no aperture, the aperture follows from eq. 4.2 for the step.
+    const bool aperture_for_step = std::isnan(aperture) && n > 0;
     if (std::isnan(aperture))
       aperture = ctx.frames().get_param("aperture_um").value_or(50);
     else if (auto r = ctx.set_param("aperture_um", aperture); !r)
@@ -930,12 +937,12 @@ class ShapeFromFocusTask final : public FocusTask {
     auto range = stack_range(ctx, o, **f0, it);
     if (!range) return range.error();
     const double wd_lo = range->wd_lo_mm, wd_hi = range->wd_hi_mm;
+    if (aperture_for_step) {
+      aperture = vision::aperture_for_depth_step_um(
+          pixel_um, 0.5 * (wd_lo + wd_hi), (wd_hi - wd_lo) * 1e3 / (n - 1), {30, 50, 70, 100});
+      if (auto r = ctx.set_param("aperture_um", aperture); !r) return r.error();
+    }
     const double dof_um = vision::depth_of_focus_um(pixel_um, aperture, 0.5 * (wd_lo + wd_hi));
-    int n = static_cast<int>(p.integer("images"));
-    if (n != 0 && n < 3)
-      return Error(Errc::invalid_argument, fmt::format("images {}: shape from focus needs at least "
-                                                       "3 images (0: one depth of focus per image)",
-                                                       n));
     if (n == 0)
       n = std::clamp(static_cast<int>(std::ceil((wd_hi - wd_lo) * 1e3 / dof_um)) + 1, 5, 41);
     const double step_um = (wd_hi - wd_lo) * 1e3 / (n - 1);
@@ -1022,7 +1029,9 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
                      integer_param("images", 0, 0, 200, "",
                                    "stack size (0: one depth of focus per image, 5..41)"),
                      number_param("aperture_um", kNaN, 30, 100, "um",
-                                  "objective aperture (default: the SEM's)"),
+                                  "objective aperture (default: with images > 0, the smallest of "
+                                  "30/50/70/100 whose depth of focus, eq. 4.2, is at most 0.4 of "
+                                  "the step, else 100; with images 0, the SEM's)"),
                      integer_param("window", vision::ShapeFromFocusOptions{}.window, 3, 31, "px",
                                    "n of the local normalised variance (eq. 4.25)"),
                      number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000,

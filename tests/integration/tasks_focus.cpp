@@ -334,6 +334,27 @@ TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan",
   CHECK(rms_steps <= 0.95);
 }
 
+// No aperture given: the task takes it from eq. 4.2 for the 300 um step. At 256 px no aperture
+// brings the depth of focus under 0.4 step (240 um at 100 um), so it takes the largest.
+TEST_CASE("shape-from-focus chooses the aperture for the depth step",
+          "[integration][tasks][focus]") {
+  SimTasksRig rig({256,
+                   10000,
+                   "specimen = \"gripper_over_parts\"\ndrift = \"none\"",
+                   {{"magnification", 300}}});
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  auto r = tasks.run("shape-from-focus",
+                     {{"wd_min_mm", 6.7}, {"wd_max_mm", 10.3}, {"images", std::int64_t{13}}}, 90s);
+  REQUIRE(r.ok());
+  INFO(why(*r));
+  REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
+  const auto& m = r->metrics();
+  CHECK(m.at("aperture_um") == 100);
+  CHECK(m.at("dof_um") > 0.4 * m.at("wd_step_um"));
+  CHECK(get(*c, "aperture_um") == 100);
+}
+
 // A field of noise only, as above.
 TEST_CASE("depth and shape-from-focus refuse a blank field with the quality gate's reason",
           "[integration][tasks][focus]") {

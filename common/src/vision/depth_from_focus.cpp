@@ -147,6 +147,20 @@ double depth_of_focus_um(double pixel_size_um, double aperture_um, double wd_mm)
   return pixel_size_um / std::tan(beam_semi_angle_rad(aperture_um, wd_mm));  // eq. 4.2
 }
 
+double aperture_for_depth_step_um(double pixel_size_um, double wd_mm, double step_um,
+                                  const std::vector<double>& apertures_um,
+                                  double max_dof_per_step) {
+  if (apertures_um.empty())
+    throw std::invalid_argument("aperture_for_depth_step_um: no aperture to choose from");
+  if (!(step_um > 0) || !(max_dof_per_step > 0))
+    throw std::invalid_argument("aperture_for_depth_step_um: the depth step must be positive");
+  std::vector<double> a = apertures_um;
+  std::sort(a.begin(), a.end());
+  for (double ap : a)
+    if (depth_of_focus_um(pixel_size_um, ap, wd_mm) <= max_dof_per_step * step_um) return ap;
+  return a.back();
+}
+
 InterObjectDepth inter_object_depth(double wd_part_mm, double wd_gripper_mm, double dof_part_um,
                                     double dof_gripper_um) {
   InterObjectDepth d;

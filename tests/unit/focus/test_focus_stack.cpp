@@ -279,3 +279,17 @@ TEST_CASE("the per-region mode threshold rejects pixels away from their region's
   o.region_labels = cv::Mat(n, n, CV_8UC1, cv::Scalar(1));
   CHECK_THROWS_AS(vision::shape_from_focus(stack, wd_um, o), std::invalid_argument);
 }
+
+TEST_CASE("the aperture of eq. 4.2 for a shape-from-focus depth step", "[unit][focus]") {
+  const std::vector<double> apertures{100, 30, 70, 50};  // any order
+  // D = 2 delta Z / A: 1 um pixels at 8.5 mm give 567 um at 30 um, 340 at 50, 243 at 70.
+  CHECK(vision::aperture_for_depth_step_um(1.0, 8.5, 1500, apertures) == 30);  // 567 <= 600
+  CHECK(vision::aperture_for_depth_step_um(1.0, 8.5, 900, apertures) == 50);   // 340 <= 360
+  CHECK(vision::aperture_for_depth_step_um(1.0, 8.5, 700, apertures) == 70);   // 243 <= 280
+  CHECK(vision::aperture_for_depth_step_um(1.0, 8.5, 300, apertures) == 100);  // none: largest
+  const double a = vision::aperture_for_depth_step_um(1.0, 8.5, 900, apertures, 0.8);
+  CHECK(vision::depth_of_focus_um(1.0, a, 8.5) <= 0.8 * 900);
+  CHECK_THROWS_AS(vision::aperture_for_depth_step_um(1.0, 8.5, 300, {}), std::invalid_argument);
+  CHECK_THROWS_AS(vision::aperture_for_depth_step_um(1.0, 8.5, 0, apertures),
+                  std::invalid_argument);
+}

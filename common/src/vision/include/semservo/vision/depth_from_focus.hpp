@@ -50,6 +50,16 @@ double beam_semi_angle_rad(double aperture_um, double wd_mm);
 /// on the sample (the pixel size).
 double depth_of_focus_um(double pixel_size_um, double aperture_um, double wd_mm);
 
+/// Aperture for a shape-from-focus stack `step_um` apart (eq. 4.2 solved for A): the smallest
+/// of `apertures_um` whose depth of focus at `wd_mm` is at most `max_dof_per_step` steps, or
+/// the largest when none is. On the simulated gripper scene (300 um steps, 512 x 512, 360 ns)
+/// a depth of focus of 0.4 step (100 um aperture) gave 0.76-0.83 step RMS, 0.8 step (50 um)
+/// 1.29-1.42: a stack whose images overlap in focus loses the per-pixel peak.
+/// Throws std::invalid_argument for an empty list or a non-positive step or pixel size.
+double aperture_for_depth_step_um(double pixel_size_um, double wd_mm, double step_um,
+                                  const std::vector<double>& apertures_um,
+                                  double max_dof_per_step = 0.4);
+
 /// Inter-object depth of eq. 4.24 and its uncertainty.
 struct InterObjectDepth {
   double z_io_um = 0;         ///< |Z_part - Z_gripper|
