@@ -628,8 +628,8 @@ void sff_options_sweep(std::ostream& md, int seeds) {
   for (const Variant& v : {Variant{"no mode threshold (aperture 100 um)", false, -1},
                            Variant{"mode threshold 1.5 steps", false, 1.5},
                            Variant{"mode threshold 1.0 step", false, 1.0},
-                           Variant{"aperture of eq. 4.2 for the step", true, -1},
-                           Variant{"aperture of eq. 4.2 and mode threshold 1.5", true, 1.5}}) {
+                           Variant{"aperture of eq. 4.2, depth of focus <= 1 step", true, -1},
+                           Variant{"the same and mode threshold 1.5", true, 1.5}}) {
     std::string list;
     double worst = 0, aperture = 100, dof = 0;
     for (int k = 0; k < seeds; ++k) {
