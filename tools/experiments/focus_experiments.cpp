@@ -50,6 +50,17 @@ std::string fmt(const char* f, double v) {
   return b;
 }
 
+/// Writes DIR/NAME as a line plot.
+void plot_png(const std::string& out, const std::string& name,
+              const std::vector<io::PlotSeries>& series, const std::string& title,
+              const std::string& x_label, const std::string& y_label) {
+  io::PlotOptions spec;
+  spec.title = title;
+  spec.x_label = x_label;
+  spec.y_label = y_label;
+  io::write_plot_png(out + "/" + name, series, spec);
+}
+
 struct Condition {
   std::string name, specimen;
   double dwell_ns, brightness;
@@ -85,11 +96,9 @@ void figure_4_6(const std::string& out, std::ostream& md, bool quick) {
        << fmt("%.2f", *it) << " | " << fmt("%.2f", s.y[below - s.x.begin()]) << " |\n";
     series.push_back(s);
   }
-  io::PlotOptions spec;
-  spec.title = "Figure 4.6: normalised variance vs focus step (simulator)";
-  spec.x_label = "focus step";
-  spec.y_label = "normalised variance";
-  io::write_plot_png(out + "/focus_fig4_6.png", series, spec);
+  plot_png(out, "focus_fig4_6.png", series,
+           "Figure 4.6: normalised variance vs focus step (simulator)", "focus step",
+           "normalised variance");
   md << "\n![figure 4.6](focus_fig4_6.png)\n\n";
 }
 
@@ -402,11 +411,9 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
       curves.push_back(c);
       ++k;
     }
-    io::PlotOptions cs;
-    cs.title = "Figure 4.21: per-region focus curves (normalised)";
-    cs.x_label = "focus step - region's true best step";
-    cs.y_label = "normalised variance (min-max scaled)";
-    io::write_plot_png(out + "/focus_fig4_21_region_curves.png", curves, cs);
+    plot_png(out, "focus_fig4_21_region_curves.png", curves,
+             "Figure 4.21: per-region focus curves (normalised)",
+             "focus step - region's true best step", "normalised variance (min-max scaled)");
     md << "\n![figure 4.21](focus_fig4_21_region_curves.png)\n\n";
   }
   md << "| region | method | focus step | truth step | WD mm | truth WD mm | frames "
