@@ -32,8 +32,9 @@ LIMITS = {
     "drift_final": (0.1, "px", "drift tracked within 0.1 px of the true drift (tests/integration/tasks_drift.cpp, "
                                "docs/tasks.md: 0.009-0.012 px RMS measured)"),
     "drift_rms": (0.1, "px", "same promise over every estimated frame of the run"),
-    "depth": (1.0, "depth of focus", "the inter-object depth is resolved to one depth of focus (thesis 4.2, eq. 4.2; "
-                                     "tests/integration/tasks_focus.cpp)"),
+    "depth": (0.5, "depth of focus", "the inter-object depth is resolved to half a depth of focus (thesis 4.2, eq. 4.2): "
+                                     "6-52 um against 403 um in runs of tests/integration/tasks_focus.cpp at this operating "
+                                     "point, 7-55 um over 10 seeds (docs/results/focus.md)"),
     "shape": (1.0, "WD step", "height map RMS within one WD step of the stack (docs/tasks.md; thesis 4.3 resolves "
                               "heights to the stack's spacing)"),
     "rotation": (0.5, "deg", "registration to about 0.05 px (docs/results/drift.md) over the 4 um calibration "
