@@ -91,6 +91,35 @@ TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration
   CHECK(std::abs(err) <= 3.0);
 }
 
+// Algorithm 1 as written is its own method: from the range's low end with alpha 400 it takes a
+// handful of frames and stops a stride past the peak, or fails at the end of the range with a
+// reason (docs/results/focus.md); either way the run says which law ran. A gain given to a law
+// that has none is refused.
+TEST_CASE("autofocus with the thesis law as written, and alpha only for the servo laws",
+          "[integration][tasks][focus]") {
+  SimTasksRig rig({256, 10000, "", {}});
+  auto c = rig.client();
+  const double truth = rig.world().truth().best_focus_step;
+  client::TaskClient tasks(*c);
+  auto r = tasks.run("autofocus", {{"method", std::string("thesis")}, {"alpha", 400.0}}, 60s);
+  REQUIRE(r.ok());
+  INFO(why(*r));
+  CHECK(r->info().at("method") == "thesis");
+  const auto& m = r->metrics();
+  REQUIRE(m.count("frames") == 1);
+  CHECK(m.at("frames") < 30);  // no compass search: a few strides and a stop
+  if (r->state() == pb::TASK_STATE_SUCCEEDED)
+    std::printf("autofocus thesis (alpha 400): truth %.2f -> %.0f in %.0f frames\n", truth,
+                m.at("focus_step"), m.at("frames"));
+  else
+    CHECK_THAT(why(*r), Catch::Contains("T2") || Catch::Contains("end of the focus range") ||
+                            Catch::Contains("quality gate") || Catch::Contains("no signal"));
+  auto bad = tasks.run("autofocus", {{"method", std::string("bracket")}, {"alpha", 300.0}}, 60s);
+  REQUIRE(bad.ok());
+  CHECK(bad->state() == pb::TASK_STATE_FAILED);
+  CHECK_THAT(why(*bad), Catch::Contains("alpha") && Catch::Contains("has none"));
+}
+
 // A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast
 // 0. (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.) The run
 // fails with the gate's reason and leaves the lens where it found it (it used to stay at the
