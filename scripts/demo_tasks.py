@@ -33,8 +33,9 @@ LIMITS = {
                                "docs/tasks.md: 0.009-0.012 px RMS measured)"),
     "drift_rms": (0.1, "px", "same promise over every estimated frame of the run"),
     "depth": (0.5, "depth of focus", "the inter-object depth is resolved to half a depth of focus (thesis 4.2, eq. 4.2): "
-                                     "6-52 um against 403 um in runs of tests/integration/tasks_focus.cpp at this operating "
-                                     "point, 7-55 um over 10 seeds (docs/results/focus.md)"),
+                                     "6-27 um in three demo runs, 6-52 um against 403 um in runs of "
+                                     "tests/integration/tasks_focus.cpp at this operating point, 7-55 um over 10 "
+                                     "seeds (docs/results/focus.md)"),
     "shape": (1.0, "WD step", "height map RMS within one WD step of the stack (docs/tasks.md; thesis 4.3 resolves "
                               "heights to the stack's spacing)"),
     "rotation": (0.5, "deg", "registration to about 0.05 px (docs/results/drift.md) over the 4 um calibration "
