@@ -37,7 +37,9 @@ def scoring(out):
     check("an error not measured fails", s("servo_fourier", "e", None, "px")["pass"] is False)
     check("a NaN error fails", s("servo_fourier", "e", math.nan, "px")["pass"] is False)
     e = s("depth", "e", 120.0, "um", per=403.0)
-    check("a limit per depth of focus is converted to um", e["limit"] == 403.0 and e["pass"] is True, json.dumps(e))
+    per_dof = demo_tasks.LIMITS["depth"][0]  # half a depth of focus
+    check("a limit per depth of focus is converted to um", e["limit"] == per_dof * 403.0 and e["pass"] is True,
+          json.dumps(e))
     check("a limit per depth of focus with no depth of focus fails", s("depth", "e", 1.0, "um")["pass"] is False)
 
     d = demo_tasks.Demo("/nonexistent", "", out)
