@@ -76,7 +76,8 @@ struct FocusRunOptions {
   bool reduced_area = true;       ///< search frames scan only the ROI (or the central half)
   double search_dwell_ns = kNaN;  ///< NaN: half the user's dwell (not below 50 ns)
   int min_step = 573, max_step = 1218;
-  int max_frames = 0;  ///< 0: the law's own budget
+  int max_frames = 0;   ///< 0: the law's own budget
+  double alpha = kNaN;  ///< the servo laws' gain (NaN: the law's default)
   double curve_z0_mm = 10;
   std::chrono::milliseconds timeout{5000};
   std::string label;  ///< prefix of the progress metrics ("" or "region1_")
@@ -239,6 +240,22 @@ double sharpness_in(const core::Frame& fr, vision::SharpnessFunction function, c
   return vision::sharpness(fr.image, function, roi);
 }
 
+/// The law of `o.method`, with the gain `o.alpha` for the servo laws when it is given.
+std::unique_ptr<control::AutofocusLaw> make_law(const FocusRunOptions& o,
+                                                control::AutofocusCommonOptions common) {
+  if (std::isfinite(o.alpha) && o.method == control::AutofocusMethod::visual_servo) {
+    control::VisualServoOptions v;
+    v.alpha = o.alpha;
+    return std::make_unique<control::VisualServoAutofocus>(std::move(common), v);
+  }
+  if (std::isfinite(o.alpha) && o.method == control::AutofocusMethod::thesis_servo) {
+    control::ThesisServoOptions t;
+    t.alpha = o.alpha;
+    return std::make_unique<control::ThesisServoAutofocus>(std::move(common), t);
+  }
+  return control::make_autofocus_law(o.method, std::move(common));
+}
+
 /// One autofocus law driven against the image server: the law's search, then the verification
 /// of a converged result. The ROI is applied in normal frames; a search frame with a reduced
 /// area scans exactly the searched region. Restores the scan settings when the search ends, the
@@ -257,7 +274,7 @@ class FocusRun {
                                     : cv::Rect(first.header.width / 4, first.header.height / 4,
                                                std::max(8, first.header.width / 2),
                                                std::max(8, first.header.height / 2))),
-        law_(control::make_autofocus_law(o.method, law_options(snr_floor_db))),
+        law_(make_law(o, law_options(snr_floor_db))),
         out_(starting_at(src_.get_param("wd_mm").value_or(kNaN))),
         focus_restorer_(ctx, out_.start_wd_mm),
         detector0_(detector_settings(src_)),
@@ -515,8 +532,16 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
   FocusRunOptions o;
   const std::string& m = p.text("method");
   o.method = m == "vs"       ? control::AutofocusMethod::visual_servo
+             : m == "thesis" ? control::AutofocusMethod::thesis_servo
              : m == "search" ? control::AutofocusMethod::search
                              : control::AutofocusMethod::bracket_fit;
+  o.alpha = p.number("alpha");
+  if (std::isfinite(o.alpha) && o.method != control::AutofocusMethod::visual_servo &&
+      o.method != control::AutofocusMethod::thesis_servo) {
+    return Error(
+        Errc::invalid_argument,
+        fmt::format("alpha is the gain of the vs and thesis laws; method '{}' has none", m));
+  }
   auto fn = vision::parse_sharpness_function(p.text("function"));
   if (!fn) {
     std::string names;
@@ -544,9 +569,12 @@ core::Result<FocusRunOptions> focus_options(const Params& p) {
 /// The autofocus parameters, then a task's own.
 std::vector<ParamSpec> focus_param_specs(std::initializer_list<ParamSpec> own) {
   std::vector<ParamSpec> specs = {
-      text_param("method", "bracket", {"bracket", "vs", "search"},
-                 "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law; "
-                 "search: thesis baseline"),
+      text_param("method", "bracket", {"bracket", "vs", "thesis", "search"},
+                 "bracket: coarse bracket + peak fit (<= 15 frames); vs: thesis visual-servo law "
+                 "with safeguards; thesis: algorithm 1 exactly as written; search: thesis "
+                 "baseline"),
+      number_param("alpha", kNaN, 1, 10000, "",
+                   "gain alpha of the vs and thesis laws, eq. 4.19 (default 300)"),
       text_param("function", "normalized_variance", {},
                  "sharpness function (semservo analyze sharpness lists them)"),
       flag_param("reduced_area", true, "scan only the ROI (or the central half) while searching"),
@@ -627,6 +655,50 @@ class AutofocusTask final : public FocusTask {
 
 // ---------------------------------------------------------------------------------------------
 
+/// The depth task's two regions found in the overview: watershed, or one region of each
+/// polarity of a threshold (thesis 4.2).
+std::vector<cv::Rect> segmented_boxes(const Params& p, const cv::Mat& image,
+                                      const std::string& mode, int min_area) {
+  std::vector<cv::Rect> boxes;
+  cv::Mat img8;
+  if (image.depth() == CV_16U)
+    image.convertTo(img8, CV_8U, 1.0 / 257);
+  else
+    img8 = image;
+  // The largest region whose inscribed box is big enough to focus on.
+  auto add_boxes = [&](const std::vector<vision::RegionOfInterest>& regions, std::size_t upto) {
+    for (const auto& r : regions) {
+      if (boxes.size() >= upto) return;
+      const cv::Rect b = vision::inscribed_box(r.mask);
+      if (b.width >= 16 && b.height >= 16) boxes.push_back(b);
+    }
+  };
+  if (mode == "watershed") {
+    add_boxes(vision::rois_from_labels(vision::watershed_labels(img8), img8, min_area), 2);
+  } else {
+    // Thesis 4.2: the gripper and the part differ in brightness, so the two objects are one
+    // region of each polarity: the largest above the threshold (below it with `dark`) and
+    // the largest on the other side. Two regions of one polarity are most often two parts
+    // of the same object (the two fingers of the gripper) at one height.
+    const auto objects =
+        vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
+    const auto others =
+        vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
+    // The object's box reaches over its outline (vision::outline_box): its face is plain
+    // and its focus curve mostly noise; the plane's box does not (it would take the object's
+    // outline).
+    const int margin = static_cast<int>(p.integer("edge_margin_px"));
+    for (const auto& r : objects) {
+      const cv::Rect b = vision::inscribed_box(r.mask);
+      if (b.width < 16 || b.height < 16) continue;
+      boxes.push_back(vision::outline_box(r.mask, margin));
+      break;
+    }
+    add_boxes(others, boxes.size() + 1);
+  }
+  return boxes;
+}
+
 class DepthTask final : public FocusTask {
   core::Status run_with(TaskContext& ctx, FocusRunOptions& o, std::uint32_t& it) override {
     const auto& p = ctx.params();
@@ -661,33 +733,7 @@ class DepthTask final : public FocusTask {
         boxes.push_back(*r);
       }
     } else {
-      cv::Mat img8;
-      if (overview->image.depth() == CV_16U)
-        overview->image.convertTo(img8, CV_8U, 1.0 / 257);
-      else
-        img8 = overview->image;
-      // The largest region whose inscribed box is big enough to focus on.
-      auto add_boxes = [&](const std::vector<vision::RegionOfInterest>& regions, std::size_t upto) {
-        for (const auto& r : regions) {
-          if (boxes.size() >= upto) return;
-          const cv::Rect b = vision::inscribed_box(r.mask);
-          if (b.width >= 16 && b.height >= 16) boxes.push_back(b);
-        }
-      };
-      if (mode == "watershed") {
-        add_boxes(vision::rois_from_labels(vision::watershed_labels(img8), img8, min_area), 2);
-      } else {
-        // Thesis 4.2: the gripper and the part differ in brightness, so the two objects are one
-        // region of each polarity: the largest above the threshold (below it with `dark`) and
-        // the largest on the other side. Two regions of one polarity are most often two parts
-        // of the same object (the two fingers of the gripper) at one height.
-        const auto objects =
-            vision::rois_from_threshold(img8, p.number("threshold"), p.flag("dark"), min_area);
-        const auto others =
-            vision::rois_from_threshold(img8, p.number("threshold"), !p.flag("dark"), min_area);
-        add_boxes(objects, 1);
-        add_boxes(others, boxes.size() + 1);
-      }
+      boxes = segmented_boxes(p, overview->image, mode, min_area);
     }
     if (boxes.size() < 2) {
       return Error(Errc::failed_precondition,
@@ -877,6 +923,13 @@ class ShapeFromFocusTask final : public FocusTask {
                    "shape-from-focus refused by the quality gate: " + qv.reason);
     const double pixel_um = (*f0)->header.pixel_size_nm * 1e-3;
     double aperture = p.number("aperture_um");
+    int n = static_cast<int>(p.integer("images"));
+    if (n != 0 && n < 3)
+      return Error(Errc::invalid_argument, fmt::format("images {}: shape from focus needs at least "
+                                                       "3 images (0: one depth of focus per image)",
+                                                       n));
+    // With a stack size and no aperture, the aperture follows from eq. 4.2 for the step.
+    const bool aperture_for_step = std::isnan(aperture) && n > 0;
     if (std::isnan(aperture))
       aperture = ctx.frames().get_param("aperture_um").value_or(50);
     else if (auto r = ctx.set_param("aperture_um", aperture); !r)
@@ -884,12 +937,12 @@ class ShapeFromFocusTask final : public FocusTask {
     auto range = stack_range(ctx, o, **f0, it);
     if (!range) return range.error();
     const double wd_lo = range->wd_lo_mm, wd_hi = range->wd_hi_mm;
+    if (aperture_for_step) {
+      aperture = vision::aperture_for_depth_step_um(
+          pixel_um, 0.5 * (wd_lo + wd_hi), (wd_hi - wd_lo) * 1e3 / (n - 1), {30, 50, 70, 100});
+      if (auto r = ctx.set_param("aperture_um", aperture); !r) return r.error();
+    }
     const double dof_um = vision::depth_of_focus_um(pixel_um, aperture, 0.5 * (wd_lo + wd_hi));
-    int n = static_cast<int>(p.integer("images"));
-    if (n != 0 && n < 3)
-      return Error(Errc::invalid_argument, fmt::format("images {}: shape from focus needs at least "
-                                                       "3 images (0: one depth of focus per image)",
-                                                       n));
     if (n == 0)
       n = std::clamp(static_cast<int>(std::ceil((wd_hi - wd_lo) * 1e3 / dof_um)) + 1, 5, 41);
     const double step_um = (wd_hi - wd_lo) * 1e3 / (n - 1);
@@ -900,6 +953,7 @@ class ShapeFromFocusTask final : public FocusTask {
     vision::ShapeFromFocusOptions so;
     so.window = static_cast<int>(p.integer("window"));
     so.smoothness = p.number("smoothness");
+    so.mode_tolerance_steps = p.number("mode_tolerance_steps");
     vision::ShapeFromFocusResult sff;
     try {
       sff = vision::shape_from_focus(stack->images, stack->wd_um, so);
@@ -955,6 +1009,9 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
                      text_param("user_rois", "", {}, "with rois=user: x,y,w,h;x,y,w,h"),
                      number_param("threshold", -1, -1, 65535, "grey", "threshold (-1: Otsu)"),
                      flag_param("dark", false, "objects darker than the background"),
+                     integer_param("edge_margin_px", -1, -1, 64, "px",
+                                   "with rois=threshold: the object's box reaches this far over "
+                                   "its outline (-1: width / 128, at least 2)"),
                      integer_param("min_area_px", 200, 1, 100000000, "px", "smallest region"),
                      number_param("aperture_um", kNaN, 30, 100, "um",
                                   "aperture for the depth of focus (default: the SEM's)"),
@@ -972,11 +1029,17 @@ core::Status register_focus_tasks(TaskRegistry& reg) {
                      integer_param("images", 0, 0, 200, "",
                                    "stack size (0: one depth of focus per image, 5..41)"),
                      number_param("aperture_um", kNaN, 30, 100, "um",
-                                  "objective aperture (default: the SEM's)"),
+                                  "objective aperture (default: with images > 0, the smallest of "
+                                  "30/50/70/100 whose depth of focus, eq. 4.2, is at most 0.4 of "
+                                  "the step, else 100; with images 0, the SEM's)"),
                      integer_param("window", vision::ShapeFromFocusOptions{}.window, 3, 31, "px",
                                    "n of the local normalised variance (eq. 4.25)"),
                      number_param("smoothness", vision::ShapeFromFocusOptions{}.smoothness, 0, 1000,
                                   "", "surface fit regularisation"),
+                     number_param("mode_tolerance_steps", 1.5, -1, 100, "steps",
+                                  "per region (Otsu on the all-in-focus image), drop pixels this "
+                                  "far from the region's most frequent index (thesis 4.3.2; -1: "
+                                  "off)"),
                      flag_param("prefocus", true, "autofocus first to centre the range"),
                      flag_param("save_stack", false, "save every stack image as TIFF")}))});
 }

@@ -91,6 +91,35 @@ TEST_CASE("autofocus with the thesis visual-servo law and an ROI", "[integration
   CHECK(std::abs(err) <= 3.0);
 }
 
+// Algorithm 1 as written is its own method: from the range's low end with alpha 400 it takes a
+// handful of frames and stops a stride past the peak, or fails at the end of the range with a
+// reason (docs/results/focus.md); either way the run says which law ran. A gain given to a law
+// that has none is refused.
+TEST_CASE("autofocus with the thesis law as written, and alpha only for the servo laws",
+          "[integration][tasks][focus]") {
+  SimTasksRig rig({256, 10000, "", {}});
+  auto c = rig.client();
+  const double truth = rig.world().truth().best_focus_step;
+  client::TaskClient tasks(*c);
+  auto r = tasks.run("autofocus", {{"method", std::string("thesis")}, {"alpha", 400.0}}, 60s);
+  REQUIRE(r.ok());
+  INFO(why(*r));
+  CHECK(r->info().at("method") == "thesis");
+  const auto& m = r->metrics();
+  REQUIRE(m.count("frames") == 1);
+  CHECK(m.at("frames") < 30);  // no compass search: a few strides and a stop
+  if (r->state() == pb::TASK_STATE_SUCCEEDED)
+    std::printf("autofocus thesis (alpha 400): truth %.2f -> %.0f in %.0f frames\n", truth,
+                m.at("focus_step"), m.at("frames"));
+  else
+    CHECK_THAT(why(*r), Catch::Contains("T2") || Catch::Contains("end of the focus range") ||
+                            Catch::Contains("quality gate") || Catch::Contains("no signal"));
+  auto bad = tasks.run("autofocus", {{"method", std::string("bracket")}, {"alpha", 300.0}}, 60s);
+  REQUIRE(bad.ok());
+  CHECK(bad->state() == pb::TASK_STATE_FAILED);
+  CHECK_THAT(why(*bad), Catch::Contains("alpha") && Catch::Contains("has none"));
+}
+
 // A field of noise only: a detector whose noise (500x the default) buries the signal, at contrast
 // 0. (Contrast 0 and brightness 100 alone leave 59 % of the pixels showing the specimen.) The run
 // fails with the gate's reason and leaves the lens where it found it (it used to stay at the
@@ -221,7 +250,7 @@ TEST_CASE("while autofocus runs, other clients' parameter changes are refused na
 
 // The threshold regions are one of each polarity (gripper and part); two bright regions were the
 // gripper's two fingers, at one height.
-TEST_CASE("depth: inter-object depth of gripper and part within one depth of focus",
+TEST_CASE("depth: inter-object depth of gripper and part within half a depth of focus",
           "[integration][tasks][focus]") {
   SimTasksRig rig({256, 10000, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {}});
   auto c = rig.client();
@@ -247,7 +276,9 @@ TEST_CASE("depth: inter-object depth of gripper and part within one depth of foc
       m.at("z_io_um"), m.at("z_io_uncertainty_um"), truth, m.at("z_io_um") - truth, dof,
       m.at("frames"));
   CHECK(truth > 2 * dof);  // two objects at different heights really were found
-  CHECK(std::abs(m.at("z_io_um") - truth) <= dof);
+  // The gripper box reaches over its outline: 6-52 um in three runs (60-128 um with the
+  // inscribed box alone).
+  CHECK(std::abs(m.at("z_io_um") - truth) <= 0.5 * dof);
   CHECK(m.at("z_io_uncertainty_um") > 0);
 }
 
@@ -310,17 +341,18 @@ TEST_CASE(
     "[integration][tasks][focus]") {
   const double rms_steps = shape_from_focus_rms_steps(
       {512, 360, "specimen = \"gripper_over_parts\"\ndrift = \"none\"", {{"magnification", 300}}});
-  // Five runs: 0.94-1.00 steps (282-300 um; the frames' noise differs from run to run). The
-  // goal is one step (met by the fixed-seed stack in test_autofocus_sim); 1.1 keeps this case
-  // from failing on the spread while still catching any return of the 8 px bleed (1.15+).
-  CHECK(rms_steps <= 1.1);
+  // Five runs: 0.79-0.85 steps (236-254 um; the frames' noise differs from run to run) with the
+  // task's per-region mode threshold (1.5 steps, regions from Otsu on the all-in-focus image);
+  // 0.94-1.00 without it, when this limit was 1.1.
+  CHECK(rms_steps <= 0.95);
 }
 
 // A slow scan (256 x 256, 10 us). Per pixel the 3 x 3 measure here still peaked on noise on the
 // plain stage, and the stage pixels a few px from the fingers took the fingers' height: 2.06 WD
 // steps RMS (617 um). The measure is now always averaged (15 x 15, edge-aware) and the pixels
 // near a height step take the height of the neighbours whose brightness through the stack they
-// share, which puts the fingers' edges back: eight runs 233-245 um (0.78-0.82 step).
+// share, which puts the fingers' edges back: eight runs 233-245 um (0.78-0.82 step); with the
+// per-region mode threshold five runs 244-248 um (0.81-0.83).
 TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan",
           "[integration][tasks][focus]") {
   const double rms_steps =
@@ -328,7 +360,28 @@ TEST_CASE("shape-from-focus height RMS within one WD step at a slow scan",
                                   10000,
                                   "specimen = \"gripper_over_parts\"\ndrift = \"none\"",
                                   {{"magnification", 300}}});
-  CHECK(rms_steps <= 1.0);
+  CHECK(rms_steps <= 0.95);
+}
+
+// No aperture given: the task takes it from eq. 4.2 for the 300 um step. At 256 px no aperture
+// brings the depth of focus under 0.4 step (240 um at 100 um), so it takes the largest.
+TEST_CASE("shape-from-focus chooses the aperture for the depth step",
+          "[integration][tasks][focus]") {
+  SimTasksRig rig({256,
+                   10000,
+                   "specimen = \"gripper_over_parts\"\ndrift = \"none\"",
+                   {{"magnification", 300}}});
+  auto c = rig.client();
+  client::TaskClient tasks(*c);
+  auto r = tasks.run("shape-from-focus",
+                     {{"wd_min_mm", 6.7}, {"wd_max_mm", 10.3}, {"images", std::int64_t{13}}}, 90s);
+  REQUIRE(r.ok());
+  INFO(why(*r));
+  REQUIRE(r->state() == pb::TASK_STATE_SUCCEEDED);
+  const auto& m = r->metrics();
+  CHECK(m.at("aperture_um") == 100);
+  CHECK(m.at("dof_um") > 0.4 * m.at("wd_step_um"));
+  CHECK(get(*c, "aperture_um") == 100);
 }
 
 // A field of noise only, as above.

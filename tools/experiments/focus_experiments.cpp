@@ -50,6 +50,17 @@ std::string fmt(const char* f, double v) {
   return b;
 }
 
+/// Writes DIR/NAME as a line plot.
+void plot_png(const std::string& out, const std::string& name,
+              const std::vector<io::PlotSeries>& series, const std::string& title,
+              const std::string& x_label, const std::string& y_label) {
+  io::PlotOptions spec;
+  spec.title = title;
+  spec.x_label = x_label;
+  spec.y_label = y_label;
+  io::write_plot_png(out + "/" + name, series, spec);
+}
+
 struct Condition {
   std::string name, specimen;
   double dwell_ns, brightness;
@@ -85,11 +96,9 @@ void figure_4_6(const std::string& out, std::ostream& md, bool quick) {
        << fmt("%.2f", *it) << " | " << fmt("%.2f", s.y[below - s.x.begin()]) << " |\n";
     series.push_back(s);
   }
-  io::PlotOptions spec;
-  spec.title = "Figure 4.6: normalised variance vs focus step (simulator)";
-  spec.x_label = "focus step";
-  spec.y_label = "normalised variance";
-  io::write_plot_png(out + "/focus_fig4_6.png", series, spec);
+  plot_png(out, "focus_fig4_6.png", series,
+           "Figure 4.6: normalised variance vs focus step (simulator)", "focus step",
+           "normalised variance");
   md << "\n![figure 4.6](focus_fig4_6.png)\n\n";
 }
 
@@ -112,6 +121,12 @@ MethodRun run_method(control::AutofocusMethod m, const Condition& c, double mag,
     control::VisualServoAutofocus law(common_for(*w), o);
     out.run = rig.run(law);
     if (trace) *trace = law.trace();
+  } else if (m == control::AutofocusMethod::thesis_servo) {
+    control::ThesisServoOptions o;
+    o.alpha = alpha;
+    control::ThesisServoAutofocus law(common_for(*w), o);
+    out.run = rig.run(law);
+    if (trace) *trace = law.trace();
   } else {
     auto law = control::make_autofocus_law(m, common_for(*w));
     out.run = rig.run(*law);
@@ -130,12 +145,16 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
   };
   const std::vector<double> mags =
       quick ? std::vector<double>{300, 1000} : std::vector<double>{300, 500, 800, 1000};
-  md << "## Tables 4.3-4.6: thesis law vs search baseline vs bracket fit\n\n"
+  md << "## Tables 4.3-4.6: thesis law as written and refined vs search baseline vs bracket "
+        "fit\n\n"
      << "Time is simulated SEM time (scan time of every frame, eq. 2.2, plus nothing else: the "
         "image transfer of the thesis is not modelled); frames are frames scanned. Step error is "
         "against the simulator's true best focus step (the thesis could only compare with its "
-        "search result). Thesis law: alpha = 300, start at step 573 (the far end of the focus "
-        "curve, as the thesis' F = 10 is), stop limit -0.001. Search: passes at 50, 20, 1 steps on "
+        "search result). Both thesis laws: alpha = 300, start at step 573 (the far end of the "
+        "focus curve, as the thesis' F = 10 is), stop limit -0.001; as written: algorithm 1 with "
+        "nothing added (method thesis_servo); refined: with a direction deadband, a minimum gain "
+        "before stopping, a stride clamp and a compass search after the stop (visual_servo). "
+        "Search: passes at 50, 20, 1 steps on "
         "four sub-regions. Bracket fit: 6 coarse search-mode frames (256 x 256 centre, half dwell) "
         "then a normal-mode triple and symmetric pairs at 12, 5 and 2 steps (two more pairs when "
         "the centre stays uncertain).\n\n";
@@ -143,21 +162,22 @@ void tables_4_3_to_4_6(const std::string& out, std::ostream& md, bool quick) {
   std::vector<int> fit_frames;
   for (const auto& c : conditions) {
     md << "### " << c.name << "\n\n"
-       << "| mag | truth step | thesis law: step / err / frames / time s | search: step / err / "
-          "frames / time s | "
-          "bracket fit: step / err / frames / time s / confidence |\n|---|---|---|---|---|\n";
+       << "| mag | truth step | thesis law as written: step / err / frames / time s | thesis law "
+          "refined: step / err / frames / time s | search: step / err / frames / time s | "
+          "bracket fit: step / err / frames / time s / confidence |\n|---|---|---|---|---|---|\n";
     for (double mag : mags) {
       const std::uint64_t seed = static_cast<std::uint64_t>(mag) + 7;
       md << "| " << mag << "x ";
       bool first = true;
-      for (auto m : {control::AutofocusMethod::visual_servo, control::AutofocusMethod::search,
-                     control::AutofocusMethod::bracket_fit}) {
+      for (auto m : {control::AutofocusMethod::thesis_servo, control::AutofocusMethod::visual_servo,
+                     control::AutofocusMethod::search, control::AutofocusMethod::bracket_fit}) {
         const auto r = run_method(m, c, mag, seed);
         if (first) md << "| " << fmt("%.2f", r.truth) << " ";
         first = false;
         const auto& res = r.run.result;
         if (res.status != control::AutofocusStatus::converged) {
-          md << "| refused: " << res.reason << " ";
+          md << "| " << control::to_string(res.status) << " (" << res.frames
+             << " frames): " << res.reason << " ";
           continue;
         }
         md << "| " << res.focus_step << " / " << fmt("%+.2f", res.focus_step - r.truth) << " / "
@@ -233,34 +253,18 @@ void seed_sweep(std::ostream& md, int seeds) {
      << all_frames.back() << ".\n\n";
 }
 
-void table_4_7(const std::string& out, std::ostream& md, bool quick) {
-  md << "## Table 4.7: thesis law, time (simulated s) and frames vs alpha\n\n"
-     << "| mag | alpha = 100 | alpha = 200 | alpha = 300 | alpha = 400 |\n|---|---|---|---|---|\n";
-  const Condition c{"optimal", "chessboard", 360, 50};
-  std::vector<control::VisualServoAutofocus::Trace> trace_300;
-  double truth_300 = 0;
-  for (double mag : {300.0, 1000.0}) {
-    md << "| " << mag << "x ";
-    for (double alpha : {100.0, 200.0, 300.0, 400.0}) {
-      std::vector<control::VisualServoAutofocus::Trace> tr;
-      const auto r = run_method(control::AutofocusMethod::visual_servo, c, mag, 21, alpha, &tr);
-      md << "| " << fmt("%.1f s", r.run.sim_s) << ", " << r.run.result.frames << " frames, err "
-         << fmt("%+.1f", r.run.result.focus_step - r.truth) << " ";
-      if (mag == 300 && alpha == 300) trace_300 = tr, truth_300 = r.truth;
-    }
-    md << "|\n";
-  }
-  md << "\n";
-  // Figures 4.10-4.11: sharpness, gain and T2 per iteration of the alpha = 300 run at 300x.
+void write_trace_png(const std::string& path, const std::string& title,
+                     const std::vector<control::VisualServoAutofocus::Trace>& trace) {
+  // Figures 4.10-4.11: sharpness, gain and T2 per iteration.
   io::PlotSeries s, g, t2;
   s.markers = g.markers = t2.markers = true;
-  for (std::size_t i = 0; i < trace_300.size(); ++i) {
+  for (std::size_t i = 0; i < trace.size(); ++i) {
     s.x.push_back(static_cast<double>(i));
-    s.y.push_back(trace_300[i].sharpness);
+    s.y.push_back(trace[i].sharpness);
     g.x.push_back(static_cast<double>(i));
-    g.y.push_back(trace_300[i].lambda / 10.0);
+    g.y.push_back(trace[i].lambda / 10.0);
     t2.x.push_back(static_cast<double>(i));
-    t2.y.push_back(trace_300[i].t2);
+    t2.y.push_back(trace[i].t2);
   }
   s.label = "sharpness (NV)";
   g.label = "gain lambda / 10";
@@ -268,12 +272,70 @@ void table_4_7(const std::string& out, std::ostream& md, bool quick) {
   t2.label = "secondary task T2";
   t2.colour = io::plot_palette()[2];
   io::PlotOptions spec;
-  spec.title = "Figures 4.10-4.11 (300x, alpha 300): per iteration, truth best step " +
-               fmt("%.1f", truth_300);
+  spec.title = title;
   spec.x_label = "iteration";
   spec.y_label = "value";
-  io::write_plot_png(out + "/focus_fig4_10_servo_trace.png", {s, g, t2}, spec);
-  md << "![thesis law trace](focus_fig4_10_servo_trace.png)\n\n";
+  io::write_plot_png(path, {s, g, t2}, spec);
+}
+
+// Time vs alpha for both servo laws, over `seeds` seeds (21 + 1000 k) per cell: median
+// simulated time and frames, and how many runs ended within one step of the truth.
+void table_4_7(const std::string& out, std::ostream& md, bool quick, int seeds) {
+  md << "## Table 4.7: thesis laws, time (simulated s) and frames vs alpha\n\n"
+     << "Chessboard, optimal conditions, start at step 573; per cell " << seeds
+     << " seeds (21 + 1000 k): median simulated time, median frames, runs within 1 step of the "
+        "truth, runs stopped at one of the first two frames.\n\n"
+     << "| law | mag | alpha = 100 | alpha = 200 | alpha = 300 | alpha = 400 "
+        "|\n|---|---|---|---|---|---|\n";
+  const Condition c{"optimal", "chessboard", 360, 50};
+  std::string traces;
+  for (auto m : {control::AutofocusMethod::thesis_servo, control::AutofocusMethod::visual_servo}) {
+    std::vector<control::VisualServoAutofocus::Trace> trace_300;
+    double truth_300 = 0;
+    for (double mag : {300.0, 1000.0}) {
+      md << "| " << (m == control::AutofocusMethod::thesis_servo ? "as written" : "refined")
+         << " | " << mag << "x ";
+      for (double alpha : {100.0, 200.0, 300.0, 400.0}) {
+        std::vector<double> times, frames;
+        int ok = 0, early = 0;
+        for (int k = 0; k < seeds; ++k) {
+          std::vector<control::VisualServoAutofocus::Trace> tr;
+          const auto r =
+              run_method(m, c, mag, 21 + 1000 * static_cast<std::uint64_t>(k), alpha, &tr);
+          times.push_back(r.run.sim_s);
+          frames.push_back(r.run.result.frames);
+          ok += r.run.result.status == control::AutofocusStatus::converged &&
+                std::abs(r.run.result.focus_step - r.truth) <= 1.0;
+          early += r.run.result.frames <= 2;
+          if (k == 0 && mag == 300 && alpha == 300) trace_300 = tr, truth_300 = r.truth;
+        }
+        std::sort(times.begin(), times.end());
+        std::sort(frames.begin(), frames.end());
+        md << "| " << fmt("%.1f s", times[times.size() / 2]) << ", "
+           << fmt("%.0f frames", frames[frames.size() / 2]) << ", " << ok << "/" << seeds
+           << " within 1, " << early << " stopped by frame 2 ";
+      }
+      md << "|\n";
+      md.flush();
+    }
+    const bool as_written = m == control::AutofocusMethod::thesis_servo;
+    const std::string png =
+        as_written ? "focus_fig4_10_thesis_trace.png" : "focus_fig4_10_servo_trace.png";
+    write_trace_png(out + "/" + png,
+                    std::string(as_written ? "Thesis law as written" : "Refined thesis law") +
+                        " (300x, alpha 300): per iteration, truth best step " +
+                        fmt("%.1f", truth_300),
+                    trace_300);
+    traces += std::string("\n") + (as_written ? "As written" : "Refined") +
+              ", 300x, alpha 300, seed 21 (truth " + fmt("%.1f", truth_300) +
+              "), step / S / lambda / T2 per frame:";
+    for (const auto& t : trace_300)
+      traces += " " + std::to_string(t.focus_step) + " / " + fmt("%.2f", t.sharpness) + " / " +
+                fmt("%.1f", t.lambda) + " / " + fmt("%.3f", t.t2) + ";";
+    traces += "\n\n![" + std::string(as_written ? "thesis law as written" : "refined thesis law") +
+              " trace](" + png + ")\n";
+  }
+  md << traces << "\n";
   (void)quick;
 }
 
@@ -299,28 +361,67 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   md << "![figure 4.19](focus_fig4_19_two_peaks.png)\n\n";
   rig.probe(static_cast<int>(std::lround(fc.step_for_wd(7.0))), control::ScanMode::normal);
   const cv::Mat view = rig.last_image().clone();
+  const double dof_um = w->truth().depth_of_focus_um;  // at the gripper's WD
   const auto objects = vision::rois_from_threshold(view, -1, false, 2000);
   const auto background = vision::rois_from_threshold(view, -1, true, 2000);
   if (objects.empty() || background.empty()) {
     md << "Segmentation found no regions.\n\n";
     return;
   }
-  const cv::Rect grip = vision::inscribed_box(objects.front().mask);
+  const cv::Rect grip_inside = vision::inscribed_box(objects.front().mask);
+  const cv::Rect grip = vision::outline_box(objects.front().mask);
   const cv::Rect part = vision::inscribed_box(background.front().mask);
   cv::Mat shown;
   cv::cvtColor(view, shown, cv::COLOR_GRAY2BGR);
   cv::rectangle(shown, grip, {0, 0, 255}, 2);
   cv::rectangle(shown, part, {0, 200, 0}, 2);
   cv::imwrite(out + "/focus_fig4_20_rois.png", shown);
-  md << "ROIs from Otsu thresholding (red: gripper, green: part plane), each the largest box "
-        "inside its region:\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n"
-     << "| region | method | focus step | truth step | WD mm | truth WD mm | frames "
+  md << "ROIs from Otsu thresholding (red: gripper, its inscribed box grown 4 px over its "
+        "outline as the depth task does; green: part plane, the largest box inside its "
+        "region):\n\n![figure 4.20](focus_fig4_20_rois.png)\n\n";
+  // Figure 4.21: each region's own focus curve around its true best step.
+  {
+    std::vector<io::PlotSeries> curves;
+    md << "Per-region focus curves (every step within 40 of the region's truth):\n\n"
+       << "| region | truth step | sharpest sampled step | NV there | NV at the truth step "
+          "|\n|---|---|---|---|---|\n";
+    int k = 0;
+    for (const cv::Rect& roi : {grip, part}) {
+      const double truth_step = w->best_focus_step_for_region(roi == grip ? grip_inside : roi);
+      experiments::FocusRigOptions o;
+      o.roi = roi;
+      o.search_area_px = 0;
+      experiments::FocusRig rr(w, o);
+      io::PlotSeries c;
+      c.label = k == 0 ? "gripper ROI" : "part ROI";
+      c.colour = io::plot_palette()[k];
+      const int t0 = static_cast<int>(std::lround(truth_step));
+      for (int f = t0 - 40; f <= t0 + 40; f += quick ? 5 : 1) {
+        c.x.push_back(f - truth_step);
+        c.y.push_back(rr.probe(f, control::ScanMode::normal).sharpness);
+      }
+      const auto it = std::max_element(c.y.begin(), c.y.end());
+      const auto at = std::min_element(
+          c.x.begin(), c.x.end(), [](double a, double b) { return std::abs(a) < std::abs(b); });
+      md << "| " << c.label << " | " << fmt("%.2f", truth_step) << " | "
+         << fmt("%.0f", c.x[it - c.y.begin()] + truth_step) << " | " << fmt("%.3f", *it) << " | "
+         << fmt("%.3f", c.y[at - c.x.begin()]) << " |\n";
+      const double lo = *std::min_element(c.y.begin(), c.y.end()), hi = *it;
+      for (double& v : c.y) v = (v - lo) / std::max(hi - lo, 1e-12);
+      curves.push_back(c);
+      ++k;
+    }
+    plot_png(out, "focus_fig4_21_region_curves.png", curves,
+             "Figure 4.21: per-region focus curves (normalised)",
+             "focus step - region's true best step", "normalised variance (min-max scaled)");
+    md << "\n![figure 4.21](focus_fig4_21_region_curves.png)\n\n";
+  }
+  md << "| region | method | focus step | truth step | WD mm | truth WD mm | frames "
         "|\n|---|---|---|---|---|---|---|\n";
-  const double dof_um = w->truth().depth_of_focus_um;
   double wd_est[2][2] = {}, wd_truth[2] = {};
   int r = 0;
   for (const cv::Rect& roi : {grip, part}) {
-    const double truth_step = w->best_focus_step_for_region(roi);
+    const double truth_step = w->best_focus_step_for_region(roi == grip ? grip_inside : roi);
     wd_truth[r] = fc.wd_mm(truth_step);
     int m = 0;
     for (auto method :
@@ -354,6 +455,84 @@ void depth_4_19_to_4_21(const std::string& out, std::ostream& md, bool quick) {
   md << "\n";
 }
 
+// Inter-object depth over seeds: the gripper and part ROIs of each seed's view (Otsu, at WD
+// 7 mm), one bracket-fit run per ROI with `function`, Z_io against the truth of the same ROIs.
+struct DepthSweep {
+  std::vector<double> err_um;
+  double dof_um = 0;
+};
+
+DepthSweep depth_seed_sweep(int seeds, vision::SharpnessFunction function, int width,
+                            double dwell_ns, int margin) {
+  DepthSweep out;
+  for (int k = 0; k < seeds; ++k) {
+    auto w = experiments::make_world("gripper_over_parts", 300, 5 + 1000 * k, dwell_ns);
+    set(*w, "width", width);
+    set(*w, "height", width);
+    experiments::FocusRig rig(w);
+    const core::FocusCurve& fc = w->focus_curve();
+    rig.probe(static_cast<int>(std::lround(fc.step_for_wd(7.0))), control::ScanMode::normal);
+    const cv::Mat view = rig.last_image().clone();
+    out.dof_um = w->truth().depth_of_focus_um;
+    const auto objects = vision::rois_from_threshold(view, -1, false, 2000 * width / 512);
+    const auto background = vision::rois_from_threshold(view, -1, true, 2000 * width / 512);
+    if (objects.empty() || background.empty()) {
+      out.err_um.push_back(std::numeric_limits<double>::infinity());
+      continue;
+    }
+    double wd[2], truth[2];
+    int r = 0;
+    const cv::Rect g0 = vision::outline_box(objects.front().mask, margin);
+    const cv::Rect truth_box[2] = {vision::inscribed_box(objects.front().mask),
+                                   vision::inscribed_box(background.front().mask)};
+    for (const cv::Rect& roi : {g0, truth_box[1]}) {
+      truth[r] = fc.wd_mm(w->best_focus_step_for_region(truth_box[r]));
+      experiments::FocusRigOptions o;
+      o.roi = roi;
+      o.search_area_px = 0;
+      o.function = function;
+      experiments::FocusRig rr(w, o);
+      control::BracketFitAutofocus law(common_for(*w));
+      const auto res = rr.run(law).result;
+      wd[r++] = fc.wd_mm(res.focus_step);
+    }
+    out.err_um.push_back((std::abs(wd[1] - wd[0]) - std::abs(truth[1] - truth[0])) * 1000);
+  }
+  return out;
+}
+
+void depth_sweep(std::ostream& md, int seeds) {
+  md << "### Inter-object depth over " << seeds << " seeds\n\n"
+     << "Seeds 5 + 1000 k, 300x; bracket fit per ROI; gripper box: the inscribed box grown by "
+        "the margin over the gripper's outline (the depth task's edge_margin_px; auto: width / "
+        "128, at least 2 px); error = Z_io - true height difference of the two inscribed "
+        "boxes.\n\n| frame | function | margin px | errors um | max abs um | depth of focus um "
+        "|\n|---|---|---|---|---|---|\n";
+  struct Cell {
+    int width;
+    double dwell_ns;
+    vision::SharpnessFunction f;
+    int margin;
+  };
+  const auto nv = vision::SharpnessFunction::normalized_variance;
+  for (const Cell& c : {Cell{512, 360, nv, 0}, Cell{512, 360, nv, 4},
+                        Cell{512, 360, vision::SharpnessFunction::vollath_autocorrelation, 0},
+                        Cell{256, 10000, nv, 0}, Cell{256, 10000, nv, 2}}) {
+    const auto d = depth_seed_sweep(seeds, c.f, c.width, c.dwell_ns, c.margin);
+    double worst = 0;
+    std::string list;
+    for (double e : d.err_um) {
+      worst = std::max(worst, std::abs(e));
+      list += (list.empty() ? "" : ", ") + fmt("%+.0f", e);
+    }
+    md << "| " << c.width << " x " << c.width << ", " << c.dwell_ns << " ns | "
+       << vision::to_string(c.f) << " | " << c.margin << " | " << list << " | "
+       << fmt("%.0f", worst) << " | " << fmt("%.1f", d.dof_um) << " |\n";
+    md.flush();
+  }
+  md << "\n";
+}
+
 // ---------------------------------------------------------------------------------------------
 void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
   md << "## Figures 4.26-4.31: shape from focus\n\n"
@@ -364,7 +543,9 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
         "sub-step interpolation, height steps re-placed within 5 px by each pixel's 3 x 3 "
         "brightness "
         "through the stack (edge_snap_px 12), median and "
-        "peak-ratio outlier rejection, gridfit-style surface (smoothness 2, nodes every 4 px) with "
+        "peak-ratio outlier rejection, the per-region mode threshold (1.5 steps, regions from Otsu "
+        "on the all-in-focus image, as the task), gridfit-style surface (smoothness 2, nodes every "
+        "4 px) with "
         "a "
         "robust penalty that keeps steps above one WD step. Height error is the RMS of the focal "
         "WD against the truth "
@@ -390,7 +571,9 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
     const auto taken = experiments::take_wd_stack(rig, fc, sc.wd_hi_um, sc.wd_lo_um, sc.step_um);
     const std::vector<cv::Mat>& stack = taken.images;
     const std::vector<double>& wd_um = taken.wd_um;
-    const auto res = vision::shape_from_focus(stack, wd_um);
+    vision::ShapeFromFocusOptions so;
+    so.mode_tolerance_steps = 1.5;  // as the shape-from-focus task
+    const auto res = vision::shape_from_focus(stack, wd_um, so);
     const auto err = experiments::shape_error(*w, res, wd_um);
     const double wd_max = err.wd_max_um;
     const cv::Mat &wd_true = err.wd_true_um, &wd_est = err.wd_est_um;
@@ -435,6 +618,56 @@ void shape_4_26_to_4_31(const std::string& out, std::ostream& md, bool quick) {
         "4.30b), truth. All-in-focus textures: focus_sff_*_texture.png (4.28 / 4.31).\n\n";
 }
 
+// Shape-from-focus options on the gripper scene over seeds: the default, the per-region mode
+// threshold (regions: Otsu on the all-in-focus image), and the aperture of eq. 4.2
+// for the stack's step (depth of focus = one step).
+void sff_options_sweep(std::ostream& md, int seeds) {
+  md << "### Shape from focus: options over " << seeds << " seeds (gripper scene)\n\n"
+     << "300x, 512 x 512, 360 ns, 13 images 300 um apart (6.7-10.3 mm), seeds 9 + 1000 k. RMS "
+        "over the whole field against the truth, in WD steps.\n\n"
+     << "| variant | aperture um | depth of focus um | RMS / step per seed | max "
+        "|\n|---|---|---|---|---|\n";
+  struct Variant {
+    std::string name;
+    bool eq_4_2_aperture;
+    double mode_tolerance;
+  };
+  for (const Variant& v : {Variant{"no mode threshold (aperture 100 um)", false, -1},
+                           Variant{"mode threshold 1.5 steps", false, 1.5},
+                           Variant{"mode threshold 1.0 step", false, 1.0},
+                           Variant{"aperture of eq. 4.2, depth of focus <= 1 step", true, -1},
+                           Variant{"the same and mode threshold 1.5", true, 1.5}}) {
+    std::string list;
+    double worst = 0, aperture = 100, dof = 0;
+    for (int k = 0; k < seeds; ++k) {
+      auto w = experiments::make_world("gripper_over_parts", 300, 9 + 1000 * k);
+      const core::FocusCurve& fc = w->focus_curve();
+      experiments::FocusRig rig(w);
+      rig.probe(863, control::ScanMode::normal);  // sets the truth's pixel size
+      const double pixel_um = w->truth().pixel_size_nm * 1e-3;
+      if (v.eq_4_2_aperture) {  // the smallest aperture with D = 2 delta Z / A <= the step
+        const double need = 2 * pixel_um * 8500 / 300.0;
+        aperture = 100;
+        for (double a : {70.0, 50.0, 30.0})
+          if (a >= need) aperture = a;
+      }
+      set(*w, "aperture_um", aperture);
+      const auto taken = experiments::take_wd_stack(rig, fc, 10300, 6700, 300);
+      dof = vision::depth_of_focus_um(pixel_um, aperture, 8.5);
+      vision::ShapeFromFocusOptions so;
+      so.mode_tolerance_steps = v.mode_tolerance;  // regions: Otsu on the all-in-focus image
+      const auto res = vision::shape_from_focus(taken.images, taken.wd_um, so);
+      const double e = experiments::shape_error(*w, res, taken.wd_um).rms_all_um / 300.0;
+      worst = std::max(worst, e);
+      list += (list.empty() ? "" : ", ") + fmt("%.2f", e);
+    }
+    md << "| " << v.name << " | " << fmt("%.0f", aperture) << " | " << fmt("%.0f", dof) << " | "
+       << list << " | " << fmt("%.2f", worst) << " |\n";
+    md.flush();
+  }
+  md << "\n";
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -454,7 +687,7 @@ int main(int argc, char** argv) {
     else {
       std::fprintf(stderr,
                    "usage: focus_experiments --out DIR [--quick] [--only "
-                   "curve|tables|sweep|alpha|depth|sff] [--seeds N]\n");
+                   "curve|tables|sweep|alpha|depth|depthsweep|sff|sffsweep] [--seeds N]\n");
       return 2;
     }
   }
@@ -470,9 +703,11 @@ int main(int argc, char** argv) {
     if (only.empty() || only == "curve") figure_4_6(out, md, quick);
     if (only.empty() || only == "tables") tables_4_3_to_4_6(out, md, quick);
     if (only.empty() || only == "sweep") seed_sweep(md, quick ? 2 : seeds);
-    if (only.empty() || only == "alpha") table_4_7(out, md, quick);
+    if (only.empty() || only == "alpha") table_4_7(out, md, quick, quick ? 2 : std::min(seeds, 5));
     if (only.empty() || only == "depth") depth_4_19_to_4_21(out, md, quick);
+    if (only.empty() || only == "depth" || only == "depthsweep") depth_sweep(md, quick ? 2 : seeds);
     if (only.empty() || only == "sff") shape_4_26_to_4_31(out, md, quick);
+    if (only == "sffsweep") sff_options_sweep(md, quick ? 1 : std::min(seeds, 3));
     std::printf("wrote %s\n", md_path.c_str());
   } catch (const std::exception& e) {
     std::fprintf(stderr, "focus_experiments: %s\n", e.what());
