@@ -17,7 +17,7 @@ target_compile_definitions(drift_experiments PRIVATE SEMSERVO_SOURCE_DIR_DEFAULT
 semservo_add_executable(servo_experiments SOURCES servo_experiments.cpp
   DEPS semservo::experiment_rigs semservo::control semservo::vision semservo::sim semservo::io opencv_imgcodecs CLI11::CLI11)
 semservo_add_executable(focus_experiments SOURCES focus_experiments.cpp DEPS semservo::experiment_rigs semservo::control semservo::vision semservo::sim semservo::io opencv_imgcodecs)
-semservo_add_executable(sim_experiments SOURCES sim_experiments.cpp DEPS semservo::sim)
+semservo_add_executable(sim_experiments SOURCES sim_experiments.cpp DEPS semservo::sim semservo::vision)
 semservo_add_executable(large_frame_experiment SOURCES large_frame_experiment.cpp
   DEPS semservo::experiment_rigs semservo::image_server semservo::control_server semservo::task_service semservo::client semservo::sim)
 semservo_add_executable(stig_experiments SOURCES stig_experiments.cpp DEPS semservo::sim semservo::vision)

@@ -6,7 +6,8 @@
 //   sim_experiments repeat       noise std vs truth for frame_repeat / line_repeat 1, 4, 16
 //   sim_experiments defaults     true SNR at each specimen's default operating point
 //   sim_experiments artefacts    the fast_scan_real_detector preset at the default operating
-//                                point: the truth's noise split for 8 seeds from --seed
+//                                point: the truth's noise split for 8 seeds from --seed, and
+//                                the default SNR estimator's reading of the same frames
 // Options: --seed N (default 1), --frames N (frames averaged per point, default 3).
 #include <cmath>
 #include <cstdio>
@@ -18,6 +19,7 @@
 #include <opencv2/core.hpp>
 
 #include "semservo/sim/world.hpp"
+#include "semservo/vision/snr.hpp"
 
 using namespace semservo;
 
@@ -143,7 +145,7 @@ void artefacts(const Opts& o) {
   std::printf("# preset fast_scan_real_detector, gold on carbon 512 x 512, 360 ns, 8 bit\n");
   std::printf(
       "seed frame snr_db  total  white  offset gain  hum   line_frac scan_corr jitter_px "
-      "snr_db_none\n");
+      "snr_db_none | est_snr_db est_line_frac est_scan_corr est_jitter_px\n");
   for (std::uint64_t seed = o.seed; seed < o.seed + 8; ++seed) {
     sim::WorldConfig c;
     c.seed = seed;
@@ -151,14 +153,18 @@ void artefacts(const Opts& o) {
     c.artefacts = sim::ScanArtefacts::preset("fast_scan_real_detector");
     sim::World w(c);
     for (int f = 0; f < o.frames; ++f) {
-      if (!w.acquire() || !plain.acquire()) std::exit(2);
+      auto frame = w.acquire();
+      if (!frame || !plain.acquire()) std::exit(2);
+      const vision::SnrEstimate e = vision::estimate_snr((*frame)->image);
       const sim::Truth t = w.truth();
       const sim::Truth::Noise& n = t.noise;
       std::printf(
-          "%-4llu %-5d %-7.2f %-6.2f %-6.2f %-6.2f %-5.2f %-5.2f %-9.3f %-9.3f %-9.3f %.2f\n",
+          "%-4llu %-5d %-7.2f %-6.2f %-6.2f %-6.2f %-5.2f %-5.2f %-9.3f %-9.3f %-9.3f %-11.2f | "
+          "%-10.2f %-13.3f %-13.3f %.3f\n",
           static_cast<unsigned long long>(seed), f, t.snr_db, n.total_std, n.white_std,
           n.line_offset_std, n.line_gain_std, n.hum_std, n.line_noise_fraction, n.scan_correlation,
-          n.jitter_px_rms, plain.truth().snr_db);
+          n.jitter_px_rms, plain.truth().snr_db, e.snr_db, e.line_noise_fraction,
+          e.scan_correlation, e.jitter_px);
     }
   }
 }

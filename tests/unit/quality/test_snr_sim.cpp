@@ -114,3 +114,39 @@ TEST_CASE("simulator truth and estimator agree on saturated frames (demo operati
     if (seed == 2) CHECK(clipped > 0.1);  // the point is a saturated one
   }
 }
+
+// The simulator's "fast scan, real detector" preset at its default operating point (gold on
+// carbon, 10,000x, 512 x 512, 360 ns, 8 bit): row offset and gain, 0.3 px jitter, hum and the
+// detector's bandwidth at once, the frame undersampled (the 2-D filter's hard case). The
+// default estimator against the truth's noise split over 8 specimens (seeds): measured SNR MAE
+// 0.39 dB (reads low, never high), line share MAE 0.034, jitter MAE 0.020 px, along-scan
+// correlation MAE 0.010 (`sim_experiments artefacts --frames 1`).
+TEST_CASE("default SNR estimator on the fast-scan preset at the default operating point",
+          "[unit][snr][sim]") {
+  double err_db = 0, err_line = 0, err_jit = 0, err_corr = 0, worst_high_db = -1e9;
+  const int n = 8;
+  for (std::uint64_t seed = 1; seed <= n; ++seed) {
+    sim::WorldConfig c;
+    c.seed = seed;
+    c.artefacts = sim::ScanArtefacts::preset("fast_scan_real_detector");
+    sim::World w(c);
+    auto f = w.acquire();
+    REQUIRE(f.ok());
+    const sim::Truth t = w.truth();
+    const vision::SnrEstimate e = vision::estimate_snr((*f)->image);
+    INFO("seed " << seed << ": truth " << t.snr_db << " dB, line " << t.noise.line_noise_fraction
+                 << ", jitter " << t.noise.jitter_px_rms << " px; estimate " << e.snr_db
+                 << " dB, line " << e.line_noise_fraction << ", jitter " << e.jitter_px);
+    CHECK(t.noise.line_noise_fraction > 0.2);
+    err_db += std::abs(e.snr_db - t.snr_db) / n;
+    worst_high_db = std::max(worst_high_db, e.snr_db - t.snr_db);
+    err_line += std::abs(e.line_noise_fraction - t.noise.line_noise_fraction) / n;
+    err_jit += std::abs(e.jitter_px - t.noise.jitter_px_rms) / n;
+    err_corr += std::abs(e.scan_correlation - t.noise.scan_correlation) / n;
+  }
+  CHECK(err_db <= 0.5);
+  CHECK(worst_high_db <= 0.5);  // never lets a frame through as better than it is
+  CHECK(err_line <= 0.05);
+  CHECK(err_jit <= 0.05);
+  CHECK(err_corr <= 0.05);
+}
