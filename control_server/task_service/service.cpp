@@ -174,6 +174,7 @@ class RunnerTaskService final : public control_server::TaskService {
     }
     o.quality.min_structure_sigma = cfg_.quality.min_structure_sigma;
     o.quality.min_snr_db = cfg_.quality.min_snr_db;
+    o.quality.max_jitter_px = cfg_.quality.max_jitter_px;
     o.gate = quality_gate(o.quality);
     runner_ = std::make_unique<TaskRunner>(registry_, &frames_, &hub_, o);
     watcher_ = runner_->watch([this](const pb::Envelope& e) { on_event(e); });

@@ -163,6 +163,15 @@ try {
   check('image element shows a decoded frame', Number(imgSeq) > 0 && natural > 0, `naturalWidth ${natural}`);
   const snr = await page.textContent('#snr');
   check('SNR overlay shows a value in dB', /^-?\d+(\.\d)? dB/.test(snr.trim()), snr);
+  // The text and the metadata it was drawn from, read together (a new frame may arrive between).
+  const { noise, nm } = await page.evaluate(() => ({
+    noise: document.getElementById('noise').textContent.trim(),
+    nm: window.semservoDashboard.lastMeta.noise || {} }));
+  const fields = ['white_noise_std', 'line_noise_fraction', 'scan_correlation', 'jitter_px'];
+  check('frames carry the noise structure', fields.every((k) => typeof nm[k] === 'number'), JSON.stringify(nm));
+  check('noise structure shown when measured',
+    nm.white_noise_std > 0 ? /^white \d+\.\d+, line \d+ %, r1 -?\d+\.\d+, jitter \d+\.\d+ px$/.test(noise) : noise === '–',
+    noise);
   const drift = await page.textContent('#shift');
   check('drift (frame-to-frame shift) shown', /px/.test(drift), drift);
 

@@ -46,6 +46,16 @@ void report_error(const std::string& why, Context& ctx) {
   ctx.exit_code = 1;
 }
 
+/// The noise's structure, compactly, for the text line: " white 2.91, line 31%, r1 0.12,
+/// jitter 0.25 px"; empty for an estimator that does not measure it (white_noise_std 0).
+std::string noise_structure_text(const vision::SnrEstimate& e) {
+  if (!(e.white_noise_std > 0)) return {};
+  char buf[160];
+  std::snprintf(buf, sizeof buf, " white %.3f, line %.0f%%, r1 %.2f, jitter %.2f px",
+                e.white_noise_std, 100 * e.line_noise_fraction, e.scan_correlation, e.jitter_px);
+  return buf;
+}
+
 void run_snr(const QualityArgs& a, Context& ctx) {
   vision::SnrOptions o;
   o.method = a.method;
@@ -78,6 +88,10 @@ void run_snr(const QualityArgs& a, Context& ctx) {
                        {"snr_db", e.snr_db},
                        {"noise_std", e.noise_std},
                        {"signal_std", e.signal_std},
+                       {"white_noise_std", e.white_noise_std},
+                       {"line_noise_fraction", e.line_noise_fraction},
+                       {"scan_correlation", e.scan_correlation},
+                       {"jitter_px", e.jitter_px},
                        {"width", img.cols},
                        {"height", img.rows},
                        {"bit_depth", img.depth() == CV_8U ? 8 : 16}};
@@ -86,8 +100,9 @@ void run_snr(const QualityArgs& a, Context& ctx) {
       if (o.roi != cv::Rect()) j["roi"] = {o.roi.x, o.roi.y, o.roi.width, o.roi.height};
       std::printf("%s\n", j.dump().c_str());
     } else {
-      std::printf("%s: SNR %.2f dB (noise std %.3f, signal std %.3f grey levels; %s)\n",
-                  file.c_str(), e.snr_db, e.noise_std, e.signal_std, e.method.c_str());
+      std::printf("%s: SNR %.2f dB (noise std %.3f, signal std %.3f grey levels; %s)%s\n",
+                  file.c_str(), e.snr_db, e.noise_std, e.signal_std, e.method.c_str(),
+                  noise_structure_text(e).c_str());
     }
     std::fflush(stdout);
   }

@@ -123,10 +123,25 @@ SettlingResult detect_settling(const std::vector<SnrSample>& series, const Settl
   return r;
 }
 
+void check_max_jitter_px(std::optional<double> max_jitter_px) {
+  if (max_jitter_px && !(std::isfinite(*max_jitter_px) && *max_jitter_px >= 0)) {
+    throw std::invalid_argument(
+        fmt("quality gate: max_jitter_px must be a finite number of pixels >= 0, got %g",
+            *max_jitter_px));
+  }
+}
+
+std::string jitter_refusal(const SnrEstimate& e, std::optional<double> max_jitter_px) {
+  if (!max_jitter_px || e.jitter_px <= *max_jitter_px) return {};
+  return fmt("scan-line jitter %.2f px RMS above the %g px limit", e.jitter_px, *max_jitter_px);
+}
+
 GateDecision evaluate_gate(const FrameQuality& q, const QualityGateConfig& c,
                            const SettlingResult* settling, std::optional<double> now_s) {
+  check_max_jitter_px(c.max_jitter_px);
   GateDecision d;
   d.snr_db = q.snr.snr_db;
+  d.jitter_px = q.snr.jitter_px;
   if (!std::isfinite(q.snr.snr_db)) {
     d.reason = "SNR of frame " + std::to_string(q.sequence) + " is not a number";
     return d;
@@ -145,6 +160,10 @@ GateDecision evaluate_gate(const FrameQuality& q, const QualityGateConfig& c,
                    *c.min_normalized_variance);
     return d;
   }
+  if (std::string why = jitter_refusal(q.snr, c.max_jitter_px); !why.empty()) {
+    d.reason = std::move(why);
+    return d;
+  }
   if (c.require_settled) {
     if (settling == nullptr) {
       d.reason = "filament settling unknown";
@@ -157,6 +176,10 @@ GateDecision evaluate_gate(const FrameQuality& q, const QualityGateConfig& c,
   }
   d.ok = true;
   d.reason = fmt("SNR %.1f dB meets the %g dB floor", q.snr.snr_db, c.min_snr_db);
+  if (c.max_jitter_px) {
+    d.reason +=
+        fmt(", scan-line jitter %.2f px within the %g px limit", q.snr.jitter_px, *c.max_jitter_px);
+  }
   return d;
 }
 
@@ -164,6 +187,7 @@ QualityMonitor::QualityMonitor(QualityMonitorConfig config) : config_(std::move(
   if (config_.history_capacity == 0) {
     throw std::invalid_argument("quality monitor: history_capacity must be at least 1");
   }
+  check_max_jitter_px(config_.gate.max_jitter_px);
 }
 
 const FrameQuality& QualityMonitor::add_frame(const core::Frame& frame) {
@@ -203,7 +227,10 @@ std::optional<FrameQuality> QualityMonitor::latest() const {
 std::vector<SnrSample> QualityMonitor::series() const {
   std::vector<SnrSample> s;
   s.reserve(history_.size());
-  for (const auto& q : history_) s.push_back({q.t_s, q.snr.snr_db, q.sequence});
+  for (const auto& q : history_) {
+    s.push_back({q.t_s, q.snr.snr_db, q.sequence, q.snr.white_noise_std, q.snr.line_noise_fraction,
+                 q.snr.scan_correlation, q.snr.jitter_px});
+  }
   return s;
 }
 

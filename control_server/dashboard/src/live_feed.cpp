@@ -114,6 +114,11 @@ FramePtr LiveFeed::prepare(const core::Frame& frame, Drift& drift) {
   auto snr = vision::estimate_snr(frame.image);
   meta["snr_db"] = snr.snr_db;
   meta["snr_method"] = snr.method;
+  // The noise's structure (0 when the estimator does not measure it).
+  meta["noise"] = {{"white_noise_std", snr.white_noise_std},
+                   {"line_noise_fraction", snr.line_noise_fraction},
+                   {"scan_correlation", snr.scan_correlation},
+                   {"jitter_px", snr.jitter_px}};
   meta["shift"] = drift.step(small, scale, frame.header.pixel_size_nm);
   meta["drift_total_nm"] = {drift.total_dx_nm, drift.total_dy_nm};
   sent_.push_back(Clock::now());

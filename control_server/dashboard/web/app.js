@@ -198,6 +198,11 @@ function onImage(blob) {
   img.dataset.seq = String(m.seq);
   $('frame-seq').textContent = `#${m.seq} (${m.src_width}×${m.src_height}, ${m.bit_depth}-bit, ${fmt(m.pixel_size_nm)} nm/px)`;
   $('snr').textContent = `${fmt(m.snr_db, 1)} dB (${m.snr_method})`;
+  const n = m.noise;
+  $('noise').textContent = n && n.white_noise_std > 0
+    ? `white ${fmt(n.white_noise_std)}, line ${fmt(100 * n.line_noise_fraction, 0)} %, ` +
+      `r1 ${fmt(n.scan_correlation)}, jitter ${fmt(n.jitter_px)} px`
+    : '–';
   $('shift').textContent = m.shift.ok
     ? `${fmt(m.shift.dx_px)} px, ${fmt(m.shift.dy_px)} px (${fmt(m.shift.dx_nm, 1)}, ${fmt(m.shift.dy_nm, 1)} nm)`
     : (m.shift.reason || '–');

@@ -3,6 +3,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <cmath>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -304,4 +305,26 @@ TEST_CASE("config: the TOML examples in the docs load", "[unit][config]") {
     }
   }
   CHECK(checked >= 2);  // protocol.md's daemon tables, devices.md's installation limits
+}
+
+TEST_CASE("config: [quality] max_jitter_px is the gate's jitter ceiling, inf = none",
+          "[unit][config][jitter]") {
+  TempDir d;
+  const Config defaults;
+  CHECK(std::isinf(defaults.quality.max_jitter_px));
+  CHECK(value_text(*find_key("quality", "max_jitter_px"), defaults) == "inf");
+  write_file(d.path / "c.toml", "[quality]\nmax_jitter_px = 0.25\n");
+  auto c = load_config((d.path / "c.toml").string());
+  REQUIRE(c.ok());
+  CHECK(c->quality.max_jitter_px == 0.25);
+  CHECK_THAT(load_error(d, "[quality]\nmax_jitter_px = -0.1\n"),
+             Catch::Contains("[quality] max_jitter_px = -0.1 is outside [0, 100]"));
+  CHECK_THAT(load_error(d, "[quality]\nmax_jitter_px = nan\n"), Catch::Contains("outside"));
+  CHECK_THAT(load_error(d, "[quality]\nmax_jitter_px = \"small\"\n"),
+             Catch::Contains("max_jitter_px"));
+  // inf (the default) loads back from a printed configuration.
+  write_file(d.path / "printed.toml", print_config(defaults));
+  auto back = load_config((d.path / "printed.toml").string());
+  REQUIRE(back.ok());
+  CHECK(std::isinf(back->quality.max_jitter_px));
 }

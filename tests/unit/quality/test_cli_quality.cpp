@@ -25,6 +25,7 @@ struct Run {
   int exit_code = -1;
   std::vector<nlohmann::json> lines;
   std::string err;
+  std::string out;  ///< all of stdout
 };
 
 Run run_cli(const std::string& args, const fs::path& dir) {
@@ -38,6 +39,7 @@ Run run_cli(const std::string& args, const fs::path& dir) {
   while (std::fgets(buf, sizeof buf, p)) out += buf;
   const int status = pclose(p);
   r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  r.out = out;
   std::istringstream in(out);
   for (std::string line; std::getline(in, line);) {
     if (!line.empty() && line[0] == '{') r.lines.push_back(nlohmann::json::parse(line));
@@ -205,4 +207,40 @@ TEST_CASE("analyze focus-stack refuses mixed bit depths and names missing and un
   const Run bad = run_cli("analyze focus-stack " + f.p("a.png") + " " + f.p("bad.png"), f.dir);
   CHECK(bad.exit_code != 0);
   CHECK_THAT(bad.err, Catch::Contains("bad.png: cannot read as an image"));
+}
+
+TEST_CASE("analyze snr prints the noise structure beside the SNR", "[unit][cli][snr][jitter]") {
+  Fixture f;
+  const Run r = run_cli("analyze snr " + f.p("a.png") + " " + f.p("b.tif") + " --json", f.dir);
+  CHECK(r.exit_code == 0);
+  REQUIRE(r.lines.size() == 2);
+  for (const auto& j : r.lines) {
+    INFO(j.dump());
+    for (const char* k : {"snr_db", "noise_std", "signal_std", "white_noise_std",
+                          "line_noise_fraction", "scan_correlation", "jitter_px"}) {
+      REQUIRE(j.contains(k));
+      CHECK(j[k].is_number());
+    }
+    // Ranges every estimate must respect: a std and a jitter are >= 0, the white part is no
+    // more than the whole noise, a fraction is 0..1, a correlation -1..1.
+    CHECK(j["white_noise_std"].get<double>() >= 0);
+    CHECK(j["white_noise_std"].get<double>() <= j["noise_std"].get<double>() * (1 + 1e-9));
+    CHECK(j["line_noise_fraction"].get<double>() >= 0);
+    CHECK(j["line_noise_fraction"].get<double>() <= 1);
+    CHECK(std::abs(j["scan_correlation"].get<double>()) <= 1);
+    CHECK(j["jitter_px"].get<double>() >= 0);
+  }
+  // The text line: the structure compactly where the estimator measured it, nothing otherwise.
+  const Run t = run_cli("analyze snr " + f.p("a.png"), f.dir);
+  CHECK(t.exit_code == 0);
+  INFO(t.out);
+  CHECK_THAT(t.out, Catch::StartsWith(f.p("a.png") + ": SNR "));
+  const Run j = run_cli("analyze snr " + f.p("a.png") + " --json", f.dir);
+  REQUIRE(j.lines.size() == 1);
+  if (j.lines[0]["white_noise_std"].get<double>() > 0) {
+    CHECK_THAT(t.out, Catch::Contains(" white ") && Catch::Contains(", line ") &&
+                          Catch::Contains(", r1 ") && Catch::Contains(" px"));
+  }
+  const Run med = run_cli("analyze snr " + f.p("a.png") + " --median 5", f.dir);
+  CHECK_THAT(med.out, !Catch::Contains(" jitter "));
 }

@@ -164,3 +164,86 @@ TEST_CASE("the monitor's settling verdict feeds the gate", "[unit][quality_monit
   CHECK(r.settling_time_s == Approx(200 * std::log(12.0)).epsilon(0.15));
   if (m.latest()->snr.snr_db >= 12) CHECK(m.gate().ok);
 }
+
+TEST_CASE("the gate refuses frames whose scan-line jitter is above max_jitter_px",
+          "[unit][quality_monitor][jitter]") {
+  QualityGateConfig c;
+  c.min_snr_db = 12;
+  FrameQuality q = quality(18.31, 0, 7);
+  q.snr.jitter_px = 0.42;
+  // Unset: no jitter check, whatever the frame's jitter.
+  CHECK(evaluate_gate(q, c).ok);
+  CHECK(evaluate_gate(q, c).reason == "SNR 18.3 dB meets the 12 dB floor");
+  c.max_jitter_px = 0.3;
+  const auto refused = evaluate_gate(q, c);
+  CHECK_FALSE(refused.ok);
+  CHECK(refused.jitter_px == 0.42);
+  CHECK(refused.reason == "scan-line jitter 0.42 px RMS above the 0.3 px limit");
+  q.snr.jitter_px = 0.29;
+  const auto accepted = evaluate_gate(q, c);
+  CHECK(accepted.ok);
+  CHECK(accepted.jitter_px == 0.29);
+  CHECK(accepted.reason ==
+        "SNR 18.3 dB meets the 12 dB floor, scan-line jitter 0.29 px within the 0.3 px limit");
+  q.snr.jitter_px = 0.3;  // at the limit: accepted
+  CHECK(evaluate_gate(q, c).ok);
+  q.snr.jitter_px =
+      std::nan("");  // an estimate that is not a number is no evidence of a good frame
+  CHECK_FALSE(evaluate_gate(q, c).ok);
+  // The SNR floor is still asked first, and says so.
+  q.snr.jitter_px = 0.5;
+  q.snr.snr_db = 9.84;
+  CHECK(evaluate_gate(q, c).reason == "SNR 9.8 dB below the 12 dB floor");
+  // A limit of 0 refuses any measured jitter, accepts none measured.
+  c.max_jitter_px = 0;
+  q.snr.snr_db = 18;
+  q.snr.jitter_px = 0.01;
+  CHECK_FALSE(evaluate_gate(q, c).ok);
+  q.snr.jitter_px = 0;
+  CHECK(evaluate_gate(q, c).ok);
+}
+
+TEST_CASE("an impossible max_jitter_px is refused with the value",
+          "[unit][quality_monitor][jitter]") {
+  for (double bad : {-0.1, std::nan(""), double(INFINITY)}) {
+    QualityGateConfig c;
+    c.max_jitter_px = bad;
+    INFO(bad);
+    CHECK_THROWS_WITH(evaluate_gate(quality(18), c),
+                      Catch::Contains("max_jitter_px") && Catch::Contains(">= 0"));
+    QualityMonitorConfig mc;
+    mc.gate = c;
+    CHECK_THROWS_AS(QualityMonitor(mc), std::invalid_argument);
+  }
+  CHECK_THROWS_WITH(check_max_jitter_px(-2), Catch::Contains("got -2"));
+  CHECK_NOTHROW(check_max_jitter_px(std::nullopt));
+  CHECK_NOTHROW(check_max_jitter_px(0.0));
+}
+
+TEST_CASE("the monitor's series and history carry the noise structure",
+          "[unit][quality_monitor][jitter]") {
+  QualityMonitorConfig cfg;
+  cfg.gate.min_snr_db = 12;
+  cfg.gate.max_jitter_px = 0.25;
+  QualityMonitor m(cfg);
+  for (int i = 0; i < 3; ++i) {
+    FrameQuality q = quality(18, i, std::uint64_t(i + 1));
+    q.snr.white_noise_std = 2.0 + i;
+    q.snr.line_noise_fraction = 0.1 * i;
+    q.snr.scan_correlation = 0.05 * i;
+    q.snr.jitter_px = 0.2 * i;
+    m.add(q);
+  }
+  const auto s = m.series();
+  REQUIRE(s.size() == 3);
+  for (int i = 0; i < 3; ++i) {
+    CHECK(s[i].white_noise_std == 2.0 + i);
+    CHECK(s[i].line_noise_fraction == 0.1 * i);
+    CHECK(s[i].scan_correlation == 0.05 * i);
+    CHECK(s[i].jitter_px == 0.2 * i);
+  }
+  CHECK(m.history().back().snr.jitter_px == 0.4);
+  const auto d = m.gate();  // on the latest: 0.4 px
+  CHECK_FALSE(d.ok);
+  CHECK_THAT(d.reason, Catch::Contains("jitter 0.40 px") && Catch::Contains("0.25 px limit"));
+}

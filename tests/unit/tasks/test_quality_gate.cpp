@@ -115,3 +115,30 @@ TEST_CASE("the default quality gate accepts the default operating point's frames
   CHECK_FALSE(v.passed);
   CHECK_THAT(v.reason, Catch::Contains("below the gate's 6.0 dB"));
 }
+
+TEST_CASE("the default gate's jitter ceiling: impossible values refused, +inf is none",
+          "[unit][tasks][gate][jitter]") {
+  for (double bad : {-0.5, std::nan("")}) {
+    tasks::QualityCriteria c;
+    c.max_jitter_px = bad;
+    INFO(bad);
+    CHECK_THROWS_WITH(tasks::quality_gate(c), Catch::Contains("max_jitter_px"));
+  }
+  // The simulator without scan artefacts has no line jitter: its frames pass a 0.3 px ceiling
+  // just as they pass no ceiling, and the verdict carries the jitter the estimate saw.
+  tasks::QualityCriteria c;
+  c.max_jitter_px = 0.3;
+  const tasks::QualityGate with = tasks::quality_gate(c);
+  const tasks::QualityGate without = tasks::quality_gate();
+  sim::World w{sim::WorldConfig{}};
+  REQUIRE_FALSE(w.set_param("focus_step", std::round(w.truth().best_focus_step)));
+  for (int i = 0; i < 3; ++i) {
+    const auto f = acquire(w);
+    const auto v = with(*f);
+    INFO(v.reason);
+    CHECK(v.passed);
+    CHECK(v.passed == without(*f).passed);
+    CHECK(v.jitter_px >= 0);
+    CHECK(v.jitter_px <= 0.3);
+  }
+}

@@ -1,3 +1,4 @@
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 
@@ -181,6 +182,57 @@ TEST_CASE("a quality gate that is not met fails the run with a reason", "[unit][
   CHECK(r->state() == pb::TASK_STATE_FAILED);
   CHECK(r->status().code() == pb::FAILED_PRECONDITION);
   CHECK_THAT(r->status().reason(), Catch::Contains("quality gate: 0 of 4 frames"));
+}
+
+TEST_CASE("quality-monitor takes a scan-line jitter limit and reports the noise structure",
+          "[unit][tasks][jitter]") {
+  Rig rig;
+  // Impossible limits are refused before anything runs, naming the parameter and the range.
+  for (double bad : {-0.1, 1e9, double(INFINITY)}) {
+    auto r = rig.runner->start(request("quality-monitor", {{"max_jitter_px", bad}}));
+    REQUIRE_FALSE(r.ok());
+    CHECK(r.error().code == core::Errc::out_of_range);
+    CHECK_THAT(r.error().reason, Catch::Contains("max_jitter_px") && Catch::Contains("[0, 100]"));
+  }
+  auto text = rig.runner->start(request("quality-monitor", {{"max_jitter_px", std::string("x")}}));
+  REQUIRE_FALSE(text.ok());
+  CHECK_THAT(text.error().reason, Catch::Contains("max_jitter_px"));
+  CHECK(rig.runner->status().runs_size() == 0);
+
+  // The stub's frames have no line jitter (white noise on a smooth scene): a 0.3 px limit
+  // passes them, and the run reports the limit and the structure it measured.
+  auto s = rig.runner->start(
+      request("quality-monitor",
+              {{"frames", std::int64_t{4}}, {"min_snr_db", 10.0}, {"max_jitter_px", 0.3}}));
+  REQUIRE(s.ok());
+  auto res = rig.runner->wait(s->run_id(), std::chrono::seconds(20));
+  REQUIRE(res);
+  CHECK(res->state() == pb::TASK_STATE_SUCCEEDED);
+  const auto& m = res->metrics();
+  CHECK(m.at("max_jitter_px") == 0.3);
+  CHECK(m.at("pass_fraction") == 1.0);
+  CHECK(m.at("jitter_px_max") <= 0.3);
+  for (const char* k : {"white_noise_std_mean", "line_noise_fraction_mean", "scan_correlation_mean",
+                        "jitter_px_mean"}) {
+    CHECK(m.count(k) == 1);
+  }
+  const fs::path dir = res->run_dir();
+  CHECK(read_json(dir / "params.json")["params"]["max_jitter_px"] == 0.3);
+  CHECK(fs::exists(dir / "plots" / "jitter.png"));
+  CHECK(fs::exists(dir / "plots" / "noise_structure.png"));
+  std::ifstream csv(dir / "iterations.csv");
+  std::string header;
+  std::getline(csv, header);
+  CHECK_THAT(header, Catch::Contains("white_noise_std") && Catch::Contains("line_noise_fraction") &&
+                         Catch::Contains("scan_correlation") && Catch::Contains("jitter_px"));
+
+  // Unset (the default) is no limit, and no max_jitter_px metric.
+  auto u = rig.runner->start(request("quality-monitor", {{"frames", std::int64_t{2}}}));
+  REQUIRE(u.ok());
+  auto ures = rig.runner->wait(u->run_id(), std::chrono::seconds(20));
+  REQUIRE(ures);
+  CHECK(ures->state() == pb::TASK_STATE_SUCCEEDED);
+  CHECK(ures->metrics().count("max_jitter_px") == 0);
 }
 
 TEST_CASE("bad requests are refused before anything runs", "[unit][tasks]") {

@@ -112,6 +112,7 @@ struct QualityVerdict {
   double structure_sigma = 0;   ///< neighbour-line correlation in noise standard deviations
   double line_correlation = 0;  ///< the correlation itself (vision::estimate_structure)
   std::string reason;           ///< why it failed, empty when passed
+  double jitter_px = 0;         ///< RMS scan-line jitter the SNR estimate saw (px)
 };
 
 /// Decides whether a frame is good enough to act on. The default (quality_gate()) asks whether
@@ -132,6 +133,9 @@ struct QualityCriteria {
   /// default operating point a frame one focus step from best reads 2 dB, and a noise-only
   /// frame reads -20 to -40 dB.
   double min_snr_db = -std::numeric_limits<double>::infinity();
+  /// A ceiling on the RMS scan-line jitter (vision::SnrEstimate::jitter_px), in px: line starts
+  /// scattered along x blur and shift what registration sees. The default (+inf) applies none.
+  double max_jitter_px = std::numeric_limits<double>::infinity();
 };
 
 /// One progress report. Metrics become a row of iterations.csv and a point on the live charts.
@@ -274,7 +278,9 @@ class TaskContext {
   core::Status write_error_;
 };
 
-/// The default gate: passes a frame that holds structure (and reaches the SNR floor, if set).
+/// The default gate: passes a frame that holds structure (and reaches the SNR floor and stays
+/// within the jitter ceiling, if set). Throws std::invalid_argument for a max_jitter_px that is
+/// NaN or negative.
 QualityGate quality_gate(QualityCriteria criteria = {});
 /// The default structure criterion plus an SNR floor of `min_snr_db` (tasks with their own
 /// min_snr_db parameter).

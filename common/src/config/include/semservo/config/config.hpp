@@ -92,7 +92,8 @@ struct Config {
 
   struct Quality {
     double min_structure_sigma = 5;  ///< frames must hold structure (tasks::QualityCriteria)
-    double min_snr_db = -std::numeric_limits<double>::infinity();  ///< optional SNR floor
+    double min_snr_db = -std::numeric_limits<double>::infinity();    ///< optional SNR floor
+    double max_jitter_px = std::numeric_limits<double>::infinity();  ///< optional jitter ceiling
   } quality;
 
   struct Devices {

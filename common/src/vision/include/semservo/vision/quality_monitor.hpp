@@ -1,8 +1,10 @@
 #pragma once
-/// Live image-quality monitor and gate (thesis section 3.3.4): the SNR of every frame, a robust
-/// fit of the SNR time series that finds the settling time after the filament is switched on,
-/// and a yes/no gate with a reason, so that autofocus, drift and servo loops can refuse to act
-/// on pure noise. Pure: no I/O, no threads, no clocks (times come from the frames).
+/// Live image-quality monitor and gate (thesis section 3.3.4): the SNR of every frame and the
+/// structure of its noise (white part, line noise, correlation along the scan, scan-line
+/// jitter), a robust fit of the SNR time series that finds the settling time after the filament
+/// is switched on, and a yes/no gate with a reason, so that autofocus, drift and servo loops can
+/// refuse to act on pure noise or on frames whose line jitter would bias registration.
+/// Pure: no I/O, no threads, no clocks (times come from the frames).
 #include <cstdint>
 #include <deque>
 #include <optional>
@@ -14,11 +16,16 @@
 
 namespace semservo::vision {
 
-/// One point of the SNR time series.
+/// One point of the SNR time series, with the noise structure the estimator saw (the fields of
+/// SnrEstimate of the same name; 0 for estimators that do not measure it).
 struct SnrSample {
   double t_s = 0;  ///< acquisition time (s, the frames' clock)
   double snr_db = 0;
   std::uint64_t sequence = 0;
+  double white_noise_std = 0;      ///< grey levels
+  double line_noise_fraction = 0;  ///< 0..1 of the noise variance
+  double scan_correlation = 0;     ///< lag-1 along x
+  double jitter_px = 0;            ///< RMS line-start jitter (px)
 };
 
 /// Options of the settling detector.
@@ -46,7 +53,8 @@ struct SettlingResult {
 SettlingResult detect_settling(const std::vector<SnrSample>& series, const SettlingOptions& options,
                                std::optional<double> t0_s = std::nullopt);
 
-/// Quality of one frame.
+/// Quality of one frame. `snr` carries the noise structure too (white_noise_std,
+/// line_noise_fraction, scan_correlation, jitter_px).
 struct FrameQuality {
   std::uint64_t sequence = 0;
   double t_s = 0;
@@ -59,6 +67,7 @@ struct GateDecision {
   bool ok = false;
   std::string reason;  ///< e.g. "SNR 9.8 dB below the 12 dB floor"
   double snr_db = 0;
+  double jitter_px = 0;  ///< the frame's scan-line jitter (SnrEstimate::jitter_px)
 };
 
 struct QualityGateConfig {
@@ -66,7 +75,19 @@ struct QualityGateConfig {
   std::optional<double> max_age_s;                ///< refuse frames older than this (needs `now_s`)
   bool require_settled = false;                   ///< refuse until the filament has settled
   std::optional<double> min_normalized_variance;  ///< optional sharpness floor
+  /// Refuse frames whose RMS scan-line jitter (SnrEstimate::jitter_px) is above this: the line
+  /// starts scatter along x, which blurs and shifts what registration sees. Unset: no limit.
+  std::optional<double> max_jitter_px;
 };
+
+/// Throws std::invalid_argument unless `max_jitter_px` is unset or a finite number >= 0
+/// (the message names the value).
+void check_max_jitter_px(std::optional<double> max_jitter_px);
+
+/// Why a frame with this noise estimate fails the jitter limit, e.g. "scan-line jitter 0.42 px
+/// RMS above the 0.3 px limit"; empty when it passes or there is no limit. A jitter that is not
+/// a number fails.
+std::string jitter_refusal(const SnrEstimate& e, std::optional<double> max_jitter_px);
 
 struct QualityMonitorConfig {
   SnrOptions snr;  ///< estimator and ROI used for every frame
@@ -76,7 +97,8 @@ struct QualityMonitorConfig {
 };
 
 /// Pure gate function: decides on one frame's quality. `settling` is consulted only when the
-/// config requires it; `now_s` only when max_age_s is set.
+/// config requires it; `now_s` only when max_age_s is set. Throws std::invalid_argument for an
+/// impossible max_jitter_px (check_max_jitter_px).
 GateDecision evaluate_gate(const FrameQuality& q, const QualityGateConfig& config,
                            const SettlingResult* settling = nullptr,
                            std::optional<double> now_s = std::nullopt);
@@ -85,6 +107,7 @@ GateDecision evaluate_gate(const FrameQuality& q, const QualityGateConfig& confi
 /// serialises access (it is cheap: each frame costs one SNR estimate).
 class QualityMonitor {
  public:
+  /// Throws std::invalid_argument for a history_capacity of 0 or an impossible max_jitter_px.
   explicit QualityMonitor(QualityMonitorConfig config = {});
 
   /// Estimates the SNR (and normalised variance) of a frame and appends it to the series.
