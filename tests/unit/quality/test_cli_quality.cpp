@@ -237,10 +237,13 @@ TEST_CASE("analyze snr prints the noise structure beside the SNR", "[unit][cli][
   CHECK_THAT(t.out, Catch::StartsWith(f.p("a.png") + ": SNR "));
   const Run j = run_cli("analyze snr " + f.p("a.png") + " --json", f.dir);
   REQUIRE(j.lines.size() == 1);
-  if (j.lines[0]["white_noise_std"].get<double>() > 0) {
-    CHECK_THAT(t.out, Catch::Contains(" white ") && Catch::Contains(", line ") &&
-                          Catch::Contains(", r1 ") && Catch::Contains(" px"));
-  }
+  // The default estimator measures it on this noisy image (white noise of known sd: its white
+  // part is the whole noise).
+  CHECK(j.lines[0]["white_noise_std"].get<double>() > 0);
+  CHECK(j.lines[0]["white_noise_std"].get<double>() ==
+        Approx(j.lines[0]["noise_std"].get<double>()).epsilon(0.1));
+  CHECK_THAT(t.out, Catch::Contains(" white ") && Catch::Contains(", line ") &&
+                        Catch::Contains(", r1 ") && Catch::Contains(" px"));
   const Run med = run_cli("analyze snr " + f.p("a.png") + " --median 5", f.dir);
   CHECK_THAT(med.out, !Catch::Contains(" jitter "));
 }

@@ -3,12 +3,15 @@
 #include <cmath>
 #include <cstdio>
 #include <memory>
+#include <random>
+#include <vector>
 
 #include <catch2/catch.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "semservo/sim/world.hpp"
 #include "semservo/tasks/task.hpp"
+#include "semservo/vision/quality_monitor.hpp"
 
 using namespace semservo;
 
@@ -140,5 +143,98 @@ TEST_CASE("the default gate's jitter ceiling: impossible values refused, +inf is
     CHECK(v.passed == without(*f).passed);
     CHECK(v.jitter_px >= 0);
     CHECK(v.jitter_px <= 0.3);
+  }
+}
+
+namespace {
+
+/// A simulated gold-on-carbon frame without noise (8-bit grey levels as float), at 25,000x,
+/// where the beam spans about a pixel as the SNR estimator needs.
+cv::Mat1f clean_sim_frame() {
+  sim::WorldConfig c;
+  c.drift = "none";
+  c.bit_depth = 16;
+  c.shot_noise = false;
+  c.detector_noise = 0;
+  sim::World w(c);
+  REQUIRE_FALSE(w.set_param("magnification", 25000));
+  REQUIRE_FALSE(w.set_param("focus_step", std::round(w.truth().best_focus_step)));
+  cv::Mat1f out;
+  acquire(w)->image.convertTo(out, CV_32F, 1.0 / 257.0);
+  return out;
+}
+
+/// `clean` with each line shifted along x by its own Gaussian sub-pixel amount of RMS `jitter`
+/// (bicubic resampling), then white noise for `snr_db`; `truth_px` is the realised RMS shift.
+cv::Mat jittered_frame(const cv::Mat1f& clean, double jitter, double snr_db, std::uint64_t seed,
+                       double& truth_px) {
+  std::mt19937_64 gen(seed);
+  std::normal_distribution<double> unit(0.0, 1.0);
+  cv::Mat1f map_x(clean.size()), map_y(clean.size());
+  double sum2 = 0;
+  for (int y = 0; y < clean.rows; ++y) {
+    const double d = jitter * unit(gen);
+    sum2 += d * d;
+    for (int x = 0; x < clean.cols; ++x) {
+      map_x(y, x) = float(x - d);
+      map_y(y, x) = float(y);
+    }
+  }
+  truth_px = std::sqrt(sum2 / clean.rows);
+  cv::Mat1f shifted;
+  cv::remap(clean, shifted, map_x, map_y, cv::INTER_CUBIC, cv::BORDER_REFLECT);
+  cv::Scalar mu, sd;
+  cv::meanStdDev(shifted, mu, sd);
+  cv::Mat1f noise(clean.size());
+  cv::RNG(seed).fill(noise, cv::RNG::NORMAL, 0, sd[0] / std::pow(10.0, snr_db / 20));
+  cv::Mat out;
+  cv::Mat1f(shifted + noise).convertTo(out, CV_8U);
+  return out;
+}
+
+}  // namespace
+
+// End to end: line jitter added to a clean frame with a known RMS, measured by the default SNR
+// estimator, and refused by both gates (the tasks' default gate and the quality monitor's) once
+// it is above their limit; the same frame without jitter passes.
+TEST_CASE("both quality gates refuse a frame with real scan-line jitter above max_jitter_px",
+          "[unit][tasks][gate][jitter]") {
+  const cv::Mat1f clean = clean_sim_frame();
+  tasks::QualityCriteria c;
+  c.max_jitter_px = 0.15;
+  const tasks::QualityGate gate = tasks::quality_gate(c);
+  vision::QualityMonitorConfig mc;
+  mc.gate.min_snr_db = 6;
+  mc.gate.max_jitter_px = 0.15;
+  vision::QualityMonitor monitor(mc);
+  std::uint64_t seq = 0;
+  for (std::uint64_t seed : {1, 2, 3}) {
+    for (double jitter : {0.0, 0.3}) {
+      double truth = 0;
+      core::Frame f = frame_of(jittered_frame(clean, jitter, 15, seed, truth), ++seq);
+      f.header.scan_end_ns = std::int64_t(seq) * 1'000'000'000;
+      const auto v = gate(f);
+      const vision::FrameQuality& q = monitor.add_frame(f);
+      const vision::GateDecision d = monitor.gate();
+      std::printf("jitter %.3f px RMS (truth), seed %d: estimated %.3f px, SNR %.1f dB; %s\n",
+                  truth, int(seed), v.jitter_px, v.snr_db, d.reason.c_str());
+      INFO("jitter truth " << truth << " px, estimated " << v.jitter_px << ": " << v.reason << " / "
+                           << d.reason);
+      CHECK(std::abs(v.jitter_px - truth) <= 0.05);
+      CHECK(q.snr.jitter_px == v.jitter_px);  // the same estimate in both
+      CHECK(d.jitter_px == v.jitter_px);
+      if (jitter == 0) {
+        CHECK(v.passed);
+        CHECK(d.ok);
+      } else {
+        CHECK_FALSE(v.passed);
+        CHECK_THAT(v.reason,
+                   Catch::StartsWith("frame " + std::to_string(seq) + " scan-line jitter ") &&
+                       Catch::Contains("px RMS above the 0.15 px limit"));
+        CHECK_FALSE(d.ok);
+        CHECK_THAT(d.reason, Catch::StartsWith("scan-line jitter ") &&
+                                 Catch::Contains("above the 0.15 px limit"));
+      }
+    }
   }
 }
