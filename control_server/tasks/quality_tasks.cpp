@@ -88,14 +88,8 @@ Progress frame_progress(const core::Frame& frame, const vision::SnrEstimate& e,
   Progress pr;
   pr.iteration = static_cast<std::uint32_t>(seen);
   pr.frame_sequence = frame.header.sequence;
-  pr.metrics = {{"snr_db", e.snr_db},
-                {"noise_std", e.noise_std},
-                {"signal_std", e.signal_std},
-                {"white_noise_std", e.white_noise_std},
-                {"line_noise_fraction", e.line_noise_fraction},
-                {"scan_correlation", e.scan_correlation},
-                {"jitter_px", e.jitter_px},
-                {"passed", gate.ok ? 1.0 : 0.0}};
+  for (const auto& [name, value] : vision::snr_fields(e)) pr.metrics[name] = value;
+  pr.metrics["passed"] = gate.ok ? 1.0 : 0.0;
   pr.fraction = n > 0 ? static_cast<double>(seen) / static_cast<double>(n) : -1;
   pr.message = gate.ok ? fmt::format("frame {}: {:.1f} dB (pass)", frame.header.sequence, e.snr_db)
                        : fmt::format("frame {}: {}", frame.header.sequence, gate.reason);

@@ -11,6 +11,7 @@
 
 #include "cli.hpp"
 #include "semservo/io/image_file.hpp"
+#include "semservo/vision/quality_monitor.hpp"
 #include "semservo/vision/sharpness.hpp"
 #include "semservo/vision/snr.hpp"
 
@@ -46,12 +47,12 @@ void report_error(const std::string& why, Context& ctx) {
   ctx.exit_code = 1;
 }
 
-/// The noise's structure, compactly, for the text line: " white 2.91, line 31%, r1 0.12,
+/// The noise's structure, compactly, for the text line: "; white 2.910, line 31%, r1 0.12,
 /// jitter 0.25 px"; empty for an estimator that does not measure it (white_noise_std 0).
 std::string noise_structure_text(const vision::SnrEstimate& e) {
   if (!(e.white_noise_std > 0)) return {};
   char buf[160];
-  std::snprintf(buf, sizeof buf, " white %.3f, line %.0f%%, r1 %.2f, jitter %.2f px",
+  std::snprintf(buf, sizeof buf, "; white %.3f, line %.0f%%, r1 %.2f, jitter %.2f px",
                 e.white_noise_std, 100 * e.line_noise_fraction, e.scan_correlation, e.jitter_px);
   return buf;
 }
@@ -85,16 +86,10 @@ void run_snr(const QualityArgs& a, Context& ctx) {
     if (ctx.json) {
       nlohmann::json j{{"file", file},
                        {"method", e.method},
-                       {"snr_db", e.snr_db},
-                       {"noise_std", e.noise_std},
-                       {"signal_std", e.signal_std},
-                       {"white_noise_std", e.white_noise_std},
-                       {"line_noise_fraction", e.line_noise_fraction},
-                       {"scan_correlation", e.scan_correlation},
-                       {"jitter_px", e.jitter_px},
                        {"width", img.cols},
                        {"height", img.rows},
                        {"bit_depth", img.depth() == CV_8U ? 8 : 16}};
+      for (const auto& [name, value] : vision::snr_fields(e)) j[name] = value;
       if (e.method == "median") j["median_kernel"] = o.median_kernel;
       if (o.equalize_histogram) j["equalized"] = true;
       if (o.roi != cv::Rect()) j["roi"] = {o.roi.x, o.roi.y, o.roi.width, o.roi.height};

@@ -44,6 +44,16 @@ double theil_sen_slope(const std::vector<double>& t, const std::vector<double>& 
 
 }  // namespace
 
+std::vector<std::pair<std::string, double>> snr_fields(const SnrEstimate& e) {
+  return {{"snr_db", e.snr_db},
+          {"noise_std", e.noise_std},
+          {"signal_std", e.signal_std},
+          {"white_noise_std", e.white_noise_std},
+          {"line_noise_fraction", e.line_noise_fraction},
+          {"scan_correlation", e.scan_correlation},
+          {"jitter_px", e.jitter_px}};
+}
+
 SettlingResult detect_settling(const std::vector<SnrSample>& series, const SettlingOptions& o,
                                std::optional<double> t0_s) {
   SettlingResult r;

@@ -243,6 +243,12 @@ TEST_CASE("the monitor's series and history carry the noise structure",
     CHECK(s[i].jitter_px == 0.2 * i);
   }
   CHECK(m.history().back().snr.jitter_px == 0.4);
+  // The same numbers by name, as reports print them.
+  const auto fields = snr_fields(m.history().back().snr);
+  REQUIRE(fields.size() == 7);
+  CHECK(fields[0] == std::pair<std::string, double>{"snr_db", 18});
+  CHECK(fields[3] == std::pair<std::string, double>{"white_noise_std", 4.0});
+  CHECK(fields[6] == std::pair<std::string, double>{"jitter_px", 0.4});
   const auto d = m.gate();  // on the latest: 0.4 px
   CHECK_FALSE(d.ok);
   CHECK_THAT(d.reason, Catch::Contains("jitter 0.40 px") && Catch::Contains("0.25 px limit"));

@@ -9,6 +9,7 @@
 #include <deque>
 #include <optional>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "semservo/core/frame.hpp"
@@ -27,6 +28,11 @@ struct SnrSample {
   double scan_correlation = 0;     ///< lag-1 along x
   double jitter_px = 0;            ///< RMS line-start jitter (px)
 };
+
+/// An SNR estimate's numbers by the names of its fields, in this order: snr_db, noise_std,
+/// signal_std, white_noise_std, line_noise_fraction, scan_correlation, jitter_px; what progress
+/// metrics and JSON reports print.
+std::vector<std::pair<std::string, double>> snr_fields(const SnrEstimate& e);
 
 /// Options of the settling detector.
 struct SettlingOptions {
