@@ -56,7 +56,9 @@ std::string TaskRunner::make_run_id(const std::string& task) {
   std::strftime(buf, sizeof buf, "%Y%m%d-%H%M%S", &tm);
   auto ms =
       std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
-  return fmt::format("{}{:03d}-{}-{}", buf, ms, task, ++run_counter_);
+  // The counter before the name: two runs started in the same millisecond still sort by start
+  // (run directories are listed newest first by name).
+  return fmt::format("{}{:03d}-{:04d}-{}", buf, ms, ++run_counter_ % 10000, task);
 }
 
 core::Error TaskRunner::hardware_busy(const HardwareLease::Holder& holder) const {
