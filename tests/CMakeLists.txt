@@ -1,6 +1,7 @@
 add_library(semservo_test_main STATIC support/catch_main.cpp)
 target_link_libraries(semservo_test_main PUBLIC Catch2::Catch2)
-target_include_directories(semservo_test_main PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+# tests/support: header-only helpers (semservo_test/...) for every test program.
+target_include_directories(semservo_test_main PUBLIC ${CMAKE_CURRENT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR}/support)
 
 add_subdirectory(support)
 add_subdirectory(unit/core)

@@ -11,6 +11,7 @@
 
 #include "semservo/vision/depth_from_focus.hpp"
 #include "semservo/vision/focus_stack.hpp"
+#include "semservo_test/artimagen.hpp"
 #include "synthetic_focus.hpp"
 
 using namespace semservo;
@@ -87,9 +88,7 @@ TEST_CASE("focus-stack scoring picks the sharpest image of a synthetic series", 
 }
 
 TEST_CASE("focus-stack scoring picks the sharpest Artimagen image", "[unit][focus]") {
-  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
-  const std::filesystem::path dir =
-      std::filesystem::path(src ? src : ".") / ".." / "shared" / "artimagen-dev" / "focus";
+  const std::filesystem::path dir = semservo::test::artimagen_dir("focus");
   if (!std::filesystem::exists(dir / "focus_01.png")) {
     WARN("Artimagen focus series not found at " << dir.string() << "; skipped");
     return;

@@ -18,6 +18,7 @@
 #include "semservo/io/csv.hpp"
 #include "semservo/sim/world.hpp"
 #include "semservo/vision/destripe.hpp"
+#include "semservo_test/artimagen.hpp"
 #include "synthetic.hpp"
 
 using namespace semservo;
@@ -150,11 +151,7 @@ void print(const std::string& what, const Score& s, const vision::DestripeResult
       d.rows_corrected);
 }
 
-fs::path lines_dir() {
-  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
-  const fs::path root = src ? fs::path(src) : fs::current_path();
-  return root / ".." / "shared" / "artimagen-dev" / "snr-lines";
-}
+fs::path lines_dir() { return semservo::test::artimagen_dir("snr-lines"); }
 
 /// One frame of a noisy world and its noise-free twin at the same settings.
 struct SimPair {

@@ -15,6 +15,7 @@
 
 #include "semservo/io/csv.hpp"
 #include "semservo/vision/snr.hpp"
+#include "semservo_test/artimagen.hpp"
 #include "synthetic.hpp"
 
 using namespace semservo::vision;
@@ -36,11 +37,7 @@ double true_snr_db(const cv::Mat1f& clean, const cv::Mat& noisy, double scale = 
   return 20 * std::log10(semservo::test::std_of(clean) / semservo::test::std_of(n - clean));
 }
 
-fs::path artimagen_dir() {
-  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
-  const fs::path root = src ? fs::path(src) : fs::current_path();
-  return root / ".." / "shared" / "artimagen-dev" / "snr";
-}
+fs::path artimagen_dir() { return semservo::test::artimagen_dir("snr"); }
 
 struct TruthRow {
   std::string file;

@@ -13,17 +13,14 @@
 
 #include "semservo/io/csv.hpp"
 #include "semservo/vision/snr.hpp"
+#include "semservo_test/artimagen.hpp"
 
 using namespace semservo::vision;
 namespace fs = std::filesystem;
 
 namespace {
 
-fs::path snr_lines_dir() {
-  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
-  const fs::path root = src ? fs::path(src) : fs::current_path();
-  return root / ".." / "shared" / "artimagen-dev" / "snr-lines";
-}
+fs::path snr_lines_dir() { return semservo::test::artimagen_dir("snr-lines"); }
 
 struct LinesTruth {
   std::string file, kind;

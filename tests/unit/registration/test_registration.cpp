@@ -14,6 +14,7 @@
 
 #include "semservo/io/csv.hpp"
 #include "semservo/vision/registration.hpp"
+#include "semservo_test/artimagen.hpp"
 #include "synthetic_sem.hpp"
 
 using namespace semservo::vision;
@@ -47,11 +48,7 @@ double rms_error(const semservo::testing::DriftSequence& s, RegistrationMethod m
   return std::sqrt(se / n);
 }
 
-std::filesystem::path artimagen_dir() {
-  const char* src = std::getenv("SEMSERVO_SOURCE_DIR");
-  const std::filesystem::path root = src ? src : ".";
-  return root / ".." / "shared" / "artimagen-dev";
-}
+std::filesystem::path artimagen_dir() { return semservo::test::artimagen_dir(); }
 
 cv::Mat integer_shift(const cv::Mat& img, int dx, int dy) {
   const cv::Mat A = (cv::Mat_<double>(2, 3) << 1, 0, dx, 0, 1, dy);
