@@ -26,6 +26,14 @@ import time
 LIMITS = {
     "snr": (1.0, "dB", "the SNR estimate is promised within 1 dB of the true SNR (docs/results/quality.md: "
                        "0.08 dB mean error on the simulator; thesis 3.3: under 10 % error above 12 dB)"),
+    "snr_fast_scan": (0.5, "dB", "with row offset/gain, 0.3 px scan-line jitter, mains hum and the detector's "
+                                 "bandwidth (the simulator's fast_scan_real_detector preset) the SNR estimate is "
+                                 "promised within 0.5 dB (MAE 0.39 dB over 8 specimens at this operating point, "
+                                 "tests/unit/quality/test_snr_sim.cpp)"),
+    "jitter": (0.05, "px", "the scan-line jitter (RMS) within 0.05 px of the truth (MAE 0.020 px over 8 specimens)"),
+    "stigmation": (3.0, "% points", "autostigmate ends within 3 % points of the truth's best stigmators from 30-40 "
+                                    "points off (10 of 10 seeds within 0.14-0.43, docs/results/focus.md, "
+                                    "\"Stigmation\")"),
     "autofocus": (2.0, "focus steps", "thesis tables 4.3-4.6: the autofocus lands 1-5 steps from the search's "
                                       "best, 2 on average on SiO2; ours is within 1 step in 317 of 320 seeded runs "
                                       "(docs/results/focus.md)"),
@@ -419,6 +427,46 @@ def step_quality(d):
                     None if snr is None or "snr_db" not in t else abs(snr - float(t["snr_db"])), "dB")])
 
 
+def step_quality_fast_scan(d):
+    """The SNR and the scan-line jitter on frames with real scan artefacts, at the simulator's
+    default operating point (512 px, 360 ns, 10,000x), against the truth. The line-noise share is
+    not scored here: the truth's share counts the mains hum, whose stripes change slowly from line
+    to line (a 50 Hz period is 32 lines here) and read as specimen to a single-image estimate;
+    the monitor's 10-frame mean read 0.29 against the truth's 0.35 (tests/unit/quality/
+    test_snr_sim.cpp holds the per-frame share within 0.05 over 8 specimens)."""
+    if not d.has_task("quality-monitor"):
+        return d.skip("image quality, fast scan", "quality-monitor", "task not available in this build")
+    r = d.run_task("quality-monitor", frames=10)
+    t = d.truth()
+    n = t.get("noise", {})
+    snr = d.metric(r, "snr_db_mean")
+    jit = d.metric(r, "jitter_px_mean")
+    d.record("image quality, fast scan", "quality-monitor", r,
+             [score("snr_fast_scan", "|SNR (mean over run) - true SNR of last frame|",
+                    None if snr is None or "snr_db" not in t else abs(snr - float(t["snr_db"])), "dB"),
+              score("jitter", "|scan-line jitter - truth|",
+                    None if jit is None or "jitter_px_rms" not in n else abs(jit - float(n["jitter_px_rms"])),
+                    "px")])
+
+
+def step_autostigmate(d):
+    if not d.has_task("autostigmate"):
+        return d.skip("autostigmation", "autostigmate", "task not available in this build")
+    t0 = d.truth()
+    d.set("wd_mm", float(t0["wd_mm"]))  # in focus: the best stigmators there
+    t0 = d.truth()
+    bx, by = float(t0["best_stigmator_x"]), float(t0["best_stigmator_y"])
+    d.set("stigmator_x", round(bx + 35, 2))
+    d.set("stigmator_y", round(by - 32, 2))
+    r = d.run_task("autostigmate")
+    t = d.truth()
+    err = max(abs(d.get("stigmator_x") - float(t["best_stigmator_x"])),
+              abs(d.get("stigmator_y") - float(t["best_stigmator_y"])))
+    d.record("autostigmation", "autostigmate", r,
+             [score("stigmation", "max over x, y of |stigmator - true best| (start +35, -32)", err,
+                    "% points")])
+
+
 def step_autofocus(d):
     if not d.has_task("autofocus"):
         return d.skip("autofocus", "autofocus", "task not available in this build")
@@ -600,6 +648,10 @@ def main():
     phases = [
         ("gold", 'specimen = "gold_on_carbon"\ndrift = "strong"\n', {"width": 256, "height": 256, "dwell_ns": 4000},
          False, (step_quality, step_autofocus, step_drift)),
+        ("fast-scan", 'specimen = "gold_on_carbon"\ndrift = "none"\n[sim.artefacts]\npreset = "fast_scan_real_detector"\n',
+         {"width": 512, "height": 512, "dwell_ns": 360}, False, (step_quality_fast_scan,)),
+        ("stig", 'specimen = "gold_on_carbon"\ndrift = "none"\nastigmatism = "visible_10kx"\n',
+         {"width": 256, "height": 256, "dwell_ns": 2000}, False, (step_autostigmate,)),
         ("gripper", 'specimen = "gripper_over_parts"\ndrift = "none"\n',
          {"width": 256, "height": 256, "dwell_ns": 10000}, False, (step_depth, step_shape)),
         ("servo", 'specimen = "microparts"\ndrift = "none"\nmagnification = 300\n', {"width": 512, "height": 512, "dwell_ns": 1440},
