@@ -50,10 +50,9 @@ QualityGate quality_gate(QualityCriteria c) {
   };
 }
 
-QualityGate snr_gate(double min_snr_db) {
-  QualityCriteria c;
-  c.min_snr_db = min_snr_db;
-  return quality_gate(c);
+QualityGate snr_gate(double min_snr_db, QualityCriteria site) {
+  site.min_snr_db = min_snr_db;
+  return quality_gate(site);
 }
 
 namespace {

@@ -165,6 +165,7 @@ TaskContext::Env TaskRunner::context_env(const std::shared_ptr<Run>& run) {
   env.devices = run->info->moves_hardware || run->info->reads_devices ? devices_ : nullptr;
   env.run_dir = &*run->dir;
   env.gate = options_.gate;
+  env.criteria = options_.quality;
   env.report = [this, run](const Progress& p) { report(*run, p); };
   return env;
 }

@@ -173,7 +173,7 @@ std::vector<ParamSpec> with_rig(std::vector<ParamSpec> v) {
 
 QualityGate servo_gate(TaskContext& ctx) {
   const double db = ctx.params().number("min_snr_db");
-  if (std::isfinite(db)) return snr_gate(db);
+  if (std::isfinite(db)) return snr_gate(db, ctx.quality_criteria());
   return [&ctx](const core::Frame& f) { return ctx.quality(f); };
 }
 

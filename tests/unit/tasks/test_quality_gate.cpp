@@ -238,3 +238,19 @@ TEST_CASE("both quality gates refuse a frame with real scan-line jitter above ma
     }
   }
 }
+
+TEST_CASE("a task's own SNR floor keeps the site's jitter ceiling", "[unit][tasks][gate][jitter]") {
+  const cv::Mat1f clean = clean_sim_frame();
+  double truth = 0;
+  const core::Frame f = frame_of(jittered_frame(clean, 0.3, 15, 4, truth), 1);
+  tasks::QualityCriteria site;
+  site.max_jitter_px = 0.15;
+  // A servo task with min_snr_db = -100: the floor is its own, the jitter ceiling the site's.
+  const auto with_site = tasks::snr_gate(-100, site)(f);
+  INFO("jitter " << truth << " px RMS: " << with_site.reason);
+  CHECK_FALSE(with_site.passed);
+  CHECK_THAT(with_site.reason, Catch::Contains("above the 0.15 px limit"));
+  CHECK(with_site.threshold_db == -100);
+  // Without a site ceiling the same frame passes the floor and the structure criterion.
+  CHECK(tasks::snr_gate(-100)(f).passed);
+}

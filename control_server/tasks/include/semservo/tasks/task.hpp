@@ -206,6 +206,7 @@ class TaskContext {
     DeviceHub* devices = nullptr;  ///< null unless the task holds the hardware lease
     RunDir* run_dir = nullptr;
     QualityGate gate;
+    QualityCriteria criteria;  ///< what `gate` was built from (the site's [quality] table)
     std::function<void(const Progress&)> report;
   };
   explicit TaskContext(Env env);
@@ -244,6 +245,8 @@ class TaskContext {
   const core::Status& write_error() const { return write_error_; }
 
   QualityVerdict quality(const core::Frame& frame) const;
+  /// The criteria of the site's gate, for a task that adds its own SNR floor (snr_gate).
+  const QualityCriteria& quality_criteria() const { return env_.criteria; }
 
   /// Reports progress to every watcher and logs the metrics as one CSV row.
   void progress(const Progress& p);
@@ -282,8 +285,8 @@ class TaskContext {
 /// within the jitter ceiling, if set). Throws std::invalid_argument for a max_jitter_px that is
 /// NaN or negative.
 QualityGate quality_gate(QualityCriteria criteria = {});
-/// The default structure criterion plus an SNR floor of `min_snr_db` (tasks with their own
-/// min_snr_db parameter).
-QualityGate snr_gate(double min_snr_db);
+/// The site's criteria (`site`: the [quality] table, e.g. its jitter ceiling) with the SNR floor
+/// of a task's own min_snr_db parameter in place of the site's.
+QualityGate snr_gate(double min_snr_db, QualityCriteria site = {});
 
 }  // namespace semservo::tasks
