@@ -39,6 +39,12 @@ core::Result<double> ImageLinkFrameSource::get_param(const std::string& name) {
   return net::numeric_value(r->params(0).value(), name);
 }
 
+std::uint64_t ImageLinkFrameSource::next_scan_sequence() {
+  // Any parameter will do: the reply carries the image server's next frame number.
+  auto r = link_.get_param("dwell_ns");
+  return r ? r->next_sequence() : 0;
+}
+
 core::Result<ParamChange> ImageLinkFrameSource::set_param(const std::string& name, double value) {
   auto r = link_.set_param(name, value);
   if (!r) return r.error();

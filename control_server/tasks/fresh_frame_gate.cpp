@@ -14,6 +14,11 @@ using core::Error;
 void FreshFrameGate::mark_moved() {
   auto latest = source_->latest();
   after_sequence_ = latest ? latest->header.sequence + 1 : 0;
+  // Frames the image server started before the move may still be on their way (a virtual-clock
+  // server scans ahead of a loaded control server): its next frame number, asked now, is the
+  // first frame surely scanned after the move.
+  if (const std::uint64_t next = source_->next_scan_sequence(); next > 0)
+    after_sequence_ = std::max(after_sequence_, next - 1);
   if (!latest) return;
   const auto& h = latest->header;
   has_settle_floor_ = true;

@@ -263,6 +263,7 @@ void ImageServer::handle_get(const net::SessionPtr& s, const Envelope& env) {
     }
     param_info(*spec, *v, *r->add_params());
   }
+  r->set_next_sequence(backend_.scan->next_sequence());
   s->send(reply);
 }
 

@@ -45,6 +45,9 @@ class ScriptedFrames final : public tasks::FrameSource {
     return core::Error(core::Errc::timeout, "no frame");
   }
   core::Result<double> get_param(const std::string&) override { return 0.0; }
+  /// What the image server says its next frame is (0: it does not say).
+  std::uint64_t next_scan = 0;
+  std::uint64_t next_scan_sequence() override { return next_scan; }
   core::Result<tasks::ParamChange> set_param(const std::string&, double v) override {
     return tasks::ParamChange{v, 0, 0};
   }
@@ -83,6 +86,31 @@ TEST_CASE(
   gate.mark_moved();
   src.stream(11, src.period_ns, 3);
   auto f = gate.next(100ms, no_cancel);
+  REQUIRE(f);
+  CHECK((*f)->header.sequence == 12);
+}
+
+TEST_CASE("after a move the gate skips every frame the image server started before it",
+          "[unit][tasks]") {
+  ScriptedFrames src;
+  src.newest = src.make(10, 1'000'000'000);
+  // The image server scans ahead of a loaded control server: at the move it has already
+  // started #15, so #11-#15 are on their way and #16 is the first scanned after the move.
+  src.next_scan = 16;
+  tasks::FreshFrameGate gate(&src, {std::chrono::milliseconds(0), 5});
+  gate.mark_moved();
+  src.stream(11, 1'100'000'000, 8);
+  auto f = gate.next(100ms, no_cancel);
+  REQUIRE(f);
+  CHECK((*f)->header.sequence == 16);
+  // Without the server's word only the frame in progress at the newest frame received is
+  // skipped: #12 would be taken, though scanned before the move.
+  ScriptedFrames blind;
+  blind.newest = blind.make(10, 1'000'000'000);
+  tasks::FreshFrameGate g2(&blind, {std::chrono::milliseconds(0), 5});
+  g2.mark_moved();
+  blind.stream(11, 1'100'000'000, 8);
+  f = g2.next(100ms, no_cancel);
   REQUIRE(f);
   CHECK((*f)->header.sequence == 12);
 }

@@ -23,6 +23,7 @@ class ImageLinkFrameSource final : public FrameSource {
                                           std::chrono::milliseconds timeout,
                                           std::stop_token stop) override;
   core::Result<double> get_param(const std::string& name) override;
+  std::uint64_t next_scan_sequence() override;
   core::Result<ParamChange> set_param(const std::string& name, double value) override;
 
  private:

@@ -82,6 +82,10 @@ class FrameSource {
                                                   std::chrono::milliseconds timeout,
                                                   std::stop_token stop = {}) = 0;
   virtual core::Result<double> get_param(const std::string& name) = 0;
+  /// The number of the next frame to start its scan, asked of the image server now: every frame
+  /// from it on is scanned after this call. 0 when the source cannot tell (then only what it has
+  /// received bounds what is in flight).
+  virtual std::uint64_t next_scan_sequence() { return 0; }
   virtual core::Result<ParamChange> set_param(const std::string& name, double value) = 0;
 };
 
