@@ -199,8 +199,8 @@ TEST_CASE("quality-monitor takes a scan-line jitter limit and reports the noise 
   CHECK_THAT(text.error().reason, Catch::Contains("max_jitter_px"));
   CHECK(rig.runner->status().runs_size() == 0);
 
-  // The stub's frames have no line jitter (white noise on a smooth scene): a 0.3 px limit
-  // passes them, and the run reports the limit and the structure it measured.
+  // StubFrameSource's test frames have no line jitter (white noise on a smooth scene): a 0.3 px
+  // limit passes them, and the run reports the limit and the structure it measured.
   auto s = rig.runner->start(
       request("quality-monitor",
               {{"frames", std::int64_t{4}}, {"min_snr_db", 10.0}, {"max_jitter_px", 0.3}}));
