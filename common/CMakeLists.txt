@@ -4,6 +4,7 @@ add_subdirectory(src/core)      # semservo::core    frames, queues, clocks, erro
 add_subdirectory(src/io)        # semservo::io      image files (TIFF/PNG), PLY, CSV
 add_subdirectory(src/vision)    # semservo::vision  SNR, sharpness, registration, warp, focus stacks
 add_subdirectory(src/control)   # semservo::control autofocus and servo laws, hysteresis models
+add_subdirectory(src/scan)      # semservo::scan    external scan: waveform, pixel reducer, field calibration
 add_subdirectory(src/hw)        # semservo::hw      device roles and serial drivers
 add_subdirectory(src/sim)       # semservo::sim     the simulated SEM world and fake devices
 add_subdirectory(src/net)       # semservo::net     framing, sessions, servers, auth

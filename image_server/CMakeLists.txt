@@ -6,12 +6,14 @@ semservo_add_library(image_server
     src/backend_factory.cpp
     src/synthetic_scan_controller.cpp
     src/fake_devices_host.cpp
+    src/external_scan_controller.cpp
   DEPS
     semservo::net
     semservo::auth
     semservo::config
     semservo::hw
     semservo::core
+    semservo::scan
     opencv_core
   PRIVATE_DEPS
     semservo::sim

@@ -295,7 +295,7 @@ class Demo:
 class Daemons:
     """One image server on the simulator and one control server, with keys, on free ports."""
 
-    def __init__(self, build, out, name, sim_toml, sets, fake_devices=False):
+    def __init__(self, build, out, name, sim_toml, sets, fake_devices=False, external_scan=None):
         self.build, self.dir = build, os.path.join(out, name)
         os.makedirs(self.dir, exist_ok=True)
         self.procs = []
@@ -313,14 +313,22 @@ class Daemons:
         os.chmod(creds, 0o600)
         self.key = os.path.join(self.dir, "ops.key")
         auth = f'[auth]\ncredentials = "{creds}"\nkey_file = "{os.path.join(self.dir, "link.key")}"\n'
+        fake_dir = os.path.join(self.dir, "fake-devices")
+        # external_scan: the [external_scan] table's keys; semservo's own scan played by the
+        # simulated DAQ, the column set through the RemCon32 driver and the fake the server hosts.
+        backend = ["--backend", "sim"]
+        table = ""
+        if external_scan is not None:
+            backend = ["--backend", "external-scan", "--daq", "sim", "--column",
+                       f"remcon:{os.path.join(fake_dir, 'remcon')}"]
+            table = "[external_scan]\n" + "".join(f"{k} = {v}\n" for k, v in external_scan.items())
         with open(os.path.join(self.dir, "image.toml"), "w") as f:
-            f.write(auth + "[sim]\n" + sim_toml + "\n")
+            f.write(auth + table + "[sim]\n" + sim_toml + "\n")
         args = [os.path.join(build, "image_server", "semservo-image-server"), "--config",
-                os.path.join(self.dir, "image.toml"), "--backend", "sim", "--virtual-time",
+                os.path.join(self.dir, "image.toml"), *backend, "--virtual-time",
                 "--listen", "127.0.0.1:0", "--port-file", os.path.join(self.dir, "image.port")]
         for k, v in sets.items():
             args += ["--set", f"{k}={v}"]
-        fake_dir = os.path.join(self.dir, "fake-devices")
         if os.path.exists(os.path.join(fake_dir, "devices.json")):
             os.remove(os.path.join(fake_dir, "devices.json"))
         if fake_devices:
@@ -467,16 +475,16 @@ def step_autostigmate(d):
                     "% points")])
 
 
-def step_autofocus(d):
+def step_autofocus(d, label="autofocus"):
     if not d.has_task("autofocus"):
-        return d.skip("autofocus", "autofocus", "task not available in this build")
+        return d.skip(label, "autofocus", "task not available in this build")
     best = float(d.truth()["best_focus_step"])
     start = int(round(best - 120))
     d.set("focus_step", start)
     r = d.run_task("autofocus", method="bracket")
     final = d.get("focus_step")
     best_after = float(d.truth()["best_focus_step"])
-    d.record("autofocus", "autofocus", r,
+    d.record(label, "autofocus", r,
              [score("autofocus", f"|final step - true best| (start {start})", abs(final - best_after), "focus steps")])
 
 
@@ -656,12 +664,16 @@ def main():
          {"width": 256, "height": 256, "dwell_ns": 10000}, False, (step_depth, step_shape)),
         ("servo", 'specimen = "microparts"\ndrift = "none"\nmagnification = 300\n', {"width": 512, "height": 512, "dwell_ns": 1440},
          True, (step_teach, lambda d: step_servo(d, "fourier"), lambda d: step_servo(d, "photometric"))),
+        # semservo as the scan generator: the simulated DAQ plays the waveform (scan coils with a
+        # 20 us lag, hence the 200 us line settle), the RemCon32 driver sets the lens.
+        ("external-scan", 'specimen = "gold_on_carbon"\ndrift = "none"\n', {"width": 256, "height": 256, "dwell_ns": 2000},
+         True, (lambda d: step_autofocus(d, "autofocus (external scan + RemCon32)"),), {"settle_us": 200}),
     ]
-    for name, sim_toml, sets, fakes, steps in phases:
+    for name, sim_toml, sets, fakes, steps, *external in phases:
         print(f"\n== phase '{name}'", flush=True)
         daemons = None
         try:
-            daemons = Daemons(a.build, a.out, name, sim_toml, sets, fakes)
+            daemons = Daemons(a.build, a.out, name, sim_toml, sets, fakes, *external)
             d.server = daemons.server
             daemons.wait_frames(d)
             for step in steps:

@@ -7,6 +7,7 @@
 
 #include "semservo/hw/fake_mm3a.hpp"
 #include "semservo/hw/fake_nv40.hpp"
+#include "semservo/hw/fake_remcon32.hpp"
 #include "semservo/sim/plants.hpp"
 #include "semservo/sim/world.hpp"
 
@@ -16,6 +17,7 @@ struct FakeDevicesHost::Impl {
   std::shared_ptr<sim::World> world;
   std::unique_ptr<hw::FakeNv40> nv40;
   std::unique_ptr<hw::FakeMm3a> mm3a;
+  std::unique_ptr<hw::FakeRemcon32> remcon;
 };
 
 FakeDevicesHost::FakeDevicesHost(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
@@ -38,13 +40,21 @@ core::Result<std::unique_ptr<FakeDevicesHost>> FakeDevicesHost::start(
   if (auto st = impl->mm3a->start(); st) {
     return Error(st.code, "fake MM3A: " + st.message());
   }
+  impl->remcon = std::make_unique<hw::FakeRemcon32>(std::make_shared<sim::WorldColumnPlant>(world));
+  if (auto st = impl->remcon->start(); st) {
+    return Error(st.code, "fake RemCon32: " + st.message());
+  }
   if (!dir.empty()) {
     std::error_code ec;
     std::filesystem::create_directories(dir, ec);
     if (ec) return Error(Errc::unavailable, "cannot create " + dir + ": " + ec.message());
     const auto path = std::filesystem::path(dir) / "devices.json";
     const auto tmp = std::filesystem::path(dir) / "devices.json.tmp";
-    nlohmann::json j{{"nv40", impl->nv40->device_path()}, {"mm3a", impl->mm3a->device_path()}};
+    if (auto st = impl->remcon->link_at((std::filesystem::path(dir) / "remcon").string()); st)
+      return Error(st.code, "fake RemCon32: " + st.message());
+    nlohmann::json j{{"nv40", impl->nv40->device_path()},
+                     {"mm3a", impl->mm3a->device_path()},
+                     {"remcon", impl->remcon->device_path()}};
     {
       std::ofstream f(tmp);
       f << j.dump(2) << "\n";
@@ -58,11 +68,13 @@ core::Result<std::unique_ptr<FakeDevicesHost>> FakeDevicesHost::start(
 
 std::string FakeDevicesHost::nv40_path() const { return impl_->nv40->device_path(); }
 std::string FakeDevicesHost::mm3a_path() const { return impl_->mm3a->device_path(); }
+std::string FakeDevicesHost::remcon_path() const { return impl_->remcon->device_path(); }
 
 void FakeDevicesHost::stop() {
   if (!impl_) return;
   if (impl_->nv40) impl_->nv40->stop();
   if (impl_->mm3a) impl_->mm3a->stop();
+  if (impl_->remcon) impl_->remcon->stop();
 }
 
 }  // namespace semservo::image_server

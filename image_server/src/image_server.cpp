@@ -40,6 +40,7 @@ core::Status apply_config(const config::Config& c, ImageServerOptions& o) {
   o.backend.bit_depth = static_cast<int>(t.bit_depth);
   o.backend.seed = static_cast<std::uint64_t>(t.seed);
   o.backend.config_file = c.source;
+  o.backend.external_scan = c.external_scan;
   o.continuous = t.scan_mode == "continuous";
   o.shutdown_deadline = std::chrono::milliseconds(t.shutdown_deadline_ms);
   o.log_level = t.log_level;

@@ -30,6 +30,8 @@ int main(int argc, char** argv) {
                "without [auth] credentials, serve clients from any address (default: loopback "
                "only, and a non-loopback --listen is refused)");
   cl.add("--backend", "image_server", "backend");
+  cl.add("--daq", "external_scan", "daq");
+  cl.add("--column", "external_scan", "column");
   cl.add("--scan-mode", "image_server", "scan_mode")
       ->check(CLI::IsMember({"continuous", "single"}));
   cl.add("--bit-depth", "image_server", "bit_depth")->check(CLI::IsMember({"8", "16"}));
@@ -37,8 +39,9 @@ int main(int argc, char** argv) {
                 "scan on a virtual clock as fast as frames render");
   app.add_option("--set", sets, "initial SEM parameter NAME=VALUE (repeatable)");
   app.add_option("--fake-devices", fake_devices_dir,
-                 "sim backend: host a fake NV 40/3 and MM3A on pseudo-terminals acting on the "
-                 "simulated stage; their paths go to DIR/devices.json");
+                 "sim backend or external-scan with --daq sim: host a fake NV 40/3 and MM3A on "
+                 "pseudo-terminals acting on the simulated stage; their paths go to "
+                 "DIR/devices.json");
   CLI11_PARSE(app, argc, argv);
 
   auto cfg = cl.load();

@@ -26,3 +26,6 @@ target_compile_definitions(test_print_config PRIVATE
   SEMSERVO_CLI_BIN="$<TARGET_FILE:semservo>")
 add_dependencies(test_print_config semservo-image-server semservo-control-server semservo)
 semservo_add_test(test_integration_tasks_stig SOURCES tasks_stig.cpp DEPS semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::task_service semservo::sim semservo::vision fmt::fmt)
+# The tasks over the external-scan backend (simulated DAQ, RemCon32 driver and fake) vs sim.
+semservo_add_test(test_integration_external_scan SOURCES tasks_external_scan.cpp DEPS semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::task_service semservo::sim)
+semservo_add_test(test_faults_external_scan SOURCES faults_external_scan.cpp DEPS semservo_test_support semservo::image_server semservo::sim semservo::hw)

@@ -17,17 +17,21 @@ TOP = ("common", "proto", "client_lib", "control_server", "image_server", "tools
 # (file to plant in, the include, words the failure must name)
 PLANTS = [
     ("common/src/vision/snr.cpp", '#include "semservo/net/session.hpp"',
-     "algorithms (vision, control) must not include net"),
+     "algorithms (vision, control, scan) must not include net"),
     ("common/src/control/servo.cpp", "#include <boost/asio/io_context.hpp>",
-     "algorithms (vision, control) must not include asio"),
+     "algorithms (vision, control, scan) must not include asio"),
     ("common/src/vision/warp.cpp", '#include "semservo/v1/frame.pb.h"',
-     "algorithms (vision, control) must not include proto"),
+     "algorithms (vision, control, scan) must not include proto"),
+    ("common/src/scan/scan_plan.cpp", '#include "semservo/hw/streaming_daq.hpp"',
+     "algorithms (vision, control, scan) must not include hw"),
     ("common/src/net/session.cpp", '#include "semservo/tasks/runner.hpp"',
      "common libraries must not include daemon headers"),
     ("control_server/src/control_server.cpp", '#include "cli.hpp"',
      "libraries and daemons must not include tools/"),
     ("control_server/tasks/task.cpp", '#include "semservo/sim/world.hpp"',
      "sim is reached only from image_server backends, tools/ and tests/"),
+    ("control_server/tasks/task.cpp", "#include <visp3/vs/vpServo.h>",
+     "ViSP is included only by tools/experiments/"),
 ]
 
 results = []

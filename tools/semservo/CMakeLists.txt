@@ -8,6 +8,7 @@ semservo_add_executable(semservo
     cmd_analyze_drift.cpp
     cmd_analyze_focus.cpp
     cmd_analyze_destripe.cpp
+    cmd_analyze_scan_geometry.cpp
   DEPS
     semservo::core
     semservo::client
@@ -17,6 +18,7 @@ semservo_add_executable(semservo
     semservo::config
     semservo::io
     semservo::vision
+    semservo::scan
     opencv_imgcodecs
     CLI11::CLI11
     nlohmann_json::nlohmann_json

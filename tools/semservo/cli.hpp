@@ -76,6 +76,7 @@ void add_task_commands(CLI::App& app, Context& ctx);        // run, cancel, runs
 void add_analyze_quality(CLI::App& analyze, Context& ctx);  // analyze snr, analyze sharpness
 void add_analyze_drift(CLI::App& analyze, Context& ctx);    // analyze drift
 void add_analyze_focus(CLI::App& analyze, Context& ctx);    // analyze focus-stack, shape-from-focus
-void add_analyze_destripe(CLI::App& analyze, Context& ctx);  // analyze destripe
+void add_analyze_destripe(CLI::App& analyze, Context& ctx);       // analyze destripe
+void add_analyze_scan_geometry(CLI::App& analyze, Context& ctx);  // analyze scan-geometry
 
 }  // namespace semservo::cli

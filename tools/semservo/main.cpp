@@ -33,6 +33,7 @@ int main(int argc, char** argv) {
   add_analyze_drift(*analyze, ctx);
   add_analyze_focus(*analyze, ctx);
   add_analyze_destripe(*analyze, ctx);
+  add_analyze_scan_geometry(*analyze, ctx);
 
   // Before any command runs: the effective configuration, or --print-config.
   app.parse_complete_callback([&] {

@@ -1,3 +1,6 @@
+# comedilib (Debian libcomedi-dev): the external scan's DAQ; only comedi_daq.cpp includes it.
+find_library(COMEDI_LIBRARY comedi REQUIRED)
+find_path(COMEDI_INCLUDE_DIR comedilib.h REQUIRED)
 semservo_add_library(hw
   SOURCES
     scan_params.cpp
@@ -12,8 +15,17 @@ semservo_add_library(hw
     fake_mm3a.cpp
     ftg32_daq_gripper.cpp
     daq.cpp
+    comedi_plan.cpp
+    comedi_daq.cpp
+    tcp_serial_line.cpp
+    remcon_protocol.cpp
+    remcon_column.cpp
+    fake_remcon32.cpp
   DEPS
     semservo::core
     Boost::headers
     Threads::Threads
+  PRIVATE_DEPS
+    ${COMEDI_LIBRARY}
 )
+target_include_directories(semservo_hw PRIVATE ${COMEDI_INCLUDE_DIR})

@@ -110,23 +110,30 @@ std::vector<std::string> PtyFakeDevice::requests() const {
   return requests_;
 }
 
+void PtyFakeDevice::write_all(const std::string& s) {
+  const int fd = pty_.master_fd();
+  std::size_t off = 0;
+  while (off < s.size()) {
+    ssize_t n = ::write(fd, s.data() + off, s.size() - off);
+    if (n > 0) {
+      off += static_cast<std::size_t>(n);
+    } else if (n < 0 && (errno == EAGAIN || errno == EINTR)) {
+      pollfd p{fd, POLLOUT, 0};
+      ::poll(&p, 1, 20);
+    } else {
+      return;
+    }
+  }
+}
+
+void PtyFakeDevice::send_now(const std::string& line) {
+  if (silent_) return;
+  write_all((garbage_ ? std::string("#\x7f?@!garbled") : line) + reply_terminator_);
+}
+
 void PtyFakeDevice::run() {
   std::string partial;
   const int fd = pty_.master_fd();
-  auto write_all = [fd](const std::string& s) {
-    std::size_t off = 0;
-    while (off < s.size()) {
-      ssize_t n = ::write(fd, s.data() + off, s.size() - off);
-      if (n > 0) {
-        off += static_cast<std::size_t>(n);
-      } else if (n < 0 && (errno == EAGAIN || errno == EINTR)) {
-        pollfd p{fd, POLLOUT, 0};
-        ::poll(&p, 1, 20);
-      } else {
-        return;
-      }
-    }
-  };
   while (running_) {
     pollfd fds[2] = {{fd, POLLIN, 0}, {wake_fd_[0], POLLIN, 0}};
     int r = ::poll(fds, 2, 100);
@@ -152,12 +159,7 @@ void PtyFakeDevice::run() {
         std::lock_guard lock(device_mu_);
         reply = handle_request(req);
       }
-      if (silent_) continue;
-      if (garbage_) {
-        write_all("#\x7f?@!garbled" + reply_terminator_);
-        continue;
-      }
-      if (reply) write_all(*reply + reply_terminator_);
+      if (reply || garbage_) send_now(reply.value_or(std::string()));
     }
   }
 }

@@ -13,6 +13,8 @@ semservo_add_library(sim
     detector.cpp
     world.cpp
     world_config.cpp
+    world_beam.cpp
+    sim_daq.cpp
   DEPS
     semservo::core
     semservo::hw

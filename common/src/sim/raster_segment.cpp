@@ -139,14 +139,19 @@ void RasterSegments::set_motion_margin(const std::vector<LineState>* all_lines) 
   m_ = static_cast<int>(std::ceil(3.5 * smax_ + motion_px_ + jitter_px + 2 * k_ + 2));
 }
 
-void RasterSegments::render_line(const LineState& L, int j, float* clean) {
-  double sdx, sdy, gdx = 0, gdy = 0;
+bool RasterSegments::displacement_fits(const LineState& L, double& sdx, double& sdy, double& gdx,
+                                       double& gdy) const {
+  gdx = gdy = 0;
   to_px(ref_.spec_x_um - L.spec_x_um, ref_.spec_y_um - L.spec_y_um, sdx, sdy);
   if (job_->has_gripper)
     to_px(ref_.grip_x_um - L.grip_x_um, ref_.grip_y_um - L.grip_y_um, gdx, gdy);
-  const bool fits = j >= seg_j0_ && j < seg_j1_ && std::abs(sdx) < motion_px_ &&
-                    std::abs(sdy) < motion_px_ && std::abs(gdx) < motion_px_ &&
-                    std::abs(gdy) < motion_px_;
+  return std::abs(sdx) < motion_px_ && std::abs(sdy) < motion_px_ && std::abs(gdx) < motion_px_ &&
+         std::abs(gdy) < motion_px_;
+}
+
+void RasterSegments::render_line(const LineState& L, int j, float* clean) {
+  double sdx, sdy, gdx, gdy;
+  const bool fits = displacement_fits(L, sdx, sdy, gdx, gdy) && j >= seg_j0_ && j < seg_j1_;
   if (!fits) {
     build_segment(j, std::min(H_, j + std::max(1, 512 / q_)), L);  // <= 512 raster rows
     sdx = sdy = gdx = gdy = 0;
@@ -219,6 +224,41 @@ void RasterSegments::sample_row(const cv::Mat& S, double dxp, double dyp, int j,
     const float val = a + fv * (b - a);
     out[i] = add ? out[i] + val : val;
   }
+}
+
+}  // namespace semservo::sim
+
+namespace semservo::sim {
+
+float RasterSegments::sample_point(const LineState& L, double x, double y) {
+  double sdx, sdy, gdx, gdy;
+  const int j = std::clamp(static_cast<int>(std::floor(y)), 0, std::max(0, H_ - 1));
+  if (!(displacement_fits(L, sdx, sdy, gdx, gdy) && j >= seg_j0_ && j < seg_j1_)) {
+    // A beam going up the field (a flyback) gets the rows above it too, not one segment a row.
+    const int rows = std::max(1, 512 / q_);
+    const int j0 = j < seg_j0_ ? std::max(0, j - 3 * rows / 4) : j;
+    build_segment(j0, std::min(H_, j0 + rows), L);
+    sdx = sdy = gdx = gdy = 0;
+  }
+  float v = read_point(spec_, x + sdx, y + sdy);
+  if (job_->has_gripper) v += read_point(grip_, x + gdx, y + gdy);
+  return v;
+}
+
+float RasterSegments::read_point(const cv::Mat& S, double x, double y) const {
+  // Render point (x, y) -> grid (u, v), as sample_row maps frame pixels.
+  const int k = k_, m = m_;
+  const double u = (x + m - (k - 1) / 2.0) / k;
+  const double v = (y - q_ * seg_j0_ + m - (k - 1) / 2.0) / k;
+  const int u0 = std::clamp(static_cast<int>(std::floor(u)), 0, S.cols - 2);
+  const int v0 = std::clamp(static_cast<int>(std::floor(v)), 0, S.rows - 2);
+  const auto fu = static_cast<float>(std::clamp(u - u0, 0.0, 1.0));
+  const auto fv = static_cast<float>(std::clamp(v - v0, 0.0, 1.0));
+  const float* r0 = S.ptr<float>(v0);
+  const float* r1 = S.ptr<float>(v0 + 1);
+  const float a = r0[u0] + fu * (r0[u0 + 1] - r0[u0]);
+  const float b = r1[u0] + fu * (r1[u0 + 1] - r1[u0]);
+  return a + fv * (b - a);
 }
 
 }  // namespace semservo::sim

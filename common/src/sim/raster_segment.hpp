@@ -38,10 +38,20 @@ class RasterSegments {
   void set_motion_margin(const std::vector<LineState>* all_lines);
   /// Noise-free signal of frame line j scanned at line state L: clean[0, frame width).
   void render_line(const LineState& L, int j, float* clean);
+  /// Noise-free signal at render point (x, y) (raster px from frame pixel (0, 0)'s centre, any
+  /// real position within the frame plus a pixel) scanned at line state L: an external scan's
+  /// beam between the grid points. Re-rasters when y leaves the segment or the scene moved.
+  float sample_point(const LineState& L, double x, double y);
 
  private:
   void build_segment(int ja, int jb, const LineState& r);
   void sample_row(const cv::Mat& S, double dxp, double dyp, int j, float* out, bool add) const;
+  /// Displacement (raster px) of L from the segment's reference (specimen sd, gripper gd);
+  /// false when it leaves the segment's motion margin.
+  bool displacement_fits(const LineState& L, double& sdx, double& sdy, double& gdx,
+                         double& gdy) const;
+  /// Bilinear read of raster S at render point (x, y) of the current segment.
+  float read_point(const cv::Mat& S, double x, double y) const;
 
   const RenderJob* job_ = nullptr;
   int W_ = 0, H_ = 0, q_ = 1, k_ = 1, m_ = 0;

@@ -820,6 +820,33 @@ cv::Mat World::true_height_map_um() const {
   return out;
 }
 
+// ---------------------------------------------------------------------------------------------
+// External scan support (world_beam.cpp samples the detector with these)
+
+RenderJob World::beam_job(std::int64_t t0_ns) const {
+  std::lock_guard lk(mu_);
+  auto& I = *impl_;
+  // The frame header and its sequence number are not wanted: the image server numbers an
+  // external scan's frames.
+  const std::uint64_t sequence = I.sequence;
+  core::FrameHeader unused;
+  RenderJob job = I.snapshot(cfg_, curve_, t0_ns, unused);
+  I.sequence = sequence;
+  return job;
+}
+
+LineState World::beam_line_state(std::int64_t t_ns) const {
+  std::lock_guard lk(mu_);
+  const double phi = cfg_.stage_rotation_deg * kDeg;
+  return impl_->line_state(t_ns, std::cos(phi), std::sin(phi));
+}
+
+void World::record_external_frame(double snr_db) {
+  std::lock_guard lk(mu_);
+  ++impl_->frames;
+  impl_->last_snr_db = snr_db;
+}
+
 double World::best_focus_step_for_region(const cv::Rect& roi) const {
   const cv::Mat hm = true_height_map_um();
   const cv::Rect r = roi & cv::Rect(0, 0, hm.cols, hm.rows);

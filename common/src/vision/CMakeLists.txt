@@ -16,6 +16,7 @@ semservo_add_library(vision
     surface_fit.cpp
     depth_from_focus.cpp
     destripe.cpp
+    scan_geometry.cpp
   DEPS
     semservo::core
     opencv_core

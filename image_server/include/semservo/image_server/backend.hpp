@@ -1,6 +1,6 @@
 #pragma once
-/// Scan backends of the image server: what produces frames. `--backend synthetic|sim` picks one
-/// through make_backend() (src/backend_factory.cpp).
+/// Scan backends of the image server: what produces frames. `--backend synthetic|sim|external-scan`
+/// picks one through make_backend() (src/backend_factory.cpp).
 #include <cstdint>
 #include <functional>
 #include <map>
@@ -10,6 +10,7 @@
 
 #include <opencv2/core.hpp>
 
+#include "semservo/config/config.hpp"
 #include "semservo/hw/scan_controller.hpp"
 
 namespace semservo::sim {
@@ -19,11 +20,14 @@ class World;
 namespace semservo::image_server {
 
 struct BackendOptions {
-  std::string kind = "sim";  ///< "sim" (default, simulated SEM with truth) or "synthetic"
-  bool real_time = true;     ///< pace scans by dwell x pixels; false: virtual time, no sleeping
-  int bit_depth = 8;         ///< frame depth, 8 or 16
-  std::uint64_t seed = 1;    ///< noise seed (deterministic runs)
-  std::string config_file;   ///< the daemon's TOML file, for backends with their own tables
+  /// "sim" (default, simulated SEM with truth), "synthetic" or "external-scan" (a DAQ plays
+  /// semservo's own scan, a column driver sets the microscope: `external_scan`)
+  std::string kind = "sim";
+  bool real_time = true;    ///< pace scans by dwell x pixels; false: virtual time, no sleeping
+  int bit_depth = 8;        ///< frame depth, 8 or 16
+  std::uint64_t seed = 1;   ///< noise seed (deterministic runs)
+  std::string config_file;  ///< the daemon's TOML file, for backends with their own tables
+  config::Config::ExternalScan external_scan;  ///< [external_scan], --daq, --column
 };
 
 /// A constructed backend. `truth_json` and `true_height_map_um` are empty unless the backend is

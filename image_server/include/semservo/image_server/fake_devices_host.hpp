@@ -2,6 +2,7 @@
 /// Fake serial devices hosted by the image server on the simulator backend: a fake NV 40/3 and
 /// a fake MM3A on pseudo-terminals, wired to the same sim::World that renders the frames, so a
 /// control server driving the "stage" on the printed PTY moves the specimen under the beam.
+/// A fake Zeiss RemCon32 column acts on the World's column parameters the same way.
 #include <memory>
 #include <string>
 
@@ -17,7 +18,9 @@ namespace semservo::image_server {
 class FakeDevicesHost {
  public:
   /// Starts the fakes on `world` and, when `dir` is not empty, writes `dir/devices.json`
-  /// ({"nv40": "/dev/pts/N", "mm3a": "/dev/pts/M"}), creating `dir` if needed. Errors name
+  /// ({"nv40": "/dev/pts/N", "mm3a": "/dev/pts/M", "remcon": "/dev/pts/K"}) and the symlink
+  /// `dir/remcon` to the RemCon32 fake (so `--column remcon:DIR/remcon` finds it), creating
+  /// `dir` if needed. Errors name
   /// the device or the file that failed.
   static core::Result<std::unique_ptr<FakeDevicesHost>> start(std::shared_ptr<sim::World> world,
                                                               const std::string& dir);
@@ -27,7 +30,8 @@ class FakeDevicesHost {
 
   std::string nv40_path() const;
   std::string mm3a_path() const;
-  /// Closes both pseudo-terminals (drivers see a hang-up).
+  std::string remcon_path() const;
+  /// Closes the pseudo-terminals (drivers see a hang-up).
   void stop();
 
  private:

@@ -118,6 +118,25 @@ struct Config {
         (hw::kNv40OutputRange.max_v - hw::kNv40OutputRange.min_v) * hw::kNv40UmPerV;
   } devices;
 
+  /// [external_scan]: the external-scan backend (docs/instruments.md): the DAQ that plays the
+  /// scan, the column driver, wiring, safe limits and timing.
+  struct ExternalScan {
+    std::string daq = "sim";       ///< "sim" or "comedi:/dev/comediN" (--daq)
+    std::string column = "none";   ///< "none", "remcon:/dev/ttyS0", "remcon-tcp:HOST:PORT"
+    std::string calibration_file;  ///< field volts per magnification; empty = +-4.85 V
+    double field_width_um_at_mag1 = 212.3 * 512;
+    std::int64_t ao_x_channel = 0, ao_y_channel = 1, ai_se_channel = 0;
+    double ao_min_v = -10, ao_max_v = 10, ai_min_v = -10, ai_max_v = 10;
+    double safe_min_v = -10, safe_max_v = 10;  ///< both scan inputs
+    double video_min_v = 0, video_max_v = 0;   ///< detector video range; equal = the AI range
+    double settle_us = 0, frame_settle_us = 0;
+    bool settle_run_up = false;  ///< the settle runs up to the line start instead of holding
+    std::int64_t oversampling = 1;
+    bool serpentine = false;
+    double focus_curve_z0_mm = 10;
+    std::int64_t io_timeout_ms = 2000;
+  } external_scan;
+
   /// [scan]: initial SEM parameters (hw::scan_param_specs names), validated by the backend.
   std::map<std::string, double> scan;
   /// [tasks.NAME]: default parameters of task NAME, checked by the task runner.

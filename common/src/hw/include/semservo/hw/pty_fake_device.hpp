@@ -65,11 +65,15 @@ class PtyFakeDevice {
   /// Answers one request; nullopt for commands that have no reply. Called on the fake's thread
   /// with the device mutex held.
   virtual std::optional<std::string> handle_request(const std::string& request) = 0;
+  /// Writes one reply line (plus the reply terminator) at once, from handle_request(), for
+  /// devices that answer in several lines with pauses between them. Honours silence and garbage.
+  void send_now(const std::string& line);
   /// Guards the derived device's state against concurrent inspection from tests.
   mutable std::mutex device_mu_;
 
  private:
   void run();
+  void write_all(const std::string& bytes);
 
   char request_terminator_;
   std::string reply_terminator_;

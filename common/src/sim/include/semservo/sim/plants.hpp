@@ -2,8 +2,12 @@
 /// Adapters that let the fake devices act on the simulated World: a fake NV 40/3 wired to
 /// SimPiezoPlant moves the specimen under the beam; the MM3A and the gripper likewise.
 #include <atomic>
+#include <map>
 #include <memory>
+#include <mutex>
+#include <string>
 
+#include "semservo/hw/column.hpp"
 #include "semservo/hw/plants.hpp"
 #include "semservo/sim/world.hpp"
 
@@ -44,6 +48,34 @@ class SimGripperPlant final : public hw::GripperPlant {
  private:
   std::shared_ptr<World> world_;
   std::atomic<double> v_{0.0};
+};
+
+/// The column parameters of the World (World::get_param/set_param: magnification, wd_mm,
+/// beam_kv, ...), for the fake RemCon32. The World has no blanking or external-scan switch:
+/// "blanked" and "external_scan" are kept here (0/1) and change nothing in the rendered frames.
+class WorldColumnPlant final : public hw::ColumnPlant {
+ public:
+  explicit WorldColumnPlant(std::shared_ptr<World> world) : world_(std::move(world)) {}
+  core::Result<double> get(std::string_view name) const override {
+    std::lock_guard lock(mu_);
+    if (auto it = local_.find(name); it != local_.end()) return it->second;
+    return world_->get_param(name);
+  }
+  core::Status set(std::string_view name, double value) override {
+    std::lock_guard lock(mu_);
+    if (auto it = local_.find(name); it != local_.end()) {
+      if (value != 0 && value != 1)
+        return {core::Errc::out_of_range, std::string(name) + ": value must be 0 or 1"};
+      it->second = value;
+      return {};
+    }
+    return world_->set_param(name, value);
+  }
+
+ private:
+  std::shared_ptr<World> world_;
+  mutable std::mutex mu_;
+  std::map<std::string, double, std::less<>> local_{{"blanked", 0.0}, {"external_scan", 0.0}};
 };
 
 }  // namespace semservo::sim

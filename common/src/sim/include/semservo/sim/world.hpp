@@ -8,6 +8,7 @@
 #include <mutex>
 #include <opencv2/core.hpp>
 #include <optional>
+#include <span>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -22,6 +23,7 @@
 namespace semservo::sim {
 
 struct RenderJob;
+struct LineState;
 class ScanTimeline;
 
 /// Scriptable faults ("unstable conditions", broken links and actuators).
@@ -239,6 +241,29 @@ class World {
   /// Current bias of the fault plan's brightness/contrast ramps (percent points).
   double fault_brightness_delta() const;
 
+  // --- external scan (world_beam.cpp): the detector sampled where a DAQ puts the beam ---
+  /// One beam position in field fractions: -1..1 spans the full field width at the
+  /// magnification in force (y the same length, so the field is square), x right, y down, in
+  /// the scan coils' axes (the lens rotation turns them on the specimen).
+  struct BeamPoint {
+    float x = 0, y = 0;
+  };
+  /// The detector's video level (0 black .. 1 white, before clipping) of samples i = 0..n-1,
+  /// sample i with the beam at pos[i] during [t0_ns + i dt_ns, t0_ns + (i + 1) dt_ns):
+  /// `measured` with the shot noise of the electrons collected in dt_ns and the detector noise
+  /// of that bandwidth, `clean` its noise-free twin. The specimen, stage, drift, gripper, focus,
+  /// astigmatism, charging, beam current, brightness and contrast are rendered as acquire()
+  /// renders them, on a grid of `raster_width` positions over the field width (pass the scan's
+  /// pixel pitch); the World's own scan parameters (size, dwell, repeats, scan rotation, beam
+  /// shift) are not used: the waveform carries the geometry. `noise_seed` picks the noise draws.
+  /// Moves no clock. Errors name a size mismatch or an impossible raster_width or dt_ns.
+  core::Status sample_beam(std::span<const BeamPoint> pos, std::int64_t t0_ns, double dt_ns,
+                           double raster_width, std::uint64_t noise_seed, std::span<float> measured,
+                           std::span<float> clean) const;
+  /// Counts a frame scanned from outside (an external scan) and records its true SNR (dB,
+  /// from its noise-free twin), so truth() answers for it as for an acquired frame.
+  void record_external_frame(double snr_db);
+
  private:
   struct Impl;
   /// Renders the frame's lines pass by pass at the times `timeline` scans them; returns the
@@ -246,6 +271,11 @@ class World {
   /// interrupted in real time).
   core::Result<double> scan_lines(const RenderJob& job, const ScanTimeline& timeline,
                                   cv::Mat& image, Truth::Noise& noise);
+  /// The render job of an external-scan sample at t0_ns (world_beam.cpp uses it): the job a
+  /// frame starting then would get, without taking a sequence number.
+  RenderJob beam_job(std::int64_t t0_ns) const;
+  /// Scene displacement (stage, drift, manipulator) at time t_ns, as acquire() samples it.
+  LineState beam_line_state(std::int64_t t_ns) const;
   /// Sleeps in 200 us steps until done(); false once interrupt() was called.
   template <class Done>
   bool sleep_until(Done&& done) const;
