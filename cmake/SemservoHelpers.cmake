@@ -51,10 +51,39 @@ function(semservo_add_test name)
     PROPERTIES ENVIRONMENT "SEMSERVO_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
 endfunction()
 
-# semservo_add_benchmark(NAME SOURCES ... DEPS ...): a Google Benchmark program under tools/bench.
+# semservo_add_benchmark(NAME SOURCES ... DEPS ... [SMOKE_FILTER regex]): a Google Benchmark
+# program under tools/bench. It is also listed for its smoke test (semservo_add_benchmark_smokes).
 function(semservo_add_benchmark name)
-  cmake_parse_arguments(ARG "" "" "SOURCES;DEPS" ${ARGN})
+  cmake_parse_arguments(ARG "" "SMOKE_FILTER" "SOURCES;DEPS" ${ARGN})
   add_executable(${name} ${ARG_SOURCES})
   target_link_libraries(${name} PRIVATE benchmark::benchmark ${ARG_DEPS})
   semservo_warnings(${name})
+  set_property(GLOBAL APPEND PROPERTY SEMSERVO_BENCHMARKS ${name})
+  set_property(GLOBAL PROPERTY SEMSERVO_BENCHMARK_SMOKE_FILTER_${name} "${ARG_SMOKE_FILTER}")
+endfunction()
+
+# One smoke test `bench_smoke.NAME` (label bench_smoke) per benchmark program: every row (or those
+# its SMOKE_FILTER selects) once with a tiny min_time and SEMSERVO_BENCH_SMOKE=1, so a broken
+# benchmark or a peer row that cannot be measured (the program exits non-zero) fails the suite.
+# The figures of a smoke run mean nothing. Called where testing is enabled (tests/).
+function(semservo_add_benchmark_smokes)
+  get_property(names GLOBAL PROPERTY SEMSERVO_BENCHMARKS)
+  foreach(name IN LISTS names)
+    get_property(f GLOBAL PROPERTY SEMSERVO_BENCHMARK_SMOKE_FILTER_${name})
+    set(filter)
+    if(f)
+      set(filter "--benchmark_filter=${f}")
+    endif()
+    add_test(NAME bench_smoke.${name} COMMAND ${name} --benchmark_min_time=0.001 ${filter})
+    set_tests_properties(bench_smoke.${name} PROPERTIES LABELS bench_smoke TIMEOUT 120
+      ENVIRONMENT SEMSERVO_BENCH_SMOKE=1)
+  endforeach()
+  # A peer row that cannot be measured makes its program exit 1, saying so.
+  if(TARGET bench_quality)
+    add_test(NAME bench_smoke.peer_failure_exits_nonzero COMMAND sh -c
+      "out=$(\"$0\" --benchmark_filter=BM_Peer_SnrDefault --benchmark_min_time=0.001 2>&1); rc=$?; echo \"$out\"; [ $rc -eq 1 ] && echo \"$out\" | grep -q 'could not be measured'"
+      $<TARGET_FILE:bench_quality>)
+    set_tests_properties(bench_smoke.peer_failure_exits_nonzero PROPERTIES LABELS bench_smoke
+      TIMEOUT 60 ENVIRONMENT "SEMSERVO_BENCH_SMOKE=1;SEMSERVO_BENCH_BREAK_PEER=1")
+  endif()
 endfunction()

@@ -6,6 +6,7 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "bench_common.hpp"
 #include "semservo/control/autofocus.hpp"
 #include "semservo/vision/focus_stack.hpp"
 #include "semservo/vision/sharpness.hpp"
@@ -84,4 +85,4 @@ BENCHMARK(BM_ShapeFromFocusStack)->Arg(6)->Arg(11)->Unit(benchmark::kMillisecond
 
 }  // namespace
 
-BENCHMARK_MAIN();
+SEMSERVO_BENCH_MAIN()

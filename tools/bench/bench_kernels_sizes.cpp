@@ -2,8 +2,8 @@
 // the thesis' median method, beside a medianBlur-based peer), each sharpness function, phase
 // correlation (beside OpenCV's phaseCorrelate), ORB homography, the correction warp, the
 // photometric feature with its interaction matrix and one Levenberg-Marquardt step, and shape
-// from focus per 11-image stack. One call per iteration on a textured, noisy image.
-// OpenCV runs single-threaded so the CPU column is the single-core cost.
+// from focus per 11-image stack (512 and 1024). One call per iteration on a textured, noisy image.
+// OpenCV runs single-threaded (bench_common.hpp) so the CPU column is the single-core cost.
 #include <benchmark/benchmark.h>
 
 #include <cmath>
@@ -12,6 +12,7 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "bench_common.hpp"
 #include "semservo/control/servo.hpp"
 #include "semservo/vision/focus_stack.hpp"
 #include "semservo/vision/registration.hpp"
@@ -46,10 +47,6 @@ void sizes(benchmark::internal::Benchmark* b) {
   for (int n : {512, 1024, 2048, 4096}) b->Arg(n);
   b->Unit(benchmark::kMillisecond);
 }
-
-struct Single {
-  Single() { cv::setNumThreads(1); }
-} single_thread;
 
 void BM_Snr_Default(benchmark::State& s) {
   const auto img = texture(static_cast<int>(s.range(0)));
@@ -166,8 +163,13 @@ void BM_ShapeFromFocusStack11(benchmark::State& s) {
   }
   for (auto _ : s) benchmark::DoNotOptimize(vision::shape_from_focus(stack, wd));
 }
-BENCHMARK(BM_ShapeFromFocusStack11)->Apply(sizes)->Iterations(1);
+// 512 and 1024 only: one 4096 stack takes minutes of CPU, beyond the run's budget.
+BENCHMARK(BM_ShapeFromFocusStack11)
+    ->Arg(512)
+    ->Arg(1024)
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(1);
 
 }  // namespace
 
-BENCHMARK_MAIN();
+SEMSERVO_BENCH_MAIN()

@@ -4,16 +4,19 @@
 // -> a loop thread waiting for the frame (as a task does) -> phase correlation against the
 // reference -> Fourier servo law -> NV 40/3 driver formatting and writing `set` commands (to a
 // scripted line, so no serial transmission time is included). Manual time = that latency; the
-// counters split it into delivery (scan end -> frame in the loop) and compute+command.
+// counters split it into delivery (scan end -> frame in the loop) and compute+command; p50_ms,
+// p99_ms and max_ms are the latency's distribution over the run.
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <memory>
+#include <vector>
 
 #include <spdlog/spdlog.h>
 
+#include "bench_common.hpp"
 #include "semservo/control/servo.hpp"
 #include "semservo/control_server/control_server.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
@@ -84,6 +87,7 @@ void BM_LoopLatency_ScanEndToCommand(benchmark::State& state) {
   control::FourierServo law(cal);
   std::uint64_t last = (*first)->header.sequence;
   double delivery_s = 0, compute_s = 0;
+  std::vector<double> latency_ms;
   double target_v = 50.0;
   for (auto _ : state) {
     auto f = control.link().wait_for_frame(last, 0, 5000ms);
@@ -106,20 +110,32 @@ void BM_LoopLatency_ScanEndToCommand(benchmark::State& state) {
     delivery_s += static_cast<double>(got_ns - (*f)->header.scan_end_ns) * 1e-9;
     compute_s += static_cast<double>(command_ns - got_ns) * 1e-9;
     state.SetIterationTime(latency);
+    latency_ms.push_back(latency * 1e3);
   }
   const double it = static_cast<double>(std::max<std::int64_t>(1, state.iterations()));
   state.counters["delivery_ms"] = delivery_s / it * 1e3;
   state.counters["compute_command_ms"] = compute_s / it * 1e3;
+  if (!latency_ms.empty()) {
+    std::sort(latency_ms.begin(), latency_ms.end());
+    const auto at = [&](double q) {
+      return latency_ms[std::min(
+          latency_ms.size() - 1,
+          static_cast<std::size_t>(q * static_cast<double>(latency_ms.size())))];
+    };
+    state.counters["p50_ms"] = at(0.50);
+    state.counters["p99_ms"] = at(0.99);
+    state.counters["max_ms"] = latency_ms.back();
+  }
   control.stop();
   image.stop();
 }
 BENCHMARK(BM_LoopLatency_ScanEndToCommand)
     ->Arg(512)
     ->Arg(1024)
-    ->Iterations(100)
+    ->Iterations(semservo::bench::iterations(300))
     ->UseManualTime()
     ->Unit(benchmark::kMillisecond);
 
 }  // namespace
 
-BENCHMARK_MAIN();
+SEMSERVO_BENCH_MAIN()

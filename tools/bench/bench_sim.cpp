@@ -1,29 +1,27 @@
-// Simulator render speed: one core, frames of flat specimens with probe blur and noise, compared
-// with the scan time the frame simulates (thesis eq. 2.2) at the default dwell.
+// Simulator render speed: frames of flat specimens with probe blur and noise, compared with the
+// scan time the frame simulates (thesis eq. 2.2) at the default dwell. OpenCV is pinned to one
+// thread; cpu_ms is the process CPU time per frame (every thread counted), as is the row's CPU
+// column (MeasureProcessCPUTime).
 #include <benchmark/benchmark.h>
 
-#include <ctime>
-
+#include "bench_common.hpp"
 #include "semservo/sim/world.hpp"
 
 using namespace semservo;
 
 namespace {
 
-double thread_cpu_ms() {
-  timespec ts{};
-  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
-  return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
-}
+/// Process CPU time (every thread the render may use), ms. OpenCV is pinned to one thread.
+double cpu_ms_now() { return semservo::bench::process_cpu_s() * 1e3; }
 
-/// One warm-up frame, then thread CPU time per acquire() as `cpu_ms`.
+/// One warm-up frame, then process CPU time per acquire() as `cpu_ms`.
 void time_acquire(benchmark::State& state, sim::World& w) {
   (void)w.acquire();
   double cpu_ms = 0;
   for (auto _ : state) {
-    const double c0 = thread_cpu_ms();
+    const double c0 = cpu_ms_now();
     benchmark::DoNotOptimize(w.acquire());
-    cpu_ms += thread_cpu_ms() - c0;
+    cpu_ms += cpu_ms_now() - c0;
   }
   state.counters["cpu_ms"] = cpu_ms / static_cast<double>(state.iterations());
 }
@@ -38,9 +36,9 @@ void render(benchmark::State& state, const char* specimen) {
   (void)w.acquire();  // warm caches and lazy tables
   double scan_s = 0, cpu_ms = 0;
   for (auto _ : state) {
-    const double c0 = thread_cpu_ms();
+    const double c0 = cpu_ms_now();
     auto f = w.acquire();
-    cpu_ms += thread_cpu_ms() - c0;
+    cpu_ms += cpu_ms_now() - c0;
     if (!f) state.SkipWithError(f.error().message().c_str());
     benchmark::DoNotOptimize(f);
     scan_s = ((*f)->header.scan_end_ns - (*f)->header.scan_start_ns) * 1e-9;
@@ -112,4 +110,4 @@ BENCHMARK(BM_render_stepped)
     ->Arg(32)
     ->Unit(benchmark::kMillisecond)
     ->MeasureProcessCPUTime();
-BENCHMARK_MAIN();
+SEMSERVO_BENCH_MAIN()

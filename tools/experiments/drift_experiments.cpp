@@ -788,6 +788,10 @@ int main(int argc, char** argv) {
     evolution(md, out, seed, frames, 8000, false);
     artimagen(md, fs::path(SEMSERVO_SOURCE_DIR_DEFAULT) / ".." / "shared" / "artimagen-dev");
     md << jitter_section(seed, pairs) << "\n";
+    // "## Speed" comes from the benchmark programs, not from this run: kept as it was.
+    const std::string speed =
+        experiments::doc_section(experiments::read_text(out / "drift.md"), "## Speed");
+    if (!speed.empty()) md << "\n" << speed;
     std::ofstream(out / "drift.md") << md.str();
     std::printf("wrote %s\n", (out / "drift.md").string().c_str());
   } catch (const std::exception& e) {

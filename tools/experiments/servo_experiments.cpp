@@ -26,19 +26,22 @@
 #include "doc_section.hpp"
 #include "semservo/control/hysteresis.hpp"
 #include "semservo/control/servo.hpp"
-#include "semservo/hw/fake_nv40.hpp"
-#include "semservo/hw/nv40_serial_stage.hpp"
 #include "semservo/io/plot.hpp"
-#include "semservo/sim/plants.hpp"
-#include "semservo/sim/world.hpp"
 #include "semservo/vision/registration.hpp"
+#include "servo_rig.hpp"
 
 namespace {
 
 using namespace semservo;
-using control::HysteresisModel;
 using control::PiCompensator;
 using Eigen::Vector2d;
+using experiments::AxisSweep;
+using experiments::Condition;
+using experiments::HysteresisResult;
+using experiments::Positioner;
+using experiments::RunResult;
+using experiments::shift_px;
+using Rig = experiments::ServoRig;
 
 const char* kCommand = "build/tools/experiments/servo_experiments --out docs/results";
 
@@ -50,137 +53,12 @@ io::PlotOptions plot_spec(std::string title, std::string x_label, std::string y_
   return p;
 }
 
-[[noreturn]] void die(const std::string& what) {
-  fmt::print(stderr, "servo_experiments: {}\n", what);
-  std::exit(1);
-}
-
-/// The simulated SEM with its piezo stage behind the NV 40/3 driver -> PTY -> fake amplifier.
-class Rig {
- public:
-  Rig(double magnification, double dwell_ns, std::uint64_t seed, double jitter_px_rms = 0) {
-    sim::WorldConfig cfg;
-    cfg.specimen = "microparts";
-    cfg.drift = "none";  // accuracy is measured against the stage; drift would move the target
-    cfg.seed = seed;
-    cfg.magnification = magnification;
-    cfg.artefacts.jitter_px_rms = jitter_px_rms;  // scan-line jitter (0 = none)
-    world_ = std::make_shared<sim::World>(cfg);
-    set_param("dwell_ns", dwell_ns);
-    set_param("focus_step", std::round(world_->truth().best_focus_step));
-    fake_ = std::make_unique<hw::FakeNv40>(std::make_shared<sim::SimPiezoPlant>(world_));
-    if (auto st = fake_->start(); st) die(st.message());
-    hw::Nv40Config nv;
-    nv.axis_count = 2;
-    stage_ =
-        std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(fake_->device_path()), nv);
-    if (auto st = stage_->connect(); st) die(st.message());
-    if (auto st = stage_->enable(); st) die(st.message());
-  }
-  ~Rig() {
-    stage_.reset();
-    fake_->stop();
-  }
-
-  void set_param(const char* name, double v) {
-    if (auto st = world_->set_param(name, v); st) die(st.message());
-  }
-  /// Commands both axes through the driver; returns the voltages actually sent.
-  Vector2d set_v(const Vector2d& v) {
-    Vector2d out;
-    for (int a = 0; a < 2; ++a) {
-      auto r = stage_->set_voltage_v(a, v[a]);
-      if (!r) die(r.error().message());
-      out[a] = *r;
-    }
-    last_command_ns_ = world_->now_ns();
-    world_->advance_time_s(kSettleNs * 2e-9);  // wait for the stage to settle before scanning
-    return out;
-  }
-  /// A frame whose scan started after the last command settled (the stage settles in ms).
-  cv::Mat frame() {
-    for (int tries = 0; tries < 3; ++tries) {
-      auto f = world_->acquire();
-      if (!f) die(f.error().message());
-      if (control::frame_is_fresh((*f)->header.scan_start_ns, last_command_ns_, kSettleNs)) {
-        last_seq_ = (*f)->header.sequence;
-        cv::Mat img;
-        (*f)->image.convertTo(img, CV_32F);
-        return img;
-      }
-    }
-    die("no fresh frame after a stage command");
-  }
-  Vector2d truth_um() const {
-    const auto t = world_->true_stage_um();
-    return {t[0], t[1]};
-  }
-  double pixel_um() const { return world_->truth().pixel_size_nm * 1e-3; }
-  double snr_db() const { return world_->truth().snr_db; }
-  std::uint64_t last_seq() const { return last_seq_; }
-  sim::World& world() { return *world_; }
-
- private:
-  static constexpr std::int64_t kSettleNs = 5'000'000;
-  std::shared_ptr<sim::World> world_;
-  std::unique_ptr<hw::FakeNv40> fake_;
-  std::unique_ptr<hw::Nv40SerialStage> stage_;
-  std::int64_t last_command_ns_ = 0;
-  std::uint64_t last_seq_ = 0;
-};
-
-/// Phase correlation between two frames (the registration the Fourier method uses).
-Vector2d shift_px(vision::PhaseCorrelator& pc, const cv::Mat& cur) {
-  const auto r = pc.estimate(cur);
-  if (!r.ok) return {NAN, NAN};
-  return {r.dx_px, r.dy_px};
-}
-
 struct Report {
   std::ostringstream md;
   std::string out_dir;
 };
 
 // ------------------------------------------------------------------ hysteresis
-
-struct AxisSweep {
-  std::vector<double> v, d_image_um, d_true_um;
-  cv::Mat ref;         ///< the sweep's first frame (its zero)
-  Vector2d dir{1, 0};  ///< direction of the axis on screen
-  double t0_um = 0;    ///< true stage position at the first frame (scoring only)
-};
-
-/// Sweeps one axis -19 -> 110 -> -19 V in 1 V steps, measuring the displacement by phase
-/// correlation against the first frame (the simulator's truth only plays the interferometer).
-AxisSweep sweep_axis(Rig& rig, int axis) {
-  AxisSweep s;
-  rig.set_v({-19, -19});
-  const cv::Mat ref = rig.frame();
-  vision::PhaseCorrelator pc;
-  pc.set_reference(ref);
-  const Vector2d t0 = rig.truth_um();
-  std::vector<Vector2d> shifts;
-  for (double v : control::sweep_voltages()) {
-    Vector2d cmd(-19, -19);
-    cmd[axis] = v;
-    rig.set_v(cmd);
-    shifts.push_back(shift_px(pc, rig.frame()));
-    s.v.push_back(v);
-    s.d_true_um.push_back(rig.truth_um()[axis] - t0[axis]);
-  }
-  // Direction of this axis on screen: the shift at the top of the sweep.
-  const auto top = static_cast<std::size_t>(std::max_element(s.v.begin(), s.v.end()) - s.v.begin());
-  const Vector2d dir = shifts[top].normalized();
-  for (const auto& sh : shifts) s.d_image_um.push_back(sh.dot(dir) * rig.pixel_um());
-  s.ref = ref;
-  s.dir = dir;
-  s.t0_um = t0[axis];
-  return s;
-}
-
-struct HysteresisResult {
-  HysteresisModel model[2];
-};
 
 HysteresisResult run_hysteresis(Report& r, bool quick) {
   r.md
@@ -197,12 +75,10 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
   std::vector<io::PlotSeries> loops;
   AxisSweep sweeps[2];
   for (int axis = 0; axis < 2; ++axis) {
-    sweeps[axis] = sweep_axis(rig, axis);
+    sweeps[axis] = experiments::sweep_axis(rig, axis);
     const auto& s = sweeps[axis];
     const double loop = control::loop_width_fraction(s.v, s.d_true_um);
-    control::PiIdentificationOptions io;
-    io.operators = 32;  // 2 V threshold spacing: small reversals (servo steps) need fine operators
-    out.model[axis] = control::identify_prandtl_ishlinskii(s.v, s.d_image_um, io);
+    out.model[axis] = experiments::identify_pi(s);
     const auto pred = control::simulate(out.model[axis], s.v);
     const auto poly = control::fit_sweep_polynomials(s.v, s.d_image_um);
     // Polynomial model error in displacement: invert V(d) on each branch by bisection.
@@ -359,60 +235,6 @@ HysteresisResult run_hysteresis(Report& r, bool quick) {
 
 // ------------------------------------------------------------------ servo runs
 
-/// Per-axis compensators fed every voltage the rig commands, so the models track the history.
-struct Positioner {
-  Rig& rig;
-  PiCompensator cx, cy;
-  /// The world starts on the lower branch at -20 V (as after a long rest coming down).
-  Positioner(Rig& r, const HysteresisResult& h) : rig(r), cx(h.model[0]), cy(h.model[1]) {
-    rig.set_v({-19, -19});
-    cx.reset(-19);
-    cy.reset(-19);
-  }
-  Vector2d set_v(const Vector2d& v) {
-    const Vector2d sent = rig.set_v(v);
-    cx.observe_voltage(sent.x());
-    cy.observe_voltage(sent.y());
-    return sent;
-  }
-  Vector2d predicted_um() const { return {cx.predicted_um(), cy.predicted_um()}; }
-  Vector2d move_to_um(const Vector2d& d) {
-    const Vector2d v(cx.voltage_for_um(d.x()), cy.voltage_for_um(d.y()));
-    return rig.set_v(v);
-  }
-};
-
-control::StageImageCalibration calibrate(Positioner& pos, double step_um) {
-  control::StageCalibrationPlan plan(step_um);
-  const Vector2d d0 = pos.predicted_um();
-  vision::PhaseCorrelator pc;
-  pc.set_reference(pos.rig.frame());
-  while (auto target = plan.next_target_um()) {
-    pos.move_to_um(d0 + *target);
-    plan.tell_shift_px(shift_px(pc, pos.rig.frame()));
-  }
-  pos.move_to_um(d0);
-  return plan.result();
-}
-
-struct Condition {
-  std::string name;
-  double mag, dwell_ns;
-  Vector2d desired_v, start_v;
-  bool unstable;
-  double jitter_px_rms = 0;  ///< scan-line jitter of every frame
-};
-
-struct RunResult {
-  Vector2d err_um{NAN, NAN};
-  double err_px = NAN;
-  int iterations = 0;
-  std::string state;
-  double snr_db = NAN;             ///< true SNR of I*
-  std::vector<double> est_error;   ///< per iteration (px)
-  std::vector<double> true_error;  ///< per iteration (px)
-};
-
 enum class Method { photometric, photometric_raw, fourier };
 const char* method_name(Method m) {
   return m == Method::fourier       ? "Fourier"
@@ -427,101 +249,22 @@ RunResult servo_run(const Condition& c, Method method, const HysteresisResult& h
                     std::uint64_t seed, std::ofstream& log) {
   Rig rig(c.mag, c.dwell_ns, seed, c.jitter_px_rms);
   Positioner pos(rig, hyst);
-  // Teach by showing: go to the desired position, calibrate cVp there (mid-range, so the +- moves
-  // stay inside the voltage limits), record I*, return to the start.
-  pos.set_v(c.desired_v);
-  const auto calib = calibrate(pos, c.mag >= 600 ? 2.0 : 5.0);
-  rig.world().advance_time_s(10);  // the operator records I* once the platform has crept to rest
-  const Vector2d before = rig.truth_um();
-  const cv::Mat desired = rig.frame();
-  const Vector2d p_star = 0.5 * (before + rig.truth_um());  // the stage during I*'s scan
-  const double snr_db = rig.snr_db();
-  pos.set_v(c.start_v);
-
-  std::unique_ptr<control::PhotometricServo> photo;
-  if (method != Method::fourier) {
+  const experiments::Taught taught = experiments::teach(pos, c);
+  pos.set_v(c.start_v);  // return to the start
+  std::unique_ptr<experiments::ServoLaw> law;
+  if (method == Method::fourier) {
+    law = std::make_unique<experiments::FourierLaw>(taught);
+  } else {
     control::PhotometricOptions po;
     if (method == Method::photometric_raw) po.normalise = false;  // the thesis' raw intensities
-    photo = std::make_unique<control::PhotometricServo>(desired, calib, po);
+    law = std::make_unique<experiments::PhotometricLaw>(taught, po);
   }
-  control::FourierServo fourier(calib);
-  vision::PhaseCorrelator pc;
-  pc.set_reference(desired);
   control::ConvergenceOptions co;
   co.threshold_px = threshold_px(method);
   co.max_iterations = 20;
   co.max_error_px = 400;
-  control::ConvergenceMonitor monitor(co);
-  control::DisplacementIntegrator integ(pos.predicted_um());
-  RunResult out;
-  Vector2d last_mid_um = rig.truth_um();
-  bool stopped = false;
-  for (int k = 0; k < co.max_iterations && monitor.state() == control::ServoState::running; ++k) {
-    if (c.unstable) {  // +-30 % brightness and contrast changes during the run
-      rig.set_param("brightness", 50 + 15 * std::sin(1.1 * k + 0.5));
-      rig.set_param("contrast", 50 + 15 * std::cos(0.8 * k));
-    }
-    const Vector2d scan_start_um = rig.truth_um();
-    const cv::Mat cur = rig.frame();
-    last_mid_um = 0.5 * (scan_start_um + rig.truth_um());  // where the stage was during the scan
-    Vector2d d_um;
-    double est = NAN, gain = NAN;
-    if (photo) {
-      const auto st = photo->step(cur);
-      d_um = st.d_um;
-      est = st.error_px;
-      gain = photo->options().lambda;
-    } else {
-      const auto reg = pc.estimate(cur);
-      if (!reg.ok) {
-        monitor.tell(0, false);
-        log << fmt::format("{},{},{},{},lost,,,,,{}\n", c.name, method_name(method), seed, k,
-                           reg.reason);
-        continue;
-      }
-      const auto st = fourier.step({reg.dx_px, reg.dy_px, 0.0}, 1.0);
-      d_um = st.d_um;
-      est = st.error_px;
-      gain = st.lambda;
-    }
-    if (std::getenv("SERVO_DEBUG"))
-      fmt::print("  k {} est {:.3f} true {:.3f} level {} d {:.2f} {:.2f}\n", k, est,
-                 ((rig.truth_um() - p_star) / rig.pixel_um()).norm(), photo ? photo->level() : -1,
-                 d_um.x(), d_um.y());
-    if (monitor.tell(est) != control::ServoState::running &&
-        monitor.state() != control::ServoState::failed) {
-      out.est_error.push_back(est);
-      stopped = true;
-      break;  // converged or diverged: stop without moving
-    }
-    const Vector2d true_err = (rig.truth_um() - p_star) / rig.pixel_um();
-    out.est_error.push_back(est);
-    out.true_error.push_back(true_err.norm());
-    const auto [lo_um, hi_um] = std::make_pair(Vector2d(pos.cx.peek_um(-20), pos.cy.peek_um(-20)),
-                                               Vector2d(pos.cx.peek_um(130), pos.cy.peek_um(130)));
-    integ.tell_displacement(d_um);  // eq. 5.27
-    integ.clamp(lo_um, hi_um);
-    const Vector2d d_new = integ.displacement_um();
-    const Vector2d v = pos.move_to_um(d_new);
-    log << fmt::format("{},{},{},{},{},{:.3f},{:.3f},{:.4f},{:.3f},{:.2f}\n", c.name,
-                       method_name(method), seed, k, rig.last_seq(), v.x(), v.y(), est, gain,
-                       rig.snr_db());
-  }
-  // Final position: where the stage was during the frame that ended the run, or after the last
-  // move when the iteration budget ran out.
-  Vector2d final_um = last_mid_um;
-  if (!stopped) {
-    rig.world().advance_time_s(0.01);
-    final_um = rig.truth_um();
-  }
-  const Vector2d e_um = final_um - p_star;
-  out.err_um = e_um.cwiseAbs();
-  out.err_px = e_um.norm() / rig.pixel_um();
-  out.iterations = monitor.iterations();
-  out.state = std::string(control::to_string(monitor.state()));
-  out.true_error.push_back(out.err_px);
-  out.snr_db = snr_db;
-  return out;
+  return experiments::servo_loop(pos, c, taught, *law, co, log,
+                                 fmt::format("{},{},{}", c.name, method_name(method), seed));
 }
 
 /// One table cell: the mean over its seeds' runs, the worst error and the stop states seen.
@@ -838,6 +581,10 @@ int main(int argc, char** argv) {
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   r.md << fmt::format("Run time {:.0f} s.\n\n", secs);
   r.md << servo_jitter_section(hyst, seeds, out);  // last: `jitter` replaces it in place
+  // The section visp_servo_experiment writes (run after this program) stays as it was.
+  const std::string visp =
+      experiments::doc_section(experiments::read_text(out + "/servo.md"), "## Beside ViSP");
+  if (!visp.empty()) r.md << "\n" << visp;
   std::ofstream(out + "/servo.md") << r.md.str();
   fmt::print("wrote {}/servo.md ({:.0f} s)\n", out, secs);
   return 0;

@@ -2,7 +2,10 @@
 // matching with a ratio test, RANSAC homography (the thesis' five steps), sub-pixel refinement.
 #include <algorithm>
 #include <chrono>
+#include <climits>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -18,13 +21,64 @@
 namespace semservo::vision::detail {
 
 cv::Mat to_normalised_u8(const cv::Mat& image, cv::Rect roi) {
-  const cv::Mat f = to_float(image, roi);
+  // Statistics and conversion straight from the stored type (8/16-bit or float): a float copy
+  // first would cost more than the rest.
+  cv::Mat region = image(roi);
+  if (region.depth() != CV_8U && region.depth() != CV_16U && region.depth() != CV_32F)
+    region = to_float(image, roi);
   cv::Scalar mean, sd;
-  cv::meanStdDev(f, mean, sd);
+  cv::meanStdDev(region, mean, sd);
   const double scale = sd[0] > 0 ? 40.0 / sd[0] : 0.0;
   cv::Mat u8;
-  f.convertTo(u8, CV_8U, scale, 128.0 - scale * mean[0]);
+  region.convertTo(u8, CV_8U, scale, 128.0 - scale * mean[0]);
   return u8;
+}
+
+namespace {
+
+/// Hamming distance of two binary descriptors of `words` 64-bit words.
+inline int hamming(const std::uint64_t* a, const std::uint64_t* b, int words) {
+  int d = 0;
+  for (int k = 0; k < words; ++k) d += __builtin_popcountll(a[k] ^ b[k]);
+  return d;
+}
+
+}  // namespace
+
+std::vector<std::vector<cv::DMatch>> knn2_hamming(const cv::Mat& query, const cv::Mat& train) {
+  // The two nearest neighbours of each query row among the train rows, as
+  // cv::BFMatcher(NORM_HAMMING).knnMatch(query, train, 2) (a tie for the best gives equal
+  // distances, which the ratio test refuses whichever index is kept), without its distance
+  // matrix: a few times faster on 500 x 500 ORB descriptors.
+  std::vector<std::vector<cv::DMatch>> out(static_cast<size_t>(query.rows));
+  if (train.cols != query.cols || train.empty()) return out;
+  const int words = (query.cols + 7) / 8;  // zero-padded to whole words (AKAZE: 61 bytes)
+  std::vector<std::uint64_t> q(static_cast<size_t>(query.rows) * words),
+      t(static_cast<size_t>(train.rows) * words);
+  for (int i = 0; i < query.rows; ++i)
+    std::memcpy(&q[static_cast<size_t>(i) * words], query.ptr(i), query.cols);
+  for (int j = 0; j < train.rows; ++j)
+    std::memcpy(&t[static_cast<size_t>(j) * words], train.ptr(j), train.cols);
+  for (int i = 0; i < query.rows; ++i) {
+    const std::uint64_t* a = &q[static_cast<size_t>(i) * words];
+    int d0 = INT_MAX, d1 = INT_MAX, j0 = -1, j1 = -1;
+    for (int j = 0; j < train.rows; ++j) {
+      const int d = hamming(a, &t[static_cast<size_t>(j) * words], words);
+      if (d < d0) {
+        d1 = d0;
+        j1 = j0;
+        d0 = d;
+        j0 = j;
+      } else if (d < d1) {
+        d1 = d;
+        j1 = j;
+      }
+    }
+    auto& m = out[static_cast<size_t>(i)];
+    m.emplace_back(i, j0, static_cast<float>(d0));
+    if (j1 >= 0) m.emplace_back(i, j1, static_cast<float>(d1));
+  }
+  return out;
 }
 
 KeypointEngine::KeypointEngine(RegistrationMethod method, KeypointOptions options,
@@ -141,7 +195,10 @@ Registration KeypointEngine::estimate(const cv::Mat& current) {
   }
   // Nearest neighbour in descriptor space (eq. 3.22), kept when clearly better than the second.
   std::vector<std::vector<cv::DMatch>> knn;
-  matcher_->knnMatch(ref_desc_, desc, knn, 2);
+  if (norm_ == cv::NORM_HAMMING && ref_desc_.type() == CV_8U && desc.type() == CV_8U)
+    knn = knn2_hamming(ref_desc_, desc);
+  else
+    matcher_->knnMatch(ref_desc_, desc, knn, 2);
   std::vector<cv::Point2f> src, dst;
   for (const auto& m : knn) {
     if (m.size() < 2 || m[0].distance < options_.ratio * m[1].distance) {
@@ -241,12 +298,22 @@ cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H)
   // motion R there (corrected(R p) = reference(p)) is measured by sub-pixel phase correlation in
   // five blocks and fitted as a similarity, so that the keypoints' rotation error is
   // removed too; then H <- H * R. Without enough blocks, the whole-ROI translation is used.
-  cv::Mat corrected;
-  cv::warpPerspective(current, corrected, cv::Mat(H), current.size(),
-                      cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+  // Only the blocks are mapped back (a fifth of the ROI), each by the warp shifted to its corner.
+  cv::Mat corrected(current.size(), current.type(), cv::Scalar(0));
+  auto warp_into = [&](cv::Rect b) {
+    const cv::Matx33d M = H * cv::Matx33d(1, 0, b.x, 0, 1, b.y, 0, 0, 1);
+    cv::Mat out = corrected(b);
+    if (M(2, 0) == 0 && M(2, 1) == 0 && M(2, 2) == 1)
+      cv::warpAffine(current, out, cv::Mat(M).rowRange(0, 2), b.size(),
+                     cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+    else
+      cv::warpPerspective(current, out, cv::Mat(M), b.size(),
+                          cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+  };
   const double max_residual_px = 3 * options_.ransac_threshold_px + 1;
   std::vector<cv::Point2f> src, dst;
   for (size_t i = 0; i < blocks_.size(); ++i) {
+    warp_into(block_rects_[i]);
     const Registration b = blocks_[i].estimate(corrected);
     if (!b.ok || std::hypot(b.dx_px, b.dy_px) > max_residual_px) continue;
     const cv::Rect& r = block_rects_[i];
@@ -268,6 +335,7 @@ cv::Matx33d KeypointEngine::refine(const cv::Mat& current, const cv::Matx33d& H)
       return H * R3;
     }
   }
+  warp_into(roi_);
   const Registration residual = refiner_.estimate(corrected);
   if (residual.ok && std::hypot(residual.dx_px, residual.dy_px) < max_residual_px)
     return H * residual.H;

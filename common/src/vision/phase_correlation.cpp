@@ -83,32 +83,49 @@ cv::Mat taper_window(int h, int w, double fraction) {
 
 /// Whitens the cross-power spectrum in place of G: C = G F* / |G F*|^alpha inside the band
 /// |u| <= ub, v <= vb of the half spectrum (rows h, columns wc), zero outside (eq. 5.31).
-void whiten_cross_spectrum(const std::complex<float>* F, std::complex<float>* G, int h, int wc,
-                           int ub, int vb, float alpha) {
+/// Returns the sum of |C|^2 over the full spectrum (each Hermitian column of the half spectrum
+/// counted twice), for the surface's statistics by Parseval. w: the surface's width.
+double whiten_cross_spectrum(const std::complex<float>* F, std::complex<float>* G, int h, int w,
+                             int wc, int ub, int vb, float alpha) {
+  double energy = 0;
+  // Plain float arithmetic: std::abs and the complex product go through hypotf and the
+  // C99 Annex G checks, several times the cost of the whole loop.
+  const int nv = std::min(vb + 1, wc);
   for (int y = 0; y < h; ++y) {
     const int u = y <= h / 2 ? y : y - h;
-    const bool row_in = std::abs(u) <= ub;
-    std::complex<float>* g = G + static_cast<size_t>(y) * wc;
-    const std::complex<float>* f = F + static_cast<size_t>(y) * wc;
-    for (int v = 0; v < wc; ++v) {
-      if (!row_in || v > vb) {
-        g[v] = 0;
-        continue;
-      }
-      const std::complex<float> c = g[v] * std::conj(f[v]);
-      const float mag = std::abs(c);
+    float* g = reinterpret_cast<float*>(G + static_cast<size_t>(y) * wc);
+    const float* f = reinterpret_cast<const float*>(F + static_cast<size_t>(y) * wc);
+    if (std::abs(u) > ub) {
+      std::fill(g, g + 2 * wc, 0.0f);
+      continue;
+    }
+    for (int v = 0; v < nv; ++v) {
+      const float gr = g[2 * v], gi = g[2 * v + 1], fr = f[2 * v], fi = f[2 * v + 1];
+      const float cr = gr * fr + gi * fi;  // G conj(F)
+      const float ci = gi * fr - gr * fi;
+      const float norm = cr * cr + ci * ci;
       float wgt;
       if (alpha == 0.0f)
         wgt = 1.0f;
       else if (alpha == 0.5f)
-        wgt = 1.0f / (std::sqrt(mag) + 1e-20f);
+        wgt = 1.0f / (std::sqrt(std::sqrt(norm)) + 1e-20f);
       else if (alpha == 1.0f)
-        wgt = 1.0f / (mag + 1e-20f);
+        wgt = 1.0f / (std::sqrt(norm) + 1e-20f);
       else
-        wgt = 1.0f / (std::pow(mag, alpha) + 1e-20f);
-      g[v] = c * wgt;
+        wgt = 1.0f / (std::pow(norm, 0.5f * alpha) + 1e-20f);
+      g[2 * v] = cr * wgt;
+      g[2 * v + 1] = ci * wgt;
     }
+    double row = 0;
+    for (int v = 0; v < nv; ++v) {
+      const double e = static_cast<double>(g[2 * v]) * g[2 * v] +
+                       static_cast<double>(g[2 * v + 1]) * g[2 * v + 1];
+      row += (v == 0 || (w % 2 == 0 && v == w / 2)) ? e : 2 * e;
+    }
+    energy += row;
+    std::fill(g + 2 * nv, g + 2 * wc, 0.0f);
   }
+  return energy;
 }
 
 /// The band of the cross spectrum as a (2 ub + 1) x (vb + 1) matrix, rows u = -ub..ub, each
@@ -136,31 +153,15 @@ struct SurfacePeak {
   double significance = 0;
 };
 
-SurfacePeak surface_peak(const cv::Mat& surface) {
-  const int h = surface.rows, w = surface.cols;
+/// mean: the cross spectrum's DC term; energy: the sum of |C|^2 over the full spectrum. FFTW's
+/// unnormalised inverse gives sum_x s = N C_0 and sum_x s^2 = N sum_k |C_k|^2 (Parseval), so the
+/// surface's mean and variance need no pass over it.
+SurfacePeak surface_peak(const cv::Mat& surface, double mean, double energy) {
   SurfacePeak out;
-  // Peak and surface statistics in one pass.
-  double maxv = -1e300;
-  double s1 = 0, s2 = 0;
-  for (int y = 0; y < h; ++y) {
-    const float* row = surface.ptr<float>(y);
-    double r1 = 0, r2 = 0;
-    for (int x = 0; x < w; ++x) {
-      const float v = row[x];
-      r1 += v;
-      r2 += static_cast<double>(v) * v;
-      if (v > maxv) {
-        maxv = v;
-        out.peak = cv::Point(x, y);
-      }
-    }
-    s1 += r1;
-    s2 += r2;
-  }
-  const double n_px = static_cast<double>(h) * w;
-  const double smean = s1 / n_px;
-  const double svar = std::max(0.0, s2 / n_px - smean * smean);
-  out.significance = svar > 0 ? (maxv - smean) / std::sqrt(svar) : 0.0;
+  double maxv = 0;
+  cv::minMaxLoc(surface, nullptr, &maxv, nullptr, &out.peak);
+  const double var = std::max(0.0, energy - mean * mean);
+  out.significance = var > 0 ? (maxv - mean) / std::sqrt(var) : 0.0;
   return out;
 }
 
@@ -178,19 +179,18 @@ struct BandDft {
     const int k = 2 * half + 1;
     const int mus = 2 * us + 1, nvs = vs + 1;
     Eigen::MatrixXcf kernr(k, mus), kernc(nvs, k);
+    // exp(i 2 pi f p / n) for consecutive frequencies f by a recurrence (one complex product
+    // each, in double: the rounding after a few hundred steps is ~1e-14).
+    auto phasor = [](double ph) { return std::complex<double>(std::cos(ph), std::sin(ph)); };
     for (int i = 0; i < k; ++i) {
       const double yi = y0 + (i - half) * step;
-      for (int j = 0; j < mus; ++j) {
-        const double ph = 2 * M_PI * (j - us) * yi / h;
-        kernr(i, j) =
-            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
-      }
+      const std::complex<double> sy = phasor(2 * M_PI * yi / h);
+      std::complex<double> e = phasor(-2 * M_PI * us * yi / h);
+      for (int j = 0; j < mus; ++j, e *= sy) kernr(i, j) = std::complex<float>(e);
       const double xi = x0 + (i - half) * step;
-      for (int v = 0; v < nvs; ++v) {
-        const double ph = 2 * M_PI * v * xi / w;
-        kernc(v, i) =
-            std::complex<float>(static_cast<float>(std::cos(ph)), static_cast<float>(std::sin(ph)));
-      }
+      const std::complex<double> sx = phasor(2 * M_PI * xi / w);
+      e = 1.0;
+      for (int v = 0; v < nvs; ++v, e *= sx) kernc(v, i) = std::complex<float>(e);
     }
     const Eigen::MatrixXf vals = (kernr * (band.block(ub - us, 0, mus, nvs) * kernc)).real();
     Eigen::Index bi, bj;
@@ -248,6 +248,25 @@ cv::Point2d subpixel_peak(const BandDft& dft, int vb, cv::Point peak, int usf) {
 }
 
 }  // namespace
+
+namespace detail {
+
+void forward_real_dft(const cv::Mat& f32, cv::Mat& half, bool measure_plans) {
+  if (f32.empty() || f32.type() != CV_32F)
+    throw std::invalid_argument("forward_real_dft: a non-empty CV_32F image is required");
+  const int h = f32.rows, w = f32.cols;
+  const PlanPair plans = plans_for(h, w, measure_plans);
+  // The plans were made on FFTW-aligned contiguous arrays; new arrays must be alike.
+  cv::Mat in = f32;
+  if (!in.isContinuous() || fftwf_alignment_of(in.ptr<float>()) != 0) in = f32.clone();
+  half.create(h, w / 2 + 1, CV_32FC2);
+  if (fftwf_alignment_of(half.ptr<float>()) != 0)
+    throw std::runtime_error("forward_real_dft: output buffer is not SIMD-aligned");
+  fftwf_execute_dft_r2c(plans.forward, in.ptr<float>(),
+                        reinterpret_cast<fftwf_complex*>(half.ptr<float>()));
+}
+
+}  // namespace detail
 
 std::mutex& fftw_planner_mutex() {
   static std::mutex m;
@@ -390,11 +409,13 @@ Registration PhaseCorrelator::estimate(const cv::Mat& current) {
   const auto* F = reinterpret_cast<const std::complex<float>*>(m.spec_ref.get());
   auto* G = reinterpret_cast<std::complex<float>*>(m.spec_cur.get());
   // The cross spectrum overwrites the current spectrum (it is not needed afterwards).
-  whiten_cross_spectrum(F, G, h, wc, ub, vb, static_cast<float>(options_.whitening_alpha));
+  const double energy =
+      whiten_cross_spectrum(F, G, h, w, wc, ub, vb, static_cast<float>(options_.whitening_alpha));
+  const double dc = G[0].real();
   // Keep the band of the cross spectrum for the sub-pixel DFT before c2r destroys it.
   const BandDft dft{keep_band(G, h, w, wc, ub, vb), h, w, ub};
   fftwf_execute_dft_c2r(m.plans.backward, m.spec_cur.get(), m.real.get());
-  const SurfacePeak sp = surface_peak(cv::Mat(h, w, CV_32F, m.real.get()));
+  const SurfacePeak sp = surface_peak(cv::Mat(h, w, CV_32F, m.real.get()), dc, energy);
   const double significance = sp.significance;
   out.confidence = significance;
   if (!(significance >= options_.min_peak_significance)) {

@@ -141,8 +141,11 @@ struct Registrar::Impl {
   // Rotation/scale check before phase correlation: the quadrants first, the log-polar spectrum
   // when a quadrant cannot tell (large rotations defeat the blocks too).
   std::optional<QuadrantGuard> quadrants;
-  std::optional<detail::LogPolarSpectrum> guard;
-  cv::Mat reference;  // for log-polar
+  bool guard = false;
+  // Log-polar registration (the method, or the guard's hand-off) with the reference cached; its
+  // spectrum is the guard's second opinion.
+  std::optional<detail::LogPolarEngine> log_polar;
+  cv::Size size;
   cv::Rect roi;
   bool have_ref = false;
 };
@@ -158,8 +161,11 @@ Registrar::Registrar(RegistrationOptions options)
   if (options_.rotation_guard.enabled &&
       (m == RegistrationMethod::Phase || m == RegistrationMethod::Consensus)) {
     impl_->quadrants.emplace(options_.phase);
-    impl_->guard.emplace(options_.log_polar, options_.phase);
+    impl_->guard = true;
   }
+  if (m == RegistrationMethod::LogPolar || m == RegistrationMethod::Phase ||
+      m == RegistrationMethod::Consensus)
+    impl_->log_polar.emplace(options_.log_polar, options_.phase);
 }
 Registrar::~Registrar() = default;
 Registrar::Registrar(Registrar&&) noexcept = default;
@@ -175,14 +181,14 @@ void Registrar::set_reference(const cv::Mat& reference) {
   if (impl_->keypoints) impl_->keypoints->set_reference(reference, impl_->roi);
   // The guard needs 64x64 px (32 px quadrants); smaller regions are left to phase correlation.
   if (impl_->guard && !QuadrantGuard::fits(impl_->roi)) {
-    impl_->guard.reset();
+    impl_->guard = false;
     impl_->quadrants.reset();
   }
-  if (impl_->guard) {
-    impl_->quadrants->set_reference(reference, impl_->roi);
-    impl_->guard->set_reference(detail::to_float(reference, impl_->roi));
-  }
-  if (m == RegistrationMethod::LogPolar || impl_->guard) impl_->reference = reference.clone();
+  if (impl_->guard) impl_->quadrants->set_reference(reference, impl_->roi);
+  // Log-polar needs 32x32 px; a smaller region is refused when (if ever) it is asked for.
+  if (impl_->log_polar && impl_->roi.width >= 32 && impl_->roi.height >= 32)
+    impl_->log_polar->set_reference(reference, impl_->roi);
+  impl_->size = reference.size();
   impl_->have_ref = true;
 }
 
@@ -198,10 +204,11 @@ Registration Registrar::register_frame(const cv::Mat& current) {
   const RegistrationMethod m = options_.method;
   if (is_keypoint(m)) return impl_->keypoints->estimate(current);
   auto log_polar = [&] {
-    if (current.size() != impl_->reference.size())
+    if (current.size() != impl_->size)
       throw std::invalid_argument("registration: current and reference differ in size");
-    return register_log_polar(impl_->reference, current, impl_->roi, options_.log_polar,
-                              options_.phase);
+    if (impl_->roi.width < 32 || impl_->roi.height < 32)
+      throw std::invalid_argument("log-polar: region must be at least 32x32 px");
+    return impl_->log_polar->estimate(current);
   };
   if (m == RegistrationMethod::LogPolar) return log_polar();
 
@@ -213,7 +220,7 @@ Registration Registrar::register_frame(const cv::Mat& current) {
     std::optional<detail::RotationScale> q = impl_->quadrants->estimate(current);
     if (!q) seen_by = "the log-polar spectrum";
     detail::RotationScale rs =
-        q ? *q : impl_->guard->estimate(detail::to_float(current, impl_->roi));
+        q ? *q : impl_->log_polar->rotation_scale(detail::to_float(current, impl_->roi));
     rs.rotation_deg = fold_half_turn(rs.rotation_deg);
     // Neither estimate significant says nothing about rotation; phase correlation decides.
     if (rs.ok && (std::abs(rs.rotation_deg) > g.max_rotation_deg ||
@@ -222,7 +229,8 @@ Registration Registrar::register_frame(const cv::Mat& current) {
     // The quadrants read rotations of a degree or more up to 16 % low (measured at 1-4 deg); the
     // spectrum measures those to a few hundredths of a degree (0.016 deg at 1 deg).
     if (turned && q) {
-      detail::RotationScale sp = impl_->guard->estimate(detail::to_float(current, impl_->roi));
+      detail::RotationScale sp =
+          impl_->log_polar->rotation_scale(detail::to_float(current, impl_->roi));
       sp.rotation_deg = fold_half_turn(sp.rotation_deg);
       if (sp.ok && std::abs(sp.rotation_deg) >= 0.5) {
         turned = sp;

@@ -1,5 +1,6 @@
 #pragma once
 // Per-method engines behind Registrar (not part of the public API).
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -19,8 +20,13 @@ struct RotationScale {
   std::string reason;     ///< why there is no estimate (ok false)
 };
 
+/// Forward real DFT of a CV_32F image (continuous or not) through the process-wide FFTW plans of
+/// phase correlation: the half spectrum, rows x (cols / 2 + 1), CV_32FC2, into `half`.
+void forward_real_dft(const cv::Mat& f32, cv::Mat& half, bool measure_plans);
+
 /// The log-polar magnitude spectrum of a reference region (eq. 5.36-5.37), kept so that each
-/// current region costs one DFT, one polar resampling and one small phase correlation.
+/// current region costs one DFT, one polar resampling (a map computed once per size) and one small
+/// phase correlation.
 class LogPolarSpectrum {
  public:
   LogPolarSpectrum(const LogPolarOptions& options, const PhaseCorrelationOptions& phase);
@@ -33,16 +39,39 @@ class LogPolarSpectrum {
   cv::Mat log_polar(const cv::Mat& region);
   void prepare();  ///< the reference's spectrum, from pending_
   LogPolarOptions options_;
+  bool measure_plans_ = true;
   PhaseCorrelator lp_;
   cv::Size size_;
   cv::Mat hann_, emphasis_;
-  cv::Point2f centre_;
-  double max_radius_ = 0, klog_ = 0;
-  int nrho_ = 0;
-  cv::Rect band_;
+  cv::Mat map_x_, map_y_;              ///< the log-polar grid's sample points (the band only)
+  cv::Mat standard_, half_, shifted_;  ///< per-call buffers
+  double klog_ = 0;
   cv::Mat pending_;  ///< the reference region
   bool have_ref_ = false, ready_ = false;
 };
+
+/// Log-polar registration with a cached reference: its spectrum, its smoothed image and
+/// gradients for the refinement, and a coarse phase correlator for the half-turn ambiguity.
+class LogPolarEngine {
+ public:
+  LogPolarEngine(const LogPolarOptions& options, const PhaseCorrelationOptions& phase);
+  ~LogPolarEngine();
+  LogPolarEngine(LogPolarEngine&&) noexcept;
+  LogPolarEngine& operator=(LogPolarEngine&&) noexcept;
+  /// Throws std::invalid_argument on an empty image, an ROI outside it or under 32x32 px.
+  void set_reference(const cv::Mat& reference, cv::Rect roi);
+  Registration estimate(const cv::Mat& current);
+  /// Rotation and scale alone from the magnitude spectra (region: CV_32F, the ROI's size).
+  RotationScale rotation_scale(const cv::Mat& region);
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+/// cv::BFMatcher(NORM_HAMMING).knnMatch(query, train, 2) for 8-bit binary descriptors (ORB's 32
+/// bytes, AKAZE's 61).
+std::vector<std::vector<cv::DMatch>> knn2_hamming(const cv::Mat& query, const cv::Mat& train);
 
 /// Keypoint registration with a cached reference (keypoints and descriptors).
 class KeypointEngine {

@@ -31,3 +31,14 @@ TEST_CASE("replace_doc_section replaces, appends and creates one section", "[uni
                     Catch::Contains("must start with"));
   fs::remove(page);
 }
+
+TEST_CASE("doc_section reads one section back, or nothing", "[unit]") {
+  using semservo::experiments::doc_section;
+  const std::string doc = "# Page\n\n## A\n\na\n\n## B\n\nb\n\n\n## C\n\nc\n";
+  CHECK(doc_section(doc, "## A") == "## A\n\na\n");
+  CHECK(doc_section(doc, "## B") == "## B\n\nb\n");
+  CHECK(doc_section(doc, "## C") == "## C\n\nc\n");  // the last, up to the end
+  CHECK(doc_section(doc, "## D").empty());
+  CHECK(doc_section("## Bee\n\nx\n", "## B").empty());                 // a whole heading line only
+  CHECK(doc_section("## B\n\nfirst\n", "## B") == "## B\n\nfirst\n");  // at the start
+}

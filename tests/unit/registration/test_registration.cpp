@@ -473,6 +473,8 @@ TEST_CASE("Artimagen rotation set: rotation within 0.05 deg, translation within 
       INFO(r.reason << r.note);
       REQUIRE(r.ok);
       CHECK(std::abs(r.rotation_deg - angle) <= 0.05);
+      // Log-polar's refinement (the guard hands these pairs to it) is held to 0.005 deg.
+      if (m != RegistrationMethod::Orb) CHECK(std::abs(r.rotation_deg - angle) <= 0.005);
       CHECK(std::hypot(r.dx_px - tx, r.dy_px - ty) <= (m == RegistrationMethod::Orb ? 0.2 : 0.05));
       // H is Artimagen's a11..a23 matrix: compare where both send the image corners.
       const cv::Matx33d T(std::stod(row[8]), std::stod(row[9]), std::stod(row[10]),

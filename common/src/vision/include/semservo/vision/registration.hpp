@@ -143,8 +143,12 @@ struct KeypointOptions {
 struct LogPolarOptions {
   int angle_bins = 720;  ///< samples over 360 degrees of the log-polar magnitude
   double max_scale_change = 1.3;
-  /// After the log-polar estimate, refine rotation, scale and translation by ECC
-  /// (cv::findTransformECC) on the images themselves.
+  /// After the log-polar estimate, refine rotation (and, when the scale changed, the affine
+  /// motion) and translation on the images themselves, by ECC's criterion (Evangelidis and
+  /// Psarakis 2008: the residual after the best gain and offset) minimised by
+  /// inverse-compositional Gauss-Newton on the cached reference's gradients. The half-turn
+  /// ambiguity and the starting translation then come from a phase correlation at 1/4 (1/2 below
+  /// 512 px) resolution; without refinement, from full resolution.
   bool refine_ecc = true;
 };
 
@@ -221,7 +225,8 @@ Registration register_images(const cv::Mat& reference, const cv::Mat& current,
                              const RegistrationOptions& options = {});
 
 /// Rotation and scale by log-polar resampling of the Fourier magnitude (eq. 5.36-5.37), then
-/// translation by phase correlation, then optional ECC refinement.
+/// translation by phase correlation, then optional ECC-criterion refinement. One-shot form of the
+/// engine a Registrar keeps per reference (same result, tested).
 Registration register_log_polar(const cv::Mat& reference, const cv::Mat& current, cv::Rect roi = {},
                                 const LogPolarOptions& options = {},
                                 const PhaseCorrelationOptions& phase = {});
