@@ -14,8 +14,8 @@ struct PartPose {
   cv::Point2d centre_px;  ///< sub-pixel
   double angle_deg = 0;   ///< in-plane rotation, image axes, in (-45, 45] for a square part
   cv::Size2d size_px;
-  double score = 0;       ///< match quality in [0, 1] (normalised correlation or solidity)
-  cv::Rect box;           ///< bounding box, clipped to the image
+  double score = 0;  ///< match quality in [0, 1] (normalised correlation or solidity)
+  cv::Rect box;      ///< bounding box, clipped to the image
 };
 
 /// Parts found by segmentation: compact regions of about `expected_side_px` side that stand
@@ -27,8 +27,8 @@ std::vector<PartPose> find_parts(const cv::Mat& image, double expected_side_px,
 
 /// A taught part: the template cut from a frame around a located part.
 struct PartTemplate {
-  cv::Mat image;          ///< CV_32F, zero mean
-  double angle_deg = 0;   ///< the part's angle in the template
+  cv::Mat image;         ///< CV_32F, zero mean
+  double angle_deg = 0;  ///< the part's angle in the template
 };
 PartTemplate teach_part(const cv::Mat& image, const PartPose& pose, int margin_px = 4);
 
