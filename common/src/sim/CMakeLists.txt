@@ -14,6 +14,7 @@ semservo_add_library(sim
     world.cpp
     world_config.cpp
     world_beam.cpp
+    handling.cpp
     sim_daq.cpp
   DEPS
     semservo::core
