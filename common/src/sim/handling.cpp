@@ -37,14 +37,22 @@ HandlingModel::HandlingModel(const HandlingConfig& cfg, std::uint64_t seed,
   tip_z_ = start.gripper_um[2];
   const double v = std::clamp(start.gripper_v, 0.0, 150.0) / 150.0;
   gap_ = cfg_.finger_gap_max_um * (1 - v * v);
-  // Parts in front of the tips, at least 3 sides apart; the area widens if they do not fit.
+  scatter(start);
+}
+
+void HandlingModel::scatter(const HandlingInputs& start) {
+  // Part 0 lies 15-20 um before the tips near their centre line, every other part 28-65 um
+  // before them (so at least 8 um in front of part 0) within +-40 um across, all at least 3
+  // sides apart: part 0 is the one nearest the tips, and the fingers lowered around it find no
+  // other part under them (they all lie before the tips). The area widens if they do not fit.
   const double min_d = 3 * cfg_.part_size_um;
-  double half_w = 40, depth = 50;
+  double half_w = 40, depth = 37;
   for (int i = 0; i < cfg_.part_count; ++i) {
     for (int attempt = 0;; ++attempt) {
       if (attempt > 0 && attempt % 500 == 0) half_w *= 1.2, depth *= 1.2;
-      const double cx = start.gripper_um[0] + half_w * (2 * rng_.uniform() - 1);
-      const double cy = start.gripper_um[1] - 15 - depth * rng_.uniform();
+      const double cx = start.gripper_um[0] + (i == 0 ? 15 : half_w) * (2 * rng_.uniform() - 1);
+      const double cy =
+          start.gripper_um[1] - (i == 0 ? 15 + 5 * rng_.uniform() : 28 + depth * rng_.uniform());
       const bool free = std::none_of(parts_.begin(), parts_.end(), [&](const Part& q) {
         return std::hypot(q.x + sx_ - cx, q.y + sy_ - cy) < min_d;
       });

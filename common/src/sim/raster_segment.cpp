@@ -113,8 +113,12 @@ void RasterSegments::begin_frame(const RenderJob& job) {
     smin = std::min(smin, std::min(b.sa, b.sb));
     smax_ = std::max(smax_, std::max(b.sa, b.sb));
   };
+  cb_.clear();
+  for (double top_um : job.carried_top_um)
+    cb_.push_back(layer_blur(job, job.specimen_wd_mm - top_um * 1e-3));
   for (auto& b : lb_) upd(b);
   if (job.has_gripper) upd(gb_);
+  for (auto& b : cb_) upd(b);
   k_ = std::clamp(static_cast<int>(smin / 3.0), 1, 32);
   ref_ = LineState{};
   seg_j0_ = 0, seg_j1_ = -1;
@@ -180,8 +184,16 @@ void RasterSegments::build_segment(int ja, int jb, const LineState& r) {
                       job.spec->yield_factor(Material::silicon));
   }
   g.x0_um = cx - r.spec_x_um, g.y0_um = cy - r.spec_y_um;
-  job.spec->rasterize(g, layers_, job.has_gripper ? &grip_cover_ : nullptr, job.charge,
-                      raster_scratch_);
+  const cv::Mat* occlusion = job.has_gripper ? &grip_cover_ : nullptr;
+  if (!job.carried.empty()) {
+    RasterGrid gg = g;
+    gg.x0_um = cx - r.grip_x_um, gg.y0_um = cy - r.grip_y_um;
+    grip_cover_.copyTo(cover_);
+    add_carried(gg);
+    occlusion = &cover_;
+  }
+  job.spec->rasterize(g, layers_, occlusion, job.charge, raster_scratch_,
+                      job.placed.empty() ? nullptr : &job.placed);
   spec_.create(g.rows, g.cols, CV_32F);
   spec_.setTo(0);
   // A raster k times coarser already blurs by its area sampling (k^2/12) and the bilinear
@@ -201,6 +213,26 @@ void RasterSegments::build_segment(int ja, int jb, const LineState& r) {
   if (job.has_gripper) {
     blur(grip_yield_, rs(gb_.sa), rs(gb_.sb), gb_.psi - th_);
     grip_ = grip_yield_ * gb_.dark;
+    if (!job.carried.empty()) grip_ += carried_;
+  }
+}
+
+void RasterSegments::add_carried(const RasterGrid& gg) {
+  const RenderJob& job = *job_;
+  const int k = k_;
+  auto rs = [&](double sg) {
+    return k > 1 ? std::sqrt(std::max(sg * sg - k * k / 4.0, 0.0)) / k : sg;
+  };
+  carried_.create(gg.rows, gg.cols, CV_32F);
+  carried_.setTo(0);
+  for (std::size_t i = 0; i < job.carried.size(); ++i) {
+    job.spec->rasterize_placed(gg, {job.carried[i]}, part_cover_, part_yield_, raster_scratch_);
+    // Between the fingers a part is seen; under a finger (never, for a part the jaws hold) not.
+    part_yield_ = part_yield_.mul(1.0 - grip_cover_);
+    cover_ += part_cover_.mul(1.0 - cover_);
+    const LayerBlur& b = cb_[i];
+    blur(part_yield_, rs(b.sa), rs(b.sb), b.psi - th_);
+    cv::scaleAdd(part_yield_, b.dark, carried_, carried_);
   }
 }
 

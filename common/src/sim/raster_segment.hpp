@@ -45,6 +45,10 @@ class RasterSegments {
 
  private:
   void build_segment(int ja, int jb, const LineState& r);
+  /// Renders the carried parts (job.carried) into carried_, each occluded by the fingers and
+  /// blurred at its height, and adds their coverage to cover_ (the gripper's, on entry), on the
+  /// gripper-frame grid gg.
+  void add_carried(const RasterGrid& gg);
   void sample_row(const cv::Mat& S, double dxp, double dyp, int j, float* out, bool add) const;
   /// Displacement (raster px) of L from the segment's reference (specimen sd, gripper gd);
   /// false when it leaves the segment's motion margin.
@@ -60,11 +64,12 @@ class RasterSegments {
   double smax_ = 0, motion_px_ = 8;
   std::vector<LayerBlur> lb_;
   LayerBlur gb_;
+  std::vector<LayerBlur> cb_;  ///< one per carried part (job.carried), at its height
   // The current segment: lines [seg_j0_, seg_j1_) rendered at displacement ref_.
   LineState ref_{};
   int seg_j0_ = 0, seg_j1_ = -1;
   // Scratch reused across segments and frames.
-  cv::Mat spec_, grip_, grip_cover_, grip_yield_;
+  cv::Mat spec_, grip_, grip_cover_, grip_yield_, part_cover_, part_yield_, cover_, carried_;
   std::vector<cv::Mat> layers_;
   RasterScratch raster_scratch_;
 };

@@ -6,6 +6,7 @@
 #include <memory>
 #include <string_view>
 #include <utility>
+#include <vector>
 
 #include "semservo/sim/specimen.hpp"
 #include "semservo/sim/world.hpp"
@@ -90,6 +91,10 @@ struct RenderJob {
   bool has_gripper = false;
   GripperGeometry grip;
   double specimen_wd_mm = 10, stage_z_um = 0, manip_z_um = 0;
+  /// The "handling" preset: parts on the substrate (specimen frame), parts held or stuck
+  /// (gripper frame, as grip.tip_x_um) and the chamber height of each carried part's top.
+  std::vector<PlacedPart> placed, carried;
+  std::vector<double> carried_top_um;
   double charge = 0, eff = 0.5, det_noise = 0.02, dark_um = 10, gain_current = 1;
   bool shot_noise = true, insulating = false;
   double astig_x_um = 0, astig_y_um = 0;

@@ -16,9 +16,10 @@ SpecimenKind specimen_from_name(const std::string& n) {
   if (n == "microparts") return SpecimenKind::microparts;
   if (n == "gripper_over_parts") return SpecimenKind::gripper_over_parts;
   if (n == "sio2_charging") return SpecimenKind::sio2_charging;
+  if (n == "handling") return SpecimenKind::handling;
   throw std::invalid_argument("specimen '" + n +
                               "' is not one of gold_on_carbon, chessboard, microparts, "
-                              "gripper_over_parts, sio2_charging");
+                              "gripper_over_parts, sio2_charging, handling");
 }
 
 std::string specimen_name(SpecimenKind k) {
@@ -33,6 +34,8 @@ std::string specimen_name(SpecimenKind k) {
       return "gripper_over_parts";
     case SpecimenKind::sio2_charging:
       return "sio2_charging";
+    case SpecimenKind::handling:
+      return "handling";
   }
   return "?";
 }
@@ -277,7 +280,7 @@ bool particle_in_cell(std::uint64_t seed, int c, std::int64_t i, std::int64_t j,
 // ---------------------------------------------------------------------------------------------
 // Specimen
 
-Specimen::Specimen(SpecimenKind kind, std::uint64_t seed, double beam_kv)
+Specimen::Specimen(SpecimenKind kind, std::uint64_t seed, double beam_kv, double part_thickness_um)
     : kind_(kind), seed_(seed), tex_(seed) {
   set_beam_kv(beam_kv);
   switch (kind) {
@@ -291,6 +294,9 @@ Specimen::Specimen(SpecimenKind kind, std::uint64_t seed, double beam_kv)
       break;
     case SpecimenKind::sio2_charging:
       layer_heights_ = {0.0, 2.5};
+      break;
+    case SpecimenKind::handling:
+      layer_heights_ = {0.0, part_thickness_um};
       break;
   }
 }
@@ -552,14 +558,39 @@ void Specimen::parts_in(double xmin, double ymin, double xmax, double ymax,
 
 void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, double charge,
                             RasterScratch& scratch) const {
-  const double p = g.pixel_um();
-  const Inverse inv(g);
   double xmin, ymin, xmax, ymax;
-  bbox_um(g, p, xmin, ymin, xmax, ymax);
+  bbox_um(g, g.pixel_um(), xmin, ymin, xmax, ymax);
   std::vector<Part> parts;
   parts_in(xmin, ymin, xmax, ymax, parts);
   std::stable_sort(parts.begin(), parts.end(),
                    [](const Part& a, const Part& b) { return a.layer < b.layer; });
+  raster_part_list(g, parts, layers, charge, scratch, nullptr);
+}
+
+std::vector<Specimen::Part> Specimen::to_parts(const std::vector<PlacedPart>& placed, int layer) {
+  std::vector<Part> out;
+  for (const PlacedPart& q : placed)
+    out.push_back({q.x_um, q.y_um, std::cos(q.rotation_rad), std::sin(q.rotation_rad), q.half_um,
+                   q.half_um, layer, q.id});
+  return out;
+}
+
+void Specimen::rasterize_placed(const RasterGrid& g, const std::vector<PlacedPart>& parts,
+                                cv::Mat& coverage, cv::Mat& yield, RasterScratch& scratch) const {
+  coverage.create(g.rows, g.cols, CV_32F);
+  coverage.setTo(0);
+  std::vector<cv::Mat> layers(1);
+  layers[0].create(g.rows, g.cols, CV_32F);
+  layers[0].setTo(0);
+  raster_part_list(g, to_parts(parts, 0), layers, 0, scratch, &coverage);
+  yield = layers[0];
+}
+
+void Specimen::raster_part_list(const RasterGrid& g, const std::vector<Part>& parts,
+                                std::vector<cv::Mat>& layers, double charge, RasterScratch& scratch,
+                                cv::Mat* coverage) const {
+  const double p = g.pixel_um();
+  const Inverse inv(g);
   const bool oxide = kind_ == SpecimenKind::sio2_charging;
   const double edge = std::max(0.05, edge_um_ * 15);  // tall walls: broad SE2 rim
   const float top_yield =
@@ -583,6 +614,17 @@ void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, d
     sub.x0_um = g.x0_um + c0 * g.dux_um + r0 * g.dvx_um;
     sub.y0_um = g.y0_um + c0 * g.duy_um + r0 * g.dvy_um;
     sub.cols = c1 - c0 + 1, sub.rows = r1 - r0 + 1;
+    if (pt.tex_id >= 0) {
+      // A movable part keeps its look wherever it lies and however it turns: its texture is
+      // drawn in its own frame (each part at its own place in the texture).
+      const double X = sub.x0_um - pt.cx, Y = sub.y0_um - pt.cy;
+      sub.x0_um = pt.c * X + pt.s * Y + 1000.0 * (pt.tex_id + 1);
+      sub.y0_um = -pt.s * X + pt.c * Y;
+      sub.dux_um = pt.c * g.dux_um + pt.s * g.duy_um,
+      sub.duy_um = -pt.s * g.dux_um + pt.c * g.duy_um;
+      sub.dvx_um = pt.c * g.dvx_um + pt.s * g.dvy_um,
+      sub.dvy_um = -pt.s * g.dvx_um + pt.c * g.dvy_um;
+    }
     cv::Mat top;
     fill_background(tex_, sub, ft, top_yield, top, scratch);
     for (int r = r0; r <= r1; ++r) {
@@ -600,13 +642,18 @@ void Specimen::raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, d
         for (std::size_t k = 0; k < layers.size(); ++k)
           layers[k].at<float>(r, c) *= static_cast<float>(1 - cov);
         layers[static_cast<std::size_t>(pt.layer)].at<float>(r, c) += static_cast<float>(cov * yv);
+        if (coverage) {
+          float& cv_ = coverage->at<float>(r, c);
+          cv_ = static_cast<float>(cv_ + cov * (1 - cv_));
+        }
       }
     }
   }
 }
 
 void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
-                         const cv::Mat* occlusion, double charge, RasterScratch& scratch) const {
+                         const cv::Mat* occlusion, double charge, RasterScratch& scratch,
+                         const std::vector<PlacedPart>* placed) const {
   layers.resize(layer_heights_.size());
   for (std::size_t k = 1; k < layers.size(); ++k) {
     layers[k].create(g.rows, g.cols, CV_32F);
@@ -639,6 +686,12 @@ void Specimen::rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers,
                       layers[0], scratch);
       raster_parts(g, layers, charge, scratch);
       break;
+    case SpecimenKind::handling:
+      // The microparts' silicon substrate; the parts are where the handling model put them.
+      fill_background(tex_, g, {0.02, 12, 0.3, 0.07, 30}, 0.40f * yield_factor(Material::silicon),
+                      layers[0], scratch);
+      if (placed) raster_part_list(g, to_parts(*placed, 1), layers, charge, scratch, nullptr);
+      break;
   }
   if (occlusion && !occlusion->empty())
     for (auto& l : layers) l = l.mul(1.0 - *occlusion);
@@ -669,6 +722,8 @@ double Specimen::height_um(double x, double y) const {
       raster_chessboard(g, m);
       return m.at<float>(0, 0) > 0.5f ? 0.1 : 0.0;  // 100 nm gold film
     }
+    case SpecimenKind::handling:
+      return 0;  // the substrate; the parts move (World::true_height_map_um adds them)
     default: {
       std::vector<Part> parts;
       parts_in(x, y, x, y, parts);

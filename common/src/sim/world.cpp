@@ -20,6 +20,7 @@
 #include "scan_timeline.hpp"
 #include "semservo/core/clock.hpp"
 #include "semservo/hw/scan_controller.hpp"
+#include "semservo/sim/handling_model.hpp"
 #include "semservo/sim/random.hpp"
 
 namespace semservo::sim {
@@ -67,6 +68,9 @@ OperatingPoint operating_point(SpecimenKind kind) {
       return {300, 70, 15};
     case SpecimenKind::sio2_charging:
       return {500, 50, 15};
+    case SpecimenKind::handling:
+      // 0.425 um pixels at 512 px: a 6 um part is 14 px, the 30 um gap 71 px, the field 217 um.
+      return {500, 50, 15};
   }
   return {10000, 50, 15};
 }
@@ -108,9 +112,13 @@ struct World::Impl {
   std::mutex acquire_mu;
   /// The renderer of the frame being scanned and its scratch rasters (under acquire_mu).
   RasterSegments segments;
+  /// The "handling" preset's parts and contacts, and the force sensor's noise.
+  std::unique_ptr<HandlingModel> handling;
+  mutable Rng sensor_rng;
 
   Impl(const WorldConfig& c)
-      : specimen(std::make_shared<Specimen>(specimen_from_name(c.specimen), c.seed, 15.0)),
+      : specimen(std::make_shared<Specimen>(specimen_from_name(c.specimen), c.seed, 15.0,
+                                            c.handling.part_thickness_um)),
         stage(c.stage),
         drift(DriftConfig::preset(c.drift), c.seed,
               specimen_from_name(c.specimen) == SpecimenKind::sio2_charging) {
@@ -130,7 +138,49 @@ struct World::Impl {
   LineState line_state(std::int64_t t, double cp, double sp) const;
   /// Insulator charging after a frame scanned with `st` over `timeline`.
   void update_charge(const SemSettings& st, const ScanTimeline& timeline, double tau_s);
+  /// The handling model's inputs at time t: stage, commanded tip, actuation voltage.
+  HandlingInputs handling_inputs(std::int64_t t) const;
+  /// Moves the handling model (if any) to time t and takes its gap into the gripper geometry.
+  void update_handling(std::int64_t t);
+  /// Real tip height (um above the stage reference): the handling model's, else the command.
+  double tip_height_um() const {
+    return handling ? handling->tip_z_um() : gripper.height_mm * 1e3 - manip_um[2];
+  }
+  /// Top of the handling parts at a specimen point (sx, sy) and a gripper-frame point (gx, gy)
+  /// in chamber height (um); -1e300 where there is none.
+  double handling_height_um(double sx, double sy, double gx, double gy, double stage_z) const;
 };
+
+HandlingInputs World::Impl::handling_inputs(std::int64_t t) const {
+  HandlingInputs in;
+  in.time_s = t * 1e-9;
+  for (int a = 0; a < 3; ++a) in.stage_um[a] = stage.displacement_um(a, t);
+  in.gripper_um = {gripper.tip_x_um + manip_um[0], gripper.tip_y_um + manip_um[1],
+                   gripper.height_mm * 1e3 - manip_um[2]};
+  in.gripper_v = gripper_v;
+  return in;
+}
+
+void World::Impl::update_handling(std::int64_t t) {
+  if (!handling) return;
+  handling->update(handling_inputs(t));
+  gripper.opening_um = handling->gap_um();
+}
+
+double World::Impl::handling_height_um(double sx, double sy, double gx, double gy,
+                                       double stage_z) const {
+  double h = -1e300;
+  if (!handling) return h;
+  const double half = 0.5 * handling->config().part_size_um;
+  for (const PartPose& p : handling->poses()) {
+    const double x = p.carried ? gx - gripper.tip_x_um - p.x_um : sx - p.x_um;
+    const double y = p.carried ? gy - gripper.tip_y_um - p.y_um : sy - p.y_um;
+    const double c = std::cos(p.rotation_rad), s = std::sin(p.rotation_rad);
+    if (std::abs(c * x + s * y) <= half && std::abs(-s * x + c * y) <= half)
+      h = std::max(h, stage_z + p.bottom_um + handling->config().part_thickness_um);
+  }
+  return h;
+}
 
 World::World(WorldConfig cfg)
     : cfg_(std::move(cfg)), curve_(cfg_.focus_curve_z0_mm > 0 ? cfg_.focus_curve_z0_mm : 10) {
@@ -142,7 +192,10 @@ World::World(WorldConfig cfg)
   s.aperture_um = op.aperture_um;
   s.beam_kv = op.beam_kv;
   s.bit_depth = cfg_.bit_depth;
-  if (impl_->specimen->has_gripper()) impl_->gripper.height_mm = cfg_.gripper_height_mm;
+  const bool handling = specimen_from_name(cfg_.specimen) == SpecimenKind::handling;
+  if (impl_->specimen->has_gripper())
+    impl_->gripper.height_mm =
+        handling ? cfg_.handling.gripper_start_height_um * 1e-3 : cfg_.gripper_height_mm;
   auto sp = std::make_shared<Specimen>(*impl_->specimen);
   // The preset's relative yields hold at its default voltage; other voltages follow the
   // universal SE yield curve of each material.
@@ -162,6 +215,15 @@ World::World(WorldConfig cfg)
   impl_->gripper.tip_x_um = 0;
   impl_->gripper.tip_y_um = -20;
   impl_->gripper.opening_um = 30;
+  if (handling) {
+    auto& I = *impl_;
+    I.gripper.finger_width_um = cfg_.handling.finger_width_um;
+    I.gripper.opening_um = cfg_.handling.finger_gap_max_um;
+    I.handling = std::make_unique<HandlingModel>(cfg_.handling, cfg_.seed, cfg_.stage_rotation_deg,
+                                                 I.handling_inputs(now_ns()));
+    I.sensor_rng.reseed(mix64(cfg_.seed, 0xF0CEull));
+    I.update_handling(now_ns());
+  }
 }
 
 World::~World() = default;
@@ -296,7 +358,9 @@ void World::set_stage_voltage_v(int axis, double v) {
   const std::int64_t t = now_ns();
   impl_->stage_cmd_v[axis] = v;
   if (in_windows(cfg_.faults.stage_noop, t * 1e-9)) return;  // no-op actuator fault
+  impl_->update_handling(t);  // up to the command: the stage moved the substrate till now
   impl_->stage.command(axis, v, t);
+  impl_->update_handling(t);
 }
 
 double World::stage_voltage_v(int axis) const {
@@ -310,19 +374,29 @@ void World::move_manipulator_steps(int axis, long steps) {
   static constexpr double kStepUm[3] = {0.05, 0.05, 0.02};
   if (axis < 0 || axis > 2) return;
   std::lock_guard lk(mu_);
+  const std::int64_t t = now_ns();
+  impl_->update_handling(t);
   impl_->manip_um[axis] += kStepUm[axis] * static_cast<double>(steps);
+  impl_->update_handling(t);
 }
 
 void World::set_gripper_voltage_v(double v) {
   if (!std::isfinite(v)) return;
   v = std::clamp(v, 0.0, 150.0);
   std::lock_guard lk(mu_);
+  impl_->update_handling(now_ns());
   impl_->gripper_v = v;
   impl_->gripper.opening_um = 30.0 * (1.0 - (v / 150.0) * (v / 150.0));
+  impl_->update_handling(now_ns());
 }
 
 double World::gripper_force_sensor_v() const {
   std::lock_guard lk(mu_);
+  if (impl_->handling) {
+    impl_->update_handling(now_ns());
+    const double noise = cfg_.handling.sensor_noise_un * impl_->sensor_rng.normal();
+    return 0.02 * (impl_->handling->sensor_force_un() + noise);
+  }
   const auto& g = impl_->gripper;
   const double tip_h_um = g.height_mm * 1e3 - impl_->manip_um[2];
   // Contact only if the jaws are lowered to a part between them; 2 uN/um squeeze, 20 mV/uN.
@@ -444,8 +518,25 @@ RenderJob World::Impl::snapshot(const WorldConfig& cfg, const core::FocusCurve& 
   job.gain_current = g_fil;
   job.spec = specimen;
   job.has_gripper = specimen->has_gripper();
+  update_handling(t0);
   job.grip = gripper;
   job.manip_z_um = manip_um[2];
+  if (handling) {
+    // The fingers at their real (contact-limited) height; the parts where the model has them.
+    job.grip.height_mm = handling->tip_z_um() * 1e-3;
+    job.manip_z_um = 0;
+    const double half = 0.5 * handling->config().part_size_um;
+    for (const PartPose& p : handling->poses()) {
+      if (!p.carried) {
+        job.placed.push_back({p.x_um, p.y_um, p.rotation_rad, half});
+        continue;
+      }
+      job.carried.push_back(
+          {gripper.tip_x_um + p.x_um, gripper.tip_y_um + p.y_um, p.rotation_rad, half});
+      job.carried_top_um.push_back(stage.displacement_um(2, t0) + p.bottom_um +
+                                   handling->config().part_thickness_um);
+    }
+  }
   job.specimen_wd_mm = cfg.specimen_wd_mm;
   job.stage_z_um = stage.displacement_um(2, t0);
   job.insulating = specimen->insulating();
@@ -652,6 +743,7 @@ Truth World::truth() const {
   const SemSettings& s = I.s;
   Truth t;
   const std::int64_t now = now_ns();
+  impl_->update_handling(now);
   t.time_s = now * 1e-9;
   t.frames = I.frames;
   t.pixel_size_nm = s.pixel_um() * 1e3;
@@ -683,8 +775,16 @@ Truth World::truth() const {
                            std::abs(gx) >= 0.5 * g.opening_um &&
                            std::abs(gx) <= 0.5 * g.opening_um + g.finger_width_um;
     if (on_finger) {
-      h = g.height_mm * 1e3 - I.manip_um[2];
+      h = I.tip_height_um();
       wd = cfg_.specimen_wd_mm - h * 1e-3;
+    }
+    if (I.handling) {
+      const double hp =
+          I.handling_height_um(cx, cy, gx + g.tip_x_um, gy + g.tip_y_um, t.stage_um[2]);
+      if (!on_finger && hp > h + t.stage_um[2]) {
+        h = hp - t.stage_um[2];
+        wd = cfg_.specimen_wd_mm - hp * 1e-3;
+      }
     }
   }
   t.height_um = h;
@@ -708,7 +808,7 @@ Truth World::truth() const {
   t.residual_astig_um = std::hypot(t.residual_astig_xy_um[0], t.residual_astig_xy_um[1]);
   t.residual_astig_pct = k > 0 ? t.residual_astig_um / k : nan;
   t.gripper_um = {I.gripper.tip_x_um + I.manip_um[0], I.gripper.tip_y_um + I.manip_um[1],
-                  I.gripper.height_mm * 1e3 - I.manip_um[2]};
+                  I.tip_height_um()};
   t.gripper_opening_um = I.gripper.opening_um;
   return t;
 }
@@ -730,6 +830,53 @@ DriftTruth World::drift_at(double frame_time_s) const {
   d.drift_px = drift_nm_to_px(dx, dy, rotation_deg, s.pixel_um());
   return d;
 }
+
+HandlingTruth World::handling_truth() const {
+  std::lock_guard lk(mu_);
+  if (!impl_->handling) return {};
+  impl_->update_handling(now_ns());
+  return impl_->handling->truth();
+}
+
+namespace {
+const char* part_state_name(PartState s) {
+  switch (s) {
+    case PartState::on_substrate:
+      return "on_substrate";
+    case PartState::held:
+      return "held";
+    case PartState::stuck:
+      return "stuck";
+    case PartState::dropped:
+      return "dropped";
+  }
+  return "?";
+}
+
+nlohmann::json handling_json(const HandlingTruth& h) {
+  nlohmann::json parts = nlohmann::json::array(), events = nlohmann::json::array();
+  for (const PartTruth& p : h.parts)
+    parts.push_back({{"id", p.id},
+                     {"x_um", p.x_um},
+                     {"y_um", p.y_um},
+                     {"z_um", p.z_um},
+                     {"rotation_deg", p.rotation_deg},
+                     {"state", part_state_name(p.state)}});
+  for (const ContactEvent& e : h.events)
+    events.push_back(
+        {{"time_s", e.time_s}, {"kind", e.kind}, {"part", e.part}, {"force_un", e.force_un}});
+  return {{"parts", std::move(parts)},
+          {"gripper_um", h.gripper_um},
+          {"gap_um", h.gap_um},
+          {"finger_force_un", h.finger_force_un},
+          {"grip_force_un", h.grip_force_un},
+          {"max_finger_force_un", h.max_finger_force_un},
+          {"held_part", h.held_part},
+          {"stuck_part", h.stuck_part},
+          {"collision", h.collision},
+          {"events", std::move(events)}};
+}
+}  // namespace
 
 std::string World::truth_json(const std::vector<double>& drift_at_s) const {
   const Truth t = truth();
@@ -771,6 +918,7 @@ std::string World::truth_json(const std::vector<double>& drift_at_s) const {
   j["specimen_wd_mm"] = cfg_.specimen_wd_mm;
   j["specimen"] = cfg_.specimen;
   j["seed"] = cfg_.seed;
+  if (impl_->handling) j["handling"] = handling_json(handling_truth());
   if (!drift_at_s.empty()) {
     nlohmann::json at = nlohmann::json::array();
     for (double ts : drift_at_s) {
@@ -800,7 +948,9 @@ cv::Mat World::true_height_map_um() const {
   const double Dx = std::cos(phi) * sx - std::sin(phi) * sy + dx * 1e-3;
   const double Dy = std::sin(phi) * sx + std::cos(phi) * sy + dy * 1e-3;
   cv::Mat out(H, W, CV_32F);
+  impl_->update_handling(now);
   const auto& g = I.gripper;
+  const double tip_h = I.tip_height_um();
   for (int j = 0; j < H; ++j)
     for (int i = 0; i < W; ++i) {
       const double a = (s.origin_x_px() + k * i) * pr, b = (s.origin_y_px() + k * j) * pr;
@@ -813,7 +963,10 @@ cv::Mat World::true_height_map_um() const {
         const double w = g.finger_width_um * std::min(1.0, 0.5 + gy / 200.0);
         if (gy >= 0 && gy <= g.finger_length_um && std::abs(gx) >= 0.5 * g.opening_um &&
             std::abs(gx) <= 0.5 * g.opening_um + w)
-          h = g.height_mm * 1e3 - I.manip_um[2];
+          h = tip_h;
+        else if (I.handling)
+          h = std::max(h, static_cast<double>(I.handling_height_um(
+                              cx - Dx, cy - Dy, gx + g.tip_x_um, gy + g.tip_y_um, sz)));
       }
       out.at<float>(j, i) = static_cast<float>(h);
     }

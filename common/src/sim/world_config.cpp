@@ -163,6 +163,57 @@ core::Status parse_artefacts(const toml::table& t, ScanArtefacts& a, const std::
   return {};
 }
 
+/// `[stage]`: the piezo stage's keys.
+core::Status parse_stage(const toml::table& st, PiezoStageConfig& stage, const std::string& sc) {
+  SEMSERVO_TRY(check_keys(
+      st, {"travel_um", "loop_width", "skew", "creep_gamma", "settle_ms", "initial_v"}, sc));
+  SEMSERVO_TRY(get(st, "travel_um", stage.travel_um, sc));
+  SEMSERVO_TRY(get(st, "creep_gamma", stage.creep_gamma, sc));
+  SEMSERVO_TRY(get(st, "settle_ms", stage.settle_ms, sc));
+  SEMSERVO_TRY(get(st, "initial_v", stage.initial_v, sc));
+  for (const char* key : {"loop_width", "skew"}) {
+    const toml::node* an = st.get(key);
+    if (!an) continue;
+    const toml::array* a = an->as_array();
+    if (!a || a->size() != 3)
+      return bad(fmt::format("{}{}: expected an array of 3 numbers", sc, key));
+    auto& dst = std::string(key) == "skew" ? stage.skew : stage.loop_width;
+    for (std::size_t i = 0; i < 3; ++i) {
+      auto v = (*a)[i].value<double>();
+      if (!v) return bad(fmt::format("{}{}[{}]: expected a number", sc, key, i));
+      dst[i] = *v;
+    }
+  }
+  return {};
+}
+
+// `[handling]`: the keys of HandlingConfig.
+core::Status parse_handling(const toml::table& t, HandlingConfig& h, const std::string& ctx) {
+  SEMSERVO_TRY(check_keys(
+      t,
+      {"part_count", "part_size_um", "part_thickness_um", "part_max_rotation_deg",
+       "finger_gap_max_um", "finger_width_um", "finger_thickness_um", "finger_stiffness_un_per_um",
+       "sensor_noise_un", "hold_force_un", "adhesion_probability", "adhesion_force_un",
+       "collision_force_un", "substrate_stiffness_un_per_um", "gripper_start_height_um"},
+      ctx));
+  SEMSERVO_TRY(get(t, "part_count", h.part_count, ctx));
+  SEMSERVO_TRY(get(t, "part_size_um", h.part_size_um, ctx));
+  SEMSERVO_TRY(get(t, "part_thickness_um", h.part_thickness_um, ctx));
+  SEMSERVO_TRY(get(t, "part_max_rotation_deg", h.part_max_rotation_deg, ctx));
+  SEMSERVO_TRY(get(t, "finger_gap_max_um", h.finger_gap_max_um, ctx));
+  SEMSERVO_TRY(get(t, "finger_width_um", h.finger_width_um, ctx));
+  SEMSERVO_TRY(get(t, "finger_thickness_um", h.finger_thickness_um, ctx));
+  SEMSERVO_TRY(get(t, "finger_stiffness_un_per_um", h.finger_stiffness_un_per_um, ctx));
+  SEMSERVO_TRY(get(t, "sensor_noise_un", h.sensor_noise_un, ctx));
+  SEMSERVO_TRY(get(t, "hold_force_un", h.hold_force_un, ctx));
+  SEMSERVO_TRY(get(t, "adhesion_probability", h.adhesion_probability, ctx));
+  SEMSERVO_TRY(get(t, "adhesion_force_un", h.adhesion_force_un, ctx));
+  SEMSERVO_TRY(get(t, "collision_force_un", h.collision_force_un, ctx));
+  SEMSERVO_TRY(get(t, "substrate_stiffness_un_per_um", h.substrate_stiffness_un_per_um, ctx));
+  SEMSERVO_TRY(get(t, "gripper_start_height_um", h.gripper_start_height_um, ctx));
+  return {};
+}
+
 }  // namespace
 
 ScanArtefacts ScanArtefacts::preset(const std::string& name) {
@@ -280,7 +331,8 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
                            "stage",
                            "faults",
                            "fault_plan",
-                           "artefacts"},
+                           "artefacts",
+                           "handling"},
                           ctx));
   SEMSERVO_TRY(get(t, "specimen", c.specimen, ctx));
   SEMSERVO_TRY(get(t, "seed", c.seed, ctx));
@@ -307,26 +359,7 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
   if (const toml::node* n = t.get("stage")) {
     const toml::table* st = n->as_table();
     if (!st) return bad(ctx + "stage: expected a table");
-    const std::string sc = ctx + "stage.";
-    SEMSERVO_TRY(check_keys(
-        *st, {"travel_um", "loop_width", "skew", "creep_gamma", "settle_ms", "initial_v"}, sc));
-    SEMSERVO_TRY(get(*st, "travel_um", c.stage.travel_um, sc));
-    SEMSERVO_TRY(get(*st, "creep_gamma", c.stage.creep_gamma, sc));
-    SEMSERVO_TRY(get(*st, "settle_ms", c.stage.settle_ms, sc));
-    SEMSERVO_TRY(get(*st, "initial_v", c.stage.initial_v, sc));
-    for (const char* key : {"loop_width", "skew"}) {
-      const toml::node* an = st->get(key);
-      if (!an) continue;
-      const toml::array* a = an->as_array();
-      if (!a || a->size() != 3)
-        return bad(fmt::format("{}{}: expected an array of 3 numbers", sc, key));
-      auto& dst = std::string(key) == "skew" ? c.stage.skew : c.stage.loop_width;
-      for (std::size_t i = 0; i < 3; ++i) {
-        auto v = (*a)[i].value<double>();
-        if (!v) return bad(fmt::format("{}{}[{}]: expected a number", sc, key, i));
-        dst[i] = *v;
-      }
-    }
+    SEMSERVO_TRY(parse_stage(*st, c.stage, ctx + "stage."));
   }
   if (const toml::node* n = t.get("faults")) {
     const toml::table* ft = n->as_table();
@@ -337,6 +370,11 @@ core::Result<WorldConfig> WorldConfig::from_toml_string(std::string_view text) {
     const toml::table* at = n->as_table();
     if (!at) return bad(ctx + "artefacts: expected a table");
     SEMSERVO_TRY(parse_artefacts(*at, c.artefacts, ctx + "artefacts."));
+  }
+  if (const toml::node* n = t.get("handling")) {
+    const toml::table* ht = n->as_table();
+    if (!ht) return bad(ctx + "handling: expected a table");
+    SEMSERVO_TRY(parse_handling(*ht, c.handling, ctx + "handling."));
   }
   if (t.get("fault_plan")) {
     std::string path;
@@ -430,6 +468,27 @@ core::Status WorldConfig::validate() const {
   SEMSERVO_TRY(range("artefacts.hum_phase_rad", artefacts.hum_phase_rad, -2 * M_PI, 2 * M_PI));
   if (artefacts.bandwidth_hz != 0)
     SEMSERVO_TRY(range("artefacts.bandwidth_hz", artefacts.bandwidth_hz, 1, 1e12));
+  const HandlingConfig& h = handling;
+  SEMSERVO_TRY(range("handling.part_count", h.part_count, 0, 20));
+  SEMSERVO_TRY(range("handling.part_size_um", h.part_size_um, 0.5, 100));
+  SEMSERVO_TRY(range("handling.part_thickness_um", h.part_thickness_um, 0.1, 100));
+  SEMSERVO_TRY(range("handling.part_max_rotation_deg", h.part_max_rotation_deg, 0, 45));
+  SEMSERVO_TRY(range("handling.finger_gap_max_um", h.finger_gap_max_um, 1, 200));
+  SEMSERVO_TRY(range("handling.finger_width_um", h.finger_width_um, 1, 200));
+  SEMSERVO_TRY(range("handling.finger_thickness_um", h.finger_thickness_um, 0.1, 200));
+  SEMSERVO_TRY(
+      range("handling.finger_stiffness_un_per_um", h.finger_stiffness_un_per_um, 1e-3, 1e3));
+  SEMSERVO_TRY(range("handling.sensor_noise_un", h.sensor_noise_un, 0, 10));
+  SEMSERVO_TRY(range("handling.hold_force_un", h.hold_force_un, 0, 1e3));
+  SEMSERVO_TRY(range("handling.adhesion_probability", h.adhesion_probability, 0, 1));
+  SEMSERVO_TRY(range("handling.adhesion_force_un", h.adhesion_force_un, 0, 1e3));
+  SEMSERVO_TRY(range("handling.collision_force_un", h.collision_force_un, 0, 1e4));
+  SEMSERVO_TRY(
+      range("handling.substrate_stiffness_un_per_um", h.substrate_stiffness_un_per_um, 1e-3, 1e4));
+  SEMSERVO_TRY(range("handling.gripper_start_height_um", h.gripper_start_height_um, 0, 5000));
+  if (h.part_size_um >= h.finger_gap_max_um)
+    return bad(fmt::format("handling.part_size_um: value {} does not fit the open gap {} um",
+                           h.part_size_um, h.finger_gap_max_um));
   for (int i = 0; i < 3; ++i) {
     SEMSERVO_TRY(range("stage.loop_width", stage.loop_width[i], 0.005, 0.4));
     SEMSERVO_TRY(range("stage.skew", stage.skew[i], -0.5, 0.5));

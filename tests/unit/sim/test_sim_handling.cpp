@@ -82,6 +82,11 @@ TEST_CASE("handling: parts are scattered in front of the open gripper's tips", "
     CHECK(p.y_um < -20 - 10);  // before the tips, not under the fingers
     for (std::size_t j = 0; j < i; ++j)
       CHECK(std::hypot(p.x_um - t.parts[j].x_um, p.y_um - t.parts[j].y_um) >= 3 * 6.0);
+    // Part 0 is the nearest to the tips and 8 um or more behind every other part.
+    if (i > 0) {
+      CHECK(p.y_um <= t.parts[0].y_um - 8);
+      CHECK(std::hypot(p.x_um, p.y_um + 20) > std::hypot(t.parts[0].x_um, t.parts[0].y_um + 20));
+    }
   }
   HandlingModel again(cfg, 3, 0, in), other(cfg, 4, 0, in);
   CHECK(again.truth().parts[2].x_um == t.parts[2].x_um);
@@ -157,7 +162,7 @@ TEST_CASE("handling: a force falling while lifted drops the part where it is", "
   CHECK(t.parts[0].x_um == Approx(r.px + 20).margin(1e-9));
 }
 
-TEST_CASE("handling: release on the substrate; with adhesion the part sticks to a finger",
+TEST_CASE("handling: release on the substrate, with adhesion the part sticks to a finger",
           "[unit][sim]") {
   SECTION("no adhesion: released where it was set down") {
     Rig r;
@@ -286,7 +291,7 @@ TEST_CASE("handling: a finger lowered onto a part stops on its top", "[unit][sim
   CHECK(t.parts[0].x_um == Approx(r.px));  // not moved
 }
 
-TEST_CASE("handling: truth is in stage axes; the jaws square the part to the fingers' angle",
+TEST_CASE("handling: truth is in stage axes, the jaws square the part to the fingers' angle",
           "[unit][sim]") {
   Rig r(Rig::one_part(), 2.0);  // stage axes 2 deg from the scan axes
   const auto t0 = r.m.truth();

@@ -17,19 +17,19 @@ namespace semservo::sim {
 /// The `[handling]` table of the World's TOML (docs/simulator.md, "Micro-handling"). Active only
 /// with the specimen preset "handling" (silicon parts on a substrate, gripper close above them).
 struct HandlingConfig {
-  int part_count = 3;               ///< parts scattered near the field centre
-  double part_size_um = 6;          ///< square side
+  int part_count = 3;       ///< parts scattered near the field centre
+  double part_size_um = 6;  ///< square side
   double part_thickness_um = 2.5;
-  double part_max_rotation_deg = 8; ///< initial rotation, uniform in +-this
-  double finger_gap_max_um = 30;    ///< fully open
-  double finger_width_um = 40;      ///< each finger, across the gap
-  double finger_thickness_um = 20;  ///< finger z extent above its tip
+  double part_max_rotation_deg = 8;         ///< initial rotation, uniform in +-this
+  double finger_gap_max_um = 30;            ///< fully open
+  double finger_width_um = 40;              ///< each finger, across the gap
+  double finger_thickness_um = 20;          ///< finger z extent above its tip
   double finger_stiffness_un_per_um = 2.0;  ///< force per um of finger deflection
   double sensor_noise_un = 0.05;            ///< force-sensor noise, sd
-  double hold_force_un = 2.0;       ///< grip force above which the part is held
-  double adhesion_probability = 0;  ///< chance a released part sticks to a finger
-  double adhesion_force_un = 1.0;   ///< force that detaches a stuck part (touch-off, wipe)
-  double collision_force_un = 20;   ///< a finger pressed harder than this on a part/substrate
+  double hold_force_un = 2.0;               ///< grip force above which the part is held
+  double adhesion_probability = 0;          ///< chance a released part sticks to a finger
+  double adhesion_force_un = 1.0;           ///< force that detaches a stuck part (touch-off, wipe)
+  double collision_force_un = 20;  ///< a finger pressed harder than this on a part/substrate
   double substrate_stiffness_un_per_um = 10;
   double gripper_start_height_um = 60;  ///< finger tips above the substrate at start
 };
@@ -55,8 +55,8 @@ struct ContactEvent {
 
 struct HandlingTruth {
   std::vector<PartTruth> parts;
-  std::array<double, 3> gripper_um{};  ///< centre between the finger tips, chamber frame
-  double gap_um = 0;                   ///< actual gap (a held part holds it open)
+  std::array<double, 3> gripper_um{};       ///< centre between the finger tips, chamber frame
+  double gap_um = 0;                        ///< actual gap (a held part holds it open)
   std::array<double, 2> finger_force_un{};  ///< left, right (true, noise-free)
   double grip_force_un = 0;                 ///< squeeze on the held part
   double max_finger_force_un = 0;           ///< largest finger force since the start

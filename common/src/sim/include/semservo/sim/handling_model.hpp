@@ -43,10 +43,11 @@ struct PartPose {
 /// Thread safety: none (the World calls it under its lock).
 class HandlingModel {
  public:
-  /// Scatters cfg.part_count parts in front of the finger tips: in chamber x within +-40 um of
-  /// the field centre and 15-65 um before the tips (y from tip_y - 65 to tip_y - 15, parts at
-  /// least 3 sides apart), for the gripper at `start` and the stage at `start.stage_um`.
-  /// Randomness (positions, rotations, jaw squaring, adhesion) comes from `seed`.
+  /// Scatters cfg.part_count parts before the finger tips (chamber y < tip y), for the gripper
+  /// at `start` and the stage at `start.stage_um`: part 0 15-20 um before the tips within
+  /// +-15 um across (the part nearest the tips), the others 28-65 um before them within +-40 um,
+  /// all at least 3 sides apart, so that the fingers lowered around part 0 find no other part
+  /// under them. Randomness (positions, rotations, jaw squaring, adhesion) comes from `seed`.
   HandlingModel(const HandlingConfig& cfg, std::uint64_t seed, double stage_rotation_deg,
                 const HandlingInputs& start);
 
@@ -87,6 +88,7 @@ class HandlingModel {
   void release(Part& p, std::size_t id, double force_un);
   void detach_stuck(const std::array<double, 2>& contact_un, double lateral_um);
   void event(const char* kind, int part, double force_un);
+  void scatter(const HandlingInputs& start);
   double width_across(const Part& p) const;
 
   HandlingConfig cfg_;

@@ -15,7 +15,8 @@ enum class SpecimenKind {
   chessboard,
   microparts,
   gripper_over_parts,
-  sio2_charging
+  sio2_charging,
+  handling
 };
 
 /// Parses a preset name; throws std::invalid_argument naming the allowed values.
@@ -85,21 +86,37 @@ double kanaya_okayama_range_um(Material m, double e_kev);
 /// the signal comes from that region. k = 1 - f_se2 (1 - w).
 double pixel_contrast_share(double pixel_um, double spread_um, double f_se2);
 
+/// A part placed at render time (the handling preset's parts, sim::HandlingModel): centre in
+/// the raster's frame (um), rotation and half side.
+struct PlacedPart {
+  double x_um = 0, y_um = 0, rotation_rad = 0, half_um = 3;
+  int id = 0;  ///< picks the part's own texture, drawn in its frame (it moves and turns with it)
+};
+
 /// One specimen preset. Thread safety: immutable after construction; rasterize is const.
 class Specimen {
  public:
-  Specimen(SpecimenKind kind, std::uint64_t seed, double beam_kv);
+  /// `part_thickness_um`: the height of the parts layer of the "handling" preset.
+  Specimen(SpecimenKind kind, std::uint64_t seed, double beam_kv, double part_thickness_um = 2.5);
   SpecimenKind kind() const { return kind_; }
   /// Heights (um above the stage reference) of the discrete surface layers that move with the
   /// stage; layer 0 is the substrate.
   const std::vector<double>& layer_heights_um() const { return layer_heights_; }
   bool insulating() const { return kind_ == SpecimenKind::sio2_charging; }
-  bool has_gripper() const { return kind_ == SpecimenKind::gripper_over_parts; }
+  bool has_gripper() const {
+    return kind_ == SpecimenKind::gripper_over_parts || kind_ == SpecimenKind::handling;
+  }
   /// Rasterises the yield of every layer into `layers` (CV_32F, coverage-weighted so that the
   /// sum over layers is the in-focus image). `occlusion` (optional, CV_32F in [0,1]) masks what
-  /// lies above the specimen (the gripper). `charge` in [0,1] brightens insulators.
+  /// lies above the specimen (the gripper). `charge` in [0,1] brightens insulators. `placed`:
+  /// the parts lying on the substrate of the "handling" preset (its layer 1), specimen frame.
   void rasterize(const RasterGrid& g, std::vector<cv::Mat>& layers, const cv::Mat* occlusion,
-                 double charge, RasterScratch& scratch) const;
+                 double charge, RasterScratch& scratch,
+                 const std::vector<PlacedPart>* placed = nullptr) const;
+  /// Coverage (0..1) and coverage-weighted yield of silicon parts alone, on grid g in the
+  /// parts' own frame: parts carried by the gripper, rendered with it.
+  void rasterize_placed(const RasterGrid& g, const std::vector<PlacedPart>& parts,
+                        cv::Mat& coverage, cv::Mat& yield, RasterScratch& scratch) const;
   /// True top-surface height (um) at a specimen point.
   double height_um(double x_um, double y_um) const;
   /// Accelerating voltage: sets the edge-effect length (um) and each material's SE yield
@@ -123,12 +140,19 @@ class Specimen {
   struct Part {
     double cx, cy, c, s, hw, hh;  ///< centre, rotation cos/sin, half sizes (um)
     int layer;
+    int tex_id = -1;  ///< >= 0: texture in the part's own frame (PlacedPart::id)
   };
   void raster_particles(const RasterGrid& g, cv::Mat& layer0) const;
   void raster_chessboard(const RasterGrid& g, cv::Mat& layer0) const;
   void parts_in(double xmin, double ymin, double xmax, double ymax, std::vector<Part>& out) const;
   void raster_parts(const RasterGrid& g, std::vector<cv::Mat>& layers, double charge,
                     RasterScratch& scratch) const;
+  /// Draws `parts` into their layers (occluding the layers below); with `coverage`, also
+  /// accumulates their coverage there.
+  void raster_part_list(const RasterGrid& g, const std::vector<Part>& parts,
+                        std::vector<cv::Mat>& layers, double charge, RasterScratch& scratch,
+                        cv::Mat* coverage) const;
+  static std::vector<Part> to_parts(const std::vector<PlacedPart>& placed, int layer);
 
   SpecimenKind kind_;
   std::uint64_t seed_;

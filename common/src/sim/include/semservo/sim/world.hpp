@@ -17,6 +17,7 @@
 #include "semservo/core/focus_curve.hpp"
 #include "semservo/core/frame.hpp"
 #include "semservo/sim/drift.hpp"
+#include "semservo/sim/handling.hpp"
 #include "semservo/sim/piezo_stage.hpp"
 #include "semservo/sim/specimen.hpp"
 
@@ -114,6 +115,9 @@ struct WorldConfig {
   ScanArtefacts artefacts;        ///< `[artefacts]` sub-table (`preset = "..."` + keys)
   PiezoStageConfig stage;
   FaultPlan faults;
+  /// `[handling]` sub-table: parts, fingers and contacts of the "handling" preset
+  /// (docs/simulator.md, "Micro-handling"); ignored by the other presets.
+  HandlingConfig handling;
 
   /// Keys mirror the field names; `[stage]` and `[faults]` sub-tables, or `fault_plan = "path"`.
   static core::Result<WorldConfig> from_toml_string(std::string_view text);
@@ -205,8 +209,12 @@ class World {
   // --- device-facing API (fake serial devices) ---
   void set_stage_voltage_v(int axis, double v);  ///< axis 0,1,2 = x,y,z; clamped to -20..130 V
   double stage_voltage_v(int axis) const;
+  /// MM3A coarse steps: 50 nm in x/y, 20 nm in z (positive z lowers the tip; with the
+  /// "handling" preset a contact stops the tip and the further steps press on it).
   void move_manipulator_steps(int axis, long steps);
   void set_gripper_voltage_v(double v);  ///< 0..150 V closes the jaws from 30 um to 0
+  /// 20 mV per uN of finger force; "handling": the model's finger force plus the sensor's
+  /// noise (HandlingConfig::sensor_noise_un), a fresh draw each reading.
   double gripper_force_sensor_v() const;
 
   // --- time ---
@@ -225,6 +233,9 @@ class World {
 
   // --- truth (tests and tools only) ---
   Truth truth() const;
+  /// Parts, gripper, finger forces and contact events of the "handling" preset now (empty for
+  /// the other presets); also truth_json()'s "handling".
+  HandlingTruth handling_truth() const;
   /// With `drift_at_s` (times of the frames' clock): also "drift_at", one DriftTruth each.
   std::string truth_json(const std::vector<double>& drift_at_s = {}) const;
   /// True drift at a frame time (FrameHeader scan_start_ns / scan_end_ns, in s), so a drift
