@@ -214,3 +214,39 @@ TEST_CASE("handling world: frames show a held part carried with the gripper", "[
   cv::minMaxLoc(d, nullptr, &mx);
   CHECK(mx > 20);
 }
+
+TEST_CASE("handling world: a lifted part is blurred for its height, sharp when focused there",
+          "[unit][sim]") {
+  auto cfg = handling_config(9);
+  cfg.shot_noise = false;
+  cfg.detector_noise = 0;
+  sim::World w(cfg);
+  approach_part(w);
+  w.set_gripper_voltage_v(volts_for_gap(4));
+  REQUIRE(w.handling_truth().held_part == 0);
+  move_gripper_um(w, 0, 0, -1500);  // 1.5 mm up: a 7.5 um defocus disc at 2.5 mrad
+  const auto h = w.handling_truth();
+  REQUIRE(h.parts[0].z_um == Approx(1500).margin(0.05));
+  const double px_um = w.truth().pixel_size_nm * 1e-3;
+  const auto p = part_chamber_um(w, 0);
+  const int c0 = static_cast<int>(std::lround(p[0] / px_um + 255.5));
+  const int r0 = static_cast<int>(std::lround(p[1] / px_um + 255.5));
+  // Gradient energy over the part's outline (clear of the fingers' inner faces, 7 px either
+  // side): its rims when sharp, a smooth blob when blurred.
+  auto part_contrast = [&](const cv::Mat& f) {
+    const cv::Mat roi = f(cv::Rect(c0 - 5, r0 - 10, 11, 21));
+    double e = 0;
+    for (int r = 1; r < roi.rows; ++r)
+      for (int c = 1; c < roi.cols; ++c) {
+        const double dx = roi.at<double>(r, c) - roi.at<double>(r, c - 1);
+        const double dy = roi.at<double>(r, c) - roi.at<double>(r - 1, c);
+        e += dx * dx + dy * dy;
+      }
+    return e;
+  };
+  const double on_substrate = part_contrast(frame_f(w));  // focused on the substrate
+  const double part_top_um = 1500 + 2.5;
+  REQUIRE_FALSE(w.set_param("wd_mm", cfg.specimen_wd_mm - part_top_um * 1e-3));
+  const double on_part = part_contrast(frame_f(w));
+  CHECK(on_part > 3 * on_substrate);
+}
