@@ -146,9 +146,10 @@ struct World::Impl {
   double tip_height_um() const {
     return handling ? handling->tip_z_um() : gripper.height_mm * 1e3 - manip_um[2];
   }
-  /// Top of the handling parts at a specimen point (sx, sy) and a gripper-frame point (gx, gy)
-  /// in chamber height (um); -1e300 where there is none.
-  double handling_height_um(double sx, double sy, double gx, double gy, double stage_z) const;
+  /// Top of the handling parts `poses` (HandlingModel::poses()) at a specimen point (sx, sy)
+  /// and a gripper-frame point (gx, gy) in chamber height (um); -1e300 where there is none.
+  double handling_height_um(const std::vector<PartPose>& poses, double sx, double sy, double gx,
+                            double gy, double stage_z) const;
 };
 
 HandlingInputs World::Impl::handling_inputs(std::int64_t t) const {
@@ -167,12 +168,12 @@ void World::Impl::update_handling(std::int64_t t) {
   gripper.opening_um = handling->gap_um();
 }
 
-double World::Impl::handling_height_um(double sx, double sy, double gx, double gy,
-                                       double stage_z) const {
+double World::Impl::handling_height_um(const std::vector<PartPose>& poses, double sx, double sy,
+                                       double gx, double gy, double stage_z) const {
   double h = -1e300;
   if (!handling) return h;
   const double half = 0.5 * handling->config().part_size_um;
-  for (const PartPose& p : handling->poses()) {
+  for (const PartPose& p : poses) {
     const double x = p.carried ? gx - gripper.tip_x_um - p.x_um : sx - p.x_um;
     const double y = p.carried ? gy - gripper.tip_y_um - p.y_um : sy - p.y_um;
     const double c = std::cos(p.rotation_rad), s = std::sin(p.rotation_rad);
@@ -779,8 +780,8 @@ Truth World::truth() const {
       wd = cfg_.specimen_wd_mm - h * 1e-3;
     }
     if (I.handling) {
-      const double hp =
-          I.handling_height_um(cx, cy, gx + g.tip_x_um, gy + g.tip_y_um, t.stage_um[2]);
+      const double hp = I.handling_height_um(I.handling->poses(), cx, cy, gx + g.tip_x_um,
+                                             gy + g.tip_y_um, t.stage_um[2]);
       if (!on_finger && hp > h + t.stage_um[2]) {
         h = hp - t.stage_um[2];
         wd = cfg_.specimen_wd_mm - hp * 1e-3;
@@ -951,6 +952,7 @@ cv::Mat World::true_height_map_um() const {
   impl_->update_handling(now);
   const auto& g = I.gripper;
   const double tip_h = I.tip_height_um();
+  const std::vector<PartPose> poses = I.handling ? I.handling->poses() : std::vector<PartPose>{};
   for (int j = 0; j < H; ++j)
     for (int i = 0; i < W; ++i) {
       const double a = (s.origin_x_px() + k * i) * pr, b = (s.origin_y_px() + k * j) * pr;
@@ -965,8 +967,8 @@ cv::Mat World::true_height_map_um() const {
             std::abs(gx) <= 0.5 * g.opening_um + w)
           h = tip_h;
         else if (I.handling)
-          h = std::max(h, static_cast<double>(I.handling_height_um(
-                              cx - Dx, cy - Dy, gx + g.tip_x_um, gy + g.tip_y_um, sz)));
+          h = std::max(h, I.handling_height_um(poses, cx - Dx, cy - Dy, gx + g.tip_x_um,
+                                               gy + g.tip_y_um, sz));
       }
       out.at<float>(j, i) = static_cast<float>(h);
     }

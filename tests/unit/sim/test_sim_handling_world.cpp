@@ -147,6 +147,16 @@ TEST_CASE("handling world: grasp, force sensor, lift and carry through the devic
   CHECK(p1[1] - p0[1] == Approx(0).margin(0.03));
   CHECK(h.parts[0].z_um == Approx(15).margin(0.03));
   CHECK(w.truth().gripper_opening_um == Approx(h.gap_um));
+  // The true height map has the carried part's top (15 + 2.5 um) at its pixel and the left
+  // finger's underside (16 um) where it lay, 20 um to the left.
+  const cv::Mat hm = w.true_height_map_um();
+  const double px_um = w.truth().pixel_size_nm * 1e-3;
+  auto at = [&](const std::array<double, 2>& p) {
+    return hm.at<float>(static_cast<int>(std::lround(p[1] / px_um + 255.5)),
+                        static_cast<int>(std::lround(p[0] / px_um + 255.5)));
+  };
+  CHECK(at(p1) == Approx(17.5).margin(1e-4));
+  CHECK(at(p0) == Approx(16).margin(1e-4));
   // Opening drops it where it is.
   w.set_gripper_voltage_v(volts_for_gap(5.8));
   h = w.handling_truth();
