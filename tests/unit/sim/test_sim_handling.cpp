@@ -226,6 +226,14 @@ TEST_CASE("handling: release on the substrate, with adhesion the part sticks to 
     CHECK(t.parts[0].state == PartState::on_substrate);
     CHECK(count_events(t, "detach") == 1);
   }
+  SECTION("closing the jaws on a stuck part grasps it again, centred") {
+    t = r.close_to_gap(4);
+    CHECK(t.held_part == 0);
+    CHECK(t.stuck_part == -1);
+    CHECK(count_events(t, "grasp") == 2);
+    CHECK(t.parts[0].x_um == Approx(r.px + 20).margin(1e-9));
+    CHECK(t.parts[0].z_um == Approx(10).margin(1e-9));
+  }
   SECTION("lifted and lowered without touching: still stuck") {
     r.in.gripper_um[2] -= 9.9;
     r.in.gripper_um[1] += 5;
