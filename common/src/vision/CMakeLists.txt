@@ -17,6 +17,7 @@ semservo_add_library(vision
     depth_from_focus.cpp
     destripe.cpp
     scan_geometry.cpp
+    part_locator.cpp
   DEPS
     semservo::core
     opencv_core

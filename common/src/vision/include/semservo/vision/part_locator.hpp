@@ -14,8 +14,8 @@ struct PartPose {
   cv::Point2d centre_px;  ///< sub-pixel
   double angle_deg = 0;   ///< in-plane rotation, image axes, in (-45, 45] for a square part
   cv::Size2d size_px;
-  double score = 0;       ///< match quality in [0, 1] (normalised correlation or solidity)
-  cv::Rect box;           ///< bounding box, clipped to the image
+  double score = 0;  ///< match quality in [0, 1] (normalised correlation or solidity)
+  cv::Rect box;      ///< bounding box, clipped to the image
 };
 
 /// Parts found by segmentation: compact regions of about `expected_side_px` side that stand
@@ -27,8 +27,11 @@ std::vector<PartPose> find_parts(const cv::Mat& image, double expected_side_px,
 
 /// A taught part: the template cut from a frame around a located part.
 struct PartTemplate {
-  cv::Mat image;          ///< CV_32F, zero mean
-  double angle_deg = 0;   ///< the part's angle in the template
+  cv::Mat image;         ///< CV_32F, zero mean
+  double angle_deg = 0;  ///< the part's angle in the template
+  /// The part's size (teach_part copies the pose's): match_part reports it and low-passes the
+  /// frame to the part's scale as teach_part did the template. Empty: half the template side.
+  cv::Size2d size_px;
 };
 PartTemplate teach_part(const cv::Mat& image, const PartPose& pose, int margin_px = 4);
 
@@ -45,6 +48,9 @@ struct FingerTips {
   double gap_px = 0;                      ///< inner edge to inner edge
   double axis_angle_deg = 0;              ///< direction the fingers point, image axes
   cv::Rect left_box, right_box;           ///< finger regions, usable as sharpness ROIs
+  /// The fingers' pixels (255; CV_8U, frame size), grown over their blurred edges: pass it as
+  /// find_parts' `exclude`, so that finger corners and parts half under a finger are not parts.
+  cv::Mat mask;
 };
 /// nullopt (never a guess) when two fingers are not both in view.
 std::optional<FingerTips> find_finger_tips(const cv::Mat& image);
