@@ -519,7 +519,8 @@ std::vector<Finger> finger_candidates(const cv::Mat& bin) {
     std::vector<cv::Point> pts, hull;
     cv::findNonZero(f.mask, pts);
     cv::convexHull(pts, hull);
-    if (area < 0.8 * cv::contourArea(hull)) continue;  // not solid: texture, noise
+    // Not solid: texture, noise (a finger with parts against its edges keeps about 0.75).
+    if (area < 0.65 * cv::contourArea(hull)) continue;
     f.area = area;
     f.centroid = {cents.at<double>(l, 0), cents.at<double>(l, 1)};
     out.push_back(std::move(f));
@@ -940,10 +941,12 @@ std::optional<FingerTips> find_finger_tips(const cv::Mat& image) {
     const FingerFrame g = rough_frame(c[pair->first], c[pair->second], d, full);
     auto tips = refine_tips(full, g);
     if (!tips) continue;
-    // The fingers' pixels, grown over their blurred skirt: find_parts' exclude.
+    // The fingers' pixels, grown by the reduction's rounding and a little more: find_parts'
+    // exclude. Not by the blur: a part may lie a few px from a finger, and a blurred
+    // finger's skirt is a ramp, no part to find_parts; its corners are inside.
     cv::resize(c[pair->first].mask | c[pair->second].mask, tips->mask, f.size(), 0, 0,
                cv::INTER_NEAREST);
-    const int grow = 2 * std::max(3, static_cast<int>(0.1 * g.width)) + 1;
+    const int grow = 2 * (d + 2) + 1;
     cv::dilate(tips->mask, tips->mask, cv::getStructuringElement(cv::MORPH_ELLIPSE, {grow, grow}));
     return tips;
   }

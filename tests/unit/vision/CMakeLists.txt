@@ -5,3 +5,11 @@ semservo_add_test(test_part_locator
   DEPS
     semservo::vision
 )
+# Against the simulated SEM's truth (its height map, the gripper's geometry).
+semservo_add_test(test_part_locator_sim
+  SOURCES
+    test_part_locator_sim.cpp
+  DEPS
+    semservo::vision
+    semservo::sim
+)
