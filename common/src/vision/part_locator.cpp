@@ -292,7 +292,7 @@ std::optional<Fit> fit_square(const PartScene& s, cv::Point2d c, double side, do
                         crop + 2 * reach);
   if ((region & cv::Rect(0, 0, s.residual.cols, s.residual.rows)) != region) return std::nullopt;
   const auto at = [&](double a) { return square_model(side, a, crop, sigma); };
-  Fit f = fit_turns(s.residual, region, at, crop, angle0 - 45, angle0 + 45, 3.0);
+  Fit f = fit_turns(s.residual, region, at, crop, angle0 - 45, angle0 + 45, 6.0);
   f.angle_deg = wrap_square_deg(f.angle_deg);
   return f;
 }
@@ -384,8 +384,8 @@ void refine_by_symmetry(const cv::Mat& f, double side, cv::Point2d& c, double& a
       }
     c = bc;
   };
-  grid(0.5, 4);
-  grid(0.125, 4);
+  grid(0.5, 2);
+  grid(0.125, 3);
   const double h = 0.125;
   const double s0 = sym.turns(c);
   c.x += parabola_vertex(sym.turns(c - cv::Point2d(h, 0)), s0, sym.turns(c + cv::Point2d(h, 0)), h);
@@ -398,8 +398,8 @@ void refine_by_symmetry(const cv::Mat& f, double side, cv::Point2d& c, double& a
     }
     return ba;
   };
-  double a = sweep(angle_deg, 1.0, 12);
-  a = sweep(a, 0.125, 8);
+  double a = sweep(angle_deg, 1.0, 8);
+  a = sweep(a, 0.25, 4);
   a += parabola_vertex(sym.mirrors(c, a - 0.125), sym.mirrors(c, a), sym.mirrors(c, a + 0.125),
                        0.125);
   // The mirrors of a square repeat every 45 deg: keep the turn nearest the model fit's.
@@ -418,20 +418,24 @@ void candidates(const PartScene& s, std::vector<PartPose>& out) {
   const int grow = static_cast<int>(std::ceil(s.side / 6.0)) + 2;
   const cv::Mat kernel = cv::getStructuringElement(cv::MORPH_ELLIPSE, {2 * grow + 1, 2 * grow + 1});
   const cv::Rect img(0, 0, bin.cols, bin.rows);
+  cv::Mat region(bin.size(), CV_8U, cv::Scalar(0));  // one candidate's pixels at a time
   for (int l = 1; l < n; ++l) {
     const int area = stats.at<int>(l, cv::CC_STAT_AREA);
     if (area < 0.25 * a_exp || area > 3.0 * a_exp) continue;
     const cv::Rect bb(stats.at<int>(l, cv::CC_STAT_LEFT), stats.at<int>(l, cv::CC_STAT_TOP),
                       stats.at<int>(l, cv::CC_STAT_WIDTH), stats.at<int>(l, cv::CC_STAT_HEIGHT));
     if (bb.x == 0 || bb.y == 0 || bb.br().x >= img.width || bb.br().y >= img.height) continue;
-    const cv::Mat comp = labels == l;
-    const double plateau = quantile(s.residual, comp, 0.75);
-    cv::Mat region;
-    cv::dilate(comp, region, kernel);
-    region &= s.allowed;
+    // Work on the component's neighbourhood only (the refinement's window stays inside it).
+    const int m = grow + static_cast<int>(std::ceil(1.2 * s.side)) + 6;
+    const cv::Rect roi = cv::Rect(bb.x - m, bb.y - m, bb.width + 2 * m, bb.height + 2 * m) & img;
+    const cv::Mat comp = labels(roi) == l;
+    const double plateau = quantile(s.residual(roi), comp, 0.75);
+    cv::dilate(comp, region(roi), kernel);
+    region(roi) &= s.allowed(roi);
     double soft_area = 0;
     auto p = refine_part(s, region, {cents.at<double>(l, 0), cents.at<double>(l, 1)}, plateau,
                          soft_area);
+    region(roi).setTo(0);
     if (!p) continue;
     const double ratio = std::sqrt(p->size_px.area()) / s.side;
     const double aspect = std::min(p->size_px.width, p->size_px.height) /
