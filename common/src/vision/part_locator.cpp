@@ -795,6 +795,27 @@ FingerFrame rough_frame(const Finger& left, const Finger& right, double d, const
   return g;
 }
 
+/// The fingers' region with thin bridges cut: a part held between closing fingers joins them
+/// in the segmentation at their tips only. Eroded by 4 px (the bridge is a part's side thick
+/// along the axis), each remaining component regrown by as much within the region, apart.
+cv::Mat split_bridges(const cv::Mat& bin) {
+  const cv::Mat k = cv::getStructuringElement(cv::MORPH_ELLIPSE, {9, 9});
+  cv::Mat core, labels;
+  cv::erode(bin, core, k);
+  const int n = cv::connectedComponents(core, labels, 8, CV_32S);
+  cv::Mat out(bin.size(), CV_8U, cv::Scalar(0)), grown;
+  for (int l = 1; l < n; ++l) {
+    cv::dilate(labels == l, grown, k);
+    grown &= bin;
+    grown.setTo(0, out);  // a pixel two components reach stays with the first: they stay apart
+    cv::Mat ring;
+    cv::dilate(out, ring, cv::getStructuringElement(cv::MORPH_RECT, {3, 3}));
+    grown.setTo(0, ring & ~out);
+    out |= grown;
+  }
+  return out;
+}
+
 }  // namespace
 
 // ------------------------------------------------------------------------------------------
@@ -936,9 +957,11 @@ std::optional<FingerTips> find_finger_tips(const cv::Mat& image) {
   cv::Mat s8;
   small.convertTo(s8, CV_8U, 255.0 / (hi - lo), -lo * 255.0 / (hi - lo));
   const cv::Mat full = gaussian(f, 0.7);  // light: wider, an edge-effect rim shifts the edges
-  for (const int type : {cv::THRESH_BINARY, cv::THRESH_BINARY_INV}) {
+  for (const int attempt : {0, 1, 2, 3}) {
+    const int type = attempt % 2 ? cv::THRESH_BINARY_INV : cv::THRESH_BINARY;
     cv::Mat bin;
     cv::threshold(s8, bin, 0, 255, type | cv::THRESH_OTSU);
+    if (attempt >= 2) bin = split_bridges(bin);
     const std::vector<Finger> c = finger_candidates(bin);
     const auto pair = finger_pair(c);
     if (!pair) continue;

@@ -265,6 +265,30 @@ TEST_CASE("find_finger_tips: tips, gap and axis against truth, fingers from any 
   CHECK(rms_centre <= 1.0);
 }
 
+TEST_CASE("find_finger_tips: fingers closed on a part, and closed on nothing", "[unit][vision]") {
+  SynthScene s;
+  s.snr_db = 5;
+  SynthFingers f;
+  f.tip_px = {255.3, 210.8};
+  f.width_px = 80;
+  f.blur_sigma_px = 2;
+  SECTION("holding a 14 px part: the part joins the fingers in the segmentation, at the tips") {
+    f.gap_px = 14;
+    s.fingers = f;
+    s.parts = {{f.tip_px + cv::Point2d(0, 4), 14, 0}};
+    const auto t = vision::find_finger_tips(semservo_test::render(s));
+    REQUIRE(t);
+    CHECK(cv::norm(t->centre_px - f.tip_px) <= 1.0);
+    CHECK(std::abs(t->gap_px - 14) <= 1.0);
+    CHECK(std::abs(t->axis_angle_deg + 90) <= 1.0);
+  }
+  SECTION("closed: one region, not two fingers") {
+    f.gap_px = 0;
+    s.fingers = f;
+    CHECK(!vision::find_finger_tips(semservo_test::render(s)));
+  }
+}
+
 TEST_CASE("find_finger_tips: nullopt without two fingers in view", "[unit][vision]") {
   SynthScene s;
   s.snr_db = 5;
