@@ -375,11 +375,9 @@ void refine_by_symmetry(const cv::Mat& f, double side, cv::Point2d& c, double& a
   auto grid = [&](double step, int n) {
     double best = -1e9;
     cv::Point2d bc = c;
-    std::vector<double> sc((2 * n + 1) * (2 * n + 1));
     for (int j = -n; j <= n; ++j)
       for (int i = -n; i <= n; ++i) {
         const double v = sym.turns(c + step * cv::Point2d(i, j));
-        sc[static_cast<std::size_t>((j + n) * (2 * n + 1) + i + n)] = v;
         if (v > best) best = v, bc = c + step * cv::Point2d(i, j);
       }
     c = bc;
@@ -631,13 +629,21 @@ std::optional<double> step_position(const std::vector<double>& p, double sign) {
   return pos;
 }
 
-/// The line v = v0 + slope u most stations agree with (within 2 px; lines through pairs of
+/// The line v = v0 + slope u most stations agree with (see tol; lines through pairs of
 /// stations a third of the edge apart or more), refitted on those: parts lying against the
 /// edge (a third of it, in places) are outvoted rather than averaged in.
 std::optional<std::pair<double, double>> consensus_line(const std::vector<cv::Point2f>& pts) {
   const std::size_t n = pts.size();
   if (n < 6) return std::nullopt;
-  const double tol = 2.0;
+  // Agreement within 3 robust sigmas of the stations about a first robust line, 1.5 to 3 px (a
+  // blurred edge over texture scatters more than a sharp one).
+  cv::Vec4f first;
+  cv::fitLine(pts, first, cv::DIST_HUBER, 0, 0.01, 0.01);
+  std::vector<double> res;
+  for (const cv::Point2f& q : pts)
+    res.push_back(std::abs((q.x - first[2]) * first[1] - (q.y - first[3]) * first[0]));
+  std::nth_element(res.begin(), res.begin() + static_cast<std::ptrdiff_t>(n / 2), res.end());
+  const double tol = std::clamp(3 * 1.4826 * res[n / 2], 1.5, 3.0);
   std::size_t best_count = 0;
   double best_v0 = 0, best_slope = 0;
   const std::size_t stride = std::max<std::size_t>(1, n / 40);

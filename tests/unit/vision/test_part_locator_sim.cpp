@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cmath>
 #include <memory>
+#include <ostream>
 #include <stdexcept>
 #include <vector>
 
@@ -104,76 +105,103 @@ cv::Mat acquire(sim::World& w) {
 
 }  // namespace
 
-// Every part clear of the fingers and at least a side from the frame's edge is found, nothing
-// else once the fingers are masked (FingerTips::mask); centres 0.25 px RMS and within 0.75 px
-// (0.32 um, inside the task's 0.5 um; the worst is a part a few px from a finger's rim),
-// angles 1.5 deg RMS and 4 deg at most in one frame at -2.5 dB (noise-free: 0.5 deg RMS).
-TEST_CASE("find_parts on simulator frames: every part, centre 0.25 px RMS, angle 1.5 deg RMS",
-          "[unit][vision][sim]") {
-  int truth_n = 0, found_n = 0, false_n = 0;
-  double max_c = 0, sum_sq = 0, max_a = 0, sum_sq_a = 0, snr_lo = 1e9, snr_hi = -1e9;
-  for (const std::uint64_t seed : {1, 2, 3}) {
-    auto w = make_world(seed, kSize, 0.05);
-    set(*w, "focus_step", std::round(w->truth().best_focus_step));
-    const cv::Mat img = acquire(*w);
-    const sim::Truth tr = w->truth();
-    snr_lo = std::min(snr_lo, tr.snr_db), snr_hi = std::max(snr_hi, tr.snr_db);
-    const double side = 6.0 / (tr.pixel_size_nm * 1e-3);
-    const auto tips = vision::find_finger_tips(img);
-    REQUIRE(tips);
-    const auto found = vision::find_parts(img, side, tips->mask);
-    auto fine = make_world(seed, kSize * kFine, 0.05);
-    std::vector<TruthPart> truth;
-    const std::vector<TruthPart> all = truth_parts(fine->true_height_map_um(), 2.5);
-    for (const TruthPart& t : all) {
-      const cv::Point2d c = t.centre_px;
-      if (c.x >= side && c.y >= side && c.x <= kSize - side && c.y <= kSize - side &&
-          tips->mask.at<uchar>(static_cast<int>(c.y), static_cast<int>(c.x)) == 0)
-        truth.push_back(t);
-    }
-    std::vector<bool> used(found.size(), false);
-    for (const TruthPart& t : truth) {
-      ++truth_n;
-      int best = -1;
-      double bd = 0.5 * side;
-      for (std::size_t i = 0; i < found.size(); ++i) {
-        const double d = cv::norm(found[i].centre_px - t.centre_px);
-        if (!used[i] && d < bd) bd = d, best = static_cast<int>(i);
-      }
-      INFO("seed " << seed << ": part at " << t.centre_px);
-      CHECK(best >= 0);
-      if (best < 0) continue;
-      CHECK(bd <= 0.75);
-      used[static_cast<std::size_t>(best)] = true;
-      ++found_n;
-      const double da =
-          angle_diff_deg(found[static_cast<std::size_t>(best)].angle_deg, t.angle_deg);
-      max_c = std::max(max_c, bd), sum_sq += bd * bd;
-      max_a = std::max(max_a, std::abs(da)), sum_sq_a += da * da;
-    }
-    // A part the truth leaves out (near the frame's edge, against a finger) is no false one.
+struct PartStats {
+  int truth = 0, found = 0, false_pos = 0, within_half_px = 0, within_half_um = 0;
+  double max_c = 0, sum_sq_c = 0, max_a = 0, sum_sq_a = 0, snr_lo = 1e9, snr_hi = -1e9;
+  double rms_c() const { return std::sqrt(sum_sq_c / std::max(found, 1)); }
+  double rms_a() const { return std::sqrt(sum_sq_a / std::max(found, 1)); }
+};
+
+/// find_parts (fingers masked by FingerTips::mask) on one frame of seed `seed`, the gripper
+/// `gripper_mm` over the substrate, focused on it or on the parts; truth: every part clear of
+/// the fingers and at least a side from the frame's edge (a part the truth leaves out is no
+/// false one either).
+void evaluate_parts(std::uint64_t seed, double gripper_mm, bool focus_gripper, PartStats& st) {
+  auto w = make_world(seed, kSize, gripper_mm);
+  const double wd_mm = w->config().specimen_wd_mm - (focus_gripper ? gripper_mm : 0.0025);
+  set(*w, "focus_step", std::round(w->focus_curve().step_for_wd(wd_mm)));
+  const cv::Mat img = acquire(*w);
+  const sim::Truth tr = w->truth();
+  st.snr_lo = std::min(st.snr_lo, tr.snr_db), st.snr_hi = std::max(st.snr_hi, tr.snr_db);
+  const double side = 6.0 / (tr.pixel_size_nm * 1e-3);
+  const auto tips = vision::find_finger_tips(img);
+  REQUIRE(tips);
+  const auto found = vision::find_parts(img, side, tips->mask);
+  auto fine = make_world(seed, kSize * kFine, gripper_mm);
+  const std::vector<TruthPart> all = truth_parts(fine->true_height_map_um(), 2.5);
+  std::vector<bool> used(found.size(), false);
+  for (const TruthPart& t : all) {
+    const cv::Point2d c = t.centre_px;
+    if (c.x < side || c.y < side || c.x > kSize - side || c.y > kSize - side ||
+        tips->mask.at<uchar>(static_cast<int>(c.y), static_cast<int>(c.x)) != 0)
+      continue;
+    ++st.truth;
+    int best = -1;
+    double bd = 0.5 * side;
     for (std::size_t i = 0; i < found.size(); ++i) {
-      const cv::Point2d c = found[i].centre_px;
-      const bool a_part = std::any_of(all.begin(), all.end(), [&](const TruthPart& t) {
-        return cv::norm(t.centre_px - c) < 0.5 * side;
-      });
-      if (!used[i] && !a_part) {
-        INFO("seed " << seed << ": false part at " << c);
-        CHECK(false);
-        ++false_n;
-      }
+      const double d = cv::norm(found[i].centre_px - c);
+      if (!used[i] && d < bd) bd = d, best = static_cast<int>(i);
+    }
+    INFO("seed " << seed << ": part at " << c);
+    CHECK(best >= 0);
+    if (best < 0) continue;
+    used[static_cast<std::size_t>(best)] = true;
+    ++st.found;
+    const double da = angle_diff_deg(found[static_cast<std::size_t>(best)].angle_deg, t.angle_deg);
+    st.max_c = std::max(st.max_c, bd), st.sum_sq_c += bd * bd;
+    st.within_half_px += bd <= 0.5;
+    st.within_half_um += bd * tr.pixel_size_nm * 1e-3 <= 0.5;
+    st.max_a = std::max(st.max_a, std::abs(da)), st.sum_sq_a += da * da;
+  }
+  for (std::size_t i = 0; i < found.size(); ++i) {
+    const cv::Point2d c = found[i].centre_px;
+    const bool a_part = std::any_of(all.begin(), all.end(), [&](const TruthPart& t) {
+      return cv::norm(t.centre_px - c) < 0.5 * side;
+    });
+    if (!used[i] && !a_part) {
+      INFO("seed " << seed << ": false part at " << c);
+      CHECK(false);
+      ++st.false_pos;
     }
   }
-  const double rms_c = std::sqrt(sum_sq / std::max(found_n, 1)),
-               rms_a = std::sqrt(sum_sq_a / std::max(found_n, 1));
-  WARN("simulator find_parts, 3 seeds, SNR "
-       << snr_lo << " to " << snr_hi << " dB: found " << found_n << "/" << truth_n << ", false "
-       << false_n << ", centre RMS " << rms_c << " max " << max_c << " px, angle RMS " << rms_a
-       << " max " << max_a << " deg");
-  CHECK(truth_n >= 60);
-  CHECK(rms_c <= 0.25);
-  CHECK(rms_a <= 1.5);
-  CHECK(max_a <= 4.0);
+}
+
+std::ostream& operator<<(std::ostream& o, const PartStats& st) {
+  return o << "SNR " << st.snr_lo << " to " << st.snr_hi << " dB: found " << st.found << "/"
+           << st.truth << ", false " << st.false_pos << ", centre RMS " << st.rms_c() << " max "
+           << st.max_c << " px (" << st.within_half_px << " within 0.5 px), angle RMS "
+           << st.rms_a() << " max " << st.max_a << " deg";
+}
+
+// The gripper 50 um over the parts, the parts in focus. Every part found, nothing else;
+// centres 0.25 px RMS and within 0.75 px (0.32 um, inside the task's 0.5 um; the worst is a
+// part a few px from a finger's rim), angles 1.5 deg RMS and 4 deg at most in one frame at
+// -2.5 dB (noise-free frames: 0.5 deg RMS).
+TEST_CASE("find_parts on simulator frames, parts in focus: centre 0.25 px RMS, angle 1.5 deg",
+          "[unit][vision][sim]") {
+  PartStats st;
+  for (const std::uint64_t seed : {1, 2, 3}) evaluate_parts(seed, 0.05, false, st);
+  WARN("simulator find_parts, parts in focus, 3 frames, " << st);
+  CHECK(st.truth >= 60);
+  CHECK(st.found == st.truth);
+  CHECK(st.rms_c() <= 0.25);
+  CHECK(st.max_c <= 0.75);
+  CHECK(st.rms_a() <= 1.5);
+  CHECK(st.max_a <= 4.0);
+}
+
+// The gripper 300 um over the parts and in focus: the parts 2.5 depths of focus off, faint
+// and soft. Still every part found and nothing else, 19 in 20 centres within the task's
+// 0.5 um; the worst is off by 4.4 px (a faint part 10 px from a sharp finger's edge) and the
+// angles are 3.3 deg RMS: parts are to be measured in focus.
+TEST_CASE("find_parts on simulator frames, parts out of focus: found, 19 in 20 within 0.5 um",
+          "[unit][vision][sim]") {
+  PartStats st;
+  for (const std::uint64_t seed : {4, 5}) evaluate_parts(seed, 0.3, true, st);
+  WARN("simulator find_parts, parts 300 um out of focus, 2 frames, " << st);
+  CHECK(st.truth >= 40);
+  CHECK(st.found == st.truth);
+  CHECK(st.within_half_um >= 0.95 * st.truth);
 }
 
 /// The chamber-frame point (um) in the frame's pixels: the scan turns image axes by the image
@@ -185,43 +213,79 @@ cv::Point2d chamber_to_px(double x_um, double y_um, const sim::Truth& t, int siz
   return {a / p + 0.5 * size - 0.5, b / p + 0.5 * size - 0.5};
 }
 
-TEST_CASE("find_finger_tips on simulator frames: centre within 1 px, tips 1.5 px, gap, axis",
+struct TipStats {
+  double max_centre = 0, max_tip = 0, max_gap = 0, max_axis = 0;
+};
+
+/// find_finger_tips on one frame against the gripper's geometry (inner corners at the tip
+/// line, opening from the truth), the gripper `gripper_mm` up, focused on it or on the parts.
+void evaluate_tips(std::uint64_t seed, double gripper_mm, bool focus_on_gripper, TipStats& st) {
+  auto w = make_world(seed, kSize, gripper_mm);
+  const double wd_mm = w->config().specimen_wd_mm - (focus_on_gripper ? gripper_mm : 0.0025);
+  set(*w, "focus_step", std::round(w->focus_curve().step_for_wd(wd_mm)));
+  const cv::Mat img = acquire(*w);
+  const sim::Truth tr = w->truth();
+  const auto tips = vision::find_finger_tips(img);
+  INFO("seed " << seed << ", gripper " << gripper_mm << " mm up, "
+               << (focus_on_gripper ? "gripper in focus" : "parts in focus") << ", SNR "
+               << tr.snr_db << " dB");
+  REQUIRE(tips);
+  const double half = 0.5 * tr.gripper_opening_um;
+  const cv::Point2d l = chamber_to_px(tr.gripper_um[0] - half, tr.gripper_um[1], tr, kSize);
+  const cv::Point2d r = chamber_to_px(tr.gripper_um[0] + half, tr.gripper_um[1], tr, kSize);
+  const double p = tr.pixel_size_nm * 1e-3;
+  st.max_centre = std::max(st.max_centre, cv::norm(tips->centre_px - 0.5 * (l + r)));
+  st.max_tip =
+      std::max({st.max_tip, cv::norm(tips->left_tip_px - l), cv::norm(tips->right_tip_px - r)});
+  st.max_gap = std::max(st.max_gap, std::abs(tips->gap_px - tr.gripper_opening_um / p));
+  st.max_axis = std::max(
+      st.max_axis,
+      std::abs(std::remainder(tips->axis_angle_deg - (-90.0 - tr.image_rotation_deg), 360.0)));
+  CHECK(tips->left_box.area() > 0);
+  CHECK(tips->right_box.area() > 0);
+}
+
+std::ostream& operator<<(std::ostream& o, const TipStats& st) {
+  return o << "centre max " << st.max_centre << " px, tip corners max " << st.max_tip
+           << " px, gap max " << st.max_gap << " px, axis max " << st.max_axis << " deg";
+}
+
+// The gripper 50 um over the parts (inside the depth of focus, 121 um at 500x): the fingers'
+// edge-effect rim (brighter just inside the edge) makes each edge read about 0.7 px out from
+// the finger, so the gap reads about 1.5 px short; the centre does not move.
+TEST_CASE("find_finger_tips on simulator frames, fingers sharp: centre 1 px, corners 1.5 px",
           "[unit][vision][sim]") {
-  double max_tip = 0, max_gap = 0, max_axis = 0;
+  TipStats st;
   for (const std::uint64_t seed : {1, 2})
-    for (const bool focus_on_gripper : {false, true}) {
-      auto w = make_world(seed, kSize, 0.05);
-      const sim::Truth t0 = w->truth();
-      // Focused on the parts (the fingers 50 um above are blurred), or on the fingers.
-      const double wd_mm = w->config().specimen_wd_mm - (focus_on_gripper ? 0.05 : 0.0025);
-      set(*w, "focus_step", std::round(w->focus_curve().step_for_wd(wd_mm)));
-      (void)t0;
-      const cv::Mat img = acquire(*w);
-      const sim::Truth tr = w->truth();
-      const auto tips = vision::find_finger_tips(img);
-      INFO("seed " << seed << (focus_on_gripper ? ", gripper in focus" : ", parts in focus")
-                   << ", SNR " << tr.snr_db << " dB");
-      REQUIRE(tips);
-      const double half = 0.5 * tr.gripper_opening_um;
-      const cv::Point2d l = chamber_to_px(tr.gripper_um[0] - half, tr.gripper_um[1], tr, kSize);
-      const cv::Point2d r = chamber_to_px(tr.gripper_um[0] + half, tr.gripper_um[1], tr, kSize);
-      const double p = tr.pixel_size_nm * 1e-3;
-      const double et = std::max(cv::norm(tips->left_tip_px - l), cv::norm(tips->right_tip_px - r));
-      const double eg = std::abs(tips->gap_px - tr.gripper_opening_um / p);
-      const double ea =
-          std::abs(std::remainder(tips->axis_angle_deg - (-90.0 - tr.image_rotation_deg), 360.0));
-      INFO("left " << tips->left_tip_px << " truth " << l << ", right " << tips->right_tip_px
-                   << " truth " << r << ", gap " << tips->gap_px << ", axis "
-                   << tips->axis_angle_deg);
-      // The fingers' edge-effect rim (brighter just inside the edge) makes each edge read about
-      // 0.7 px out from the finger: the gap about 1.5 px short, the centre not moved.
-      CHECK(cv::norm(tips->centre_px - 0.5 * (l + r)) <= 1.0);
-      CHECK(et <= 1.5);
-      CHECK(eg <= 2.0);
-      CHECK(ea <= 1.0);
-      max_tip = std::max(max_tip, et), max_gap = std::max(max_gap, eg),
-      max_axis = std::max(max_axis, ea);
-    }
-  WARN("simulator fingers, 4 frames: tip corner max " << max_tip << " px, gap max " << max_gap
-                                                      << " px, axis max " << max_axis << " deg");
+    for (const bool focus_on_gripper : {false, true})
+      evaluate_tips(seed, 0.05, focus_on_gripper, st);
+  WARN("simulator fingers 50 um up, 4 frames: " << st);
+  CHECK(st.max_centre <= 1.0);
+  CHECK(st.max_tip <= 1.5);
+  CHECK(st.max_gap <= 2.0);
+  CHECK(st.max_axis <= 1.0);
+}
+
+// The gripper 300 um over the parts, the parts in focus: the fingers blurred, their rim spread
+// outwards (the gap reads about 3.5 px short), sharp parts lying against their inner edges.
+// The centre between the tips, which the task aligns over the part, within 1.5 px (0.64 um
+// against 12 um of clearance each side), the axis within 1.5 deg (1.0 measured; sharp fingers:
+// 0.08 deg).
+TEST_CASE("find_finger_tips on simulator frames, fingers out of focus: centre within 1.5 px",
+          "[unit][vision][sim]") {
+  TipStats st;
+  for (const std::uint64_t seed : {1, 2}) evaluate_tips(seed, 0.3, false, st);
+  TipStats focused;
+  for (const std::uint64_t seed : {1, 2}) evaluate_tips(seed, 0.3, true, focused);
+  WARN("simulator fingers 300 um up, 2 frames with the parts in focus: " << st
+                                                                         << "; 2 frames with the "
+                                                                            "fingers in focus: "
+                                                                         << focused);
+  CHECK(st.max_centre <= 1.5);
+  CHECK(st.max_tip <= 4.0);
+  CHECK(st.max_gap <= 4.0);
+  CHECK(st.max_axis <= 1.5);
+  CHECK(focused.max_centre <= 1.0);
+  CHECK(focused.max_tip <= 1.5);
+  CHECK(focused.max_axis <= 1.0);
 }
