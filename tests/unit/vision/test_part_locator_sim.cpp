@@ -169,8 +169,8 @@ void evaluate_parts(std::uint64_t seed, double gripper_mm, bool focus_gripper, P
 std::ostream& operator<<(std::ostream& o, const PartStats& st) {
   return o << "SNR " << st.snr_lo << " to " << st.snr_hi << " dB: found " << st.found << "/"
            << st.truth << ", false " << st.false_pos << ", centre RMS " << st.rms_c() << " max "
-           << st.max_c << " px (" << st.within_half_px << " within 0.5 px), angle RMS "
-           << st.rms_a() << " max " << st.max_a << " deg";
+           << st.max_c << " px (" << st.within_half_px << " within 0.5 px, " << st.within_half_um
+           << " within 0.5 um), angle RMS " << st.rms_a() << " max " << st.max_a << " deg";
 }
 
 // The gripper 50 um over the parts, the parts in focus. Every part found, nothing else;
