@@ -13,3 +13,11 @@ semservo_add_test(test_part_locator_sim
     semservo::vision
     semservo::sim
 )
+# On the simulator's "handling" preset (issue L), against its truth.
+semservo_add_test(test_part_locator_handling
+  SOURCES
+    test_part_locator_handling.cpp
+  DEPS
+    semservo::vision
+    semservo::sim
+)
