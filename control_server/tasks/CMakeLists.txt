@@ -20,6 +20,12 @@ semservo_add_library(tasks
     focus_tasks.cpp
     stig_tasks.cpp
     drift_tasks.cpp
+    pick_place.cpp
+    pick_place_cell.cpp
+    pick_place_scene.cpp
+    pick_place_approach.cpp
+    pick_place_grasp.cpp
+    pick_place_release.cpp
   DEPS
     semservo::core
     semservo::proto

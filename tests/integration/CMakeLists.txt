@@ -29,3 +29,5 @@ semservo_add_test(test_integration_tasks_stig SOURCES tasks_stig.cpp DEPS semser
 # The tasks over the external-scan backend (simulated DAQ, RemCon32 driver and fake) vs sim.
 semservo_add_test(test_integration_external_scan SOURCES tasks_external_scan.cpp DEPS semservo::image_server semservo::control_server semservo::client_tasks semservo::auth semservo::tasks semservo::task_service semservo::sim)
 semservo_add_test(test_faults_external_scan SOURCES faults_external_scan.cpp DEPS semservo_test_support semservo::image_server semservo::sim semservo::hw)
+semservo_add_test(test_integration_pick_place SOURCES tasks_pick_place.cpp DEPS semservo::tasks semservo::sim semservo::hw fmt::fmt)
+semservo_add_test(test_faults_pick_place SOURCES faults_pick_place.cpp DEPS semservo::tasks semservo::sim semservo::hw fmt::fmt)

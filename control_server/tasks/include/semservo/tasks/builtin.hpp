@@ -29,6 +29,10 @@ core::Status register_stigmation_tasks(TaskRegistry& registry);
 /// drift-compensation (thesis 3.4): drift trajectory, prediction, optional beam-shift cancel.
 core::Status register_drift_tasks(TaskRegistry& registry);
 
+/// pick-and-place (issue L): locate, align, approach, grasp, carry, release, verify with the
+/// stage, the manipulator and the gripper under SEM vision and force control.
+core::Status register_handling_tasks(TaskRegistry& registry);
+
 /// A task's own voltage range [min_v, max_v] may only narrow the stage's installation limits
 /// (the driver's limits_v over `axes`): a wider range is clamped to them and the message
 /// returned says so (empty when nothing changed); a range with nothing left inside is refused.

@@ -1,0 +1,242 @@
+// What pick-and-place sees: the finger tips and the part in a fresh frame, the substrate's
+// displacement (phase correlation on a region clear of the gripper and the part), and phase a,
+// locate, with the calibration of the manipulator and the stage in image pixels.
+#include <algorithm>
+#include <cmath>
+
+#include <fmt/format.h>
+#include <opencv2/imgproc.hpp>
+
+#include "pick_place.hpp"
+#include "semservo/io/image_file.hpp"
+#include "semservo/io/rect.hpp"
+
+namespace semservo::tasks::handling {
+
+using core::Errc;
+using core::Error;
+
+namespace {
+
+/// Calibration moves: the tips and the substrate move by about this many pixels.
+constexpr double kCalMovePx = 8;
+constexpr double kNominalStepUm = 0.05;  ///< MM3A x/y coarse step, only to size the test move
+constexpr double kCalStageV = 8;
+
+std::optional<vision::PartPose> nearest(const std::vector<vision::PartPose>& parts,
+                                        const Vector2d& p) {
+  std::optional<vision::PartPose> best;
+  double best_d = 1e300;
+  for (const auto& q : parts) {
+    const double d = std::hypot(q.centre_px.x - p[0], q.centre_px.y - p[1]);
+    if (d < best_d) best_d = d, best = q;
+  }
+  return best;
+}
+
+cv::Rect grown(cv::Rect r, int g, cv::Size bounds) {
+  r = cv::Rect(r.x - g, r.y - g, r.width + 2 * g, r.height + 2 * g);
+  return r & cv::Rect({0, 0}, bounds);
+}
+
+}  // namespace
+
+cv::Mat as_float(const core::Frame& f) {
+  cv::Mat m;
+  f.image.convertTo(m, CV_32F);
+  return m;
+}
+
+cv::Mat Cell::gripper_mask(const Scene& s, int grow_px) const {
+  const cv::Size sz = s.frame->image.size();
+  cv::Mat m = cv::Mat::zeros(sz, CV_8U);
+  if (!s.tips) return m;
+  for (const cv::Rect& b : {s.tips->left_box, s.tips->right_box}) m(grown(b, grow_px, sz)) = 255;
+  return m;
+}
+
+core::Result<Scene> Cell::look(bool with_part, Vector2d near_px) {
+  auto f = fresh_frame();
+  if (!f) return f.error();
+  Scene& s = last_scene_;
+  s = Scene{};
+  s.frame = *f;
+  s.pixel_um = s.frame->header.pixel_size_nm * 1e-3;
+  if (!(s.pixel_um > 0)) return fail("the frame carries no pixel size");
+  s.tips = vision::find_finger_tips(s.frame->image);
+  if (!s.tips) return fail("the finger tips are not both in view; motion stopped");
+  if (!with_part) return s;
+  if (!std::isfinite(near_px[0])) near_px = {s.tips->centre_px.x, s.tips->centre_px.y};
+  if (plan.templ) {
+    const int r = static_cast<int>(std::ceil(3 * p_.part_size_um / s.pixel_um));
+    const cv::Rect search = grown(cv::Rect(static_cast<int>(near_px[0]) - r,
+                                           static_cast<int>(near_px[1]) - r, 2 * r, 2 * r),
+                                  0, s.frame->image.size());
+    s.part = vision::match_part(s.frame->image, *plan.templ, search);
+    if (s.part) return s;
+  }
+  const auto parts =
+      vision::find_parts(s.frame->image, p_.part_size_um / s.pixel_um, gripper_mask(s, 1));
+  s.part = nearest(parts, near_px);
+  return s;
+}
+
+std::optional<Vector2d> substrate_shift(const cv::Mat& ref, const cv::Mat& cur, cv::Rect roi,
+                                        std::string* why) {
+  vision::PhaseCorrelationOptions o;
+  o.measure_plans = false;  // the region changes from run to run: no plan worth measuring
+  vision::PhaseCorrelator pc(o);
+  const auto r = pc.estimate(ref, cur, roi);
+  if (!r.ok) {
+    if (why) *why = r.reason;
+    return std::nullopt;
+  }
+  return Vector2d(r.dx_px, r.dy_px);
+}
+
+cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::Rect>& extra) {
+  const cv::Size sz = s.frame->image.size();
+  cv::Rect u;
+  auto add = [&](const cv::Rect& r) { u = u.area() == 0 ? r : (u | r); };
+  if (s.tips) {
+    add(s.tips->left_box);
+    add(s.tips->right_box);
+  }
+  if (s.part) add(s.part->box);
+  for (const cv::Rect& r : extra) add(r);
+  if (u.area() == 0) return {{0, 0}, sz};
+  const int m = static_cast<int>(std::ceil(margin_px));
+  u = grown(u, m, sz);
+  const cv::Rect cands[] = {{0, 0, u.x, sz.height},
+                            {u.x + u.width, 0, sz.width - u.x - u.width, sz.height},
+                            {0, 0, sz.width, u.y},
+                            {0, u.y + u.height, sz.width, sz.height - u.y - u.height}};
+  cv::Rect best;
+  for (const auto& c : cands)
+    if (std::min(c.width, c.height) >= 32 && c.area() > best.area()) best = c;
+  return best;
+}
+
+Vector2d px_to_stage_um(const Calibration& cal, const Vector2d& px) {
+  return cal.stage_px_per_um.inverse() * px;
+}
+
+double fold_square_deg(double a) {
+  a = std::fmod(a, 90.0);
+  if (a > 45) a -= 90;
+  if (a <= -45) a += 90;
+  return a;
+}
+
+double stage_angle_deg(const Calibration& cal, double image_angle_deg) {
+  const Vector2d ux = cal.stage_px_per_um.col(0);
+  const double axis_deg = std::atan2(ux[1], ux[0]) * 180 / M_PI;
+  const double sense = cal.stage_px_per_um.determinant() < 0 ? -1.0 : 1.0;
+  return fold_square_deg(sense * (image_angle_deg - axis_deg));
+}
+
+namespace {
+
+core::Status load_template(Cell& c) {
+  if (c.params().part_template.empty()) return {};
+  auto img = io::read_image(c.params().part_template);
+  if (!img) return c.fail("part_template: " + img.error().message());
+  vision::PartTemplate t;
+  img->convertTo(t.image, CV_32F);
+  t.image -= cv::mean(t.image)[0];
+  c.plan.templ = t;
+  return {};
+}
+
+/// The part to pick: inside part_roi when given, else the one nearest the finger tips.
+core::Result<Scene> find_part(Cell& c) {
+  auto roi = io::parse_rect(c.params().part_roi, "part_roi");
+  if (!roi) return c.fail(roi.error().message());
+  Vector2d near{kNaN, kNaN};
+  if (roi->area() > 0) near = {roi->x + 0.5 * roi->width, roi->y + 0.5 * roi->height};
+  auto s = c.look(true, near);
+  if (!s) return s.error();
+  if (!s->part) return c.fail("no part found near the finger tips (segmentation found none)");
+  if (roi->area() > 0 && !roi->contains(cv::Point(s->part->centre_px)))
+    return c.fail(fmt::format("no part inside part_roi {}", c.params().part_roi));
+  return s;
+}
+
+/// Manipulator steps -> image px: the tips' displacement after a small move of each axis.
+core::Status calibrate_manipulator(Cell& c, const Scene& s0) {
+  const long n = std::max(20L, std::lround(kCalMovePx * s0.pixel_um / kNominalStepUm));
+  Vector2d before(s0.tips->centre_px.x, s0.tips->centre_px.y);
+  for (int a = 0; a < 2; ++a) {
+    if (auto st = c.manip_steps(a, n)) return st;
+    auto s = c.look(false);
+    if (!s) return s.error();
+    const Vector2d after(s->tips->centre_px.x, s->tips->centre_px.y);
+    c.cal.manip_px_per_step.col(a) = (after - before) / static_cast<double>(n);
+    before = after;
+  }
+  const double det = c.cal.manip_px_per_step.determinant();
+  if (!(std::abs(det) > 1e-8))
+    return c.fail(fmt::format("calibration: the tips did not move with the manipulator ({} steps "
+                              "per axis moved them by less than a pixel): is it stalled?",
+                              n));
+  return {};
+}
+
+/// Stage volts -> image px by phase correlation of the substrate, the gripper and part masked.
+core::Status calibrate_stage(Cell& c, const Scene& s0) {
+  const cv::Rect roi = substrate_roi(s0, kCalMovePx + 4);
+  if (roi.area() == 0) return c.fail("calibration: no substrate in view clear of the gripper");
+  cv::Mat ref = as_float(*s0.frame);
+  const Vector2d v0 = c.stage_voltage();
+  for (int a = 0; a < 2; ++a) {
+    Vector2d v = c.stage_voltage();
+    v[a] += kCalStageV;
+    if (auto st = c.stage_v(v)) return st;
+    auto s = c.look(false);
+    if (!s) return s.error();
+    std::string why;
+    auto d = substrate_shift(ref, as_float(*s->frame), roi, &why);
+    if (!d) return c.fail("calibration: stage move not measured: " + why);
+    c.cal.stage_px_per_v.col(a) = *d / (c.stage_voltage()[a] - v0[a] + 1e-12);
+    ref = as_float(*s->frame);
+  }
+  if (!(std::abs(c.cal.stage_px_per_v.determinant()) > 1e-6))
+    return c.fail("calibration: the substrate did not move with the stage");
+  for (int a = 0; a < 2; ++a)
+    c.cal.stage_px_per_um.col(a) = c.cal.stage_px_per_v.col(a).normalized() / s0.pixel_um;
+  return {};
+}
+
+}  // namespace
+
+core::Status locate(Cell& c) {
+  if (auto st = load_template(c)) return st;
+  auto s = find_part(c);
+  if (!s) return s.error();
+  c.progress("locate: part and finger tips found; calibrating", &*s);
+  if (auto st = calibrate_manipulator(c, *s)) return st;
+  if (auto st = calibrate_stage(c, *s)) return st;
+  // The start: where the part lies after the calibration moves.
+  const Vector2d moved = c.cal.stage_px_per_v * Vector2d(kCalStageV, kCalStageV);
+  auto start = c.look(true, {s->part->centre_px.x + moved[0], s->part->centre_px.y + moved[1]});
+  if (!start) return start.error();
+  if (!start->part) return c.fail("the part was lost after the calibration moves");
+  c.plan.part0 = *start->part;
+  c.plan.part0_px = {start->part->centre_px.x, start->part->centre_px.y};
+  c.plan.part_width_um = std::min(start->part->size_px.width, start->part->size_px.height) *
+                         start->pixel_um;
+  c.plan.substrate_ref = as_float(*start->frame);
+  c.plan.start_part_box = start->part->box;
+  c.plan.start_tips = start->tips;
+  const Matrix2d& M = c.cal.manip_px_per_step;
+  const Matrix2d& S = c.cal.stage_px_per_v;
+  c.progress("locate: calibrated", &*start,
+             {{"manip_xx_px_per_step", M(0, 0)},
+              {"manip_yy_px_per_step", M(1, 1)},
+              {"stage_xx_px_per_v", S(0, 0)},
+              {"stage_yy_px_per_v", S(1, 1)},
+              {"part_width_um", c.plan.part_width_um}});
+  return {};
+}
+
+}  // namespace semservo::tasks::handling
