@@ -67,8 +67,8 @@ std::vector<TaskRegistration>& registrations() {
 /// registration that fails ends it.
 core::Status register_all_tasks(TaskRegistry& registry, ServoSession& servo) {
   constexpr TaskRegistration builtin[] = {register_device_tasks, register_quality_tasks,
-                                          register_focus_tasks, register_stigmation_tasks,
-                                          register_drift_tasks, register_handling_tasks};
+                                          register_focus_tasks,  register_stigmation_tasks,
+                                          register_drift_tasks,  register_handling_tasks};
   for (auto fn : builtin) {
     if (auto st = fn(registry)) return st;
   }

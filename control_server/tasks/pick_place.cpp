@@ -22,9 +22,9 @@ class PickPlaceTask final : public Task {
     if (auto st = c.open()) return st;
     using Fn = core::Status (*)(Cell&);
     const std::pair<Phase, Fn> phases[] = {
-        {Phase::locate, handling::locate},   {Phase::align, handling::align},
+        {Phase::locate, handling::locate},     {Phase::align, handling::align},
         {Phase::approach, handling::approach}, {Phase::grasp, handling::grasp},
-        {Phase::carry, handling::carry},     {Phase::release, handling::release},
+        {Phase::carry, handling::carry},       {Phase::release, handling::release},
         {Phase::verify, handling::verify}};
     for (const auto& [phase, fn] : phases) {
       c.enter(phase);

@@ -59,27 +59,27 @@ struct Calibration {
   Matrix2d stage_px_per_v = Matrix2d::Zero();     ///< substrate displacement per volt
   /// Image px of a substrate displacement of one um along each stage axis (columns).
   Matrix2d stage_px_per_um = Matrix2d::Zero();
-  double z_um_per_step = 0.02;  ///< MM3A z step (lowers the tips), refined by depth from focus
+  double z_um_per_step = 0.02;     ///< MM3A z step (lowers the tips), refined by depth from focus
   double stiffness_un_per_um = 2;  ///< force per um of closing past contact, from the readings
 };
 
 /// What one phase leaves for the next.
 struct Plan {
-  vision::PartPose part0;     ///< the part as located at the start
+  vision::PartPose part0;  ///< the part as located at the start
   Vector2d part0_px{kNaN, kNaN};
-  double part_width_um = 6;   ///< across the jaws
+  double part_width_um = 6;  ///< across the jaws
   std::optional<vision::PartTemplate> templ;
-  double grasp_opening_um = kNaN;  ///< commanded opening at the target grip force
-  double grip_reading_un = 0;      ///< force read at the grip
-  Vector2d held_rel_px{kNaN, kNaN};  ///< part minus tips while held
+  double grasp_opening_um = kNaN;     ///< commanded opening at the target grip force
+  double grip_reading_un = 0;         ///< force read at the grip
+  Vector2d held_rel_px{kNaN, kNaN};   ///< part minus tips while held
   Vector2d held_part_px{kNaN, kNaN};  ///< the held part in the image
-  double held_angle_deg = kNaN;      ///< part angle (image axes) while held
-  long z_lift_steps = 0;             ///< steps raised after the grasp
-  Vector2d substrate_px{0, 0};       ///< substrate displacement since the start (measured)
-  cv::Mat substrate_ref;             ///< the substrate reference frame of that measurement
+  double held_angle_deg = kNaN;       ///< part angle (image axes) while held
+  long z_lift_steps = 0;              ///< steps raised after the grasp
+  Vector2d substrate_px{0, 0};        ///< substrate displacement since the start (measured)
+  cv::Mat substrate_ref;              ///< the substrate reference frame of that measurement
   cv::Rect substrate_roi;
-  Vector2d substrate_ref_offset_px{0, 0};  ///< displacement at substrate_ref
-  cv::Rect start_part_box;                        ///< the part at the start
+  Vector2d substrate_ref_offset_px{0, 0};        ///< displacement at substrate_ref
+  cv::Rect start_part_box;                       ///< the part at the start
   std::optional<vision::FingerTips> start_tips;  ///< the tips at the start
   bool sticking = false, released = false;
 };

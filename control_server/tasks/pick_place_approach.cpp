@@ -24,7 +24,7 @@ constexpr int kMaxCheckpoints = 8;
 constexpr double kCreepZoneUm = 4;    ///< below this much room the approach creeps
 constexpr double kCreepStepUm = 0.1;  ///< one force reading per step
 constexpr int kCreepStepsPerFrame = 5;
-constexpr double kContactUn = 0.3;  ///< force rise that means contact
+constexpr double kContactUn = 0.3;     ///< force rise that means contact
 constexpr double kGripHeightUm = 1.0;  ///< tips above the substrate when closing
 
 /// One sharpness curve over the focus sweep and its peak (fine WD, mm).
@@ -114,8 +114,11 @@ core::Result<double> creep_to_contact(Cell& c, double budget_um, const char* wha
 
 /// From the tips' centre into the gap along the fingers (where a part is held), unit px.
 Vector2d inward(const vision::FingerTips& t) {
-  const auto mid = [](const cv::Rect& b) { return Vector2d(b.x + 0.5 * b.width, b.y + 0.5 * b.height); };
-  const Vector2d across = Vector2d(t.right_tip_px.x - t.left_tip_px.x, t.right_tip_px.y - t.left_tip_px.y);
+  const auto mid = [](const cv::Rect& b) {
+    return Vector2d(b.x + 0.5 * b.width, b.y + 0.5 * b.height);
+  };
+  const Vector2d across =
+      Vector2d(t.right_tip_px.x - t.left_tip_px.x, t.right_tip_px.y - t.left_tip_px.y);
   Vector2d d = 0.5 * (mid(t.left_box) + mid(t.right_box)) - Vector2d(t.centre_px.x, t.centre_px.y);
   if (across.norm() > 1e-9) d -= d.dot(across.normalized()) * across.normalized();
   return d.norm() > 1e-9 ? Vector2d(d.normalized()) : Vector2d(0, 1);
@@ -136,8 +139,8 @@ core::Status align(Cell& c) {
     if (e_um < kAlignTolUm) return {};
     if (auto st = c.manip_px(kAlignGain * e)) return st;
   }
-  return c.fail(fmt::format("did not converge to {} um within {} iterations", kAlignTolUm,
-                            kAlignMaxIter));
+  return c.fail(
+      fmt::format("did not converge to {} um within {} iterations", kAlignTolUm, kAlignMaxIter));
 }
 
 /// Refines the z step from two depth measurements around a commanded descent.
@@ -160,8 +163,8 @@ core::Status approach(Cell& c) {
     if (cp > 0) refine_z_step(c.cal, last_descent_um, guess - d->dz_um);
     guess = std::max(0.0, d->dz_um);
     const double room = d->dz_um - d->uncertainty_um - margin;
-    c.progress(fmt::format("approach: checkpoint {}, depth {:.1f} +- {:.1f} um", cp + 1,
-                           d->dz_um, d->uncertainty_um),
+    c.progress(fmt::format("approach: checkpoint {}, depth {:.1f} +- {:.1f} um", cp + 1, d->dz_um,
+                           d->uncertainty_um),
                &*s, {{"dz_um", d->dz_um}, {"z_um_per_step", c.cal.z_um_per_step}});
     if (room < kCreepZoneUm) break;
     last_descent_um = 0.7 * room;
@@ -186,8 +189,9 @@ core::Status approach(Cell& c) {
     if (!d) return d.error();
     guess = std::max(0.0, d->dz_um);
   }
-  return c.fail("no contact with the substrate: the force did not rise while creeping below "
-                "the measured depth");
+  return c.fail(
+      "no contact with the substrate: the force did not rise while creeping below "
+      "the measured depth");
 }
 
 }  // namespace semservo::tasks::handling

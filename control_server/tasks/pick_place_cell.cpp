@@ -162,8 +162,7 @@ core::Status Cell::stage_v(const Vector2d& v) {
     auto lock = ctx_.devices().lock();
     for (int a = 0; a < 2; ++a) {
       auto r = stage_->set_voltage_v(a, v[a]);
-      if (!r)
-        return fail(fmt::format("stage axis {}: {}; motion stopped", a, r.error().message()));
+      if (!r) return fail(fmt::format("stage axis {}: {}; motion stopped", a, r.error().message()));
       stage_v_[a] = *r;
     }
   }
@@ -177,8 +176,8 @@ core::Status Cell::manip_steps(int axis, long n) {
     auto lock = ctx_.devices().lock();
     auto r = manip_->move_steps(axis, n);
     if (!r)
-      return fail(fmt::format("manipulator axis {}: {}; motion stopped", axis,
-                              r.error().message()));
+      return fail(
+          fmt::format("manipulator axis {}: {}; motion stopped", axis, r.error().message()));
   }
   fresh_.mark_moved();
   return {};
@@ -222,9 +221,10 @@ core::Result<double> Cell::force() {
   if (*f > p_.max_force_un) {
     const double was = opening_um_;
     (void)gripper_opening(std::min(max_opening(), opening_um_ + kBackOffUm));
-    return fail(fmt::format("force {:.2f} uN over max_force_un {:.2f} uN: motion stopped, jaws "
-                            "opened from {:.2f} to {:.2f} um",
-                            *f, p_.max_force_un, was, opening_um_));
+    return fail(
+        fmt::format("force {:.2f} uN over max_force_un {:.2f} uN: motion stopped, jaws "
+                    "opened from {:.2f} to {:.2f} um",
+                    *f, p_.max_force_un, was, opening_um_));
   }
   return *f;
 }

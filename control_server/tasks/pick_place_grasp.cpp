@@ -20,7 +20,7 @@ constexpr double kApproachGapUm = 2;  ///< fast closing stops this far outside t
 constexpr int kFineStepsPerFrame = 5;
 constexpr double kContactUn = 0.3;
 constexpr double kGraspLiftUm = 2;
-constexpr double kProbeV = 4;        ///< stage test move of the grasp check
+constexpr double kProbeV = 4;          ///< stage test move of the grasp check
 constexpr double kHoldFraction = 0.5;  ///< force under this share of the grip: the part is lost
 constexpr double kCarryTolUm = 0.15;
 constexpr int kCarryMaxIter = 60;
@@ -46,9 +46,10 @@ core::Result<Vector2d> substrate_now(Cell& c, const Scene& s) {
 core::Status check_jaws_follow(Cell& c, const Scene& s) {
   const double seen_um = s.tips->gap_px * s.pixel_um;
   if (seen_um > c.opening() + 3 && seen_um > c.plan.part_width_um + 3)
-    return c.fail(fmt::format("the jaws do not close: commanded {:.1f} um, the image shows a "
-                              "gap of {:.1f} um; motion stopped",
-                              c.opening(), seen_um));
+    return c.fail(
+        fmt::format("the jaws do not close: commanded {:.1f} um, the image shows a "
+                    "gap of {:.1f} um; motion stopped",
+                    c.opening(), seen_um));
   return {};
 }
 
@@ -75,9 +76,10 @@ core::Status close_fine(Cell& c) {
     const double k_un = c.cal.stiffness_un_per_um;
     if (f + k_un * kFineStepUm > p.max_force_un) break;
     if (c.opening() - kFineStepUm < floor_um)
-      return c.fail(fmt::format("no grip: {:.2f} uN with the jaws closed to {:.2f} um, under "
-                                "the part's {:.2f} um: the jaws do not close on the part",
-                                f, c.opening(), c.plan.part_width_um));
+      return c.fail(
+          fmt::format("no grip: {:.2f} uN with the jaws closed to {:.2f} um, under "
+                      "the part's {:.2f} um: the jaws do not close on the part",
+                      f, c.opening(), c.plan.part_width_um));
     if (auto st = c.gripper_opening(c.opening() - kFineStepUm)) return st;
     auto r = c.force();
     if (!r) return r.error();
@@ -110,8 +112,8 @@ core::Status verify_grasp(Cell& c) {
   if (!before->part) return c.fail("part not seen between the tips after the lift");
   // Clear of where the gripper and the part are now and where they were in the start frame.
   std::vector<cv::Rect> then{c.plan.start_part_box};
-  if (c.plan.start_tips) then.insert(then.end(), {c.plan.start_tips->left_box,
-                                                  c.plan.start_tips->right_box});
+  if (c.plan.start_tips)
+    then.insert(then.end(), {c.plan.start_tips->left_box, c.plan.start_tips->right_box});
   c.plan.substrate_roi = substrate_roi(*before, 6, then);
   if (c.plan.substrate_roi.area() == 0) return c.fail("no substrate in view clear of the gripper");
   auto d0 = substrate_now(c, *before);
@@ -122,18 +124,18 @@ core::Status verify_grasp(Cell& c) {
   auto d1 = substrate_now(c, *after);
   if (!d1) return d1.error();
   const double sub_um = (*d1 - *d0).norm() * after->pixel_um;
-  const double part_um = after->part ? (after->rel_px() - before->rel_px()).norm() *
-                                           after->pixel_um
-                                     : kNaN;
+  const double part_um =
+      after->part ? (after->rel_px() - before->rel_px()).norm() * after->pixel_um : kNaN;
   auto f = c.force();
   if (!f) return f.error();
   c.progress(fmt::format("grasp: check, substrate moved {:.2f} um, part {:.2f} um, {:.2f} uN",
                          sub_um, part_um, *f),
              &*after, {{"probe_substrate_um", sub_um}, {"probe_part_um", part_um}});
   if (!(part_um < 0.5 * sub_um) || *f < kHoldFraction * c.params().grip_force_un)
-    return c.fail(fmt::format("grasp not verified: the substrate moved {:.2f} um, the part "
-                              "{:.2f} um against the tips, force {:.2f} uN",
-                              sub_um, part_um, *f));
+    return c.fail(
+        fmt::format("grasp not verified: the substrate moved {:.2f} um, the part "
+                    "{:.2f} um against the tips, force {:.2f} uN",
+                    sub_um, part_um, *f));
   c.plan.held_rel_px = after->rel_px();
   c.plan.held_angle_deg = after->part->angle_deg;
   c.plan.held_part_px = {after->part->centre_px.x, after->part->centre_px.y};
@@ -158,14 +160,13 @@ core::Status carry(Cell& c) {
   for (int it = 0; it < kCarryMaxIter; ++it) {
     auto s = c.look(true, c.plan.held_part_px);
     if (!s) return s.error();
-    if (!s->part || (s->rel_px() - c.plan.held_rel_px).norm() * s->pixel_um >
-                        0.5 * c.plan.part_width_um)
+    if (!s->part ||
+        (s->rel_px() - c.plan.held_rel_px).norm() * s->pixel_um > 0.5 * c.plan.part_width_um)
       return c.fail("part lost: no longer between the finger tips; motion stopped");
     auto f = c.force();
     if (!f) return f.error();
     if (*f < kHoldFraction * p.grip_force_un)
-      return c.fail(fmt::format("part lost: the grip force fell to {:.2f} uN; motion stopped",
-                                *f));
+      return c.fail(fmt::format("part lost: the grip force fell to {:.2f} uN; motion stopped", *f));
     auto D = substrate_now(c, *s);
     if (!D) return D.error();
     const Vector2d P = Vector2d(s->part->centre_px.x, s->part->centre_px.y) - c.plan.part0_px -

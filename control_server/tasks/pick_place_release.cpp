@@ -88,9 +88,10 @@ core::Status apply_strategy(Cell& c, const Scene& s) {
     c.progress(fmt::format("release: wipe, {}", *stuck ? "still stuck" : "detached"), &s);
     if (!*stuck) return {};
   }
-  return c.fail(fmt::format("the part stays stuck to a finger after the release strategy "
-                            "'{}'",
-                            how));
+  return c.fail(
+      fmt::format("the part stays stuck to a finger after the release strategy "
+                  "'{}'",
+                  how));
 }
 
 /// Opened fully, the part must stay where it was let go (a stuck one goes with its finger).
@@ -106,9 +107,10 @@ core::Status open_and_recheck(Cell& c, const Vector2d& let_go_px) {
              {{"release_moved_um", moved_um}});
   if (moved_um < kMovedUm) return {};
   c.plan.sticking = true;
-  return c.fail(fmt::format("the part went {:.2f} um with a finger when the jaws opened: it "
-                            "stays stuck",
-                            moved_um));
+  return c.fail(
+      fmt::format("the part went {:.2f} um with a finger when the jaws opened: it "
+                  "stays stuck",
+                  moved_um));
 }
 
 }  // namespace
@@ -124,8 +126,7 @@ core::Status release(Cell& c) {
   if (!stuck) return stuck.error();
   if (*stuck) {
     c.plan.sticking = true;
-    c.progress("release: sticking: a force remains with the jaws open", &*held,
-               {{"sticking", 1}});
+    c.progress("release: sticking: a force remains with the jaws open", &*held, {{"sticking", 1}});
     if (auto st = apply_strategy(c, *held)) return st;
   }
   if (auto st = open_and_recheck(c, let_go)) return st;
@@ -152,19 +153,25 @@ core::Status verify(Cell& c) {
                           ? p.target_rotation_deg
                           : stage_angle_deg(c.cal, c.plan.held_angle_deg);
   const double angle_err = std::abs(fold_square_deg(angle - want));
-  const nlohmann::json placement = {
-      {"dx_um", d_um[0]},       {"dy_um", d_um[1]},           {"angle_deg", angle},
-      {"error_um", err},        {"angle_error_deg", angle_err}, {"target_dx_um", target[0]},
-      {"target_dy_um", target[1]}, {"target_angle_deg", want},   {"sticking", c.plan.sticking}};
+  const nlohmann::json placement = {{"dx_um", d_um[0]},
+                                    {"dy_um", d_um[1]},
+                                    {"angle_deg", angle},
+                                    {"error_um", err},
+                                    {"angle_error_deg", angle_err},
+                                    {"target_dx_um", target[0]},
+                                    {"target_dy_um", target[1]},
+                                    {"target_angle_deg", want},
+                                    {"sticking", c.plan.sticking}};
   if (auto st = c.write_records(placement)) return st;
   c.ctx().result_metric("error_um", err);
   c.ctx().result_metric("angle_error_deg", angle_err);
   c.progress(fmt::format("verify: placed {:.2f} um, {:.2f} deg from the target", err, angle_err),
              &*s, {{"error_um", err}, {"angle_error_deg", angle_err}});
   if (err > kTolUm || angle_err > kTolDeg)
-    return c.fail(fmt::format("placement {:.2f} um and {:.2f} deg from the target (tolerance "
-                              "{} um, {} deg)",
-                              err, angle_err, kTolUm, kTolDeg));
+    return c.fail(
+        fmt::format("placement {:.2f} um and {:.2f} deg from the target (tolerance "
+                    "{} um, {} deg)",
+                    err, angle_err, kTolUm, kTolDeg));
   return {};
 }
 

@@ -69,9 +69,9 @@ core::Result<Scene> Cell::look(bool with_part, Vector2d near_px) {
   if (!std::isfinite(near_px[0])) near_px = {s.tips->centre_px.x, s.tips->centre_px.y};
   if (plan.templ) {
     const int r = static_cast<int>(std::ceil(3 * p_.part_size_um / s.pixel_um));
-    const cv::Rect search = grown(cv::Rect(static_cast<int>(near_px[0]) - r,
-                                           static_cast<int>(near_px[1]) - r, 2 * r, 2 * r),
-                                  0, s.frame->image.size());
+    const cv::Rect search = grown(
+        cv::Rect(static_cast<int>(near_px[0]) - r, static_cast<int>(near_px[1]) - r, 2 * r, 2 * r),
+        0, s.frame->image.size());
     s.part = vision::match_part(s.frame->image, *plan.templ, search);
     if (s.part) return s;
   }
@@ -176,9 +176,10 @@ core::Status calibrate_manipulator(Cell& c, const Scene& s0) {
   }
   const double det = c.cal.manip_px_per_step.determinant();
   if (!(std::abs(det) > 1e-8))
-    return c.fail(fmt::format("calibration: the tips did not move with the manipulator ({} steps "
-                              "per axis moved them by less than a pixel): is it stalled?",
-                              n));
+    return c.fail(
+        fmt::format("calibration: the tips did not move with the manipulator ({} steps "
+                    "per axis moved them by less than a pixel): is it stalled?",
+                    n));
   return {};
 }
 
@@ -223,8 +224,8 @@ core::Status locate(Cell& c) {
   if (!start->part) return c.fail("the part was lost after the calibration moves");
   c.plan.part0 = *start->part;
   c.plan.part0_px = {start->part->centre_px.x, start->part->centre_px.y};
-  c.plan.part_width_um = std::min(start->part->size_px.width, start->part->size_px.height) *
-                         start->pixel_um;
+  c.plan.part_width_um =
+      std::min(start->part->size_px.width, start->part->size_px.height) * start->pixel_um;
   c.plan.substrate_ref = as_float(*start->frame);
   c.plan.start_part_box = start->part->box;
   c.plan.start_tips = start->tips;

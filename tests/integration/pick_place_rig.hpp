@@ -42,7 +42,8 @@ class WorldFrames final : public tasks::FrameSource {
     return last_;
   }
   core::Result<core::FramePtr> wait_frame(std::uint64_t after, std::uint64_t min_gen,
-                                          std::chrono::milliseconds, std::stop_token stop) override {
+                                          std::chrono::milliseconds,
+                                          std::stop_token stop) override {
     std::lock_guard lk(m_);
     for (int k = 0; k < 64; ++k) {
       if (stop.stop_requested()) return core::Error(core::Errc::cancelled, "cancelled");
@@ -168,8 +169,8 @@ class PickPlaceRig {
         hw::make_asio_serial_line(mm3a->device_path(), hw::mm3a_serial_config()));
     gripper_plant = std::make_shared<TestGripperPlant>(world);
     gripper = std::make_unique<hw::FtG32DaqGripper>(std::make_shared<hw::FakeDaq>(gripper_plant));
-    for (hw::Device* d : std::initializer_list<hw::Device*>{stage.get(), manipulator.get(),
-                                                            gripper.get()}) {
+    for (hw::Device* d :
+         std::initializer_list<hw::Device*>{stage.get(), manipulator.get(), gripper.get()}) {
       auto st = d->connect();
       INFO(st.message());
       REQUIRE_FALSE(st);
@@ -237,7 +238,8 @@ class PickPlaceRig {
     if (out.part < 0 || out.held.parts.empty()) return;
     const auto& b = out.before.parts.at(out.part);
     const auto& a = out.after.parts.at(out.part);
-    const double tx = number_or(params, "target_dx_um", 20), ty = number_or(params, "target_dy_um", 0);
+    const double tx = number_or(params, "target_dx_um", 20),
+                 ty = number_or(params, "target_dy_um", 0);
     out.placement_error_um = std::hypot(a.x_um - b.x_um - tx, a.y_um - b.y_um - ty);
     const double want = out.held.parts.at(out.part).rotation_deg;
     out.angle_error_deg = std::abs(fold_quarter_deg(a.rotation_deg - want));

@@ -12,8 +12,7 @@ using namespace semservo::pick_test;
 
 namespace {
 
-const std::regex kPhaseReason(
-    "^(locate|align|approach|grasp|carry|release|verify): .+");
+const std::regex kPhaseReason("^(locate|align|approach|grasp|carry|release|verify): .+");
 
 /// What every run must show, success or not.
 void check_common(const Outcome& o) {
@@ -31,11 +30,12 @@ void check_common(const Outcome& o) {
 }
 
 void print(std::uint64_t seed, const Outcome& o) {
-  fmt::print("pick-and-place seed {:2}: {} placement {:.3f} um, angle {:.3f} deg, max force "
-             "{:.2f} uN, sim {:.1f} s, wall {:.1f} s{}{}\n",
-             seed, o.succeeded() ? "ok    " : "FAILED", o.placement_error_um, o.angle_error_deg,
-             o.after.max_finger_force_un, o.sim_s, o.wall_s, o.succeeded() ? "" : ": ",
-             o.succeeded() ? "" : o.reason());
+  fmt::print(
+      "pick-and-place seed {:2}: {} placement {:.3f} um, angle {:.3f} deg, max force "
+      "{:.2f} uN, sim {:.1f} s, wall {:.1f} s{}{}\n",
+      seed, o.succeeded() ? "ok    " : "FAILED", o.placement_error_um, o.angle_error_deg,
+      o.after.max_finger_force_un, o.sim_s, o.wall_s, o.succeeded() ? "" : ": ",
+      o.succeeded() ? "" : o.reason());
 }
 
 }  // namespace
@@ -86,7 +86,8 @@ TEST_CASE("pick-and-place: a part that sticks to a finger is detected and releas
   CHECK(o.after.stuck_part == -1);
 }
 
-TEST_CASE("pick-and-place: a part dropped in transport is reported", "[integration][pick-and-place]") {
+TEST_CASE("pick-and-place: a part dropped in transport is reported",
+          "[integration][pick-and-place]") {
   PickPlaceRig rig({.seed = 2});
   int carry = 0;
   const Outcome o = rig.run({}, [&](const pb::TaskProgress& p) {
