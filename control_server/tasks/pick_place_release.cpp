@@ -15,6 +15,7 @@ namespace semservo::tasks::handling {
 namespace {
 
 constexpr double kTouchStepUm = 0.05;
+constexpr int kStepsPerFrame = 25;  ///< creep steps between two fresh frames
 constexpr double kContactUn = 0.3;
 constexpr double kReleaseGapUm = 0.2;  ///< opened this far past the part's width
 constexpr double kStuckUn = 0.25;      ///< a force this high with the jaws open: stuck
@@ -31,22 +32,26 @@ core::Status descend_to_contact(Cell& c) {
   if (!f0) return f0.error();
   // One step at a time: the press when the jaws open stays under what detaches a stuck part,
   // so a part left on a finger still props it (stuck_now).
-  for (double crept = 0; crept < 3.0; crept += c.cal.z_um_per_step) {
+  for (int k = 1; k * c.cal.z_um_per_step < 3.0; ++k) {
     if (auto st = c.manip_steps(2, 1)) return st;
     auto f = c.force();
     if (!f) return f.error();
     if (*f - *f0 > kContactUn) return {};
+    if (k % kStepsPerFrame == 0)
+      if (auto fr = c.fresh_frame(); !fr) return fr.error();
   }
   return c.fail("the part did not meet the substrate 2.5 um below its pick height");
 }
 
-/// Presses the fingers on the substrate until the force reaches `press_un`, then backs off.
+/// Presses the fingers on the substrate until the force reaches `press_un` or falls back (the
+/// stuck part let go and the fingers are free), then backs off to where they were.
 core::Status touch_off(Cell& c, double press_un) {
-  double down = 0;
+  double down = 0, peak = 0;
   for (; down < 2.0; down += kTouchStepUm) {
     auto f = c.force();
     if (!f) return f.error();
-    if (*f >= press_un) break;
+    peak = std::max(peak, *f);
+    if (*f >= press_un || (peak > 2 * kStuckUn && *f < 0.5 * peak)) break;
     if (auto st = c.z_um(kTouchStepUm)) return st;
   }
   return c.z_um(-down);

@@ -96,24 +96,29 @@ std::optional<Vector2d> substrate_shift(const cv::Mat& ref, const cv::Mat& cur, 
 
 cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::Rect>& extra) {
   const cv::Size sz = s.frame->image.size();
-  cv::Rect u;
-  auto add = [&](const cv::Rect& r) { u = u.area() == 0 ? r : (u | r); };
-  if (s.tips) {
-    add(s.tips->left_box);
-    add(s.tips->right_box);
-  }
-  if (s.part) add(s.part->box);
-  for (const cv::Rect& r : extra) add(r);
-  if (u.area() == 0) return {{0, 0}, sz};
   const int m = static_cast<int>(std::ceil(margin_px));
-  u = grown(u, m, sz);
-  const cv::Rect cands[] = {{0, 0, u.x, sz.height},
-                            {u.x + u.width, 0, sz.width - u.x - u.width, sz.height},
-                            {0, 0, sz.width, u.y},
-                            {0, u.y + u.height, sz.width, sz.height - u.y - u.height}};
+  std::vector<cv::Rect> out;  // what the region must not touch, grown by the margin
+  if (s.tips) out.insert(out.end(), {s.tips->left_box, s.tips->right_box});
+  if (s.part) out.push_back(s.part->box);
+  out.insert(out.end(), extra.begin(), extra.end());
+  std::vector<int> xs{0, sz.width}, ys{0, sz.height};
+  for (cv::Rect& r : out) {
+    r = grown(r, m, sz);
+    xs.insert(xs.end(), {r.x, r.x + r.width});
+    ys.insert(ys.end(), {r.y, r.y + r.height});
+  }
+  // The largest rectangle between these edges that touches none of them (few edges: exhaustive).
   cv::Rect best;
-  for (const auto& c : cands)
-    if (std::min(c.width, c.height) >= 32 && c.area() > best.area()) best = c;
+  for (int x0 : xs)
+    for (int x1 : xs)
+      for (int y0 : ys)
+        for (int y1 : ys) {
+          const cv::Rect c(x0, y0, x1 - x0, y1 - y0);
+          if (std::min(c.width, c.height) < 32 || c.area() <= best.area()) continue;
+          if (std::none_of(out.begin(), out.end(),
+                           [&](const cv::Rect& r) { return (r & c).area() > 0; }))
+            best = c;
+        }
   return best;
 }
 
