@@ -104,6 +104,8 @@ class Cell {
   // --- motion ---
   core::Status stage_v(const Vector2d& v);
   Vector2d stage_voltage() const { return stage_v_; }
+  /// The stage driver's installation limits on one axis, volts.
+  std::pair<double, double> stage_range_v(int axis) const;
   core::Status manip_steps(int axis, long n);
   /// Moves the tips by `d_px` in the image through the manipulator calibration.
   core::Status manip_px(const Vector2d& d_px);
@@ -124,7 +126,10 @@ class Cell {
   /// Saves phases/<n>_<phase>.png: the last frame looked at, tips and part marked.
   void end_phase();
   /// Sets the focus (fine WD); the next fresh frame is scanned with it.
-  core::Status set_wd_mm(double wd_mm);
+  core::Status set_wd_mm(double wd_mm) { return set_sem("wd_mm", wd_mm); }
+  /// Sets a SEM parameter; the next fresh frame is scanned with it.
+  core::Status set_sem(const std::string& name, double value);
+  core::Result<double> get_sem(const std::string& name);
   core::Status write_records(const nlohmann::json& placement);
   double elapsed_sim_s() const;
 
@@ -171,6 +176,9 @@ std::optional<Vector2d> substrate_shift(const cv::Mat& ref, const cv::Mat& cur, 
 /// The largest rectangle of the frame clear of the gripper and the part (with a margin).
 cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::Rect>& extra = {});
 cv::Mat as_float(const core::Frame& f);
+/// The substrate's displacement (px) in `s` since the start frame, chaining the reference frame
+/// as it goes (every frame after a stage move must pass through here).
+core::Result<Vector2d> substrate_now(Cell& c, const Scene& s);
 /// Stage axes of a displacement seen as `px` in the image.
 Vector2d px_to_stage_um(const Calibration& cal, const Vector2d& px);
 /// An angle difference folded into (-45, 45] (a square part's symmetry).

@@ -17,9 +17,15 @@ namespace semservo::tasks::handling {
 namespace {
 
 constexpr double kAlignTolUm = 0.3;
-constexpr int kAlignMaxIter = 40;
+constexpr int kAlignMaxIter = 60;
+constexpr double kAlignStepPx = 8;  ///< largest stage step per frame (the substrate followed)
 constexpr double kAlignGain = 0.8;
 constexpr int kFocusSamples = 13;
+constexpr double kZoom = 3;             ///< magnification factor of the depth measurement
+constexpr double kDffApertureUm = 100;  ///< the largest aperture: the smallest depth of focus
+constexpr double kMaxShiftUm = 50;      ///< the beam shift's range
+constexpr double kMinPeakRise = 0.02;   ///< a sharpness curve must rise this much (relative)
+constexpr double kBlindCreepUm = 100;   ///< creep budget when depth from focus found no peak
 constexpr int kMaxCheckpoints = 8;
 constexpr double kCreepZoneUm = 4;    ///< below this much room the approach creeps
 constexpr double kCreepStepUm = 0.1;  ///< one force reading per step
@@ -48,40 +54,103 @@ struct Depth {
   double dz_um = 0;           ///< tips above the part's top face
   double uncertainty_um = 0;  ///< of that
   double wd_part_mm = 0;
+  bool valid = false;  ///< both curves peaked inside the sweep
 };
 
 cv::Rect part_roi(const Scene& s) {
   const cv::Rect b = s.part->box;
   const int g = std::max(3, b.width / 2);
-  return cv::Rect(b.x - g, b.y - g, b.width + 2 * g, b.height + 2 * g) &
-         cv::Rect({0, 0}, s.frame->image.size());
+  return cv::Rect(b.x - g, b.y - g, b.width + 2 * g, b.height + 2 * g);
 }
 
-/// Depth from focus: a sweep of the fine WD across both objects, the sharpness peak of the part
-/// and of the finger tips; refocuses on the part (the checkpoint) before returning.
-core::Result<Depth> measure_depth(Cell& c, const Scene& s, double dz_guess_um) {
-  const auto& h = s.frame->header;
-  const double wd0 = h.wd_mm;
-  const double dof_um = vision::depth_of_focus_um(s.pixel_um, h.aperture_um, wd0);
-  const double span_um = std::max(dz_guess_um, 5.0) + std::max(dof_um, 20.0);
-  const double centre = wd0 - 0.5 * dz_guess_um * 1e-3;
-  const cv::Rect roi_part = part_roi(s);
-  const cv::Rect roi_tips = s.tips->left_box | s.tips->right_box;
-  Curve part, tips;
+/// The SEM settings depth from focus changes, put back when it ends.
+struct Optics {
+  double magnification = 0, aperture_um = 0, shift_x_um = 0, shift_y_um = 0;
+  static core::Result<Optics> read(Cell& c) {
+    Optics o;
+    for (auto [name, v] : {std::pair{"magnification", &o.magnification},
+                           {"aperture_um", &o.aperture_um},
+                           {"beam_shift_x_um", &o.shift_x_um},
+                           {"beam_shift_y_um", &o.shift_y_um}}) {
+      auto r = c.get_sem(name);
+      if (!r) return r.error();
+      *v = *r;
+    }
+    return o;
+  }
+  core::Status apply(Cell& c) const {
+    for (auto [name, v] : {std::pair{"beam_shift_x_um", shift_x_um},
+                           {"beam_shift_y_um", shift_y_um},
+                           {"magnification", magnification},
+                           {"aperture_um", aperture_um}})
+      if (auto st = c.set_sem(name, v)) return st;
+    return {};
+  }
+};
+
+/// A curve peaks when it rises clearly above its ends and its maximum is not at an end.
+bool peaked(const Curve& k) {
+  const auto [lo, hi] = std::minmax_element(k.s.begin(), k.s.end());
+  const auto i = hi - k.s.begin();
+  return i > 0 && i + 1 < static_cast<long>(k.s.size()) && (*hi - *lo) > kMinPeakRise * *hi;
+}
+
+/// One sweep of the fine WD around `centre_mm`, scoring the part's and the fingers' regions.
+core::Status sweep(Cell& c, double centre_mm, double span_um, const cv::Rect& roi_part,
+                   const std::array<cv::Rect, 2>& roi_tips, Curve& part, Curve& tips) {
+  const auto fn = vision::SharpnessFunction::normalized_variance;
   for (int k = 0; k < kFocusSamples; ++k) {
-    const double wd = centre + span_um * 1e-3 * (k / (kFocusSamples - 1.0) - 0.5);
+    const double wd = centre_mm + span_um * 1e-3 * (k / (kFocusSamples - 1.0) - 0.5);
     if (auto st = c.set_wd_mm(wd)) return st;
     auto f = c.fresh_frame();
     if (!f) return f.error();
-    const auto fn = vision::SharpnessFunction::normalized_variance;
+    const cv::Rect all({0, 0}, (*f)->image.size());
     part.wd.push_back(wd), tips.wd.push_back(wd);
-    part.s.push_back(vision::sharpness((*f)->image, fn, roi_part));
-    tips.s.push_back(vision::sharpness((*f)->image, fn, roi_tips & roi_tips));
+    part.s.push_back(vision::sharpness((*f)->image, fn, roi_part & all));
+    tips.s.push_back(vision::sharpness((*f)->image, fn, roi_tips[0] & all) +
+                     vision::sharpness((*f)->image, fn, roi_tips[1] & all));
   }
+  return {};
+}
+
+/// Depth from focus (thesis 4.2, eq. 4.24): zoomed on the tips (beam shift, magnification x3,
+/// the largest aperture: the depth of focus shrinks to tens of um), a sweep of the fine WD
+/// across both objects, the sharpness peaks of the part's region and of the fingers; the
+/// optics are put back and the focus set on the part (the checkpoint's refocus).
+core::Result<Depth> measure_depth(Cell& c, const Scene& s, double dz_guess_um) {
+  auto saved = Optics::read(c);
+  if (!saved) return saved.error();
+  const auto& h = s.frame->header;
+  const Vector2d centre(0.5 * h.width, 0.5 * h.height);
+  const Vector2d tips(s.tips->centre_px.x, s.tips->centre_px.y);
+  Optics zoom = *saved;
+  zoom.magnification = saved->magnification * kZoom;
+  zoom.aperture_um = kDffApertureUm;
+  const Vector2d want =
+      Vector2d(saved->shift_x_um, saved->shift_y_um) + (tips - centre) * s.pixel_um;
+  zoom.shift_x_um = std::clamp(want[0], -kMaxShiftUm, kMaxShiftUm);
+  zoom.shift_y_um = std::clamp(want[1], -kMaxShiftUm, kMaxShiftUm);
+  const Vector2d moved_px = (Vector2d(zoom.shift_x_um, zoom.shift_y_um) -
+                             Vector2d(saved->shift_x_um, saved->shift_y_um)) /
+                            s.pixel_um;
+  const auto map = [&](const cv::Rect& r) {
+    const Vector2d tl = centre + kZoom * (Vector2d(r.x, r.y) - centre - moved_px);
+    return cv::Rect(static_cast<int>(tl[0]), static_cast<int>(tl[1]),
+                    static_cast<int>(r.width * kZoom), static_cast<int>(r.height * kZoom));
+  };
+  if (auto st = zoom.apply(c)) return st;
+  const double dof_um = vision::depth_of_focus_um(s.pixel_um / kZoom, kDffApertureUm, h.wd_mm);
+  const double span_um = std::max(dz_guess_um, 5.0) + std::max(dof_um, 20.0);
+  Curve part, tips_curve;
+  const core::Status swept =
+      sweep(c, h.wd_mm - 0.5 * dz_guess_um * 1e-3, span_um, map(part_roi(s)),
+            {map(s.tips->left_box), map(s.tips->right_box)}, part, tips_curve);
+  if (auto st = saved->apply(c)) return st;
+  if (swept) return swept;
   Depth d;
-  d.wd_part_mm = part.peak_wd();
-  const double wd_tips = tips.peak_wd();
-  d.dz_um = (d.wd_part_mm - wd_tips) * 1e3;
+  d.valid = peaked(part) && peaked(tips_curve);
+  d.wd_part_mm = d.valid ? part.peak_wd() : h.wd_mm;
+  d.dz_um = (d.wd_part_mm - tips_curve.peak_wd()) * 1e3;
   d.uncertainty_um = 0.5 * span_um / (kFocusSamples - 1);
   if (auto st = c.set_wd_mm(d.wd_part_mm)) return st;
   return d;
@@ -124,12 +193,17 @@ Vector2d inward(const vision::FingerTips& t) {
   return d.norm() > 1e-9 ? Vector2d(d.normalized()) : Vector2d(0, 1);
 }
 
+/// The part moves along y by the stage (towards the tips: the gripper stays in its band of the
+/// field, clear of the substrate region), the tips along x by the manipulator; each frame the
+/// substrate's displacement is followed.
 core::Status align(Cell& c) {
   Vector2d near = c.plan.part0_px;
+  const Matrix2d Jinv = c.cal.stage_px_per_v.inverse();
   for (int it = 0; it < kAlignMaxIter; ++it) {
     auto s = c.look(true, near);
     if (!s) return s.error();
     if (!s->part) return c.fail("part lost while aligning");
+    if (auto d = substrate_now(c, *s); !d) return d.error();
     near = {s->part->centre_px.x, s->part->centre_px.y};
     // The part's centre half a side inside the gap, so the jaws close on all of it.
     const Vector2d e =
@@ -137,7 +211,12 @@ core::Status align(Cell& c) {
     const double e_um = e.norm() * s->pixel_um;
     c.progress(fmt::format("align: part-minus-tips {:.2f} um", e_um), &*s, {{"error_um", e_um}});
     if (e_um < kAlignTolUm) return {};
-    if (auto st = c.manip_px(kAlignGain * e)) return st;
+    Vector2d move(0, -kAlignGain * e[1]);
+    if (move.norm() > kAlignStepPx) move *= kAlignStepPx / move.norm();
+    const Vector2d before = c.stage_voltage();
+    if (auto st = c.stage_v(before + Jinv * move)) return st;
+    near += c.cal.stage_px_per_v * (c.stage_voltage() - before);
+    if (auto st = c.manip_px(Vector2d(kAlignGain * e[0], 0))) return st;
   }
   return c.fail(
       fmt::format("did not converge to {} um within {} iterations", kAlignTolUm, kAlignMaxIter));
@@ -160,6 +239,13 @@ core::Status approach(Cell& c) {
   for (int cp = 0; cp < kMaxCheckpoints; ++cp) {
     auto d = measure_depth(c, *s, guess);
     if (!d) return d.error();
+    if (!d->valid || d->dz_um < 0 || d->dz_um > kBlindCreepUm) {
+      // No depth to trust: the force sensor alone guards the rest of the way down.
+      c.progress("approach: depth from focus found no clear peaks; creeping with the force sensor",
+                 &*s, {{"dz_um", kNaN}});
+      guess = kBlindCreepUm;
+      break;
+    }
     if (cp > 0) refine_z_step(c.cal, last_descent_um, guess - d->dz_um);
     guess = std::max(0.0, d->dz_um);
     const double room = d->dz_um - d->uncertainty_um - margin;
@@ -187,7 +273,7 @@ core::Status approach(Cell& c) {
     }
     auto d = measure_depth(c, *s, guess);
     if (!d) return d.error();
-    guess = std::max(0.0, d->dz_um);
+    if (d->valid && d->dz_um >= 0) guess = d->dz_um;
   }
   return c.fail(
       "no contact with the substrate: the force did not rise while creeping below "

@@ -170,6 +170,11 @@ core::Status Cell::stage_v(const Vector2d& v) {
   return {};
 }
 
+std::pair<double, double> Cell::stage_range_v(int axis) const {
+  const auto l = stage_->limits_v(axis);
+  return {l.min_v, l.max_v};
+}
+
 core::Status Cell::manip_steps(int axis, long n) {
   if (n == 0) return {};
   {
@@ -272,11 +277,17 @@ void Cell::progress(const std::string& text, const Scene* s, std::map<std::strin
   ctx_.progress(p);
 }
 
-core::Status Cell::set_wd_mm(double wd_mm) {
-  auto ch = ctx_.set_param("wd_mm", wd_mm);
-  if (!ch) return fail("setting the focus: " + ch.error().message());
+core::Status Cell::set_sem(const std::string& name, double value) {
+  auto ch = ctx_.set_param(name, value);
+  if (!ch) return fail(fmt::format("setting {} to {}: {}", name, value, ch.error().message()));
   fresh_.mark_param(*ch);
   return {};
+}
+
+core::Result<double> Cell::get_sem(const std::string& name) {
+  auto v = ctx_.frames().get_param(name);
+  if (!v) return fail(fmt::format("reading {}: {}", name, v.error().message()));
+  return *v;
 }
 
 void Cell::end_phase() {

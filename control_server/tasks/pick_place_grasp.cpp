@@ -27,21 +27,6 @@ constexpr int kCarryMaxIter = 60;
 constexpr double kCarryGain = 0.7;
 constexpr double kMaxStepV = 10;
 
-/// Substrate displacement of `s` since the start, chaining the reference when it drifts far.
-core::Result<Vector2d> substrate_now(Cell& c, const Scene& s) {
-  auto& P = c.plan;
-  std::string why;
-  const cv::Mat cur = as_float(*s.frame);
-  auto d = substrate_shift(P.substrate_ref, cur, P.substrate_roi, &why);
-  if (!d) return c.fail("substrate displacement not measured: " + why);
-  const Vector2d total = P.substrate_ref_offset_px + *d;
-  if (d->norm() > 0.25 * std::min(P.substrate_roi.width, P.substrate_roi.height)) {
-    P.substrate_ref = cur;
-    P.substrate_ref_offset_px = total;
-  }
-  return total;
-}
-
 /// The jaws closed to `opening` must show in the image, or they do not close.
 core::Status check_jaws_follow(Cell& c, const Scene& s) {
   const double seen_um = s.tips->gap_px * s.pixel_um;

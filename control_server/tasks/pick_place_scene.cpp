@@ -22,6 +22,8 @@ namespace {
 constexpr double kCalMovePx = 8;
 constexpr double kNominalStepUm = 0.05;  ///< MM3A x/y coarse step, only to size the test move
 constexpr double kCalStageV = 8;
+constexpr double kRoomV = 4;      ///< kept from either end of the stage's range
+constexpr double kRoomStepV = 8;  ///< stage steps while making room (the part followed)
 
 std::optional<vision::PartPose> nearest(const std::vector<vision::PartPose>& parts,
                                         const Vector2d& p) {
@@ -98,7 +100,10 @@ cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::R
   const cv::Size sz = s.frame->image.size();
   const int m = static_cast<int>(std::ceil(margin_px));
   std::vector<cv::Rect> out;  // what the region must not touch, grown by the margin
-  if (s.tips) out.insert(out.end(), {s.tips->left_box, s.tips->right_box});
+  // The fingers as full-width bands: the manipulator moves them across the field.
+  if (s.tips)
+    for (const cv::Rect& b : {s.tips->left_box, s.tips->right_box})
+      out.emplace_back(0, b.y, sz.width, b.height);
   if (s.part) out.push_back(s.part->box);
   out.insert(out.end(), extra.begin(), extra.end());
   std::vector<int> xs{0, sz.width}, ys{0, sz.height};
@@ -120,6 +125,21 @@ cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::R
             best = c;
         }
   return best;
+}
+
+/// Substrate displacement of `s` since the start, chaining the reference when it drifts far.
+core::Result<Vector2d> substrate_now(Cell& c, const Scene& s) {
+  auto& P = c.plan;
+  std::string why;
+  const cv::Mat cur = as_float(*s.frame);
+  auto d = substrate_shift(P.substrate_ref, cur, P.substrate_roi, &why);
+  if (!d) return c.fail("substrate displacement not measured: " + why);
+  const Vector2d total = P.substrate_ref_offset_px + *d;
+  if (d->norm() > 0.15 * std::min(P.substrate_roi.width, P.substrate_roi.height)) {
+    P.substrate_ref = cur;
+    P.substrate_ref_offset_px = total;
+  }
+  return total;
 }
 
 Vector2d px_to_stage_um(const Calibration& cal, const Vector2d& px) {
@@ -215,6 +235,46 @@ core::Status calibrate_stage(Cell& c, const Scene& s0) {
 
 }  // namespace
 
+/// Stage volts that the alignment (the part brought to the tips along y by the stage) and the
+/// carry (the substrate moved by -target) will add, from the calibration.
+Vector2d planned_stage_v(const Cell& c, const Scene& s) {
+  const Matrix2d Jinv = c.cal.stage_px_per_v.inverse();
+  const Vector2d rel = s.rel_px();
+  const Vector2d align = Jinv * Vector2d(0, -rel[1]);
+  const auto& p = c.params();
+  const Vector2d carry =
+      Jinv * (-(c.cal.stage_px_per_um * Vector2d(p.target_dx_um, p.target_dy_um)));
+  return align + carry;
+}
+
+/// Moves the stage so that the alignment and the carry stay inside its range (it may start at
+/// one end of it); returns the part's predicted image position after the move.
+core::Result<Vector2d> make_room(Cell& c, const Scene& s) {
+  const Vector2d plan = planned_stage_v(c, s);
+  Vector2d v = c.stage_voltage();
+  for (int a = 0; a < 2; ++a) {
+    const auto [lo, hi] = c.stage_range_v(a);
+    const double end = v[a] + plan[a];
+    if (end < lo + kRoomV) v[a] += lo + kRoomV - end;
+    if (end > hi - kRoomV) v[a] -= end - (hi - kRoomV);
+    v[a] = std::clamp(v[a], lo, hi);
+  }
+  const Vector2d dv = v - c.stage_voltage();
+  Vector2d part(s.part->centre_px.x, s.part->centre_px.y);
+  // In steps the part can be followed through.
+  const int n = static_cast<int>(std::ceil(dv.cwiseAbs().maxCoeff() / kRoomStepV));
+  for (int k = 0; k < n; ++k) {
+    const Vector2d before = c.stage_voltage();
+    if (auto st = c.stage_v(before + dv / n)) return st;
+    part += c.cal.stage_px_per_v * (c.stage_voltage() - before);
+    auto t = c.look(true, part);
+    if (!t) return t.error();
+    if (!t->part) return c.fail("the part was lost while the stage made room for the carry");
+    part = {t->part->centre_px.x, t->part->centre_px.y};
+  }
+  return part;
+}
+
 core::Status locate(Cell& c) {
   if (auto st = load_template(c)) return st;
   auto s = find_part(c);
@@ -222,16 +282,23 @@ core::Status locate(Cell& c) {
   c.progress("locate: part and finger tips found; calibrating", &*s);
   if (auto st = calibrate_manipulator(c, *s)) return st;
   if (auto st = calibrate_stage(c, *s)) return st;
-  // The start: where the part lies after the calibration moves.
   const Vector2d moved = c.cal.stage_px_per_v * Vector2d(kCalStageV, kCalStageV);
-  auto start = c.look(true, {s->part->centre_px.x + moved[0], s->part->centre_px.y + moved[1]});
+  auto now = c.look(true, {s->part->centre_px.x + moved[0], s->part->centre_px.y + moved[1]});
+  if (!now) return now.error();
+  if (!now->part) return c.fail("the part was lost after the calibration moves");
+  auto near = make_room(c, *now);
+  if (!near) return near.error();
+  // The start: every displacement is measured from this frame.
+  auto start = c.look(true, *near);
   if (!start) return start.error();
-  if (!start->part) return c.fail("the part was lost after the calibration moves");
+  if (!start->part) return c.fail("the part was lost after the stage moves");
   c.plan.part0 = *start->part;
   c.plan.part0_px = {start->part->centre_px.x, start->part->centre_px.y};
   c.plan.part_width_um =
       std::min(start->part->size_px.width, start->part->size_px.height) * start->pixel_um;
   c.plan.substrate_ref = as_float(*start->frame);
+  c.plan.substrate_roi = substrate_roi(*start, 6);
+  if (c.plan.substrate_roi.area() == 0) return c.fail("no substrate in view clear of the gripper");
   c.plan.start_part_box = start->part->box;
   c.plan.start_tips = start->tips;
   const Matrix2d& M = c.cal.manip_px_per_step;

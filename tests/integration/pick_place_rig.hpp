@@ -99,6 +99,9 @@ class TestGripperPlant final : public hw::GripperPlant {
 struct RigOptions {
   std::uint64_t seed = 1;
   int size_px = 256;
+  /// 2 us: the 7 px parts of a 256 px frame and the substrate's texture stand out of the noise
+  /// (at the default 360 ns phase correlation of the substrate barely passes its significance).
+  double dwell_ns = 2000;
   std::string handling_toml;  ///< extra lines of the [handling] table
   std::string faults_toml;    ///< lines of the [faults] table
 };
@@ -145,6 +148,7 @@ class PickPlaceRig {
     world = *w;
     REQUIRE_FALSE(world->set_param("width", o.size_px));
     REQUIRE_FALSE(world->set_param("height", o.size_px));
+    REQUIRE_FALSE(world->set_param("dwell_ns", o.dwell_ns));
     start_devices();
     frames = std::make_unique<WorldFrames>(world);
     REQUIRE_FALSE(tasks::register_handling_tasks(registry));
