@@ -48,6 +48,7 @@ struct Scene {
   core::FramePtr frame;
   std::optional<vision::FingerTips> tips;
   std::optional<vision::PartPose> part;
+  bool tips_seen = false;  ///< located in this frame (not kept from an earlier one)
   double pixel_um = 0;
   /// Part minus tips centre, px (NaN when either is missing).
   Vector2d rel_px() const;
@@ -69,18 +70,26 @@ struct Plan {
   Vector2d part0_px{kNaN, kNaN};
   double part_width_um = 6;  ///< across the jaws
   std::optional<vision::PartTemplate> templ;
-  double grasp_opening_um = kNaN;     ///< commanded opening at the target grip force
-  double grip_reading_un = 0;         ///< force read at the grip
-  Vector2d held_rel_px{kNaN, kNaN};   ///< part minus tips while held
-  Vector2d held_part_px{kNaN, kNaN};  ///< the held part in the image
-  double held_angle_deg = kNaN;       ///< part angle (image axes) while held
-  long z_lift_steps = 0;              ///< steps raised after the grasp
-  Vector2d substrate_px{0, 0};        ///< substrate displacement since the start (measured)
-  cv::Mat substrate_ref;              ///< the substrate reference frame of that measurement
+  /// Taught at the end of the alignment: between closed jaws segmentation merges the part with
+  /// the fingers, so the held part is followed by template match.
+  std::optional<vision::PartTemplate> held_templ;
+  double grasp_opening_um = kNaN;        ///< commanded opening at the target grip force
+  double grip_reading_un = 0;            ///< force read at the grip
+  Vector2d held_rel_px{kNaN, kNaN};      ///< part minus tips while held
+  Vector2d held_part_px{kNaN, kNaN};     ///< the held part in the image
+  Vector2d aligned_part_px{kNaN, kNaN};  ///< the part at the end of the alignment
+  double aligned_tips_x_px = kNaN;       ///< the jaws' centre line then
+  double jaw_angle_deg = kNaN;           ///< a squeezed part's angle: the jaws' faces
+  double part_contrast = 1;              ///< the free part's grey level over the substrate's
+  double held_angle_deg = kNaN;          ///< part angle (image axes) while held
+  long z_lift_steps = 0;                 ///< steps raised after the grasp
+  Vector2d substrate_px{0, 0};           ///< substrate displacement since the start (measured)
+  cv::Mat substrate_ref;                 ///< the substrate reference frame of that measurement
   cv::Rect substrate_roi;
   Vector2d substrate_ref_offset_px{0, 0};        ///< displacement at substrate_ref
   cv::Rect start_part_box;                       ///< the part at the start
   std::optional<vision::FingerTips> start_tips;  ///< the tips at the start
+  bool restarted = false;                        ///< the start moved to the end of the alignment
   bool sticking = false, released = false;
 };
 
@@ -99,6 +108,10 @@ class Cell {
   /// A fresh frame with the tips and (if `with_part`) the part located; a part is searched near
   /// `near_px` (NaN: the part nearest the tips, or the part ROI).
   core::Result<Scene> look(bool with_part, Vector2d near_px = {kNaN, kNaN});
+  /// From now on (until the manipulator moves the tips sideways) a frame whose closed jaws the
+  /// locator cannot take apart keeps the tips where they were last seen: closing and lifting
+  /// do not move their centre in the image.
+  void tips_may_hide(bool on) { tips_may_hide_ = on; }
   cv::Mat gripper_mask(const Scene& s, int grow_px) const;
 
   // --- motion ---
@@ -154,6 +167,8 @@ class Cell {
   std::uint32_t iteration_ = 0;
   core::FramePtr last_frame_;
   Scene last_scene_;
+  std::optional<vision::FingerTips> last_tips_;
+  bool tips_may_hide_ = false;
   std::int64_t t0_ns_ = -1;
   std::vector<std::array<double, 3>> force_log_;  ///< t_s, phase, force_un
 };
@@ -168,6 +183,10 @@ core::Status carry(Cell& c);
 core::Status release(Cell& c);
 core::Status verify(Cell& c);
 
+/// The held part to the target by the stage, closed loop on its measured displacement on the
+/// substrate (the carry, and the last correction before the release: the stage creeps).
+core::Status servo_held(Cell& c, double tol_um, int max_iter);
+
 // --- shared measurements ---
 /// Substrate displacement (px, content motion) of `cur` against `ref` in `roi`; nullopt with
 /// the reason when phase correlation refuses.
@@ -181,6 +200,11 @@ cv::Mat as_float(const core::Frame& f);
 core::Result<Vector2d> substrate_now(Cell& c, const Scene& s);
 /// Stage axes of a displacement seen as `px` in the image.
 Vector2d px_to_stage_um(const Calibration& cal, const Vector2d& px);
+/// Mean grey of the central 60 % of a part at `centre_px` minus the mean of `substrate`.
+double grip_contrast(const Vector2d& centre_px, double part_size_um, const Scene& s,
+                     const cv::Rect& substrate);
+/// From the tips' centre into the gap along the fingers (where a part is held), unit px.
+Vector2d inward(const vision::FingerTips& t);
 /// An angle difference folded into (-45, 45] (a square part's symmetry).
 double fold_square_deg(double a);
 /// Part angle relative to the stage's x axis, in the stage frame's sense of rotation.

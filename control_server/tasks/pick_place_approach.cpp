@@ -20,15 +20,21 @@ constexpr double kAlignTolUm = 0.3;
 constexpr int kAlignMaxIter = 60;
 constexpr double kAlignStepPx = 8;  ///< largest stage step per frame (the substrate followed)
 constexpr double kAlignGain = 0.8;
+constexpr int kTeachMarginPx = 2;
 constexpr int kFocusSamples = 13;
 constexpr double kZoom = 3;             ///< magnification factor of the depth measurement
 constexpr double kDffApertureUm = 100;  ///< the largest aperture: the smallest depth of focus
 constexpr double kMaxShiftUm = 50;      ///< the beam shift's range
 constexpr double kMinPeakRise = 0.02;   ///< a sharpness curve must rise this much (relative)
-constexpr double kBlindCreepUm = 100;   ///< creep budget when depth from focus found no peak
+constexpr double kBlindCreepUm = 100;
+constexpr double kFirstGuessUm = 100;  ///< sweep wide enough for a gripper this high
+constexpr double
+    kFirstDescent = 0.3,
+    kDescent = 0.7;  ///< of the room left   ///< creep budget when depth from focus found no peak
 constexpr int kMaxCheckpoints = 8;
 constexpr double kCreepZoneUm = 4;    ///< below this much room the approach creeps
 constexpr double kCreepStepUm = 0.1;  ///< one force reading per step
+constexpr double kChunkUm = 0.5;      ///< fast descent: one force reading per chunk
 constexpr int kCreepStepsPerFrame = 5;
 constexpr double kContactUn = 0.3;     ///< force rise that means contact
 constexpr double kGripHeightUm = 1.0;  ///< tips above the substrate when closing
@@ -181,23 +187,12 @@ core::Result<double> creep_to_contact(Cell& c, double budget_um, const char* wha
 
 }  // namespace
 
-/// From the tips' centre into the gap along the fingers (where a part is held), unit px.
-Vector2d inward(const vision::FingerTips& t) {
-  const auto mid = [](const cv::Rect& b) {
-    return Vector2d(b.x + 0.5 * b.width, b.y + 0.5 * b.height);
-  };
-  const Vector2d across =
-      Vector2d(t.right_tip_px.x - t.left_tip_px.x, t.right_tip_px.y - t.left_tip_px.y);
-  Vector2d d = 0.5 * (mid(t.left_box) + mid(t.right_box)) - Vector2d(t.centre_px.x, t.centre_px.y);
-  if (across.norm() > 1e-9) d -= d.dot(across.normalized()) * across.normalized();
-  return d.norm() > 1e-9 ? Vector2d(d.normalized()) : Vector2d(0, 1);
-}
-
 /// The part moves along y by the stage (towards the tips: the gripper stays in its band of the
 /// field, clear of the substrate region), the tips along x by the manipulator; each frame the
 /// substrate's displacement is followed.
 core::Status align(Cell& c) {
-  Vector2d near = c.plan.part0_px;
+  Vector2d near =
+      std::isfinite(c.plan.aligned_part_px[0]) ? c.plan.aligned_part_px : c.plan.part0_px;
   const Matrix2d Jinv = c.cal.stage_px_per_v.inverse();
   for (int it = 0; it < kAlignMaxIter; ++it) {
     auto s = c.look(true, near);
@@ -210,7 +205,29 @@ core::Status align(Cell& c) {
         s->rel_px() - inward(*s->tips) * (0.5 * c.params().part_size_um / s->pixel_um);
     const double e_um = e.norm() * s->pixel_um;
     c.progress(fmt::format("align: part-minus-tips {:.2f} um", e_um), &*s, {{"error_um", e_um}});
-    if (e_um < kAlignTolUm) return {};
+    if (e_um < kAlignTolUm) {
+      c.plan.held_templ = vision::teach_part(s->frame->image, *s->part, kTeachMarginPx);
+      c.plan.aligned_part_px = {s->part->centre_px.x, s->part->centre_px.y};
+      if (!c.plan.restarted) {
+        // The part still lies where it lay (only the stage and the tips moved): its position
+        // now is the start of the placement, and this frame the substrate's reference, so the
+        // alignment's long stage travel adds no registration error to the placement.
+        c.plan.restarted = true;
+        c.plan.part0_px = c.plan.aligned_part_px;
+        c.plan.substrate_ref = as_float(*s->frame);
+        c.plan.substrate_ref_offset_px = {0, 0};
+      }
+      c.plan.aligned_tips_x_px = s->tips->centre_px.x;
+      const auto& t = *s->tips;
+      c.plan.jaw_angle_deg = fold_square_deg(
+          std::atan2(t.right_tip_px.y - t.left_tip_px.y, t.right_tip_px.x - t.left_tip_px.x) * 180 /
+          M_PI);
+      c.plan.part_contrast =
+          grip_contrast(c.plan.aligned_part_px, c.params().part_size_um, *s, c.plan.substrate_roi);
+      if (std::abs(c.plan.part_contrast) < 1)
+        return c.fail("the part does not stand out of the substrate between the jaws");
+      return {};
+    }
     Vector2d move(0, -kAlignGain * e[1]);
     if (move.norm() > kAlignStepPx) move *= kAlignStepPx / move.norm();
     const Vector2d before = c.stage_voltage();
@@ -222,18 +239,35 @@ core::Status align(Cell& c) {
       fmt::format("did not converge to {} um within {} iterations", kAlignTolUm, kAlignMaxIter));
 }
 
-/// Refines the z step from two depth measurements around a commanded descent.
-void refine_z_step(Calibration& cal, double commanded_um, double observed_um) {
-  if (!(commanded_um > 2)) return;
-  const double r = observed_um / commanded_um;
-  if (r > 0.3 && r < 3) cal.z_um_per_step *= r;
+/// A descent in chunks with a force reading after each: an early contact (a depth measured too
+/// deep) stops it within one chunk, far under the limit. Returns true on contact.
+core::Result<bool> descend_watching(Cell& c, double um) {
+  auto f0 = c.force();
+  if (!f0) return f0.error();
+  for (double done = 0; done < um - 1e-9; done += kChunkUm) {
+    if (auto st = c.z_um(std::min(kChunkUm, um - done))) return st;
+    auto f = c.force();
+    if (!f) return f.error();
+    if (*f - *f0 > kContactUn) return true;
+  }
+  return false;
+}
+
+/// The fingers touch the substrate: up to the grip height.
+core::Status at_grip_height(Cell& c, double last_um) {
+  if (auto st = c.z_um(-kGripHeightUm)) return st;
+  c.progress(fmt::format("approach: contact {:.1f} um into the last descent; tips {:.1f} um "
+                         "above the substrate",
+                         last_um, kGripHeightUm),
+             nullptr, {{"dz_um", kGripHeightUm}});
+  return {};
 }
 
 core::Status approach(Cell& c) {
-  auto s = c.look(true, c.plan.part0_px);
+  auto s = c.look(true);
   if (!s) return s.error();
   if (!s->part) return c.fail("part lost before the approach");
-  double guess = 60;
+  double guess = kFirstGuessUm;
   const double margin = c.params().approach_margin_um;
   double last_descent_um = 0;
   for (int cp = 0; cp < kMaxCheckpoints; ++cp) {
@@ -246,16 +280,21 @@ core::Status approach(Cell& c) {
       guess = kBlindCreepUm;
       break;
     }
-    if (cp > 0) refine_z_step(c.cal, last_descent_um, guess - d->dz_um);
-    guess = std::max(0.0, d->dz_um);
-    const double room = d->dz_um - d->uncertainty_um - margin;
+    // The lower of this measurement and what the last one leaves after the descent since: one
+    // measurement that reads high does not send the tips down.
+    const double dz = cp > 0 ? std::min(d->dz_um, guess - last_descent_um) : d->dz_um;
+    guess = std::max(0.0, dz);
+    const double room = dz - d->uncertainty_um - margin;
     c.progress(fmt::format("approach: checkpoint {}, depth {:.1f} +- {:.1f} um", cp + 1, d->dz_um,
                            d->uncertainty_um),
                &*s, {{"dz_um", d->dz_um}, {"z_um_per_step", c.cal.z_um_per_step}});
     if (room < kCreepZoneUm) break;
-    last_descent_um = 0.7 * room;
-    if (auto st = c.z_um(last_descent_um)) return st;
-    s = c.look(true, {s->part->centre_px.x, s->part->centre_px.y});
+    // The first descent is short: one measurement alone may read deep.
+    last_descent_um = (cp == 0 ? kFirstDescent : kDescent) * room;
+    auto contact = descend_watching(c, last_descent_um);
+    if (!contact) return contact.error();
+    if (*contact) return at_grip_height(c, last_descent_um);
+    s = c.look(true);
     if (!s) return s.error();
     if (!s->part) return c.fail("part lost during the descent");
   }
@@ -263,14 +302,7 @@ core::Status approach(Cell& c) {
   for (int cp = 0; cp < 3; ++cp) {
     auto crept = creep_to_contact(c, guess + margin, "approach");
     if (!crept) return crept.error();
-    if (std::isfinite(*crept)) {
-      if (auto st = c.z_um(-kGripHeightUm)) return st;
-      c.progress(fmt::format("approach: contact after {:.1f} um of creep; tips {:.1f} um above "
-                             "the substrate",
-                             *crept, kGripHeightUm),
-                 nullptr, {{"dz_um", -kGripHeightUm}});
-      return {};
-    }
+    if (std::isfinite(*crept)) return at_grip_height(c, *crept);
     auto d = measure_depth(c, *s, guess);
     if (!d) return d.error();
     if (d->valid && d->dz_um >= 0) guess = d->dz_um;

@@ -177,6 +177,7 @@ std::pair<double, double> Cell::stage_range_v(int axis) const {
 
 core::Status Cell::manip_steps(int axis, long n) {
   if (n == 0) return {};
+  if (axis != 2) tips_may_hide_ = false;  // the tips move in the image
   {
     auto lock = ctx_.devices().lock();
     auto r = manip_->move_steps(axis, n);

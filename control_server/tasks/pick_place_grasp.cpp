@@ -18,9 +18,13 @@ constexpr double kFastStepUm = 3;     ///< closing step far from the part
 constexpr double kFineStepUm = 0.1;   ///< closing step near the part
 constexpr double kApproachGapUm = 2;  ///< fast closing stops this far outside the part
 constexpr int kFineStepsPerFrame = 5;
+constexpr double kCheckGapUm = 16;  ///< the image checks the jaws down to this gap
 constexpr double kContactUn = 0.3;
 constexpr double kGraspLiftUm = 2;
-constexpr double kProbeV = 4;          ///< stage test move of the grasp check
+constexpr double kProbeV = 4;
+constexpr double kProbeMinUm = 2;   ///< the probe moves the substrate about this far
+constexpr double kHeldShare = 0.5;  ///< of the free part's contrast at the grip point          ///<
+                                    ///< stage test move of the grasp check
 constexpr double kHoldFraction = 0.5;  ///< force under this share of the grip: the part is lost
 constexpr double kCarryTolUm = 0.15;
 constexpr int kCarryMaxIter = 60;
@@ -38,17 +42,33 @@ core::Status check_jaws_follow(Cell& c, const Scene& s) {
   return {};
 }
 
+/// The grip point's contrast against the substrate region, as a share of the free part's
+/// (measured between the open jaws at the end of the alignment): about 1 with the part held
+/// there, about 0 once it is gone.
+double held_share(const Cell& c, const Scene& s) {
+  const double k =
+      grip_contrast(c.plan.held_part_px, c.params().part_size_um, s, c.plan.substrate_roi);
+  return k / c.plan.part_contrast;
+}
+
 core::Status close_fast(Cell& c) {
   const double stop_at = c.plan.part_width_um + kApproachGapUm;
+  // The image check comes while the gap is still wide enough for the locator to see both tips.
+  bool checked = false;
   while (c.opening() > stop_at + 1e-6) {
     if (auto st = c.gripper_opening(std::max(stop_at, c.opening() - kFastStepUm))) return st;
     auto f = c.force();
     if (!f) return f.error();
     if (*f > kContactUn) break;  // touched early: the fine steps take over
+    if (!checked) {              // each step until the locator has seen the tips at the new gap
+      auto s = c.look(true);
+      if (!s) return s.error();
+      if (!s->tips_seen) continue;
+      if (auto st = check_jaws_follow(c, *s)) return st;
+      checked = c.opening() < c.plan.part_width_um + kCheckGapUm;
+    }
   }
-  auto s = c.look(true, c.plan.part0_px);
-  if (!s) return s.error();
-  return check_jaws_follow(c, *s);
+  return {};
 }
 
 /// Fine closing until the grip force; a step whose predicted force passes the maximum is not
@@ -86,53 +106,84 @@ core::Status close_fine(Cell& c) {
   return {};
 }
 
-/// Lifted a little, the part must stay between the tips while a small stage move shifts the
-/// substrate, and the force must hold.
+/// Lifted a little, the part must stay at the grip point while a small stage move shifts the
+/// substrate (it moved with the tips, not with the substrate), and the force must hold.
 core::Status verify_grasp(Cell& c) {
   const long up = std::lround(kGraspLiftUm / c.cal.z_um_per_step);
   if (auto st = c.manip_steps(2, -up)) return st;
   c.plan.z_lift_steps += up;
-  auto before = c.look(true, c.plan.part0_px);
+  // Squeezed, the part sits on the jaws' centre line, at the height along the fingers it had.
+  c.plan.held_part_px = {c.plan.aligned_tips_x_px, c.plan.aligned_part_px[1]};
+  auto before = c.look(false);
   if (!before) return before.error();
-  if (!before->part) return c.fail("part not seen between the tips after the lift");
-  // Clear of where the gripper and the part are now and where they were in the start frame.
-  std::vector<cv::Rect> then{c.plan.start_part_box};
-  if (c.plan.start_tips)
-    then.insert(then.end(), {c.plan.start_tips->left_box, c.plan.start_tips->right_box});
-  c.plan.substrate_roi = substrate_roi(*before, 6, then);
-  if (c.plan.substrate_roi.area() == 0) return c.fail("no substrate in view clear of the gripper");
   auto d0 = substrate_now(c, *before);
   if (!d0) return d0.error();
+  const double k0 = held_share(c, *before);
   if (auto st = c.stage_v(c.stage_voltage() + Vector2d(kProbeV, 0))) return st;
-  auto after = c.look(true, {before->part->centre_px.x, before->part->centre_px.y});
+  auto after = c.look(false);
   if (!after) return after.error();
   auto d1 = substrate_now(c, *after);
   if (!d1) return d1.error();
   const double sub_um = (*d1 - *d0).norm() * after->pixel_um;
-  const double part_um =
-      after->part ? (after->rel_px() - before->rel_px()).norm() * after->pixel_um : kNaN;
+  const double k1 = held_share(c, *after);
   auto f = c.force();
   if (!f) return f.error();
-  c.progress(fmt::format("grasp: check, substrate moved {:.2f} um, part {:.2f} um, {:.2f} uN",
-                         sub_um, part_um, *f),
-             &*after, {{"probe_substrate_um", sub_um}, {"probe_part_um", part_um}});
-  if (!(part_um < 0.5 * sub_um) || *f < kHoldFraction * c.params().grip_force_un)
+  c.progress(fmt::format("grasp: check, substrate moved {:.2f} um, part contrast {:.2f} and "
+                         "{:.2f} of the free part's, {:.2f} uN",
+                         sub_um, k0, k1, *f),
+             &*after, {{"probe_substrate_um", sub_um}, {"held_contrast", k1}});
+  if (!(sub_um > 0.5 * kProbeMinUm) || k0 < kHeldShare || k1 < kHeldShare ||
+      *f < kHoldFraction * c.params().grip_force_un)
     return c.fail(
-        fmt::format("grasp not verified: the substrate moved {:.2f} um, the part "
-                    "{:.2f} um against the tips, force {:.2f} uN",
-                    sub_um, part_um, *f));
-  c.plan.held_rel_px = after->rel_px();
-  c.plan.held_angle_deg = after->part->angle_deg;
-  c.plan.held_part_px = {after->part->centre_px.x, after->part->centre_px.y};
+        fmt::format("grasp not verified: the substrate moved {:.2f} um, the grip point kept "
+                    "{:.2f} then {:.2f} of the part's contrast, force {:.2f} uN",
+                    sub_um, k0, k1, *f));
+  c.plan.held_angle_deg = c.plan.jaw_angle_deg;
   return {};
 }
 
 }  // namespace
 
 core::Status grasp(Cell& c) {
+  // The stage creeps on (logarithmically) after the alignment's moves: align again, jaws open
+  // and the tips at grip height, right before they close.
+  if (auto st = align(c)) return st;
+  c.tips_may_hide(true);
   if (auto st = close_fast(c)) return st;
   if (auto st = close_fine(c)) return st;
   return verify_grasp(c);
+}
+
+core::Status servo_held(Cell& c, double tol_um, int max_iter) {
+  const auto& p = c.params();
+  const Vector2d T = c.cal.stage_px_per_um * Vector2d(p.target_dx_um, p.target_dy_um);
+  const Matrix2d Jinv = c.cal.stage_px_per_v.inverse();
+  for (int it = 0; it < max_iter; ++it) {
+    auto s = c.look(false);
+    if (!s) return s.error();
+    const double share = held_share(c, *s);
+    if (share < kHeldShare)
+      return c.fail(
+          fmt::format("part lost: the grip point shows {:.2f} of the part's contrast; "
+                      "motion stopped",
+                      share));
+    auto f = c.force();
+    if (!f) return f.error();
+    if (*f < kHoldFraction * p.grip_force_un)
+      return c.fail(fmt::format("part lost: the grip force fell to {:.2f} uN; motion stopped", *f));
+    auto D = substrate_now(c, *s);
+    if (!D) return D.error();
+    const Vector2d P = c.plan.held_part_px - c.plan.part0_px - *D;  // on the substrate
+    const Vector2d e_um = px_to_stage_um(c.cal, T - P);
+    c.progress(fmt::format("{}: {:.2f} um to the target", phase_name(c.phase()), e_um.norm()), &*s,
+               {{"error_um", e_um.norm()}});
+    if (e_um.norm() < tol_um) return {};
+    Vector2d dv = kCarryGain * (Jinv * (P - T));
+    if (dv.norm() > kMaxStepV) dv *= kMaxStepV / dv.norm();
+    if (auto st = c.stage_v(c.stage_voltage() + dv)) return st;
+  }
+  return c.fail(
+      fmt::format("did not reach the target within {:.2f} um in {} iterations", tol_um, max_iter));
 }
 
 core::Status carry(Cell& c) {
@@ -140,32 +191,7 @@ core::Status carry(Cell& c) {
   const long up = std::lround(std::max(0.0, p.lift_um - kGraspLiftUm) / c.cal.z_um_per_step);
   if (auto st = c.manip_steps(2, -up)) return st;
   c.plan.z_lift_steps += up;
-  const Vector2d T = c.cal.stage_px_per_um * Vector2d(p.target_dx_um, p.target_dy_um);
-  const Matrix2d Jinv = c.cal.stage_px_per_v.inverse();
-  for (int it = 0; it < kCarryMaxIter; ++it) {
-    auto s = c.look(true, c.plan.held_part_px);
-    if (!s) return s.error();
-    if (!s->part ||
-        (s->rel_px() - c.plan.held_rel_px).norm() * s->pixel_um > 0.5 * c.plan.part_width_um)
-      return c.fail("part lost: no longer between the finger tips; motion stopped");
-    auto f = c.force();
-    if (!f) return f.error();
-    if (*f < kHoldFraction * p.grip_force_un)
-      return c.fail(fmt::format("part lost: the grip force fell to {:.2f} uN; motion stopped", *f));
-    auto D = substrate_now(c, *s);
-    if (!D) return D.error();
-    const Vector2d P = Vector2d(s->part->centre_px.x, s->part->centre_px.y) - c.plan.part0_px -
-                       *D;  // the part's displacement on the substrate
-    const Vector2d e_um = px_to_stage_um(c.cal, T - P);
-    c.progress(fmt::format("carry: {:.2f} um to the target", e_um.norm()), &*s,
-               {{"error_um", e_um.norm()}});
-    if (e_um.norm() < kCarryTolUm) return {};
-    Vector2d dv = kCarryGain * (Jinv * (P - T));
-    if (dv.norm() > kMaxStepV) dv *= kMaxStepV / dv.norm();
-    if (auto st = c.stage_v(c.stage_voltage() + dv)) return st;
-  }
-  return c.fail(fmt::format("did not reach the target within {:.2f} um in {} iterations",
-                            kCarryTolUm, kCarryMaxIter));
+  return servo_held(c, kCarryTolUm, kCarryMaxIter);
 }
 
 }  // namespace semservo::tasks::handling

@@ -23,6 +23,10 @@ constexpr double kWipeUm = 2;
 constexpr double kMovedUm = 1.0;  ///< a part that moved this far on opening went with a finger
 constexpr double kRetractUm = 5;
 constexpr double kTolUm = 0.5, kTolDeg = 1.0;
+constexpr double kFinalTolUm = 0.15;
+constexpr int kVerifyFrames = 4;
+constexpr double kZoom = 3, kMaxShiftUm = 50;
+constexpr int kFinalIter = 10;
 
 /// Lowers the held part until the force rises (its bottom on the substrate).
 core::Status descend_to_contact(Cell& c) {
@@ -103,6 +107,7 @@ core::Status apply_strategy(Cell& c, const Scene& s) {
 core::Status open_and_recheck(Cell& c, const Vector2d& let_go_px) {
   if (auto st = c.z_um(-kRetractUm * 0.2)) return st;
   if (auto st = c.gripper_opening(c.max_opening())) return st;
+  c.tips_may_hide(false);  // open: the locator sees the tips and the part apart again
   auto s = c.look(true, let_go_px);
   if (!s) return s.error();
   if (!s->part) return c.fail("the part is not in view after opening the jaws");
@@ -122,10 +127,14 @@ core::Status open_and_recheck(Cell& c, const Vector2d& let_go_px) {
 
 core::Status release(Cell& c) {
   if (auto st = descend_to_contact(c)) return st;
-  auto held = c.look(true, c.plan.held_part_px);
+  // The stage crept since the carry converged: the last correction, the part on the substrate.
+  // Best effort: what is left shows in the verification.
+  if (auto st = servo_held(c, kFinalTolUm, kFinalIter);
+      st && st.message().find("did not reach") == std::string::npos)
+    return st;
+  auto held = c.look(false);
   if (!held) return held.error();
-  if (!held->part) return c.fail("the part is not between the tips before the release");
-  const Vector2d let_go(held->part->centre_px.x, held->part->centre_px.y);
+  const Vector2d let_go = c.plan.held_part_px;
   if (auto st = c.gripper_opening(c.plan.part_width_um + kReleaseGapUm)) return st;
   auto stuck = stuck_now(c);
   if (!stuck) return stuck.error();
@@ -139,21 +148,81 @@ core::Status release(Cell& c) {
   return {};
 }
 
+/// The part's displacement on the substrate since the start (px), averaged over kVerifyFrames.
+core::Result<Vector2d> measure_placement(Cell& c) {
+  Vector2d sum(0, 0), near = c.plan.held_part_px;
+  for (int k = 0; k < kVerifyFrames; ++k) {
+    auto s = c.look(true, near);
+    if (!s) return s.error();
+    if (!s->part) return c.fail("the part is not in view after the retract");
+    auto D = substrate_now(c, *s);
+    if (!D) return D.error();
+    near = {s->part->centre_px.x, s->part->centre_px.y};
+    sum += near - c.plan.part0_px - *D;
+  }
+  return Vector2d(sum / kVerifyFrames);
+}
+
+/// The part's angle (image axes) in frames zoomed on it (x3): a 7 px part's outline gives its
+/// angle to a few degrees, a 21 px one's to a fraction of one.
+core::Result<double> zoomed_angle(Cell& c, const Vector2d& part_px, double pixel_um) {
+  double mag = 0, sx = 0, sy = 0;
+  for (auto [name, v] :
+       {std::pair{"magnification", &mag}, {"beam_shift_x_um", &sx}, {"beam_shift_y_um", &sy}}) {
+    auto r = c.get_sem(name);
+    if (!r) return r.error();
+    *v = *r;
+  }
+  const auto& h = c.ctx().frames().latest()->header;
+  const Vector2d centre(0.5 * h.width, 0.5 * h.height);
+  const Vector2d shift = Vector2d(sx, sy) + (part_px - centre) * pixel_um;
+  const double zx = std::clamp(shift[0], -kMaxShiftUm, kMaxShiftUm);
+  const double zy = std::clamp(shift[1], -kMaxShiftUm, kMaxShiftUm);
+  const Vector2d expect =
+      centre + kZoom * (part_px - centre - (Vector2d(zx, zy) - Vector2d(sx, sy)) / pixel_um);
+  core::Status st;
+  double sum = 0;
+  int n = 0;
+  for (auto [name, v] :
+       {std::pair{"beam_shift_x_um", zx}, {"beam_shift_y_um", zy}, {"magnification", mag * kZoom}})
+    if (!st) st = c.set_sem(name, v);
+  for (int k = 0; k < kVerifyFrames && !st; ++k) {
+    auto f = c.fresh_frame();
+    if (!f) {
+      st = f.error();
+      break;
+    }
+    const double px_um = (*f)->header.pixel_size_nm * 1e-3;
+    double best = 1e300;
+    std::optional<double> a;
+    for (const auto& q : vision::find_parts((*f)->image, c.params().part_size_um / px_um)) {
+      const double d = std::hypot(q.centre_px.x - expect[0], q.centre_px.y - expect[1]);
+      if (d < best) best = d, a = q.angle_deg;
+    }
+    if (a && best < kZoom * c.params().part_size_um / pixel_um) sum += *a, ++n;
+  }
+  for (auto [name, v] :
+       {std::pair{"magnification", mag}, {"beam_shift_x_um", sx}, {"beam_shift_y_um", sy}})
+    if (auto r = c.set_sem(name, v); r && !st) st = r;
+  if (st) return st;
+  if (n == 0) return c.fail("the part was not found in the zoomed frames");
+  return sum / n;
+}
+
 core::Status verify(Cell& c) {
   const auto& p = c.params();
   if (auto st = c.z_um(-kRetractUm)) return st;
+  auto P = measure_placement(c);
+  if (!P) return P.error();
   auto s = c.look(true, c.plan.held_part_px);
   if (!s) return s.error();
   if (!s->part) return c.fail("the part is not in view after the retract");
-  std::string why;
-  auto d = substrate_shift(c.plan.substrate_ref, as_float(*s->frame), c.plan.substrate_roi, &why);
-  if (!d) return c.fail("substrate displacement not measured: " + why);
-  const Vector2d D = c.plan.substrate_ref_offset_px + *d;
-  const Vector2d P = Vector2d(s->part->centre_px.x, s->part->centre_px.y) - c.plan.part0_px - D;
-  const Vector2d d_um = px_to_stage_um(c.cal, P);
+  auto image_angle = zoomed_angle(c, {s->part->centre_px.x, s->part->centre_px.y}, s->pixel_um);
+  if (!image_angle) return image_angle.error();
+  const Vector2d d_um = px_to_stage_um(c.cal, *P);
   const Vector2d target(p.target_dx_um, p.target_dy_um);
   const double err = (d_um - target).norm();
-  const double angle = stage_angle_deg(c.cal, s->part->angle_deg);
+  const double angle = stage_angle_deg(c.cal, *image_angle);
   const double want = std::isfinite(p.target_rotation_deg)
                           ? p.target_rotation_deg
                           : stage_angle_deg(c.cal, c.plan.held_angle_deg);
@@ -171,7 +240,11 @@ core::Status verify(Cell& c) {
   c.ctx().result_metric("error_um", err);
   c.ctx().result_metric("angle_error_deg", angle_err);
   c.progress(fmt::format("verify: placed {:.2f} um, {:.2f} deg from the target", err, angle_err),
-             &*s, {{"error_um", err}, {"angle_error_deg", angle_err}});
+             &*s,
+             {{"error_um", err},
+              {"angle_error_deg", angle_err},
+              {"image_angle_deg", *image_angle},
+              {"jaw_angle_deg", c.plan.held_angle_deg}});
   if (err > kTolUm || angle_err > kTolDeg)
     return c.fail(
         fmt::format("placement {:.2f} um and {:.2f} deg from the target (tolerance "

@@ -22,8 +22,14 @@ namespace {
 constexpr double kCalMovePx = 8;
 constexpr double kNominalStepUm = 0.05;  ///< MM3A x/y coarse step, only to size the test move
 constexpr double kCalStageV = 8;
-constexpr double kRoomV = 4;      ///< kept from either end of the stage's range
-constexpr double kRoomStepV = 8;  ///< stage steps while making room (the part followed)
+constexpr double kMinMatchScore = 0.4;  ///< fingers beside the held part lower the match
+constexpr int kStartFrames = 4;
+/// The substrate reference is renewed past this share of the region (fewer links, less drift).
+constexpr double kRereferenceShare = 0.2;
+constexpr double kRoomV = 4;
+constexpr double kRefineAxisV = 20;  ///< a make-room move this long refines its axis      ///< kept
+                                     ///< from either end of the stage's range
+constexpr double kRoomStepV = 8;     ///< stage steps while making room (the part followed)
 
 std::optional<vision::PartPose> nearest(const std::vector<vision::PartPose>& parts,
                                         const Vector2d& p) {
@@ -66,16 +72,22 @@ core::Result<Scene> Cell::look(bool with_part, Vector2d near_px) {
   s.pixel_um = s.frame->header.pixel_size_nm * 1e-3;
   if (!(s.pixel_um > 0)) return fail("the frame carries no pixel size");
   s.tips = vision::find_finger_tips(s.frame->image);
+  s.tips_seen = s.tips.has_value();
+  if (!s.tips && tips_may_hide_) s.tips = last_tips_;
   if (!s.tips) return fail("the finger tips are not both in view; motion stopped");
+  last_tips_ = s.tips;
   if (!with_part) return s;
   if (!std::isfinite(near_px[0])) near_px = {s.tips->centre_px.x, s.tips->centre_px.y};
-  if (plan.templ) {
-    const int r = static_cast<int>(std::ceil(3 * p_.part_size_um / s.pixel_um));
+  // Held between closed jaws, the part merges with the fingers for segmentation: the template
+  // taught at the end of the alignment follows it (or the operator's own template, always).
+  const auto& templ = tips_may_hide_ && plan.held_templ ? plan.held_templ : plan.templ;
+  if (templ) {
+    const int r = static_cast<int>(std::ceil(2 * p_.part_size_um / s.pixel_um));
     const cv::Rect search = grown(
         cv::Rect(static_cast<int>(near_px[0]) - r, static_cast<int>(near_px[1]) - r, 2 * r, 2 * r),
         0, s.frame->image.size());
-    s.part = vision::match_part(s.frame->image, *plan.templ, search);
-    if (s.part) return s;
+    s.part = vision::match_part(s.frame->image, *templ, search, 15, kMinMatchScore);
+    if (s.part || tips_may_hide_) return s;
   }
   const auto parts =
       vision::find_parts(s.frame->image, p_.part_size_um / s.pixel_um, gripper_mask(s, 1));
@@ -96,14 +108,35 @@ std::optional<Vector2d> substrate_shift(const cv::Mat& ref, const cv::Mat& cur, 
   return Vector2d(r.dx_px, r.dy_px);
 }
 
+/// From the tips' centre into the gap along the fingers (where a part is held), unit px.
+Vector2d inward(const vision::FingerTips& t) {
+  const auto mid = [](const cv::Rect& b) {
+    return Vector2d(b.x + 0.5 * b.width, b.y + 0.5 * b.height);
+  };
+  const Vector2d across =
+      Vector2d(t.right_tip_px.x - t.left_tip_px.x, t.right_tip_px.y - t.left_tip_px.y);
+  Vector2d d = 0.5 * (mid(t.left_box) + mid(t.right_box)) - Vector2d(t.centre_px.x, t.centre_px.y);
+  if (across.norm() > 1e-9) d -= d.dot(across.normalized()) * across.normalized();
+  return d.norm() > 1e-9 ? Vector2d(d.normalized()) : Vector2d(0, 1);
+}
+
 cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::Rect>& extra) {
   const cv::Size sz = s.frame->image.size();
   const int m = static_cast<int>(std::ceil(margin_px));
   std::vector<cv::Rect> out;  // what the region must not touch, grown by the margin
-  // The fingers as full-width bands: the manipulator moves them across the field.
-  if (s.tips)
-    for (const cv::Rect& b : {s.tips->left_box, s.tips->right_box})
-      out.emplace_back(0, b.y, sz.width, b.height);
+  // The fingers as bands across the field (the manipulator moves them sideways) reaching the
+  // border they come from (their boxes may cover only the tips).
+  if (s.tips) {
+    const Vector2d in = inward(*s.tips);
+    for (const cv::Rect& b : {s.tips->left_box, s.tips->right_box}) {
+      if (std::abs(in[1]) >= std::abs(in[0]))
+        out.push_back(in[1] > 0 ? cv::Rect(0, b.y, sz.width, sz.height - b.y)
+                                : cv::Rect(0, 0, sz.width, b.y + b.height));
+      else
+        out.push_back(in[0] > 0 ? cv::Rect(b.x, 0, sz.width - b.x, sz.height)
+                                : cv::Rect(0, 0, b.x + b.width, sz.height));
+    }
+  }
   if (s.part) out.push_back(s.part->box);
   out.insert(out.end(), extra.begin(), extra.end());
   std::vector<int> xs{0, sz.width}, ys{0, sz.height};
@@ -135,11 +168,23 @@ core::Result<Vector2d> substrate_now(Cell& c, const Scene& s) {
   auto d = substrate_shift(P.substrate_ref, cur, P.substrate_roi, &why);
   if (!d) return c.fail("substrate displacement not measured: " + why);
   const Vector2d total = P.substrate_ref_offset_px + *d;
-  if (d->norm() > 0.15 * std::min(P.substrate_roi.width, P.substrate_roi.height)) {
+  if (d->norm() > kRereferenceShare * std::min(P.substrate_roi.width, P.substrate_roi.height)) {
     P.substrate_ref = cur;
     P.substrate_ref_offset_px = total;
   }
   return total;
+}
+
+double grip_contrast(const Vector2d& centre_px, double part_size_um, const Scene& s,
+                     const cv::Rect& substrate) {
+  const double half = 0.3 * part_size_um / s.pixel_um;
+  const cv::Rect core = cv::Rect(static_cast<int>(std::lround(centre_px[0] - half)),
+                                 static_cast<int>(std::lround(centre_px[1] - half)),
+                                 static_cast<int>(std::lround(2 * half)) + 1,
+                                 static_cast<int>(std::lround(2 * half)) + 1) &
+                        cv::Rect({0, 0}, s.frame->image.size());
+  if (core.area() == 0 || substrate.area() == 0) return 0;
+  return cv::mean(s.frame->image(core))[0] - cv::mean(s.frame->image(substrate))[0];
 }
 
 Vector2d px_to_stage_um(const Calibration& cal, const Vector2d& px) {
@@ -212,6 +257,17 @@ core::Status calibrate_manipulator(Cell& c, const Scene& s0) {
 core::Status calibrate_stage(Cell& c, const Scene& s0) {
   const cv::Rect roi = substrate_roi(s0, kCalMovePx + 4);
   if (roi.area() == 0) return c.fail("calibration: no substrate in view clear of the gripper");
+  const cv::Rect& lb = s0.tips->left_box;
+  const cv::Rect& rb = s0.tips->right_box;
+  c.progress("locate: stage calibration region", &s0,
+             {{"roi_x", roi.x},
+              {"roi_y", roi.y},
+              {"roi_w", roi.width},
+              {"roi_h", roi.height},
+              {"left_box_y", lb.y},
+              {"left_box_h", lb.height},
+              {"right_box_y", rb.y},
+              {"right_box_h", rb.height}});
   cv::Mat ref = as_float(*s0.frame);
   const Vector2d v0 = c.stage_voltage();
   for (int a = 0; a < 2; ++a) {
@@ -261,8 +317,14 @@ core::Result<Vector2d> make_room(Cell& c, const Scene& s) {
   }
   const Vector2d dv = v - c.stage_voltage();
   Vector2d part(s.part->centre_px.x, s.part->centre_px.y);
-  // In steps the part can be followed through.
+  // In steps the part (and the substrate) can be followed through; the substrate's whole
+  // displacement refines the direction of the axis that moved most (the calibration's 8 V
+  // moved it 4 px: its direction to a degree or two, 0.7 um across a 20 um carry).
   const int n = static_cast<int>(std::ceil(dv.cwiseAbs().maxCoeff() / kRoomStepV));
+  const cv::Rect roi = substrate_roi(s, 6);
+  cv::Mat prev = as_float(*s.frame);
+  Vector2d moved(0, 0);
+  bool measured = roi.area() > 0;
   for (int k = 0; k < n; ++k) {
     const Vector2d before = c.stage_voltage();
     if (auto st = c.stage_v(before + dv / n)) return st;
@@ -271,6 +333,18 @@ core::Result<Vector2d> make_room(Cell& c, const Scene& s) {
     if (!t) return t.error();
     if (!t->part) return c.fail("the part was lost while the stage made room for the carry");
     part = {t->part->centre_px.x, t->part->centre_px.y};
+    const cv::Mat cur = as_float(*t->frame);
+    auto d = measured ? substrate_shift(prev, cur, roi, nullptr) : std::nullopt;
+    measured = measured && d.has_value();
+    if (d) moved += *d;
+    prev = cur;
+  }
+  const int a = std::abs(dv[0]) >= std::abs(dv[1]) ? 0 : 1;
+  if (measured && std::abs(dv[a]) > kRefineAxisV && std::abs(dv[1 - a]) < 1e-6) {
+    c.cal.stage_px_per_um.col(a) =
+        moved.normalized() * (std::signbit(dv[a]) ? -1.0 : 1.0) / s.pixel_um;
+    c.progress("locate: stage axis direction refined on the move", &s,
+               {{"axis", a}, {"moved_px", moved.norm()}});
   }
   return part;
 }
@@ -300,6 +374,17 @@ core::Status locate(Cell& c) {
   c.plan.substrate_roi = substrate_roi(*start, 6);
   if (c.plan.substrate_roi.area() == 0) return c.fail("no substrate in view clear of the gripper");
   c.plan.start_part_box = start->part->box;
+  // The start position averaged over a few frames (the substrate followed: the stage creeps).
+  Vector2d sum = c.plan.part0_px;
+  for (int k = 1; k < kStartFrames; ++k) {
+    auto t = c.look(true, c.plan.part0_px);
+    if (!t) return t.error();
+    if (!t->part) return c.fail("the part was lost at the start");
+    auto D = substrate_now(c, *t);
+    if (!D) return D.error();
+    sum += Vector2d(t->part->centre_px.x, t->part->centre_px.y) - *D;
+  }
+  c.plan.part0_px = sum / kStartFrames;
   c.plan.start_tips = start->tips;
   const Matrix2d& M = c.cal.manip_px_per_step;
   const Matrix2d& S = c.cal.stage_px_per_v;
@@ -308,7 +393,11 @@ core::Status locate(Cell& c) {
               {"manip_yy_px_per_step", M(1, 1)},
               {"stage_xx_px_per_v", S(0, 0)},
               {"stage_yy_px_per_v", S(1, 1)},
-              {"part_width_um", c.plan.part_width_um}});
+              {"part_width_um", c.plan.part_width_um},
+              {"substrate_roi_x", c.plan.substrate_roi.x},
+              {"substrate_roi_y", c.plan.substrate_roi.y},
+              {"substrate_roi_w", c.plan.substrate_roi.width},
+              {"substrate_roi_h", c.plan.substrate_roi.height}});
   return {};
 }
 

@@ -4,6 +4,7 @@
 // and the MM3A on pseudo-terminals, the FT-G32 on the fake USB-6008, all three acting on the
 // World that renders the frames. Only the tests read the World's truth.
 #include <chrono>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <memory>
@@ -160,7 +161,7 @@ class PickPlaceRig {
   ~PickPlaceRig() {
     runner.reset();
     std::error_code ec;
-    fs::remove_all(dir, ec);
+    if (!std::getenv("SEMSERVO_PICK_KEEP")) fs::remove_all(dir, ec);
   }
 
   void start_devices() {
@@ -198,6 +199,11 @@ class PickPlaceRig {
       if (p.message().rfind("carry:", 0) == 0 && out.held.parts.empty())
         out.held = world->handling_truth();
       if (on_progress) on_progress(p);
+      if (std::getenv("SEMSERVO_PICK_VERBOSE")) {
+        std::string m;
+        for (const auto& [k, v] : p.metrics()) m += fmt::format(" {}={:.3g}", k, v);
+        fmt::print("  {}{}\n", p.message(), m);
+      }
     });
     pb::TaskRequest req;
     req.set_task("pick-and-place");

@@ -30,6 +30,23 @@ void check_common(const Outcome& o) {
 }
 
 void print(std::uint64_t seed, const Outcome& o) {
+  if (o.part >= 0 && std::getenv("SEMSERVO_PICK_VERBOSE")) {
+    const auto& b = o.before.parts.at(o.part);
+    const auto& a = o.after.parts.at(o.part);
+    std::ifstream pj(o.run_dir / "placement.json");
+    std::string measured = "-";
+    if (pj) {
+      const auto j = nlohmann::json::parse(pj);
+      measured =
+          fmt::format("{:.3f} {:.3f}", j.at("dx_um").get<double>(), j.at("dy_um").get<double>());
+    }
+    fmt::print("  truth dx dy {:.3f} {:.3f}, measured {}\n", a.x_um - b.x_um, a.y_um - b.y_um,
+               measured);
+    if (!o.held.parts.empty()) {
+      const auto& h = o.held.parts.at(o.part);
+      fmt::print("  truth at the carry's start: {:.3f} {:.3f}\n", h.x_um - b.x_um, h.y_um - b.y_um);
+    }
+  }
   fmt::print(
       "pick-and-place seed {:2}: {} placement {:.3f} um, angle {:.3f} deg, max force "
       "{:.2f} uN, sim {:.1f} s, wall {:.1f} s{}{}\n",
