@@ -34,7 +34,9 @@ constexpr double
 constexpr int kMaxCheckpoints = 8;
 constexpr double kCreepZoneUm = 4;    ///< below this much room the approach creeps
 constexpr double kCreepStepUm = 0.1;  ///< one force reading per step
-constexpr double kChunkUm = 0.5;      ///< fast descent: one force reading per chunk
+constexpr double kChunkUm = 0.5;
+constexpr double kMinStretchUm = 6;  ///< shortest creep between two depth measurements      ///<
+                                     ///< fast descent: one force reading per chunk
 constexpr int kCreepStepsPerFrame = 5;
 constexpr double kContactUn = 0.3;     ///< force rise that means contact
 constexpr double kGripHeightUm = 1.0;  ///< tips above the substrate when closing
@@ -299,17 +301,21 @@ core::Status approach(Cell& c) {
     if (!s->part) return c.fail("part lost during the descent");
   }
   // The creep may not pass the last measured depth plus the margin without a new measurement.
-  for (int cp = 0; cp < 3; ++cp) {
-    auto crept = creep_to_contact(c, guess + margin, "approach");
+  // Each stretch goes at most the last measured depth plus the margin (at least kMinStretchUm),
+  // then a fresh measurement; kBlindCreepUm in all.
+  for (double total = 0; total < kBlindCreepUm;) {
+    const double stretch = std::max(kMinStretchUm, guess + margin);
+    auto crept = creep_to_contact(c, stretch, "approach");
     if (!crept) return crept.error();
     if (std::isfinite(*crept)) return at_grip_height(c, *crept);
-    auto d = measure_depth(c, *s, guess);
+    total += stretch;
+    auto d = measure_depth(c, *s, std::max(guess, kMinStretchUm));
     if (!d) return d.error();
-    if (d->valid && d->dz_um >= 0) guess = d->dz_um;
+    guess = d->valid && d->dz_um >= 0 ? d->dz_um : kMinStretchUm;
+    c.progress(fmt::format("approach: {:.1f} um crept, depth {:.1f} um", total, d->dz_um), &*s,
+               {{"dz_um", d->dz_um}});
   }
-  return c.fail(
-      "no contact with the substrate: the force did not rise while creeping below "
-      "the measured depth");
+  return c.fail(fmt::format("no contact with the substrate after {} um of creep", kBlindCreepUm));
 }
 
 }  // namespace semservo::tasks::handling
