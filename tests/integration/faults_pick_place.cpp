@@ -36,15 +36,15 @@ TEST_CASE("pick-and-place: a frozen image stream stops motion and fails the phas
   // Frame 60 and the 200 after it repeat frame 59: the stream freezes in mid-run.
   PickPlaceRig rig({.seed = 4, .faults_toml = "[[faults.freeze]]\nfrom_frame = 60\ncount = 200"});
   std::optional<Pose> at_freeze;
-  const Outcome o = rig.run({}, [&](const pb::TaskProgress&) {
-    if (!at_freeze && rig.world->truth().frames >= 60) at_freeze = pose_of(*rig.world);
-  });
+  rig.frames->on_first_repeat = [&] { at_freeze = pose_of(*rig.world); };
+  const Outcome o = rig.run();
   INFO(o.reason());
   CHECK(o.result.state() == pb::TASK_STATE_FAILED);
   CHECK(o.reason().find("frozen image stream") != std::string::npos);
   CHECK(std::regex_search(o.reason(), std::regex("^(locate|align|approach|grasp|carry): ")));
   // Nothing moved once the stream froze (the task waited for a fresh frame that never came).
-  if (at_freeze) CHECK(pose_of(*rig.world) == *at_freeze);
+  REQUIRE(at_freeze.has_value());
+  CHECK(pose_of(*rig.world) == *at_freeze);
   CHECK(o.after.max_finger_force_un <= 8.0);
 }
 

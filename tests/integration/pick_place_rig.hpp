@@ -4,6 +4,7 @@
 // and the MM3A on pseudo-terminals, the FT-G32 on the fake USB-6008, all three acting on the
 // World that renders the frames. Only the tests read the World's truth.
 #include <chrono>
+#include <functional>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -14,6 +15,7 @@
 #include <fmt/format.h>
 #include <catch2/catch.hpp>
 #include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 
 #include "semservo/hw/fake_daq.hpp"
 #include "semservo/hw/fake_mm3a.hpp"
@@ -50,6 +52,11 @@ class WorldFrames final : public tasks::FrameSource {
       if (stop.stop_requested()) return core::Error(core::Errc::cancelled, "cancelled");
       auto f = world_->acquire();
       if (!f) return f.error();
+      // A frozen stream repeats the last image exactly (a scanned one always differs by noise).
+      if (last_ && on_first_repeat && cv::norm((*f)->image, last_->image, cv::NORM_L1) == 0) {
+        on_first_repeat();
+        on_first_repeat = nullptr;
+      }
       last_ = *f;
       ++frames_;
       if (last_->header.sequence > after && last_->header.settings_generation >= min_gen)
@@ -70,6 +77,8 @@ class WorldFrames final : public tasks::FrameSource {
     return c;
   }
   int frames() const { return frames_; }
+  /// Called (on the task's thread) when the first repeated image is handed out.
+  std::function<void()> on_first_repeat;
 
  private:
   std::shared_ptr<sim::World> world_;
