@@ -21,6 +21,7 @@ constexpr int kAlignMaxIter = 60;
 constexpr double kAlignStepPx = 8;  ///< largest stage step per frame (the substrate followed)
 constexpr double kAlignGain = 0.8;
 constexpr int kTeachMarginPx = 2;
+constexpr int kStartFrames = 8;
 constexpr int kFocusSamples = 13;
 constexpr double kZoom = 3;             ///< magnification factor of the depth measurement
 constexpr double kDffApertureUm = 100;  ///< the largest aperture: the smallest depth of focus
@@ -189,6 +190,22 @@ core::Result<double> creep_to_contact(Cell& c, double budget_um, const char* wha
 
 }  // namespace
 
+/// The part's position on the substrate, in the reference frame's pixels, averaged over
+/// kStartFrames frames (the substrate followed: the stage creeps).
+core::Result<Vector2d> average_part(Cell& c, const Vector2d& first) {
+  Vector2d sum = first, near = first;
+  for (int k = 1; k < kStartFrames; ++k) {
+    auto t = c.look(true, near);
+    if (!t) return t.error();
+    if (!t->part) return c.fail("the part was lost at the start");
+    auto D = substrate_now(c, *t);
+    if (!D) return D.error();
+    near = {t->part->centre_px.x, t->part->centre_px.y};
+    sum += near - *D;
+  }
+  return Vector2d(sum / kStartFrames);
+}
+
 /// The part moves along y by the stage (towards the tips: the gripper stays in its band of the
 /// field, clear of the substrate region), the tips along x by the manipulator; each frame the
 /// substrate's displacement is followed.
@@ -215,9 +232,11 @@ core::Status align(Cell& c) {
         // now is the start of the placement, and this frame the substrate's reference, so the
         // alignment's long stage travel adds no registration error to the placement.
         c.plan.restarted = true;
-        c.plan.part0_px = c.plan.aligned_part_px;
         c.plan.substrate_ref = as_float(*s->frame);
         c.plan.substrate_ref_offset_px = {0, 0};
+        auto p0 = average_part(c, c.plan.aligned_part_px);
+        if (!p0) return p0.error();
+        c.plan.part0_px = *p0;
       }
       c.plan.aligned_tips_x_px = s->tips->centre_px.x;
       const auto& t = *s->tips;

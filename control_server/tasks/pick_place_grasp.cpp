@@ -22,9 +22,11 @@ constexpr double kCheckGapUm = 16;  ///< the image checks the jaws down to this 
 constexpr double kContactUn = 0.3;
 constexpr double kGraspLiftUm = 2;
 constexpr double kProbeV = 4;
-constexpr double kProbeMinUm = 2;   ///< the probe moves the substrate about this far
-constexpr double kHeldShare = 0.5;  ///< of the free part's contrast at the grip point          ///<
-                                    ///< stage test move of the grasp check
+constexpr double kProbeMinUm = 2;  ///< the probe moves the substrate about this far
+constexpr double kHeldShare = 0.5;
+constexpr double kHeldSearchUm =
+    1.5;  ///< the held part seen this near the estimate  ///< of the free part's contrast at the
+          ///< grip point          ///< stage test move of the grasp check
 constexpr double kHoldFraction = 0.5;  ///< force under this share of the grip: the part is lost
 constexpr double kCarryTolUm = 0.15;
 constexpr int kCarryMaxIter = 60;
@@ -116,6 +118,24 @@ core::Status verify_grasp(Cell& c) {
   c.plan.held_part_px = {c.plan.aligned_tips_x_px, c.plan.aligned_part_px[1]};
   auto before = c.look(false);
   if (!before) return before.error();
+  // Where the locator sees the held part between the closed jaws (their mask excluded), if it
+  // does near the estimate: the jaws' centre line from the open tips may be off by a pixel.
+  const vision::FingerTips* t = before->tips_seen ? &*before->tips : nullptr;
+  if (t) {
+    const auto parts =
+        vision::find_parts(before->frame->image, c.params().part_size_um / before->pixel_um,
+                           c.gripper_mask(*before, 1));
+    for (const auto& q : parts) {
+      const Vector2d at(q.centre_px.x, q.centre_px.y);
+      if ((at - c.plan.held_part_px).norm() * before->pixel_um < kHeldSearchUm) {
+        c.progress(fmt::format("grasp: the held part seen {:.2f} um from the jaws' centre line",
+                               (at - c.plan.held_part_px).norm() * before->pixel_um),
+                   &*before);
+        c.plan.held_part_px = at;
+        break;
+      }
+    }
+  }
   auto d0 = substrate_now(c, *before);
   if (!d0) return d0.error();
   const double k0 = held_share(c, *before);

@@ -24,7 +24,7 @@ constexpr double kMovedUm = 1.0;  ///< a part that moved this far on opening wen
 constexpr double kRetractUm = 5;
 constexpr double kTolUm = 0.5, kTolDeg = 1.0;
 constexpr double kFinalTolUm = 0.15;
-constexpr int kVerifyFrames = 4;
+constexpr int kVerifyFrames = 8;
 constexpr double kZoom = 3, kMaxShiftUm = 50;
 constexpr int kFinalIter = 10;
 
@@ -40,7 +40,8 @@ core::Status descend_to_contact(Cell& c) {
     if (auto st = c.manip_steps(2, 1)) return st;
     auto f = c.force();
     if (!f) return f.error();
-    if (*f - *f0 > kContactUn) return {};
+    // One step back: the part stays on the substrate, pressed lightly.
+    if (*f - *f0 > kContactUn) return c.manip_steps(2, -1);
     if (k % kStepsPerFrame == 0)
       if (auto fr = c.fresh_frame(); !fr) return fr.error();
   }

@@ -59,6 +59,7 @@ cv::Mat Cell::gripper_mask(const Scene& s, int grow_px) const {
   const cv::Size sz = s.frame->image.size();
   cv::Mat m = cv::Mat::zeros(sz, CV_8U);
   if (!s.tips) return m;
+  if (s.tips_seen && !s.tips->mask.empty() && s.tips->mask.size() == sz) return s.tips->mask;
   for (const cv::Rect& b : {s.tips->left_box, s.tips->right_box}) m(grown(b, grow_px, sz)) = 255;
   return m;
 }

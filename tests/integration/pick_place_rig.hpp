@@ -4,10 +4,10 @@
 // and the MM3A on pseudo-terminals, the FT-G32 on the fake USB-6008, all three acting on the
 // World that renders the frames. Only the tests read the World's truth.
 #include <chrono>
-#include <functional>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <memory>
 #include <mutex>
 #include <string>

@@ -42,6 +42,8 @@ void print(std::uint64_t seed, const Outcome& o) {
     }
     fmt::print("  truth dx dy {:.3f} {:.3f}, measured {}\n", a.x_um - b.x_um, a.y_um - b.y_um,
                measured);
+    for (const auto& e : o.after.events)
+      fmt::print("  event {:.2f} s {} part {} {:.2f} uN\n", e.time_s, e.kind, e.part, e.force_un);
     if (!o.held.parts.empty()) {
       const auto& h = o.held.parts.at(o.part);
       fmt::print("  truth at the carry's start: {:.3f} {:.3f}\n", h.x_um - b.x_um, h.y_um - b.y_um);
