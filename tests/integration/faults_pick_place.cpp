@@ -33,14 +33,18 @@ Pose pose_of(sim::World& w) {
 
 TEST_CASE("pick-and-place: a frozen image stream stops motion and fails the phase",
           "[integration][faults][pick-and-place]") {
-  // Frame 60 and the 200 after it repeat frame 59: the stream freezes in mid-run.
-  PickPlaceRig rig({.seed = 4, .faults_toml = "[[faults.freeze]]\nfrom_frame = 60\ncount = 200"});
+  // From frame 60 on every frame repeats frame 59: the stream freezes in mid-run.
+  PickPlaceRig rig(
+      {.seed = 4, .faults_toml = "[[faults.freeze]]\nfrom_frame = 60\ncount = 1000000"});
   std::optional<Pose> at_freeze;
   rig.frames->on_first_repeat = [&] { at_freeze = pose_of(*rig.world); };
   const Outcome o = rig.run();
   INFO(o.reason());
   CHECK(o.result.state() == pb::TASK_STATE_FAILED);
-  CHECK(o.reason().find("frozen image stream") != std::string::npos);
+  // Repeats handed out end the wait as a frozen stream; repeats that a settings change in flight
+  // filters out end it at the frame timeout. Either way the reason says the frames stopped.
+  CHECK((o.reason().find("frozen image stream") != std::string::npos ||
+         o.reason().find("no new frame") != std::string::npos));
   CHECK(std::regex_search(o.reason(), std::regex("^(locate|align|approach|grasp|carry): ")));
   // Nothing moved once the stream froze (the task waited for a fresh frame that never came).
   REQUIRE(at_freeze.has_value());
@@ -54,7 +58,8 @@ TEST_CASE("pick-and-place: a silent manipulator stops the run with its reason",
   std::size_t requests_at_silence = 0;
   bool silenced = false;
   const Outcome o = rig.run({}, [&](const pb::TaskProgress& p) {
-    if (!silenced && p.message().rfind("approach: checkpoint", 0) == 0) {
+    if (!silenced && p.message().rfind("approach: ", 0) == 0 &&
+        p.message() != "approach: started") {
       silenced = true;
       requests_at_silence = rig.mm3a->requests().size();
       rig.mm3a->set_silent(true);

@@ -53,6 +53,8 @@ class WorldFrames final : public tasks::FrameSource {
       auto f = world_->acquire();
       if (!f) return f.error();
       // A frozen stream repeats the last image exactly (a scanned one always differs by noise).
+      // Every command the task sends comes before its next wait for a frame, so nothing may
+      // move from the first repeated image on.
       if (last_ && on_first_repeat && cv::norm((*f)->image, last_->image, cv::NORM_L1) == 0) {
         on_first_repeat();
         on_first_repeat = nullptr;
@@ -77,7 +79,7 @@ class WorldFrames final : public tasks::FrameSource {
     return c;
   }
   int frames() const { return frames_; }
-  /// Called (on the task's thread) when the first repeated image is handed out.
+  /// Called (on the task's thread) when the first repeated image is scanned.
   std::function<void()> on_first_repeat;
 
  private:
