@@ -24,6 +24,7 @@ constexpr double kGraspLiftUm = 2;
 constexpr double kProbeV = 4;
 constexpr double kProbeMinUm = 2;  ///< the probe moves the substrate about this far
 constexpr double kHeldShare = 0.5;
+constexpr int kCentreFrames = 8;
 constexpr double kHeldSearchUm =
     1.5;  ///< the held part seen this near the estimate  ///< of the free part's contrast at the
           ///< grip point          ///< stage test move of the grasp check
@@ -168,6 +169,14 @@ core::Status grasp(Cell& c) {
   // The stage creeps on (logarithmically) after the alignment's moves: align again, jaws open
   // and the tips at grip height, right before they close.
   if (auto st = align(c)) return st;
+  // The jaws' centre line, where the squeeze puts the part, averaged over a few frames.
+  double sum = 0;
+  for (int k = 0; k < kCentreFrames; ++k) {
+    auto s = c.look(false);
+    if (!s) return s.error();
+    sum += s->tips->centre_px.x;
+  }
+  c.plan.aligned_tips_x_px = sum / kCentreFrames;
   c.tips_may_hide(true);
   if (auto st = close_fast(c)) return st;
   if (auto st = close_fine(c)) return st;

@@ -23,6 +23,10 @@ constexpr double kWipeUm = 2;
 constexpr double kMovedUm = 1.0;  ///< a part that moved this far on opening went with a finger
 constexpr double kRetractUm = 5;
 constexpr double kTolUm = 0.5, kTolDeg = 1.0;
+/// The verification's own uncertainty (8-frame averages of a 7 px part and of the substrate's
+/// registration: 0.1-0.3 um against the simulator's truth), taken off the tolerance so that a
+/// placement just outside it is not reported as a success.
+constexpr double kVerifyMarginUm = 0.1;
 constexpr double kFinalTolUm = 0.15;
 constexpr int kVerifyFrames = 8;
 constexpr double kZoom = 3, kMaxShiftUm = 50;
@@ -117,11 +121,25 @@ core::Status open_and_recheck(Cell& c, const Vector2d& let_go_px) {
   c.progress(fmt::format("release: jaws open, the part moved {:.2f} um", moved_um), &*s,
              {{"release_moved_um", moved_um}});
   if (moved_um < kMovedUm) return {};
+  // It went with a finger: stuck (the force did not show it). The strategy frees it where it
+  // is now, off the target; the verification then says by how much.
   c.plan.sticking = true;
-  return c.fail(
-      fmt::format("the part went {:.2f} um with a finger when the jaws opened: it "
-                  "stays stuck",
-                  moved_um));
+  c.progress(fmt::format("release: sticking: the part went {:.2f} um with a finger", moved_um), &*s,
+             {{"sticking", 1}});
+  if (auto st = apply_strategy(c, *s)) return st;
+  const Vector2d stuck_at(s->part->centre_px.x, s->part->centre_px.y);
+  if (auto st = c.manip_px(-kWipeUm / s->pixel_um * inward(*s->tips))) return st;
+  auto t = c.look(true, stuck_at);
+  if (!t) return t.error();
+  if (!t->part) return c.fail("the part is not in view after the release strategy");
+  const double again_um =
+      (Vector2d(t->part->centre_px.x, t->part->centre_px.y) - stuck_at).norm() * t->pixel_um;
+  if (again_um > kMovedUm)
+    return c.fail(
+        fmt::format("the part still follows a finger ({:.2f} um) after the release "
+                    "strategy",
+                    again_um));
+  return {};
 }
 
 }  // namespace
@@ -246,11 +264,11 @@ core::Status verify(Cell& c) {
               {"angle_error_deg", angle_err},
               {"image_angle_deg", *image_angle},
               {"jaw_angle_deg", c.plan.held_angle_deg}});
-  if (err > kTolUm || angle_err > kTolDeg)
+  if (err > kTolUm - kVerifyMarginUm || angle_err > kTolDeg)
     return c.fail(
-        fmt::format("placement {:.2f} um and {:.2f} deg from the target (tolerance "
-                    "{} um, {} deg)",
-                    err, angle_err, kTolUm, kTolDeg));
+        fmt::format("placement {:.2f} um and {:.2f} deg from the target (tolerance {} um less "
+                    "{} um for the measurement's own uncertainty, {} deg)",
+                    err, angle_err, kTolUm, kVerifyMarginUm, kTolDeg));
   return {};
 }
 
