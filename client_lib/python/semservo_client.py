@@ -13,10 +13,14 @@ SEMSERVO_PYTHON_PATH or sys.path at that folder.
     with Client("127.0.0.1:7002", key_file="ops.key") as c:
         print(c.status().frames_received)
         result = c.run("quality-monitor", frames=10, on_progress=print)
+        pp = c.pick_and_place(target_dx_um=20, target_dy_um=0, on_progress=print)
+        print(pp.ok, pp.phase, pp.reason, pp.placement)
 """
 
+import csv
 import hashlib
 import hmac
+import json
 import os
 import queue
 import select
@@ -33,7 +37,7 @@ if os.environ.get("SEMSERVO_PYTHON_PATH"):
 
 from semservo.v1 import envelope_pb2, params_pb2, status_pb2, task_pb2, device_pb2  # noqa: E402
 
-__all__ = ["Client", "SemservoError", "load_key"]
+__all__ = ["Client", "PickAndPlaceResult", "SemservoError", "load_key", "PICK_AND_PLACE_PHASES"]
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 << 20
@@ -82,6 +86,58 @@ def _raise_if_status(env):
     if env.WhichOneof("body") == "status" and env.status.code != status_pb2.OK:
         raise SemservoError(status_pb2.Code.Name(env.status.code), env.status.reason)
     return env
+
+
+# The phases of pick-and-place in order: a progress message starts with the phase's name, its
+# `phase` metric is the 1-based index here, and a failure's reason reads "<phase>: <reason>".
+PICK_AND_PLACE_PHASES = ("locate", "align", "approach", "grasp", "carry", "release", "verify")
+PLACEMENT_KEYS = ("dx_um", "dy_um", "angle_deg", "error_um", "angle_error_deg", "target_dx_um", "target_dy_um")
+
+
+class PickAndPlaceResult:
+    """What pick_and_place() returns: the TaskResult, the placement the task measured (the run
+    directory's placement.json, else the result metrics of the same names; None when the run
+    ended before measuring it), the phase a failure happened in and its reason, and the force
+    trace (force.csv rows as (t_s, phase, force_un)) when the run directory is readable here."""
+
+    def __init__(self, result, placement, force_trace):
+        self.result = result
+        self.placement = placement
+        self.force_trace = force_trace
+        self.state = task_pb2.TaskState.Name(result.state).replace("TASK_STATE_", "").lower()
+        self.ok = result.state == task_pb2.TASK_STATE_SUCCEEDED
+        reason = result.status.reason
+        self.phase, self.reason = None, reason
+        head, sep, rest = reason.partition(": ")
+        if sep and head in PICK_AND_PLACE_PHASES:
+            self.phase, self.reason = head, rest
+
+    @property
+    def run_dir(self):
+        return self.result.run_dir
+
+    def __repr__(self):
+        where = f" in {self.phase}" if self.phase else ""
+        return f"PickAndPlaceResult({self.state}{where}: {self.reason!r}, placement={self.placement})"
+
+
+def _placement(result):
+    path = os.path.join(result.run_dir, "placement.json") if result.run_dir else ""
+    if path and os.path.isfile(path):
+        with open(path) as f:
+            return json.load(f)
+    m = dict(result.metrics)
+    if "error_um" in m and "dx_um" in m:
+        return {k: m[k] for k in PLACEMENT_KEYS if k in m}
+    return None
+
+
+def _force_trace(result):
+    path = os.path.join(result.run_dir, "force.csv") if result.run_dir else ""
+    if not path or not os.path.isfile(path):
+        return None
+    with open(path, newline="") as f:
+        return [(float(r["t_s"]), r["phase"], float(r["force_un"])) for r in csv.DictReader(f)]
 
 
 class Client:
@@ -392,6 +448,19 @@ class Client:
         """Starts a task and waits for its result."""
         started = self.start(task, **params)
         return self.wait(started.run_id, timeout=timeout, on_progress=on_progress)
+
+    def pick_and_place(self, timeout=None, on_progress=None, part_roi=None, **params):
+        """Runs the pick-and-place task (docs/tasks-handling.md) with keyword parameters of the
+        task (target_dx_um, target_dy_um, target_rotation_deg, part_roi, part_template,
+        grip_force_un, max_force_un, approach_margin_um, lift_um, release_strategy, min_snr_db);
+        a parameter given as None keeps the task's default, part_roi may be an (x, y, w, h)
+        tuple. Waits for the end and returns a PickAndPlaceResult; a failed or cancelled run is
+        returned too (ok False, phase and reason set), a refused start raises SemservoError."""
+        if part_roi is not None:
+            params["part_roi"] = part_roi if isinstance(part_roi, str) else ",".join(str(int(v)) for v in part_roi)
+        params = {k: v for k, v in params.items() if v is not None}
+        result = self.run("pick-and-place", timeout=timeout, on_progress=on_progress, **params)
+        return PickAndPlaceResult(result, _placement(result), _force_trace(result))
 
     def cancel(self, run_id=""):
         env = envelope_pb2.Envelope()
