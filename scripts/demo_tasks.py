@@ -50,6 +50,15 @@ LIMITS = {
                              "moves (about 6 px at 300x) fixes the stage axes' angle to about 0.5 deg"),
     "servo_fourier": (0.1, "px", "position-fourier reports convergence below threshold_px = 0.1 px "
                                  "(docs/tasks-servo.md); by truth, also 1 s after return"),
+    "placement": (0.5, "um", "pick-and-place: the part within 0.5 um of the target in >= 9 of 10 seeds (issue L); "
+                             "by truth, the part's centre in the specimen frame against its start plus "
+                             "(target_dx_um, target_dy_um)"),
+    "placement_angle": (1.0, "deg", "pick-and-place: the part within 1 deg of the target rotation (issue L), "
+                                    "taken modulo 90 deg (the parts are square)"),
+    "placement_force": (1.0, "max_force_un", "the largest true finger force of the run never over the task's "
+                                             "max_force_un (issue L: grip force never over its limit)"),
+    "placement_left": (0.0, "parts", "at the end no part is held, stuck to a finger or dropped, and no part but "
+                                     "the one placed moved by more than the placement limit"),
     "servo_photometric": (0.1, "px", "position-photometric reports convergence below threshold_px = 0.1 px "
                                      "(docs/tasks-servo.md); the truth must agree"),
 }
@@ -645,6 +654,108 @@ def step_servo(d, method):
     d.record(f"servo ({method})", task, r, errors)
 
 
+# The World's truth "handling" section (common/src/sim/include/semservo/sim/handling.hpp,
+# HandlingTruth): parts in the specimen frame (stage coordinates), so a part's start plus the
+# task's (target_dx_um, target_dy_um) is where it must end, whatever the stage did meanwhile.
+PART_RESTING = "on_substrate"
+
+
+def handling_parts(truth):
+    """The parts of the truth's "handling" section by id, or None when it has none."""
+    h = truth.get("handling") if isinstance(truth, dict) else None
+    parts = h.get("parts") if isinstance(h, dict) else None
+    if not isinstance(parts, list) or not parts:
+        return None
+    return {int(p.get("id", i)): p for i, p in enumerate(parts)}
+
+
+def square_angle_error_deg(a_deg, b_deg):
+    """|a - b| modulo 90 deg: a square part turned by 90 deg is the same placement."""
+    d = (a_deg - b_deg) % 90.0
+    return min(d, 90.0 - d)
+
+
+def finger_angle_deg(truth):
+    """The fingers' angle in the specimen frame, where the truth reports it (the task's default
+    target rotation: the parallel jaws square the part to it)."""
+    h = truth.get("handling", {}) if isinstance(truth, dict) else {}
+    v = h.get("finger_angle_deg") if isinstance(h, dict) else None
+    return float(v) if isinstance(v, (int, float)) else None
+
+
+def score_pick_and_place(before, after, target_dx_um, target_dy_um, target_rotation_deg=None, max_force_un=8.0):
+    """Scores a pick-and-place run by truth alone: `before` and `after` are truth_json read
+    before the task started and after it ended. The part placed is the one that moved most; its
+    centre must end at its start plus the target displacement (LIMITS["placement"]) and its
+    rotation at target_rotation_deg, or at the fingers' angle when that is None
+    (LIMITS["placement_angle"]); the largest true finger force must stay within max_force_un and
+    nothing may be left wrong (LIMITS["placement_left"]). Returns (errors, notes)."""
+    b, a = handling_parts(before), handling_parts(after)
+    if b is None or a is None or not set(b) & set(a):
+        why = "the truth has no handling section (specimen \"handling\"?)"
+        return ([score("placement", "|part centre - target| (truth)", None, "um"),
+                 score("placement_angle", "|part rotation - target| mod 90 deg (truth)", None, "deg")], [why])
+    common = sorted(set(b) & set(a))
+    moved = {i: math.hypot(float(a[i]["x_um"]) - float(b[i]["x_um"]), float(a[i]["y_um"]) - float(b[i]["y_um"]))
+             for i in common}
+    pid = max(common, key=lambda i: moved[i])
+    start, end = b[pid], a[pid]
+    tx, ty = float(start["x_um"]) + target_dx_um, float(start["y_um"]) + target_dy_um
+    pos_err = math.hypot(float(end["x_um"]) - tx, float(end["y_um"]) - ty)
+    rot_target = target_rotation_deg if target_rotation_deg is not None else finger_angle_deg(after)
+    rot_err = None if rot_target is None else square_angle_error_deg(float(end["rotation_deg"]), rot_target)
+    notes = [f"part {pid} from ({float(start['x_um']):.2f}, {float(start['y_um']):.2f}) um, "
+             f"{float(start['rotation_deg']):.2f} deg to ({float(end['x_um']):.2f}, {float(end['y_um']):.2f}) um, "
+             f"{float(end['rotation_deg']):.2f} deg; target ({tx:.2f}, {ty:.2f}) um, "
+             + ("rotation not known" if rot_target is None else f"{rot_target:.2f} deg")]
+    h = after.get("handling", {})
+    wrong = []
+    for i in common:
+        if a[i].get("state", PART_RESTING) != PART_RESTING:
+            wrong.append(f"part {i} {a[i].get('state')}")
+        if i != pid and moved[i] > LIMITS["placement"][0]:
+            wrong.append(f"part {i} moved {moved[i]:.2f} um")
+    collisions = [e for e in h.get("events", []) if isinstance(e, dict) and e.get("kind") == "collision"]
+    if collisions or h.get("collision"):
+        wrong.append(f"{max(1, len(collisions))} finger collision(s)")
+    notes += wrong
+    max_force = h.get("max_finger_force_un")
+    max_force = float(max_force) if isinstance(max_force, (int, float)) else None
+    errors = [score("placement", "|part centre - target| (truth)", pos_err, "um"),
+              score("placement_angle", "|part rotation - target| mod 90 deg (truth)", rot_err, "deg"),
+              score("placement_force", "largest true finger force", max_force, "uN", per=max_force_un),
+              score("placement_left", "parts left held/stuck/dropped or disturbed, collisions", float(len(wrong)),
+                    "parts")]
+    return errors, notes
+
+
+def step_pick_and_place(d, target_dx_um=20.0, target_dy_um=0.0):
+    if not d.has_task("pick-and-place"):
+        return d.skip("pick and place", "pick-and-place", "task not available in this build")
+    before = d.truth()
+    r = d.run_task("pick-and-place", timeout_s=600, target_dx_um=target_dx_um, target_dy_um=target_dy_um)
+    after = d.truth()
+    params = {}
+    pj = os.path.join(r.get("run_dir", ""), "params.json")
+    if os.path.exists(pj):
+        params = json.load(open(pj)).get("params", {})
+    rot = params.get("target_rotation_deg")
+    rot = float(rot) if isinstance(rot, (int, float)) and math.isfinite(rot) else None
+    max_force = float(params.get("max_force_un", 8.0))
+    errors, notes = score_pick_and_place(before, after, target_dx_um, target_dy_um, rot, max_force)
+    for n in notes:
+        print(f"    {n}", flush=True)
+    placement = os.path.join(r.get("run_dir", ""), "placement.json")
+    if os.path.exists(placement):
+        p = json.load(open(placement))
+        print(f"    the task measured by image: error {p.get('error_um', float('nan')):.3f} um, "
+              f"{p.get('angle_error_deg', float('nan')):.3f} deg", flush=True)
+    sim_s = r.get("sim_s")
+    if isinstance(sim_s, (int, float)) and sim_s > 0:
+        print(f"    {sim_s:.1f} s of simulated time", flush=True)
+    d.record("pick and place", "pick-and-place", r, errors, "; ".join(notes[1:]))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--build", required=True)
@@ -668,6 +779,10 @@ def main():
         # 20 us lag, hence the 200 us line settle), the RemCon32 driver sets the lens.
         ("external-scan", 'specimen = "gold_on_carbon"\ndrift = "none"\n', {"width": 256, "height": 256, "dwell_ns": 2000},
          True, (lambda d: step_autofocus(d, "autofocus (external scan + RemCon32)"),), {"settle_us": 200}),
+        # Micro-handling (issue L): silicon parts on a substrate, the FT-G32 gripper on the MM3A
+        # above them; pick one, carry it 20 um along stage x, place it, scored by the truth.
+        ("pick-and-place", 'specimen = "handling"\ndrift = "none"\n', {"width": 512, "height": 512, "dwell_ns": 1000},
+         True, (step_pick_and_place,)),
     ]
     for name, sim_toml, sets, fakes, steps, *external in phases:
         print(f"\n== phase '{name}'", flush=True)

@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """The demo's scores can fail (scripts/demo_tasks.py): an error over its limit, or one that was
-not measured, fails its step and the demo; a skipped step fails the demo; has_task() reads the
+not measured, fails its step and the demo (pick-and-place: off target in position or rotation,
+a force over its limit, a part left stuck or another disturbed, no handling truth); a skipped step fails the demo; has_task() reads the
 control server's real wording for a missing and a present task, and any other answer is an
 error, not "present".
 
@@ -70,6 +71,66 @@ def scoring(out):
     check("a skipped step fails the demo", d.write() is False)
 
 
+def handling_truth(parts, max_force=5.0, events=(), finger_angle=None):
+    h = {"parts": [{"id": i, "x_um": x, "y_um": y, "z_um": 0.0, "rotation_deg": r, "state": st}
+                   for i, (x, y, r, st) in enumerate(parts)],
+         "max_finger_force_un": max_force, "collision": any(e["kind"] == "collision" for e in events),
+         "events": list(events)}
+    if finger_angle is not None:
+        h["finger_angle_deg"] = finger_angle
+    return {"handling": h}
+
+
+def pick_and_place_scoring(out):
+    sp = demo_tasks.score_pick_and_place
+    rest = ("on_substrate",)
+    before = handling_truth([(10.0, 5.0, 3.0) + rest, (40.0, -8.0, -2.0) + rest])
+
+    def after(x, y, r, state="on_substrate", **kw):
+        return handling_truth([(x, y, r, state), (40.0, -8.0, -2.0, "on_substrate")], **kw)
+
+    errs, notes = sp(before, after(30.3, 5.2, 0.4), 20.0, 0.0, 0.0)
+    check("pick-and-place: the part 0.36 um and 0.4 deg from the target passes",
+          all(e["pass"] for e in errs) and abs(errs[0]["value"] - math.hypot(0.3, 0.2)) < 1e-9, notes[0])
+    errs, _ = sp(before, after(30.6, 5.0, 0.0), 20.0, 0.0, 0.0)
+    check("pick-and-place: 0.6 um from the target fails (limit 0.5 um)",
+          errs[0]["pass"] is False and errs[0]["limit"] == 0.5, demo_tasks.fmt_error(errs[0]))
+    errs, _ = sp(before, after(30.0, 5.0, 1.3), 20.0, 0.0, 0.0)
+    check("pick-and-place: 1.3 deg from the target rotation fails (limit 1 deg)",
+          errs[0]["pass"] is True and errs[1]["pass"] is False, demo_tasks.fmt_error(errs[1]))
+    errs, _ = sp(before, after(30.0, 5.0, 89.5), 20.0, 0.0, 0.0)
+    check("pick-and-place: a square part at 89.5 deg is 0.5 deg from 0 deg",
+          abs(errs[1]["value"] - 0.5) < 1e-9 and errs[1]["pass"] is True)
+    errs, _ = sp(before, after(10.0, 5.0, 3.0), 20.0, 0.0, 0.0)
+    check("pick-and-place: a part left where it was fails (20 um from the target)",
+          errs[0]["pass"] is False and abs(errs[0]["value"] - 20.0) < 1e-9)
+    errs, notes = sp(before, after(30.0, 5.0, 0.0, "stuck"), 20.0, 0.0, 0.0)
+    check("pick-and-place: a part still stuck to a finger fails", errs[3]["pass"] is False, "; ".join(notes[1:]))
+    errs, _ = sp(before, after(30.0, 5.0, 0.0, max_force=8.4), 20.0, 0.0, 0.0, max_force_un=8.0)
+    check("pick-and-place: a finger force over max_force_un fails", errs[2]["pass"] is False and errs[2]["limit"] == 8.0,
+          demo_tasks.fmt_error(errs[2]))
+    errs, _ = sp(before, after(30.0, 5.0, 0.0, events=[{"kind": "collision", "part": -1, "force_un": 25.0}]),
+                 20.0, 0.0, 0.0)
+    check("pick-and-place: a finger collision fails", errs[3]["pass"] is False)
+    moved_other = handling_truth([(30.0, 5.0, 0.0, "on_substrate"), (41.0, -8.0, -2.0, "on_substrate")])
+    errs, notes = sp(before, moved_other, 20.0, 0.0, 0.0)
+    check("pick-and-place: another part pushed 1 um fails", errs[3]["pass"] is False, "; ".join(notes[1:]))
+    errs, _ = sp(before, after(30.0, 5.0, 2.1, finger_angle=2.0), 20.0, 0.0, None)
+    check("pick-and-place: with no target rotation the fingers' angle is the target", errs[1]["pass"] is True and
+          abs(errs[1]["value"] - 0.1) < 1e-9)
+    errs, _ = sp(before, after(30.0, 5.0, 0.0), 20.0, 0.0, None)
+    check("pick-and-place: a rotation target the truth does not give is not measured, and fails",
+          errs[1]["value"] is None and errs[1]["pass"] is False)
+    errs, notes = sp({"time_s": 1.0}, {"time_s": 2.0}, 20.0, 0.0, 0.0)
+    check("pick-and-place: a truth without a handling section fails", not any(e["pass"] for e in errs), notes[0])
+    d = demo_tasks.Demo("/nonexistent", "", out)
+    errs, _ = sp(before, after(30.6, 5.0, 0.0), 20.0, 0.0, 0.0)
+    check("pick-and-place: a succeeded run 0.6 um off is a failed step",
+          d.record("pick and place", "pick-and-place", succeeded(), errs) is False and
+          "0.6 um > limit 0.5 um" in d.steps[-1]["reason"],
+          d.steps[-1]["reason"])
+
+
 def has_task(build, out):
     daemons = demo_tasks.Daemons(build, out, "probe", 'specimen = "gold_on_carbon"\ndrift = "none"\n',
                                  {"width": 128, "height": 128, "dwell_ns": 500})
@@ -104,6 +165,7 @@ def main():
     shutil.rmtree(a.out, ignore_errors=True)
     os.makedirs(a.out)
     scoring(a.out)
+    pick_and_place_scoring(a.out)
     try:
         has_task(a.build, a.out)
     except Exception as e:  # a rig that does not start is a failure, not a skip
