@@ -18,6 +18,7 @@ semservo_add_library(dashboard
     semservo::control_server
     semservo::tasks
   PRIVATE_DEPS
+    semservo::runs
     semservo::vision
     semservo::proto
     nlohmann_json::nlohmann_json
@@ -31,7 +32,7 @@ semservo_add_library(dashboard
 set(SEMSERVO_DASHBOARD_WEB_ROOT ${CMAKE_CURRENT_BINARY_DIR}/www CACHE INTERNAL "the dashboard page in the build tree")
 set(SEMSERVO_DASHBOARD_NODE_DIR ${CMAKE_CURRENT_BINARY_DIR}/npm CACHE INTERNAL "node_modules of the dashboard")
 set(_web ${CMAKE_CURRENT_SOURCE_DIR}/web)
-set(_page_files index.html app.js style.css)
+set(_page_files index.html app.js handling.js style.css)
 set(_page_out)
 foreach(f ${_page_files})
   add_custom_command(OUTPUT ${SEMSERVO_DASHBOARD_WEB_ROOT}/${f}

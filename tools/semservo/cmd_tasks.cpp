@@ -1,11 +1,14 @@
 // semservo run | cancel | runs | stage | gripper | manipulator: tasks and manual device control.
 #include <unistd.h>
 
+#include <algorithm>
+#include <array>
 #include <atomic>
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
+#include <optional>
 #include <stdexcept>
 #include <string>
 
@@ -17,6 +20,7 @@
 #include "semservo/client/tasks.hpp"
 #include "semservo/net/convert.hpp"
 #include "semservo/runs/param_value.hpp"
+#include "semservo/runs/placement.hpp"
 #include "semservo/runs/run_index.hpp"
 
 namespace semservo::cli {
@@ -34,12 +38,35 @@ int fail(const Context& ctx, const core::Error& e) {
 std::atomic<bool> g_interrupted{false};
 extern "C" void on_sigint(int) { g_interrupted = true; }
 
-std::string metrics_text(const google::protobuf::Map<std::string, double>& m,
-                         std::size_t max_items = 4) {
-  std::map<std::string, double> sorted(m.begin(), m.end());
+/// The metrics of a pick-and-place progress event worth a line, in this order (the rest follow).
+constexpr std::array<std::string_view, 5> kPickPlaceMetrics = {"force_un", "rel_x_um", "rel_y_um",
+                                                               "dz_um", "error_um"};
+
+/// A pick-and-place event (metric `phase`): "[d grasp]"; empty for other tasks.
+std::string phase_tag(const pb::TaskProgress& p) {
+  auto it = p.metrics().find("phase");
+  if (p.task() != "pick-and-place" || it == p.metrics().end()) return {};
+  auto label = runs::pick_place_phase_label(static_cast<int>(std::lround(it->second)));
+  return label.empty() ? std::string() : " [" + label + "]";
+}
+
+/// Up to max_items metrics, sorted by name; pick-and-place's force and relative position first.
+std::string metrics_text(const pb::TaskProgress& p, std::size_t max_items = 4) {
+  std::map<std::string, double> sorted(p.metrics().begin(), p.metrics().end());
+  std::vector<std::pair<std::string, double>> order;
+  if (p.task() == "pick-and-place") {
+    sorted.erase("phase");  // shown as the tag
+    for (auto k : kPickPlaceMetrics) {
+      if (auto it = sorted.find(std::string(k)); it != sorted.end()) {
+        order.emplace_back(*it);
+        sorted.erase(it);
+      }
+    }
+  }
+  order.insert(order.end(), sorted.begin(), sorted.end());
   std::string s;
   std::size_t n = 0;
-  for (const auto& [k, v] : sorted) {
+  for (const auto& [k, v] : order) {
     if (n++ >= max_items) break;
     s += fmt::format(" {}={:.4g}", k, v);
   }
@@ -72,20 +99,19 @@ class ProgressPrinter {
         bar = fmt::format("[{}]", kSpin[spin_++ % 4]);
       }
       std::string line =
-          fmt::format("\r{} {} it {}{}{}", bar, p.task(), p.iteration(),
+          fmt::format("\r{} {}{} it {}{}{}", bar, p.task(), phase_tag(p), p.iteration(),
                       p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()) : "",
-                      metrics_text(p.metrics()));
+                      metrics_text(p));
       if (line.size() > 118) line.resize(118);
       std::printf("%-118s", line.c_str());
       std::fflush(stdout);
       drawn_ = true;
       return;
     }
-    std::printf("%s %s it %u%s%s%s\n", p.run_id().c_str(), net::task_state_name(p.state()).c_str(),
-                p.iteration(),
+    std::printf("%s %s%s it %u%s%s%s\n", p.run_id().c_str(),
+                net::task_state_name(p.state()).c_str(), phase_tag(p).c_str(), p.iteration(),
                 p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()).c_str() : "",
-                metrics_text(p.metrics(), 8).c_str(),
-                p.message().empty() ? "" : (" | " + p.message()).c_str());
+                metrics_text(p, 8).c_str(), p.message().empty() ? "" : (" | " + p.message()).c_str());
     std::fflush(stdout);
   }
   void finish() {
@@ -97,6 +123,35 @@ class ProgressPrinter {
   bool json_, tty_, drawn_ = false;
   unsigned spin_ = 0;
 };
+
+/// What pick-and-place adds to its result: the phase a failure happened in, the placement
+/// (placement.json when the run directory is readable here, else the result metrics) and the
+/// files a user looks at next.
+void print_pick_place(const pb::TaskResult& r) {
+  if (r.state() != pb::TASK_STATE_SUCCEEDED) {
+    if (auto pr = runs::split_phase_reason(r.status().reason())) {
+      std::printf("  %-24s %s: %s\n", "failed in phase",
+                  runs::pick_place_phase_label(runs::pick_place_phase_number(pr->first)).c_str(),
+                  pr->second.c_str());
+    }
+  }
+  const fs::path dir = r.run_dir();
+  auto p = runs::read_placement(dir);
+  std::optional<runs::Placement> placement;
+  if (p) {
+    placement = *p;
+  } else {
+    if (p.error().code != core::make_error_code(core::Errc::not_found))
+      std::printf("  %-24s %s\n", "placement", p.error().message().c_str());
+    placement = runs::placement_from_metrics({r.metrics().begin(), r.metrics().end()});
+  }
+  if (placement) std::printf("  %-24s %s\n", "placement", runs::placement_text(*placement).c_str());
+  std::error_code ec;
+  if (fs::is_directory(dir / "phases", ec))
+    std::printf("  %-24s %s\n", "phase frames", (dir / "phases").string().c_str());
+  if (fs::exists(dir / "force.csv", ec))
+    std::printf("  %-24s %s\n", "force trace", (dir / "force.csv").string().c_str());
+}
 
 int print_result(const Context& ctx, const pb::TaskResult& r) {
   const int code = r.state() == pb::TASK_STATE_SUCCEEDED   ? kOk
@@ -117,6 +172,7 @@ int print_result(const Context& ctx, const pb::TaskResult& r) {
   for (const auto& [k, v] : m) std::printf("  %-24s %.6g\n", k.c_str(), v);
   std::map<std::string, std::string> info(r.info().begin(), r.info().end());
   for (const auto& [k, v] : info) std::printf("  %-24s %s\n", k.c_str(), v.c_str());
+  if (r.task() == "pick-and-place") print_pick_place(r);
   std::printf("  run directory            %s\n", r.run_dir().c_str());
   if (code != kOk)
     std::fprintf(stderr, "semservo: %s %s: %s\n", r.task().c_str(),
@@ -317,6 +373,16 @@ int runs_show(Context& ctx, const std::string& dir, const std::string& id) {
   }
   if (fs::exists(r->path / "iterations.csv"))
     std::printf("iterations %s\n", (r->path / "iterations.csv").string().c_str());
+  if (auto p = runs::read_placement(r->path))
+    std::printf("placement  %s\n", runs::placement_text(*p).c_str());
+  if (fs::exists(r->path / "force.csv"))
+    std::printf("force      %s\n", (r->path / "force.csv").string().c_str());
+  if (fs::is_directory(r->path / "phases")) {
+    std::vector<fs::path> phases;
+    for (const auto& e : fs::directory_iterator(r->path / "phases")) phases.push_back(e.path());
+    std::sort(phases.begin(), phases.end());
+    for (const auto& f : phases) std::printf("phase      %s\n", f.string().c_str());
+  }
   return kOk;
 }
 
@@ -329,8 +395,18 @@ void add_task_commands(CLI::App& app, Context& ctx) {
   static bool wait = false;
   static double timeout_s = 0;
   auto* run = app.add_subcommand("run", "start a task on the control server");
-  run->add_option("task", task, "task name, e.g. quality-monitor, autofocus, stage-move")
+  run->add_option("task", task,
+                  "task name, e.g. quality-monitor, autofocus, stage-move, pick-and-place")
       ->required();
+  run->footer(
+      "Examples:\n"
+      "  semservo run autofocus --wait\n"
+      "  semservo run pick-and-place -p target_dx_um=20 -p target_dy_um=0 -p grip_force_un=4 "
+      "--wait\n"
+      "    phases a locate, b align, c approach, d grasp, e carry, f release, g verify; the "
+      "result\n"
+      "    prints the placement and, on failure, the phase and reason "
+      "(docs/tasks-handling.md)");
   run->add_option("-p,--param", params, "task parameter NAME=VALUE (repeatable)");
   run->add_flag("-w,--wait", wait, "follow the run to its end (Ctrl-C cancels it)");
   run->add_option("--timeout", timeout_s, "cancel the run after this many seconds (with --wait)");

@@ -7,6 +7,8 @@
 #include "semservo/control_server/image_link.hpp"
 #include "semservo/dashboard/live_feed.hpp"
 #include "semservo/net/convert.hpp"
+#include "semservo/runs/placement.hpp"
+#include "semservo/runs/run_index.hpp"
 #include "semservo/tasks/runner.hpp"
 
 namespace semservo::dashboard {
@@ -114,6 +116,7 @@ Reply Api::logged_in_route(const Request& req, const std::string& path, const Wh
   const bool get = req.method() == http::verb::get || req.method() == http::verb::head;
   if (path == "/api/status" && get) return json_reply(http::status::ok, status_json());
   if (path == "/api/frame.jpg" && get) return frame_jpeg(req);
+  if (path == "/api/run" && get) return run_record(req);
   if (path == "/api/tasks" && get) {
     if (!runner_) return no_runner();
     return json_reply(http::status::ok, runner_->registry().describe());
@@ -219,6 +222,26 @@ json Api::status_json() {
     if (auto h = runner_->lease_holder()) j["lease"] = *h;
   }
   return j;
+}
+
+Reply Api::run_record(const Request& req) {
+  if (!runner_) return no_runner();
+  std::string id;
+  if (const auto t = parse_target(std::string_view(req.target()))) {
+    for (const auto& [k, v] : t->params)
+      if (k == "id") id = v;
+  }
+  if (id.empty()) return error_reply(http::status::bad_request, "/api/run needs ?id=RUN_ID");
+  auto r = runs::find_run(runner_->options().runs_dir, id);
+  if (!r) return error_reply(http_status_of(r.error()), r.error().message());
+  if (r->run_id != id)  // find_run also takes a unique part of an id: this route wants it whole
+    return error_reply(http::status::not_found, fmt::format("no run '{}'", id));
+  json j{{"run_id", r->run_id},
+         {"params", r->params.is_object() ? r->params.value("params", json::object()) : json()},
+         {"summary", r->summary},
+         {"placement", nullptr}};
+  if (auto p = runs::read_placement(r->path)) j["placement"] = runs::to_json(*p);
+  return json_reply(http::status::ok, j);
 }
 
 Reply Api::frame_jpeg(const Request& req) {

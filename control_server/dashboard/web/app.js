@@ -1,5 +1,6 @@
 // semservo dashboard: login (HMAC-SHA256 challenge-response), live image over a WebSocket with
-// SNR and drift overlays, task start/cancel with live charts (uPlot), manual device control.
+// SNR and drift overlays, task start/cancel with live charts (uPlot), manual device control;
+// for pick-and-place the phase strip and force trace of handling.js.
 'use strict';
 
 const $ = (id) => document.getElementById(id);
@@ -22,6 +23,9 @@ const state = {
   stats: { frames: 0, firstAt: 0, lastSeq: 0 },
   devices: {},
   reconnectTimer: null,
+  handling: null,     // HandlingRun (handling.js) of a pick-and-place run shown, else null
+  forceChart: null,
+  forceDirty: false,
 };
 window.semservoDashboard = state;  // read by the browser test
 
@@ -367,6 +371,7 @@ function showRun(runId, task) {
   $('run-result').textContent = '';
   $('run-message').textContent = '';
   resetChart(runId);
+  resetHandling(runId, task);
 }
 
 const stateName = (s) => String(s).replace('TASK_STATE_', '').toLowerCase();
@@ -384,6 +389,14 @@ function onProgress(p) {
   if (p.message) $('run-message').textContent = p.message;
   $('run-progress').value = p.fraction >= 0 ? p.fraction : 0;
   addPoint(p);
+  if (state.handling && state.handling.runId === p.run_id) {
+    const n = state.handling.force.length;
+    if (state.handling.progress(p, performance.now() / 1000)) drawHandling();
+    if (state.handling.force.length !== n) {
+      if (!state.forceChart) buildForceChart();
+      state.forceDirty = true;
+    }
+  }
 }
 
 function onResult(r) {
@@ -393,6 +406,78 @@ function onResult(r) {
   const metrics = Object.entries(r.metrics || {}).map(([k, v]) => `${k}=${fmt(v, 3)}`).join(', ');
   const reason = r.status && r.status.reason ? ` — ${r.status.reason}` : '';
   $('run-result').textContent = `${r.frames_used} frames, ${fmt(r.wall_s, 1)} s${reason}${metrics ? '; ' + metrics : ''}`;
+  if (state.handling && state.handling.runId === r.run_id) {
+    state.handling.result(r);
+    drawHandling();
+    loadHandlingRun(r.run_id);
+  }
+}
+
+// ---- pick-and-place: phase strip, force trace with its limit, placement ----------------------
+const HANDLING = window.semservoHandling;
+
+function defaultMaxForce() {
+  const t = state.tasks.find((x) => x.name === HANDLING.TASK);
+  const p = t && t.params.find((q) => q.name === 'max_force_un');
+  return p && Number.isFinite(Number(p.default)) ? Number(p.default) : NaN;
+}
+
+function resetHandling(runId, task) {
+  if (state.forceChart) { state.forceChart.destroy(); state.forceChart = null; }
+  $('force-chart').textContent = '';
+  $('placement').textContent = '';
+  if (task !== HANDLING.TASK) {
+    state.handling = null;
+    $('handling').hidden = true;
+    return;
+  }
+  state.handling = new HANDLING.HandlingRun(runId, defaultMaxForce());
+  $('handling').hidden = false;
+  drawHandling();
+  loadHandlingRun(runId);
+}
+
+function drawHandling() {
+  const h = state.handling;
+  if (!h) return;
+  HANDLING.renderStrip($('phase-strip'), h);
+  $('phase-caption').textContent = h.caption();
+  $('phase-caption').className = h.ended && h.ended !== 'succeeded' ? 'error' : 'hint';
+  $('force-limit').textContent = Number.isFinite(h.maxForce) ? `${fmt(h.maxForce, 1)} µN` : '–';
+  $('placement').textContent = HANDLING.placementText(h.placement);
+}
+
+// The run's own max_force_un (params.json) and, once measured, its placement (placement.json).
+async function loadHandlingRun(runId) {
+  try {
+    const r = await api('GET', `/api/run?id=${encodeURIComponent(runId)}`);
+    const h = state.handling;
+    if (!h || h.runId !== runId) return;
+    const limit = r.params ? Number(r.params.max_force_un) : NaN;
+    if (Number.isFinite(limit) && limit !== h.maxForce) {
+      h.maxForce = limit;
+      h.overLimit = h.force.filter((f) => f > limit).length;
+      if (state.forceChart) buildForceChart();
+    }
+    if (r.placement) h.placement = r.placement;
+    drawHandling();
+  } catch (_) { /* the strip and trace do without: the default limit stays */ }
+}
+
+function buildForceChart() {
+  if (state.forceChart) state.forceChart.destroy();
+  state.forceChart = null;
+  if (typeof uPlot === 'undefined') { $('force-chart').textContent = 'chart library not bundled'; return; }
+  const width = Math.max(320, $('force-chart').clientWidth || 480);
+  state.forceChart = new uPlot({
+    width,
+    height: 200,
+    scales: { x: { time: false } },
+    axes: [{ label: 's since the first force reading' }, { label: 'µN' }],
+    series: [{ label: 's' },
+      { label: 'force_un', stroke: '#1f77b4', width: 1.5 },
+      { label: 'max_force_un', stroke: '#b42318', width: 1.5, dash: [6, 4] }],
+  }, HANDLING.forceSeries(state.handling), $('force-chart'));
 }
 
 // ---- charts ----------------------------------------------------------------------------------
@@ -442,6 +527,10 @@ function chartLoop() {
   if (state.chartDirty && state.chart) {
     state.chart.setData(state.chartData);
     state.chartDirty = false;
+  }
+  if (state.forceDirty && state.forceChart && state.handling) {
+    state.forceChart.setData(HANDLING.forceSeries(state.handling));
+    state.forceDirty = false;
   }
   requestAnimationFrame(chartLoop);
 }

@@ -44,6 +44,9 @@ class Api {
   Reply start_task(const Who& w, const nlohmann::json& body, const std::string& peer);
   Reply cancel_task(const Who& w, const nlohmann::json& body, const std::string& peer);
   Reply device(const Who& w, const nlohmann::json& body, const std::string& peer);
+  /// `?id=RUN`: the run's resolved parameters, summary (null while it runs) and, for
+  /// pick-and-place, its placement (null until measured), from its run directory.
+  Reply run_record(const Request& req);
   /// The latest frame as JPEG; `?destripe=1` the corrected view (display only).
   Reply frame_jpeg(const Request& req);
 
