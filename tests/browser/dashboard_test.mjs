@@ -3,7 +3,8 @@
 // SEM (hosting the fake NV 40/3 and MM3A) and a control server with the dashboard, on ephemeral
 // ports with generated keys; then, as a user would in the page: refuses an unauthenticated API
 // call and a wrong key, logs in, sees the live image update, starts quality-monitor from the
-// page and sees its progress and chart, cancels it, moves the stage from the manual controls
+// page and sees its progress and chart, cancels it, reads the run's record (/api/run); feeds the
+// page pick-and-place progress and sees its phase strip and force trace; moves the stage from the manual controls
 // and reads the gripper's force sensor; logs in as a viewer and is refused a task start.
 //
 // usage: node dashboard_test.mjs --image-server BIN --control-server BIN --node-modules DIR --out DIR
@@ -210,6 +211,55 @@ try {
   await page.click('#task-cancel');
   await page.waitForFunction(() => document.getElementById('run-state').textContent === 'cancelled', null, { timeout: 15000 });
   check('cancel from the page ends the run as cancelled', true, await page.textContent('#run-result'));
+
+  // A run's record: parameters as resolved, summary once ended; an unknown or missing id refused.
+  const rec = await page.evaluate(async (id) => {
+    const r = await fetch(`/api/run?id=${encodeURIComponent(id)}`);
+    const part = await fetch(`/api/run?id=${encodeURIComponent(id.slice(0, 12))}`);
+    const none = await fetch('/api/run');
+    return { status: r.status, body: await r.json(), part: part.status, none: none.status };
+  }, runId.trim());
+  check('/api/run answers a run\'s params and summary; a partial id 404, no id 400',
+    rec.status === 200 && rec.body.params.frames === 0 && rec.body.summary.state === 'TASK_STATE_CANCELLED' &&
+    rec.body.placement === null && rec.part === 404 && rec.none === 400,
+    `${rec.status} ${JSON.stringify(rec.body).slice(0, 160)}; partial ${rec.part}, none ${rec.none}`);
+
+  // The pick-and-place view, fed the task's progress and result messages as the WebSocket
+  // delivers them (the page's own onText): the strip follows the phase, the force trace grows
+  // against the limit line, a failure marks its phase.
+  const ppTask = await page.evaluate(() => window.semservoDashboard.tasks.find((t) => t.name === 'pick-and-place') || null);
+  const ppLimit = ppTask ? Number(ppTask.params.find((q) => q.name === 'max_force_un').default) : NaN;
+  check('pick-and-place: hidden for other tasks', await page.isHidden('#handling'));
+  const feed = (events) => page.evaluate((evs) => { for (const e of evs) onText(e); }, events);
+  const ppEv = (phase, message, metrics) => ({ type: 'progress', data: { run_id: 'pp-view-test', task: 'pick-and-place',
+    state: 'TASK_STATE_RUNNING', iteration: phase, message, fraction: phase / 7, metrics: { phase, ...metrics } } });
+  await feed([ppEv(1, 'locate: part found', { part_x_px: 120, part_y_px: 90 }), ppEv(2, 'align: servoing', { rel_x_um: 3.1 }),
+    ppEv(4, 'grasp: closing', { force_un: 0.8 }), ppEv(4, 'grasp: closing', { force_un: 2.6 }),
+    ppEv(4, 'grasp: holding', { force_un: 4.02 })]);
+  await page.waitForSelector('#force-chart .uplot canvas', { timeout: 10000 });
+  const strip = await page.evaluate(() => Array.from(document.querySelectorAll('#phase-strip li'),
+    (li) => `${li.textContent.trim()}=${li.dataset.state}`));
+  const current = await page.getAttribute('#phase-strip li[aria-current="step"]', 'data-phase');
+  check('pick-and-place: the phase strip a..g highlights the current phase',
+    strip.length === 7 && strip[0] === 'a locate=done' && strip[3] === 'd grasp=current' && strip[6] === 'g verify=pending' &&
+    current === 'grasp' && (await page.textContent('#phase-caption')) === 'd grasp', strip.join(', '));
+  const trace = await page.evaluate(() => {
+    const c = window.semservoDashboard.forceChart;
+    return { force: c.data[1], limit: c.data[2], series: c.series.map((x) => x.label), shown: document.getElementById('force-limit').textContent };
+  });
+  check('pick-and-place: the force trace is charted with the max_force_un limit line',
+    trace.force.join(',') === '0.8,2.6,4.02' && trace.series.join(',') === 's,force_un,max_force_un' &&
+    (ppTask ? trace.limit.every((v) => v === ppLimit) && trace.shown === `${ppLimit.toFixed(1)} µN`
+      : trace.limit.every((v) => Number.isNaN(v)) && trace.shown === '–'),
+    `${JSON.stringify(trace)}; task ${ppTask ? 'registered, default limit ' + ppLimit : 'not registered here: no limit known'}`);
+  await page.screenshot({ path: path.join(out, 'dashboard-pick-and-place.png'), fullPage: true });
+  await feed([ppEv(5, 'carry: tracking', { force_un: 4.0, error_um: 9.5 }),
+    { type: 'result', data: { run_id: 'pp-view-test', task: 'pick-and-place', state: 'TASK_STATE_FAILED',
+      status: { reason: 'carry: part lost from the gripper 8.1 um from the target' }, metrics: {}, frames_used: 40, wall_s: 3 } }]);
+  const failedStrip = await page.evaluate(() => Array.from(document.querySelectorAll('#phase-strip li'), (li) => li.dataset.state));
+  check('pick-and-place: a failure marks its phase and says why',
+    failedStrip.join(',') === 'done,done,done,done,failed,pending,pending' &&
+    /failed in e carry: part lost/.test(await page.textContent('#phase-caption')), await page.textContent('#phase-caption'));
 
   // Manual control through the same tasks the CLI uses: stage x to 5 V on the fake NV 40/3.
   await page.waitForSelector('#stage-target-0', { timeout: 10000 });

@@ -11,6 +11,8 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <string_view>
+#include <vector>
 
 #include <fmt/format.h>
 #include <nlohmann/json.hpp>
@@ -98,10 +100,9 @@ class ProgressPrinter {
         static const char* kSpin = "|/-\\";
         bar = fmt::format("[{}]", kSpin[spin_++ % 4]);
       }
-      std::string line =
-          fmt::format("\r{} {}{} it {}{}{}", bar, p.task(), phase_tag(p), p.iteration(),
-                      p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()) : "",
-                      metrics_text(p));
+      std::string line = fmt::format(
+          "\r{} {}{} it {}{}{}", bar, p.task(), phase_tag(p), p.iteration(),
+          p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()) : "", metrics_text(p));
       if (line.size() > 118) line.resize(118);
       std::printf("%-118s", line.c_str());
       std::fflush(stdout);
@@ -111,7 +112,8 @@ class ProgressPrinter {
     std::printf("%s %s%s it %u%s%s%s\n", p.run_id().c_str(),
                 net::task_state_name(p.state()).c_str(), phase_tag(p).c_str(), p.iteration(),
                 p.frame_sequence() ? fmt::format(" frame {}", p.frame_sequence()).c_str() : "",
-                metrics_text(p, 8).c_str(), p.message().empty() ? "" : (" | " + p.message()).c_str());
+                metrics_text(p, 8).c_str(),
+                p.message().empty() ? "" : (" | " + p.message()).c_str());
     std::fflush(stdout);
   }
   void finish() {
@@ -136,6 +138,7 @@ void print_pick_place(const pb::TaskResult& r) {
     }
   }
   const fs::path dir = r.run_dir();
+  if (dir.empty()) return;
   auto p = runs::read_placement(dir);
   std::optional<runs::Placement> placement;
   if (p) {

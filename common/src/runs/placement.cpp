@@ -12,9 +12,8 @@ using core::Error;
 
 namespace {
 
-constexpr std::array<const char*, 7> kFields = {"dx_um",           "dy_um",        "angle_deg",
-                                                "error_um",        "angle_error_deg",
-                                                "target_dx_um",    "target_dy_um"};
+constexpr std::array<const char*, 7> kFields = {
+    "dx_um", "dy_um", "angle_deg", "error_um", "angle_error_deg", "target_dx_um", "target_dy_um"};
 
 std::array<double*, 7> fields_of(Placement& p) {
   return {&p.dx_um,           &p.dy_um,        &p.angle_deg,   &p.error_um,
@@ -84,8 +83,7 @@ std::string placement_text(const Placement& p) {
   return fmt::format(
       "part moved ({:.2f}, {:.2f}) um, turned {:.2f} deg; target ({:g}, {:g}) um: off by {:.2f} "
       "um, {:.2f} deg",
-      p.dx_um, p.dy_um, p.angle_deg, p.target_dx_um, p.target_dy_um, p.error_um,
-      p.angle_error_deg);
+      p.dx_um, p.dy_um, p.angle_deg, p.target_dx_um, p.target_dy_um, p.error_um, p.angle_error_deg);
 }
 
 nlohmann::json to_json(const Placement& p) {
