@@ -138,17 +138,19 @@ void print_pick_place(const pb::TaskResult& r) {
     }
   }
   const fs::path dir = r.run_dir();
-  if (dir.empty()) return;
-  auto p = runs::read_placement(dir);
   std::optional<runs::Placement> placement;
-  if (p) {
-    placement = *p;
-  } else {
-    if (p.error().code != core::make_error_code(core::Errc::not_found))
+  if (!dir.empty()) {
+    auto p = runs::read_placement(dir);
+    if (p) {
+      placement = *p;
+    } else if (p.error().code != core::make_error_code(core::Errc::not_found)) {
       std::printf("  %-24s %s\n", "placement", p.error().message().c_str());
-    placement = runs::placement_from_metrics({r.metrics().begin(), r.metrics().end()});
+    }
   }
+  if (!placement)
+    placement = runs::placement_from_metrics({r.metrics().begin(), r.metrics().end()});
   if (placement) std::printf("  %-24s %s\n", "placement", runs::placement_text(*placement).c_str());
+  if (dir.empty()) return;
   std::error_code ec;
   if (fs::is_directory(dir / "phases", ec))
     std::printf("  %-24s %s\n", "phase frames", (dir / "phases").string().c_str());
