@@ -163,11 +163,15 @@ int print_result(const Context& ctx, const pb::TaskResult& r) {
                    : r.state() == pb::TASK_STATE_CANCELLED ? kCancelled
                                                            : kFailed;
   if (ctx.json) {
-    std::printf("%s\n", json{{"event", "result"},
-                             {"ok", code == kOk},
-                             {"result", json::parse(to_json_string(r, false))}}
-                            .dump()
-                            .c_str());
+    json ev{{"event", "result"},
+            {"ok", code == kOk},
+            {"result", json::parse(to_json_string(r, false))}};
+    if (r.task() == "pick-and-place") {  // placement.json, when readable here
+      ev["placement"] = nullptr;
+      if (auto p = runs::read_placement(r.run_dir()); p && !r.run_dir().empty())
+        ev["placement"] = runs::to_json(*p);
+    }
+    std::printf("%s\n", ev.dump().c_str());
     return code;
   }
   std::printf("%s %s: %s (%u frames, %.2f s)\n", r.run_id().c_str(),
