@@ -676,11 +676,19 @@ def square_angle_error_deg(a_deg, b_deg):
 
 
 def finger_angle_deg(truth):
-    """The fingers' angle in the specimen frame, where the truth reports it (the task's default
-    target rotation: the parallel jaws square the part to it)."""
-    h = truth.get("handling", {}) if isinstance(truth, dict) else {}
+    """The fingers' angle in the truth's part frame (the task's default target rotation: the
+    parallel jaws square the part to it): the handling section's finger_angle_deg where it gives
+    one, else the simulator's geometry (common/src/sim/include/semservo/sim/handling_model.hpp):
+    the fingers lie along the chamber's y axis, and a part's truth rotation is its chamber
+    rotation minus the stage rotation, so squared by the jaws it reads -stage_rotation_deg."""
+    if not isinstance(truth, dict):
+        return None
+    h = truth.get("handling")
     v = h.get("finger_angle_deg") if isinstance(h, dict) else None
-    return float(v) if isinstance(v, (int, float)) else None
+    if isinstance(v, (int, float)):
+        return float(v)
+    phi = truth.get("stage_rotation_deg")
+    return -float(phi) if isinstance(phi, (int, float)) else None
 
 
 def score_pick_and_place(before, after, target_dx_um, target_dy_um, target_rotation_deg=None, max_force_un=8.0):

@@ -118,6 +118,11 @@ def pick_and_place_scoring(out):
     errs, _ = sp(before, after(30.0, 5.0, 2.1, finger_angle=2.0), 20.0, 0.0, None)
     check("pick-and-place: with no target rotation the fingers' angle is the target", errs[1]["pass"] is True and
           abs(errs[1]["value"] - 0.1) < 1e-9)
+    turned = after(30.0, 5.0, -2.4)
+    turned["stage_rotation_deg"] = 3.0
+    errs, _ = sp(before, turned, 20.0, 0.0, None)
+    check("pick-and-place: without finger_angle_deg the fingers' angle is minus the stage rotation (chamber y)",
+          abs(errs[1]["value"] - 0.6) < 1e-9 and errs[1]["pass"] is True, demo_tasks.fmt_error(errs[1]))
     errs, _ = sp(before, after(30.0, 5.0, 0.0), 20.0, 0.0, None)
     check("pick-and-place: a rotation target the truth does not give is not measured, and fails",
           errs[1]["value"] is None and errs[1]["pass"] is False)
