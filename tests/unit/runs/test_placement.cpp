@@ -84,7 +84,8 @@ TEST_CASE("placement.json read back, and refused when a field is missing", "[uni
 
 TEST_CASE("placement from result metrics needs all seven", "[unit][runs]") {
   std::map<std::string, double> m;
-  for (const auto& [k, v] : placement_json().items()) m[k] = v.get<double>();
+  const auto j = placement_json();
+  for (const auto& [k, v] : j.items()) m[k] = v.get<double>();
   m["phase"] = 7;
   auto p = runs::placement_from_metrics(m);
   REQUIRE(p);
