@@ -9,8 +9,9 @@ add_test(NAME python_client
     --control-server $<TARGET_FILE:semservo-control-server>
     --python-path ${PROJECT_BINARY_DIR}/python)
 set_tests_properties(python_client PROPERTIES TIMEOUT 120 LABELS "integration;python")
-# Client.pick_and_place() against a fake control server the test starts (no daemons).
+# Client.pick_and_place() and `semservo run pick-and-place` against a fake control server the
+# test starts (no daemons).
 add_test(NAME python_client_pick_and_place
   COMMAND ${SEMSERVO_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/test_pick_and_place.py
-    --python-path ${PROJECT_BINARY_DIR}/python)
+    --python-path ${PROJECT_BINARY_DIR}/python --cli $<TARGET_FILE:semservo>)
 set_tests_properties(python_client_pick_and_place PROPERTIES TIMEOUT 60 LABELS "unit;python")

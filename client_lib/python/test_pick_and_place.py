@@ -2,12 +2,15 @@
 """Client.pick_and_place() against a fake control server (a socket speaking the wire format,
 started here): the parameters it sends, the progress it passes on, the placement and force
 trace it returns from the run directory or the result metrics, and a failure's phase and reason.
-The task itself is tested against the simulator elsewhere (tests/integration, scripts/demo)."""
+With --cli, the same fake behind `semservo run pick-and-place`: its progress lines carry the
+phase, its result the failing phase, the placement and the run's files, and --json the
+placement. The task itself is tested against the simulator elsewhere (scripts/demo)."""
 import argparse
 import json
 import os
 import socket
 import struct
+import subprocess
 import sys
 import tempfile
 import threading
@@ -212,9 +215,69 @@ class PickAndPlace(unittest.TestCase):
         self.assertEqual(e.exception.code, "INVALID_ARGUMENT")
 
 
+class Cli(unittest.TestCase):
+    def setUp(self):
+        if not ARGS.cli:
+            self.fail("--cli SEMSERVO_BINARY not given")
+
+    def serve_failed_carry(self):
+        from semservo.v1 import task_pb2
+
+        def script(req, run_dir):
+            with open(os.path.join(run_dir, "placement.json"), "w") as f:
+                json.dump({"dx_um": 19.8, "dy_um": 0.3, "angle_deg": 0.4, "error_um": 0.36,
+                           "angle_error_deg": 0.4, "target_dx_um": 20, "target_dy_um": 0}, f)
+            with open(os.path.join(run_dir, "force.csv"), "w") as f:
+                f.write("t_s,phase,force_un\n0.5,grasp,4.0\n")
+            os.makedirs(os.path.join(run_dir, "phases"), exist_ok=True)
+            return ([progress(4, "grasp: holding", force_un=4.02, rel_x_um=0.1, part_x_px=120),
+                     progress(5, "carry: tracking", force_un=3.9, error_um=8.1)],
+                    result(task_pb2.TASK_STATE_FAILED, "carry: part lost from the gripper 8.1 um from the target",
+                           run_dir=run_dir))
+
+        server = FakeControlServer(script)
+        self.addCleanup(server.close)
+        return server
+
+    def cli(self, server, *args):
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SEMSERVO_")}
+        return subprocess.run([ARGS.cli, "--server", server.address, "run", "pick-and-place", "--wait",
+                               "-p", "target_dx_um=20", *args], capture_output=True, text=True, timeout=30, env=env)
+
+    def test_text(self):
+        server = self.serve_failed_carry()
+        p = self.cli(server)
+        self.assertEqual(p.returncode, 1, p.stderr)  # failed
+        lines = p.stdout.splitlines()
+        carry = [ln for ln in lines if "[e carry]" in ln]
+        self.assertEqual(len(carry), 1, p.stdout)
+        # The force and relative position first, the phase shown as the tag, not as a metric.
+        grasp = next(ln for ln in lines if "[d grasp]" in ln)
+        self.assertIn("it 4 force_un=4.02 rel_x_um=0.1 part_x_px=120 | grasp: holding", grasp)
+        self.assertNotIn("phase=", grasp)
+        self.assertIn("  failed in phase          e carry: part lost from the gripper 8.1 um from the target", lines)
+        self.assertIn("  placement                part moved (19.80, 0.30) um, turned 0.40 deg; target (20, 0) um: "
+                      "off by 0.36 um, 0.40 deg", lines)
+        self.assertIn(f"  phase frames             {os.path.join(server.run_dir, 'phases')}", lines)
+        self.assertIn(f"  force trace              {os.path.join(server.run_dir, 'force.csv')}", lines)
+        self.assertEqual(dict((k, value_of(v)) for k, v in server.requests[0].params.items()), {"target_dx_um": 20})
+
+    def test_json(self):
+        server = self.serve_failed_carry()
+        p = self.cli(server, "--json")
+        self.assertEqual(p.returncode, 1, p.stderr)
+        events = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
+        res = [e for e in events if e.get("event") == "result"]
+        self.assertEqual(len(res), 1, p.stdout)
+        self.assertFalse(res[0]["ok"])
+        self.assertAlmostEqual(res[0]["placement"]["error_um"], 0.36)
+        self.assertEqual(res[0]["result"]["status"]["reason"][:7], "carry: ")
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--python-path", required=True)
+    ap.add_argument("--cli", help="the semservo CLI binary (for the Cli tests)")
     ARGS, rest = ap.parse_known_args()
     sys.path.insert(0, ARGS.python_path)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
