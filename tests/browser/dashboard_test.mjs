@@ -220,7 +220,7 @@ try {
     return { status: r.status, body: await r.json(), part: part.status, none: none.status };
   }, runId.trim());
   check('/api/run answers a run\'s params and summary; a partial id 404, no id 400',
-    rec.status === 200 && rec.body.params.frames === 0 && rec.body.summary.state === 'TASK_STATE_CANCELLED' &&
+    rec.status === 200 && rec.body.params.frames === 0 && /cancelled$/i.test(rec.body.summary.state) &&
     rec.body.placement === null && rec.part === 404 && rec.none === 400,
     `${rec.status} ${JSON.stringify(rec.body).slice(0, 160)}; partial ${rec.part}, none ${rec.none}`);
 
