@@ -230,7 +230,9 @@ try {
   const ppTask = await page.evaluate(() => window.semservoDashboard.tasks.find((t) => t.name === 'pick-and-place') || null);
   const ppLimit = ppTask ? Number(ppTask.params.find((q) => q.name === 'max_force_un').default) : NaN;
   check('pick-and-place: hidden for other tasks', await page.isHidden('#handling'));
-  const feed = (events) => page.evaluate((evs) => { for (const e of evs) onText(e); }, events);
+  const feed = async (events) => {
+    for (const e of events) { await page.evaluate((m) => onText(m), e); await sleep(60); }
+  };
   const ppEv = (phase, message, metrics) => ({ type: 'progress', data: { run_id: 'pp-view-test', task: 'pick-and-place',
     state: 'TASK_STATE_RUNNING', iteration: phase, message, fraction: phase / 7, metrics: { phase, ...metrics } } });
   await feed([ppEv(1, 'locate: part found', { part_x_px: 120, part_y_px: 90 }), ppEv(2, 'align: servoing', { rel_x_um: 3.1 }),
@@ -245,12 +247,13 @@ try {
     current === 'grasp' && (await page.textContent('#phase-caption')) === 'd grasp', strip.join(', '));
   const trace = await page.evaluate(() => {
     const c = window.semservoDashboard.forceChart;
-    return { force: c.data[1], limit: c.data[2], series: c.series.map((x) => x.label), shown: document.getElementById('force-limit').textContent };
+    return { force: c.data[1], limit: c.data[2], series: c.series.map((x) => x.label), yMax: c.scales.y.max,
+      shown: document.getElementById('force-limit').textContent };
   });
   check('pick-and-place: the force trace is charted with the max_force_un limit line',
     trace.force.join(',') === '0.8,2.6,4.02' && trace.series.join(',') === 's,force_un,max_force_un' &&
-    (ppTask ? trace.limit.every((v) => v === ppLimit) && trace.shown === `${ppLimit.toFixed(1)} µN`
-      : trace.limit.every((v) => Number.isNaN(v)) && trace.shown === '–'),
+    (ppTask ? trace.limit.every((v) => v === ppLimit) && trace.shown === `${ppLimit.toFixed(1)} µN` && trace.yMax > ppLimit
+      : trace.limit.every((v) => v === null) && trace.shown === '–' && trace.yMax > 4.02),
     `${JSON.stringify(trace)}; task ${ppTask ? 'registered, default limit ' + ppLimit : 'not registered here: no limit known'}`);
   await page.screenshot({ path: path.join(out, 'dashboard-pick-and-place.png'), fullPage: true });
   await feed([ppEv(5, 'carry: tracking', { force_un: 4.0, error_um: 9.5 }),

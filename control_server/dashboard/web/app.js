@@ -472,7 +472,7 @@ function buildForceChart() {
   state.forceChart = new uPlot({
     width,
     height: 200,
-    scales: { x: { time: false } },
+    scales: { x: { time: false }, y: { range: () => HANDLING.forceRange(state.handling) } },
     axes: [{ label: 's since the first force reading' }, { label: 'µN' }],
     series: [{ label: 's' },
       { label: 'force_un', stroke: '#1f77b4', width: 1.5 },

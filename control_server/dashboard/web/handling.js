@@ -93,9 +93,17 @@
     }
   }
 
-  // uPlot data for the force chart: time, force, and the limit as a flat line.
+  // uPlot data for the force chart: time, force, and the limit as a flat line (null, no line,
+  // while the limit is not known).
   function forceSeries(run) {
-    return [run.t.slice(), run.force.slice(), run.t.map(() => run.maxForce)];
+    const limit = Number.isFinite(run.maxForce) ? run.maxForce : null;
+    return [run.t.slice(), run.force.slice(), run.t.map(() => limit)];
+  }
+
+  // The force axis: from 0 to a little above the larger of the readings and the limit.
+  function forceRange(run) {
+    const top = Math.max(1, ...run.force.filter(Number.isFinite), Number.isFinite(run.maxForce) ? run.maxForce : 0);
+    return [0, top * 1.15];
   }
 
   // Draws the strip into a <ol>: one <li> per phase with data-state, the current one marked
@@ -129,7 +137,7 @@
       `target (${p.target_dx_um}, ${p.target_dy_um}) µm: off by ${f(p.error_um)} µm, ${f(p.angle_error_deg)}°`;
   }
 
-  const api = { TASK, PHASES, LETTERS, phaseIndex, failedPhase, HandlingRun, forceSeries, renderStrip, placementText };
+  const api = { TASK, PHASES, LETTERS, phaseIndex, failedPhase, HandlingRun, forceSeries, forceRange, renderStrip, placementText };
   if (typeof module !== 'undefined' && module.exports) module.exports = api;
   else root.semservoHandling = api;
 })(typeof window !== 'undefined' ? window : globalThis);

@@ -48,6 +48,12 @@ test('the force trace keeps every reading against its limit line', () => {
   assert.deepEqual(f, [0.5, 4.1, 8.3]);
   assert.deepEqual(limit, [8, 8, 8]);
   assert.equal(run.overLimit, 1);
+  assert.deepEqual(H.forceRange(run), [0, 8.3 * 1.15]);
+  const unknown = new H.HandlingRun('r1', NaN);  // no limit known: no line, the axis from the readings
+  unknown.progress(ev(4, 'grasp: a', { force_un: 2 }), 0);
+  assert.deepEqual(H.forceSeries(unknown)[2], [null]);
+  assert.deepEqual(H.forceRange(unknown), [0, 2 * 1.15]);
+  assert.deepEqual(H.forceRange(new H.HandlingRun('r1', 8)), [0, 8 * 1.15]);
 });
 
 test('a failure marks the phase its reason names, a success every phase done', () => {
