@@ -236,8 +236,8 @@ try {
   const ppEv = (phase, message, metrics) => ({ type: 'progress', data: { run_id: 'pp-view-test', task: 'pick-and-place',
     state: 'TASK_STATE_RUNNING', iteration: phase, message, fraction: phase / 7, metrics: { phase, ...metrics } } });
   await feed([ppEv(1, 'locate: part found', { part_x_px: 120, part_y_px: 90 }), ppEv(2, 'align: servoing', { rel_x_um: 3.1 }),
-    ppEv(4, 'grasp: closing', { force_un: 0.8 }), ppEv(4, 'grasp: closing', { force_un: 2.6 }),
-    ppEv(4, 'grasp: holding', { force_un: 4.02 })]);
+    ppEv(4, 'grasp: closing', { force_un: 0.8, sim_s: 41.5 }), ppEv(4, 'grasp: closing', { force_un: 2.6, sim_s: 42.25 }),
+    ppEv(4, 'grasp: holding', { force_un: 4.02, sim_s: 43 })]);
   await page.waitForSelector('#force-chart .uplot canvas', { timeout: 10000 });
   const strip = await page.evaluate(() => Array.from(document.querySelectorAll('#phase-strip li'),
     (li) => `${li.textContent.trim()}=${li.dataset.state}`));
@@ -247,11 +247,11 @@ try {
     current === 'grasp' && (await page.textContent('#phase-caption')) === 'd grasp', strip.join(', '));
   const trace = await page.evaluate(() => {
     const c = window.semservoDashboard.forceChart;
-    return { force: c.data[1], limit: c.data[2], series: c.series.map((x) => x.label), yMax: c.scales.y.max,
+    return { t: c.data[0], force: c.data[1], limit: c.data[2], series: c.series.map((x) => x.label), yMax: c.scales.y.max,
       shown: document.getElementById('force-limit').textContent };
   });
   check('pick-and-place: the force trace is charted with the max_force_un limit line',
-    trace.force.join(',') === '0.8,2.6,4.02' && trace.series.join(',') === 's,force_un,max_force_un' &&
+    trace.t.join(',') === '41.5,42.25,43' && trace.force.join(',') === '0.8,2.6,4.02' && trace.series.join(',') === 's,force_un,max_force_un' &&
     (ppTask ? trace.limit.every((v) => v === ppLimit) && trace.shown === `${ppLimit.toFixed(1)} µN` && trace.yMax > ppLimit
       : trace.limit.every((v) => v === null) && trace.shown === '–' && trace.yMax > 4.02),
     `${JSON.stringify(trace)}; task ${ppTask ? 'registered, default limit ' + ppLimit : 'not registered here: no limit known'}`);

@@ -473,7 +473,7 @@ function buildForceChart() {
     width,
     height: 200,
     scales: { x: { time: false }, y: { range: () => HANDLING.forceRange(state.handling) } },
-    axes: [{ label: 's since the first force reading' }, { label: 'µN' }],
+    axes: [{ label: HANDLING.timeLabel(state.handling) }, { label: 'µN' }],
     series: [{ label: 's' },
       { label: 'force_un', stroke: '#1f77b4', width: 1.5 },
       { label: 'max_force_un', stroke: '#b42318', width: 1.5, dash: [6, 4] }],

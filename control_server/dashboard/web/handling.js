@@ -36,7 +36,11 @@
       this.failedAt = -1;
       this.reason = '';
       this.t0 = null;
-      this.t = [];               // s since the run's first force sample (page clock)
+      // The trace's clock: 'task' when the events carry sim_s (the task's seconds since its
+      // start, the clock of force.csv: a page that connects late replays the run's history
+      // with its times), else 'page' (seconds since the first reading, as the events arrive).
+      this.clock = null;
+      this.t = [];
       this.force = [];           // uN
       this.overLimit = 0;        // samples above maxForce (the task must never let one through)
       this.placement = null;
@@ -50,8 +54,12 @@
       if (i >= 0) this.current = i;
       const f = p.metrics ? Number(p.metrics.force_un) : NaN;
       if (p.metrics && 'force_un' in p.metrics && Number.isFinite(f)) {
+        const sim = Number(p.metrics.sim_s);
+        if (this.clock === null) this.clock = 'sim_s' in p.metrics && Number.isFinite(sim) ? 'task' : 'page';
         if (this.t0 === null) this.t0 = nowS;
-        this.t.push(nowS - this.t0);
+        const last = this.t.length ? this.t[this.t.length - 1] : 0;
+        const t = this.clock === 'task' ? (Number.isFinite(sim) ? sim : last) : nowS - this.t0;
+        this.t.push(Math.max(t, last));  // uPlot wants x in order
         this.force.push(f);
         if (Number.isFinite(this.maxForce) && f > this.maxForce) this.overLimit += 1;
       }
@@ -100,6 +108,10 @@
     return [run.t.slice(), run.force.slice(), run.t.map(() => limit)];
   }
 
+  function timeLabel(run) {
+    return run.clock === 'task' ? 's since the run started (task clock, as force.csv)' : 's since the first force reading';
+  }
+
   // The force axis: from 0 to a little above the larger of the readings and the limit.
   function forceRange(run) {
     const top = Math.max(1, ...run.force.filter(Number.isFinite), Number.isFinite(run.maxForce) ? run.maxForce : 0);
@@ -137,7 +149,7 @@
       `target (${p.target_dx_um}, ${p.target_dy_um}) µm: off by ${f(p.error_um)} µm, ${f(p.angle_error_deg)}°`;
   }
 
-  const api = { TASK, PHASES, LETTERS, phaseIndex, failedPhase, HandlingRun, forceSeries, forceRange, renderStrip, placementText };
+  const api = { TASK, PHASES, LETTERS, phaseIndex, failedPhase, HandlingRun, forceSeries, forceRange, timeLabel, renderStrip, placementText };
   if (typeof module !== 'undefined' && module.exports) module.exports = api;
   else root.semservoHandling = api;
 })(typeof window !== 'undefined' ? window : globalThis);

@@ -54,6 +54,16 @@ test('the force trace keeps every reading against its limit line', () => {
   assert.deepEqual(H.forceSeries(unknown)[2], [null]);
   assert.deepEqual(H.forceRange(unknown), [0, 2 * 1.15]);
   assert.deepEqual(H.forceRange(new H.HandlingRun('r1', 8)), [0, 8 * 1.15]);
+  assert.equal(H.timeLabel(run), 's since the first force reading');
+});
+
+test('with sim_s in the events the trace runs on the task clock (a replayed history keeps its times)', () => {
+  const run = new H.HandlingRun('r1', 8);
+  for (const [sim, f] of [[12.5, 0], [30.25, 1.5], [31.0, 4.0]]) run.progress(ev(4, 'grasp: x', { force_un: f, sim_s: sim }), 500);
+  run.progress(ev(4, 'grasp: y', { force_un: 4.1 }), 501);  // no sim_s: the last time, never back
+  assert.deepEqual(H.forceSeries(run)[0], [12.5, 30.25, 31.0, 31.0]);
+  assert.equal(run.clock, 'task');
+  assert.match(H.timeLabel(run), /task clock/);
 });
 
 test('a failure marks the phase its reason names, a success every phase done', () => {
