@@ -274,6 +274,37 @@ class Cli(unittest.TestCase):
         self.assertEqual(res[0]["result"]["status"]["reason"][:7], "carry: ")
 
 
+class CliRunsShow(unittest.TestCase):
+    def test_runs_show_lists_placement_force_and_phase_frames(self):
+        if not ARGS.cli:
+            self.fail("--cli SEMSERVO_BINARY not given")
+        root = tempfile.mkdtemp(prefix="semservo-runs-")
+        run_id = "20261224-210000000-0001-pick-and-place"
+        d = os.path.join(root, run_id)
+        os.makedirs(os.path.join(d, "phases"))
+        with open(os.path.join(d, "params.json"), "w") as f:
+            json.dump({"run_id": run_id, "task": "pick-and-place", "params": {"target_dx_um": 20}, "started": "x"}, f)
+        with open(os.path.join(d, "summary.json"), "w") as f:
+            json.dump({"state": "succeeded", "status": {"reason": ""}, "frames_used": 90, "wall_s": 12.5,
+                       "metrics": {"error_um": 0.21}}, f)
+        with open(os.path.join(d, "placement.json"), "w") as f:
+            json.dump({"dx_um": 20.1, "dy_um": -0.2, "angle_deg": 0.1, "error_um": 0.21,
+                       "angle_error_deg": 0.1, "target_dx_um": 20, "target_dy_um": 0}, f)
+        with open(os.path.join(d, "force.csv"), "w") as f:
+            f.write("t_s,phase,force_un\n")
+        for name in ("2_align.png", "1_locate.png"):
+            open(os.path.join(d, "phases", name), "wb").close()
+        p = subprocess.run([ARGS.cli, "runs", "show", "pick-and", "--dir", root], capture_output=True, text=True,
+                           timeout=30)
+        self.assertEqual(p.returncode, 0, p.stderr)
+        lines = p.stdout.splitlines()
+        self.assertIn("placement  part moved (20.10, -0.20) um, turned 0.10 deg; target (20, 0) um: off by 0.21 um, "
+                      "0.10 deg", lines)
+        self.assertIn(f"force      {os.path.join(d, 'force.csv')}", lines)
+        phases = [ln for ln in lines if ln.startswith("phase ")]
+        self.assertEqual(phases, [f"phase      {os.path.join(d, 'phases', n)}" for n in ("1_locate.png", "2_align.png")])
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--python-path", required=True)
