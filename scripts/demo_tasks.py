@@ -5,7 +5,7 @@ user would, and scores every step against the simulated SEM's ground truth (quer
 below, with where the promise comes from); a step passes only when its task succeeded and every
 error was measured and is within its limit.
 
-usage: demo_tasks.py --build BUILD_DIR --out DIR
+usage: demo_tasks.py --build BUILD_DIR --out DIR [--phase NAME ...]
 Writes DIR/summary.json and DIR/report.html; exits 1 if any step failed or was skipped.
 """
 import argparse
@@ -768,6 +768,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--build", required=True)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--phase", action="append", default=[],
+                    help="run only this phase (repeatable; default: all), e.g. --phase pick-and-place")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     cli = os.path.join(a.build, "tools", "semservo", "semservo")
@@ -792,7 +794,12 @@ def main():
         ("pick-and-place", 'specimen = "handling"\ndrift = "none"\n', {"width": 512, "height": 512, "dwell_ns": 1000},
          True, (step_pick_and_place,)),
     ]
+    unknown = set(a.phase) - {p[0] for p in phases}
+    if unknown:
+        sys.exit(f"demo_tasks.py: no phase {', '.join(sorted(unknown))} (phases: {', '.join(p[0] for p in phases)})")
     for name, sim_toml, sets, fakes, steps, *external in phases:
+        if a.phase and name not in a.phase:
+            continue
         print(f"\n== phase '{name}'", flush=True)
         daemons = None
         try:
