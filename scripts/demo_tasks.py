@@ -353,8 +353,15 @@ class Daemons:
             nv40 = dev.get("nv40") or dev.get("nv40_path") or dev.get("stage")
             if isinstance(nv40, dict):
                 nv40 = nv40.get("path")
-            devices = f'[devices]\nstage = "nv40"\nstage_port = "{nv40}"\ngripper = "fake"\n'
+            devices = f'[devices]\nstage = "nv40"\nstage_port = "{nv40}"\n'
             print(f"  fake NV 40/3 amplifier on {nv40}, acting on the simulated stage", flush=True)
+            daq = dev.get("daq")
+            if daq:  # the FT-G32's DAQ on the World's jaws and force sensor (hw::SerialDaq)
+                devices += f'gripper = "serial-daq"\ngripper_port = "{daq}"\n'
+                print(f"  FT-G32 gripper's DAQ bridge on {daq}, acting on the simulated gripper", flush=True)
+            else:
+                devices += 'gripper = "fake"\n'
+
             mm3a = dev.get("mm3a")
             if isinstance(mm3a, dict):
                 mm3a = mm3a.get("path")

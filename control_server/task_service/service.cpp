@@ -13,6 +13,7 @@
 #include "semservo/hw/mm3a_serial_manipulator.hpp"
 #include "semservo/hw/nv40_serial_stage.hpp"
 #include "semservo/hw/plants.hpp"
+#include "semservo/hw/serial_daq.hpp"
 #include "semservo/hw/serial_line.hpp"
 #include "semservo/net/convert.hpp"
 #include "semservo/tasks/builtin.hpp"
@@ -160,6 +161,15 @@ core::Result<Devices> open_devices(const config::Config::Devices& cfg) {
     d.gripper = std::make_unique<hw::FtG32DaqGripper>(daq);
     if (auto st = open_device(*d.gripper))
       return Error(st.code, fmt::format("gripper: {}", st.message()));
+  }
+  if (cfg.gripper == "serial-daq") {
+    hw::SerialConfig line;
+    line.baud = 115200;
+    line.flow = hw::FlowControl::none;
+    auto daq = std::make_shared<hw::SerialDaq>(hw::make_asio_serial_line(cfg.gripper_port, line));
+    d.gripper = std::make_unique<hw::FtG32DaqGripper>(daq);
+    if (auto st = open_device(*d.gripper))
+      return Error(st.code, fmt::format("gripper on {}: {}", cfg.gripper_port, st.message()));
   }
   return d;
 }

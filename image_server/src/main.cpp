@@ -39,9 +39,9 @@ int main(int argc, char** argv) {
                 "scan on a virtual clock as fast as frames render");
   app.add_option("--set", sets, "initial SEM parameter NAME=VALUE (repeatable)");
   app.add_option("--fake-devices", fake_devices_dir,
-                 "sim backend or external-scan with --daq sim: host a fake NV 40/3 and MM3A on "
-                 "pseudo-terminals acting on the simulated stage; their paths go to "
-                 "DIR/devices.json");
+                 "sim backend or external-scan with --daq sim: host a fake NV 40/3, MM3A and "
+                 "the gripper's DAQ on pseudo-terminals acting on the simulated stage, "
+                 "manipulator and gripper; their paths go to DIR/devices.json");
   CLI11_PARSE(app, argc, argv);
 
   auto cfg = cl.load();

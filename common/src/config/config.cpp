@@ -294,6 +294,10 @@ core::Status check_together(Config& c) {
     return invalid("[devices] stage = 'nv40' needs stage_port (e.g. \"/dev/ttyUSB0\")");
   if (d.manipulator == "mm3a" && d.manipulator_port.empty())
     return invalid("[devices] manipulator = 'mm3a' needs manipulator_port (e.g. \"/dev/ttyUSB1\")");
+  if (d.gripper == "serial-daq" && d.gripper_port.empty())
+    return invalid(
+        "[devices] gripper = 'serial-daq' needs gripper_port (e.g. the image server's "
+        "fake-devices \"daq\" path)");
   return {};
 }
 

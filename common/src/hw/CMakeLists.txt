@@ -21,6 +21,7 @@ semservo_add_library(hw
     remcon_protocol.cpp
     remcon_column.cpp
     fake_remcon32.cpp
+    serial_daq.cpp
   DEPS
     semservo::core
     Boost::headers

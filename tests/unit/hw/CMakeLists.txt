@@ -12,3 +12,4 @@ semservo_add_test(test_remcon_protocol SOURCES test_remcon_protocol.cpp DEPS sem
 semservo_add_test(test_remcon_column SOURCES test_remcon_column.cpp DEPS semservo::hw)
 semservo_add_test(test_remcon_tcp SOURCES test_remcon_tcp.cpp DEPS semservo::hw Boost::headers)
 semservo_add_test(test_remcon_on_sim SOURCES test_remcon_on_sim.cpp DEPS semservo::sim semservo::hw semservo::image_server nlohmann_json::nlohmann_json)
+semservo_add_test(test_devices_serial_daq SOURCES test_serial_daq.cpp DEPS semservo::hw)

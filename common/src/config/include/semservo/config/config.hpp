@@ -110,7 +110,8 @@ struct Config {
     Axes stage_max_um{kTravelUm, kTravelUm, kTravelUm};
     Axes stage_max_step_v{hw::kNv40OutputRange.max_step_v, hw::kNv40OutputRange.max_step_v,
                           hw::kNv40OutputRange.max_step_v};
-    std::string gripper = "none";
+    std::string gripper = "none";  ///< "none", "fake", "serial-daq" (gripper_port)
+    std::string gripper_port;
     std::string manipulator = "none";  ///< "none", "mm3a" (serial, manipulator_port)
     std::string manipulator_port;
 
