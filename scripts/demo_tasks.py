@@ -798,7 +798,8 @@ def main():
          True, (lambda d: step_autofocus(d, "autofocus (external scan + RemCon32)"),), {"settle_us": 200}),
         # Micro-handling (issue L): silicon parts on a substrate, the FT-G32 gripper on the MM3A
         # above them; pick one, carry it 20 um along stage x, place it, scored by the truth.
-        ("pick-and-place", 'specimen = "handling"\ndrift = "none"\n', {"width": 512, "height": 512, "dwell_ns": 1000},
+        # 256 px at 2 us dwell, the operating point of tests/integration/tasks_pick_place.cpp.
+        ("pick-and-place", 'specimen = "handling"\ndrift = "none"\n', {"width": 256, "height": 256, "dwell_ns": 2000},
          True, (step_pick_and_place,)),
     ]
     unknown = set(a.phase) - {p[0] for p in phases}
