@@ -57,6 +57,8 @@ LIMITS = {
                                     "taken modulo 90 deg (the parts are square)"),
     "placement_force": (1.0, "max_force_un", "the largest true finger force of the run never over the task's "
                                              "max_force_un (issue L: grip force never over its limit)"),
+    "placement_time": (600.0, "s", "the whole pick-and-place within 10 minutes of simulated time (issue L), by the "
+                                   "truth's clock read before and after the run"),
     "placement_left": (0.0, "parts", "at the end no part is held, stuck to a finger or dropped, and no part but "
                                      "the one placed moved by more than the placement limit"),
     "servo_photometric": (0.1, "px", "position-photometric reports convergence below threshold_px = 0.1 px "
@@ -703,8 +705,9 @@ def score_pick_and_place(before, after, target_dx_um, target_dy_um, target_rotat
     before the task started and after it ended. The part placed is the one that moved most; its
     centre must end at its start plus the target displacement (LIMITS["placement"]) and its
     rotation at target_rotation_deg, or at the fingers' angle when that is None
-    (LIMITS["placement_angle"]); the largest true finger force must stay within max_force_un and
-    nothing may be left wrong (LIMITS["placement_left"]). Returns (errors, notes)."""
+    (LIMITS["placement_angle"]); the largest true finger force must stay within max_force_un,
+    nothing may be left wrong (LIMITS["placement_left"]) and the run must take at most 10 minutes
+    of the truth's clock (LIMITS["placement_time"]). Returns (errors, notes)."""
     b, a = handling_parts(before), handling_parts(after)
     if b is None or a is None or not set(b) & set(a):
         why = "the truth has no handling section (specimen \"handling\"?)"
@@ -741,6 +744,10 @@ def score_pick_and_place(before, after, target_dx_um, target_dy_um, target_rotat
               score("placement_force", "largest true finger force", max_force, "uN", per=max_force_un),
               score("placement_left", "parts left held/stuck/dropped or disturbed, collisions", float(len(wrong)),
                     "parts")]
+    # The truth's clock: the simulated seconds between the two readings (issue L: within 10 minutes).
+    t0, t1 = before.get("time_s"), after.get("time_s")
+    took = float(t1) - float(t0) if isinstance(t0, (int, float)) and isinstance(t1, (int, float)) else None
+    errors.append(score("placement_time", "simulated time of the run (truth clock)", took, "s"))
     return errors, notes
 
 
@@ -765,9 +772,9 @@ def step_pick_and_place(d, target_dx_um=20.0, target_dy_um=0.0):
         p = json.load(open(placement))
         print(f"    the task measured by image: error {p.get('error_um', float('nan')):.3f} um, "
               f"{p.get('angle_error_deg', float('nan')):.3f} deg", flush=True)
-    sim_s = r.get("sim_s")
-    if isinstance(sim_s, (int, float)) and sim_s > 0:
-        print(f"    {sim_s:.1f} s of simulated time", flush=True)
+    sim_s = d.metric(r, "sim_s")
+    if sim_s is not None:
+        print(f"    {sim_s:.1f} s of simulated time ({LIMITS['placement_time'][0]:g} s allowed)", flush=True)
     d.record("pick and place", "pick-and-place", r, errors, "; ".join(notes[1:]))
 
 

@@ -256,7 +256,7 @@ class Cli(unittest.TestCase):
         self.assertIn("it 4 force_un=4.02 rel_x_um=0.1 part_x_px=120 | grasp: holding", grasp)
         self.assertNotIn("phase=", grasp)
         self.assertIn("  failed in phase          e carry: part lost from the gripper 8.1 um from the target", lines)
-        self.assertIn("  placement                part moved (19.80, 0.30) um, turned 0.40 deg; target (20, 0) um: "
+        self.assertIn("  placement                part moved (19.80, 0.30) um, at 0.40 deg; target (20, 0) um: "
                       "off by 0.36 um, 0.40 deg", lines)
         self.assertIn(f"  phase frames             {os.path.join(server.run_dir, 'phases')}", lines)
         self.assertIn(f"  force trace              {os.path.join(server.run_dir, 'force.csv')}", lines)
@@ -298,7 +298,7 @@ class CliRunsShow(unittest.TestCase):
                            timeout=30)
         self.assertEqual(p.returncode, 0, p.stderr)
         lines = p.stdout.splitlines()
-        self.assertIn("placement  part moved (20.10, -0.20) um, turned 0.10 deg; target (20, 0) um: off by 0.21 um, "
+        self.assertIn("placement  part moved (20.10, -0.20) um, at 0.10 deg; target (20, 0) um: off by 0.21 um, "
                       "0.10 deg", lines)
         self.assertIn(f"force      {os.path.join(d, 'force.csv')}", lines)
         phases = [ln for ln in lines if ln.startswith("phase ")]

@@ -71,14 +71,14 @@ def scoring(out):
     check("a skipped step fails the demo", d.write() is False)
 
 
-def handling_truth(parts, max_force=5.0, events=(), finger_angle=None):
+def handling_truth(parts, max_force=5.0, events=(), finger_angle=None, time_s=None):
     h = {"parts": [{"id": i, "x_um": x, "y_um": y, "z_um": 0.0, "rotation_deg": r, "state": st}
                    for i, (x, y, r, st) in enumerate(parts)],
          "max_finger_force_un": max_force, "collision": any(e["kind"] == "collision" for e in events),
          "events": list(events)}
     if finger_angle is not None:
         h["finger_angle_deg"] = finger_angle
-    return {"handling": h}
+    return {"handling": h, "time_s": 100.0 if time_s is None else time_s}
 
 
 def pick_and_place_scoring(out):
@@ -89,9 +89,13 @@ def pick_and_place_scoring(out):
     def after(x, y, r, state="on_substrate", **kw):
         return handling_truth([(x, y, r, state), (40.0, -8.0, -2.0, "on_substrate")], **kw)
 
-    errs, notes = sp(before, after(30.3, 5.2, 0.4), 20.0, 0.0, 0.0)
+    errs, notes = sp(before, after(30.3, 5.2, 0.4, time_s=280.0), 20.0, 0.0, 0.0)
     check("pick-and-place: the part 0.36 um and 0.4 deg from the target passes",
-          all(e["pass"] for e in errs) and abs(errs[0]["value"] - math.hypot(0.3, 0.2)) < 1e-9, notes[0])
+          all(e["pass"] for e in errs) and abs(errs[0]["value"] - math.hypot(0.3, 0.2)) < 1e-9 and
+          errs[4]["value"] == 180.0, notes[0])
+    errs, _ = sp(before, after(30.0, 5.0, 0.0, time_s=730.0), 20.0, 0.0, 0.0)
+    check("pick-and-place: 630 s of simulated time fails (limit 10 minutes)",
+          errs[4]["pass"] is False and all(e["pass"] for e in errs[:4]), demo_tasks.fmt_error(errs[4]))
     errs, _ = sp(before, after(30.6, 5.0, 0.0), 20.0, 0.0, 0.0)
     check("pick-and-place: 0.6 um from the target fails (limit 0.5 um)",
           errs[0]["pass"] is False and errs[0]["limit"] == 0.5, demo_tasks.fmt_error(errs[0]))

@@ -81,7 +81,7 @@ core::Result<Placement> read_placement(const fs::path& run_dir) {
 
 std::string placement_text(const Placement& p) {
   return fmt::format(
-      "part moved ({:.2f}, {:.2f}) um, turned {:.2f} deg; target ({:g}, {:g}) um: off by {:.2f} "
+      "part moved ({:.2f}, {:.2f}) um, at {:.2f} deg; target ({:g}, {:g}) um: off by {:.2f} "
       "um, {:.2f} deg",
       p.dx_um, p.dy_um, p.angle_deg, p.target_dx_um, p.target_dy_um, p.error_um, p.angle_error_deg);
 }

@@ -145,7 +145,7 @@
   function placementText(p) {
     if (!p) return '';
     const f = (v, d = 2) => Number(v).toFixed(d);
-    return `part moved (${f(p.dx_um)}, ${f(p.dy_um)}) µm, turned ${f(p.angle_deg)}°; ` +
+    return `part moved (${f(p.dx_um)}, ${f(p.dy_um)}) µm, at ${f(p.angle_deg)}°; ` +
       `target (${p.target_dx_um}, ${p.target_dy_um}) µm: off by ${f(p.error_um)} µm, ${f(p.angle_error_deg)}°`;
   }
 

@@ -117,5 +117,5 @@ test('the placement reads as a sentence', () => {
   assert.equal(H.placementText(null), '');
   assert.equal(H.placementText({ dx_um: 19.93, dy_um: 0.12, angle_deg: 0.3, error_um: 0.14, angle_error_deg: 0.3,
     target_dx_um: 20, target_dy_um: 0 }),
-  'part moved (19.93, 0.12) µm, turned 0.30°; target (20, 0) µm: off by 0.14 µm, 0.30°');
+  'part moved (19.93, 0.12) µm, at 0.30°; target (20, 0) µm: off by 0.14 µm, 0.30°');
 });

@@ -44,7 +44,7 @@ std::optional<Placement> placement_from_metrics(const std::map<std::string, doub
 /// is not a placement.
 core::Result<Placement> read_placement(const std::filesystem::path& run_dir);
 
-/// "part moved (19.93, 0.12) um, turned 0.30 deg; target (20, 0) um: off by 0.14 um, 0.30 deg"
+/// "part moved (19.93, 0.12) um, at 0.30 deg; target (20, 0) um: off by 0.14 um, 0.30 deg"
 std::string placement_text(const Placement& p);
 /// placement.json's fields as a JSON object.
 nlohmann::json to_json(const Placement& p);
