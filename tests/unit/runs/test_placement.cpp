@@ -52,9 +52,8 @@ TEST_CASE("placement.json read back, and refused when a field is missing", "[uni
   CHECK(p->error_um == 0.14);
   CHECK(p->target_dx_um == 20.0);
   CHECK(runs::to_json(*p) == placement_json());
-  CHECK(
-      runs::placement_text(*p) ==
-      "part moved (19.93, 0.12) um, at 0.30 deg; target (20, 0) um: off by 0.14 um, 0.30 deg");
+  CHECK(runs::placement_text(*p) ==
+        "part moved (19.93, 0.12) um, at 0.30 deg; target (20, 0) um: off by 0.14 um, 0.30 deg");
 
   auto missing = placement_json();
   missing.erase("angle_error_deg");
