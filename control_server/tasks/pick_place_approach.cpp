@@ -21,6 +21,7 @@ constexpr int kAlignMaxIter = 60;
 constexpr double kAlignStepPx = 8;  ///< largest stage step per frame (the substrate followed)
 constexpr double kAlignGain = 0.8;
 constexpr int kTeachMarginPx = 2;
+constexpr int kStartFrames = 8;
 constexpr int kFocusSamples = 13;
 constexpr double kZoom = 3;             ///< magnification factor of the depth measurement
 constexpr double kDffApertureUm = 100;  ///< the largest aperture: the smallest depth of focus
@@ -34,7 +35,9 @@ constexpr double
 constexpr int kMaxCheckpoints = 8;
 constexpr double kCreepZoneUm = 4;    ///< below this much room the approach creeps
 constexpr double kCreepStepUm = 0.1;  ///< one force reading per step
-constexpr double kChunkUm = 0.5;      ///< fast descent: one force reading per chunk
+constexpr double kChunkUm = 0.5;
+constexpr double kMinStretchUm = 6;  ///< shortest creep between two depth measurements      ///<
+                                     ///< fast descent: one force reading per chunk
 constexpr int kCreepStepsPerFrame = 5;
 constexpr double kContactUn = 0.3;     ///< force rise that means contact
 constexpr double kGripHeightUm = 1.0;  ///< tips above the substrate when closing
@@ -187,6 +190,22 @@ core::Result<double> creep_to_contact(Cell& c, double budget_um, const char* wha
 
 }  // namespace
 
+/// The part's position on the substrate, in the reference frame's pixels, averaged over
+/// kStartFrames frames (the substrate followed: the stage creeps).
+core::Result<Vector2d> average_part(Cell& c, const Vector2d& first) {
+  Vector2d sum = first, near = first;
+  for (int k = 1; k < kStartFrames; ++k) {
+    auto t = c.look(true, near);
+    if (!t) return t.error();
+    if (!t->part) return c.fail("the part was lost at the start");
+    auto D = substrate_now(c, *t);
+    if (!D) return D.error();
+    near = {t->part->centre_px.x, t->part->centre_px.y};
+    sum += near - *D;
+  }
+  return Vector2d(sum / kStartFrames);
+}
+
 /// The part moves along y by the stage (towards the tips: the gripper stays in its band of the
 /// field, clear of the substrate region), the tips along x by the manipulator; each frame the
 /// substrate's displacement is followed.
@@ -213,9 +232,11 @@ core::Status align(Cell& c) {
         // now is the start of the placement, and this frame the substrate's reference, so the
         // alignment's long stage travel adds no registration error to the placement.
         c.plan.restarted = true;
-        c.plan.part0_px = c.plan.aligned_part_px;
         c.plan.substrate_ref = as_float(*s->frame);
         c.plan.substrate_ref_offset_px = {0, 0};
+        auto p0 = average_part(c, c.plan.aligned_part_px);
+        if (!p0) return p0.error();
+        c.plan.part0_px = *p0;
       }
       c.plan.aligned_tips_x_px = s->tips->centre_px.x;
       const auto& t = *s->tips;
@@ -299,17 +320,21 @@ core::Status approach(Cell& c) {
     if (!s->part) return c.fail("part lost during the descent");
   }
   // The creep may not pass the last measured depth plus the margin without a new measurement.
-  for (int cp = 0; cp < 3; ++cp) {
-    auto crept = creep_to_contact(c, guess + margin, "approach");
+  // Each stretch goes at most the last measured depth plus the margin (at least kMinStretchUm),
+  // then a fresh measurement; kBlindCreepUm in all.
+  for (double total = 0; total < kBlindCreepUm;) {
+    const double stretch = std::max(kMinStretchUm, guess + margin);
+    auto crept = creep_to_contact(c, stretch, "approach");
     if (!crept) return crept.error();
     if (std::isfinite(*crept)) return at_grip_height(c, *crept);
-    auto d = measure_depth(c, *s, guess);
+    total += stretch;
+    auto d = measure_depth(c, *s, std::max(guess, kMinStretchUm));
     if (!d) return d.error();
-    if (d->valid && d->dz_um >= 0) guess = d->dz_um;
+    guess = d->valid && d->dz_um >= 0 ? d->dz_um : kMinStretchUm;
+    c.progress(fmt::format("approach: {:.1f} um crept, depth {:.1f} um", total, d->dz_um), &*s,
+               {{"dz_um", d->dz_um}});
   }
-  return c.fail(
-      "no contact with the substrate: the force did not rise while creeping below "
-      "the measured depth");
+  return c.fail(fmt::format("no contact with the substrate after {} um of creep", kBlindCreepUm));
 }
 
 }  // namespace semservo::tasks::handling

@@ -22,9 +22,12 @@ constexpr double kCheckGapUm = 16;  ///< the image checks the jaws down to this 
 constexpr double kContactUn = 0.3;
 constexpr double kGraspLiftUm = 2;
 constexpr double kProbeV = 4;
-constexpr double kProbeMinUm = 2;   ///< the probe moves the substrate about this far
-constexpr double kHeldShare = 0.5;  ///< of the free part's contrast at the grip point          ///<
-                                    ///< stage test move of the grasp check
+constexpr double kProbeMinUm = 2;  ///< the probe moves the substrate about this far
+constexpr double kHeldShare = 0.5;
+constexpr int kCentreFrames = 8;
+constexpr double kHeldSearchUm =
+    1.5;  ///< the held part seen this near the estimate  ///< of the free part's contrast at the
+          ///< grip point          ///< stage test move of the grasp check
 constexpr double kHoldFraction = 0.5;  ///< force under this share of the grip: the part is lost
 constexpr double kCarryTolUm = 0.15;
 constexpr int kCarryMaxIter = 60;
@@ -116,6 +119,24 @@ core::Status verify_grasp(Cell& c) {
   c.plan.held_part_px = {c.plan.aligned_tips_x_px, c.plan.aligned_part_px[1]};
   auto before = c.look(false);
   if (!before) return before.error();
+  // Where the locator sees the held part between the closed jaws (their mask excluded), if it
+  // does near the estimate: the jaws' centre line from the open tips may be off by a pixel.
+  const vision::FingerTips* t = before->tips_seen ? &*before->tips : nullptr;
+  if (t) {
+    const auto parts =
+        vision::find_parts(before->frame->image, c.params().part_size_um / before->pixel_um,
+                           c.gripper_mask(*before, 1));
+    for (const auto& q : parts) {
+      const Vector2d at(q.centre_px.x, q.centre_px.y);
+      if ((at - c.plan.held_part_px).norm() * before->pixel_um < kHeldSearchUm) {
+        c.progress(fmt::format("grasp: the held part seen {:.2f} um from the jaws' centre line",
+                               (at - c.plan.held_part_px).norm() * before->pixel_um),
+                   &*before);
+        c.plan.held_part_px = at;
+        break;
+      }
+    }
+  }
   auto d0 = substrate_now(c, *before);
   if (!d0) return d0.error();
   const double k0 = held_share(c, *before);
@@ -148,6 +169,14 @@ core::Status grasp(Cell& c) {
   // The stage creeps on (logarithmically) after the alignment's moves: align again, jaws open
   // and the tips at grip height, right before they close.
   if (auto st = align(c)) return st;
+  // The jaws' centre line, where the squeeze puts the part, averaged over a few frames.
+  double sum = 0;
+  for (int k = 0; k < kCentreFrames; ++k) {
+    auto s = c.look(false);
+    if (!s) return s.error();
+    sum += s->tips->centre_px.x;
+  }
+  c.plan.aligned_tips_x_px = sum / kCentreFrames;
   c.tips_may_hide(true);
   if (auto st = close_fast(c)) return st;
   if (auto st = close_fine(c)) return st;

@@ -7,6 +7,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -14,6 +15,7 @@
 #include <fmt/format.h>
 #include <catch2/catch.hpp>
 #include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 
 #include "semservo/hw/fake_daq.hpp"
 #include "semservo/hw/fake_mm3a.hpp"
@@ -50,6 +52,13 @@ class WorldFrames final : public tasks::FrameSource {
       if (stop.stop_requested()) return core::Error(core::Errc::cancelled, "cancelled");
       auto f = world_->acquire();
       if (!f) return f.error();
+      // A frozen stream repeats the last image exactly (a scanned one always differs by noise).
+      // Every command the task sends comes before its next wait for a frame, so nothing may
+      // move from the first repeated image on.
+      if (last_ && on_first_repeat && cv::norm((*f)->image, last_->image, cv::NORM_L1) == 0) {
+        on_first_repeat();
+        on_first_repeat = nullptr;
+      }
       last_ = *f;
       ++frames_;
       if (last_->header.sequence > after && last_->header.settings_generation >= min_gen)
@@ -70,6 +79,8 @@ class WorldFrames final : public tasks::FrameSource {
     return c;
   }
   int frames() const { return frames_; }
+  /// Called (on the task's thread) when the first repeated image is scanned.
+  std::function<void()> on_first_repeat;
 
  private:
   std::shared_ptr<sim::World> world_;
