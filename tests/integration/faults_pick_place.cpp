@@ -3,6 +3,7 @@
 // run stops its motion (no command after the fault shows), fails with the phase and a clear
 // reason (or ends cancelled), and the finger force stays under its limit.
 #include <regex>
+#include <set>
 #include <thread>
 
 #include "pick_place_rig.hpp"
@@ -109,4 +110,143 @@ TEST_CASE("pick-and-place: a cancel mid-carry leaves the devices where they are"
   // The gripper holds: the part is still between the jaws.
   CHECK(o.after.held_part >= 0);
   CHECK(o.after.max_finger_force_un <= 8.0);
+}
+
+namespace {
+
+enum class Fault { frozen, silent_manipulator, gripper_unplugged };
+
+const char* fault_name(Fault f) {
+  switch (f) {
+    case Fault::frozen:
+      return "frozen frames";
+    case Fault::silent_manipulator:
+      return "silent manipulator";
+    case Fault::gripper_unplugged:
+      return "gripper DAQ unplugged";
+  }
+  return "?";
+}
+
+/// What the reason must say for each fault.
+bool reason_names(Fault f, const std::string& r) {
+  const auto has = [&](const char* s) { return r.find(s) != std::string::npos; };
+  switch (f) {
+    case Fault::frozen:
+      return has("frozen image stream") || has("no new frame");
+    case Fault::silent_manipulator:
+      return has("manipulator") && has("motion stopped");
+    case Fault::gripper_unplugged:
+      return has("gripper") && has("motion stopped");
+  }
+  return false;
+}
+
+struct Injection {
+  bool done = false;
+  /// By truth, when the task first talked to the faulted device (or, frozen, when it was first
+  /// handed a repeated frame). Commands sent between the injection and then could not know.
+  std::optional<Pose> touched;
+  std::size_t mm3a_requests = 0;
+};
+
+void inject(PickPlaceRig& rig, Fault f, Injection& in) {
+  in.done = true;
+  const auto take = [&rig, &in] {
+    if (!in.touched) in.touched = pose_of(*rig.world);
+  };
+  switch (f) {
+    case Fault::frozen:
+      rig.frames->on_first_repeat = take;
+      rig.frames->freeze = true;
+      break;
+    case Fault::silent_manipulator:
+      in.mm3a_requests = rig.mm3a->requests().size();
+      rig.mm3a_tap->on_call = take;
+      rig.mm3a->set_silent(true);
+      break;
+    case Fault::gripper_unplugged:
+      rig.daq_tap->on_call = take;
+      rig.daq->set_unplugged(true);
+      break;
+  }
+}
+
+/// A run that failed on the fault: the reason names the phase and the fault, and nothing moved
+/// once the task met the fault, but for the one manipulator command in flight (a silent MM3A
+/// still moves on the command whose counter read it then waits for in vain).
+void check_stopped_on_fault(PickPlaceRig& rig, Fault f, const std::string& phase,
+                            const Injection& in, const Outcome& o) {
+  CHECK(o.result.state() == pb::TASK_STATE_FAILED);
+  CHECK(o.reason().rfind(phase + ": ", 0) == 0);
+  CHECK(reason_names(f, o.reason()));
+  REQUIRE(in.touched.has_value());
+  const Pose end = pose_of(*rig.world);
+  if (f != Fault::silent_manipulator) {
+    CHECK(end == *in.touched);
+    return;
+  }
+  CHECK(end.stage_v == in.touched->stage_v);
+  CHECK(end.gap_um == in.touched->gap_um);
+  const auto req = rig.mm3a->requests();
+  int moves_after = 0;
+  for (std::size_t i = in.mm3a_requests; i < req.size(); ++i)
+    if (req[i].rfind("coarse", 0) == 0) ++moves_after;
+  CHECK(moves_after <= 1);
+  if (moves_after == 0) CHECK(end.gripper == in.touched->gripper);
+}
+
+}  // namespace
+
+// Each fault injected in each phase, at the phase's first progress message after
+// "<phase>: started". The frames are checked on every frame and the manipulator and the gripper's
+// force sensor on every frame (Cell::health), so every fault acts in every phase that takes a
+// frame or sends a command after it is set.
+// Where a fault cannot act (kCannotAct; the run may then succeed or fail for another reason, and
+// only a success the truth contradicts is an error): verify, whose one message after "started"
+// is its final report, sent after its last frame and command. So verify is also injected at its
+// first report, "verify: started" (the row "verify@started"), where every fault acts.
+// The gripper that does not close (TestGripperPlant::stuck) acts only while the jaws close, in
+// grasp; its own test above covers it. Here the gripper stops answering altogether (its DAQ
+// unplugged), which the rig allows at any moment.
+TEST_CASE("pick-and-place: faults injected in each phase stop motion and fail the phase",
+          "[integration][faults][pick-and-place]") {
+  struct Trigger {
+    std::string phase;
+    bool at_started = false;  ///< at "<phase>: started" rather than the message after it
+    std::string name() const { return at_started ? phase + "@started" : phase; }
+  };
+  const std::vector<Trigger> triggers = {{"locate"}, {"align"},   {"approach"}, {"grasp"},
+                                         {"carry"},  {"release"}, {"verify"},   {"verify", true}};
+  const std::vector<Fault> faults = {Fault::frozen, Fault::silent_manipulator,
+                                     Fault::gripper_unplugged};
+  const std::set<std::string> kCannotAct = {"verify"};
+  for (const Fault f : faults)
+    for (const Trigger& t : triggers) {
+      DYNAMIC_SECTION(t.name() << " x " << fault_name(f)) {
+        PickPlaceRig rig({.seed = 5});
+        Injection in;
+        const std::string started = t.phase + ": started";
+        const Outcome o = rig.run({}, [&](const pb::TaskProgress& p) {
+          if (!in.done && p.message().rfind(t.phase + ": ", 0) == 0 &&
+              (p.message() == started) == t.at_started)
+            inject(rig, f, in);
+        });
+        INFO(t.name() << " x " << fault_name(f) << ": " << o.reason());
+        fmt::print("  {} x {}: injected={} state={} reason: {}\n", t.name(), fault_name(f), in.done,
+                   pb::TaskState_Name(o.result.state()), o.reason());
+        REQUIRE(in.done);
+        CHECK(o.after.max_finger_force_un <= 8.0);
+        if (kCannotAct.contains(t.name())) {
+          // A success must be one by truth: the part placed at the target, at the tolerances of
+          // tasks_pick_place.cpp.
+          if (o.succeeded()) {
+            CHECK(o.placement_error_um <= 0.5);
+            CHECK(o.angle_error_deg <= 1.0);
+          }
+          continue;
+        }
+        check_stopped_on_fault(rig, f, t.phase, in, o);
+      }
+    }
 }

@@ -3,6 +3,8 @@
 // virtual clock, frames scanned on demand) with the real drivers on the fake devices: the NV 40/3
 // and the MM3A on pseudo-terminals, the FT-G32 on the fake USB-6008, all three acting on the
 // World that renders the frames. Only the tests read the World's truth.
+#include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cstdlib>
 #include <filesystem>
@@ -48,6 +50,7 @@ class WorldFrames final : public tasks::FrameSource {
                                           std::chrono::milliseconds,
                                           std::stop_token stop) override {
     std::lock_guard lk(m_);
+    if (freeze && last_) return repeat_last(after);
     for (int k = 0; k < 64; ++k) {
       if (stop.stop_requested()) return core::Error(core::Errc::cancelled, "cancelled");
       auto f = world_->acquire();
@@ -79,10 +82,27 @@ class WorldFrames final : public tasks::FrameSource {
     return c;
   }
   int frames() const { return frames_; }
-  /// Called (on the task's thread) when the first repeated image is scanned.
+  /// Called (on the task's thread) when the first repeated image is scanned or, with `freeze`,
+  /// handed out.
   std::function<void()> on_first_repeat;
+  /// On demand freeze: from the next wait on, every frame handed out is the last one scanned
+  /// again (same scan, same image, a new sequence number), as a stalled scan server would send.
+  /// No effect until a first frame was scanned.
+  std::atomic<bool> freeze{false};
 
  private:
+  core::FramePtr repeat_last(std::uint64_t after) {
+    if (on_first_repeat) {
+      on_first_repeat();
+      on_first_repeat = nullptr;
+    }
+    auto f = std::make_shared<core::Frame>(*last_);
+    f->header.sequence = std::max(after, last_->header.sequence) + 1;
+    last_ = f;
+    ++frames_;
+    return last_;
+  }
+
   std::shared_ptr<sim::World> world_;
   std::mutex m_;
   core::FramePtr last_;
@@ -106,6 +126,63 @@ class TestGripperPlant final : public hw::GripperPlant {
   sim::SimGripperPlant sim_;
   std::shared_ptr<sim::World> world_;
   std::atomic<double> v_{0};
+};
+
+/// Calls `on_call` before each call that reaches the device (tests take the truth there: the
+/// moment the task first talks to a device that has stopped answering).
+struct DeviceTap {
+  std::function<void()> on_call;
+  void operator()() const {
+    if (on_call) on_call();
+  }
+};
+
+/// A serial line that reports each write to a tap.
+class TappedLine final : public hw::SerialLine {
+ public:
+  TappedLine(std::unique_ptr<hw::SerialLine> l, std::shared_ptr<DeviceTap> t)
+      : line_(std::move(l)), tap_(std::move(t)) {}
+  std::string path() const override { return line_->path(); }
+  core::Status open() override { return line_->open(); }
+  void close() override { line_->close(); }
+  bool is_open() const override { return line_->is_open(); }
+  core::Status write(std::string_view bytes, std::chrono::milliseconds timeout) override {
+    (*tap_)();
+    return line_->write(bytes, timeout);
+  }
+  core::Result<std::string> read_until(char delimiter, std::chrono::milliseconds timeout) override {
+    return line_->read_until(delimiter, timeout);
+  }
+  void discard_input() override { line_->discard_input(); }
+
+ private:
+  std::unique_ptr<hw::SerialLine> line_;
+  std::shared_ptr<DeviceTap> tap_;
+};
+
+/// A DAQ that reports each input and output call to a tap.
+class TappedDaq final : public hw::Daq {
+ public:
+  TappedDaq(std::shared_ptr<hw::Daq> d, std::shared_ptr<DeviceTap> t)
+      : daq_(std::move(d)), tap_(std::move(t)) {}
+  std::string name() const override { return daq_->name(); }
+  core::Status open() override { return daq_->open(); }
+  void close() override { daq_->close(); }
+  bool is_open() const override { return daq_->is_open(); }
+  core::Status write_analog_v(int ch, double v) override {
+    (*tap_)();
+    return daq_->write_analog_v(ch, v);
+  }
+  core::Result<double> read_analog_v(int ch) override {
+    (*tap_)();
+    return daq_->read_analog_v(ch);
+  }
+  hw::AnalogRangeV ao_range_v() const override { return daq_->ao_range_v(); }
+  hw::AnalogRangeV ai_range_v() const override { return daq_->ai_range_v(); }
+
+ private:
+  std::shared_ptr<hw::Daq> daq_;
+  std::shared_ptr<DeviceTap> tap_;
 };
 
 struct RigOptions {
@@ -136,6 +213,10 @@ class PickPlaceRig {
   std::unique_ptr<hw::FakeNv40> nv40;
   std::unique_ptr<hw::FakeMm3a> mm3a;
   std::shared_ptr<TestGripperPlant> gripper_plant;
+  std::shared_ptr<hw::FakeDaq> daq;  ///< the gripper's DAQ (set_unplugged: it stops answering)
+  /// Taps on the manipulator's serial line (each write) and the gripper's DAQ (each call).
+  std::shared_ptr<DeviceTap> mm3a_tap = std::make_shared<DeviceTap>(),
+                             daq_tap = std::make_shared<DeviceTap>();
   std::unique_ptr<hw::Nv40SerialStage> stage;
   std::unique_ptr<hw::Mm3aSerialManipulator> manipulator;
   std::unique_ptr<hw::FtG32DaqGripper> gripper;
@@ -181,10 +262,11 @@ class PickPlaceRig {
     REQUIRE_FALSE(nv40->start());
     REQUIRE_FALSE(mm3a->start());
     stage = std::make_unique<hw::Nv40SerialStage>(hw::make_asio_serial_line(nv40->device_path()));
-    manipulator = std::make_unique<hw::Mm3aSerialManipulator>(
-        hw::make_asio_serial_line(mm3a->device_path(), hw::mm3a_serial_config()));
+    manipulator = std::make_unique<hw::Mm3aSerialManipulator>(std::make_unique<TappedLine>(
+        hw::make_asio_serial_line(mm3a->device_path(), hw::mm3a_serial_config()), mm3a_tap));
     gripper_plant = std::make_shared<TestGripperPlant>(world);
-    gripper = std::make_unique<hw::FtG32DaqGripper>(std::make_shared<hw::FakeDaq>(gripper_plant));
+    daq = std::make_shared<hw::FakeDaq>(gripper_plant);
+    gripper = std::make_unique<hw::FtG32DaqGripper>(std::make_shared<TappedDaq>(daq, daq_tap));
     for (hw::Device* d :
          std::initializer_list<hw::Device*>{stage.get(), manipulator.get(), gripper.get()}) {
       auto st = d->connect();
