@@ -366,14 +366,28 @@ TEST_CASE("a slow subscriber gets the newest frames and the drops are counted",
   // growing with time as it would without dropping.
   for (std::size_t i = 0; i < seen.size(); ++i)
     UNSCOPED_INFO(seen[i].first << " newest " << seen[i].second);
-  const auto lag = [&](std::size_t i) {
-    return static_cast<double>(seen[i].second - seen[i].first);
+  // Each lag sample is taken when the callback starts. With dropping it swings between about 20
+  // and 37 frames (measured, unloaded) as the queues ahead of the callback refill, and one
+  // scheduling stall of a loaded machine (200 ms is 15 frames) shows in one sample. So compare
+  // medians: the second quarter (the queues have filled) against the last. Without dropping the
+  // lag grows by about 7 frames per callback, so the last quarter's median would be some 40
+  // frames above the second's.
+  const auto median_lag = [&](std::size_t begin, std::size_t end) {
+    std::vector<double> lags;
+    for (std::size_t i = begin; i < end; ++i)
+      lags.push_back(static_cast<double>(seen[i].second - seen[i].first));
+    std::nth_element(lags.begin(), lags.begin() + static_cast<std::ptrdiff_t>(lags.size() / 2),
+                     lags.end());
+    return lags[lags.size() / 2];
   };
   // The producer really outran the subscriber (else nothing here would need dropping).
   const double produced = static_cast<double>(seen.back().second - seen.front().second);
   CHECK(produced > 3.0 * static_cast<double>(seen.size()));
-  CHECK(lag(seen.size() - 1) < 40);
-  CHECK(lag(seen.size() - 1) <= lag(seen.size() / 2) + 15);
+  const std::size_t quarter = seen.size() / 4;
+  const double filled = median_lag(quarter, 2 * quarter);
+  const double late = median_lag(seen.size() - quarter, seen.size());
+  CHECK(late < 40);
+  CHECK(late <= filled + 15);
   auto st = c->status();
   REQUIRE(st.ok());
   CHECK(st->frames_dropped() > 0);
