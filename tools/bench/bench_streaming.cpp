@@ -243,16 +243,20 @@ double drop_free_fps(const Window& w) {
   return w.ok && w.drops == 0 && w.frames > 0 ? static_cast<double>(w.frames) / w.seconds : 0.0;
 }
 
+/// Confirmation attempts, each 1.2x below the last, before the capacity reads 0.
+constexpr int kMaxConfirmations = 6;
+
 /// Streaming capacity, with the offered rate searched rather than set (an unpaced scanner takes
 /// a core from the network threads on 2 cores). Steps up by 20 % from 500 MB/s worth of frames,
 /// each step held past its backlog (0.3 s discarded) and measured over >= 20 frames and >= 1 s,
 /// until a step drops a frame or delivers no more than the best step so far (the pair, or the
 /// scanner's pacing on a loaded machine, is saturated); the best step's offered rate (stepping
 /// down from the start rate when even that dropped) is then confirmed over >= range(3) frames and
-/// >= 2 s. capacity_fps / capacity_GBps = the confirmed window's delivered rate (a lower bound of
-/// the capacity, within one step), frames = its length, drops = its lost frames (0 unless the
-/// confirmation dropped, then capacity_fps = 0); first_fail_fps = the offered rate of the step
-/// that ended the search.
+/// >= 2 s, stepping down 1.2x after a confirmation that dropped (at most kMaxConfirmations
+/// windows, `confirmations`). capacity_fps / capacity_GBps = the confirmed window's delivered rate
+/// (a lower bound of the capacity, within one step), frames = its length, drops = its lost frames
+/// (0 unless every confirmation dropped, then capacity_fps = 0); first_fail_fps = the offered
+/// rate of the step that ended the search.
 void BM_StreamCapacity(benchmark::State& state) {
   const int w = static_cast<int>(state.range(0)), h = static_cast<int>(state.range(1));
   const int bits = static_cast<int>(state.range(2));
@@ -285,12 +289,22 @@ void BM_StreamCapacity(benchmark::State& state) {
     for (double r = start_fps / 1.2; good == 0 && r > start_fps / 10; r /= 1.2)
       if (drop_free_fps(at_rate(rig, r, settle, 20, step_s)) > 0) good = r;
     if (good == 0) good = start_fps / 10;
-    const Window conf = at_rate(rig, good, settle, min_frames, 2 * step_s);
-    if (!conf.ok) {
-      state.SkipWithError("no frame within 5 s");
-      return;
+    // A short step can pass where the long confirmation drops (a stall of the machine); then
+    // step down and confirm again, so the figure is the highest rate that held, not 0.
+    Window conf;
+    int confirmations = 0;
+    while (true) {
+      conf = at_rate(rig, good, settle, min_frames, 2 * step_s);
+      ++confirmations;
+      if (!conf.ok) {
+        state.SkipWithError("no frame within 5 s");
+        return;
+      }
+      if (conf.drops == 0 || confirmations == kMaxConfirmations) break;
+      good /= 1.2;
     }
     const double fps = conf.drops == 0 ? static_cast<double>(conf.frames) / conf.seconds : 0.0;
+    state.counters["confirmations"] = confirmations;
     state.counters["offered_fps"] = good;
     state.counters["first_fail_fps"] = fail;
     state.counters["capacity_fps"] = fps;
