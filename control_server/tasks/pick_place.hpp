@@ -79,6 +79,7 @@ struct Plan {
   Vector2d held_part_px{kNaN, kNaN};     ///< the held part in the image
   Vector2d aligned_part_px{kNaN, kNaN};  ///< the part at the end of the alignment
   double aligned_tips_x_px = kNaN;       ///< the jaws' centre line then
+  double squeezed_part_y_px = kNaN;      ///< the part along the fingers when the jaws took it
   double jaw_angle_deg = kNaN;           ///< a squeezed part's angle: the jaws' faces
   double part_contrast = 1;              ///< the free part's grey level over the substrate's
   double held_angle_deg = kNaN;          ///< part angle (image axes) while held
@@ -87,6 +88,7 @@ struct Plan {
   cv::Mat substrate_ref;                 ///< the substrate reference frame of that measurement
   cv::Rect substrate_roi;
   Vector2d substrate_ref_offset_px{0, 0};        ///< displacement at substrate_ref
+  Vector2d substrate_last_px{0, 0};              ///< displacement at the last measurement
   cv::Rect start_part_box;                       ///< the part at the start
   std::optional<vision::FingerTips> start_tips;  ///< the tips at the start
   bool restarted = false;                        ///< the start moved to the end of the alignment
@@ -186,6 +188,11 @@ core::Status verify(Cell& c);
 /// The held part to the target by the stage, closed loop on its measured displacement on the
 /// substrate (the carry, and the last correction before the release: the stage creeps).
 core::Status servo_held(Cell& c, double tol_um, int max_iter);
+/// A placed part taken again where it lies, to correct its placement: the open jaws come down
+/// `lower_um` (to where they let it go), close on it with force control as in the grasp and
+/// lift it 2 um. The held part's image position: `centre_x_px` (where it was let go: the jaws'
+/// centre line) and `along_y_px` on the substrate (plus the substrate's displacement now).
+core::Status grasp_again(Cell& c, double centre_x_px, double along_y_px, double lower_um);
 
 // --- shared measurements ---
 /// Substrate displacement (px, content motion) of `cur` against `ref` in `roi`; nullopt with

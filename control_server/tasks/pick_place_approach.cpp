@@ -234,6 +234,7 @@ core::Status align(Cell& c) {
         c.plan.restarted = true;
         c.plan.substrate_ref = as_float(*s->frame);
         c.plan.substrate_ref_offset_px = {0, 0};
+        c.plan.substrate_last_px = {0, 0};
         auto p0 = average_part(c, c.plan.aligned_part_px);
         if (!p0) return p0.error();
         c.plan.part0_px = *p0;

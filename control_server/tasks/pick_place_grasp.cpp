@@ -21,13 +21,11 @@ constexpr int kFineStepsPerFrame = 5;
 constexpr double kCheckGapUm = 16;  ///< the image checks the jaws down to this gap
 constexpr double kContactUn = 0.3;
 constexpr double kGraspLiftUm = 2;
-constexpr double kProbeV = 4;
-constexpr double kProbeMinUm = 2;  ///< the probe moves the substrate about this far
-constexpr double kHeldShare = 0.5;
+constexpr double kProbeV = 4;       ///< stage test move of the grasp check
+constexpr double kProbeMinUm = 2;   ///< the probe moves the substrate about this far
+constexpr double kHeldShare = 0.5;  ///< of the free part's contrast at the grip point
 constexpr int kCentreFrames = 8;
-constexpr double kHeldSearchUm =
-    1.5;  ///< the held part seen this near the estimate  ///< of the free part's contrast at the
-          ///< grip point          ///< stage test move of the grasp check
+constexpr double kHeldSearchUm = 1.5;  ///< the held part seen this near the estimate
 constexpr double kHoldFraction = 0.5;  ///< force under this share of the grip: the part is lost
 constexpr double kCarryTolUm = 0.15;
 constexpr int kCarryMaxIter = 60;
@@ -115,8 +113,9 @@ core::Status verify_grasp(Cell& c) {
   const long up = std::lround(kGraspLiftUm / c.cal.z_um_per_step);
   if (auto st = c.manip_steps(2, -up)) return st;
   c.plan.z_lift_steps += up;
-  // Squeezed, the part sits on the jaws' centre line, at the height along the fingers it had.
-  c.plan.held_part_px = {c.plan.aligned_tips_x_px, c.plan.aligned_part_px[1]};
+  // Squeezed, the part sits on the jaws' centre line, at the height along the fingers it had
+  // when the jaws took it (grasp() measured it).
+  c.plan.held_part_px = {c.plan.aligned_tips_x_px, c.plan.squeezed_part_y_px};
   auto before = c.look(false);
   if (!before) return before.error();
   // Where the locator sees the held part between the closed jaws (their mask excluded), if it
@@ -169,18 +168,57 @@ core::Status grasp(Cell& c) {
   // The stage creeps on (logarithmically) after the alignment's moves: align again, jaws open
   // and the tips at grip height, right before they close.
   if (auto st = align(c)) return st;
-  // The jaws' centre line, where the squeeze puts the part, averaged over a few frames.
-  double sum = 0;
+  // The jaws' centre line, where the squeeze puts the part, averaged over a few frames; and the
+  // free part along the fingers, on the substrate (which creeps on with the stage until the
+  // jaws take the part).
+  double sum = 0, along = 0;
+  int seen = 0;
   for (int k = 0; k < kCentreFrames; ++k) {
-    auto s = c.look(false);
+    auto s = c.look(true, c.plan.aligned_part_px);
     if (!s) return s.error();
     sum += s->tips->centre_px.x;
+    auto D = substrate_now(c, *s);
+    if (!D) return D.error();
+    if (s->part) along += s->part->centre_px.y - (*D)[1], ++seen;
   }
+  if (seen == 0) return c.fail("the part was lost between the open jaws");
   c.plan.aligned_tips_x_px = sum / kCentreFrames;
   c.tips_may_hide(true);
   if (auto st = close_fast(c)) return st;
   if (auto st = close_fine(c)) return st;
+  // Held now: where the substrate had taken the part when the jaws closed on it.
+  auto held = c.look(false);
+  if (!held) return held.error();
+  auto D = substrate_now(c, *held);
+  if (!D) return D.error();
+  c.plan.squeezed_part_y_px = along / seen + (*D)[1];
   return verify_grasp(c);
+}
+
+core::Status grasp_again(Cell& c, double centre_x_px, double along_y_px, double lower_um) {
+  if (auto st = c.z_um(lower_um)) return st;
+  c.tips_may_hide(true);
+  if (auto st = close_fast(c)) return st;
+  if (auto st = close_fine(c)) return st;
+  auto held = c.look(false);
+  if (!held) return held.error();
+  auto D = substrate_now(c, *held);
+  if (!D) return D.error();
+  c.plan.held_part_px = {centre_x_px, along_y_px + (*D)[1]};
+  const long up = std::lround(kGraspLiftUm / c.cal.z_um_per_step);
+  if (auto st = c.manip_steps(2, -up)) return st;
+  c.plan.z_lift_steps = up;
+  auto s = c.look(false);
+  if (!s) return s.error();
+  auto f = c.force();
+  if (!f) return f.error();
+  const double share = held_share(c, *s);
+  if (share < kHeldShare || *f < kHoldFraction * c.params().grip_force_un)
+    return c.fail(
+        fmt::format("the part was not taken again: the grip point shows {:.2f} of its contrast, "
+                    "force {:.2f} uN",
+                    share, *f));
+  return {};
 }
 
 core::Status servo_held(Cell& c, double tol_um, int max_iter) {

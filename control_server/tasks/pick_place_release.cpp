@@ -31,6 +31,10 @@ constexpr double kFinalTolUm = 0.15;
 constexpr int kVerifyFrames = 8;
 constexpr double kZoom = 3, kMaxShiftUm = 50;
 constexpr int kFinalIter = 10;
+/// A part found further than this from the target after the release is taken again and
+/// corrected, at most kMaxReplaces times.
+constexpr double kReplaceTolUm = 0.2;
+constexpr int kMaxReplaces = 2;
 
 /// Lowers the held part until the force rises (its bottom on the substrate).
 core::Status descend_to_contact(Cell& c) {
@@ -142,9 +146,24 @@ core::Status open_and_recheck(Cell& c, const Vector2d& let_go_px) {
   return {};
 }
 
-}  // namespace
+/// The part's displacement on the substrate since the start (px), averaged over kVerifyFrames.
+core::Result<Vector2d> measure_placement(Cell& c) {
+  Vector2d sum(0, 0), near = c.plan.held_part_px;
+  for (int k = 0; k < kVerifyFrames; ++k) {
+    auto s = c.look(true, near);
+    if (!s) return s.error();
+    if (!s->part) return c.fail("the part is not in view after the retract");
+    auto D = substrate_now(c, *s);
+    if (!D) return D.error();
+    near = {s->part->centre_px.x, s->part->centre_px.y};
+    sum += near - c.plan.part0_px - *D;
+  }
+  return Vector2d(sum / kVerifyFrames);
+}
 
-core::Status release(Cell& c) {
+/// Puts the held part down at the target: down to the substrate, a last correction of the stage
+/// (it creeps), the jaws opened, a part stuck to a finger freed.
+core::Status put_down(Cell& c) {
   if (auto st = descend_to_contact(c)) return st;
   // The stage crept since the carry converged: the last correction, the part on the substrate.
   // Best effort: what is left shows in the verification.
@@ -162,24 +181,36 @@ core::Status release(Cell& c) {
     c.progress("release: sticking: a force remains with the jaws open", &*held, {{"sticking", 1}});
     if (auto st = apply_strategy(c, *held)) return st;
   }
-  if (auto st = open_and_recheck(c, let_go)) return st;
-  c.plan.released = true;
-  return {};
+  return open_and_recheck(c, let_go);
 }
 
-/// The part's displacement on the substrate since the start (px), averaged over kVerifyFrames.
-core::Result<Vector2d> measure_placement(Cell& c) {
-  Vector2d sum(0, 0), near = c.plan.held_part_px;
-  for (int k = 0; k < kVerifyFrames; ++k) {
-    auto s = c.look(true, near);
-    if (!s) return s.error();
-    if (!s->part) return c.fail("the part is not in view after the retract");
-    auto D = substrate_now(c, *s);
-    if (!D) return D.error();
-    near = {s->part->centre_px.x, s->part->centre_px.y};
-    sum += near - c.plan.part0_px - *D;
+}  // namespace
+
+core::Status release(Cell& c) {
+  const auto& p = c.params();
+  const Vector2d target(p.target_dx_um, p.target_dy_um);
+  for (int attempt = 1;; ++attempt) {
+    if (auto st = put_down(c)) return st;
+    // Where the held part really was comes out only now: between closed jaws the locator
+    // cannot tell the part from the fingers, so the carry placed an estimate of it. The free
+    // part, measured as the verification will, says how far off it lies.
+    const Vector2d let_go_substrate = c.plan.substrate_last_px;
+    auto P = measure_placement(c);
+    if (!P) return P.error();
+    const double err = (px_to_stage_um(c.cal, *P) - target).norm();
+    if (err <= kReplaceTolUm || c.plan.sticking || attempt > kMaxReplaces) break;
+    c.progress(fmt::format("release: the part lies {:.2f} um from the target; taking it again "
+                           "to correct it ({} of {})",
+                           err, attempt, kMaxReplaces),
+               nullptr, {{"error_um", err}, {"replace", attempt}});
+    // The jaws let it go on their centre line; on the substrate it lies at part0 + P.
+    const Vector2d on_substrate = c.plan.part0_px + *P;
+    if (auto st = grasp_again(c, on_substrate[0] + let_go_substrate[0], on_substrate[1],
+                              kRetractUm * 0.2))
+      return st;
   }
-  return Vector2d(sum / kVerifyFrames);
+  c.plan.released = true;
+  return {};
 }
 
 /// The part's angle (image axes) in frames zoomed on it (x3): a 7 px part's outline gives its

@@ -24,11 +24,13 @@ constexpr double kNominalStepUm = 0.05;  ///< MM3A x/y coarse step, only to size
 constexpr double kCalStageV = 8;
 constexpr double kMinMatchScore = 0.4;  ///< fingers beside the held part lower the match
 constexpr int kStartFrames = 4;
-/// The substrate reference is renewed past this share of the region (fewer links, less drift).
-constexpr double kRereferenceShare = 0.2;
-constexpr double kRoomV = 4;
-constexpr double kRefineAxisV = 20;  ///< a make-room move this long refines its axis      ///< kept
-                                     ///< from either end of the stage's range
+/// The reference is renewed when the substrate has moved past this share of its region along
+/// either axis (what the two frames share shrinks by as much).
+constexpr double kRereferenceShare = 0.5;
+/// The smallest shared region that is phase-correlated (px, each side).
+constexpr int kMinSharedPx = 32;
+constexpr double kRoomV = 4;         ///< kept from either end of the stage's range
+constexpr double kRefineAxisV = 20;  ///< a make-room move this long refines its axis
 constexpr double kRoomStepV = 8;     ///< stage steps while making room (the part followed)
 
 std::optional<vision::PartPose> nearest(const std::vector<vision::PartPose>& parts,
@@ -161,15 +163,29 @@ cv::Rect substrate_roi(const Scene& s, double margin_px, const std::vector<cv::R
   return best;
 }
 
-/// Substrate displacement of `s` since the start, chaining the reference when it drifts far.
+/// Substrate displacement of `s` since the start. The reference's region is compared with the
+/// current frame's region moved by the last displacement (whole pixels), both cropped to what the
+/// two share, so one reference serves however far the substrate went and no re-reference chains
+/// its error into the result. Only when the shared part grows too small is the reference renewed.
 core::Result<Vector2d> substrate_now(Cell& c, const Scene& s) {
   auto& P = c.plan;
-  std::string why;
   const cv::Mat cur = as_float(*s.frame);
-  auto d = substrate_shift(P.substrate_ref, cur, P.substrate_roi, &why);
+  const Vector2d guess = P.substrate_last_px - P.substrate_ref_offset_px;
+  const cv::Point shift(static_cast<int>(std::lround(guess[0])),
+                        static_cast<int>(std::lround(guess[1])));
+  const cv::Rect shared = P.substrate_roi & (P.substrate_roi - shift);
+  std::string why = "no substrate left in common with the reference";
+  std::optional<Vector2d> d;
+  if (std::min(shared.width, shared.height) >= kMinSharedPx) {
+    const cv::Mat a = P.substrate_ref(shared), b = cur(shared + shift);
+    d = substrate_shift(a, b, cv::Rect({0, 0}, a.size()), &why);
+    if (d) *d += Vector2d(shift.x, shift.y);
+  }
   if (!d) return c.fail("substrate displacement not measured: " + why);
   const Vector2d total = P.substrate_ref_offset_px + *d;
-  if (d->norm() > kRereferenceShare * std::min(P.substrate_roi.width, P.substrate_roi.height)) {
+  P.substrate_last_px = total;
+  if (std::abs((*d)[0]) > kRereferenceShare * P.substrate_roi.width ||
+      std::abs((*d)[1]) > kRereferenceShare * P.substrate_roi.height) {
     P.substrate_ref = cur;
     P.substrate_ref_offset_px = total;
   }
@@ -372,6 +388,7 @@ core::Status locate(Cell& c) {
   c.plan.part_width_um =
       std::min(start->part->size_px.width, start->part->size_px.height) * start->pixel_um;
   c.plan.substrate_ref = as_float(*start->frame);
+  c.plan.substrate_ref_offset_px = c.plan.substrate_last_px = {0, 0};
   c.plan.substrate_roi = substrate_roi(*start, 6);
   if (c.plan.substrate_roi.area() == 0) return c.fail("no substrate in view clear of the gripper");
   c.plan.start_part_box = start->part->box;
