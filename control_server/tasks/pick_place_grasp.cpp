@@ -30,6 +30,10 @@ constexpr double kHoldFraction = 0.5;  ///< force under this share of the grip: 
 constexpr double kCarryTolUm = 0.15;
 constexpr int kCarryMaxIter = 60;
 constexpr double kCarryGain = 0.7;
+/// Within this of the target the stage's hysteresis dominates its small moves (a reversed
+/// move first barely moves it, then catches up): a lower gain keeps the loop from hunting.
+constexpr double kFineUm = 1.0;
+constexpr double kFineGain = 0.35;
 constexpr double kMaxStepV = 10;
 
 /// The jaws closed to `opening` must show in the image, or they do not close.
@@ -245,7 +249,7 @@ core::Status servo_held(Cell& c, double tol_um, int max_iter) {
     c.progress(fmt::format("{}: {:.2f} um to the target", phase_name(c.phase()), e_um.norm()), &*s,
                {{"error_um", e_um.norm()}});
     if (e_um.norm() < tol_um) return {};
-    Vector2d dv = kCarryGain * (Jinv * (P - T));
+    Vector2d dv = (e_um.norm() < kFineUm ? kFineGain : kCarryGain) * (Jinv * (P - T));
     if (dv.norm() > kMaxStepV) dv *= kMaxStepV / dv.norm();
     if (auto st = c.stage_v(c.stage_voltage() + dv)) return st;
   }

@@ -198,7 +198,7 @@ core::Status release(Cell& c) {
     auto P = measure_placement(c);
     if (!P) return P.error();
     const double err = (px_to_stage_um(c.cal, *P) - target).norm();
-    if (err <= kReplaceTolUm || c.plan.sticking || attempt > kMaxReplaces) break;
+    if (err <= kReplaceTolUm || attempt > kMaxReplaces) break;
     c.progress(fmt::format("release: the part lies {:.2f} um from the target; taking it again "
                            "to correct it ({} of {})",
                            err, attempt, kMaxReplaces),
