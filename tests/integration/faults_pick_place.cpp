@@ -1,7 +1,8 @@
 // Fault injection into pick-and-place (pick_place_rig.hpp): a frozen image stream, a
-// manipulator that falls silent, a gripper whose jaws do not close, and a cancel. Each time the
-// run stops its motion (no command after the fault shows), fails with the phase and a clear
-// reason (or ends cancelled), and the finger force stays under its limit.
+// manipulator that falls silent, a gripper whose jaws do not close, a force over the limit that
+// the task did not command, and a cancel. Each time the run stops its motion (no command after
+// the fault shows), fails with the phase and a clear reason (or ends cancelled), and the finger
+// force the task commands stays under its limit.
 #include <regex>
 #include <set>
 #include <thread>
@@ -110,6 +111,42 @@ TEST_CASE("pick-and-place: a cancel mid-carry leaves the devices where they are"
   // The gripper holds: the part is still between the jaws.
   CHECK(o.after.held_part >= 0);
   CHECK(o.after.max_finger_force_un <= 8.0);
+}
+
+TEST_CASE("pick-and-place: a force over max_force_un stops motion and opens the jaws",
+          "[integration][faults][pick-and-place]") {
+  // Mid-carry the manipulator slips down 16.5 um by itself (a stick-slip drive can, under
+  // load): the held part, lifted 15 um, is pressed 1.5 um into the substrate and the fingers
+  // read about 12 uN, over the 8 uN limit. The task did not command it; it must see it at its
+  // next force reading, stop, open the jaws 1 um and fail naming the force.
+  PickPlaceRig rig({.seed = 8});
+  int carry = 0;
+  bool slipped = false;
+  // Where everything stood when the task next talked to the gripper's DAQ (its force reading):
+  // the stage move it had decided on from the frame before the slip may already be done.
+  std::optional<Pose> at_slip;
+  rig.daq_tap->on_call = [&] {
+    if (slipped && !at_slip) at_slip = pose_of(*rig.world);
+  };
+  const Outcome o = rig.run({}, [&](const pb::TaskProgress& p) {
+    if (p.message().rfind("carry:", 0) == 0 && ++carry == 3) {
+      rig.world->move_manipulator_steps(2, std::lround(16.5 / 0.02));
+      slipped = true;
+    }
+  });
+  INFO(o.reason());
+  REQUIRE(at_slip.has_value());
+  CHECK(o.after.max_finger_force_un > 8.0);  // the fault really pressed past the limit
+  CHECK(o.result.state() == pb::TASK_STATE_FAILED);
+  CHECK(std::regex_search(o.reason(),
+                          std::regex("^carry: force [0-9.]+ uN over max_force_un 8.00 uN: motion "
+                                     "stopped, jaws opened from [0-9.]+ to [0-9.]+ um")));
+  // From that reading on nothing moved but the jaws, which opened by at most 1 um.
+  const Pose end = pose_of(*rig.world);
+  CHECK(end.gripper == at_slip->gripper);
+  CHECK(end.stage_v == at_slip->stage_v);
+  CHECK(std::abs(end.gap_um - at_slip->gap_um) <= 1.0 + 1e-9);
+  CHECK_FALSE(o.after.collision);
 }
 
 namespace {
