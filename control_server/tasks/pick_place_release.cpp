@@ -23,12 +23,14 @@ constexpr double kWipeUm = 2;
 constexpr double kMovedUm = 1.0;  ///< a part that moved this far on opening went with a finger
 constexpr double kRetractUm = 5;
 constexpr double kTolUm = 0.5, kTolDeg = 1.0;
-/// The verification's own uncertainty (8-frame averages of a 7 px part and of the substrate's
-/// registration: 0.1-0.3 um against the simulator's truth), taken off the tolerance so that a
-/// placement just outside it is not reported as a success.
+/// The verification's own uncertainty (averages over kVerifyFrames of a 7 px part and of the
+/// substrate's registration, which scatters 0.1-0.3 px frame to frame; 8-frame averages were
+/// 0.1-0.3 um off the simulator's truth, and under strong drift one success was 0.53 um off by
+/// truth, so the average is now over 16), taken off the tolerance so that a placement just
+/// outside it is not reported as a success.
 constexpr double kVerifyMarginUm = 0.1;
 constexpr double kFinalTolUm = 0.15;
-constexpr int kVerifyFrames = 8;
+constexpr int kVerifyFrames = 16;
 constexpr double kZoom = 3, kMaxShiftUm = 50;
 constexpr int kFinalIter = 10;
 /// A part found further than this from the target after the release is taken again and

@@ -191,8 +191,9 @@ struct RigOptions {
   /// 2 us: the 7 px parts of a 256 px frame and the substrate's texture stand out of the noise
   /// (at the default 360 ns phase correlation of the substrate barely passes its significance).
   double dwell_ns = 2000;
-  std::string handling_toml;  ///< extra lines of the [handling] table
-  std::string faults_toml;    ///< lines of the [faults] table
+  std::string handling_toml;   ///< extra lines of the [handling] table
+  std::string faults_toml;     ///< lines of the [faults] table
+  std::string drift = "none";  ///< the World's drift preset (none, thesis, strong)
 };
 
 /// How a run ended, with what the World says about it.
@@ -232,8 +233,8 @@ class PickPlaceRig {
     fs::remove_all(dir);
     fs::create_directories(dir);
     auto cfg = sim::WorldConfig::from_toml_string(fmt::format(
-        "specimen = \"handling\"\nseed = {}\ndrift = \"none\"\n[handling]\n{}\n[faults]\n{}\n",
-        o.seed, o.handling_toml, o.faults_toml));
+        "specimen = \"handling\"\nseed = {}\ndrift = \"{}\"\n[handling]\n{}\n[faults]\n{}\n",
+        o.seed, o.drift, o.handling_toml, o.faults_toml));
     INFO((cfg.ok() ? "" : cfg.error().message()));
     REQUIRE(cfg.ok());
     auto w = sim::World::create(*cfg);

@@ -1,5 +1,6 @@
-// pick-and-place against the simulator's truth (pick_place_rig.hpp): over ten seeds the part
-// ends within 0.5 um and 1 deg of its target in at least nine, every other run fails naming its
+// pick-and-place against the simulator's truth (pick_place_rig.hpp): over ten seeds, without
+// drift, under the World's default drift and under strong drift, the part ends within 0.5 um
+// and 1 deg of its target in at least nine, every other run fails naming its
 // phase and reason (never a success the truth contradicts), the finger force never passes
 // max_force_un, a part that sticks to a finger is detected and freed, and a part dropped on the
 // way is reported.
@@ -57,13 +58,12 @@ void print(std::uint64_t seed, const Outcome& o) {
       o.succeeded() ? "" : o.reason());
 }
 
-}  // namespace
-
-TEST_CASE("pick-and-place: ten seeds place the part within 0.5 um and 1 deg by truth",
-          "[integration][slow][pick-and-place]") {
+/// Ten seeds under one drift preset: at least nine placed within 0.5 um and 1 deg by truth, every
+/// run honest (check_common), every success with its record.
+void ten_seeds(const char* drift) {
   int placed = 0;
   for (std::uint64_t seed = 1; seed <= 10; ++seed) {
-    PickPlaceRig rig({.seed = seed});
+    PickPlaceRig rig({.seed = seed, .drift = drift});
     const Outcome o = rig.run();
     print(seed, o);
     check_common(o);
@@ -80,8 +80,28 @@ TEST_CASE("pick-and-place: ten seeds place the part within 0.5 um and 1 deg by t
       CHECK(std::abs(j.at("error_um").get<double>() - o.placement_error_um) < 0.5);
     }
   }
-  fmt::print("pick-and-place: {}/10 placed within 0.5 um and 1 deg by truth\n", placed);
+  fmt::print("pick-and-place, drift {}: {}/10 placed within 0.5 um and 1 deg by truth\n", drift,
+             placed);
   CHECK(placed >= 9);
+}
+
+}  // namespace
+
+TEST_CASE("pick-and-place: ten seeds place the part within 0.5 um and 1 deg by truth",
+          "[integration][slow][pick-and-place]") {
+  ten_seeds("none");
+}
+
+// The World's default drift (the thesis' table 3.8) and four times it: the substrate and the
+// gripper drift apart in the image while the held part's position is an estimate.
+TEST_CASE("pick-and-place: ten seeds under the thesis' drift place the part within 0.5 um",
+          "[integration][slow][pick-and-place]") {
+  ten_seeds("thesis");
+}
+
+TEST_CASE("pick-and-place: ten seeds under strong drift place the part within 0.5 um",
+          "[integration][slow][pick-and-place]") {
+  ten_seeds("strong");
 }
 
 TEST_CASE("pick-and-place: a part that sticks to a finger is detected and released",
