@@ -111,6 +111,17 @@ core::Status close_fine(Cell& c) {
   return {};
 }
 
+/// Closes the jaws on the part (fast, then under force control) and returns the substrate's
+/// displacement once they hold it.
+core::Result<Vector2d> close_on_part(Cell& c) {
+  c.tips_may_hide(true);
+  if (auto st = close_fast(c)) return st;
+  if (auto st = close_fine(c)) return st;
+  auto held = c.look(false);
+  if (!held) return held.error();
+  return substrate_now(c, *held);
+}
+
 /// Lifted a little, the part must stay at the grip point while a small stage move shifts the
 /// substrate (it moved with the tips, not with the substrate), and the force must hold.
 core::Status verify_grasp(Cell& c) {
@@ -187,26 +198,16 @@ core::Status grasp(Cell& c) {
   }
   if (seen == 0) return c.fail("the part was lost between the open jaws");
   c.plan.aligned_tips_x_px = sum / kCentreFrames;
-  c.tips_may_hide(true);
-  if (auto st = close_fast(c)) return st;
-  if (auto st = close_fine(c)) return st;
-  // Held now: where the substrate had taken the part when the jaws closed on it.
-  auto held = c.look(false);
-  if (!held) return held.error();
-  auto D = substrate_now(c, *held);
+  auto D = close_on_part(c);
   if (!D) return D.error();
+  // Held now: where the substrate had taken the part when the jaws closed on it.
   c.plan.squeezed_part_y_px = along / seen + (*D)[1];
   return verify_grasp(c);
 }
 
 core::Status grasp_again(Cell& c, double centre_x_px, double along_y_px, double lower_um) {
   if (auto st = c.z_um(lower_um)) return st;
-  c.tips_may_hide(true);
-  if (auto st = close_fast(c)) return st;
-  if (auto st = close_fine(c)) return st;
-  auto held = c.look(false);
-  if (!held) return held.error();
-  auto D = substrate_now(c, *held);
+  auto D = close_on_part(c);
   if (!D) return D.error();
   c.plan.held_part_px = {centre_x_px, along_y_px + (*D)[1]};
   const long up = std::lround(kGraspLiftUm / c.cal.z_um_per_step);
