@@ -25,6 +25,13 @@ struct Point {
   double x, s;
 };
 
+/// A centre of symmetry is refused when a frame nearer to it than the sharpest frame, by more
+/// than kCentrePlaySteps (the lens play and the step rounding), scores below the sharpest by more
+/// than kCentreContradiction (far beyond the score noise and a slow drift in time): a symmetric
+/// peak falls off with the distance from its centre, so such a frame contradicts that centre.
+constexpr double kCentrePlaySteps = 1.0;
+constexpr double kCentreContradiction = 0.1;
+
 /// For fixed (x0, w), the best floor b >= 0 and amplitude a > 0 in relative least squares.
 Lin2 solve_linear(const std::vector<Point>& pts, double x0, double w) {
   double s11 = 0, s12 = 0, s22 = 0, t1 = 0, t2 = 0;
@@ -554,6 +561,10 @@ std::optional<std::pair<double, double>> BracketFitAutofocus::symmetric_peak(dou
   const std::size_t ib = static_cast<std::size_t>(it - rss.begin());
   if (ib == 0 || ib + 1 == rss.size()) return std::nullopt;  // no minimum inside: no symmetry found
   const double x0 = grid[ib];
+  for (const auto& p : pts)  // the fit on a flank: its centre is contradicted by the frames
+    if (p.s * (1 + kCentreContradiction) < sharpest->s &&
+        std::abs(p.xi - x0) + kCentrePlaySteps < std::abs(sharpest->xi - x0))
+      return std::nullopt;
   // Sigma: where the residual sum rises by one residual variance (never below the score noise).
   const double dof = static_cast<double>(n) - k - 1;
   const double s2 =

@@ -8,6 +8,7 @@
 #include <catch2/catch.hpp>
 
 #include "semservo/control/autofocus.hpp"
+#include "semservo/core/focus_curve.hpp"
 #include "synthetic_focus.hpp"
 
 using namespace semservo;
@@ -304,4 +305,35 @@ TEST_CASE("the thesis law as written validates its inputs", "[unit][focus]") {
   CHECK_THROWS_AS(control::ThesisServoAutofocus(no_curve), std::invalid_argument);
   CHECK(control::parse_autofocus_method("thesis") == control::AutofocusMethod::thesis_servo);
   CHECK(control::to_string(control::AutofocusMethod::thesis_servo) == "thesis_servo");
+}
+
+// The scores of an external-scan autofocus run (seed 2, tests/integration/tasks_external_scan.cpp)
+// that ended 8 steps off: the coarse frames put the first triple low (818), and the symmetric fit
+// over the last frames found a "centre" at 855, beside frames that scored 2 to 4 times higher at
+// 861-863. Replayed, then continued from a Lorentzian near those scores peaked at the true 862.6.
+TEST_CASE("bracket fit refuses a centre of symmetry that sharper frames contradict",
+          "[unit][focus]") {
+  const std::vector<std::pair<int, double>> recorded = {
+      {573, 2.1542},  {702, 2.4549}, {831, 2.8083}, {960, 2.2968}, {1089, 1.5608},
+      {1218, 0.9404}, {818, 1.4892}, {786, 1.3612}, {850, 1.9782}, {838, 1.6919},
+      {862, 10.1028}, {871, 2.3111}, {861, 7.9514}, {859, 4.0890}, {863, 15.3124}};
+  constexpr double kTruth = 862.6;
+  auto model = [](int f) { return 1.5 + 14.0 / (1 + std::pow((f - kTruth) / 1.5, 2)); };
+  control::AutofocusCommonOptions c;
+  const core::FocusCurve curve(10);  // the task's default curve_z0_mm
+  c.wd_mm_of_step = [curve](double f) { return curve.wd_mm(f); };
+  control::BracketFitAutofocus law(c);
+  std::size_t i = 0;
+  const auto r = control::run_autofocus(law, [&](int step, control::ScanMode) {
+    if (i < recorded.size()) {
+      INFO("frame " << i);
+      REQUIRE(step == recorded[i].first);  // the replay follows the run
+      return control::FocusSample{step, recorded[i++].second, 20.0};
+    }
+    return control::FocusSample{step, model(step), 20.0};
+  });
+  INFO("got " << r.focus_step << " in " << r.frames << " frames: " << r.reason << "\n"
+              << dump(law));
+  REQUIRE(r.status == AutofocusStatus::converged);
+  CHECK(std::abs(r.focus_step - kTruth) <= 1);
 }
