@@ -90,8 +90,10 @@ struct FocusRunOutcome {
   double scan_time_s = 0;  ///< sum of the used frames' scan durations
   double wall_s = 0;
   double best_snr_db = -INFINITY;
-  std::string gate_reason;  ///< the quality gate's reason on the last rejected frame
-  int gate_passed = 0;      ///< frames the quality gate passed
+  /// The quality gate's reason on the last rejected frame, after its focus step (a refusal far
+  /// from focus, where no structure is expected, is then read as such).
+  std::string gate_reason;
+  int gate_passed = 0;  ///< frames the quality gate passed
   core::FramePtr last_frame;
   std::string verification;  ///< how the result was checked (on success)
   double final_sharpness = kNaN, final_structure_sigma = kNaN;
@@ -372,7 +374,7 @@ core::Status FocusRun::search() {
     const double s = sharpness_in(fr, o_.function, score_roi);
     const QualityVerdict qv = ctx_.quality(fr);
     if (!qv.passed)
-      out_.gate_reason = qv.reason;
+      out_.gate_reason = fmt::format("step {}, {}", prop.focus_step, qv.reason);
     else
       ++out_.gate_passed;
     out_.best_snr_db = std::max(out_.best_snr_db, qv.snr_db);
